@@ -1,0 +1,3 @@
+"""egophi.learn: the EgoPHI network (PyTorch): training, prediction and evaluation."""
+
+__version__ = "0.1.0"

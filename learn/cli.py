@@ -1,0 +1,25 @@
+"""`egophi-learn`: train, predict and evaluate the EgoPHI network."""
+
+from __future__ import annotations
+
+import sys
+
+from egophi.sim.cli import build_parser, run_cli
+
+# name -> (module under egophi.learn.commands, one-line help)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "fit": ("fit", "train EgoPHI on a dataset directory"),
+    "predict": ("predict", "per-vertex contact, force and object pose from an image"),
+    "evaluate": ("evaluate", "paper Table-2 metrics on a split, beside two baselines"),
+    "bench": ("bench", "training/predict throughput and MFU against a per-sample baseline"),
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser(COMMANDS, prog="egophi-learn", package="egophi.learn.commands",
+                          description=__doc__.splitlines()[0])
+    return run_cli(parser, argv, "egophi-learn")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

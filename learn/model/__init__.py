@@ -1,0 +1,1 @@
+"""EgoPHI network modules."""
