@@ -1,6 +1,58 @@
 """egophi.sim: MuJoCo/MJX label simulator for hand-object contact and force (EgoPHI).
 
-Public API re-exported from the stage modules; see DESIGN.md for the data contracts.
+The public API is re-exported here from the stage modules (see docs/INTERFACES.md). Imports are
+lazy (PEP 562) so that `egophi-sim --help` and light users do not pay for JAX and MuJoCo.
 """
 
+from __future__ import annotations
+
+import importlib
+
 __version__ = "0.1.0"
+
+# public name -> module under egophi.sim
+_EXPORTS: dict[str, str] = {
+    # errors and files
+    "InputError": "errors",
+    # rotations
+    "axis_angle_to_matrix": "rotation",
+    "matrix_to_axis_angle": "rotation",
+    "axis_angle_to_matrix_jax": "rotation",
+    "matrix_to_axis_angle_jax": "rotation",
+    # hands
+    "HandModel": "hands",
+    "HandOutput": "hands",
+    "load_mano": "hands",
+    "load_hand": "hands",
+    "builtin_hand": "hands",
+    "finger_curl_pose": "builtin_hand",
+    # objects and sequences
+    "ArticulatedObject": "objects",
+    "load_object": "objects",
+    "list_builtin_objects": "objects",
+    "check_watertight": "objects",
+    "Sequence": "sequence",
+    "read_sequence": "sequence",
+    "write_sequence": "sequence",
+    "validate_sequence": "sequence",
+    # datasets
+    "DatasetInfo": "dataset",
+    "DatasetLayout": "dataset",
+    "read_dataset_info": "dataset",
+    "write_dataset_info": "dataset",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'egophi.sim' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"egophi.sim.{module}"), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))
