@@ -1,0 +1,377 @@
+"""Training and prediction throughput of EgoPHI against the per-sample-loop baseline.
+
+Synthetic inputs: two hands (778 vertices each by default) and an object (1000 and 4000
+vertices by default) on sphere-like surfaces with mesh-like kNN edge graphs. For each object
+size and batch size it times full training steps (forward, losses, backward, gradient clip,
+Adam) of the batched model and of `BaselineEgoPHI` (same config, same initial weights),
+reports samples/s, model FLOPs utilization (analytic FLOPs, training = 3 x forward), peak GPU
+memory, and predict latency at batch 1. On CUDA the steps run under bf16 autocast by default.
+
+Examples:
+  egophi-learn bench --config paper --device cuda --batch 8 32 64 --out bench.json
+  egophi-learn bench --config tiny --device cpu --batch 2 --object-verts 300 --steps 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+
+_PEAK_BF16_TFLOPS = (("H100 PCIe", 756.0), ("H100", 989.4), ("H200", 989.4), ("GH200", 989.4),
+                     ("A100", 312.0), ("L40S", 362.0), ("L4", 121.0), ("A10", 125.0))
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", default="paper", choices=("paper", "tiny"),
+                        help="named model config (egophi.learn.config)")
+    parser.add_argument("--batch", type=int, nargs="+", default=[8, 32, 64],
+                        help="training batch sizes (samples)")
+    parser.add_argument("--object-verts", type=int, nargs="+", default=[1000, 4000],
+                        help="object vertex counts to benchmark")
+    parser.add_argument("--hand-verts", type=int, default=778,
+                        help="vertices per hand (778 = MANO)")
+    parser.add_argument("--device", default=None,
+                        help="torch device; default: cuda if available, else cpu")
+    parser.add_argument("--dtype", default="auto", choices=("auto", "bf16", "fp32"),
+                        help="autocast precision; auto = bf16 on CUDA, fp32 on CPU")
+    parser.add_argument("--steps", type=int, default=10, help="timed training steps per point")
+    parser.add_argument("--warmup", type=int, default=2,
+                        help="untimed steps before timing (compilation, allocator warm-up)")
+    parser.add_argument("--predict-steps", type=int, default=10,
+                        help="timed batch-1 predict calls")
+    parser.add_argument("--compile", action="store_true",
+                        help="torch.compile the batched model (not the baseline)")
+    parser.add_argument("--checkpoint", action="store_true",
+                        help="activation checkpointing of the interaction blocks (both models)")
+    parser.add_argument("--no-baseline", action="store_true", help="skip the per-sample baseline")
+    parser.add_argument("--peak-tflops", type=float, default=None,
+                        help="accelerator peak dense TFLOP/s for MFU; default: from the GPU "
+                             "name (bf16 dense), none on CPU")
+    parser.add_argument("--seed", type=int, default=0, help="seed of weights and inputs")
+    parser.add_argument("--out", default=None, help="write the results as JSON to this path")
+
+
+# ---------------------------------------------------------------------------- inputs
+def sphere_points(n: int, radii, seed: int = 0):
+    """`(n, 3)` Fibonacci-sphere points scaled per axis by `radii` (m): a mesh-like surface."""
+    import torch
+
+    i = torch.arange(n, dtype=torch.float64) + 0.5
+    phi = torch.acos(1 - 2 * i / n)
+    theta = math.pi * (1 + 5 ** 0.5) * i
+    p = torch.stack([torch.cos(theta) * torch.sin(phi), torch.sin(theta) * torch.sin(phi),
+                     torch.cos(phi)], dim=-1)
+    g = torch.Generator().manual_seed(seed)
+    p = p + 0.01 * torch.randn(p.shape, generator=g, dtype=torch.float64)
+    return (p * torch.tensor(radii, dtype=torch.float64)).float()
+
+
+def knn_edges(points, k: int = 6):
+    """`(2, V k)` int64 edges of each point to its `k` nearest neighbours (mesh-like degree)."""
+    import torch
+
+    d = torch.cdist(points, points)
+    d.fill_diagonal_(float("inf"))
+    nbr = d.topk(k, largest=False).indices
+    src = torch.arange(len(points))[:, None].expand(-1, k)
+    return torch.stack([src.reshape(-1), nbr.reshape(-1)])
+
+
+def synthetic_batch(batch_size: int, object_verts: int = 1000, hand_verts: int = 778,
+                    device="cpu", seed: int = 0, targets: bool = True) -> dict:
+    """A batch in the `egophi.learn` contract with plausible geometry (and random targets).
+
+    Hands are flattened ellipsoids 8 cm left/right of a point 45 cm in front of the camera;
+    the object is a 7 x 5 x 4 cm ellipsoid between them in a random pose.
+    """
+    import torch
+
+    from egophi.learn.rotation6d import rotation_6d_to_matrix
+
+    g = torch.Generator().manual_seed(seed)
+    b = batch_size
+    f = 180.0
+    K = torch.tensor([[f, 0.0, 111.5], [0.0, f, 111.5], [0.0, 0.0, 1.0]]).expand(b, 3, 3)
+    hand = sphere_points(hand_verts, (0.045, 0.02, 0.09), seed)
+    centre = torch.tensor([0.0, 0.03, 0.45])
+    jitter = 0.01 * torch.randn(b, 2, 3, generator=g)
+    left = hand[None] + centre + torch.tensor([-0.08, 0.0, 0.0]) + jitter[:, 0, None]
+    right = hand[None] + centre + torch.tensor([0.08, 0.0, 0.0]) + jitter[:, 1, None]
+    template = sphere_points(object_verts, (0.07, 0.05, 0.04), seed + 1)
+    R = rotation_6d_to_matrix(torch.randn(b, 6, generator=g))
+    t = centre + 0.02 * torch.randn(b, 3, generator=g)
+    obj = template[None] @ R.transpose(1, 2) + t[:, None]
+    uv = obj[..., :2] / obj[..., 2:] * f + 111.5
+    box = torch.cat([uv.amin(1) + 0.5, uv.amax(1) + 0.5], dim=-1).clamp(0, 224)
+    batch = {
+        "image": torch.randn(b, 3, 224, 224, generator=g), "K": K.clone(), "box": box,
+        "left_verts": left, "right_verts": right,
+        "left_valid": torch.ones(b, dtype=torch.bool),
+        "right_valid": torch.ones(b, dtype=torch.bool),
+        "obj_template": template[None].expand(b, -1, -1).clone(),
+        "edges": {"left": knn_edges(hand), "right": knn_edges(hand),
+                  "object": knn_edges(template)},
+    }
+    if targets:
+        batch.update({"obj_rot": R, "obj_trans": t, "obj_verts": obj})
+        for m, v in (("left", hand_verts), ("right", hand_verts), ("object", object_verts)):
+            contact = (torch.rand(b, v, generator=g) < 0.08).float()
+            direction = torch.randn(b, v, 3, generator=g)
+            direction = direction / direction.norm(dim=-1, keepdim=True) * contact[..., None]
+            mag = torch.rand(b, v, generator=g) * contact
+            batch.update({f"{m}_contact": contact, f"{m}_force_mag": mag,
+                          f"{m}_force_dir": direction, f"{m}_force": mag[..., None] * direction})
+    return to_device(batch, device)
+
+
+def to_device(batch: dict, device) -> dict:
+    """Move every tensor of a (nested) batch dict to `device`."""
+    import torch
+
+    if isinstance(batch, dict):
+        return {k: to_device(v, device) for k, v in batch.items()}
+    return batch.to(device) if isinstance(batch, torch.Tensor) else batch
+
+
+# ---------------------------------------------------------------------------- timing
+def _sync(device) -> None:
+    import torch
+
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def _autocast(device, dtype):
+    import contextlib
+
+    import torch
+
+    if dtype is None:
+        return contextlib.nullcontext()
+    return torch.autocast(device_type=device.type, dtype=dtype)
+
+
+def time_training(model, batch: dict, steps: int, warmup: int, dtype, loss_cfg) -> dict:
+    """Seconds per full training step (forward, losses, backward, clip, Adam step)."""
+    import torch
+
+    from egophi.learn.losses import compute_losses
+
+    device = batch["image"].device
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-4, weight_decay=1e-4)
+    model.train()
+
+    def step():
+        optimizer.zero_grad(set_to_none=True)
+        with _autocast(device, dtype):
+            out = model(batch)
+        total, _ = compute_losses(out, batch, loss_cfg)
+        total.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        optimizer.step()
+        return total
+
+    for _ in range(warmup):
+        step()
+    _sync(device)
+    if device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats(device)
+    start = time.perf_counter()
+    for _ in range(steps):
+        loss = step()
+    _sync(device)
+    seconds = (time.perf_counter() - start) / max(steps, 1)
+    result = {"step_s": seconds, "samples_per_s": batch["image"].shape[0] / seconds,
+              "loss": float(loss.detach())}
+    if device.type == "cuda":
+        result["peak_mem_gib"] = torch.cuda.max_memory_allocated(device) / 2 ** 30
+    return result
+
+
+def time_predict(model, batch: dict, steps: int, dtype) -> dict:
+    """Milliseconds per eval-mode forward at the batch's size."""
+    import torch
+
+    device = batch["image"].device
+    model.eval()
+    with torch.no_grad(), _autocast(device, dtype):
+        model(batch)
+        _sync(device)
+        start = time.perf_counter()
+        for _ in range(steps):
+            model(batch)
+        _sync(device)
+    return {"latency_ms": (time.perf_counter() - start) / max(steps, 1) * 1e3}
+
+
+def peak_flops(device, override_tflops: float | None) -> float | None:
+    """Peak dense FLOP/s of the device (None if unknown)."""
+    import torch
+
+    if override_tflops is not None:
+        return override_tflops * 1e12
+    if device.type != "cuda":
+        return None
+    name = torch.cuda.get_device_name(device)
+    for key, tflops in _PEAK_BF16_TFLOPS:
+        if key in name:
+            return tflops * 1e12
+    return None
+
+
+def run_benchmark(config: str = "paper", batches=(8, 32, 64), object_sizes=(1000, 4000),
+                  hand_verts: int = 778, device=None, dtype: str = "auto", steps: int = 10,
+                  warmup: int = 2, predict_steps: int = 10, compile_model: bool = False,
+                  baseline: bool = True, peak_tflops: float | None = None, seed: int = 0,
+                  checkpointing: bool = False, progress: bool = True) -> dict:
+    """Run the benchmark and return its results (see module docstring).
+
+    Returns:
+      dict with `device`, `dtype`, `config`, `params`, `flops` (object size -> per-component
+      forward FLOPs per sample), `train` (rows per model/object size/batch), `predict` rows,
+      and `speedup` (object size -> batch -> batched / baseline samples/s).
+    """
+    import copy
+
+    import torch
+    from tqdm import tqdm
+
+    from egophi.learn.config import loss_config, model_config
+    from egophi.learn.model.baseline_loop import BaselineEgoPHI
+    from egophi.learn.model.egophi import EgoPHI
+
+    device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    amp = {"bf16": torch.bfloat16, "fp32": None}.get(dtype)
+    if dtype == "auto":
+        amp = torch.bfloat16 if device.type == "cuda" else None
+    cfg = model_config(config, activation_checkpointing=checkpointing)
+    loss_cfg = loss_config("paper")
+    torch.manual_seed(seed)
+    reference = EgoPHI(cfg)
+    initial = copy.deepcopy(reference.state_dict())
+    peak = peak_flops(device, peak_tflops)
+    results: dict = {"config": config, "device": str(device), "dtype": str(amp or "float32"),
+                     "compile": compile_model, "checkpointing": checkpointing,
+                     "device_name": (torch.cuda.get_device_name(device)
+                                     if device.type == "cuda" else "cpu"),
+                     "params": sum(p.numel() for p in reference.parameters()),
+                     "flops": {}, "train": [], "predict": [], "speedup": {}}
+    for size in object_sizes:
+        probe = synthetic_batch(1, size, hand_verts, "cpu", seed, targets=False)
+        graphs = reference.graphs(probe["edges"], {"left": hand_verts, "right": hand_verts,
+                                                   "object": size})
+        results["flops"][str(size)] = reference.forward_flops(
+            {m: g.num_vertices for m, g in graphs.items()},
+            {m: g.num_edges for m, g in graphs.items()})
+    del reference
+
+    kinds = [("batched", EgoPHI)] + ([("baseline", BaselineEgoPHI)] if baseline else [])
+    total = len(kinds) * len(object_sizes) * (len(batches) + 1)
+    bar = tqdm(total=total, desc="bench", disable=not progress)
+    for kind, cls in kinds:
+        model = cls(cfg)
+        model.load_state_dict(initial)
+        model.to(device)
+        run = torch.compile(model) if (compile_model and kind == "batched") else model
+        for size in object_sizes:
+            flops_fwd = results["flops"][str(size)]["total"]
+            oom = False
+            for b in batches:
+                row = {"model": kind, "object_verts": size, "batch": b}
+                if oom:
+                    row["oom"] = True
+                else:
+                    model.load_state_dict(initial)
+                    try:
+                        batch = synthetic_batch(b, size, hand_verts, device, seed)
+                        row.update(time_training(run, batch, steps, warmup, amp, loss_cfg))
+                        achieved = 3 * flops_fwd * row["samples_per_s"]
+                        row["tflops"] = achieved / 1e12
+                        row["mfu"] = achieved / peak if peak else None
+                    except torch.OutOfMemoryError:
+                        row["oom"] = oom = True
+                    batch = None
+                    if device.type == "cuda":
+                        torch.cuda.empty_cache()
+                results["train"].append(row)
+                bar.update()
+            prow = {"model": kind, "object_verts": size, "batch": 1}
+            try:
+                one = synthetic_batch(1, size, hand_verts, device, seed, targets=False)
+                prow.update(time_predict(run, one, predict_steps, amp))
+            except torch.OutOfMemoryError:
+                prow["oom"] = True
+            results["predict"].append(prow)
+            bar.update()
+        del model, run
+        if device.type == "cuda":
+            torch.cuda.empty_cache()
+    bar.close()
+    for row in results["train"]:
+        if row["model"] != "batched" or "samples_per_s" not in row:
+            continue
+        base = next((r for r in results["train"] if r["model"] == "baseline"
+                     and r["object_verts"] == row["object_verts"] and r["batch"] == row["batch"]),
+                    None)
+        ratio = (row["samples_per_s"] / base["samples_per_s"]
+                 if base and "samples_per_s" in base else None)
+        results["speedup"].setdefault(str(row["object_verts"]), {})[str(row["batch"])] = ratio
+    return results
+
+
+def format_table(results: dict) -> str:
+    """Human-readable summary of `run_benchmark` results."""
+    lines = [f"EgoPHI bench: config={results['config']} device={results['device_name']} "
+             f"dtype={results['dtype']} params={results['params'] / 1e6:.1f}M"]
+    for size, flops in results["flops"].items():
+        parts = ", ".join(f"{k} {v / 1e9:.2f}" for k, v in flops.items() if k != "total")
+        lines.append(f"forward GFLOP/sample (object {size} v): {flops['total'] / 1e9:.2f} "
+                     f"= {parts}")
+    lines.append(f"{'model':<9} {'obj_v':>6} {'batch':>5} {'samples/s':>10} {'TFLOP/s':>8} "
+                 f"{'MFU':>6} {'peak GiB':>8} {'speedup':>8}")
+    for row in results["train"]:
+        if row.get("oom"):
+            lines.append(f"{row['model']:<9} {row['object_verts']:>6} {row['batch']:>5} "
+                         f"{'OOM':>10}")
+            continue
+        mfu = f"{100 * row['mfu']:.1f}%" if row.get("mfu") is not None else "n/a"
+        mem = f"{row['peak_mem_gib']:.1f}" if "peak_mem_gib" in row else "n/a"
+        speed = results["speedup"].get(str(row["object_verts"]), {}).get(str(row["batch"]))
+        speed = f"{speed:.1f}x" if (row["model"] == "batched" and speed) else ""
+        lines.append(f"{row['model']:<9} {row['object_verts']:>6} {row['batch']:>5} "
+                     f"{row['samples_per_s']:>10.1f} {row['tflops']:>8.2f} {mfu:>6} {mem:>8} "
+                     f"{speed:>8}")
+    for row in results["predict"]:
+        lat = "OOM" if row.get("oom") else f"{row['latency_ms']:.1f} ms"
+        lines.append(f"predict batch 1: {row['model']:<9} object {row['object_verts']} v: {lat}")
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> int:
+    from egophi.sim.errors import InputError
+    from egophi.sim.fileio import save_json
+
+    for name in ("steps", "predict_steps"):
+        if getattr(args, name) < 1:
+            raise InputError(f"--{name.replace('_', '-')} must be >= 1")
+    if min(args.batch) < 1 or min(args.object_verts) < 8 or args.hand_verts < 8:
+        raise InputError("--batch must be >= 1 and vertex counts >= 8")
+    if args.device is not None:
+        import torch
+
+        try:
+            device = torch.device(args.device)
+        except RuntimeError as e:
+            raise InputError(f"--device: {e}") from None
+        if device.type == "cuda" and not torch.cuda.is_available():
+            raise InputError("--device cuda: no CUDA device is available")
+    results = run_benchmark(args.config, args.batch, args.object_verts, args.hand_verts,
+                            args.device, args.dtype, args.steps, args.warmup, args.predict_steps,
+                            args.compile, not args.no_baseline, args.peak_tflops, args.seed,
+                            args.checkpoint)
+    print(format_table(results))
+    if args.out:
+        save_json(args.out, json.loads(json.dumps(results, default=str)))
+    return 0

@@ -1,0 +1,192 @@
+"""Configuration of the EgoPHI network and its training losses.
+
+Named presets (`model_config(name)`, `loss_config(name)`):
+
+- `tiny`: a depth-2, 64-wide ViT and one block per stage, for CPU tests and smoke runs.
+- `paper`: the paper's "Implementation" section: ViT-B/16, d = 512, 4 heads, 4 pose blocks,
+  4 force blocks, 3 pose iterations (paper Sec. 4; reference code eth-siplab/EgoPHI).
+
+The loss weights of `paper` follow the reference training script's scalings, re-expressed for
+our normalized units (see `LossConfig`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Architecture of `EgoPHI` (see `egophi.learn.model.egophi`)."""
+
+    backbone: str = "vit_base_patch16_224"
+    """timm model name of the ViT backbone (patch grid `image_size / patch`)."""
+
+    backbone_weights: str | None = None
+    """Local `.pth` / `.safetensors` / `.npz` weights for the backbone; None = random init.
+    Nothing is ever downloaded."""
+
+    backbone_depth: int | None = None
+    """Override of the ViT depth (number of transformer layers); None = the timm default."""
+
+    backbone_embed_dim: int | None = None
+    """Override of the ViT width C; None = the timm default (768 for ViT-B)."""
+
+    backbone_num_heads: int | None = None
+    """Override of the ViT head count; None = the timm default."""
+
+    image_size: int = 224
+    """Side of the square input image in pixels; `K` and `box` are in these pixels."""
+
+    d_model: int = 512
+    """Width d of the vertex features in the interaction blocks."""
+
+    num_heads: int = 4
+    """Attention heads of the GAT and of the cross-attention."""
+
+    num_pose_blocks: int = 4
+    """Interaction blocks in the pose stage (run once per pose iteration)."""
+
+    num_force_blocks: int = 4
+    """Interaction blocks in the force stage (separate weights)."""
+
+    num_pose_iterations: int = 3
+    """Iterations N of the iterative refinement module (IRM)."""
+
+    use_irm: bool = True
+    """False = the "without IRM" ablation: one single-shot pose prediction from R = I, t = 0."""
+
+    ffn_ratio: int = 4
+    """Hidden width of the block FFN as a multiple of d."""
+
+    gat_negative_slope: float = 0.2
+    """LeakyReLU slope of the GAT attention logits (as in GAT / PyG `GATConv`)."""
+
+    activation_checkpointing: bool = False
+    """Recompute each interaction block in backward instead of keeping its activations
+    (torch.utils.checkpoint; ~1/3 more block compute, activation memory ~ block inputs only)."""
+
+    scene_scale_m: float = 0.2
+    """Length (m) that camera-frame coordinates are divided by after centring on the hands'
+    anchor, so that geometry inputs and translation updates have unit magnitude."""
+
+    default_depth_m: float = 0.5
+    """Depth (m) of the pose anchor on the box-centre ray when neither hand is valid."""
+
+    @property
+    def pose_iterations(self) -> int:
+        """Iterations actually run: `num_pose_iterations`, or 1 without the IRM."""
+        return self.num_pose_iterations if self.use_irm else 1
+
+    def replace(self, **changes) -> ModelConfig:
+        """A copy with `changes` applied (unknown names raise TypeError)."""
+        return dataclasses.replace(self, **changes)
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    """Weights and constants of `egophi.learn.losses.compute_losses` (paper Sec. 3.6)."""
+
+    w_contact: float = 1.0
+    """lambda_c: weight of the whole contact loss (BCE + VCB + regularization + smoothness)."""
+
+    w_vcb: float = 0.8
+    """Weight of the vertex-level class-balanced (VCB) loss inside the contact loss."""
+
+    w_contact_reg: float = 0.8
+    """Weight of the dataset-level contact regularization inside the contact loss."""
+
+    w_smooth: float = 1.0
+    """Weight of the edge smoothness of predicted contact inside the contact loss."""
+
+    w_force_mag: float = 1.0
+    """lambda_m: weight of the contact-weighted L2 magnitude loss (+ its regularizer)."""
+
+    w_force_mag_reg: float = 0.5
+    """Weight of the mean-magnitude regularizer inside the magnitude loss."""
+
+    w_force_dir: float = 0.25
+    """lambda_v: weight of the contact-weighted direction loss."""
+
+    w_verts: float = 1.0
+    """lambda_p: weight of the posed-object vertex loss."""
+
+    w_rot: float = 0.7
+    """lambda_r: weight of the geodesic rotation loss (radians)."""
+
+    w_trans: float = 1.0
+    """lambda_t: weight of the translation loss."""
+
+    contact_weight: float = 10.0
+    """Multiplier of the magnitude error on ground-truth contact vertices (others weigh 1)."""
+
+    vcb_beta: float = 0.9999
+    """beta of the class-balanced effective number (1 - beta^n) / (1 - beta)."""
+
+    vcb_samples: float = 1000.0
+    """Pseudo sample count that per-vertex contact frequencies are scaled to in VCB."""
+
+    vcb_vertex_blend: float = 0.3
+    """Share of the per-vertex frequency (vs. the global one) in the VCB class counts."""
+
+    vcb_min_samples: float = 20.0
+    """Floor of a class's pseudo count in VCB (keeps weights of never-seen classes finite)."""
+
+    vcb_fp_weight: float = 0.5
+    """Weight of VCB's penalty on the mean probability of ground-truth non-contact vertices."""
+
+    length_scale_m: float = 0.1
+    """Pose errors (vertices, translation) are measured in units of this length (m)."""
+
+    iteration_weights: tuple[float, ...] | None = None
+    """Per-iteration weights of the pose losses; None = (i + 1) / N as in the reference."""
+
+    def replace(self, **changes) -> LossConfig:
+        """A copy with `changes` applied (unknown names raise TypeError)."""
+        return dataclasses.replace(self, **changes)
+
+
+_MODEL_CONFIGS: dict[str, ModelConfig] = {
+    "paper": ModelConfig(),
+    "tiny": ModelConfig(
+        backbone="vit_tiny_patch16_224",
+        backbone_depth=2,
+        backbone_embed_dim=64,
+        backbone_num_heads=2,
+        d_model=64,
+        num_heads=2,
+        num_pose_blocks=1,
+        num_force_blocks=1,
+        num_pose_iterations=2,
+    ),
+}
+
+_LOSS_CONFIGS: dict[str, LossConfig] = {"paper": LossConfig(), "tiny": LossConfig()}
+
+
+def config_names() -> tuple[str, ...]:
+    """Names of the presets."""
+    return tuple(_MODEL_CONFIGS)
+
+
+def model_config(name: str, **changes) -> ModelConfig:
+    """The named `ModelConfig` preset, with optional field `changes`.
+
+    Raises:
+      ValueError: unknown preset name.
+    """
+    if name not in _MODEL_CONFIGS:
+        raise ValueError(f"unknown model config {name!r}; choose from {config_names()}")
+    return _MODEL_CONFIGS[name].replace(**changes)
+
+
+def loss_config(name: str = "paper", **changes) -> LossConfig:
+    """The named `LossConfig` preset, with optional field `changes`.
+
+    Raises:
+      ValueError: unknown preset name.
+    """
+    if name not in _LOSS_CONFIGS:
+        raise ValueError(f"unknown loss config {name!r}; choose from {tuple(_LOSS_CONFIGS)}")
+    return _LOSS_CONFIGS[name].replace(**changes)

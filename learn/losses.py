@@ -1,0 +1,216 @@
+# ruff: noqa: F722  (jaxtyping shape strings such as "B V 3" are not forward references)
+"""Training objective of EgoPHI (paper Sec. 3.6; reference code eth-siplab/EgoPHI `train.py`,
+contact terms after HACO, Jung et al. 2025).
+
+    L = w_contact (BCE + w_vcb VCB + w_contact_reg REG + w_smooth SMOOTH)
+      + w_force_mag (MAG + w_force_mag_reg MAG_REG) + w_force_dir DIR
+      + w_verts VERTS + w_rot ROT + w_trans TRANS
+
+Each contact / force term is summed over the three meshes; samples whose hand is invalid
+(`*_valid` False) contribute nothing to that hand's terms. Per mesh, with p = sigmoid(logit),
+c the 0/1 target, over valid samples:
+
+- BCE: binary cross-entropy with batch class-balanced weights `N / (2 N_pos)`, `N / (2 N_neg)`.
+- VCB: BCE weighted per vertex by class-balanced weights `(1 - beta) / (1 - beta^n_vc)` from the
+  per-vertex train contact frequency `contact_freq[m]` (blended with the global frequency,
+  floored and normalized as in HACO), plus `vcb_fp_weight * mean((1 - c) p)`. Without stats
+  the batch's contact frequency stands in for the dataset's.
+- REG (dataset-level contact regularization): `mean |p - contact_freq[m]|` per vertex; with
+  only `contact_ratio[m]` the per-sample `|mean_v p - ratio|`; 0 without stats.
+- SMOOTH: mean over mesh edges of `(p_i - p_j)^2` (a graph-Laplacian form of HACO's
+  smoothness: it penalizes isolated contact vertices).
+- MAG: `mean(w (m_pred - m_gt)^2)`, `w = contact_weight` on target contact, else 1.
+- MAG_REG: `|mean_v(p m_pred) - mean_v(m_gt)|` per sample: the mean gated magnitude per mesh.
+- DIR: `sum c |u_pred - u_gt|^2 / sum c`: direction error on target contact vertices.
+
+Pose, per iteration i with weight w_i (default (i + 1) / N, normalized to sum 1), lengths in
+units of `length_scale_m`: VERTS mean squared vertex distance, ROT geodesic angle (rad),
+TRANS squared distance of the object centroid `t + R mean(template)` (independent of where the
+template's origin lies).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from jaxtyping import Float
+from torch import Tensor
+
+from egophi.learn.config import LossConfig
+from egophi.learn.rotation6d import geodesic_distance
+
+MESHES: tuple[str, ...] = ("left", "right", "object")
+TERMS: tuple[str, ...] = ("contact_bce", "contact_vcb", "contact_reg", "contact_smooth",
+                          "force_mag", "force_mag_reg", "force_dir",
+                          "pose_verts", "pose_rot", "pose_trans")
+
+
+def _masked_mean(x: Tensor, weight: Tensor) -> Tensor:
+    """`sum(x * weight) / sum(weight)` (0 when the weight is all zero)."""
+    weight = weight.expand_as(x).to(x.dtype)
+    return (x * weight).sum() / weight.sum().clamp_min(1.0)
+
+
+def weighted_bce(logit: Float[Tensor, "B V"], target: Float[Tensor, "B V"],
+                 valid: Float[Tensor, "B 1"]) -> Tensor:
+    """Batch class-balanced BCE over the valid samples (see module docstring)."""
+    n = (valid.expand_as(target)).sum()
+    pos = (target * valid).sum()
+    w_pos = n / (2.0 * pos.clamp_min(1.0))
+    w_neg = n / (2.0 * (n - pos).clamp_min(1.0))
+    weight = torch.where(target > 0.5, w_pos, w_neg) * valid
+    bce = F.binary_cross_entropy_with_logits(logit, target, reduction="none")
+    return (weight * bce).sum() / n.clamp_min(1.0)
+
+
+def vcb_class_weights(freq: Float[Tensor, " V"], cfg: LossConfig) -> Float[Tensor, "V 2"]:
+    """Per-vertex class-balanced weights `[w_no_contact, w_contact]`, each row summing to 1.
+
+    Args:
+      freq: `(V,)` fraction of training frames in which each vertex is in contact.
+      cfg: `vcb_*` constants.
+    """
+    freq = freq.float().clamp(0.0, 1.0)
+    per_vertex = torch.stack([1.0 - freq, freq], dim=-1) * cfg.vcb_samples
+    g = freq.mean()
+    overall = torch.stack([1.0 - g, g]) * cfg.vcb_samples
+    counts = cfg.vcb_vertex_blend * per_vertex + (1.0 - cfg.vcb_vertex_blend) * overall
+    counts = counts.clamp_min(cfg.vcb_min_samples)
+    counts = counts / counts.sum(dim=-1, keepdim=True) * cfg.vcb_samples
+    beta = torch.tensor(cfg.vcb_beta, dtype=torch.float64, device=freq.device)
+    effective = 1.0 - torch.pow(beta, counts.double())
+    weights = ((1.0 - beta) / effective).float()
+    return weights / weights.sum(dim=-1, keepdim=True)
+
+
+def vcb_loss(logit: Float[Tensor, "B V"], target: Float[Tensor, "B V"],
+             valid: Float[Tensor, "B 1"], freq: Float[Tensor, " V"] | None,
+             cfg: LossConfig) -> Tensor:
+    """Vertex-level class-balanced BCE plus the false-positive penalty (HACO)."""
+    if freq is None:
+        # Batch frequency as a stand-in for the dataset's (no gradient flows through it).
+        freq = (target * valid).sum(0) / valid.sum().clamp_min(1.0)
+    w = vcb_class_weights(freq.to(logit.device), cfg)                   # (V, 2)
+    weight = torch.where(target > 0.5, w[:, 1], w[:, 0])
+    bce = F.binary_cross_entropy_with_logits(logit, target, reduction="none")
+    prob = torch.sigmoid(logit)
+    return (_masked_mean(bce * weight, valid)
+            + cfg.vcb_fp_weight * _masked_mean((1.0 - target) * prob, valid))
+
+
+def contact_regularization(prob: Float[Tensor, "B V"], valid: Float[Tensor, "B 1"],
+                           freq: Tensor | None, ratio: float | Tensor | None) -> Tensor:
+    """Dataset-level prior on predicted contact (see module docstring)."""
+    if freq is not None:
+        return _masked_mean((prob - freq.to(prob)[None]).abs(), valid)
+    if ratio is not None:
+        ratio = torch.as_tensor(ratio, dtype=prob.dtype, device=prob.device)
+        return _masked_mean((prob.mean(dim=1, keepdim=True) - ratio).abs(), valid)
+    return prob.new_zeros(())
+
+
+def edge_smoothness(prob: Float[Tensor, "B V"], edges: Tensor, valid: Float[Tensor, "B 1"]
+                    ) -> Tensor:
+    """Mean squared contact-probability difference across mesh edges."""
+    if edges.numel() == 0:
+        return prob.new_zeros(())
+    edges = edges.to(prob.device).long()
+    diff = prob[:, edges[0]] - prob[:, edges[1]]
+    return _masked_mean(diff.square(), valid)
+
+
+def _iteration_weights(n: int, cfg: LossConfig, device) -> Tensor:
+    if cfg.iteration_weights is None:
+        w = torch.arange(1, n + 1, dtype=torch.float32, device=device)
+    else:
+        if len(cfg.iteration_weights) != n:
+            raise ValueError(f"LossConfig.iteration_weights has {len(cfg.iteration_weights)} "
+                             f"entries for {n} pose iterations")
+        w = torch.tensor(cfg.iteration_weights, dtype=torch.float32, device=device)
+    return w / w.sum()
+
+
+def _required(batch: dict, keys: list[str]) -> None:
+    missing = [k for k in keys if k not in batch]
+    if missing:
+        raise ValueError(f"batch lacks the targets {missing}")
+
+
+def compute_losses(out: dict, batch: dict, cfg: LossConfig) -> tuple[Tensor, dict[str, Tensor]]:
+    """Total training loss and its named terms.
+
+    Args:
+      out: `EgoPHI.forward` output.
+      batch: the batch with targets (`obj_rot`, `obj_trans`, `obj_verts`,
+        `{m}_contact`, `{m}_force_mag`, `{m}_force_dir`; optional `contact_freq`,
+        `contact_ratio`).
+      cfg: weights and constants.
+
+    Returns:
+      `(total, terms)`: `total` a scalar with gradient; `terms` maps each name in `TERMS`
+      (unweighted, summed over meshes) and `total` to detached scalars.
+
+    Raises:
+      ValueError: a target is missing, or `iteration_weights` does not fit.
+    """
+    _required(batch, ["obj_rot", "obj_trans", "obj_verts", "obj_template", "edges"]
+              + [f"{m}_{k}" for m in MESHES for k in ("contact", "force_mag", "force_dir")])
+    device = out["object"]["contact_logit"].device
+    ones = torch.ones(out["object"]["contact_logit"].shape[0], device=device, dtype=torch.bool)
+    freqs = batch.get("contact_freq") or {}
+    ratios = batch.get("contact_ratio") or {}
+    terms = {k: torch.zeros((), device=device) for k in TERMS}
+    for m in MESHES:
+        pred = out[m]
+        valid = batch.get(f"{m}_valid", ones) if m != "object" else ones
+        valid = valid.to(device=device, dtype=torch.float32)[:, None]     # (B, 1)
+        target = batch[f"{m}_contact"].to(device).float()
+        logit = pred["contact_logit"].float()
+        prob = torch.sigmoid(logit)
+        freq = freqs.get(m)
+        terms["contact_bce"] = terms["contact_bce"] + weighted_bce(logit, target, valid)
+        terms["contact_vcb"] = terms["contact_vcb"] + vcb_loss(logit, target, valid, freq, cfg)
+        terms["contact_reg"] = terms["contact_reg"] + contact_regularization(
+            prob, valid, freq, ratios.get(m))
+        terms["contact_smooth"] = terms["contact_smooth"] + edge_smoothness(
+            prob, batch["edges"][m], valid)
+
+        mag_gt = batch[f"{m}_force_mag"].to(device).float()
+        mag = pred["force_mag"].float()
+        weight = torch.where(target > 0.5, cfg.contact_weight, 1.0)
+        terms["force_mag"] = terms["force_mag"] + _masked_mean(weight * (mag - mag_gt) ** 2,
+                                                               valid)
+        mean_gap = ((prob * mag).mean(dim=1, keepdim=True)
+                    - mag_gt.mean(dim=1, keepdim=True)).abs()
+        terms["force_mag_reg"] = terms["force_mag_reg"] + _masked_mean(mean_gap, valid)
+        dir_gt = batch[f"{m}_force_dir"].to(device).float()
+        err = (pred["force_dir"].float() - dir_gt).square().sum(dim=-1)
+        terms["force_dir"] = terms["force_dir"] + _masked_mean(err, target * valid)
+
+    poses = out["pose"]
+    w_iter = _iteration_weights(len(poses), cfg, device)
+    R_gt = batch["obj_rot"].to(device).float()
+    t_gt = batch["obj_trans"].to(device).float()
+    verts_gt = batch["obj_verts"].to(device).float()
+    c_T = batch["obj_template"].to(device).float().mean(dim=1)
+    centre_gt = t_gt + (R_gt @ c_T[..., None])[..., 0]
+    scale = cfg.length_scale_m
+    for w, pose in zip(w_iter, poses):
+        verts_err = ((pose["verts"].float() - verts_gt) / scale).square().sum(-1).mean()
+        centre = pose["t"].float() + (pose["R"].float() @ c_T[..., None])[..., 0]
+        trans_err = ((centre - centre_gt) / scale).square().sum(-1).mean()
+        rot_err = geodesic_distance(pose["R"].float(), R_gt).mean()
+        terms["pose_verts"] = terms["pose_verts"] + w * verts_err
+        terms["pose_trans"] = terms["pose_trans"] + w * trans_err
+        terms["pose_rot"] = terms["pose_rot"] + w * rot_err
+
+    total = (cfg.w_contact * (terms["contact_bce"] + cfg.w_vcb * terms["contact_vcb"]
+                              + cfg.w_contact_reg * terms["contact_reg"]
+                              + cfg.w_smooth * terms["contact_smooth"])
+             + cfg.w_force_mag * (terms["force_mag"] + cfg.w_force_mag_reg * terms["force_mag_reg"])
+             + cfg.w_force_dir * terms["force_dir"]
+             + cfg.w_verts * terms["pose_verts"] + cfg.w_rot * terms["pose_rot"]
+             + cfg.w_trans * terms["pose_trans"])
+    named = {k: v.detach() for k, v in terms.items()}
+    named["total"] = total.detach()
+    return total, named

@@ -1,0 +1,160 @@
+# ruff: noqa: F722  (jaxtyping shape strings such as "B V 3" are not forward references)
+"""Graph-based Interaction Block (paper Sec. 3.5.2; reference code `InteractionBlock`).
+
+Per mesh m in (left, right, object):
+
+    g_m = LN(h_m + GAT_m(h_m))                              intra-mesh, over mesh edges
+    a_m = LN(g_m + CrossAttn_m(g_m, [g_o for o != m]))       mesh m attends to the other two
+    out_m = LN(a_m + FFN_m(a_m))
+
+Cross-attention uses `torch.nn.functional.scaled_dot_product_attention` (fused kernels, no
+materialized attention matrix). Each context starts with a learned "null" token so that a mesh
+whose context is entirely masked (both hands invalid, for the object) still has a well-defined
+softmax; invalid hands are excluded with a key mask.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from jaxtyping import Bool, Float
+from torch import Tensor, nn
+
+from egophi.learn.model.graph import GraphAttention, NeighborTable
+
+MESHES: tuple[str, ...] = ("left", "right", "object")
+
+
+def context_meshes(mesh: str) -> tuple[str, ...]:
+    """The meshes that `mesh` attends to, in the order their features are concatenated."""
+    return tuple(m for m in MESHES if m != mesh)
+
+
+class CrossAttention(nn.Module):
+    """Multi-head attention of queries to a context with a learned null key/value.
+
+    Args:
+      dim: d (divisible by `num_heads`).
+      num_heads: H.
+
+    Raises:
+      ValueError: `dim` not divisible by `num_heads`.
+    """
+
+    def __init__(self, dim: int, num_heads: int):
+        super().__init__()
+        if dim % num_heads:
+            raise ValueError(f"d_model {dim} is not divisible by num_heads {num_heads}")
+        self.num_heads = num_heads
+        self.q = nn.Linear(dim, dim)
+        self.kv = nn.Linear(dim, 2 * dim)
+        self.out = nn.Linear(dim, dim)
+        self.null = nn.Parameter(torch.randn(1, 1, dim) * 0.02)
+
+    def project(self, x: Float[Tensor, "B Lq D"], context: Float[Tensor, "B Lk D"]
+                ) -> tuple[Tensor, Tensor, Tensor]:
+        """Queries `(B, H, Lq, Dh)` and keys / values `(B, H, 1 + Lk, Dh)` (null token first)."""
+        b, lq, d = x.shape
+        h = self.num_heads
+        context = torch.cat([self.null.expand(b, 1, d).to(context.dtype), context], dim=1)
+        q = self.q(x).view(b, lq, h, d // h).transpose(1, 2)
+        k, v = self.kv(context).view(b, -1, 2, h, d // h).permute(2, 0, 3, 1, 4)
+        return q, k, v
+
+    def forward(self, x: Float[Tensor, "B Lq D"], context: Float[Tensor, "B Lk D"],
+                key_mask: Bool[Tensor, "B Lk"] | None = None) -> Float[Tensor, "B Lq D"]:
+        """Attend `x` to `context`.
+
+        Args:
+          x: `(B, Lq, D)` queries.
+          context: `(B, Lk, D)` keys/values.
+          key_mask: `(B, Lk)` True = attend; None = all keys valid (enables the flash kernel).
+
+        Returns:
+          `(B, Lq, D)`.
+        """
+        q, k, v = self.project(x, context)
+        mask = None
+        if key_mask is not None:
+            mask = F.pad(key_mask, (1, 0), value=True)[:, None, None, :]
+        o = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+        b, h, lq, dh = o.shape
+        return self.out(o.transpose(1, 2).reshape(b, lq, h * dh))
+
+    def flops(self, num_queries: int, num_keys: int) -> int:
+        """Forward FLOPs for one sample."""
+        d = self.q.in_features
+        lk = num_keys + 1
+        return 2 * num_queries * d * d * 2 + 2 * lk * d * 2 * d + 2 * 2 * num_queries * lk * d
+
+
+class MeshLayers(nn.Module):
+    """The GAT, cross-attention and FFN sub-layers (with their norms) of one mesh in a block."""
+
+    def __init__(self, dim: int, num_heads: int, ffn_ratio: int = 4,
+                 negative_slope: float = 0.2):
+        super().__init__()
+        self.gat = GraphAttention(dim, num_heads, negative_slope)
+        self.norm_gat = nn.LayerNorm(dim)
+        self.cross = CrossAttention(dim, num_heads)
+        self.norm_cross = nn.LayerNorm(dim)
+        self.ffn = nn.Sequential(nn.Linear(dim, ffn_ratio * dim), nn.GELU(),
+                                 nn.Linear(ffn_ratio * dim, dim))
+        self.norm_ffn = nn.LayerNorm(dim)
+
+    def ffn_flops(self, num_vertices: int) -> int:
+        """Forward FLOPs of the FFN for one sample."""
+        return 2 * 2 * num_vertices * self.ffn[0].in_features * self.ffn[0].out_features
+
+
+class InteractionBlock(nn.Module):
+    """One interaction block over the three meshes (separate weights per mesh).
+
+    Args:
+      dim: d.
+      num_heads: H.
+      ffn_ratio: FFN hidden width / d.
+      negative_slope: GAT LeakyReLU slope.
+    """
+
+    def __init__(self, dim: int, num_heads: int, ffn_ratio: int = 4,
+                 negative_slope: float = 0.2):
+        super().__init__()
+        self.layers = nn.ModuleDict(
+            {m: MeshLayers(dim, num_heads, ffn_ratio, negative_slope) for m in MESHES})
+
+    def forward(self, feats: dict[str, Float[Tensor, "B V D"]],
+                graphs: dict[str, NeighborTable],
+                key_masks: dict[str, Bool[Tensor, "B Lk"] | None]
+                ) -> dict[str, Float[Tensor, "B V D"]]:
+        """Run the block on all samples at once.
+
+        Args:
+          feats: mesh -> `(B, V_m, D)` vertex features.
+          graphs: mesh -> neighbour table (shared by the batch).
+          key_masks: mesh -> `(B, sum of the context meshes' V)` validity of the keys that
+            mesh attends to (concatenated in `context_meshes` order), or None if all valid.
+
+        Returns:
+          mesh -> `(B, V_m, D)` updated features.
+        """
+        g = {m: self.layers[m].norm_gat(feats[m] + self.layers[m].gat(feats[m], graphs[m]))
+             for m in MESHES}
+        out = {}
+        for m in MESHES:
+            layer = self.layers[m]
+            context = torch.cat([g[o] for o in context_meshes(m)], dim=1)
+            a = layer.norm_cross(g[m] + layer.cross(g[m], context, key_masks[m]))
+            out[m] = layer.norm_ffn(a + layer.ffn(a))
+        return out
+
+    def flops(self, num_vertices: dict[str, int], num_edges: dict[str, int]) -> dict[str, int]:
+        """Forward FLOPs for one sample, split into `gat`, `cross_attention`, `ffn`."""
+        total = {"gat": 0, "cross_attention": 0, "ffn": 0}
+        for m in MESHES:
+            layer = self.layers[m]
+            keys = sum(num_vertices[o] for o in context_meshes(m))
+            total["gat"] += layer.gat.flops(num_vertices[m], num_edges[m])
+            total["cross_attention"] += layer.cross.flops(num_vertices[m], keys)
+            total["ffn"] += layer.ffn_flops(num_vertices[m])
+        return total

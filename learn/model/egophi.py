@@ -1,0 +1,362 @@
+# ruff: noqa: F722  (jaxtyping shape strings such as "B V 3" are not forward references)
+"""The EgoPHI network (paper Sec. 3.5; reference code eth-siplab/EgoPHI `InteractionGNN`).
+
+Stages:
+
+1. ViT patch map `F` (B, C, 14, 14) and its RoI-aligned crop at the object box.
+2. Hand vertices: visual feature bilinearly sampled at their projection (`K`) + embedded
+   geometry -> MLP.
+3. Iterative pose refinement, N iterations from R = I, t = 0: object vertex features from the
+   RoI map at the current projection, the template coordinates and the geometry relative to
+   each hand centre; pose blocks; masked mean pooling; a decoder predicts a 6D rotation
+   increment and a translation increment, `R_i = dR_i R_{i-1}`, `tau_i = dtau_i + tau_{i-1}`.
+4. Force stage at the final pose: object features re-sampled from the full map + camera
+   coordinates, the last pose iteration's hand features, a separate block stack, per-vertex
+   heads: contact logit, magnitude (sigmoid, normalized units), unit direction;
+   `force = contact * magnitude * direction`.
+
+Normalization (paper Sec. 3.4, done inside the model; all outputs are in metres):
+
+- the pose *anchor* `a` is the mean centroid of the valid hands (if neither hand is valid:
+  the ray through the box centre at `default_depth_m`);
+- camera-frame coordinates enter as `(v - a) / scene_scale_m`;
+- the template enters centred on its centroid `c` and divided by its radius `r`
+  (max vertex distance from `c`);
+- the translation state `tau` is the object centroid relative to the anchor in scene units, so
+  the centroid is `o = a + scene_scale_m * tau`; posed vertices are
+  `v = (template - c) R^T + o = template R^T + t` with `t = o - R c` (the output).
+
+Invalid hands (`*_valid` False) are zeroed, masked out of the cross-attention keys, pooled as
+zero vectors and their relative-geometry features are zero.
+"""
+
+from __future__ import annotations
+
+import contextlib
+
+import torch
+import torch.nn.functional as F
+from jaxtyping import Bool, Float
+from torch import Tensor, nn
+from torch.utils.checkpoint import checkpoint
+from torchvision.ops import roi_align
+
+from egophi.learn.config import ModelConfig
+from egophi.learn.model.backbone import ViTBackbone
+from egophi.learn.model.blocks import MESHES, InteractionBlock, context_meshes
+from egophi.learn.model.graph import NeighborTable, build_neighbor_table
+from egophi.learn.rotation6d import rotation_6d_to_matrix
+
+_IDENTITY_6D = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0)
+
+
+def project_points(verts: Float[Tensor, "B V 3"], K: Float[Tensor, "B 3 3"],
+                   min_depth: float = 1e-3) -> Float[Tensor, "B V 2"]:
+    """Pinhole projection to pixel coordinates (OpenCV: integer = pixel centre).
+
+    Depths are clamped to `min_depth` (m) so points behind the camera stay finite.
+    """
+    z = verts[..., 2:3].clamp_min(min_depth)
+    xy = verts[..., :2] / z
+    fx, fy = K[:, 0, 0, None], K[:, 1, 1, None]
+    cx, cy = K[:, 0, 2, None], K[:, 1, 2, None]
+    return torch.stack([fx * xy[..., 0] + cx + K[:, 0, 1, None] * xy[..., 1],
+                        fy * xy[..., 1] + cy], dim=-1)
+
+
+def sample_at(fmap: Float[Tensor, "B C h w"], grid: Float[Tensor, "B V 2"]
+              ) -> Float[Tensor, "B V C"]:
+    """Bilinear sample of `fmap` at normalized `grid` coordinates ([-1, 1], border padding)."""
+    # Sampled in float32: bf16 grid coordinates would be off by a few hundredths of a cell.
+    out = F.grid_sample(fmap.float(), grid[:, None].float(), mode="bilinear",
+                        padding_mode="border", align_corners=False)
+    return out[:, :, 0].transpose(1, 2)
+
+
+def image_grid(uv: Float[Tensor, "B V 2"], image_size: int) -> Float[Tensor, "B V 2"]:
+    """Pixel coordinates -> `grid_sample` coordinates of a map covering the whole image."""
+    return (uv + 0.5) * (2.0 / image_size) - 1.0
+
+
+def box_grid(uv: Float[Tensor, "B V 2"], box: Float[Tensor, "B 4"]) -> Float[Tensor, "B V 2"]:
+    """Pixel coordinates -> `grid_sample` coordinates of a map covering `box` (x0, y0, x1, y1,
+    pixel-edge coordinates as in `roi_align(aligned=True)`)."""
+    lo = box[:, None, :2]
+    size = (box[:, None, 2:] - lo).clamp_min(1.0)
+    return (uv + 0.5 - lo) / size * 2.0 - 1.0
+
+
+def masked_mean(h: Float[Tensor, "B V D"], valid: Bool[Tensor, " B"]) -> Float[Tensor, "B D"]:
+    """Mean over vertices; zero for samples whose mesh is invalid."""
+    return h.mean(dim=1) * valid[:, None].to(h.dtype)
+
+
+class VertexEmbedding(nn.Module):
+    """Visual feature + k geometric 3-vectors -> one d-dim vertex embedding (Linear, GELU)."""
+
+    def __init__(self, visual_dim: int, num_geometry: int, dim: int):
+        super().__init__()
+        self.visual = nn.Linear(visual_dim, dim)
+        self.geometry = nn.ModuleList(nn.Linear(3, dim) for _ in range(num_geometry))
+        self.fuse = nn.Linear((1 + num_geometry) * dim, dim)
+
+    def forward(self, visual: Float[Tensor, "B V C"], *geometry: Float[Tensor, "B V 3"]
+                ) -> Float[Tensor, "B V D"]:
+        parts = [self.visual(visual)] + [lin(g.to(visual.dtype))
+                                         for lin, g in zip(self.geometry, geometry, strict=True)]
+        return F.gelu(self.fuse(torch.cat(parts, dim=-1)))
+
+    def flops(self, num_vertices: int) -> int:
+        """Forward FLOPs for one sample."""
+        d = self.fuse.out_features
+        return 2 * num_vertices * d * (self.visual.in_features + 3 * len(self.geometry)
+                                       + self.fuse.in_features)
+
+
+def _mlp(dim_in: int, dim_hidden: int, dim_out: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(dim_in, dim_hidden), nn.GELU(), nn.Linear(dim_hidden, dim_out))
+
+
+class VertexHeads(nn.Module):
+    """Per-vertex contact logit, magnitude logit and direction (three MLPs d -> d/2 -> k)."""
+
+    def __init__(self, dim: int):
+        super().__init__()
+        self.contact = _mlp(dim, dim // 2, 1)
+        self.magnitude = _mlp(dim, dim // 2, 1)
+        self.direction = _mlp(dim, dim // 2, 3)
+
+    def forward(self, h: Float[Tensor, "B V D"]) -> dict[str, Tensor]:
+        """Output dict of one mesh (float32): see `EgoPHI.forward`."""
+        logit = self.contact(h)[..., 0].float()
+        contact = torch.sigmoid(logit)
+        mag = torch.sigmoid(self.magnitude(h)[..., 0].float())
+        raw = self.direction(h).float()
+        direction = raw / raw.norm(dim=-1, keepdim=True).clamp_min(1e-6)
+        force = (contact * mag)[..., None] * direction
+        return {"contact_logit": logit, "contact": contact, "force_mag": mag,
+                "force_dir": direction, "force": force}
+
+    def flops(self, num_vertices: int) -> int:
+        """Forward FLOPs for one sample."""
+        d = self.contact[0].in_features
+        return 2 * num_vertices * (3 * d * (d // 2) + (d // 2) * (1 + 1 + 3))
+
+
+def _no_autocast(device: torch.device):
+    """Pose composition and projection stay in float32 under bf16 autocast."""
+    if device.type in ("cuda", "cpu"):
+        return torch.autocast(device_type=device.type, enabled=False)
+    return contextlib.nullcontext()
+
+
+class EgoPHI(nn.Module):
+    """Image + hands + object template -> object pose, per-vertex contact and force.
+
+    Args:
+      cfg: architecture (`egophi.learn.config.ModelConfig`).
+    """
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.cfg = cfg
+        d = cfg.d_model
+        self.backbone = ViTBackbone(cfg.backbone, cfg.backbone_weights, cfg.image_size,
+                                    depth=cfg.backbone_depth, embed_dim=cfg.backbone_embed_dim,
+                                    num_heads=cfg.backbone_num_heads)
+        c = self.backbone.embed_dim
+        self.hand_embed = VertexEmbedding(c, 1, d)      # visual + camera geometry
+        self.pose_embed = VertexEmbedding(c, 3, d)      # RoI visual + template + rel. L + rel. R
+        self.force_embed = VertexEmbedding(c, 1, d)     # full-map visual + camera geometry
+
+        def stack(n: int) -> nn.ModuleList:
+            return nn.ModuleList(InteractionBlock(d, cfg.num_heads, cfg.ffn_ratio,
+                                                  cfg.gat_negative_slope) for _ in range(n))
+
+        self.pose_blocks = stack(cfg.num_pose_blocks)
+        self.force_blocks = stack(cfg.num_force_blocks)
+        self.pose_decoder = nn.Sequential(nn.Linear(3 * d, d), nn.GELU(), nn.Linear(d, d),
+                                          nn.GELU())
+        self.head_rot = nn.Linear(d, 6)
+        self.head_trans = nn.Linear(d, 3)
+        # Start near the identity increment so early iterations do not fling the object away;
+        # small (not zero) weights keep gradients flowing into the decoder from step one.
+        for head, bias in ((self.head_rot, _IDENTITY_6D), (self.head_trans, (0.0,) * 3)):
+            nn.init.normal_(head.weight, std=1e-3)
+            with torch.no_grad():
+                head.bias.copy_(torch.tensor(bias))
+        self.hand_head = VertexHeads(d)
+        self.object_head = VertexHeads(d)
+
+    # ------------------------------------------------------------------ geometry helpers
+    def _anchor(self, hand_centres: dict[str, Tensor], valid: dict[str, Tensor],
+                K: Tensor, box: Tensor) -> Float[Tensor, "B 3"]:
+        w = {m: valid[m].to(K.dtype)[:, None] for m in ("left", "right")}
+        count = w["left"] + w["right"]
+        hands = (w["left"] * hand_centres["left"] + w["right"] * hand_centres["right"])
+        hands = hands / count.clamp_min(1.0)
+        centre = torch.stack([(box[:, 0] + box[:, 2]) * 0.5 - 0.5,
+                              (box[:, 1] + box[:, 3]) * 0.5 - 0.5,
+                              torch.ones_like(box[:, 0])], dim=-1)
+        ray = torch.linalg.solve(K, centre[..., None])[..., 0]
+        fallback = ray / ray[:, 2:3].clamp_min(1e-6) * self.cfg.default_depth_m
+        return torch.where(count > 0, hands, fallback)
+
+    def graphs(self, edges: dict[str, Tensor], num_vertices: dict[str, int]
+               ) -> dict[str, NeighborTable]:
+        """Neighbour tables of the three meshes (see `build_neighbor_table`)."""
+        return {m: build_neighbor_table(edges[m], num_vertices[m]) for m in MESHES}
+
+    def run_blocks(self, blocks: nn.ModuleList, feats: dict[str, Tensor],
+                   graphs: dict[str, NeighborTable], key_masks: dict[str, Tensor | None]
+                   ) -> dict[str, Tensor]:
+        """Apply a block stack to the whole batch (the baseline overrides this)."""
+        recompute = self.cfg.activation_checkpointing and self.training and torch.is_grad_enabled()
+        for block in blocks:
+            if recompute:
+                feats = checkpoint(block, feats, graphs, key_masks, use_reentrant=False)
+            else:
+                feats = block(feats, graphs, key_masks)
+        return feats
+
+    # ------------------------------------------------------------------ forward
+    def forward(self, batch: dict) -> dict:
+        """Run the network on a batch (contract: docs/INTERFACES.md, learn section).
+
+        Args:
+          batch: dict with `image (B,3,S,S)`, `K (B,3,3)`, `box (B,4)`, `left_verts (B,VL,3)`,
+            `right_verts (B,VR,3)`, `left_valid`, `right_valid (B,)` bool,
+            `obj_template (B,VO,3)`, `edges` {mesh: (2,E) int64}. Targets are ignored.
+
+        Returns:
+          dict with `pose`: list over iterations of {`R` (B,3,3), `t` (B,3),
+          `verts` (B,VO,3) metres}; and per mesh (`left`, `right`, `object`):
+          {`contact_logit` (B,V), `contact` (B,V), `force_mag` (B,V) >= 0,
+          `force_dir` (B,V,3) unit, `force` (B,V,3)}, all float32.
+        """
+        cfg = self.cfg
+        image, K, box = batch["image"], batch["K"].float(), batch["box"].float()
+        device = image.device
+        valid = {m: batch[f"{m}_valid"].to(device=device, dtype=torch.bool)
+                 for m in ("left", "right")}
+        valid["object"] = torch.ones_like(valid["left"])
+        hand_verts = {m: batch[f"{m}_verts"].float() * valid[m][:, None, None]
+                      for m in ("left", "right")}
+        template = batch["obj_template"].float()
+        num_vertices = {"left": hand_verts["left"].shape[1],
+                        "right": hand_verts["right"].shape[1], "object": template.shape[1]}
+        graphs = self.graphs({m: e.to(device) for m, e in batch["edges"].items()}, num_vertices)
+        key_masks = self.key_masks(valid, num_vertices)
+
+        fmap = self.backbone(image)
+        grid_h = fmap.shape[-2]
+        rois = torch.cat([torch.arange(len(box), device=device, dtype=box.dtype)[:, None], box],
+                         dim=1)
+        roi_map = roi_align(fmap, rois.to(fmap.dtype), output_size=tuple(fmap.shape[-2:]),
+                            spatial_scale=grid_h / cfg.image_size, sampling_ratio=2,
+                            aligned=True)
+        scale = cfg.scene_scale_m
+
+        with _no_autocast(device):
+            centres = {m: hand_verts[m].mean(dim=1) for m in ("left", "right")}
+            anchor = self._anchor(centres, valid, K, box)
+            obj_centre = template.mean(dim=1)                                  # (B, 3)
+            radius = (template - obj_centre[:, None]).norm(dim=-1).amax(dim=1).clamp_min(1e-4)
+            local = (template - obj_centre[:, None]) / radius[:, None, None]   # (B, VO, 3)
+            hand_uv = {m: project_points(hand_verts[m], K) for m in ("left", "right")}
+
+        feats0 = {m: self.hand_embed(sample_at(fmap, image_grid(hand_uv[m], cfg.image_size)),
+                                     (hand_verts[m] - anchor[:, None]) / scale)
+                  for m in ("left", "right")}
+
+        def posed(R: Tensor, tau: Tensor) -> tuple[Tensor, Tensor]:
+            centre = anchor + scale * tau
+            verts = radius[:, None, None] * local @ R.transpose(1, 2) + centre[:, None]
+            return verts, centre - (R @ obj_centre[..., None])[..., 0]
+
+        R = torch.eye(3, device=device).expand(len(box), 3, 3)
+        tau = torch.zeros(len(box), 3, device=device)
+        with _no_autocast(device):
+            verts, _ = posed(R, tau)
+        poses, feats = [], dict(feats0)
+        for _ in range(cfg.pose_iterations):
+            with _no_autocast(device):
+                grid = box_grid(project_points(verts, K), box)
+                rel = {m: (verts - centres[m][:, None]) / scale * valid[m][:, None, None]
+                       for m in ("left", "right")}
+            h_obj = self.pose_embed(sample_at(roi_map, grid), local, rel["left"], rel["right"])
+            feats = self.run_blocks(self.pose_blocks, {**feats0, "object": h_obj}, graphs,
+                                    key_masks)
+            pooled = torch.cat([masked_mean(feats[m], valid[m]) for m in MESHES], dim=-1)
+            z = self.pose_decoder(pooled)
+            d6, dtau = self.head_rot(z).float(), self.head_trans(z).float()
+            with _no_autocast(device):
+                R = rotation_6d_to_matrix(d6) @ R
+                tau = tau + dtau
+                verts, t = posed(R, tau)
+            poses.append({"R": R, "t": t, "verts": verts})
+
+        with _no_autocast(device):
+            grid = image_grid(project_points(verts, K), cfg.image_size)
+        h_obj = self.force_embed(sample_at(fmap, grid), (verts - anchor[:, None]) / scale)
+        feats = self.run_blocks(self.force_blocks,
+                                {"left": feats["left"], "right": feats["right"],
+                                 "object": h_obj}, graphs, key_masks)
+        out: dict = {"pose": poses}
+        for m in MESHES:
+            out[m] = (self.object_head if m == "object" else self.hand_head)(feats[m])
+        return out
+
+    @staticmethod
+    @torch.compiler.disable  # data-dependent branch: keep it out of compiled graphs
+    def key_masks(valid: dict[str, Tensor], num_vertices: dict[str, int]
+                  ) -> dict[str, Tensor | None]:
+        """Cross-attention key masks per mesh; None everywhere when every hand is valid, so
+        that SDPA may use its mask-free (flash) kernel."""
+        if bool((valid["left"] & valid["right"]).all()):
+            return dict.fromkeys(MESHES)
+        return {m: torch.cat([valid[o][:, None].expand(-1, num_vertices[o])
+                              for o in context_meshes(m)], dim=1) for m in MESHES}
+
+    # ------------------------------------------------------------------ cost model
+    def forward_flops(self, num_vertices: dict[str, int], num_edges: dict[str, int]
+                      ) -> dict[str, int]:
+        """Analytic forward FLOPs (2 per multiply-add) of one sample, per component.
+
+        Args:
+          num_vertices: mesh -> V.
+          num_edges: mesh -> directed GAT edges including self-loops (`NeighborTable.num_edges`).
+
+        Returns:
+          dict `backbone`, `embeddings`, `gat`, `cross_attention`, `ffn`, `heads`, `total`.
+        """
+        vit = self.backbone.vit
+        c = self.backbone.embed_dim
+        patches = self.backbone.grid_size[0] * self.backbone.grid_size[1]
+        tokens = patches + self.backbone.num_prefix_tokens
+        mlp_hidden = vit.blocks[0].mlp.fc1.out_features
+        per_layer = (2 * tokens * c * 3 * c + 2 * 2 * tokens * tokens * c + 2 * tokens * c * c
+                     + 2 * 2 * tokens * c * mlp_hidden)
+        patch = self.backbone.patch_size
+        backbone = 2 * patches * 3 * patch * patch * c + len(vit.blocks) * per_layer
+        iters = self.cfg.pose_iterations
+        vl, vr, vo = (num_vertices[m] for m in MESHES)
+        embeddings = (self.hand_embed.flops(vl + vr) + iters * self.pose_embed.flops(vo)
+                      + self.force_embed.flops(vo))
+        flops = {"backbone": backbone, "embeddings": embeddings, "gat": 0,
+                 "cross_attention": 0, "ffn": 0}
+        block_runs = [(b, iters) for b in self.pose_blocks] + [(b, 1) for b in self.force_blocks]
+        for block, runs in block_runs:
+            for k, v in block.flops(num_vertices, num_edges).items():
+                flops[k] += runs * v
+        d = self.cfg.d_model
+        decoder = iters * 2 * (3 * d * d + d * d + d * 9)
+        flops["heads"] = (decoder + self.hand_head.flops(vl + vr)
+                          + self.object_head.flops(vo))
+        flops["total"] = sum(flops.values())
+        return flops
+
+
+def build_model(cfg: ModelConfig) -> EgoPHI:
+    """Build `EgoPHI` for a config (the one builder of all variants)."""
+    return EgoPHI(cfg)

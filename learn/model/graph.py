@@ -1,0 +1,226 @@
+# ruff: noqa: F722  (jaxtyping shape strings such as "B V 3" are not forward references)
+"""Batched graph attention (GAT, Velickovic et al. 2018) over mesh edges shared by a batch.
+
+The reference code (eth-siplab/EgoPHI) runs PyG `GATConv(d, d, heads=H, concat=False)` on the
+B·N nodes of the flattened batch, which materializes per-edge messages `(B·E, H, d)` and the
+per-edge attention in autograd. Here the edge set is one neighbour table `(V, K)` shared by the
+whole batch (batches are grouped by object), attention logits live on `(B, V, K, H)` scalars,
+and the weighted neighbour sum runs in a custom autograd function that keeps only the
+attention weights and the node features for backward (`neighbor_aggregate`).
+
+Parametrization (equivalent to `GATConv` with `concat=False`): PyG computes per head
+`W_h x`, logits `a_src_h . W_h x_j + a_dst_h . W_h x_i` and averages the heads. Because the
+message is linear, `mean_h sum_j alpha_ijh W_h x_j = W' [sum_j alpha_ij1 x_j, ..., alpha_ijH x_j]`,
+so we aggregate the d-dim inputs per head and apply one `(H·d -> d)` projection afterwards; the
+logit vectors `W_h^T a_h` are free parameters `score_src`, `score_dst` of shape `(d -> H)`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from jaxtyping import Bool, Float, Int
+from torch import Tensor, nn
+
+
+@dataclass(frozen=True)
+class NeighborTable:
+    """Padded neighbour lists of a mesh graph with self-loops (undirected, deduplicated).
+
+    Fields:
+      index:      (V, K) int64   neighbour j of vertex i; column 0 is i itself; padding = i
+      mask:       (V, K) bool    True on real neighbours (self-loop included)
+      num_edges:  int            directed edges counted with self-loops (= mask.sum())
+    """
+
+    index: Int[Tensor, "V K"]
+    mask: Bool[Tensor, "V K"]
+    num_edges: int
+
+    @property
+    def num_vertices(self) -> int:
+        """V."""
+        return self.index.shape[0]
+
+    def edge_list(self) -> tuple[Int[Tensor, " E"], Int[Tensor, " E"]]:
+        """The same graph as flat `(source, target)` index arrays, self-loops included."""
+        target = torch.arange(self.num_vertices, device=self.index.device)
+        target = target[:, None].expand_as(self.index)
+        return self.index[self.mask], target[self.mask]
+
+
+@torch.compiler.disable
+def build_neighbor_table(edges: Int[Tensor, "2 E"], num_vertices: int) -> NeighborTable:
+    """Neighbour table of a mesh graph given as an edge index.
+
+    Edges are made undirected (both directions), duplicates and self-edges removed, and every
+    vertex gets a self-loop in column 0 (as `add_self_loops` in the reference).
+
+    Args:
+      edges: `(2, E)` integer vertex pairs in `[0, num_vertices)`.
+      num_vertices: V.
+
+    Returns:
+      The `NeighborTable` on the device of `edges`.
+
+    Raises:
+      ValueError: wrong shape or dtype, or indices out of range.
+    """
+    if edges.ndim != 2 or edges.shape[0] != 2:
+        raise ValueError(f"edges must have shape (2, E), got {tuple(edges.shape)}")
+    if edges.dtype.is_floating_point or edges.dtype == torch.bool:
+        raise ValueError(f"edges must be integers, got {edges.dtype}")
+    edges = edges.long()
+    if edges.numel() and (int(edges.min()) < 0 or int(edges.max()) >= num_vertices):
+        raise ValueError(f"edge indices must lie in [0, {num_vertices}), got "
+                         f"[{int(edges.min())}, {int(edges.max())}]")
+    both = torch.cat([edges, edges.flip(0)], dim=1)
+    both = both[:, both[0] != both[1]]
+    # Sorting by target then source puts each vertex's neighbours in one contiguous row.
+    key = torch.unique(both[1] * num_vertices + both[0])
+    target, source = key // num_vertices, key % num_vertices
+    degree = torch.bincount(target, minlength=num_vertices)
+    width = 1 + (int(degree.max()) if key.numel() else 0)
+    row_start = torch.cumsum(degree, 0) - degree
+    column = 1 + torch.arange(key.numel(), device=edges.device) - row_start[target]
+    self_index = torch.arange(num_vertices, device=edges.device)
+    index = self_index[:, None].repeat(1, width)
+    mask = torch.zeros(num_vertices, width, dtype=torch.bool, device=edges.device)
+    mask[:, 0] = True
+    index[target, column] = source
+    mask[target, column] = True
+    return NeighborTable(index=index, mask=mask, num_edges=int(key.numel()) + num_vertices)
+
+
+_CHUNK_BYTES = 1 << 28  # transient neighbour gather per chunk: 256 MiB
+
+
+def _row_chunks(alpha: Tensor, x: Tensor) -> int:
+    """Vertices per chunk so that one `(B, chunk, K, D)` gather stays within `_CHUNK_BYTES`."""
+    b, _, k, _ = alpha.shape
+    per_row = b * k * x.shape[-1] * x.element_size()
+    return max(1, _CHUNK_BYTES // max(per_row, 1))
+
+
+class _NeighborAggregate(torch.autograd.Function):
+    """`out[b, i, h] = sum_k alpha[b, i, k, h] * x[b, index[i, k]]`, saving no gathers.
+
+    Each chunk of vertices gathers its neighbours' features once, `(B, c, K, D)`, and reduces
+    them with one batched matmul `(H, K) @ (K, D)` per vertex: a single pass over the gather
+    instead of K read-modify-write passes over the `(B, V, H, D)` output. Backward re-gathers
+    (nothing per edge is kept alive between forward and backward) and scatter-adds the
+    feature gradient in float32.
+    """
+
+    @staticmethod
+    def forward(ctx, alpha: Tensor, x: Tensor, index: Tensor) -> Tensor:
+        b, v, _, h = alpha.shape
+        out = x.new_empty(b, v, h, x.shape[-1])
+        step = _row_chunks(alpha, x)
+        for lo in range(0, v, step):
+            rows = slice(lo, lo + step)
+            gathered = x[:, index[rows]]                                 # (B, c, K, D)
+            out[:, rows] = alpha[:, rows].transpose(-1, -2) @ gathered   # (B, c, H, D)
+        ctx.save_for_backward(alpha, x, index)
+        return out
+
+    @staticmethod
+    def backward(ctx, grad_out: Tensor):
+        alpha, x, index = ctx.saved_tensors
+        b, v, k, h = alpha.shape
+        need_alpha, need_x = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
+        grad_alpha = torch.empty_like(alpha) if need_alpha else None
+        # float32: up to K scatter-adds land on each vertex.
+        grad_x = (torch.zeros(x.shape, dtype=torch.float32, device=x.device)
+                  if need_x else None)
+        grad_out = grad_out.to(x.dtype)
+        step = _row_chunks(alpha, x)
+        for lo in range(0, v, step):
+            rows = slice(lo, lo + step)
+            g = grad_out[:, rows]                                        # (B, c, H, D)
+            if need_alpha:
+                gathered = x[:, index[rows]]                             # (B, c, K, D)
+                grad_alpha[:, rows] = gathered @ g.transpose(-1, -2)     # (B, c, K, H)
+            if need_x:
+                msg = alpha[:, rows] @ g                                 # (B, c, K, D)
+                grad_x.index_add_(1, index[rows].reshape(-1),
+                                  msg.reshape(b, -1, x.shape[-1]).float())
+        if need_x:
+            grad_x = grad_x.to(x.dtype)
+        return grad_alpha, grad_x, None
+
+
+def neighbor_aggregate(alpha: Float[Tensor, "B V K H"], x: Float[Tensor, "B V D"],
+                       index: Int[Tensor, "V K"]) -> Float[Tensor, "B V H D"]:
+    """Per-head weighted sum of neighbour features, memory-light in autograd.
+
+    Args:
+      alpha: `(B, V, K, H)` weights of neighbour `index[i, k]` for vertex i and head h
+        (0 on padding).
+      x: `(B, V, D)` node features (cast to `alpha`'s dtype is the caller's job).
+      index: `(V, K)` neighbour table.
+
+    Returns:
+      `(B, V, H, D)`.
+    """
+    return _NeighborAggregate.apply(alpha.to(x.dtype), x, index)
+
+
+class GraphAttention(nn.Module):
+    """One multi-head GAT layer over a `NeighborTable`, heads averaged (PyG `concat=False`).
+
+    Args:
+      dim: feature width d (input and output).
+      num_heads: H.
+      negative_slope: LeakyReLU slope of the attention logits.
+    """
+
+    def __init__(self, dim: int, num_heads: int, negative_slope: float = 0.2):
+        super().__init__()
+        self.num_heads = num_heads
+        self.negative_slope = negative_slope
+        self.score_src = nn.Linear(dim, num_heads, bias=False)
+        self.score_dst = nn.Linear(dim, num_heads, bias=False)
+        # Folds PyG's per-head W_h and the head mean into one projection of the H aggregates.
+        self.proj = nn.Linear(num_heads * dim, dim)
+
+    def attention(self, x: Float[Tensor, "B V D"], graph: NeighborTable
+                  ) -> Float[Tensor, "B V K H"]:
+        """Attention weights over each vertex's neighbours (softmax over K, 0 on padding)."""
+        s_src = self.score_src(x)  # (B, V, H)
+        s_dst = self.score_dst(x)
+        logits = F.leaky_relu(s_dst[:, :, None, :] + s_src[:, graph.index],
+                              self.negative_slope)
+        if logits.dtype in (torch.float16, torch.bfloat16):
+            logits = logits.float()  # softmax over few neighbours: keep float32 under autocast
+        logits = logits.masked_fill(~graph.mask[None, :, :, None], float("-inf"))
+        return torch.softmax(logits, dim=2)
+
+    def forward(self, x: Float[Tensor, "B V D"], graph: NeighborTable) -> Float[Tensor, "B V D"]:
+        """GAT update of all vertices of all samples at once.
+
+        Args:
+          x: `(B, V, D)` vertex features.
+          graph: neighbour table of the V vertices (shared by the batch).
+
+        Returns:
+          `(B, V, D)` aggregated features (no residual; the block adds it).
+        """
+        alpha = self.attention(x, graph)
+        device = x.device.type
+        if torch.is_autocast_enabled(device):
+            # LayerNorm hands float32 to us under autocast; aggregate in the autocast dtype
+            # like a matmul would, halving the (B, V, H, D) aggregate.
+            x = x.to(torch.get_autocast_dtype(device))
+        agg = neighbor_aggregate(alpha, x, graph.index)  # (B, V, H, D)
+        return self.proj(agg.flatten(2))
+
+    def flops(self, num_vertices: int, num_edges: int) -> int:
+        """Forward multiply-add FLOPs (2 per MAC) for one sample."""
+        h, d = self.num_heads, self.proj.out_features
+        scores = 2 * 2 * num_vertices * d * h
+        aggregate = 2 * num_edges * h * d
+        project = 2 * num_vertices * h * d * d
+        return scores + aggregate + project

@@ -1,0 +1,292 @@
+"""EgoPHI network: shapes, gradients, masking, baseline parity, backbone weights, bench."""
+
+import json
+import math
+
+import pytest
+import torch
+
+from egophi.learn.cli import main as learn_main
+from egophi.learn.commands.bench import synthetic_batch
+from egophi.learn.config import loss_config, model_config
+from egophi.learn.losses import compute_losses
+from egophi.learn.model.backbone import ViTBackbone
+from egophi.learn.model.baseline_loop import BaselineEgoPHI, gat_edges
+from egophi.learn.model.egophi import EgoPHI, image_grid, project_points
+from egophi.learn.model.graph import GraphAttention, build_neighbor_table, neighbor_aggregate
+from egophi.sim.errors import InputError
+
+MESHES = ("left", "right", "object")
+_PARITY_TOL = 1e-4
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    # Two oversubscribed threads on a shared 2-core machine run these tiny ops ~20x slower.
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="module")
+def model():
+    torch.manual_seed(0)
+    return EgoPHI(model_config("tiny")).eval()
+
+
+@pytest.fixture(scope="module")
+def batch():
+    b = synthetic_batch(3, object_verts=70, hand_verts=45, seed=1)
+    # Sample 1 lacks its left hand, sample 2 both hands.
+    b["left_valid"] = torch.tensor([True, False, False])
+    b["right_valid"] = torch.tensor([True, True, False])
+    return b
+
+
+# ------------------------------------------------------------------------- graph kernels
+def test_neighbor_table_exact():
+    # Triangle 0-1-2 plus pendant 3 on 2, given one-directional with a duplicate.
+    edges = torch.tensor([[0, 1, 2, 2, 1], [1, 2, 0, 3, 0]])
+    table = build_neighbor_table(edges, 5)
+    assert table.index.shape == (5, 4)          # vertex 2 has 3 neighbours + self
+    assert table.num_edges == 2 * 4 + 5
+    rows = [sorted(table.index[i][table.mask[i]].tolist()) for i in range(5)]
+    assert rows == [[0, 1, 2], [0, 1, 2], [0, 1, 2, 3], [2, 3], [4]]
+    assert (table.index[:, 0] == torch.arange(5)).all()
+    assert (table.index[~table.mask] == torch.arange(5)[:, None].expand(5, 4)[~table.mask]).all()
+    with pytest.raises(ValueError, match="must lie in"):
+        build_neighbor_table(torch.tensor([[0], [5]]), 5)
+    with pytest.raises(ValueError, match="shape"):
+        build_neighbor_table(torch.tensor([0, 1, 2]), 5)
+
+
+@pytest.mark.parametrize("chunk_bytes", [1, 1 << 28])
+def test_neighbor_aggregate_gradcheck(monkeypatch, chunk_bytes):
+    from egophi.learn.model import graph
+
+    monkeypatch.setattr(graph, "_CHUNK_BYTES", chunk_bytes)  # 1 byte: one vertex per chunk
+    g = torch.Generator().manual_seed(0)
+    table = build_neighbor_table(torch.randint(0, 6, (2, 12), generator=g), 6)
+    alpha = torch.rand(2, 6, table.index.shape[1], 2, generator=g, dtype=torch.float64)
+    alpha = (alpha * table.mask[None, :, :, None]).requires_grad_()
+    x = torch.randn(2, 6, 3, generator=g, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(neighbor_aggregate, (alpha, x, table.index))
+    dense = (alpha[..., None] * x[:, table.index][:, :, :, None, :]).sum(2)
+    assert torch.allclose(neighbor_aggregate(alpha, x, table.index), dense)
+
+
+def test_gat_matches_per_edge_reference():
+    torch.manual_seed(0)
+    layer = GraphAttention(16, 4).double()
+    edges = torch.randint(0, 30, (2, 90))
+    table = build_neighbor_table(edges, 30)
+    x = torch.randn(2, 30, 16, dtype=torch.float64)
+    fast = layer(x, table)
+    src, dst = table.edge_list()
+    for b in range(2):
+        assert torch.allclose(fast[b], gat_edges(layer, x[b], src, dst), atol=1e-10)
+    # Attention weights of every vertex sum to one over its real neighbours.
+    alpha = layer.attention(x, table)
+    assert torch.allclose(alpha.sum(2), torch.ones(2, 30, 4, dtype=torch.float64))
+    assert (alpha[:, ~table.mask] == 0).all()
+
+
+def test_projection_conventions():
+    K = torch.tensor([[[100.0, 0.0, 50.0], [0.0, 80.0, 40.0], [0.0, 0.0, 1.0]]])
+    uv = project_points(torch.tensor([[[0.1, -0.2, 2.0], [0.0, 0.0, 1.0]]]), K)
+    assert torch.allclose(uv, torch.tensor([[[55.0, 32.0], [50.0, 40.0]]]))
+    # Pixel centre 7.5 of a 16-px cell grid: the centre of feature cell 0 for 224 px / 14.
+    grid = image_grid(torch.tensor([[[7.5, 7.5]]]), 224)
+    assert torch.allclose(grid, torch.full((1, 1, 2), -1 + 1 / 14))
+
+
+# ------------------------------------------------------------------------- the model
+def test_output_shapes_and_ranges(model, batch):
+    B, VL, VO = 3, 45, 70
+    fmap = model.backbone(batch["image"])
+    assert fmap.shape == (B, 64, 14, 14)
+    with torch.no_grad():
+        out = model(batch)
+    assert len(out["pose"]) == 2
+    for pose in out["pose"]:
+        assert pose["R"].shape == (B, 3, 3) and pose["t"].shape == (B, 3)
+        assert pose["verts"].shape == (B, VO, 3)
+        eye = torch.eye(3).expand(B, 3, 3)
+        assert torch.allclose(pose["R"] @ pose["R"].transpose(1, 2), eye, atol=1e-5)
+        posed = batch["obj_template"] @ pose["R"].transpose(1, 2) + pose["t"][:, None]
+        assert torch.allclose(posed, pose["verts"], atol=1e-5)
+    for m, v in zip(MESHES, (VL, VL, VO)):
+        o = out[m]
+        assert o["contact_logit"].shape == o["contact"].shape == o["force_mag"].shape == (B, v)
+        assert o["force_dir"].shape == o["force"].shape == (B, v, 3)
+        assert all(torch.isfinite(t).all() for t in o.values())
+        assert ((o["contact"] > 0) & (o["contact"] < 1)).all()
+        assert (o["force_mag"] >= 0).all()
+        assert torch.allclose(o["force_dir"].norm(dim=-1), torch.ones(B, v), atol=1e-5)
+        gated = (o["contact"] * o["force_mag"])[..., None] * o["force_dir"]
+        assert torch.allclose(o["force"], gated, atol=1e-6)
+
+
+def test_first_pose_near_identity_at_hand_anchor(model, batch):
+    with torch.no_grad():
+        pose = model(batch)["pose"][0]
+    assert torch.allclose(pose["R"], torch.eye(3).expand(3, 3, 3), atol=0.05)
+    # Sample 0 has both hands: the object centroid starts at the mean hand centroid.
+    hands = 0.5 * (batch["left_verts"][0].mean(0) + batch["right_verts"][0].mean(0))
+    assert (pose["verts"][0].mean(0) - hands).norm() < 0.02
+    # Sample 2 has no hands: it starts on the box-centre ray, 0.5 m deep.
+    centre = pose["verts"][2].mean(0)
+    assert abs(float(centre[2]) - 0.5) < 0.02
+
+
+def test_samples_are_independent_and_invalid_hands_ignored(model, batch):
+    with torch.no_grad():
+        full = model(batch)
+        one = model({k: (v[1:2] if torch.is_tensor(v) else v) for k, v in batch.items()})
+        moved = dict(batch, left_verts=batch["left_verts"] + torch.tensor([0.0, 0.0, 0.3]))
+        moved_out = model(moved)
+    for m in MESHES:
+        assert torch.allclose(full[m]["force"][1:2], one[m]["force"], atol=1e-5)
+    # Moving sample 1's (invalid) left hand changes nothing of sample 1.
+    assert torch.allclose(full["object"]["contact"][1], moved_out["object"]["contact"][1],
+                          atol=1e-6)
+    assert torch.allclose(full["pose"][-1]["t"][1], moved_out["pose"][-1]["t"][1], atol=1e-6)
+    # ... but moving sample 0's valid left hand does change sample 0.
+    assert not torch.allclose(full["object"]["contact"][0], moved_out["object"]["contact"][0],
+                              atol=1e-6)
+
+
+def test_every_parameter_gets_a_gradient(batch):
+    torch.manual_seed(1)
+    model = EgoPHI(model_config("tiny"))
+    total, terms = compute_losses(model(batch), batch, loss_config())
+    total.backward()
+    assert torch.isfinite(total)
+    no_grad = [n for n, p in model.named_parameters() if p.grad is None]
+    bad = [n for n, p in model.named_parameters()
+           if p.grad is not None and not torch.isfinite(p.grad).all()]
+    zero = [n for n, p in model.named_parameters() if p.grad is not None and p.grad.abs().max() == 0]
+    assert not no_grad and not bad and not zero, (no_grad, bad, zero)
+
+
+def test_baseline_loop_matches_batched(model, batch):
+    baseline = BaselineEgoPHI(model.cfg).eval()
+    baseline.load_state_dict(model.state_dict())
+    with torch.no_grad():
+        a, b = model(batch), baseline(batch)
+    for m in MESHES:
+        for k in a[m]:
+            assert torch.allclose(a[m][k], b[m][k], atol=_PARITY_TOL), (m, k)
+    for pa, pb in zip(a["pose"], b["pose"]):
+        assert torch.allclose(pa["verts"], pb["verts"], atol=_PARITY_TOL)
+    # Gradients agree as well.
+    grads = []
+    for net in (model, baseline):
+        net.zero_grad()
+        compute_losses(net(batch), batch, loss_config())[0].backward()
+        grads.append({n: p.grad.clone() for n, p in net.named_parameters()})
+        net.zero_grad()
+    for n in grads[0]:
+        assert torch.allclose(grads[0][n], grads[1][n], atol=1e-4, rtol=1e-3), n
+
+
+def test_bf16_autocast_and_checkpointing(batch):
+    torch.manual_seed(0)
+    net = EgoPHI(model_config("tiny", activation_checkpointing=True)).train()
+    ref = EgoPHI(model_config("tiny"))
+    ref.load_state_dict(net.state_dict())
+    # Recomputation changes nothing numerically.
+    grads = []
+    for m in (net, ref):
+        compute_losses(m(batch), batch, loss_config())[0].backward()
+        grads.append([p.grad for p in m.parameters()])
+    assert all(torch.allclose(a, b, atol=1e-5) for a, b in zip(*grads))
+    # bf16 autocast (CPU here; the same code path as CUDA): finite outputs and gradients.
+    net.zero_grad()
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = net(batch)
+    assert out["object"]["force"].dtype == torch.float32
+    total, _ = compute_losses(out, batch, loss_config())
+    total.backward()
+    assert torch.isfinite(total)
+    assert all(torch.isfinite(p.grad).all() for p in net.parameters())
+
+
+def test_without_irm(batch):
+    torch.manual_seed(0)
+    net = EgoPHI(model_config("tiny", use_irm=False))
+    out = net(batch)
+    assert len(out["pose"]) == 1
+    total, _ = compute_losses(out, batch, loss_config())
+    total.backward()
+    assert torch.isfinite(total)
+
+
+def test_forward_flops_count(model):
+    flops = model.forward_flops({"left": 45, "right": 45, "object": 70},
+                                {"left": 300, "right": 300, "object": 500})
+    assert flops["total"] == sum(v for k, v in flops.items() if k != "total")
+    # Tiny ViT (depth 2, C 64, 197 tokens): patch embed + 2 layers, 2 FLOPs per MAC.
+    c, t = 64, 197
+    layer = 2 * t * c * 3 * c + 4 * t * t * c + 2 * t * c * c + 4 * t * c * 4 * c
+    assert flops["backbone"] == 2 * 196 * 768 * c + 2 * layer
+
+
+# ------------------------------------------------------------------------- backbone weights
+def test_backbone_weights_from_disk(tmp_path):
+    from safetensors.torch import save_file
+
+    kwargs = {"depth": 1, "embed_dim": 32, "num_heads": 2}
+    torch.manual_seed(0)
+    src = ViTBackbone("vit_tiny_patch16_224", **kwargs)
+    x = torch.randn(1, 3, 224, 224)
+    expected = src(x)
+    pth, st = tmp_path / "vit.pth", tmp_path / "vit.safetensors"
+    torch.save({"state_dict": {f"module.{k}": v for k, v in src.vit.state_dict().items()}}, pth)
+    save_file({k: v.contiguous() for k, v in src.vit.state_dict().items()}, str(st))
+    for path in (pth, st):
+        torch.manual_seed(5)
+        dst = ViTBackbone("vit_tiny_patch16_224", weights=path, **kwargs)
+        assert torch.allclose(dst(x), expected, atol=1e-6)
+    with pytest.raises(InputError, match="not found"):
+        ViTBackbone("vit_tiny_patch16_224", weights=tmp_path / "none.pth", **kwargs)
+    (tmp_path / "junk.pth").write_bytes(b"not a checkpoint")
+    with pytest.raises(InputError, match="cannot read"):
+        ViTBackbone("vit_tiny_patch16_224", weights=tmp_path / "junk.pth", **kwargs)
+    with pytest.raises(InputError, match="do not fit"):
+        ViTBackbone("vit_tiny_patch16_224", weights=pth, depth=1, embed_dim=64, num_heads=2)
+
+
+# ------------------------------------------------------------------------- bench + paper
+def test_bench_tiny_cpu(tmp_path, capsys):
+    out = tmp_path / "bench.json"
+    rc = learn_main(["bench", "--config", "tiny", "--device", "cpu", "--batch", "2",
+                     "--object-verts", "60", "--hand-verts", "40", "--steps", "1",
+                     "--warmup", "0", "--predict-steps", "1", "--out", str(out)])
+    assert rc == 0
+    res = json.loads(out.read_text())
+    assert {r["model"] for r in res["train"]} == {"batched", "baseline"}
+    assert all(r["samples_per_s"] > 0 and math.isfinite(r["loss"]) for r in res["train"])
+    assert res["speedup"]["60"]["2"] > 0
+    assert res["flops"]["60"]["total"] > res["flops"]["60"]["backbone"] > 0
+    assert "samples/s" in capsys.readouterr().out
+
+
+def test_bench_rejects_bad_options(capsys):
+    assert learn_main(["bench", "--config", "tiny", "--steps", "0"]) == 2
+    assert "--steps" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_paper_config_forward_backward():
+    torch.manual_seed(0)
+    net = EgoPHI(model_config("paper"))
+    assert sum(p.numel() for p in net.parameters()) == 191_904_019
+    b = synthetic_batch(1, object_verts=1000, hand_verts=778)
+    out = net(b)
+    total, _ = compute_losses(out, b, loss_config())
+    total.backward()
+    assert torch.isfinite(total)
+    assert all(p.grad is not None for p in net.parameters())
+    assert len(out["pose"]) == 3 and out["object"]["force"].shape == (1, 1000, 3)
