@@ -1,0 +1,109 @@
+"""Hands + articulated object -> MJCF scene with soft contact (egophi.sim.scene).
+
+Writes OUT/scene.xml (made with mujoco.MjSpec), OUT/pieces/*.obj (the CoACD convex pieces, one
+mesh geom each), OUT/arrays.npz (piece -> true triangles, kept hand vertices, hand faces) and
+OUT/manifest.json (which geom/body is which hand vertex and which object part/piece, parameters
+with units, versions, input hashes, decomposition quality, culling counts). OUT is replaced
+only once the new scene is complete. Convex decompositions are cached in
+$EGOPHI_CACHE/coacd (default ~/.cache/egophi/coacd), so rebuilding is fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--object", required=True, metavar="NAME_OR_DIR",
+                   help="built-in object name (egophi-sim info lists them) or template directory")
+    p.add_argument("--hands", default="builtin", metavar="builtin|MANO_DIR",
+                   help="hand models when no --sequence is given: the built-in hand or a "
+                        "directory with MANO_RIGHT.pkl / MANO_LEFT.pkl")
+    p.add_argument("--sequence", default=None, metavar="SEQ.npz",
+                   help="sequence file: hand vertex counts and faces come from it, and hand "
+                        "vertices, pieces and hands that never come within --delta of each "
+                        "other in any valid frame are culled (none: keep everything)")
+    p.add_argument("--out", required=True, metavar="DIR", help="scene directory to write")
+    p.add_argument("--delta", type=float, default=0.02, metavar="M",
+                   help="contact distance delta, m: radius of each hand-vertex sphere")
+    p.add_argument("--stiffness", type=float, default=10.0, metavar="S",
+                   help="SOFA contactStiffness of each body; k = S^2 / delta, N/m")
+    p.add_argument("--k", type=float, default=None, metavar="N_PER_M",
+                   help="penalty spring constant k, N/m (overrides --stiffness; none: "
+                        "stiffness^2 / delta = 5000)")
+    p.add_argument("--tau", type=float, default=0.0025, metavar="M",
+                   help="contact-mask threshold on the signed distance, m (stored for label)")
+    p.add_argument("--coacd-threshold", type=float, default=0.05, metavar="T",
+                   help="CoACD concavity threshold in (0, 1]; lower = more, tighter pieces")
+    p.add_argument("--max-hull-verts", type=int, default=64, metavar="N",
+                   help="most vertices per convex piece (MJX: keep <= 64)")
+    p.add_argument("--preprocess-resolution", type=int, default=50, metavar="N",
+                   help="CoACD manifold pre-processing voxel resolution (used on non-manifold "
+                        "parts only)")
+    p.add_argument("--seed", type=int, default=0, help="CoACD random seed")
+    p.add_argument("--max-pairs", type=int, default=None, metavar="N",
+                   help="MJX custom numeric max_geom_pairs: at most N sphere-piece pairs per "
+                        "piece mesh are collided, nearest bounding spheres first (none: no cap; "
+                        "a cap below the true number of touching pairs drops contacts)")
+    p.add_argument("--max-contacts", type=int, default=None, metavar="N",
+                   help="MJX custom numeric max_contact_points: keep the N deepest contacts "
+                        "(none: no cap)")
+    p.add_argument("--no-cull", action="store_true",
+                   help="keep every hand vertex and piece even with --sequence")
+    p.add_argument("--allow-open-mesh", action="store_true",
+                   help="decompose parts whose mesh is not watertight (else they are refused)")
+    p.add_argument("--cache-dir", default=None, metavar="DIR",
+                   help="decomposition cache (none: $EGOPHI_CACHE/coacd, else "
+                        "~/.cache/egophi/coacd)")
+    p.add_argument("--no-cache", action="store_true",
+                   help="neither read nor write the decomposition cache")
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+
+
+def _summary(scene) -> str:
+    m = scene.manifest
+    dec, cull = m["decomposition"], m["culling"]
+    rows = [("part", "pieces", "true->hull mm", "hull->true mm", "volume ratio", "cached")]
+    for part in dec["parts"]:
+        rows.append((str(part["part"]), str(part["num_pieces"]),
+                     f"{part['hausdorff_true_to_hulls_mm']:.2f}",
+                     f"{part['hausdorff_hulls_to_true_mm']:.2f}",
+                     f"{part['volume_ratio']:.3f}", "yes" if part["cache_hit"] else "no"))
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    lines = ["  ".join(c.rjust(w) for c, w in zip(r, widths)) for r in rows]
+    spheres = ", ".join(f"{s} {cull['vertices_kept'][s]}/{cull['vertices_total'][s]}"
+                        for s in ("left", "right"))
+    lines += [
+        f"object {m['object_name']}: {m['object']['num_parts']} part(s), pieces kept "
+        f"{cull['pieces_kept']}/{cull['pieces_total']}",
+        f"spheres kept: {spheres} (delta {m['params']['delta_m']} m, k "
+        f"{m['params']['k_N_per_m']:g} N/m){'' if cull['enabled'] else ', no culling'}",
+        f"cache hits {dec['cache_hits']}/{dec['cache_hits'] + dec['cache_misses']}, "
+        f"built in {m['build_seconds']:.1f} s -> {scene.root}",
+    ]
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> int:
+    from egophi.sim.contact import ContactParams
+    from egophi.sim.decompose import DecompositionSettings
+    from egophi.sim.scene import build_scene
+
+    params = ContactParams(stiffness=args.stiffness, delta=args.delta, tau=args.tau, k=args.k)
+    settings = DecompositionSettings(threshold=args.coacd_threshold,
+                                     max_hull_verts=args.max_hull_verts,
+                                     preprocess_resolution=args.preprocess_resolution,
+                                     seed=args.seed)
+    sequence = None
+    if args.sequence is not None:
+        from egophi.sim.sequence import read_sequence
+
+        sequence = read_sequence(args.sequence)
+    scene = build_scene(args.object, args.out, hands=args.hands, sequence=sequence,
+                        params=params, decomposition=settings, cull=not args.no_cull,
+                        max_pairs=args.max_pairs, max_contacts=args.max_contacts,
+                        cache_dir=args.cache_dir, use_cache=not args.no_cache,
+                        require_closed=not args.allow_open_mesh,
+                        progress=not args.no_progress)
+    print(_summary(scene))
+    return 0
