@@ -1,0 +1,31 @@
+"""`egophi-learn evaluate`: the paper's Table 2 metrics on a split, beside two baselines."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--checkpoint", metavar="CKPT", default=None,
+                   help="checkpoint written by fit (default: none, baselines only under the GT pose)")
+    p.add_argument("--data", required=True, metavar="DATASET", help="dataset directory")
+    p.add_argument("--split", default="test", help="split to evaluate, e.g. test or ood (default: test)")
+    p.add_argument("--out", metavar="JSON", default=None, help="also write the results as JSON")
+    p.add_argument("--batch", type=int, default=8, help="frames per batch (default: 8)")
+    p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"], help="device (default: auto)")
+    p.add_argument("--workers", type=int, default=0, help="DataLoader workers (default: 0)")
+    p.add_argument("--no-proximity", dest="proximity", action="store_false",
+                   help="skip the geometric proximity baseline (CPU, per frame)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from egophi.learn.metrics import format_table
+    from egophi.learn.predict import evaluate_split
+    from egophi.sim.fileio import save_json
+
+    result = evaluate_split(args.data, args.split, args.checkpoint, batch_size=args.batch,
+                            device=args.device, workers=args.workers, proximity=args.proximity)
+    print(format_table(result["results"], title=f"{args.data} [{args.split}], {result['frames']} frames"))
+    if args.out:
+        save_json(args.out, result)
+    return 0

@@ -1,0 +1,54 @@
+"""`egophi-learn predict`: per-vertex contact, force and object pose from an image or a split."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--checkpoint", required=True, metavar="CKPT", help="checkpoint written by fit (.pt)")
+    p.add_argument("--out", required=True, metavar="DIR", help="output directory for NAME.npz and NAME.png")
+    p.add_argument("--image", metavar="IMG", help="RGB image (single prediction)")
+    p.add_argument("--object", metavar="NAME_OR_DIR", help="built-in object name or template directory")
+    p.add_argument("--hands", metavar="HANDS.npz",
+                   help="left_verts (VL,3), right_verts (VR,3) camera frame in m; optional *_valid")
+    p.add_argument("--intrinsics", metavar="K.json", help='{"K": 3x3 pixels, "image_size": [W, H]}')
+    p.add_argument("--box", nargs=4, type=float, metavar=("X0", "Y0", "X1", "Y1"), default=None,
+                   help="object box in image pixels (default: the whole image)")
+    p.add_argument("--arti", type=float, default=0.0, metavar="A", help="object articulation, rad (default: 0)")
+    p.add_argument("--dataset", metavar="DATASET", help="predict a dataset split instead of one image")
+    p.add_argument("--split", default="test", help="split of --dataset (default: test)")
+    p.add_argument("--batch", type=int, default=8, help="frames per batch for --dataset (default: 8)")
+    p.add_argument("--max-pictures", type=int, default=16,
+                   help="PNG pictures written for --dataset, the first frames (default: 16)")
+    p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"], help="device (default: auto)")
+    p.add_argument("--workers", type=int, default=0, help="DataLoader workers for --dataset (default: 0)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from egophi.sim.errors import InputError
+
+    if args.dataset is not None:
+        from egophi.learn.predict import predict_split
+
+        paths = predict_split(args.checkpoint, args.dataset, args.split, args.out, batch_size=args.batch,
+                              device=args.device, workers=args.workers, max_pictures=args.max_pictures)
+        print(f"wrote {len(paths)} predictions to {args.out}")
+        return 0
+    missing = [f"--{k}" for k in ("image", "object", "hands", "intrinsics") if getattr(args, k) is None]
+    if missing:
+        raise InputError(f"single prediction needs {' '.join(missing)} (or use --dataset)")
+    from pathlib import Path
+
+    from egophi.learn.predict import run_model, save_prediction, single_batch
+    from egophi.learn.train import load_checkpoint, model_from_checkpoint, resolve_device
+
+    device = resolve_device(args.device)
+    ckpt = load_checkpoint(args.checkpoint)
+    model, stats, _ = model_from_checkpoint(ckpt, device)
+    batch = single_batch(args.image, args.object, args.hands, args.intrinsics, stats,
+                         ckpt.get("hand_edges", {}), box=args.box, arti=args.arti)
+    pred = run_model(model, batch, device)[0]
+    path = save_prediction(args.out, Path(args.image).stem, pred, batch["_rgb"])
+    print(f"wrote {path} and {path.with_suffix('.png')}")
+    return 0

@@ -1,0 +1,347 @@
+"""Inference: per-vertex contact, force and the object pose, from a checkpoint.
+
+Inputs of a single prediction (`egophi-learn predict --image ...`):
+
+- IMG: an RGB image (any PIL format);
+- NAME_OR_DIR: a built-in object name or an object template directory;
+- HANDS.npz: `left_verts (VL,3)`, `right_verts (VR,3)` camera frame, m; optional `left_valid`,
+  `right_valid` (bool) and `left_faces`, `right_faces` (T,3) (default: the training hands'
+  topology stored in the checkpoint);
+- K.json: `{"K": [[...], [...], [...]], "image_size": [W, H]}` (K in pixels of image_size);
+- optional `--box x0 y0 x1 y1` (object box in image pixels; enlarged by 10% as in training;
+  the whole image without it) and `--arti A` (articulation, rad).
+
+Each prediction is written as `NAME.npz` with the keys below and a picture `NAME.png`:
+
+| key | shape | meaning |
+|---|---|---|
+| `{m}_contact` | (V,) | contact probability, m in left, right, object |
+| `{m}_force` | (V,3) | force, N |
+| `{m}_force_normalized` | (V,3) | force in normalized units (x force_scale = N) |
+| `{m}_force_mag` | (V,) | predicted force magnitude, N |
+| `obj_rot`, `obj_trans` | (3,3), (3,) | final object pose, camera frame |
+| `obj_verts` | (V_O,3) | posed object vertices, camera frame, m |
+| `obj_rot_iters`, `obj_trans_iters` | (I,3,3), (I,3) | pose after each refinement iteration |
+| `left_verts`, `right_verts` | (V,3) | the input hands, camera frame, m |
+| `K`, `box` | (3,3), (4,) | intrinsics and box in 224-px input coordinates |
+| `force_scale` | (3,) | N per normalized unit of left, right, object |
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from egophi.learn.data import (
+    HANDS,
+    INPUT_SIZE,
+    MESHES,
+    DatasetStats,
+    enlarge_box,
+    image_tensor,
+    load_object_template,
+    load_rgb,
+    mesh_edges,
+    project,
+    rescale_intrinsics,
+    scale_box,
+    template_at,
+    to_device,
+)
+from egophi.sim.errors import InputError
+from egophi.sim.fileio import atomic_path, load_npz, save_npz
+
+
+def read_intrinsics(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
+    """(K (3,3), image_size (2,) W, H) of a K.json; `InputError` naming the file otherwise."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError("intrinsics file not found", path)
+    try:
+        raw = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise InputError(f"unreadable JSON ({e})", path) from None
+    if not isinstance(raw, dict):
+        raise InputError("expected a JSON object with keys K and image_size", path)
+    missing = [k for k in ("K", "image_size") if k not in raw]
+    if missing:
+        raise InputError(f"missing key(s) {missing}", path)
+    try:
+        K = np.asarray(raw["K"], np.float64).reshape(3, 3)
+        size = np.asarray(raw["image_size"], np.float64).reshape(2)
+    except (ValueError, TypeError):
+        raise InputError("K must be 3x3 and image_size [W, H]", path) from None
+    if not np.all(np.isfinite(K)) or np.any(size <= 0) or K[2, 2] == 0:
+        raise InputError("K must be finite with K[2][2] != 0 and image_size positive", path)
+    return K, size
+
+
+def read_hands(path: str | os.PathLike, stats: DatasetStats) -> dict[str, np.ndarray]:
+    """Hand vertices of a HANDS.npz, checked against the vertex counts the model was trained on."""
+    raw = load_npz(path)
+    out = {}
+    for side in HANDS:
+        key = f"{side}_verts"
+        if key not in raw:
+            raise InputError(f"missing key {key!r}", path)
+        try:
+            verts = np.asarray(raw[key], np.float64)
+        except (TypeError, ValueError):
+            raise InputError(f"{key} is not numeric (dtype {raw[key].dtype})", path) from None
+        want = len(stats.hand_contact_freq[side])
+        if verts.ndim != 2 or verts.shape[1] != 3:
+            raise InputError(f"{key} has shape {verts.shape}, expected ({want}, 3)", path)
+        if len(verts) != want:
+            raise InputError(f"{key} has {len(verts)} vertices, the checkpoint's hand has {want}", path)
+        if not np.all(np.isfinite(verts)):
+            raise InputError(f"{key} has non-finite values", path)
+        out[key] = verts
+        valid = raw.get(f"{side}_valid")
+        out[f"{side}_valid"] = bool(np.asarray(valid).reshape(-1)[0]) if valid is not None and np.size(valid) else True
+        faces = raw.get(f"{side}_faces")
+        if faces is not None:
+            faces = np.asarray(faces)
+            if (faces.ndim != 2 or faces.shape[1] != 3 or not np.issubdtype(faces.dtype, np.integer)
+                    or faces.min(initial=0) < 0 or faces.max(initial=0) >= len(verts)):
+                raise InputError(f"{side}_faces must be (T,3) integers indexing {side}_verts", path)
+        out[f"{side}_faces"] = faces
+    return out
+
+
+def single_batch(image: str | os.PathLike, obj_ref: str, hands: str | os.PathLike,
+                 intrinsics: str | os.PathLike, stats: DatasetStats, hand_edges: dict[str, np.ndarray],
+                 box: list[float] | None = None, arti: float = 0.0) -> dict:
+    """A batch of one frame from the single-prediction inputs (see the module docstring).
+
+    Args:
+      image: image path.
+      obj_ref: built-in object name or template directory.
+      hands: HANDS.npz path.
+      intrinsics: K.json path.
+      stats: the checkpoint's train statistics (vertex counts, force scales).
+      hand_edges: "left"/"right" -> (2,E) hand edges (the checkpoint's, unless HANDS.npz has faces).
+      box: object box x0, y0, x1, y1 in image pixels, or None for the whole image.
+      arti: articulation, rad.
+
+    Raises:
+      InputError: any unreadable or inconsistent input, naming the file.
+    """
+    K, size = read_intrinsics(intrinsics)
+    rgb = load_rgb(Path(image))
+    hand = read_hands(hands, stats)
+    obj = load_object_template(obj_ref)
+    template = template_at(obj, float(arti))
+    square = (INPUT_SIZE, INPUT_SIZE)
+    if box is None:
+        box224 = np.array([0.0, 0.0, INPUT_SIZE, INPUT_SIZE])
+    else:
+        box224 = enlarge_box(scale_box(np.asarray(box, np.float64), size, square), 1.1, square)
+    name = getattr(obj, "name", Path(obj_ref).name)
+    edges = {}
+    for side in HANDS:
+        faces = hand[f"{side}_faces"]
+        if faces is None and side not in hand_edges:
+            raise InputError(f"no {side}_faces, and the checkpoint stores no hand topology", hands)
+        edges[side] = mesh_edges(faces) if faces is not None else hand_edges[side]
+    edges["object"] = mesh_edges(np.asarray(obj.faces))
+    freq = stats.contact_freq("object", name, len(template))
+    batch = {
+        "image": torch.from_numpy(image_tensor(rgb))[None],
+        "K": torch.from_numpy(rescale_intrinsics(K, size, square).astype(np.float32))[None],
+        "box": torch.from_numpy(box224.astype(np.float32))[None],
+        "obj_template": torch.from_numpy(template.astype(np.float32))[None],
+        "edges": {m: torch.from_numpy(e) for m, e in edges.items()},
+        "stats": {"contact_freq": {**{m: torch.from_numpy(np.asarray(stats.hand_contact_freq[m], np.float32))
+                                      for m in HANDS}, "object": torch.from_numpy(np.asarray(freq, np.float32))},
+                  "contact_ratio": {m: stats.ratio(m, name) for m in MESHES}},
+        "force_scale": dict(stats.force_scale),
+        "meta": [(Path(image).stem, 0)],
+        "object": name,
+        "_rgb": rgb, "_K_orig": K, "_obj_faces": np.asarray(obj.faces),
+    }
+    batch["contact_freq"], batch["contact_ratio"] = batch["stats"]["contact_freq"], batch["stats"]["contact_ratio"]
+    for side in HANDS:
+        batch[f"{side}_verts"] = torch.from_numpy(hand[f"{side}_verts"].astype(np.float32))[None]
+        batch[f"{side}_valid"] = torch.tensor([hand[f"{side}_valid"]])
+    return batch
+
+
+@torch.no_grad()
+def run_model(model: torch.nn.Module, batch: dict, device: torch.device) -> list[dict[str, np.ndarray]]:
+    """The model's prediction of a batch, one dict per frame with the documented `.npz` keys."""
+    model_batch = to_device(_model_batch(batch), device)
+    with torch.autocast("cuda", dtype=torch.bfloat16, enabled=device.type == "cuda"):
+        out = model(model_batch)
+    scale = batch["force_scale"]
+    frames = []
+    for b in range(len(batch["meta"])):
+        pred = {}
+        for m in MESHES:
+            f = out[m]["force"][b].float().cpu().numpy()
+            pred[f"{m}_contact"] = out[m]["contact"][b].float().cpu().numpy()
+            pred[f"{m}_force_normalized"] = f
+            pred[f"{m}_force"] = f * scale[m]
+            pred[f"{m}_force_mag"] = out[m]["force_mag"][b].float().cpu().numpy() * scale[m]
+        pose = out["pose"]
+        pred["obj_rot"] = pose[-1]["R"][b].float().cpu().numpy()
+        pred["obj_trans"] = pose[-1]["t"][b].float().cpu().numpy()
+        pred["obj_verts"] = pose[-1]["verts"][b].float().cpu().numpy()
+        pred["obj_rot_iters"] = np.stack([p["R"][b].float().cpu().numpy() for p in pose])
+        pred["obj_trans_iters"] = np.stack([p["t"][b].float().cpu().numpy() for p in pose])
+        for side in HANDS:
+            pred[f"{side}_verts"] = batch[f"{side}_verts"][b].float().cpu().numpy()
+        pred["K"] = batch["K"][b].float().cpu().numpy()
+        pred["box"] = batch["box"][b].float().cpu().numpy()
+        pred["force_scale"] = np.array([scale[m] for m in MESHES], np.float64)
+        frames.append(pred)
+    return frames
+
+
+def save_prediction(out_dir: str | os.PathLike, name: str, pred: dict[str, np.ndarray],
+                    rgb: np.ndarray | None = None, picture: bool = True) -> Path:
+    """Write `NAME.npz` (and `NAME.png` when `picture` and an image are given); returns the npz path."""
+    out_dir = Path(out_dir)
+    path = out_dir / f"{name}.npz"
+    save_npz(path, **{k: np.asarray(v) for k, v in pred.items()})
+    if picture and rgb is not None:
+        render_prediction(out_dir / f"{name}.png", pred, rgb)
+    return path
+
+
+def render_prediction(path: Path, pred: dict[str, np.ndarray], rgb: np.ndarray) -> None:
+    """PNG: the image with projected vertices (hands by contact, object by force) and a 3D view."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from PIL import Image
+
+    square = np.asarray(Image.fromarray(rgb).resize((INPUT_SIZE, INPUT_SIZE), Image.BILINEAR))
+    fig = plt.figure(figsize=(10, 4.5), dpi=100)
+    ax = fig.add_subplot(1, 2, 1)
+    ax.imshow(square)
+    fmax = max(float(np.linalg.norm(pred[f"{m}_force"], axis=-1).max()) for m in MESHES) or 1.0
+    for m, cmap in (("left", "Greens"), ("right", "Blues"), ("object", "inferno")):
+        verts = pred["obj_verts"] if m == "object" else pred[f"{m}_verts"]
+        uv = project(pred["K"], verts)
+        value = np.linalg.norm(pred[f"{m}_force"], axis=-1) / fmax if m == "object" else pred[f"{m}_contact"]
+        ax.scatter(uv[:, 0], uv[:, 1], c=value, cmap=cmap, vmin=0, vmax=1, s=4)
+    x0, y0, x1, y1 = pred["box"]
+    ax.plot([x0, x1, x1, x0, x0], [y0, y0, y1, y1, y0], "w--", lw=0.8)
+    ax.set_xlim(0, INPUT_SIZE)
+    ax.set_ylim(INPUT_SIZE, 0)
+    ax.set_title("contact (hands) / force (object)")
+    ax.axis("off")
+    ax3 = fig.add_subplot(1, 2, 2, projection="3d")
+    for m in MESHES:
+        verts = pred["obj_verts"] if m == "object" else pred[f"{m}_verts"]
+        mag = np.linalg.norm(pred[f"{m}_force"], axis=-1)
+        sc = ax3.scatter(verts[:, 0], verts[:, 2], -verts[:, 1], c=mag, cmap="inferno", vmin=0, vmax=fmax, s=3)
+    everything = np.concatenate([pred["obj_verts"], pred["left_verts"], pred["right_verts"]])[:, [0, 2, 1]]
+    ax3.set_box_aspect(np.maximum(np.ptp(everything, axis=0), 1e-3))  # metric, not stretched
+    fig.colorbar(sc, ax=ax3, shrink=0.6, label="force [N]")
+    ax3.set_xlabel("x [m]")
+    ax3.set_ylabel("z [m]")
+    ax3.set_zlabel("-y [m]")
+    ax3.set_title("force magnitude, camera frame")
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png")
+    plt.close(fig)
+
+
+def _model_batch(batch: dict) -> dict:
+    return {k: v for k, v in batch.items() if not k.startswith("_")}
+
+
+def predict_split(checkpoint: str | os.PathLike, data: str | os.PathLike, split: str,
+                  out_dir: str | os.PathLike, *, batch_size: int = 8, device: str = "auto",
+                  workers: int = 0, max_pictures: int = 16) -> list[Path]:
+    """Predict every frame of a dataset split; writes `SEQ_FRAME.npz` (+ the first PNGs).
+
+    Returns:
+      The written `.npz` paths, in dataset order.
+    """
+    from tqdm import tqdm
+
+    from egophi.learn.data import EgoPHIDataset, make_loader
+    from egophi.learn.train import load_checkpoint, model_from_checkpoint, resolve_device
+
+    dev = resolve_device(device)
+    model, stats, _ = model_from_checkpoint(load_checkpoint(checkpoint), dev)
+    ds = EgoPHIDataset(data, split, stats)
+    loader, _ = make_loader(ds, batch_size, shuffle=False, workers=workers, device=dev)
+    paths = []
+    for batch in tqdm(loader, desc=f"predict {split}", disable=None):
+        for (seq, frame), pred in zip(batch["meta"], run_model(model, batch, dev)):
+            rgb = load_rgb(ds.layout.image(seq, frame)) if len(paths) < max_pictures else None
+            paths.append(save_prediction(out_dir, f"{seq}_{frame:05d}", pred, rgb))
+    return paths
+
+
+def evaluate_split(data: str | os.PathLike, split: str, checkpoint: str | os.PathLike | None = None, *,
+                   batch_size: int = 8, device: str = "auto", workers: int = 0,
+                   proximity: bool = True) -> dict:
+    """The paper's Table 2 metrics on a split for the model and the two baselines.
+
+    Args:
+      data: dataset directory.
+      split: split to evaluate ("test", "ood", ...).
+      checkpoint: a checkpoint, or None to score the baselines alone (proximity under the
+        ground-truth pose, statistics from the dataset's train split).
+      batch_size: frames per batch.
+      device: "auto", "cpu" or "cuda".
+      workers: DataLoader workers.
+      proximity: also run the (CPU, per-frame) proximity baseline.
+
+    Returns:
+      {"split", "frames", "force_scale", "results": {row name: MetricAccumulator.summary()}}.
+    """
+    from tqdm import tqdm
+
+    from egophi.learn.baselines import constant_prediction, proximity_frame
+    from egophi.learn.data import EgoPHIDataset, compute_stats, make_loader
+    from egophi.learn.metrics import MetricAccumulator
+    from egophi.learn.train import load_checkpoint, model_from_checkpoint, resolve_device
+
+    dev = resolve_device(device)
+    model = None
+    if checkpoint is not None:
+        model, stats, _ = model_from_checkpoint(load_checkpoint(checkpoint), dev)
+    else:
+        stats = compute_stats(data)
+    ds = EgoPHIDataset(data, split, stats)
+    loader, _ = make_loader(ds, batch_size, shuffle=False, workers=workers, device=dev)
+    rows = {name: MetricAccumulator(stats.force_scale) for name in
+            (["EgoPHI"] if model is not None else []) + ["constant"] + (["proximity"] if proximity else [])}
+    for batch in tqdm(loader, desc=f"evaluate {split}", disable=None):
+        gt_c = {m: batch[f"{m}_contact"] for m in MESHES}
+        gt_f = {m: batch[f"{m}_force_mag"] for m in MESHES}
+        obj_verts = batch["obj_verts"].numpy()
+        if model is not None:
+            with torch.no_grad(), torch.autocast("cuda", dtype=torch.bfloat16, enabled=dev.type == "cuda"):
+                out = model(to_device(_model_batch(batch), dev))
+            for m in MESHES:
+                rows["EgoPHI"].add(m, out[m]["contact"], out[m]["force_mag"], gt_c[m], gt_f[m])
+            rows["EgoPHI"].add_pose([p["verts"] for p in out["pose"]], batch["obj_verts"])
+            obj_verts = out["pose"][-1]["verts"].float().cpu().numpy()
+        const = constant_prediction(stats, batch["object"], len(batch["meta"]), batch["obj_template"].shape[1])
+        for m in MESHES:
+            rows["constant"].add(m, const[m]["contact"], const[m]["force_mag"], gt_c[m], gt_f[m])
+        if proximity:
+            faces = ds.faces(batch["meta"][0][0])
+            for b in range(len(batch["meta"])):
+                pred = proximity_frame(
+                    {s: batch[f"{s}_verts"][b].numpy() for s in HANDS}, faces,
+                    {s: bool(batch[f"{s}_valid"][b]) for s in HANDS}, obj_verts[b], faces["object"])
+                for m in MESHES:
+                    mag = np.linalg.norm(pred[m]["force"], axis=-1) / stats.force_scale[m]
+                    rows["proximity"].add(m, pred[m]["contact"][None], mag[None],
+                                          gt_c[m][b:b + 1], gt_f[m][b:b + 1])
+    return {"split": split, "frames": len(ds), "checkpoint": None if checkpoint is None else str(checkpoint),
+            "force_scale": dict(stats.force_scale),
+            "results": {name: acc.summary() for name, acc in rows.items()}}

@@ -1,0 +1,430 @@
+"""Training loop of EgoPHI (paper Sec. 4: Adam, lr 1e-4, weight decay 1e-4, grad clip 1.0).
+
+One root config (`TrainConfig`) flows into `fit(config)` and is saved to `RUN/config.json`
+before anything runs. A run directory holds:
+
+```
+RUN/config.json       the TrainConfig
+RUN/checkpoint.pt     latest state (every epoch and at the end), written atomically
+RUN/best.pt           the state of the epoch with the lowest validation loss
+RUN/tb/               TensorBoard logs
+```
+
+A checkpoint carries the model, optimizer, scheduler, every RNG state, the epoch and step (and
+the position inside the epoch), the train statistics (force scales, contact frequencies), the
+configs and the per-step loss history, so `--resume` continues exactly where the run stopped: the
+batch order is a function of (seed, epoch) and the model RNG is restored, hence the losses of a
+resumed run equal those of an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+import importlib
+import inspect
+import math
+import random
+import textwrap
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+# torch and the dataset are imported inside the functions: the CLI builds its parser from
+# TrainConfig and must stay cheap to import.
+from egophi.sim.errors import InputError
+from egophi.sim.fileio import atomic_path, save_json
+
+CHECKPOINT = "checkpoint.pt"
+BEST = "best.pt"
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Root configuration of a training run (one field per CLI option of `egophi-learn fit`)."""
+
+    data: str
+    """Dataset directory in the learning layout (dataset.json with a "train" split)."""
+
+    out: str
+    """Run directory: config.json, checkpoint.pt, best.pt and tb/ are written there."""
+
+    config: str = "tiny"
+    """Named model/loss preset of egophi.learn.config ("tiny" or "paper")."""
+
+    epochs: int = 10
+    """Number of passes over the train split."""
+
+    batch: int = 8
+    """Frames per batch (a batch holds one object)."""
+
+    lr: float = 1e-4
+    """AdamW learning rate."""
+
+    weight_decay: float = 1e-4
+    """AdamW weight decay (decoupled)."""
+
+    grad_clip: float = 1.0
+    """Maximum global gradient norm; 0 disables clipping."""
+
+    schedule: str = "constant"
+    """Learning-rate schedule over all steps: "constant" or "cosine" (to 0 at the end)."""
+
+    seed: int = 0
+    """Seed of the model initialization, the batch order and every RNG."""
+
+    device: str = "auto"
+    """"auto" (CUDA when present), "cpu" or "cuda"; CUDA trains under bf16 autocast."""
+
+    resume: bool = False
+    """Continue from RUN/checkpoint.pt (same losses as an uninterrupted run)."""
+
+    early_stop: int = 0
+    """Stop after this many epochs without a lower validation loss; 0 = never."""
+
+    workers: int = 0
+    """DataLoader worker processes."""
+
+    max_steps: int = 0
+    """Stop (and checkpoint) after this many optimizer steps in total; 0 = no limit."""
+
+    backbone_weights: str | None = None
+    """Local backbone weights file (.pth/.safetensors/.npz); None = random init."""
+
+    irm: bool = True
+    """Iterative refinement module; False = the paper's "w/o IRM" ablation."""
+
+    balanced_sampling: bool = False
+    """Balanced contact sampling: frames with and without hand contact drawn equally often."""
+
+    log_every: int = 10
+    """Write train losses to TensorBoard every this many steps."""
+
+    model_builder: str = "egophi.learn.model.egophi:build_model"
+    """Import path `module:function` of the model builder, called with the ModelConfig."""
+
+    loss_fn: str = "egophi.learn.losses:compute_losses"
+    """Import path of `compute_losses(out, batch, loss_cfg) -> (total, terms)`."""
+
+
+def field_help(cls) -> dict[str, str]:
+    """Field name -> its attribute docstring (the string literal under the field) of a dataclass."""
+    tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
+    body = tree.body[0].body
+    out = {}
+    for node, nxt in zip(body, body[1:]):
+        if isinstance(node, ast.AnnAssign) and isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant):
+            out[node.target.id] = " ".join(str(nxt.value.value).split())
+    return out
+
+
+@dataclass(frozen=True)
+class FitResult:
+    """What `fit` returns.
+
+    Attributes:
+      run_dir: the run directory.
+      checkpoint: path of the latest checkpoint.
+      step: optimizer steps taken in total.
+      epoch: completed epochs.
+      losses: (step,) train loss of every step since the start of the run (resumes included).
+      val_losses: validation loss of every completed epoch (NaN where there is no val split).
+      stopped_early: whether early stopping ended the run.
+    """
+
+    run_dir: Path
+    checkpoint: Path
+    step: int
+    epoch: int
+    losses: list[float]
+    val_losses: list[float]
+    stopped_early: bool
+
+
+def import_object(path: str):
+    """`module:name` -> the named object."""
+    module, _, name = path.partition(":")
+    try:
+        return getattr(importlib.import_module(module), name)
+    except (ImportError, AttributeError) as e:
+        raise InputError(f"cannot import {path!r} ({e})") from None
+
+
+def resolve_device(name: str):
+    """"auto" | "cpu" | "cuda" -> a torch device; `InputError` for CUDA without a GPU."""
+    import torch
+
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise InputError("--device cuda, but no CUDA device is available")
+    if name not in ("cpu",) and not name.startswith("cuda"):
+        raise InputError(f"unknown device {name!r} (auto, cpu or cuda)")
+    return torch.device(name)
+
+
+def build_configs(config: TrainConfig):
+    """(ModelConfig, LossConfig) of a run: the named preset with the run's overrides."""
+    from egophi.learn.config import loss_config, model_config
+
+    try:
+        changes = {"use_irm": config.irm}
+        if config.backbone_weights is not None:
+            changes["backbone_weights"] = config.backbone_weights
+        return model_config(config.config, **changes), loss_config(config.config)
+    except ValueError as e:
+        raise InputError(str(e)) from None
+
+
+def build_model(builder: str, model_cfg):
+    """The model of a run from its builder path and ModelConfig."""
+    return import_object(builder)(model_cfg)
+
+
+def _rng_state() -> dict:
+    import torch
+
+    state = {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def _set_rng_state(state: dict) -> None:
+    import torch
+
+    torch.set_rng_state(state["torch"])
+    np.random.set_state(state["numpy"])
+    random.setstate(state["python"])
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def _lr_lambda(schedule: str, total: int):
+    if schedule == "constant":
+        return lambda step: 1.0
+    if schedule == "cosine":
+        return lambda step: 0.5 * (1.0 + math.cos(math.pi * min(step, total) / max(total, 1)))
+    raise InputError(f"unknown schedule {schedule!r} (constant or cosine)")
+
+
+def save_checkpoint(path: Path, state: dict) -> None:
+    """Write a checkpoint atomically (a crash never leaves a truncated file)."""
+    import torch
+
+
+
+    with atomic_path(path) as tmp:
+        torch.save(state, tmp)
+
+
+def load_checkpoint(path: str | Path, map_location="cpu") -> dict:
+    """Read a checkpoint; `InputError` if it is missing or not one of ours."""
+    import torch
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError("checkpoint not found", path)
+    try:
+        ckpt = torch.load(path, map_location=map_location, weights_only=False)
+    except Exception as e:  # pickle/zip errors of a foreign or damaged file
+        raise InputError(f"not a readable checkpoint ({type(e).__name__})", path) from None
+    if not isinstance(ckpt, dict) or "model" not in ckpt or "stats" not in ckpt:
+        raise InputError("not an egophi-learn checkpoint (no model/stats)", path)
+    return ckpt
+
+
+def model_from_checkpoint(ckpt: dict, device):
+    """(model in eval mode, DatasetStats, ModelConfig) of a checkpoint."""
+    from egophi.learn.config import ModelConfig
+    from egophi.learn.data import DatasetStats
+
+    model_cfg = ModelConfig(**ckpt["model_config"])
+    # Backbone weights are in the state dict; do not require the original file.
+    if getattr(model_cfg, "backbone_weights", None) is not None:
+        model_cfg = dataclasses.replace(model_cfg, backbone_weights=None)
+    model = build_model(ckpt["config"]["model_builder"], model_cfg).to(device)
+    model.load_state_dict(ckpt["model"])
+    model.eval()
+    return model, DatasetStats.from_json(ckpt["stats"]), model_cfg
+
+
+def _check_data(config: TrainConfig) -> None:
+    from egophi.sim.dataset import read_dataset_info
+
+    info = read_dataset_info(config.data)
+    if not info.splits.get("train"):
+        raise InputError("dataset has no (or an empty) train split", Path(config.data) / "dataset.json")
+    for name in ("epochs", "batch"):
+        if getattr(config, name) < 1:
+            raise InputError(f"--{name} must be >= 1, got {getattr(config, name)}")
+
+
+def _evaluate_loss(model, loader, loss_fn, loss_cfg, device, autocast) -> tuple[float, dict]:
+    """Mean validation loss and a few metrics over a loader."""
+    import torch
+
+    from egophi.learn.data import MESHES, to_device
+    from egophi.learn.metrics import MetricAccumulator
+
+    model.eval()
+    total, n = 0.0, 0
+    acc = None
+    with torch.no_grad():
+        for batch in loader:
+            batch = to_device(batch, device)
+            with autocast():
+                out = model(batch)
+                loss, _ = loss_fn(out, batch, loss_cfg)
+            b = len(batch["meta"])
+            total += float(loss) * b
+            n += b
+            acc = acc or MetricAccumulator(batch["force_scale"])
+            for m in MESHES:
+                acc.add(m, out[m]["contact"], out[m]["force_mag"], batch[f"{m}_contact"], batch[f"{m}_force_mag"])
+            acc.add_pose([p["verts"] for p in out["pose"]], batch["obj_verts"])
+    model.train()
+    return total / max(n, 1), (acc.summary() if acc else {})
+
+
+def fit(config: TrainConfig) -> FitResult:
+    """Train (or resume) a run.
+
+    Args:
+      config: the root configuration.
+
+    Returns:
+      A `FitResult`.
+
+    Raises:
+      InputError: bad dataset, options, or a run directory that holds a checkpoint without
+        `resume` (or none with it).
+    """
+    import torch
+    from tqdm import tqdm
+
+    from egophi.learn.data import DatasetStats, EgoPHIDataset, compute_stats, make_loader, to_device
+
+    _check_data(config)
+    run = Path(config.out)
+    ckpt_path = run / CHECKPOINT
+    if ckpt_path.exists() and not config.resume:
+        raise InputError("run directory already holds a checkpoint; pass --resume or pick a new --out", run)
+    if config.resume and not ckpt_path.is_file():
+        raise InputError("--resume, but the run directory holds no checkpoint", run)
+    device = resolve_device(config.device)
+    ckpt = load_checkpoint(ckpt_path) if config.resume else None
+    if ckpt is not None:
+        # The run's own settings win over the resuming command line, except where a resume
+        # legitimately extends the run (more epochs or steps) or moves it to another machine.
+        keep = {k: getattr(config, k) for k in ("epochs", "max_steps", "device", "workers", "resume")}
+        known = {f.name for f in dataclasses.fields(TrainConfig)}
+        saved = {k: v for k, v in ckpt["config"].items() if k in known}
+        config = dataclasses.replace(TrainConfig(**saved), **keep)
+    run.mkdir(parents=True, exist_ok=True)
+    save_json(run / "config.json", dataclasses.asdict(config))
+
+    model_cfg, loss_cfg = build_configs(config)
+    loss_fn = import_object(config.loss_fn)
+    torch.manual_seed(config.seed)
+    np.random.seed(config.seed)
+    random.seed(config.seed)
+    stats = DatasetStats.from_json(ckpt["stats"]) if ckpt else compute_stats(config.data)
+    train_ds = EgoPHIDataset(config.data, "train", stats)
+    loader, sampler = make_loader(train_ds, config.batch, shuffle=True, seed=config.seed,
+                                  workers=config.workers, device=device, balanced=config.balanced_sampling)
+    val_loader = None
+    if train_ds.info.splits.get("val"):
+        val_loader, _ = make_loader(EgoPHIDataset(config.data, "val", stats), config.batch, shuffle=False,
+                                    workers=config.workers, device=device)
+    first = train_ds.edges(train_ds.index[0][0])
+    hand_edges = {side: first[side] for side in ("left", "right")}
+    model = build_model(config.model_builder, model_cfg).to(device)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    per_epoch = len(sampler.batches())
+    total_steps = config.max_steps or per_epoch * config.epochs
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, _lr_lambda(config.schedule, total_steps))
+    state = {"epoch": 0, "step": 0, "batch_in_epoch": 0, "losses": [], "val_losses": [],
+             "best_val": math.inf, "bad_epochs": 0, "stopped_early": False}
+    if ckpt is not None:
+        model.load_state_dict(ckpt["model"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        scheduler.load_state_dict(ckpt["scheduler"])
+        state.update(ckpt["state"])
+        _set_rng_state(ckpt["rng"])
+
+    def autocast():
+        return torch.autocast("cuda", dtype=torch.bfloat16, enabled=device.type == "cuda")
+
+    def snapshot() -> dict:
+        return {"model": model.state_dict(), "optimizer": optimizer.state_dict(),
+                "scheduler": scheduler.state_dict(), "rng": _rng_state(), "state": dict(state),
+                "stats": stats.to_json(), "force_scale": dict(stats.force_scale),
+                "config": dataclasses.asdict(config), "model_config": dataclasses.asdict(model_cfg),
+                "loss_config": dataclasses.asdict(loss_cfg), "hand_edges": hand_edges}
+
+    from torch.utils.tensorboard import SummaryWriter
+
+    writer = SummaryWriter(str(run / "tb"), purge_step=state["step"] or None)
+    model.train()
+    try:
+        done = state["stopped_early"] or (config.max_steps and state["step"] >= config.max_steps)
+        while not done and state["epoch"] < config.epochs:
+            epoch = state["epoch"]
+            sampler.set_epoch(epoch, skip=state["batch_in_epoch"])
+            loader.generator.manual_seed(config.seed * 100_003 + epoch)
+            bar = tqdm(loader, desc=f"epoch {epoch + 1}/{config.epochs}", disable=None, leave=False)
+            for batch in bar:
+                batch = to_device(batch, device)
+                with autocast():
+                    out = model(batch)
+                    loss, terms = loss_fn(out, batch, loss_cfg)
+                if not torch.isfinite(loss):
+                    raise FloatingPointError(f"non-finite loss {float(loss)} at step {state['step']}")
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                if config.grad_clip > 0:
+                    torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
+                optimizer.step()
+                scheduler.step()
+                state["step"] += 1
+                state["batch_in_epoch"] += 1
+                state["losses"].append(float(loss.detach()))
+                bar.set_postfix(loss=f"{state['losses'][-1]:.4f}")
+                if state["step"] % config.log_every == 0:
+                    writer.add_scalar("train/loss", state["losses"][-1], state["step"])
+                    for name, value in terms.items():
+                        writer.add_scalar(f"train/{name}", float(value), state["step"])
+                    writer.add_scalar("train/lr", scheduler.get_last_lr()[0], state["step"])
+                if config.max_steps and state["step"] >= config.max_steps:
+                    done = True
+                    break
+            if done and state["batch_in_epoch"] < per_epoch:
+                break  # stopped mid-epoch: the checkpoint below resumes inside it
+            state["epoch"] += 1
+            state["batch_in_epoch"] = 0
+            val = math.nan
+            if val_loader is not None:
+                val, summary = _evaluate_loss(model, val_loader, loss_fn, loss_cfg, device, autocast)
+                writer.add_scalar("val/loss", val, state["step"])
+                for group in ("hand", "object"):
+                    f1 = summary.get(f"{group}_contact", {}).get("f1")
+                    if f1 is not None:
+                        writer.add_scalar(f"val/{group}_contact_f1", f1, state["step"])
+            state["val_losses"].append(val)
+            monitored = val if val_loader is not None else float(np.mean(state["losses"][-per_epoch:]))
+            if monitored < state["best_val"]:
+                state["best_val"], state["bad_epochs"] = monitored, 0
+                save_checkpoint(run / BEST, snapshot())
+            else:
+                state["bad_epochs"] += 1
+                if config.early_stop and state["bad_epochs"] >= config.early_stop:
+                    state["stopped_early"] = done = True
+            save_checkpoint(ckpt_path, snapshot())
+        save_checkpoint(ckpt_path, snapshot())
+    finally:
+        writer.close()
+    return FitResult(run_dir=run, checkpoint=ckpt_path, step=state["step"], epoch=state["epoch"],
+                     losses=list(state["losses"]), val_losses=list(state["val_losses"]),
+                     stopped_early=state["stopped_early"])

@@ -1,0 +1,99 @@
+"""Training on the synthetic fixture with the `tiny` config: loss goes down, resume is exact."""
+
+import dataclasses
+import json
+
+import pytest
+
+from egophi.learn.cli import main
+from egophi.learn.fixtures import write_synthetic_dataset
+from egophi.learn.train import TrainConfig, fit, load_checkpoint
+from egophi.sim.dataset import read_dataset_info, write_dataset_info
+
+
+def _dataset(path, *, val=True, num_sequences=2, num_frames=4):
+    # Default: train = 2 frames of seq00 (the fixture keeps every other frame of it).
+    write_synthetic_dataset(path, num_sequences=num_sequences, num_frames=num_frames)
+    if not val:
+        info = read_dataset_info(path)
+        write_dataset_info(path, dataclasses.replace(info, splits={k: v for k, v in info.splits.items() if k != "val"}))
+    return path
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    return _dataset(tmp_path_factory.mktemp("fit") / "data")
+
+
+def test_fit_writes_run_directory(data, tmp_path):
+    run = tmp_path / "run"
+    result = fit(TrainConfig(data=str(data), out=str(run), config="tiny", epochs=1, batch=2))
+    assert result.step == 1 and result.epoch == 1 and len(result.losses) == 1
+    saved = json.loads((run / "config.json").read_text())
+    assert saved["config"] == "tiny" and saved["lr"] == 1e-4 and saved["weight_decay"] == 1e-4
+    ckpt = load_checkpoint(run / "checkpoint.pt")
+    for key in ("model", "optimizer", "scheduler", "rng", "state", "stats", "force_scale", "config",
+                "model_config", "loss_config"):
+        assert key in ckpt
+    assert ckpt["force_scale"]["left"] > 0 and ckpt["state"]["epoch"] == 1
+    assert (run / "best.pt").is_file() and any((run / "tb").iterdir())
+
+
+def test_resume_continues_identically(data, tmp_path):
+    base = dict(data=str(data), config="tiny", epochs=2, batch=1, lr=1e-3, seed=7)
+    full = fit(TrainConfig(out=str(tmp_path / "full"), **base))
+    assert full.step == 4  # 2 frames x 2 epochs
+    part = fit(TrainConfig(out=str(tmp_path / "part"), max_steps=3, **base))
+    assert part.step == 3 and part.epoch == 1  # stopped inside epoch 2
+    resumed = fit(TrainConfig(out=str(tmp_path / "part"), resume=True, **base))
+    assert resumed.step == 4 and resumed.epoch == 2
+    assert resumed.losses == full.losses  # bit-identical on CPU
+    assert resumed.val_losses == full.val_losses
+
+
+def _overfit(tmp_path, steps, **kw):
+    from egophi.learn.predict import evaluate_split
+
+    data = _dataset(tmp_path / "data", val=False, **kw)
+    result = fit(TrainConfig(data=str(data), out=str(tmp_path / "run"), config="tiny", epochs=10_000,
+                             batch=2, lr=1e-3, max_steps=steps))
+    res = evaluate_split(data, "train", tmp_path / "run" / "checkpoint.pt", proximity=False)["results"]
+    return result.losses, res["EgoPHI"], res["constant"]
+
+
+def test_overfit_short(tmp_path):
+    """10 steps on 2 frames: the loss falls and hand forces beat the train-mean predictor."""
+    losses, model, const = _overfit(tmp_path, 10)
+    assert sum(losses[-3:]) < 0.8 * sum(losses[:3])
+    assert model["hand_force"]["mae_n"] < const["hand_force"]["mae_n"]
+
+
+@pytest.mark.slow
+def test_overfit_beats_constant_baseline(tmp_path):
+    """300 steps on 9 frames of two objects (~15 min on 2 heavily shared CPU cores)."""
+    losses, model, const = _overfit(tmp_path, 300, num_sequences=3, num_frames=6)
+    print({"first10": sum(losses[:10]) / 10, "last10": sum(losses[-10:]) / 10,
+           "model": {k: model[k] for k in ("hand_force", "hand_contact", "object_force", "object_contact")},
+           "constant": {k: const[k] for k in ("hand_force", "hand_contact", "object_force", "object_contact")}})
+    assert sum(losses[-10:]) < 0.5 * sum(losses[:10])  # batches differ in difficulty: noisy
+    assert model["hand_force"]["mae_n"] < const["hand_force"]["mae_n"]
+    assert model["hand_contact"]["f1"] > const["hand_contact"]["f1"]
+
+
+def _cli(capsys, *argv):
+    rc = main(list(argv))
+    err = capsys.readouterr().err.strip().splitlines()
+    return rc, err
+
+
+def test_cli_bad_inputs(data, tmp_path, capsys):
+    rc, err = _cli(capsys, "fit", "--data", str(tmp_path / "nowhere"), "--out", str(tmp_path / "r"))
+    assert rc == 2 and len(err) == 1 and "dataset.json" in err[0]
+    rc, err = _cli(capsys, "fit", "--data", str(data), "--out", str(tmp_path / "r2"), "--resume")
+    assert rc == 2 and len(err) == 1 and "no checkpoint" in err[0]
+    info = read_dataset_info(data)
+    broken = tmp_path / "broken"
+    _dataset(broken)
+    write_dataset_info(broken, dataclasses.replace(info, splits={"test": info.splits["test"]}))
+    rc, err = _cli(capsys, "fit", "--data", str(broken), "--out", str(tmp_path / "r3"))
+    assert rc == 2 and len(err) == 1 and "train split" in err[0]
