@@ -1,0 +1,213 @@
+"""`mujoco` and `reference` labelling backends (CPU, numpy float64).
+
+`mujoco`: per frame, C MuJoCo's `mj_kinematics` + `mj_collision` with the object at
+`scene.qpos_for(...)` and one sphere per kept hand vertex at its world position; its
+sphere-piece contacts (`d.contact`, `dist = s - delta`) are the broad phase, and the same exact
+refinement as the `mjx` backend (`contact.query_candidates` against the true posed triangles
+around the K nearest object vertices) gives distances, forces and masks. It is the C twin of
+`egophi.sim.backend_mjx`, used to test MJX's collision on the same pieces.
+
+`reference`: `contact.reference_labels` on the full, undecomposed mesh: the exact labels that
+"error" is measured against. It needs no scene.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from egophi.sim import contact as _contact
+from egophi.sim.labels import SIDES, empty_hand, hand_inputs, object_pose_inputs
+
+FAR = 1.0e4  # m: parking position of spheres of absent hands
+
+
+def _output(F: int, nv: dict[str, int], V_O: int) -> dict[str, np.ndarray]:
+    out = {}
+    for s in SIDES:
+        out.update(zip((f"{s}_force", f"{s}_contact", f"{s}_dist"), empty_hand(F, nv[s])))
+    out["object_force"] = np.zeros((F, V_O, 3), np.float32)
+    out["object_contact"] = np.zeros((F, V_O), bool)
+    return out
+
+
+def broad_phase_zone(data, slot_of_geom: np.ndarray, piece_of_geom: np.ndarray,
+                     num_slots: int) -> np.ndarray:
+    """(N,) bool after `mj_collision`: the slot's sphere penetrates some piece (dist < 0)."""
+    zone = np.zeros(num_slots + 1, bool)
+    nc = data.ncon
+    if nc:
+        con = data.contact
+        g = np.asarray(con.geom[:nc], np.int64)
+        dist = np.asarray(con.dist[:nc], np.float64)
+        slot = np.maximum(slot_of_geom[g[:, 0]], slot_of_geom[g[:, 1]])
+        piece = np.maximum(piece_of_geom[g[:, 0]], piece_of_geom[g[:, 1]])
+        hit = (dist < 0) & (slot >= 0) & (piece >= 0)
+        zone[slot[hit]] = True
+    return zone[:num_slots]
+
+
+def nearest_vertices(points: np.ndarray, verts: np.ndarray, k: int) -> np.ndarray:
+    """(M,k) indices of the k nearest `verts` of each point (k-d tree)."""
+    from scipy.spatial import cKDTree
+
+    k = min(k, len(verts))
+    idx = cKDTree(verts).query(points, k=k)[1]
+    return np.asarray(idx, np.int64).reshape(len(points), k)
+
+
+def refine_frame(points, zone, posed_verts, faces, vert_faces, pseudo, params, num_near_verts=8,
+                 hand_verts=None, hand_faces=None, hand_ring=None, hand_pseudo=None):
+    """Exact refinement of one frame's broad-phase zone (numpy twin of the MJX path).
+
+    Args:
+      points: (N,3) kept hand vertices, world frame.
+      zone: (N,) bool, broad phase hit.
+      posed_verts: (V_O,3) posed object vertices; faces (T,3); pseudo their pseudonormals.
+      vert_faces: (V_O,R) object triangles around each object vertex (-1 pad).
+      params: `ContactParams`.
+      num_near_verts: K, nearest object vertices whose one-rings are the candidates.
+      hand_verts, hand_faces, hand_ring, hand_pseudo: both hands' mesh (concatenated), the
+        (N,R_H) hand triangles around each slot and their pseudonormals (proximity test).
+
+    Returns:
+      (force (N,3), contact (N,), dist (N,), object_force (V_O,3), object_contact (V_O,)).
+    """
+    N, V_O = points.shape[0], posed_verts.shape[0]
+    force = np.zeros((N, 3))
+    contact = np.zeros(N, bool)
+    dist = np.full(N, np.inf)
+    obj_force = np.zeros((V_O, 3))
+    obj_contact = np.zeros(V_O, bool)
+    rows = np.flatnonzero(zone)
+    if rows.size == 0:
+        return force, contact, dist, obj_force, obj_contact
+    near_v = nearest_vertices(points[rows], posed_verts, num_near_verts)
+    tri = vert_faces[near_v].reshape(len(rows), -1)
+    q = _contact.query_candidates(points[rows], posed_verts, faces, tri, pseudo)
+    ok = q.face >= 0
+    f, c, d = _contact.penalty_forces(q.dist, q.normal, ok, params, np)
+    c = np.asarray(c) & ok
+    f = np.where(c[:, None], f, 0.0)
+    d = np.where(ok, d, np.inf)
+    force[rows], contact[rows], dist[rows] = f, c, d
+    face = np.where(ok, q.face, -1)
+    obj_force = _contact.spread_reaction(f[None], face[None], q.bary[None], faces, V_O, np)[0]
+    ov = faces[np.maximum(face, 0)]  # (M,3)
+    np.logical_or.at(obj_contact, ov.reshape(-1), np.repeat(c, 3) & (q.bary.reshape(-1) > 0))
+    if hand_faces is not None and len(hand_faces):
+        in_zone = ok & np.isfinite(d)
+        K = near_v.shape[1]
+        ring = np.where(in_zone[:, None], hand_ring[rows], -1)
+        qh = _contact.query_candidates(posed_verts[near_v].reshape(-1, 3), hand_verts, hand_faces,
+                                       np.repeat(ring, K, axis=0), hand_pseudo)
+        near = (qh.face >= 0) & (qh.dist < params.tau)
+        np.logical_or.at(obj_contact, near_v.reshape(-1), near)
+    return force, contact, dist, obj_force, obj_contact
+
+
+def label_sequence(seq, scene, params, progress=True, num_near_verts=8):
+    """Label a sequence with C MuJoCo (one thread, one frame at a time).
+
+    Returns:
+      (dense label arrays dict, backend meta dict).
+    """
+    import mujoco
+    from tqdm import tqdm
+
+    from egophi.sim.backend_mjx import _ring_table, scene_object
+
+    obj = scene_object(scene)
+    arti, rot, trans = object_pose_inputs(seq)
+    F = arti.shape[0]
+    hands = {s: hand_inputs(seq, s) for s in SIDES}
+    nv = {s: (0 if hands[s][0] is None else hands[s][0].shape[1]) for s in SIDES}
+    model = scene.model
+    data = mujoco.MjData(model)
+    kept = {s: np.asarray(scene.kept_verts.get(s) if scene.kept_verts.get(s) is not None
+                          else np.zeros(0), np.int64) for s in SIDES}
+    mocap = {s: np.asarray(scene.mocap_ids.get(s) if scene.mocap_ids.get(s) is not None
+                           else np.zeros(0), np.int64) for s in SIDES}
+    sph = np.concatenate([np.asarray(scene.sphere_geom_ids.get(s) if scene.sphere_geom_ids.get(s)
+                                     is not None else np.zeros(0), np.int64) for s in SIDES])
+    slot_of_geom = np.full(model.ngeom, -1, np.int64)
+    slot_of_geom[sph] = np.arange(len(sph))
+    piece_of_geom = np.full(model.ngeom, -1, np.int64)
+    pg = np.asarray(scene.piece_geom_ids, np.int64)
+    piece_of_geom[pg] = np.arange(len(pg))
+    vert_faces = _ring_table(np.asarray(obj.faces, np.int64), np.arange(obj.num_verts),
+                             obj.num_verts).astype(np.int64)
+    NL = len(kept["left"])
+    N = NL + len(kept["right"])
+    mocap_all = np.concatenate([mocap["left"], mocap["right"]])
+    qpos = np.asarray(scene.qpos_for(arti, rot, trans), np.float64)
+    posed = obj.pose(arti, rot, trans)
+    faces = np.asarray(obj.faces, np.int64)
+    lf = hands["left"][1] if hands["left"][1] is not None else np.zeros((0, 3), np.int64)
+    rf = hands["right"][1] if hands["right"][1] is not None else np.zeros((0, 3), np.int64)
+    hand_faces = np.concatenate([lf, rf + nv["left"]]) if nv["left"] + nv["right"] else lf
+    slot_vertex = np.concatenate([kept["left"], kept["right"] + nv["left"]])
+    ring = _ring_table(hand_faces, slot_vertex, nv["left"] + nv["right"]).astype(np.int64)
+    out = _output(F, nv, obj.verts.shape[0])
+    t0 = time.perf_counter()
+    for f in tqdm(range(F), unit="frame", disable=not progress, desc="label mujoco"):
+        hv = {s: (hands[s][0][f] if nv[s] else np.zeros((0, 3))) for s in SIDES}
+        valid = {s: bool(hands[s][2][f]) for s in SIDES}
+        pts = np.concatenate([hv["left"][kept["left"]], hv["right"][kept["right"]]])
+        slot_valid = np.concatenate([np.full(NL, valid["left"]), np.full(N - NL, valid["right"])])
+        data.qpos[:] = qpos[f]
+        data.mocap_pos[mocap_all] = np.where(slot_valid[:, None], pts, FAR)
+        mujoco.mj_kinematics(model, data)
+        mujoco.mj_collision(model, data)
+        zone = broad_phase_zone(data, slot_of_geom, piece_of_geom, N) & slot_valid
+        pseudo = _contact.mesh_pseudonormals(posed[f], faces)
+        hand_all = np.concatenate([hv["left"], hv["right"]])
+        hp = _contact.mesh_pseudonormals(hand_all, hand_faces) if len(hand_faces) else None
+        force, cont, dist, of, oc = refine_frame(pts, zone, posed[f], faces, vert_faces, pseudo,
+                                                 params, num_near_verts, hand_all, hand_faces,
+                                                 ring, hp)
+        for s, sl in (("left", slice(0, NL)), ("right", slice(NL, N))):
+            if nv[s]:
+                out[f"{s}_force"][f, kept[s]] = force[sl]
+                out[f"{s}_contact"][f, kept[s]] = cont[sl]
+                out[f"{s}_dist"][f, kept[s]] = dist[sl]
+        out["object_force"][f] = of
+        out["object_contact"][f] = oc
+    secs = time.perf_counter() - t0
+    return out, {"device": "cpu", "num_near_verts": num_near_verts, "kept_vertices": N,
+                 "timing": {"loop_s": round(secs, 3)}}
+
+
+def label_sequence_reference(seq, params, progress=True):
+    """Exact float64 labels on the full mesh (`contact.reference_labels`).
+
+    Returns:
+      (dense label arrays dict, backend meta dict).
+    """
+    from egophi.sim.objects import load_object
+
+    obj = load_object(str(seq.object))
+    arti, rot, trans = object_pose_inputs(seq)
+    F = arti.shape[0]
+    posed = obj.pose(arti, rot, trans)
+    hands = {}
+    nv = {}
+    for s in SIDES:
+        verts, faces, valid = hand_inputs(seq, s)
+        nv[s] = 0 if verts is None else verts.shape[1]
+        if verts is not None:
+            hands[s] = (verts, faces, valid)
+    t0 = time.perf_counter()
+    res = _contact.reference_labels(hands, posed, np.asarray(obj.faces, np.int64), params)
+    out = _output(F, nv, obj.verts.shape[0])
+    for key in out:
+        if key in res:
+            out[key][...] = np.asarray(res[key]).astype(out[key].dtype)
+    for s in SIDES:
+        if s in hands:
+            inv = ~hands[s][2]
+            out[f"{s}_force"][inv] = 0.0
+            out[f"{s}_contact"][inv] = False
+            out[f"{s}_dist"][inv] = np.inf
+    return out, {"device": "cpu", "timing": {"reference_s": round(time.perf_counter() - t0, 3)}}

@@ -1,0 +1,110 @@
+"""Per-vertex contact masks and forces for sequences (MJX / C MuJoCo / exact reference).
+
+Writes OUT/labels/<sequence>.npz for each sequence (DESIGN.md "Label file"; sparse on disk,
+`egophi.sim.labels.read_labels` returns dense arrays). Resumable: sequences whose label file
+exists are skipped unless --overwrite; files are written to a temporary name and renamed, so an
+interrupted run never leaves a partial label file. With a directory of sequences, a bad sequence
+is reported on one line and the others still run; the exit status is 2 if any failed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+from egophi.sim.errors import InputError
+
+log = logging.getLogger("egophi.sim.label")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scene", default=None, metavar="DIR",
+                   help="scene directory from `egophi-sim build-scene` (required for the mjx and "
+                        "mujoco backends; its k, delta and tau are used)")
+    p.add_argument("--sequence", required=True, metavar="SEQ.npz|DIR",
+                   help="a sequence file, a directory of them, or a dataset with sequences/")
+    p.add_argument("--out", required=True, metavar="DIR",
+                   help="output root; labels go to DIR/labels/<sequence>.npz")
+    p.add_argument("--backend", default="mjx", choices=("mjx", "mujoco", "reference"),
+                   help="mjx: jitted MJX broad phase + exact refinement; mujoco: C MuJoCo, one "
+                        "CPU thread; reference: exact float64 distance to the full mesh")
+    p.add_argument("--batch", type=int, default=None, metavar="N",
+                   help="frames per jitted call (mjx); default: chosen from free device memory")
+    p.add_argument("--device", default="auto", choices=("cpu", "gpu", "auto"),
+                   help="device for the mjx backend (auto: GPU when JAX sees one)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="relabel sequences whose label file already exists (default: skip them)")
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bars")
+
+
+def sequence_files(spec: str | Path) -> list[Path]:
+    """The sequence files named by --sequence (a file, a directory, or a dataset root).
+
+    Raises:
+      InputError: nothing there, or a directory without .npz files.
+    """
+    path = Path(spec)
+    if path.is_file():
+        return [path]
+    if path.is_dir():
+        root = path / "sequences" if (path / "sequences").is_dir() else path
+        files = sorted(f for f in root.glob("*.npz") if not f.name.startswith("."))
+        if not files:
+            raise InputError("no sequence files (*.npz) in this directory", root)
+        return files
+    raise InputError("file not found", path)
+
+
+def label_one(seq_path: Path, out_path: Path, scene, args) -> None:
+    """Read, label and write one sequence; InputErrors name `seq_path`."""
+    from egophi.sim.labels import compute_labels, write_labels
+    from egophi.sim.sequence import read_sequence
+
+    try:
+        seq = read_sequence(seq_path)
+        labels = compute_labels(seq, scene, backend=args.backend, batch=args.batch,
+                                device=args.device, progress=not args.no_progress)
+    except InputError as e:
+        if e.path is None:
+            raise InputError(str(e), seq_path) from None
+        raise
+    write_labels(out_path, labels.replace(meta={**labels.meta, "sequence": seq_path.stem}))
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.batch is not None and args.batch < 1:
+        raise InputError(f"--batch: expected a positive integer, got {args.batch}")
+    files = sequence_files(args.sequence)
+    out_dir = Path(args.out) / "labels"
+    todo = [f for f in files if args.overwrite or not (out_dir / f"{f.stem}.npz").is_file()]
+    if len(todo) < len(files):
+        log.info("skipping %d sequence(s) with labels already in %s (use --overwrite)",
+                 len(files) - len(todo), out_dir)
+    if not todo:
+        return 0
+    scene = None
+    if args.scene is not None:
+        from egophi.sim.scene import load_scene
+
+        scene = load_scene(args.scene)
+    elif args.backend != "reference":
+        raise InputError(f"--scene is required for --backend {args.backend}")
+    if len(files) == 1:
+        label_one(todo[0], out_dir / f"{todo[0].stem}.npz", scene, args)
+        return 0
+    from tqdm import tqdm
+
+    failed = []
+    for f in tqdm(todo, unit="seq", desc="sequences", disable=args.no_progress):
+        try:
+            label_one(f, out_dir / f"{f.stem}.npz", scene, args)
+        except InputError as e:
+            failed.append(f.stem)
+            print(f"egophi-sim: error: {e}", file=sys.stderr)
+    if failed:
+        print(f"egophi-sim: error: {len(failed)} of {len(todo)} sequence(s) failed: "
+              f"{', '.join(failed)}", file=sys.stderr)
+        return 2
+    return 0
