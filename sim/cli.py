@@ -48,8 +48,9 @@ def build_parser(commands: dict[str, tuple[str, str]] = COMMANDS, prog: str = "e
 def run_cli(parser: argparse.ArgumentParser, argv: list[str] | None, prog: str) -> int:
     """Parse, run, and turn user errors into one line on stderr and exit status 2."""
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
-                        format=f"{prog}: %(message)s")
+    # Our loggers speak at INFO; third-party ones (PyOpenGL, absl, jax) only from WARNING.
+    logging.basicConfig(level=logging.WARNING, format=f"{prog}: %(message)s")
+    logging.getLogger("egophi").setLevel(logging.DEBUG if args.verbose else logging.INFO)
     try:
         rc = args._run(args)
     except InputError as e:
