@@ -1,0 +1,88 @@
+"""Procedural grasp sequences with rendered egocentric images, written as a learning dataset.
+
+Writes DATASET/sequences/<seq>.npz (world frame + per-frame world2cam, K, image_size),
+labels/<seq>.npz (via the label API), images/<seq>/<frame:05d>.jpg, masks/<seq>/<frame:05d>.png
+(object mask) and dataset.json (train/val/test split by sequence; "ood" = the held-out objects).
+Finished sequences are skipped, so an interrupted run can simply be started again.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+TOUCH_TYPES = ("press", "pinch", "multi", "grasp", "bimanual")  # = egophi.sim.synth.TOUCH_TYPES
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--objects", nargs="+", metavar="NAME", default=None,
+                        help="objects to interact with: built-in names or template directories "
+                             "(default: every built-in object not in --ood-objects)")
+    parser.add_argument("--ood-objects", nargs="*", metavar="NAME", default=[],
+                        help="held-out objects: their sequences form the 'ood' split only")
+    parser.add_argument("--sequences", type=int, default=4, metavar="N",
+                        help="sequences per object")
+    parser.add_argument("--frames", type=int, default=32, metavar="F", help="frames per sequence")
+    parser.add_argument("--out", required=True, metavar="DATASET", help="dataset directory")
+    parser.add_argument("--hands", default="builtin", metavar="builtin|MANO_DIR",
+                        help="hand model: the built-in hand or a directory with MANO_{RIGHT,LEFT}.pkl")
+    parser.add_argument("--seed", type=int, default=0, help="dataset seed (sequences are reproducible)")
+    parser.add_argument("--image-size", type=int, nargs=2, default=[224, 224], metavar=("W", "H"),
+                        help="rendered image size in pixels (the native size; K refers to it)")
+    parser.add_argument("--focal", type=float, default=None, metavar="PX",
+                        help="focal length in pixels (default: from --hfov)")
+    parser.add_argument("--hfov", type=float, default=65.0, metavar="DEG",
+                        help="horizontal field of view in degrees, used without --focal")
+    parser.add_argument("--touch-types", nargs="+", choices=TOUCH_TYPES, default=list(TOUCH_TYPES),
+                        help="touch types drawn per sequence")
+    parser.add_argument("--max-depth", type=float, default=4.0, metavar="MM",
+                        help="largest target penetration of the touching pads, millimetres "
+                             "(drawn uniformly from [0, MM])")
+    parser.add_argument("--iters", type=int, default=200,
+                        help="Adam iterations per keyframe pose optimization")
+    parser.add_argument("--label-backend", choices=("mjx", "mujoco", "reference"), default="mjx",
+                        help="labelling backend (mjx/mujoco build a scene per object under "
+                             "DATASET/.scenes, cached)")
+    parser.add_argument("--workers", type=int, default=1,
+                        help="processes generating and rendering sequences (labels run in the main one)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    import logging
+
+    from egophi.sim.errors import InputError
+
+    for noisy in ("jax._src.xla_bridge", "OpenGL.acceleratesupport"):
+        logging.getLogger(noisy).setLevel(logging.WARNING)
+    from egophi.sim.render import ensure_gl_backend
+
+    ensure_gl_backend()  # before anything imports mujoco
+
+    from egophi.sim.objects import list_builtin_objects
+    from egophi.sim.synth import SynthConfig, synth_dataset
+
+    if args.frames < 1:
+        raise InputError(f"--frames must be >= 1, got {args.frames}")
+    if min(args.image_size) < 16:
+        raise InputError(f"--image-size must be at least 16 16, got {args.image_size}")
+    if args.focal is not None and not args.focal > 0:
+        raise InputError(f"--focal must be positive, got {args.focal}")
+    if not 0 <= args.max_depth <= 10:
+        raise InputError(f"--max-depth must be within [0, 10] mm, got {args.max_depth}")
+    if args.workers < 1 or args.iters < 1:
+        raise InputError("--workers and --iters must be >= 1")
+    objects = args.objects or [n for n in list_builtin_objects() if n not in args.ood_objects]
+    config = SynthConfig(frames=args.frames, image_size=tuple(args.image_size), focal=args.focal,
+                         hfov_deg=args.hfov, touch_types=tuple(args.touch_types),
+                         max_depth=args.max_depth / 1000.0, iters=args.iters)
+    info = synth_dataset(args.out, objects, args.sequences, config, hands=args.hands, seed=args.seed,
+                         ood_objects=list(args.ood_objects), label_backend=args.label_backend,
+                         workers=args.workers, progress=not args.no_progress)
+    stats = [s for s in info.extra["sequences"].values() if s]
+    if stats:
+        p99 = max(s.get("p99_depth_mm", 0.0) for s in stats)
+        contact = sum(s.get("contact_frames", 0.0) for s in stats) / len(stats)
+        print(f"{len(stats)} sequences in {args.out}: splits "
+              + ", ".join(f"{k}={len(v)}" for k, v in info.splits.items())
+              + f"; worst p99 depth {p99:.2f} mm; frames with contact {100 * contact:.0f}%")
+    return 0
