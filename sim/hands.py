@@ -212,19 +212,16 @@ class HandModel:
 
         dtype = np.dtype(dtype)
         go, hp, betas, transl = self._inputs(global_orient, hand_pose, betas, transl, dtype, jnp)
-        arrays = self._arrays(dtype.name, "jax")
+        # numpy constants: jnp ops embed them; converting them here inside a jit trace (and
+        # caching the result) would leak tracers into later calls.
+        arrays = self._arrays(dtype.name, "numpy")
         verts, joints = lbs_jax(betas, self.full_pose(go, hp, xp=jnp), *arrays, self.parents)
         return _finish(verts, joints, self.tip_vertex_ids, transl, jnp)
 
     @functools.lru_cache(maxsize=8)  # noqa: B019 - models are few and long-lived
     def _arrays(self, dtype: str, backend: str):
         names = ("v_template", "shapedirs", "posedirs", "J_regressor", "weights")
-        arrs = [getattr(self, n).astype(dtype) for n in names]
-        if backend == "jax":
-            import jax.numpy as jnp
-
-            arrs = [jnp.asarray(a) for a in arrs]
-        return tuple(arrs)
+        return tuple(np.ascontiguousarray(getattr(self, n), dtype=dtype) for n in names)
 
 
 def _finish(verts, joints, tip_ids, transl, xp):

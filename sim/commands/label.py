@@ -36,6 +36,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="device for the mjx backend (auto: GPU when JAX sees one)")
     p.add_argument("--overwrite", action="store_true",
                    help="relabel sequences whose label file already exists (default: skip them)")
+    p.add_argument("--shard", default="none", metavar="auto|none|cpu|gpu|N",
+                   help="mjx: split each sequence's frames over local JAX devices in one process "
+                        "(auto: every GPU, else every XLA host device; none: one device)")
+    p.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
+                   help="label sequences in Ray tasks, one per shard of sequences; without "
+                        "ADDRESS a local cluster is started, else connect (auto, ray://head:10001); "
+                        "the scene and --out must be on storage every worker sees")
+    p.add_argument("--ray-workers", type=int, default=None, metavar="N",
+                   help="concurrent Ray tasks (CPUs of a local cluster; default: CPU count)")
+    p.add_argument("--ray-gpus", type=float, default=0.0, metavar="G",
+                   help="GPUs reserved per Ray task (1 on a GPU cluster)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bars")
 
 
@@ -64,8 +75,14 @@ def label_one(seq_path: Path, out_path: Path, scene, args) -> None:
 
     try:
         seq = read_sequence(seq_path)
-        labels = compute_labels(seq, scene, backend=args.backend, batch=args.batch,
-                                device=args.device, progress=not args.no_progress)
+        if args.shard != "none":
+            from egophi.sim.shard import label_sequence_sharded
+
+            labels = label_sequence_sharded(seq, scene, devices=args.shard, batch=args.batch,
+                                            progress=not args.no_progress)
+        else:
+            labels = compute_labels(seq, scene, backend=args.backend, batch=args.batch,
+                                    device=args.device, progress=not args.no_progress)
     except InputError as e:
         if e.path is None:
             raise InputError(str(e), seq_path) from None
@@ -76,6 +93,8 @@ def label_one(seq_path: Path, out_path: Path, scene, args) -> None:
 def run(args: argparse.Namespace) -> int:
     if args.batch is not None and args.batch < 1:
         raise InputError(f"--batch: expected a positive integer, got {args.batch}")
+    if args.shard != "none" and args.backend != "mjx":
+        raise InputError(f"--shard needs --backend mjx (got {args.backend})")
     files = sequence_files(args.sequence)
     out_dir = Path(args.out) / "labels"
     todo = [f for f in files if args.overwrite or not (out_dir / f"{f.stem}.npz").is_file()]
@@ -84,6 +103,18 @@ def run(args: argparse.Namespace) -> int:
                  len(files) - len(todo), out_dir)
     if not todo:
         return 0
+    if args.ray is not None:
+        from egophi.sim.shard import label_with_ray
+
+        results = label_with_ray(
+            todo, args.scene, out_dir, backend=args.backend, num_workers=args.ray_workers,
+            address=None if args.ray == "local" else args.ray, batch=args.batch,
+            device=args.device, overwrite=args.overwrite, shard=args.shard,
+            gpus_per_worker=args.ray_gpus, progress=not args.no_progress)
+        bad = [r for r in results if r.status == "failed"]
+        for r in bad:
+            print(f"egophi-sim: error: {r.message}", file=sys.stderr)
+        return 2 if bad else 0
     scene = None
     if args.scene is not None:
         from egophi.sim.scene import load_scene
