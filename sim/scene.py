@@ -6,7 +6,18 @@ static part; the moving part is a child body on a hinge with the template's axis
 range. Both bodies keep the template frame (body pos 0; the hinge sits at the pivot), so a
 part body's `xpos`/`xmat` *is* the world <- template transform of that part. Each part holds its
 CoACD convex pieces as mesh geoms (`egophi.sim.decompose`). Each kept hand vertex is a sphere of
-radius `delta` on its own mocap body; `contype`/`conaffinity` let spheres touch only pieces.
+radius `delta + broad_pad` on its own mocap body; spheres touch only pieces, through explicit
+`<pair>`s (default) or contype/conaffinity.
+
+Broad-phase padding. CoACD hulls can miss ~1 mm of true material, so a vertex within delta of
+the true surface may be farther than delta from every hull and would never reach the exact
+refinement. Spheres are `broad_pad` larger (default `auto_broad_pad`); labels keep using
+`delta` (`Scene.params.delta`, manifest `params.delta_m`); a contact's `dist` is
+`s_hull - sphere_radius` (`Scene.sphere_radius`, manifest `params.sphere_radius_m`).
+
+Explicit pairs. MJX's `put_model`, `make_data` and traced `collision` each run
+`collision_driver.geom_pairs`, a Python loop over *body* pairs (~32 s for 1,271 bodies); with
+one `<pair>` per sphere-piece pair and no contype/conaffinity it is linear in the pairs (0.5 s).
 
 Contact softness, direct form. MuJoCo's direct `solref = (-K, -B)` sets the reference
 acceleration `aref = -B v - K r` (r = contact distance, negative inside); with a constant
@@ -19,7 +30,7 @@ combination rules (min for direct solref) leave it unchanged. Labels do not use 
 (`label` applies the force law to MJX's collision output); this only makes a simulated
 scene behave like the penalty model.
 
-Culling (with a sequence): a vertex can touch a piece only when it comes within `delta` of
+Culling (with a sequence): a vertex can touch a piece only when it comes within the radius of
 that piece's hull, hence of its bounding box and bounding sphere; vertices, pieces and hands
 that never pass both bound tests in any valid frame are dropped. The tests are conservative, so
 the labels are unchanged.
@@ -43,6 +54,8 @@ from egophi.sim import decompose as _dec
 from egophi.sim.errors import InputError
 from egophi.sim.fileio import atomic_dir, load_npz, save_json, save_npz
 
+auto_broad_pad = _dec.auto_broad_pad  # re-exported: the pad rule belongs to the scene's API
+
 log = logging.getLogger(__name__)
 
 SCHEMA = "egophi.scene/1"
@@ -51,6 +64,7 @@ SPHERE_CONTYPE, SPHERE_CONAFFINITY = 1, 0  # spheres touch pieces, never each ot
 PIECE_CONTYPE, PIECE_CONAFFINITY = 0, 1  # pieces never touch each other
 IMPEDANCE = 0.99  # solimp dmin = dmax: constant impedance d
 CULL_SLACK = 1e-6  # m: MuJoCo stores meshes in float32; keep bound tests conservative
+PAIR_MODES = ("explicit", "contype")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -64,11 +78,12 @@ class Scene:
       model: compiled `mujoco.MjModel`.
       manifest: dict, as written to manifest.json.
       object_name: name of the object.
-      params: `egophi.sim.contact.ContactParams` the scene was built with (sphere radius = delta).
+      params: `egophi.sim.contact.ContactParams` the scene was built with (labels use its delta).
       piece_geom_ids: (P,) int geom id of each kept piece.
       piece_part: (P,) int object part of each kept piece (0 static, 1 moving).
       piece_triangles: (P, Tmax) int32 indices into `ArticulatedObject.faces` of the true faces
-        of the piece's part within delta of the piece's hull (a conservative superset), -1 padded.
+        of the piece's part within `sphere_radius` of the piece's hull (a conservative
+        superset), -1 padded.
       sphere_geom_ids: side -> (n_kept,) int geom id of each kept vertex's sphere.
       kept_verts: side -> (n_kept,) int indices into the full hand vertex array.
       mocap_ids: side -> (n_kept,) int mocap index (into `data.mocap_pos`) of each kept vertex.
@@ -77,6 +92,7 @@ class Scene:
       hinge_qpos_adr: int qpos address of the hinge angle, or None for a rigid object.
       hand_faces: side -> (T, 3) int64 hand faces the scene was built for.
       object: the `ArticulatedObject` (None if it could not be loaded again).
+      sphere_radius: float radius of every hand-vertex sphere, m (= delta + broad pad).
     """
 
     root: Path
@@ -95,6 +111,7 @@ class Scene:
     hinge_qpos_adr: int | None
     hand_faces: dict = dataclasses.field(default_factory=dict)
     object: Any = None
+    sphere_radius: float = 0.0
 
     def qpos_for(self, arti: np.ndarray, rot: np.ndarray, trans: np.ndarray) -> np.ndarray:
         """Generalized positions placing the object as `ArticulatedObject.pose` does.
@@ -198,9 +215,8 @@ def _resolve_object(obj):
 def _face_parts(obj) -> np.ndarray:
     fp = getattr(obj, "face_parts", None)
     fp = fp() if callable(fp) else fp
-    if fp is None:
-        fp = np.asarray(obj.parts)[np.asarray(obj.faces)[:, 0]]
-    return np.asarray(fp, np.int64)
+    return np.asarray(np.asarray(obj.parts)[np.asarray(obj.faces)[:, 0]] if fp is None else fp,
+                      np.int64)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -246,10 +262,8 @@ def _hands_from_models(hands) -> dict:
 
     out = {}
     for side in SIDES:
-        if isinstance(hands, dict):  # side -> HandModel (or anything with faces, v_template)
-            model = hands.get(side)
-        else:
-            model = load_hand(hands, side)
+        # a dict maps side -> HandModel (or anything with faces and v_template)
+        model = hands.get(side) if isinstance(hands, dict) else load_hand(hands, side)
         if model is None:
             out[side] = _NO_HAND
             continue
@@ -268,9 +282,13 @@ def _obj_text(verts: np.ndarray, faces: np.ndarray) -> bytes:
 
 
 def _make_spec(name: str, parts: list[dict], pieces: list[dict], spheres: dict,
-               delta: float, solref: list[float], solimp: list[float], hinge: dict | None,
-               numerics: dict):
-    """Build the MjSpec (meshes are given as in-memory assets named pieces/<file>)."""
+               radius: float, solref: list[float], solimp: list[float], hinge: dict | None,
+               numerics: dict, pair_mode: str = "explicit"):
+    """Build the MjSpec (meshes are given as in-memory assets named pieces/<file>).
+
+    `pair_mode` "explicit": all contype = conaffinity = 0, one `<pair>` (same condim, solref,
+    solimp, zero margin/gap) per sphere-piece pair; "contype": contype/conaffinity filtering.
+    """
     import mujoco
 
     spec = mujoco.MjSpec()
@@ -296,20 +314,27 @@ def _make_spec(name: str, parts: list[dict], pieces: list[dict], spheres: dict,
                            axis=hinge["axis"], pos=hinge["pivot"], range=hinge["range"],
                            limited=mujoco.mjtLimited.mjLIMITED_TRUE)
         bodies.append(body)
+    explicit = pair_mode == "explicit"
+    piece_con = (0, 0) if explicit else (PIECE_CONTYPE, PIECE_CONAFFINITY)
+    sphere_con = (0, 0) if explicit else (SPHERE_CONTYPE, SPHERE_CONAFFINITY)
     for piece in pieces:
         spec.add_mesh(name=piece["name"], file=piece["file"])
         spec.assets[piece["file"]] = piece["data"]
         bodies[piece["part"]].add_geom(
             name=piece["name"], type=mujoco.mjtGeom.mjGEOM_MESH, meshname=piece["name"],
-            contype=PIECE_CONTYPE, conaffinity=PIECE_CONAFFINITY, condim=1, margin=0.0, gap=0.0,
+            contype=piece_con[0], conaffinity=piece_con[1], condim=1, margin=0.0, gap=0.0,
             solref=solref, solimp=solimp, rgba=[0.7, 0.6, 0.4, 1.0], group=1)
     for side, (kept, rest) in spheres.items():
         for i in kept:
             body = spec.worldbody.add_body(name=f"{side}_v{i:04d}", mocap=True, pos=rest[i])
             body.add_geom(name=f"{side}_s{i:04d}", type=mujoco.mjtGeom.mjGEOM_SPHERE,
-                          size=[delta, 0.0, 0.0], contype=SPHERE_CONTYPE,
-                          conaffinity=SPHERE_CONAFFINITY, condim=1, margin=0.0, gap=0.0,
+                          size=[radius, 0.0, 0.0], contype=sphere_con[0],
+                          conaffinity=sphere_con[1], condim=1, margin=0.0, gap=0.0,
                           solref=solref, solimp=solimp, rgba=[0.9, 0.5, 0.5, 0.3], group=2)
+            if explicit:
+                for piece in pieces:  # piece first: the contact frame normal points out of it
+                    spec.add_pair(geomname1=piece["name"], geomname2=f"{side}_s{i:04d}",
+                                  condim=1, solref=solref, solimp=solimp, margin=0.0, gap=0.0)
     for key, value in numerics.items():
         spec.add_numeric(name=key, data=[float(value)])
     return spec
@@ -320,7 +345,7 @@ def _num(values) -> str:
 
 
 def _exact_xml(xml: str, parts: list[dict], hinge: dict | None, solref: list[float],
-               delta: float) -> str:
+               radius: float) -> str:
     """Rewrite the numbers that matter at full precision.
 
     `MjSpec.to_xml` prints 6 significant digits, which moves a hinge pivot like 0.0123456789
@@ -342,10 +367,11 @@ def _exact_xml(xml: str, parts: list[dict], hinge: dict | None, solref: list[flo
             joint.set("pos", _num(hinge["pivot"]))
             joint.set("axis", _num(hinge["axis"]))
             joint.set("range", _num(hinge["range"]))
+    for element in (*root.iter("geom"), *root.iter("pair")):
+        element.set("solref", _num(solref))
     for geom in root.iter("geom"):
-        geom.set("solref", _num(solref))
         if geom.get("type") is None or geom.get("type") == "sphere":
-            geom.set("size", _num(delta))
+            geom.set("size", _num(radius))
     ET.indent(root, space="  ")
     return ET.tostring(root, encoding="unicode") + "\n"
 
@@ -371,7 +397,8 @@ def build_scene(object, out_dir: str | os.PathLike, hands: str | os.PathLike = "
                 max_contacts: int | None = None, cache_dir: str | os.PathLike | None = None,
                 use_cache: bool = True, decomposition: _dec.DecompositionSettings | None = None,
                 require_closed: bool = True, quality_samples: int = 4000,
-                progress: bool = True) -> Scene:
+                progress: bool = True, broad_pad: float | None = None,
+                pair_mode: str = "explicit") -> Scene:
     """Build the MJCF scene of `object` and its hands in `out_dir` (written atomically).
 
     Args:
@@ -381,10 +408,11 @@ def build_scene(object, out_dir: str | os.PathLike, hands: str | os.PathLike = "
         hand); used when no `sequence` is given.
       sequence: a `Sequence` (or anything with its fields): hand vertex counts and faces come
         from it, and culling uses its frames.
-      params: `ContactParams` (default `ContactParams()`): delta = sphere radius, k -> solref.
+      params: `ContactParams` (default `ContactParams()`): delta (labels), k -> solref.
       coacd_threshold: CoACD concavity threshold.
       max_hull_verts: most vertices per convex piece.
-      cull: drop vertices, pieces and hands that never come within delta (needs `sequence`).
+      cull: drop vertices, pieces and hands that never come within the sphere radius of each
+        other (needs `sequence`).
       max_pairs: MJX `max_geom_pairs` numeric (cap on sphere-piece pairs per piece mesh, chosen
         by bounding-sphere distance), or None for no cap.
       max_contacts: MJX `max_contact_points` numeric (deepest contacts kept), or None.
@@ -394,6 +422,11 @@ def build_scene(object, out_dir: str | os.PathLike, hands: str | os.PathLike = "
       require_closed: reject parts whose mesh is not watertight.
       quality_samples: surface samples for the decomposition quality metrics.
       progress: tqdm progress bar over parts.
+      broad_pad: broad-phase padding, m: spheres get radius `delta + broad_pad` so that a
+        vertex within delta of true material the hulls miss still touches a hull (labels keep
+        using delta). None: automatic, `auto_broad_pad` of the measured true->hull misses.
+      pair_mode: "explicit" (`<pair>` per sphere-piece pair; MJX `put_model` linear in the
+        pairs) or "contype" (contype/conaffinity filtering; quadratic in the body count).
 
     Returns:
       The `Scene` (as `load_scene(out_dir)` would return it).
@@ -413,6 +446,10 @@ def build_scene(object, out_dir: str | os.PathLike, hands: str | os.PathLike = "
     delta, k = float(params.delta), float(params.spring_constant)
     settings = decomposition or _dec.DecompositionSettings(threshold=coacd_threshold,
                                                            max_hull_verts=max_hull_verts)
+    if pair_mode not in PAIR_MODES:
+        raise InputError(f"--pair-mode must be one of {', '.join(PAIR_MODES)}, got {pair_mode!r}")
+    if broad_pad is not None and not (np.isfinite(broad_pad) and 0.0 <= broad_pad <= delta):
+        raise InputError(f"--broad-pad must be in [0, delta = {delta}] m, got {broad_pad}")
     for opt, value in (("--max-pairs", max_pairs), ("--max-contacts", max_contacts)):
         if value is not None and int(value) < 1:
             raise InputError(f"{opt} must be a positive integer, got {value}")
@@ -434,16 +471,20 @@ def build_scene(object, out_dir: str | os.PathLike, hands: str | os.PathLike = "
     records = _decompose_parts(obj, face_parts, num_parts, settings, cache_dir, use_cache,
                                require_closed, quality_samples, progress)
     all_pieces = [(r["index"], piece) for r in records for piece in r["result"].pieces]
+    misses_mm = [r["quality"].hausdorff_true_to_hulls_mm for r in records]
+    pad_auto = broad_pad is None
+    pad = _dec.auto_broad_pad(misses_mm) if pad_auto else float(broad_pad)
+    radius = delta + pad  # broad phase only: every reach test below uses the sphere radius
     culled = bool(cull and sequence is not None)
-    kept_verts, piece_kept = _cull(obj, sequence if culled else None, hand, all_pieces, delta)
-    pieces, piece_triangles = _piece_entries(records, all_pieces, piece_kept, delta)
-    parts = _part_inertials(records, mass)
-    hinge = None
-    if num_parts == 2:
-        axis = np.asarray(obj.axis, np.float64)
-        hinge = dict(axis=(axis / np.linalg.norm(axis)).tolist(),
-                     pivot=np.asarray(obj.pivot, np.float64).tolist(),
-                     range=np.asarray(obj.arti_range, np.float64).tolist())
+    kept_verts, piece_kept = _cull(obj, sequence if culled else None, hand, all_pieces, radius)
+    pieces, piece_triangles = _piece_entries(records, all_pieces, piece_kept, radius)
+    parts = [dict(index=r["index"], body="object" if r["index"] == 0 else f"object_part{r['index']}",
+                  **props) for r, props in
+             zip(records, _dec.part_inertials([(r["verts"], r["faces"]) for r in records], mass))]
+    axis = np.asarray(obj.axis, np.float64)
+    hinge = dict(axis=(axis / np.linalg.norm(axis)).tolist(),
+                 pivot=np.asarray(obj.pivot, np.float64).tolist(),
+                 range=np.asarray(obj.arti_range, np.float64).tolist()) if num_parts == 2 else None
 
     K = k / (IMPEDANCE * mass)
     solref = [-K, -2.0 * np.sqrt(K)]
@@ -452,8 +493,8 @@ def build_scene(object, out_dir: str | os.PathLike, hands: str | os.PathLike = "
                                            ("max_contact_points", max_contacts)) if v is not None}
     name = str(getattr(obj, "name", "object"))
     spec = _make_spec(name, parts, [pc for pc in pieces if pc["kept"]],
-                      {side: (kept_verts[side], h.rest) for side, h in hand.items()}, delta,
-                      solref, solimp, hinge, numerics)
+                      {side: (kept_verts[side], h.rest) for side, h in hand.items()}, radius,
+                      solref, solimp, hinge, numerics, pair_mode)
     import mujoco
 
     compiled = spec.compile()
@@ -461,7 +502,7 @@ def build_scene(object, out_dir: str | os.PathLike, hands: str | os.PathLike = "
     def geom_id(geom_name):
         return int(mujoco.mj_name2id(compiled, mujoco.mjtObj.mjOBJ_GEOM, geom_name))
 
-    xml = _exact_xml(spec.to_xml(), parts, hinge, solref, delta)
+    xml = _exact_xml(spec.to_xml(), parts, hinge, solref, radius)
     hands_kept = {s: bool(len(kept_verts[s])) for s in SIDES}
     manifest = {
         "schema": SCHEMA,
@@ -474,7 +515,11 @@ def build_scene(object, out_dir: str | os.PathLike, hands: str | os.PathLike = "
                    "free_joint": "object_free",
                    "hinge_joint": "object_hinge" if hinge else None},
         "params": {
-            "delta_m": delta, "stiffness_per_body": float(params.stiffness),
+            "delta_m": delta, "sphere_radius_m": radius, "broad_pad_m": pad,
+            "broad_pad_auto": pad_auto, "max_true_to_hull_miss_mm": max(misses_mm),
+            "broad_pad_rule": "sphere radius = delta + pad; labels use delta; auto pad = "
+                              "largest true->hull miss rounded up to 0.5 mm, >= 0.5 mm",
+            "stiffness_per_body": float(params.stiffness),
             "k_N_per_m": k, "k_given": params.k is not None, "tau_m": float(params.tau),
             "solref": solref, "solimp": solimp, "reference_mass_kg": mass,
             "solref_mapping": ("direct solref (-K, -B): aref = -B v - K r; K = k / (d m_ref), "
@@ -512,6 +557,7 @@ def build_scene(object, out_dir: str | os.PathLike, hands: str | os.PathLike = "
             "slack_m": CULL_SLACK,
         },
         "mjx": {"max_geom_pairs": max_pairs, "max_contact_points": max_contacts,
+                "pair_mode": pair_mode, "num_explicit_pairs": int(compiled.npair),
                 "candidate_pairs": int(sum(len(v) for v in kept_verts.values())
                                        * piece_kept.sum())},
         "inputs": {
@@ -584,7 +630,7 @@ def _decompose_parts(obj, face_parts, num_parts, settings, cache_dir, use_cache,
     return records
 
 
-def _cull(obj, sequence, hand: dict, all_pieces: list, delta: float):
+def _cull(obj, sequence, hand: dict, all_pieces: list, reach: float):
     """(side -> kept vertex ids, (Q,) kept pieces); everything when `sequence` is None."""
     if sequence is None:
         return ({side: np.arange(h.num_verts, dtype=np.int64) for side, h in hand.items()},
@@ -602,20 +648,24 @@ def _cull(obj, sequence, hand: dict, all_pieces: list, delta: float):
         if h.verts is None:
             kept[side] = np.zeros(0, np.int64)
             continue
-        near = near_pieces(h.verts, h.valid, R, t, piece_part, lo, hi, centre, radius, delta)
+        near = near_pieces(h.verts, h.valid, R, t, piece_part, lo, hi, centre, radius, reach)
         kept[side] = np.flatnonzero(near.any(1))
         piece_kept |= near.any(0)
     return kept, piece_kept
 
 
 def _piece_entries(records: list[dict], all_pieces: list, piece_kept: np.ndarray,
-                   delta: float) -> tuple[list[dict], np.ndarray]:
-    """Manifest entries + OBJ text of every piece, and (P_kept, Tmax) true triangles."""
+                   reach: float) -> tuple[list[dict], np.ndarray]:
+    """Manifest entries + OBJ text of every piece, and (P_kept, Tmax) true triangles.
+
+    The triangles of a piece are the part's faces within `reach` (the sphere radius) of its
+    hull: the superset that any vertex whose sphere touches the hull can need.
+    """
     pieces, piece_tris = [], []
     for j, (p, pc) in enumerate(all_pieces):
         rec = records[p]
         name = f"piece_{j:03d}"
-        near = _dec.triangles_near_hull(rec["verts"], rec["faces"], pc.equations, delta,
+        near = _dec.triangles_near_hull(rec["verts"], rec["faces"], pc.equations, reach,
                                          CULL_SLACK)
         pieces.append(dict(index=j, part=p, name=name, file=f"{name}.obj",
                            kept=bool(piece_kept[j]), data=_obj_text(pc.verts, pc.faces),
@@ -629,21 +679,6 @@ def _piece_entries(records: list[dict], all_pieces: list, piece_kept: np.ndarray
     return pieces, table
 
 
-def _part_inertials(records: list[dict], mass: float) -> list[dict]:
-    """Body name, mass (total split by true part volume), COM and inertia of each part."""
-    volumes = np.array([abs(_dec._signed_volume(r["verts"], r["faces"])) for r in records])
-    parts = []
-    for rec, vol in zip(records, volumes):
-        m_part = mass * vol / volumes.sum()
-        com, inertia = _dec.mass_properties(rec["verts"], rec["faces"], m_part)
-        parts.append(dict(index=rec["index"],
-                          body="object" if rec["index"] == 0 else f"object_part{rec['index']}",
-                          mass=m_part, com=com.tolist(),
-                          fullinertia=[inertia[0, 0], inertia[1, 1], inertia[2, 2],
-                                       inertia[0, 1], inertia[0, 2], inertia[1, 2]]))
-    return parts
-
-
 def _object_hash(obj) -> str:
     return _hash_arrays(np.asarray(obj.verts, np.float64), np.asarray(obj.faces, np.int64),
                         np.asarray(obj.parts), np.asarray(obj.axis, np.float64),
@@ -652,14 +687,11 @@ def _object_hash(obj) -> str:
 
 
 def _sequence_hash(seq) -> str:
-    parts = [np.asarray(seq.object_arti), np.asarray(seq.object_rot),
-             np.asarray(seq.object_trans)]
-    for side in SIDES:
-        for key in ("verts", "faces", "valid"):
-            value = getattr(seq, f"{side}_{key}", None)
-            if value is not None:
-                parts.append(np.asarray(value))
-    return _hash_arrays(*parts)
+    values = [getattr(seq, f"{side}_{key}", None) for side in SIDES
+              for key in ("verts", "faces", "valid")]
+    return _hash_arrays(np.asarray(seq.object_arti), np.asarray(seq.object_rot),
+                        np.asarray(seq.object_trans), *(np.asarray(v) for v in values
+                                                         if v is not None))
 
 
 # --------------------------------------------------------------------------- load
@@ -708,7 +740,8 @@ def _scene_from_dir(root: Path, manifest: dict, obj=None, params=None) -> Scene:
         sphere_geom_ids=sphere, kept_verts=kept, mocap_ids=mocap,
         num_hand_verts={s: int(manifest["hands"][s]["num_verts"]) for s in SIDES},
         free_qpos_adr=int(model.jnt_qposadr[free]), hinge_qpos_adr=hinge, hand_faces=faces,
-        object=obj)
+        object=obj, sphere_radius=float(manifest["params"].get("sphere_radius_m",
+                                                                params.delta)))
 
 
 def load_scene(path: str | os.PathLike, load_object: bool = True) -> Scene:
@@ -729,8 +762,7 @@ def load_scene(path: str | os.PathLike, load_object: bool = True) -> Scene:
     if not root.is_dir():
         raise InputError("scene directory not found", root)
     if not mpath.is_file():
-        raise InputError("not a scene directory (no manifest.json; run egophi-sim build-scene)",
-                         root)
+        raise InputError("not a scene directory (no manifest.json; run build-scene)", root)
     try:
         manifest = json.loads(mpath.read_text())
     except (OSError, ValueError) as e:
@@ -739,22 +771,17 @@ def load_scene(path: str | os.PathLike, load_object: bool = True) -> Scene:
         raise InputError(f"unknown scene schema {manifest.get('schema') if isinstance(manifest, dict) else None!r}"
                          f" (expected {SCHEMA!r}); rebuild the scene", mpath)
     for fname, digest in manifest.get("files", {}).items():
-        f = root / fname
-        if not f.is_file():
+        if not (f := root / fname).is_file():
             raise InputError(f"missing {fname}", root)
         if _file_hash(f) != digest:
             raise InputError(f"{fname} changed since the scene was built (hash mismatch); "
                              "rebuild the scene", f)
-    built = manifest.get("versions", {})
-    now = _versions()
+    built, now = manifest.get("versions", {}), _versions()
     for pkg in ("mujoco", "mujoco-mjx"):
         if built.get(pkg) != now.get(pkg):
             log.warning("scene %s was built with %s %s, running %s", root, pkg, built.get(pkg),
                         now.get(pkg))
-    obj = None
-    if load_object:
-        obj = _reload_object(manifest)
-    return _scene_from_dir(root, manifest, obj=obj)
+    return _scene_from_dir(root, manifest, obj=_reload_object(manifest) if load_object else None)
 
 
 def _reload_object(manifest: dict):

@@ -25,7 +25,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "other in any valid frame are culled (none: keep everything)")
     p.add_argument("--out", required=True, metavar="DIR", help="scene directory to write")
     p.add_argument("--delta", type=float, default=0.02, metavar="M",
-                   help="contact distance delta, m: radius of each hand-vertex sphere")
+                   help="contact distance delta, m (default 0.02); each hand-vertex sphere "
+                        "has radius delta + --broad-pad")
+    p.add_argument("--broad-pad", type=float, default=None, metavar="M",
+                   help="broad-phase padding of the spheres, m, in [0, delta]: catches vertices "
+                        "near true material the convex hulls miss; labels still use delta "
+                        "(default: automatic = the largest measured true->hull miss of the "
+                        "object's parts rounded up to 0.5 mm, at least 0.5 mm)")
+    p.add_argument("--pair-mode", choices=("explicit", "contype"), default="explicit",
+                   help="how sphere-piece collision pairs are declared: one explicit <pair> "
+                        "each (MJX put_model linear in the pairs) or contype/conaffinity "
+                        "filtering (MJX put_model quadratic in the body count; ~30 s for "
+                        "2x634 spheres); same contacts (default: explicit)")
     p.add_argument("--stiffness", type=float, default=10.0, metavar="S",
                    help="SOFA contactStiffness of each body; k = S^2 / delta, N/m")
     p.add_argument("--k", type=float, default=None, metavar="N_PER_M",
@@ -76,7 +87,8 @@ def _summary(scene) -> str:
     lines += [
         f"object {m['object_name']}: {m['object']['num_parts']} part(s), pieces kept "
         f"{cull['pieces_kept']}/{cull['pieces_total']}",
-        f"spheres kept: {spheres} (delta {m['params']['delta_m']} m, k "
+        f"spheres kept: {spheres} (delta {m['params']['delta_m']} m, sphere radius "
+        f"{m['params']['sphere_radius_m']:.4g} m, k "
         f"{m['params']['k_N_per_m']:g} N/m){'' if cull['enabled'] else ', no culling'}",
         f"cache hits {dec['cache_hits']}/{dec['cache_hits'] + dec['cache_misses']}, "
         f"built in {m['build_seconds']:.1f} s -> {scene.root}",
@@ -104,6 +116,7 @@ def run(args: argparse.Namespace) -> int:
                         max_pairs=args.max_pairs, max_contacts=args.max_contacts,
                         cache_dir=args.cache_dir, use_cache=not args.no_cache,
                         require_closed=not args.allow_open_mesh,
-                        progress=not args.no_progress)
+                        progress=not args.no_progress, broad_pad=args.broad_pad,
+                        pair_mode=args.pair_mode)
     print(_summary(scene))
     return 0

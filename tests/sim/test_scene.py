@@ -149,11 +149,14 @@ def test_scene_files_compile_and_match_manifest(built):
     # spheres: radius delta, touch only pieces, frictionless condim 1, direct solref
     sph = np.concatenate([scene.sphere_geom_ids[s] for s in ("left", "right")])
     pcs = scene.piece_geom_ids
-    assert np.allclose(model.geom_size[sph, 0], ContactParams().delta)
-    ct, ca = model.geom_contype, model.geom_conaffinity
-    assert not (ct[sph][:, None] & ca[sph][None]).any()  # sphere-sphere
-    assert not (ct[pcs][:, None] & ca[pcs][None]).any()  # piece-piece
-    assert (ct[sph][:, None] & ca[pcs][None]).all()  # sphere-piece
+    radius = m["params"]["sphere_radius_m"]
+    assert radius == scene.sphere_radius == ContactParams().delta + m["params"]["broad_pad_m"]
+    assert m["params"]["delta_m"] == ContactParams().delta and m["params"]["broad_pad_m"] >= 5e-4
+    assert np.allclose(model.geom_size[sph, 0], radius)
+    # explicit pairs: exactly the sphere-piece pairs, no contype/conaffinity pairs
+    assert not model.geom_contype.any() and not model.geom_conaffinity.any()
+    pairs = {(int(a), int(b)) for a, b in zip(model.pair_geom1, model.pair_geom2)}
+    assert pairs == {(int(p), int(s_)) for p in pcs for s_ in sph} and model.npair == len(pairs)
     assert (model.geom_condim == 1).all() and (model.geom_solref < 0).all()
     assert np.allclose(model.opt.gravity, 0) and np.allclose(model.geom_margin, 0)
     K = -model.geom_solref[0, 0]
@@ -232,6 +235,16 @@ def test_piece_triangles_cover_the_true_faces_near_each_hull(built):
         centroids = obj.verts[obj.faces[part_faces]].mean(1)
         inside = hull.contains(centroids)
         assert set(part_faces[inside]) <= set(tris.tolist())
+        # ... and every part face with a corner or centroid within the (padded) sphere radius
+        # of the hull: a sphere touching the hull can need it
+        from egophi.sim.contact import reference_query
+
+        samples = np.concatenate([obj.verts[obj.faces[part_faces]], centroids[:, None]], 1)
+        d = np.asarray(reference_query(samples.reshape(-1, 3), np.asarray(hull.vertices),
+                                       np.asarray(hull.faces)).dist).reshape(-1, 4)
+        reach = d.min(1) <= scene.sphere_radius
+        assert set(part_faces[reach]) <= set(tris.tolist())
+        assert reach.sum() > inside.sum()  # the reach test is stronger than "inside"
 
 
 def test_rebuild_hits_cache_and_is_faster(tmp_path):
@@ -314,12 +327,12 @@ def test_builtin_object_builds_in_mujoco_and_mjx(tmp_path):
                         cache_dir=tmp_path / "cache", progress=False, quality_samples=800)
     obj = load_object("box_lid")
     model = mujoco.MjModel.from_xml_path(str(tmp_path / "box_lid" / "scene.xml"))
-    # MJX's put_model enumerates body pairs in Python (~30 s for 1270 bodies on a busy CPU):
-    # check MJX on the same object with small hands.
-    small = build_scene(obj, tmp_path / "small", hands=fake_hands(1), decomposition=FAST,
-                        cache_dir=tmp_path / "cache", progress=False, quality_samples=800)
-    assert small.manifest["decomposition"]["cache_hits"] == 2
-    mjx.put_model(small.model)
+    # With contype filtering MJX's put_model took ~32 s for these 1,271 bodies (a Python loop
+    # over body pairs); explicit pairs make it linear in the pairs (~0.5 s).
+    assert model.nbody == 1271 and model.npair == 1268 * len(scene.piece_geom_ids)
+    t = time.perf_counter()
+    mjx.put_model(model)
+    assert time.perf_counter() - t < 10.0
     assert scene.num_hand_verts["left"] == scene.num_hand_verts["right"] > 0
     assert len(scene.kept_verts["right"]) == scene.num_hand_verts["right"]  # no culling
     arti, rot, trans = np.array([0.9]), np.array([[0.3, -0.2, 0.1]]), np.array([[0.1, 0.2, 0.3]])
@@ -409,17 +422,19 @@ def test_cli_builds_a_template(tmp_path, capsys, monkeypatch):
     box = trimesh.creation.box((0.05, 0.04, 0.03))
     tpl = _write_template(tmp_path / "box", box.vertices, box.faces)
     rc = cli.main(["build-scene", "--object", str(tpl), "--out", str(tmp_path / "out"),
-                   "--delta", "0.01", "--k", "2000", "--no-progress"])
+                   "--delta", "0.01", "--k", "2000", "--broad-pad", "0.001", "--no-progress"])
     out = capsys.readouterr().out
     assert rc == 0 and "spheres kept" in out and "cache hits 0/1" in out
     scene = load_scene(tmp_path / "out")
     assert scene.params.delta == 0.01 and scene.params.spring_constant == 2000
+    assert scene.sphere_radius == pytest.approx(0.011) and "sphere radius 0.011 m" in out
+    assert np.allclose(scene.model.geom_size[scene.sphere_geom_ids["left"], 0], 0.011)
     assert scene.hinge_qpos_adr is None and (tmp_path / "cache" / "coacd").is_dir()
 
 
 @pytest.mark.parametrize("case, message", [
     ("unknown", "neither a built-in"), ("nan", "not finite"), ("open", "not watertight"),
-    ("sequence", "npz"), ("delta", "delta")])
+    ("sequence", "npz"), ("delta", "delta"), ("pad", "--broad-pad")])
 def test_cli_bad_inputs_are_one_line_errors(case, message, tmp_path, capsys, monkeypatch):
     monkeypatch.setenv("EGOPHI_CACHE", str(tmp_path / "cache"))
     box = trimesh.creation.box((0.05, 0.04, 0.03))
@@ -437,6 +452,8 @@ def test_cli_bad_inputs_are_one_line_errors(case, message, tmp_path, capsys, mon
         extra = ["--sequence", str(bad)]
     elif case == "delta":
         extra = ["--delta", "-1"]
+    elif case == "pad":
+        extra = ["--broad-pad", "0.5"]  # more than delta
     if case != "unknown":
         _write_template(tmp_path / "box", verts, faces)
     out = tmp_path / "out"
@@ -455,3 +472,152 @@ def test_sequence_of_another_object_is_refused(tmp_path):
     with pytest.raises(InputError, match="sequence is for object 'cube'"):
         build(obj, tmp_path / "s", tmp_path / "cache", sequence=seq)
     assert not (tmp_path / "s").exists()
+
+
+# --------------------------------------------------------------------------- broad-phase pad
+
+
+def test_auto_broad_pad_rounds_the_worst_miss_up():
+    from egophi.sim.scene import auto_broad_pad
+
+    assert auto_broad_pad([0.009, 0.02]) == pytest.approx(5e-4)  # at least one step
+    assert auto_broad_pad([1.05, 0.2]) == pytest.approx(1.5e-3)
+    assert auto_broad_pad([1.0]) == pytest.approx(1e-3)  # an exact multiple stays
+    assert auto_broad_pad([]) == pytest.approx(5e-4)
+
+
+def _missed_spot(obj, piece, delta, slack=3e-4):
+    """A point within delta of the true surface of `obj` whose distance to the hull exceeds
+    delta, where the hull misses the most material (sampled); and its exact hull distance."""
+    from egophi.sim.contact import reference_query
+
+    mesh = trimesh.Trimesh(obj.verts, obj.faces, process=False)
+    pts, face = trimesh.sample.sample_surface_even(mesh, 5000, seed=0)
+    hull_v, hull_f = piece.verts, piece.faces.astype(np.int64)
+    miss = np.asarray(reference_query(pts, hull_v, hull_f).dist)
+    i = int(np.argmax(miss))
+    x = pts[i] + mesh.face_normals[face[i]] * (delta - slack)
+    s = float(reference_query(x[None], obj.verts, obj.faces).dist[0])
+    hull = float(reference_query(x[None], hull_v, hull_f).dist[0])
+    return x, s, hull, float(miss[i])
+
+
+def _one_vertex_sequence(x, name="cylinder"):
+    from egophi.sim.sequence import Sequence
+
+    ico = trimesh.creation.icosphere(subdivisions=1, radius=0.01)
+    verts = np.asarray(ico.vertices) + np.array([1.0, 1.0, 1.0])  # far from the object
+    verts[0] = x  # except one vertex, at the missed spot
+    z = np.zeros((1, 3))
+    return Sequence(object=name, object_arti=np.zeros(1), object_rot=z, object_trans=z,
+                    left_verts=verts[None].copy(), right_verts=verts[None] + 1.0,
+                    left_faces=np.asarray(ico.faces), right_faces=np.asarray(ico.faces))
+
+
+def _c_dist(scene, x):
+    """C MuJoCo: min contact dist of left vertex 0's sphere (+inf without a contact)."""
+    model, data = scene.model, mujoco.MjData(scene.model)
+    data.qpos[:] = scene.qpos_for(np.zeros(1), np.zeros((1, 3)), np.zeros((1, 3)))[0]
+    if 0 not in scene.kept_verts["left"].tolist():
+        return np.inf
+    row = scene.kept_verts["left"].tolist().index(0)
+    data.mocap_pos[scene.mocap_ids["left"][row]] = x
+    mujoco.mj_kinematics(model, data)
+    mujoco.mj_collision(model, data)
+    g = int(scene.sphere_geom_ids["left"][row])
+    return min([float(c.dist) for c in data.contact[:data.ncon] if g in c.geom] + [np.inf])
+
+
+def test_broad_pad_catches_vertices_near_missed_material(tmp_path):
+    """Cylinder: the 64-vertex hull misses ~1 mm between its vertices on the round side. A
+    vertex 0.3 mm inside the zone there is > delta from the hull: only padding finds it."""
+    from mujoco import mjx
+
+    from egophi.sim.labels import compute_labels
+    from egophi.sim.objects import load_object
+
+    obj = load_object("cylinder")
+    delta = ContactParams().delta
+    padded = build_scene(obj, tmp_path / "pad", cache_dir=tmp_path / "cache", progress=False,
+                         sequence=_one_vertex_sequence(obj.verts.mean(0)), quality_samples=800)
+    p = padded.manifest["params"]
+    assert p["broad_pad_auto"] and p["delta_m"] == delta and padded.params.delta == delta
+    miss_mm = p["max_true_to_hull_miss_mm"]
+    assert miss_mm > 0.5  # the fixture needs a hull that misses material
+    assert p["broad_pad_m"] >= miss_mm * 1e-3 and p["broad_pad_m"] % 5e-4 < 1e-12
+    assert padded.sphere_radius == pytest.approx(delta + p["broad_pad_m"]) == p["sphere_radius_m"]
+    assert len(padded.piece_geom_ids) == 1
+    piece_verts = np.array([line.split()[1:] for line in
+                            (padded.root / "pieces" / "piece_000.obj").read_text().splitlines()
+                            if line.startswith("v ")], float)
+    from egophi.sim.decompose import clean_hull
+
+    x, s, hull, miss = _missed_spot(obj, clean_hull(piece_verts), delta)
+    assert s < delta < hull < padded.sphere_radius, (s, hull, miss)  # fixture check
+    seq = _one_vertex_sequence(x)
+    kw = dict(cache_dir=tmp_path / "cache", progress=False, sequence=seq, quality_samples=800)
+    padded = build_scene(obj, tmp_path / "pad", **kw)
+    bare = build_scene(obj, tmp_path / "bare", broad_pad=0.0, **kw)
+    assert bare.sphere_radius == delta and not bare.manifest["params"]["broad_pad_auto"]
+    assert padded.kept_verts["left"].tolist() == [0]  # culling also reaches with the radius
+    assert np.allclose(padded.model.geom_size[padded.sphere_geom_ids["left"], 0],
+                       padded.sphere_radius)
+    # broad phase: C MuJoCo and MJX see the vertex only with the padding
+    assert _c_dist(padded, x) < 0 <= _c_dist(bare, x)
+    m = mjx.put_model(padded.model)
+    d = mjx.make_data(m)
+    import jax
+    import jax.numpy as jnp
+
+    qpos = padded.qpos_for(np.zeros(1), np.zeros((1, 3)), np.zeros((1, 3)))[0]
+    d = d.replace(qpos=jnp.asarray(qpos, d.qpos.dtype),
+                  mocap_pos=d.mocap_pos.at[padded.mocap_ids["left"][0]].set(x))
+    # jitted: op-by-op MJX on the CPU takes ~40 s here, the compile a few
+    c = jax.jit(lambda d: mjx.collision(m, mjx.kinematics(m, d)))(d)._impl.contact
+    assert float(np.min(c.dist)) < 0 and abs(float(np.min(c.dist)) - _c_dist(padded, x)) < 1e-4
+    # labels: the padded scene gives the reference label, the bare one misses it
+    ref = compute_labels(seq, None, backend="reference", progress=False)
+    lab = compute_labels(seq, padded, backend="mujoco", progress=False)
+    miss_lab = compute_labels(seq, bare, backend="mujoco", progress=False)
+    assert ref.left_dist[0, 0] == pytest.approx(s, abs=1e-6)  # in the zone (force 0: s > tau)
+    np.testing.assert_allclose(lab.left_dist[0], ref.left_dist[0], atol=1e-7)
+    np.testing.assert_allclose(lab.left_force[0], ref.left_force[0], atol=1e-4)
+    assert lab.meta["delta"] == delta  # the label maths uses delta, not the sphere radius
+    assert np.isinf(miss_lab.left_dist[0, 0])  # unpadded: the label is lost
+
+
+def test_explicit_pairs_match_contype_filtering(tmp_path):
+    """Same contacts (C MuJoCo) from `<pair>`s as from contype/conaffinity, on random frames."""
+    obj = ubox()
+    scenes = {mode: build(obj, tmp_path / mode, tmp_path / "cache", pair_mode=mode)
+              for mode in ("explicit", "contype")}
+    e, c = scenes["explicit"].model, scenes["contype"].model
+    n_sph = sum(len(v) for v in scenes["explicit"].kept_verts.values())
+    assert e.npair == n_sph * len(scenes["explicit"].piece_geom_ids) and c.npair == 0
+    assert not e.geom_contype.any() and not e.geom_conaffinity.any()
+    assert (e.pair_dim == 1).all() and np.allclose(e.pair_solref, c.geom_solref[0])
+    assert np.allclose(e.pair_solimp, c.geom_solimp[0]) and not e.pair_margin.any()
+    assert scenes["explicit"].manifest["mjx"]["pair_mode"] == "explicit"
+    rng = np.random.default_rng(0)
+    total = 0
+    for f in range(6):
+        pts = obj.verts.mean(0) + rng.uniform(-0.07, 0.07, (n_sph, 3))
+        qpos = scenes["explicit"].qpos_for(np.array([0.3 * f]), np.zeros((1, 3)),
+                                           np.zeros((1, 3)))[0]
+        found = {}
+        for mode, scene in scenes.items():
+            data = mujoco.MjData(scene.model)
+            data.qpos[:] = qpos
+            ids = np.concatenate([scene.mocap_ids[s] for s in ("left", "right")])
+            data.mocap_pos[ids] = pts
+            mujoco.mj_kinematics(scene.model, data)
+            mujoco.mj_collision(scene.model, data)
+            found[mode] = {tuple(sorted(map(int, k.geom))): round(float(k.dist), 9)
+                           for k in data.contact[:data.ncon]}
+        assert found["explicit"] == found["contype"]
+        total += sum(d < 0 for d in found["explicit"].values())
+    assert total > 20  # the frames do touch
+    with pytest.raises(InputError, match="pair-mode"):
+        build(obj, tmp_path / "x", tmp_path / "cache", pair_mode="bodies")
+    with pytest.raises(InputError, match="broad-pad"):
+        build(obj, tmp_path / "x", tmp_path / "cache", broad_pad=-1e-3)
