@@ -12,22 +12,20 @@ Launch one process per device with torchrun, which sets `RANK`, `WORLD_SIZE`, `L
 `torch.utils.data.DistributedSampler`, but over whole batches, which keeps one object a batch).
 Every rank computes the same batch order from (seed, epoch), so no order is communicated.
 
-`fit_ddp(config)` is `learn.train.fit` for several processes: `--batch` is the batch of ONE
-rank (global batch = batch x world), only rank 0 writes config.json, checkpoints and
-TensorBoard logs, the logged loss is the mean over ranks, validation is split over ranks and
-reduced, and a checkpoint holds every rank's RNG state so `--resume` continues each rank's
-stream. With a loss that is a mean over frames (the fixture's `simple_losses`), one DDP step
-equals one single-process step on the concatenated global batch; with batch-level loss terms
-(`losses.compute_losses`: VCB, contact regularization) it equals averaging the per-rank losses.
+`fit_ddp(config)` runs `learn.train.fit(config, dist=ddp_setup())`, the one training loop, over
+several processes: `--batch` is the batch of ONE rank (global batch = batch x world), only rank 0
+writes config.json, checkpoints and TensorBoard logs, the logged loss is the mean over ranks,
+validation is split over ranks and reduced, and a checkpoint holds every rank's RNG state so
+`--resume` continues each rank's stream. With a loss that is a mean over frames (the fixture's
+`simple_losses`), one DDP step equals one single-process step on the concatenated global batch;
+with batch-level loss terms (`losses.compute_losses`: VCB, contact regularization) it equals
+averaging the per-rank losses.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import datetime
-import math
 import os
-import random
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -392,27 +390,17 @@ def main_writer(log_dir: str | os.PathLike, info: DistInfo, purge_step: int | No
 # Training
 # ---------------------------------------------------------------------------------------------
 
-def _sharded_val_loss(model, loader, sampler, loss_fn, loss_cfg, device, autocast, info) -> float:
-    """Validation loss over the whole split: each rank evaluates its batches, then reduce."""
-    from egophi.learn import train as _train
-
-    n = sum(len(b) for b in sampler.batches())
-    mean = _train._evaluate_loss(model, loader, loss_fn, loss_cfg, device, autocast)[0] if n else 0.0
-    total, count = all_reduce_sum([mean * n, n], info)
-    return float(total / count) if count else math.nan
-
-
 def fit_ddp(config: TrainConfig, info: DistInfo | None = None) -> FitResult:
     """`learn.train.fit` over the processes of a torchrun job (see the module docstring).
 
-    Uses `learn.train`'s pieces (configs, model builder, checkpoint format and writer, RNG
-    state, schedule, validation loss), so a DDP checkpoint is an ordinary one: `predict`,
-    `evaluate` and a single-process `--resume` read it. For one process this is `fit(config)`.
+    A thin wrapper: the one training loop is `learn.train.fit(config, dist=info)`, so a DDP
+    checkpoint is an ordinary one (`predict`, `evaluate` and a single-process `--resume` read
+    it). For one process this is `fit` on the device `ddp_setup` picked.
 
     Args:
       config: the root configuration; `batch` is the batch of one rank.
-      info: from `ddp_setup`; None starts the group from the environment (and destroys it at
-        the end).
+      info: from `ddp_setup`; None starts the group from the environment (with
+        `config.device`) and destroys it at the end.
 
     Returns:
       `FitResult` (identical on every rank; `losses` are means over ranks).
@@ -420,155 +408,13 @@ def fit_ddp(config: TrainConfig, info: DistInfo | None = None) -> FitResult:
     Raises:
       InputError: as `fit`, on every rank alike.
     """
-    import torch
-    from tqdm import tqdm
-
-    from egophi.learn import train as _train
-    from egophi.learn.data import DatasetStats, EgoPHIDataset, compute_stats, to_device
+    from egophi.learn.train import fit
 
     own_group = info is None
     if info is None:
         info = ddp_setup(device=config.device)
-    if not info.is_distributed:
-        return _train.fit(config)
     try:
-        _train._check_data(config)
-        run = Path(config.out)
-        ckpt_path = run / _train.CHECKPOINT
-        if ckpt_path.exists() and not config.resume:
-            raise InputError("run directory already holds a checkpoint; pass --resume or pick a "
-                             "new --out", run)
-        if config.resume and not ckpt_path.is_file():
-            raise InputError("--resume, but the run directory holds no checkpoint", run)
-        barrier(info)  # every rank has checked before rank 0 writes anything
-        device = info.torch_device
-        ckpt = _train.load_checkpoint(ckpt_path) if config.resume else None
-        if ckpt is not None:
-            keep = {k: getattr(config, k) for k in ("epochs", "max_steps", "device", "workers",
-                                                    "resume")}
-            config = dataclasses.replace(_train.TrainConfig(**ckpt["config"]), **keep)
-        if info.is_main:
-            run.mkdir(parents=True, exist_ok=True)
-            from egophi.sim.fileio import save_json
-
-            save_json(run / "config.json", {**dataclasses.asdict(config),
-                                            "ddp": {"world_size": info.world_size,
-                                                    "backend": info.backend}})
-        model_cfg, loss_cfg = _train.build_configs(config)
-        loss_fn = _train.import_object(config.loss_fn)
-        torch.manual_seed(config.seed)
-        np.random.seed(config.seed)
-        random.seed(config.seed)
-        stats = DatasetStats.from_json(ckpt["stats"]) if ckpt else compute_stats(config.data)
-        train_ds = EgoPHIDataset(config.data, "train", stats)
-        loader, sampler = sharded_loader(train_ds, config.batch, info, shuffle=True,
-                                         seed=config.seed, workers=config.workers,
-                                         balanced=config.balanced_sampling, pad="repeat")
-        val = None
-        if train_ds.info.splits.get("val"):
-            val = sharded_loader(EgoPHIDataset(config.data, "val", stats), config.batch, info,
-                                 shuffle=False, workers=config.workers, pad="none")
-        first = train_ds.edges(train_ds.index[0][0])
-        hand_edges = {side: first[side] for side in ("left", "right")}
-        net = _train.build_model(config.model_builder, model_cfg)
-        if ckpt is not None:
-            net.load_state_dict(ckpt["model"])
-        model = wrap_model(net, info)
-        optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr,
-                                      weight_decay=config.weight_decay)
-        per_epoch = len(sampler.batches())
-        total_steps = config.max_steps or per_epoch * config.epochs
-        scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer,
-                                                      _train._lr_lambda(config.schedule, total_steps))
-        state = {"epoch": 0, "step": 0, "batch_in_epoch": 0, "losses": [], "val_losses": [],
-                 "best_val": math.inf, "bad_epochs": 0, "stopped_early": False}
-        if ckpt is not None:
-            optimizer.load_state_dict(ckpt["optimizer"])
-            scheduler.load_state_dict(ckpt["scheduler"])
-            state.update(ckpt["state"])
-            ranks = ckpt.get("rng_ranks")
-            _train._set_rng_state(ranks[info.rank] if ranks and len(ranks) == info.world_size
-                                  else ckpt["rng"])
-
-        def autocast():
-            return torch.autocast("cuda", dtype=torch.bfloat16, enabled=device.type == "cuda")
-
-        def checkpoint(path: Path) -> None:
-            rng_ranks = gather_objects(_train._rng_state(), info)  # collective: every rank
-            if info.is_main:
-                save_on_main(path, {
-                    "model": net.state_dict(), "optimizer": optimizer.state_dict(),
-                    "scheduler": scheduler.state_dict(), "rng": rng_ranks[0],
-                    "rng_ranks": rng_ranks, "state": dict(state), "stats": stats.to_json(),
-                    "force_scale": dict(stats.force_scale), "config": dataclasses.asdict(config),
-                    "model_config": dataclasses.asdict(model_cfg),
-                    "loss_config": dataclasses.asdict(loss_cfg), "hand_edges": hand_edges,
-                    "ddp": {"world_size": info.world_size, "backend": info.backend}}, info)
-
-        writer = main_writer(run / "tb", info, purge_step=state["step"] or None)
-        model.train()
-        try:
-            done = state["stopped_early"] or (config.max_steps and state["step"] >= config.max_steps)
-            while not done and state["epoch"] < config.epochs:
-                epoch = state["epoch"]
-                sampler.set_epoch(epoch, skip=state["batch_in_epoch"])
-                loader.generator.manual_seed(config.seed * 100_003 + epoch)
-                bar = tqdm(loader, desc=f"epoch {epoch + 1}/{config.epochs}", leave=False,
-                           disable=None if info.is_main else True)
-                for batch in bar:
-                    batch = to_device(batch, device)
-                    with autocast():
-                        out = model(batch)
-                        loss, terms = loss_fn(out, batch, loss_cfg)
-                    mean_loss = all_reduce_mean(float(loss.detach()), info)
-                    if not math.isfinite(mean_loss):  # every rank sees the reduced value
-                        raise FloatingPointError(f"non-finite loss {mean_loss} at step "
-                                                 f"{state['step']}")
-                    optimizer.zero_grad(set_to_none=True)
-                    loss.backward()  # DDP averages the gradients over ranks here
-                    if config.grad_clip > 0:
-                        torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
-                    optimizer.step()
-                    scheduler.step()
-                    state["step"] += 1
-                    state["batch_in_epoch"] += 1
-                    state["losses"].append(mean_loss)
-                    bar.set_postfix(loss=f"{mean_loss:.4f}")
-                    if state["step"] % config.log_every == 0:
-                        writer.add_scalar("train/loss", mean_loss, state["step"])
-                        for name, value in terms.items():  # rank 0's share of the terms
-                            writer.add_scalar(f"train/{name}", float(value), state["step"])
-                        writer.add_scalar("train/lr", scheduler.get_last_lr()[0], state["step"])
-                    if config.max_steps and state["step"] >= config.max_steps:
-                        done = True
-                        break
-                if done and state["batch_in_epoch"] < per_epoch:
-                    break  # stopped mid-epoch: the checkpoint below resumes inside it
-                state["epoch"] += 1
-                state["batch_in_epoch"] = 0
-                val_loss = math.nan
-                if val is not None:
-                    val_loss = _sharded_val_loss(net, *val, loss_fn, loss_cfg, device, autocast, info)
-                    writer.add_scalar("val/loss", val_loss, state["step"])
-                state["val_losses"].append(val_loss)
-                monitored = val_loss if val is not None else float(
-                    np.mean(state["losses"][-per_epoch:]))
-                if monitored < state["best_val"]:
-                    state["best_val"], state["bad_epochs"] = monitored, 0
-                    checkpoint(run / _train.BEST)
-                else:
-                    state["bad_epochs"] += 1
-                    if config.early_stop and state["bad_epochs"] >= config.early_stop:
-                        state["stopped_early"] = done = True
-                checkpoint(ckpt_path)
-            checkpoint(ckpt_path)
-        finally:
-            writer.close()
-        barrier(info)  # the checkpoint exists for every rank once fit_ddp returns
-        return _train.FitResult(run_dir=run, checkpoint=ckpt_path, step=state["step"],
-                                epoch=state["epoch"], losses=list(state["losses"]),
-                                val_losses=list(state["val_losses"]),
-                                stopped_early=state["stopped_early"])
+        return fit(config, dist=info)
     finally:
         if own_group:
             ddp_teardown()

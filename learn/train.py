@@ -15,6 +15,10 @@ the position inside the epoch), the train statistics (force scales, contact freq
 configs and the per-step loss history, so `--resume` continues exactly where the run stopped: the
 batch order is a function of (seed, epoch) and the model RNG is restored, hence the losses of a
 resumed run equal those of an uninterrupted one.
+
+The same loop trains one rank of a data-parallel torchrun job: `fit(config, dist=info)` (what
+`learn.distributed.fit_ddp` and `egophi-learn fit --ddp` call) wraps the model in DDP, shards the
+batches, reduces the losses over ranks and writes files from rank 0 only.
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ import random
 import textwrap
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -35,6 +40,9 @@ import numpy as np
 # TrainConfig and must stay cheap to import.
 from egophi.sim.errors import InputError
 from egophi.sim.fileio import atomic_path, save_json
+
+if TYPE_CHECKING:
+    from egophi.learn.distributed import DistInfo
 
 CHECKPOINT = "checkpoint.pt"
 BEST = "best.pt"
@@ -57,7 +65,7 @@ class TrainConfig:
     """Number of passes over the train split."""
 
     batch: int = 8
-    """Frames per batch (a batch holds one object)."""
+    """Frames per batch (a batch holds one object); under --ddp the batch of one process."""
 
     lr: float = 1e-4
     """AdamW learning rate."""
@@ -213,8 +221,6 @@ def save_checkpoint(path: Path, state: dict) -> None:
     """Write a checkpoint atomically (a crash never leaves a truncated file)."""
     import torch
 
-
-
     with atomic_path(path) as tmp:
         torch.save(state, tmp)
 
@@ -261,8 +267,14 @@ def _check_data(config: TrainConfig) -> None:
             raise InputError(f"--{name} must be >= 1, got {getattr(config, name)}")
 
 
-def _evaluate_loss(model, loader, loss_fn, loss_cfg, device, autocast) -> tuple[float, dict]:
-    """Mean validation loss and a few metrics over a loader."""
+def _evaluate_sums(model, loader, loss_fn, loss_cfg, device, autocast) -> tuple[float, int, dict]:
+    """(sum of frame-weighted losses, frames, metric summary) of a loader.
+
+    Sums rather than a mean, so that data-parallel ranks can add theirs before dividing (and a
+    single process divides exactly as before). `model` must be the unwrapped module: a DDP
+    forward may broadcast buffers, a collective that ranks with fewer validation batches would
+    never join.
+    """
     import torch
 
     from egophi.learn.data import MESHES, to_device
@@ -285,17 +297,37 @@ def _evaluate_loss(model, loader, loss_fn, loss_cfg, device, autocast) -> tuple[
                 acc.add(m, out[m]["contact"], out[m]["force_mag"], batch[f"{m}_contact"], batch[f"{m}_force_mag"])
             acc.add_pose([p["verts"] for p in out["pose"]], batch["obj_verts"])
     model.train()
-    return total / max(n, 1), (acc.summary() if acc else {})
+    return total, n, (acc.summary() if acc else {})
 
 
-def fit(config: TrainConfig) -> FitResult:
-    """Train (or resume) a run.
+def _resume_config(config: TrainConfig, ckpt: dict) -> TrainConfig:
+    """The run's saved config, with the few settings a resuming command line may change."""
+    # The run's own settings win over the resuming command line, except where a resume
+    # legitimately extends the run (more epochs or steps) or moves it to another machine.
+    keep = {k: getattr(config, k) for k in ("epochs", "max_steps", "device", "workers", "resume")}
+    known = {f.name for f in dataclasses.fields(TrainConfig)}
+    saved = {k: v for k, v in ckpt["config"].items() if k in known}
+    return dataclasses.replace(TrainConfig(**saved), **keep)
+
+
+def fit(config: TrainConfig, dist: DistInfo | None = None) -> FitResult:
+    """Train (or resume) a run, in one process or as one rank of a data-parallel job.
+
+    With `dist` (from `learn.distributed.ddp_setup`, several processes) the model is wrapped in
+    DDP, each rank trains on its share of every epoch's batches (`config.batch` is the batch of
+    ONE rank), the loss history and the validation loss are reduced over ranks (so they, and
+    every decision taken from them, are equal on all ranks), and only rank 0 writes config.json,
+    checkpoints and TensorBoard logs and shows progress. A checkpoint then also holds every
+    rank's RNG state (`rng_ranks`) and the job size (`ddp`); it is otherwise an ordinary one.
+    Every rank must call `fit` with the same config.
 
     Args:
       config: the root configuration.
+      dist: this process's place in a torchrun job; None = one process on `config.device`.
+        With it, the device is `dist.device` and `config.device` is not consulted.
 
     Returns:
-      A `FitResult`.
+      A `FitResult` (identical on every rank).
 
     Raises:
       InputError: bad dataset, options, or a run directory that holds a checkpoint without
@@ -304,7 +336,18 @@ def fit(config: TrainConfig) -> FitResult:
     import torch
     from tqdm import tqdm
 
-    from egophi.learn.data import DatasetStats, EgoPHIDataset, compute_stats, make_loader, to_device
+    from egophi.learn.data import DatasetStats, EgoPHIDataset, compute_stats, to_device
+    from egophi.learn.distributed import (
+        DistInfo,
+        all_reduce_mean,
+        all_reduce_sum,
+        barrier,
+        gather_objects,
+        main_writer,
+        sharded_loader,
+        unwrap_model,
+        wrap_model,
+    )
 
     _check_data(config)
     run = Path(config.out)
@@ -313,17 +356,17 @@ def fit(config: TrainConfig) -> FitResult:
         raise InputError("run directory already holds a checkpoint; pass --resume or pick a new --out", run)
     if config.resume and not ckpt_path.is_file():
         raise InputError("--resume, but the run directory holds no checkpoint", run)
-    device = resolve_device(config.device)
+    if dist is None:
+        dist = DistInfo(device=str(resolve_device(config.device)))
+    barrier(dist)  # every rank has checked the run directory before rank 0 writes into it
+    device = dist.torch_device
+    job = {"world_size": dist.world_size, "backend": dist.backend} if dist.is_distributed else None
     ckpt = load_checkpoint(ckpt_path) if config.resume else None
     if ckpt is not None:
-        # The run's own settings win over the resuming command line, except where a resume
-        # legitimately extends the run (more epochs or steps) or moves it to another machine.
-        keep = {k: getattr(config, k) for k in ("epochs", "max_steps", "device", "workers", "resume")}
-        known = {f.name for f in dataclasses.fields(TrainConfig)}
-        saved = {k: v for k, v in ckpt["config"].items() if k in known}
-        config = dataclasses.replace(TrainConfig(**saved), **keep)
-    run.mkdir(parents=True, exist_ok=True)
-    save_json(run / "config.json", dataclasses.asdict(config))
+        config = _resume_config(config, ckpt)
+    if dist.is_main:
+        run.mkdir(parents=True, exist_ok=True)
+        save_json(run / "config.json", {**dataclasses.asdict(config), **({"ddp": job} if job else {})})
 
     model_cfg, loss_cfg = build_configs(config)
     loss_fn = import_object(config.loss_fn)
@@ -332,15 +375,21 @@ def fit(config: TrainConfig) -> FitResult:
     random.seed(config.seed)
     stats = DatasetStats.from_json(ckpt["stats"]) if ckpt else compute_stats(config.data)
     train_ds = EgoPHIDataset(config.data, "train", stats)
-    loader, sampler = make_loader(train_ds, config.batch, shuffle=True, seed=config.seed,
-                                  workers=config.workers, device=device, balanced=config.balanced_sampling)
+    # "repeat" pads the epoch so every rank takes the same number of steps (DDP's backward is a
+    # collective); validation has no per-batch collective, so its batches are split exactly.
+    loader, sampler = sharded_loader(train_ds, config.batch, dist, shuffle=True, seed=config.seed,
+                                     workers=config.workers, balanced=config.balanced_sampling,
+                                     pad="repeat")
     val_loader = None
     if train_ds.info.splits.get("val"):
-        val_loader, _ = make_loader(EgoPHIDataset(config.data, "val", stats), config.batch, shuffle=False,
-                                    workers=config.workers, device=device)
+        val_loader, _ = sharded_loader(EgoPHIDataset(config.data, "val", stats), config.batch, dist,
+                                       shuffle=False, workers=config.workers, pad="none")
     first = train_ds.edges(train_ds.index[0][0])
     hand_edges = {side: first[side] for side in ("left", "right")}
-    model = build_model(config.model_builder, model_cfg).to(device)
+    net = build_model(config.model_builder, model_cfg)
+    if ckpt is not None:
+        net.load_state_dict(ckpt["model"])  # before wrapping: DDP broadcasts rank 0's weights
+    model = wrap_model(net, dist)
     optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     per_epoch = len(sampler.batches())
     total_steps = config.max_steps or per_epoch * config.epochs
@@ -348,25 +397,37 @@ def fit(config: TrainConfig) -> FitResult:
     state = {"epoch": 0, "step": 0, "batch_in_epoch": 0, "losses": [], "val_losses": [],
              "best_val": math.inf, "bad_epochs": 0, "stopped_early": False}
     if ckpt is not None:
-        model.load_state_dict(ckpt["model"])
         optimizer.load_state_dict(ckpt["optimizer"])
         scheduler.load_state_dict(ckpt["scheduler"])
         state.update(ckpt["state"])
-        _set_rng_state(ckpt["rng"])
+        ranks = ckpt.get("rng_ranks")
+        # A job of another size (or a single-process checkpoint) continues rank 0's stream.
+        _set_rng_state(ranks[dist.rank] if ranks and len(ranks) == dist.world_size else ckpt["rng"])
 
     def autocast():
         return torch.autocast("cuda", dtype=torch.bfloat16, enabled=device.type == "cuda")
 
-    def snapshot() -> dict:
-        return {"model": model.state_dict(), "optimizer": optimizer.state_dict(),
-                "scheduler": scheduler.state_dict(), "rng": _rng_state(), "state": dict(state),
+    def checkpoint(path: Path) -> None:
+        rng_ranks = gather_objects(_rng_state(), dist)  # a collective: every rank calls it
+        if not dist.is_main:
+            return
+        snap = {"model": unwrap_model(model).state_dict(), "optimizer": optimizer.state_dict(),
+                "scheduler": scheduler.state_dict(), "rng": rng_ranks[0], "state": dict(state),
                 "stats": stats.to_json(), "force_scale": dict(stats.force_scale),
                 "config": dataclasses.asdict(config), "model_config": dataclasses.asdict(model_cfg),
                 "loss_config": dataclasses.asdict(loss_cfg), "hand_edges": hand_edges}
+        if job:
+            snap.update(rng_ranks=rng_ranks, ddp=job)
+        save_checkpoint(path, snap)
 
-    from torch.utils.tensorboard import SummaryWriter
+    def validate() -> tuple[float, dict]:
+        total, n, summary = _evaluate_sums(unwrap_model(model), val_loader, loss_fn, loss_cfg, device,
+                                           autocast)
+        total, n = all_reduce_sum([total, n], dist)
+        # Metrics of rank 0's share alone would mislead; only a single process logs them.
+        return (float(total / n) if n else math.nan), (summary if not dist.is_distributed else {})
 
-    writer = SummaryWriter(str(run / "tb"), purge_step=state["step"] or None)
+    writer = main_writer(run / "tb", dist, purge_step=state["step"] or None)
     model.train()
     try:
         done = state["stopped_early"] or (config.max_steps and state["step"] >= config.max_steps)
@@ -374,27 +435,29 @@ def fit(config: TrainConfig) -> FitResult:
             epoch = state["epoch"]
             sampler.set_epoch(epoch, skip=state["batch_in_epoch"])
             loader.generator.manual_seed(config.seed * 100_003 + epoch)
-            bar = tqdm(loader, desc=f"epoch {epoch + 1}/{config.epochs}", disable=None, leave=False)
+            bar = tqdm(loader, desc=f"epoch {epoch + 1}/{config.epochs}", leave=False,
+                       disable=None if dist.is_main else True)
             for batch in bar:
                 batch = to_device(batch, device)
                 with autocast():
                     out = model(batch)
                     loss, terms = loss_fn(out, batch, loss_cfg)
-                if not torch.isfinite(loss):
-                    raise FloatingPointError(f"non-finite loss {float(loss)} at step {state['step']}")
+                mean_loss = all_reduce_mean(float(loss.detach()), dist)
+                if not math.isfinite(mean_loss):  # the reduced value: every rank stops alike
+                    raise FloatingPointError(f"non-finite loss {mean_loss} at step {state['step']}")
                 optimizer.zero_grad(set_to_none=True)
-                loss.backward()
+                loss.backward()  # DDP averages the gradients over ranks here
                 if config.grad_clip > 0:
                     torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
                 optimizer.step()
                 scheduler.step()
                 state["step"] += 1
                 state["batch_in_epoch"] += 1
-                state["losses"].append(float(loss.detach()))
-                bar.set_postfix(loss=f"{state['losses'][-1]:.4f}")
+                state["losses"].append(mean_loss)
+                bar.set_postfix(loss=f"{mean_loss:.4f}")
                 if state["step"] % config.log_every == 0:
-                    writer.add_scalar("train/loss", state["losses"][-1], state["step"])
-                    for name, value in terms.items():
+                    writer.add_scalar("train/loss", mean_loss, state["step"])
+                    for name, value in terms.items():  # rank 0's share of the terms under DDP
                         writer.add_scalar(f"train/{name}", float(value), state["step"])
                     writer.add_scalar("train/lr", scheduler.get_last_lr()[0], state["step"])
                 if config.max_steps and state["step"] >= config.max_steps:
@@ -406,7 +469,7 @@ def fit(config: TrainConfig) -> FitResult:
             state["batch_in_epoch"] = 0
             val = math.nan
             if val_loader is not None:
-                val, summary = _evaluate_loss(model, val_loader, loss_fn, loss_cfg, device, autocast)
+                val, summary = validate()
                 writer.add_scalar("val/loss", val, state["step"])
                 for group in ("hand", "object"):
                     f1 = summary.get(f"{group}_contact", {}).get("f1")
@@ -416,15 +479,16 @@ def fit(config: TrainConfig) -> FitResult:
             monitored = val if val_loader is not None else float(np.mean(state["losses"][-per_epoch:]))
             if monitored < state["best_val"]:
                 state["best_val"], state["bad_epochs"] = monitored, 0
-                save_checkpoint(run / BEST, snapshot())
+                checkpoint(run / BEST)
             else:
                 state["bad_epochs"] += 1
                 if config.early_stop and state["bad_epochs"] >= config.early_stop:
                     state["stopped_early"] = done = True
-            save_checkpoint(ckpt_path, snapshot())
-        save_checkpoint(ckpt_path, snapshot())
+            checkpoint(ckpt_path)
+        checkpoint(ckpt_path)
     finally:
         writer.close()
+    barrier(dist)  # the checkpoint exists for every rank once fit returns
     return FitResult(run_dir=run, checkpoint=ckpt_path, step=state["step"], epoch=state["epoch"],
                      losses=list(state["losses"]), val_losses=list(state["val_losses"]),
                      stopped_early=state["stopped_early"])

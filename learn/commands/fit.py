@@ -1,9 +1,16 @@
-"""`egophi-learn fit`: train EgoPHI on a dataset directory (options generated from TrainConfig)."""
+"""`egophi-learn fit`: train EgoPHI on a dataset directory (options generated from TrainConfig).
+
+`--ddp` trains data-parallel over the processes of a torchrun job
+(`learn.distributed.fit_ddp`): `torchrun --nproc-per-node N -m egophi.learn.cli fit --ddp ...`.
+"""
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
+
+from egophi.sim.errors import InputError
 
 # Option names that differ from the field names, and options that negate a default-True field.
 _RENAMED = {"early_stop": ("--early-stop", "PATIENCE"), "data": ("--data", "DATASET"),
@@ -43,14 +50,38 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
             p.add_argument(flag, required=True, **kw)
         else:
             p.add_argument(flag, default=f.default, **kw)
+    # A launch mode, not a property of the run: not a TrainConfig field (a DDP checkpoint can be
+    # resumed by a single process and the other way round).
+    p.add_argument("--ddp", action="store_true",
+                   help="data-parallel training over the processes of a torchrun job, launched as "
+                        "`torchrun --nproc-per-node N -m egophi.learn.cli fit --ddp ...` (one "
+                        "process per GPU, NCCL; gloo on CPU); --batch is the batch of ONE process "
+                        "(global batch = batch x N); only rank 0 writes files and prints")
 
 
 def run(args: argparse.Namespace) -> int:
-    from egophi.learn.train import TrainConfig, fit
+    from egophi.learn.train import TrainConfig
 
     config = TrainConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)})
-    result = fit(config)
-    stop = " (early stop)" if result.stopped_early else ""
-    last = f", last loss {result.losses[-1]:.4f}" if result.losses else ""
-    print(f"trained {result.step} steps / {result.epoch} epochs{stop}{last}; checkpoint {result.checkpoint}")
+    if not args.ddp:
+        world = os.environ.get("WORLD_SIZE", "1").strip()
+        if world not in ("", "0", "1"):  # N independent runs would overwrite one another's files
+            raise InputError(f"launched as several processes (WORLD_SIZE={world}) without --ddp; "
+                             "pass --ddp or run a single process")
+        from egophi.learn.train import fit
+
+        result, is_main = fit(config), True
+    else:
+        from egophi.learn.distributed import ddp_setup, ddp_teardown, fit_ddp
+
+        info = ddp_setup(device=config.device)
+        try:
+            result, is_main = fit_ddp(config, info), info.is_main
+        finally:
+            ddp_teardown()
+    if is_main:
+        stop = " (early stop)" if result.stopped_early else ""
+        last = f", last loss {result.losses[-1]:.4f}" if result.losses else ""
+        print(f"trained {result.step} steps / {result.epoch} epochs{stop}{last}; "
+              f"checkpoint {result.checkpoint}")
     return 0

@@ -157,7 +157,17 @@ result = fit_ddp(config, info)
 json.dump({{"writes": writes, "step": result.step, "epoch": result.epoch,
            "losses": result.losses, "val": result.val_losses}},
           open(OUT + f"/rank{{info.rank}}.json", "w"))
-ddp_teardown()
+
+# 3. the same run through `egophi-learn fit --ddp` (reuses the group, tears it down at the end)
+import contextlib, io
+from egophi.learn.cli import main
+train.save_checkpoint = _save
+buf = io.StringIO()
+with contextlib.redirect_stdout(buf):
+    rc = main(["fit", "--ddp", "--data", DATA, "--out", OUT + "/cli", "--config", "tiny",
+               "--epochs", "1", "--batch", "2", "--lr", "1e-3", "--seed", "5", "--device", "cpu"])
+json.dump({{"rc": rc, "stdout": buf.getvalue()}}, open(OUT + f"/cli{{info.rank}}.json", "w"))
+ddp_teardown()  # a no-op now
 """
 
 
@@ -247,3 +257,16 @@ def test_fit_ddp_resume_continues_identically(dataset, tmp_path):
         assert res["part_step"] == 3 and res["part_epoch"] == 1  # stopped inside epoch 2
         assert res["resumed"] == res["full"]  # bit-identical on CPU
         assert res["resumed_val"] == res["full_val"]
+
+
+def test_cli_fit_ddp_prints_on_rank_zero_only(ddp_job):
+    r0 = json.loads((ddp_job / "rank0.json").read_text())
+    c0, c1 = (json.loads((ddp_job / f"cli{r}.json").read_text()) for r in range(2))
+    assert c0["rc"] == c1["rc"] == 0
+    assert c1["stdout"] == ""  # rank 1 is silent ...
+    lines = c0["stdout"].strip().splitlines()  # ... rank 0 reports once
+    assert len(lines) == 1 and lines[0].startswith("trained 2 steps / 1 epochs")
+    assert f"last loss {r0['losses'][-1]:.4f}" in lines[0]  # the same run as fit_ddp's
+    run = ddp_job / "cli"
+    assert sorted(p.name for p in run.iterdir()) == ["best.pt", "checkpoint.pt", "config.json", "tb"]
+    assert json.loads((run / "config.json").read_text())["ddp"]["world_size"] == 2

@@ -97,3 +97,40 @@ def test_cli_bad_inputs(data, tmp_path, capsys):
     write_dataset_info(broken, dataclasses.replace(info, splits={"test": info.splits["test"]}))
     rc, err = _cli(capsys, "fit", "--data", str(broken), "--out", str(tmp_path / "r3"))
     assert rc == 2 and len(err) == 1 and "train split" in err[0]
+
+
+def test_fit_with_single_process_dist_equals_plain_fit(data, tmp_path):
+    """The `dist` hook with one process is the plain loop: same losses, same checkpoint keys."""
+    import torch
+
+    from egophi.learn.distributed import DistInfo
+
+    base = dict(data=str(data), config="tiny", epochs=1, batch=1, lr=1e-3, seed=3, device="cpu")
+    plain = fit(TrainConfig(out=str(tmp_path / "plain"), **base))
+    hooked = fit(TrainConfig(out=str(tmp_path / "hooked"), **base), dist=DistInfo(device="cpu"))
+    assert plain.step == hooked.step == 2 and plain.losses == hooked.losses
+    assert plain.val_losses == hooked.val_losses
+    a, b = (load_checkpoint(tmp_path / r / "checkpoint.pt") for r in ("plain", "hooked"))
+    assert a.keys() == b.keys() and "rng_ranks" not in a and "ddp" not in a  # no DDP extras
+    assert all(torch.equal(a["model"][k], b["model"][k]) for k in a["model"])
+    assert "ddp" not in json.loads((tmp_path / "hooked" / "config.json").read_text())
+
+
+def test_cli_ddp_without_torchrun_is_one_process(data, tmp_path, capsys, monkeypatch):
+    for name in ("WORLD_SIZE", "RANK", "LOCAL_RANK"):
+        monkeypatch.delenv(name, raising=False)
+    rc = main(["fit", "--ddp", "--data", str(data), "--out", str(tmp_path / "r"), "--epochs", "1",
+               "--batch", "2", "--device", "cpu"])
+    out = capsys.readouterr().out.strip().splitlines()
+    assert rc == 0 and len(out) == 1 and out[0].startswith("trained 1 steps / 1 epochs")
+    assert (tmp_path / "r" / "checkpoint.pt").is_file()
+
+
+def test_cli_refuses_torchrun_without_ddp(data, tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("WORLD_SIZE", "2")
+    monkeypatch.setenv("RANK", "1")
+    monkeypatch.setenv("MASTER_ADDR", "localhost")
+    monkeypatch.setenv("MASTER_PORT", "29500")
+    rc, err = _cli(capsys, "fit", "--data", str(data), "--out", str(tmp_path / "r"))
+    assert rc == 2 and len(err) == 1 and "without --ddp" in err[0]
+    assert not (tmp_path / "r").exists()  # refused before anything is written
