@@ -14,7 +14,7 @@
 # p99 depth error <= 0.5 mm, >= 100x C MuJoCo single thread, build + compile <= 30 s).
 #
 # CPU dry run with tiny sizes (what was run on the dev box):
-#   OUT=/tmp/gpu_dry FRAMES=16 ERR_FRAMES=8 BATCHES_A=8 BATCHES_B=8 REPEATS=1 \
+#   OUT=/tmp/gpu_dry FRAMES=16 ERR_FRAMES=8 ERR_FRAMES_B=8 BATCHES_A=8 BATCHES_B=8 REPEATS=1 \
 #     BACKENDS="mjx-cpu mujoco reference" AXES_A=refine TIMEOUT_A=1200 TIMEOUT_B=1200 \
 #     PYTHON=python bash scripts/gpu_bench.sh
 # Times out per step (TIMEOUT_A / TIMEOUT_B s); bench.json is rewritten after every point.
@@ -24,7 +24,8 @@ REPO="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 OUT="${OUT:-$REPO/gpu_out}"
 PY="${PYTHON:-python3}"
 FRAMES="${FRAMES:-8192}"          # frames labelled by mjx (>= the largest batch)
-ERR_FRAMES="${ERR_FRAMES:-256}"   # frames labelled by the reference and C MuJoCo
+ERR_FRAMES="${ERR_FRAMES:-256}"   # frames labelled by the reference and C MuJoCo (step A)
+ERR_FRAMES_B="${ERR_FRAMES_B:-128}"  # step B: the reference runs ~5 frames/s on an 8k object
 BATCHES_A="${BATCHES_A:-1024 256 4096 8192}"  # first = default setting
 BATCHES_B="${BATCHES_B:-256 1024 2048}"  # an 8k object needs ~33 MB/frame (dense kNN)
 BACKENDS="${BACKENDS:-mjx-gpu mujoco reference}"
@@ -60,7 +61,7 @@ run_bench() {  # $1 = out subdir, $2 = timeout s, rest = extra args
   set +e
   # shellcheck disable=SC2086
   timeout "$limit" "$PY" -m egophi.sim.cli bench --no-progress --breakdown \
-    --frames "$FRAMES" --error-frames "$ERR_FRAMES" --hand-verts "$HAND_VERTS" \
+    --frames "$FRAMES" --hand-verts "$HAND_VERTS" \
     --repeats "$REPEATS" --backends $BACKENDS --out "$OUT/bench_gpu/$sub" "$@" 2>&1 \
     | grep -v -e "import warp" -e "import mujoco_warp" -e "Using JAX default device" -e "libtpu"
   local rc=${PIPESTATUS[0]}
@@ -70,10 +71,10 @@ run_bench() {  # $1 = out subdir, $2 = timeout s, rest = extra args
 
 # 1. a built-in articulated object as is (1564 vertices, concave lid gap), the full grid axes
 # shellcheck disable=SC2086
-run_bench box_lid "$TIMEOUT_A" --objects box_lid --batches $BATCHES_A --axes "$AXES_A"
+run_bench box_lid "$TIMEOUT_A" --error-frames "$ERR_FRAMES" --objects box_lid --batches $BATCHES_A --axes "$AXES_A"
 # 2. an ~8000-vertex object (waffle_iron midpoint-subdivided: 7836 vertices), defaults only
 # shellcheck disable=SC2086
-run_bench waffle_iron_8k "$TIMEOUT_B" --objects waffle_iron --object-verts "$OBJECT_VERTS" \
+run_bench waffle_iron_8k "$TIMEOUT_B" --error-frames "$ERR_FRAMES_B" --objects waffle_iron --object-verts "$OBJECT_VERTS" \
   --batches $BATCHES_B --axes none
 
 echo

@@ -24,7 +24,6 @@ _EXPORTS: dict[str, str] = {
     "HandOutput": "hands",
     "load_mano": "hands",
     "load_hand": "hands",
-    "builtin_hand": "hands",
     "finger_curl_pose": "builtin_hand",
     # objects and sequences
     "ArticulatedObject": "objects",
@@ -84,12 +83,12 @@ _EXPORTS: dict[str, str] = {
     "project": "camera",
     "intrinsics": "camera",
     # real datasets
-    "convert_arctic": "convert_arctic",
-    "convert_h2o": "convert_h2o",
     "check_arctic": "doctor",
     "check_h2o": "doctor",
 }
 
+# Names of submodules (builtin_hand, convert_arctic, convert_h2o, ...) are never exported as
+# functions here: `from egophi.sim import builtin_hand` must keep meaning the module.
 __all__ = sorted(_EXPORTS)
 
 

@@ -12,3 +12,12 @@ def test_exports_resolve(package):
         assert getattr(pkg, name) is not None, name
     with pytest.raises(AttributeError):
         pkg.no_such_name  # noqa: B018
+
+
+@pytest.mark.parametrize("package", ["egophi.sim", "egophi.learn"])
+def test_no_export_shadows_a_submodule(package):
+    import pkgutil
+
+    pkg = importlib.import_module(package)
+    modules = {m.name for m in pkgutil.iter_modules(pkg.__path__)}
+    assert not modules & set(pkg.__all__)
