@@ -1,0 +1,691 @@
+"""`bench`: speed against error of every labelling backend and setting, on the same frames.
+
+Everything runs in one process on one set of deterministic, contact-rich synthetic frames
+(`make_frames`): the built-in hands are placed with a fingertip or pad at a signed distance
+drawn from a mix (penetrating, touching, near, far) from a random point of the posed object.
+Every backend (`mjx` on GPU when present and on CPU, C `mujoco`, the exact float64
+`reference`) labels those frames over a one-at-a-time grid around the default setting (CoACD
+threshold, hull vertex cap, exact refinement on/off, culling on/off, candidate-pair cap,
+refinement candidates K, batch size, float32/float64), and each point is scored against the
+reference (`label_errors`).
+
+Error definitions (per grid point, pooled over frames and both hands):
+  * depth: `d = max(0, delta - s)` (0 beyond the zone); `|d - d_ref|` over the vertex-frames
+    in the zone of either backend, so a vertex a broad phase misses counts with its full depth;
+    p50 / p99 / max in mm.
+  * force: `|f - f_ref| / max(|f_ref|, eps)` over vertex-frames in contact in either, with
+    `eps = k (delta - tau)`: the smallest force an in-contact vertex can carry (87.5 N by
+    default), so a spurious or missed contact counts as a relative error of about 1.
+  * F1 of the hand contact masks and of the object contact mask (pooled).
+
+The kernels here (frame generation, metrics, Pareto front) are pure numpy; `run_bench` drives
+the backends; `egophi.sim.bench_report` writes the table, `bench.json` and the plot.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import os
+import statistics
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from egophi.sim.bench_frames import BenchFrames, make_frames, upsample_object
+from egophi.sim.errors import InputError
+
+log = logging.getLogger(__name__)
+
+SIDES = ("left", "right")
+BACKENDS = ("mjx-gpu", "mjx-cpu", "mujoco", "reference")
+
+
+
+# ---------------------------------------------------------------------------------------------
+# Error metrics
+# ---------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class ErrorStats:
+    """Error of one backend's labels against the reference's on the same frames.
+
+    Attributes:
+      depth_p50_mm:   float  median |d - d_ref| over vertex-frames in the zone of either, mm.
+      depth_p99_mm:   float  99th percentile of the same, mm.
+      depth_max_mm:   float  largest, mm.
+      force_rel_p99:  float  p99 of |f - f_ref| / max(|f_ref|, eps) over in-contact vertex-frames.
+      hand_f1:        float  F1 of the hand contact masks (both hands pooled).
+      object_f1:      float | None  F1 of the object contact mask (None: backend gives none).
+      num_zone:       int    vertex-frames in the zone of either.
+      num_contact:    int    vertex-frames in contact in either.
+    """
+
+    depth_p50_mm: float
+    depth_p99_mm: float
+    depth_max_mm: float
+    force_rel_p99: float
+    hand_f1: float
+    object_f1: float | None
+    num_zone: int
+    num_contact: int
+
+
+def f1_score(pred: np.ndarray, truth: np.ndarray) -> float:
+    """Pooled F1 of two boolean masks (1.0 when both are empty)."""
+    tp = float(np.sum(pred & truth))
+    denom = float(np.sum(pred) + np.sum(truth))
+    return 1.0 if denom == 0 else 2.0 * tp / denom
+
+
+def label_errors(test: dict, ref: dict, delta: float, tau: float, k: float,
+                 object_labels: bool = True) -> ErrorStats:
+    """Compare two dense label dicts (DESIGN.md label arrays) of the same frames.
+
+    Args:
+      test, ref: dicts with `{side}_force (F,V,3)`, `{side}_contact (F,V)`, `{side}_dist (F,V)`
+        (+inf beyond the zone), `object_contact (F,V_O)`.
+      delta, tau, k: zone width m, contact threshold m, spring constant N/m.
+      object_labels: the test backend produces object labels.
+
+    Returns:
+      `ErrorStats` (module docstring for the definitions).
+    """
+    eps = k * (delta - tau)
+    derr, ferr, pc, tc = [], [], [], []
+    for side in SIDES:
+        st, sr = (np.asarray(x[f"{side}_dist"], np.float64) for x in (test, ref))
+        dt = np.where(np.isfinite(st), np.maximum(0.0, delta - st), 0.0)
+        dr = np.where(np.isfinite(sr), np.maximum(0.0, delta - sr), 0.0)
+        zone = np.isfinite(st) | np.isfinite(sr)
+        derr.append(np.abs(dt - dr)[zone])
+        ct, cr = (np.asarray(x[f"{side}_contact"], bool) for x in (test, ref))
+        ft, fr = (np.asarray(x[f"{side}_force"], np.float64) for x in (test, ref))
+        either = ct | cr
+        rel = np.linalg.norm(ft - fr, axis=-1) / np.maximum(np.linalg.norm(fr, axis=-1), eps)
+        ferr.append(rel[either])
+        pc.append(ct.reshape(-1))
+        tc.append(cr.reshape(-1))
+    derr, ferr = np.concatenate(derr), np.concatenate(ferr)
+
+    def pct(a, q):
+        return float(np.percentile(a, q)) if a.size else 0.0
+
+    obj_f1 = None
+    if object_labels:
+        obj_f1 = f1_score(np.asarray(test["object_contact"], bool),
+                          np.asarray(ref["object_contact"], bool))
+    return ErrorStats(depth_p50_mm=pct(derr, 50) * 1e3, depth_p99_mm=pct(derr, 99) * 1e3,
+                      depth_max_mm=float(derr.max(initial=0.0)) * 1e3,
+                      force_rel_p99=pct(ferr, 99),
+                      hand_f1=f1_score(np.concatenate(pc), np.concatenate(tc)),
+                      object_f1=obj_f1, num_zone=int(derr.size), num_contact=int(ferr.size))
+
+
+def pareto_front(speed: np.ndarray, error: np.ndarray) -> np.ndarray:
+    """Indices of the points no other point beats on both speed (higher) and error (lower),
+    sorted by error."""
+    speed, error = np.asarray(speed, float), np.asarray(error, float)
+    order = np.lexsort((-speed, error))
+    front, best = [], -np.inf
+    for i in order:
+        if np.isfinite(speed[i]) and np.isfinite(error[i]) and speed[i] > best:
+            front.append(int(i))
+            best = speed[i]
+    return np.asarray(front, np.int64)
+
+
+# ---------------------------------------------------------------------------------------------
+# Memory
+# ---------------------------------------------------------------------------------------------
+
+def _rss_bytes() -> int:
+    try:
+        with open("/proc/self/statm") as fh:
+            return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+    except (OSError, ValueError):
+        import resource
+
+        return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024
+
+
+class PeakRSS:
+    """Context manager sampling the host RSS every `interval` s; `.delta_mb` = peak - start."""
+
+    def __init__(self, interval: float = 0.005):
+        self.interval = interval
+        self.start = self.peak = 0
+        self._stop = threading.Event()
+
+    def __enter__(self):
+        self.start = self.peak = _rss_bytes()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+        return self
+
+    def _run(self):
+        while not self._stop.wait(self.interval):
+            self.peak = max(self.peak, _rss_bytes())
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._thread.join()
+        self.peak = max(self.peak, _rss_bytes())
+        return False
+
+    @property
+    def delta_mb(self) -> float:
+        return (self.peak - self.start) / 2**20
+
+
+def device_peak_mb(device) -> float | None:
+    """Process-wide peak device memory in MiB (`memory_stats()["peak_bytes_in_use"]`), if any."""
+    try:
+        stats = device.memory_stats() or {}
+    except Exception:  # CPU devices raise or return None
+        return None
+    peak = stats.get("peak_bytes_in_use")
+    return None if peak is None else peak / 2**20
+
+
+# ---------------------------------------------------------------------------------------------
+# Settings and the grid
+# ---------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class BenchSetting:
+    """One point of the grid.
+
+    Attributes:
+      backend:         "mjx-gpu" | "mjx-cpu" | "mujoco" | "reference".
+      coacd_threshold: CoACD concavity threshold of the scene (more pieces when lower).
+      max_hull_verts:  vertex cap of each convex piece.
+      refine:          exact point-triangle refinement (False: MJX's raw sphere-piece depth and
+                       contact normal; `mjx-*` only).
+      cull:            scene culled to the vertices / pieces that come within delta.
+      max_pairs:       MJX `max_geom_pairs` cap of the scene (None: no cap).
+      num_near_verts:  K, nearest object vertices whose one-rings are the exact candidates.
+      batch:           frames per jitted call (`mjx-*`).
+      dtype:           "float32" | "float64" (`mjx-*`; the C backends are float64).
+      varied:          the axis this point varies from the default ("default" for none).
+    """
+
+    backend: str
+    coacd_threshold: float = 0.05
+    max_hull_verts: int = 64
+    refine: bool = True
+    cull: bool = True
+    max_pairs: int | None = None
+    num_near_verts: int = 8
+    batch: int = 256
+    dtype: str = "float32"
+    varied: str = "default"
+
+    @property
+    def scene_key(self) -> tuple:
+        return (self.coacd_threshold, self.max_hull_verts, self.cull, self.max_pairs)
+
+    @property
+    def label(self) -> str:
+        if self.varied == "default":
+            return "default"
+        return f"{self.varied}={getattr(self, self.varied)}"
+
+
+# axis -> values tried (one at a time around the default); quick grid below
+FULL_AXES = {"refine": [False], "cull": [False], "num_near_verts": [4, 16],
+             "max_pairs": [64], "max_hull_verts": [16, 32], "coacd_threshold": [0.1, 0.03],
+             "dtype": ["float64"]}
+QUICK_AXES = {"refine": [False]}
+SCENE_AXES = ("coacd_threshold", "max_hull_verts", "cull", "max_pairs")
+MJX_ONLY_AXES = ("refine", "dtype", "batch", "max_pairs")
+
+
+def make_grid(backends, batches, quick: bool = False, default: BenchSetting | None = None,
+              axes: dict | None = None) -> list[BenchSetting]:
+    """The settings to run: the default of each backend, then one axis varied at a time.
+
+    Args:
+      backends: subset of `BACKENDS`.
+      batches: batch sizes for the `mjx-*` backends (the first is the default batch).
+      quick: small grid (`QUICK_AXES`; C MuJoCo only at the default).
+      default: the default point (backend field ignored).
+      axes: axis -> values (default `QUICK_AXES` / `FULL_AXES`).
+
+    Returns:
+      Settings: the `reference` first, then the float64 points.
+    """
+    default = default or BenchSetting("reference", batch=int(batches[0]))
+    axes = axes if axes is not None else (QUICK_AXES if quick else FULL_AXES)
+    out = []
+    for b in sorted(backends, key=lambda b: b != "reference"):
+        base = dataclasses.replace(default, backend=b)
+        out.append(base)
+        if b == "reference":
+            continue
+        mjx = b.startswith("mjx")
+        if mjx:
+            out += [dataclasses.replace(base, batch=int(n), varied="batch") for n in batches[1:]]
+        for axis, values in axes.items():
+            if (axis in MJX_ONLY_AXES and not mjx) or (quick and not mjx):
+                continue
+            out += [dataclasses.replace(base, varied=axis, **{axis: v}) for v in values]
+    # float64 points first: MJX caches traced constants process-wide, and once a float32
+    # model has been traced, tracing again under x64 mixes int32 and int64 indices
+    return sorted(out, key=lambda s: (s.backend != "reference", s.dtype != "float64"))
+
+
+# ---------------------------------------------------------------------------------------------
+# Running one point
+# ---------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class BenchPoint:
+    """Measurements of one setting on one object's frames.
+
+    Attributes:
+      object:          object name.
+      num_object_verts: V_O.
+      num_hand_verts:  V_H of each hand.
+      setting:         `BenchSetting`.
+      frames:          F.
+      frames_per_s:    F / median seconds of the timed runs (after compile), labels in host
+                       memory; `None` if the point failed.
+      frames_per_s_with_write: F / (median seconds + label-file writing seconds).
+      seconds:         (R,) seconds of each timed run.
+      compile_s:       first run minus the median timed run (jit compile), `mjx-*` only.
+      put_model_s:     `mjx.put_model` + scene arrays to the device, `mjx-*` only.
+      scene_build_s:   `build_scene` seconds (CoACD cached after the first build).
+      write_s:         `write_labels` seconds of the labels.
+      num_pieces:      convex pieces of the scene.
+      kept_vertices:   hand vertices kept by culling (both hands).
+      host_rss_mb:     peak host RSS during the point minus RSS at its start, MiB.
+      device_peak_mb:  process-wide peak device memory after the point, MiB (GPU only).
+      errors:          `ErrorStats` against `reference`, or None.
+      note:            failure or caveat.
+    """
+
+    object: str
+    num_object_verts: int
+    num_hand_verts: int
+    setting: BenchSetting
+    frames: int
+    frames_per_s: float | None
+    frames_per_s_with_write: float | None = None
+    seconds: list = field(default_factory=list)
+    compile_s: float | None = None
+    put_model_s: float | None = None
+    scene_build_s: float | None = None
+    write_s: float | None = None
+    num_pieces: int | None = None
+    kept_vertices: int | None = None
+    host_rss_mb: float | None = None
+    device_peak_mb: float | None = None
+    errors: ErrorStats | None = None
+    note: str = ""
+
+    def to_json(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["label"] = self.setting.label
+        return d
+
+
+def _hands(seq) -> dict:
+    return {s: (np.asarray(getattr(seq, f"{s}_verts"), np.float64),
+                np.asarray(getattr(seq, f"{s}_faces"), np.int64), None) for s in SIDES}
+
+
+def run_reference(frames: BenchFrames, params) -> dict:
+    """Exact float64 labels of the frames (`contact.reference_labels` on the true mesh)."""
+    from egophi.sim.contact import reference_labels
+
+    seq, obj = frames.sequence, frames.object
+    posed = obj.pose(seq.object_arti, seq.object_rot, seq.object_trans)
+    return reference_labels(_hands(seq), posed, np.asarray(obj.faces, np.int64), params)
+
+
+def _device(backend: str):
+    import jax
+
+    if backend == "mjx-gpu":
+        try:
+            gpus = jax.devices("gpu")
+        except RuntimeError:
+            gpus = []
+        return gpus[0] if gpus else None
+    return jax.devices("cpu")[0]
+
+
+def _frame_args(seq, lo, hi, B, dtype):
+    """Padded (B, ...) inputs of `label_frames_jax` for frames [lo, hi)."""
+    pad = B - (hi - lo)
+
+    def p(a):
+        a = np.asarray(a)[lo:hi]
+        return np.concatenate([a, np.repeat(a[-1:], pad, 0)]) if pad else a
+
+    return tuple(p(np.asarray(getattr(seq, k), dtype)) for k in
+                 ("left_verts", "right_verts", "object_arti", "object_rot", "object_trans"))
+
+
+def raw_frame_labels(sa, left_verts, right_verts, arti, rot, trans, k, delta, tau,
+                     radius) -> dict:
+    """Labels of one frame from MJX's raw sphere-piece contacts (no exact refinement).
+
+    A contact of a sphere of `radius` (>= delta: the scene's broad-phase pad) has
+    `dist = s - radius`; `s` of a kept vertex = `radius + min dist` over its contacts, the
+    normal = the deepest contact's frame normal turned to point out of the piece. No object
+    labels.
+
+    Returns:
+      dict with `{side}_force (V,3)`, `{side}_contact (V,)`, `{side}_dist (V,)`.
+    """
+    import jax.numpy as jnp
+    from mujoco import mjx
+
+    from egophi.sim.contact import ContactParams, penalty_forces
+    from egophi.sim.rotation import axis_angle_to_matrix_jax
+
+    R = axis_angle_to_matrix_jax(rot)
+    lv, rv = (left_verts - trans) @ R, (right_verts - trans) @ R
+    pts = jnp.concatenate([lv[sa.kept_left], rv[sa.kept_right]], 0)
+    N, NL = sa.num_slots, sa.kept_left.shape[0]
+    d = sa.mjx_data
+    qpos = (sa.qpos0 + arti * sa.qpos_arti).astype(d.qpos.dtype)
+    d = d.replace(qpos=qpos, mocap_pos=d.mocap_pos.at[sa.mocap_of_slot].set(
+        pts.astype(d.mocap_pos.dtype)))
+    d = mjx.collision(sa.mjx_model, mjx.kinematics(sa.mjx_model, d))
+    c = d._impl.contact
+    g0, g1 = c.geom[:, 0], c.geom[:, 1]
+    slot = jnp.maximum(sa.sphere_of_geom[g0], sa.sphere_of_geom[g1])
+    hit = (c.dist < 0) & (slot >= 0) & (jnp.maximum(sa.piece_of_geom[g0], sa.piece_of_geom[g1]) >= 0)
+    target = jnp.where(hit, slot, N)
+    depth = jnp.where(hit, -c.dist, -jnp.inf)
+    best = jnp.full((N + 1,), -jnp.inf, depth.dtype).at[target].max(depth)
+    # MuJoCo's frame normal points from geom 0 to geom 1: outward when geom 0 is the piece
+    sign = jnp.where(sa.piece_of_geom[g0] >= 0, 1.0, -1.0).astype(c.frame.dtype)
+    is_best = hit & (depth >= best[target])
+    normal = jnp.zeros((N + 1, 3), c.frame.dtype).at[jnp.where(is_best, slot, N)].set(
+        c.frame[:, 0, :] * sign[:, None])[:N]
+    best = best[:N]
+    s = jnp.where(jnp.isfinite(best), radius - best, jnp.inf)
+    force, contact, dist = penalty_forces(s, normal @ R.T, jnp.isfinite(best),
+                                          ContactParams(delta=delta, tau=tau, k=k), jnp)
+    out = {}
+    for side, kept, sl, V in (("left", sa.kept_left, slice(0, NL), sa.num_left_verts),
+                              ("right", sa.kept_right, slice(NL, N), sa.num_right_verts)):
+        out[f"{side}_force"] = jnp.zeros((V, 3), force.dtype).at[kept].set(force[sl])
+        out[f"{side}_contact"] = jnp.zeros((V,), bool).at[kept].set(contact[sl])
+        out[f"{side}_dist"] = jnp.full((V,), jnp.inf, dist.dtype).at[kept].set(dist[sl])
+    return out
+
+
+def _direct_mjx(frames, scene, params, setting, device, repeats):
+    """Raw (refine off) or float64 MJX labels with our own driver (no zone compaction).
+
+    Returns:
+      (dense outputs, first-call seconds, [timed seconds], put_model seconds).
+    """
+    import jax
+    import jax.numpy as jnp
+
+    from egophi.sim import backend_mjx
+
+    seq = frames.sequence
+    F, B = seq.num_frames, int(min(setting.batch, seq.num_frames))
+    f64 = setting.dtype == "float64"
+    dt = np.float64 if f64 else np.float32
+    with jax.enable_x64(f64):
+        t0 = time.perf_counter()
+        sa = backend_mjx.make_scene_arrays(scene, seq.left_faces, seq.right_faces,
+                                           seq.left_verts.shape[1], seq.right_verts.shape[1],
+                                           num_near_verts=setting.num_near_verts, device=device)
+        if f64:
+            # x64 mode makes new integers int64: widen the stored int32 indices to match
+            wide = {np.dtype(np.float32): np.float64, np.dtype(np.int32): np.int64}
+            sa = jax.tree_util.tree_map(
+                lambda x: x.astype(wide[x.dtype]) if getattr(x, "dtype", None) in wide else x, sa)
+        sa = jax.block_until_ready(sa)
+        put_s = time.perf_counter() - t0
+        consts = tuple(jnp.asarray(v, dt) for v in (params.spring_constant, params.delta,
+                                                    params.tau))
+        radius = jnp.asarray(float(getattr(scene, "sphere_radius", 0.0) or params.delta), dt)
+        if setting.refine:
+            N = sa.num_slots
+
+            def one(sa, lv, rv, a, r, t, k, dl, ta):
+                return backend_mjx.label_frames_jax(sa, lv, rv, a, r, t, k, dl, ta, max_zone=N)
+        else:
+            def one(sa, lv, rv, a, r, t, k, dl, ta):
+                return jax.vmap(raw_frame_labels, (None, 0, 0, 0, 0, 0, None, None, None, None))(
+                    sa, lv, rv, a, r, t, k, dl, ta, radius)
+        fn = jax.jit(one)
+
+        def run_all():
+            res = []
+            for lo in range(0, F, B):
+                hi = min(F, lo + B)
+                args = jax.device_put(_frame_args(seq, lo, hi, B, dt), device)
+                out = jax.device_get(fn(sa, *args, *consts))
+                res.append({k: np.asarray(v)[:hi - lo] for k, v in out.items()})
+            return {k: np.concatenate([r[k] for r in res]) for k in res[0]}
+
+        t0 = time.perf_counter()
+        out = run_all()
+        first = time.perf_counter() - t0
+        secs = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            out = run_all()
+            secs.append(time.perf_counter() - t0)
+    V_O = frames.object.num_verts
+    out.setdefault("object_force", np.zeros((F, V_O, 3), np.float32))
+    out.setdefault("object_contact", np.zeros((F, V_O), bool))
+    return out, first, secs, put_s
+
+
+def _write_seconds(out: dict, tmp: Path) -> float:
+    from egophi.sim.labels import ARRAY_KEYS, Labels, write_labels
+
+    labels = Labels(**{k: np.asarray(out[k]) for k in ARRAY_KEYS}, meta={"bench": True})
+    t0 = time.perf_counter()
+    write_labels(tmp / "labels.npz", labels)
+    return time.perf_counter() - t0
+
+
+def run_point(frames: BenchFrames, scene, scene_build_s: float | None, setting: BenchSetting,
+              params, ref: dict | None, repeats: int, tmp: Path) -> tuple[BenchPoint, dict]:
+    """Run one setting on the frames and score it against `ref`.
+
+    The C backends (`mujoco`, `reference`) label only the first `len(ref)` frames (the error
+    frames); `mjx-*` label all of them (throughput needs frames >= batch) and are scored on
+    the first `len(ref)`.
+
+    Returns:
+      (the point, the backend's dense outputs).
+    """
+    from egophi.sim import backend_mjx, backend_mujoco
+
+    seq, obj = frames.sequence, frames.object
+    n_err = seq.num_frames if ref is None else int(ref["object_contact"].shape[0])
+    if not setting.backend.startswith("mjx"):
+        seq = seq.slice(0, n_err)
+    F = seq.num_frames
+    common = dict(object=obj.name, num_object_verts=obj.num_verts,
+                  num_hand_verts=int(seq.left_verts.shape[1]), setting=setting, frames=F)
+    compile_s = put_s = dev_peak = None
+    info = {}
+    dev = None
+    with PeakRSS() as rss:
+        if setting.backend == "reference":
+            t0 = time.perf_counter()
+            out = run_reference(frames, params) if ref is None else ref
+            secs = [time.perf_counter() - t0] if ref is None else [np.nan]
+        elif setting.backend == "mujoco":
+            t0 = time.perf_counter()
+            out, info = backend_mujoco.label_sequence(seq, scene, params, progress=False,
+                                                      num_near_verts=setting.num_near_verts)
+            secs = [time.perf_counter() - t0]
+        else:
+            dev = _device(setting.backend)
+            if dev is None:
+                return BenchPoint(**common, frames_per_s=None, note="no GPU visible to JAX"), {}
+            if setting.refine and setting.dtype == "float32":
+                def call():
+                    return backend_mjx.label_sequence(seq, scene, params, batch=setting.batch,
+                                                      device=dev.platform, progress=False,
+                                                      num_near_verts=setting.num_near_verts)
+                t0 = time.perf_counter()
+                out, info = call()
+                first = time.perf_counter() - t0
+                put_s = info.get("timing", {}).get("put_model_s")
+                secs = []
+                for _ in range(repeats):
+                    t0 = time.perf_counter()
+                    out, info = call()
+                    secs.append(time.perf_counter() - t0)
+                first -= put_s or 0.0
+            else:
+                out, first, secs, put_s = _direct_mjx(frames, scene, params, setting, dev, repeats)
+            # the first call labels every frame too: compile = first - a steady run
+            compile_s = max(0.0, first - statistics.median(secs))
+            dev_peak = device_peak_mb(dev)
+    write_s = _write_seconds(out, tmp)
+    med = statistics.median(secs)
+    fps = F / med if np.isfinite(med) and med > 0 else None
+    errors = None
+    if ref is not None:
+        errors = label_errors({k: v[:n_err] for k, v in out.items()}, ref, params.delta, params.tau, params.spring_constant,
+                              object_labels=setting.refine or not setting.backend.startswith("mjx"))
+    note = ""
+    if setting.backend.startswith("mjx") and setting.refine and setting.dtype == "float32":
+        note = f"zone_reruns={info.get('zone_reruns')}, max_zone={info.get('max_zone')}"
+    kept = info.get("kept_vertices")
+    pieces = None if scene is None else len(scene.piece_geom_ids)
+    point = BenchPoint(**common, frames_per_s=fps,
+                       frames_per_s_with_write=None if fps is None else F / (med + write_s),
+                       seconds=[round(float(s), 4) for s in secs], compile_s=compile_s,
+                       put_model_s=put_s, scene_build_s=scene_build_s, write_s=write_s,
+                       num_pieces=pieces, kept_vertices=kept, host_rss_mb=rss.delta_mb,
+                       device_peak_mb=dev_peak, errors=errors, note=note)
+    return point, out
+
+
+@dataclass(frozen=True)
+class BenchConfig:
+    """What `run_bench` runs.
+
+    Attributes:
+      objects:      built-in object names.
+      frames:       F frames per object.
+      backends:     subset of `BACKENDS`.
+      batches:      mjx batch sizes (first = default).
+      repeats:      timed runs per mjx point (median reported).
+      hand_verts:   V_H of each hand (634 built-in, 778 MANO-sized).
+      object_verts: upsample objects to about this many vertices (None: as built in).
+      quick:        the small grid.
+      error_frames: reference / C MuJoCo label only the first this many frames (errors are
+                    measured there); None: all frames.
+      seed:         frame generator seed.
+      axes:         axis -> values override of the grid (None: `QUICK_AXES` / `FULL_AXES`).
+    """
+
+    objects: tuple = ("box_lid",)
+    frames: int = 256
+    backends: tuple = BACKENDS
+    batches: tuple = (256,)
+    repeats: int = 3
+    hand_verts: int | None = None
+    object_verts: int | None = None
+    quick: bool = False
+    error_frames: int | None = None
+    seed: int = 0
+    axes: dict | None = None
+
+
+def _build(obj, seq, setting: BenchSetting, root: Path):
+    from egophi.sim.scene import build_scene
+
+    name = "scene_" + "_".join(str(v) for v in setting.scene_key).replace(".", "p")
+    t0 = time.perf_counter()
+    scene = build_scene(obj, root / obj.name / name, sequence=seq, cull=setting.cull,
+                        coacd_threshold=setting.coacd_threshold,
+                        max_hull_verts=setting.max_hull_verts, max_pairs=setting.max_pairs,
+                        progress=False)
+    return scene, time.perf_counter() - t0
+
+
+def run_bench(config: BenchConfig, progress: bool = True, on_point=None) -> list[BenchPoint]:
+    """Run the grid on every object; every backend labels the same frames in this process.
+
+    Args:
+      config: what to run.
+      progress: tqdm bar over the grid points.
+      on_point: called with the list of points so far after each point (partial reports).
+
+    Raises:
+      InputError: unknown object or backend, or bad sizes.
+    """
+    from tqdm import tqdm
+
+    from egophi.sim.contact import ContactParams
+    from egophi.sim.objects import list_builtin_objects, load_object
+
+    bad = [b for b in config.backends if b not in BACKENDS]
+    if bad:
+        raise InputError(f"--backends: unknown {bad} (choose from {', '.join(BACKENDS)})")
+    known = list_builtin_objects()
+    for name in config.objects:
+        if name not in known:
+            raise InputError(f"--objects: unknown built-in object {name!r} ({', '.join(known)})")
+    if config.repeats < 1 or any(int(b) < 1 for b in config.batches):
+        raise InputError("--repeats and --batch sizes must be >= 1")
+    params = ContactParams()
+    grid = make_grid(config.backends, config.batches, config.quick, axes=config.axes)
+    if "mjx-gpu" in config.backends and _device("mjx-gpu") is None:  # one "no GPU" line
+        grid = [g for g in grid if g.backend != "mjx-gpu" or g.varied == "default"]
+    points: list[BenchPoint] = []
+    bar = tqdm(total=len(grid) * len(config.objects), unit="point", disable=not progress,
+               desc="bench")
+    with tempfile.TemporaryDirectory(prefix="egophi-bench-") as tmp:
+        tmp = Path(tmp)
+        for name in config.objects:
+            obj = load_object(name)
+            if config.object_verts:
+                obj = upsample_object(obj, int(config.object_verts))
+            frames = make_frames(obj, config.frames, config.seed, config.hand_verts)
+            n_err = min(config.error_frames or config.frames, config.frames)
+            err_frames = dataclasses.replace(frames, sequence=frames.sequence.slice(0, n_err))
+            t0 = time.perf_counter()
+            ref = run_reference(err_frames, params)
+            ref_s = time.perf_counter() - t0
+            scenes = {}
+            for setting in grid:
+                bar.set_postfix_str(f"{obj.name} {setting.backend} {setting.label}")
+                scene, build_s = None, None
+                if setting.backend != "reference":
+                    if setting.scene_key not in scenes:
+                        scenes[setting.scene_key] = _build(obj, frames.sequence, setting, tmp)
+                    scene, build_s = scenes[setting.scene_key]
+                try:
+                    point, _ = run_point(frames, scene, build_s, setting, params, ref,
+                                         config.repeats, tmp)
+                except Exception as e:  # one failing setting must not lose the others
+                    log.warning("%s %s %s failed: %s", obj.name, setting.backend, setting.label, e)
+                    point = BenchPoint(object=obj.name, num_object_verts=obj.num_verts,
+                                       num_hand_verts=int(frames.sequence.left_verts.shape[1]),
+                                       setting=setting, frames=config.frames, frames_per_s=None,
+                                       note=f"failed: {type(e).__name__}: {e}"[:300])
+                if setting.backend == "reference":
+                    point = dataclasses.replace(point, frames_per_s=n_err / ref_s,
+                                                seconds=[round(ref_s, 4)])
+                points.append(point)
+                bar.update()
+                if on_point is not None:
+                    on_point(points)
+    bar.close()
+    return points

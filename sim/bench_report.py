@@ -1,0 +1,385 @@
+"""Report of `egophi-sim bench`: table, plot, JSON; stage timings; summary against targets.
+
+`write_report` writes `bench.json`, `table.txt` and `speed_vs_error.png` (frames/s on a log
+axis against p99 depth error, one marker per backend, the Pareto front dashed).
+
+`stage_breakdown` times, on one batch of bench frames and the default setting, the stages of
+`backend_mjx`: `put_model` (scene arrays to the device), jit compile, MJX kinematics +
+collision alone (the broad phase), the exact refinement alone (nearest template vertices +
+point-triangle queries of the in-zone vertices), the reduction (force law, Newton's third law,
+object proximity mask, scatter to vertices: full call minus the two), device-to-host transfer
+and label writing; and the compiled call's device memory (XLA `memory_analysis`) per 1000 frames.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import platform
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from egophi.sim.bench import BenchConfig, BenchPoint, pareto_front
+from egophi.sim.fileio import atomic_path, save_json
+
+# targets of the GPU run (issue 5), reported against by `summary`
+TARGET_FPS = 50_000
+TARGET_P99_MM = 0.5
+TARGET_SPEEDUP = 100.0
+TARGET_BUILD_COMPILE_S = 30.0
+
+
+def _median_time(fn, repeats: int = 3) -> float:
+    import jax
+
+    secs = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        secs.append(time.perf_counter() - t0)
+    return statistics.median(secs)
+
+
+def stage_breakdown(frames, setting, params, device, batch: int, tmp: Path) -> dict:
+    """Seconds per stage of the default mjx path on one batch of `frames`.
+
+    Args:
+      frames: `BenchFrames`.
+      setting: `BenchSetting` of the scene (threshold, hull cap, culling, K).
+      params: `ContactParams`.
+      device: `jax.Device`.
+      batch: frames per call (frames are repeated if fewer).
+      tmp: scratch directory (scene, label file).
+
+    Returns:
+      dict of seconds / rates / MiB (keys printed by `format_breakdown`).
+    """
+    import jax
+    import jax.numpy as jnp
+
+    from egophi.sim import backend_mjx
+    from egophi.sim.bench import _build, _frame_args, _write_seconds
+    from egophi.sim.contact import query_candidates_jax
+    from egophi.sim.rotation import axis_angle_to_matrix_jax
+
+    seq = frames.sequence
+    F = seq.num_frames
+    idx = np.arange(batch) % F
+    seq_b = seq.select(idx)
+    scene, build_s = _build(frames.object, seq, setting, tmp)
+    t0 = time.perf_counter()
+    sa = backend_mjx.make_scene_arrays(scene, seq.left_faces, seq.right_faces,
+                                       seq.left_verts.shape[1], seq.right_verts.shape[1],
+                                       num_near_verts=setting.num_near_verts, device=device)
+    sa = jax.block_until_ready(sa)
+    put_s = time.perf_counter() - t0
+    N = sa.num_slots
+    args = jax.device_put(_frame_args(seq_b, 0, batch, batch, np.float32), device)
+    consts = tuple(jnp.float32(v) for v in (params.spring_constant, params.delta, params.tau))
+    ones = jnp.ones((batch,), bool)
+
+    def kc_frame(sa, lv, rv, arti, rot, trans):
+        R = axis_angle_to_matrix_jax(rot)
+        pts = jnp.concatenate([((lv - trans) @ R)[sa.kept_left], ((rv - trans) @ R)[sa.kept_right]])
+        return pts, backend_mjx._broad_phase(sa, pts, jnp.ones((N,), bool), arti)
+
+    kc = jax.jit(jax.vmap(kc_frame, (None, 0, 0, 0, 0, 0)))
+    t0 = time.perf_counter()
+    kc_c = kc.lower(sa, *args).compile()
+    kc_compile = time.perf_counter() - t0
+    pts, zone = kc_c(sa, *args)
+    seen = int(jnp.max(jnp.sum(zone, -1)))
+    max_zone = max(1, min(N, 2 ** math.ceil(math.log2(max(seen, 1)))))
+
+    def refine_frame(sa, pts, zone, arti):
+        idx = jnp.nonzero(zone, size=max_zone, fill_value=N)[0]
+        row_ok = idx < N
+        p = pts[jnp.minimum(idx, N - 1)]
+        verts_t, pseudo_t = backend_mjx._pose_template(sa, arti)
+        near = backend_mjx._nearest_vertices(p, verts_t, sa.num_near_verts)
+        tri = jnp.where(row_ok[:, None], sa.vert_faces[near].reshape(max_zone, -1), -1)
+        q = query_candidates_jax(p, verts_t, sa.object_faces, tri, pseudo_t)
+        return q.dist, q.face
+
+    refine = jax.jit(jax.vmap(refine_frame, (None, 0, 0, 0)))
+    refine_c = refine.lower(sa, pts, zone, args[2]).compile()
+    full = backend_mjx.jitted_labeller(max_zone, device)
+    full_args = (sa, args[0], args[1], ones, ones, *args[2:], *consts)
+    t0 = time.perf_counter()
+    full_c = full.lower(*full_args).compile()
+    compile_s = time.perf_counter() - t0
+    mem = None
+    try:
+        ma = full_c.memory_analysis()
+        mem = (ma.temp_size_in_bytes + ma.output_size_in_bytes + ma.argument_size_in_bytes)
+    except Exception:  # not every backend implements memory_analysis
+        pass
+    t_full = _median_time(lambda: full_c(*full_args))
+    t_kc = _median_time(lambda: kc_c(sa, *args))
+    t_ref = _median_time(lambda: refine_c(sa, pts, zone, args[2]))
+    res = full_c(*full_args)
+    jax.block_until_ready(res)
+    t0 = time.perf_counter()
+    host = jax.device_get(res)
+    t_get = time.perf_counter() - t0
+    write_s = _write_seconds({k: np.asarray(v) for k, v in host.items()}, tmp)
+    return {"object": frames.object.name, "num_object_verts": frames.object.num_verts,
+            "num_hand_verts": int(seq.left_verts.shape[1]), "device": str(device),
+            "batch": batch, "kept_vertices": N, "max_zone": max_zone, "num_pieces":
+            len(scene.piece_geom_ids), "scene_build_s": build_s, "put_model_s": put_s,
+            "compile_s": compile_s, "broad_phase_compile_s": kc_compile,
+            "full_s": t_full, "kinematics_collision_s": t_kc, "refinement_s": t_ref,
+            "reduction_s": max(0.0, t_full - t_kc - t_ref), "transfer_s": t_get,
+            "write_s": write_s, "frames_per_s_device": batch / t_full,
+            "frames_per_s_end_to_end": batch / (t_full + t_get + write_s),
+            "device_mb_per_1000_frames": None if mem is None else mem / batch * 1000 / 2**20}
+
+
+def breakdown_all(config, progress: bool = True) -> list[dict]:
+    """`stage_breakdown` of the default setting for every object of a `BenchConfig`
+    (on the GPU when JAX sees one, else the CPU; batch = the default, `config.batches[0]`).
+    An object whose breakdown fails (e.g. out of device memory) gets a row with `error`."""
+    from tqdm import tqdm
+
+    from egophi.sim.bench import BenchSetting, _device
+    from egophi.sim.bench_frames import make_frames, upsample_object
+    from egophi.sim.contact import ContactParams
+    from egophi.sim.objects import load_object
+
+    device = _device("mjx-gpu") or _device("mjx-cpu")
+    batch = int(config.batches[0])
+    out = []
+    with tempfile.TemporaryDirectory(prefix="egophi-breakdown-") as tmp:
+        for name in tqdm(config.objects, desc="breakdown", disable=not progress):
+            obj = load_object(name)
+            if config.object_verts:
+                obj = upsample_object(obj, int(config.object_verts))
+            frames = make_frames(obj, config.frames, config.seed, config.hand_verts)
+            try:
+                out.append(stage_breakdown(frames, BenchSetting("mjx", batch=batch),
+                                           ContactParams(), device, batch, Path(tmp)))
+            except Exception as e:  # report the others (an OOM at a big batch is a result too)
+                out.append({"object": obj.name, "batch": batch,
+                            "error": f"{type(e).__name__}: {e}"[:300]})
+    return out
+
+
+def format_breakdown(rows: list[dict]) -> str:
+    """Text table of `stage_breakdown` rows: seconds per batch and per-frame microseconds."""
+    stages = ("put_model_s", "compile_s", "kinematics_collision_s", "refinement_s",
+              "reduction_s", "transfer_s", "write_s")
+    head = (f"{'object':<18}{'B':>6}{'kept':>6}" + "".join(f"{s[:-2][:11]:>12}" for s in stages)
+            + f"{'fps dev':>10}{'fps e2e':>10}{'MB/1k fr':>9}{'build':>7}")
+    lines = ["stage seconds per call (batch B); fps = frames/s", head, "-" * len(head)]
+    for r in rows:
+        if "error" in r:
+            lines.append(f"{r['object'][:17]:<18}{r['batch']:>6}  failed: {r['error']}")
+            continue
+        mb = r["device_mb_per_1000_frames"]
+        lines.append(f"{r['object'][:17]:<18}{r['batch']:>6}{r['kept_vertices']:>6}"
+                     + "".join(f"{r[s]:>12.4f}" for s in stages)
+                     + f"{r['frames_per_s_device']:>10.0f}{r['frames_per_s_end_to_end']:>10.0f}"
+                     + (f"{mb:>9.0f}" if mb is not None else f"{'-':>9}")
+                     + f"{r['scene_build_s']:>7.1f}")
+    return "\n".join(lines)
+
+
+def summary(points, breakdown: list[dict] | None = None) -> list[dict]:
+    """Per object: the default mjx point (best batch) against the targets and C MuJoCo."""
+    rows = []
+    for name in dict.fromkeys(p.object for p in points):
+        mine = [p for p in points if p.object == name and p.frames_per_s]
+        c = [p for p in mine if p.setting.backend == "mujoco" and p.setting.varied == "default"]
+        for backend in ("mjx-gpu", "mjx-cpu"):
+            cand = [p for p in mine if p.setting.backend == backend
+                    and p.setting.varied in ("default", "batch")]
+            if not cand:
+                continue
+            best = max(cand, key=lambda p: p.frames_per_s)
+            c_fps = c[0].frames_per_s if c else None
+            bd = next((b for b in breakdown or [] if b["object"] == name and "error" not in b),
+                      None)
+            build_compile = None if bd is None else bd["scene_build_s"] + bd["put_model_s"] + \
+                bd["compile_s"]
+            rows.append({"object": name, "backend": backend, "batch": best.setting.batch,
+                         "frames_per_s": best.frames_per_s,
+                         "p99_depth_mm": best.errors.depth_p99_mm if best.errors else None,
+                         "mujoco_frames_per_s": c_fps,
+                         "speedup_vs_mujoco": None if not c_fps else best.frames_per_s / c_fps,
+                         "build_put_compile_s": build_compile,
+                         "meets_fps": best.frames_per_s >= TARGET_FPS,
+                         "meets_p99": bool(best.errors and best.errors.depth_p99_mm <= TARGET_P99_MM),
+                         "meets_speedup": bool(c_fps and best.frames_per_s / c_fps >= TARGET_SPEEDUP),
+                         "meets_build": None if build_compile is None
+                         else build_compile <= TARGET_BUILD_COMPILE_S})
+    return rows
+
+
+def format_summary(rows: list[dict]) -> str:
+    """Text table of `summary` rows."""
+    def f(v, spec):
+        return "-" if v is None else format(v, spec)
+
+    head = (f"{'object':<18}{'backend':<9}{'B':>6}{'frames/s':>11}{'p99mm':>8}{'C fps':>8}"
+            f"{'xC':>8}{'build+put+compile s':>21}  targets (fps, p99, xC, build)")
+    lines = [head, "-" * len(head)]
+    for r in rows:
+        ok = "".join("-" if v is None else ("Y" if v else "n") for v in
+                     (r["meets_fps"], r["meets_p99"], r["meets_speedup"], r["meets_build"]))
+        lines.append(f"{r['object'][:17]:<18}{r['backend']:<9}{r['batch']:>6}"
+                     f"{r['frames_per_s']:>11.1f}{f(r['p99_depth_mm'], '.3f'):>8}"
+                     f"{f(r['mujoco_frames_per_s'], '.1f'):>8}{f(r['speedup_vs_mujoco'], '.1f'):>8}"
+                     f"{f(r['build_put_compile_s'], '.1f'):>21}  {ok}")
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------------------
+# Report
+# ---------------------------------------------------------------------------------------------
+
+def _fmt(v, spec):
+    return "-" if v is None or (isinstance(v, float) and not np.isfinite(v)) else format(v, spec)
+
+
+def format_table(points: list[BenchPoint]) -> str:
+    """Fixed-width text table of the points (one line each)."""
+    head = (f"{'object':<16}{'backend':<10}{'setting':<22}{'frames/s':>10}{'+write':>9}"
+            f"{'compile':>8}{'put':>6}{'build':>6}{'d50mm':>8}{'d99mm':>8}{'dmax':>8}"
+            f"{'f99rel':>7}{'F1hand':>7}{'F1obj':>7}{'rssMB':>7}{'devMB':>7}")
+    lines = [head, "-" * len(head)]
+    for p in points:
+        e = p.errors
+        lines.append(
+            f"{p.object[:15]:<16}{p.setting.backend:<10}{p.setting.label[:21]:<22}"
+            f"{_fmt(p.frames_per_s, '.1f'):>10}{_fmt(p.frames_per_s_with_write, '.1f'):>9}"
+            f"{_fmt(p.compile_s, '.1f'):>8}{_fmt(p.put_model_s, '.1f'):>6}"
+            f"{_fmt(p.scene_build_s, '.1f'):>6}"
+            f"{_fmt(e and e.depth_p50_mm, '.3f'):>8}{_fmt(e and e.depth_p99_mm, '.3f'):>8}"
+            f"{_fmt(e and e.depth_max_mm, '.2f'):>8}{_fmt(e and e.force_rel_p99, '.3f'):>7}"
+            f"{_fmt(e and e.hand_f1, '.3f'):>7}{_fmt(e and e.object_f1, '.3f'):>7}"
+            f"{_fmt(p.host_rss_mb, '.0f'):>7}{_fmt(p.device_peak_mb, '.0f'):>7}"
+            + (f"  {p.note}" if p.note.startswith("failed") or p.note.startswith("no ") else ""))
+    return "\n".join(lines)
+
+
+MARKERS = {"mjx-gpu": "o", "mjx-cpu": "s", "mujoco": "^", "reference": "D"}
+
+
+def plot_speed_vs_error(points: list[BenchPoint], path, error_floor_mm: float = 1e-4) -> None:
+    """frames/s (log) against p99 depth error (symlog) with the Pareto front; written atomically.
+
+    Args:
+      points: bench points (failed ones are skipped).
+      path: .png destination.
+      error_floor_mm: linear range of the symlog error axis (the reference sits at 0).
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ok = [p for p in points if p.frames_per_s and p.errors is not None]
+    fig, ax = plt.subplots(figsize=(9, 5), dpi=110)
+    for backend, marker in MARKERS.items():
+        sel = [p for p in ok if p.setting.backend == backend]
+        if sel:
+            ax.scatter([p.errors.depth_p99_mm for p in sel], [p.frames_per_s for p in sel],
+                       marker=marker, s=40, label=backend, alpha=0.85)
+            for p in sel:
+                if p.setting.varied != "default" or backend.startswith("mjx"):
+                    ax.annotate(f"{p.object[:8]}:{p.setting.label}", (p.errors.depth_p99_mm,
+                                p.frames_per_s), fontsize=6, alpha=0.7, xytext=(3, 2),
+                                textcoords="offset points")
+    if ok:
+        sp = np.array([p.frames_per_s for p in ok])
+        er = np.array([p.errors.depth_p99_mm for p in ok])
+        front = pareto_front(sp, er)
+        ax.step(er[front], sp[front], where="post", color="k", lw=1, ls="--", label="Pareto front")
+    ax.axvline(0.5, color="r", lw=0.8, ls=":", label="0.5 mm target")
+    ax.set_xscale("symlog", linthresh=error_floor_mm)
+    worst = max([p.errors.depth_p99_mm for p in ok] + [0.5])
+    ax.set_xlim(-0.5 * error_floor_mm, 3 * worst)
+    ax.set_yscale("log")
+    ax.set_xlabel("p99 depth error vs reference (mm)")
+    ax.set_ylabel("frames/s after compile")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    fig.tight_layout()
+    with atomic_path(path, suffix=".png") as tmp:
+        fig.savefig(tmp, format="png")
+    plt.close(fig)
+
+
+def machine_info() -> dict:
+    """CPU model, core count, Python / JAX devices: where the numbers come from."""
+    cpu = platform.processor() or ""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    info = {"cpu": cpu, "cpu_count": os.cpu_count(), "python": platform.python_version(),
+            "date_utc": time.strftime("%Y-%m-%d %H:%M", time.gmtime())}
+    try:
+        info["loadavg"] = os.getloadavg()
+    except OSError:
+        pass
+    try:
+        import jax
+
+        info["jax"] = jax.__version__
+        info["jax_devices"] = [str(d) for d in jax.devices()]
+    except Exception as e:  # JAX missing or misconfigured: still report the CPU numbers
+        info["jax"] = f"unavailable ({e})"
+    return info
+
+
+def write_report(points: list[BenchPoint], out_dir, config: BenchConfig,
+                 extra: dict | None = None, plot: bool = True) -> Path:
+    """Write `bench.json`, `table.txt` and `speed_vs_error.png` into `out_dir` (atomically).
+
+    Args:
+      points: the measured points.
+      out_dir: output directory (created).
+      config: the run's `BenchConfig` (stored in the JSON).
+      extra: more top-level JSON keys (breakdown, summary).
+      plot: also draw the png (False for cheap partial reports during the run).
+
+    Returns:
+      The output directory.
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    doc = {"schema": "egophi-bench/1", "machine": machine_info(),
+           "config": dataclasses.asdict(config),
+           "error_definitions": {
+               "depth": "|max(0,delta-s) - max(0,delta-s_ref)| over vertex-frames in the zone "
+                        "of either, mm",
+               "force_rel": "|f-f_ref|/max(|f_ref|, eps), eps = k*(delta-tau), over vertex-"
+                            "frames in contact in either",
+               "f1": "pooled F1 of boolean contact masks"},
+           "points": [p.to_json() for p in points], **(extra or {})}
+    save_json(out_dir / "bench.json", json.loads(json.dumps(doc, default=_json_default)))
+    with atomic_path(out_dir / "table.txt") as tmp:
+        tmp.write_text(format_table(points) + "\n")
+    if plot:
+        plot_speed_vs_error(points, out_dir / "speed_vs_error.png")
+    return out_dir
+
+
+def _json_default(o):
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, float) and not np.isfinite(o):
+        return None
+    return str(o)

@@ -1,0 +1,110 @@
+"""Speed against error of every labelling backend and setting, on the same synthetic frames.
+
+Every backend (mjx on GPU when JAX sees one, mjx on CPU, C MuJoCo single thread, and the exact
+float64 reference that errors are measured against) labels the same seeded contact-rich frames
+in one process, over a one-at-a-time grid of the settings that trade speed for accuracy. Writes
+bench.json, table.txt and speed_vs_error.png into --out and prints the table.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+DEFAULT_BACKENDS = ("mjx-gpu", "mjx-cpu", "mujoco", "reference")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--quick", action="store_true",
+                        help="small grid (refinement on/off), one object, 96 frames, one timed repeat, "
+                             "batch 32 (CI; about 1.5 CPU-minutes on a 2-core CPU)")
+    parser.add_argument("--objects", nargs="+", metavar="NAME", default=None,
+                        help="built-in objects (default: box_lid scissors; --quick: box_lid)")
+    parser.add_argument("--frames", type=int, default=None,
+                        help="frames per object (default 512; --quick: 96)")
+    parser.add_argument("--out", default="bench_out",
+                        help="output directory for bench.json, table.txt, speed_vs_error.png")
+    parser.add_argument("--backends", nargs="+", default=list(DEFAULT_BACKENDS),
+                        choices=DEFAULT_BACKENDS, metavar="BACKEND",
+                        help="backends to run: mjx-gpu mjx-cpu mujoco reference (mjx-gpu is "
+                             "skipped with a note when JAX sees no GPU)")
+    parser.add_argument("--repeats", type=int, default=None,
+                        help="timed runs per mjx point after the compile run; the median is "
+                             "reported (default 3; --quick: 1)")
+    parser.add_argument("--batches", type=int, nargs="+", default=None, metavar="B",
+                        help="mjx batch sizes in frames, the first is the default setting "
+                             "(default: 1024 256 4096 on GPU, 64 on CPU; --quick: 32)")
+    parser.add_argument("--hand-verts", type=int, default=None,
+                        help="vertices per hand: 634 (built-in, default) or more, e.g. 778 "
+                             "(MANO-sized, by splitting the longest edges)")
+    parser.add_argument("--object-verts", type=int, default=None,
+                        help="midpoint-subdivide each object to about this many vertices "
+                             "(e.g. 8000; default: as built in)")
+    parser.add_argument("--axes", default=None, metavar="LIST",
+                        help="grid axes to vary, comma separated, from refine,cull,"
+                             "num_near_verts,max_pairs,max_hull_verts,coacd_threshold,dtype "
+                             "(default: all; --quick: refine; "
+                             "'none' for the defaults only)")
+    parser.add_argument("--breakdown", action="store_true",
+                        help="also time the stages of the default mjx setting (put_model, "
+                             "compile, kinematics+collision, refinement, reduction, transfer, "
+                             "writing) and device memory per 1000 frames of batch")
+    parser.add_argument("--error-frames", type=int, default=None,
+                        help="reference and C MuJoCo label only the first N frames and errors "
+                             "are measured there, while mjx labels all --frames (for batch "
+                             "sizes beyond what the reference can label in time; default: all)")
+    parser.add_argument("--seed", type=int, default=0, help="frame generator seed")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def run(args) -> int:
+    from egophi.sim import bench
+    from egophi.sim.errors import InputError
+
+    quick = bool(args.quick)
+    axes = None
+    if args.axes is not None:
+        pool = {**bench.FULL_AXES}
+        names = [] if args.axes == "none" else [a.strip() for a in args.axes.split(",") if a]
+        bad = [a for a in names if a not in pool]
+        if bad:
+            raise InputError(f"--axes: unknown {bad} (choose from {', '.join(pool)})")
+        axes = {a: pool[a] for a in names}
+    batches = args.batches
+    if batches is None:
+        batches = [32] if quick else ([1024, 256, 4096] if _has_gpu() else [64])
+    config = bench.BenchConfig(
+        objects=tuple(args.objects or (["box_lid"] if quick else ["box_lid", "scissors"])),
+        frames=int(args.frames or (96 if quick else 512)),
+        backends=tuple(dict.fromkeys(args.backends)), batches=tuple(int(b) for b in batches),
+        repeats=int(args.repeats or (1 if quick else 3)), hand_verts=args.hand_verts,
+        object_verts=args.object_verts, quick=quick,
+        error_frames=args.error_frames, seed=int(args.seed), axes=axes)
+    if config.frames < 1:
+        raise InputError(f"--frames must be >= 1, got {config.frames}")
+    from egophi.sim import bench_report
+
+    def partial(points):  # a killed run still leaves the points measured so far
+        bench_report.write_report(points, args.out, config, {"partial": True}, plot=False)
+
+    points = bench.run_bench(config, progress=not args.no_progress, on_point=partial)
+    extra = {}
+    if args.breakdown:
+        extra["breakdown"] = bench_report.breakdown_all(config, progress=not args.no_progress)
+    extra["summary"] = bench_report.summary(points, extra.get("breakdown"))
+    bench_report.write_report(points, args.out, config, extra)
+    print(bench_report.format_table(points))
+    if extra.get("breakdown"):
+        print(bench_report.format_breakdown(extra["breakdown"]))
+    if extra["summary"]:
+        print(bench_report.format_summary(extra["summary"]))
+    print(f"wrote {args.out}/bench.json, table.txt, speed_vs_error.png")
+    return 0
+
+
+def _has_gpu() -> bool:
+    import jax
+
+    try:
+        return bool(jax.devices("gpu"))
+    except RuntimeError:
+        return False
