@@ -65,25 +65,11 @@ def signed_distance(points: np.ndarray, verts: np.ndarray, faces: np.ndarray,
     points = np.asarray(points, np.float64)
     verts = np.asarray(verts, np.float64)
     faces = np.asarray(faces, np.int64)
-    try:
-        from egophi.sim.contact import reference_query
-    except ImportError:
-        reference_query = None
-    if reference_query is not None:
-        q = reference_query(points, verts, faces, max_dist=max_dist)
-        return SurfaceDistance(dist=np.asarray(q.dist, np.float64), normal=np.asarray(q.normal, np.float64),
-                               triangle=np.asarray(q.face, np.int64), bary=np.asarray(q.bary, np.float64))
-    import trimesh
+    from egophi.sim.contact import reference_query
 
-    mesh = trimesh.Trimesh(verts, faces, process=False)
-    closest, _, tri = trimesh.proximity.closest_point(mesh, points)
-    tri = np.asarray(tri, np.int64)
-    fn = mesh.face_normals[tri]
-    delta = points - closest
-    # Sign from the closest face's normal; exact away from edges, a fair guess at them.
-    dist = np.linalg.norm(delta, axis=-1) * np.where(np.einsum("ij,ij->i", delta, fn) < 0, -1.0, 1.0)
-    bary = trimesh.triangles.points_to_barycentric(mesh.triangles[tri], closest)
-    return SurfaceDistance(dist=dist, normal=fn, triangle=tri, bary=np.asarray(bary, np.float64))
+    q = reference_query(points, verts, faces, max_dist=max_dist)
+    return SurfaceDistance(dist=np.asarray(q.dist, np.float64), normal=np.asarray(q.normal, np.float64),
+                           triangle=np.asarray(q.face, np.int64), bary=np.asarray(q.bary, np.float64))
 
 
 def proximity_frame(

@@ -27,7 +27,6 @@ Batch (the model's input contract; B samples, VL/VR/VO vertices):
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import os
 from collections import OrderedDict
@@ -41,7 +40,6 @@ from torch.utils.data import Dataset, Sampler
 
 from egophi.sim.dataset import SPLITS, DatasetInfo, DatasetLayout, read_dataset_info
 from egophi.sim.errors import InputError
-from egophi.sim.fileio import load_npz
 
 MESHES = ("left", "right", "object")
 HANDS = ("left", "right")
@@ -216,15 +214,10 @@ class DatasetStats:
 
 def read_sequence_arrays(path: Path) -> dict[str, np.ndarray]:
     """The DESIGN.md sequence keys of one sequence file, as numpy arrays."""
-    try:
-        from egophi.sim.sequence import read_sequence
-    except ImportError:  # egophi.sim.sequence not written yet: read the documented keys
-        read_sequence = None
-    if read_sequence is not None:
-        seq = read_sequence(path)
-        raw = {k: getattr(seq, k) for k in _SEQUENCE_KEYS if getattr(seq, k, None) is not None}
-    else:
-        raw = load_npz(path)
+    from egophi.sim.sequence import read_sequence
+
+    seq = read_sequence(path)
+    raw = {k: getattr(seq, k) for k in _SEQUENCE_KEYS if getattr(seq, k, None) is not None}
     missing = [k for k in _SEQUENCE_KEYS[:8] if k not in raw]
     if missing:
         raise InputError(f"sequence file lacks {missing}", path)
@@ -235,61 +228,20 @@ def read_label_arrays(path: Path) -> dict[str, np.ndarray]:
     """The dense DESIGN.md label arrays of one label file."""
     if not path.is_file():
         raise InputError("frames have no labels (label file not found)", path)
-    try:
-        from egophi.sim.labels import read_labels
-    except ImportError:  # egophi.sim.labels not written yet: read the documented keys
-        read_labels = None
-    if read_labels is not None:
-        lab = read_labels(path)
-        raw = {k: getattr(lab, k) for k in _LABEL_KEYS if getattr(lab, k, None) is not None}
-    else:
-        raw = load_npz(path)
+    from egophi.sim.labels import read_labels
+
+    lab = read_labels(path)
+    raw = {k: getattr(lab, k) for k in _LABEL_KEYS if getattr(lab, k, None) is not None}
     missing = [k for k in _LABEL_KEYS if k not in raw]
     if missing:
         raise InputError(f"label file lacks {missing}", path)
     return {k: np.asarray(raw[k]) for k in _LABEL_KEYS}
 
 
-class _TemplateObject:
-    """Minimal ARCTIC-layout template reader, used only until `egophi.sim.objects` exists."""
-
-    def __init__(self, directory: Path):
-        import trimesh
-
-        try:
-            mesh = trimesh.load(directory / "mesh.obj", process=False, force="mesh")
-            parts = np.asarray(json.loads((directory / "parts.json").read_text()), np.int64)
-            meta = json.loads((directory / "object.json").read_text()) if (directory / "object.json").is_file() else {}
-        except (OSError, ValueError) as e:
-            raise InputError(f"unreadable object template ({e})", directory) from None
-        scale = 1e-3 if meta.get("units", "mm") == "mm" else 1.0
-        self.verts = np.asarray(mesh.vertices, np.float64) * scale
-        self.faces = np.asarray(mesh.faces, np.int64)
-        moving = meta.get("moving_part", 0)
-        self.parts = (parts == moving).astype(np.int64)
-        self.axis = np.asarray(meta.get("axis", [0.0, 0.0, -1.0]), np.float64)
-        self.pivot = np.asarray(meta.get("pivot", [0.0, 0.0, 0.0]), np.float64) * scale
-
-    def pose(self, arti, rot, trans):
-        out = []
-        for a, r, t in zip(np.asarray(arti), np.asarray(rot), np.asarray(trans)):
-            v = self.verts.copy()
-            moving = self.parts == 1
-            v[moving] = (axis_angle_matrix(self.axis * a) @ (v[moving] - self.pivot).T).T + self.pivot
-            out.append(v @ axis_angle_matrix(r).T + t)
-        return np.stack(out)
-
-
 def load_object_template(ref: str):
-    """`egophi.sim.objects.load_object(ref)`, or the minimal reader above until it exists."""
-    try:
-        from egophi.sim.objects import load_object
-    except ImportError:
-        path = Path(ref)
-        if not path.is_dir():
-            raise InputError("object is neither a template directory nor available as a built-in "
-                             "(egophi.sim.objects missing)", ref) from None
-        return _TemplateObject(path)
+    """The object template named by `ref` (`egophi.sim.objects.load_object`)."""
+    from egophi.sim.objects import load_object
+
     return load_object(ref)
 
 

@@ -81,12 +81,7 @@ def test_mpv_per_iteration():
     assert mpv_mm(it0, gt) == pytest.approx([5.0, 5.0])
 
 
-@pytest.mark.parametrize("exact", [True, False], ids=["reference_query", "trimesh_fallback"])
-def test_proximity_baseline_law(exact, monkeypatch):
-    if not exact:
-        import sys
-
-        monkeypatch.setitem(sys.modules, "egophi.sim.contact", None)  # import now fails
+def test_proximity_baseline_law():
     box = trimesh.creation.box(extents=(0.1, 0.1, 0.1))  # faces at +-0.05 m
     hand = trimesh.creation.icosphere(subdivisions=0, radius=0.001)
     params = ProximityParams()
