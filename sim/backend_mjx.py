@@ -10,7 +10,8 @@ Per frame (all inside one `jax.jit(jax.vmap(...))`, no host round trip):
 3. MJX's sphere-mesh depth is not trusted (DESIGN.md pitfalls): its contacts are only the broad
    phase that picks the hand vertices in the zone (at most `max_zone` of them are compacted).
    For each of those, the candidate TRUE object triangles are the one-rings of its `K` nearest
-   template vertices (articulated), and `contact.query_candidates_jax` computes the exact signed
+   template vertices (articulated; found exactly through a per-part grid built on the host,
+   `knn_grid`, instead of a dense distance matrix per frame), and `contact.query_candidates_jax` computes the exact signed
    distance against them. (The scene's per-piece triangle lists are not used: a big convex
    piece holds thousands of triangles, i.e. thousands of exact tests per vertex, while the
    vertex one-rings bound the work at K x valence triangles; `tests/sim/test_backends.py`
@@ -27,6 +28,7 @@ distances); candidate selection and masks are discrete and carry no gradient.
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import dataclasses
 import functools
@@ -113,11 +115,14 @@ class SceneArrays:
       kept_left:          (NL,) int32     left-hand vertex of each left slot.
       kept_right:         (NR,) int32     right-hand vertex of each right slot.
       hand_ring:          (N, R) int32    hand triangles around each slot's vertex (-1 pad).
+      grids:              tuple[PartGrid] candidate-vertex grid per rigid part (`knn_grid`).
       meshes:             StaticMeshes    numpy connectivity (static).
       num_left_verts:     int             V_L of the sequence (static).
       num_right_verts:    int             V_R (static).
       num_near_verts:     int             K, nearest object vertices per hand vertex (static).
       has_hand_faces:     bool            hand faces given (object proximity test on) (static).
+      grid_moving:        tuple[bool]     per grid: part hangs on the hinge (static).
+      knn:                str             "grid" (default) or "dense" K-nearest search (static).
     """
 
     mjx_model: object
@@ -140,11 +145,14 @@ class SceneArrays:
     kept_left: jax.Array
     kept_right: jax.Array
     hand_ring: jax.Array
+    grids: tuple = ()
     meshes: StaticMeshes = _static(default=None)
     num_left_verts: int = _static(default=0)
     num_right_verts: int = _static(default=0)
     num_near_verts: int = _static(default=8)
     has_hand_faces: bool = _static(default=True)
+    grid_moving: tuple = _static(default=())
+    knn: str = _static(default="grid")
 
     @property
     def num_slots(self) -> int:
@@ -198,7 +206,8 @@ def _ring_table(faces: np.ndarray, verts: np.ndarray, num_verts: int) -> np.ndar
 
 
 def make_scene_arrays(scene, left_faces=None, right_faces=None, num_left_verts=None,
-                      num_right_verts=None, num_near_verts: int = 8, device=None) -> SceneArrays:
+                      num_right_verts=None, num_near_verts: int = 8, device=None,
+                      knn: str = "grid") -> SceneArrays:
     """Put a scene (and the sequence's hand topology) on the device.
 
     Args:
@@ -207,6 +216,7 @@ def make_scene_arrays(scene, left_faces=None, right_faces=None, num_left_verts=N
       num_left_verts, num_right_verts: V of each hand in the sequence (default: the scene's).
       num_near_verts: K, nearest object vertices whose one-rings are the exact candidates.
       device: a `jax.Device` (default: JAX's default device).
+      knn: "grid" (per-part candidate grids, default) or "dense" (full distance matrix).
 
     Returns:
       `SceneArrays` on `device`.
@@ -252,6 +262,21 @@ def make_scene_arrays(scene, left_faces=None, right_faces=None, num_left_verts=N
     to = functools.partial(jax.device_put, device=device)
     f32 = lambda a: to(jnp.asarray(np.asarray(a, np.float32)))  # noqa: E731
     i32 = lambda a: to(jnp.asarray(np.asarray(a, np.int32)))  # noqa: E731
+    K = int(max(1, min(num_near_verts, len(obj.verts))))
+    grids, moving_flags = (), ()
+    if knn == "grid":
+        from egophi.sim.knn_grid import PartGrid, build_object_grids
+
+        radius = 2.0 * float(getattr(scene, "sphere_radius", 0.0) or 0.02)
+        g_np, flags, stats = build_object_grids(obj, K, radius)
+        for st in stats:
+            log.info("knn grid: cell %.4f m, %d cells, list %d (mean %.1f), overflow %d",
+                     st.cell, st.num_cells, st.list_len, st.mean_len, st.overflow_cells)
+        grids = tuple(PartGrid(lo=f32(g["lo"]), inv_cell=f32(g["inv_cell"]),
+                               shape=i32(g["shape"]), cells=i32(g["cells"])) for g in g_np)
+        moving_flags = tuple(bool(f) for f in flags)
+    elif knn != "dense":
+        raise ValueError(f"knn must be 'grid' or 'dense', got {knn!r}")
     return SceneArrays(
         mjx_model=to(m), mjx_data=to(d), qpos0=f32(q0), qpos_arti=f32(dq),
         mocap_of_slot=i32(np.concatenate([mocap["left"], mocap["right"]])),
@@ -262,11 +287,11 @@ def make_scene_arrays(scene, left_faces=None, right_faces=None, num_left_verts=N
         axis=f32(obj.axis), pivot=f32(obj.pivot),
         pseudo_face=f32(pseudo.face), pseudo_edge=f32(pseudo.edge), pseudo_vert=f32(pseudo.vert),
         kept_left=i32(kept["left"]), kept_right=i32(kept["right"]),
-        hand_ring=i32(ring),
+        hand_ring=i32(ring), grids=grids, grid_moving=moving_flags, knn=knn,
         meshes=StaticMeshes(faces, hand_faces, nv["left"] + nv["right"],
                             rigid_parts=not np.any(obj.spanning_faces)),
         num_left_verts=int(nv["left"]), num_right_verts=int(nv["right"]),
-        num_near_verts=int(max(1, min(num_near_verts, len(obj.verts)))),
+        num_near_verts=K,
         has_hand_faces=bool(has_faces),
     )
 
@@ -355,8 +380,8 @@ def frame_labels(sa: SceneArrays, left_verts, right_verts, left_valid, right_val
     idx_c = jnp.minimum(idx, N - 1)
     verts_t, pseudo_t = _pose_template(sa, arti)
     p_zone = pts[idx_c]  # (M,3)
-    near_v = _nearest_vertices(jax.lax.stop_gradient(p_zone), jax.lax.stop_gradient(verts_t),
-                               sa.num_near_verts)  # (M,K)
+    near_v = _nearest_object_vertices(sa, jax.lax.stop_gradient(p_zone),
+                                      jax.lax.stop_gradient(verts_t), arti)  # (M,K)
     tri = sa.vert_faces[near_v].reshape(M, -1)  # (M,K*R)
     tri = jnp.where(row_ok[:, None], tri, -1)
     q = _contact.query_candidates_jax(p_zone, verts_t, sa.object_faces, tri, pseudo_t)
@@ -421,6 +446,21 @@ def _nearest_vertices(points, verts, k: int):
     d2 = (jnp.sum(points * points, -1)[:, None] - 2.0 * points @ verts.T
           + jnp.sum(verts * verts, -1)[None, :])
     return jax.lax.top_k(-d2, k)[1]
+
+
+def _nearest_object_vertices(sa: SceneArrays, points, verts_t, arti):
+    """(M,K) nearest posed object vertices: through the part grids, or dense without them."""
+    if sa.knn != "grid" or not sa.grids:
+        return _nearest_vertices(points, verts_t, sa.num_near_verts)
+    from egophi.sim.knn_grid import grid_nearest_jax
+
+    Ra = _hinge_rotation(sa.axis, jax.lax.stop_gradient(arti))
+
+    def to_template(p):  # inverse of the hinge: (p - pivot) Ra + pivot, row vectors
+        return (p - sa.pivot) @ Ra + sa.pivot
+
+    frames = [to_template if m else (lambda p: p) for m in sa.grid_moving]
+    return grid_nearest_jax(points, verts_t, sa.grids, frames, sa.num_near_verts)
 
 
 def _near_hand(sa, hand_all, verts_t, idx_c, near_v, row_zone, tau):
@@ -590,6 +630,27 @@ def batch_from_memory(sa, device, args_fn, max_zone, num_frames: int) -> int:
 
 SMALL_ZONE = 1024  # kept vertices up to which all are refined (no compaction)
 _SCENE_CACHE: dict = {}
+_ZONE_SEEN: dict = {}  # id(scene arrays) -> (scene arrays, grown max_zone)
+
+
+def remembered_max_zone(sa: SceneArrays) -> int:
+    """`max_zone` a sequence on these scene arrays starts with: the last grown one, else the rule.
+
+    Refine every kept vertex when there are few (never overflows); else a quarter of them,
+    grown (by doubling) on overflow and remembered per scene arrays, so later calls neither
+    recompile nor rerun their first batch.
+    """
+    hit = _ZONE_SEEN.get(id(sa))
+    if hit is not None and hit[0] is sa:
+        return hit[1]
+    N = sa.num_slots
+    return N if N <= SMALL_ZONE else int(2 ** math.ceil(math.log2(max(1, N // 4))))
+
+
+def _remember_max_zone(sa: SceneArrays, max_zone: int) -> None:
+    if len(_ZONE_SEEN) >= 8 and id(sa) not in _ZONE_SEEN:
+        _ZONE_SEEN.pop(next(iter(_ZONE_SEEN)))
+    _ZONE_SEEN[id(sa)] = (sa, int(max_zone))
 
 
 def cached_scene_arrays(scene, left_faces, right_faces, num_left_verts, num_right_verts,
@@ -662,10 +723,7 @@ def label_sequence(seq, scene, params, batch=None, device=None, progress=True, n
     out["object_contact"] = np.zeros((F, V_O), bool)
     if sa.num_slots == 0:  # every vertex culled: nothing can touch
         return out, {"device": dev.platform, "kept_vertices": 0, "timing": {}}
-    # Refine every kept vertex when there are few (no recompile on overflow); compact to a
-    # quarter of them otherwise and grow on overflow (one recompile per doubling).
-    N = sa.num_slots
-    max_zone = N if N <= SMALL_ZONE else int(2 ** math.ceil(math.log2(max(1, N // 4))))
+    max_zone = remembered_max_zone(sa)
     t_choose = 0.0
     if batch is None:
         tb = time.perf_counter()
@@ -676,24 +734,43 @@ def label_sequence(seq, scene, params, batch=None, device=None, progress=True, n
     t_compile, reruns, max_seen = 0.0, 0, 0
     bar = tqdm(total=F, unit="frame", disable=not progress, desc="label mjx")
     t_start = time.perf_counter()
-    for lo in range(0, F, batch):
+
+    def dispatch(lo, zone):
+        """Start batch `lo` on the device (asynchronous): (lo, hi, max_zone used, outputs)."""
         hi = min(F, lo + batch)
         a = jax.device_put(args(lo, hi, batch), dev)
-        while True:
-            tc = time.perf_counter()
-            res = compiled_labeller(sa, a, max_zone, dev)(sa, *a)
-            res = jax.device_get(res)
-            if lo == 0 and not t_compile:
-                t_compile = time.perf_counter() - tc
-            seen = int(np.max(res["num_zone"][:hi - lo], initial=0))
-            max_seen = max(max_seen, seen)
-            if not np.any(res["overflow"][:hi - lo]):
-                break
-            max_zone = int(min(sa.num_slots, 2 ** math.ceil(math.log2(seen))))
+        return lo, hi, zone, compiled_labeller(sa, a, zone, dev)(sa, *a)
+
+    # One batch in flight while the previous one is fetched (JAX dispatch is asynchronous):
+    # the host copy and scatter of batch i overlap the device work of batch i+1.
+    todo = collections.deque(range(0, F, batch))
+    inflight: collections.deque = collections.deque()
+
+    def fill():
+        while todo and len(inflight) < 1:
+            inflight.append(dispatch(todo.popleft(), max_zone))
+
+    tc = time.perf_counter()
+    fill()
+    while inflight:
+        lo, hi, zone, res = inflight.popleft()
+        fill()
+        res = jax.device_get(res)
+        if lo == 0 and not t_compile:
+            t_compile = time.perf_counter() - tc
+        seen = int(np.max(res["num_zone"][:hi - lo], initial=0))
+        max_seen = max(max_seen, seen)
+        if np.any(res["overflow"][:hi - lo]):
+            # grow and remember; rerun this batch first (one in flight reruns if it overflows)
+            max_zone = max(max_zone, int(min(sa.num_slots, 2 ** math.ceil(math.log2(seen)))))
+            _remember_max_zone(sa, max_zone)
             reruns += 1
+            inflight.appendleft(dispatch(lo, max_zone))
+            continue
         for key in out:
             out[key][lo:hi] = res[key][:hi - lo]
         bar.update(hi - lo)
+    _remember_max_zone(sa, max_zone)
     bar.close()
     for s in SIDES:
         if nv[s]:

@@ -452,3 +452,122 @@ def test_degenerate_triangles_in_the_mesh_mjx(degenerate_case):
     ref = compute_labels(seq, None, backend="reference", progress=False)
     lab = compute_labels(seq, scene, backend="mjx", batch=1, device="cpu", progress=False)
     _check_degenerate(lab, ref, num_points, n)
+
+
+# --- candidate grid of the MJX refinement (knn_grid) ------------------------------------------
+
+GRID_RADIUS = 0.041  # m, what make_scene_arrays uses: twice a 20.5 mm sphere radius
+
+
+def _grid_and_brute(name, rng, n=3000):
+    """Grid K-nearest vs brute force on points within GRID_RADIUS of the articulated surface.
+
+    Returns (grid distances (n,K), brute distances (n,K), in-overflow-cell mask (n,)).
+    """
+    import jax.numpy as jnp
+
+    from egophi.sim.knn_grid import PartGrid, build_object_grids, grid_nearest_jax
+    from egophi.sim.rotation import axis_angle_to_matrix
+
+    obj = load_object(name)
+    K = 8
+    g_np, flags, stats = build_object_grids(obj, K, GRID_RADIUS)
+    verts = np.asarray(obj.verts, np.float64)
+    moving = np.asarray(obj.parts) == 1
+    arti = float(rng.uniform(-0.8, 0.8)) if moving.any() else 0.0
+    Ra = axis_angle_to_matrix(np.asarray(obj.axis, np.float64) * arti)
+    pivot = np.asarray(obj.pivot, np.float64)
+    posed = np.where(moving[:, None], (verts - pivot) @ Ra.T + pivot, verts)
+    faces = np.asarray(obj.faces, np.int64)
+    pseudo = mesh_pseudonormals(posed, faces)
+    t = rng.integers(len(faces), size=n)
+    surf = np.einsum("ni,nij->nj", rng.dirichlet(np.ones(3), size=n), posed[faces[t]])
+    pts = surf + pseudo.face[t] * rng.uniform(-GRID_RADIUS, GRID_RADIUS, (n, 1))
+    pts[: n // 10] = posed[rng.integers(len(posed), size=n // 10)]  # exact vertices (ties)
+    grids = [PartGrid(lo=jnp.asarray(g["lo"]), inv_cell=jnp.asarray(g["inv_cell"]),
+                      shape=jnp.asarray(g["shape"]), cells=jnp.asarray(g["cells"])) for g in g_np]
+    Ra_j = jnp.asarray(Ra, jnp.float32)
+    piv = jnp.asarray(pivot, jnp.float32)
+    frames = [(lambda p: (p - piv) @ Ra_j + piv) if m else (lambda p: p) for m in flags]
+    ids = np.asarray(grid_nearest_jax(jnp.asarray(pts, jnp.float32),
+                                      jnp.asarray(posed, jnp.float32), grids, frames, K))
+    d_grid = np.sort(np.linalg.norm(posed[ids] - pts[:, None], axis=-1), 1)
+    d_all = np.linalg.norm(posed[None] - pts[:, None], axis=-1)
+    d_brute = np.sort(np.partition(d_all, K - 1, axis=1)[:, :K], 1)
+    # points of overflowing cells (reported by the builder; the grid may be approximate there)
+    in_over = np.zeros(n, bool)
+    for g, m, st in zip(g_np, flags, stats):
+        if not st.overflow_cells:
+            continue
+        q = (pts - pivot) @ Ra + pivot if m else pts
+        c = np.floor((q - g["lo"]) * g["inv_cell"]).astype(int)
+        inside = np.all((c >= 0) & (c < g["shape"]), 1)
+        c = np.clip(c, 0, g["shape"] - 1)
+        flat = (c[:, 0] * g["shape"][1] + c[:, 1]) * g["shape"][2] + c[:, 2]
+        full = g["cells"][flat, -1] >= 0  # a full list: possibly truncated
+        in_over |= inside & full
+    return d_grid, d_brute, in_over, stats
+
+
+GRID_FAST = ("box_lid", "notebook")  # the other built-ins (seconds of grid build each): slow
+
+
+@pytest.mark.parametrize("name", [pytest.param(n, marks=() if n in GRID_FAST else pytest.mark.slow)
+                                  for n in list_builtin_objects()])
+def test_grid_nearest_vertices_match_brute_force(name):
+    """Exact wherever the builder reports no truncation; near-ties only in truncated cells."""
+    rng = np.random.default_rng(7)
+    d_grid, d_brute, in_over, stats = _grid_and_brute(name, rng)
+    ok = ~in_over
+    assert ok.mean() > 0.9
+    # float32 posing: distances agree to ~1e-7 m where the grid is exact
+    np.testing.assert_allclose(d_grid[ok], d_brute[ok], atol=2e-6)
+    # never closer than the truth (grid answers are real vertices)
+    assert np.all(d_grid >= d_brute - 2e-6)
+    for st in stats:
+        assert st.list_len <= 128
+
+
+def test_grid_overflow_is_reported_and_bounded():
+    """box_lid (the benchmark object) builds without truncated cells; lists stay short."""
+    from egophi.sim.knn_grid import build_object_grids
+
+    _, _, stats = build_object_grids(load_object("box_lid"), 8, GRID_RADIUS)
+    assert all(st.overflow_cells == 0 for st in stats)
+    assert all(st.mean_len < 64 for st in stats)
+
+
+def test_pipelined_batches_and_remembered_zone(tmp_path_factory):
+    """Batches of 3 (one in flight while the last is fetched, last one padded) give the labels
+    of one 8-frame call; a second call on the same scene starts at the grown max_zone."""
+    from egophi.sim import backend_mjx as bm
+
+    root = tmp_path_factory.getbasetemp()
+    one = labels_for("box_lid", "mjx", root)
+    seq = contact_rich_sequence("box_lid")
+    scene = scene_for("box_lid", seq, root)
+    kw = dict(batch=3, device="cpu", progress=False)
+    out, meta = bm.label_sequence(seq, scene, PARAMS, **kw)
+    for s in ("left", "right"):
+        np.testing.assert_array_equal(out[f"{s}_contact"], one.hand(s)[1])
+        np.testing.assert_allclose(out[f"{s}_dist"], one.hand(s)[2], atol=1e-7)
+    np.testing.assert_allclose(out["object_force"], one.object_force, atol=1e-4)
+    out2, meta2 = bm.label_sequence(seq, scene, PARAMS, **kw)
+    assert meta2["zone_reruns"] == 0
+    assert meta2["max_zone"] == meta["max_zone"] >= meta["max_zone_vertices"]
+    np.testing.assert_array_equal(out2["object_contact"], out["object_contact"])
+
+
+def test_remembered_max_zone_rule():
+    from egophi.sim import backend_mjx as bm
+
+    class FakeArrays:  # only what the rule reads
+        def __init__(self, n):
+            self.num_slots = n
+
+    small, big = FakeArrays(bm.SMALL_ZONE), FakeArrays(1556)
+    assert bm.remembered_max_zone(small) == bm.SMALL_ZONE
+    assert bm.remembered_max_zone(big) == 512
+    bm._remember_max_zone(big, 1024)
+    assert bm.remembered_max_zone(big) == 1024
+    assert bm.remembered_max_zone(FakeArrays(1556)) == 512  # per scene arrays object
