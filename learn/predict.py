@@ -29,7 +29,6 @@ Each prediction is written as `NAME.npz` with the keys below and a picture `NAME
 
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 
@@ -53,20 +52,13 @@ from egophi.learn.data import (
     to_device,
 )
 from egophi.sim.errors import InputError
-from egophi.sim.fileio import atomic_path, load_npz, save_npz
+from egophi.sim.fileio import atomic_path, load_json, load_npz, save_npz
 
 
 def read_intrinsics(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
     """(K (3,3), image_size (2,) W, H) of a K.json; `InputError` naming the file otherwise."""
     path = Path(path)
-    if not path.is_file():
-        raise InputError("intrinsics file not found", path)
-    try:
-        raw = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as e:
-        raise InputError(f"unreadable JSON ({e})", path) from None
-    if not isinstance(raw, dict):
-        raise InputError("expected a JSON object with keys K and image_size", path)
+    raw = load_json(path, missing="intrinsics file not found")
     missing = [k for k in ("K", "image_size") if k not in raw]
     if missing:
         raise InputError(f"missing key(s) {missing}", path)

@@ -54,6 +54,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from egophi.sim.errors import InputError
+from egophi.sim.fileio import load_json
 
 if TYPE_CHECKING:
     from egophi.sim.sequence import Sequence
@@ -384,14 +385,7 @@ def read_misc(root: Path) -> dict[str, dict]:
       InputError: missing or malformed file.
     """
     path = root / "meta" / "misc.json"
-    if not path.is_file():
-        raise InputError("file not found (ARCTIC meta, needed for ioi_offset)", path)
-    try:
-        raw = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as e:
-        raise InputError(f"unreadable JSON ({e})", path) from None
-    if not isinstance(raw, dict):
-        raise InputError("expected a JSON object keyed by subject", path)
+    raw = load_json(path, missing="file not found (ARCTIC meta, needed for ioi_offset)")
     out = {}
     for sid, entry in raw.items():
         if not isinstance(entry, dict) or "ioi_offset" not in entry:

@@ -14,13 +14,12 @@ DATASET/
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from egophi.sim.errors import InputError
-from egophi.sim.fileio import save_json
+from egophi.sim.fileio import load_json, save_json
 
 SCHEMA = "egophi-dataset/1"
 SPLITS = ("train", "val", "test", "ood")
@@ -110,12 +109,9 @@ def read_dataset_info(root: str | os.PathLike) -> DatasetInfo:
     path = DatasetLayout(root).info_path
     if not path.is_file():
         raise InputError("not a dataset directory (no dataset.json)", Path(root))
-    try:
-        raw = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as e:
-        raise InputError(f"unreadable JSON ({e})", path) from None
-    if not isinstance(raw, dict) or raw.get("schema") != SCHEMA:
-        raise InputError(f"schema is {raw.get('schema') if isinstance(raw, dict) else None!r}, expected {SCHEMA!r}", path)
+    raw = load_json(path)
+    if raw.get("schema") != SCHEMA:
+        raise InputError(f"schema is {raw.get('schema')!r}, expected {SCHEMA!r}", path)
     names = {f.name for f in dataclasses.fields(DatasetInfo)}
     missing = [k for k in ("name", "source", "objects", "splits") if k not in raw]
     if missing:

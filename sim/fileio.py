@@ -99,3 +99,25 @@ def load_npz(path: str | os.PathLike) -> dict[str, np.ndarray]:
             return {k: z[k] for k in z.files}
     except Exception as e:  # zipfile.BadZipFile, EOFError, ValueError, OSError ...
         raise InputError(f"not a readable .npz file ({type(e).__name__}: {e})", path) from None
+
+
+def load_json(path: str | os.PathLike, expect: type | None = dict, missing: str = "file not found"):
+    """Read a JSON file, turning a missing or unreadable file into `InputError` naming it.
+
+    Args:
+      path: the file.
+      expect: the type the top-level value must have (None: any).
+      missing: the message for a file that does not exist.
+    """
+    from egophi.sim.errors import InputError
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(missing, path)
+    try:
+        raw = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise InputError(f"unreadable JSON ({e})", path) from None
+    if expect is not None and not isinstance(raw, expect):
+        raise InputError(f"expected a JSON {expect.__name__}, got {type(raw).__name__}", path)
+    return raw
