@@ -102,7 +102,7 @@ def stage_breakdown(frames, setting, params, device, batch: int, tmp: Path) -> d
         row_ok = idx < N
         p = pts[jnp.minimum(idx, N - 1)]
         verts_t, pseudo_t = backend_mjx._pose_template(sa, arti)
-        near = backend_mjx._nearest_vertices(p, verts_t, sa.num_near_verts)
+        near = backend_mjx._nearest_object_vertices(sa, p, verts_t, arti)  # as the labeller
         tri = jnp.where(row_ok[:, None], sa.vert_faces[near].reshape(max_zone, -1), -1)
         q = query_candidates_jax(p, verts_t, sa.object_faces, tri, pseudo_t)
         return q.dist, q.face
