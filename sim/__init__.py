@@ -57,6 +57,7 @@ _EXPORTS: dict[str, str] = {
     "Scene": "scene",
     "build_scene": "scene",
     "load_scene": "scene",
+    "load_or_build_scene": "scene",
     "ConvexPiece": "decompose",
     "DecompositionSettings": "decompose",
     "DecompositionQuality": "decompose",

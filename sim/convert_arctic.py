@@ -548,20 +548,13 @@ def _scene_for(layout, obj_dir: Path, hands_spec: str, cache: dict):
     """One scene per object, built once under `.scenes/` and reused by every sequence."""
     key = str(obj_dir)
     if key not in cache:
-        from egophi.sim.scene import build_scene, load_scene
+        from egophi.sim.scene import load_or_build_scene
 
-        path = layout.root / ".scenes" / obj_dir.name
-        scene = None
-        if path.is_dir():
-            try:
-                scene = load_scene(path)
-            except InputError:
-                scene = None
-        if scene is None:
-            # ARCTIC meshes need not be closed (egophi.sim.objects); one scene serves all
-            # sequences, so no per-sequence culling.
-            scene = build_scene(str(obj_dir), path, hands=hands_spec, cull=False,
-                                require_closed=False, progress=False)
+        # ARCTIC meshes need not be closed (egophi.sim.objects); one scene serves all
+        # sequences, so no per-sequence culling.
+        scene = load_or_build_scene(str(obj_dir), layout.root / ".scenes" / obj_dir.name,
+                                    hands=hands_spec, cull=False, require_closed=False,
+                                    progress=False)
         cache[key] = scene
     return cache[key]
 

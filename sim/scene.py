@@ -784,6 +784,16 @@ def load_scene(path: str | os.PathLike, load_object: bool = True) -> Scene:
     return _scene_from_dir(root, manifest, obj=_reload_object(manifest) if load_object else None)
 
 
+def load_or_build_scene(object, path: str | os.PathLike, **build_kwargs) -> Scene:
+    """The scene in `path` if it loads, else `build_scene(object, path, **build_kwargs)`."""
+    if Path(path).is_dir():
+        try:
+            return load_scene(path)
+        except InputError:
+            pass  # stale or broken: rebuild it
+    return build_scene(object, path, **build_kwargs)
+
+
 def _reload_object(manifest: dict):
     """The scene's object again, if its source is still there and unchanged (else None)."""
     source = manifest.get("object_source") or manifest.get("object_name")

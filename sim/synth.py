@@ -547,18 +547,10 @@ def _scene_for(root, obj_name: str, hands_spec: str, cache: dict):
         return cache[obj_name]
     from pathlib import Path
 
-    from egophi.sim.errors import InputError
-    from egophi.sim.scene import build_scene, load_scene
+    from egophi.sim.scene import load_or_build_scene
 
-    path = Path(root) / ".scenes" / Path(obj_name).name
-    scene = None
-    if path.is_dir():
-        try:
-            scene = load_scene(path)
-        except InputError:
-            scene = None
-    if scene is None:
-        scene = build_scene(obj_name, path, hands=hands_spec, progress=False)
+    scene = load_or_build_scene(obj_name, Path(root) / ".scenes" / Path(obj_name).name,
+                                hands=hands_spec, progress=False)
     cache[obj_name] = scene
     return scene
 
