@@ -7,6 +7,10 @@ import pytest
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 
+# Import torch's compiler stack (and with it Triton's LLVM) before any test renders with
+# MuJoCo through Mesa's EGL: loading Triton after Mesa's llvmpipe segfaults in one process.
+import torch._dynamo  # noqa: E402,F401
+
 
 def pytest_addoption(parser):
     parser.addoption("--runslow", action="store_true", default=False, help="run slow tests")
