@@ -1,0 +1,146 @@
+#!/usr/bin/env bash
+# Every GPU figure of BENCHMARKS.md and RESULTS.md in one run on one H100/H200 (<= 9 minutes).
+#
+# Phases (PHASES, in this order; each under its own timeout, outputs packed as soon as they exist):
+#   label  `egophi-sim bench` of mjx-gpu against C MuJoCo (one thread) and the exact float64
+#          reference: box_lid and a ~8000-vertex object, two 778-vertex hands, batch sweep,
+#          stage breakdown, device memory per 1000 frames, build + put_model + compile seconds
+#   learn  `egophi-learn bench`: paper config in bf16, batch 8 and 32, 1000/4000-vertex objects,
+#          against the per-sample baseline (samples/s, MFU, peak memory, predict latency)
+#   train  synth a dataset on the machine's cores, fit the paper config for TRAIN_S seconds,
+#          evaluate on test and OOD beside both baselines, plot the loss curves
+#
+# On the bare device machine (no network), from the repository root, with the wheels of
+# mujoco-core, mujoco-mjx, trimesh, rtree and coacd carried in .whl/:
+#   OUT=/some/dir bash scripts/gpu_all.sh
+# CPU dry run with tiny sizes (what the dev box runs before a GPU call):
+#   DRY=1 OUT=/tmp/gpu_dry bash scripts/gpu_all.sh
+# Writes $OUT/summary.txt (the compact table), $OUT/gpu_all.tgz (every JSON, table, PNG and log,
+# repacked after each phase) and the main PNGs beside them.
+set -uo pipefail
+REPO="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd "$REPO"
+OUT="${OUT:-$REPO/gpu_out}"
+WORK="${WORK:-/tmp/gpu_all}"
+PHASES="${PHASES:-label learn train}"
+DRY="${DRY:-0}"
+mkdir -p "$OUT" "$WORK"
+t_start=$(date +%s)
+
+if [ -d .whl ] && ls .whl/*.whl >/dev/null 2>&1; then
+  # shellcheck disable=SC1091
+  . scripts/device_setup.sh || exit 1
+fi
+export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false TF_CPP_MIN_LOG_LEVEL=2
+PY="${PYTHON:-python3}"
+
+if [ "$DRY" = 1 ]; then  # tiny sizes: checks the plumbing on a CPU in a few minutes
+  : "${LABEL_FRAMES:=16}" "${LABEL_ERR:=8}" "${LABEL_ERR_8K:=8}" "${LABEL_BATCHES:=8 16}" "${LABEL_8K_BATCHES:=8}"
+  : "${LABEL_BACKENDS:=mjx-cpu mujoco reference}" "${LEARN_CONFIG:=tiny}" "${LEARN_BATCH:=2}"
+  : "${LEARN_VERTS:=300}" "${LEARN_DEVICE:=cpu}" "${TRAIN_CONFIG:=tiny}" "${TRAIN_SEQS:=2}"
+  : "${TRAIN_FRAMES:=4}" "${TRAIN_S:=30}" "${TRAIN_DEVICE:=cpu}" "${TRAIN_BATCH:=2}"
+  : "${TRAIN_OBJECTS:=cube box_lid scissors}" "${TRAIN_OOD:=scissors}" "${SYNTH_WORKERS:=2}"
+  : "${TRAIN_IMAGE:=64}" "${HAND_VERTS:=634}" "${OBJECT_8K:=2000}"
+fi
+LABEL_FRAMES="${LABEL_FRAMES:-16384}"; LABEL_ERR="${LABEL_ERR:-256}"; LABEL_ERR_8K="${LABEL_ERR_8K:-128}"
+LABEL_BATCHES="${LABEL_BATCHES:-4096 256 1024 8192 16384}"; LABEL_8K_BATCHES="${LABEL_8K_BATCHES:-1024 256 4096}"
+LABEL_BACKENDS="${LABEL_BACKENDS:-mjx-gpu mujoco reference}"; HAND_VERTS="${HAND_VERTS:-778}"
+OBJECT_8K="${OBJECT_8K:-8000}"; LEARN_CONFIG="${LEARN_CONFIG:-paper}"; LEARN_BATCH="${LEARN_BATCH:-8 32}"
+LEARN_VERTS="${LEARN_VERTS:-1000 4000}"; LEARN_DEVICE="${LEARN_DEVICE:-cuda}"
+TRAIN_CONFIG="${TRAIN_CONFIG:-paper}"; TRAIN_SEQS="${TRAIN_SEQS:-12}"; TRAIN_FRAMES="${TRAIN_FRAMES:-64}"
+TRAIN_S="${TRAIN_S:-200}"; TRAIN_DEVICE="${TRAIN_DEVICE:-cuda}"; TRAIN_BATCH="${TRAIN_BATCH:-32}"
+TRAIN_OBJECTS="${TRAIN_OBJECTS:-}"; TRAIN_OOD="${TRAIN_OOD:-scissors waffle_iron}"
+SYNTH_WORKERS="${SYNTH_WORKERS:-15}"; TRAIN_IMAGE="${TRAIN_IMAGE:-224}"
+T_LABEL="${T_LABEL:-210}"; T_LABEL_8K="${T_LABEL_8K:-110}"; T_LEARN="${T_LEARN:-130}"
+T_SYNTH="${T_SYNTH:-150}"; T_EVAL="${T_EVAL:-60}"
+
+SUMMARY="$WORK/summary.txt"
+: >"$SUMMARY"
+note() { echo "$*" | tee -a "$SUMMARY"; }
+pack() {  # everything so far into one archive (atomic), the summary and main pictures beside it
+  tar czf "$OUT/.gpu_all.tgz.tmp" -C "$WORK" . 2>/dev/null && mv "$OUT/.gpu_all.tgz.tmp" "$OUT/gpu_all.tgz"
+  cp "$SUMMARY" "$OUT/summary.txt"
+  for f in "$WORK"/label/box_lid/speed_vs_error.png "$WORK"/train/curves.png; do
+    [ -f "$f" ] && cp "$f" "$OUT/$(basename "$(dirname "$f")")_$(basename "$f")"
+  done
+  true
+}
+limited() {  # $1 = seconds, rest = command; notes a timeout or failure instead of stopping
+  local s="$1"; shift
+  timeout --kill-after=10 "$s" "$@"; local rc=$?
+  [ "$rc" -eq 0 ] || note "!!! exit $rc (124 = timeout after ${s}s): $*"
+  return 0
+}
+quiet() { grep -v -e "import warp" -e "import mujoco_warp" -e "Using JAX default device" -e libtpu; }
+
+note "# gpu_all.sh, $(date -u +%FT%TZ), host $(hostname), DRY=$DRY"
+command -v nvidia-smi >/dev/null && note "$(nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader)"
+"$PY" - <<'EOF' 2>&1 | tee -a "$SUMMARY"
+import importlib.metadata as md
+import jax
+print("jax", jax.__version__, "devices", jax.devices())
+for p in ("mujoco-core", "mujoco", "mujoco-mjx", "numpy", "trimesh", "rtree", "coacd", "torch", "timm"):
+    try:
+        print(" ", p, md.version(p))
+    except md.PackageNotFoundError:
+        pass
+EOF
+pack
+
+for phase in $PHASES; do
+  t0=$(date +%s)
+  note ""
+  note "## phase $phase (t = $((t0 - t_start)) s)"
+  case "$phase" in
+  label)
+    for spec in "box_lid|$T_LABEL|$LABEL_BATCHES|$LABEL_ERR|" \
+                "waffle_iron_8k|$T_LABEL_8K|$LABEL_8K_BATCHES|$LABEL_ERR_8K|--object-verts $OBJECT_8K"; do
+      IFS='|' read -r sub lim batches err extra <<<"$spec"
+      obj="${sub%_8k}"
+      # shellcheck disable=SC2086
+      limited "$lim" "$PY" -m egophi.sim.cli bench --no-progress --breakdown --objects "$obj" $extra \
+        --frames "$LABEL_FRAMES" --error-frames "$err" --hand-verts "$HAND_VERTS" --repeats 3 \
+        --batches $batches --axes none --backends $LABEL_BACKENDS --out "$WORK/label/$sub" \
+        2>&1 | quiet | tee "$WORK/label_$sub.log" | tail -n 40
+      [ -f "$WORK/label/$sub/table.txt" ] && { note "### $sub"; cat "$WORK/label/$sub/table.txt" >>"$SUMMARY"; }
+      pack
+    done
+    ;;
+  learn)
+    mkdir -p "$WORK/learn"
+    # shellcheck disable=SC2086
+    limited "$T_LEARN" "$PY" -m egophi.learn.cli bench --config "$LEARN_CONFIG" --device "$LEARN_DEVICE" \
+      --batch $LEARN_BATCH --object-verts $LEARN_VERTS --steps 5 --warmup 2 --predict-steps 10 \
+      --out "$WORK/learn/bench.json" 2>&1 | tee "$WORK/learn.log" | tail -n 30
+    grep -v "^\s*$" "$WORK/learn.log" | tail -n 20 >>"$SUMMARY"
+    ;;
+  train)
+    D="$WORK/train"; mkdir -p "$D"
+    objs=(); [ -n "$TRAIN_OBJECTS" ] && read -r -a objs <<<"$TRAIN_OBJECTS"
+    # shellcheck disable=SC2086
+    limited "$T_SYNTH" "$PY" -m egophi.sim.cli synth ${objs:+--objects "${objs[@]}"} --ood-objects $TRAIN_OOD \
+      --sequences "$TRAIN_SEQS" --frames "$TRAIN_FRAMES" --image-size "$TRAIN_IMAGE" "$TRAIN_IMAGE" \
+      --out /tmp/gpu_all_data --label-backend mujoco --workers "$SYNTH_WORKERS" --no-progress \
+      2>&1 | tail -n 3 | tee -a "$SUMMARY"
+    if [ -f /tmp/gpu_all_data/dataset.json ]; then
+      "$PY" -c "import json;d=json.load(open('/tmp/gpu_all_data/dataset.json'));print('splits (sequences):',{k:len(v) for k,v in d['splits'].items()})" | tee -a "$SUMMARY"
+      limited "$((TRAIN_S + 60))" "$PY" -m egophi.learn.cli fit --data /tmp/gpu_all_data --config "$TRAIN_CONFIG" \
+        --out "$D/run" --epochs 1000 --max-seconds "$TRAIN_S" --batch "$TRAIN_BATCH" --device "$TRAIN_DEVICE" \
+        --workers 8 --seed 0 >"$D/fit.log" 2>&1
+      tail -n 3 "$D/fit.log" | tee -a "$SUMMARY"
+      limited 60 "$PY" -m egophi.learn.cli plot --run "$D/run" --out "$D/curves.png" 2>&1 | tail -n 2
+      for split in test ood; do
+        limited "$T_EVAL" "$PY" -m egophi.learn.cli evaluate --checkpoint "$D/run/checkpoint.pt" \
+          --data /tmp/gpu_all_data --split "$split" --device "$TRAIN_DEVICE" --out "$D/eval_$split.json" \
+          2>&1 | tail -n 12 | tee -a "$SUMMARY"
+      done
+    fi
+    ;;
+  *) note "unknown phase $phase" ;;
+  esac
+  note "phase $phase: $(( $(date +%s) - t0 )) s"
+  pack
+done
+note ""
+note "total: $(( $(date +%s) - t_start )) s"
+pack
