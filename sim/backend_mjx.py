@@ -1,29 +1,23 @@
-"""`mjx` labelling backend: MJX broad phase + exact point-triangle refinement, jitted over frames.
+"""`mjx` labelling backend: exact labels of whole batches of frames in one jitted JAX call.
 
-Per frame (all inside one `jax.jit(jax.vmap(...))`, no host round trip):
+Default path (`candidates="grid"`, `exact_frame`): per frame, inside one
+`jax.jit(jax.vmap(...))` with no host round trip, the per-part triangle grids of `tri_grid`
+decide which hand vertices are in the zone (every vertex within the zone radius of the object
+or inside it, whatever a broad phase would say), give each of them the exact nearest triangle
+of every part, the sign by the object's rule (`mesh_check`: pseudo-normal or winding number),
+the outward normal, the penalty force, Newton's third law on the object and the exact object
+contact mask (`hand_mask`). Rows the grid cannot certify are brute-forced on the device (a
+few per frame) or flagged; flagged frames are recomputed by the float64 reference on the host
+(`backend_mujoco.reference_frames`) and counted in the labels' meta. MJX's collision is not
+needed on this path.
 
-1. Hand vertices are moved into the object frame (`p_obj = R(rot)^T (p - trans)`), so the MJX
-   model only needs the hinge angle; the free root joint stays at the template pose.
-2. `mjx.kinematics` + `mjx.collision` (mirroring C MuJoCo's `mj_kinematics` / `mj_collision`)
-   collide one sphere of radius delta per kept hand vertex with the convex pieces; a contact
-   has `dist = s - delta` (DESIGN.md, "MuJoCo realization").
-3. MJX's sphere-mesh depth is not trusted (DESIGN.md pitfalls): its contacts are only the broad
-   phase that picks the hand vertices in the zone (at most `max_zone` of them are compacted).
-   For each of those, the candidate TRUE object triangles are the one-rings of its `K` nearest
-   template vertices (articulated; found exactly through a per-part grid built on the host,
-   `knn_grid`, instead of a dense distance matrix per frame), and `contact.query_candidates_jax` computes the exact signed
-   distance against them. (The scene's per-piece triangle lists are not used: a big convex
-   piece holds thousands of triangles, i.e. thousands of exact tests per vertex, while the
-   vertex one-rings bound the work at K x valence triangles; `tests/sim/test_backends.py`
-   measures the result against the full-mesh reference.)
-4. `contact.penalty_forces` (force law + tau mask), `contact.spread_reaction` (Newton's third
-   law on the object) and the object contact mask (receives force, or within tau of / inside a
-   hand surface; the proximity test runs only for the K object vertices nearest to each in-zone
-   hand vertex, against the hand triangles around that hand vertex).
+`candidates="knn"` is the APPROXIMATE fast mode of earlier versions (`mjx_knn`): MJX's
+sphere-piece collision as the broad phase and the one-rings of the K nearest object vertices
+as candidates; BENCHMARKS.md measures what it misses.
 
 The differentiable entry point `label_frames_jax` exposes the same computation: gradients flow
-through the exact refinement into hand vertices, object pose, k and delta (forces and
-distances); candidate selection and masks are discrete and carry no gradient.
+through the exact closest points into hand vertices, object pose, k and delta (forces and
+distances); the zone, the candidate selection and the masks are discrete (no gradient).
 """
 
 from __future__ import annotations
@@ -43,11 +37,11 @@ import numpy as np
 
 from egophi.sim import contact as _contact
 from egophi.sim.labels import SIDES, empty_hand, hand_inputs, object_pose_inputs
-from egophi.sim.rotation import axis_angle_to_matrix_jax
+from egophi.sim.mjx_knn import FAR  # noqa: F401  (re-exported: parking position of spheres)
 
 log = logging.getLogger(__name__)
 
-FAR = 1.0e4  # m: where spheres of absent hands / padded frames are parked (no broad-phase hit)
+CANDIDATES = ("grid", "knn")
 
 
 def _static(**kw):
@@ -67,21 +61,32 @@ class StaticMeshes:
       num_hand_verts: V_L + V_R.
       rigid_parts:  no object face spans both parts, so rotating template pseudonormals per
         part is exact (else they are recomputed per frame).
+      num_left_faces, num_left_verts: TL and V_L (to split `hand_faces` per hand).
     """
 
-    def __init__(self, object_faces, hand_faces, num_hand_verts: int, rigid_parts: bool):
+    def __init__(self, object_faces, hand_faces, num_hand_verts: int, rigid_parts: bool,
+                 num_left_faces: int = 0, num_left_verts: int = 0):
         self.object_faces = np.ascontiguousarray(object_faces, np.int64)
         self.hand_faces = np.ascontiguousarray(hand_faces, np.int64)
         self.num_hand_verts = int(num_hand_verts)
         self.rigid_parts = bool(rigid_parts)
+        self.num_left_faces = int(num_left_faces)
+        self.num_left_verts = int(num_left_verts)
         import hashlib
 
         h = hashlib.blake2b(digest_size=16)
         for a in (self.object_faces, self.hand_faces):
             h.update(str(a.shape).encode())
             h.update(a.tobytes())
-        h.update(f"{self.num_hand_verts},{self.rigid_parts}".encode())
+        h.update(f"{self.num_hand_verts},{self.rigid_parts},{self.num_left_faces},"
+                 f"{self.num_left_verts}".encode())
         self._key = h.digest()
+
+    def side_faces(self):
+        """(left faces, right faces) in each hand's own vertex numbering (None if absent)."""
+        lf = self.hand_faces[:self.num_left_faces]
+        rf = self.hand_faces[self.num_left_faces:] - self.num_left_verts
+        return (lf if len(lf) else None), (rf if len(rf) else None)
 
     def __hash__(self):
         return hash(self._key)
@@ -96,8 +101,8 @@ class SceneArrays:
     """Device arrays of a scene, the argument of the jitted labelling function.
 
     Attributes:
-      mjx_model:          mjx.Model       the scene on the device.
-      mjx_data:           mjx.Data        template data (qpos0, mocap rest positions).
+      mjx_model:          mjx.Model       the scene on the device (knn mode; else None).
+      mjx_data:           mjx.Data        template data (knn mode; else None).
       qpos0:              (nq,)           qpos of the object at the template pose, arti = 0.
       qpos_arti:          (nq,)           d qpos / d arti (the hinge coordinate).
       mocap_of_slot:      (N,) int32      mocap index of each kept hand vertex (left then right).
@@ -115,14 +120,17 @@ class SceneArrays:
       kept_left:          (NL,) int32     left-hand vertex of each left slot.
       kept_right:         (NR,) int32     right-hand vertex of each right slot.
       hand_ring:          (N, R) int32    hand triangles around each slot's vertex (-1 pad).
-      grids:              tuple[PartGrid] candidate-vertex grid per rigid part (`knn_grid`).
+      grids:              tuple[PartGrid] knn mode: candidate-vertex grid per part (`knn_grid`).
       meshes:             StaticMeshes    numpy connectivity (static).
       num_left_verts:     int             V_L of the sequence (static).
       num_right_verts:    int             V_R (static).
       num_near_verts:     int             K, nearest object vertices per hand vertex (static).
       has_hand_faces:     bool            hand faces given (object proximity test on) (static).
       grid_moving:        tuple[bool]     per grid: part hangs on the hinge (static).
-      knn:                str             "grid" (default) or "dense" K-nearest search (static).
+      knn:                str             K-nearest search of the knn mode (static).
+      exact:              ExactArrays     the exact path's arrays (`exact_frame`), or None.
+      candidates:         str             "grid" (exact, default) or "knn" (approximate) (static).
+      sign_rule:          str             the object's sign rule (static).
     """
 
     mjx_model: object
@@ -153,6 +161,9 @@ class SceneArrays:
     has_hand_faces: bool = _static(default=True)
     grid_moving: tuple = _static(default=())
     knn: str = _static(default="grid")
+    exact: object = None
+    candidates: str = _static(default="grid")
+    sign_rule: str = _static(default="pseudonormal")
 
     @property
     def num_slots(self) -> int:
@@ -207,26 +218,33 @@ def _ring_table(faces: np.ndarray, verts: np.ndarray, num_verts: int) -> np.ndar
 
 def make_scene_arrays(scene, left_faces=None, right_faces=None, num_left_verts=None,
                       num_right_verts=None, num_near_verts: int = 8, device=None,
-                      knn: str = "grid") -> SceneArrays:
+                      knn: str = "grid", candidates: str = "grid") -> SceneArrays:
     """Put a scene (and the sequence's hand topology) on the device.
 
     Args:
       scene: `egophi.sim.scene.Scene`.
       left_faces, right_faces: (T,3) hand faces of the sequence, or None.
       num_left_verts, num_right_verts: V of each hand in the sequence (default: the scene's).
-      num_near_verts: K, nearest object vertices whose one-rings are the exact candidates.
+      num_near_verts: K of the knn mode.
       device: a `jax.Device` (default: JAX's default device).
-      knn: "grid" (per-part candidate grids, default) or "dense" (full distance matrix).
+      knn: knn mode's nearest-vertex search, "grid" or "dense".
+      candidates: "grid" (exact, default) or "knn" (approximate fast mode).
 
     Returns:
       `SceneArrays` on `device`.
     """
-    from mujoco import mjx
+    from egophi.sim.errors import InputError
 
+    if candidates not in CANDIDATES:
+        raise InputError(f"--candidates must be one of {', '.join(CANDIDATES)}, got {candidates!r}")
     model = scene.model
-    with jax.default_device(device) if device is not None else contextlib.nullcontext():
-        m = mjx.put_model(model)
-        d = mjx.make_data(m)
+    m = d = None
+    if candidates == "knn":
+        from mujoco import mjx
+
+        with jax.default_device(device) if device is not None else contextlib.nullcontext():
+            m = mjx.put_model(model)
+            d = mjx.make_data(m)
     obj = scene_object(scene)
     q0, dq = hinge_qpos(scene)
     kept = {s: np.asarray(scene.kept_verts.get(s, np.zeros(0, int)) if scene.kept_verts.get(s) is
@@ -263,22 +281,28 @@ def make_scene_arrays(scene, left_faces=None, right_faces=None, num_left_verts=N
     f32 = lambda a: to(jnp.asarray(np.asarray(a, np.float32)))  # noqa: E731
     i32 = lambda a: to(jnp.asarray(np.asarray(a, np.int32)))  # noqa: E731
     K = int(max(1, min(num_near_verts, len(obj.verts))))
-    grids, moving_flags = (), ()
-    if knn == "grid":
+    grids, moving_flags, exact, rule = (), (), None, "pseudonormal"
+    if candidates == "knn" and knn == "grid":
         from egophi.sim.knn_grid import PartGrid, build_object_grids
 
         radius = 2.0 * float(getattr(scene, "sphere_radius", 0.0) or 0.02)
         g_np, flags, stats = build_object_grids(obj, K, radius)
-        for st in stats:
-            log.info("knn grid: cell %.4f m, %d cells, list %d (mean %.1f), overflow %d",
-                     st.cell, st.num_cells, st.list_len, st.mean_len, st.overflow_cells)
         grids = tuple(PartGrid(lo=f32(g["lo"]), inv_cell=f32(g["inv_cell"]),
                                shape=i32(g["shape"]), cells=i32(g["cells"])) for g in g_np)
         moving_flags = tuple(bool(f) for f in flags)
-    elif knn != "dense":
+    elif candidates == "knn" and knn != "dense":
         raise ValueError(f"knn must be 'grid' or 'dense', got {knn!r}")
+    if candidates == "grid":
+        from egophi.sim.exact_frame import make_exact_arrays
+
+        r_cap = float(scene.params.delta) if getattr(scene, "params", None) is not None else 0.02
+        exact, info = make_exact_arrays(obj, r_cap, {"left": left_faces, "right": right_faces},
+                                        nv, device=device)
+        rule = info["sign_rule"]
+        _BUILD_INFO[id(exact)] = info
     return SceneArrays(
-        mjx_model=to(m), mjx_data=to(d), qpos0=f32(q0), qpos_arti=f32(dq),
+        mjx_model=None if m is None else to(m), mjx_data=None if d is None else to(d),
+        qpos0=f32(q0), qpos_arti=f32(dq),
         mocap_of_slot=i32(np.concatenate([mocap["left"], mocap["right"]])),
         sphere_of_geom=i32(sphere_of_geom), piece_of_geom=i32(piece_of_geom),
         vert_faces=i32(_ring_table(faces, np.arange(len(obj.verts)), len(obj.verts))),
@@ -289,213 +313,39 @@ def make_scene_arrays(scene, left_faces=None, right_faces=None, num_left_verts=N
         kept_left=i32(kept["left"]), kept_right=i32(kept["right"]),
         hand_ring=i32(ring), grids=grids, grid_moving=moving_flags, knn=knn,
         meshes=StaticMeshes(faces, hand_faces, nv["left"] + nv["right"],
-                            rigid_parts=not np.any(obj.spanning_faces)),
+                            rigid_parts=not np.any(obj.spanning_faces), num_left_faces=len(lf),
+                            num_left_verts=nv["left"]),
         num_left_verts=int(nv["left"]), num_right_verts=int(nv["right"]),
-        num_near_verts=K,
-        has_hand_faces=bool(has_faces),
+        num_near_verts=K, has_hand_faces=bool(has_faces), exact=exact, candidates=candidates,
+        sign_rule=rule,
     )
 
 
+_BUILD_INFO: dict = {}  # id(ExactArrays) -> sign rule, mesh problems, grid stats
+
+
+def build_info(sa: SceneArrays) -> dict:
+    """Sign rule, mesh problems and grid statistics of the exact path (empty in knn mode)."""
+    return dict(_BUILD_INFO.get(id(sa.exact), {})) if sa.exact is not None else {}
+
+
 # ---------------------------------------------------------------------------------------------
-# Pure JAX kernels
+# Labelling function
 # ---------------------------------------------------------------------------------------------
 
-def _hinge_rotation(axis: jax.Array, angle: jax.Array) -> jax.Array:
-    return axis_angle_to_matrix_jax(axis * angle)
-
-
-def _pose_template(sa: SceneArrays, arti: jax.Array):
-    """Articulated template in the object frame: verts (V,3) and rotated pseudonormals.
-
-    Each part is a rigid, closed surface, so rotating the template pseudonormals of the moving
-    part is exact (and far cheaper than recomputing them per frame).
-    """
-    Ra = _hinge_rotation(sa.axis, arti)
-    moved = (sa.object_verts - sa.pivot) @ Ra.T + sa.pivot
-    verts = jnp.where(sa.vert_moving[:, None], moved, sa.object_verts)
-    if not sa.meshes.rigid_parts:  # faces spanning both parts stretch: recompute
-        return verts, _contact.mesh_pseudonormals(verts, sa.meshes.object_faces, xp=jnp)
-    face = jnp.where(sa.face_moving[:, None], sa.pseudo_face @ Ra.T, sa.pseudo_face)
-    edge = jnp.where(sa.face_moving[:, None, None], sa.pseudo_edge @ Ra.T, sa.pseudo_edge)
-    vert = jnp.where(sa.vert_moving[:, None], sa.pseudo_vert @ Ra.T, sa.pseudo_vert)
-    return verts, _contact.PseudoNormals(face=face, edge=edge, vert=vert)
-
-
-def _params(k, delta, tau):
-    return _contact.ContactParams(delta=delta, tau=tau, k=k)
-
-
-def _broad_phase(sa: SceneArrays, points_obj: jax.Array, slot_valid: jax.Array, arti: jax.Array):
-    """MJX sphere-piece collision -> (N,) bool: the vertex's sphere touches some piece."""
-    from mujoco import mjx
-
-    N = points_obj.shape[0]
-    pos = jnp.where(slot_valid[:, None], jax.lax.stop_gradient(points_obj), FAR)
-    d = sa.mjx_data
-    qpos = (sa.qpos0 + jax.lax.stop_gradient(arti) * sa.qpos_arti).astype(d.qpos.dtype)
-    mocap = d.mocap_pos.at[sa.mocap_of_slot].set(pos.astype(d.mocap_pos.dtype))
-    d = d.replace(qpos=qpos, mocap_pos=mocap)
-    d = mjx.kinematics(sa.mjx_model, d)
-    d = mjx.collision(sa.mjx_model, d)
-    c = d._impl.contact
-    g0, g1 = c.geom[:, 0], c.geom[:, 1]
-    slot = jnp.maximum(sa.sphere_of_geom[g0], sa.sphere_of_geom[g1])
-    piece = jnp.maximum(sa.piece_of_geom[g0], sa.piece_of_geom[g1])
-    hit = (c.dist < 0) & (slot >= 0) & (piece >= 0)
-    return jnp.zeros((N + 1,), bool).at[jnp.where(hit, slot, N)].set(True)[:N]
-
-
-def frame_labels(sa: SceneArrays, left_verts, right_verts, left_valid, right_valid, arti, rot,
-                 trans, k, delta, tau, max_zone: int) -> dict:
-    """Labels of one frame (vmapped by `label_frames_jax`).
-
-    Args:
-      sa: the scene on the device.
-      left_verts: (V_L,3) left-hand vertices, world frame (zeros when absent).
-      right_verts: (V_R,3).
-      left_valid, right_valid: () bool, hand present.
-      arti: () hinge angle, rad.
-      rot, trans: (3,) object axis-angle and translation.
-      k: () spring constant N/m; delta: () zone m; tau: () contact threshold m.
-      max_zone: M, in-zone hand vertices refined (static; `overflow` reports more).
-
-    Returns:
-      dict with left_/right_ `force (V,3)`, `contact (V,)`, `dist (V,)`, `object_force (V_O,3)`,
-      `object_contact (V_O,)`, `overflow ()` bool and `num_zone ()` int32.
-    """
-    R = axis_angle_to_matrix_jax(rot)
-    # object frame: p_obj = R^T (p - t), written for row vectors
-    lv = (left_verts - trans) @ R
-    rv = (right_verts - trans) @ R
-    hand_all = jnp.concatenate([lv, rv], 0)  # (V_L+V_R, 3)
-    pts = jnp.concatenate([lv[sa.kept_left], rv[sa.kept_right]], 0)  # (N,3)
-    NL, N = sa.kept_left.shape[0], sa.num_slots
-    slot_valid = jnp.concatenate([jnp.broadcast_to(left_valid, (NL,)),
-                                  jnp.broadcast_to(right_valid, (N - NL,))])
-    zone = slot_valid & _broad_phase(sa, pts, slot_valid, arti)  # (N,)
-    M = max(1, min(max_zone, N))
-    num_zone = jnp.sum(zone).astype(jnp.int32)
-    idx = jnp.nonzero(zone, size=M, fill_value=N)[0]
-    row_ok = idx < N
-    idx_c = jnp.minimum(idx, N - 1)
-    verts_t, pseudo_t = _pose_template(sa, arti)
-    p_zone = pts[idx_c]  # (M,3)
-    near_v = _nearest_object_vertices(sa, jax.lax.stop_gradient(p_zone),
-                                      jax.lax.stop_gradient(verts_t), arti)  # (M,K)
-    tri = sa.vert_faces[near_v].reshape(M, -1)  # (M,K*R)
-    tri = jnp.where(row_ok[:, None], tri, -1)
-    q = _contact.query_candidates_jax(p_zone, verts_t, sa.object_faces, tri, pseudo_t)
-    normal_w = _on_surface_normal(q, pseudo_t, sa.object_faces) @ R.T
-    has_face = row_ok & (q.face >= 0)
-    force, contact, dist_out = _contact.penalty_forces(q.dist, normal_w, has_face,
-                                                       _params(k, delta, tau), jnp)
-    force = jnp.where(has_face[:, None], force, 0.0)
-    contact = contact & has_face
-    dist_out = jnp.where(has_face, dist_out, jnp.inf)
-
-    V_O = sa.object_verts.shape[0]
-    face_c = jnp.maximum(q.face, 0)
-    hand_force = jnp.where(contact[:, None], force, 0.0)
-    obj_force = _contact.spread_reaction(hand_force[None], face_c[None], q.bary[None],
-                                         sa.object_faces, V_O, jnp)[0]
-    obj_contact = jnp.zeros((V_O,), bool).at[sa.object_faces[face_c].reshape(-1)].max(
-        jnp.repeat(contact, 3) & (q.bary.reshape(-1) > 0))
-    if sa.has_hand_faces and sa.meshes.hand_faces.shape[0] > 0:
-        obj_contact = obj_contact | _near_hand(sa, hand_all, verts_t, idx_c, near_v,
-                                               has_face & jnp.isfinite(dist_out), tau)
-
-    out = {"object_force": obj_force, "object_contact": obj_contact,
-           "overflow": num_zone > M, "num_zone": num_zone}
-    slot_force = jnp.zeros((N + 1, 3), force.dtype).at[idx].set(force)[:N]
-    slot_contact = jnp.zeros((N + 1,), bool).at[idx].set(contact)[:N]
-    slot_dist = jnp.full((N + 1,), jnp.inf, dist_out.dtype).at[idx].set(dist_out)[:N]
-    for side, kept, sl, V in (("left", sa.kept_left, slice(0, NL), sa.num_left_verts),
-                              ("right", sa.kept_right, slice(NL, N), sa.num_right_verts)):
-        out[f"{side}_force"] = jnp.zeros((V, 3), force.dtype).at[kept].set(slot_force[sl])
-        out[f"{side}_contact"] = jnp.zeros((V,), bool).at[kept].set(slot_contact[sl])
-        out[f"{side}_dist"] = jnp.full((V,), jnp.inf, dist_out.dtype).at[kept].set(slot_dist[sl])
-    return out
-
-
-# |s| below which a float32 vertex counts as lying on the surface (m): float32 posing leaves
-# ~1e-8 m of noise in u = v - p, whose direction would then be arbitrary (float64: 1e-9 m).
-ON_SURFACE_EPS32 = 1e-6
-
-
-def _on_surface_normal(q, pseudo, faces):
-    """`q.normal`, with the closest feature's pseudonormal where |s| < ON_SURFACE_EPS32.
-
-    The feature is read from the exact barycentrics as in `contact`: no zero weight -> face, one
-    zero at z -> local edge (z+1)%3, two zeros -> the corner with the non-zero weight.
-    """
-    zero = q.bary == 0
-    nz = jnp.sum(zero, -1)
-    z = jnp.argmax(zero, -1)
-    m = jnp.argmax(~zero, -1)
-    tri = jnp.maximum(q.face, 0)
-    n_edge = pseudo.edge[tri, (z + 1) % 3]
-    n_vert = pseudo.vert[faces[tri, m]]
-    pn = jnp.where((nz == 1)[:, None], n_edge, pseudo.face[tri])
-    pn = jnp.where((nz >= 2)[:, None], n_vert, pn)
-    on = (jnp.abs(q.dist) < ON_SURFACE_EPS32) & (q.face >= 0)
-    return jnp.where(on[:, None], pn, q.normal)
-
-
-def _nearest_vertices(points, verts, k: int):
-    """(M,k) indices of the k nearest `verts` of each point (|p|^2 - 2 p.v + |v|^2, a matmul)."""
-    d2 = (jnp.sum(points * points, -1)[:, None] - 2.0 * points @ verts.T
-          + jnp.sum(verts * verts, -1)[None, :])
-    return jax.lax.top_k(-d2, k)[1]
-
-
-def _nearest_object_vertices(sa: SceneArrays, points, verts_t, arti):
-    """(M,K) nearest posed object vertices: through the part grids, or dense without them."""
-    if sa.knn != "grid" or not sa.grids:
-        return _nearest_vertices(points, verts_t, sa.num_near_verts)
-    from egophi.sim.knn_grid import grid_nearest_jax
-
-    Ra = _hinge_rotation(sa.axis, jax.lax.stop_gradient(arti))
-
-    def to_template(p):  # inverse of the hinge: (p - pivot) Ra + pivot, row vectors
-        return (p - sa.pivot) @ Ra + sa.pivot
-
-    frames = [to_template if m else (lambda p: p) for m in sa.grid_moving]
-    return grid_nearest_jax(points, verts_t, sa.grids, frames, sa.num_near_verts)
-
-
-def _near_hand(sa, hand_all, verts_t, idx_c, near_v, row_zone, tau):
-    """Object vertices within tau of (or inside) a hand.
-
-    Tested for the K object vertices nearest to each in-zone hand vertex, against the hand
-    triangles around that hand vertex (the reference tests every object vertex against the
-    whole hand; the test suite measures the F1 of this local version against it).
-    """
-    M, K = near_v.shape
-    ov = near_v  # (M,K) object vertex ids
-    pts = verts_t[ov].reshape(M * K, 3)
-    ring = sa.hand_ring[idx_c]  # (M,R)
-    ring = jnp.where(row_zone[:, None], ring, -1)
-    cand = jnp.repeat(ring, K, axis=0)  # (KM,R)
-    hand_faces = sa.meshes.hand_faces
-    hp = _contact.mesh_pseudonormals(hand_all, hand_faces, xp=jnp)
-    q = _contact.query_candidates_jax(pts, hand_all, hand_faces, cand, hp)
-    near = (q.face >= 0) & (q.dist < tau) & (q.dist > -jnp.inf)
-    V_O = sa.object_verts.shape[0]
-    return jnp.zeros((V_O,), bool).at[ov.reshape(-1)].max(near)
+Zone = tuple  # (max_zone M, max_obj MO): refined hand vertices, object mask candidates
 
 
 def label_frames_jax(scene_arrays: SceneArrays, left_verts, right_verts, arti, rot, trans, k,
                      delta, tau: float = 0.0025, left_valid=None, right_valid=None,
-                     max_zone: int | None = None) -> dict:
+                     max_zone: int | None = None, max_obj: int | None = None) -> dict:
     """Differentiable labels of a batch of frames.
 
-    Gradients (e.g. `jax.grad` of the total force) flow through the exact refinement into
-    `left_verts`, `right_verts`, `rot`, `trans`, `arti` (through the posed triangles), `k` and
-    `delta`: the outputs `*_force`, `*_dist` (finite entries) and `object_force` are
-    differentiable. The MJX broad phase (which vertices are in the zone), the candidate
-    triangles (nearest template vertices), `*_contact`,
-    `object_contact`, `overflow` and `num_zone` are discrete: no gradient. Not jitted here:
-    wrap in `jax.jit` (with `max_zone` static) as `jitted_labeller` does.
+    Gradients (e.g. `jax.grad` of the total force) flow through the exact closest points into
+    `left_verts`, `right_verts`, `rot`, `trans`, `arti`, `k` and `delta`: the outputs
+    `*_force`, `*_dist` (finite entries) and `object_force` are differentiable. The zone, the
+    candidate triangles, `*_contact`, `object_contact` and the flags are discrete: no
+    gradient. Not jitted here: wrap in `jax.jit` (sizes static) as `jitted_labeller` does.
 
     Args:
       scene_arrays: `make_scene_arrays(...)`.
@@ -505,42 +355,52 @@ def label_frames_jax(scene_arrays: SceneArrays, left_verts, right_verts, arti, r
       rot: (F,3) object axis-angle.
       trans: (F,3) object translation, m.
       k: () spring constant, N/m.
-      delta: () contact zone, m (at most the scene's sphere radius).
+      delta: () contact zone, m (at most the scene's delta).
       tau: () contact threshold, m.
       left_valid, right_valid: (F,) bool (default all True).
-      max_zone: in-zone vertices refined per frame (default: all kept vertices, never overflows).
+      max_zone: hand vertices refined per frame (default: all kept vertices, never overflows).
+      max_obj: object vertices tested against the hands per frame (default: all).
 
     Returns:
       dict of (F,...) arrays: `left_force (F,V_L,3)`, `left_contact (F,V_L)`, `left_dist
       (F,V_L)`, the same for `right_`, `object_force (F,V_O,3)`, `object_contact (F,V_O)`,
-      `overflow (F,)`, `num_zone (F,)`.
+      `overflow (F,)`, `num_zone (F,)`; exact path also `num_obj (F,)`, `fallback (F,)`
+      (frame not certified: recompute with the reference) and `ambiguous (F,)`.
     """
     F = arti.shape[0]
     lvalid = jnp.ones((F,), bool) if left_valid is None else jnp.asarray(left_valid, bool)
     rvalid = jnp.ones((F,), bool) if right_valid is None else jnp.asarray(right_valid, bool)
     M = scene_arrays.num_slots if max_zone is None else int(max_zone)
-    fn = functools.partial(frame_labels, scene_arrays, max_zone=M)
-    # Full float32 matmuls: TF32 (the GPU default) would move vertices by ~0.1 mm at 10 cm
-    # and scramble the nearest-vertex ranking.
+    MO = int(scene_arrays.object_verts.shape[0]) if max_obj is None else int(max_obj)
+    if scene_arrays.candidates == "grid":
+        from egophi.sim.exact_frame import frame_labels
+
+        fn = functools.partial(frame_labels, scene_arrays, max_zone=M, max_obj=MO)
+    else:
+        from egophi.sim.mjx_knn import frame_labels
+
+        fn = functools.partial(frame_labels, scene_arrays, max_zone=M)
+    # Full float32 matmuls: TF32 (the GPU default) would move vertices by ~0.1 mm at 10 cm.
     with jax.default_matmul_precision("highest"):
         return jax.vmap(fn, in_axes=(0, 0, 0, 0, 0, 0, 0, None, None, None))(
             left_verts, right_verts, lvalid, rvalid, arti, rot, trans, k, delta, tau)
 
 
 @functools.lru_cache(maxsize=8)
-def _jitted(max_zone: int, device_kind: str):
+def _jitted(zone: Zone, device_kind: str):
     del device_kind  # part of the cache key only
 
     def run(sa, lv, rv, lval, rval, arti, rot, trans, k, delta, tau):
         return label_frames_jax(sa, lv, rv, arti, rot, trans, k, delta, tau, lval, rval,
-                                max_zone=max_zone)
+                                max_zone=zone[0], max_obj=zone[1])
 
     return jax.jit(run)
 
 
-def jitted_labeller(max_zone: int, device=None):
-    """`jax.jit` of `label_frames_jax` for one `max_zone` (cached)."""
-    return _jitted(int(max_zone), str(device))
+def jitted_labeller(zone, device=None):
+    """`jax.jit` of `label_frames_jax` for one (max_zone, max_obj) (cached; an int is M)."""
+    zone = (int(zone), None) if isinstance(zone, int | np.integer) else tuple(zone)
+    return _jitted(zone, str(device))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -588,21 +448,22 @@ def _free_bytes(device) -> int:
 _COMPILED: dict = {}
 
 
-def compiled_labeller(sa: SceneArrays, args: tuple, max_zone: int, device):
+def compiled_labeller(sa: SceneArrays, args: tuple, zone: Zone, device):
     """Ahead-of-time compiled labeller for these argument shapes (cached per scene arrays)."""
     B = int(args[0].shape[0])
-    key = (id(sa), int(max_zone), B, str(device))
+    key = (id(sa), tuple(zone), B, str(device))
     hit = _COMPILED.get(key)
     if hit is not None and hit[0] is sa:
         return hit[1]
-    exe = jitted_labeller(max_zone, device).lower(sa, *args).compile()
+    exe = jitted_labeller(zone, device).lower(sa, *args).compile()
     if len(_COMPILED) >= 16:
         _COMPILED.pop(next(iter(_COMPILED)))
     _COMPILED[key] = (sa, exe)
     return exe
 
 
-def _footprint(exe) -> float | None:
+def footprint(exe) -> float | None:
+    """Device bytes of a compiled call (XLA memory analysis), if the backend reports it."""
     try:
         mem = exe.memory_analysis()
         return float(mem.temp_size_in_bytes + mem.output_size_in_bytes
@@ -611,7 +472,7 @@ def _footprint(exe) -> float | None:
         return None
 
 
-def batch_from_memory(sa, device, args_fn, max_zone, num_frames: int) -> int:
+def batch_from_memory(sa, device, args_fn, zone: Zone, num_frames: int) -> int:
     """Frames per call that fit in 40% of the free device memory.
 
     Compiles at a first guess (1024 frames on GPU, 32 on CPU), reads the executable's memory
@@ -621,44 +482,56 @@ def batch_from_memory(sa, device, args_fn, max_zone, num_frames: int) -> int:
     B = 1024 if device.platform == "gpu" else 32
     B = max(1, min(B, 2 ** math.ceil(math.log2(max(1, num_frames)))))
     while True:
-        exe = compiled_labeller(sa, args_fn(B), max_zone, device)
-        need = _footprint(exe)
+        exe = compiled_labeller(sa, args_fn(B), zone, device)
+        need = footprint(exe)
         if need is None or need <= budget or B == 1:
             return B
         B = max(1, 2 ** int(math.floor(math.log2(max(1.0, B * budget / need)))))
 
 
 SMALL_ZONE = 1024  # kept vertices up to which all are refined (no compaction)
+SMALL_OBJECT = 2048  # object vertices up to which all are mask candidates
 _SCENE_CACHE: dict = {}
-_ZONE_SEEN: dict = {}  # id(scene arrays) -> (scene arrays, grown max_zone)
+_ZONE_SEEN: dict = {}  # id(scene arrays) -> (scene arrays, grown zone)
 
 
-def remembered_max_zone(sa: SceneArrays) -> int:
-    """`max_zone` a sequence on these scene arrays starts with: the last grown one, else the rule.
+def _pow2_quarter(n: int) -> int:
+    return int(2 ** math.ceil(math.log2(max(1, n // 4))))
 
-    Refine every kept vertex when there are few (never overflows); else a quarter of them,
-    grown (by doubling) on overflow and remembered per scene arrays, so later calls neither
-    recompile nor rerun their first batch.
+
+def remembered_zone(sa: SceneArrays) -> Zone:
+    """(max_zone, max_obj) a sequence on these scene arrays starts with.
+
+    The last grown sizes, else: every kept vertex (object vertex) when there are few (never
+    overflows), a quarter of them otherwise, grown by doubling on overflow and remembered per
+    scene arrays, so later calls neither recompile nor rerun their first batch.
     """
     hit = _ZONE_SEEN.get(id(sa))
     if hit is not None and hit[0] is sa:
         return hit[1]
-    N = sa.num_slots
-    return N if N <= SMALL_ZONE else int(2 ** math.ceil(math.log2(max(1, N // 4))))
+    N, V = sa.num_slots, int(sa.object_verts.shape[0])
+    return (N if N <= SMALL_ZONE else _pow2_quarter(N),
+            V if V <= SMALL_OBJECT else _pow2_quarter(V))
 
 
-def _remember_max_zone(sa: SceneArrays, max_zone: int) -> None:
+def grown_zone(sa: SceneArrays, zone: Zone, res: dict, n: int) -> Zone:
+    """Sizes that hold the largest zone / candidate counts seen in `res` (first n frames)."""
+    N, V = sa.num_slots, int(sa.object_verts.shape[0])
+    seen = int(np.max(res["num_zone"][:n], initial=1))
+    seen_o = int(np.max(res.get("num_obj", np.ones(1, int))[:n], initial=1))
+    return (max(zone[0], min(N, 2 ** math.ceil(math.log2(max(seen, 1))))),
+            max(zone[1], min(V, 2 ** math.ceil(math.log2(max(seen_o, 1))))))
+
+
+def remember_zone(sa: SceneArrays, zone: Zone) -> None:
     if len(_ZONE_SEEN) >= 8 and id(sa) not in _ZONE_SEEN:
         _ZONE_SEEN.pop(next(iter(_ZONE_SEEN)))
-    _ZONE_SEEN[id(sa)] = (sa, int(max_zone))
+    _ZONE_SEEN[id(sa)] = (sa, tuple(int(z) for z in zone))
 
 
 def cached_scene_arrays(scene, left_faces, right_faces, num_left_verts, num_right_verts,
-                        num_near_verts=8, device=None) -> SceneArrays:
-    """`make_scene_arrays`, reusing the device copy for the same scene and hand topology.
-
-    `put_model` takes seconds; sequences of one scene share it (and the compiled function).
-    """
+                        num_near_verts=8, device=None, candidates: str = "grid") -> SceneArrays:
+    """`make_scene_arrays`, reusing the device copy for the same scene and hand topology."""
     import hashlib
 
     h = hashlib.blake2b(digest_size=16)
@@ -666,20 +539,51 @@ def cached_scene_arrays(scene, left_faces, right_faces, num_left_verts, num_righ
         a = np.zeros((0, 3), np.int64) if f is None else np.ascontiguousarray(f, np.int64)
         h.update(str(a.shape).encode())
         h.update(a.tobytes())
-    key = (id(scene), h.digest(), num_left_verts, num_right_verts, num_near_verts, str(device))
+    key = (id(scene), h.digest(), num_left_verts, num_right_verts, num_near_verts, str(device),
+           candidates)
     hit = _SCENE_CACHE.get(key)
     if hit is not None and hit[0] is scene:
         return hit[1]
     sa = make_scene_arrays(scene, left_faces, right_faces, num_left_verts, num_right_verts,
-                           num_near_verts=num_near_verts, device=device)
+                           num_near_verts=num_near_verts, device=device, candidates=candidates)
     if len(_SCENE_CACHE) >= 4:
         _SCENE_CACHE.pop(next(iter(_SCENE_CACHE)))
     _SCENE_CACHE[key] = (scene, sa)
     return sa
 
 
-def label_sequence(seq, scene, params, batch=None, device=None, progress=True, num_near_verts=8):
-    """Label a sequence with the jitted MJX path.
+def finish(out: dict, seq, scene, sa: SceneArrays, params, flagged: list[int], valid: dict,
+           nv: dict, ambiguous: int) -> dict:
+    """Recompute flagged frames with the exact reference, mask invalid frames; meta entries."""
+    if flagged:
+        from egophi.sim.backend_mujoco import reference_frames
+
+        ref = reference_frames(seq, scene_object(scene), params, np.asarray(flagged),
+                               sa.sign_rule)
+        for key in out:
+            out[key][flagged] = ref[key]
+        ambiguous += int(np.sum(ref.get("ambiguous", 0)))
+    for s in SIDES:
+        if nv[s]:
+            out[f"{s}_force"][~valid[s]] = 0.0
+            out[f"{s}_contact"][~valid[s]] = False
+            out[f"{s}_dist"][~valid[s]] = np.inf
+    meta = {"candidates": sa.candidates, "sign_rule": sa.sign_rule}
+    if sa.candidates == "grid":
+        info = build_info(sa)
+        meta.update(fallback_frames=len(flagged), sign_ambiguous=int(ambiguous),
+                    mesh_problems=info.get("mesh_problems", []),
+                    grid={k: [g[k] for g in info.get("grids", [])]
+                          for k in ("group_size", "leaves", "list_len", "overflow_leaves")})
+        if flagged:
+            log.info("%d frame(s) recomputed by the exact reference (grid not certified)",
+                     len(flagged))
+    return meta
+
+
+def label_sequence(seq, scene, params, batch=None, device=None, progress=True, num_near_verts=8,
+                   candidates: str = "grid"):
+    """Label a sequence with the jitted JAX path (`candidates`: "grid" exact, "knn" approximate).
 
     Returns:
       (dense label arrays dict, backend meta dict).
@@ -693,7 +597,7 @@ def label_sequence(seq, scene, params, batch=None, device=None, progress=True, n
     nv = {s: (0 if hands[s][0] is None else hands[s][0].shape[1]) for s in SIDES}
     t0 = time.perf_counter()
     sa = cached_scene_arrays(scene, hands["left"][1], hands["right"][1], nv["left"], nv["right"],
-                             num_near_verts=num_near_verts, device=dev)
+                             num_near_verts=num_near_verts, device=dev, candidates=candidates)
     t_put = time.perf_counter() - t0
     verts = {s: (np.zeros((F, nv[s], 3)) if hands[s][0] is None else hands[s][0]) for s in SIDES}
     valid = {s: hands[s][2] for s in SIDES}
@@ -723,20 +627,20 @@ def label_sequence(seq, scene, params, batch=None, device=None, progress=True, n
     out["object_contact"] = np.zeros((F, V_O), bool)
     if sa.num_slots == 0:  # every vertex culled: nothing can touch
         return out, {"device": dev.platform, "kept_vertices": 0, "timing": {}}
-    max_zone = remembered_max_zone(sa)
+    zone = remembered_zone(sa)
     t_choose = 0.0
     if batch is None:
         tb = time.perf_counter()
-        batch = batch_from_memory(sa, dev, lambda B: args(0, min(F, B), B), max_zone, F)
+        batch = batch_from_memory(sa, dev, lambda B: args(0, min(F, B), B), zone, F)
         t_choose = time.perf_counter() - tb
     else:
         batch = int(max(1, min(batch, F))) if F else 1
-    t_compile, reruns, max_seen = 0.0, 0, 0
+    t_compile, reruns, max_seen, flagged, ambiguous = 0.0, 0, 0, [], 0
     bar = tqdm(total=F, unit="frame", disable=not progress, desc="label mjx")
     t_start = time.perf_counter()
 
     def dispatch(lo, zone):
-        """Start batch `lo` on the device (asynchronous): (lo, hi, max_zone used, outputs)."""
+        """Start batch `lo` on the device (asynchronous): (lo, hi, zone used, outputs)."""
         hi = min(F, lo + batch)
         a = jax.device_put(args(lo, hi, batch), dev)
         return lo, hi, zone, compiled_labeller(sa, a, zone, dev)(sa, *a)
@@ -748,39 +652,38 @@ def label_sequence(seq, scene, params, batch=None, device=None, progress=True, n
 
     def fill():
         while todo and len(inflight) < 1:
-            inflight.append(dispatch(todo.popleft(), max_zone))
+            inflight.append(dispatch(todo.popleft(), zone))
 
     tc = time.perf_counter()
     fill()
     while inflight:
-        lo, hi, zone, res = inflight.popleft()
+        lo, hi, used, res = inflight.popleft()
         fill()
         res = jax.device_get(res)
         if lo == 0 and not t_compile:
             t_compile = time.perf_counter() - tc
-        seen = int(np.max(res["num_zone"][:hi - lo], initial=0))
-        max_seen = max(max_seen, seen)
-        if np.any(res["overflow"][:hi - lo]):
+        n = hi - lo
+        max_seen = max(max_seen, int(np.max(res["num_zone"][:n], initial=0)))
+        if np.any(res["overflow"][:n]):
             # grow and remember; rerun this batch first (one in flight reruns if it overflows)
-            max_zone = max(max_zone, int(min(sa.num_slots, 2 ** math.ceil(math.log2(seen)))))
-            _remember_max_zone(sa, max_zone)
+            zone = grown_zone(sa, zone, res, n)
+            remember_zone(sa, zone)
             reruns += 1
-            inflight.appendleft(dispatch(lo, max_zone))
+            inflight.appendleft(dispatch(lo, zone))
             continue
         for key in out:
-            out[key][lo:hi] = res[key][:hi - lo]
-        bar.update(hi - lo)
-    _remember_max_zone(sa, max_zone)
+            out[key][lo:hi] = res[key][:n]
+        if "fallback" in res:
+            flagged += (lo + np.flatnonzero(res["fallback"][:n])).tolist()
+            ambiguous += int(np.sum(res["ambiguous"][:n]))
+        bar.update(n)
+    remember_zone(sa, zone)
     bar.close()
-    for s in SIDES:
-        if nv[s]:
-            out[f"{s}_force"][~valid[s]] = 0.0
-            out[f"{s}_contact"][~valid[s]] = False
-            out[f"{s}_dist"][~valid[s]] = np.inf
     total = time.perf_counter() - t_start
-    meta = {"device": dev.platform, "batch": batch, "max_zone": max_zone,
+    extra = finish(out, seq, scene, sa, params, flagged, valid, nv, ambiguous)
+    meta = {"device": dev.platform, "batch": batch, "max_zone": zone[0], "max_obj": zone[1],
             "num_near_verts": sa.num_near_verts, "zone_reruns": reruns,
-            "max_zone_vertices": max_seen, "kept_vertices": sa.num_slots,
+            "max_zone_vertices": max_seen, "kept_vertices": sa.num_slots, **extra,
             "timing": {"put_model_s": round(t_put, 3), "batch_choice_s": round(t_choose, 3),
                        "first_call_s": round(t_compile, 3),
                        "frames_per_s_after_compile": round(

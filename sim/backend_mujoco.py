@@ -1,14 +1,18 @@
 """`mujoco` and `reference` labelling backends (CPU, numpy float64).
 
 `mujoco`: per frame, C MuJoCo's `mj_kinematics` + `mj_collision` with the object at
-`scene.qpos_for(...)` and one sphere per kept hand vertex at its world position; its
-sphere-piece contacts (`d.contact`, `dist = s - delta`) are the broad phase, and the same exact
-refinement as the `mjx` backend (`contact.query_candidates` against the true posed triangles
-around the K nearest object vertices) gives distances, forces and masks. It is the C twin of
-`egophi.sim.backend_mjx`, used to test MJX's collision on the same pieces.
+`scene.qpos_for(...)` and one sphere per kept hand vertex at its world position. With
+`candidates="grid"` (default) the zone is the union of its sphere-piece contacts and the
+`tri_grid` zone (which alone holds every vertex within delta of the object or inside it; the
+meta counts the in-zone vertices C MuJoCo's broad phase missed), every zone vertex gets the
+exact nearest triangle of each part from the same grids as the `mjx` backend, in float64, the
+object's sign rule (`mesh_check`) and the exact object mask (`contact.object_contact_reference`).
+With `candidates="knn"` (APPROXIMATE): C MuJoCo's contacts alone and the one-rings of the K
+nearest object vertices, as the `mjx` knn mode.
 
 `reference`: `contact.reference_labels` on the full, undecomposed mesh: the exact labels that
-"error" is measured against. It needs no scene.
+"error" is measured against. It needs no scene. `reference_frames` recomputes chosen frames
+with it (the other backends' fallback for frames their grid cannot certify).
 """
 
 from __future__ import annotations
@@ -107,7 +111,124 @@ def refine_frame(points, zone, posed_verts, faces, vert_faces, pseudo, params, n
     return force, contact, dist, obj_force, obj_contact
 
 
-def label_sequence(seq, scene, params, progress=True, num_near_verts=8):
+def _part_frames(obj, arti, rot, trans):
+    """(F, P, 4, 4) template <- world transform of each part."""
+    return np.linalg.inv(np.asarray(obj.part_transforms(arti, rot, trans), np.float64))
+
+
+def exact_rows(points, posed, faces, grids, to_part, pseudo, sign_rule, r_cap):
+    """Exact signed distance of zone rows through the part grids (numpy twin of `exact_frame`).
+
+    Args:
+      points: (M, 3) world points; posed: (V_O, 3) posed object vertices; faces: (T, 3).
+      grids: per part `tri_grid.PartGrid`; to_part: per part (4, 4) world -> template.
+      pseudo: pseudo-normals of the posed mesh (welded); sign_rule: the object's rule.
+      r_cap: the grids' zone radius, m.
+
+    Returns:
+      `contact.SurfaceQuery` of the rows (dist +inf where no part is within reach), float64.
+    """
+    from egophi.sim import tri_grid
+
+    n = len(points)
+    best = np.full(n, np.inf)
+    face = np.full(n, -1, np.int64)
+    unc = np.zeros(n, bool)
+    inside = np.zeros(n, bool)
+    for g, T in zip(grids, to_part):
+        res = tri_grid.query(g, posed @ T[:3, :3].T + T[:3, 3], faces,
+                             points @ T[:3, :3].T + T[:3, 3])
+        unc |= res.uncertain
+        if sign_rule == "pseudonormal":
+            own = _contact.surface_at(points, posed, faces, res.face, pseudo)
+            inside |= (own.dist < 0) & (res.dist <= r_cap)
+        take = res.dist < best
+        best, face = np.where(take, res.dist, best), np.where(take, res.face, face)
+    if sign_rule == "winding":
+        inside = _contact.reference_query(points, posed, faces, sign_rule="winding",
+                                          return_winding=True)[1] > 0.5
+    out = _contact.surface_at(points, posed, faces, face, pseudo, np.where(inside, -1.0, 1.0))
+    if unc.any():  # not certified by the grid: brute force (exact at any depth)
+        r = _contact.reference_query(points[unc], posed, faces, sign_rule=sign_rule)
+        for name in ("dist", "closest", "normal", "face", "bary"):
+            getattr(out, name)[unc] = getattr(r, name)
+    return out
+
+
+def reference_frames(seq, obj, params, frames, sign_rule: str = "pseudonormal",
+                     progress: bool = False) -> dict:
+    """Exact float64 labels of some frames of a sequence (`contact.reference_labels`).
+
+    Returns:
+      dict of the label arrays (first axis: `frames`), plus `ambiguous` (len(frames),).
+    """
+    sub = seq.select(np.asarray(frames, np.int64))
+    arti, rot, trans = object_pose_inputs(sub)
+    posed = obj.pose(arti, rot, trans)
+    hands, nv = {}, {}
+    for s in SIDES:
+        verts, faces, valid = hand_inputs(sub, s)
+        nv[s] = 0 if verts is None else verts.shape[1]
+        if verts is not None:
+            hands[s] = (verts, faces, valid)
+    res = _contact.reference_labels(hands, posed, np.asarray(obj.faces, np.int64), params,
+                                    progress=progress, sign_rule=sign_rule)
+    out = _output(len(frames), nv, obj.verts.shape[0])
+    for key in out:
+        if key in res:
+            out[key][...] = np.asarray(res[key]).astype(out[key].dtype)
+    out["ambiguous"] = np.asarray(res["ambiguous"])
+    return out
+
+
+def grid_zone(points, grids, to_part) -> np.ndarray:
+    """(N,) bool: the points the part grids put in the zone (`tri_grid` guarantee (1))."""
+    from egophi.sim import tri_grid
+
+    zone = np.zeros(len(points), bool)
+    for g, T in zip(grids, to_part):
+        pp = points @ T[:3, :3].T + T[:3, 3]
+        row = tri_grid.leaf_rows(np, g.lo, g.cell, g.shape, g.top, g.children, g.depth, pp)
+        zone |= (g.flags[row] & tri_grid.ACTIVE) > 0
+    return zone
+
+
+def refine_frame_grid(points, zone, posed, faces, ctx, params, hands):
+    """Exact labels of one frame's zone rows (grid candidates, numpy float64).
+
+    Args:
+      points: (N, 3) kept hand vertices, world frame; zone: (N,) rows to refine.
+      posed: (V_O, 3) posed object vertices; faces: (T, 3).
+      ctx: (grids, to_part (P, 4, 4), sign rule, r_cap, spanning faces exist).
+      params: `ContactParams`; hands: [(verts, faces)] present hands (object mask).
+
+    Returns:
+      (force (N,3), contact (N,), dist (N,), object_force (V_O,3), object_contact (V_O,)).
+    """
+    grids, to_part, rule, r_cap, spanning = ctx
+    N, V_O = len(points), len(posed)
+    force, contact, dist = np.zeros((N, 3)), np.zeros(N, bool), np.full(N, np.inf)
+    rows = np.flatnonzero(zone)
+    obj_force = np.zeros((V_O, 3))
+    receives = np.zeros(V_O, bool)
+    if len(rows):
+        if spanning:  # faces stretched by the hinge: no template grid holds them
+            q = _contact.reference_query(points[rows], posed, faces, max_dist=params.delta,
+                                         sign_rule=rule)
+        else:
+            pseudo = _contact.mesh_pseudonormals(posed, faces)
+            q = exact_rows(points[rows], posed, faces, grids, to_part, pseudo, rule, r_cap)
+        ok = q.face >= 0
+        f, c, d = _contact.penalty_forces(q.dist, q.normal, ok, params, np)
+        force[rows], contact[rows], dist[rows] = f, c, d
+        obj_force = _contact.spread_reaction(f[None], q.face[None], q.bary[None], faces, V_O)[0]
+        receives = _contact.receives_force(c, q.face, q.bary, faces, V_O)
+    obj_contact = _contact.object_contact_reference(posed, receives, hands, params.tau)
+    return force, contact, dist, obj_force, obj_contact
+
+
+def label_sequence(seq, scene, params, progress=True, num_near_verts=8,
+                   candidates: str = "grid"):
     """Label a sequence with C MuJoCo (one thread, one frame at a time).
 
     Returns:
@@ -116,8 +237,11 @@ def label_sequence(seq, scene, params, progress=True, num_near_verts=8):
     import mujoco
     from tqdm import tqdm
 
-    from egophi.sim.backend_mjx import _ring_table, scene_object
+    from egophi.sim.backend_mjx import CANDIDATES, _ring_table, scene_object
+    from egophi.sim.errors import InputError
 
+    if candidates not in CANDIDATES:
+        raise InputError(f"--candidates must be one of {', '.join(CANDIDATES)}, got {candidates!r}")
     obj = scene_object(scene)
     arti, rot, trans = object_pose_inputs(seq)
     F = arti.shape[0]
@@ -136,8 +260,6 @@ def label_sequence(seq, scene, params, progress=True, num_near_verts=8):
     piece_of_geom = np.full(model.ngeom, -1, np.int64)
     pg = np.asarray(scene.piece_geom_ids, np.int64)
     piece_of_geom[pg] = np.arange(len(pg))
-    vert_faces = _ring_table(np.asarray(obj.faces, np.int64), np.arange(obj.num_verts),
-                             obj.num_verts).astype(np.int64)
     NL = len(kept["left"])
     N = NL + len(kept["right"])
     mocap_all = np.concatenate([mocap["left"], mocap["right"]])
@@ -147,8 +269,22 @@ def label_sequence(seq, scene, params, progress=True, num_near_verts=8):
     lf = hands["left"][1] if hands["left"][1] is not None else np.zeros((0, 3), np.int64)
     rf = hands["right"][1] if hands["right"][1] is not None else np.zeros((0, 3), np.int64)
     hand_faces = np.concatenate([lf, rf + nv["left"]]) if nv["left"] + nv["right"] else lf
-    slot_vertex = np.concatenate([kept["left"], kept["right"] + nv["left"]])
-    ring = _ring_table(hand_faces, slot_vertex, nv["left"] + nv["right"]).astype(np.int64)
+    meta = {"device": "cpu", "candidates": candidates, "kept_vertices": N}
+    if candidates == "grid":
+        from egophi.sim import tri_grid
+        from egophi.sim.mesh_check import analyze_object
+
+        rule = analyze_object(obj).rule
+        r_cap = float(scene.params.delta)
+        grids = tri_grid.build_object_grids(obj, r_cap, rule)[0]
+        inv = _part_frames(obj, arti, rot, trans)
+        spanning = bool(np.any(obj.spanning_faces))
+        meta.update(sign_rule=rule, engine_missed=0)
+    else:
+        vert_faces = _ring_table(faces, np.arange(obj.num_verts), obj.num_verts).astype(np.int64)
+        slot_vertex = np.concatenate([kept["left"], kept["right"] + nv["left"]])
+        ring = _ring_table(hand_faces, slot_vertex, nv["left"] + nv["right"]).astype(np.int64)
+        meta["num_near_verts"] = num_near_verts
     out = _output(F, nv, obj.verts.shape[0])
     t0 = time.perf_counter()
     for f in tqdm(range(F), unit="frame", disable=not progress, desc="label mujoco"):
@@ -161,12 +297,22 @@ def label_sequence(seq, scene, params, progress=True, num_near_verts=8):
         mujoco.mj_kinematics(model, data)
         mujoco.mj_collision(model, data)
         zone = broad_phase_zone(data, slot_of_geom, piece_of_geom, N) & slot_valid
-        pseudo = _contact.mesh_pseudonormals(posed[f], faces)
-        hand_all = np.concatenate([hv["left"], hv["right"]])
-        hp = _contact.mesh_pseudonormals(hand_all, hand_faces) if len(hand_faces) else None
-        force, cont, dist, of, oc = refine_frame(pts, zone, posed[f], faces, vert_faces, pseudo,
-                                                 params, num_near_verts, hand_all, hand_faces,
-                                                 ring, hp)
+        if candidates == "grid":
+            T = [inv[f, g.part] for g in grids]
+            engine = zone
+            zone = (zone | grid_zone(pts, grids, T)) & slot_valid
+            present = [(hv[s], hands[s][1]) for s in SIDES
+                       if nv[s] and valid[s] and hands[s][1] is not None]
+            force, cont, dist, of, oc = refine_frame_grid(
+                pts, zone, posed[f], faces, (grids, T, rule, r_cap, spanning), params, present)
+            meta["engine_missed"] += int(np.sum(np.isfinite(dist) & ~engine))
+        else:
+            pseudo = _contact.mesh_pseudonormals(posed[f], faces)
+            hand_all = np.concatenate([hv["left"], hv["right"]])
+            hp = _contact.mesh_pseudonormals(hand_all, hand_faces) if len(hand_faces) else None
+            force, cont, dist, of, oc = refine_frame(pts, zone, posed[f], faces, vert_faces,
+                                                     pseudo, params, num_near_verts, hand_all,
+                                                     hand_faces, ring, hp)
         for s, sl in (("left", slice(0, NL)), ("right", slice(NL, N))):
             if nv[s]:
                 out[f"{s}_force"][f, kept[s]] = force[sl]
@@ -174,40 +320,34 @@ def label_sequence(seq, scene, params, progress=True, num_near_verts=8):
                 out[f"{s}_dist"][f, kept[s]] = dist[sl]
         out["object_force"][f] = of
         out["object_contact"][f] = oc
-    secs = time.perf_counter() - t0
-    return out, {"device": "cpu", "num_near_verts": num_near_verts, "kept_vertices": N,
-                 "timing": {"loop_s": round(secs, 3)}}
+    meta["timing"] = {"loop_s": round(time.perf_counter() - t0, 3)}
+    return out, meta
 
 
-def label_sequence_reference(seq, params, progress=True):
+def label_sequence_reference(seq, params, progress=True, obj=None):
     """Exact float64 labels on the full mesh (`contact.reference_labels`).
+
+    Args:
+      seq: the sequence; params: `ContactParams`; progress: tqdm bar over frames.
+      obj: the `ArticulatedObject` (default: `load_object(seq.object)`).
 
     Returns:
       (dense label arrays dict, backend meta dict).
     """
+    from egophi.sim.mesh_check import analyze_object
     from egophi.sim.objects import load_object
 
-    obj = load_object(str(seq.object))
-    arti, rot, trans = object_pose_inputs(seq)
-    F = arti.shape[0]
-    posed = obj.pose(arti, rot, trans)
-    hands = {}
-    nv = {}
-    for s in SIDES:
-        verts, faces, valid = hand_inputs(seq, s)
-        nv[s] = 0 if verts is None else verts.shape[1]
-        if verts is not None:
-            hands[s] = (verts, faces, valid)
+    obj = load_object(str(seq.object)) if obj is None else obj
+    report = analyze_object(obj)
+    F = int(np.asarray(seq.object_arti).reshape(-1).shape[0])
     t0 = time.perf_counter()
-    res = _contact.reference_labels(hands, posed, np.asarray(obj.faces, np.int64), params)
-    out = _output(F, nv, obj.verts.shape[0])
-    for key in out:
-        if key in res:
-            out[key][...] = np.asarray(res[key]).astype(out[key].dtype)
+    out = reference_frames(seq, obj, params, np.arange(F), report.rule, progress=progress)
+    ambiguous = int(np.sum(out.pop("ambiguous")))
     for s in SIDES:
-        if s in hands:
-            inv = ~hands[s][2]
-            out[f"{s}_force"][inv] = 0.0
-            out[f"{s}_contact"][inv] = False
-            out[f"{s}_dist"][inv] = np.inf
-    return out, {"device": "cpu", "timing": {"reference_s": round(time.perf_counter() - t0, 3)}}
+        inv = ~hand_inputs(seq, s)[2]
+        out[f"{s}_force"][inv] = 0.0
+        out[f"{s}_contact"][inv] = False
+        out[f"{s}_dist"][inv] = np.inf
+    return out, {"device": "cpu", "sign_rule": report.rule, "sign_ambiguous": ambiguous,
+                 "mesh_problems": list(report.problems),
+                 "timing": {"reference_s": round(time.perf_counter() - t0, 3)}}

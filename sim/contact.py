@@ -16,9 +16,16 @@ This module holds the geometry and force maths only, as pure array functions:
   * `penalty_forces`, `spread_reaction`, `object_contact_reference`, `reference_labels`.
 
 Normal convention (every function here): `n_i` is the outward object normal at `p_i`. With
-`u = v_i - p_i`, `n_i = sign(s_i) * u / |u|` when `|u| > 1e-9` m (so `n_i` points from the
-surface towards the outside on both sides of it), otherwise (the vertex lies on the surface) the
-unit pseudo-normal of the closest feature (face, edge or corner), and `s_i = 0`.
+`u = v_i - p_i`: when `p_i` lies inside a face, `n_i` is that face's normal (turned to point
+from the surface towards the outside, `n . sign(s) u >= 0`; for an oriented mesh the face
+normal itself), exact however close `v_i` is; on an edge or a corner, `n_i = sign(s_i) u / |u|`
+when `|s_i| > FEATURE_EPS` (so `n_i` points from the surface towards the outside on both sides
+of it), else the unit pseudo-normal of that edge or corner. `s_i = 0` when `|u| <= 1e-9` m.
+
+Sign rules (`mesh_check`): "pseudonormal" (closed, consistently oriented meshes) or "winding"
+(inside iff the generalized winding number exceeds 1/2; open meshes, overlapping shells,
+self-intersections). Topology (pseudo-normals, open-edge tests) is taken after welding vertices
+at identical positions.
 """
 
 from __future__ import annotations
@@ -33,9 +40,14 @@ from tqdm import tqdm
 
 from egophi.sim import _trigeom as tg
 
-# |u| below which a point counts as lying on the surface (m); the normal then comes from the
-# feature's pseudo-normal instead of the (undefined) direction of u.
+# |u| below which a point counts as lying on the surface (m): its distance is 0.
 ON_SURFACE_EPS = 1e-9
+# |s| below which a closest point on an edge or a corner takes the feature's pseudo-normal
+# instead of the direction of u = v - p (m): float32 posing leaves ~1e-7 m of noise in u, whose
+# direction is meaningless close to the surface. Face-interior closest points always take the
+# face normal (exact), so this only concerns edges and corners.
+FEATURE_EPS = 1e-5
+ON_SURFACE_EPS32 = 1e-7  # the same for float32 kernels (distance set to 0 below)
 # Internal stand-in for +inf squared distances in the JAX path (keeps gradients finite).
 _BIG = 1e30
 
@@ -98,7 +110,9 @@ class SurfaceQuery:
       closest: (..., N, 3) float   closest surface point p_i (0 where dist is +inf).
       normal:  (..., N, 3) float   outward unit object normal n_i (module docstring; 0 if far).
       face:    (..., N) int        triangle holding p_i (-1 if far).
-      bary:    (..., N, 3) float   barycentric weights of p_i in `face` (0 if far).
+      bary:    (..., N, 3) float   barycentric weights of p_i in `face` where its reaction acts
+                                   (`reaction_bary`: snapped to an edge or corner within
+                                   FEATURE_EPS; 0 if far).
     """
 
     dist: Any
@@ -204,21 +218,30 @@ def mesh_pseudonormals(verts, faces, xp=np) -> PseudoNormals:
 
     Args:
       verts: (V, 3) vertex positions (numpy, or traced jax arrays with xp=jax.numpy).
-      faces: (T, 3) int numpy array (static connectivity).
+      faces: (T, 3) int numpy array (static connectivity; with numpy, welded at identical
+        vertex positions first, so texture seams and STL soups are not open edges).
       xp: numpy or jax.numpy.
 
     Returns:
       PseudoNormals(face (T, 3), edge (T, 3, 3), vert (V, 3)), unit or zero.
     """
     faces = np.asarray(faces, dtype=np.int64)
+    rep = None
     if xp is np:
+        from egophi.sim.mesh_check import weld_map
+
         verts = np.asarray(verts, dtype=np.float64)
+        _check_mesh(verts, faces)
+        rep = weld_map(verts)
+        faces = rep[faces]
     else:
         _register_pytrees()
         verts = xp.asarray(verts)
     _check_mesh(verts, faces)
     topo = tg.mesh_topology(faces, verts.shape[0])
     face, edge, vert, _ = tg.pseudonormals_xp(xp, verts, topo)
+    if rep is not None:  # vertices at one position share its pseudo-normal
+        vert = vert[rep]
     return PseudoNormals(face=face, edge=edge, vert=vert)
 
 
@@ -237,6 +260,51 @@ def _feature_pseudonormal(xp, bary, tri, pseudo: PseudoNormals, faces):
     n_vert = pseudo.vert[faces[tri, m]]
     out = xp.where((nz == 1)[..., None], n_edge, n_face)
     return xp.where((nz >= 2)[..., None], n_vert, out)
+
+
+def _snap_bary(xp, bary, a, b, c):
+    """Barycentrics with weights zeroed where the point lies within FEATURE_EPS of that edge.
+
+    bary_i * h_i is the distance from the point to the edge opposite corner i (h_i: the
+    triangle's height over that edge), so an on-surface point within rounding of an edge or a
+    corner gets that feature whichever of its triangles found it.
+    """
+    n2 = tg.safe_norm(xp, xp.cross(b - a, c - a))  # twice the area
+    edges = xp.stack([tg.safe_norm(xp, c - b), tg.safe_norm(xp, a - c), tg.safe_norm(xp, b - a)],
+                     -1)
+    h = n2[..., None] * tg.safe_div(xp, 1.0, edges)
+    return xp.where(bary * h <= FEATURE_EPS, 0.0, bary)
+
+
+def reaction_bary(xp, bary, a, b, c):
+    """Barycentrics of the point where a reaction acts: weights of corners whose opposite edge
+    lies within FEATURE_EPS of the point are zeroed, the rest renormalized (at least the
+    largest corner stays). The point moves by at most FEATURE_EPS, and which object vertices
+    share a reaction no longer depends on which of two triangles rounding picked on an edge."""
+    snap = _snap_bary(xp, bary, a, b, c)
+    top = bary == xp.max(bary, axis=-1, keepdims=True)
+    snap = xp.where(xp.any(snap > 0, axis=-1, keepdims=True), snap, xp.where(top, bary, 0.0))
+    return snap * tg.safe_div(xp, 1.0, xp.sum(snap, axis=-1))[..., None]
+
+
+def outward_normal(xp, u, r, sign, bary, tri, corners, pseudo: PseudoNormals, faces):
+    """Outward unit normal of the module's convention from the closest-point quantities.
+
+    Args:
+      u: (N, 3) v - p; r: (N,) |u|; sign: (N,) +1 outside / -1 inside; bary: (N, 3) exact
+      barycentrics of p in triangle `tri` (N,) with corners (a, b, c) each (N, 3); pseudo,
+      faces: the mesh's pseudo-normals and triangles.
+    """
+    a, b, c = corners
+    far = r > FEATURE_EPS
+    near_bary = _snap_bary(xp, bary, a, b, c)
+    interior = xp.where(far, xp.all(bary > 0, axis=-1), xp.all(near_bary > 0, axis=-1))
+    n_face = pseudo.face[tri]
+    side = xp.where(tg._dot(xp, u, n_face) < 0, -1.0, 1.0).astype(r.dtype)
+    n_face = n_face * xp.where(far, sign * side, 1.0).astype(r.dtype)[..., None]
+    n_dir = u * (sign * tg.safe_div(xp, 1.0, r))[..., None]
+    pn = _feature_pseudonormal(xp, near_bary, tri, pseudo, faces)
+    return xp.where(interior[..., None], n_face, xp.where(far[..., None], n_dir, pn))
 
 
 def _query_candidates_xp(xp, points, verts, faces, cand, pseudo: PseudoNormals) -> SurfaceQuery:
@@ -264,8 +332,9 @@ def _query_candidates_xp(xp, points, verts, faces, cand, pseudo: PseudoNormals) 
     pn = _feature_pseudonormal(xp, bary, tri, pseudo, faces)
     sign = xp.where(xp.sum(u * pn, axis=-1) < 0, -1.0, 1.0).astype(r.dtype)
     on_surface = r <= ON_SURFACE_EPS
-    n_dir = u * (sign * tg.safe_div(xp, 1.0, r))[:, None]
-    normal = xp.where(on_surface[:, None], pn, n_dir)
+    corners = (take(a), take(b), take(c))
+    normal = outward_normal(xp, u, r, sign, bary, tri, corners, pseudo, faces)
+    bary = reaction_bary(xp, bary, *corners)
     dist = xp.where(found, xp.where(on_surface, 0.0, sign * r), xp.inf)
     zero3 = xp.zeros_like(q)
     return SurfaceQuery(
@@ -275,6 +344,39 @@ def _query_candidates_xp(xp, points, verts, faces, cand, pseudo: PseudoNormals) 
         face=xp.where(found, tri, -1),
         bary=xp.where(found[:, None], bary, zero3),
     )
+
+
+def surface_at(points, verts, faces, face, pseudo: PseudoNormals, sign=None) -> SurfaceQuery:
+    """Signed distance of points to one known triangle each (numpy float64).
+
+    Args:
+      points: (N, 3); verts (V, 3), faces (T, 3), pseudo: the mesh and its pseudo-normals.
+      face: (N,) triangle of each point (-1: none: dist +inf).
+      sign: (N,) +1 / -1 side of each point, or None: the pseudo-normal sign of its feature.
+
+    Returns:
+      SurfaceQuery (normals by the module's convention for that sign).
+    """
+    points = np.asarray(points, np.float64).reshape(-1, 3)
+    face = np.asarray(face, np.int64).reshape(-1)
+    ok = face >= 0
+    f = np.maximum(face, 0)
+    tri = np.asarray(verts, np.float64)[np.asarray(faces)[f]]
+    q, bary = tg.closest_point_xp(np, points, tri[:, 0], tri[:, 1], tri[:, 2])
+    u = points - q
+    r = np.linalg.norm(u, axis=-1)
+    pn = _feature_pseudonormal(np, bary, f, pseudo, np.asarray(faces))
+    if sign is None:
+        sign = np.where(np.sum(u * pn, -1) < 0, -1.0, 1.0)
+    sign = np.asarray(sign, np.float64)
+    corners = (tri[:, 0], tri[:, 1], tri[:, 2])
+    normal = outward_normal(np, u, r, sign, bary, f, corners, pseudo, np.asarray(faces))
+    bary = reaction_bary(np, bary, *corners)
+    dist = np.where(ok, np.where(r <= ON_SURFACE_EPS, 0.0, sign * r), np.inf)
+    zero = np.zeros_like(q)
+    return SurfaceQuery(dist=dist, closest=np.where(ok[:, None], q, zero),
+                        normal=np.where(ok[:, None], normal, zero), face=np.where(ok, face, -1),
+                        bary=np.where(ok[:, None], bary, zero))
 
 
 def query_candidates(points, verts, faces, cand, pseudo: PseudoNormals) -> SurfaceQuery:
@@ -440,47 +542,59 @@ def _signs(points, q, bary, tri, pseudo, faces, edge_bad, vert_bad):
     return np.where(dot < 0, -1.0, 1.0), pn, amb
 
 
-def reference_query(points, verts, faces, max_dist: float = np.inf) -> SurfaceQuery:
+def reference_query(points, verts, faces, max_dist: float = np.inf,
+                    sign_rule: str = "pseudonormal", return_winding: bool = False,
+                    union: bool = True):
     """Exact float64 signed distance from points to a triangle mesh (the `reference` backend).
 
     Distances are exact (closest point over every triangle that could be closer, found with
-    bounding-sphere KD-trees; see `_trigeom.MeshSearch`). The sign comes from the angle-weighted
-    pseudo-normal of the closest feature, which is exact for closed, consistently oriented
-    manifolds. It is replaced by an inside test (winding number > 1/2) where that guarantee
-    fails: closest feature on an open or non-manifold edge/corner (e.g. MANO's wrist, meshes
-    with degenerate triangles), nearly tangent approach, or several equally close triangles
-    whose pseudo-normal signs disagree (coincident surfaces); on surfaces without boundary also
-    for every positive sign, so that a point inside one closed component near another
-    (overlapping parts) counts as inside the union. The inside test counts signed ray
-    crossings (exact on surfaces without boundary, recast along another axis when a ray grazes
-    an edge) and falls back to the generalized winding number (Barill et al. 2018 far field,
-    exact near field) on open meshes. Distances are to the nearest triangle, internal surfaces
-    of overlapping components included.
+    bounding-sphere KD-trees; see `_trigeom.MeshSearch`), to the nearest triangle, internal
+    surfaces of overlapping components included. Degenerate triangles are ignored (they hold
+    no surface that their neighbours do not). Topology is that of the mesh welded at identical
+    vertex positions.
+
+    Sign, rule "pseudonormal" (closed, consistently oriented meshes; `mesh_check`): the
+    angle-weighted pseudo-normal of the closest feature, replaced by an inside test (winding
+    number > 1/2) where that guarantee fails: closest feature on an open or non-manifold
+    edge/corner (e.g. MANO's wrist), nearly tangent approach, or several equally close
+    triangles whose signs disagree (coincident surfaces); on surfaces without boundary also for
+    every positive sign, so that a point inside one closed component near another (overlapping
+    parts) counts as inside the union. The inside test counts signed ray crossings (exact on
+    surfaces without boundary) and falls back to the generalized winding number on open meshes.
+    Rule "winding": inside iff the exact generalized winding number (solid-angle sum over every
+    triangle) exceeds 1/2, for every point.
 
     Points farther than `max_dist` OUTSIDE the mesh are not resolved (dist = +inf, normal 0,
-    face -1); they are recognised cheaply (outside the mesh box grown by `max_dist`, or no
-    triangle within `max_dist` plus the inside test). Points inside always get their
-    exact (negative) distance, however deep. Degenerate triangles are ignored (they hold no
-    surface that their neighbours do not).
+    face -1). Points inside always get their exact (negative) distance, however deep.
 
     Args:
       points: (N, 3) query points (any float dtype; computed in float64).
       verts: (V, 3) mesh vertices.
       faces: (T, 3) int triangles (outward = counter-clockwise).
       max_dist: zone outside the mesh that is resolved, m (>= 0; inf = everything).
+      sign_rule: "pseudonormal" or "winding".
+      return_winding: also return the winding numbers (rule "winding"; NaN where not computed,
+        None for the other rule).
+      union: rule "pseudonormal" on a surface without boundary: re-test positive signs with
+        ray crossings, so that overlapping closed components count as their union (False: the
+        sign of the closest sheet, e.g. for hands whose fingers may interpenetrate).
 
     Returns:
-      SurfaceQuery of (N,) points, float64.
+      SurfaceQuery of (N,) points, float64 (and the (N,) winding numbers if asked).
 
     Raises:
-      ValueError: bad shapes, indices, non-finite coordinates or max_dist.
+      ValueError: bad shapes, indices, non-finite coordinates, max_dist or rule.
     """
+    from egophi.sim.mesh_check import RULES, weld
+
     points = np.asarray(points, dtype=np.float64)
     verts = np.asarray(verts, dtype=np.float64)
     faces = np.asarray(faces, dtype=np.int64)
     if points.ndim != 2 or points.shape[1] != 3:
         raise ValueError(f"points must have shape (N, 3), got {points.shape}")
     _check_mesh(verts, faces)
+    if sign_rule not in RULES:
+        raise ValueError(f"sign_rule must be one of {RULES}, got {sign_rule!r}")
     max_dist = float(max_dist)
     if not max_dist >= 0:
         raise ValueError(f"max_dist must be >= 0, got {max_dist}")
@@ -488,17 +602,18 @@ def reference_query(points, verts, faces, max_dist: float = np.inf) -> SurfaceQu
         raise ValueError("points and verts must be finite")
     n = len(points)
     out = _far_query(n)
+    wind = np.full(n, np.nan) if sign_rule == "winding" else None
+    done = (lambda: (out, wind)) if return_winding else (lambda: out)  # noqa: E731
     if n == 0 or len(faces) == 0:
-        return out
+        return done()
+    faces = weld(verts, faces)
     topo = tg.mesh_topology(faces, len(verts))
     fn, en, vn, degenerate = tg.pseudonormals_xp(np, verts, topo)
     good = ~degenerate
     if not good.any():
-        return out
+        return done()
     pseudo = PseudoNormals(fn, en, vn)
     search = tg.MeshSearch(verts, faces, good, topo)
-    edge_bad, vert_bad, balanced = tg.ambiguous_features(faces, topo, good)
-
     sel = np.arange(n)
     if math.isfinite(max_dist):
         used = verts[search.used_verts]
@@ -506,11 +621,54 @@ def reference_query(points, verts, faces, max_dist: float = np.inf) -> SurfaceQu
         hi = used.max(axis=0) + max_dist
         sel = np.nonzero(np.all((points >= lo) & (points <= hi), axis=1))[0]
     if len(sel) == 0:
-        return out
+        return done()
     p = points[sel]
     upper = search.upper_bound(p)
     d, tri, q, bary, ties = search.nearest(p, np.minimum(upper, max_dist))
     resolved = tri >= 0
+    if sign_rule == "winding":
+        gf = faces[good]
+        w = tg._winding_exact(p, verts[gf[:, 0]], verts[gf[:, 1]], verts[gf[:, 2]], 1 << 18)
+        wind[sel] = w
+        sign = np.where(w > 0.5, -1.0, 1.0)
+        pn = np.zeros((len(p), 3))
+        r_idx = np.nonzero(resolved)[0]
+        pn[r_idx] = _feature_pseudonormal(np, bary[r_idx], tri[r_idx], pseudo, faces)
+        deep = np.nonzero(~resolved & (w > 0.5))[0]
+    else:
+        sign, pn, deep = _pseudonormal_signs(p, d, tri, q, bary, ties, resolved, pseudo, faces,
+                                             topo, good, verts, union)
+    if len(deep):  # inside, farther than max_dist: exact search bounded by the upper bound
+        d2, tri2, q2, b2, _ = search.nearest(p[deep], upper[deep])
+        if np.any(tri2 < 0):  # no incident-face bound: search everything
+            miss = np.nonzero(tri2 < 0)[0]
+            res = search.nearest(p[deep[miss]], np.full(len(miss), np.inf))
+            d2[miss], tri2[miss], q2[miss], b2[miss] = res[:4]
+        d[deep], tri[deep], q[deep], bary[deep] = d2, tri2, q2, b2
+        pn[deep] = _feature_pseudonormal(np, b2, tri2, pseudo, faces)
+        sign[deep] = -1.0
+        resolved[deep] = True
+    u = p - q
+    on_surface = d <= ON_SURFACE_EPS
+    tc = verts[faces[np.maximum(tri, 0)]]
+    corners = (tc[:, 0], tc[:, 1], tc[:, 2])
+    normal = outward_normal(np, u, np.where(np.isfinite(d), d, 0.0), sign, bary,
+                            np.maximum(tri, 0), corners, pseudo, faces)
+    bary = reaction_bary(np, bary, *corners)
+    r = sel[resolved]
+    out.dist[r] = np.where(on_surface, 0.0, sign * d)[resolved]
+    out.closest[r] = q[resolved]
+    out.normal[r] = normal[resolved]
+    out.face[r] = tri[resolved]
+    out.bary[r] = bary[resolved]
+    return done()
+
+
+def _pseudonormal_signs(p, d, tri, q, bary, ties, resolved, pseudo, faces, topo, good, verts,
+                        union: bool = True):
+    """Signs of the "pseudonormal" rule (see `reference_query`): (sign, feature pseudo-normal,
+    indices of unresolved points that lie inside, i.e. deeper than max_dist)."""
+    edge_bad, vert_bad, balanced = tg.ambiguous_features(faces, topo, good)
     sign = np.ones(len(p))
     pn = np.zeros((len(p), 3))
     amb = np.zeros(len(p), dtype=bool)
@@ -523,7 +681,7 @@ def reference_query(points, verts, faces, max_dist: float = np.inf) -> SurfaceQu
         if len(t_pt):
             t_sign, _, _ = _signs(p[t_pt], t_q, t_b, t_tri, pseudo, faces, edge_bad, vert_bad)
             amb[t_pt[t_sign != sign[t_pt]]] = True
-    if balanced:
+    if balanced and union:
         # A positive pseudo-normal sign only says "outside the component holding p". Where
         # closed components overlap (parts of one template interpenetrating at a hinge), the
         # point may still be inside another one: let the exact, cheap ray-crossing test decide
@@ -532,47 +690,29 @@ def reference_query(points, verts, faces, max_dist: float = np.inf) -> SurfaceQu
     amb &= d > ON_SURFACE_EPS  # on the surface the sign does not matter
     # Inside test for ambiguous signs and for points with no surface within max_dist.
     test = np.nonzero(amb | ~resolved)[0]
+    deep = np.zeros(0, np.int64)
     if len(test):
         inside = tg.inside_mesh(p[test], verts, faces[good], balanced)
         is_amb = amb[test]
         sign[test[is_amb]] = np.where(inside[is_amb], -1.0, 1.0)
         deep = test[~is_amb & inside]
-        if len(deep):  # inside, farther than max_dist: exact search bounded by the upper bound
-            d2, tri2, q2, b2, _ = search.nearest(p[deep], upper[deep])
-            if np.any(tri2 < 0):  # no incident-face bound: search everything
-                miss = np.nonzero(tri2 < 0)[0]
-                res = search.nearest(p[deep[miss]], np.full(len(miss), np.inf))
-                d2[miss], tri2[miss], q2[miss], b2[miss] = res[:4]
-            d[deep], tri[deep], q[deep], bary[deep] = d2, tri2, q2, b2
-            pn[deep] = _feature_pseudonormal(np, b2, tri2, pseudo, faces)
-            sign[deep] = -1.0
-            resolved[deep] = True
-    u = p - q
-    on_surface = d <= ON_SURFACE_EPS
-    with np.errstate(invalid="ignore", divide="ignore"):
-        n_dir = u * (sign / np.where(on_surface, 1.0, d))[:, None]
-    normal = np.where(on_surface[:, None], pn, n_dir)
-    r = sel[resolved]
-    out.dist[r] = np.where(on_surface, 0.0, sign * d)[resolved]
-    out.closest[r] = q[resolved]
-    out.normal[r] = normal[resolved]
-    out.face[r] = tri[resolved]
-    out.bary[r] = bary[resolved]
-    return out
+    return sign, pn, deep
 
 
 def object_contact_reference(object_verts, object_force, hands, tau: float) -> np.ndarray:
-    """Object contact mask: receives force, or within tau of a hand surface, or inside a hand.
+    """Object contact mask: receives force, or signed distance to a hand surface below tau.
 
-    Inside means winding number > 1/2. A closed hand (the built-in one) gets exact signed ray
-    crossings; an open one (MANO, open at the wrist) the generalized winding number, which stays
-    meaningful while the opening is small next to the hand: points in the palm read ~1, points
-    near the wrist opening read fractional values and are decided by the 1/2 threshold
-    (approximate there, by nature of an open surface).
+    The signed distance is `reference_query` against the hand mesh (the hand labels' quantity
+    with the roles swapped): below `tau` means within `tau` of the hand surface or inside the
+    hand (pseudo-normal of the closest hand feature; the inside test where that feature is open
+    or non-manifold, e.g. at MANO's wrist, where the winding number > 1/2 decides). The hand is
+    taken as one surface (`union=False`): where fingers interpenetrate, the closest sheet's
+    side counts.
 
     Args:
       object_verts: (V_O, 3) posed object vertices.
-      object_force: (V_O, 3) object vertex forces (any non-zero component counts).
+      object_force: (V_O, 3) object vertex forces (any non-zero component counts), or (V_O,)
+        bool: the vertices that receive force.
       hands: list of (verts (N, 3), faces (T, 3)) hand meshes present in the frame.
       tau: proximity threshold, m.
 
@@ -580,7 +720,9 @@ def object_contact_reference(object_verts, object_force, hands, tau: float) -> n
       (V_O,) bool.
     """
     object_verts = np.asarray(object_verts, dtype=np.float64)
-    contact = np.any(np.asarray(object_force) != 0, axis=-1)
+    object_force = np.asarray(object_force)
+    contact = (object_force.astype(bool).copy() if object_force.ndim == 1
+               else np.any(object_force != 0, axis=-1))
     for hv, hf in hands:
         hv = np.asarray(hv, dtype=np.float64)
         hf = np.asarray(hf, dtype=np.int64)
@@ -589,28 +731,25 @@ def object_contact_reference(object_verts, object_force, hands, tau: float) -> n
         hi = hv.max(axis=0) + tau
         cand = np.nonzero(~contact & np.all((object_verts >= lo) & (object_verts <= hi), axis=1))[0]
         if len(cand):
-            contact[cand] = _near_or_inside(object_verts[cand], hv, hf, tau)
+            # every candidate resolved (no max_dist): the closest sheet decides its side
+            q = reference_query(object_verts[cand], hv, hf, union=False)
+            contact[cand] = q.dist < tau
     return contact
 
 
-def _near_or_inside(points, verts, faces, radius: float) -> np.ndarray:
-    """(N,) bool: unsigned distance to the mesh below `radius`, or inside it."""
-    topo = tg.mesh_topology(faces, len(verts))
-    _, _, degenerate = tg.face_geometry(np, verts, faces)
-    good = ~degenerate
-    if not good.any():
-        return np.zeros(len(points), dtype=bool)
-    search = tg.MeshSearch(verts, faces, good, topo)
-    near = search.nearest(points, np.full(len(points), float(radius)))[0] < radius
-    rest = np.nonzero(~near)[0]
-    if len(rest):
-        balanced = tg.ambiguous_features(faces, topo, good)[2]
-        near[rest] = tg.inside_mesh(points[rest], verts, faces[good], balanced)
-    return near
+def receives_force(contact, face, bary, faces, num_object_verts: int) -> np.ndarray:
+    """(V_O,) bool: corners, with non-zero barycentric weight, of the triangles holding the
+    closest points of in-contact hand vertices (contact (N,), face (N,), bary (N, 3))."""
+    out = np.zeros(num_object_verts, bool)
+    ok = np.asarray(contact, bool) & (np.asarray(face) >= 0)
+    corners = np.asarray(faces)[np.asarray(face)[ok]]
+    out[corners[np.asarray(bary)[ok] > 0]] = True
+    return out
 
 
 def reference_labels(hands: dict, object_verts, object_faces, params: ContactParams,
-                     progress: bool = False) -> dict[str, np.ndarray]:
+                     progress: bool = False, sign_rule: str = "pseudonormal"
+                     ) -> dict[str, np.ndarray]:
     """Exact labels of a sequence against the full object mesh (the `reference` backend maths).
 
     Args:
@@ -619,10 +758,13 @@ def reference_labels(hands: dict, object_verts, object_faces, params: ContactPar
       object_faces: (T_O, 3) object triangles.
       params: ContactParams.
       progress: show a tqdm bar over frames.
+      sign_rule: the object's sign rule (`mesh_check`): "pseudonormal" or "winding".
 
     Returns:
       {side}_force (F, N, 3) float32, {side}_contact (F, N) bool, {side}_dist (F, N) float32
-      (+inf beyond delta), object_force (F, V_O, 3) float32, object_contact (F, V_O) bool.
+      (+inf beyond delta), object_force (F, V_O, 3) float32, object_contact (F, V_O) bool,
+      ambiguous (F,) int: in-zone hand vertices with |w - 1/2| < `mesh_check.AMBIGUOUS_BAND`
+      (rule "winding"; the sign is still w > 1/2, but the mesh does not say it clearly).
 
     Raises:
       ValueError: inconsistent shapes or invalid parameters.
@@ -650,9 +792,13 @@ def reference_labels(hands: dict, object_verts, object_faces, params: ContactPar
         out[f"{side}_dist"] = np.full(hv.shape[:2], np.inf, np.float32)
     out["object_force"] = np.zeros((nf, nv, 3), np.float32)
     out["object_contact"] = np.zeros((nf, nv), bool)
+    out["ambiguous"] = np.zeros(nf, np.int64)
+    from egophi.sim.mesh_check import AMBIGUOUS_BAND
+
     for f in tqdm(range(nf), desc="reference labels", unit="frame", disable=not progress):
         ov = object_verts[f]
         obj_force = np.zeros((nv, 3))
+        receives = np.zeros(nv, bool)
         present = []
         for side, (hv, hf, valid) in prepared.items():
             if not valid[f]:
@@ -660,15 +806,20 @@ def reference_labels(hands: dict, object_verts, object_faces, params: ContactPar
             if not np.isfinite(hv[f]).all():
                 raise ValueError(f"{side} hand vertices of frame {f} are not finite "
                                  "(mark the frame invalid instead)")
-            q = reference_query(hv[f], ov, object_faces, max_dist=params.delta)
+            q, w = reference_query(hv[f], ov, object_faces, max_dist=params.delta,
+                                   sign_rule=sign_rule, return_winding=True)
             force, contact, dist = penalty_forces(q.dist, q.normal, np.ones(len(q.dist), bool),
                                                   params)
             obj_force += spread_reaction(force[None], q.face[None], q.bary[None], object_faces,
                                          nv)[0]
+            receives |= receives_force(contact, q.face, q.bary, object_faces, nv)
+            if w is not None:
+                amb = np.isfinite(dist) & (np.abs(np.nan_to_num(w, nan=0.0) - 0.5) < AMBIGUOUS_BAND)
+                out["ambiguous"][f] += int(amb.sum())
             out[f"{side}_force"][f] = force
             out[f"{side}_contact"][f] = contact
             out[f"{side}_dist"][f] = dist
             present.append((hv[f], hf))
         out["object_force"][f] = obj_force
-        out["object_contact"][f] = object_contact_reference(ov, obj_force, present, params.tau)
+        out["object_contact"][f] = object_contact_reference(ov, receives, present, params.tau)
     return out

@@ -340,23 +340,26 @@ def _same_object(have: str, want: str, manifest: dict) -> bool:
 # compute_labels
 # ---------------------------------------------------------------------------------------------
 
-def _run_mjx(seq, scene, params, batch, device, progress):
+def _run_mjx(seq, scene, params, batch, device, progress, candidates="grid"):
     from egophi.sim import backend_mjx
 
     return backend_mjx.label_sequence(seq, scene, params=params, batch=batch, device=device,
-                                      progress=progress)
+                                      progress=progress, candidates=candidates)
 
 
-def _run_mujoco(seq, scene, params, batch, device, progress):
+def _run_mujoco(seq, scene, params, batch, device, progress, candidates="grid"):
     from egophi.sim import backend_mujoco
 
-    return backend_mujoco.label_sequence(seq, scene, params=params, progress=progress)
+    return backend_mujoco.label_sequence(seq, scene, params=params, progress=progress,
+                                         candidates=candidates)
 
 
-def _run_reference(seq, scene, params, batch, device, progress):
+def _run_reference(seq, scene, params, batch, device, progress, candidates="grid"):
     from egophi.sim import backend_mujoco
 
-    return backend_mujoco.label_sequence_reference(seq, params=params, progress=progress)
+    obj = getattr(scene, "object", None) if scene is not None else None
+    return backend_mujoco.label_sequence_reference(seq, params=params, progress=progress,
+                                                   obj=obj)
 
 
 # name -> (runner, needs a scene); runners return (dense arrays dict, backend meta dict)
@@ -393,7 +396,7 @@ def _versions() -> dict[str, str]:
 
 def compute_labels(seq: Sequence, scene: Scene | None, backend: str = "mjx",
                    batch: int | None = None, device: str | None = None, progress: bool = True,
-                   params: ContactParams | None = None) -> Labels:
+                   params: ContactParams | None = None, candidates: str = "grid") -> Labels:
     """Label one sequence with the chosen backend.
 
     Hands that are absent from the scene, culled vertices and invalid frames get zero force, no
@@ -407,7 +410,9 @@ def compute_labels(seq: Sequence, scene: Scene | None, backend: str = "mjx",
       device: "cpu", "gpu" or "auto"/None (`mjx`).
       progress: show a tqdm bar with frames/s.
       params: contact parameters; default: the scene's (k, delta, tau), else `ContactParams()`.
-        `delta` may not exceed the scene's sphere radius (the broad phase would miss contacts).
+        `delta` may not exceed the scene's delta (its grids are exact up to it).
+      candidates: "grid" (exact candidate search, default) or "knn" (APPROXIMATE fast mode:
+        MJX / C MuJoCo broad phase and the one-rings of the 8 nearest object vertices).
 
     Returns:
       Dense `Labels` with `meta` filled in.
@@ -427,13 +432,14 @@ def compute_labels(seq: Sequence, scene: Scene | None, backend: str = "mjx",
     if needs_scene:
         scene_delta = float(_default_params(scene).delta)
         if float(params.delta) > scene_delta * (1 + 1e-9):
-            raise InputError(f"delta {params.delta} m exceeds the scene's sphere radius "
+            raise InputError(f"delta {params.delta} m exceeds the scene's delta "
                              f"{scene_delta} m: rebuild the scene")
     object_pose_inputs(seq)
     for side in SIDES:
         hand_inputs(seq, side)
     t0 = time.perf_counter()
-    arrays, backend_meta = runner(seq, scene, params, batch, device, progress)
+    arrays, backend_meta = runner(seq, scene, params, batch, device, progress,
+                                  candidates=candidates)
     seconds = time.perf_counter() - t0
     F = int(np.asarray(seq.object_arti).shape[0])
     manifest = getattr(scene, "manifest", {}) if scene is not None else {}

@@ -1,0 +1,227 @@
+"""Exact object contact mask on the device: signed distance of object vertices to the hands.
+
+Definition (DESIGN.md "Label definition", made precise): an object vertex `o` is in contact in
+a frame iff it receives force (it is a corner, with non-zero barycentric weight, of the object
+triangle holding the closest point of an in-contact hand vertex), or its signed distance to
+some hand surface is below `tau`: `s_H(o) < tau`, with `s_H` the same signed distance the hand
+labels use, roles swapped (`contact.reference_query` against the hand mesh: negative inside the
+hand by the pseudo-normal of the closest hand feature, by the inside test where that feature is
+open or non-manifold).
+
+Device algorithm per hand and frame (fixed shapes). The hand's triangles are bundled, once on
+the host, into clusters of `size` edge-adjacent triangles; per frame each cluster gets a
+bounding sphere (centre c_k, radius R_k), its area A_k and area vector D_k. For a candidate
+object vertex `o` (inside the hand's bounding box grown by `tau`; others are farther than
+`tau` and outside):
+
+  1. the `k_near` clusters of smallest `|o - c_k| - R_k` (a lower bound of the distance to
+     their triangles) are evaluated exactly: nearest triangle (and its feature's pseudo-normal)
+     and solid angles;
+  2. if the nearest evaluated triangle is closer than `tau`, `o` is in contact whatever its
+     side (`|s_H| <= distance < tau`);
+  3. the nearest triangle is *certified* when its distance does not exceed the bound of the
+     first cluster not evaluated; then `s_H(o)` is exact, its sign from the pseudo-normal of
+     the closest feature;
+  4. where that feature is open or non-manifold (MANO's wrist rim), once `|s_H| >= tau` is
+     known (certified, or the next bound is >= tau), only the side matters: the winding number
+     `w = (sum exact near solid angles + sum far dipoles D_k . (c_k - o) / |c_k - o|^3) / 4 pi`,
+     whose far-field error is at most `sum 2 R_k A_k / (|o - c_k| - R_k)^3 / 4 pi` (Taylor
+     bound of `x / |x|^3`), decides it when `|w - 1/2|` exceeds that bound;
+  5. anything else is `uncertain`, reported, and recomputed by brute force on the host.
+
+The hand's sign is that of its closest sheet (`reference_query(..., union=False)`): where two
+fingers interpenetrate, a point inside one finger whose closest surface is the other finger's
+counts as outside (the hand is one surface, not a union of solids).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from egophi.sim import _trigeom as tg
+
+
+def hand_clusters(faces: np.ndarray, size: int = 8) -> np.ndarray:
+    """(K, size) face ids of edge-connected clusters (breadth-first growth), -1 padded."""
+    faces = np.asarray(faces, np.int64)
+    t = len(faces)
+    if t == 0:
+        return np.full((1, size), -1, np.int32)
+    topo = tg.mesh_topology(faces, int(faces.max()) + 1)
+    by_edge: dict[int, list[int]] = {}
+    for f, e in zip(np.repeat(np.arange(t), 3), topo.edge_id.reshape(-1)):
+        by_edge.setdefault(int(e), []).append(int(f))
+    nbrs = [[] for _ in range(t)]
+    for fs in by_edge.values():
+        for a in fs:
+            nbrs[a] += [b for b in fs if b != a]
+    owner = np.full(t, -1, np.int64)
+    clusters = []
+    for seed in range(t):
+        if owner[seed] >= 0:
+            continue
+        members, queue = [], [seed]
+        owner[seed] = len(clusters)
+        while queue and len(members) < size:
+            f = queue.pop(0)
+            members.append(f)
+            for g in nbrs[f]:
+                if owner[g] < 0 and len(members) + len(queue) < size:
+                    owner[g] = len(clusters)
+                    queue.append(g)
+        for f in queue:  # grown past the size: give them back
+            owner[f] = -1
+        clusters.append(members)
+    out = np.full((len(clusters), size), -1, np.int32)
+    for i, m in enumerate(clusters):
+        out[i, :len(m)] = m
+    return out
+
+
+def _solid_angles(xp, p, a, b, c):
+    """Signed solid angle of triangles (a, b, c) seen from p (Van Oosterom & Strackee)."""
+    x, y, z = a - p, b - p, c - p
+    lx, ly, lz = (tg.safe_norm(xp, v) for v in (x, y, z))
+    det = tg._dot(xp, x, xp.cross(y, z))
+    den = lx * ly * lz + tg._dot(xp, x, y) * lz + tg._dot(xp, x, z) * ly + tg._dot(xp, y, z) * lx
+    return 2.0 * xp.arctan2(det, den)
+
+
+def hand_side(hv, faces, clusters, pseudo, edge_bad, vert_bad, pts, tau, k_near: int = 24,
+              open_hand: bool = True):
+    """Contact of candidate object vertices with one hand (JAX; module docstring).
+
+    Args:
+      hv: (V_H, 3) hand vertices (object frame).
+      faces: (T_H, 3) int hand faces (static numpy).
+      clusters: (K, S) int32 cluster face ids (-1 pad).
+      pseudo: `contact.PseudoNormals` of the posed hand.
+      edge_bad: (T_H, 3) bool, vert_bad: (V_H,) bool open / non-manifold features.
+      pts: (P, 3) object vertices (object frame).
+      tau: contact threshold, m.
+      k_near: clusters evaluated exactly.
+      open_hand: the hand has open or non-manifold features (static): winding numbers are
+        needed only then.
+
+    Returns:
+      (contact (P,) bool: s_H < tau, uncertain (P,) bool).
+    """
+    import jax
+    import jax.numpy as jnp
+
+    from egophi.sim.contact import _feature_pseudonormal
+
+    P = pts.shape[0]
+    K, S = clusters.shape
+    tri = hv[jnp.asarray(faces)]  # (T, 3, 3)
+    ok = clusters >= 0
+    ct = tri[jnp.maximum(clusters, 0)]  # (K, S, 3, 3)
+    big = jnp.where(ok[..., None, None], ct, jnp.nan)
+    lo = jnp.nanmin(big.reshape(K, -1, 3), 1)
+    hi = jnp.nanmax(big.reshape(K, -1, 3), 1)
+    centre = 0.5 * (lo + hi)
+    R = jnp.nanmax(jnp.linalg.norm(big - centre[:, None, None], axis=-1).reshape(K, -1), 1)
+    av = 0.5 * jnp.cross(ct[:, :, 1] - ct[:, :, 0], ct[:, :, 2] - ct[:, :, 0])
+    av = jnp.where(ok[..., None], av, 0.0)
+    D = av.sum(1)
+    A = jnp.linalg.norm(av, axis=-1).sum(1)
+    rel = centre[None] - pts[:, None]  # (P, K, 3)
+    d = jnp.sqrt(jnp.sum(rel * rel, -1))
+    lb = d - R
+    gap = jnp.maximum(lb, 1e-9)
+    dip = jnp.sum(rel * D, -1) / jnp.maximum(d, 1e-9) ** 3
+    bnd = jnp.where(lb > 0, 2.0 * R * A / gap ** 3, jnp.inf)
+    kn = min(k_near, K)
+    neg, sel = jax.lax.top_k(-lb, min(kn + 1, K))
+    lb_next = -neg[:, kn] if K > kn else jnp.full((P,), jnp.inf, pts.dtype)
+    sel = sel[:, :kn]
+    is_sel = jnp.any(sel[:, :, None] == jnp.arange(K)[None, None], 1)  # (P, K)
+    w_far = jnp.sum(jnp.where(is_sel, 0.0, dip), 1)
+    e_far = jnp.sum(jnp.where(is_sel, 0.0, bnd), 1)
+    cand = clusters[sel].reshape(P, -1)  # (P, kn * S)
+
+    def body(carry, ids):
+        best, face, second, face2, omega = carry
+        valid = ids >= 0
+        t = tri[jnp.maximum(ids, 0)]
+        q, _ = tg.closest_point_project_xp(jnp, pts, t[:, 0], t[:, 1], t[:, 2])
+        d2 = jnp.where(valid, tg._dot(jnp, pts - q, pts - q), jnp.inf)
+        om = (jnp.where(valid, _solid_angles(jnp, pts, t[:, 0], t[:, 1], t[:, 2]), 0.0)
+              if open_hand else 0.0)
+        better = d2 < best
+        runner = ~better & (d2 < second)
+        return (jnp.where(better, d2, best), jnp.where(better, ids, face),
+                jnp.where(better, best, jnp.where(runner, d2, second)),
+                jnp.where(better, face, jnp.where(runner, ids, face2)), omega + om), None
+
+    inf = jnp.full((P,), jnp.inf, pts.dtype)
+    none = jnp.full((P,), -1, jnp.int32)
+    (best2, face, second2, face2, omega), _ = jax.lax.scan(
+        body, (inf, none, inf, none, jnp.zeros((P,), pts.dtype)), cand.T)
+    dist = jnp.sqrt(best2)
+    fac = jnp.asarray(faces)
+
+    def side_of(f):
+        fc = jnp.maximum(f, 0)
+        t = tri[fc]
+        q, bary = tg.closest_point_project_xp(jnp, pts, t[:, 0], t[:, 1], t[:, 2])
+        pn = _feature_pseudonormal(jnp, bary, fc, pseudo, fac)
+        return tg._dot(jnp, pts - q, pn) < 0, bary, fc
+
+    inside_pn, bary, fc = side_of(face)
+    tie = second2 <= best2 * (1 + 1e-5) + 1e-14  # folded / coincident sheets: no sign
+    conflict = tie & (side_of(face2)[0] != inside_pn)
+    zero = bary == 0
+    nz = jnp.sum(zero, -1)
+    z = jnp.argmax(zero, -1)
+    m = jnp.argmax(~zero, -1)
+    bad = jnp.where(nz == 1, jnp.asarray(edge_bad)[fc, (z + 1) % 3], False)
+    bad |= (nz >= 2) & jnp.asarray(vert_bad)[fac[fc, m]]
+    bad |= conflict
+    w = (omega / (4 * jnp.pi)) + w_far / (4 * jnp.pi)
+    err = e_far / (4 * jnp.pi)
+    w_sure = jnp.abs(w - 0.5) > err
+    certified = (dist <= lb_next) & (face >= 0)
+    near = dist < tau
+    by_sign = certified & ~bad  # s_H exact, its sign from the feature's pseudo-normal
+    far_enough = certified | (lb_next >= tau)  # |s_H| >= tau: only the side matters
+    by_w = ~by_sign & far_enough & w_sure  # open or non-manifold feature: winding number
+    contact = near | (by_sign & inside_pn) | (by_w & (w > 0.5))
+    sure = near | by_sign | by_w
+    return contact, ~sure
+
+
+def hand_side_brute(hv, faces, pseudo, edge_bad, vert_bad, pts, tau):
+    """`hand_side` by brute force over every hand triangle (exact; for a few points).
+
+    Returns:
+      (P,) bool contact (s_H < tau; the winding number over all triangles where the closest
+      feature is open, non-manifold or tied with an opposite sheet).
+    """
+    import jax.numpy as jnp
+
+    from egophi.sim.contact import _feature_pseudonormal
+    from egophi.sim.exact_frame import winding_numbers
+    from egophi.sim.tri_grid_jax import _scan_min, ties
+
+    fac = jnp.asarray(faces)
+    tri = hv[fac]
+    cand = jnp.broadcast_to(jnp.arange(fac.shape[0], dtype=jnp.int32)[None], (pts.shape[0],
+                                                                              fac.shape[0]))
+    best2, face, second2, face2 = _scan_min(pts, tri, cand)
+
+    def side_of(f):
+        fc = jnp.maximum(f, 0)
+        t = tri[fc]
+        q, bary = tg.closest_point_project_xp(jnp, pts, t[:, 0], t[:, 1], t[:, 2])
+        pn = _feature_pseudonormal(jnp, bary, fc, pseudo, fac)
+        return tg._dot(jnp, pts - q, pn) < 0, bary, fc
+
+    inside, bary, fc = side_of(face)
+    zero = bary == 0
+    nz = jnp.sum(zero, -1)
+    bad = jnp.where(nz == 1, jnp.asarray(edge_bad)[fc, (jnp.argmax(zero, -1) + 1) % 3], False)
+    bad |= (nz >= 2) & jnp.asarray(vert_bad)[fac[fc, jnp.argmax(~zero, -1)]]
+    bad |= ties(best2, second2) & (side_of(face2)[0] != inside)
+    w = winding_numbers(pts, tri)
+    return (jnp.sqrt(best2) < tau) | jnp.where(bad, w > 0.5, inside)

@@ -1,0 +1,169 @@
+"""Device side of `tri_grid`: the exact nearest triangle of points in a rigid part (JAX, jit-able).
+
+Fixed shapes throughout: a point's leaf row comes from a fixed number of descent steps, its
+candidate triangles are a padded row of the leaf table (-1 = padding, masked), and they are
+scanned in chunks with a running minimum, so no (points x candidates) float array outlives one
+chunk. The guarantee and the certificate are `tri_grid`'s.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from egophi.sim import _trigeom as tg
+from egophi.sim.tri_grid import ACTIVE, DEEP, K_EVAL, OVERFLOW, PartGrid, leaf_rows, lower_bound
+
+CHUNK = 8  # candidate triangles scanned per step
+
+
+def _static(**kw):
+    return dataclasses.field(metadata={"static": True}, **kw)
+
+
+@functools.partial(jax.tree_util.register_dataclass)
+@dataclass(frozen=True)
+class GridArrays:
+    """One part's `tri_grid.PartGrid` on the device.
+
+    Attributes:
+      lo: (3,) f32; cell: () f32; shape: (3,) i32; top: (n,) i32; children: (8K,) i32;
+      lists: (R, C) i32; flags: (R,) i32; groups: (G, L) i32 global face ids;
+      bounds: (G, 9) f32 cylinder centre (3), axis (3), half, radius, sphere radius;
+      r_cap: () f32.
+      depth, k_eval: static ints (descent levels; groups evaluated, 0 = all of the list).
+    """
+
+    lo: jax.Array
+    cell: jax.Array
+    shape: jax.Array
+    top: jax.Array
+    children: jax.Array
+    lists: jax.Array
+    flags: jax.Array
+    groups: jax.Array
+    bounds: jax.Array
+    r_cap: jax.Array
+    depth: int = _static(default=0)
+    k_eval: int = _static(default=0)
+
+
+def put_grid(grid: PartGrid, k_eval: int = K_EVAL, device=None) -> GridArrays:
+    """Copy a host grid to the device; `k_eval` = 0 (test every listed triangle) for L = 1."""
+    to = functools.partial(jax.device_put, device=device)
+    f32 = lambda a: to(jnp.asarray(np.asarray(a, np.float32)))  # noqa: E731
+    i32 = lambda a: to(jnp.asarray(np.asarray(a, np.int32)))  # noqa: E731
+    L, C = grid.groups.shape[1], grid.lists.shape[1]
+    k = 0 if (L == 1 or C <= k_eval) else int(k_eval)
+    bounds = np.concatenate([grid.centre, grid.axis, grid.half[:, None], grid.radius[:, None],
+                             grid.sphere[:, None]], 1) if len(grid.centre) else np.zeros((1, 9))
+    groups = grid.groups if len(grid.groups) else np.full((1, L), -1)
+    children = grid.children if len(grid.children) else np.zeros(8, np.int32)
+    return GridArrays(lo=f32(grid.lo), cell=f32(grid.cell), shape=i32(grid.shape),
+                      top=i32(grid.top), children=i32(children), lists=i32(grid.lists),
+                      flags=i32(grid.flags), groups=i32(groups), bounds=f32(bounds),
+                      r_cap=f32(grid.r_cap), depth=int(grid.depth), k_eval=k)
+
+
+def rows_of(ga: GridArrays, points):
+    """(M,) leaf row of each point (part frame); 0 outside the grid box."""
+    return leaf_rows(jnp, ga.lo, ga.cell, ga.shape, ga.top, ga.children, ga.depth, points)
+
+
+def active(ga: GridArrays, points):
+    """(M,) bool: the point's leaf is active (it may lie within r_cap of the part, or deep)."""
+    return (ga.flags[rows_of(ga, points)] & ACTIVE) > 0
+
+
+def _scan_min(points, tri, cand):
+    """Running minimum of squared distances over `cand` (M, K) face ids (-1 = none).
+
+    Returns (best d2 (M,), its face (M,), second-best d2 (M,), its face (M,)): the runner-up
+    lets callers detect equally close triangles (folded or coincident sheets).
+    """
+    M, K = cand.shape
+    pad = (-K) % CHUNK
+    if pad:
+        cand = jnp.concatenate([cand, jnp.full((M, pad), -1, cand.dtype)], 1)
+    steps = cand.shape[1] // CHUNK
+    cand = cand.reshape(M, steps, CHUNK).transpose(1, 0, 2)  # (steps, M, CHUNK)
+
+    def body(carry, ids):
+        best, face, second, face2 = carry
+        ok = ids >= 0
+        t = tri[jnp.maximum(ids, 0)]  # (M, CHUNK, 3, 3)
+        p = jnp.broadcast_to(points[:, None], t.shape[:2] + (3,))
+        q, _ = tg.closest_point_project_xp(jnp, p, t[..., 0, :], t[..., 1, :], t[..., 2, :])
+        d2 = jnp.where(ok, tg._dot(jnp, p - q, p - q), jnp.inf)
+        for j in range(CHUNK):  # two-best update, unrolled over the chunk
+            dj, fj = d2[:, j], ids[:, j]
+            better = dj < best
+            runner = ~better & (dj < second)
+            second = jnp.where(better, best, jnp.where(runner, dj, second))
+            face2 = jnp.where(better, face, jnp.where(runner, fj, face2))
+            best = jnp.where(better, dj, best)
+            face = jnp.where(better, fj, face)
+        return (best, face, second, face2), None
+
+    inf = jnp.full((M,), jnp.inf, points.dtype)
+    none = jnp.full((M,), -1, jnp.int32)
+    out, _ = jax.lax.scan(body, (inf, none, inf, none), cand)
+    return out
+
+
+def ties(best2, second2):
+    """(M,) the runner-up is as close as the best within rounding (float32)."""
+    return second2 <= best2 * (1 + 1e-5) + 1e-14
+
+
+def query_part(ga: GridArrays, tri, points):
+    """Exact nearest triangle of one part for points in its template frame.
+
+    Args:
+      ga: the part's grid.
+      tri: (T, 3, 3) template triangle corners of the object (global face ids).
+      points: (M, 3) points in the part's frame (stop-gradient: selection is discrete).
+
+    Returns:
+      (dist (M,) distance to the part's nearest listed triangle (inf: none), face (M,) its
+      global id (-1: none), uncertain (M,) recompute by brute force (certificate failed,
+      OVERFLOW leaf, DEEP leaf with nothing within r_cap), active (M,) leaf flag, tie (M,) an
+      equally close second triangle's id, -1 if none).
+    """
+    row = rows_of(ga, points)
+    flags = ga.flags[row]
+    lst = ga.lists[row]  # (M, C)
+    M = lst.shape[0]
+    lb_next = jnp.full((M,), jnp.inf, points.dtype)
+    if ga.k_eval:
+        b = ga.bounds[jnp.maximum(lst, 0)]  # (M, C, 9)
+        lb = lower_bound(jnp, points[:, None], b[..., 0:3], b[..., 3:6], b[..., 6], b[..., 7],
+                         b[..., 8])
+        lb = jnp.where(lst >= 0, lb, jnp.inf)
+        neg, order = jax.lax.top_k(-lb, ga.k_eval + 1)
+        lb_next = -neg[:, ga.k_eval]
+        lst = jnp.take_along_axis(lst, order[:, :ga.k_eval], 1)
+    cand = jnp.where(lst[..., None] >= 0, ga.groups[jnp.maximum(lst, 0)], -1).reshape(M, -1)
+    best2, face, second2, face2 = _scan_min(points, tri, cand)
+    dist = jnp.sqrt(best2)
+    # float32 rounding of the bound against the exact distance: 1 um of tolerance
+    uncertain = (dist > lb_next + 1e-6) | ((flags & OVERFLOW) > 0)
+    uncertain |= ((flags & DEEP) > 0) & ~(dist <= ga.r_cap)
+    return dist, face, uncertain, (flags & ACTIVE) > 0, jnp.where(ties(best2, second2), face2, -1)
+
+
+def brute_nearest(points, tri, face_ids):
+    """Nearest of the faces `face_ids` (F,) for each point by brute force (exact at any depth).
+
+    Returns (dist (M,), face (M,) global id, -1 if `face_ids` is empty; tie (M,) an equally
+    close second face, -1 if none).
+    """
+    M = points.shape[0]
+    cand = jnp.broadcast_to(face_ids[None], (M, face_ids.shape[0]))
+    best2, face, second2, face2 = _scan_min(points, tri, cand)
+    return jnp.sqrt(best2), face, jnp.where(ties(best2, second2), face2, -1)
