@@ -139,9 +139,9 @@ def exact_rows(points, posed, faces, grids, to_part, pseudo, sign_rule, r_cap):
         res = tri_grid.query(g, posed @ T[:3, :3].T + T[:3, 3], faces,
                              points @ T[:3, :3].T + T[:3, 3])
         unc |= res.uncertain
-        if sign_rule == "pseudonormal":
+        if sign_rule == "pseudonormal":  # exact nearest: within r_cap or in an INSIDE leaf
             own = _contact.surface_at(points, posed, faces, res.face, pseudo)
-            inside |= (own.dist < 0) & (res.dist <= r_cap)
+            inside |= (own.dist < 0) & ((res.dist <= r_cap) | res.inside)
         take = res.dist < best
         best, face = np.where(take, res.dist, best), np.where(take, res.face, face)
     if sign_rule == "winding":

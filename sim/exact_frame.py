@@ -14,7 +14,7 @@ The `mjx` backend's default path (`candidates="grid"`), vmapped over frames by
 4. Normal: outward face normal for a face-interior closest point, the feature's pseudo-normal
    on edges and corners while |s| <= FEATURE_EPS, else sign(s) (p - c) / |p - c|.
 5. Penalty forces, Newton's third law, and the exact object mask (`hand_mask`).
-Rows whose certificate fails, OVERFLOW / DEEP leaves and uncertain object vertices raise the
+Rows whose certificate fails, OVERFLOW leaves and uncertain object vertices raise the
 frame's `fallback` flag: the driver recomputes those frames with the exact reference.
 """
 
@@ -131,7 +131,7 @@ def _to_part(sa, x, Ra, moving: bool):
 def _part_nearest(sa, ex: ExactArrays, pstop, row_ok, Ra, brute_rows: int):
     """Per part: exact (dist, face, tie face) of each row; rows brute-forced; rows unresolved.
 
-    Rows the grid cannot certify (certificate, OVERFLOW, DEEP) are recomputed on the device by
+    Rows the grid cannot certify (certificate, OVERFLOW) are recomputed on the device by
     brute force over every face of every part, up to `brute_rows` of them per frame; the rest
     are returned as unresolved.
     """
@@ -142,6 +142,7 @@ def _part_nearest(sa, ex: ExactArrays, pstop, row_ok, Ra, brute_rows: int):
     dists = [r[0] for r in found]
     faces = [r[1] for r in found]
     tied = [r[4] for r in found]
+    deep = [r[5] for r in found]  # leaf entirely inside the part: exact at any depth
     brute = jnp.zeros((M,), bool)
     if brute_rows:
         idx = jnp.nonzero(unc, size=brute_rows, fill_value=M)[0]
@@ -154,7 +155,7 @@ def _part_nearest(sa, ex: ExactArrays, pstop, row_ok, Ra, brute_rows: int):
             du, fu, tu = brute_nearest(_to_part(sa, pstop[ic], Ra, mv), ex.tri, ids)
             dists[i], faces[i], tied[i] = put(dists[i], du), put(faces[i], fu), put(tied[i], tu)
         brute = jnp.zeros((M + 1,), bool).at[idx].set(True)[:M]
-    return dists, faces, tied, unc & ~brute, brute
+    return dists, faces, tied, deep, unc & ~brute, brute
 
 
 def _inside_part(sa, ex, pp, d, f, tie, near, pseudo):
@@ -180,11 +181,14 @@ def surface_rows(sa, ex: ExactArrays, p, row_ok, Ra, brute_rows: int = 8):
     faces_np = sa.object_faces  # device copy: indexed by traced ids
     pseudo = _pseudo(ex)
     pstop = jax.lax.stop_gradient(p)
-    dists, faces, tied, unresolved, brute = _part_nearest(sa, ex, pstop, row_ok, Ra, brute_rows)
+    dists, faces, tied, deep, unresolved, brute = _part_nearest(sa, ex, pstop, row_ok, Ra,
+                                                                brute_rows)
     insides = []
     if not ex.winding:
-        for ga, mv, d, f, t in zip(ex.grids, ex.grid_moving, dists, faces, tied):
-            near = (d <= ga.r_cap) | brute  # else the part is farther than r_cap, not around p
+        for ga, mv, d, f, t, dp in zip(ex.grids, ex.grid_moving, dists, faces, tied, deep):
+            # the nearest triangle is exact within r_cap, in INSIDE leaves and when brute-forced;
+            # elsewhere the part is farther than r_cap from p and p is outside it
+            near = (d <= ga.r_cap) | brute | dp
             inside, conflict = _inside_part(sa, ex, _to_part(sa, pstop, Ra, mv), d, f, t, near,
                                             pseudo)
             insides.append(inside)
@@ -275,7 +279,7 @@ def object_mask(sa, ex: ExactArrays, hands, contact_rows, face, bary, tau, Ra, m
       brute_points: uncertain vertices per hand recomputed by brute force on the device.
 
     Returns:
-      (object_contact (V_O,), unresolved (), num_candidates ()).
+      (object_contact (V_O,), unresolved () vertices left uncertain, num_candidates ()).
     """
     from egophi.sim.hand_mask import hand_side, hand_side_brute
 
@@ -285,7 +289,7 @@ def object_mask(sa, ex: ExactArrays, hands, contact_rows, face, bary, tau, Ra, m
         jnp.repeat(contact_rows, 3) & (bary.reshape(-1) > 0))
     present = [(i, h) for i, h in enumerate(hands) if h[2] is not None and len(h[2])]
     if not sa.has_hand_faces or not present:
-        return out, jnp.zeros((), bool), jnp.zeros((), jnp.int32)
+        return out, jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32)
     ov = _posed_object_verts(sa, Ra)
     cand = jnp.zeros((V_O,), bool)
     for _, (hv, valid, _) in present:
@@ -312,7 +316,7 @@ def object_mask(sa, ex: ExactArrays, hands, contact_rows, face, bary, tau, Ra, m
         hit |= c & valid
         unsure |= u & valid
     out = jnp.zeros((V_O + 1,), bool).at[idx].set(hit & ok)[:V_O] | out
-    unresolved = jnp.any(unsure & ok & ~hit) | (n_cand > P)
+    unresolved = jnp.sum(unsure & ok & ~hit).astype(jnp.int32)
     return out, unresolved, n_cand
 
 
@@ -324,7 +328,8 @@ def frame_labels(sa, left_verts, right_verts, left_valid, right_valid, arti, rot
       dict with left_/right_ `force (V,3)`, `contact (V,)`, `dist (V,)`, `object_force
       (V_O,3)`, `object_contact (V_O,)`, `overflow ()` (more zone rows or object candidates
       than the static sizes), `num_zone ()`, `num_obj ()`, `fallback ()` (recompute this
-      frame with the exact reference), `ambiguous ()` (in-zone rows with |w - 1/2| < 0.3).
+      frame with the exact reference), `ambiguous ()` (in-zone rows with |w - 1/2| < 0.3),
+      `unresolved_rows ()`, `unresolved_object ()` (why a frame falls back).
     """
     from egophi.sim.mesh_check import AMBIGUOUS_BAND
     from egophi.sim.rotation import axis_angle_to_matrix_jax
@@ -367,7 +372,9 @@ def frame_labels(sa, left_verts, right_verts, left_valid, right_valid, arti, rot
     out = {"object_force": obj_force, "object_contact": obj_contact,
            "overflow": (num_zone > M) | (num_obj > max(1, min(int(max_obj), V_O))),
            "num_zone": num_zone, "num_obj": num_obj,
-           "fallback": jnp.any(unresolved) | mask_unresolved, "ambiguous": ambiguous}
+           "fallback": jnp.any(unresolved) | (mask_unresolved > 0), "ambiguous": ambiguous,
+           "unresolved_rows": jnp.sum(unresolved).astype(jnp.int32),
+           "unresolved_object": mask_unresolved}
     slot_force = jnp.zeros((N + 1, 3), force.dtype).at[idx].set(force)[:N]
     slot_contact = jnp.zeros((N + 1,), bool).at[idx].set(contact)[:N]
     slot_dist = jnp.full((N + 1,), jnp.inf, dist_out.dtype).at[idx].set(dist_out)[:N]

@@ -28,11 +28,12 @@ d(c) + 2(h + e)`; if moreover `d(p) <= r_cap`, also `lb(c, g) <= r_cap + h + e`.
       the result: the minimum over the evaluated triangles is the exact minimum over the part
       when it does not exceed the lower bound of the first group not evaluated. Otherwise the
       point is reported (`uncertain`) and the caller recomputes it by brute force;
-  (3) leaves that may hold points deeper than `r_cap` *inside* the part are flagged `DEEP`
-      (their points fall back to brute force when nothing within `r_cap` is found), and leaves
-      whose list still exceeds `max_list` where splitting stops paying (near focal points and
+  (3) a leaf entirely inside the part (flag `INSIDE`; its centre is farther than `h` from the
+      part and inside it) lists every group with `lb(c, g) <= d(c) + 2(h + e)`, without the
+      zone cap, so its points get their exact distance however deep they are; leaves whose
+      list still exceeds `max_list` where splitting stops paying (near focal points and
       medial axes, where many triangles lie at one distance) or at `max_depth` are flagged
-      `OVERFLOW` (their points always fall back). Lists are never truncated.
+      `OVERFLOW` (their points always fall back to brute force). Lists are never truncated.
 
 A point outside the grid box is farther than `r_cap` from the part and, the box holding the
 part, not inside it. Distances within a part are rigid, so articulated objects transform query
@@ -54,9 +55,9 @@ from egophi.sim import _trigeom as tg
 
 log = logging.getLogger(__name__)
 
-ACTIVE, DEEP, OVERFLOW = 1, 2, 4  # leaf flags (bits)
+ACTIVE, INSIDE, OVERFLOW = 1, 2, 4  # leaf flags (bits)
 SLACK = 2e-5  # m: float32 rounding of the cell a point falls in (~100 ulp at 1 m)
-REVISION = 1  # bump when the build rule changes (disk cache key)
+REVISION = 2  # bump when the build rule changes (disk cache key)
 GROUP_SIZES = (1, 2, 4, 8, 16, 32)
 PROGRESS = 0.8  # a child list longer than this fraction of its parent's stops the splitting
 MIN_FAR_HALF = 1.5e-3  # m: smallest half-diagonal of far leaves before groups grow (memory)
@@ -78,7 +79,7 @@ class PartGrid:
       children: (8 K,) int32 node codes of internal nodes' children.
       depth: levels below the top grid (0: no internal nodes).
       lists: (R, C) int32 group ids per leaf row, -1 padded; row 0 is empty and inactive.
-      flags: (R,) uint8 leaf flags `ACTIVE | DEEP | OVERFLOW`.
+      flags: (R,) uint8 leaf flags `ACTIVE | INSIDE | OVERFLOW`.
       groups: (G, L) int32 global face ids per group, -1 padded.
       centre, axis: (G, 3) cylinder centre and unit axis; half, radius, sphere: (G,)
         cylinder half-thickness and radius, bounding-sphere radius (about `centre`).
@@ -112,7 +113,7 @@ class GridStats:
 
     Attributes:
       part, group_size (L), num_groups, top_cells, depth, leaves, rows (distinct lists),
-      list_len (C), mean_len (over active leaves), overflow_leaves, deep_leaves, bytes (device
+      list_len (C), mean_len (over active leaves), overflow_leaves, inside_leaves, bytes (device
       arrays), seconds.
     """
 
@@ -126,7 +127,7 @@ class GridStats:
     list_len: int
     mean_len: float
     overflow_leaves: int
-    deep_leaves: int
+    inside_leaves: int
     bytes: int
     seconds: float
 
@@ -224,37 +225,37 @@ def _group_distances(verts, faces, groups, points, pt, gi, chunk: int = 1 << 17)
     return out
 
 
-def _deep(ctx, centres, d, h, candidates):
-    """DEEP flags: cells that may hold points inside the part farther than r_cap from it."""
+def _inside(ctx, points):
+    """(N,) bool: points inside the part (its sign rule; w > 0.1 for the winding rule, a
+    conservative side: such cells get the uncapped list rule)."""
     verts, faces, groups, good_faces, rule, balanced, r_cap = ctx[:7]
-    deep = np.zeros(len(centres), bool)
-    maybe = candidates & (d + h + SLACK > r_cap)
-    straddle = maybe & (d <= h + SLACK)  # the surface crosses the cell: points on either side
-    deep[straddle] = True
-    idx = np.flatnonzero(maybe & ~straddle)  # the whole cell on one side: test its centre
-    if len(idx):
-        if rule == "winding":
-            deep[idx] = tg.winding_numbers(centres[idx], verts, good_faces) > 0.1
-        else:
-            deep[idx] = tg.inside_mesh(centres[idx], verts, good_faces, balanced)
-    return deep
+    if len(points) == 0:
+        return np.zeros(0, bool)
+    if rule == "winding":
+        return tg.winding_numbers(points, verts, good_faces) > 0.1
+    return tg.inside_mesh(points, verts, good_faces, balanced)
 
 
-def _level(ctx, centres, h, pt, gi, deep_parent, max_list):
+def _level(ctx, centres, h, pt, gi, inside, tested, max_list):
     """Lists of one level's cells from candidate (cell, group) pairs.
 
-    The pairs must include every group within `h + r_cap + 2 SLACK` of each centre (for the
-    top level a ball query; below, the parent's list, a superset). Returns (counts (n,),
-    lists (n, max_list) sorted by distance, deep (n,), full pairs (pt, gi) of the kept groups).
+    A cell entirely inside the part (`inside`, or found so here for cells not `tested` whose
+    centre is farther than h from the part) lists every group within `d(c) + 2h` (no zone cap:
+    points inside are labelled at any depth); others the capped rule. The pairs must include
+    every group within the cell's bound (top level: a ball query; below: the parent's list, a
+    superset). Returns (counts (n,), lists (n, max_list) sorted by distance, inside (n,),
+    pairs (pt, gi) of the kept groups).
     """
     verts, faces, groups = ctx[:3]
     r_cap = ctx[6]
     n = len(centres)
     dist = _group_distances(verts, faces, groups, centres, pt, gi)
     d = np.full(n, np.inf)
-    np.minimum.at(d, pt, dist)  # exact d(c) wherever d(c) <= h + r_cap + 2 SLACK
-    deep = _deep(ctx, centres, d, h, deep_parent)
-    bound = (h + SLACK) + np.minimum(r_cap, d + h + SLACK)
+    np.minimum.at(d, pt, dist)  # exact d(c) wherever it is within the cell's bound
+    inside = inside.copy()
+    test = np.flatnonzero(~tested & ~inside & (d > h + SLACK))  # the whole cell on one side
+    inside[test] = _inside(ctx, centres[test])
+    bound = (h + SLACK) + np.where(inside, d + h + SLACK, np.minimum(r_cap, d + h + SLACK))
     keep = dist <= bound[pt]
     pt, gi, dist = pt[keep], gi[keep], dist[keep]
     order = np.lexsort((dist, pt))
@@ -264,7 +265,27 @@ def _level(ctx, centres, h, pt, gi, deep_parent, max_list):
     lists = np.full((n, max_list), -1, np.int32)
     fits = counts[pt] <= max_list
     lists[pt[fits], rank[fits]] = gi[fits]
-    return counts, lists, deep, (pt, gi)
+    return counts, lists, inside, (pt, gi)
+
+
+def _top_pairs(ctx, search, tree, rmax, cs, h):
+    """Top-level cells: inside flags and (cell, group) pairs within each cell's bound."""
+    r_cap = ctx[6]
+    cap = r_cap + 2 * (h + SLACK)
+    upper = search.upper_bound(cs)
+    d = search.nearest(cs, np.minimum(upper, cap))[0]
+    inside = np.zeros(len(cs), bool)
+    side = np.flatnonzero(d > h + SLACK)
+    inside[side] = _inside(ctx, cs[side])
+    deep = np.flatnonzero(inside & ~np.isfinite(d))
+    if len(deep):  # inside, farther than the cap: exact distance (bounded search)
+        d[deep] = search.nearest(cs[deep], upper[deep])[0]
+    d = np.where(np.isfinite(d), d, cap)  # outside beyond the cap: the cap bounds the lists
+    bound = (h + SLACK) + np.where(inside, d + h + SLACK, np.minimum(r_cap, d + h + SLACK))
+    res = tree.query_ball_point(cs, bound + rmax + 1e-12)
+    lens = np.fromiter(map(len, res), np.int64, len(res))
+    gi = np.fromiter(itertools.chain.from_iterable(res), np.int64, int(lens.sum()))
+    return inside, np.repeat(np.arange(len(cs)), lens), gi
 
 
 def build_part_grid(verts: np.ndarray, faces: np.ndarray, face_ids: np.ndarray, r_cap: float,
@@ -279,7 +300,7 @@ def build_part_grid(verts: np.ndarray, faces: np.ndarray, face_ids: np.ndarray, 
       face_ids: ids of the part's faces.
       r_cap: zone radius, m (the largest delta the labels may use).
       part: part id (recorded).
-      rule: sign rule of the object ("pseudonormal" | "winding"), for the DEEP flags.
+      rule: sign rule of the object ("pseudonormal" | "winding"), for the inside tests.
       group_size: L triangles per group (None: automatic, `_pick_group_size`).
       max_list: C, longest list of groups per leaf.
       max_depth: most subdivision levels below the top grid.
@@ -321,29 +342,28 @@ def build_part_grid(verts: np.ndarray, faces: np.ndarray, face_ids: np.ndarray, 
         topo = tg.mesh_topology(good_faces, len(verts))
         balanced = tg.ambiguous_features(good_faces, topo, np.ones(len(ids), bool))[2]
         ctx = (verts, faces, groups, good_faces, rule, balanced, r_cap)
+        search = tg.MeshSearch(verts, good_faces, np.ones(len(ids), bool), topo)
         tree = cKDTree(centre)
         rmax = float(sphere.max())
         h = 0.5 * np.sqrt(3.0) * cell
         for s in range(0, ncell, chunk):
             sl = np.arange(s, min(ncell, s + chunk))
             cs = lo + (g[sl] + 0.5) * cell
-            res = tree.query_ball_point(cs, h + r_cap + 2 * SLACK + rmax)
-            lens = np.fromiter(map(len, res), np.int64, len(res))
-            gi = np.fromiter(itertools.chain.from_iterable(res), np.int64, int(lens.sum()))
-            pt = np.repeat(np.arange(len(cs)), lens)
-            pending = [(cs, sl, pt, gi, np.ones(len(cs), bool), cell, 0,
+            inside, pt, gi = _top_pairs(ctx, search, tree, rmax, cs, h)
+            pending = [(cs, sl, pt, gi, inside, np.ones(len(cs), bool), cell, 0,
                         np.full(len(cs), np.inf))]
             while pending:  # depth-first over levels, one chunk of top cells at a time
-                cs, sl, pt, gi, deep_parent, edge, level, parent_n = pending.pop()
+                cs, sl, pt, gi, inside, tested, edge, level, parent_n = pending.pop()
                 h = 0.5 * np.sqrt(3.0) * edge
-                counts, lists, deep, (pt, gi) = _level(ctx, cs, h, pt, gi, deep_parent, max_list)
+                counts, lists, inside, (pt, gi) = _level(ctx, cs, h, pt, gi, inside, tested,
+                                                         max_list)
                 # split while it pays: near a focal point or a medial axis (many triangles at
                 # nearly one distance) halving the cell does not shorten the list
                 progress = counts <= PROGRESS * parent_n
                 split = (counts > max_list) & (level < max_depth) & progress
                 over = (counts > max_list) & ~split
                 leaf = ~split
-                flag = ((counts > 0) | deep | over) * ACTIVE + deep * DEEP + over * OVERFLOW
+                flag = ((counts > 0) | over) * ACTIVE + inside * INSIDE + over * OVERFLOW
                 lists[over] = -1
                 leaf_lists.append(lists[leaf])
                 leaf_flags.append(flag[leaf].astype(np.uint8))
@@ -363,8 +383,9 @@ def build_part_grid(verts: np.ndarray, faces: np.ndarray, face_ids: np.ndarray, 
                 order = np.argsort(cpt, kind="stable")
                 pending.append(((cs[parent][:, None] + offs * (0.5 * edge)).reshape(-1, 3),
                                 ncell + (base[:, None] + np.arange(8)).reshape(-1),
-                                cpt[order], cgi[order], np.repeat(deep[parent], 8),
-                                0.5 * edge, level + 1, np.repeat(counts[parent], 8)))
+                                cpt[order], cgi[order], np.repeat(inside[parent], 8),
+                                np.repeat(inside[parent], 8), 0.5 * edge, level + 1,
+                                np.repeat(counts[parent], 8)))
     if leaf_lists:
         lists = np.concatenate(leaf_lists)
         flags = np.concatenate(leaf_flags)
@@ -407,7 +428,7 @@ def build_part_grid(verts: np.ndarray, faces: np.ndarray, face_ids: np.ndarray, 
                       depth=depth, leaves=len(slots), rows=len(rows), list_len=C,
                       mean_len=float(lens[active].mean()) if active.any() else 0.0,
                       overflow_leaves=int(((flags & OVERFLOW) > 0).sum()),
-                      deep_leaves=int(((flags & DEEP) > 0).sum()),
+                      inside_leaves=int(((flags & INSIDE) > 0).sum()),
                       bytes=int(nbytes), seconds=time.perf_counter() - t0)
     return grid, stats
 
@@ -454,15 +475,17 @@ class NearestResult:
     Attributes:
       dist: (N,) distance (inf: no listed group).
       face: (N,) global face id (-1: none).
-      uncertain: (N,) the certificate failed, or the leaf is OVERFLOW, or DEEP with nothing
-        within r_cap: recompute by brute force.
-      active: (N,) the leaf is active (the point may be within r_cap, or deep).
+      uncertain: (N,) the certificate failed, or the leaf is OVERFLOW: recompute by brute
+        force.
+      active: (N,) the leaf is active (the point may be within r_cap, or inside).
+      inside: (N,) the leaf lies entirely inside the part.
     """
 
     dist: np.ndarray
     face: np.ndarray
     uncertain: np.ndarray
     active: np.ndarray
+    inside: np.ndarray
 
 
 def query(grid: PartGrid, verts: np.ndarray, faces: np.ndarray, points: np.ndarray,
@@ -498,9 +521,8 @@ def query(grid: PartGrid, verts: np.ndarray, faces: np.ndarray, points: np.ndarr
     best = np.sqrt(d2[np.arange(n), j]) if d2.shape[1] else np.full(n, np.inf)
     face = np.where(np.isfinite(best), tris[np.arange(n), j] if d2.shape[1] else -1, -1)
     uncertain = (best > lb_next + tol) | ((flags & OVERFLOW) > 0)
-    uncertain |= ((flags & DEEP) > 0) & ~(best <= grid.r_cap)
     return NearestResult(dist=best, face=face, uncertain=uncertain,
-                         active=(flags & ACTIVE) > 0)
+                         active=(flags & ACTIVE) > 0, inside=(flags & INSIDE) > 0)
 
 
 # ------------------------------------------------------------------------------ object level
@@ -546,9 +568,9 @@ def build_object_grids(obj, r_cap: float, rule: str, cache_dir=None, use_cache: 
         ids = np.flatnonzero((fp == p) & ~span)
         g, st = build_part_grid(obj.verts, faces, ids, r_cap, part=p, rule=rule, **options)
         log.info("grid part %d: L=%d, %d groups, %d top cells, depth %d, %d leaves, list %d "
-                 "(mean %.1f), %d overflow, %d deep, %.1f MB, %.1f s", p, st.group_size,
+                 "(mean %.1f), %d overflow, %d inside, %.1f MB, %.1f s", p, st.group_size,
                  st.num_groups, st.top_cells, st.depth, st.leaves, st.list_len, st.mean_len,
-                 st.overflow_leaves, st.deep_leaves, st.bytes / 2**20, st.seconds)
+                 st.overflow_leaves, st.inside_leaves, st.bytes / 2**20, st.seconds)
         grids.append(g)
         stats.append(st)
     if use_cache:

@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from egophi.sim import _trigeom as tg
-from egophi.sim.tri_grid import ACTIVE, DEEP, K_EVAL, OVERFLOW, PartGrid, leaf_rows, lower_bound
+from egophi.sim.tri_grid import ACTIVE, INSIDE, K_EVAL, OVERFLOW, PartGrid, leaf_rows, lower_bound
 
 CHUNK = 8  # candidate triangles scanned per step
 
@@ -132,8 +132,8 @@ def query_part(ga: GridArrays, tri, points):
     Returns:
       (dist (M,) distance to the part's nearest listed triangle (inf: none), face (M,) its
       global id (-1: none), uncertain (M,) recompute by brute force (certificate failed,
-      OVERFLOW leaf, DEEP leaf with nothing within r_cap), active (M,) leaf flag, tie (M,) an
-      equally close second triangle's id, -1 if none).
+      OVERFLOW leaf), active (M,) leaf flag, tie (M,) an equally close second triangle's id,
+      -1 if none, inside (M,) the leaf lies entirely inside the part).
     """
     row = rows_of(ga, points)
     flags = ga.flags[row]
@@ -153,8 +153,8 @@ def query_part(ga: GridArrays, tri, points):
     dist = jnp.sqrt(best2)
     # float32 rounding of the bound against the exact distance: 1 um of tolerance
     uncertain = (dist > lb_next + 1e-6) | ((flags & OVERFLOW) > 0)
-    uncertain |= ((flags & DEEP) > 0) & ~(dist <= ga.r_cap)
-    return dist, face, uncertain, (flags & ACTIVE) > 0, jnp.where(ties(best2, second2), face2, -1)
+    return (dist, face, uncertain, (flags & ACTIVE) > 0, jnp.where(ties(best2, second2), face2, -1),
+            (flags & INSIDE) > 0)
 
 
 def brute_nearest(points, tri, face_ids):
