@@ -30,7 +30,11 @@ import numpy as np
 
 from egophi.sim import _trigeom as tg
 from egophi.sim import contact as _contact
-from egophi.sim.tri_grid_jax import active, brute_nearest, query_part
+from egophi.sim.tri_grid_jax import active, brute_nearest, map_chunks, query_part
+
+ROW_CHUNK = 256  # refined rows per sequential step (bounds the temporaries per frame)
+MASK_CHUNK = 128  # object vertices per step of the exact mask
+FAR_CHUNK = 256  # object vertices per step of the far-field test
 
 
 def _static(**kw):
@@ -136,8 +140,8 @@ def _part_nearest(sa, ex: ExactArrays, pstop, row_ok, Ra, brute_rows: int):
     are returned as unresolved.
     """
     M = pstop.shape[0]
-    found = [query_part(ga, ex.tri, _to_part(sa, pstop, Ra, mv))
-             for ga, mv in zip(ex.grids, ex.grid_moving)]
+    found = [map_chunks(lambda x, ga=ga: query_part(ga, ex.tri, x), ROW_CHUNK,
+                        _to_part(sa, pstop, Ra, mv)) for ga, mv in zip(ex.grids, ex.grid_moving)]
     unc = row_ok & jnp.any(jnp.stack([r[2] for r in found]), 0)
     dists = [r[0] for r in found]
     faces = [r[1] for r in found]
@@ -269,19 +273,20 @@ def _posed_object_verts(sa, Ra):
 
 
 def object_mask(sa, ex: ExactArrays, hands, contact_rows, face, bary, tau, Ra, max_obj: int,
-                brute_points: int = 16):
+                brute_points: int = 32):
     """Exact object contact mask (`hand_mask`) of one frame.
 
     Args:
       hands: per side (verts (V,3) object frame, valid (), faces (T,3) numpy or None).
       contact_rows, face, bary: in-contact refined rows and their triangles (receives force).
-      max_obj: candidate object vertices tested against the hands (static).
+      max_obj: object vertices tested exactly against the hands (static): those in a hand's
+        box that its far field does not already put outside, farther than tau.
       brute_points: uncertain vertices per hand recomputed by brute force on the device.
 
     Returns:
       (object_contact (V_O,), unresolved () vertices left uncertain, num_candidates ()).
     """
-    from egophi.sim.hand_mask import hand_side, hand_side_brute
+    from egophi.sim.hand_mask import cluster_bounds, far_field, hand_side, hand_side_brute
 
     V_O = sa.object_verts.shape[0]
     face_c = jnp.maximum(face, 0)
@@ -291,10 +296,13 @@ def object_mask(sa, ex: ExactArrays, hands, contact_rows, face, bary, tau, Ra, m
     if not sa.has_hand_faces or not present:
         return out, jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32)
     ov = _posed_object_verts(sa, Ra)
+    bounds = {i: cluster_bounds(hv, hf, ex.hand_clusters[i]) for i, (hv, _, hf) in present}
     cand = jnp.zeros((V_O,), bool)
-    for _, (hv, valid, _) in present:
+    for i, (hv, valid, _) in present:
         lo, hi = jnp.min(hv, 0) - tau, jnp.max(hv, 0) + tau
-        cand |= valid & jnp.all((ov >= lo) & (ov <= hi), -1)
+        box = valid & jnp.all((ov >= lo) & (ov <= hi), -1)
+        far = map_chunks(lambda o, b=bounds[i]: far_field(o, b, tau), FAR_CHUNK, ov)
+        cand |= box & ~far  # else farther than tau from, and outside, the hand
     n_cand = jnp.sum(cand).astype(jnp.int32)
     P = max(1, min(int(max_obj), V_O))
     idx = jnp.nonzero(cand, size=P, fill_value=V_O)[0]
@@ -304,8 +312,9 @@ def object_mask(sa, ex: ExactArrays, hands, contact_rows, face, bary, tau, Ra, m
     unsure = jnp.zeros((P,), bool)
     for i, (hv, valid, hf) in present:
         pseudo = _contact.mesh_pseudonormals(hv, hf, xp=jnp)
-        c, u = hand_side(hv, hf, ex.hand_clusters[i], pseudo, ex.hand_edge_bad[i],
-                         ex.hand_vert_bad[i], pts, tau, open_hand=ex.hand_open[i])
+        c, u = map_chunks(lambda x, i=i, hv=hv, hf=hf, pseudo=pseudo: hand_side(
+            hv, hf, ex.hand_clusters[i], pseudo, ex.hand_edge_bad[i], ex.hand_vert_bad[i], x,
+            tau, open_hand=ex.hand_open[i], bounds=bounds[i]), MASK_CHUNK, pts)
         u &= ok & ~c
         if brute_points:  # a few uncertain vertices: brute force over the hand, on the device
             j = jnp.nonzero(u, size=brute_points, fill_value=P)[0]
@@ -390,16 +399,16 @@ def frame_labels(sa, left_verts, right_verts, left_valid, right_valid, arti, rot
 # Host-side preparation
 # ---------------------------------------------------------------------------------------------
 
-def _hand_arrays(faces, num_verts: int, size: int = 8):
+def _hand_arrays(faces, num_verts: int):
     """(clusters, edge_bad, vert_bad) of one hand's faces (placeholders without a hand)."""
     from egophi.sim.hand_mask import hand_clusters
 
     if faces is None or len(faces) == 0:
-        return np.full((1, size), -1, np.int32), np.zeros((1, 3), bool), np.zeros(1, bool)
+        return np.full((1, 1), -1, np.int32), np.zeros((1, 3), bool), np.zeros(1, bool)
     faces = np.asarray(faces, np.int64)
     topo = tg.mesh_topology(faces, max(int(num_verts), int(faces.max()) + 1))
     edge_bad, vert_bad, _ = tg.ambiguous_features(faces, topo, np.ones(len(faces), bool))
-    return hand_clusters(faces, size), edge_bad, vert_bad
+    return hand_clusters(faces), edge_bad, vert_bad
 
 
 def make_exact_arrays(obj, r_cap: float, hand_faces: dict, num_hand_verts: dict, device=None,

@@ -40,9 +40,14 @@ import numpy as np
 
 from egophi.sim import _trigeom as tg
 
+INF_GAP = 1e-4  # m: clusters closer than this count as holding the point (unbounded error)
+CLUSTER_SIZE = 8  # hand triangles per cluster
+K_NEAR = 32  # clusters evaluated exactly per object vertex (curled fingers need ~30)
 
-def hand_clusters(faces: np.ndarray, size: int = 8) -> np.ndarray:
+
+def hand_clusters(faces: np.ndarray, size: int | None = None) -> np.ndarray:
     """(K, size) face ids of edge-connected clusters (breadth-first growth), -1 padded."""
+    size = int(size or CLUSTER_SIZE)
     faces = np.asarray(faces, np.int64)
     t = len(faces)
     if t == 0:
@@ -87,8 +92,61 @@ def _solid_angles(xp, p, a, b, c):
     return 2.0 * xp.arctan2(det, den)
 
 
-def hand_side(hv, faces, clusters, pseudo, edge_bad, vert_bad, pts, tau, k_near: int = 24,
-              open_hand: bool = True):
+
+
+def cluster_bounds(hv, faces, clusters):
+    """Per cluster (JAX): bounding-sphere centre (K,3) and radius (K,), area vector (K,3), area (K,).
+
+    The centre is the middle of the cluster's bounding box; every corner lies within R.
+    """
+    import jax.numpy as jnp
+
+    K = clusters.shape[0]
+    tri = hv[jnp.asarray(faces)]
+    ok = clusters >= 0
+    ct = tri[jnp.maximum(clusters, 0)]  # (K, S, 3, 3)
+    big = jnp.where(ok[..., None, None], ct, jnp.nan)
+    centre = 0.5 * (jnp.nanmin(big.reshape(K, -1, 3), 1) + jnp.nanmax(big.reshape(K, -1, 3), 1))
+    R = jnp.nanmax(jnp.linalg.norm(big - centre[:, None, None], axis=-1).reshape(K, -1), 1)
+    av = jnp.where(ok[..., None], 0.5 * jnp.cross(ct[:, :, 1] - ct[:, :, 0],
+                                                  ct[:, :, 2] - ct[:, :, 0]), 0.0)
+    return centre, R, av.sum(1), jnp.linalg.norm(av, axis=-1).sum(1)
+
+
+def _far_terms(pts, bounds):
+    """Per point and cluster: lower bound, dipole winding term, its error bound, unbounded.
+
+    Written per coordinate (no trailing axis of 3): XLA's CPU backend is slow at tiny inner
+    reductions.
+    """
+    import jax.numpy as jnp
+
+    centre, R, D, A = bounds
+    rx, ry, rz = (centre[None, :, i] - pts[:, None, i] for i in range(3))  # (P, K) each
+    d = jnp.sqrt(rx * rx + ry * ry + rz * rz)
+    lb = d - R[None]
+    dot = rx * D[None, :, 0] + ry * D[None, :, 1] + rz * D[None, :, 2]
+    dip = dot / (jnp.maximum(d, 1e-9) ** 3 * (4 * jnp.pi))
+    unbounded = lb <= INF_GAP
+    gap = jnp.maximum(lb, INF_GAP)
+    bnd = jnp.where(unbounded, 0.0, (2.0 / (4 * jnp.pi)) * (R * A)[None] / (gap * gap * gap))
+    return lb, dip, bnd, unbounded
+
+
+def far_field(pts, bounds, tau):
+    """(P,) bool: points certainly farther than tau from the hand and outside it (no exact
+    evaluation needed): every cluster's bound is beyond tau, and the dipole winding number
+    is below 1/2 by more than its error bound."""
+    import jax.numpy as jnp
+
+    lb, dip, bnd, unbounded = _far_terms(pts, bounds)
+    w = jnp.sum(dip, 1)
+    err = jnp.sum(bnd, 1)
+    return (jnp.min(lb, 1) >= tau) & ~jnp.any(unbounded, 1) & (w + err < 0.5)
+
+
+def hand_side(hv, faces, clusters, pseudo, edge_bad, vert_bad, pts, tau, k_near: int | None = None,
+              open_hand: bool = True, bounds=None):
     """Contact of candidate object vertices with one hand (JAX; module docstring).
 
     Args:
@@ -102,6 +160,7 @@ def hand_side(hv, faces, clusters, pseudo, edge_bad, vert_bad, pts, tau, k_near:
       k_near: clusters evaluated exactly.
       open_hand: the hand has open or non-manifold features (static): winding numbers are
         needed only then.
+      bounds: `cluster_bounds(hv, faces, clusters)` (computed if None).
 
     Returns:
       (contact (P,) bool: s_H < tau, uncertain (P,) bool).
@@ -110,54 +169,25 @@ def hand_side(hv, faces, clusters, pseudo, edge_bad, vert_bad, pts, tau, k_near:
     import jax.numpy as jnp
 
     from egophi.sim.contact import _feature_pseudonormal
+    from egophi.sim.tri_grid_jax import _scan_min, ties
 
     P = pts.shape[0]
     K, S = clusters.shape
     tri = hv[jnp.asarray(faces)]  # (T, 3, 3)
-    ok = clusters >= 0
-    ct = tri[jnp.maximum(clusters, 0)]  # (K, S, 3, 3)
-    big = jnp.where(ok[..., None, None], ct, jnp.nan)
-    lo = jnp.nanmin(big.reshape(K, -1, 3), 1)
-    hi = jnp.nanmax(big.reshape(K, -1, 3), 1)
-    centre = 0.5 * (lo + hi)
-    R = jnp.nanmax(jnp.linalg.norm(big - centre[:, None, None], axis=-1).reshape(K, -1), 1)
-    av = 0.5 * jnp.cross(ct[:, :, 1] - ct[:, :, 0], ct[:, :, 2] - ct[:, :, 0])
-    av = jnp.where(ok[..., None], av, 0.0)
-    D = av.sum(1)
-    A = jnp.linalg.norm(av, axis=-1).sum(1)
-    rel = centre[None] - pts[:, None]  # (P, K, 3)
-    d = jnp.sqrt(jnp.sum(rel * rel, -1))
-    lb = d - R
-    gap = jnp.maximum(lb, 1e-9)
-    dip = jnp.sum(rel * D, -1) / jnp.maximum(d, 1e-9) ** 3
-    bnd = jnp.where(lb > 0, 2.0 * R * A / gap ** 3, jnp.inf)
-    kn = min(k_near, K)
+    bounds = cluster_bounds(hv, faces, clusters) if bounds is None else bounds
+    lb, dip, bnd, unbounded = _far_terms(pts, bounds)
+    kn = min(int(k_near or K_NEAR), K)
     neg, sel = jax.lax.top_k(-lb, min(kn + 1, K))
     lb_next = -neg[:, kn] if K > kn else jnp.full((P,), jnp.inf, pts.dtype)
     sel = sel[:, :kn]
-    is_sel = jnp.any(sel[:, :, None] == jnp.arange(K)[None, None], 1)  # (P, K)
-    w_far = jnp.sum(jnp.where(is_sel, 0.0, dip), 1)
-    e_far = jnp.sum(jnp.where(is_sel, 0.0, bnd), 1)
+    take = lambda x: jnp.sum(jnp.take_along_axis(x, sel, 1), 1)  # noqa: E731
+    w_far = jnp.sum(dip, 1) - take(dip)
+    e_far = jnp.sum(bnd, 1) - take(bnd)
+    n_unb = jnp.sum(unbounded, 1) - take(unbounded.astype(jnp.int32))
     cand = clusters[sel].reshape(P, -1)  # (P, kn * S)
-
-    def body(carry, ids):
-        best, face, second, face2, omega = carry
-        valid = ids >= 0
-        t = tri[jnp.maximum(ids, 0)]
-        q, _ = tg.closest_point_project_xp(jnp, pts, t[:, 0], t[:, 1], t[:, 2])
-        d2 = jnp.where(valid, tg._dot(jnp, pts - q, pts - q), jnp.inf)
-        om = (jnp.where(valid, _solid_angles(jnp, pts, t[:, 0], t[:, 1], t[:, 2]), 0.0)
-              if open_hand else 0.0)
-        better = d2 < best
-        runner = ~better & (d2 < second)
-        return (jnp.where(better, d2, best), jnp.where(better, ids, face),
-                jnp.where(better, best, jnp.where(runner, d2, second)),
-                jnp.where(better, face, jnp.where(runner, ids, face2)), omega + om), None
-
-    inf = jnp.full((P,), jnp.inf, pts.dtype)
-    none = jnp.full((P,), -1, jnp.int32)
-    (best2, face, second2, face2, omega), _ = jax.lax.scan(
-        body, (inf, none, inf, none, jnp.zeros((P,), pts.dtype)), cand.T)
+    found = _scan_min(pts, tri, cand, solid_angles=open_hand)
+    best2, face, second2, face2 = found[:4]
+    omega = found[4] if open_hand else jnp.zeros_like(best2)
     dist = jnp.sqrt(best2)
     fac = jnp.asarray(faces)
 
@@ -169,8 +199,7 @@ def hand_side(hv, faces, clusters, pseudo, edge_bad, vert_bad, pts, tau, k_near:
         return tg._dot(jnp, pts - q, pn) < 0, bary, fc
 
     inside_pn, bary, fc = side_of(face)
-    tie = second2 <= best2 * (1 + 1e-5) + 1e-14  # folded / coincident sheets: no sign
-    conflict = tie & (side_of(face2)[0] != inside_pn)
+    conflict = ties(best2, second2) & (side_of(face2)[0] != inside_pn)  # folded sheets
     zero = bary == 0
     nz = jnp.sum(zero, -1)
     z = jnp.argmax(zero, -1)
@@ -178,9 +207,9 @@ def hand_side(hv, faces, clusters, pseudo, edge_bad, vert_bad, pts, tau, k_near:
     bad = jnp.where(nz == 1, jnp.asarray(edge_bad)[fc, (z + 1) % 3], False)
     bad |= (nz >= 2) & jnp.asarray(vert_bad)[fac[fc, m]]
     bad |= conflict
-    w = (omega / (4 * jnp.pi)) + w_far / (4 * jnp.pi)
-    err = e_far / (4 * jnp.pi)
-    w_sure = jnp.abs(w - 0.5) > err
+    w = omega / (4 * jnp.pi) + w_far
+    # closed hands skip the exact near solid angles: their rare ties go to brute force
+    w_sure = (jnp.abs(w - 0.5) > e_far) & (n_unb == 0) & open_hand
     certified = (dist <= lb_next) & (face >= 0)
     near = dist < tau
     by_sign = certified & ~bad  # s_H exact, its sign from the feature's pseudo-normal

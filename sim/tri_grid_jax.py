@@ -19,7 +19,7 @@ import numpy as np
 from egophi.sim import _trigeom as tg
 from egophi.sim.tri_grid import ACTIVE, INSIDE, K_EVAL, OVERFLOW, PartGrid, leaf_rows, lower_bound
 
-CHUNK = 8  # candidate triangles scanned per step
+CHUNK = 16  # candidate triangles scanned per step
 
 
 def _static(**kw):
@@ -80,12 +80,15 @@ def active(ga: GridArrays, points):
     return (ga.flags[rows_of(ga, points)] & ACTIVE) > 0
 
 
-def _scan_min(points, tri, cand):
+def _scan_min(points, tri, cand, solid_angles: bool = False):
     """Running minimum of squared distances over `cand` (M, K) face ids (-1 = none).
 
     Returns (best d2 (M,), its face (M,), second-best d2 (M,), its face (M,)): the runner-up
-    lets callers detect equally close triangles (folded or coincident sheets).
+    lets callers detect equally close triangles (folded or coincident sheets); with
+    `solid_angles`, also the sum of the candidates' signed solid angles (M,).
     """
+    from egophi.sim.hand_mask import _solid_angles
+
     M, K = cand.shape
     pad = (-K) % CHUNK
     if pad:
@@ -94,12 +97,15 @@ def _scan_min(points, tri, cand):
     cand = cand.reshape(M, steps, CHUNK).transpose(1, 0, 2)  # (steps, M, CHUNK)
 
     def body(carry, ids):
-        best, face, second, face2 = carry
+        best, face, second, face2, omega = carry
         ok = ids >= 0
         t = tri[jnp.maximum(ids, 0)]  # (M, CHUNK, 3, 3)
         p = jnp.broadcast_to(points[:, None], t.shape[:2] + (3,))
-        q, _ = tg.closest_point_project_xp(jnp, p, t[..., 0, :], t[..., 1, :], t[..., 2, :])
+        a, b, c = t[..., 0, :], t[..., 1, :], t[..., 2, :]
+        q, _ = tg.closest_point_project_xp(jnp, p, a, b, c)
         d2 = jnp.where(ok, tg._dot(jnp, p - q, p - q), jnp.inf)
+        if solid_angles:
+            omega = omega + jnp.sum(jnp.where(ok, _solid_angles(jnp, p, a, b, c), 0.0), 1)
         for j in range(CHUNK):  # two-best update, unrolled over the chunk
             dj, fj = d2[:, j], ids[:, j]
             better = dj < best
@@ -108,12 +114,12 @@ def _scan_min(points, tri, cand):
             face2 = jnp.where(better, face, jnp.where(runner, fj, face2))
             best = jnp.where(better, dj, best)
             face = jnp.where(better, fj, face)
-        return (best, face, second, face2), None
+        return (best, face, second, face2, omega), None
 
     inf = jnp.full((M,), jnp.inf, points.dtype)
     none = jnp.full((M,), -1, jnp.int32)
-    out, _ = jax.lax.scan(body, (inf, none, inf, none), cand)
-    return out
+    out, _ = jax.lax.scan(body, (inf, none, inf, none, jnp.zeros((M,), points.dtype)), cand)
+    return out if solid_angles else out[:4]
 
 
 def ties(best2, second2):
@@ -167,3 +173,20 @@ def brute_nearest(points, tri, face_ids):
     cand = jnp.broadcast_to(face_ids[None], (M, face_ids.shape[0]))
     best2, face, second2, face2 = _scan_min(points, tri, cand)
     return jnp.sqrt(best2), face, jnp.where(ties(best2, second2), face2, -1)
+
+
+def map_chunks(fn, chunk: int, *arrays):
+    """`fn` over the leading axis of `arrays` in sequential chunks (`lax.map`), so temporaries
+    are those of one chunk; returns fn's pytree of arrays with the full leading axis."""
+    n = arrays[0].shape[0]
+    if n <= chunk:
+        return fn(*arrays)
+    pad = (-n) % chunk
+
+    def split(a):
+        if pad:
+            a = jnp.concatenate([a, jnp.repeat(a[-1:], pad, 0)])
+        return a.reshape((-1, chunk) + a.shape[1:])
+
+    out = jax.lax.map(lambda xs: fn(*xs), tuple(split(a) for a in arrays))
+    return jax.tree_util.tree_map(lambda a: a.reshape((-1,) + a.shape[2:])[:n], out)
