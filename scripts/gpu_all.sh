@@ -27,7 +27,7 @@ DRY="${DRY:-0}"
 mkdir -p "$OUT" "$WORK"
 t_start=$(date +%s)
 
-if [ -d .whl ] && ls .whl/*.whl >/dev/null 2>&1; then
+if [ "$DRY" != 1 ] && [ -d .whl ] && ls .whl/*.whl >/dev/null 2>&1; then
   # shellcheck disable=SC1091
   . scripts/device_setup.sh || exit 1
 fi
@@ -112,7 +112,7 @@ for phase in $PHASES; do
     limited "$T_LEARN" "$PY" -m egophi.learn.cli bench --config "$LEARN_CONFIG" --device "$LEARN_DEVICE" \
       --batch $LEARN_BATCH --object-verts $LEARN_VERTS --steps 5 --warmup 2 --predict-steps 10 \
       --out "$WORK/learn/bench.json" 2>&1 | tee "$WORK/learn.log" | tail -n 30
-    grep -v "^\s*$" "$WORK/learn.log" | tail -n 20 >>"$SUMMARY"
+    [ -f "$WORK/learn/bench.json" ] && "$PY" -c "import json,sys; from egophi.learn.commands.bench import format_table; print(format_table(json.load(open(sys.argv[1]))))" "$WORK/learn/bench.json" | tee -a "$SUMMARY"
     ;;
   train)
     D="$WORK/train"; mkdir -p "$D"

@@ -225,8 +225,11 @@ def run_benchmark(config: str = "paper", batches=(8, 32, 64), object_sizes=(1000
                   hand_verts: int = 778, device=None, dtype: str = "auto", steps: int = 10,
                   warmup: int = 2, predict_steps: int = 10, compile_model: bool = False,
                   baseline: bool = True, peak_tflops: float | None = None, seed: int = 0,
-                  checkpointing: bool = False, progress: bool = True) -> dict:
+                  checkpointing: bool = False, progress: bool = True, on_row=None) -> dict:
     """Run the benchmark and return its results (see module docstring).
+
+    `on_row(results)`, if given, is called after every measured point with the results so far
+    (so a run that is stopped early still leaves what it measured).
 
     Returns:
       dict with `device`, `dtype`, `config`, `params`, `flops` (object size -> per-component
@@ -297,6 +300,8 @@ def run_benchmark(config: str = "paper", batches=(8, 32, 64), object_sizes=(1000
                         torch.cuda.empty_cache()
                 results["train"].append(row)
                 bar.update()
+                if on_row is not None:
+                    on_row(results)
             prow = {"model": kind, "object_verts": size, "batch": 1}
             try:
                 one = synthetic_batch(1, size, hand_verts, device, seed, targets=False)
@@ -305,6 +310,8 @@ def run_benchmark(config: str = "paper", batches=(8, 32, 64), object_sizes=(1000
                 prow["oom"] = True
             results["predict"].append(prow)
             bar.update()
+            if on_row is not None:
+                on_row(results)
         del model, run
         if device.type == "cuda":
             torch.cuda.empty_cache()
@@ -367,11 +374,14 @@ def run(args: argparse.Namespace) -> int:
             raise InputError(f"--device: {e}") from None
         if device.type == "cuda" and not torch.cuda.is_available():
             raise InputError("--device cuda: no CUDA device is available")
+    def write(results: dict) -> None:
+        if args.out:
+            save_json(args.out, json.loads(json.dumps(results, default=str)))
+
     results = run_benchmark(args.config, args.batch, args.object_verts, args.hand_verts,
                             args.device, args.dtype, args.steps, args.warmup, args.predict_steps,
                             args.compile, not args.no_baseline, args.peak_tflops, args.seed,
-                            args.checkpoint)
+                            args.checkpoint, on_row=write)
     print(format_table(results))
-    if args.out:
-        save_json(args.out, json.loads(json.dumps(results, default=str)))
+    write(results)
     return 0
