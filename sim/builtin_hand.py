@@ -29,7 +29,7 @@ import functools
 
 import numpy as np
 
-from egophi.sim.hands import MANO_PARENTS, HandModel
+from egophi.sim.hand_model import MANO_PARENTS, HandModel
 
 # Finger names in MANO joint order (joints 1-3, 4-6, 7-9, 10-12, 13-15).
 FINGERS = ("index", "middle", "pinky", "ring", "thumb")
