@@ -7,6 +7,7 @@
 #          stage breakdown, device memory per 1000 frames, build + put_model + compile seconds
 #   learn  `egophi-learn bench`: paper config in bf16, batch 8 and 32, 1000/4000-vertex objects,
 #          against the per-sample baseline (samples/s, MFU, peak memory, predict latency)
+#          (LABEL_SETS="box_lid waffle_iron_8k" picks which of the two)
 #   train  synth a dataset on the machine's cores, fit the paper config for TRAIN_S seconds,
 #          evaluate on test and OOD beside both baselines, plot the loss curves
 #
@@ -96,6 +97,7 @@ for phase in $PHASES; do
     for spec in "box_lid|$T_LABEL|$LABEL_BATCHES|$LABEL_ERR|" \
                 "waffle_iron_8k|$T_LABEL_8K|$LABEL_8K_BATCHES|$LABEL_ERR_8K|--object-verts $OBJECT_8K"; do
       IFS='|' read -r sub lim batches err extra <<<"$spec"
+      case " ${LABEL_SETS:-box_lid waffle_iron_8k} " in *" $sub "*) ;; *) continue ;; esac
       obj="${sub%_8k}"
       # shellcheck disable=SC2086
       limited "$lim" "$PY" -m egophi.sim.cli bench --no-progress --breakdown --objects "$obj" $extra \
