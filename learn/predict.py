@@ -23,6 +23,7 @@ Each prediction is written as `NAME.npz` with the keys below and a picture `NAME
 | `obj_verts` | (V_O,3) | posed object vertices, camera frame, m |
 | `obj_rot_iters`, `obj_trans_iters` | (I,3,3), (I,3) | pose after each refinement iteration |
 | `left_verts`, `right_verts` | (V,3) | the input hands, camera frame, m |
+| `left_valid`, `right_valid` | () bool | whether the hand is present (its outputs are meaningless if not) |
 | `K`, `box` | (3,3), (4,) | intrinsics and box in 224-px input coordinates |
 | `force_scale` | (3,) | N per normalized unit of left, right, object |
 """
@@ -45,14 +46,14 @@ from egophi.learn.data import (
     load_object_template,
     load_rgb,
     mesh_edges,
-    project,
     rescale_intrinsics,
     scale_box,
     template_at,
     to_device,
 )
+from egophi.learn.pictures import PictureInfo, model_description, render_prediction, spread_picks
 from egophi.sim.errors import InputError
-from egophi.sim.fileio import atomic_path, load_json, load_npz, save_npz
+from egophi.sim.fileio import load_json, load_npz, save_npz
 
 
 def read_intrinsics(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
@@ -186,6 +187,7 @@ def run_model(model: torch.nn.Module, batch: dict, device: torch.device) -> list
         pred["obj_trans_iters"] = np.stack([p["t"][b].float().cpu().numpy() for p in pose])
         for side in HANDS:
             pred[f"{side}_verts"] = batch[f"{side}_verts"][b].float().cpu().numpy()
+            pred[f"{side}_valid"] = np.asarray(bool(batch[f"{side}_valid"][b]))
         pred["K"] = batch["K"][b].float().cpu().numpy()
         pred["box"] = batch["box"][b].float().cpu().numpy()
         pred["force_scale"] = np.array([scale[m] for m in MESHES], np.float64)
@@ -194,56 +196,26 @@ def run_model(model: torch.nn.Module, batch: dict, device: torch.device) -> list
 
 
 def save_prediction(out_dir: str | os.PathLike, name: str, pred: dict[str, np.ndarray],
-                    rgb: np.ndarray | None = None, picture: bool = True) -> Path:
-    """Write `NAME.npz` (and `NAME.png` when `picture` and an image are given); returns the npz path."""
+                    rgb: np.ndarray | None = None, picture: bool = True,
+                    info: PictureInfo | None = None, gt: dict | None = None) -> Path:
+    """Write `NAME.npz` (and `NAME.png` when `picture` and an image are given); returns the npz path.
+
+    Args:
+      out_dir: output directory.
+      name: file stem.
+      pred: one frame of `run_model`.
+      rgb: the input image (for the picture).
+      picture: write the picture.
+      info: title of the picture (default: NAME, no model named).
+      gt: the frame's ground truth, drawn as a second row (see `pictures.render_prediction`).
+    """
     out_dir = Path(out_dir)
     path = out_dir / f"{name}.npz"
     save_npz(path, **{k: np.asarray(v) for k, v in pred.items()})
     if picture and rgb is not None:
-        render_prediction(out_dir / f"{name}.png", pred, rgb)
+        info = info or PictureInfo(name, None, "unnamed")
+        render_prediction(out_dir / f"{name}.png", pred, rgb, info, gt=gt)
     return path
-
-
-def render_prediction(path: Path, pred: dict[str, np.ndarray], rgb: np.ndarray) -> None:
-    """PNG: the image with projected vertices (hands by contact, object by force) and a 3D view."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from PIL import Image
-
-    square = np.asarray(Image.fromarray(rgb).resize((INPUT_SIZE, INPUT_SIZE), Image.BILINEAR))
-    fig = plt.figure(figsize=(10, 4.5), dpi=100)
-    ax = fig.add_subplot(1, 2, 1)
-    ax.imshow(square)
-    fmax = max(float(np.linalg.norm(pred[f"{m}_force"], axis=-1).max()) for m in MESHES) or 1.0
-    for m, cmap in (("left", "Greens"), ("right", "Blues"), ("object", "inferno")):
-        verts = pred["obj_verts"] if m == "object" else pred[f"{m}_verts"]
-        uv = project(pred["K"], verts)
-        value = np.linalg.norm(pred[f"{m}_force"], axis=-1) / fmax if m == "object" else pred[f"{m}_contact"]
-        ax.scatter(uv[:, 0], uv[:, 1], c=value, cmap=cmap, vmin=0, vmax=1, s=4)
-    x0, y0, x1, y1 = pred["box"]
-    ax.plot([x0, x1, x1, x0, x0], [y0, y0, y1, y1, y0], "w--", lw=0.8)
-    ax.set_xlim(0, INPUT_SIZE)
-    ax.set_ylim(INPUT_SIZE, 0)
-    ax.set_title("contact (hands) / force (object)")
-    ax.axis("off")
-    ax3 = fig.add_subplot(1, 2, 2, projection="3d")
-    for m in MESHES:
-        verts = pred["obj_verts"] if m == "object" else pred[f"{m}_verts"]
-        mag = np.linalg.norm(pred[f"{m}_force"], axis=-1)
-        sc = ax3.scatter(verts[:, 0], verts[:, 2], -verts[:, 1], c=mag, cmap="inferno", vmin=0, vmax=fmax, s=3)
-    everything = np.concatenate([pred["obj_verts"], pred["left_verts"], pred["right_verts"]])[:, [0, 2, 1]]
-    ax3.set_box_aspect(np.maximum(np.ptp(everything, axis=0), 1e-3))  # metric, not stretched
-    fig.colorbar(sc, ax=ax3, shrink=0.6, label="force [N]")
-    ax3.set_xlabel("x [m]")
-    ax3.set_ylabel("z [m]")
-    ax3.set_zlabel("-y [m]")
-    ax3.set_title("force magnitude, camera frame")
-    fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png")
-    plt.close(fig)
 
 
 def _model_batch(batch: dict) -> dict:
@@ -253,7 +225,8 @@ def _model_batch(batch: dict) -> dict:
 def predict_split(checkpoint: str | os.PathLike, data: str | os.PathLike, split: str,
                   out_dir: str | os.PathLike, *, batch_size: int = 8, device: str = "auto",
                   workers: int = 0, max_pictures: int = 16) -> list[Path]:
-    """Predict every frame of a dataset split; writes `SEQ_FRAME.npz` (+ the first PNGs).
+    """Predict every frame of a dataset split; writes `SEQ_FRAME.npz`, and PNG pictures (model
+    beside ground truth) of `max_pictures` frames spread over objects, sequences and frames.
 
     Returns:
       The written `.npz` paths, in dataset order.
@@ -264,15 +237,31 @@ def predict_split(checkpoint: str | os.PathLike, data: str | os.PathLike, split:
     from egophi.learn.train import load_checkpoint, model_from_checkpoint, resolve_device
 
     dev = resolve_device(device)
-    model, stats, _ = model_from_checkpoint(load_checkpoint(checkpoint), dev)
+    ckpt = load_checkpoint(checkpoint)
+    model, stats, _ = model_from_checkpoint(ckpt, dev)
+    model_name = model_description(checkpoint, ckpt)
     ds = EgoPHIDataset(data, split, stats)
+    picks = spread_picks(ds.index, ds.object_of, max_pictures)
     loader, _ = make_loader(ds, batch_size, shuffle=False, workers=workers, device=dev)
     paths = []
-    for batch in tqdm(loader, desc=f"predict {split}", disable=None):
-        for (seq, frame), pred in zip(batch["meta"], run_model(model, batch, dev)):
-            rgb = load_rgb(ds.layout.image(seq, frame)) if len(paths) < max_pictures else None
-            paths.append(save_prediction(out_dir, f"{seq}_{frame:05d}", pred, rgb))
+    for batch in tqdm(loader, desc=f"predict {split}", unit="batch", disable=None):
+        for b, ((seq, frame), pred) in enumerate(zip(batch["meta"], run_model(model, batch, dev))):
+            drawn = len(paths) in picks
+            rgb = load_rgb(ds.layout.image(seq, frame)) if drawn else None
+            gt = _ground_truth(batch, b) if drawn else None
+            paths.append(save_prediction(out_dir, f"{seq}_{frame:05d}", pred, rgb,
+                                         info=PictureInfo(seq, frame, model_name, split), gt=gt))
     return paths
+
+
+def _ground_truth(batch: dict, b: int) -> dict[str, np.ndarray]:
+    """Frame `b` of a batch's targets in picture units (contact 0/1, force magnitude in N)."""
+    gt = {"obj_verts": batch["obj_verts"][b].float().cpu().numpy()}
+    for m in MESHES:
+        gt[f"{m}_contact"] = batch[f"{m}_contact"][b].float().cpu().numpy()
+        gt[f"{m}_force_mag"] = (batch[f"{m}_force_mag"][b].float().cpu().numpy()
+                                * float(batch["force_scale"][m]))
+    return gt
 
 
 def evaluate_split(data: str | os.PathLike, split: str, checkpoint: str | os.PathLike | None = None, *,

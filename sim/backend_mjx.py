@@ -270,7 +270,7 @@ def make_scene_arrays(scene, left_faces=None, right_faces=None, num_left_verts=N
         radius = 2.0 * float(getattr(scene, "sphere_radius", 0.0) or 0.02)
         g_np, flags, stats = build_object_grids(obj, K, radius)
         for st in stats:
-            log.info("knn grid: cell %.4f m, %d cells, list %d (mean %.1f), overflow %d",
+            log.debug("knn grid: cell %.4f m, %d cells, list %d (mean %.1f), overflow %d",
                      st.cell, st.num_cells, st.list_len, st.mean_len, st.overflow_cells)
         grids = tuple(PartGrid(lo=f32(g["lo"]), inv_cell=f32(g["inv_cell"]),
                                shape=i32(g["shape"]), cells=i32(g["cells"])) for g in g_np)

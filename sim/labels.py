@@ -391,9 +391,46 @@ def _versions() -> dict[str, str]:
     return out
 
 
+def prepare_scene(seq: Sequence, scene: Scene | None, params: ContactParams | None = None,
+                  needs_scene: bool = True, recull: bool = True,
+                  progress: bool = False) -> tuple[Scene | None, ContactParams]:
+    """The checks every labelling entry point runs before a backend; the scene and params to use.
+
+    Checks that the sequence fits the scene (object, vertex counts), that `delta` does not
+    exceed the scene's, that poses and valid hand vertices are finite, and that a culled scene
+    covers the sequence (`egophi.sim.scene_guard`: else it is re-culled, or refused when
+    `recull` is False).
+
+    Returns:
+      (scene, possibly the re-culled one; params, the given ones or the scene's).
+
+    Raises:
+      InputError: missing scene, a sequence that does not fit the scene, bad values.
+    """
+    if needs_scene and scene is None:
+        raise InputError("labelling with a scene backend needs a scene (egophi-sim build-scene)")
+    if scene is not None:
+        check_scene_matches(seq, scene)
+    if params is None:
+        params = _default_params(scene)
+    if needs_scene:
+        scene_delta = float(_default_params(scene).delta)
+        if float(params.delta) > scene_delta * (1 + 1e-9):
+            raise InputError(f"delta {params.delta} m exceeds the scene's sphere radius "
+                             f"{scene_delta} m: rebuild the scene")
+    object_pose_inputs(seq)
+    for side in SIDES:
+        hand_inputs(seq, side)
+    if needs_scene:
+        from egophi.sim.scene_guard import scene_for_sequence
+
+        scene = scene_for_sequence(seq, scene, recull=recull, progress=progress)
+    return scene, params
+
+
 def compute_labels(seq: Sequence, scene: Scene | None, backend: str = "mjx",
                    batch: int | None = None, device: str | None = None, progress: bool = True,
-                   params: ContactParams | None = None) -> Labels:
+                   params: ContactParams | None = None, recull: bool = True) -> Labels:
     """Label one sequence with the chosen backend.
 
     Hands that are absent from the scene, culled vertices and invalid frames get zero force, no
@@ -408,6 +445,9 @@ def compute_labels(seq: Sequence, scene: Scene | None, backend: str = "mjx",
       progress: show a tqdm bar with frames/s.
       params: contact parameters; default: the scene's (k, delta, tau), else `ContactParams()`.
         `delta` may not exceed the scene's sphere radius (the broad phase would miss contacts).
+      recull: when `scene` was culled for other sequences and `seq` reaches hand vertices or
+        pieces it dropped, re-cull it for `seq` (cached under `<scene>/recull/`, one log line);
+        False: raise `InputError` instead. Never labels with a scene that does not cover `seq`.
 
     Returns:
       Dense `Labels` with `meta` filled in.
@@ -420,18 +460,8 @@ def compute_labels(seq: Sequence, scene: Scene | None, backend: str = "mjx",
     runner, needs_scene = BACKENDS[backend]
     if needs_scene and scene is None:
         raise InputError(f"backend {backend!r} needs a scene (egophi-sim build-scene)")
-    if scene is not None:
-        check_scene_matches(seq, scene)
-    if params is None:
-        params = _default_params(scene)
-    if needs_scene:
-        scene_delta = float(_default_params(scene).delta)
-        if float(params.delta) > scene_delta * (1 + 1e-9):
-            raise InputError(f"delta {params.delta} m exceeds the scene's sphere radius "
-                             f"{scene_delta} m: rebuild the scene")
-    object_pose_inputs(seq)
-    for side in SIDES:
-        hand_inputs(seq, side)
+    scene, params = prepare_scene(seq, scene, params, needs_scene=needs_scene, recull=recull,
+                                  progress=progress)
     t0 = time.perf_counter()
     arrays, backend_meta = runner(seq, scene, params, batch, device, progress)
     seconds = time.perf_counter() - t0

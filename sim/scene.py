@@ -529,6 +529,8 @@ def build_scene(object, out_dir: str | os.PathLike, hands: str | os.PathLike = "
         },
         "decomposition": {
             "settings": dataclasses.asdict(settings), "coacd_version": _dec.coacd_version(),
+            "cache_dir": None if cache_dir is None else str(cache_dir),
+            "require_closed": bool(require_closed),
             "cleaning_revision": _dec.CLEANING_REVISION,
             "clean_tolerance_m": _dec.CLEAN_TOLERANCE, "min_thickness_m": _dec.MIN_THICKNESS,
             "cache_hits": sum(r["result"].cache_hit for r in records),
@@ -555,6 +557,9 @@ def build_scene(object, out_dir: str | os.PathLike, hands: str | os.PathLike = "
             "hands_kept": [s for s in SIDES if hands_kept[s]],
             "frames": int(len(np.asarray(sequence.object_arti).reshape(-1))) if culled else 0,
             "slack_m": CULL_SLACK,
+            # the sequences this culling is valid for (name, content hash): `label` with any
+            # other one re-culls or refuses (`egophi.sim.scene_guard`)
+            "sequences": [sequence_record(sequence)] if culled else [],
         },
         "mjx": {"max_geom_pairs": max_pairs, "max_contact_points": max_contacts,
                 "pair_mode": pair_mode, "num_explicit_pairs": int(compiled.npair),
@@ -563,7 +568,7 @@ def build_scene(object, out_dir: str | os.PathLike, hands: str | os.PathLike = "
         "inputs": {
             "object_hash": _object_hash(obj),
             "hand_faces_hash": {s: _hash_arrays(hand[s].faces) for s in SIDES},
-            "sequence_hash": _sequence_hash(sequence) if sequence is not None else None,
+            "sequence_hash": sequence_hash(sequence) if sequence is not None else None,
             "sequence_path": str(getattr(sequence, "path", "") or "") or None,
         },
         "versions": _versions(),
@@ -667,10 +672,17 @@ def _piece_entries(records: list[dict], all_pieces: list, piece_kept: np.ndarray
         name = f"piece_{j:03d}"
         near = _dec.triangles_near_hull(rec["verts"], rec["faces"], pc.equations, reach,
                                          CULL_SLACK)
+        centre, sphere_radius = pc.bounding_sphere
         pieces.append(dict(index=j, part=p, name=name, file=f"{name}.obj",
                            kept=bool(piece_kept[j]), data=_obj_text(pc.verts, pc.faces),
                            num_verts=len(pc.verts), volume_m3=pc.volume,
-                           num_true_triangles=int(len(near))))
+                           num_true_triangles=int(len(near)),
+                           # bounds of every piece, kept or not: `scene_guard` tests with them
+                           # whether another sequence stays within what culling kept
+                           bounds_m={"box_lo": pc.verts.min(0).tolist(),
+                                     "box_hi": pc.verts.max(0).tolist(),
+                                     "sphere_centre": np.asarray(centre, float).tolist(),
+                                     "sphere_radius": float(sphere_radius)}))
         if piece_kept[j]:
             piece_tris.append(rec["face_ids"][near])
     table = np.full((len(piece_tris), max([len(x) for x in piece_tris] + [1])), -1, np.int32)
@@ -686,12 +698,19 @@ def _object_hash(obj) -> str:
                         np.asarray(obj.arti_range, np.float64), np.array([float(obj.mass)]))
 
 
-def _sequence_hash(seq) -> str:
+def sequence_hash(seq) -> str:
+    """SHA-256 of what culling depends on: object pose and hand vertices, faces, validity."""
     values = [getattr(seq, f"{side}_{key}", None) for side in SIDES
               for key in ("verts", "faces", "valid")]
     return _hash_arrays(np.asarray(seq.object_arti), np.asarray(seq.object_rot),
                         np.asarray(seq.object_trans), *(np.asarray(v) for v in values
                                                          if v is not None))
+
+
+def sequence_record(seq) -> dict:
+    """{"name": file stem or None, "sha256": `sequence_hash`} of a sequence."""
+    path = getattr(seq, "path", None)
+    return {"name": Path(path).stem if path else None, "sha256": sequence_hash(seq)}
 
 
 # --------------------------------------------------------------------------- load

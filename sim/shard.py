@@ -362,7 +362,7 @@ def run_sharded(seq, scene, params, batch, device, progress, devices=None):
 
 def label_sequence_sharded(seq: Sequence, scene: Scene, params: ContactParams | None = None,
                            devices="auto", batch: int | None = None,
-                           progress: bool = True) -> Labels:
+                           progress: bool = True, recull: bool = True) -> Labels:
     """`compute_labels(seq, scene, backend="mjx")` with the frames split over local devices.
 
     Args:
@@ -372,6 +372,7 @@ def label_sequence_sharded(seq: Sequence, scene: Scene, params: ContactParams | 
       devices: see `resolve_devices` ("auto": every local device).
       batch: frames per device per call (see `label_arrays_sharded`).
       progress: tqdm bar over frames.
+      recull: re-cull a culled scene that does not cover `seq` (see `compute_labels`).
 
     Returns:
       Dense `Labels`, equal to the single-device `mjx` labels; `meta["backend"]` is "mjx" and
@@ -386,12 +387,7 @@ def label_sequence_sharded(seq: Sequence, scene: Scene, params: ContactParams | 
         raise InputError("sharded labelling (mjx) needs a scene (egophi-sim build-scene)")
     if batch is not None and batch < 1:
         raise InputError(f"--batch: expected a positive integer, got {batch}")
-    _labels.check_scene_matches(seq, scene)
-    params = _labels._default_params(scene) if params is None else params
-    scene_delta = float(_labels._default_params(scene).delta)
-    if float(params.delta) > scene_delta * (1 + 1e-9):
-        raise InputError(f"delta {params.delta} m exceeds the scene's sphere radius "
-                         f"{scene_delta} m: rebuild the scene")
+    scene, params = _labels.prepare_scene(seq, scene, params, recull=recull, progress=progress)
     t0 = time.perf_counter()
     arrays, backend_meta = label_arrays_sharded(seq, scene, params, devices=devices, batch=batch,
                                                 progress=progress)

@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-FIGSIZE = (15.0, 5.2)  # inches
-DPI = 100  # the PNG is FIGSIZE * DPI pixels: 1500 × 520
+FIGSIZE = (15.0, 5.6)  # inches
+DPI = 100  # the PNG is FIGSIZE * DPI pixels: 1500 × 560
 
 # Base colours of the meshes in the contact view (RGB); contact is drawn in red over them.
 _BASE = {"left": (0.55, 0.70, 0.90), "right": (0.95, 0.75, 0.55), "object": (0.75, 0.75, 0.75)}
@@ -72,6 +72,18 @@ def _draw_meshes(ax, meshes: dict, values: str, cmap, norm) -> None:
     ax.set_axis_off()
 
 
+def _legend(meshes: dict, contact: bool) -> list:
+    """Legend patches: each mesh's base colour and contact red (contact view), or the grey of
+    faces without force (force view; the colour bar explains the rest)."""
+    from matplotlib.patches import Patch
+
+    names = {"left": "left hand", "right": "right hand", "object": "object"}
+    if not contact:
+        return [Patch(color=(0.82, 0.82, 0.82), label="no force")]
+    return ([Patch(color=_BASE.get(n, _BASE["object"]), label=names.get(n, n)) for n in meshes]
+            + [Patch(color=_CONTACT_RGB, label="in contact")])
+
+
 def _magnitude(force) -> np.ndarray:
     f = np.asarray(force, np.float64)
     return np.linalg.norm(f, axis=-1) if f.ndim == 2 else f
@@ -117,7 +129,7 @@ def show_frame(image: np.ndarray, K: np.ndarray, meshes: dict, out_png: str | os
     cmap = matplotlib.colormaps["plasma"]
 
     fig = plt.figure(figsize=FIGSIZE, dpi=DPI)
-    ax_img = fig.add_axes([0.01, 0.05, 0.30, 0.84])
+    ax_img = fig.add_axes([0.01, 0.05, 0.30, 0.78])
     ax_img.imshow(image)
     h, w = image.shape[:2]
     for verts, _, contact, force in meshes.values():
@@ -132,19 +144,23 @@ def show_frame(image: np.ndarray, K: np.ndarray, meshes: dict, out_png: str | os
     ax_img.set_xlim(0, w)
     ax_img.set_ylim(h, 0)
     ax_img.set_axis_off()
-    ax_img.set_title("image + contact vertices", fontsize=10)
+    ax_img.set_title("image + in-contact vertices (colour: force, N)", fontsize=10)
 
-    ax_c = fig.add_axes([0.32, 0.02, 0.30, 0.90], projection="3d")
+    ax_c = fig.add_axes([0.32, 0.07, 0.30, 0.76], projection="3d")
     _draw_meshes(ax_c, meshes, "contact", cmap, norm)
-    ax_c.set_title("contact (red)", fontsize=10)
-    ax_f = fig.add_axes([0.63, 0.02, 0.30, 0.90], projection="3d")
+    ax_c.set_title("contact", fontsize=10)
+    ax_c.legend(handles=_legend(meshes, contact=True), loc="lower center", ncol=4, fontsize=8,
+                frameon=False, bbox_to_anchor=(0.5, -0.06))
+    ax_f = fig.add_axes([0.63, 0.07, 0.30, 0.76], projection="3d")
     _draw_meshes(ax_f, meshes, "force", cmap, norm)
-    ax_f.set_title("force magnitude", fontsize=10)
-    cax = fig.add_axes([0.945, 0.12, 0.012, 0.70])
+    ax_f.set_title("force magnitude per vertex", fontsize=10)
+    ax_f.legend(handles=_legend(meshes, contact=False), loc="lower center", ncol=4, fontsize=8,
+                frameon=False, bbox_to_anchor=(0.5, -0.06))
+    cax = fig.add_axes([0.945, 0.12, 0.012, 0.66])
     bar = fig.colorbar(cm.ScalarMappable(norm=norm, cmap=cmap), cax=cax)
-    bar.set_label("force (N)")
+    bar.set_label("force magnitude [N] (image overlay and right view)")
     if title:
-        fig.suptitle(title, fontsize=12)
+        fig.suptitle(title, fontsize=11)
     out_png = Path(out_png)
     with atomic_path(out_png, suffix=".png") as tmp:
         fig.savefig(tmp, dpi=DPI, format="png")
@@ -210,5 +226,14 @@ def show_dataset_frame(dataset: str | os.PathLike, sequence: str, frame: int,
     meshes["object"] = (transform_points(world2cam, posed), obj.faces,
                         labels.object_contact[frame], labels.object_force[frame])
     total = float(np.linalg.norm(labels.object_force[frame].sum(0)))
-    title = f"{sequence} frame {frame} — {seq.object}, |Σ object force| = {total:.2f} N"
+    hand_sum = float(np.linalg.norm(sum(labels.hand(s)[0][frame].sum(0) for s in ("left", "right"))))
+    counts = ", ".join(f"{n} {int(c[frame].sum())}" for n, c in
+                       (("left", labels.left_contact), ("right", labels.right_contact),
+                        ("object", labels.object_contact)))
+    meta = labels.meta or {}
+    law = (f"backend {meta.get('backend', '?')}, k {meta.get('k', float('nan')):g} N/m, "
+           f"δ {1000 * meta.get('delta', float('nan')):g} mm, τ {1000 * meta.get('tau', float('nan')):g} mm")
+    title = (f"{sequence}, frame {frame}: ground-truth labels ({law})\n"
+             f"object {seq.object}; in-contact vertices: {counts}; |Σ hand force| {hand_sum:.1f} N, "
+             f"|Σ object force| {total:.1f} N (Newton's third law)")
     return show_frame(image, K, meshes, out_png, title=title)

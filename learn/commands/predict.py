@@ -19,8 +19,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dataset", metavar="DATASET", help="predict a dataset split instead of one image")
     p.add_argument("--split", default="test", help="split of --dataset (default: test)")
     p.add_argument("--batch", type=int, default=8, help="frames per batch for --dataset (default: 8)")
-    p.add_argument("--max-pictures", type=int, default=16,
-                   help="PNG pictures written for --dataset, the first frames (default: 16)")
+    p.add_argument("--max-pictures", type=int, default=16, metavar="N",
+                   help="PNG pictures (prediction beside ground truth) written for --dataset, "
+                        "spread over objects, sequences and frames; 0: none (default: 16)")
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"], help="device (default: auto)")
     p.add_argument("--workers", type=int, default=0, help="DataLoader workers for --dataset (default: 0)")
 
@@ -40,6 +41,7 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"single prediction needs {' '.join(missing)} (or use --dataset)")
     from pathlib import Path
 
+    from egophi.learn.pictures import PictureInfo, model_description
     from egophi.learn.predict import run_model, save_prediction, single_batch
     from egophi.learn.train import load_checkpoint, model_from_checkpoint, resolve_device
 
@@ -49,6 +51,7 @@ def run(args: argparse.Namespace) -> int:
     batch = single_batch(args.image, args.object, args.hands, args.intrinsics, stats,
                          ckpt.get("hand_edges", {}), box=args.box, arti=args.arti)
     pred = run_model(model, batch, device)[0]
-    path = save_prediction(args.out, Path(args.image).stem, pred, batch["_rgb"])
+    info = PictureInfo(Path(args.image).stem, None, model_description(args.checkpoint, ckpt))
+    path = save_prediction(args.out, Path(args.image).stem, pred, batch["_rgb"], info=info)
     print(f"wrote {path} and {path.with_suffix('.png')}")
     return 0

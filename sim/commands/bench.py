@@ -40,9 +40,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="midpoint-subdivide each object to about this many vertices "
                              "(e.g. 8000; default: as built in)")
     parser.add_argument("--axes", default=None, metavar="LIST",
-                        help="grid axes to vary, comma separated, from refine,cull,"
-                             "num_near_verts,max_pairs,max_hull_verts,coacd_threshold,dtype "
-                             "(default: all; --quick: refine; "
+                        help="grid axes to vary, comma separated (e.g. refine,cull), from: "
+                             "refine, cull, num_near_verts, max_pairs, max_hull_verts, "
+                             "coacd_threshold, dtype (default: all; --quick: refine; "
                              "'none' for the defaults only)")
     parser.add_argument("--breakdown", action="store_true",
                         help="also time the stages of the default mjx setting (put_model, "
@@ -59,6 +59,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args) -> int:
     from egophi.sim import bench
     from egophi.sim.errors import InputError
+    from egophi.sim.quiet import import_mjx
+
+    import_mjx()  # its "Failed to import warp" prints go to the debug log
 
     quick = bool(args.quick)
     axes = None

@@ -33,7 +33,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     from egophi.sim.convert_h2o import DEFAULT_IMAGE_SIZE as H2O_SIZE
 
     sub = p.add_subparsers(dest="dataset", metavar="DATASET", required=True)
-    fmt = argparse.ArgumentDefaultsHelpFormatter
+    from egophi.sim.cli import HelpFormatter as fmt
     a = sub.add_parser("arctic", help="ARCTIC raw_seqs + ego images", formatter_class=fmt,
                        description="ARCTIC (arctic_data/data) into the sequence / learning layout; "
                                    "egocentric protocol split: s05 = test, s03 absent, first and "
@@ -68,6 +68,14 @@ def run(args: argparse.Namespace) -> int:
     seq_only = args.seq_only or args.mode == "sequence"
     common = dict(seq_only=seq_only, image_size=tuple(args.image_size),
                   label_backend=args.label_backend, progress=not args.no_progress)
+    if not seq_only:
+        from egophi.sim.render import ensure_gl_backend
+
+        ensure_gl_backend()  # before anything imports mujoco
+    if args.label_backend == "mjx" and not seq_only:
+        from egophi.sim.quiet import import_mjx
+
+        import_mjx()  # its "Failed to import warp" prints go to the debug log
     if args.dataset == "arctic":
         from egophi.sim.convert_arctic import convert_arctic
 

@@ -47,6 +47,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="concurrent Ray tasks (CPUs of a local cluster; default: CPU count)")
     p.add_argument("--ray-gpus", type=float, default=0.0, metavar="G",
                    help="GPUs reserved per Ray task (1 on a GPU cluster)")
+    p.add_argument("--no-recull", action="store_true",
+                   help="refuse (exit 2) a sequence that a culled scene does not cover, instead "
+                        "of re-culling the scene for it (cached under SCENE/recull/)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bars")
 
 
@@ -79,10 +82,12 @@ def label_one(seq_path: Path, out_path: Path, scene, args) -> None:
             from egophi.sim.shard import label_sequence_sharded
 
             labels = label_sequence_sharded(seq, scene, devices=args.shard, batch=args.batch,
-                                            progress=not args.no_progress)
+                                            progress=not args.no_progress,
+                                            recull=not args.no_recull)
         else:
             labels = compute_labels(seq, scene, backend=args.backend, batch=args.batch,
-                                    device=args.device, progress=not args.no_progress)
+                                    device=args.device, progress=not args.no_progress,
+                                    recull=not args.no_recull)
     except InputError as e:
         if e.path is None:
             raise InputError(str(e), seq_path) from None
@@ -96,6 +101,10 @@ def run(args: argparse.Namespace) -> int:
     if args.shard != "none" and args.backend != "mjx":
         raise InputError(f"--shard needs --backend mjx (got {args.backend})")
     files = sequence_files(args.sequence)
+    if args.backend == "mjx":
+        from egophi.sim.quiet import import_mjx
+
+        import_mjx()  # its "Failed to import warp" prints go to the debug log
     out_dir = Path(args.out) / "labels"
     todo = [f for f in files if args.overwrite or not (out_dir / f"{f.stem}.npz").is_file()]
     if len(todo) < len(files):

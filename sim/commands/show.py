@@ -11,7 +11,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sequence", required=True, metavar="SEQ", help="sequence name")
     parser.add_argument("--frame", type=int, default=0, metavar="I", help="frame index")
     parser.add_argument("--out", required=True, metavar="PNG",
-                        help="output PNG (1500×520 pixels)")
+                        help="output PNG (1500×560 pixels)")
 
 
 def run(args: argparse.Namespace) -> int:

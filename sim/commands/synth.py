@@ -57,6 +57,10 @@ def run(args: argparse.Namespace) -> int:
     from egophi.sim.render import ensure_gl_backend
 
     ensure_gl_backend()  # before anything imports mujoco
+    if args.label_backend == "mjx":
+        from egophi.sim.quiet import import_mjx
+
+        import_mjx()  # its "Failed to import warp" prints go to the debug log
 
     from egophi.sim.objects import list_builtin_objects
     from egophi.sim.synth import SynthConfig, synth_dataset
