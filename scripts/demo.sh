@@ -4,12 +4,12 @@
 #   culled to one sequence and label it with MJX -> train a tiny EgoPHI briefly -> predict and
 #   evaluate on the test split -> pictures.
 # Usage: bash scripts/demo.sh [OUT_DIR]   (default runs/demo; rerunning resumes)
-# Environment: DEMO_STEPS (training steps, default 30), DEMO_WORKERS (synth processes, default 2).
+# Environment: DEMO_STEPS (training steps, default 20), DEMO_WORKERS (synth processes, default 2).
 # It installs nothing: missing system libraries are reported with the command that installs
 # them (scripts/setup_system.sh).
 set -euo pipefail
 OUT="${1:-runs/demo}"
-STEPS="${DEMO_STEPS:-30}"
+STEPS="${DEMO_STEPS:-20}"
 WORKERS="${DEMO_WORKERS:-2}"
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 if ! bash "$here/setup_system.sh" --check >/dev/null; then
@@ -28,7 +28,7 @@ egophi-sim info --out "$OUT/info.json"
 
 step "2/7 synthetic dataset: box_lid and cube x 5 sequences x 8 frames (train/val/test), scissors held out (ood)"
 egophi-sim synth --objects box_lid cube --ood-objects scissors --sequences 5 --frames 8 \
-  --out "$OUT/dataset" --label-backend mujoco --workers "$WORKERS"
+  --iters 100 --out "$OUT/dataset" --label-backend mujoco --workers "$WORKERS"
 
 step "3/7 MJX scene (culled to one sequence) and MJX labels of that sequence"
 seq="$OUT/dataset/sequences/box_lid_0000.npz"

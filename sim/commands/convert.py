@@ -29,12 +29,14 @@ def _common(p: argparse.ArgumentParser, default_size: tuple[int, int]) -> None:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    from egophi.sim.cli import DOCS_HINT, add_verbose
+    from egophi.sim.cli import HelpFormatter as fmt
     from egophi.sim.convert_arctic import DEFAULT_IMAGE_SIZE as ARCTIC_SIZE
     from egophi.sim.convert_h2o import DEFAULT_IMAGE_SIZE as H2O_SIZE
 
     sub = p.add_subparsers(dest="dataset", metavar="DATASET", required=True)
-    from egophi.sim.cli import HelpFormatter as fmt
     a = sub.add_parser("arctic", help="ARCTIC raw_seqs + ego images", formatter_class=fmt,
+                       epilog=DOCS_HINT,
                        description="ARCTIC (arctic_data/data) into the sequence / learning layout; "
                                    "egocentric protocol split: s05 = test, s03 absent, first and "
                                    "last 10 frames skipped.")
@@ -51,6 +53,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     a.add_argument("--include-absent", action="store_true",
                    help="also convert s03 (absent from the ego protocol) into train")
     h = sub.add_parser("h2o", help="H2O egocentric (cam4) takes", formatter_class=fmt,
+                       epilog=DOCS_HINT,
                        description="H2O (subject<N>_ego/<seq>/<take>/cam4) into the sequence / "
                                    "learning layout; subject4 = test, subject3/k2,o1,o2 = val.")
     h.add_argument("--root", required=True, metavar="H2O_ROOT",
@@ -62,6 +65,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="subject numbers or folder names to convert (default: all found)")
     h.add_argument("--object-units", choices=("auto", "m", "mm"), default="auto",
                    help="units of the object meshes (auto: mm when a mesh spans more than 2 units)")
+    add_verbose(a)
+    add_verbose(h)
 
 
 def run(args: argparse.Namespace) -> int:

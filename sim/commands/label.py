@@ -1,10 +1,14 @@
 """Per-vertex contact masks and forces for sequences (MJX / C MuJoCo / exact reference).
 
-Writes OUT/labels/<sequence>.npz for each sequence (DESIGN.md "Label file"; sparse on disk,
+Writes OUT/labels/<sequence>.npz for each sequence (docs/DESIGN.md "Label file"; sparse on disk,
 `egophi.sim.labels.read_labels` returns dense arrays). Resumable: sequences whose label file
 exists are skipped unless --overwrite; files are written to a temporary name and renamed, so an
 interrupted run never leaves a partial label file. With a directory of sequences, a bad sequence
 is reported on one line and the others still run; the exit status is 2 if any failed.
+
+A scene culled for other sequences (build-scene --sequence) is checked against each sequence
+first; one it does not cover is re-culled for it (cached under SCENE/recull/, one line says so)
+or, with --no-recull, refused.
 """
 
 from __future__ import annotations
@@ -17,6 +21,11 @@ from pathlib import Path
 from egophi.sim.errors import InputError
 
 log = logging.getLogger("egophi.sim.label")
+
+EPILOG = ("The label law (f = k max(0, delta - s) n, contact iff s < tau, object reactions), the "
+          "label file and the culled-scene check are described in docs/DESIGN.md (\"Label "
+          "definition\", \"Label file\", \"MuJoCo realization\") in the repository; README.md "
+          "links it.")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
