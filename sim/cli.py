@@ -17,6 +17,8 @@ from egophi.sim.errors import InputError
 COMMANDS: dict[str, tuple[str, str]] = {
     "build-scene": ("build_scene", "hands + articulated object -> MJCF scene with soft contact"),
     "label": ("label", "per-vertex contact masks and forces for sequences (MJX / MuJoCo / exact)"),
+    "balance": ("balance", "equilibrium labels: normal + tangential forces that balance the "
+                           "object's motion (Newton–Euler, friction cones)"),
     "bench": ("bench", "speed against error of every labelling backend and setting"),
     "synth": ("synth", "procedural grasp sequences with rendered egocentric images"),
     "show": ("show", "picture of a dataset frame: image beside 3D contact/force views"),

@@ -37,9 +37,26 @@ if TYPE_CHECKING:  # heavy or optional imports only for annotations
     from egophi.sim.scene import Scene
     from egophi.sim.sequence import Sequence
 
-SCHEMA = "egophi-labels/1"
-SPARSE_LAYOUT = "egophi-labels-sparse/1"
+# Schema 2 = schema 1 plus the optional equilibrium arrays (`EQ_VERTEX_GROUPS`, `EQ_FRAME_KEYS`,
+# written by `egophi.sim.balance`); readers accept both.
+SCHEMA = "egophi-labels/2"
+READ_SCHEMAS = ("egophi-labels/1", "egophi-labels/2")
+SPARSE_LAYOUT = "egophi-labels-sparse/2"
+READ_LAYOUTS = ("egophi-labels-sparse/1", SPARSE_LAYOUT)
 SIDES = ("left", "right")
+# Per-vertex equilibrium arrays, stored sparse per group: group -> (the label prefix whose
+# (F, V) they share, {dense key: (field, trailing shape)}); the group's index is the rows where
+# its force is non-zero.
+EQ_VERTEX_GROUPS = {
+    **{f"{side}_eq": (side, {f"{side}_force_eq": ("force", (3,)),
+                             f"{side}_force_eq_normal": ("normal", ()),
+                             f"{side}_force_eq_tangent": ("tangent", ())}) for side in SIDES},
+    "support_eq": ("object", {"support_force_eq": ("force", (3,))}),
+}
+# Per-frame equilibrium arrays (stored dense): key -> (dtype, trailing shape).
+EQ_FRAME_KEYS = {"eq_scale": (np.float32, ()), "eq_residual": (np.float32, (6,)),
+                 "eq_wrench": (np.float32, (6,)), "eq_com": (np.float32, (3,)),
+                 "eq_feasible": (bool, ()), "eq_status": (np.int8, ())}
 
 
 @dataclass(frozen=True)
@@ -56,6 +73,9 @@ class Labels:
       object_force:   (F, V_O, 3) float32  N, reaction forces on the object vertices.
       object_contact: (F, V_O) bool        object contact mask.
       meta:           dict                 schema, units, k, delta, tau, backend, versions, timing.
+      extra:          dict                 optional schema-2 arrays (`EQ_VERTEX_GROUPS`,
+                                           `EQ_FRAME_KEYS`): equilibrium forces, per frame
+                                           scale, residual wrench, feasible flag, status.
     """
 
     left_force: np.ndarray
@@ -67,6 +87,7 @@ class Labels:
     object_force: np.ndarray
     object_contact: np.ndarray
     meta: dict = field(default_factory=dict)
+    extra: dict = field(default_factory=dict)
 
     @property
     def num_frames(self) -> int:
@@ -132,10 +153,56 @@ def write_labels(path: str | os.PathLike, labels: Labels) -> Path:
     arrays.update({"object_shape": np.array([F, V], np.int64), "object_index": idx,
                    "object_force_values": of.reshape(-1, 3)[idx].astype(np.float32),
                    "object_contact_values": oc.reshape(-1)[idx].astype(bool)})
+    arrays.update(_sparse_extra(labels.extra))
     with atomic_path(path, suffix=".npz") as tmp:
         with open(tmp, "wb") as fh:  # a file handle keeps np.savez from appending ".npz"
             np.savez(fh, **arrays)
     return path
+
+
+def _sparse_extra(extra: dict) -> dict[str, np.ndarray]:
+    """The on-disk keys of the optional equilibrium arrays."""
+    unknown = set(extra) - set(EQ_FRAME_KEYS) - {k for _, keys in EQ_VERTEX_GROUPS.values()
+                                                 for k in keys}
+    if unknown:
+        raise ValueError(f"unknown extra label arrays {sorted(unknown)}")
+    out = {k: np.asarray(extra[k]).astype(EQ_FRAME_KEYS[k][0]) for k in EQ_FRAME_KEYS if k in extra}
+    for group, (_, keys) in EQ_VERTEX_GROUPS.items():
+        first = next(iter(keys))
+        if first not in extra:
+            continue
+        force = np.asarray(extra[first])
+        F, V = force.shape[:2]
+        idx = np.flatnonzero(np.any(force != 0, axis=-1)).astype(_flat_index_dtype(F * V))
+        out.update({f"{group}_shape": np.array([F, V], np.int64), f"{group}_index": idx})
+        for key, (name, tail) in keys.items():
+            out[f"{group}_{name}_values"] = np.asarray(extra[key]).reshape(-1, *tail)[idx].astype(np.float32)
+    return out
+
+
+def _dense_extra(z: dict, arrays: dict, path) -> dict[str, np.ndarray]:
+    """Read the optional equilibrium arrays back (checking them against the labels' shapes)."""
+    F = arrays["object_force"].shape[0]
+    out = {}
+    for key, (dtype, tail) in EQ_FRAME_KEYS.items():
+        if key in z:
+            a = np.asarray(z[key])
+            if a.shape != (F, *tail):
+                raise InputError(f"key {key}: shape {a.shape}, expected {(F, *tail)}", path)
+            out[key] = a.astype(dtype)
+    for group, (prefix, keys) in EQ_VERTEX_GROUPS.items():
+        if f"{group}_shape" not in z:
+            continue
+        fields = {name: (0.0, np.float32, tail) for name, tail in keys.values()}
+        dense = _densify(z, group, path, fields)
+        want = arrays[f"{prefix}_contact"].shape
+        for key, (name, _) in keys.items():
+            if dense[name].shape[:2] != want:
+                raise InputError(f"key {group}_shape: {dense[name].shape[:2]}, expected {want}", path)
+            if not np.all(np.isfinite(dense[name])):
+                raise InputError(f"key {group}_{name}_values: non-finite values", path)
+            out[key] = dense[name]
+    return out
 
 
 def _json_default(o):
@@ -240,8 +307,9 @@ def read_labels(path: str | os.PathLike) -> Labels:
     z = load_npz(path)
     if "layout" in z:
         layout = str(z["layout"])
-        if layout != SPARSE_LAYOUT:
-            raise InputError(f"key layout: unsupported label layout {layout!r}", path)
+        if layout not in READ_LAYOUTS:
+            raise InputError(f"key layout: unsupported label layout {layout!r} (this version "
+                             f"reads {', '.join(READ_LAYOUTS)})", path)
         arrays = _dense_from_sparse(z, path)
     else:
         arrays = {k: z[k] for k in ARRAY_KEYS if k in z}
@@ -254,8 +322,10 @@ def read_labels(path: str | os.PathLike) -> Labels:
             raise InputError(f"key meta: not JSON ({e})", path) from None
         if not isinstance(meta, dict):
             raise InputError("key meta: expected a JSON object", path)
+    if meta.get("schema", SCHEMA) not in READ_SCHEMAS:
+        raise InputError(f"meta schema {meta.get('schema')!r} is not one of {READ_SCHEMAS}", path)
     arrays = {k: (v.astype(np.float32) if v.dtype.kind == "f" else v) for k, v in arrays.items()}
-    return Labels(**arrays, meta=meta)
+    return Labels(**arrays, meta=meta, extra=_dense_extra(z, arrays, path))
 
 
 # ---------------------------------------------------------------------------------------------

@@ -13,7 +13,8 @@ Template directories (the ARCTIC layout, `arctic/common/object_tensors.py`):
   `parts.json` instead counts the vertices trimesh makes by splitting texture seams, as ARCTIC's
   own loader `trimesh.load(mesh.obj, process=False)` does, trimesh's order is used).
 - `parts.json`: one integer per vertex (optional: without it the object is rigid).
-- `object.json` (our built-ins, optional elsewhere): `units` ("mm" | "m"), `mass` (kg), `axis`,
+- `object.json` (our built-ins, optional elsewhere): `units` ("mm" | "m"), `mass` (kg; without
+  object.json an ARCTIC object gets `ARCTIC_MASSES[name]`, others `DEFAULT_MASS`), `axis`,
   `pivot` (mesh units), `moving_part` (raw part id that moves, or null), `arti_range` (rad),
   `description`.
 
@@ -41,6 +42,11 @@ ARCTIC_AXIS = (0.0, 0.0, -1.0)
 ARCTIC_ARTI_RANGE = (0.0, math.pi)  # nominal; ARCTIC ships no per-object limits
 ARTI_RANGE_RIGID = (0.0, 0.0)
 DEFAULT_MASS = 0.5  # kg, when a template states none
+# Masses of the ARCTIC objects (kg), as the reference simulation of EgoPHI uses them; an ARCTIC
+# template directory (no object.json) named after one of these gets its mass.
+ARCTIC_MASSES = {"laptop": 0.8, "phone": 0.1, "ketchup": 0.05, "mixer": 0.85, "waffleiron": 0.8,
+                 "scissors": 0.09, "capsulemachine": 0.4, "box": 0.75, "notebook": 0.5,
+                 "espressomachine": 0.8, "microwave": 1.1}
 UNITS = {"m": 1.0, "mm": 1e-3}
 BUILTIN_PREFIX = "builtin:"
 
@@ -450,7 +456,8 @@ def load_template(directory: str | os.PathLike, name: str | None = None,
         parts = np.zeros(len(verts), np.int64) if moving is None else (raw == moving).astype(np.int64)
         labels = {0: f"static (raw ids other than {moving})", 1: f"moving (raw id {moving})"}
     else:  # ARCTIC template: mm, raw 0 = top rotates about -z through the origin
-        scale, axis, pivot, mass, description = 1e-3, np.array(ARCTIC_AXIS), np.zeros(3), DEFAULT_MASS, ""
+        scale, axis, pivot, description = 1e-3, np.array(ARCTIC_AXIS), np.zeros(3), ""
+        mass = ARCTIC_MASSES.get(name or directory.name, DEFAULT_MASS)
         arti_range = np.array(ARCTIC_ARTI_RANGE if raw is not None else ARTI_RANGE_RIGID)
         parts = np.zeros(len(verts), np.int64) if raw is None else (raw == 0).astype(np.int64)
         labels = {0: "bottom (raw ids other than 0)", 1: "top (raw id 0)"}

@@ -14,6 +14,11 @@ One `.npz` per sequence:
 | `K` | (3,3) | float | optional intrinsics, pixels of `image_size` (given together) |
 | `image_size` | (2,) | int | optional (W, H), pixels |
 | `world2cam` | (F,4,4) | float | optional world -> camera (OpenCV) rigid transforms |
+| `fps` | () | float | optional frame rate, Hz (needed by `egophi-sim balance`) |
+| `gravity` | (3,) | float | optional gravity, m/s^2, in the inertial frame (synth: (0,0,-9.81)) |
+| `seq2inertial` | (F,4,4) | float | optional sequence -> inertial frame rigid transforms (default identity; ARCTIC: camera -> world) |
+| `support_plane` | (4,) | float | optional support plane (nx,ny,nz,d), n.x + d = 0, unit n pointing to the object, sequence frame |
+| `object_valid` | (F,) | bool | optional (default all True): object pose reliable (the dynamics skip others) |
 
 Hand vertices of an *invalid* frame may hold anything (zeros, NaN): every consumer must ignore
 them; only valid frames must be finite. The object pose must be finite in every frame.
@@ -37,9 +42,10 @@ from egophi.sim.fileio import load_npz, save_npz
 SIDES = ("left", "right")
 REQUIRED_KEYS = ("object", "object_arti", "object_rot", "object_trans", "left_verts",
                  "right_verts", "left_faces", "right_faces")
-OPTIONAL_KEYS = ("left_valid", "right_valid", "K", "image_size", "world2cam")
+OPTIONAL_KEYS = ("left_valid", "right_valid", "K", "image_size", "world2cam", "fps", "gravity",
+                 "seq2inertial", "support_plane", "object_valid")
 PER_FRAME_KEYS = ("object_arti", "object_rot", "object_trans", "left_verts", "right_verts",
-                  "left_valid", "right_valid", "world2cam")
+                  "left_valid", "right_valid", "world2cam", "seq2inertial", "object_valid")
 _RIGID_TOL = 1e-3  # world2cam rotation orthonormality / last row tolerance
 
 
@@ -61,6 +67,11 @@ class Sequence:
       K: (3,3) float64 intrinsics or None.
       image_size: (2,) int64 (W, H) or None.
       world2cam: (F,4,4) float64 or None.
+      fps: frame rate, Hz, or None.
+      gravity: (3,) float64 m/s^2 in the inertial frame, or None.
+      seq2inertial: (F,4,4) float64 sequence -> inertial transforms, or None (identity).
+      support_plane: (4,) float64 (n, d) with unit n, or None.
+      object_valid: (F,) bool or None (all valid).
       name: sequence name (file stem when read).
       path: file it was read from, or None.
     """
@@ -78,6 +89,11 @@ class Sequence:
     K: np.ndarray | None = None
     image_size: np.ndarray | None = None
     world2cam: np.ndarray | None = None
+    fps: float | None = None
+    gravity: np.ndarray | None = None
+    seq2inertial: np.ndarray | None = None
+    support_plane: np.ndarray | None = None
+    object_valid: np.ndarray | None = None
     name: str = ""
     path: str | None = None
 
@@ -252,14 +268,52 @@ def validate_arrays(arrays: Mapping[str, np.ndarray], path: str | os.PathLike | 
         _check_frames("world2cam", w2c, F, path)
         if not np.isfinite(w2c).all():
             _fail(path, "world2cam", "is not finite")
-        rot = w2c[:, :3, :3]
-        err = np.abs(rot @ np.swapaxes(rot, 1, 2) - np.eye(3)).max(axis=(1, 2))
-        row = np.abs(w2c[:, 3] - (0, 0, 0, 1)).max(axis=1)
-        bad = (err > _RIGID_TOL) | (row > _RIGID_TOL)
-        if bad.any():
-            _fail(path, "world2cam", f"is not a rigid transform in frame {int(np.flatnonzero(bad)[0])}")
+        _rigid("world2cam", w2c, path)
         out["world2cam"] = w2c
+    out.update(_dynamics_keys(arrays, F, path))
     return Sequence(object=obj, name=name, path=None if path is None else os.fspath(path), **out)
+
+
+def _rigid(key: str, a: np.ndarray, path) -> None:
+    rot = a[:, :3, :3]
+    err = np.abs(rot @ np.swapaxes(rot, 1, 2) - np.eye(3)).max(axis=(1, 2))
+    row = np.abs(a[:, 3] - (0, 0, 0, 1)).max(axis=1)
+    bad = ~np.isfinite(a).all(axis=(1, 2)) | (err > _RIGID_TOL) | (row > _RIGID_TOL)
+    if bad.any():
+        _fail(path, key, f"is not a rigid transform in frame {int(np.flatnonzero(bad)[0])}")
+
+
+def _dynamics_keys(arrays: Mapping, F: int, path) -> dict:
+    """The optional keys used by the dynamics (`egophi.sim.dynamics`), checked."""
+    out = {}
+    if "fps" in arrays:
+        fps = np.asarray(arrays["fps"])
+        if fps.shape != () or fps.dtype.kind not in "fiu" or not float(fps) > 0 \
+                or not np.isfinite(float(fps)):
+            _fail(path, "fps", f"must be a positive scalar frame rate (Hz), got {fps!r}")
+        out["fps"] = float(fps)
+    if "gravity" in arrays:
+        g = _float_array(arrays, "gravity", (3,), path)
+        if not np.isfinite(g).all():
+            _fail(path, "gravity", "is not finite")
+        out["gravity"] = g
+    if "seq2inertial" in arrays:
+        S = _float_array(arrays, "seq2inertial", ("F", 4, 4), path)
+        _check_frames("seq2inertial", S, F, path)
+        _rigid("seq2inertial", S, path)
+        out["seq2inertial"] = S
+    if "support_plane" in arrays:
+        plane = _float_array(arrays, "support_plane", (4,), path)
+        if not np.isfinite(plane).all() or abs(np.linalg.norm(plane[:3]) - 1) > 1e-6:
+            _fail(path, "support_plane", f"must be (nx, ny, nz, d) with a unit normal, got "
+                  f"{plane.tolist()}")
+        out["support_plane"] = plane
+    if "object_valid" in arrays:
+        ov = np.asarray(arrays["object_valid"])
+        if ov.shape != (F,) or not (ov.dtype == bool or np.isin(ov, (0, 1)).all()):
+            _fail(path, "object_valid", f"must be ({F},) bool, got shape {ov.shape} dtype {ov.dtype}")
+        out["object_valid"] = ov.astype(bool)
+    return out
 
 
 def validate_sequence(seq: Sequence, path: str | os.PathLike | None = None) -> Sequence:
