@@ -12,8 +12,12 @@ sequence's `seq2inertial` (identity if absent), are smoothed and differentiated 
 Savitzky–Golay filter: at each frame a polynomial of degree `order` is fitted by least squares
 to the valid frames of a `window`-frame window (the window is shifted inwards at the sequence
 ends, as `scipy.signal.savgol_filter(mode="interp")` does, and invalid frames get weight zero).
-Angular velocity and acceleration follow from the smoothed derivatives of the rotation matrix:
-`[w] = asym(dR R^T)`, `[alpha] = asym(d2R R^T)`.
+Rotations are smoothed in log coordinates about each frame: for frame t the window's rotations
+become rotation vectors `phi_j = log(R_j R_t^T)` (world frame, `phi_t = 0`), and the filter's
+first and second derivatives of `phi` at t are the angular velocity and acceleration (exact, up
+to the polynomial fit, since `w = J(phi)^-1 dphi` with `J = I + O(phi)`); a fixed-axis rotation
+whose angle is a polynomial of degree <= order is differentiated exactly. The rotation within
+one window must stay below pi.
 
 Required wrench (what the contacts must exert on the object), about the whole object's centre
 of mass `c`, for parts p of mass m_p, centre c_p, inertia I_p (world), angular velocity w_p:
@@ -197,6 +201,28 @@ def _vee_asym(M, xp):
                            M[..., 1, 0] - M[..., 0, 1]], axis=-1)
 
 
+def log_so3(M, xp=np):
+    """Rotation vectors of rotation matrices (..., 3, 3), smooth (and differentiable) at the
+    identity; angles must stay below pi."""
+    s = _vee_asym(M, xp)  # sin(theta) * axis
+    c = 0.5 * (M[..., 0, 0] + M[..., 1, 1] + M[..., 2, 2] - 1.0)
+    ss = xp.sum(s * s, -1)
+    small = ss < 1e-12
+    sn = xp.sqrt(xp.where(small, 1.0, ss))
+    theta = xp.arctan2(sn, c)
+    factor = xp.where(small, 1.0 + ss / 6.0, theta / sn)  # theta / sin(theta)
+    return factor[..., None] * s
+
+
+def _angular_rates(R, sg: SavGol, xp):
+    """(omega, alpha) (F,P,3) from rotations R (F,P,3,3) by SG in log coordinates per frame."""
+    rel = xp.einsum("fwpij,fpkj->fwpik", R[sg.idx], R)  # R_j R_t^T over each window
+    centre = (np.asarray(sg.idx) == np.arange(len(sg.idx))[:, None])[:, :, None, None]
+    phi = xp.where(centre, 0.0, log_so3(rel, xp))  # exactly zero at j = t (no NaN gradients)
+    w = xp.asarray(sg.weights, dtype=R.dtype)
+    return (xp.einsum("fw,fwpi->fpi", w[1], phi), xp.einsum("fw,fwpi->fpi", w[2], phi))
+
+
 def wrench_from_transforms(part_tf, inertia: Inertia, sg: SavGol, gravity, seq2inertial=None,
                            xp=np) -> dict:
     """Required wrench about the centre of mass, in the sequence frame (numpy or JAX).
@@ -222,10 +248,8 @@ def wrench_from_transforms(part_tf, inertia: Inertia, sg: SavGol, gravity, seq2i
     m = xp.asarray(inertia.mass, dtype=tf.dtype)
     com_p = xp.einsum("fpij,pj->fpi", R, xp.asarray(inertia.com, dtype=tf.dtype)) + t
     _, _, acc_p = sg.apply(com_p, xp)
-    _, dR, d2R = sg.apply(R, xp)
+    omega, alpha = _angular_rates(R, sg, xp)
     Rt = xp.swapaxes(R, -1, -2)
-    omega = _vee_asym(dR @ Rt, xp)
-    alpha = _vee_asym(d2R @ Rt, xp)
     I_w = R @ xp.asarray(inertia.inertia, dtype=tf.dtype)[None] @ Rt
     g = xp.asarray(gravity, dtype=tf.dtype)
     lin = m[None, :, None] * (acc_p - g)  # (F,P,3)

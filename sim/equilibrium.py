@@ -112,12 +112,12 @@ def _phase1_setup(th, opt: SolverOptions) -> dict:
     n = jnp.maximum(mask.sum(), 1.0)
     G = _gram(r, mask, lambda y: y)
     rho = jax.lax.stop_gradient(opt.rho1 * jnp.maximum(jnp.trace(G) / 6, 1.0) / n)
-    c = opt.eta / n + rho
+    c = 1e-9 + rho  # (almost) no regularization: it would bias the achievable wrench
     return {**th, "rho": rho, "c": c, "Ginv": jnp.linalg.inv(c * jnp.eye(6, dtype=r.dtype) + G)}
 
 
 def _phase1_step(w, th, opt: SolverOptions):
-    """One ADMM step of phase 1: min 1/2 |A x - b|^2 + eta/(2n) |x|^2, x in the cones."""
+    """One ADMM step of phase 1: min 1/2 |A x - b|^2 (+ 1e-9 |x|^2 / 2), x in the cones."""
     z, u = w
     r, mask, b, rho, c = th["r"], th["mask"], th["b"], th["rho"], th["c"]
     rhs = _At(b, r, mask) + rho * (z - u)

@@ -62,7 +62,7 @@ def solve_frame_reference(points, normals, penalty, wrench, mu=0.5, eta: float =
 
     A = _wrench_matrix(r)
     f1 = cp.Variable(3 * N)
-    cp.Problem(cp.Minimize(0.5 * cp.sum_squares(A @ f1 - b) + 0.5 * eta / N * cp.sum_squares(f1)),
+    cp.Problem(cp.Minimize(0.5 * cp.sum_squares(A @ f1 - b) + 0.5e-9 * cp.sum_squares(f1)),
                _cones(cp, f1, normals, mu)).solve(solver=cp.CLARABEL)
     achieved1 = A @ np.asarray(f1.value)
     feasible1 = np.linalg.norm(b - achieved1) <= feasible_tol * np.linalg.norm(b)
