@@ -35,7 +35,11 @@ Conventions relied on, each from the ARCTIC code that defines it (github.com/zc-
 
 Output (DESIGN.md "Sequence file" / "Learning dataset"): hands and object in the ego camera
 frame (`world2cam` = identity), `K` for the stored image size, object key
-`objects/<name>` (the copied template, relative to the dataset root).
+`objects/<name>` (the copied template, relative to the dataset root). For the dynamics
+(`egophi-sim balance`): `fps` = 30 (ARCTIC's capture rate), `seq2inertial` = the inverse of
+`world2ego` per frame (the head camera moves, so the camera frame is not inertial) and
+`gravity` = `ARCTIC_GRAVITY` in ARCTIC's world (motion-capture) frame. ASSUMPTION, not read from
+ARCTIC's code: that frame is taken to be z-up; pass `egophi-sim balance --gravity` to override.
 The converter machinery shared with `convert_h2o` (images, masks, labels, resumable writing)
 lives here too.
 """
@@ -71,6 +75,8 @@ DEFAULT_IMAGE_SIZE = (840, 600)  # ARCTIC's own ego down-scaling, EGO_IMAGE_SCAL
 SIDES = ("left", "right")
 RAW_SUFFIXES = (".mano.npy", ".object.npy", ".egocam.dist.npy")
 TEMPLATE_FILES = ("mesh.obj", "parts.json")
+ARCTIC_FPS = 30.0  # capture rate of ARCTIC's annotations and images, Hz
+ARCTIC_GRAVITY = (0.0, 0.0, -9.81)  # m/s^2 in ARCTIC's world frame (assumed z-up, see above)
 LABEL_BACKENDS = ("mjx", "mujoco", "reference")
 
 
@@ -351,11 +357,15 @@ def recording_to_sequence(rec: ArcticRecording, hands: dict, object_ref: str,
     source_size = tuple(int(v) for v in source_size)
     size = source_size if image_size is None else tuple(int(v) for v in image_size)
     K = scale_intrinsics(rec.K, source_size, size) if size != source_size else rec.K
+    world2ego = np.tile(np.eye(4), (F, 1, 1))
+    world2ego[:, :3, :3], world2ego[:, :3, 3] = R, np.asarray(T).reshape(F, 3)
     return Sequence(object=object_ref, object_arti=arti, object_rot=rot_cam,
                     object_trans=trans_cam, left_verts=verts["left"], right_verts=verts["right"],
                     left_faces=hands["left"].faces, right_faces=hands["right"].faces,
                     K=np.asarray(K, np.float64), image_size=np.asarray(size, np.int64),
-                    world2cam=np.tile(np.eye(4), (F, 1, 1)), name=rec.key)
+                    world2cam=np.tile(np.eye(4), (F, 1, 1)), fps=ARCTIC_FPS,
+                    gravity=np.asarray(ARCTIC_GRAVITY), seq2inertial=np.linalg.inv(world2ego),
+                    name=rec.key)
 
 
 # =============================================================================================

@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from egophi.sim import grasp
+from egophi.sim.synth_motion import GRAVITY, MOTIONS, TABLE_PLANE, choose_motion, object_motion
 from egophi.sim.camera import (
     EgoCameraRanges,
     intrinsics,
@@ -55,6 +56,8 @@ class SynthConfig:
       attempts: plans tried per hand before falling back to a press.
       camera: head-camera pose ranges.
       jpeg_quality: JPEG quality of the stored images.
+      fps: frame rate of the sequences, Hz (written as the sequence key `fps`).
+      motions: object motions drawn per sequence (`egophi.sim.synth_motion.MOTIONS`).
     """
 
     frames: int = 32
@@ -67,6 +70,8 @@ class SynthConfig:
     attempts: int = 2
     camera: EgoCameraRanges = EgoCameraRanges()
     jpeg_quality: int = 92
+    fps: float = 30.0
+    motions: tuple[str, ...] = MOTIONS
 
     def __post_init__(self):
         if self.frames < 1:
@@ -76,6 +81,11 @@ class SynthConfig:
         bad = [t for t in self.touch_types if t not in TOUCH_TYPES]
         if bad or not self.touch_types:
             raise ValueError(f"unknown touch type(s) {bad} (choose from {TOUCH_TYPES})")
+        bad = [m for m in self.motions if m not in MOTIONS]
+        if bad or not self.motions:
+            raise ValueError(f"unknown motion(s) {bad} (choose from {MOTIONS})")
+        if not self.fps > 0:
+            raise ValueError(f"fps must be positive, got {self.fps}")
 
     @property
     def K(self) -> np.ndarray:
@@ -115,16 +125,18 @@ class SynthSequence:
       touch_type: one of TOUCH_TYPES.
       tracks: side -> HandTrack for the hands that take part.
       style: `render.RenderStyle` of the sequence.
+      motion: object motion (`synth_motion.MOTIONS`).
     """
 
     sequence: object
     touch_type: str
     tracks: dict[str, HandTrack]
     style: object
+    motion: str = "static"
 
     def summary(self) -> dict:
         """JSON-ready description (touch type, per-hand kind, depth, anchor error)."""
-        return {"touch_type": self.touch_type,
+        return {"touch_type": self.touch_type, "motion": self.motion,
                 "hands": {s: {"kind": t.kind, "part": t.part, "depth_mm": round(1e3 * t.depth, 3),
                               "anchor_error_mm": round(1e3 * float(t.anchor_error.max()), 3)}
                           for s, t in self.tracks.items()}}
@@ -284,12 +296,14 @@ def generate_sequence(rng: np.random.Generator, obj, hands: HandSet, config: Syn
     rot = np.tile([0.0, 0.0, yaw], (F, 1))
     trans = np.zeros((F, 3))
     arti = articulation_curve(rng, obj.arti_range, s)
-    part_tf = obj.part_transforms(arti, rot, trans)  # (F,P,4,4)
     azim = rng.uniform(-math.pi, math.pi)
     facing = np.array([math.cos(azim), math.sin(azim), 0.0])
 
     touch_type = touch_type or str(rng.choice(config.touch_types))
     kinds = _pick_kinds(rng, touch_type)
+    motion = "static" if config.motions == ("static",) else choose_motion(rng, config.motions, kinds)
+    rot, trans = object_motion(rng, motion, s, config.fps, yaw)
+    part_tf = obj.part_transforms(arti, rot, trans)  # (F,P,4,4)
     tracks, verts, valid = {}, {}, {}
     avoid = None
     for side in ("left", "right"):
@@ -349,8 +363,10 @@ def generate_sequence(rng: np.random.Generator, obj, hands: HandSet, config: Syn
                    left_faces=np.asarray(hands.models["left"].faces, np.int64),
                    right_faces=np.asarray(hands.models["right"].faces, np.int64),
                    left_valid=valid["left"], right_valid=valid["right"], K=K,
-                   image_size=np.asarray(config.image_size, np.int64), world2cam=world2cam, name=name)
-    return SynthSequence(seq, touch_type, tracks, random_style(rng, obj.num_parts))
+                   image_size=np.asarray(config.image_size, np.int64), world2cam=world2cam,
+                   fps=float(config.fps), gravity=np.array(GRAVITY),
+                   support_plane=np.array(TABLE_PLANE), name=name)
+    return SynthSequence(seq, touch_type, tracks, random_style(rng, obj.num_parts), motion)
 
 
 def _camera_track(rng, target, azim, config, K, object_verts, hand_verts, F) -> np.ndarray:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 
 TOUCH_TYPES = ("press", "pinch", "multi", "grasp", "bimanual")  # = egophi.sim.synth.TOUCH_TYPES
+MOTIONS = ("static", "lift", "carry", "rotate")  # = egophi.sim.synth_motion.MOTIONS
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -34,6 +35,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="horizontal field of view in degrees, used without --focal")
     parser.add_argument("--touch-types", nargs="+", choices=TOUCH_TYPES, default=list(TOUCH_TYPES),
                         help="touch types drawn per sequence")
+    parser.add_argument("--motions", nargs="+", choices=MOTIONS, default=list(MOTIONS),
+                        help="object motions drawn per sequence: lift / carry / rotate lift the "
+                             "object off the table (z = 0, gravity -z) and put it down again "
+                             "while a pinch, multi-finger or full grasp holds it (peak 3 m/s^2); "
+                             "static keeps it on the table (presses are always static)")
+    parser.add_argument("--fps", type=float, default=30.0, metavar="HZ",
+                        help="frame rate of the sequences (written as the sequence key fps)")
     parser.add_argument("--max-depth", type=float, default=4.0, metavar="MM",
                         help="largest target penetration of the touching pads, millimetres "
                              "(drawn uniformly from [0, MM])")
@@ -69,12 +77,15 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--focal must be positive, got {args.focal}")
     if not 0 <= args.max_depth <= 10:
         raise InputError(f"--max-depth must be within [0, 10] mm, got {args.max_depth}")
+    if not args.fps > 0:
+        raise InputError(f"--fps must be positive, got {args.fps}")
     if args.workers < 1 or args.iters < 1:
         raise InputError("--workers and --iters must be >= 1")
     objects = args.objects or [n for n in list_builtin_objects() if n not in args.ood_objects]
     config = SynthConfig(frames=args.frames, image_size=tuple(args.image_size), focal=args.focal,
                          hfov_deg=args.hfov, touch_types=tuple(args.touch_types),
-                         max_depth=args.max_depth / 1000.0, iters=args.iters)
+                         max_depth=args.max_depth / 1000.0, iters=args.iters, fps=args.fps,
+                         motions=tuple(dict.fromkeys(args.motions)))
     info = synth_dataset(args.out, objects, args.sequences, config, hands=args.hands, seed=args.seed,
                          ood_objects=list(args.ood_objects), label_backend=args.label_backend,
                          workers=args.workers, progress=not args.no_progress)
