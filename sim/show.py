@@ -77,9 +77,28 @@ def _magnitude(force) -> np.ndarray:
     return np.linalg.norm(f, axis=-1) if f.ndim == 2 else f
 
 
+def _draw_arrows(ax, arrows: dict, meshes: dict) -> None:
+    """Tangential force arrows in a 3D view, the longest a quarter of the scene's extent."""
+    pts = np.concatenate([_to_plot(np.asarray(v, np.float64)) for v, *_ in meshes.values()])
+    extent = float((pts.max(0) - pts.min(0)).max())
+    vecs = [np.asarray(v, np.float64) for _, v in arrows.values()]
+    top = max([np.linalg.norm(v, axis=1).max() for v in vecs if len(v)] + [0.0])
+    if not top > 0:
+        return
+    for origin, vec in arrows.values():
+        if not len(vec):
+            continue
+        o = _to_plot(np.asarray(origin, np.float64))
+        d = _to_plot(np.asarray(vec, np.float64)) * (0.25 * extent / top)
+        ax.quiver(o[:, 0], o[:, 1], o[:, 2], d[:, 0], d[:, 1], d[:, 2], color="#00a0a0",
+                  linewidths=0.8, arrow_length_ratio=0.25)
+    ax.text2D(0.02, 0.02, f"arrows: tangential force (longest {top:.3g} N)", fontsize=8,
+              transform=ax.transAxes)
+
+
 def show_frame(image: np.ndarray, K: np.ndarray, meshes: dict, out_png: str | os.PathLike,
                title: str | None = None, force_max: float | None = None,
-               contact_threshold: float = 0.5) -> Path:
+               contact_threshold: float = 0.5, arrows: dict | None = None) -> Path:
     """Draw one frame: image with contact overlay, 3D contact view, 3D force view.
 
     Args:
@@ -91,6 +110,8 @@ def show_frame(image: np.ndarray, K: np.ndarray, meshes: dict, out_png: str | os
       title: figure title.
       force_max: top of the colour bar in N (default: the largest magnitude shown, ≥ 0.01 N).
       contact_threshold: contact probability above which a vertex is drawn as in contact.
+      arrows: optional name -> (points (N,3) camera frame, vectors (N,3) N), drawn as arrows in
+        the force view (the tangential component of equilibrium forces).
 
     Returns:
       The path written.
@@ -140,6 +161,8 @@ def show_frame(image: np.ndarray, K: np.ndarray, meshes: dict, out_png: str | os
     ax_f = fig.add_axes([0.63, 0.02, 0.30, 0.90], projection="3d")
     _draw_meshes(ax_f, meshes, "force", cmap, norm)
     ax_f.set_title("force magnitude", fontsize=10)
+    if arrows:
+        _draw_arrows(ax_f, arrows, meshes)
     cax = fig.add_axes([0.945, 0.12, 0.012, 0.70])
     bar = fig.colorbar(cm.ScalarMappable(norm=norm, cmap=cmap), cax=cax)
     bar.set_label("force (N)")
@@ -152,8 +175,31 @@ def show_frame(image: np.ndarray, K: np.ndarray, meshes: dict, out_png: str | os
     return out_png
 
 
+def tangential_arrows(labels, seq, frame: int, world2cam: np.ndarray) -> dict:
+    """side -> (in-contact vertices (N,3) camera frame, tangential equilibrium forces (N,3)).
+
+    The normal of a vertex is the direction of its penalty force; empty without `*_force_eq`.
+    """
+    from egophi.sim.camera import transform_points
+
+    out = {}
+    for side in ("left", "right"):
+        eq = labels.extra.get(f"{side}_force_eq")
+        if eq is None or not getattr(seq, f"{side}_valid")[frame]:
+            continue
+        pen = np.asarray(labels.hand(side)[0][frame], np.float64)
+        f = np.asarray(eq[frame], np.float64)
+        mag = np.linalg.norm(pen, axis=1)
+        keep = (mag > 0) & np.any(f != 0, axis=1)
+        n = pen[keep] / mag[keep, None]
+        t = f[keep] - np.sum(f[keep] * n, 1, keepdims=True) * n
+        pts = transform_points(world2cam, getattr(seq, f"{side}_verts")[frame][keep])
+        out[side] = (pts, t @ np.asarray(world2cam)[:3, :3].T)
+    return out
+
+
 def show_dataset_frame(dataset: str | os.PathLike, sequence: str, frame: int,
-                       out_png: str | os.PathLike) -> Path:
+                       out_png: str | os.PathLike, forces: str = "auto") -> Path:
     """Draw one frame of a learning dataset (image, labels, camera from the dataset files).
 
     Args:
@@ -161,6 +207,8 @@ def show_dataset_frame(dataset: str | os.PathLike, sequence: str, frame: int,
       sequence: sequence name.
       frame: frame index.
       out_png: output path.
+      forces: "penalty" (the penalty labels), "equilibrium" (`egophi-sim balance` labels, with
+        their tangential components as arrows) or "auto" (equilibrium when present).
 
     Returns:
       The path written.
@@ -186,6 +234,10 @@ def show_dataset_frame(dataset: str | os.PathLike, sequence: str, frame: int,
         raise InputError(f"frame {frame} out of range (sequence has {seq.num_frames} frames)",
                          layout.sequence(sequence))
     labels = read_labels(layout.labels(sequence))
+    has_eq = "left_force_eq" in labels.extra
+    if forces == "equilibrium" and not has_eq:
+        raise InputError("no equilibrium labels (run egophi-sim balance)", layout.labels(sequence))
+    use_eq = forces == "equilibrium" or (forces == "auto" and has_eq)
     image_path = layout.image(sequence, frame)
     if not image_path.is_file():
         raise InputError("image not found", image_path)
@@ -203,6 +255,8 @@ def show_dataset_frame(dataset: str | os.PathLike, sequence: str, frame: int,
         if not getattr(seq, f"{side}_valid")[frame]:
             continue
         force, contact, _ = labels.hand(side)
+        if use_eq:
+            force = labels.extra[f"{side}_force_eq"]
         verts = transform_points(world2cam, getattr(seq, f"{side}_verts")[frame])
         meshes[side] = (verts, getattr(seq, f"{side}_faces"), contact[frame], force[frame])
     posed = obj.pose(seq.object_arti[frame:frame + 1], seq.object_rot[frame:frame + 1],
@@ -211,4 +265,11 @@ def show_dataset_frame(dataset: str | os.PathLike, sequence: str, frame: int,
                         labels.object_contact[frame], labels.object_force[frame])
     total = float(np.linalg.norm(labels.object_force[frame].sum(0)))
     title = f"{sequence} frame {frame} — {seq.object}, |Σ object force| = {total:.2f} N"
-    return show_frame(image, K, meshes, out_png, title=title)
+    arrows = None
+    if use_eq:
+        status = int(labels.extra["eq_status"][frame])
+        total = float(np.linalg.norm(labels.extra["eq_wrench"][frame][:3]))
+        title = (f"{sequence} frame {frame} — {seq.object}, equilibrium forces, required "
+                 f"|F| = {total:.2f} N, {'balanced' if status == 0 else f'NOT balanced (status {status})'}")
+        arrows = tangential_arrows(labels, seq, frame, world2cam)
+    return show_frame(image, K, meshes, out_png, title=title, arrows=arrows)

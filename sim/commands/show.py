@@ -12,11 +12,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frame", type=int, default=0, metavar="I", help="frame index")
     parser.add_argument("--out", required=True, metavar="PNG",
                         help="output PNG (1500×520 pixels)")
+    parser.add_argument("--forces", default="auto", choices=("auto", "penalty", "equilibrium"),
+                        help="which forces to draw: the penalty labels, or the equilibrium labels "
+                             "of `egophi-sim balance` with their tangential components as arrows "
+                             "(auto: equilibrium when the label file has them)")
 
 
 def run(args: argparse.Namespace) -> int:
     from egophi.sim.show import show_dataset_frame
 
-    path = show_dataset_frame(args.dataset, args.sequence, args.frame, args.out)
+    path = show_dataset_frame(args.dataset, args.sequence, args.frame, args.out,
+                              forces=args.forces)
     print(f"wrote {path}")
     return 0
