@@ -20,6 +20,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "balance": ("balance", "equilibrium labels: normal + tangential forces that balance the "
                            "object's motion (Newton–Euler, friction cones)"),
     "bench": ("bench", "speed against error of every labelling backend and setting"),
+    "bench-balance": ("bench_balance", "equilibrium solver: frames/s, residuals, error against "
+                                       "the float64 reference"),
     "synth": ("synth", "procedural grasp sequences with rendered egocentric images"),
     "show": ("show", "picture of a dataset frame: image beside 3D contact/force views"),
     "convert": ("convert", "convert ARCTIC / H2O data into sequence files and datasets"),

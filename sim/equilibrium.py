@@ -82,11 +82,11 @@ def _gram(r, mask, apply_minv):
     return 0.5 * (cols + cols.T)
 
 
-def _solve_psd(S, rhs):
-    """Solve S lam = rhs for a symmetric PSD 6x6 S, regularized where S is rank-deficient
-    (collinear contacts); the null-space part of lam does not change A^T lam."""
+def _inv_psd(S):
+    """Inverse of a symmetric PSD 6x6 S, regularized where S is rank-deficient (collinear
+    contacts); the null-space part of lam = S^-1 r does not change A^T lam."""
     eps = 1e-10 * jnp.trace(S) / 6 + 1e-12
-    return jnp.linalg.solve(S + eps * jnp.eye(6, dtype=S.dtype), rhs)
+    return jnp.linalg.inv(S + eps * jnp.eye(6, dtype=S.dtype))
 
 
 def project_cone(x, normal, mu, mask):
@@ -106,14 +106,16 @@ def project_cone(x, normal, mu, mask):
 # ADMM steps (state w = (z, u) as a tuple of arrays; params theta as a dict)
 # ---------------------------------------------------------------------------------------------
 
-def _phase1_setup(th, opt: SolverOptions) -> dict:
-    """Per-frame constants of phase 1 (rho, c, (c I + A A^T)^-1), added to the params."""
-    r, mask = th["r"], th["mask"]
-    n = jnp.maximum(mask.sum(), 1.0)
-    G = _gram(r, mask, lambda y: y)
-    rho = jax.lax.stop_gradient(opt.rho1 * jnp.maximum(jnp.trace(G) / 6, 1.0) / n)
+def _phase1_rho0(th, opt: SolverOptions):
+    G = _gram(th["r"], th["mask"], lambda y: y)
+    return opt.rho1 * jnp.maximum(jnp.trace(G) / 6, 1.0) / jnp.maximum(th["mask"].sum(), 1.0)
+
+
+def _phase1_setup(th, rho, opt: SolverOptions) -> dict:
+    """Constants of phase 1 for penalty rho: c and (c I + A A^T)^-1, added to the params."""
+    G = _gram(th["r"], th["mask"], lambda y: y)
     c = 1e-9 + rho  # (almost) no regularization: it would bias the achievable wrench
-    return {**th, "rho": rho, "c": c, "Ginv": jnp.linalg.inv(c * jnp.eye(6, dtype=r.dtype) + G)}
+    return {**th, "rho": rho, "c": c, "Ginv": jnp.linalg.inv(c * jnp.eye(6, dtype=G.dtype) + G)}
 
 
 def _phase1_step(w, th, opt: SolverOptions):
@@ -128,12 +130,12 @@ def _phase1_step(w, th, opt: SolverOptions):
     return (z_new, u + xr - z_new), x
 
 
-def _phase2_minv(th, opt: SolverOptions):
+def _phase2_minv(th):
     """Apply (P + rho I)^-1 of the phase-2 objective to (g_x (N,3), g_s ())."""
-    p = th["p"]
-    c = 1.0 + opt.eta + opt.rho2
+    p, rho, eta = th["p"], th["rho"], th["eta"]
+    c = 1.0 + eta + rho
     pp = jnp.sum(p * p)
-    denom = pp + opt.rho2 - pp / c
+    denom = pp + rho - pp / c
 
     def apply(gx, gs):
         s = (gs + jnp.sum(p * gx) / c) / denom
@@ -141,20 +143,25 @@ def _phase2_minv(th, opt: SolverOptions):
     return apply
 
 
-def _phase2_setup(th, opt: SolverOptions) -> dict:
-    """Per-frame constant of phase 2: the Schur complement S = A (P + rho I)^-1 A^T."""
-    minv = _phase2_minv(th, opt)
+def _phase2_rho0(th, opt: SolverOptions):
+    return jnp.asarray(opt.rho2, th["r"].dtype)
+
+
+def _phase2_setup(th, rho, opt: SolverOptions) -> dict:
+    """Constants of phase 2 for penalty rho: S^-1, S = A (P + rho I)^-1 A^T (Schur complement)."""
+    th = {**th, "rho": rho, "eta": jnp.asarray(opt.eta, th["r"].dtype)}
+    minv = _phase2_minv(th)
     S = _gram(th["r"], th["mask"], lambda y: minv(y, jnp.zeros((), y.dtype))[0])
-    return {**th, "S": S}
+    return {**th, "Sinv": _inv_psd(S)}
 
 
 def _phase2_step(w, th, opt: SolverOptions):
     """One ADMM step of phase 2: closest to s * p^ with A x = b2, x in the cones, s >= 0."""
     (zx, zs), (ux, us) = w
-    r, mask, b2 = th["r"], th["mask"], th["b2"]
-    minv = _phase2_minv(th, opt)
-    y0x, y0s = minv(opt.rho2 * (zx - ux), opt.rho2 * (zs - us))
-    lam = _solve_psd(th["S"], _A(y0x, r, mask) - b2)
+    r, mask, b2, rho = th["r"], th["mask"], th["b2"], th["rho"]
+    minv = _phase2_minv(th)
+    y0x, y0s = minv(rho * (zx - ux), rho * (zs - us))
+    lam = th["Sinv"] @ (_A(y0x, r, mask) - b2)
     cx, cs = minv(_At(lam, r, mask), jnp.zeros((), r.dtype))
     x, s = y0x - cx, y0s - cs
     a = opt.alpha
@@ -164,8 +171,17 @@ def _phase2_step(w, th, opt: SolverOptions):
     return ((zx_new, zs_new), (ux + xr - zx_new, us + sr - zs_new)), (x, s)
 
 
+PHASE1 = (_phase1_rho0, _phase1_setup, _phase1_step)
+PHASE2 = (_phase2_rho0, _phase2_setup, _phase2_step)
+_CHECK_EVERY = 25  # ADMM steps between convergence checks and penalty updates
+
+
 def _norm(tree):
     return jnp.sqrt(sum(jnp.sum(leaf * leaf) for leaf in jax.tree_util.tree_leaves(tree)))
+
+
+def _diff(a, b):
+    return _norm(jax.tree_util.tree_map(jnp.subtract, a, b))
 
 
 def _tol(opt: SolverOptions, dtype) -> float:
@@ -173,24 +189,35 @@ def _tol(opt: SolverOptions, dtype) -> float:
     return max(opt.tol, 30 * float(jnp.finfo(dtype).eps))
 
 
-def _iterate(step, w0, th, opt: SolverOptions):
-    """Run `step` to convergence (primal |x - z| and change of z below tol) or max_iters."""
+def _iterate(phase, w0, th, opt: SolverOptions):
+    """ADMM to convergence (|x - z| and the change of z below tol) or max_iters, with the
+    penalty rho re-balanced every `_CHECK_EVERY` steps (OSQP's rule: rho *= sqrt(primal /
+    dual residual), the scaled dual rescaled with it). Returns (w, rho, converged)."""
+    rho0, setup, step = phase
     tol = _tol(opt, th["r"].dtype)
+    lo, hi = 1e-6, 1e6
 
     def cond(carry):
-        _, k, err = carry
+        _, _, k, err = carry
         return (k < opt.max_iters) & (err > tol)
 
     def body(carry):
-        w, k, _ = carry
-        w_new, x = step(w, th, opt)
-        err = jnp.maximum(_norm(jax.tree_util.tree_map(lambda a, b: a - b, x, w_new[0])),
-                          _norm(jax.tree_util.tree_map(lambda a, b: a - b, w_new[0], w[0])))
-        return w_new, k + 1, err
+        w, rho, k, _ = carry
+        thf = setup(th, rho, opt)
+        w = jax.lax.fori_loop(0, _CHECK_EVERY - 1, lambda i, ww: step(ww, thf, opt)[0], w)
+        w_new, x = step(w, thf, opt)
+        primal, change = _diff(x, w_new[0]), _diff(w_new[0], w[0])
+        ratio = jnp.sqrt(primal / jnp.maximum(rho * change, jnp.finfo(primal.dtype).tiny))
+        factor = jnp.where((ratio > 3) | (ratio < 1 / 3), jnp.clip(ratio, 0.1, 10.0), 1.0)
+        rho_new = jnp.clip(rho * factor, lo, hi)
+        z, u = w_new
+        u = jax.tree_util.tree_map(lambda a: a * (rho / rho_new), u)
+        return (z, u), rho_new, k + _CHECK_EVERY, jnp.maximum(primal, change)
 
-    w, k, err = jax.lax.while_loop(cond, body, (w0, jnp.zeros((), jnp.int32),
-                                                jnp.asarray(jnp.inf, th["r"].dtype)))
-    return w, k, err
+    rho = jax.lax.stop_gradient(rho0(th, opt))
+    w, rho, _, err = jax.lax.while_loop(cond, body, (w0, rho, jnp.zeros((), jnp.int32),
+                                                     jnp.asarray(jnp.inf, th["r"].dtype)))
+    return w, rho, err <= tol
 
 
 # ---------------------------------------------------------------------------------------------
@@ -198,19 +225,22 @@ def _iterate(step, w0, th, opt: SolverOptions):
 # ---------------------------------------------------------------------------------------------
 
 @partial(jax.custom_vjp, nondiff_argnums=(0, 3))
-def _fixed_point(step, w0, th, opt):
-    w, _, _ = _iterate(step, w0, th, opt)
-    return w
+def _fixed_point(phase, w0, th, opt):
+    w, rho, converged = _iterate(phase, w0, th, opt)
+    return w, jax.lax.stop_gradient(rho), converged
 
 
-def _fixed_point_fwd(step, w0, th, opt):
-    w = _fixed_point(step, w0, th, opt)
-    return w, (w, th)
+def _fixed_point_fwd(phase, w0, th, opt):
+    out = _fixed_point(phase, w0, th, opt)
+    return out, (out[0], out[1], th)
 
 
-def _fixed_point_bwd(step, opt, res, w_bar):
-    w, th = res
-    _, vjp_w = jax.vjp(lambda ww: step(ww, th, opt)[0], w)
+def _fixed_point_bwd(phase, opt, res, cot):
+    """Adjoint of the fixed point w = T(w, th): v = w_bar + (dT/dw)^T v, th_bar = (dT/dth)^T v."""
+    _, setup, step = phase
+    w, rho, th = res
+    w_bar = cot[0]
+    _, vjp_w = jax.vjp(lambda ww: step(ww, setup(th, rho, opt), opt)[0], w)
     tol = _tol(opt, th["r"].dtype)
 
     def cond(carry):
@@ -220,14 +250,13 @@ def _fixed_point_bwd(step, opt, res, w_bar):
     def body(carry):
         v, k, _ = carry
         v_new = jax.tree_util.tree_map(jnp.add, w_bar, vjp_w(v)[0])
-        return v_new, k + 1, _norm(jax.tree_util.tree_map(jnp.subtract, v_new, v))
+        return v_new, k + 1, _diff(v_new, v)
 
     dtype = jax.tree_util.tree_leaves(w)[0].dtype
     v, _, _ = jax.lax.while_loop(cond, body, (w_bar, jnp.zeros((), jnp.int32),
                                               jnp.asarray(jnp.inf, dtype)))
-    _, vjp_th = jax.vjp(lambda t: step(w, t, opt)[0], th)
-    th_bar = vjp_th(v)[0]
-    return jax.tree_util.tree_map(jnp.zeros_like, w), th_bar
+    _, vjp_th = jax.vjp(lambda t: step(w, setup(t, rho, opt), opt)[0], th)
+    return jax.tree_util.tree_map(jnp.zeros_like, w), vjp_th(v)[0]
 
 
 _fixed_point.defvjp(_fixed_point_fwd, _fixed_point_bwd)
@@ -253,13 +282,13 @@ def _solve_frame(points, normals, penalty, mask, wrench, mu, opt: SolverOptions)
     mu = jnp.broadcast_to(jnp.asarray(mu, dtype), mask.shape)
     th = {"r": r, "mask": mask, "normal": normals, "mu": mu, "b": b}
     zero = jnp.zeros_like(points)
-    z1, _ = _fixed_point(_phase1_step, (zero, zero), _phase1_setup(th, opt), opt)
+    (z1, _), _, conv1 = _fixed_point(PHASE1, (zero, zero), th, opt)
     res1 = b - _A(z1, r, mask)
     feasible1 = _norm(res1) <= opt.feasible_tol * _norm(b)
     b2 = jnp.where(feasible1, b, _A(z1, r, mask))
-    th2 = _phase2_setup({**th, "b2": b2, "p": p}, opt)
+    th2 = {**th, "b2": b2, "p": p}
     s0 = jnp.zeros((), dtype)
-    (zx, zs), _ = _fixed_point(_phase2_step, ((zero, s0), (zero, s0)), th2, opt)
+    ((zx, zs), _), _, conv2 = _fixed_point(PHASE2, ((zero, s0), (zero, s0)), th2, opt)
     forces = zx * Fs
     achieved = jnp.concatenate([jnp.sum(forces * mask[:, None], 0),
                                 jnp.sum(jnp.cross(points, forces) * mask[:, None], 0)])
@@ -267,7 +296,7 @@ def _solve_frame(points, normals, penalty, mask, wrench, mu, opt: SolverOptions)
     rel = jnp.sqrt(jnp.sum(residual[:3] ** 2) + jnp.sum((residual[3:] / L) ** 2)) / Fs
     scale = zs * Fs / jnp.maximum(ptot, jnp.finfo(dtype).tiny)
     return {"forces": forces, "scale": jnp.where(ptot > 0, scale, 0.0), "residual": residual,
-            "relative_residual": rel, "phase1_feasible": feasible1,
+            "relative_residual": rel, "phase1_feasible": feasible1, "converged": conv1 & conv2,
             "feasible": (rel <= opt.feasible_tol) & (mask.sum() > 0)}
 
 
@@ -287,8 +316,9 @@ def solve(points, normals, penalty, mask, wrench, mu=0.5, options: SolverOptions
     Returns:
       dict of `forces` (B,N,3) on the object (N), `scale` (B,) with forces ~ scale * penalty,
       `residual` (B,6) required minus achieved wrench, `relative_residual` (B,),
-      `phase1_feasible` (B,) bool (the required wrench is reachable) and `feasible` (B,) bool
-      (balanced to `options.feasible_tol`, at least one contact).
+      `phase1_feasible` (B,) bool (the required wrench is reachable), `converged` (B,) bool
+      (both phases met `options.tol`) and `feasible` (B,) bool (balanced to
+      `options.feasible_tol`, at least one contact).
     """
     mu = jnp.broadcast_to(jnp.asarray(mu, jnp.result_type(points)), jnp.shape(mask))
     return _solve_jit(jnp.asarray(points), jnp.asarray(normals), jnp.asarray(penalty),

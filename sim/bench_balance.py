@@ -1,0 +1,156 @@
+"""Benchmark of the equilibrium solver: frames/s, residuals, error against the float64 reference,
+and the penalty-to-equilibrium force ratio of balanced datasets.
+
+`grasp_frames` draws realistic frames procedurally: an object of 0.1–1.1 kg held by 1–5 contact
+patches of 4–24 vertices on the faces of a 6–16 cm box, penalty forces of 87.5–120 N along the
+face normals (the label law's range), and a required wrench `F = m (a - g)`, `tau = I alpha`
+with |a| <= 3 m/s^2 and |alpha| <= 10 rad/s^2. About a tenth of the frames cannot be balanced
+(one-sided patches), as in real data.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+G = 9.81
+
+
+def grasp_frames(rng: np.random.Generator, frames: int, max_contacts: int = 64) -> dict[str, np.ndarray]:
+    """(B,N,3) points / normals / penalty, (B,N) mask and (B,6) wrench of random grasps."""
+    N = max_contacts
+    out = {"points": np.zeros((frames, N, 3)), "normals": np.tile([0.0, 0.0, 1.0], (frames, N, 1)),
+           "penalty": np.zeros((frames, N, 3)), "mask": np.zeros((frames, N), bool),
+           "wrench": np.zeros((frames, 6))}
+    for b in range(frames):
+        half = rng.uniform(0.03, 0.08, 3)
+        mass = rng.uniform(0.1, 1.1)
+        patches = int(rng.integers(1, 6))
+        faces = rng.choice(6, size=patches, replace=patches > 6)
+        k = 0
+        for face in faces:
+            axis, sign = face % 3, (1.0 if face < 3 else -1.0)
+            n_pts = int(min(rng.integers(4, 25), N - k))
+            if n_pts <= 0:
+                break
+            p = rng.uniform(-0.8, 0.8, (n_pts, 3)) * half
+            p[:, axis] = sign * half[axis]
+            normal = np.zeros(3)
+            normal[axis] = -sign  # into the object
+            sl = slice(k, k + n_pts)
+            out["points"][b, sl], out["normals"][b, sl] = p, normal
+            out["penalty"][b, sl] = rng.uniform(87.5, 120.0, (n_pts, 1)) * normal
+            out["mask"][b, sl] = True
+            k += n_pts
+        a = rng.normal(size=3)
+        a *= rng.uniform(0, 3.0) / max(np.linalg.norm(a), 1e-9)
+        alpha = rng.normal(size=3)
+        alpha *= rng.uniform(0, 10.0) / max(np.linalg.norm(alpha), 1e-9)
+        inertia = mass / 3 * np.array([half[1] ** 2 + half[2] ** 2, half[0] ** 2 + half[2] ** 2,
+                                       half[0] ** 2 + half[1] ** 2])
+        out["wrench"][b] = np.concatenate([mass * (a + [0, 0, G]), inertia * alpha])
+    return out
+
+
+def _percentiles(x: np.ndarray) -> dict[str, float]:
+    if not len(x):
+        return {}
+    return {f"p{q}": float(np.percentile(x, q)) for q in (50, 90, 99)} | {"max": float(x.max())}
+
+
+def bench_solver(batch: int = 4096, max_contacts: int = 64, repeat: int = 3, reference: int = 32,
+                 seed: int = 0, progress: bool = True) -> dict:
+    """Time `equilibrium.solve` on the default JAX device and compare with the reference.
+
+    Args:
+      batch: frames per call (>= 4096 for the reported figure).
+      max_contacts: contacts per frame (padded).
+      repeat: timed calls after one compile call; the best is reported.
+      reference: frames also solved by the cvxpy/Clarabel reference (0: skip).
+      seed: frame generator seed.
+      progress: print what runs.
+
+    Returns:
+      JSON-ready dict: device, dtype, frames/s, feasible fraction, residual percentiles,
+      reference errors.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    from egophi.sim.equilibrium import SolverOptions, solve
+
+    data = grasp_frames(np.random.default_rng(seed), batch, max_contacts)
+    dtype = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
+    args = [jnp.asarray(data[k], dtype if data[k].dtype != bool else bool)
+            for k in ("points", "normals", "penalty", "mask", "wrench")]
+    opt = SolverOptions()
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(solve(*args, 0.5, opt))
+    compile_s = time.perf_counter() - t0
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(solve(*args, 0.5, opt))
+        times.append(time.perf_counter() - t0)
+    out = {k: np.asarray(v) for k, v in out.items()}
+    feasible = out["feasible"]
+    result = {"device": str(jax.devices()[0]), "dtype": np.dtype(dtype).name, "batch": batch,
+              "max_contacts": max_contacts, "compile_s": round(compile_s, 2),
+              "seconds": round(min(times), 4), "frames_per_s": round(batch / min(times), 1),
+              "feasible_fraction": float(feasible.mean()),
+              "relative_residual_feasible": _percentiles(out["relative_residual"][feasible]),
+              "relative_residual_infeasible": _percentiles(out["relative_residual"][~feasible])}
+    if progress:
+        print(f"{result['device']} {result['dtype']}: {result['frames_per_s']} frames/s at batch "
+              f"{batch} (compile {compile_s:.1f} s)", flush=True)
+    if reference > 0:
+        result["reference"] = compare_reference(data, out, reference)
+    return result
+
+
+def compare_reference(data: dict, out: dict, frames: int) -> dict:
+    """Max force error (relative to the frame's required |F|) and feasible-flag agreement of
+    the first `frames` frames against `equilibrium_ref.solve_frame_reference`."""
+    from egophi.sim.equilibrium_ref import solve_frame_reference
+
+    errors, agree, seconds = [], 0, 0.0
+    for b in range(min(frames, len(data["mask"]))):
+        m = data["mask"][b]
+        t0 = time.perf_counter()
+        ref = solve_frame_reference(data["points"][b, m], data["normals"][b, m],
+                                    data["penalty"][b, m], data["wrench"][b], 0.5)
+        seconds += time.perf_counter() - t0
+        scale = max(np.linalg.norm(data["wrench"][b, :3]), 1e-9)
+        errors.append(np.abs(out["forces"][b, m] - ref["forces"]).max() / scale)
+        agree += int(ref["feasible"] == bool(out["feasible"][b]))
+    errors = np.asarray(errors)
+    return {"frames": len(errors), "force_error_rel": _percentiles(errors),
+            "feasible_agreement": agree / max(len(errors), 1),
+            "reference_frames_per_s": round(len(errors) / max(seconds, 1e-9), 2)}
+
+
+def force_ratio(labels_list) -> dict:
+    """Penalty vs equilibrium totals over balanced label files (frames with contact).
+
+    Per frame: `penalty` = sum_i |p_i| over in-contact hand vertices, `equilibrium` = sum_i
+    |f_eq_i| (hands), `required` = |F| = m |a - g|. Reports medians in N and of the ratio
+    penalty / equilibrium, over all frames with contact and over balanced ones.
+    """
+    pen, eq, req, ok = [], [], [], []
+    for lab in labels_list:
+        p = sum(np.linalg.norm(lab.hand(s)[0], axis=-1) * lab.hand(s)[1] for s in ("left", "right")).sum(1)
+        e = sum(np.linalg.norm(lab.extra[f"{s}_force_eq"], axis=-1) for s in ("left", "right")).sum(1)
+        touch = sum(lab.hand(s)[1].any(1) for s in ("left", "right")) > 0
+        pen.append(p[touch])
+        eq.append(e[touch])
+        req.append(np.linalg.norm(lab.extra["eq_wrench"][touch, :3], axis=-1))
+        ok.append(lab.extra["eq_feasible"][touch])
+    pen, eq, req, ok = (np.concatenate(x) if x else np.zeros(0) for x in (pen, eq, req, ok))
+
+    def med(x):
+        return float(np.nanmedian(x)) if len(x) else float("nan")
+    return {"frames_with_contact": int(len(pen)), "balanced_fraction": float(ok.mean()) if len(ok) else 0.0,
+            "penalty_total_N": med(pen), "equilibrium_total_N": med(eq[ok]) if ok.any() else float("nan"),
+            "required_N": med(req), "ratio_penalty_to_equilibrium": med(pen[ok] / np.maximum(eq[ok], 1e-12)) if ok.any() else float("nan"),
+            "ratio_penalty_to_required": med(pen / np.maximum(req, 1e-12))}
