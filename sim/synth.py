@@ -28,7 +28,6 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from egophi.sim import grasp
-from egophi.sim.synth_motion import GRAVITY, MOTIONS, TABLE_PLANE, choose_motion, object_motion
 from egophi.sim.camera import (
     EgoCameraRanges,
     intrinsics,
@@ -36,6 +35,7 @@ from egophi.sim.camera import (
     sample_egocentric_camera,
     transform_points,
 )
+from egophi.sim.synth_motion import GRAVITY, MOTIONS, TABLE_PLANE, choose_motion, object_motion
 
 SIDES = ("left", "right")
 TOUCH_TYPES = ("press", "pinch", "multi", "grasp", "bimanual")

@@ -7,7 +7,7 @@ import pytest
 
 from egophi.sim.balance import BalanceConfig, balance_labels
 from egophi.sim.objects import load_template
-from tests.sim.balance_cases import FPS, G, HALF, MASS, object_forces, scenario, write_box
+from tests.sim.balance_cases import FPS, HALF, MASS, G, object_forces, scenario, write_box
 
 REL = 1e-4
 
@@ -143,7 +143,12 @@ def _jax_pipeline(box, seq, lab):
     import jax.numpy as jnp
 
     from egophi.sim.balance import gather_contacts
-    from egophi.sim.dynamics import object_inertia, part_transforms_jax, savgol, wrench_from_transforms
+    from egophi.sim.dynamics import (
+        object_inertia,
+        part_transforms_jax,
+        savgol,
+        wrench_from_transforms,
+    )
     from egophi.sim.equilibrium import solve
 
     inertia, sg = object_inertia(box), savgol(seq.num_frames, FPS)
