@@ -66,7 +66,7 @@ def bench_solver(batch: int = 4096, max_contacts: int = 64, repeat: int = 3, ref
     Args:
       batch: frames per call (>= 4096 for the reported figure).
       max_contacts: contacts per frame (padded).
-      repeat: timed calls after one compile call; the best is reported.
+      repeat: timed calls (after an ahead-of-time compile); the best is reported.
       reference: frames also solved by the cvxpy/Clarabel reference (0: skip).
       seed: frame generator seed.
       progress: print what runs.
@@ -78,20 +78,21 @@ def bench_solver(batch: int = 4096, max_contacts: int = 64, repeat: int = 3, ref
     import jax
     import jax.numpy as jnp
 
-    from egophi.sim.equilibrium import SolverOptions, solve
+    from egophi.sim.equilibrium import SolverOptions, _solve_jit
 
     data = grasp_frames(np.random.default_rng(seed), batch, max_contacts)
     dtype = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
     args = [jnp.asarray(data[k], dtype if data[k].dtype != bool else bool)
             for k in ("points", "normals", "penalty", "mask", "wrench")]
     opt = SolverOptions()
+    args.append(jnp.full(data["mask"].shape, 0.5, dtype))
     t0 = time.perf_counter()
-    out = jax.block_until_ready(solve(*args, 0.5, opt))
+    compiled = _solve_jit.lower(*args, opt).compile()  # compile without running
     compile_s = time.perf_counter() - t0
     times = []
     for _ in range(repeat):
         t0 = time.perf_counter()
-        out = jax.block_until_ready(solve(*args, 0.5, opt))
+        out = jax.block_until_ready(compiled(*args))
         times.append(time.perf_counter() - t0)
     out = {k: np.asarray(v) for k, v in out.items()}
     feasible = out["feasible"]
@@ -131,26 +132,37 @@ def compare_reference(data: dict, out: dict, frames: int) -> dict:
 
 
 def force_ratio(labels_list) -> dict:
-    """Penalty vs equilibrium totals over balanced label files (frames with contact).
+    """Penalty vs equilibrium totals over balanced label files (frames with hand contact).
 
     Per frame: `penalty` = sum_i |p_i| over in-contact hand vertices, `equilibrium` = sum_i
-    |f_eq_i| (hands), `required` = |F| = m |a - g|. Reports medians in N and of the ratio
-    penalty / equilibrium, over all frames with contact and over balanced ones.
+    |f_eq_i| over hand vertices, `support` = the same over support contacts, `required` =
+    |F| = m |a - g|. Medians (N) over frames with hand contact, over balanced ones for the
+    equilibrium totals, and over balanced frames off the support ("held": the hands carry the
+    whole object).
     """
-    pen, eq, req, ok = [], [], [], []
+    rows = {k: [] for k in ("pen", "eq", "sup", "req", "ok")}
     for lab in labels_list:
-        p = sum(np.linalg.norm(lab.hand(s)[0], axis=-1) * lab.hand(s)[1] for s in ("left", "right")).sum(1)
-        e = sum(np.linalg.norm(lab.extra[f"{s}_force_eq"], axis=-1) for s in ("left", "right")).sum(1)
         touch = sum(lab.hand(s)[1].any(1) for s in ("left", "right")) > 0
-        pen.append(p[touch])
-        eq.append(e[touch])
-        req.append(np.linalg.norm(lab.extra["eq_wrench"][touch, :3], axis=-1))
-        ok.append(lab.extra["eq_feasible"][touch])
-    pen, eq, req, ok = (np.concatenate(x) if x else np.zeros(0) for x in (pen, eq, req, ok))
+        pen = sum(np.linalg.norm(lab.hand(s)[0], axis=-1) * lab.hand(s)[1] for s in ("left", "right"))
+        eq = sum(np.linalg.norm(lab.extra[f"{s}_force_eq"], axis=-1) for s in ("left", "right"))
+        sup = lab.extra.get("support_force_eq")
+        sup = np.zeros(len(touch)) if sup is None else np.linalg.norm(sup, axis=-1).sum(1)
+        rows["pen"].append(pen.sum(1)[touch])
+        rows["eq"].append(eq.sum(1)[touch])
+        rows["sup"].append(sup[touch])
+        rows["req"].append(np.linalg.norm(lab.extra["eq_wrench"][touch, :3], axis=-1))
+        rows["ok"].append(lab.extra["eq_feasible"][touch])
+    pen, eq, sup, req, ok = (np.concatenate(rows[k]) if rows[k] else np.zeros(0)
+                             for k in ("pen", "eq", "sup", "req", "ok"))
+    held = ok & (sup == 0)
 
     def med(x):
         return float(np.nanmedian(x)) if len(x) else float("nan")
     return {"frames_with_contact": int(len(pen)), "balanced_fraction": float(ok.mean()) if len(ok) else 0.0,
-            "penalty_total_N": med(pen), "equilibrium_total_N": med(eq[ok]) if ok.any() else float("nan"),
-            "required_N": med(req), "ratio_penalty_to_equilibrium": med(pen[ok] / np.maximum(eq[ok], 1e-12)) if ok.any() else float("nan"),
+            "held_frames": int(held.sum()), "penalty_total_N": med(pen), "required_N": med(req),
+            "equilibrium_hands_N": med(eq[ok]), "equilibrium_support_N": med(sup[ok]),
+            "held_penalty_total_N": med(pen[held]), "held_equilibrium_hands_N": med(eq[held]),
+            "held_required_N": med(req[held]),
+            "ratio_penalty_to_equilibrium": med(pen[ok] / np.maximum(eq[ok], 1e-12)),
+            "held_ratio_penalty_to_equilibrium": med(pen[held] / np.maximum(eq[held], 1e-12)),
             "ratio_penalty_to_required": med(pen / np.maximum(req, 1e-12))}

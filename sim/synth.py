@@ -301,10 +301,8 @@ def generate_sequence(rng: np.random.Generator, obj, hands: HandSet, config: Syn
 
     touch_type = touch_type or str(rng.choice(config.touch_types))
     kinds = _pick_kinds(rng, touch_type)
-    motion = "static" if config.motions == ("static",) else choose_motion(rng, config.motions, kinds)
-    rot, trans = object_motion(rng, motion, s, config.fps, yaw)
-    part_tf = obj.part_transforms(arti, rot, trans)  # (F,P,4,4)
-    tracks, verts, valid = {}, {}, {}
+    rot, trans = object_motion(rng, "static", s, config.fps, yaw)  # at rest until the hold
+    tracks, verts, valid, pending = {}, {}, {}, {}
     avoid = None
     for side in ("left", "right"):
         model, rig = hands.models[side], hands.rigs[side]
@@ -338,18 +336,25 @@ def generate_sequence(rng: np.random.Generator, obj, hands: HandSet, config: Syn
         transl = (res.transl + shift)[None] + (1.0 - lam)[:, None] * distance * plan.retreat
         q_open = rig.preset("open")
         q = q_open[None] + lam[:, None] * (res.q - q_open)[None]
-        v = _hand_verts(model, rig, res.global_orient, transl, q)
+        pending[side] = (plan, ref, _hand_verts(model, rig, res.global_orient, transl, q))
+        tracks[side] = HandTrack(plan.kind, plan.part, plan.depth, res.anchor_error, touch, release, lam)
+
+    # The motion depends on the grasps actually reached (a plan may fall back to a press).
+    motion = "static" if config.motions == ("static",) else choose_motion(
+        rng, config.motions, {sd: t.kind for sd, t in tracks.items()})
+    rot, trans = object_motion(rng, motion, s, config.fps, yaw)
+    part_tf = obj.part_transforms(arti, rot, trans)  # (F,P,4,4)
+    object_frames = obj.pose(arti, rot, trans)
+    for side, (plan, ref, v) in pending.items():
         # Carry the hand with the touched part: world <- part(t) <- part(t_ref) <- world.
         carry = part_tf[:, plan.part] @ np.linalg.inv(part_tf[ref, plan.part])[None]
         v = transform_points(carry, v)
         # The other part moves relative to the carried hand: keep every frame within bounds.
-        object_frames = obj.pose(arti, rot, trans)
         for f in range(F):
             v[f] = _back_off(v[f], object_frames[f], obj.faces, carry[f, :3, :3] @ plan.retreat,
                              config.max_depth + 0.0005)
         verts[side] = v
         valid[side] = np.ones(F, bool)
-        tracks[side] = HandTrack(plan.kind, plan.part, plan.depth, res.anchor_error, touch, release, lam)
 
     K = config.K
     centre = obj.pose(arti[:1], rot[:1], trans[:1])[0].mean(0)

@@ -13,7 +13,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--batch", type=int, default=4096, metavar="B", help="frames per solver call")
     p.add_argument("--contacts", type=int, default=64, metavar="N",
                    help="contacts per frame (padded; 1-5 patches of 4-24 vertices each)")
-    p.add_argument("--repeat", type=int, default=3, help="timed calls after the compile call")
+    p.add_argument("--repeat", type=int, default=3, help="timed calls (after compiling)")
     p.add_argument("--reference", type=int, default=32, metavar="N",
                    help="frames also solved by the cvxpy/Clarabel reference (0: skip)")
     p.add_argument("--device", default="auto", choices=("cpu", "gpu", "auto"),
