@@ -60,7 +60,7 @@ def _percentiles(x: np.ndarray) -> dict[str, float]:
 
 
 def bench_solver(batch: int = 4096, max_contacts: int = 64, repeat: int = 3, reference: int = 32,
-                 seed: int = 0, progress: bool = True) -> dict:
+                 seed: int = 0, progress: bool = True, max_iters: int = 4000) -> dict:
     """Time `equilibrium.solve` on the default JAX device and compare with the reference.
 
     Args:
@@ -70,6 +70,7 @@ def bench_solver(batch: int = 4096, max_contacts: int = 64, repeat: int = 3, ref
       reference: frames also solved by the cvxpy/Clarabel reference (0: skip).
       seed: frame generator seed.
       progress: print what runs.
+      max_iters: ADMM iteration cap per phase.
 
     Returns:
       JSON-ready dict: device, dtype, frames/s, feasible fraction, residual percentiles,
@@ -84,7 +85,7 @@ def bench_solver(batch: int = 4096, max_contacts: int = 64, repeat: int = 3, ref
     dtype = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
     args = [jnp.asarray(data[k], dtype if data[k].dtype != bool else bool)
             for k in ("points", "normals", "penalty", "mask", "wrench")]
-    opt = SolverOptions()
+    opt = SolverOptions(max_iters=max_iters)
     args.append(jnp.full(data["mask"].shape, 0.5, dtype))
     t0 = time.perf_counter()
     compiled = _solve_jit.lower(*args, opt).compile()  # compile without running
@@ -96,8 +97,10 @@ def bench_solver(batch: int = 4096, max_contacts: int = 64, repeat: int = 3, ref
         times.append(time.perf_counter() - t0)
     out = {k: np.asarray(v) for k, v in out.items()}
     feasible = out["feasible"]
+    result_conv = float(out["converged"].mean())
     result = {"device": str(jax.devices()[0]), "dtype": np.dtype(dtype).name, "batch": batch,
-              "max_contacts": max_contacts, "compile_s": round(compile_s, 2),
+              "max_contacts": max_contacts, "max_iters": max_iters,
+              "converged_fraction": result_conv, "compile_s": round(compile_s, 2),
               "seconds": round(min(times), 4), "frames_per_s": round(batch / min(times), 1),
               "feasible_fraction": float(feasible.mean()),
               "relative_residual_feasible": _percentiles(out["relative_residual"][feasible]),
@@ -111,11 +114,12 @@ def bench_solver(batch: int = 4096, max_contacts: int = 64, repeat: int = 3, ref
 
 
 def compare_reference(data: dict, out: dict, frames: int) -> dict:
-    """Max force error (relative to the frame's required |F|) and feasible-flag agreement of
-    the first `frames` frames against `equilibrium_ref.solve_frame_reference`."""
+    """Max force and residual errors (relative to the frame's required |F|; forces split into
+    balanced and unbalanced frames, whose least-squares forces are not unique) and feasible-flag
+    agreement of the first `frames` frames against `equilibrium_ref.solve_frame_reference`."""
     from egophi.sim.equilibrium_ref import solve_frame_reference
 
-    errors, agree, seconds = [], 0, 0.0
+    errors, feas, res_err, agree, seconds = [], [], [], 0, 0.0
     for b in range(min(frames, len(data["mask"]))):
         m = data["mask"][b]
         t0 = time.perf_counter()
@@ -124,9 +128,13 @@ def compare_reference(data: dict, out: dict, frames: int) -> dict:
         seconds += time.perf_counter() - t0
         scale = max(np.linalg.norm(data["wrench"][b, :3]), 1e-9)
         errors.append(np.abs(out["forces"][b, m] - ref["forces"]).max() / scale)
+        res_err.append(np.abs(out["residual"][b] - ref["residual"]).max() / scale)
+        feas.append(ref["feasible"])
         agree += int(ref["feasible"] == bool(out["feasible"][b]))
-    errors = np.asarray(errors)
-    return {"frames": len(errors), "force_error_rel": _percentiles(errors),
+    errors, feas = np.asarray(errors), np.asarray(feas, bool)
+    return {"frames": len(errors), "force_error_rel_balanced": _percentiles(errors[feas]),
+            "force_error_rel_unbalanced": _percentiles(errors[~feas]),
+            "residual_error_rel": _percentiles(np.asarray(res_err)),
             "feasible_agreement": agree / max(len(errors), 1),
             "reference_frames_per_s": round(len(errors) / max(seconds, 1e-9), 2)}
 

@@ -7,13 +7,13 @@ Per frame, given contacts i (position `r_i` relative to the centre of mass, unit
 1. *Best achievable wrench*: `min ||F - sum f_i||^2 + ||(tau - sum r_i x f_i) / L||^2` over
    `f_i` in the friction cones (`L`: the frame's RMS contact radius). Zero iff the frame can be
    balanced; otherwise its minimiser is the closest wrench the contacts can exert, and
-   `residual = required - achieved` is stored. The balanced target is then the required wrench
-   (feasible frames) or this closest wrench (infeasible frames).
+   `residual = required - achieved` is stored.
 2. *Closest to the penalty shape*: `min sum |f_i - s p^_i|^2 + eta |f|^2` over `f_i` in the
-   cones and one free scale `s >= 0`, subject to `sum f_i = F*`, `sum r_i x f_i = tau*` (the
-   target of phase 1). `p^ = p / sum |p_j|`. The small `eta` (default 1e-3, relative) picks,
+   cones and one free scale `s >= 0`, subject to `sum f_i = F`, `sum r_i x f_i = tau` (the
+   required wrench). `p^ = p / sum |p_j|`. The small `eta` (default 1e-3, relative) picks,
    among equally close solutions (e.g. the grip force of a pinch, which the wrench does not
-   determine), the one with the least total force.
+   determine), the one with the least total force. Phase 2 runs only on frames that can be
+   balanced; the others keep phase 1's forces (a least-squares best effort, flagged).
 
 The friction cone is the exact (circular) Coulomb cone `|f_t| <= mu f_n`, `f_n >= 0`: no
 pyramid linearization. Both phases are ADMM (OSQP-style splitting `x = z`, `z` in the cones)
@@ -285,10 +285,16 @@ def _solve_frame(points, normals, penalty, mask, wrench, mu, opt: SolverOptions)
     (z1, _), _, conv1 = _fixed_point(PHASE1, (zero, zero), th, opt)
     res1 = b - _A(z1, r, mask)
     feasible1 = _norm(res1) <= opt.feasible_tol * _norm(b)
-    b2 = jnp.where(feasible1, b, _A(z1, r, mask))
-    th2 = {**th, "b2": b2, "p": p}
+    # Phase 2 only where the required wrench is reachable: on an unbalanced frame the reachable
+    # target lies on the boundary of what the contacts can exert, where phase 2 is degenerate
+    # (no interior point) and crawls; such a frame keeps phase 1's forces (an empty phase-2
+    # problem converges at once and does not hold up the batch).
+    mask2 = mask * feasible1
+    th2 = {**th, "mask": mask2, "b2": jnp.where(feasible1, b, 0.0), "p": p * feasible1}
     s0 = jnp.zeros((), dtype)
     ((zx, zs), _), _, conv2 = _fixed_point(PHASE2, ((zero, s0), (zero, s0)), th2, opt)
+    zx = jnp.where(feasible1, zx, z1)
+    zs = jnp.where(feasible1, zs, 0.0)
     forces = zx * Fs
     achieved = jnp.concatenate([jnp.sum(forces * mask[:, None], 0),
                                 jnp.sum(jnp.cross(points, forces) * mask[:, None], 0)])

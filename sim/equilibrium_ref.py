@@ -66,7 +66,11 @@ def solve_frame_reference(points, normals, penalty, wrench, mu=0.5, eta: float =
                _cones(cp, f1, normals, mu)).solve(solver=cp.CLARABEL)
     achieved1 = A @ np.asarray(f1.value)
     feasible1 = np.linalg.norm(b - achieved1) <= feasible_tol * np.linalg.norm(b)
-    b2 = b if feasible1 else achieved1
+    if not feasible1:  # as the JAX solver: an unbalanced frame keeps phase 1's forces
+        forces = np.asarray(f1.value).reshape(N, 3) * Fs
+        residual = wrench - np.concatenate([forces.sum(0), np.cross(points, forces).sum(0)])
+        return {"forces": forces, "scale": 0.0, "residual": residual, "feasible": False}
+    b2 = b
     f, s = cp.Variable(3 * N), cp.Variable()
     objective = 0.5 * cp.sum_squares(f - s * p.reshape(-1)) + 0.5 * eta * cp.sum_squares(f)
     cp.Problem(cp.Minimize(objective), [A @ f == b2, s >= 0, *_cones(cp, f, normals, mu)]

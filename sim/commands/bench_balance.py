@@ -19,6 +19,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", default="auto", choices=("cpu", "gpu", "auto"),
                    help="JAX device (auto: GPU when JAX sees one)")
     p.add_argument("--x64", action="store_true", help="float64 (default float32)")
+    p.add_argument("--max-iters", type=int, default=4000, metavar="N",
+                   help="ADMM iteration cap per phase (as egophi-sim balance --max-iters)")
     p.add_argument("--labels", nargs="*", default=[], metavar="LABELS.npz|DIR",
                    help="balanced label files (or directories of them) for the force ratio")
     p.add_argument("--json", default=None, metavar="PATH", help="write the results here")
@@ -44,7 +46,8 @@ def run(args: argparse.Namespace) -> int:
     from egophi.sim.bench_balance import bench_solver, force_ratio
 
     with jax.default_device(device):
-        result = bench_solver(args.batch, args.contacts, args.repeat, args.reference, args.seed)
+        result = bench_solver(args.batch, args.contacts, args.repeat, args.reference, args.seed,
+                              max_iters=args.max_iters)
     if args.labels:
         from egophi.sim.labels import read_labels
 

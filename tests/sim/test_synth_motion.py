@@ -41,9 +41,16 @@ def test_generated_sequence_carries_the_hand_with_the_object():
     from egophi.sim.synth import HandSet, SynthConfig, generate_sequence
 
     hands = HandSet({side: load_hand("builtin", side) for side in ("left", "right")})
-    config = SynthConfig(frames=24, iters=40, attempts=1, motions=("carry",), fps=30.0)
-    out = generate_sequence(np.random.default_rng(3), load_object("cube"), hands, config,
-                            touch_type="grasp")
+    from egophi.sim.synth_motion import HOLDING_KINDS
+
+    config = SynthConfig(frames=24, iters=60, attempts=2, motions=("carry",), fps=30.0)
+    for seed in range(4):  # a plan may fall back to a press, which never lifts the object
+        out = generate_sequence(np.random.default_rng(seed), load_object("cube"), hands, config,
+                                touch_type="grasp")
+        holding = any(t.kind in HOLDING_KINDS for t in out.tracks.values())
+        assert out.motion == ("carry" if holding else "static")
+        if holding:
+            break
     seq = out.sequence
     assert out.motion == "carry" and seq.fps == 30.0
     np.testing.assert_allclose(seq.gravity, (0, 0, -9.81))
