@@ -79,7 +79,7 @@ def bench_solver(batch: int = 4096, max_contacts: int = 64, repeat: int = 3, ref
     import jax
     import jax.numpy as jnp
 
-    from egophi.sim.equilibrium import SolverOptions, _solve_jit
+    from egophi.sim.equilibrium import SolverOptions, solve_jit
 
     data = grasp_frames(np.random.default_rng(seed), batch, max_contacts)
     dtype = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
@@ -88,7 +88,7 @@ def bench_solver(batch: int = 4096, max_contacts: int = 64, repeat: int = 3, ref
     opt = SolverOptions(max_iters=max_iters)
     args.append(jnp.full(data["mask"].shape, 0.5, dtype))
     t0 = time.perf_counter()
-    compiled = _solve_jit.lower(*args, opt).compile()  # compile without running
+    compiled = solve_jit.lower(*args, opt).compile()  # compile without running
     compile_s = time.perf_counter() - t0
     times = []
     for _ in range(repeat):

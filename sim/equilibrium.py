@@ -327,12 +327,14 @@ def solve(points, normals, penalty, mask, wrench, mu=0.5, options: SolverOptions
       `options.feasible_tol`, at least one contact).
     """
     mu = jnp.broadcast_to(jnp.asarray(mu, jnp.result_type(points)), jnp.shape(mask))
-    return _solve_jit(jnp.asarray(points), jnp.asarray(normals), jnp.asarray(penalty),
+    return solve_jit(jnp.asarray(points), jnp.asarray(normals), jnp.asarray(penalty),
                       jnp.asarray(mask), jnp.asarray(wrench), mu, options)
 
 
 @partial(jax.jit, static_argnums=(6,))
-def _solve_jit(points, normals, penalty, mask, wrench, mu, options):
+def solve_jit(points, normals, penalty, mask, wrench, mu, options):
+    """The jitted batch behind `solve` (array arguments only, `mu` (B,N); `.lower` compiles it
+    ahead of time, as `bench_balance` does)."""
     return jax.vmap(lambda *a: _solve_frame(*a, options))(points, normals, penalty, mask,
                                                           wrench, mu)
 
