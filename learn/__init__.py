@@ -44,7 +44,7 @@ _EXPORTS: dict[str, str] = {
     "load_checkpoint": "train",
     "model_from_checkpoint": "train",
     "predict_split": "predict",
-    "evaluate_split": "predict",
+    "evaluate_split": "evaluation",
     "run_model": "predict",
     "MetricAccumulator": "metrics",
     "contact_scores": "metrics",

@@ -11,6 +11,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "fit": ("fit", "train EgoPHI on a dataset directory"),
     "predict": ("predict", "per-vertex contact, force and object pose from an image"),
     "evaluate": ("evaluate", "paper Table-2 metrics on a split, beside two baselines"),
+    "plot": ("plot", "PNG of a run's training curves (losses, validation metrics)"),
     "bench": ("bench", "training/predict throughput and MFU against a per-sample baseline"),
 }
 

@@ -3,6 +3,9 @@
 Named presets (`model_config(name)`, `loss_config(name)`):
 
 - `tiny`: a depth-2, 64-wide ViT and one block per stage, for CPU tests and smoke runs.
+- `small`: the CPU recipe of RESULTS.md (issue 17): a depth-2, 64-wide ViT at 128 px, d = 32,
+  one pose and one force block, 3 pose iterations, and the loss/output changes that make it
+  learn at this scale (calibrated contact BCE, contact and force priors, in-contact force loss).
 - `paper`: the paper's "Implementation" section: ViT-B/16, d = 512, 4 heads, 4 pose blocks,
   4 force blocks, 3 pose iterations (paper Sec. 4; reference code eth-siplab/EgoPHI).
 
@@ -74,6 +77,16 @@ class ModelConfig:
     default_depth_m: float = 0.5
     """Depth (m) of the pose anchor on the box-centre ray when neither hand is valid."""
 
+    contact_prior: bool = False
+    """Add the train split's per-vertex contact log-odds (`batch["contact_freq"]`) to the contact
+    logits, so that an untrained head predicts the constant baseline and learns a residual
+    (the prior-probability bias initialisation of focal-loss detectors, per vertex)."""
+
+    force_prior: bool = False
+    """Predict the force magnitude as `typical * exp(head)` with `typical` the train split's mean
+    in-contact magnitude of the mesh (`batch["force_typical"]`), instead of `sigmoid(head)` in
+    units of the dataset maximum (which starts far from the targets and saturates)."""
+
     @property
     def pose_iterations(self) -> int:
         """Iterations actually run: `num_pose_iterations`, or 1 without the IRM."""
@@ -142,6 +155,22 @@ class LossConfig:
     iteration_weights: tuple[float, ...] | None = None
     """Per-iteration weights of the pose losses; None = (i + 1) / N as in the reference."""
 
+    contact_bce: str = "balanced"
+    """Contact BCE: "balanced" (batch class-balanced weights N / (2 N_pos), N / (2 N_neg): an
+    implied positive weight of N_neg / N_pos, tens on hands), "plain" (calibrated BCE with
+    `pos_weight`) or "focal" (focal loss with `focal_gamma`, positives weighted `pos_weight`)."""
+
+    pos_weight: float = 1.0
+    """Positive-class weight of the "plain" and "focal" contact BCE."""
+
+    focal_gamma: float = 2.0
+    """Focusing exponent gamma of the "focal" contact BCE."""
+
+    force_loss: str = "mse"
+    """Magnitude loss: "mse" (the reference's contact-weighted L2 over all vertices, normalized
+    units) or "log_l1" (L1 of log magnitudes on ground-truth contact vertices only, where the
+    metrics score it; its minimizer is the conditional median, the MAE-optimal prediction)."""
+
     def replace(self, **changes) -> LossConfig:
         """A copy with `changes` applied (unknown names raise TypeError)."""
         return dataclasses.replace(self, **changes)
@@ -162,7 +191,30 @@ _MODEL_CONFIGS: dict[str, ModelConfig] = {
     ),
 }
 
-_LOSS_CONFIGS: dict[str, LossConfig] = {"paper": LossConfig(), "tiny": LossConfig()}
+_MODEL_CONFIGS["small"] = ModelConfig(
+    backbone="vit_tiny_patch16_224",
+    backbone_depth=2,
+    backbone_embed_dim=64,
+    backbone_num_heads=2,
+    image_size=128,
+    d_model=32,
+    num_heads=2,
+    num_pose_blocks=1,
+    num_force_blocks=1,
+    num_pose_iterations=3,
+    contact_prior=True,
+    force_prior=True,
+)
+
+_LOSS_CONFIGS: dict[str, LossConfig] = {
+    "paper": LossConfig(),
+    "tiny": LossConfig(),
+    # Calibrated contact (the hand metric thresholds probabilities at 0.3, so the balanced BCE's
+    # implied positive weight of ~50 marks contact almost everywhere); VCB and the dataset
+    # regularizer pull towards the prior the model already starts from, so they are off.
+    "small": LossConfig(contact_bce="plain", pos_weight=2.0, w_vcb=0.0, w_contact_reg=0.0,
+                        w_smooth=0.1, force_loss="log_l1", w_force_mag_reg=0.0),
+}
 
 
 def config_names() -> tuple[str, ...]:

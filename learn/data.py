@@ -1,6 +1,7 @@
 """Dataset over the learning layout (DESIGN.md, "Learning dataset") and the training batch.
 
-A sample is one (sequence, frame) of a split. Its image is resized to 224 x 224 (the ViT input)
+A sample is one (sequence, frame) of a split. Its image is resized to 224 x 224 (the ViT input;
+another side with `input_size`)
 with the intrinsics rescaled to match, hands and object are brought into the camera frame, and
 forces are normalized by the train split's maximum magnitude per mesh (paper, Sec. 3.3:
 "we normalize the simulated forces by the maximum force magnitude observed across the dataset
@@ -170,6 +171,13 @@ class DatasetStats:
     def force_mean(self, mesh: str, obj: str, num_verts: int | None = None) -> np.ndarray:
         """(V,) mean normalized force magnitude of a mesh (see `contact_freq`)."""
         return self._per_mesh(self.hand_force_mean, self.object_force_mean, mesh, obj, num_verts)
+
+    def typical_force(self, mesh: str, obj: str, num_verts: int | None = None) -> float:
+        """Mean normalized force magnitude per contact vertex-frame of a mesh:
+        `sum_v force_mean / sum_v contact_freq` (the scale of `ModelConfig.force_prior`)."""
+        freq = float(np.sum(self.contact_freq(mesh, obj, num_verts)))
+        mean = float(np.sum(self.force_mean(mesh, obj, num_verts)))
+        return mean / freq if freq > 0 and mean > 0 else 1e-2
 
     def ratio(self, mesh: str, obj: str) -> float:
         """Fraction of vertex-frames in contact of a mesh (object: of that object, or the mean
@@ -363,14 +371,21 @@ class EgoPHIDataset(DatasetReader, Dataset):
       stats: train statistics; computed from this dataset's train split when None.
       frames: optional sequence -> frame indices, overriding `dataset.json`'s `frames`.
       cache_sequences: sequences (and label files) held in memory per process.
+      input_size: side of the square model input, pixels (`ModelConfig.image_size`); `K` and
+        `box` are in these pixels.
+      stride: keep every `stride`-th selected frame of each sequence (evaluation subsampling).
 
     Raises:
       InputError: no such split, a missing sequence or label file, frames out of range.
     """
 
     def __init__(self, root: str | os.PathLike, split: str, stats: DatasetStats | None = None,
-                 frames: dict[str, list[int]] | None = None, cache_sequences: int = 32):
+                 frames: dict[str, list[int]] | None = None, cache_sequences: int = 32,
+                 input_size: int = INPUT_SIZE, stride: int = 1):
         super().__init__(root, cache_sequences)
+        if stride < 1:
+            raise InputError(f"frame stride must be >= 1, got {stride}")
+        self.input_size = int(input_size)
         if split not in self.info.splits:
             raise InputError(f"dataset has no split {split!r} (have {sorted(self.info.splits)}; "
                              f"known splits {list(SPLITS)})", self.layout.info_path)
@@ -383,7 +398,7 @@ class EgoPHIDataset(DatasetReader, Dataset):
             n = len(arrays["object_arti"])
             lab = self._label(seq)
             n_lab = len(lab["left_force"])
-            chosen = list(frames.get(seq, range(n)))
+            chosen = list(frames.get(seq, range(n)))[::stride]
             bad = [f for f in chosen if not 0 <= f < n]
             if bad:
                 raise InputError(f"frames {bad[:5]} out of range (sequence has {n})", self.layout.sequence(seq))
@@ -419,13 +434,14 @@ class EgoPHIDataset(DatasetReader, Dataset):
         lab = self._label(seq)
         name = s["object_name"]
         rgb = load_rgb(self.layout.image(seq, frame))
-        K224 = rescale_intrinsics(s["K"], s["image_size"], (INPUT_SIZE, INPUT_SIZE))
+        size = self.input_size
+        K224 = rescale_intrinsics(s["K"], s["image_size"], (size, size))
         template = template_at(self.object(name), float(s["object_arti"][frame]))
         obj_rot, obj_trans = s["obj_rot"][frame], s["obj_trans"][frame]
         obj_verts = template @ obj_rot.T + obj_trans
         box = self._box(seq, frame, s, obj_verts)
         sample = {
-            "image": image_tensor(rgb),
+            "image": image_tensor(rgb, size),
             "K": K224.astype(np.float32),
             "box": box.astype(np.float32),
             "obj_template": template.astype(np.float32),
@@ -445,7 +461,7 @@ class EgoPHIDataset(DatasetReader, Dataset):
         return sample
 
     def _box(self, seq, frame, s, obj_verts) -> np.ndarray:
-        size = (INPUT_SIZE, INPUT_SIZE)
+        size = (self.input_size, self.input_size)
         mask_path = self.layout.mask(seq, frame)
         box = None
         if mask_path.is_file():
@@ -476,6 +492,7 @@ class EgoPHIDataset(DatasetReader, Dataset):
         batch["stats"] = batch_stats(self.stats, name, batch["obj_template"].shape[1])
         # Also at the top level, where egophi.learn.losses reads them.
         batch["contact_freq"], batch["contact_ratio"] = batch["stats"]["contact_freq"], batch["stats"]["contact_ratio"]
+        batch["force_typical"] = batch["stats"]["force_typical"]
         batch["force_scale"] = dict(self.stats.force_scale)
         return batch
 
@@ -486,6 +503,7 @@ def batch_stats(stats: DatasetStats, obj: str, num_verts: int) -> dict:
         "contact_freq": {m: torch.from_numpy(np.asarray(stats.contact_freq(m, obj, num_verts), np.float32))
                          for m in MESHES},
         "contact_ratio": {m: stats.ratio(m, obj) for m in MESHES},
+        "force_typical": {m: stats.typical_force(m, obj, num_verts) for m in MESHES},
     }
 
 

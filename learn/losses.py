@@ -10,7 +10,9 @@ Each contact / force term is summed over the three meshes; samples whose hand is
 (`*_valid` False) contribute nothing to that hand's terms. Per mesh, with p = sigmoid(logit),
 c the 0/1 target, over valid samples:
 
-- BCE: binary cross-entropy with batch class-balanced weights `N / (2 N_pos)`, `N / (2 N_neg)`.
+- BCE (`contact_bce`): "balanced" binary cross-entropy with batch class-balanced weights
+  `N / (2 N_pos)`, `N / (2 N_neg)` (the reference); "plain" BCE with `pos_weight` on positives
+  (calibrated probabilities); "focal" `(1 - p_t)^gamma` BCE with `pos_weight`.
 - VCB: BCE weighted per vertex by class-balanced weights `(1 - beta) / (1 - beta^n_vc)` from the
   per-vertex train contact frequency `contact_freq[m]` (blended with the global frequency,
   floored and normalized as in HACO), plus `vcb_fp_weight * mean((1 - c) p)`. Without stats
@@ -19,14 +21,17 @@ c the 0/1 target, over valid samples:
   only `contact_ratio[m]` the per-sample `|mean_v p - ratio|`; 0 without stats.
 - SMOOTH: mean over mesh edges of `(p_i - p_j)^2` (a graph-Laplacian form of HACO's
   smoothness: it penalizes isolated contact vertices).
-- MAG: `mean(w (m_pred - m_gt)^2)`, `w = contact_weight` on target contact, else 1.
+- MAG (`force_loss`): "mse" `mean(w (m_pred - m_gt)^2)`, `w = contact_weight` on target
+  contact, else 1; "log_l1" `mean |log m_pred - log m_gt|` over target contact vertices with
+  force (scale-free; minimized by the conditional median).
 - MAG_REG: `|mean_v(p m_pred) - mean_v(m_gt)|` per sample: the mean gated magnitude per mesh.
 - DIR: `sum c |u_pred - u_gt|^2 / sum c`: direction error on target contact vertices.
 
 Pose, per iteration i with weight w_i (default (i + 1) / N, normalized to sum 1), lengths in
 units of `length_scale_m`: VERTS mean squared vertex distance, ROT geodesic angle (rad),
 TRANS squared distance of the object centroid `t + R mean(template)` (independent of where the
-template's origin lies).
+template's origin lies). The unweighted terms of each iteration are also returned, as
+`pose_verts_it{i}`, `pose_rot_it{i}`, `pose_trans_it{i}` (for the curves; not in the total).
 """
 
 from __future__ import annotations
@@ -61,6 +66,36 @@ def weighted_bce(logit: Float[Tensor, "B V"], target: Float[Tensor, "B V"],
     weight = torch.where(target > 0.5, w_pos, w_neg) * valid
     bce = F.binary_cross_entropy_with_logits(logit, target, reduction="none")
     return (weight * bce).sum() / n.clamp_min(1.0)
+
+
+def contact_bce(logit: Float[Tensor, "B V"], target: Float[Tensor, "B V"],
+                valid: Float[Tensor, "B 1"], cfg: LossConfig) -> Tensor:
+    """The contact BCE selected by `cfg.contact_bce` (see the module docstring)."""
+    if cfg.contact_bce == "balanced":
+        return weighted_bce(logit, target, valid)
+    if cfg.contact_bce not in ("plain", "focal"):
+        raise ValueError(f"unknown contact_bce {cfg.contact_bce!r} (balanced, plain or focal)")
+    bce = F.binary_cross_entropy_with_logits(logit, target, reduction="none")
+    weight = torch.where(target > 0.5, cfg.pos_weight, 1.0)
+    if cfg.contact_bce == "focal":
+        p = torch.sigmoid(logit)
+        p_t = torch.where(target > 0.5, p, 1.0 - p)
+        weight = weight * (1.0 - p_t).pow(cfg.focal_gamma)
+    return _masked_mean(weight * bce, valid)
+
+
+def magnitude_loss(mag: Float[Tensor, "B V"], mag_gt: Float[Tensor, "B V"],
+                   target: Float[Tensor, "B V"], valid: Float[Tensor, "B 1"],
+                   cfg: LossConfig) -> Tensor:
+    """The force-magnitude loss selected by `cfg.force_loss` (see the module docstring)."""
+    if cfg.force_loss == "mse":
+        weight = torch.where(target > 0.5, cfg.contact_weight, 1.0)
+        return _masked_mean(weight * (mag - mag_gt) ** 2, valid)
+    if cfg.force_loss != "log_l1":
+        raise ValueError(f"unknown force_loss {cfg.force_loss!r} (mse or log_l1)")
+    mask = (target > 0.5) & (mag_gt > 0)
+    err = (mag.clamp_min(1e-8).log() - mag_gt.clamp_min(1e-8).log()).abs()
+    return _masked_mean(torch.where(mask, err, 0.0), mask.float() * valid)
 
 
 def vcb_class_weights(freq: Float[Tensor, " V"], cfg: LossConfig) -> Float[Tensor, "V 2"]:
@@ -148,10 +183,12 @@ def compute_losses(out: dict, batch: dict, cfg: LossConfig) -> tuple[Tensor, dic
 
     Returns:
       `(total, terms)`: `total` a scalar with gradient; `terms` maps each name in `TERMS`
-      (unweighted, summed over meshes) and `total` to detached scalars.
+      (unweighted, summed over meshes), the per-iteration pose terms and `total` to detached
+      scalars.
 
     Raises:
-      ValueError: a target is missing, or `iteration_weights` does not fit.
+      ValueError: a target is missing, `iteration_weights` does not fit, or an unknown
+        `contact_bce` / `force_loss`.
     """
     _required(batch, ["obj_rot", "obj_trans", "obj_verts", "obj_template", "edges"]
               + [f"{m}_{k}" for m in MESHES for k in ("contact", "force_mag", "force_dir")])
@@ -168,7 +205,7 @@ def compute_losses(out: dict, batch: dict, cfg: LossConfig) -> tuple[Tensor, dic
         logit = pred["contact_logit"].float()
         prob = torch.sigmoid(logit)
         freq = freqs.get(m)
-        terms["contact_bce"] = terms["contact_bce"] + weighted_bce(logit, target, valid)
+        terms["contact_bce"] = terms["contact_bce"] + contact_bce(logit, target, valid, cfg)
         terms["contact_vcb"] = terms["contact_vcb"] + vcb_loss(logit, target, valid, freq, cfg)
         terms["contact_reg"] = terms["contact_reg"] + contact_regularization(
             prob, valid, freq, ratios.get(m))
@@ -177,9 +214,7 @@ def compute_losses(out: dict, batch: dict, cfg: LossConfig) -> tuple[Tensor, dic
 
         mag_gt = batch[f"{m}_force_mag"].to(device).float()
         mag = pred["force_mag"].float()
-        weight = torch.where(target > 0.5, cfg.contact_weight, 1.0)
-        terms["force_mag"] = terms["force_mag"] + _masked_mean(weight * (mag - mag_gt) ** 2,
-                                                               valid)
+        terms["force_mag"] = terms["force_mag"] + magnitude_loss(mag, mag_gt, target, valid, cfg)
         mean_gap = ((prob * mag).mean(dim=1, keepdim=True)
                     - mag_gt.mean(dim=1, keepdim=True)).abs()
         terms["force_mag_reg"] = terms["force_mag_reg"] + _masked_mean(mean_gap, valid)
@@ -195,7 +230,8 @@ def compute_losses(out: dict, batch: dict, cfg: LossConfig) -> tuple[Tensor, dic
     c_T = batch["obj_template"].to(device).float().mean(dim=1)
     centre_gt = t_gt + (R_gt @ c_T[..., None])[..., 0]
     scale = cfg.length_scale_m
-    for w, pose in zip(w_iter, poses):
+    per_iteration = {}
+    for i, (w, pose) in enumerate(zip(w_iter, poses)):
         verts_err = ((pose["verts"].float() - verts_gt) / scale).square().sum(-1).mean()
         centre = pose["t"].float() + (pose["R"].float() @ c_T[..., None])[..., 0]
         trans_err = ((centre - centre_gt) / scale).square().sum(-1).mean()
@@ -203,6 +239,8 @@ def compute_losses(out: dict, batch: dict, cfg: LossConfig) -> tuple[Tensor, dic
         terms["pose_verts"] = terms["pose_verts"] + w * verts_err
         terms["pose_trans"] = terms["pose_trans"] + w * trans_err
         terms["pose_rot"] = terms["pose_rot"] + w * rot_err
+        per_iteration.update({f"pose_verts_it{i}": verts_err, f"pose_rot_it{i}": rot_err,
+                              f"pose_trans_it{i}": trans_err})
 
     total = (cfg.w_contact * (terms["contact_bce"] + cfg.w_vcb * terms["contact_vcb"]
                               + cfg.w_contact_reg * terms["contact_reg"]
@@ -211,6 +249,6 @@ def compute_losses(out: dict, batch: dict, cfg: LossConfig) -> tuple[Tensor, dic
              + cfg.w_force_dir * terms["force_dir"]
              + cfg.w_verts * terms["pose_verts"] + cfg.w_rot * terms["pose_rot"]
              + cfg.w_trans * terms["pose_trans"])
-    named = {k: v.detach() for k, v in terms.items()}
+    named = {k: v.detach() for k, v in {**terms, **per_iteration}.items()}
     named["total"] = total.detach()
     return total, named

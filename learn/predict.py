@@ -23,7 +23,7 @@ Each prediction is written as `NAME.npz` with the keys below and a picture `NAME
 | `obj_verts` | (V_O,3) | posed object vertices, camera frame, m |
 | `obj_rot_iters`, `obj_trans_iters` | (I,3,3), (I,3) | pose after each refinement iteration |
 | `left_verts`, `right_verts` | (V,3) | the input hands, camera frame, m |
-| `K`, `box` | (3,3), (4,) | intrinsics and box in 224-px input coordinates |
+| `K`, `box` | (3,3), (4,) | intrinsics and box in pixels of the model input (224 px, or `ModelConfig.image_size`) |
 | `force_scale` | (3,) | N per normalized unit of left, right, object |
 """
 
@@ -40,6 +40,7 @@ from egophi.learn.data import (
     INPUT_SIZE,
     MESHES,
     DatasetStats,
+    batch_stats,
     enlarge_box,
     image_tensor,
     load_object_template,
@@ -106,7 +107,8 @@ def read_hands(path: str | os.PathLike, stats: DatasetStats) -> dict[str, np.nda
 
 def single_batch(image: str | os.PathLike, obj_ref: str, hands: str | os.PathLike,
                  intrinsics: str | os.PathLike, stats: DatasetStats, hand_edges: dict[str, np.ndarray],
-                 box: list[float] | None = None, arti: float = 0.0) -> dict:
+                 box: list[float] | None = None, arti: float = 0.0,
+                 input_size: int = INPUT_SIZE) -> dict:
     """A batch of one frame from the single-prediction inputs (see the module docstring).
 
     Args:
@@ -118,6 +120,7 @@ def single_batch(image: str | os.PathLike, obj_ref: str, hands: str | os.PathLik
       hand_edges: "left"/"right" -> (2,E) hand edges (the checkpoint's, unless HANDS.npz has faces).
       box: object box x0, y0, x1, y1 in image pixels, or None for the whole image.
       arti: articulation, rad.
+      input_size: the model's square input side, pixels (`ModelConfig.image_size`).
 
     Raises:
       InputError: any unreadable or inconsistent input, naming the file.
@@ -127,9 +130,9 @@ def single_batch(image: str | os.PathLike, obj_ref: str, hands: str | os.PathLik
     hand = read_hands(hands, stats)
     obj = load_object_template(obj_ref)
     template = template_at(obj, float(arti))
-    square = (INPUT_SIZE, INPUT_SIZE)
+    square = (input_size, input_size)
     if box is None:
-        box224 = np.array([0.0, 0.0, INPUT_SIZE, INPUT_SIZE])
+        box224 = np.array([0.0, 0.0, input_size, input_size])
     else:
         box224 = enlarge_box(scale_box(np.asarray(box, np.float64), size, square), 1.1, square)
     name = getattr(obj, "name", Path(obj_ref).name)
@@ -140,22 +143,20 @@ def single_batch(image: str | os.PathLike, obj_ref: str, hands: str | os.PathLik
             raise InputError(f"no {side}_faces, and the checkpoint stores no hand topology", hands)
         edges[side] = mesh_edges(faces) if faces is not None else hand_edges[side]
     edges["object"] = mesh_edges(np.asarray(obj.faces))
-    freq = stats.contact_freq("object", name, len(template))
     batch = {
-        "image": torch.from_numpy(image_tensor(rgb))[None],
+        "image": torch.from_numpy(image_tensor(rgb, input_size))[None],
         "K": torch.from_numpy(rescale_intrinsics(K, size, square).astype(np.float32))[None],
         "box": torch.from_numpy(box224.astype(np.float32))[None],
         "obj_template": torch.from_numpy(template.astype(np.float32))[None],
         "edges": {m: torch.from_numpy(e) for m, e in edges.items()},
-        "stats": {"contact_freq": {**{m: torch.from_numpy(np.asarray(stats.hand_contact_freq[m], np.float32))
-                                      for m in HANDS}, "object": torch.from_numpy(np.asarray(freq, np.float32))},
-                  "contact_ratio": {m: stats.ratio(m, name) for m in MESHES}},
+        "stats": batch_stats(stats, name, len(template)),
         "force_scale": dict(stats.force_scale),
         "meta": [(Path(image).stem, 0)],
         "object": name,
         "_rgb": rgb, "_K_orig": K, "_obj_faces": np.asarray(obj.faces),
     }
-    batch["contact_freq"], batch["contact_ratio"] = batch["stats"]["contact_freq"], batch["stats"]["contact_ratio"]
+    for key in ("contact_freq", "contact_ratio", "force_typical"):
+        batch[key] = batch["stats"][key]
     for side in HANDS:
         batch[f"{side}_verts"] = torch.from_numpy(hand[f"{side}_verts"].astype(np.float32))[None]
         batch[f"{side}_valid"] = torch.tensor([hand[f"{side}_valid"]])
@@ -194,25 +195,28 @@ def run_model(model: torch.nn.Module, batch: dict, device: torch.device) -> list
 
 
 def save_prediction(out_dir: str | os.PathLike, name: str, pred: dict[str, np.ndarray],
-                    rgb: np.ndarray | None = None, picture: bool = True) -> Path:
+                    rgb: np.ndarray | None = None, picture: bool = True,
+                    input_size: int = INPUT_SIZE) -> Path:
     """Write `NAME.npz` (and `NAME.png` when `picture` and an image are given); returns the npz path."""
     out_dir = Path(out_dir)
     path = out_dir / f"{name}.npz"
     save_npz(path, **{k: np.asarray(v) for k, v in pred.items()})
     if picture and rgb is not None:
-        render_prediction(out_dir / f"{name}.png", pred, rgb)
+        render_prediction(out_dir / f"{name}.png", pred, rgb, input_size)
     return path
 
 
-def render_prediction(path: Path, pred: dict[str, np.ndarray], rgb: np.ndarray) -> None:
-    """PNG: the image with projected vertices (hands by contact, object by force) and a 3D view."""
+def render_prediction(path: Path, pred: dict[str, np.ndarray], rgb: np.ndarray,
+                      input_size: int = INPUT_SIZE) -> None:
+    """PNG: the image with projected vertices (hands by contact, object by force) and a 3D view
+    (`K` and `box` of `pred` in pixels of the `input_size` model input)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from PIL import Image
 
-    square = np.asarray(Image.fromarray(rgb).resize((INPUT_SIZE, INPUT_SIZE), Image.BILINEAR))
+    square = np.asarray(Image.fromarray(rgb).resize((input_size, input_size), Image.BILINEAR))
     fig = plt.figure(figsize=(10, 4.5), dpi=100)
     ax = fig.add_subplot(1, 2, 1)
     ax.imshow(square)
@@ -224,8 +228,8 @@ def render_prediction(path: Path, pred: dict[str, np.ndarray], rgb: np.ndarray) 
         ax.scatter(uv[:, 0], uv[:, 1], c=value, cmap=cmap, vmin=0, vmax=1, s=4)
     x0, y0, x1, y1 = pred["box"]
     ax.plot([x0, x1, x1, x0, x0], [y0, y0, y1, y1, y0], "w--", lw=0.8)
-    ax.set_xlim(0, INPUT_SIZE)
-    ax.set_ylim(INPUT_SIZE, 0)
+    ax.set_xlim(0, input_size)
+    ax.set_ylim(input_size, 0)
     ax.set_title("contact (hands) / force (object)")
     ax.axis("off")
     ax3 = fig.add_subplot(1, 2, 2, projection="3d")
@@ -264,76 +268,13 @@ def predict_split(checkpoint: str | os.PathLike, data: str | os.PathLike, split:
     from egophi.learn.train import load_checkpoint, model_from_checkpoint, resolve_device
 
     dev = resolve_device(device)
-    model, stats, _ = model_from_checkpoint(load_checkpoint(checkpoint), dev)
-    ds = EgoPHIDataset(data, split, stats)
+    model, stats, model_cfg = model_from_checkpoint(load_checkpoint(checkpoint), dev)
+    ds = EgoPHIDataset(data, split, stats, input_size=model_cfg.image_size)
     loader, _ = make_loader(ds, batch_size, shuffle=False, workers=workers, device=dev)
     paths = []
     for batch in tqdm(loader, desc=f"predict {split}", disable=None):
         for (seq, frame), pred in zip(batch["meta"], run_model(model, batch, dev)):
             rgb = load_rgb(ds.layout.image(seq, frame)) if len(paths) < max_pictures else None
-            paths.append(save_prediction(out_dir, f"{seq}_{frame:05d}", pred, rgb))
+            paths.append(save_prediction(out_dir, f"{seq}_{frame:05d}", pred, rgb,
+                                         input_size=model_cfg.image_size))
     return paths
-
-
-def evaluate_split(data: str | os.PathLike, split: str, checkpoint: str | os.PathLike | None = None, *,
-                   batch_size: int = 8, device: str = "auto", workers: int = 0,
-                   proximity: bool = True) -> dict:
-    """The paper's Table 2 metrics on a split for the model and the two baselines.
-
-    Args:
-      data: dataset directory.
-      split: split to evaluate ("test", "ood", ...).
-      checkpoint: a checkpoint, or None to score the baselines alone (proximity under the
-        ground-truth pose, statistics from the dataset's train split).
-      batch_size: frames per batch.
-      device: "auto", "cpu" or "cuda".
-      workers: DataLoader workers.
-      proximity: also run the (CPU, per-frame) proximity baseline.
-
-    Returns:
-      {"split", "frames", "force_scale", "results": {row name: MetricAccumulator.summary()}}.
-    """
-    from tqdm import tqdm
-
-    from egophi.learn.baselines import constant_prediction, proximity_frame
-    from egophi.learn.data import EgoPHIDataset, compute_stats, make_loader
-    from egophi.learn.metrics import MetricAccumulator
-    from egophi.learn.train import load_checkpoint, model_from_checkpoint, resolve_device
-
-    dev = resolve_device(device)
-    model = None
-    if checkpoint is not None:
-        model, stats, _ = model_from_checkpoint(load_checkpoint(checkpoint), dev)
-    else:
-        stats = compute_stats(data)
-    ds = EgoPHIDataset(data, split, stats)
-    loader, _ = make_loader(ds, batch_size, shuffle=False, workers=workers, device=dev)
-    rows = {name: MetricAccumulator(stats.force_scale) for name in
-            (["EgoPHI"] if model is not None else []) + ["constant"] + (["proximity"] if proximity else [])}
-    for batch in tqdm(loader, desc=f"evaluate {split}", disable=None):
-        gt_c = {m: batch[f"{m}_contact"] for m in MESHES}
-        gt_f = {m: batch[f"{m}_force_mag"] for m in MESHES}
-        obj_verts = batch["obj_verts"].numpy()
-        if model is not None:
-            with torch.no_grad(), torch.autocast("cuda", dtype=torch.bfloat16, enabled=dev.type == "cuda"):
-                out = model(to_device(_model_batch(batch), dev))
-            for m in MESHES:
-                rows["EgoPHI"].add(m, out[m]["contact"], out[m]["force_mag"], gt_c[m], gt_f[m])
-            rows["EgoPHI"].add_pose([p["verts"] for p in out["pose"]], batch["obj_verts"])
-            obj_verts = out["pose"][-1]["verts"].float().cpu().numpy()
-        const = constant_prediction(stats, batch["object"], len(batch["meta"]), batch["obj_template"].shape[1])
-        for m in MESHES:
-            rows["constant"].add(m, const[m]["contact"], const[m]["force_mag"], gt_c[m], gt_f[m])
-        if proximity:
-            faces = ds.faces(batch["meta"][0][0])
-            for b in range(len(batch["meta"])):
-                pred = proximity_frame(
-                    {s: batch[f"{s}_verts"][b].numpy() for s in HANDS}, faces,
-                    {s: bool(batch[f"{s}_valid"][b]) for s in HANDS}, obj_verts[b], faces["object"])
-                for m in MESHES:
-                    mag = np.linalg.norm(pred[m]["force"], axis=-1) / stats.force_scale[m]
-                    rows["proximity"].add(m, pred[m]["contact"][None], mag[None],
-                                          gt_c[m][b:b + 1], gt_f[m][b:b + 1])
-    return {"split": split, "frames": len(ds), "checkpoint": None if checkpoint is None else str(checkpoint),
-            "force_scale": dict(stats.force_scale),
-            "results": {name: acc.summary() for name, acc in rows.items()}}

@@ -5,10 +5,14 @@ before anything runs. A run directory holds:
 
 ```
 RUN/config.json       the TrainConfig
-RUN/checkpoint.pt     latest state (every epoch and at the end), written atomically
-RUN/best.pt           the state of the epoch with the lowest validation loss
-RUN/tb/               TensorBoard logs
+RUN/checkpoint.pt     latest state (every epoch, every validation and at the end), atomically
+RUN/best.pt           the state at the validation with the lowest validation loss
+RUN/tb/               TensorBoard logs: every loss term (per pose iteration too), the gradient
+                      norm, the learning rate and steps/s under train/; the validation loss
+                      and metrics (contact P/R/F1, force MAE, MPV per iteration) under val/
 ```
+
+`egophi-learn plot --run RUN` draws these curves (`learn.plot`).
 
 A checkpoint carries the model, optimizer, scheduler, every RNG state, the epoch and step (and
 the position inside the epoch), the train statistics (force scales, contact frequencies), the
@@ -77,7 +81,19 @@ class TrainConfig:
     """Maximum global gradient norm; 0 disables clipping."""
 
     schedule: str = "constant"
-    """Learning-rate schedule over all steps: "constant" or "cosine" (to 0 at the end)."""
+    """Learning-rate schedule over the run: "constant" or "cosine" (to 0 at the end). The run's
+    progress is steps / (max_steps or epochs x batches), or elapsed / max_seconds if larger."""
+
+    warmup_steps: int = 0
+    """Linear learning-rate warmup from lr / warmup_steps over this many first steps."""
+
+    max_seconds: float = 0.0
+    """Stop (and checkpoint, resumable) after this many seconds of training wall time (summed
+    over resumes); 0 = no limit."""
+
+    val_every: int = 0
+    """Validate (and keep best.pt) every this many steps as well as after each epoch; 0 = after
+    each epoch only."""
 
     seed: int = 0
     """Seed of the model initialization, the batch order and every RNG."""
@@ -108,6 +124,14 @@ class TrainConfig:
 
     log_every: int = 10
     """Write train losses to TensorBoard every this many steps."""
+
+    threads: int = 0
+    """CPU threads of torch (torch.set_num_threads); 0 = torch's default. On a shared CPU, 1
+    thread per run is several times faster than oversubscribed default threads."""
+
+    overrides: str = ""
+    """Comma-separated FIELD=VALUE changes of the preset's ModelConfig / LossConfig fields, e.g.
+    "contact_bce=balanced,force_prior=false" (for ablations); stored in the checkpoint."""
 
     model_builder: str = "egophi.learn.model.egophi:build_model"
     """Import path `module:function` of the model builder, called with the ModelConfig."""
@@ -172,15 +196,56 @@ def resolve_device(name: str):
     return torch.device(name)
 
 
+def parse_overrides(text: str) -> tuple[dict, dict]:
+    """`"a=1,b=x"` -> (ModelConfig changes, LossConfig changes), values typed like the fields.
+
+    Raises:
+      InputError: an unknown field or a value of the wrong type.
+    """
+    from egophi.learn.config import LossConfig, ModelConfig
+
+    out: tuple[dict, dict] = ({}, {})
+    for item in filter(None, (x.strip() for x in text.split(","))):
+        name, eq, raw = item.partition("=")
+        name = name.strip()
+        for changes, cls in zip(out, (ModelConfig, LossConfig)):
+            field = next((f for f in dataclasses.fields(cls) if f.name == name), None)
+            if field is not None:
+                break
+        if field is None or not eq:
+            raise InputError(f"--overrides: {item!r} is not FIELD=VALUE of a ModelConfig or "
+                             "LossConfig field")
+        changes[name] = _typed(raw.strip(), field.default, name)
+    return out
+
+
+def _typed(raw: str, default, name: str):
+    if raw.lower() in ("none", "null"):
+        return None
+    try:
+        if isinstance(default, bool):
+            if raw.lower() not in ("true", "false", "1", "0"):
+                raise ValueError
+            return raw.lower() in ("true", "1")
+        if isinstance(default, int):
+            return int(raw)
+        if isinstance(default, float):
+            return float(raw)
+    except ValueError:
+        raise InputError(f"--overrides: {name}={raw!r} is not a {type(default).__name__}") from None
+    return raw
+
+
 def build_configs(config: TrainConfig):
     """(ModelConfig, LossConfig) of a run: the named preset with the run's overrides."""
     from egophi.learn.config import loss_config, model_config
 
+    model_changes, loss_changes = parse_overrides(config.overrides)
     try:
-        changes = {"use_irm": config.irm}
+        changes = {"use_irm": config.irm, **model_changes}
         if config.backbone_weights is not None:
             changes["backbone_weights"] = config.backbone_weights
-        return model_config(config.config, **changes), loss_config(config.config)
+        return model_config(config.config, **changes), loss_config(config.config, **loss_changes)
     except ValueError as e:
         raise InputError(str(e)) from None
 
@@ -209,12 +274,27 @@ def _set_rng_state(state: dict) -> None:
         torch.cuda.set_rng_state_all(state["cuda"])
 
 
-def _lr_lambda(schedule: str, total: int):
-    if schedule == "constant":
-        return lambda step: 1.0
-    if schedule == "cosine":
-        return lambda step: 0.5 * (1.0 + math.cos(math.pi * min(step, total) / max(total, 1)))
-    raise InputError(f"unknown schedule {schedule!r} (constant or cosine)")
+class LRFactor:
+    """Learning-rate factor of a step: linear warmup, then the schedule over the run's progress.
+
+    Progress is `step / total`, or `elapsed / max_seconds` when that is larger (a run bounded by
+    wall time decays over its time budget); `elapsed` is set by the training loop.
+    """
+
+    def __init__(self, schedule: str, total: int, warmup: int = 0, max_seconds: float = 0.0):
+        if schedule not in ("constant", "cosine"):
+            raise InputError(f"unknown schedule {schedule!r} (constant or cosine)")
+        self.schedule, self.total, self.warmup = schedule, max(total, 1), max(warmup, 0)
+        self.max_seconds, self.elapsed = max_seconds, 0.0
+
+    def __call__(self, step: int) -> float:
+        warm = min(1.0, (step + 1) / self.warmup) if self.warmup else 1.0
+        if self.schedule == "constant":
+            return warm
+        progress = min(step, self.total) / self.total
+        if self.max_seconds > 0:
+            progress = max(progress, min(1.0, self.elapsed / self.max_seconds))
+        return warm * 0.5 * (1.0 + math.cos(math.pi * progress))
 
 
 def save_checkpoint(path: Path, state: dict) -> None:
@@ -304,10 +384,41 @@ def _resume_config(config: TrainConfig, ckpt: dict) -> TrainConfig:
     """The run's saved config, with the few settings a resuming command line may change."""
     # The run's own settings win over the resuming command line, except where a resume
     # legitimately extends the run (more epochs or steps) or moves it to another machine.
-    keep = {k: getattr(config, k) for k in ("epochs", "max_steps", "device", "workers", "resume")}
+    keep = {k: getattr(config, k) for k in ("epochs", "max_steps", "max_seconds", "device",
+                                            "workers", "threads", "resume")}
     known = {f.name for f in dataclasses.fields(TrainConfig)}
     saved = {k: v for k, v in ckpt["config"].items() if k in known}
     return dataclasses.replace(TrainConfig(**saved), **keep)
+
+
+def grad_norms(model) -> dict[str, float]:
+    """Global L2 gradient norm and the norms of the top-level parameter groups (backbone,
+    pose_blocks, force_blocks, heads = everything else)."""
+    import torch
+
+    sums: dict[str, float] = {}
+    for name, p in model.named_parameters():
+        if p.grad is None:
+            continue
+        top = name.split(".")[0]
+        group = top if top in ("backbone", "pose_blocks", "force_blocks") else "heads"
+        sums[group] = sums.get(group, 0.0) + float(torch.linalg.vector_norm(p.grad.float()) ** 2)
+    out = {f"grad_norm/{k}": math.sqrt(v) for k, v in sums.items()}
+    out["grad_norm/total"] = math.sqrt(sum(sums.values()))
+    return out
+
+
+def log_summary(writer, prefix: str, summary: dict, step: int) -> None:
+    """Write a `MetricAccumulator.summary()` as scalars `PREFIX/{group}_{kind}_{metric}` and
+    `PREFIX/mpv_mm_it{i}`."""
+    for key, value in summary.items():
+        if key == "mpv_mm":
+            for i, x in enumerate(value):
+                writer.add_scalar(f"{prefix}/mpv_mm_it{i}", x, step)
+            continue
+        for metric, x in value.items():
+            if metric != "frames" and x is not None:
+                writer.add_scalar(f"{prefix}/{key}_{metric}", x, step)
 
 
 def fit(config: TrainConfig, dist: DistInfo | None = None) -> FitResult:
@@ -334,20 +445,8 @@ def fit(config: TrainConfig, dist: DistInfo | None = None) -> FitResult:
         `resume` (or none with it).
     """
     import torch
-    from tqdm import tqdm
 
-    from egophi.learn.data import DatasetStats, EgoPHIDataset, compute_stats, to_device
-    from egophi.learn.distributed import (
-        DistInfo,
-        all_reduce_mean,
-        all_reduce_sum,
-        barrier,
-        gather_objects,
-        main_writer,
-        sharded_loader,
-        unwrap_model,
-        wrap_model,
-    )
+    from egophi.learn.distributed import DistInfo, barrier
 
     _check_data(config)
     run = Path(config.out)
@@ -359,136 +458,226 @@ def fit(config: TrainConfig, dist: DistInfo | None = None) -> FitResult:
     if dist is None:
         dist = DistInfo(device=str(resolve_device(config.device)))
     barrier(dist)  # every rank has checked the run directory before rank 0 writes into it
-    device = dist.torch_device
-    job = {"world_size": dist.world_size, "backend": dist.backend} if dist.is_distributed else None
     ckpt = load_checkpoint(ckpt_path) if config.resume else None
     if ckpt is not None:
         config = _resume_config(config, ckpt)
+    job = {"world_size": dist.world_size, "backend": dist.backend} if dist.is_distributed else None
     if dist.is_main:
         run.mkdir(parents=True, exist_ok=True)
         save_json(run / "config.json", {**dataclasses.asdict(config), **({"ddp": job} if job else {})})
-
-    model_cfg, loss_cfg = build_configs(config)
-    loss_fn = import_object(config.loss_fn)
+    if config.threads > 0:
+        torch.set_num_threads(config.threads)
     torch.manual_seed(config.seed)
     np.random.seed(config.seed)
     random.seed(config.seed)
-    stats = DatasetStats.from_json(ckpt["stats"]) if ckpt else compute_stats(config.data)
-    train_ds = EgoPHIDataset(config.data, "train", stats)
-    # "repeat" pads the epoch so every rank takes the same number of steps (DDP's backward is a
-    # collective); validation has no per-batch collective, so its batches are split exactly.
-    loader, sampler = sharded_loader(train_ds, config.batch, dist, shuffle=True, seed=config.seed,
-                                     workers=config.workers, balanced=config.balanced_sampling,
-                                     pad="repeat")
-    val_loader = None
-    if train_ds.info.splits.get("val"):
-        val_loader, _ = sharded_loader(EgoPHIDataset(config.data, "val", stats), config.batch, dist,
-                                       shuffle=False, workers=config.workers, pad="none")
-    first = train_ds.edges(train_ds.index[0][0])
-    hand_edges = {side: first[side] for side in ("left", "right")}
-    net = build_model(config.model_builder, model_cfg)
-    if ckpt is not None:
-        net.load_state_dict(ckpt["model"])  # before wrapping: DDP broadcasts rank 0's weights
-    model = wrap_model(net, dist)
-    optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
-    per_epoch = len(sampler.batches())
-    total_steps = config.max_steps or per_epoch * config.epochs
-    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, _lr_lambda(config.schedule, total_steps))
-    state = {"epoch": 0, "step": 0, "batch_in_epoch": 0, "losses": [], "val_losses": [],
-             "best_val": math.inf, "bad_epochs": 0, "stopped_early": False}
-    if ckpt is not None:
-        optimizer.load_state_dict(ckpt["optimizer"])
-        scheduler.load_state_dict(ckpt["scheduler"])
-        state.update(ckpt["state"])
-        ranks = ckpt.get("rng_ranks")
-        # A job of another size (or a single-process checkpoint) continues rank 0's stream.
-        _set_rng_state(ranks[dist.rank] if ranks and len(ranks) == dist.world_size else ckpt["rng"])
-
-    def autocast():
-        return torch.autocast("cuda", dtype=torch.bfloat16, enabled=device.type == "cuda")
-
-    def checkpoint(path: Path) -> None:
-        rng_ranks = gather_objects(_rng_state(), dist)  # a collective: every rank calls it
-        if not dist.is_main:
-            return
-        snap = {"model": unwrap_model(model).state_dict(), "optimizer": optimizer.state_dict(),
-                "scheduler": scheduler.state_dict(), "rng": rng_ranks[0], "state": dict(state),
-                "stats": stats.to_json(), "force_scale": dict(stats.force_scale),
-                "config": dataclasses.asdict(config), "model_config": dataclasses.asdict(model_cfg),
-                "loss_config": dataclasses.asdict(loss_cfg), "hand_edges": hand_edges}
-        if job:
-            snap.update(rng_ranks=rng_ranks, ddp=job)
-        save_checkpoint(path, snap)
-
-    def validate() -> tuple[float, dict]:
-        total, n, summary = _evaluate_sums(unwrap_model(model), val_loader, loss_fn, loss_cfg, device,
-                                           autocast)
-        total, n = all_reduce_sum([total, n], dist)
-        # Metrics of rank 0's share alone would mislead; only a single process logs them.
-        return (float(total / n) if n else math.nan), (summary if not dist.is_distributed else {})
-
-    writer = main_writer(run / "tb", dist, purge_step=state["step"] or None)
-    model.train()
+    loop = _Loop(config, dist, ckpt, job)
     try:
-        done = state["stopped_early"] or (config.max_steps and state["step"] >= config.max_steps)
-        while not done and state["epoch"] < config.epochs:
-            epoch = state["epoch"]
-            sampler.set_epoch(epoch, skip=state["batch_in_epoch"])
-            loader.generator.manual_seed(config.seed * 100_003 + epoch)
-            bar = tqdm(loader, desc=f"epoch {epoch + 1}/{config.epochs}", leave=False,
-                       disable=None if dist.is_main else True)
-            for batch in bar:
-                batch = to_device(batch, device)
-                with autocast():
-                    out = model(batch)
-                    loss, terms = loss_fn(out, batch, loss_cfg)
-                mean_loss = all_reduce_mean(float(loss.detach()), dist)
-                if not math.isfinite(mean_loss):  # the reduced value: every rank stops alike
-                    raise FloatingPointError(f"non-finite loss {mean_loss} at step {state['step']}")
-                optimizer.zero_grad(set_to_none=True)
-                loss.backward()  # DDP averages the gradients over ranks here
-                if config.grad_clip > 0:
-                    torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
-                optimizer.step()
-                scheduler.step()
-                state["step"] += 1
-                state["batch_in_epoch"] += 1
-                state["losses"].append(mean_loss)
-                bar.set_postfix(loss=f"{mean_loss:.4f}")
-                if state["step"] % config.log_every == 0:
-                    writer.add_scalar("train/loss", mean_loss, state["step"])
-                    for name, value in terms.items():  # rank 0's share of the terms under DDP
-                        writer.add_scalar(f"train/{name}", float(value), state["step"])
-                    writer.add_scalar("train/lr", scheduler.get_last_lr()[0], state["step"])
-                if config.max_steps and state["step"] >= config.max_steps:
-                    done = True
-                    break
-            if done and state["batch_in_epoch"] < per_epoch:
-                break  # stopped mid-epoch: the checkpoint below resumes inside it
-            state["epoch"] += 1
-            state["batch_in_epoch"] = 0
-            val = math.nan
-            if val_loader is not None:
-                val, summary = validate()
-                writer.add_scalar("val/loss", val, state["step"])
-                for group in ("hand", "object"):
-                    f1 = summary.get(f"{group}_contact", {}).get("f1")
-                    if f1 is not None:
-                        writer.add_scalar(f"val/{group}_contact_f1", f1, state["step"])
-            state["val_losses"].append(val)
-            monitored = val if val_loader is not None else float(np.mean(state["losses"][-per_epoch:]))
-            if monitored < state["best_val"]:
-                state["best_val"], state["bad_epochs"] = monitored, 0
-                checkpoint(run / BEST)
-            else:
-                state["bad_epochs"] += 1
-                if config.early_stop and state["bad_epochs"] >= config.early_stop:
-                    state["stopped_early"] = done = True
-            checkpoint(ckpt_path)
-        checkpoint(ckpt_path)
+        loop.train()
     finally:
-        writer.close()
+        loop.writer.close()
     barrier(dist)  # the checkpoint exists for every rank once fit returns
+    state = loop.state
     return FitResult(run_dir=run, checkpoint=ckpt_path, step=state["step"], epoch=state["epoch"],
                      losses=list(state["losses"]), val_losses=list(state["val_losses"]),
                      stopped_early=state["stopped_early"])
+
+
+class _Loop:
+    """The state and steps of one `fit` (data, model, optimizer, writer, bookkeeping)."""
+
+    def __init__(self, config: TrainConfig, dist, ckpt: dict | None, job: dict | None):
+        import torch
+
+        from egophi.learn.data import DatasetStats, EgoPHIDataset, compute_stats
+        from egophi.learn.distributed import main_writer, sharded_loader, wrap_model
+
+        self.config, self.dist, self.job = config, dist, job
+        self.run = Path(config.out)
+        self.device = dist.torch_device
+        self.model_cfg, self.loss_cfg = build_configs(config)
+        self.loss_fn = import_object(config.loss_fn)
+        self.stats = DatasetStats.from_json(ckpt["stats"]) if ckpt else compute_stats(config.data)
+        size = self.model_cfg.image_size
+        train_ds = EgoPHIDataset(config.data, "train", self.stats, input_size=size)
+        # "repeat" pads the epoch so every rank takes the same number of steps (DDP's backward
+        # is a collective); validation has no per-batch collective, so its batches are split
+        # exactly.
+        self.loader, self.sampler = sharded_loader(
+            train_ds, config.batch, dist, shuffle=True, seed=config.seed, workers=config.workers,
+            balanced=config.balanced_sampling, pad="repeat")
+        self.val_loader = None
+        if train_ds.info.splits.get("val"):
+            val_ds = EgoPHIDataset(config.data, "val", self.stats, input_size=size)
+            self.val_loader, _ = sharded_loader(val_ds, config.batch, dist, shuffle=False,
+                                                workers=config.workers, pad="none")
+        first = train_ds.edges(train_ds.index[0][0])
+        self.hand_edges = {side: first[side] for side in ("left", "right")}
+        net = build_model(config.model_builder, self.model_cfg)
+        if ckpt is not None:
+            net.load_state_dict(ckpt["model"])  # before wrapping: DDP broadcasts rank 0's weights
+        self.model = wrap_model(net, dist)
+        self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=config.lr,
+                                           weight_decay=config.weight_decay)
+        self.per_epoch = len(self.sampler.batches())
+        self.total_steps = config.max_steps or self.per_epoch * config.epochs
+        self.lr_factor = LRFactor(config.schedule, self.total_steps, config.warmup_steps,
+                                  config.max_seconds)
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, self.lr_factor)
+        self.state = {"epoch": 0, "step": 0, "batch_in_epoch": 0, "losses": [], "val_losses": [],
+                      "best_val": math.inf, "bad_epochs": 0, "stopped_early": False,
+                      "elapsed_s": 0.0}
+        if ckpt is not None:
+            self.optimizer.load_state_dict(ckpt["optimizer"])
+            self.scheduler.load_state_dict(ckpt["scheduler"])
+            self.state.update(ckpt["state"])
+            ranks = ckpt.get("rng_ranks")
+            # A job of another size (or a single-process checkpoint) continues rank 0's stream.
+            _set_rng_state(ranks[dist.rank] if ranks and len(ranks) == dist.world_size else ckpt["rng"])
+        self.lr_factor.elapsed = self.state["elapsed_s"]
+        self.writer = main_writer(self.run / "tb", dist, purge_step=self.state["step"] or None)
+
+    def autocast(self):
+        import torch
+
+        return torch.autocast("cuda", dtype=torch.bfloat16, enabled=self.device.type == "cuda")
+
+    def checkpoint(self, path: Path) -> None:
+        from egophi.learn.distributed import gather_objects, unwrap_model
+
+        rng_ranks = gather_objects(_rng_state(), self.dist)  # a collective: every rank calls it
+        if not self.dist.is_main:
+            return
+        snap = {"model": unwrap_model(self.model).state_dict(), "optimizer": self.optimizer.state_dict(),
+                "scheduler": self.scheduler.state_dict(), "rng": rng_ranks[0], "state": dict(self.state),
+                "stats": self.stats.to_json(), "force_scale": dict(self.stats.force_scale),
+                "config": dataclasses.asdict(self.config),
+                "model_config": dataclasses.asdict(self.model_cfg),
+                "loss_config": dataclasses.asdict(self.loss_cfg), "hand_edges": self.hand_edges}
+        if self.job:
+            snap.update(rng_ranks=rng_ranks, ddp=self.job)
+        save_checkpoint(path, snap)
+
+    def validate(self) -> float:
+        """Validation loss (NaN without a val split), logged with the metrics; keeps best.pt."""
+        from egophi.learn.distributed import all_reduce_sum, unwrap_model
+
+        state, step = self.state, self.state["step"]
+        if self.val_loader is None:
+            return math.nan
+        total, n, summary = _evaluate_sums(unwrap_model(self.model), self.val_loader, self.loss_fn,
+                                           self.loss_cfg, self.device, self.autocast)
+        total, n = all_reduce_sum([total, n], self.dist)
+        val = float(total / n) if n else math.nan
+        self.writer.add_scalar("val/loss", val, step)
+        if not self.dist.is_distributed:  # metrics of rank 0's share alone would mislead
+            log_summary(self.writer, "val", summary, step)
+        self.writer.flush()
+        if val < state["best_val"]:
+            state["best_val"] = val
+            self.checkpoint(self.run / BEST)
+        return val
+
+    def step(self, batch: dict) -> float:
+        """One optimizer step; returns the (rank-reduced) loss."""
+        import torch
+
+        from egophi.learn.data import to_device
+        from egophi.learn.distributed import all_reduce_mean
+
+        config, state = self.config, self.state
+        batch = to_device(batch, self.device)
+        with self.autocast():
+            out = self.model(batch)
+            loss, terms = self.loss_fn(out, batch, self.loss_cfg)
+        mean_loss = all_reduce_mean(float(loss.detach()), self.dist)
+        if not math.isfinite(mean_loss):  # the reduced value: every rank stops alike
+            raise FloatingPointError(f"non-finite loss {mean_loss} at step {state['step']}")
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()  # DDP averages the gradients over ranks here
+        log = (state["step"] + 1) % config.log_every == 0
+        norms = grad_norms(self.model) if log else {}
+        if config.grad_clip > 0:
+            torch.nn.utils.clip_grad_norm_(self.model.parameters(), config.grad_clip)
+        self.optimizer.step()
+        self.scheduler.step()
+        state["step"] += 1
+        state["batch_in_epoch"] += 1
+        state["losses"].append(mean_loss)
+        if log:
+            w, step = self.writer, state["step"]
+            w.add_scalar("train/loss", mean_loss, step)
+            for name, value in terms.items():  # rank 0's share of the terms under DDP
+                w.add_scalar(f"train/{name}", float(value), step)
+            for name, value in norms.items():
+                w.add_scalar(f"train/{name}", value, step)
+            w.add_scalar("train/lr", self.scheduler.get_last_lr()[0], step)
+        return mean_loss
+
+    def train(self) -> None:
+        import time
+
+        from tqdm import tqdm
+
+        from egophi.learn.distributed import all_reduce_mean
+
+        config, state = self.config, self.state
+        self.model.train()
+        bar = tqdm(total=self.total_steps, initial=min(state["step"], self.total_steps),
+                   desc="fit", unit="step", disable=None if self.dist.is_main else True,
+                   dynamic_ncols=True)
+        last_elapsed, last_step = state["elapsed_s"], state["step"]
+        start = time.perf_counter() - state["elapsed_s"]
+
+        def out_of_time() -> bool:  # the same answer on every rank
+            state["elapsed_s"] = self.lr_factor.elapsed = time.perf_counter() - start
+            return bool(config.max_seconds) and all_reduce_mean(
+                float(state["elapsed_s"] >= config.max_seconds), self.dist) > 0
+
+        done = state["stopped_early"] or bool(config.max_steps and state["step"] >= config.max_steps)
+        while not done and state["epoch"] < config.epochs:
+            epoch = state["epoch"]
+            self.sampler.set_epoch(epoch, skip=state["batch_in_epoch"])
+            self.loader.generator.manual_seed(config.seed * 100_003 + epoch)
+            bar.set_description(f"fit, epoch {epoch + 1}/{config.epochs}")
+            for batch in self.loader:
+                loss = self.step(batch)
+                bar.update(1)
+                bar.set_postfix(loss=f"{loss:.4f}", refresh=False)
+                stop_time = out_of_time()
+                if state["step"] % config.log_every == 0:
+                    rate = (state["step"] - last_step) / max(state["elapsed_s"] - last_elapsed, 1e-9)
+                    self.writer.add_scalar("train/steps_per_s", rate, state["step"])
+                    last_elapsed, last_step = state["elapsed_s"], state["step"]
+                if config.val_every and state["step"] % config.val_every == 0:
+                    self.validate()
+                    self.checkpoint(self.run / CHECKPOINT)
+                if stop_time or (config.max_steps and state["step"] >= config.max_steps):
+                    done = True
+                    break
+            if done and state["batch_in_epoch"] < self.per_epoch:
+                break  # stopped mid-epoch: the checkpoint below resumes inside it
+            done = self.end_epoch() or done
+        bar.close()
+        self.checkpoint(self.run / CHECKPOINT)
+
+    def end_epoch(self) -> bool:
+        """Validation, best.pt, early stopping and the checkpoint after an epoch; True = stop."""
+        state = self.state
+        state["epoch"] += 1
+        state["batch_in_epoch"] = 0
+        val = self.validate()
+        state["val_losses"].append(val)
+        if self.val_loader is None:  # no val split: the epoch's mean train loss decides
+            val = float(np.mean(state["losses"][-self.per_epoch:]))
+            if val < state["best_val"]:
+                state["best_val"] = val
+                self.checkpoint(self.run / BEST)
+        stop = False
+        if val <= state["best_val"]:
+            state["bad_epochs"] = 0
+        else:
+            state["bad_epochs"] += 1
+            if self.config.early_stop and state["bad_epochs"] >= self.config.early_stop:
+                state["stopped_early"] = stop = True
+        self.checkpoint(self.run / CHECKPOINT)
+        return stop

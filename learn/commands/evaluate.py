@@ -1,4 +1,5 @@
-"""`egophi-learn evaluate`: the paper's Table 2 metrics on a split, beside two baselines."""
+"""`egophi-learn evaluate`: the paper's Table 2 metrics on a split, beside the constant and
+proximity baselines and the proximity oracle under the ground-truth pose."""
 
 from __future__ import annotations
 
@@ -14,17 +15,24 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--batch", type=int, default=8, help="frames per batch (default: 8)")
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"], help="device (default: auto)")
     p.add_argument("--workers", type=int, default=0, help="DataLoader workers (default: 0)")
+    p.add_argument("--stride", type=int, default=1, metavar="K",
+                   help="score every K-th frame of each sequence (default: 1, every frame)")
     p.add_argument("--no-proximity", dest="proximity", action="store_false",
-                   help="skip the geometric proximity baseline (CPU, per frame)")
+                   help="skip the geometric proximity baseline and the oracle (CPU, per frame)")
+    p.add_argument("--no-oracle", dest="oracle", action="store_false",
+                   help="skip the oracle row: the proximity rule under the ground-truth object pose "
+                        "(shown with a checkpoint; bounds what geometry alone gives and separates "
+                        "pose errors from contact errors)")
 
 
 def run(args: argparse.Namespace) -> int:
     from egophi.learn.metrics import format_table
-    from egophi.learn.predict import evaluate_split
+    from egophi.learn.evaluation import evaluate_split
     from egophi.sim.fileio import save_json
 
     result = evaluate_split(args.data, args.split, args.checkpoint, batch_size=args.batch,
-                            device=args.device, workers=args.workers, proximity=args.proximity)
+                            device=args.device, workers=args.workers, proximity=args.proximity,
+                            oracle=args.oracle, stride=args.stride)
     print(format_table(result["results"], title=f"{args.data} [{args.split}], {result['frames']} frames"))
     if args.out:
         save_json(args.out, result)

@@ -16,7 +16,9 @@ from egophi.sim.errors import InputError
 _RENAMED = {"early_stop": ("--early-stop", "PATIENCE"), "data": ("--data", "DATASET"),
             "out": ("--out", "RUN"), "backbone_weights": ("--backbone-weights", "PATH"),
             "workers": ("--workers", "N"), "max_steps": ("--max-steps", "N"), "epochs": ("--epochs", "N"),
-            "batch": ("--batch", "B"), "seed": ("--seed", "S")}
+            "batch": ("--batch", "B"), "seed": ("--seed", "S"),
+            "max_seconds": ("--max-seconds", "S"), "val_every": ("--val-every", "N"),
+            "warmup_steps": ("--warmup-steps", "N"), "threads": ("--threads", "N"), "overrides": ("--set", "FIELD=V[,...]")}
 _NEGATED = {"irm": "--no-irm"}
 
 

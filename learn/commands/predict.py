@@ -45,10 +45,12 @@ def run(args: argparse.Namespace) -> int:
 
     device = resolve_device(args.device)
     ckpt = load_checkpoint(args.checkpoint)
-    model, stats, _ = model_from_checkpoint(ckpt, device)
+    model, stats, model_cfg = model_from_checkpoint(ckpt, device)
     batch = single_batch(args.image, args.object, args.hands, args.intrinsics, stats,
-                         ckpt.get("hand_edges", {}), box=args.box, arti=args.arti)
+                         ckpt.get("hand_edges", {}), box=args.box, arti=args.arti,
+                         input_size=model_cfg.image_size)
     pred = run_model(model, batch, device)[0]
-    path = save_prediction(args.out, Path(args.image).stem, pred, batch["_rgb"])
+    path = save_prediction(args.out, Path(args.image).stem, pred, batch["_rgb"],
+                           input_size=model_cfg.image_size)
     print(f"wrote {path} and {path.with_suffix('.png')}")
     return 0

@@ -12,8 +12,9 @@ Stages:
    increment and a translation increment, `R_i = dR_i R_{i-1}`, `tau_i = dtau_i + tau_{i-1}`.
 4. Force stage at the final pose: object features re-sampled from the full map + camera
    coordinates, the last pose iteration's hand features, a separate block stack, per-vertex
-   heads: contact logit, magnitude (sigmoid, normalized units), unit direction;
-   `force = contact * magnitude * direction`.
+   heads: contact logit (optionally offset by the train contact log-odds, `contact_prior`),
+   magnitude (sigmoid, normalized units; or `typical * exp(.)` with `force_prior`), unit
+   direction; `force = contact * magnitude * direction`.
 
 Normalization (paper Sec. 3.4, done inside the model; all outputs are in metres):
 
@@ -126,11 +127,25 @@ class VertexHeads(nn.Module):
         self.magnitude = _mlp(dim, dim // 2, 1)
         self.direction = _mlp(dim, dim // 2, 3)
 
-    def forward(self, h: Float[Tensor, "B V D"]) -> dict[str, Tensor]:
-        """Output dict of one mesh (float32): see `EgoPHI.forward`."""
+    def forward(self, h: Float[Tensor, "B V D"], prior_logit: Tensor | None = None,
+                typical: Tensor | None = None) -> dict[str, Tensor]:
+        """Output dict of one mesh (float32): see `EgoPHI.forward`.
+
+        Args:
+          h: vertex features.
+          prior_logit: optional (V,) log-odds added to the contact logits.
+          typical: optional scalar typical magnitude; then `mag = typical * exp(head)`
+            (clamped to [-10, 5] in the exponent), else `sigmoid(head)`.
+        """
         logit = self.contact(h)[..., 0].float()
+        if prior_logit is not None:
+            logit = logit + prior_logit.float()
         contact = torch.sigmoid(logit)
-        mag = torch.sigmoid(self.magnitude(h)[..., 0].float())
+        raw_mag = self.magnitude(h)[..., 0].float()
+        if typical is None:
+            mag = torch.sigmoid(raw_mag)
+        else:
+            mag = typical.float() * torch.exp(raw_mag.clamp(-10.0, 5.0))
         raw = self.direction(h).float()
         direction = raw / raw.norm(dim=-1, keepdim=True).clamp_min(1e-6)
         force = (contact * mag)[..., None] * direction
@@ -304,8 +319,27 @@ class EgoPHI(nn.Module):
                                  "object": h_obj}, graphs, key_masks)
         out: dict = {"pose": poses}
         for m in MESHES:
-            out[m] = (self.object_head if m == "object" else self.hand_head)(feats[m])
+            prior, typical = self._priors(batch, m, device)
+            out[m] = (self.object_head if m == "object" else self.hand_head)(feats[m], prior,
+                                                                             typical)
         return out
+
+    def _priors(self, batch: dict, mesh: str, device) -> tuple[Tensor | None, Tensor | None]:
+        """Contact log-odds and typical magnitude of a mesh from the batch's train statistics
+        (`contact_prior` / `force_prior`); ValueError when the batch lacks them."""
+        prior = typical = None
+        if self.cfg.contact_prior:
+            freq = (batch.get("contact_freq") or {}).get(mesh)
+            if freq is None:
+                raise ValueError("contact_prior needs batch['contact_freq'] (train statistics)")
+            freq = freq.to(device).float().clamp(1e-3, 1.0 - 1e-3)
+            prior = torch.log(freq) - torch.log1p(-freq)
+        if self.cfg.force_prior:
+            value = (batch.get("force_typical") or {}).get(mesh)
+            if value is None:
+                raise ValueError("force_prior needs batch['force_typical'] (train statistics)")
+            typical = torch.as_tensor(value, dtype=torch.float32, device=device).clamp_min(1e-6)
+        return prior, typical
 
     @staticmethod
     @torch.compiler.disable  # data-dependent branch: keep it out of compiled graphs

@@ -52,7 +52,7 @@ def test_resume_continues_identically(data, tmp_path):
 
 
 def _overfit(tmp_path, steps, **kw):
-    from egophi.learn.predict import evaluate_split
+    from egophi.learn.evaluation import evaluate_split
 
     data = _dataset(tmp_path / "data", val=False, **kw)
     result = fit(TrainConfig(data=str(data), out=str(tmp_path / "run"), config="tiny", epochs=10_000,

@@ -64,7 +64,8 @@ def _random_output(batch, seed=0):
 
 def test_terms_finite_and_named(batch):
     total, terms = compute_losses(_random_output(batch), batch, loss_config())
-    assert set(terms) == set(TERMS) | {"total"}
+    iters = {f"pose_{k}_it{i}" for k in ("verts", "rot", "trans") for i in range(2)}
+    assert set(terms) == set(TERMS) | {"total"} | iters
     assert torch.isfinite(total) and total > 0
     assert all(torch.isfinite(v) for v in terms.values())
     assert terms["total"] == pytest.approx(float(total))

@@ -1,0 +1,103 @@
+"""Evaluation of a split: the paper's Table 2 metrics for the model and reference predictors.
+
+Rows of `evaluate_split` (all scored on the same frames by `learn.metrics.MetricAccumulator`):
+
+- `EgoPHI`: the network of a checkpoint (with the MPV of every pose iteration);
+- `constant`: the train split's per-vertex contact frequency and mean force
+  (`learn.baselines.constant_prediction`);
+- `proximity`: the geometric label rule under the network's *predicted* object pose (under the
+  ground-truth pose when there is no checkpoint);
+- `oracle`: the same rule under the *ground-truth* object pose (`--oracle`; with a checkpoint).
+  It bounds what geometry alone gives, and the gap between `proximity` and `oracle` is what the
+  pose error costs.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import torch
+
+from egophi.learn.data import HANDS, MESHES, to_device
+
+
+def _add_proximity(acc, batch: dict, faces: dict, obj_verts: np.ndarray, stats) -> None:
+    """Score the proximity rule of every frame of a batch under `obj_verts` (B,V,3)."""
+    from egophi.learn.baselines import proximity_frame
+
+    for b in range(len(batch["meta"])):
+        pred = proximity_frame(
+            {s: batch[f"{s}_verts"][b].numpy() for s in HANDS}, faces,
+            {s: bool(batch[f"{s}_valid"][b]) for s in HANDS}, obj_verts[b], faces["object"])
+        for m in MESHES:
+            mag = np.linalg.norm(pred[m]["force"], axis=-1) / stats.force_scale[m]
+            acc.add(m, pred[m]["contact"][None], mag[None],
+                    batch[f"{m}_contact"][b:b + 1], batch[f"{m}_force_mag"][b:b + 1])
+
+
+def evaluate_split(data: str | os.PathLike, split: str, checkpoint: str | os.PathLike | None = None, *,
+                   batch_size: int = 8, device: str = "auto", workers: int = 0,
+                   proximity: bool = True, oracle: bool = True, stride: int = 1) -> dict:
+    """The paper's Table 2 metrics on a split for the model and the reference rows.
+
+    Args:
+      data: dataset directory.
+      split: split to evaluate ("test", "ood", ...).
+      checkpoint: a checkpoint, or None to score the baselines alone (proximity under the
+        ground-truth pose, statistics from the dataset's train split).
+      batch_size: frames per batch.
+      device: "auto", "cpu" or "cuda".
+      workers: DataLoader workers.
+      proximity: also run the (CPU, per-frame) proximity baseline.
+      oracle: with a checkpoint and `proximity`, also the proximity rule under the ground-truth
+        pose (row `oracle`).
+      stride: score every `stride`-th frame of each sequence (neighbouring frames are nearly
+        alike; the proximity rows cost ~a second of CPU per frame).
+
+    Returns:
+      {"split", "frames", "checkpoint", "force_scale", "results": {row: summary}}.
+    """
+    from tqdm import tqdm
+
+    from egophi.learn.baselines import constant_prediction
+    from egophi.learn.data import INPUT_SIZE, EgoPHIDataset, compute_stats, make_loader
+    from egophi.learn.metrics import MetricAccumulator
+    from egophi.learn.predict import _model_batch
+    from egophi.learn.train import load_checkpoint, model_from_checkpoint, resolve_device
+
+    dev = resolve_device(device)
+    model, size = None, INPUT_SIZE
+    if checkpoint is not None:
+        model, stats, model_cfg = model_from_checkpoint(load_checkpoint(checkpoint), dev)
+        size = model_cfg.image_size
+    else:
+        stats = compute_stats(data)
+    oracle = oracle and proximity and model is not None
+    ds = EgoPHIDataset(data, split, stats, input_size=size, stride=stride)
+    loader, _ = make_loader(ds, batch_size, shuffle=False, workers=workers, device=dev)
+    names = ((["EgoPHI"] if model is not None else []) + ["constant"]
+             + (["proximity"] if proximity else []) + (["oracle"] if oracle else []))
+    rows = {name: MetricAccumulator(stats.force_scale) for name in names}
+    for batch in tqdm(loader, desc=f"evaluate {split}", disable=None):
+        gt_c = {m: batch[f"{m}_contact"] for m in MESHES}
+        gt_f = {m: batch[f"{m}_force_mag"] for m in MESHES}
+        obj_verts = batch["obj_verts"].numpy()
+        if model is not None:
+            with torch.no_grad(), torch.autocast("cuda", dtype=torch.bfloat16, enabled=dev.type == "cuda"):
+                out = model(to_device(_model_batch(batch), dev))
+            for m in MESHES:
+                rows["EgoPHI"].add(m, out[m]["contact"], out[m]["force_mag"], gt_c[m], gt_f[m])
+            rows["EgoPHI"].add_pose([p["verts"] for p in out["pose"]], batch["obj_verts"])
+            obj_verts = out["pose"][-1]["verts"].float().cpu().numpy()
+        const = constant_prediction(stats, batch["object"], len(batch["meta"]), batch["obj_template"].shape[1])
+        for m in MESHES:
+            rows["constant"].add(m, const[m]["contact"], const[m]["force_mag"], gt_c[m], gt_f[m])
+        if proximity:
+            faces = ds.faces(batch["meta"][0][0])
+            _add_proximity(rows["proximity"], batch, faces, obj_verts, stats)
+            if oracle:
+                _add_proximity(rows["oracle"], batch, faces, batch["obj_verts"].numpy(), stats)
+    return {"split": split, "frames": len(ds), "checkpoint": None if checkpoint is None else str(checkpoint),
+            "force_scale": dict(stats.force_scale),
+            "results": {name: acc.summary() for name, acc in rows.items()}}
