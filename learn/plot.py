@@ -57,7 +57,8 @@ _PANELS = (  # title, y label, tags (prefix match for a trailing "*"), log scale
                                 "val/hand_contact_precision", "val/hand_contact_recall"), False),
     ("force MAE in contact (val)", "N", ("val/hand_force_mae_n", "val/object_force_mae_n"), False),
     ("object pose MPV per IRM iteration (val)", "mm", ("val/mpv_mm_it*",), False),
-    ("optimization", "norm / lr", ("train/grad_norm/*", "train/lr"), True),
+    ("gradient norm (before clipping) and learning rate", "gradient L2 norm",
+     ("train/grad_norm/*", "train/lr"), True),
 )
 
 
@@ -83,9 +84,15 @@ def plot_run(run: str | os.PathLike, out: str | os.PathLike | None = None) -> Pa
     fig, axes = plt.subplots(2, 4, figsize=(20, 8.5), dpi=90)
     for ax, (title, ylabel, patterns, log) in zip(axes.flat, _PANELS):
         tags = _tags(scalars, patterns)
+        if "train/lr" in tags:  # its own axis: a learning rate is not a gradient norm
+            tags.remove("train/lr")
+            twin = ax.twinx()
+            twin.plot(*scalars["train/lr"], color="k", ls="--", lw=1.2, label="lr")
+            twin.set_ylabel("learning rate")
+            twin.legend(fontsize=7, loc="upper right")
         for tag in tags:
             steps, values = scalars[tag]
-            label = tag.split("/", 1)[1]
+            label = tag if title == "loss" else tag.split("/", 1)[1]
             if tag.startswith("train/") and len(values) > 5:
                 line, = ax.plot(steps, values, alpha=0.25, lw=0.8)
                 ax.plot(steps, ema(values), color=line.get_color(), lw=1.5, label=label)

@@ -95,6 +95,9 @@ class TrainConfig:
     """Validate (and keep best.pt) every this many steps as well as after each epoch; 0 = after
     each epoch only."""
 
+    val_stride: int = 1
+    """Validate on every this-many-th frame of each val sequence (cheaper validation)."""
+
     seed: int = 0
     """Seed of the model initialization, the batch order and every RNG."""
 
@@ -507,7 +510,8 @@ class _Loop:
             balanced=config.balanced_sampling, pad="repeat")
         self.val_loader = None
         if train_ds.info.splits.get("val"):
-            val_ds = EgoPHIDataset(config.data, "val", self.stats, input_size=size)
+            val_ds = EgoPHIDataset(config.data, "val", self.stats, input_size=size,
+                                   stride=config.val_stride)
             self.val_loader, _ = sharded_loader(val_ds, config.batch, dist, shuffle=False,
                                                 workers=config.workers, pad="none")
         first = train_ds.edges(train_ds.index[0][0])

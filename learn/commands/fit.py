@@ -17,7 +17,7 @@ _RENAMED = {"early_stop": ("--early-stop", "PATIENCE"), "data": ("--data", "DATA
             "out": ("--out", "RUN"), "backbone_weights": ("--backbone-weights", "PATH"),
             "workers": ("--workers", "N"), "max_steps": ("--max-steps", "N"), "epochs": ("--epochs", "N"),
             "batch": ("--batch", "B"), "seed": ("--seed", "S"),
-            "max_seconds": ("--max-seconds", "S"), "val_every": ("--val-every", "N"),
+            "max_seconds": ("--max-seconds", "S"), "val_every": ("--val-every", "N"), "val_stride": ("--val-stride", "K"),
             "warmup_steps": ("--warmup-steps", "N"), "threads": ("--threads", "N"), "overrides": ("--set", "FIELD=V[,...]")}
 _NEGATED = {"irm": "--no-irm"}
 
