@@ -659,7 +659,11 @@ class _Loop:
                     done = True
                     break
             if done and state["batch_in_epoch"] < self.per_epoch:
-                break  # stopped mid-epoch: the checkpoint below resumes inside it
+                # Stopped mid-epoch: validate the final weights (for best.pt and the curves)
+                # unless that step was just validated; the checkpoint below resumes inside it.
+                if config.val_every and state["step"] % config.val_every:
+                    self.validate()
+                break
             done = self.end_epoch() or done
         bar.close()
         self.checkpoint(self.run / CHECKPOINT)

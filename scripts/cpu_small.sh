@@ -65,8 +65,9 @@ for split in test ood; do  # the baselines, proximity under the ground-truth pos
 done
 for name in "${runs[@]}"; do
   prox=(--no-proximity); case "$name" in irm_*) prox=(--no-oracle);; esac  # proximity: IRM runs
+  ckpt="$RUN/$name/best.pt"; [ -f "$ckpt" ] || ckpt="$RUN/$name/checkpoint.pt"
   for split in test ood; do
-    py egophi.learn.cli evaluate --checkpoint "$RUN/$name/best.pt" --data "$DATA" --split "$split" \
+    py egophi.learn.cli evaluate --checkpoint "$ckpt" --data "$DATA" --split "$split" \
       --stride "$(stride $split)" --device "$DEVICE" "${prox[@]}" --out "$OUT/eval_${name}_$split.json" \
       >"$OUT/eval_${name}_$split.log" 2>&1 &
   done

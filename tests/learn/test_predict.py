@@ -74,7 +74,7 @@ def test_predict_split_and_evaluate(setup, tmp_path, capsys):
                    "--split", "test", "--out", report)
     assert rc == 0, err
     res = json.loads(report.read_text())
-    assert set(res["results"]) == {"EgoPHI", "constant", "proximity"} and res["frames"] == 4
+    assert set(res["results"]) == {"EgoPHI", "constant", "proximity", "oracle"} and res["frames"] == 4
     model = res["results"]["EgoPHI"]
     for key in ("hand_force", "object_force", "hand_contact", "object_contact"):
         assert key in model

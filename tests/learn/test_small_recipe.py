@@ -113,9 +113,9 @@ def test_max_seconds_val_every_curves_and_oracle(data, tmp_path, capsys):
     for tag in ("train/contact_bce", "train/pose_verts_it2", "train/grad_norm/total", "train/lr",
                 "val/loss", "val/hand_force_mae_n", "val/mpv_mm_it0", "train/steps_per_s"):
         assert tag in scalars, tag
-    assert list(scalars["val/loss"][0]) == [2, 4]
+    assert list(scalars["val/loss"][0]) == [1, 2, 4]  # 1: the time budget stopped it there
     assert (run / "best.pt").is_file()
-    assert load_checkpoint(run / "best.pt")["state"]["step"] in (2, 4)
+    assert load_checkpoint(run / "best.pt")["state"]["step"] in (1, 2, 4)
     assert main(["plot", "--run", str(run), "--out", str(tmp_path / "c.png")]) == 0
     assert (tmp_path / "c.png").read_bytes()[:4] == b"\x89PNG"
     res = evaluate_split(data, "test", run / "checkpoint.pt", stride=2)
