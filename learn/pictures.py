@@ -110,6 +110,7 @@ def _shown(frame: dict) -> list[str]:
 
 
 def _image_panel(ax, square, frame: dict, box, norm_contact) -> object:
+    size = square.shape[0]
     ax.imshow(square)
     sc = None
     for m in _shown(frame):
@@ -120,8 +121,8 @@ def _image_panel(ax, square, frame: dict, box, norm_contact) -> object:
     if box is not None:
         x0, y0, x1, y1 = box
         ax.plot([x0, x1, x1, x0, x0], [y0, y0, y1, y1, y0], "k--", lw=1.0)
-    ax.set_xlim(0, INPUT_SIZE)
-    ax.set_ylim(INPUT_SIZE, 0)
+    ax.set_xlim(0, size)
+    ax.set_ylim(size, 0)
     ax.set_xticks([])
     ax.set_yticks([])
     ax.legend(handles=_legend_handles(_shown(frame), False, box is not None), loc="upper center",
@@ -159,7 +160,7 @@ def _force_panel(ax, frame: dict, norm_force, lims) -> object:
 
 
 def render_prediction(path: str | Path, pred: dict, rgb: np.ndarray, info: PictureInfo,
-                      gt: dict | None = None) -> None:
+                      gt: dict | None = None, input_size: int = INPUT_SIZE) -> None:
     """Write the PNG of one predicted frame (prediction row, and a ground-truth row if given).
 
     Args:
@@ -169,6 +170,7 @@ def render_prediction(path: str | Path, pred: dict, rgb: np.ndarray, info: Pictu
       info: what the title says.
       gt: ground truth of the frame, or None: `{m}_contact (V,)` in {0, 1}, `{m}_force_mag (V,)`
         in N for m in left, right, object, and `obj_verts (V_O, 3)` (camera frame, m).
+      input_size: side of the square model input that `pred["K"]` and `pred["box"]` refer to.
     """
     import matplotlib
 
@@ -177,7 +179,7 @@ def render_prediction(path: str | Path, pred: dict, rgb: np.ndarray, info: Pictu
     from matplotlib.colors import Normalize
     from PIL import Image
 
-    square = np.asarray(Image.fromarray(rgb).resize((INPUT_SIZE, INPUT_SIZE), Image.BILINEAR))
+    square = np.asarray(Image.fromarray(rgb).resize((input_size, input_size), Image.BILINEAR))
     rows = [("prediction", _frame_view(pred, pred["obj_verts"], pred, predicted=True))]
     if gt is not None:
         rows.append(("ground truth", _frame_view(gt, gt["obj_verts"], pred, predicted=False)))
