@@ -191,20 +191,9 @@ _MODEL_CONFIGS: dict[str, ModelConfig] = {
     ),
 }
 
-_MODEL_CONFIGS["small"] = ModelConfig(
-    backbone="vit_tiny_patch16_224",
-    backbone_depth=2,
-    backbone_embed_dim=64,
-    backbone_num_heads=2,
-    image_size=128,
-    d_model=32,
-    num_heads=2,
-    num_pose_blocks=1,
-    num_force_blocks=1,
-    num_pose_iterations=3,
-    contact_prior=True,
-    force_prior=True,
-)
+# `tiny`'s backbone and block counts at 128 px, narrower vertex features, 3 IRM iterations.
+_MODEL_CONFIGS["small"] = _MODEL_CONFIGS["tiny"].replace(
+    image_size=128, d_model=32, num_pose_iterations=3, contact_prior=True, force_prior=True)
 
 _LOSS_CONFIGS: dict[str, LossConfig] = {
     "paper": LossConfig(),

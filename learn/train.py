@@ -208,17 +208,15 @@ def parse_overrides(text: str) -> tuple[dict, dict]:
     from egophi.learn.config import LossConfig, ModelConfig
 
     out: tuple[dict, dict] = ({}, {})
+    fields = [{f.name: f for f in dataclasses.fields(cls)} for cls in (ModelConfig, LossConfig)]
     for item in filter(None, (x.strip() for x in text.split(","))):
         name, eq, raw = item.partition("=")
         name = name.strip()
-        for changes, cls in zip(out, (ModelConfig, LossConfig)):
-            field = next((f for f in dataclasses.fields(cls) if f.name == name), None)
-            if field is not None:
-                break
-        if field is None or not eq:
+        which = next((i for i, known in enumerate(fields) if name in known), None)
+        if which is None or not eq:
             raise InputError(f"--overrides: {item!r} is not FIELD=VALUE of a ModelConfig or "
                              "LossConfig field")
-        changes[name] = _typed(raw.strip(), field.default, name)
+        out[which][name] = _typed(raw.strip(), fields[which][name].default, name)
     return out
 
 

@@ -11,7 +11,7 @@
 # (evaluate every STRIDE-th test frame), OOD_STRIDE, DEVICE (cpu; cuda runs the same recipe on
 # a GPU), NICE, ABLATIONS (1: also the loss/prior
 # ablation runs), PHASES (default "synth fit eval"; e.g. PHASES=eval to evaluate finished runs),
-# DATA (default $RUN/data).
+# DATA (default $RUN/data), JOBS (evaluations at once, default 6).
 set -euo pipefail
 OUT="${OUT:-results_cpu_small}"; RUN="${RUN:-/tmp/egophi_cpu_small}"
 SEQS="${SEQS:-8}"; FRAMES="${FRAMES:-32}"; SYNTH_WORKERS="${SYNTH_WORKERS:-2}"
@@ -59,15 +59,16 @@ fi
 if has eval; then
 echo "== evaluate (test every ${STRIDE}th frame, ood every ${OOD_STRIDE}th)"
 stride() { [ "$1" = ood ] && echo "$OOD_STRIDE" || echo "$STRIDE"; }
+slot() { while [ "$(jobs -rp | wc -l)" -ge "${JOBS:-6}" ]; do sleep 2; done; }
 for split in test ood; do  # the baselines, proximity under the ground-truth pose (= oracle), once
-  py egophi.learn.cli evaluate --data "$DATA" --split "$split" --stride "$(stride $split)" \
+  slot; py egophi.learn.cli evaluate --data "$DATA" --split "$split" --stride "$(stride $split)" \
     --device "$DEVICE" --out "$OUT/eval_baselines_$split.json" >"$OUT/eval_baselines_$split.log" 2>&1 &
 done
 for name in "${runs[@]}"; do
   prox=(--no-proximity); case "$name" in irm_*) prox=(--no-oracle);; esac  # proximity: IRM runs
   ckpt="$RUN/$name/best.pt"; [ -f "$ckpt" ] || ckpt="$RUN/$name/checkpoint.pt"
   for split in test ood; do
-    py egophi.learn.cli evaluate --checkpoint "$ckpt" --data "$DATA" --split "$split" \
+    slot; py egophi.learn.cli evaluate --checkpoint "$ckpt" --data "$DATA" --split "$split" \
       --stride "$(stride $split)" --device "$DEVICE" "${prox[@]}" --out "$OUT/eval_${name}_$split.json" \
       >"$OUT/eval_${name}_$split.log" 2>&1 &
   done

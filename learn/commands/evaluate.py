@@ -26,8 +26,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from egophi.learn.metrics import format_table
     from egophi.learn.evaluation import evaluate_split
+    from egophi.learn.metrics import format_table
     from egophi.sim.fileio import save_json
 
     result = evaluate_split(args.data, args.split, args.checkpoint, batch_size=args.batch,
