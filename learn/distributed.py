@@ -373,6 +373,9 @@ class _NullWriter:
     def add_scalar(self, *args, **kwargs) -> None:
         pass
 
+    def flush(self) -> None:
+        pass
+
     def close(self) -> None:
         pass
 
