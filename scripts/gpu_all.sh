@@ -8,6 +8,8 @@
 #   learn  `egophi-learn bench`: paper config in bf16, batch 8 and 32, 1000/4000-vertex objects,
 #          against the per-sample baseline (samples/s, MFU, peak memory, predict latency)
 #          (LABEL_SETS="box_lid waffle_iron_8k" picks which of the two)
+#   balance `egophi-sim bench-balance`: the equilibrium QP (docs/EQUILIBRIUM.md) at batch 4096 and
+#          16384, frames/s and residuals (no cvxpy reference there: it is not on the image)
 #   train  synth a dataset on the machine's cores, fit the paper config for TRAIN_S seconds,
 #          evaluate on test and OOD beside both baselines, plot the loss curves
 #
@@ -23,7 +25,7 @@ REPO="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$REPO"
 OUT="${OUT:-$REPO/gpu_out}"
 WORK="${WORK:-/tmp/gpu_all}"
-PHASES="${PHASES:-label learn train}"
+PHASES="${PHASES:-label learn balance train}"
 DRY="${DRY:-0}"
 mkdir -p "$OUT" "$WORK"
 t_start=$(date +%s)
@@ -41,7 +43,7 @@ if [ "$DRY" = 1 ]; then  # tiny sizes: checks the plumbing on a CPU in a few min
   : "${LEARN_VERTS:=300}" "${LEARN_DEVICE:=cpu}" "${TRAIN_CONFIG:=tiny}" "${TRAIN_SEQS:=2}"
   : "${TRAIN_FRAMES:=4}" "${TRAIN_S:=30}" "${TRAIN_DEVICE:=cpu}" "${TRAIN_BATCH:=2}"
   : "${TRAIN_OBJECTS:=cube box_lid scissors}" "${TRAIN_OOD:=scissors}" "${SYNTH_WORKERS:=2}"
-  : "${TRAIN_IMAGE:=64}" "${HAND_VERTS:=634}" "${OBJECT_8K:=2000}"
+  : "${TRAIN_IMAGE:=64}" "${BALANCE_BATCHES:=64}" "${HAND_VERTS:=634}" "${OBJECT_8K:=2000}"
 fi
 LABEL_FRAMES="${LABEL_FRAMES:-16384}"; LABEL_ERR="${LABEL_ERR:-256}"; LABEL_ERR_8K="${LABEL_ERR_8K:-128}"
 LABEL_BATCHES="${LABEL_BATCHES:-4096 256 1024 8192 16384}"; LABEL_8K_BATCHES="${LABEL_8K_BATCHES:-1024 256 4096}"
@@ -115,6 +117,13 @@ for phase in $PHASES; do
       --batch $LEARN_BATCH --object-verts $LEARN_VERTS --steps 5 --warmup 2 --predict-steps 10 \
       --out "$WORK/learn/bench.json" 2>&1 | tee "$WORK/learn.log" | tail -n 30
     [ -f "$WORK/learn/bench.json" ] && "$PY" -c "import json,sys; from egophi.learn.commands.bench import format_table; print(format_table(json.load(open(sys.argv[1]))))" "$WORK/learn/bench.json" | tee -a "$SUMMARY"
+    ;;
+  balance)
+    mkdir -p "$WORK/balance"
+    for b in ${BALANCE_BATCHES:-4096 16384}; do
+      limited "${T_BALANCE:-60}" "$PY" -m egophi.sim.cli bench-balance --batch "$b" --reference 0 \
+        --json "$WORK/balance/bench_$b.json" 2>&1 | tail -n 12 | tee -a "$SUMMARY"
+    done
     ;;
   train)
     D="$WORK/train"; mkdir -p "$D"
