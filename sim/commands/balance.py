@@ -19,6 +19,7 @@ import logging
 import sys
 from pathlib import Path
 
+from egophi.sim.commands import report_failures
 from egophi.sim.errors import InputError
 
 log = logging.getLogger("egophi.sim.balance")
@@ -193,8 +194,4 @@ def run(args: argparse.Namespace) -> int:
                     raise
                 failed.append(name)
                 print(f"egophi-sim: error: {e}", file=sys.stderr)
-    if failed:
-        print(f"egophi-sim: error: {len(failed)} of {len(todo)} sequence(s) failed: "
-              f"{', '.join(failed)}", file=sys.stderr)
-        return 2
-    return 0
+    return report_failures(failed, len(todo))

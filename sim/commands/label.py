@@ -18,6 +18,7 @@ import logging
 import sys
 from pathlib import Path
 
+from egophi.sim.commands import report_failures
 from egophi.sim.errors import InputError
 
 log = logging.getLogger("egophi.sim.label")
@@ -152,8 +153,4 @@ def run(args: argparse.Namespace) -> int:
         except InputError as e:
             failed.append(f.stem)
             print(f"egophi-sim: error: {e}", file=sys.stderr)
-    if failed:
-        print(f"egophi-sim: error: {len(failed)} of {len(todo)} sequence(s) failed: "
-              f"{', '.join(failed)}", file=sys.stderr)
-        return 2
-    return 0
+    return report_failures(failed, len(todo))
