@@ -32,7 +32,7 @@ IMPORT_TO_DIST = {
     "skimage": "scikit-image",
     "google": "protobuf",
 }
-FIRST_PARTY = {"egophi"}
+FIRST_PARTY = {"egophi", "tests"}  # the package and its own test helpers
 
 
 def _norm(name: str) -> str:
