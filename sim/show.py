@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-FIGSIZE = (15.0, 5.2)  # inches
-DPI = 100  # the PNG is FIGSIZE * DPI pixels: 1500 × 520
+FIGSIZE = (15.0, 5.6)  # inches
+DPI = 100  # the PNG is FIGSIZE * DPI pixels: 1500 × 560
 
 # Base colours of the meshes in the contact view (RGB); contact is drawn in red over them.
 _BASE = {"left": (0.55, 0.70, 0.90), "right": (0.95, 0.75, 0.55), "object": (0.75, 0.75, 0.75)}
@@ -72,14 +72,45 @@ def _draw_meshes(ax, meshes: dict, values: str, cmap, norm) -> None:
     ax.set_axis_off()
 
 
+def _legend(meshes: dict, contact: bool) -> list:
+    """Legend patches: each mesh's base colour and contact red (contact view), or the grey of
+    faces without force (force view; the colour bar explains the rest)."""
+    from matplotlib.patches import Patch
+
+    names = {"left": "left hand", "right": "right hand", "object": "object"}
+    if not contact:
+        return [Patch(color=(0.82, 0.82, 0.82), label="no force")]
+    return ([Patch(color=_BASE.get(n, _BASE["object"]), label=names.get(n, n)) for n in meshes]
+            + [Patch(color=_CONTACT_RGB, label="in contact")])
+
+
 def _magnitude(force) -> np.ndarray:
     f = np.asarray(force, np.float64)
     return np.linalg.norm(f, axis=-1) if f.ndim == 2 else f
 
 
+def _draw_arrows(ax, arrows: dict, meshes: dict) -> None:
+    """Tangential force arrows in a 3D view, the longest a quarter of the scene's extent."""
+    pts = np.concatenate([_to_plot(np.asarray(v, np.float64)) for v, *_ in meshes.values()])
+    extent = float((pts.max(0) - pts.min(0)).max())
+    vecs = [np.asarray(v, np.float64) for _, v in arrows.values()]
+    top = max([np.linalg.norm(v, axis=1).max() for v in vecs if len(v)] + [0.0])
+    if not top > 0:
+        return
+    for origin, vec in arrows.values():
+        if not len(vec):
+            continue
+        o = _to_plot(np.asarray(origin, np.float64))
+        d = _to_plot(np.asarray(vec, np.float64)) * (0.25 * extent / top)
+        ax.quiver(o[:, 0], o[:, 1], o[:, 2], d[:, 0], d[:, 1], d[:, 2], color="#00a0a0",
+                  linewidths=0.8, arrow_length_ratio=0.25)
+    ax.text2D(0.02, 0.02, f"arrows: tangential force (longest {top:.3g} N)", fontsize=8,
+              transform=ax.transAxes)
+
+
 def show_frame(image: np.ndarray, K: np.ndarray, meshes: dict, out_png: str | os.PathLike,
                title: str | None = None, force_max: float | None = None,
-               contact_threshold: float = 0.5) -> Path:
+               contact_threshold: float = 0.5, arrows: dict | None = None) -> Path:
     """Draw one frame: image with contact overlay, 3D contact view, 3D force view.
 
     Args:
@@ -91,6 +122,8 @@ def show_frame(image: np.ndarray, K: np.ndarray, meshes: dict, out_png: str | os
       title: figure title.
       force_max: top of the colour bar in N (default: the largest magnitude shown, ≥ 0.01 N).
       contact_threshold: contact probability above which a vertex is drawn as in contact.
+      arrows: optional name -> (points (N,3) camera frame, vectors (N,3) N), drawn as arrows in
+        the force view (the tangential component of equilibrium forces).
 
     Returns:
       The path written.
@@ -117,7 +150,7 @@ def show_frame(image: np.ndarray, K: np.ndarray, meshes: dict, out_png: str | os
     cmap = matplotlib.colormaps["plasma"]
 
     fig = plt.figure(figsize=FIGSIZE, dpi=DPI)
-    ax_img = fig.add_axes([0.01, 0.05, 0.30, 0.84])
+    ax_img = fig.add_axes([0.01, 0.05, 0.30, 0.78])
     ax_img.imshow(image)
     h, w = image.shape[:2]
     for verts, _, contact, force in meshes.values():
@@ -132,19 +165,26 @@ def show_frame(image: np.ndarray, K: np.ndarray, meshes: dict, out_png: str | os
     ax_img.set_xlim(0, w)
     ax_img.set_ylim(h, 0)
     ax_img.set_axis_off()
-    ax_img.set_title("image + contact vertices", fontsize=10)
+    ax_img.set_title("image + in-contact vertices (colour: force, N)", fontsize=10)
 
-    ax_c = fig.add_axes([0.32, 0.02, 0.30, 0.90], projection="3d")
+    ax_c = fig.add_axes([0.32, 0.07, 0.30, 0.76], projection="3d")
     _draw_meshes(ax_c, meshes, "contact", cmap, norm)
-    ax_c.set_title("contact (red)", fontsize=10)
-    ax_f = fig.add_axes([0.63, 0.02, 0.30, 0.90], projection="3d")
+    ax_c.set_title("contact", fontsize=10)
+    ax_c.legend(handles=_legend(meshes, contact=True), loc="lower center", ncol=4, fontsize=8,
+                frameon=False, bbox_to_anchor=(0.5, -0.06))
+    ax_f = fig.add_axes([0.63, 0.07, 0.30, 0.76], projection="3d")
     _draw_meshes(ax_f, meshes, "force", cmap, norm)
-    ax_f.set_title("force magnitude", fontsize=10)
-    cax = fig.add_axes([0.945, 0.12, 0.012, 0.70])
+    ax_f.set_title("force magnitude per vertex" + (" + tangential force (arrows)" if arrows else ""),
+                   fontsize=10)
+    if arrows:
+        _draw_arrows(ax_f, arrows, meshes)
+    ax_f.legend(handles=_legend(meshes, contact=False), loc="lower center", ncol=4, fontsize=8,
+                frameon=False, bbox_to_anchor=(0.5, -0.06))
+    cax = fig.add_axes([0.945, 0.12, 0.012, 0.66])
     bar = fig.colorbar(cm.ScalarMappable(norm=norm, cmap=cmap), cax=cax)
-    bar.set_label("force (N)")
+    bar.set_label("force magnitude [N] (image overlay and right view)")
     if title:
-        fig.suptitle(title, fontsize=12)
+        fig.suptitle(title, fontsize=11)
     out_png = Path(out_png)
     with atomic_path(out_png, suffix=".png") as tmp:
         fig.savefig(tmp, dpi=DPI, format="png")
@@ -152,8 +192,31 @@ def show_frame(image: np.ndarray, K: np.ndarray, meshes: dict, out_png: str | os
     return out_png
 
 
+def tangential_arrows(labels, seq, frame: int, world2cam: np.ndarray) -> dict:
+    """side -> (in-contact vertices (N,3) camera frame, tangential equilibrium forces (N,3)).
+
+    The normal of a vertex is the direction of its penalty force; empty without `*_force_eq`.
+    """
+    from egophi.sim.camera import transform_points
+
+    out = {}
+    for side in ("left", "right"):
+        eq = labels.extra.get(f"{side}_force_eq")
+        if eq is None or not getattr(seq, f"{side}_valid")[frame]:
+            continue
+        pen = np.asarray(labels.hand(side)[0][frame], np.float64)
+        f = np.asarray(eq[frame], np.float64)
+        mag = np.linalg.norm(pen, axis=1)
+        keep = (mag > 0) & np.any(f != 0, axis=1)
+        n = pen[keep] / mag[keep, None]
+        t = f[keep] - np.sum(f[keep] * n, 1, keepdims=True) * n
+        pts = transform_points(world2cam, getattr(seq, f"{side}_verts")[frame][keep])
+        out[side] = (pts, t @ np.asarray(world2cam)[:3, :3].T)
+    return out
+
+
 def show_dataset_frame(dataset: str | os.PathLike, sequence: str, frame: int,
-                       out_png: str | os.PathLike) -> Path:
+                       out_png: str | os.PathLike, forces: str = "auto") -> Path:
     """Draw one frame of a learning dataset (image, labels, camera from the dataset files).
 
     Args:
@@ -161,6 +224,8 @@ def show_dataset_frame(dataset: str | os.PathLike, sequence: str, frame: int,
       sequence: sequence name.
       frame: frame index.
       out_png: output path.
+      forces: "penalty" (the penalty labels), "equilibrium" (`egophi-sim balance` labels, with
+        their tangential components as arrows) or "auto" (equilibrium when present).
 
     Returns:
       The path written.
@@ -186,6 +251,10 @@ def show_dataset_frame(dataset: str | os.PathLike, sequence: str, frame: int,
         raise InputError(f"frame {frame} out of range (sequence has {seq.num_frames} frames)",
                          layout.sequence(sequence))
     labels = read_labels(layout.labels(sequence))
+    has_eq = "left_force_eq" in labels.extra
+    if forces == "equilibrium" and not has_eq:
+        raise InputError("no equilibrium labels (run egophi-sim balance)", layout.labels(sequence))
+    use_eq = forces == "equilibrium" or (forces == "auto" and has_eq)
     image_path = layout.image(sequence, frame)
     if not image_path.is_file():
         raise InputError("image not found", image_path)
@@ -203,6 +272,8 @@ def show_dataset_frame(dataset: str | os.PathLike, sequence: str, frame: int,
         if not getattr(seq, f"{side}_valid")[frame]:
             continue
         force, contact, _ = labels.hand(side)
+        if use_eq:
+            force = labels.extra[f"{side}_force_eq"]
         verts = transform_points(world2cam, getattr(seq, f"{side}_verts")[frame])
         meshes[side] = (verts, getattr(seq, f"{side}_faces"), contact[frame], force[frame])
     posed = obj.pose(seq.object_arti[frame:frame + 1], seq.object_rot[frame:frame + 1],
@@ -210,5 +281,22 @@ def show_dataset_frame(dataset: str | os.PathLike, sequence: str, frame: int,
     meshes["object"] = (transform_points(world2cam, posed), obj.faces,
                         labels.object_contact[frame], labels.object_force[frame])
     total = float(np.linalg.norm(labels.object_force[frame].sum(0)))
-    title = f"{sequence} frame {frame} — {seq.object}, |Σ object force| = {total:.2f} N"
-    return show_frame(image, K, meshes, out_png, title=title)
+    hand_sum = float(np.linalg.norm(sum(labels.hand(s)[0][frame].sum(0) for s in ("left", "right"))))
+    counts = ", ".join(f"{n} {int(c[frame].sum())}" for n, c in
+                       (("left", labels.left_contact), ("right", labels.right_contact),
+                        ("object", labels.object_contact)))
+    meta = labels.meta or {}
+    law = (f"backend {meta.get('backend', '?')}, k {meta.get('k', float('nan')):g} N/m, "
+           f"δ {1000 * meta.get('delta', float('nan')):g} mm, τ {1000 * meta.get('tau', float('nan')):g} mm")
+    title = (f"{sequence}, frame {frame}: ground-truth labels ({law})\n"
+             f"object {seq.object}; in-contact vertices: {counts}; |Σ hand force| {hand_sum:.1f} N, "
+             f"|Σ object force| {total:.1f} N (Newton's third law)")
+    arrows = None
+    if use_eq:
+        status = int(labels.extra["eq_status"][frame])
+        required = float(np.linalg.norm(labels.extra["eq_wrench"][frame][:3]))
+        title = (f"{sequence}, frame {frame}: equilibrium labels (egophi-sim balance)\n"
+                 f"object {seq.object}; required |F| = {required:.2f} N, "
+                 f"{'balanced' if status == 0 else f'NOT balanced (status {status})'}; {law}")
+        arrows = tangential_arrows(labels, seq, frame, world2cam)
+    return show_frame(image, K, meshes, out_png, title=title, arrows=arrows)

@@ -1,10 +1,14 @@
 """Per-vertex contact masks and forces for sequences (MJX / C MuJoCo / exact reference).
 
-Writes OUT/labels/<sequence>.npz for each sequence (DESIGN.md "Label file"; sparse on disk,
+Writes OUT/labels/<sequence>.npz for each sequence (docs/DESIGN.md "Label file"; sparse on disk,
 `egophi.sim.labels.read_labels` returns dense arrays). Resumable: sequences whose label file
 exists are skipped unless --overwrite; files are written to a temporary name and renamed, so an
 interrupted run never leaves a partial label file. With a directory of sequences, a bad sequence
 is reported on one line and the others still run; the exit status is 2 if any failed.
+
+A scene culled for other sequences (build-scene --sequence) is checked against each sequence
+first; one it does not cover is re-culled for it (cached under SCENE/recull/, one line says so)
+or, with --no-recull, refused.
 """
 
 from __future__ import annotations
@@ -14,9 +18,15 @@ import logging
 import sys
 from pathlib import Path
 
+from egophi.sim.commands import report_failures
 from egophi.sim.errors import InputError
 
 log = logging.getLogger("egophi.sim.label")
+
+EPILOG = ("The label law (f = k max(0, delta - s) n, contact iff s < tau, object reactions), the "
+          "label file and the culled-scene check are described in docs/DESIGN.md (\"Label "
+          "definition\", \"Label file\", \"MuJoCo realization\") in the repository; README.md "
+          "links it.")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -47,6 +57,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="concurrent Ray tasks (CPUs of a local cluster; default: CPU count)")
     p.add_argument("--ray-gpus", type=float, default=0.0, metavar="G",
                    help="GPUs reserved per Ray task (1 on a GPU cluster)")
+    p.add_argument("--no-recull", action="store_true",
+                   help="refuse (exit 2) a sequence that a culled scene does not cover, instead "
+                        "of re-culling the scene for it (cached under SCENE/recull/)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bars")
 
 
@@ -79,10 +92,12 @@ def label_one(seq_path: Path, out_path: Path, scene, args) -> None:
             from egophi.sim.shard import label_sequence_sharded
 
             labels = label_sequence_sharded(seq, scene, devices=args.shard, batch=args.batch,
-                                            progress=not args.no_progress)
+                                            progress=not args.no_progress,
+                                            recull=not args.no_recull)
         else:
             labels = compute_labels(seq, scene, backend=args.backend, batch=args.batch,
-                                    device=args.device, progress=not args.no_progress)
+                                    device=args.device, progress=not args.no_progress,
+                                    recull=not args.no_recull)
     except InputError as e:
         if e.path is None:
             raise InputError(str(e), seq_path) from None
@@ -96,6 +111,10 @@ def run(args: argparse.Namespace) -> int:
     if args.shard != "none" and args.backend != "mjx":
         raise InputError(f"--shard needs --backend mjx (got {args.backend})")
     files = sequence_files(args.sequence)
+    if args.backend == "mjx":
+        from egophi.sim.quiet import import_mjx
+
+        import_mjx()  # its "Failed to import warp" prints go to the debug log
     out_dir = Path(args.out) / "labels"
     todo = [f for f in files if args.overwrite or not (out_dir / f"{f.stem}.npz").is_file()]
     if len(todo) < len(files):
@@ -134,8 +153,4 @@ def run(args: argparse.Namespace) -> int:
         except InputError as e:
             failed.append(f.stem)
             print(f"egophi-sim: error: {e}", file=sys.stderr)
-    if failed:
-        print(f"egophi-sim: error: {len(failed)} of {len(todo)} sequence(s) failed: "
-              f"{', '.join(failed)}", file=sys.stderr)
-        return 2
-    return 0
+    return report_failures(failed, len(todo))
