@@ -263,28 +263,45 @@ def _feature_pseudonormal(xp, bary, tri, pseudo: PseudoNormals, faces):
 
 
 def _snap_bary(xp, bary, a, b, c):
-    """Barycentrics with weights zeroed where the point lies within FEATURE_EPS of that edge.
+    """Barycentrics of the point moved onto its nearest edge, then corner, when that is close.
 
-    bary_i * h_i is the distance from the point to the edge opposite corner i (h_i: the
-    triangle's height over that edge), so an on-surface point within rounding of an edge or a
-    corner gets that feature whichever of its triangles found it.
+    The point `p = bary . (a, b, c)` is projected orthogonally onto the edge it is nearest
+    (`bary_i h_i` is its distance to the edge opposite corner i, `h_i` the triangle's height
+    over that edge), clipped to the segment; the projection is taken only if it moves `p` by at
+    most FEATURE_EPS, and then moved on to the nearer end of the edge if that end is within
+    FEATURE_EPS. So `p` moves by at most 2 FEATURE_EPS, on slivers thinner than FEATURE_EPS
+    too, and an on-surface point within rounding of an edge or a corner gets that feature
+    (zero weights) whichever of its triangles found it. The result sums to 1.
     """
+    corners = xp.stack([a, b, c], -2)  # (..., 3, 3)
+    p = xp.sum(bary[..., None] * corners, -2)
     n2 = tg.safe_norm(xp, xp.cross(b - a, c - a))  # twice the area
     edges = xp.stack([tg.safe_norm(xp, c - b), tg.safe_norm(xp, a - c), tg.safe_norm(xp, b - a)],
                      -1)
-    h = n2[..., None] * tg.safe_div(xp, 1.0, edges)
-    return xp.where(bary * h <= FEATURE_EPS, 0.0, bary)
+    e = bary * (n2[..., None] * tg.safe_div(xp, 1.0, edges))  # distance to each edge
+    i = xp.argmin(e, axis=-1)
+    eye = xp.eye(3, dtype=bary.dtype)
+    pick = lambda k: xp.sum(eye[k][..., None] * corners, -2)  # noqa: E731
+    j, k = (i + 1) % 3, (i + 2) % 3
+    pj, pk = pick(j), pick(k)
+    ek = pk - pj
+    length2 = tg._dot(xp, ek, ek)
+    t = xp.clip(tg._dot(xp, p - pj, ek) * tg.safe_div(xp, 1.0, length2), 0.0, 1.0)
+    q = pj + t[..., None] * ek
+    on_edge = tg.safe_norm(xp, p - q) <= FEATURE_EPS
+    length = xp.sqrt(length2)
+    near_j = t * length <= FEATURE_EPS
+    near_k = (1.0 - t) * length <= FEATURE_EPS
+    t = xp.where(near_j & (~near_k | (t <= 0.5)), 0.0, xp.where(near_k, 1.0, t))
+    snapped = eye[j] * (1.0 - t)[..., None] + eye[k] * t[..., None]
+    return xp.where(on_edge[..., None], snapped, bary)
 
 
 def reaction_bary(xp, bary, a, b, c):
-    """Barycentrics of the point where a reaction acts: weights of corners whose opposite edge
-    lies within FEATURE_EPS of the point are zeroed, the rest renormalized (at least the
-    largest corner stays). The point moves by at most FEATURE_EPS, and which object vertices
-    share a reaction no longer depends on which of two triangles rounding picked on an edge."""
-    snap = _snap_bary(xp, bary, a, b, c)
-    top = bary == xp.max(bary, axis=-1, keepdims=True)
-    snap = xp.where(xp.any(snap > 0, axis=-1, keepdims=True), snap, xp.where(top, bary, 0.0))
-    return snap * tg.safe_div(xp, 1.0, xp.sum(snap, axis=-1))[..., None]
+    """Barycentrics of the point where a reaction acts (`_snap_bary`): the point moves by at
+    most 2 FEATURE_EPS, and which object vertices share a reaction no longer depends on which
+    of two triangles rounding picked on an edge or a corner."""
+    return _snap_bary(xp, bary, a, b, c)
 
 
 def outward_normal(xp, u, r, sign, bary, tri, corners, pseudo: PseudoNormals, faces):

@@ -114,7 +114,7 @@ def winding_numbers(points, tri, chunk: int = 64):
         om = _solid_angles(jnp, points[:, None], tc[None, :, 0], tc[None, :, 1], tc[None, :, 2])
         return acc + jnp.sum(om, 1), None
 
-    acc, _ = jax.lax.scan(body, jnp.zeros(points.shape[:1], points.dtype), t)
+    acc, _ = jax.lax.scan(body, jnp.zeros_like(points[:, 0]), t)  # varies like points
     return acc / (4 * jnp.pi)
 
 
@@ -146,7 +146,7 @@ def _part_nearest(sa, ex: ExactArrays, pstop, row_ok, Ra, brute_rows: int):
     dists = [r[0] for r in found]
     faces = [r[1] for r in found]
     tied = [r[4] for r in found]
-    deep = [r[5] for r in found]  # leaf entirely inside the part: exact at any depth
+    deep = [r[5] for r in found]  # leaf entirely inside the part (deeper than r_cap: uncertain)
     brute = jnp.zeros((M,), bool)
     if brute_rows:
         idx = jnp.nonzero(unc, size=brute_rows, fill_value=M)[0]

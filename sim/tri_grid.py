@@ -13,7 +13,7 @@ and `tri_grid_jax.query_part` (JAX) answer nearest-triangle queries from it.
 Guarantee (leaf cell `B`, centre `c`, half-diagonal `h`, `d(x)` = distance from `x` to the
 part, `lb(x, g)` = distance from `x` to the bounding cylinder/sphere of group `g`, a lower
 bound of the distance to any of its triangles; `e` = `SLACK` for float32 rounding of which
-cell a point falls in). The leaf lists exactly the groups with
+cell a point falls in). Every leaf lists exactly the groups with
 
     lb(c, g) <= (h + e) + min(r_cap, d(c) + h + e).
 
@@ -22,18 +22,28 @@ a group holding a triangle at distance `d(p)` from `p` has `lb(c, g) <= d(p) + h
 d(c) + 2(h + e)`; if moreover `d(p) <= r_cap`, also `lb(c, g) <= r_cap + h + e`. Hence:
 
   (1) every `p` within `r_cap` of the part finds, in its leaf's list, a group holding a
-      triangle closest to it; a leaf with an empty list holds no such point (the zone test);
-  (2) with `L = 1` the query tests every listed triangle exactly, so its minimum is the exact
-      distance; with groups it tests the `k_eval` groups of smallest `lb(p, .)` and certifies
-      the result: the minimum over the evaluated triangles is the exact minimum over the part
-      when it does not exceed the lower bound of the first group not evaluated. Otherwise the
-      point is reported (`uncertain`) and the caller recomputes it by brute force;
-  (3) a leaf entirely inside the part (flag `INSIDE`; its centre is farther than `h` from the
-      part and inside it) lists every group with `lb(c, g) <= d(c) + 2(h + e)`, without the
-      zone cap, so its points get their exact distance however deep they are; leaves whose
-      list still exceeds `max_list` where splitting stops paying (near focal points and
-      medial axes, where many triangles lie at one distance) or at `max_depth` are flagged
-      `OVERFLOW` (their points always fall back to brute force). Lists are never truncated.
+      triangle closest to it. So the minimum `m` over the listed triangles is exact whenever
+      `m <= r_cap` (if `d(p) > r_cap`, every listed triangle is farther than `r_cap` too);
+  (2) with `L = 1` the query tests every listed triangle; with groups it tests the `k_eval`
+      groups of smallest `lb(p, .)` and certifies the result: the minimum over the evaluated
+      triangles is the minimum over the list when it does not exceed the lower bound of the
+      first group not evaluated. Otherwise the point is reported (`uncertain`);
+  (3) when `m > r_cap`, `p` is farther than `r_cap` from the part, and either its leaf is
+      flagged `INSIDE` (the centre is inside and farther than `h + e` from the part, so the
+      whole leaf is inside: `p` penetrates deeper than `r_cap`; reported `uncertain`, the
+      caller computes its exact depth by brute force), or `p` is outside: a leaf the surface
+      passes through (`d(c) <= h + e`) is split until `2 (h + e) <= r_cap`, which puts all its
+      points within `r_cap` of the part, and a leaf whose centre is outside and farther than
+      `h + e` lies wholly outside. Leaves that are active (non-empty list, or `INSIDE`) hold
+      every point within `r_cap` or inside: the zone test, whatever a broad phase says;
+  (4) leaves whose list still exceeds `max_list` where splitting stops paying (near focal
+      points and medial axes, where many triangles lie at one distance), or that are still
+      too big at `max_depth`, are flagged `OVERFLOW`: their points are always `uncertain`.
+      Lists are never truncated.
+
+The sign rule decides `INSIDE` (ray crossings on closed parts; for the winding rule a centre
+with `w > 0.1`, a conservative side). Uncertain points are never dropped: the device path
+brute-forces a few per frame and hands the rest to the exact float64 reference.
 
 A point outside the grid box is farther than `r_cap` from the part and, the box holding the
 part, not inside it. Distances within a part are rigid, so articulated objects transform query
@@ -57,7 +67,7 @@ log = logging.getLogger(__name__)
 
 ACTIVE, INSIDE, OVERFLOW = 1, 2, 4  # leaf flags (bits)
 SLACK = 2e-5  # m: float32 rounding of the cell a point falls in (~100 ulp at 1 m)
-REVISION = 2  # bump when the build rule changes (disk cache key)
+REVISION = 3  # bump when the build rule changes (disk cache key)
 GROUP_SIZES = (1, 2, 4, 8, 16, 32)
 PROGRESS = 0.8  # a child list longer than this fraction of its parent's stops the splitting
 MIN_FAR_HALF = 1.5e-3  # m: smallest half-diagonal of far leaves before groups grow (memory)
@@ -239,23 +249,37 @@ def _inside(ctx, points):
 def _level(ctx, centres, h, pt, gi, inside, tested, max_list):
     """Lists of one level's cells from candidate (cell, group) pairs.
 
-    A cell entirely inside the part (`inside`, or found so here for cells not `tested` whose
-    centre is farther than h from the part) lists every group within `d(c) + 2h` (no zone cap:
-    points inside are labelled at any depth); others the capped rule. The pairs must include
-    every group within the cell's bound (top level: a ball query; below: the parent's list, a
-    superset). Returns (counts (n,), lists (n, max_list) sorted by distance, inside (n,),
-    pairs (pt, gi) of the kept groups).
+    Every cell lists the groups within its capped bound (module docstring); a cell entirely
+    inside the part (`inside`, or found so here for cells not `tested` whose centre is farther
+    than h from the part) is flagged. The pairs must include every group within the cell's
+    bound (top level: a ball query; below: the parent's list, a superset). Returns (counts (n,),
+    lists (n, max_list) sorted by distance, inside (n,), straddle (n,): the centre is within
+    h of the part, pairs (pt, gi) of the kept groups).
     """
     verts, faces, groups = ctx[:3]
-    r_cap = ctx[6]
+    r_cap, bounds = ctx[6], ctx[7]
     n = len(centres)
+    # exact distances only where the cheap group bound allows: per cell, the group of least
+    # lower bound gives D0 >= d(c), hence a bound >= the cell's; a pair whose lower bound
+    # exceeds that is out of the list, and d(c) is exact wherever it matters (<= the bound)
+    lb = lower_bound(np, centres[pt], *(b[gi] for b in bounds))
+    first = np.full(n, -1)
+    order = np.lexsort((lb, pt))
+    starts = np.flatnonzero(np.r_[True, pt[order][1:] != pt[order][:-1]]) if len(pt) else []
+    first[pt[order][starts]] = order[starts]
+    has = first >= 0
+    d0 = np.full(n, np.inf)
+    d0[has] = _group_distances(verts, faces, groups, centres, pt[first[has]], gi[first[has]])
+    upper = (h + SLACK) + np.minimum(r_cap, d0 + h + SLACK)
+    near = lb <= upper[pt]
+    pt, gi = pt[near], gi[near]
     dist = _group_distances(verts, faces, groups, centres, pt, gi)
     d = np.full(n, np.inf)
     np.minimum.at(d, pt, dist)  # exact d(c) wherever it is within the cell's bound
     inside = inside.copy()
     test = np.flatnonzero(~tested & ~inside & (d > h + SLACK))  # the whole cell on one side
     inside[test] = _inside(ctx, centres[test])
-    bound = (h + SLACK) + np.where(inside, d + h + SLACK, np.minimum(r_cap, d + h + SLACK))
+    bound = (h + SLACK) + np.minimum(r_cap, d + h + SLACK)
     keep = dist <= bound[pt]
     pt, gi, dist = pt[keep], gi[keep], dist[keep]
     order = np.lexsort((dist, pt))
@@ -265,7 +289,7 @@ def _level(ctx, centres, h, pt, gi, inside, tested, max_list):
     lists = np.full((n, max_list), -1, np.int32)
     fits = counts[pt] <= max_list
     lists[pt[fits], rank[fits]] = gi[fits]
-    return counts, lists, inside, (pt, gi)
+    return counts, lists, inside, d <= h + SLACK, (pt, gi)
 
 
 def _top_pairs(ctx, search, tree, rmax, cs, h):
@@ -277,15 +301,18 @@ def _top_pairs(ctx, search, tree, rmax, cs, h):
     inside = np.zeros(len(cs), bool)
     side = np.flatnonzero(d > h + SLACK)
     inside[side] = _inside(ctx, cs[side])
-    deep = np.flatnonzero(inside & ~np.isfinite(d))
-    if len(deep):  # inside, farther than the cap: exact distance (bounded search)
-        d[deep] = search.nearest(cs[deep], upper[deep])[0]
-    d = np.where(np.isfinite(d), d, cap)  # outside beyond the cap: the cap bounds the lists
-    bound = (h + SLACK) + np.where(inside, d + h + SLACK, np.minimum(r_cap, d + h + SLACK))
-    res = tree.query_ball_point(cs, bound + rmax + 1e-12)
-    lens = np.fromiter(map(len, res), np.int64, len(res))
-    gi = np.fromiter(itertools.chain.from_iterable(res), np.int64, int(lens.sum()))
-    return inside, np.repeat(np.arange(len(cs)), lens), gi
+    d = np.where(np.isfinite(d), d, cap)  # beyond the cap: the cap bounds the lists
+    bound = (h + SLACK) + np.minimum(r_cap, d + h + SLACK)
+    pts, gis = [], []
+    for ids, ctree, crad in tree:  # one ball query per class of group radii
+        res = ctree.query_ball_point(cs, bound + crad + 1e-12)
+        lens = np.fromiter(map(len, res), np.int64, len(res))
+        local = np.fromiter(itertools.chain.from_iterable(res), np.int64, int(lens.sum()))
+        pts.append(np.repeat(np.arange(len(cs)), lens))
+        gis.append(ids[local])
+    pt, gi = np.concatenate(pts), np.concatenate(gis)
+    order = np.argsort(pt, kind="stable")
+    return inside, pt[order], gi[order]
 
 
 def build_part_grid(verts: np.ndarray, faces: np.ndarray, face_ids: np.ndarray, r_cap: float,
@@ -341,10 +368,17 @@ def build_part_grid(verts: np.ndarray, faces: np.ndarray, face_ids: np.ndarray, 
         good_faces = faces[ids]
         topo = tg.mesh_topology(good_faces, len(verts))
         balanced = tg.ambiguous_features(good_faces, topo, np.ones(len(ids), bool))[2]
-        ctx = (verts, faces, groups, good_faces, rule, balanced, r_cap)
+        ctx = (verts, faces, groups, good_faces, rule, balanced, r_cap,
+               (centre, axis, half, radius, sphere))
         search = tg.MeshSearch(verts, good_faces, np.ones(len(ids), bool), topo)
-        tree = cKDTree(centre)
-        rmax = float(sphere.max())
+        # groups by radius class (factors of 2): a long sliver's radius must not widen the
+        # ball query of every small group
+        cls = np.floor(np.log2(np.maximum(sphere, 1e-9))).astype(np.int64)
+        tree = []
+        for k in np.unique(cls):
+            ids = np.flatnonzero(cls == k)
+            tree.append((ids, cKDTree(centre[ids]), float(sphere[ids].max())))
+        rmax = 0.0
         h = 0.5 * np.sqrt(3.0) * cell
         for s in range(0, ncell, chunk):
             sl = np.arange(s, min(ncell, s + chunk))
@@ -355,15 +389,20 @@ def build_part_grid(verts: np.ndarray, faces: np.ndarray, face_ids: np.ndarray, 
             while pending:  # depth-first over levels, one chunk of top cells at a time
                 cs, sl, pt, gi, inside, tested, edge, level, parent_n = pending.pop()
                 h = 0.5 * np.sqrt(3.0) * edge
-                counts, lists, inside, (pt, gi) = _level(ctx, cs, h, pt, gi, inside, tested,
-                                                         max_list)
+                counts, lists, inside, straddle, (pt, gi) = _level(ctx, cs, h, pt, gi, inside,
+                                                                   tested, max_list)
                 # split while it pays: near a focal point or a medial axis (many triangles at
                 # nearly one distance) halving the cell does not shorten the list
                 progress = counts <= PROGRESS * parent_n
-                split = (counts > max_list) & (level < max_depth) & progress
-                over = (counts > max_list) & ~split
+                long = (counts > max_list) & progress
+                # a cell the surface passes through must be small against the zone (the query's
+                # "farther than r_cap means outside or deep" rests on 2 (h + e) <= r_cap)
+                big = straddle & (2 * (h + SLACK) > r_cap)
+                split = (long | big) & (level < max_depth)
+                over = ((counts > max_list) | big) & ~split
                 leaf = ~split
-                flag = ((counts > 0) | over) * ACTIVE + inside * INSIDE + over * OVERFLOW
+                flag = (((counts > 0) | over | inside) * ACTIVE + inside * INSIDE
+                        + over * OVERFLOW)
                 lists[over] = -1
                 leaf_lists.append(lists[leaf])
                 leaf_flags.append(flag[leaf].astype(np.uint8))
@@ -475,8 +514,8 @@ class NearestResult:
     Attributes:
       dist: (N,) distance (inf: no listed group).
       face: (N,) global face id (-1: none).
-      uncertain: (N,) the certificate failed, or the leaf is OVERFLOW: recompute by brute
-        force.
+      uncertain: (N,) the certificate failed, the leaf is OVERFLOW, or the point is inside
+        deeper than r_cap: recompute by brute force.
       active: (N,) the leaf is active (the point may be within r_cap, or inside).
       inside: (N,) the leaf lies entirely inside the part.
     """
@@ -520,7 +559,8 @@ def query(grid: PartGrid, verts: np.ndarray, faces: np.ndarray, points: np.ndarr
     j = np.argmin(d2, 1) if d2.shape[1] else np.zeros(n, np.int64)
     best = np.sqrt(d2[np.arange(n), j]) if d2.shape[1] else np.full(n, np.inf)
     face = np.where(np.isfinite(best), tris[np.arange(n), j] if d2.shape[1] else -1, -1)
-    uncertain = (best > lb_next + tol) | ((flags & OVERFLOW) > 0)
+    uncertain = ((best > lb_next + tol) | ((flags & OVERFLOW) > 0)
+                 | (((flags & INSIDE) > 0) & (best > grid.r_cap)))  # deeper than r_cap
     return NearestResult(dist=best, face=face, uncertain=uncertain,
                          active=(flags & ACTIVE) > 0, inside=(flags & INSIDE) > 0)
 

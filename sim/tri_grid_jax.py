@@ -116,9 +116,12 @@ def _scan_min(points, tri, cand, solid_angles: bool = False):
             face = jnp.where(better, fj, face)
         return (best, face, second, face2, omega), None
 
-    inf = jnp.full((M,), jnp.inf, points.dtype)
-    none = jnp.full((M,), -1, jnp.int32)
-    out, _ = jax.lax.scan(body, (inf, none, inf, none, jnp.zeros((M,), points.dtype)), cand)
+    # initial carry derived from the inputs, not constants: under shard_map a scan's carry
+    # must vary over the mesh axis like its body's outputs do
+    zero = jnp.zeros_like(points[:, 0])
+    inf = zero + jnp.inf
+    none = jnp.zeros_like(points[:, 0], dtype=jnp.int32) - 1
+    out, _ = jax.lax.scan(body, (inf, none, inf, none, zero), cand)
     return out if solid_angles else out[:4]
 
 
@@ -138,7 +141,7 @@ def query_part(ga: GridArrays, tri, points):
     Returns:
       (dist (M,) distance to the part's nearest listed triangle (inf: none), face (M,) its
       global id (-1: none), uncertain (M,) recompute by brute force (certificate failed,
-      OVERFLOW leaf), active (M,) leaf flag, tie (M,) an equally close second triangle's id,
+      OVERFLOW leaf, inside deeper than r_cap), active (M,) leaf flag, tie (M,) an equally close second triangle's id,
       -1 if none, inside (M,) the leaf lies entirely inside the part).
     """
     row = rows_of(ga, points)
@@ -158,7 +161,8 @@ def query_part(ga: GridArrays, tri, points):
     best2, face, second2, face2 = _scan_min(points, tri, cand)
     dist = jnp.sqrt(best2)
     # float32 rounding of the bound against the exact distance: 1 um of tolerance
-    uncertain = (dist > lb_next + 1e-6) | ((flags & OVERFLOW) > 0)
+    uncertain = ((dist > lb_next + 1e-6) | ((flags & OVERFLOW) > 0)
+                 | (((flags & INSIDE) > 0) & (dist > ga.r_cap)))  # inside, deeper than r_cap
     return (dist, face, uncertain, (flags & ACTIVE) > 0, jnp.where(ties(best2, second2), face2, -1),
             (flags & INSIDE) > 0)
 

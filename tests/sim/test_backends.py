@@ -558,16 +558,21 @@ def test_pipelined_batches_and_remembered_zone(tmp_path_factory):
     np.testing.assert_array_equal(out2["object_contact"], out["object_contact"])
 
 
-def test_remembered_max_zone_rule():
+def test_remembered_zone_rule():
     from egophi.sim import backend_mjx as bm
 
     class FakeArrays:  # only what the rule reads
-        def __init__(self, n):
+        def __init__(self, n, v):
             self.num_slots = n
+            self.object_verts = np.zeros((v, 3))
 
-    small, big = FakeArrays(bm.SMALL_ZONE), FakeArrays(1556)
-    assert bm.remembered_max_zone(small) == bm.SMALL_ZONE
-    assert bm.remembered_max_zone(big) == 512
-    bm._remember_max_zone(big, 1024)
-    assert bm.remembered_max_zone(big) == 1024
-    assert bm.remembered_max_zone(FakeArrays(1556)) == 512  # per scene arrays object
+    small = FakeArrays(bm.SMALL_ZONE, bm.SMALL_OBJECT)
+    big = FakeArrays(1556, 5000)
+    assert bm.remembered_zone(small) == (bm.SMALL_ZONE, bm.SMALL_OBJECT)
+    assert bm.remembered_zone(big) == (512, 2048)
+    bm.remember_zone(big, (1024, 4096))
+    assert bm.remembered_zone(big) == (1024, 4096)
+    assert bm.remembered_zone(FakeArrays(1556, 5000)) == (512, 2048)  # per scene arrays object
+    res = {"num_zone": np.array([3, 700, 5]), "num_obj": np.array([1, 9, 3000])}
+    assert bm.grown_zone(big, (512, 2048), res, 3) == (1024, 4096)
+    assert bm.grown_zone(big, (512, 2048), res, 1) == (512, 2048)
