@@ -21,6 +21,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "balance": ("balance", "equilibrium labels: normal + tangential forces that balance the "
                            "object's motion (Newton–Euler, friction cones)"),
     "bench": ("bench", "speed against error of every labelling backend and setting"),
+    "bench-zoo": ("bench_zoo", "exact candidates against the approximate knn mode on the "
+                               "generated mesh zoo"),
     "bench-balance": ("bench_balance", "equilibrium solver: frames/s, residuals, error against "
                                        "the float64 reference"),
     "synth": ("synth", "procedural grasp sequences with rendered egocentric images"),

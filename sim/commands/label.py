@@ -38,8 +38,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, metavar="DIR",
                    help="output root; labels go to DIR/labels/<sequence>.npz")
     p.add_argument("--backend", default="mjx", choices=("mjx", "mujoco", "reference"),
-                   help="mjx: jitted MJX broad phase + exact refinement; mujoco: C MuJoCo, one "
-                        "CPU thread; reference: exact float64 distance to the full mesh")
+                   help="mjx: jitted JAX labeller, float32, GPU or CPU; mujoco: the same labels "
+                        "in float64 on one CPU thread (C MuJoCo); reference: brute-force exact "
+                        "float64 distance to the full mesh")
+    p.add_argument("--candidates", default="grid", choices=("grid", "knn"),
+                   help="mjx/mujoco: grid = exact candidate search (every triangle that can be "
+                        "closest is tested; the grid decides the zone, nothing is missed); knn = "
+                        "APPROXIMATE fast mode (collision broad phase + the one-rings of the 8 "
+                        "nearest object vertices; misses on CAD-like meshes and thin parts, "
+                        "measured in BENCHMARKS.md)")
     p.add_argument("--batch", type=int, default=None, metavar="N",
                    help="frames per jitted call (mjx); default: chosen from free device memory")
     p.add_argument("--device", default="auto", choices=("cpu", "gpu", "auto"),
@@ -97,7 +104,7 @@ def label_one(seq_path: Path, out_path: Path, scene, args) -> None:
         else:
             labels = compute_labels(seq, scene, backend=args.backend, batch=args.batch,
                                     device=args.device, progress=not args.no_progress,
-                                    recull=not args.no_recull)
+                                    recull=not args.no_recull, candidates=args.candidates)
     except InputError as e:
         if e.path is None:
             raise InputError(str(e), seq_path) from None
@@ -110,6 +117,8 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--batch: expected a positive integer, got {args.batch}")
     if args.shard != "none" and args.backend != "mjx":
         raise InputError(f"--shard needs --backend mjx (got {args.backend})")
+    if args.candidates != "grid" and (args.shard != "none" or args.ray is not None):
+        raise InputError("--candidates knn is not available with --shard or --ray")
     files = sequence_files(args.sequence)
     if args.backend == "mjx":
         from egophi.sim.quiet import import_mjx
