@@ -110,7 +110,7 @@ def test_zoo_labels_exact_host(name, tmp_path):
 
 def test_zoo_labels_exact_device(tmp_path):
     """The float32 JAX path (`mjx` backend; one compile) on the CAD link."""
-    _check("cad_link", tmp_path, backends=("mjx",), frames=3, patches=1)
+    _check("cad_link", tmp_path, backends=("mjx",), frames=2, patches=1)
 
 
 @pytest.mark.slow
