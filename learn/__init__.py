@@ -39,10 +39,10 @@ _EXPORTS: dict[str, str] = {
     "rescale_intrinsics": "data",
     "mesh_edges": "data",
     # training, prediction, evaluation
-    "TrainConfig": "train",
+    "TrainConfig": "run_config",
     "fit": "train",
-    "load_checkpoint": "train",
-    "model_from_checkpoint": "train",
+    "load_checkpoint": "checkpoint",
+    "model_from_checkpoint": "checkpoint",
     "predict_split": "predict",
     "evaluate_split": "evaluation",
     "run_model": "predict",
@@ -58,7 +58,7 @@ _EXPORTS: dict[str, str] = {
     # distributed
     "DistInfo": "distributed",
     "ddp_setup": "distributed",
-    "fit_ddp": "distributed",
+    "fit_ddp": "train",
 }
 
 __all__ = sorted(_EXPORTS)

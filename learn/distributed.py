@@ -12,7 +12,7 @@ Launch one process per device with torchrun, which sets `RANK`, `WORLD_SIZE`, `L
 `torch.utils.data.DistributedSampler`, but over whole batches, which keeps one object a batch).
 Every rank computes the same batch order from (seed, epoch), so no order is communicated.
 
-`fit_ddp(config)` runs `learn.train.fit(config, dist=ddp_setup())`, the one training loop, over
+`learn.train.fit_ddp(config)` runs `learn.train.fit(config, dist=ddp_setup())`, the one training loop, over
 several processes: `--batch` is the batch of ONE rank (global batch = batch x world), only rank 0
 writes config.json, checkpoints and TensorBoard logs, the logged loss is the mean over ranks,
 validation is split over ranks and reduced, and a checkpoint holds every rank's RNG state so
@@ -37,8 +37,6 @@ from egophi.sim.errors import InputError
 
 if TYPE_CHECKING:  # torch is imported inside the functions: the CLI must stay cheap to import
     import torch
-
-    from egophi.learn.train import FitResult, TrainConfig
 
 TORCHRUN_VARS = ("RANK", "WORLD_SIZE", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT")
 
@@ -359,11 +357,11 @@ def barrier(info: DistInfo) -> None:
 
 def save_on_main(path: str | os.PathLike, state: dict, info: DistInfo) -> bool:
     """Write a checkpoint atomically from rank 0 only; returns whether this rank wrote it."""
-    from egophi.learn import train as _train
+    from egophi.learn.checkpoint import save_checkpoint
 
     if not info.is_main:
         return False
-    _train.save_checkpoint(Path(path), state)
+    save_checkpoint(Path(path), state)
     return True
 
 
@@ -387,37 +385,3 @@ def main_writer(log_dir: str | os.PathLike, info: DistInfo, purge_step: int | No
     from torch.utils.tensorboard import SummaryWriter
 
     return SummaryWriter(str(log_dir), purge_step=purge_step)
-
-
-# ---------------------------------------------------------------------------------------------
-# Training
-# ---------------------------------------------------------------------------------------------
-
-def fit_ddp(config: TrainConfig, info: DistInfo | None = None) -> FitResult:
-    """`learn.train.fit` over the processes of a torchrun job (see the module docstring).
-
-    A thin wrapper: the one training loop is `learn.train.fit(config, dist=info)`, so a DDP
-    checkpoint is an ordinary one (`predict`, `evaluate` and a single-process `--resume` read
-    it). For one process this is `fit` on the device `ddp_setup` picked.
-
-    Args:
-      config: the root configuration; `batch` is the batch of one rank.
-      info: from `ddp_setup`; None starts the group from the environment (with
-        `config.device`) and destroys it at the end.
-
-    Returns:
-      `FitResult` (identical on every rank; `losses` are means over ranks).
-
-    Raises:
-      InputError: as `fit`, on every rank alike.
-    """
-    from egophi.learn.train import fit
-
-    own_group = info is None
-    if info is None:
-        info = ddp_setup(device=config.device)
-    try:
-        return fit(config, dist=info)
-    finally:
-        if own_group:
-            ddp_teardown()

@@ -64,7 +64,8 @@ def evaluate_split(data: str | os.PathLike, split: str, checkpoint: str | os.Pat
     from egophi.learn.data import INPUT_SIZE, EgoPHIDataset, compute_stats, make_loader
     from egophi.learn.metrics import MetricAccumulator
     from egophi.learn.predict import _model_batch
-    from egophi.learn.train import load_checkpoint, model_from_checkpoint, resolve_device
+    from egophi.learn.checkpoint import load_checkpoint, model_from_checkpoint
+    from egophi.learn.run_config import resolve_device
 
     dev = resolve_device(device)
     model, size = None, INPUT_SIZE

@@ -237,7 +237,8 @@ def predict_split(checkpoint: str | os.PathLike, data: str | os.PathLike, split:
     from tqdm import tqdm
 
     from egophi.learn.data import EgoPHIDataset, make_loader
-    from egophi.learn.train import load_checkpoint, model_from_checkpoint, resolve_device
+    from egophi.learn.checkpoint import load_checkpoint, model_from_checkpoint
+    from egophi.learn.run_config import resolve_device
 
     dev = resolve_device(device)
     ckpt = load_checkpoint(checkpoint)

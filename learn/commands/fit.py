@@ -1,7 +1,7 @@
 """`egophi-learn fit`: train EgoPHI on a dataset directory (options generated from TrainConfig).
 
 `--ddp` trains data-parallel over the processes of a torchrun job
-(`learn.distributed.fit_ddp`): `torchrun --nproc-per-node N -m egophi.learn.cli fit --ddp ...`.
+(`learn.train.fit_ddp`): `torchrun --nproc-per-node N -m egophi.learn.cli fit --ddp ...`.
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ _NEGATED = {"irm": "--no-irm"}
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from egophi.learn.config import config_names
-    from egophi.learn.train import TrainConfig, field_help
+    from egophi.learn.run_config import TrainConfig, field_help
 
     docs = field_help(TrainConfig)
     for f in dataclasses.fields(TrainConfig):
@@ -62,7 +62,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from egophi.learn.train import TrainConfig
+    from egophi.learn.run_config import TrainConfig
 
     config = TrainConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)})
     if not args.ddp:
@@ -74,7 +74,8 @@ def run(args: argparse.Namespace) -> int:
 
         result, is_main = fit(config), True
     else:
-        from egophi.learn.distributed import ddp_setup, ddp_teardown, fit_ddp
+        from egophi.learn.distributed import ddp_setup, ddp_teardown
+        from egophi.learn.train import fit_ddp
 
         info = ddp_setup(device=config.device)
         try:

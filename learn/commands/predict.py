@@ -43,7 +43,8 @@ def run(args: argparse.Namespace) -> int:
 
     from egophi.learn.pictures import PictureInfo, model_description
     from egophi.learn.predict import run_model, save_prediction, single_batch
-    from egophi.learn.train import load_checkpoint, model_from_checkpoint, resolve_device
+    from egophi.learn.checkpoint import load_checkpoint, model_from_checkpoint
+    from egophi.learn.run_config import resolve_device
 
     device = resolve_device(args.device)
     ckpt = load_checkpoint(args.checkpoint)

@@ -122,9 +122,11 @@ def _torchrun(script: str, tmp_path, timeout=240, nproc=2) -> None:
 _JOB_WORKER = """
 import json, torch
 import egophi.learn.train as train
+import egophi.learn.train_loop as train_loop
 from egophi.learn.data import EgoPHIDataset, compute_stats
 from egophi.learn.config import model_config
-from egophi.learn.distributed import ddp_setup, ddp_teardown, fit_ddp, wrap_model
+from egophi.learn.distributed import ddp_setup, ddp_teardown, wrap_model
+from egophi.learn.train import fit_ddp
 from egophi.learn.fixtures import simple_losses
 
 DATA, OUT = {data!r}, {out!r}
@@ -146,11 +148,11 @@ torch.save({{n: p.grad for n, p in net.named_parameters()}}, OUT + f"/grad{{info
 
 # 2. a one-epoch fit_ddp run, counting checkpoint writes on each rank
 writes = []
-_save = train.save_checkpoint
+_save = train_loop.save_checkpoint
 def counting(path, state):
     writes.append(path.name)
     _save(path, state)
-train.save_checkpoint = counting
+train_loop.save_checkpoint = counting
 config = train.TrainConfig(data=DATA, out=OUT + "/run", config="tiny", epochs=1, batch=2,
                            lr=1e-3, seed=5, device="cpu", log_every=1)
 result = fit_ddp(config, info)
@@ -161,7 +163,7 @@ json.dump({{"writes": writes, "step": result.step, "epoch": result.epoch,
 # 3. the same run through `egophi-learn fit --ddp` (reuses the group, tears it down at the end)
 import contextlib, io
 from egophi.learn.cli import main
-train.save_checkpoint = _save
+train_loop.save_checkpoint = _save
 buf = io.StringIO()
 with contextlib.redirect_stdout(buf):
     rc = main(["fit", "--ddp", "--data", DATA, "--out", OUT + "/cli", "--config", "tiny",
@@ -231,8 +233,8 @@ def test_fit_ddp_two_ranks_writes_one_checkpoint(ddp_job):
 
 _RESUME_WORKER = """
 import json
-from egophi.learn.distributed import ddp_setup, ddp_teardown, fit_ddp
-from egophi.learn.train import TrainConfig
+from egophi.learn.distributed import ddp_setup, ddp_teardown
+from egophi.learn.train import TrainConfig, fit_ddp
 
 DATA, OUT = {data!r}, {out!r}
 info = ddp_setup(device="cpu")

@@ -1,0 +1,201 @@
+"""The root configuration of a training run and what it resolves to.
+
+`TrainConfig` is what `egophi-learn fit` parses (its options are generated from the fields and
+their docstrings, `field_help`) and what `RUN/config.json` and every checkpoint store.
+`build_configs` resolves it to the network's `ModelConfig` and the `LossConfig`; `build_model`
+and `import_object` turn the run's import paths into objects.
+"""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+import importlib
+import inspect
+import textwrap
+from dataclasses import dataclass
+
+from egophi.sim.errors import InputError
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Root configuration of a training run (one field per CLI option of `egophi-learn fit`)."""
+
+    data: str
+    """Dataset directory in the learning layout (dataset.json with a "train" split)."""
+
+    out: str
+    """Run directory: config.json, checkpoint.pt, best.pt and tb/ are written there."""
+
+    config: str = "tiny"
+    """Named model/loss preset of egophi.learn.config ("tiny" or "paper")."""
+
+    epochs: int = 10
+    """Number of passes over the train split."""
+
+    batch: int = 8
+    """Frames per batch (a batch holds one object); under --ddp the batch of one process."""
+
+    lr: float = 1e-4
+    """AdamW learning rate."""
+
+    weight_decay: float = 1e-4
+    """AdamW weight decay (decoupled)."""
+
+    grad_clip: float = 1.0
+    """Maximum global gradient norm; 0 disables clipping."""
+
+    schedule: str = "constant"
+    """Learning-rate schedule over the run: "constant" or "cosine" (to 0 at the end). The run's
+    progress is steps / (max_steps or epochs x batches), or elapsed / max_seconds if larger."""
+
+    warmup_steps: int = 0
+    """Linear learning-rate warmup from lr / warmup_steps over this many first steps."""
+
+    max_seconds: float = 0.0
+    """Stop (and checkpoint, resumable) after this many seconds of training wall time (summed
+    over resumes); 0 = no limit."""
+
+    val_every: int = 0
+    """Validate (and keep best.pt) every this many steps as well as after each epoch; 0 = after
+    each epoch only."""
+
+    val_stride: int = 1
+    """Validate on every this-many-th frame of each val sequence (cheaper validation)."""
+
+    seed: int = 0
+    """Seed of the model initialization, the batch order and every RNG."""
+
+    device: str = "auto"
+    """"auto" (CUDA when present), "cpu" or "cuda"; CUDA trains under bf16 autocast."""
+
+    resume: bool = False
+    """Continue from RUN/checkpoint.pt (same losses as an uninterrupted run)."""
+
+    early_stop: int = 0
+    """Stop after this many epochs without a lower validation loss; 0 = never."""
+
+    workers: int = 0
+    """DataLoader worker processes."""
+
+    max_steps: int = 0
+    """Stop (and checkpoint) after this many optimizer steps in total; 0 = no limit."""
+
+    backbone_weights: str | None = None
+    """Local backbone weights file (.pth/.safetensors/.npz); None = random init."""
+
+    irm: bool = True
+    """Iterative refinement module; False = the paper's "w/o IRM" ablation."""
+
+    balanced_sampling: bool = False
+    """Balanced contact sampling: frames with and without hand contact drawn equally often."""
+
+    log_every: int = 10
+    """Write train losses to TensorBoard every this many steps."""
+
+    threads: int = 0
+    """CPU threads of torch (torch.set_num_threads); 0 = torch's default. On a shared CPU, 1
+    thread per run is several times faster than oversubscribed default threads."""
+
+    overrides: str = ""
+    """Comma-separated FIELD=VALUE changes of the preset's ModelConfig / LossConfig fields, e.g.
+    "contact_bce=balanced,force_prior=false" (for ablations); stored in the checkpoint."""
+
+    model_builder: str = "egophi.learn.model.egophi:build_model"
+    """Import path `module:function` of the model builder, called with the ModelConfig."""
+
+    loss_fn: str = "egophi.learn.losses:compute_losses"
+    """Import path of `compute_losses(out, batch, loss_cfg) -> (total, terms)`."""
+
+
+def field_help(cls) -> dict[str, str]:
+    """Field name -> its attribute docstring (the string literal under the field) of a dataclass."""
+    tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
+    body = tree.body[0].body
+    out = {}
+    for node, nxt in zip(body, body[1:]):
+        if isinstance(node, ast.AnnAssign) and isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant):
+            out[node.target.id] = " ".join(str(nxt.value.value).split())
+    return out
+
+
+
+def import_object(path: str):
+    """`module:name` -> the named object."""
+    module, _, name = path.partition(":")
+    try:
+        return getattr(importlib.import_module(module), name)
+    except (ImportError, AttributeError) as e:
+        raise InputError(f"cannot import {path!r} ({e})") from None
+
+
+def resolve_device(name: str):
+    """"auto" | "cpu" | "cuda" -> a torch device; `InputError` for CUDA without a GPU."""
+    import torch
+
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise InputError("--device cuda, but no CUDA device is available")
+    if name not in ("cpu",) and not name.startswith("cuda"):
+        raise InputError(f"unknown device {name!r} (auto, cpu or cuda)")
+    return torch.device(name)
+
+
+def parse_overrides(text: str) -> tuple[dict, dict]:
+    """`"a=1,b=x"` -> (ModelConfig changes, LossConfig changes), values typed like the fields.
+
+    Raises:
+      InputError: an unknown field or a value of the wrong type.
+    """
+    from egophi.learn.config import LossConfig, ModelConfig
+
+    out: tuple[dict, dict] = ({}, {})
+    fields = [{f.name: f for f in dataclasses.fields(cls)} for cls in (ModelConfig, LossConfig)]
+    for item in filter(None, (x.strip() for x in text.split(","))):
+        name, eq, raw = item.partition("=")
+        name = name.strip()
+        which = next((i for i, known in enumerate(fields) if name in known), None)
+        if which is None or not eq:
+            raise InputError(f"--overrides: {item!r} is not FIELD=VALUE of a ModelConfig or "
+                             "LossConfig field")
+        out[which][name] = _typed(raw.strip(), fields[which][name].default, name)
+    return out
+
+
+def _typed(raw: str, default, name: str):
+    if raw.lower() in ("none", "null"):
+        return None
+    try:
+        if isinstance(default, bool):
+            if raw.lower() not in ("true", "false", "1", "0"):
+                raise ValueError
+            return raw.lower() in ("true", "1")
+        if isinstance(default, int):
+            return int(raw)
+        if isinstance(default, float):
+            return float(raw)
+    except ValueError:
+        raise InputError(f"--overrides: {name}={raw!r} is not a {type(default).__name__}") from None
+    return raw
+
+
+def build_configs(config: TrainConfig):
+    """(ModelConfig, LossConfig) of a run: the named preset with the run's overrides."""
+    from egophi.learn.config import loss_config, model_config
+
+    model_changes, loss_changes = parse_overrides(config.overrides)
+    try:
+        changes = {"use_irm": config.irm, **model_changes}
+        if config.backbone_weights is not None:
+            changes["backbone_weights"] = config.backbone_weights
+        return model_config(config.config, **changes), loss_config(config.config, **loss_changes)
+    except ValueError as e:
+        raise InputError(str(e)) from None
+
+
+def build_model(builder: str, model_cfg):
+    """The model of a run from its builder path and ModelConfig."""
+    return import_object(builder)(model_cfg)
+
