@@ -20,7 +20,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from egophi.learn.data import HANDS, MESHES, DatasetStats
+from egophi.learn.data import MESHES, DatasetStats
+from egophi.sim.sequence import SIDES
 
 
 @dataclass(frozen=True)
@@ -98,7 +99,7 @@ def proximity_frame(
     out = {}
     obj_force = np.zeros_like(obj_verts)
     obj_contact = np.zeros(len(obj_verts), bool)
-    for side in HANDS:
+    for side in SIDES:
         verts = np.asarray(hand_verts[side], np.float64)
         if not hand_valid[side]:
             out[side] = {"contact": np.zeros(len(verts)), "force": np.zeros_like(verts)}

@@ -41,9 +41,9 @@ from torch.utils.data import Dataset, Sampler
 
 from egophi.sim.dataset import SPLITS, DatasetInfo, DatasetLayout, read_dataset_info
 from egophi.sim.errors import InputError
+from egophi.sim.sequence import SIDES
 
 MESHES = ("left", "right", "object")
-HANDS = ("left", "right")
 INPUT_SIZE = 224
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], np.float32)
 IMAGENET_STD = np.array([0.229, 0.224, 0.225], np.float32)
@@ -451,7 +451,7 @@ class EgoPHIDataset(DatasetReader, Dataset):
             "meta": (seq, frame),
             "object": name,
         }
-        for side in HANDS:
+        for side in SIDES:
             sample[f"{side}_verts"] = s[f"{side}_verts"][frame].astype(np.float32)
             sample[f"{side}_valid"] = bool(s[f"{side}_valid"][frame])
         for m in MESHES:
@@ -518,7 +518,7 @@ def _camera_frame_sequence(raw: dict, info: DatasetInfo, path: Path) -> dict:
            "K": np.asarray(K, np.float64).reshape(3, 3), "image_size": np.asarray(size, np.float64).reshape(2)}
     rot = axis_angle_matrix(np.asarray(raw["object_rot"], np.float64))
     trans = np.asarray(raw["object_trans"], np.float64)
-    hands = {s: np.asarray(raw[f"{s}_verts"], np.float64) for s in HANDS}
+    hands = {s: np.asarray(raw[f"{s}_verts"], np.float64) for s in SIDES}
     w2c = raw.get("world2cam")
     if w2c is not None:
         w2c = np.asarray(w2c, np.float64)
@@ -529,7 +529,7 @@ def _camera_frame_sequence(raw: dict, info: DatasetInfo, path: Path) -> dict:
         trans = np.einsum("fij,fj->fi", r, trans) + t
         hands = {s: np.einsum("fij,fvj->fvi", r, v) + t[:, None] for s, v in hands.items()}
     out["obj_rot"], out["obj_trans"] = rot, trans
-    for s in HANDS:
+    for s in SIDES:
         if len(hands[s]) != F:
             raise InputError(f"{s}_verts has {len(hands[s])} frames, expected {F}", path)
         out[f"{s}_verts"] = hands[s].astype(np.float32)  # float32 in the cache: half the memory
@@ -569,7 +569,7 @@ def compute_stats(root: str | os.PathLike, split: str = "train") -> DatasetStats
     mags = {m: [np.linalg.norm(lab[f"{m}_force"], axis=-1) for _, lab in per_seq] for m in MESHES}
     scale = {m: float(max(a.max(initial=0.0) for a in mags[m])) or 1.0 for m in MESHES}
     hand_freq, hand_mean, ratio = {}, {}, {}
-    for side in HANDS:
+    for side in SIDES:
         try:
             contact = np.concatenate([lab[f"{side}_contact"] for _, lab in per_seq])
             mag = np.concatenate(mags[side])

@@ -19,7 +19,8 @@ import os
 import numpy as np
 import torch
 
-from egophi.learn.data import HANDS, MESHES, to_device
+from egophi.learn.data import MESHES, to_device
+from egophi.sim.sequence import SIDES
 
 
 def _add_proximity(acc, batch: dict, faces: dict, obj_verts: np.ndarray, stats) -> None:
@@ -28,8 +29,8 @@ def _add_proximity(acc, batch: dict, faces: dict, obj_verts: np.ndarray, stats) 
 
     for b in range(len(batch["meta"])):
         pred = proximity_frame(
-            {s: batch[f"{s}_verts"][b].numpy() for s in HANDS}, faces,
-            {s: bool(batch[f"{s}_valid"][b]) for s in HANDS}, obj_verts[b], faces["object"])
+            {s: batch[f"{s}_verts"][b].numpy() for s in SIDES}, faces,
+            {s: bool(batch[f"{s}_valid"][b]) for s in SIDES}, obj_verts[b], faces["object"])
         for m in MESHES:
             mag = np.linalg.norm(pred[m]["force"], axis=-1) / stats.force_scale[m]
             acc.add(m, pred[m]["contact"][None], mag[None],
@@ -61,10 +62,10 @@ def evaluate_split(data: str | os.PathLike, split: str, checkpoint: str | os.Pat
     from tqdm import tqdm
 
     from egophi.learn.baselines import constant_prediction
+    from egophi.learn.checkpoint import load_checkpoint, model_from_checkpoint
     from egophi.learn.data import INPUT_SIZE, EgoPHIDataset, compute_stats, make_loader
     from egophi.learn.metrics import MetricAccumulator
     from egophi.learn.predict import _model_batch
-    from egophi.learn.checkpoint import load_checkpoint, model_from_checkpoint
     from egophi.learn.run_config import resolve_device
 
     dev = resolve_device(device)

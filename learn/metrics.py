@@ -23,12 +23,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from egophi.sim.sequence import SIDES
+
 HAND_THRESHOLD = 0.3
 OBJECT_DYNAMIC_FACTOR = 0.55
 GT_CONTACT_THRESHOLD = 0.5
 FORCE_MASK_THRESHOLD = 0.1
 PAPER_UNIT = 100.0
-HAND_MESHES = ("left", "right")
 CONTACT_KEYS = ("precision", "recall", "f1", "iou")
 
 
@@ -119,7 +120,7 @@ class MetricAccumulator:
           gt_contact: (B,V) ground-truth contact.
           gt_mag: (B,V) ground-truth force magnitude, normalized units.
         """
-        group = "hand" if mesh in HAND_MESHES else "object"
+        group = "hand" if mesh in SIDES else "object"
         scale = float(self.force_scale[mesh])
         pc, pm, gc, gm = (np.atleast_2d(_np(a)) for a in (pred_contact, pred_mag, gt_contact, gt_mag))
         for b in range(len(pc)):

@@ -22,6 +22,7 @@ import numpy as np
 
 from egophi.learn.data import INPUT_SIZE, MESHES, project
 from egophi.sim.fileio import atomic_path
+from egophi.sim.sequence import SIDES
 
 MARKERS = {"left": ("^", "left hand"), "right": ("o", "right hand"), "object": ("s", "object")}
 CONTACT_CMAP, FORCE_CMAP = "coolwarm", "inferno"
@@ -221,7 +222,7 @@ def render_prediction(path: str | Path, pred: dict, rgb: np.ndarray, info: Pictu
 def _frame_view(values: dict, obj_verts: np.ndarray, pred: dict, predicted: bool) -> dict:
     """The arrays one row draws: contact, force magnitude (N) and vertices of each mesh."""
     out = {"K": pred["K"], "object_verts": obj_verts}
-    for side in ("left", "right"):
+    for side in SIDES:
         out[f"{side}_verts"] = pred[f"{side}_verts"]  # the input hands (same in both rows)
         out[f"{side}_valid"] = bool(pred.get(f"{side}_valid", True))
     for m in MESHES:

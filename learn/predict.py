@@ -37,7 +37,6 @@ import numpy as np
 import torch
 
 from egophi.learn.data import (
-    HANDS,
     INPUT_SIZE,
     MESHES,
     DatasetStats,
@@ -55,6 +54,7 @@ from egophi.learn.data import (
 from egophi.learn.pictures import PictureInfo, model_description, render_prediction, spread_picks
 from egophi.sim.errors import InputError
 from egophi.sim.fileio import load_json, load_npz, save_npz
+from egophi.sim.sequence import SIDES
 
 
 def read_intrinsics(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
@@ -78,7 +78,7 @@ def read_hands(path: str | os.PathLike, stats: DatasetStats) -> dict[str, np.nda
     """Hand vertices of a HANDS.npz, checked against the vertex counts the model was trained on."""
     raw = load_npz(path)
     out = {}
-    for side in HANDS:
+    for side in SIDES:
         key = f"{side}_verts"
         if key not in raw:
             raise InputError(f"missing key {key!r}", path)
@@ -138,7 +138,7 @@ def single_batch(image: str | os.PathLike, obj_ref: str, hands: str | os.PathLik
         box224 = enlarge_box(scale_box(np.asarray(box, np.float64), size, square), 1.1, square)
     name = getattr(obj, "name", Path(obj_ref).name)
     edges = {}
-    for side in HANDS:
+    for side in SIDES:
         faces = hand[f"{side}_faces"]
         if faces is None and side not in hand_edges:
             raise InputError(f"no {side}_faces, and the checkpoint stores no hand topology", hands)
@@ -158,7 +158,7 @@ def single_batch(image: str | os.PathLike, obj_ref: str, hands: str | os.PathLik
     }
     for key in ("contact_freq", "contact_ratio", "force_typical"):
         batch[key] = batch["stats"][key]
-    for side in HANDS:
+    for side in SIDES:
         batch[f"{side}_verts"] = torch.from_numpy(hand[f"{side}_verts"].astype(np.float32))[None]
         batch[f"{side}_valid"] = torch.tensor([hand[f"{side}_valid"]])
     return batch
@@ -186,7 +186,7 @@ def run_model(model: torch.nn.Module, batch: dict, device: torch.device) -> list
         pred["obj_verts"] = pose[-1]["verts"][b].float().cpu().numpy()
         pred["obj_rot_iters"] = np.stack([p["R"][b].float().cpu().numpy() for p in pose])
         pred["obj_trans_iters"] = np.stack([p["t"][b].float().cpu().numpy() for p in pose])
-        for side in HANDS:
+        for side in SIDES:
             pred[f"{side}_verts"] = batch[f"{side}_verts"][b].float().cpu().numpy()
             pred[f"{side}_valid"] = np.asarray(bool(batch[f"{side}_valid"][b]))
         pred["K"] = batch["K"][b].float().cpu().numpy()
@@ -236,8 +236,8 @@ def predict_split(checkpoint: str | os.PathLike, data: str | os.PathLike, split:
     """
     from tqdm import tqdm
 
-    from egophi.learn.data import EgoPHIDataset, make_loader
     from egophi.learn.checkpoint import load_checkpoint, model_from_checkpoint
+    from egophi.learn.data import EgoPHIDataset, make_loader
     from egophi.learn.run_config import resolve_device
 
     dev = resolve_device(device)

@@ -25,6 +25,7 @@ from egophi.learn.distributed import (
 )
 from egophi.learn.run_config import TrainConfig, build_configs, build_model, import_object
 from egophi.sim.errors import InputError
+from egophi.sim.sequence import SIDES
 
 
 class LRFactor:
@@ -142,7 +143,7 @@ class TrainLoop:
             self.val_loader, _ = sharded_loader(val_ds, config.batch, dist, shuffle=False,
                                                 workers=config.workers, pad="none")
         first = train_ds.edges(train_ds.index[0][0])
-        self.hand_edges = {side: first[side] for side in ("left", "right")}
+        self.hand_edges = {side: first[side] for side in SIDES}
         net = build_model(config.model_builder, self.model_cfg)
         if ckpt is not None:
             net.load_state_dict(ckpt["model"])  # before wrapping: DDP broadcasts rank 0's weights

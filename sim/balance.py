@@ -25,9 +25,9 @@ import numpy as np
 
 from egophi.sim.dynamics import DEFAULT_ORDER, DEFAULT_WINDOW, sequence_dynamics
 from egophi.sim.errors import InputError
+from egophi.sim.sequence import SIDES
 
 log = logging.getLogger("egophi.sim.balance")
-SIDES = ("left", "right")
 # eq_status codes
 STATUS = {0: "balanced", 1: "no contact", 2: "cannot balance (friction cone or contact geometry)",
           3: "no motion estimate (object pose invalid in the filter window)",

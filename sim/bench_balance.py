@@ -14,6 +14,8 @@ import time
 
 import numpy as np
 
+from egophi.sim.sequence import SIDES
+
 G = 9.81
 
 
@@ -150,9 +152,9 @@ def force_ratio(labels_list) -> dict:
     """
     rows = {k: [] for k in ("pen", "eq", "sup", "req", "ok")}
     for lab in labels_list:
-        touch = sum(lab.hand(s)[1].any(1) for s in ("left", "right")) > 0
-        pen = sum(np.linalg.norm(lab.hand(s)[0], axis=-1) * lab.hand(s)[1] for s in ("left", "right"))
-        eq = sum(np.linalg.norm(lab.extra[f"{s}_force_eq"], axis=-1) for s in ("left", "right"))
+        touch = sum(lab.hand(s)[1].any(1) for s in SIDES) > 0
+        pen = sum(np.linalg.norm(lab.hand(s)[0], axis=-1) * lab.hand(s)[1] for s in SIDES)
+        eq = sum(np.linalg.norm(lab.extra[f"{s}_force_eq"], axis=-1) for s in SIDES)
         sup = lab.extra.get("support_force_eq")
         sup = np.zeros(len(touch)) if sup is None else np.linalg.norm(sup, axis=-1).sum(1)
         rows["pen"].append(pen.sum(1)[touch])

@@ -30,6 +30,7 @@ import functools
 import numpy as np
 
 from egophi.sim.hand_model import MANO_PARENTS, HandModel
+from egophi.sim.sequence import SIDES
 
 # Finger names in MANO joint order (joints 1-3, 4-6, 7-9, 10-12, 13-15).
 FINGERS = ("index", "middle", "pinky", "ring", "thumb")
@@ -512,7 +513,7 @@ def builtin_hand(side: str = "right", use_pca: bool = False, num_pca_comps: int 
     Raises:
       ValueError: unknown side or bad option.
     """
-    if side not in ("right", "left"):
+    if side not in SIDES:
         raise ValueError(f"side must be 'right' or 'left', got {side!r}")
     model = _builtin(side)
     return model.replace(use_pca=bool(use_pca), num_pca_comps=int(num_pca_comps),
@@ -536,7 +537,7 @@ def main(argv=None) -> int:
 
     parser = argparse.ArgumentParser(prog="python -m egophi.sim.builtin_hand",
                                      description="Build the built-in hand and describe it.")
-    parser.add_argument("--side", choices=("right", "left"), default="right",
+    parser.add_argument("--side", choices=SIDES, default="right",
                         help="which hand (default: right)")
     parser.add_argument("--obj", default=None,
                         help="write the rest mesh to this .obj file (metres; default: none)")

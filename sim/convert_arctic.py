@@ -59,6 +59,7 @@ import numpy as np
 
 from egophi.sim.errors import InputError
 from egophi.sim.fileio import load_json
+from egophi.sim.sequence import SIDES
 
 if TYPE_CHECKING:
     from egophi.sim.sequence import Sequence
@@ -72,7 +73,6 @@ EGO_VIEW = 0
 SKIP_FRAMES = 10
 EGO_IMAGE_SIZE = (2800, 2000)
 DEFAULT_IMAGE_SIZE = (840, 600)  # ARCTIC's own ego down-scaling, EGO_IMAGE_SCALE = 0.3
-SIDES = ("left", "right")
 RAW_SUFFIXES = (".mano.npy", ".object.npy", ".egocam.dist.npy")
 TEMPLATE_FILES = ("mesh.obj", "parts.json")
 ARCTIC_FPS = 30.0  # capture rate of ARCTIC's annotations and images, Hz

@@ -51,6 +51,7 @@ from egophi.sim.convert_arctic import (
     write_converted,
 )
 from egophi.sim.errors import InputError
+from egophi.sim.sequence import SIDES
 
 log = logging.getLogger("egophi.sim.convert")
 
@@ -64,7 +65,6 @@ DEFAULT_IMAGE_SIZE = (640, 360)
 H2O_IMAGE_SIZE = (1280, 720)
 VAL_SEQUENCES = {(3, "k2"), (3, "o1"), (3, "o2")}
 TEST_SUBJECTS = {4}
-SIDES = ("left", "right")
 _SUBJECT_RE = re.compile(r"^subject(\d+)(_ego)?$")
 # Lower case in the ego download (h2oplayer.py), capitalized in the README's full layout.
 HAND_DIRS = ("hand_pose_mano", "hand_pose_MANO")

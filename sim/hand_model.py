@@ -27,6 +27,7 @@ from typing import NamedTuple
 import numpy as np
 
 from egophi.sim.rotation import axis_angle_to_matrix, axis_angle_to_matrix_jax
+from egophi.sim.sequence import SIDES
 
 NUM_JOINTS = 16
 NUM_HAND_POSE = 45
@@ -37,7 +38,6 @@ MANO_TIP_VERTEX_IDS = np.array([744, 320, 443, 554, 671], dtype=np.int64)
 TIP_NAMES = ("thumb", "index", "middle", "ring", "pinky")
 # Last joint of each finger chain, in the order of TIP_NAMES.
 TIP_PARENT_JOINTS = np.array([15, 3, 6, 12, 9], dtype=np.int64)
-SIDES = ("right", "left")
 
 
 class HandOutput(NamedTuple):

@@ -29,10 +29,10 @@ from pathlib import Path
 import numpy as np
 
 from egophi.sim.errors import InputError
+from egophi.sim.sequence import SIDES
 
 log = logging.getLogger(__name__)
 
-SIDES = ("left", "right")
 RECULL_DIR = "recull"
 
 

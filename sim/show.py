@@ -14,6 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
+from egophi.sim.sequence import SIDES
+
 FIGSIZE = (15.0, 5.6)  # inches
 DPI = 100  # the PNG is FIGSIZE * DPI pixels: 1500 × 560
 
@@ -200,7 +202,7 @@ def tangential_arrows(labels, seq, frame: int, world2cam: np.ndarray) -> dict:
     from egophi.sim.camera import transform_points
 
     out = {}
-    for side in ("left", "right"):
+    for side in SIDES:
         eq = labels.extra.get(f"{side}_force_eq")
         if eq is None or not getattr(seq, f"{side}_valid")[frame]:
             continue
@@ -268,7 +270,7 @@ def show_dataset_frame(dataset: str | os.PathLike, sequence: str, frame: int,
     world2cam = seq.world2cam[frame] if seq.world2cam is not None else np.eye(4)
     obj = load_object(layout.resolve_object(info, seq.object))
     meshes = {}
-    for side in ("left", "right"):
+    for side in SIDES:
         if not getattr(seq, f"{side}_valid")[frame]:
             continue
         force, contact, _ = labels.hand(side)
@@ -281,7 +283,7 @@ def show_dataset_frame(dataset: str | os.PathLike, sequence: str, frame: int,
     meshes["object"] = (transform_points(world2cam, posed), obj.faces,
                         labels.object_contact[frame], labels.object_force[frame])
     total = float(np.linalg.norm(labels.object_force[frame].sum(0)))
-    hand_sum = float(np.linalg.norm(sum(labels.hand(s)[0][frame].sum(0) for s in ("left", "right"))))
+    hand_sum = float(np.linalg.norm(sum(labels.hand(s)[0][frame].sum(0) for s in SIDES)))
     counts = ", ".join(f"{n} {int(c[frame].sum())}" for n, c in
                        (("left", labels.left_contact), ("right", labels.right_contact),
                         ("object", labels.object_contact)))

@@ -35,9 +35,9 @@ from egophi.sim.camera import (
     sample_egocentric_camera,
     transform_points,
 )
+from egophi.sim.sequence import SIDES
 from egophi.sim.synth_motion import GRAVITY, MOTIONS, TABLE_PLANE, choose_motion, object_motion
 
-SIDES = ("left", "right")
 TOUCH_TYPES = ("press", "pinch", "multi", "grasp", "bimanual")
 
 
@@ -304,7 +304,7 @@ def generate_sequence(rng: np.random.Generator, obj, hands: HandSet, config: Syn
     rot, trans = object_motion(rng, "static", s, config.fps, yaw)  # at rest until the hold
     tracks, verts, valid, pending = {}, {}, {}, {}
     avoid = None
-    for side in ("left", "right"):
+    for side in SIDES:
         model, rig = hands.models[side], hands.rigs[side]
         if side not in kinds:
             rest = model.forward(np.zeros((1, 3)), grasp.model_pose(model, rig.pose(rig.preset("open"))[None]),

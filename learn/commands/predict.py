@@ -41,9 +41,9 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"single prediction needs {' '.join(missing)} (or use --dataset)")
     from pathlib import Path
 
+    from egophi.learn.checkpoint import load_checkpoint, model_from_checkpoint
     from egophi.learn.pictures import PictureInfo, model_description
     from egophi.learn.predict import run_model, save_prediction, single_batch
-    from egophi.learn.checkpoint import load_checkpoint, model_from_checkpoint
     from egophi.learn.run_config import resolve_device
 
     device = resolve_device(args.device)

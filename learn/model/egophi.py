@@ -47,6 +47,7 @@ from egophi.learn.model.backbone import ViTBackbone
 from egophi.learn.model.blocks import MESHES, InteractionBlock, context_meshes
 from egophi.learn.model.graph import NeighborTable, build_neighbor_table
 from egophi.learn.rotation6d import rotation_6d_to_matrix
+from egophi.sim.sequence import SIDES
 
 _IDENTITY_6D = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0)
 
@@ -206,7 +207,7 @@ class EgoPHI(nn.Module):
     # ------------------------------------------------------------------ geometry helpers
     def _anchor(self, hand_centres: dict[str, Tensor], valid: dict[str, Tensor],
                 K: Tensor, box: Tensor) -> Float[Tensor, "B 3"]:
-        w = {m: valid[m].to(K.dtype)[:, None] for m in ("left", "right")}
+        w = {m: valid[m].to(K.dtype)[:, None] for m in SIDES}
         count = w["left"] + w["right"]
         hands = (w["left"] * hand_centres["left"] + w["right"] * hand_centres["right"])
         hands = hands / count.clamp_min(1.0)
@@ -253,10 +254,10 @@ class EgoPHI(nn.Module):
         image, K, box = batch["image"], batch["K"].float(), batch["box"].float()
         device = image.device
         valid = {m: batch[f"{m}_valid"].to(device=device, dtype=torch.bool)
-                 for m in ("left", "right")}
+                 for m in SIDES}
         valid["object"] = torch.ones_like(valid["left"])
         hand_verts = {m: batch[f"{m}_verts"].float() * valid[m][:, None, None]
-                      for m in ("left", "right")}
+                      for m in SIDES}
         template = batch["obj_template"].float()
         num_vertices = {"left": hand_verts["left"].shape[1],
                         "right": hand_verts["right"].shape[1], "object": template.shape[1]}
@@ -273,16 +274,16 @@ class EgoPHI(nn.Module):
         scale = cfg.scene_scale_m
 
         with _no_autocast(device):
-            centres = {m: hand_verts[m].mean(dim=1) for m in ("left", "right")}
+            centres = {m: hand_verts[m].mean(dim=1) for m in SIDES}
             anchor = self._anchor(centres, valid, K, box)
             obj_centre = template.mean(dim=1)                                  # (B, 3)
             radius = (template - obj_centre[:, None]).norm(dim=-1).amax(dim=1).clamp_min(1e-4)
             local = (template - obj_centre[:, None]) / radius[:, None, None]   # (B, VO, 3)
-            hand_uv = {m: project_points(hand_verts[m], K) for m in ("left", "right")}
+            hand_uv = {m: project_points(hand_verts[m], K) for m in SIDES}
 
         feats0 = {m: self.hand_embed(sample_at(fmap, image_grid(hand_uv[m], cfg.image_size)),
                                      (hand_verts[m] - anchor[:, None]) / scale)
-                  for m in ("left", "right")}
+                  for m in SIDES}
 
         def posed(R: Tensor, tau: Tensor) -> tuple[Tensor, Tensor]:
             centre = anchor + scale * tau
@@ -298,7 +299,7 @@ class EgoPHI(nn.Module):
             with _no_autocast(device):
                 grid = box_grid(project_points(verts, K), box)
                 rel = {m: (verts - centres[m][:, None]) / scale * valid[m][:, None, None]
-                       for m in ("left", "right")}
+                       for m in SIDES}
             h_obj = self.pose_embed(sample_at(roi_map, grid), local, rel["left"], rel["right"])
             feats = self.run_blocks(self.pose_blocks, {**feats0, "object": h_obj}, graphs,
                                     key_masks)

@@ -24,9 +24,10 @@ def summarize(objects: list[str] | None, hands: str) -> dict:
 
     from egophi.sim.hands import load_hand
     from egophi.sim.objects import list_builtin_objects, load_object
+    from egophi.sim.sequence import SIDES
 
     out: dict = {"hands": {}, "objects": {}}
-    for side in ("left", "right"):
+    for side in SIDES:
         h = load_hand(hands, side=side)
         o = h.forward(np.zeros((1, 3)), np.zeros((1, h.hands_components.shape[1] if h.use_pca else 45)))
         m = trimesh.Trimesh(o.vertices[0], h.faces, process=False)
