@@ -39,14 +39,18 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset, Sampler
 
+from egophi.sim.camera import project
+from egophi.sim.camera import scale_intrinsics as rescale_intrinsics
 from egophi.sim.dataset import SPLITS, DatasetInfo, DatasetLayout, read_dataset_info
 from egophi.sim.errors import InputError
+from egophi.sim.rotation import axis_angle_to_matrix
 from egophi.sim.sequence import SIDES
 
 MESHES = ("left", "right", "object")
 INPUT_SIZE = 224
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], np.float32)
 IMAGENET_STD = np.array([0.229, 0.224, 0.225], np.float32)
+MIN_DEPTH = 1e-9  # m: projected depths are clamped to this (points behind the camera land off-image)
 _SEQUENCE_KEYS = ("object", "object_arti", "object_rot", "object_trans", "left_verts",
                   "right_verts", "left_faces", "right_faces", "left_valid", "right_valid", "K",
                   "image_size", "world2cam")
@@ -55,21 +59,10 @@ _LABEL_KEYS = ("left_force", "right_force", "left_contact", "right_contact", "ob
 
 
 # ---------------------------------------------------------------------------------------------
-# Geometry kernels (pure numpy). Pixel coordinates follow OpenCV: pixel (i, j) has its centre at
-# integer coordinates, so a continuous image coordinate (edges of pixels) is `u + 0.5`; boxes are
-# given in continuous coordinates (x1, y1 exclusive, as the reference's `extract_2d_bboxes`).
-
-
-def axis_angle_matrix(aa: np.ndarray) -> np.ndarray:
-    """(..., 3) axis-angle -> (..., 3, 3) rotation matrices (Rodrigues, float64)."""
-    aa = np.asarray(aa, dtype=np.float64)
-    theta = np.linalg.norm(aa, axis=-1, keepdims=True)
-    axis = aa / np.maximum(theta, 1e-12)  # guard: theta = 0 gives the identity below
-    x, y, z = axis[..., 0], axis[..., 1], axis[..., 2]
-    zero = np.zeros_like(x)
-    kmat = np.stack([zero, -z, y, z, zero, -x, -y, x, zero], -1).reshape(aa.shape[:-1] + (3, 3))
-    t = theta[..., None]
-    return np.eye(3) + np.sin(t) * kmat + (1.0 - np.cos(t)) * (kmat @ kmat)
+# Geometry kernels (pure numpy; rotation, projection and the intrinsics of a resized image are
+# egophi.sim's). Pixel coordinates follow OpenCV: pixel (i, j) has its centre at integer
+# coordinates, so a continuous image coordinate (edges of pixels) is `u + 0.5`; boxes are given in
+# continuous coordinates (x1, y1 exclusive, as the reference's `extract_2d_bboxes`).
 
 
 def mesh_edges(faces: np.ndarray) -> np.ndarray:
@@ -78,27 +71,6 @@ def mesh_edges(faces: np.ndarray) -> np.ndarray:
     e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
     e = np.unique(np.sort(e, axis=1), axis=0)
     return np.ascontiguousarray(np.concatenate([e, e[:, ::-1]]).T)
-
-
-def rescale_intrinsics(K: np.ndarray, size_from, size_to) -> np.ndarray:
-    """Intrinsics for an image resized from `size_from` (W, H) to `size_to` (W, H).
-
-    A point keeps its relative position: `(u' + 0.5) / W' = (u + 0.5) / W` (pixel centres at
-    integers), hence `f' = s f` and `c' = s (c + 0.5) - 0.5` per axis.
-    """
-    K = np.asarray(K, np.float64).copy()
-    for axis in (0, 1):
-        s = float(size_to[axis]) / float(size_from[axis])
-        K[axis, axis] *= s
-        K[axis, 1 - axis] *= s
-        K[axis, 2] = s * (K[axis, 2] + 0.5) - 0.5
-    return K
-
-
-def project(K: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """(..., 3) camera-frame points -> (..., 2) pixel coordinates (pixel centres at integers)."""
-    uvw = np.asarray(points, np.float64) @ np.asarray(K, np.float64).T
-    return uvw[..., :2] / np.maximum(uvw[..., 2:], 1e-9)  # guard: points behind the camera
 
 
 def box_from_mask(mask: np.ndarray) -> np.ndarray | None:
@@ -469,7 +441,7 @@ class EgoPHIDataset(DatasetReader, Dataset):
             box = box_from_mask(mask)
             if box is not None:  # mask pixels may differ from image_size (stored resized)
                 return enlarge_box(scale_box(box, mask.shape[::-1], size), 1.1, size)
-        box = box_from_points(project(s["K"], obj_verts))
+        box = box_from_points(project(obj_verts, s["K"], MIN_DEPTH))
         return enlarge_box(scale_box(box, s["image_size"], size), 1.1, size)
 
     def collate(self, samples: list[dict]) -> dict:
@@ -516,7 +488,7 @@ def _camera_frame_sequence(raw: dict, info: DatasetInfo, path: Path) -> dict:
         raise InputError("no intrinsics: neither the sequence nor dataset.json has K and image_size", path)
     out = {"object_name": str(raw["object"]), "object_arti": np.asarray(raw["object_arti"], np.float64),
            "K": np.asarray(K, np.float64).reshape(3, 3), "image_size": np.asarray(size, np.float64).reshape(2)}
-    rot = axis_angle_matrix(np.asarray(raw["object_rot"], np.float64))
+    rot = axis_angle_to_matrix(np.asarray(raw["object_rot"], np.float64))
     trans = np.asarray(raw["object_trans"], np.float64)
     hands = {s: np.asarray(raw[f"{s}_verts"], np.float64) for s in SIDES}
     w2c = raw.get("world2cam")

@@ -22,9 +22,9 @@ from pathlib import Path
 
 import numpy as np
 
-from egophi.learn.data import axis_angle_matrix
 from egophi.sim.dataset import DatasetInfo, DatasetLayout, write_dataset_info
 from egophi.sim.fileio import atomic_path, save_json, save_npz
+from egophi.sim.rotation import axis_angle_to_matrix
 
 #: Label parameters used by the fixture (DESIGN.md defaults).
 STIFFNESS = 5000.0
@@ -151,14 +151,14 @@ def write_synthetic_dataset(
             direction /= np.linalg.norm(direction, axis=-1, keepdims=True)
             offset = rng.uniform(-0.008, 0.025, F)
             centres = trans_cam + direction * (radius + 0.02 + offset)[:, None]
-            hand_rot = axis_angle_matrix(rng.normal(0, 1.0, (F, 3)))
+            hand_rot = axis_angle_to_matrix(rng.normal(0, 1.0, (F, 3)))
             posed = np.einsum("fij,vj->fvi", hand_rot, hand_verts) + centres[:, None]
             posed[~valid[side]] = 0.0
             store.append(posed)
         left_cam, right_cam = left_cam[0], right_cam[0]
 
         labels = {}
-        obj_posed_cam = np.einsum("fij,vj->fvi", axis_angle_matrix(rot), obj_verts) + trans_cam[:, None]
+        obj_posed_cam = np.einsum("fij,vj->fvi", axis_angle_to_matrix(rot), obj_verts) + trans_cam[:, None]
         obj_force = np.zeros((F, len(obj_verts), 3))
         obj_contact = np.zeros((F, len(obj_verts)), bool)
         for side, verts in (("left", left_cam), ("right", right_cam)):
@@ -195,7 +195,7 @@ def write_synthetic_dataset(
         if si % 2 == 0:
             # World frame: cam <- world is a random rigid motion; store world coordinates.
             w2c = np.tile(np.eye(4), (F, 1, 1))
-            w2c[:, :3, :3] = axis_angle_matrix(rng.normal(0, 0.5, (F, 3)))
+            w2c[:, :3, :3] = axis_angle_to_matrix(rng.normal(0, 0.5, (F, 3)))
             w2c[:, :3, 3] = rng.normal(0, 0.2, (F, 3))
             c2w_r = np.transpose(w2c[:, :3, :3], (0, 2, 1))
             c2w_t = -np.einsum("fij,fj->fi", c2w_r, w2c[:, :3, 3])
@@ -205,7 +205,7 @@ def write_synthetic_dataset(
 
             from scipy.spatial.transform import Rotation
 
-            rot_world = Rotation.from_matrix(c2w_r @ axis_angle_matrix(rot)).as_rotvec()
+            rot_world = Rotation.from_matrix(c2w_r @ axis_angle_to_matrix(rot)).as_rotvec()
             seq_arrays.update(
                 object_rot=rot_world, object_trans=to_world(trans_cam),
                 left_verts=np.where(valid["left"][:, None, None], to_world(left_cam), 0.0),

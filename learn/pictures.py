@@ -20,7 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from egophi.learn.data import INPUT_SIZE, MESHES, project
+from egophi.learn.data import INPUT_SIZE, MESHES, MIN_DEPTH
+from egophi.sim.camera import project
 from egophi.sim.fileio import atomic_path
 from egophi.sim.sequence import SIDES
 
@@ -115,7 +116,7 @@ def _image_panel(ax, square, frame: dict, box, norm_contact) -> object:
     ax.imshow(square)
     sc = None
     for m in _shown(frame):
-        uv = project(frame["K"], frame[f"{m}_verts"])
+        uv = project(frame[f"{m}_verts"], frame["K"], MIN_DEPTH)
         sc = ax.scatter(uv[:, 0], uv[:, 1], c=frame[f"{m}_contact"], cmap=CONTACT_CMAP,
                         norm=norm_contact, s=7 if m != "object" else 5, marker=MARKERS[m][0],
                         linewidths=0)

@@ -67,8 +67,8 @@ def scale_intrinsics(K: np.ndarray, from_size: tuple[int, int], to_size: tuple[i
     sx = to_size[0] / from_size[0]
     sy = to_size[1] / from_size[1]
     out = np.array(K, dtype=np.float64).copy()
-    out[0, 0] *= sx
-    out[1, 1] *= sy
+    out[0, :2] *= sx  # fx and the skew
+    out[1, :2] *= sy
     # Pixel centres: u' + 0.5 = s (u + 0.5).
     out[0, 2] = sx * (K[0, 2] + 0.5) - 0.5
     out[1, 2] = sy * (K[1, 2] + 0.5) - 0.5
@@ -118,20 +118,29 @@ def transform_points(transform: np.ndarray, points: np.ndarray) -> np.ndarray:
     return np.einsum("...ij,...nj->...ni", rot, points) + trans
 
 
-def project(points_cam: np.ndarray, K: np.ndarray) -> np.ndarray:
+def project(points_cam: np.ndarray, K: np.ndarray, min_depth: float | None = None) -> np.ndarray:
     """Pinhole projection of camera-frame points to pixels.
 
     Args:
       points_cam: (..., N, 3) camera-frame points (z > 0 in front of the camera).
       K: (3,3) intrinsics.
+      min_depth: if given, the homogeneous divisor is clamped to at least this (m), `K p /
+        max(z, min_depth)`: points at or behind the camera land far off the image instead of
+        giving non-finite values (points in front of it are unchanged, bitwise).
 
     Returns:
-      (..., N, 2) pixel coordinates (u, v); points at z ≤ 0 give non-finite values.
+      (..., N, 2) pixel coordinates (u, v); without `min_depth`, points at z ≤ 0 give non-finite
+      values.
     """
+    points_cam = np.asarray(points_cam)
+    K = np.asarray(K)
     z = points_cam[..., 2:3]
+    if min_depth is not None:
+        w = np.maximum(z, min_depth)
+        return (points_cam[..., :2] / w) @ K[:2, :2].T + K[:2, 2] * (z / w)  # z / w = 1 if z = w
     with np.errstate(divide="ignore", invalid="ignore"):
         xy = points_cam[..., :2] / z
-    return xy @ np.asarray(K)[:2, :2].T + np.asarray(K)[:2, 2]
+    return xy @ K[:2, :2].T + K[:2, 2]
 
 
 @dataclass(frozen=True)

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+from egophi.learn import data
 from egophi.learn.data import (
     INPUT_SIZE,
     MESHES,
@@ -65,7 +66,7 @@ def test_intrinsics_rescale_keeps_relative_pixel(root, train):
     K, (W, H) = seq["K"], seq["image_size"]
     points = np.array([[0.01, -0.02, 0.4], [0.05, 0.03, 0.5], [-0.04, 0.0, 0.3]])
     K224 = rescale_intrinsics(K, (W, H), (INPUT_SIZE, INPUT_SIZE))
-    uv, uv224 = project(K, points), project(K224, points)
+    uv, uv224 = project(points, K), project(points, K224)
     np.testing.assert_allclose((uv224 + 0.5) / INPUT_SIZE, (uv + 0.5) / np.array([W, H]), atol=1e-9)
     i = next(i for i, (s, _) in enumerate(train.index) if s == "seq01")
     np.testing.assert_allclose(train[i]["K"], K224, rtol=1e-6)
@@ -87,7 +88,7 @@ def test_camera_frame_geometry_matches_labels(train):
                 s = np.linalg.norm(x[f"{side}_verts"][c] - x["obj_trans"], axis=-1) - radius
                 assert np.all(s < TAU + TOL), seq
         # Box: projected object vertices inside the (enlarged) box in 224 px.
-        uv = project(x["K"], x["obj_verts"]) + 0.5
+        uv = project(x["obj_verts"], x["K"]) + 0.5
         x0, y0, x1, y1 = x["box"]
         assert np.all((uv[:, 0] >= x0 - 1) & (uv[:, 0] <= x1 + 1) & (uv[:, 1] >= y0 - 1) & (uv[:, 1] <= y1 + 1))
     assert {"seq00", "seq01"} <= seen  # world2cam and camera-frame sequences both covered
@@ -176,3 +177,73 @@ def test_balanced_loader_keeps_one_object_per_batch(train):
     assert sampler.weights is not None
     for batch in loader:
         assert len({train.object_of[train.index.index(m)] for m in batch["meta"]}) == 1
+
+
+# ---------------------------------------------------------------------------------------------
+# learn.data once had its own rotation, projection and intrinsics kernels; it now uses
+# egophi.sim's (issue 14). These are the former kernels, verbatim, as the reference.
+
+
+def _former_axis_angle_matrix(aa):
+    aa = np.asarray(aa, dtype=np.float64)
+    theta = np.linalg.norm(aa, axis=-1, keepdims=True)
+    axis = aa / np.maximum(theta, 1e-12)
+    x, y, z = axis[..., 0], axis[..., 1], axis[..., 2]
+    zero = np.zeros_like(x)
+    kmat = np.stack([zero, -z, y, z, zero, -x, -y, x, zero], -1).reshape(aa.shape[:-1] + (3, 3))
+    t = theta[..., None]
+    return np.eye(3) + np.sin(t) * kmat + (1.0 - np.cos(t)) * (kmat @ kmat)
+
+
+def _former_project(K, points):  # note the argument order: (K, points)
+    uvw = np.asarray(points, np.float64) @ np.asarray(K, np.float64).T
+    return uvw[..., :2] / np.maximum(uvw[..., 2:], 1e-9)
+
+
+def _former_rescale_intrinsics(K, size_from, size_to):
+    K = np.asarray(K, np.float64).copy()
+    for axis in (0, 1):
+        s = float(size_to[axis]) / float(size_from[axis])
+        K[axis, axis] *= s
+        K[axis, 1 - axis] *= s
+        K[axis, 2] = s * (K[axis, 2] + 0.5) - 0.5
+    return K
+
+
+@pytest.mark.parametrize("masks", [True, False])  # without masks the box is projected
+def test_samples_equal_those_of_the_former_kernels(tmp_path, monkeypatch, masks):
+    """Every array of every sample is bitwise what learn's former kernels gave."""
+    root = tmp_path / "d"
+    write_synthetic_dataset(root, num_sequences=4, num_frames=6, masks=masks)
+    stats = compute_stats(root)
+    now = [EgoPHIDataset(root, split, stats)[i] for split in ("train", "val")
+           for i in range(len(EgoPHIDataset(root, split, stats)))]
+    monkeypatch.setattr(data, "axis_angle_to_matrix", _former_axis_angle_matrix)
+    monkeypatch.setattr(data, "project", lambda points, K, min_depth: _former_project(K, points))
+    monkeypatch.setattr(data, "rescale_intrinsics", _former_rescale_intrinsics)
+    before = [EgoPHIDataset(root, split, stats)[i] for split in ("train", "val")
+              for i in range(len(EgoPHIDataset(root, split, stats)))]
+    assert len(now) == len(before) > 0
+    for a, b in zip(now, before):
+        assert a.keys() == b.keys()
+        for key in a:
+            if isinstance(a[key], np.ndarray):
+                assert a[key].dtype == b[key].dtype and np.array_equal(a[key], b[key]), key
+            else:
+                assert a[key] == b[key], key
+
+
+def test_sim_kernels_agree_with_the_former_ones_on_hard_inputs():
+    """Skewed intrinsics, points at and behind the camera, tiny and large rotation angles."""
+    rng = np.random.default_rng(0)
+    K = np.array([[500.0, 3.0, 320.5], [0.0, 480.0, 240.25], [0.0, 0.0, 1.0]])
+    np.testing.assert_array_equal(rescale_intrinsics(K, (640, 480), (224, 224)),
+                                  _former_rescale_intrinsics(K, (640, 480), (224, 224)))
+    points = np.concatenate([rng.normal(0, 0.2, (50, 3)) + [0, 0, 0.5],
+                             [[0.1, 0.1, 0.0], [0.1, -0.2, -0.3], [0.0, 0.0, 1e-12]]])
+    got, ref = project(points, K, data.MIN_DEPTH), _former_project(K, points)
+    assert np.isfinite(got).all()
+    np.testing.assert_allclose(got, ref, rtol=1e-12)
+    aa = np.concatenate([rng.normal(0, 1.0, (50, 3)), [[0, 0, 0], [1e-9, 0, 0], [0, 3.14159, 0]]])
+    np.testing.assert_allclose(data.axis_angle_to_matrix(aa), _former_axis_angle_matrix(aa),
+                               atol=1e-15)
