@@ -54,7 +54,7 @@ _EXPORTS: dict[str, str] = {
     "mpv_mm": "metrics",
     "constant_prediction": "baselines",
     "proximity_frame": "baselines",
-    "write_synthetic_dataset": "fixtures",
+    "write_synthetic_dataset": "testing",
     # distributed
     "DistInfo": "distributed",
     "ddp_setup": "distributed",

@@ -27,7 +27,7 @@ def main() -> None:
     p.add_argument("--device", default="cuda", help="device (default: cuda)")
     args = p.parse_args()
 
-    from egophi.learn.fixtures import write_synthetic_dataset
+    from egophi.learn.testing import write_synthetic_dataset
     from egophi.learn.train import TrainConfig, fit
 
     with tempfile.TemporaryDirectory() as tmp:

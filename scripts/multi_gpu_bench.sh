@@ -84,7 +84,7 @@ python "$out/label_bench.py" "$out" "${counts[@]}" | grep '^{' | tee -a "$out/re
 cat > "$out/train_bench.py" <<'PY'
 import json, os, time
 import torch
-from egophi.learn.commands.bench import synthetic_batch
+from egophi.learn.testing import synthetic_batch
 from egophi.learn.config import loss_config, model_config
 from egophi.learn.distributed import all_reduce_mean, ddp_setup, ddp_teardown, wrap_model
 from egophi.learn.losses import compute_losses

@@ -36,3 +36,38 @@ def pytest_collection_modifyitems(config, items):
                 gpu = _has_gpu()
             if not gpu:
                 item.add_marker(pytest.mark.skip(reason="needs a GPU"))
+
+
+@pytest.fixture(scope="session")
+def synthetic_dataset(tmp_path_factory):
+    """Factory of synthetic learning datasets (`egophi.learn.testing.write_synthetic_dataset`).
+
+    `synthetic_dataset(num_sequences=4, num_frames=6, masks=True)` -> the dataset directory,
+    written on first use and shared by the whole session: tests must not change it (copy it).
+    """
+    from egophi.learn.testing import write_synthetic_dataset
+
+    made = {}
+
+    def make(num_sequences: int = 4, num_frames: int = 6, masks: bool = True):
+        key = (num_sequences, num_frames, masks)
+        if key not in made:
+            path = tmp_path_factory.mktemp("synthetic") / "data"
+            write_synthetic_dataset(path, num_sequences=num_sequences, num_frames=num_frames,
+                                    masks=masks)
+            made[key] = path
+        return made[key]
+
+    return make
+
+
+@pytest.fixture(scope="module")
+def one_torch_thread():
+    """Torch on one thread for a module: tiny ops on a shared 2-core machine run ~20x slower
+    with two oversubscribed threads."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import time
 
 _PEAK_BF16_TFLOPS = (("H100 PCIe", 756.0), ("H100", 989.4), ("H200", 989.4), ("GH200", 989.4),
@@ -51,88 +50,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "name (bf16 dense), none on CPU")
     parser.add_argument("--seed", type=int, default=0, help="seed of weights and inputs")
     parser.add_argument("--out", default=None, help="write the results as JSON to this path")
-
-
-# ---------------------------------------------------------------------------- inputs
-def sphere_points(n: int, radii, seed: int = 0):
-    """`(n, 3)` Fibonacci-sphere points scaled per axis by `radii` (m): a mesh-like surface."""
-    import torch
-
-    i = torch.arange(n, dtype=torch.float64) + 0.5
-    phi = torch.acos(1 - 2 * i / n)
-    theta = math.pi * (1 + 5 ** 0.5) * i
-    p = torch.stack([torch.cos(theta) * torch.sin(phi), torch.sin(theta) * torch.sin(phi),
-                     torch.cos(phi)], dim=-1)
-    g = torch.Generator().manual_seed(seed)
-    p = p + 0.01 * torch.randn(p.shape, generator=g, dtype=torch.float64)
-    return (p * torch.tensor(radii, dtype=torch.float64)).float()
-
-
-def knn_edges(points, k: int = 6):
-    """`(2, V k)` int64 edges of each point to its `k` nearest neighbours (mesh-like degree)."""
-    import torch
-
-    d = torch.cdist(points, points)
-    d.fill_diagonal_(float("inf"))
-    nbr = d.topk(k, largest=False).indices
-    src = torch.arange(len(points))[:, None].expand(-1, k)
-    return torch.stack([src.reshape(-1), nbr.reshape(-1)])
-
-
-def synthetic_batch(batch_size: int, object_verts: int = 1000, hand_verts: int = 778,
-                    device="cpu", seed: int = 0, targets: bool = True) -> dict:
-    """A batch in the `egophi.learn` contract with plausible geometry (and random targets).
-
-    Hands are flattened ellipsoids 8 cm left/right of a point 45 cm in front of the camera;
-    the object is a 7 x 5 x 4 cm ellipsoid between them in a random pose.
-    """
-    import torch
-
-    from egophi.learn.rotation6d import rotation_6d_to_matrix
-
-    g = torch.Generator().manual_seed(seed)
-    b = batch_size
-    f = 180.0
-    K = torch.tensor([[f, 0.0, 111.5], [0.0, f, 111.5], [0.0, 0.0, 1.0]]).expand(b, 3, 3)
-    hand = sphere_points(hand_verts, (0.045, 0.02, 0.09), seed)
-    centre = torch.tensor([0.0, 0.03, 0.45])
-    jitter = 0.01 * torch.randn(b, 2, 3, generator=g)
-    left = hand[None] + centre + torch.tensor([-0.08, 0.0, 0.0]) + jitter[:, 0, None]
-    right = hand[None] + centre + torch.tensor([0.08, 0.0, 0.0]) + jitter[:, 1, None]
-    template = sphere_points(object_verts, (0.07, 0.05, 0.04), seed + 1)
-    R = rotation_6d_to_matrix(torch.randn(b, 6, generator=g))
-    t = centre + 0.02 * torch.randn(b, 3, generator=g)
-    obj = template[None] @ R.transpose(1, 2) + t[:, None]
-    uv = obj[..., :2] / obj[..., 2:] * f + 111.5
-    box = torch.cat([uv.amin(1) + 0.5, uv.amax(1) + 0.5], dim=-1).clamp(0, 224)
-    batch = {
-        "image": torch.randn(b, 3, 224, 224, generator=g), "K": K.clone(), "box": box,
-        "left_verts": left, "right_verts": right,
-        "left_valid": torch.ones(b, dtype=torch.bool),
-        "right_valid": torch.ones(b, dtype=torch.bool),
-        "obj_template": template[None].expand(b, -1, -1).clone(),
-        "edges": {"left": knn_edges(hand), "right": knn_edges(hand),
-                  "object": knn_edges(template)},
-    }
-    if targets:
-        batch.update({"obj_rot": R, "obj_trans": t, "obj_verts": obj})
-        for m, v in (("left", hand_verts), ("right", hand_verts), ("object", object_verts)):
-            contact = (torch.rand(b, v, generator=g) < 0.08).float()
-            direction = torch.randn(b, v, 3, generator=g)
-            direction = direction / direction.norm(dim=-1, keepdim=True) * contact[..., None]
-            mag = torch.rand(b, v, generator=g) * contact
-            batch.update({f"{m}_contact": contact, f"{m}_force_mag": mag,
-                          f"{m}_force_dir": direction, f"{m}_force": mag[..., None] * direction})
-    return to_device(batch, device)
-
-
-def to_device(batch: dict, device) -> dict:
-    """Move every tensor of a (nested) batch dict to `device`."""
-    import torch
-
-    if isinstance(batch, dict):
-        return {k: to_device(v, device) for k, v in batch.items()}
-    return batch.to(device) if isinstance(batch, torch.Tensor) else batch
 
 
 # ---------------------------------------------------------------------------- timing
@@ -250,82 +167,123 @@ def run_benchmark(config: str = "paper", batches=(8, 32, 64), object_sizes=(1000
     if dtype == "auto":
         amp = torch.bfloat16 if device.type == "cuda" else None
     cfg = model_config(config, activation_checkpointing=checkpointing)
-    loss_cfg = loss_config("paper")
     torch.manual_seed(seed)
     reference = EgoPHI(cfg)
     initial = copy.deepcopy(reference.state_dict())
-    peak = peak_flops(device, peak_tflops)
     results: dict = {"config": config, "device": str(device), "dtype": str(amp or "float32"),
                      "compile": compile_model, "checkpointing": checkpointing,
                      "device_name": (torch.cuda.get_device_name(device)
                                      if device.type == "cuda" else "cpu"),
                      "params": sum(p.numel() for p in reference.parameters()),
-                     "flops": {}, "train": [], "predict": [], "speedup": {}}
-    for size in object_sizes:
-        probe = synthetic_batch(1, size, hand_verts, "cpu", seed, targets=False)
-        graphs = reference.graphs(probe["edges"], {"left": hand_verts, "right": hand_verts,
-                                                   "object": size})
-        results["flops"][str(size)] = reference.forward_flops(
-            {m: g.num_vertices for m, g in graphs.items()},
-            {m: g.num_edges for m, g in graphs.items()})
+                     "flops": _forward_flops(reference, object_sizes, hand_verts, seed),
+                     "train": [], "predict": [], "speedup": {}}
     del reference
-
+    point = _Point(device, amp, hand_verts, seed, steps, warmup, predict_steps,
+                   loss_config("paper"), peak_flops(device, peak_tflops))
     kinds = [("batched", EgoPHI)] + ([("baseline", BaselineEgoPHI)] if baseline else [])
-    total = len(kinds) * len(object_sizes) * (len(batches) + 1)
-    bar = tqdm(total=total, desc="bench", disable=not progress)
+    bar = tqdm(total=len(kinds) * len(object_sizes) * (len(batches) + 1), desc="bench",
+               disable=not progress)
+
+    def done(rows: list, row: dict) -> None:
+        rows.append(row)
+        bar.update()
+        if on_row is not None:
+            on_row(results)
+
     for kind, cls in kinds:
         model = cls(cfg)
         model.load_state_dict(initial)
         model.to(device)
         run = torch.compile(model) if (compile_model and kind == "batched") else model
         for size in object_sizes:
-            flops_fwd = results["flops"][str(size)]["total"]
-            oom = False
+            flops_fwd, oom = results["flops"][str(size)]["total"], False
             for b in batches:
                 row = {"model": kind, "object_verts": size, "batch": b}
                 if oom:
                     row["oom"] = True
                 else:
                     model.load_state_dict(initial)
-                    try:
-                        batch = synthetic_batch(b, size, hand_verts, device, seed)
-                        row.update(time_training(run, batch, steps, warmup, amp, loss_cfg))
-                        achieved = 3 * flops_fwd * row["samples_per_s"]
-                        row["tflops"] = achieved / 1e12
-                        row["mfu"] = achieved / peak if peak else None
-                    except torch.OutOfMemoryError:
-                        row["oom"] = oom = True
-                    batch = None
-                    if device.type == "cuda":
-                        torch.cuda.empty_cache()
-                results["train"].append(row)
-                bar.update()
-                if on_row is not None:
-                    on_row(results)
-            prow = {"model": kind, "object_verts": size, "batch": 1}
-            try:
-                one = synthetic_batch(1, size, hand_verts, device, seed, targets=False)
-                prow.update(time_predict(run, one, predict_steps, amp))
-            except torch.OutOfMemoryError:
-                prow["oom"] = True
-            results["predict"].append(prow)
-            bar.update()
-            if on_row is not None:
-                on_row(results)
+                    row.update(point.train(run, size, b, flops_fwd))
+                    oom = bool(row.get("oom"))
+                done(results["train"], row)
+            done(results["predict"], {"model": kind, "object_verts": size, "batch": 1,
+                                      **point.predict(run, size)})
         del model, run
         if device.type == "cuda":
             torch.cuda.empty_cache()
     bar.close()
-    for row in results["train"]:
+    results["speedup"] = _speedups(results["train"])
+    return results
+
+
+def _forward_flops(model, object_sizes, hand_verts: int, seed: int) -> dict:
+    """Object size -> the model's analytic forward FLOPs per sample, per component."""
+    from egophi.learn.testing import synthetic_batch
+
+    out = {}
+    for size in object_sizes:
+        probe = synthetic_batch(1, size, hand_verts, "cpu", seed, targets=False)
+        graphs = model.graphs(probe["edges"], {"left": hand_verts, "right": hand_verts,
+                                               "object": size})
+        out[str(size)] = model.forward_flops({m: g.num_vertices for m, g in graphs.items()},
+                                             {m: g.num_edges for m, g in graphs.items()})
+    return out
+
+
+class _Point:
+    """Measures one (model, object size, batch) point; out of memory is a result, not an error."""
+
+    def __init__(self, device, amp, hand_verts, seed, steps, warmup, predict_steps, loss_cfg, peak):
+        self.device, self.amp, self.hand_verts, self.seed = device, amp, hand_verts, seed
+        self.steps, self.warmup, self.predict_steps = steps, warmup, predict_steps
+        self.loss_cfg, self.peak = loss_cfg, peak
+
+    def train(self, model, size: int, batch_size: int, flops_fwd: float) -> dict:
+        """Training throughput (samples/s, TFLOP/s, MFU), or {"oom": True}."""
+        import torch
+
+        from egophi.learn.testing import synthetic_batch
+
+        row: dict = {}
+        try:
+            batch = synthetic_batch(batch_size, size, self.hand_verts, self.device, self.seed)
+            row.update(time_training(model, batch, self.steps, self.warmup, self.amp, self.loss_cfg))
+            achieved = 3 * flops_fwd * row["samples_per_s"]
+            row["tflops"] = achieved / 1e12
+            row["mfu"] = achieved / self.peak if self.peak else None
+        except torch.OutOfMemoryError:
+            row["oom"] = True
+        batch = None
+        if self.device.type == "cuda":
+            torch.cuda.empty_cache()
+        return row
+
+    def predict(self, model, size: int) -> dict:
+        """Batch-1 predict latency, or {"oom": True}."""
+        import torch
+
+        from egophi.learn.testing import synthetic_batch
+
+        try:
+            one = synthetic_batch(1, size, self.hand_verts, self.device, self.seed, targets=False)
+            return time_predict(model, one, self.predict_steps, self.amp)
+        except torch.OutOfMemoryError:
+            return {"oom": True}
+
+
+def _speedups(rows: list[dict]) -> dict:
+    """Object size -> batch -> batched / baseline samples/s (None without a baseline row)."""
+    out: dict = {}
+    for row in rows:
         if row["model"] != "batched" or "samples_per_s" not in row:
             continue
-        base = next((r for r in results["train"] if r["model"] == "baseline"
+        base = next((r for r in rows if r["model"] == "baseline"
                      and r["object_verts"] == row["object_verts"] and r["batch"] == row["batch"]),
                     None)
         ratio = (row["samples_per_s"] / base["samples_per_s"]
                  if base and "samples_per_s" in base else None)
-        results["speedup"].setdefault(str(row["object_verts"]), {})[str(row["batch"])] = ratio
-    return results
+        out.setdefault(str(row["object_verts"]), {})[str(row["batch"])] = ratio
+    return out
 
 
 def format_table(results: dict) -> str:

@@ -21,7 +21,7 @@ from egophi.learn.data import (
     project,
     rescale_intrinsics,
 )
-from egophi.learn.fixtures import FIXTURE_OBJECTS, TAU, write_synthetic_dataset
+from egophi.learn.testing import FIXTURE_OBJECTS, TAU
 from egophi.sim.errors import InputError
 from egophi.sim.fileio import load_npz
 
@@ -29,10 +29,8 @@ TOL = 1e-4  # float32 geometry, metres / relative pixels
 
 
 @pytest.fixture(scope="module")
-def root(tmp_path_factory):
-    path = tmp_path_factory.mktemp("data") / "fixture"
-    write_synthetic_dataset(path, num_sequences=4, num_frames=6)
-    return path
+def root(synthetic_dataset):
+    return synthetic_dataset(4, 6)
 
 
 @pytest.fixture(scope="module")
@@ -163,10 +161,9 @@ def test_bad_inputs(root, tmp_path):
     assert "00002.jpg" in str(e.value)
 
 
-def test_box_without_masks_matches_mask_box(root, train, tmp_path):
+def test_box_without_masks_matches_mask_box(train, synthetic_dataset):
     """With no mask the box comes from projected vertices; both agree within a few pixels."""
-    bare = tmp_path / "bare"
-    write_synthetic_dataset(bare, num_sequences=4, num_frames=6, masks=False)
+    bare = synthetic_dataset(4, 6, masks=False)
     no_mask = EgoPHIDataset(bare, "train", train.stats)
     for i in range(0, len(train), 3):
         np.testing.assert_allclose(no_mask[i]["box"], train[i]["box"], atol=6.0)  # 224-px units
@@ -211,10 +208,9 @@ def _former_rescale_intrinsics(K, size_from, size_to):
 
 
 @pytest.mark.parametrize("masks", [True, False])  # without masks the box is projected
-def test_samples_equal_those_of_the_former_kernels(tmp_path, monkeypatch, masks):
+def test_samples_equal_those_of_the_former_kernels(synthetic_dataset, monkeypatch, masks):
     """Every array of every sample is bitwise what learn's former kernels gave."""
-    root = tmp_path / "d"
-    write_synthetic_dataset(root, num_sequences=4, num_frames=6, masks=masks)
+    root = synthetic_dataset(4, 6, masks=masks)
     stats = compute_stats(root)
     now = [EgoPHIDataset(root, split, stats)[i] for split in ("train", "val")
            for i in range(len(EgoPHIDataset(root, split, stats)))]

@@ -99,13 +99,9 @@ def test_save_on_main_writes_only_from_rank_zero(tmp_path):
 # ---------------------------------------------------------------------------------------------
 
 @pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-    from egophi.learn.fixtures import write_synthetic_dataset
-
-    root = tmp_path_factory.mktemp("ddp") / "data"
+def dataset(synthetic_dataset):
     # train: seq00 frames 0, 2 (ball) + seq01 frames 0..3 (pebble); val: seq00
-    write_synthetic_dataset(root, num_sequences=3, num_frames=4)
-    return root
+    return synthetic_dataset(3, 4)
 
 
 def _torchrun(script: str, tmp_path, timeout=240, nproc=2) -> None:
@@ -127,7 +123,7 @@ from egophi.learn.data import EgoPHIDataset, compute_stats
 from egophi.learn.config import model_config
 from egophi.learn.distributed import ddp_setup, ddp_teardown, wrap_model
 from egophi.learn.train import fit_ddp
-from egophi.learn.fixtures import simple_losses
+from egophi.learn.testing import simple_losses
 
 DATA, OUT = {data!r}, {out!r}
 info = ddp_setup(device="cpu")
@@ -186,7 +182,7 @@ def test_ddp_gradients_equal_single_process_gradients(dataset, ddp_job):
 
     from egophi.learn.config import model_config
     from egophi.learn.data import EgoPHIDataset, compute_stats
-    from egophi.learn.fixtures import simple_losses
+    from egophi.learn.testing import simple_losses
     from egophi.learn.train import build_model
 
     net = build_model("egophi.learn.model.egophi:build_model", model_config("tiny"))

@@ -6,7 +6,7 @@ import json
 import pytest
 
 from egophi.learn.cli import main
-from egophi.learn.fixtures import write_synthetic_dataset
+from egophi.learn.testing import write_synthetic_dataset
 from egophi.learn.train import TrainConfig, fit, load_checkpoint
 from egophi.sim.dataset import read_dataset_info, write_dataset_info
 
@@ -21,8 +21,8 @@ def _dataset(path, *, val=True, num_sequences=2, num_frames=4):
 
 
 @pytest.fixture(scope="module")
-def data(tmp_path_factory):
-    return _dataset(tmp_path_factory.mktemp("fit") / "data")
+def data(synthetic_dataset):
+    return synthetic_dataset(2, 4)  # train = 2 frames of seq00 (every other frame of it)
 
 
 def test_fit_writes_run_directory(data, tmp_path):

@@ -3,8 +3,8 @@
 import pytest
 import torch
 
-from egophi.learn.commands.bench import synthetic_batch
 from egophi.learn.config import loss_config, model_config
+from egophi.learn.data import MESHES
 from egophi.learn.losses import (
     TERMS,
     compute_losses,
@@ -13,17 +13,9 @@ from egophi.learn.losses import (
     weighted_bce,
 )
 from egophi.learn.model.egophi import EgoPHI
+from egophi.learn.testing import synthetic_batch
 
-MESHES = ("left", "right", "object")
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    # Two oversubscribed threads on a shared 2-core machine run these tiny ops ~20x slower.
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

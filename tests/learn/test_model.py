@@ -7,26 +7,20 @@ import pytest
 import torch
 
 from egophi.learn.cli import main as learn_main
-from egophi.learn.commands.bench import synthetic_batch
 from egophi.learn.config import loss_config, model_config
 from egophi.learn.losses import compute_losses
 from egophi.learn.model.backbone import ViTBackbone
 from egophi.learn.model.baseline_loop import BaselineEgoPHI, gat_edges
 from egophi.learn.model.egophi import EgoPHI, image_grid, project_points
 from egophi.learn.model.graph import GraphAttention, build_neighbor_table, neighbor_aggregate
+from egophi.learn.testing import synthetic_batch
 from egophi.sim.errors import InputError
 
 MESHES = ("left", "right", "object")
 _PARITY_TOL = 1e-4
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    # Two oversubscribed threads on a shared 2-core machine run these tiny ops ~20x slower.
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

@@ -6,18 +6,15 @@ import numpy as np
 import pytest
 
 from egophi.learn.cli import main
-from egophi.learn.fixtures import write_synthetic_dataset
+from egophi.learn.data import MESHES
 from egophi.learn.train import TrainConfig, fit
 from egophi.sim.fileio import load_npz, save_npz
 
-MESHES = ("left", "right", "object")
-
 
 @pytest.fixture(scope="module")
-def setup(tmp_path_factory):
+def setup(tmp_path_factory, synthetic_dataset):
     root = tmp_path_factory.mktemp("predict")
-    data = root / "data"
-    write_synthetic_dataset(data, num_sequences=2, num_frames=4)
+    data = synthetic_dataset(2, 4)
     fit(TrainConfig(data=str(data), out=str(root / "run"), config="tiny", epochs=1, batch=2))
     seq = load_npz(data / "sequences" / "seq01.npz")  # camera-frame sequence
     hands = root / "hands.npz"

@@ -8,17 +8,14 @@ import torch
 
 from egophi.learn.config import loss_config, model_config
 from egophi.learn.evaluation import evaluate_split
-from egophi.learn.fixtures import write_synthetic_dataset
 from egophi.learn.losses import contact_bce, magnitude_loss
 from egophi.learn.train import LRFactor, TrainConfig, fit, load_checkpoint, parse_overrides
 from egophi.sim.errors import InputError
 
 
 @pytest.fixture(scope="module")
-def data(tmp_path_factory):
-    path = tmp_path_factory.mktemp("small") / "data"
-    write_synthetic_dataset(path, num_sequences=3, num_frames=6)
-    return path
+def data(synthetic_dataset):
+    return synthetic_dataset(3, 6)
 
 
 def test_plain_bce_is_calibrated_and_balanced_is_not():
@@ -57,8 +54,8 @@ def test_log_l1_force_loss_only_scores_contact_and_is_scale_free():
 def test_priors_make_an_untrained_head_predict_the_statistics():
     """With the contact head's last layer zeroed, contact = train frequency and magnitude = the
     typical in-contact magnitude: the model starts at the constant baseline."""
-    from egophi.learn.commands.bench import synthetic_batch
     from egophi.learn.model.egophi import EgoPHI
+    from egophi.learn.testing import synthetic_batch
 
     torch.manual_seed(0)
     model = EgoPHI(model_config("small", backbone_depth=1)).eval()
