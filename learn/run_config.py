@@ -13,7 +13,9 @@ import dataclasses
 import importlib
 import inspect
 import textwrap
+from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 from egophi.sim.errors import InputError
 
@@ -82,12 +84,6 @@ class TrainConfig:
     max_steps: int = 0
     """Stop (and checkpoint) after this many optimizer steps in total; 0 = no limit."""
 
-    backbone_weights: str | None = None
-    """Local backbone weights file (.pth/.safetensors/.npz); None = random init."""
-
-    irm: bool = True
-    """Iterative refinement module; False = the paper's "w/o IRM" ablation."""
-
     balanced_sampling: bool = False
     """Balanced contact sampling: frames with and without hand contact drawn equally often."""
 
@@ -98,15 +94,39 @@ class TrainConfig:
     """CPU threads of torch (torch.set_num_threads); 0 = torch's default. On a shared CPU, 1
     thread per run is several times faster than oversubscribed default threads."""
 
-    overrides: str = ""
-    """Comma-separated FIELD=VALUE changes of the preset's ModelConfig / LossConfig fields, e.g.
-    "contact_bce=balanced,force_prior=false" (for ablations); stored in the checkpoint."""
+    model: dict[str, Any] = dataclasses.field(default_factory=dict)
+    """Changes of the preset's ModelConfig fields, e.g. {"use_irm": False} (the paper's "w/o
+    IRM" ablation) or {"backbone_weights": "vit.pth"}; the network's settings live in ModelConfig
+    alone."""
+
+    loss: dict[str, Any] = dataclasses.field(default_factory=dict)
+    """Changes of the preset's LossConfig fields, e.g. {"contact_bce": "focal"}."""
 
     model_builder: str = "egophi.learn.model.egophi:build_model"
     """Import path `module:function` of the model builder, called with the ModelConfig."""
 
     loss_fn: str = "egophi.learn.losses:compute_losses"
     """Import path of `compute_losses(out, batch, loss_cfg) -> (total, terms)`."""
+
+
+def train_config_from_dict(raw: Mapping[str, Any]) -> TrainConfig:
+    """A `TrainConfig` from its `dataclasses.asdict` form (config.json, checkpoints).
+
+    Runs written before the model and loss changes were nested carry flat `irm`,
+    `backbone_weights` and `overrides` ("FIELD=VALUE,...") entries; they map to the same
+    ModelConfig / LossConfig changes as then. Unknown keys (e.g. "ddp") are ignored.
+    """
+    raw = dict(raw)
+    model, loss = dict(raw.pop("model", None) or {}), dict(raw.pop("loss", None) or {})
+    if {"irm", "backbone_weights", "overrides"} & raw.keys():
+        model_changes, loss_changes = parse_overrides(raw.pop("overrides", "") or "")
+        model.update({"use_irm": bool(raw.pop("irm", True)), **model_changes})
+        weights = raw.pop("backbone_weights", None)
+        if weights is not None:  # the flag won over an override of the same field
+            model["backbone_weights"] = weights
+        loss.update(loss_changes)
+    known = {f.name for f in dataclasses.fields(TrainConfig)}
+    return TrainConfig(**{k: v for k, v in raw.items() if k in known}, model=model, loss=loss)
 
 
 def field_help(cls) -> dict[str, str]:
@@ -158,7 +178,7 @@ def parse_overrides(text: str) -> tuple[dict, dict]:
         name = name.strip()
         which = next((i for i, known in enumerate(fields) if name in known), None)
         if which is None or not eq:
-            raise InputError(f"--overrides: {item!r} is not FIELD=VALUE of a ModelConfig or "
+            raise InputError(f"override {item!r} is not FIELD=VALUE of a ModelConfig or "
                              "LossConfig field")
         out[which][name] = _typed(raw.strip(), fields[which][name].default, name)
     return out
@@ -177,20 +197,26 @@ def _typed(raw: str, default, name: str):
         if isinstance(default, float):
             return float(raw)
     except ValueError:
-        raise InputError(f"--overrides: {name}={raw!r} is not a {type(default).__name__}") from None
+        raise InputError(f"override {name}={raw!r} is not a {type(default).__name__}") from None
     return raw
 
 
 def build_configs(config: TrainConfig):
-    """(ModelConfig, LossConfig) of a run: the named preset with the run's overrides."""
-    from egophi.learn.config import loss_config, model_config
+    """(ModelConfig, LossConfig) of a run: the named preset with the run's `model` / `loss`
+    changes.
 
-    model_changes, loss_changes = parse_overrides(config.overrides)
+    Raises:
+      InputError: an unknown preset, or a change of a field the config does not have.
+    """
+    from egophi.learn.config import LossConfig, ModelConfig, loss_config, model_config
+
+    for name, cls in (("model", ModelConfig), ("loss", LossConfig)):
+        unknown = sorted(set(getattr(config, name)) - {f.name for f in dataclasses.fields(cls)})
+        if unknown:
+            raise InputError(f"TrainConfig.{name}: {unknown} are not {cls.__name__} fields")
     try:
-        changes = {"use_irm": config.irm, **model_changes}
-        if config.backbone_weights is not None:
-            changes["backbone_weights"] = config.backbone_weights
-        return model_config(config.config, **changes), loss_config(config.config, **loss_changes)
+        return (model_config(config.config, **config.model),
+                loss_config(config.config, **config.loss))
     except ValueError as e:
         raise InputError(str(e)) from None
 

@@ -53,6 +53,7 @@ from egophi.learn.run_config import (  # noqa: F401  (re-exported: the training 
     import_object,
     parse_overrides,
     resolve_device,
+    train_config_from_dict,
 )
 from egophi.learn.train_loop import LRFactor, TrainLoop, grad_norms, log_summary  # noqa: F401
 from egophi.sim.errors import InputError
@@ -101,9 +102,7 @@ def _resume_config(config: TrainConfig, ckpt: dict) -> TrainConfig:
     # legitimately extends the run (more epochs or steps) or moves it to another machine.
     keep = {k: getattr(config, k) for k in ("epochs", "max_steps", "max_seconds", "device",
                                             "workers", "threads", "resume")}
-    known = {f.name for f in dataclasses.fields(TrainConfig)}
-    saved = {k: v for k, v in ckpt["config"].items() if k in known}
-    return dataclasses.replace(TrainConfig(**saved), **keep)
+    return dataclasses.replace(train_config_from_dict(ckpt["config"]), **keep)
 
 
 

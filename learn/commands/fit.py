@@ -12,29 +12,29 @@ import os
 
 from egophi.sim.errors import InputError
 
-# Option names that differ from the field names, and options that negate a default-True field.
+# Option names that differ from the field names.
 _RENAMED = {"early_stop": ("--early-stop", "PATIENCE"), "data": ("--data", "DATASET"),
-            "out": ("--out", "RUN"), "backbone_weights": ("--backbone-weights", "PATH"),
-            "workers": ("--workers", "N"), "max_steps": ("--max-steps", "N"), "epochs": ("--epochs", "N"),
-            "batch": ("--batch", "B"), "seed": ("--seed", "S"),
+            "out": ("--out", "RUN"), "workers": ("--workers", "N"), "max_steps": ("--max-steps", "N"),
+            "epochs": ("--epochs", "N"), "batch": ("--batch", "B"), "seed": ("--seed", "S"),
             "max_seconds": ("--max-seconds", "S"), "val_every": ("--val-every", "N"), "val_stride": ("--val-stride", "K"),
-            "warmup_steps": ("--warmup-steps", "N"), "threads": ("--threads", "N"), "overrides": ("--set", "FIELD=V[,...]")}
-_NEGATED = {"irm": "--no-irm"}
+            "warmup_steps": ("--warmup-steps", "N"), "threads": ("--threads", "N")}
+_CHOICES = {"device": ["auto", "cpu", "cuda"], "schedule": ["constant", "cosine"]}
+# TrainConfig's nested ModelConfig / LossConfig changes: `--set` for any field, and options of
+# their own for two ModelConfig fields (help from the field docs; unset = the preset's value).
+_NESTED = ("model", "loss")
+_MODEL_OPTIONS = {"use_irm": ("--no-irm", None), "backbone_weights": ("--backbone-weights", "PATH")}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from egophi.learn.config import config_names
+    from egophi.learn.config import ModelConfig, config_names
     from egophi.learn.run_config import TrainConfig, field_help
 
     docs = field_help(TrainConfig)
     for f in dataclasses.fields(TrainConfig):
-        flag, metavar = _RENAMED.get(f.name, ("--" + f.name.replace("_", "-"), None))
-        required = f.default is dataclasses.MISSING
-        help_text = docs.get(f.name, "")
-        if f.name in _NEGATED:
-            p.add_argument(_NEGATED[f.name], dest=f.name, action="store_false",
-                           help=f"turn off: {help_text}")
+        if f.name in _NESTED:
             continue
+        flag, metavar = _RENAMED.get(f.name, ("--" + f.name.replace("_", "-"), None))
+        help_text = docs.get(f.name, "")
         if f.type in ("bool", bool):
             p.add_argument(flag, dest=f.name, action="store_true", help=help_text)
             continue
@@ -42,16 +42,24 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         kw = {"dest": f.name, "type": kind, "help": help_text}
         if metavar:
             kw["metavar"] = metavar
-        if f.name == "config":
-            kw["choices"] = list(config_names())
-        elif f.name == "device":
-            kw["choices"] = ["auto", "cpu", "cuda"]
-        elif f.name == "schedule":
-            kw["choices"] = ["constant", "cosine"]
-        if required:
+        kw["choices"] = list(config_names()) if f.name == "config" else _CHOICES.get(f.name)
+        if f.default is dataclasses.MISSING:
             p.add_argument(flag, required=True, **kw)
         else:
             p.add_argument(flag, default=f.default, **kw)
+    model_docs = field_help(ModelConfig)
+    for name, (flag, metavar) in _MODEL_OPTIONS.items():
+        help_text = f"ModelConfig.{name}: {model_docs[name]}"
+        if metavar is None:  # a default-True bool: the option turns it off
+            p.add_argument(flag, dest=name, action="store_const", const=False, default=None,
+                           help=f"set {help_text}")
+        else:
+            p.add_argument(flag, dest=name, metavar=metavar, default=None, help=help_text)
+    p.add_argument("--set", dest="overrides", metavar="FIELD=V[,...]", default="",
+                   help="comma-separated FIELD=VALUE changes of the preset's ModelConfig / "
+                        "LossConfig fields, e.g. \"contact_bce=balanced,force_prior=false\" (for "
+                        "ablations); stored in config.json and "
+                        "the checkpoint as TrainConfig.model / .loss")
     # A launch mode, not a property of the run: not a TrainConfig field (a DDP checkpoint can be
     # resumed by a single process and the other way round).
     p.add_argument("--ddp", action="store_true",
@@ -61,10 +69,22 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "(global batch = batch x N); only rank 0 writes files and prints")
 
 
-def run(args: argparse.Namespace) -> int:
-    from egophi.learn.run_config import TrainConfig
+def train_config(args: argparse.Namespace):
+    """The `TrainConfig` of parsed `fit` arguments."""
+    from egophi.learn.run_config import TrainConfig, parse_overrides
 
-    config = TrainConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)})
+    model = {name: getattr(args, name) for name in _MODEL_OPTIONS if getattr(args, name) is not None}
+    model_changes, loss_changes = parse_overrides(args.overrides)
+    twice = sorted(model.keys() & model_changes.keys())
+    if twice:
+        raise InputError(f"--set changes {twice}, which options of their own set as well")
+    own = {f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)
+           if f.name not in _NESTED}
+    return TrainConfig(**own, model={**model, **model_changes}, loss=loss_changes)
+
+
+def run(args: argparse.Namespace) -> int:
+    config = train_config(args)
     if not args.ddp:
         world = os.environ.get("WORLD_SIZE", "1").strip()
         if world not in ("", "0", "1"):  # N independent runs would overwrite one another's files

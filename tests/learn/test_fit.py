@@ -9,6 +9,7 @@ from egophi.learn.cli import main
 from egophi.learn.testing import write_synthetic_dataset
 from egophi.learn.train import TrainConfig, fit, load_checkpoint
 from egophi.sim.dataset import read_dataset_info, write_dataset_info
+from egophi.sim.errors import InputError
 
 
 def _dataset(path, *, val=True, num_sequences=2, num_frames=4):
@@ -134,3 +135,78 @@ def test_cli_refuses_torchrun_without_ddp(data, tmp_path, capsys, monkeypatch):
     rc, err = _cli(capsys, "fit", "--data", str(data), "--out", str(tmp_path / "r"))
     assert rc == 2 and len(err) == 1 and "without --ddp" in err[0]
     assert not (tmp_path / "r").exists()  # refused before anything is written
+
+
+# The flat config of a run written before the model / loss changes were nested (issue 14), as
+# `dataclasses.asdict(TrainConfig(...))` of that code wrote it into config.json and checkpoints.
+_LEGACY_CONFIG = {
+    "data": "DATA", "out": "RUN", "config": "tiny", "epochs": 1, "batch": 2, "lr": 0.0001,
+    "weight_decay": 0.0001, "grad_clip": 1.0, "schedule": "constant", "warmup_steps": 0,
+    "max_seconds": 0.0, "val_every": 0, "val_stride": 1, "seed": 0, "device": "auto",
+    "resume": False, "early_stop": 0, "workers": 0, "max_steps": 0, "backbone_weights": None,
+    "irm": False, "balanced_sampling": False, "log_every": 10, "threads": 0,
+    "overrides": "contact_prior=true,pos_weight=2",
+    "model_builder": "egophi.learn.model.egophi:build_model",
+    "loss_fn": "egophi.learn.losses:compute_losses"}
+
+
+def test_legacy_flat_config_maps_to_the_nested_changes():
+    from egophi.learn.run_config import build_configs, train_config_from_dict
+
+    config = train_config_from_dict({**_LEGACY_CONFIG, "ddp": {"world_size": 2}})
+    assert config.model == {"use_irm": False, "contact_prior": True}
+    assert config.loss == {"pos_weight": 2.0} and config.epochs == 1 and config.batch == 2
+    model_cfg, loss_cfg = build_configs(config)
+    assert not model_cfg.use_irm and model_cfg.contact_prior and loss_cfg.pos_weight == 2.0
+    # the flag won over an override of the same field then, and still does
+    weights = train_config_from_dict({**_LEGACY_CONFIG, "backbone_weights": "a.pth",
+                                      "overrides": "backbone_weights=b.pth"})
+    assert weights.model["backbone_weights"] == "a.pth"
+    # a config written now round-trips
+    assert train_config_from_dict(dataclasses.asdict(config)) == config
+    with pytest.raises(InputError, match="TrainConfig.model"):
+        build_configs(dataclasses.replace(config, model={"no_such_field": 1}))
+
+
+def test_legacy_checkpoint_loads_and_resumes(data, tmp_path):
+    """A checkpoint whose config is in the flat layout predicts and resumes."""
+    import torch
+
+    from egophi.learn.checkpoint import model_from_checkpoint, save_checkpoint
+
+    run = tmp_path / "run"
+    base = dict(data=str(data), config="tiny", epochs=2, batch=1, seed=1, device="cpu")
+    fit(TrainConfig(out=str(run), max_steps=2, model={"use_irm": False, "contact_prior": True},
+                    loss={"pos_weight": 2.0}, **base))
+    ckpt = load_checkpoint(run / "checkpoint.pt")
+    ckpt["config"] = {**_LEGACY_CONFIG, "data": str(data), "out": str(run), "epochs": 2,
+                      "batch": 1, "seed": 1, "device": "cpu", "max_steps": 2}
+    save_checkpoint(run / "checkpoint.pt", ckpt)
+    model, _, model_cfg = model_from_checkpoint(load_checkpoint(run / "checkpoint.pt"), "cpu")
+    assert not model_cfg.use_irm and all(torch.isfinite(p).all() for p in model.parameters())
+    resumed = fit(TrainConfig(out=str(run), resume=True, max_steps=4, **base))
+    assert resumed.step == 4
+    after = load_checkpoint(run / "checkpoint.pt")
+    assert after["config"]["model"] == {"use_irm": False, "contact_prior": True}
+    assert after["config"]["loss"] == {"pos_weight": 2.0}
+    assert after["model_config"] == ckpt["model_config"]
+    assert after["loss_config"] == ckpt["loss_config"]
+
+
+def test_cli_model_options_and_set_become_the_nested_changes(tmp_path):
+    import argparse
+
+    from egophi.learn.commands.fit import add_arguments, train_config
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    base = ["--data", "D", "--out", "R"]
+    plain = train_config(parser.parse_args(base))
+    assert plain.model == {} and plain.loss == {}
+    args = parser.parse_args(base + ["--no-irm", "--backbone-weights", "w,1.pth", "--set",
+                                     "contact_prior=true,pos_weight=3"])
+    config = train_config(args)
+    assert config.model == {"use_irm": False, "backbone_weights": "w,1.pth", "contact_prior": True}
+    assert config.loss == {"pos_weight": 3.0}
+    with pytest.raises(InputError, match="use_irm"):
+        train_config(parser.parse_args(base + ["--no-irm", "--set", "use_irm=true"]))
