@@ -41,12 +41,15 @@ from pathlib import Path
 
 import numpy as np
 
-from egophi.sim.convert_arctic import (
+from egophi.sim.convert_common import (
     ConvertedSequence,
     check_options,
+    converter_scenes,
     copy_template,
     finish_dataset,
     load_hands,
+    mano_vertices,
+    read_summary,
     sequence_done,
     write_converted,
 )
@@ -245,7 +248,6 @@ def take_to_sequence(take: dict, hands: dict, object_ref: str, image_size, sourc
       (Sequence, class id, object_valid (F,) bool).
     """
     from egophi.sim.camera import scale_intrinsics
-    from egophi.sim.convert_arctic import mano_vertices
     from egophi.sim.rotation import matrix_to_axis_angle
     from egophi.sim.sequence import Sequence
 
@@ -327,68 +329,84 @@ def convert_h2o(root: str | os.PathLike, mano_dir: str | os.PathLike, objects_di
     layout = DatasetLayout(out)
     layout.root.mkdir(parents=True, exist_ok=True)
     names = [f"subject{s}_{q}_{t}" for s, q, t, _ in takes]
-    objects, scenes = {}, {}
+    objects, scenes = {}, converter_scenes(layout, str(mano_dir))
     todo = [(n, tk) for n, tk in zip(names, takes) if not sequence_done(layout, n, seq_only)]
     bar = tqdm(total=len(takes), initial=len(takes) - len(todo), desc="h2o", unit="seq",
                disable=not progress)
     for name, (sid, seq_name, take_name, cam_dir) in todo:
         take = read_take(cam_dir)
-        rgb = cam_dir / "rgb"
-        source_size = take["size"]
-        if source_size is None:
-            first = next(iter(sorted(rgb.glob("*.png"))), None)
-            if first is None:
-                raise InputError("no rgb/%06d.png images (and no size in cam_intrinsics.txt)", rgb)
-            from PIL import Image
-
-            with Image.open(first) as im:
-                source_size = im.size
-        cls = object_track(take["class_ids"], take["poses"], take["present"])[0] \
-            if (take["class_ids"] > 0).any() else None
-        if cls is None:
-            raise InputError("no frame shows an object (every class id is 0)", cam_dir / "obj_pose_rt")
-        obj_name = CLASS_NAMES[cls]
+        source_size = _source_size(take, cam_dir / "rgb")
+        obj_name = _take_object(take, cam_dir)
         src, extra_files = _template_files(objects_dir, obj_name, object_units)
         copy_template(src.parent, layout.object_dir(obj_name), files={"mesh.obj": src}, extra=extra_files)
         objects[obj_name] = f"objects/{obj_name}"
-        ref = f"objects/{obj_name}"
-        out_size = None if seq_only else image_size
-        seq, _, obj_valid = take_to_sequence(take, hands, ref, out_size, source_size)
+        seq, _, obj_valid = take_to_sequence(take, hands, f"objects/{obj_name}",
+                                             None if seq_only else image_size, source_size)
         seq = seq.replace(name=name)
         if seq_only:
             write_sequence(layout.sequence(name), seq)
-            bar.update(1)
-            continue
-        frames, images = [], {}
-        for i, f in enumerate(take["frames"]):
-            path = rgb / f"{int(f):06d}.png"
-            if obj_valid[i] and path.is_file():
-                frames.append(i)
-                images[i] = path
-        if not frames:
-            raise InputError("no frame has both an rgb/%06d.png image and the take's object", rgb)
-        item = ConvertedSequence(
-            name=name, sequence=seq, object_name=obj_name, frames=frames, images=images,
-            source_size=tuple(source_size), dist8=None, split=h2o_split(sid, seq_name),
-            extra={"subject": f"subject{sid}", "source_size": list(source_size), "take": f"{seq_name}/{take_name}",
-                   "file_numbers": [int(f) for f in take["frames"]],
-                   "object_valid_frames": int(obj_valid.sum()),
-                   "left_valid_frames": int(seq.left_valid.sum()),
-                   "right_valid_frames": int(seq.right_valid.sum())})
-        write_converted(layout, item, layout.object_dir(obj_name), image_size, label_backend,
-                        str(mano_dir), scenes, progress=progress)
+        else:
+            item = _converted(name, take, seq, obj_name, obj_valid, cam_dir / "rgb", source_size,
+                              sid, seq_name, take_name)
+            write_converted(layout, item, layout.object_dir(obj_name), image_size, label_backend,
+                            scenes, progress=progress)
         bar.update(1)
     bar.close()
-    for name in names:  # objects of takes finished by an earlier run
-        if sequence_done(layout, name, seq_only) and not seq_only:
-            from egophi.sim.convert_arctic import read_summary
-
-            obj = read_summary(layout, name).get("object")
-            if obj:
-                objects[obj] = f"objects/{obj}"
     if seq_only:
         return [layout.sequence(n) for n in names]
-    return finish_dataset(layout, "h2o", names, objects, image_size, extra={
+    for name in names:  # objects of takes finished by an earlier run
+        if sequence_done(layout, name, seq_only) and (obj := read_summary(layout, name).get("object")):
+            objects[obj] = f"objects/{obj}"
+    return finish_dataset(layout, "h2o", names, objects, image_size,
+                          extra=_dataset_extra(root, image_size, label_backend))
+
+
+def _take_object(take: dict, cam_dir: Path) -> str:
+    """The object class of a take (the one `object_track` follows)."""
+    cls = object_track(take["class_ids"], take["poses"], take["present"])[0] \
+        if (take["class_ids"] > 0).any() else None
+    if cls is None:
+        raise InputError("no frame shows an object (every class id is 0)", cam_dir / "obj_pose_rt")
+    return CLASS_NAMES[cls]
+
+
+def _source_size(take: dict, rgb: Path) -> tuple[int, int]:
+    """(W, H) of a take's images: cam_intrinsics.txt's, else the first image's."""
+    if take["size"] is not None:
+        return take["size"]
+    first = next(iter(sorted(rgb.glob("*.png"))), None)
+    if first is None:
+        raise InputError("no rgb/%06d.png images (and no size in cam_intrinsics.txt)", rgb)
+    from PIL import Image
+
+    with Image.open(first) as im:
+        return im.size
+
+
+def _converted(name, take, seq, obj_name, obj_valid, rgb: Path, source_size, sid, seq_name,
+               take_name) -> ConvertedSequence:
+    """A take's frames with both an image and the object, ready to write."""
+    frames, images = [], {}
+    for i, f in enumerate(take["frames"]):
+        path = rgb / f"{int(f):06d}.png"
+        if obj_valid[i] and path.is_file():
+            frames.append(i)
+            images[i] = path
+    if not frames:
+        raise InputError("no frame has both an rgb/%06d.png image and the take's object", rgb)
+    return ConvertedSequence(
+        name=name, sequence=seq, object_name=obj_name, frames=frames, images=images,
+        source_size=tuple(source_size), dist8=None, split=h2o_split(sid, seq_name),
+        extra={"subject": f"subject{sid}", "source_size": list(source_size), "take": f"{seq_name}/{take_name}",
+               "file_numbers": [int(f) for f in take["frames"]],
+               "object_valid_frames": int(obj_valid.sum()),
+               "left_valid_frames": int(seq.left_valid.sum()),
+               "right_valid_frames": int(seq.right_valid.sum())})
+
+
+def _dataset_extra(root: Path, image_size, label_backend: str) -> dict:
+    """The `extra` entry of an H2O dataset's `dataset.json`."""
+    return {
         "converter": "egophi-sim convert h2o", "root": str(root.resolve()), "label_backend": label_backend,
         "frame": "egocentric camera cam4 (OpenCV); world2cam = identity",
         "protocol": {"test": "subject4", "val": sorted(f"subject{s}/{q}" for s, q in VAL_SEQUENCES),
@@ -399,4 +417,4 @@ def convert_h2o(root: str | os.PathLike, mano_dir: str | os.PathLike, objects_di
         "masks": "full silhouette of the posed object mesh (numpy rasterizer; hands do not occlude)",
         "images": {"source_size": "per take: cam_intrinsics.txt width height (H2O: 1280x720)", "size": [int(v) for v in image_size],
                    "format": "JPEG, bilinear resize"},
-    })
+    }

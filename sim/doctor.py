@@ -126,7 +126,7 @@ def check_arctic(root: str | os.PathLike, mano_dir: str | os.PathLike | None = N
     Raises:
       InputError: `root` is not a directory.
     """
-    from egophi.sim import convert_arctic as ca
+    from egophi.sim import arctic_data as ca
 
     base = Path(root)
     if not base.is_dir():

@@ -71,7 +71,8 @@ def run(args: argparse.Namespace) -> int:
         import_mjx()  # its "Failed to import warp" prints go to the debug log
 
     from egophi.sim.objects import list_builtin_objects
-    from egophi.sim.synth import SynthConfig, synth_dataset
+    from egophi.sim.synth import SynthConfig
+    from egophi.sim.synth_dataset import synth_dataset
 
     if args.frames < 1:
         raise InputError(f"--frames must be >= 1, got {args.frames}")

@@ -15,13 +15,9 @@ import pytest
 from PIL import Image
 from scipy.spatial.transform import Rotation
 
+from egophi.sim.arctic_data import ego_frames
 from egophi.sim.cli import main
-from egophi.sim.convert_arctic import (
-    convert_arctic,
-    distort_points,
-    ego_frames,
-    rasterize_silhouette,
-)
+from egophi.sim.convert_arctic import convert_arctic
 from egophi.sim.dataset import DatasetLayout, read_dataset_info
 from egophi.sim.errors import InputError
 from egophi.sim.fixtures.arctic import (
@@ -36,6 +32,7 @@ from egophi.sim.hands import load_mano
 from egophi.sim.labels import read_labels
 from egophi.sim.objects import load_object
 from egophi.sim.sequence import read_sequence
+from egophi.sim.silhouette import distort_points, rasterize_silhouette
 
 F = 26
 OFFSETS = {"s01": 1, "s03": 1, "s05": 3}
