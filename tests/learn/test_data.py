@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from egophi.learn import data
+from egophi.learn import data, data_reader
 from egophi.learn.data import (
     INPUT_SIZE,
     MESHES,
@@ -214,7 +214,7 @@ def test_samples_equal_those_of_the_former_kernels(synthetic_dataset, monkeypatc
     stats = compute_stats(root)
     now = [EgoPHIDataset(root, split, stats)[i] for split in ("train", "val")
            for i in range(len(EgoPHIDataset(root, split, stats)))]
-    monkeypatch.setattr(data, "axis_angle_to_matrix", _former_axis_angle_matrix)
+    monkeypatch.setattr(data_reader, "axis_angle_to_matrix", _former_axis_angle_matrix)
     monkeypatch.setattr(data, "project", lambda points, K, min_depth: _former_project(K, points))
     monkeypatch.setattr(data, "rescale_intrinsics", _former_rescale_intrinsics)
     before = [EgoPHIDataset(root, split, stats)[i] for split in ("train", "val")
@@ -241,5 +241,5 @@ def test_sim_kernels_agree_with_the_former_ones_on_hard_inputs():
     assert np.isfinite(got).all()
     np.testing.assert_allclose(got, ref, rtol=1e-12)
     aa = np.concatenate([rng.normal(0, 1.0, (50, 3)), [[0, 0, 0], [1e-9, 0, 0], [0, 3.14159, 0]]])
-    np.testing.assert_allclose(data.axis_angle_to_matrix(aa), _former_axis_angle_matrix(aa),
+    np.testing.assert_allclose(data_reader.axis_angle_to_matrix(aa), _former_axis_angle_matrix(aa),
                                atol=1e-15)
