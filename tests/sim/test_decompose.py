@@ -7,7 +7,9 @@ import numpy as np
 import pytest
 import trimesh
 
+from egophi.sim import convex_hull as hull
 from egophi.sim import decompose as dec
+from egophi.sim.decomposition_quality import decomposition_quality
 from egophi.sim.errors import InputError
 
 # Low-resolution CoACD for tests (seconds per part); the default is what build-scene uses.
@@ -39,7 +41,7 @@ def test_clean_hull_drops_collinear_and_coplanar_points():
     corners = np.array(list(itertools.product((-0.02, 0.02), repeat=3)))
     mids = 0.5 * (corners[:, None] + corners[None]).reshape(-1, 3)  # edge/face midpoints, centre
     jitter = np.random.default_rng(0).normal(scale=1e-7, size=mids.shape)  # nearly coplanar
-    piece = dec.clean_hull(np.concatenate([corners, mids + jitter]))
+    piece = hull.clean_hull(np.concatenate([corners, mids + jitter]))
     assert len(piece.verts) == 8
     assert np.allclose(np.sort(np.abs(piece.verts), 0), 0.02, atol=1e-6)
     assert piece.volume == pytest.approx(0.04 ** 3, rel=1e-4)  # outward faces: positive volume
@@ -51,7 +53,7 @@ def test_clean_hull_drops_collinear_and_coplanar_points():
 
 def test_clean_hull_caps_vertices_and_stays_close():
     sphere = trimesh.creation.icosphere(subdivisions=3, radius=0.05)  # 642 extreme points
-    piece = dec.clean_hull(sphere.vertices, max_verts=64)
+    piece = hull.clean_hull(sphere.vertices, max_verts=64)
     assert 4 <= len(piece.verts) <= 64
     # greedy inner approximation: no original point far outside the reduced hull
     outside = (sphere.vertices @ piece.equations[:, :3].T + piece.equations[:, 3]).max(1)
@@ -62,9 +64,9 @@ def test_clean_hull_caps_vertices_and_stays_close():
 def test_clean_hull_thickens_flat_pieces():
     flat = np.random.default_rng(1).uniform(-0.03, 0.03, (50, 3))
     flat[:, 2] = 0.0
-    piece = dec.clean_hull(flat)
+    piece = hull.clean_hull(flat)
     extent = np.ptp(piece.verts[:, 2])
-    assert extent == pytest.approx(dec.MIN_THICKNESS, rel=1e-6)
+    assert extent == pytest.approx(hull.MIN_THICKNESS, rel=1e-6)
     assert piece.volume > 0
 
 
@@ -84,7 +86,7 @@ def test_decompose_concave_part_and_cache_hit(tmp_path):
     other = dec.decompose(verts, faces, FAST.__class__(**{**FAST.__dict__, "seed": 3}),
                           cache_dir=tmp_path)
     assert not other.cache_hit and other.key != first.key
-    q = dec.decomposition_quality(verts, faces, first.pieces, num_samples=1500)
+    q = decomposition_quality(verts, faces, first.pieces, num_samples=1500)
     assert q.num_pieces == len(first.pieces)
     assert q.hausdorff_true_to_hulls_mm < 2.0 and q.hausdorff_hulls_to_true_mm < 10.0
     assert 0.95 < q.volume_ratio < 1.3
@@ -94,12 +96,12 @@ def test_quality_of_exact_hull_is_zero():
     box = trimesh.creation.box((0.05, 0.04, 0.03))
     pieces = dec.decompose(box.vertices, box.faces, FAST, use_cache=False).pieces
     assert len(pieces) == 1
-    q = dec.decomposition_quality(box.vertices, box.faces, pieces, num_samples=1000)
+    q = decomposition_quality(box.vertices, box.faces, pieces, num_samples=1000)
     assert q.hausdorff_true_to_hulls_mm < 1e-3 and q.hausdorff_hulls_to_true_mm < 1e-3
     assert q.volume_ratio == pytest.approx(1.0, abs=0.02)
     # a shrunken hull misses material: true->hulls sees it
-    small = dec.clean_hull(box.vertices * 0.8)
-    q2 = dec.decomposition_quality(box.vertices, box.faces, [small], num_samples=1000)
+    small = hull.clean_hull(box.vertices * 0.8)
+    q2 = decomposition_quality(box.vertices, box.faces, [small], num_samples=1000)
     corner_gap_mm = 1e3 * 0.1 * np.linalg.norm([0.05, 0.04, 0.03])  # farthest true point
     assert 0.85 * corner_gap_mm < q2.hausdorff_true_to_hulls_mm <= corner_gap_mm + 1e-6
     assert q2.volume_ratio == pytest.approx(0.8 ** 3, abs=0.02)
@@ -108,7 +110,7 @@ def test_quality_of_exact_hull_is_zero():
 def test_thin_concave_blade_does_not_vanish(tmp_path):
     verts, faces = u_shape(scale=0.02, height=0.002)  # 2 mm thick, like a scissor blade
     pieces = dec.decompose(verts, faces, FAST, cache_dir=tmp_path).pieces
-    q = dec.decomposition_quality(verts, faces, pieces, num_samples=1500)
+    q = decomposition_quality(verts, faces, pieces, num_samples=1500)
     assert q.hausdorff_true_to_hulls_mm < 0.5
     assert 0.9 < q.volume_ratio < 2.0
     assert all(np.ptp(p.verts[:, 2]) > 0.0019 for p in pieces)  # full thickness kept
@@ -172,15 +174,15 @@ def test_timing_sanity():
     # hull cleaning of a 64-point cloud must stay cheap beside CoACD
     pts = np.random.default_rng(2).normal(size=(64, 3))
     t = time.perf_counter()
-    dec.clean_hull(pts)
+    hull.clean_hull(pts)
     assert time.perf_counter() - t < 2.0
 
 
 def test_fit_pieces_splits_round_hulls_until_the_miss_is_small():
     sphere = trimesh.creation.icosphere(subdivisions=3, radius=0.05)
-    single = dec.fit_pieces(sphere.vertices, max_verts=32, max_miss=1e-3, max_depth=0)
+    single = hull.fit_pieces(sphere.vertices, max_verts=32, max_miss=1e-3, max_depth=0)
     assert len(single) == 1
-    pieces = dec.fit_pieces(sphere.vertices, max_verts=32, max_miss=1e-3, max_depth=4)
+    pieces = hull.fit_pieces(sphere.vertices, max_verts=32, max_miss=1e-3, max_depth=4)
     assert len(pieces) > 1 and all(len(p.verts) <= 32 for p in pieces)
 
     def miss(ps):
@@ -195,8 +197,8 @@ def test_fit_pieces_splits_round_hulls_until_the_miss_is_small():
 
 def test_flat_facets_keep_at_most_mjx_polygon_corners():
     cyl = trimesh.creation.cylinder(radius=0.04, height=0.1, sections=64)  # 64-gon caps
-    piece = dec.clean_hull(cyl.vertices, max_verts=64)
-    assert len(dec._largest_facet(piece.verts)) <= dec.MAX_FACET_VERTS
+    piece = hull.clean_hull(cyl.vertices, max_verts=64)
+    assert len(hull._largest_facet(piece.verts)) <= hull.MAX_FACET_VERTS
     # the cap polygon lost corners, not the cylinder: points within 1.5 mm (3x a regular
     # 20-gon's sagitta on this 4 cm radius: greedy removal is not perfectly even)
     outside = (cyl.vertices @ piece.equations[:, :3].T + piece.equations[:, 3]).max(1)

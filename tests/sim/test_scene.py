@@ -550,7 +550,7 @@ def test_broad_pad_catches_vertices_near_missed_material(tmp_path):
     piece_verts = np.array([line.split()[1:] for line in
                             (padded.root / "pieces" / "piece_000.obj").read_text().splitlines()
                             if line.startswith("v ")], float)
-    from egophi.sim.decompose import clean_hull
+    from egophi.sim.convex_hull import clean_hull
 
     x, s, hull, miss = _missed_spot(obj, clean_hull(piece_verts), delta)
     assert s < delta < hull < padded.sphere_radius, (s, hull, miss)  # fixture check
