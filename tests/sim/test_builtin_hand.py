@@ -7,7 +7,8 @@ import pytest
 import trimesh
 
 from egophi.sim import builtin_hand as bh
-from egophi.sim.builtin_hand import build_surface, builtin_hand, finger_curl_pose
+from egophi.sim.builtin_hand import builtin_hand, finger_curl_pose
+from egophi.sim.hand_surface import build_surface
 from egophi.sim.hands import load_hand
 
 _MIRROR = np.array([-1.0, 1.0, 1.0])

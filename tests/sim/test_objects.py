@@ -11,7 +11,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.distance import pdist
 from scipy.spatial.transform import Rotation
 
-from egophi.sim import shapes
+from egophi.sim import builtin_objects, shapes
 from egophi.sim.errors import InputError
 from egophi.sim.objects import (
     ArticulatedObject,
@@ -49,7 +49,7 @@ def _box(lo, hi):
 @pytest.fixture
 def hinged():
     """Two boxes, the upper one moving about a skew axis through an arbitrary pivot."""
-    v, f, ids = shapes.merge_parts([_box((0, 0, 0), (0.1, 0.05, 0.03)),
+    v, f, ids = builtin_objects.merge_parts([_box((0, 0, 0), (0.1, 0.05, 0.03)),
                                     _box((0, 0, 0.031), (0.1, 0.05, 0.04))])
     axis = np.array([1.0, 2.0, 0.5]) / np.linalg.norm([1.0, 2.0, 0.5])
     return ArticulatedObject("hinged", v, f, ids, axis, (0.02, -0.01, 0.035), (0, 2), 0.3, "test")
@@ -241,8 +241,8 @@ def test_builtin_hinge_opens_without_overlap(name):
 
 @pytest.mark.parametrize("name", BUILTINS)
 def test_assets_match_the_generator(name):
-    spec = shapes.BUILDERS[name]()
-    verts, faces, ids = shapes.merge_parts(spec.parts)
+    spec = builtin_objects.BUILDERS[name]()
+    verts, faces, ids = builtin_objects.merge_parts(spec.parts)
     obj = load_object(name)
     np.testing.assert_allclose(obj.verts, verts, atol=1e-6)  # 6 decimals in mesh.obj
     np.testing.assert_array_equal(obj.faces, faces)
@@ -252,8 +252,8 @@ def test_assets_match_the_generator(name):
 
 
 def test_write_template_round_trip(tmp_path):
-    spec = shapes.make_cube()
-    shapes.write_template(tmp_path / "c", spec)
+    spec = builtin_objects.make_cube()
+    builtin_objects.write_template(tmp_path / "c", spec)
     obj = load_template(tmp_path / "c")
     assert obj.name == "c" and obj.num_parts == 1 and obj.source == str((tmp_path / "c").resolve())
     assert sorted(p.name for p in (tmp_path / "c").iterdir()) == ["mesh.obj", "object.json", "parts.json"]
@@ -262,7 +262,7 @@ def test_write_template_round_trip(tmp_path):
 # ---------------------------------------------------------------------------- ARCTIC layout
 def _write_arctic(root, top_id=0, quads=False):
     """mm-unit two-box template with ARCTIC's conventions (parts.json: 0 = top), no object.json."""
-    v, f, ids = shapes.merge_parts([_box((-50, -40, 0), (50, 40, 30)), _box((-50, -40, 31), (50, 40, 40))])
+    v, f, ids = builtin_objects.merge_parts([_box((-50, -40, 0), (50, 40, 30)), _box((-50, -40, 31), (50, 40, 40))])
     raw = np.where(ids == 1, top_id, 1 - top_id)
     root.mkdir()
     lines = [f"v {x} {y} {z}" for x, y, z in v] + ["vt 0.5 0.5", "vn 0 0 1"]
@@ -390,11 +390,11 @@ def test_empty_part_and_bad_object_json(tmp_path):
 
 
 def test_shapes_command_writes_templates(tmp_path, capsys):
-    assert shapes.main(["--out", str(tmp_path), "cylinder"]) == 0
+    assert builtin_objects.main(["--out", str(tmp_path), "cylinder"]) == 0
     obj = load_object(tmp_path / "cylinder")
     assert obj.num_verts == load_object("cylinder").num_verts
     with pytest.raises(SystemExit) as e:
-        shapes.main(["--out", str(tmp_path), "teapot"])
+        builtin_objects.main(["--out", str(tmp_path), "teapot"])
     assert e.value.code == 2 and "unknown object(s) teapot" in capsys.readouterr().err
 
 
