@@ -158,32 +158,12 @@ def check_arctic(root: str | os.PathLike, mano_dir: str | os.PathLike | None = N
                 found.missing(raw / sid, "subject folder")
     complete, objects = [], set()
     for sdir in subject_dirs:
-        sid = sdir.name
-        if subjects and sid not in subjects:
+        if subjects and sdir.name not in subjects:
             continue
         counts["subjects"] += 1
-        if misc is not None and sid not in misc:
-            found.bad(misc_path, f"no entry for subject {sid!r}")
-        stems = set()
-        for suffix in ca.RAW_SUFFIXES:
-            stems |= {p.name[: -len(suffix)] for p in sdir.glob(f"*{suffix}")}
-        for name in sorted(stems):
-            counts["sequences"] += 1
-            ok = True
-            for suffix in ca.RAW_SUFFIXES:
-                if not (sdir / f"{name}{suffix}").is_file():
-                    found.missing(sdir / f"{name}{suffix}")
-                    ok = False
-            img = data / "images" / sid / name / str(ca.EGO_VIEW)
-            if not img.is_dir():
-                found.missing(img, "egocentric image folder")
-                ok = False
-            elif next(img.glob("*.jpg"), None) is None:
-                found.missing(img / "%05d.jpg", "no egocentric images in the folder")
-                ok = False
-            objects.add(name.split("_")[0])
-            if ok:
-                complete.append((sid, name))
+        if misc is not None and sdir.name not in misc:
+            found.bad(misc_path, f"no entry for subject {sdir.name!r}")
+        complete += _arctic_subject_files(data, sdir, counts, objects, found)
     for obj in sorted(objects):
         counts["objects"] += 1
         for fname in ca.TEMPLATE_FILES:
@@ -194,23 +174,64 @@ def check_arctic(root: str | os.PathLike, mano_dir: str | os.PathLike | None = N
         _check_mano(mano_dir, found)
     for sid, name in _spread(complete, sample):
         counts["sampled"] += 1
-        try:
-            rec = ca.read_recording(data, sid, name)
-        except InputError as e:
-            found.from_error(e, raw / sid / name)
-            continue
-        if misc is not None and sid in misc:
-            _check_first_image(data / "images" / sid / name / str(ca.EGO_VIEW), "*.jpg",
-                               misc[sid]["image_size"], found)
-            frames = ca.ego_frames(rec.num_frames, misc[sid]["ioi_offset"])
-            img = data / "images" / sid / name / str(ca.EGO_VIEW)
-            lacking = [f for f in frames if not (img / f"{f + misc[sid]['ioi_offset']:05d}.jpg").is_file()]
-            if lacking:
-                f = lacking[0]
-                found.missing(img / f"{f + misc[sid]['ioi_offset']:05d}.jpg",
-                              f"image of frame {f}" + (f" (and {len(lacking) - 1} more frames)"
-                                                       if len(lacking) > 1 else ""))
+        _sample_arctic_sequence(data, sid, name, misc, found)
     return Report("arctic", str(data), tuple(found.items), counts)
+
+
+def _arctic_subject_files(data: Path, sdir: Path, counts: dict, objects: set,
+                          found: _Findings) -> list[tuple[str, str]]:
+    """Check the raw files and image folder of every sequence of one subject.
+
+    Returns:
+      (subject, sequence) of the complete sequences; `counts` and `objects` are updated.
+    """
+    from egophi.sim import arctic_data as ca
+
+    sid, complete, stems = sdir.name, [], set()
+    for suffix in ca.RAW_SUFFIXES:
+        stems |= {p.name[: -len(suffix)] for p in sdir.glob(f"*{suffix}")}
+    for name in sorted(stems):
+        counts["sequences"] += 1
+        ok = True
+        for suffix in ca.RAW_SUFFIXES:
+            if not (sdir / f"{name}{suffix}").is_file():
+                found.missing(sdir / f"{name}{suffix}")
+                ok = False
+        img = data / "images" / sid / name / str(ca.EGO_VIEW)
+        if not img.is_dir():
+            found.missing(img, "egocentric image folder")
+            ok = False
+        elif next(img.glob("*.jpg"), None) is None:
+            found.missing(img / "%05d.jpg", "no egocentric images in the folder")
+            ok = False
+        objects.add(name.split("_")[0])
+        if ok:
+            complete.append((sid, name))
+    return complete
+
+
+def _sample_arctic_sequence(data: Path, sid: str, name: str, misc: dict | None,
+                            found: _Findings) -> None:
+    """Read one sequence's arrays and check its first image and the protocol frames' images."""
+    from egophi.sim import arctic_data as ca
+
+    try:
+        rec = ca.read_recording(data, sid, name)
+    except InputError as e:
+        found.from_error(e, data / "raw_seqs" / sid / name)
+        return
+    if misc is None or sid not in misc:
+        return
+    img = data / "images" / sid / name / str(ca.EGO_VIEW)
+    _check_first_image(img, "*.jpg", misc[sid]["image_size"], found)
+    offset = misc[sid]["ioi_offset"]
+    lacking = [f for f in ca.ego_frames(rec.num_frames, offset)
+               if not (img / f"{f + offset:05d}.jpg").is_file()]
+    if lacking:
+        f = lacking[0]
+        found.missing(img / f"{f + offset:05d}.jpg",
+                      f"image of frame {f}" + (f" (and {len(lacking) - 1} more frames)"
+                                               if len(lacking) > 1 else ""))
 
 
 def _check_first_image(folder: Path, pattern: str, size, found: _Findings) -> None:
