@@ -9,14 +9,10 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterator
-from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 from torch.utils.data import Sampler
-
-if TYPE_CHECKING:
-    from egophi.learn.data import EgoPHIDataset
 
 
 class ObjectBatchSampler(Sampler[list[int]]):
@@ -80,12 +76,12 @@ def balanced_weights(contact_counts: np.ndarray) -> np.ndarray:
     return w / w.sum()
 
 
-def make_loader(dataset: EgoPHIDataset, batch_size: int, *, shuffle: bool, seed: int = 0,
+def make_loader(dataset, batch_size: int, *, shuffle: bool, seed: int = 0,
                 workers: int = 0, device: str | torch.device = "cpu", balanced: bool = False):
     """A DataLoader of object-grouped batches and its sampler.
 
     Args:
-      dataset: the split.
+      dataset: the split (an `egophi.learn.data.EgoPHIDataset`).
       batch_size: frames per batch.
       shuffle: reshuffle each epoch (train) or keep the dataset order (evaluation).
       seed: sampler seed.

@@ -35,7 +35,8 @@ class DecompositionQuality:
 
 
 def _sample_surface(verts: np.ndarray, faces: np.ndarray, n: int,
-                    rng: np.random.Generator) -> np.ndarray:
+                    rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """(n,3) area-uniform surface points of a mesh and the (n,) face each lies on."""
     tri = verts[faces]
     area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
     pick = rng.choice(len(faces), size=n, p=area / area.sum())
@@ -43,7 +44,7 @@ def _sample_surface(verts: np.ndarray, faces: np.ndarray, n: int,
     swap = u + v > 1
     u[swap], v[swap] = 1 - u[swap], 1 - v[swap]
     t = tri[pick]
-    return t[:, 0] + u[:, None] * (t[:, 1] - t[:, 0]) + v[:, None] * (t[:, 2] - t[:, 0])
+    return t[:, 0] + u[:, None] * (t[:, 1] - t[:, 0]) + v[:, None] * (t[:, 2] - t[:, 0]), pick
 
 
 def _inside_any(points: np.ndarray, pieces: list[ConvexPiece], skip: np.ndarray | None = None,
@@ -90,7 +91,7 @@ def decomposition_quality(verts: np.ndarray, faces: np.ndarray, pieces: list[Con
     verts = np.asarray(verts, dtype=np.float64)
     faces = np.asarray(faces, dtype=np.int64)
     # true -> hulls: 0 inside a hull, else distance to the nearest hull surface.
-    true_points = _sample_surface(verts, faces, num_samples, rng)
+    true_points, _ = _sample_surface(verts, faces, num_samples, rng)
     hull_v = np.concatenate([p.verts for p in pieces])
     offsets = np.cumsum([0] + [len(p.verts) for p in pieces[:-1]])
     hull_f = np.concatenate([p.faces.astype(np.int64) + o for p, o in zip(pieces, offsets)])
@@ -99,14 +100,7 @@ def decomposition_quality(verts: np.ndarray, faces: np.ndarray, pieces: list[Con
     d_true[_inside_any(true_points, pieces)] = 0.0
     # hulls -> true: points of the union's boundary (hull surface not inside another hull).
     owner = np.repeat(np.arange(len(pieces)), [len(p.faces) for p in pieces])
-    tri = hull_v[hull_f]
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    pick = rng.choice(len(hull_f), size=num_samples, p=area / area.sum())
-    u, v = rng.random(num_samples), rng.random(num_samples)
-    swap = u + v > 1
-    u[swap], v[swap] = 1 - u[swap], 1 - v[swap]
-    t = tri[pick]
-    hull_points = t[:, 0] + u[:, None] * (t[:, 1] - t[:, 0]) + v[:, None] * (t[:, 2] - t[:, 0])
+    hull_points, pick = _sample_surface(hull_v, hull_f, num_samples, rng)
     # Cut faces shared by neighbouring pieces lie on both hulls; cleaning may have moved them by
     # up to CLEAN_TOLERANCE, so "inside another hull" allows that much slack.
     boundary = ~_inside_any(hull_points, pieces, skip=owner[pick], tol=-2 * CLEAN_TOLERANCE)
