@@ -58,11 +58,11 @@ _EXPORTS: dict[str, str] = {
     "build_scene": "scene",
     "load_scene": "scene",
     "load_or_build_scene": "scene",
-    "ConvexPiece": "decompose",
+    "ConvexPiece": "convex_hull",
     "DecompositionSettings": "decompose",
-    "DecompositionQuality": "decompose",
+    "DecompositionQuality": "hull_quality",
     "decompose_part": "decompose",
-    "decomposition_quality": "decompose",
+    "decomposition_quality": "hull_quality",
     # label
     "Labels": "labels",
     "read_labels": "labels",
@@ -75,7 +75,7 @@ _EXPORTS: dict[str, str] = {
     # synth, rendering, pictures
     "SynthConfig": "synth",
     "generate_sequence": "synth",
-    "synth_dataset": "synth",
+    "synth_dataset": "synth_jobs",
     "FrameRenderer": "render",
     "RenderStyle": "render",
     "show_frame": "show",

@@ -21,7 +21,7 @@ distances true→hulls and hulls→true (sampled surface points, mm) and hull-un
 true volume.
 
 This module runs CoACD and keeps the cache; the hull cleaning is `egophi.sim.convex_hull`, the
-quality `egophi.sim.decomposition_quality` and the pieces' scene geometry (faces near a hull,
+quality `egophi.sim.hull_quality` and the pieces' scene geometry (faces near a hull,
 inertia, broad-phase pad) `egophi.sim.piece_geometry`.
 """
 
@@ -48,9 +48,9 @@ from egophi.sim.convex_hull import (  # noqa: F401
     fit_pieces,
     signed_volume,
 )
-from egophi.sim.decomposition_quality import DecompositionQuality, decomposition_quality
 from egophi.sim.errors import InputError
 from egophi.sim.fileio import load_npz, save_npz
+from egophi.sim.hull_quality import DecompositionQuality, decomposition_quality
 from egophi.sim.piece_geometry import (  # noqa: F401
     PAD_STEP,
     auto_broad_pad,

@@ -14,7 +14,7 @@ Sequence files are in the WORLD frame (table top z = 0, +z up) with per-frame `w
 (OpenCV), `K` and `image_size`, as DESIGN.md allows; camera-frame vertices are
 `camera.transform_points(world2cam[f], verts[f])`.
 
-`render_frames` renders a generated sequence (`egophi.sim.render`); `egophi.sim.synth_dataset`
+`render_frames` renders a generated sequence (`egophi.sim.render`); `egophi.sim.synth_jobs`
 drives a whole dataset.
 """
 

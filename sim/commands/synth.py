@@ -72,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
 
     from egophi.sim.objects import list_builtin_objects
     from egophi.sim.synth import SynthConfig
-    from egophi.sim.synth_dataset import synth_dataset
+    from egophi.sim.synth_jobs import synth_dataset
 
     if args.frames < 1:
         raise InputError(f"--frames must be >= 1, got {args.frames}")

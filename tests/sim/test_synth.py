@@ -117,7 +117,7 @@ def test_splits_consistent(dataset):
 
 
 def test_split_rule_with_held_out_objects():
-    from egophi.sim.synth_dataset import SynthJob, split_sequences
+    from egophi.sim.synth_jobs import SynthJob, split_sequences
 
     jobs = [SynthJob(f"a_{i:04d}", "a", i, False) for i in range(10)]
     jobs += [SynthJob(f"b_{i:04d}", "b", i, False) for i in range(3)]
