@@ -41,9 +41,10 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"single prediction needs {' '.join(missing)} (or use --dataset)")
     from pathlib import Path
 
+    from egophi.learn.checkpoint import load_checkpoint, model_from_checkpoint
     from egophi.learn.pictures import PictureInfo, model_description
     from egophi.learn.predict import run_model, save_prediction, single_batch
-    from egophi.learn.train import load_checkpoint, model_from_checkpoint, resolve_device
+    from egophi.learn.run_config import resolve_device
 
     device = resolve_device(args.device)
     ckpt = load_checkpoint(args.checkpoint)

@@ -99,13 +99,9 @@ def test_save_on_main_writes_only_from_rank_zero(tmp_path):
 # ---------------------------------------------------------------------------------------------
 
 @pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-    from egophi.learn.fixtures import write_synthetic_dataset
-
-    root = tmp_path_factory.mktemp("ddp") / "data"
+def dataset(synthetic_dataset):
     # train: seq00 frames 0, 2 (ball) + seq01 frames 0..3 (pebble); val: seq00
-    write_synthetic_dataset(root, num_sequences=3, num_frames=4)
-    return root
+    return synthetic_dataset(3, 4)
 
 
 def _torchrun(script: str, tmp_path, timeout=240, nproc=2) -> None:
@@ -122,10 +118,12 @@ def _torchrun(script: str, tmp_path, timeout=240, nproc=2) -> None:
 _JOB_WORKER = """
 import json, torch
 import egophi.learn.train as train
+import egophi.learn.train_loop as train_loop
 from egophi.learn.data import EgoPHIDataset, compute_stats
 from egophi.learn.config import model_config
-from egophi.learn.distributed import ddp_setup, ddp_teardown, fit_ddp, wrap_model
-from egophi.learn.fixtures import simple_losses
+from egophi.learn.distributed import ddp_setup, ddp_teardown, wrap_model
+from egophi.learn.train import fit_ddp
+from egophi.learn.testing import simple_losses
 
 DATA, OUT = {data!r}, {out!r}
 info = ddp_setup(device="cpu")
@@ -146,11 +144,11 @@ torch.save({{n: p.grad for n, p in net.named_parameters()}}, OUT + f"/grad{{info
 
 # 2. a one-epoch fit_ddp run, counting checkpoint writes on each rank
 writes = []
-_save = train.save_checkpoint
+_save = train_loop.save_checkpoint
 def counting(path, state):
     writes.append(path.name)
     _save(path, state)
-train.save_checkpoint = counting
+train_loop.save_checkpoint = counting
 config = train.TrainConfig(data=DATA, out=OUT + "/run", config="tiny", epochs=1, batch=2,
                            lr=1e-3, seed=5, device="cpu", log_every=1)
 result = fit_ddp(config, info)
@@ -161,7 +159,7 @@ json.dump({{"writes": writes, "step": result.step, "epoch": result.epoch,
 # 3. the same run through `egophi-learn fit --ddp` (reuses the group, tears it down at the end)
 import contextlib, io
 from egophi.learn.cli import main
-train.save_checkpoint = _save
+train_loop.save_checkpoint = _save
 buf = io.StringIO()
 with contextlib.redirect_stdout(buf):
     rc = main(["fit", "--ddp", "--data", DATA, "--out", OUT + "/cli", "--config", "tiny",
@@ -184,7 +182,7 @@ def test_ddp_gradients_equal_single_process_gradients(dataset, ddp_job):
 
     from egophi.learn.config import model_config
     from egophi.learn.data import EgoPHIDataset, compute_stats
-    from egophi.learn.fixtures import simple_losses
+    from egophi.learn.testing import simple_losses
     from egophi.learn.train import build_model
 
     net = build_model("egophi.learn.model.egophi:build_model", model_config("tiny"))
@@ -231,8 +229,8 @@ def test_fit_ddp_two_ranks_writes_one_checkpoint(ddp_job):
 
 _RESUME_WORKER = """
 import json
-from egophi.learn.distributed import ddp_setup, ddp_teardown, fit_ddp
-from egophi.learn.train import TrainConfig
+from egophi.learn.distributed import ddp_setup, ddp_teardown
+from egophi.learn.train import TrainConfig, fit_ddp
 
 DATA, OUT = {data!r}, {out!r}
 info = ddp_setup(device="cpu")
