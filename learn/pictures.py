@@ -20,8 +20,10 @@ from pathlib import Path
 
 import numpy as np
 
-from egophi.learn.data import INPUT_SIZE, MESHES, project
+from egophi.learn.data import INPUT_SIZE, MESHES, MIN_DEPTH
+from egophi.sim.camera import project
 from egophi.sim.fileio import atomic_path
+from egophi.sim.sequence import SIDES
 
 MARKERS = {"left": ("^", "left hand"), "right": ("o", "right hand"), "object": ("s", "object")}
 CONTACT_CMAP, FORCE_CMAP = "coolwarm", "inferno"
@@ -114,7 +116,7 @@ def _image_panel(ax, square, frame: dict, box, norm_contact) -> object:
     ax.imshow(square)
     sc = None
     for m in _shown(frame):
-        uv = project(frame["K"], frame[f"{m}_verts"])
+        uv = project(frame[f"{m}_verts"], frame["K"], MIN_DEPTH)
         sc = ax.scatter(uv[:, 0], uv[:, 1], c=frame[f"{m}_contact"], cmap=CONTACT_CMAP,
                         norm=norm_contact, s=7 if m != "object" else 5, marker=MARKERS[m][0],
                         linewidths=0)
@@ -221,7 +223,7 @@ def render_prediction(path: str | Path, pred: dict, rgb: np.ndarray, info: Pictu
 def _frame_view(values: dict, obj_verts: np.ndarray, pred: dict, predicted: bool) -> dict:
     """The arrays one row draws: contact, force magnitude (N) and vertices of each mesh."""
     out = {"K": pred["K"], "object_verts": obj_verts}
-    for side in ("left", "right"):
+    for side in SIDES:
         out[f"{side}_verts"] = pred[f"{side}_verts"]  # the input hands (same in both rows)
         out[f"{side}_valid"] = bool(pred.get(f"{side}_valid", True))
     for m in MESHES:
