@@ -720,3 +720,12 @@ def _winding_exact(points, a, b, c, chunk):
         p = points[s:s + block, None, :]
         out[s:s + block] = solid_angles(p, a[None], b[None], c[None]).sum(axis=1) / (4 * np.pi)
     return out
+
+
+def solid_angles_xp(xp, p, a, b, c):
+    """Signed solid angle of triangles (a, b, c) seen from p (Van Oosterom & Strackee)."""
+    x, y, z = a - p, b - p, c - p
+    lx, ly, lz = (safe_norm(xp, v) for v in (x, y, z))
+    det = _dot(xp, x, xp.cross(y, z))
+    den = lx * ly * lz + _dot(xp, x, y) * lz + _dot(xp, x, z) * ly + _dot(xp, y, z) * lx
+    return 2.0 * xp.arctan2(det, den)

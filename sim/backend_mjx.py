@@ -36,12 +36,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from egophi.sim import contact as _contact
-from egophi.sim.labels import SIDES, empty_hand, hand_inputs, object_pose_inputs
+from egophi.sim.frame_inputs import hand_inputs, object_pose_inputs
+from egophi.sim.label_file import empty_hand
 from egophi.sim.mjx_knn import FAR  # noqa: F401  (re-exported: parking position of spheres)
+from egophi.sim.scene_tables import CANDIDATES, hinge_qpos, ring_table, scene_object  # noqa: F401  (re-exported)
+from egophi.sim.sequence import SIDES
 
 log = logging.getLogger(__name__)
 
-CANDIDATES = ("grid", "knn")
 
 
 def _static(**kw):
@@ -177,43 +179,32 @@ class SceneArrays:
 # Host-side preparation
 # ---------------------------------------------------------------------------------------------
 
-def scene_object(scene):
-    """The `ArticulatedObject` a scene was built for."""
-    obj = getattr(scene, "object", None)
-    if obj is not None:
-        return obj
-    from egophi.sim.objects import load_object
+def _candidate_tables(scene, obj, candidates, knn, K, nv, left_faces, right_faces, device, f32,
+                      i32):
+    """(knn grids, their moving flags, `ExactArrays` or None, sign rule) of a scene."""
+    grids, moving_flags, exact, rule = (), (), None, "pseudonormal"
+    if candidates == "knn" and knn == "grid":
+        from egophi.sim.knn_grid import PartGrid, build_object_grids
 
-    m = scene.manifest
-    spec = m.get("object_source") or m.get("object_name") or m.get("object")
-    if isinstance(spec, dict):
-        spec = spec.get("source") or spec.get("name")
-    if isinstance(spec, str) and spec.startswith("builtin:"):
-        spec = spec.removeprefix("builtin:")
-    return load_object(spec)
+        radius = 2.0 * float(getattr(scene, "sphere_radius", 0.0) or 0.02)
+        g_np, flags, stats = build_object_grids(obj, K, radius)
+        for st in stats:
+            log.debug("knn grid: cell %.4f m, %d cells, list %d (mean %.1f), overflow %d",
+                     st.cell, st.num_cells, st.list_len, st.mean_len, st.overflow_cells)
+        grids = tuple(PartGrid(lo=f32(g["lo"]), inv_cell=f32(g["inv_cell"]),
+                               shape=i32(g["shape"]), cells=i32(g["cells"])) for g in g_np)
+        moving_flags = tuple(bool(f) for f in flags)
+    elif candidates == "knn" and knn != "dense":
+        raise ValueError(f"knn must be 'grid' or 'dense', got {knn!r}")
+    if candidates == "grid":
+        from egophi.sim.exact_frame import make_exact_arrays
 
-
-def hinge_qpos(scene) -> tuple[np.ndarray, np.ndarray]:
-    """(qpos0, dqpos/darti) with the object at its template pose; checks linearity in arti."""
-    z3 = np.zeros((1, 3))
-    q = [np.asarray(scene.qpos_for(np.array([a]), z3, z3), np.float64)[0] for a in (0.0, 0.5, 1.0)]
-    dq = q[2] - q[0]
-    if not np.allclose(q[1], q[0] + 0.5 * dq, atol=1e-9):
-        raise ValueError("scene.qpos_for is not linear in the articulation angle")
-    return q[0], dq
-
-
-def _ring_table(faces: np.ndarray, verts: np.ndarray, num_verts: int) -> np.ndarray:
-    """(len(verts), R) faces incident to each vertex in `verts`, -1 padded."""
-    inc: list[list[int]] = [[] for _ in range(num_verts)]
-    for t, f in enumerate(faces):
-        for v in f:
-            inc[int(v)].append(t)
-    R = max([len(inc[int(v)]) for v in verts] + [1])
-    out = np.full((len(verts), R), -1, np.int32)
-    for i, v in enumerate(verts):
-        out[i, :len(inc[int(v)])] = inc[int(v)]
-    return out
+        r_cap = float(scene.params.delta) if getattr(scene, "params", None) is not None else 0.02
+        exact, info = make_exact_arrays(obj, r_cap, {"left": left_faces, "right": right_faces},
+                                        nv, device=device)
+        rule = info["sign_rule"]
+        _BUILD_INFO[id(exact)] = info
+    return grids, moving_flags, exact, rule
 
 
 def make_scene_arrays(scene, left_faces=None, right_faces=None, num_left_verts=None,
@@ -275,40 +266,21 @@ def make_scene_arrays(scene, left_faces=None, right_faces=None, num_left_verts=N
     rf = np.zeros((0, 3), np.int64) if right_faces is None else np.asarray(right_faces, np.int64)
     hand_faces = np.concatenate([lf, rf + nv["left"]]).astype(np.int32)
     slot_vertex = np.concatenate([kept["left"], kept["right"] + nv["left"]])
-    ring = _ring_table(hand_faces, slot_vertex, nv["left"] + nv["right"])
+    ring = ring_table(hand_faces, slot_vertex, nv["left"] + nv["right"])
 
     to = functools.partial(jax.device_put, device=device)
     f32 = lambda a: to(jnp.asarray(np.asarray(a, np.float32)))  # noqa: E731
     i32 = lambda a: to(jnp.asarray(np.asarray(a, np.int32)))  # noqa: E731
     K = int(max(1, min(num_near_verts, len(obj.verts))))
-    grids, moving_flags, exact, rule = (), (), None, "pseudonormal"
-    if candidates == "knn" and knn == "grid":
-        from egophi.sim.knn_grid import PartGrid, build_object_grids
-
-        radius = 2.0 * float(getattr(scene, "sphere_radius", 0.0) or 0.02)
-        g_np, flags, stats = build_object_grids(obj, K, radius)
-        for st in stats:
-            log.debug("knn grid: cell %.4f m, %d cells, list %d (mean %.1f), overflow %d",
-                     st.cell, st.num_cells, st.list_len, st.mean_len, st.overflow_cells)
-        grids = tuple(PartGrid(lo=f32(g["lo"]), inv_cell=f32(g["inv_cell"]),
-                               shape=i32(g["shape"]), cells=i32(g["cells"])) for g in g_np)
-        moving_flags = tuple(bool(f) for f in flags)
-    elif candidates == "knn" and knn != "dense":
-        raise ValueError(f"knn must be 'grid' or 'dense', got {knn!r}")
-    if candidates == "grid":
-        from egophi.sim.exact_frame import make_exact_arrays
-
-        r_cap = float(scene.params.delta) if getattr(scene, "params", None) is not None else 0.02
-        exact, info = make_exact_arrays(obj, r_cap, {"left": left_faces, "right": right_faces},
-                                        nv, device=device)
-        rule = info["sign_rule"]
-        _BUILD_INFO[id(exact)] = info
+    grids, moving_flags, exact, rule = _candidate_tables(scene, obj, candidates, knn, K, nv,
+                                                         left_faces, right_faces, device, f32,
+                                                         i32)
     return SceneArrays(
         mjx_model=None if m is None else to(m), mjx_data=None if d is None else to(d),
         qpos0=f32(q0), qpos_arti=f32(dq),
         mocap_of_slot=i32(np.concatenate([mocap["left"], mocap["right"]])),
         sphere_of_geom=i32(sphere_of_geom), piece_of_geom=i32(piece_of_geom),
-        vert_faces=i32(_ring_table(faces, np.arange(len(obj.verts)), len(obj.verts))),
+        vert_faces=i32(ring_table(faces, np.arange(len(obj.verts)), len(obj.verts))),
         object_verts=f32(obj.verts), object_faces=i32(faces),
         vert_moving=to(jnp.asarray(vert_moving)), face_moving=to(jnp.asarray(face_moving)),
         axis=f32(obj.axis), pivot=f32(obj.pivot),

@@ -22,7 +22,9 @@ import time
 import numpy as np
 
 from egophi.sim import contact as _contact
-from egophi.sim.labels import SIDES, empty_hand, hand_inputs, object_pose_inputs
+from egophi.sim.frame_inputs import hand_inputs, object_pose_inputs
+from egophi.sim.label_file import empty_hand
+from egophi.sim.sequence import SIDES
 
 FAR = 1.0e4  # m: parking position of spheres of absent hands
 
@@ -237,8 +239,8 @@ def label_sequence(seq, scene, params, progress=True, num_near_verts=8,
     import mujoco
     from tqdm import tqdm
 
-    from egophi.sim.backend_mjx import CANDIDATES, _ring_table, scene_object
     from egophi.sim.errors import InputError
+    from egophi.sim.scene_tables import CANDIDATES, ring_table, scene_object
 
     if candidates not in CANDIDATES:
         raise InputError(f"--candidates must be one of {', '.join(CANDIDATES)}, got {candidates!r}")
@@ -271,19 +273,19 @@ def label_sequence(seq, scene, params, progress=True, num_near_verts=8,
     hand_faces = np.concatenate([lf, rf + nv["left"]]) if nv["left"] + nv["right"] else lf
     meta = {"device": "cpu", "candidates": candidates, "kept_vertices": N}
     if candidates == "grid":
-        from egophi.sim import tri_grid
+        from egophi.sim import tri_grid_build
         from egophi.sim.mesh_check import analyze_object
 
         rule = analyze_object(obj).rule
         r_cap = float(scene.params.delta)
-        grids = tri_grid.build_object_grids(obj, r_cap, rule)[0]
+        grids = tri_grid_build.build_object_grids(obj, r_cap, rule)[0]
         inv = _part_frames(obj, arti, rot, trans)
         spanning = bool(np.any(obj.spanning_faces))
         meta.update(sign_rule=rule, engine_missed=0)
     else:
-        vert_faces = _ring_table(faces, np.arange(obj.num_verts), obj.num_verts).astype(np.int64)
+        vert_faces = ring_table(faces, np.arange(obj.num_verts), obj.num_verts).astype(np.int64)
         slot_vertex = np.concatenate([kept["left"], kept["right"] + nv["left"]])
-        ring = _ring_table(hand_faces, slot_vertex, nv["left"] + nv["right"]).astype(np.int64)
+        ring = ring_table(hand_faces, slot_vertex, nv["left"] + nv["right"]).astype(np.int64)
         meta["num_near_verts"] = num_near_verts
     out = _output(F, nv, obj.verts.shape[0])
     t0 = time.perf_counter()

@@ -57,13 +57,13 @@ def _grid_stats(obj, r_cap: float) -> tuple[float, int, float]:
     """(build seconds, leaves, MB) of the object's grids (built here, not read from a cache)."""
     import tempfile
 
-    from egophi.sim import tri_grid
+    from egophi.sim import tri_grid_build
     from egophi.sim.mesh_check import analyze_object
 
     rule = analyze_object(obj).rule
     t = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
-        _, stats = tri_grid.build_object_grids(obj, r_cap, rule, cache_dir=tmp)
+        _, stats = tri_grid_build.build_object_grids(obj, r_cap, rule, cache_dir=tmp)
     return (time.perf_counter() - t, sum(s.leaves for s in stats),
             sum(s.bytes for s in stats) / 2**20)
 

@@ -30,7 +30,7 @@ import numpy as np
 
 from egophi.sim import _trigeom as tg
 from egophi.sim import contact as _contact
-from egophi.sim.tri_grid_jax import active, brute_nearest, map_chunks, query_part
+from egophi.sim.tri_grid_jax import active, brute_nearest, map_chunks, query_part, winding_numbers
 
 ROW_CHUNK = 256  # refined rows per sequential step (bounds the temporaries per frame)
 MASK_CHUNK = 128  # object vertices per step of the exact mask
@@ -99,23 +99,6 @@ def _span_nearest(points, tri):
     d2 = tg._dot(jnp, p - q, p - q)
     j = jnp.argmin(d2, 1)
     return jnp.sqrt(jnp.take_along_axis(d2, j[:, None], 1)[:, 0]), j
-
-
-def winding_numbers(points, tri, chunk: int = 64):
-    """(M,) exact generalized winding numbers of points w.r.t. triangles (T, 3, 3) (scan)."""
-    from egophi.sim.hand_mask import _solid_angles
-
-    T = tri.shape[0]
-    pad = (-T) % chunk
-    t = jnp.concatenate([tri, jnp.zeros((pad, 3, 3), tri.dtype)]) if pad else tri
-    t = t.reshape(-1, chunk, 3, 3)
-
-    def body(acc, tc):
-        om = _solid_angles(jnp, points[:, None], tc[None, :, 0], tc[None, :, 1], tc[None, :, 2])
-        return acc + jnp.sum(om, 1), None
-
-    acc, _ = jax.lax.scan(body, jnp.zeros_like(points[:, 0]), t)  # varies like points
-    return acc / (4 * jnp.pi)
 
 
 def _final(points_part, tri, face, pseudo, faces_np):
@@ -425,12 +408,12 @@ def make_exact_arrays(obj, r_cap: float, hand_faces: dict, num_hand_verts: dict,
     Returns:
       (arrays on `device`, {"sign_rule", "mesh_problems", "grids": [GridStats as dicts]}).
     """
-    from egophi.sim import tri_grid
+    from egophi.sim import tri_grid_build
     from egophi.sim.mesh_check import analyze_object
     from egophi.sim.tri_grid_jax import put_grid
 
     report = analyze_object(obj)
-    grids, stats = tri_grid.build_object_grids(obj, r_cap, report.rule, cache_dir=cache_dir,
+    grids, stats = tri_grid_build.build_object_grids(obj, r_cap, report.rule, cache_dir=cache_dir,
                                                use_cache=use_cache)
     verts = np.asarray(obj.verts, np.float64)
     faces = np.asarray(obj.faces, np.int64)

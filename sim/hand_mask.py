@@ -83,17 +83,6 @@ def hand_clusters(faces: np.ndarray, size: int | None = None) -> np.ndarray:
     return out
 
 
-def _solid_angles(xp, p, a, b, c):
-    """Signed solid angle of triangles (a, b, c) seen from p (Van Oosterom & Strackee)."""
-    x, y, z = a - p, b - p, c - p
-    lx, ly, lz = (tg.safe_norm(xp, v) for v in (x, y, z))
-    det = tg._dot(xp, x, xp.cross(y, z))
-    den = lx * ly * lz + tg._dot(xp, x, y) * lz + tg._dot(xp, x, z) * ly + tg._dot(xp, y, z) * lx
-    return 2.0 * xp.arctan2(det, den)
-
-
-
-
 def cluster_bounds(hv, faces, clusters):
     """Per cluster (JAX): bounding-sphere centre (K,3) and radius (K,), area vector (K,3), area (K,).
 
@@ -230,8 +219,7 @@ def hand_side_brute(hv, faces, pseudo, edge_bad, vert_bad, pts, tau):
     import jax.numpy as jnp
 
     from egophi.sim.contact import _feature_pseudonormal
-    from egophi.sim.exact_frame import winding_numbers
-    from egophi.sim.tri_grid_jax import _scan_min, ties
+    from egophi.sim.tri_grid_jax import _scan_min, ties, winding_numbers
 
     fac = jnp.asarray(faces)
     tri = hv[fac]

@@ -89,7 +89,7 @@ def coverage(seq, scene) -> Coverage:
     Returns:
       The `Coverage`.
     """
-    from egophi.sim.labels import hand_inputs, object_pose_inputs
+    from egophi.sim.frame_inputs import hand_inputs, object_pose_inputs
     from egophi.sim.scene import near_pieces
 
     bounds = _piece_bounds(scene.manifest)

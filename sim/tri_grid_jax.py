@@ -87,8 +87,6 @@ def _scan_min(points, tri, cand, solid_angles: bool = False):
     lets callers detect equally close triangles (folded or coincident sheets); with
     `solid_angles`, also the sum of the candidates' signed solid angles (M,).
     """
-    from egophi.sim.hand_mask import _solid_angles
-
     M, K = cand.shape
     pad = (-K) % CHUNK
     if pad:
@@ -105,7 +103,7 @@ def _scan_min(points, tri, cand, solid_angles: bool = False):
         q, _ = tg.closest_point_project_xp(jnp, p, a, b, c)
         d2 = jnp.where(ok, tg._dot(jnp, p - q, p - q), jnp.inf)
         if solid_angles:
-            omega = omega + jnp.sum(jnp.where(ok, _solid_angles(jnp, p, a, b, c), 0.0), 1)
+            omega = omega + jnp.sum(jnp.where(ok, tg.solid_angles_xp(jnp, p, a, b, c), 0.0), 1)
         for j in range(CHUNK):  # two-best update, unrolled over the chunk
             dj, fj = d2[:, j], ids[:, j]
             better = dj < best
@@ -194,3 +192,18 @@ def map_chunks(fn, chunk: int, *arrays):
 
     out = jax.lax.map(lambda xs: fn(*xs), tuple(split(a) for a in arrays))
     return jax.tree_util.tree_map(lambda a: a.reshape((-1,) + a.shape[2:])[:n], out)
+
+
+def winding_numbers(points, tri, chunk: int = 64):
+    """(M,) exact generalized winding numbers of points w.r.t. triangles (T, 3, 3) (scan)."""
+    T = tri.shape[0]
+    pad = (-T) % chunk
+    t = jnp.concatenate([tri, jnp.zeros((pad, 3, 3), tri.dtype)]) if pad else tri
+    t = t.reshape(-1, chunk, 3, 3)
+
+    def body(acc, tc):
+        om = tg.solid_angles_xp(jnp, points[:, None], tc[None, :, 0], tc[None, :, 1], tc[None, :, 2])
+        return acc + jnp.sum(om, 1), None
+
+    acc, _ = jax.lax.scan(body, jnp.zeros_like(points[:, 0]), t)  # varies like points
+    return acc / (4 * jnp.pi)

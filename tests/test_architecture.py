@@ -29,14 +29,7 @@ MAX_FUNCTION_LINES = 100
 # the ring table and `scene_object` move next to the scene). The cycle test ignores exactly these
 # edges and fails on any other cycle; it also fails once an edge here no longer exists, so that
 # the set is emptied as the split lands. Nothing may be added here.
-ALLOWED_UNTIL_LABEL_SPLIT: frozenset[tuple[str, str]] = frozenset({
-    # both backends import the per-frame input helpers (hand_inputs, object_pose_inputs,
-    # empty_hand, SIDES) back from `labels`, which dispatches to them
-    ("egophi.sim.backend_mjx", "egophi.sim.labels"),
-    ("egophi.sim.backend_mujoco", "egophi.sim.labels"),
-    # `scene_guard` needs the same input helpers; `labels.compute_labels` calls `scene_guard`
-    ("egophi.sim.scene_guard", "egophi.sim.labels"),
-})
+ALLOWED_UNTIL_LABEL_SPLIT: frozenset[tuple[str, str]] = frozenset()  # emptied by the split
 
 # Current offenders of the size rules, all in files of the label core and the scene side that
 # are being restructured under issue #14. "path" is a module over MAX_MODULE_LINES lines,
@@ -49,8 +42,6 @@ PENDING: frozenset[str] = frozenset({
     "sim/bench.py",
     "sim/contact.py",
     "sim/contact.py::reference_query",
-    "sim/labels.py",
-    "sim/objects.py",
     "sim/scene.py",
     "sim/scene.py::build_scene",
     "sim/shard.py",
@@ -277,3 +268,14 @@ if __name__ == "__main__":
     print("oversize:")
     for o in sorted(oversize()):
         print("  " + o + ("  (PENDING)" if o in PENDING else ""))
+
+
+def test_c_mujoco_backend_imports_no_jax():
+    """Labelling with C MuJoCo (and reading labels) must not load JAX (a fresh process)."""
+    import subprocess
+    import sys
+
+    code = ("import sys, egophi.sim.backend_mujoco, egophi.sim.label_file, egophi.sim.tri_grid; "
+            "print(sorted(m for m in sys.modules if m == 'jax' or m.startswith('jax.')))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]", out.stdout

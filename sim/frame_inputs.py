@@ -1,0 +1,90 @@
+"""Per-frame inputs of the labelling backends: hand vertices and object poses of a sequence,
+checked, and the check that a sequence fits a scene."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from egophi.sim.errors import InputError
+from egophi.sim.sequence import SIDES
+
+if TYPE_CHECKING:
+    from egophi.sim.scene import Scene
+    from egophi.sim.sequence import Sequence
+
+
+def hand_inputs(seq: Sequence, side: str) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray]:
+    """(verts (F,V,3) float64 or None, faces (T,3) or None, valid (F,) bool) of one hand.
+
+    Vertices of invalid frames are replaced by zeros so that garbage there never reaches a kernel.
+
+    Raises:
+      InputError: non-finite vertices in a valid frame.
+    """
+    F = len(np.asarray(seq.object_arti))
+    verts = getattr(seq, f"{side}_verts", None)
+    faces = getattr(seq, f"{side}_faces", None)
+    valid = getattr(seq, f"{side}_valid", None)
+    if verts is None:
+        return None, None, np.zeros(F, bool)
+    verts = np.asarray(verts, np.float64)
+    if verts.ndim != 3 or verts.shape[0] != F or verts.shape[2] != 3:
+        raise InputError(f"{side}_verts: shape {verts.shape}, expected ({F}, V, 3)",
+                         getattr(seq, "path", None))
+    valid = np.ones(F, bool) if valid is None else np.asarray(valid, bool).reshape(F)
+    bad = valid & ~np.isfinite(verts).all(axis=(1, 2))
+    if bad.any():
+        raise InputError(f"{side}_verts: non-finite vertices in frame {int(np.flatnonzero(bad)[0])}",
+                         getattr(seq, "path", None))
+    verts = np.where(valid[:, None, None], verts, 0.0)
+    return verts, (None if faces is None else np.asarray(faces, np.int64)), valid
+
+
+def object_pose_inputs(seq: Sequence) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(arti (F,), rot (F,3), trans (F,3)) as float64; rejects non-finite poses."""
+    arti = np.asarray(seq.object_arti, np.float64).reshape(-1)
+    rot = np.asarray(seq.object_rot, np.float64).reshape(-1, 3)
+    trans = np.asarray(seq.object_trans, np.float64).reshape(-1, 3)
+    F = arti.shape[0]
+    for name, a in (("object_rot", rot), ("object_trans", trans)):
+        if a.shape[0] != F:
+            raise InputError(f"{name}: {a.shape[0]} frames, expected {F}", getattr(seq, "path", None))
+    for name, a in (("object_arti", arti), ("object_rot", rot), ("object_trans", trans)):
+        if not np.all(np.isfinite(a)):
+            raise InputError(f"{name}: non-finite values", getattr(seq, "path", None))
+    return arti, rot, trans
+
+
+def check_scene_matches(seq: Sequence, scene: Scene) -> None:
+    """Reject a sequence whose object or hand vertex counts differ from the scene's.
+
+    Raises:
+      InputError: naming the sequence file.
+    """
+    path = getattr(seq, "path", None)
+    manifest = getattr(scene, "manifest", {}) or {}
+    want = getattr(scene, "object_name", None) or manifest.get("object_name")
+    have = str(seq.object)
+    if want is not None and not _same_object(have, str(want), manifest):
+        raise InputError(f"object {have!r} does not match the scene's object {want!r}", path)
+    for side in SIDES:
+        verts = getattr(seq, f"{side}_verts", None)
+        n_scene = scene.num_hand_verts.get(side) if hasattr(scene, "num_hand_verts") else None
+        if verts is None or n_scene is None:
+            continue
+        n = np.asarray(verts).shape[1]
+        if int(n_scene) != n:
+            raise InputError(f"{side}_verts: {n} vertices per frame, but the scene was built for "
+                             f"{int(n_scene)}", path)
+
+
+def _same_object(have: str, want: str, manifest: dict) -> bool:
+    names = {want, want.removeprefix("builtin:")}
+    src = manifest.get("object_source")
+    if src:
+        names |= {str(src), str(src).removeprefix("builtin:")}
+    have_names = {have, have.removeprefix("builtin:"), Path(have).name}
+    return bool(names & have_names)

@@ -1,0 +1,478 @@
+"""Host build of `tri_grid`'s part grids (numpy / scipy, float64) and their disk cache.
+
+The rule each leaf list obeys, the guarantee it gives and the query are in `tri_grid`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import itertools
+import logging
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from egophi.sim import _trigeom as tg
+from egophi.sim.tri_grid import (
+    ACTIVE,
+    GROUP_SIZES,
+    INSIDE,
+    MIN_FAR_HALF,
+    OVERFLOW,
+    PROGRESS,
+    REVISION,
+    SLACK,
+    GridStats,
+    PartGrid,
+    lower_bound,
+)
+
+log = logging.getLogger(__name__)
+
+
+def _groups(verts: np.ndarray, faces: np.ndarray, ids: np.ndarray, size: int) -> np.ndarray:
+    """(G, size) face ids in compact groups (median splits of the centroids), -1 padded."""
+    if size <= 1:
+        return ids[:, None].astype(np.int64)
+    cen = verts[faces[ids]].mean(1)
+    local = tg._median_clusters(cen, size)
+    return np.where(local >= 0, ids[np.maximum(local, 0)], -1)
+
+
+def group_bounds(verts: np.ndarray, faces: np.ndarray, groups: np.ndarray):
+    """Cylinder (centre, unit axis, half-thickness, radius) and sphere radius of each group.
+
+    The axis is the area-weighted mean normal, or the direction of least spread of the
+    corners when the normals cancel; every corner (hence every triangle) lies in both bodies.
+    """
+    ok = groups >= 0
+    f = faces[np.maximum(groups, 0)]  # (G, L, 3)
+    tri = verts[f]  # (G, L, 3, 3)
+    w = ok[..., None, None]
+    pts = np.where(w, tri, np.nan).reshape(len(groups), -1, 3)
+    lo, hi = np.nanmin(pts, 1), np.nanmax(pts, 1)
+    centre = 0.5 * (lo + hi)
+    n = np.cross(tri[:, :, 1] - tri[:, :, 0], tri[:, :, 2] - tri[:, :, 0])
+    n = np.where(ok[..., None], n, 0.0).sum(1)
+    area = 0.5 * np.where(ok, np.linalg.norm(np.cross(tri[:, :, 1] - tri[:, :, 0],
+                                                      tri[:, :, 2] - tri[:, :, 0]), axis=-1),
+                          0.0).sum(1)
+    nn = np.linalg.norm(n, axis=1)
+    axis = n / np.maximum(nn, 1e-300)[:, None]
+    weak = nn < 0.5 * 2 * area  # normals cancel (curved or folded group): least-spread axis
+    for g in np.flatnonzero(weak):
+        p = pts[g][~np.isnan(pts[g][:, 0])]
+        _, _, vt = np.linalg.svd(p - p.mean(0), full_matrices=False)
+        axis[g] = vt[-1]
+    rel = pts - centre[:, None]
+    hgt = np.einsum("gki,gi->gk", rel, axis)
+    half = np.nanmax(np.abs(hgt), 1)
+    rad = np.nanmax(np.sqrt(np.maximum(np.einsum("gki,gki->gk", rel, rel) - hgt * hgt, 0.0)), 1)
+    sphere = np.nanmax(np.linalg.norm(rel, axis=-1), 1)
+    return centre, axis, half, rad, sphere
+
+
+def _pick_group_size(verts, faces, ids, r_cap: float, max_list: int,
+                     min_half: float = MIN_FAR_HALF) -> int:
+    """Triangles per group: 1 unless the mesh is so fine that leaves far from it would be tiny.
+
+    A leaf at distance D from a locally flat surface lists the triangles within about
+    sqrt(4 h D) of the foot point, so lists of `max_list` groups of L triangles (median area
+    a) need a half-diagonal h <= max_list L a / (4 pi r_cap) at the zone edge. L is the
+    smallest power of two keeping that h >= `min_half`.
+    """
+    if len(ids) == 0:
+        return 1
+    tri = verts[faces[ids]]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    a = float(np.median(area))
+    for size in GROUP_SIZES:
+        if max_list * size * a / (4 * np.pi * max(r_cap, 1e-9)) >= min_half:
+            return size
+    return GROUP_SIZES[-1]
+
+
+# ------------------------------------------------------------------------------ build
+
+def _group_distances(verts, faces, groups, points, pt, gi, chunk: int = 1 << 17):
+    """Exact distance from points[pt] to the nearest triangle of groups[gi] (float64)."""
+    out = np.empty(len(pt))
+    for s in range(0, len(pt), chunk):
+        sl = slice(s, s + chunk)
+        tri = groups[gi[sl]]  # (P, L)
+        fv = faces[np.maximum(tri, 0)]  # (P, L, 3)
+        p = np.broadcast_to(points[pt[sl]][:, None], fv.shape[:2] + (3,))
+        q, _ = tg.closest_point_project_xp(np, p, verts[fv[..., 0]], verts[fv[..., 1]],
+                                           verts[fv[..., 2]])
+        d2 = np.where(tri >= 0, tg._dot(np, p - q, p - q), np.inf)
+        out[sl] = np.sqrt(d2.min(1))
+    return out
+
+
+def _inside(ctx, points):
+    """(N,) bool: points inside the part (its sign rule; w > 0.1 for the winding rule, a
+    conservative side: such cells get the uncapped list rule)."""
+    verts, faces, groups, good_faces, rule, balanced, r_cap = ctx[:7]
+    if len(points) == 0:
+        return np.zeros(0, bool)
+    if rule == "winding":
+        return tg.winding_numbers(points, verts, good_faces) > 0.1
+    return tg.inside_mesh(points, verts, good_faces, balanced)
+
+
+def _level(ctx, centres, h, pt, gi, inside, tested, max_list):
+    """Lists of one level's cells from candidate (cell, group) pairs.
+
+    Every cell lists the groups within its capped bound (module docstring); a cell entirely
+    inside the part (`inside`, or found so here for cells not `tested` whose centre is farther
+    than h from the part) is flagged. The pairs must include every group within the cell's
+    bound (top level: a ball query; below: the parent's list, a superset). Returns (counts (n,),
+    lists (n, max_list) sorted by distance, inside (n,), straddle (n,): the centre is within
+    h of the part, pairs (pt, gi) of the kept groups).
+    """
+    verts, faces, groups = ctx[:3]
+    r_cap, bounds = ctx[6], ctx[7]
+    n = len(centres)
+    # exact distances only where the cheap group bound allows: per cell, the group of least
+    # lower bound gives D0 >= d(c), hence a bound >= the cell's; a pair whose lower bound
+    # exceeds that is out of the list, and d(c) is exact wherever it matters (<= the bound)
+    lb = lower_bound(np, centres[pt], *(b[gi] for b in bounds))
+    first = np.full(n, -1)
+    order = np.lexsort((lb, pt))
+    starts = np.flatnonzero(np.r_[True, pt[order][1:] != pt[order][:-1]]) if len(pt) else []
+    first[pt[order][starts]] = order[starts]
+    has = first >= 0
+    d0 = np.full(n, np.inf)
+    d0[has] = _group_distances(verts, faces, groups, centres, pt[first[has]], gi[first[has]])
+    upper = (h + SLACK) + np.minimum(r_cap, d0 + h + SLACK)
+    near = lb <= upper[pt]
+    pt, gi = pt[near], gi[near]
+    dist = _group_distances(verts, faces, groups, centres, pt, gi)
+    d = np.full(n, np.inf)
+    np.minimum.at(d, pt, dist)  # exact d(c) wherever it is within the cell's bound
+    inside = inside.copy()
+    test = np.flatnonzero(~tested & ~inside & (d > h + SLACK))  # the whole cell on one side
+    inside[test] = _inside(ctx, centres[test])
+    bound = (h + SLACK) + np.minimum(r_cap, d + h + SLACK)
+    keep = dist <= bound[pt]
+    pt, gi, dist = pt[keep], gi[keep], dist[keep]
+    order = np.lexsort((dist, pt))
+    pt, gi = pt[order], gi[order]
+    counts = np.bincount(pt, minlength=n)
+    rank = np.arange(len(pt)) - (np.cumsum(counts) - counts)[pt]
+    lists = np.full((n, max_list), -1, np.int32)
+    fits = counts[pt] <= max_list
+    lists[pt[fits], rank[fits]] = gi[fits]
+    return counts, lists, inside, d <= h + SLACK, (pt, gi)
+
+
+def _top_pairs(ctx, search, tree, cs, h):
+    """Top-level cells: inside flags and (cell, group) pairs within each cell's bound."""
+    r_cap = ctx[6]
+    cap = r_cap + 2 * (h + SLACK)
+    upper = search.upper_bound(cs)
+    d = search.nearest(cs, np.minimum(upper, cap))[0]
+    inside = np.zeros(len(cs), bool)
+    side = np.flatnonzero(d > h + SLACK)
+    inside[side] = _inside(ctx, cs[side])
+    d = np.where(np.isfinite(d), d, cap)  # beyond the cap: the cap bounds the lists
+    bound = (h + SLACK) + np.minimum(r_cap, d + h + SLACK)
+    pts, gis = [], []
+    for ids, ctree, crad in tree:  # one ball query per class of group radii
+        res = ctree.query_ball_point(cs, bound + crad + 1e-12)
+        lens = np.fromiter(map(len, res), np.int64, len(res))
+        local = np.fromiter(itertools.chain.from_iterable(res), np.int64, int(lens.sum()))
+        pts.append(np.repeat(np.arange(len(cs)), lens))
+        gis.append(ids[local])
+    pt, gi = np.concatenate(pts), np.concatenate(gis)
+    order = np.argsort(pt, kind="stable")
+    return inside, pt[order], gi[order]
+
+
+@dataclass
+class _Leaves:
+    """Leaves and internal nodes collected while growing one part's grid."""
+
+    lists: list = field(default_factory=list)
+    flags: list = field(default_factory=list)
+    slots: list = field(default_factory=list)
+    child_slots: list = field(default_factory=list)
+    n_children: int = 0
+
+
+_OFFS = np.stack(np.meshgrid([0, 1], [0, 1], [0, 1], indexing="ij"), -1).reshape(8, 3) - 0.5
+
+
+def _grow(ctx, top: tuple, ncell: int, max_list: int, max_depth: int, acc: _Leaves) -> None:
+    """Depth-first over the levels below one chunk of top cells; leaves go to `acc`.
+
+    A cell splits while that shortens its list (near a focal point or a medial axis, where many
+    triangles lie at nearly one distance, halving it does not), and always while the surface
+    passes through it and `2 (h + e) > r_cap` (the query's "farther than r_cap means outside or
+    deep" rests on it); what is left too long or too big at `max_depth` is OVERFLOW.
+    """
+    r_cap = ctx[6]
+    pending = [top]
+    while pending:
+        cs, sl, pt, gi, inside, tested, edge, level, parent_n = pending.pop()
+        h = 0.5 * np.sqrt(3.0) * edge
+        counts, lists, inside, straddle, (pt, gi) = _level(ctx, cs, h, pt, gi, inside, tested,
+                                                           max_list)
+        long = (counts > max_list) & (counts <= PROGRESS * parent_n)
+        big = straddle & (2 * (h + SLACK) > r_cap)
+        split = (long | big) & (level < max_depth)
+        over = ((counts > max_list) | big) & ~split
+        leaf = ~split
+        flag = ((counts > 0) | over | inside) * ACTIVE + inside * INSIDE + over * OVERFLOW
+        lists[over] = -1
+        acc.lists.append(lists[leaf])
+        acc.flags.append(flag[leaf].astype(np.uint8))
+        acc.slots.append(sl[leaf])
+        ns = int(split.sum())
+        if not ns:
+            continue
+        base = acc.n_children + 8 * np.arange(ns)
+        acc.child_slots.append(np.stack([sl[split], base], 1))
+        acc.n_children += 8 * ns
+        parent = np.flatnonzero(split)
+        new_idx = np.full(len(cs), -1)
+        new_idx[parent] = np.arange(ns)
+        sel = split[pt]
+        cpt = (new_idx[pt[sel]][:, None] * 8 + np.arange(8)).reshape(-1)
+        cgi = np.repeat(gi[sel], 8)
+        order = np.argsort(cpt, kind="stable")
+        kids_inside = np.repeat(inside[parent], 8)
+        pending.append(((cs[parent][:, None] + _OFFS * (0.5 * edge)).reshape(-1, 3),
+                        ncell + (base[:, None] + np.arange(8)).reshape(-1), cpt[order],
+                        cgi[order], kids_inside, kids_inside, 0.5 * edge, level + 1,
+                        np.repeat(counts[parent], 8)))
+
+
+def _assemble(acc: _Leaves, ncell: int):
+    """(top codes, child codes, distinct (flags, list) rows, per-leaf flags and lists)."""
+    if acc.lists:
+        lists = np.concatenate(acc.lists)
+        flags = np.concatenate(acc.flags)
+        slots = np.concatenate(acc.slots)
+    else:
+        lists = np.full((ncell, 1), -1, np.int32)
+        flags = np.zeros(ncell, np.uint8)
+        slots = np.arange(ncell)
+    C = max(1, int((lists >= 0).sum(1).max(initial=0)))
+    lists = lists[:, :C]
+    # distinct (flags, list) rows; row 0 = empty and inactive
+    keyed = np.concatenate([flags[:, None].astype(np.int32), lists], 1)
+    keyed = np.concatenate([np.concatenate([[0], np.full(C, -1)])[None].astype(np.int32), keyed])
+    uniq, inv = np.unique(keyed, axis=0, return_inverse=True)
+    inv = inv.reshape(-1)
+    zero = int(inv[0])
+    perm = np.arange(len(uniq))
+    perm[[0, zero]] = perm[[zero, 0]]  # move the empty row to 0
+    rows = uniq[perm]
+    all_codes = np.zeros(ncell + acc.n_children, np.int64)
+    all_codes[slots] = np.argsort(perm)[inv[1:]]
+    for pair in acc.child_slots:
+        all_codes[pair[:, 0]] = -(pair[:, 1] + 1)
+    return (all_codes[:ncell].astype(np.int32), all_codes[ncell:].astype(np.int32), rows,
+            flags, lists, len(slots))
+
+
+def _radius_trees(centre, sphere):
+    """[(group ids, KD-tree of their centres, largest radius)] per radius class (factors of 2):
+    a long sliver's radius must not widen the ball query of every small group."""
+    from scipy.spatial import cKDTree
+
+    cls = np.floor(np.log2(np.maximum(sphere, 1e-9))).astype(np.int64)
+    out = []
+    for k in np.unique(cls):
+        members = np.flatnonzero(cls == k)
+        out.append((members, cKDTree(centre[members]), float(sphere[members].max())))
+    return out
+
+
+def build_part_grid(verts: np.ndarray, faces: np.ndarray, face_ids: np.ndarray, r_cap: float,
+                    part: int = 0, rule: str = "pseudonormal", group_size: int | None = None,
+                    max_list: int = 128, max_depth: int = 5, top_cells: int = 8_192,
+                    chunk: int = 32_768):
+    """Grid of one rigid part (see `tri_grid`'s docstring for the rule and the guarantee).
+
+    Args:
+      verts: (V, 3) template vertices of the object, m (part frame = template frame).
+      faces: (T, 3) object triangles (global numbering).
+      face_ids: ids of the part's faces.
+      r_cap: zone radius, m (the largest delta the labels may use).
+      part: part id (recorded).
+      rule: sign rule of the object ("pseudonormal" | "winding"), for the inside tests.
+      group_size: L triangles per group (None: automatic, `_pick_group_size`).
+      max_list: C, longest list of groups per leaf.
+      max_depth: most subdivision levels below the top grid.
+      top_cells: about this many top-level cells.
+      chunk: cells processed at once.
+
+    Returns:
+      (`PartGrid`, `GridStats`).
+    """
+    t0 = time.perf_counter()
+    verts = np.asarray(verts, np.float64)
+    faces = np.asarray(faces, np.int64)
+    face_ids = np.asarray(face_ids, np.int64)
+    sub = faces[face_ids]
+    good = ~tg.face_geometry(np, verts, sub)[2] if len(face_ids) else np.zeros(0, bool)
+    ids = face_ids[good]
+    L = int(group_size or _pick_group_size(verts, faces, ids, r_cap, max_list))
+    groups = _groups(verts, faces, ids, L) if len(ids) else np.full((0, L), -1, np.int64)
+    if len(groups):
+        bounds = group_bounds(verts, faces, groups)
+    else:
+        bounds = (np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), np.zeros(0), np.zeros(0))
+    used = verts[np.unique(sub)] if len(sub) else np.zeros((1, 3))
+    lo = used.min(0) - r_cap - 2 * SLACK
+    ext = used.max(0) + r_cap + 2 * SLACK - lo
+    cell = float(max(np.prod(ext) / top_cells, 1e-18) ** (1 / 3))
+    shape = np.maximum(1, np.ceil(ext / cell).astype(np.int64))
+    ncell = int(np.prod(shape))
+    g = np.stack(np.meshgrid(*[np.arange(s) for s in shape], indexing="ij"), -1).reshape(-1, 3)
+    acc = _Leaves()
+    if len(groups):
+        good_faces = faces[ids]
+        topo = tg.mesh_topology(good_faces, len(verts))
+        balanced = tg.ambiguous_features(good_faces, topo, np.ones(len(ids), bool))[2]
+        ctx = (verts, faces, groups, good_faces, rule, balanced, r_cap, bounds)
+        search = tg.MeshSearch(verts, good_faces, np.ones(len(ids), bool), topo)
+        trees = _radius_trees(bounds[0], bounds[4])
+        h = 0.5 * np.sqrt(3.0) * cell
+        for s in range(0, ncell, chunk):
+            sl = np.arange(s, min(ncell, s + chunk))
+            cs = lo + (g[sl] + 0.5) * cell
+            inside, pt, gi = _top_pairs(ctx, search, trees, cs, h)
+            _grow(ctx, (cs, sl, pt, gi, inside, np.ones(len(cs), bool), cell, 0,
+                        np.full(len(cs), np.inf)), ncell, max_list, max_depth, acc)
+    top, child_codes, rows, flags, lists, leaves = _assemble(acc, ncell)
+    depth = _depth(top, child_codes)
+    centre, axis, half, radius, sphere = bounds
+    grid = PartGrid(part=int(part), lo=lo, cell=cell, shape=shape, top=top, children=child_codes,
+                    depth=depth, lists=rows[:, 1:].astype(np.int32),
+                    flags=rows[:, 0].astype(np.uint8), groups=groups.astype(np.int32),
+                    centre=centre, axis=axis, half=half, radius=radius, sphere=sphere,
+                    r_cap=float(r_cap))
+    active = (flags & ACTIVE) > 0
+    lens = (lists >= 0).sum(1)
+    nbytes = sum(a.nbytes for a in (top, child_codes, grid.lists, grid.flags)) + (
+        4 * groups.size + 4 * 11 * len(groups))
+    stats = GridStats(part=int(part), group_size=L, num_groups=len(groups), top_cells=ncell,
+                      depth=depth, leaves=leaves, rows=len(rows), list_len=lists.shape[1],
+                      mean_len=float(lens[active].mean()) if active.any() else 0.0,
+                      overflow_leaves=int(((flags & OVERFLOW) > 0).sum()),
+                      inside_leaves=int(((flags & INSIDE) > 0).sum()),
+                      bytes=int(nbytes), seconds=time.perf_counter() - t0)
+    return grid, stats
+
+
+def _depth(top: np.ndarray, children: np.ndarray) -> int:
+    """Levels below the top grid (longest chain of internal codes)."""
+    depth, frontier = 0, top[top < 0]
+    while len(frontier):
+        depth += 1
+        base = -frontier.astype(np.int64) - 1
+        kids = children[(base[:, None] + np.arange(8)).reshape(-1)]
+        frontier = kids[kids < 0]
+    return depth
+
+
+# ------------------------------------------------------------------------------ object level
+
+def object_grid_key(obj, r_cap: float, rule: str, **options) -> str:
+    h = hashlib.sha256()
+    for a in (np.asarray(obj.verts, np.float64), np.asarray(obj.faces, np.int64),
+              np.asarray(obj.parts, np.int64)):
+        h.update(str(a.shape).encode())
+        h.update(np.ascontiguousarray(a).tobytes())
+    h.update(repr((float(r_cap), rule, REVISION, sorted(options.items()))).encode())
+    return h.hexdigest()
+
+
+def build_object_grids(obj, r_cap: float, rule: str, cache_dir=None, use_cache: bool = True,
+                       **options) -> tuple[list[PartGrid], list[GridStats]]:
+    """Grids of every rigid part of `obj` (static part first), read from / written to a cache.
+
+    Faces spanning both parts are left out (callers test them directly).
+
+    Args:
+      obj: `ArticulatedObject`.
+      r_cap: zone radius, m.
+      rule: sign rule ("pseudonormal" | "winding").
+      cache_dir: cache folder (default `$EGOPHI_CACHE/grid`); use_cache: read / write it.
+      **options: `build_part_grid` options (group_size, max_list, max_depth, top_cells).
+    """
+    from egophi.sim.decompose import default_cache_dir
+
+    key = object_grid_key(obj, r_cap, rule, **options)
+    root = (default_cache_dir().parent / "grid") if cache_dir is None else _path(cache_dir)
+    path = root / f"{key}.npz"
+    if use_cache:
+        hit = _read(path)
+        if hit is not None:
+            return hit
+    parts = np.asarray(obj.parts)
+    faces = np.asarray(obj.faces, np.int64)
+    span = parts[faces].min(1) != parts[faces].max(1)
+    fp = np.asarray(obj.face_parts)
+    grids, stats = [], []
+    for p in sorted(set(fp[~span].tolist())):
+        ids = np.flatnonzero((fp == p) & ~span)
+        g, st = build_part_grid(obj.verts, faces, ids, r_cap, part=p, rule=rule, **options)
+        log.info("grid part %d: L=%d, %d groups, %d top cells, depth %d, %d leaves, list %d "
+                 "(mean %.1f), %d overflow, %d inside, %.1f MB, %.1f s", p, st.group_size,
+                 st.num_groups, st.top_cells, st.depth, st.leaves, st.list_len, st.mean_len,
+                 st.overflow_leaves, st.inside_leaves, st.bytes / 2**20, st.seconds)
+        grids.append(g)
+        stats.append(st)
+    if use_cache:
+        _write(path, grids, stats)
+    return grids, stats
+
+
+def _path(p):
+    from pathlib import Path
+
+    return Path(p)
+
+
+def _write(path, grids, stats) -> None:
+    from egophi.sim.fileio import save_npz
+
+    arrays = {"num": np.array(len(grids))}
+    for i, (g, st) in enumerate(zip(grids, stats)):
+        for k, v in g.arrays().items():
+            arrays[f"{i}_{k}"] = v
+        arrays[f"{i}_scalars"] = np.array([g.part, g.cell, g.depth, g.r_cap], np.float64)
+        arrays[f"{i}_stats"] = np.array(list(dataclasses.astuple(st)), np.float64)
+    try:
+        save_npz(path, **arrays)
+    except OSError as e:  # a read-only cache only costs time
+        log.warning("could not write grid cache %s: %s", path, e)
+
+
+def _read(path):
+    if not path.is_file():
+        return None
+    try:
+        z = np.load(path)
+        grids, stats = [], []
+        for i in range(int(z["num"])):
+            part, cell, depth, r_cap = z[f"{i}_scalars"]
+            arr = {k: z[f"{i}_{k}"] for k in ("lo", "shape", "top", "children", "lists", "flags",
+                                               "groups", "centre", "axis", "half", "radius",
+                                               "sphere")}
+            grids.append(PartGrid(part=int(part), cell=float(cell), depth=int(depth),
+                                  r_cap=float(r_cap), **arr))
+            st = z[f"{i}_stats"]
+            fields = [f.name for f in dataclasses.fields(GridStats)]
+            stats.append(GridStats(**{f: (float(v) if f in ("mean_len", "seconds") else int(v))
+                                      for f, v in zip(fields, st)}))
+        return grids, stats
+    except (OSError, KeyError, ValueError) as e:
+        log.warning("ignoring unreadable grid cache %s: %s", path, e)
+        return None
