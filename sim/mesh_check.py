@@ -28,6 +28,8 @@ import numpy as np
 RULES = ("pseudonormal", "winding")
 # |w - 1/2| below this: the winding number does not decide the side clearly (reported).
 AMBIGUOUS_BAND = 0.3
+# vertices of a shell tested for lying inside another shell (nesting / overlap without crossing)
+NEST_PROBES = 64
 
 
 def weld_map(verts: np.ndarray) -> np.ndarray:
@@ -124,26 +126,42 @@ def triangle_pairs_intersect(verts, faces, ia, ib, eps: float = 1e-7) -> np.ndar
 
 def _near_pairs(verts, faces, ids_a, ids_b=None):
     """Candidate pairs (i, j) of faces whose bounding spheres overlap (i from ids_a, j from
-    ids_b or ids_a with i < j)."""
+    ids_b or ids_a with i < j).
+
+    The faces of `ids_b` are grouped by radius (classes a factor 2 apart) and each class is
+    queried with its own largest radius: a few long triangles (CAD fans) do not make every
+    query ball as large as theirs.
+    """
+    from itertools import chain
+
     from scipy.spatial import cKDTree
 
     tri = verts[faces]
     cen = tri.mean(1)
     rad = np.linalg.norm(tri - cen[:, None], axis=-1).max(1)
     same = ids_b is None
-    ids_b = ids_a if same else ids_b
+    ids_a = np.asarray(ids_a, np.int64)
+    ids_b = ids_a if same else np.asarray(ids_b, np.int64)
+    empty = np.zeros(0, np.int64)
     if len(ids_a) == 0 or len(ids_b) == 0:
-        return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    tree = cKDTree(cen[ids_b])
-    rmax = float(rad[ids_b].max())
-    res = tree.query_ball_point(cen[ids_a], rad[ids_a] + rmax + 1e-12)
-    lens = np.fromiter(map(len, res), np.int64, len(res))
-    i = np.repeat(ids_a, lens)
-    j = ids_b[np.fromiter((k for r in res for k in r), np.int64, int(lens.sum()))]
-    keep = np.linalg.norm(cen[i] - cen[j], axis=1) <= rad[i] + rad[j] + 1e-12
-    if same:
-        keep &= i < j
-    return i[keep], j[keep]
+        return empty, empty
+    size = np.log2(np.maximum(rad[ids_b], 1e-300))
+    cls = np.floor(size).astype(np.int64)
+    out_i, out_j = [empty], [empty]
+    for c in np.unique(cls):
+        members = ids_b[cls == c]
+        tree = cKDTree(cen[members])
+        res = tree.query_ball_point(cen[ids_a], rad[ids_a] + float(rad[members].max()) + 1e-12,
+                                    return_sorted=False)
+        lens = np.fromiter(map(len, res), np.int64, len(res))
+        i = np.repeat(ids_a, lens)
+        j = members[np.fromiter(chain.from_iterable(res), np.int64, int(lens.sum()))]
+        keep = np.linalg.norm(cen[i] - cen[j], axis=1) <= rad[i] + rad[j] + 1e-12
+        if same:
+            keep &= i < j
+        out_i.append(i[keep])
+        out_j.append(j[keep])
+    return np.concatenate(out_i), np.concatenate(out_j)
 
 
 def _share_vertex(faces, i, j):
@@ -241,9 +259,13 @@ def _shell_overlaps(verts, faces, shell_of_face, closed) -> int:
             crossing = bool(triangle_pairs_intersect(verts, faces, i, j).any()) if len(i) else False
             nested = False
             for a, b in ((s, r), (r, s)):
+                if crossing or nested:
+                    break
                 fa, fb = faces[shell_of_face == a], faces[shell_of_face == b]
-                probe = verts[fa[0, 0]][None]
-                nested |= bool(inside_mesh(probe, verts, fb, balanced=bool(closed[b]))[0])
+                # several probes: a single vertex may lie exactly on the other shell's surface
+                used = np.unique(fa)
+                probe = verts[used[np.linspace(0, len(used) - 1, min(len(used), NEST_PROBES)).astype(np.int64)]]
+                nested |= bool(inside_mesh(probe, verts, fb, balanced=bool(closed[b])).any())
             count += int(crossing or nested)
     return count
 
