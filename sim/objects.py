@@ -1,4 +1,4 @@
-"""Reading objects: built-ins, ARCTIC-layout templates (DESIGN.md, "Articulated objects").
+"""Reading objects: built-ins, ARCTIC-layout templates, mesh files (DESIGN.md, "Articulated objects").
 
 The container, `ArticulatedObject` (a mesh split into a static base and at most one hinged
 part, and its posing), lives in `egophi.sim.object_model` and is re-exported here.
@@ -8,7 +8,8 @@ Template directories (the ARCTIC layout, `arctic/common/object_tensors.py`):
 - `mesh.obj`: both parts in one mesh; the vertex order is the order of the `v` lines (if
   `parts.json` instead counts the vertices trimesh makes by splitting texture seams, as ARCTIC's
   own loader `trimesh.load(mesh.obj, process=False)` does, trimesh's order is used).
-- `parts.json`: one integer per vertex (optional: without it the object is rigid).
+- `parts.json`: one integer per vertex (optional: without it the object is rigid; an ARCTIC
+  template whose parts.json holds a single id is rigid too, with a one-line note).
 - `object.json` (our built-ins, optional elsewhere): `units` ("mm" | "m"), `mass` (kg; without
   object.json an ARCTIC object gets `ARCTIC_MASSES[name]`, others `DEFAULT_MASS`), `axis`,
   `pivot` (mesh units), `moving_part` (raw part id that moves, or null), `arti_range` (rad),
@@ -19,11 +20,13 @@ millimetres, the vertices whose raw `parts.json` value is 0 ("top") rotate by `a
 through the template origin (ARCTIC: `quat_arti = axis_angle_to_quaternion([0, 0, -1] * angle)`
 applied to the top part before the global rotation), the others ("bottom") are static.
 ARCTIC meshes need not be closed; `check_watertight` is for the scene builder to call.
+
+A plain mesh file (.obj .stl .ply .glb .gltf .off) is a rigid object: `egophi.sim.mesh_file`.
 """
 
 from __future__ import annotations
 
-import json
+import logging
 import math
 import os
 from pathlib import Path
@@ -32,62 +35,36 @@ import numpy as np
 
 from egophi.sim import mesh_zoo
 from egophi.sim.errors import InputError
+from egophi.sim.mesh_file import (
+    DEFAULT_MASS,
+    MESH_SUFFIXES,
+    UNITS,
+    check_mesh,
+    is_mesh_file,
+    load_mesh_file,
+    meta_mass,
+    meta_units,
+    read_obj,
+)
+from egophi.sim.mesh_file import read_json as _read_json
 from egophi.sim.object_model import ArticulatedObject, check_watertight
 
-__all__ = ["ArticulatedObject", "check_watertight", "read_obj", "load_template",
-           "builtin_objects_dir", "list_builtin_objects", "load_object"]
+__all__ = ["ArticulatedObject", "check_watertight", "read_obj", "load_template", "load_mesh_file",
+           "builtin_objects_dir", "list_builtin_objects", "load_object", "DEFAULT_MASS", "UNITS"]
+log = logging.getLogger(__name__)
 
 ARCTIC_AXIS = (0.0, 0.0, -1.0)
 ARCTIC_ARTI_RANGE = (0.0, math.pi)  # nominal; ARCTIC ships no per-object limits
 ARTI_RANGE_RIGID = (0.0, 0.0)
-DEFAULT_MASS = 0.5  # kg, when a template states none
 # Masses of the ARCTIC objects (kg), as the reference simulation of EgoPHI uses them; an ARCTIC
 # template directory (no object.json) named after one of these gets its mass.
 ARCTIC_MASSES = {"laptop": 0.8, "phone": 0.1, "ketchup": 0.05, "mixer": 0.85, "waffleiron": 0.8,
                  "scissors": 0.09, "capsulemachine": 0.4, "box": 0.75, "notebook": 0.5,
                  "espressomachine": 0.8, "microwave": 1.1}
-UNITS = {"m": 1.0, "mm": 1e-3}
 BUILTIN_PREFIX = "builtin:"
 
 
 # ---------------------------------------------------------------------- reading
-def read_obj(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
-    """Vertices and triangles of a Wavefront OBJ file, in file order.
-
-    Polygons are split into fans; `f` tokens may be `v`, `v/vt`, `v//vn` or `v/vt/vn`, and
-    negative (relative) indices are resolved. Other records are ignored.
-
-    Returns:
-      verts (V,3) float64 (file units) and faces (T,3) int64 (0-based, unchecked range).
-
-    Raises:
-      InputError: unreadable file or malformed `v`/`f` line.
-    """
-    verts, faces = [], []
-    try:
-        text = Path(path).read_text(errors="replace")
-    except OSError as e:
-        raise InputError(f"cannot read ({e.strerror or e})", path) from None
-    for lineno, line in enumerate(text.splitlines(), 1):
-        tok = line.split()
-        if not tok:
-            continue
-        try:
-            if tok[0] == "v":
-                verts.append([float(t) for t in tok[1:4]])
-                if len(verts[-1]) != 3:
-                    raise ValueError("fewer than 3 coordinates")
-            elif tok[0] == "f":
-                idx = [int(t.split("/")[0]) for t in tok[1:]]
-                if len(idx) < 3:
-                    raise ValueError("face with fewer than 3 vertices")
-                idx = [i - 1 if i > 0 else len(verts) + i for i in idx]
-                faces.extend([idx[0], idx[k], idx[k + 1]] for k in range(1, len(idx) - 1))
-        except ValueError as e:
-            raise InputError(f"line {lineno}: malformed '{tok[0]}' record ({e})", path) from None
-    return np.asarray(verts, np.float64).reshape(-1, 3), np.asarray(faces, np.int64).reshape(-1, 3)
-
-
 def _trimesh_order_if_it_matches(mesh_path: Path, count: int, verts: np.ndarray,
                                  faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """trimesh's (seam-split) reading of an OBJ when it has `count` vertices, else the input."""
@@ -102,13 +79,6 @@ def _trimesh_order_if_it_matches(mesh_path: Path, count: int, verts: np.ndarray,
     if len(mesh.vertices) != count:
         return verts, faces
     return np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64)
-
-
-def _read_json(path: Path):
-    try:
-        return json.loads(path.read_text())
-    except (OSError, ValueError) as e:
-        raise InputError(f"not a readable JSON file ({e})", path) from None
 
 
 def _vector(meta: dict, key: str, n: int, path: Path, default=None) -> np.ndarray:
@@ -156,20 +126,7 @@ def load_template(directory: str | os.PathLike, name: str | None = None,
         raise InputError("missing mesh.obj (an object template holds mesh.obj and parts.json)",
                          mesh_path)
     verts, faces = read_obj(mesh_path)
-    if len(verts) == 0:
-        raise InputError("mesh has no vertices", mesh_path)
-    if len(faces) == 0:
-        raise InputError("mesh has no faces (degenerate mesh)", mesh_path)
-    bad = ~np.isfinite(verts).all(axis=1)
-    if bad.any():
-        raise InputError(f"vertex {int(np.flatnonzero(bad)[0]) + 1} is not finite "
-                         f"({int(bad.sum())} non-finite vertices)", mesh_path)
-    if faces.min() < 0 or faces.max() >= len(verts):
-        worst = int(faces.max() + 1 if faces.max() >= len(verts) else faces.min() + 1)
-        raise InputError(f"face index {worst} out of range 1..{len(verts)}", mesh_path)
-    degenerate = (faces[:, 0] == faces[:, 1]) | (faces[:, 1] == faces[:, 2]) | (faces[:, 0] == faces[:, 2])
-    if degenerate.all():
-        raise InputError("every face repeats a vertex (degenerate mesh)", mesh_path)
+    check_mesh(verts, faces, mesh_path)
     raw = None
     if parts_path.is_file():
         raw_list = _read_json(parts_path)
@@ -183,9 +140,9 @@ def load_template(directory: str | os.PathLike, name: str | None = None,
         meta = _read_json(meta_path)
         if not isinstance(meta, dict):
             raise InputError("expected a JSON object", meta_path)
-        units = meta.get("units")
-        if units not in UNITS:
-            raise InputError(f"'units' must be one of {sorted(UNITS)}, got {units!r}", meta_path)
+        units = meta_units(meta, meta_path)
+        if units is None:
+            raise InputError(f"'units' must be one of {sorted(UNITS)}, got None", meta_path)
         scale = UNITS[units]
         moving = meta.get("moving_part")
         if moving is not None and (not isinstance(moving, int) or isinstance(moving, bool)):
@@ -197,9 +154,7 @@ def load_template(directory: str | os.PathLike, name: str | None = None,
         pivot = _vector(meta, "pivot", 3, meta_path, (0.0, 0.0, 0.0)) * scale
         default_range = ARTI_RANGE_RIGID if moving is None else ARCTIC_ARTI_RANGE
         arti_range = _vector(meta, "arti_range", 2, meta_path, default_range)
-        mass = meta.get("mass", DEFAULT_MASS)
-        if isinstance(mass, bool) or not isinstance(mass, int | float) or not mass > 0:
-            raise InputError(f"'mass' must be a positive number (kg), got {mass!r}", meta_path)
+        mass = meta_mass(meta, meta_path) or DEFAULT_MASS
         if not np.linalg.norm(axis) > 0:
             raise InputError("'axis' must be non-zero", meta_path)
         if arti_range[0] > arti_range[1]:
@@ -209,12 +164,16 @@ def load_template(directory: str | os.PathLike, name: str | None = None,
         parts = np.zeros(len(verts), np.int64) if moving is None else (raw == moving).astype(np.int64)
         labels = {0: f"static (raw ids other than {moving})", 1: f"moving (raw id {moving})"}
     else:  # ARCTIC template: mm, raw 0 = top rotates about -z through the origin
+        hinged = raw is not None and len(np.unique(raw)) > 1
+        if raw is not None and not hinged:
+            log.info("%s: every vertex has part id %d (one part): a rigid object", parts_path,
+                     int(raw[0]))
         scale, axis, pivot, description = 1e-3, np.array(ARCTIC_AXIS), np.zeros(3), ""
         mass = ARCTIC_MASSES.get(name or directory.name, DEFAULT_MASS)
-        arti_range = np.array(ARCTIC_ARTI_RANGE if raw is not None else ARTI_RANGE_RIGID)
-        parts = np.zeros(len(verts), np.int64) if raw is None else (raw == 0).astype(np.int64)
+        arti_range = np.array(ARCTIC_ARTI_RANGE if hinged else ARTI_RANGE_RIGID)
+        parts = (raw == 0).astype(np.int64) if hinged else np.zeros(len(verts), np.int64)
         labels = {0: "bottom (raw ids other than 0)", 1: "top (raw id 0)"}
-        moving = None if raw is None else 0
+        moving = 0 if hinged else None
     if moving is not None:
         for p in (0, 1):
             if not (parts == p).any():
@@ -242,21 +201,30 @@ def list_builtin_objects() -> list[str]:
     return sorted(p.name for p in root.iterdir() if (p / "mesh.obj").is_file())
 
 
-def load_object(name_or_dir: str | os.PathLike) -> ArticulatedObject:
-    """Load a built-in object by name, a generated test object, or an object template directory.
+def load_object(name_or_dir: str | os.PathLike, units: str | None = None) -> ArticulatedObject:
+    """Load a built-in, a generated test object, a template directory or a plain mesh file.
 
     Resolution: `builtin:NAME` is always a built-in; `zoo:NAME` is a generated test object
     (`egophi.sim.mesh_zoo`); a bare name (no path separator) that is a built-in is the
-    built-in; anything else is a template directory.
+    built-in; a path ending in a mesh suffix (.obj .stl .ply .glb .gltf .off, optionally with
+    `#units=mm`) is a rigid object read by `load_mesh_file`; anything else is a template
+    directory.
 
     Args:
-      name_or_dir: `NAME`, `builtin:NAME`, `zoo:NAME`, or a path to a template directory.
+      name_or_dir: `NAME`, `builtin:NAME`, `zoo:NAME`, a template directory or a mesh file.
+      units: "m" or "mm" for a mesh file (None: its object.json's, else metres); templates give
+        their units in object.json.
 
     Raises:
-      InputError: unknown name (listing the built-ins), or any template problem (see
-        `load_template`).
+      InputError: unknown name (listing the built-ins), `units` for something that is not a
+        mesh file, or any template / mesh problem (`load_template`, `load_mesh_file`).
     """
     spec = os.fspath(name_or_dir)
+    if is_mesh_file(spec) and not Path(spec).is_dir():
+        return load_mesh_file(spec, units=units)
+    if units is not None:
+        raise InputError(f"units {units!r} apply to plain mesh files ({' '.join(MESH_SUFFIXES)}); "
+                         "built-ins and templates give theirs in object.json", spec)
     if spec.startswith(mesh_zoo.ZOO_PREFIX):
         try:
             return mesh_zoo.zoo_object(spec)
@@ -269,7 +237,11 @@ def load_object(name_or_dir: str | os.PathLike) -> ArticulatedObject:
         if name not in builtins:
             raise InputError(f"unknown built-in object; available: {', '.join(builtins)}", spec)
         return load_template(builtin_objects_dir() / name, name=name, source=BUILTIN_PREFIX + name)
+    if Path(spec).is_file():
+        raise InputError(f"unknown mesh format {Path(spec).suffix!r}; expected one of "
+                         f"{' '.join(MESH_SUFFIXES)}", spec)
     if not Path(spec).is_dir():
-        raise InputError("neither a built-in object nor a template directory; built-ins: "
-                         + ", ".join(builtins), spec)
+        raise InputError("neither a built-in object, zoo:NAME, a template directory nor a mesh "
+                         f"file ({' '.join(MESH_SUFFIXES)}); built-ins: " + ", ".join(builtins),
+                         spec)
     return load_template(spec)

@@ -34,8 +34,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, metavar="DIR",
                    help="output root; labels go to DIR/labels/<sequence>.npz (may be the "
                         "dataset itself: its label files are then extended in place)")
-    p.add_argument("--object", default=None, metavar="NAME|DIR",
-                   help="object (built-in name or template directory); default: the sequence's "
+    p.add_argument("--object", default=None, metavar="NAME|DIR|MESH",
+                   help="object (built-in name, zoo:NAME, template directory, or a rigid mesh "
+                        "file .obj/.stl/.ply/.glb/.gltf/.off, MESH#units=mm for millimetres); "
+                        "default: the sequence's "
                         "object key, resolved through dataset.json when there is one")
     p.add_argument("--mu", type=float, default=0.5, help="Coulomb friction coefficient")
     p.add_argument("--fps", type=float, default=None,

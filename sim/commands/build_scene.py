@@ -14,8 +14,14 @@ import argparse
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--object", required=True, metavar="NAME_OR_DIR",
-                   help="built-in object name (egophi-sim info lists them) or template directory")
+    p.add_argument("--object", required=True, metavar="NAME|DIR|MESH",
+                   help="built-in object name (egophi-sim info lists them), zoo:NAME (a generated "
+                        "test mesh, egophi.sim.mesh_zoo), an ARCTIC-layout template directory, "
+                        "or a mesh file (.obj .stl .ply .glb .gltf .off) loaded as a rigid object "
+                        "(an object.json beside it may give units, mass in kg, name)")
+    p.add_argument("--units", choices=("m", "mm"), default=None,
+                   help="units of a mesh file given to --object (default: its object.json's "
+                        "'units', else m)")
     p.add_argument("--hands", default="builtin", metavar="builtin|MANO_DIR",
                    help="hand models when no --sequence is given: the built-in hand or a "
                         "directory with MANO_RIGHT.pkl / MANO_LEFT.pkl")
@@ -99,6 +105,7 @@ def _summary(scene) -> str:
 def run(args: argparse.Namespace) -> int:
     from egophi.sim.contact import ContactParams
     from egophi.sim.decompose import DecompositionSettings
+    from egophi.sim.objects import load_object
     from egophi.sim.scene import build_scene
 
     params = ContactParams(stiffness=args.stiffness, delta=args.delta, tau=args.tau, k=args.k)
@@ -111,7 +118,8 @@ def run(args: argparse.Namespace) -> int:
         from egophi.sim.sequence import read_sequence
 
         sequence = read_sequence(args.sequence)
-    scene = build_scene(args.object, args.out, hands=args.hands, sequence=sequence,
+    obj = load_object(args.object, units=args.units)
+    scene = build_scene(obj, args.out, hands=args.hands, sequence=sequence,
                         params=params, decomposition=settings, cull=not args.no_cull,
                         max_pairs=args.max_pairs, max_contacts=args.max_contacts,
                         cache_dir=args.cache_dir, use_cache=not args.no_cache,

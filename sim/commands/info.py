@@ -10,8 +10,10 @@ import argparse
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--object", action="append", default=None, metavar="NAME_OR_DIR",
-                   help="object(s) to summarize (default: every built-in object)")
+    p.add_argument("--object", action="append", default=None, metavar="NAME|DIR|MESH",
+                   help="object(s) to summarize: built-in name, zoo:NAME, template directory, or "
+                        "a rigid mesh file (.obj .stl .ply .glb .gltf .off; MESH#units=mm for "
+                        "millimetres) (default: every built-in object)")
     p.add_argument("--hands", default="builtin", metavar="builtin|MANO_DIR",
                    help="hand model: the built-in procedural hand or a directory with MANO_*.pkl")
     p.add_argument("--out", default=None, metavar="JSON", help="also write the summary as JSON")

@@ -367,11 +367,18 @@ def test_face_index_out_of_range_and_no_faces(tmp_path):
         load_object(tmp_path / "b")
 
 
-def test_empty_part_and_bad_object_json(tmp_path):
+def test_empty_part_and_bad_object_json(tmp_path, caplog):
     _, _, raw = _write_arctic(tmp_path / "b")
-    (tmp_path / "b" / "parts.json").write_text(json.dumps([1] * len(raw)))  # no top (raw 0)
-    with pytest.raises(InputError, match=r"parts\.json: part top \(raw id 0\) has no vertices"):
-        load_object(tmp_path / "b")
+    for one_id in (1, 0):  # an ARCTIC parts.json with one part id: rigid, with a one-line note
+        (tmp_path / "b" / "parts.json").write_text(json.dumps([one_id] * len(raw)))
+        caplog.clear()
+        with caplog.at_level("INFO", logger="egophi"):
+            rigid = load_object(tmp_path / "b")
+        assert rigid.num_parts == 1 and not rigid.parts.any()
+        np.testing.assert_array_equal(rigid.arti_range, [0.0, 0.0])
+        np.testing.assert_array_equal(rigid.raw_parts, one_id)
+        notes = [r.getMessage() for r in caplog.records]
+        assert len(notes) == 1 and "parts.json" in notes[0] and "rigid" in notes[0]
     (tmp_path / "b" / "parts.json").write_text(json.dumps(raw.tolist()))
     meta = {"units": "mm", "mass": 1.0, "axis": [1, 0, 0], "pivot": [0, 0, 0], "moving_part": 5}
     (tmp_path / "b" / "object.json").write_text(json.dumps(meta))
