@@ -51,6 +51,7 @@ from typing import Any
 import numpy as np
 
 from egophi.sim import decompose as _dec
+from egophi.sim import mesh_check
 from egophi.sim.errors import InputError
 from egophi.sim.fileio import atomic_dir, load_npz, save_json, save_npz
 
@@ -396,7 +397,7 @@ def build_scene(object, out_dir: str | os.PathLike, hands: str | os.PathLike = "
                 max_hull_verts: int = 64, cull: bool = True, max_pairs: int | None = None,
                 max_contacts: int | None = None, cache_dir: str | os.PathLike | None = None,
                 use_cache: bool = True, decomposition: _dec.DecompositionSettings | None = None,
-                require_closed: bool = True, quality_samples: int = 4000,
+                require_closed: bool = False, quality_samples: int = 4000,
                 progress: bool = True, broad_pad: float | None = None,
                 pair_mode: str = "explicit") -> Scene:
     """Build the MJCF scene of `object` and its hands in `out_dir` (written atomically).
@@ -419,7 +420,8 @@ def build_scene(object, out_dir: str | os.PathLike, hands: str | os.PathLike = "
       cache_dir: decomposition cache (default `$EGOPHI_CACHE/coacd`, `~/.cache/egophi/coacd`).
       use_cache: read/write the decomposition cache.
       decomposition: full CoACD settings (overrides coacd_threshold / max_hull_verts).
-      require_closed: reject parts whose mesh is not watertight.
+      require_closed: reject parts whose mesh is not watertight (default: accept them; the
+        mesh check picks the winding-number sign rule for open meshes).
       quality_samples: surface samples for the decomposition quality metrics.
       progress: tqdm progress bar over parts.
       broad_pad: broad-phase padding, m: spheres get radius `delta + broad_pad` so that a
@@ -465,6 +467,7 @@ def build_scene(object, out_dir: str | os.PathLike, hands: str | os.PathLike = "
     if not mass > 0:
         raise InputError(f"object mass must be positive, got {mass}", source or None)
 
+    check = mesh_check.analyze_object(obj)  # cached: build-scene prints it before building
     if sequence is not None:
         _check_sequence_object(sequence, obj)
     hand = _hands_from_sequence(sequence) if sequence is not None else _hands_from_models(hands)
@@ -540,6 +543,7 @@ def build_scene(object, out_dir: str | os.PathLike, hands: str | os.PathLike = "
                        "num_true_faces": len(r["faces"]),
                        **dataclasses.asdict(r["quality"])} for r in records],
         },
+        "mesh_check": check.to_json(),
         "pieces": [{k_: v for k_, v in pc.items() if k_ != "data"} | {
             "geom": pc["name"] if pc["kept"] else None,
             "geom_id": geom_id(pc["name"]) if pc["kept"] else None} for pc in pieces],
@@ -801,6 +805,25 @@ def load_scene(path: str | os.PathLike, load_object: bool = True) -> Scene:
             log.warning("scene %s was built with %s %s, running %s", root, pkg, built.get(pkg),
                         now.get(pkg))
     return _scene_from_dir(root, manifest, obj=_reload_object(manifest) if load_object else None)
+
+
+def scene_sign_rule(scene: Scene) -> str:
+    """Sign rule of a built scene's object: "pseudonormal" or "winding" (`egophi.sim.mesh_check`).
+
+    Read from the manifest (`mesh_check.rule`); scenes built before the mesh check was recorded
+    get it computed from their object (cached by mesh content).
+
+    Raises:
+      InputError: an old manifest whose object cannot be loaded again.
+    """
+    record = scene.manifest.get("mesh_check")
+    if isinstance(record, dict) and record.get("rule") in mesh_check.RULES:
+        return record["rule"]
+    obj = scene.object if scene.object is not None else _reload_object(scene.manifest)
+    if obj is None:
+        raise InputError("the manifest records no mesh check and the object cannot be loaded "
+                         "again; rebuild the scene", scene.root)
+    return mesh_check.analyze_object(obj).rule
 
 
 def load_or_build_scene(object, path: str | os.PathLike, **build_kwargs) -> Scene:

@@ -6,11 +6,19 @@ OUT/manifest.json (which geom/body is which hand vertex and which object part/pi
 with units, versions, input hashes, decomposition quality, culling counts). OUT is replaced
 only once the new scene is complete. Convex decompositions are cached in
 $EGOPHI_CACHE/coacd (default ~/.cache/egophi/coacd), so rebuilding is fast.
+
+First it checks the mesh (egophi.sim.mesh_check) and prints one line: the problems found (open
+edges, non-manifold or inconsistently oriented edges, overlapping shells, self-intersections)
+and the sign rule chosen (pseudo-normal on closed consistent meshes, else the generalized
+winding number); both are recorded in the manifest under "mesh_check".
 """
 
 from __future__ import annotations
 
 import argparse
+import logging
+
+log = logging.getLogger("egophi.sim.build_scene")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -68,7 +76,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-cull", action="store_true",
                    help="keep every hand vertex and piece even with --sequence")
     p.add_argument("--allow-open-mesh", action="store_true",
-                   help="decompose parts whose mesh is not watertight (else they are refused)")
+                   help="deprecated, no effect: open meshes, overlapping shells and "
+                        "self-intersecting meshes are accepted; the mesh check prints what it "
+                        "found and picks the winding-number sign rule for them")
     p.add_argument("--cache-dir", default=None, metavar="DIR",
                    help="decomposition cache (none: $EGOPHI_CACHE/coacd, else "
                         "~/.cache/egophi/coacd)")
@@ -105,6 +115,7 @@ def _summary(scene) -> str:
 def run(args: argparse.Namespace) -> int:
     from egophi.sim.contact import ContactParams
     from egophi.sim.decompose import DecompositionSettings
+    from egophi.sim.mesh_check import analyze_object
     from egophi.sim.objects import load_object
     from egophi.sim.scene import build_scene
 
@@ -118,12 +129,15 @@ def run(args: argparse.Namespace) -> int:
         from egophi.sim.sequence import read_sequence
 
         sequence = read_sequence(args.sequence)
+    if args.allow_open_mesh:
+        log.warning("--allow-open-mesh is deprecated and has no effect: open meshes are "
+                    "accepted (winding-number sign rule)")
     obj = load_object(args.object, units=args.units)
+    print(analyze_object(obj).line(), flush=True)
     scene = build_scene(obj, args.out, hands=args.hands, sequence=sequence,
                         params=params, decomposition=settings, cull=not args.no_cull,
                         max_pairs=args.max_pairs, max_contacts=args.max_contacts,
                         cache_dir=args.cache_dir, use_cache=not args.no_cache,
-                        require_closed=not args.allow_open_mesh,
                         progress=not args.no_progress, broad_pad=args.broad_pad,
                         pair_mode=args.pair_mode)
     print(_summary(scene))

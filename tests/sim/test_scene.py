@@ -433,7 +433,7 @@ def test_cli_builds_a_template(tmp_path, capsys, monkeypatch):
 
 
 @pytest.mark.parametrize("case, message", [
-    ("unknown", "neither a built-in"), ("nan", "not finite"), ("open", "not watertight"),
+    ("unknown", "neither a built-in"), ("nan", "not finite"),
     ("sequence", "npz"), ("delta", "delta"), ("pad", "--broad-pad")])
 def test_cli_bad_inputs_are_one_line_errors(case, message, tmp_path, capsys, monkeypatch):
     monkeypatch.setenv("EGOPHI_CACHE", str(tmp_path / "cache"))
@@ -444,8 +444,6 @@ def test_cli_bad_inputs_are_one_line_errors(case, message, tmp_path, capsys, mon
         obj = "no_such_object"
     elif case == "nan":
         verts[2] = np.nan
-    elif case == "open":
-        faces = faces[:-2]
     elif case == "sequence":
         bad = tmp_path / "seq.npz"
         bad.write_bytes(b"not a zip file")
