@@ -1,15 +1,15 @@
 """A culled scene labels only sequences that stay within what its culling kept.
 
 `build-scene --sequence A` drops hand vertices and convex pieces that never come within the
-sphere radius of each other in A's frames (`scene._cull`). Those labels are exact for A, but a
-sequence B whose hands reach a dropped vertex or piece would silently get too few contacts
+sphere radius of each other in A's frames (`scene_cull.cull_vertices`). Those labels are exact
+for A, but a sequence B whose hands reach a dropped vertex or piece would silently get too few contacts
 (labelling box_lid_0001 with a scene culled for box_lid_0000 gave 0 contacts where the
 reference finds 112). Before any backend runs, `scene_for_sequence` therefore checks B:
 
 1. Scenes built without culling, and the sequences a scene was culled for (manifest
    `culling.sequences`: name + content hash), pass at once.
-2. Any other sequence gets the culling test itself (`scene.near_pieces`, the bounding box and
-   bounding sphere of every piece, kept or not, recorded in the manifest): if every (vertex,
+2. Any other sequence gets the culling test itself (`scene_cull.near_pieces`, the bounding box
+   and bounding sphere of every piece, kept or not, recorded in the manifest): if every (vertex,
    piece) pair that comes within the sphere radius in some valid frame has both its vertex and
    its piece in the scene, the scene covers B and its labels are the unculled scene's (the
    argument that makes culling exact). The test is conservative: it may ask for a re-cull that
@@ -28,7 +28,9 @@ from pathlib import Path
 
 import numpy as np
 
+from egophi.sim.decompose import DecompositionSettings
 from egophi.sim.errors import InputError
+from egophi.sim.scene_config import SceneConfig
 
 log = logging.getLogger(__name__)
 
@@ -90,7 +92,7 @@ def coverage(seq, scene) -> Coverage:
       The `Coverage`.
     """
     from egophi.sim.labels import hand_inputs, object_pose_inputs
-    from egophi.sim.scene import near_pieces
+    from egophi.sim.scene_cull import near_pieces
 
     bounds = _piece_bounds(scene.manifest)
     if bounds is None or scene.object is None:
@@ -177,21 +179,20 @@ def _recull(seq, scene, name: str, digest: str, what: str, progress: bool):
         except InputError:
             pass  # stale or broken: build it again
     log.info("%s; re-culling it for this sequence (cached for later runs): %s", what, out)
-    return build_scene(scene.object, out, sequence=seq, **rebuild_kwargs(scene),
+    return build_scene(scene.object, out, sequence=seq, config=rebuild_config(scene),
                        progress=progress)
 
 
-def rebuild_kwargs(scene) -> dict:
-    """`build_scene` keyword arguments that reproduce `scene`'s settings (but its culling)."""
-    from egophi.sim.decompose import DecompositionSettings
-
+def rebuild_config(scene) -> SceneConfig:
+    """The `SceneConfig` that reproduces `scene`'s settings (with culling on)."""
     m = scene.manifest
     dec, mjx = m.get("decomposition", {}), m.get("mjx", {})
-    return dict(params=scene.params,
-                decomposition=DecompositionSettings(**dec["settings"]),
-                broad_pad=float(m["params"]["broad_pad_m"]),
-                max_pairs=mjx.get("max_geom_pairs"), max_contacts=mjx.get("max_contact_points"),
-                pair_mode=mjx.get("pair_mode", "explicit"),
-                cache_dir=dec.get("cache_dir"),
-                # the original build accepted these part meshes already
-                require_closed=bool(dec.get("require_closed", False)), cull=True)
+    return SceneConfig(contact=scene.params,
+                       decomposition=DecompositionSettings(**dec["settings"]),
+                       broad_pad=float(m["params"]["broad_pad_m"]),
+                       max_pairs=mjx.get("max_geom_pairs"),
+                       max_contacts=mjx.get("max_contact_points"),
+                       pair_mode=mjx.get("pair_mode", "explicit"),
+                       cache_dir=dec.get("cache_dir"),
+                       # the original build accepted these part meshes already
+                       require_closed=bool(dec.get("require_closed", False)), cull=True)

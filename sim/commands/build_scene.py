@@ -16,9 +16,26 @@ winding number); both are recorded in the manifest under "mesh_check".
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 
 log = logging.getLogger("egophi.sim.build_scene")
+
+
+# Option names that are not "--" + the field name with dashes (kept from the hand-written CLI);
+# the other decomposition fields are "--coacd-<field>".
+_FLAGS = {"threshold": "--coacd-threshold", "max_hull_verts": "--max-hull-verts",
+          "preprocess_resolution": "--preprocess-resolution", "seed": "--seed"}
+_NEGATED = {"cull": "--no-cull", "use_cache": "--no-cache"}  # default-True switches
+_METAVARS = {"delta": "M", "tau": "M", "broad_pad": "M", "k": "N_PER_M", "stiffness": "S",
+             "threshold": "T", "cache_dir": "DIR", "single_hull_below": "M", "max_miss": "M"}
+_CHOICES = {"pair_mode": ("explicit", "contype"), "preprocess_mode": ("auto", "on", "off")}
+# what the option means on this command line, beyond the field's own docstring
+_EXTRA = {"delta": "each hand-vertex sphere has radius delta + --broad-pad",
+          "k": "overrides --stiffness"}
+_GROUPS = (("contact", "contact (ContactParams)"),
+           ("decomposition", "convex decomposition (DecompositionSettings)"),
+           (None, "scene (SceneConfig)"))
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -35,56 +52,69 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "directory with MANO_RIGHT.pkl / MANO_LEFT.pkl")
     p.add_argument("--sequence", default=None, metavar="SEQ.npz",
                    help="sequence file: hand vertex counts and faces come from it, and hand "
-                        "vertices, pieces and hands that never come within --delta of each "
-                        "other in any valid frame are culled (none: keep everything)")
+                        "vertices, pieces and hands that never come within the sphere radius of "
+                        "each other in any valid frame are culled (none: keep everything)")
     p.add_argument("--out", required=True, metavar="DIR", help="scene directory to write")
-    p.add_argument("--delta", type=float, default=0.02, metavar="M",
-                   help="contact distance delta, m (default 0.02); each hand-vertex sphere "
-                        "has radius delta + --broad-pad")
-    p.add_argument("--broad-pad", type=float, default=None, metavar="M",
-                   help="broad-phase padding of the spheres, m, in [0, delta]: catches vertices "
-                        "near true material the convex hulls miss; labels still use delta "
-                        "(default: automatic = the largest measured true->hull miss of the "
-                        "object's parts rounded up to 0.5 mm, at least 0.5 mm)")
-    p.add_argument("--pair-mode", choices=("explicit", "contype"), default="explicit",
-                   help="how sphere-piece collision pairs are declared: one explicit <pair> "
-                        "each (MJX put_model linear in the pairs) or contype/conaffinity "
-                        "filtering (MJX put_model quadratic in the body count; ~30 s for "
-                        "2x634 spheres); same contacts (default: explicit)")
-    p.add_argument("--stiffness", type=float, default=10.0, metavar="S",
-                   help="SOFA contactStiffness of each body; k = S^2 / delta, N/m")
-    p.add_argument("--k", type=float, default=None, metavar="N_PER_M",
-                   help="penalty spring constant k, N/m (overrides --stiffness; none: "
-                        "stiffness^2 / delta = 5000)")
-    p.add_argument("--tau", type=float, default=0.0025, metavar="M",
-                   help="contact-mask threshold on the signed distance, m (stored for label)")
-    p.add_argument("--coacd-threshold", type=float, default=0.05, metavar="T",
-                   help="CoACD concavity threshold in (0, 1]; lower = more, tighter pieces")
-    p.add_argument("--max-hull-verts", type=int, default=64, metavar="N",
-                   help="most vertices per convex piece (MJX: keep <= 64)")
-    p.add_argument("--preprocess-resolution", type=int, default=50, metavar="N",
-                   help="CoACD manifold pre-processing voxel resolution (used on non-manifold "
-                        "parts only)")
-    p.add_argument("--seed", type=int, default=0, help="CoACD random seed")
-    p.add_argument("--max-pairs", type=int, default=None, metavar="N",
-                   help="MJX custom numeric max_geom_pairs: at most N sphere-piece pairs per "
-                        "piece mesh are collided, nearest bounding spheres first (none: no cap; "
-                        "a cap below the true number of touching pairs drops contacts)")
-    p.add_argument("--max-contacts", type=int, default=None, metavar="N",
-                   help="MJX custom numeric max_contact_points: keep the N deepest contacts "
-                        "(none: no cap)")
-    p.add_argument("--no-cull", action="store_true",
-                   help="keep every hand vertex and piece even with --sequence")
     p.add_argument("--allow-open-mesh", action="store_true",
                    help="deprecated, no effect: open meshes, overlapping shells and "
                         "self-intersecting meshes are accepted; the mesh check prints what it "
                         "found and picks the winding-number sign rule for them")
-    p.add_argument("--cache-dir", default=None, metavar="DIR",
-                   help="decomposition cache (none: $EGOPHI_CACHE/coacd, else "
-                        "~/.cache/egophi/coacd)")
-    p.add_argument("--no-cache", action="store_true",
-                   help="neither read nor write the decomposition cache")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    for group, title in _GROUPS:
+        g = p.add_argument_group(title)
+        for f, doc in _config_fields(group):
+            _add_field(g, group, f, doc)
+
+
+def _config_fields(group: str | None):
+    """(field, docstring text) of SceneConfig (group None, nested dataclasses left out) or of
+    its nested `contact` / `decomposition` dataclass."""
+    from egophi.sim.scene_config import SceneConfig, field_docs
+
+    cls = SceneConfig if group is None else type(getattr(SceneConfig(), group))
+    docs = field_docs(cls)
+    return [(f, docs.get(f.name, "")) for f in dataclasses.fields(cls)
+            if group is not None or not dataclasses.is_dataclass(getattr(SceneConfig(), f.name))]
+
+
+def _add_field(g, group: str | None, f: dataclasses.Field, doc: str) -> None:
+    default = f.default_factory() if f.default is dataclasses.MISSING else f.default
+    dest = _dest(group, f.name)
+    text = "; ".join(t for t in (doc.rstrip("."), _EXTRA.get(f.name)) if t).replace("%", "%%")
+    if f.name in _NEGATED:
+        g.add_argument(_NEGATED[f.name], dest=dest, action="store_false", default=True,
+                       help=f"turn off: {text}")
+        return
+    kind = str(f.type).split("|")[0].strip()
+    flag = "--coacd-" + f.name.replace("_", "-") if group == "decomposition" else None
+    flag = _FLAGS.get(f.name) or flag or "--" + f.name.replace("_", "-")
+    if kind == "bool":
+        g.add_argument(flag, dest=dest, action="store_true", default=default, help=text)
+        return
+    kw = dict(dest=dest, default=default, help=text, type={"int": int, "float": float}.get(kind, str),
+              metavar=_METAVARS.get(f.name, {"int": "N", "float": "X"}.get(kind, "S")))
+    if f.name in _CHOICES:
+        kw.pop("metavar")
+        kw["choices"] = _CHOICES[f.name]
+    g.add_argument(flag, **kw)
+
+
+def _dest(group: str | None, name: str) -> str:
+    return name if group is None else f"{group}__{name}"
+
+
+def config_from_args(args: argparse.Namespace):
+    """The `SceneConfig` the parsed options describe."""
+    from egophi.sim.contact import ContactParams
+    from egophi.sim.decompose import DecompositionSettings
+    from egophi.sim.scene_config import SceneConfig
+
+    nested = {group: cls(**{f.name: getattr(args, _dest(group, f.name))
+                            for f in dataclasses.fields(cls)})
+              for group, cls in (("contact", ContactParams),
+                                 ("decomposition", DecompositionSettings))}
+    top = {f.name: getattr(args, f.name) for f, _ in _config_fields(None)}
+    return SceneConfig(**nested, **top)
 
 
 def _summary(scene) -> str:
@@ -113,17 +143,11 @@ def _summary(scene) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from egophi.sim.contact import ContactParams
-    from egophi.sim.decompose import DecompositionSettings
     from egophi.sim.mesh_check import analyze_object
     from egophi.sim.objects import load_object
     from egophi.sim.scene import build_scene
 
-    params = ContactParams(stiffness=args.stiffness, delta=args.delta, tau=args.tau, k=args.k)
-    settings = DecompositionSettings(threshold=args.coacd_threshold,
-                                     max_hull_verts=args.max_hull_verts,
-                                     preprocess_resolution=args.preprocess_resolution,
-                                     seed=args.seed)
+    config = config_from_args(args).validate()
     sequence = None
     if args.sequence is not None:
         from egophi.sim.sequence import read_sequence
@@ -134,11 +158,7 @@ def run(args: argparse.Namespace) -> int:
                     "accepted (winding-number sign rule)")
     obj = load_object(args.object, units=args.units)
     print(analyze_object(obj).line(), flush=True)
-    scene = build_scene(obj, args.out, hands=args.hands, sequence=sequence,
-                        params=params, decomposition=settings, cull=not args.no_cull,
-                        max_pairs=args.max_pairs, max_contacts=args.max_contacts,
-                        cache_dir=args.cache_dir, use_cache=not args.no_cache,
-                        progress=not args.no_progress, broad_pad=args.broad_pad,
-                        pair_mode=args.pair_mode)
+    scene = build_scene(obj, args.out, hands=args.hands, sequence=sequence, config=config,
+                        progress=not args.no_progress)
     print(_summary(scene))
     return 0

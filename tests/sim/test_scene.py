@@ -393,7 +393,7 @@ def test_max_pairs_is_recorded(tmp_path):
     names = [model.numeric(i).name for i in range(model.nnumeric)]
     assert names == ["max_geom_pairs", "max_contact_points"]
     assert scene.manifest["mjx"]["max_geom_pairs"] == 7
-    with pytest.raises(InputError, match="max-pairs"):
+    with pytest.raises(InputError, match="max_pairs"):
         build(ubox(), tmp_path / "t", tmp_path / "cache", max_pairs=0)
     assert not (tmp_path / "t").exists()
 
@@ -434,7 +434,7 @@ def test_cli_builds_a_template(tmp_path, capsys, monkeypatch):
 
 @pytest.mark.parametrize("case, message", [
     ("unknown", "neither a built-in"), ("nan", "not finite"),
-    ("sequence", "npz"), ("delta", "delta"), ("pad", "--broad-pad")])
+    ("sequence", "npz"), ("delta", "delta"), ("pad", "broad_pad")])
 def test_cli_bad_inputs_are_one_line_errors(case, message, tmp_path, capsys, monkeypatch):
     monkeypatch.setenv("EGOPHI_CACHE", str(tmp_path / "cache"))
     box = trimesh.creation.box((0.05, 0.04, 0.03))
@@ -615,7 +615,7 @@ def test_explicit_pairs_match_contype_filtering(tmp_path):
         assert found["explicit"] == found["contype"]
         total += sum(d < 0 for d in found["explicit"].values())
     assert total > 20  # the frames do touch
-    with pytest.raises(InputError, match="pair-mode"):
+    with pytest.raises(InputError, match="pair_mode"):
         build(obj, tmp_path / "x", tmp_path / "cache", pair_mode="bodies")
-    with pytest.raises(InputError, match="broad-pad"):
+    with pytest.raises(InputError, match="broad_pad"):
         build(obj, tmp_path / "x", tmp_path / "cache", broad_pad=-1e-3)
