@@ -86,8 +86,8 @@ def _bad_mesh(tmp_path, case):
         header = ("ply\nformat ascii 1.0\nelement vertex 8\nproperty float x\nproperty float y\n"
                   "property float z\nelement face 12\nproperty list uchar int vertex_indices\n"
                   "end_header\n")
-        path.write_text(header + "".join("%g %g %g\n" % tuple(v) for v in box.vertices)
-                        + "".join("3 %d %d %d\n" % tuple(f) for f in faces))
+        path.write_text(header + "".join(f"{x:g} {y:g} {z:g}\n" for x, y, z in box.vertices)
+                        + "".join(f"3 {a} {b} {c}\n" for a, b, c in faces))
     elif case == "flat":
         path = tmp_path / "flat.obj"  # collinear and repeated-vertex triangles only
         path.write_text("v 0 0 0\nv 1 0 0\nv 2 0 0\nv 3 0 0\nf 1 2 3\nf 2 3 4\nf 1 1 4\n")

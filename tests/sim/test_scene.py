@@ -92,21 +92,23 @@ def fake_hands(subdivisions=2):
     return {"left": h, "right": h}
 
 
-def tiny_sequence(obj, frames=4):
-    """Left hand hovering over the lid's front edge; right hand far away, invalid half the time."""
-    ico = trimesh.creation.icosphere(subdivisions=2, radius=0.03)
+def tiny_sequence(obj, frames=4, name="ubox", subdivisions=2, arti_max=0.3,
+                  offset=(0.045, -0.03, 0.03), right_every=2):
+    """Left hand hovering over the lid's front edge (at `offset` from the lid's centre); right
+    hand far away, valid every `right_every`-th frame."""
+    ico = trimesh.creation.icosphere(subdivisions=subdivisions, radius=0.03)
     rng = np.random.default_rng(0)
-    arti = np.linspace(0.0, 0.3, frames)
+    arti = np.linspace(0.0, arti_max, frames)
     rot = rng.normal(scale=0.05, size=(frames, 3))
     trans = np.array([0.0, 0.0, 0.1]) + rng.normal(scale=0.002, size=(frames, 3))
     lid_top = obj.pose(arti, rot, trans)[:, obj.parts == 1].mean(1)
-    left = lid_top[:, None] + np.array([0.045, -0.03, 0.03]) + ico.vertices[None]
+    left = lid_top[:, None] + np.asarray(offset) + ico.vertices[None]
     right = np.array([1.0, 1.0, 1.0]) + ico.vertices[None].repeat(frames, 0)
     return types.SimpleNamespace(
-        object="ubox", object_arti=arti, object_rot=rot, object_trans=trans,
+        object=name, object_arti=arti, object_rot=rot, object_trans=trans,
         left_verts=left, right_verts=right, left_faces=np.asarray(ico.faces),
         right_faces=np.asarray(ico.faces), left_valid=np.ones(frames, bool),
-        right_valid=np.arange(frames) % 2 == 0, path=None)
+        right_valid=np.arange(frames) % right_every == 0, path=None)
 
 
 def build(obj, out, cache, **kw):

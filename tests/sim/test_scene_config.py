@@ -8,7 +8,6 @@ import hashlib
 import json
 import types
 
-import numpy as np
 import pytest
 import trimesh
 
@@ -20,6 +19,7 @@ from egophi.sim.errors import InputError
 from egophi.sim.objects import load_object
 from egophi.sim.scene import SceneConfig, build_scene
 from egophi.sim.scene_config import field_docs
+from tests.sim.test_scene import tiny_sequence
 
 FAST = DecompositionSettings(threshold=0.1, resolution=400, mcts_iterations=20, mcts_nodes=10,
                              mcts_max_depth=2)
@@ -44,20 +44,9 @@ GOLDEN = {
 }
 
 
-def _sequence(obj, frames=3):
-    ico = trimesh.creation.icosphere(subdivisions=1, radius=0.03)
-    rng = np.random.default_rng(0)
-    arti = np.linspace(0.0, 0.4, frames)
-    rot = rng.normal(scale=0.05, size=(frames, 3))
-    trans = np.array([0.0, 0.0, 0.1]) + rng.normal(scale=0.002, size=(frames, 3))
-    top = obj.pose(arti, rot, trans)[:, obj.parts == 1].mean(1)
-    left = top[:, None] + np.array([0.05, 0.0, 0.02]) + ico.vertices[None]
-    right = np.array([1.0, 1.0, 1.0]) + ico.vertices[None].repeat(frames, 0)
-    return types.SimpleNamespace(
-        object="box_lid", object_arti=arti, object_rot=rot, object_trans=trans,
-        left_verts=left, right_verts=right, left_faces=np.asarray(ico.faces),
-        right_faces=np.asarray(ico.faces), left_valid=np.ones(frames, bool),
-        right_valid=np.ones(frames, bool), path=None)
+def _sequence(obj):
+    return tiny_sequence(obj, frames=3, name="box_lid", subdivisions=1, arti_max=0.4,
+                         offset=(0.05, 0.0, 0.02), right_every=1)
 
 
 def _normalized(manifest: dict) -> dict:
