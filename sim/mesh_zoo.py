@@ -5,12 +5,12 @@ Third-party meshes are not. Each zoo object reproduces one way in which they dif
 
 | name | what it is | property |
 |---|---|---|
-| `cad_link` | finger-link extrusion (two end radii), caps as fans from one rim vertex | edges 0.8 mm to ~120 mm, slivers |
+| `cad_link` | finger-link extrusion (two end radii), caps as fans from one rim vertex | edges 0.8 mm to 98 mm, slivers |
 | `cad_rod` | 30 cm rod, 64 sides, each side one quad, caps as rim-vertex fans | edges 0.8 mm to 300 mm |
 | `mixed_box` | box, bottom 50 x 50 grid, top 2 triangles, sides fans onto the grid | welded, conforming |
 | `mixed_box_tjunction` | box, each face meshed alone (2 triangles or 50 x 50), as a per-face CAD export | T-junctions: open edges |
 | `open_cup` | thick-walled cup whose outer bottom disc is missing | open edges |
-| `two_shells` | rounded box and a cylinder through it, two closed shells | overlapping shells |
+| `two_shells` | box and a cylinder from inside it out through its top, two closed shells | overlapping shells |
 | `self_intersecting` | tube swept along a figure-eight, crossing itself | self-intersections |
 | `thin_plate` | 15 x 10 cm plate, 1 mm thick | thin part |
 | `concave_handle` | U-shaped tube (drawer pull), straight legs one quad long | concave, long triangles |
@@ -314,7 +314,7 @@ class ZooMesh:
 
 
 ZOO = {z.name: z for z in (
-    ZooMesh("cad_link", "finger-link extrusion 11.7 x 2 x 1.6 cm, rim-vertex fan caps, 0.8 mm arcs",
+    ZooMesh("cad_link", "finger-link extrusion 10.7 x 2 x 1.6 cm, rim-vertex fan caps, 0.8 mm arcs",
             _cad_link, "pseudonormal", "", 0.03),
     ZooMesh("cad_rod", "rod 30 cm x 16 mm, 64 full-length side quads, rim-vertex fan caps",
             _cad_rod, "pseudonormal", "", 0.16),

@@ -53,6 +53,7 @@ from egophi.sim import decompose as _dec
 from egophi.sim import mesh_check
 from egophi.sim.errors import InputError
 from egophi.sim.fileio import atomic_dir, save_json, save_npz
+from egophi.sim.mesh_file import split_units
 from egophi.sim.scene_config import PAIR_MODES, SceneConfig
 from egophi.sim.scene_cull import CULL_SLACK, cull_vertices, near_pieces
 from egophi.sim.scene_mjcf import exact_xml, make_spec, obj_text
@@ -378,8 +379,10 @@ def _check_sequence_object(seq, obj) -> None:
     if not isinstance(want, str) or not want:
         return
     want = want.removeprefix("builtin:")
-    names = {str(getattr(obj, "name", "")), str(getattr(obj, "source", "")).removeprefix("builtin:")}
-    if want not in names and Path(want).name not in names:
+    source = str(getattr(obj, "source", "")).removeprefix("builtin:")
+    # a mesh file may be named by any path to it, with or without its #units= suffix
+    names = {str(getattr(obj, "name", "")), source, Path(split_units(source)[0]).name}
+    if want not in names and Path(split_units(want)[0]).name not in names:
         raise InputError(f"sequence is for object {want!r}, not {sorted(names)[0]!r}",
                          getattr(seq, "path", None))
 

@@ -146,3 +146,26 @@ def test_build_scene_from_a_mesh_file_in_millimetres(tmp_path, capsys, monkeypat
     np.testing.assert_allclose(np.ptp(scene.object.verts, axis=0), [0.05, 0.04, 0.03])
     assert scene.manifest["object_source"].endswith("brick.stl#units=mm")
     assert "no mass given" in capsys.readouterr().err  # the assumed mass is said once
+
+
+def test_a_sequence_may_name_the_mesh_file_by_any_path(tmp_path, monkeypatch):
+    import types
+
+    from egophi.sim.scene import build_scene
+
+    monkeypatch.chdir(tmp_path)
+    _write(tmp_path, "stl", trimesh.creation.box((50.0, 40.0, 30.0)), name="brick")
+    obj = load_object("brick.stl", units="mm")
+    ico = trimesh.creation.icosphere(subdivisions=1, radius=0.02)
+    hand = ico.vertices[None] + np.array([0.0, 0.0, 0.03])
+    seq = types.SimpleNamespace(object_arti=np.zeros(1), object_rot=np.zeros((1, 3)),
+                                object_trans=np.zeros((1, 3)), left_verts=hand, right_verts=hand,
+                                left_faces=ico.faces, right_faces=ico.faces, path=None)
+    for name in ("./brick.stl#units=mm", str(tmp_path / "brick.stl"), "brick"):
+        seq.object = name
+        scene = build_scene(obj, tmp_path / "scene", sequence=seq, progress=False,
+                            cache_dir=str(tmp_path / "cache"), quality_samples=300)
+        assert scene.manifest["culling"]["enabled"]
+    seq.object = "other.stl"
+    with pytest.raises(InputError, match="sequence is for object 'other.stl'"):
+        build_scene(obj, tmp_path / "s2", sequence=seq, progress=False)
