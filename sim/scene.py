@@ -43,6 +43,7 @@ generated from it). The container and loading are `egophi.sim.scene_model`, the 
 from __future__ import annotations
 
 import dataclasses
+import logging
 import os
 import time
 from pathlib import Path
@@ -77,6 +78,8 @@ from egophi.sim.scene_model import (
 __all__ = ["Scene", "SceneConfig", "build_scene", "load_scene", "load_or_build_scene",
            "scene_sign_rule", "near_pieces", "auto_broad_pad", "axis_angle_to_quat",
            "sequence_hash", "sequence_record", "SCHEMA", "SIDES", "PAIR_MODES"]
+
+log = logging.getLogger(__name__)
 
 auto_broad_pad = _dec.auto_broad_pad  # re-exported: the pad rule belongs to the scene's API
 
@@ -254,7 +257,7 @@ def _model(obj, config, records, num_parts, pieces, hand, kept_verts, radius) ->
     mass, k = float(obj.mass), float(config.contact.spring_constant)
     parts = [dict(index=r["index"], body="object" if r["index"] == 0 else f"object_part{r['index']}",
                   **props) for r, props in
-             zip(records, _dec.part_inertials([(r["verts"], r["faces"]) for r in records], mass))]
+             zip(records, _dec.part_inertials([_solid(r) for r in records], mass))]
     axis = np.asarray(obj.axis, np.float64)
     hinge = dict(axis=(axis / np.linalg.norm(axis)).tolist(),
                  pivot=np.asarray(obj.pivot, np.float64).tolist(),
@@ -277,6 +280,23 @@ def _model(obj, config, records, num_parts, pieces, hand, kept_verts, radius) ->
     return dict(name=name, parts=parts, hinge=hinge, solref=solref, solimp=solimp,
                 compiled=compiled, geom_id=geom_id,
                 xml=exact_xml(spec.to_xml(), parts, hinge, solref, radius))
+
+
+def _solid(record: dict) -> tuple[np.ndarray, np.ndarray]:
+    """The closed surface a part's mass properties are computed from.
+
+    The part's own mesh when it is closed and consistently oriented; otherwise (open, non-
+    manifold or inconsistent edges: no enclosed volume) the union of its convex pieces.
+    """
+    rep = mesh_check.analyze_part(record["verts"], record["faces"], check_intersections=False)
+    if not (rep.open_edges or rep.nonmanifold_edges or rep.inconsistent_edges):
+        return record["verts"], record["faces"]
+    log.info("part %d is not a closed surface: its mass, centre of mass and inertia come from "
+             "its %d convex pieces", record["index"], len(record["result"].pieces))
+    pieces = record["result"].pieces
+    offsets = np.cumsum([0] + [len(pc.verts) for pc in pieces])
+    return (np.concatenate([pc.verts for pc in pieces]),
+            np.concatenate([np.asarray(pc.faces, np.int64) + o for pc, o in zip(pieces, offsets)]))
 
 
 def _manifest(b: dict) -> dict:

@@ -43,10 +43,18 @@ def _build_fast(tmp_path, mesh, name):
                        progress=False, quality_samples=500)
 
 
-def test_open_mesh_builds_with_the_winding_rule(tmp_path):
+def test_open_mesh_builds_with_the_winding_rule(tmp_path, caplog):
     box = trimesh.creation.box((0.06, 0.05, 0.04))
     open_box = trimesh.Trimesh(box.vertices, box.faces[:-2], process=False)  # one side missing
-    scene = _build_fast(tmp_path, open_box, "tray")
+    with caplog.at_level("INFO", logger="egophi"):
+        scene = _build_fast(tmp_path, open_box, "tray")
+    # an open surface encloses no volume: mass properties from the convex pieces (the open
+    # cup of the zoo crashed MjSpec.compile with a non-positive-definite inertia before)
+    notes = [r.getMessage() for r in caplog.records if "not a closed surface" in r.getMessage()]
+    assert len(notes) == 1 and "convex pieces" in notes[0]
+    body = scene.manifest["object"]["bodies"][0]
+    assert body["mass_kg"] == pytest.approx(0.2)  # object.json
+    assert np.linalg.norm(np.asarray(body["com_m"]) - box.centroid) < 0.01
     record = load_scene(tmp_path / "scene").manifest["mesh_check"]
     assert record["rule"] == "winding" and record["parts"][0]["open_edges"] == 4
     assert record["problems"] == ["4 open edges"]
