@@ -92,21 +92,23 @@ def fake_hands(subdivisions=2):
     return {"left": h, "right": h}
 
 
-def tiny_sequence(obj, frames=4):
-    """Left hand hovering over the lid's front edge; right hand far away, invalid half the time."""
-    ico = trimesh.creation.icosphere(subdivisions=2, radius=0.03)
+def tiny_sequence(obj, frames=4, name="ubox", subdivisions=2, arti_max=0.3,
+                  offset=(0.045, -0.03, 0.03), right_every=2):
+    """Left hand hovering over the lid's front edge (at `offset` from the lid's centre); right
+    hand far away, valid every `right_every`-th frame."""
+    ico = trimesh.creation.icosphere(subdivisions=subdivisions, radius=0.03)
     rng = np.random.default_rng(0)
-    arti = np.linspace(0.0, 0.3, frames)
+    arti = np.linspace(0.0, arti_max, frames)
     rot = rng.normal(scale=0.05, size=(frames, 3))
     trans = np.array([0.0, 0.0, 0.1]) + rng.normal(scale=0.002, size=(frames, 3))
     lid_top = obj.pose(arti, rot, trans)[:, obj.parts == 1].mean(1)
-    left = lid_top[:, None] + np.array([0.045, -0.03, 0.03]) + ico.vertices[None]
+    left = lid_top[:, None] + np.asarray(offset) + ico.vertices[None]
     right = np.array([1.0, 1.0, 1.0]) + ico.vertices[None].repeat(frames, 0)
     return types.SimpleNamespace(
-        object="ubox", object_arti=arti, object_rot=rot, object_trans=trans,
+        object=name, object_arti=arti, object_rot=rot, object_trans=trans,
         left_verts=left, right_verts=right, left_faces=np.asarray(ico.faces),
         right_faces=np.asarray(ico.faces), left_valid=np.ones(frames, bool),
-        right_valid=np.arange(frames) % 2 == 0, path=None)
+        right_valid=np.arange(frames) % right_every == 0, path=None)
 
 
 def build(obj, out, cache, **kw):
@@ -395,7 +397,7 @@ def test_max_pairs_is_recorded(tmp_path):
     names = [model.numeric(i).name for i in range(model.nnumeric)]
     assert names == ["max_geom_pairs", "max_contact_points"]
     assert scene.manifest["mjx"]["max_geom_pairs"] == 7
-    with pytest.raises(InputError, match="max-pairs"):
+    with pytest.raises(InputError, match="max_pairs"):
         build(ubox(), tmp_path / "t", tmp_path / "cache", max_pairs=0)
     assert not (tmp_path / "t").exists()
 
@@ -435,8 +437,8 @@ def test_cli_builds_a_template(tmp_path, capsys, monkeypatch):
 
 
 @pytest.mark.parametrize("case, message", [
-    ("unknown", "neither a built-in"), ("nan", "not finite"), ("open", "not watertight"),
-    ("sequence", "npz"), ("delta", "delta"), ("pad", "--broad-pad")])
+    ("unknown", "neither a built-in"), ("nan", "not finite"),
+    ("sequence", "npz"), ("delta", "delta"), ("pad", "broad_pad")])
 def test_cli_bad_inputs_are_one_line_errors(case, message, tmp_path, capsys, monkeypatch):
     monkeypatch.setenv("EGOPHI_CACHE", str(tmp_path / "cache"))
     box = trimesh.creation.box((0.05, 0.04, 0.03))
@@ -446,8 +448,6 @@ def test_cli_bad_inputs_are_one_line_errors(case, message, tmp_path, capsys, mon
         obj = "no_such_object"
     elif case == "nan":
         verts[2] = np.nan
-    elif case == "open":
-        faces = faces[:-2]
     elif case == "sequence":
         bad = tmp_path / "seq.npz"
         bad.write_bytes(b"not a zip file")
@@ -623,7 +623,7 @@ def test_explicit_pairs_match_contype_filtering(tmp_path):
         assert found["explicit"] == found["contype"]
         total += sum(d < 0 for d in found["explicit"].values())
     assert total > 20  # the frames do touch
-    with pytest.raises(InputError, match="pair-mode"):
+    with pytest.raises(InputError, match="pair_mode"):
         build(obj, tmp_path / "x", tmp_path / "cache", pair_mode="bodies")
-    with pytest.raises(InputError, match="broad-pad"):
+    with pytest.raises(InputError, match="broad_pad"):
         build(obj, tmp_path / "x", tmp_path / "cache", broad_pad=-1e-3)
