@@ -82,9 +82,15 @@ def check_scene_matches(seq: Sequence, scene: Scene) -> None:
 
 
 def _same_object(have: str, want: str, manifest: dict) -> bool:
-    names = {want, want.removeprefix("builtin:")}
+    """The sequence's object names the scene's: built-in name, `zoo:NAME`, or a mesh file by
+    any path to it (with or without `#units=`)."""
+    from egophi.sim.mesh_file import split_units
+
+    def forms(x: str) -> set[str]:
+        return {x, x.removeprefix("builtin:"), Path(x).name, Path(split_units(x)[0]).name}
+
+    names = forms(want)
     src = manifest.get("object_source")
     if src:
-        names |= {str(src), str(src).removeprefix("builtin:")}
-    have_names = {have, have.removeprefix("builtin:"), Path(have).name}
-    return bool(names & have_names)
+        names |= forms(str(src))
+    return bool(names & forms(have))

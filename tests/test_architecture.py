@@ -42,8 +42,6 @@ PENDING: frozenset[str] = frozenset({
     "sim/bench.py",
     "sim/contact.py",
     "sim/contact.py::reference_query",
-    "sim/scene.py",
-    "sim/scene.py::build_scene",
     "sim/shard.py",
     "sim/shard.py::label_arrays_sharded",
 })
