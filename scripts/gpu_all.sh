@@ -2,6 +2,8 @@
 # Every GPU figure of BENCHMARKS.md and RESULTS.md in one run on one H100/H200 (<= 9 minutes).
 #
 # Phases (PHASES, in this order; each under its own timeout, outputs packed as soon as they exist):
+#   exact  scripts/gpu_exact.py: the exact candidate grid against the approximate knn mode,
+#          end to end (frames/s, first batch, fallbacks, error against the reference)
 #   label  `egophi-sim bench` of mjx-gpu against C MuJoCo (one thread) and the exact float64
 #          reference: box_lid and a ~8000-vertex object, two 778-vertex hands, batch sweep,
 #          stage breakdown, device memory per 1000 frames, build + put_model + compile seconds
@@ -44,6 +46,7 @@ if [ "$DRY" = 1 ]; then  # tiny sizes: checks the plumbing on a CPU in a few min
   : "${TRAIN_FRAMES:=4}" "${TRAIN_S:=30}" "${TRAIN_DEVICE:=cpu}" "${TRAIN_BATCH:=2}"
   : "${TRAIN_OBJECTS:=cube box_lid scissors}" "${TRAIN_OOD:=scissors}" "${SYNTH_WORKERS:=2}"
   : "${TRAIN_IMAGE:=64}" "${BALANCE_BATCHES:=64}" "${HAND_VERTS:=634}" "${OBJECT_8K:=2000}"
+  : "${EXACT_FRAMES:=8}" "${EXACT_BATCHES:=8}" "${EXACT_DEVICE:=cpu}" "${EXACT_OBJECTS:=cube}"
 fi
 LABEL_FRAMES="${LABEL_FRAMES:-16384}"; LABEL_ERR="${LABEL_ERR:-256}"; LABEL_ERR_8K="${LABEL_ERR_8K:-128}"
 LABEL_BATCHES="${LABEL_BATCHES:-4096 256 1024 8192 16384}"; LABEL_8K_BATCHES="${LABEL_8K_BATCHES:-1024 256 4096}"
@@ -117,6 +120,15 @@ for phase in $PHASES; do
       --batch $LEARN_BATCH --object-verts $LEARN_VERTS --steps 5 --warmup 2 --predict-steps 10 \
       --out "$WORK/learn/bench.json" 2>&1 | tee "$WORK/learn.log" | tail -n 30
     [ -f "$WORK/learn/bench.json" ] && "$PY" -c "import json,sys; from egophi.learn.commands.bench import format_table; print(format_table(json.load(open(sys.argv[1]))))" "$WORK/learn/bench.json" | tee -a "$SUMMARY"
+    ;;
+  exact)
+    # exact candidate grid against the approximate knn mode, end to end (compute_labels)
+    mkdir -p "$WORK/exact"
+    # shellcheck disable=SC2086
+    limited "${T_EXACT:-240}" "$PY" scripts/gpu_exact.py --out "$WORK/exact" \
+      --objects ${EXACT_OBJECTS:-box_lid zoo:cad_link} --frames "${EXACT_FRAMES:-16384}" \
+      --batches ${EXACT_BATCHES:-1024 4096} --check 64 --device "${EXACT_DEVICE:-gpu}" \
+      2>&1 | quiet | tee "$WORK/exact.log" | tee -a "$SUMMARY" | tail -n 12
     ;;
   balance)
     mkdir -p "$WORK/balance"

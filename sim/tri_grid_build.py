@@ -423,7 +423,7 @@ def build_object_grids(obj, r_cap: float, rule: str, cache_dir=None, use_cache: 
     for p in sorted(set(fp[~span].tolist())):
         ids = np.flatnonzero((fp == p) & ~span)
         g, st = build_part_grid(obj.verts, faces, ids, r_cap, part=p, rule=rule, **options)
-        log.info("grid part %d: L=%d, %d groups, %d top cells, depth %d, %d leaves, list %d "
+        log.debug("grid part %d: L=%d, %d groups, %d top cells, depth %d, %d leaves, list %d "
                  "(mean %.1f), %d overflow, %d inside, %.1f MB, %.1f s", p, st.group_size,
                  st.num_groups, st.top_cells, st.depth, st.leaves, st.list_len, st.mean_len,
                  st.overflow_leaves, st.inside_leaves, st.bytes / 2**20, st.seconds)
