@@ -157,16 +157,21 @@ def closest_point_project_xp(xp, p, a, b, c):
     d00 = _dot(xp, ab, ab)
     d01 = _dot(xp, ab, ac)
     d11 = _dot(xp, ac, ac)
-    d20 = _dot(xp, ap, ab)
-    d21 = _dot(xp, ap, ac)
     bc = c - b
     d22 = _dot(xp, bc, bc)
-    den = d00 * d11 - d01 * d01  # |ab x ac|^2
+    # |ab x ac|^2 and the barycentrics from cross products, not from the Gram determinant
+    # d00 d11 - d01^2: on a sliver (two long, nearly parallel edges) that difference cancels
+    # (float32: ~1 % of its value on a 300 mm x 0.8 mm triangle), the cross products do not
+    n = xp.cross(ab, ac)
+    den = _dot(xp, n, n)
     lmax = xp.maximum(xp.maximum(d00, d11), d22)
-    ok = den > degenerate_rtol(den.dtype) * lmax * lmax
+    # projection error ~ eps / sin(angle), the edge fallback's ~ the smallest height: the
+    # projection wins while sin^2 > eps (the 64 eps of `degenerate_rtol` sent slivers of
+    # 0.8 mm x 300 mm to their edges in float32, 0.27 mm off)
+    ok = den > float(np.finfo(den.dtype).eps) * lmax * lmax
     inv = 1.0 / xp.where(ok, den, 1.0)
-    v = (d11 * d20 - d01 * d21) * inv
-    w = (d00 * d21 - d01 * d20) * inv
+    v = _dot(xp, xp.cross(ap, ac), n) * inv
+    w = _dot(xp, xp.cross(ab, ap), n) * inv
     inside = ok & (v >= 0) & (w >= 0) & (v + w <= 1)
 
     def edge(x, e, ee):
