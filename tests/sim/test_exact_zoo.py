@@ -117,3 +117,25 @@ def test_zoo_labels_exact_device(tmp_path):
 @pytest.mark.parametrize("name", [n for n in zoo_names() if n not in FAST])
 def test_zoo_labels_exact_slow(name, tmp_path):
     _check(name, tmp_path)
+
+
+def test_float32_closest_point_on_a_long_sliver():
+    """The device kernel on a 300 mm x 0.8 mm sliver 0.1-0.4 m from the origin: float32 within
+    0.01 um of float64 (the Gram-determinant form sent such slivers to their edges, 0.27 mm off;
+    float64 agrees with the branch-based closest point to rounding)."""
+    import jax.numpy as jnp
+
+    from egophi.sim import _trigeom as tg
+
+    rng = np.random.default_rng(0)
+    a = np.array([0.1, 0.05, 0.02])
+    b, c = a + np.array([0.3, 0.0, 0.0]), a + np.array([0.15, 0.0008, 0.0])
+    p = a + rng.uniform(-0.01, 0.3, (4000, 3)) * np.array([1, 0.004, 0.05])
+    q64, _ = tg.closest_point_project_xp(np, p, a, b, c)
+    f32 = [jnp.asarray(x, jnp.float32) for x in (p, a, b, c)]
+    q32, _ = tg.closest_point_project_xp(jnp, *f32)
+    d64 = np.linalg.norm(p - q64, axis=1)
+    d32 = np.linalg.norm(np.asarray(f32[0]) - np.asarray(q32), axis=1)
+    assert np.abs(d32 - d64).max() < 1e-8
+    q_branch = tg.closest_point_xp(np, p, a, b, c)[0]
+    np.testing.assert_allclose(np.linalg.norm(p - q_branch, axis=1), d64, atol=1e-15)
