@@ -134,6 +134,31 @@ def far_field(pts, bounds, tau):
     return (jnp.min(lb, 1) >= tau) & ~jnp.any(unbounded, 1) & (w + err < 0.5)
 
 
+def _pseudo_side(pts, tri, fac, pseudo, edge_bad, vert_bad, best2, face, second2, face2):
+    """(inside by the closest feature's pseudo-normal, that sign cannot be trusted): the
+    feature is open or non-manifold, or an equally close triangle says otherwise (folded
+    sheets)."""
+    import jax.numpy as jnp
+
+    from egophi.sim.contact import _feature_pseudonormal
+    from egophi.sim.tri_grid_jax import ties
+
+    def side_of(f):
+        fc = jnp.maximum(f, 0)
+        t = tri[fc]
+        q, bary = tg.closest_point_project_xp(jnp, pts, t[:, 0], t[:, 1], t[:, 2])
+        pn = _feature_pseudonormal(jnp, bary, fc, pseudo, fac)
+        return tg._dot(jnp, pts - q, pn) < 0, bary, fc
+
+    inside, bary, fc = side_of(face)
+    zero = bary == 0
+    nz = jnp.sum(zero, -1)
+    bad = jnp.where(nz == 1, jnp.asarray(edge_bad)[fc, (jnp.argmax(zero, -1) + 1) % 3], False)
+    bad |= (nz >= 2) & jnp.asarray(vert_bad)[fac[fc, jnp.argmax(~zero, -1)]]
+    bad |= ties(best2, second2) & (side_of(face2)[0] != inside)
+    return inside, bad
+
+
 def hand_side(hv, faces, clusters, pseudo, edge_bad, vert_bad, pts, tau, k_near: int | None = None,
               open_hand: bool = True, bounds=None):
     """Contact of candidate object vertices with one hand (JAX; module docstring).
@@ -157,8 +182,7 @@ def hand_side(hv, faces, clusters, pseudo, edge_bad, vert_bad, pts, tau, k_near:
     import jax
     import jax.numpy as jnp
 
-    from egophi.sim.contact import _feature_pseudonormal
-    from egophi.sim.tri_grid_jax import _scan_min, ties
+    from egophi.sim.tri_grid_jax import _scan_min
 
     P = pts.shape[0]
     K, S = clusters.shape
@@ -180,22 +204,8 @@ def hand_side(hv, faces, clusters, pseudo, edge_bad, vert_bad, pts, tau, k_near:
     dist = jnp.sqrt(best2)
     fac = jnp.asarray(faces)
 
-    def side_of(f):
-        fc = jnp.maximum(f, 0)
-        t = tri[fc]
-        q, bary = tg.closest_point_project_xp(jnp, pts, t[:, 0], t[:, 1], t[:, 2])
-        pn = _feature_pseudonormal(jnp, bary, fc, pseudo, fac)
-        return tg._dot(jnp, pts - q, pn) < 0, bary, fc
-
-    inside_pn, bary, fc = side_of(face)
-    conflict = ties(best2, second2) & (side_of(face2)[0] != inside_pn)  # folded sheets
-    zero = bary == 0
-    nz = jnp.sum(zero, -1)
-    z = jnp.argmax(zero, -1)
-    m = jnp.argmax(~zero, -1)
-    bad = jnp.where(nz == 1, jnp.asarray(edge_bad)[fc, (z + 1) % 3], False)
-    bad |= (nz >= 2) & jnp.asarray(vert_bad)[fac[fc, m]]
-    bad |= conflict
+    inside_pn, bad = _pseudo_side(pts, tri, fac, pseudo, edge_bad, vert_bad, best2, face,
+                                  second2, face2)
     w = omega / (4 * jnp.pi) + w_far
     # closed hands skip the exact near solid angles: their rare ties go to brute force
     w_sure = (jnp.abs(w - 0.5) > e_far) & (n_unb == 0) & open_hand
@@ -218,8 +228,7 @@ def hand_side_brute(hv, faces, pseudo, edge_bad, vert_bad, pts, tau):
     """
     import jax.numpy as jnp
 
-    from egophi.sim.contact import _feature_pseudonormal
-    from egophi.sim.tri_grid_jax import _scan_min, ties, winding_numbers
+    from egophi.sim.tri_grid_jax import _scan_min, winding_numbers
 
     fac = jnp.asarray(faces)
     tri = hv[fac]
@@ -227,18 +236,7 @@ def hand_side_brute(hv, faces, pseudo, edge_bad, vert_bad, pts, tau):
                                                                               fac.shape[0]))
     best2, face, second2, face2 = _scan_min(pts, tri, cand)
 
-    def side_of(f):
-        fc = jnp.maximum(f, 0)
-        t = tri[fc]
-        q, bary = tg.closest_point_project_xp(jnp, pts, t[:, 0], t[:, 1], t[:, 2])
-        pn = _feature_pseudonormal(jnp, bary, fc, pseudo, fac)
-        return tg._dot(jnp, pts - q, pn) < 0, bary, fc
-
-    inside, bary, fc = side_of(face)
-    zero = bary == 0
-    nz = jnp.sum(zero, -1)
-    bad = jnp.where(nz == 1, jnp.asarray(edge_bad)[fc, (jnp.argmax(zero, -1) + 1) % 3], False)
-    bad |= (nz >= 2) & jnp.asarray(vert_bad)[fac[fc, jnp.argmax(~zero, -1)]]
-    bad |= ties(best2, second2) & (side_of(face2)[0] != inside)
+    inside, bad = _pseudo_side(pts, tri, fac, pseudo, edge_bad, vert_bad, best2, face, second2,
+                               face2)
     w = winding_numbers(pts, tri)
     return (jnp.sqrt(best2) < tau) | jnp.where(bad, w > 0.5, inside)
