@@ -155,7 +155,6 @@ def closest_point_project_xp(xp, p, a, b, c):
     ac = c - a
     ap = p - a
     d00 = _dot(xp, ab, ab)
-    d01 = _dot(xp, ab, ac)
     d11 = _dot(xp, ac, ac)
     bc = c - b
     d22 = _dot(xp, bc, bc)

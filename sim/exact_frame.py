@@ -312,6 +312,21 @@ def object_mask(sa, ex: ExactArrays, hands, contact_rows, face, bary, tau, Ra, m
     return out, unresolved, n_cand
 
 
+def scatter_rows(sa, idx, force, contact, dist, out: dict) -> dict:
+    """Refined rows (slot ids `idx`, padding = num_slots) back onto both hands' vertices:
+    `out` gains left_/right_ `force (V,3)`, `contact (V,)`, `dist (V,)` (+inf elsewhere)."""
+    N, NL = sa.num_slots, sa.kept_left.shape[0]
+    slot_force = jnp.zeros((N + 1, 3), force.dtype).at[idx].set(force)[:N]
+    slot_contact = jnp.zeros((N + 1,), bool).at[idx].set(contact)[:N]
+    slot_dist = jnp.full((N + 1,), jnp.inf, dist.dtype).at[idx].set(dist)[:N]
+    for side, kept, sl, V in (("left", sa.kept_left, slice(0, NL), sa.num_left_verts),
+                              ("right", sa.kept_right, slice(NL, N), sa.num_right_verts)):
+        out[f"{side}_force"] = jnp.zeros((V, 3), force.dtype).at[kept].set(slot_force[sl])
+        out[f"{side}_contact"] = jnp.zeros((V,), bool).at[kept].set(slot_contact[sl])
+        out[f"{side}_dist"] = jnp.full((V,), jnp.inf, dist.dtype).at[kept].set(slot_dist[sl])
+    return out
+
+
 def frame_labels(sa, left_verts, right_verts, left_valid, right_valid, arti, rot, trans, k,
                  delta, tau, max_zone: int, max_obj: int) -> dict:
     """Exact labels of one frame (vmapped by `backend_mjx.label_frames_jax`).
@@ -367,15 +382,7 @@ def frame_labels(sa, left_verts, right_verts, left_valid, right_valid, arti, rot
            "fallback": jnp.any(unresolved) | (mask_unresolved > 0), "ambiguous": ambiguous,
            "unresolved_rows": jnp.sum(unresolved).astype(jnp.int32),
            "unresolved_object": mask_unresolved}
-    slot_force = jnp.zeros((N + 1, 3), force.dtype).at[idx].set(force)[:N]
-    slot_contact = jnp.zeros((N + 1,), bool).at[idx].set(contact)[:N]
-    slot_dist = jnp.full((N + 1,), jnp.inf, dist_out.dtype).at[idx].set(dist_out)[:N]
-    for side, kept, sl, V in (("left", sa.kept_left, slice(0, NL), sa.num_left_verts),
-                              ("right", sa.kept_right, slice(NL, N), sa.num_right_verts)):
-        out[f"{side}_force"] = jnp.zeros((V, 3), force.dtype).at[kept].set(slot_force[sl])
-        out[f"{side}_contact"] = jnp.zeros((V,), bool).at[kept].set(slot_contact[sl])
-        out[f"{side}_dist"] = jnp.full((V,), jnp.inf, dist_out.dtype).at[kept].set(slot_dist[sl])
-    return out
+    return scatter_rows(sa, idx, force, contact, dist_out, out)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -139,15 +139,9 @@ def frame_labels(sa, left_verts, right_verts, left_valid, right_valid, arti, rot
 
     out = {"object_force": obj_force, "object_contact": obj_contact,
            "overflow": num_zone > M, "num_zone": num_zone}
-    slot_force = jnp.zeros((N + 1, 3), force.dtype).at[idx].set(force)[:N]
-    slot_contact = jnp.zeros((N + 1,), bool).at[idx].set(contact)[:N]
-    slot_dist = jnp.full((N + 1,), jnp.inf, dist_out.dtype).at[idx].set(dist_out)[:N]
-    for side, kept, sl, V in (("left", sa.kept_left, slice(0, NL), sa.num_left_verts),
-                              ("right", sa.kept_right, slice(NL, N), sa.num_right_verts)):
-        out[f"{side}_force"] = jnp.zeros((V, 3), force.dtype).at[kept].set(slot_force[sl])
-        out[f"{side}_contact"] = jnp.zeros((V,), bool).at[kept].set(slot_contact[sl])
-        out[f"{side}_dist"] = jnp.full((V,), jnp.inf, dist_out.dtype).at[kept].set(slot_dist[sl])
-    return out
+    from egophi.sim.exact_frame import scatter_rows
+
+    return scatter_rows(sa, idx, force, contact, dist_out, out)
 
 
 def _nearest_vertices(points, verts, k: int):
