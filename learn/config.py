@@ -77,6 +77,24 @@ class ModelConfig:
     default_depth_m: float = 0.5
     """Depth (m) of the pose anchor on the box-centre ray when neither hand is valid."""
 
+    rot_prior: bool = False
+    """Start the pose refinement from the train split's mean camera-frame object rotation
+    (`batch["rot_init"]`, `DatasetStats.rot_mean`) instead of R = I. In a camera frame with y
+    down, an upright object is ~180 deg from the identity (155 deg on average on the synthetic
+    benchmark; 88 deg from the mean)."""
+
+    box_anchor: bool = False
+    """Put the pose anchor on the ray through the object box centre, at the mean depth of the
+    valid hand vertices that project into the box (the hands' mean depth when none does),
+    instead of at the hands' mean centroid. On the synthetic benchmark the anchor moves from
+    112 mm to 85 mm from the object centroid, most of the rest being depth."""
+
+    pose_head_init_std: float = 1e-3
+    """Standard deviation of the initial rotation / translation output weights (biases start at
+    the identity increment). The pose losses reach the decoder input, the pose blocks and the
+    backbone through these weights, so their gradient there scales with this value: at 1e-3
+    it is ~1 % of the force terms' (measured on the small config)."""
+
     contact_prior: bool = False
     """Add the train split's per-vertex contact log-odds (`batch["contact_freq"]`) to the contact
     logits, so that an untrained head predicts the constant baseline and learns a residual
@@ -86,6 +104,12 @@ class ModelConfig:
     """Predict the force magnitude as `typical * exp(head)` with `typical` the train split's mean
     in-contact magnitude of the mesh (`batch["force_typical"]`), instead of `sigmoid(head)` in
     units of the dataset maximum (which starts far from the targets and saturates)."""
+
+    object_force_prior: str = "mesh"
+    """With `force_prior`, the object's `typical`: "mesh" (one in-contact mean per object) or
+    "vertex" (the train per-vertex mean magnitude `batch["force_mean"]["object"]`, i.e. the
+    constant baseline's force, floored at 0.1 x the mesh value), so that an untrained head
+    predicts the constant baseline's object force and learns a residual."""
 
     @property
     def pose_iterations(self) -> int:
@@ -169,7 +193,9 @@ class LossConfig:
     force_loss: str = "mse"
     """Magnitude loss: "mse" (the reference's contact-weighted L2 over all vertices, normalized
     units) or "log_l1" (L1 of log magnitudes on ground-truth contact vertices only, where the
-    metrics score it; its minimizer is the conditional median, the MAE-optimal prediction)."""
+    metrics score it, zero-force vertices skipped; its minimizer is the conditional median of
+    the positive magnitudes) or "rel_l1" (L1 on all ground-truth contact vertices, the masked
+    MAE's own objective, divided by the batch's mean target there)."""
 
     def replace(self, **changes) -> LossConfig:
         """A copy with `changes` applied (unknown names raise TypeError)."""
@@ -193,7 +219,8 @@ _MODEL_CONFIGS: dict[str, ModelConfig] = {
 
 # `tiny`'s backbone and block counts at 128 px, narrower vertex features, 3 IRM iterations.
 _MODEL_CONFIGS["small"] = _MODEL_CONFIGS["tiny"].replace(
-    image_size=128, d_model=32, num_pose_iterations=3, contact_prior=True, force_prior=True)
+    image_size=128, d_model=32, num_pose_iterations=3, contact_prior=True, force_prior=True,
+    rot_prior=True, box_anchor=True)
 
 _LOSS_CONFIGS: dict[str, LossConfig] = {
     "paper": LossConfig(),

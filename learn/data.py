@@ -19,8 +19,9 @@ Batch (the model's input contract; B samples, VL/VR/VO vertices):
   obj_rot        (B,3,3), obj_trans (B,3), obj_verts (B,VO,3)   targets, camera frame
   {m}_contact    (B,V) float32; {m}_force (B,V,3) normalized; {m}_force_mag (B,V);
   {m}_force_dir  (B,V,3) unit or 0                                for m in MESHES
-  stats          {"contact_freq": {m: (V,)}, "contact_ratio": {m: float}} (train split; also
-                 as top-level `contact_freq` / `contact_ratio`)
+  stats          {"contact_freq": {m: (V,)}, "contact_ratio": {m: float}, "force_typical":
+                 {m: float}, "force_mean": {m: (V,)}, "rot_init": (3,3)} (train split; also at the
+                 top level)
   force_scale    {m: float}, newtons per normalized unit
   meta           list of (seq, frame); object: the object name
 
@@ -251,6 +252,7 @@ class EgoPHIDataset(DatasetReader, Dataset):
         # Also at the top level, where egophi.learn.losses reads them.
         batch["contact_freq"], batch["contact_ratio"] = batch["stats"]["contact_freq"], batch["stats"]["contact_ratio"]
         batch["force_typical"] = batch["stats"]["force_typical"]
+        batch["rot_init"], batch["force_mean"] = batch["stats"]["rot_init"], batch["stats"]["force_mean"]
         batch["force_scale"] = dict(self.stats.force_scale)
         return batch
 
@@ -262,6 +264,9 @@ def batch_stats(stats: DatasetStats, obj: str, num_verts: int) -> dict:
                          for m in MESHES},
         "contact_ratio": {m: stats.ratio(m, obj) for m in MESHES},
         "force_typical": {m: stats.typical_force(m, obj, num_verts) for m in MESHES},
+        "force_mean": {m: torch.from_numpy(np.asarray(stats.force_mean(m, obj, num_verts), np.float32))
+                       for m in MESHES},
+        "rot_init": torch.from_numpy(np.asarray(stats.rot_mean, np.float32).reshape(3, 3)),
     }
 
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -29,6 +29,9 @@ class DatasetStats:
       object_force_mean: object name -> (V_O,) mean normalized force magnitude per vertex.
       contact_ratio: "left"/"right"/object name -> fraction of vertex-frames in contact.
       frames: number of train frames the statistics come from.
+      rot_mean: (3, 3) chordal mean of the camera-frame object rotations of all train frames
+        (the start of the pose refinement with `ModelConfig.rot_prior`; identity in
+        statistics that predate it).
     """
 
     force_scale: dict[str, float]
@@ -38,6 +41,7 @@ class DatasetStats:
     object_force_mean: dict[str, np.ndarray]
     contact_ratio: dict[str, float]
     frames: int
+    rot_mean: np.ndarray = field(default_factory=lambda: np.eye(3, dtype=np.float32))
 
     def contact_freq(self, mesh: str, obj: str, num_verts: int | None = None) -> np.ndarray:
         """(V,) contact frequency of a mesh; `obj` names the object for mesh "object".
@@ -82,7 +86,9 @@ class DatasetStats:
         out = {}
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
-            out[f.name] = {k: np.asarray(a).tolist() for k, a in v.items()} if isinstance(v, dict) else v
+            if isinstance(v, dict):
+                v = {k: np.asarray(a).tolist() for k, a in v.items()}
+            out[f.name] = v.tolist() if isinstance(v, np.ndarray) else v
         return out
 
     @classmethod
@@ -92,7 +98,16 @@ class DatasetStats:
         kw = {k: {n: np.asarray(a, np.float32) for n, a in raw[k].items()} for k in arrays}
         return cls(force_scale={k: float(v) for k, v in raw["force_scale"].items()},
                    contact_ratio={k: float(v) for k, v in raw["contact_ratio"].items()},
-                   frames=int(raw["frames"]), **kw)
+                   frames=int(raw["frames"]),
+                   rot_mean=np.asarray(raw.get("rot_mean", np.eye(3)), np.float32).reshape(3, 3),
+                   **kw)
+
+
+def chordal_mean(rotations: np.ndarray) -> np.ndarray:
+    """(N,3,3) rotations -> (3,3) their chordal L2 mean (the rotation nearest to their sum)."""
+    u, _, vt = np.linalg.svd(np.asarray(rotations, np.float64).sum(axis=0))
+    d = np.sign(np.linalg.det(u @ vt)) or 1.0
+    return (u @ np.diag([1.0, 1.0, d]) @ vt).astype(np.float32)
 
 
 def compute_stats(root: str | os.PathLike, split: str = "train") -> DatasetStats:
@@ -108,12 +123,13 @@ def compute_stats(root: str | os.PathLike, split: str = "train") -> DatasetStats
     from tqdm import tqdm
 
     ds = DatasetReader(root)
-    per_seq = []
+    per_seq, rot_sum = [], np.zeros((3, 3))
     for seq in tqdm(ds.info.sequences(split), desc="train statistics", disable=None, leave=False):
         s = ds._sequence(seq)
         lab = ds._label(seq)
         frames = np.asarray(ds.info.frames.get(seq, range(len(s["object_arti"]))), np.int64)
         per_seq.append((s["object_name"], {k: v[frames] for k, v in lab.items()}))
+        rot_sum += s["obj_rot"][frames].sum(axis=0)
         ds._labels.pop(seq)  # keep only the selected frames
     if not per_seq:
         raise InputError(f"split {split!r} has no sequences", ds.layout.info_path)
@@ -137,4 +153,5 @@ def compute_stats(root: str | os.PathLike, split: str = "train") -> DatasetStats
         obj_mean[name] = (np.concatenate([mags["object"][i] for i in idx]).mean(0) / scale["object"]).astype(np.float32)
         ratio[name] = float(contact.mean())
     frames = sum(len(lab["left_force"]) for _, lab in per_seq)
-    return DatasetStats(scale, hand_freq, obj_freq, hand_mean, obj_mean, ratio, frames)
+    return DatasetStats(scale, hand_freq, obj_freq, hand_mean, obj_mean, ratio, frames,
+                        chordal_mean(rot_sum[None]))

@@ -23,7 +23,10 @@ c the 0/1 target, over valid samples:
   smoothness: it penalizes isolated contact vertices).
 - MAG (`force_loss`): "mse" `mean(w (m_pred - m_gt)^2)`, `w = contact_weight` on target
   contact, else 1; "log_l1" `mean |log m_pred - log m_gt|` over target contact vertices with
-  force (scale-free; minimized by the conditional median).
+  force (scale-free; minimized by the conditional median); "rel_l1" `mean |m_pred - m_gt|`
+  over all target contact vertices, zero-force ones included (the metric's mask), divided by
+  the batch's mean target magnitude there (scale-free; minimized by the median the masked
+  MAE rewards; 29 % of in-contact object vertices of the synthetic benchmark carry no force).
 - MAG_REG: `|mean_v(p m_pred) - mean_v(m_gt)|` per sample: the mean gated magnitude per mesh.
 - DIR: `sum c |u_pred - u_gt|^2 / sum c`: direction error on target contact vertices.
 
@@ -91,8 +94,12 @@ def magnitude_loss(mag: Float[Tensor, "B V"], mag_gt: Float[Tensor, "B V"],
     if cfg.force_loss == "mse":
         weight = torch.where(target > 0.5, cfg.contact_weight, 1.0)
         return _masked_mean(weight * (mag - mag_gt) ** 2, valid)
+    if cfg.force_loss == "rel_l1":
+        mask = (target > 0.5).float() * valid
+        norm = _masked_mean(mag_gt, mask).detach().clamp_min(1e-6)
+        return _masked_mean((mag - mag_gt).abs(), mask) / norm
     if cfg.force_loss != "log_l1":
-        raise ValueError(f"unknown force_loss {cfg.force_loss!r} (mse or log_l1)")
+        raise ValueError(f"unknown force_loss {cfg.force_loss!r} (mse, log_l1 or rel_l1)")
     mask = (target > 0.5) & (mag_gt > 0)
     err = (mag.clamp_min(1e-8).log() - mag_gt.clamp_min(1e-8).log()).abs()
     return _masked_mean(torch.where(mask, err, 0.0), mask.float() * valid)

@@ -156,7 +156,7 @@ def single_batch(image: str | os.PathLike, obj_ref: str, hands: str | os.PathLik
         "object": name,
         "_rgb": rgb, "_K_orig": K, "_obj_faces": np.asarray(obj.faces),
     }
-    for key in ("contact_freq", "contact_ratio", "force_typical"):
+    for key in ("contact_freq", "contact_ratio", "force_typical", "rot_init", "force_mean"):
         batch[key] = batch["stats"][key]
     for side in SIDES:
         batch[f"{side}_verts"] = torch.from_numpy(hand[f"{side}_verts"].astype(np.float32))[None]

@@ -86,7 +86,8 @@ def evaluate_sums(model, loader, loss_fn, loss_cfg, device, autocast) -> tuple[f
 
 def grad_norms(model) -> dict[str, float]:
     """Global L2 gradient norm and the norms of the top-level parameter groups (backbone,
-    pose_blocks, force_blocks, heads = everything else)."""
+    pose_blocks, force_blocks, pose_head = pose_decoder + head_rot + head_trans, heads =
+    everything else)."""
     import torch
 
     sums: dict[str, float] = {}
@@ -94,7 +95,8 @@ def grad_norms(model) -> dict[str, float]:
         if p.grad is None:
             continue
         top = name.split(".")[0]
-        group = top if top in ("backbone", "pose_blocks", "force_blocks") else "heads"
+        group = (top if top in ("backbone", "pose_blocks", "force_blocks")
+                 else "pose_head" if top in ("pose_decoder", "head_rot", "head_trans") else "heads")
         sums[group] = sums.get(group, 0.0) + float(torch.linalg.vector_norm(p.grad.float()) ** 2)
     out = {f"grad_norm/{k}": math.sqrt(v) for k, v in sums.items()}
     out["grad_norm/total"] = math.sqrt(sum(sums.values()))

@@ -6,7 +6,8 @@ Stages:
 1. ViT patch map `F` (B, C, 14, 14) and its RoI-aligned crop at the object box.
 2. Hand vertices: visual feature bilinearly sampled at their projection (`K`) + embedded
    geometry -> MLP.
-3. Iterative pose refinement, N iterations from R = I, t = 0: object vertex features from the
+3. Iterative pose refinement, N iterations from R = I (or the train mean rotation with
+   `rot_prior`), tau = 0: object vertex features from the
    RoI map at the current projection, the template coordinates and the geometry relative to
    each hand centre; pose blocks; masked mean pooling; a decoder predicts a 6D rotation
    increment and a translation increment, `R_i = dR_i R_{i-1}`, `tau_i = dtau_i + tau_{i-1}`.
@@ -19,7 +20,8 @@ Stages:
 Normalization (paper Sec. 3.4, done inside the model; all outputs are in metres):
 
 - the pose *anchor* `a` is the mean centroid of the valid hands (if neither hand is valid:
-  the ray through the box centre at `default_depth_m`);
+  the ray through the box centre at `default_depth_m`); with `box_anchor`, the point of the
+  box-centre ray at the mean depth of the valid hand vertices projecting into the box;
 - camera-frame coordinates enter as `(v - a) / scene_scale_m`;
 - the template enters centred on its centroid `c` and divided by its radius `r`
   (max vertex distance from `c`);
@@ -135,7 +137,7 @@ class VertexHeads(nn.Module):
         Args:
           h: vertex features.
           prior_logit: optional (V,) log-odds added to the contact logits.
-          typical: optional scalar typical magnitude; then `mag = typical * exp(head)`
+          typical: optional typical magnitude (scalar or (V,)); then `mag = typical * exp(head)`
             (clamped to [-10, 5] in the exponent), else `sigmoid(head)`.
         """
         logit = self.contact(h)[..., 0].float()
@@ -196,27 +198,40 @@ class EgoPHI(nn.Module):
         self.head_rot = nn.Linear(d, 6)
         self.head_trans = nn.Linear(d, 3)
         # Start near the identity increment so early iterations do not fling the object away;
-        # small (not zero) weights keep gradients flowing into the decoder from step one.
+        # the weights' scale also scales the pose losses' gradient into the decoder, the pose
+        # blocks and the backbone (`pose_head_init_std`).
         for head, bias in ((self.head_rot, _IDENTITY_6D), (self.head_trans, (0.0,) * 3)):
-            nn.init.normal_(head.weight, std=1e-3)
+            nn.init.normal_(head.weight, std=cfg.pose_head_init_std)
             with torch.no_grad():
                 head.bias.copy_(torch.tensor(bias))
         self.hand_head = VertexHeads(d)
         self.object_head = VertexHeads(d)
 
     # ------------------------------------------------------------------ geometry helpers
-    def _anchor(self, hand_centres: dict[str, Tensor], valid: dict[str, Tensor],
+    def _anchor(self, hand_verts: dict[str, Tensor], valid: dict[str, Tensor],
                 K: Tensor, box: Tensor) -> Float[Tensor, "B 3"]:
+        """The pose anchor (see the module docstring and `ModelConfig.box_anchor`)."""
         w = {m: valid[m].to(K.dtype)[:, None] for m in SIDES}
         count = w["left"] + w["right"]
-        hands = (w["left"] * hand_centres["left"] + w["right"] * hand_centres["right"])
-        hands = hands / count.clamp_min(1.0)
+        hands = sum(w[m] * hand_verts[m].mean(dim=1) for m in SIDES) / count.clamp_min(1.0)
         centre = torch.stack([(box[:, 0] + box[:, 2]) * 0.5 - 0.5,
                               (box[:, 1] + box[:, 3]) * 0.5 - 0.5,
                               torch.ones_like(box[:, 0])], dim=-1)
         ray = torch.linalg.solve(K, centre[..., None])[..., 0]
-        fallback = ray / ray[:, 2:3].clamp_min(1e-6) * self.cfg.default_depth_m
-        return torch.where(count > 0, hands, fallback)
+        ray = ray / ray[:, 2:3].clamp_min(1e-6)                       # unit depth
+        default = torch.full_like(count, self.cfg.default_depth_m)
+        if not self.cfg.box_anchor:
+            return torch.where(count > 0, hands, ray * default)
+        pts = torch.cat([hand_verts[m] for m in SIDES], dim=1)
+        uv = project_points(pts, K) + 0.5                             # continuous coordinates
+        inside = torch.cat([valid[m][:, None].expand(-1, hand_verts[m].shape[1]) for m in SIDES],
+                           dim=1)
+        inside = (inside & (uv[..., 0] >= box[:, 0:1]) & (uv[..., 0] < box[:, 2:3])
+                  & (uv[..., 1] >= box[:, 1:2]) & (uv[..., 1] < box[:, 3:4])).to(K.dtype)
+        n_in = inside.sum(dim=1, keepdim=True)
+        z_in = (pts[..., 2] * inside).sum(dim=1, keepdim=True) / n_in.clamp_min(1.0)
+        z = torch.where(n_in > 0, z_in, torch.where(count > 0, hands[:, 2:3], default))
+        return ray * z
 
     def graphs(self, edges: dict[str, Tensor], num_vertices: dict[str, int]
                ) -> dict[str, NeighborTable]:
@@ -275,7 +290,7 @@ class EgoPHI(nn.Module):
 
         with _no_autocast(device):
             centres = {m: hand_verts[m].mean(dim=1) for m in SIDES}
-            anchor = self._anchor(centres, valid, K, box)
+            anchor = self._anchor(hand_verts, valid, K, box)
             obj_centre = template.mean(dim=1)                                  # (B, 3)
             radius = (template - obj_centre[:, None]).norm(dim=-1).amax(dim=1).clamp_min(1e-4)
             local = (template - obj_centre[:, None]) / radius[:, None, None]   # (B, VO, 3)
@@ -290,7 +305,7 @@ class EgoPHI(nn.Module):
             verts = radius[:, None, None] * local @ R.transpose(1, 2) + centre[:, None]
             return verts, centre - (R @ obj_centre[..., None])[..., 0]
 
-        R = torch.eye(3, device=device).expand(len(box), 3, 3)
+        R = self._initial_rotation(batch, len(box), device)
         tau = torch.zeros(len(box), 3, device=device)
         with _no_autocast(device):
             verts, _ = posed(R, tau)
@@ -325,6 +340,15 @@ class EgoPHI(nn.Module):
                                                                              typical)
         return out
 
+    def _initial_rotation(self, batch: dict, n: int, device) -> Float[Tensor, "B 3 3"]:
+        """R_0: the identity, or the train mean rotation `batch["rot_init"]` (`rot_prior`)."""
+        if not self.cfg.rot_prior:
+            return torch.eye(3, device=device).expand(n, 3, 3)
+        rot = batch.get("rot_init")
+        if rot is None:
+            raise ValueError("rot_prior needs batch['rot_init'] (train statistics)")
+        return rot.to(device).float().reshape(3, 3).expand(n, 3, 3)
+
     def _priors(self, batch: dict, mesh: str, device) -> tuple[Tensor | None, Tensor | None]:
         """Contact log-odds and typical magnitude of a mesh from the batch's train statistics
         (`contact_prior` / `force_prior`); ValueError when the batch lacks them."""
@@ -340,6 +364,13 @@ class EgoPHI(nn.Module):
             if value is None:
                 raise ValueError("force_prior needs batch['force_typical'] (train statistics)")
             typical = torch.as_tensor(value, dtype=torch.float32, device=device).clamp_min(1e-6)
+            if mesh == "object" and self.cfg.object_force_prior == "vertex":
+                per_vertex = (batch.get("force_mean") or {}).get(mesh)
+                if per_vertex is None:
+                    raise ValueError("object_force_prior='vertex' needs batch['force_mean']")
+                typical = torch.maximum(per_vertex.to(device).float(), 0.1 * typical)
+            elif self.cfg.object_force_prior not in ("mesh", "vertex"):
+                raise ValueError(f"unknown object_force_prior {self.cfg.object_force_prior!r}")
         return prior, typical
 
     @staticmethod

@@ -51,6 +51,23 @@ def test_log_l1_force_loss_only_scores_contact_and_is_scale_free():
     assert float(magnitude_loss(gt, gt, target, valid, cfg)) == 0.0
 
 
+def test_rel_l1_force_loss_scores_zero_force_contact_and_is_scale_free():
+    """rel_l1 is minimized by the median over ALL target contact vertices (zeros included, as
+    the masked MAE counts them), not by the median of the positive ones as log_l1 is."""
+    cfg = loss_config("small", force_loss="rel_l1")
+    target = torch.tensor([[1.0, 1.0, 1.0, 1.0, 1.0, 0.0]])
+    gt = torch.tensor([[0.0, 0.0, 0.0, 0.2, 0.4, 0.0]])   # median 0; positives' median 0.3
+    valid = torch.ones(1, 1)
+    grid = torch.linspace(0.0, 0.5, 51)
+    losses = [float(magnitude_loss(torch.full((1, 6), float(g)), gt, target, valid, cfg)) for g in grid]
+    assert float(grid[int(np.argmin(losses))]) == pytest.approx(0.0)
+    a = magnitude_loss(torch.full((1, 6), 0.1), gt, target, valid, cfg)
+    b = magnitude_loss(torch.full((1, 6), 10.0), gt * 100, target, valid, cfg)
+    assert float(a) == pytest.approx(float(b), rel=1e-5)
+    wild = torch.tensor([[0.0, 0.0, 0.0, 0.2, 0.4, 99.0]])  # the non-contact entry is not scored
+    assert float(magnitude_loss(wild, gt, target, valid, cfg)) == 0.0
+
+
 def test_priors_make_an_untrained_head_predict_the_statistics():
     """With the contact head's last layer zeroed, contact = train frequency and magnitude = the
     typical in-contact magnitude: the model starts at the constant baseline."""
@@ -68,6 +85,9 @@ def test_priors_make_an_untrained_head_predict_the_statistics():
     batch["contact_freq"] = {m: torch.rand(batch[f"{m}_contact"].shape[1]) * 0.5 + 0.01
                              for m in ("left", "right", "object")}
     batch["force_typical"] = {"left": 0.03, "right": 0.05, "object": 0.01}
+    batch["rot_init"] = torch.eye(3)
+    batch["force_mean"] = {m: torch.rand(batch[f"{m}_contact"].shape[1]) * 0.02
+                           for m in ("left", "right", "object")}
     with torch.no_grad():
         out = model(batch)
     for m in ("left", "right", "object"):
@@ -75,9 +95,71 @@ def test_priors_make_an_untrained_head_predict_the_statistics():
                                    rtol=1e-5, atol=1e-6)
         torch.testing.assert_close(out[m]["force_mag"],
                                    torch.full_like(out[m]["force_mag"], batch["force_typical"][m]))
+    # The per-vertex object prior: the constant baseline's force, floored at 0.1 x typical.
+    model.cfg = model.cfg.replace(object_force_prior="vertex")
+    with torch.no_grad():
+        mag = model(batch)["object"]["force_mag"]
+    floor = torch.clamp_min(batch["force_mean"]["object"], 0.1 * 0.01)
+    torch.testing.assert_close(mag, floor.expand(2, -1))
     del batch["force_typical"]
     with pytest.raises(ValueError, match="force_typical"):
         model(batch)
+
+
+def test_pose_prior_starts_at_the_mean_rotation_on_the_box_ray():
+    """With zeroed pose heads, iteration 0 returns R_0 = rot_init and the object centroid at
+    the box-centre ray point whose depth is the mean depth of the hand vertices inside the box;
+    without hand vertices in the box, at the hands' mean depth."""
+    from egophi.learn.model.egophi import EgoPHI, project_points
+    from egophi.learn.rotation6d import rotation_6d_to_matrix
+    from egophi.learn.testing import synthetic_batch
+
+    torch.manual_seed(0)
+    model = EgoPHI(model_config("small", backbone_depth=1)).eval()
+    for head in (model.head_rot, model.head_trans):
+        torch.nn.init.zeros_(head.weight)
+    batch = synthetic_batch(2, object_verts=50, hand_verts=30, seed=1)
+    batch["image"] = torch.randn(2, 3, 128, 128)
+    batch["contact_freq"] = {m: torch.full((batch[f"{m}_contact"].shape[1],), 0.1)
+                             for m in ("left", "right", "object")}
+    batch["force_typical"] = {"left": 0.03, "right": 0.05, "object": 0.01}
+    batch["rot_init"] = rotation_6d_to_matrix(torch.randn(1, 6))[0]
+    K, box = batch["K"], batch["box"].clone()
+    hands = torch.cat([batch["left_verts"], batch["right_verts"]], dim=1)
+    uv = project_points(hands, K) + 0.5
+    lo, hi = uv.min(dim=1).values, uv.max(dim=1).values
+    box[0] = torch.cat([lo[0] - 1.0, hi[0] + 1.0])          # every hand vertex inside
+    box[1] = torch.tensor([1e4, 1e4, 1e4 + 8.0, 1e4 + 8.0])  # none inside
+    batch["box"] = box
+    with torch.no_grad():
+        out = model(batch)
+    R = out["pose"][0]["R"]
+    torch.testing.assert_close(R, batch["rot_init"].expand(2, 3, 3))
+    centroid = out["pose"][0]["t"] + (R @ batch["obj_template"].mean(dim=1)[..., None])[..., 0]
+    depth = torch.stack([hands[0, :, 2].mean(),
+                         (batch["left_verts"][1].mean(0)[2] + batch["right_verts"][1].mean(0)[2]) / 2])
+    torch.testing.assert_close(centroid[:, 2], depth)
+    pix = project_points(centroid[:, None], K)[:, 0] + 0.5
+    torch.testing.assert_close(pix, (box[:, :2] + box[:, 2:]) / 2, rtol=1e-5, atol=1e-3)
+    del batch["rot_init"]
+    with pytest.raises(ValueError, match="rot_init"):
+        model(batch)
+
+
+def test_rot_mean_statistic(data):
+    from egophi.learn.data import EgoPHIDataset
+    from egophi.learn.data_stats import DatasetStats, chordal_mean, compute_stats
+
+    stats = compute_stats(data)
+    train = EgoPHIDataset(data, "train", stats=stats)
+    rots = np.stack([train[i]["obj_rot"] for i in range(len(train))])
+    np.testing.assert_allclose(stats.rot_mean, chordal_mean(rots), atol=1e-5)
+    np.testing.assert_allclose(stats.rot_mean @ stats.rot_mean.T, np.eye(3), atol=1e-5)
+    raw = stats.to_json()
+    np.testing.assert_allclose(DatasetStats.from_json(raw).rot_mean, stats.rot_mean)
+    del raw["rot_mean"]  # statistics from before the field: identity
+    np.testing.assert_allclose(DatasetStats.from_json(raw).rot_mean, np.eye(3))
+    np.testing.assert_allclose(chordal_mean(rots[:1]), rots[0], atol=1e-5)
 
 
 def test_overrides_and_schedule():
