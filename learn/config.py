@@ -95,6 +95,12 @@ class ModelConfig:
     backbone through these weights, so their gradient there scales with this value: at 1e-3
     it is ~1 % of the force terms' (measured on the small config)."""
 
+    force_proximity: bool = False
+    """Force stage: also embed, per object vertex, the offset to the nearest valid hand vertex
+    and, per hand vertex, the offset to the nearest object vertex under the predicted pose
+    (squashed as `r / (2 cm + |r|)`): the proximity baseline's cue, given to the network (not
+    in the paper)."""
+
     contact_prior: bool = False
     """Add the train split's per-vertex contact log-odds (`batch["contact_freq"]`) to the contact
     logits, so that an untrained head predicts the constant baseline and learns a residual

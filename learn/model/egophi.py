@@ -90,6 +90,32 @@ def box_grid(uv: Float[Tensor, "B V 2"], box: Float[Tensor, "B 4"]) -> Float[Ten
     return (uv + 0.5 - lo) / size * 2.0 - 1.0
 
 
+def proximity_offsets(obj: Float[Tensor, "B VO 3"], hands: dict[str, Tensor],
+                      valid: dict[str, Tensor], length_m: float = 0.02
+                      ) -> tuple[Float[Tensor, "B VO 3"], dict[str, Tensor]]:
+    """Offsets to the nearest vertex of the other side, squashed as `r / (length_m + |r|)`.
+
+    Returns the object's offsets to the nearest valid hand vertex (zero where no hand is
+    valid) and each hand's offsets to the nearest object vertex (zero for an invalid hand).
+    """
+    def squash(r: Tensor) -> Tensor:
+        return r / (length_m + r.norm(dim=-1, keepdim=True))
+
+    sides = list(hands)
+    pts = torch.cat([hands[m] for m in sides], dim=1)
+    ok = torch.cat([valid[m][:, None].expand(-1, hands[m].shape[1]) for m in sides], dim=1)
+    dist = torch.cdist(obj, pts).masked_fill(~ok[:, None], float("inf"))
+    idx = dist.argmin(dim=2)
+    near = torch.gather(pts, 1, idx[..., None].expand(-1, -1, 3)) - obj
+    any_hand = ok.any(dim=1)[:, None, None].to(obj.dtype)
+    hand_out = {}
+    for m in sides:
+        j = torch.cdist(hands[m], obj).argmin(dim=2)
+        r = torch.gather(obj, 1, j[..., None].expand(-1, -1, 3)) - hands[m]
+        hand_out[m] = squash(r) * valid[m][:, None, None].to(obj.dtype)
+    return squash(near) * any_hand, hand_out
+
+
 def masked_mean(h: Float[Tensor, "B V D"], valid: Bool[Tensor, " B"]) -> Float[Tensor, "B D"]:
     """Mean over vertices; zero for samples whose mesh is invalid."""
     return h.mean(dim=1) * valid[:, None].to(h.dtype)
@@ -185,7 +211,9 @@ class EgoPHI(nn.Module):
         c = self.backbone.embed_dim
         self.hand_embed = VertexEmbedding(c, 1, d)      # visual + camera geometry
         self.pose_embed = VertexEmbedding(c, 3, d)      # RoI visual + template + rel. L + rel. R
-        self.force_embed = VertexEmbedding(c, 1, d)     # full-map visual + camera geometry
+        # full-map visual + camera geometry (+ the offset to the nearest hand vertex)
+        self.force_embed = VertexEmbedding(c, 2 if cfg.force_proximity else 1, d)
+        self.hand_proximity = nn.Linear(3, d) if cfg.force_proximity else None
 
         def stack(n: int) -> nn.ModuleList:
             return nn.ModuleList(InteractionBlock(d, cfg.num_heads, cfg.ffn_ratio,
@@ -329,10 +357,17 @@ class EgoPHI(nn.Module):
 
         with _no_autocast(device):
             grid = image_grid(project_points(verts, K), cfg.image_size)
-        h_obj = self.force_embed(sample_at(fmap, grid), (verts - anchor[:, None]) / scale)
-        feats = self.run_blocks(self.force_blocks,
-                                {"left": feats["left"], "right": feats["right"],
-                                 "object": h_obj}, graphs, key_masks)
+        geometry = [(verts - anchor[:, None]) / scale]
+        hand_feats = {m: feats[m] for m in SIDES}
+        if cfg.force_proximity:
+            with _no_autocast(device):
+                obj_near, hand_near = proximity_offsets(verts, hand_verts, valid)
+            geometry.append(obj_near)
+            hand_feats = {m: hand_feats[m] + self.hand_proximity(hand_near[m].to(hand_feats[m].dtype))
+                          for m in SIDES}
+        h_obj = self.force_embed(sample_at(fmap, grid), *geometry)
+        feats = self.run_blocks(self.force_blocks, {**hand_feats, "object": h_obj}, graphs,
+                                key_masks)
         out: dict = {"pose": poses}
         for m in MESHES:
             prior, typical = self._priors(batch, m, device)

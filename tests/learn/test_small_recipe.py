@@ -230,3 +230,35 @@ def test_small_learns_300_steps(data, tmp_path):
     assert np.mean(losses[-10:]) < 0.5 * np.mean(losses[:10])
     assert model["hand_contact"]["f1"] > const["hand_contact"]["f1"]
     assert model["hand_force"]["mae_n"] < const["hand_force"]["mae_n"]
+
+
+def test_proximity_offsets_nearest_vertex_and_invalid_hands():
+    from egophi.learn.model.egophi import proximity_offsets
+
+    obj = torch.tensor([[[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]]])
+    hands = {"left": torch.tensor([[[0.0, 0.01, 0.0]]]), "right": torch.tensor([[[0.9, 0.0, 0.0]]])}
+    valid = {"left": torch.tensor([True]), "right": torch.tensor([False])}
+    near, hand = proximity_offsets(obj, hands, valid)
+    # object vertex 1 ignores the (closer) invalid right hand: offset (-1, 0.01, 0)
+    r = torch.tensor([-1.0, 0.01, 0.0])
+    torch.testing.assert_close(near[0, 1], r / (0.02 + r.norm()))
+    torch.testing.assert_close(near[0, 0], torch.tensor([0.0, 0.01, 0.0]) / 0.03)
+    assert torch.all(hand["right"] == 0)
+    torch.testing.assert_close(hand["left"][0, 0], torch.tensor([0.0, -0.01, 0.0]) / 0.03)
+    none = {"left": torch.tensor([False]), "right": torch.tensor([False])}
+    assert torch.all(proximity_offsets(obj, hands, none)[0] == 0)
+
+
+def test_force_proximity_model_runs_and_pose_gets_its_gradient():
+    from egophi.learn.model.egophi import EgoPHI
+    from egophi.learn.testing import synthetic_batch
+
+    torch.manual_seed(0)
+    model = EgoPHI(model_config("small", backbone_depth=1, force_proximity=True,
+                                contact_prior=False, force_prior=False, rot_prior=False))
+    batch = synthetic_batch(2, object_verts=40, hand_verts=20, seed=2)
+    batch["image"] = torch.randn(2, 3, 128, 128)
+    out = model(batch)
+    out["object"]["contact_logit"].sum().backward()
+    assert model.hand_proximity.weight.grad.abs().sum() > 0
+    assert model.force_embed.geometry[1].weight.grad.abs().sum() > 0

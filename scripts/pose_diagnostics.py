@@ -1,0 +1,116 @@
+"""Issue 17 pose-stage diagnostics (the numbers of RESULTS.md, "Pose stage").
+
+  python3 scripts/pose_diagnostics.py init DATA    # MPV of candidate starting poses per split
+  python3 scripts/pose_diagnostics.py grads DATA [FIELD=VALUE ...]   # per-term gradient norms
+
+`init`: MPV (mm) of the object posed at a starting rotation (identity, the train chordal mean,
+the ground truth) and a starting centroid (the hands' mean centroid, the box-centre ray at the
+mean depth of the hand vertices inside the box as `ModelConfig.box_anchor`, that plus the train
+median offset along the ray, the ground truth), on every 4th train frame and every 8th
+test / OOD frame. `grads`: the L2 norm of each weighted loss term's gradient at the pose head
+(decoder + rotation / translation outputs), the pose blocks and the backbone of an untrained
+`small` model (overrides as `--set` of fit), averaged over 3 train batches of 4.
+"""
+
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+
+
+def _frames(root: str, split: str, step: int) -> list[dict]:
+    from egophi.learn.data import EgoPHIDataset
+
+    ds = EgoPHIDataset(root, split)
+    out = []
+    for i in range(0, len(ds), step):
+        s = ds[i]
+        gt = s["obj_template"] @ s["obj_rot"].T + s["obj_trans"]
+        hands = [s[f"{m}_verts"] for m in ("left", "right") if s[f"{m}_valid"]]
+        anchor = np.mean([h.mean(0) for h in hands], 0)
+        box, K = s["box"], s["K"]
+        ray = np.linalg.solve(K, [(box[0] + box[2]) / 2 - 0.5, (box[1] + box[3]) / 2 - 0.5, 1.0])
+        pts = np.concatenate(hands)
+        uv = pts @ K.T
+        uv = uv[:, :2] / uv[:, 2:] + 0.5
+        inside = (uv >= box[:2]).all(1) & (uv < box[2:]).all(1)
+        z = pts[inside, 2].mean() if inside.any() else anchor[2]
+        out.append({"T": s["obj_template"], "R": s["obj_rot"], "gt": gt, "hands": anchor,
+                    "ray": ray / ray[2] * z, "dir": ray / np.linalg.norm(ray)})
+    return out
+
+
+def _mpv(f: dict, R: np.ndarray, centre: np.ndarray) -> float:
+    T = f["T"]
+    return float(np.linalg.norm((T - T.mean(0)) @ R.T + centre - f["gt"], axis=1).mean() * 1000)
+
+
+def init_table(root: str) -> None:
+    """Print the MPV of each candidate start on train, test and OOD."""
+    from egophi.learn.data_stats import chordal_mean
+
+    train = _frames(root, "train", 4)
+    R_mean = chordal_mean(np.stack([f["R"] for f in train]))
+    dz = float(np.median([(f["gt"].mean(0) - f["ray"]) @ f["dir"] for f in train]))
+    print(f"train median centroid offset behind the box-ray point: {dz * 1000:.0f} mm")
+    for split in ("train", "test", "ood"):
+        frames = train if split == "train" else _frames(root, split, 8)
+        rows = {}
+        for f in frames:
+            c = f["gt"].mean(0)
+            cand = {"I @ hands": (np.eye(3), f["hands"]), "mean R @ hands": (R_mean, f["hands"]),
+                    "I @ box ray": (np.eye(3), f["ray"]), "mean R @ box ray": (R_mean, f["ray"]),
+                    "mean R @ box ray + offset": (R_mean, f["ray"] + dz * f["dir"]),
+                    "GT R @ box ray": (f["R"], f["ray"]), "mean R @ GT centroid": (R_mean, c)}
+            for k, (R, centre) in cand.items():
+                rows.setdefault(k, []).append(_mpv(f, R, centre))
+        print(f"{split} ({len(frames)} frames): "
+              + " | ".join(f"{k} {np.mean(v):.0f}" for k, v in rows.items()))
+
+
+def grad_table(root: str, overrides: list[str]) -> None:
+    """Print per-term gradient norms at the pose head, pose blocks and backbone."""
+    import torch
+
+    from egophi.learn.config import loss_config, model_config
+    from egophi.learn.data import EgoPHIDataset, make_loader
+    from egophi.learn.data_stats import compute_stats
+    from egophi.learn.losses import compute_losses
+    from egophi.learn.model.egophi import build_model
+    from egophi.learn.train import parse_overrides
+
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    model_changes, _ = parse_overrides(",".join(overrides)) if overrides else ({}, {})
+    stats = compute_stats(root)
+    loader, _ = make_loader(EgoPHIDataset(root, "train", stats, input_size=128), 4, shuffle=True)
+    model, cfg = build_model(model_config("small", **model_changes)), loss_config("small")
+    groups = {"pose head": [p for n, p in model.named_parameters()
+                            if n.split(".")[0] in ("pose_decoder", "head_rot", "head_trans")],
+              "pose blocks": list(model.pose_blocks.parameters()),
+              "backbone": list(model.backbone.parameters())}
+    weights = ("w_contact", "w_force_mag", "w_force_dir", "w_verts", "w_rot", "w_trans")
+    norms: dict = {}
+    batches = iter(loader)
+    for _ in range(3):
+        batch = next(batches)
+        for w in weights:
+            only = {k: (getattr(cfg, k) if k == w else 0.0) for k in weights}
+            total, _ = compute_losses(model(batch), batch, cfg.replace(**only))
+            model.zero_grad()
+            total.backward()
+            for g, params in groups.items():
+                sq = sum(float(p.grad.norm() ** 2) for p in params if p.grad is not None)
+                norms.setdefault((w, g), []).append(sq ** 0.5)
+    for w in weights:
+        print(f"{w:12s}" + "  ".join(f"{g} {np.mean(norms[(w, g)]):.3g}" for g in groups))
+
+
+if __name__ == "__main__":
+    if len(sys.argv) < 3 or sys.argv[1] not in ("init", "grads"):
+        sys.exit(__doc__)
+    if sys.argv[1] == "init":
+        init_table(sys.argv[2])
+    else:
+        grad_table(sys.argv[2], sys.argv[3:])
