@@ -226,7 +226,7 @@ _MODEL_CONFIGS: dict[str, ModelConfig] = {
 # `tiny`'s backbone and block counts at 128 px, narrower vertex features, 3 IRM iterations.
 _MODEL_CONFIGS["small"] = _MODEL_CONFIGS["tiny"].replace(
     image_size=128, d_model=32, num_pose_iterations=3, contact_prior=True, force_prior=True,
-    rot_prior=True, box_anchor=True)
+    rot_prior=True, box_anchor=True, pose_head_init_std=0.03, object_force_prior="vertex")
 
 _LOSS_CONFIGS: dict[str, LossConfig] = {
     "paper": LossConfig(),
@@ -235,7 +235,7 @@ _LOSS_CONFIGS: dict[str, LossConfig] = {
     # implied positive weight of ~50 marks contact almost everywhere); VCB and the dataset
     # regularizer pull towards the prior the model already starts from, so they are off.
     "small": LossConfig(contact_bce="plain", pos_weight=2.0, w_vcb=0.0, w_contact_reg=0.0,
-                        w_smooth=0.1, force_loss="log_l1", w_force_mag_reg=0.0),
+                        w_smooth=0.1, force_loss="rel_l1", w_force_mag_reg=0.0),
 }
 
 
