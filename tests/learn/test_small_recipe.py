@@ -40,7 +40,7 @@ def test_plain_bce_is_calibrated_and_balanced_is_not():
 
 
 def test_log_l1_force_loss_only_scores_contact_and_is_scale_free():
-    cfg = loss_config("small")
+    cfg = loss_config("small", force_loss="log_l1")
     target = torch.tensor([[1.0, 1.0, 0.0, 0.0]])
     gt = torch.tensor([[0.02, 0.04, 0.0, 0.0]])
     valid = torch.ones(1, 1)
@@ -75,7 +75,7 @@ def test_priors_make_an_untrained_head_predict_the_statistics():
     from egophi.learn.testing import synthetic_batch
 
     torch.manual_seed(0)
-    model = EgoPHI(model_config("small", backbone_depth=1)).eval()
+    model = EgoPHI(model_config("small", backbone_depth=1, object_force_prior="mesh")).eval()
     for head in (model.hand_head, model.object_head):
         for mlp in (head.contact, head.magnitude):
             torch.nn.init.zeros_(mlp[2].weight)
@@ -124,6 +124,8 @@ def test_pose_prior_starts_at_the_mean_rotation_on_the_box_ray():
                              for m in ("left", "right", "object")}
     batch["force_typical"] = {"left": 0.03, "right": 0.05, "object": 0.01}
     batch["rot_init"] = rotation_6d_to_matrix(torch.randn(1, 6))[0]
+    batch["force_mean"] = {m: torch.full((batch[f"{m}_contact"].shape[1],), 0.01)
+                           for m in ("left", "right", "object")}
     K, box = batch["K"], batch["box"].clone()
     hands = torch.cat([batch["left_verts"], batch["right_verts"]], dim=1)
     uv = project_points(hands, K) + 0.5
