@@ -5,7 +5,8 @@ Named presets (`model_config(name)`, `loss_config(name)`):
 - `tiny`: a depth-2, 64-wide ViT and one block per stage, for CPU tests and smoke runs.
 - `small`: the CPU recipe of RESULTS.md (issue 17): a depth-2, 64-wide ViT at 128 px, d = 32,
   one pose and one force block, 3 pose iterations, and the loss/output changes that make it
-  learn at this scale (calibrated contact BCE, contact and force priors, in-contact force loss).
+  learn at this scale (calibrated contact BCE, contact and force priors, in-contact force loss,
+  a pose start from the train mean rotation on the box-centre ray, a larger pose-head init).
 - `paper`: the paper's "Implementation" section: ViT-B/16, d = 512, 4 heads, 4 pose blocks,
   4 force blocks, 3 pose iterations (paper Sec. 4; reference code eth-siplab/EgoPHI).
 
