@@ -38,10 +38,10 @@ import numpy as np
 
 from egophi.sim.bench_frames import BenchFrames, make_frames, upsample_object
 from egophi.sim.errors import InputError
+from egophi.sim.sequence import SIDES
 
 log = logging.getLogger(__name__)
 
-SIDES = ("left", "right")
 BACKENDS = ("mjx-gpu", "mjx-cpu", "mujoco", "reference")
 
 

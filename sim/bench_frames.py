@@ -14,8 +14,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from egophi.sim.errors import InputError
+from egophi.sim.sequence import SIDES
 
-SIDES = ("left", "right")
 # signed-distance mix of the anchor vertex: (category, probability, low m, high m)
 DISTANCE_MIX = (("penetrating", 0.35, -0.010, 0.0), ("touching", 0.2, -0.0005, 0.0005),
                 ("near", 0.3, 0.0, 0.020), ("far", 0.15, 0.10, 0.30))

@@ -30,6 +30,7 @@ import numpy as np
 
 from egophi.sim import _trigeom as tg
 from egophi.sim import contact as _contact
+from egophi.sim.sequence import SIDES
 from egophi.sim.tri_grid_jax import active, brute_nearest, map_chunks, query_part, winding_numbers
 
 ROW_CHUNK = 256  # refined rows per sequential step (bounds the temporaries per frame)
@@ -422,7 +423,7 @@ def make_exact_arrays(obj, r_cap: float, hand_faces: dict, num_hand_verts: dict,
     to = functools.partial(jax.device_put, device=device)
     f32 = lambda a: to(jnp.asarray(np.asarray(a, np.float32)))  # noqa: E731
     i32 = lambda a: to(jnp.asarray(np.asarray(a, np.int32)))  # noqa: E731
-    hands = [_hand_arrays(hand_faces.get(s), num_hand_verts.get(s, 0)) for s in ("left", "right")]
+    hands = [_hand_arrays(hand_faces.get(s), num_hand_verts.get(s, 0)) for s in SIDES]
     part_faces = []
     for g in grids:
         ids = np.unique(g.groups[g.groups >= 0])

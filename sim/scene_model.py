@@ -23,11 +23,11 @@ from egophi.sim import mesh_check
 from egophi.sim import objects as _objects
 from egophi.sim.errors import InputError
 from egophi.sim.fileio import load_npz
+from egophi.sim.sequence import SIDES
 
 log = logging.getLogger(__name__)
 
 SCHEMA = "egophi.scene/1"
-SIDES = ("left", "right")
 
 
 @dataclasses.dataclass(frozen=True)

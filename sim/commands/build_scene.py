@@ -118,6 +118,8 @@ def config_from_args(args: argparse.Namespace):
 
 
 def _summary(scene) -> str:
+    from egophi.sim.sequence import SIDES
+
     m = scene.manifest
     dec, cull = m["decomposition"], m["culling"]
     rows = [("part", "pieces", "true->hull mm", "hull->true mm", "volume ratio", "cached")]
@@ -129,7 +131,7 @@ def _summary(scene) -> str:
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     lines = ["  ".join(c.rjust(w) for c, w in zip(r, widths)) for r in rows]
     spheres = ", ".join(f"{s} {cull['vertices_kept'][s]}/{cull['vertices_total'][s]}"
-                        for s in ("left", "right"))
+                        for s in SIDES)
     lines += [
         f"object {m['object_name']}: {m['object']['num_parts']} part(s), pieces kept "
         f"{cull['pieces_kept']}/{cull['pieces_total']}",
