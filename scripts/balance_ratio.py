@@ -53,7 +53,7 @@ def _balance(dataset: Path) -> None:
 
 
 def _ratios(dataset: Path) -> dict:
-    from egophi.sim.bench_balance import force_ratio
+    from egophi.sim.bench.balance import force_ratio
     from egophi.sim.labels import read_labels
 
     by_object: dict[str, list] = {}

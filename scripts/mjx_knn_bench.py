@@ -37,7 +37,7 @@ def main() -> None:
     import jax
 
     from egophi.sim import backend_mjx as bm
-    from egophi.sim.bench_frames import make_frames, upsample_object
+    from egophi.sim.bench.frames import make_frames, upsample_object
     from egophi.sim.contact import ContactParams
     from egophi.sim.objects import load_object
     from egophi.sim.scene import build_scene

@@ -334,7 +334,7 @@ def solve(points, normals, penalty, mask, wrench, mu=0.5, options: SolverOptions
 @partial(jax.jit, static_argnums=(6,))
 def solve_jit(points, normals, penalty, mask, wrench, mu, options):
     """The jitted batch behind `solve` (array arguments only, `mu` (B,N); `.lower` compiles it
-    ahead of time, as `bench_balance` does)."""
+    ahead of time, as `bench.balance` does)."""
     return jax.vmap(lambda *a: _solve_frame(*a, options))(points, normals, penalty, mask,
                                                           wrench, mu)
 

@@ -39,7 +39,6 @@ PENDING: frozenset[str] = frozenset({
     "sim/_trigeom.py",
     "sim/backend_mjx.py",
     "sim/backend_mjx.py::label_sequence",
-    "sim/bench.py",
     "sim/contact.py",
     "sim/contact.py::reference_query",
     "sim/shard.py",

@@ -84,7 +84,7 @@ def run(args) -> int:
         error_frames=args.error_frames, seed=int(args.seed), axes=axes)
     if config.frames < 1:
         raise InputError(f"--frames must be >= 1, got {config.frames}")
-    from egophi.sim import bench_report
+    from egophi.sim.bench import report as bench_report
 
     def partial(points):  # a killed run still leaves the points measured so far
         bench_report.write_report(points, args.out, config, {"partial": True}, plot=False)

@@ -43,7 +43,7 @@ def run(args: argparse.Namespace) -> int:
         device = jax.devices(None if args.device == "auto" else args.device)[0]
     except RuntimeError:
         raise InputError(f"--device {args.device}: JAX sees no such device") from None
-    from egophi.sim.bench_balance import bench_solver, force_ratio
+    from egophi.sim.bench.balance import bench_solver, force_ratio
 
     with jax.default_device(device):
         result = bench_solver(args.batch, args.contacts, args.repeat, args.reference, args.seed,

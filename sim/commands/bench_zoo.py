@@ -12,7 +12,7 @@ import argparse
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from egophi.sim.bench_zoo import MODES
+    from egophi.sim.bench.zoo import MODES
     from egophi.sim.mesh_zoo import zoo_names
 
     p.add_argument("--objects", nargs="+", default=["zoo"], metavar="NAME",
@@ -32,7 +32,7 @@ def run(args: argparse.Namespace) -> int:
 
     from tqdm import tqdm
 
-    from egophi.sim.bench_zoo import ZooRow, bench_object, format_table, to_json
+    from egophi.sim.bench.zoo import ZooRow, bench_object, format_table, to_json
     from egophi.sim.errors import InputError
     from egophi.sim.fileio import atomic_path, save_json
     from egophi.sim.mesh_zoo import zoo_names

@@ -9,7 +9,7 @@ import pytest
 import trimesh
 
 from egophi.sim import bench
-from egophi.sim.bench_frames import (
+from egophi.sim.bench.frames import (
     MANO_VERTS,
     edge_split,
     make_frames,

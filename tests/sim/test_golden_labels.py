@@ -16,7 +16,7 @@ import hashlib
 import numpy as np
 import pytest
 
-from egophi.sim.bench_frames import make_frames
+from egophi.sim.bench.frames import make_frames
 from egophi.sim.decompose import DecompositionSettings
 from egophi.sim.labels import ARRAY_KEYS, compute_labels
 from egophi.sim.objects import load_object

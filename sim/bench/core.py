@@ -9,274 +9,31 @@ threshold, hull vertex cap, exact refinement on/off, culling on/off, candidate-p
 refinement candidates K, batch size, float32/float64), and each point is scored against the
 reference (`label_errors`).
 
-Error definitions (per grid point, pooled over frames and both hands):
-  * depth: `d = max(0, delta - s)` (0 beyond the zone); `|d - d_ref|` over the vertex-frames
-    in the zone of either backend, so a vertex a broad phase misses counts with its full depth;
-    p50 / p99 / max in mm.
-  * force: `|f - f_ref| / max(|f_ref|, eps)` over vertex-frames in contact in either, with
-    `eps = k (delta - tau)`: the smallest force an in-contact vertex can carry (87.5 N by
-    default), so a spurious or missed contact counts as a relative error of about 1.
-  * F1 of the hand contact masks and of the object contact mask (pooled).
+Scores are defined in `egophi.sim.bench.metrics`, the grid in `egophi.sim.bench.settings`.
 
-The kernels here (frame generation, metrics, Pareto front) are pure numpy; `run_bench` drives
-the backends; `egophi.sim.bench_report` writes the table, `bench.json` and the plot.
+The frames come from `egophi.sim.bench.frames`; `run_bench` here drives the backends;
+`egophi.sim.bench.report` writes the table, `bench.json` and the plot.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import logging
-import os
 import statistics
 import tempfile
-import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from egophi.sim.bench_frames import BenchFrames, make_frames, upsample_object
+from egophi.sim.bench.frames import BenchFrames, make_frames, upsample_object
+from egophi.sim.bench.metrics import ErrorStats, PeakRSS, device_peak_mb, label_errors
+from egophi.sim.bench.settings import BACKENDS, BenchSetting, make_grid
 from egophi.sim.errors import InputError
 from egophi.sim.sequence import SIDES
 
 log = logging.getLogger(__name__)
-
-BACKENDS = ("mjx-gpu", "mjx-cpu", "mujoco", "reference")
-
-
-
-# ---------------------------------------------------------------------------------------------
-# Error metrics
-# ---------------------------------------------------------------------------------------------
-
-@dataclass(frozen=True)
-class ErrorStats:
-    """Error of one backend's labels against the reference's on the same frames.
-
-    Attributes:
-      depth_p50_mm:   float  median |d - d_ref| over vertex-frames in the zone of either, mm.
-      depth_p99_mm:   float  99th percentile of the same, mm.
-      depth_max_mm:   float  largest, mm.
-      force_rel_p99:  float  p99 of |f - f_ref| / max(|f_ref|, eps) over in-contact vertex-frames.
-      hand_f1:        float  F1 of the hand contact masks (both hands pooled).
-      object_f1:      float | None  F1 of the object contact mask (None: backend gives none).
-      num_zone:       int    vertex-frames in the zone of either.
-      num_contact:    int    vertex-frames in contact in either.
-    """
-
-    depth_p50_mm: float
-    depth_p99_mm: float
-    depth_max_mm: float
-    force_rel_p99: float
-    hand_f1: float
-    object_f1: float | None
-    num_zone: int
-    num_contact: int
-
-
-def f1_score(pred: np.ndarray, truth: np.ndarray) -> float:
-    """Pooled F1 of two boolean masks (1.0 when both are empty)."""
-    tp = float(np.sum(pred & truth))
-    denom = float(np.sum(pred) + np.sum(truth))
-    return 1.0 if denom == 0 else 2.0 * tp / denom
-
-
-def label_errors(test: dict, ref: dict, delta: float, tau: float, k: float,
-                 object_labels: bool = True) -> ErrorStats:
-    """Compare two dense label dicts (DESIGN.md label arrays) of the same frames.
-
-    Args:
-      test, ref: dicts with `{side}_force (F,V,3)`, `{side}_contact (F,V)`, `{side}_dist (F,V)`
-        (+inf beyond the zone), `object_contact (F,V_O)`.
-      delta, tau, k: zone width m, contact threshold m, spring constant N/m.
-      object_labels: the test backend produces object labels.
-
-    Returns:
-      `ErrorStats` (module docstring for the definitions).
-    """
-    eps = k * (delta - tau)
-    derr, ferr, pc, tc = [], [], [], []
-    for side in SIDES:
-        st, sr = (np.asarray(x[f"{side}_dist"], np.float64) for x in (test, ref))
-        dt = np.where(np.isfinite(st), np.maximum(0.0, delta - st), 0.0)
-        dr = np.where(np.isfinite(sr), np.maximum(0.0, delta - sr), 0.0)
-        zone = np.isfinite(st) | np.isfinite(sr)
-        derr.append(np.abs(dt - dr)[zone])
-        ct, cr = (np.asarray(x[f"{side}_contact"], bool) for x in (test, ref))
-        ft, fr = (np.asarray(x[f"{side}_force"], np.float64) for x in (test, ref))
-        either = ct | cr
-        rel = np.linalg.norm(ft - fr, axis=-1) / np.maximum(np.linalg.norm(fr, axis=-1), eps)
-        ferr.append(rel[either])
-        pc.append(ct.reshape(-1))
-        tc.append(cr.reshape(-1))
-    derr, ferr = np.concatenate(derr), np.concatenate(ferr)
-
-    def pct(a, q):
-        return float(np.percentile(a, q)) if a.size else 0.0
-
-    obj_f1 = None
-    if object_labels:
-        obj_f1 = f1_score(np.asarray(test["object_contact"], bool),
-                          np.asarray(ref["object_contact"], bool))
-    return ErrorStats(depth_p50_mm=pct(derr, 50) * 1e3, depth_p99_mm=pct(derr, 99) * 1e3,
-                      depth_max_mm=float(derr.max(initial=0.0)) * 1e3,
-                      force_rel_p99=pct(ferr, 99),
-                      hand_f1=f1_score(np.concatenate(pc), np.concatenate(tc)),
-                      object_f1=obj_f1, num_zone=int(derr.size), num_contact=int(ferr.size))
-
-
-def pareto_front(speed: np.ndarray, error: np.ndarray) -> np.ndarray:
-    """Indices of the points no other point beats on both speed (higher) and error (lower),
-    sorted by error."""
-    speed, error = np.asarray(speed, float), np.asarray(error, float)
-    order = np.lexsort((-speed, error))
-    front, best = [], -np.inf
-    for i in order:
-        if np.isfinite(speed[i]) and np.isfinite(error[i]) and speed[i] > best:
-            front.append(int(i))
-            best = speed[i]
-    return np.asarray(front, np.int64)
-
-
-# ---------------------------------------------------------------------------------------------
-# Memory
-# ---------------------------------------------------------------------------------------------
-
-def _rss_bytes() -> int:
-    try:
-        with open("/proc/self/statm") as fh:
-            return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
-    except (OSError, ValueError):
-        import resource
-
-        return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024
-
-
-class PeakRSS:
-    """Context manager sampling the host RSS every `interval` s; `.delta_mb` = peak - start."""
-
-    def __init__(self, interval: float = 0.005):
-        self.interval = interval
-        self.start = self.peak = 0
-        self._stop = threading.Event()
-
-    def __enter__(self):
-        self.start = self.peak = _rss_bytes()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._thread.start()
-        return self
-
-    def _run(self):
-        while not self._stop.wait(self.interval):
-            self.peak = max(self.peak, _rss_bytes())
-
-    def __exit__(self, *exc):
-        self._stop.set()
-        self._thread.join()
-        self.peak = max(self.peak, _rss_bytes())
-        return False
-
-    @property
-    def delta_mb(self) -> float:
-        return (self.peak - self.start) / 2**20
-
-
-def device_peak_mb(device) -> float | None:
-    """Process-wide peak device memory in MiB (`memory_stats()["peak_bytes_in_use"]`), if any."""
-    try:
-        stats = device.memory_stats() or {}
-    except Exception:  # CPU devices raise or return None
-        return None
-    peak = stats.get("peak_bytes_in_use")
-    return None if peak is None else peak / 2**20
-
-
-# ---------------------------------------------------------------------------------------------
-# Settings and the grid
-# ---------------------------------------------------------------------------------------------
-
-@dataclass(frozen=True)
-class BenchSetting:
-    """One point of the grid.
-
-    Attributes:
-      backend:         "mjx-gpu" | "mjx-cpu" | "mujoco" | "reference".
-      coacd_threshold: CoACD concavity threshold of the scene (more pieces when lower).
-      max_hull_verts:  vertex cap of each convex piece.
-      refine:          exact point-triangle refinement (False: MJX's raw sphere-piece depth and
-                       contact normal; `mjx-*` only).
-      cull:            scene culled to the vertices / pieces that come within delta.
-      max_pairs:       MJX `max_geom_pairs` cap of the scene (None: no cap).
-      num_near_verts:  K, nearest object vertices whose one-rings are the exact candidates.
-      batch:           frames per jitted call (`mjx-*`).
-      dtype:           "float32" | "float64" (`mjx-*`; the C backends are float64).
-      varied:          the axis this point varies from the default ("default" for none).
-    """
-
-    backend: str
-    coacd_threshold: float = 0.05
-    max_hull_verts: int = 64
-    refine: bool = True
-    cull: bool = True
-    max_pairs: int | None = None
-    num_near_verts: int = 8
-    batch: int = 256
-    dtype: str = "float32"
-    varied: str = "default"
-
-    @property
-    def scene_key(self) -> tuple:
-        return (self.coacd_threshold, self.max_hull_verts, self.cull, self.max_pairs)
-
-    @property
-    def label(self) -> str:
-        if self.varied == "default":
-            return "default"
-        return f"{self.varied}={getattr(self, self.varied)}"
-
-
-# axis -> values tried (one at a time around the default); quick grid below
-FULL_AXES = {"refine": [False], "cull": [False], "num_near_verts": [4, 16],
-             "max_pairs": [64], "max_hull_verts": [16, 32], "coacd_threshold": [0.1, 0.03],
-             "dtype": ["float64"]}
-QUICK_AXES = {"refine": [False]}
-SCENE_AXES = ("coacd_threshold", "max_hull_verts", "cull", "max_pairs")
-MJX_ONLY_AXES = ("refine", "dtype", "batch", "max_pairs")
-
-
-def make_grid(backends, batches, quick: bool = False, default: BenchSetting | None = None,
-              axes: dict | None = None) -> list[BenchSetting]:
-    """The settings to run: the default of each backend, then one axis varied at a time.
-
-    Args:
-      backends: subset of `BACKENDS`.
-      batches: batch sizes for the `mjx-*` backends (the first is the default batch).
-      quick: small grid (`QUICK_AXES`; C MuJoCo only at the default).
-      default: the default point (backend field ignored).
-      axes: axis -> values (default `QUICK_AXES` / `FULL_AXES`).
-
-    Returns:
-      Settings: the `reference` first, then the float64 points.
-    """
-    default = default or BenchSetting("reference", batch=int(batches[0]))
-    axes = axes if axes is not None else (QUICK_AXES if quick else FULL_AXES)
-    out = []
-    for b in sorted(backends, key=lambda b: b != "reference"):
-        base = dataclasses.replace(default, backend=b)
-        out.append(base)
-        if b == "reference":
-            continue
-        mjx = b.startswith("mjx")
-        if mjx:
-            out += [dataclasses.replace(base, batch=int(n), varied="batch") for n in batches[1:]]
-        for axis, values in axes.items():
-            if (axis in MJX_ONLY_AXES and not mjx) or (quick and not mjx):
-                continue
-            out += [dataclasses.replace(base, varied=axis, **{axis: v}) for v in values]
-    # float64 points first: MJX caches traced constants process-wide, and once a float32
-    # model has been traced, tracing again under x64 mixes int32 and int64 indices
-    return sorted(out, key=lambda s: (s.backend != "reference", s.dtype != "float64"))
 
 
 # ---------------------------------------------------------------------------------------------

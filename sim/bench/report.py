@@ -25,7 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
-from egophi.sim.bench import BenchConfig, BenchPoint, pareto_front
+from egophi.sim.bench.core import BenchConfig, BenchPoint
+from egophi.sim.bench.metrics import pareto_front
 from egophi.sim.fileio import atomic_path, save_json
 
 # targets of the GPU run (issue 5), reported against by `summary`
@@ -64,7 +65,7 @@ def stage_breakdown(frames, setting, params, device, batch: int, tmp: Path) -> d
     import jax.numpy as jnp
 
     from egophi.sim import backend_mjx
-    from egophi.sim.bench import _build, _frame_args, _write_seconds
+    from egophi.sim.bench.core import _build, _frame_args, _write_seconds
     from egophi.sim.contact import query_candidates_jax
     from egophi.sim.rotation import axis_angle_to_matrix_jax
 
@@ -147,8 +148,9 @@ def breakdown_all(config, progress: bool = True) -> list[dict]:
     An object whose breakdown fails (e.g. out of device memory) gets a row with `error`."""
     from tqdm import tqdm
 
-    from egophi.sim.bench import BenchSetting, _device
-    from egophi.sim.bench_frames import make_frames, upsample_object
+    from egophi.sim.bench.core import _device
+    from egophi.sim.bench.frames import make_frames, upsample_object
+    from egophi.sim.bench.settings import BenchSetting
     from egophi.sim.contact import ContactParams
     from egophi.sim.objects import load_object
 

@@ -70,8 +70,8 @@ def _grid_stats(obj, r_cap: float) -> tuple[float, int, float]:
 
 def bench_object(name: str, frames: int, root: Path, modes=MODES, seed: int = 0) -> list[ZooRow]:
     """Rows of one zoo object (see the module docstring)."""
-    from egophi.sim.bench import f1_score, label_errors
-    from egophi.sim.bench_frames import make_frames
+    from egophi.sim.bench.frames import make_frames
+    from egophi.sim.bench.metrics import f1_score, label_errors
     from egophi.sim.decompose import DecompositionSettings
     from egophi.sim.labels import compute_labels
     from egophi.sim.mesh_zoo import zoo_object

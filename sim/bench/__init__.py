@@ -1,0 +1,39 @@
+"""egophi.sim.bench: speed against error of the labelling backends (`egophi-sim bench`, `bench-zoo`,
+`bench-balance`).
+
+Modules: `frames` (seeded contact-rich frames), `settings` (the setting grid), `metrics` (scores
+against the reference), `core` (runs the grid), `report` (tables, `bench.json`, plot, stage
+breakdown), `zoo` (exact candidates against knn on the mesh zoo), `balance` (equilibrium solver).
+The names below are re-exported lazily (PEP 562), so importing the package loads nothing.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+# public name -> module under egophi.sim.bench
+_EXPORTS: dict[str, str] = {
+    **dict.fromkeys(("DISTANCE_MIX", "MANO_VERTS", "BenchFrames", "EdgeSplit", "edge_split",
+                     "make_frames", "midpoint_subdivide", "upsample_object"), "frames"),
+    **dict.fromkeys(("BACKENDS", "FULL_AXES", "QUICK_AXES", "SCENE_AXES", "MJX_ONLY_AXES",
+                     "BenchSetting", "make_grid"), "settings"),
+    **dict.fromkeys(("ErrorStats", "f1_score", "label_errors", "pareto_front", "PeakRSS",
+                     "device_peak_mb"), "metrics"),
+    **dict.fromkeys(("BenchPoint", "BenchConfig", "run_reference", "raw_frame_labels",
+                     "run_point", "run_bench"), "core"),
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'egophi.sim.bench' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"egophi.sim.bench.{module}"), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))
