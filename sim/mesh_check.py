@@ -242,7 +242,7 @@ class MeshReport:
 
 def _shell_overlaps(verts, faces, shell_of_face, closed) -> int:
     """Pairs of shells whose surfaces cross, or one of which holds a vertex of the other."""
-    from egophi.sim._trigeom import inside_mesh
+    from egophi.sim._winding import inside_mesh
 
     k = int(shell_of_face.max()) + 1 if len(shell_of_face) else 0
     if k < 2:

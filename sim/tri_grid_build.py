@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from egophi.sim import _trigeom as tg
+from egophi.sim import _winding as wd
 from egophi.sim.tri_grid import (
     ACTIVE,
     GROUP_SIZES,
@@ -37,7 +38,7 @@ def _groups(verts: np.ndarray, faces: np.ndarray, ids: np.ndarray, size: int) ->
     if size <= 1:
         return ids[:, None].astype(np.int64)
     cen = verts[faces[ids]].mean(1)
-    local = tg._median_clusters(cen, size)
+    local = wd._median_clusters(cen, size)
     return np.where(local >= 0, ids[np.maximum(local, 0)], -1)
 
 
@@ -118,8 +119,8 @@ def _inside(ctx, points):
     if len(points) == 0:
         return np.zeros(0, bool)
     if rule == "winding":
-        return tg.winding_numbers(points, verts, good_faces) > 0.1
-    return tg.inside_mesh(points, verts, good_faces, balanced)
+        return wd.winding_numbers(points, verts, good_faces) > 0.1
+    return wd.inside_mesh(points, verts, good_faces, balanced)
 
 
 def _level(ctx, centres, h, pt, gi, inside, tested, max_list):

@@ -17,6 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from egophi.sim import _trigeom as tg
+from egophi.sim import _winding as wd
 from egophi.sim.tri_grid import ACTIVE, INSIDE, K_EVAL, OVERFLOW, PartGrid, leaf_rows, lower_bound
 
 CHUNK = 16  # candidate triangles scanned per step
@@ -103,7 +104,7 @@ def _scan_min(points, tri, cand, solid_angles: bool = False):
         q, _ = tg.closest_point_project_xp(jnp, p, a, b, c)
         d2 = jnp.where(ok, tg._dot(jnp, p - q, p - q), jnp.inf)
         if solid_angles:
-            omega = omega + jnp.sum(jnp.where(ok, tg.solid_angles_xp(jnp, p, a, b, c), 0.0), 1)
+            omega = omega + jnp.sum(jnp.where(ok, wd.solid_angles_xp(jnp, p, a, b, c), 0.0), 1)
         for j in range(CHUNK):  # two-best update, unrolled over the chunk
             dj, fj = d2[:, j], ids[:, j]
             better = dj < best
@@ -202,7 +203,7 @@ def winding_numbers(points, tri, chunk: int = 64):
     t = t.reshape(-1, chunk, 3, 3)
 
     def body(acc, tc):
-        om = tg.solid_angles_xp(jnp, points[:, None], tc[None, :, 0], tc[None, :, 1], tc[None, :, 2])
+        om = wd.solid_angles_xp(jnp, points[:, None], tc[None, :, 0], tc[None, :, 1], tc[None, :, 2])
         return acc + jnp.sum(om, 1), None
 
     acc, _ = jax.lax.scan(body, jnp.zeros_like(points[:, 0]), t)  # varies like points

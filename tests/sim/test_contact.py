@@ -31,13 +31,13 @@ def box_mesh(subdiv: int = 2):
 
 def brute_force(points, verts, faces):
     """Exact unsigned distance over every triangle, sign by the exact winding number."""
-    from egophi.sim import _trigeom as tg
+    from egophi.sim import _winding as wd
 
     tri = verts[faces]
     q, _ = C.closest_point_on_triangle(points[:, None], tri[None, :, 0], tri[None, :, 1],
                                        tri[None, :, 2])
     d = np.linalg.norm(points[:, None] - q, axis=-1).min(axis=1)
-    w = tg._winding_exact(points, tri[:, 0], tri[:, 1], tri[:, 2], 1 << 20)
+    w = wd._winding_exact(points, tri[:, 0], tri[:, 1], tri[:, 2], 1 << 20)
     return np.where(w > 0.5, -d, d)
 
 

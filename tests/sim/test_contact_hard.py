@@ -205,14 +205,14 @@ def test_bad_inputs_raise_value_error():
 
 
 def test_inside_test_rays_through_edges_and_vertices():
-    from egophi.sim import _trigeom as tg
+    from egophi.sim import _winding as wd
 
     v, f = box(subdiv=0)  # face diagonals pass through the face centres
     pts = np.array([[0.0, 0.0, 0.0], [0.2, 0.0, 0.0], [-0.2, 0.0, 0.0], [0.0, HY, 0.0],
                     [-HX - 0.01, -HY, -HZ], [0.01, -HY + 0.002, HZ - 0.001]])
-    count, unsure = tg.ray_crossings(pts, v[f[:, 0]], v[f[:, 1]], v[f[:, 2]], 0)
+    count, unsure = wd.ray_crossings(pts, v[f[:, 0]], v[f[:, 1]], v[f[:, 2]], 0)
     assert unsure[0] and unsure[2] and not unsure[5]
-    np.testing.assert_array_equal(tg.inside_mesh(pts, v, f, balanced=True),
+    np.testing.assert_array_equal(wd.inside_mesh(pts, v, f, balanced=True),
                                   [True, False, False, False, False, True])
     # Random points, closed and open meshes, against the exact winding number.
     rng = np.random.default_rng(8)
@@ -221,10 +221,10 @@ def test_inside_test_rays_through_edges_and_vertices():
     fs = np.asarray(m.faces)
     p = rng.uniform(-0.08, 0.08, (500, 3))
     a, b, c = vs[fs[:, 0]], vs[fs[:, 1]], vs[fs[:, 2]]
-    exact = tg._winding_exact(p, a, b, c, 1 << 20)
+    exact = wd._winding_exact(p, a, b, c, 1 << 20)
     assert np.all(np.abs(exact - np.round(exact)) < 1e-9)  # closed: integers
-    np.testing.assert_array_equal(tg.inside_mesh(p, vs, fs, balanced=True), exact > 0.5)
-    fast = tg.winding_numbers(p, vs, fs, leaf=16)
+    np.testing.assert_array_equal(wd.inside_mesh(p, vs, fs, balanced=True), exact > 0.5)
+    fast = wd.winding_numbers(p, vs, fs, leaf=16)
     np.testing.assert_allclose(fast, exact, atol=0.05)
     np.testing.assert_array_equal(fast > 0.5, exact > 0.5)
 

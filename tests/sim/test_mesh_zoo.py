@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from egophi.sim import mesh_zoo
-from egophi.sim._trigeom import closest_point, winding_numbers
+from egophi.sim._trigeom import closest_point
+from egophi.sim._winding import winding_numbers
 from egophi.sim.errors import InputError
 from egophi.sim.mesh_check import analyze_object
 from egophi.sim.objects import load_object
