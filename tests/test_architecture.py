@@ -36,10 +36,6 @@ ALLOWED_UNTIL_LABEL_SPLIT: frozenset[tuple[str, str]] = frozenset()  # emptied b
 # "path::qualname" a function over MAX_FUNCTION_LINES lines. The size test fails on any offender
 # not listed here and on any entry here that no longer offends (remove it). Nothing may be added.
 PENDING: frozenset[str] = frozenset({
-    "sim/backend_mjx.py",
-    "sim/backend_mjx.py::label_sequence",
-    "sim/shard.py",
-    "sim/shard.py::label_arrays_sharded",
 })
 
 
