@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from egophi.sim.frame_inputs import hand_inputs, object_pose_inputs
-from egophi.sim.label_file import empty_hand
+from egophi.sim.label_file import empty_outputs
 from egophi.sim.mjx_knn import FAR  # noqa: F401  (re-exported: parking position of spheres)
 from egophi.sim.mjx_scene_arrays import (  # noqa: F401  (re-exported)
     SceneArrays,
@@ -291,16 +291,6 @@ def _batch_args(per_frame: tuple, scalars: tuple):
         return (*out, *scalars)
 
     return args
-
-
-def empty_outputs(F: int, nv: dict, V_O: int) -> dict:
-    """Dense label arrays of F frames: no force, no contact, +inf distance."""
-    out = {}
-    for s in SIDES:
-        out.update(zip((f"{s}_force", f"{s}_contact", f"{s}_dist"), empty_hand(F, nv[s])))
-    out["object_force"] = np.zeros((F, V_O, 3), np.float32)
-    out["object_contact"] = np.zeros((F, V_O), bool)
-    return out
 
 
 def mask_invalid(out: dict, valid: dict, nv: dict) -> None:

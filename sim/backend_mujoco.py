@@ -23,19 +23,10 @@ import numpy as np
 
 from egophi.sim import contact as _contact
 from egophi.sim.frame_inputs import hand_inputs, object_pose_inputs
-from egophi.sim.label_file import empty_hand
+from egophi.sim.label_file import empty_outputs
 from egophi.sim.sequence import SIDES
 
 FAR = 1.0e4  # m: parking position of spheres of absent hands
-
-
-def _output(F: int, nv: dict[str, int], V_O: int) -> dict[str, np.ndarray]:
-    out = {}
-    for s in SIDES:
-        out.update(zip((f"{s}_force", f"{s}_contact", f"{s}_dist"), empty_hand(F, nv[s])))
-    out["object_force"] = np.zeros((F, V_O, 3), np.float32)
-    out["object_contact"] = np.zeros((F, V_O), bool)
-    return out
 
 
 def broad_phase_zone(data, slot_of_geom: np.ndarray, piece_of_geom: np.ndarray,
@@ -175,7 +166,7 @@ def reference_frames(seq, obj, params, frames, sign_rule: str = "pseudonormal",
             hands[s] = (verts, faces, valid)
     res = _contact.reference_labels(hands, posed, np.asarray(obj.faces, np.int64), params,
                                     progress=progress, sign_rule=sign_rule)
-    out = _output(len(frames), nv, obj.verts.shape[0])
+    out = empty_outputs(len(frames), nv, obj.verts.shape[0])
     for key in out:
         if key in res:
             out[key][...] = np.asarray(res[key]).astype(out[key].dtype)
@@ -287,7 +278,7 @@ def label_sequence(seq, scene, params, progress=True, num_near_verts=8,
         slot_vertex = np.concatenate([kept["left"], kept["right"] + nv["left"]])
         ring = ring_table(hand_faces, slot_vertex, nv["left"] + nv["right"]).astype(np.int64)
         meta["num_near_verts"] = num_near_verts
-    out = _output(F, nv, obj.verts.shape[0])
+    out = empty_outputs(F, nv, obj.verts.shape[0])
     t0 = time.perf_counter()
     for f in tqdm(range(F), unit="frame", disable=not progress, desc="label mujoco"):
         hv = {s: (hands[s][0][f] if nv[s] else np.zeros((0, 3))) for s in SIDES}

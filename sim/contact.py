@@ -140,9 +140,7 @@ if "jax" in sys.modules:  # jax already paid for: register now, so containers ca
 
 def _jnp():
     _register_pytrees()
-    import jax.numpy as jnp
-
-    return jnp
+    return _sq._jnp()
 
 
 # --------------------------------------------------------------------------------------------

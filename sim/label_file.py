@@ -95,6 +95,17 @@ def empty_hand(num_frames: int, num_verts: int) -> tuple[np.ndarray, np.ndarray,
             np.full((num_frames, num_verts), np.inf, np.float32))
 
 
+def empty_outputs(F: int, nv: dict, V_O: int) -> dict:
+    """Dense label arrays of F frames (`nv`: side -> hand vertices, `V_O` object vertices):
+    no force, no contact, +inf distance."""
+    out = {}
+    for s in SIDES:
+        out.update(zip((f"{s}_force", f"{s}_contact", f"{s}_dist"), empty_hand(F, nv[s])))
+    out["object_force"] = np.zeros((F, V_O, 3), np.float32)
+    out["object_contact"] = np.zeros((F, V_O), bool)
+    return out
+
+
 # ---------------------------------------------------------------------------------------------
 # Label file
 # ---------------------------------------------------------------------------------------------

@@ -22,6 +22,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from egophi.sim.errors import InputError
+from egophi.sim.label_file import empty_outputs
 
 if TYPE_CHECKING:  # jax and mujoco are imported inside the functions (cheap CLI imports)
     from egophi.sim.contact import ContactParams
@@ -234,7 +235,7 @@ def label_arrays_sharded(seq: Sequence, scene: Scene, params: ContactParams, dev
     from jax.sharding import NamedSharding, PartitionSpec
     from tqdm import tqdm
 
-    from egophi.sim.backend_mjx import SMALL_ZONE, empty_outputs, mask_invalid
+    from egophi.sim.backend_mjx import SMALL_ZONE, mask_invalid
     from egophi.sim.frame_inputs import hand_inputs, object_pose_inputs
     from egophi.sim.sequence import SIDES
 
