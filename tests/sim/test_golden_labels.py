@@ -4,7 +4,8 @@ The restructuring of the label core must leave every label bit unchanged. These 
 recorded from the code before it (2026-12-16, CPU, JAX on CPU): four seeded `make_frames` frames
 of `box_lid` (both built-in 634-vertex hands), one scene (one hull per part, no culling), each
 backend and candidate mode. A change of the label math must re-record them deliberately, and say
-so in its commit; a hash that moves during a refactor is a bug of the refactor. The hashes cover
+so in its commit (re-recorded once for mjx: the device closest point's barycentrics from cross
+products, the float32 sliver fix of issue 15); a hash that moves during a refactor is a bug of the refactor. The hashes cover
 every label array in `ARRAY_KEYS` order: its name, dtype, shape and bytes.
 """
 
@@ -25,9 +26,9 @@ from egophi.sim.scene import build_scene
 GOLDEN = {
     ("reference", "grid"): "2eb958f03a5640b25564d8b72f7d4d51c18095a45f5d2a08c5c89406bb60aff7",
     ("mujoco", "grid"): "2eb958f03a5640b25564d8b72f7d4d51c18095a45f5d2a08c5c89406bb60aff7",
-    ("mjx", "grid"): "86c845338545709a9b91bbdad252f04427690220170248fe5ab6ea9085ca035b",
+    ("mjx", "grid"): "f9d2e5968a4fd9ab4f99b007282d116b8b5a9b1f39a82f70b3c5a2faddbbcdb3",
     ("mujoco", "knn"): "79eb97d4d44430c6fdb07c14c408116cfa4d2fbe937035f89a7d14bc561460e8",
-    ("mjx", "knn"): "948ef97f35e06b89d3e248ccf9962336989f06ae2858291e42a8929d4a040c8b",
+    ("mjx", "knn"): "9b422571bae5ba8ce04676bf7d671f07e804502e8001c2ba0b759e5d6e8f8197",
 }
 
 
