@@ -6,7 +6,8 @@
 #          end to end (frames/s, first batch, fallbacks, error against the reference)
 #   label  `egophi-sim bench` of mjx-gpu against C MuJoCo (one thread) and the exact float64
 #          reference: box_lid and a ~8000-vertex object, two 778-vertex hands, batch sweep,
-#          stage breakdown, device memory per 1000 frames, build + put_model + compile seconds
+#          device memory per 1000 frames, build + put_model + compile seconds (no --breakdown:
+#          its knn-era stage composition is broken until the per-frame stages of issue 14 exist)
 #   learn  `egophi-learn bench`: paper config in bf16, batch 8 and 32, 1000/4000-vertex objects,
 #          against the per-sample baseline (samples/s, MFU, peak memory, predict latency)
 #          (LABEL_SETS="box_lid waffle_iron_8k" picks which of the two)
@@ -105,7 +106,7 @@ for phase in $PHASES; do
       case " ${LABEL_SETS:-box_lid waffle_iron_8k} " in *" $sub "*) ;; *) continue ;; esac
       obj="${sub%_8k}"
       # shellcheck disable=SC2086
-      limited "$lim" "$PY" -m egophi.sim.cli bench --no-progress --breakdown --objects "$obj" $extra \
+      limited "$lim" "$PY" -m egophi.sim.cli bench --no-progress --objects "$obj" $extra \
         --frames "$LABEL_FRAMES" --error-frames "$err" --hand-verts "$HAND_VERTS" --repeats 3 \
         --batches $batches --axes none --backends $LABEL_BACKENDS --out "$WORK/label/$sub" \
         2>&1 | quiet | tee "$WORK/label_$sub.log" | tail -n 40
