@@ -32,7 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from egophi.sim.frame_inputs import hand_inputs, object_pose_inputs
+from egophi.sim.frame_inputs import hand_sets, object_pose_inputs
 from egophi.sim.label_file import empty_outputs
 from egophi.sim.mjx_knn import FAR  # noqa: F401  (re-exported: parking position of spheres)
 from egophi.sim.mjx_scene_arrays import (  # noqa: F401  (re-exported)
@@ -314,8 +314,7 @@ def label_sequence(seq, scene, params, batch=None, device=None, progress=True, n
     dev = pick_device(device)
     arti, rot, trans = object_pose_inputs(seq)
     F = arti.shape[0]
-    hands = {s: hand_inputs(seq, s) for s in SIDES}
-    nv = {s: (0 if hands[s][0] is None else hands[s][0].shape[1]) for s in SIDES}
+    hands, nv = hand_sets(seq)
     t0 = time.perf_counter()
     sa = cached_scene_arrays(scene, hands["left"][1], hands["right"][1], nv["left"], nv["right"],
                              num_near_verts=num_near_verts, device=dev, candidates=candidates)

@@ -43,6 +43,12 @@ def hand_inputs(seq: Sequence, side: str) -> tuple[np.ndarray | None, np.ndarray
     return verts, (None if faces is None else np.asarray(faces, np.int64)), valid
 
 
+def hand_sets(seq: Sequence) -> tuple[dict, dict]:
+    """Both hands' `hand_inputs` by side, and their vertex counts (0 for an absent hand)."""
+    hands = {s: hand_inputs(seq, s) for s in SIDES}
+    return hands, {s: (0 if hands[s][0] is None else hands[s][0].shape[1]) for s in SIDES}
+
+
 def object_pose_inputs(seq: Sequence) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(arti (F,), rot (F,3), trans (F,3)) as float64; rejects non-finite poses."""
     arti = np.asarray(seq.object_arti, np.float64).reshape(-1)

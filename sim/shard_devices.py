@@ -236,15 +236,14 @@ def label_arrays_sharded(seq: Sequence, scene: Scene, params: ContactParams, dev
     from tqdm import tqdm
 
     from egophi.sim.backend_mjx import SMALL_ZONE, mask_invalid
-    from egophi.sim.frame_inputs import hand_inputs, object_pose_inputs
+    from egophi.sim.frame_inputs import hand_sets, object_pose_inputs
     from egophi.sim.sequence import SIDES
 
     devs = resolve_devices(devices)
     mesh = frame_mesh(devs)
     arti, rot, trans = object_pose_inputs(seq)
     F = arti.shape[0]
-    hands = {s: hand_inputs(seq, s) for s in SIDES}
-    nv = {s: (0 if hands[s][0] is None else hands[s][0].shape[1]) for s in SIDES}
+    hands, nv = hand_sets(seq)
     t0 = time.perf_counter()
     sa = replicated_scene_arrays(scene, hands["left"][1], hands["right"][1], nv["left"],
                                  nv["right"], mesh, num_near_verts=num_near_verts)

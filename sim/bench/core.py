@@ -150,7 +150,7 @@ def raw_frame_labels(sa, left_verts, right_verts, arti, rot, trans, k, delta, ta
     R = axis_angle_to_matrix_jax(rot)
     lv, rv = (left_verts - trans) @ R, (right_verts - trans) @ R
     pts = jnp.concatenate([lv[sa.kept_left], rv[sa.kept_right]], 0)
-    N, NL = sa.num_slots, sa.kept_left.shape[0]
+    N = sa.num_slots
     d = sa.mjx_data
     qpos = (sa.qpos0 + arti * sa.qpos_arti).astype(d.qpos.dtype)
     d = d.replace(qpos=qpos, mocap_pos=d.mocap_pos.at[sa.mocap_of_slot].set(
@@ -172,13 +172,9 @@ def raw_frame_labels(sa, left_verts, right_verts, arti, rot, trans, k, delta, ta
     s = jnp.where(jnp.isfinite(best), radius - best, jnp.inf)
     force, contact, dist = penalty_forces(s, normal @ R.T, jnp.isfinite(best),
                                           ContactParams(delta=delta, tau=tau, k=k), jnp)
-    out = {}
-    for side, kept, sl, V in (("left", sa.kept_left, slice(0, NL), sa.num_left_verts),
-                              ("right", sa.kept_right, slice(NL, N), sa.num_right_verts)):
-        out[f"{side}_force"] = jnp.zeros((V, 3), force.dtype).at[kept].set(force[sl])
-        out[f"{side}_contact"] = jnp.zeros((V,), bool).at[kept].set(contact[sl])
-        out[f"{side}_dist"] = jnp.full((V,), jnp.inf, dist.dtype).at[kept].set(dist[sl])
-    return out
+    from egophi.sim.exact_frame import scatter_rows
+
+    return scatter_rows(sa, jnp.arange(N), force, contact, dist, {})
 
 
 def _direct_mjx(frames, scene, params, setting, device, repeats):
