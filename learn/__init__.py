@@ -6,72 +6,38 @@ does not import torch.
 
 from __future__ import annotations
 
-import importlib
+from egophi.sim.lazy_exports import lazy_exports
 
 __version__ = "0.1.0"
 
-# public name -> module under egophi.learn
-_EXPORTS: dict[str, str] = {
-    # configs and model
-    "ModelConfig": "config",
-    "LossConfig": "config",
-    "model_config": "config",
-    "loss_config": "config",
-    "config_names": "config",
-    "EgoPHI": "model.egophi",
-    "build_model": "model.egophi",
-    "BaselineEgoPHI": "model.baseline_loop",
-    "GraphAttention": "model.graph",
-    "NeighborTable": "model.graph",
-    "build_neighbor_table": "model.graph",
-    "InteractionBlock": "model.blocks",
-    "ViTBackbone": "model.backbone",
-    "rotation_6d_to_matrix": "rotation6d",
-    "matrix_to_rotation_6d": "rotation6d",
-    "geodesic_distance": "rotation6d",
-    "compute_losses": "losses",
-    # data
-    "EgoPHIDataset": "data",
-    "DatasetStats": "data",
-    "compute_stats": "data",
-    "ObjectBatchSampler": "data",
-    "make_loader": "data",
-    "rescale_intrinsics": "data",
-    "mesh_edges": "data",
-    # training, prediction, evaluation
-    "TrainConfig": "run_config",
-    "fit": "train",
-    "load_checkpoint": "checkpoint",
-    "model_from_checkpoint": "checkpoint",
-    "predict_split": "predict",
-    "evaluate_split": "evaluation",
-    "run_model": "predict",
-    "MetricAccumulator": "metrics",
-    "contact_scores": "metrics",
-    "dynamic_threshold": "metrics",
-    "masked_errors": "metrics",
-    "volumetric_iou": "metrics",
-    "mpv_mm": "metrics",
-    "constant_prediction": "baselines",
-    "proximity_frame": "baselines",
-    "write_synthetic_dataset": "testing",
-    # distributed
-    "DistInfo": "distributed",
-    "ddp_setup": "distributed",
-    "fit_ddp": "train",
+# submodule under egophi.learn -> the public names it provides
+_MODULES: dict[str, tuple[str, ...]] = {
+    "config": ("ModelConfig", "LossConfig", "model_config", "loss_config", "config_names"),
+    "model.egophi": ("EgoPHI", "build_model"),
+    "model.baseline_loop": ("BaselineEgoPHI",),
+    "model.graph": ("GraphAttention", "NeighborTable", "build_neighbor_table"),
+    "model.blocks": ("InteractionBlock",),
+    "model.backbone": ("ViTBackbone",),
+    "rotation6d": ("rotation_6d_to_matrix", "matrix_to_rotation_6d", "geodesic_distance"),
+    "losses": ("compute_losses",),
+    "data": (
+        "EgoPHIDataset", "DatasetStats", "compute_stats", "ObjectBatchSampler", "make_loader",
+        "rescale_intrinsics", "mesh_edges",
+    ),
+    "run_config": ("TrainConfig",),
+    "train": ("fit", "fit_ddp"),
+    "checkpoint": ("load_checkpoint", "model_from_checkpoint"),
+    "predict": ("predict_split", "run_model"),
+    "evaluation": ("evaluate_split",),
+    "metrics": (
+        "MetricAccumulator", "contact_scores", "dynamic_threshold", "masked_errors",
+        "volumetric_iou", "mpv_mm",
+    ),
+    "baselines": ("constant_prediction", "proximity_frame"),
+    "testing": ("write_synthetic_dataset",),
+    "distributed": ("DistInfo", "ddp_setup"),
 }
+_EXPORTS = {name: mod for mod, names in _MODULES.items() for name in names}
 
 __all__ = sorted(_EXPORTS)
-
-
-def __getattr__(name: str):
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module 'egophi.learn' has no attribute {name!r}")
-    value = getattr(importlib.import_module(f"egophi.learn.{module}"), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(__all__))
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS, globals())

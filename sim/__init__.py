@@ -6,7 +6,7 @@ lazy (PEP 562) so that `egophi-sim --help` and light users do not pay for JAX an
 
 from __future__ import annotations
 
-import importlib
+from egophi.sim.lazy_exports import lazy_exports
 
 __version__ = "0.1.0"
 
@@ -100,14 +100,4 @@ _EXPORTS: dict[str, str] = {
 __all__ = sorted(_EXPORTS)
 
 
-def __getattr__(name: str):
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module 'egophi.sim' has no attribute {name!r}")
-    value = getattr(importlib.import_module(f"egophi.sim.{module}"), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(__all__))
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS, globals())

@@ -55,6 +55,11 @@ def _closest_on_segment(xp, p, x, y):
     return x + t[..., None] * e, t
 
 
+def _spokes(a, b, c, p):
+    """Edges ab, ac and the offset ap of a triangle's first corner."""
+    return b - a, c - a, p - a
+
+
 def closest_point_xp(xp, p, a, b, c):
     """Closest point on triangle (a, b, c) to p, broadcast over leading axes.
 
@@ -68,9 +73,7 @@ def closest_point_xp(xp, p, a, b, c):
       triangles fall back to the nearest of their three edges (for a collinear or repeated-vertex
       triangle this is the longest edge, which covers it).
     """
-    ab = b - a
-    ac = c - a
-    ap = p - a
+    ab, ac, ap = _spokes(a, b, c, p)
     d1 = _dot(xp, ab, ap)
     d2 = _dot(xp, ac, ap)
     bp = p - b
@@ -149,9 +152,7 @@ def closest_point_project_xp(xp, p, a, b, c):
     of the differentiated kernel, so the JAX paths use it. Zero-area triangles never take the
     projection, so they fall back to their edges naturally.
     """
-    ab = b - a
-    ac = c - a
-    ap = p - a
+    ab, ac, ap = _spokes(a, b, c, p)
     d00 = _dot(xp, ab, ab)
     d11 = _dot(xp, ac, ac)
     bc = c - b

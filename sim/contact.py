@@ -33,7 +33,6 @@ at identical positions.
 from __future__ import annotations
 
 import math
-import sys
 from dataclasses import dataclass
 
 import numpy as np
@@ -118,29 +117,9 @@ class ContactParams:
 
 
 
-_REGISTERED = False
-
-
-def _register_pytrees() -> None:
-    """Make ContactParams and SurfaceQuery JAX pytrees (lazily: importing jax costs ~1 s)."""
-    global _REGISTERED
-    if _REGISTERED:
-        return
-    import jax
-
-    _sq._register_pytrees()
-    jax.tree_util.register_dataclass(ContactParams, data_fields=["stiffness", "delta", "tau", "k"],
-                                     meta_fields=[])
-    _REGISTERED = True
-
-
-if "jax" in sys.modules:  # jax already paid for: register now, so containers can enter jit.
-    _register_pytrees()
-
-
-def _jnp():
-    _register_pytrees()
-    return _sq._jnp()
+_sq.lazy_pytree(ContactParams, ["stiffness", "delta", "tau", "k"])
+_register_pytrees = _sq._register_pytrees
+_jnp = _sq._jnp
 
 
 # --------------------------------------------------------------------------------------------

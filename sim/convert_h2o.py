@@ -41,18 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
-from egophi.sim.convert_common import (
-    ConvertedSequence,
-    check_options,
-    converter_scenes,
-    copy_template,
-    finish_dataset,
-    load_hands,
-    mano_vertices,
-    read_summary,
-    sequence_done,
-    write_converted,
-)
+from egophi.sim import convert_common as cc
 from egophi.sim.errors import InputError
 from egophi.sim.sequence import SIDES
 
@@ -259,7 +248,7 @@ def take_to_sequence(take: dict, hands: dict, object_ref: str, image_size, sourc
     verts, valid = {}, {}
     for side in SIDES:
         h = take["hands"][side]
-        verts[side] = mano_vertices(hands[side], h["rot"], h["pose"], h["shape"], h["trans"])
+        verts[side] = cc.mano_vertices(hands[side], h["rot"], h["pose"], h["shape"], h["trans"])
         valid[side] = h["valid"]
     size = tuple(int(v) for v in (image_size or source_size))
     K = scale_intrinsics(take["K"], source_size, size) if size != tuple(source_size) else take["K"]
@@ -318,19 +307,19 @@ def convert_h2o(root: str | os.PathLike, mano_dir: str | os.PathLike, objects_di
     from egophi.sim.dataset import DatasetLayout
     from egophi.sim.sequence import write_sequence
 
-    check_options(image_size, label_backend)
+    cc.check_options(image_size, label_backend)
     if object_units not in ("auto", "m", "mm"):
         raise InputError(f"--object-units must be auto, m or mm, got {object_units!r}")
     root, objects_dir = Path(root), Path(objects_dir)
     if not objects_dir.is_dir():
         raise InputError("H2O object mesh directory not found", objects_dir)
     takes = find_takes(root, subjects)
-    hands = load_hands(mano_dir, use_pca=False, flat_hand_mean=True, fix_left_shapedirs=False)
+    hands = cc.load_hands(mano_dir, use_pca=False, flat_hand_mean=True, fix_left_shapedirs=False)
     layout = DatasetLayout(out)
     layout.root.mkdir(parents=True, exist_ok=True)
     names = [f"subject{s}_{q}_{t}" for s, q, t, _ in takes]
-    objects, scenes = {}, converter_scenes(layout, str(mano_dir))
-    todo = [(n, tk) for n, tk in zip(names, takes) if not sequence_done(layout, n, seq_only)]
+    objects, scenes = {}, cc.converter_scenes(layout, str(mano_dir))
+    todo = [(n, tk) for n, tk in zip(names, takes) if not cc.sequence_done(layout, n, seq_only)]
     bar = tqdm(total=len(takes), initial=len(takes) - len(todo), desc="h2o", unit="seq",
                disable=not progress)
     for name, (sid, seq_name, take_name, cam_dir) in todo:
@@ -338,7 +327,8 @@ def convert_h2o(root: str | os.PathLike, mano_dir: str | os.PathLike, objects_di
         source_size = _source_size(take, cam_dir / "rgb")
         obj_name = _take_object(take, cam_dir)
         src, extra_files = _template_files(objects_dir, obj_name, object_units)
-        copy_template(src.parent, layout.object_dir(obj_name), files={"mesh.obj": src}, extra=extra_files)
+        cc.copy_template(src.parent, layout.object_dir(obj_name), files={"mesh.obj": src},
+                         extra=extra_files)
         objects[obj_name] = f"objects/{obj_name}"
         seq, _, obj_valid = take_to_sequence(take, hands, f"objects/{obj_name}",
                                              None if seq_only else image_size, source_size)
@@ -348,17 +338,18 @@ def convert_h2o(root: str | os.PathLike, mano_dir: str | os.PathLike, objects_di
         else:
             item = _converted(name, take, seq, obj_name, obj_valid, cam_dir / "rgb", source_size,
                               sid, seq_name, take_name)
-            write_converted(layout, item, layout.object_dir(obj_name), image_size, label_backend,
-                            scenes, progress=progress)
+            cc.write_converted(layout, item, layout.object_dir(obj_name), image_size,
+                               label_backend, scenes, progress=progress)
         bar.update(1)
     bar.close()
     if seq_only:
         return [layout.sequence(n) for n in names]
     for name in names:  # objects of takes finished by an earlier run
-        if sequence_done(layout, name, seq_only) and (obj := read_summary(layout, name).get("object")):
+        done = cc.sequence_done(layout, name, seq_only)
+        if done and (obj := cc.read_summary(layout, name).get("object")):
             objects[obj] = f"objects/{obj}"
-    return finish_dataset(layout, "h2o", names, objects, image_size,
-                          extra=_dataset_extra(root, image_size, label_backend))
+    return cc.finish_dataset(layout, "h2o", names, objects, image_size,
+                             extra=_dataset_extra(root, image_size, label_backend))
 
 
 def _take_object(take: dict, cam_dir: Path) -> str:
@@ -384,7 +375,7 @@ def _source_size(take: dict, rgb: Path) -> tuple[int, int]:
 
 
 def _converted(name, take, seq, obj_name, obj_valid, rgb: Path, source_size, sid, seq_name,
-               take_name) -> ConvertedSequence:
+               take_name) -> cc.ConvertedSequence:
     """A take's frames with both an image and the object, ready to write."""
     frames, images = [], {}
     for i, f in enumerate(take["frames"]):
@@ -394,7 +385,7 @@ def _converted(name, take, seq, obj_name, obj_valid, rgb: Path, source_size, sid
             images[i] = path
     if not frames:
         raise InputError("no frame has both an rgb/%06d.png image and the take's object", rgb)
-    return ConvertedSequence(
+    return cc.ConvertedSequence(
         name=name, sequence=seq, object_name=obj_name, frames=frames, images=images,
         source_size=tuple(source_size), dist8=None, split=h2o_split(sid, seq_name),
         extra={"subject": f"subject{sid}", "source_size": list(source_size), "take": f"{seq_name}/{take_name}",

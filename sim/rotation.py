@@ -22,17 +22,32 @@ import numpy as np
 _SMALL_THETA2 = 1e-6
 
 
-def _skew_np(v: np.ndarray) -> np.ndarray:
+def _skew(xp, v):
     x, y, z = v[..., 0], v[..., 1], v[..., 2]
-    zero = np.zeros_like(x)
-    return np.stack(
+    zero = xp.zeros_like(x)
+    return xp.stack(
         [
-            np.stack([zero, -z, y], axis=-1),
-            np.stack([z, zero, -x], axis=-1),
-            np.stack([-y, x, zero], axis=-1),
+            xp.stack([zero, -z, y], axis=-1),
+            xp.stack([z, zero, -x], axis=-1),
+            xp.stack([-y, x, zero], axis=-1),
         ],
         axis=-2,
     )
+
+
+def _rodrigues(xp, aa):
+    """Rotation matrices of axis-angle vectors; series near 0 and a safe θ² in the unused
+    branch (double where), so JAX gradients stay finite at aa = 0."""
+    theta2 = xp.sum(aa * aa, axis=-1)
+    small = theta2 < _SMALL_THETA2
+    safe2 = xp.where(small, 1.0, theta2)
+    theta = xp.sqrt(safe2)
+    a = xp.where(small, 1.0 - theta2 / 6.0 + theta2**2 / 120.0, xp.sin(theta) / theta)
+    series_b = 0.5 - theta2 / 24.0 + theta2**2 / 720.0
+    b = xp.where(small, series_b, 2.0 * xp.sin(0.5 * theta) ** 2 / safe2)
+    k = _skew(xp, aa)
+    eye = xp.eye(3, dtype=aa.dtype)
+    return eye + a[..., None, None] * k + b[..., None, None] * (k @ k)
 
 
 def axis_angle_to_matrix(aa: np.ndarray) -> np.ndarray:
@@ -52,42 +67,34 @@ def axis_angle_to_matrix(aa: np.ndarray) -> np.ndarray:
         raise ValueError(f"axis-angle needs a last axis of 3, got shape {aa.shape}")
     if not np.issubdtype(aa.dtype, np.floating):
         aa = aa.astype(np.float64)
-    theta2 = np.sum(aa * aa, axis=-1)
-    small = theta2 < _SMALL_THETA2
-    safe2 = np.where(small, 1.0, theta2)
-    theta = np.sqrt(safe2)
-    a = np.where(small, 1.0 - theta2 / 6.0 + theta2**2 / 120.0, np.sin(theta) / theta)
-    series_b = 0.5 - theta2 / 24.0 + theta2**2 / 720.0
-    b = np.where(small, series_b, 2.0 * np.sin(0.5 * theta) ** 2 / safe2)
-    k = _skew_np(aa)
-    eye = np.eye(3, dtype=aa.dtype)
-    out = eye + a[..., None, None] * k + b[..., None, None] * (k @ k)
+    out = _rodrigues(np, aa)
     return out.astype(aa.dtype, copy=False)
 
 
-def _matrix_to_quaternion_np(m: np.ndarray) -> np.ndarray:
-    """(..., 3, 3) → (..., 4) unit quaternions (w, x, y, z) with w ≥ 0 (Shepperd's method)."""
+def _matrix_to_quaternion(xp, m):
+    """(..., 3, 3) → (..., 4) unit quaternions (w, x, y, z) with w ≥ 0 (Shepperd's method);
+    `xp` is numpy or jax.numpy."""
     m00, m11, m22 = m[..., 0, 0], m[..., 1, 1], m[..., 2, 2]
     trace = m00 + m11 + m22
     # Four candidate numerators; pick the one with the largest |component| for stability.
-    cand = np.stack(
+    cand = xp.stack(
         [
-            np.stack([1 + trace, m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0],
+            xp.stack([1 + trace, m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0],
                       m[..., 1, 0] - m[..., 0, 1]], axis=-1),
-            np.stack([m[..., 2, 1] - m[..., 1, 2], 1 + m00 - m11 - m22,
+            xp.stack([m[..., 2, 1] - m[..., 1, 2], 1 + m00 - m11 - m22,
                       m[..., 0, 1] + m[..., 1, 0], m[..., 0, 2] + m[..., 2, 0]], axis=-1),
-            np.stack([m[..., 0, 2] - m[..., 2, 0], m[..., 0, 1] + m[..., 1, 0],
+            xp.stack([m[..., 0, 2] - m[..., 2, 0], m[..., 0, 1] + m[..., 1, 0],
                       1 - m00 + m11 - m22, m[..., 1, 2] + m[..., 2, 1]], axis=-1),
-            np.stack([m[..., 1, 0] - m[..., 0, 1], m[..., 0, 2] + m[..., 2, 0],
+            xp.stack([m[..., 1, 0] - m[..., 0, 1], m[..., 0, 2] + m[..., 2, 0],
                       m[..., 1, 2] + m[..., 2, 1], 1 - m00 - m11 + m22], axis=-1),
         ],
         axis=-2,
     )  # (..., 4 candidates, 4 components)
-    diag = np.stack([1 + trace, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22], -1)
-    best = np.argmax(diag, axis=-1)
-    q = np.take_along_axis(cand, best[..., None, None], axis=-2)[..., 0, :]
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    return np.where(q[..., :1] < 0, -q, q)
+    diag = xp.stack([1 + trace, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22], -1)
+    best = xp.argmax(diag, axis=-1)
+    q = xp.take_along_axis(cand, best[..., None, None], axis=-2)[..., 0, :]
+    q = q / xp.linalg.norm(q, axis=-1, keepdims=True)
+    return xp.where(q[..., :1] < 0, -q, q)
 
 
 def matrix_to_axis_angle(m: np.ndarray) -> np.ndarray:
@@ -107,7 +114,7 @@ def matrix_to_axis_angle(m: np.ndarray) -> np.ndarray:
         raise ValueError(f"rotation matrices need trailing shape (3, 3), got {m.shape}")
     if not np.issubdtype(m.dtype, np.floating):
         m = m.astype(np.float64)
-    q = _matrix_to_quaternion_np(m)
+    q = _matrix_to_quaternion(np, m)
     w, v = q[..., 0], q[..., 1:]
     n = np.linalg.norm(v, axis=-1)
     small = n < 1e-7
@@ -132,26 +139,7 @@ def axis_angle_to_matrix_jax(aa):
     import jax.numpy as jnp
 
     aa = jnp.asarray(aa)
-    theta2 = jnp.sum(aa * aa, axis=-1)
-    small = theta2 < _SMALL_THETA2
-    # Double-where: the unused branch must see a safe θ² so its gradient is not NaN.
-    safe2 = jnp.where(small, 1.0, theta2)
-    theta = jnp.sqrt(safe2)
-    a = jnp.where(small, 1.0 - theta2 / 6.0 + theta2**2 / 120.0, jnp.sin(theta) / theta)
-    series_b = 0.5 - theta2 / 24.0 + theta2**2 / 720.0
-    b = jnp.where(small, series_b, 2.0 * jnp.sin(0.5 * theta) ** 2 / safe2)
-    x, y, z = aa[..., 0], aa[..., 1], aa[..., 2]
-    zero = jnp.zeros_like(x)
-    k = jnp.stack(
-        [
-            jnp.stack([zero, -z, y], axis=-1),
-            jnp.stack([z, zero, -x], axis=-1),
-            jnp.stack([-y, x, zero], axis=-1),
-        ],
-        axis=-2,
-    )
-    eye = jnp.eye(3, dtype=aa.dtype)
-    return eye + a[..., None, None] * k + b[..., None, None] * (k @ k)
+    return _rodrigues(jnp, aa)
 
 
 def matrix_to_axis_angle_jax(m):
@@ -166,26 +154,7 @@ def matrix_to_axis_angle_jax(m):
     import jax.numpy as jnp
 
     m = jnp.asarray(m)
-    m00, m11, m22 = m[..., 0, 0], m[..., 1, 1], m[..., 2, 2]
-    trace = m00 + m11 + m22
-    cand = jnp.stack(
-        [
-            jnp.stack([1 + trace, m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0],
-                       m[..., 1, 0] - m[..., 0, 1]], axis=-1),
-            jnp.stack([m[..., 2, 1] - m[..., 1, 2], 1 + m00 - m11 - m22,
-                       m[..., 0, 1] + m[..., 1, 0], m[..., 0, 2] + m[..., 2, 0]], axis=-1),
-            jnp.stack([m[..., 0, 2] - m[..., 2, 0], m[..., 0, 1] + m[..., 1, 0],
-                       1 - m00 + m11 - m22, m[..., 1, 2] + m[..., 2, 1]], axis=-1),
-            jnp.stack([m[..., 1, 0] - m[..., 0, 1], m[..., 0, 2] + m[..., 2, 0],
-                       m[..., 1, 2] + m[..., 2, 1], 1 - m00 - m11 + m22], axis=-1),
-        ],
-        axis=-2,
-    )
-    diag = jnp.stack([1 + trace, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22], -1)
-    best = jnp.argmax(diag, axis=-1)
-    q = jnp.take_along_axis(cand, best[..., None, None], axis=-2)[..., 0, :]
-    q = q / jnp.linalg.norm(q, axis=-1, keepdims=True)
-    q = jnp.where(q[..., :1] < 0, -q, q)
+    q = _matrix_to_quaternion(jnp, m)
     w, v = q[..., 0], q[..., 1:]
     n2 = jnp.sum(v * v, axis=-1)
     small = n2 < 1e-14

@@ -77,24 +77,28 @@ class PseudoNormals(NamedTuple):
 
 
 
-_REGISTERED = False
+_LAZY_PYTREES: dict[type, list[str]] = {}  # dataclass -> data fields, not yet registered
+
+
+def lazy_pytree(cls: type, fields: list[str]) -> type:
+    """Register the dataclass `cls` as a JAX pytree once JAX is in use (importing jax costs
+    ~1 s): now if it is already imported, else at the first `_jnp()` / `_register_pytrees()`."""
+    _LAZY_PYTREES[cls] = list(fields)
+    if "jax" in sys.modules:  # jax already paid for: register now, so containers can enter jit
+        _register_pytrees()
+    return cls
 
 
 def _register_pytrees() -> None:
-    """Make SurfaceQuery a JAX pytree (lazily: importing jax costs ~1 s)."""
-    global _REGISTERED
-    if _REGISTERED:
+    if not _LAZY_PYTREES:
         return
     import jax
 
-    jax.tree_util.register_dataclass(SurfaceQuery,
-                                     data_fields=["dist", "closest", "normal", "face", "bary"],
-                                     meta_fields=[])
-    _REGISTERED = True
+    for cls in list(_LAZY_PYTREES):
+        jax.tree_util.register_dataclass(cls, data_fields=_LAZY_PYTREES.pop(cls), meta_fields=[])
 
 
-if "jax" in sys.modules:  # jax already paid for: register now, so containers can enter jit.
-    _register_pytrees()
+lazy_pytree(SurfaceQuery, ["dist", "closest", "normal", "face", "bary"])
 
 
 def _jnp():

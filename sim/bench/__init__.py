@@ -9,7 +9,7 @@ The names below are re-exported lazily (PEP 562), so importing the package loads
 
 from __future__ import annotations
 
-import importlib
+from egophi.sim.lazy_exports import lazy_exports
 
 # public name -> module under egophi.sim.bench
 _EXPORTS: dict[str, str] = {
@@ -26,14 +26,4 @@ _EXPORTS: dict[str, str] = {
 __all__ = sorted(_EXPORTS)
 
 
-def __getattr__(name: str):
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module 'egophi.sim.bench' has no attribute {name!r}")
-    value = getattr(importlib.import_module(f"egophi.sim.bench.{module}"), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(__all__))
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS, globals())
