@@ -47,7 +47,7 @@ import jax
 from egophi.sim.objects import load_object
 from egophi.sim.scene import build_scene
 from egophi.sim.sequence import Sequence
-from egophi.sim.shard import label_sequence_sharded
+from egophi.sim.labels import compute_labels
 
 out, counts = sys.argv[1], [int(c) for c in sys.argv[2:]]
 name, F = os.environ.get("LABEL_OBJECT", "box_lid"), int(os.environ.get("LABEL_FRAMES", 32768))
@@ -69,9 +69,9 @@ print(f"scene {time.perf_counter() - t:.1f} s, {jax.devices()}", file=sys.stderr
 for n in counts:
     devs = jax.local_devices()[:n]
     # warm-up on the whole sequence: compiles every zone size that its overflow reruns need
-    label_sequence_sharded(seq, scene, devices=devs, batch=B, progress=False)
+    compute_labels(seq, scene, devices=devs, batch=B, progress=False)
     t = time.perf_counter()
-    lab = label_sequence_sharded(seq, scene, devices=devs, batch=B, progress=False)
+    lab = compute_labels(seq, scene, devices=devs, batch=B, progress=False)
     s = time.perf_counter() - t
     row = {"kind": "label", "gpus": n, "per_gpu_batch": lab.meta["per_device_batch"],
            "throughput": F / s, "unit": "frames/s", "seconds": s, "frames": F,

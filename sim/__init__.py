@@ -77,7 +77,6 @@ _EXPORTS: dict[str, str] = {
     "compute_labels": "labels",
     "label_frames_jax": "labels",
     "scene_arrays": "labels",
-    "label_sequence_sharded": "shard",
     "label_with_ray": "shard",
     # synth, rendering, pictures
     "SynthConfig": "synth",

@@ -22,7 +22,6 @@ distances); the zone, the candidate selection and the masks are discrete (no gra
 
 from __future__ import annotations
 
-import collections
 import functools
 import logging
 import math
@@ -33,7 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from egophi.sim.frame_inputs import hand_sets, object_pose_inputs
-from egophi.sim.label_file import empty_outputs
+from egophi.sim.label_driver import Executor, drive
 from egophi.sim.mjx_knn import FAR  # noqa: F401  (re-exported: parking position of spheres)
 from egophi.sim.mjx_scene_arrays import (  # noqa: F401  (re-exported)
     SceneArrays,
@@ -46,8 +45,6 @@ from egophi.sim.scene_tables import CANDIDATES, hinge_qpos, ring_table, scene_ob
 from egophi.sim.sequence import SIDES
 
 log = logging.getLogger(__name__)
-
-
 
 
 # ---------------------------------------------------------------------------------------------
@@ -94,7 +91,7 @@ def label_frames_jax(scene_arrays: SceneArrays, left_verts, right_verts, arti, r
     M = scene_arrays.num_slots if max_zone is None else int(max_zone)
     MO = int(scene_arrays.object_verts.shape[0]) if max_obj is None else int(max_obj)
     if scene_arrays.candidates == "grid":
-        from egophi.sim.exact_frame import frame_labels
+        from egophi.sim.frame_stages import frame_labels
 
         fn = functools.partial(frame_labels, scene_arrays, max_zone=M, max_obj=MO)
     else:
@@ -249,31 +246,6 @@ def remember_zone(sa: SceneArrays, zone: Zone) -> None:
     _ZONE_SEEN[id(sa)] = (sa, tuple(int(z) for z in zone))
 
 
-def finish(out: dict, seq, scene, sa: SceneArrays, params, flagged: list[int], valid: dict,
-           nv: dict, ambiguous: int) -> dict:
-    """Recompute flagged frames with the exact reference, mask invalid frames; meta entries."""
-    if flagged:
-        from egophi.sim.backend_mujoco import reference_frames
-
-        ref = reference_frames(seq, scene_object(scene), params, np.asarray(flagged),
-                               sa.sign_rule)
-        for key in out:
-            out[key][flagged] = ref[key]
-        ambiguous += int(np.sum(ref.get("ambiguous", 0)))
-    mask_invalid(out, valid, nv)
-    meta = {"candidates": sa.candidates, "sign_rule": sa.sign_rule}
-    if sa.candidates == "grid":
-        info = build_info(sa)
-        meta.update(fallback_frames=len(flagged), sign_ambiguous=int(ambiguous),
-                    mesh_problems=info.get("mesh_problems", []),
-                    grid={k: [g[k] for g in info.get("grids", [])]
-                          for k in ("group_size", "leaves", "list_len", "overflow_leaves")})
-        if flagged:
-            log.info("%d frame(s) recomputed by the exact reference (grid not certified)",
-                     len(flagged))
-    return meta
-
-
 def _batch_args(per_frame: tuple, scalars: tuple):
     """`args(lo, hi, B)`: frames lo:hi of `per_frame` padded to B with invalid copies of the
     last frame (fixed shapes), then `scalars`."""
@@ -293,101 +265,112 @@ def _batch_args(per_frame: tuple, scalars: tuple):
     return args
 
 
-def mask_invalid(out: dict, valid: dict, nv: dict) -> None:
-    """Clear the hand labels of invalid frames in place: no force, no contact, +inf distance."""
-    for s in SIDES:
-        if nv[s]:
-            out[f"{s}_force"][~valid[s]] = 0.0
-            out[f"{s}_contact"][~valid[s]] = False
-            out[f"{s}_dist"][~valid[s]] = np.inf
+class JaxExecutor(Executor):
+    """The jitted labeller as a `label_driver` executor: the inputs, zone sizes and fallback
+    shared by one device (`MjxExecutor`) and local devices (`shard_devices.ShardedExecutor`).
+
+    Subclasses place the scene arrays (`place`), choose the batch and dispatch a batch.
+    """
+
+    def __init__(self, seq, scene, params, candidates: str = "grid", num_near_verts: int = 8):
+        arti, rot, trans = object_pose_inputs(seq)
+        F = self.num_frames = int(arti.shape[0])
+        hands, self.nv = hand_sets(seq)
+        self.valid = {s: hands[s][2] for s in SIDES}
+        self.seq, self.scene, self.params = seq, scene, params
+        t0 = time.perf_counter()
+        self.sa = self.place(scene, hands, num_near_verts, candidates)
+        self.put_s = time.perf_counter() - t0
+        f32 = np.float32
+        verts = {s: (np.zeros((F, self.nv[s], 3)) if hands[s][0] is None else hands[s][0])
+                 for s in SIDES}
+        self.args = _batch_args(
+            (verts["left"].astype(f32), verts["right"].astype(f32), self.valid["left"],
+             self.valid["right"], arti.astype(f32), rot.astype(f32), trans.astype(f32)),
+            (f32(params.spring_constant), f32(params.delta), f32(params.tau)))
+        self.num_object_verts = int(self.sa.object_verts.shape[0])
+        self.idle = self.sa.num_slots == 0 or F == 0  # every vertex culled: nothing can touch
+        self.zone = remembered_zone(self.sa)
+
+    def place(self, scene, hands: dict, num_near_verts: int, candidates: str) -> SceneArrays:
+        raise NotImplementedError
+
+    def fetch(self, handle) -> dict:
+        return jax.device_get(handle)
+
+    def grow(self, zone: Zone, res: dict, n: int) -> Zone:
+        zone = grown_zone(self.sa, zone, res, n)
+        remember_zone(self.sa, zone)
+        return zone
+
+    def finish(self, zone: Zone) -> None:
+        remember_zone(self.sa, zone)
+
+    def fallback(self, frames) -> dict:
+        from egophi.sim.backend_mujoco import reference_frames
+
+        return reference_frames(self.seq, scene_object(self.scene), self.params, frames,
+                                self.sa.sign_rule)
+
+    def meta(self) -> dict:
+        sa = self.sa
+        meta = {"batch": self.batch, "num_near_verts": sa.num_near_verts,
+                "kept_vertices": sa.num_slots, "candidates": sa.candidates,
+                "sign_rule": sa.sign_rule, "timing": {"put_model_s": round(self.put_s, 3)}}
+        if sa.candidates == "grid":
+            info = build_info(sa)
+            meta.update(mesh_problems=info.get("mesh_problems", []),
+                        grid={k: [g[k] for g in info.get("grids", [])]
+                              for k in ("group_size", "leaves", "list_len", "overflow_leaves")})
+        return meta
+
+
+class MjxExecutor(JaxExecutor):
+    """One device: batches from free device memory (or `batch`), the compiled labeller."""
+
+    desc = "label mjx"
+
+    def __init__(self, seq, scene, params, batch: int | None = None, device=None,
+                 num_near_verts: int = 8, candidates: str = "grid"):
+        self.dev = pick_device(device)
+        super().__init__(seq, scene, params, candidates, num_near_verts)
+        F, self.choose_s = self.num_frames, 0.0
+        if self.idle:
+            self.batch = max(1, batch or 1)
+        elif batch is None:
+            tb = time.perf_counter()
+            self.batch = batch_from_memory(self.sa, self.dev,
+                                           lambda B: self.args(0, min(F, B), B), self.zone, F)
+            self.choose_s = time.perf_counter() - tb
+        else:
+            self.batch = int(max(1, min(batch, F)))
+
+    def place(self, scene, hands, num_near_verts, candidates):
+        return cached_scene_arrays(scene, hands["left"][1], hands["right"][1], self.nv["left"],
+                                   self.nv["right"], num_near_verts=num_near_verts,
+                                   device=self.dev, candidates=candidates)
+
+    def dispatch(self, lo: int, hi: int, zone: Zone):
+        a = jax.device_put(self.args(lo, hi, self.batch), self.dev)
+        return compiled_labeller(self.sa, a, zone, self.dev)(self.sa, *a)
+
+    def meta(self) -> dict:
+        meta = super().meta()
+        meta["device"] = self.dev.platform
+        meta["timing"]["batch_choice_s"] = round(self.choose_s, 3)
+        return meta
 
 
 def label_sequence(seq, scene, params, batch=None, device=None, progress=True, num_near_verts=8,
                    candidates: str = "grid"):
-    """Label a sequence with the jitted JAX path (`candidates`: "grid" exact, "knn" approximate).
+    """Label a sequence on one device (`candidates`: "grid" exact, "knn" approximate).
+
+    `label_driver.drive` of an `MjxExecutor`; no scene checks (`labels.compute_labels` runs
+    them).
 
     Returns:
       (dense label arrays dict, backend meta dict).
     """
-    from tqdm import tqdm
-
-    dev = pick_device(device)
-    arti, rot, trans = object_pose_inputs(seq)
-    F = arti.shape[0]
-    hands, nv = hand_sets(seq)
-    t0 = time.perf_counter()
-    sa = cached_scene_arrays(scene, hands["left"][1], hands["right"][1], nv["left"], nv["right"],
-                             num_near_verts=num_near_verts, device=dev, candidates=candidates)
-    t_put = time.perf_counter() - t0
-    verts = {s: (np.zeros((F, nv[s], 3)) if hands[s][0] is None else hands[s][0]) for s in SIDES}
-    valid = {s: hands[s][2] for s in SIDES}
-    f32 = np.float32
-    args = _batch_args((verts["left"].astype(f32), verts["right"].astype(f32), valid["left"],
-                        valid["right"], arti.astype(f32), rot.astype(f32), trans.astype(f32)),
-                       (f32(params.spring_constant), f32(params.delta), f32(params.tau)))
-    out = empty_outputs(F, nv, int(sa.object_verts.shape[0]))
-    if sa.num_slots == 0:  # every vertex culled: nothing can touch
-        return out, {"device": dev.platform, "kept_vertices": 0, "timing": {}}
-    zone = remembered_zone(sa)
-    t_choose = 0.0
-    if batch is None:
-        tb = time.perf_counter()
-        batch = batch_from_memory(sa, dev, lambda B: args(0, min(F, B), B), zone, F)
-        t_choose = time.perf_counter() - tb
-    else:
-        batch = int(max(1, min(batch, F))) if F else 1
-    t_compile, reruns, max_seen, flagged, ambiguous = 0.0, 0, 0, [], 0
-    bar = tqdm(total=F, unit="frame", disable=not progress, desc="label mjx")
-    t_start = time.perf_counter()
-
-    def dispatch(lo, zone):
-        """Start batch `lo` on the device (asynchronous): (lo, hi, zone used, outputs)."""
-        hi = min(F, lo + batch)
-        a = jax.device_put(args(lo, hi, batch), dev)
-        return lo, hi, zone, compiled_labeller(sa, a, zone, dev)(sa, *a)
-
-    # One batch in flight while the previous one is fetched (JAX dispatch is asynchronous):
-    # the host copy and scatter of batch i overlap the device work of batch i+1.
-    todo = collections.deque(range(0, F, batch))
-    inflight: collections.deque = collections.deque()
-
-    def fill():
-        while todo and len(inflight) < 1:
-            inflight.append(dispatch(todo.popleft(), zone))
-
-    tc = time.perf_counter()
-    fill()
-    while inflight:
-        lo, hi, used, res = inflight.popleft()
-        fill()
-        res = jax.device_get(res)
-        if lo == 0 and not t_compile:
-            t_compile = time.perf_counter() - tc
-        n = hi - lo
-        max_seen = max(max_seen, int(np.max(res["num_zone"][:n], initial=0)))
-        if np.any(res["overflow"][:n]):
-            # grow and remember; rerun this batch first (one in flight reruns if it overflows)
-            zone = grown_zone(sa, zone, res, n)
-            remember_zone(sa, zone)
-            reruns += 1
-            inflight.appendleft(dispatch(lo, zone))
-            continue
-        for key in out:
-            out[key][lo:hi] = res[key][:n]
-        if "fallback" in res:
-            flagged += (lo + np.flatnonzero(res["fallback"][:n])).tolist()
-            ambiguous += int(np.sum(res["ambiguous"][:n]))
-        bar.update(n)
-    remember_zone(sa, zone)
-    bar.close()
-    total = time.perf_counter() - t_start
-    extra = finish(out, seq, scene, sa, params, flagged, valid, nv, ambiguous)
-    meta = {"device": dev.platform, "batch": batch, "max_zone": zone[0], "max_obj": zone[1],
-            "num_near_verts": sa.num_near_verts, "zone_reruns": reruns,
-            "max_zone_vertices": max_seen, "kept_vertices": sa.num_slots, **extra,
-            "timing": {"put_model_s": round(t_put, 3), "batch_choice_s": round(t_choose, 3),
-                       "first_call_s": round(t_compile, 3),
-                       "frames_per_s_after_compile": round(
-                           (F - min(F, batch)) / max(total - t_compile, 1e-9), 2)
-                       if F > batch else None}}
-    return out, meta
+    ex = MjxExecutor(seq, scene, params, batch=batch, device=device,
+                     num_near_verts=num_near_verts, candidates=candidates)
+    return drive(ex, progress)

@@ -23,6 +23,7 @@ import numpy as np
 
 from egophi.sim import contact as _contact
 from egophi.sim.frame_inputs import hand_inputs, object_pose_inputs
+from egophi.sim.label_driver import Executor, drive
 from egophi.sim.label_file import empty_outputs
 from egophi.sim.sequence import SIDES
 
@@ -220,105 +221,183 @@ def refine_frame_grid(points, zone, posed, faces, ctx, params, hands):
     return force, contact, dist, obj_force, obj_contact
 
 
+class MujocoExecutor(Executor):
+    """C MuJoCo (one thread, one frame at a time) as a `label_driver` executor.
+
+    The scene tables, posed object and (grid mode) part grids are set up once here;
+    `dispatch` labels frames [lo, hi) synchronously.
+    """
+
+    desc = "label mujoco"
+    batch = 16  # frames per dispatch (the progress bar's step)
+
+    def __init__(self, seq, scene, params, num_near_verts: int = 8, candidates: str = "grid"):
+        import mujoco
+
+        from egophi.sim.errors import InputError
+        from egophi.sim.scene_tables import CANDIDATES, scene_object
+
+        if candidates not in CANDIDATES:
+            raise InputError(f"--candidates must be one of {', '.join(CANDIDATES)}, got "
+                             f"{candidates!r}")
+        self.params, self.candidates, self.num_near_verts = params, candidates, num_near_verts
+        self.obj = obj = scene_object(scene)
+        arti, rot, trans = object_pose_inputs(seq)
+        self.num_frames = int(arti.shape[0])
+        self.hands = {s: hand_inputs(seq, s) for s in SIDES}
+        self.nv = {s: (0 if self.hands[s][0] is None else self.hands[s][0].shape[1])
+                   for s in SIDES}
+        self.valid = {s: self.hands[s][2] for s in SIDES}
+        self.num_object_verts = int(obj.verts.shape[0])
+        self.model, self.data = scene.model, mujoco.MjData(scene.model)
+        self._tables(scene)
+        self.qpos = np.asarray(scene.qpos_for(arti, rot, trans), np.float64)
+        self.posed = obj.pose(arti, rot, trans)
+        self.faces = np.asarray(obj.faces, np.int64)
+        self.extra = {"candidates": candidates, "kept_vertices": self.N}
+        if candidates == "grid":
+            from egophi.sim import tri_grid_build
+            from egophi.sim.mesh_check import analyze_object
+
+            self.rule = analyze_object(obj).rule
+            self.r_cap = float(scene.params.delta)
+            self.grids = tri_grid_build.build_object_grids(obj, self.r_cap, self.rule)[0]
+            self.inv = _part_frames(obj, arti, rot, trans)
+            self.spanning = bool(np.any(obj.spanning_faces))
+            self.extra.update(sign_rule=self.rule, engine_missed=0)
+        else:
+            from egophi.sim.scene_tables import ring_table
+
+            nv = self.nv
+            self.vert_faces = ring_table(self.faces, np.arange(obj.num_verts),
+                                         obj.num_verts).astype(np.int64)
+            slot_vertex = np.concatenate([self.kept["left"], self.kept["right"] + nv["left"]])
+            self.ring = ring_table(self.hand_faces, slot_vertex,
+                                   nv["left"] + nv["right"]).astype(np.int64)
+            self.extra["num_near_verts"] = num_near_verts
+        self.loop_s = 0.0
+
+    def _tables(self, scene) -> None:
+        """Slots, mocap bodies and geoms of the kept hand vertices; both hands' faces."""
+        def ids(table, s):
+            return np.asarray(table.get(s) if table.get(s) is not None else np.zeros(0), np.int64)
+
+        model = self.model
+        self.kept = {s: ids(scene.kept_verts, s) for s in SIDES}
+        sph = np.concatenate([ids(scene.sphere_geom_ids, s) for s in SIDES])
+        self.slot_of_geom = np.full(model.ngeom, -1, np.int64)
+        self.slot_of_geom[sph] = np.arange(len(sph))
+        self.piece_of_geom = np.full(model.ngeom, -1, np.int64)
+        pg = np.asarray(scene.piece_geom_ids, np.int64)
+        self.piece_of_geom[pg] = np.arange(len(pg))
+        self.NL = len(self.kept["left"])
+        self.N = self.NL + len(self.kept["right"])
+        self.mocap_all = np.concatenate([ids(scene.mocap_ids, s) for s in SIDES])
+        lf, rf = (self.hands[s][1] if self.hands[s][1] is not None else np.zeros((0, 3), np.int64)
+                  for s in SIDES)
+        both = self.nv["left"] + self.nv["right"]
+        self.hand_faces = np.concatenate([lf, rf + self.nv["left"]]) if both else lf
+
+    def _frame(self, f: int) -> tuple:
+        """(force, contact, dist) of the N slots and (object force, object contact) of frame f."""
+        import mujoco
+
+        hands, nv, N, NL = self.hands, self.nv, self.N, self.NL
+        hv = {s: (hands[s][0][f] if nv[s] else np.zeros((0, 3))) for s in SIDES}
+        valid = {s: bool(hands[s][2][f]) for s in SIDES}
+        pts = np.concatenate([hv["left"][self.kept["left"]], hv["right"][self.kept["right"]]])
+        slot_valid = np.concatenate([np.full(NL, valid["left"]), np.full(N - NL, valid["right"])])
+        self.data.qpos[:] = self.qpos[f]
+        self.data.mocap_pos[self.mocap_all] = np.where(slot_valid[:, None], pts, FAR)
+        mujoco.mj_kinematics(self.model, self.data)
+        mujoco.mj_collision(self.model, self.data)
+        zone = broad_phase_zone(self.data, self.slot_of_geom, self.piece_of_geom, N) & slot_valid
+        posed, faces, params = self.posed[f], self.faces, self.params
+        if self.candidates == "grid":
+            T = [self.inv[f, g.part] for g in self.grids]
+            engine = zone
+            zone = (zone | grid_zone(pts, self.grids, T)) & slot_valid
+            present = [(hv[s], hands[s][1]) for s in SIDES
+                       if nv[s] and valid[s] and hands[s][1] is not None]
+            res = refine_frame_grid(pts, zone, posed, faces,
+                                    (self.grids, T, self.rule, self.r_cap, self.spanning),
+                                    params, present)
+            self.extra["engine_missed"] += int(np.sum(np.isfinite(res[2]) & ~engine))
+            return res
+        pseudo = _contact.mesh_pseudonormals(posed, faces)
+        hand_all = np.concatenate([hv["left"], hv["right"]])
+        hp = _contact.mesh_pseudonormals(hand_all, self.hand_faces) if len(self.hand_faces) \
+            else None
+        return refine_frame(pts, zone, posed, faces, self.vert_faces, pseudo, params,
+                            self.num_near_verts, hand_all, self.hand_faces, self.ring, hp)
+
+    def dispatch(self, lo: int, hi: int, zone) -> dict:
+        t0 = time.perf_counter()
+        out = empty_outputs(hi - lo, self.nv, self.num_object_verts)
+        NL, N = self.NL, self.N
+        for f in range(lo, hi):
+            force, cont, dist, of, oc = self._frame(f)
+            for s, sl in (("left", slice(0, NL)), ("right", slice(NL, N))):
+                if self.nv[s]:
+                    out[f"{s}_force"][f - lo, self.kept[s]] = force[sl]
+                    out[f"{s}_contact"][f - lo, self.kept[s]] = cont[sl]
+                    out[f"{s}_dist"][f - lo, self.kept[s]] = dist[sl]
+            out["object_force"][f - lo] = of
+            out["object_contact"][f - lo] = oc
+        self.loop_s += time.perf_counter() - t0
+        return out
+
+    def meta(self) -> dict:
+        return {"device": "cpu", **self.extra, "timing": {"loop_s": round(self.loop_s, 3)}}
+
+
+class ReferenceExecutor(Executor):
+    """The float64 reference on the full mesh (`contact.reference_labels`) as an executor:
+    one dispatch of every frame (the reference shows its own bar)."""
+
+    progress_bar = False
+
+    def __init__(self, seq, params, obj=None, progress: bool = True):
+        from egophi.sim.mesh_check import analyze_object
+        from egophi.sim.objects import load_object
+
+        self.seq, self.params, self.progress = seq, params, progress
+        self.obj = load_object(str(seq.object)) if obj is None else obj
+        self.report = analyze_object(self.obj)
+        self.num_frames = int(np.asarray(seq.object_arti).reshape(-1).shape[0])
+        self.batch = max(1, self.num_frames)
+        self.nv, self.valid = {}, {}
+        for s in SIDES:
+            verts, _, self.valid[s] = hand_inputs(seq, s)
+            self.nv[s] = 0 if verts is None else verts.shape[1]
+        self.num_object_verts = int(self.obj.verts.shape[0])
+        self.seconds = 0.0
+
+    def dispatch(self, lo: int, hi: int, zone) -> dict:
+        t0 = time.perf_counter()
+        out = reference_frames(self.seq, self.obj, self.params, np.arange(lo, hi),
+                               self.report.rule, progress=self.progress)
+        self.seconds += time.perf_counter() - t0
+        return out
+
+    def meta(self) -> dict:
+        return {"device": "cpu", "sign_rule": self.report.rule,
+                "mesh_problems": list(self.report.problems),
+                "timing": {"reference_s": round(self.seconds, 3)}}
+
+
 def label_sequence(seq, scene, params, progress=True, num_near_verts=8,
                    candidates: str = "grid"):
-    """Label a sequence with C MuJoCo (one thread, one frame at a time).
+    """Label a sequence with C MuJoCo (`label_driver.drive` of a `MujocoExecutor`).
 
     Returns:
       (dense label arrays dict, backend meta dict).
     """
-    import mujoco
-    from tqdm import tqdm
-
-    from egophi.sim.errors import InputError
-    from egophi.sim.scene_tables import CANDIDATES, ring_table, scene_object
-
-    if candidates not in CANDIDATES:
-        raise InputError(f"--candidates must be one of {', '.join(CANDIDATES)}, got {candidates!r}")
-    obj = scene_object(scene)
-    arti, rot, trans = object_pose_inputs(seq)
-    F = arti.shape[0]
-    hands = {s: hand_inputs(seq, s) for s in SIDES}
-    nv = {s: (0 if hands[s][0] is None else hands[s][0].shape[1]) for s in SIDES}
-    model = scene.model
-    data = mujoco.MjData(model)
-    kept = {s: np.asarray(scene.kept_verts.get(s) if scene.kept_verts.get(s) is not None
-                          else np.zeros(0), np.int64) for s in SIDES}
-    mocap = {s: np.asarray(scene.mocap_ids.get(s) if scene.mocap_ids.get(s) is not None
-                           else np.zeros(0), np.int64) for s in SIDES}
-    sph = np.concatenate([np.asarray(scene.sphere_geom_ids.get(s) if scene.sphere_geom_ids.get(s)
-                                     is not None else np.zeros(0), np.int64) for s in SIDES])
-    slot_of_geom = np.full(model.ngeom, -1, np.int64)
-    slot_of_geom[sph] = np.arange(len(sph))
-    piece_of_geom = np.full(model.ngeom, -1, np.int64)
-    pg = np.asarray(scene.piece_geom_ids, np.int64)
-    piece_of_geom[pg] = np.arange(len(pg))
-    NL = len(kept["left"])
-    N = NL + len(kept["right"])
-    mocap_all = np.concatenate([mocap["left"], mocap["right"]])
-    qpos = np.asarray(scene.qpos_for(arti, rot, trans), np.float64)
-    posed = obj.pose(arti, rot, trans)
-    faces = np.asarray(obj.faces, np.int64)
-    lf = hands["left"][1] if hands["left"][1] is not None else np.zeros((0, 3), np.int64)
-    rf = hands["right"][1] if hands["right"][1] is not None else np.zeros((0, 3), np.int64)
-    hand_faces = np.concatenate([lf, rf + nv["left"]]) if nv["left"] + nv["right"] else lf
-    meta = {"device": "cpu", "candidates": candidates, "kept_vertices": N}
-    if candidates == "grid":
-        from egophi.sim import tri_grid_build
-        from egophi.sim.mesh_check import analyze_object
-
-        rule = analyze_object(obj).rule
-        r_cap = float(scene.params.delta)
-        grids = tri_grid_build.build_object_grids(obj, r_cap, rule)[0]
-        inv = _part_frames(obj, arti, rot, trans)
-        spanning = bool(np.any(obj.spanning_faces))
-        meta.update(sign_rule=rule, engine_missed=0)
-    else:
-        vert_faces = ring_table(faces, np.arange(obj.num_verts), obj.num_verts).astype(np.int64)
-        slot_vertex = np.concatenate([kept["left"], kept["right"] + nv["left"]])
-        ring = ring_table(hand_faces, slot_vertex, nv["left"] + nv["right"]).astype(np.int64)
-        meta["num_near_verts"] = num_near_verts
-    out = empty_outputs(F, nv, obj.verts.shape[0])
-    t0 = time.perf_counter()
-    for f in tqdm(range(F), unit="frame", disable=not progress, desc="label mujoco"):
-        hv = {s: (hands[s][0][f] if nv[s] else np.zeros((0, 3))) for s in SIDES}
-        valid = {s: bool(hands[s][2][f]) for s in SIDES}
-        pts = np.concatenate([hv["left"][kept["left"]], hv["right"][kept["right"]]])
-        slot_valid = np.concatenate([np.full(NL, valid["left"]), np.full(N - NL, valid["right"])])
-        data.qpos[:] = qpos[f]
-        data.mocap_pos[mocap_all] = np.where(slot_valid[:, None], pts, FAR)
-        mujoco.mj_kinematics(model, data)
-        mujoco.mj_collision(model, data)
-        zone = broad_phase_zone(data, slot_of_geom, piece_of_geom, N) & slot_valid
-        if candidates == "grid":
-            T = [inv[f, g.part] for g in grids]
-            engine = zone
-            zone = (zone | grid_zone(pts, grids, T)) & slot_valid
-            present = [(hv[s], hands[s][1]) for s in SIDES
-                       if nv[s] and valid[s] and hands[s][1] is not None]
-            force, cont, dist, of, oc = refine_frame_grid(
-                pts, zone, posed[f], faces, (grids, T, rule, r_cap, spanning), params, present)
-            meta["engine_missed"] += int(np.sum(np.isfinite(dist) & ~engine))
-        else:
-            pseudo = _contact.mesh_pseudonormals(posed[f], faces)
-            hand_all = np.concatenate([hv["left"], hv["right"]])
-            hp = _contact.mesh_pseudonormals(hand_all, hand_faces) if len(hand_faces) else None
-            force, cont, dist, of, oc = refine_frame(pts, zone, posed[f], faces, vert_faces,
-                                                     pseudo, params, num_near_verts, hand_all,
-                                                     hand_faces, ring, hp)
-        for s, sl in (("left", slice(0, NL)), ("right", slice(NL, N))):
-            if nv[s]:
-                out[f"{s}_force"][f, kept[s]] = force[sl]
-                out[f"{s}_contact"][f, kept[s]] = cont[sl]
-                out[f"{s}_dist"][f, kept[s]] = dist[sl]
-        out["object_force"][f] = of
-        out["object_contact"][f] = oc
-    meta["timing"] = {"loop_s": round(time.perf_counter() - t0, 3)}
-    return out, meta
+    return drive(MujocoExecutor(seq, scene, params, num_near_verts, candidates), progress)
 
 
 def label_sequence_reference(seq, params, progress=True, obj=None):
-    """Exact float64 labels on the full mesh (`contact.reference_labels`).
+    """Exact float64 labels on the full mesh (`label_driver.drive` of a `ReferenceExecutor`).
 
     Args:
       seq: the sequence; params: `ContactParams`; progress: tqdm bar over frames.
@@ -327,20 +406,4 @@ def label_sequence_reference(seq, params, progress=True, obj=None):
     Returns:
       (dense label arrays dict, backend meta dict).
     """
-    from egophi.sim.mesh_check import analyze_object
-    from egophi.sim.objects import load_object
-
-    obj = load_object(str(seq.object)) if obj is None else obj
-    report = analyze_object(obj)
-    F = int(np.asarray(seq.object_arti).reshape(-1).shape[0])
-    t0 = time.perf_counter()
-    out = reference_frames(seq, obj, params, np.arange(F), report.rule, progress=progress)
-    ambiguous = int(np.sum(out.pop("ambiguous")))
-    for s in SIDES:
-        inv = ~hand_inputs(seq, s)[2]
-        out[f"{s}_force"][inv] = 0.0
-        out[f"{s}_contact"][inv] = False
-        out[f"{s}_dist"][inv] = np.inf
-    return out, {"device": "cpu", "sign_rule": report.rule, "sign_ambiguous": ambiguous,
-                 "mesh_problems": list(report.problems),
-                 "timing": {"reference_s": round(time.perf_counter() - t0, 3)}}
+    return drive(ReferenceExecutor(seq, params, obj, progress), progress)

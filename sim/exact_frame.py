@@ -1,19 +1,20 @@
-"""Exact labels of one frame on the device: grid zone, exact nearest triangles, sign, forces.
+"""Device kernels of the exact `mjx` path (`candidates="grid"`) and their arrays.
 
-The `mjx` backend's default path (`candidates="grid"`), vmapped over frames by
-`backend_mjx.label_frames_jax`. Per frame:
+The per-frame stages that compose these kernels into labels are in `frame_stages`
+(`frame_labels`, vmapped over frames by `backend_mjx.label_frames_jax`). What the kernels do:
 
-1. Zone (`tri_grid` guarantee (1)): a kept hand vertex is refined iff its leaf is active in
-   some part's grid (in that part's template frame), or it lies within the zone radius of a
-   face spanning both parts. This finds every vertex within `r_cap` of the object and every
-   vertex inside it, whatever a broad phase would say.
-2. The refined vertices (compacted to `max_zone` rows) get the exact nearest triangle of every
-   part (`tri_grid_jax.query_part`) and of the spanning faces; the nearest overall is kept.
+1. Zone (`zone_of`, `tri_grid` guarantee (1)): a kept hand vertex is refined iff its leaf is
+   active in some part's grid (in that part's template frame), or it lies within the zone
+   radius of a face spanning both parts. This finds every vertex within `r_cap` of the object
+   and every vertex inside it, whatever a broad phase would say.
+2. The refined vertices get the exact nearest triangle of every part (`part_nearest`:
+   `tri_grid_jax.query_part`, brute force of the rows the grid cannot certify) and of the
+   spanning faces (`span_nearest`).
 3. Sign (`mesh_check`): "pseudonormal": inside iff some part's nearest feature (within r_cap)
-   says so; "winding": exact solid-angle sum over every triangle, inside iff w > 1/2.
-4. Normal: outward face normal for a face-interior closest point, the feature's pseudo-normal
-   on edges and corners while |s| <= FEATURE_EPS, else sign(s) (p - c) / |p - c|.
-5. Penalty forces, Newton's third law, and the exact object mask (`hand_mask`).
+   says so (`inside_part`); "winding": exact solid-angle sum over every triangle
+   (`winding_all`), inside iff w > 1/2.
+4. The exact object mask (`object_mask`, `hand_mask`) and the scatter of refined rows back
+   onto the hand vertices (`scatter_rows`).
 Rows whose certificate fails, OVERFLOW leaves and uncertain object vertices raise the
 frame's `fallback` flag: the driver recomputes those frames with the exact reference.
 """
@@ -31,15 +32,18 @@ import numpy as np
 from egophi.sim import _trigeom as tg
 from egophi.sim import contact as _contact
 from egophi.sim.sequence import SIDES
-from egophi.sim.tri_grid_jax import active, brute_nearest, map_chunks, query_part, winding_numbers
+from egophi.sim.tri_grid_jax import (
+    active,
+    brute_nearest,
+    map_chunks,
+    query_part,
+    static_field,
+    winding_numbers,
+)
 
 ROW_CHUNK = 256  # refined rows per sequential step (bounds the temporaries per frame)
 MASK_CHUNK = 128  # object vertices per step of the exact mask
 FAR_CHUNK = 256  # object vertices per step of the far-field test
-
-
-def _static(**kw):
-    return dataclasses.field(metadata={"static": True}, **kw)
 
 
 @functools.partial(jax.tree_util.register_dataclass)
@@ -74,17 +78,17 @@ class ExactArrays:
     hand_edge_bad: tuple
     hand_vert_bad: tuple
     r_cap: jax.Array
-    hand_open: tuple = _static(default=(True, True))
-    grid_moving: tuple = _static(default=())
-    winding: bool = _static(default=False)
-    num_span: int = _static(default=0)
+    hand_open: tuple = static_field(default=(True, True))
+    grid_moving: tuple = static_field(default=())
+    winding: bool = static_field(default=False)
+    num_span: int = static_field(default=0)
 
 
-def _pseudo(ex: ExactArrays) -> _contact.PseudoNormals:
+def pseudo_normals(ex: ExactArrays) -> _contact.PseudoNormals:
     return _contact.PseudoNormals(face=ex.face_normal, edge=ex.edge_normal, vert=ex.vert_normal)
 
 
-def _span_tri(ex, sa, Ra):
+def span_tri(ex, sa, Ra):
     """(S, 3, 3) spanning faces posed in the object frame (corners move with their part)."""
     f = sa.object_faces[jnp.maximum(ex.span, 0)]
     v = sa.object_verts[f]  # (S, 3, 3)
@@ -92,7 +96,7 @@ def _span_tri(ex, sa, Ra):
     return jnp.where(sa.vert_moving[f][..., None], moved, v)
 
 
-def _span_nearest(points, tri):
+def span_nearest(points, tri):
     """Nearest of a few triangles by brute force: (dist (M,), local index (M,))."""
     M = points.shape[0]
     p = jnp.broadcast_to(points[:, None], (M, tri.shape[0], 3))
@@ -102,7 +106,7 @@ def _span_nearest(points, tri):
     return jnp.sqrt(jnp.take_along_axis(d2, j[:, None], 1)[:, 0]), j
 
 
-def _final(points_part, tri, face, pseudo, faces_np):
+def final_geometry(points_part, tri, face, pseudo, faces_np):
     """Closest point, barycentrics, feature pseudo-normal of each row's chosen triangle."""
     fc = jnp.maximum(face, 0)
     t = tri[fc]
@@ -111,12 +115,12 @@ def _final(points_part, tri, face, pseudo, faces_np):
     return q, bary, pn
 
 
-def _to_part(sa, x, Ra, moving: bool):
+def to_part(sa, x, Ra, moving: bool):
     """Object frame -> template frame of a part (row vectors; the hinge inverted)."""
     return (x - sa.pivot) @ Ra + sa.pivot if moving else x
 
 
-def _part_nearest(sa, ex: ExactArrays, pstop, row_ok, Ra, brute_rows: int):
+def part_nearest(sa, ex: ExactArrays, pstop, row_ok, Ra, brute_rows: int):
     """Per part: exact (dist, face, tie face) of each row; rows brute-forced; rows unresolved.
 
     Rows the grid cannot certify (certificate, OVERFLOW) are recomputed on the device by
@@ -125,7 +129,7 @@ def _part_nearest(sa, ex: ExactArrays, pstop, row_ok, Ra, brute_rows: int):
     """
     M = pstop.shape[0]
     found = [map_chunks(lambda x, ga=ga: query_part(ga, ex.tri, x), ROW_CHUNK,
-                        _to_part(sa, pstop, Ra, mv)) for ga, mv in zip(ex.grids, ex.grid_moving)]
+                        to_part(sa, pstop, Ra, mv)) for ga, mv in zip(ex.grids, ex.grid_moving)]
     unc = row_ok & jnp.any(jnp.stack([r[2] for r in found]), 0)
     dists = [r[0] for r in found]
     faces = [r[1] for r in found]
@@ -140,87 +144,23 @@ def _part_nearest(sa, ex: ExactArrays, pstop, row_ok, Ra, brute_rows: int):
             return jnp.concatenate([a, a[:1]]).at[idx].set(v)[:M]
 
         for i, (ids, mv) in enumerate(zip(ex.part_faces, ex.grid_moving)):
-            du, fu, tu = brute_nearest(_to_part(sa, pstop[ic], Ra, mv), ex.tri, ids)
+            du, fu, tu = brute_nearest(to_part(sa, pstop[ic], Ra, mv), ex.tri, ids)
             dists[i], faces[i], tied[i] = put(dists[i], du), put(faces[i], fu), put(tied[i], tu)
         brute = jnp.zeros((M + 1,), bool).at[idx].set(True)[:M]
     return dists, faces, tied, deep, unc & ~brute, brute
 
 
-def _inside_part(sa, ex, pp, d, f, tie, near, pseudo):
+def inside_part(sa, ex, pp, d, f, tie, near, pseudo):
     """(inside, conflict): the part's closest feature says inside; an equally close triangle
     says otherwise (folded or coincident sheets: the reference's inside test decides)."""
-    q, _, pn = _final(pp, ex.tri, f, pseudo, sa.object_faces)
+    q, _, pn = final_geometry(pp, ex.tri, f, pseudo, sa.object_faces)
     inside = tg._dot(jnp, pp - q, pn) < 0
-    q2, _, pn2 = _final(pp, ex.tri, tie, pseudo, sa.object_faces)
+    q2, _, pn2 = final_geometry(pp, ex.tri, tie, pseudo, sa.object_faces)
     conflict = (tie >= 0) & ((tg._dot(jnp, pp - q2, pn2) < 0) != inside)
     return inside & near & (f >= 0), conflict & near
 
 
-def surface_rows(sa, ex: ExactArrays, p, row_ok, Ra, brute_rows: int = 8):
-    """Exact signed distance of the refined rows (object frame points `p`, (M, 3)).
-
-    A row whose nearest triangle is a face spanning both parts (it stretches with the hinge,
-    so no template pseudo-normal holds for it) is unresolved (brute force on the host).
-
-    Returns:
-      (dist (M,) signed, +inf without a face; closest (M,3); normal (M,3) outward unit, object
-      frame; face (M,); bary (M,3); unresolved (M,) bool; winding (M,) or None).
-    """
-    faces_np = sa.object_faces  # device copy: indexed by traced ids
-    pseudo = _pseudo(ex)
-    pstop = jax.lax.stop_gradient(p)
-    dists, faces, tied, deep, unresolved, brute = _part_nearest(sa, ex, pstop, row_ok, Ra,
-                                                                brute_rows)
-    insides = []
-    if not ex.winding:
-        for ga, mv, d, f, t, dp in zip(ex.grids, ex.grid_moving, dists, faces, tied, deep):
-            # the nearest triangle is exact within r_cap, in INSIDE leaves and when brute-forced;
-            # elsewhere the part is farther than r_cap from p and p is outside it
-            near = (d <= ga.r_cap) | brute | dp
-            inside, conflict = _inside_part(sa, ex, _to_part(sa, pstop, Ra, mv), d, f, t, near,
-                                            pseudo)
-            insides.append(inside)
-            unresolved |= row_ok & conflict
-    D = jnp.stack(dists)  # (P, M)
-    bp = jnp.argmin(D, 0)
-    dmin = jnp.min(D, 0)
-    face = jnp.take_along_axis(jnp.stack(faces), bp[None], 0)[0]
-    face = jnp.where(jnp.isfinite(dmin), face, -1)
-    if ex.num_span:
-        d_span, _ = _span_nearest(pstop, _span_tri(ex, sa, Ra))
-        unresolved |= row_ok & (d_span <= dmin)
-    # exact geometry of the chosen triangle, differentiable in p and arti
-    moved = jnp.zeros(bp.shape, bool)
-    for i, mv in enumerate(ex.grid_moving):
-        if mv:
-            moved |= bp == i
-    pb = jnp.where(moved[:, None], _to_part(sa, p, Ra, True), p)
-    q, bary, pn = _final(pb, ex.tri, face, pseudo, faces_np)
-    u = pb - q
-    r = tg.safe_norm(jnp, u)
-    w = None
-    if ex.winding:
-        w = _winding_all(sa, ex, pstop, Ra)
-        inside = w > 0.5
-    else:
-        inside = jnp.any(jnp.stack(insides), 0)
-    sign = jnp.where(inside, -1.0, 1.0).astype(p.dtype)
-    fc = jnp.maximum(face, 0)
-    t = ex.tri[fc]
-    corners = (t[:, 0], t[:, 1], t[:, 2])
-    normal = _contact.outward_normal(jnp, u, r, sign, bary, fc, corners, pseudo, faces_np)
-    bary = _contact.reaction_bary(jnp, bary, *corners)
-    normal = jnp.where(moved[:, None], normal @ Ra.T, normal)  # back to the object frame
-    closest = jnp.where(moved[:, None], (q - sa.pivot) @ Ra.T + sa.pivot, q)
-    found = (face >= 0) & row_ok
-    dist = jnp.where(found, jnp.where(r <= _contact.ON_SURFACE_EPS32, 0.0, sign * r), jnp.inf)
-    zero3 = jnp.zeros_like(q)
-    return (dist, jnp.where(found[:, None], closest, zero3),
-            jnp.where(found[:, None], normal, zero3), jnp.where(found, face, -1),
-            jnp.where(found[:, None], bary, zero3), unresolved, w)
-
-
-def _winding_all(sa, ex, p, Ra):
+def winding_all(sa, ex, p, Ra):
     """Winding number of the whole object at the current articulation (part frames)."""
     faces = sa.object_faces
     moving_face = sa.face_moving
@@ -234,7 +174,7 @@ def _winding_all(sa, ex, p, Ra):
         # the spanning faces were counted as rigid above: replace them by their posed shape
         w = w - winding_numbers(p, jnp.where((is_span & ~moving_face)[:, None, None], ex.tri, 0.0))
         w = w - winding_numbers(pm, jnp.where((is_span & moving_face)[:, None, None], ex.tri, 0.0))
-        w = w + winding_numbers(p, _span_tri(ex, sa, Ra))
+        w = w + winding_numbers(p, span_tri(ex, sa, Ra))
     return w
 
 
@@ -245,10 +185,9 @@ def zone_of(sa, ex: ExactArrays, pts, Ra):
         pp = (pts - sa.pivot) @ Ra + sa.pivot if mv else pts
         zone |= active(ga, pp)
     if ex.num_span:
-        st = _span_tri(ex, sa, Ra)
-        zone |= _span_nearest(pts, st)[0] <= ex.r_cap + 1e-5
+        st = span_tri(ex, sa, Ra)
+        zone |= span_nearest(pts, st)[0] <= ex.r_cap + 1e-5
     return zone
-
 
 
 def _posed_object_verts(sa, Ra):
@@ -326,64 +265,6 @@ def scatter_rows(sa, idx, force, contact, dist, out: dict) -> dict:
         out[f"{side}_contact"] = jnp.zeros((V,), bool).at[kept].set(slot_contact[sl])
         out[f"{side}_dist"] = jnp.full((V,), jnp.inf, dist.dtype).at[kept].set(slot_dist[sl])
     return out
-
-
-def frame_labels(sa, left_verts, right_verts, left_valid, right_valid, arti, rot, trans, k,
-                 delta, tau, max_zone: int, max_obj: int) -> dict:
-    """Exact labels of one frame (vmapped by `backend_mjx.label_frames_jax`).
-
-    Returns:
-      dict with left_/right_ `force (V,3)`, `contact (V,)`, `dist (V,)`, `object_force
-      (V_O,3)`, `object_contact (V_O,)`, `overflow ()` (more zone rows or object candidates
-      than the static sizes), `num_zone ()`, `num_obj ()`, `fallback ()` (recompute this
-      frame with the exact reference), `ambiguous ()` (in-zone rows with |w - 1/2| < 0.3),
-      `unresolved_rows ()`, `unresolved_object ()` (why a frame falls back).
-    """
-    from egophi.sim.mesh_check import AMBIGUOUS_BAND
-    from egophi.sim.rotation import axis_angle_to_matrix_jax
-
-    ex = sa.exact
-    R = axis_angle_to_matrix_jax(rot)
-    lv = (left_verts - trans) @ R  # object frame, row vectors
-    rv = (right_verts - trans) @ R
-    pts = jnp.concatenate([lv[sa.kept_left], rv[sa.kept_right]], 0)  # (N,3)
-    NL, N = sa.kept_left.shape[0], sa.num_slots
-    slot_valid = jnp.concatenate([jnp.broadcast_to(left_valid, (NL,)),
-                                  jnp.broadcast_to(right_valid, (N - NL,))])
-    Ra = axis_angle_to_matrix_jax(sa.axis * arti)
-    zone = slot_valid & zone_of(sa, ex, jax.lax.stop_gradient(pts), jax.lax.stop_gradient(Ra))
-    M = max(1, min(max_zone, N))
-    num_zone = jnp.sum(zone).astype(jnp.int32)
-    idx = jnp.nonzero(zone, size=M, fill_value=N)[0]
-    row_ok = idx < N
-    p_zone = pts[jnp.minimum(idx, N - 1)]
-    dist, closest, normal, face, bary, unresolved, w = surface_rows(sa, ex, p_zone, row_ok, Ra)
-    del closest
-    normal_w = normal @ R.T
-    has_face = row_ok & (face >= 0)
-    params = _contact.ContactParams(delta=delta, tau=tau, k=k)
-    force, contact, dist_out = _contact.penalty_forces(dist, normal_w, has_face, params, jnp)
-    force = jnp.where(has_face[:, None], force, 0.0)
-    contact = contact & has_face
-    dist_out = jnp.where(has_face, dist_out, jnp.inf)
-    V_O = sa.object_verts.shape[0]
-    hand_force = jnp.where(contact[:, None], force, 0.0)
-    obj_force = _contact.spread_reaction(hand_force[None], jnp.maximum(face, 0)[None],
-                                         bary[None], sa.object_faces, V_O, jnp)[0]
-    faces_l, faces_r = sa.meshes.side_faces()
-    hands = ((lv, left_valid, faces_l), (rv, right_valid, faces_r))
-    obj_contact, mask_unresolved, num_obj = object_mask(sa, ex, hands, contact, face, bary, tau,
-                                                        Ra, max_obj)
-    in_zone = has_face & jnp.isfinite(dist_out)
-    ambiguous = (jnp.sum(in_zone & (jnp.abs(w - 0.5) < AMBIGUOUS_BAND)).astype(jnp.int32)
-                 if w is not None else jnp.zeros((), jnp.int32))
-    out = {"object_force": obj_force, "object_contact": obj_contact,
-           "overflow": (num_zone > M) | (num_obj > max(1, min(int(max_obj), V_O))),
-           "num_zone": num_zone, "num_obj": num_obj,
-           "fallback": jnp.any(unresolved) | (mask_unresolved > 0), "ambiguous": ambiguous,
-           "unresolved_rows": jnp.sum(unresolved).astype(jnp.int32),
-           "unresolved_object": mask_unresolved}
-    return scatter_rows(sa, idx, force, contact, dist_out, out)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -81,6 +81,16 @@ def save_npz(path: str | os.PathLike, compress: bool = False, **arrays) -> None:
         (np.savez_compressed if compress else np.savez)(tmp, **arrays)
 
 
+def json_default(o):
+    """`json.dumps(default=...)` for numpy values: scalars and arrays as Python values, else
+    `str(o)`."""
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    return str(o)
+
+
 def save_json(path: str | os.PathLike, obj, indent: int = 2) -> None:
     """Write JSON to `path` atomically."""
     with atomic_path(path) as tmp:

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from egophi.sim.errors import InputError
-from egophi.sim.fileio import atomic_path
+from egophi.sim.fileio import atomic_path, json_default
 from egophi.sim.sequence import SIDES
 
 # Schema 2 = schema 1 plus the optional equilibrium arrays (`EQ_VERTEX_GROUPS`, `EQ_FRAME_KEYS`,
@@ -137,7 +137,7 @@ def write_labels(path: str | os.PathLike, labels: Labels) -> Path:
     """
     path = Path(path)
     arrays: dict[str, np.ndarray] = {"layout": np.array(SPARSE_LAYOUT),
-                                     "meta": np.array(json.dumps(labels.meta, default=_json_default))}
+                                     "meta": np.array(json.dumps(labels.meta, default=json_default))}
     for side in SIDES:
         arrays.update(_sparse_hand(side, *[np.asarray(a) for a in labels.hand(side)]))
     of, oc = np.asarray(labels.object_force), np.asarray(labels.object_contact)
@@ -196,14 +196,6 @@ def _dense_extra(z: dict, arrays: dict, path) -> dict[str, np.ndarray]:
                 raise InputError(f"key {group}_{name}_values: non-finite values", path)
             out[key] = dense[name]
     return out
-
-
-def _json_default(o):
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    return str(o)
 
 
 def _need(z: dict, key: str, path) -> np.ndarray:

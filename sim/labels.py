@@ -1,14 +1,17 @@
-"""Per-vertex contact and force labels: the one sequence driver (`compute_labels`) and dispatch.
+"""Per-vertex contact and force labels: `compute_labels` (checks, executor, meta) and dispatch.
 
 The label definition is the penalty rule of the paper (Sec. 3.2, "Physically Simulating Contact
 and Force") as fixed in DESIGN.md: a hand vertex at signed distance `s` from the posed object
 surface gets `f = k * max(0, delta - s) * n`, is in contact iff `s < tau`, and every in-contact
 hand force acts back on the object (Newton's third law, spread by barycentric weights).
 
-Backends (one function each, chosen from `BACKENDS`):
-  * `mjx`: `jax.jit(jax.vmap(...))` of `mjx.kinematics` + `mjx.collision` as the broad phase and
-    an exact point-triangle refinement against the true triangles (`egophi.sim.backend_mjx`);
-  * `mujoco`: the same with C MuJoCo, one frame at a time (`egophi.sim.backend_mujoco`);
+Backends (one executor each, chosen from `BACKENDS`, all run by the one sequence driver
+`label_driver.drive`):
+  * `mjx`: the exact per-frame stages (`frame_stages`) in one `jax.jit(jax.vmap(...))` per
+    batch on one device (`backend_mjx.MjxExecutor`), or with the frames of each batch split
+    over local devices (`devices=`, `shard_devices.ShardedExecutor`);
+  * `mujoco`: C MuJoCo's broad phase and the same exact grids in float64, one frame at a time
+    (`backend_mujoco.MujocoExecutor`);
   * `reference`: exact float64 distance to the full, undecomposed mesh (`contact.reference_labels`).
 
 The container and the label file live in `label_file`, the per-frame inputs and scene checks
@@ -57,33 +60,36 @@ if TYPE_CHECKING:  # heavy or optional imports only for annotations
 # compute_labels
 # ---------------------------------------------------------------------------------------------
 
-def _run_mjx(seq, scene, params, batch, device, progress, candidates="grid"):
-    from egophi.sim import backend_mjx
+def _mjx_executor(seq, scene, params, batch, device, candidates, devices, progress):
+    if devices is not None:
+        from egophi.sim.shard_devices import ShardedExecutor
 
-    return backend_mjx.label_sequence(seq, scene, params=params, batch=batch, device=device,
-                                      progress=progress, candidates=candidates)
+        return ShardedExecutor(seq, scene, params, devices=devices, batch=batch,
+                               candidates=candidates)
+    from egophi.sim.backend_mjx import MjxExecutor
 
-
-def _run_mujoco(seq, scene, params, batch, device, progress, candidates="grid"):
-    from egophi.sim import backend_mujoco
-
-    return backend_mujoco.label_sequence(seq, scene, params=params, progress=progress,
-                                         candidates=candidates)
+    return MjxExecutor(seq, scene, params, batch=batch, device=device, candidates=candidates)
 
 
-def _run_reference(seq, scene, params, batch, device, progress, candidates="grid"):
-    from egophi.sim import backend_mujoco
+def _mujoco_executor(seq, scene, params, batch, device, candidates, devices, progress):
+    from egophi.sim.backend_mujoco import MujocoExecutor
+
+    return MujocoExecutor(seq, scene, params, candidates=candidates)
+
+
+def _reference_executor(seq, scene, params, batch, device, candidates, devices, progress):
+    from egophi.sim.backend_mujoco import ReferenceExecutor
 
     obj = getattr(scene, "object", None) if scene is not None else None
-    return backend_mujoco.label_sequence_reference(seq, params=params, progress=progress,
-                                                   obj=obj)
+    return ReferenceExecutor(seq, params, obj=obj, progress=progress)
 
 
-# name -> (runner, needs a scene); runners return (dense arrays dict, backend meta dict)
+# name -> (executor factory, needs a scene); factories take (seq, scene, params, batch, device,
+# candidates, devices, progress) and return a `label_driver.Executor`, which `drive` runs
 BACKENDS: dict[str, tuple[Callable, bool]] = {
-    "mjx": (_run_mjx, True),
-    "mujoco": (_run_mujoco, True),
-    "reference": (_run_reference, False),
+    "mjx": (_mjx_executor, True),
+    "mujoco": (_mujoco_executor, True),
+    "reference": (_reference_executor, False),
 }
 
 
@@ -151,8 +157,9 @@ def prepare_scene(seq: Sequence, scene: Scene | None, params: ContactParams | No
 def compute_labels(seq: Sequence, scene: Scene | None, backend: str = "mjx",
                    batch: int | None = None, device: str | None = None, progress: bool = True,
                    params: ContactParams | None = None, candidates: str = "grid",
-                   recull: bool = True) -> Labels:
-    """Label one sequence with the chosen backend.
+                   recull: bool = True, devices=None) -> Labels:
+    """Label one sequence with the chosen backend: the backend's executor run by the one
+    sequence driver (`label_driver.drive`).
 
     Hands that are absent from the scene, culled vertices and invalid frames get zero force, no
     contact and `+inf` distance.
@@ -161,8 +168,9 @@ def compute_labels(seq: Sequence, scene: Scene | None, backend: str = "mjx",
       seq: the sequence (DESIGN.md sequence file).
       scene: the scene built for `seq.object` (`load_scene`); may be None for `reference`.
       backend: "mjx", "mujoco" or "reference".
-      batch: frames per jitted call (`mjx`); None chooses from free device memory.
-      device: "cpu", "gpu" or "auto"/None (`mjx`).
+      batch: frames per jitted call (`mjx`; per device with `devices`); None chooses from free
+        device memory (one device) or 1024 / 16 frames per GPU / CPU device (`devices`).
+      device: "cpu", "gpu" or "auto"/None (`mjx` on one device).
       progress: show a tqdm bar with frames/s.
       params: contact parameters; default: the scene's (k, delta, tau), else `ContactParams()`.
         `delta` may not exceed the scene's delta (its grids are exact up to it).
@@ -171,23 +179,33 @@ def compute_labels(seq: Sequence, scene: Scene | None, backend: str = "mjx",
       recull: when `scene` was culled for other sequences and `seq` reaches hand vertices or
         pieces it dropped, re-cull it for `seq` (cached under `<scene>/recull/`, one log line);
         False: raise `InputError` instead. Never labels with a scene that does not cover `seq`.
+      devices: None (one device), or the local devices to split the frames of each call over
+        (`mjx` only; `shard_devices.resolve_devices`: "auto", "cpu", "gpu", a count or a list
+        of `jax.Device`); the labels equal the one-device labels bitwise.
 
     Returns:
-      Dense `Labels` with `meta` filled in.
+      Dense `Labels` with `meta` filled in (`meta["num_devices"]` etc. with `devices`).
 
     Raises:
-      InputError: unknown backend, missing scene, or a sequence that does not fit the scene.
+      InputError: unknown backend, missing scene, bad devices, or a sequence that does not fit
+        the scene.
     """
     if backend not in BACKENDS:
         raise InputError(f"unknown backend {backend!r} (choose from {', '.join(BACKENDS)})")
-    runner, needs_scene = BACKENDS[backend]
+    factory, needs_scene = BACKENDS[backend]
     if needs_scene and scene is None:
         raise InputError(f"backend {backend!r} needs a scene (egophi-sim build-scene)")
+    if devices is not None and backend != "mjx":
+        raise InputError(f"sharding frames over devices needs backend mjx (got {backend})")
+    if batch is not None and batch < 1:
+        raise InputError(f"--batch: expected a positive integer, got {batch}")
     scene, params = prepare_scene(seq, scene, params, needs_scene=needs_scene, recull=recull,
                                   progress=progress)
+    from egophi.sim.label_driver import drive
+
     t0 = time.perf_counter()
-    arrays, backend_meta = runner(seq, scene, params, batch, device, progress,
-                                  candidates=candidates)
+    executor = factory(seq, scene, params, batch, device, candidates, devices, progress)
+    arrays, backend_meta = drive(executor, progress)
     seconds = time.perf_counter() - t0
     F = int(np.asarray(seq.object_arti).shape[0])
     manifest = getattr(scene, "manifest", {}) if scene is not None else {}

@@ -2,8 +2,8 @@
 
 Two independent ways to spread the `mjx` labeller (`egophi.sim.backend_mjx`) over hardware:
 
-* **Frames over local devices, one process** (`label_sequence_sharded`, in `shard_devices`
-  and re-exported here): frames split over a 1-D device mesh, the scene replicated.
+* **Frames over local devices, one process** (`compute_labels(..., devices=...)`, the
+  `shard_devices.ShardedExecutor`): frames split over a 1-D device mesh, the scene replicated.
 * **Sequences over Ray workers** (`label_with_ray`). Sequences are grouped into shards
   (balanced by file size); one Ray task labels one shard with any backend and writes each
   label file atomically (`labels.write_labels` -> `fileio.atomic_path`). A label file that
@@ -24,27 +24,8 @@ import time
 from collections.abc import Sequence as SequenceOf
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 from egophi.sim.errors import InputError
-from egophi.sim.shard_devices import (  # noqa: F401  (re-exported: frames over devices)
-    CPU_PER_DEVICE_BATCH,
-    FRAME_AXIS,
-    GPU_PER_DEVICE_CAP,
-    FramePlan,
-    frame_mesh,
-    label_arrays_sharded,
-    label_sequence_sharded,
-    pad_frames,
-    plan_frames,
-    replicated_scene_arrays,
-    resolve_devices,
-    run_sharded,
-    sharded_labeller,
-)
-
-if TYPE_CHECKING:  # jax and mujoco are imported inside the functions (cheap CLI imports)
-    pass
 
 log = logging.getLogger(__name__)
 
@@ -155,12 +136,8 @@ def label_shard(sequence_paths: SequenceOf[str | os.PathLike], scene_dir, out_di
             if scene is None and scene_dir is not None:
                 scene = _worker_scene(scene_dir)
             seq = read_sequence(p)
-            if shard != "none" and backend == "mjx":
-                labels = label_sequence_sharded(seq, scene, devices=shard, batch=batch,
-                                                progress=progress)
-            else:
-                labels = compute_labels(seq, scene, backend=backend, batch=batch, device=device,
-                                        progress=progress)
+            labels = compute_labels(seq, scene, backend=backend, batch=batch, device=device,
+                                    progress=progress, devices=None if shard == "none" else shard)
             labels.meta["sequence"] = p.stem
             labels.meta["worker"] = worker
             write_labels(target, labels)

@@ -23,7 +23,8 @@ from egophi.sim.tri_grid import ACTIVE, INSIDE, K_EVAL, OVERFLOW, PartGrid, leaf
 CHUNK = 16  # candidate triangles scanned per step
 
 
-def _static(**kw):
+def static_field(**kw):
+    """A dataclass field that is pytree metadata (static under `jax.jit`), not a leaf."""
     return dataclasses.field(metadata={"static": True}, **kw)
 
 
@@ -50,8 +51,8 @@ class GridArrays:
     groups: jax.Array
     bounds: jax.Array
     r_cap: jax.Array
-    depth: int = _static(default=0)
-    k_eval: int = _static(default=0)
+    depth: int = static_field(default=0)
+    k_eval: int = static_field(default=0)
 
 
 def put_grid(grid: PartGrid, k_eval: int = K_EVAL, device=None) -> GridArrays:

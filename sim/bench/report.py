@@ -27,7 +27,7 @@ import numpy as np
 
 from egophi.sim.bench.core import BenchConfig, BenchPoint
 from egophi.sim.bench.metrics import pareto_front
-from egophi.sim.fileio import atomic_path, save_json
+from egophi.sim.fileio import atomic_path, json_default, save_json
 
 # targets of the GPU run (issue 5), reported against by `summary`
 TARGET_FPS = 50_000
@@ -369,19 +369,10 @@ def write_report(points: list[BenchPoint], out_dir, config: BenchConfig,
                             "frames in contact in either",
                "f1": "pooled F1 of boolean contact masks"},
            "points": [p.to_json() for p in points], **(extra or {})}
-    save_json(out_dir / "bench.json", json.loads(json.dumps(doc, default=_json_default)))
+    save_json(out_dir / "bench.json", json.loads(json.dumps(doc, default=json_default)))
     with atomic_path(out_dir / "table.txt") as tmp:
         tmp.write_text(format_table(points) + "\n")
     if plot:
         plot_speed_vs_error(points, out_dir / "speed_vs_error.png")
     return out_dir
 
-
-def _json_default(o):
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, float) and not np.isfinite(o):
-        return None
-    return str(o)

@@ -95,16 +95,10 @@ def label_one(seq_path: Path, out_path: Path, scene, args) -> None:
 
     try:
         seq = read_sequence(seq_path)
-        if args.shard != "none":
-            from egophi.sim.shard import label_sequence_sharded
-
-            labels = label_sequence_sharded(seq, scene, devices=args.shard, batch=args.batch,
-                                            progress=not args.no_progress,
-                                            recull=not args.no_recull)
-        else:
-            labels = compute_labels(seq, scene, backend=args.backend, batch=args.batch,
-                                    device=args.device, progress=not args.no_progress,
-                                    recull=not args.no_recull, candidates=args.candidates)
+        labels = compute_labels(seq, scene, backend=args.backend, batch=args.batch,
+                                device=args.device, progress=not args.no_progress,
+                                recull=not args.no_recull, candidates=args.candidates,
+                                devices=None if args.shard == "none" else args.shard)
     except InputError as e:
         if e.path is None:
             raise InputError(str(e), seq_path) from None
@@ -117,8 +111,8 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--batch: expected a positive integer, got {args.batch}")
     if args.shard != "none" and args.backend != "mjx":
         raise InputError(f"--shard needs --backend mjx (got {args.backend})")
-    if args.candidates != "grid" and (args.shard != "none" or args.ray is not None):
-        raise InputError("--candidates knn is not available with --shard or --ray")
+    if args.candidates != "grid" and args.ray is not None:
+        raise InputError("--candidates knn is not available with --ray")
     files = sequence_files(args.sequence)
     if args.backend == "mjx":
         from egophi.sim.quiet import import_mjx

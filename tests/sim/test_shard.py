@@ -19,15 +19,8 @@ import trimesh
 from egophi.sim.errors import InputError
 from egophi.sim.labels import ARRAY_KEYS, compute_labels, read_labels
 from egophi.sim.sequence import Sequence, write_sequence
-from egophi.sim.shard import (
-    label_shard,
-    label_with_ray,
-    pad_frames,
-    plan_frames,
-    resolve_devices,
-    shard_sequences,
-    summarize,
-)
+from egophi.sim.shard import label_shard, label_with_ray, shard_sequences, summarize
+from egophi.sim.shard_devices import plan_frames, resolve_devices
 
 OBJECT = "cube"  # one convex piece: the cheapest scene to build and compile
 
@@ -82,14 +75,6 @@ def test_plan_frames_rejects_bad_counts():
         plan_frames(4, 0, 2)
 
 
-def test_pad_frames_fills_the_tail():
-    a = np.arange(10).reshape(5, 2)
-    np.testing.assert_array_equal(pad_frames(a, 3, 5, 4, fill=-1), [[6, 7], [8, 9], [-1, -1], [-1, -1]])
-    assert pad_frames(a, 0, 4, 4) is not None and pad_frames(a, 0, 4, 4).shape == (4, 2)
-    v = pad_frames(np.ones(3, bool), 1, 3, 4, False)
-    assert v.dtype == bool and v.tolist() == [True, True, False, False]
-
-
 def test_shard_sequences_balances_sizes(tmp_path):
     sizes = [900, 100, 500, 500, 300, 200, 100]
     paths = []
@@ -128,14 +113,13 @@ _TWO_DEVICE_SCRIPT = textwrap.dedent("""
     from test_shard import touching_sequence
     from egophi.sim.labels import ARRAY_KEYS, compute_labels
     from egophi.sim.scene import build_scene
-    from egophi.sim.shard import label_sequence_sharded
 
     assert len(jax.devices()) == 2, jax.devices()
     seq = touching_sequence()
     scene = build_scene("cube", {scene!r}, sequence=seq, progress=False)
     # single device: 3 frames a call; sharded: 2 frames on each of 2 devices (3 padded frames)
     single = compute_labels(seq, scene, backend="mjx", batch=3, device="cpu", progress=False)
-    sharded = label_sequence_sharded(seq, scene, devices="auto", batch=2, progress=False)
+    sharded = compute_labels(seq, scene, backend="mjx", devices="auto", batch=2, progress=False)
     np.savez({out!r}, **{{"single_" + k: getattr(single, k) for k in ARRAY_KEYS}},
              **{{"sharded_" + k: getattr(sharded, k) for k in ARRAY_KEYS}})
     print(json.dumps({{k: sharded.meta[k] for k in ("num_devices", "per_device_batch",
@@ -171,6 +155,60 @@ def test_sharded_labels_equal_single_device_bitwise(tmp_path, xla_opt):
     assert z["single_left_contact"].any() and z["single_right_contact"].any()
     assert np.abs(z["single_object_force"]).sum() > 0
     assert not z["single_left_contact"][1].any()
+
+
+_FALLBACK_SCRIPT = textwrap.dedent("""
+    import dataclasses, json, sys
+    import numpy as np
+    import jax
+    import jax.numpy as jnp
+    sys.path.insert(0, {tests!r})
+    from test_shard import touching_sequence
+    from egophi.sim import frame_stages
+    from egophi.sim.labels import ARRAY_KEYS, compute_labels
+    from egophi.sim.scene import build_scene
+
+    def flag_frames(sa, st):
+        # test seam: a frame whose object sits at x > 0 is "not certified" by the grid stages
+        return dataclasses.replace(st, unresolved=st.unresolved | (st.trans[0] > 0))
+
+    s = frame_stages.STAGES
+    frame_stages.STAGES = s[:2] + (flag_frames,) + s[2:]  # before any trace of the labeller
+    seq = touching_sequence()
+    scene = build_scene("cube", {scene!r}, sequence=seq, progress=False)
+    single = compute_labels(seq, scene, backend="mjx", batch=3, device="cpu", progress=False)
+    sharded = compute_labels(seq, scene, backend="mjx", devices=2, batch=2, progress=False)
+    ref = compute_labels(seq, scene, backend="reference", progress=False)
+    np.savez({out!r}, **{{f"{{n}}_{{k}}": getattr(lab, k) for k in ARRAY_KEYS
+                         for n, lab in (("single", single), ("sharded", sharded), ("ref", ref))}})
+    print(json.dumps({{n: {{k: lab.meta[k] for k in ("fallback_frames", "candidates", "max_zone",
+                                                   "max_obj")}}
+                      for n, lab in (("single", single), ("sharded", sharded))}}))
+""")
+
+
+def test_sharded_grid_fallback_frames_equal_single_device(tmp_path):
+    """Grid mode: frames the stages flag are recomputed by the reference on both paths (the
+    flag is forced by a stage inserted into `frame_stages.STAGES`, the seam both paths use)."""
+    out = tmp_path / "all.npz"
+    script = _FALLBACK_SCRIPT.format(tests=os.path.dirname(__file__), scene=str(tmp_path / "scene"),
+                                     out=str(out))
+    env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count=2 {FAST_COMPILE}",
+           "JAX_PLATFORMS": "cpu"}
+    proc = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True,
+                          timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    meta = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert meta["single"] == meta["sharded"] and meta["single"]["candidates"] == "grid"
+    flagged = touching_sequence().object_trans[:, 0] > 0
+    assert meta["single"]["fallback_frames"] == int(flagged.sum())
+    assert 0 < flagged.sum() < len(flagged)  # some frames from the stages, some from the reference
+    z = np.load(out)
+    for key in ARRAY_KEYS:
+        a, b, r = z[f"single_{key}"], z[f"sharded_{key}"], z[f"ref_{key}"]
+        assert a.tobytes() == b.tobytes(), key  # sharded == single device, bitwise
+        assert a[flagged].tobytes() == r[flagged].tobytes(), key  # flagged frames: the reference
+    assert z["single_right_contact"][flagged].any()
 
 
 # ---------------------------------------------------------------------------------------------
