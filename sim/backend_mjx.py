@@ -1,6 +1,6 @@
 """`mjx` labelling backend: exact labels of whole batches of frames in one jitted JAX call.
 
-Default path (`candidates="grid"`, `exact_frame`): per frame, inside one
+Default path (`candidates="grid"`, the stages of `frame_stages`): per frame, inside one
 `jax.jit(jax.vmap(...))` with no host round trip, the per-part triangle grids of `tri_grid`
 decide which hand vertices are in the zone (every vertex within the zone radius of the object
 or inside it, whatever a broad phase would say), give each of them the exact nearest triangle
@@ -9,7 +9,8 @@ the outward normal, the penalty force, Newton's third law on the object and the 
 contact mask (`hand_mask`). Rows the grid cannot certify are brute-forced on the device (a
 few per frame) or flagged; flagged frames are recomputed by the float64 reference on the host
 (`backend_mujoco.reference_frames`) and counted in the labels' meta. MJX's collision is not
-needed on this path.
+needed on this path. The loop over a sequence's batches is `label_driver.drive`; `MjxExecutor`
+(one device) and `shard_devices.ShardedExecutor` (local devices) are its JAX executors.
 
 `candidates="knn"` is the APPROXIMATE fast mode of earlier versions (`mjx_knn`): MJX's
 sphere-piece collision as the broad phase and the one-rings of the K nearest object vertices
@@ -122,7 +123,7 @@ def jitted_labeller(zone, device=None):
 
 
 # ---------------------------------------------------------------------------------------------
-# Sequence driver
+# Sequence driver pieces: device, memory, zone sizes, executors (the loop is `label_driver`)
 # ---------------------------------------------------------------------------------------------
 
 def pick_device(device: str | None):

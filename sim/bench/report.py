@@ -3,19 +3,18 @@
 `write_report` writes `bench.json`, `table.txt` and `speed_vs_error.png` (frames/s on a log
 axis against p99 depth error, one marker per backend, the Pareto front dashed).
 
-`stage_breakdown` times, on one batch of bench frames and the default setting, the stages of
-`backend_mjx`: `put_model` (scene arrays to the device), jit compile, MJX kinematics +
-collision alone (the broad phase), the exact refinement alone (nearest template vertices +
-point-triangle queries of the in-zone vertices), the reduction (force law, Newton's third law,
-object proximity mask, scatter to vertices: full call minus the two), device-to-host transfer
-and label writing; and the compiled call's device memory (XLA `memory_analysis`) per 1000 frames.
+`stage_breakdown` times, on one batch of bench frames and the default setting, what
+`compute_labels` runs: `put_model` (scene arrays to the device), the compile and one call of the
+driver's labeller, every per-frame stage of `frame_stages.STAGES` (the functions the labeller
+composes: broad phase, candidates, exact query, penalty, reactions, object mask) and the
+final scatter, each jitted alone; device-to-host transfer and label writing; and the compiled
+call's device memory (XLA `memory_analysis`) per 1000 frames.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import os
 import platform
 import statistics
@@ -47,12 +46,40 @@ def _median_time(fn, repeats: int = 3) -> float:
     return statistics.median(secs)
 
 
+def _timed_stages(sa, state, repeats: int = 3) -> dict:
+    """Median seconds of each stage of `frame_stages.STAGES` and of `scatter`, each jitted
+    alone (vmapped over the batch) on the state the stage before it left on the device."""
+    import jax
+
+    from egophi.sim import frame_stages
+
+    seconds = {}
+    for fn in (*frame_stages.STAGES, frame_stages.scatter):
+        call = jax.jit(frame_stages.batched(fn)).lower(sa, state).compile()
+        seconds[fn.__name__] = _median_time(lambda call=call, st=state: call(sa, st), repeats)
+        if fn is not frame_stages.scatter:
+            state = call(sa, state)
+    return seconds
+
+
 def stage_breakdown(frames, setting, params, device, batch: int, tmp: Path) -> dict:
-    """Seconds per stage of the default mjx path on one batch of `frames`.
+    """Seconds per stage of the default (exact grid) mjx path on one batch of `frames`.
+
+    What is timed, on `device`, medians of 3 runs after compile:
+      * `put_model_s`: the scene arrays to the device (as `MjxExecutor`, the driver's);
+      * `compile_s`, `full_s`: compile and one call of the driver's compiled labeller
+        (`backend_mjx.compiled_labeller`, what `compute_labels` runs), at the driver's zone
+        sizes (`remembered_zone`, grown until the batch does not overflow);
+      * `stages` (name -> s): every stage of `frame_stages.STAGES`, the functions
+        `frame_stages.frame_labels` composes, and its final `scatter`, each `jax.jit` of the
+        vmapped stage alone on the state the previous stage left in device memory. XLA fuses
+        across stages inside `full_s` but not across these calls: their sum `stages_sum_s`
+        is near `full_s`, not equal to it;
+      * `transfer_s`: the labeller's outputs to the host; `write_s`: writing the label file.
 
     Args:
       frames: `BenchFrames`.
-      setting: `BenchSetting` of the scene (threshold, hull cap, culling, K).
+      setting: `BenchSetting` of the scene (threshold, hull cap, culling).
       params: `ContactParams`.
       device: `jax.Device`.
       batch: frames per call (frames are repeated if fewer).
@@ -64,79 +91,43 @@ def stage_breakdown(frames, setting, params, device, batch: int, tmp: Path) -> d
     import jax
     import jax.numpy as jnp
 
-    from egophi.sim import backend_mjx
-    from egophi.sim.bench.core import _build, _frame_args, _write_seconds
-    from egophi.sim.contact import query_candidates_jax
-    from egophi.sim.rotation import axis_angle_to_matrix_jax
+    from egophi.sim import backend_mjx, frame_stages
+    from egophi.sim.bench.core import _build, _write_seconds
 
-    seq = frames.sequence
-    F = seq.num_frames
-    idx = np.arange(batch) % F
-    seq_b = seq.select(idx)
-    scene, build_s = _build(frames.object, seq, setting, tmp)
-    t0 = time.perf_counter()
-    sa = backend_mjx.make_scene_arrays(scene, seq.left_faces, seq.right_faces,
-                                       seq.left_verts.shape[1], seq.right_verts.shape[1],
-                                       num_near_verts=setting.num_near_verts, device=device)
-    sa = jax.block_until_ready(sa)
-    put_s = time.perf_counter() - t0
-    N = sa.num_slots
-    args = jax.device_put(_frame_args(seq_b, 0, batch, batch, np.float32), device)
-    consts = tuple(jnp.float32(v) for v in (params.spring_constant, params.delta, params.tau))
-    ones = jnp.ones((batch,), bool)
-
-    def kc_frame(sa, lv, rv, arti, rot, trans):
-        R = axis_angle_to_matrix_jax(rot)
-        pts = jnp.concatenate([((lv - trans) @ R)[sa.kept_left], ((rv - trans) @ R)[sa.kept_right]])
-        return pts, backend_mjx._broad_phase(sa, pts, jnp.ones((N,), bool), arti)
-
-    kc = jax.jit(jax.vmap(kc_frame, (None, 0, 0, 0, 0, 0)))
-    t0 = time.perf_counter()
-    kc_c = kc.lower(sa, *args).compile()
-    kc_compile = time.perf_counter() - t0
-    pts, zone = kc_c(sa, *args)
-    seen = int(jnp.max(jnp.sum(zone, -1)))
-    max_zone = max(1, min(N, 2 ** math.ceil(math.log2(max(seen, 1)))))
-
-    def refine_frame(sa, pts, zone, arti):
-        idx = jnp.nonzero(zone, size=max_zone, fill_value=N)[0]
-        row_ok = idx < N
-        p = pts[jnp.minimum(idx, N - 1)]
-        verts_t, pseudo_t = backend_mjx._pose_template(sa, arti)
-        near = backend_mjx._nearest_object_vertices(sa, p, verts_t, arti)  # as the labeller
-        tri = jnp.where(row_ok[:, None], sa.vert_faces[near].reshape(max_zone, -1), -1)
-        q = query_candidates_jax(p, verts_t, sa.object_faces, tri, pseudo_t)
-        return q.dist, q.face
-
-    refine = jax.jit(jax.vmap(refine_frame, (None, 0, 0, 0)))
-    refine_c = refine.lower(sa, pts, zone, args[2]).compile()
-    full = backend_mjx.jitted_labeller(max_zone, device)
-    full_args = (sa, args[0], args[1], ones, ones, *args[2:], *consts)
-    t0 = time.perf_counter()
-    full_c = full.lower(*full_args).compile()
-    compile_s = time.perf_counter() - t0
-    mem = None
-    try:
-        ma = full_c.memory_analysis()
-        mem = (ma.temp_size_in_bytes + ma.output_size_in_bytes + ma.argument_size_in_bytes)
-    except Exception:  # not every backend implements memory_analysis
-        pass
-    t_full = _median_time(lambda: full_c(*full_args))
-    t_kc = _median_time(lambda: kc_c(sa, *args))
-    t_ref = _median_time(lambda: refine_c(sa, pts, zone, args[2]))
-    res = full_c(*full_args)
-    jax.block_until_ready(res)
+    seq = frames.sequence.select(np.arange(batch) % frames.sequence.num_frames)
+    scene, build_s = _build(frames.object, frames.sequence, setting, tmp)
+    ex = backend_mjx.MjxExecutor(seq, scene, params, batch=batch, device=device.platform)
+    sa, zone = ex.sa, ex.zone
+    args = jax.device_put(ex.args(0, batch, batch), ex.dev)
+    while True:  # the driver's sizes: grow until the batch fits
+        t0 = time.perf_counter()
+        full = backend_mjx.compiled_labeller(sa, args, zone, ex.dev)
+        compile_s = time.perf_counter() - t0
+        host = jax.device_get(full(sa, *args))
+        if not np.any(host["overflow"]):
+            break
+        zone = ex.grow(zone, host, batch)
+    t_full = _median_time(lambda: full(sa, *args))
+    lv, rv, lval, rval, arti, rot, trans, k, delta, tau = args
+    state = frame_stages.FrameState(
+        left_verts=lv, right_verts=rv, left_valid=lval, right_valid=rval, arti=arti, rot=rot,
+        trans=trans, **{n: jnp.broadcast_to(v, (batch,)) for n, v in
+                        (("k", k), ("delta", delta), ("tau", tau))},
+        max_zone=zone[0], max_obj=zone[1])
+    stages = _timed_stages(sa, state)
+    res = jax.block_until_ready(full(sa, *args))
     t0 = time.perf_counter()
     host = jax.device_get(res)
     t_get = time.perf_counter() - t0
     write_s = _write_seconds({k: np.asarray(v) for k, v in host.items()}, tmp)
+    mem = backend_mjx.footprint(full)
     return {"object": frames.object.name, "num_object_verts": frames.object.num_verts,
             "num_hand_verts": int(seq.left_verts.shape[1]), "device": str(device),
-            "batch": batch, "kept_vertices": N, "max_zone": max_zone, "num_pieces":
-            len(scene.piece_geom_ids), "scene_build_s": build_s, "put_model_s": put_s,
-            "compile_s": compile_s, "broad_phase_compile_s": kc_compile,
-            "full_s": t_full, "kinematics_collision_s": t_kc, "refinement_s": t_ref,
-            "reduction_s": max(0.0, t_full - t_kc - t_ref), "transfer_s": t_get,
+            "batch": batch, "kept_vertices": sa.num_slots, "max_zone": zone[0],
+            "max_obj": zone[1], "num_pieces": len(scene.piece_geom_ids),
+            "fallback_frames": int(np.sum(host["fallback"])), "scene_build_s": build_s,
+            "put_model_s": ex.put_s, "compile_s": compile_s, "full_s": t_full,
+            "stages": stages, "stages_sum_s": sum(stages.values()), "transfer_s": t_get,
             "write_s": write_s, "frames_per_s_device": batch / t_full,
             "frames_per_s_end_to_end": batch / (t_full + t_get + write_s),
             "device_mb_per_1000_frames": None if mem is None else mem / batch * 1000 / 2**20}
@@ -173,19 +164,27 @@ def breakdown_all(config, progress: bool = True) -> list[dict]:
 
 
 def format_breakdown(rows: list[dict]) -> str:
-    """Text table of `stage_breakdown` rows: seconds per batch and per-frame microseconds."""
-    stages = ("put_model_s", "compile_s", "kinematics_collision_s", "refinement_s",
-              "reduction_s", "transfer_s", "write_s")
-    head = (f"{'object':<18}{'B':>6}{'kept':>6}" + "".join(f"{s[:-2][:11]:>12}" for s in stages)
+    """Text table of `stage_breakdown` rows: seconds per call of B frames, per stage."""
+    names = next((list(r["stages"]) for r in rows if "stages" in r), [])
+    cols = ["put_model_s", "compile_s", *names, "stages_sum_s", "full_s", "transfer_s",
+            "write_s"]
+
+    def value(r, c):
+        return r["stages"][c] if c in names else r[c]
+
+    head = (f"{'object':<18}{'B':>6}{'kept':>6}"
+            + "".join(f"{c.removesuffix('_s')[:11]:>12}" for c in cols)
             + f"{'fps dev':>10}{'fps e2e':>10}{'MB/1k fr':>9}{'build':>7}")
-    lines = ["stage seconds per call (batch B); fps = frames/s", head, "-" * len(head)]
+    lines = ["seconds per call of B frames; each stage jitted alone on the previous stage's "
+             "state; full = the labeller compute_labels runs; fps = frames/s",
+             head, "-" * len(head)]
     for r in rows:
         if "error" in r:
             lines.append(f"{r['object'][:17]:<18}{r['batch']:>6}  failed: {r['error']}")
             continue
         mb = r["device_mb_per_1000_frames"]
         lines.append(f"{r['object'][:17]:<18}{r['batch']:>6}{r['kept_vertices']:>6}"
-                     + "".join(f"{r[s]:>12.4f}" for s in stages)
+                     + "".join(f"{value(r, c):>12.4f}" for c in cols)
                      + f"{r['frames_per_s_device']:>10.0f}{r['frames_per_s_end_to_end']:>10.0f}"
                      + (f"{mb:>9.0f}" if mb is not None else f"{'-':>9}")
                      + f"{r['scene_build_s']:>7.1f}")

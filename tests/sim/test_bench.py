@@ -170,3 +170,48 @@ def test_quick_cli_with_mjx_cpu(tmp_path):
     assert exact["frames_per_s"] > 0 and exact["compile_s"] is not None
     assert exact["errors"]["depth_p99_mm"] < 0.5
     assert raw["errors"]["object_f1"] is None
+
+
+def test_breakdown_times_the_stages_the_labeller_composes(tmp_path, monkeypatch):
+    """`bench --breakdown` times the functions of `frame_stages.STAGES`, the same functions the
+    labeller of `compute_labels` (`label_frames_jax` -> `frame_labels`) composes, in order."""
+    import jax
+
+    from egophi.sim import frame_stages
+    from egophi.sim.backend_mjx import label_frames_jax, make_scene_arrays
+    from egophi.sim.bench.report import format_breakdown, stage_breakdown
+    from egophi.sim.bench.settings import BenchSetting
+    from egophi.sim.scene import build_scene
+
+    calls = []
+
+    def recording(fn):
+        def stage(sa, st):
+            calls.append(fn.__name__)
+            return fn(sa, st)
+
+        stage.__name__ = fn.__name__
+        return stage
+
+    names = [fn.__name__ for fn in frame_stages.STAGES]
+    assert names == ["broad_phase", "candidates", "exact_query", "penalty", "reactions",
+                     "object_mask_stage"]
+    monkeypatch.setattr(frame_stages, "STAGES", tuple(map(recording, frame_stages.STAGES)))
+    frames = make_frames(load_object("cube"), 2, seed=0)
+    seq = frames.sequence
+    scene = build_scene("cube", tmp_path / "scene", sequence=seq, progress=False)
+    sa = make_scene_arrays(scene, seq.left_faces, seq.right_faces, seq.left_verts.shape[1],
+                           seq.right_verts.shape[1], device=jax.devices("cpu")[0])
+    f32 = np.float32
+    jax.make_jaxpr(lambda *a: label_frames_jax(sa, *a))(
+        seq.left_verts.astype(f32), seq.right_verts.astype(f32), seq.object_arti.astype(f32),
+        seq.object_rot.astype(f32), seq.object_trans.astype(f32), f32(5000), f32(0.02))
+    assert calls == names  # the labeller: every stage once, in order (traced under vmap)
+    calls.clear()
+    row = stage_breakdown(frames, BenchSetting("mjx", batch=2), PARAMS, jax.devices("cpu")[0], 2,
+                          tmp_path / "bench")
+    assert list(row["stages"]) == [*names, "scatter"]
+    assert calls[-len(names):] == names  # each stage timed alone, the patched functions
+    assert all(s > 0 for s in row["stages"].values()) and row["full_s"] > 0
+    assert row["stages_sum_s"] == sum(row["stages"].values())
+    assert "exact_query" in format_breakdown([row])
