@@ -6,8 +6,8 @@
 #          end to end (frames/s, first batch, fallbacks, error against the reference)
 #   label  `egophi-sim bench` of mjx-gpu against C MuJoCo (one thread) and the exact float64
 #          reference: box_lid and a ~8000-vertex object, two 778-vertex hands, batch sweep,
-#          device memory per 1000 frames, build + put_model + compile seconds (no --breakdown:
-#          its knn-era stage composition is broken until the per-frame stages of issue 14 exist)
+#          device memory per 1000 frames, build + put_model + compile seconds (no --breakdown
+#          here: it compiles every stage of frame_stages once more; scripts/gpu_bench.sh runs it)
 #   learn  `egophi-learn bench`: paper config in bf16, batch 8 and 32, 1000/4000-vertex objects,
 #          against the per-sample baseline (samples/s, MFU, peak memory, predict latency)
 #          (LABEL_SETS="box_lid waffle_iron_8k" picks which of the two)

@@ -285,10 +285,11 @@ class JaxExecutor(Executor):
         f32 = np.float32
         verts = {s: (np.zeros((F, self.nv[s], 3)) if hands[s][0] is None else hands[s][0])
                  for s in SIDES}
+        self.consts = (f32(params.spring_constant), f32(params.delta), f32(params.tau))
         self.args = _batch_args(
             (verts["left"].astype(f32), verts["right"].astype(f32), self.valid["left"],
              self.valid["right"], arti.astype(f32), rot.astype(f32), trans.astype(f32)),
-            (f32(params.spring_constant), f32(params.delta), f32(params.tau)))
+            self.consts)
         self.num_object_verts = int(self.sa.object_verts.shape[0])
         self.idle = self.sa.num_slots == 0 or F == 0  # every vertex culled: nothing can touch
         self.zone = remembered_zone(self.sa)

@@ -220,8 +220,7 @@ class ShardedExecutor(JaxExecutor):
                                 batch or _default_per_device_batch(self.devs))
         self.batch = max(1, self.plan.call_frames)
         self.split = NamedSharding(self.mesh, PartitionSpec(FRAME_AXIS))
-        self.scalars = jax.device_put(self.args(0, 0, 0)[7:],
-                                      NamedSharding(self.mesh, PartitionSpec()))
+        self.scalars = jax.device_put(self.consts, NamedSharding(self.mesh, PartitionSpec()))
         self.desc = f"label mjx x{len(self.devs)} {self.devs[0].platform}"
 
     def place(self, scene, hands, num_near_verts, candidates):
@@ -232,7 +231,7 @@ class ShardedExecutor(JaxExecutor):
     def dispatch(self, lo: int, hi: int, zone):
         import jax
 
-        frames = jax.device_put(self.args(lo, hi, self.batch)[:7], self.split)
+        frames = jax.device_put(self.args(lo, hi, self.batch)[:-len(self.consts)], self.split)
         return sharded_labeller(tuple(zone), self.mesh)(self.sa, *frames, *self.scalars)
 
     def meta(self) -> dict:

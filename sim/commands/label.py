@@ -48,7 +48,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "nearest object vertices; misses on CAD-like meshes and thin parts, "
                         "measured in BENCHMARKS.md)")
     p.add_argument("--batch", type=int, default=None, metavar="N",
-                   help="frames per jitted call (mjx); default: chosen from free device memory")
+                   help="frames per jitted call (mjx; per device with --shard); default: chosen "
+                        "from free device memory (--shard: 1024 per GPU, 16 per CPU device)")
     p.add_argument("--device", default="auto", choices=("cpu", "gpu", "auto"),
                    help="device for the mjx backend (auto: GPU when JAX sees one)")
     p.add_argument("--overwrite", action="store_true",

@@ -133,20 +133,24 @@ _TWO_DEVICE_SCRIPT = textwrap.dedent("""
 FAST_COMPILE = "--xla_backend_optimization_level=0"
 
 
+def run_on_two_devices(script: str, tmp_path, xla_opt: str = FAST_COMPILE, timeout: int = 300):
+    """Run a script template on 2 XLA host devices: (its last stdout line as JSON, its npz)."""
+    out = tmp_path / "out.npz"
+    code = script.format(tests=os.path.dirname(__file__), scene=str(tmp_path / "scene"),
+                         out=str(out))
+    env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count=2 {xla_opt}",
+           "JAX_PLATFORMS": "cpu"}
+    proc = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                          timeout=timeout)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return json.loads(proc.stdout.strip().splitlines()[-1]), np.load(out)
+
+
 @pytest.mark.parametrize("xla_opt", [FAST_COMPILE, pytest.param("", marks=pytest.mark.slow)],
                          ids=["O0", "default"])
 def test_sharded_labels_equal_single_device_bitwise(tmp_path, xla_opt):
-    out = tmp_path / "both.npz"
-    script = _TWO_DEVICE_SCRIPT.format(tests=os.path.dirname(__file__), scene=str(tmp_path / "scene"),
-                                       out=str(out))
-    env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count=2 {xla_opt}",
-           "JAX_PLATFORMS": "cpu"}
-    proc = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True,
-                          timeout=240)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    meta = json.loads(proc.stdout.strip().splitlines()[-1])
+    meta, z = run_on_two_devices(_TWO_DEVICE_SCRIPT, tmp_path, xla_opt)
     assert meta == {"num_devices": 2, "per_device_batch": 2, "padded_frames": 3, "backend": "mjx"}
-    z = np.load(out)
     for key in ARRAY_KEYS:
         a, b = z[f"single_{key}"], z[f"sharded_{key}"]
         assert a.shape == b.shape and a.dtype == b.dtype, key
@@ -190,20 +194,11 @@ _FALLBACK_SCRIPT = textwrap.dedent("""
 def test_sharded_grid_fallback_frames_equal_single_device(tmp_path):
     """Grid mode: frames the stages flag are recomputed by the reference on both paths (the
     flag is forced by a stage inserted into `frame_stages.STAGES`, the seam both paths use)."""
-    out = tmp_path / "all.npz"
-    script = _FALLBACK_SCRIPT.format(tests=os.path.dirname(__file__), scene=str(tmp_path / "scene"),
-                                     out=str(out))
-    env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count=2 {FAST_COMPILE}",
-           "JAX_PLATFORMS": "cpu"}
-    proc = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True,
-                          timeout=300)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    meta = json.loads(proc.stdout.strip().splitlines()[-1])
+    meta, z = run_on_two_devices(_FALLBACK_SCRIPT, tmp_path)
     assert meta["single"] == meta["sharded"] and meta["single"]["candidates"] == "grid"
     flagged = touching_sequence().object_trans[:, 0] > 0
     assert meta["single"]["fallback_frames"] == int(flagged.sum())
     assert 0 < flagged.sum() < len(flagged)  # some frames from the stages, some from the reference
-    z = np.load(out)
     for key in ARRAY_KEYS:
         a, b, r = z[f"single_{key}"], z[f"sharded_{key}"], z[f"ref_{key}"]
         assert a.tobytes() == b.tobytes(), key  # sharded == single device, bitwise
