@@ -45,10 +45,10 @@ class Executor:
       desc: the bar's label.
     """
 
-    num_frames: int = 0
-    nv: dict = {}
-    valid: dict = {}
-    num_object_verts: int = 0
+    num_frames: int
+    nv: dict
+    valid: dict
+    num_object_verts: int
     batch: int = 1
     zone: tuple | None = None
     idle: bool = False
