@@ -198,8 +198,6 @@ def _dense_extra(z: dict, arrays: dict, path) -> dict[str, np.ndarray]:
     return out
 
 
-
-
 def _need(z: dict, key: str, path) -> np.ndarray:
     if key not in z:
         raise InputError(f"not a label file: missing key {key!r}", path)

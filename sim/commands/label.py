@@ -48,7 +48,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "nearest object vertices; misses on CAD-like meshes and thin parts, "
                         "measured in BENCHMARKS.md)")
     p.add_argument("--batch", type=int, default=None, metavar="N",
-                   help="frames per jitted call (mjx); default: chosen from free device memory")
+                   help="frames per jitted call (mjx; per device with --shard); default: chosen "
+                        "from free device memory (--shard: 1024 per GPU, 16 per CPU device)")
     p.add_argument("--device", default="auto", choices=("cpu", "gpu", "auto"),
                    help="device for the mjx backend (auto: GPU when JAX sees one)")
     p.add_argument("--overwrite", action="store_true",
@@ -95,16 +96,10 @@ def label_one(seq_path: Path, out_path: Path, scene, args) -> None:
 
     try:
         seq = read_sequence(seq_path)
-        if args.shard != "none":
-            from egophi.sim.shard import label_sequence_sharded
-
-            labels = label_sequence_sharded(seq, scene, devices=args.shard, batch=args.batch,
-                                            progress=not args.no_progress,
-                                            recull=not args.no_recull)
-        else:
-            labels = compute_labels(seq, scene, backend=args.backend, batch=args.batch,
-                                    device=args.device, progress=not args.no_progress,
-                                    recull=not args.no_recull, candidates=args.candidates)
+        labels = compute_labels(seq, scene, backend=args.backend, batch=args.batch,
+                                device=args.device, progress=not args.no_progress,
+                                recull=not args.no_recull, candidates=args.candidates,
+                                devices=None if args.shard == "none" else args.shard)
     except InputError as e:
         if e.path is None:
             raise InputError(str(e), seq_path) from None
@@ -117,8 +112,8 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--batch: expected a positive integer, got {args.batch}")
     if args.shard != "none" and args.backend != "mjx":
         raise InputError(f"--shard needs --backend mjx (got {args.backend})")
-    if args.candidates != "grid" and (args.shard != "none" or args.ray is not None):
-        raise InputError("--candidates knn is not available with --shard or --ray")
+    if args.candidates != "grid" and args.ray is not None:
+        raise InputError("--candidates knn is not available with --ray")
     files = sequence_files(args.sequence)
     if args.backend == "mjx":
         from egophi.sim.quiet import import_mjx
