@@ -7,10 +7,11 @@
 #   label  `egophi-sim bench` of mjx-gpu against C MuJoCo (one thread) and the exact float64
 #          reference: box_lid and a ~8000-vertex object, two 778-vertex hands, batch sweep,
 #          device memory per 1000 frames, build + put_model + compile seconds (no --breakdown
-#          here: it compiles every stage of frame_stages once more; scripts/gpu_bench.sh runs it)
+#          here: it compiles every stage of frame_stages once more; the breakdown phase runs it)
 #   learn  `egophi-learn bench`: paper config in bf16, batch 8 and 32, 1000/4000-vertex objects,
 #          against the per-sample baseline (samples/s, MFU, peak memory, predict latency)
 #          (LABEL_SETS="box_lid waffle_iron_8k" picks which of the two)
+#   breakdown `egophi-sim bench --breakdown` of box_lid: seconds per stage of frame_stages.STAGES
 #   balance `egophi-sim bench-balance`: the equilibrium QP (docs/EQUILIBRIUM.md) at batch 4096 and
 #          16384, frames/s and residuals (no cvxpy reference there: it is not on the image)
 #   train  synth a dataset on the machine's cores, fit the paper config for TRAIN_S seconds,
@@ -47,6 +48,7 @@ if [ "$DRY" = 1 ]; then  # tiny sizes: checks the plumbing on a CPU in a few min
   : "${TRAIN_FRAMES:=4}" "${TRAIN_S:=30}" "${TRAIN_DEVICE:=cpu}" "${TRAIN_BATCH:=2}"
   : "${TRAIN_OBJECTS:=cube box_lid scissors}" "${TRAIN_OOD:=scissors}" "${SYNTH_WORKERS:=2}"
   : "${TRAIN_IMAGE:=64}" "${BALANCE_BATCHES:=64}" "${HAND_VERTS:=634}" "${OBJECT_8K:=2000}"
+  : "${BREAKDOWN_BATCH:=8}" "${BREAKDOWN_BACKEND:=mjx-cpu}"
   : "${EXACT_FRAMES:=8}" "${EXACT_BATCHES:=8}" "${EXACT_DEVICE:=cpu}" "${EXACT_OBJECTS:=cube}"
 fi
 LABEL_FRAMES="${LABEL_FRAMES:-16384}"; LABEL_ERR="${LABEL_ERR:-256}"; LABEL_ERR_8K="${LABEL_ERR_8K:-128}"
@@ -130,6 +132,15 @@ for phase in $PHASES; do
       --objects ${EXACT_OBJECTS:-box_lid zoo:cad_link} --frames "${EXACT_FRAMES:-16384}" \
       --batches ${EXACT_BATCHES:-1024 4096} --check 64 --device "${EXACT_DEVICE:-gpu}" \
       2>&1 | quiet | tee "$WORK/exact.log" | tee -a "$SUMMARY" | tail -n 12
+    ;;
+  breakdown)
+    # seconds per stage of frame_stages.STAGES (what compute_labels runs), box_lid, one batch
+    mkdir -p "$WORK/breakdown"
+    limited "${T_BREAKDOWN:-150}" "$PY" -m egophi.sim.cli bench --no-progress --objects box_lid \
+      --frames "${BREAKDOWN_BATCH:-4096}" --error-frames 16 --hand-verts "$HAND_VERTS" --repeats 1 \
+      --batches "${BREAKDOWN_BATCH:-4096}" --axes none --backends "${BREAKDOWN_BACKEND:-mjx-gpu}" \
+      --breakdown --out "$WORK/breakdown" 2>&1 | quiet | tee "$WORK/breakdown.log" | tail -n 30 \
+      | tee -a "$SUMMARY"
     ;;
   balance)
     mkdir -p "$WORK/balance"
