@@ -36,8 +36,12 @@ def _frames(root: str, split: str, step: int) -> list[dict]:
         uv = uv[:, :2] / uv[:, 2:] + 0.5
         inside = (uv >= box[:2]).all(1) & (uv < box[2:]).all(1)
         z = pts[inside, 2].mean() if inside.any() else anchor[2]
-        out.append({"T": s["obj_template"], "R": s["obj_rot"], "gt": gt, "hands": anchor,
-                    "ray": ray / ray[2] * z, "dir": ray / np.linalg.norm(ray)})
+        T = s["obj_template"]
+        radius = np.linalg.norm(T - T.mean(0), axis=1).max()
+        half = 0.5 * np.hypot(box[2] - box[0], box[3] - box[1])  # box half-diagonal, px
+        out.append({"T": T, "R": s["obj_rot"], "gt": gt, "hands": anchor,
+                    "ray": ray / ray[2] * z, "dir": ray / np.linalg.norm(ray),
+                    "unit_ray": ray / ray[2], "size_depth": K[0, 0] * radius / max(half, 1e-6)})
     return out
 
 
@@ -54,6 +58,9 @@ def init_table(root: str) -> None:
     R_mean = chordal_mean(np.stack([f["R"] for f in train]))
     dz = float(np.median([(f["gt"].mean(0) - f["ray"]) @ f["dir"] for f in train]))
     print(f"train median centroid offset behind the box-ray point: {dz * 1000:.0f} mm")
+    # depth from the box size: z = c f r / (box half-diagonal), c the train median ratio
+    c_ratio = float(np.median([f["gt"].mean(0)[2] / f["size_depth"] for f in train]))
+    print(f"train median depth / (f r / box half-diagonal): {c_ratio:.3f}")
     for split in ("train", "test", "ood"):
         frames = train if split == "train" else _frames(root, split, 8)
         rows = {}
@@ -62,6 +69,7 @@ def init_table(root: str) -> None:
             cand = {"I @ hands": (np.eye(3), f["hands"]), "mean R @ hands": (R_mean, f["hands"]),
                     "I @ box ray": (np.eye(3), f["ray"]), "mean R @ box ray": (R_mean, f["ray"]),
                     "mean R @ box ray + offset": (R_mean, f["ray"] + dz * f["dir"]),
+                    "mean R @ box-size depth": (R_mean, f["unit_ray"] * c_ratio * f["size_depth"]),
                     "GT R @ box ray": (f["R"], f["ray"]), "mean R @ GT centroid": (R_mean, c)}
             for k, (R, centre) in cand.items():
                 rows.setdefault(k, []).append(_mpv(f, R, centre))
