@@ -7,10 +7,8 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import itertools
 import logging
 import time
-from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -22,13 +20,12 @@ from egophi.sim.tri_grid import (
     INSIDE,
     MIN_FAR_HALF,
     OVERFLOW,
-    PROGRESS,
     REVISION,
     SLACK,
     GridStats,
     PartGrid,
-    lower_bound,
 )
+from egophi.sim.tri_grid_grow import GrowContext, Leaves, grow, top_level
 
 log = logging.getLogger(__name__)
 
@@ -97,161 +94,7 @@ def _pick_group_size(verts, faces, ids, r_cap: float, max_list: int,
 
 # ------------------------------------------------------------------------------ build
 
-def _group_distances(verts, faces, groups, points, pt, gi, chunk: int = 1 << 17):
-    """Exact distance from points[pt] to the nearest triangle of groups[gi] (float64)."""
-    out = np.empty(len(pt))
-    for s in range(0, len(pt), chunk):
-        sl = slice(s, s + chunk)
-        tri = groups[gi[sl]]  # (P, L)
-        fv = faces[np.maximum(tri, 0)]  # (P, L, 3)
-        p = np.broadcast_to(points[pt[sl]][:, None], fv.shape[:2] + (3,))
-        q, _ = tg.closest_point_project_xp(np, p, verts[fv[..., 0]], verts[fv[..., 1]],
-                                           verts[fv[..., 2]])
-        d2 = np.where(tri >= 0, tg._dot(np, p - q, p - q), np.inf)
-        out[sl] = np.sqrt(d2.min(1))
-    return out
-
-
-def _inside(ctx, points):
-    """(N,) bool: points inside the part (its sign rule; w > 0.1 for the winding rule, a
-    conservative side: such cells get the uncapped list rule)."""
-    verts, faces, groups, good_faces, rule, balanced, r_cap = ctx[:7]
-    if len(points) == 0:
-        return np.zeros(0, bool)
-    if rule == "winding":
-        return wd.winding_numbers(points, verts, good_faces) > 0.1
-    return wd.inside_mesh(points, verts, good_faces, balanced)
-
-
-def _level(ctx, centres, h, pt, gi, inside, tested, max_list):
-    """Lists of one level's cells from candidate (cell, group) pairs.
-
-    Every cell lists the groups within its capped bound (module docstring); a cell entirely
-    inside the part (`inside`, or found so here for cells not `tested` whose centre is farther
-    than h from the part) is flagged. The pairs must include every group within the cell's
-    bound (top level: a ball query; below: the parent's list, a superset). Returns (counts (n,),
-    lists (n, max_list) sorted by distance, inside (n,), straddle (n,): the centre is within
-    h of the part, pairs (pt, gi) of the kept groups).
-    """
-    verts, faces, groups = ctx[:3]
-    r_cap, bounds = ctx[6], ctx[7]
-    n = len(centres)
-    # exact distances only where the cheap group bound allows: per cell, the group of least
-    # lower bound gives D0 >= d(c), hence a bound >= the cell's; a pair whose lower bound
-    # exceeds that is out of the list, and d(c) is exact wherever it matters (<= the bound)
-    lb = lower_bound(np, centres[pt], *(b[gi] for b in bounds))
-    first = np.full(n, -1)
-    order = np.lexsort((lb, pt))
-    starts = np.flatnonzero(np.r_[True, pt[order][1:] != pt[order][:-1]]) if len(pt) else []
-    first[pt[order][starts]] = order[starts]
-    has = first >= 0
-    d0 = np.full(n, np.inf)
-    d0[has] = _group_distances(verts, faces, groups, centres, pt[first[has]], gi[first[has]])
-    upper = (h + SLACK) + np.minimum(r_cap, d0 + h + SLACK)
-    near = lb <= upper[pt]
-    pt, gi = pt[near], gi[near]
-    dist = _group_distances(verts, faces, groups, centres, pt, gi)
-    d = np.full(n, np.inf)
-    np.minimum.at(d, pt, dist)  # exact d(c) wherever it is within the cell's bound
-    inside = inside.copy()
-    test = np.flatnonzero(~tested & ~inside & (d > h + SLACK))  # the whole cell on one side
-    inside[test] = _inside(ctx, centres[test])
-    bound = (h + SLACK) + np.minimum(r_cap, d + h + SLACK)
-    keep = dist <= bound[pt]
-    pt, gi, dist = pt[keep], gi[keep], dist[keep]
-    order = np.lexsort((dist, pt))
-    pt, gi = pt[order], gi[order]
-    counts = np.bincount(pt, minlength=n)
-    rank = np.arange(len(pt)) - (np.cumsum(counts) - counts)[pt]
-    lists = np.full((n, max_list), -1, np.int32)
-    fits = counts[pt] <= max_list
-    lists[pt[fits], rank[fits]] = gi[fits]
-    return counts, lists, inside, d <= h + SLACK, (pt, gi)
-
-
-def _top_pairs(ctx, search, tree, cs, h):
-    """Top-level cells: inside flags and (cell, group) pairs within each cell's bound."""
-    r_cap = ctx[6]
-    cap = r_cap + 2 * (h + SLACK)
-    upper = search.upper_bound(cs)
-    d = search.nearest(cs, np.minimum(upper, cap))[0]
-    inside = np.zeros(len(cs), bool)
-    side = np.flatnonzero(d > h + SLACK)
-    inside[side] = _inside(ctx, cs[side])
-    d = np.where(np.isfinite(d), d, cap)  # beyond the cap: the cap bounds the lists
-    bound = (h + SLACK) + np.minimum(r_cap, d + h + SLACK)
-    pts, gis = [], []
-    for ids, ctree, crad in tree:  # one ball query per class of group radii
-        res = ctree.query_ball_point(cs, bound + crad + 1e-12)
-        lens = np.fromiter(map(len, res), np.int64, len(res))
-        local = np.fromiter(itertools.chain.from_iterable(res), np.int64, int(lens.sum()))
-        pts.append(np.repeat(np.arange(len(cs)), lens))
-        gis.append(ids[local])
-    pt, gi = np.concatenate(pts), np.concatenate(gis)
-    order = np.argsort(pt, kind="stable")
-    return inside, pt[order], gi[order]
-
-
-@dataclass
-class _Leaves:
-    """Leaves and internal nodes collected while growing one part's grid."""
-
-    lists: list = field(default_factory=list)
-    flags: list = field(default_factory=list)
-    slots: list = field(default_factory=list)
-    child_slots: list = field(default_factory=list)
-    n_children: int = 0
-
-
-_OFFS = np.stack(np.meshgrid([0, 1], [0, 1], [0, 1], indexing="ij"), -1).reshape(8, 3) - 0.5
-
-
-def _grow(ctx, top: tuple, ncell: int, max_list: int, max_depth: int, acc: _Leaves) -> None:
-    """Depth-first over the levels below one chunk of top cells; leaves go to `acc`.
-
-    A cell splits while that shortens its list (near a focal point or a medial axis, where many
-    triangles lie at nearly one distance, halving it does not), and always while the surface
-    passes through it and `2 (h + e) > r_cap` (the query's "farther than r_cap means outside or
-    deep" rests on it); what is left too long or too big at `max_depth` is OVERFLOW.
-    """
-    r_cap = ctx[6]
-    pending = [top]
-    while pending:
-        cs, sl, pt, gi, inside, tested, edge, level, parent_n = pending.pop()
-        h = 0.5 * np.sqrt(3.0) * edge
-        counts, lists, inside, straddle, (pt, gi) = _level(ctx, cs, h, pt, gi, inside, tested,
-                                                           max_list)
-        long = (counts > max_list) & (counts <= PROGRESS * parent_n)
-        big = straddle & (2 * (h + SLACK) > r_cap)
-        split = (long | big) & (level < max_depth)
-        over = ((counts > max_list) | big) & ~split
-        leaf = ~split
-        flag = ((counts > 0) | over | inside) * ACTIVE + inside * INSIDE + over * OVERFLOW
-        lists[over] = -1
-        acc.lists.append(lists[leaf])
-        acc.flags.append(flag[leaf].astype(np.uint8))
-        acc.slots.append(sl[leaf])
-        ns = int(split.sum())
-        if not ns:
-            continue
-        base = acc.n_children + 8 * np.arange(ns)
-        acc.child_slots.append(np.stack([sl[split], base], 1))
-        acc.n_children += 8 * ns
-        parent = np.flatnonzero(split)
-        new_idx = np.full(len(cs), -1)
-        new_idx[parent] = np.arange(ns)
-        sel = split[pt]
-        cpt = (new_idx[pt[sel]][:, None] * 8 + np.arange(8)).reshape(-1)
-        cgi = np.repeat(gi[sel], 8)
-        order = np.argsort(cpt, kind="stable")
-        kids_inside = np.repeat(inside[parent], 8)
-        pending.append(((cs[parent][:, None] + _OFFS * (0.5 * edge)).reshape(-1, 3),
-                        ncell + (base[:, None] + np.arange(8)).reshape(-1), cpt[order],
-                        cgi[order], kids_inside, kids_inside, 0.5 * edge, level + 1,
-                        np.repeat(counts[parent], 8)))
-
-
-def _assemble(acc: _Leaves, ncell: int):
+def _assemble(acc: Leaves, ncell: int):
     """(top codes, child codes, distinct (flags, list) rows, per-leaf flags and lists)."""
     if acc.lists:
         lists = np.concatenate(acc.lists)
@@ -335,21 +178,22 @@ def build_part_grid(verts: np.ndarray, faces: np.ndarray, face_ids: np.ndarray, 
     shape = np.maximum(1, np.ceil(ext / cell).astype(np.int64))
     ncell = int(np.prod(shape))
     g = np.stack(np.meshgrid(*[np.arange(s) for s in shape], indexing="ij"), -1).reshape(-1, 3)
-    acc = _Leaves()
+    acc = Leaves()
     if len(groups):
         good_faces = faces[ids]
         topo = tg.mesh_topology(good_faces, len(verts))
         balanced = tg.ambiguous_features(good_faces, topo, np.ones(len(ids), bool))[2]
-        ctx = (verts, faces, groups, good_faces, rule, balanced, r_cap, bounds)
+        ctx = GrowContext(verts=verts, faces=faces, groups=groups, good_faces=good_faces,
+                          rule=rule, balanced=bool(balanced), r_cap=float(r_cap),
+                          bounds=np.concatenate([bounds[0], bounds[1], np.stack(bounds[2:], 1)],
+                                                1))
         search = tg.MeshSearch(verts, good_faces, np.ones(len(ids), bool), topo)
         trees = _radius_trees(bounds[0], bounds[4])
-        h = 0.5 * np.sqrt(3.0) * cell
         for s in range(0, ncell, chunk):
             sl = np.arange(s, min(ncell, s + chunk))
             cs = lo + (g[sl] + 0.5) * cell
-            inside, pt, gi = _top_pairs(ctx, search, trees, cs, h)
-            _grow(ctx, (cs, sl, pt, gi, inside, np.ones(len(cs), bool), cell, 0,
-                        np.full(len(cs), np.inf)), ncell, max_list, max_depth, acc)
+            grow(ctx, top_level(ctx, search, trees, cs, sl, cell), max_list, max_depth, acc,
+                 ncell)
     top, child_codes, rows, flags, lists, leaves = _assemble(acc, ncell)
     depth = _depth(top, child_codes)
     centre, axis, half, radius, sphere = bounds
