@@ -64,11 +64,20 @@ log = logging.getLogger(__name__)
 
 ACTIVE, INSIDE, OVERFLOW = 1, 2, 4  # leaf flags (bits)
 SLACK = 2e-5  # m: float32 rounding of the cell a point falls in (~100 ulp at 1 m)
-REVISION = 3  # bump when the build rule changes (disk cache key)
+REVISION = 4  # bump when the build rule changes (disk cache key)
 GROUP_SIZES = (1, 2, 4, 8, 16, 32)
 PROGRESS = 0.8  # a child list longer than this fraction of its parent's stops the splitting
-MIN_FAR_HALF = 1.5e-3  # m: smallest half-diagonal of far leaves before groups grow (memory)
-K_EVAL = 16  # groups evaluated exactly per point when L > 1 (certificate on the next bound)
+MIN_FAR_HALF = 1.5e-3  # m: far leaves of a flat surface stay this big (area-based floor of L)
+FAR_HALF_FRAC = 0.125  # far leaves of half-diagonal r_cap / 8 must hold their lists (picks L)
+K_EVAL = 32  # fewest groups evaluated exactly per point when L > 1 (certificate on the next bound)
+K_EVAL_TRIANGLES = 128  # ... and about this many triangles (the lower bounds of small groups
+# at the zone edge are loose: 16 groups of 4 (16 of 16) left the certificate failing for 9 %
+# (1.6 %) of the points within r_cap on the open cup (the scan); 32 groups: 0.1 % (0 %))
+
+
+def default_k_eval(group_size: int) -> int:
+    """Groups a query evaluates exactly for groups of `group_size` triangles."""
+    return max(K_EVAL, K_EVAL_TRIANGLES // max(1, int(group_size)))
 
 
 @dataclass(frozen=True)
@@ -198,12 +207,12 @@ class NearestResult:
 
 
 def query(grid: PartGrid, verts: np.ndarray, faces: np.ndarray, points: np.ndarray,
-          k_eval: int = K_EVAL, tol: float = 1e-12) -> NearestResult:
+          k_eval: int | None = None, tol: float = 1e-12) -> NearestResult:
     """Exact nearest triangle of the part for points in its frame (numpy float64).
 
     Single-triangle groups: every listed triangle is tested. Larger groups: the `k_eval`
     groups of smallest lower bound are tested and the result is certified against the next
-    bound (within `tol`, m).
+    bound (within `tol`, m); `k_eval` None: `default_k_eval(L)`.
     """
     p = np.asarray(points, np.float64).reshape(-1, 3)
     n = len(p)
@@ -211,6 +220,7 @@ def query(grid: PartGrid, verts: np.ndarray, faces: np.ndarray, points: np.ndarr
     flags = grid.flags[row]
     lst = grid.lists[row]  # (N, C)
     L = grid.groups.shape[1]
+    k_eval = default_k_eval(L) if k_eval is None else int(k_eval)
     lb_next = np.full(n, np.inf)
     if L > 1 and lst.shape[1] > k_eval:
         gid = np.maximum(lst, 0)

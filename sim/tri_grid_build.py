@@ -16,6 +16,7 @@ from egophi.sim import _trigeom as tg
 from egophi.sim import _winding as wd
 from egophi.sim.tri_grid import (
     ACTIVE,
+    FAR_HALF_FRAC,
     GROUP_SIZES,
     INSIDE,
     MIN_FAR_HALF,
@@ -24,10 +25,12 @@ from egophi.sim.tri_grid import (
     SLACK,
     GridStats,
     PartGrid,
+    lower_bound,
 )
 from egophi.sim.tri_grid_grow import GrowContext, Leaves, grow, top_level
 
 log = logging.getLogger(__name__)
+PICK_PERCENTILE = 50
 
 
 def _groups(verts: np.ndarray, faces: np.ndarray, ids: np.ndarray, size: int) -> np.ndarray:
@@ -72,22 +75,61 @@ def group_bounds(verts: np.ndarray, faces: np.ndarray, groups: np.ndarray):
     return centre, axis, half, rad, sphere
 
 
-def _pick_group_size(verts, faces, ids, r_cap: float, max_list: int,
+def _area_group_size(verts, faces, ids, r_cap: float, max_list: int,
                      min_half: float = MIN_FAR_HALF) -> int:
-    """Triangles per group: 1 unless the mesh is so fine that leaves far from it would be tiny.
-
-    A leaf at distance D from a locally flat surface lists the triangles within about
-    sqrt(4 h D) of the foot point, so lists of `max_list` groups of L triangles (median area
-    a) need a half-diagonal h <= max_list L a / (4 pi r_cap) at the zone edge. L is the
-    smallest power of two keeping that h >= `min_half`.
-    """
-    if len(ids) == 0:
-        return 1
+    """Smallest L whose far leaves at a locally flat surface of median triangle area `a`
+    (lists of about 4 pi h r_cap / (L a) groups) keep a half-diagonal >= `min_half`."""
     tri = verts[faces[ids]]
     area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
     a = float(np.median(area))
     for size in GROUP_SIZES:
         if max_list * size * a / (4 * np.pi * max(r_cap, 1e-9)) >= min_half:
+            return size
+    return GROUP_SIZES[-1]
+
+
+def _pick_group_size(verts, faces, ids, r_cap: float, max_list: int,
+                     far_half_frac: float = FAR_HALF_FRAC, samples: int = 256) -> int:
+    """Triangles per group: at least `_area_group_size`'s L, and the smallest L whose lists
+    fit at the zone edge in leaves of half-diagonal `far_half_frac * r_cap` (the leaf count
+    grows as the inverse cube of that size).
+
+    Measured, not modelled: seeded points at `r_cap` from area-sampled surface points (both
+    sides) count the groups a leaf of that size centred there would list (`tri_grid`'s rule
+    and lower bound); L is the smallest of `GROUP_SIZES` whose median count fits `max_list`.
+    That sees thin walls (two sheets in one list) and concave parts, which a triangle area
+    does not. Only the build's size and time depend on L, never the guarantee.
+    """
+    from scipy.spatial import cKDTree
+
+    if len(ids) == 0:
+        return 1
+    floor = _area_group_size(verts, faces, ids, r_cap, max_list)
+    tri = verts[faces[ids]]
+    cr = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    area = 0.5 * np.linalg.norm(cr, axis=1)
+    rng = np.random.default_rng(0)
+    t = rng.choice(len(ids), samples, p=area / area.sum())
+    u = rng.uniform(size=(samples, 2))
+    u = np.where(u.sum(1, keepdims=True) > 1, 1 - u, u)
+    x = tri[t, 0] + u[:, :1] * (tri[t, 1] - tri[t, 0]) + u[:, 1:] * (tri[t, 2] - tri[t, 0])
+    nrm = cr[t] / np.maximum(2 * area[t], 1e-300)[:, None]
+    p = np.concatenate([x + r_cap * nrm, x - r_cap * nrm])
+    sub = faces[ids]
+    topo = tg.mesh_topology(sub, len(verts))
+    search = tg.MeshSearch(verts, sub, np.ones(len(ids), bool), topo)
+    d = search.nearest(p, np.full(len(p), 2 * r_cap))[0]
+    d = np.where(np.isfinite(d), d, 2 * r_cap)
+    h = far_half_frac * r_cap
+    reach = (h + SLACK) + np.minimum(r_cap, d + h + SLACK)
+    for size in [z for z in GROUP_SIZES if z >= floor]:
+        groups = _groups(verts, faces, ids, size)
+        b = group_bounds(verts, faces, groups)
+        tree = cKDTree(b[0])
+        smax = float(b[4].max())
+        counts = [int(np.sum(lower_bound(np, q, *(x[c] for x in b)) <= r))
+                  for q, r, c in zip(p, reach, tree.query_ball_point(p, reach + smax))]
+        if np.percentile(counts, PICK_PERCENTILE) <= max_list:
             return size
     return GROUP_SIZES[-1]
 

@@ -68,7 +68,7 @@ class _Level:
     slots: np.ndarray  # (n,) node slots
     pt: np.ndarray  # (P,) cell of each pair, sorted
     gi: np.ndarray  # (P,) group of each pair
-    dist: np.ndarray  # (P,) exact distance, centre to group
+    dist: np.ndarray  # (P,) exact distance centre to group (L = 1), its lower bound (L > 1)
     inside: np.ndarray  # (n,) known inside
     tested: np.ndarray  # (n,) side known (no inside test needed)
     edge: float
@@ -89,13 +89,15 @@ def lower_bound_rel(rel, b):
     return np.maximum(np.sqrt(dh * dh + dr * dr), np.sqrt(rr) - b[..., 8])
 
 
-def group_distances(ctx: GrowContext, points, pt, gi, chunk: int = 1 << 17):
-    """Exact distance from points[pt] to the nearest triangle of groups[gi] (float64)."""
+def group_distances(ctx: GrowContext, points, pt, gi, chunk: int = 1 << 17,
+                    first_only: bool = False):
+    """Exact distance from points[pt] to the nearest triangle of groups[gi] (float64); with
+    `first_only`, `gi` are face ids and the distance is to that one triangle."""
     out = np.empty(len(pt))
     verts, faces, groups = ctx.verts, ctx.faces, ctx.groups
     for s in range(0, len(pt), chunk):
         sl = slice(s, s + chunk)
-        tri = groups[gi[sl]]  # (P, L)
+        tri = gi[sl][:, None] if first_only else groups[gi[sl]]  # (P, L)
         fv = faces[np.maximum(tri, 0)]  # (P, L, 3)
         p = np.broadcast_to(points[pt[sl]][:, None], fv.shape[:2] + (3,))
         q, _ = tg.closest_point_project_xp(np, p, verts[fv[..., 0]], verts[fv[..., 1]],
@@ -131,15 +133,18 @@ def finish_level(ctx: GrowContext, lv: _Level, max_list: int):
     """
     n, h = len(lv.cs), 0.5 * np.sqrt(3.0) * lv.edge
     pt, gi, dist = lv.pt, lv.gi, lv.dist
-    d = np.full(n, np.inf)
-    st = _segments(pt)
-    if len(st):
-        d[pt[st]] = np.minimum.reduceat(dist, st)
+    if ctx.groups.shape[1] > 1:
+        d, keep = _resolve_groups(ctx, lv.cs, h, pt, gi, dist)
+    else:
+        d = np.full(n, np.inf)
+        st = _segments(pt)
+        if len(st):
+            d[pt[st]] = np.minimum.reduceat(dist, st)
     inside = lv.inside.copy()
     test = np.flatnonzero(~lv.tested & ~inside & (d > h + SLACK))  # the whole cell on one side
     inside[test] = inside_test(ctx, lv.cs[test])
-    bound = (h + SLACK) + np.minimum(ctx.r_cap, d + h + SLACK)
-    keep = dist <= bound[pt]
+    if ctx.groups.shape[1] == 1:
+        keep = dist <= ((h + SLACK) + np.minimum(ctx.r_cap, d + h + SLACK))[pt]
     pt, gi, dist = pt[keep], gi[keep], dist[keep]
     order = np.lexsort((dist, pt))
     pt, gi = pt[order], gi[order]
@@ -149,6 +154,28 @@ def finish_level(ctx: GrowContext, lv: _Level, max_list: int):
     fits = counts[pt] <= max_list
     lists[pt[fits], rank[fits]] = gi[fits]
     return counts, lists, inside, d, (pt, gi)
+
+
+def _resolve_groups(ctx: GrowContext, cs, h: float, pt, gi, lb):
+    """L > 1: d(c) and the pairs with exact group distance <= the cell's bound, computing the
+    (L-triangle) exact distance only where the lower bound `lb` and an upper bound (the exact
+    distance to the group's first triangle) disagree about it or could give d(c)."""
+    n = len(cs)
+    ub = group_distances(ctx, cs, pt, ctx.groups[gi, 0], first_only=True)
+    st = _segments(pt)
+    u = np.full(n, np.inf)
+    d = np.full(n, np.inf)
+    ex = np.full(len(pt), np.inf)
+    if len(st):
+        u[pt[st]] = np.minimum.reduceat(ub, st)
+    need = lb <= u[pt] + FILTER_TOL  # the nearest group is among these
+    ex[need] = group_distances(ctx, cs, pt[need], gi[need])
+    if len(st):
+        d[pt[st]] = np.minimum.reduceat(ex, st)
+    bound = ((h + SLACK) + np.minimum(ctx.r_cap, d + h + SLACK))[pt]
+    amb = ~need & (lb <= bound + FILTER_TOL) & (ub > bound)
+    ex[amb] = group_distances(ctx, cs, pt[amb], gi[amb])
+    return d, (ub <= bound) | ((need | amb) & (ex <= bound))
 
 
 def top_level(ctx: GrowContext, search, trees, cs, slots, cell: float) -> _Level:
@@ -173,9 +200,11 @@ def top_level(ctx: GrowContext, search, trees, cs, slots, cell: float) -> _Level
     pt, gi = np.concatenate(pts), np.concatenate(gis)
     order = np.argsort(pt, kind="stable")
     pt, gi = pt[order], gi[order]
-    ok = lower_bound_rel(cs[pt] - ctx.bounds[gi, 0:3], ctx.bounds[gi]) <= bound[pt] + FILTER_TOL
-    pt, gi = pt[ok], gi[ok]
-    return _Level(cs=cs, slots=slots, pt=pt, gi=gi, dist=group_distances(ctx, cs, pt, gi),
+    lb = lower_bound_rel(cs[pt] - ctx.bounds[gi, 0:3], ctx.bounds[gi])
+    ok = lb <= bound[pt] + FILTER_TOL
+    pt, gi, lb = pt[ok], gi[ok], lb[ok]
+    dist = group_distances(ctx, cs, pt, gi) if ctx.groups.shape[1] == 1 else lb
+    return _Level(cs=cs, slots=slots, pt=pt, gi=gi, dist=dist,
                   inside=inside, tested=np.ones(len(cs), bool), edge=cell, level=0,
                   parent_n=np.full(len(cs), np.inf))
 
@@ -187,7 +216,8 @@ def _children(ctx: GrowContext, cs, d, pt, gi, edge: float):
     (h' + e) + min(r_cap, d(c') + h' + e) <= the parent's bound, since d(c') <= d(c) + h'
     and lb(c, .) <= lb(c', .) + h': the parent's list is a superset. The pre-filter threshold
     uses u >= d(c'): the smaller of d(c) + h' and the exact distance to the group of least lower
-    bound. Returns (child centres (8n, 3), pt (sorted), gi, exact distances).
+    bound. Returns (child centres (8n, 3), pt (sorted), gi, exact distances (L = 1) or lower
+    bounds (L > 1, resolved by `_resolve_groups`)).
     """
     n, hc = len(cs), 0.25 * np.sqrt(3.0) * edge
     ccs = (cs[:, None] + _OFFS * (0.5 * edge)).reshape(-1, 3)
@@ -214,6 +244,7 @@ def _children(ctx: GrowContext, cs, d, pt, gi, edge: float):
     total = int(cnt.sum())
     out_pt = np.empty(total, np.int64)
     out_gi = np.empty(total, np.int64)
+    out_lb = np.empty(total)
     for k in range(8):  # child k of each cell: its parent's pairs in list order
         m = mask[k]
         csum = np.cumsum(m)
@@ -222,6 +253,9 @@ def _children(ctx: GrowContext, cs, d, pt, gi, edge: float):
         pos = off[pt[ii], k] + (csum[ii] - 1 - before[seg[ii]])
         out_pt[pos] = pt[ii] * 8 + k
         out_gi[pos] = gi[ii]
+        out_lb[pos] = lb[k, ii]
+    if ctx.groups.shape[1] > 1:
+        return ccs, out_pt, out_gi, out_lb
     return ccs, out_pt, out_gi, group_distances(ctx, ccs, out_pt, out_gi)
 
 

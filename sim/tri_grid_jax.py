@@ -18,7 +18,15 @@ import numpy as np
 
 from egophi.sim import _trigeom as tg
 from egophi.sim import _winding as wd
-from egophi.sim.tri_grid import ACTIVE, INSIDE, K_EVAL, OVERFLOW, PartGrid, leaf_rows, lower_bound
+from egophi.sim.tri_grid import (
+    ACTIVE,
+    INSIDE,
+    OVERFLOW,
+    PartGrid,
+    default_k_eval,
+    leaf_rows,
+    lower_bound,
+)
 
 CHUNK = 16  # candidate triangles scanned per step
 
@@ -54,12 +62,14 @@ class GridArrays:
     k_eval: int = _static(default=0)
 
 
-def put_grid(grid: PartGrid, k_eval: int = K_EVAL, device=None) -> GridArrays:
-    """Copy a host grid to the device; `k_eval` = 0 (test every listed triangle) for L = 1."""
+def put_grid(grid: PartGrid, k_eval: int | None = None, device=None) -> GridArrays:
+    """Copy a host grid to the device; `k_eval` = 0 (test every listed triangle) for L = 1,
+    None: `tri_grid.default_k_eval(L)`."""
     to = functools.partial(jax.device_put, device=device)
     f32 = lambda a: to(jnp.asarray(np.asarray(a, np.float32)))  # noqa: E731
     i32 = lambda a: to(jnp.asarray(np.asarray(a, np.int32)))  # noqa: E731
     L, C = grid.groups.shape[1], grid.lists.shape[1]
+    k_eval = default_k_eval(L) if k_eval is None else k_eval
     k = 0 if (L == 1 or C <= k_eval) else int(k_eval)
     bounds = np.concatenate([grid.centre, grid.axis, grid.half[:, None], grid.radius[:, None],
                              grid.sphere[:, None]], 1) if len(grid.centre) else np.zeros((1, 9))
