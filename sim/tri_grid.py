@@ -2,32 +2,36 @@
 
 Each rigid part of an object gets, once on the host (numpy / scipy, float64), a grid over its
 bounding box grown by the zone radius `r_cap`, in the part's template frame. The part's
-non-degenerate triangles are listed one by one (`L = 1`, the default) or, on meshes so fine
-that leaves far from the surface would be tiny, bundled into spatially compact *groups* of `L`
-triangles (median splits of their centroids), each bounded by a cylinder (axis,
-half-thickness, radius) and a sphere. A top-level cell that would list more than `max_list`
-groups is split into eight children, recursively, while that shortens the lists and up to
-`max_depth` levels; the leaves hold the lists (disk-cached by mesh hash). `query` (numpy)
-and `tri_grid_jax.query_part` (JAX) answer nearest-triangle queries from it.
+non-degenerate triangles are listed one by one (`L = 1`) or bundled into spatially compact
+*groups* of `L` triangles (median splits of their centroids), each bounded by a cylinder (axis,
+half-thickness, radius) and a sphere. `L` is the smallest size whose lists, measured at seeded
+points on the zone edge, fit in leaves of half-diagonal `r_cap / 8` (and at least the size an
+area rule gives; `tri_grid_build._pick_group_size`): dense and thin-walled meshes get groups,
+which keeps their leaf count (it grows as the inverse cube of the leaf size) and memory small.
+A top-level cell that would list more than `max_list` groups is split into eight children,
+recursively, while that shortens the lists and up to `max_depth` levels; the leaves hold the
+lists (disk-cached by mesh hash). `query` (numpy) and `tri_grid_jax.query_part` (JAX) answer
+nearest-triangle queries from it.
 
 Guarantee (leaf cell `B`, centre `c`, half-diagonal `h`, `d(x)` = distance from `x` to the
-part, `lb(x, g)` = distance from `x` to the bounding cylinder/sphere of group `g`, a lower
-bound of the distance to any of its triangles; `e` = `SLACK` for float32 rounding of which
-cell a point falls in). Every leaf lists exactly the groups with
+part, `D(x, g)` = distance from `x` to the nearest triangle of group `g`, `lb(x, g)` <= `D(x, g)`
+the distance to its bounding cylinder/sphere; `e` = `SLACK` for float32 rounding of which cell
+a point falls in). Every leaf lists exactly the groups with
 
-    lb(c, g) <= (h + e) + min(r_cap, d(c) + h + e).
+    D(c, g) <= (h + e) + min(r_cap, d(c) + h + e).
 
-For any point `p` that lands in `B`, `|p - c| <= h + e`, and `lb` and `d` are 1-Lipschitz, so
-a group holding a triangle at distance `d(p)` from `p` has `lb(c, g) <= d(p) + h + e <=
-d(c) + 2(h + e)`; if moreover `d(p) <= r_cap`, also `lb(c, g) <= r_cap + h + e`. Hence:
+For any point `p` that lands in `B`, `|p - c| <= h + e`, and `D` and `d` are 1-Lipschitz, so
+a group holding a triangle at distance `d(p)` from `p` has `D(c, g) <= d(p) + h + e <=
+d(c) + 2(h + e)`; if moreover `d(p) <= r_cap`, also `D(c, g) <= r_cap + h + e`. Hence:
 
   (1) every `p` within `r_cap` of the part finds, in its leaf's list, a group holding a
       triangle closest to it. So the minimum `m` over the listed triangles is exact whenever
       `m <= r_cap` (if `d(p) > r_cap`, every listed triangle is farther than `r_cap` too);
   (2) with `L = 1` the query tests every listed triangle; with groups it tests the `k_eval`
-      groups of smallest `lb(p, .)` and certifies the result: the minimum over the evaluated
-      triangles is the minimum over the list when it does not exceed the lower bound of the
-      first group not evaluated. Otherwise the point is reported (`uncertain`);
+      groups of smallest `lb(p, .)` (`default_k_eval`: at least 32 groups, about 128
+      triangles) and certifies the result: the minimum over the evaluated triangles is the
+      minimum over the list when it does not exceed the lower bound of the first group not
+      evaluated. Otherwise the point is reported (`uncertain`);
   (3) when `m > r_cap`, `p` is farther than `r_cap` from the part, and either its leaf is
       flagged `INSIDE` (the centre is inside and farther than `h + e` from the part, so the
       whole leaf is inside: `p` penetrates deeper than `r_cap`; reported `uncertain`, the
@@ -41,9 +45,20 @@ d(c) + 2(h + e)`; if moreover `d(p) <= r_cap`, also `lb(c, g) <= r_cap + h + e`.
       too big at `max_depth`, are flagged `OVERFLOW`: their points are always `uncertain`.
       Lists are never truncated.
 
+How the build meets the rule (`tri_grid_grow`): a child's list is a subset of its parent's
+(`d(c') <= d(c) + h'` and `D(c, .) <= D(c', .) + h'` with `|c' - c| = h' = h / 2`), so children
+start from the parent's pairs; a pair is dropped without its exact distance only when its lower
+bound exceeds the bound (computed from an upper bound of `d(c')`, which only widens it), and
+kept without it only when an upper bound (the distance to one of the group's triangles) is
+within the cell's bound; every other pair, and every pair that could give `d(c)`, gets its
+exact distance. The lists are thus exactly the rule's whatever the pre-filters do (float64
+rounding of the bounds is covered by a 1 nm tolerance on the side of keeping).
+
 The sign rule decides `INSIDE` (ray crossings on closed parts; for the winding rule a centre
-with `w > 0.1`, a conservative side). Uncertain points are never dropped: the device path
-brute-forces a few per frame and hands the rest to the exact float64 reference.
+with `w > 0.1`, a conservative side). On closed parts (exact ray parity, constant off the
+surface) a cell wholly on one side (`d(c) > h + e`) passes its side to its children, untested.
+Uncertain points are never dropped: the device path brute-forces a few per frame and hands the
+rest to the exact float64 reference.
 
 A point outside the grid box is farther than `r_cap` from the part and, the box holding the
 part, not inside it. Distances within a part are rigid, so articulated objects transform query
