@@ -5,7 +5,7 @@ bounding box grown by the zone radius `r_cap`, in the part's template frame. The
 non-degenerate triangles are listed one by one (`L = 1`) or bundled into spatially compact
 *groups* of `L` triangles (median splits of their centroids), each bounded by a cylinder (axis,
 half-thickness, radius) and a sphere. `L` is the smallest size whose lists, measured at seeded
-points on the zone edge, fit in leaves of half-diagonal `r_cap / 8` (and at least the size an
+points on the zone edge, fit in leaves one level below the top grid (and at least the size an
 area rule gives; `tri_grid_build._pick_group_size`): dense and thin-walled meshes get groups,
 which keeps their leaf count (it grows as the inverse cube of the leaf size) and memory small.
 A top-level cell that would list more than `max_list` groups is split into eight children,
@@ -83,7 +83,6 @@ REVISION = 4  # bump when the build rule changes (disk cache key)
 GROUP_SIZES = (1, 2, 4, 8, 16, 32)
 PROGRESS = 0.8  # a child list longer than this fraction of its parent's stops the splitting
 MIN_FAR_HALF = 1.5e-3  # m: far leaves of a flat surface stay this big (area-based floor of L)
-FAR_HALF_FRAC = 0.125  # far leaves of half-diagonal r_cap / 8 must hold their lists (picks L)
 K_EVAL = 32  # fewest groups evaluated exactly per point when L > 1 (certificate on the next bound)
 K_EVAL_TRIANGLES = 128  # ... and about this many triangles (the lower bounds of small groups
 # at the zone edge are loose: 16 groups of 4 (16 of 16) left the certificate failing for 9 %

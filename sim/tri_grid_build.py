@@ -16,7 +16,6 @@ from egophi.sim import _trigeom as tg
 from egophi.sim import _winding as wd
 from egophi.sim.tri_grid import (
     ACTIVE,
-    FAR_HALF_FRAC,
     GROUP_SIZES,
     INSIDE,
     MIN_FAR_HALF,
@@ -31,6 +30,7 @@ from egophi.sim.tri_grid_grow import GrowContext, Leaves, grow, top_level
 
 log = logging.getLogger(__name__)
 PICK_PERCENTILE = 50
+MAX_AUTO_GROUP = 16  # largest picked L: a query evaluates k_eval (>= 32) groups of L triangles
 
 
 def _groups(verts: np.ndarray, faces: np.ndarray, ids: np.ndarray, size: int) -> np.ndarray:
@@ -88,17 +88,18 @@ def _area_group_size(verts, faces, ids, r_cap: float, max_list: int,
     return GROUP_SIZES[-1]
 
 
-def _pick_group_size(verts, faces, ids, r_cap: float, max_list: int,
-                     far_half_frac: float = FAR_HALF_FRAC, samples: int = 256) -> int:
+def _pick_group_size(verts, faces, ids, r_cap: float, max_list: int, far_half: float,
+                     samples: int = 256) -> int:
     """Triangles per group: at least `_area_group_size`'s L, and the smallest L whose lists
-    fit at the zone edge in leaves of half-diagonal `far_half_frac * r_cap` (the leaf count
+    fit at the zone edge in leaves of half-diagonal `far_half` (the leaf count
     grows as the inverse cube of that size).
 
     Measured, not modelled: seeded points at `r_cap` from area-sampled surface points (both
     sides) count the groups a leaf of that size centred there would list (`tri_grid`'s rule
     and lower bound); L is the smallest of `GROUP_SIZES` whose median count fits `max_list`.
     That sees thin walls (two sheets in one list) and concave parts, which a triangle area
-    does not. Only the build's size and time depend on L, never the guarantee.
+    does not. At most `MAX_AUTO_GROUP` (query cost). Only the build's size and time and the
+    query's cost depend on L, never the guarantee.
     """
     from scipy.spatial import cKDTree
 
@@ -120,9 +121,10 @@ def _pick_group_size(verts, faces, ids, r_cap: float, max_list: int,
     search = tg.MeshSearch(verts, sub, np.ones(len(ids), bool), topo)
     d = search.nearest(p, np.full(len(p), 2 * r_cap))[0]
     d = np.where(np.isfinite(d), d, 2 * r_cap)
-    h = far_half_frac * r_cap
+    h = far_half
     reach = (h + SLACK) + np.minimum(r_cap, d + h + SLACK)
-    for size in [z for z in GROUP_SIZES if z >= floor]:
+    sizes = [z for z in GROUP_SIZES if floor <= z <= max(floor, MAX_AUTO_GROUP)]
+    for size in sizes:
         groups = _groups(verts, faces, ids, size)
         b = group_bounds(verts, faces, groups)
         tree = cKDTree(b[0])
@@ -131,7 +133,7 @@ def _pick_group_size(verts, faces, ids, r_cap: float, max_list: int,
                   for q, r, c in zip(p, reach, tree.query_ball_point(p, reach + smax))]
         if np.percentile(counts, PICK_PERCENTILE) <= max_list:
             return size
-    return GROUP_SIZES[-1]
+    return sizes[-1]
 
 
 # ------------------------------------------------------------------------------ build
@@ -207,16 +209,18 @@ def build_part_grid(verts: np.ndarray, faces: np.ndarray, face_ids: np.ndarray, 
     sub = faces[face_ids]
     good = ~tg.face_geometry(np, verts, sub)[2] if len(face_ids) else np.zeros(0, bool)
     ids = face_ids[good]
-    L = int(group_size or _pick_group_size(verts, faces, ids, r_cap, max_list))
+    used = verts[np.unique(sub)] if len(sub) else np.zeros((1, 3))
+    lo = used.min(0) - r_cap - 2 * SLACK
+    ext = used.max(0) + r_cap + 2 * SLACK - lo
+    cell = float(max(np.prod(ext) / top_cells, 1e-18) ** (1 / 3))
+    # far leaves one level below the top grid (half-diagonal sqrt(3) cell / 4)
+    L = int(group_size or _pick_group_size(verts, faces, ids, r_cap, max_list,
+                                           0.25 * np.sqrt(3.0) * cell))
     groups = _groups(verts, faces, ids, L) if len(ids) else np.full((0, L), -1, np.int64)
     if len(groups):
         bounds = group_bounds(verts, faces, groups)
     else:
         bounds = (np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), np.zeros(0), np.zeros(0))
-    used = verts[np.unique(sub)] if len(sub) else np.zeros((1, 3))
-    lo = used.min(0) - r_cap - 2 * SLACK
-    ext = used.max(0) + r_cap + 2 * SLACK - lo
-    cell = float(max(np.prod(ext) / top_cells, 1e-18) ** (1 / 3))
     shape = np.maximum(1, np.ceil(ext / cell).astype(np.int64))
     ncell = int(np.prod(shape))
     g = np.stack(np.meshgrid(*[np.arange(s) for s in shape], indexing="ij"), -1).reshape(-1, 3)
