@@ -70,7 +70,8 @@ class _Level:
     gi: np.ndarray  # (P,) group of each pair
     dist: np.ndarray  # (P,) exact distance centre to group (L = 1), its lower bound (L > 1)
     inside: np.ndarray  # (n,) known inside
-    tested: np.ndarray  # (n,) side known (no inside test needed)
+    tested: np.ndarray  # (n,) no inside test needed here
+    sided: np.ndarray  # (n,) side of the centre known (tested or inherited)
     edge: float
     level: int
     parent_n: np.ndarray  # (n,) parent's list length (inf at the top)
@@ -128,7 +129,8 @@ def finish_level(ctx: GrowContext, lv: _Level, max_list: int):
     """Lists of one level's cells from survivor pairs (a superset of the listed groups that
     holds each cell's nearest group wherever d(c) is within the cell's bound).
 
-    Returns (counts (n,), lists (n, max_list) sorted by distance, inside (n,), d (n,) exact
+    Returns (counts (n,), lists (n, max_list) sorted by distance, inside (n,), sided (n,) the
+    centre's side is known, d (n,) exact
     distance wherever it is within the bound (an upper bound elsewhere), kept pairs (pt, gi)).
     """
     n, h = len(lv.cs), 0.5 * np.sqrt(3.0) * lv.edge
@@ -143,6 +145,8 @@ def finish_level(ctx: GrowContext, lv: _Level, max_list: int):
     inside = lv.inside.copy()
     test = np.flatnonzero(~lv.tested & ~inside & (d > h + SLACK))  # the whole cell on one side
     inside[test] = inside_test(ctx, lv.cs[test])
+    sided = lv.sided.copy()
+    sided[test] = True
     if ctx.groups.shape[1] == 1:
         keep = dist <= ((h + SLACK) + np.minimum(ctx.r_cap, d + h + SLACK))[pt]
     pt, gi, dist = pt[keep], gi[keep], dist[keep]
@@ -153,7 +157,7 @@ def finish_level(ctx: GrowContext, lv: _Level, max_list: int):
     lists = np.full((n, max_list), -1, np.int32)
     fits = counts[pt] <= max_list
     lists[pt[fits], rank[fits]] = gi[fits]
-    return counts, lists, inside, d, (pt, gi)
+    return counts, lists, inside, sided, d, (pt, gi)
 
 
 def _resolve_groups(ctx: GrowContext, cs, h: float, pt, gi, lb):
@@ -205,7 +209,8 @@ def top_level(ctx: GrowContext, search, trees, cs, slots, cell: float) -> _Level
     pt, gi, lb = pt[ok], gi[ok], lb[ok]
     dist = group_distances(ctx, cs, pt, gi) if ctx.groups.shape[1] == 1 else lb
     return _Level(cs=cs, slots=slots, pt=pt, gi=gi, dist=dist,
-                  inside=inside, tested=np.ones(len(cs), bool), edge=cell, level=0,
+                  inside=inside, tested=np.ones(len(cs), bool), sided=d > h + SLACK, edge=cell,
+                  level=0,
                   parent_n=np.full(len(cs), np.inf))
 
 
@@ -272,7 +277,7 @@ def grow(ctx: GrowContext, top: _Level, max_list: int, max_depth: int, acc: Leav
     while pending:
         lv = pending.pop()
         h = 0.5 * np.sqrt(3.0) * lv.edge
-        counts, lists, inside, d, (pt, gi) = finish_level(ctx, lv, max_list)
+        counts, lists, inside, sided, d, (pt, gi) = finish_level(ctx, lv, max_list)
         straddle = d <= h + SLACK
         long = (counts > max_list) & (counts <= PROGRESS * lv.parent_n)
         big = straddle & (2 * (h + SLACK) > ctx.r_cap)
@@ -291,7 +296,7 @@ def grow(ctx: GrowContext, top: _Level, max_list: int, max_depth: int, acc: Leav
         acc.child_slots.append(np.stack([lv.slots[split], base], 1))
         acc.n_children += 8 * ns
         # a parent wholly on one side of an exactly signed surface passes its side down
-        known = (inside | ~straddle) if ctx.exact_sign else inside
+        known = (inside | (sided & ~straddle)) if ctx.exact_sign else inside
         pending.extend(_batches(ctx, lv, np.flatnonzero(split), base, counts, inside, known, d,
                                 pt, gi, ncell))
 
@@ -315,7 +320,8 @@ def _batches(ctx, lv: _Level, parent, base, counts, inside, known, d, pt, gi, nc
         kids = np.repeat(inside[par], 8)
         out.append(_Level(cs=ccs, slots=ncell + (base[s:e, None] + np.arange(8)).reshape(-1),
                           pt=cpt, gi=cgi, dist=cdist, inside=kids,
-                          tested=np.repeat(known[par], 8), edge=0.5 * lv.edge,
+                          tested=np.repeat(known[par], 8), sided=np.repeat(known[par], 8),
+                          edge=0.5 * lv.edge,
                           level=lv.level + 1, parent_n=np.repeat(counts[par], 8)))
         s = e
     return out
