@@ -264,11 +264,11 @@ def main(argv=None) -> int:
     model = builtin_hand(args.side)
     tips = model.v_template[model.tip_vertex_ids]
     length = np.linalg.norm(tips[TIP_ORDER.index("middle")] - model.rest_joints()[0])
-    print(f"{args.side} built-in hand: {model.num_verts} vertices, {len(model.faces)} faces, "
-          f"wrist to middle tip {100 * length:.1f} cm")
     if args.obj:
         write_obj(args.obj, model)
-        print(f"wrote {args.obj}")
+    wrote = f"; wrote {args.obj}" if args.obj else ""
+    print(f"{args.side} built-in hand: {model.num_verts} vertices, {len(model.faces)} faces, "
+          f"wrist to middle tip {100 * length:.1f} cm{wrote}")
     return 0
 
 

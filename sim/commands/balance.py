@@ -20,6 +20,7 @@ import sys
 from pathlib import Path
 
 from egophi.sim.commands import report_failures
+from egophi.sim.commands.args import add_flags, add_sequence_io
 from egophi.sim.errors import InputError
 
 log = logging.getLogger("egophi.sim.balance")
@@ -28,12 +29,10 @@ log = logging.getLogger("egophi.sim.balance")
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--labels", required=True, metavar="LABELS.npz|DIR",
                    help="a label file, a directory of them, or a dataset with labels/")
-    p.add_argument("--sequence", required=True, metavar="SEQ.npz|DIR",
-                   help="the matching sequence file(s): a file, a directory, or a dataset with "
-                        "sequences/ (paired with the labels by file name)")
-    p.add_argument("--out", required=True, metavar="DIR",
-                   help="output root; labels go to DIR/labels/<sequence>.npz (may be the "
-                        "dataset itself: its label files are then extended in place)")
+    add_sequence_io(p, "the matching sequence file(s): a file, a directory, or a dataset with "
+                       "sequences/ (paired with the labels by file name)",
+                    "output root; labels go to DIR/labels/<sequence>.npz (may be the dataset "
+                    "itself: its label files are then extended in place)")
     p.add_argument("--object", default=None, metavar="NAME|DIR|MESH",
                    help="object (built-in name, zoo:NAME, template directory, or a rigid mesh "
                         "file .obj/.stl/.ply/.glb/.gltf/.off, MESH#units=mm for millimetres); "
@@ -63,11 +62,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="ADMM iteration cap per phase")
     p.add_argument("--device", default="auto", choices=("cpu", "gpu", "auto"),
                    help="JAX device for the solver (auto: GPU when JAX sees one)")
-    p.add_argument("--x64", action="store_true",
-                   help="solve in float64 (default float32; residuals are reported either way)")
-    p.add_argument("--overwrite", action="store_true",
-                   help="recompute outputs that already hold equilibrium labels")
-    p.add_argument("--no-progress", action="store_true", help="hide the progress bars")
+    add_flags(p, ("--x64", "solve in float64 (default float32; residuals are reported either "
+                           "way)"),
+              ("--overwrite", "recompute outputs that already hold equilibrium labels"),
+              ("--no-progress", "hide the progress bars"))
 
 
 def _files(spec: str, sub: str) -> dict[str, Path]:

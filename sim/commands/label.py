@@ -19,6 +19,7 @@ import sys
 from pathlib import Path
 
 from egophi.sim.commands import report_failures
+from egophi.sim.commands.args import add_sequence_io
 from egophi.sim.errors import InputError
 
 log = logging.getLogger("egophi.sim.label")
@@ -33,10 +34,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scene", default=None, metavar="DIR",
                    help="scene directory from `egophi-sim build-scene` (required for the mjx and "
                         "mujoco backends; its k, delta and tau are used)")
-    p.add_argument("--sequence", required=True, metavar="SEQ.npz|DIR",
-                   help="a sequence file, a directory of them, or a dataset with sequences/")
-    p.add_argument("--out", required=True, metavar="DIR",
-                   help="output root; labels go to DIR/labels/<sequence>.npz")
+    add_sequence_io(p, "a sequence file, a directory of them, or a dataset with sequences/",
+                    "output root; labels go to DIR/labels/<sequence>.npz")
     p.add_argument("--backend", default="mjx", choices=("mjx", "mujoco", "reference"),
                    help="mjx: jitted JAX labeller, float32, GPU or CPU; mujoco: the same labels "
                         "in float64 on one CPU thread (C MuJoCo); reference: brute-force exact "
