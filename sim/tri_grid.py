@@ -166,13 +166,18 @@ class GridStats:
 
 def lower_bound(xp, p, centre, axis, half, radius, sphere):
     """Distance from points to groups' cylinders, at least their sphere bound (broadcast)."""
-    rel = p - centre
+    return lower_bound_rel(xp, p - centre, axis, half, radius, sphere)
+
+
+def lower_bound_rel(xp, rel, axis, half, radius, sphere):
+    """`lower_bound` from the offsets rel = p - centre."""
     h = tg._dot(xp, rel, axis)
-    r2 = xp.maximum(tg._dot(xp, rel, rel) - h * h, 0.0)
+    rr = tg._dot(xp, rel, rel)
+    r2 = xp.maximum(rr - h * h, 0.0)
     dh = xp.maximum(xp.abs(h) - half, 0.0)
     dr = xp.maximum(xp.sqrt(r2) - radius, 0.0)
     cyl = xp.sqrt(dh * dh + dr * dr)
-    sph = xp.sqrt(xp.maximum(tg._dot(xp, rel, rel), 0.0)) - sphere
+    sph = xp.sqrt(xp.maximum(rr, 0.0)) - sphere
     return xp.maximum(cyl, sph)
 
 

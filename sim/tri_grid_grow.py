@@ -18,7 +18,7 @@ import numpy as np
 
 from egophi.sim import _trigeom as tg
 from egophi.sim import _winding as wd
-from egophi.sim.tri_grid import ACTIVE, INSIDE, OVERFLOW, PROGRESS, SLACK
+from egophi.sim.tri_grid import ACTIVE, INSIDE, OVERFLOW, PROGRESS, SLACK, lower_bound_rel
 
 PAIRS_PER_BATCH = 1 << 19  # parent pairs expanded into children at once (8 x this in memory)
 FILTER_TOL = 1e-9  # m: rounding of the lower bounds in the pre-filter (kept pairs never fail)
@@ -80,14 +80,9 @@ class _Level:
 _OFFS = np.stack(np.meshgrid([0, 1], [0, 1], [0, 1], indexing="ij"), -1).reshape(8, 3) - 0.5
 
 
-def lower_bound_rel(rel, b):
-    """`tri_grid.lower_bound` from rel = p - centre (..., 3) and packed bounds b (..., 9)."""
-    h = tg._dot(np, rel, b[..., 3:6])
-    rr = tg._dot(np, rel, rel)
-    r2 = np.maximum(rr - h * h, 0.0)
-    dh = np.maximum(np.abs(h) - b[..., 6], 0.0)
-    dr = np.maximum(np.sqrt(r2) - b[..., 7], 0.0)
-    return np.maximum(np.sqrt(dh * dh + dr * dr), np.sqrt(rr) - b[..., 8])
+def _lower_bound_packed(rel, b):
+    """`tri_grid.lower_bound_rel` with the bounds packed as b (..., 9)."""
+    return lower_bound_rel(np, rel, b[..., 3:6], b[..., 6], b[..., 7], b[..., 8])
 
 
 def group_distances(ctx: GrowContext, points, pt, gi, chunk: int = 1 << 17,
@@ -204,7 +199,7 @@ def top_level(ctx: GrowContext, search, trees, cs, slots, cell: float) -> _Level
     pt, gi = np.concatenate(pts), np.concatenate(gis)
     order = np.argsort(pt, kind="stable")
     pt, gi = pt[order], gi[order]
-    lb = lower_bound_rel(cs[pt] - ctx.bounds[gi, 0:3], ctx.bounds[gi])
+    lb = _lower_bound_packed(cs[pt] - ctx.bounds[gi, 0:3], ctx.bounds[gi])
     ok = lb <= bound[pt] + FILTER_TOL
     pt, gi, lb = pt[ok], gi[ok], lb[ok]
     dist = group_distances(ctx, cs, pt, gi) if ctx.groups.shape[1] == 1 else lb
@@ -231,7 +226,7 @@ def _children(ctx: GrowContext, cs, d, pt, gi, edge: float):
         return ccs, z, z, np.zeros(0)
     b = ctx.bounds[gi]
     rel0 = cs[pt] - b[:, 0:3]
-    lb = np.stack([lower_bound_rel(rel0 + o * (0.5 * edge), b) for o in _OFFS])  # (8, P)
+    lb = np.stack([_lower_bound_packed(rel0 + o * (0.5 * edge), b) for o in _OFFS])  # (8, P)
     st = _segments(pt)
     seg = np.repeat(np.arange(len(st)), np.diff(np.r_[st, len(pt)]))
     cells = pt[st]
