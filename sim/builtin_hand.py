@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import sys
 
 import numpy as np
 
@@ -265,7 +266,11 @@ def main(argv=None) -> int:
     tips = model.v_template[model.tip_vertex_ids]
     length = np.linalg.norm(tips[TIP_ORDER.index("middle")] - model.rest_joints()[0])
     if args.obj:
-        write_obj(args.obj, model)
+        try:
+            write_obj(args.obj, model)
+        except OSError as e:
+            print(f"error: cannot write {args.obj}: {e.strerror or e}", file=sys.stderr)
+            return 1
     wrote = f"; wrote {args.obj}" if args.obj else ""
     print(f"{args.side} built-in hand: {model.num_verts} vertices, {len(model.faces)} faces, "
           f"wrist to middle tip {100 * length:.1f} cm{wrote}")

@@ -233,3 +233,14 @@ def test_jax_gradients_finite_at_flat_pose_and_match_finite_differences():
         lo = model.forward(np.zeros((1, 3)), -e).vertices[0]
         fd = np.sum((hi - lo) * weights) / (2 * eps)
         assert grad[k] == pytest.approx(fd, rel=1e-3, abs=1e-4)
+
+
+def test_main_reports_an_unwritable_obj_in_one_line(tmp_path, capsys):
+    from egophi.sim.builtin_hand import main
+
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    assert main(["--obj", str(blocker / "hand.obj")]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "cannot write" in err[0]
+    assert not (tmp_path / "file" / "hand.obj").exists()
