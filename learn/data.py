@@ -47,6 +47,7 @@ from egophi.learn.data_reader import (  # noqa: F401  (re-exported: the data API
     read_sequence_arrays,
     template_at,
 )
+from egophi.learn.augment import roll_homography, roll_matrix, roll_vectors, warp_image
 from egophi.learn.data_stats import DatasetStats, compute_stats
 from egophi.learn.sampling import ObjectBatchSampler, balanced_weights, make_loader  # noqa: F401
 from egophi.sim.camera import project
@@ -58,6 +59,7 @@ from egophi.sim.sequence import SIDES
 INPUT_SIZE = 224
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], np.float32)
 IMAGENET_STD = np.array([0.229, 0.224, 0.225], np.float32)
+_NO_ROLL = np.eye(3)
 MIN_DEPTH = 1e-9  # m: projected depths are clamped to this (points behind the camera land off-image)
 
 
@@ -133,6 +135,8 @@ class EgoPHIDataset(DatasetReader, Dataset):
       input_size: side of the square model input, pixels (`ModelConfig.image_size`); `K` and
         `box` are in these pixels.
       stride: keep every `stride`-th selected frame of each sequence (evaluation subsampling).
+      roll_deg: training augmentation: roll the camera about its optical axis by an angle drawn
+        uniformly from [-roll_deg, roll_deg] per sample (`learn.augment`); 0 = none.
 
     Raises:
       InputError: no such split, a missing sequence or label file, frames out of range.
@@ -140,11 +144,14 @@ class EgoPHIDataset(DatasetReader, Dataset):
 
     def __init__(self, root: str | os.PathLike, split: str, stats: DatasetStats | None = None,
                  frames: dict[str, list[int]] | None = None, cache_sequences: int = 32,
-                 input_size: int = INPUT_SIZE, stride: int = 1):
+                 input_size: int = INPUT_SIZE, stride: int = 1, roll_deg: float = 0.0):
         super().__init__(root, cache_sequences)
         if stride < 1:
             raise InputError(f"frame stride must be >= 1, got {stride}")
+        if not 0.0 <= roll_deg <= 180.0:
+            raise InputError(f"roll augmentation must be in [0, 180] degrees, got {roll_deg}")
         self.input_size = int(input_size)
+        self.roll_deg = float(roll_deg)
         if split not in self.info.splits:
             raise InputError(f"dataset has no split {split!r} (have {sorted(self.info.splits)}; "
                              f"known splits {list(SPLITS)})", self.layout.info_path)
@@ -196,9 +203,13 @@ class EgoPHIDataset(DatasetReader, Dataset):
         size = self.input_size
         K224 = rescale_intrinsics(s["K"], s["image_size"], (size, size))
         template = template_at(self.object(name), float(s["object_arti"][frame]))
-        obj_rot, obj_trans = s["obj_rot"][frame], s["obj_trans"][frame]
+        roll = self._roll()  # camera frame -> rolled camera frame (identity without augmentation)
+        to_cam = roll @ s["cam_rot"][frame]  # label vectors: world (or camera) -> rolled camera
+        obj_rot, obj_trans = roll @ s["obj_rot"][frame], roll @ s["obj_trans"][frame]
         obj_verts = template @ obj_rot.T + obj_trans
-        box = self._box(seq, frame, s, obj_verts)
+        if roll is not _NO_ROLL:
+            rgb = warp_image(rgb, roll_homography(s["K"], roll))
+        box = self._box(seq, frame, s, obj_verts, roll)
         sample = {
             "image": image_tensor(rgb, size),
             "K": K224.astype(np.float32),
@@ -211,21 +222,32 @@ class EgoPHIDataset(DatasetReader, Dataset):
             "object": name,
         }
         for side in SIDES:
-            sample[f"{side}_verts"] = s[f"{side}_verts"][frame].astype(np.float32)
+            sample[f"{side}_verts"] = roll_vectors(s[f"{side}_verts"][frame], roll)
             sample[f"{side}_valid"] = bool(s[f"{side}_valid"][frame])
         for m in MESHES:
-            targets = force_targets(lab[f"{m}_force"][frame], self.stats.force_scale[m])
+            force = roll_vectors(lab[f"{m}_force"][frame], to_cam)
+            targets = force_targets(force, self.stats.force_scale[m])
             sample[f"{m}_contact"] = lab[f"{m}_contact"][frame].astype(np.float32)
             sample[f"{m}_force"], sample[f"{m}_force_mag"], sample[f"{m}_force_dir"] = targets
         return sample
 
-    def _box(self, seq, frame, s, obj_verts) -> np.ndarray:
+    def _roll(self) -> np.ndarray:
+        """The sample's camera roll (`_NO_ROLL` without augmentation); torch's RNG draws it."""
+        if self.roll_deg <= 0:
+            return _NO_ROLL
+        theta = (2.0 * torch.rand(()).item() - 1.0) * np.deg2rad(self.roll_deg)
+        return roll_matrix(theta)
+
+    def _box(self, seq, frame, s, obj_verts, roll=None) -> np.ndarray:
         size = (self.input_size, self.input_size)
         mask_path = self.layout.mask(seq, frame)
         box = None
         if mask_path.is_file():
-            mask = load_rgb(mask_path)[..., 0] > 127
-            box = box_from_mask(mask)
+            mask = load_rgb(mask_path)[..., 0]
+            if roll is not None and roll is not _NO_ROLL:
+                K_mask = rescale_intrinsics(s["K"], s["image_size"], mask.shape[::-1])
+                mask = warp_image(mask, roll_homography(K_mask, roll))
+            box = box_from_mask(mask > 127)
             if box is not None:  # mask pixels may differ from image_size (stored resized)
                 return enlarge_box(scale_box(box, mask.shape[::-1], size), 1.1, size)
         box = box_from_points(project(obj_verts, s["K"], MIN_DEPTH))

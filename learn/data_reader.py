@@ -173,11 +173,13 @@ def _camera_frame_sequence(raw: dict, info: DatasetInfo, path: Path) -> dict:
     trans = np.asarray(raw["object_trans"], np.float64)
     hands = {s: np.asarray(raw[f"{s}_verts"], np.float64) for s in SIDES}
     w2c = raw.get("world2cam")
+    out["cam_rot"] = np.broadcast_to(np.eye(3), (F, 3, 3))  # label vectors (world) -> camera
     if w2c is not None:
         w2c = np.asarray(w2c, np.float64)
         if w2c.shape != (F, 4, 4):
             raise InputError(f"world2cam has shape {w2c.shape}, expected {(F, 4, 4)}", path)
         r, t = w2c[:, :3, :3], w2c[:, :3, 3]
+        out["cam_rot"] = r
         rot = r @ rot
         trans = np.einsum("fij,fj->fi", r, trans) + t
         hands = {s: np.einsum("fij,fvj->fvi", r, v) + t[:, None] for s, v in hands.items()}

@@ -87,6 +87,11 @@ class TrainConfig:
     balanced_sampling: bool = False
     """Balanced contact sampling: frames with and without hand contact drawn equally often."""
 
+    augment_roll: float = 0.0
+    """Camera-roll augmentation of the train split: each sample is seen by the camera rolled
+    about its optical axis by a uniform angle in [-DEG, DEG] (image resampled, hands, pose and
+    forces rotated; learn.augment); 0 = off."""
+
     log_every: int = 10
     """Write train losses to TensorBoard every this many steps."""
 

@@ -15,8 +15,9 @@ the nearest object vertex (a simplification of the barycentric spread that keeps
 law exact). Images are small non-square JPEGs with the object and hands drawn as discs at their
 projected positions, so the K rescaling and the object mask are consistent with the geometry.
 
-Some sequences give their vertices in a world frame with a per-frame `world2cam`; others give
-them in the camera frame directly, so readers must handle both.
+Some sequences give their vertices in a world frame with a per-frame `world2cam` (and their
+label forces in that world frame, as `egophi-sim label` computes them); others give them in the
+camera frame directly, so readers must handle both.
 
 `synthetic_batch` builds a batch in the model's input contract directly (no files), with
 plausible geometry and random targets; `simple_losses` is a loss with the contract of
@@ -235,8 +236,11 @@ def write_synthetic_dataset(
             "left_valid": valid["left"], "right_valid": valid["right"],
             "K": K, "image_size": np.array([width, height]),
         }
-        if si % 2 == 0:
+        if si % 2 == 0:  # labels live in the sequence's frame, as `egophi-sim label` writes them
             seq_arrays.update(_in_world_frame(rng, rot, trans_cam, hands, valid))
+            c2w = np.transpose(seq_arrays["world2cam"][:, :3, :3], (0, 2, 1))
+            for m in (*SIDES, "object"):
+                labels[f"{m}_force"] = np.einsum("fij,fvj->fvi", c2w, labels[f"{m}_force"]).astype(np.float32)
         else:
             seq_arrays.update(left_verts=hands["left"], right_verts=hands["right"])
         save_npz(layout.sequence(seq), **seq_arrays)

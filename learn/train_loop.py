@@ -131,7 +131,8 @@ class TrainLoop:
         self.loss_fn = import_object(config.loss_fn)
         self.stats = DatasetStats.from_json(ckpt["stats"]) if ckpt else compute_stats(config.data)
         size = self.model_cfg.image_size
-        train_ds = EgoPHIDataset(config.data, "train", self.stats, input_size=size)
+        train_ds = EgoPHIDataset(config.data, "train", self.stats, input_size=size,
+                                 roll_deg=config.augment_roll)
         # "repeat" pads the epoch so every rank takes the same number of steps (DDP's backward
         # is a collective); validation has no per-batch collective, so its batches are split
         # exactly.
