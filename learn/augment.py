@@ -8,9 +8,10 @@ frame. The object box is recomputed from the rolled mask (or from the rolled obj
 where there is no mask), so it is the box the rolled image shows.
 
 Why: the camera-frame object rotation is what the pose stage has to read from the image, and a
-few dozen training sequences show only a few dozen of them; the network memorises those (train
-vertex error ~16 mm against ~120 mm on val, RESULTS.md issue 17). A roll makes each frame a
-family of consistent frames with new camera-frame rotations and translations.
+few dozen training sequences show only a few dozen of them; the network memorises those (on
+36 train sequences: train RMS vertex error ~40 mm while val MPV rises from 93 to 124 mm,
+RESULTS.md issue 17). A roll makes each frame a family of consistent frames with new
+camera-frame rotations and translations.
 
 Pure numpy; `EgoPHIDataset(..., roll_deg=...)` draws the angle per sample from torch's RNG (so
 DataLoader workers and `fit --seed` give independent, reproducible angles).

@@ -11,10 +11,13 @@
 # (evaluate every STRIDE-th test frame), OOD_STRIDE, DEVICE (cpu; cuda runs the same recipe on
 # a GPU), NICE, ABLATIONS (1: also the loss/prior
 # ablation runs), PHASES (default "synth fit eval"; e.g. PHASES=eval to evaluate finished runs),
-# DATA (default $RUN/data), JOBS (evaluations at once, default 6).
+# DATA (default $RUN/data), JOBS (evaluations at once, default 6), ROLL (camera-roll augmentation,
+# degrees, default 30), PARALLEL (fits at once, default 4; the rest wait for a slot), ABL_RUNS
+# (which ablations ABLATIONS=1 runs: abl_noroll abl_reference abl_no_priors; default abl_noroll).
 set -euo pipefail
 OUT="${OUT:-results_cpu_small}"; RUN="${RUN:-/tmp/egophi_cpu_small}"
-SEQS="${SEQS:-8}"; FRAMES="${FRAMES:-32}"; SYNTH_WORKERS="${SYNTH_WORKERS:-2}"
+SEQS="${SEQS:-24}"; FRAMES="${FRAMES:-12}"; SYNTH_WORKERS="${SYNTH_WORKERS:-2}"
+ROLL="${ROLL:-30}"; PARALLEL="${PARALLEL:-4}"; ABL_RUNS="${ABL_RUNS:-abl_noroll}"
 SEEDS="${SEEDS:-0 1 2}"; NOIRM_SEEDS="${NOIRM_SEEDS:-0 1 2}"
 TRAIN_S="${TRAIN_S:-1800}"; MAX_STEPS="${MAX_STEPS:-0}"; BATCH="${BATCH:-4}"; LR="${LR:-1e-3}"
 WARMUP="${WARMUP:-20}"; VAL_EVERY="${VAL_EVERY:-100}"; VAL_STRIDE="${VAL_STRIDE:-8}"; STRIDE="${STRIDE:-4}"; NICE="${NICE:-5}"
@@ -37,22 +40,29 @@ fit() {  # $1 = run name, $2 = seed, rest = extra fit args
   py egophi.learn.cli fit --data "$DATA" --config small --out "$RUN/$name" --epochs 1000 \
     --max-seconds "$TRAIN_S" --max-steps "$MAX_STEPS" --batch "$BATCH" --lr "$LR" \
     --warmup-steps "$WARMUP" --schedule cosine --val-every "$VAL_EVERY" --val-stride "$VAL_STRIDE" --threads 1 --device "$DEVICE" --seed "$seed" \
-    "$@" >"$OUT/fit_$name.log" 2>&1
+    --augment-roll "$ROLL" "$@" >"$OUT/fit_$name.log" 2>&1
 }
 runs=()
 for s in $SEEDS; do runs+=("irm_s$s"); done
 for s in $NOIRM_SEEDS; do runs+=("noirm_s$s"); done
-[ "$ABLATIONS" = 1 ] && runs+=(abl_reference abl_no_priors)
+[ "$ABLATIONS" = 1 ] && runs+=($ABL_RUNS)
+fit_slot() { while [ "$(jobs -rp | wc -l)" -ge "$PARALLEL" ]; do sleep 5; done; }
 if has fit; then
-echo "== fit ${runs[*]}: small config, ${TRAIN_S} s each, side by side"
-for s in $SEEDS; do fit "irm_s$s" "$s" & done
-for s in $NOIRM_SEEDS; do fit "noirm_s$s" "$s" --no-irm & done
-if [ "$ABLATIONS" = 1 ]; then
-  # The reference objective (balanced BCE + VCB + regularizer, contact-weighted MSE on
-  # max-normalized sigmoid magnitudes, no priors), and the priors alone switched off.
-  fit abl_reference 0 --set "contact_bce=balanced,w_vcb=0.8,w_contact_reg=0.8,w_smooth=1.0,force_loss=mse,w_force_mag_reg=0.5,contact_prior=false,force_prior=false" &
-  fit abl_no_priors 0 --set "contact_prior=false,force_prior=false" &
-fi
+echo "== fit ${runs[*]}: small config, ${TRAIN_S} s each, $PARALLEL at a time"
+for name in "${runs[@]}"; do
+  fit_slot
+  case "$name" in
+    irm_s*) fit "$name" "${name#irm_s}" & ;;
+    noirm_s*) fit "$name" "${name#noirm_s}" --no-irm & ;;
+    abl_noroll) fit "$name" 0 --augment-roll 0 & ;;  # the last --augment-roll wins
+    # The reference objective (balanced BCE + VCB + regularizer, contact-weighted MSE on
+    # max-normalized sigmoid magnitudes, no priors), and the priors alone switched off.
+    abl_reference) fit "$name" 0 --set "contact_bce=balanced,w_vcb=0.8,w_contact_reg=0.8,w_smooth=1.0,force_loss=mse,w_force_mag_reg=0.5,contact_prior=false,force_prior=false" & ;;
+    abl_no_priors) fit "$name" 0 --set "contact_prior=false,force_prior=false" & ;;
+    *) echo "unknown run $name" >&2; exit 2 ;;
+  esac
+  sleep 1
+done
 wait
 echo "fit: $(( $(date +%s) - t0 )) s"; tail -qn 1 "$OUT"/fit_*.log
 fi
