@@ -108,7 +108,7 @@ for phase in $PHASES; do
       case " ${LABEL_SETS:-box_lid waffle_iron_8k} " in *" $sub "*) ;; *) continue ;; esac
       obj="${sub%_8k}"
       # shellcheck disable=SC2086
-      limited "$lim" "$PY" -m egophi.sim.cli bench --no-progress --objects "$obj" $extra \
+      limited "$lim" "$PY" -m egophi.sim.cli bench ${NOPROG---no-progress} --objects "$obj" $extra \
         --frames "$LABEL_FRAMES" --error-frames "$err" --hand-verts "$HAND_VERTS" --repeats 3 \
         --batches $batches --axes none --backends $LABEL_BACKENDS --out "$WORK/label/$sub" \
         2>&1 | quiet | tee "$WORK/label_$sub.log" | tail -n 40
@@ -136,7 +136,7 @@ for phase in $PHASES; do
   breakdown)
     # seconds per stage of frame_stages.STAGES (what compute_labels runs), box_lid, one batch
     mkdir -p "$WORK/breakdown"
-    limited "${T_BREAKDOWN:-150}" "$PY" -m egophi.sim.cli bench --no-progress --objects box_lid \
+    limited "${T_BREAKDOWN:-150}" "$PY" -m egophi.sim.cli bench ${NOPROG---no-progress} --objects box_lid \
       --frames "${BREAKDOWN_BATCH:-4096}" --error-frames 16 --hand-verts "$HAND_VERTS" --repeats 1 \
       --batches "${BREAKDOWN_BATCH:-4096}" --axes none --backends "${BREAKDOWN_BACKEND:-mjx-gpu}" \
       --breakdown --out "$WORK/breakdown" 2>&1 | quiet | tee "$WORK/breakdown.log" | tail -n 30 \

@@ -272,13 +272,15 @@ def format_table(points: list[BenchPoint]) -> str:
 MARKERS = {"mjx-gpu": "o", "mjx-cpu": "s", "mujoco": "^", "reference": "D"}
 
 
-def plot_speed_vs_error(points: list[BenchPoint], path, error_floor_mm: float = 1e-4) -> None:
+def plot_speed_vs_error(points: list[BenchPoint], path, error_floor_mm: float = 1e-4,
+                        title: str | None = None) -> None:
     """frames/s (log) against p99 depth error (symlog) with the Pareto front; written atomically.
 
     Args:
       points: bench points (failed ones are skipped).
       path: .png destination.
       error_floor_mm: linear range of the symlog error axis (the reference sits at 0).
+      title: the figure title (default: the objects, the backends and the date).
     """
     import matplotlib
 
@@ -309,6 +311,12 @@ def plot_speed_vs_error(points: list[BenchPoint], path, error_floor_mm: float = 
     ax.set_yscale("log")
     ax.set_xlabel("p99 depth error vs reference (mm)")
     ax.set_ylabel("frames/s after compile")
+    if title is None:
+        objects = ", ".join(sorted({p.object for p in ok})) or "no points"
+        backends = ", ".join(sorted({p.setting.backend for p in ok}))
+        title = (f"labelling speed against error: {objects} ({backends}), "
+                 f"{time.strftime('%Y-%m-%d', time.gmtime())}")
+    ax.set_title(title, fontsize=10)
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     fig.tight_layout()
