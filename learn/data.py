@@ -37,6 +37,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from egophi.learn.augment import roll_homography, roll_matrix, roll_vectors, warp_image
 from egophi.learn.data_reader import (  # noqa: F401  (re-exported: the data API)
     MESHES,
     DatasetReader,
@@ -47,7 +48,6 @@ from egophi.learn.data_reader import (  # noqa: F401  (re-exported: the data API
     read_sequence_arrays,
     template_at,
 )
-from egophi.learn.augment import roll_homography, roll_matrix, roll_vectors, warp_image
 from egophi.learn.data_stats import DatasetStats, compute_stats
 from egophi.learn.sampling import ObjectBatchSampler, balanced_weights, make_loader  # noqa: F401
 from egophi.sim.camera import project
