@@ -4,9 +4,10 @@
 
 Labels `bench`'s frames (`sim.bench.frames.make_frames`, seed 0) with the driver's compiled
 labeller at the driver's zone sizes (grown until nothing overflows) and prints, for the frames
-flagged `fallback`, the zone rows left unresolved on the device (`unresolved_rows`: grid rows
-past the device brute-force budget `frame_stages.BRUTE_ROWS`, side conflicts between parts,
-nearest faces spanning the hinge) and the object vertices left uncertain (`unresolved_object`).
+flagged `fallback`, the zone rows left unresolved on the device (`unresolved_rows`) and the
+object vertices left uncertain (`unresolved_object`), and splits the rows by cause: left by the
+grid past the device brute-force budget (`frame_stages.BRUTE_ROWS`, after `candidates`), or
+added by `exact_query` (a side conflict between parts, or a nearest face spanning the hinge).
 """
 
 from __future__ import annotations
@@ -24,9 +25,19 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=64, help="frames (one batch)")
     ap.add_argument("--hand-verts", type=int, default=778, help="hand vertices (634 = built-in)")
     ap.add_argument("--device", default="cpu", choices=["cpu", "gpu"])
+    ap.add_argument("--brute-rows", type=int, default=None,
+                    help="what-if: rows per frame brute-forced on the device (default: "
+                         "frame_stages.BRUTE_ROWS)")
     args = ap.parse_args()
 
+    import time
+
     import jax
+
+    from egophi.sim import frame_stages
+
+    if args.brute_rows is not None:  # read when the labeller is traced, below
+        frame_stages.BRUTE_ROWS = int(args.brute_rows)
 
     from egophi.sim import backend_mjx
     from egophi.sim.bench.core import _build
@@ -47,12 +58,47 @@ def main() -> None:
         if not np.any(out["overflow"]):
             break
         zone = ex.grow(zone, out, B)
+    seconds = []
+    for _ in range(3):
+        t0 = time.perf_counter()
+        jax.block_until_ready(labeller(ex.sa, *call))
+        seconds.append(time.perf_counter() - t0)
     fb = np.asarray(out["fallback"])
-    print(f"{args.object}: zone {zone}, {int(fb.sum())} of {B} frames fall back "
-          f"({100 * fb.mean():.1f} %)")
+    print(f"{args.object}: BRUTE_ROWS {frame_stages.BRUTE_ROWS}, zone {zone}, {int(fb.sum())} of "
+          f"{B} frames fall back ({100 * fb.mean():.1f} %); labeller {np.median(seconds):.3f} s "
+          f"per call of {B} frames on {args.device}")
     print("  unresolved zone rows per fallback frame:", np.asarray(out["unresolved_rows"])[fb].tolist())
     print("  unresolved object vertices per fallback frame:",
           np.asarray(out["unresolved_object"])[fb].tolist())
+    grid, total = _row_causes(ex.sa, call, zone)
+    grid, total = np.asarray(grid)[fb], np.asarray(total)[fb]
+    print("  of those rows, left by the grid past the brute-force budget "
+          f"(BRUTE_ROWS rows per frame): {grid.tolist()}")
+    print("  added by exact_query (side conflict between parts, or a face spanning the hinge): "
+          f"{(total - grid).tolist()}")
+    print(f"  frames with grid leftovers: {int((grid > 0).sum())}; with exact_query rows: "
+          f"{int((total > grid).sum())}; with both: {int(((grid > 0) & (total > grid)).sum())}")
+
+
+def _row_causes(sa, call, zone):
+    """Per frame: unresolved rows after `candidates` (the grid, past the brute-force budget),
+    and after `exact_query` (those plus side conflicts and hinge-spanning faces)."""
+    import jax
+    import jax.numpy as jnp
+
+    from egophi.sim import frame_stages as fs
+
+    def one(lv, rv, lval, rval, arti, rot, trans, k, delta, tau):
+        st = fs.FrameState(left_verts=lv, right_verts=rv, left_valid=lval, right_valid=rval,
+                           arti=arti, rot=rot, trans=trans, k=k, delta=delta, tau=tau,
+                           max_zone=zone[0], max_obj=zone[1])
+        st = fs.candidates(sa, fs.broad_phase(sa, st))
+        after_grid = jnp.sum(st.unresolved)
+        return after_grid, jnp.sum(fs.exact_query(sa, st).unresolved)
+
+    with jax.default_matmul_precision("highest"):
+        fn = jax.jit(jax.vmap(one, in_axes=(0, 0, 0, 0, 0, 0, 0, None, None, None)))
+        return jax.device_get(fn(*call))
 
 
 if __name__ == "__main__":
