@@ -51,7 +51,10 @@ from egophi.sim.mesh_check import AMBIGUOUS_BAND
 from egophi.sim.rotation import axis_angle_to_matrix_jax
 from egophi.sim.tri_grid_jax import static_field
 
-BRUTE_ROWS = 8  # uncertain zone rows per frame brute-forced on the device
+# Uncertain zone rows per frame brute-forced on the device (exact); the rest of the frame goes to
+# the float64 host reference. 64, not 8: on box_lid's bench frames (deep hands) 8 left 34 % of
+# frames to the host, 64 leaves 1.6 %, for +6 % device time and +0.4 % memory (BENCHMARKS.md).
+BRUTE_ROWS = 64
 
 
 def _later():
