@@ -93,6 +93,8 @@ def _check_data(config: TrainConfig) -> None:
     for name in ("epochs", "batch"):
         if getattr(config, name) < 1:
             raise InputError(f"--{name} must be >= 1, got {getattr(config, name)}")
+    if not 0.0 <= config.augment_roll <= 180.0:  # before anything is written to the run
+        raise InputError(f"--augment-roll must be in [0, 180] degrees, got {config.augment_roll}")
 
 
 

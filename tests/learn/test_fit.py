@@ -98,6 +98,10 @@ def test_cli_bad_inputs(data, tmp_path, capsys):
     write_dataset_info(broken, dataclasses.replace(info, splits={"test": info.splits["test"]}))
     rc, err = _cli(capsys, "fit", "--data", str(broken), "--out", str(tmp_path / "r3"))
     assert rc == 2 and len(err) == 1 and "train split" in err[0]
+    rc, err = _cli(capsys, "fit", "--data", str(data), "--out", str(tmp_path / "r4"),
+                   "--augment-roll", "200")
+    assert rc == 2 and len(err) == 1 and "--augment-roll" in err[0]
+    assert not (tmp_path / "r4").exists()  # refused before anything is written
 
 
 def test_fit_with_single_process_dist_equals_plain_fit(data, tmp_path):
