@@ -238,6 +238,17 @@ class EgoPHIDataset(DatasetReader, Dataset):
         theta = (2.0 * torch.rand(()).item() - 1.0) * np.deg2rad(self.roll_deg)
         return roll_matrix(theta)
 
+    def object_mask(self, seq: str, frame: int) -> np.ndarray:
+        """(S,S) bool visible-object mask at the model input size (no augmentation; empty
+        when the object is hidden); `InputError` naming the file when it is missing."""
+        from PIL import Image
+
+        path = self.layout.mask(seq, frame)
+        if not path.is_file():
+            raise InputError("object mask not found (the pose fit needs the dataset's masks)", path)
+        mask = Image.fromarray(load_rgb(path)[..., 0])
+        return np.asarray(mask.resize((self.input_size,) * 2, Image.NEAREST)) > 127
+
     def _box(self, seq, frame, s, obj_verts, roll=None) -> np.ndarray:
         size = (self.input_size, self.input_size)
         mask_path = self.layout.mask(seq, frame)

@@ -2,7 +2,11 @@
 
 Rows of `evaluate_split` (all scored on the same frames by `learn.metrics.MetricAccumulator`):
 
-- `EgoPHI`: the network of a checkpoint (with the MPV of every pose iteration);
+- `EgoPHI`: the network of a checkpoint (with the MPV and the symmetry-aware MPV-S of every
+  pose iteration);
+- `EgoPHI+fit` (`fit_pose`): the same network with its last pose refined against the object
+  mask and the hands (`learn.pose_fit`, not learned), and its force stage run again at that
+  pose; its MPV list is the refinement's iterations followed by the fit;
 - `constant`: the train split's per-vertex contact frequency and mean force
   (`learn.baselines.constant_prediction`);
 - `proximity`: the geometric label rule under the network's *predicted* object pose (under the
@@ -37,9 +41,56 @@ def _add_proximity(acc, batch: dict, faces: dict, obj_verts: np.ndarray, stats) 
                     batch[f"{m}_contact"][b:b + 1], batch[f"{m}_force_mag"][b:b + 1])
 
 
+def _symmetric(batch: dict, cache: dict) -> dict:
+    """The `symmetric` argument of `MetricAccumulator.add_pose` for a batch (one object)."""
+    from egophi.learn.symmetry import symmetry_rotations
+
+    name = batch["object"]
+    if name not in cache:
+        cache[name] = symmetry_rotations(batch["obj_template"][0].numpy())
+    return {"gt_rot": batch["obj_rot"], "gt_trans": batch["obj_trans"],
+            "template": batch["obj_template"], "symmetries": cache[name]}
+
+
+def _add_fitted(acc, model, batch: dict, out: dict, ds, dev, cfg, sym: dict) -> None:
+    """Fit each frame's last pose (`learn.pose_fit`), rerun the force stage there, score it."""
+    from egophi.learn.pose_fit import FitConfig, fit_pose
+    from egophi.learn.predict import _model_batch
+
+    cfg = cfg or FitConfig()
+    faces = ds.faces(batch["meta"][0][0])["object"]
+    last = out["pose"][-1]
+    Rs, ts, fitted = [], [], []
+    for b, (seq, frame) in enumerate(batch["meta"]):
+        hands = [(batch[f"{m}_verts"][b].numpy(), out[m]["contact"][b].float().cpu().numpy())
+                 for m in SIDES if bool(batch[f"{m}_valid"][b])]
+        verts = last["verts"][b].float().cpu().numpy()
+        mask = ds.object_mask(seq, frame)
+        if not mask.any():  # the object is hidden: nothing to fit, keep the network's pose
+            print(f"egophi-learn: {seq} frame {frame}: empty object mask, pose fit skipped")
+            Rs.append(last["R"][b].float().cpu().numpy())
+            ts.append(last["t"][b].float().cpu().numpy())
+            fitted.append(verts)
+            continue
+        res = fit_pose(batch["obj_template"][b].numpy(), faces, batch["K"][b].numpy(),
+                       mask, [h for h, _ in hands], [p for _, p in hands],
+                       last["R"][b].float().cpu().numpy(), verts.mean(0), cfg)
+        Rs.append(res.R)
+        ts.append(res.t)
+        fitted.append(res.verts)
+    pose = (torch.from_numpy(np.stack(Rs)).float(), torch.from_numpy(np.stack(ts)).float())
+    with torch.no_grad():
+        again = model(to_device(_model_batch(batch), dev), force_pose=pose)
+    for m in MESHES:
+        acc.add(m, again[m]["contact"], again[m]["force_mag"], batch[f"{m}_contact"],
+                batch[f"{m}_force_mag"])
+    acc.add_pose([p["verts"] for p in out["pose"]] + [np.stack(fitted)], batch["obj_verts"], sym)
+
+
 def evaluate_split(data: str | os.PathLike, split: str, checkpoint: str | os.PathLike | None = None, *,
                    batch_size: int = 8, device: str = "auto", workers: int = 0,
-                   proximity: bool = True, oracle: bool = True, stride: int = 1) -> dict:
+                   proximity: bool = True, oracle: bool = True, stride: int = 1,
+                   fit_pose: bool = False, fit_config=None) -> dict:
     """The paper's Table 2 metrics on a split for the model and the reference rows.
 
     Args:
@@ -55,6 +106,9 @@ def evaluate_split(data: str | os.PathLike, split: str, checkpoint: str | os.Pat
         pose (row `oracle`).
       stride: score every `stride`-th frame of each sequence (neighbouring frames are nearly
         alike; the proximity rows cost ~a second of CPU per frame).
+      fit_pose: with a checkpoint, also the row `EgoPHI+fit` (needs the dataset's object
+        masks; ~5 CPU-seconds per frame).
+      fit_config: `learn.pose_fit.FitConfig` of that row (default settings if None).
 
     Returns:
       {"split", "frames", "checkpoint", "force_scale", "results": {row: summary}}.
@@ -76,11 +130,14 @@ def evaluate_split(data: str | os.PathLike, split: str, checkpoint: str | os.Pat
     else:
         stats = compute_stats(data)
     oracle = oracle and proximity and model is not None
+    fit_pose = fit_pose and model is not None
     ds = EgoPHIDataset(data, split, stats, input_size=size, stride=stride)
     loader, _ = make_loader(ds, batch_size, shuffle=False, workers=workers, device=dev)
-    names = ((["EgoPHI"] if model is not None else []) + ["constant"]
+    names = ((["EgoPHI"] if model is not None else []) + (["EgoPHI+fit"] if fit_pose else [])
+             + ["constant"]
              + (["proximity"] if proximity else []) + (["oracle"] if oracle else []))
     rows = {name: MetricAccumulator(stats.force_scale) for name in names}
+    symmetries: dict[str, np.ndarray] = {}  # per object, from its first frame's template
     for batch in tqdm(loader, desc=f"evaluate {split}", disable=None):
         gt_c = {m: batch[f"{m}_contact"] for m in MESHES}
         gt_f = {m: batch[f"{m}_force_mag"] for m in MESHES}
@@ -90,8 +147,11 @@ def evaluate_split(data: str | os.PathLike, split: str, checkpoint: str | os.Pat
                 out = model(to_device(_model_batch(batch), dev))
             for m in MESHES:
                 rows["EgoPHI"].add(m, out[m]["contact"], out[m]["force_mag"], gt_c[m], gt_f[m])
-            rows["EgoPHI"].add_pose([p["verts"] for p in out["pose"]], batch["obj_verts"])
+            sym = _symmetric(batch, symmetries)
+            rows["EgoPHI"].add_pose([p["verts"] for p in out["pose"]], batch["obj_verts"], sym)
             obj_verts = out["pose"][-1]["verts"].float().cpu().numpy()
+            if fit_pose:
+                _add_fitted(rows["EgoPHI+fit"], model, batch, out, ds, dev, fit_config, sym)
         const = constant_prediction(stats, batch["object"], len(batch["meta"]), batch["obj_template"].shape[1])
         for m in MESHES:
             rows["constant"].add(m, const[m]["contact"], const[m]["force_mag"], gt_c[m], gt_f[m])

@@ -14,7 +14,9 @@ As in the reference `compute_metrics.py`:
   volumetric IoU `sum min(p, g) / sum max(p, g)` over all vertices (0 when both are 0);
   magnitudes are reported in newtons and in the paper's unit (normalized by the dataset maximum
   per mesh, x 100);
-- pose: MPV, the mean per-vertex distance of the posed object, mm, per refinement iteration.
+- pose: MPV, the mean per-vertex distance of the posed object, mm, per refinement iteration;
+  with the object's symmetries also MPV-S, the smallest MPV over its symmetric copies
+  (`learn.symmetry`; ours, not the reference's).
 """
 
 from __future__ import annotations
@@ -109,6 +111,7 @@ class MetricAccumulator:
     contact_rows: dict[str, list] = field(default_factory=lambda: {"hand": [], "object": []})
     force_rows: dict[str, list] = field(default_factory=lambda: {"hand": [], "object": []})
     mpv_rows: list = field(default_factory=list)
+    mpv_sym_rows: list = field(default_factory=list)
 
     def add(self, mesh: str, pred_contact, pred_mag, gt_contact, gt_mag) -> None:
         """Add a batch of one mesh.
@@ -136,9 +139,20 @@ class MetricAccumulator:
             if newton is not None:
                 self.force_rows[group].append([*newton, *paper, np.nan if viou is None else viou])
 
-    def add_pose(self, iteration_verts: list, gt_verts) -> None:
-        """Add a batch's object poses: a list over iterations of (B,V,3), and the (B,V,3) truth."""
+    def add_pose(self, iteration_verts: list, gt_verts, symmetric: dict | None = None) -> None:
+        """Add a batch's object poses: a list over iterations of (B,V,3), and the (B,V,3) truth.
+
+        `symmetric`: optional {`gt_rot` (B,3,3), `gt_trans` (B,3), `template` (B,V,3),
+        `symmetries` (G,3,3)} for MPV-S (`learn.symmetry.mpv_sym_mm`).
+        """
         self.mpv_rows.append(np.stack([mpv_mm(v, gt_verts) for v in iteration_verts], axis=1))
+        if symmetric is not None:
+            from egophi.learn.symmetry import mpv_sym_mm
+
+            args = {k: _np(v) for k, v in symmetric.items()}
+            self.mpv_sym_rows.append(np.stack([
+                mpv_sym_mm(_np(v), args["gt_rot"], args["gt_trans"], args["template"],
+                           args["symmetries"]) for v in iteration_verts], axis=1))
 
     def summary(self) -> dict:
         """Frame-averaged metrics: `{hand,object}_contact`, `{hand,object}_force`, `mpv_mm`."""
@@ -153,6 +167,8 @@ class MetricAccumulator:
                 k: float(np.nanmean(rows[:, i])) if len(rows) else None for i, k in enumerate(keys)}}
         if self.mpv_rows:
             out["mpv_mm"] = [float(x) for x in np.concatenate(self.mpv_rows).mean(0)]
+        if self.mpv_sym_rows:
+            out["mpv_sym_mm"] = [float(x) for x in np.concatenate(self.mpv_sym_rows).mean(0)]
         return out
 
 
@@ -191,6 +207,8 @@ def format_table(results: dict[str, dict], title: str = "") -> str:
         lines.append(f"{name:<12} | " + " | ".join(cells))
     lines.append("N: newtons; u: the paper's unit (magnitude / dataset max per mesh x 100); vIoU x 100")
     for name, m in results.items():
-        if m.get("mpv_mm"):
-            lines.append(f"MPV (mm) per iteration, {name}: " + ", ".join(f"{x:.1f}" for x in m["mpv_mm"]))
+        for key, label in (("mpv_mm", "MPV"), ("mpv_sym_mm", "MPV-S, symmetry-aware")):
+            if m.get(key):
+                lines.append(f"{label} (mm) per iteration, {name}: "
+                             + ", ".join(f"{x:.1f}" for x in m[key]))
     return "\n".join(lines)

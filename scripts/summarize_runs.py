@@ -2,7 +2,8 @@
 
     python3 scripts/summarize_runs.py OUT_DIR
 
-Reads OUT_DIR/eval_{run}_{split}.json (runs irm_s*, noirm_s*, abl_*) and
+Reads OUT_DIR/eval_{run}_{split}.json (runs irm_s*, noirm_s*, abl_*; with their `EgoPHI+fit`
+rows when evaluated with --fit-pose) and
 OUT_DIR/eval_baselines_{split}.json (constant, and proximity under the ground-truth pose =
 the oracle).
 """
@@ -21,13 +22,13 @@ METRICS = (("hand contact F1", "hand_contact", "f1"), ("hand force MAE N", "hand
            ("hand contact P", "hand_contact", "precision"), ("hand contact R", "hand_contact", "recall"))
 
 
-def cell(values: list[float]) -> str:
+def cell(values: list[float], spec: str = ".3f") -> str:
     values = [v for v in values if v is not None]
     if not values:
         return "-"
     if len(values) == 1:
-        return f"{values[0]:.3f}"
-    return f"{np.mean(values):.3f} ± {np.std(values, ddof=1):.3f}"
+        return format(values[0], spec)
+    return f"{format(np.mean(values), spec)} ± {format(np.std(values, ddof=1), spec)}"
 
 
 def main(out: Path) -> None:
@@ -43,6 +44,9 @@ def main(out: Path) -> None:
         rows: dict[str, list[dict]] = {}
         for group, results in runs.items():
             rows[f"EgoPHI {group} (n={len(results)})"] = [r["EgoPHI"] for r in results]
+            fitted = [r["EgoPHI+fit"] for r in results if "EgoPHI+fit" in r]
+            if fitted:  # evaluate --fit-pose
+                rows[f"EgoPHI {group} + pose fit (n={len(fitted)})"] = fitted
             if group == "irm":
                 rows["proximity, predicted pose (irm)"] = [r["proximity"] for r in results if "proximity" in r]
                 rows["constant"] = [results[0]["constant"]]
@@ -52,13 +56,15 @@ def main(out: Path) -> None:
             rows.setdefault("constant", [b["constant"]])
         frames = next((json.loads(p.read_text())["frames"] for p in out.glob(f"eval_*_{split}.json")), 0)
         print(f"\n### {split} ({frames} frames)\n")
-        print("| row | " + " | ".join(m[0] for m in METRICS) + " | MPV mm per iteration |")
-        print("|---" * (len(METRICS) + 2) + "|")
+        print("| row | " + " | ".join(m[0] for m in METRICS)
+              + " | MPV mm per iteration | MPV-S mm per iteration |")
+        print("|---" * (len(METRICS) + 3) + "|")
         for name, results in rows.items():
             cells = [cell([r[g][k] for r in results]) for _, g, k in METRICS]
-            mpv = [r["mpv_mm"] for r in results if r.get("mpv_mm")]
-            mpv_cell = ", ".join(cell(list(col)) for col in zip(*mpv)) if mpv else "-"
-            print(f"| {name} | " + " | ".join(cells) + f" | {mpv_cell} |")
+            for key in ("mpv_mm", "mpv_sym_mm"):
+                mpv = [r[key] for r in results if r.get(key)]
+                cells.append(", ".join(cell(list(col), ".1f") for col in zip(*mpv)) if mpv else "-")
+            print(f"| {name} | " + " | ".join(cells) + " |")
 
 
 if __name__ == "__main__":

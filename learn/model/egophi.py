@@ -279,13 +279,16 @@ class EgoPHI(nn.Module):
         return feats
 
     # ------------------------------------------------------------------ forward
-    def forward(self, batch: dict) -> dict:
+    def forward(self, batch: dict, force_pose: tuple[Tensor, Tensor] | None = None) -> dict:
         """Run the network on a batch (contract: docs/INTERFACES.md, learn section).
 
         Args:
           batch: dict with `image (B,3,S,S)`, `K (B,3,3)`, `box (B,4)`, `left_verts (B,VL,3)`,
             `right_verts (B,VR,3)`, `left_valid`, `right_valid (B,)` bool,
             `obj_template (B,VO,3)`, `edges` {mesh: (2,E) int64}. Targets are ignored.
+          force_pose: optional object pose (R (B,3,3), t (B,3)) for the force stage instead of
+            the last refinement iteration's (e.g. after `learn.pose_fit`); `pose` still
+            reports the refinement's own iterations.
 
         Returns:
           dict with `pose`: list over iterations of {`R` (B,3,3), `t` (B,3),
@@ -355,6 +358,9 @@ class EgoPHI(nn.Module):
                 verts, t = posed(R, tau)
             poses.append({"R": R, "t": t, "verts": verts})
 
+        if force_pose is not None:
+            R_f, t_f = (x.to(device).float() for x in force_pose)
+            verts = template @ R_f.transpose(1, 2) + t_f[:, None]
         with _no_autocast(device):
             grid = image_grid(project_points(verts, K), cfg.image_size)
         geometry = [(verts - anchor[:, None]) / scale]

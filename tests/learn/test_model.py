@@ -217,6 +217,20 @@ def test_without_irm(batch):
     assert torch.isfinite(total)
 
 
+def test_force_pose_moves_only_the_force_stage(model, batch):
+    """`force_pose` at the refinement's own last pose changes nothing; another pose changes the
+    per-vertex outputs but not the refinement's iterations."""
+    with torch.no_grad():
+        out = model(batch)
+        last = out["pose"][-1]
+        same = model(batch, force_pose=(last["R"], last["t"]))
+        moved = model(batch, force_pose=(last["R"], last["t"] + 0.05))
+    for m in ("left", "right", "object"):
+        assert torch.allclose(same[m]["force"], out[m]["force"], atol=1e-5)
+    assert not torch.allclose(moved["object"]["contact"], out["object"]["contact"])
+    assert torch.equal(moved["pose"][-1]["verts"], last["verts"])
+
+
 def test_forward_flops_count(model):
     flops = model.forward_flops({"left": 45, "right": 45, "object": 70},
                                 {"left": 300, "right": 300, "object": 500})

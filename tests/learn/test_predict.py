@@ -77,6 +77,17 @@ def test_predict_split_and_evaluate(setup, tmp_path, capsys):
         assert key in model
     assert {"mae_n", "rmse_n", "mae_x100", "rmse_x100", "viou"} <= set(model["hand_force"])
     assert len(model["mpv_mm"]) >= 1
+    assert len(model["mpv_sym_mm"]) == len(model["mpv_mm"])
+    assert all(s <= p + 1e-6 for s, p in zip(model["mpv_sym_mm"], model["mpv_mm"], strict=True))
+    # The pose fit row: the refinement's iterations, then the fit.
+    rc, err = _cli(capsys, "evaluate", "--checkpoint", setup["ckpt"], "--data", setup["data"],
+                   "--split", "test", "--out", report, "--fit-pose", "--fit-iterations", 20,
+                   "--no-proximity")
+    assert rc == 0, err
+    res = json.loads(report.read_text())["results"]
+    assert set(res) == {"EgoPHI", "EgoPHI+fit", "constant"}
+    assert res["EgoPHI+fit"]["mpv_mm"][:-1] == res["EgoPHI"]["mpv_mm"]
+    assert len(res["EgoPHI+fit"]["mpv_mm"]) == len(res["EgoPHI"]["mpv_mm"]) + 1
     # Baselines alone, under the ground-truth pose.
     rc, err = _cli(capsys, "evaluate", "--data", setup["data"], "--split", "ood", "--out", report)
     assert rc == 0 and set(json.loads(report.read_text())["results"]) == {"constant", "proximity"}
@@ -97,9 +108,24 @@ def test_bad_inputs_exit_2_with_one_line(setup, tmp_path, capsys):
         (_predict_args(setup, out, **{"--intrinsics": no_key}), "image_size"),
         (["evaluate", "--checkpoint", setup["ckpt"], "--data", setup["data"], "--split", "nope"], "nope"),
         (["predict", "--checkpoint", tmp_path / "none.pt", "--dataset", setup["data"], "--out", out], "none.pt"),
+        (["evaluate", "--data", setup["data"], "--fit-pose"], "--checkpoint"),
+        (["evaluate", "--checkpoint", setup["ckpt"], "--data", setup["data"], "--fit-pose",
+          "--fit-iterations", 0], "--fit-iterations"),
     ]
     for argv, needle in cases:
         rc, err = _cli(capsys, *argv)
         assert rc == 2, (argv, err)
         assert len(err) == 1 and needle in err[0] and err[0].startswith("egophi-learn"), err
     assert not out.exists()  # nothing half-written
+
+
+def test_fit_pose_without_masks_names_the_file(setup, tmp_path, capsys):
+    from egophi.learn.testing import write_synthetic_dataset
+
+    data = tmp_path / "nomask"
+    write_synthetic_dataset(data, num_sequences=2, num_frames=4, masks=False)
+    out = tmp_path / "eval.json"
+    rc, err = _cli(capsys, "evaluate", "--checkpoint", setup["ckpt"], "--data", data, "--split", "test",
+                   "--fit-pose", "--no-proximity", "--out", out)
+    assert rc == 2 and len(err) == 1 and "object mask not found" in err[0] and ".png" in err[0], err
+    assert not out.exists()
