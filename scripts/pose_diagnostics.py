@@ -2,6 +2,7 @@
 
   python3 scripts/pose_diagnostics.py init DATA    # MPV of candidate starting poses per split
   python3 scripts/pose_diagnostics.py grads DATA [FIELD=VALUE ...]   # per-term gradient norms
+  python3 scripts/pose_diagnostics.py floor DATA [STRIDE]   # MPV floor of unseen spins about z
 
 `init`: MPV (mm) of the object posed at a starting rotation (identity, the train chordal mean,
 the ground truth) and a starting centroid (the hands' mean centroid, the box-centre ray at the
@@ -10,6 +11,10 @@ median offset along the ray, the ground truth), on every 4th train frame and eve
 test / OOD frame. `grads`: the L2 norm of each weighted loss term's gradient at the pose head
 (decoder + rotation / translation outputs), the pose blocks and the backbone of an untrained
 `small` model (overrides as `--set` of fit), averaged over 3 train batches of 4.
+`floor`: per object, the turns about its z axis (synth's uniform yaw) that leave the template
+within 3 mm of itself (`learn.symmetry.spin_floor_mm`), the MPV they cost an estimator that
+cannot see them, and the frame-mean of that floor over the test and OOD frames that
+`evaluate --stride STRIDE` scores (default 4 / 8 as in RESULTS.md: test 4, ood 8).
 """
 
 from __future__ import annotations
@@ -115,10 +120,32 @@ def grad_table(root: str, overrides: list[str]) -> None:
         print(f"{w:12s}" + "  ".join(f"{g} {np.mean(norms[(w, g)]):.3g}" for g in groups))
 
 
+def floor_table(root: str, stride: int | None) -> None:
+    """Print the spin floor of every object and its frame-mean over test and OOD."""
+    from egophi.learn.data import EgoPHIDataset
+    from egophi.learn.symmetry import spin_floor_mm
+
+    floors: dict[str, tuple[float, int]] = {}
+    for split, default in (("test", 4), ("ood", 8)):
+        ds = EgoPHIDataset(root, split, stride=stride or default)
+        per_frame = []
+        for i in range(len(ds)):
+            name = str(ds.object_of[i])
+            if name not in floors:
+                s = ds[i]
+                floors[name] = spin_floor_mm(s["obj_template"])
+                mm, n = floors[name]
+                print(f"{name:12s} {n:4d} of 720 half-degree turns alike   floor {mm:5.1f} mm")
+            per_frame.append(floors[name][0])
+        print(f"{split}: {len(per_frame)} frames, frame-mean floor {np.mean(per_frame):.1f} mm")
+
+
 if __name__ == "__main__":
-    if len(sys.argv) < 3 or sys.argv[1] not in ("init", "grads"):
+    if len(sys.argv) < 3 or sys.argv[1] not in ("init", "grads", "floor"):
         sys.exit(__doc__)
     if sys.argv[1] == "init":
         init_table(sys.argv[2])
+    elif sys.argv[1] == "floor":
+        floor_table(sys.argv[2], int(sys.argv[3]) if len(sys.argv) > 3 else None)
     else:
         grad_table(sys.argv[2], sys.argv[3:])
