@@ -53,38 +53,21 @@ def _symmetric(batch: dict, cache: dict) -> dict:
 
 
 def _add_fitted(acc, model, batch: dict, out: dict, ds, dev, cfg, sym: dict) -> None:
-    """Fit each frame's last pose (`learn.pose_fit`), rerun the force stage there, score it."""
-    from egophi.learn.pose_fit import FitConfig, fit_pose
-    from egophi.learn.predict import _model_batch
+    """Fit each frame's last pose (`predict.refine_poses`) and score the rerun force stage."""
+    from egophi.learn.predict import refine_poses
 
-    cfg = cfg or FitConfig()
-    faces = ds.faces(batch["meta"][0][0])["object"]
-    last = out["pose"][-1]
-    Rs, ts, fitted = [], [], []
-    for b, (seq, frame) in enumerate(batch["meta"]):
-        hands = [(batch[f"{m}_verts"][b].numpy(), out[m]["contact"][b].float().cpu().numpy())
-                 for m in SIDES if bool(batch[f"{m}_valid"][b])]
-        verts = last["verts"][b].float().cpu().numpy()
-        mask = ds.object_mask(seq, frame)
-        if not mask.any():  # the object is hidden: nothing to fit, keep the network's pose
+    masks = [ds.object_mask(seq, frame) for seq, frame in batch["meta"]]
+    for (seq, frame), mask in zip(batch["meta"], masks, strict=True):
+        if not mask.any():
             print(f"egophi-learn: {seq} frame {frame}: empty object mask, pose fit skipped")
-            Rs.append(last["R"][b].float().cpu().numpy())
-            ts.append(last["t"][b].float().cpu().numpy())
-            fitted.append(verts)
-            continue
-        res = fit_pose(batch["obj_template"][b].numpy(), faces, batch["K"][b].numpy(),
-                       mask, [h for h, _ in hands], [p for _, p in hands],
-                       last["R"][b].float().cpu().numpy(), verts.mean(0), cfg)
-        Rs.append(res.R)
-        ts.append(res.t)
-        fitted.append(res.verts)
-    pose = (torch.from_numpy(np.stack(Rs)).float(), torch.from_numpy(np.stack(ts)).float())
-    with torch.no_grad():
-        again = model(to_device(_model_batch(batch), dev), force_pose=pose)
+    again, fits = refine_poses(model, batch, out, masks, ds.faces(batch["meta"][0][0])["object"],
+                               dev, cfg)
     for m in MESHES:
         acc.add(m, again[m]["contact"], again[m]["force_mag"], batch[f"{m}_contact"],
                 batch[f"{m}_force_mag"])
-    acc.add_pose([p["verts"] for p in out["pose"]] + [np.stack(fitted)], batch["obj_verts"], sym)
+    last = out["pose"][-1]["verts"].float().cpu().numpy()
+    fitted = np.stack([last[b] if f is None else f.verts for b, f in enumerate(fits)])
+    acc.add_pose([p["verts"] for p in out["pose"]] + [fitted], batch["obj_verts"], sym)
 
 
 def evaluate_split(data: str | os.PathLike, split: str, checkpoint: str | os.PathLike | None = None, *,

@@ -169,12 +169,13 @@ def fit_pose(template: np.ndarray, faces: np.ndarray, K: np.ndarray, mask: np.nd
 
     sched = torch.optim.lr_scheduler.LambdaLR(  # cosine decay to 5 %: no Adam jitter at the end
         opt, lambda k: 0.05 + 0.95 * 0.5 * (1.0 + np.cos(np.pi * min(k / cfg.iterations, 1.0))))
-    for _ in range(cfg.iterations):
-        opt.zero_grad()
-        total, _ = energy()
-        total.backward()
-        opt.step()
-        sched.step()
+    with torch.enable_grad():  # callers may run under no_grad (inference)
+        for _ in range(cfg.iterations):
+            opt.zero_grad()
+            total, _ = energy()
+            total.backward()
+            opt.step()
+            sched.step()
     with torch.no_grad():
         total, terms = energy()
         R = (so3_exp(w) @ R0t).numpy()

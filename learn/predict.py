@@ -9,7 +9,8 @@ Inputs of a single prediction (`egophi-learn predict --image ...`):
   topology stored in the checkpoint);
 - K.json: `{"K": [[...], [...], [...]], "image_size": [W, H]}` (K in pixels of image_size);
 - optional `--box x0 y0 x1 y1` (object box in image pixels; enlarged by 10% as in training;
-  the whole image without it) and `--arti A` (articulation, rad).
+  the whole image without it) and `--arti A` (articulation, rad);
+- with `--fit-pose`, `--mask MASK.png` (the visible object, nonzero pixels; image size).
 
 Each prediction is written as `NAME.npz` with the keys below and a picture `NAME.png`:
 
@@ -22,6 +23,7 @@ Each prediction is written as `NAME.npz` with the keys below and a picture `NAME
 | `obj_rot`, `obj_trans` | (3,3), (3,) | final object pose, camera frame |
 | `obj_verts` | (V_O,3) | posed object vertices, camera frame, m |
 | `obj_rot_iters`, `obj_trans_iters` | (I,3,3), (I,3) | pose after each refinement iteration |
+| `pose_fitted` | () bool | with `--fit-pose`: `obj_*` are the test-time fit's (`learn.pose_fit`) and the per-vertex outputs come from the force stage rerun there; False where the mask was empty |
 | `left_verts`, `right_verts` | (V,3) | the input hands, camera frame, m |
 | `left_valid`, `right_valid` | () bool | whether the hand is present (its outputs are meaningless if not) |
 | `K`, `box` | (3,3), (4,) | intrinsics and box in pixels of the model input (224 px, or `ModelConfig.image_size`) |
@@ -106,6 +108,15 @@ def read_hands(path: str | os.PathLike, stats: DatasetStats) -> dict[str, np.nda
     return out
 
 
+def read_mask(path: str | os.PathLike, input_size: int) -> np.ndarray:
+    """(S,S) bool mask of an image file (pixels > 127), resized to the model input."""
+    from PIL import Image
+
+    rgb = load_rgb(Path(path))  # InputError naming the file if it is not an image
+    mask = Image.fromarray(((rgb.max(axis=-1) > 127) * 255).astype(np.uint8))
+    return np.asarray(mask.resize((input_size, input_size), Image.NEAREST)) > 127
+
+
 def single_batch(image: str | os.PathLike, obj_ref: str, hands: str | os.PathLike,
                  intrinsics: str | os.PathLike, stats: DatasetStats, hand_edges: dict[str, np.ndarray],
                  box: list[float] | None = None, arti: float = 0.0,
@@ -165,11 +176,62 @@ def single_batch(image: str | os.PathLike, obj_ref: str, hands: str | os.PathLik
 
 
 @torch.no_grad()
-def run_model(model: torch.nn.Module, batch: dict, device: torch.device) -> list[dict[str, np.ndarray]]:
-    """The model's prediction of a batch, one dict per frame with the documented `.npz` keys."""
+def refine_poses(model: torch.nn.Module, batch: dict, out: dict, masks: list[np.ndarray],
+                 faces: np.ndarray, device: torch.device, cfg=None) -> tuple[dict, list]:
+    """Fit each frame's last pose to its object mask and the predicted hand contacts
+    (`learn.pose_fit.fit_pose`), then run the network again with the force stage at the fits.
+
+    Args:
+      out: the network's output on `batch`.
+      masks: per frame, the (S,S) bool visible-object mask at the model input size.
+      faces: the object's (T,3) faces.
+      cfg: `FitConfig` (default settings if None).
+
+    Returns:
+      (the second output, per frame a `FitResult` or None where the mask is empty and the
+      network's pose is kept).
+    """
+    from egophi.learn.pose_fit import FitConfig, fit_pose
+
+    cfg = cfg or FitConfig()
+    last = out["pose"][-1]
+    fits, Rs, ts = [], [], []
+    for b, mask in enumerate(masks):
+        R = last["R"][b].float().cpu().numpy()
+        t = last["t"][b].float().cpu().numpy()
+        fit = None
+        if mask.any():
+            hands = [m for m in SIDES if bool(batch[f"{m}_valid"][b])]
+            fit = fit_pose(batch["obj_template"][b].numpy(), faces, batch["K"][b].numpy(), mask,
+                           [batch[f"{m}_verts"][b].numpy() for m in hands],
+                           [out[m]["contact"][b].float().cpu().numpy() for m in hands],
+                           R, last["verts"][b].float().cpu().numpy().mean(0), cfg)
+            R, t = fit.R, fit.t
+        fits.append(fit)
+        Rs.append(R)
+        ts.append(t)
+    pose = (torch.from_numpy(np.stack(Rs)).float(), torch.from_numpy(np.stack(ts)).float())
+    with torch.autocast("cuda", dtype=torch.bfloat16, enabled=device.type == "cuda"):
+        again = model(to_device(_model_batch(batch), device), force_pose=pose)
+    return again, fits
+
+
+@torch.no_grad()
+def run_model(model: torch.nn.Module, batch: dict, device: torch.device,
+              masks: list[np.ndarray] | None = None, fit_config=None,
+              faces: np.ndarray | None = None) -> list[dict[str, np.ndarray]]:
+    """The model's prediction of a batch, one dict per frame with the documented `.npz` keys.
+
+    With `masks` (and the object's `faces`), the pose is refined by `refine_poses` and the
+    per-vertex outputs are those of the force stage at the fitted pose.
+    """
     model_batch = to_device(_model_batch(batch), device)
     with torch.autocast("cuda", dtype=torch.bfloat16, enabled=device.type == "cuda"):
         out = model(model_batch)
+    fits = None
+    if masks is not None:
+        heads, fits = refine_poses(model, batch, out, masks, faces, device, fit_config)
+        out = {**heads, "pose": out["pose"]}
     scale = batch["force_scale"]
     frames = []
     for b in range(len(batch["meta"])):
@@ -186,6 +248,11 @@ def run_model(model: torch.nn.Module, batch: dict, device: torch.device) -> list
         pred["obj_verts"] = pose[-1]["verts"][b].float().cpu().numpy()
         pred["obj_rot_iters"] = np.stack([p["R"][b].float().cpu().numpy() for p in pose])
         pred["obj_trans_iters"] = np.stack([p["t"][b].float().cpu().numpy() for p in pose])
+        if fits is not None:
+            pred["pose_fitted"] = np.asarray(fits[b] is not None)
+            if fits[b] is not None:
+                pred["obj_rot"], pred["obj_trans"] = fits[b].R, fits[b].t
+                pred["obj_verts"] = fits[b].verts
         for side in SIDES:
             pred[f"{side}_verts"] = batch[f"{side}_verts"][b].float().cpu().numpy()
             pred[f"{side}_valid"] = np.asarray(bool(batch[f"{side}_valid"][b]))
@@ -227,9 +294,11 @@ def _model_batch(batch: dict) -> dict:
 
 def predict_split(checkpoint: str | os.PathLike, data: str | os.PathLike, split: str,
                   out_dir: str | os.PathLike, *, batch_size: int = 8, device: str = "auto",
-                  workers: int = 0, max_pictures: int = 16) -> list[Path]:
+                  workers: int = 0, max_pictures: int = 16, fit_pose: bool = False,
+                  fit_config=None) -> list[Path]:
     """Predict every frame of a dataset split; writes `SEQ_FRAME.npz`, and PNG pictures (model
     beside ground truth) of `max_pictures` frames spread over objects, sequences and frames.
+    With `fit_pose`, each pose is refined against the dataset's object masks (`refine_poses`).
 
     Returns:
       The written `.npz` paths, in dataset order.
@@ -249,7 +318,10 @@ def predict_split(checkpoint: str | os.PathLike, data: str | os.PathLike, split:
     loader, _ = make_loader(ds, batch_size, shuffle=False, workers=workers, device=dev)
     paths = []
     for batch in tqdm(loader, desc=f"predict {split}", unit="batch", disable=None):
-        for b, ((seq, frame), pred) in enumerate(zip(batch["meta"], run_model(model, batch, dev))):
+        masks = [ds.object_mask(s, f) for s, f in batch["meta"]] if fit_pose else None
+        faces = ds.faces(batch["meta"][0][0])["object"]
+        preds = run_model(model, batch, dev, masks=masks, fit_config=fit_config, faces=faces)
+        for b, ((seq, frame), pred) in enumerate(zip(batch["meta"], preds)):
             drawn = len(paths) in picks
             rgb = load_rgb(ds.layout.image(seq, frame)) if drawn else None
             gt = _ground_truth(batch, b) if drawn else None

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import argparse
 
+from egophi.learn.commands.fit_args import add_fit_arguments, fit_config
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint", metavar="CKPT", default=None,
@@ -23,27 +25,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="skip the oracle row: the proximity rule under the ground-truth object pose "
                         "(shown with a checkpoint; bounds what geometry alone gives and separates "
                         "pose errors from contact errors)")
-    p.add_argument("--fit-pose", action="store_true",
-                   help="also the row EgoPHI+fit: the network's last pose refined against the "
-                        "object mask and the hands by a local test-time fit (not learned; ~5 "
-                        "CPU-seconds per frame; needs the dataset's masks), and the force stage "
-                        "run again at that pose")
-    p.add_argument("--fit-iterations", type=int, default=None, metavar="N",
-                   help="Adam steps of --fit-pose (default: 250)")
+    add_fit_arguments(p, "shown as the row EgoPHI+fit; needs the dataset's masks")
 
 
 def run(args: argparse.Namespace) -> int:
     from egophi.learn.evaluation import evaluate_split
     from egophi.learn.metrics import format_table
-    from egophi.learn.pose_fit import FitConfig
     from egophi.sim.errors import InputError
     from egophi.sim.fileio import save_json
 
     if args.fit_pose and args.checkpoint is None:
         raise InputError("--fit-pose refines a model's pose: give --checkpoint")
-    if args.fit_iterations is not None and args.fit_iterations < 1:
-        raise InputError(f"--fit-iterations must be >= 1, got {args.fit_iterations}")
-    fit_cfg = FitConfig() if args.fit_iterations is None else FitConfig(iterations=args.fit_iterations)
+    fit_cfg = fit_config(args)
     result = evaluate_split(args.data, args.split, args.checkpoint, batch_size=args.batch,
                             device=args.device, workers=args.workers, proximity=args.proximity,
                             oracle=args.oracle, stride=args.stride, fit_pose=args.fit_pose,

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from egophi.learn.commands.fit_args import add_fit_arguments, fit_config
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint", required=True, metavar="CKPT", help="checkpoint written by fit (.pt)")
@@ -24,19 +26,27 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "spread over objects, sequences and frames; 0: none (default: 16)")
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"], help="device (default: auto)")
     p.add_argument("--workers", type=int, default=0, help="DataLoader workers for --dataset (default: 0)")
+    add_fit_arguments(p, "needs --mask, or the masks of --dataset")
+    p.add_argument("--mask", metavar="MASK.png", default=None,
+                   help="visible-object mask of --image for --fit-pose (pixels > 127 = object)")
 
 
 def run(args: argparse.Namespace) -> int:
     from egophi.sim.errors import InputError
 
+    if args.mask is not None and not args.fit_pose:
+        raise InputError("--mask is read only with --fit-pose")
+    fit_cfg = fit_config(args)
     if args.dataset is not None:
         from egophi.learn.predict import predict_split
 
         paths = predict_split(args.checkpoint, args.dataset, args.split, args.out, batch_size=args.batch,
-                              device=args.device, workers=args.workers, max_pictures=args.max_pictures)
+                              device=args.device, workers=args.workers, max_pictures=args.max_pictures,
+                              fit_pose=args.fit_pose, fit_config=fit_cfg)
         print(f"wrote {len(paths)} predictions to {args.out}")
         return 0
-    missing = [f"--{k}" for k in ("image", "object", "hands", "intrinsics") if getattr(args, k) is None]
+    needed = ("image", "object", "hands", "intrinsics") + (("mask",) if args.fit_pose else ())
+    missing = [f"--{k}" for k in needed if getattr(args, k) is None]
     if missing:
         raise InputError(f"single prediction needs {' '.join(missing)} (or use --dataset)")
     from pathlib import Path
@@ -52,7 +62,13 @@ def run(args: argparse.Namespace) -> int:
     batch = single_batch(args.image, args.object, args.hands, args.intrinsics, stats,
                          ckpt.get("hand_edges", {}), box=args.box, arti=args.arti,
                          input_size=model_cfg.image_size)
-    pred = run_model(model, batch, device)[0]
+    masks = None
+    if args.fit_pose:
+        from egophi.learn.predict import read_mask
+
+        masks = [read_mask(args.mask, model_cfg.image_size)]
+    pred = run_model(model, batch, device, masks=masks, fit_config=fit_cfg,
+                     faces=batch["_obj_faces"])[0]
     info = PictureInfo(Path(args.image).stem, None, model_description(args.checkpoint, ckpt))
     path = save_prediction(args.out, Path(args.image).stem, pred, batch["_rgb"], info=info,
                            input_size=model_cfg.image_size)

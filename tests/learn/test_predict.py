@@ -129,3 +129,28 @@ def test_fit_pose_without_masks_names_the_file(setup, tmp_path, capsys):
                    "--fit-pose", "--no-proximity", "--out", out)
     assert rc == 2 and len(err) == 1 and "object mask not found" in err[0] and ".png" in err[0], err
     assert not out.exists()
+
+
+def test_predict_with_pose_fit(setup, tmp_path, capsys):
+    mask = setup["data"] / "masks" / "seq01" / "00000.png"
+    out = tmp_path / "fit"
+    rc, err = _cli(capsys, *_predict_args(setup, out), "--fit-pose", "--mask", mask, "--fit-iterations", 20)
+    assert rc == 0, err
+    pred = load_npz(out / "00000.npz")
+    assert bool(pred["pose_fitted"])
+    R, t = pred["obj_rot"], pred["obj_trans"]
+    assert np.allclose(R @ R.T, np.eye(3), atol=1e-5)
+    assert not np.allclose(R, pred["obj_rot_iters"][-1]) or not np.allclose(t, pred["obj_trans_iters"][-1])
+    split = tmp_path / "split"
+    rc, err = _cli(capsys, "predict", "--checkpoint", setup["ckpt"], "--dataset", setup["data"],
+                   "--split", "test", "--out", split, "--max-pictures", 0, "--fit-pose",
+                   "--fit-iterations", 10)
+    assert rc == 0, err
+    assert all(bool(load_npz(p)["pose_fitted"]) for p in split.glob("*.npz"))
+    rc, err = _cli(capsys, *_predict_args(setup, tmp_path / "a"), "--fit-pose")
+    assert rc == 2 and len(err) == 1 and "--mask" in err[0]
+    rc, err = _cli(capsys, *_predict_args(setup, tmp_path / "b"), "--mask", mask)
+    assert rc == 2 and len(err) == 1 and "--fit-pose" in err[0]
+    rc, err = _cli(capsys, *_predict_args(setup, tmp_path / "c"), "--fit-pose", "--mask", tmp_path / "no.png")
+    assert rc == 2 and len(err) == 1 and "no.png" in err[0]
+    assert not any((tmp_path / d).exists() for d in "abc")
