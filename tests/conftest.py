@@ -6,6 +6,8 @@ import pytest
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+# No persistent JAX cache in ~ from the CLI tests (tests/sim/test_compile_cache.py tests it).
+os.environ.setdefault("EGOPHI_JAX_CACHE", "0")
 
 # Import torch's compiler stack (and with it Triton's LLVM) before any test renders with
 # MuJoCo through Mesa's EGL: loading Triton after Mesa's llvmpipe segfaults in one process.

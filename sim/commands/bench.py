@@ -54,6 +54,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "sizes beyond what the reference can label in time; default: all)")
     parser.add_argument("--seed", type=int, default=0, help="frame generator seed")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    parser.add_argument("--compile-cache", metavar="DIR", default=None,
+                        help="use JAX's persistent compilation cache in DIR, so that a second "
+                             "run reports the warm start-up that label/synth/convert get from "
+                             "their cache (default: off; the compile column is a cold compile)")
 
 
 def run(args) -> int:
@@ -62,6 +66,10 @@ def run(args) -> int:
     from egophi.sim.quiet import import_mjx
 
     import_mjx()  # its "Failed to import warp" prints go to the debug log
+    if args.compile_cache:
+        from egophi.sim import compile_cache
+
+        compile_cache.enable(args.compile_cache)
 
     quick = bool(args.quick)
     axes = None

@@ -118,6 +118,9 @@ def run(args: argparse.Namespace) -> int:
         from egophi.sim.quiet import import_mjx
 
         import_mjx()  # its "Failed to import warp" prints go to the debug log
+        from egophi.sim import compile_cache
+
+        compile_cache.enable()  # later runs of the same object and batch skip the XLA compile
     out_dir = Path(args.out) / "labels"
     todo = [f for f in files if args.overwrite or not (out_dir / f"{f.stem}.npz").is_file()]
     if len(todo) < len(files):

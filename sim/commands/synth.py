@@ -69,6 +69,9 @@ def run(args: argparse.Namespace) -> int:
         from egophi.sim.quiet import import_mjx
 
         import_mjx()  # its "Failed to import warp" prints go to the debug log
+        from egophi.sim import compile_cache
+
+        compile_cache.enable()  # later runs of the same object and batch skip the XLA compile
 
     from egophi.sim.objects import list_builtin_objects
     from egophi.sim.synth import SynthConfig
