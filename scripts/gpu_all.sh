@@ -12,6 +12,8 @@
 #          against the per-sample baseline (samples/s, MFU, peak memory, predict latency)
 #          (LABEL_SETS="box_lid waffle_iron_8k" picks which of the two)
 #   breakdown `egophi-sim bench --breakdown` of box_lid: seconds per stage of frame_stages.STAGES
+#   warm   build + put_model + compile of box_lid twice, with JAX's persistent compilation cache:
+#          cold, then warm (what a second `label` / `synth` of the same object gets)
 #   balance `egophi-sim bench-balance`: the equilibrium QP (docs/EQUILIBRIUM.md) at batch 4096 and
 #          16384, frames/s and residuals (no cvxpy reference there: it is not on the image)
 #   train  synth a dataset on the machine's cores, fit the paper config for TRAIN_S seconds,
@@ -48,7 +50,7 @@ if [ "$DRY" = 1 ]; then  # tiny sizes: checks the plumbing on a CPU in a few min
   : "${TRAIN_FRAMES:=4}" "${TRAIN_S:=30}" "${TRAIN_DEVICE:=cpu}" "${TRAIN_BATCH:=2}"
   : "${TRAIN_OBJECTS:=cube box_lid scissors}" "${TRAIN_OOD:=scissors}" "${SYNTH_WORKERS:=2}"
   : "${TRAIN_IMAGE:=64}" "${BALANCE_BATCHES:=64}" "${HAND_VERTS:=634}" "${OBJECT_8K:=2000}"
-  : "${BREAKDOWN_BATCH:=8}" "${BREAKDOWN_BACKEND:=mjx-cpu}"
+  : "${BREAKDOWN_BATCH:=8}" "${BREAKDOWN_BACKEND:=mjx-cpu}" "${WARM_BATCH:=8}"
   : "${EXACT_FRAMES:=8}" "${EXACT_BATCHES:=8}" "${EXACT_DEVICE:=cpu}" "${EXACT_OBJECTS:=cube}"
 fi
 LABEL_FRAMES="${LABEL_FRAMES:-16384}"; LABEL_ERR="${LABEL_ERR:-256}"; LABEL_ERR_8K="${LABEL_ERR_8K:-128}"
@@ -141,6 +143,16 @@ for phase in $PHASES; do
       --batches "${BREAKDOWN_BATCH:-4096}" --axes none --backends "${BREAKDOWN_BACKEND:-mjx-gpu}" \
       --breakdown --out "$WORK/breakdown" 2>&1 | quiet | tee "$WORK/breakdown.log" | tail -n 30 \
       | tee -a "$SUMMARY"
+    ;;
+  warm)
+    for run in cold warm; do
+      note "### start-up, $run (--compile-cache)"
+      limited "${T_WARM:-120}" "$PY" -m egophi.sim.cli bench --no-progress --objects box_lid \
+        --frames "${WARM_BATCH:-1024}" --error-frames 16 --hand-verts "$HAND_VERTS" --repeats 1 \
+        --batches "${WARM_BATCH:-1024}" --axes none --backends "${BREAKDOWN_BACKEND:-mjx-gpu}" \
+        --compile-cache "$WORK/jaxcache" --out "$WORK/warm_$run" 2>&1 | quiet | tail -n 6 \
+        | tee -a "$SUMMARY"
+    done
     ;;
   balance)
     mkdir -p "$WORK/balance"
