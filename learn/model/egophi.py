@@ -361,10 +361,19 @@ class EgoPHI(nn.Module):
         if force_pose is not None:
             R_f, t_f = (x.to(device).float() for x in force_pose)
             verts = template @ R_f.transpose(1, 2) + t_f[:, None]
+        out: dict = {"pose": poses}
+        out.update(self._force_stage(batch, fmap, verts, anchor, hand_verts, valid,
+                                     {m: feats[m] for m in SIDES}, graphs, key_masks))
+        return out
+
+    def _force_stage(self, batch: dict, fmap: Tensor, verts: Tensor, anchor: Tensor,
+                     hand_verts: dict[str, Tensor], valid: dict[str, Tensor],
+                     hand_feats: dict[str, Tensor], graphs: dict, key_masks: dict) -> dict:
+        """Stage 4 at the posed object `verts`: per-mesh heads (see `forward`'s Returns)."""
+        cfg, device = self.cfg, fmap.device
         with _no_autocast(device):
-            grid = image_grid(project_points(verts, K), cfg.image_size)
-        geometry = [(verts - anchor[:, None]) / scale]
-        hand_feats = {m: feats[m] for m in SIDES}
+            grid = image_grid(project_points(verts, batch["K"].float()), cfg.image_size)
+        geometry = [(verts - anchor[:, None]) / cfg.scene_scale_m]
         if cfg.force_proximity:
             with _no_autocast(device):
                 obj_near, hand_near = proximity_offsets(verts, hand_verts, valid)
@@ -374,7 +383,7 @@ class EgoPHI(nn.Module):
         h_obj = self.force_embed(sample_at(fmap, grid), *geometry)
         feats = self.run_blocks(self.force_blocks, {**hand_feats, "object": h_obj}, graphs,
                                 key_masks)
-        out: dict = {"pose": poses}
+        out = {}
         for m in MESHES:
             prior, typical = self._priors(batch, m, device)
             out[m] = (self.object_head if m == "object" else self.hand_head)(feats[m], prior,
