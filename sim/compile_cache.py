@@ -10,8 +10,11 @@ program, the JAX/XLA versions and the device, so a stale entry is never used.
 
 from __future__ import annotations
 
+import logging
 import os
 from pathlib import Path
+
+log = logging.getLogger(__name__)
 
 MIN_COMPILE_SECONDS = 1.0  # programs that compile faster than this are not worth a file
 
@@ -25,14 +28,19 @@ def default_dir() -> Path:
 def enable(path: str | os.PathLike | None = None) -> Path | None:
     """Turn the cache on (in this process and, through the environment, in its children).
 
-    Returns the cache directory, or None when `EGOPHI_JAX_CACHE=0` turned it off.
+    Returns the cache directory, or None when `EGOPHI_JAX_CACHE=0` turned it off or the
+    directory cannot be made (then one warning says so and the job runs without the cache).
     """
     if path is None and os.environ.get("EGOPHI_JAX_CACHE", "1") == "0":
         return None
     import jax
 
     where = Path(path or os.environ.get("JAX_COMPILATION_CACHE_DIR") or default_dir())
-    where.mkdir(parents=True, exist_ok=True)
+    try:
+        where.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        log.warning("JAX compilation cache off: cannot create %s (%s)", where, e.strerror or e)
+        return None
     os.environ["JAX_COMPILATION_CACHE_DIR"] = str(where)
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", str(MIN_COMPILE_SECONDS))
     jax.config.update("jax_compilation_cache_dir", str(where))

@@ -36,3 +36,11 @@ def test_off_switch_and_default_dir(monkeypatch, tmp_path):
     assert compile_cache.enable() is None
     monkeypatch.setenv("EGOPHI_CACHE", str(tmp_path))
     assert compile_cache.default_dir() == tmp_path / "jax"
+
+
+def test_unwritable_cache_dir_warns_and_runs_without(tmp_path, caplog):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a directory")
+    with caplog.at_level("WARNING"):
+        assert compile_cache.enable(blocker / "jax") is None
+    assert "cache off" in caplog.text and str(blocker) in caplog.text
