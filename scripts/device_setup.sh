@@ -8,6 +8,10 @@ python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upg
   --target /tmp/site .whl/*.whl >/dev/null 2>&1 || { echo "wheel install failed"; return 1; }
 # GL loaders for MuJoCo's EGL renderer (carried as .gl/*.deb; see the device tool's notes)
 if ls .gl/*.deb >/dev/null 2>&1; then for f in .gl/*.deb; do dpkg -x "$f" /; done; ldconfig; fi
+_egl_vendor=/usr/local/nvidia/share/glvnd/egl_vendor.d/10_nvidia.json
+if [ -z "${__EGL_VENDOR_LIBRARY_FILENAMES:-}" ] && [ -f "$_egl_vendor" ]; then
+  export __EGL_VENDOR_LIBRARY_FILENAMES="$_egl_vendor"
+fi
 mkdir -p /tmp/pp/egophi
 for d in sim learn assets; do ln -sfn "$PWD/$d" "/tmp/pp/egophi/$d"; done
 export PYTHONPATH="/tmp/pp:/tmp/site${PYTHONPATH:+:$PYTHONPATH}"

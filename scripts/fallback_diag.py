@@ -36,7 +36,7 @@ def main() -> None:
 
     from egophi.sim import frame_stages
 
-    if args.brute_rows is not None:  # read when the labeller is traced, below
+    if args.brute_rows is not None:  # read by label_frames_jax when the labeller is traced
         frame_stages.BRUTE_ROWS = int(args.brute_rows)
 
     from egophi.sim import backend_mjx
@@ -91,7 +91,7 @@ def _row_causes(sa, call, zone):
     def one(lv, rv, lval, rval, arti, rot, trans, k, delta, tau):
         st = fs.FrameState(left_verts=lv, right_verts=rv, left_valid=lval, right_valid=rval,
                            arti=arti, rot=rot, trans=trans, k=k, delta=delta, tau=tau,
-                           max_zone=zone[0], max_obj=zone[1])
+                           max_zone=zone[0], max_obj=zone[1], brute_rows=fs.BRUTE_ROWS)
         st = fs.candidates(sa, fs.broad_phase(sa, st))
         after_grid = jnp.sum(st.unresolved)
         return after_grid, jnp.sum(fs.exact_query(sa, st).unresolved)

@@ -48,7 +48,7 @@ if [ "$DRY" = 1 ]; then  # tiny sizes: checks the plumbing on a CPU in a few min
   : "${LABEL_BACKENDS:=mjx-cpu mujoco reference}" "${LEARN_CONFIG:=tiny}" "${LEARN_BATCH:=2}"
   : "${LEARN_VERTS:=300}" "${LEARN_DEVICE:=cpu}" "${TRAIN_CONFIG:=tiny}" "${TRAIN_SEQS:=2}"
   : "${TRAIN_FRAMES:=4}" "${TRAIN_S:=30}" "${TRAIN_DEVICE:=cpu}" "${TRAIN_BATCH:=2}"
-  : "${TRAIN_OBJECTS:=cube box_lid scissors}" "${TRAIN_OOD:=scissors}" "${SYNTH_WORKERS:=2}"
+  : "${TRAIN_OBJECTS:=cube box_lid}" "${TRAIN_OOD:=scissors}" "${SYNTH_WORKERS:=2}"
   : "${TRAIN_IMAGE:=64}" "${BALANCE_BATCHES:=64}" "${HAND_VERTS:=634}" "${OBJECT_8K:=2000}"
   : "${BREAKDOWN_BATCH:=8}" "${BREAKDOWN_BACKEND:=mjx-cpu}" "${WARM_BATCH:=8}"
   : "${EXACT_FRAMES:=8}" "${EXACT_BATCHES:=8}" "${EXACT_DEVICE:=cpu}" "${EXACT_OBJECTS:=cube}"
@@ -111,8 +111,9 @@ for phase in $PHASES; do
       obj="${sub%_8k}"
       # shellcheck disable=SC2086
       limited "$lim" "$PY" -m egophi.sim.cli bench ${NOPROG---no-progress} --objects "$obj" $extra \
-        --frames "$LABEL_FRAMES" --error-frames "$err" --hand-verts "$HAND_VERTS" --repeats 3 \
+        --frames "$LABEL_FRAMES" --error-frames "$err" --hand-verts "$HAND_VERTS" --repeats "${LABEL_REPEATS:-3}" \
         --batches $batches --axes none --backends $LABEL_BACKENDS --out "$WORK/label/$sub" \
+        --compile-cache "$WORK/jaxcache" \
         2>&1 | quiet | tee "$WORK/label_$sub.log" | tail -n 40
       [ -f "$WORK/label/$sub/table.txt" ] && { note "### $sub"; cat "$WORK/label/$sub/table.txt" >>"$SUMMARY"; }
       pack
@@ -141,7 +142,7 @@ for phase in $PHASES; do
     limited "${T_BREAKDOWN:-150}" "$PY" -m egophi.sim.cli bench ${NOPROG---no-progress} --objects box_lid \
       --frames "${BREAKDOWN_BATCH:-4096}" --error-frames 16 --hand-verts "$HAND_VERTS" --repeats 1 \
       --batches "${BREAKDOWN_BATCH:-4096}" --axes none --backends "${BREAKDOWN_BACKEND:-mjx-gpu}" \
-      --breakdown --out "$WORK/breakdown" 2>&1 | quiet | tee "$WORK/breakdown.log" | tail -n 30 \
+      --breakdown --compile-cache "$WORK/jaxcache" --out "$WORK/breakdown" 2>&1 | quiet | tee "$WORK/breakdown.log" | tail -n 30 \
       | tee -a "$SUMMARY"
     ;;
   warm)

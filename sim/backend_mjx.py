@@ -6,9 +6,11 @@ decide which hand vertices are in the zone (every vertex within the zone radius 
 or inside it, whatever a broad phase would say), give each of them the exact nearest triangle
 of every part, the sign by the object's rule (`mesh_check`: pseudo-normal or winding number),
 the outward normal, the penalty force, Newton's third law on the object and the exact object
-contact mask (`hand_mask`). Rows the grid cannot certify are brute-forced on the device (a
-few per frame) or flagged; flagged frames are recomputed by the float64 reference on the host
-(`backend_mujoco.reference_frames`) and counted in the labels' meta. MJX's collision is not
+contact mask (`hand_mask`). Rows the grid cannot certify are brute-forced on the device (up
+to `frame_stages.BRUTE_ROWS` per frame) or flag the frame; flagged frames are run again on the
+device with every uncertain row brute-forced (`MjxExecutor`'s rescue pass, on a GPU), and
+those still uncertain are recomputed by the float64 reference on the host
+(`backend_mujoco.reference_frames`); both are counted in the labels' meta. MJX's collision is not
 needed on this path. The loop over a sequence's batches is `label_driver.drive`; `MjxExecutor`
 (one device) and `shard_devices.ShardedExecutor` (local devices) are its JAX executors.
 
@@ -57,7 +59,8 @@ Zone = tuple  # (max_zone M, max_obj MO): refined hand vertices, object mask can
 
 def label_frames_jax(scene_arrays: SceneArrays, left_verts, right_verts, arti, rot, trans, k,
                      delta, tau: float = 0.0025, left_valid=None, right_valid=None,
-                     max_zone: int | None = None, max_obj: int | None = None) -> dict:
+                     max_zone: int | None = None, max_obj: int | None = None,
+                     brute: tuple | None = None) -> dict:
     """Differentiable labels of a batch of frames.
 
     Gradients (e.g. `jax.grad` of the total force) flow through the exact closest points into
@@ -79,6 +82,9 @@ def label_frames_jax(scene_arrays: SceneArrays, left_verts, right_verts, arti, r
       left_valid, right_valid: (F,) bool (default all True).
       max_zone: hand vertices refined per frame (default: all kept vertices, never overflows).
       max_obj: object vertices tested against the hands per frame (default: all).
+      brute: (rows, points) brute-force budgets of the exact path per frame (default
+        `frame_stages.BRUTE_ROWS`, `BRUTE_POINTS`); (max_zone, max_obj) brute-forces every
+        uncertain row and object vertex (the rescue pass of `MjxExecutor`).
 
     Returns:
       dict of (F,...) arrays: `left_force (F,V_L,3)`, `left_contact (F,V_L)`, `left_dist
@@ -92,9 +98,11 @@ def label_frames_jax(scene_arrays: SceneArrays, left_verts, right_verts, arti, r
     M = scene_arrays.num_slots if max_zone is None else int(max_zone)
     MO = int(scene_arrays.object_verts.shape[0]) if max_obj is None else int(max_obj)
     if scene_arrays.candidates == "grid":
-        from egophi.sim.frame_stages import frame_labels
+        from egophi.sim.frame_stages import BRUTE_POINTS, BRUTE_ROWS, frame_labels
 
-        fn = functools.partial(frame_labels, scene_arrays, max_zone=M, max_obj=MO)
+        rows, points = (BRUTE_ROWS, BRUTE_POINTS) if brute is None else brute
+        fn = functools.partial(frame_labels, scene_arrays, max_zone=M, max_obj=MO,
+                               brute_rows=rows, brute_points=points)
     else:
         from egophi.sim.mjx_knn import frame_labels
 
@@ -106,20 +114,30 @@ def label_frames_jax(scene_arrays: SceneArrays, left_verts, right_verts, arti, r
 
 
 @functools.lru_cache(maxsize=8)
-def _jitted(zone: Zone, device_kind: str):
+def _jitted(zone: Zone, device_kind: str, brute: tuple | None):
     del device_kind  # part of the cache key only
 
     def run(sa, lv, rv, lval, rval, arti, rot, trans, k, delta, tau):
         return label_frames_jax(sa, lv, rv, arti, rot, trans, k, delta, tau, lval, rval,
-                                max_zone=zone[0], max_obj=zone[1])
+                                max_zone=zone[0], max_obj=zone[1], brute=brute)
 
     return jax.jit(run)
 
 
-def jitted_labeller(zone, device=None):
-    """`jax.jit` of `label_frames_jax` for one (max_zone, max_obj) (cached; an int is M)."""
+def jitted_labeller(zone, device=None, brute: tuple | None = None):
+    """`jax.jit` of `label_frames_jax` for one (max_zone, max_obj) (cached; an int is M) and
+    brute-force budgets (`label_frames_jax`'s `brute`)."""
     zone = (int(zone), None) if isinstance(zone, int | np.integer) else tuple(zone)
-    return _jitted(zone, str(device))
+    return _jitted(zone, str(device), _budgets(brute))
+
+
+def _budgets(brute: tuple | None) -> tuple:
+    """(rows, points) brute-force budgets; None = those in force now (part of cache keys)."""
+    from egophi.sim import frame_stages
+
+    if brute is None:
+        brute = (frame_stages.BRUTE_ROWS, frame_stages.BRUTE_POINTS)
+    return tuple(int(b) for b in brute)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -167,14 +185,16 @@ def _free_bytes(device) -> int:
 _COMPILED: dict = {}
 
 
-def compiled_labeller(sa: SceneArrays, args: tuple, zone: Zone, device):
+def compiled_labeller(sa: SceneArrays, args: tuple, zone: Zone, device,
+                      brute: tuple | None = None):
     """Ahead-of-time compiled labeller for these argument shapes (cached per scene arrays)."""
     B = int(args[0].shape[0])
-    key = (id(sa), tuple(zone), B, str(device))
+    brute = _budgets(brute)
+    key = (id(sa), tuple(zone), B, str(device), brute)
     hit = _COMPILED.get(key)
     if hit is not None and hit[0] is sa:
         return hit[1]
-    exe = jitted_labeller(zone, device).lower(sa, *args).compile()
+    exe = jitted_labeller(zone, device, brute).lower(sa, *args).compile()
     if len(_COMPILED) >= 16:
         _COMPILED.pop(next(iter(_COMPILED)))
     _COMPILED[key] = (sa, exe)
@@ -286,10 +306,10 @@ class JaxExecutor(Executor):
         verts = {s: (np.zeros((F, self.nv[s], 3)) if hands[s][0] is None else hands[s][0])
                  for s in SIDES}
         self.consts = (f32(params.spring_constant), f32(params.delta), f32(params.tau))
-        self.args = _batch_args(
-            (verts["left"].astype(f32), verts["right"].astype(f32), self.valid["left"],
-             self.valid["right"], arti.astype(f32), rot.astype(f32), trans.astype(f32)),
-            self.consts)
+        self.per_frame = (verts["left"].astype(f32), verts["right"].astype(f32),
+                          self.valid["left"], self.valid["right"], arti.astype(f32),
+                          rot.astype(f32), trans.astype(f32))
+        self.args = _batch_args(self.per_frame, self.consts)
         self.num_object_verts = int(self.sa.object_verts.shape[0])
         self.idle = self.sa.num_slots == 0 or F == 0  # every vertex culled: nothing can touch
         self.zone = remembered_zone(self.sa)
@@ -306,6 +326,7 @@ class JaxExecutor(Executor):
         return zone
 
     def finish(self, zone: Zone) -> None:
+        self.final_zone = tuple(zone)
         remember_zone(self.sa, zone)
 
     def fallback(self, frames) -> dict:
@@ -327,15 +348,28 @@ class JaxExecutor(Executor):
         return meta
 
 
+RESCUE_BATCH = 16  # frames per call of the rescue pass (one more compile, at this batch)
+
+
 class MjxExecutor(JaxExecutor):
-    """One device: batches from free device memory (or `batch`), the compiled labeller."""
+    """One device: batches from free device memory (or `batch`), the compiled labeller.
+
+    With `rescue` (default: on a GPU), the frames the batch pass cannot certify are first run
+    again on the device with every uncertain zone row and object vertex brute-forced over all
+    faces (`label_frames_jax`'s `brute` = the zone sizes): exact at any depth, in float32 like
+    the rest of the device path. Only frames still uncertain then (parts disagreeing on a side,
+    faces spanning the hinge) go to the float64 host reference. On a CPU the host reference
+    is as fast as the device brute force and needs no second compile, so it is the default.
+    """
 
     desc = "label mjx"
 
     def __init__(self, seq, scene, params, batch: int | None = None, device=None,
-                 num_near_verts: int = 8, candidates: str = "grid"):
+                 num_near_verts: int = 8, candidates: str = "grid", rescue: bool | None = None):
         self.dev = pick_device(device)
         super().__init__(seq, scene, params, candidates, num_near_verts)
+        self.rescue = (self.dev.platform == "gpu") if rescue is None else bool(rescue)
+        self.rescued = self.host_frames = 0
         F, self.choose_s = self.num_frames, 0.0
         if self.idle:
             self.batch = max(1, batch or 1)
@@ -356,15 +390,53 @@ class MjxExecutor(JaxExecutor):
         a = jax.device_put(self.args(lo, hi, self.batch), self.dev)
         return compiled_labeller(self.sa, a, zone, self.dev)(self.sa, *a)
 
+    def fallback(self, frames) -> dict:
+        """Exact labels of the uncertified frames: the device rescue pass, then the host."""
+        frames = np.asarray(frames, np.int64)
+        if not (self.rescue and self.sa.candidates == "grid"):
+            self.host_frames = len(frames)
+            return super().fallback(frames)
+        out, left = self._rescue(frames)
+        self.rescued, self.host_frames = int(len(frames) - left.sum()), int(left.sum())
+        if left.any():
+            ref = super().fallback(frames[left])
+            for key, val in ref.items():
+                out[key][left] = val
+        return out
+
+    def fallback_desc(self) -> str:
+        if not self.rescue:
+            return "float64 reference"
+        return (f"{self.rescued} on the device by brute force, {self.host_frames} by the "
+                "float64 reference")
+
+    def _rescue(self, frames: np.ndarray) -> tuple[dict, np.ndarray]:
+        """The frames again with full brute-force budgets: (labels, (n,) still uncertain)."""
+        from egophi.sim.frame_stages import object_rows, zone_rows
+
+        zone = getattr(self, "final_zone", self.zone)
+        brute = (zone_rows(self.sa, zone[0]), object_rows(self.sa, zone[1]))
+        args = _batch_args(tuple(a[frames] for a in self.per_frame), self.consts)
+        n, R, parts = len(frames), RESCUE_BATCH, []
+        for lo in range(0, n, R):
+            a = jax.device_put(args(lo, min(n, lo + R), R), self.dev)
+            exe = compiled_labeller(self.sa, a, zone, self.dev, brute)
+            res = jax.device_get(exe(self.sa, *a))
+            parts.append({k: np.asarray(v)[:min(n, lo + R) - lo] for k, v in res.items()})
+        out = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+        return out, out["fallback"] | out["overflow"]
+
     def meta(self) -> dict:
         meta = super().meta()
         meta["device"] = self.dev.platform
         meta["timing"]["batch_choice_s"] = round(self.choose_s, 3)
+        if self.rescued or self.host_frames:
+            meta.update(rescued_frames=self.rescued, reference_frames=self.host_frames)
         return meta
 
 
 def label_sequence(seq, scene, params, batch=None, device=None, progress=True, num_near_verts=8,
-                   candidates: str = "grid"):
+                   candidates: str = "grid", rescue: bool | None = None):
     """Label a sequence on one device (`candidates`: "grid" exact, "knn" approximate).
 
     `label_driver.drive` of an `MjxExecutor`; no scene checks (`labels.compute_labels` runs
@@ -374,5 +446,5 @@ def label_sequence(seq, scene, params, batch=None, device=None, progress=True, n
       (dense label arrays dict, backend meta dict).
     """
     ex = MjxExecutor(seq, scene, params, batch=batch, device=device,
-                     num_near_verts=num_near_verts, candidates=candidates)
+                     num_near_verts=num_near_verts, candidates=candidates, rescue=rescue)
     return drive(ex, progress)

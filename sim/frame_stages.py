@@ -55,6 +55,7 @@ from egophi.sim.tri_grid_jax import static_field
 # the float64 host reference. 64, not 8: on box_lid's bench frames (deep hands) 8 left 34 % of
 # frames to the host, 64 leaves 1.6 %, for +6 % device time and +0.4 % memory (BENCHMARKS.md).
 BRUTE_ROWS = 64
+BRUTE_POINTS = 32  # uncertain object vertices per hand brute-forced by the exact object mask
 
 
 def _later():
@@ -80,7 +81,9 @@ class FrameState:
     `penalty`: `has_face (M,)`, `force (M,3)` world frame, `contact (M,)`, `dist_out (M,)`.
     `reactions`: `object_force (V_O,3)`.
     `object_mask_stage`: `object_contact (V_O,)`, `unresolved_object ()`, `num_obj ()`.
-    Static: `max_zone` (zone rows), `max_obj` (object vertices tested against the hands).
+    Static: `max_zone` (zone rows), `max_obj` (object vertices tested against the hands),
+    `brute_rows` (uncertain zone rows brute-forced per frame), `brute_points` (uncertain object
+    vertices brute-forced per hand).
     """
 
     left_verts: jax.Array
@@ -124,6 +127,8 @@ class FrameState:
     num_obj: jax.Array | None = _later()
     max_zone: int = static_field(default=1)
     max_obj: int = static_field(default=1)
+    brute_rows: int = static_field(default=BRUTE_ROWS)
+    brute_points: int = static_field(default=BRUTE_POINTS)
 
 
 def zone_rows(sa, max_zone: int) -> int:
@@ -156,10 +161,10 @@ def broad_phase(sa, st: FrameState) -> FrameState:
 
 def candidates(sa, st: FrameState) -> FrameState:
     """Per part the exact nearest triangle of each row (grid queries); uncertain rows
-    brute-forced on the device (up to `BRUTE_ROWS`), the rest marked unresolved."""
+    brute-forced on the device (up to `st.brute_rows`), the rest marked unresolved."""
     p_stop = jax.lax.stop_gradient(st.p_zone)
     dists, faces, tied, deep, unresolved, brute = part_nearest(sa, sa.exact, p_stop, st.row_ok,
-                                                               st.Ra, BRUTE_ROWS)
+                                                               st.Ra, st.brute_rows)
     return dataclasses.replace(st, p_stop=p_stop, part_dist=tuple(dists),
                                part_face=tuple(faces), part_tie=tuple(tied),
                                part_deep=tuple(deep), unresolved=unresolved, brute=brute)
@@ -254,7 +259,8 @@ def object_mask_stage(sa, st: FrameState) -> FrameState:
     faces_l, faces_r = sa.meshes.side_faces()
     hands = ((st.lv, st.left_valid, faces_l), (st.rv, st.right_valid, faces_r))
     obj_contact, unresolved, num_obj = object_mask(sa, sa.exact, hands, st.contact, st.face,
-                                                   st.bary, st.tau, st.Ra, st.max_obj)
+                                                   st.bary, st.tau, st.Ra, st.max_obj,
+                                                   brute_points=st.brute_points)
     return dataclasses.replace(st, object_contact=obj_contact, unresolved_object=unresolved,
                                num_obj=num_obj)
 
@@ -287,14 +293,18 @@ def scatter(sa, st: FrameState) -> dict:
 
 
 def frame_labels(sa, left_verts, right_verts, left_valid, right_valid, arti, rot, trans, k,
-                 delta, tau, max_zone: int, max_obj: int) -> dict:
+                 delta, tau, max_zone: int, max_obj: int, brute_rows: int = BRUTE_ROWS,
+                 brute_points: int = BRUTE_POINTS) -> dict:
     """Exact labels of one frame: `scatter` of the state after every stage of `STAGES`.
 
     Vmapped over frames by `backend_mjx.label_frames_jax`; see `scatter` for the outputs.
+    `brute_rows` / `brute_points` are the device's brute-force budgets (static); the rescue
+    pass of `backend_mjx.MjxExecutor` sets them to every row and candidate.
     """
     st = FrameState(left_verts=left_verts, right_verts=right_verts, left_valid=left_valid,
                     right_valid=right_valid, arti=arti, rot=rot, trans=trans, k=k, delta=delta,
-                    tau=tau, max_zone=int(max_zone), max_obj=int(max_obj))
+                    tau=tau, max_zone=int(max_zone), max_obj=int(max_obj),
+                    brute_rows=int(brute_rows), brute_points=int(brute_points))
     for stage in STAGES:
         st = stage(sa, st)
     return scatter(sa, st)

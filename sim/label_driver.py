@@ -9,8 +9,8 @@ float64 reference (`backend_mujoco.ReferenceExecutor`). `drive` does the rest, o
   executor's batches, with one batch in flight while the previous one is fetched (JAX dispatch
   is asynchronous: the host copy and scatter of batch i overlap the device work of batch i+1);
 * reruns a batch whose static sizes overflowed (`overflow`) with the executor's grown sizes;
-* recomputes the frames the executor could not certify (`fallback`) with its `fallback`
-  (the exact float64 reference) and counts them;
+* recomputes the frames the executor could not certify with its `fallback` (a device rescue
+  pass and/or the exact float64 reference) and counts them;
 * clears the hand labels of invalid frames (no force, no contact, +inf distance);
 * returns the backend meta: the executor's and the driver's (zone reruns, fallback frames,
   sign ambiguity, first-call timing).
@@ -74,6 +74,10 @@ class Executor:
     def fallback(self, frames: np.ndarray) -> dict:
         """Exact labels of `frames` (first axis) and their `ambiguous` counts."""
         raise NotImplementedError
+
+    def fallback_desc(self) -> str:
+        """How the last `fallback` call labelled its frames (for the log line)."""
+        return "float64 reference"
 
     def meta(self) -> dict:
         """The executor's part of the backend meta (may hold a `timing` dict)."""
@@ -174,8 +178,8 @@ def drive(ex: Executor, progress: bool = True) -> tuple[dict, dict]:
         for key in out:
             out[key][flagged] = ref[key]
         tally.ambiguous[flagged] = ref["ambiguous"]
-        log.info("%d frame(s) recomputed by the exact reference (grid not certified)",
-                 len(flagged))
+        log.info("%d frame(s) not certified by the batch pass, recomputed exactly (%s)",
+                 len(flagged), ex.fallback_desc())
     mask_invalid(out, ex.valid, ex.nv)
     meta = ex.meta()
     timing = meta.pop("timing", {})

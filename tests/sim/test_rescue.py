@@ -1,0 +1,87 @@
+"""The device rescue pass of `MjxExecutor`: uncertified frames brute-forced on the device.
+
+The batch pass runs with no brute-force budget (`frame_stages.BRUTE_ROWS` = 0), so every frame
+with a hand deep inside the cube (rows the grid cannot certify) is flagged. The rescue pass
+must settle each of them on the device, with the float64 reference's labels, and send none to
+the host; with the rescue off the same frames go to the host reference.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+
+from egophi.sim import frame_stages
+from egophi.sim.backend_mjx import MjxExecutor
+from egophi.sim.contact import ContactParams
+from egophi.sim.label_driver import drive
+from egophi.sim.labels import ARRAY_KEYS, compute_labels
+from egophi.sim.objects import load_object
+from egophi.sim.scene import build_scene
+from egophi.sim.sequence import Sequence
+
+
+def deep_sequence(num_frames: int = 6) -> Sequence:
+    """Two 42-vertex blobs: the left one sunk into the cube (deep in even frames), the right
+    one on a random cube vertex (half inside)."""
+    obj = load_object("cube")
+    rng = np.random.default_rng(3)
+    ico = trimesh.creation.icosphere(subdivisions=1)
+    bv, bf = np.asarray(ico.vertices) * 0.012, np.asarray(ico.faces, np.int64)
+    arti = np.zeros(num_frames)
+    rot = rng.normal(0, 0.5, (num_frames, 3))
+    trans = rng.normal(0, 0.1, (num_frames, 3))
+    posed = obj.pose(arti, rot, trans)
+    centre = posed.mean(1)
+    left = np.stack([bv + (centre[f] if f % 2 == 0 else posed[f, 0]) for f in range(num_frames)])
+    right = np.stack([bv + posed[f, rng.integers(obj.num_verts)] for f in range(num_frames)])
+    ones = np.ones(num_frames, bool)
+    return Sequence(object="cube", object_arti=arti, object_rot=rot, object_trans=trans,
+                    left_verts=left, right_verts=right, left_faces=bf, right_faces=bf,
+                    left_valid=ones, right_valid=ones.copy(), name="deep")
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    seq = deep_sequence()
+    scene = build_scene("cube", tmp_path_factory.mktemp("rescue"), sequence=seq,
+                        progress=False)
+    ref = compute_labels(seq, scene, backend="reference", progress=False)
+    return seq, scene, ref
+
+
+def _run(seq, scene, rescue: bool, monkeypatch):
+    monkeypatch.setattr(frame_stages, "BRUTE_ROWS", 0)  # read when the labeller is traced
+    ex = MjxExecutor(seq, scene, ContactParams(), batch=6, device="cpu", rescue=rescue)
+    return drive(ex, progress=False)
+
+
+def test_rescue_settles_deep_frames_on_the_device(setup, monkeypatch):
+    seq, scene, ref = setup
+    out, meta = _run(seq, scene, True, monkeypatch)
+    assert meta["fallback_frames"] >= 3  # the deep frames at least: not vacuous
+    assert meta["rescued_frames"] == meta["fallback_frames"]
+    assert meta["reference_frames"] == 0
+    assert np.array_equal(out["left_contact"], ref.left_contact)
+    assert np.array_equal(out["right_contact"], ref.right_contact)
+    assert np.array_equal(out["object_contact"], ref.object_contact)
+    assert out["left_contact"][0::2].all()  # every vertex of a sunk blob is in contact
+    for key in ("left_dist", "right_dist"):
+        a, b = out[key], getattr(ref, key)
+        assert np.array_equal(np.isfinite(a), np.isfinite(b)), key
+        fin = np.isfinite(b)
+        assert np.max(np.abs(a[fin] - b[fin])) < 2e-6, key  # float32 on the device
+    for key in ("left_force", "right_force", "object_force"):  # forces of up to ~1 kN, float32
+        assert np.allclose(out[key], getattr(ref, key), rtol=1e-4, atol=1e-3), key
+
+
+def test_without_rescue_the_host_reference_takes_them(setup, monkeypatch):
+    seq, scene, ref = setup
+    out, meta = _run(seq, scene, False, monkeypatch)
+    assert meta["fallback_frames"] >= 3
+    assert "rescued_frames" not in meta or meta["rescued_frames"] == 0
+    flagged = np.zeros(len(seq.object_arti), bool)
+    flagged[0::2] = True  # the deep frames are flagged, and get the reference's labels bitwise
+    for key in ARRAY_KEYS:
+        assert out[key][flagged].tobytes() == np.asarray(getattr(ref, key))[flagged].tobytes(), key
