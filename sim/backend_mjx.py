@@ -396,7 +396,13 @@ class MjxExecutor(JaxExecutor):
         if not (self.rescue and self.sa.candidates == "grid"):
             self.host_frames = len(frames)
             return super().fallback(frames)
-        out, left = self._rescue(frames)
+        try:
+            out, left = self._rescue(frames)
+        except Exception as e:  # e.g. out of device memory: the host reference still labels
+            log.warning("device rescue of %d frame(s) failed (%s: %s); using the float64 "
+                        "reference", len(frames), type(e).__name__, str(e)[:200])
+            self.rescue, self.host_frames = False, len(frames)
+            return super().fallback(frames)
         self.rescued, self.host_frames = int(len(frames) - left.sum()), int(left.sum())
         if left.any():
             ref = super().fallback(frames[left])
