@@ -168,7 +168,7 @@ def fit_pose(template: np.ndarray, faces: np.ndarray, K: np.ndarray, mask: np.nd
         return sum(terms.values()), terms
 
     sched = torch.optim.lr_scheduler.LambdaLR(  # cosine decay to 5 %: no Adam jitter at the end
-        opt, lambda k: 0.05 + 0.95 * 0.5 * (1.0 + np.cos(np.pi * min(k / cfg.iterations, 1.0))))
+        opt, lambda k: 0.05 + 0.95 * 0.5 * (1.0 + np.cos(np.pi * min(k / max(cfg.iterations, 1), 1.0))))
     with torch.enable_grad():  # callers may run under no_grad (inference)
         for _ in range(cfg.iterations):
             opt.zero_grad()

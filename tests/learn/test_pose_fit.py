@@ -89,3 +89,15 @@ def test_so3_exp_is_finite_and_exact_at_zero():
     assert torch.allclose(w2.grad, torch.tensor([0.0, 0.0, 2.0], dtype=torch.float64))
     v = torch.tensor([0.3, -0.2, 0.9], dtype=torch.float64)
     assert np.allclose(so3_exp(v).numpy(), axis_rotation(v.numpy(), float(v.norm())), atol=1e-12)
+
+
+def test_zero_iterations_scores_the_start_pose():
+    """iterations=0 keeps the start pose and returns its energy (the true pose scores lower
+    than a pose pushed 15 % along the depth)."""
+    T, faces, R, t, mask, hand, contact = _frame()
+    c = T.mean(0) @ R.T + t
+    cfg = FitConfig(**{**FAST, "iterations": 0})
+    at_truth = fit_pose(T, faces, K, mask, [hand], [contact], R, c, cfg)
+    assert np.allclose(at_truth.R, R) and np.allclose(at_truth.verts.mean(0), c)
+    farther = fit_pose(T, faces, K, mask, [hand], [contact], R, c * 1.15, cfg)
+    assert farther.energy["total"] > at_truth.energy["total"]
