@@ -3,6 +3,7 @@
   python3 scripts/pose_diagnostics.py init DATA    # MPV of candidate starting poses per split
   python3 scripts/pose_diagnostics.py grads DATA [FIELD=VALUE ...]   # per-term gradient norms
   python3 scripts/pose_diagnostics.py floor DATA [STRIDE]   # MPV floor of unseen spins about z
+  python3 scripts/pose_diagnostics.py fit CHECKPOINT DATA [STRIDE]   # where the fitted error is
 
 `init`: MPV (mm) of the object posed at a starting rotation (identity, the train chordal mean,
 the ground truth) and a starting centroid (the hands' mean centroid, the box-centre ray at the
@@ -15,6 +16,11 @@ test / OOD frame. `grads`: the L2 norm of each weighted loss term's gradient at 
 within 3 mm of itself (`learn.symmetry.spin_floor_mm`), the MPV they cost an estimator that
 cannot see them, and the frame-mean of that floor over the test and OOD frames that
 `evaluate --stride STRIDE` scores (default 4 / 8 as in RESULTS.md: test 4, ood 8).
+`fit`: on the test frames (every STRIDE-th, default 4), the network's last pose and the
+test-time fit (`learn.pose_fit`) from it: MPV, MPV-S, centroid error and its depth part; the
+fit's error split into rotation (fitted rotation at the true centroid, MPV-S) and centroid
+(true rotation at the fitted centroid, MPV); and the fit started at the *true* pose, whose
+drift is the error the fit's energy itself allows (its floor), with both energies.
 """
 
 from __future__ import annotations
@@ -140,10 +146,73 @@ def floor_table(root: str, stride: int | None) -> None:
         print(f"{split}: {len(per_frame)} frames, frame-mean floor {np.mean(per_frame):.1f} mm")
 
 
+def fit_table(checkpoint: str, root: str, stride: int | None) -> None:
+    """Print per-frame and mean pose errors of the network and of the test-time fit."""
+    import torch
+
+    from egophi.learn.checkpoint import load_checkpoint, model_from_checkpoint
+    from egophi.learn.data import EgoPHIDataset, make_loader, to_device
+    from egophi.learn.pose_fit import fit_pose
+    from egophi.learn.predict import _model_batch
+    from egophi.learn.symmetry import mpv_sym_mm, symmetry_rotations
+
+    dev = torch.device("cpu")
+    model, stats, cfg = model_from_checkpoint(load_checkpoint(checkpoint), dev)
+    ds = EgoPHIDataset(root, "test", stats, input_size=cfg.image_size, stride=stride or 4)
+    loader, _ = make_loader(ds, 8, shuffle=False, workers=0, device=dev)
+    rows, syms = [], {}
+    for batch in loader:
+        with torch.no_grad():
+            out = model(to_device(_model_batch(batch), dev))
+        name = batch["object"]
+        syms.setdefault(name, symmetry_rotations(batch["obj_template"][0].numpy()))
+        faces = ds.faces(batch["meta"][0][0])["object"]
+        for b, (seq, frame) in enumerate(batch["meta"]):
+            f64 = {k: batch[k][b].numpy().astype(np.float64) for k in ("obj_template", "obj_rot", "obj_trans")}
+            T, R, t = f64["obj_template"], f64["obj_rot"], f64["obj_trans"]
+            gt = T @ R.T + t
+            gc = gt.mean(0)
+
+            def mpv_s(V, T=T, R=R, t=t, S=syms[name]):
+                return float(mpv_sym_mm(V[None], R[None], t[None], T, S)[0])
+
+            mask = ds.object_mask(seq, frame)
+            if not mask.any():
+                continue
+            sides = [m for m in ("left", "right") if bool(batch[f"{m}_valid"][b])]
+            hands = [batch[f"{m}_verts"][b].numpy() for m in sides]
+            probs = [out[m]["contact"][b].float().numpy() for m in sides]
+            V0 = out["pose"][-1]["verts"][b].float().numpy().astype(np.float64)
+            R0 = out["pose"][-1]["R"][b].float().numpy().astype(np.float64)
+            fit = fit_pose(T, faces, batch["K"][b].numpy(), mask, hands, probs, R0, V0.mean(0))
+            from_gt = fit_pose(T, faces, batch["K"][b].numpy(), mask, hands, probs, R, gc)
+            c1 = fit.verts.mean(0)
+            rows.append({
+                "net MPV": _mpv_of(V0, gt), "net MPV-S": mpv_s(V0),
+                "net c err": 1000 * np.linalg.norm(V0.mean(0) - gc),
+                "net z err": 1000 * abs(V0.mean(0)[2] - gc[2]),
+                "fit MPV": _mpv_of(fit.verts, gt), "fit MPV-S": mpv_s(fit.verts),
+                "fit c err": 1000 * np.linalg.norm(c1 - gc), "fit z err": 1000 * abs(c1[2] - gc[2]),
+                "fit rot-only MPV-S": mpv_s(fit.verts - c1 + gc),
+                "fit centroid-only MPV": _mpv_of(gt - gc + c1, gt),
+                "fit from truth MPV-S": mpv_s(from_gt.verts),
+                "E fit": fit.energy["total"], "E truth start": from_gt.energy["total"]})
+            print(name, " ".join(f"{k}={v:.1f}" for k, v in rows[-1].items()), flush=True)
+    print(f"mean over {len(rows)} test frames (mm; energies unitless):")
+    for k in rows[0]:
+        print(f"  {k:24s} {np.mean([r[k] for r in rows]):7.1f}")
+
+
+def _mpv_of(V: np.ndarray, gt: np.ndarray) -> float:
+    return float(1000 * np.linalg.norm(V - gt, axis=1).mean())
+
+
 if __name__ == "__main__":
-    if len(sys.argv) < 3 or sys.argv[1] not in ("init", "grads", "floor"):
+    if len(sys.argv) < 3 or sys.argv[1] not in ("init", "grads", "floor", "fit"):
         sys.exit(__doc__)
-    if sys.argv[1] == "init":
+    if sys.argv[1] == "fit":
+        fit_table(sys.argv[2], sys.argv[3], int(sys.argv[4]) if len(sys.argv) > 4 else None)
+    elif sys.argv[1] == "init":
         init_table(sys.argv[2])
     elif sys.argv[1] == "floor":
         floor_table(sys.argv[2], int(sys.argv[3]) if len(sys.argv) > 3 else None)

@@ -289,16 +289,21 @@ def plot_speed_vs_error(points: list[BenchPoint], path, error_floor_mm: float = 
 
     ok = [p for p in points if p.frames_per_s and p.errors is not None]
     fig, ax = plt.subplots(figsize=(9, 5), dpi=110)
+    placed: list[tuple[float, float]] = []  # (error, log10 fps) of the labels written so far
     for backend, marker in MARKERS.items():
         sel = [p for p in ok if p.setting.backend == backend]
         if sel:
             ax.scatter([p.errors.depth_p99_mm for p in sel], [p.frames_per_s for p in sel],
                        marker=marker, s=40, label=backend, alpha=0.85)
-            for p in sel:
+            for p in sorted(sel, key=lambda q: -q.frames_per_s):
                 if p.setting.varied != "default" or backend.startswith("mjx"):
+                    at = (p.errors.depth_p99_mm, float(np.log10(p.frames_per_s)))
+                    near = sum(abs(e - at[0]) <= 1e-3 * max(1.0, abs(at[0]))
+                               and abs(f - at[1]) < 0.08 for e, f in placed)
+                    placed.append(at)
                     ax.annotate(f"{p.object[:8]}:{p.setting.label}", (p.errors.depth_p99_mm,
-                                p.frames_per_s), fontsize=6, alpha=0.7, xytext=(3, 2),
-                                textcoords="offset points")
+                                p.frames_per_s), fontsize=6, alpha=0.7,
+                                xytext=(4, 2 - 8 * near), textcoords="offset points")
     if ok:
         sp = np.array([p.frames_per_s for p in ok])
         er = np.array([p.errors.depth_p99_mm for p in ok])
