@@ -229,7 +229,11 @@ def batch_from_memory(sa, device, args_fn, zone: Zone, num_frames: int) -> int:
 
 
 SMALL_ZONE = 1024  # kept vertices up to which all are refined (no compaction)
-SMALL_OBJECT = 2048  # object vertices up to which all are mask candidates
+# Object vertices up to which all are mask candidates; larger objects start at a quarter
+# (grown on overflow). 512, not 2048: real grasps test few object vertices (box_lid, synth
+# sequences: at most 480 of 1564), and the exact mask's cost is linear in this size (3.2x the
+# CPU frames/s on those sequences, labels bitwise equal; BENCHMARKS.md).
+SMALL_OBJECT = 512
 _ZONE_SEEN: dict = {}  # id(scene arrays) -> (scene arrays, grown zone)
 
 
