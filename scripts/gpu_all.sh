@@ -17,7 +17,9 @@
 #   balance `egophi-sim bench-balance`: the equilibrium QP (docs/EQUILIBRIUM.md) at batch 4096 and
 #          16384, frames/s and residuals (no cvxpy reference there: it is not on the image)
 #   train  synth a dataset on the machine's cores, fit the paper config for TRAIN_S seconds,
-#          evaluate on test and OOD beside both baselines, plot the loss curves
+#          evaluate on test and OOD beside both baselines, plot the loss curves. It fills one
+#          call by itself: 8 objects x 10 x 64 = 5120 frames at 224 px (synth's workers label
+#          their own sequences with C MuJoCo), T_SYNTH 300 s + fit 120 s + evaluations
 #
 # On the bare device machine (no network), from the repository root, with the wheels of
 # mujoco-core, mujoco-mjx, trimesh, rtree and coacd carried in .whl/:
@@ -58,12 +60,12 @@ LABEL_BATCHES="${LABEL_BATCHES:-4096 256 1024 8192 16384}"; LABEL_8K_BATCHES="${
 LABEL_BACKENDS="${LABEL_BACKENDS:-mjx-gpu mujoco reference}"; HAND_VERTS="${HAND_VERTS:-778}"
 OBJECT_8K="${OBJECT_8K:-8000}"; LEARN_CONFIG="${LEARN_CONFIG:-paper}"; LEARN_BATCH="${LEARN_BATCH:-8 32}"
 LEARN_VERTS="${LEARN_VERTS:-1000 4000}"; LEARN_DEVICE="${LEARN_DEVICE:-cuda}"
-TRAIN_CONFIG="${TRAIN_CONFIG:-paper}"; TRAIN_SEQS="${TRAIN_SEQS:-12}"; TRAIN_FRAMES="${TRAIN_FRAMES:-64}"
-TRAIN_S="${TRAIN_S:-200}"; TRAIN_DEVICE="${TRAIN_DEVICE:-cuda}"; TRAIN_BATCH="${TRAIN_BATCH:-32}"
+TRAIN_CONFIG="${TRAIN_CONFIG:-paper}"; TRAIN_SEQS="${TRAIN_SEQS:-10}"; TRAIN_FRAMES="${TRAIN_FRAMES:-64}"
+TRAIN_S="${TRAIN_S:-120}"; TRAIN_DEVICE="${TRAIN_DEVICE:-cuda}"; TRAIN_BATCH="${TRAIN_BATCH:-32}"
 TRAIN_OBJECTS="${TRAIN_OBJECTS:-}"; TRAIN_OOD="${TRAIN_OOD:-scissors waffle_iron}"
 SYNTH_WORKERS="${SYNTH_WORKERS:-15}"; TRAIN_IMAGE="${TRAIN_IMAGE:-224}"
 T_LABEL="${T_LABEL:-210}"; T_LABEL_8K="${T_LABEL_8K:-110}"; T_LEARN="${T_LEARN:-130}"
-T_SYNTH="${T_SYNTH:-150}"; T_EVAL="${T_EVAL:-60}"
+T_SYNTH="${T_SYNTH:-300}"; T_EVAL="${T_EVAL:-45}"
 
 SUMMARY="$WORK/summary.txt"
 : >"$SUMMARY"

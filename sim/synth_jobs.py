@@ -1,10 +1,17 @@
 """A whole synthetic learning dataset: sequences generated, rendered, labelled, resumable.
 
 `synth_dataset` drives `egophi-sim synth`: it generates and renders each sequence
-(`egophi.sim.synth`) in worker processes (`produce_sequence`), labels it in the main process
-and writes it through `egophi.sim.dataset_writer`, then `dataset.json` with the splits
+(`egophi.sim.synth`) in worker processes (`produce_sequence`), labels it and writes it through
+`egophi.sim.dataset_writer`, then `dataset.json` with the splits
 (`split_sequences`: per object by sequence; held-out objects form "ood"). Finished sequences
 (label file present) are skipped, so an interrupted run resumes.
+
+Labels: with the host backends (`mujoco`, `reference`) each worker labels its own sequence
+(`produce_labelled`; the scenes are built once in the main process first), so labelling runs
+on every worker instead of serially in the main process. With `mjx` the main process labels
+(one device). Workers run JAX on the CPU with one BLAS thread each (`_worker_init`), whatever
+accelerator the machine has: many processes on one GPU only contend, and the dataset does not
+depend on the machine's accelerator.
 """
 
 from __future__ import annotations
@@ -93,6 +100,38 @@ def produce_sequence(root: str, job: SynthJob, config: SynthConfig, hands_spec: 
     write_frames(layout, job.name, frames, config.jpeg_quality)
     write_sequence(layout.sequence(job.name), synth.sequence)
     return synth.summary()
+
+
+def produce_labelled(root: str, job: SynthJob, config: SynthConfig, hands_spec: str, seed: int,
+                     label_backend: str) -> tuple[dict, dict]:
+    """`produce_sequence`, then its labels with a host backend, written last (worker-safe).
+
+    Returns:
+      (the sequence summary, its `label_stats`).
+    """
+    from egophi.sim.dataset import DatasetLayout
+    from egophi.sim.labels import write_labels
+    from egophi.sim.sequence import read_sequence
+
+    summary = produce_sequence(root, job, config, hands_spec, seed)
+    layout = DatasetLayout(root)
+    labels = SceneCache(root, hands_spec).label(read_sequence(layout.sequence(job.name)),
+                                                job.object, label_backend)
+    write_labels(layout.labels(job.name), labels)
+    return summary, label_stats(labels)
+
+
+HOST_BACKENDS = ("mujoco", "reference")  # label backends a worker process runs itself
+
+
+def _worker_init() -> None:
+    """A synth worker: JAX on the CPU, one BLAS / OpenMP thread (set before JAX is imported;
+    values the user set are kept)."""
+    import os
+
+    os.environ.setdefault("JAX_PLATFORMS", "cpu")
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
 
 
 def label_stats(labels) -> dict:
@@ -185,10 +224,13 @@ def synth_dataset(out, objects: list[str], sequences: int, config: SynthConfig =
                desc="synth", unit="seq")
     scenes = SceneCache(out, hands)
 
-    def finish(job: SynthJob, summary: dict) -> None:
-        labels = scenes.label(read_sequence(layout.sequence(job.name)), job.object, label_backend)
-        write_labels(layout.labels(job.name), labels)
-        summaries[job.name] = {**summary, "object": loaded[job.object].name, **label_stats(labels)}
+    def finish(job: SynthJob, summary: dict, stats: dict | None = None) -> None:
+        if stats is None:  # not labelled by its worker: label it here
+            labels = scenes.label(read_sequence(layout.sequence(job.name)), job.object,
+                                  label_backend)
+            write_labels(layout.labels(job.name), labels)
+            stats = label_stats(labels)
+        summaries[job.name] = {**summary, "object": loaded[job.object].name, **stats}
         _write_summaries(layout, summaries)
         bar.set_postfix(p99_mm=summaries[job.name]["p99_depth_mm"],
                         contact=summaries[job.name]["contact_frames"])
@@ -196,11 +238,23 @@ def synth_dataset(out, objects: list[str], sequences: int, config: SynthConfig =
 
     root = str(layout.root)
     if workers > 1 and len(todo) > 1:
+        in_worker = label_backend in HOST_BACKENDS
+        if in_worker and label_backend != "reference":
+            for name in dict.fromkeys(j.object for j in todo):
+                scenes.get(name)  # built once here; the workers load it
         ctx = get_context("spawn")  # JAX and GL contexts do not survive fork
-        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
-            futures = [(j, pool.submit(produce_sequence, root, j, config, hands, seed)) for j in todo]
-            for job, fut in futures:
-                finish(job, fut.result())
+        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx,
+                                 initializer=_worker_init) as pool:
+            if in_worker:
+                futures = [(j, pool.submit(produce_labelled, root, j, config, hands, seed,
+                                           label_backend)) for j in todo]
+                for job, fut in futures:
+                    finish(job, *fut.result())
+            else:
+                futures = [(j, pool.submit(produce_sequence, root, j, config, hands, seed))
+                           for j in todo]
+                for job, fut in futures:
+                    finish(job, fut.result())
     else:
         for job in todo:
             finish(job, produce_sequence(root, job, config, hands, seed))

@@ -200,3 +200,29 @@ def test_interrupted_sequence_is_redone_identically(dataset):
         np.testing.assert_array_equal(before[key], after[key], err_msg=key)
     image_after = np.asarray(Image.open(layout.image(name, 3)))
     assert np.abs(image_after.astype(int) - image_before).mean() < 1.0
+
+
+def test_workers_label_with_host_backends_bitwise(tmp_path):
+    """With a host backend each worker labels its own sequence: the label arrays equal those
+    the main process computes from the written sequence, bit for bit."""
+    from egophi.sim.dataset import DatasetLayout, read_dataset_info
+    from egophi.sim.dataset_writer import SceneCache
+    from egophi.sim.labels import ARRAY_KEYS, read_labels
+    from egophi.sim.sequence import read_sequence
+
+    out = tmp_path / "ds"
+    rc = main(["synth", "--objects", "box_lid", "--sequences", "2", "--frames", "4", "--out",
+               str(out), "--label-backend", "mujoco", "--iters", "60", "--workers", "2",
+               "--image-size", "64", "64", "--no-progress"])
+    assert rc == 0
+    layout = DatasetLayout(out)
+    names = read_dataset_info(out).sequences()
+    assert len(names) == 2
+    for name in names:
+        got = read_labels(layout.labels(name))
+        want = SceneCache(out, "builtin").label(read_sequence(layout.sequence(name)), "box_lid",
+                                                "mujoco")
+        assert got.meta["backend"] == "mujoco"
+        for key in ARRAY_KEYS:
+            assert np.asarray(getattr(got, key)).tobytes() == \
+                np.asarray(getattr(want, key)).tobytes(), (name, key)
