@@ -8,9 +8,10 @@ the host; with the rescue off the same frames go to the host reference.
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
-import trimesh
 
 from egophi.sim import frame_stages
 from egophi.sim.backend_mjx import MjxExecutor
@@ -23,23 +24,16 @@ from egophi.sim.sequence import Sequence
 
 
 def deep_sequence(num_frames: int = 6) -> Sequence:
-    """Two 42-vertex blobs: the left one sunk into the cube (deep in even frames), the right
-    one on a random cube vertex (half inside)."""
+    """`test_shard.touching_sequence` with the left blob sunk to the cube's centre in the even
+    frames (every vertex deep inside) and kept on a cube vertex in the odd ones."""
+    from test_shard import touching_sequence
+
+    seq = touching_sequence(num_frames, seed=3, name="deep")
     obj = load_object("cube")
-    rng = np.random.default_rng(3)
-    ico = trimesh.creation.icosphere(subdivisions=1)
-    bv, bf = np.asarray(ico.vertices) * 0.012, np.asarray(ico.faces, np.int64)
-    arti = np.zeros(num_frames)
-    rot = rng.normal(0, 0.5, (num_frames, 3))
-    trans = rng.normal(0, 0.1, (num_frames, 3))
-    posed = obj.pose(arti, rot, trans)
-    centre = posed.mean(1)
-    left = np.stack([bv + (centre[f] if f % 2 == 0 else posed[f, 0]) for f in range(num_frames)])
-    right = np.stack([bv + posed[f, rng.integers(obj.num_verts)] for f in range(num_frames)])
-    ones = np.ones(num_frames, bool)
-    return Sequence(object="cube", object_arti=arti, object_rot=rot, object_trans=trans,
-                    left_verts=left, right_verts=right, left_faces=bf, right_faces=bf,
-                    left_valid=ones, right_valid=ones.copy(), name="deep")
+    centre = obj.pose(seq.object_arti, seq.object_rot, seq.object_trans).mean(1)
+    left = seq.left_verts.copy()
+    left[0::2] += (centre - left.mean(1))[0::2, None]  # the blob is centred on its mean
+    return dataclasses.replace(seq, left_verts=left, left_valid=np.ones(num_frames, bool))
 
 
 @pytest.fixture(scope="module")
