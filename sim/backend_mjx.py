@@ -229,16 +229,48 @@ def batch_from_memory(sa, device, args_fn, zone: Zone, num_frames: int) -> int:
 
 
 SMALL_ZONE = 1024  # kept vertices up to which all are refined (no compaction)
-# Object vertices up to which all are mask candidates; larger objects start at a quarter
-# (grown on overflow). 512, not 2048: real grasps test few object vertices (box_lid, synth
-# sequences: at most 480 of 1564), and the exact mask's cost is linear in this size (3.2x the
-# CPU frames/s on those sequences, labels bitwise equal; BENCHMARKS.md).
+# Object vertices up to which all are mask candidates. Larger objects start at the sequence's
+# host bound (`mask_candidate_bound`, rounded up to 128), grown on overflow: real grasps test
+# few object vertices (box_lid synth sequences: at most 480 of 1564, bound 588), and the exact
+# mask's cost is linear in this size (BENCHMARKS.md; labels bitwise equal).
 SMALL_OBJECT = 512
 _ZONE_SEEN: dict = {}  # id(scene arrays) -> (scene arrays, grown zone)
 
 
 def _pow2_quarter(n: int) -> int:
     return int(2 ** math.ceil(math.log2(max(1, n // 4))))
+
+
+def _round_up(n: int, step: int) -> int:
+    return max(step, -(-int(n) // step) * step)
+
+
+def mask_candidate_bound(obj, seq, tau: float, chunk: int = 256) -> int:
+    """Most object vertices any frame of `seq` can test in the exact mask (host, numpy).
+
+    The mask's candidates of a frame lie in a valid hand's box grown by `tau`, in the object
+    frame (`exact_frame.object_mask`), so the largest such count over the frames bounds them:
+    a `max_obj` of at least this never overflows.
+    """
+    from egophi.sim.rotation import axis_angle_to_matrix
+
+    arti, rot, trans = object_pose_inputs(seq)
+    hands, _ = hand_sets(seq)
+    best = 0
+    for lo in range(0, len(arti), chunk):
+        sl = slice(lo, lo + chunk)
+        ov = obj.pose(arti[sl], np.zeros((len(arti[sl]), 3)), np.zeros((len(arti[sl]), 3)))
+        R = axis_angle_to_matrix(rot[sl])
+        cand = np.zeros(ov.shape[:2], bool)
+        for side in SIDES:
+            verts, _, valid = hands[side]
+            if verts is None:
+                continue
+            h = np.einsum("fvi,fij->fvj", verts[sl] - trans[sl, None], R)  # object frame
+            box = np.all((ov >= h.min(1)[:, None] - tau) & (ov <= h.max(1)[:, None] + tau), -1)
+            cand |= box & valid[sl, None]
+        best = max(best, int(cand.sum(1).max(initial=0)))
+    return best
 
 
 def remembered_zone(sa: SceneArrays) -> Zone:
@@ -317,6 +349,14 @@ class JaxExecutor(Executor):
         self.num_object_verts = int(self.sa.object_verts.shape[0])
         self.idle = self.sa.num_slots == 0 or F == 0  # every vertex culled: nothing can touch
         self.zone = remembered_zone(self.sa)
+        if not self.idle and self.num_object_verts > SMALL_OBJECT:
+            # mask candidates: the host bound of this sequence (no overflow, no second compile),
+            # or the size already grown on these scene arrays if larger
+            hit = _ZONE_SEEN.get(id(self.sa))
+            start = self.zone[1] if hit is not None and hit[0] is self.sa else 1
+            bound = mask_candidate_bound(scene_object(scene), seq, params.tau)
+            self.zone = (self.zone[0],
+                         max(start, min(self.num_object_verts, _round_up(bound, 128))))
 
     def place(self, scene, hands: dict, num_near_verts: int, candidates: str) -> SceneArrays:
         raise NotImplementedError

@@ -79,3 +79,23 @@ def test_without_rescue_the_host_reference_takes_them(setup, monkeypatch):
     flagged[0::2] = True  # the deep frames are flagged, and get the reference's labels bitwise
     for key in ARRAY_KEYS:
         assert out[key][flagged].tobytes() == np.asarray(getattr(ref, key))[flagged].tobytes(), key
+
+
+def test_mask_candidate_bound_covers_the_device_count(setup):
+    """The host bound that sizes the object mask (`mask_candidate_bound`) is at least the
+    device's candidate count in every frame, so the first batch needs no rerun."""
+    import jax
+
+    from egophi.sim.backend_mjx import compiled_labeller, mask_candidate_bound
+    from egophi.sim.scene_tables import scene_object
+
+    seq, scene, _ = setup
+    ex = MjxExecutor(seq, scene, ContactParams(), batch=6, device="cpu")
+    assert ex.num_object_verts > 512  # the cube takes the bounded path
+    bound = mask_candidate_bound(scene_object(scene), seq, ContactParams().tau)
+    call = jax.device_put(ex.args(0, 6, 6), ex.dev)
+    out = jax.device_get(compiled_labeller(ex.sa, call, ex.zone, ex.dev)(ex.sa, *call))
+    assert 0 < int(out["num_obj"].max()) <= bound <= ex.zone[1]
+    assert not out["overflow"].any()
+    far = dataclasses.replace(seq, left_verts=seq.left_verts + 1.0, right_verts=seq.right_verts + 1.0)
+    assert mask_candidate_bound(scene_object(scene), far, ContactParams().tau) == 0
