@@ -273,6 +273,19 @@ def mask_candidate_bound(obj, seq, tau: float, chunk: int = 256) -> int:
     return best
 
 
+def start_zone(sa: SceneArrays, obj, seq, tau: float) -> Zone:
+    """(max_zone, max_obj) a sequence starts with: `remembered_zone`, except that an object of
+    more than `SMALL_OBJECT` vertices gets the sequence's `mask_candidate_bound` (rounded up to
+    128; no overflow, no second compile), or the size already grown on `sa` if larger."""
+    zone = remembered_zone(sa)
+    V = int(sa.object_verts.shape[0])
+    if V <= SMALL_OBJECT:
+        return zone
+    hit = _ZONE_SEEN.get(id(sa))
+    grown = zone[1] if hit is not None and hit[0] is sa else 1
+    return zone[0], max(grown, min(V, _round_up(mask_candidate_bound(obj, seq, tau), 128)))
+
+
 def remembered_zone(sa: SceneArrays) -> Zone:
     """(max_zone, max_obj) a sequence on these scene arrays starts with.
 
@@ -348,15 +361,8 @@ class JaxExecutor(Executor):
         self.args = _batch_args(self.per_frame, self.consts)
         self.num_object_verts = int(self.sa.object_verts.shape[0])
         self.idle = self.sa.num_slots == 0 or F == 0  # every vertex culled: nothing can touch
-        self.zone = remembered_zone(self.sa)
-        if not self.idle and self.num_object_verts > SMALL_OBJECT:
-            # mask candidates: the host bound of this sequence (no overflow, no second compile),
-            # or the size already grown on these scene arrays if larger
-            hit = _ZONE_SEEN.get(id(self.sa))
-            start = self.zone[1] if hit is not None and hit[0] is self.sa else 1
-            bound = mask_candidate_bound(scene_object(scene), seq, params.tau)
-            self.zone = (self.zone[0],
-                         max(start, min(self.num_object_verts, _round_up(bound, 128))))
+        self.zone = start_zone(self.sa, scene_object(scene), seq, params.tau) \
+            if not self.idle else remembered_zone(self.sa)
 
     def place(self, scene, hands: dict, num_near_verts: int, candidates: str) -> SceneArrays:
         raise NotImplementedError

@@ -245,16 +245,11 @@ def synth_dataset(out, objects: list[str], sequences: int, config: SynthConfig =
         ctx = get_context("spawn")  # JAX and GL contexts do not survive fork
         with ProcessPoolExecutor(max_workers=workers, mp_context=ctx,
                                  initializer=_worker_init) as pool:
-            if in_worker:
-                futures = [(j, pool.submit(produce_labelled, root, j, config, hands, seed,
-                                           label_backend)) for j in todo]
-                for job, fut in futures:
-                    finish(job, *fut.result())
-            else:
-                futures = [(j, pool.submit(produce_sequence, root, j, config, hands, seed))
-                           for j in todo]
-                for job, fut in futures:
-                    finish(job, fut.result())
+            fn, extra = (produce_labelled, (label_backend,)) if in_worker else (produce_sequence, ())
+            futures = [(j, pool.submit(fn, root, j, config, hands, seed, *extra)) for j in todo]
+            for job, fut in futures:
+                res = fut.result()  # (summary, label stats) from produce_labelled
+                finish(job, *(res if in_worker else (res,)))
     else:
         for job in todo:
             finish(job, produce_sequence(root, job, config, hands, seed))
