@@ -97,12 +97,16 @@ def _hands(seq) -> dict:
 
 
 def run_reference(frames: BenchFrames, params) -> dict:
-    """Exact float64 labels of the frames (`contact.reference_labels` on the true mesh)."""
+    """Exact float64 labels of the frames (`contact.reference_labels` on the true mesh), with
+    the object's sign rule (`mesh_check.analyze_object`: the winding number for open or
+    self-intersecting meshes), as the `reference` backend and every label path use it."""
     from egophi.sim.contact import reference_labels
+    from egophi.sim.mesh_check import analyze_object
 
     seq, obj = frames.sequence, frames.object
     posed = obj.pose(seq.object_arti, seq.object_rot, seq.object_trans)
-    return reference_labels(_hands(seq), posed, np.asarray(obj.faces, np.int64), params)
+    return reference_labels(_hands(seq), posed, np.asarray(obj.faces, np.int64), params,
+                            sign_rule=analyze_object(obj).rule)
 
 
 def _device(backend: str):

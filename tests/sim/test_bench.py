@@ -215,3 +215,23 @@ def test_breakdown_times_the_stages_the_labeller_composes(tmp_path, monkeypatch)
     assert all(s > 0 for s in row["stages"].values()) and row["full_s"] > 0
     assert row["stages_sum_s"] == sum(row["stages"].values())
     assert "exact_query" in format_breakdown([row])
+
+
+def test_bench_reference_uses_the_objects_sign_rule():
+    """On an open mesh (the winding-number rule) the bench's reference is the `reference`
+    backend's labels, not the pseudo-normal rule's (which flips sides inside the open cup)."""
+    from egophi.sim.backend_mujoco import reference_frames
+    from egophi.sim.bench.core import run_reference
+    from egophi.sim.bench.frames import make_frames
+    from egophi.sim.contact import ContactParams
+    from egophi.sim.mesh_check import analyze_object
+    from egophi.sim.objects import load_object
+
+    obj = load_object("zoo:open_cup")
+    assert analyze_object(obj).rule == "winding"
+    frames = make_frames(obj, 3, seed=0, hand_verts=634)
+    params = ContactParams()
+    got = run_reference(frames, params)
+    want = reference_frames(frames.sequence, obj, params, np.arange(3), "winding")
+    for key in ("left_dist", "right_dist", "left_contact", "right_contact", "object_contact"):
+        np.testing.assert_array_equal(np.asarray(got[key]), np.asarray(want[key]), err_msg=key)
