@@ -153,4 +153,8 @@ def test_predict_with_pose_fit(setup, tmp_path, capsys):
     assert rc == 2 and len(err) == 1 and "--fit-pose" in err[0]
     rc, err = _cli(capsys, *_predict_args(setup, tmp_path / "c"), "--fit-pose", "--mask", tmp_path / "no.png")
     assert rc == 2 and len(err) == 1 and "no.png" in err[0]
-    assert not any((tmp_path / d).exists() for d in "abc")
+    broken = tmp_path / "broken.png"
+    broken.write_bytes(b"\x89PNG\r\n not an image")
+    rc, err = _cli(capsys, *_predict_args(setup, tmp_path / "d"), "--fit-pose", "--mask", broken)
+    assert rc == 2 and len(err) == 1 and "broken.png" in err[0], err
+    assert not any((tmp_path / d).exists() for d in "abcd")
