@@ -34,7 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from egophi.sim.frame_inputs import hand_sets, object_pose_inputs
+from egophi.sim.frame_inputs import hand_sets, mask_candidate_bound, object_pose_inputs
 from egophi.sim.label_driver import Executor, drive
 from egophi.sim.mjx_knn import FAR  # noqa: F401  (re-exported: parking position of spheres)
 from egophi.sim.mjx_scene_arrays import (  # noqa: F401  (re-exported)
@@ -243,34 +243,6 @@ def _pow2_quarter(n: int) -> int:
 
 def _round_up(n: int, step: int) -> int:
     return max(step, -(-int(n) // step) * step)
-
-
-def mask_candidate_bound(obj, seq, tau: float, chunk: int = 256) -> int:
-    """Most object vertices any frame of `seq` can test in the exact mask (host, numpy).
-
-    The mask's candidates of a frame lie in a valid hand's box grown by `tau`, in the object
-    frame (`exact_frame.object_mask`), so the largest such count over the frames bounds them:
-    a `max_obj` of at least this never overflows.
-    """
-    from egophi.sim.rotation import axis_angle_to_matrix
-
-    arti, rot, trans = object_pose_inputs(seq)
-    hands, _ = hand_sets(seq)
-    best = 0
-    for lo in range(0, len(arti), chunk):
-        sl = slice(lo, lo + chunk)
-        ov = obj.pose(arti[sl], np.zeros((len(arti[sl]), 3)), np.zeros((len(arti[sl]), 3)))
-        R = axis_angle_to_matrix(rot[sl])
-        cand = np.zeros(ov.shape[:2], bool)
-        for side in SIDES:
-            verts, _, valid = hands[side]
-            if verts is None:
-                continue
-            h = np.einsum("fvi,fij->fvj", verts[sl] - trans[sl, None], R)  # object frame
-            box = np.all((ov >= h.min(1)[:, None] - tau) & (ov <= h.max(1)[:, None] + tau), -1)
-            cand |= box & valid[sl, None]
-        best = max(best, int(cand.sum(1).max(initial=0)))
-    return best
 
 
 def start_zone(sa: SceneArrays, obj, seq, tau: float) -> Zone:

@@ -1,5 +1,5 @@
 """Per-frame inputs of the labelling backends: hand vertices and object poses of a sequence,
-checked, and the check that a sequence fits a scene."""
+checked, the check that a sequence fits a scene, and the host bound of its object-mask size."""
 
 from __future__ import annotations
 
@@ -100,3 +100,31 @@ def _same_object(have: str, want: str, manifest: dict) -> bool:
     if src:
         names |= forms(str(src))
     return bool(names & forms(have))
+
+
+def mask_candidate_bound(obj, seq, tau: float, chunk: int = 256) -> int:
+    """Most object vertices any frame of `seq` can test in the exact mask (host, numpy).
+
+    The mask's candidates of a frame lie in a valid hand's box grown by `tau`, in the object
+    frame (`exact_frame.object_mask`), so the largest such count over the frames bounds them:
+    a `max_obj` of at least this never overflows (`backend_mjx.start_zone` uses it).
+    """
+    from egophi.sim.rotation import axis_angle_to_matrix
+
+    arti, rot, trans = object_pose_inputs(seq)
+    hands, _ = hand_sets(seq)
+    best = 0
+    for lo in range(0, len(arti), chunk):
+        sl = slice(lo, lo + chunk)
+        ov = obj.pose(arti[sl], np.zeros((len(arti[sl]), 3)), np.zeros((len(arti[sl]), 3)))
+        R = axis_angle_to_matrix(rot[sl])
+        cand = np.zeros(ov.shape[:2], bool)
+        for side in SIDES:
+            verts, _, valid = hands[side]
+            if verts is None:
+                continue
+            h = np.einsum("fvi,fij->fvj", verts[sl] - trans[sl, None], R)  # object frame
+            box = np.all((ov >= h.min(1)[:, None] - tau) & (ov <= h.max(1)[:, None] + tau), -1)
+            cand |= box & valid[sl, None]
+        best = max(best, int(cand.sum(1).max(initial=0)))
+    return best

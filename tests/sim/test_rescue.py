@@ -86,7 +86,8 @@ def test_mask_candidate_bound_covers_the_device_count(setup):
     device's candidate count in every frame, so the first batch needs no rerun."""
     import jax
 
-    from egophi.sim.backend_mjx import compiled_labeller, mask_candidate_bound
+    from egophi.sim.backend_mjx import compiled_labeller
+    from egophi.sim.frame_inputs import mask_candidate_bound
     from egophi.sim.scene_tables import scene_object
 
     seq, scene, _ = setup
