@@ -19,7 +19,8 @@
 #   train  synth a dataset on the machine's cores, fit the paper config for TRAIN_S seconds,
 #          evaluate on test and OOD beside both baselines, plot the loss curves. It fills one
 #          call by itself: 8 objects x 10 x 64 = 5120 frames at 224 px (synth's workers label
-#          their own sequences with C MuJoCo), T_SYNTH 300 s + fit 120 s + evaluations
+#          their own sequences with C MuJoCo), T_SYNTH 300 s + fit TRAIN_S (120) s + evaluations;
+#          with DEADLINE_S (seconds since the script's start) the fit gets whatever is left
 #
 # On the bare device machine (no network), from the repository root, with the wheels of
 # mujoco-core, mujoco-mjx, trimesh, rtree and coacd carried in .whl/:
@@ -71,7 +72,7 @@ SUMMARY="$WORK/summary.txt"
 : >"$SUMMARY"
 note() { echo "$*" | tee -a "$SUMMARY"; }
 pack() {  # everything so far into one archive (atomic), the summary and main pictures beside it
-  tar czf "$OUT/.gpu_all.tgz.tmp" -C "$WORK" . 2>/dev/null && mv "$OUT/.gpu_all.tgz.tmp" "$OUT/gpu_all.tgz"
+  tar czf "$OUT/.gpu_all.tgz.tmp" --exclude='*.pt' --exclude=jaxcache -C "$WORK" . 2>/dev/null && mv "$OUT/.gpu_all.tgz.tmp" "$OUT/gpu_all.tgz"
   cp "$SUMMARY" "$OUT/summary.txt"
   for f in "$WORK"/label/box_lid/speed_vs_error.png "$WORK"/train/curves.png; do
     [ -f "$f" ] && cp "$f" "$OUT/$(basename "$(dirname "$f")")_$(basename "$f")"
@@ -174,8 +175,14 @@ for phase in $PHASES; do
       2>&1 | tail -n 3 | tee -a "$SUMMARY"
     if [ -f /tmp/gpu_all_data/dataset.json ]; then
       "$PY" -c "import json;d=json.load(open('/tmp/gpu_all_data/dataset.json'));print('splits (sequences):',{k:len(v) for k,v in d['splits'].items()})" | tee -a "$SUMMARY"
-      limited "$((TRAIN_S + 60))" "$PY" -m egophi.learn.cli fit --data /tmp/gpu_all_data --config "$TRAIN_CONFIG" \
-        --out "$D/run" --epochs 1000 --max-seconds "$TRAIN_S" --batch "$TRAIN_BATCH" --device "$TRAIN_DEVICE" \
+      fit_s="$TRAIN_S"
+      if [ -n "${DEADLINE_S:-}" ]; then  # fill the call: what is left after the evaluations
+        left=$(( DEADLINE_S - ($(date +%s) - t_start) - 2 * T_EVAL - 40 ))
+        [ "$left" -gt "$fit_s" ] && fit_s="$left"
+      fi
+      note "fit for $fit_s s"
+      limited "$((fit_s + 60))" "$PY" -m egophi.learn.cli fit --data /tmp/gpu_all_data --config "$TRAIN_CONFIG" \
+        --out "$D/run" --epochs 1000 --max-seconds "$fit_s" --batch "$TRAIN_BATCH" --device "$TRAIN_DEVICE" \
         --workers 8 --seed 0 >"$D/fit.log" 2>&1
       tail -n 3 "$D/fit.log" | tee -a "$SUMMARY"
       limited 60 "$PY" -m egophi.learn.cli plot --run "$D/run" --out "$D/curves.png" 2>&1 | tail -n 2
