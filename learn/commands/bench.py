@@ -42,6 +42,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="timed batch-1 predict calls")
     parser.add_argument("--compile", action="store_true",
                         help="torch.compile the batched model (not the baseline)")
+    parser.add_argument("--compile-mode", default=None,
+                        choices=["default", "reduce-overhead", "max-autotune",
+                                 "max-autotune-no-cudagraphs"],
+                        help="torch.compile mode with --compile (reduce-overhead: CUDA graphs)")
+    parser.add_argument("--cuda-graph", action="store_true",
+                        help="also time batch-1 predict replayed from a CUDA graph (CUDA only)")
     parser.add_argument("--checkpoint", action="store_true",
                         help="activation checkpointing of the interaction blocks (both models)")
     parser.add_argument("--no-baseline", action="store_true", help="skip the per-sample baseline")
@@ -79,11 +85,12 @@ def time_training(model, batch: dict, steps: int, warmup: int, dtype, loss_cfg) 
     device = batch["image"].device
     optimizer = torch.optim.Adam(model.parameters(), lr=1e-4, weight_decay=1e-4)
     model.train()
+    prepared = model.prepare(batch)  # host-side set-up once: no graph breaks under compile
 
     def step():
         optimizer.zero_grad(set_to_none=True)
         with _autocast(device, dtype):
-            out = model(batch)
+            out = model(batch, prepared=prepared)
         total, _ = compute_losses(out, batch, loss_cfg)
         total.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
@@ -107,20 +114,35 @@ def time_training(model, batch: dict, steps: int, warmup: int, dtype, loss_cfg) 
     return result
 
 
-def time_predict(model, batch: dict, steps: int, dtype) -> dict:
-    """Milliseconds per eval-mode forward at the batch's size."""
+def time_predict(model, batch: dict, steps: int, dtype, cuda_graph: bool = False) -> dict:
+    """Milliseconds per eval-mode forward at the batch's size (`cuda_graph`: replayed from a
+    `learn.cuda_graph.GraphedForward`, capture not counted; its max deviation from eager)."""
     import torch
 
     device = batch["image"].device
     model.eval()
-    with torch.no_grad(), _autocast(device, dtype):
-        model(batch)
-        _sync(device)
+    row = {}
+    if cuda_graph:
+        from egophi.learn.cuda_graph import GraphedForward
+
         start = time.perf_counter()
-        for _ in range(steps):
-            model(batch)
-        _sync(device)
-    return {"latency_ms": (time.perf_counter() - start) / max(steps, 1) * 1e3}
+        call = GraphedForward(model, batch, dtype)
+        row["capture_s"] = time.perf_counter() - start
+        with torch.no_grad(), _autocast(device, dtype):
+            eager = model(batch)["object"]["force"]
+        row["max_dev_from_eager"] = float((call(batch)["object"]["force"] - eager).abs().max())
+    else:
+        def call(b):
+            with torch.no_grad(), _autocast(device, dtype):
+                return model(b)
+    call(batch)
+    _sync(device)
+    start = time.perf_counter()
+    for _ in range(steps):
+        call(batch)
+    _sync(device)
+    row["latency_ms"] = (time.perf_counter() - start) / max(steps, 1) * 1e3
+    return row
 
 
 def peak_flops(device, override_tflops: float | None) -> float | None:
@@ -142,8 +164,12 @@ def run_benchmark(config: str = "paper", batches=(8, 32, 64), object_sizes=(1000
                   hand_verts: int = 778, device=None, dtype: str = "auto", steps: int = 10,
                   warmup: int = 2, predict_steps: int = 10, compile_model: bool = False,
                   baseline: bool = True, peak_tflops: float | None = None, seed: int = 0,
-                  checkpointing: bool = False, progress: bool = True, on_row=None) -> dict:
+                  checkpointing: bool = False, progress: bool = True, on_row=None,
+                  compile_mode: str | None = None, cuda_graph: bool = False) -> dict:
     """Run the benchmark and return its results (see module docstring).
+
+    `compile_mode` is `torch.compile`'s mode (with `compile_model`); `cuda_graph` adds a
+    batch-1 predict row replayed from a CUDA graph (`learn.cuda_graph`).
 
     `on_row(results)`, if given, is called after every measured point with the results so far
     (so a run that is stopped early still leaves what it measured).
@@ -171,7 +197,8 @@ def run_benchmark(config: str = "paper", batches=(8, 32, 64), object_sizes=(1000
     reference = EgoPHI(cfg)
     initial = copy.deepcopy(reference.state_dict())
     results: dict = {"config": config, "device": str(device), "dtype": str(amp or "float32"),
-                     "compile": compile_model, "checkpointing": checkpointing,
+                     "compile": compile_model and (compile_mode or "default"),
+                     "checkpointing": checkpointing,
                      "device_name": (torch.cuda.get_device_name(device)
                                      if device.type == "cuda" else "cpu"),
                      "params": sum(p.numel() for p in reference.parameters()),
@@ -194,7 +221,8 @@ def run_benchmark(config: str = "paper", batches=(8, 32, 64), object_sizes=(1000
         model = cls(cfg)
         model.load_state_dict(initial)
         model.to(device)
-        run = torch.compile(model) if (compile_model and kind == "batched") else model
+        run = (torch.compile(model, mode=compile_mode) if (compile_model and kind == "batched")
+               else model)
         for size in object_sizes:
             flops_fwd, oom = results["flops"][str(size)]["total"], False
             for b in batches:
@@ -208,6 +236,9 @@ def run_benchmark(config: str = "paper", batches=(8, 32, 64), object_sizes=(1000
                 done(results["train"], row)
             done(results["predict"], {"model": kind, "object_verts": size, "batch": 1,
                                       **point.predict(run, size)})
+            if cuda_graph and kind == "batched" and device.type == "cuda":
+                results["predict"].append({"model": "graphed", "object_verts": size, "batch": 1,
+                                           **point.predict(model, size, cuda_graph=True)})
         del model, run
         if device.type == "cuda":
             torch.cuda.empty_cache()
@@ -258,7 +289,7 @@ class _Point:
             torch.cuda.empty_cache()
         return row
 
-    def predict(self, model, size: int) -> dict:
+    def predict(self, model, size: int, cuda_graph: bool = False) -> dict:
         """Batch-1 predict latency, or {"oom": True}."""
         import torch
 
@@ -266,7 +297,7 @@ class _Point:
 
         try:
             one = synthetic_batch(1, size, self.hand_verts, self.device, self.seed, targets=False)
-            return time_predict(model, one, self.predict_steps, self.amp)
+            return time_predict(model, one, self.predict_steps, self.amp, cuda_graph)
         except torch.OutOfMemoryError:
             return {"oom": True}
 
@@ -310,6 +341,8 @@ def format_table(results: dict) -> str:
                      f"{speed:>8}")
     for row in results["predict"]:
         lat = "OOM" if row.get("oom") else f"{row['latency_ms']:.1f} ms"
+        if "capture_s" in row:
+            lat += f" (capture {row['capture_s']:.1f} s, max |dF| from eager {row['max_dev_from_eager']:.2g} N)"
         lines.append(f"predict batch 1: {row['model']:<9} object {row['object_verts']} v: {lat}")
     return "\n".join(lines)
 
@@ -339,7 +372,8 @@ def run(args: argparse.Namespace) -> int:
     results = run_benchmark(args.config, args.batch, args.object_verts, args.hand_verts,
                             args.device, args.dtype, args.steps, args.warmup, args.predict_steps,
                             args.compile, not args.no_baseline, args.peak_tflops, args.seed,
-                            args.checkpoint, on_row=write)
+                            args.checkpoint, on_row=write, compile_mode=args.compile_mode,
+                            cuda_graph=args.cuda_graph)
     print(format_table(results))
     write(results)
     return 0

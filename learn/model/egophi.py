@@ -279,7 +279,20 @@ class EgoPHI(nn.Module):
         return feats
 
     # ------------------------------------------------------------------ forward
-    def forward(self, batch: dict, force_pose: tuple[Tensor, Tensor] | None = None) -> dict:
+    def prepare(self, batch: dict) -> tuple[dict, dict]:
+        """(neighbour tables, key masks) of a batch: the forward's only host-synchronizing
+        steps, computed once for a fixed-shape batch (CUDA graphs, `torch.compile` without
+        graph breaks) and passed to `forward(prepared=...)`."""
+        device = batch["image"].device
+        valid = {m: batch[f"{m}_valid"].to(device=device, dtype=torch.bool) for m in SIDES}
+        valid["object"] = torch.ones_like(valid["left"])
+        nv = {m: batch[f"{m}_verts"].shape[1] for m in SIDES}
+        nv["object"] = batch["obj_template"].shape[1]
+        return (self.graphs({m: e.to(device) for m, e in batch["edges"].items()}, nv),
+                self.key_masks(valid, nv))
+
+    def forward(self, batch: dict, force_pose: tuple[Tensor, Tensor] | None = None,
+                prepared: tuple[dict, dict] | None = None) -> dict:
         """Run the network on a batch (contract: docs/INTERFACES.md, learn section).
 
         Args:
@@ -289,6 +302,7 @@ class EgoPHI(nn.Module):
           force_pose: optional object pose (R (B,3,3), t (B,3)) for the force stage instead of
             the last refinement iteration's (e.g. after `learn.pose_fit`); `pose` still
             reports the refinement's own iterations.
+          prepared: `prepare(batch)`, computed beforehand (else here).
 
         Returns:
           dict with `pose`: list over iterations of {`R` (B,3,3), `t` (B,3),
@@ -305,10 +319,7 @@ class EgoPHI(nn.Module):
         hand_verts = {m: batch[f"{m}_verts"].float() * valid[m][:, None, None]
                       for m in SIDES}
         template = batch["obj_template"].float()
-        num_vertices = {"left": hand_verts["left"].shape[1],
-                        "right": hand_verts["right"].shape[1], "object": template.shape[1]}
-        graphs = self.graphs({m: e.to(device) for m, e in batch["edges"].items()}, num_vertices)
-        key_masks = self.key_masks(valid, num_vertices)
+        graphs, key_masks = self.prepare(batch) if prepared is None else prepared
 
         fmap = self.backbone(image)
         grid_h = fmap.shape[-2]

@@ -1,0 +1,133 @@
+"""Eval forward of a fixed-shape batch replayed from a CUDA graph.
+
+At batch 1 the network is launch-bound: its forward is a few thousand small kernels, each
+costing more to launch than to run. `GraphedForward` captures the whole eval forward once
+(`torch.cuda.CUDAGraph`, after `EgoPHI.prepare` has done the host-synchronizing steps) and
+replays it: one launch per call. The replay computes exactly the kernels the eager forward
+runs, on copies of the inputs in static buffers.
+
+A graph holds for one input signature: tensor shapes and dtypes, the hands' `*_valid` flags
+(they pick the key masks) and the mesh edges (they pick the neighbour tables). `__call__`
+raises ValueError on any other batch; `GraphedForwards` keeps one graph per signature.
+"""
+
+from __future__ import annotations
+
+import contextlib
+
+import torch
+from torch import Tensor
+
+from egophi.sim.sequence import SIDES
+
+_SKIP = ("edges",)  # used only by `prepare`: part of the signature, not copied per call
+
+
+def _on_device(x, device):
+    """`x` with every tensor (and number, inside dicts) moved to `device` as a fresh buffer."""
+    if isinstance(x, Tensor):
+        return x.detach().to(device, copy=True)
+    if isinstance(x, dict):
+        return {k: _on_device(v, device) for k, v in x.items()}
+    if isinstance(x, float):
+        return torch.tensor(x, dtype=torch.float32, device=device)
+    return x
+
+
+def _leaves(x, path=()):
+    """(path, leaf) of every tensor / number under `x` (dicts walked in key order)."""
+    if isinstance(x, dict):
+        for k in sorted(x, key=str):
+            yield from _leaves(x[k], path + (k,))
+    elif isinstance(x, (Tensor, float)):
+        yield path, x
+
+
+def signature(batch: dict) -> tuple:
+    """What a graph is specific to: shapes and dtypes of the inputs, the valid flags, the edges."""
+    sig = []
+    for path, x in _leaves({k: v for k, v in batch.items() if not k.startswith("_")}):
+        if isinstance(x, Tensor):
+            sig.append((path, tuple(x.shape), str(x.dtype)))
+    sig += [(m, tuple(bool(v) for v in batch[f"{m}_valid"].reshape(-1))) for m in SIDES]
+    sig += [(m, hash(e.cpu().numpy().tobytes())) for m, e in sorted(batch["edges"].items())]
+    return tuple(sig)
+
+
+def _clone(x):
+    if isinstance(x, Tensor):
+        return x.clone()
+    if isinstance(x, dict):
+        return {k: _clone(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_clone(v) for v in x]
+    return x
+
+
+class GraphedForward:
+    """`model(batch)` in eval mode, captured for `batch`'s signature and replayed per call.
+
+    Args:
+      model: an `EgoPHI` on a CUDA device (put in eval mode).
+      batch: an example batch (its values only set the signature and the warm-up).
+      amp_dtype: autocast dtype (e.g. torch.bfloat16) or None.
+      warmup: eager runs on a side stream before the capture (cuBLAS / autotuning set-up).
+    """
+
+    def __init__(self, model: torch.nn.Module, batch: dict, amp_dtype=None, warmup: int = 3):
+        device = next(model.parameters()).device
+        if device.type != "cuda":
+            raise ValueError("CUDA graphs need a CUDA device")
+        model.eval()
+        self.model, self.amp_dtype, self.device = model, amp_dtype, device
+        self.signature = signature(batch)
+        inputs = {k: v for k, v in batch.items() if not k.startswith("_")}
+        self.static = _on_device(inputs, device)
+        self.prepared = model.prepare(self.static)
+        self._slots = [(p, x) for p, x in _leaves(self.static) if p[0] not in _SKIP]
+        stream = torch.cuda.Stream(device)
+        stream.wait_stream(torch.cuda.current_stream(device))
+        with torch.cuda.stream(stream):
+            for _ in range(max(1, warmup)):
+                self._run()
+        torch.cuda.current_stream(device).wait_stream(stream)
+        self.graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(self.graph):
+            self.out = self._run()
+
+    def _run(self) -> dict:
+        amp = (torch.autocast("cuda", dtype=self.amp_dtype, cache_enabled=False)
+               if self.amp_dtype is not None else contextlib.nullcontext())
+        with torch.no_grad(), amp:
+            return self.model(self.static, prepared=self.prepared)
+
+    def __call__(self, batch: dict) -> dict:
+        """The outputs on `batch` (fresh tensors). ValueError if its signature differs."""
+        if signature(batch) != self.signature:
+            raise ValueError("batch differs from the captured one (shapes, valid flags or edges)")
+        src = dict(_leaves({k: v for k, v in batch.items() if not k.startswith("_")}))
+        for path, dst in self._slots:
+            value = src[path]
+            if isinstance(value, Tensor):
+                dst.copy_(value, non_blocking=True)
+            else:
+                dst.fill_(float(value))
+        self.graph.replay()
+        return _clone(self.out)
+
+
+class GraphedForwards:
+    """One `GraphedForward` per batch signature (captured on first sight), at most `max_graphs`."""
+
+    def __init__(self, model: torch.nn.Module, amp_dtype=None, max_graphs: int = 8):
+        self.model, self.amp_dtype, self.max_graphs = model, amp_dtype, max_graphs
+        self.graphs: dict[tuple, GraphedForward] = {}
+
+    def __call__(self, batch: dict) -> dict:
+        sig = signature(batch)
+        g = self.graphs.get(sig)
+        if g is None:
+            if len(self.graphs) >= self.max_graphs:
+                self.graphs.pop(next(iter(self.graphs)))
+            g = self.graphs[sig] = GraphedForward(self.model, batch, self.amp_dtype)
+        return g(batch)
