@@ -10,7 +10,8 @@
 #          here: it compiles every stage of frame_stages once more; the breakdown phase runs it)
 #   learn  `egophi-learn bench`: paper config in bf16, batch 8 and 32, 1000/4000-vertex objects,
 #          against the per-sample baseline (samples/s, MFU, peak memory, predict latency)
-#          (LABEL_SETS="box_lid waffle_iron_8k" picks which of the two)
+#          (LABEL_SETS="box_lid waffle_iron_8k" picks which of the two); LEARN_FLAGS (default
+#          --cuda-graph: batch-1 predict replayed from a CUDA graph too) adds bench flags
 #   breakdown `egophi-sim bench --breakdown` of box_lid: seconds per stage of frame_stages.STAGES
 #   warm   build + put_model + compile of box_lid twice, with JAX's persistent compilation cache:
 #          cold, then warm (what a second `label` / `synth` of the same object gets)
@@ -127,7 +128,7 @@ for phase in $PHASES; do
     # shellcheck disable=SC2086
     limited "$T_LEARN" "$PY" -m egophi.learn.cli bench --config "$LEARN_CONFIG" --device "$LEARN_DEVICE" \
       --batch $LEARN_BATCH --object-verts $LEARN_VERTS --steps 5 --warmup 2 --predict-steps 10 \
-      --out "$WORK/learn/bench.json" 2>&1 | tee "$WORK/learn.log" | tail -n 30
+      ${LEARN_FLAGS---cuda-graph} --out "$WORK/learn/bench.json" 2>&1 | tee "$WORK/learn.log" | tail -n 30
     [ -f "$WORK/learn/bench.json" ] && "$PY" -c "import json,sys; from egophi.learn.commands.bench import format_table; print(format_table(json.load(open(sys.argv[1]))))" "$WORK/learn/bench.json" | tee -a "$SUMMARY"
     ;;
   exact)

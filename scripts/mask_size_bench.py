@@ -5,7 +5,9 @@
 Concatenates the first `--sequences` sequences of one object of a `synth` dataset (DATA), labels
 them in one call of the labeller compiled at each mask size (the zone rows as the executor
 chooses them), prints frames/s, overflow frames and whether the labels are bitwise equal to
-those at the first size, and the sequence's host bound (`backend_mjx.mask_candidate_bound`).
+those at the first size, and the sequence's host bound at that batch
+(`frame_inputs.mask_candidate_bound`). A mask size is the tests per frame and hand on average
+over the batch (the mask packs the candidates across frames).
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ def main() -> None:
 
     from egophi.sim import backend_mjx
     from egophi.sim.contact import ContactParams
+    from egophi.sim.frame_inputs import mask_candidate_bound
     from egophi.sim.scene import build_scene
     from egophi.sim.scene_tables import scene_object
     from egophi.sim.sequence import Sequence, read_sequence
@@ -49,7 +52,7 @@ def main() -> None:
     params = ContactParams()
     ex = backend_mjx.MjxExecutor(seq, scene, params, batch=seq.num_frames, device="cpu")
     B = seq.num_frames
-    bound = backend_mjx.mask_candidate_bound(scene_object(scene), seq, params.tau)
+    bound = mask_candidate_bound(scene_object(scene), seq, params.tau, B)
     print(f"{args.object}: {B} frames of {len(seqs)} sequences, {ex.num_object_verts} object "
           f"vertices, host bound {bound}, executor's mask size {ex.zone[1]}")
     call = jax.device_put(ex.args(0, B, B), ex.dev)

@@ -34,7 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from egophi.sim.frame_inputs import hand_sets, mask_candidate_bound, object_pose_inputs
+from egophi.sim.frame_inputs import hand_sets, mask_candidate_counts, object_pose_inputs
 from egophi.sim.label_driver import Executor, drive
 from egophi.sim.mjx_knn import FAR  # noqa: F401  (re-exported: parking position of spheres)
 from egophi.sim.mjx_scene_arrays import (  # noqa: F401  (re-exported)
@@ -46,6 +46,15 @@ from egophi.sim.mjx_scene_arrays import (  # noqa: F401  (re-exported)
 )
 from egophi.sim.scene_tables import CANDIDATES, hinge_qpos, ring_table, scene_object  # noqa: F401  (re-exported)
 from egophi.sim.sequence import SIDES
+from egophi.sim.zone_sizes import (  # noqa: F401  (re-exported)
+    SMALL_OBJECT,
+    SMALL_ZONE,
+    Zone,
+    grown_zone,
+    remember_zone,
+    remembered_zone,
+    start_zone,
+)
 
 log = logging.getLogger(__name__)
 
@@ -54,7 +63,6 @@ log = logging.getLogger(__name__)
 # Labelling function
 # ---------------------------------------------------------------------------------------------
 
-Zone = tuple  # (max_zone M, max_obj MO): refined hand vertices, object mask candidates
 
 
 def label_frames_jax(scene_arrays: SceneArrays, left_verts, right_verts, arti, rot, trans, k,
@@ -81,7 +89,8 @@ def label_frames_jax(scene_arrays: SceneArrays, left_verts, right_verts, arti, r
       tau: () contact threshold, m.
       left_valid, right_valid: (F,) bool (default all True).
       max_zone: hand vertices refined per frame (default: all kept vertices, never overflows).
-      max_obj: object vertices tested against the hands per frame (default: all).
+      max_obj: object-mask tests per frame and hand, on average over the batch (candidates
+        are packed across frames; default: all object vertices, never overflows).
       brute: (rows, points) brute-force budgets of the exact path per frame (default
         `frame_stages.BRUTE_ROWS`, `BRUTE_POINTS`); (max_zone, max_obj) brute-forces every
         uncertain row and object vertex (the rescue pass of `MjxExecutor`).
@@ -98,16 +107,17 @@ def label_frames_jax(scene_arrays: SceneArrays, left_verts, right_verts, arti, r
     M = scene_arrays.num_slots if max_zone is None else int(max_zone)
     MO = int(scene_arrays.object_verts.shape[0]) if max_obj is None else int(max_obj)
     if scene_arrays.candidates == "grid":
-        from egophi.sim.frame_stages import BRUTE_POINTS, BRUTE_ROWS, frame_labels
+        from egophi.sim.frame_stages import BRUTE_POINTS, BRUTE_ROWS, label_batch
 
         rows, points = (BRUTE_ROWS, BRUTE_POINTS) if brute is None else brute
-        fn = functools.partial(frame_labels, scene_arrays, max_zone=M, max_obj=MO,
-                               brute_rows=rows, brute_points=points)
-    else:
-        from egophi.sim.mjx_knn import frame_labels
+        # Full float32 matmuls: TF32 (the GPU default) would move vertices by ~0.1 mm at 10 cm.
+        with jax.default_matmul_precision("highest"):
+            return label_batch(scene_arrays, left_verts, right_verts, lvalid, rvalid, arti, rot,
+                               trans, k, delta, tau, max_zone=M, max_obj=MO, brute_rows=rows,
+                               brute_points=points)
+    from egophi.sim.mjx_knn import frame_labels
 
-        fn = functools.partial(frame_labels, scene_arrays, max_zone=M)
-    # Full float32 matmuls: TF32 (the GPU default) would move vertices by ~0.1 mm at 10 cm.
+    fn = functools.partial(frame_labels, scene_arrays, max_zone=M)
     with jax.default_matmul_precision("highest"):
         return jax.vmap(fn, in_axes=(0, 0, 0, 0, 0, 0, 0, None, None, None))(
             left_verts, right_verts, lvalid, rvalid, arti, rot, trans, k, delta, tau)
@@ -211,81 +221,22 @@ def footprint(exe) -> float | None:
         return None
 
 
-def batch_from_memory(sa, device, args_fn, zone: Zone, num_frames: int) -> int:
+def batch_from_memory(sa, device, args_fn, zone, num_frames: int) -> int:
     """Frames per call that fit in 40% of the free device memory.
 
     Compiles at a first guess (1024 frames on GPU, 32 on CPU), reads the executable's memory
-    footprint and halves until it fits; the compiled executable is kept for the run.
+    footprint and halves until it fits; the compiled executable is kept for the run. `zone`:
+    the static sizes, or a function of the batch giving them.
     """
     budget = 0.4 * _free_bytes(device)
     B = 1024 if device.platform == "gpu" else 32
     B = max(1, min(B, 2 ** math.ceil(math.log2(max(1, num_frames)))))
     while True:
-        exe = compiled_labeller(sa, args_fn(B), zone, device)
+        exe = compiled_labeller(sa, args_fn(B), zone(B) if callable(zone) else zone, device)
         need = footprint(exe)
         if need is None or need <= budget or B == 1:
             return B
         B = max(1, 2 ** int(math.floor(math.log2(max(1.0, B * budget / need)))))
-
-
-SMALL_ZONE = 1024  # kept vertices up to which all are refined (no compaction)
-# Object vertices up to which all are mask candidates. Larger objects start at the sequence's
-# host bound (`mask_candidate_bound`, rounded up to 128), grown on overflow: real grasps test
-# few object vertices (box_lid synth sequences: at most 480 of 1564, bound 588), and the exact
-# mask's cost is linear in this size (BENCHMARKS.md; labels bitwise equal).
-SMALL_OBJECT = 512
-_ZONE_SEEN: dict = {}  # id(scene arrays) -> (scene arrays, grown zone)
-
-
-def _pow2_quarter(n: int) -> int:
-    return int(2 ** math.ceil(math.log2(max(1, n // 4))))
-
-
-def _round_up(n: int, step: int) -> int:
-    return max(step, -(-int(n) // step) * step)
-
-
-def start_zone(sa: SceneArrays, obj, seq, tau: float) -> Zone:
-    """(max_zone, max_obj) a sequence starts with: `remembered_zone`, except that an object of
-    more than `SMALL_OBJECT` vertices gets the sequence's `mask_candidate_bound` (rounded up to
-    128; no overflow, no second compile), or the size already grown on `sa` if larger."""
-    zone = remembered_zone(sa)
-    V = int(sa.object_verts.shape[0])
-    if V <= SMALL_OBJECT:
-        return zone
-    hit = _ZONE_SEEN.get(id(sa))
-    grown = zone[1] if hit is not None and hit[0] is sa else 1
-    return zone[0], max(grown, min(V, _round_up(mask_candidate_bound(obj, seq, tau), 128)))
-
-
-def remembered_zone(sa: SceneArrays) -> Zone:
-    """(max_zone, max_obj) a sequence on these scene arrays starts with.
-
-    The last grown sizes, else: every kept vertex (object vertex) when there are few (never
-    overflows), a quarter of them otherwise, grown by doubling on overflow and remembered per
-    scene arrays, so later calls neither recompile nor rerun their first batch.
-    """
-    hit = _ZONE_SEEN.get(id(sa))
-    if hit is not None and hit[0] is sa:
-        return hit[1]
-    N, V = sa.num_slots, int(sa.object_verts.shape[0])
-    return (N if N <= SMALL_ZONE else _pow2_quarter(N),
-            V if V <= SMALL_OBJECT else _pow2_quarter(V))
-
-
-def grown_zone(sa: SceneArrays, zone: Zone, res: dict, n: int) -> Zone:
-    """Sizes that hold the largest zone / candidate counts seen in `res` (first n frames)."""
-    N, V = sa.num_slots, int(sa.object_verts.shape[0])
-    seen = int(np.max(res["num_zone"][:n], initial=1))
-    seen_o = int(np.max(res.get("num_obj", np.ones(1, int))[:n], initial=1))
-    return (max(zone[0], min(N, 2 ** math.ceil(math.log2(max(seen, 1))))),
-            max(zone[1], min(V, 2 ** math.ceil(math.log2(max(seen_o, 1))))))
-
-
-def remember_zone(sa: SceneArrays, zone: Zone) -> None:
-    if len(_ZONE_SEEN) >= 8 and id(sa) not in _ZONE_SEEN:
-        _ZONE_SEEN.pop(next(iter(_ZONE_SEEN)))
-    _ZONE_SEEN[id(sa)] = (sa, tuple(int(z) for z in zone))
 
 
 def _batch_args(per_frame: tuple, scalars: tuple):
@@ -333,8 +284,17 @@ class JaxExecutor(Executor):
         self.args = _batch_args(self.per_frame, self.consts)
         self.num_object_verts = int(self.sa.object_verts.shape[0])
         self.idle = self.sa.num_slots == 0 or F == 0  # every vertex culled: nothing can touch
-        self.zone = start_zone(self.sa, scene_object(scene), seq, params.tau) \
-            if not self.idle else remembered_zone(self.sa)
+        self._counts = None
+        self.zone = remembered_zone(self.sa)  # subclasses size it to their batch: zone_for
+
+    def zone_for(self, batch: int) -> Zone:
+        """(max_zone, max_obj) to start with at `batch` frames per call per device."""
+        if self.idle:
+            return remembered_zone(self.sa)
+        obj = scene_object(self.scene)
+        if self._counts is None and int(self.sa.object_verts.shape[0]) > SMALL_OBJECT:
+            self._counts = mask_candidate_counts(obj, self.seq, self.params.tau)
+        return start_zone(self.sa, obj, self.seq, self.params.tau, batch, self._counts)
 
     def place(self, scene, hands: dict, num_near_verts: int, candidates: str) -> SceneArrays:
         raise NotImplementedError
@@ -398,10 +358,12 @@ class MjxExecutor(JaxExecutor):
         elif batch is None:
             tb = time.perf_counter()
             self.batch = batch_from_memory(self.sa, self.dev,
-                                           lambda B: self.args(0, min(F, B), B), self.zone, F)
+                                           lambda B: self.args(0, min(F, B), B), self.zone_for,
+                                           F)
             self.choose_s = time.perf_counter() - tb
         else:
             self.batch = int(max(1, min(batch, F)))
+        self.zone = self.zone_for(self.batch)
 
     def place(self, scene, hands, num_near_verts, candidates):
         return cached_scene_arrays(scene, hands["left"][1], hands["right"][1], self.nv["left"],
@@ -443,7 +405,9 @@ class MjxExecutor(JaxExecutor):
         from egophi.sim.frame_stages import object_rows, zone_rows
 
         zone = getattr(self, "final_zone", self.zone)
-        brute = (zone_rows(self.sa, zone[0]), object_rows(self.sa, zone[1]))
+        V_O = object_rows(self.sa, self.num_object_verts)
+        zone = (zone[0], V_O)  # every candidate of every frame fits and is brute-forced
+        brute = (zone_rows(self.sa, zone[0]), V_O)
         args = _batch_args(tuple(a[frames] for a in self.per_frame), self.consts)
         n, R, parts = len(frames), RESCUE_BATCH, []
         for lo in range(0, n, R):

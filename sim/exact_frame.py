@@ -1,7 +1,7 @@
 """Device kernels of the exact `mjx` path (`candidates="grid"`) and their arrays.
 
-The per-frame stages that compose these kernels into labels are in `frame_stages`
-(`frame_labels`, vmapped over frames by `backend_mjx.label_frames_jax`). What the kernels do:
+The stages that compose these kernels into labels are in `frame_stages` (`label_batch`,
+called by `backend_mjx.label_frames_jax`). What the kernels do:
 
 1. Zone (`zone_of`, `tri_grid` guarantee (1)): a kept hand vertex is refined iff its leaf is
    active in some part's grid (in that part's template frame), or it lies within the zone
@@ -13,8 +13,8 @@ The per-frame stages that compose these kernels into labels are in `frame_stages
 3. Sign (`mesh_check`): "pseudonormal": inside iff some part's nearest feature (within r_cap)
    says so (`inside_part`); "winding": exact solid-angle sum over every triangle
    (`winding_all`), inside iff w > 1/2.
-4. The exact object mask (`object_mask`, `hand_mask`) and the scatter of refined rows back
-   onto the hand vertices (`scatter_rows`).
+4. The scatter of refined rows back onto the hand vertices (`scatter_rows`); the exact
+   object mask is `object_mask` (a batch-level stage).
 Rows whose certificate fails, OVERFLOW leaves and uncertain object vertices raise the
 frame's `fallback` flag: the driver recomputes those frames with the exact reference.
 """
@@ -42,8 +42,6 @@ from egophi.sim.tri_grid_jax import (
 )
 
 ROW_CHUNK = 256  # refined rows per sequential step (bounds the temporaries per frame)
-MASK_CHUNK = 128  # object vertices per step of the exact mask
-FAR_CHUNK = 256  # object vertices per step of the far-field test
 
 
 @functools.partial(jax.tree_util.register_dataclass)
@@ -188,68 +186,6 @@ def zone_of(sa, ex: ExactArrays, pts, Ra):
         st = span_tri(ex, sa, Ra)
         zone |= span_nearest(pts, st)[0] <= ex.r_cap + 1e-5
     return zone
-
-
-def _posed_object_verts(sa, Ra):
-    moved = (sa.object_verts - sa.pivot) @ Ra.T + sa.pivot
-    return jnp.where(sa.vert_moving[:, None], moved, sa.object_verts)
-
-
-def object_mask(sa, ex: ExactArrays, hands, contact_rows, face, bary, tau, Ra, max_obj: int,
-                brute_points: int = 32):
-    """Exact object contact mask (`hand_mask`) of one frame.
-
-    Args:
-      hands: per side (verts (V,3) object frame, valid (), faces (T,3) numpy or None).
-      contact_rows, face, bary: in-contact refined rows and their triangles (receives force).
-      max_obj: object vertices tested exactly against the hands (static): those in a hand's
-        box that its far field does not already put outside, farther than tau.
-      brute_points: uncertain vertices per hand recomputed by brute force on the device.
-
-    Returns:
-      (object_contact (V_O,), unresolved () vertices left uncertain, num_candidates ()).
-    """
-    from egophi.sim.hand_mask import cluster_bounds, far_field, hand_side, hand_side_brute
-
-    V_O = sa.object_verts.shape[0]
-    face_c = jnp.maximum(face, 0)
-    out = jnp.zeros((V_O,), bool).at[sa.object_faces[face_c].reshape(-1)].max(
-        jnp.repeat(contact_rows, 3) & (bary.reshape(-1) > 0))
-    present = [(i, h) for i, h in enumerate(hands) if h[2] is not None and len(h[2])]
-    if not sa.has_hand_faces or not present:
-        return out, jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32)
-    ov = _posed_object_verts(sa, Ra)
-    bounds = {i: cluster_bounds(hv, hf, ex.hand_clusters[i]) for i, (hv, _, hf) in present}
-    cand = jnp.zeros((V_O,), bool)
-    for i, (hv, valid, _) in present:
-        lo, hi = jnp.min(hv, 0) - tau, jnp.max(hv, 0) + tau
-        box = valid & jnp.all((ov >= lo) & (ov <= hi), -1)
-        far = map_chunks(lambda o, b=bounds[i]: far_field(o, b, tau), FAR_CHUNK, ov)
-        cand |= box & ~far  # else farther than tau from, and outside, the hand
-    n_cand = jnp.sum(cand).astype(jnp.int32)
-    P = max(1, min(int(max_obj), V_O))
-    idx = jnp.nonzero(cand, size=P, fill_value=V_O)[0]
-    ok = idx < V_O
-    pts = ov[jnp.minimum(idx, V_O - 1)]
-    hit = jnp.zeros((P,), bool)
-    unsure = jnp.zeros((P,), bool)
-    for i, (hv, valid, hf) in present:
-        pseudo = _contact.mesh_pseudonormals(hv, hf, xp=jnp)
-        c, u = map_chunks(lambda x, i=i, hv=hv, hf=hf, pseudo=pseudo: hand_side(
-            hv, hf, ex.hand_clusters[i], pseudo, ex.hand_edge_bad[i], ex.hand_vert_bad[i], x,
-            tau, open_hand=ex.hand_open[i], bounds=bounds[i]), MASK_CHUNK, pts)
-        u &= ok & ~c
-        if brute_points:  # a few uncertain vertices: brute force over the hand, on the device
-            j = jnp.nonzero(u, size=brute_points, fill_value=P)[0]
-            cb = hand_side_brute(hv, hf, pseudo, ex.hand_edge_bad[i], ex.hand_vert_bad[i],
-                                 pts[jnp.minimum(j, P - 1)], tau)
-            c = jnp.concatenate([c, c[:1]]).at[j].set(cb)[:P]
-            u = u & ~jnp.zeros((P + 1,), bool).at[j].set(True)[:P]
-        hit |= c & valid
-        unsure |= u & valid
-    out = jnp.zeros((V_O + 1,), bool).at[idx].set(hit & ok)[:V_O] | out
-    unresolved = jnp.sum(unsure & ok & ~hit).astype(jnp.int32)
-    return out, unresolved, n_cand
 
 
 def scatter_rows(sa, idx, force, contact, dist, out: dict) -> dict:

@@ -102,29 +102,42 @@ def _same_object(have: str, want: str, manifest: dict) -> bool:
     return bool(names & forms(have))
 
 
-def mask_candidate_bound(obj, seq, tau: float, chunk: int = 256) -> int:
-    """Most object vertices any frame of `seq` can test in the exact mask (host, numpy).
-
-    The mask's candidates of a frame lie in a valid hand's box grown by `tau`, in the object
-    frame (`exact_frame.object_mask`), so the largest such count over the frames bounds them:
-    a `max_obj` of at least this never overflows (`backend_mjx.start_zone` uses it).
-    """
+def mask_candidate_counts(obj, seq, tau: float, chunk: int = 256) -> np.ndarray:
+    """(F, 2) per frame and hand (left, right): object vertices in the valid hand's box grown by
+    `tau`, in the object frame (host, numpy). The exact mask's candidates of a frame and hand
+    lie in that box (`object_mask`), so these counts bound them."""
     from egophi.sim.rotation import axis_angle_to_matrix
 
     arti, rot, trans = object_pose_inputs(seq)
     hands, _ = hand_sets(seq)
-    best = 0
+    out = np.zeros((len(arti), len(SIDES)), np.int64)
     for lo in range(0, len(arti), chunk):
         sl = slice(lo, lo + chunk)
         ov = obj.pose(arti[sl], np.zeros((len(arti[sl]), 3)), np.zeros((len(arti[sl]), 3)))
         R = axis_angle_to_matrix(rot[sl])
-        cand = np.zeros(ov.shape[:2], bool)
-        for side in SIDES:
+        for i, side in enumerate(SIDES):
             verts, _, valid = hands[side]
             if verts is None:
                 continue
             h = np.einsum("fvi,fij->fvj", verts[sl] - trans[sl, None], R)  # object frame
             box = np.all((ov >= h.min(1)[:, None] - tau) & (ov <= h.max(1)[:, None] + tau), -1)
-            cand |= box & valid[sl, None]
-        best = max(best, int(cand.sum(1).max(initial=0)))
-    return best
+            out[sl, i] = (box & valid[sl, None]).sum(1)
+    return out
+
+
+def mask_candidate_bound(obj, seq, tau: float, batch: int = 1, counts=None) -> int:
+    """Smallest `max_obj` with which no batch of `seq` overflows the exact mask (host).
+
+    The mask packs each hand's candidates of a batch of `batch` frames (frames lo, lo + batch,
+    ... as the driver cuts them; the last one padded with empty frames) into `batch * max_obj`
+    slots, so this is the largest `ceil(sum / batch)` of `mask_candidate_counts` over those
+    batches and the two hands (`backend_mjx.start_zone` uses it).
+    """
+    counts = mask_candidate_counts(obj, seq, tau) if counts is None else counts
+    if len(counts) == 0:
+        return 0
+    b = max(1, int(batch))
+    pad = (-len(counts)) % b
+    sums = np.concatenate([counts, np.zeros((pad, counts.shape[1]), counts.dtype)])
+    sums = sums.reshape(-1, b, counts.shape[1]).sum(1)
+    return int(-(-sums.max() // b))

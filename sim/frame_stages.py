@@ -1,10 +1,10 @@
-"""Public per-frame stages of the exact `mjx` path, MJX style: pure functions over `FrameState`.
+"""Public stages of the exact `mjx` path, MJX style: pure functions over `FrameState`.
 
-One frame of exact labels (`candidates="grid"`) is the composition
+A batch of exact labels (`candidates="grid"`) is the composition
 
-    frame_labels = scatter(sa, STAGES[-1](sa, ... STAGES[0](sa, FrameState(inputs))))
+    label_batch = batched(scatter)(sa, ... batched(STAGES[0])(sa, FrameState(inputs)))
 
-of the stages, in order (`STAGES`):
+of the stages, in order (`STAGES`); all but the last are per frame (vmapped by `batched`):
 
 1. `broad_phase`: hand vertices in the object frame, slot validity, the grid zone (`zone_of`:
    every kept vertex within the zone radius of the object or inside it), compaction of the
@@ -15,13 +15,14 @@ of the stages, in order (`STAGES`):
    closest point, face and barycentrics of each row, rows left unresolved, winding numbers;
 4. `penalty`: the penalty law (`contact.penalty_forces`) in the world frame;
 5. `reactions`: Newton's third law onto the object vertices (`contact.spread_reaction`);
-6. `object_mask_stage`: the exact object contact mask (`exact_frame.object_mask`);
+6. `object_mask_stage`: the exact object contact masks of the whole batch, candidates packed
+   across frames (`object_mask.object_mask_batch`; it runs on batched states);
 
 then `scatter` puts the rows back onto the hand vertices and adds the frame's flags. Each stage
 takes the scene arrays and a state and returns a new state with its fields filled (pure, no
-host round trip); the static sizes `max_zone` / `max_obj` are pytree metadata. `frame_labels`
+host round trip); the static sizes `max_zone` / `max_obj` are pytree metadata. `label_batch`
 iterates over `STAGES` and `bench --breakdown` times the same tuple, so what is timed is what
-labels. `backend_mjx.label_frames_jax` vmaps `frame_labels` over frames.
+labels. `backend_mjx.label_frames_jax` calls `label_batch`.
 """
 
 from __future__ import annotations
@@ -37,7 +38,6 @@ from egophi.sim import contact as _contact
 from egophi.sim.exact_frame import (
     final_geometry,
     inside_part,
-    object_mask,
     part_nearest,
     pseudo_normals,
     scatter_rows,
@@ -48,6 +48,7 @@ from egophi.sim.exact_frame import (
     zone_of,
 )
 from egophi.sim.mesh_check import AMBIGUOUS_BAND
+from egophi.sim.object_mask import object_mask_batch
 from egophi.sim.rotation import axis_angle_to_matrix_jax
 from egophi.sim.tri_grid_jax import static_field
 
@@ -80,8 +81,10 @@ class FrameState:
       (M,) ("winding" rule only).
     `penalty`: `has_face (M,)`, `force (M,3)` world frame, `contact (M,)`, `dist_out (M,)`.
     `reactions`: `object_force (V_O,3)`.
-    `object_mask_stage`: `object_contact (V_O,)`, `unresolved_object ()`, `num_obj ()`.
-    Static: `max_zone` (zone rows), `max_obj` (object vertices tested against the hands),
+    `object_mask_stage`: `object_contact (V_O,)`, `unresolved_object ()`, `num_obj ()` tests
+      summed over the hands, `obj_overflow ()` (the frame's candidates did not fit).
+    Static: `max_zone` (zone rows), `max_obj` (tests per frame and hand, on average over the
+    batch),
     `brute_rows` (uncertain zone rows brute-forced per frame), `brute_points` (uncertain object
     vertices brute-forced per hand).
     """
@@ -125,6 +128,7 @@ class FrameState:
     object_contact: jax.Array | None = _later()
     unresolved_object: jax.Array | None = _later()
     num_obj: jax.Array | None = _later()
+    obj_overflow: jax.Array | None = _later()
     max_zone: int = static_field(default=1)
     max_obj: int = static_field(default=1)
     brute_rows: int = static_field(default=BRUTE_ROWS)
@@ -137,7 +141,7 @@ def zone_rows(sa, max_zone: int) -> int:
 
 
 def object_rows(sa, max_obj: int) -> int:
-    """P, the object vertices tested against the hands: `max_obj` clipped to [1, V_O]."""
+    """Tests per frame and hand on average (`max_obj` clipped to [1, V_O])."""
     return max(1, min(int(max_obj), sa.object_verts.shape[0]))
 
 
@@ -255,15 +259,18 @@ def reactions(sa, st: FrameState) -> FrameState:
 
 
 def object_mask_stage(sa, st: FrameState) -> FrameState:
-    """The exact object contact mask (`exact_frame.object_mask`, at most `max_obj` vertices)."""
+    """The exact object contact masks of a batch of states (leading frame axis; not vmapped):
+    `object_mask.object_mask_batch`, `max_obj` tests per frame and hand on average."""
     faces_l, faces_r = sa.meshes.side_faces()
     hands = ((st.lv, st.left_valid, faces_l), (st.rv, st.right_valid, faces_r))
-    obj_contact, unresolved, num_obj = object_mask(sa, sa.exact, hands, st.contact, st.face,
-                                                   st.bary, st.tau, st.Ra, st.max_obj,
-                                                   brute_points=st.brute_points)
+    obj_contact, unresolved, num_obj, over = object_mask_batch(
+        sa, sa.exact, hands, st.contact, st.face, st.bary, st.tau, st.Ra, st.max_obj,
+        brute_points=st.brute_points)
     return dataclasses.replace(st, object_contact=obj_contact, unresolved_object=unresolved,
-                               num_obj=num_obj)
+                               num_obj=num_obj, obj_overflow=over)
 
+
+object_mask_stage.on_batch = True  # `batched` runs it on the whole batch
 
 STAGES = (broad_phase, candidates, exact_query, penalty, reactions, object_mask_stage)
 
@@ -282,8 +289,7 @@ def scatter(sa, st: FrameState) -> dict:
     ambiguous = (jnp.sum(in_zone & (jnp.abs(st.winding - 0.5) < AMBIGUOUS_BAND)).astype(jnp.int32)
                  if st.winding is not None else jnp.zeros((), jnp.int32))
     out = {"object_force": st.object_force, "object_contact": st.object_contact,
-           "overflow": ((st.num_zone > zone_rows(sa, st.max_zone))
-                        | (st.num_obj > object_rows(sa, st.max_obj))),
+           "overflow": (st.num_zone > zone_rows(sa, st.max_zone)) | st.obj_overflow,
            "num_zone": st.num_zone, "num_obj": st.num_obj,
            "fallback": jnp.any(st.unresolved) | (st.unresolved_object > 0),
            "ambiguous": ambiguous,
@@ -292,30 +298,36 @@ def scatter(sa, st: FrameState) -> dict:
     return scatter_rows(sa, st.idx, st.force, st.contact, st.dist_out, out)
 
 
-def frame_labels(sa, left_verts, right_verts, left_valid, right_valid, arti, rot, trans, k,
-                 delta, tau, max_zone: int, max_obj: int, brute_rows: int = BRUTE_ROWS,
-                 brute_points: int = BRUTE_POINTS) -> dict:
-    """Exact labels of one frame: `scatter` of the state after every stage of `STAGES`.
+def label_batch(sa, left_verts, right_verts, left_valid, right_valid, arti, rot, trans, k,
+                delta, tau, max_zone: int, max_obj: int, brute_rows: int = BRUTE_ROWS,
+                brute_points: int = BRUTE_POINTS) -> dict:
+    """Exact labels of B frames: `scatter` of the states after every stage of `STAGES`.
 
-    Vmapped over frames by `backend_mjx.label_frames_jax`; see `scatter` for the outputs.
-    `brute_rows` / `brute_points` are the device's brute-force budgets (static); the rescue
-    pass of `backend_mjx.MjxExecutor` sets them to every row and candidate.
+    Per-frame inputs have a leading axis B; `k`, `delta`, `tau` are scalars. See `scatter` for
+    the outputs (each with a leading B). `brute_rows` / `brute_points` are the device's
+    brute-force budgets per frame (static); the rescue pass of `backend_mjx.MjxExecutor` sets
+    them to every row and candidate.
     """
+    B = arti.shape[0]
+    per = lambda x: jnp.broadcast_to(jnp.asarray(x), (B,))  # noqa: E731
     st = FrameState(left_verts=left_verts, right_verts=right_verts, left_valid=left_valid,
-                    right_valid=right_valid, arti=arti, rot=rot, trans=trans, k=k, delta=delta,
-                    tau=tau, max_zone=int(max_zone), max_obj=int(max_obj),
-                    brute_rows=int(brute_rows), brute_points=int(brute_points))
+                    right_valid=right_valid, arti=arti, rot=rot, trans=trans, k=per(k),
+                    delta=per(delta), tau=per(tau), max_zone=int(max_zone),
+                    max_obj=int(max_obj), brute_rows=int(brute_rows),
+                    brute_points=int(brute_points))
     for stage in STAGES:
-        st = stage(sa, st)
-    return scatter(sa, st)
+        st = batched(stage)(sa, st)
+    return batched(scatter)(sa, st)
 
 
 def batched(fn):
-    """`fn(sa, state)` over a batch of states (vmapped; full float32 matmuls, as
-    `backend_mjx.label_frames_jax` runs the stages). Not jitted."""
+    """`fn(sa, state)` over a batch of states (vmapped, unless `fn.on_batch`; full float32
+    matmuls, as `backend_mjx.label_frames_jax` runs the stages). Not jitted."""
 
     def run(sa, st):
         with jax.default_matmul_precision("highest"):
+            if getattr(fn, "on_batch", False):
+                return fn(sa, st)
             return jax.vmap(fn, in_axes=(None, 0))(sa, st)
 
     return run

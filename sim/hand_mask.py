@@ -27,7 +27,9 @@ object vertex `o` (inside the hand's bounding box grown by `tau`; others are far
      `w = (sum exact near solid angles + sum far dipoles D_k . (c_k - o) / |c_k - o|^3) / 4 pi`,
      whose far-field error is at most `sum 2 R_k A_k / (|o - c_k| - R_k)^3 / 4 pi` (Taylor
      bound of `x / |x|^3`), decides it when `|w - 1/2|` exceeds that bound;
-  5. anything else is `uncertain`, reported, and recomputed by brute force on the host.
+  5. anything else is `uncertain`: a few per frame are recomputed by brute force on the
+     device (`hand_side_brute_batch`), the rest reported (the frame goes to the rescue pass or
+     the host reference).
 
 The hand's sign is that of its closest sheet (`reference_query(..., union=False)`): where two
 fingers interpenetrate, a point inside one finger whose closest surface is the other finger's
@@ -35,6 +37,8 @@ counts as outside (the hand is one surface, not a union of solids).
 """
 
 from __future__ import annotations
+
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -105,20 +109,20 @@ def cluster_bounds(hv, faces, clusters):
 def _far_terms(pts, bounds):
     """Per point and cluster: lower bound, dipole winding term, its error bound, unbounded.
 
-    Written per coordinate (no trailing axis of 3): XLA's CPU backend is slow at tiny inner
-    reductions.
+    `bounds` holds (K, ...) arrays shared by the points, or (P, K, ...) ones per point. Written
+    per coordinate (no trailing axis of 3): XLA's CPU backend is slow at tiny inner reductions.
     """
     import jax.numpy as jnp
 
     centre, R, D, A = bounds
-    rx, ry, rz = (centre[None, :, i] - pts[:, None, i] for i in range(3))  # (P, K) each
+    rx, ry, rz = (centre[..., i] - pts[:, None, i] for i in range(3))  # (P, K) each
     d = jnp.sqrt(rx * rx + ry * ry + rz * rz)
-    lb = d - R[None]
-    dot = rx * D[None, :, 0] + ry * D[None, :, 1] + rz * D[None, :, 2]
+    lb = d - R
+    dot = rx * D[..., 0] + ry * D[..., 1] + rz * D[..., 2]
     dip = dot / (jnp.maximum(d, 1e-9) ** 3 * (4 * jnp.pi))
     unbounded = lb <= INF_GAP
     gap = jnp.maximum(lb, INF_GAP)
-    bnd = jnp.where(unbounded, 0.0, (2.0 / (4 * jnp.pi)) * (R * A)[None] / (gap * gap * gap))
+    bnd = jnp.where(unbounded, 0.0, (2.0 / (4 * jnp.pi)) * (R * A) / (gap * gap * gap))
     return lb, dip, bnd, unbounded
 
 
@@ -159,22 +163,57 @@ def _pseudo_side(pts, tri, fac, pseudo, edge_bad, vert_bad, best2, face, second2
     return inside, bad
 
 
-def hand_side(hv, faces, clusters, pseudo, edge_bad, vert_bad, pts, tau, k_near: int | None = None,
-              open_hand: bool = True, bounds=None):
-    """Contact of candidate object vertices with one hand (JAX; module docstring).
+class HandBatch(NamedTuple):
+    """One hand in every frame of a batch as one triangle soup (JAX arrays; `hand_batch`).
+
+    Frame b's face f is face `b * num_faces + f`; its vertex v is vertex `b * V + v`.
+    """
+
+    tri: Any         # (B*T, 3, 3) triangles
+    fac: Any         # (B*T, 3) vertex ids
+    pseudo: Any      # `contact.PseudoNormals`, flattened the same way
+    edge_bad: Any    # (B*T, 3) open / non-manifold edges
+    vert_bad: Any    # (B*V,) open / non-manifold vertices
+    bounds: tuple    # `cluster_bounds` per frame: (B, K, ...) arrays
+    num_faces: int   # T
+
+
+def hand_batch(hv, faces, clusters, edge_bad, vert_bad, bounds=None) -> HandBatch:
+    """`HandBatch` of (B, V, 3) posed hand vertices with static (T, 3) faces."""
+    import jax
+    import jax.numpy as jnp
+
+    from egophi.sim import contact as _contact
+
+    B, V = hv.shape[:2]
+    faces = np.asarray(faces)
+    fac = jnp.asarray(faces.astype(np.int32))
+    T = int(fac.shape[0])
+    pseudo = jax.vmap(lambda h: _contact.mesh_pseudonormals(h, faces, xp=jnp))(hv)
+    flat = type(pseudo)(*(x.reshape((-1,) + x.shape[2:]) for x in pseudo))
+    if bounds is None:
+        bounds = jax.vmap(lambda h: cluster_bounds(h, faces, clusters))(hv)
+    offset = (jnp.arange(B, dtype=jnp.int32) * V)[:, None, None]
+    return HandBatch(tri=hv[:, fac].reshape(B * T, 3, 3), fac=(fac[None] + offset).reshape(-1, 3),
+                     pseudo=flat, edge_bad=jnp.tile(jnp.asarray(edge_bad), (B, 1)),
+                     vert_bad=jnp.tile(jnp.asarray(vert_bad), B), bounds=tuple(bounds),
+                     num_faces=T)
+
+
+def hand_side_batch(hb: HandBatch, clusters, pts, frame, tau, k_near: int | None = None,
+                    open_hand: bool = True):
+    """Contact of candidate object vertices with one hand (JAX; module docstring), for points
+    of many frames at once: point p against frame `frame[p]`'s hand.
 
     Args:
-      hv: (V_H, 3) hand vertices (object frame).
-      faces: (T_H, 3) int hand faces (static numpy).
+      hb: `hand_batch` of the frames' hands.
       clusters: (K, S) int32 cluster face ids (-1 pad).
-      pseudo: `contact.PseudoNormals` of the posed hand.
-      edge_bad: (T_H, 3) bool, vert_bad: (V_H,) bool open / non-manifold features.
-      pts: (P, 3) object vertices (object frame).
-      tau: contact threshold, m.
+      pts: (P, 3) object vertices (object frame of their frame).
+      frame: (P,) int32 frame of each point.
+      tau: contact threshold, m: a scalar or (P,).
       k_near: clusters evaluated exactly.
       open_hand: the hand has open or non-manifold features (static): winding numbers are
         needed only then.
-      bounds: `cluster_bounds(hv, faces, clusters)` (computed if None).
 
     Returns:
       (contact (P,) bool: s_H < tau, uncertain (P,) bool).
@@ -186,9 +225,7 @@ def hand_side(hv, faces, clusters, pseudo, edge_bad, vert_bad, pts, tau, k_near:
 
     P = pts.shape[0]
     K, S = clusters.shape
-    tri = hv[jnp.asarray(faces)]  # (T, 3, 3)
-    bounds = cluster_bounds(hv, faces, clusters) if bounds is None else bounds
-    lb, dip, bnd, unbounded = _far_terms(pts, bounds)
+    lb, dip, bnd, unbounded = _far_terms(pts, tuple(b[frame] for b in hb.bounds))
     kn = min(int(k_near or K_NEAR), K)
     neg, sel = jax.lax.top_k(-lb, min(kn + 1, K))
     lb_next = -neg[:, kn] if K > kn else jnp.full((P,), jnp.inf, pts.dtype)
@@ -197,15 +234,15 @@ def hand_side(hv, faces, clusters, pseudo, edge_bad, vert_bad, pts, tau, k_near:
     w_far = jnp.sum(dip, 1) - take(dip)
     e_far = jnp.sum(bnd, 1) - take(bnd)
     n_unb = jnp.sum(unbounded, 1) - take(unbounded.astype(jnp.int32))
-    cand = clusters[sel].reshape(P, -1)  # (P, kn * S)
-    found = _scan_min(pts, tri, cand, solid_angles=open_hand)
+    cand = clusters[sel].reshape(P, -1)  # (P, kn * S) faces of the point's frame
+    cand = jnp.where(cand >= 0, cand + (frame * hb.num_faces)[:, None], -1)
+    found = _scan_min(pts, hb.tri, cand, solid_angles=open_hand)
     best2, face, second2, face2 = found[:4]
     omega = found[4] if open_hand else jnp.zeros_like(best2)
     dist = jnp.sqrt(best2)
-    fac = jnp.asarray(faces)
 
-    inside_pn, bad = _pseudo_side(pts, tri, fac, pseudo, edge_bad, vert_bad, best2, face,
-                                  second2, face2)
+    inside_pn, bad = _pseudo_side(pts, hb.tri, hb.fac, hb.pseudo, hb.edge_bad, hb.vert_bad,
+                                  best2, face, second2, face2)
     w = omega / (4 * jnp.pi) + w_far
     # closed hands skip the exact near solid angles: their rare ties go to brute force
     w_sure = (jnp.abs(w - 0.5) > e_far) & (n_unb == 0) & open_hand
@@ -219,24 +256,18 @@ def hand_side(hv, faces, clusters, pseudo, edge_bad, vert_bad, pts, tau, k_near:
     return contact, ~sure
 
 
-def hand_side_brute(hv, faces, pseudo, edge_bad, vert_bad, pts, tau):
-    """`hand_side` by brute force over every hand triangle (exact; for a few points).
-
-    Returns:
-      (P,) bool contact (s_H < tau; the winding number over all triangles where the closest
-      feature is open, non-manifold or tied with an opposite sheet).
-    """
+def hand_side_brute_batch(hb: HandBatch, pts, frame, tau):
+    """`hand_side_batch` by brute force over every triangle of each point's hand (exact; for a
+    few points): (P,) bool contact (s_H < tau; the winding number over all the hand's
+    triangles where the closest feature is open, non-manifold or tied with an opposite sheet)."""
     import jax.numpy as jnp
 
-    from egophi.sim.tri_grid_jax import _scan_min, winding_numbers
+    from egophi.sim.tri_grid_jax import _scan_min
 
-    fac = jnp.asarray(faces)
-    tri = hv[fac]
-    cand = jnp.broadcast_to(jnp.arange(fac.shape[0], dtype=jnp.int32)[None], (pts.shape[0],
-                                                                              fac.shape[0]))
-    best2, face, second2, face2 = _scan_min(pts, tri, cand)
-
-    inside, bad = _pseudo_side(pts, tri, fac, pseudo, edge_bad, vert_bad, best2, face, second2,
-                               face2)
-    w = winding_numbers(pts, tri)
+    T = hb.num_faces
+    cand = (frame * T)[:, None] + jnp.arange(T, dtype=jnp.int32)[None]
+    best2, face, second2, face2, omega = _scan_min(pts, hb.tri, cand, solid_angles=True)
+    inside, bad = _pseudo_side(pts, hb.tri, hb.fac, hb.pseudo, hb.edge_bad, hb.vert_bad, best2,
+                               face, second2, face2)
+    w = omega / (4 * jnp.pi)
     return (jnp.sqrt(best2) < tau) | jnp.where(bad, w > 0.5, inside)

@@ -219,6 +219,7 @@ class ShardedExecutor(JaxExecutor):
         self.plan = plan_frames(self.num_frames, len(self.devs),
                                 batch or _default_per_device_batch(self.devs))
         self.batch = max(1, self.plan.call_frames)
+        self.zone = self.zone_for(self.plan.per_device_batch)  # each device's block
         self.split = NamedSharding(self.mesh, PartitionSpec(FRAME_AXIS))
         self.scalars = jax.device_put(self.consts, NamedSharding(self.mesh, PartitionSpec()))
         self.desc = f"label mjx x{len(self.devs)} {self.devs[0].platform}"

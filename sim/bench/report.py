@@ -48,7 +48,7 @@ def _median_time(fn, repeats: int = 3) -> float:
 
 def _timed_stages(sa, state, repeats: int = 3) -> dict:
     """Median seconds of each stage of `frame_stages.STAGES` and of `scatter`, each jitted
-    alone (vmapped over the batch) on the state the stage before it left on the device."""
+    alone (`frame_stages.batched`) on the state the stage before it left on the device."""
     import jax
 
     from egophi.sim import frame_stages
@@ -71,8 +71,8 @@ def stage_breakdown(frames, setting, params, device, batch: int, tmp: Path) -> d
         (`backend_mjx.compiled_labeller`, what `compute_labels` runs), at the driver's zone
         sizes (`remembered_zone`, grown until the batch does not overflow);
       * `stages` (name -> s): every stage of `frame_stages.STAGES`, the functions
-        `frame_stages.frame_labels` composes, and its final `scatter`, each `jax.jit` of the
-        vmapped stage alone on the state the previous stage left in device memory. XLA fuses
+        `frame_stages.label_batch` composes, and its final `scatter`, each `jax.jit` of the
+        (vmapped) stage alone on the state the previous stage left in device memory. XLA fuses
         across stages inside `full_s` but not across these calls: their sum `stages_sum_s`
         is near `full_s`, not equal to it;
       * `transfer_s`: the labeller's outputs to the host; `write_s`: writing the label file.

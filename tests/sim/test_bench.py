@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 
 import numpy as np
@@ -174,7 +175,7 @@ def test_quick_cli_with_mjx_cpu(tmp_path):
 
 def test_breakdown_times_the_stages_the_labeller_composes(tmp_path, monkeypatch):
     """`bench --breakdown` times the functions of `frame_stages.STAGES`, the same functions the
-    labeller of `compute_labels` (`label_frames_jax` -> `frame_labels`) composes, in order."""
+    labeller of `compute_labels` (`label_frames_jax` -> `label_batch`) composes, in order."""
     import jax
 
     from egophi.sim import frame_stages
@@ -186,11 +187,11 @@ def test_breakdown_times_the_stages_the_labeller_composes(tmp_path, monkeypatch)
     calls = []
 
     def recording(fn):
+        @functools.wraps(fn)  # keeps `on_batch` (the object mask runs on the whole batch)
         def stage(sa, st):
             calls.append(fn.__name__)
             return fn(sa, st)
 
-        stage.__name__ = fn.__name__
         return stage
 
     names = [fn.__name__ for fn in frame_stages.STAGES]
@@ -206,7 +207,7 @@ def test_breakdown_times_the_stages_the_labeller_composes(tmp_path, monkeypatch)
     jax.make_jaxpr(lambda *a: label_frames_jax(sa, *a))(
         seq.left_verts.astype(f32), seq.right_verts.astype(f32), seq.object_arti.astype(f32),
         seq.object_rot.astype(f32), seq.object_trans.astype(f32), f32(5000), f32(0.02))
-    assert calls == names  # the labeller: every stage once, in order (traced under vmap)
+    assert calls == names  # the labeller: every stage once, in order
     calls.clear()
     row = stage_breakdown(frames, BenchSetting("mjx", batch=2), PARAMS, jax.devices("cpu")[0], 2,
                           tmp_path / "bench")

@@ -1,0 +1,68 @@
+"""The object mask's packed candidate list (`object_mask`): per-frame budgets, overflow, reruns."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from egophi.sim import backend_mjx, zone_sizes
+from egophi.sim.backend_mjx import MjxExecutor, compiled_labeller
+from egophi.sim.contact import ContactParams
+from egophi.sim.label_driver import drive
+from egophi.sim.labels import ARRAY_KEYS
+from egophi.sim.object_mask import _first_per_frame
+from egophi.sim.scene import build_scene
+
+
+def test_first_per_frame_keeps_each_frames_first_k():
+    flags = jnp.array([1, 0, 1, 1, 1, 0, 1, 1, 0, 1], bool)
+    frame = jnp.array([0, 0, 0, 0, 1, 1, 1, 1, 3, 3], jnp.int32)  # frame-major, frame 2 empty
+    got = np.asarray(_first_per_frame(flags, frame, 4, 2))
+    assert got.tolist() == [1, 0, 1, 0, 1, 0, 1, 0, 0, 1]
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    from test_rescue import deep_sequence
+
+    seq = deep_sequence()
+    scene = build_scene("cube", tmp_path_factory.mktemp("mask"), sequence=seq, progress=False)
+    return seq, scene
+
+
+def test_a_full_list_flags_the_frames_it_cuts(setup):
+    """With too few slots, the frames whose candidates come after the list is full are flagged
+    (`overflow`); the frames before them get the same masks as with room for all."""
+    seq, scene = setup
+    ex = MjxExecutor(seq, scene, ContactParams(), batch=6, device="cpu")
+    call = jax.device_put(ex.args(0, 6, 6), ex.dev)
+    full = jax.device_get(compiled_labeller(ex.sa, call, (ex.zone[0], ex.num_object_verts),
+                                            ex.dev)(ex.sa, *call))
+    assert not full["overflow"].any()
+    # slots for a sixth of the batch's tests: the list fills up within the first few frames
+    small = max(1, int(full["num_obj"].sum()) // 6 // 6)
+    cut = jax.device_get(compiled_labeller(ex.sa, call, (ex.zone[0], small), ex.dev)(ex.sa, *call))
+    assert cut["overflow"].any() and not cut["overflow"].all()
+    first = int(np.argmax(cut["overflow"]))
+    assert cut["overflow"][first:].all()  # frame-major packing: every later frame is cut too
+    ok = ~cut["overflow"]
+    assert np.array_equal(cut["object_contact"][ok], full["object_contact"][ok])
+    assert np.array_equal(cut["num_obj"], full["num_obj"])
+
+
+def test_the_driver_reruns_an_overflowing_batch(setup, monkeypatch):
+    """Started far too small, the driver grows `max_obj` and reruns: the labels are those of a
+    start that fits, bitwise."""
+    seq, scene = setup
+    params = ContactParams()
+    fits, meta_fits = drive(MjxExecutor(seq, scene, params, batch=6, device="cpu"), False)
+    zone_sizes._ZONE_SEEN.clear()
+    monkeypatch.setattr(backend_mjx, "start_zone",
+                        lambda sa, *a, **k: (zone_sizes.remembered_zone(sa)[0], 4))
+    small, meta = drive(MjxExecutor(seq, scene, params, batch=6, device="cpu"), False)
+    assert meta["zone_reruns"] > meta_fits["zone_reruns"]
+    assert meta["max_obj"] > 4
+    for key in ARRAY_KEYS:
+        assert small[key].tobytes() == fits[key].tobytes(), key
