@@ -219,15 +219,19 @@ def refine_poses(model: torch.nn.Module, batch: dict, out: dict, masks: list[np.
 @torch.no_grad()
 def run_model(model: torch.nn.Module, batch: dict, device: torch.device,
               masks: list[np.ndarray] | None = None, fit_config=None,
-              faces: np.ndarray | None = None) -> list[dict[str, np.ndarray]]:
+              faces: np.ndarray | None = None, graphs=None) -> list[dict[str, np.ndarray]]:
     """The model's prediction of a batch, one dict per frame with the documented `.npz` keys.
 
     With `masks` (and the object's `faces`), the pose is refined by `refine_poses` and the
-    per-vertex outputs are those of the force stage at the fitted pose.
+    per-vertex outputs are those of the force stage at the fitted pose. `graphs`: a
+    `cuda_graph.GraphedForwards` of the model, to replay the forward from CUDA graphs.
     """
     model_batch = to_device(_model_batch(batch), device)
-    with torch.autocast("cuda", dtype=torch.bfloat16, enabled=device.type == "cuda"):
-        out = model(model_batch)
+    if graphs is not None:
+        out = graphs(model_batch)
+    else:
+        with torch.autocast("cuda", dtype=torch.bfloat16, enabled=device.type == "cuda"):
+            out = model(model_batch)
     fits = None
     if masks is not None:
         heads, fits = refine_poses(model, batch, out, masks, faces, device, fit_config)
@@ -295,10 +299,12 @@ def _model_batch(batch: dict) -> dict:
 def predict_split(checkpoint: str | os.PathLike, data: str | os.PathLike, split: str,
                   out_dir: str | os.PathLike, *, batch_size: int = 8, device: str = "auto",
                   workers: int = 0, max_pictures: int = 16, fit_pose: bool = False,
-                  fit_config=None) -> list[Path]:
+                  fit_config=None, cuda_graph: bool = False) -> list[Path]:
     """Predict every frame of a dataset split; writes `SEQ_FRAME.npz`, and PNG pictures (model
     beside ground truth) of `max_pictures` frames spread over objects, sequences and frames.
     With `fit_pose`, each pose is refined against the dataset's object masks (`refine_poses`).
+    With `cuda_graph` (CUDA only), the network's forward is replayed from CUDA graphs, one
+    captured per object and batch shape (`learn.cuda_graph`).
 
     Returns:
       The written `.npz` paths, in dataset order.
@@ -316,11 +322,17 @@ def predict_split(checkpoint: str | os.PathLike, data: str | os.PathLike, split:
     ds = EgoPHIDataset(data, split, stats, input_size=model_cfg.image_size)
     picks = spread_picks(ds.index, ds.object_of, max_pictures)
     loader, _ = make_loader(ds, batch_size, shuffle=False, workers=workers, device=dev)
+    graphs = None
+    if cuda_graph and dev.type == "cuda":
+        from egophi.learn.cuda_graph import GraphedForwards
+
+        graphs = GraphedForwards(model, torch.bfloat16)
     paths = []
     for batch in tqdm(loader, desc=f"predict {split}", unit="batch", disable=None):
         masks = [ds.object_mask(s, f) for s, f in batch["meta"]] if fit_pose else None
         faces = ds.faces(batch["meta"][0][0])["object"]
-        preds = run_model(model, batch, dev, masks=masks, fit_config=fit_config, faces=faces)
+        preds = run_model(model, batch, dev, masks=masks, fit_config=fit_config, faces=faces,
+                          graphs=graphs)
         for b, ((seq, frame), pred) in enumerate(zip(batch["meta"], preds)):
             drawn = len(paths) in picks
             rgb = load_rgb(ds.layout.image(seq, frame)) if drawn else None

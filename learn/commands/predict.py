@@ -26,6 +26,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "spread over objects, sequences and frames; 0: none (default: 16)")
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"], help="device (default: auto)")
     p.add_argument("--workers", type=int, default=0, help="DataLoader workers for --dataset (default: 0)")
+    p.add_argument("--cuda-graph", action="store_true",
+                   help="--dataset on CUDA: replay the forward from CUDA graphs, one captured per object and "
+                        "batch shape (batch-1 latency: BENCHMARKS.md / RESULTS.md)")
     add_fit_arguments(p, "needs --mask, or the masks of --dataset")
     p.add_argument("--mask", metavar="MASK.png", default=None,
                    help="visible-object mask of --image for --fit-pose (pixels > 127 = object)")
@@ -42,7 +45,7 @@ def run(args: argparse.Namespace) -> int:
 
         paths = predict_split(args.checkpoint, args.dataset, args.split, args.out, batch_size=args.batch,
                               device=args.device, workers=args.workers, max_pictures=args.max_pictures,
-                              fit_pose=args.fit_pose, fit_config=fit_cfg)
+                              fit_pose=args.fit_pose, fit_config=fit_cfg, cuda_graph=args.cuda_graph)
         print(f"wrote {len(paths)} predictions to {args.out}")
         return 0
     needed = ("image", "object", "hands", "intrinsics") + (("mask",) if args.fit_pose else ())
