@@ -101,9 +101,10 @@ class GraphedForward:
         with torch.no_grad(), amp:
             return self.model(self.static, prepared=self.prepared)
 
-    def __call__(self, batch: dict) -> dict:
-        """The outputs on `batch` (fresh tensors). ValueError if its signature differs."""
-        if signature(batch) != self.signature:
+    def __call__(self, batch: dict, sig: tuple | None = None) -> dict:
+        """The outputs on `batch` (fresh tensors). ValueError if its signature (`sig`, computed
+        if None) differs."""
+        if (signature(batch) if sig is None else sig) != self.signature:
             raise ValueError("batch differs from the captured one (shapes, valid flags or edges)")
         src = dict(_leaves({k: v for k, v in batch.items() if not k.startswith("_")}))
         for path, dst in self._slots:
@@ -130,4 +131,4 @@ class GraphedForwards:
             if len(self.graphs) >= self.max_graphs:
                 self.graphs.pop(next(iter(self.graphs)))
             g = self.graphs[sig] = GraphedForward(self.model, batch, self.amp_dtype)
-        return g(batch)
+        return g(batch, sig)

@@ -63,8 +63,6 @@ log = logging.getLogger(__name__)
 # Labelling function
 # ---------------------------------------------------------------------------------------------
 
-
-
 def label_frames_jax(scene_arrays: SceneArrays, left_verts, right_verts, arti, rot, trans, k,
                      delta, tau: float = 0.0025, left_valid=None, right_valid=None,
                      max_zone: int | None = None, max_obj: int | None = None,
@@ -221,18 +219,18 @@ def footprint(exe) -> float | None:
         return None
 
 
-def batch_from_memory(sa, device, args_fn, zone, num_frames: int) -> int:
+def batch_from_memory(sa, device, args_fn, zone_fn, num_frames: int) -> int:
     """Frames per call that fit in 40% of the free device memory.
 
     Compiles at a first guess (1024 frames on GPU, 32 on CPU), reads the executable's memory
-    footprint and halves until it fits; the compiled executable is kept for the run. `zone`:
-    the static sizes, or a function of the batch giving them.
+    footprint and halves until it fits; the compiled executable is kept for the run.
+    `zone_fn(B)`: the static sizes at B frames per call.
     """
     budget = 0.4 * _free_bytes(device)
     B = 1024 if device.platform == "gpu" else 32
     B = max(1, min(B, 2 ** math.ceil(math.log2(max(1, num_frames)))))
     while True:
-        exe = compiled_labeller(sa, args_fn(B), zone(B) if callable(zone) else zone, device)
+        exe = compiled_labeller(sa, args_fn(B), zone_fn(B), device)
         need = footprint(exe)
         if need is None or need <= budget or B == 1:
             return B
@@ -402,12 +400,11 @@ class MjxExecutor(JaxExecutor):
 
     def _rescue(self, frames: np.ndarray) -> tuple[dict, np.ndarray]:
         """The frames again with full brute-force budgets: (labels, (n,) still uncertain)."""
-        from egophi.sim.frame_stages import object_rows, zone_rows
+        from egophi.sim.frame_stages import zone_rows
 
         zone = getattr(self, "final_zone", self.zone)
-        V_O = object_rows(self.sa, self.num_object_verts)
-        zone = (zone[0], V_O)  # every candidate of every frame fits and is brute-forced
-        brute = (zone_rows(self.sa, zone[0]), V_O)
+        zone = (zone[0], self.num_object_verts)  # every candidate of every frame fits ...
+        brute = (zone_rows(self.sa, zone[0]), self.num_object_verts)  # ... and is brute-forced
         args = _batch_args(tuple(a[frames] for a in self.per_frame), self.consts)
         n, R, parts = len(frames), RESCUE_BATCH, []
         for lo in range(0, n, R):

@@ -140,11 +140,6 @@ def zone_rows(sa, max_zone: int) -> int:
     return max(1, min(int(max_zone), sa.num_slots))
 
 
-def object_rows(sa, max_obj: int) -> int:
-    """Tests per frame and hand on average (`max_obj` clipped to [1, V_O])."""
-    return max(1, min(int(max_obj), sa.object_verts.shape[0]))
-
-
 def broad_phase(sa, st: FrameState) -> FrameState:
     """Object-frame points, slot validity, the grid zone, compaction to `max_zone` rows."""
     R = axis_angle_to_matrix_jax(st.rot)
