@@ -15,6 +15,9 @@
 #   breakdown `egophi-sim bench --breakdown` of box_lid: seconds per stage of frame_stages.STAGES
 #   warm   build + put_model + compile of box_lid twice, with JAX's persistent compilation cache:
 #          cold, then warm (what a second `label` / `synth` of the same object gets)
+#   warp   scripts/warp_broad_phase.py: MuJoCo Warp (MJX impl="warp") against MJX-JAX as the knn
+#          mode's broad phase, frames/s and misses against the reference (warp-lang carried
+#          in parts, .wp*/part*, over earlier calls on the same warm machine)
 #   balance `egophi-sim bench-balance`: the equilibrium QP (docs/EQUILIBRIUM.md) at batch 4096 and
 #          16384, frames/s and residuals (no cvxpy reference there: it is not on the image)
 #   train  synth a dataset on the machine's cores, fit the paper config for TRAIN_S seconds,
@@ -158,6 +161,24 @@ for phase in $PHASES; do
         --compile-cache "$WORK/jaxcache" --out "$WORK/warm_$run" 2>&1 | quiet | tail -n 6 \
         | tee -a "$SUMMARY"
     done
+    ;;
+  warp)
+    # MuJoCo Warp against MJX-JAX as the knn mode's broad phase (scripts/warp_broad_phase.py).
+    # warp-lang is too big for one call's carry: its GPU files (no CPU compiler, no examples)
+    # travel as an xz tar split in parts over earlier calls on the same machine (.wp*/part*).
+    if ! "$PY" -c "import warp" 2>/dev/null; then
+      if ls .wp*/part* >/dev/null 2>&1; then
+        cat $(ls .wp*/part* | sort) | xz -d | tar -x -C /tmp/site && note "warp-lang unpacked from $(ls .wp*/part* | wc -l) parts"
+      else
+        note "!!! no warp-lang here (.wp*/part* not carried)"
+      fi
+    fi
+    mkdir -p "$WORK/warp"
+    # shellcheck disable=SC2086
+    limited "${T_WARP:-200}" "$PY" scripts/warp_broad_phase.py --out "$WORK/warp" \
+      --object "${WARP_OBJECT:-box_lid}" --frames "${WARP_FRAMES:-4096}" \
+      --batches ${WARP_BATCHES:-256 1024 4096} --check "${WARP_CHECK:-64}" 2>&1 \
+      | grep -v -e "^Module " -e "^   " | tee "$WORK/warp.log" | tee -a "$SUMMARY" | tail -n 12
     ;;
   balance)
     mkdir -p "$WORK/balance"
