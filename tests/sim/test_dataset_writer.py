@@ -3,8 +3,11 @@
 `test_converted_datasets_match_the_manifest` converts tiny ARCTIC and H2O fixtures and compares
 every file written (every array of every .npz; label metadata without its timings) with
 `data/converted_manifest.json`, written by the converters before they shared the writer (issue
-14): the on-disk output is bitwise the same. Regenerate the manifest only for an intended change
-of the output: `python tests/sim/test_dataset_writer.py --write-manifest`.
+14): the on-disk output is bitwise the same. Float arithmetic differs in its last bits between
+CPUs (`fingerprints`): an array whose digest is new must then match its fingerprint in
+`data/converted_fingerprints.json`, recorded with the digests of a second machine class. Regenerate
+the manifest only for an intended change of the output: `python tests/sim/test_dataset_writer.py
+--write-manifest` (`--write-fingerprints` rewrites the fingerprints alone).
 """
 
 from __future__ import annotations
@@ -18,6 +21,11 @@ import numpy as np
 import pytest
 
 MANIFEST = Path(__file__).parent / "data" / "converted_manifest.json"
+FINGERPRINTS = Path(__file__).parent / "data" / "converted_fingerprints.json"
+SPARSE = ("_index", "_values")  # label files: one row per non-zero entry
+
+sys.path.insert(0, str(Path(__file__).parent))
+from fingerprints import fingerprint, mismatch  # noqa: E402
 
 
 def convert_fixtures(tmp: Path) -> Path:
@@ -46,8 +54,9 @@ def convert_fixtures(tmp: Path) -> Path:
     return out
 
 
-def manifest(out: Path, tmp: Path) -> dict[str, str]:
-    """Relative path (":key" for an array of an .npz) -> sha256; `tmp` reads as "<TMP>"."""
+def manifest(out: Path, tmp: Path, prints: dict | None = None) -> dict[str, str]:
+    """Relative path (":key" for an array of an .npz) -> sha256; `tmp` reads as "<TMP>".
+    `prints`, if given, receives every numeric array's `fingerprint` under the same key."""
     digests = {}
     for path in sorted(p for p in out.rglob("*") if p.is_file()):
         rel = path.relative_to(out).as_posix()
@@ -63,16 +72,33 @@ def manifest(out: Path, tmp: Path) -> dict[str, str]:
                     blob = json.dumps(meta, sort_keys=True).replace(str(tmp), "<TMP>").encode()
                 else:
                     blob = f"{a.dtype.str}{a.shape}".encode() + np.ascontiguousarray(a).tobytes()
+                    if prints is not None and a.dtype.kind in "biuf":
+                        prints[f"{rel}:{key}"] = fingerprint(a)
                 digests[f"{rel}:{key}"] = hashlib.sha256(blob).hexdigest()
     return digests
 
 
+def manifest_mismatch(got: dict, prints: dict, want: dict, known: dict) -> list[str]:
+    """Entries whose digest is neither the manifest's nor the second machine class's, and whose
+    array misses its recorded fingerprint, with why."""
+    bad = []
+    for k in sorted(want):
+        if got[k] in (want[k], known.get(k, {}).get("sha256")):
+            continue
+        fp = known.get(k, {}).get("fingerprint")
+        why = "differs" if fp is None or k not in prints else mismatch(prints[k], fp, k.endswith(SPARSE))
+        if why:
+            bad.append(f"{k}: {why}")
+    return bad
+
+
 def test_converted_datasets_match_the_manifest(tmp_path):
-    got = manifest(convert_fixtures(tmp_path), tmp_path)
+    prints = {}
+    got = manifest(convert_fixtures(tmp_path), tmp_path, prints)
     want = json.loads(MANIFEST.read_text())
     assert sorted(got) == sorted(want), "files written differ"
-    differ = sorted(k for k in want if got[k] != want[k])
-    assert not differ, f"{len(differ)} of {len(want)} entries differ: {differ[:10]}"
+    bad = manifest_mismatch(got, prints, want, json.loads(FINGERPRINTS.read_text()))
+    assert not bad, f"{len(bad)} of {len(want)} entries differ: {bad[:10]}"
 
 
 def test_write_frames_writes_both_folders_atomically(tmp_path):
@@ -120,11 +146,16 @@ def test_scene_cache_builds_one_scene_per_object(tmp_path, monkeypatch):
     assert built[1][1] == tmp_path / ".scenes" / "mug"
 
 
-if __name__ == "__main__" and "--write-manifest" in sys.argv:
+if __name__ == "__main__" and {"--write-manifest", "--write-fingerprints"} & set(sys.argv):
     import tempfile
 
     with tempfile.TemporaryDirectory() as tmp:
         MANIFEST.parent.mkdir(exist_ok=True)
-        digests = manifest(convert_fixtures(Path(tmp)), Path(tmp))
-        MANIFEST.write_text(json.dumps(digests, indent=1, sort_keys=True) + "\n")
-        print(f"{len(digests)} entries -> {MANIFEST}")
+        prints = {}
+        digests = manifest(convert_fixtures(Path(tmp)), Path(tmp), prints)
+        if "--write-manifest" in sys.argv:
+            MANIFEST.write_text(json.dumps(digests, indent=1, sort_keys=True) + "\n")
+            print(f"{len(digests)} entries -> {MANIFEST}")
+        known = {k: {"sha256": digests[k], "fingerprint": prints.get(k)} for k in digests}
+        FINGERPRINTS.write_text(json.dumps(known, indent=1, sort_keys=True) + "\n")
+        print(f"{len(known)} fingerprints -> {FINGERPRINTS}")
