@@ -126,13 +126,12 @@ def _far_terms(pts, bounds):
     return lb, dip, bnd, unbounded
 
 
-def far_field(pts, bounds, tau):
-    """(P,) bool: points certainly farther than tau from the hand and outside it (no exact
-    evaluation needed): every cluster's bound is beyond tau, and the dipole winding number
-    is below 1/2 by more than its error bound."""
+def _far_certified(lb, dip, bnd, unbounded, tau):
+    """(P,) bool, from the per-cluster terms of `_far_terms`: points certainly farther than tau
+    from the hand and outside it (no exact evaluation needed): every cluster's bound is beyond
+    tau, and the dipole winding number is below 1/2 by more than its error bound."""
     import jax.numpy as jnp
 
-    lb, dip, bnd, unbounded = _far_terms(pts, bounds)
     w = jnp.sum(dip, 1)
     err = jnp.sum(bnd, 1)
     return (jnp.min(lb, 1) >= tau) & ~jnp.any(unbounded, 1) & (w + err < 0.5)
@@ -216,7 +215,9 @@ def hand_side_batch(hb: HandBatch, clusters, pts, frame, tau, k_near: int | None
         needed only then.
 
     Returns:
-      (contact (P,) bool: s_H < tau, uncertain (P,) bool).
+      (contact (P,) bool: s_H < tau, uncertain (P,) bool). A point whose far field over all
+      clusters certifies it as outside and farther than tau (`_far_certified`) is out of contact
+      and certain, whatever the near scan finds.
     """
     import jax
     import jax.numpy as jnp
@@ -226,6 +227,7 @@ def hand_side_batch(hb: HandBatch, clusters, pts, frame, tau, k_near: int | None
     P = pts.shape[0]
     K, S = clusters.shape
     lb, dip, bnd, unbounded = _far_terms(pts, tuple(b[frame] for b in hb.bounds))
+    far = _far_certified(lb, dip, bnd, unbounded, tau)
     kn = min(int(k_near or K_NEAR), K)
     neg, sel = jax.lax.top_k(-lb, min(kn + 1, K))
     lb_next = -neg[:, kn] if K > kn else jnp.full((P,), jnp.inf, pts.dtype)
@@ -253,7 +255,7 @@ def hand_side_batch(hb: HandBatch, clusters, pts, frame, tau, k_near: int | None
     by_w = ~by_sign & far_enough & w_sure  # open or non-manifold feature: winding number
     contact = near | (by_sign & inside_pn) | (by_w & (w > 0.5))
     sure = near | by_sign | by_w
-    return contact, ~sure
+    return contact & ~far, ~(sure | far)
 
 
 def hand_side_brute_batch(hb: HandBatch, pts, frame, tau):

@@ -3,16 +3,19 @@
 Which object vertices are in contact, and why the answer is exact, is `hand_mask`'s docstring.
 This module decides which (frame, hand, vertex) triples are tested, and lays them out:
 
-1. Per frame and hand (vmapped): the object vertices in the valid hand's box grown by `tau`
-   that its far field does not already put outside and farther than `tau`. Every other
-   vertex is out of contact with that hand, exactly, so it is not tested against it.
+1. Per frame and hand (vmapped): the object vertices in the valid hand's box grown by `tau`.
+   Every other vertex is farther than `tau` from that hand and outside it, exactly, so it is
+   not tested against it.
 2. Per hand, the candidates of all frames are packed into one list of `B * max_obj` slots
    (`jnp.nonzero` over the flattened (B, V_O) mask, frame-major). The static `max_obj` is
    therefore the *average* number of tests per frame and hand: a contact-rich frame may use
    more than a far one, so no frame pays for the largest one's size.
 3. The list is tested against the hand of each point's own frame (`hand_mask.hand_batch`, the
-   batch's hands as one triangle soup); the first `brute_points` uncertain points of each
-   frame and hand are recomputed by brute force over that hand.
+   batch's hands as one triangle soup). The test starts with the point's far field over all
+   hand clusters, and a point that it certifies as outside and farther than `tau` is out of
+   contact (`hand_side_batch`), so the far field runs on the box candidates only, once. The
+   first `brute_points` uncertain points of each frame and hand are recomputed by brute force
+   over that hand.
 4. A frame whose candidates do not all fit (the list is full before its turn) is flagged in
    `overflow`, and the executor reruns the batch with a larger `max_obj`: labels never come
    from a cut list.
@@ -25,7 +28,6 @@ import jax.numpy as jnp
 
 from egophi.sim.hand_mask import (
     cluster_bounds,
-    far_field,
     hand_batch,
     hand_side_batch,
     hand_side_brute_batch,
@@ -33,7 +35,6 @@ from egophi.sim.hand_mask import (
 from egophi.sim.tri_grid_jax import map_chunks
 
 MASK_CHUNK = 128  # candidates per frame per sequential step of the exact test (B x this a step)
-FAR_CHUNK = 256  # object vertices per step of the far-field test
 
 
 def posed_object_verts(sa, Ra):
@@ -51,12 +52,10 @@ def force_receivers(sa, contact_rows, face, bary):
         jnp.repeat(contact_rows, 3) & (bary.reshape(-1) > 0))
 
 
-def _candidates(ov, hv, valid, bounds, tau):
-    """(V_O,) bool mask candidates of one frame and hand (step 1)."""
+def _candidates(ov, hv, valid, tau):
+    """(V_O,) bool mask candidates of one frame and hand (step 1): inside the box grown by tau."""
     lo, hi = jnp.min(hv, 0) - tau, jnp.max(hv, 0) + tau
-    box = valid & jnp.all((ov >= lo) & (ov <= hi), -1)
-    far = map_chunks(lambda o: far_field(o, bounds, tau), FAR_CHUNK, ov)
-    return box & ~far
+    return valid & jnp.all((ov >= lo) & (ov <= hi), -1)
 
 
 def _first_per_frame(flags, frame, num_frames: int, k: int):
@@ -72,7 +71,7 @@ def _one_hand(sa, ex, i: int, hv, valid, faces, ov, tau, max_obj: int, brute_poi
     B, V_O = ov.shape[:2]
     clusters = ex.hand_clusters[i]
     bounds = jax.vmap(lambda h: cluster_bounds(h, faces, clusters))(hv)
-    cand = jax.vmap(_candidates)(ov, hv, valid, bounds, tau)
+    cand = jax.vmap(_candidates)(ov, hv, valid, tau)
     count = jnp.sum(cand, 1).astype(jnp.int32)
     N = B * max(1, min(int(max_obj), V_O))
     flat = jnp.nonzero(cand.reshape(-1), size=N, fill_value=B * V_O)[0]
