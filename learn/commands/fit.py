@@ -83,6 +83,20 @@ def train_config(args: argparse.Namespace):
     return TrainConfig(**own, model={**model, **model_changes}, loss=loss_changes)
 
 
+def _out_of_memory_is_an_error(fit, config):
+    """`fit(config)`; a CUDA out-of-memory error becomes a one-line `InputError` saying what to
+    change (seen: `paper` at --batch 32 on an 80 GB H100)."""
+    import torch
+
+    try:
+        return fit(config)
+    except torch.OutOfMemoryError:
+        raise InputError(
+            f"CUDA out of memory training config {config.config!r} at --batch {config.batch}: "
+            "lower --batch, or add --set activation_checkpointing=true; RUN/checkpoint.pt, if "
+            "written, holds the last saved step (--resume continues from it)", config.out) from None
+
+
 def run(args: argparse.Namespace) -> int:
     config = train_config(args)
     if not args.ddp:
@@ -92,7 +106,7 @@ def run(args: argparse.Namespace) -> int:
                              "pass --ddp or run a single process")
         from egophi.learn.train import fit
 
-        result, is_main = fit(config), True
+        result, is_main = _out_of_memory_is_an_error(fit, config), True
     else:
         from egophi.learn.distributed import ddp_setup, ddp_teardown
         from egophi.learn.train import fit_ddp

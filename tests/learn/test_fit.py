@@ -141,6 +141,20 @@ def test_cli_refuses_torchrun_without_ddp(data, tmp_path, capsys, monkeypatch):
     assert not (tmp_path / "r").exists()  # refused before anything is written
 
 
+def test_cli_out_of_memory_is_one_line_naming_the_batch(data, tmp_path, capsys, monkeypatch):
+    import torch
+
+    import egophi.learn.train as train_mod
+
+    def oom(config):
+        raise torch.OutOfMemoryError("CUDA out of memory. Tried to allocate 248.00 MiB.")
+
+    monkeypatch.setattr(train_mod, "fit", oom)
+    rc, err = _cli(capsys, "fit", "--data", str(data), "--out", str(tmp_path / "r"), "--batch", "32")
+    assert rc == 2 and len(err) == 1
+    assert "out of memory" in err[0] and "--batch 32" in err[0] and "activation_checkpointing" in err[0]
+
+
 # The flat config of a run written before the model / loss changes were nested (issue 14), as
 # `dataclasses.asdict(TrainConfig(...))` of that code wrote it into config.json and checkpoints.
 _LEGACY_CONFIG = {
