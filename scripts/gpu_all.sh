@@ -66,11 +66,11 @@ LABEL_BACKENDS="${LABEL_BACKENDS:-mjx-gpu mujoco reference}"; HAND_VERTS="${HAND
 OBJECT_8K="${OBJECT_8K:-8000}"; LEARN_CONFIG="${LEARN_CONFIG:-paper}"; LEARN_BATCH="${LEARN_BATCH:-8 32}"
 LEARN_VERTS="${LEARN_VERTS:-1000 4000}"; LEARN_DEVICE="${LEARN_DEVICE:-cuda}"
 TRAIN_CONFIG="${TRAIN_CONFIG:-paper}"; TRAIN_SEQS="${TRAIN_SEQS:-10}"; TRAIN_FRAMES="${TRAIN_FRAMES:-64}"
-TRAIN_S="${TRAIN_S:-120}"; TRAIN_DEVICE="${TRAIN_DEVICE:-cuda}"; TRAIN_BATCH="${TRAIN_BATCH:-32}"
+TRAIN_S="${TRAIN_S:-120}"; TRAIN_DEVICE="${TRAIN_DEVICE:-cuda}"; TRAIN_BATCH="${TRAIN_BATCH:-8}"  # 32 ran out of an H100's 80 GB
 TRAIN_OBJECTS="${TRAIN_OBJECTS:-}"; TRAIN_OOD="${TRAIN_OOD:-scissors waffle_iron}"
 SYNTH_WORKERS="${SYNTH_WORKERS:-15}"; TRAIN_IMAGE="${TRAIN_IMAGE:-224}"
 T_LABEL="${T_LABEL:-210}"; T_LABEL_8K="${T_LABEL_8K:-110}"; T_LEARN="${T_LEARN:-130}"
-T_SYNTH="${T_SYNTH:-300}"; T_EVAL="${T_EVAL:-45}"
+T_SYNTH="${T_SYNTH:-300}"; T_EVAL="${T_EVAL:-60}"; EVAL_STRIDE="${EVAL_STRIDE:-8}"
 
 SUMMARY="$WORK/summary.txt"
 : >"$SUMMARY"
@@ -209,8 +209,9 @@ for phase in $PHASES; do
       tail -n 3 "$D/fit.log" | tee -a "$SUMMARY"
       limited 60 "$PY" -m egophi.learn.cli plot --run "$D/run" --out "$D/curves.png" 2>&1 | tail -n 2
       for split in test ood; do
+        # every EVAL_STRIDE-th frame: the full splits did not finish in 45 s (H100, 2026-12-23)
         limited "$T_EVAL" "$PY" -m egophi.learn.cli evaluate --checkpoint "$D/run/checkpoint.pt" \
-          --data /tmp/gpu_all_data --split "$split" --device "$TRAIN_DEVICE" --out "$D/eval_$split.json" \
+          --data /tmp/gpu_all_data --split "$split" --stride "$EVAL_STRIDE" --device "$TRAIN_DEVICE" --out "$D/eval_$split.json" \
           2>&1 | tail -n 12 | tee -a "$SUMMARY"
       done
     fi
