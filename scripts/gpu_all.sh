@@ -24,7 +24,8 @@
 #          evaluate on test and OOD beside both baselines, plot the loss curves. It fills one
 #          call by itself: 8 objects x 10 x 64 = 5120 frames at 224 px (synth's workers label
 #          their own sequences with C MuJoCo), T_SYNTH 300 s + fit TRAIN_S (120) s + evaluations;
-#          with DEADLINE_S (seconds since the script's start) the fit gets whatever is left
+#          with DEADLINE_S (seconds since the script's start) the fit gets whatever is left;
+#          TRAIN_FLAGS adds fit flags (TRAIN_FLAGS=small: the CPU recipe's changes)
 #
 # On the bare device machine (no network), from the repository root, with the wheels of
 # mujoco-core, mujoco-mjx, trimesh, rtree and coacd carried in .whl/:
@@ -69,6 +70,12 @@ TRAIN_CONFIG="${TRAIN_CONFIG:-paper}"; TRAIN_SEQS="${TRAIN_SEQS:-10}"; TRAIN_FRA
 TRAIN_S="${TRAIN_S:-120}"; TRAIN_DEVICE="${TRAIN_DEVICE:-cuda}"; TRAIN_BATCH="${TRAIN_BATCH:-8}"  # 32 ran out of an H100's 80 GB
 TRAIN_OBJECTS="${TRAIN_OBJECTS:-}"; TRAIN_OOD="${TRAIN_OOD:-scissors waffle_iron}"
 SYNTH_WORKERS="${SYNTH_WORKERS:-15}"; TRAIN_IMAGE="${TRAIN_IMAGE:-224}"
+# Extra fit flags. Empty: fit's defaults (the 2026-12-23 H100 run). TRAIN_FLAGS=small gives the
+# CPU `small` recipe's objective, priors and schedule on the paper network (issue 17, RESULTS.md)
+TRAIN_FLAGS="${TRAIN_FLAGS:-}"
+if [ "$TRAIN_FLAGS" = small ]; then
+  TRAIN_FLAGS="--lr 3e-4 --warmup-steps 50 --schedule cosine --augment-roll 30 --set contact_bce=plain,pos_weight=2.0,w_vcb=0.0,w_contact_reg=0.0,w_smooth=0.1,force_loss=rel_l1,w_force_mag_reg=0.0,contact_prior=true,force_prior=true,rot_prior=true,box_anchor=true,pose_head_init_std=0.03,object_force_prior=vertex"
+fi
 T_LABEL="${T_LABEL:-210}"; T_LABEL_8K="${T_LABEL_8K:-110}"; T_LEARN="${T_LEARN:-130}"
 T_SYNTH="${T_SYNTH:-300}"; T_EVAL="${T_EVAL:-60}"; EVAL_STRIDE="${EVAL_STRIDE:-8}"
 
@@ -205,7 +212,7 @@ for phase in $PHASES; do
       note "fit for $fit_s s"
       limited "$((fit_s + 60))" "$PY" -m egophi.learn.cli fit --data /tmp/gpu_all_data --config "$TRAIN_CONFIG" \
         --out "$D/run" --epochs 1000 --max-seconds "$fit_s" --batch "$TRAIN_BATCH" --device "$TRAIN_DEVICE" \
-        --workers 8 --seed 0 >"$D/fit.log" 2>&1
+        --workers 8 --seed 0 $TRAIN_FLAGS >"$D/fit.log" 2>&1
       tail -n 3 "$D/fit.log" | tee -a "$SUMMARY"
       limited 60 "$PY" -m egophi.learn.cli plot --run "$D/run" --out "$D/curves.png" 2>&1 | tail -n 2
       for split in test ood; do
