@@ -104,6 +104,13 @@ def zone_truth(sa, ref: dict, n: int) -> np.ndarray:
                            np.isfinite(ref["right_dist"][:n])[:, kr]], 1)
 
 
+def _write(out: Path, info: dict, rows: list) -> None:
+    """DIR/warp_broad_phase.json, atomically (temp file, then rename)."""
+    tmp = out / ".warp_broad_phase.json.tmp"
+    tmp.write_text(json.dumps({"info": info, "rows": rows}, indent=1))
+    tmp.replace(out / "warp_broad_phase.json")
+
+
 def _timed(fn, args, repeats: int) -> tuple[float, list[float], object]:
     import jax
 
@@ -137,12 +144,17 @@ def main(argv=None) -> int:
     from egophi.sim.backend_mjx import make_scene_arrays
     from egophi.sim.bench import run_reference
     from egophi.sim.bench_frames import BenchFrames, make_frames
+    from egophi.sim.errors import InputError
     from egophi.sim.objects import load_object
     from egophi.sim.scene import build_scene
 
+    try:
+        obj = load_object(args.object)
+    except InputError as e:  # one line, nothing written
+        print(f"warp_broad_phase.py: error: {e}", file=sys.stderr)
+        return 2
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    obj = load_object(args.object)
     frames = make_frames(obj, args.frames, seed=0, hand_verts=778)
     seq = frames.sequence
     t = time.perf_counter()
@@ -185,11 +197,11 @@ def main(argv=None) -> int:
                          "zone_checked": int(truth[:k].sum()), "flagged_per_frame": round(float(hit.sum(1).mean()), 1),
                          "warp_overflow": overflow})
             print(rows[-1], flush=True)
-            (out / "warp_broad_phase.json").write_text(json.dumps({"info": info, "rows": rows}, indent=1))
+            _write(out, info, rows)
         if len(flags) == 2:
             rows.append({"batch": B, "jax_vs_warp": int(np.sum(flags["jax"] != flags["warp"]))})
             print(rows[-1], flush=True)
-        (out / "warp_broad_phase.json").write_text(json.dumps({"info": info, "rows": rows}, indent=1))
+        _write(out, info, rows)
     return 0
 
 
