@@ -180,12 +180,15 @@ for phase in $PHASES; do
         note "!!! no warp-lang here (.wp*/part* not carried)"
       fi
     fi
-    mkdir -p "$WORK/warp"
-    # shellcheck disable=SC2086
-    limited "${T_WARP:-200}" "$PY" scripts/warp_broad_phase.py --out "$WORK/warp" \
-      --object "${WARP_OBJECT:-box_lid}" --frames "${WARP_FRAMES:-4096}" \
-      --batches ${WARP_BATCHES:-256 1024 4096} --check "${WARP_CHECK:-64}" 2>&1 \
-      | grep -v -e "^Module " -e "^   " | tee "$WORK/warp.log" | tee -a "$SUMMARY" | tail -n 12
+    for wobj in ${WARP_OBJECTS:-box_lid zoo:cad_link}; do  # cad_link: where MJX-JAX misses on CPU
+      wd="$WORK/warp/${wobj#zoo:}"; mkdir -p "$wd"
+      # shellcheck disable=SC2086
+      limited "${T_WARP:-150}" "$PY" scripts/warp_broad_phase.py --out "$wd" \
+        --object "$wobj" --frames "${WARP_FRAMES:-4096}" \
+        --batches ${WARP_BATCHES:-256 1024 4096} --check "${WARP_CHECK:-64}" 2>&1 \
+        | grep -v -e "^Module " -e "^   " | tee "$WORK/warp_${wobj#zoo:}.log" | tee -a "$SUMMARY" | tail -n 12
+      pack
+    done
     ;;
   balance)
     mkdir -p "$WORK/balance"
