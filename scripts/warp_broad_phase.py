@@ -14,6 +14,9 @@ counts the (frame, vertex) flags on which the two disagree. Warp's contact list 
 the batch (`naconmax`); one that fills up (`nacon >= naconmax`) may have dropped contacts and is
 reported as `warp_overflow`, never silently trusted. The default allocation, one contact per
 sphere-piece pair of every frame, cannot fill (a sphere-convex pair gives at most one).
+Under vmap every world returns its own copy of that shared list, so Warp's outputs grow as
+B^2 x per-frame x 8 bytes (389 GiB for box_lid at B = 4096, measured on an H200): a batch whose
+copies exceed the device's memory is a `skipped` row, not a run.
 
     python scripts/warp_broad_phase.py --out DIR [--object box_lid] [--frames 4096]
                                        [--batches 256 1024 4096] [--check 64] [--impls jax warp]
@@ -111,6 +114,19 @@ def _write(out: Path, info: dict, rows: list) -> None:
     tmp.replace(out / "warp_broad_phase.json")
 
 
+def _warp_skip(B: int, per_frame: int) -> str | None:
+    """Why a Warp batch cannot fit (its vmapped outputs, B^2 x per_frame x 8 bytes), or None."""
+    import jax
+
+    need = B * B * per_frame * 8
+    stats = jax.devices()[0].memory_stats() or {}
+    limit = stats.get("bytes_limit")
+    if limit and need > limit:
+        return (f"the vmapped contact list needs {need / 2**30:.1f} GiB (B^2 x {per_frame} x 8 B) "
+                f"> {limit / 2**30:.1f} GiB on the device")
+    return None
+
+
 def _timed(fn, args, repeats: int) -> tuple[float, list[float], object]:
     import jax
 
@@ -179,6 +195,11 @@ def main(argv=None) -> int:
         pts, arti = object_frame_points(sa, seq, 0, B)
         flags = {}
         for impl in args.impls:
+            why = _warp_skip(B, per_frame) if impl == "warp" else None
+            if why:
+                rows.append({"impl": impl, "batch": B, "skipped": why})
+                print(rows[-1], flush=True)
+                continue
             try:
                 fn = jax_broad_phase(sa) if impl == "jax" else warp_broad_phase(
                     sa, scene.model, B, per_frame)
