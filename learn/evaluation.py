@@ -19,6 +19,7 @@ Rows of `evaluate_split` (all scored on the same frames by `learn.metrics.Metric
 from __future__ import annotations
 
 import os
+import time
 
 import numpy as np
 import torch
@@ -94,7 +95,9 @@ def evaluate_split(data: str | os.PathLike, split: str, checkpoint: str | os.Pat
       fit_config: `learn.pose_fit.FitConfig` of that row (default settings if None).
 
     Returns:
-      {"split", "frames", "checkpoint", "force_scale", "results": {row: summary}}.
+      {"split", "frames", "checkpoint", "force_scale", "results": {row: summary},
+       "seconds": {"setup", "model", "baselines", "total"}} (wall seconds: loading the checkpoint
+      and the split, the network's forward passes (and pose fits), the reference rows).
     """
     from tqdm import tqdm
 
@@ -105,6 +108,7 @@ def evaluate_split(data: str | os.PathLike, split: str, checkpoint: str | os.Pat
     from egophi.learn.predict import _model_batch
     from egophi.learn.run_config import resolve_device
 
+    t_start = time.perf_counter()
     dev = resolve_device(device)
     model, size = None, INPUT_SIZE
     if checkpoint is not None:
@@ -121,10 +125,12 @@ def evaluate_split(data: str | os.PathLike, split: str, checkpoint: str | os.Pat
              + (["proximity"] if proximity else []) + (["oracle"] if oracle else []))
     rows = {name: MetricAccumulator(stats.force_scale) for name in names}
     symmetries: dict[str, np.ndarray] = {}  # per object, from its first frame's template
+    secs = {"setup": time.perf_counter() - t_start, "model": 0.0, "baselines": 0.0}
     for batch in tqdm(loader, desc=f"evaluate {split}", disable=None):
         gt_c = {m: batch[f"{m}_contact"] for m in MESHES}
         gt_f = {m: batch[f"{m}_force_mag"] for m in MESHES}
         obj_verts = batch["obj_verts"].numpy()
+        t = time.perf_counter()
         if model is not None:
             with torch.no_grad(), torch.autocast("cuda", dtype=torch.bfloat16, enabled=dev.type == "cuda"):
                 out = model(to_device(_model_batch(batch), dev))
@@ -135,6 +141,8 @@ def evaluate_split(data: str | os.PathLike, split: str, checkpoint: str | os.Pat
             obj_verts = out["pose"][-1]["verts"].float().cpu().numpy()
             if fit_pose:
                 _add_fitted(rows["EgoPHI+fit"], model, batch, out, ds, dev, fit_config, sym)
+        secs["model"] += time.perf_counter() - t  # obj_verts' copy to the host waited for the device
+        t = time.perf_counter()
         const = constant_prediction(stats, batch["object"], len(batch["meta"]), batch["obj_template"].shape[1])
         for m in MESHES:
             rows["constant"].add(m, const[m]["contact"], const[m]["force_mag"], gt_c[m], gt_f[m])
@@ -143,6 +151,9 @@ def evaluate_split(data: str | os.PathLike, split: str, checkpoint: str | os.Pat
             _add_proximity(rows["proximity"], batch, faces, obj_verts, stats)
             if oracle:
                 _add_proximity(rows["oracle"], batch, faces, batch["obj_verts"].numpy(), stats)
+        secs["baselines"] += time.perf_counter() - t
+    secs["total"] = time.perf_counter() - t_start
     return {"split": split, "frames": len(ds), "checkpoint": None if checkpoint is None else str(checkpoint),
             "force_scale": dict(stats.force_scale),
-            "results": {name: acc.summary() for name, acc in rows.items()}}
+            "results": {name: acc.summary() for name, acc in rows.items()},
+            "seconds": {k: round(v, 2) for k, v in secs.items()}}

@@ -23,7 +23,10 @@
 #   train  synth a dataset on the machine's cores, fit the paper config for TRAIN_S seconds,
 #          evaluate on test and OOD beside both baselines, plot the loss curves. It fills one
 #          call by itself: 8 objects x 10 x 64 = 5120 frames at 224 px (synth's workers label
-#          their own sequences with C MuJoCo), T_SYNTH 300 s + fit TRAIN_S (120) s + evaluations;
+#          their own sequences with C MuJoCo; TRAIN_SEQS is sequences PER OBJECT: 80 made 640
+#          sequences, 410 s of synth on an H200's 16 cores, 2026-12-23), T_SYNTH 300 s + fit
+#          TRAIN_S (120) s + two evaluations of T_EVAL (90) s each (30 s did not finish on an
+#          H200, 42 s did on an H100; each prints where its time went);
 #          with DEADLINE_S (seconds since the script's start) the fit gets whatever is left;
 #          TRAIN_FLAGS adds fit flags (TRAIN_FLAGS=small: the CPU recipe's changes)
 #
@@ -77,7 +80,7 @@ if [ "$TRAIN_FLAGS" = small ]; then
   TRAIN_FLAGS="--lr 3e-4 --warmup-steps 50 --schedule cosine --augment-roll 30 --set contact_bce=plain,pos_weight=2.0,w_vcb=0.0,w_contact_reg=0.0,w_smooth=0.1,force_loss=rel_l1,w_force_mag_reg=0.0,contact_prior=true,force_prior=true,rot_prior=true,box_anchor=true,pose_head_init_std=0.03,object_force_prior=vertex"
 fi
 T_LABEL="${T_LABEL:-210}"; T_LABEL_8K="${T_LABEL_8K:-110}"; T_LEARN="${T_LEARN:-130}"
-T_SYNTH="${T_SYNTH:-300}"; T_EVAL="${T_EVAL:-60}"; EVAL_STRIDE="${EVAL_STRIDE:-8}"
+T_SYNTH="${T_SYNTH:-300}"; T_EVAL="${T_EVAL:-90}"; EVAL_STRIDE="${EVAL_STRIDE:-8}"
 
 SUMMARY="$WORK/summary.txt"
 : >"$SUMMARY"
@@ -218,11 +221,13 @@ for phase in $PHASES; do
         --workers 8 --seed 0 $TRAIN_FLAGS >"$D/fit.log" 2>&1
       tail -n 3 "$D/fit.log" | tee -a "$SUMMARY"
       limited 60 "$PY" -m egophi.learn.cli plot --run "$D/run" --out "$D/curves.png" 2>&1 | tail -n 2
+      pack
       for split in test ood; do
         # every EVAL_STRIDE-th frame: the full splits did not finish in 45 s (H100, 2026-12-23)
         limited "$T_EVAL" "$PY" -m egophi.learn.cli evaluate --checkpoint "$D/run/checkpoint.pt" \
-          --data /tmp/gpu_all_data --split "$split" --stride "$EVAL_STRIDE" --device "$TRAIN_DEVICE" --out "$D/eval_$split.json" \
-          2>&1 | tail -n 12 | tee -a "$SUMMARY"
+          --data /tmp/gpu_all_data --split "$split" --stride "$EVAL_STRIDE" --device "$TRAIN_DEVICE" \
+          --workers 4 --out "$D/eval_$split.json" 2>&1 | tail -n 12 | tee -a "$SUMMARY"
+        pack  # each evaluation comes back even if the call is cut off after it
       done
     fi
     ;;

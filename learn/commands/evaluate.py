@@ -42,6 +42,9 @@ def run(args: argparse.Namespace) -> int:
                             oracle=args.oracle, stride=args.stride, fit_pose=args.fit_pose,
                             fit_config=fit_cfg)
     print(format_table(result["results"], title=f"{args.data} [{args.split}], {result['frames']} frames"))
+    sec = result["seconds"]
+    print(f"time: {sec['total']:.1f} s (setup {sec['setup']:.1f}, model {sec['model']:.1f}, "
+          f"baselines {sec['baselines']:.1f})")
     if args.out:
         save_json(args.out, result)
     return 0

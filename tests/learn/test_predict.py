@@ -72,6 +72,9 @@ def test_predict_split_and_evaluate(setup, tmp_path, capsys):
     assert rc == 0, err
     res = json.loads(report.read_text())
     assert set(res["results"]) == {"EgoPHI", "constant", "proximity", "oracle"} and res["frames"] == 4
+    sec = res["seconds"]  # where an evaluation's time goes (the GPU runs' timeouts)
+    assert min(sec.values()) >= 0 and sec["model"] > 0 and sec["baselines"] > 0
+    assert sec["setup"] + sec["model"] + sec["baselines"] <= sec["total"] + 0.02
     model = res["results"]["EgoPHI"]
     for key in ("hand_force", "object_force", "hand_contact", "object_contact"):
         assert key in model
