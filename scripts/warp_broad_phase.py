@@ -128,16 +128,11 @@ def _warp_skip(B: int, per_frame: int) -> str | None:
 
 
 def _timed(fn, args, repeats: int) -> tuple[float, list[float], object]:
-    import jax
+    """Seconds of the first (compiling) call, of `repeats` calls after it, and the result."""
+    from egophi.sim.bench.metrics import device_call_seconds
 
-    t = time.perf_counter()
-    out = jax.block_until_ready(fn(*args))
-    first = time.perf_counter() - t
-    secs = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        out = jax.block_until_ready(fn(*args))
-        secs.append(time.perf_counter() - t)
+    (first,), _ = device_call_seconds(lambda: fn(*args), 1)
+    secs, out = device_call_seconds(lambda: fn(*args), repeats)
     return first, secs, out
 
 

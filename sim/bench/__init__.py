@@ -18,7 +18,7 @@ _EXPORTS: dict[str, str] = {
     **dict.fromkeys(("BACKENDS", "FULL_AXES", "QUICK_AXES", "SCENE_AXES", "MJX_ONLY_AXES",
                      "BenchSetting", "make_grid"), "settings"),
     **dict.fromkeys(("ErrorStats", "f1_score", "label_errors", "pareto_front", "PeakRSS",
-                     "device_peak_mb"), "metrics"),
+                     "device_peak_mb", "device_call_seconds"), "metrics"),
     **dict.fromkeys(("BenchPoint", "BenchConfig", "run_reference", "raw_frame_labels",
                      "run_point", "run_bench"), "core"),
 }

@@ -81,6 +81,7 @@ def bench_solver(batch: int = 4096, max_contacts: int = 64, repeat: int = 3, ref
     import jax
     import jax.numpy as jnp
 
+    from egophi.sim.bench.metrics import device_call_seconds
     from egophi.sim.equilibrium import SolverOptions, solve_jit
 
     data = grasp_frames(np.random.default_rng(seed), batch, max_contacts)
@@ -92,11 +93,7 @@ def bench_solver(batch: int = 4096, max_contacts: int = 64, repeat: int = 3, ref
     t0 = time.perf_counter()
     compiled = solve_jit.lower(*args, opt).compile()  # compile without running
     compile_s = time.perf_counter() - t0
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        out = jax.block_until_ready(compiled(*args))
-        times.append(time.perf_counter() - t0)
+    times, out = device_call_seconds(lambda: compiled(*args), repeat)
     out = {k: np.asarray(v) for k, v in out.items()}
     feasible = out["feasible"]
     result_conv = float(out["converged"].mean())

@@ -1,4 +1,5 @@
-"""Scores of the bench: label errors against the reference, F1, the Pareto front, memory peaks.
+"""Scores of the bench: label errors against the reference, F1, the Pareto front, memory peaks,
+and the timing of device calls.
 
 Error definitions (per grid point, pooled over frames and both hands):
   * depth: `d = max(0, delta - s)` (0 beyond the zone); `|d - d_ref|` over the vertex-frames
@@ -14,6 +15,7 @@ from __future__ import annotations
 
 import os
 import threading
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -164,3 +166,16 @@ def device_peak_mb(device) -> float | None:
         return None
     peak = stats.get("peak_bytes_in_use")
     return None if peak is None else peak / 2**20
+
+
+def device_call_seconds(fn, repeats: int) -> tuple[list[float], object]:
+    """Wall seconds of `repeats` calls of `fn()`, each waited for on the device
+    (`jax.block_until_ready`), and the last call's result."""
+    import jax
+
+    secs, out = [], None
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(fn())
+        secs.append(time.perf_counter() - t0)
+    return secs, out

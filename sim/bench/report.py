@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from egophi.sim.bench.core import BenchConfig, BenchPoint
-from egophi.sim.bench.metrics import pareto_front
+from egophi.sim.bench.metrics import device_call_seconds, pareto_front
 from egophi.sim.fileio import atomic_path, json_default, save_json
 
 # targets of the GPU run (issue 5), reported against by `summary`
@@ -36,14 +36,7 @@ TARGET_BUILD_COMPILE_S = 30.0
 
 
 def _median_time(fn, repeats: int = 3) -> float:
-    import jax
-
-    secs = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn())
-        secs.append(time.perf_counter() - t0)
-    return statistics.median(secs)
+    return statistics.median(device_call_seconds(fn, repeats)[0])
 
 
 def _timed_stages(sa, state, repeats: int = 3) -> dict:
