@@ -50,7 +50,8 @@ class TrainConfig:
 
     schedule: str = "constant"
     """Learning-rate schedule over the run: "constant" or "cosine" (to 0 at the end). The run's
-    progress is steps / (max_steps or epochs x batches), or elapsed / max_seconds if larger."""
+    progress is steps / (max_steps or epochs x batches), or elapsed / max_seconds if larger; a
+    resume with a longer horizon decays over the new one (a cosine rate rises to that point)."""
 
     warmup_steps: int = 0
     """Linear learning-rate warmup from lr / warmup_steps over this many first steps."""

@@ -52,6 +52,24 @@ def test_resume_continues_identically(data, tmp_path):
     assert resumed.val_losses == full.val_losses
 
 
+def test_resume_with_a_longer_horizon_goes_on_learning(data, tmp_path):
+    """A cosine run that ended (learning rate 0) and is resumed with more steps trains again."""
+    import torch
+
+    run = str(tmp_path / "run")
+    base = dict(data=str(data), out=run, config="tiny", epochs=100, batch=1, lr=1e-3, seed=3,
+                schedule="cosine")
+    fit(TrainConfig(max_steps=2, **base))
+    ended = load_checkpoint(tmp_path / "run" / "checkpoint.pt")
+    assert ended["optimizer"]["param_groups"][0]["lr"] == 0.0  # the end of its cosine
+    fit(TrainConfig(max_steps=4, resume=True, **base))
+    longer = load_checkpoint(tmp_path / "run" / "checkpoint.pt")
+    assert longer["state"]["step"] == 4
+    moved = max(float((longer["model"][k].float() - v.float()).abs().max())
+                for k, v in ended["model"].items() if torch.is_floating_point(v))
+    assert moved > 1e-6  # with the saved horizon the rate stays 0 and nothing moves
+
+
 def _overfit(tmp_path, steps, **kw):
     from egophi.learn.evaluation import evaluate_split
 
