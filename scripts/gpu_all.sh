@@ -28,7 +28,8 @@
 #          TRAIN_S (120) s + two evaluations of T_EVAL (90) s each (30 s did not finish on an
 #          H200, 42 s did on an H100; each prints where its time went);
 #          with DEADLINE_S (seconds since the script's start) the fit gets whatever is left;
-#          TRAIN_FLAGS adds fit flags (TRAIN_FLAGS=small: the CPU recipe's changes)
+#          TRAIN_FLAGS adds fit flags (TRAIN_FLAGS=small: the CPU recipe's changes); a second call
+#          on the same warm machine reuses the dataset and resumes the run for fit's share more
 #
 # On the bare device machine (no network), from the repository root, with the wheels of
 # mujoco-core, mujoco-mjx, trimesh, rtree and coacd carried in .whl/:
@@ -215,10 +216,17 @@ for phase in $PHASES; do
         left=$(( DEADLINE_S - ($(date +%s) - t_start) - 2 * T_EVAL - 40 ))
         [ "$left" -gt "$fit_s" ] && fit_s="$left"
       fi
-      note "fit for $fit_s s"
+      # A run left by an earlier call on the same warm machine is resumed for fit_s more seconds
+      # (--max-seconds counts the training time of all its calls).
+      resume=(); done_s=0
+      if [ -f "$D/run/checkpoint.pt" ]; then
+        done_s=$("$PY" -c "import sys; from egophi.learn.checkpoint import load_checkpoint; print(int(load_checkpoint(sys.argv[1])['state']['elapsed_s']))" "$D/run/checkpoint.pt") || done_s=0
+        resume=(--resume)
+      fi
+      note "fit for $fit_s s${resume:+ (resuming a run that trained $done_s s)}"
       limited "$((fit_s + 60))" "$PY" -m egophi.learn.cli fit --data /tmp/gpu_all_data --config "$TRAIN_CONFIG" \
-        --out "$D/run" --epochs 1000 --max-seconds "$fit_s" --batch "$TRAIN_BATCH" --device "$TRAIN_DEVICE" \
-        --workers 8 --seed 0 $TRAIN_FLAGS >"$D/fit.log" 2>&1
+        --out "$D/run" "${resume[@]}" --epochs 1000 --max-seconds "$((done_s + fit_s))" --batch "$TRAIN_BATCH" \
+        --device "$TRAIN_DEVICE" --workers 8 --seed 0 $TRAIN_FLAGS >>"$D/fit.log" 2>&1
       tail -n 3 "$D/fit.log" | tee -a "$SUMMARY"
       limited 60 "$PY" -m egophi.learn.cli plot --run "$D/run" --out "$D/curves.png" 2>&1 | tail -n 2
       pack
