@@ -81,6 +81,8 @@ class FitResult:
     losses: list[float]
     val_losses: list[float]
     stopped_early: bool
+    new_steps: int = 0
+    """Steps this call took (0: a resumed run that had already reached its limits)."""
 
 
 
@@ -156,6 +158,7 @@ def fit(config: TrainConfig, dist: DistInfo | None = None) -> FitResult:
     np.random.seed(config.seed)
     random.seed(config.seed)
     loop = TrainLoop(config, dist, ckpt, job)
+    first_step = loop.state["step"]
     try:
         loop.train()
     finally:
@@ -164,7 +167,7 @@ def fit(config: TrainConfig, dist: DistInfo | None = None) -> FitResult:
     state = loop.state
     return FitResult(run_dir=run, checkpoint=ckpt_path, step=state["step"], epoch=state["epoch"],
                      losses=list(state["losses"]), val_losses=list(state["val_losses"]),
-                     stopped_early=state["stopped_early"])
+                     stopped_early=state["stopped_early"], new_steps=state["step"] - first_step)
 
 
 def fit_ddp(config: TrainConfig, info: DistInfo | None = None) -> FitResult:

@@ -277,7 +277,8 @@ class TrainLoop:
             return bool(config.max_seconds) and all_reduce_mean(
                 float(state["elapsed_s"] >= config.max_seconds), self.dist) > 0
 
-        done = state["stopped_early"] or bool(config.max_steps and state["step"] >= config.max_steps)
+        done = (state["stopped_early"] or bool(config.max_steps and state["step"] >= config.max_steps)
+                or bool(config.max_seconds and state["elapsed_s"] >= config.max_seconds))
         while not done and state["epoch"] < config.epochs:
             epoch = state["epoch"]
             self.sampler.set_epoch(epoch, skip=state["batch_in_epoch"])

@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import os
+import sys
 
 from egophi.sim.errors import InputError
 
@@ -116,6 +117,10 @@ def run(args: argparse.Namespace) -> int:
             result, is_main = fit_ddp(config, info), info.is_main
         finally:
             ddp_teardown()
+    if is_main and config.resume and result.new_steps == 0:
+        print(f"egophi-learn: warning: {config.out}: the run had already reached its limits "
+              "(--epochs, --max-steps, --max-seconds or early stop); nothing trained (raise one)",
+              file=sys.stderr)
     if is_main:
         stop = " (early stop)" if result.stopped_early else ""
         last = f", last loss {result.losses[-1]:.4f}" if result.losses else ""

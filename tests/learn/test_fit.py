@@ -70,6 +70,19 @@ def test_resume_with_a_longer_horizon_goes_on_learning(data, tmp_path):
     assert moved > 1e-6  # with the saved horizon the rate stays 0 and nothing moves
 
 
+def test_resume_of_a_finished_run_trains_nothing_and_says_so(data, tmp_path, capsys):
+    run = tmp_path / "run"
+    args = ["fit", "--data", str(data), "--out", str(run), "--config", "tiny", "--epochs", "100",
+            "--batch", "2", "--max-seconds", "1e-6"]
+    assert main(args) == 0  # the time limit stops it after its first step
+    capsys.readouterr()
+    assert main(args + ["--resume"]) == 0
+    captured = capsys.readouterr()
+    assert "trained 1 steps" in captured.out  # no step past the limit it had already reached
+    err = captured.err.strip().splitlines()
+    assert len(err) == 1 and "warning" in err[0] and str(run) in err[0] and "nothing trained" in err[0]
+
+
 def _overfit(tmp_path, steps, **kw):
     from egophi.learn.evaluation import evaluate_split
 
