@@ -58,7 +58,7 @@ PY="${PYTHON:-python3}"
 if [ "$DRY" = 1 ]; then  # tiny sizes: checks the plumbing on a CPU in a few minutes
   : "${LABEL_FRAMES:=16}" "${LABEL_ERR:=8}" "${LABEL_ERR_8K:=8}" "${LABEL_BATCHES:=8 16}" "${LABEL_8K_BATCHES:=8}"
   : "${LABEL_BACKENDS:=mjx-cpu mujoco reference}" "${LEARN_CONFIG:=tiny}" "${LEARN_BATCH:=2}"
-  : "${LEARN_VERTS:=300}" "${LEARN_DEVICE:=cpu}" "${TRAIN_CONFIG:=tiny}" "${TRAIN_SEQS:=2}"
+  : "${LEARN_VERTS:=300}" "${LEARN_DEVICE:=cpu}" "${TRAIN_CONFIG:=tiny}" "${TRAIN_SEQS:=3}"
   : "${TRAIN_FRAMES:=4}" "${TRAIN_S:=30}" "${TRAIN_DEVICE:=cpu}" "${TRAIN_BATCH:=2}"
   : "${TRAIN_OBJECTS:=cube box_lid}" "${TRAIN_OOD:=scissors}" "${SYNTH_WORKERS:=2}"
   : "${TRAIN_IMAGE:=64}" "${BALANCE_BATCHES:=64}" "${HAND_VERTS:=634}" "${OBJECT_8K:=2000}"
