@@ -157,7 +157,11 @@ class TrainLoop:
         self.total_steps = config.max_steps or self.per_epoch * config.epochs
         self.lr_factor = LRFactor(config.schedule, self.total_steps, config.warmup_steps,
                                   config.max_seconds)
-        self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, self.lr_factor)
+        # A lambda, not the LRFactor: LambdaLR saves and restores a callable object's attributes,
+        # so a resume with more epochs, steps or seconds would keep the checkpoint's horizon and
+        # a cosine run would go on at learning rate 0 (it did, H200, 2026-12-24).
+        factor = self.lr_factor
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, lambda step: factor(step))
         self.state = {"epoch": 0, "step": 0, "batch_in_epoch": 0, "losses": [], "val_losses": [],
                       "best_val": math.inf, "bad_epochs": 0, "stopped_early": False,
                       "elapsed_s": 0.0}
@@ -169,25 +173,10 @@ class TrainLoop:
             # A job of another size (or a single-process checkpoint) continues rank 0's stream.
             set_rng_state(ranks[dist.rank] if ranks and len(ranks) == dist.world_size else ckpt["rng"])
         self.lr_factor.elapsed = self.state["elapsed_s"]
-        if ckpt is not None:
-            self._keep_horizon()
+        if ckpt is not None:  # the next step's rate on this command's horizon (same steps: same rate)
+            for group, base in zip(self.optimizer.param_groups, self.scheduler.base_lrs):
+                group["lr"] = base * factor(self.scheduler.last_epoch)
         self.writer = main_writer(self.run / "tb", dist, purge_step=self.state["step"] or None)
-
-    def _keep_horizon(self) -> None:
-        """Decay over this command's horizon, not the checkpoint's.
-
-        LambdaLR's `load_state_dict` also restores the attributes of its callable, so a resume
-        with more epochs, steps or seconds would keep the saved run's horizon: its progress is
-        already 1 and a cosine run would go on at learning rate 0 (it did, H200, 2026-12-24).
-        An unchanged horizon is left alone (a resume stays bit-identical).
-        """
-        f, config = self.lr_factor, self.config
-        horizon = (self.total_steps, config.max_seconds)
-        if (f.total, f.max_seconds) == (max(horizon[0], 1), horizon[1]):
-            return
-        f.total, f.max_seconds = max(horizon[0], 1), horizon[1]
-        for group, base in zip(self.optimizer.param_groups, self.scheduler.base_lrs):
-            group["lr"] = base * f(self.scheduler.last_epoch)
 
     def autocast(self):
         import torch
