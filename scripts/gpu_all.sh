@@ -220,13 +220,14 @@ for phase in $PHASES; do
       # (--max-seconds counts the training time of all its calls).
       resume=(); done_s=0
       if [ -f "$D/run/checkpoint.pt" ]; then
-        done_s=$("$PY" -c "import sys; from egophi.learn.checkpoint import load_checkpoint; print(int(load_checkpoint(sys.argv[1])['state']['elapsed_s']))" "$D/run/checkpoint.pt") || done_s=0
+        done_s=$("$PY" -c "import sys; from egophi.learn.checkpoint import load_checkpoint; print(int(load_checkpoint(sys.argv[1])['state']['elapsed_s']))" "$D/run/checkpoint.pt" 2>/dev/null) \
+          || { note "!!! $D/run/checkpoint.pt is unreadable: fit says why below"; done_s=0; }
         resume=(--resume)
       fi
       note "fit for $fit_s s${resume:+ (resuming a run that trained $done_s s)}"
       limited "$((fit_s + 60))" "$PY" -m egophi.learn.cli fit --data /tmp/gpu_all_data --config "$TRAIN_CONFIG" \
         --out "$D/run" "${resume[@]}" --epochs 1000 --max-seconds "$((done_s + fit_s))" --batch "$TRAIN_BATCH" \
-        --device "$TRAIN_DEVICE" --workers 8 --seed 0 $TRAIN_FLAGS >>"$D/fit.log" 2>&1
+        --device "$TRAIN_DEVICE" --workers 8 --seed 0 $TRAIN_FLAGS >"$D/fit.log" 2>&1
       tail -n 3 "$D/fit.log" | tee -a "$SUMMARY"
       limited 60 "$PY" -m egophi.learn.cli plot --run "$D/run" --out "$D/curves.png" 2>&1 | tail -n 2
       pack
