@@ -31,7 +31,7 @@ def main() -> None:
     import trimesh
     from scipy.spatial import cKDTree
 
-    from egophi.sim import contact as C
+    from egophi.sim.physics import contact as C
 
     mesh = trimesh.creation.box(extents=[0.12, 0.08, 0.06])
     for _ in range(5):

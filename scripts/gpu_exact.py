@@ -37,10 +37,10 @@ def main(argv=None) -> int:
     import numpy as np
 
     from egophi.sim.bench import label_errors
-    from egophi.sim.bench_frames import make_frames
-    from egophi.sim.labels import ARRAY_KEYS, compute_labels
-    from egophi.sim.objects import load_object
-    from egophi.sim.scene import build_scene
+    from egophi.sim.bench.frames import make_frames
+    from egophi.sim.label.compute import ARRAY_KEYS, compute_labels
+    from egophi.sim.objects.load import load_object
+    from egophi.sim.scene.build import build_scene
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -31,12 +31,12 @@ def main() -> None:
 
     import jax
 
-    from egophi.sim import backend_mjx
-    from egophi.sim.contact import ContactParams
-    from egophi.sim.frame_inputs import mask_candidate_bound
-    from egophi.sim.scene import build_scene
-    from egophi.sim.scene_tables import scene_object
-    from egophi.sim.sequence import Sequence, read_sequence
+    from egophi.sim.formats.sequence import Sequence, read_sequence
+    from egophi.sim.label.backends import mjx as backend_mjx
+    from egophi.sim.label.inputs import mask_candidate_bound
+    from egophi.sim.label.scene_tables import scene_object
+    from egophi.sim.physics.contact import ContactParams
+    from egophi.sim.scene.build import build_scene
 
     paths = sorted(glob.glob(f"{args.data}/sequences/{args.object}_*.npz"))[:args.sequences]
     if not paths:

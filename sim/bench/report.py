@@ -26,7 +26,7 @@ import numpy as np
 
 from egophi.sim.bench.core import BenchConfig, BenchPoint
 from egophi.sim.bench.metrics import device_call_seconds, pareto_front
-from egophi.sim.fileio import atomic_path, json_default, save_json
+from egophi.sim.core.fileio import atomic_path, json_default, save_json
 
 # targets of the GPU run (issue 5), reported against by `summary`
 TARGET_FPS = 50_000
@@ -44,7 +44,7 @@ def _timed_stages(sa, state, repeats: int = 3) -> dict:
     alone (`frame_stages.batched`) on the state the stage before it left on the device."""
     import jax
 
-    from egophi.sim import frame_stages
+    from egophi.sim.label import stages as frame_stages
 
     seconds = {}
     for fn in (*frame_stages.STAGES, frame_stages.scatter):
@@ -84,8 +84,9 @@ def stage_breakdown(frames, setting, params, device, batch: int, tmp: Path) -> d
     import jax
     import jax.numpy as jnp
 
-    from egophi.sim import backend_mjx, frame_stages
     from egophi.sim.bench.core import _build, _write_seconds
+    from egophi.sim.label import stages as frame_stages
+    from egophi.sim.label.backends import mjx as backend_mjx
 
     seq = frames.sequence.select(np.arange(batch) % frames.sequence.num_frames)
     scene, build_s = _build(frames.object, frames.sequence, setting, tmp)
@@ -135,8 +136,8 @@ def breakdown_all(config, progress: bool = True) -> list[dict]:
     from egophi.sim.bench.core import _device
     from egophi.sim.bench.frames import make_frames, upsample_object
     from egophi.sim.bench.settings import BenchSetting
-    from egophi.sim.contact import ContactParams
-    from egophi.sim.objects import load_object
+    from egophi.sim.objects.load import load_object
+    from egophi.sim.physics.contact import ContactParams
 
     device = _device("mjx-gpu") or _device("mjx-cpu")
     batch = int(config.batches[0])

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from egophi.sim.sequence import SIDES
+from egophi.sim.formats.sequence import SIDES
 
 MODES = ("mujoco/grid", "mjx/grid", "mujoco/knn", "mjx/knn")
 
@@ -48,7 +48,7 @@ class ZooRow:
 
 
 def _arrays(labels) -> dict:
-    from egophi.sim.labels import ARRAY_KEYS
+    from egophi.sim.label.compute import ARRAY_KEYS
 
     return {k: np.asarray(getattr(labels, k)) for k in ARRAY_KEYS}
 
@@ -57,8 +57,8 @@ def _grid_stats(obj, r_cap: float) -> tuple[float, int, float]:
     """(build seconds, leaves, MB) of the object's grids (built here, not read from a cache)."""
     import tempfile
 
-    from egophi.sim import tri_grid_build
-    from egophi.sim.mesh_check import analyze_object
+    from egophi.sim.geometry import tri_grid_build
+    from egophi.sim.geometry.mesh_check import analyze_object
 
     rule = analyze_object(obj).rule
     t = time.perf_counter()
@@ -72,10 +72,10 @@ def bench_object(name: str, frames: int, root: Path, modes=MODES, seed: int = 0)
     """Rows of one zoo object (see the module docstring)."""
     from egophi.sim.bench.frames import make_frames
     from egophi.sim.bench.metrics import f1_score, label_errors
-    from egophi.sim.decompose import DecompositionSettings
-    from egophi.sim.labels import compute_labels
-    from egophi.sim.mesh_zoo import zoo_object
-    from egophi.sim.scene import build_scene
+    from egophi.sim.label.compute import compute_labels
+    from egophi.sim.objects.zoo import zoo_object
+    from egophi.sim.scene.build import build_scene
+    from egophi.sim.scene.decompose import DecompositionSettings
 
     obj = zoo_object(name)
     seq = make_frames(obj, frames, seed=seed, hand_verts=778).sequence

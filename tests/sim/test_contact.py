@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from egophi.sim import contact as C
+from egophi.sim.physics import contact as C
 
 REL_FORCE = 1e-4  # analytic force law, relative
 REL_SUM = 1e-6  # Newton's third law, relative to the total hand force
@@ -31,7 +31,7 @@ def box_mesh(subdiv: int = 2):
 
 def brute_force(points, verts, faces):
     """Exact unsigned distance over every triangle, sign by the exact winding number."""
-    from egophi.sim import _winding as wd
+    from egophi.sim.geometry import winding as wd
 
     tri = verts[faces]
     q, _ = C.closest_point_on_triangle(points[:, None], tri[None, :, 0], tri[None, :, 1],

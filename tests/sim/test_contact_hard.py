@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from egophi.sim import contact as C
+from egophi.sim.physics import contact as C
 
 HX, HY, HZ = 0.05, 0.04, 0.03
 
@@ -205,7 +205,7 @@ def test_bad_inputs_raise_value_error():
 
 
 def test_inside_test_rays_through_edges_and_vertices():
-    from egophi.sim import _winding as wd
+    from egophi.sim.geometry import winding as wd
 
     v, f = box(subdiv=0)  # face diagonals pass through the face centres
     pts = np.array([[0.0, 0.0, 0.0], [0.2, 0.0, 0.0], [-0.2, 0.0, 0.0], [0.0, HY, 0.0],
@@ -244,7 +244,7 @@ def test_overlapping_components_count_as_union():
 
 @pytest.mark.slow
 def test_builtin_objects_match_brute_force():
-    objects = pytest.importorskip("egophi.sim.objects")
+    objects = pytest.importorskip("egophi.sim.objects.load")
     from test_contact import brute_force
 
     rng = np.random.default_rng(0)

@@ -21,14 +21,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from egophi.sim.bench_frames import make_frames
-from egophi.sim.contact import ContactParams
-from egophi.sim.decompose import DecompositionSettings
-from egophi.sim.labels import compute_labels
-from egophi.sim.mesh_check import analyze_object
-from egophi.sim.mesh_zoo import surface_queries, zoo_names, zoo_object
-from egophi.sim.scene import build_scene
-from egophi.sim.sequence import SIDES, Sequence
+from egophi.sim.bench.frames import make_frames
+from egophi.sim.formats.sequence import SIDES, Sequence
+from egophi.sim.geometry.mesh_check import analyze_object
+from egophi.sim.label.compute import compute_labels
+from egophi.sim.objects.zoo import surface_queries, zoo_names, zoo_object
+from egophi.sim.physics.contact import ContactParams
+from egophi.sim.scene.build import build_scene
+from egophi.sim.scene.decompose import DecompositionSettings
 
 P99_DEPTH_TOL = 0.05e-3  # m (the issue's figure)
 FAST = ("cad_link", "two_shells")  # long slivers and fans; overlapping shells (winding rule)
@@ -125,7 +125,7 @@ def test_float32_closest_point_on_a_long_sliver():
     float64 agrees with the branch-based closest point to rounding)."""
     import jax.numpy as jnp
 
-    from egophi.sim import _trigeom as tg
+    from egophi.sim.geometry import triangles as tg
 
     rng = np.random.default_rng(0)
     a = np.array([0.1, 0.05, 0.02])

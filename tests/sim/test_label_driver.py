@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from egophi.sim.label_driver import Executor, drive
+from egophi.sim.label.driver import Executor, drive
 
 V, VO = 3, 4  # hand and object vertices
 

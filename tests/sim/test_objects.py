@@ -11,9 +11,10 @@ from scipy.spatial import cKDTree
 from scipy.spatial.distance import pdist
 from scipy.spatial.transform import Rotation
 
-from egophi.sim import builtin_objects, shapes
-from egophi.sim.errors import InputError
-from egophi.sim.objects import (
+from egophi.sim.core.errors import InputError
+from egophi.sim.geometry import shapes
+from egophi.sim.objects import builtin as builtin_objects
+from egophi.sim.objects.load import (
     ArticulatedObject,
     check_watertight,
     list_builtin_objects,

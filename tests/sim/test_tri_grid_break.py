@@ -14,10 +14,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from egophi.sim import _trigeom as tg
-from egophi.sim import tri_grid, tri_grid_build
-from egophi.sim.mesh_check import analyze_object
-from egophi.sim.mesh_zoo import zoo_object
+from egophi.sim.geometry import tri_grid, tri_grid_build
+from egophi.sim.geometry import triangles as tg
+from egophi.sim.geometry.mesh_check import analyze_object
+from egophi.sim.objects.zoo import zoo_object
 
 R_CAP = 0.02
 
