@@ -50,7 +50,7 @@ def read_label_arrays(path: Path) -> dict[str, np.ndarray]:
     """The dense DESIGN.md label arrays of one label file."""
     if not path.is_file():
         raise InputError("frames have no labels (label file not found)", path)
-    from egophi.sim.label.compute import read_labels
+    from egophi.sim.formats.labels import read_labels
 
     lab = read_labels(path)
     raw = {k: getattr(lab, k) for k in _LABEL_KEYS if getattr(lab, k, None) is not None}

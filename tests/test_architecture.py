@@ -1,4 +1,6 @@
-"""Architecture rules, checked statically: one-way imports, the sim/learn boundary, module size.
+"""Architecture rules, checked statically: one-way imports between modules and between the packages
+of docs/INTERFACES.md's package map (its row order is the layer order), the sim/learn boundary,
+module, function and package sizes.
 
 The import graph is read with `ast` from every module of `egophi.sim` and `egophi.learn`. Every
 import of a project module counts, wherever it is written (module level, inside a function, under
@@ -14,6 +16,7 @@ and functions, and the exemptions still in use.
 from __future__ import annotations
 
 import ast
+import re
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 
@@ -23,6 +26,11 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = {"egophi.sim": ROOT / "sim", "egophi.learn": ROOT / "learn"}
 MAX_MODULE_LINES = 500
 MAX_FUNCTION_LINES = 100
+MAX_PACKAGE_MODULES = 15  # modules at one package's top level (its subpackages count as one)
+INTERFACES = ROOT / "docs" / "INTERFACES.md"
+
+# Packages over MAX_PACKAGE_MODULES, to be split; the test fails once one no longer offends.
+LARGE_PACKAGES: frozenset[str] = frozenset({"learn"})
 
 # Import edges (importer, imported) that close cycles living only inside the label core, which is
 # being restructured (issue #14: `labels.py` splits into `label_file.py` and `frame_inputs.py`,
@@ -145,6 +153,56 @@ def without(graph: Mapping[str, Iterable[str]], edges: Iterable[tuple[str, str]]
     return {a: {b for b in bs if (a, b) not in drop} for a, bs in graph.items()}
 
 
+# ----------------------------------------------------------------------------- the package map
+
+def package_map(path: Path = INTERFACES) -> list[str]:
+    """The layer order: first column of the table under "## Package map" in docs/INTERFACES.md."""
+    section = path.read_text().split("## Package map", 1)[1].split("\n## ", 1)[0]
+    return re.findall(r"^\| `(\w+)`", section, re.M)
+
+
+def learn_base(path: Path = INTERFACES) -> set[str]:
+    """The `egophi.sim` packages `egophi.learn` may import (the "Public base" line)."""
+    line = next(line for line in path.read_text().splitlines()
+                if line.startswith("**Public base of `egophi.learn`**"))
+    return set(re.findall(r"`(\w+)`", line.split("**:", 1)[1]))
+
+
+def unit(module: str) -> str | None:
+    """The package-map entry of an `egophi.sim` module (`egophi.sim.label.backends.mjx` ->
+    "label", `egophi.sim.cli` -> "cli"); None for `egophi.sim` itself and for other modules."""
+    parts = module.split(".")
+    return parts[2] if parts[:2] == ["egophi", "sim"] and len(parts) > 2 else None
+
+
+def layer_violations(graph: Mapping[str, Iterable[str]], order: list[str]) -> list[str]:
+    """Imports from a package to one at or below it in `order` (another package)."""
+    rank = {name: i for i, name in enumerate(order)}
+    bad = []
+    for a, targets in graph.items():
+        ua = unit(a)
+        for b in targets:
+            ub = unit(b)
+            if ua is None or ub is None or ua == ub:
+                continue
+            if ua not in rank or ub not in rank or rank[ub] > rank[ua]:
+                bad.append(f"{a} -> {b}  ({ua} may not import {ub})")
+    return sorted(bad)
+
+
+def package_sizes(root: Path) -> dict[str, int]:
+    """Package dir (relative to `root`'s parent) -> modules at its top level, subpackages too."""
+    out = {}
+    for init in sorted(root.rglob("__init__.py")):
+        pkg = init.parent
+        if "__pycache__" in pkg.parts:
+            continue
+        mods = [p for p in pkg.glob("*.py") if p.name != "__init__.py"]
+        subs = [p for p in pkg.iterdir() if (p / "__init__.py").exists()]
+        out[pkg.relative_to(root.parent).as_posix()] = len(mods) + len(subs)
+    return out
+
+
 # ----------------------------------------------------------------------------- sizes
 
 def oversize(modules: Mapping[str, Path] | None = None, root: Path = ROOT) -> set[str]:
@@ -237,6 +295,51 @@ def test_module_and_function_sizes():
     assert not new, (f"over {MAX_MODULE_LINES} lines per module / {MAX_FUNCTION_LINES} per "
                      "function:\n" + "\n".join(new))
     assert not stale, "no longer oversize, remove from PENDING:\n" + "\n".join(stale)
+
+
+def test_package_map_lists_every_package():
+    order = package_map()
+    assert len(order) == len(set(order)), f"a package appears twice in the map: {order}"
+    present = {unit(m) for m in project_modules()} - {None}
+    missing, stale = sorted(present - set(order)), sorted(set(order) - present)
+    assert not missing, f"packages of sim/ missing from docs/INTERFACES.md's package map: {missing}"
+    assert not stale, f"rows of the package map with no package in sim/: {stale}"
+    assert learn_base() <= set(order)
+
+
+def test_layer_checker_on_a_synthetic_graph():
+    graph = {"egophi.sim.core.a": {"egophi.sim.core.b"},
+             "egophi.sim.label.x": {"egophi.sim.core.a", "egophi.sim.label.backends.y"},
+             "egophi.sim.core.b": {"egophi.sim.label.x"},
+             "egophi.sim": {"egophi.sim.label.x"}}
+    assert layer_violations(graph, ["core", "label"]) == [
+        "egophi.sim.core.b -> egophi.sim.label.x  (core may not import label)"]
+    assert len(layer_violations(graph, ["label", "core"])) == 1
+    assert len(layer_violations(graph, ["core"])) == 2  # a package missing from the order
+
+
+def test_packages_import_only_packages_above_them():
+    found = layer_violations(import_graph(), package_map())
+    assert not found, ("imports against the layer order of docs/INTERFACES.md's package map:\n"
+                       + "\n".join(found))
+
+
+def test_learn_imports_only_the_public_base_of_sim():
+    base, bad = learn_base(), []
+    for name, targets in import_graph().items():
+        if name.startswith("egophi.learn"):
+            bad += [f"{name} -> {t}" for t in sorted(targets)
+                    if t.startswith("egophi.sim") and unit(t) not in base]
+    assert not bad, "egophi.learn imports outside the public base of egophi.sim:\n" + "\n".join(bad)
+
+
+def test_package_sizes():
+    sizes = {**package_sizes(ROOT / "sim"), **package_sizes(ROOT / "learn")}
+    large = {pkg for pkg, n in sizes.items() if n > MAX_PACKAGE_MODULES}
+    new, stale = sorted(large - LARGE_PACKAGES), sorted(LARGE_PACKAGES - large)
+    assert not new, f"over {MAX_PACKAGE_MODULES} modules at the top level: " + ", ".join(
+        f"{p} ({sizes[p]})" for p in new)
+    assert not stale, f"no longer large, remove from LARGE_PACKAGES: {stale}"
 
 
 @pytest.mark.parametrize("bad, expect", [

@@ -14,6 +14,8 @@ import logging
 import os
 from pathlib import Path
 
+from egophi.sim.core.fileio import cache_root
+
 log = logging.getLogger(__name__)
 
 MIN_COMPILE_SECONDS = 1.0  # programs that compile faster than this are not worth a file
@@ -21,8 +23,7 @@ MIN_COMPILE_SECONDS = 1.0  # programs that compile faster than this are not wort
 
 def default_dir() -> Path:
     """`$EGOPHI_CACHE/jax`, default `~/.cache/egophi/jax`."""
-    root = os.environ.get("EGOPHI_CACHE")
-    return (Path(root) if root else Path.home() / ".cache" / "egophi") / "jax"
+    return cache_root() / "jax"
 
 
 def enable(path: str | os.PathLike | None = None) -> Path | None:

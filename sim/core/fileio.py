@@ -18,6 +18,12 @@ from pathlib import Path
 import numpy as np
 
 
+def cache_root() -> Path:
+    """`$EGOPHI_CACHE`, default `~/.cache/egophi`: the parent of every on-disk cache."""
+    root = os.environ.get("EGOPHI_CACHE")
+    return Path(root) if root else Path.home() / ".cache" / "egophi"
+
+
 @lru_cache(maxsize=1)
 def _umask() -> int:
     mask = os.umask(0)

@@ -9,9 +9,11 @@ import dataclasses
 import hashlib
 import logging
 import time
+from pathlib import Path
 
 import numpy as np
 
+from egophi.sim.core.fileio import cache_root, save_npz
 from egophi.sim.geometry import triangles as tg
 from egophi.sim.geometry import winding as wd
 from egophi.sim.geometry.tri_grid import (
@@ -297,10 +299,8 @@ def build_object_grids(obj, r_cap: float, rule: str, cache_dir=None, use_cache: 
       cache_dir: cache folder (default `$EGOPHI_CACHE/grid`); use_cache: read / write it.
       **options: `build_part_grid` options (group_size, max_list, max_depth, top_cells).
     """
-    from egophi.sim.scene.decompose import default_cache_dir
-
     key = object_grid_key(obj, r_cap, rule, **options)
-    root = (default_cache_dir().parent / "grid") if cache_dir is None else _path(cache_dir)
+    root = (cache_root() / "grid") if cache_dir is None else Path(cache_dir)
     path = root / f"{key}.npz"
     if use_cache:
         hit = _read(path)
@@ -325,15 +325,7 @@ def build_object_grids(obj, r_cap: float, rule: str, cache_dir=None, use_cache: 
     return grids, stats
 
 
-def _path(p):
-    from pathlib import Path
-
-    return Path(p)
-
-
 def _write(path, grids, stats) -> None:
-    from egophi.sim.core.fileio import save_npz
-
     arrays = {"num": np.array(len(grids))}
     for i, (g, st) in enumerate(zip(grids, stats)):
         for k, v in g.arrays().items():

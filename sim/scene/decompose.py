@@ -38,7 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from egophi.sim.core.errors import InputError
-from egophi.sim.core.fileio import load_npz, save_npz
+from egophi.sim.core.fileio import cache_root, load_npz, save_npz
 
 # The pieces, their quality and their scene geometry live in modules of their own; the names are
 # re-exported here, where `egophi.sim.scene.build` reads them (`decompose.<name>`).
@@ -134,8 +134,7 @@ def coacd_version() -> str:
 
 def default_cache_dir() -> Path:
     """`$EGOPHI_CACHE/coacd`, default `~/.cache/egophi/coacd`."""
-    root = os.environ.get("EGOPHI_CACHE")
-    return (Path(root) if root else Path.home() / ".cache" / "egophi") / "coacd"
+    return cache_root() / "coacd"
 
 
 # --------------------------------------------------------------------------- mesh checks
