@@ -66,7 +66,7 @@ def signed_distance(points: np.ndarray, verts: np.ndarray, faces: np.ndarray,
     points = np.asarray(points, np.float64)
     verts = np.asarray(verts, np.float64)
     faces = np.asarray(faces, np.int64)
-    from egophi.sim.physics.contact import reference_query
+    from egophi.sim.physics.reference import reference_query
 
     q = reference_query(points, verts, faces, max_dist=max_dist)
     return SurfaceDistance(dist=np.asarray(q.dist, np.float64), normal=np.asarray(q.normal, np.float64),

@@ -54,7 +54,7 @@ def _balance(dataset: Path) -> None:
 
 def _ratios(dataset: Path) -> dict:
     from egophi.sim.bench.balance import force_ratio
-    from egophi.sim.label.compute import read_labels
+    from egophi.sim.formats.labels import read_labels
 
     by_object: dict[str, list] = {}
     for f in sorted((dataset / "labels").glob("*.npz")):

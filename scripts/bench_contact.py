@@ -56,7 +56,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5, help="timed runs per row (default 5)")
     parser.add_argument("--points", type=int, default=1556, help="query points (default 1556)")
     args = parser.parse_args()
-    from egophi.sim.physics.contact import reference_query
+    from egophi.sim.physics.reference import reference_query
 
     rng = np.random.default_rng(0)
     print(f"{'mesh':<22} {'max_dist':>8} {'points':>6} {'resolved':>8} {'wall s':>8} {'cpu s':>8}")

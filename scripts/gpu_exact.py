@@ -38,7 +38,8 @@ def main(argv=None) -> int:
 
     from egophi.sim.bench import label_errors
     from egophi.sim.bench.frames import make_frames
-    from egophi.sim.label.compute import ARRAY_KEYS, compute_labels
+    from egophi.sim.formats.labels import ARRAY_KEYS
+    from egophi.sim.label.compute import compute_labels
     from egophi.sim.objects.load import load_object
     from egophi.sim.scene.build import build_scene
 

@@ -33,7 +33,7 @@ def synthetic_sequence(name: str, num_frames: int, seed: int = 0):
     from egophi.sim.formats.sequence import Sequence
     from egophi.sim.hands.load import builtin_hand
     from egophi.sim.objects.load import load_object
-    from egophi.sim.physics.contact import mesh_pseudonormals
+    from egophi.sim.physics.surface_query import mesh_pseudonormals
 
     obj = load_object(name)
     rng = np.random.default_rng(seed)

@@ -155,7 +155,7 @@ def main(argv=None) -> int:
     from egophi.sim.bench import run_reference
     from egophi.sim.bench.frames import BenchFrames, make_frames
     from egophi.sim.core.errors import InputError
-    from egophi.sim.label.backends.mjx import make_scene_arrays
+    from egophi.sim.label.backends.mjx_arrays import make_scene_arrays
     from egophi.sim.objects.load import load_object
     from egophi.sim.scene.build import build_scene
 

@@ -191,6 +191,7 @@ def _direct_mjx(frames, scene, params, setting, device, repeats):
     import jax.numpy as jnp
 
     from egophi.sim.label.backends import mjx as backend_mjx
+    from egophi.sim.label.backends import mjx_arrays
 
     seq = frames.sequence
     F, B = seq.num_frames, int(min(setting.batch, seq.num_frames))
@@ -198,7 +199,7 @@ def _direct_mjx(frames, scene, params, setting, device, repeats):
     dt = np.float64 if f64 else np.float32
     with jax.enable_x64(f64):
         t0 = time.perf_counter()
-        sa = backend_mjx.make_scene_arrays(scene, seq.left_faces, seq.right_faces,
+        sa = mjx_arrays.make_scene_arrays(scene, seq.left_faces, seq.right_faces,
                                            seq.left_verts.shape[1], seq.right_verts.shape[1],
                                            num_near_verts=setting.num_near_verts, device=device)
         if f64:
@@ -246,7 +247,7 @@ def _direct_mjx(frames, scene, params, setting, device, repeats):
 
 
 def _write_seconds(out: dict, tmp: Path) -> float:
-    from egophi.sim.label.compute import ARRAY_KEYS, Labels, write_labels
+    from egophi.sim.formats.labels import ARRAY_KEYS, Labels, write_labels
 
     labels = Labels(**{k: np.asarray(out[k]) for k in ARRAY_KEYS}, meta={"bench": True})
     t0 = time.perf_counter()

@@ -48,7 +48,7 @@ class ZooRow:
 
 
 def _arrays(labels) -> dict:
-    from egophi.sim.label.compute import ARRAY_KEYS
+    from egophi.sim.formats.labels import ARRAY_KEYS
 
     return {k: np.asarray(getattr(labels, k)) for k in ARRAY_KEYS}
 

@@ -120,8 +120,8 @@ def balance_one(seq_path: Path, lab_path: Path, out_path: Path, args, cache: dic
     """Read, balance and write one sequence; returns the status counts."""
     from egophi.sim.equilibrium.balance import BalanceConfig, balance_labels
     from egophi.sim.equilibrium.solver import SolverOptions
+    from egophi.sim.formats.labels import read_labels, write_labels
     from egophi.sim.formats.sequence import read_sequence
-    from egophi.sim.label.compute import read_labels, write_labels
 
     seq = read_sequence(seq_path)
     labels = read_labels(lab_path)

@@ -49,7 +49,7 @@ def run(args: argparse.Namespace) -> int:
         result = bench_solver(args.batch, args.contacts, args.repeat, args.reference, args.seed,
                               max_iters=args.max_iters)
     if args.labels:
-        from egophi.sim.label.compute import read_labels
+        from egophi.sim.formats.labels import read_labels
 
         files = []
         for spec in args.labels:

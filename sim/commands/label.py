@@ -90,8 +90,9 @@ def sequence_files(spec: str | Path) -> list[Path]:
 
 def label_one(seq_path: Path, out_path: Path, scene, args) -> None:
     """Read, label and write one sequence; InputErrors name `seq_path`."""
+    from egophi.sim.formats.labels import write_labels
     from egophi.sim.formats.sequence import read_sequence
-    from egophi.sim.label.compute import compute_labels, write_labels
+    from egophi.sim.label.compute import compute_labels
 
     try:
         seq = read_sequence(seq_path)
@@ -142,7 +143,7 @@ def run(args: argparse.Namespace) -> int:
         return 2 if bad else 0
     scene = None
     if args.scene is not None:
-        from egophi.sim.scene.build import load_scene
+        from egophi.sim.scene.model import load_scene
 
         scene = load_scene(args.scene)
     elif args.backend != "reference":

@@ -187,8 +187,8 @@ def write_converted(layout, item: ConvertedSequence, obj_dir: Path, image_size, 
       The per-sequence summary (JSON-ready).
     """
     from egophi.sim.core.fileio import save_json
+    from egophi.sim.formats.labels import write_labels
     from egophi.sim.formats.sequence import write_sequence
-    from egophi.sim.label.compute import write_labels
     from egophi.sim.objects.load import load_object
 
     obj = load_object(str(obj_dir))

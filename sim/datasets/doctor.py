@@ -86,7 +86,7 @@ def _spread(items: list, n: int) -> list:
 
 
 def _check_mano(mano_dir, found: _Findings) -> None:
-    from egophi.sim.hands.load import load_mano
+    from egophi.sim.hands.mano import load_mano
 
     mano_dir = Path(mano_dir)
     if not mano_dir.is_dir():

@@ -261,7 +261,7 @@ def take_to_sequence(take: dict, hands: dict, object_ref: str, image_size, sourc
 
 
 def _template_files(objects_dir: Path, name: str, units: str) -> tuple[Path, dict[str, str]]:
-    from egophi.sim.objects.load import read_obj
+    from egophi.sim.objects.mesh_file import read_obj
 
     src = objects_dir / name / f"{name}.obj"
     if not src.is_file():

@@ -240,8 +240,8 @@ def show_dataset_frame(dataset: str | os.PathLike, sequence: str, frame: int,
     from egophi.sim.core.camera import transform_points
     from egophi.sim.core.errors import InputError
     from egophi.sim.formats.dataset import DatasetLayout, read_dataset_info
+    from egophi.sim.formats.labels import read_labels
     from egophi.sim.formats.sequence import read_sequence
-    from egophi.sim.label.compute import read_labels
     from egophi.sim.objects.load import load_object
 
     layout = DatasetLayout(dataset)

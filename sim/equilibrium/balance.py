@@ -292,6 +292,6 @@ def balance_labels(seq, labels, obj, config: BalanceConfig = BalanceConfig(), op
 
 
 def _schema() -> str:
-    from egophi.sim.label.compute import SCHEMA
+    from egophi.sim.formats.labels import SCHEMA
 
     return SCHEMA

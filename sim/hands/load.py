@@ -11,21 +11,10 @@ import os
 from pathlib import Path
 
 from egophi.sim.core.errors import InputError
+from egophi.sim.formats.sequence import SIDES
 from egophi.sim.hands.builtin import builtin_hand as _builtin
-from egophi.sim.hands.mano import MANO_KEYS, _side_from_name, load_mano, read_mano_pickle  # noqa: F401
-from egophi.sim.hands.model import (  # noqa: F401 - re-exported
-    MANO_PARENTS,
-    MANO_TIP_VERTEX_IDS,
-    NUM_HAND_POSE,
-    NUM_JOINTS,
-    SIDES,
-    TIP_NAMES,
-    TIP_PARENT_JOINTS,
-    HandModel,
-    HandOutput,
-    lbs,
-    lbs_jax,
-)
+from egophi.sim.hands.mano import _side_from_name, load_mano
+from egophi.sim.hands.model import HandModel
 
 
 def builtin_hand(side: str = "right", **options) -> HandModel:

@@ -17,13 +17,8 @@ from pathlib import Path
 import numpy as np
 
 from egophi.sim.core.errors import InputError
-from egophi.sim.hands.model import (
-    MANO_TIP_VERTEX_IDS,
-    NUM_JOINTS,
-    SIDES,
-    TIP_PARENT_JOINTS,
-    HandModel,
-)
+from egophi.sim.formats.sequence import SIDES
+from egophi.sim.hands.model import MANO_TIP_VERTEX_IDS, NUM_JOINTS, TIP_PARENT_JOINTS, HandModel
 
 # ------------------------------------------------------------------------- MANO pickles
 

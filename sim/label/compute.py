@@ -28,32 +28,14 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from egophi.sim.core.errors import InputError
-from egophi.sim.formats.labels import (  # noqa: F401  (re-exported)
-    ARRAY_KEYS,
-    EQ_FRAME_KEYS,
-    EQ_VERTEX_GROUPS,
-    READ_LAYOUTS,
-    READ_SCHEMAS,
-    SCHEMA,
-    SPARSE_LAYOUT,
-    Labels,
-    empty_hand,
-    read_labels,
-    validate_label_arrays,
-    write_labels,
-)
+from egophi.sim.formats.labels import ARRAY_KEYS, SCHEMA, Labels
 from egophi.sim.formats.sequence import SIDES
-from egophi.sim.label.inputs import (  # noqa: F401  (re-exported)
-    _same_object,
-    check_scene_matches,
-    hand_inputs,
-    object_pose_inputs,
-)
+from egophi.sim.label.inputs import check_scene_matches, hand_inputs, object_pose_inputs
 
 if TYPE_CHECKING:  # heavy or optional imports only for annotations
     from egophi.sim.formats.sequence import Sequence
     from egophi.sim.physics.contact import ContactParams
-    from egophi.sim.scene.build import Scene
+    from egophi.sim.scene.model import Scene
 
 
 # ---------------------------------------------------------------------------------------------
@@ -236,7 +218,7 @@ def scene_arrays(scene: Scene, left_faces=None, right_faces=None, num_left_verts
 
     See `egophi.sim.label.backends.mjx.make_scene_arrays`.
     """
-    from egophi.sim.label.backends.mjx import make_scene_arrays
+    from egophi.sim.label.backends.mjx_arrays import make_scene_arrays
 
     return make_scene_arrays(scene, left_faces, right_faces, num_left_verts, num_right_verts,
                              num_near_verts=num_near_verts, device=device)

@@ -39,7 +39,7 @@ from egophi.sim.geometry.tri_grid_jax import (
     static_field,
     winding_numbers,
 )
-from egophi.sim.physics import contact as _contact
+from egophi.sim.physics import surface_query
 
 ROW_CHUNK = 256  # refined rows per sequential step (bounds the temporaries per frame)
 
@@ -82,8 +82,8 @@ class ExactArrays:
     num_span: int = static_field(default=0)
 
 
-def pseudo_normals(ex: ExactArrays) -> _contact.PseudoNormals:
-    return _contact.PseudoNormals(face=ex.face_normal, edge=ex.edge_normal, vert=ex.vert_normal)
+def pseudo_normals(ex: ExactArrays) -> surface_query.PseudoNormals:
+    return surface_query.PseudoNormals(face=ex.face_normal, edge=ex.edge_normal, vert=ex.vert_normal)
 
 
 def span_tri(ex, sa, Ra):
@@ -109,7 +109,7 @@ def final_geometry(points_part, tri, face, pseudo, faces_np):
     fc = jnp.maximum(face, 0)
     t = tri[fc]
     q, bary = tg.closest_point_project_xp(jnp, points_part, t[:, 0], t[:, 1], t[:, 2])
-    pn = _contact._feature_pseudonormal(jnp, bary, fc, pseudo, faces_np)
+    pn = surface_query._feature_pseudonormal(jnp, bary, fc, pseudo, faces_np)
     return q, bary, pn
 
 
@@ -242,7 +242,7 @@ def make_exact_arrays(obj, r_cap: float, hand_faces: dict, num_hand_verts: dict,
                                                use_cache=use_cache)
     verts = np.asarray(obj.verts, np.float64)
     faces = np.asarray(obj.faces, np.int64)
-    pseudo = _contact.mesh_pseudonormals(verts, faces)
+    pseudo = surface_query.mesh_pseudonormals(verts, faces)
     span = np.flatnonzero(obj.spanning_faces)
     to = functools.partial(jax.device_put, device=device)
     f32 = lambda a: to(jnp.asarray(np.asarray(a, np.float32)))  # noqa: E731

@@ -144,7 +144,7 @@ def _pseudo_side(pts, tri, fac, pseudo, edge_bad, vert_bad, best2, face, second2
     import jax.numpy as jnp
 
     from egophi.sim.geometry.tri_grid_jax import ties
-    from egophi.sim.physics.contact import _feature_pseudonormal
+    from egophi.sim.physics.surface_query import _feature_pseudonormal
 
     def side_of(f):
         fc = jnp.maximum(f, 0)
@@ -182,13 +182,13 @@ def hand_batch(hv, faces, clusters, edge_bad, vert_bad, bounds=None) -> HandBatc
     import jax
     import jax.numpy as jnp
 
-    from egophi.sim.physics import contact as _contact
+    from egophi.sim.physics import surface_query
 
     B, V = hv.shape[:2]
     faces = np.asarray(faces)
     fac = jnp.asarray(faces.astype(np.int32))
     T = int(fac.shape[0])
-    pseudo = jax.vmap(lambda h: _contact.mesh_pseudonormals(h, faces, xp=jnp))(hv)
+    pseudo = jax.vmap(lambda h: surface_query.mesh_pseudonormals(h, faces, xp=jnp))(hv)
     flat = type(pseudo)(*(x.reshape((-1,) + x.shape[2:]) for x in pseudo))
     if bounds is None:
         bounds = jax.vmap(lambda h: cluster_bounds(h, faces, clusters))(hv)

@@ -13,7 +13,7 @@ from egophi.sim.formats.sequence import SIDES
 
 if TYPE_CHECKING:
     from egophi.sim.formats.sequence import Sequence
-    from egophi.sim.scene.build import Scene
+    from egophi.sim.scene.model import Scene
 
 
 def hand_inputs(seq: Sequence, side: str) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray]:

@@ -89,7 +89,7 @@ def _worker_scene(scene_dir):
         return None
     key = os.path.abspath(os.fspath(scene_dir))
     if key not in _WORKER_SCENES:
-        from egophi.sim.scene.build import load_scene
+        from egophi.sim.scene.model import load_scene
 
         _WORKER_SCENES[key] = load_scene(scene_dir)
     return _WORKER_SCENES[key]
@@ -119,8 +119,9 @@ def label_shard(sequence_paths: SequenceOf[str | os.PathLike], scene_dir, out_di
     Returns:
       One `SequenceResult` per sequence, in order.
     """
+    from egophi.sim.formats.labels import write_labels
     from egophi.sim.formats.sequence import read_sequence
-    from egophi.sim.label.compute import compute_labels, write_labels
+    from egophi.sim.label.compute import compute_labels
 
     out_dir = Path(out_dir)
     worker = f"{socket.gethostname()}:{os.getpid()}"

@@ -144,7 +144,7 @@ def scene_for_sequence(seq, scene, recull: bool = True, progress: bool = False):
     Raises:
       InputError: `seq` is not covered and `recull` is False (one line: what to do instead).
     """
-    from egophi.sim.scene.build import sequence_hash
+    from egophi.sim.scene.model import sequence_hash
 
     manifest = scene.manifest or {}
     if not (manifest.get("culling") or {}).get("enabled"):
@@ -167,7 +167,8 @@ def scene_for_sequence(seq, scene, recull: bool = True, progress: bool = False):
 
 def _recull(seq, scene, name: str, digest: str, what: str, progress: bool):
     """Build (or reuse) the scene re-culled for `seq` with `scene`'s settings."""
-    from egophi.sim.scene.build import build_scene, load_scene
+    from egophi.sim.scene.build import build_scene
+    from egophi.sim.scene.model import load_scene
 
     out = Path(scene.root) / RECULL_DIR / f"{name}-{digest[:12]}"
     if (out / "manifest.json").is_file():

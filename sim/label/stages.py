@@ -51,6 +51,7 @@ from egophi.sim.label.exact import (
 )
 from egophi.sim.label.object_mask import object_mask_batch
 from egophi.sim.physics import contact as _contact
+from egophi.sim.physics import surface_query
 
 # Uncertain zone rows per frame brute-forced on the device (exact); the rest of the frame goes to
 # the float64 host reference. 64, not 8: on box_lid's bench frames (deep hands) 8 left 34 % of
@@ -218,12 +219,12 @@ def exact_query(sa, st: FrameState) -> FrameState:
     fc = jnp.maximum(face, 0)
     t = ex.tri[fc]
     corners = (t[:, 0], t[:, 1], t[:, 2])
-    normal = _contact.outward_normal(jnp, u, r, sign, bary, fc, corners, pseudo, faces_np)
-    bary = _contact.reaction_bary(jnp, bary, *corners)
+    normal = surface_query.outward_normal(jnp, u, r, sign, bary, fc, corners, pseudo, faces_np)
+    bary = surface_query.reaction_bary(jnp, bary, *corners)
     normal = jnp.where(moved[:, None], normal @ Ra.T, normal)  # back to the object frame
     closest = jnp.where(moved[:, None], (q - sa.pivot) @ Ra.T + sa.pivot, q)
     found = (face >= 0) & row_ok
-    dist = jnp.where(found, jnp.where(r <= _contact.ON_SURFACE_EPS32, 0.0, sign * r), jnp.inf)
+    dist = jnp.where(found, jnp.where(r <= surface_query.ON_SURFACE_EPS32, 0.0, sign * r), jnp.inf)
     zero3 = jnp.zeros_like(q)
     return dataclasses.replace(
         st, dist=dist, closest=jnp.where(found[:, None], closest, zero3),

@@ -40,30 +40,10 @@ from tqdm import tqdm
 
 from egophi.sim.physics import surface_query as _sq
 from egophi.sim.physics.reference import reference_query
-from egophi.sim.physics.surface_query import (  # noqa: F401  (re-exported: the geometry kernels)
-    _BIG,
-    FEATURE_EPS,
-    ON_SURFACE_EPS,
-    ON_SURFACE_EPS32,
-    PseudoNormals,
-    SurfaceQuery,
-    _check_mesh,
-    _feature_pseudonormal,
-    closest_point_on_triangle,
-    closest_point_on_triangle_jax,
-    mesh_pseudonormals,
-    outward_normal,
-    query_candidates,
-    query_candidates_jax,
-    reaction_bary,
-    surface_at,
-)
+from egophi.sim.physics.surface_query import _check_mesh
 
-__all__ = ["ContactParams", "SurfaceQuery", "PseudoNormals", "closest_point_on_triangle",
-           "closest_point_on_triangle_jax", "mesh_pseudonormals", "outward_normal",
-           "reaction_bary", "surface_at", "query_candidates", "query_candidates_jax",
-           "reference_query", "penalty_forces", "spread_reaction", "object_contact_reference",
-           "receives_force", "reference_labels"]
+__all__ = ["ContactParams", "reference_query", "penalty_forces", "spread_reaction",
+           "object_contact_reference", "receives_force", "reference_labels"]
 
 
 # --------------------------------------------------------------------------------------------

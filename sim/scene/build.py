@@ -52,15 +52,16 @@ import numpy as np
 
 from egophi.sim.core.errors import InputError
 from egophi.sim.core.fileio import atomic_dir, save_json, save_npz
+from egophi.sim.formats.sequence import SIDES
 from egophi.sim.geometry import mesh_check
 from egophi.sim.objects.mesh_file import split_units
 from egophi.sim.scene import decompose as _dec
+from egophi.sim.scene import piece_geometry
 from egophi.sim.scene.config import PAIR_MODES, SceneConfig
 from egophi.sim.scene.cull import CULL_SLACK, cull_vertices, near_pieces
 from egophi.sim.scene.mjcf import exact_xml, make_spec, obj_text
 from egophi.sim.scene.model import (
     SCHEMA,
-    SIDES,
     Scene,
     axis_angle_to_quat,
     file_hash,
@@ -81,7 +82,7 @@ __all__ = ["Scene", "SceneConfig", "build_scene", "load_scene", "load_or_build_s
 
 log = logging.getLogger(__name__)
 
-auto_broad_pad = _dec.auto_broad_pad  # re-exported: the pad rule belongs to the scene's API
+auto_broad_pad = piece_geometry.auto_broad_pad  # re-exported: the pad rule belongs to the scene's API
 
 IMPEDANCE = 0.99  # solimp dmin = dmax: constant impedance d
 
@@ -190,7 +191,7 @@ def build_scene(object, out_dir: str | os.PathLike, hands: str | os.PathLike = "
     records = _decompose_parts(obj, face_parts, num_parts, config, progress)
     all_pieces = [(r["index"], piece) for r in records for piece in r["result"].pieces]
     misses_mm = [r["quality"].hausdorff_true_to_hulls_mm for r in records]
-    pad = _dec.auto_broad_pad(misses_mm) if config.broad_pad is None else float(config.broad_pad)
+    pad = piece_geometry.auto_broad_pad(misses_mm) if config.broad_pad is None else float(config.broad_pad)
     radius = float(config.contact.delta) + pad  # broad phase only: every reach test uses it
     culled = bool(config.cull and sequence is not None)
     kept_verts, piece_kept = cull_vertices(obj, sequence if culled else None, hand, all_pieces, radius)
@@ -257,7 +258,7 @@ def _model(obj, config, records, num_parts, pieces, hand, kept_verts, radius) ->
     mass, k = float(obj.mass), float(config.contact.spring_constant)
     parts = [dict(index=r["index"], body="object" if r["index"] == 0 else f"object_part{r['index']}",
                   **props) for r, props in
-             zip(records, _dec.part_inertials([_solid(r) for r in records], mass))]
+             zip(records, piece_geometry.part_inertials([_solid(r) for r in records], mass))]
     axis = np.asarray(obj.axis, np.float64)
     hinge = dict(axis=(axis / np.linalg.norm(axis)).tolist(),
                  pivot=np.asarray(obj.pivot, np.float64).tolist(),
@@ -444,7 +445,7 @@ def _piece_entries(records: list[dict], all_pieces: list, piece_kept: np.ndarray
     for j, (p, pc) in enumerate(all_pieces):
         rec = records[p]
         name = f"piece_{j:03d}"
-        near = _dec.triangles_near_hull(rec["verts"], rec["faces"], pc.equations, reach,
+        near = piece_geometry.triangles_near_hull(rec["verts"], rec["faces"], pc.equations, reach,
                                          CULL_SLACK)
         centre, sphere_radius = pc.bounding_sphere
         pieces.append(dict(index=j, part=p, name=name, file=f"{name}.obj",

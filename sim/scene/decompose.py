@@ -42,9 +42,8 @@ from egophi.sim.core.fileio import cache_root, load_npz, save_npz
 
 # The pieces, their quality and their scene geometry live in modules of their own; the names are
 # re-exported here, where `egophi.sim.scene.build` reads them (`decompose.<name>`).
-from egophi.sim.scene.convex_hull import (  # noqa: F401
+from egophi.sim.scene.convex_hull import (
     CLEAN_TOLERANCE,
-    MAX_FACET_VERTS,
     MIN_THICKNESS,
     ConvexPiece,
     clean_hull,
@@ -52,13 +51,6 @@ from egophi.sim.scene.convex_hull import (  # noqa: F401
     signed_volume,
 )
 from egophi.sim.scene.hull_quality import DecompositionQuality, decomposition_quality
-from egophi.sim.scene.piece_geometry import (  # noqa: F401
-    PAD_STEP,
-    auto_broad_pad,
-    mass_properties,
-    part_inertials,
-    triangles_near_hull,
-)
 
 # Bump when the cleaning (`egophi.sim.scene.convex_hull`) changes, so that stale cache entries are not
 # reused.

@@ -65,7 +65,7 @@ def _inside_any(points: np.ndarray, pieces: list[ConvexPiece], skip: np.ndarray 
 
 def _signed_distance(points: np.ndarray, verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Exact signed distance to a mesh (`egophi.sim.physics.contact.reference_query`), m."""
-    from egophi.sim.physics.contact import reference_query
+    from egophi.sim.physics.reference import reference_query
 
     if not len(points):
         return np.zeros(0)

@@ -34,6 +34,7 @@ from egophi.sim.core.camera import (
 )
 from egophi.sim.formats.sequence import SIDES
 from egophi.sim.synth import grasp_optimize as grasp
+from egophi.sim.synth import grasp_plan, hand_rig
 from egophi.sim.synth.motion import GRAVITY, MOTIONS, TABLE_PLANE, choose_motion, object_motion
 
 TOUCH_TYPES = ("press", "pinch", "multi", "grasp", "bimanual")
@@ -149,7 +150,7 @@ class HandSet:
 
     def __post_init__(self):
         for side, model in self.models.items():
-            self.rigs.setdefault(side, grasp.build_rig(model))
+            self.rigs.setdefault(side, hand_rig.build_rig(model))
 
 
 def _smoothstep(x: np.ndarray) -> np.ndarray:
@@ -187,7 +188,7 @@ def articulation_curve(rng: np.random.Generator, arti_range: np.ndarray, s: np.n
 
 def _pick_kinds(rng: np.random.Generator, touch_type: str) -> dict[str, str]:
     if touch_type == "bimanual":
-        return {side: str(rng.choice(grasp.KINDS)) for side in SIDES}
+        return {side: str(rng.choice(grasp_plan.KINDS)) for side in SIDES}
     side = "right" if rng.random() < 0.7 else "left"
     return {side: touch_type}
 
@@ -225,7 +226,7 @@ def _optimize_hand(rng, model, rig, samples, kind, facing, part, avoid, config):
         if best is not None and k != kind and best[0].kind == kind \
                 and best[2] < 2 * _ANCHOR_TOLERANCE[kind]:
             break
-        plan = grasp.plan_grasp(rng, rig, samples, k, facing, part=part, avoid=avoid,
+        plan = grasp_plan.plan_grasp(rng, rig, samples, k, facing, part=part, avoid=avoid,
                                 max_depth=config.max_depth)
         if plan is None:
             continue
@@ -245,7 +246,7 @@ def _back_off(verts: np.ndarray, object_verts: np.ndarray, faces: np.ndarray,
     Depth is the exact signed distance to the posed object mesh (`contact.reference_query`).
     The shift is capped at `max_shift` metres.
     """
-    from egophi.sim.physics.contact import reference_query
+    from egophi.sim.physics.reference import reference_query
 
     shift = 0.0
     for _ in range(10):
@@ -313,7 +314,7 @@ def generate_sequence(rng: np.random.Generator, obj, hands: HandSet, config: Syn
         lam, touch, release = approach_schedule(rng, s)
         ref = int(np.argmin(np.abs(s - touch)))
         posed = obj.pose(arti[ref:ref + 1], rot[ref:ref + 1], trans[ref:ref + 1])[0]
-        samples = grasp.sample_surface(rng, posed, obj.faces, obj.face_parts)
+        samples = grasp_plan.sample_surface(rng, posed, obj.faces, obj.face_parts)
         want_part = None
         if obj.num_parts > 1:
             if touch_type == "bimanual":
@@ -326,7 +327,7 @@ def generate_sequence(rng: np.random.Generator, obj, hands: HandSet, config: Syn
 
             raise InputError(f"object {obj.name!r} offers no reachable contact targets", obj.source)
         plan, res = found
-        avoid = plan.targets[plan.anchor > 0].mean(0) if plan.anchor.any() else plan.targets[grasp.PALM]
+        avoid = plan.targets[plan.anchor > 0].mean(0) if plan.anchor.any() else plan.targets[hand_rig.PALM]
         press = _hand_verts(model, rig, res.global_orient, res.transl[None], res.q[None])[0]
         press = _back_off(press, posed, obj.faces, plan.retreat, plan.depth + 0.001)
         shift = press.mean(0) - _hand_verts(model, rig, res.global_orient, res.transl[None], res.q[None])[0].mean(0)

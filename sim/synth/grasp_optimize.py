@@ -26,24 +26,13 @@ import numpy as np
 from egophi.sim.core.rotation import axis_angle_to_matrix, matrix_to_axis_angle
 
 # The rig and the plans are modules of their own; their names are re-exported (`grasp.<name>`).
-from egophi.sim.synth.grasp_plan import (  # noqa: F401
-    KINDS,
+from egophi.sim.synth.grasp_plan import (
     PLANE_ZONE,
     GraspPlan,
     SurfaceSamples,
     approx_signed_distance,
-    plan_grasp,
-    sample_surface,
 )
-from egophi.sim.synth.hand_rig import (  # noqa: F401
-    FINGERS,
-    NUM_SLOTS,
-    PALM,
-    HandRig,
-    build_rig,
-    frame_rotation,
-    model_pose,
-)
+from egophi.sim.synth.hand_rig import HandRig, model_pose
 
 
 @dataclass(frozen=True)
@@ -80,7 +69,7 @@ def _optimizer(parents: tuple[int, ...], iters: int):
     import jax.numpy as jnp
 
     from egophi.sim.core.rotation import axis_angle_to_matrix_jax, matrix_to_axis_angle_jax
-    from egophi.sim.hands.load import lbs_jax
+    from egophi.sim.hands.model import lbs_jax
 
     parents = np.asarray(parents)
 

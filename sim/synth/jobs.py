@@ -110,8 +110,8 @@ def produce_labelled(root: str, job: SynthJob, config: SynthConfig, hands_spec: 
       (the sequence summary, its `label_stats`).
     """
     from egophi.sim.formats.dataset import DatasetLayout
+    from egophi.sim.formats.labels import write_labels
     from egophi.sim.formats.sequence import read_sequence
-    from egophi.sim.label.compute import write_labels
 
     summary = produce_sequence(root, job, config, hands_spec, seed)
     layout = DatasetLayout(root)
@@ -201,8 +201,8 @@ def synth_dataset(out, objects: list[str], sequences: int, config: SynthConfig =
 
     from egophi.sim.core.errors import InputError
     from egophi.sim.formats.dataset import DatasetLayout
+    from egophi.sim.formats.labels import write_labels
     from egophi.sim.formats.sequence import read_sequence
-    from egophi.sim.label.compute import write_labels
     from egophi.sim.synth.render import ensure_gl_backend
 
     ensure_gl_backend()

@@ -12,8 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
+from egophi.sim.formats.labels import Labels
 from egophi.sim.formats.sequence import Sequence
-from egophi.sim.label.compute import Labels
 
 HALF = np.array([0.04, 0.03, 0.05])
 MASS = 0.3

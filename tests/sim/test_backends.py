@@ -16,7 +16,8 @@ import trimesh
 from egophi.sim.formats.sequence import Sequence
 from egophi.sim.label.compute import compute_labels
 from egophi.sim.objects.load import list_builtin_objects, load_object
-from egophi.sim.physics.contact import ContactParams, mesh_pseudonormals
+from egophi.sim.physics.contact import ContactParams
+from egophi.sim.physics.surface_query import mesh_pseudonormals
 
 P99_DEPTH_TOL = 0.5e-3  # m, mjx vs reference (the acceptance figure)
 MJX_MUJOCO_TOL = 2e-5  # m, float32 MJX refinement vs float64 C MuJoCo refinement
@@ -317,7 +318,8 @@ def test_grad_of_total_force_matches_finite_differences(tmp_path_factory):
     import jax.numpy as jnp
 
     from egophi.sim.core.rotation import axis_angle_to_matrix
-    from egophi.sim.label.backends.mjx import label_frames_jax, make_scene_arrays
+    from egophi.sim.label.backends.mjx import label_frames_jax
+    from egophi.sim.label.backends.mjx_arrays import make_scene_arrays
     from egophi.sim.scene.build import build_scene
 
     obj = load_object("cube")
@@ -559,6 +561,7 @@ def test_pipelined_batches_and_remembered_zone(tmp_path_factory):
 
 
 def test_remembered_zone_rule():
+    from egophi.sim.label import zones
     from egophi.sim.label.backends import mjx as bm
 
     class FakeArrays:  # only what the rule reads
@@ -566,9 +569,9 @@ def test_remembered_zone_rule():
             self.num_slots = n
             self.object_verts = np.zeros((v, 3))
 
-    small = FakeArrays(bm.SMALL_ZONE, bm.SMALL_OBJECT)
+    small = FakeArrays(zones.SMALL_ZONE, bm.SMALL_OBJECT)
     big = FakeArrays(1556, 5000)
-    assert bm.remembered_zone(small) == (bm.SMALL_ZONE, bm.SMALL_OBJECT)
+    assert bm.remembered_zone(small) == (zones.SMALL_ZONE, bm.SMALL_OBJECT)
     assert bm.remembered_zone(big) == (512, 2048)
     bm.remember_zone(big, (1024, 4096))
     assert bm.remembered_zone(big) == (1024, 4096)

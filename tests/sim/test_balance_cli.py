@@ -10,8 +10,8 @@ import pytest
 
 from egophi.sim import cli
 from egophi.sim.equilibrium.dynamics import object_inertia, savgol
+from egophi.sim.formats.labels import SCHEMA, read_labels, write_labels
 from egophi.sim.formats.sequence import read_sequence, write_sequence
-from egophi.sim.label.compute import SCHEMA, read_labels, write_labels
 from egophi.sim.objects.load import load_template
 from tests.sim.balance_cases import HALF, MASS, scenario, write_box
 

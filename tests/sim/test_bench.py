@@ -18,7 +18,8 @@ from egophi.sim.bench.frames import (
     upsample_object,
 )
 from egophi.sim.objects.load import load_object
-from egophi.sim.physics.contact import ContactParams, reference_query
+from egophi.sim.physics.contact import ContactParams
+from egophi.sim.physics.reference import reference_query
 
 PARAMS = ContactParams()
 SURFACE_TOL = 1e-12  # m: midpoint subdivision keeps every new vertex on the old surface
@@ -181,7 +182,8 @@ def test_breakdown_times_the_stages_the_labeller_composes(tmp_path, monkeypatch)
     from egophi.sim.bench.report import format_breakdown, stage_breakdown
     from egophi.sim.bench.settings import BenchSetting
     from egophi.sim.label import stages as frame_stages
-    from egophi.sim.label.backends.mjx import label_frames_jax, make_scene_arrays
+    from egophi.sim.label.backends.mjx import label_frames_jax
+    from egophi.sim.label.backends.mjx_arrays import make_scene_arrays
     from egophi.sim.scene.build import build_scene
 
     calls = []

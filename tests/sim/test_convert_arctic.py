@@ -29,9 +29,9 @@ from egophi.sim.datasets.fixtures.arctic import (
 from egophi.sim.datasets.fixtures.mano import write_mano_fixture
 from egophi.sim.datasets.silhouette import distort_points, rasterize_silhouette
 from egophi.sim.formats.dataset import DatasetLayout, read_dataset_info
+from egophi.sim.formats.labels import read_labels
 from egophi.sim.formats.sequence import read_sequence
-from egophi.sim.hands.load import load_mano
-from egophi.sim.label.compute import read_labels
+from egophi.sim.hands.mano import load_mano
 from egophi.sim.objects.load import load_object
 
 F = 26

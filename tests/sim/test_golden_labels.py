@@ -29,7 +29,8 @@ sys.path.insert(0, str(Path(__file__).parent))
 from fingerprints import fingerprint, mismatch  # noqa: E402
 
 from egophi.sim.bench.frames import make_frames
-from egophi.sim.label.compute import ARRAY_KEYS, compute_labels
+from egophi.sim.formats.labels import ARRAY_KEYS
+from egophi.sim.label.compute import compute_labels
 from egophi.sim.objects.load import load_object
 from egophi.sim.scene.build import build_scene
 from egophi.sim.scene.decompose import DecompositionSettings

@@ -14,7 +14,9 @@ from egophi.sim.datasets.fixtures.mano import (
     write_mano_fixture,
     write_mano_pickle,
 )
-from egophi.sim.hands.load import MANO_TIP_VERTEX_IDS, HandModel, load_hand, load_mano
+from egophi.sim.hands.load import load_hand
+from egophi.sim.hands.mano import load_mano
+from egophi.sim.hands.model import MANO_TIP_VERTEX_IDS, HandModel
 
 _EXACT = 1e-10  # numpy float64 vs the reference (metres)
 _F32 = 1e-5  # JAX float32 vs numpy float32 (metres)

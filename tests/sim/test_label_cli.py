@@ -11,8 +11,8 @@ import pytest
 import trimesh
 
 from egophi.sim import cli
+from egophi.sim.formats.labels import read_labels
 from egophi.sim.formats.sequence import Sequence, write_sequence
-from egophi.sim.label.compute import read_labels
 from egophi.sim.objects.load import load_object
 
 

@@ -14,7 +14,7 @@ import trimesh
 from egophi.sim import cli
 from egophi.sim.core.errors import InputError
 from egophi.sim.objects.load import load_object
-from egophi.sim.scene.build import load_scene
+from egophi.sim.scene.model import load_scene
 
 FORMATS = ("obj", "stl", "ply", "glb", "off")
 

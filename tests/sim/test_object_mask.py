@@ -7,10 +7,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from egophi.sim.formats.labels import ARRAY_KEYS
 from egophi.sim.label import zones as zone_sizes
 from egophi.sim.label.backends import mjx as backend_mjx
 from egophi.sim.label.backends.mjx import MjxExecutor, compiled_labeller
-from egophi.sim.label.compute import ARRAY_KEYS
 from egophi.sim.label.driver import drive
 from egophi.sim.label.object_mask import _first_per_frame
 from egophi.sim.physics.contact import ContactParams

@@ -14,13 +14,8 @@ from scipy.spatial.transform import Rotation
 from egophi.sim.core.errors import InputError
 from egophi.sim.geometry import shapes
 from egophi.sim.objects import builtin as builtin_objects
-from egophi.sim.objects.load import (
-    ArticulatedObject,
-    check_watertight,
-    list_builtin_objects,
-    load_object,
-    load_template,
-)
+from egophi.sim.objects.load import list_builtin_objects, load_object, load_template
+from egophi.sim.objects.model import ArticulatedObject, check_watertight
 
 POSE_TOL64 = 1e-9  # numpy float64 vs an independent formula
 JAX_TOL64 = 1e-6  # pose_jax (x64) vs pose

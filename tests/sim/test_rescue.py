@@ -13,10 +13,11 @@ import dataclasses
 import numpy as np
 import pytest
 
+from egophi.sim.formats.labels import ARRAY_KEYS
 from egophi.sim.formats.sequence import Sequence
 from egophi.sim.label import stages as frame_stages
 from egophi.sim.label.backends.mjx import MjxExecutor
-from egophi.sim.label.compute import ARRAY_KEYS, compute_labels
+from egophi.sim.label.compute import compute_labels
 from egophi.sim.label.driver import drive
 from egophi.sim.objects.load import load_object
 from egophi.sim.physics.contact import ContactParams

@@ -14,8 +14,9 @@ from egophi.sim import cli
 from egophi.sim.core.errors import InputError
 from egophi.sim.core.rotation import axis_angle_to_matrix
 from egophi.sim.physics.contact import ContactParams
-from egophi.sim.scene.build import build_scene, load_scene
+from egophi.sim.scene.build import build_scene
 from egophi.sim.scene.decompose import DecompositionSettings
+from egophi.sim.scene.model import load_scene
 
 FAST = DecompositionSettings(threshold=0.1, resolution=400, mcts_iterations=20, mcts_nodes=10,
                              mcts_max_depth=2)
@@ -239,7 +240,7 @@ def test_piece_triangles_cover_the_true_faces_near_each_hull(built):
         assert set(part_faces[inside]) <= set(tris.tolist())
         # ... and every part face with a corner or centroid within the (padded) sphere radius
         # of the hull: a sphere touching the hull can need it
-        from egophi.sim.physics.contact import reference_query
+        from egophi.sim.physics.reference import reference_query
 
         samples = np.concatenate([obj.verts[obj.faces[part_faces]], centroids[:, None]], 1)
         d = np.asarray(reference_query(samples.reshape(-1, 3), np.asarray(hull.vertices),
@@ -491,7 +492,7 @@ def test_auto_broad_pad_rounds_the_worst_miss_up():
 def _missed_spot(obj, piece, delta, slack=3e-4):
     """A point within delta of the true surface of `obj` whose distance to the hull exceeds
     delta, where the hull misses the most material (sampled); and its exact hull distance."""
-    from egophi.sim.physics.contact import reference_query
+    from egophi.sim.physics.reference import reference_query
 
     mesh = trimesh.Trimesh(obj.verts, obj.faces, process=False)
     pts, face = trimesh.sample.sample_surface_even(mesh, 5000, seed=0)

@@ -16,8 +16,8 @@ from egophi.sim.commands import build_scene as command
 from egophi.sim.core.errors import InputError
 from egophi.sim.objects.load import load_object
 from egophi.sim.physics.contact import ContactParams
-from egophi.sim.scene.build import SceneConfig, build_scene
-from egophi.sim.scene.config import field_docs
+from egophi.sim.scene.build import build_scene
+from egophi.sim.scene.config import SceneConfig, field_docs
 from egophi.sim.scene.decompose import DecompositionSettings
 from tests.sim.test_scene import tiny_sequence
 

@@ -20,8 +20,9 @@ from egophi.sim.core.errors import InputError
 from egophi.sim.formats.sequence import read_sequence
 from egophi.sim.label.compute import compute_labels
 from egophi.sim.label.scene_guard import coverage, scene_for_sequence
-from egophi.sim.scene.build import build_scene, load_scene
+from egophi.sim.scene.build import build_scene
 from egophi.sim.scene.decompose import DecompositionSettings
+from egophi.sim.scene.model import load_scene
 
 DATA = Path(__file__).parent / "data"
 FAST = DecompositionSettings(threshold=0.1, resolution=400, mcts_iterations=20, mcts_nodes=10,

@@ -17,9 +17,10 @@ import pytest
 import trimesh
 
 from egophi.sim.core.errors import InputError
+from egophi.sim.formats.labels import ARRAY_KEYS, read_labels
 from egophi.sim.formats.sequence import Sequence, write_sequence
 from egophi.sim.label.backends.sharded import plan_frames, resolve_devices
-from egophi.sim.label.compute import ARRAY_KEYS, compute_labels, read_labels
+from egophi.sim.label.compute import compute_labels
 from egophi.sim.label.ray import label_shard, label_with_ray, shard_sequences, summarize
 
 OBJECT = "cube"  # one convex piece: the cheapest scene to build and compile

@@ -47,9 +47,10 @@ def tiny_dataset(tmp_path_factory):
     """One-frame dataset written directly through the sequence / label / dataset APIs."""
     from egophi.sim.core.camera import intrinsics, look_at
     from egophi.sim.formats.dataset import DatasetInfo, DatasetLayout, write_dataset_info
+    from egophi.sim.formats.labels import write_labels
     from egophi.sim.formats.sequence import Sequence, write_sequence
     from egophi.sim.hands.load import load_hand
-    from egophi.sim.label.compute import compute_labels, write_labels
+    from egophi.sim.label.compute import compute_labels
 
     root = tmp_path_factory.mktemp("show") / "ds"
     layout = DatasetLayout(root)

@@ -85,7 +85,7 @@ def test_mask_matches_projected_object(dataset):
 
 def test_labels_contact_and_depth(dataset):
     from egophi.sim.formats.dataset import DatasetLayout, read_dataset_info
-    from egophi.sim.label.compute import read_labels
+    from egophi.sim.formats.labels import read_labels
 
     info = read_dataset_info(dataset)
     layout = DatasetLayout(dataset)
@@ -157,18 +157,19 @@ def test_press_grasp_reaches_target_without_penetration():
     """One optimized press on the cube: the index pad reaches its target, hand stays outside."""
     from egophi.sim.hands.load import load_hand
     from egophi.sim.objects.load import load_object
-    from egophi.sim.physics.contact import reference_query
+    from egophi.sim.physics.reference import reference_query
     from egophi.sim.synth import grasp_optimize as grasp
+    from egophi.sim.synth import grasp_plan, hand_rig
 
     obj = load_object("cube")
     hand = load_hand("builtin", "right")
-    rig = grasp.build_rig(hand)
+    rig = hand_rig.build_rig(hand)
     rng = np.random.default_rng(0)
     verts = obj.pose(np.zeros(1), np.zeros((1, 3)), np.zeros((1, 3)))[0]
-    samples = grasp.sample_surface(rng, verts, obj.faces, obj.face_parts)
-    plan = grasp.plan_grasp(rng, rig, samples, "press", np.array([0.0, 1.0, 0.0]), max_depth=0.003)
+    samples = grasp_plan.sample_surface(rng, verts, obj.faces, obj.face_parts)
+    plan = grasp_plan.plan_grasp(rng, rig, samples, "press", np.array([0.0, 1.0, 0.0]), max_depth=0.003)
     res = grasp.optimize_grasp(hand, rig, plan, samples, iters=150)  # same compile as the dataset
-    assert res.anchor_error[grasp.FINGERS.index("index")] < 0.005
+    assert res.anchor_error[hand_rig.FINGERS.index("index")] < 0.005
     posed = hand.forward(res.global_orient[None], grasp.model_pose(hand, rig.pose(res.q)[None]),
                          transl=res.transl[None]).vertices[0]
     dist = reference_query(posed, verts, obj.faces).dist
@@ -207,8 +208,8 @@ def test_workers_label_with_host_backends_bitwise(tmp_path):
     the main process computes from the written sequence, bit for bit."""
     from egophi.sim.datasets.writer import SceneCache
     from egophi.sim.formats.dataset import DatasetLayout, read_dataset_info
+    from egophi.sim.formats.labels import ARRAY_KEYS, read_labels
     from egophi.sim.formats.sequence import read_sequence
-    from egophi.sim.label.compute import ARRAY_KEYS, read_labels
 
     out = tmp_path / "ds"
     rc = main(["synth", "--objects", "box_lid", "--sequences", "2", "--frames", "4", "--out",

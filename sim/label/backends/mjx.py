@@ -35,20 +35,17 @@ import jax.numpy as jnp
 import numpy as np
 
 from egophi.sim.formats.sequence import SIDES
-from egophi.sim.label.backends.mjx_arrays import (  # noqa: F401  (re-exported)
+from egophi.sim.label.backends.mjx_arrays import (  # noqa: F401
     SceneArrays,
-    StaticMeshes,
     build_info,
     cached_scene_arrays,
     make_scene_arrays,
 )
-from egophi.sim.label.backends.mjx_knn import FAR  # noqa: F401  (re-exported: parking position of spheres)
 from egophi.sim.label.driver import Executor, drive
 from egophi.sim.label.inputs import hand_sets, mask_candidate_counts, object_pose_inputs
-from egophi.sim.label.scene_tables import CANDIDATES, hinge_qpos, ring_table, scene_object  # noqa: F401  (re-exported)
-from egophi.sim.label.zones import (  # noqa: F401  (re-exported)
+from egophi.sim.label.scene_tables import scene_object
+from egophi.sim.label.zones import (
     SMALL_OBJECT,
-    SMALL_ZONE,
     Zone,
     grown_zone,
     remember_zone,

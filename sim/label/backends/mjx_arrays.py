@@ -21,7 +21,7 @@ import numpy as np
 
 from egophi.sim.formats.sequence import SIDES
 from egophi.sim.label.scene_tables import CANDIDATES, hinge_qpos, ring_table, scene_object
-from egophi.sim.physics import contact as _contact
+from egophi.sim.physics import surface_query
 
 log = logging.getLogger(__name__)
 
@@ -236,7 +236,7 @@ def make_scene_arrays(scene, left_faces=None, right_faces=None, num_left_verts=N
     piece_of_geom[pg] = np.arange(len(pg), dtype=np.int32)
 
     faces = np.asarray(obj.faces, np.int64)
-    pseudo = _contact.mesh_pseudonormals(np.asarray(obj.verts, np.float64), faces)
+    pseudo = surface_query.mesh_pseudonormals(np.asarray(obj.verts, np.float64), faces)
     vert_moving = np.asarray(obj.parts) == 1
     face_moving = np.asarray(obj.face_parts) == 1
 

@@ -26,6 +26,7 @@ import jax.numpy as jnp
 
 from egophi.sim.core.rotation import axis_angle_to_matrix_jax
 from egophi.sim.physics import contact as _contact
+from egophi.sim.physics import surface_query
 
 FAR = 1.0e4  # m: where spheres of absent hands / padded frames are parked (no broad-phase hit)
 
@@ -47,11 +48,11 @@ def _pose_template(sa, arti: jax.Array):
     moved = (sa.object_verts - sa.pivot) @ Ra.T + sa.pivot
     verts = jnp.where(sa.vert_moving[:, None], moved, sa.object_verts)
     if not sa.meshes.rigid_parts:  # faces spanning both parts stretch: recompute
-        return verts, _contact.mesh_pseudonormals(verts, sa.meshes.object_faces, xp=jnp)
+        return verts, surface_query.mesh_pseudonormals(verts, sa.meshes.object_faces, xp=jnp)
     face = jnp.where(sa.face_moving[:, None], sa.pseudo_face @ Ra.T, sa.pseudo_face)
     edge = jnp.where(sa.face_moving[:, None, None], sa.pseudo_edge @ Ra.T, sa.pseudo_edge)
     vert = jnp.where(sa.vert_moving[:, None], sa.pseudo_vert @ Ra.T, sa.pseudo_vert)
-    return verts, _contact.PseudoNormals(face=face, edge=edge, vert=vert)
+    return verts, surface_query.PseudoNormals(face=face, edge=edge, vert=vert)
 
 
 def _params(k, delta, tau):
@@ -117,7 +118,7 @@ def frame_labels(sa, left_verts, right_verts, left_valid, right_valid, arti, rot
                                       jax.lax.stop_gradient(verts_t), arti)  # (M,K)
     tri = sa.vert_faces[near_v].reshape(M, -1)  # (M,K*R)
     tri = jnp.where(row_ok[:, None], tri, -1)
-    q = _contact.query_candidates_jax(p_zone, verts_t, sa.object_faces, tri, pseudo_t)
+    q = surface_query.query_candidates_jax(p_zone, verts_t, sa.object_faces, tri, pseudo_t)
     normal_w = q.normal @ R.T
     has_face = row_ok & (q.face >= 0)
     force, contact, dist_out = _contact.penalty_forces(q.dist, normal_w, has_face,
@@ -180,8 +181,8 @@ def _near_hand(sa, hand_all, verts_t, idx_c, near_v, row_zone, tau):
     ring = jnp.where(row_zone[:, None], ring, -1)
     cand = jnp.repeat(ring, K, axis=0)  # (KM,R)
     hand_faces = sa.meshes.hand_faces
-    hp = _contact.mesh_pseudonormals(hand_all, hand_faces, xp=jnp)
-    q = _contact.query_candidates_jax(pts, hand_all, hand_faces, cand, hp)
+    hp = surface_query.mesh_pseudonormals(hand_all, hand_faces, xp=jnp)
+    q = surface_query.query_candidates_jax(pts, hand_all, hand_faces, cand, hp)
     near = (q.face >= 0) & (q.dist < tau) & (q.dist > -jnp.inf)
     V_O = sa.object_verts.shape[0]
     return jnp.zeros((V_O,), bool).at[ov.reshape(-1)].max(near)

@@ -26,6 +26,7 @@ from egophi.sim.formats.sequence import SIDES
 from egophi.sim.label.driver import Executor, drive
 from egophi.sim.label.inputs import hand_inputs, object_pose_inputs
 from egophi.sim.physics import contact as _contact
+from egophi.sim.physics import surface_query
 
 FAR = 1.0e4  # m: parking position of spheres of absent hands
 
@@ -83,7 +84,7 @@ def refine_frame(points, zone, posed_verts, faces, vert_faces, pseudo, params, n
         return force, contact, dist, obj_force, obj_contact
     near_v = nearest_vertices(points[rows], posed_verts, num_near_verts)
     tri = vert_faces[near_v].reshape(len(rows), -1)
-    q = _contact.query_candidates(points[rows], posed_verts, faces, tri, pseudo)
+    q = surface_query.query_candidates(points[rows], posed_verts, faces, tri, pseudo)
     ok = q.face >= 0
     f, c, d = _contact.penalty_forces(q.dist, q.normal, ok, params, np)
     c = np.asarray(c) & ok
@@ -98,7 +99,7 @@ def refine_frame(points, zone, posed_verts, faces, vert_faces, pseudo, params, n
         in_zone = ok & np.isfinite(d)
         K = near_v.shape[1]
         ring = np.where(in_zone[:, None], hand_ring[rows], -1)
-        qh = _contact.query_candidates(posed_verts[near_v].reshape(-1, 3), hand_verts, hand_faces,
+        qh = surface_query.query_candidates(posed_verts[near_v].reshape(-1, 3), hand_verts, hand_faces,
                                        np.repeat(ring, K, axis=0), hand_pseudo)
         near = (qh.face >= 0) & (qh.dist < params.tau)
         np.logical_or.at(obj_contact, near_v.reshape(-1), near)
@@ -134,14 +135,14 @@ def exact_rows(points, posed, faces, grids, to_part, pseudo, sign_rule, r_cap):
                              points @ T[:3, :3].T + T[:3, 3])
         unc |= res.uncertain
         if sign_rule == "pseudonormal":  # exact nearest: within r_cap or in an INSIDE leaf
-            own = _contact.surface_at(points, posed, faces, res.face, pseudo)
+            own = surface_query.surface_at(points, posed, faces, res.face, pseudo)
             inside |= (own.dist < 0) & ((res.dist <= r_cap) | res.inside)
         take = res.dist < best
         best, face = np.where(take, res.dist, best), np.where(take, res.face, face)
     if sign_rule == "winding":
         inside = _contact.reference_query(points, posed, faces, sign_rule="winding",
                                           return_winding=True)[1] > 0.5
-    out = _contact.surface_at(points, posed, faces, face, pseudo, np.where(inside, -1.0, 1.0))
+    out = surface_query.surface_at(points, posed, faces, face, pseudo, np.where(inside, -1.0, 1.0))
     if unc.any():  # not certified by the grid: brute force (exact at any depth)
         r = _contact.reference_query(points[unc], posed, faces, sign_rule=sign_rule)
         for name in ("dist", "closest", "normal", "face", "bary"):
@@ -210,7 +211,7 @@ def refine_frame_grid(points, zone, posed, faces, ctx, params, hands):
             q = _contact.reference_query(points[rows], posed, faces, max_dist=params.delta,
                                          sign_rule=rule)
         else:
-            pseudo = _contact.mesh_pseudonormals(posed, faces)
+            pseudo = surface_query.mesh_pseudonormals(posed, faces)
             q = exact_rows(points[rows], posed, faces, grids, to_part, pseudo, rule, r_cap)
         ok = q.face >= 0
         f, c, d = _contact.penalty_forces(q.dist, q.normal, ok, params, np)
@@ -324,9 +325,9 @@ class MujocoExecutor(Executor):
                                     params, present)
             self.extra["engine_missed"] += int(np.sum(np.isfinite(res[2]) & ~engine))
             return res
-        pseudo = _contact.mesh_pseudonormals(posed, faces)
+        pseudo = surface_query.mesh_pseudonormals(posed, faces)
         hand_all = np.concatenate([hv["left"], hv["right"]])
-        hp = _contact.mesh_pseudonormals(hand_all, self.hand_faces) if len(self.hand_faces) \
+        hp = surface_query.mesh_pseudonormals(hand_all, self.hand_faces) if len(self.hand_faces) \
             else None
         return refine_frame(pts, zone, posed, faces, self.vert_faces, pseudo, params,
                             self.num_near_verts, hand_all, self.hand_faces, self.ring, hp)

@@ -176,7 +176,7 @@ def replicated_scene_arrays(scene, left_faces, right_faces, num_left_verts, num_
     import jax
     from jax.sharding import NamedSharding, PartitionSpec
 
-    from egophi.sim.label.backends.mjx import cached_scene_arrays
+    from egophi.sim.label.backends.mjx_arrays import cached_scene_arrays
 
     first = mesh.devices.reshape(-1)[0]
     sa = cached_scene_arrays(scene, left_faces, right_faces, num_left_verts, num_right_verts,
