@@ -342,6 +342,34 @@ def test_package_sizes():
     assert not stale, f"no longer large, remove from LARGE_PACKAGES: {stale}"
 
 
+REGISTRY = ROOT / "sim" / "label" / "backends" / "registry.py"
+
+
+def backend_name_literals(path: Path, names: set[str], root: Path = ROOT) -> list[str]:
+    """`path:line` of each tuple, list or set literal that spells two or more backend names."""
+    out = []
+    for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+        if isinstance(node, (ast.Tuple, ast.List, ast.Set)):
+            spelled = [e.value for e in node.elts
+                       if isinstance(e, ast.Constant) and isinstance(e.value, str)]
+            if len(set(spelled) & names) >= 2:
+                out.append(f"{path.relative_to(root).as_posix()}:{node.lineno}")
+    return out
+
+
+def test_backend_names_come_from_the_registry(tmp_path):
+    from egophi.sim.label.backends import registry
+
+    names = {*registry.names(), *registry.bench_names()}
+    probe = tmp_path / "probe.py"
+    probe.write_text('A = ("mjx", "mujoco")\nB = ["reference", "mjx-gpu", "x"]\nC = ("mjx",)\n')
+    assert backend_name_literals(probe, names, tmp_path) == ["probe.py:1", "probe.py:2"]
+    found = [hit for path in project_modules().values() if path != REGISTRY
+             for hit in backend_name_literals(path, names)]
+    assert not found, ("backend names spelled outside sim/label/backends/registry.py (take them "
+                       "from registry.names() / bench_names()):\n" + "\n".join(found))
+
+
 @pytest.mark.parametrize("bad, expect", [
     ("x = 1\n" * (MAX_MODULE_LINES + 1), {"m.py"}),
     ("class C:\n    def f(self):\n" + "        x = 1\n" * MAX_FUNCTION_LINES, {"m.py::C.f"}),

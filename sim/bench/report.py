@@ -27,6 +27,7 @@ import numpy as np
 from egophi.sim.bench.core import BenchConfig, BenchPoint
 from egophi.sim.bench.metrics import device_call_seconds, pareto_front
 from egophi.sim.core.fileio import atomic_path, json_default, save_json
+from egophi.sim.label.backends.registry import bench_names, parse_bench_name
 
 # targets of the GPU run (issue 5), reported against by `summary`
 TARGET_FPS = 50_000
@@ -191,7 +192,7 @@ def summary(points, breakdown: list[dict] | None = None) -> list[dict]:
     for name in dict.fromkeys(p.object for p in points):
         mine = [p for p in points if p.object == name and p.frames_per_s]
         c = [p for p in mine if p.setting.backend == "mujoco" and p.setting.varied == "default"]
-        for backend in ("mjx-gpu", "mjx-cpu"):
+        for backend in (b for b in bench_names() if parse_bench_name(b)[1]):  # on a device
             cand = [p for p in mine if p.setting.backend == backend
                     and p.setting.varied in ("default", "batch")]
             if not cand:

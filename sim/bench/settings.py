@@ -5,7 +5,9 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
-BACKENDS = ("mjx-gpu", "mjx-cpu", "mujoco", "reference")
+from egophi.sim.label.backends.registry import bench_names
+
+BACKENDS = bench_names()  # JAX backends on GPU and CPU (`mjx-gpu`, `mjx-cpu`), then the others
 
 # ---------------------------------------------------------------------------------------------
 # Settings and the grid

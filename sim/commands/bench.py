@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import argparse
 
-DEFAULT_BACKENDS = ("mjx-gpu", "mjx-cpu", "mujoco", "reference")
+from egophi.sim.label.backends.registry import bench_names
+
+DEFAULT_BACKENDS = bench_names()
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -25,7 +27,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="output directory for bench.json, table.txt, speed_vs_error.png")
     parser.add_argument("--backends", nargs="+", default=list(DEFAULT_BACKENDS),
                         choices=DEFAULT_BACKENDS, metavar="BACKEND",
-                        help="backends to run: mjx-gpu mjx-cpu mujoco reference (mjx-gpu is "
+                        help=f"backends to run: {' '.join(DEFAULT_BACKENDS)} (a GPU one is "
                              "skipped with a note when JAX sees no GPU)")
     parser.add_argument("--repeats", type=int, default=None,
                         help="timed runs per mjx point after the compile run; the median is "

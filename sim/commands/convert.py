@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import argparse
 
+from egophi.sim.label.backends import registry
+
 
 def _common(p: argparse.ArgumentParser, default_size: tuple[int, int]) -> None:
     p.add_argument("--mano-dir", required=True, metavar="DIR",
@@ -22,7 +24,7 @@ def _common(p: argparse.ArgumentParser, default_size: tuple[int, int]) -> None:
     p.add_argument("--seq-only", action="store_true", help="same as --mode sequence")
     p.add_argument("--image-size", type=int, nargs=2, default=list(default_size), metavar=("W", "H"),
                    help="size of the stored images in pixels; K is rescaled to it")
-    p.add_argument("--label-backend", choices=("mjx", "mujoco", "reference"), default="mjx",
+    p.add_argument("--label-backend", choices=registry.names(), default=registry.DEFAULT,
                    help="labelling backend (one scene per object is built under OUT/.scenes and "
                         "reused); reference = exact float64, no scene")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bars")
@@ -77,13 +79,8 @@ def run(args: argparse.Namespace) -> int:
         from egophi.sim.synth.render import ensure_gl_backend
 
         ensure_gl_backend()  # before anything imports mujoco
-    if args.label_backend == "mjx" and not seq_only:
-        from egophi.sim.core.quiet import import_mjx
-
-        import_mjx()  # its "Failed to import warp" prints go to the debug log
-        from egophi.sim.core import compile_cache
-
-        compile_cache.enable()  # later runs of the same object and batch skip the XLA compile
+    if not seq_only:
+        registry.get(args.label_backend).prepare_process()
     if args.dataset == "arctic":
         from egophi.sim.datasets.arctic import convert_arctic
 

@@ -21,6 +21,7 @@ from pathlib import Path
 from egophi.sim.commands import report_failures
 from egophi.sim.commands.args import add_sequence_io
 from egophi.sim.core.errors import InputError
+from egophi.sim.label.backends import registry
 
 log = logging.getLogger("egophi.sim.label")
 
@@ -36,10 +37,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "mujoco backends; its k, delta and tau are used)")
     add_sequence_io(p, "a sequence file, a directory of them, or a dataset with sequences/",
                     "output root; labels go to DIR/labels/<sequence>.npz")
-    p.add_argument("--backend", default="mjx", choices=("mjx", "mujoco", "reference"),
-                   help="mjx: jitted JAX labeller, float32, GPU or CPU; mujoco: the same labels "
-                        "in float64 on one CPU thread (C MuJoCo); reference: brute-force exact "
-                        "float64 distance to the full mesh")
+    p.add_argument("--backend", default=registry.DEFAULT, choices=registry.names(),
+                   help=registry.help_text())
     p.add_argument("--candidates", default="grid", choices=("grid", "knn"),
                    help="mjx/mujoco: grid = exact candidate search (every triangle that can be "
                         "closest is tested; the grid decides the zone, nothing is missed); knn = "
@@ -110,18 +109,14 @@ def label_one(seq_path: Path, out_path: Path, scene, args) -> None:
 def run(args: argparse.Namespace) -> int:
     if args.batch is not None and args.batch < 1:
         raise InputError(f"--batch: expected a positive integer, got {args.batch}")
-    if args.shard != "none" and args.backend != "mjx":
-        raise InputError(f"--shard needs --backend mjx (got {args.backend})")
+    backend = registry.get(args.backend)
+    if args.shard != "none" and not backend.shards:
+        sharding = " or ".join(n for n in registry.names() if registry.get(n).shards)
+        raise InputError(f"--shard needs --backend {sharding} (got {args.backend})")
     if args.candidates != "grid" and args.ray is not None:
         raise InputError("--candidates knn is not available with --ray")
     files = sequence_files(args.sequence)
-    if args.backend == "mjx":
-        from egophi.sim.core.quiet import import_mjx
-
-        import_mjx()  # its "Failed to import warp" prints go to the debug log
-        from egophi.sim.core import compile_cache
-
-        compile_cache.enable()  # later runs of the same object and batch skip the XLA compile
+    backend.prepare_process()
     out_dir = Path(args.out) / "labels"
     todo = [f for f in files if args.overwrite or not (out_dir / f"{f.stem}.npz").is_file()]
     if len(todo) < len(files):

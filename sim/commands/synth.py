@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import argparse
 
+from egophi.sim.label.backends import registry
+
 TOUCH_TYPES = ("press", "pinch", "multi", "grasp", "bimanual")  # = egophi.sim.synth.generate.TOUCH_TYPES
 MOTIONS = ("static", "lift", "carry", "rotate")  # = egophi.sim.synth.motion.MOTIONS
 
@@ -47,7 +49,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(drawn uniformly from [0, MM])")
     parser.add_argument("--iters", type=int, default=200,
                         help="Adam iterations per keyframe pose optimization")
-    parser.add_argument("--label-backend", choices=("mjx", "mujoco", "reference"), default="mjx",
+    parser.add_argument("--label-backend", choices=registry.names(), default=registry.DEFAULT,
                         help="labelling backend (mjx/mujoco build a scene per object under "
                              "DATASET/.scenes, cached)")
     parser.add_argument("--workers", type=int, default=1,
@@ -65,13 +67,7 @@ def run(args: argparse.Namespace) -> int:
     from egophi.sim.synth.render import ensure_gl_backend
 
     ensure_gl_backend()  # before anything imports mujoco
-    if args.label_backend == "mjx":
-        from egophi.sim.core.quiet import import_mjx
-
-        import_mjx()  # its "Failed to import warp" prints go to the debug log
-        from egophi.sim.core import compile_cache
-
-        compile_cache.enable()  # later runs of the same object and batch skip the XLA compile
+    registry.get(args.label_backend).prepare_process()
 
     from egophi.sim.objects.load import list_builtin_objects
     from egophi.sim.synth.generate import SynthConfig

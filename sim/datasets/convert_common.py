@@ -21,11 +21,10 @@ from egophi.sim.core.errors import InputError
 from egophi.sim.datasets.writer import SceneCache
 from egophi.sim.datasets.writer import read_summary as _read_json
 from egophi.sim.formats.sequence import SIDES
+from egophi.sim.label.backends import registry
 
 if TYPE_CHECKING:
     from egophi.sim.formats.sequence import Sequence
-
-LABEL_BACKENDS = ("mjx", "mujoco", "reference")
 
 
 @dataclass(frozen=True, eq=False)
@@ -59,8 +58,9 @@ def check_options(image_size, label_backend: str) -> None:
     """Reject bad converter options before any work starts."""
     if image_size is not None and (len(image_size) != 2 or min(int(v) for v in image_size) < 1):
         raise InputError(f"--image-size must be two positive integers W H, got {list(image_size)}")
-    if label_backend not in LABEL_BACKENDS:
-        raise InputError(f"unknown label backend {label_backend!r} (choose from {', '.join(LABEL_BACKENDS)})")
+    if label_backend not in registry.names():
+        raise InputError(f"unknown label backend {label_backend!r} (choose from "
+                         f"{', '.join(registry.names())})")
 
 
 def load_hands(mano_dir: str | os.PathLike, **options) -> dict:

@@ -5,8 +5,8 @@ and Force") as fixed in DESIGN.md: a hand vertex at signed distance `s` from the
 surface gets `f = k * max(0, delta - s) * n`, is in contact iff `s < tau`, and every in-contact
 hand force acts back on the object (Newton's third law, spread by barycentric weights).
 
-Backends (one executor each, chosen from `BACKENDS`, all run by the one sequence driver
-`label_driver.drive`):
+Backends (registered in `egophi.sim.label.backends.registry`, one executor each, all run by the
+one sequence driver `label_driver.drive`):
   * `mjx`: the exact per-frame stages (`frame_stages`) in one `jax.jit(jax.vmap(...))` per
     batch on one device (`backend_mjx.MjxExecutor`), or with the frames of each batch split
     over local devices (`devices=`, `shard_devices.ShardedExecutor`);
@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -30,6 +29,7 @@ import numpy as np
 from egophi.sim.core.errors import InputError
 from egophi.sim.formats.labels import ARRAY_KEYS, SCHEMA, Labels
 from egophi.sim.formats.sequence import SIDES
+from egophi.sim.label.backends import registry
 from egophi.sim.label.inputs import check_scene_matches, hand_inputs, object_pose_inputs
 
 if TYPE_CHECKING:  # heavy or optional imports only for annotations
@@ -41,39 +41,6 @@ if TYPE_CHECKING:  # heavy or optional imports only for annotations
 # ---------------------------------------------------------------------------------------------
 # compute_labels
 # ---------------------------------------------------------------------------------------------
-
-def _mjx_executor(seq, scene, params, batch, device, candidates, devices, progress):
-    if devices is not None:
-        from egophi.sim.label.backends.sharded import ShardedExecutor
-
-        return ShardedExecutor(seq, scene, params, devices=devices, batch=batch,
-                               candidates=candidates)
-    from egophi.sim.label.backends.mjx import MjxExecutor
-
-    return MjxExecutor(seq, scene, params, batch=batch, device=device, candidates=candidates)
-
-
-def _mujoco_executor(seq, scene, params, batch, device, candidates, devices, progress):
-    from egophi.sim.label.backends.mujoco import MujocoExecutor
-
-    return MujocoExecutor(seq, scene, params, candidates=candidates)
-
-
-def _reference_executor(seq, scene, params, batch, device, candidates, devices, progress):
-    from egophi.sim.label.backends.mujoco import ReferenceExecutor
-
-    obj = getattr(scene, "object", None) if scene is not None else None
-    return ReferenceExecutor(seq, params, obj=obj, progress=progress)
-
-
-# name -> (executor factory, needs a scene); factories take (seq, scene, params, batch, device,
-# candidates, devices, progress) and return a `label_driver.Executor`, which `drive` runs
-BACKENDS: dict[str, tuple[Callable, bool]] = {
-    "mjx": (_mjx_executor, True),
-    "mujoco": (_mujoco_executor, True),
-    "reference": (_reference_executor, False),
-}
-
 
 def _default_params(scene):
     from egophi.sim.physics.contact import ContactParams
@@ -136,7 +103,7 @@ def prepare_scene(seq: Sequence, scene: Scene | None, params: ContactParams | No
     return scene, params
 
 
-def compute_labels(seq: Sequence, scene: Scene | None, backend: str = "mjx",
+def compute_labels(seq: Sequence, scene: Scene | None, backend: str = registry.DEFAULT,
                    batch: int | None = None, device: str | None = None, progress: bool = True,
                    params: ContactParams | None = None, candidates: str = "grid",
                    recull: bool = True, devices=None) -> Labels:
@@ -149,7 +116,7 @@ def compute_labels(seq: Sequence, scene: Scene | None, backend: str = "mjx",
     Args:
       seq: the sequence (DESIGN.md sequence file).
       scene: the scene built for `seq.object` (`load_scene`); may be None for `reference`.
-      backend: "mjx", "mujoco" or "reference".
+      backend: a name of `registry.names()` ("mjx", "mujoco", "reference").
       batch: frames per jitted call (`mjx`; per device with `devices`); None chooses from free
         device memory (one device) or 1024 / 16 frames per GPU / CPU device (`devices`).
       device: "cpu", "gpu" or "auto"/None (`mjx` on one device).
@@ -172,13 +139,14 @@ def compute_labels(seq: Sequence, scene: Scene | None, backend: str = "mjx",
       InputError: unknown backend, missing scene, bad devices, or a sequence that does not fit
         the scene.
     """
-    if backend not in BACKENDS:
-        raise InputError(f"unknown backend {backend!r} (choose from {', '.join(BACKENDS)})")
-    factory, needs_scene = BACKENDS[backend]
+    chosen = registry.get(backend)
+    needs_scene = chosen.needs_scene
     if needs_scene and scene is None:
         raise InputError(f"backend {backend!r} needs a scene (egophi-sim build-scene)")
-    if devices is not None and backend != "mjx":
-        raise InputError(f"sharding frames over devices needs backend mjx (got {backend})")
+    if devices is not None and not chosen.shards:
+        raise InputError(f"sharding frames over devices needs backend "
+                         f"{' or '.join(b for b in registry.names() if registry.get(b).shards)} "
+                         f"(got {backend})")
     if batch is not None and batch < 1:
         raise InputError(f"--batch: expected a positive integer, got {batch}")
     scene, params = prepare_scene(seq, scene, params, needs_scene=needs_scene, recull=recull,
@@ -186,7 +154,9 @@ def compute_labels(seq: Sequence, scene: Scene | None, backend: str = "mjx",
     from egophi.sim.label.driver import drive
 
     t0 = time.perf_counter()
-    executor = factory(seq, scene, params, batch, device, candidates, devices, progress)
+    executor = chosen.executor(registry.Job(seq, scene, params, batch=batch, device=device,
+                                            candidates=candidates, devices=devices,
+                                            progress=progress))
     arrays, backend_meta = drive(executor, progress)
     seconds = time.perf_counter() - t0
     F = int(np.asarray(seq.object_arti).shape[0])

@@ -24,6 +24,7 @@ import numpy as np
 
 from egophi.sim.datasets.writer import SceneCache, read_summary, write_frames
 from egophi.sim.formats.sequence import SIDES
+from egophi.sim.label.backends import registry
 from egophi.sim.synth.generate import HandSet, SynthConfig, generate_sequence, render_frames
 
 SUMMARIES = ".synth_summaries.json"  # per-sequence summaries of the finished sequences
@@ -119,9 +120,6 @@ def produce_labelled(root: str, job: SynthJob, config: SynthConfig, hands_spec: 
                                                 job.object, label_backend)
     write_labels(layout.labels(job.name), labels)
     return summary, label_stats(labels)
-
-
-HOST_BACKENDS = ("mujoco", "reference")  # label backends a worker process runs itself
 
 
 def _worker_init() -> None:
@@ -238,8 +236,9 @@ def synth_dataset(out, objects: list[str], sequences: int, config: SynthConfig =
 
     root = str(layout.root)
     if workers > 1 and len(todo) > 1:
-        in_worker = label_backend in HOST_BACKENDS
-        if in_worker and label_backend != "reference":
+        chosen = registry.get(label_backend)
+        in_worker = not chosen.uses_jax  # a host backend runs in each worker process itself
+        if in_worker and chosen.needs_scene:
             for name in dict.fromkeys(j.object for j in todo):
                 scenes.get(name)  # built once here; the workers load it
         ctx = get_context("spawn")  # JAX and GL contexts do not survive fork

@@ -1,0 +1,158 @@
+"""The labelling backends, each registered once: its name, what it needs, its executor.
+
+Every command, converter, dataset job and the bench take their backend choices from here
+(`names`, `bench_names`, `get`); `compute_labels` builds the executor with `Backend.executor`.
+A new backend is one `register(Backend(...))` call below and an `Executor` subclass
+(`egophi.sim.label.driver`). Importing this module loads no backend: the executors' modules
+(JAX, MuJoCo) are imported when an executor is built.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+from egophi.sim.core.errors import InputError
+
+if TYPE_CHECKING:
+    from egophi.sim.formats.sequence import Sequence
+    from egophi.sim.label.driver import Executor
+    from egophi.sim.physics.contact import ContactParams
+    from egophi.sim.scene.model import Scene
+
+
+@dataclass(frozen=True)
+class Job:
+    """What an executor is built from: one sequence and the caller's choices.
+
+    Attributes:
+      seq: the sequence; scene: its scene (None for backends without `needs_scene`).
+      params: contact parameters, passed to the kernels unchanged.
+      batch: frames per call (JAX backends; None: from free device memory).
+      device: "cpu" | "gpu" | "auto" / None (JAX backends on one device).
+      candidates: "grid" (exact) | "knn" (APPROXIMATE).
+      devices: None (one device) or the local devices to shard frames over (`shards` backends).
+      progress: show a progress bar.
+    """
+
+    seq: Sequence
+    scene: Scene | None
+    params: ContactParams
+    batch: int | None = None
+    device: str | None = None
+    candidates: str = "grid"
+    devices: Any = None
+    progress: bool = True
+
+
+@dataclass(frozen=True)
+class Backend:
+    """One labelling backend.
+
+    Attributes:
+      name: what `--backend` / `--label-backend` take.
+      summary: one line for `--help`.
+      needs_scene: labels with a built scene (`egophi-sim build-scene`).
+      uses_jax: runs on a JAX device (batch, device, the compile cache); the others run on one
+        host thread, so a worker process may run them itself.
+      shards: can split one sequence's frames over local devices (`--shard`).
+      make: `Job -> Executor`.
+    """
+
+    name: str
+    summary: str
+    needs_scene: bool
+    uses_jax: bool
+    shards: bool
+    make: Callable[[Job], Executor]
+
+    def executor(self, job: Job) -> Executor:
+        return self.make(job)
+
+    def prepare_process(self) -> None:
+        """Process set-up before the first sequence: MJX imported quietly and JAX's persistent
+        compile cache on (later runs of the same object and batch skip the XLA compile)."""
+        if self.uses_jax:
+            from egophi.sim.core import compile_cache
+            from egophi.sim.core.quiet import import_mjx
+
+            import_mjx()
+            compile_cache.enable()
+
+
+_BACKENDS: dict[str, Backend] = {}
+DEFAULT = "mjx"
+
+
+def register(backend: Backend) -> Backend:
+    if backend.name in _BACKENDS:
+        raise ValueError(f"backend {backend.name!r} registered twice")
+    _BACKENDS[backend.name] = backend
+    return backend
+
+
+def names() -> tuple[str, ...]:
+    """The registered backends, in registration order."""
+    return tuple(_BACKENDS)
+
+
+def get(name: str) -> Backend:
+    """The backend called `name`; `InputError` naming the choices for any other name."""
+    try:
+        return _BACKENDS[name]
+    except KeyError:
+        raise InputError(f"unknown backend {name!r} (choose from {', '.join(_BACKENDS)})") from None
+
+
+def help_text() -> str:
+    """`name: summary; ...` of every backend, for `--help`."""
+    return "; ".join(f"{b.name}: {b.summary}" for b in _BACKENDS.values())
+
+
+def bench_names() -> tuple[str, ...]:
+    """The bench's backends: each JAX backend on GPU and on CPU (`mjx-gpu`, `mjx-cpu`), then
+    the host backends."""
+    jax = [f"{b.name}-{d}" for b in _BACKENDS.values() if b.uses_jax for d in ("gpu", "cpu")]
+    return (*jax, *(b.name for b in _BACKENDS.values() if not b.uses_jax))
+
+
+def parse_bench_name(name: str) -> tuple[Backend, str | None]:
+    """`mjx-gpu` -> (the mjx backend, "gpu"); `mujoco` -> (the mujoco backend, None)."""
+    base, _, device = name.rpartition("-") if name not in _BACKENDS else (name, "", "")
+    return get(base), (device or None)
+
+
+# ----------------------------------------------------------------------------- the backends
+
+def _mjx(job: Job) -> Executor:
+    if job.devices is not None:
+        from egophi.sim.label.backends.sharded import ShardedExecutor
+
+        return ShardedExecutor(job.seq, job.scene, job.params, devices=job.devices,
+                               batch=job.batch, candidates=job.candidates)
+    from egophi.sim.label.backends.mjx import MjxExecutor
+
+    return MjxExecutor(job.seq, job.scene, job.params, batch=job.batch, device=job.device,
+                       candidates=job.candidates)
+
+
+def _mujoco(job: Job) -> Executor:
+    from egophi.sim.label.backends.mujoco import MujocoExecutor
+
+    return MujocoExecutor(job.seq, job.scene, job.params, candidates=job.candidates)
+
+
+def _reference(job: Job) -> Executor:
+    from egophi.sim.label.backends.mujoco import ReferenceExecutor
+
+    obj = getattr(job.scene, "object", None) if job.scene is not None else None
+    return ReferenceExecutor(job.seq, job.params, obj=obj, progress=job.progress)
+
+
+register(Backend("mjx", "jitted JAX labeller, float32, GPU or CPU", needs_scene=True,
+                 uses_jax=True, shards=True, make=_mjx))
+register(Backend("mujoco", "the same labels in float64 on one CPU thread (C MuJoCo)",
+                 needs_scene=True, uses_jax=False, shards=False, make=_mujoco))
+register(Backend("reference", "brute-force exact float64 distance to the full mesh (no scene)",
+                 needs_scene=False, uses_jax=False, shards=False, make=_reference))
