@@ -16,14 +16,14 @@ import numpy as np
 from egophi.sim.core.errors import InputError
 from egophi.sim.core.rotation import axis_angle_to_matrix
 from egophi.sim.formats.dataset import DatasetInfo, DatasetLayout, read_dataset_info
+from egophi.sim.formats.label_schema import ARRAY_KEYS, BY_KEY
 from egophi.sim.formats.sequence import SIDES
 
 MESHES = (*SIDES, "object")
 _SEQUENCE_KEYS = ("object", "object_arti", "object_rot", "object_trans", "left_verts",
                   "right_verts", "left_faces", "right_faces", "left_valid", "right_valid", "K",
                   "image_size", "world2cam")
-_LABEL_KEYS = ("left_force", "right_force", "left_contact", "right_contact", "object_force",
-               "object_contact")
+_LABEL_KEYS = tuple(k for k in ARRAY_KEYS if BY_KEY[k].field in ("force", "contact"))
 
 
 def mesh_edges(faces: np.ndarray) -> np.ndarray:

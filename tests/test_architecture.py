@@ -370,6 +370,65 @@ def test_backend_names_come_from_the_registry(tmp_path):
                        "from registry.names() / bench_names()):\n" + "\n".join(found))
 
 
+LABEL_SCHEMA = ROOT / "sim" / "formats" / "label_schema.py"
+
+# Modules that still spell label keys (`"object_contact"`, `f"{side}_force"`) instead of taking
+# them from `egophi.sim.formats.label_schema`. The test fails on any other module that spells
+# one and on an entry here that no longer does (remove it). Nothing may be added.
+SPELLS_LABEL_KEYS: frozenset[str] = frozenset({
+    "learn/data.py",
+    "learn/data_stats.py",
+    "learn/evaluation.py",
+    "learn/losses.py",
+    "learn/metrics.py",
+    "learn/pictures.py",
+    "learn/predict.py",
+    "learn/testing.py",
+    "learn/train_loop.py",
+    "sim/bench/balance.py",
+    "sim/bench/core.py",
+    "sim/bench/metrics.py",
+    "sim/bench/zoo.py",
+    "sim/commands/bench_balance.py",
+    "sim/datasets/show.py",
+    "sim/equilibrium/balance.py",
+    "sim/label/backends/mjx_knn.py",
+    "sim/label/backends/mujoco.py",
+    "sim/label/driver.py",
+    "sim/label/stages.py",
+    "sim/physics/contact.py",
+})
+
+
+def label_key_spellings(path: Path, keys: set[str]) -> list[int]:
+    """Lines of `path` with a string equal to a label key, or an f-string `f"{x}_<field>"`."""
+    suffixes = {"_" + k.split("_", 1)[1] for k in keys if k.split("_", 1)[0] in ("left", "right")}
+    lines = []
+    for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+        if isinstance(node, ast.Constant) and isinstance(node.value, str) and node.value in keys:
+            lines.append(node.lineno)
+        elif (isinstance(node, ast.JoinedStr) and len(node.values) == 2
+              and isinstance(node.values[0], ast.FormattedValue)
+              and isinstance(node.values[1], ast.Constant) and node.values[1].value in suffixes):
+            lines.append(node.lineno)
+    return sorted(set(lines))
+
+
+def test_label_keys_are_spelled_only_by_the_schema(tmp_path):
+    from egophi.sim.formats.label_schema import BY_KEY
+
+    keys = set(BY_KEY)
+    probe = tmp_path / "probe.py"
+    probe.write_text('a = "object_contact"\nb = f"{side}_force"\nc = f"{s}_x"\n"left_forces"\n')
+    assert label_key_spellings(probe, keys) == [1, 2]
+    found = {path.relative_to(ROOT).as_posix() for path in project_modules().values()
+             if path != LABEL_SCHEMA and label_key_spellings(path, keys)}
+    new, stale = sorted(found - SPELLS_LABEL_KEYS), sorted(SPELLS_LABEL_KEYS - found)
+    assert not new, ("label keys spelled outside sim/formats/label_schema.py (derive them from "
+                     "the schema):\n" + "\n".join(new))
+    assert not stale, "no longer spells label keys, remove from SPELLS_LABEL_KEYS:\n" + "\n".join(stale)
+
+
 @pytest.mark.parametrize("bad, expect", [
     ("x = 1\n" * (MAX_MODULE_LINES + 1), {"m.py"}),
     ("class C:\n    def f(self):\n" + "        x = 1\n" * MAX_FUNCTION_LINES, {"m.py::C.f"}),

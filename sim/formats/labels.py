@@ -18,27 +18,25 @@ import numpy as np
 
 from egophi.sim.core.errors import InputError
 from egophi.sim.core.fileio import atomic_path, json_default
-from egophi.sim.formats.sequence import SIDES
+from egophi.sim.formats.label_schema import (
+    ARRAY_KEYS,
+    BY_KEY,
+    MESHES,
+    READ_LAYOUTS,
+    READ_SCHEMAS,
+    SCHEMA,
+    SPARSE_LAYOUT,
+    groups,
+    of_mesh,
+    per_frame,
+    stored,
+)
 
-# Schema 2 = schema 1 plus the optional equilibrium arrays (`EQ_VERTEX_GROUPS`, `EQ_FRAME_KEYS`,
-# written by `egophi.sim.equilibrium.balance`); readers accept both.
-SCHEMA = "egophi-labels/2"
-READ_SCHEMAS = ("egophi-labels/1", "egophi-labels/2")
-SPARSE_LAYOUT = "egophi-labels-sparse/2"
-READ_LAYOUTS = ("egophi-labels-sparse/1", SPARSE_LAYOUT)
-# Per-vertex equilibrium arrays, stored sparse per group: group -> (the label prefix whose
-# (F, V) they share, {dense key: (field, trailing shape)}); the group's index is the rows where
-# its force is non-zero.
-EQ_VERTEX_GROUPS = {
-    **{f"{side}_eq": (side, {f"{side}_force_eq": ("force", (3,)),
-                             f"{side}_force_eq_normal": ("normal", ()),
-                             f"{side}_force_eq_tangent": ("tangent", ())}) for side in SIDES},
-    "support_eq": ("object", {"support_force_eq": ("force", (3,))}),
-}
-# Per-frame equilibrium arrays (stored dense): key -> (dtype, trailing shape).
-EQ_FRAME_KEYS = {"eq_scale": (np.float32, ()), "eq_residual": (np.float32, (6,)),
-                 "eq_wrench": (np.float32, (6,)), "eq_com": (np.float32, (3,)),
-                 "eq_feasible": (bool, ()), "eq_status": (np.int8, ())}
+# Compatibility views of the schema for the equilibrium writer and `show`: sparse group ->
+# (mesh, {key: (field, tail)}), and per-frame key -> (dtype, tail).
+EQ_VERTEX_GROUPS = {g: (qs[0].mesh, {q.key: (q.field, q.tail) for q in qs})
+                    for g, qs in groups(optional=True).items()}
+EQ_FRAME_KEYS = {q.key: (q.dtype, q.tail) for q in per_frame()}
 
 
 @dataclass(frozen=True)
@@ -77,15 +75,10 @@ class Labels:
 
     def hand(self, side: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(force, contact, dist) of one hand."""
-        return (getattr(self, f"{side}_force"), getattr(self, f"{side}_contact"),
-                getattr(self, f"{side}_dist"))
+        return tuple(getattr(self, q.key) for q in of_mesh(side))
 
     def replace(self, **changes) -> Labels:
         return dataclasses.replace(self, **changes)
-
-
-ARRAY_KEYS = ("left_force", "right_force", "left_contact", "right_contact", "left_dist",
-              "right_dist", "object_force", "object_contact")
 
 
 def empty_hand(num_frames: int, num_verts: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -97,13 +90,10 @@ def empty_hand(num_frames: int, num_verts: int) -> tuple[np.ndarray, np.ndarray,
 
 def empty_outputs(F: int, nv: dict, V_O: int) -> dict:
     """Dense label arrays of F frames (`nv`: side -> hand vertices, `V_O` object vertices):
-    no force, no contact, +inf distance."""
-    out = {}
-    for s in SIDES:
-        out.update(zip((f"{s}_force", f"{s}_contact", f"{s}_dist"), empty_hand(F, nv[s])))
-    out["object_force"] = np.zeros((F, V_O, 3), np.float32)
-    out["object_contact"] = np.zeros((F, V_O), bool)
-    return out
+    every quantity at its fill (no force, no contact, +inf distance)."""
+    sizes = {**nv, "object": V_O}
+    return {q.key: np.full((F, sizes[q.mesh], *q.tail), q.fill, q.dtype)
+            for q in (BY_KEY[k] for k in ARRAY_KEYS)}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -114,15 +104,20 @@ def _flat_index_dtype(size: int):
     return np.int32 if size < 2**31 - 1 else np.int64
 
 
-def _sparse_hand(side: str, force, contact, dist) -> dict[str, np.ndarray]:
-    F, V = contact.shape
-    keep = np.isfinite(dist) | contact | np.any(force != 0, axis=-1)
+def _sparse_group(group: str, quantities, arrays: dict) -> dict[str, np.ndarray]:
+    """The on-disk arrays of one sparse group: shape, flat index, values of each quantity."""
+    values = {q.field: np.asarray(arrays[q.key]) for q in quantities}
+    F, V = next(iter(values.values())).shape[:2]
+    index_by = quantities[0].index_by
+    keep = np.zeros((F, V), bool)
+    for q in quantities:
+        if index_by is None or q.field == index_by:
+            keep |= stored(q, values[q.field])
     idx = np.flatnonzero(keep).astype(_flat_index_dtype(F * V))
-    return {f"{side}_shape": np.array([F, V], np.int64),
-            f"{side}_index": idx,
-            f"{side}_force_values": force.reshape(-1, 3)[idx].astype(np.float32),
-            f"{side}_contact_values": contact.reshape(-1)[idx].astype(bool),
-            f"{side}_dist_values": dist.reshape(-1)[idx].astype(np.float32)}
+    out = {f"{group}_shape": np.array([F, V], np.int64), f"{group}_index": idx}
+    for q in quantities:
+        out[f"{group}_{q.field}_values"] = values[q.field].reshape(-1, *q.tail)[idx].astype(q.dtype)
+    return out
 
 
 def write_labels(path: str | os.PathLike, labels: Labels) -> Path:
@@ -138,14 +133,9 @@ def write_labels(path: str | os.PathLike, labels: Labels) -> Path:
     path = Path(path)
     arrays: dict[str, np.ndarray] = {"layout": np.array(SPARSE_LAYOUT),
                                      "meta": np.array(json.dumps(labels.meta, default=json_default))}
-    for side in SIDES:
-        arrays.update(_sparse_hand(side, *[np.asarray(a) for a in labels.hand(side)]))
-    of, oc = np.asarray(labels.object_force), np.asarray(labels.object_contact)
-    F, V = oc.shape
-    idx = np.flatnonzero(oc | np.any(of != 0, axis=-1)).astype(_flat_index_dtype(F * V))
-    arrays.update({"object_shape": np.array([F, V], np.int64), "object_index": idx,
-                   "object_force_values": of.reshape(-1, 3)[idx].astype(np.float32),
-                   "object_contact_values": oc.reshape(-1)[idx].astype(bool)})
+    dense = {k: getattr(labels, k) for k in ARRAY_KEYS}
+    for group, quantities in groups(optional=False).items():
+        arrays.update(_sparse_group(group, quantities, dense))
     arrays.update(_sparse_extra(labels.extra))
     with atomic_path(path, suffix=".npz") as tmp:
         with open(tmp, "wb") as fh:  # a file handle keeps np.savez from appending ".npz"
@@ -154,47 +144,39 @@ def write_labels(path: str | os.PathLike, labels: Labels) -> Path:
 
 
 def _sparse_extra(extra: dict) -> dict[str, np.ndarray]:
-    """The on-disk keys of the optional equilibrium arrays."""
-    unknown = set(extra) - set(EQ_FRAME_KEYS) - {k for _, keys in EQ_VERTEX_GROUPS.values()
-                                                 for k in keys}
+    """The on-disk keys of the optional (equilibrium) arrays."""
+    unknown = sorted(k for k in extra if k not in BY_KEY or not BY_KEY[k].optional)
     if unknown:
-        raise ValueError(f"unknown extra label arrays {sorted(unknown)}")
-    out = {k: np.asarray(extra[k]).astype(EQ_FRAME_KEYS[k][0]) for k in EQ_FRAME_KEYS if k in extra}
-    for group, (_, keys) in EQ_VERTEX_GROUPS.items():
-        first = next(iter(keys))
-        if first not in extra:
-            continue
-        force = np.asarray(extra[first])
-        F, V = force.shape[:2]
-        idx = np.flatnonzero(np.any(force != 0, axis=-1)).astype(_flat_index_dtype(F * V))
-        out.update({f"{group}_shape": np.array([F, V], np.int64), f"{group}_index": idx})
-        for key, (name, tail) in keys.items():
-            out[f"{group}_{name}_values"] = np.asarray(extra[key]).reshape(-1, *tail)[idx].astype(np.float32)
+        raise ValueError(f"unknown extra label arrays {unknown}")
+    out = {q.key: np.asarray(extra[q.key]).astype(q.dtype) for q in per_frame() if q.key in extra}
+    for group, quantities in groups(optional=True).items():
+        if quantities[0].key in extra:
+            out.update(_sparse_group(group, quantities, extra))
     return out
 
 
 def _dense_extra(z: dict, arrays: dict, path) -> dict[str, np.ndarray]:
-    """Read the optional equilibrium arrays back (checking them against the labels' shapes)."""
-    F = arrays["object_force"].shape[0]
+    """Read the optional arrays back (checking them against the labels' shapes)."""
+    F = arrays[ARRAY_KEYS[0]].shape[0]
     out = {}
-    for key, (dtype, tail) in EQ_FRAME_KEYS.items():
-        if key in z:
-            a = np.asarray(z[key])
-            if a.shape != (F, *tail):
-                raise InputError(f"key {key}: shape {a.shape}, expected {(F, *tail)}", path)
-            out[key] = a.astype(dtype)
-    for group, (prefix, keys) in EQ_VERTEX_GROUPS.items():
+    for q in per_frame():
+        if q.key in z:
+            a = np.asarray(z[q.key])
+            if a.shape != (F, *q.tail):
+                raise InputError(f"key {q.key}: shape {a.shape}, expected {(F, *q.tail)}", path)
+            out[q.key] = a.astype(q.dtype)
+    for group, quantities in groups(optional=True).items():
         if f"{group}_shape" not in z:
             continue
-        fields = {name: (0.0, np.float32, tail) for name, tail in keys.values()}
-        dense = _densify(z, group, path, fields)
-        want = arrays[f"{prefix}_contact"].shape
-        for key, (name, _) in keys.items():
-            if dense[name].shape[:2] != want:
-                raise InputError(f"key {group}_shape: {dense[name].shape[:2]}, expected {want}", path)
-            if not np.all(np.isfinite(dense[name])):
-                raise InputError(f"key {group}_{name}_values: non-finite values", path)
-            out[key] = dense[name]
+        dense = _densify(z, group, path, quantities)
+        want = arrays[of_mesh(quantities[0].mesh)[0].key].shape[:2]
+        for q in quantities:
+            if dense[q.field].shape[:2] != want:
+                raise InputError(f"key {group}_shape: {dense[q.field].shape[:2]}, expected {want}",
+                                 path)
+            if not np.all(np.isfinite(dense[q.field])):
+                raise InputError(f"key {group}_{q.field}_values: non-finite values", path)
+            out[q.key] = dense[q.field]
     return out
 
 
@@ -204,7 +186,7 @@ def _need(z: dict, key: str, path) -> np.ndarray:
     return z[key]
 
 
-def _densify(z: dict, prefix: str, path, fields: dict[str, tuple]) -> dict[str, np.ndarray]:
+def _densify(z: dict, prefix: str, path, quantities) -> dict[str, np.ndarray]:
     shape = _need(z, f"{prefix}_shape", path)
     idx = _need(z, f"{prefix}_index", path)
     if shape.shape != (2,) or not np.issubdtype(shape.dtype, np.integer) or np.any(shape < 0):
@@ -214,65 +196,56 @@ def _densify(z: dict, prefix: str, path, fields: dict[str, tuple]) -> dict[str, 
             idx.size and (idx.min() < 0 or idx.max() >= F * V)):
         raise InputError(f"key {prefix}_index: expected flat indices in [0, {F * V})", path)
     out = {}
-    for name, (fill, dtype, tail) in fields.items():
-        vals = _need(z, f"{prefix}_{name}_values", path)
-        if vals.shape != (idx.size, *tail):
-            raise InputError(f"key {prefix}_{name}_values: shape {vals.shape}, expected "
-                             f"{(idx.size, *tail)}", path)
-        dense = np.full((F * V, *tail), fill, dtype)
+    for q in quantities:
+        vals = _need(z, f"{prefix}_{q.field}_values", path)
+        if vals.shape != (idx.size, *q.tail):
+            raise InputError(f"key {prefix}_{q.field}_values: shape {vals.shape}, expected "
+                             f"{(idx.size, *q.tail)}", path)
+        dense = np.full((F * V, *q.tail), q.fill, q.dtype)
         dense[idx] = vals
-        out[name] = dense.reshape(F, V, *tail)
+        out[q.field] = dense.reshape(F, V, *q.tail)
     return out
 
 
 def _dense_from_sparse(z: dict, path) -> dict[str, np.ndarray]:
-    hand_fields = {"force": (0.0, np.float32, (3,)), "contact": (False, bool, ()),
-                   "dist": (np.inf, np.float32, ())}
     out = {}
-    for side in SIDES:
-        for name, arr in _densify(z, side, path, hand_fields).items():
-            out[f"{side}_{name}"] = arr
-    obj = _densify(z, "object", path, {"force": (0.0, np.float32, (3,)),
-                                       "contact": (False, bool, ())})
-    out["object_force"], out["object_contact"] = obj["force"], obj["contact"]
+    for group, quantities in groups(optional=False).items():
+        dense = _densify(z, group, path, quantities)
+        out.update({q.key: dense[q.field] for q in quantities})
     return out
 
 
 def validate_label_arrays(arrays: dict[str, np.ndarray], path=None) -> None:
-    """Check the keys, shapes, dtypes and values of dense label arrays.
+    """Check the keys, shapes, dtypes and values of dense label arrays (against the schema).
 
     Raises:
       InputError: naming `path` and the offending key.
     """
     F = None
     for key in ARRAY_KEYS:
-        a = _need(arrays, key, path)
-        is_force, is_mask = key.endswith("_force"), key.endswith("_contact")
-        ndim = 3 if is_force else 2
-        if a.ndim != ndim or (is_force and a.shape[-1] != 3):
-            raise InputError(f"key {key}: shape {a.shape}, expected "
-                             f"{'(F,V,3)' if is_force else '(F,V)'}", path)
-        if is_mask and a.dtype != bool:
+        q, a = BY_KEY[key], _need(arrays, key, path)
+        want = "(F,V" + "".join(f",{n}" for n in q.tail) + ")"
+        if a.ndim != 2 + len(q.tail) or a.shape[2:] != q.tail:
+            raise InputError(f"key {key}: shape {a.shape}, expected {want}", path)
+        if q.dtype is bool and a.dtype != bool:
             raise InputError(f"key {key}: dtype {a.dtype}, expected bool", path)
-        if not is_mask and not np.issubdtype(a.dtype, np.floating):
+        if q.dtype is not bool and not np.issubdtype(a.dtype, np.floating):
             raise InputError(f"key {key}: dtype {a.dtype}, expected float", path)
         if F is None:
             F = a.shape[0]
         elif a.shape[0] != F:
             raise InputError(f"key {key}: {a.shape[0]} frames, expected {F}", path)
-        if is_force and not np.all(np.isfinite(a)):
-            raise InputError(f"key {key}: non-finite forces", path)
-        if key.endswith("_dist") and np.any(np.isnan(a)):
-            raise InputError(f"key {key}: NaN distances", path)
-    for prefix in (*SIDES, "object"):
-        f, c = arrays[f"{prefix}_force"], arrays[f"{prefix}_contact"]
-        if f.shape[:2] != c.shape:
-            raise InputError(f"key {prefix}_contact: shape {c.shape} does not match "
-                             f"{prefix}_force {f.shape}", path)
-    for side in SIDES:
-        if arrays[f"{side}_dist"].shape != arrays[f"{side}_contact"].shape:
-            raise InputError(f"key {side}_dist: shape {arrays[f'{side}_dist'].shape} does not "
-                             f"match {side}_contact", path)
+        if q.dtype is not bool and np.isinf(q.fill):
+            if np.any(np.isnan(a)):
+                raise InputError(f"key {key}: NaN values", path)
+        elif q.dtype is not bool and not np.all(np.isfinite(a)):
+            raise InputError(f"key {key}: non-finite {q.field}s", path)
+    for mesh in MESHES:
+        first, *rest = of_mesh(mesh)
+        for q in rest:
+            if arrays[q.key].shape[:2] != arrays[first.key].shape[:2]:
+                raise InputError(f"key {q.key}: shape {arrays[q.key].shape} does not match "
+                                 f"{first.key} {arrays[first.key].shape}", path)
 
 
 def read_labels(path: str | os.PathLike) -> Labels:

@@ -29,6 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from egophi.sim.formats.label_schema import of_mesh
 from egophi.sim.formats.sequence import SIDES
 from egophi.sim.geometry import triangles as tg
 from egophi.sim.geometry.tri_grid_jax import (
@@ -192,14 +193,17 @@ def scatter_rows(sa, idx, force, contact, dist, out: dict) -> dict:
     """Refined rows (slot ids `idx`, padding = num_slots) back onto both hands' vertices:
     `out` gains left_/right_ `force (V,3)`, `contact (V,)`, `dist (V,)` (+inf elsewhere)."""
     N, NL = sa.num_slots, sa.kept_left.shape[0]
-    slot_force = jnp.zeros((N + 1, 3), force.dtype).at[idx].set(force)[:N]
-    slot_contact = jnp.zeros((N + 1,), bool).at[idx].set(contact)[:N]
-    slot_dist = jnp.full((N + 1,), jnp.inf, dist.dtype).at[idx].set(dist)[:N]
-    for side, kept, sl, V in (("left", sa.kept_left, slice(0, NL), sa.num_left_verts),
-                              ("right", sa.kept_right, slice(NL, N), sa.num_right_verts)):
-        out[f"{side}_force"] = jnp.zeros((V, 3), force.dtype).at[kept].set(slot_force[sl])
-        out[f"{side}_contact"] = jnp.zeros((V,), bool).at[kept].set(slot_contact[sl])
-        out[f"{side}_dist"] = jnp.full((V,), jnp.inf, dist.dtype).at[kept].set(slot_dist[sl])
+    rows = {"force": force, "contact": contact, "dist": dist}
+
+    def dtype(q):
+        return bool if q.dtype is bool else rows[q.field].dtype
+
+    slots = {q.field: jnp.full((N + 1, *q.tail), q.fill, dtype(q)).at[idx].set(rows[q.field])[:N]
+             for q in of_mesh(SIDES[0])}
+    for side, kept, sl, V in ((SIDES[0], sa.kept_left, slice(0, NL), sa.num_left_verts),
+                              (SIDES[1], sa.kept_right, slice(NL, N), sa.num_right_verts)):
+        for q in of_mesh(side):
+            out[q.key] = jnp.full((V, *q.tail), q.fill, dtype(q)).at[kept].set(slots[q.field][sl])
     return out
 
 
