@@ -311,17 +311,19 @@ def label_batch(sa, left_verts, right_verts, left_valid, right_valid, arti, rot,
                     delta=per(delta), tau=per(tau), max_zone=int(max_zone),
                     max_obj=int(max_obj), brute_rows=int(brute_rows),
                     brute_points=int(brute_points))
-    for stage in STAGES:
-        st = batched(stage)(sa, st)
-    return batched(scatter)(sa, st)
+    with jax.named_scope("label_batch"):
+        for stage in STAGES:
+            st = batched(stage)(sa, st)
+        return batched(scatter)(sa, st)
 
 
 def batched(fn):
     """`fn(sa, state)` over a batch of states (vmapped, unless `fn.on_batch`; full float32
-    matmuls, as `backend_mjx.label_frames_jax` runs the stages). Not jitted."""
+    matmuls, as `mjx.label_frames_jax` runs the stages), under `jax.named_scope(fn.__name__)`
+    so that a profile reads as the list of stages. Not jitted."""
 
     def run(sa, st):
-        with jax.default_matmul_precision("highest"):
+        with jax.named_scope(fn.__name__), jax.default_matmul_precision("highest"):
             if getattr(fn, "on_batch", False):
                 return fn(sa, st)
             return jax.vmap(fn, in_axes=(None, 0))(sa, st)
