@@ -1,4 +1,4 @@
-"""Time `contact.reference_query` on a hand-like point cloud around ~16k-triangle meshes (CPU).
+"""Time `physics.reference.reference_query` on a hand-like point cloud around ~16k-triangle meshes (CPU).
 
 Reports the median wall time and process CPU time per frame (on a shared machine the CPU time
 is the steadier number). Run with OMP_NUM_THREADS=1 for single-core figures.

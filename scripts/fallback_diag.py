@@ -6,7 +6,7 @@ Labels `bench`'s frames (`sim.bench.frames.make_frames`, seed 0) with the driver
 labeller at the driver's zone sizes (grown until nothing overflows) and prints, for the frames
 flagged `fallback`, the zone rows left unresolved on the device (`unresolved_rows`) and the
 object vertices left uncertain (`unresolved_object`), and splits the rows by cause: left by the
-grid past the device brute-force budget (`frame_stages.BRUTE_ROWS`, after `candidates`), or
+grid past the device brute-force budget (`label.stages.BRUTE_ROWS`, after `candidates`), or
 added by `exact_query` (a side conflict between parts, or a nearest face spanning the hinge).
 """
 

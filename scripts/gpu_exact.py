@@ -2,7 +2,7 @@
 """Exact candidate grid against the approximate knn mode, end to end on one device.
 
 Per object: seeded contact-rich frames (both built-in hands resampled to 778 vertices,
-`bench_frames.make_frames`), a scene (default CoACD pieces; the knn mode's broad phase needs
+`bench.frames.make_frames`), a scene (default CoACD pieces; the knn mode's broad phase needs
 them), then `compute_labels(backend="mjx", candidates=...)` over all frames at each batch size:
 frames/s after the first (compiling) batch, the first batch's seconds, frames that fell back to
 the host reference, and the error of the first `--check` frames against the float64 reference.

@@ -6,7 +6,7 @@ Concatenates the first `--sequences` sequences of one object of a `synth` datase
 them in one call of the labeller compiled at each mask size (the zone rows as the executor
 chooses them), prints frames/s, overflow frames and whether the labels are bitwise equal to
 those at the first size, and the sequence's host bound at that batch
-(`frame_inputs.mask_candidate_bound`). A mask size is the tests per frame and hand on average
+(`label.inputs.mask_candidate_bound`). A mask size is the tests per frame and hand on average
 over the batch (the mask packs the candidates across frames).
 """
 

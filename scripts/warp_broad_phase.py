@@ -2,7 +2,7 @@
 """MuJoCo Warp against MJX-JAX as the knn mode's broad phase: frames/s and misses.
 
 The knn mode (`--candidates knn`, approximate) finds its zone with MJX: one sphere per kept hand
-vertex (radius delta + pad) collided with the scene's convex pieces (`mjx_knn._broad_phase`).
+vertex (radius delta + pad) collided with the scene's convex pieces (`label.backends.mjx_knn._broad_phase`).
 This script runs that same collision on the same scene and frames twice:
 - `jax`:  `mjx.kinematics` + `mjx.collision` (MJX's JAX implementation, what the knn mode uses);
 - `warp`: MJX's Warp implementation (`mjx.put_model(..., impl="warp")`, MuJoCo Warp vendored in

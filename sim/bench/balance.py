@@ -115,7 +115,7 @@ def bench_solver(batch: int = 4096, max_contacts: int = 64, repeat: int = 3, ref
 def compare_reference(data: dict, out: dict, frames: int) -> dict:
     """Max force and residual errors (relative to the frame's required |F|; forces split into
     balanced and unbalanced frames, whose least-squares forces are not unique) and feasible-flag
-    agreement of the first `frames` frames against `equilibrium_ref.solve_frame_reference`."""
+    agreement of the first `frames` frames against `equilibrium.reference.solve_frame_reference`."""
     from egophi.sim.equilibrium.reference import solve_frame_reference
 
     errors, feas, res_err, agree, seconds = [], [], [], 0, 0.0

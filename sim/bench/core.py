@@ -97,8 +97,8 @@ def _hands(seq) -> dict:
 
 
 def run_reference(frames: BenchFrames, params) -> dict:
-    """Exact float64 labels of the frames (`contact.reference_labels` on the true mesh), with
-    the object's sign rule (`mesh_check.analyze_object`: the winding number for open or
+    """Exact float64 labels of the frames (`physics.contact.reference_labels` on the true mesh), with
+    the object's sign rule (`geometry.mesh_check.analyze_object`: the winding number for open or
     self-intersecting meshes), as the `reference` backend and every label path use it."""
     from egophi.sim.geometry.mesh_check import analyze_object
     from egophi.sim.physics.contact import reference_labels

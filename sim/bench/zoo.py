@@ -1,7 +1,7 @@
 """Exact candidates against the approximate knn mode on the mesh zoo (`egophi-sim bench-zoo`).
 
 Per zoo object (`mesh_zoo`): both built-in hands (778 vertices) against it on seeded frames
-(`bench_frames.make_frames`), a scene with one convex hull per part (the exact path does not
+(`bench.frames.make_frames`), a scene with one convex hull per part (the exact path does not
 use the pieces; the knn mode's broad phase does, which is its weakness on such meshes), then
 every backend and candidate mode against the brute-force float64 reference: in-zone vertices
 missed and added, depth error p50/p99/max, relative force error p99, hand and object contact

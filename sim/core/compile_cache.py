@@ -1,7 +1,6 @@
 """JAX's persistent compilation cache for the labelling commands.
 
-The labeller's XLA compile is most of a short job's start-up (BENCHMARKS.md: ~45 s on an H200,
-minutes on a 2-core CPU). With the cache, a later process that labels the same object with the
+The labeller's XLA compile is most of a short job's start-up (measured in BENCHMARKS.md). With the cache, a later process that labels the same object with the
 same batch shape loads the compiled program instead. The cache lives in `$EGOPHI_CACHE/jax`
 (default `~/.cache/egophi/jax`), beside the CoACD cache; `EGOPHI_JAX_CACHE=0` turns it off, and
 a `JAX_COMPILATION_CACHE_DIR` the user set wins. Cached programs are keyed by JAX on the

@@ -6,11 +6,11 @@ non-degenerate triangles are listed one by one (`L = 1`) or bundled into spatial
 *groups* of `L` triangles (median splits of their centroids), each bounded by a cylinder (axis,
 half-thickness, radius) and a sphere. `L` is the smallest size whose lists, measured at seeded
 points on the zone edge, fit in leaves one level below the top grid (and at least the size an
-area rule gives; `tri_grid_build._pick_group_size`): dense and thin-walled meshes get groups,
+area rule gives; `geometry.tri_grid_build._pick_group_size`): dense and thin-walled meshes get groups,
 which keeps their leaf count (it grows as the inverse cube of the leaf size) and memory small.
 A top-level cell that would list more than `max_list` groups is split into eight children,
 recursively, while that shortens the lists and up to `max_depth` levels; the leaves hold the
-lists (disk-cached by mesh hash). `query` (numpy) and `tri_grid_jax.query_part` (JAX) answer
+lists (disk-cached by mesh hash). `query` (numpy) and `geometry.tri_grid_jax.query_part` (JAX) answer
 nearest-triangle queries from it.
 
 Guarantee (leaf cell `B`, centre `c`, half-diagonal `h`, `d(x)` = distance from `x` to the

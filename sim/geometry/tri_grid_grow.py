@@ -81,7 +81,7 @@ _OFFS = np.stack(np.meshgrid([0, 1], [0, 1], [0, 1], indexing="ij"), -1).reshape
 
 
 def _lower_bound_packed(rel, b):
-    """`tri_grid.lower_bound_rel` with the bounds packed as b (..., 9)."""
+    """`geometry.tri_grid.lower_bound_rel` with the bounds packed as b (..., 9)."""
     return lower_bound_rel(np, rel, b[..., 3:6], b[..., 6], b[..., 7], b[..., 8])
 
 

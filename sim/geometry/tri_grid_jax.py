@@ -39,7 +39,7 @@ def static_field(**kw):
 @functools.partial(jax.tree_util.register_dataclass)
 @dataclass(frozen=True)
 class GridArrays:
-    """One part's `tri_grid.PartGrid` on the device.
+    """One part's `geometry.tri_grid.PartGrid` on the device.
 
     Attributes:
       lo: (3,) f32; cell: () f32; shape: (3,) i32; top: (n,) i32; children: (8K,) i32;
@@ -65,7 +65,7 @@ class GridArrays:
 
 def put_grid(grid: PartGrid, k_eval: int | None = None, device=None) -> GridArrays:
     """Copy a host grid to the device; `k_eval` = 0 (test every listed triangle) for L = 1,
-    None: `tri_grid.default_k_eval(L)`."""
+    None: `geometry.tri_grid.default_k_eval(L)`."""
     to = functools.partial(jax.device_put, device=device)
     f32 = lambda a: to(jnp.asarray(np.asarray(a, np.float32)))  # noqa: E731
     i32 = lambda a: to(jnp.asarray(np.asarray(a, np.int32)))  # noqa: E731

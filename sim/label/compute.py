@@ -6,13 +6,13 @@ surface gets `f = k * max(0, delta - s) * n`, is in contact iff `s < tau`, and e
 hand force acts back on the object (Newton's third law, spread by barycentric weights).
 
 Backends (registered in `egophi.sim.label.backends.registry`, one executor each, all run by the
-one sequence driver `label_driver.drive`):
+one sequence driver `label.driver.drive`):
   * `mjx`: the exact per-frame stages (`frame_stages`) in one `jax.jit(jax.vmap(...))` per
-    batch on one device (`backend_mjx.MjxExecutor`), or with the frames of each batch split
-    over local devices (`devices=`, `shard_devices.ShardedExecutor`);
+    batch on one device (`label.backends.mjx.MjxExecutor`), or with the frames of each batch split
+    over local devices (`devices=`, `label.backends.sharded.ShardedExecutor`);
   * `mujoco`: C MuJoCo's broad phase and the same exact grids in float64, one frame at a time
-    (`backend_mujoco.MujocoExecutor`);
-  * `reference`: exact float64 distance to the full, undecomposed mesh (`contact.reference_labels`).
+    (`label.backends.mujoco.MujocoExecutor`);
+  * `reference`: exact float64 distance to the full, undecomposed mesh (`physics.contact.reference_labels`).
 
 The container and the label file live in `label_file`, the per-frame inputs and scene checks
 in `frame_inputs`; both are re-exported here.
@@ -108,7 +108,7 @@ def compute_labels(seq: Sequence, scene: Scene | None, backend: str = registry.D
                    params: ContactParams | None = None, candidates: str = "grid",
                    recull: bool = True, devices=None) -> Labels:
     """Label one sequence with the chosen backend: the backend's executor run by the one
-    sequence driver (`label_driver.drive`).
+    sequence driver (`label.driver.drive`).
 
     Hands that are absent from the scene, culled vertices and invalid frames get zero force, no
     contact and `+inf` distance.
@@ -129,7 +129,7 @@ def compute_labels(seq: Sequence, scene: Scene | None, backend: str = registry.D
         pieces it dropped, re-cull it for `seq` (cached under `<scene>/recull/`, one log line);
         False: raise `InputError` instead. Never labels with a scene that does not cover `seq`.
       devices: None (one device), or the local devices to split the frames of each call over
-        (`mjx` only; `shard_devices.resolve_devices`: "auto", "cpu", "gpu", a count or a list
+        (`mjx` only; `label.backends.sharded.resolve_devices`: "auto", "cpu", "gpu", a count or a list
         of `jax.Device`); the labels equal the one-device labels bitwise.
 
     Returns:

@@ -1,11 +1,11 @@
 """The one sequence driver of every labelling backend (`drive`), executors as plug-ins.
 
 An `Executor` knows how to label frames [lo, hi) of one sequence: the jitted JAX labeller on
-one device (`backend_mjx.MjxExecutor`), the same labeller sharded over local devices
-(`shard_devices.ShardedExecutor`), the C MuJoCo loop (`backend_mujoco.MujocoExecutor`) or the
-float64 reference (`backend_mujoco.ReferenceExecutor`). `drive` does the rest, once for all:
+one device (`label.backends.mjx.MjxExecutor`), the same labeller sharded over local devices
+(`label.backends.sharded.ShardedExecutor`), the C MuJoCo loop (`label.backends.mujoco.MujocoExecutor`) or the
+float64 reference (`label.backends.mujoco.ReferenceExecutor`). `drive` does the rest, once for all:
 
-* allocates the dense outputs (`label_file.empty_outputs`) and cuts the frames into the
+* allocates the dense outputs (`formats.labels.empty_outputs`) and cuts the frames into the
   executor's batches, with one batch in flight while the previous one is fetched (JAX dispatch
   is asynchronous: the host copy and scatter of batch i overlap the device work of batch i+1);
 * reruns a batch whose static sizes overflowed (`overflow`) with the executor's grown sizes;
@@ -156,7 +156,7 @@ def drive(ex: Executor, progress: bool = True) -> tuple[dict, dict]:
     """Label a whole sequence with an executor.
 
     Returns:
-      (dense label arrays dict (`label_file.ARRAY_KEYS`), backend meta dict).
+      (dense label arrays dict (`formats.labels.ARRAY_KEYS`), backend meta dict).
     """
     from tqdm import tqdm
 

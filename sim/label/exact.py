@@ -1,14 +1,14 @@
 """Device kernels of the exact `mjx` path (`candidates="grid"`) and their arrays.
 
 The stages that compose these kernels into labels are in `frame_stages` (`label_batch`,
-called by `backend_mjx.label_frames_jax`). What the kernels do:
+called by `label.backends.mjx.label_frames_jax`). What the kernels do:
 
 1. Zone (`zone_of`, `tri_grid` guarantee (1)): a kept hand vertex is refined iff its leaf is
    active in some part's grid (in that part's template frame), or it lies within the zone
    radius of a face spanning both parts. This finds every vertex within `r_cap` of the object
    and every vertex inside it, whatever a broad phase would say.
 2. The refined vertices get the exact nearest triangle of every part (`part_nearest`:
-   `tri_grid_jax.query_part`, brute force of the rows the grid cannot certify) and of the
+   `geometry.tri_grid_jax.query_part`, brute force of the rows the grid cannot certify) and of the
    spanning faces (`span_nearest`).
 3. Sign (`mesh_check`): "pseudonormal": inside iff some part's nearest feature (within r_cap)
    says so (`inside_part`); "winding": exact solid-angle sum over every triangle
@@ -232,7 +232,7 @@ def make_exact_arrays(obj, r_cap: float, hand_faces: dict, num_hand_verts: dict,
       r_cap: zone radius the grids are exact for, m (the scene's delta).
       hand_faces: side -> (T, 3) faces or None; num_hand_verts: side -> V.
       device: `jax.Device`.
-      cache_dir, use_cache: grid cache (`tri_grid.build_object_grids`).
+      cache_dir, use_cache: grid cache (`geometry.tri_grid.build_object_grids`).
 
     Returns:
       (arrays on `device`, {"sign_rule", "mesh_problems", "grids": [GridStats as dicts]}).

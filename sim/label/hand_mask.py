@@ -4,7 +4,7 @@ Definition (DESIGN.md "Label definition", made precise): an object vertex `o` is
 a frame iff it receives force (it is a corner, with non-zero barycentric weight, of the object
 triangle holding the closest point of an in-contact hand vertex), or its signed distance to
 some hand surface is below `tau`: `s_H(o) < tau`, with `s_H` the same signed distance the hand
-labels use, roles swapped (`contact.reference_query` against the hand mesh: negative inside the
+labels use, roles swapped (`physics.reference.reference_query` against the hand mesh: negative inside the
 hand by the pseudo-normal of the closest hand feature, by the inside test where that feature is
 open or non-manifold).
 
@@ -170,7 +170,7 @@ class HandBatch(NamedTuple):
 
     tri: Any         # (B*T, 3, 3) triangles
     fac: Any         # (B*T, 3) vertex ids
-    pseudo: Any      # `contact.PseudoNormals`, flattened the same way
+    pseudo: Any      # `physics.surface_query.PseudoNormals`, flattened the same way
     edge_bad: Any    # (B*T, 3) open / non-manifold edges
     vert_bad: Any    # (B*V,) open / non-manifold vertices
     bounds: tuple    # `cluster_bounds` per frame: (B, K, ...) arrays

@@ -131,7 +131,7 @@ def mask_candidate_bound(obj, seq, tau: float, batch: int = 1, counts=None) -> i
     The mask packs each hand's candidates of a batch of `batch` frames (frames lo, lo + batch,
     ... as the driver cuts them; the last one padded with empty frames) into `batch * max_obj`
     slots, so this is the largest `ceil(sum / batch)` of `mask_candidate_counts` over those
-    batches and the two hands (`backend_mjx.start_zone` uses it).
+    batches and the two hands (`label.zones.start_zone` uses it).
     """
     counts = mask_candidate_counts(obj, seq, tau) if counts is None else counts
     if len(counts) == 0:

@@ -10,7 +10,7 @@ This module decides which (frame, hand, vertex) triples are tested, and lays the
    (`jnp.nonzero` over the flattened (B, V_O) mask, frame-major). The static `max_obj` is
    therefore the *average* number of tests per frame and hand: a contact-rich frame may use
    more than a far one, so no frame pays for the largest one's size.
-3. The list is tested against the hand of each point's own frame (`hand_mask.hand_batch`, the
+3. The list is tested against the hand of each point's own frame (`label.hand_mask.hand_batch`, the
    batch's hands as one triangle soup). The test starts with the point's far field over all
    hand clusters, and a point that it certifies as outside and farther than `tau` is out of
    contact (`hand_side_batch`), so the far field runs on the box candidates only, once. The

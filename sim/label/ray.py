@@ -3,10 +3,10 @@
 Two independent ways to spread the `mjx` labeller (`egophi.sim.label.backends.mjx`) over hardware:
 
 * **Frames over local devices, one process** (`compute_labels(..., devices=...)`, the
-  `shard_devices.ShardedExecutor`): frames split over a 1-D device mesh, the scene replicated.
+  `label.backends.sharded.ShardedExecutor`): frames split over a 1-D device mesh, the scene replicated.
 * **Sequences over Ray workers** (`label_with_ray`). Sequences are grouped into shards
   (balanced by file size); one Ray task labels one shard with any backend and writes each
-  label file atomically (`labels.write_labels` -> `fileio.atomic_path`). A label file that
+  label file atomically (`formats.labels.write_labels` -> `core.fileio.atomic_path`). A label file that
   already exists is skipped, both before submitting and inside the task, so an interrupted run
   resumes where it stopped and never leaves a half-written file. Each worker process keeps its
   loaded scene, so `put_model` and the compile are paid once per worker, not per sequence.

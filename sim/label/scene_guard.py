@@ -1,14 +1,14 @@
 """A culled scene labels only sequences that stay within what its culling kept.
 
 `build-scene --sequence A` drops hand vertices and convex pieces that never come within the
-sphere radius of each other in A's frames (`scene_cull.cull_vertices`). Those labels are exact
+sphere radius of each other in A's frames (`scene.cull.cull_vertices`). Those labels are exact
 for A, but a sequence B whose hands reach a dropped vertex or piece would silently get too few contacts
 (labelling box_lid_0001 with a scene culled for box_lid_0000 gave 0 contacts where the
 reference finds 112). Before any backend runs, `scene_for_sequence` therefore checks B:
 
 1. Scenes built without culling, and the sequences a scene was culled for (manifest
    `culling.sequences`: name + content hash), pass at once.
-2. Any other sequence gets the culling test itself (`scene_cull.near_pieces`, the bounding box
+2. Any other sequence gets the culling test itself (`scene.cull.near_pieces`, the bounding box
    and bounding sphere of every piece, kept or not, recorded in the manifest): if every (vertex,
    piece) pair that comes within the sphere radius in some valid frame has both its vertex and
    its piece in the scene, the scene covers B and its labels are the unculled scene's (the

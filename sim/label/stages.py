@@ -13,16 +13,16 @@ of the stages, in order (`STAGES`); all but the last are per frame (vmapped by `
    (`part_nearest`), rows the grid cannot certify brute-forced on the device;
 3. `exact_query`: the nearest part, the sign by the object's rule, the outward normal, the
    closest point, face and barycentrics of each row, rows left unresolved, winding numbers;
-4. `penalty`: the penalty law (`contact.penalty_forces`) in the world frame;
-5. `reactions`: Newton's third law onto the object vertices (`contact.spread_reaction`);
+4. `penalty`: the penalty law (`physics.contact.penalty_forces`) in the world frame;
+5. `reactions`: Newton's third law onto the object vertices (`physics.contact.spread_reaction`);
 6. `object_mask_stage`: the exact object contact masks of the whole batch, candidates packed
-   across frames (`object_mask.object_mask_batch`; it runs on batched states);
+   across frames (`label.object_mask.object_mask_batch`; it runs on batched states);
 
 then `scatter` puts the rows back onto the hand vertices and adds the frame's flags. Each stage
 takes the scene arrays and a state and returns a new state with its fields filled (pure, no
 host round trip); the static sizes `max_zone` / `max_obj` are pytree metadata. `label_batch`
 iterates over `STAGES` and `bench --breakdown` times the same tuple, so what is timed is what
-labels. `backend_mjx.label_frames_jax` calls `label_batch`.
+labels. `label.backends.mjx.label_frames_jax` calls `label_batch`.
 """
 
 from __future__ import annotations
@@ -54,8 +54,7 @@ from egophi.sim.physics import contact as _contact
 from egophi.sim.physics import surface_query
 
 # Uncertain zone rows per frame brute-forced on the device (exact); the rest of the frame goes to
-# the float64 host reference. 64, not 8: on box_lid's bench frames (deep hands) 8 left 34 % of
-# frames to the host, 64 leaves 1.6 %, for +6 % device time and +0.4 % memory (BENCHMARKS.md).
+# the float64 host reference. The budget trades device time for host fallbacks (BENCHMARKS.md).
 BRUTE_ROWS = 64
 BRUTE_POINTS = 32  # uncertain object vertices per hand brute-forced by the exact object mask
 
@@ -233,7 +232,7 @@ def exact_query(sa, st: FrameState) -> FrameState:
 
 
 def penalty(sa, st: FrameState) -> FrameState:
-    """The penalty law of each row in the world frame (`contact.penalty_forces`)."""
+    """The penalty law of each row in the world frame (`physics.contact.penalty_forces`)."""
     del sa  # the law needs no scene arrays
     normal_w = st.normal @ st.R.T
     has_face = st.row_ok & (st.face >= 0)
@@ -256,7 +255,7 @@ def reactions(sa, st: FrameState) -> FrameState:
 
 def object_mask_stage(sa, st: FrameState) -> FrameState:
     """The exact object contact masks of a batch of states (leading frame axis; not vmapped):
-    `object_mask.object_mask_batch`, `max_obj` tests per frame and hand on average."""
+    `label.object_mask.object_mask_batch`, `max_obj` tests per frame and hand on average."""
     faces_l, faces_r = sa.meshes.side_faces()
     hands = ((st.lv, st.left_valid, faces_l), (st.rv, st.right_valid, faces_r))
     obj_contact, unresolved, num_obj, over = object_mask_batch(
@@ -301,7 +300,7 @@ def label_batch(sa, left_verts, right_verts, left_valid, right_valid, arti, rot,
 
     Per-frame inputs have a leading axis B; `k`, `delta`, `tau` are scalars. See `scatter` for
     the outputs (each with a leading B). `brute_rows` / `brute_points` are the device's
-    brute-force budgets per frame (static); the rescue pass of `backend_mjx.MjxExecutor` sets
+    brute-force budgets per frame (static); the rescue pass of `label.backends.mjx.MjxExecutor` sets
     them to every row and candidate.
     """
     B = arti.shape[0]

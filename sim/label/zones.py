@@ -19,8 +19,7 @@ Zone = tuple  # (max_zone M, max_obj MO): refined hand vertices, object mask tes
 SMALL_ZONE = 1024  # kept vertices up to which all are refined (no compaction)
 # Object vertices up to which all are mask candidates. Larger objects start at the sequence's
 # host bound (`mask_candidate_bound`, rounded up to 128), grown on overflow: real grasps test
-# few object vertices (box_lid synth sequences: at most 480 of 1564, bound 588), and the exact
-# mask's cost is linear in this size (BENCHMARKS.md; labels bitwise equal).
+# few object vertices, and the exact mask's cost is linear in this size (labels bitwise equal).
 SMALL_OBJECT = 512
 _ZONE_SEEN: dict = {}  # id(scene arrays) -> (scene arrays, grown zone)
 

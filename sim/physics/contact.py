@@ -244,7 +244,7 @@ def reference_labels(hands: dict, object_verts, object_faces, params: ContactPar
     Returns:
       {side}_force (F, N, 3) float32, {side}_contact (F, N) bool, {side}_dist (F, N) float32
       (+inf beyond delta), object_force (F, V_O, 3) float32, object_contact (F, V_O) bool,
-      ambiguous (F,) int: in-zone hand vertices with |w - 1/2| < `mesh_check.AMBIGUOUS_BAND`
+      ambiguous (F,) int: in-zone hand vertices with |w - 1/2| < `geometry.mesh_check.AMBIGUOUS_BAND`
       (rule "winding"; the sign is still w > 1/2, but the mesh does not say it clearly).
 
     Raises:

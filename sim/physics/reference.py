@@ -46,7 +46,7 @@ def reference_query(points, verts, faces, max_dist: float = np.inf,
     """Exact float64 signed distance from points to a triangle mesh (the `reference` backend).
 
     Distances are exact (closest point over every triangle that could be closer, found with
-    bounding-sphere KD-trees; see `_trigeom.MeshSearch`), to the nearest triangle, internal
+    bounding-sphere KD-trees; see `geometry.triangles.MeshSearch`), to the nearest triangle, internal
     surfaces of overlapping components included. Degenerate triangles are ignored (they hold
     no surface that their neighbours do not). Topology is that of the mesh welded at identical
     vertex positions.

@@ -250,7 +250,7 @@ def load_scene(path: str | os.PathLike, load_object: bool = True) -> Scene:
 def scene_sign_rule(scene: Scene) -> str:
     """Sign rule of a built scene's object: "pseudonormal" or "winding" (`egophi.sim.geometry.mesh_check`).
 
-    Read from the manifest (`mesh_check.rule`); scenes built before the mesh check was recorded
+    Read from the manifest (`geometry.mesh_check.rule`); scenes built before the mesh check was recorded
     get it computed from their object (cached by mesh content).
 
     Raises:

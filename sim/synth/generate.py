@@ -12,7 +12,7 @@ hands (`egophi.sim.core.camera`).
 
 Sequence files are in the WORLD frame (table top z = 0, +z up) with per-frame `world2cam`
 (OpenCV), `K` and `image_size`, as DESIGN.md allows; camera-frame vertices are
-`camera.transform_points(world2cam[f], verts[f])`.
+`core.camera.transform_points(world2cam[f], verts[f])`.
 
 `render_frames` renders a generated sequence (`egophi.sim.synth.render`); `egophi.sim.synth.jobs`
 drives a whole dataset.
@@ -123,8 +123,8 @@ class SynthSequence:
       sequence: `egophi.sim.formats.sequence.Sequence` (world frame, with K, image_size, world2cam).
       touch_type: one of TOUCH_TYPES.
       tracks: side -> HandTrack for the hands that take part.
-      style: `render.RenderStyle` of the sequence.
-      motion: object motion (`synth_motion.MOTIONS`).
+      style: `synth.render.RenderStyle` of the sequence.
+      motion: object motion (`synth.motion.MOTIONS`).
     """
 
     sequence: object
@@ -243,7 +243,7 @@ def _back_off(verts: np.ndarray, object_verts: np.ndarray, faces: np.ndarray,
               direction: np.ndarray, limit: float, max_shift: float = 0.03) -> np.ndarray:
     """Translate a hand along `direction` until no vertex is deeper than `limit`.
 
-    Depth is the exact signed distance to the posed object mesh (`contact.reference_query`).
+    Depth is the exact signed distance to the posed object mesh (`physics.reference.reference_query`).
     The shift is capped at `max_shift` metres.
     """
     from egophi.sim.physics.reference import reference_query
@@ -407,7 +407,7 @@ def render_frames(synth: SynthSequence, obj, progress: bool = False):
     """Render every frame of a generated sequence.
 
     Yields:
-      (frame index, `render.RenderOutput`).
+      (frame index, `synth.render.RenderOutput`).
     """
     from tqdm import tqdm
 

@@ -175,7 +175,7 @@ def test_quick_cli_with_mjx_cpu(tmp_path):
 
 
 def test_breakdown_times_the_stages_the_labeller_composes(tmp_path, monkeypatch):
-    """`bench --breakdown` times the functions of `frame_stages.STAGES`, the same functions the
+    """`bench --breakdown` times the functions of `label.stages.STAGES`, the same functions the
     labeller of `compute_labels` (`label_frames_jax` -> `label_batch`) composes, in order."""
     import jax
 

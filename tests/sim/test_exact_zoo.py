@@ -1,8 +1,8 @@
 """Issue 15: labels exact on meshes no built-in resembles (the generated zoo), on every backend.
 
-Each zoo object gets both built-in hands (778 vertices, `bench_frames.make_frames`) placed at
+Each zoo object gets both built-in hands (778 vertices, `bench.frames.make_frames`) placed at
 penetrating, touching, near and far distances, plus hand-like patches of points at -10...+25 mm
-from the surface (`mesh_zoo.surface_queries`). The `mujoco` (float64, host) and `mjx` (float32,
+from the surface (`objects.zoo.surface_queries`). The `mujoco` (float64, host) and `mjx` (float32,
 JAX on the CPU here) backends, whose default candidate search is the exact triangle grid, are
 compared with the brute-force float64 reference:
 

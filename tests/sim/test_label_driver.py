@@ -1,4 +1,4 @@
-"""The one sequence driver (`label_driver.drive`) with a fake executor: batches, overflow
+"""The one sequence driver (`label.driver.drive`) with a fake executor: batches, overflow
 reruns, fallback frames, invalid frames and meta, without JAX or a scene."""
 
 from __future__ import annotations

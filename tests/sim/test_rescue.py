@@ -1,6 +1,6 @@
 """The device rescue pass of `MjxExecutor`: uncertified frames brute-forced on the device.
 
-The batch pass runs with no brute-force budget (`frame_stages.BRUTE_ROWS` = 0), so every frame
+The batch pass runs with no brute-force budget (`label.stages.BRUTE_ROWS` = 0), so every frame
 with a hand deep inside the cube (rows the grid cannot certify) is flagged. The rescue pass
 must settle each of them on the device, with the float64 reference's labels, and send none to
 the host; with the rescue off the same frames go to the host reference.

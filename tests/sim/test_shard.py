@@ -194,7 +194,7 @@ _FALLBACK_SCRIPT = textwrap.dedent("""
 
 def test_sharded_grid_fallback_frames_equal_single_device(tmp_path):
     """Grid mode: frames the stages flag are recomputed by the reference on both paths (the
-    flag is forced by a stage inserted into `frame_stages.STAGES`, the seam both paths use)."""
+    flag is forced by a stage inserted into `label.stages.STAGES`, the seam both paths use)."""
     meta, z = run_on_two_devices(_FALLBACK_SCRIPT, tmp_path)
     assert meta["single"] == meta["sharded"] and meta["single"]["candidates"] == "grid"
     flagged = touching_sequence().object_trans[:, 0] > 0

@@ -2,7 +2,7 @@
 
 Random points in the zone (surface samples pushed along the normal by -r_cap...+r_cap, plus
 uniform points in the grid box) against an exact float64 nearest-triangle search that does not
-use the grid (`_trigeom.MeshSearch`, ball queries + plane bounds, checked against brute force
+use the grid (`geometry.triangles.MeshSearch`, ball queries + plane bounds, checked against brute force
 on a subset): every point within r_cap gets its exact distance or is reported uncertain (zero
 misses), every such point lies in an active leaf, and every point farther than r_cap is
 reported farther, or uncertain. The builds exercise the grouped (L > 1, certified k_eval)

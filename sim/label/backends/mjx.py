@@ -7,14 +7,14 @@ or inside it, whatever a broad phase would say), give each of them the exact nea
 of every part, the sign by the object's rule (`mesh_check`: pseudo-normal or winding number),
 the outward normal, the penalty force, Newton's third law on the object and the exact object
 contact mask (`hand_mask`). Rows the grid cannot certify are brute-forced on the device (up
-to `frame_stages.BRUTE_ROWS` per frame) or flag the frame; flagged frames are run again on the
+to `label.stages.BRUTE_ROWS` per frame) or flag the frame; flagged frames are run again on the
 device with every uncertain row brute-forced (`MjxExecutor`'s rescue pass, on a GPU), and
 those still uncertain are recomputed by the float64 reference on the host
-(`backend_mujoco.reference_frames`); both are counted in the labels' meta. MJX's collision is not
-needed on this path. The loop over a sequence's batches is `label_driver.drive`; `MjxExecutor`
-(one device) and `shard_devices.ShardedExecutor` (local devices) are its JAX executors.
+(`label.backends.mujoco.reference_frames`); both are counted in the labels' meta. MJX's collision is not
+needed on this path. The loop over a sequence's batches is `label.driver.drive`; `MjxExecutor`
+(one device) and `label.backends.sharded.ShardedExecutor` (local devices) are its JAX executors.
 
-`candidates="knn"` is the APPROXIMATE fast mode of earlier versions (`mjx_knn`): MJX's
+`candidates="knn"` is the APPROXIMATE fast mode (`mjx_knn`): MJX's
 sphere-piece collision as the broad phase and the one-rings of the K nearest object vertices
 as candidates; BENCHMARKS.md measures what it misses.
 
@@ -87,7 +87,7 @@ def label_frames_jax(scene_arrays: SceneArrays, left_verts, right_verts, arti, r
       max_obj: object-mask tests per frame and hand, on average over the batch (candidates
         are packed across frames; default: all object vertices, never overflows).
       brute: (rows, points) brute-force budgets of the exact path per frame (default
-        `frame_stages.BRUTE_ROWS`, `BRUTE_POINTS`); (max_zone, max_obj) brute-forces every
+        `label.stages.BRUTE_ROWS`, `BRUTE_POINTS`); (max_zone, max_obj) brute-forces every
         uncertain row and object vertex (the rescue pass of `MjxExecutor`).
 
     Returns:
@@ -255,7 +255,7 @@ def _batch_args(per_frame: tuple, scalars: tuple):
 
 class JaxExecutor(Executor):
     """The jitted labeller as a `label_driver` executor: the inputs, zone sizes and fallback
-    shared by one device (`MjxExecutor`) and local devices (`shard_devices.ShardedExecutor`).
+    shared by one device (`MjxExecutor`) and local devices (`label.backends.sharded.ShardedExecutor`).
 
     Subclasses place the scene arrays (`place`), choose the batch and dispatch a batch.
     """
@@ -425,7 +425,7 @@ def label_sequence(seq, scene, params, batch=None, device=None, progress=True, n
                    candidates: str = "grid", rescue: bool | None = None):
     """Label a sequence on one device (`candidates`: "grid" exact, "knn" approximate).
 
-    `label_driver.drive` of an `MjxExecutor`; no scene checks (`labels.compute_labels` runs
+    `label.driver.drive` of an `MjxExecutor`; no scene checks (`label.compute.compute_labels` runs
     them).
 
     Returns:

@@ -33,7 +33,7 @@ def _static(**kw):
 class StaticMeshes:
     """Hashable holder of the numpy connectivity the traced code needs as constants.
 
-    `contact.mesh_pseudonormals(..., xp=jnp)` builds its topology from numpy faces at trace
+    `physics.surface_query.mesh_pseudonormals(..., xp=jnp)` builds its topology from numpy faces at trace
     time, so the faces must be static; hashing by content lets sequences that share a scene
     and a hand topology reuse one compiled function.
 

@@ -15,8 +15,8 @@ Per frame (all inside one `jax.jit(jax.vmap(...))`):
    pieces; a contact has `dist = s - sphere radius`.
 3. For each vertex in contact (at most `max_zone`), the candidate true triangles are the
    one-rings of its `K` nearest template vertices (`knn_grid`), and
-   `contact.query_candidates_jax` computes the exact signed distance against them.
-4. `contact.penalty_forces`, `contact.spread_reaction` and the K-local object mask.
+   `physics.surface_query.query_candidates_jax` computes the exact signed distance against them.
+4. `physics.contact.penalty_forces`, `physics.contact.spread_reaction` and the K-local object mask.
 """
 
 from __future__ import annotations

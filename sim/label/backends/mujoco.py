@@ -6,11 +6,11 @@
 `tri_grid` zone (which alone holds every vertex within delta of the object or inside it; the
 meta counts the in-zone vertices C MuJoCo's broad phase missed), every zone vertex gets the
 exact nearest triangle of each part from the same grids as the `mjx` backend, in float64, the
-object's sign rule (`mesh_check`) and the exact object mask (`contact.object_contact_reference`).
+object's sign rule (`mesh_check`) and the exact object mask (`physics.contact.object_contact_reference`).
 With `candidates="knn"` (APPROXIMATE): C MuJoCo's contacts alone and the one-rings of the K
 nearest object vertices, as the `mjx` knn mode.
 
-`reference`: `contact.reference_labels` on the full, undecomposed mesh: the exact labels that
+`reference`: `physics.contact.reference_labels` on the full, undecomposed mesh: the exact labels that
 "error" is measured against. It needs no scene. `reference_frames` recomputes chosen frames
 with it (the other backends' fallback for frames their grid cannot certify).
 """
@@ -116,12 +116,12 @@ def exact_rows(points, posed, faces, grids, to_part, pseudo, sign_rule, r_cap):
 
     Args:
       points: (M, 3) world points; posed: (V_O, 3) posed object vertices; faces: (T, 3).
-      grids: per part `tri_grid.PartGrid`; to_part: per part (4, 4) world -> template.
+      grids: per part `geometry.tri_grid.PartGrid`; to_part: per part (4, 4) world -> template.
       pseudo: pseudo-normals of the posed mesh (welded); sign_rule: the object's rule.
       r_cap: the grids' zone radius, m.
 
     Returns:
-      `contact.SurfaceQuery` of the rows (dist +inf where no part is within reach), float64.
+      `physics.surface_query.SurfaceQuery` of the rows (dist +inf where no part is within reach), float64.
     """
     from egophi.sim.geometry import tri_grid
 
@@ -152,7 +152,7 @@ def exact_rows(points, posed, faces, grids, to_part, pseudo, sign_rule, r_cap):
 
 def reference_frames(seq, obj, params, frames, sign_rule: str = "pseudonormal",
                      progress: bool = False) -> dict:
-    """Exact float64 labels of some frames of a sequence (`contact.reference_labels`).
+    """Exact float64 labels of some frames of a sequence (`physics.contact.reference_labels`).
 
     Returns:
       dict of the label arrays (first axis: `frames`), plus `ambiguous` (len(frames),).
@@ -353,7 +353,7 @@ class MujocoExecutor(Executor):
 
 
 class ReferenceExecutor(Executor):
-    """The float64 reference on the full mesh (`contact.reference_labels`) as an executor:
+    """The float64 reference on the full mesh (`physics.contact.reference_labels`) as an executor:
     one dispatch of every frame (the reference shows its own bar)."""
 
     progress_bar = False
@@ -389,7 +389,7 @@ class ReferenceExecutor(Executor):
 
 def label_sequence(seq, scene, params, progress=True, num_near_verts=8,
                    candidates: str = "grid"):
-    """Label a sequence with C MuJoCo (`label_driver.drive` of a `MujocoExecutor`).
+    """Label a sequence with C MuJoCo (`label.driver.drive` of a `MujocoExecutor`).
 
     Returns:
       (dense label arrays dict, backend meta dict).
@@ -398,7 +398,7 @@ def label_sequence(seq, scene, params, progress=True, num_near_verts=8,
 
 
 def label_sequence_reference(seq, params, progress=True, obj=None):
-    """Exact float64 labels on the full mesh (`label_driver.drive` of a `ReferenceExecutor`).
+    """Exact float64 labels on the full mesh (`label.driver.drive` of a `ReferenceExecutor`).
 
     Args:
       seq: the sequence; params: `ContactParams`; progress: tqdm bar over frames.

@@ -6,7 +6,7 @@ scene is replicated, and `jax.shard_map` runs the *single-device* labeller `labe
 every device's block, with the same static sizes (max_zone, max_obj) as one device. Frames are
 independent (`jax.vmap` in `backend_mjx`), so no communication is needed and each device runs
 the same program as one-device labelling; the loop (zone growth, fallback frames, invalid
-frames, meta) is `label_driver.drive`, as for one device: the labels are bitwise identical to
+frames, meta) is `label.driver.drive`, as for one device: the labels are bitwise identical to
 `compute_labels(..., backend="mjx")` (tested with two XLA host devices). The last call is
 padded with invalid frames, which are discarded. `compute_labels(..., devices=...)` and
 `egophi-sim label --shard auto|cpu|gpu|N` use it.
@@ -140,7 +140,7 @@ def sharded_labeller(zone: tuple, mesh):
 
     Args:
       zone: (max_zone, max_obj), the static sizes of every device's block (as one device's
-        `backend_mjx.jitted_labeller`).
+        `label.backends.mjx.jitted_labeller`).
       mesh: `frame_mesh(devices)`.
 
     Arguments of the returned function, in order: scene arrays (replicated), left_verts
@@ -172,7 +172,7 @@ _REPLICATED: dict = {}
 
 def replicated_scene_arrays(scene, left_faces, right_faces, num_left_verts, num_right_verts,
                             mesh, num_near_verts: int = 8, candidates: str = "grid"):
-    """`backend_mjx.SceneArrays` of `scene`, replicated on every device of `mesh` (cached)."""
+    """`label.backends.mjx_arrays.SceneArrays` of `scene`, replicated on every device of `mesh` (cached)."""
     import jax
     from jax.sharding import NamedSharding, PartitionSpec
 
@@ -202,10 +202,10 @@ class ShardedExecutor(JaxExecutor):
     `label_driver` executor (zone growth, fallback frames and invalid frames as one device).
 
     Args:
-      seq, scene, params: as `backend_mjx.MjxExecutor`.
+      seq, scene, params: as `label.backends.mjx.MjxExecutor`.
       devices: see `resolve_devices`.
       batch: frames per device per call; None: 1024 on GPU, 16 on CPU (capped at ceil(F/D)).
-      candidates, num_near_verts: as `backend_mjx.MjxExecutor`.
+      candidates, num_near_verts: as `label.backends.mjx.MjxExecutor`.
     """
 
     def __init__(self, seq, scene, params, devices="auto", batch: int | None = None,
