@@ -27,6 +27,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
                                        "the float64 reference"),
     "synth": ("synth", "procedural grasp sequences with rendered egocentric images"),
     "show": ("show", "picture of a dataset frame: image beside 3D contact/force views"),
+    "view": ("view", "local 3D web viewer of labels (frames, forces, camera) or a .rrd export"),
     "convert": ("convert", "convert ARCTIC / H2O data into sequence files and datasets"),
     "doctor": ("doctor", "check a dataset download before a long conversion"),
     "info": ("info", "build the built-in hands and objects and print a summary"),
