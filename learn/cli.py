@@ -13,6 +13,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "evaluate": ("evaluate", "paper Table-2 metrics on a split, beside two baselines"),
     "plot": ("plot", "PNG of a run's training curves (losses, validation metrics)"),
     "bench": ("bench", "training/predict throughput and MFU against a per-sample baseline"),
+    "view": ("view", "3D web viewer of predictions beside labels, with per-frame metrics"),
 }
 
 

@@ -55,6 +55,8 @@ def check_port_free(host: str, port: int) -> None:
     if port == 0:
         return
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        # As the server will: a port left in TIME_WAIT by a stopped viewer is free.
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
             s.bind((host, port))
         except OSError as e:
@@ -70,16 +72,17 @@ def look_from(frame: Frame, up: np.ndarray, lo: np.ndarray, hi: np.ndarray
     from the egocentric camera's side, a little to its right and above (so that its frustum
     and image do not hide the hands), far enough to frame the whole motion."""
     target = 0.5 * (lo + hi)
-    extent = max(float((hi - lo).max()), 0.05)
+    distance = 1.8 * max(float((hi - lo).max()), 0.05)
     if frame.cam2world is not None:
         back = frame.cam2world[:3, 3] - target
         n = np.linalg.norm(back)
         back = back / n if n > 1e-6 else -frame.cam2world[:3, 2]
-        d = back + 0.6 * frame.cam2world[:3, 0] + 0.5 * up
+        d = back + 0.8 * frame.cam2world[:3, 0] + 0.6 * up
+        distance = max(distance, 1.4 * n)  # the egocentric camera in view
     else:
         side = np.cross(up, [1.0, 0.0, 0.0]) if abs(up[0]) < 0.9 else np.cross(up, [0.0, 1.0, 0.0])
         d = side + 0.7 * up
-    return target + d / np.linalg.norm(d) * 1.8 * extent, target
+    return target + d / np.linalg.norm(d) * distance, target
 
 
 def frame_bounds(frame: Frame) -> tuple[np.ndarray, np.ndarray]:
@@ -257,7 +260,11 @@ class Viewer:
             self._up = np.array([0.0, 0.0, 1.0]) if z_up else np.array([0.0, -1.0, 0.0])
             self.server.scene.set_up_direction("+z" if z_up else "-y")
             first = d.frame(self.g_frame.value)
-            self._eye_target = look_from(first, self._up, *frame_bounds(first))
+            lo, hi = frame_bounds(first)
+            if first.predicted and self.g_layout.value == "side":
+                shift = self._pred_offset(first)
+                lo, hi = np.minimum(lo, lo + shift), np.maximum(hi, hi + shift)
+            self._eye_target = look_from(first, self._up, lo, hi)
             self._followed = object_centre(first)
             for client in self.server.get_clients().values():
                 self._aim(client)
@@ -389,7 +396,10 @@ class Viewer:
         wxyz, pos = frustum_pose(frame.cam2world)
         obj = frame.meshes["object"].verts
         dist = float(np.linalg.norm(obj.mean(0) - pos)) if len(obj) else 0.3
-        scene.add_camera_frustum("/camera", fov=fov, aspect=W / H, scale=0.25 * dist,
+        # viser normalises the frustum's volume: its depth is scale / cbrt(tan² (fov/2) aspect / 3).
+        depth = 0.2 * dist
+        scale = depth * (math.tan(fov / 2) ** 2 * (W / H) / 3.0) ** (1 / 3)
+        scene.add_camera_frustum("/camera", fov=fov, aspect=W / H, scale=scale,
                                  image=_rgb_image(frame.image_path), wxyz=wxyz, position=pos,
                                  color=(60, 60, 60), thickness=0.002 * dist)
 

@@ -79,9 +79,10 @@ class Frame:
     text: tuple[str, ...] = ()
 
 
-# A prediction provider: (sequence name, frame index, the frame's labels) -> (predicted meshes,
-# panel lines); ({}, ()) where there is no prediction for the frame.
-Predictor = Callable[[str, int, dict], tuple[dict, tuple]]
+# A prediction provider: (sequence name, frame index, the frame's label meshes, cam2world or
+# None) -> (predicted meshes in the sequence frame, panel lines); ({}, lines) where there is
+# no prediction for the frame.
+Predictor = Callable[[str, int, dict, "np.ndarray | None"], tuple[dict, tuple]]
 
 
 class SequenceData:
@@ -160,7 +161,7 @@ class SequenceData:
         text = list(self._label_text(i))
         predicted = {}
         if self.predictor is not None:
-            predicted, lines = self.predictor(self.name, i, meshes)
+            predicted, lines = self.predictor(self.name, i, meshes, cam2world)
             text += list(lines)
         return Frame(i, meshes, predicted, cam2world, self.K, self.image_size,
                      image if image is not None and Path(image).is_file() else None, tuple(text))

@@ -1,0 +1,174 @@
+"""`egophi-sim view` without a browser: colours and arrows, the sources, bad input, the server's
+lifecycle (HTTP answer, Ctrl-C, port in use) and the rerun export read back with rerun's reader."""
+
+from __future__ import annotations
+
+import socket
+import sys
+import urllib.request
+
+import numpy as np
+import pytest
+
+from egophi.sim.cli import main
+from egophi.sim.view import colors as C
+from egophi.sim.view.source import open_source
+from tests.sim.view_server import free_port, running_viewer
+
+
+def _cli(capsys, *argv) -> tuple[int, list[str]]:
+    rc = main(["view", *[str(a) for a in argv]])
+    return rc, capsys.readouterr().err.strip().splitlines()
+
+
+# ---- pure: colours, arrows -------------------------------------------------------------------
+
+def test_vertex_colors_follow_the_labels():
+    contact = np.array([0.0, 1.0, 0.7, 0.2])
+    rgb = C.vertex_colors("contact", "object", 4, contact=contact, scale=C.contact_scale())
+    assert (rgb[[1, 2]] == C.CONTACT_RGB).all() and (rgb[[0, 3]] == C.BASE_RGB["object"]).all()
+    force = np.array([[0, 0, 0], [0, 0, 50.0], [30, 40, 0], [0, 0, 100.0]])
+    rgb = C.vertex_colors("force", "left", 4, force=force, scale=C.force_scale(100.0))
+    assert (rgb[0] == C.NO_VALUE_RGB).all()
+    assert (rgb[1] == rgb[2]).all(), "equal magnitudes (50 N) must get equal colours"
+    assert (rgb[3] == C.colorbar_rgb(C.force_scale(100.0))[0, -1]).all(), "top of the bar"
+    dist = np.array([np.inf, -0.02, 0.0, 0.02])
+    rgb = C.vertex_colors("distance", "right", 4, dist=dist, scale=C.distance_scale(0.02))
+    assert (rgb[0] == C.NO_VALUE_RGB).all() and rgb[1, 2] > rgb[1, 0] and rgb[3, 0] > rgb[3, 2]
+    assert (rgb[2] == 245).all()  # white at the surface
+    assert C.distance_scale(0.02).unit == "mm" and C.force_scale(3.0).unit == "N"
+
+
+def test_arrows_have_the_stated_length_and_split_exactly():
+    pts = np.zeros((3, 3))
+    vec = np.array([[0, 0, 10.0], [0, 0, 0], [3, 4, 0]])
+    seg = C.arrow_segments(pts, vec, metres_per_newton=0.001)
+    assert seg.shape == (2, 2, 3)  # the zero force has no arrow
+    np.testing.assert_allclose(np.linalg.norm(seg[:, 1] - seg[:, 0], axis=1), [0.010, 0.005],
+                               rtol=1e-6)
+    f = np.array([[1.0, 2.0, 3.0], [0.0, 0.0, 0.0]])
+    n = C.unit_directions(np.array([[0, 0, 5.0], [0, 0, 0]]))
+    fn, ft = C.split_normal_tangent(f, n)
+    np.testing.assert_allclose(fn + ft, f)
+    np.testing.assert_allclose(fn[0], [0, 0, 3.0])
+    assert abs(np.dot(ft[0], n[0])) < 1e-12 and not fn[1].any()
+
+
+def test_glb_is_valid_gltf(tmp_path):
+    import trimesh
+
+    from egophi.sim.view.glb import glb_bytes
+
+    mesh = trimesh.creation.icosphere(1)
+    rgba = np.tile(np.array([217, 26, 26, 255], np.uint8), (len(mesh.vertices), 1))
+    scene = trimesh.load(trimesh.util.wrap_as_stream(glb_bytes(mesh.vertices, mesh.faces, rgba)),
+                         file_type="glb", process=False)
+    got = next(iter(scene.geometry.values()))
+    np.testing.assert_allclose(got.vertices, mesh.vertices, atol=1e-6)
+    assert (got.faces == mesh.faces).all()
+
+
+# ---- sources --------------------------------------------------------------------------------
+
+def test_sources_dataset_sequence_labels_and_scene(synthetic_dataset, tmp_path):
+    from egophi.sim.labels import read_labels
+
+    data = synthetic_dataset(num_sequences=2, num_frames=6)
+    src = open_source(data)
+    assert src.names == ["seq00", "seq01"]
+    seq = src.load("seq00")
+    lab = read_labels(data / "labels" / "seq00.npz")
+    f = seq.frame(3)
+    assert set(f.meshes) <= {"left", "right", "object"} and f.cam2world is not None
+    np.testing.assert_array_equal(f.meshes["object"].contact, lab.object_contact[3])
+    np.testing.assert_array_equal(f.meshes["left"].force, lab.left_force[3])
+    assert f.image_path is not None and f.image_path.is_file()
+    # A sequence file finds its labels in the dataset; a label file finds its sequence.
+    for path in (data / "sequences" / "seq01.npz", data / "labels" / "seq01.npz"):
+        one = open_source(path)
+        got = one.load(one.names[0]).frame(2).meshes["object"].contact
+        np.testing.assert_array_equal(got, read_labels(data / "labels" / "seq01.npz").object_contact[2])
+    # A scene directory: its object at rest.
+    scene = tmp_path / "scene"
+    scene.mkdir()
+    (scene / "manifest.json").write_text('{"object_name": "ball", "object_source": "%s"}'
+                                         % (data / "objects" / "ball"))
+    s = open_source(scene)
+    assert len(s.load(s.names[0]).frame(0).meshes["object"].verts) > 0
+
+
+def test_mismatched_labels_and_missing_files_exit_2(synthetic_dataset, tmp_path, capsys):
+    data = synthetic_dataset(num_sequences=2, num_frames=6)
+    short = tmp_path / "short"
+    from egophi.learn.testing import write_synthetic_dataset
+
+    write_synthetic_dataset(short, num_sequences=2, num_frames=4)
+    cases = [
+        ((tmp_path / "nope.npz",), "nope.npz: file not found"),
+        ((data / "sequences" / "seq00.npz", "--labels", short / "labels" / "seq00.npz"),
+         "4 frames, but the sequence"),
+        ((tmp_path,), "not a dataset"),
+        ((data, "--sequence", "seq99"), "no sequence 'seq99'"),
+        ((data, "--frame", 99), "frame 99 out of range"),
+        ((data, "--export", tmp_path / "x.glb"), "FILE.rrd"),
+    ]
+    for argv, want in cases:
+        rc, err = _cli(capsys, *argv, "--port", free_port())
+        assert rc == 2 and len(err) == 1 and want in err[0], (argv, err)
+        assert err[0].startswith("egophi-sim: error: ")
+    assert not (tmp_path / "x.glb").exists()
+
+
+def test_missing_extra_is_one_line(synthetic_dataset, capsys, monkeypatch):
+    data = synthetic_dataset(num_sequences=2, num_frames=6)
+    monkeypatch.setitem(sys.modules, "viser", None)
+    rc, err = _cli(capsys, data, "--port", free_port())
+    assert rc == 2 and len(err) == 1 and "egophi[view]" in err[0], err
+
+
+def test_port_in_use_is_named(synthetic_dataset, capsys):
+    data = synthetic_dataset(num_sequences=2, num_frames=6)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen(1)
+        port = s.getsockname()[1]
+        rc, err = _cli(capsys, data, "--port", port)
+    assert rc == 2 and len(err) == 1 and f"port {port}" in err[0] and "in use" in err[0], err
+
+
+def test_server_answers_and_stops_on_ctrl_c(synthetic_dataset):
+    pytest.importorskip("viser", reason="the 'view' extra is not installed")
+    data = synthetic_dataset(num_sequences=2, num_frames=6)
+    with running_viewer([str(data), "--port", str(free_port())]) as viewer:
+        assert viewer.url.startswith("http://127.0.0.1:")
+        with urllib.request.urlopen(viewer.url, timeout=20) as r:
+            assert r.status == 200 and b"<html" in r.read().lower()
+        rc, err = viewer.interrupt()
+    assert rc == 130 and err.strip().splitlines() == ["egophi-sim: interrupted"], err
+
+
+# ---- export ---------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("mode", ["contact", "force"])
+def test_export_reads_back_with_rerun(synthetic_dataset, tmp_path, capsys, mode):
+    pytest.importorskip("rerun", reason="the 'view' extra is not installed")
+    from egophi.sim.labels import read_labels
+    from egophi.sim.view.export import read_rrd_meshes
+
+    data = synthetic_dataset(num_sequences=2, num_frames=6)
+    out = tmp_path / "seq00.rrd"
+    rc = main(["view", str(data), "--sequence", "seq00", "--export", str(out), "--color", mode])
+    assert rc == 0 and out.is_file() and "6 frames" in capsys.readouterr().out
+    assert not list(tmp_path.glob("*.tmp*")), "a temporary file was left behind"
+    meshes = read_rrd_meshes(out)
+    lab = read_labels(data / "labels" / "seq00.npz")
+    obj = meshes["world/object"]
+    assert [f for f, _ in obj] == list(range(6))
+    top = open_source(data).load("seq00").max_force
+    for f, rgb in obj:
+        want = C.vertex_colors(mode, "object", len(rgb), contact=lab.object_contact[f],
+                               force=lab.object_force[f], scale=(C.force_scale(top) if mode == "force"
+                                                                 else C.contact_scale()))
+        np.testing.assert_array_equal(rgb, want)
+    assert any((rgb == C.CONTACT_RGB).all(1).any() for _, rgb in obj) or mode == "force"
+    assert len(meshes["world/left_hand"]) >= 1
