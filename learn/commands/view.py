@@ -12,7 +12,8 @@ from egophi.sim.view.run import add_common_arguments
 
 EPILOG = ("Example: egophi-learn view --dataset runs/demo/dataset --predictions "
           "runs/demo/predict (or --checkpoint runs/demo/run/checkpoint.pt --split test). "
-          "The server listens on 127.0.0.1 unless --host says otherwise; Ctrl-C stops it.")
+          "The server listens on 127.0.0.1 unless --host says otherwise; Ctrl-C stops it. "
+          "Metrics and file formats: docs/DESIGN.md.")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
