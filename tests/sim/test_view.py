@@ -3,6 +3,7 @@ lifecycle (HTTP answer, Ctrl-C, port in use) and the rerun export read back with
 
 from __future__ import annotations
 
+import shutil
 import socket
 import sys
 import urllib.request
@@ -172,3 +173,45 @@ def test_export_reads_back_with_rerun(synthetic_dataset, tmp_path, capsys, mode)
         np.testing.assert_array_equal(rgb, want)
     assert any((rgb == C.CONTACT_RGB).all(1).any() for _, rgb in obj) or mode == "force"
     assert len(meshes["world/left_hand"]) >= 1
+
+
+def test_equilibrium_arrows_split_into_normal_and_tangential(synthetic_dataset, tmp_path, capsys):
+    """Schema-2 labels with f_eq = 0.5 penalty + t (t ⟂ penalty): the normal arrows are exactly
+    0.5 penalty, the tangential ones t; --forces equilibrium exports them."""
+    from egophi.sim.labels import read_labels, write_labels
+    from egophi.sim.view.colors import arrows_of
+
+    data = tmp_path / "data"
+    shutil.copytree(synthetic_dataset(num_sequences=2, num_frames=6), data)
+    path = data / "labels" / "seq00.npz"
+    lab = read_labels(path)
+    extra = {}
+    for side in ("left", "right"):
+        pen = lab.hand(side)[0].astype(np.float64)
+        t = np.cross(pen, [0.0, 0.0, 1.0])  # perpendicular to the penalty force
+        extra[f"{side}_force_eq"] = (0.5 * pen + 0.1 * t).astype(np.float32)
+        extra[f"{side}_force_eq_normal"] = 0.5 * np.linalg.norm(pen, axis=-1).astype(np.float32)
+        extra[f"{side}_force_eq_tangent"] = 0.1 * np.linalg.norm(t, axis=-1).astype(np.float32)
+    extra["eq_status"] = np.zeros(lab.num_frames, np.int8)
+    extra["eq_wrench"] = np.zeros((lab.num_frames, 6), np.float32)
+    write_labels(path, lab.replace(extra=extra))
+    d = open_source(data).load("seq00")
+    assert d.has_equilibrium
+    i = int(np.argmax([lab.left_contact[k].sum() + lab.right_contact[k].sum()
+                       for k in range(lab.num_frames)]))
+    f = d.frame(i)
+    arrows = arrows_of(f.meshes, "equilibrium")
+    pen = np.concatenate([lab.hand(s)[0][i] for s in ("left", "right") if s in f.meshes])
+    eq = np.concatenate([extra[f"{s}_force_eq"][i] for s in ("left", "right") if s in f.meshes])
+    np.testing.assert_allclose(arrows["eq_normal"][1], 0.5 * pen, atol=1e-3)
+    np.testing.assert_allclose(arrows["eq_tangent"][1], eq - 0.5 * pen, atol=1e-3)
+    assert "hand" not in arrows and "equilibrium: balanced" in "\n".join(f.text)
+    pytest.importorskip("rerun", reason="the 'view' extra is not installed")
+    out = tmp_path / "eq.rrd"
+    assert main(["view", str(data), "--export", str(out), "--forces", "equilibrium"]) == 0
+    from rerun.chunk import RrdReader
+
+    drawn = {c.entity_path for c in RrdReader(str(out)).stream().to_chunks()
+             if any(n.endswith("vectors") for n in c.to_record_batch().schema.names)}
+    assert {"/world/arrows/eq_normal", "/world/arrows/eq_tangent"} <= drawn, drawn
+    assert "/world/arrows/hand" not in drawn, drawn
