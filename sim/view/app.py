@@ -123,11 +123,12 @@ class Viewer:
 
     def __init__(self, source: ViewSource, *, host: str = "127.0.0.1", port: int = 8080,
                  sequence: str | None = None, frame: int = 0, color: str = "contact",
-                 layout: str = "side", title: str = "egophi view"):
+                 layout: str = "side", title: str = "egophi view", forces: str = "penalty",
+                 arrow_scale: float | None = None):
         self.source, self.host, self.port = source, host, port
         self.start_name = sequence or source.names[0]
         self.start_frame, self.start_color, self.layout_default = frame, color, layout
-        self.title = title
+        self.title, self.start_forces, self.arrow_scale = title, forces, arrow_scale
         self.server = None
         self.data: SequenceData | None = None
         self._lock = threading.RLock()
@@ -145,6 +146,9 @@ class Viewer:
         viser = require("viser")
         check_port_free(self.host, self.port)
         self.data = self.source.load(self.start_name)  # bad input fails before the server starts
+        if self.start_forces == "equilibrium" and not self.data.has_equilibrium:
+            raise InputError("no equilibrium labels in this sequence (run egophi-sim balance)",
+                             self.start_name)
         if not 0 <= self.start_frame < self.data.num_frames:
             raise InputError(f"frame {self.start_frame} out of range (sequence has "
                              f"{self.data.num_frames} frames)", self.start_name)
@@ -193,7 +197,7 @@ class Viewer:
         self.g_bar_text = gui.add_markdown("")
         with gui.add_folder("forces"):
             self.g_forces = gui.add_dropdown("forces", ("penalty", "equilibrium"),
-                                             initial_value="penalty")
+                                             initial_value=self.start_forces)
             self.g_arrow_hand = gui.add_checkbox("hand forces", initial_value=True)
             self.g_arrow_obj = gui.add_checkbox("object reactions", initial_value=False)
             self.g_arrow_n = gui.add_checkbox("equilibrium normal", initial_value=True)
@@ -255,7 +259,8 @@ class Viewer:
             if not d.has_equilibrium:
                 self.g_forces.value = "penalty"
             top = d.max_force
-            self.g_scale.value = round(ARROW_MM / top, 4) if top > 0 else 1.0
+            self.g_scale.value = (self.arrow_scale if self.arrow_scale is not None
+                                  else round(ARROW_MM / top, 4) if top > 0 else 1.0)
             z_up = d.seq.world2cam is not None
             self._up = np.array([0.0, 0.0, 1.0]) if z_up else np.array([0.0, -1.0, 0.0])
             self.server.scene.set_up_direction("+z" if z_up else "-y")
@@ -415,13 +420,3 @@ class Viewer:
         lines = [f"**{d.name}**, frame {frame.index} / {d.num_frames - 1} "
                  f"({d.fps:g} fps), object `{d.seq.object}`"] + list(frame.text)
         self.g_text.content = "\n\n".join(lines)
-
-
-def serve(source: ViewSource, *, host: str, port: int, sequence: str | None = None,
-          frame: int = 0, color: str = "contact", layout: str = "side", on_url=print) -> None:
-    """Start the viewer, report its URL through `on_url`, and serve until Ctrl-C."""
-    viewer = Viewer(source, host=host, port=port, sequence=sequence, frame=frame, color=color,
-                    layout=layout)
-    url = viewer.start()
-    on_url(url)
-    viewer.serve()

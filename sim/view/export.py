@@ -51,7 +51,12 @@ def export_rrd(data: SequenceData, path: str | os.PathLike, *, color: str = "con
     mm = mm_per_newton if mm_per_newton is not None else (ARROW_MM / top if top > 0 else 1.0)
     scale = (C.force_scale(top) if color == "force" else C.distance_scale(data.delta)
              if color == "distance" else C.contact_scale(threshold))
-    use_eq = forces == "equilibrium" and data.has_equilibrium
+    if forces == "equilibrium" and not data.has_equilibrium:
+        from egophi.sim.errors import InputError
+
+        raise InputError("no equilibrium labels in this sequence (run egophi-sim balance)",
+                         data.name)
+    use_eq = forces == "equilibrium"
     frames = frames if frames is not None else range(data.num_frames)
     path = Path(path)
     with atomic_path(path, suffix=".rrd") as tmp:

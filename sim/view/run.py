@@ -19,14 +19,15 @@ def add_common_arguments(p: argparse.ArgumentParser) -> None:
                    help="vertex colours shown first: contact mask, force magnitude (N) or signed "
                         "distance (mm)")
     p.add_argument("--host", default="127.0.0.1",
-                   help="address the viewer listens on (127.0.0.1: this machine only)")
+                   help="address the viewer listens on; the default serves this machine only, "
+                        "0.0.0.0 every network it is on")
     p.add_argument("--port", type=int, default=8080, help="port of the viewer")
     p.add_argument("--export", metavar="FILE.rrd",
                    help="instead of serving, write a rerun recording of the sequence (every frame; "
                         "opens with `rerun FILE.rrd`, no egophi needed) and exit")
     p.add_argument("--forces", default="penalty", choices=("penalty", "equilibrium"),
-                   help="forces of --export: penalty labels, or the equilibrium labels of "
-                        "`egophi-sim balance` (label schema 2)")
+                   help="forces drawn first (arrows, and the force colours): the penalty labels, "
+                        "or the equilibrium labels of `egophi-sim balance` (label schema 2)")
     p.add_argument("--arrow-scale", type=float, metavar="MM_PER_N",
                    help="arrow length in mm per newton (default: the largest force of the "
                         "sequence is drawn 30 mm long)")
@@ -50,7 +51,8 @@ def run_view(args: argparse.Namespace, source, layout: str = "side") -> int:
     from egophi.sim.view.app import Viewer
 
     viewer = Viewer(source, host=args.host, port=args.port, sequence=args.sequence,
-                    frame=args.frame, color=args.color, layout=layout)
+                    frame=args.frame, color=args.color, layout=layout, forces=args.forces,
+                    arrow_scale=args.arrow_scale)
     url = viewer.start()
     print(f"viewer: {url}  ({len(source.names)} sequence(s); first frame ready in "
           f"{time.perf_counter() - t0:.2f} s; Ctrl-C stops)", flush=True)

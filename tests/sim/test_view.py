@@ -112,12 +112,14 @@ def test_mismatched_labels_and_missing_files_exit_2(synthetic_dataset, tmp_path,
         ((data, "--sequence", "seq99"), "no sequence 'seq99'"),
         ((data, "--frame", 99), "frame 99 out of range"),
         ((data, "--export", tmp_path / "x.glb"), "FILE.rrd"),
+        ((data, "--export", tmp_path / "x.rrd", "--forces", "equilibrium"), "no equilibrium"),
+        ((data, "--forces", "equilibrium"), "no equilibrium"),
     ]
     for argv, want in cases:
         rc, err = _cli(capsys, *argv, "--port", free_port())
         assert rc == 2 and len(err) == 1 and want in err[0], (argv, err)
         assert err[0].startswith("egophi-sim: error: ")
-    assert not (tmp_path / "x.glb").exists()
+    assert not (tmp_path / "x.glb").exists() and not (tmp_path / "x.rrd").exists()
 
 
 def test_missing_extra_is_one_line(synthetic_dataset, capsys, monkeypatch):
