@@ -31,11 +31,14 @@ def _free_port() -> int:
 
 
 def _drawn(png: bytes) -> bool:
-    """Scene area (left 70 %) holds something other than the background."""
+    """Meshes are on screen: > 2000 non-background pixels in the scene area (left of the GUI
+    panel, below the browser's notices, above the axes gizmo)."""
     from PIL import Image
 
-    px = np.asarray(Image.open(io.BytesIO(png)).convert("RGB"))[:, : int(0.7 * 1400)]
-    return len(np.unique(px.reshape(-1, 3)[::7], axis=0)) > 50
+    px = np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).astype(int)
+    h, w = px.shape[:2]
+    area = px[160: h - 80, 80: int(0.7 * w)]
+    return int((area.sum(-1) < 700).sum()) > 2000
 
 
 def measure(browser, dataset: str, sequence: str, shot: str | None) -> tuple[float, float]:

@@ -72,13 +72,13 @@ def look_from(frame: Frame, up: np.ndarray, lo: np.ndarray, hi: np.ndarray
     from the egocentric camera's side, a little to its right and above (so that its frustum
     and image do not hide the hands), far enough to frame the whole motion."""
     target = 0.5 * (lo + hi)
-    distance = 1.8 * max(float((hi - lo).max()), 0.05)
+    distance = 1.3 * max(float((hi - lo).max()), 0.05)
     if frame.cam2world is not None:
         back = frame.cam2world[:3, 3] - target
         n = np.linalg.norm(back)
         back = back / n if n > 1e-6 else -frame.cam2world[:3, 2]
         d = back + 0.8 * frame.cam2world[:3, 0] + 0.6 * up
-        distance = max(distance, 1.4 * n)  # the egocentric camera in view
+        distance = max(distance, 0.6 * n)  # the egocentric image in view
     else:
         side = np.cross(up, [1.0, 0.0, 0.0]) if abs(up[0]) < 0.9 else np.cross(up, [0.0, 1.0, 0.0])
         d = side + 0.7 * up

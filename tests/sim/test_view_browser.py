@@ -26,8 +26,8 @@ CHROMIUM = next((p for p in (os.environ.get("EGOPHI_CHROMIUM"), shutil.which("ch
                              shutil.which("chromium-browser")) if p), None)
 pytestmark = pytest.mark.skipif(CHROMIUM is None, reason="no chromium on PATH "
                                 "(Debian: apt-get install -y chromium)")
-VIEWPORT = (1400, 800)
-SCENE_RIGHT = 0.7  # the GUI panel covers the right side: pixels of the scene are left of this
+VIEWPORT = (960, 600)  # small: software WebGL takes seconds per screenshot on a CI machine
+PANEL = 340  # px: the GUI panel covers the right side; the scene's pixels are left of it
 
 
 def contact_red(rgb: np.ndarray) -> np.ndarray:
@@ -46,7 +46,7 @@ def scene_pixels(png: bytes) -> np.ndarray:
     from PIL import Image
 
     img = np.asarray(Image.open(io.BytesIO(png)).convert("RGB"))
-    return img[:, : int(SCENE_RIGHT * img.shape[1])]
+    return img[:, : img.shape[1] - PANEL]
 
 
 def frames_by_contact(dataset, seq: str) -> tuple[int, int]:
