@@ -304,18 +304,23 @@ class Viewer:
             mode = self.g_color.value
             scale = self.scale_for(mode)
             scene = self.server.scene
-            offset = self._pred_offset(frame)
-            self._draw_meshes("/labels", frame.meshes, mode, scale, np.zeros(3))
+            overlay = bool(frame.predicted) and self.g_layout.value == "overlay"
+            if overlay:  # the prediction on the true scene: the true object as a wireframe
+                for name in ("left", "right", "object"):
+                    self._hide(f"/labels/{name}")
+            else:
+                self._draw_meshes("/labels", frame.meshes, mode, scale, np.zeros(3))
+            obj = frame.meshes["object"]
+            scene.add_mesh_simple("/true_pose", obj.verts, obj.faces, color=(40, 40, 40),
+                                  wireframe=True, visible=overlay)
             if frame.predicted:
-                overlay = self.g_layout.value == "overlay"
-                self._draw_meshes("/prediction", frame.predicted, mode, scale,
-                                  np.zeros(3) if overlay else offset)
-                obj = frame.meshes["object"]
-                scene.add_mesh_simple("/labels/object_true_pose", obj.verts, obj.faces,
-                                      color=(40, 40, 40), wireframe=True, visible=overlay)
+                shift = np.zeros(3) if overlay else self._pred_offset(frame)
+                self._draw_meshes("/prediction", frame.predicted, mode, scale, shift)
+                top = frame.predicted["object"].verts.max(0) + shift
                 scene.add_label("/prediction/title", "prediction",
-                                position=tuple(float(x) for x in (frame.predicted["object"].verts.max(0)
-                                                                  + (0 if overlay else offset))))
+                                position=tuple(float(x) for x in top))
+            elif self.source.predictor is not None:
+                self._hide("/prediction")
             self._draw_arrows(frame)
             self._draw_camera(frame)
             self._follow(frame)
