@@ -46,7 +46,7 @@ def run_view(args: argparse.Namespace, source, layout: str = "side") -> int:
         data = source.load(args.sequence or source.names[0])
         path = export_rrd(data, args.export, color=args.color, forces=args.forces,
                           mm_per_newton=args.arrow_scale)
-        print(f"wrote {path} ({data.num_frames} frames of {data.name}; open with: rerun {path})")
+        print(f"wrote {path} ({data.num_frames} frame(s) of {data.name}; open with: rerun {path})")
         return 0
     from egophi.sim.view.app import Viewer
 

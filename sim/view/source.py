@@ -201,6 +201,10 @@ def check_labels_match(seq, labels, obj, label_path=None) -> None:
         nl = labels.hand(side)[1].shape[1]
         if nv != nl:
             raise InputError(f"{side} hand has {nl} vertices, but the sequence's has {nv}", where)
+    labelled = (labels.meta or {}).get("object")
+    if labelled is not None and str(labelled) != str(seq.object):
+        log.warning("%s: labelled for object %r, the sequence names %r (shapes agree; showing "
+                    "them together)", where, labelled, str(seq.object))
     if labels.object_contact.shape[1] != len(obj.verts):
         raise InputError(f"object has {labels.object_contact.shape[1]} vertices, but "
                          f"{seq.object!r} has {len(obj.verts)}", where)

@@ -161,7 +161,7 @@ def test_export_reads_back_with_rerun(synthetic_dataset, tmp_path, capsys, mode)
     data = synthetic_dataset(num_sequences=2, num_frames=6)
     out = tmp_path / "seq00.rrd"
     rc = main(["view", str(data), "--sequence", "seq00", "--export", str(out), "--color", mode])
-    assert rc == 0 and out.is_file() and "6 frames" in capsys.readouterr().out
+    assert rc == 0 and out.is_file() and "6 frame(s)" in capsys.readouterr().out
     assert not list(tmp_path.glob("*.tmp*")), "a temporary file was left behind"
     meshes = read_rrd_meshes(out)
     lab = read_labels(data / "labels" / "seq00.npz")
@@ -217,3 +217,30 @@ def test_equilibrium_arrows_split_into_normal_and_tangential(synthetic_dataset, 
              if any(n.endswith("vectors") for n in c.to_record_batch().schema.names)}
     assert {"/world/arrows/eq_normal", "/world/arrows/eq_tangent"} <= drawn, drawn
     assert "/world/arrows/hand" not in drawn, drawn
+
+
+def test_play_advances_frames_at_the_fps(synthetic_dataset):
+    """The play button steps the frame slider at the fps field's rate and redraws each frame."""
+    pytest.importorskip("viser", reason="the 'view' extra is not installed")
+    import time
+
+    from egophi.sim.view.app import Viewer
+
+    data = synthetic_dataset(num_sequences=2, num_frames=6)
+    viewer = Viewer(open_source(data), port=free_port())
+    try:
+        viewer.start()
+        viewer.g_fps.value = 10.0
+        drawn, frame = viewer._drawn, int(viewer.g_frame.value)
+        viewer._toggle_play()
+        assert viewer.g_play.label == "pause"
+        time.sleep(1.0)
+        viewer._toggle_play()
+        time.sleep(0.15)  # a step already under way may finish
+        steps = viewer._drawn - drawn
+        assert 4 <= steps <= 13, f"{steps} frames drawn in 1 s at 10 fps"
+        assert int(viewer.g_frame.value) == (frame + steps) % 6
+        time.sleep(0.4)
+        assert viewer._drawn - drawn == steps, "pause did not stop the player"
+    finally:
+        viewer.stop()
