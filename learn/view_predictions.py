@@ -24,8 +24,8 @@ from egophi.learn.metrics import (
     masked_errors,
     mpv_mm,
 )
-from egophi.sim.errors import InputError
-from egophi.sim.fileio import load_npz
+from egophi.sim.core.errors import InputError
+from egophi.sim.core.fileio import load_npz
 from egophi.sim.view.source import MeshFrame
 
 MESHES = ("left", "right", "object")

@@ -37,7 +37,7 @@ def run(args: argparse.Namespace) -> int:
     import tempfile
 
     from egophi.learn.view_predictions import PredictionFolder
-    from egophi.sim.dataset import read_dataset_info
+    from egophi.sim.formats.dataset import read_dataset_info
     from egophi.sim.view.run import run_view
     from egophi.sim.view.source import ViewSource, open_source
 

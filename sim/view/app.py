@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from egophi.sim.errors import InputError
+from egophi.sim.core.errors import InputError
 from egophi.sim.view import colors as C
 from egophi.sim.view.colors import arrows_of
 from egophi.sim.view.glb import glb_bytes

@@ -43,7 +43,7 @@ def export_rrd(data: SequenceData, path: str | os.PathLike, *, color: str = "con
     rr = require("rerun")
     from tqdm import tqdm
 
-    from egophi.sim.fileio import atomic_path
+    from egophi.sim.core.fileio import atomic_path
 
     if color not in C.MODES:
         raise ValueError(f"unknown colour mode {color!r}")
@@ -52,7 +52,7 @@ def export_rrd(data: SequenceData, path: str | os.PathLike, *, color: str = "con
     scale = (C.force_scale(top) if color == "force" else C.distance_scale(data.delta)
              if color == "distance" else C.contact_scale(threshold))
     if forces == "equilibrium" and not data.has_equilibrium:
-        from egophi.sim.errors import InputError
+        from egophi.sim.core.errors import InputError
 
         raise InputError("no equilibrium labels in this sequence (run egophi-sim balance)",
                          data.name)

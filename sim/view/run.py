@@ -35,7 +35,7 @@ def add_common_arguments(p: argparse.ArgumentParser) -> None:
 
 def run_view(args: argparse.Namespace, source, layout: str = "side") -> int:
     """Serve `source` until Ctrl-C (KeyboardInterrupt reaches the CLI: exit 130), or export."""
-    from egophi.sim.errors import InputError
+    from egophi.sim.core.errors import InputError
 
     t0 = time.perf_counter()
     if args.export:

@@ -21,8 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from egophi.sim.errors import InputError
-from egophi.sim.sequence import SIDES
+from egophi.sim.core.errors import InputError
+from egophi.sim.formats.sequence import SIDES
 
 log = logging.getLogger(__name__)
 
@@ -266,16 +266,16 @@ def _dataset_root_of(path: Path, folder: str) -> Path | None:
 def _images_of(root: Path | None, name: str):
     if root is None or not (root / "images" / name).is_dir():
         return None
-    from egophi.sim.dataset import DatasetLayout
+    from egophi.sim.formats.dataset import DatasetLayout
 
     layout = DatasetLayout(root)
     return lambda i: layout.image(name, i)
 
 
 def _file_source(seq_path: Path, label_path: Path | None) -> ViewSource:
-    from egophi.sim.labels import read_labels
-    from egophi.sim.objects import load_object
-    from egophi.sim.sequence import read_sequence
+    from egophi.sim.formats.labels import read_labels
+    from egophi.sim.formats.sequence import read_sequence
+    from egophi.sim.objects.load import load_object
 
     root = _dataset_root_of(seq_path, "sequences")
     if label_path is None and root is not None and (root / "labels" / seq_path.name).is_file():
@@ -288,7 +288,7 @@ def _file_source(seq_path: Path, label_path: Path | None) -> ViewSource:
         labels = read_labels(label_path) if label_path is not None else None
         info = None
         if root is not None and (root / "dataset.json").is_file():
-            from egophi.sim.dataset import DatasetLayout, read_dataset_info
+            from egophi.sim.formats.dataset import DatasetLayout, read_dataset_info
 
             info = read_dataset_info(root)
             obj = load_object(DatasetLayout(root).resolve_object(info, seq.object))
@@ -303,10 +303,10 @@ def _file_source(seq_path: Path, label_path: Path | None) -> ViewSource:
 
 
 def _dataset_source(root: Path) -> ViewSource:
-    from egophi.sim.dataset import DatasetLayout, read_dataset_info
-    from egophi.sim.labels import read_labels
-    from egophi.sim.objects import load_object
-    from egophi.sim.sequence import read_sequence
+    from egophi.sim.formats.dataset import DatasetLayout, read_dataset_info
+    from egophi.sim.formats.labels import read_labels
+    from egophi.sim.formats.sequence import read_sequence
+    from egophi.sim.objects.load import load_object
 
     info = read_dataset_info(root)
     layout = DatasetLayout(root)
@@ -330,9 +330,9 @@ def _dataset_source(root: Path) -> ViewSource:
 
 def _scene_source(root: Path, sequence: Path | None, labels: Path | None) -> ViewSource:
     """A scene directory: its object at rest (or moving along `sequence`, if given)."""
-    from egophi.sim.fileio import load_json
-    from egophi.sim.objects import load_object
-    from egophi.sim.sequence import Sequence
+    from egophi.sim.core.fileio import load_json
+    from egophi.sim.formats.sequence import Sequence
+    from egophi.sim.objects.load import load_object
 
     if sequence is not None:
         return _file_source(sequence, labels)

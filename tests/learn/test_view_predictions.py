@@ -12,7 +12,7 @@ import pytest
 
 from egophi.learn.cli import main
 from egophi.learn.view_predictions import PredictionFolder
-from egophi.sim.fileio import save_npz
+from egophi.sim.core.fileio import save_npz
 from egophi.sim.view.source import open_source
 
 

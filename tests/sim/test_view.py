@@ -72,7 +72,7 @@ def test_glb_is_valid_gltf(tmp_path):
 # ---- sources --------------------------------------------------------------------------------
 
 def test_sources_dataset_sequence_labels_and_scene(synthetic_dataset, tmp_path):
-    from egophi.sim.labels import read_labels
+    from egophi.sim.formats.labels import read_labels
 
     data = synthetic_dataset(num_sequences=2, num_frames=6)
     src = open_source(data)
@@ -155,7 +155,7 @@ def test_server_answers_and_stops_on_ctrl_c(synthetic_dataset):
 @pytest.mark.parametrize("mode", ["contact", "force"])
 def test_export_reads_back_with_rerun(synthetic_dataset, tmp_path, capsys, mode):
     pytest.importorskip("rerun", reason="the 'view' extra is not installed")
-    from egophi.sim.labels import read_labels
+    from egophi.sim.formats.labels import read_labels
     from egophi.sim.view.export import read_rrd_meshes
 
     data = synthetic_dataset(num_sequences=2, num_frames=6)
@@ -180,7 +180,7 @@ def test_export_reads_back_with_rerun(synthetic_dataset, tmp_path, capsys, mode)
 def test_equilibrium_arrows_split_into_normal_and_tangential(synthetic_dataset, tmp_path, capsys):
     """Schema-2 labels with f_eq = 0.5 penalty + t (t ⟂ penalty): the normal arrows are exactly
     0.5 penalty, the tangential ones t; --forces equilibrium exports them."""
-    from egophi.sim.labels import read_labels, write_labels
+    from egophi.sim.formats.labels import read_labels, write_labels
     from egophi.sim.view.colors import arrows_of
 
     data = tmp_path / "data"

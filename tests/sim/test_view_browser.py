@@ -51,7 +51,7 @@ def scene_pixels(png: bytes) -> np.ndarray:
 
 def frames_by_contact(dataset, seq: str) -> tuple[int, int]:
     """(a frame with the most in-contact vertices, a frame with none) of a sequence."""
-    from egophi.sim.labels import read_labels
+    from egophi.sim.formats.labels import read_labels
 
     lab = read_labels(dataset / "labels" / f"{seq}.npz")
     counts = (lab.left_contact.sum(1) + lab.right_contact.sum(1) + lab.object_contact.sum(1))
