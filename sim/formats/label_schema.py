@@ -111,6 +111,18 @@ BY_KEY: dict[str, Quantity] = {q.key: q for q in QUANTITIES}
 ARRAY_KEYS: tuple[str, ...] = tuple(q.key for q in QUANTITIES if not q.optional)
 
 
+# the per-frame equilibrium arrays a reader looks up by name
+EQ_STATUS, EQ_WRENCH = BY_KEY["eq_status"].key, BY_KEY["eq_wrench"].key
+
+
+def key_of(mesh: str | None, field: str, optional: bool = False) -> str:
+    """The dense key of `mesh`'s quantity `field` (per-frame quantities: `mesh` None)."""
+    for q in QUANTITIES:
+        if q.mesh == mesh and q.field == field and q.optional == optional:
+            return q.key
+    raise KeyError(f"no label quantity {field!r} of {mesh!r} (optional={optional})")
+
+
 def of_mesh(mesh: str, optional: bool = False) -> tuple[Quantity, ...]:
     """The required (or the optional) per-vertex quantities of one mesh, in declaration order."""
     return tuple(q for q in QUANTITIES if q.mesh == mesh and q.optional == optional)
