@@ -5,6 +5,7 @@ from __future__ import annotations
 import sys
 
 from egophi.sim.cli import build_parser, run_cli
+from egophi.sim.outputs import Output
 
 # name -> (module under egophi.learn.commands, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -15,11 +16,24 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "bench": ("bench", "training/predict throughput and MFU against a per-sample baseline"),
 }
 
+# name -> the outputs it writes (egophi.sim.outputs; see egophi.sim.cli.OUTPUTS)
+OUTPUTS: dict[str, tuple[Output, ...]] = {
+    "fit": (Output("out", "dir", "run"),),
+    "predict": (Output("out", "dir", "predictions"),),
+    "evaluate": (Output("out", "file", "evaluation-json"),),
+    "plot": (Output("out", "file", "picture"),),
+    "bench": (Output("out", "file", "bench-json"),),
+}
+
+
+def parser():
+    """The `egophi-learn` argument parser."""
+    return build_parser(COMMANDS, prog="egophi-learn", package="egophi.learn.commands",
+                        description=__doc__.splitlines()[0], outputs=OUTPUTS)
+
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser(COMMANDS, prog="egophi-learn", package="egophi.learn.commands",
-                          description=__doc__.splitlines()[0])
-    return run_cli(parser, argv, "egophi-learn")
+    return run_cli(parser(), argv, "egophi-learn")
 
 
 if __name__ == "__main__":

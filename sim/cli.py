@@ -13,6 +13,7 @@ import sys
 import textwrap
 
 from egophi.sim.errors import InputError
+from egophi.sim.outputs import Output
 
 # name -> (module under egophi.sim.commands, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -32,6 +33,22 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "info": ("info", "build the built-in hands and objects and print a summary"),
 }
 
+
+# name -> the outputs it writes (egophi.sim.outputs: checked before any work, refused when
+# something that is not ours is there). tests/test_cli_safety.py fails for a command with an
+# output option that is not declared here.
+OUTPUTS: dict[str, tuple[Output, ...]] = {
+    "build-scene": (Output("out", "dir", "scene"),),
+    "label": (Output("out", "dir", "labels", ("dataset",)),),
+    "balance": (Output("out", "dir", "labels", ("dataset",)),),
+    "bench": (Output("out", "dir", "bench"),),
+    "bench-zoo": (Output("out", "dir", "bench-zoo"),),
+    "bench-balance": (Output("json", "file", "bench-balance-json"),),
+    "synth": (Output("out", "dir", "dataset"),),
+    "show": (Output("out", "file", "picture"),),
+    "convert": (Output("out", "dir", "dataset"),),
+    "info": (Output("out", "file", "info-json"),),
+}
 
 DOCS_HINT = ("Design, file formats, units and the label law: docs/DESIGN.md in the repository "
              "(README.md links it).")
@@ -79,7 +96,11 @@ def add_verbose(parser: argparse.ArgumentParser, top: bool = False) -> None:
 
 
 def build_parser(commands: dict[str, tuple[str, str]] = COMMANDS, prog: str = "egophi-sim",
-                 package: str = "egophi.sim.commands", description: str = "") -> argparse.ArgumentParser:
+                 package: str = "egophi.sim.commands", description: str = "",
+                 outputs: dict[str, tuple[Output, ...]] | None = None) -> argparse.ArgumentParser:
+    """The parser of `prog`: one subcommand per entry of `commands`, each knowing its outputs."""
+    if outputs is None:
+        outputs = OUTPUTS if commands is COMMANDS else {}
     parser = argparse.ArgumentParser(prog=prog, description=description or __doc__.splitlines()[0],
                                      formatter_class=HelpFormatter, epilog=DOCS_HINT)
     add_verbose(parser, top=True)
@@ -96,7 +117,8 @@ def build_parser(commands: dict[str, tuple[str, str]] = COMMANDS, prog: str = "e
                            epilog=getattr(mod, "EPILOG", DOCS_HINT))
         mod.add_arguments(p)
         add_verbose(p)
-        p.set_defaults(_run=mod.run)
+        p.set_defaults(_run=mod.run, _check=getattr(mod, "check_args", None),
+                       _outputs=outputs.get(name, ()), _command=f"{prog} {name}")
     return parser
 
 
@@ -112,11 +134,19 @@ def configure_logging(prog: str, verbose: bool = False) -> None:
 
 
 def run_cli(parser: argparse.ArgumentParser, argv: list[str] | None, prog: str) -> int:
-    """Parse, run, and turn user errors into one line on stderr and exit status 2."""
+    """Parse, check the options and the outputs (egophi.sim.outputs), run, and turn user errors
+    into one line on stderr and exit status 2."""
+    from egophi.sim.outputs import claim, finish
+
     args = parser.parse_args(argv)
     configure_logging(prog, verbose=bool(getattr(args, "verbose", False)))
     try:
+        if args._check is not None:  # option values, before anything is created
+            args._check(args)
+        claim(args, args._outputs, args._command)
         rc = args._run(args)
+        if not rc:
+            finish(args, args._outputs, args._command)
     except InputError as e:
         print(f"{prog}: error: {e}", file=sys.stderr)
         return 2

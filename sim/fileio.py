@@ -55,9 +55,19 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[
 def atomic_dir(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a temporary directory next to `path`; swap it in for `path` if the block succeeds.
 
-    An existing `path` is replaced only after the new directory is complete.
+    An existing `path` is replaced only after the new directory is complete; it must be a
+    directory (callers check ownership first: egophi.sim.outputs). `path` is made absolute, so
+    that "." names the working directory, not an empty name.
+
+    Raises:
+      InputError: `path` is a file.
     """
-    path = Path(path)
+    from egophi.sim.errors import InputError
+
+    path = Path(os.path.abspath(path))
+    if path.exists() and not path.is_dir():
+        raise InputError("expected a directory here, but this is a file (nothing was written)",
+                         path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.tmp-", dir=path.parent))
     try:
