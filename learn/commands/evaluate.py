@@ -28,6 +28,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_fit_arguments(p, "shown as the row EgoPHI+fit; needs the dataset's masks")
 
 
+def check_args(args: argparse.Namespace) -> None:
+    """Option values, checked before anything is read or written."""
+    from egophi.sim.errors import InputError
+
+    for flag, value, low in (("--batch", args.batch, 1), ("--workers", args.workers, 0),
+                             ("--stride", args.stride, 1)):
+        if value < low:
+            raise InputError(f"{flag} must be >= {low}, got {value}")
+    if args.fit_pose and args.checkpoint is None:
+        raise InputError("--fit-pose refines a model's pose: give --checkpoint")
+    fit_config(args)
+
+
 def run(args: argparse.Namespace) -> int:
     from egophi.learn.evaluation import evaluate_split
     from egophi.learn.metrics import format_table

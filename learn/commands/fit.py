@@ -70,6 +70,29 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "(global batch = batch x N); only rank 0 writes files and prints")
 
 
+# option -> (lowest allowed value, whether the value must be strictly above it)
+_BOUNDS = {"lr": (0.0, True), "batch": (1, False), "epochs": (1, False),
+           "weight_decay": (0.0, False), "grad_clip": (0.0, False), "warmup_steps": (0, False),
+           "max_seconds": (0.0, False), "val_every": (0, False), "val_stride": (1, False),
+           "early_stop": (0, False), "workers": (0, False), "max_steps": (0, False),
+           "augment_roll": (0.0, False), "log_every": (1, False), "threads": (0, False)}
+
+
+def check_args(args: argparse.Namespace) -> None:
+    """Option values, checked before RUN is created (a bad value leaves nothing behind)."""
+    import math
+
+    for name, (low, strict) in _BOUNDS.items():
+        value = getattr(args, name, None)
+        if value is None:
+            continue
+        if not math.isfinite(value) or value < low or (strict and value == low):
+            flag = _RENAMED.get(name, ("--" + name.replace("_", "-"),))[0]
+            rule = f"> {low}" if strict else f">= {low}"
+            raise InputError(f"{flag} must be {rule}, got {value}")
+    train_config(args)  # --set and its conflicts
+
+
 def train_config(args: argparse.Namespace):
     """The `TrainConfig` of parsed `fit` arguments."""
     from egophi.learn.run_config import TrainConfig, parse_overrides

@@ -34,6 +34,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="visible-object mask of --image for --fit-pose (pixels > 127 = object)")
 
 
+def check_args(args: argparse.Namespace) -> None:
+    """Option values, checked before --out is created."""
+    from egophi.sim.errors import InputError
+
+    for flag, value, low in (("--batch", args.batch, 1), ("--max-pictures", args.max_pictures, 0),
+                             ("--workers", args.workers, 0)):
+        if value < low:
+            raise InputError(f"{flag} must be >= {low}, got {value}")
+    if args.mask is not None and not args.fit_pose:
+        raise InputError("--mask is read only with --fit-pose")
+    fit_config(args)
+
+
 def run(args: argparse.Namespace) -> int:
     from egophi.sim.errors import InputError
 

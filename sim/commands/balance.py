@@ -141,7 +141,8 @@ def balance_one(seq_path: Path, lab_path: Path, out_path: Path, args, cache: dic
     return out.meta["equilibrium"]["status_counts"]
 
 
-def _check_args(args) -> None:
+def check_args(args: argparse.Namespace) -> None:
+    """Option values, checked before --out is created."""
     if args.batch < 1:
         raise InputError(f"--batch: expected a positive integer, got {args.batch}")
     if args.max_iters < 1:
@@ -153,7 +154,6 @@ def _check_args(args) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    _check_args(args)
     import jax
 
     if args.x64:

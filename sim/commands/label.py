@@ -106,13 +106,20 @@ def label_one(seq_path: Path, out_path: Path, scene, args) -> None:
     write_labels(out_path, labels.replace(meta={**labels.meta, "sequence": seq_path.stem}))
 
 
-def run(args: argparse.Namespace) -> int:
+def check_args(args: argparse.Namespace) -> None:
+    """Option values, checked before --out is created."""
     if args.batch is not None and args.batch < 1:
         raise InputError(f"--batch: expected a positive integer, got {args.batch}")
     if args.shard != "none" and args.backend != "mjx":
         raise InputError(f"--shard needs --backend mjx (got {args.backend})")
     if args.candidates != "grid" and args.ray is not None:
         raise InputError("--candidates knn is not available with --ray")
+    if args.scene is None and args.backend != "reference":
+        raise InputError(f"--scene is required for --backend {args.backend}")
+    sequence_files(args.sequence)
+
+
+def run(args: argparse.Namespace) -> int:
     files = sequence_files(args.sequence)
     if args.backend == "mjx":
         from egophi.sim.quiet import import_mjx

@@ -55,6 +55,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
+def check_args(args: argparse.Namespace) -> None:
+    """Option values, checked before the dataset folder is created."""
+    from egophi.sim.errors import InputError
+
+    if args.frames < 1:
+        raise InputError(f"--frames must be >= 1, got {args.frames}")
+    if args.sequences < 1:
+        raise InputError(f"--sequences must be >= 1, got {args.sequences}")
+    if min(args.image_size) < 16:
+        raise InputError(f"--image-size must be at least 16 16, got {args.image_size}")
+    if args.focal is not None and not args.focal > 0:
+        raise InputError(f"--focal must be positive, got {args.focal}")
+    if not 0 <= args.max_depth <= 10:
+        raise InputError(f"--max-depth must be within [0, 10] mm, got {args.max_depth}")
+    if not args.fps > 0:
+        raise InputError(f"--fps must be positive, got {args.fps}")
+    if args.workers < 1 or args.iters < 1:
+        raise InputError("--workers and --iters must be >= 1")
+
+
 def run(args: argparse.Namespace) -> int:
     import logging
 
@@ -77,18 +97,6 @@ def run(args: argparse.Namespace) -> int:
     from egophi.sim.synth import SynthConfig
     from egophi.sim.synth_jobs import synth_dataset
 
-    if args.frames < 1:
-        raise InputError(f"--frames must be >= 1, got {args.frames}")
-    if min(args.image_size) < 16:
-        raise InputError(f"--image-size must be at least 16 16, got {args.image_size}")
-    if args.focal is not None and not args.focal > 0:
-        raise InputError(f"--focal must be positive, got {args.focal}")
-    if not 0 <= args.max_depth <= 10:
-        raise InputError(f"--max-depth must be within [0, 10] mm, got {args.max_depth}")
-    if not args.fps > 0:
-        raise InputError(f"--fps must be positive, got {args.fps}")
-    if args.workers < 1 or args.iters < 1:
-        raise InputError("--workers and --iters must be >= 1")
     objects = args.objects or [n for n in list_builtin_objects() if n not in args.ood_objects]
     config = SynthConfig(frames=args.frames, image_size=tuple(args.image_size), focal=args.focal,
                          hfov_deg=args.hfov, touch_types=tuple(args.touch_types),
