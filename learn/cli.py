@@ -33,7 +33,7 @@ def parser():
 
 
 def main(argv: list[str] | None = None) -> int:
-    return run_cli(parser(), argv, "egophi-learn")
+    return run_cli(parser(), argv, "egophi-learn", hard_exit=argv is None)
 
 
 if __name__ == "__main__":

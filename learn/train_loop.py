@@ -7,6 +7,7 @@ call, in one process or as one rank of a data-parallel job (`learn.distributed`)
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 import time
 from pathlib import Path
@@ -24,8 +25,11 @@ from egophi.learn.distributed import (
     wrap_model,
 )
 from egophi.learn.run_config import TrainConfig, build_configs, build_model, import_object
-from egophi.sim.errors import InputError
+from egophi.sim.errors import InputError, Interrupted
 from egophi.sim.sequence import SIDES
+
+log = logging.getLogger("egophi.learn.train")
+PROGRESS_EVERY_S = 30.0  # a progress line this often when the output is not a terminal
 
 
 class LRFactor:
@@ -196,6 +200,8 @@ class TrainLoop:
         if self.job:
             snap.update(rng_ranks=rng_ranks, ddp=self.job)
         save_checkpoint(path, snap)
+        if path.name == CHECKPOINT:
+            self.saved_step = self.state["step"]
 
     def validate(self) -> float:
         """Validation loss (NaN without a val split), logged with the metrics; keeps best.pt."""
@@ -251,6 +257,20 @@ class TrainLoop:
         return mean_loss
 
     def train(self) -> None:
+        """`_train`; Ctrl-C becomes `Interrupted` saying which step RUN/checkpoint.pt holds."""
+        if not hasattr(self, "saved_step"):
+            self.saved_step = self.state["step"] if (self.run / CHECKPOINT).is_file() else None
+        try:
+            self._train()
+        except KeyboardInterrupt:
+            step, saved = self.state["step"], self.saved_step
+            held = (f"{self.run / CHECKPOINT} holds step {saved}" if saved is not None
+                    else "no checkpoint was written yet")
+            how = ("resume with the same command and --resume" if saved is not None
+                   else "run the same command again")
+            raise Interrupted(f"fit stopped after step {step}; {held}; {how}") from None
+
+    def _train(self) -> None:
         from tqdm import tqdm
 
         config, state = self.config, self.state
@@ -260,6 +280,7 @@ class TrainLoop:
                    dynamic_ncols=True)
         last_elapsed, last_step = state["elapsed_s"], state["step"]
         start = time.perf_counter() - state["elapsed_s"]
+        next_line = time.perf_counter()  # the first step's line comes at once
 
         def out_of_time() -> bool:  # the same answer on every rank
             state["elapsed_s"] = self.lr_factor.elapsed = time.perf_counter() - start
@@ -277,6 +298,11 @@ class TrainLoop:
                 loss = self.step(batch)
                 bar.update(1)
                 bar.set_postfix(loss=f"{loss:.4f}", refresh=False)
+                if bar.disable and self.dist.is_main and time.perf_counter() >= next_line:
+                    next_line = time.perf_counter() + PROGRESS_EVERY_S
+                    log.info("fit: step %d/%d, epoch %d/%d, loss %.4f, %.0f s", state["step"],
+                             self.total_steps, epoch + 1, config.epochs, loss,
+                             time.perf_counter() - start)
                 stop_time = out_of_time()
                 if state["step"] % config.log_every == 0:
                     rate = (state["step"] - last_step) / max(state["elapsed_s"] - last_elapsed, 1e-9)

@@ -9,10 +9,11 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
 import sys
 import textwrap
 
-from egophi.sim.errors import InputError
+from egophi.sim.errors import InputError, Interrupted
 from egophi.sim.outputs import Output
 
 # name -> (module under egophi.sim.commands, one-line help)
@@ -118,7 +119,8 @@ def build_parser(commands: dict[str, tuple[str, str]] = COMMANDS, prog: str = "e
         mod.add_arguments(p)
         add_verbose(p)
         p.set_defaults(_run=mod.run, _check=getattr(mod, "check_args", None),
-                       _outputs=outputs.get(name, ()), _command=f"{prog} {name}")
+                       _outputs=outputs.get(name, ()), _command=f"{prog} {name}",
+                       _interrupted=getattr(mod, "interrupted", None))
     return parser
 
 
@@ -133,9 +135,11 @@ def configure_logging(prog: str, verbose: bool = False) -> None:
             logging.getLogger(name).setLevel(logging.INFO)
 
 
-def run_cli(parser: argparse.ArgumentParser, argv: list[str] | None, prog: str) -> int:
+def run_cli(parser: argparse.ArgumentParser, argv: list[str] | None, prog: str,
+            hard_exit: bool = False) -> int:
     """Parse, check the options and the outputs (egophi.sim.outputs), run, and turn user errors
-    into one line on stderr and exit status 2."""
+    into one line on stderr and exit status 2; Ctrl-C into one line and status 130 (with
+    `hard_exit`, the console scripts' case, the process ends there: `exit_now`)."""
     from egophi.sim.outputs import claim, finish
 
     args = parser.parse_args(argv)
@@ -153,14 +157,48 @@ def run_cli(parser: argparse.ArgumentParser, argv: list[str] | None, prog: str) 
     except FileNotFoundError as e:
         print(f"{prog}: error: {e.filename or e}: file not found", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print(f"{prog}: interrupted", file=sys.stderr)
+    except KeyboardInterrupt as e:
+        print(f"{prog}: interrupted: {interrupt_message(args, e)}", file=sys.stderr)
+        if hard_exit:
+            exit_now(130)
         return 130
     return int(rc or 0)
 
 
+def interrupt_message(args: argparse.Namespace, e: KeyboardInterrupt) -> str:
+    """What is finished and how to resume: the `Interrupted` text, the command's
+    `interrupted(args)`, or the rule every command follows."""
+    if isinstance(e, Interrupted) and str(e):
+        return str(e)
+    hook = getattr(args, "_interrupted", None)
+    if hook is not None:
+        try:
+            return hook(args)
+        except Exception:  # noqa: BLE001 - the message must not hide the interrupt
+            pass
+    return ("files already written are complete (each is written to a temporary name and "
+            "renamed); nothing half-written is left; run the same command again")
+
+
+def exit_now(status: int) -> None:
+    """Leave without the interpreter's teardown.
+
+    After Ctrl-C, C++ objects of the libraries (XLA's client and its thread pool, MuJoCo's
+    renderer contexts) would be destroyed during interpreter exit while their worker threads
+    still run: the "pure virtual method called / terminate called" abort (exit 134). Our own
+    clean-up (temporary files, context managers) has already run while the exception unwound,
+    so the streams are flushed and the process ends here.
+    """
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+    os._exit(status)
+
+
 def main(argv: list[str] | None = None) -> int:
-    return run_cli(build_parser(), argv, "egophi-sim")
+    return run_cli(build_parser(), argv, "egophi-sim", hard_exit=argv is None)
 
 
 if __name__ == "__main__":

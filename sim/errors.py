@@ -16,3 +16,7 @@ class InputError(ValueError):
     def __init__(self, message: str, path: str | os.PathLike | None = None):
         self.path = None if path is None else os.fspath(path)
         super().__init__(f"{self.path}: {message}" if self.path else message)
+
+
+class Interrupted(KeyboardInterrupt):
+    """Ctrl-C, with what is finished and how to resume (the CLIs print it on one line, exit 130)."""

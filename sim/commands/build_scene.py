@@ -144,6 +144,11 @@ def _summary(scene) -> str:
     return "\n".join(lines)
 
 
+def interrupted(args: argparse.Namespace) -> str:
+    return (f"no scene was written ({args.out} is replaced only once the new scene is complete; "
+            "convex decompositions already made are cached); run the same command again")
+
+
 def run(args: argparse.Namespace) -> int:
     from egophi.sim.mesh_check import analyze_object
     from egophi.sim.objects import load_object

@@ -119,6 +119,16 @@ def check_args(args: argparse.Namespace) -> None:
     sequence_files(args.sequence)
 
 
+def interrupted(args: argparse.Namespace) -> str:
+    """What an interrupted run left: the finished label files, and how to go on."""
+    files = sequence_files(args.sequence)
+    out_dir = Path(args.out) / "labels"
+    done = sum((out_dir / f"{f.stem}.npz").is_file() for f in files)
+    return (f"{done} of {len(files)} label file(s) in {out_dir} are complete (no partial file "
+            "is left); run the same command again to label the rest (finished ones are "
+            "skipped)")
+
+
 def run(args: argparse.Namespace) -> int:
     files = sequence_files(args.sequence)
     if args.backend == "mjx":

@@ -75,10 +75,17 @@ def check_args(args: argparse.Namespace) -> None:
         raise InputError("--workers and --iters must be >= 1")
 
 
+def interrupted(args: argparse.Namespace) -> str:
+    from pathlib import Path
+
+    labels = Path(args.out) / "labels"
+    done = len(list(labels.glob("*.npz"))) if labels.is_dir() else 0
+    return (f"{done} finished sequence(s) in {args.out} are kept (a sequence's label file is "
+            "written last); run the same command again to make the rest")
+
+
 def run(args: argparse.Namespace) -> int:
     import logging
-
-    from egophi.sim.errors import InputError
 
     for noisy in ("jax._src.xla_bridge", "OpenGL.acceleratesupport"):
         logging.getLogger(noisy).setLevel(logging.WARNING)
