@@ -17,6 +17,7 @@ depend on the machine's accelerator.
 from __future__ import annotations
 
 import dataclasses
+import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -216,7 +217,7 @@ def synth_dataset(out, objects: list[str], sequences: int, config: SynthConfig =
     refs, loaded = _dataset_objects(layout, list(objects) + list(ood_objects))
     _worker_hands(hands)  # fail early (InputError) on a bad MANO directory
 
-    jobs = [SynthJob(f"{Path(name).name}_{i:04d}", name, i, name in ood_objects)
+    jobs = [SynthJob(f"{loaded[name].name}_{i:04d}", name, i, name in ood_objects)
             for name in list(objects) + list(ood_objects) for i in range(sequences)]
     summaries = read_summary(layout.root / SUMMARIES)
     todo = [j for j in jobs if not sequence_done(layout, j.name, config.frames)]
@@ -258,9 +259,12 @@ def synth_dataset(out, objects: list[str], sequences: int, config: SynthConfig =
 
 
 def _dataset_objects(layout, names: list[str]) -> tuple[dict[str, str], dict]:
-    """(dataset.json `objects` entries, name -> loaded object); template folders are copied."""
+    """(dataset.json `objects` entries, name -> loaded object). Template folders are copied
+    into the dataset; a mesh file becomes a template folder there (`write_mesh_template`)."""
     import shutil
 
+    from egophi.sim.errors import InputError
+    from egophi.sim.mesh_file import is_mesh_file
     from egophi.sim.objects import load_object
 
     refs, loaded = {}, {}
@@ -269,12 +273,34 @@ def _dataset_objects(layout, names: list[str]) -> tuple[dict[str, str], dict]:
         loaded[name] = obj
         if obj.source.startswith("builtin:"):
             refs[obj.name] = obj.source
-        else:
-            dest = layout.object_dir(obj.name)
-            if not dest.exists():
+            continue
+        other = next((n for n, o in loaded.items() if o.name == obj.name and n != name), None)
+        if other is not None:
+            raise InputError(f"two objects are named {obj.name!r} ({other} and {name}); "
+                             "rename one (an object.json beside a mesh file may give 'name')")
+        dest = layout.object_dir(obj.name)
+        if not dest.exists():
+            if is_mesh_file(name):
+                write_mesh_template(obj, dest)
+            else:
                 shutil.copytree(name, dest)
-            refs[obj.name] = str(Path("objects") / obj.name)
+        refs[obj.name] = str(Path("objects") / obj.name)
     return refs, loaded
+
+
+def write_mesh_template(obj, dest: Path) -> None:
+    """A rigid object read from a mesh file, as a template folder (mesh.obj in metres, in the
+    object's vertex order, and object.json), written atomically."""
+    from egophi.sim.fileio import atomic_dir
+
+    with atomic_dir(dest) as tmp:
+        lines = [f"# {obj.source}, metres"]
+        lines += [f"v {x:.17g} {y:.17g} {z:.17g}" for x, y, z in np.asarray(obj.verts)]
+        lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in np.asarray(obj.faces)]
+        (tmp / "mesh.obj").write_text("\n".join(lines) + "\n")
+        (tmp / "object.json").write_text(json.dumps(
+            {"units": "m", "mass": float(obj.mass), "moving_part": None,
+             "description": obj.description or f"rigid object from {obj.source}"}, indent=2) + "\n")
 
 
 def _write_info(layout, jobs, refs, summaries, config: SynthConfig, hands: str, seed: int,

@@ -20,7 +20,7 @@ import sys
 from pathlib import Path
 
 from egophi.sim.commands import report_failures
-from egophi.sim.commands.args import add_flags, add_sequence_io
+from egophi.sim.commands.args import add_flags, add_object, add_sequence_io, object_specs
 from egophi.sim.errors import InputError
 
 log = logging.getLogger("egophi.sim.balance")
@@ -33,11 +33,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                        "sequences/ (paired with the labels by file name)",
                     "output root; labels go to DIR/labels/<sequence>.npz (may be the dataset "
                     "itself: its label files are then extended in place)")
-    p.add_argument("--object", default=None, metavar="NAME|DIR|MESH",
-                   help="object (built-in name, zoo:NAME, template directory, or a rigid mesh "
-                        "file .obj/.stl/.ply/.glb/.gltf/.off, MESH#units=mm for millimetres); "
-                        "default: the sequence's "
-                        "object key, resolved through dataset.json when there is one")
+    add_object(p, required=False,
+               help_text="the object (default: the sequence's object key, resolved through "
+                         "dataset.json when there is one):")
     p.add_argument("--mu", type=float, default=0.5, help="Coulomb friction coefficient")
     p.add_argument("--fps", type=float, default=None,
                    help="frame rate in Hz (default: the sequence's fps key; synth and the "
@@ -88,8 +86,9 @@ def _dataset_root(seq_path: Path) -> Path | None:
     return None
 
 
-def _load_object(seq, seq_path: Path, spec: str | None, cache: dict):
+def _load_object(seq, seq_path: Path, spec: str | None, cache: dict, args=None):
     from egophi.sim.objects import load_object
+    from egophi.sim.scale_check import check_object
 
     if spec is None:
         root = _dataset_root(seq_path)
@@ -99,8 +98,12 @@ def _load_object(seq, seq_path: Path, spec: str | None, cache: dict):
             spec = DatasetLayout(root).resolve_object(read_dataset_info(root), seq.object)
         else:
             spec = str(seq.object)
+    else:
+        spec = object_specs(spec, getattr(args, "units", None))[0]
     if spec not in cache:
         cache[spec] = load_object(spec)
+        if getattr(args, "scale_check", True):
+            check_object(cache[spec], spec)
     return cache[spec]
 
 
@@ -125,7 +128,11 @@ def balance_one(seq_path: Path, lab_path: Path, out_path: Path, args, cache: dic
 
     seq = read_sequence(seq_path)
     labels = read_labels(lab_path)
-    obj = _load_object(seq, seq_path, args.object, cache)
+    if args.scale_check:
+        from egophi.sim.scale_check import check_hands
+
+        check_hands(seq, seq_path)
+    obj = _load_object(seq, seq_path, args.object, cache, args)
     config = BalanceConfig(mu=args.mu, fps=args.fps, gravity=args.gravity, window=args.sg_window,
                            order=args.sg_order,
                            support_plane=() if args.no_support else args.support_plane,

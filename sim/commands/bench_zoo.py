@@ -15,7 +15,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     from egophi.sim.bench.zoo import MODES
     from egophi.sim.mesh_zoo import zoo_names
 
-    p.add_argument("--objects", nargs="+", default=["zoo"], metavar="NAME",
+    p.add_argument("--object", "--objects", dest="objects", nargs="+", default=["zoo"],
+                   metavar="NAME",
                    help=f"zoo objects, or 'zoo' for all ({', '.join(zoo_names())})")
     p.add_argument("--modes", nargs="+", default=list(MODES), choices=MODES,
                    help="backend/candidates pairs to compare (knn = approximate mode)")

@@ -19,6 +19,8 @@ import argparse
 import dataclasses
 import logging
 
+from egophi.sim.commands.args import add_object, load_objects
+
 log = logging.getLogger("egophi.sim.build_scene")
 
 
@@ -39,14 +41,7 @@ _GROUPS = (("contact", "contact (ContactParams)"),
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--object", required=True, metavar="NAME|DIR|MESH",
-                   help="built-in object name (egophi-sim info lists them), zoo:NAME (a generated "
-                        "test mesh, egophi.sim.mesh_zoo), an ARCTIC-layout template directory, "
-                        "or a mesh file (.obj .stl .ply .glb .gltf .off) loaded as a rigid object "
-                        "(an object.json beside it may give units, mass in kg, name)")
-    p.add_argument("--units", choices=("m", "mm"), default=None,
-                   help="units of a mesh file given to --object (default: its object.json's "
-                        "'units', else m)")
+    add_object(p, help_text="the object:")
     p.add_argument("--hands", default="builtin", metavar="builtin|MANO_DIR",
                    help="hand models when no --sequence is given: the built-in hand or a "
                         "directory with MANO_RIGHT.pkl / MANO_LEFT.pkl")
@@ -151,7 +146,7 @@ def interrupted(args: argparse.Namespace) -> str:
 
 def run(args: argparse.Namespace) -> int:
     from egophi.sim.mesh_check import analyze_object
-    from egophi.sim.objects import load_object
+    from egophi.sim.scale_check import check_hands, warn_if_far
     from egophi.sim.scene import build_scene
 
     config = config_from_args(args).validate()
@@ -163,7 +158,10 @@ def run(args: argparse.Namespace) -> int:
     if args.allow_open_mesh:
         log.warning("--allow-open-mesh is deprecated and has no effect: open meshes are "
                     "accepted (winding-number sign rule)")
-    obj = load_object(args.object, units=args.units)
+    obj = load_objects(args.object, args)[0]
+    if sequence is not None and args.scale_check:
+        check_hands(sequence, args.sequence)
+        warn_if_far(sequence, obj, args.sequence)
     print(analyze_object(obj).line(), flush=True)
     scene = build_scene(obj, args.out, hands=args.hands, sequence=sequence, config=config,
                         progress=not args.no_progress)

@@ -10,22 +10,24 @@ import argparse
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--object", action="append", default=None, metavar="NAME|DIR|MESH",
-                   help="object(s) to summarize: built-in name, zoo:NAME, template directory, or "
-                        "a rigid mesh file (.obj .stl .ply .glb .gltf .off; MESH#units=mm for "
-                        "millimetres) (default: every built-in object)")
+    from egophi.sim.commands.args import add_object
+
+    add_object(p, required=False, multiple=True,
+               help_text="object(s) to summarize (default: every built-in object):")
     p.add_argument("--hands", default="builtin", metavar="builtin|MANO_DIR",
                    help="hand model: the built-in procedural hand or a directory with MANO_*.pkl")
     p.add_argument("--out", default=None, metavar="JSON", help="also write the summary as JSON")
 
 
-def summarize(objects: list[str] | None, hands: str) -> dict:
-    """Load, pose and measure the requested hands and objects."""
+def summarize(objects: list[str] | None, hands: str, args: argparse.Namespace | None = None) -> dict:
+    """Load, pose and measure the requested hands and objects (`args`: --units and
+    --no-scale-check, egophi.sim.commands.args.load_objects)."""
     import numpy as np
     import trimesh
 
+    from egophi.sim.commands.args import load_objects
     from egophi.sim.hands import load_hand
-    from egophi.sim.objects import list_builtin_objects, load_object
+    from egophi.sim.objects import list_builtin_objects
     from egophi.sim.sequence import SIDES
 
     out: dict = {"hands": {}, "objects": {}}
@@ -37,8 +39,7 @@ def summarize(objects: list[str] | None, hands: str) -> dict:
         out["hands"][side] = {"name": h.name, "verts": int(h.v_template.shape[0]),
                               "faces": int(h.faces.shape[0]), "watertight": bool(m.is_watertight),
                               "extent_cm": [round(float(x) * 100, 1) for x in ext]}
-    for name in objects or list_builtin_objects():
-        obj = load_object(name)
+    for obj in load_objects(objects or list_builtin_objects(), args or argparse.Namespace()):
         lo, hi = obj.arti_range
         v = obj.pose(np.array([0.5 * (lo + hi)]), np.zeros((1, 3)), np.zeros((1, 3)))[0]
         ext = v.max(0) - v.min(0)
@@ -57,7 +58,7 @@ def summarize(objects: list[str] | None, hands: str) -> dict:
 def run(args: argparse.Namespace) -> int:
     from egophi.sim.fileio import save_json
 
-    s = summarize(args.object, args.hands)
+    s = summarize(args.object, args.hands, args)
     print(f"{'hand':<8}{'model':<12}{'verts':>7}{'faces':>7}  watertight  extent (cm)")
     for side, h in s["hands"].items():
         print(f"{side:<8}{h['name']:<12}{h['verts']:>7}{h['faces']:>7}  {str(h['watertight']):<10}  {h['extent_cm']}")

@@ -68,6 +68,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="refuse (exit 2) a sequence that a culled scene does not cover, instead "
                         "of re-culling the scene for it (cached under SCENE/recull/)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bars")
+    from egophi.sim.scale_check import add_scale_check
+
+    add_scale_check(p)
 
 
 def sequence_files(spec: str | Path) -> list[Path]:
@@ -95,6 +98,12 @@ def label_one(seq_path: Path, out_path: Path, scene, args) -> None:
 
     try:
         seq = read_sequence(seq_path)
+        if args.scale_check:
+            from egophi.sim.scale_check import check_hands, warn_if_far
+
+            check_hands(seq, seq_path)
+            if scene is not None and scene.object is not None:
+                warn_if_far(seq, scene.object, seq_path)
         labels = compute_labels(seq, scene, backend=args.backend, batch=args.batch,
                                 device=args.device, progress=not args.no_progress,
                                 recull=not args.no_recull, candidates=args.candidates,

@@ -15,11 +15,14 @@ MOTIONS = ("static", "lift", "carry", "rotate")  # = egophi.sim.synth_motion.MOT
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--objects", nargs="+", metavar="NAME", default=None,
-                        help="objects to interact with: built-in names or template directories "
-                             "(default: every built-in object not in --ood-objects)")
-    parser.add_argument("--ood-objects", nargs="*", metavar="NAME", default=[],
-                        help="held-out objects: their sequences form the 'ood' split only")
+    from egophi.sim.commands.args import add_object
+
+    add_object(parser, required=False, multiple=True,
+               help_text="objects to interact with (default: every built-in object not in "
+                         "--ood-objects):")
+    parser.add_argument("--ood-objects", nargs="*", metavar="NAME|DIR|MESH", default=[],
+                        help="held-out objects, spelled as --object (--units applies to them "
+                             "too): their sequences form the 'ood' split only")
     parser.add_argument("--sequences", type=int, default=4, metavar="N",
                         help="sequences per object")
     parser.add_argument("--frames", type=int, default=32, metavar="F", help="frames per sequence")
@@ -42,9 +45,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "static keeps it on the table (presses are always static)")
     parser.add_argument("--fps", type=float, default=30.0, metavar="HZ",
                         help="frame rate of the sequences (written as the sequence key fps)")
-    parser.add_argument("--max-depth", type=float, default=4.0, metavar="MM",
-                        help="largest target penetration of the touching pads, millimetres "
-                             "(drawn uniformly from [0, MM])")
+    parser.add_argument("--max-depth", type=float, default=0.004, metavar="M",
+                        help="largest target penetration of the touching pads, metres like "
+                             "every other length (drawn uniformly from [0, M])")
     parser.add_argument("--iters", type=int, default=200,
                         help="Adam iterations per keyframe pose optimization")
     parser.add_argument("--label-backend", choices=("mjx", "mujoco", "reference"), default="mjx",
@@ -67,8 +70,10 @@ def check_args(args: argparse.Namespace) -> None:
         raise InputError(f"--image-size must be at least 16 16, got {args.image_size}")
     if args.focal is not None and not args.focal > 0:
         raise InputError(f"--focal must be positive, got {args.focal}")
-    if not 0 <= args.max_depth <= 10:
-        raise InputError(f"--max-depth must be within [0, 10] mm, got {args.max_depth}")
+    if not 0 <= args.max_depth <= 0.01:
+        hint = (f" (metres: {args.max_depth:g} mm is {args.max_depth / 1000:g})"
+                if 0 < args.max_depth <= 10 else "")
+        raise InputError(f"--max-depth must be within [0, 0.01] m, got {args.max_depth}{hint}")
     if not args.fps > 0:
         raise InputError(f"--fps must be positive, got {args.fps}")
     if args.workers < 1 or args.iters < 1:
@@ -100,17 +105,21 @@ def run(args: argparse.Namespace) -> int:
 
         compile_cache.enable()  # later runs of the same object and batch skip the XLA compile
 
+    from egophi.sim.commands.args import load_objects, object_specs
     from egophi.sim.objects import list_builtin_objects
     from egophi.sim.synth import SynthConfig
     from egophi.sim.synth_jobs import synth_dataset
 
-    objects = args.objects or [n for n in list_builtin_objects() if n not in args.ood_objects]
+    given = args.object or [n for n in list_builtin_objects() if n not in args.ood_objects]
+    specs = object_specs(list(given) + list(args.ood_objects), args.units)
+    objects, ood = specs[:len(given)], specs[len(given):]
+    load_objects(specs, argparse.Namespace(scale_check=args.scale_check))  # fail before work
     config = SynthConfig(frames=args.frames, image_size=tuple(args.image_size), focal=args.focal,
                          hfov_deg=args.hfov, touch_types=tuple(args.touch_types),
-                         max_depth=args.max_depth / 1000.0, iters=args.iters, fps=args.fps,
+                         max_depth=args.max_depth, iters=args.iters, fps=args.fps,
                          motions=tuple(dict.fromkeys(args.motions)))
     info = synth_dataset(args.out, objects, args.sequences, config, hands=args.hands, seed=args.seed,
-                         ood_objects=list(args.ood_objects), label_backend=args.label_backend,
+                         ood_objects=ood, label_backend=args.label_backend,
                          workers=args.workers, progress=not args.no_progress)
     stats = [s for s in info.extra["sequences"].values() if s]
     if stats:
