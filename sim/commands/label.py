@@ -153,6 +153,7 @@ def run(args: argparse.Namespace) -> int:
         log.info("skipping %d sequence(s) with labels already in %s (use --overwrite)",
                  len(files) - len(todo), out_dir)
     if not todo:
+        print(f"all {len(files)} label file(s) are already in {out_dir} (--overwrite relabels)")
         return 0
     if args.ray is not None:
         from egophi.sim.shard import label_with_ray
@@ -175,6 +176,7 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--scene is required for --backend {args.backend}")
     if len(files) == 1:
         label_one(todo[0], out_dir / f"{todo[0].stem}.npz", scene, args)
+        print(f"wrote 1 label file to {out_dir}")
         return 0
     from tqdm import tqdm
 
@@ -185,4 +187,8 @@ def run(args: argparse.Namespace) -> int:
         except InputError as e:
             failed.append(f.stem)
             print(f"egophi-sim: error: {e}", file=sys.stderr)
+    skipped = len(files) - len(todo)
+    print(f"wrote {len(todo) - len(failed)} label file(s) to {out_dir}"
+          + (f"; {skipped} already there, skipped" if skipped else "")
+          + (f"; {len(failed)} failed" if failed else ""))
     return report_failures(failed, len(todo))

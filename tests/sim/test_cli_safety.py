@@ -1,0 +1,263 @@
+"""Bad input and faults at the command line (docs/DESIGN.md "Bad input and faults"): outputs
+never destroy what they did not write, implausible scales are refused, Ctrl-C is clean."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from egophi.learn import cli as learn_cli
+from egophi.sim import cli as sim_cli
+from egophi.sim.errors import InputError
+from egophi.sim.outputs import LEDGER, MARKER, claim
+
+DATA = Path(__file__).parent / "data"
+SEQ = DATA / "box_lid_0000.npz"
+
+
+def _parsers():
+    return (("egophi-sim", sim_cli.build_parser(), sim_cli.OUTPUTS),
+            ("egophi-learn", learn_cli.parser(), learn_cli.OUTPUTS))
+
+
+def _subcommands(parser, prefix=()):
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                yield (*prefix, name), sub
+                yield from _subcommands(sub, (*prefix, name))
+
+
+def _output_options(sub):
+    return [a for a in sub._actions if a.nargs != 0
+            and any(s in ("--out", "--json") for s in a.option_strings)]
+
+
+def _dummy_argv(sub) -> list[str]:
+    """Values for the required options (anything parses: the output check comes first)."""
+    argv = []
+    for a in sub._actions:
+        if not a.required or not a.option_strings or a.dest == "command":
+            continue
+        n = a.nargs if isinstance(a.nargs, int) else 1
+        value = str(a.choices[0] if a.choices else ("1" if a.type in (int, float) else "x"))
+        argv += [a.option_strings[0], *([value] * n)]
+    return argv
+
+
+def _cases():
+    for prog, parser, outputs in _parsers():
+        for path, sub in _subcommands(parser):
+            if _output_options(sub) and not any(isinstance(a, argparse._SubParsersAction)
+                                                for a in sub._actions):
+                yield prog, parser, outputs, path, sub
+
+
+CASES = list(_cases())
+
+
+def test_every_output_option_is_declared():
+    """A new command with an --out (or --json) option cannot skip the ownership check."""
+    assert len(CASES) >= 15
+    for prog, _, outputs, path, sub in CASES:
+        declared = {o.dest for o in outputs.get(path[0], ())}
+        for action in _output_options(sub):
+            assert action.dest in declared, f"{prog} {' '.join(path)}: {action.dest} undeclared"
+
+
+@pytest.mark.parametrize("case", CASES, ids=lambda c: f"{c[0]} {' '.join(c[3])}")
+def test_every_command_refuses_what_it_did_not_write(case, tmp_path):
+    prog, parser, outputs, path, sub = case
+    for o in outputs[path[0]]:
+        flag = "--" + o.dest.replace("_", "-")
+        # 1. something that is not ours where the output goes: refused, left as it was
+        foreign = tmp_path / "foreign"
+        if o.shape == "dir":
+            foreign.mkdir()
+            (foreign / "important.txt").write_text("keep me")
+        else:
+            foreign.write_text("keep me")
+        # 2. the other shape (a file where a directory is expected, or the reverse)
+        other = tmp_path / "other"
+        if o.shape == "dir":
+            other.write_text("keep me")
+        else:
+            other.mkdir()
+        for target in (foreign, other):
+            args = parser.parse_args([*path, *_dummy_argv(sub), flag, str(target)])
+            with pytest.raises(InputError, match="nothing was written") as e:
+                claim(args, args._outputs, args._command)
+            assert str(target) in str(e.value) and "\n" not in str(e.value)
+        assert sorted(p.name for p in tmp_path.rglob("*")) == sorted(
+            ["foreign", "other"] + (["important.txt"] if o.shape == "dir" else []))
+        if o.shape == "dir":
+            assert (foreign / "important.txt").read_text() == "keep me"
+        else:
+            assert foreign.read_text() == "keep me"
+        # 3. a fresh path is accepted; a directory gets its marker
+        fresh = tmp_path / "fresh" / ("d" if o.shape == "dir" else "f.out")
+        args = parser.parse_args([*path, *_dummy_argv(sub), flag, str(fresh)])
+        claim(args, args._outputs, args._command)
+        assert (fresh / MARKER).is_file() if o.shape == "dir" else not fresh.exists()
+        for p in (foreign, other, tmp_path / "fresh"):
+            if p.is_dir():
+                shutil.rmtree(p)
+            elif p.exists():
+                p.unlink()
+
+
+def _sim(capsys, *argv):
+    rc = sim_cli.main(list(map(str, argv)))
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+def test_build_scene_never_deletes_user_files(tmp_path, capsys, monkeypatch):
+    d = tmp_path / "d"
+    d.mkdir()
+    (d / "important.txt").write_text("keep me")
+    f = tmp_path / "FILE"
+    f.write_text("keep me")
+    for out in (d, f):
+        rc, _, err = _sim(capsys, "build-scene", "--object", "cube", "--out", out)
+        assert rc == 2 and err.count("\n") == 1 and "Traceback" not in err
+    monkeypatch.chdir(d)
+    rc, _, err = _sim(capsys, "build-scene", "--object", "cube", "--out", ".")
+    assert rc == 2 and "not empty" in err
+    assert (d / "important.txt").read_text() == "keep me" and f.read_text() == "keep me"
+    assert sorted(p.name for p in tmp_path.rglob("*")) == ["FILE", "d", "important.txt"]
+
+
+def test_build_scene_replaces_its_own_scene(tmp_path, capsys):
+    out = tmp_path / "scene"
+    for _ in range(2):
+        rc, _, err = _sim(capsys, "build-scene", "--object", "cube", "--out", out,
+                          "--no-progress")
+        assert rc == 0, err
+    assert (out / MARKER).is_file() and (out / "scene.xml").is_file()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["scene"]  # no .old / .tmp left
+
+
+def test_file_outputs_are_replaced_only_when_ours(tmp_path, capsys):
+    out = tmp_path / "info.json"
+    for _ in range(2):
+        rc, _, err = _sim(capsys, "info", "--object", "cube", "--out", out)
+        assert rc == 0, err
+    assert (tmp_path / LEDGER).is_file()
+    (tmp_path / "notes.json").write_text("{}")
+    rc, _, err = _sim(capsys, "info", "--object", "cube", "--out", tmp_path / "notes.json")
+    assert rc == 2 and "not written by this command" in err
+    assert (tmp_path / "notes.json").read_text() == "{}"
+
+
+def test_label_out_existing_file_is_refused_before_work(tmp_path, capsys):
+    f = tmp_path / "FILE"
+    f.write_text("keep me")
+    t0 = time.perf_counter()
+    rc, _, err = _sim(capsys, "label", "--backend", "reference", "--sequence", SEQ, "--out", f)
+    assert rc == 2 and "this is a file" in err and f.read_text() == "keep me"
+    assert time.perf_counter() - t0 < 5
+
+
+def _mesh(path: Path, scale: float) -> Path:
+    import trimesh
+
+    m = trimesh.creation.torus(major_radius=0.05, minor_radius=0.015)
+    m.apply_scale(scale)
+    m.export(path)
+    return path
+
+
+def test_mesh_in_mm_without_units_is_refused(tmp_path, capsys):
+    mesh = _mesh(tmp_path / "torus.stl", 1000.0)
+    rc, _, err = _sim(capsys, "info", "--object", mesh)
+    assert rc == 2 and "probably in mm" in err and "--units mm" in err
+    assert err.count("no mass given") == 1  # the note once, not twice
+    assert err.strip().splitlines()[-1].startswith("egophi-sim: error:")
+    rc, out, err = _sim(capsys, "info", "--object", mesh, "--units", "mm")
+    assert rc == 0 and "torus" in out
+    rc, out, err = _sim(capsys, "info", "--object", mesh, "--no-scale-check")
+    assert rc == 0
+
+
+def test_units_on_a_builtin_is_an_error(capsys):
+    rc, _, err = _sim(capsys, "info", "--object", "cube", "--units", "mm")
+    assert rc == 2 and "applies to mesh files" in err
+
+
+def test_sequence_in_mm_is_refused(tmp_path, capsys):
+    from egophi.sim.fileio import load_npz, save_npz
+
+    arrays = load_npz(SEQ)
+    for k in ("left_verts", "right_verts", "object_trans"):
+        arrays[k] = arrays[k] * 1000.0
+    seq = tmp_path / "mm.npz"
+    save_npz(seq, **arrays)
+    rc, _, err = _sim(capsys, "label", "--backend", "reference", "--sequence", seq,
+                      "--out", tmp_path / "out")
+    assert rc == 2 and "probably in mm" in err and "--no-scale-check" in err
+    assert not (tmp_path / "out" / "labels" / "mm.npz").exists()
+
+
+def test_far_hands_warn(caplog):
+    from egophi.sim.objects import load_object
+    from egophi.sim.scale_check import warn_if_far
+    from egophi.sim.sequence import read_sequence
+
+    seq = read_sequence(SEQ)
+    obj = load_object("box_lid")
+    assert not warn_if_far(seq, obj, SEQ)
+    far = seq.replace(object_trans=seq.object_trans + np.array([0.0, 0.0, 3.0]))
+    with caplog.at_level("WARNING"):
+        assert warn_if_far(far, obj, SEQ)
+    assert "every label will be zero" in caplog.text
+
+
+def test_mesh_file_becomes_a_dataset_template(tmp_path):
+    from egophi.sim.dataset import DatasetLayout
+    from egophi.sim.objects import load_object
+    from egophi.sim.synth_jobs import _dataset_objects
+
+    mesh = _mesh(tmp_path / "torus.stl", 1000.0)
+    layout = DatasetLayout(tmp_path / "ds")
+    refs, loaded = _dataset_objects(layout, [f"{mesh}#units=mm"])
+    assert refs == {"torus": "objects/torus"}
+    back = load_object(layout.root / "objects" / "torus")
+    np.testing.assert_array_equal(back.faces, loaded[f"{mesh}#units=mm"].faces)
+    np.testing.assert_allclose(back.verts, loaded[f"{mesh}#units=mm"].verts, rtol=0, atol=0)
+
+
+def test_synth_max_depth_is_in_metres(tmp_path, capsys):
+    rc, _, err = _sim(capsys, "synth", "--max-depth", "4", "--out", tmp_path / "ds")
+    assert rc == 2 and "0.004" in err and not (tmp_path / "ds").exists()
+
+
+def test_ctrl_c_on_label_is_one_line_and_130(tmp_path):
+    seqs = tmp_path / "seqs"
+    seqs.mkdir()
+    for i in range(200):
+        os.link(SEQ, seqs / f"s{i:03d}.npz")
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "egophi.sim.cli", "label", "--backend", "reference",
+           "--sequence", str(seqs), "--out", str(out), "--no-progress"]
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while not any((out / "labels").glob("s*.npz")) and time.time() < deadline \
+            and p.poll() is None:
+        time.sleep(0.2)
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=60)
+    assert p.returncode == 130, err
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert len(lines) == 1 and "interrupted:" in lines[0] and "of 200 label file(s)" in lines[0]
+    assert "pure virtual" not in err and "Traceback" not in err
+    assert not [f for f in (out / "labels").iterdir() if f.name.startswith(".")]
