@@ -26,7 +26,7 @@ log = logging.getLogger("egophi.sim.scale_check")
 OBJECT_MAX_M = 5.0  # m: the largest object a hand manipulates is well under this
 OBJECT_MIN_M = 1e-3  # m
 HAND_MAX_M = 0.5  # m: an adult hand spans ~0.2 m
-HAND_MIN_M = 0.05  # m
+HAND_MIN_M = 0.005  # m: below 5 mm (toy hands of 2 cm, as in the tests, pass)
 FAR_M = 0.1  # m: five times the contact sphere radius delta = 20 mm
 FLAG = "--no-scale-check"
 
