@@ -144,24 +144,29 @@ def run_cli(parser: argparse.ArgumentParser, argv: list[str] | None, prog: str,
 
     args = parser.parse_args(argv)
     configure_logging(prog, verbose=bool(getattr(args, "verbose", False)))
+    claimed = False
     try:
         if args._check is not None:  # option values, before anything is created
             args._check(args)
         claim(args, args._outputs, args._command)
+        claimed = True
         rc = args._run(args)
-        if not rc:
-            finish(args, args._outputs, args._command)
     except InputError as e:
         print(f"{prog}: error: {e}", file=sys.stderr)
+        if claimed:
+            finish(args, args._outputs, args._command)
         return 2
     except FileNotFoundError as e:
         print(f"{prog}: error: {e.filename or e}: file not found", file=sys.stderr)
         return 2
     except KeyboardInterrupt as e:
+        if claimed:
+            finish(args, args._outputs, args._command)
         print(f"{prog}: interrupted: {interrupt_message(args, e)}", file=sys.stderr)
         if hard_exit:
             exit_now(130)
         return 130
+    finish(args, args._outputs, args._command)
     return int(rc or 0)
 
 

@@ -4,16 +4,15 @@
 A command never deletes or overwrites what it did not write. So before any work, each output
 option a command declares (`Output`) is checked against what is already there:
 
-- nothing there: the directory is created (with its marker) or the file will be written;
+- nothing there, or an empty directory: accepted (the command creates what it writes);
 - a file where a directory is expected, or a directory where a file is expected: refused;
-- an empty directory: claimed (its marker is written);
 - one of our own outputs of an accepted kind: the command's own rule applies (resume, or
   replace atomically; `--overwrite` never widens this to anything else);
 - anything else (a non-empty directory that is not ours, a file that is not ours): refused
   with one line, whatever the options.
 
 What is "ours": a directory holding the marker `.egophi-output.json` (`{"kind": "scene",
-"command": "egophi-sim build-scene"}`), written when a command claims it; or, for outputs
+"command": "egophi-sim build-scene"}`), written once a command has written into it; or, for outputs
 written before markers existed or by the library directly, the files its kind always holds
 (`SIGNATURES`: a scene has scene.xml and manifest.json, a dataset dataset.json, ...). A file is
 ours when the ledger `.egophi-outputs.json` in its folder lists it under the same kind; a
@@ -143,15 +142,6 @@ def check(path: str | os.PathLike, o: Output, flag: str = "--out") -> Path:
     return path
 
 
-def claim_dir(path: Path, o: Output, command: str) -> None:
-    """Create directory `path` (already `check`ed) and write its marker if it has none."""
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise InputError(f"cannot create the directory ({e.strerror or e})", path) from None
-    mark(path, o.kind, command)
-
-
 def mark(path: Path, kind: str, command: str) -> None:
     """Write the marker of directory `path` unless it already has one."""
     from egophi.sim.fileio import save_json
@@ -177,21 +167,20 @@ def declared(args: argparse.Namespace, outputs: tuple[Output, ...]):
 
 
 def claim(args: argparse.Namespace, outputs: tuple[Output, ...], command: str) -> None:
-    """Check every declared output first (nothing is written if one is refused), then create
-    and mark the output directories."""
-    paths = [(o, check(value, o, _flag(o))) for o, value in declared(args, outputs)]
-    for o, path in paths:
-        if o.shape == "dir":
-            claim_dir(path, o, command)
+    """Check every declared output before any work; writes nothing (a command that then fails
+    on bad input leaves no folder behind: each creates its own outputs)."""
+    for o, value in declared(args, outputs):
+        check(value, o, _flag(o))
 
 
 def finish(args: argparse.Namespace, outputs: tuple[Output, ...], command: str) -> None:
-    """After a command succeeded: mark its directories (a replaced scene has no marker yet)
-    and record its files in their ledgers."""
+    """After a command ran (finished, failed on some inputs, or interrupted): mark the output
+    directories it wrote into and record its files in their ledgers."""
     for o, value in declared(args, outputs):
         path = Path(os.path.abspath(value))
         if o.shape == "dir":
-            mark(path, o.kind, command)
+            if path.is_dir() and any(f.name != MARKER for f in path.iterdir()):
+                mark(path, o.kind, command)
         else:
             record_file(path, o.kind)
 

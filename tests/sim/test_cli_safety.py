@@ -103,11 +103,11 @@ def test_every_command_refuses_what_it_did_not_write(case, tmp_path):
             assert (foreign / "important.txt").read_text() == "keep me"
         else:
             assert foreign.read_text() == "keep me"
-        # 3. a fresh path is accepted; a directory gets its marker
+        # 3. a fresh path is accepted, and the check itself writes nothing
         fresh = tmp_path / "fresh" / ("d" if o.shape == "dir" else "f.out")
         args = parser.parse_args([*path, *_dummy_argv(sub), flag, str(fresh)])
         claim(args, args._outputs, args._command)
-        assert (fresh / MARKER).is_file() if o.shape == "dir" else not fresh.exists()
+        assert not fresh.parent.exists()
         for p in (foreign, other, tmp_path / "fresh"):
             if p.is_dir():
                 shutil.rmtree(p)
