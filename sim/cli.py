@@ -142,6 +142,8 @@ def run_cli(parser: argparse.ArgumentParser, argv: list[str] | None, prog: str,
     `hard_exit`, the console scripts' case, the process ends there: `exit_now`)."""
     from egophi.sim.outputs import claim, finish
 
+    if hard_exit:
+        install_sigint_handler()
     args = parser.parse_args(argv)
     configure_logging(prog, verbose=bool(getattr(args, "verbose", False)))
     claimed = False
@@ -183,6 +185,41 @@ def interrupt_message(args: argparse.Namespace, e: KeyboardInterrupt) -> str:
             pass
     return ("files already written are complete (each is written to a temporary name and "
             "renamed); nothing half-written is left; run the same command again")
+
+
+def _in_finalizer(frame) -> bool:
+    """Whether `frame` runs inside a garbage-collector callback or a `__del__`, where Python
+    prints "Exception ignored" and drops an exception (seen: Ctrl-C during JAX's
+    `_xla_gc_callback` was lost and the command ran to its end)."""
+    import gc
+
+    codes = {getattr(cb, "__code__", None) for cb in gc.callbacks}
+    while frame is not None:
+        if frame.f_code in codes or frame.f_code.co_name == "__del__":
+            return True
+        frame = frame.f_back
+    return False
+
+
+def _on_sigint(signum, frame) -> None:
+    """Ctrl-C: KeyboardInterrupt, except inside a finalizer, where it would be dropped; there
+    it is delivered again 50 ms later, once the finalizer has returned."""
+    if _in_finalizer(frame):
+        import _thread
+        import threading
+
+        threading.Timer(0.05, _thread.interrupt_main).start()
+        return
+    raise KeyboardInterrupt
+
+
+def install_sigint_handler() -> None:
+    """`_on_sigint` for SIGINT (the console scripts; the main thread only)."""
+    import signal
+    import threading
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, _on_sigint)
 
 
 def exit_now(status: int) -> None:

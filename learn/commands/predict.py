@@ -5,13 +5,14 @@ from __future__ import annotations
 import argparse
 
 from egophi.learn.commands.fit_args import add_fit_arguments, fit_config
+from egophi.sim.commands.args import add_object, load_objects, object_specs
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint", required=True, metavar="CKPT", help="checkpoint written by fit (.pt)")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory for NAME.npz and NAME.png")
     p.add_argument("--image", metavar="IMG", help="RGB image (single prediction)")
-    p.add_argument("--object", metavar="NAME_OR_DIR", help="built-in object name or template directory")
+    add_object(p, required=False, help_text="the object of --image:")
     p.add_argument("--hands", metavar="HANDS.npz",
                    help="left_verts (VL,3), right_verts (VR,3) camera frame in m; optional *_valid")
     p.add_argument("--intrinsics", metavar="K.json", help='{"K": 3x3 pixels, "image_size": [W, H]}')
@@ -44,6 +45,12 @@ def check_args(args: argparse.Namespace) -> None:
             raise InputError(f"{flag} must be >= {low}, got {value}")
     if args.mask is not None and not args.fit_pose:
         raise InputError("--mask is read only with --fit-pose")
+    if args.object is not None:
+        if args.dataset is not None:
+            raise InputError("--object is for a single --image; --dataset names its objects")
+        load_objects(args.object, args)  # a bad object or scale fails before any work
+    elif args.units is not None:
+        raise InputError("--units applies to the mesh file given to --object")
     fit_config(args)
 
 
@@ -75,7 +82,7 @@ def run(args: argparse.Namespace) -> int:
     device = resolve_device(args.device)
     ckpt = load_checkpoint(args.checkpoint)
     model, stats, model_cfg = model_from_checkpoint(ckpt, device)
-    batch = single_batch(args.image, args.object, args.hands, args.intrinsics, stats,
+    batch = single_batch(args.image, object_specs(args.object, args.units)[0], args.hands, args.intrinsics, stats,
                          ckpt.get("hand_edges", {}), box=args.box, arti=args.arti,
                          input_size=model_cfg.image_size)
     masks = None

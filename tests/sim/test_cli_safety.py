@@ -261,3 +261,33 @@ def test_ctrl_c_on_label_is_one_line_and_130(tmp_path):
     assert len(lines) == 1 and "interrupted:" in lines[0] and "of 200 label file(s)" in lines[0]
     assert "pure virtual" not in err and "Traceback" not in err
     assert not [f for f in (out / "labels").iterdir() if f.name.startswith(".")]
+
+
+def test_ctrl_c_inside_a_gc_callback_is_not_lost():
+    """Python drops an exception raised in a gc callback ("Exception ignored in ..."): a Ctrl-C
+    landing in JAX's `_xla_gc_callback` was lost and the command ran on. The handler of the
+    console scripts delivers it again once the callback has returned."""
+    import gc
+
+    old = signal.getsignal(signal.SIGINT)
+    sim_cli.install_sigint_handler()
+    fired = []
+
+    def callback(phase, info):
+        if phase == "start" and not fired:
+            fired.append(phase)
+            signal.raise_signal(signal.SIGINT)
+            for _ in range(10_000):  # the Python-level handler runs here, inside the callback
+                pass
+
+    gc.callbacks.append(callback)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            gc.collect()
+            gc.callbacks.remove(callback)
+            time.sleep(5)  # the interrupt, delivered again, lands here
+    finally:
+        if callback in gc.callbacks:
+            gc.callbacks.remove(callback)
+        signal.signal(signal.SIGINT, old)
+    assert fired
