@@ -210,8 +210,9 @@ def load_mesh_file(path: str | os.PathLike, units: str | None = None) -> Articul
     mass = meta_mass(meta, meta_path)
     if mass is None:
         mass = DEFAULT_MASS
-        if str(mesh_path) not in _NOTED:  # once per file, not on every reload
-            _NOTED.add(str(mesh_path))
+        key = str(mesh_path.resolve())  # a reload names the file by its resolved source
+        if key not in _NOTED:  # once per file, not on every reload
+            _NOTED.add(key)
             log.info("%s: no mass given (object.json 'mass', kg); %g kg assumed", mesh_path, mass)
     source = str(mesh_path.resolve())
     if units is not None and file_units is None and units != "m":

@@ -291,3 +291,14 @@ def test_ctrl_c_inside_a_gc_callback_is_not_lost():
             gc.callbacks.remove(callback)
         signal.signal(signal.SIGINT, old)
     assert fired
+
+
+def test_no_mass_note_once_across_reloads(tmp_path, caplog, monkeypatch):
+    from egophi.sim.objects import load_object
+
+    monkeypatch.chdir(tmp_path)
+    _mesh(tmp_path / "ring.stl", 1.0)
+    with caplog.at_level("INFO"):
+        obj = load_object("ring.stl")
+        load_object(obj.source)  # the reload of a scene or a worker: the resolved path
+    assert caplog.text.count("no mass given") == 1
