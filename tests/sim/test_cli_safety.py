@@ -247,7 +247,12 @@ def test_ctrl_c_on_label_is_one_line_and_130(tmp_path):
     for i in range(200):
         os.link(SEQ, seqs / f"s{i:03d}.npz")
     out = tmp_path / "out"
-    cmd = [sys.executable, "-m", "egophi.sim.cli", "label", "--backend", "reference",
+    # As the console script runs it; an atexit hook shows whether the interpreter's teardown
+    # ran (where XLA's and MuJoCo's C++ objects died under their running threads: exit -11 in
+    # 2 of 10 tries of the old exit path, Ctrl-C during a cold mjx compile; 134 in the issue).
+    script = ("import atexit, sys; atexit.register(lambda: print('TEARDOWN', file=sys.stderr)); "
+              "from egophi.sim.cli import main; sys.exit(main())")
+    cmd = [sys.executable, "-c", script, "label", "--backend", "reference",
            "--sequence", str(seqs), "--out", str(out), "--no-progress"]
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 120
@@ -259,7 +264,7 @@ def test_ctrl_c_on_label_is_one_line_and_130(tmp_path):
     assert p.returncode == 130, err
     lines = [line for line in err.splitlines() if line.strip()]
     assert len(lines) == 1 and "interrupted:" in lines[0] and "of 200 label file(s)" in lines[0]
-    assert "pure virtual" not in err and "Traceback" not in err
+    assert "pure virtual" not in err and "Traceback" not in err and "TEARDOWN" not in err
     assert not [f for f in (out / "labels").iterdir() if f.name.startswith(".")]
 
 
@@ -302,3 +307,20 @@ def test_no_mass_note_once_across_reloads(tmp_path, caplog, monkeypatch):
         obj = load_object("ring.stl")
         load_object(obj.source)  # the reload of a scene or a worker: the resolved path
     assert caplog.text.count("no mass given") == 1
+
+
+@pytest.mark.slow
+def test_readme_mesh_to_labels(tmp_path, capsys):
+    """The README's three commands from a user's STL (in mm) to labels (~40 s on 2 cores)."""
+    mesh = _mesh(tmp_path / "mug.stl", 1000.0)
+    scene, data, labels = tmp_path / "mug_scene", tmp_path / "mug_data", tmp_path / "mug_labels"
+    for argv in (("build-scene", "--object", mesh, "--units", "mm", "--out", scene),
+                 ("synth", "--object", mesh, "--units", "mm", "--sequences", "3", "--frames",
+                  "4", "--iters", "20", "--label-backend", "mujoco", "--out", data),
+                 ("label", "--scene", scene, "--sequence", data, "--backend", "mujoco",
+                  "--out", labels)):
+        rc, out, err = _sim(capsys, *argv, "--no-progress")
+        assert rc == 0, err
+    assert "wrote 3 label file(s)" in out
+    assert sorted(p.name for p in (labels / "labels").iterdir()) == [
+        "mug_0000.npz", "mug_0001.npz", "mug_0002.npz"]
