@@ -229,8 +229,16 @@ def exit_now(status: int) -> None:
     renderer contexts) would be destroyed during interpreter exit while their worker threads
     still run: the "pure virtual method called / terminate called" abort (exit 134). Our own
     clean-up (temporary files, context managers) has already run while the exception unwound,
-    so the streams are flushed and the process ends here.
+    so the streams are flushed and the process ends here. multiprocessing's own exit step runs
+    first (pure Python: it releases the semaphores of a stopped process pool, which its
+    resource tracker would otherwise report as leaked).
     """
+    mp_util = sys.modules.get("multiprocessing.util")
+    if mp_util is not None:
+        try:
+            mp_util._exit_function()
+        except Exception:  # noqa: BLE001 - leaving is what matters here
+            pass
     for stream in (sys.stdout, sys.stderr):
         try:
             stream.flush()

@@ -129,10 +129,39 @@ def _worker_init() -> None:
     """A synth worker: JAX on the CPU, one BLAS / OpenMP thread (set before JAX is imported;
     values the user set are kept)."""
     import os
+    import signal
 
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the main process's to handle
+    signal.signal(signal.SIGTERM, _worker_stop)
     os.environ.setdefault("JAX_PLATFORMS", "cpu")
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
+
+
+def _worker_stop(signum, frame) -> None:
+    """SIGTERM from `_stop_pool`: release this worker's semaphores (tqdm's lock; the resource
+    tracker reports them as leaked otherwise), then leave at once (its unfinished sequence
+    has no label file, so the next run redoes it)."""
+    import multiprocessing.util
+    import os
+
+    try:
+        multiprocessing.util._exit_function()
+    finally:
+        os._exit(0)
+
+
+def _stop_pool(pool) -> None:
+    """Cancel the queued jobs of a process pool and end its workers."""
+    procs = list(getattr(pool, "_processes", {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for proc in procs:
+        proc.terminate()
+    for proc in procs:
+        proc.join(timeout=10)
+        if proc.is_alive():  # stuck in a C call that never returns to Python
+            proc.kill()
+            proc.join(timeout=5)
 
 
 def label_stats(labels) -> dict:
@@ -244,13 +273,19 @@ def synth_dataset(out, objects: list[str], sequences: int, config: SynthConfig =
             for name in dict.fromkeys(j.object for j in todo):
                 scenes.get(name)  # built once here; the workers load it
         ctx = get_context("spawn")  # JAX and GL contexts do not survive fork
-        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx,
-                                 initializer=_worker_init) as pool:
+        pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init)
+        try:
             fn, extra = (produce_labelled, (label_backend,)) if in_worker else (produce_sequence, ())
             futures = [(j, pool.submit(fn, root, j, config, hands, seed, *extra)) for j in todo]
             for job, fut in futures:
                 res = fut.result()  # (summary, label stats) from produce_labelled
                 finish(job, *(res if in_worker else (res,)))
+        except BaseException:
+            # Ctrl-C or an error: stop now, not after every queued sequence (a worker's
+            # unfinished sequence has no label file, so it is redone on the next run).
+            _stop_pool(pool)
+            raise
+        pool.shutdown()
     else:
         for job in todo:
             finish(job, produce_sequence(root, job, config, hands, seed))

@@ -324,3 +324,32 @@ def test_readme_mesh_to_labels(tmp_path, capsys):
     assert "wrote 3 label file(s)" in out
     assert sorted(p.name for p in (labels / "labels").iterdir()) == [
         "mug_0000.npz", "mug_0001.npz", "mug_0002.npz"]
+
+
+@pytest.mark.slow
+def test_ctrl_c_on_synth_with_workers_stops_at_once(tmp_path):
+    """A terminal's Ctrl-C reaches the whole process group: the workers ignore it, the main
+    process stops them (it used to wait for every queued sequence: 26 s here) and says so."""
+    out = tmp_path / "ds"
+    cmd = [sys.executable, "-m", "egophi.sim.cli", "synth", "--object", "cube", "--sequences",
+           "6", "--frames", "4", "--iters", "50", "--label-backend", "mujoco", "--workers", "2",
+           "--out", str(out), "--no-progress"]
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         start_new_session=True)
+    deadline = time.time() + 120
+    while not list((out / "images").glob("*/*.jpg")) and time.time() < deadline \
+            and p.poll() is None:
+        time.sleep(0.2)
+    os.killpg(p.pid, signal.SIGINT)
+    t0 = time.time()
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == 130, err
+    assert time.time() - t0 < 10
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert len(lines) == 1 and "finished sequence(s)" in lines[0], err
+    for _ in range(50):  # the workers and multiprocessing's resource tracker end too
+        left = subprocess.run(["pgrep", "-g", str(p.pid)], capture_output=True, text=True).stdout
+        if not left.strip():
+            break
+        time.sleep(0.2)
+    assert not left.strip()
