@@ -17,8 +17,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quick", action="store_true",
                         help="small grid (refinement on/off), one object, 96 frames, one timed repeat, "
                              "batch 32 (CI; about 1.5 CPU-minutes on a 2-core CPU)")
-    parser.add_argument("--objects", nargs="+", metavar="NAME", default=None,
-                        help="built-in objects (default: box_lid scissors; --quick: box_lid)")
+    from egophi.sim.commands.args import add_object
+
+    add_object(parser, required=False, multiple=True,
+               help_text="objects (default: box_lid scissors; --quick: box_lid):")
     parser.add_argument("--frames", type=int, default=None,
                         help="frames per object (default 512; --quick: 96)")
     parser.add_argument("--out", default="bench_out",
@@ -80,11 +82,16 @@ def run(args) -> int:
         if bad:
             raise InputError(f"--axes: unknown {bad} (choose from {', '.join(pool)})")
         axes = {a: pool[a] for a in names}
+    from egophi.sim.commands.args import load_objects, object_specs
+
+    objects = object_specs(args.object or (["box_lid"] if quick else ["box_lid", "scissors"]),
+                           args.units)
+    load_objects(objects, argparse.Namespace(scale_check=args.scale_check))  # before any work
     batches = args.batches
     if batches is None:
         batches = [32] if quick else ([1024, 256, 4096] if _has_gpu() else [64])
     config = bench.BenchConfig(
-        objects=tuple(args.objects or (["box_lid"] if quick else ["box_lid", "scissors"])),
+        objects=tuple(objects),
         frames=int(args.frames or (96 if quick else 512)),
         backends=tuple(dict.fromkeys(args.backends)), batches=tuple(int(b) for b in batches),
         repeats=int(args.repeats or (1 if quick else 3)), hand_verts=args.hand_verts,
