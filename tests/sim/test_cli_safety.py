@@ -353,3 +353,31 @@ def test_ctrl_c_on_synth_with_workers_stops_at_once(tmp_path):
             break
         time.sleep(0.2)
     assert not left.strip()
+
+
+def test_ctrl_c_elsewhere_says_what_is_left(capsys, monkeypatch):
+    import egophi.sim.commands.info as info
+
+    def interrupted(args):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(info, "run", interrupted)
+    rc, _, err = _sim(capsys, "info")
+    assert rc == 130 and err.count("\n") == 1
+    assert "interrupted: files already written are complete" in err
+
+
+def test_label_prints_what_it_wrote(tmp_path, capsys):
+    out = tmp_path / "out"
+    rc, stdout, err = _sim(capsys, "label", "--backend", "reference", "--sequence", SEQ,
+                           "--out", out, "--no-progress")
+    assert rc == 0, err
+    assert f"wrote 1 label file to {out / 'labels'}" in stdout
+    seqs = tmp_path / "seqs"
+    seqs.mkdir()
+    for name in ("a", "b"):
+        os.link(SEQ, seqs / f"{name}.npz")
+    os.link(out / "labels" / "box_lid_0000.npz", out / "labels" / "a.npz")
+    rc, stdout, err = _sim(capsys, "label", "--backend", "reference", "--sequence", seqs,
+                           "--out", out, "--no-progress")
+    assert rc == 0 and "wrote 1 label file(s)" in stdout and "1 already there, skipped" in stdout
