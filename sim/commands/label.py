@@ -91,6 +91,17 @@ def sequence_files(spec: str | Path) -> list[Path]:
     raise InputError("file not found", path)
 
 
+def _sequence_object(seq):
+    """The object a sequence names (for the reference backend's scale check), or None when it
+    cannot be loaded here (compute_labels then says why)."""
+    from egophi.sim.objects import load_object
+
+    try:
+        return load_object(seq.object)
+    except InputError:
+        return None
+
+
 def label_one(seq_path: Path, out_path: Path, scene, args) -> None:
     """Read, label and write one sequence; InputErrors name `seq_path`."""
     from egophi.sim.labels import compute_labels, write_labels
@@ -102,8 +113,9 @@ def label_one(seq_path: Path, out_path: Path, scene, args) -> None:
             from egophi.sim.scale_check import check_hands, warn_if_far
 
             check_hands(seq, seq_path)
-            if scene is not None and scene.object is not None:
-                warn_if_far(seq, scene.object, seq_path)
+            obj = scene.object if scene is not None else _sequence_object(seq)
+            if obj is not None:
+                warn_if_far(seq, obj, seq_path)
         labels = compute_labels(seq, scene, backend=args.backend, batch=args.batch,
                                 device=args.device, progress=not args.no_progress,
                                 recull=not args.no_recull, candidates=args.candidates,

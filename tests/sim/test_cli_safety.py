@@ -208,6 +208,20 @@ def test_sequence_in_mm_is_refused(tmp_path, capsys):
     assert not (tmp_path / "out" / "labels" / "mm.npz").exists()
 
 
+def test_far_hands_warn_in_label(tmp_path, capsys):
+    from egophi.sim.fileio import load_npz, save_npz
+
+    arrays = load_npz(SEQ)
+    arrays["object_trans"] = arrays["object_trans"] + np.array([0.0, 0.0, 3.0])
+    seq = tmp_path / "far.npz"
+    save_npz(seq, **arrays)
+    rc, out, err = _sim(capsys, "label", "--backend", "reference", "--sequence", seq,
+                        "--out", tmp_path / "out", "--no-progress")
+    assert rc == 0 and "wrote 1 label file" in out
+    warnings = [line for line in err.splitlines() if "every label will be zero" in line]
+    assert len(warnings) == 1 and "far.npz" in warnings[0]
+
+
 def test_far_hands_warn(caplog):
     from egophi.sim.objects import load_object
     from egophi.sim.scale_check import warn_if_far
