@@ -266,5 +266,6 @@ def test_cli_fit_ddp_prints_on_rank_zero_only(ddp_job):
     assert len(lines) == 1 and lines[0].startswith("trained 2 steps / 1 epochs")
     assert f"last loss {r0['losses'][-1]:.4f}" in lines[0]  # the same run as fit_ddp's
     run = ddp_job / "cli"
-    assert sorted(p.name for p in run.iterdir()) == ["best.pt", "checkpoint.pt", "config.json", "tb"]
+    assert sorted(p.name for p in run.iterdir()) == [".egophi-output.json", "best.pt", "checkpoint.pt",
+                                                    "config.json", "tb"]  # marker: sim.outputs
     assert json.loads((run / "config.json").read_text())["ddp"]["world_size"] == 2
