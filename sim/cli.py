@@ -52,7 +52,8 @@ OUTPUTS: dict[str, tuple[Output, ...]] = {
 }
 
 DOCS_HINT = ("Design, file formats, units and the label law: docs/DESIGN.md in the repository "
-             "(README.md links it).")
+             "(README.md links it). An output that holds something this command did not write "
+             "is refused, never replaced (DESIGN.md \"Bad input and faults\").")
 
 
 class HelpFormatter(argparse.HelpFormatter):

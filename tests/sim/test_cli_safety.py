@@ -395,3 +395,21 @@ def test_label_prints_what_it_wrote(tmp_path, capsys):
     rc, stdout, err = _sim(capsys, "label", "--backend", "reference", "--sequence", seqs,
                            "--out", out, "--no-progress")
     assert rc == 0 and "wrote 1 label file(s)" in stdout and "1 already there, skipped" in stdout
+
+
+def test_atomic_dir_refuses_a_file_and_takes_dot(tmp_path, monkeypatch):
+    from egophi.sim.fileio import atomic_dir
+
+    f = tmp_path / "FILE"
+    f.write_text("keep me")
+    with pytest.raises(InputError, match="this is a file"):
+        with atomic_dir(f):
+            pass
+    assert f.read_text() == "keep me"
+    work = tmp_path / "work"
+    work.mkdir()
+    monkeypatch.chdir(work)
+    with atomic_dir(".") as tmp:
+        (tmp / "x").write_text("new")
+    assert (work / "x").read_text() == "new"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["FILE", "work"]  # no ..tmp-*
