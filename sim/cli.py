@@ -36,8 +36,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
 
 
 # name -> the outputs it writes (egophi.sim.outputs: checked before any work, refused when
-# something that is not ours is there). tests/test_cli_safety.py fails for a command with an
-# output option that is not declared here.
+# something that is not ours is there). tests/sim/test_cli_safety.py fails for a command with
+# an output option that is not declared here.
 OUTPUTS: dict[str, tuple[Output, ...]] = {
     "build-scene": (Output("out", "dir", "scene"),),
     "label": (Output("out", "dir", "labels", ("dataset",)),),
@@ -143,6 +143,12 @@ def run_cli(parser: argparse.ArgumentParser, argv: list[str] | None, prog: str,
     `hard_exit`, the console scripts' case, the process ends there: `exit_now`)."""
     from egophi.sim.outputs import claim, finish
 
+    def mark_outputs() -> None:  # what was written is ours; a failure here changes nothing
+        try:
+            finish(args, args._outputs, args._command)
+        except OSError as e:
+            logging.getLogger("egophi.sim.cli").debug("output marker not written: %s", e)
+
     if hard_exit:
         install_sigint_handler()
     args = parser.parse_args(argv)
@@ -157,19 +163,21 @@ def run_cli(parser: argparse.ArgumentParser, argv: list[str] | None, prog: str,
     except InputError as e:
         print(f"{prog}: error: {e}", file=sys.stderr)
         if claimed:
-            finish(args, args._outputs, args._command)
+            mark_outputs()
         return 2
     except FileNotFoundError as e:
         print(f"{prog}: error: {e.filename or e}: file not found", file=sys.stderr)
+        if claimed:
+            mark_outputs()
         return 2
     except KeyboardInterrupt as e:
         if claimed:
-            finish(args, args._outputs, args._command)
+            mark_outputs()
         print(f"{prog}: interrupted: {interrupt_message(args, e)}", file=sys.stderr)
         if hard_exit:
             exit_now(130)
         return 130
-    finish(args, args._outputs, args._command)
+    mark_outputs()
     return int(rc or 0)
 
 

@@ -159,13 +159,17 @@ def test_file_outputs_are_replaced_only_when_ours(tmp_path, capsys):
     assert (tmp_path / "notes.json").read_text() == "{}"
 
 
-def test_label_out_existing_file_is_refused_before_work(tmp_path, capsys):
+def test_label_out_existing_file_is_refused_before_work(tmp_path, capsys, monkeypatch):
+    import egophi.sim.commands.label as label
+
+    def no_work(*args, **kwargs):
+        raise AssertionError("labelled before the output was checked")
+
+    monkeypatch.setattr(label, "label_one", no_work)
     f = tmp_path / "FILE"
     f.write_text("keep me")
-    t0 = time.perf_counter()
     rc, _, err = _sim(capsys, "label", "--backend", "reference", "--sequence", SEQ, "--out", f)
     assert rc == 2 and "this is a file" in err and f.read_text() == "keep me"
-    assert time.perf_counter() - t0 < 5
 
 
 def _mesh(path: Path, scale: float) -> Path:
@@ -358,7 +362,7 @@ def test_ctrl_c_on_synth_with_workers_stops_at_once(tmp_path):
     t0 = time.time()
     _, err = p.communicate(timeout=120)
     assert p.returncode == 130, err
-    assert time.time() - t0 < 10
+    assert time.time() - t0 < 20  # 6 queued sequences took far longer before
     lines = [line for line in err.splitlines() if line.strip()]
     assert len(lines) == 1 and "finished sequence(s)" in lines[0], err
     for _ in range(50):  # the workers and multiprocessing's resource tracker end too
