@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 
 from egophi.sim.cli import build_parser, run_cli
-from egophi.sim.outputs import Output
+from egophi.sim.core.outputs import Output
 
 # name -> (module under egophi.learn.commands, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -16,7 +16,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "bench": ("bench", "training/predict throughput and MFU against a per-sample baseline"),
 }
 
-# name -> the outputs it writes (egophi.sim.outputs; see egophi.sim.cli.OUTPUTS)
+# name -> the outputs it writes (egophi.sim.core.outputs; see egophi.sim.cli.OUTPUTS)
 OUTPUTS: dict[str, tuple[Output, ...]] = {
     "fit": (Output("out", "dir", "run"),),
     "predict": (Output("out", "dir", "predictions"),),

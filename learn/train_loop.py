@@ -25,8 +25,8 @@ from egophi.learn.distributed import (
     wrap_model,
 )
 from egophi.learn.run_config import TrainConfig, build_configs, build_model, import_object
-from egophi.sim.errors import InputError, Interrupted
-from egophi.sim.sequence import SIDES
+from egophi.sim.core.errors import InputError, Interrupted
+from egophi.sim.formats.sequence import SIDES
 
 log = logging.getLogger("egophi.learn.train")
 PROGRESS_EVERY_S = 30.0  # a progress line this often when the output is not a terminal

@@ -13,8 +13,8 @@ import os
 import sys
 import textwrap
 
-from egophi.sim.errors import InputError, Interrupted
-from egophi.sim.outputs import Output
+from egophi.sim.core.errors import InputError, Interrupted
+from egophi.sim.core.outputs import Output
 
 # name -> (module under egophi.sim.commands, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -35,7 +35,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
-# name -> the outputs it writes (egophi.sim.outputs: checked before any work, refused when
+# name -> the outputs it writes (egophi.sim.core.outputs: checked before any work, refused when
 # something that is not ours is there). tests/sim/test_cli_safety.py fails for a command with
 # an output option that is not declared here.
 OUTPUTS: dict[str, tuple[Output, ...]] = {
@@ -138,10 +138,10 @@ def configure_logging(prog: str, verbose: bool = False) -> None:
 
 def run_cli(parser: argparse.ArgumentParser, argv: list[str] | None, prog: str,
             hard_exit: bool = False) -> int:
-    """Parse, check the options and the outputs (egophi.sim.outputs), run, and turn user errors
+    """Parse, check the options and the outputs (egophi.sim.core.outputs), run, and turn user errors
     into one line on stderr and exit status 2; Ctrl-C into one line and status 130 (with
     `hard_exit`, the console scripts' case, the process ends there: `exit_now`)."""
-    from egophi.sim.outputs import claim, finish
+    from egophi.sim.core.outputs import claim, finish
 
     def mark_outputs() -> None:  # what was written is ours; a failure here changes nothing
         try:

@@ -30,7 +30,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def check_args(args: argparse.Namespace) -> None:
     """Option values, checked before anything is read or written."""
-    from egophi.sim.errors import InputError
+    from egophi.sim.core.errors import InputError
 
     for flag, value, low in (("--batch", args.batch, 1), ("--workers", args.workers, 0),
                              ("--stride", args.stride, 1)):
@@ -44,8 +44,8 @@ def check_args(args: argparse.Namespace) -> None:
 def run(args: argparse.Namespace) -> int:
     from egophi.learn.evaluation import evaluate_split
     from egophi.learn.metrics import format_table
-    from egophi.sim.errors import InputError
-    from egophi.sim.fileio import save_json
+    from egophi.sim.core.errors import InputError
+    from egophi.sim.core.fileio import save_json
 
     if args.fit_pose and args.checkpoint is None:
         raise InputError("--fit-pose refines a model's pose: give --checkpoint")

@@ -37,7 +37,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def check_args(args: argparse.Namespace) -> None:
     """Option values, checked before --out is created."""
-    from egophi.sim.errors import InputError
+    from egophi.sim.core.errors import InputError
 
     for flag, value, low in (("--batch", args.batch, 1), ("--max-pictures", args.max_pictures, 0),
                              ("--workers", args.workers, 0)):
@@ -55,7 +55,7 @@ def check_args(args: argparse.Namespace) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from egophi.sim.errors import InputError
+    from egophi.sim.core.errors import InputError
 
     if args.mask is not None and not args.fit_pose:
         raise InputError("--mask is read only with --fit-pose")

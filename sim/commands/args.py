@@ -28,7 +28,7 @@ def add_object(p: argparse.ArgumentParser, *, required: bool = True, multiple: b
     """`--object` (several: `--object A B` or repeated; `--objects` is the same option) and
     `--units m|mm` for the mesh files among them, plus `--no-scale-check`: the one spelling of
     "an object" on every command (read the parsed values with `object_specs`/`load_objects`)."""
-    from egophi.sim.scale_check import add_scale_check
+    from egophi.sim.commands.scale_check import add_scale_check
 
     names = ("--object", "--objects") if multiple else ("--object",)
     kw = {"action": "extend", "nargs": "+"} if multiple else {}
@@ -48,8 +48,8 @@ def object_specs(specs, units: str | None) -> list[str]:
     Raises:
       InputError: `--units` given but no mesh file among the objects.
     """
-    from egophi.sim.errors import InputError
-    from egophi.sim.mesh_file import is_mesh_file, split_units
+    from egophi.sim.core.errors import InputError
+    from egophi.sim.objects.mesh_file import is_mesh_file, split_units
 
     specs = [specs] if isinstance(specs, str) else list(specs or [])
     if units is not None and not any(is_mesh_file(s) for s in specs):
@@ -64,9 +64,9 @@ def object_specs(specs, units: str | None) -> list[str]:
 
 def load_objects(specs, args: argparse.Namespace) -> list:
     """Load `--object` values (see `object_specs`); each is scale-checked unless
-    `--no-scale-check` (egophi.sim.scale_check)."""
-    from egophi.sim.objects import load_object
-    from egophi.sim.scale_check import check_object
+    `--no-scale-check` (egophi.sim.commands.scale_check)."""
+    from egophi.sim.commands.scale_check import check_object
+    from egophi.sim.objects.load import load_object
 
     objs = []
     for spec in object_specs(specs, getattr(args, "units", None)):

@@ -26,9 +26,9 @@ def summarize(objects: list[str] | None, hands: str, args: argparse.Namespace | 
     import trimesh
 
     from egophi.sim.commands.args import load_objects
-    from egophi.sim.hands import load_hand
-    from egophi.sim.objects import list_builtin_objects
-    from egophi.sim.sequence import SIDES
+    from egophi.sim.formats.sequence import SIDES
+    from egophi.sim.hands.load import load_hand
+    from egophi.sim.objects.load import list_builtin_objects
 
     out: dict = {"hands": {}, "objects": {}}
     for side in SIDES:
@@ -56,7 +56,7 @@ def summarize(objects: list[str] | None, hands: str, args: argparse.Namespace | 
 
 
 def run(args: argparse.Namespace) -> int:
-    from egophi.sim.fileio import save_json
+    from egophi.sim.core.fileio import save_json
 
     s = summarize(args.object, args.hands, args)
     print(f"{'hand':<8}{'model':<12}{'verts':>7}{'faces':>7}  watertight  extent (cm)")

@@ -1,7 +1,7 @@
 """Per-vertex contact masks and forces for sequences (MJX / C MuJoCo / exact reference).
 
 Writes OUT/labels/<sequence>.npz for each sequence (docs/DESIGN.md "Label file"; sparse on disk,
-`egophi.sim.labels.read_labels` returns dense arrays). Resumable: sequences whose label file
+`egophi.sim.label.compute.read_labels` returns dense arrays). Resumable: sequences whose label file
 exists are skipped unless --overwrite; files are written to a temporary name and renamed, so an
 interrupted run never leaves a partial label file. With a directory of sequences, a bad sequence
 is reported on one line and the others still run; the exit status is 2 if any failed.
@@ -20,7 +20,7 @@ from pathlib import Path
 
 from egophi.sim.commands import report_failures
 from egophi.sim.commands.args import add_sequence_io
-from egophi.sim.errors import InputError
+from egophi.sim.core.errors import InputError
 
 log = logging.getLogger("egophi.sim.label")
 
@@ -68,7 +68,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="refuse (exit 2) a sequence that a culled scene does not cover, instead "
                         "of re-culling the scene for it (cached under SCENE/recull/)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bars")
-    from egophi.sim.scale_check import add_scale_check
+    from egophi.sim.commands.scale_check import add_scale_check
 
     add_scale_check(p)
 
@@ -94,7 +94,7 @@ def sequence_files(spec: str | Path) -> list[Path]:
 def _sequence_object(seq):
     """The object a sequence names (for the reference backend's scale check), or None when it
     cannot be loaded here (compute_labels then says why)."""
-    from egophi.sim.objects import load_object
+    from egophi.sim.objects.load import load_object
 
     try:
         return load_object(seq.object)
@@ -104,13 +104,14 @@ def _sequence_object(seq):
 
 def label_one(seq_path: Path, out_path: Path, scene, args) -> None:
     """Read, label and write one sequence; InputErrors name `seq_path`."""
-    from egophi.sim.labels import compute_labels, write_labels
-    from egophi.sim.sequence import read_sequence
+    from egophi.sim.formats.labels import write_labels
+    from egophi.sim.formats.sequence import read_sequence
+    from egophi.sim.label.compute import compute_labels
 
     try:
         seq = read_sequence(seq_path)
         if args.scale_check:
-            from egophi.sim.scale_check import check_hands, warn_if_far
+            from egophi.sim.commands.scale_check import check_hands, warn_if_far
 
             check_hands(seq, seq_path)
             obj = scene.object if scene is not None else _sequence_object(seq)
@@ -153,10 +154,10 @@ def interrupted(args: argparse.Namespace) -> str:
 def run(args: argparse.Namespace) -> int:
     files = sequence_files(args.sequence)
     if args.backend == "mjx":
-        from egophi.sim.quiet import import_mjx
+        from egophi.sim.core.quiet import import_mjx
 
         import_mjx()  # its "Failed to import warp" prints go to the debug log
-        from egophi.sim import compile_cache
+        from egophi.sim.core import compile_cache
 
         compile_cache.enable()  # later runs of the same object and batch skip the XLA compile
     out_dir = Path(args.out) / "labels"
@@ -168,7 +169,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"all {len(files)} label file(s) are already in {out_dir} (--overwrite relabels)")
         return 0
     if args.ray is not None:
-        from egophi.sim.shard import label_with_ray
+        from egophi.sim.label.ray import label_with_ray
 
         results = label_with_ray(
             todo, args.scene, out_dir, backend=args.backend, num_workers=args.ray_workers,
@@ -181,7 +182,7 @@ def run(args: argparse.Namespace) -> int:
         return 2 if bad else 0
     scene = None
     if args.scene is not None:
-        from egophi.sim.scene import load_scene
+        from egophi.sim.scene.model import load_scene
 
         scene = load_scene(args.scene)
     elif args.backend != "reference":

@@ -17,8 +17,8 @@ import pytest
 
 from egophi.learn import cli as learn_cli
 from egophi.sim import cli as sim_cli
-from egophi.sim.errors import InputError
-from egophi.sim.outputs import LEDGER, MARKER, claim
+from egophi.sim.core.errors import InputError
+from egophi.sim.core.outputs import LEDGER, MARKER, claim
 
 DATA = Path(__file__).parent / "data"
 SEQ = DATA / "box_lid_0000.npz"
@@ -199,7 +199,7 @@ def test_units_on_a_builtin_is_an_error(capsys):
 
 
 def test_sequence_in_mm_is_refused(tmp_path, capsys):
-    from egophi.sim.fileio import load_npz, save_npz
+    from egophi.sim.core.fileio import load_npz, save_npz
 
     arrays = load_npz(SEQ)
     for k in ("left_verts", "right_verts", "object_trans"):
@@ -213,7 +213,7 @@ def test_sequence_in_mm_is_refused(tmp_path, capsys):
 
 
 def test_far_hands_warn_in_label(tmp_path, capsys):
-    from egophi.sim.fileio import load_npz, save_npz
+    from egophi.sim.core.fileio import load_npz, save_npz
 
     arrays = load_npz(SEQ)
     arrays["object_trans"] = arrays["object_trans"] + np.array([0.0, 0.0, 3.0])
@@ -227,9 +227,9 @@ def test_far_hands_warn_in_label(tmp_path, capsys):
 
 
 def test_far_hands_warn(caplog):
-    from egophi.sim.objects import load_object
-    from egophi.sim.scale_check import warn_if_far
-    from egophi.sim.sequence import read_sequence
+    from egophi.sim.commands.scale_check import warn_if_far
+    from egophi.sim.formats.sequence import read_sequence
+    from egophi.sim.objects.load import load_object
 
     seq = read_sequence(SEQ)
     obj = load_object("box_lid")
@@ -241,9 +241,9 @@ def test_far_hands_warn(caplog):
 
 
 def test_mesh_file_becomes_a_dataset_template(tmp_path):
-    from egophi.sim.dataset import DatasetLayout
-    from egophi.sim.objects import load_object
-    from egophi.sim.synth_jobs import _dataset_objects
+    from egophi.sim.formats.dataset import DatasetLayout
+    from egophi.sim.objects.load import load_object
+    from egophi.sim.synth.jobs import _dataset_objects
 
     mesh = _mesh(tmp_path / "torus.stl", 1000.0)
     layout = DatasetLayout(tmp_path / "ds")
@@ -317,7 +317,7 @@ def test_ctrl_c_inside_a_gc_callback_is_not_lost():
 
 
 def test_no_mass_note_once_across_reloads(tmp_path, caplog, monkeypatch):
-    from egophi.sim.objects import load_object
+    from egophi.sim.objects.load import load_object
 
     monkeypatch.chdir(tmp_path)
     _mesh(tmp_path / "ring.stl", 1.0)
@@ -402,7 +402,7 @@ def test_label_prints_what_it_wrote(tmp_path, capsys):
 
 
 def test_atomic_dir_refuses_a_file_and_takes_dot(tmp_path, monkeypatch):
-    from egophi.sim.fileio import atomic_dir
+    from egophi.sim.core.fileio import atomic_dir
 
     f = tmp_path / "FILE"
     f.write_text("keep me")
