@@ -9,10 +9,12 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
 import sys
 import textwrap
 
-from egophi.sim.core.errors import InputError
+from egophi.sim.core.errors import InputError, Interrupted
+from egophi.sim.core.outputs import Output
 
 # name -> (module under egophi.sim.commands, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -34,8 +36,25 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
+# name -> the outputs it writes (egophi.sim.core.outputs: checked before any work, refused when
+# something that is not ours is there). tests/sim/test_cli_safety.py fails for a command with
+# an output option that is not declared here.
+OUTPUTS: dict[str, tuple[Output, ...]] = {
+    "build-scene": (Output("out", "dir", "scene"),),
+    "label": (Output("out", "dir", "labels", ("dataset",)),),
+    "balance": (Output("out", "dir", "labels", ("dataset",)),),
+    "bench": (Output("out", "dir", "bench"),),
+    "bench-zoo": (Output("out", "dir", "bench-zoo"),),
+    "bench-balance": (Output("json", "file", "bench-balance-json"),),
+    "synth": (Output("out", "dir", "dataset"),),
+    "show": (Output("out", "file", "picture"),),
+    "convert": (Output("out", "dir", "dataset"),),
+    "info": (Output("out", "file", "info-json"),),
+}
+
 DOCS_HINT = ("Design, file formats, units and the label law: docs/DESIGN.md in the repository "
-             "(README.md links it).")
+             "(README.md links it). An output that holds something this command did not write "
+             "is refused, never replaced (DESIGN.md \"Bad input and faults\").")
 
 
 class HelpFormatter(argparse.HelpFormatter):
@@ -80,7 +99,11 @@ def add_verbose(parser: argparse.ArgumentParser, top: bool = False) -> None:
 
 
 def build_parser(commands: dict[str, tuple[str, str]] = COMMANDS, prog: str = "egophi-sim",
-                 package: str = "egophi.sim.commands", description: str = "") -> argparse.ArgumentParser:
+                 package: str = "egophi.sim.commands", description: str = "",
+                 outputs: dict[str, tuple[Output, ...]] | None = None) -> argparse.ArgumentParser:
+    """The parser of `prog`: one subcommand per entry of `commands`, each knowing its outputs."""
+    if outputs is None:
+        outputs = OUTPUTS if commands is COMMANDS else {}
     parser = argparse.ArgumentParser(prog=prog, description=description or __doc__.splitlines()[0],
                                      formatter_class=HelpFormatter, epilog=DOCS_HINT)
     add_verbose(parser, top=True)
@@ -97,7 +120,9 @@ def build_parser(commands: dict[str, tuple[str, str]] = COMMANDS, prog: str = "e
                            epilog=getattr(mod, "EPILOG", DOCS_HINT))
         mod.add_arguments(p)
         add_verbose(p)
-        p.set_defaults(_run=mod.run)
+        p.set_defaults(_run=mod.run, _check=getattr(mod, "check_args", None),
+                       _outputs=outputs.get(name, ()), _command=f"{prog} {name}",
+                       _interrupted=getattr(mod, "interrupted", None))
     return parser
 
 
@@ -112,26 +137,128 @@ def configure_logging(prog: str, verbose: bool = False) -> None:
             logging.getLogger(name).setLevel(logging.INFO)
 
 
-def run_cli(parser: argparse.ArgumentParser, argv: list[str] | None, prog: str) -> int:
-    """Parse, run, and turn user errors into one line on stderr and exit status 2."""
+def run_cli(parser: argparse.ArgumentParser, argv: list[str] | None, prog: str,
+            hard_exit: bool = False) -> int:
+    """Parse, check the options and the outputs (egophi.sim.core.outputs), run, and turn user errors
+    into one line on stderr and exit status 2; Ctrl-C into one line and status 130 (with
+    `hard_exit`, the console scripts' case, the process ends there: `exit_now`)."""
+    from egophi.sim.core.outputs import claim, finish
+
+    def mark_outputs() -> None:  # what was written is ours; a failure here changes nothing
+        try:
+            finish(args, args._outputs, args._command)
+        except OSError as e:
+            logging.getLogger("egophi.sim.cli").debug("output marker not written: %s", e)
+
+    if hard_exit:
+        install_sigint_handler()
     args = parser.parse_args(argv)
     configure_logging(prog, verbose=bool(getattr(args, "verbose", False)))
+    claimed = False
     try:
+        if args._check is not None:  # option values, before anything is created
+            args._check(args)
+        claim(args, args._outputs, args._command)
+        claimed = True
         rc = args._run(args)
     except InputError as e:
         print(f"{prog}: error: {e}", file=sys.stderr)
+        if claimed:
+            mark_outputs()
         return 2
     except FileNotFoundError as e:
         print(f"{prog}: error: {e.filename or e}: file not found", file=sys.stderr)
+        if claimed:
+            mark_outputs()
         return 2
-    except KeyboardInterrupt:
-        print(f"{prog}: interrupted", file=sys.stderr)
+    except KeyboardInterrupt as e:
+        if claimed:
+            mark_outputs()
+        print(f"{prog}: interrupted: {interrupt_message(args, e)}", file=sys.stderr)
+        if hard_exit:
+            exit_now(130)
         return 130
+    mark_outputs()
     return int(rc or 0)
 
 
+def interrupt_message(args: argparse.Namespace, e: KeyboardInterrupt) -> str:
+    """What is finished and how to resume: the `Interrupted` text, the command's
+    `interrupted(args)`, or the rule every command follows."""
+    if isinstance(e, Interrupted) and str(e):
+        return str(e)
+    hook = getattr(args, "_interrupted", None)
+    if hook is not None:
+        try:
+            return hook(args)
+        except Exception:  # noqa: BLE001 - the message must not hide the interrupt
+            pass
+    return ("files already written are complete (each is written to a temporary name and "
+            "renamed); nothing half-written is left; run the same command again")
+
+
+def _in_finalizer(frame) -> bool:
+    """Whether `frame` runs inside a garbage-collector callback or a `__del__`, where Python
+    prints "Exception ignored" and drops an exception (seen: Ctrl-C during JAX's
+    `_xla_gc_callback` was lost and the command ran to its end)."""
+    import gc
+
+    codes = {getattr(cb, "__code__", None) for cb in gc.callbacks}
+    while frame is not None:
+        if frame.f_code in codes or frame.f_code.co_name == "__del__":
+            return True
+        frame = frame.f_back
+    return False
+
+
+def _on_sigint(signum, frame) -> None:
+    """Ctrl-C: KeyboardInterrupt, except inside a finalizer, where it would be dropped; there
+    it is delivered again 50 ms later, once the finalizer has returned."""
+    if _in_finalizer(frame):
+        import _thread
+        import threading
+
+        threading.Timer(0.05, _thread.interrupt_main).start()
+        return
+    raise KeyboardInterrupt
+
+
+def install_sigint_handler() -> None:
+    """`_on_sigint` for SIGINT (the console scripts; the main thread only)."""
+    import signal
+    import threading
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, _on_sigint)
+
+
+def exit_now(status: int) -> None:
+    """Leave without the interpreter's teardown.
+
+    After Ctrl-C, C++ objects of the libraries (XLA's client and its thread pool, MuJoCo's
+    renderer contexts) would be destroyed during interpreter exit while their worker threads
+    still run: the "pure virtual method called / terminate called" abort (exit 134). Our own
+    clean-up (temporary files, context managers) has already run while the exception unwound,
+    so the streams are flushed and the process ends here. multiprocessing's own exit step runs
+    first (pure Python: it releases the semaphores of a stopped process pool, which its
+    resource tracker would otherwise report as leaked).
+    """
+    mp_util = sys.modules.get("multiprocessing.util")
+    if mp_util is not None:
+        try:
+            mp_util._exit_function()
+        except Exception:  # noqa: BLE001 - leaving is what matters here
+            pass
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+    os._exit(status)
+
+
 def main(argv: list[str] | None = None) -> int:
-    return run_cli(build_parser(), argv, "egophi-sim")
+    return run_cli(build_parser(), argv, "egophi-sim", hard_exit=argv is None)
 
 
 if __name__ == "__main__":

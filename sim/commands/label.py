@@ -67,6 +67,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="refuse (exit 2) a sequence that a culled scene does not cover, instead "
                         "of re-culling the scene for it (cached under SCENE/recull/)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bars")
+    from egophi.sim.commands.scale_check import add_scale_check
+
+    add_scale_check(p)
 
 
 def sequence_files(spec: str | Path) -> list[Path]:
@@ -87,6 +90,17 @@ def sequence_files(spec: str | Path) -> list[Path]:
     raise InputError("file not found", path)
 
 
+def _sequence_object(seq):
+    """The object a sequence names (for the reference backend's scale check), or None when it
+    cannot be loaded here (compute_labels then says why)."""
+    from egophi.sim.objects.load import load_object
+
+    try:
+        return load_object(seq.object)
+    except InputError:
+        return None
+
+
 def label_one(seq_path: Path, out_path: Path, scene, args) -> None:
     """Read, label and write one sequence; InputErrors name `seq_path`."""
     from egophi.sim.formats.labels import write_labels
@@ -95,6 +109,13 @@ def label_one(seq_path: Path, out_path: Path, scene, args) -> None:
 
     try:
         seq = read_sequence(seq_path)
+        if args.scale_check:
+            from egophi.sim.commands.scale_check import check_hands, warn_if_far
+
+            check_hands(seq, seq_path)
+            obj = scene.object if scene is not None else _sequence_object(seq)
+            if obj is not None:
+                warn_if_far(seq, obj, seq_path)
         labels = compute_labels(seq, scene, backend=args.backend, batch=args.batch,
                                 device=args.device, progress=not args.no_progress,
                                 recull=not args.no_recull, candidates=args.candidates,
@@ -106,7 +127,8 @@ def label_one(seq_path: Path, out_path: Path, scene, args) -> None:
     write_labels(out_path, labels.replace(meta={**labels.meta, "sequence": seq_path.stem}))
 
 
-def run(args: argparse.Namespace) -> int:
+def check_args(args: argparse.Namespace) -> None:
+    """Option values, checked before --out is created."""
     if args.batch is not None and args.batch < 1:
         raise InputError(f"--batch: expected a positive integer, got {args.batch}")
     backend = registry.get(args.backend)
@@ -115,14 +137,31 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--shard needs --backend {sharding} (got {args.backend})")
     if args.candidates != "grid" and args.ray is not None:
         raise InputError("--candidates knn is not available with --ray")
+    if args.scene is None and backend.needs_scene:
+        raise InputError(f"--scene is required for --backend {args.backend}")
+    sequence_files(args.sequence)
+
+
+def interrupted(args: argparse.Namespace) -> str:
+    """What an interrupted run left: the finished label files, and how to go on."""
     files = sequence_files(args.sequence)
-    backend.prepare_process()
+    out_dir = Path(args.out) / "labels"
+    done = sum((out_dir / f"{f.stem}.npz").is_file() for f in files)
+    return (f"{done} of {len(files)} label file(s) in {out_dir} are complete (no partial file "
+            "is left); run the same command again to label the rest (finished ones are "
+            "skipped)")
+
+
+def run(args: argparse.Namespace) -> int:
+    files = sequence_files(args.sequence)
+    registry.get(args.backend).prepare_process()
     out_dir = Path(args.out) / "labels"
     todo = [f for f in files if args.overwrite or not (out_dir / f"{f.stem}.npz").is_file()]
     if len(todo) < len(files):
         log.info("skipping %d sequence(s) with labels already in %s (use --overwrite)",
                  len(files) - len(todo), out_dir)
     if not todo:
+        print(f"all {len(files)} label file(s) are already in {out_dir} (--overwrite relabels)")
         return 0
     if args.ray is not None:
         from egophi.sim.label.ray import label_with_ray
@@ -141,10 +180,9 @@ def run(args: argparse.Namespace) -> int:
         from egophi.sim.scene.model import load_scene
 
         scene = load_scene(args.scene)
-    elif args.backend != "reference":
-        raise InputError(f"--scene is required for --backend {args.backend}")
     if len(files) == 1:
         label_one(todo[0], out_dir / f"{todo[0].stem}.npz", scene, args)
+        print(f"wrote 1 label file to {out_dir}")
         return 0
     from tqdm import tqdm
 
@@ -155,4 +193,8 @@ def run(args: argparse.Namespace) -> int:
         except InputError as e:
             failed.append(f.stem)
             print(f"egophi-sim: error: {e}", file=sys.stderr)
+    skipped = len(files) - len(todo)
+    print(f"wrote {len(todo) - len(failed)} label file(s) to {out_dir}"
+          + (f"; {skipped} already there, skipped" if skipped else "")
+          + (f"; {len(failed)} failed" if failed else ""))
     return report_failures(failed, len(todo))

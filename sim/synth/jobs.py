@@ -17,6 +17,7 @@ depend on the machine's accelerator.
 from __future__ import annotations
 
 import dataclasses
+import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -126,10 +127,39 @@ def _worker_init() -> None:
     """A synth worker: JAX on the CPU, one BLAS / OpenMP thread (set before JAX is imported;
     values the user set are kept)."""
     import os
+    import signal
 
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the main process's to handle
+    signal.signal(signal.SIGTERM, _worker_stop)
     os.environ.setdefault("JAX_PLATFORMS", "cpu")
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
+
+
+def _worker_stop(signum, frame) -> None:
+    """SIGTERM from `_stop_pool`: release this worker's semaphores (tqdm's lock; the resource
+    tracker reports them as leaked otherwise), then leave at once (its unfinished sequence
+    has no label file, so the next run redoes it)."""
+    import multiprocessing.util
+    import os
+
+    try:
+        multiprocessing.util._exit_function()
+    finally:
+        os._exit(0)
+
+
+def _stop_pool(pool) -> None:
+    """Cancel the queued jobs of a process pool and end its workers."""
+    procs = list(getattr(pool, "_processes", {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for proc in procs:
+        proc.terminate()
+    for proc in procs:
+        proc.join(timeout=10)
+        if proc.is_alive():  # stuck in a C call that never returns to Python
+            proc.kill()
+            proc.join(timeout=5)
 
 
 def label_stats(labels) -> dict:
@@ -214,7 +244,7 @@ def synth_dataset(out, objects: list[str], sequences: int, config: SynthConfig =
     refs, loaded = _dataset_objects(layout, list(objects) + list(ood_objects))
     _worker_hands(hands)  # fail early (InputError) on a bad MANO directory
 
-    jobs = [SynthJob(f"{Path(name).name}_{i:04d}", name, i, name in ood_objects)
+    jobs = [SynthJob(f"{loaded[name].name}_{i:04d}", name, i, name in ood_objects)
             for name in list(objects) + list(ood_objects) for i in range(sequences)]
     summaries = read_summary(layout.root / SUMMARIES)
     todo = [j for j in jobs if not sequence_done(layout, j.name, config.frames)]
@@ -242,13 +272,19 @@ def synth_dataset(out, objects: list[str], sequences: int, config: SynthConfig =
             for name in dict.fromkeys(j.object for j in todo):
                 scenes.get(name)  # built once here; the workers load it
         ctx = get_context("spawn")  # JAX and GL contexts do not survive fork
-        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx,
-                                 initializer=_worker_init) as pool:
+        pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init)
+        try:
             fn, extra = (produce_labelled, (label_backend,)) if in_worker else (produce_sequence, ())
             futures = [(j, pool.submit(fn, root, j, config, hands, seed, *extra)) for j in todo]
             for job, fut in futures:
                 res = fut.result()  # (summary, label stats) from produce_labelled
                 finish(job, *(res if in_worker else (res,)))
+        except BaseException:
+            # Ctrl-C or an error: stop now, not after every queued sequence (a worker's
+            # unfinished sequence has no label file, so it is redone on the next run).
+            _stop_pool(pool)
+            raise
+        pool.shutdown()
     else:
         for job in todo:
             finish(job, produce_sequence(root, job, config, hands, seed))
@@ -257,10 +293,13 @@ def synth_dataset(out, objects: list[str], sequences: int, config: SynthConfig =
 
 
 def _dataset_objects(layout, names: list[str]) -> tuple[dict[str, str], dict]:
-    """(dataset.json `objects` entries, name -> loaded object); template folders are copied."""
+    """(dataset.json `objects` entries, name -> loaded object). Template folders are copied
+    into the dataset; a mesh file becomes a template folder there (`write_mesh_template`)."""
     import shutil
 
+    from egophi.sim.core.errors import InputError
     from egophi.sim.objects.load import load_object
+    from egophi.sim.objects.mesh_file import is_mesh_file
 
     refs, loaded = {}, {}
     for name in names:
@@ -268,12 +307,34 @@ def _dataset_objects(layout, names: list[str]) -> tuple[dict[str, str], dict]:
         loaded[name] = obj
         if obj.source.startswith("builtin:"):
             refs[obj.name] = obj.source
-        else:
-            dest = layout.object_dir(obj.name)
-            if not dest.exists():
+            continue
+        other = next((n for n, o in loaded.items() if o.name == obj.name and n != name), None)
+        if other is not None:
+            raise InputError(f"two objects are named {obj.name!r} ({other} and {name}); "
+                             "rename one (an object.json beside a mesh file may give 'name')")
+        dest = layout.object_dir(obj.name)
+        if not dest.exists():
+            if is_mesh_file(name):
+                write_mesh_template(obj, dest)
+            else:
                 shutil.copytree(name, dest)
-            refs[obj.name] = str(Path("objects") / obj.name)
+        refs[obj.name] = str(Path("objects") / obj.name)
     return refs, loaded
+
+
+def write_mesh_template(obj, dest: Path) -> None:
+    """A rigid object read from a mesh file, as a template folder (mesh.obj in metres, in the
+    object's vertex order, and object.json), written atomically."""
+    from egophi.sim.core.fileio import atomic_dir
+
+    with atomic_dir(dest) as tmp:
+        lines = [f"# {obj.source}, metres"]
+        lines += [f"v {x:.17g} {y:.17g} {z:.17g}" for x, y, z in np.asarray(obj.verts)]
+        lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in np.asarray(obj.faces)]
+        (tmp / "mesh.obj").write_text("\n".join(lines) + "\n")
+        (tmp / "object.json").write_text(json.dumps(
+            {"units": "m", "mass": float(obj.mass), "moving_part": None,
+             "description": obj.description or f"rigid object from {obj.source}"}, indent=2) + "\n")
 
 
 def _write_info(layout, jobs, refs, summaries, config: SynthConfig, hands: str, seed: int,
