@@ -461,6 +461,44 @@ class MeshSearch:
         return out_d, out_tri, out_q, out_b, ties
 
 
+    def band_pick(self, points, d, tri, rank, band: float):
+        """The coincident-surface tie rule: of the triangles within `band` of each point's
+        nearest distance `d` (N,), those of the lowest `rank` (per ORIGINAL face, e.g. its
+        part), and of these the nearest.
+
+        Returns (tri (N,) ORIGINAL face id, q (N, 3), bary (N, 3), switched (N,) bool): where
+        the nearest triangle `tri` (N,) already has the lowest rank in the band, `switched` is
+        False and the caller keeps its own closest point (bit for bit).
+        """
+        n = len(points)
+        out_tri = np.asarray(tri, np.int64).copy()
+        out_q = np.zeros((n, 3))
+        out_b = np.zeros((n, 3))
+        switched = np.zeros(n, bool)
+        live = np.flatnonzero(np.isfinite(d) & (out_tri >= 0))
+        if len(live) == 0:
+            return out_tri, out_q, out_b, switched
+        pt, t = self.candidates(points[live], d[live] + band)
+        if len(pt) == 0:
+            return out_tri, out_q, out_b, switched
+        q, bary = closest_point_xp(np, points[live][pt], self.a[t], self.b[t], self.c[t])
+        diff = points[live][pt] - q
+        dd = np.sqrt(_dot(np, diff, diff))
+        keep = np.flatnonzero(dd <= d[live][pt] + band)
+        r = np.asarray(rank)[self.good_ids[t[keep]]]
+        order = keep[np.lexsort((dd[keep], r, pt[keep]))]
+        _, first = np.unique(pt[order], return_index=True)
+        best = order[first]
+        who = live[pt[best]]
+        lower = np.asarray(rank)[self.good_ids[t[best]]] < np.asarray(rank)[out_tri[who]]
+        who, best = who[lower], best[lower]
+        out_tri[who] = self.good_ids[t[best]]
+        out_q[who] = q[best]
+        out_b[who] = bary[best]
+        switched[who] = True
+        return out_tri, out_q, out_b, switched
+
+
 def ambiguous_features(faces, topo: MeshTopology, good):
     """Edges / vertices where the pseudo-normal sign is not guaranteed (open or non-manifold).
 

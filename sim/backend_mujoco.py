@@ -110,7 +110,7 @@ def _part_frames(obj, arti, rot, trans):
     return np.linalg.inv(np.asarray(obj.part_transforms(arti, rot, trans), np.float64))
 
 
-def exact_rows(points, posed, faces, grids, to_part, pseudo, sign_rule, r_cap):
+def exact_rows(points, posed, faces, grids, to_part, pseudo, sign_rule, r_cap, face_rank=None):
     """Exact signed distance of zone rows through the part grids (numpy twin of `exact_frame`).
 
     Args:
@@ -118,6 +118,7 @@ def exact_rows(points, posed, faces, grids, to_part, pseudo, sign_rule, r_cap):
       grids: per part `tri_grid.PartGrid`; to_part: per part (4, 4) world -> template.
       pseudo: pseudo-normals of the posed mesh (welded); sign_rule: the object's rule.
       r_cap: the grids' zone radius, m.
+      face_rank: (T,) part of each face (the tie rule of the brute-forced rows).
 
     Returns:
       `contact.SurfaceQuery` of the rows (dist +inf where no part is within reach), float64.
@@ -125,10 +126,9 @@ def exact_rows(points, posed, faces, grids, to_part, pseudo, sign_rule, r_cap):
     from egophi.sim import tri_grid
 
     n = len(points)
-    best = np.full(n, np.inf)
-    face = np.full(n, -1, np.int64)
     unc = np.zeros(n, bool)
     inside = np.zeros(n, bool)
+    part_dist, part_face = [], []
     for g, T in zip(grids, to_part):
         res = tri_grid.query(g, posed @ T[:3, :3].T + T[:3, 3], faces,
                              points @ T[:3, :3].T + T[:3, 3])
@@ -136,14 +136,22 @@ def exact_rows(points, posed, faces, grids, to_part, pseudo, sign_rule, r_cap):
         if sign_rule == "pseudonormal":  # exact nearest: within r_cap or in an INSIDE leaf
             own = _contact.surface_at(points, posed, faces, res.face, pseudo)
             inside |= (own.dist < 0) & ((res.dist <= r_cap) | res.inside)
-        take = res.dist < best
-        best, face = np.where(take, res.dist, best), np.where(take, res.face, face)
+        part_dist.append(res.dist)
+        part_face.append(res.face)
+    # the coincident-surface tie rule: the lowest part within TIE_BAND of the nearest
+    bp, best = _contact.tie_part(np, np.stack(part_dist))
+    face = np.where(np.isfinite(best), np.stack(part_face)[bp, np.arange(n)], -1)
+    switched = bp != np.argmin(np.stack(part_dist), axis=0)
     if sign_rule == "winding":
         inside = _contact.reference_query(points, posed, faces, sign_rule="winding",
                                           return_winding=True)[1] > 0.5
-    out = _contact.surface_at(points, posed, faces, face, pseudo, np.where(inside, -1.0, 1.0))
+    sign = np.where(inside, -1.0, 1.0)
+    out = _contact.surface_at(points, posed, faces, face, pseudo, sign)
+    if switched.any():  # the distance stays the nearest part's
+        out.dist[switched] = np.where(best <= _contact.ON_SURFACE_EPS, 0.0, sign * best)[switched]
     if unc.any():  # not certified by the grid: brute force (exact at any depth)
-        r = _contact.reference_query(points[unc], posed, faces, sign_rule=sign_rule)
+        r = _contact.reference_query(points[unc], posed, faces, sign_rule=sign_rule,
+                                     face_rank=face_rank)
         for name in ("dist", "closest", "normal", "face", "bary"):
             getattr(out, name)[unc] = getattr(r, name)
     return out
@@ -166,7 +174,8 @@ def reference_frames(seq, obj, params, frames, sign_rule: str = "pseudonormal",
         if verts is not None:
             hands[s] = (verts, faces, valid)
     res = _contact.reference_labels(hands, posed, np.asarray(obj.faces, np.int64), params,
-                                    progress=progress, sign_rule=sign_rule)
+                                    progress=progress, sign_rule=sign_rule,
+                                    face_rank=obj.face_parts)
     out = empty_outputs(len(frames), nv, obj.verts.shape[0])
     for key in out:
         if key in res:
@@ -193,13 +202,13 @@ def refine_frame_grid(points, zone, posed, faces, ctx, params, hands):
     Args:
       points: (N, 3) kept hand vertices, world frame; zone: (N,) rows to refine.
       posed: (V_O, 3) posed object vertices; faces: (T, 3).
-      ctx: (grids, to_part (P, 4, 4), sign rule, r_cap, spanning faces exist).
+      ctx: (grids, to_part (P, 4, 4), sign rule, r_cap, spanning faces exist, face part (T,)).
       params: `ContactParams`; hands: [(verts, faces)] present hands (object mask).
 
     Returns:
       (force (N,3), contact (N,), dist (N,), object_force (V_O,3), object_contact (V_O,)).
     """
-    grids, to_part, rule, r_cap, spanning = ctx
+    grids, to_part, rule, r_cap, spanning, face_rank = ctx
     N, V_O = len(points), len(posed)
     force, contact, dist = np.zeros((N, 3)), np.zeros(N, bool), np.full(N, np.inf)
     rows = np.flatnonzero(zone)
@@ -208,10 +217,11 @@ def refine_frame_grid(points, zone, posed, faces, ctx, params, hands):
     if len(rows):
         if spanning:  # faces stretched by the hinge: no template grid holds them
             q = _contact.reference_query(points[rows], posed, faces, max_dist=params.delta,
-                                         sign_rule=rule)
+                                         sign_rule=rule, face_rank=face_rank)
         else:
             pseudo = _contact.mesh_pseudonormals(posed, faces)
-            q = exact_rows(points[rows], posed, faces, grids, to_part, pseudo, rule, r_cap)
+            q = exact_rows(points[rows], posed, faces, grids, to_part, pseudo, rule, r_cap,
+                           face_rank)
         ok = q.face >= 0
         f, c, d = _contact.penalty_forces(q.dist, q.normal, ok, params, np)
         force[rows], contact[rows], dist[rows] = f, c, d
@@ -320,7 +330,8 @@ class MujocoExecutor(Executor):
             present = [(hv[s], hands[s][1]) for s in SIDES
                        if nv[s] and valid[s] and hands[s][1] is not None]
             res = refine_frame_grid(pts, zone, posed, faces,
-                                    (self.grids, T, self.rule, self.r_cap, self.spanning),
+                                    (self.grids, T, self.rule, self.r_cap, self.spanning,
+                                     self.obj.face_parts),
                                     params, present)
             self.extra["engine_missed"] += int(np.sum(np.isfinite(res[2]) & ~engine))
             return res

@@ -45,6 +45,7 @@ from egophi.sim.surface_query import (  # noqa: F401  (re-exported: the geometry
     FEATURE_EPS,
     ON_SURFACE_EPS,
     ON_SURFACE_EPS32,
+    TIE_BAND,
     PseudoNormals,
     SurfaceQuery,
     _check_mesh,
@@ -57,11 +58,13 @@ from egophi.sim.surface_query import (  # noqa: F401  (re-exported: the geometry
     query_candidates_jax,
     reaction_bary,
     surface_at,
+    tie_part,
 )
 
 __all__ = ["ContactParams", "SurfaceQuery", "PseudoNormals", "closest_point_on_triangle",
            "closest_point_on_triangle_jax", "mesh_pseudonormals", "outward_normal",
-           "reaction_bary", "surface_at", "query_candidates", "query_candidates_jax",
+           "reaction_bary", "surface_at", "tie_part", "TIE_BAND", "query_candidates",
+           "query_candidates_jax",
            "reference_query", "penalty_forces", "spread_reaction", "object_contact_reference",
            "receives_force", "reference_labels"]
 
@@ -249,8 +252,8 @@ def receives_force(contact, face, bary, faces, num_object_verts: int) -> np.ndar
 
 
 def reference_labels(hands: dict, object_verts, object_faces, params: ContactParams,
-                     progress: bool = False, sign_rule: str = "pseudonormal"
-                     ) -> dict[str, np.ndarray]:
+                     progress: bool = False, sign_rule: str = "pseudonormal",
+                     face_rank=None) -> dict[str, np.ndarray]:
     """Exact labels of a sequence against the full object mesh (the `reference` backend maths).
 
     Args:
@@ -260,6 +263,8 @@ def reference_labels(hands: dict, object_verts, object_faces, params: ContactPar
       params: ContactParams.
       progress: show a tqdm bar over frames.
       sign_rule: the object's sign rule (`mesh_check`): "pseudonormal" or "winding".
+      face_rank: (T_O,) int part of each object face (`ArticulatedObject.face_parts`) for the
+        coincident-surface tie rule (`reference_query`); None: no parts (a rigid mesh).
 
     Returns:
       {side}_force (F, N, 3) float32, {side}_contact (F, N) bool, {side}_dist (F, N) float32
@@ -308,7 +313,8 @@ def reference_labels(hands: dict, object_verts, object_faces, params: ContactPar
                 raise ValueError(f"{side} hand vertices of frame {f} are not finite "
                                  "(mark the frame invalid instead)")
             q, w = reference_query(hv[f], ov, object_faces, max_dist=params.delta,
-                                   sign_rule=sign_rule, return_winding=True)
+                                   sign_rule=sign_rule, return_winding=True,
+                                   face_rank=face_rank)
             force, contact, dist = penalty_forces(q.dist, q.normal, np.ones(len(q.dist), bool),
                                                   params)
             obj_force += spread_reaction(force[None], q.face[None], q.bary[None], object_faces,

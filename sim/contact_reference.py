@@ -14,6 +14,7 @@ from egophi.sim import _trigeom as tg
 from egophi.sim import _winding as wd
 from egophi.sim.surface_query import (
     ON_SURFACE_EPS,
+    TIE_BAND,
     PseudoNormals,
     _check_mesh,
     _far_query,
@@ -42,7 +43,7 @@ def _signs(points, q, bary, tri, pseudo, faces, edge_bad, vert_bad):
 
 def reference_query(points, verts, faces, max_dist: float = np.inf,
                     sign_rule: str = "pseudonormal", return_winding: bool = False,
-                    union: bool = True):
+                    union: bool = True, face_rank=None):
     """Exact float64 signed distance from points to a triangle mesh (the `reference` backend).
 
     Distances are exact (closest point over every triangle that could be closer, found with
@@ -76,6 +77,10 @@ def reference_query(points, verts, faces, max_dist: float = np.inf,
       union: rule "pseudonormal" on a surface without boundary: re-test positive signs with
         ray crossings, so that overlapping closed components count as their union (False: the
         sign of the closest sheet, e.g. for hands whose fingers may interpenetrate).
+      face_rank: (T,) int, optional: the coincident-surface tie rule (DESIGN.md): of the
+        triangles within `TIE_BAND` of a point's nearest distance, the lowest rank (an object's
+        `face_parts`) gives the normal, closest point and reaction; the distance and its sign
+        stay those of the nearest triangle. None: the nearest triangle gives everything.
 
     Returns:
       SurfaceQuery of (N,) points, float64 (and the (N,) winding numbers if asked).
@@ -121,11 +126,22 @@ def reference_query(points, verts, faces, max_dist: float = np.inf,
     if len(deep):  # inside, farther than max_dist: exact search bounded by the upper bound
         _resolve_deep(search, p, upper, deep, (d, tri, q, bary), pn, sign, resolved, pseudo,
                       faces)
+    sw = np.zeros(len(p), bool)
+    if face_rank is not None:
+        rank = np.asarray(face_rank, np.int64).reshape(-1)
+        if rank.shape != (len(faces),):
+            raise ValueError(f"face_rank must have shape ({len(faces)},), got {rank.shape}")
+        if rank.min() != rank.max():
+            t2, q2, b2, sw = search.band_pick(p, np.where(resolved, d, np.inf), tri, rank,
+                                              TIE_BAND)
+            tri, q, bary = np.where(sw, t2, tri), np.where(sw[:, None], q2, q), \
+                np.where(sw[:, None], b2, bary)
     u = p - q
     on_surface = d <= ON_SURFACE_EPS
     tc = verts[faces[np.maximum(tri, 0)]]
     corners = (tc[:, 0], tc[:, 1], tc[:, 2])
-    normal = outward_normal(np, u, np.where(np.isfinite(d), d, 0.0), sign, bary,
+    r_u = np.where(sw, np.linalg.norm(u, axis=-1), d)  # |u| of the tied face where switched
+    normal = outward_normal(np, u, np.where(np.isfinite(d), r_u, 0.0), sign, bary,
                             np.maximum(tri, 0), corners, pseudo, faces)
     bary = reaction_bary(np, bary, *corners)
     r = sel[resolved]
@@ -186,7 +202,7 @@ def _resolve_deep(search, p, upper, deep, nearest, pn, sign, resolved, pseudo, f
 
 
 def _pseudonormal_signs(p, d, tri, q, bary, ties, resolved, pseudo, faces, topo, good, verts,
-                        union: bool = True):
+                        union: bool = True, face_rank=None):
     """Signs of the "pseudonormal" rule (see `reference_query`): (sign, feature pseudo-normal,
     indices of unresolved points that lie inside, i.e. deeper than max_dist)."""
     edge_bad, vert_bad, balanced = tg.ambiguous_features(faces, topo, good)

@@ -193,8 +193,8 @@ def exact_query(sa, st: FrameState) -> FrameState:
             insides.append(inside)
             unresolved |= row_ok & conflict
     D = jnp.stack(st.part_dist)  # (P, M)
-    bp = jnp.argmin(D, 0)
-    dmin = jnp.min(D, 0)
+    bp, dmin = _contact.tie_part(jnp, D)  # the coincident-surface tie rule (lowest part)
+    switched = bp != jnp.argmin(D, 0)
     face = jnp.take_along_axis(jnp.stack(st.part_face), bp[None], 0)[0]
     face = jnp.where(jnp.isfinite(dmin), face, -1)
     if ex.num_span:
@@ -223,6 +223,7 @@ def exact_query(sa, st: FrameState) -> FrameState:
     normal = jnp.where(moved[:, None], normal @ Ra.T, normal)  # back to the object frame
     closest = jnp.where(moved[:, None], (q - sa.pivot) @ Ra.T + sa.pivot, q)
     found = (face >= 0) & row_ok
+    r = jnp.where(switched, dmin, r)  # a tied part's face: the distance stays the nearest's
     dist = jnp.where(found, jnp.where(r <= _contact.ON_SURFACE_EPS32, 0.0, sign * r), jnp.inf)
     zero3 = jnp.zeros_like(q)
     return dataclasses.replace(

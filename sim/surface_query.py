@@ -25,6 +25,11 @@ ON_SURFACE_EPS = 1e-9
 # face normal (exact), so this only concerns edges and corners.
 FEATURE_EPS = 1e-5
 ON_SURFACE_EPS32 = 1e-7  # the same for float32 kernels (distance set to 0 below)
+# Tie band of the coincident-surface rule (DESIGN.md, "Coincident surfaces"), m: a part whose
+# nearest distance is within TIE_BAND of the object's nearest distance is tied with it, and of
+# the tied parts the lowest part index gives the normal and receives the reaction. 100x the
+# float32 distance noise of the `mjx` path (~1e-8 m at 0.1 m from the object origin).
+TIE_BAND = 1e-6
 # Internal stand-in for +inf squared distances in the JAX path (keeps gradients finite).
 _BIG = 1e30
 
@@ -106,6 +111,17 @@ def _jnp():
     import jax.numpy as jnp
 
     return jnp
+
+
+def tie_part(xp, part_dist):
+    """The coincident-surface tie rule over parts: (lowest part index whose nearest distance is
+    within TIE_BAND of the minimum (P, M) -> (M,), the minimum (M,)).
+
+    `part_dist` (P, M) holds each part's exact nearest (unsigned) distance per point, parts in
+    index order (static part first). Where only one part is that close this is the argmin."""
+    dmin = xp.min(part_dist, axis=0)
+    tied = part_dist <= dmin + TIE_BAND
+    return xp.argmax(tied, axis=0), dmin
 
 
 def _check_mesh(verts, faces) -> None:

@@ -106,7 +106,7 @@ def run_reference(frames: BenchFrames, params) -> dict:
     seq, obj = frames.sequence, frames.object
     posed = obj.pose(seq.object_arti, seq.object_rot, seq.object_trans)
     return reference_labels(_hands(seq), posed, np.asarray(obj.faces, np.int64), params,
-                            sign_rule=analyze_object(obj).rule)
+                            sign_rule=analyze_object(obj).rule, face_rank=obj.face_parts)
 
 
 def _device(backend: str):
