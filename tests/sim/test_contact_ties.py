@@ -1,12 +1,13 @@
-"""Coincident surfaces: which part receives a reaction must not depend on rounding.
+"""Coincident part faces: which part receives a reaction, and the force's direction, must not
+depend on rounding (DESIGN.md, "Coincident surfaces: the tie rule").
 
-Two boxes stacked with a shared face (a lid on a base, as in the ARCTIC fixture's box). A hand
-vertex inside, near the shared plane, is exactly as close to the base's top face as to the
-lid's bottom face, so the reference query's choice between them, and with it which part's
-vertices receive the reaction, follows the last bits of the input. Known defect, found on
-2026-12-24 when a new CPU class changed the converted ARCTIC fixture's object forces by up to
-~970 N at one corner: strict xfail until a tie rule (split between, or a fixed order among,
-faces at equal distance) lands in every backend.
+The object is the ARCTIC fixture's box: a lid (moving part) resting on its base, the lid's
+bottom face coincident with the base's top face at z = 0. Before the tie rule, a 1-ulp change
+of the hand vertices moved up to ~200 N here (970 N on the converted fixture) between the
+lid's and the base's corners. The rule: of the parts whose nearest distance is within
+`TIE_BAND` of the object's nearest distance, the lowest part index gives the normal and the
+reaction. These tests try to break it: probes on the seam, at the corners of both parts and
+near them, perturbed by 1 ulp and by 1e-9 m, in float32 and float64, on every backend.
 """
 
 from __future__ import annotations
@@ -14,43 +15,141 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from egophi.sim.contact import TIE_BAND, ContactParams
+from egophi.sim.sequence import Sequence
 
-def stacked_boxes():
-    import trimesh
-
-    base = trimesh.creation.box((0.1, 0.1, 0.1))
-    base.apply_translation((0, 0, 0.05))
-    lid = trimesh.creation.box((0.1, 0.1, 0.1))
-    lid.apply_translation((0, 0, 0.15))
-    return (np.concatenate([base.vertices, lid.vertices]),
-            np.concatenate([base.faces, lid.faces + len(base.vertices)]))
-
-
-def receivers(points, verts, faces) -> frozenset:
-    from egophi.sim.contact import spread_reaction
-    from egophi.sim.contact_reference import reference_query
-
-    q = reference_query(points, verts, faces, max_dist=0.02)
-    force = -np.ones((len(points), 3))
-    r = spread_reaction(force[None], q.face[None], q.bary[None], faces, len(verts))[0]
-    return frozenset(np.flatnonzero(np.abs(r).sum(1) > 0).tolist())
+K = ContactParams().spring_constant
+STEP = 1e-9  # m, the perturbation of the second kind
+# A perturbation of dx moves a force by at most k * dx * C (C: see DESIGN.md, "Stability");
+# the probes below keep |u| >= 0.5 mm where the normal follows u, so C <= 1 + 0.03 / 5e-4.
+C_PROBES = 61.0
+ROUND = {np.float64: 1e-4, np.float32: 1e-3}  # N: float32 labels round ~100 N forces
+MJX_NOISE = 2e-8  # m, float32 posing and distances of the `mjx` path (DESIGN.md, "Float32")
 
 
-def test_the_probe_reaches_the_tie():
-    """The two points are inside, 4 and 3 mm from the shared plane (the probe below is real)."""
-    from egophi.sim.contact_reference import reference_query
+def box(root):
+    from egophi.sim.fixtures.arctic import write_box_template
+    from egophi.sim.objects import load_object
 
-    verts, faces = stacked_boxes()
-    q = reference_query(np.array([[0.012, -0.017, 0.096], [0.021, 0.013, 0.103]]), verts, faces,
-                        max_dist=0.02)
-    np.testing.assert_allclose(q.dist, [-0.004, -0.003], atol=1e-12)
+    return load_object(str(write_box_template(root / "box"))), root
 
 
-@pytest.mark.xfail(strict=True, reason="known defect: ties between coincident faces follow rounding")
-def test_reaction_recipients_survive_one_ulp():
-    verts, faces = stacked_boxes()
-    p0 = np.array([[0.012, -0.017, 0.096], [0.021, 0.013, 0.103]])
-    rng = np.random.default_rng(0)
-    seen = {receivers(p0 * (1 + rng.integers(-2, 3, p0.shape) * 2.0**-52), verts, faces)
-            for _ in range(40)}
-    assert len(seen) == 1, f"1-ulp changes give {len(seen)} different receiving vertex sets"
+def probes(obj, n=42, seed=0):
+    """Points around the seam z = 0 (inside the base / the lid 0.1-4 mm from it, on it, just
+    outside the side faces at its height) and the 16 corners of both parts (nudged outwards)."""
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(-0.045, 0.045, n)
+    y = rng.uniform(-0.035, 0.035, n)
+    z = rng.choice([-0.004, -0.003, -0.0001, 0.0, 0.0001, 0.003, 0.004], n)
+    inner = np.stack([x, y, z], 1)
+    side = np.array([[0.0505, 0.01, 0.0], [-0.051, -0.02, 0.0], [0.01, 0.0405, 0.0],
+                     [-0.02, -0.0415, 0.0], [0.0505, 0.0, 2e-7], [0.0, -0.0405, -3e-7]])
+    corners = obj.verts * (1 + 1e-2)  # 0.5 mm+ outside each corner, both parts
+    return np.concatenate([inner, side, corners])
+
+
+def perturbed(pts, dtype, rng):
+    """Frame 0: the probes; then 1-ulp changes (of `dtype`); then +-1e-9 m steps."""
+    eps = np.finfo(dtype).eps
+    frames = [pts]
+    frames += [pts * (1 + rng.integers(-2, 3, pts.shape) * eps) for _ in range(3)]
+    frames += [pts + rng.choice([-STEP, STEP], pts.shape) for _ in range(3)]
+    return np.stack(frames).astype(dtype)
+
+
+def hand_topology(n):
+    """Faces over n points (a fan: only the vertices matter for the hand labels here)."""
+    return np.stack([np.zeros(n - 2, np.int64), np.arange(1, n - 1), np.arange(2, n)], 1)
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    from egophi.sim.decompose import DecompositionSettings
+    from egophi.sim.scene import build_scene
+
+    obj, root = box(tmp_path_factory.mktemp("ties"))
+    pts = probes(obj)
+    rng = np.random.default_rng(1)
+    left = np.concatenate([perturbed(pts, np.float64, rng), perturbed(pts, np.float32, rng)])
+    F = len(left)
+    faces = hand_topology(len(pts))
+    seq = Sequence(object=str(root / "box"), object_arti=np.zeros(F),
+                   object_rot=np.zeros((F, 3)), object_trans=np.zeros((F, 3)),
+                   left_verts=left.astype(np.float64), right_verts=left + 1.0,
+                   left_faces=faces, right_faces=faces, left_valid=np.ones(F, bool),
+                   right_valid=np.ones(F, bool), name="ties")
+    scene = build_scene(obj, root / "scene", sequence=seq, cull=False, progress=False,
+                        quality_samples=200,
+                        decomposition=DecompositionSettings(single_hull_below=10.0))
+    return obj, seq, scene
+
+
+_LABELS: dict = {}
+
+
+def labels(setup, backend):
+    from egophi.sim.labels import compute_labels
+
+    if backend not in _LABELS:
+        _, seq, scene = setup
+        _LABELS[backend] = compute_labels(seq, None if backend == "reference" else scene,
+                                          backend=backend, device="cpu", progress=False)
+    return _LABELS[backend]
+
+
+def test_the_probes_reach_the_tie(setup):
+    """Inside probes are tied: the lid's bottom and the base's top are equally close."""
+    from egophi.sim.contact import reference_query
+
+    obj, _, _ = setup
+    pts = probes(obj)[:42]
+    lid = obj.face_parts == 1
+    d_lid = reference_query(pts, obj.verts, obj.faces[lid]).dist
+    d_base = reference_query(pts, obj.verts, obj.faces[~lid]).dist
+    seam = (np.abs(pts[:, 2]) <= 0.004) & (np.abs(pts[:, 2]) > 0)
+    assert seam.sum() > 20
+    np.testing.assert_allclose(np.abs(d_lid[seam]), np.abs(d_base[seam]), atol=1e-12)
+    assert TIE_BAND < 1e-5
+
+
+@pytest.mark.parametrize("backend", ["reference", "mujoco", "mjx"])
+def test_forces_and_reactions_survive_ulps_and_nanometres(setup, backend):
+    """|delta f| <= k |delta x| C + rounding, on the hand and on the object, for every probe."""
+    lab = labels(setup, backend)
+    seq = setup[1]
+    half = len(lab.left_force) // 2
+    for dtype, sl in ((np.float64, slice(0, half)), (np.float32, slice(half, None))):
+        x = seq.left_verts[sl]
+        dx = np.abs(x[1:] - x[:1]).max(axis=(1, 2))  # (frames,) the largest step, m
+        hf, of = lab.left_force[sl].astype(np.float64), lab.object_force[sl].astype(np.float64)
+        noise = MJX_NOISE if backend == "mjx" else 0.0
+        bound = K * (dx + noise) * C_PROBES + ROUND[dtype]
+        assert lab.left_contact[sl][0].sum() > 20
+        assert np.all(lab.left_contact[sl] == lab.left_contact[sl][:1])
+        jump_h = np.abs(hf[1:] - hf[:1]).max(axis=(1, 2))
+        jump_o = np.abs(of[1:] - of[:1]).max(axis=(1, 2))
+        assert np.all(jump_h <= bound) and np.all(jump_o <= bound), (dtype.__name__, jump_h,
+                                                                       jump_o, bound)
+
+
+@pytest.mark.parametrize("backend", ["reference", "mujoco", "mjx"])
+def test_newton_third_law_per_frame(setup, backend):
+    lab = labels(setup, backend)
+    total = lab.object_force.astype(np.float64).sum(1) + lab.left_force.astype(np.float64).sum(1)
+    assert np.abs(total).max() <= 1e-6 * np.abs(lab.left_force).sum(axis=(1, 2)).max()
+
+
+def test_every_backend_picks_the_same_part(setup):
+    """The tie picks the base (part 0) in float64 and in float32, on every backend: the same
+    object vertices receive the reactions, with the same forces within float32 rounding."""
+    ref = labels(setup, "reference")
+    base = setup[0].parts == 0
+    got_lid = np.abs(ref.object_force[0][~base]).sum()
+    assert np.abs(ref.object_force[0][base]).sum() > 100.0
+    for backend in ("mujoco", "mjx"):
+        lab = labels(setup, backend)
+        np.testing.assert_array_equal(lab.left_contact, ref.left_contact)
+        np.testing.assert_allclose(lab.left_force, ref.left_force, atol=1e-3)
+        np.testing.assert_allclose(lab.object_force, ref.object_force, atol=1e-3)
+    # the lid still receives the reactions of the probes whose nearest part it is alone
+    assert got_lid > 0
