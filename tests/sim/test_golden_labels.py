@@ -1,32 +1,25 @@
-"""Golden hashes of the labels of seeded bench frames, on every backend (issue #14).
+"""Golden labels of seeded bench frames, on every backend, one set for every CPU (issue #14, #32).
 
-The restructuring of the label core must leave every label bit unchanged. These hashes were
-recorded from the code before it (2026-12-16, CPU, JAX on CPU): four seeded `make_frames` frames
-of `box_lid` (both built-in 634-vertex hands), one scene (one hull per part, no culling), each
-backend and candidate mode. A change of the label math must re-record them deliberately, and say
-so in its commit (re-recorded once for mjx: the device closest point's barycentrics from cross
-products, the float32 sliver fix of issue 15); a hash that moves during a refactor is a bug of the refactor. The hashes cover
-every label array in `ARRAY_KEYS` order: its name, dtype, shape and bytes.
-
-Float arithmetic differs in its last bits between CPUs (`fingerprints`), so a backend may have
-one hash per machine class seen; on a machine whose hash is new, every label array must match
-its fingerprint in `data/golden_fingerprints.json` within the tolerances of `fingerprints`.
-Rewrite that file only with the hashes: `python tests/sim/test_golden_labels.py --write`.
+Four seeded `make_frames` frames of `box_lid` (both built-in 634-vertex hands), one scene (one
+hull per part, no culling), each backend and candidate mode. Their labels are stored in
+`data/golden_labels.npz` and compared within `TOLERANCE` (DESIGN.md, "Exactness contract"):
+far above the last-bit differences between CPUs (XLA's and OpenBLAS's AVX2 / AVX-512 kernels
+round float32 sums differently: ~1e-8 m of distance, ~1e-4 N of force) and far below any real
+label change (a 0.1 mm depth is 0.5 N, a flipped normal or contact flag 87.5 N or more). Masks
+must match exactly: the frames hold no vertex within `THRESHOLD_GAP` of tau or delta, where
+rounding could flip the law's own thresholds (checked below). A deliberate change of the label
+maths re-records the file (`python tests/sim/test_golden_labels.py --write`) and says so in
+its commit.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
-
-sys.path.insert(0, str(Path(__file__).parent))
-from fingerprints import fingerprint, mismatch  # noqa: E402
 
 from egophi.sim.bench.frames import make_frames
 from egophi.sim.decompose import DecompositionSettings
@@ -34,30 +27,12 @@ from egophi.sim.labels import ARRAY_KEYS, compute_labels
 from egophi.sim.objects import load_object
 from egophi.sim.scene import build_scene
 
-# (backend, candidates) -> the hashes recorded, one per machine class: the first on the
-# AVX-512 machine of 2026-12-16, a second where an AVX2 AMD EPYC (2026-12-23) differs.
-GOLDEN = {
-    ("reference", "grid"): ("2eb958f03a5640b25564d8b72f7d4d51c18095a45f5d2a08c5c89406bb60aff7",),
-    ("mujoco", "grid"): ("2eb958f03a5640b25564d8b72f7d4d51c18095a45f5d2a08c5c89406bb60aff7",),
-    ("mjx", "grid"): ("f9d2e5968a4fd9ab4f99b007282d116b8b5a9b1f39a82f70b3c5a2faddbbcdb3",
-                      "f633d0c47400bdd9f788ba6bad057de880b764ec3cefffa0706846adc13f736d"),
-    ("mujoco", "knn"): ("79eb97d4d44430c6fdb07c14c408116cfa4d2fbe937035f89a7d14bc561460e8",),
-    ("mjx", "knn"): ("9b422571bae5ba8ce04676bf7d671f07e804502e8001c2ba0b759e5d6e8f8197",
-                     "f0de2e528551ada41e2eeef77abe141e71faf4c16a6adeaa9abb1961d4e1da2f"),
-}
-FINGERPRINTS = Path(__file__).parent / "data" / "golden_fingerprints.json"
-
-
-def labels_hash(labels) -> str:
-    """sha256 over every label array (name, dtype, shape, bytes) in `ARRAY_KEYS` order."""
-    h = hashlib.sha256()
-    for key in ARRAY_KEYS:
-        a = np.ascontiguousarray(getattr(labels, key))
-        h.update(key.encode())
-        h.update(str(a.dtype).encode())
-        h.update(str(a.shape).encode())
-        h.update(a.tobytes())
-    return h.hexdigest()
+CASES = (("reference", "grid"), ("mujoco", "grid"), ("mjx", "grid"), ("mujoco", "knn"),
+         ("mjx", "knn"))
+GOLDEN = Path(__file__).parent / "data" / "golden_labels.npz"
+# (absolute, relative) tolerance per kind of label array; masks: exact
+TOLERANCE = {"force": (1e-2, 1e-5), "dist": (1e-6, 0.0)}  # N, m
+THRESHOLD_GAP = 1e-6  # m: no golden vertex this close to tau or delta (masks are then exact)
 
 
 def golden_inputs(root: Path):
@@ -70,13 +45,26 @@ def golden_inputs(root: Path):
     return seq, scene
 
 
-def labels_mismatch(labels, prints: dict) -> list[str]:
-    """The label arrays that miss their fingerprint (`fingerprints.mismatch`), with why."""
+def label_mismatch(labels, golden, case: str) -> list[str]:
+    """The label arrays of `labels` that differ from the golden ones beyond `TOLERANCE`."""
     bad = []
     for key in ARRAY_KEYS:
-        why = mismatch(fingerprint(getattr(labels, key)), prints[key])
-        if why:
-            bad.append(f"{key}: {why}")
+        got, want = np.asarray(getattr(labels, key)), golden[f"{case}:{key}"]
+        if got.shape != want.shape or got.dtype != want.dtype:
+            bad.append(f"{key}: {got.dtype}{got.shape} != {want.dtype}{want.shape}")
+        elif want.dtype == bool:
+            if (n := int(np.sum(got != want))):
+                bad.append(f"{key}: {n} flags differ")
+        else:
+            atol, rtol = TOLERANCE["force" if key.endswith("_force") else "dist"]
+            fin = np.isfinite(want)
+            if not np.array_equal(fin, np.isfinite(got)):
+                bad.append(f"{key}: other entries in the zone")
+                continue
+            err = np.abs(got[fin].astype(np.float64) - want[fin])
+            over = err > atol + rtol * np.abs(want[fin])
+            if over.any():
+                bad.append(f"{key}: {int(over.sum())} entries off, up to {err.max():.3g}")
     return bad
 
 
@@ -85,51 +73,69 @@ def frames_and_scene(tmp_path_factory):
     return golden_inputs(tmp_path_factory.mktemp("golden"))
 
 
-@pytest.mark.parametrize(("backend", "candidates"), list(GOLDEN))
-def test_labels_match_the_golden_hash(frames_and_scene, backend, candidates):
+@pytest.fixture(scope="module")
+def golden():
+    with np.load(GOLDEN) as z:
+        return {k: z[k] for k in z.files}
+
+
+@pytest.mark.parametrize(("backend", "candidates"), CASES)
+def test_labels_match_the_golden_labels(frames_and_scene, golden, backend, candidates):
     seq, scene = frames_and_scene
     labels = compute_labels(seq, scene, backend=backend, candidates=candidates, device="cpu",
                             progress=False)
-    if labels_hash(labels) in GOLDEN[backend, candidates]:
-        return
-    prints = json.loads(FINGERPRINTS.read_text())[f"{backend}-{candidates}"]
-    assert not labels_mismatch(labels, prints), "labels moved beyond last-bit noise"
+    assert not label_mismatch(labels, golden, f"{backend}-{candidates}")
 
 
-def test_the_fingerprints_see_a_real_change(frames_and_scene):
-    """A depth 0.1 mm off on one in-zone vertex, or one contact flag more than the flips allowed,
-    fails the fingerprint check that a new machine's labels go through."""
+def test_the_golden_frames_are_away_from_the_thresholds(frames_and_scene, golden):
+    """No golden distance within THRESHOLD_GAP of tau or delta: exact masks are well posed."""
+    scene = frames_and_scene[1]
+    tau, delta = scene.params.tau, scene.params.delta
+    for case in CASES:
+        for side in ("left", "right"):
+            d = golden[f"{'-'.join(case)}:{side}_dist"].astype(np.float64)
+            d = d[np.isfinite(d)]
+            assert len(d) > 50
+            assert np.abs(d - tau).min() > THRESHOLD_GAP and np.abs(d - delta).min() > THRESHOLD_GAP
+
+
+def test_the_comparison_passes_rounding_and_sees_a_real_change(frames_and_scene, golden):
+    """A few ulps on every float label pass; a depth 0.1 mm off on one vertex, one flipped
+    contact flag, or one object force turned by 1 degree do not."""
     seq, scene = frames_and_scene
     labels = compute_labels(seq, scene, backend="reference", progress=False)
-    prints = json.loads(FINGERPRINTS.read_text())["reference-grid"]
-    assert not labels_mismatch(labels, prints)
+    case = "reference-grid"
+    assert not label_mismatch(labels, golden, case)
+    rng = np.random.default_rng(0)
+    noisy = {k: (getattr(labels, k) * (1 + rng.integers(-4, 5, getattr(labels, k).shape)
+                                       * np.finfo(np.float32).eps)).astype(np.float32)
+             for k in ARRAY_KEYS if getattr(labels, k).dtype == np.float32}
+    assert not label_mismatch(dataclasses.replace(labels, **noisy), golden, case)
     dist = labels.right_dist.copy()
     dist.reshape(-1)[np.flatnonzero(np.isfinite(dist))[0]] += 1e-4
-    assert labels_mismatch(dataclasses.replace(labels, right_dist=dist), prints)
+    assert label_mismatch(dataclasses.replace(labels, right_dist=dist), golden, case)
     contact = labels.object_contact.copy()
-    contact.reshape(-1)[np.flatnonzero(~contact)[:3]] = True
-    assert labels_mismatch(dataclasses.replace(labels, object_contact=contact), prints)
-
-
-def test_the_hash_sees_one_flipped_bit(frames_and_scene):
-    seq, scene = frames_and_scene
-    labels = compute_labels(seq, scene, backend="reference", progress=False)
-    assert labels_hash(labels) in GOLDEN["reference", "grid"]
-    dist = labels.right_dist.copy()
-    dist.view(np.uint32).reshape(-1)[np.flatnonzero(np.isfinite(dist))[0]] ^= 1
-    assert labels_hash(dataclasses.replace(labels, right_dist=dist)) not in GOLDEN["reference", "grid"]
+    contact.reshape(-1)[np.flatnonzero(~contact)[0]] = True
+    assert label_mismatch(dataclasses.replace(labels, object_contact=contact), golden, case)
+    force = labels.object_force.copy()
+    f, v = np.argwhere(np.abs(force).sum(-1) > 10)[0]
+    c, s = np.cos(np.radians(1)), np.sin(np.radians(1))
+    force[f, v] = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]], np.float32) @ force[f, v]
+    assert label_mismatch(dataclasses.replace(labels, object_force=force), golden, case)
 
 
 if __name__ == "__main__" and "--write" in sys.argv:
     import tempfile
 
+    from egophi.sim.fileio import save_npz
+
     with tempfile.TemporaryDirectory() as tmp:
         seq, scene = golden_inputs(Path(tmp))
         out = {}
-        for backend, candidates in GOLDEN:
+        for backend, candidates in CASES:
             lab = compute_labels(seq, scene, backend=backend, candidates=candidates, device="cpu",
                                  progress=False)
-            out[f"{backend}-{candidates}"] = {k: fingerprint(getattr(lab, k)) for k in ARRAY_KEYS}
-            print(backend, candidates, labels_hash(lab))
-    FINGERPRINTS.write_text(json.dumps(out, indent=1, sort_keys=True) + "\n")
-    print(f"-> {FINGERPRINTS}")
+            out.update({f"{backend}-{candidates}:{k}": np.asarray(getattr(lab, k))
+                        for k in ARRAY_KEYS})
+    save_npz(GOLDEN, compress=True, **out)
+    print(f"{len(out)} arrays -> {GOLDEN}")
