@@ -378,9 +378,12 @@ class ReferenceExecutor(Executor):
         self.num_frames = int(np.asarray(seq.object_arti).reshape(-1).shape[0])
         self.batch = max(1, self.num_frames)
         self.nv, self.valid = {}, {}
-        for s in SIDES:
-            verts, _, self.valid[s] = hand_inputs(seq, s)
-            self.nv[s] = 0 if verts is None else verts.shape[1]
+        for s in SIDES:  # shapes and flags only: the vertices are read per dispatch
+            verts, valid = getattr(seq, f"{s}_verts", None), getattr(seq, f"{s}_valid", None)
+            self.nv[s] = 0 if verts is None else int(np.shape(verts)[1])
+            self.valid[s] = (np.zeros(self.num_frames, bool) if verts is None
+                             else np.ones(self.num_frames, bool) if valid is None
+                             else np.asarray(valid, bool).reshape(self.num_frames))
         self.num_object_verts = int(self.obj.verts.shape[0])
         self.seconds = 0.0
 

@@ -5,7 +5,8 @@ one device (`backend_mjx.MjxExecutor`), the same labeller sharded over local dev
 (`shard_devices.ShardedExecutor`), the C MuJoCo loop (`backend_mujoco.MujocoExecutor`) or the
 float64 reference (`backend_mujoco.ReferenceExecutor`). `drive` does the rest, once for all:
 
-* allocates the dense outputs (`label_file.empty_outputs`) and cuts the frames into the
+* allocates the dense outputs (`label_file.empty_outputs`), or hands each finished batch to a
+  `sink` (streamed: memory bounded by the batch), and cuts the frames into the
   executor's batches, with one batch in flight while the previous one is fetched (JAX dispatch
   is asynchronous: the host copy and scatter of batch i overlap the device work of batch i+1);
 * reruns a batch whose static sizes overflowed (`overflow`) with the executor's grown sizes;
@@ -104,21 +105,23 @@ class _Tally:
         self.ambiguous = np.zeros(num_frames, np.int64)
         self.first_call_s = 0.0
 
-    def take(self, out: dict, res: dict, lo: int, hi: int) -> None:
-        """Copy the real frames of a batch into `out` and note its flags."""
+    def take(self, res: dict, lo: int, hi: int) -> np.ndarray:
+        """Note a batch's flags; its flagged frames (absolute indices)."""
         n = hi - lo
-        for key in out:
-            out[key][lo:hi] = res[key][:n]
+        flagged = np.zeros(0, np.int64)
         if "fallback" in res:
             self.has_fallback = True
-            self.flagged += (lo + np.flatnonzero(res["fallback"][:n])).tolist()
+            flagged = lo + np.flatnonzero(res["fallback"][:n])
+            self.flagged += flagged.tolist()
         if "ambiguous" in res:
             self.has_ambiguous = True
             self.ambiguous[lo:hi] = res["ambiguous"][:n]
+        return flagged
 
 
-def _run_batches(ex: Executor, out: dict, tally: _Tally, bar) -> tuple:
-    """The loop over batches (one in flight, overflow reruns); the sizes used at the end."""
+def _run_batches(ex: Executor, consume, tally: _Tally, bar) -> tuple:
+    """The loop over batches (one in flight, overflow reruns), each finished batch handed to
+    `consume(res, lo, hi)` in frame order; the sizes used at the end."""
     F, B = ex.num_frames, ex.batch
     zone = ex.zone
 
@@ -147,40 +150,73 @@ def _run_batches(ex: Executor, out: dict, tally: _Tally, bar) -> tuple:
             tally.reruns += 1
             inflight.appendleft(start(lo, zone))
             continue
-        tally.take(out, res, lo, hi)
+        consume(res, lo, hi)
         bar.update(n)
     return zone
 
 
-def drive(ex: Executor, progress: bool = True) -> tuple[dict, dict]:
+def drive(ex: Executor, progress: bool = True, sink=None) -> tuple[dict | None, dict]:
     """Label a whole sequence with an executor.
 
+    Args:
+      ex: the executor.
+      progress: show a bar.
+      sink: None: return dense arrays of every frame. Else `sink(lo, hi, arrays)` receives
+        each batch's finished labels in frame order (flagged frames already recomputed,
+        invalid frames cleared; dense arrays of frames [lo, hi) only), and nothing is kept:
+        memory stays bounded by the batch, whatever the number of frames.
+
     Returns:
-      (dense label arrays dict (`label_file.ARRAY_KEYS`), backend meta dict).
+      (dense label arrays dict (`label_file.ARRAY_KEYS`), or None with a `sink`; backend meta).
     """
     from tqdm import tqdm
 
     F = ex.num_frames
-    out = empty_outputs(F, ex.nv, ex.num_object_verts)
+    out = empty_outputs(F if sink is None else 0, ex.nv, ex.num_object_verts)
+    keys = list(out)
     tally = _Tally(F)
     zone = ex.zone
+
+    def keep(res, lo, hi):
+        flagged = tally.take(res, lo, hi)
+        if sink is None:
+            for key in keys:
+                out[key][lo:hi] = res[key][:hi - lo]
+            return
+        batch = {key: np.array(res[key][:hi - lo]) for key in keys}
+        if len(flagged):  # streamed: the batch's uncertain frames now, not at the end
+            ref = ex.fallback(flagged)
+            for key in keys:
+                batch[key][flagged - lo] = ref[key]
+            tally.ambiguous[flagged] = ref["ambiguous"]
+        mask_invalid(batch, {s: None if v is None else np.asarray(v)[lo:hi]
+                             for s, v in ex.valid.items()}, ex.nv)
+        sink(lo, hi, batch)
+
     t_start = time.perf_counter()
     if not ex.idle and F:
         bar = tqdm(total=F, unit="frame", disable=not (progress and ex.progress_bar),
                    desc=ex.desc)
-        zone = _run_batches(ex, out, tally, bar)
+        zone = _run_batches(ex, keep, tally, bar)
         bar.close()
         ex.finish(zone)
+    elif sink is not None and F:  # nothing can touch: empty labels, in batches
+        step = max(1, ex.batch)
+        for lo in range(0, F, step):
+            hi = min(F, lo + step)
+            sink(lo, hi, empty_outputs(hi - lo, ex.nv, ex.num_object_verts))
     total = time.perf_counter() - t_start
-    if tally.flagged:
+    if tally.flagged and sink is None:
         flagged = np.asarray(tally.flagged)
         ref = ex.fallback(flagged)
         for key in out:
             out[key][flagged] = ref[key]
         tally.ambiguous[flagged] = ref["ambiguous"]
+    if tally.flagged:
         log.info("%d frame(s) not certified by the batch pass, recomputed exactly (%s)",
-                 len(flagged), ex.fallback_desc())
-    mask_invalid(out, ex.valid, ex.nv)
+                 len(tally.flagged), ex.fallback_desc())
+    if sink is None:
+        mask_invalid(out, ex.valid, ex.nv)
     meta = ex.meta()
     timing = meta.pop("timing", {})
     if zone is not None:
@@ -195,4 +231,4 @@ def drive(ex: Executor, progress: bool = True) -> tuple[dict, dict]:
     if tally.has_ambiguous:
         meta["sign_ambiguous"] = int(tally.ambiguous.sum())
     meta["timing"] = timing
-    return out, meta
+    return (out if sink is None else None), meta

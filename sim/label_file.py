@@ -153,6 +153,68 @@ def write_labels(path: str | os.PathLike, labels: Labels) -> Path:
     return path
 
 
+class SparseLabelWriter:
+    """A label file written from batches of frames (streamed labelling: `label_driver.drive`'s
+    sink): each batch is reduced to its sparse entries at once, so memory grows with the
+    entries kept (in-zone, in-contact and loaded vertices), never with dense arrays of every
+    frame. `close(meta)` writes the same file as `write_labels` of the dense labels, atomically.
+    """
+
+    def __init__(self, path: str | os.PathLike, num_frames: int, nv: dict, num_object_verts: int):
+        self.path = Path(path)
+        self.F, self.nv, self.V_O = int(num_frames), dict(nv), int(num_object_verts)
+        self.next = 0
+        self.parts: dict[str, list[np.ndarray]] = {}
+
+    def _put(self, prefix: str, V: int, lo: int, keep: np.ndarray, values: dict) -> None:
+        idx = np.flatnonzero(keep).astype(np.int64) + lo * V
+        self.parts.setdefault(f"{prefix}_index", []).append(idx)
+        for name, a in values.items():
+            self.parts.setdefault(f"{prefix}_{name}_values", []).append(a)
+
+    def __call__(self, lo: int, hi: int, arrays: dict) -> None:
+        """Add frames [lo, hi) (dense arrays of those frames), in frame order."""
+        if lo != self.next or hi > self.F:
+            raise ValueError(f"frames [{lo}, {hi}) out of order (next {self.next} of {self.F})")
+        self.next = hi
+        for side in SIDES:
+            force, contact, dist = (np.asarray(arrays[f"{side}_{k}"])
+                                    for k in ("force", "contact", "dist"))
+            keep = (np.isfinite(dist) | contact | np.any(force != 0, axis=-1)).reshape(-1)
+            self._put(side, self.nv[side], lo, keep,
+                      {"force": force.reshape(-1, 3)[keep].astype(np.float32),
+                       "contact": contact.reshape(-1)[keep].astype(bool),
+                       "dist": dist.reshape(-1)[keep].astype(np.float32)})
+        of, oc = np.asarray(arrays["object_force"]), np.asarray(arrays["object_contact"])
+        keep = (oc | np.any(of != 0, axis=-1)).reshape(-1)
+        self._put("object", self.V_O, lo, keep,
+                  {"force": of.reshape(-1, 3)[keep].astype(np.float32),
+                   "contact": oc.reshape(-1)[keep].astype(bool)})
+
+    def close(self, meta: dict) -> Path:
+        """Write the file (every frame must have been added)."""
+        if self.next != self.F:
+            raise ValueError(f"only {self.next} of {self.F} frames were added")
+        arrays: dict[str, np.ndarray] = {"layout": np.array(SPARSE_LAYOUT),
+                                         "meta": np.array(json.dumps(meta, default=json_default))}
+        empty = {"index": np.zeros(0, np.int64), "force": np.zeros((0, 3), np.float32),
+                 "contact": np.zeros(0, bool), "dist": np.zeros(0, np.float32)}
+        for prefix, V in [(s, self.nv[s]) for s in SIDES] + [("object", self.V_O)]:
+            arrays[f"{prefix}_shape"] = np.array([self.F, V], np.int64)
+            names = ("index", "force", "contact") + (() if prefix == "object" else ("dist",))
+            for name in names:
+                key = f"{prefix}_{name}" if name == "index" else f"{prefix}_{name}_values"
+                chunks = self.parts.get(key, [])
+                a = np.concatenate(chunks) if chunks else empty[name]
+                if name == "index":
+                    a = a.astype(_flat_index_dtype(self.F * V))
+                arrays[key] = a
+        with atomic_path(self.path, suffix=".npz") as tmp:
+            with open(tmp, "wb") as fh:
+                np.savez(fh, **arrays)
+        return self.path
+
+
 def _sparse_extra(extra: dict) -> dict[str, np.ndarray]:
     """The on-disk keys of the optional equilibrium arrays."""
     unknown = set(extra) - set(EQ_FRAME_KEYS) - {k for _, keys in EQ_VERTEX_GROUPS.values()

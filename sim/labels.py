@@ -117,6 +117,25 @@ def _versions() -> dict[str, str]:
     return out
 
 
+def _check_hand(seq: Sequence, side: str, chunk: int = 4096) -> None:
+    """`hand_inputs`' checks (shape, finite valid frames), a chunk of frames at a time: no
+    copy of the whole hand (the labelling of a long sequence stays bounded in memory)."""
+    F = len(np.asarray(seq.object_arti))
+    verts = getattr(seq, f"{side}_verts", None)
+    if verts is None:
+        return
+    if np.ndim(verts) != 3 or np.shape(verts)[0] != F or np.shape(verts)[2] != 3:
+        hand_inputs(seq, side)  # raises its one-line error
+    valid = getattr(seq, f"{side}_valid", None)
+    valid = np.ones(F, bool) if valid is None else np.asarray(valid, bool).reshape(F)
+    for lo in range(0, F, chunk):
+        fin = np.isfinite(np.asarray(verts[lo:lo + chunk])).all(axis=(1, 2))
+        bad = valid[lo:lo + chunk] & ~fin
+        if bad.any():
+            raise InputError(f"{side}_verts: non-finite vertices in frame "
+                             f"{lo + int(np.flatnonzero(bad)[0])}", getattr(seq, "path", None))
+
+
 def prepare_scene(seq: Sequence, scene: Scene | None, params: ContactParams | None = None,
                   needs_scene: bool = True, recull: bool = True,
                   progress: bool = False) -> tuple[Scene | None, ContactParams]:
@@ -146,7 +165,7 @@ def prepare_scene(seq: Sequence, scene: Scene | None, params: ContactParams | No
                              f"{scene_delta} m: rebuild the scene")
     object_pose_inputs(seq)
     for side in SIDES:
-        hand_inputs(seq, side)
+        _check_hand(seq, side)
     if needs_scene:
         from egophi.sim.scene_guard import scene_for_sequence
 
@@ -190,6 +209,48 @@ def compute_labels(seq: Sequence, scene: Scene | None, backend: str = "mjx",
       InputError: unknown backend, missing scene, bad devices, or a sequence that does not fit
         the scene.
     """
+    arrays, meta = _run(seq, scene, backend, batch, device, progress, params, candidates,
+                        recull, devices)
+    return Labels(**{k: arrays[k] for k in ARRAY_KEYS}, meta=meta)
+
+
+STREAM_BATCH = 256  # frames per dispatch of a streamed host loop (the reference's single call)
+
+
+def label_to_file(path, seq: Sequence, scene: Scene | None, backend: str = "mjx",
+                  batch: int | None = None, device: str | None = None, progress: bool = True,
+                  params: ContactParams | None = None, candidates: str = "grid",
+                  recull: bool = True, devices=None) -> dict:
+    """`compute_labels` streamed into a label file: each batch of frames is reduced to its
+    sparse entries as it finishes (`label_file.SparseLabelWriter`), so memory stays bounded by
+    the batch and the entries kept, whatever the number of frames. The file equals
+    `write_labels(path, compute_labels(...))` (same arguments); it is written atomically.
+
+    Returns:
+      The labels' meta.
+    """
+    from egophi.sim.label_file import SparseLabelWriter
+
+    holder = {}
+
+    def make_sink(ex):
+        if ex.zone is None and ex.batch > STREAM_BATCH:  # host loop of one dispatch: cut it
+            ex.batch = STREAM_BATCH
+            if not ex.progress_bar:  # the driver's bar instead of one per dispatch
+                ex.progress, ex.progress_bar = False, True
+        holder["w"] = SparseLabelWriter(path, ex.num_frames, ex.nv, ex.num_object_verts)
+        return holder["w"]
+
+    _, meta = _run(seq, scene, backend, batch, device, progress, params, candidates, recull,
+                   devices, make_sink)
+    holder["w"].close(meta)
+    return meta
+
+
+def _run(seq, scene, backend, batch, device, progress, params, candidates, recull, devices,
+         make_sink=None):
+    """The labelling run behind `compute_labels` / `label_to_file`: (dense arrays or None,
+    meta)."""
     if backend not in BACKENDS:
         raise InputError(f"unknown backend {backend!r} (choose from {', '.join(BACKENDS)})")
     factory, needs_scene = BACKENDS[backend]
@@ -205,7 +266,8 @@ def compute_labels(seq: Sequence, scene: Scene | None, backend: str = "mjx",
 
     t0 = time.perf_counter()
     executor = factory(seq, scene, params, batch, device, candidates, devices, progress)
-    arrays, backend_meta = drive(executor, progress)
+    sink = None if make_sink is None else make_sink(executor)
+    arrays, backend_meta = drive(executor, progress, sink)
     seconds = time.perf_counter() - t0
     F = int(np.asarray(seq.object_arti).shape[0])
     manifest = getattr(scene, "manifest", {}) if scene is not None else {}
@@ -223,7 +285,7 @@ def compute_labels(seq: Sequence, scene: Scene | None, backend: str = "mjx",
                    **backend_meta.pop("timing", {})},
         **backend_meta,
     }
-    return Labels(**{k: arrays[k] for k in ARRAY_KEYS}, meta=meta)
+    return arrays, meta
 
 
 # ---------------------------------------------------------------------------------------------
