@@ -10,12 +10,9 @@ class's new digests are under "also": `--add-machine`). Regenerate the manifest 
 intended change of the output: `python tests/sim/test_dataset_writer.py --write-manifest`
 (`--write-fingerprints` rewrites the fingerprints alone).
 
-Known defect (2026-12-24): the reference labels of the ARCTIC fixture's box are not a function of
-the geometry alone. Its lid and base have coincident faces; a hand vertex inside near them is as
-close to one as to the other, and rounding picks which part's vertices get the reaction. A 1-ulp
-change of the hand vertices moves up to ~970 N between the parts' corners (test_contact_ties.py,
-xfail until a tie rule lands). So `object_force_values` here can differ between CPUs by more
-than the fingerprint tolerances; each machine class's digests are recorded.
+The ARCTIC fixture's box has coincident lid and base faces; which part receives a reaction
+there is decided by the tie rule (DESIGN.md, "Coincident surfaces"), no longer by rounding
+(2026-12-24: the manifest was re-recorded for that rule; `test_contact_ties.py`).
 """
 
 from __future__ import annotations
