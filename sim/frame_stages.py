@@ -175,7 +175,10 @@ def exact_query(sa, st: FrameState) -> FrameState:
     A row whose nearest triangle is a face spanning both parts (it stretches with the hinge,
     so no template pseudo-normal holds for it) or whose parts disagree on the side
     (`inside_part` conflict) is unresolved (the frame falls back to the reference). The
-    geometry of the chosen triangle is differentiable in the rows and the hinge angle.
+    chosen triangle is its part's nearest, the part by the coincident-surface tie rule
+    (`contact.tie_part`: the lowest part within TIE_BAND of the nearest distance; the distance
+    stays the nearest's). Its geometry is differentiable in the rows and the hinge angle (the
+    distance of a row whose part the tie switched is not).
     """
     ex, p, Ra, row_ok = sa.exact, st.p_zone, st.Ra, st.row_ok
     faces_np = sa.object_faces  # device copy: indexed by traced ids
