@@ -15,8 +15,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from egophi.sim.contact import TIE_BAND, ContactParams
-from egophi.sim.sequence import Sequence
+from egophi.sim.formats.sequence import Sequence
+from egophi.sim.physics.contact import ContactParams
+from egophi.sim.physics.surface_query import TIE_BAND
 
 K = ContactParams().spring_constant
 STEP = 1e-9  # m, the perturbation of the second kind
@@ -28,8 +29,8 @@ MJX_NOISE = 2e-8  # m, float32 posing and distances of the `mjx` path (DESIGN.md
 
 
 def box(root):
-    from egophi.sim.fixtures.arctic import write_box_template
-    from egophi.sim.objects import load_object
+    from egophi.sim.datasets.fixtures.arctic import write_box_template
+    from egophi.sim.objects.load import load_object
 
     return load_object(str(write_box_template(root / "box"))), root
 
@@ -64,8 +65,8 @@ def hand_topology(n):
 
 @pytest.fixture(scope="module")
 def setup(tmp_path_factory):
-    from egophi.sim.decompose import DecompositionSettings
-    from egophi.sim.scene import build_scene
+    from egophi.sim.scene.build import build_scene
+    from egophi.sim.scene.decompose import DecompositionSettings
 
     obj, root = box(tmp_path_factory.mktemp("ties"))
     pts = probes(obj)
@@ -88,7 +89,7 @@ _LABELS: dict = {}
 
 
 def labels(setup, backend):
-    from egophi.sim.labels import compute_labels
+    from egophi.sim.label.compute import compute_labels
 
     if backend not in _LABELS:
         _, seq, scene = setup
@@ -99,7 +100,7 @@ def labels(setup, backend):
 
 def test_the_probes_reach_the_tie(setup):
     """Inside probes are tied: the lid's bottom and the base's top are equally close."""
-    from egophi.sim.contact import reference_query
+    from egophi.sim.physics.reference import reference_query
 
     obj, _, _ = setup
     pts = probes(obj)[:42]

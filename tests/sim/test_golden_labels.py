@@ -22,10 +22,11 @@ import numpy as np
 import pytest
 
 from egophi.sim.bench.frames import make_frames
-from egophi.sim.decompose import DecompositionSettings
-from egophi.sim.labels import ARRAY_KEYS, compute_labels
-from egophi.sim.objects import load_object
-from egophi.sim.scene import build_scene
+from egophi.sim.formats.labels import ARRAY_KEYS
+from egophi.sim.label.compute import compute_labels
+from egophi.sim.objects.load import load_object
+from egophi.sim.scene.build import build_scene
+from egophi.sim.scene.decompose import DecompositionSettings
 
 CASES = (("reference", "grid"), ("mujoco", "grid"), ("mjx", "grid"), ("mujoco", "knn"),
          ("mjx", "knn"))
@@ -127,7 +128,7 @@ def test_the_comparison_passes_rounding_and_sees_a_real_change(frames_and_scene,
 if __name__ == "__main__" and "--write" in sys.argv:
     import tempfile
 
-    from egophi.sim.fileio import save_npz
+    from egophi.sim.core.fileio import save_npz
 
     with tempfile.TemporaryDirectory() as tmp:
         seq, scene = golden_inputs(Path(tmp))

@@ -19,19 +19,18 @@ import numpy as np
 import pytest
 import trimesh
 
-from egophi.sim.contact import (
-    FEATURE_EPS,
+from egophi.sim.geometry.mesh_check import analyze_object
+from egophi.sim.objects.load import list_builtin_objects, load_object
+from egophi.sim.objects.model import ArticulatedObject
+from egophi.sim.objects.zoo import zoo_object
+from egophi.sim.physics.contact import (
     ContactParams,
-    mesh_pseudonormals,
     penalty_forces,
     reference_labels,
-    reference_query,
     spread_reaction,
 )
-from egophi.sim.mesh_check import analyze_object
-from egophi.sim.mesh_zoo import zoo_object
-from egophi.sim.object_model import ArticulatedObject
-from egophi.sim.objects import list_builtin_objects, load_object
+from egophi.sim.physics.reference import reference_query
+from egophi.sim.physics.surface_query import FEATURE_EPS, mesh_pseudonormals
 
 PARAMS = ContactParams()
 K, DELTA, TAU = PARAMS.spring_constant, PARAMS.delta, PARAMS.tau
@@ -380,8 +379,8 @@ def test_a_hand_entirely_inside_is_exact():
 
 
 def test_non_finite_hands_are_refused_in_one_line():
-    from egophi.sim.errors import InputError
-    from egophi.sim.sequence import validate_arrays
+    from egophi.sim.core.errors import InputError
+    from egophi.sim.formats.sequence import validate_arrays
 
     F, V = 2, 4
     arrays = {"object": np.array("cube"), "object_arti": np.zeros(F),
@@ -413,8 +412,8 @@ def golden_case(tmp_path_factory):
 def test_labels_are_bitwise_the_same_across_batches_and_chunks(golden_case, backend):
     """Batch sizes 4 and 1, and the sequence labelled in two chunks (3 + 1 frames): the same
     bits (`mjx`: three compiles, ~2 min on 2 cores, so slow; device counts: `test_shard`)."""
-    from egophi.sim.label_file import ARRAY_KEYS
-    from egophi.sim.labels import compute_labels
+    from egophi.sim.formats.labels import ARRAY_KEYS
+    from egophi.sim.label.compute import compute_labels
 
     seq, scene = golden_case
     run = lambda s, b: compute_labels(s, scene, backend=backend, batch=b,  # noqa: E731

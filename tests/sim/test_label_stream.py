@@ -1,4 +1,4 @@
-"""Streamed labelling (`labels.label_to_file`, `label_driver.drive(sink=...)`): the same file as
+"""Streamed labelling (`label.compute.label_to_file`, `label.driver.drive(sink=...)`): the same file as
 the dense path, in memory bounded by the batch, whatever the number of frames."""
 
 from __future__ import annotations
@@ -10,8 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from egophi.sim.label_file import ARRAY_KEYS, SparseLabelWriter, read_labels, write_labels
-from egophi.sim.labels import compute_labels, label_to_file
+from egophi.sim.formats.labels import ARRAY_KEYS, SparseLabelWriter, read_labels, write_labels
+from egophi.sim.label.compute import compute_labels, label_to_file
 
 sys.path.insert(0, str(Path(__file__).parent))
 
@@ -38,7 +38,7 @@ def test_streamed_file_equals_the_dense_file(golden_case, backend, tmp_path):
 
 
 def test_the_writer_refuses_gaps_and_missing_frames(tmp_path):
-    from egophi.sim.label_file import empty_outputs
+    from egophi.sim.formats.labels import empty_outputs
 
     nv = {"left": 3, "right": 0}
     w = SparseLabelWriter(tmp_path / "l.npz", 4, nv, 5)
@@ -54,10 +54,10 @@ _LONG = r"""
 import json, sys, tempfile
 from pathlib import Path
 import numpy as np, trimesh
-from egophi.sim.labels import compute_labels, label_to_file
-from egophi.sim.label_file import ARRAY_KEYS, read_labels
-from egophi.sim.objects import load_object
-from egophi.sim.sequence import Sequence
+from egophi.sim.label.compute import compute_labels, label_to_file
+from egophi.sim.formats.labels import ARRAY_KEYS, read_labels
+from egophi.sim.objects.load import load_object
+from egophi.sim.formats.sequence import Sequence
 
 F = int(sys.argv[1])
 ico = trimesh.creation.icosphere(subdivisions=1)
