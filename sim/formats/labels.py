@@ -143,6 +143,54 @@ def write_labels(path: str | os.PathLike, labels: Labels) -> Path:
     return path
 
 
+class SparseLabelWriter:
+    """A label file written from batches of frames (streamed labelling: `label.driver.drive`'s
+    sink): each batch is reduced to its sparse entries at once (`_sparse_group`, the schema's
+    sparse rule), so memory grows with the entries kept, never with dense arrays of every
+    frame. `close(meta)` writes the same file as `write_labels` of the dense labels, atomically.
+    """
+
+    def __init__(self, path: str | os.PathLike, num_frames: int, nv: dict, num_object_verts: int):
+        self.path = Path(path)
+        self.F, self.sizes = int(num_frames), {**dict(nv), "object": int(num_object_verts)}
+        self.next = 0
+        self.parts: dict[str, list[np.ndarray]] = {}
+
+    def __call__(self, lo: int, hi: int, arrays: dict) -> None:
+        """Add frames [lo, hi) (dense arrays of those frames), in frame order."""
+        if lo != self.next or hi > self.F:
+            raise ValueError(f"frames [{lo}, {hi}) out of order (next {self.next} of {self.F})")
+        self.next = hi
+        for group, quantities in groups(optional=False).items():
+            V = self.sizes[quantities[0].mesh]
+            for key, a in _sparse_group(group, quantities, arrays).items():
+                if key == f"{group}_index":
+                    a = a.astype(np.int64) + lo * V
+                if key != f"{group}_shape":
+                    self.parts.setdefault(key, []).append(a)
+
+    def close(self, meta: dict) -> Path:
+        """Write the file (every frame must have been added)."""
+        if self.next != self.F:
+            raise ValueError(f"only {self.next} of {self.F} frames were added")
+        arrays: dict[str, np.ndarray] = {"layout": np.array(SPARSE_LAYOUT),
+                                         "meta": np.array(json.dumps(meta, default=json_default))}
+        for group, quantities in groups(optional=False).items():
+            V = self.sizes[quantities[0].mesh]
+            arrays[f"{group}_shape"] = np.array([self.F, V], np.int64)
+            index = self.parts.get(f"{group}_index", [])
+            arrays[f"{group}_index"] = (np.concatenate(index) if index else
+                                        np.zeros(0, np.int64)).astype(_flat_index_dtype(self.F * V))
+            for q in quantities:
+                chunks = self.parts.get(f"{group}_{q.field}_values", [])
+                arrays[f"{group}_{q.field}_values"] = (
+                    np.concatenate(chunks) if chunks else np.zeros((0, *q.tail), q.dtype))
+        with atomic_path(self.path, suffix=".npz") as tmp:
+            with open(tmp, "wb") as fh:
+                np.savez(fh, **arrays)
+        return self.path
+
+
 def _sparse_extra(extra: dict) -> dict[str, np.ndarray]:
     """The on-disk keys of the optional (equilibrium) arrays."""
     unknown = sorted(k for k in extra if k not in BY_KEY or not BY_KEY[k].optional)

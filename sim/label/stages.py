@@ -175,7 +175,10 @@ def exact_query(sa, st: FrameState) -> FrameState:
     A row whose nearest triangle is a face spanning both parts (it stretches with the hinge,
     so no template pseudo-normal holds for it) or whose parts disagree on the side
     (`inside_part` conflict) is unresolved (the frame falls back to the reference). The
-    geometry of the chosen triangle is differentiable in the rows and the hinge angle.
+    chosen triangle is its part's nearest, the part by the coincident-surface tie rule
+    (`physics.contact.tie_part`: the lowest part within TIE_BAND of the nearest distance; the distance
+    stays the nearest's). Its geometry is differentiable in the rows and the hinge angle (the
+    distance of a row whose part the tie switched is not).
     """
     ex, p, Ra, row_ok = sa.exact, st.p_zone, st.Ra, st.row_ok
     faces_np = sa.object_faces  # device copy: indexed by traced ids
@@ -193,8 +196,8 @@ def exact_query(sa, st: FrameState) -> FrameState:
             insides.append(inside)
             unresolved |= row_ok & conflict
     D = jnp.stack(st.part_dist)  # (P, M)
-    bp = jnp.argmin(D, 0)
-    dmin = jnp.min(D, 0)
+    bp, dmin = surface_query.tie_part(jnp, D)  # the coincident-surface tie rule (lowest part)
+    switched = bp != jnp.argmin(D, 0)
     face = jnp.take_along_axis(jnp.stack(st.part_face), bp[None], 0)[0]
     face = jnp.where(jnp.isfinite(dmin), face, -1)
     if ex.num_span:
@@ -223,6 +226,7 @@ def exact_query(sa, st: FrameState) -> FrameState:
     normal = jnp.where(moved[:, None], normal @ Ra.T, normal)  # back to the object frame
     closest = jnp.where(moved[:, None], (q - sa.pivot) @ Ra.T + sa.pivot, q)
     found = (face >= 0) & row_ok
+    r = jnp.where(switched, dmin, r)  # a tied part's face: the distance stays the nearest's
     dist = jnp.where(found, jnp.where(r <= surface_query.ON_SURFACE_EPS32, 0.0, sign * r), jnp.inf)
     zero3 = jnp.zeros_like(q)
     return dataclasses.replace(

@@ -14,6 +14,7 @@ from egophi.sim.geometry import triangles as tg
 from egophi.sim.geometry import winding as wd
 from egophi.sim.physics.surface_query import (
     ON_SURFACE_EPS,
+    TIE_BAND,
     PseudoNormals,
     _check_mesh,
     _far_query,
@@ -42,7 +43,7 @@ def _signs(points, q, bary, tri, pseudo, faces, edge_bad, vert_bad):
 
 def reference_query(points, verts, faces, max_dist: float = np.inf,
                     sign_rule: str = "pseudonormal", return_winding: bool = False,
-                    union: bool = True):
+                    union: bool = True, face_rank=None):
     """Exact float64 signed distance from points to a triangle mesh (the `reference` backend).
 
     Distances are exact (closest point over every triangle that could be closer, found with
@@ -63,7 +64,7 @@ def reference_query(points, verts, faces, max_dist: float = np.inf,
     triangle) exceeds 1/2, for every point.
 
     Points farther than `max_dist` OUTSIDE the mesh are not resolved (dist = +inf, normal 0,
-    face -1). Points inside always get their exact (negative) distance, however deep.
+    face -1); points inside always get their exact (negative) distance, however deep.
 
     Args:
       points: (N, 3) query points (any float dtype; computed in float64).
@@ -76,6 +77,8 @@ def reference_query(points, verts, faces, max_dist: float = np.inf,
       union: rule "pseudonormal" on a surface without boundary: re-test positive signs with
         ray crossings, so that overlapping closed components count as their union (False: the
         sign of the closest sheet, e.g. for hands whose fingers may interpenetrate).
+      face_rank: (T,) int, optional: the coincident-surface tie rule (DESIGN.md, `_tie_rule`;
+        e.g. an object's `face_parts`). None: the nearest triangle gives everything.
 
     Returns:
       SurfaceQuery of (N,) points, float64 (and the (N,) winding numbers if asked).
@@ -121,11 +124,13 @@ def reference_query(points, verts, faces, max_dist: float = np.inf,
     if len(deep):  # inside, farther than max_dist: exact search bounded by the upper bound
         _resolve_deep(search, p, upper, deep, (d, tri, q, bary), pn, sign, resolved, pseudo,
                       faces)
+    tri, q, bary, sw = _tie_rule(search, p, d, tri, q, bary, resolved, face_rank, len(faces))
     u = p - q
     on_surface = d <= ON_SURFACE_EPS
     tc = verts[faces[np.maximum(tri, 0)]]
     corners = (tc[:, 0], tc[:, 1], tc[:, 2])
-    normal = outward_normal(np, u, np.where(np.isfinite(d), d, 0.0), sign, bary,
+    r_u = np.where(sw, np.linalg.norm(u, axis=-1), d)  # |u| of the tied face where switched
+    normal = outward_normal(np, u, np.where(np.isfinite(d), r_u, 0.0), sign, bary,
                             np.maximum(tri, 0), corners, pseudo, faces)
     bary = reaction_bary(np, bary, *corners)
     r = sel[resolved]
@@ -135,6 +140,61 @@ def reference_query(points, verts, faces, max_dist: float = np.inf,
     out.face[r] = tri[resolved]
     out.bary[r] = bary[resolved]
     return done()
+
+
+def _tie_rule(search, p, d, tri, q, bary, resolved, face_rank, num_faces):
+    """The coincident-surface tie rule: of the triangles within `TIE_BAND` of a point's nearest
+    distance, the lowest rank gives the normal, closest point and reaction; the distance and its
+    sign stay the nearest triangle's. Returns (tri, q, bary, switched)."""
+    sw = np.zeros(len(p), bool)
+    if face_rank is None:
+        return tri, q, bary, sw
+    rank = np.asarray(face_rank, np.int64).reshape(-1)
+    if rank.shape != (num_faces,):
+        raise ValueError(f"face_rank must have shape ({num_faces},), got {rank.shape}")
+    if rank.min() == rank.max():
+        return tri, q, bary, sw
+    t2, q2, b2, sw = _band_pick(search, p, np.where(resolved, d, np.inf), tri, rank, TIE_BAND)
+    return (np.where(sw, t2, tri), np.where(sw[:, None], q2, q), np.where(sw[:, None], b2, bary),
+            sw)
+
+
+def _band_pick(search, points, d, tri, rank, band: float):
+    """The coincident-surface tie rule: of the triangles within `band` of each point's
+    nearest distance `d` (N,), those of the lowest `rank` (per ORIGINAL face, e.g. its
+    part), and of these the nearest.
+
+    Returns (tri (N,) ORIGINAL face id, q (N, 3), bary (N, 3), switched (N,) bool): where
+    the nearest triangle `tri` (N,) already has the lowest rank in the band, `switched` is
+    False and the caller keeps its own closest point (bit for bit).
+    """
+    n = len(points)
+    out_tri = np.asarray(tri, np.int64).copy()
+    out_q = np.zeros((n, 3))
+    out_b = np.zeros((n, 3))
+    switched = np.zeros(n, bool)
+    live = np.flatnonzero(np.isfinite(d) & (out_tri >= 0))
+    if len(live) == 0:
+        return out_tri, out_q, out_b, switched
+    pt, t = search.candidates(points[live], d[live] + band)
+    if len(pt) == 0:
+        return out_tri, out_q, out_b, switched
+    q, bary = tg.closest_point_xp(np, points[live][pt], search.a[t], search.b[t], search.c[t])
+    diff = points[live][pt] - q
+    dd = np.sqrt(tg._dot(np, diff, diff))
+    keep = np.flatnonzero(dd <= d[live][pt] + band)
+    r = np.asarray(rank)[search.good_ids[t[keep]]]
+    order = keep[np.lexsort((dd[keep], r, pt[keep]))]
+    _, first = np.unique(pt[order], return_index=True)
+    best = order[first]
+    who = live[pt[best]]
+    lower = np.asarray(rank)[search.good_ids[t[best]]] < np.asarray(rank)[out_tri[who]]
+    who, best = who[lower], best[lower]
+    out_tri[who] = search.good_ids[t[best]]
+    out_q[who] = q[best]
+    out_b[who] = bary[best]
+    switched[who] = True
+    return out_tri, out_q, out_b, switched
 
 
 def _checked_args(points, verts, faces, max_dist, sign_rule: str):
@@ -186,7 +246,7 @@ def _resolve_deep(search, p, upper, deep, nearest, pn, sign, resolved, pseudo, f
 
 
 def _pseudonormal_signs(p, d, tri, q, bary, ties, resolved, pseudo, faces, topo, good, verts,
-                        union: bool = True):
+                        union: bool = True, face_rank=None):
     """Signs of the "pseudonormal" rule (see `reference_query`): (sign, feature pseudo-normal,
     indices of unresolved points that lie inside, i.e. deeper than max_dist)."""
     edge_bad, vert_bad, balanced = tg.ambiguous_features(faces, topo, good)
