@@ -103,9 +103,8 @@ def _sequence_object(seq):
 
 def label_one(seq_path: Path, out_path: Path, scene, args) -> None:
     """Read, label and write one sequence; InputErrors name `seq_path`."""
-    from egophi.sim.formats.labels import write_labels
     from egophi.sim.formats.sequence import read_sequence
-    from egophi.sim.label.compute import compute_labels
+    from egophi.sim.label.compute import label_to_file
 
     try:
         seq = read_sequence(seq_path)
@@ -116,15 +115,16 @@ def label_one(seq_path: Path, out_path: Path, scene, args) -> None:
             obj = scene.object if scene is not None else _sequence_object(seq)
             if obj is not None:
                 warn_if_far(seq, obj, seq_path)
-        labels = compute_labels(seq, scene, backend=args.backend, batch=args.batch,
-                                device=args.device, progress=not args.no_progress,
-                                recull=not args.no_recull, candidates=args.candidates,
-                                devices=None if args.shard == "none" else args.shard)
+        # streamed: each finished batch goes straight into the sparse file (bounded memory)
+        label_to_file(out_path, seq, scene, backend=args.backend, batch=args.batch,
+                      device=args.device, progress=not args.no_progress,
+                      recull=not args.no_recull, candidates=args.candidates,
+                      devices=None if args.shard == "none" else args.shard,
+                      meta_extra={"sequence": seq_path.stem})
     except InputError as e:
         if e.path is None:
             raise InputError(str(e), seq_path) from None
         raise
-    write_labels(out_path, labels.replace(meta={**labels.meta, "sequence": seq_path.stem}))
 
 
 def check_args(args: argparse.Namespace) -> None:

@@ -169,7 +169,7 @@ STREAM_BATCH = 256  # frames per dispatch of a streamed host loop (the reference
 def label_to_file(path, seq: Sequence, scene: Scene | None, backend: str = "mjx",
                   batch: int | None = None, device: str | None = None, progress: bool = True,
                   params: ContactParams | None = None, candidates: str = "grid",
-                  recull: bool = True, devices=None) -> dict:
+                  recull: bool = True, devices=None, meta_extra: dict | None = None) -> dict:
     """`compute_labels` streamed into a label file: each batch of frames is reduced to its
     sparse entries as it finishes (`formats.labels.SparseLabelWriter`), so memory stays bounded by
     the batch and the entries kept, whatever the number of frames. The file equals
@@ -192,6 +192,7 @@ def label_to_file(path, seq: Sequence, scene: Scene | None, backend: str = "mjx"
 
     _, meta = _run(seq, scene, backend, batch, device, progress, params, candidates, recull,
                    devices, make_sink)
+    meta = {**meta, **(meta_extra or {})}
     holder["w"].close(meta)
     return meta
 
