@@ -1,4 +1,4 @@
-"""Eval forward of a fixed-shape batch replayed from a CUDA graph.
+"""Eval forward and training step of a fixed-shape batch replayed from a CUDA graph.
 
 At batch 1 the network is launch-bound: its forward is a few thousand small kernels, each
 costing more to launch than to run. `GraphedForward` captures the whole eval forward once
@@ -9,6 +9,12 @@ runs, on copies of the inputs in static buffers.
 A graph holds for one input signature: tensor shapes and dtypes, the hands' `*_valid` flags
 (they pick the key masks) and the mesh edges (they pick the neighbour tables). `__call__`
 raises ValueError on any other batch; `GraphedForwards` keeps one graph per signature.
+
+`GraphedTrainStep` captures a whole training step the same way (forward, losses, backward,
+gradient clip, optimizer step; "whole-network capture" of the CUDA-graphs notes of PyTorch).
+It needs an optimizer built with `capturable=True` (`torch.optim.AdamW(fused=True,
+capturable=True)`), and it holds for one signature, so it suits training on static shapes
+(benchmarks; a dataset of one object).
 """
 
 from __future__ import annotations
@@ -132,3 +138,78 @@ class GraphedForwards:
                 self.graphs.pop(next(iter(self.graphs)))
             g = self.graphs[sig] = GraphedForward(self.model, batch, self.amp_dtype)
         return g(batch, sig)
+
+
+class GraphedTrainStep:
+    """One training step of `model` on batches of `batch`'s signature, captured and replayed.
+
+    Each call copies the batch into the static inputs and replays forward, `loss_fn`,
+    backward, `clip_grad_norm_(max_norm)` (if not None) and `optimizer.step()`; it returns the
+    loss (a fresh tensor). The `warmup` eager steps on a side stream before the capture are
+    real optimizer steps on `batch`.
+
+    Args:
+      model: a module on a CUDA device; called as `model(batch, prepared=model.prepare(batch))`.
+      optimizer: built with `capturable=True` over `model`'s parameters.
+      batch: an example batch (targets included).
+      loss_fn: `(outputs, batch) -> scalar loss`.
+      amp_dtype: autocast dtype or None.
+      max_norm: gradient-norm clip, or None.
+      warmup: eager steps before the capture (at least 1: it allocates the optimizer state).
+
+    Raises:
+      ValueError: not on CUDA, or an optimizer that is not capturable.
+    """
+
+    def __init__(self, model: torch.nn.Module, optimizer: torch.optim.Optimizer, batch: dict,
+                 loss_fn, amp_dtype=None, max_norm: float | None = 1.0, warmup: int = 3):
+        device = next(model.parameters()).device
+        if device.type != "cuda":
+            raise ValueError("CUDA graphs need a CUDA device")
+        if not all(g.get("capturable", False) for g in optimizer.param_groups):
+            raise ValueError("the optimizer must be built with capturable=True")
+        model.train()
+        self.model, self.optimizer, self.loss_fn = model, optimizer, loss_fn
+        self.amp_dtype, self.max_norm, self.device = amp_dtype, max_norm, device
+        self.signature = signature(batch)
+        self.static = _on_device({k: v for k, v in batch.items() if not k.startswith("_")},
+                                 device)
+        self.prepared = model.prepare(self.static)
+        self._slots = [(p, x) for p, x in _leaves(self.static) if p[0] not in _SKIP]
+        stream = torch.cuda.Stream(device)
+        stream.wait_stream(torch.cuda.current_stream(device))
+        with torch.cuda.stream(stream):
+            for _ in range(max(1, warmup)):
+                self.optimizer.zero_grad(set_to_none=True)
+                self._step()
+        torch.cuda.current_stream(device).wait_stream(stream)
+        self.graph = torch.cuda.CUDAGraph()
+        self.optimizer.zero_grad(set_to_none=True)  # gradients live in the graph's pool
+        with torch.cuda.graph(self.graph):
+            self.loss = self._step()
+
+    def _step(self) -> Tensor:
+        amp = (torch.autocast("cuda", dtype=self.amp_dtype, cache_enabled=False)
+               if self.amp_dtype is not None else contextlib.nullcontext())
+        with amp:
+            out = self.model(self.static, prepared=self.prepared)
+        loss = self.loss_fn(out, self.static)
+        loss.backward()
+        if self.max_norm is not None:
+            torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.max_norm)
+        self.optimizer.step()
+        return loss.detach()
+
+    def __call__(self, batch: dict, sig: tuple | None = None) -> Tensor:
+        """Train one step on `batch`; ValueError if its signature differs from the captured."""
+        if (signature(batch) if sig is None else sig) != self.signature:
+            raise ValueError("batch differs from the captured one (shapes, valid flags or edges)")
+        src = dict(_leaves({k: v for k, v in batch.items() if not k.startswith("_")}))
+        for path, dst in self._slots:
+            value = src[path]
+            if isinstance(value, Tensor):
+                dst.copy_(value, non_blocking=True)
+            else:
+                dst.fill_(float(value))
+        self.graph.replay()
+        return self.loss.clone()

@@ -10,6 +10,7 @@ memory, and predict latency at batch 1. On CUDA the steps run under bf16 autocas
 Examples:
   egophi-learn bench --config paper --device cuda --batch 8 32 64 --out bench.json
   egophi-learn bench --config tiny --device cpu --batch 2 --object-verts 300 --steps 2
+  egophi-learn bench --data DATASET --batch 8 --workers 8     # the input pipeline alone
 """
 
 from __future__ import annotations
@@ -41,13 +42,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--predict-steps", type=int, default=10,
                         help="timed batch-1 predict calls")
     parser.add_argument("--compile", action="store_true",
-                        help="torch.compile the batched model (not the baseline)")
+                        help="add rows of the model with its repeated regions compiled "
+                             "(EgoPHI.compile_regions: torch.compile, fullgraph)")
     parser.add_argument("--compile-mode", default=None,
                         choices=["default", "reduce-overhead", "max-autotune",
                                  "max-autotune-no-cudagraphs"],
-                        help="torch.compile mode with --compile (reduce-overhead: CUDA graphs)")
+                        help="torch.compile mode with --compile")
     parser.add_argument("--cuda-graph", action="store_true",
-                        help="also time batch-1 predict replayed from a CUDA graph (CUDA only)")
+                        help="add rows of the training step and batch-1 predict replayed from "
+                             "CUDA graphs (CUDA only)")
     parser.add_argument("--checkpoint", action="store_true",
                         help="activation checkpointing of the interaction blocks (both models)")
     parser.add_argument("--no-baseline", action="store_true", help="skip the per-sample baseline")
@@ -55,6 +58,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="accelerator peak dense TFLOP/s for MFU; default: from the GPU "
                              "name (bf16 dense), none on CPU")
     parser.add_argument("--seed", type=int, default=0, help="seed of weights and inputs")
+    parser.add_argument("--data", default=None, metavar="DIR",
+                        help="measure only the training input pipeline on this dataset "
+                             "(loader samples/s, no model)")
+    parser.add_argument("--workers", type=int, default=8, help="DataLoader workers with --data")
+    parser.add_argument("--data-batches", type=int, default=50,
+                        help="timed batches with --data (after the first)")
     parser.add_argument("--out", default=None, help="write the results as JSON to this path")
 
 
@@ -76,39 +85,78 @@ def _autocast(device, dtype):
     return torch.autocast(device_type=device.type, dtype=dtype)
 
 
-def time_training(model, batch: dict, steps: int, warmup: int, dtype, loss_cfg) -> dict:
-    """Seconds per full training step (forward, losses, backward, clip, Adam step)."""
+def make_optimizer(model, device, capturable: bool = False):
+    """AdamW as `fit` builds it; fused (one kernel per step) on CUDA, `capturable` for graphs."""
+    import torch
+
+    fused = device.type == "cuda"
+    return torch.optim.AdamW(model.parameters(), lr=1e-4, weight_decay=1e-4, fused=fused or None,
+                             capturable=capturable and fused)
+
+
+def time_training(model, batch: dict, steps: int, warmup: int, dtype, loss_cfg,
+                  cuda_graph: bool = False) -> dict:
+    """Seconds per full training step (forward, losses, backward, clip, fused AdamW step).
+
+    `first_step_s` is the first warm-up step (compilation happens there); `cuda_graph` replays
+    the step from a `learn.cuda_graph.GraphedTrainStep` (`capture_s`: its warm-up and capture).
+    """
     import torch
 
     from egophi.learn.losses import compute_losses
 
     device = batch["image"].device
-    optimizer = torch.optim.Adam(model.parameters(), lr=1e-4, weight_decay=1e-4)
+    optimizer = make_optimizer(model, device, capturable=cuda_graph)
     model.train()
-    prepared = model.prepare(batch)  # host-side set-up once: no graph breaks under compile
+    result: dict = {}
 
-    def step():
-        optimizer.zero_grad(set_to_none=True)
-        with _autocast(device, dtype):
-            out = model(batch, prepared=prepared)
-        total, _ = compute_losses(out, batch, loss_cfg)
-        total.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
-        optimizer.step()
-        return total
+    def loss_fn(out, b):
+        return compute_losses(out, b, loss_cfg)[0]
 
-    for _ in range(warmup):
-        step()
+    if cuda_graph:
+        from egophi.learn.cuda_graph import GraphedTrainStep
+
+        start = time.perf_counter()
+        step = GraphedTrainStep(model, optimizer, batch, loss_fn, dtype, max_norm=1.0,
+                                warmup=max(warmup, 1))
+        step.__call__(batch)
+        _sync(device)
+        result["capture_s"] = time.perf_counter() - start
+        sig = step.signature
+
+        def run_step():
+            return step(batch, sig)
+    else:
+        prepared = model.prepare(batch)  # host-side set-up once: no graph breaks under compile
+
+        def run_step():
+            optimizer.zero_grad(set_to_none=True)
+            with _autocast(device, dtype):
+                out = model(batch, prepared=prepared)
+            total = loss_fn(out, batch)
+            total.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+            optimizer.step()
+            return total
+
+        for i in range(warmup):
+            start = time.perf_counter()
+            run_step()
+            _sync(device)
+            if i == 0:
+                result["first_step_s"] = time.perf_counter() - start
     _sync(device)
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats(device)
     start = time.perf_counter()
     for _ in range(steps):
-        loss = step()
+        loss = run_step()
     _sync(device)
     seconds = (time.perf_counter() - start) / max(steps, 1)
-    result = {"step_s": seconds, "samples_per_s": batch["image"].shape[0] / seconds,
-              "loss": float(loss.detach())}
+    result.update({"step_s": seconds, "samples_per_s": batch["image"].shape[0] / seconds,
+                   "loss": float(loss.detach())})
+    if "first_step_s" in result:
+        result["compile_s"] = max(result["first_step_s"] - seconds, 0.0)
     if device.type == "cuda":
         result["peak_mem_gib"] = torch.cuda.max_memory_allocated(device) / 2 ** 30
     return result
@@ -145,6 +193,49 @@ def time_predict(model, batch: dict, steps: int, dtype, cuda_graph: bool = False
     return row
 
 
+def run_data_benchmark(root, batch_size: int = 8, workers: int = 8, batches: int = 50,
+                       device=None, split: str = "train", progress: bool = True) -> dict:
+    """Samples/s of `fit`'s training loader alone (decode, resize, targets, collate, pinned
+    host memory and the copy to `device`), without a model.
+
+    The first batch (worker start-up) is timed apart; the epoch is restarted if the split has
+    fewer than `batches` + 1 batches.
+    """
+    import torch
+    from tqdm import tqdm
+
+    from egophi.learn.data import EgoPHIDataset, make_loader, to_device
+
+    device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    dataset = EgoPHIDataset(root, split)
+    loader, sampler = make_loader(dataset, batch_size, shuffle=True, workers=workers,
+                                  device=device)
+    epoch, n, samples, first_s = 0, 0, 0, None
+    bar = tqdm(total=batches + 1, desc="loader", disable=not progress)
+    start = time.perf_counter()
+    while n <= batches:
+        sampler.set_epoch(epoch)
+        for batch in loader:
+            batch = to_device(batch, device)
+            _sync(device)
+            bar.update()
+            if first_s is None:
+                first_s = time.perf_counter() - start
+                start = time.perf_counter()
+            else:
+                samples += batch["image"].shape[0]
+            n += 1
+            if n > batches:
+                break
+        epoch += 1
+    seconds = time.perf_counter() - start
+    bar.close()
+    return {"dataset": str(root), "split": split, "frames": len(dataset), "batch": batch_size,
+            "workers": workers, "device": str(device), "batches": batches,
+            "first_batch_s": first_s, "samples_per_s": samples / max(seconds, 1e-9),
+            "image_size": dataset.input_size}
+
+
 def peak_flops(device, override_tflops: float | None) -> float | None:
     """Peak dense FLOP/s of the device (None if unknown)."""
     import torch
@@ -168,8 +259,10 @@ def run_benchmark(config: str = "paper", batches=(8, 32, 64), object_sizes=(1000
                   compile_mode: str | None = None, cuda_graph: bool = False) -> dict:
     """Run the benchmark and return its results (see module docstring).
 
-    `compile_mode` is `torch.compile`'s mode (with `compile_model`); `cuda_graph` adds a
-    batch-1 predict row replayed from a CUDA graph (`learn.cuda_graph`).
+    Rows (`model`): `batched` (eager), `compiled` (with `compile_model`: `EgoPHI.compile_regions`
+    with `compile_mode`), `graphed` (with `cuda_graph` on CUDA: training step and batch-1 predict
+    replayed from CUDA graphs, `learn.cuda_graph`; with `compile_model` also a
+    `compiled+graphed` predict row) and `baseline`.
 
     `on_row(results)`, if given, is called after every measured point with the results so far
     (so a run that is stopped early still leaves what it measured).
@@ -207,7 +300,15 @@ def run_benchmark(config: str = "paper", batches=(8, 32, 64), object_sizes=(1000
     del reference
     point = _Point(device, amp, hand_verts, seed, steps, warmup, predict_steps,
                    loss_config("paper"), peak_flops(device, peak_tflops))
-    kinds = [("batched", EgoPHI)] + ([("baseline", BaselineEgoPHI)] if baseline else [])
+    graphs = cuda_graph and device.type == "cuda"
+    # (row name, class, compile the regions, replay the step from a CUDA graph)
+    kinds = [("batched", EgoPHI, False, False)]
+    if graphs:
+        kinds.append(("graphed", EgoPHI, False, True))
+    if compile_model:
+        kinds.append(("compiled", EgoPHI, True, False))
+    if baseline:
+        kinds.append(("baseline", BaselineEgoPHI, False, False))
     bar = tqdm(total=len(kinds) * len(object_sizes) * (len(batches) + 1), desc="bench",
                disable=not progress)
 
@@ -217,12 +318,12 @@ def run_benchmark(config: str = "paper", batches=(8, 32, 64), object_sizes=(1000
         if on_row is not None:
             on_row(results)
 
-    for kind, cls in kinds:
+    for kind, cls, compiled, graphed in kinds:
         model = cls(cfg)
         model.load_state_dict(initial)
         model.to(device)
-        run = (torch.compile(model, mode=compile_mode) if (compile_model and kind == "batched")
-               else model)
+        if compiled:
+            model.compile_regions(mode=compile_mode)
         for size in object_sizes:
             flops_fwd, oom = results["flops"][str(size)]["total"], False
             for b in batches:
@@ -231,15 +332,16 @@ def run_benchmark(config: str = "paper", batches=(8, 32, 64), object_sizes=(1000
                     row["oom"] = True
                 else:
                     model.load_state_dict(initial)
-                    row.update(point.train(run, size, b, flops_fwd))
+                    row.update(point.train(model, size, b, flops_fwd, cuda_graph=graphed))
                     oom = bool(row.get("oom"))
                 done(results["train"], row)
             done(results["predict"], {"model": kind, "object_verts": size, "batch": 1,
-                                      **point.predict(run, size)})
-            if cuda_graph and kind == "batched" and device.type == "cuda":
-                results["predict"].append({"model": "graphed", "object_verts": size, "batch": 1,
+                                      **point.predict(model, size, cuda_graph=graphed)})
+            if graphs and compiled:  # the eval forward over compiled regions, graphed
+                results["predict"].append({"model": "compiled+graphed", "object_verts": size,
+                                           "batch": 1,
                                            **point.predict(model, size, cuda_graph=True)})
-        del model, run
+        del model
         if device.type == "cuda":
             torch.cuda.empty_cache()
     bar.close()
@@ -269,7 +371,8 @@ class _Point:
         self.steps, self.warmup, self.predict_steps = steps, warmup, predict_steps
         self.loss_cfg, self.peak = loss_cfg, peak
 
-    def train(self, model, size: int, batch_size: int, flops_fwd: float) -> dict:
+    def train(self, model, size: int, batch_size: int, flops_fwd: float,
+              cuda_graph: bool = False) -> dict:
         """Training throughput (samples/s, TFLOP/s, MFU), or {"oom": True}."""
         import torch
 
@@ -278,12 +381,17 @@ class _Point:
         row: dict = {}
         try:
             batch = synthetic_batch(batch_size, size, self.hand_verts, self.device, self.seed)
-            row.update(time_training(model, batch, self.steps, self.warmup, self.amp, self.loss_cfg))
+            row.update(time_training(model, batch, self.steps, self.warmup, self.amp, self.loss_cfg,
+                                     cuda_graph))
             achieved = 3 * flops_fwd * row["samples_per_s"]
             row["tflops"] = achieved / 1e12
             row["mfu"] = achieved / self.peak if self.peak else None
         except torch.OutOfMemoryError:
             row["oom"] = True
+        except RuntimeError as e:  # a capture that fails is a result of that row
+            if not cuda_graph:
+                raise
+            row["error"] = f"{type(e).__name__}: {str(e).splitlines()[0][:200]}"
         batch = None
         if self.device.type == "cuda":
             torch.cuda.empty_cache()
@@ -300,6 +408,10 @@ class _Point:
             return time_predict(model, one, self.predict_steps, self.amp, cuda_graph)
         except torch.OutOfMemoryError:
             return {"oom": True}
+        except RuntimeError as e:  # a capture that fails is a result of that row
+            if not cuda_graph:
+                raise
+            return {"error": f"{type(e).__name__}: {str(e).splitlines()[0][:200]}"}
 
 
 def _speedups(rows: list[dict]) -> dict:
@@ -326,24 +438,26 @@ def format_table(results: dict) -> str:
         lines.append(f"forward GFLOP/sample (object {size} v): {flops['total'] / 1e9:.2f} "
                      f"= {parts}")
     lines.append(f"{'model':<9} {'obj_v':>6} {'batch':>5} {'samples/s':>10} {'TFLOP/s':>8} "
-                 f"{'MFU':>6} {'peak GiB':>8} {'speedup':>8}")
+                 f"{'MFU':>6} {'peak GiB':>8} {'speedup':>8} {'setup s':>9}")
     for row in results["train"]:
-        if row.get("oom"):
-            lines.append(f"{row['model']:<9} {row['object_verts']:>6} {row['batch']:>5} "
-                         f"{'OOM':>10}")
+        head = f"{row['model']:<9} {row['object_verts']:>6} {row['batch']:>5} "
+        if row.get("oom") or row.get("error"):
+            lines.append(head + ("OOM" if row.get("oom") else row["error"]).rjust(10))
             continue
         mfu = f"{100 * row['mfu']:.1f}%" if row.get("mfu") is not None else "n/a"
         mem = f"{row['peak_mem_gib']:.1f}" if "peak_mem_gib" in row else "n/a"
         speed = results["speedup"].get(str(row["object_verts"]), {}).get(str(row["batch"]))
         speed = f"{speed:.1f}x" if (row["model"] == "batched" and speed) else ""
-        lines.append(f"{row['model']:<9} {row['object_verts']:>6} {row['batch']:>5} "
-                     f"{row['samples_per_s']:>10.1f} {row['tflops']:>8.2f} {mfu:>6} {mem:>8} "
-                     f"{speed:>8}")
+        first = row.get("compile_s", row.get("capture_s"))
+        first = f"{first:.1f}" if first is not None else ""
+        lines.append(head + f"{row['samples_per_s']:>10.1f} {row['tflops']:>8.2f} {mfu:>6} "
+                     f"{mem:>8} {speed:>8} {first:>9}")
     for row in results["predict"]:
-        lat = "OOM" if row.get("oom") else f"{row['latency_ms']:.1f} ms"
+        lat = ("OOM" if row.get("oom") else row["error"] if row.get("error")
+               else f"{row['latency_ms']:.1f} ms")
         if "capture_s" in row:
             lat += f" (capture {row['capture_s']:.1f} s, max |dF| from eager {row['max_dev_from_eager']:.2g} N)"
-        lines.append(f"predict batch 1: {row['model']:<9} object {row['object_verts']} v: {lat}")
+        lines.append(f"predict batch 1: {row['model']:<16} object {row['object_verts']} v: {lat}")
     return "\n".join(lines)
 
 
@@ -368,6 +482,18 @@ def run(args: argparse.Namespace) -> int:
     def write(results: dict) -> None:
         if args.out:
             save_json(args.out, json.loads(json.dumps(results, default=str)))
+
+    if args.data is not None:
+        if args.workers < 0 or args.data_batches < 1:
+            raise InputError("--workers must be >= 0 and --data-batches >= 1")
+        results = run_data_benchmark(args.data, args.batch[0], args.workers, args.data_batches,
+                                     args.device)
+        print(f"loader: {results['samples_per_s']:.1f} samples/s ({args.data}, split train, "
+              f"{results['frames']} frames at {results['image_size']} px, batch "
+              f"{results['batch']}, {results['workers']} workers, device {results['device']}; "
+              f"first batch {results['first_batch_s']:.2f} s)")
+        write(results)
+        return 0
 
     results = run_benchmark(args.config, args.batch, args.object_verts, args.hand_verts,
                             args.device, args.dtype, args.steps, args.warmup, args.predict_steps,

@@ -7,10 +7,14 @@ Per mesh m in (left, right, object):
     a_m = LN(g_m + CrossAttn_m(g_m, [g_o for o != m]))       mesh m attends to the other two
     out_m = LN(a_m + FFN_m(a_m))
 
-Cross-attention uses `torch.nn.functional.scaled_dot_product_attention` (fused kernels, no
-materialized attention matrix). Each context starts with a learned "null" token so that a mesh
-whose context is entirely masked (both hands invalid, for the object) still has a well-defined
-softmax; invalid hands are excluded with a key mask.
+Cross-attention uses `torch.nn.functional.scaled_dot_product_attention` on its fused (flash or
+memory-efficient) kernels: no attention matrix is materialized. Each context starts with a
+learned "null" token so that a mesh whose context is entirely masked (both hands invalid, for
+the object) still has a well-defined softmax. Invalid hands are excluded without an `attn_mask`
+(a boolean or float mask sends SDPA to kernels that materialize a `(B, H, Lq, Lk)` bias): the
+head dimension gets one extra channel, 1 in every query and `MASK_SCORE / scale` in every
+invalid key (0 in valid ones), so an invalid key's score drops by `-MASK_SCORE` and its softmax
+weight is exactly 0 in float32 (`exp(-1e4)` underflows) for any scores of realistic size.
 """
 
 from __future__ import annotations
@@ -23,6 +27,32 @@ from torch import Tensor, nn
 from egophi.learn.model.graph import GraphAttention, NeighborTable
 
 MESHES: tuple[str, ...] = ("left", "right", "object")
+
+#: Score offset of a masked key (after the softmax scale): its weight is exp(-1e4) = 0.
+MASK_SCORE = -1.0e4
+#: Extra head channels of the masked path (the bias channel, padded to a multiple of 8).
+_MASK_CHANNELS = 8
+
+
+def masked_attention(q: Float[Tensor, "B H Lq Dh"], k: Float[Tensor, "B H Lk Dh"],
+                     v: Float[Tensor, "B H Lk Dh"], key_valid: Bool[Tensor, "B Lk"]
+                     ) -> Float[Tensor, "B H Lq Dh"]:
+    """Softmax attention over the valid keys only, with no `attn_mask` (fused kernels).
+
+    Equal to `scaled_dot_product_attention(q, k, v, attn_mask=key_valid[:, None, None])` as
+    long as every row has a valid key and scores stay far above `MASK_SCORE`; see the module
+    docstring. Costs `_MASK_CHANNELS` more head channels.
+    """
+    b, h, lq, dh = q.shape
+    lk = k.shape[2]
+    scale = dh ** -0.5
+    bias = torch.where(key_valid, 0.0, MASK_SCORE / scale).to(k.dtype)        # (B, Lk)
+    pad = _MASK_CHANNELS - 1
+    q = torch.cat([q, q.new_ones(b, h, lq, 1), q.new_zeros(b, h, lq, pad)], dim=-1)
+    k = torch.cat([k, bias[:, None, :, None].expand(b, h, lk, 1), k.new_zeros(b, h, lk, pad)],
+                  dim=-1)
+    v = F.pad(v, (0, _MASK_CHANNELS))
+    return F.scaled_dot_product_attention(q, k, v, scale=scale)[..., :dh]
 
 
 def context_meshes(mesh: str) -> tuple[str, ...]:
@@ -68,16 +98,16 @@ class CrossAttention(nn.Module):
         Args:
           x: `(B, Lq, D)` queries.
           context: `(B, Lk, D)` keys/values.
-          key_mask: `(B, Lk)` True = attend; None = all keys valid (enables the flash kernel).
+          key_mask: `(B, Lk)` True = attend; None = all keys valid.
 
         Returns:
           `(B, Lq, D)`.
         """
         q, k, v = self.project(x, context)
-        mask = None
-        if key_mask is not None:
-            mask = F.pad(key_mask, (1, 0), value=True)[:, None, None, :]
-        o = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+        if key_mask is None:
+            o = F.scaled_dot_product_attention(q, k, v)
+        else:
+            o = masked_attention(q, k, v, F.pad(key_mask, (1, 0), value=True))
         b, h, lq, dh = o.shape
         return self.out(o.transpose(1, 2).reshape(b, lq, h * dh))
 

@@ -64,3 +64,49 @@ def test_graph_replay_matches_eager(amp):
     assert len(graphs.graphs) == 1
     with pytest.raises(ValueError, match="differs"):
         next(iter(graphs.graphs.values()))(dict(batch, left_valid=torch.tensor([False]).cuda()))
+
+
+def test_graphed_train_step_refusals():
+    from egophi.learn.cuda_graph import GraphedTrainStep
+
+    model = EgoPHI(model_config("tiny"))
+    batch = synthetic_batch(1, object_verts=60, hand_verts=40)
+    opt = torch.optim.AdamW(model.parameters())
+    with pytest.raises(ValueError, match="CUDA"):
+        GraphedTrainStep(model, opt, batch, lambda out, b: out["object"]["force"].sum())
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+def test_graphed_train_step_matches_eager_steps():
+    """Replayed training steps give the same losses and weights as eager steps (fp32)."""
+    from egophi.learn.config import loss_config
+    from egophi.learn.cuda_graph import GraphedTrainStep
+    from egophi.learn.losses import compute_losses
+
+    cfg = loss_config("paper")
+
+    def loss_fn(out, b):
+        return compute_losses(out, b, cfg)[0]
+
+    torch.manual_seed(0)
+    eager = EgoPHI(model_config("tiny")).cuda().train()
+    graphed = EgoPHI(model_config("tiny")).cuda().train()
+    graphed.load_state_dict(eager.state_dict())
+    batches = [synthetic_batch(2, object_verts=60, hand_verts=40, device="cuda", seed=s)
+               for s in range(5)]
+    opt_e = torch.optim.AdamW(eager.parameters(), lr=1e-3, fused=True, capturable=True)
+    opt_g = torch.optim.AdamW(graphed.parameters(), lr=1e-3, fused=True, capturable=True)
+    step = GraphedTrainStep(graphed, opt_g, batches[0], loss_fn, None, warmup=1)
+    losses = []
+    for b in batches[:1] + batches[1:]:
+        opt_e.zero_grad(set_to_none=True)
+        loss = loss_fn(eager(b), b)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(eager.parameters(), 1.0)
+        opt_e.step()
+        losses.append(float(loss))
+    # the warm-up step trained on batches[0]; the replays train on the rest
+    replayed = [float(step(b)) for b in batches[1:]]
+    assert replayed == pytest.approx(losses[1:], rel=1e-4, abs=1e-5)
+    for p, q in zip(eager.parameters(), graphed.parameters(), strict=True):
+        assert torch.allclose(p, q, atol=1e-5)

@@ -298,3 +298,84 @@ def test_paper_config_forward_backward():
     assert torch.isfinite(total)
     assert all(p.grad is not None for p in net.parameters())
     assert len(out["pose"]) == 3 and out["object"]["force"].shape == (1, 1000, 3)
+
+
+def _old_cross_attention(layer, x, context, key_mask):
+    """The cross-attention math before the mask-free path (frozen here): a boolean attn_mask."""
+    q, k, v = layer.project(x, context)
+    mask = torch.nn.functional.pad(key_mask, (1, 0), value=True)[:, None, None, :]
+    o = torch.nn.functional.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+    b, h, lq, dh = o.shape
+    return layer.out(o.transpose(1, 2).reshape(b, lq, h * dh))
+
+
+@pytest.mark.parametrize("spread", [1.0, 30.0])
+def test_mask_free_cross_attention_equals_the_masked_one(spread):
+    """The bias-channel path drops invalid keys exactly as the boolean mask did, also with
+    scores far larger than the network's (`spread` scales the inputs)."""
+    from egophi.learn.model.blocks import CrossAttention
+
+    torch.manual_seed(0)
+    layer = CrossAttention(32, 4).double()
+    x = spread * torch.randn(3, 11, 32, dtype=torch.float64)
+    context = spread * torch.randn(3, 17, 32, dtype=torch.float64)
+    key_mask = torch.ones(3, 17, dtype=torch.bool)
+    key_mask[1, :9] = False   # one hand of sample 1 invalid
+    key_mask[2] = False       # sample 2: only the null key is left
+    new = layer(x, context, key_mask)
+    old = _old_cross_attention(layer, x, context, key_mask)
+    assert torch.allclose(new, old, atol=1e-10, rtol=1e-10)
+    # Changing the invalid keys changes nothing (their weight is exactly zero).
+    moved = context.clone()
+    moved[1, :9] += 5.0
+    moved[2] *= -3.0
+    assert torch.equal(layer(x, moved, key_mask)[1:], new[1:])
+    # Gradients agree too.
+    for out in (new, old):
+        out.square().sum().backward()
+    grads = [p.grad.clone() for p in layer.parameters()]
+    layer.zero_grad()
+    _old_cross_attention(layer, x, context, key_mask).square().sum().backward()
+    for g, p in zip(grads, layer.parameters(), strict=True):
+        assert torch.allclose(g, 2 * p.grad, atol=1e-8)
+
+
+def test_network_matches_the_boolean_mask_forward(model, batch):
+    """The whole forward with invalid hands equals the old boolean-mask math (float32)."""
+    import egophi.learn.model.blocks as blocks
+
+    with torch.no_grad():
+        new = model(batch)
+        original = blocks.CrossAttention.forward
+        try:
+            blocks.CrossAttention.forward = (lambda self, x, c, key_mask=None:
+                                             _old_cross_attention(self, x, c, key_mask)
+                                             if key_mask is not None else original(self, x, c))
+            old = model(batch)
+        finally:
+            blocks.CrossAttention.forward = original
+    for m in MESHES:
+        assert torch.allclose(new[m]["force"], old[m]["force"], atol=1e-5)
+        assert torch.allclose(new[m]["contact_logit"], old[m]["contact_logit"], atol=1e-5)
+    assert torch.allclose(new["pose"][-1]["verts"], old["pose"][-1]["verts"], atol=1e-5)
+
+
+def test_compiled_regions_are_whole_graphs(batch):
+    """`compile_regions` compiles every block with fullgraph=True (a graph break would raise)
+    and leaves the forward, its gradients and the state-dict keys as they were."""
+    torch.manual_seed(0)
+    eager = EgoPHI(model_config("tiny"))
+    compiled = EgoPHI(model_config("tiny"))
+    compiled.load_state_dict(eager.state_dict())
+    regions = compiled.compile_regions(backend="aot_eager")
+    assert len(regions) == 2 + len(compiled.backbone.vit.blocks)
+    assert list(compiled.state_dict()) == list(eager.state_dict())
+    outs = []
+    for net in (eager, compiled):
+        out = net(batch)
+        (out["object"]["force"].square().sum() + out["pose"][-1]["verts"].sum()).backward()
+        outs.append(out)
+    assert torch.allclose(outs[0]["object"]["force"], outs[1]["object"]["force"], atol=1e-5)
+    for (name, p), q in zip(eager.named_parameters(), compiled.parameters(), strict=True):
+        a, b = (torch.zeros_like(p) if g is None else g for g in (p.grad, q.grad))
+        assert torch.allclose(a, b, atol=1e-5, rtol=1e-4), name
