@@ -151,8 +151,11 @@ class TrainLoop:
         if ckpt is not None:
             net.load_state_dict(ckpt["model"])  # before wrapping: DDP broadcasts rank 0's weights
         self.model = wrap_model(net, dist)
+        # Fused on CUDA: one kernel per step for all parameters (fp32 master weights; bf16 is
+        # autocast's, not the weights').
         self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=config.lr,
-                                           weight_decay=config.weight_decay)
+                                           weight_decay=config.weight_decay,
+                                           fused=True if self.device.type == "cuda" else None)
         self.per_epoch = len(self.sampler.batches())
         self.total_steps = config.max_steps or self.per_epoch * config.epochs
         self.lr_factor = LRFactor(config.schedule, self.total_steps, config.warmup_steps,
