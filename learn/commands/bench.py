@@ -3,12 +3,16 @@
 Synthetic inputs: two hands (778 vertices each by default) and an object (1000 and 4000
 vertices by default) on sphere-like surfaces with mesh-like kNN edge graphs. For each object
 size and batch size it times full training steps (forward, losses, backward, gradient clip,
-Adam) of the batched model and of `BaselineEgoPHI` (same config, same initial weights),
-reports samples/s, model FLOPs utilization (analytic FLOPs, training = 3 x forward), peak GPU
-memory, and predict latency at batch 1. On CUDA the steps run under bf16 autocast by default.
+AdamW, fused on CUDA) of the batched model and of `BaselineEgoPHI` (same config, same initial
+weights), reports samples/s, model FLOPs utilization (analytic FLOPs, training = 3 x forward),
+peak GPU memory, the first step's extra seconds (compilation; graph capture) and predict
+latency at batch 1. On CUDA the steps run under bf16 autocast by default. `--compile` and
+`--cuda-graph` add rows of the compiled and the graph-replayed model; `--data DIR` measures the
+training input pipeline alone.
 
 Examples:
   egophi-learn bench --config paper --device cuda --batch 8 32 64 --out bench.json
+  egophi-learn bench --config paper --device cuda --batch 8 --compile --cuda-graph --no-baseline
   egophi-learn bench --config tiny --device cpu --batch 2 --object-verts 300 --steps 2
   egophi-learn bench --data DATASET --batch 8 --workers 8     # the input pipeline alone
 """

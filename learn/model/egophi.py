@@ -245,8 +245,12 @@ class EgoPHI(nn.Module):
         centre = torch.stack([(box[:, 0] + box[:, 2]) * 0.5 - 0.5,
                               (box[:, 1] + box[:, 3]) * 0.5 - 0.5,
                               torch.ones_like(box[:, 0])], dim=-1)
-        ray = torch.linalg.solve(K, centre[..., None])[..., 0]
-        ray = ray / ray[:, 2:3].clamp_min(1e-6)                       # unit depth
+        # K^-1 [u, v, 1] of the pinhole K of `project_points` (upper triangular, last row
+        # 0 0 1) in closed form: `linalg.solve` checks its result on the host, which no CUDA
+        # graph can capture.
+        y = (centre[:, 1] - K[:, 1, 2]) / K[:, 1, 1]
+        x = (centre[:, 0] - K[:, 0, 2] - K[:, 0, 1] * y) / K[:, 0, 0]
+        ray = torch.stack([x, y, torch.ones_like(x)], dim=-1)          # unit depth
         default = torch.full_like(count, self.cfg.default_depth_m)
         if not self.cfg.box_anchor:
             return torch.where(count > 0, hands, ray * default)

@@ -134,6 +134,26 @@ def test_first_pose_near_identity_at_hand_anchor(model, batch):
     assert abs(float(centre[2]) - 0.5) < 0.02
 
 
+def test_anchor_ray_is_the_inverse_intrinsics(model):
+    """The closed-form K^-1 of the anchor (no host sync, so CUDA graphs capture it) equals
+    `linalg.solve` with the skew and principal point of `project_points`' K."""
+    K = torch.tensor([[[900.0, 3.0, 112.0], [0.0, 880.0, 100.0], [0.0, 0.0, 1.0]],
+                      [[250.0, 0.0, 64.5], [0.0, 260.0, 63.0], [0.0, 0.0, 1.0]]],
+                     dtype=torch.float64)
+    box = torch.tensor([[10.0, 20.0, 90.0, 70.0], [0.0, 0.0, 128.0, 128.0]], dtype=torch.float64)
+    hands = {m: torch.zeros(2, 4, 3, dtype=torch.float64) for m in ("left", "right")}
+    valid = {m: torch.zeros(2, dtype=torch.bool) for m in ("left", "right")}
+    got = model._anchor(hands, valid, K, box)
+    centre = torch.stack([(box[:, 0] + box[:, 2]) * 0.5 - 0.5, (box[:, 1] + box[:, 3]) * 0.5 - 0.5,
+                          torch.ones(2, dtype=torch.float64)], dim=-1)
+    ray = torch.linalg.solve(K, centre[..., None])[..., 0]
+    expected = ray / ray[:, 2:3] * model.cfg.default_depth_m
+    assert torch.allclose(got, expected, atol=1e-12)
+    # and it projects back onto the box centre
+    uv = project_points(got[:, None], K)[:, 0]
+    assert torch.allclose(uv, centre[:, :2], atol=1e-9)
+
+
 def test_samples_are_independent_and_invalid_hands_ignored(model, batch):
     with torch.no_grad():
         full = model(batch)
