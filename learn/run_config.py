@@ -82,6 +82,11 @@ class TrainConfig:
     workers: int = 0
     """DataLoader worker processes."""
 
+    compile: bool = False
+    """torch.compile the network's repeated regions (interaction and ViT blocks, each one
+    graph without breaks: `EgoPHI.compile_regions`); the first steps of each new batch shape
+    compile."""
+
     max_steps: int = 0
     """Stop (and checkpoint) after this many optimizer steps in total; 0 = no limit."""
 

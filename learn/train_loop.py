@@ -150,6 +150,11 @@ class TrainLoop:
         net = build_model(config.model_builder, self.model_cfg)
         if ckpt is not None:
             net.load_state_dict(ckpt["model"])  # before wrapping: DDP broadcasts rank 0's weights
+        if config.compile:
+            if not hasattr(net, "compile_regions"):
+                raise InputError(f"--compile: the model of {config.model_builder!r} has no "
+                                 f"compile_regions()")
+            net.compile_regions()
         self.model = wrap_model(net, dist)
         # Fused on CUDA: one kernel per step for all parameters (fp32 master weights; bf16 is
         # autocast's, not the weights').
