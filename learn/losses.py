@@ -119,7 +119,9 @@ def vcb_class_weights(freq: Float[Tensor, " V"], cfg: LossConfig) -> Float[Tenso
     counts = cfg.vcb_vertex_blend * per_vertex + (1.0 - cfg.vcb_vertex_blend) * overall
     counts = counts.clamp_min(cfg.vcb_min_samples)
     counts = counts / counts.sum(dim=-1, keepdim=True) * cfg.vcb_samples
-    beta = torch.tensor(cfg.vcb_beta, dtype=torch.float64, device=freq.device)
+    # A Python float base, not a device tensor made from one: no host-to-device copy, so a
+    # CUDA graph can capture the loss.
+    beta = float(cfg.vcb_beta)
     effective = 1.0 - torch.pow(beta, counts.double())
     weights = ((1.0 - beta) / effective).float()
     return weights / weights.sum(dim=-1, keepdim=True)
@@ -146,7 +148,8 @@ def contact_regularization(prob: Float[Tensor, "B V"], valid: Float[Tensor, "B 1
     if freq is not None:
         return _masked_mean((prob - freq.to(prob)[None]).abs(), valid)
     if ratio is not None:
-        ratio = torch.as_tensor(ratio, dtype=prob.dtype, device=prob.device)
+        if isinstance(ratio, Tensor):
+            ratio = ratio.to(prob)
         return _masked_mean((prob.mean(dim=1, keepdim=True) - ratio).abs(), valid)
     return prob.new_zeros(())
 
