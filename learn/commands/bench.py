@@ -120,6 +120,8 @@ def time_training(model, batch: dict, steps: int, warmup: int, dtype, loss_cfg,
     if cuda_graph:
         from egophi.learn.cuda_graph import GraphedTrainStep
 
+        # The graph's memory pool is taken during the capture: count it in the peak.
+        torch.cuda.reset_peak_memory_stats(device)
         start = time.perf_counter()
         step = GraphedTrainStep(model, optimizer, batch, loss_fn, dtype, max_norm=1.0,
                                 warmup=max(warmup, 1))
@@ -150,7 +152,7 @@ def time_training(model, batch: dict, steps: int, warmup: int, dtype, loss_cfg,
             if i == 0:
                 result["first_step_s"] = time.perf_counter() - start
     _sync(device)
-    if device.type == "cuda":
+    if device.type == "cuda" and not cuda_graph:
         torch.cuda.reset_peak_memory_stats(device)
     start = time.perf_counter()
     for _ in range(steps):

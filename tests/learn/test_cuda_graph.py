@@ -29,6 +29,22 @@ def test_prepared_forward_is_the_forward():
         assert torch.equal(x, y)
 
 
+def _same_signature(like: dict, seed: int) -> dict:
+    """A synthetic batch of `like`'s shapes with new values (seed) and `like`'s edges (the
+    edges are part of a graph's signature; `synthetic_batch` draws them per seed)."""
+    device = like["image"].device
+    b = synthetic_batch(like["image"].shape[0], object_verts=like["obj_template"].shape[1],
+                        hand_verts=like["left_verts"].shape[1], device=device, seed=seed)
+    return dict(b, edges=like["edges"])
+
+
+def test_new_values_keep_the_signature():
+    first = synthetic_batch(2, object_verts=60, hand_verts=40, seed=0)
+    other = _same_signature(first, 7)
+    assert signature(other) == signature(first)
+    assert not torch.equal(other["image"], first["image"])
+
+
 def test_signature_tells_graphs_apart():
     batch = synthetic_batch(1, object_verts=60, hand_verts=40, seed=3)
     base = signature(batch)
@@ -53,8 +69,9 @@ def test_graph_replay_matches_eager(amp):
     torch.manual_seed(0)
     model = EgoPHI(model_config("tiny")).cuda().eval()
     graphs = GraphedForwards(model, amp)
+    first = synthetic_batch(1, object_verts=60, hand_verts=40, device="cuda", seed=1)
     for seed in (1, 2):  # same signature, new values: one capture, replayed on fresh inputs
-        batch = synthetic_batch(1, object_verts=60, hand_verts=40, device="cuda", seed=seed)
+        batch = _same_signature(first, seed)
         with torch.no_grad(), torch.autocast("cuda", dtype=amp or torch.float32,
                                              enabled=amp is not None):
             ref = model(batch)
@@ -92,13 +109,13 @@ def test_graphed_train_step_matches_eager_steps():
     eager = EgoPHI(model_config("tiny")).cuda().train()
     graphed = EgoPHI(model_config("tiny")).cuda().train()
     graphed.load_state_dict(eager.state_dict())
-    batches = [synthetic_batch(2, object_verts=60, hand_verts=40, device="cuda", seed=s)
-               for s in range(5)]
+    first = synthetic_batch(2, object_verts=60, hand_verts=40, device="cuda", seed=0)
+    batches = [_same_signature(first, s) for s in range(5)]
     opt_e = torch.optim.AdamW(eager.parameters(), lr=1e-3, fused=True, capturable=True)
     opt_g = torch.optim.AdamW(graphed.parameters(), lr=1e-3, fused=True, capturable=True)
     step = GraphedTrainStep(graphed, opt_g, batches[0], loss_fn, None, warmup=1)
     losses = []
-    for b in batches[:1] + batches[1:]:
+    for b in batches:
         opt_e.zero_grad(set_to_none=True)
         loss = loss_fn(eager(b), b)
         loss.backward()
