@@ -84,7 +84,7 @@ class TrainConfig:
 
     compile: bool = False
     """torch.compile the network's repeated regions (interaction and ViT blocks, each one
-    graph without breaks: `EgoPHI.compile_regions`); the first steps of each new batch shape
+    graph without breaks: `learn.model.compile`); the first steps of each new batch shape
     compile."""
 
     max_steps: int = 0

@@ -102,3 +102,59 @@ def make_loader(dataset, batch_size: int, *, shuffle: bool, seed: int = 0,
     loader = DataLoader(dataset, batch_sampler=sampler, collate_fn=dataset.collate, num_workers=workers,
                         pin_memory=torch.device(device).type == "cuda", generator=generator)
     return loader, sampler
+
+
+def loader_throughput(dataset, batch_size: int = 8, workers: int = 8, batches: int = 50,
+                      device: torch.device | str = "cpu", progress: bool = True) -> dict:
+    """Samples/s of a training loader (`make_loader`, shuffled) alone, without a model:
+    decoding, resizing, targets, collate, pinned host memory and the copy to `device`.
+
+    The first batch (worker start-up) is timed apart; epochs restart until `batches` more
+    batches have been read.
+
+    Returns:
+      dict with `frames`, `batch`, `workers`, `device`, `batches`, `first_batch_s`,
+      `samples_per_s`, `image_size`.
+    """
+    import time
+
+    from tqdm import tqdm
+
+    device = torch.device(device)
+
+    def to_device(x):  # as `learn.data.to_device` (which imports this module)
+        if isinstance(x, torch.Tensor):
+            return x.to(device, non_blocking=True)
+        return {k: to_device(v) for k, v in x.items()} if isinstance(x, dict) else x
+
+    loader, sampler = make_loader(dataset, batch_size, shuffle=True, workers=workers,
+                                  device=device)
+
+    def sync():
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+
+    epoch, n, samples, first_s = 0, 0, 0, None
+    bar = tqdm(total=batches + 1, desc="loader", disable=not progress)
+    start = time.perf_counter()
+    while n <= batches:
+        sampler.set_epoch(epoch)
+        for batch in loader:
+            batch = to_device(batch)
+            sync()
+            bar.update()
+            if first_s is None:
+                first_s = time.perf_counter() - start
+                start = time.perf_counter()
+            else:
+                samples += batch["image"].shape[0]
+            n += 1
+            if n > batches:
+                break
+        epoch += 1
+    seconds = time.perf_counter() - start
+    bar.close()
+    return {"split": getattr(dataset, "split", None), "frames": len(dataset),
+            "batch": batch_size, "workers": workers, "device": str(device), "batches": batches,
+            "first_batch_s": first_s, "samples_per_s": samples / max(seconds, 1e-9),
+            "image_size": getattr(dataset, "input_size", None)}

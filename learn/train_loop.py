@@ -151,10 +151,13 @@ class TrainLoop:
         if ckpt is not None:
             net.load_state_dict(ckpt["model"])  # before wrapping: DDP broadcasts rank 0's weights
         if config.compile:
-            if not hasattr(net, "compile_regions"):
-                raise InputError(f"--compile: the model of {config.model_builder!r} has no "
-                                 f"compile_regions()")
-            net.compile_regions()
+            from egophi.learn.model.compile import compile_regions
+            from egophi.learn.model.egophi import EgoPHI
+
+            if not isinstance(net, EgoPHI):
+                raise InputError(f"--compile needs an EgoPHI network; {config.model_builder!r} "
+                                 f"built a {type(net).__name__}")
+            compile_regions(net)
         self.model = wrap_model(net, dist)
         # Fused on CUDA: one kernel per step for all parameters (fp32 master weights; bf16 is
         # autocast's, not the weights').

@@ -47,7 +47,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="timed batch-1 predict calls")
     parser.add_argument("--compile", action="store_true",
                         help="add rows of the model with its repeated regions compiled "
-                             "(EgoPHI.compile_regions: torch.compile, fullgraph)")
+                             "(learn.model.compile.compile_regions: torch.compile, fullgraph)")
     parser.add_argument("--compile-mode", default=None,
                         choices=["default", "reduce-overhead", "max-autotune",
                                  "max-autotune-no-cudagraphs"],
@@ -199,49 +199,6 @@ def time_predict(model, batch: dict, steps: int, dtype, cuda_graph: bool = False
     return row
 
 
-def run_data_benchmark(root, batch_size: int = 8, workers: int = 8, batches: int = 50,
-                       device=None, split: str = "train", progress: bool = True) -> dict:
-    """Samples/s of `fit`'s training loader alone (decode, resize, targets, collate, pinned
-    host memory and the copy to `device`), without a model.
-
-    The first batch (worker start-up) is timed apart; the epoch is restarted if the split has
-    fewer than `batches` + 1 batches.
-    """
-    import torch
-    from tqdm import tqdm
-
-    from egophi.learn.data import EgoPHIDataset, make_loader, to_device
-
-    device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
-    dataset = EgoPHIDataset(root, split)
-    loader, sampler = make_loader(dataset, batch_size, shuffle=True, workers=workers,
-                                  device=device)
-    epoch, n, samples, first_s = 0, 0, 0, None
-    bar = tqdm(total=batches + 1, desc="loader", disable=not progress)
-    start = time.perf_counter()
-    while n <= batches:
-        sampler.set_epoch(epoch)
-        for batch in loader:
-            batch = to_device(batch, device)
-            _sync(device)
-            bar.update()
-            if first_s is None:
-                first_s = time.perf_counter() - start
-                start = time.perf_counter()
-            else:
-                samples += batch["image"].shape[0]
-            n += 1
-            if n > batches:
-                break
-        epoch += 1
-    seconds = time.perf_counter() - start
-    bar.close()
-    return {"dataset": str(root), "split": split, "frames": len(dataset), "batch": batch_size,
-            "workers": workers, "device": str(device), "batches": batches,
-            "first_batch_s": first_s, "samples_per_s": samples / max(seconds, 1e-9),
-            "image_size": dataset.input_size}
-
-
 def peak_flops(device, override_tflops: float | None) -> float | None:
     """Peak dense FLOP/s of the device (None if unknown)."""
     import torch
@@ -265,8 +222,8 @@ def run_benchmark(config: str = "paper", batches=(8, 32, 64), object_sizes=(1000
                   compile_mode: str | None = None, cuda_graph: bool = False) -> dict:
     """Run the benchmark and return its results (see module docstring).
 
-    Rows (`model`): `batched` (eager), `compiled` (with `compile_model`: `EgoPHI.compile_regions`
-    with `compile_mode`), `graphed` (with `cuda_graph` on CUDA: training step and batch-1 predict
+    Rows (`model`): `batched` (eager), `compiled` (with `compile_model`:
+    `learn.model.compile.compile_regions` with `compile_mode`), `graphed` (with `cuda_graph` on CUDA: training step and batch-1 predict
     replayed from CUDA graphs, `learn.cuda_graph`; with `compile_model` also a
     `compiled+graphed` predict row) and `baseline`.
 
@@ -285,6 +242,7 @@ def run_benchmark(config: str = "paper", batches=(8, 32, 64), object_sizes=(1000
 
     from egophi.learn.config import loss_config, model_config
     from egophi.learn.model.baseline_loop import BaselineEgoPHI
+    from egophi.learn.model.compile import compile_regions
     from egophi.learn.model.egophi import EgoPHI
 
     device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
@@ -329,7 +287,7 @@ def run_benchmark(config: str = "paper", batches=(8, 32, 64), object_sizes=(1000
         model.load_state_dict(initial)
         model.to(device)
         if compiled:
-            model.compile_regions(mode=compile_mode)
+            compile_regions(model, mode=compile_mode)
         for size in object_sizes:
             flops_fwd, oom = results["flops"][str(size)]["total"], False
             for b in batches:
@@ -492,8 +450,15 @@ def run(args: argparse.Namespace) -> int:
     if args.data is not None:
         if args.workers < 0 or args.data_batches < 1:
             raise InputError("--workers must be >= 0 and --data-batches >= 1")
-        results = run_data_benchmark(args.data, args.batch[0], args.workers, args.data_batches,
-                                     args.device)
+        import torch
+
+        from egophi.learn.data import EgoPHIDataset
+        from egophi.learn.sampling import loader_throughput
+
+        device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
+        results = loader_throughput(EgoPHIDataset(args.data, "train"), args.batch[0],
+                                    args.workers, args.data_batches, device)
+        results["dataset"] = str(args.data)
         print(f"loader: {results['samples_per_s']:.1f} samples/s ({args.data}, split train, "
               f"{results['frames']} frames at {results['image_size']} px, batch "
               f"{results['batch']}, {results['workers']} workers, device {results['device']}; "

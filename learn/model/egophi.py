@@ -282,26 +282,6 @@ class EgoPHI(nn.Module):
                 feats = block(feats, graphs, key_masks)
         return feats
 
-    def compile_regions(self, **options) -> list[nn.Module]:
-        """`torch.compile` the repeated regions in place, each as one graph (`fullgraph=True`).
-
-        The regions are the interaction blocks and the backbone's transformer blocks: every
-        pose iteration and every block of a stack runs the same code on the same shapes, so
-        each region compiles once per input shape and is reused by the other instances (their
-        parameters are graph inputs), instead of one graph of the unrolled forward (16 block
-        runs). The glue between them (sampling, pose composition, heads) stays eager. Keys of
-        the state dict do not change. `options` go to `nn.Module.compile` (`mode`, `backend`,
-        `dynamic`).
-
-        Returns:
-          The compiled modules.
-        """
-        options.setdefault("fullgraph", True)
-        regions = [*self.pose_blocks, *self.force_blocks, *self.backbone.vit.blocks]
-        for region in regions:
-            region.compile(**options)
-        return regions
-
     # ------------------------------------------------------------------ forward
     def prepare(self, batch: dict) -> tuple[dict, dict]:
         """(neighbour tables, key masks) of a batch: the forward's only host-synchronizing

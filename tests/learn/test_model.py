@@ -304,6 +304,21 @@ def test_bench_tiny_cpu(tmp_path, capsys):
 def test_bench_rejects_bad_options(capsys):
     assert learn_main(["bench", "--config", "tiny", "--steps", "0"]) == 2
     assert "--steps" in capsys.readouterr().err
+    assert learn_main(["bench", "--data", ".", "--workers", "-1"]) == 2
+    assert "--workers" in capsys.readouterr().err
+
+
+def test_bench_data_times_the_loader(tmp_path, capsys):
+    from egophi.learn.testing import write_synthetic_dataset
+
+    write_synthetic_dataset(tmp_path / "ds", num_sequences=3, num_frames=4)
+    out = tmp_path / "loader.json"
+    rc = learn_main(["bench", "--data", str(tmp_path / "ds"), "--batch", "2", "--workers", "0",
+                     "--data-batches", "5", "--device", "cpu", "--out", str(out)])
+    assert rc == 0
+    res = json.loads(out.read_text())
+    assert res["samples_per_s"] > 0 and res["batches"] == 5 and res["frames"] > 0
+    assert "loader:" in capsys.readouterr().out
 
 
 @pytest.mark.slow
@@ -387,7 +402,9 @@ def test_compiled_regions_are_whole_graphs(batch):
     eager = EgoPHI(model_config("tiny"))
     compiled = EgoPHI(model_config("tiny"))
     compiled.load_state_dict(eager.state_dict())
-    regions = compiled.compile_regions(backend="aot_eager")
+    from egophi.learn.model.compile import compile_regions
+
+    regions = compile_regions(compiled, backend="aot_eager")
     assert len(regions) == 2 + len(compiled.backbone.vit.blocks)
     assert list(compiled.state_dict()) == list(eager.state_dict())
     outs = []
