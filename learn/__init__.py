@@ -6,7 +6,7 @@ does not import torch.
 
 from __future__ import annotations
 
-from egophi.sim.lazy_exports import lazy_exports
+from egophi.sim.core.lazy_exports import lazy_exports
 
 __version__ = "0.1.0"
 

@@ -9,7 +9,7 @@
   follow the penalty law `f = k max(0, delta - s) n` on in-contact hand vertices and their
   reactions are spread to the object triangle's vertices barycentrically.
 
-Signed distances use `egophi.sim.contact.reference_query` (exact float64 point-to-mesh, the
+Signed distances use `egophi.sim.physics.contact.reference_query` (exact float64 point-to-mesh, the
 `reference` label backend), or trimesh's closest point with the sign of the closest face's
 normal where that module is absent.
 """
@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from egophi.learn.data import MESHES, DatasetStats
-from egophi.sim.sequence import SIDES
+from egophi.sim.formats.sequence import SIDES
 
 
 @dataclass(frozen=True)
@@ -66,7 +66,7 @@ def signed_distance(points: np.ndarray, verts: np.ndarray, faces: np.ndarray,
     points = np.asarray(points, np.float64)
     verts = np.asarray(verts, np.float64)
     faces = np.asarray(faces, np.int64)
-    from egophi.sim.contact import reference_query
+    from egophi.sim.physics.reference import reference_query
 
     q = reference_query(points, verts, faces, max_dist=max_dist)
     return SurfaceDistance(dist=np.asarray(q.dist, np.float64), normal=np.asarray(q.normal, np.float64),

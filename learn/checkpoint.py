@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 
 from egophi.learn.run_config import build_model
-from egophi.sim.errors import InputError
-from egophi.sim.fileio import atomic_path
+from egophi.sim.core.errors import InputError
+from egophi.sim.core.fileio import atomic_path
 
 CHECKPOINT = "checkpoint.pt"
 BEST = "best.pt"

@@ -24,7 +24,7 @@ import contextlib
 import torch
 from torch import Tensor
 
-from egophi.sim.sequence import SIDES
+from egophi.sim.formats.sequence import SIDES
 
 _SKIP = ("edges",)  # used only by `prepare`: part of the signature, not copied per call
 

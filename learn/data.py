@@ -50,11 +50,11 @@ from egophi.learn.data_reader import (  # noqa: F401  (re-exported: the data API
 )
 from egophi.learn.data_stats import DatasetStats, compute_stats
 from egophi.learn.sampling import ObjectBatchSampler, balanced_weights, make_loader  # noqa: F401
-from egophi.sim.camera import project
-from egophi.sim.camera import scale_intrinsics as rescale_intrinsics
-from egophi.sim.dataset import SPLITS
-from egophi.sim.errors import InputError
-from egophi.sim.sequence import SIDES
+from egophi.sim.core.camera import project
+from egophi.sim.core.camera import scale_intrinsics as rescale_intrinsics
+from egophi.sim.core.errors import InputError
+from egophi.sim.formats.dataset import SPLITS
+from egophi.sim.formats.sequence import SIDES
 
 INPUT_SIZE = 224
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], np.float32)

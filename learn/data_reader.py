@@ -13,10 +13,10 @@ from pathlib import Path
 
 import numpy as np
 
-from egophi.sim.dataset import DatasetInfo, DatasetLayout, read_dataset_info
-from egophi.sim.errors import InputError
-from egophi.sim.rotation import axis_angle_to_matrix
-from egophi.sim.sequence import SIDES
+from egophi.sim.core.errors import InputError
+from egophi.sim.core.rotation import axis_angle_to_matrix
+from egophi.sim.formats.dataset import DatasetInfo, DatasetLayout, read_dataset_info
+from egophi.sim.formats.sequence import SIDES
 
 MESHES = (*SIDES, "object")
 _SEQUENCE_KEYS = ("object", "object_arti", "object_rot", "object_trans", "left_verts",
@@ -36,7 +36,7 @@ def mesh_edges(faces: np.ndarray) -> np.ndarray:
 
 def read_sequence_arrays(path: Path) -> dict[str, np.ndarray]:
     """The DESIGN.md sequence keys of one sequence file, as numpy arrays."""
-    from egophi.sim.sequence import read_sequence
+    from egophi.sim.formats.sequence import read_sequence
 
     seq = read_sequence(path)
     raw = {k: getattr(seq, k) for k in _SEQUENCE_KEYS if getattr(seq, k, None) is not None}
@@ -50,7 +50,7 @@ def read_label_arrays(path: Path) -> dict[str, np.ndarray]:
     """The dense DESIGN.md label arrays of one label file."""
     if not path.is_file():
         raise InputError("frames have no labels (label file not found)", path)
-    from egophi.sim.labels import read_labels
+    from egophi.sim.formats.labels import read_labels
 
     lab = read_labels(path)
     raw = {k: getattr(lab, k) for k in _LABEL_KEYS if getattr(lab, k, None) is not None}
@@ -61,8 +61,8 @@ def read_label_arrays(path: Path) -> dict[str, np.ndarray]:
 
 
 def load_object_template(ref: str):
-    """The object template named by `ref` (`egophi.sim.objects.load_object`)."""
-    from egophi.sim.objects import load_object
+    """The object template named by `ref` (`egophi.sim.objects.load.load_object`)."""
+    from egophi.sim.objects.load import load_object
 
     return load_object(ref)
 

@@ -13,8 +13,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from egophi.learn.data_reader import MESHES, DatasetReader
-from egophi.sim.errors import InputError
-from egophi.sim.sequence import SIDES
+from egophi.sim.core.errors import InputError
+from egophi.sim.formats.sequence import SIDES
 
 
 @dataclass(frozen=True)

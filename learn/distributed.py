@@ -33,7 +33,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from egophi.sim.errors import InputError
+from egophi.sim.core.errors import InputError
 
 if TYPE_CHECKING:  # torch is imported inside the functions: the CLI must stay cheap to import
     import torch

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from egophi.learn.data import MESHES, to_device
-from egophi.sim.sequence import SIDES
+from egophi.sim.formats.sequence import SIDES
 
 
 def _add_proximity(acc, batch: dict, faces: dict, obj_verts: np.ndarray, stats) -> None:

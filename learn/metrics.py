@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from egophi.sim.sequence import SIDES
+from egophi.sim.formats.sequence import SIDES
 
 HAND_THRESHOLD = 0.3
 OBJECT_DYNAMIC_FACTOR = 0.55

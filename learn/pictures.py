@@ -21,9 +21,9 @@ from pathlib import Path
 import numpy as np
 
 from egophi.learn.data import INPUT_SIZE, MESHES, MIN_DEPTH
-from egophi.sim.camera import project
-from egophi.sim.fileio import atomic_path
-from egophi.sim.sequence import SIDES
+from egophi.sim.core.camera import project
+from egophi.sim.core.fileio import atomic_path
+from egophi.sim.formats.sequence import SIDES
 
 MARKERS = {"left": ("^", "left hand"), "right": ("o", "right hand"), "object": ("s", "object")}
 CONTACT_CMAP, FORCE_CMAP = "coolwarm", "inferno"

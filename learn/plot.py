@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from egophi.sim.errors import InputError
+from egophi.sim.core.errors import InputError
 
 
 def read_scalars(run: str | os.PathLike) -> dict[str, tuple[np.ndarray, np.ndarray]]:
@@ -77,7 +77,7 @@ def plot_run(run: str | os.PathLike, out: str | os.PathLike | None = None) -> Pa
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from egophi.sim.fileio import atomic_path
+    from egophi.sim.core.fileio import atomic_path
 
     scalars = read_scalars(run)
     out = Path(out) if out is not None else Path(run) / "curves.png"

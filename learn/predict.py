@@ -54,9 +54,9 @@ from egophi.learn.data import (
     to_device,
 )
 from egophi.learn.pictures import PictureInfo, model_description, render_prediction, spread_picks
-from egophi.sim.errors import InputError
-from egophi.sim.fileio import load_json, load_npz, save_npz
-from egophi.sim.sequence import SIDES
+from egophi.sim.core.errors import InputError
+from egophi.sim.core.fileio import load_json, load_npz, save_npz
+from egophi.sim.formats.sequence import SIDES
 
 
 def read_intrinsics(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:

@@ -17,7 +17,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from egophi.sim.errors import InputError
+from egophi.sim.core.errors import InputError
 
 
 @dataclass(frozen=True)

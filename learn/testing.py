@@ -33,11 +33,11 @@ from pathlib import Path
 
 import numpy as np
 
-from egophi.sim.camera import project
-from egophi.sim.dataset import DatasetInfo, DatasetLayout, write_dataset_info
-from egophi.sim.fileio import atomic_path, save_json, save_npz
-from egophi.sim.rotation import axis_angle_to_matrix
-from egophi.sim.sequence import SIDES
+from egophi.sim.core.camera import project
+from egophi.sim.core.fileio import atomic_path, save_json, save_npz
+from egophi.sim.core.rotation import axis_angle_to_matrix
+from egophi.sim.formats.dataset import DatasetInfo, DatasetLayout, write_dataset_info
+from egophi.sim.formats.sequence import SIDES
 
 #: Label parameters used by the fixture (DESIGN.md defaults).
 STIFFNESS = 5000.0

@@ -56,8 +56,8 @@ from egophi.learn.run_config import (  # noqa: F401  (re-exported: the training 
     train_config_from_dict,
 )
 from egophi.learn.train_loop import LRFactor, TrainLoop, grad_norms, log_summary  # noqa: F401
-from egophi.sim.errors import InputError
-from egophi.sim.fileio import save_json
+from egophi.sim.core.errors import InputError
+from egophi.sim.core.fileio import save_json
 
 
 @dataclass(frozen=True)
@@ -87,7 +87,7 @@ class FitResult:
 
 
 def _check_data(config: TrainConfig) -> None:
-    from egophi.sim.dataset import read_dataset_info
+    from egophi.sim.formats.dataset import read_dataset_info
 
     info = read_dataset_info(config.data)
     if not info.splits.get("train"):

@@ -24,8 +24,8 @@ from egophi.learn.distributed import (
     wrap_model,
 )
 from egophi.learn.run_config import TrainConfig, build_configs, build_model, import_object
-from egophi.sim.errors import InputError
-from egophi.sim.sequence import SIDES
+from egophi.sim.core.errors import InputError
+from egophi.sim.formats.sequence import SIDES
 
 
 class LRFactor:

@@ -3,7 +3,7 @@
 
 Builds (or reuses) a small synth dataset of the paper's validation objects (cube, cylinder; all
 touch types and motions, exact reference labels) and the converted ARCTIC look-alike fixture
-(`egophi.sim.fixtures`), balances both with `egophi-sim balance`, and prints per object the
+(`egophi.sim.datasets.fixtures`), balances both with `egophi-sim balance`, and prints per object the
 median per-frame penalty total, equilibrium total, required |F| and their ratios, beside the
 paper's SOFA-vs-FTIR table (cylinder 1.02 vs 1.21 N, cube 1.61 vs 1.67 N). CPU only.
 
@@ -30,9 +30,9 @@ def _synth(work: Path, sequences: int, frames: int) -> Path:
 
 
 def _arctic(work: Path) -> Path:
-    from egophi.sim.convert_arctic import convert_arctic
-    from egophi.sim.fixtures.arctic import write_arctic_fixture
-    from egophi.sim.fixtures.mano import write_mano_fixture
+    from egophi.sim.datasets.arctic import convert_arctic
+    from egophi.sim.datasets.fixtures.arctic import write_arctic_fixture
+    from egophi.sim.datasets.fixtures.mano import write_mano_fixture
 
     root, mano, out = work / "arctic_raw", work / "mano", work / "arctic"
     if not (out / "dataset.json").is_file():
@@ -54,7 +54,7 @@ def _balance(dataset: Path) -> None:
 
 def _ratios(dataset: Path) -> dict:
     from egophi.sim.bench.balance import force_ratio
-    from egophi.sim.labels import read_labels
+    from egophi.sim.formats.labels import read_labels
 
     by_object: dict[str, list] = {}
     for f in sorted((dataset / "labels").glob("*.npz")):
@@ -79,7 +79,7 @@ def main() -> int:
         result[name] = _ratios(dataset)
     print(json.dumps(result, indent=2))
     if args.json:
-        from egophi.sim.fileio import save_json
+        from egophi.sim.core.fileio import save_json
 
         save_json(args.json, result)
     return 0

@@ -1,4 +1,4 @@
-"""Time `contact.reference_query` on a hand-like point cloud around ~16k-triangle meshes (CPU).
+"""Time `physics.reference.reference_query` on a hand-like point cloud around ~16k-triangle meshes (CPU).
 
 Reports the median wall time and process CPU time per frame (on a shared machine the CPU time
 is the steadier number). Run with OMP_NUM_THREADS=1 for single-core figures.
@@ -38,7 +38,7 @@ def meshes():
     yield "box 12k tris", box
     yield "icosphere 20k tris", trimesh.creation.icosphere(subdivisions=5, radius=0.05)
     try:  # the project's own revolved cylinder: near-uniform edges like the built-in objects
-        from egophi.sim.shapes import capped_cylinder
+        from egophi.sim.geometry.shapes import capped_cylinder
 
         cv, cf = capped_cylinder(0.035, 0.12, 0.004, 0.0021)
         cyl = trimesh.Trimesh(cv, cf, process=False)
@@ -56,7 +56,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5, help="timed runs per row (default 5)")
     parser.add_argument("--points", type=int, default=1556, help="query points (default 1556)")
     args = parser.parse_args()
-    from egophi.sim.contact import reference_query
+    from egophi.sim.physics.reference import reference_query
 
     rng = np.random.default_rng(0)
     print(f"{'mesh':<22} {'max_dist':>8} {'points':>6} {'resolved':>8} {'wall s':>8} {'cpu s':>8}")
@@ -77,7 +77,7 @@ def main() -> None:
     # Full reference labels: two sphere "hands" (642 vertices each) grasping the 12k box.
     import trimesh
 
-    from egophi.sim.contact import ContactParams, reference_labels
+    from egophi.sim.physics.contact import ContactParams, reference_labels
 
     name, mesh = next(meshes())
     v = np.asarray(mesh.vertices, np.float64)

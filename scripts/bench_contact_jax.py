@@ -31,7 +31,8 @@ def main() -> None:
     import trimesh
     from scipy.spatial import cKDTree
 
-    from egophi.sim import contact as C
+    from egophi.sim.physics import contact as C
+    from egophi.sim.physics import surface_query
 
     mesh = trimesh.creation.box(extents=[0.12, 0.08, 0.06])
     for _ in range(5):
@@ -44,11 +45,11 @@ def main() -> None:
         np.float32)
     _, cand = cKDTree(v[f].mean(1)).query(pts, k=args.cand)  # nearest centroids as candidates
     cand = cand.astype(np.int32)
-    pseudo = C.PseudoNormals(*(np.asarray(x, np.float32) for x in C.mesh_pseudonormals(v, f)))
+    pseudo = surface_query.PseudoNormals(*(np.asarray(x, np.float32) for x in surface_query.mesh_pseudonormals(v, f)))
     params = C.ContactParams()
 
     def frame(p, t, k):
-        q = C.query_candidates_jax(p, jnp.asarray(v) + t, f, cand, pseudo)
+        q = surface_query.query_candidates_jax(p, jnp.asarray(v) + t, f, cand, pseudo)
         force, contact, dist = C.penalty_forces(q.dist, q.normal, jnp.isfinite(q.dist),
                                                 C.ContactParams(k=k, delta=params.delta,
                                                                 tau=params.tau), xp=jnp)

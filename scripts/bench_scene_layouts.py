@@ -34,7 +34,7 @@ PARITY_TOL = 1e-6  # m: same collision function on the same float inputs -> same
 
 def fake_hands(num_verts: int, seed: int = 0) -> dict:
     """Hands with `num_verts` vertices (only the count matters for the model's size)."""
-    from egophi.sim.hands import load_hand
+    from egophi.sim.hands.load import load_hand
 
     base = load_hand("builtin", "right")
     rng = np.random.default_rng(seed)
@@ -207,8 +207,8 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=16, help="parity frames")
     ap.add_argument("--skip-contype", action="store_true", help="skip the slow contype baseline")
     args = ap.parse_args()
-    from egophi.sim.objects import load_object
-    from egophi.sim.scene import build_scene
+    from egophi.sim.objects.load import load_object
+    from egophi.sim.scene.build import build_scene
 
     rows = [("object", "spheres", "layout", "build s", "put_model s", "make_data s", "compile s",
              "C us/frame", "C == contype", "MJX == contype")]

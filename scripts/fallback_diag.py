@@ -6,7 +6,7 @@ Labels `bench`'s frames (`sim.bench.frames.make_frames`, seed 0) with the driver
 labeller at the driver's zone sizes (grown until nothing overflows) and prints, for the frames
 flagged `fallback`, the zone rows left unresolved on the device (`unresolved_rows`) and the
 object vertices left uncertain (`unresolved_object`), and splits the rows by cause: left by the
-grid past the device brute-force budget (`frame_stages.BRUTE_ROWS`, after `candidates`), or
+grid past the device brute-force budget (`label.stages.BRUTE_ROWS`, after `candidates`), or
 added by `exact_query` (a side conflict between parts, or a nearest face spanning the hinge).
 """
 
@@ -34,17 +34,17 @@ def main() -> None:
 
     import jax
 
-    from egophi.sim import frame_stages
+    from egophi.sim.label import stages as frame_stages
 
     if args.brute_rows is not None:  # read by label_frames_jax when the labeller is traced
         frame_stages.BRUTE_ROWS = int(args.brute_rows)
 
-    from egophi.sim import backend_mjx
     from egophi.sim.bench.core import _build
     from egophi.sim.bench.frames import make_frames
     from egophi.sim.bench.settings import BenchSetting
-    from egophi.sim.contact import ContactParams
-    from egophi.sim.objects import load_object
+    from egophi.sim.label.backends import mjx as backend_mjx
+    from egophi.sim.objects.load import load_object
+    from egophi.sim.physics.contact import ContactParams
 
     B = args.frames
     frames = make_frames(load_object(args.object), B, seed=0, hand_verts=args.hand_verts)
@@ -86,7 +86,7 @@ def _row_causes(sa, call, zone):
     import jax
     import jax.numpy as jnp
 
-    from egophi.sim import frame_stages as fs
+    from egophi.sim.label import stages as fs
 
     def one(lv, rv, lval, rval, arti, rot, trans, k, delta, tau):
         st = fs.FrameState(left_verts=lv, right_verts=rv, left_valid=lval, right_valid=rval,

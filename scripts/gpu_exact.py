@@ -2,7 +2,7 @@
 """Exact candidate grid against the approximate knn mode, end to end on one device.
 
 Per object: seeded contact-rich frames (both built-in hands resampled to 778 vertices,
-`bench_frames.make_frames`), a scene (default CoACD pieces; the knn mode's broad phase needs
+`bench.frames.make_frames`), a scene (default CoACD pieces; the knn mode's broad phase needs
 them), then `compute_labels(backend="mjx", candidates=...)` over all frames at each batch size:
 frames/s after the first (compiling) batch, the first batch's seconds, frames that fell back to
 the host reference, and the error of the first `--check` frames against the float64 reference.
@@ -37,10 +37,11 @@ def main(argv=None) -> int:
     import numpy as np
 
     from egophi.sim.bench import label_errors
-    from egophi.sim.bench_frames import make_frames
-    from egophi.sim.labels import ARRAY_KEYS, compute_labels
-    from egophi.sim.objects import load_object
-    from egophi.sim.scene import build_scene
+    from egophi.sim.bench.frames import make_frames
+    from egophi.sim.formats.labels import ARRAY_KEYS
+    from egophi.sim.label.compute import compute_labels
+    from egophi.sim.objects.load import load_object
+    from egophi.sim.scene.build import build_scene
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

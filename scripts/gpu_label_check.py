@@ -29,11 +29,11 @@ os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 
 def synthetic_sequence(name: str, num_frames: int, seed: int = 0):
     """Two rest-pose built-in hands pressed 0..10 mm into random surface points."""
-    from egophi.sim.contact import mesh_pseudonormals
-    from egophi.sim.hands import builtin_hand
-    from egophi.sim.objects import load_object
-    from egophi.sim.rotation import axis_angle_to_matrix
-    from egophi.sim.sequence import Sequence
+    from egophi.sim.core.rotation import axis_angle_to_matrix
+    from egophi.sim.formats.sequence import Sequence
+    from egophi.sim.hands.load import builtin_hand
+    from egophi.sim.objects.load import load_object
+    from egophi.sim.physics.surface_query import mesh_pseudonormals
 
     obj = load_object(name)
     rng = np.random.default_rng(seed)
@@ -82,8 +82,8 @@ def main(argv=None) -> int:
 
     import jax
 
-    from egophi.sim.labels import compute_labels
-    from egophi.sim.scene import build_scene
+    from egophi.sim.label.compute import compute_labels
+    from egophi.sim.scene.build import build_scene
 
     print(f"jax {jax.__version__} devices: {jax.devices()}", flush=True)
     t = time.perf_counter()

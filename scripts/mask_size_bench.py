@@ -6,7 +6,7 @@ Concatenates the first `--sequences` sequences of one object of a `synth` datase
 them in one call of the labeller compiled at each mask size (the zone rows as the executor
 chooses them), prints frames/s, overflow frames and whether the labels are bitwise equal to
 those at the first size, and the sequence's host bound at that batch
-(`frame_inputs.mask_candidate_bound`). A mask size is the tests per frame and hand on average
+(`label.inputs.mask_candidate_bound`). A mask size is the tests per frame and hand on average
 over the batch (the mask packs the candidates across frames).
 """
 
@@ -31,12 +31,12 @@ def main() -> None:
 
     import jax
 
-    from egophi.sim import backend_mjx
-    from egophi.sim.contact import ContactParams
-    from egophi.sim.frame_inputs import mask_candidate_bound
-    from egophi.sim.scene import build_scene
-    from egophi.sim.scene_tables import scene_object
-    from egophi.sim.sequence import Sequence, read_sequence
+    from egophi.sim.formats.sequence import Sequence, read_sequence
+    from egophi.sim.label.backends import mjx as backend_mjx
+    from egophi.sim.label.inputs import mask_candidate_bound
+    from egophi.sim.label.scene_tables import scene_object
+    from egophi.sim.physics.contact import ContactParams
+    from egophi.sim.scene.build import build_scene
 
     paths = sorted(glob.glob(f"{args.data}/sequences/{args.object}_*.npz"))[:args.sequences]
     if not paths:

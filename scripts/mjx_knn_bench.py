@@ -36,11 +36,11 @@ def main() -> None:
 
     import jax
 
-    from egophi.sim import backend_mjx as bm
     from egophi.sim.bench.frames import make_frames, upsample_object
-    from egophi.sim.contact import ContactParams
-    from egophi.sim.objects import load_object
-    from egophi.sim.scene import build_scene
+    from egophi.sim.label.backends import mjx as bm
+    from egophi.sim.objects.load import load_object
+    from egophi.sim.physics.contact import ContactParams
+    from egophi.sim.scene.build import build_scene
 
     obj = load_object(a.object)
     if a.object_verts:

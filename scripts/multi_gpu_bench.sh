@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Multi-GPU scaling of EgoPHI: labelling frames/s (MJX, frames sharded over the GPUs of one
-# process, egophi.sim.shard) and training samples/s (DDP, one process per GPU under torchrun,
+# process, egophi.sim.label.ray) and training samples/s (DDP, one process per GPU under torchrun,
 # egophi.learn.distributed) for 1, 2, 4, 8 GPUs. Prints one scaling table, writes JSON lines.
 #
 #   bash scripts/multi_gpu_bench.sh [OUTDIR]            (default: multi_gpu_bench_out)
@@ -44,10 +44,10 @@ import json, os, sys, time
 import numpy as np
 import trimesh
 import jax
-from egophi.sim.objects import load_object
-from egophi.sim.scene import build_scene
-from egophi.sim.sequence import Sequence
-from egophi.sim.labels import compute_labels
+from egophi.sim.objects.load import load_object
+from egophi.sim.scene.build import build_scene
+from egophi.sim.formats.sequence import Sequence
+from egophi.sim.label.compute import compute_labels
 
 out, counts = sys.argv[1], [int(c) for c in sys.argv[2:]]
 name, F = os.environ.get("LABEL_OBJECT", "box_lid"), int(os.environ.get("LABEL_FRAMES", 32768))

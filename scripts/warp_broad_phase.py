@@ -2,7 +2,7 @@
 """MuJoCo Warp against MJX-JAX as the knn mode's broad phase: frames/s and misses.
 
 The knn mode (`--candidates knn`, approximate) finds its zone with MJX: one sphere per kept hand
-vertex (radius delta + pad) collided with the scene's convex pieces (`mjx_knn._broad_phase`).
+vertex (radius delta + pad) collided with the scene's convex pieces (`label.backends.mjx_knn._broad_phase`).
 This script runs that same collision on the same scene and frames twice:
 - `jax`:  `mjx.kinematics` + `mjx.collision` (MJX's JAX implementation, what the knn mode uses);
 - `warp`: MJX's Warp implementation (`mjx.put_model(..., impl="warp")`, MuJoCo Warp vendored in
@@ -38,7 +38,7 @@ import numpy as np
 
 def object_frame_points(sa, seq, lo: int, hi: int):
     """(B,N,3) kept hand vertices of frames [lo, hi) in the object frame, and (B,) hinge."""
-    from egophi.sim.rotation import axis_angle_to_matrix
+    from egophi.sim.core.rotation import axis_angle_to_matrix
 
     kl, kr = np.asarray(sa.kept_left), np.asarray(sa.kept_right)
     pts = []
@@ -56,7 +56,7 @@ def jax_broad_phase(sa):
     import jax
     import jax.numpy as jnp
 
-    from egophi.sim.mjx_knn import _broad_phase
+    from egophi.sim.label.backends.mjx_knn import _broad_phase
 
     ones = jnp.ones((sa.num_slots,), bool)
     return jax.jit(jax.vmap(lambda p, a: _broad_phase(sa, p, ones, a)))
@@ -152,12 +152,12 @@ def main(argv=None) -> int:
 
     import jax
 
-    from egophi.sim.backend_mjx import make_scene_arrays
     from egophi.sim.bench import run_reference
-    from egophi.sim.bench_frames import BenchFrames, make_frames
-    from egophi.sim.errors import InputError
-    from egophi.sim.objects import load_object
-    from egophi.sim.scene import build_scene
+    from egophi.sim.bench.frames import BenchFrames, make_frames
+    from egophi.sim.core.errors import InputError
+    from egophi.sim.label.backends.mjx_arrays import make_scene_arrays
+    from egophi.sim.objects.load import load_object
+    from egophi.sim.scene.build import build_scene
 
     try:
         obj = load_object(args.object)

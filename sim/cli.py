@@ -12,7 +12,7 @@ import logging
 import sys
 import textwrap
 
-from egophi.sim.errors import InputError
+from egophi.sim.core.errors import InputError
 
 # name -> (module under egophi.sim.commands, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {

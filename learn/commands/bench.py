@@ -426,8 +426,8 @@ def format_table(results: dict) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from egophi.sim.errors import InputError
-    from egophi.sim.fileio import save_json
+    from egophi.sim.core.errors import InputError
+    from egophi.sim.core.fileio import save_json
 
     for name in ("steps", "predict_steps"):
         if getattr(args, name) < 1:

@@ -31,8 +31,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from egophi.learn.evaluation import evaluate_split
     from egophi.learn.metrics import format_table
-    from egophi.sim.errors import InputError
-    from egophi.sim.fileio import save_json
+    from egophi.sim.core.errors import InputError
+    from egophi.sim.core.fileio import save_json
 
     if args.fit_pose and args.checkpoint is None:
         raise InputError("--fit-pose refines a model's pose: give --checkpoint")

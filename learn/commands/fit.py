@@ -11,7 +11,7 @@ import dataclasses
 import os
 import sys
 
-from egophi.sim.errors import InputError
+from egophi.sim.core.errors import InputError
 
 # Option names that differ from the field names.
 _RENAMED = {"early_stop": ("--early-stop", "PATIENCE"), "data": ("--data", "DATASET"),

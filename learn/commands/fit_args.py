@@ -19,7 +19,7 @@ def add_fit_arguments(p: argparse.ArgumentParser, needs: str) -> None:
 def fit_config(args: argparse.Namespace):
     """The `FitConfig` of the parsed options; `InputError` on a bad value."""
     from egophi.learn.pose_fit import FitConfig
-    from egophi.sim.errors import InputError
+    from egophi.sim.core.errors import InputError
 
     if args.fit_iterations is None:
         return FitConfig()

@@ -35,7 +35,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from egophi.sim.errors import InputError
+    from egophi.sim.core.errors import InputError
 
     if args.mask is not None and not args.fit_pose:
         raise InputError("--mask is read only with --fit-pose")

@@ -16,7 +16,7 @@ import torch
 from jaxtyping import Float
 from torch import Tensor, nn
 
-from egophi.sim.errors import InputError
+from egophi.sim.core.errors import InputError
 
 
 def load_state_dict_file(path: str | os.PathLike) -> dict[str, Tensor]:

@@ -49,7 +49,7 @@ from egophi.learn.model.backbone import ViTBackbone
 from egophi.learn.model.blocks import MESHES, InteractionBlock, context_meshes
 from egophi.learn.model.graph import NeighborTable, build_neighbor_table
 from egophi.learn.rotation6d import rotation_6d_to_matrix
-from egophi.sim.sequence import SIDES
+from egophi.sim.formats.sequence import SIDES
 
 _IDENTITY_6D = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0)
 

@@ -9,7 +9,7 @@ The names below are re-exported lazily (PEP 562), so importing the package loads
 
 from __future__ import annotations
 
-from egophi.sim.lazy_exports import lazy_exports
+from egophi.sim.core.lazy_exports import lazy_exports
 
 # public name -> module under egophi.sim.bench
 _EXPORTS: dict[str, str] = {

@@ -14,7 +14,7 @@ import time
 
 import numpy as np
 
-from egophi.sim.sequence import SIDES
+from egophi.sim.formats.sequence import SIDES
 
 G = 9.81
 
@@ -82,7 +82,7 @@ def bench_solver(batch: int = 4096, max_contacts: int = 64, repeat: int = 3, ref
     import jax.numpy as jnp
 
     from egophi.sim.bench.metrics import device_call_seconds
-    from egophi.sim.equilibrium import SolverOptions, solve_jit
+    from egophi.sim.equilibrium.solver import SolverOptions, solve_jit
 
     data = grasp_frames(np.random.default_rng(seed), batch, max_contacts)
     dtype = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
@@ -115,8 +115,8 @@ def bench_solver(batch: int = 4096, max_contacts: int = 64, repeat: int = 3, ref
 def compare_reference(data: dict, out: dict, frames: int) -> dict:
     """Max force and residual errors (relative to the frame's required |F|; forces split into
     balanced and unbalanced frames, whose least-squares forces are not unique) and feasible-flag
-    agreement of the first `frames` frames against `equilibrium_ref.solve_frame_reference`."""
-    from egophi.sim.equilibrium_ref import solve_frame_reference
+    agreement of the first `frames` frames against `equilibrium.reference.solve_frame_reference`."""
+    from egophi.sim.equilibrium.reference import solve_frame_reference
 
     errors, feas, res_err, agree, seconds = [], [], [], 0, 0.0
     for b in range(min(frames, len(data["mask"]))):

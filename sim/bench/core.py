@@ -30,8 +30,8 @@ import numpy as np
 from egophi.sim.bench.frames import BenchFrames, make_frames, upsample_object
 from egophi.sim.bench.metrics import ErrorStats, PeakRSS, device_peak_mb, label_errors
 from egophi.sim.bench.settings import BACKENDS, BenchSetting, make_grid
-from egophi.sim.errors import InputError
-from egophi.sim.sequence import SIDES
+from egophi.sim.core.errors import InputError
+from egophi.sim.formats.sequence import SIDES
 
 log = logging.getLogger(__name__)
 
@@ -97,11 +97,11 @@ def _hands(seq) -> dict:
 
 
 def run_reference(frames: BenchFrames, params) -> dict:
-    """Exact float64 labels of the frames (`contact.reference_labels` on the true mesh), with
-    the object's sign rule (`mesh_check.analyze_object`: the winding number for open or
+    """Exact float64 labels of the frames (`physics.contact.reference_labels` on the true mesh), with
+    the object's sign rule (`geometry.mesh_check.analyze_object`: the winding number for open or
     self-intersecting meshes), as the `reference` backend and every label path use it."""
-    from egophi.sim.contact import reference_labels
-    from egophi.sim.mesh_check import analyze_object
+    from egophi.sim.geometry.mesh_check import analyze_object
+    from egophi.sim.physics.contact import reference_labels
 
     seq, obj = frames.sequence, frames.object
     posed = obj.pose(seq.object_arti, seq.object_rot, seq.object_trans)
@@ -148,8 +148,8 @@ def raw_frame_labels(sa, left_verts, right_verts, arti, rot, trans, k, delta, ta
     import jax.numpy as jnp
     from mujoco import mjx
 
-    from egophi.sim.contact import ContactParams, penalty_forces
-    from egophi.sim.rotation import axis_angle_to_matrix_jax
+    from egophi.sim.core.rotation import axis_angle_to_matrix_jax
+    from egophi.sim.physics.contact import ContactParams, penalty_forces
 
     R = axis_angle_to_matrix_jax(rot)
     lv, rv = (left_verts - trans) @ R, (right_verts - trans) @ R
@@ -176,7 +176,7 @@ def raw_frame_labels(sa, left_verts, right_verts, arti, rot, trans, k, delta, ta
     s = jnp.where(jnp.isfinite(best), radius - best, jnp.inf)
     force, contact, dist = penalty_forces(s, normal @ R.T, jnp.isfinite(best),
                                           ContactParams(delta=delta, tau=tau, k=k), jnp)
-    from egophi.sim.exact_frame import scatter_rows
+    from egophi.sim.label.exact import scatter_rows
 
     return scatter_rows(sa, jnp.arange(N), force, contact, dist, {})
 
@@ -190,7 +190,8 @@ def _direct_mjx(frames, scene, params, setting, device, repeats):
     import jax
     import jax.numpy as jnp
 
-    from egophi.sim import backend_mjx
+    from egophi.sim.label.backends import mjx as backend_mjx
+    from egophi.sim.label.backends import mjx_arrays
 
     seq = frames.sequence
     F, B = seq.num_frames, int(min(setting.batch, seq.num_frames))
@@ -198,7 +199,7 @@ def _direct_mjx(frames, scene, params, setting, device, repeats):
     dt = np.float64 if f64 else np.float32
     with jax.enable_x64(f64):
         t0 = time.perf_counter()
-        sa = backend_mjx.make_scene_arrays(scene, seq.left_faces, seq.right_faces,
+        sa = mjx_arrays.make_scene_arrays(scene, seq.left_faces, seq.right_faces,
                                            seq.left_verts.shape[1], seq.right_verts.shape[1],
                                            num_near_verts=setting.num_near_verts, device=device)
         if f64:
@@ -246,7 +247,7 @@ def _direct_mjx(frames, scene, params, setting, device, repeats):
 
 
 def _write_seconds(out: dict, tmp: Path) -> float:
-    from egophi.sim.labels import ARRAY_KEYS, Labels, write_labels
+    from egophi.sim.formats.labels import ARRAY_KEYS, Labels, write_labels
 
     labels = Labels(**{k: np.asarray(out[k]) for k in ARRAY_KEYS}, meta={"bench": True})
     t0 = time.perf_counter()
@@ -265,7 +266,8 @@ def run_point(frames: BenchFrames, scene, scene_build_s: float | None, setting: 
     Returns:
       (the point, the backend's dense outputs).
     """
-    from egophi.sim import backend_mjx, backend_mujoco
+    from egophi.sim.label.backends import mjx as backend_mjx
+    from egophi.sim.label.backends import mujoco as backend_mujoco
 
     seq, obj = frames.sequence, frames.object
     n_err = seq.num_frames if ref is None else int(ref["object_contact"].shape[0])
@@ -365,7 +367,7 @@ class BenchConfig:
 
 
 def _build(obj, seq, setting: BenchSetting, root: Path):
-    from egophi.sim.scene import build_scene
+    from egophi.sim.scene.build import build_scene
 
     name = "scene_" + "_".join(str(v) for v in setting.scene_key).replace(".", "p")
     t0 = time.perf_counter()
@@ -389,8 +391,8 @@ def run_bench(config: BenchConfig, progress: bool = True, on_point=None) -> list
     """
     from tqdm import tqdm
 
-    from egophi.sim.contact import ContactParams
-    from egophi.sim.objects import list_builtin_objects, load_object
+    from egophi.sim.objects.load import list_builtin_objects, load_object
+    from egophi.sim.physics.contact import ContactParams
 
     bad = [b for b in config.backends if b not in BACKENDS]
     if bad:

@@ -13,8 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from egophi.sim.errors import InputError
-from egophi.sim.sequence import SIDES
+from egophi.sim.core.errors import InputError
+from egophi.sim.formats.sequence import SIDES
 
 # signed-distance mix of the anchor vertex: (category, probability, low m, high m)
 DISTANCE_MIX = (("penetrating", 0.35, -0.010, 0.0), ("touching", 0.2, -0.0005, 0.0005),
@@ -163,7 +163,7 @@ def _vertex_normals(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
 
 def _align(a: np.ndarray, b: np.ndarray, spin: np.ndarray) -> np.ndarray:
     """(F,3,3) rotations taking unit a to unit b, then spinning by `spin` rad about b."""
-    from egophi.sim.rotation import axis_angle_to_matrix
+    from egophi.sim.core.rotation import axis_angle_to_matrix
 
     axis = np.cross(a, b)
     s = np.linalg.norm(axis, axis=-1, keepdims=True)
@@ -197,9 +197,9 @@ def make_frames(obj, num_frames: int, seed: int = 0, hand_verts: int | None = No
     Returns:
       `BenchFrames`.
     """
-    from egophi.sim.builtin_hand import finger_curl_pose
-    from egophi.sim.hands import builtin_hand
-    from egophi.sim.sequence import Sequence
+    from egophi.sim.formats.sequence import Sequence
+    from egophi.sim.hands.builtin import finger_curl_pose
+    from egophi.sim.hands.load import builtin_hand
 
     if num_frames < 1:
         raise InputError(f"--frames must be >= 1, got {num_frames}")

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from egophi.sim.sequence import SIDES
+from egophi.sim.formats.sequence import SIDES
 
 # ---------------------------------------------------------------------------------------------
 # Error metrics

@@ -5,7 +5,7 @@ axis against p99 depth error, one marker per backend, the Pareto front dashed).
 
 `stage_breakdown` times, on one batch of bench frames and the default setting, what
 `compute_labels` runs: `put_model` (scene arrays to the device), the compile and one call of the
-driver's labeller, every per-frame stage of `frame_stages.STAGES` (the functions the labeller
+driver's labeller, every per-frame stage of `label.stages.STAGES` (the functions the labeller
 composes: broad phase, candidates, exact query, penalty, reactions, object mask) and the
 final scatter, each jitted alone; device-to-host transfer and label writing; and the compiled
 call's device memory (XLA `memory_analysis`) per 1000 frames.
@@ -26,7 +26,7 @@ import numpy as np
 
 from egophi.sim.bench.core import BenchConfig, BenchPoint
 from egophi.sim.bench.metrics import device_call_seconds, pareto_front
-from egophi.sim.fileio import atomic_path, json_default, save_json
+from egophi.sim.core.fileio import atomic_path, json_default, save_json
 
 # targets of the GPU run (issue 5), reported against by `summary`
 TARGET_FPS = 50_000
@@ -40,11 +40,11 @@ def _median_time(fn, repeats: int = 3) -> float:
 
 
 def _timed_stages(sa, state, repeats: int = 3) -> dict:
-    """Median seconds of each stage of `frame_stages.STAGES` and of `scatter`, each jitted
-    alone (`frame_stages.batched`) on the state the stage before it left on the device."""
+    """Median seconds of each stage of `label.stages.STAGES` and of `scatter`, each jitted
+    alone (`label.stages.batched`) on the state the stage before it left on the device."""
     import jax
 
-    from egophi.sim import frame_stages
+    from egophi.sim.label import stages as frame_stages
 
     seconds = {}
     for fn in (*frame_stages.STAGES, frame_stages.scatter):
@@ -61,10 +61,10 @@ def stage_breakdown(frames, setting, params, device, batch: int, tmp: Path) -> d
     What is timed, on `device`, medians of 3 runs after compile:
       * `put_model_s`: the scene arrays to the device (as `MjxExecutor`, the driver's);
       * `compile_s`, `full_s`: compile and one call of the driver's compiled labeller
-        (`backend_mjx.compiled_labeller`, what `compute_labels` runs), at the driver's zone
+        (`label.backends.mjx.compiled_labeller`, what `compute_labels` runs), at the driver's zone
         sizes (`remembered_zone`, grown until the batch does not overflow);
-      * `stages` (name -> s): every stage of `frame_stages.STAGES`, the functions
-        `frame_stages.label_batch` composes, and its final `scatter`, each `jax.jit` of the
+      * `stages` (name -> s): every stage of `label.stages.STAGES`, the functions
+        `label.stages.label_batch` composes, and its final `scatter`, each `jax.jit` of the
         (vmapped) stage alone on the state the previous stage left in device memory. XLA fuses
         across stages inside `full_s` but not across these calls: their sum `stages_sum_s`
         is near `full_s`, not equal to it;
@@ -84,8 +84,9 @@ def stage_breakdown(frames, setting, params, device, batch: int, tmp: Path) -> d
     import jax
     import jax.numpy as jnp
 
-    from egophi.sim import backend_mjx, frame_stages
     from egophi.sim.bench.core import _build, _write_seconds
+    from egophi.sim.label import stages as frame_stages
+    from egophi.sim.label.backends import mjx as backend_mjx
 
     seq = frames.sequence.select(np.arange(batch) % frames.sequence.num_frames)
     scene, build_s = _build(frames.object, frames.sequence, setting, tmp)
@@ -135,8 +136,8 @@ def breakdown_all(config, progress: bool = True) -> list[dict]:
     from egophi.sim.bench.core import _device
     from egophi.sim.bench.frames import make_frames, upsample_object
     from egophi.sim.bench.settings import BenchSetting
-    from egophi.sim.contact import ContactParams
-    from egophi.sim.objects import load_object
+    from egophi.sim.objects.load import load_object
+    from egophi.sim.physics.contact import ContactParams
 
     device = _device("mjx-gpu") or _device("mjx-cpu")
     batch = int(config.batches[0])

@@ -1,7 +1,7 @@
 """Exact candidates against the approximate knn mode on the mesh zoo (`egophi-sim bench-zoo`).
 
 Per zoo object (`mesh_zoo`): both built-in hands (778 vertices) against it on seeded frames
-(`bench_frames.make_frames`), a scene with one convex hull per part (the exact path does not
+(`bench.frames.make_frames`), a scene with one convex hull per part (the exact path does not
 use the pieces; the knn mode's broad phase does, which is its weakness on such meshes), then
 every backend and candidate mode against the brute-force float64 reference: in-zone vertices
 missed and added, depth error p50/p99/max, relative force error p99, hand and object contact
@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from egophi.sim.sequence import SIDES
+from egophi.sim.formats.sequence import SIDES
 
 MODES = ("mujoco/grid", "mjx/grid", "mujoco/knn", "mjx/knn")
 
@@ -48,7 +48,7 @@ class ZooRow:
 
 
 def _arrays(labels) -> dict:
-    from egophi.sim.labels import ARRAY_KEYS
+    from egophi.sim.formats.labels import ARRAY_KEYS
 
     return {k: np.asarray(getattr(labels, k)) for k in ARRAY_KEYS}
 
@@ -57,8 +57,8 @@ def _grid_stats(obj, r_cap: float) -> tuple[float, int, float]:
     """(build seconds, leaves, MB) of the object's grids (built here, not read from a cache)."""
     import tempfile
 
-    from egophi.sim import tri_grid_build
-    from egophi.sim.mesh_check import analyze_object
+    from egophi.sim.geometry import tri_grid_build
+    from egophi.sim.geometry.mesh_check import analyze_object
 
     rule = analyze_object(obj).rule
     t = time.perf_counter()
@@ -72,10 +72,10 @@ def bench_object(name: str, frames: int, root: Path, modes=MODES, seed: int = 0)
     """Rows of one zoo object (see the module docstring)."""
     from egophi.sim.bench.frames import make_frames
     from egophi.sim.bench.metrics import f1_score, label_errors
-    from egophi.sim.decompose import DecompositionSettings
-    from egophi.sim.labels import compute_labels
-    from egophi.sim.mesh_zoo import zoo_object
-    from egophi.sim.scene import build_scene
+    from egophi.sim.label.compute import compute_labels
+    from egophi.sim.objects.zoo import zoo_object
+    from egophi.sim.scene.build import build_scene
+    from egophi.sim.scene.decompose import DecompositionSettings
 
     obj = zoo_object(name)
     seq = make_frames(obj, frames, seed=seed, hand_verts=778).sequence

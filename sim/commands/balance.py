@@ -21,9 +21,9 @@ from pathlib import Path
 
 from egophi.sim.commands import report_failures
 from egophi.sim.commands.args import add_flags, add_sequence_io
-from egophi.sim.errors import InputError
+from egophi.sim.core.errors import InputError
 
-log = logging.getLogger("egophi.sim.balance")
+log = logging.getLogger("egophi.sim.equilibrium.balance")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -89,12 +89,12 @@ def _dataset_root(seq_path: Path) -> Path | None:
 
 
 def _load_object(seq, seq_path: Path, spec: str | None, cache: dict):
-    from egophi.sim.objects import load_object
+    from egophi.sim.objects.load import load_object
 
     if spec is None:
         root = _dataset_root(seq_path)
         if root is not None:
-            from egophi.sim.dataset import DatasetLayout, read_dataset_info
+            from egophi.sim.formats.dataset import DatasetLayout, read_dataset_info
 
             spec = DatasetLayout(root).resolve_object(read_dataset_info(root), seq.object)
         else:
@@ -118,10 +118,10 @@ def _has_equilibrium(path: Path) -> bool:
 
 def balance_one(seq_path: Path, lab_path: Path, out_path: Path, args, cache: dict) -> dict:
     """Read, balance and write one sequence; returns the status counts."""
-    from egophi.sim.balance import BalanceConfig, balance_labels
-    from egophi.sim.equilibrium import SolverOptions
-    from egophi.sim.labels import read_labels, write_labels
-    from egophi.sim.sequence import read_sequence
+    from egophi.sim.equilibrium.balance import BalanceConfig, balance_labels
+    from egophi.sim.equilibrium.solver import SolverOptions
+    from egophi.sim.formats.labels import read_labels, write_labels
+    from egophi.sim.formats.sequence import read_sequence
 
     seq = read_sequence(seq_path)
     labels = read_labels(lab_path)

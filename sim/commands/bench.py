@@ -62,12 +62,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args) -> int:
     from egophi.sim import bench
-    from egophi.sim.errors import InputError
-    from egophi.sim.quiet import import_mjx
+    from egophi.sim.core.errors import InputError
+    from egophi.sim.core.quiet import import_mjx
 
     import_mjx()  # its "Failed to import warp" prints go to the debug log
     if args.compile_cache:
-        from egophi.sim import compile_cache
+        from egophi.sim.core import compile_cache
 
         compile_cache.enable(args.compile_cache)
 

@@ -33,7 +33,7 @@ def run(args: argparse.Namespace) -> int:
 
     import jax
 
-    from egophi.sim.errors import InputError
+    from egophi.sim.core.errors import InputError
 
     if args.batch < 1 or args.contacts < 1 or args.repeat < 1 or args.reference < 0:
         raise InputError("--batch, --contacts and --repeat must be >= 1, --reference >= 0")
@@ -49,7 +49,7 @@ def run(args: argparse.Namespace) -> int:
         result = bench_solver(args.batch, args.contacts, args.repeat, args.reference, args.seed,
                               max_iters=args.max_iters)
     if args.labels:
-        from egophi.sim.labels import read_labels
+        from egophi.sim.formats.labels import read_labels
 
         files = []
         for spec in args.labels:
@@ -62,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
         result["force_ratio"] = force_ratio(labels)
     print(json.dumps(result, indent=2))
     if args.json:
-        from egophi.sim.fileio import save_json
+        from egophi.sim.core.fileio import save_json
 
         save_json(args.json, result)
     return 0

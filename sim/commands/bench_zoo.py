@@ -13,7 +13,7 @@ import argparse
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from egophi.sim.bench.zoo import MODES
-    from egophi.sim.mesh_zoo import zoo_names
+    from egophi.sim.objects.zoo import zoo_names
 
     p.add_argument("--objects", nargs="+", default=["zoo"], metavar="NAME",
                    help=f"zoo objects, or 'zoo' for all ({', '.join(zoo_names())})")
@@ -33,9 +33,9 @@ def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from egophi.sim.bench.zoo import ZooRow, bench_object, format_table, to_json
-    from egophi.sim.errors import InputError
-    from egophi.sim.fileio import atomic_path, save_json
-    from egophi.sim.mesh_zoo import zoo_names
+    from egophi.sim.core.errors import InputError
+    from egophi.sim.core.fileio import atomic_path, save_json
+    from egophi.sim.objects.zoo import zoo_names
 
     names = zoo_names() if args.objects == ["zoo"] else list(args.objects)
     unknown = [n for n in names if n not in zoo_names()]

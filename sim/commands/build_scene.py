@@ -1,4 +1,4 @@
-"""Hands + articulated object -> MJCF scene with soft contact (egophi.sim.scene).
+"""Hands + articulated object -> MJCF scene with soft contact (egophi.sim.scene.build).
 
 Writes OUT/scene.xml (made with mujoco.MjSpec), OUT/pieces/*.obj (the CoACD convex pieces, one
 mesh geom each), OUT/arrays.npz (piece -> true triangles, kept hand vertices, hand faces) and
@@ -7,7 +7,7 @@ with units, versions, input hashes, decomposition quality, culling counts). OUT 
 only once the new scene is complete. Convex decompositions are cached in
 $EGOPHI_CACHE/coacd (default ~/.cache/egophi/coacd), so rebuilding is fast.
 
-First it checks the mesh (egophi.sim.mesh_check) and prints one line: the problems found (open
+First it checks the mesh (egophi.sim.geometry.mesh_check) and prints one line: the problems found (open
 edges, non-manifold or inconsistently oriented edges, overlapping shells, self-intersections)
 and the sign rule chosen (pseudo-normal on closed consistent meshes, else the generalized
 winding number); both are recorded in the manifest under "mesh_check".
@@ -41,7 +41,7 @@ _GROUPS = (("contact", "contact (ContactParams)"),
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--object", required=True, metavar="NAME|DIR|MESH",
                    help="built-in object name (egophi-sim info lists them), zoo:NAME (a generated "
-                        "test mesh, egophi.sim.mesh_zoo), an ARCTIC-layout template directory, "
+                        "test mesh, egophi.sim.objects.zoo), an ARCTIC-layout template directory, "
                         "or a mesh file (.obj .stl .ply .glb .gltf .off) loaded as a rigid object "
                         "(an object.json beside it may give units, mass in kg, name)")
     p.add_argument("--units", choices=("m", "mm"), default=None,
@@ -69,7 +69,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def _config_fields(group: str | None):
     """(field, docstring text) of SceneConfig (group None, nested dataclasses left out) or of
     its nested `contact` / `decomposition` dataclass."""
-    from egophi.sim.scene_config import SceneConfig, field_docs
+    from egophi.sim.scene.config import SceneConfig, field_docs
 
     cls = SceneConfig if group is None else type(getattr(SceneConfig(), group))
     docs = field_docs(cls)
@@ -105,9 +105,9 @@ def _dest(group: str | None, name: str) -> str:
 
 def config_from_args(args: argparse.Namespace):
     """The `SceneConfig` the parsed options describe."""
-    from egophi.sim.contact import ContactParams
-    from egophi.sim.decompose import DecompositionSettings
-    from egophi.sim.scene_config import SceneConfig
+    from egophi.sim.physics.contact import ContactParams
+    from egophi.sim.scene.config import SceneConfig
+    from egophi.sim.scene.decompose import DecompositionSettings
 
     nested = {group: cls(**{f.name: getattr(args, _dest(group, f.name))
                             for f in dataclasses.fields(cls)})
@@ -118,7 +118,7 @@ def config_from_args(args: argparse.Namespace):
 
 
 def _summary(scene) -> str:
-    from egophi.sim.sequence import SIDES
+    from egophi.sim.formats.sequence import SIDES
 
     m = scene.manifest
     dec, cull = m["decomposition"], m["culling"]
@@ -145,14 +145,14 @@ def _summary(scene) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from egophi.sim.mesh_check import analyze_object
-    from egophi.sim.objects import load_object
-    from egophi.sim.scene import build_scene
+    from egophi.sim.geometry.mesh_check import analyze_object
+    from egophi.sim.objects.load import load_object
+    from egophi.sim.scene.build import build_scene
 
     config = config_from_args(args).validate()
     sequence = None
     if args.sequence is not None:
-        from egophi.sim.sequence import read_sequence
+        from egophi.sim.formats.sequence import read_sequence
 
         sequence = read_sequence(args.sequence)
     if args.allow_open_mesh:

@@ -31,8 +31,8 @@ def _common(p: argparse.ArgumentParser, default_size: tuple[int, int]) -> None:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from egophi.sim.cli import DOCS_HINT, add_verbose
     from egophi.sim.cli import HelpFormatter as fmt
-    from egophi.sim.convert_arctic import DEFAULT_IMAGE_SIZE as ARCTIC_SIZE
-    from egophi.sim.convert_h2o import DEFAULT_IMAGE_SIZE as H2O_SIZE
+    from egophi.sim.datasets.arctic import DEFAULT_IMAGE_SIZE as ARCTIC_SIZE
+    from egophi.sim.datasets.h2o import DEFAULT_IMAGE_SIZE as H2O_SIZE
 
     sub = p.add_subparsers(dest="dataset", metavar="DATASET", required=True)
     a = sub.add_parser("arctic", help="ARCTIC raw_seqs + ego images", formatter_class=fmt,
@@ -74,24 +74,24 @@ def run(args: argparse.Namespace) -> int:
     common = dict(seq_only=seq_only, image_size=tuple(args.image_size),
                   label_backend=args.label_backend, progress=not args.no_progress)
     if not seq_only:
-        from egophi.sim.render import ensure_gl_backend
+        from egophi.sim.synth.render import ensure_gl_backend
 
         ensure_gl_backend()  # before anything imports mujoco
     if args.label_backend == "mjx" and not seq_only:
-        from egophi.sim.quiet import import_mjx
+        from egophi.sim.core.quiet import import_mjx
 
         import_mjx()  # its "Failed to import warp" prints go to the debug log
-        from egophi.sim import compile_cache
+        from egophi.sim.core import compile_cache
 
         compile_cache.enable()  # later runs of the same object and batch skip the XLA compile
     if args.dataset == "arctic":
-        from egophi.sim.convert_arctic import convert_arctic
+        from egophi.sim.datasets.arctic import convert_arctic
 
         result = convert_arctic(args.root, args.mano_dir, args.out, subjects=args.subjects,
                                 sequences=args.sequences, distort_masks=args.distort_masks,
                                 include_absent=args.include_absent, **common)
     else:
-        from egophi.sim.convert_h2o import convert_h2o
+        from egophi.sim.datasets.h2o import convert_h2o
 
         result = convert_h2o(args.root, args.mano_dir, args.objects, args.out,
                              subjects=args.subjects, object_units=args.object_units, **common)

@@ -28,8 +28,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from egophi.sim import doctor
-    from egophi.sim.errors import InputError
+    from egophi.sim.core.errors import InputError
+    from egophi.sim.datasets import doctor
 
     if args.sample < 0:
         raise InputError(f"--sample must be >= 0, got {args.sample}")

@@ -24,9 +24,9 @@ def summarize(objects: list[str] | None, hands: str) -> dict:
     import numpy as np
     import trimesh
 
-    from egophi.sim.hands import load_hand
-    from egophi.sim.objects import list_builtin_objects, load_object
-    from egophi.sim.sequence import SIDES
+    from egophi.sim.formats.sequence import SIDES
+    from egophi.sim.hands.load import load_hand
+    from egophi.sim.objects.load import list_builtin_objects, load_object
 
     out: dict = {"hands": {}, "objects": {}}
     for side in SIDES:
@@ -55,7 +55,7 @@ def summarize(objects: list[str] | None, hands: str) -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
-    from egophi.sim.fileio import save_json
+    from egophi.sim.core.fileio import save_json
 
     s = summarize(args.object, args.hands)
     print(f"{'hand':<8}{'model':<12}{'verts':>7}{'faces':>7}  watertight  extent (cm)")

@@ -1,7 +1,7 @@
 """Per-vertex contact masks and forces for sequences (MJX / C MuJoCo / exact reference).
 
 Writes OUT/labels/<sequence>.npz for each sequence (docs/DESIGN.md "Label file"; sparse on disk,
-`egophi.sim.labels.read_labels` returns dense arrays). Resumable: sequences whose label file
+`egophi.sim.label.compute.read_labels` returns dense arrays). Resumable: sequences whose label file
 exists are skipped unless --overwrite; files are written to a temporary name and renamed, so an
 interrupted run never leaves a partial label file. With a directory of sequences, a bad sequence
 is reported on one line and the others still run; the exit status is 2 if any failed.
@@ -20,7 +20,7 @@ from pathlib import Path
 
 from egophi.sim.commands import report_failures
 from egophi.sim.commands.args import add_sequence_io
-from egophi.sim.errors import InputError
+from egophi.sim.core.errors import InputError
 
 log = logging.getLogger("egophi.sim.label")
 
@@ -90,8 +90,9 @@ def sequence_files(spec: str | Path) -> list[Path]:
 
 def label_one(seq_path: Path, out_path: Path, scene, args) -> None:
     """Read, label and write one sequence; InputErrors name `seq_path`."""
-    from egophi.sim.labels import compute_labels, write_labels
-    from egophi.sim.sequence import read_sequence
+    from egophi.sim.formats.labels import write_labels
+    from egophi.sim.formats.sequence import read_sequence
+    from egophi.sim.label.compute import compute_labels
 
     try:
         seq = read_sequence(seq_path)
@@ -115,10 +116,10 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("--candidates knn is not available with --ray")
     files = sequence_files(args.sequence)
     if args.backend == "mjx":
-        from egophi.sim.quiet import import_mjx
+        from egophi.sim.core.quiet import import_mjx
 
         import_mjx()  # its "Failed to import warp" prints go to the debug log
-        from egophi.sim import compile_cache
+        from egophi.sim.core import compile_cache
 
         compile_cache.enable()  # later runs of the same object and batch skip the XLA compile
     out_dir = Path(args.out) / "labels"
@@ -129,7 +130,7 @@ def run(args: argparse.Namespace) -> int:
     if not todo:
         return 0
     if args.ray is not None:
-        from egophi.sim.shard import label_with_ray
+        from egophi.sim.label.ray import label_with_ray
 
         results = label_with_ray(
             todo, args.scene, out_dir, backend=args.backend, num_workers=args.ray_workers,
@@ -142,7 +143,7 @@ def run(args: argparse.Namespace) -> int:
         return 2 if bad else 0
     scene = None
     if args.scene is not None:
-        from egophi.sim.scene import load_scene
+        from egophi.sim.scene.model import load_scene
 
         scene = load_scene(args.scene)
     elif args.backend != "reference":

@@ -19,7 +19,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from egophi.sim.show import show_dataset_frame
+    from egophi.sim.datasets.show import show_dataset_frame
 
     path = show_dataset_frame(args.dataset, args.sequence, args.frame, args.out,
                               forces=args.forces)

@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import argparse
 
-TOUCH_TYPES = ("press", "pinch", "multi", "grasp", "bimanual")  # = egophi.sim.synth.TOUCH_TYPES
-MOTIONS = ("static", "lift", "carry", "rotate")  # = egophi.sim.synth_motion.MOTIONS
+TOUCH_TYPES = ("press", "pinch", "multi", "grasp", "bimanual")  # = egophi.sim.synth.generate.TOUCH_TYPES
+MOTIONS = ("static", "lift", "carry", "rotate")  # = egophi.sim.synth.motion.MOTIONS
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -58,24 +58,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     import logging
 
-    from egophi.sim.errors import InputError
+    from egophi.sim.core.errors import InputError
 
     for noisy in ("jax._src.xla_bridge", "OpenGL.acceleratesupport"):
         logging.getLogger(noisy).setLevel(logging.WARNING)
-    from egophi.sim.render import ensure_gl_backend
+    from egophi.sim.synth.render import ensure_gl_backend
 
     ensure_gl_backend()  # before anything imports mujoco
     if args.label_backend == "mjx":
-        from egophi.sim.quiet import import_mjx
+        from egophi.sim.core.quiet import import_mjx
 
         import_mjx()  # its "Failed to import warp" prints go to the debug log
-        from egophi.sim import compile_cache
+        from egophi.sim.core import compile_cache
 
         compile_cache.enable()  # later runs of the same object and batch skip the XLA compile
 
-    from egophi.sim.objects import list_builtin_objects
-    from egophi.sim.synth import SynthConfig
-    from egophi.sim.synth_jobs import synth_dataset
+    from egophi.sim.objects.load import list_builtin_objects
+    from egophi.sim.synth.generate import SynthConfig
+    from egophi.sim.synth.jobs import synth_dataset
 
     if args.frames < 1:
         raise InputError(f"--frames must be >= 1, got {args.frames}")

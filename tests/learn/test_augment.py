@@ -9,9 +9,9 @@ import torch
 from egophi.learn.augment import roll_homography, roll_matrix, roll_vectors, warp_image
 from egophi.learn.data import EgoPHIDataset, read_label_arrays, read_sequence_arrays
 from egophi.learn.testing import write_synthetic_dataset
-from egophi.sim.camera import project
-from egophi.sim.dataset import DatasetLayout
-from egophi.sim.errors import InputError
+from egophi.sim.core.camera import project
+from egophi.sim.core.errors import InputError
+from egophi.sim.formats.dataset import DatasetLayout
 
 
 @pytest.fixture(scope="module")

@@ -22,8 +22,8 @@ from egophi.learn.data import (
     rescale_intrinsics,
 )
 from egophi.learn.testing import FIXTURE_OBJECTS, TAU
-from egophi.sim.errors import InputError
-from egophi.sim.fileio import load_npz
+from egophi.sim.core.errors import InputError
+from egophi.sim.core.fileio import load_npz
 
 TOL = 1e-4  # float32 geometry, metres / relative pixels
 

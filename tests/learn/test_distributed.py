@@ -24,7 +24,7 @@ from egophi.learn.distributed import (
     shard_batch_list,
     shard_batches,
 )
-from egophi.sim.errors import InputError
+from egophi.sim.core.errors import InputError
 
 GRAD_TOL = 1e-6  # max |DDP grad - single-process grad|, float32, same global batch
 

@@ -8,8 +8,8 @@ import pytest
 from egophi.learn.cli import main
 from egophi.learn.testing import write_synthetic_dataset
 from egophi.learn.train import TrainConfig, fit, load_checkpoint
-from egophi.sim.dataset import read_dataset_info, write_dataset_info
-from egophi.sim.errors import InputError
+from egophi.sim.core.errors import InputError
+from egophi.sim.formats.dataset import read_dataset_info, write_dataset_info
 
 
 def _dataset(path, *, val=True, num_sequences=2, num_frames=4):

@@ -14,7 +14,7 @@ from egophi.learn.model.baseline_loop import BaselineEgoPHI, gat_edges
 from egophi.learn.model.egophi import EgoPHI, image_grid, project_points
 from egophi.learn.model.graph import GraphAttention, build_neighbor_table, neighbor_aggregate
 from egophi.learn.testing import synthetic_batch
-from egophi.sim.errors import InputError
+from egophi.sim.core.errors import InputError
 
 MESHES = ("left", "right", "object")
 _PARITY_TOL = 1e-4

@@ -8,7 +8,7 @@ import pytest
 from egophi.learn.cli import main
 from egophi.learn.data import MESHES
 from egophi.learn.train import TrainConfig, fit
-from egophi.sim.fileio import load_npz, save_npz
+from egophi.sim.core.fileio import load_npz, save_npz
 
 
 @pytest.fixture(scope="module")

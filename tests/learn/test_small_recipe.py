@@ -10,7 +10,7 @@ from egophi.learn.config import loss_config, model_config
 from egophi.learn.evaluation import evaluate_split
 from egophi.learn.losses import contact_bce, magnitude_loss
 from egophi.learn.train import LRFactor, TrainConfig, fit, load_checkpoint, parse_overrides
-from egophi.sim.errors import InputError
+from egophi.sim.core.errors import InputError
 
 
 @pytest.fixture(scope="module")

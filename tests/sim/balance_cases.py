@@ -12,8 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
-from egophi.sim.labels import Labels
-from egophi.sim.sequence import Sequence
+from egophi.sim.formats.labels import Labels
+from egophi.sim.formats.sequence import Sequence
 
 HALF = np.array([0.04, 0.03, 0.05])
 MASS = 0.3
@@ -92,7 +92,7 @@ def scenario(faces: tuple[str, str], frames: int = 9, accel=(0.0, 0.0, 0.0),
             force[~np.asarray(contact_frames)] = 0
         hands[side] = (posed, f, np.ones(frames, bool))
         labels[side] = (force.astype(np.float32), contact)
-    from egophi.sim.rotation import matrix_to_axis_angle
+    from egophi.sim.core.rotation import matrix_to_axis_angle
 
     seq = Sequence(object="box", object_arti=np.zeros(frames), object_rot=matrix_to_axis_angle(R),
                    object_trans=trans, left_verts=hands["left"][0], right_verts=hands["right"][0],

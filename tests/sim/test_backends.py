@@ -13,10 +13,11 @@ import numpy as np
 import pytest
 import trimesh
 
-from egophi.sim.contact import ContactParams, mesh_pseudonormals
-from egophi.sim.labels import compute_labels
-from egophi.sim.objects import list_builtin_objects, load_object
-from egophi.sim.sequence import Sequence
+from egophi.sim.formats.sequence import Sequence
+from egophi.sim.label.compute import compute_labels
+from egophi.sim.objects.load import list_builtin_objects, load_object
+from egophi.sim.physics.contact import ContactParams
+from egophi.sim.physics.surface_query import mesh_pseudonormals
 
 P99_DEPTH_TOL = 0.5e-3  # m, mjx vs reference (the acceptance figure)
 MJX_MUJOCO_TOL = 2e-5  # m, float32 MJX refinement vs float64 C MuJoCo refinement
@@ -33,7 +34,7 @@ def _blob(subdivisions=2, size=(0.03, 0.015, 0.01)):
 
 
 def _random_rotation(rng, scale=1.0):
-    from egophi.sim.rotation import axis_angle_to_matrix
+    from egophi.sim.core.rotation import axis_angle_to_matrix
 
     return axis_angle_to_matrix(rng.normal(0, scale, 3))
 
@@ -100,7 +101,7 @@ def contact_rich_sequence(name: str, seed: int = 0, num_frames: int = 8) -> Sequ
         right[f] = blob(f)
         left[f] = blob(f) if f in BLOB_FRAMES else _probes(rng, posed[f], obj.faces, V)
     if name == "box_lid":
-        from egophi.sim.rotation import axis_angle_to_matrix
+        from egophi.sim.core.rotation import axis_angle_to_matrix
 
         R = axis_angle_to_matrix(rot[FEATURE_FRAME])
         left[FEATURE_FRAME, :len(BOX_FEATURES)] = BOX_FEATURES @ R.T + trans[FEATURE_FRAME]
@@ -118,7 +119,7 @@ _SCENES: dict = {}
 
 
 def scene_for(name: str, seq: Sequence, root):
-    from egophi.sim.scene import build_scene
+    from egophi.sim.scene.build import build_scene
 
     key = (name, id(seq))
     if key not in _SCENES:
@@ -252,7 +253,7 @@ def test_mjx_matches_mujoco_on_the_same_pieces(name, tmp_path_factory):
 
 def test_feature_points_deep_on_face_outside(tmp_path_factory):
     """1 cm inside, exactly on the face, 5 mm outside, beyond the zone: every backend."""
-    from egophi.sim.rotation import axis_angle_to_matrix
+    from egophi.sim.core.rotation import axis_angle_to_matrix
 
     root = tmp_path_factory.getbasetemp()
     seq = contact_rich_sequence("box_lid")
@@ -287,7 +288,7 @@ def test_invalid_and_far_frames_have_no_labels(tmp_path_factory):
 
 
 def test_compute_labels_rejects_mismatched_inputs(tmp_path_factory):
-    from egophi.sim.errors import InputError
+    from egophi.sim.core.errors import InputError
 
     root = tmp_path_factory.getbasetemp()
     seq = contact_rich_sequence("box_lid")
@@ -316,9 +317,10 @@ def test_grad_of_total_force_matches_finite_differences(tmp_path_factory):
     import jax
     import jax.numpy as jnp
 
-    from egophi.sim.backend_mjx import label_frames_jax, make_scene_arrays
-    from egophi.sim.rotation import axis_angle_to_matrix
-    from egophi.sim.scene import build_scene
+    from egophi.sim.core.rotation import axis_angle_to_matrix
+    from egophi.sim.label.backends.mjx import label_frames_jax
+    from egophi.sim.label.backends.mjx_arrays import make_scene_arrays
+    from egophi.sim.scene.build import build_scene
 
     obj = load_object("cube")
     lo, hi = obj.verts.min(0), obj.verts.max(0)
@@ -372,7 +374,7 @@ def _degenerate_cube(root):
     import json
     import shutil
 
-    from egophi.sim.objects import builtin_objects_dir
+    from egophi.sim.objects.load import builtin_objects_dir
 
     obj = load_object("cube")
     verts, faces = list(map(tuple, obj.verts)), [tuple(f) for f in obj.faces]
@@ -401,7 +403,7 @@ def _degenerate_cube(root):
 
 @pytest.fixture(scope="module")
 def degenerate_case(tmp_path_factory):
-    from egophi.sim.scene import build_scene
+    from egophi.sim.scene.build import build_scene
 
     root = tmp_path_factory.mktemp("degenerate")
     d, mids = _degenerate_cube(root)
@@ -421,7 +423,7 @@ def degenerate_case(tmp_path_factory):
                    object_trans=np.zeros((1, 3)), left_verts=left, right_verts=left + 3.0,
                    left_faces=bf, right_faces=bf)
     # one hull for the (convex) cube: CoACD 1.0.14 aborts the process on collinear slivers
-    from egophi.sim.decompose import DecompositionSettings
+    from egophi.sim.scene.decompose import DecompositionSettings
 
     scene = build_scene(obj, root / "scene", sequence=seq, progress=False,
                         decomposition=DecompositionSettings(single_hull_below=10.0))
@@ -466,8 +468,8 @@ def _grid_and_brute(name, rng, n=3000):
     """
     import jax.numpy as jnp
 
-    from egophi.sim.knn_grid import PartGrid, build_object_grids, grid_nearest_jax
-    from egophi.sim.rotation import axis_angle_to_matrix
+    from egophi.sim.core.rotation import axis_angle_to_matrix
+    from egophi.sim.geometry.knn_grid import PartGrid, build_object_grids, grid_nearest_jax
 
     obj = load_object(name)
     K = 8
@@ -530,7 +532,7 @@ def test_grid_nearest_vertices_match_brute_force(name):
 
 def test_grid_overflow_is_reported_and_bounded():
     """box_lid (the benchmark object) builds without truncated cells; lists stay short."""
-    from egophi.sim.knn_grid import build_object_grids
+    from egophi.sim.geometry.knn_grid import build_object_grids
 
     _, _, stats = build_object_grids(load_object("box_lid"), 8, GRID_RADIUS)
     assert all(st.overflow_cells == 0 for st in stats)
@@ -540,7 +542,7 @@ def test_grid_overflow_is_reported_and_bounded():
 def test_pipelined_batches_and_remembered_zone(tmp_path_factory):
     """Batches of 3 (one in flight while the last is fetched, last one padded) give the labels
     of one 8-frame call; a second call on the same scene starts at the grown max_zone."""
-    from egophi.sim import backend_mjx as bm
+    from egophi.sim.label.backends import mjx as bm
 
     root = tmp_path_factory.getbasetemp()
     one = labels_for("box_lid", "mjx", root)
@@ -559,16 +561,17 @@ def test_pipelined_batches_and_remembered_zone(tmp_path_factory):
 
 
 def test_remembered_zone_rule():
-    from egophi.sim import backend_mjx as bm
+    from egophi.sim.label import zones
+    from egophi.sim.label.backends import mjx as bm
 
     class FakeArrays:  # only what the rule reads
         def __init__(self, n, v):
             self.num_slots = n
             self.object_verts = np.zeros((v, 3))
 
-    small = FakeArrays(bm.SMALL_ZONE, bm.SMALL_OBJECT)
+    small = FakeArrays(zones.SMALL_ZONE, bm.SMALL_OBJECT)
     big = FakeArrays(1556, 5000)
-    assert bm.remembered_zone(small) == (bm.SMALL_ZONE, bm.SMALL_OBJECT)
+    assert bm.remembered_zone(small) == (zones.SMALL_ZONE, bm.SMALL_OBJECT)
     assert bm.remembered_zone(big) == (512, 2048)
     bm.remember_zone(big, (1024, 4096))
     assert bm.remembered_zone(big) == (1024, 4096)

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 from egophi.sim import cli
-from egophi.sim.dynamics import object_inertia, savgol
-from egophi.sim.labels import SCHEMA, read_labels, write_labels
-from egophi.sim.objects import load_template
-from egophi.sim.sequence import read_sequence, write_sequence
+from egophi.sim.equilibrium.dynamics import object_inertia, savgol
+from egophi.sim.formats.labels import SCHEMA, read_labels, write_labels
+from egophi.sim.formats.sequence import read_sequence, write_sequence
+from egophi.sim.objects.load import load_template
 from tests.sim.balance_cases import HALF, MASS, scenario, write_box
 
 
@@ -29,7 +29,7 @@ def test_box_inertia_closed_form_and_open_mesh_hull(tmp_path):
 
 
 def test_articulated_parts_share_the_mass_by_volume():
-    from egophi.sim.objects import load_object
+    from egophi.sim.objects.load import load_object
 
     obj = load_object("box_lid")
     inertia = object_inertia(obj)
@@ -54,7 +54,7 @@ def test_savgol_is_exact_for_polynomials_with_gaps_and_ends():
 
 
 def test_savgol_rejects_bad_settings():
-    from egophi.sim.errors import InputError
+    from egophi.sim.core.errors import InputError
 
     for kw in ({"window": 4}, {"order": 1}, {"order": 9}):
         with pytest.raises(InputError):
@@ -135,8 +135,8 @@ def test_balance_cli_mismatched_labels_is_an_error(workspace, tmp_path, capsys):
 def test_show_draws_tangential_arrows(tmp_path):
     from PIL import Image
 
-    from egophi.sim.camera import intrinsics
-    from egophi.sim.show import show_frame
+    from egophi.sim.core.camera import intrinsics
+    from egophi.sim.datasets.show import show_frame
 
     K = intrinsics((224, 224))
     hv = np.array([[0.0, 0.0, 0.4], [0.01, 0.0, 0.4], [0.0, 0.01, 0.4]])

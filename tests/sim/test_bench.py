@@ -17,8 +17,9 @@ from egophi.sim.bench.frames import (
     midpoint_subdivide,
     upsample_object,
 )
-from egophi.sim.contact import ContactParams, reference_query
-from egophi.sim.objects import load_object
+from egophi.sim.objects.load import load_object
+from egophi.sim.physics.contact import ContactParams
+from egophi.sim.physics.reference import reference_query
 
 PARAMS = ContactParams()
 SURFACE_TOL = 1e-12  # m: midpoint subdivision keeps every new vertex on the old surface
@@ -47,7 +48,7 @@ def test_upsample_object_reaches_about_the_target():
 
 
 def test_edge_split_makes_a_closed_mano_sized_hand():
-    from egophi.sim.hands import builtin_hand
+    from egophi.sim.hands.load import builtin_hand
 
     hand = builtin_hand("right")
     split = edge_split(np.asarray(hand.v_template), hand.faces, MANO_VERTS - hand.num_verts)
@@ -174,15 +175,16 @@ def test_quick_cli_with_mjx_cpu(tmp_path):
 
 
 def test_breakdown_times_the_stages_the_labeller_composes(tmp_path, monkeypatch):
-    """`bench --breakdown` times the functions of `frame_stages.STAGES`, the same functions the
+    """`bench --breakdown` times the functions of `label.stages.STAGES`, the same functions the
     labeller of `compute_labels` (`label_frames_jax` -> `label_batch`) composes, in order."""
     import jax
 
-    from egophi.sim import frame_stages
-    from egophi.sim.backend_mjx import label_frames_jax, make_scene_arrays
     from egophi.sim.bench.report import format_breakdown, stage_breakdown
     from egophi.sim.bench.settings import BenchSetting
-    from egophi.sim.scene import build_scene
+    from egophi.sim.label import stages as frame_stages
+    from egophi.sim.label.backends.mjx import label_frames_jax
+    from egophi.sim.label.backends.mjx_arrays import make_scene_arrays
+    from egophi.sim.scene.build import build_scene
 
     calls = []
 
@@ -221,12 +223,12 @@ def test_breakdown_times_the_stages_the_labeller_composes(tmp_path, monkeypatch)
 def test_bench_reference_uses_the_objects_sign_rule():
     """On an open mesh (the winding-number rule) the bench's reference is the `reference`
     backend's labels, not the pseudo-normal rule's (which flips sides inside the open cup)."""
-    from egophi.sim.backend_mujoco import reference_frames
     from egophi.sim.bench.core import run_reference
     from egophi.sim.bench.frames import make_frames
-    from egophi.sim.contact import ContactParams
-    from egophi.sim.mesh_check import analyze_object
-    from egophi.sim.objects import load_object
+    from egophi.sim.geometry.mesh_check import analyze_object
+    from egophi.sim.label.backends.mujoco import reference_frames
+    from egophi.sim.objects.load import load_object
+    from egophi.sim.physics.contact import ContactParams
 
     obj = load_object("zoo:open_cup")
     assert analyze_object(obj).rule == "winding"

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 import trimesh
 
-from egophi.sim import builtin_hand as bh
-from egophi.sim.builtin_hand import builtin_hand, finger_curl_pose
-from egophi.sim.hand_surface import build_surface
-from egophi.sim.hands import load_hand
+from egophi.sim.hands import builtin as bh
+from egophi.sim.hands.builtin import builtin_hand, finger_curl_pose
+from egophi.sim.hands.load import load_hand
+from egophi.sim.hands.surface import build_surface
 
 _MIRROR = np.array([-1.0, 1.0, 1.0])
 _AA_MIRROR = np.tile([1.0, -1.0, -1.0], 15)
@@ -236,7 +236,7 @@ def test_jax_gradients_finite_at_flat_pose_and_match_finite_differences():
 
 
 def test_main_reports_an_unwritable_obj_in_one_line(tmp_path, capsys):
-    from egophi.sim.builtin_hand import main
+    from egophi.sim.hands.builtin import main
 
     blocker = tmp_path / "file"
     blocker.write_text("")

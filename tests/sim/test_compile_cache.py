@@ -4,11 +4,11 @@ import os
 import subprocess
 import sys
 
-from egophi.sim import compile_cache
+from egophi.sim.core import compile_cache
 
 PROGRAM = """
 import sys
-from egophi.sim import compile_cache
+from egophi.sim.core import compile_cache
 import jax, jax.numpy as jnp
 print(compile_cache.enable(sys.argv[1]))
 f = jax.jit(lambda x: jnp.sin(x) @ jnp.cos(x).T + jnp.tanh(x).sum())

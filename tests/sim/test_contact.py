@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from egophi.sim import contact as C
+from egophi.sim.physics import contact as C
+from egophi.sim.physics import surface_query
 
 REL_FORCE = 1e-4  # analytic force law, relative
 REL_SUM = 1e-6  # Newton's third law, relative to the total hand force
@@ -31,10 +32,10 @@ def box_mesh(subdiv: int = 2):
 
 def brute_force(points, verts, faces):
     """Exact unsigned distance over every triangle, sign by the exact winding number."""
-    from egophi.sim import _winding as wd
+    from egophi.sim.geometry import winding as wd
 
     tri = verts[faces]
-    q, _ = C.closest_point_on_triangle(points[:, None], tri[None, :, 0], tri[None, :, 1],
+    q, _ = surface_query.closest_point_on_triangle(points[:, None], tri[None, :, 0], tri[None, :, 1],
                                        tri[None, :, 2])
     d = np.linalg.norm(points[:, None] - q, axis=-1).min(axis=1)
     w = wd._winding_exact(points, tri[:, 0], tri[:, 1], tri[:, 2], 1 << 20)
@@ -246,7 +247,7 @@ def test_closest_point_numpy_vs_jax_and_brute_force():
 
     rng = np.random.default_rng(11)
     p, a, b, c = _random_triangles(rng, 2000)
-    q, bary = C.closest_point_on_triangle(p, a, b, c)
+    q, bary = surface_query.closest_point_on_triangle(p, a, b, c)
     assert np.isfinite(q).all() and np.isfinite(bary).all()
     np.testing.assert_allclose(bary.sum(-1), 1, atol=1e-12)
     assert (bary >= -1e-12).all()
@@ -259,10 +260,10 @@ def test_closest_point_numpy_vs_jax_and_brute_force():
     d_samp = np.linalg.norm(samples - p[:, None], axis=-1).min(1)
     assert np.all(np.linalg.norm(p - q, axis=-1) <= d_samp + 1e-12)
     with jax.enable_x64(True):
-        qj, bj = jax.jit(C.closest_point_on_triangle_jax)(p, a, b, c)
+        qj, bj = jax.jit(surface_query.closest_point_on_triangle_jax)(p, a, b, c)
         np.testing.assert_allclose(np.asarray(qj), q, atol=TOL_F64)
         np.testing.assert_allclose(np.asarray(bj), bary, atol=TOL_F64)
-    qj, _ = jax.jit(C.closest_point_on_triangle_jax)(*(x.astype(np.float32) for x in (p, a, b, c)))
+    qj, _ = jax.jit(surface_query.closest_point_on_triangle_jax)(*(x.astype(np.float32) for x in (p, a, b, c)))
     assert qj.dtype == np.float32
     np.testing.assert_allclose(np.asarray(qj), q, atol=TOL_F32)
 
@@ -270,7 +271,7 @@ def test_closest_point_numpy_vs_jax_and_brute_force():
 def _candidates(rng, v, f, pts, n_cand=24):
     """Candidate sets: the true nearest triangles plus random others and padding."""
     tri = v[f]
-    q, _ = C.closest_point_on_triangle(pts[:, None], tri[None, :, 0], tri[None, :, 1],
+    q, _ = surface_query.closest_point_on_triangle(pts[:, None], tri[None, :, 0], tri[None, :, 1],
                                        tri[None, :, 2])
     order = np.argsort(np.linalg.norm(pts[:, None] - q, axis=-1), axis=1)
     cand = np.concatenate([order[:, :8], rng.integers(0, len(f), (len(pts), n_cand - 12)),
@@ -286,24 +287,24 @@ def test_query_candidates_numpy_vs_jax_vs_reference():
     rng = np.random.default_rng(13)
     pts = _random_frame(rng, v, f, 300)
     cand = _candidates(rng, v, f, pts)
-    pseudo = C.mesh_pseudonormals(v, f)
-    qn = C.query_candidates(pts, v, f, cand, pseudo)
+    pseudo = surface_query.mesh_pseudonormals(v, f)
+    qn = surface_query.query_candidates(pts, v, f, cand, pseudo)
     ref = C.reference_query(pts, v, f)
     np.testing.assert_allclose(qn.dist[:-3], ref.dist[:-3], atol=1e-12)
     np.testing.assert_allclose(qn.normal[:-3], ref.normal[:-3], atol=1e-9)
     assert np.all(np.isinf(qn.dist[-3:])) and np.all(qn.face[-3:] == -1)
     assert not qn.normal[-3:].any()
     with jax.enable_x64(True):
-        qj = jax.jit(C.query_candidates_jax)(pts, v, f, cand, pseudo)
+        qj = jax.jit(surface_query.query_candidates_jax)(pts, v, f, cand, pseudo)
         for name in ("dist", "closest", "normal", "bary"):
             np.testing.assert_allclose(np.asarray(getattr(qj, name)), getattr(qn, name),
                                        atol=TOL_F64, err_msg=name)
         np.testing.assert_array_equal(np.asarray(qj.face), qn.face)
-        pj = jax.jit(lambda x: C.mesh_pseudonormals(x, f, xp=jax.numpy))(v)
+        pj = jax.jit(lambda x: surface_query.mesh_pseudonormals(x, f, xp=jax.numpy))(v)
         for got, want in zip(pj, pseudo, strict=True):
             np.testing.assert_allclose(np.asarray(got), want, atol=TOL_F64)
-    p32 = C.PseudoNormals(*(np.asarray(x, np.float32) for x in pseudo))
-    qj = jax.jit(C.query_candidates_jax)(pts.astype(np.float32), v.astype(np.float32), f, cand, p32)
+    p32 = surface_query.PseudoNormals(*(np.asarray(x, np.float32) for x in pseudo))
+    qj = jax.jit(surface_query.query_candidates_jax)(pts.astype(np.float32), v.astype(np.float32), f, cand, p32)
     assert qj.dist.dtype == np.float32
     np.testing.assert_allclose(np.asarray(qj.dist), qn.dist, atol=TOL_F32 * 0.1)
     np.testing.assert_allclose(np.asarray(qj.normal), qn.normal, atol=TOL_F32 * 10)
@@ -341,14 +342,14 @@ def test_gradients_translation_and_k_vs_finite_differences():
     pts = centre + rng.uniform(-0.005, 0.015, (60, 1)) * normal
     cand = _candidates(rng, v, f, pts)[:, :20]
     cand[-3:] = np.argsort(np.linalg.norm(v[f].mean(1)[None] - pts[-3:, None], axis=-1))[:, :20]
-    pseudo = C.mesh_pseudonormals(v, f)
+    pseudo = surface_query.mesh_pseudonormals(v, f)
     weights = np.array([0.3, -0.5, 0.8])
 
     cand[:5] = -1  # points without candidates: no force, zero (finite) gradient
 
     with jax.enable_x64(True):
         def total(t, k, p):
-            q = C.query_candidates_jax(p, jnp.asarray(v) + t, f, cand, pseudo)
+            q = surface_query.query_candidates_jax(p, jnp.asarray(v) + t, f, cand, pseudo)
             force, _, _ = C.penalty_forces(q.dist, q.normal, jnp.isfinite(q.dist),
                                            C.ContactParams(k=k, tau=0.02), xp=jnp)
             return jnp.sum(force.sum(0) * weights)

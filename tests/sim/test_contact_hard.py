@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from egophi.sim import contact as C
+from egophi.sim.physics import contact as C
+from egophi.sim.physics import surface_query
 
 HX, HY, HZ = 0.05, 0.04, 0.03
 
@@ -19,7 +20,7 @@ def box(half=(HX, HY, HZ), center=(0.0, 0.0, 0.0), subdiv=1):
     return np.asarray(m.vertices) + center, np.asarray(m.faces)
 
 
-def check_finite(q: C.SurfaceQuery):
+def check_finite(q: surface_query.SurfaceQuery):
     for name in ("closest", "normal", "bary"):
         assert np.isfinite(getattr(q, name)).all(), name
     assert not np.isnan(q.dist).any()
@@ -51,9 +52,9 @@ def test_points_exactly_on_face_edge_corner():
                                params.spring_constant * params.delta, rtol=1e-12)
     np.testing.assert_array_equal(dist, 0)
     # Same through the candidate kernels.
-    pseudo = C.mesh_pseudonormals(v, f)
+    pseudo = surface_query.mesh_pseudonormals(v, f)
     cand = np.tile(np.arange(len(f)), (5, 1))
-    qc = C.query_candidates(pts, v, f, cand, pseudo)
+    qc = surface_query.query_candidates(pts, v, f, cand, pseudo)
     np.testing.assert_allclose(qc.normal, q.normal, atol=1e-12)
     np.testing.assert_allclose(qc.dist, 0, atol=1e-15)
 
@@ -74,10 +75,10 @@ def test_degenerate_triangles_are_ignored():
     fin = np.isfinite(clean.dist)
     np.testing.assert_allclose(dirty.normal[fin], clean.normal[fin], atol=1e-9)
     assert np.all(dirty.face[fin] < len(f))  # never the degenerate ones
-    pn = C.mesh_pseudonormals(v2, f2)
+    pn = surface_query.mesh_pseudonormals(v2, f2)
     assert np.all(pn.face[len(f):] == 0) and np.isfinite(pn.vert).all()
     # Candidates that are only degenerate triangles count as no candidate.
-    qc = C.query_candidates(pts[:4], v2, f2, np.full((4, 2), len(f)), pn)
+    qc = surface_query.query_candidates(pts[:4], v2, f2, np.full((4, 2), len(f)), pn)
     assert np.all(np.isinf(qc.dist)) and np.all(qc.face == -1)
 
 
@@ -91,13 +92,13 @@ def test_closest_point_degenerate_triangle(case):
     if case == "point":
         b = a.copy()
     p = np.array([[2.0, 1.0, 0.0], [-1.0, 0.5, 0.2], [5.0, 0.0, -1.0], [0.5, 0.0, 0.0]])
-    q, bary = C.closest_point_on_triangle(p, a, b, c)
+    q, bary = surface_query.closest_point_on_triangle(p, a, b, c)
     seg_end = {"collinear": 3.0, "repeated": 1.0, "point": 0.0}[case]
     expect = np.stack([np.clip(p[:, 0], 0, seg_end), 0 * p[:, 0], 0 * p[:, 0]], axis=1)
     np.testing.assert_allclose(q, expect, atol=1e-12)
     np.testing.assert_allclose(bary.sum(-1), 1, atol=1e-12)
     np.testing.assert_allclose(bary @ np.stack([a, b, c]), q, atol=1e-12)
-    g = jax.grad(lambda x: jax.numpy.sum(C.closest_point_on_triangle_jax(x, a, b, c)[0] ** 2))(
+    g = jax.grad(lambda x: jax.numpy.sum(surface_query.closest_point_on_triangle_jax(x, a, b, c)[0] ** 2))(
         jax.numpy.asarray(p, jax.numpy.float32))
     assert np.isfinite(np.asarray(g)).all()
 
@@ -205,7 +206,7 @@ def test_bad_inputs_raise_value_error():
 
 
 def test_inside_test_rays_through_edges_and_vertices():
-    from egophi.sim import _winding as wd
+    from egophi.sim.geometry import winding as wd
 
     v, f = box(subdiv=0)  # face diagonals pass through the face centres
     pts = np.array([[0.0, 0.0, 0.0], [0.2, 0.0, 0.0], [-0.2, 0.0, 0.0], [0.0, HY, 0.0],
@@ -244,7 +245,7 @@ def test_overlapping_components_count_as_union():
 
 @pytest.mark.slow
 def test_builtin_objects_match_brute_force():
-    objects = pytest.importorskip("egophi.sim.objects")
+    objects = pytest.importorskip("egophi.sim.objects.load")
     from test_contact import brute_force
 
     rng = np.random.default_rng(0)

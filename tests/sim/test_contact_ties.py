@@ -27,8 +27,8 @@ def stacked_boxes():
 
 
 def receivers(points, verts, faces) -> frozenset:
-    from egophi.sim.contact import spread_reaction
-    from egophi.sim.contact_reference import reference_query
+    from egophi.sim.physics.contact import spread_reaction
+    from egophi.sim.physics.reference import reference_query
 
     q = reference_query(points, verts, faces, max_dist=0.02)
     force = -np.ones((len(points), 3))
@@ -38,7 +38,7 @@ def receivers(points, verts, faces) -> frozenset:
 
 def test_the_probe_reaches_the_tie():
     """The two points are inside, 4 and 3 mm from the shared plane (the probe below is real)."""
-    from egophi.sim.contact_reference import reference_query
+    from egophi.sim.physics.reference import reference_query
 
     verts, faces = stacked_boxes()
     q = reference_query(np.array([[0.012, -0.017, 0.096], [0.021, 0.013, 0.103]]), verts, faces,

@@ -15,24 +15,24 @@ import pytest
 from PIL import Image
 from scipy.spatial.transform import Rotation
 
-from egophi.sim.arctic_data import ego_frames
 from egophi.sim.cli import main
-from egophi.sim.convert_arctic import convert_arctic
-from egophi.sim.dataset import DatasetLayout, read_dataset_info
-from egophi.sim.errors import InputError
-from egophi.sim.fixtures.arctic import (
+from egophi.sim.core.errors import InputError
+from egophi.sim.datasets.arctic import convert_arctic
+from egophi.sim.datasets.arctic_files import ego_frames
+from egophi.sim.datasets.fixtures.arctic import (
     SIZE,
     fixture_K,
     image_colour,
     read_pickled,
     write_arctic_fixture,
 )
-from egophi.sim.fixtures.mano import write_mano_fixture
-from egophi.sim.hands import load_mano
-from egophi.sim.labels import read_labels
-from egophi.sim.objects import load_object
-from egophi.sim.sequence import read_sequence
-from egophi.sim.silhouette import distort_points, rasterize_silhouette
+from egophi.sim.datasets.fixtures.mano import write_mano_fixture
+from egophi.sim.datasets.silhouette import distort_points, rasterize_silhouette
+from egophi.sim.formats.dataset import DatasetLayout, read_dataset_info
+from egophi.sim.formats.labels import read_labels
+from egophi.sim.formats.sequence import read_sequence
+from egophi.sim.hands.mano import load_mano
+from egophi.sim.objects.load import load_object
 
 F = 26
 OFFSETS = {"s01": 1, "s03": 1, "s05": 3}
@@ -231,8 +231,8 @@ def test_cli_errors_are_one_line(arctic, mano_dir, tmp_path, capsys):
 
 
 def test_one_scene_per_object_is_built_and_reused(arctic, mano_dir, tmp_path, monkeypatch):
-    import egophi.sim.labels as labels_mod
-    import egophi.sim.scene as scene_mod
+    import egophi.sim.label.compute as labels_mod
+    import egophi.sim.scene.build as scene_mod
 
     built, seen = [], []
     real = labels_mod.compute_labels

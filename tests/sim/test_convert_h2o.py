@@ -13,15 +13,15 @@ import pytest
 from PIL import Image
 
 from egophi.sim.cli import main
-from egophi.sim.convert_h2o import convert_h2o, h2o_split, object_track
-from egophi.sim.dataset import DatasetLayout, read_dataset_info
-from egophi.sim.fixtures.arctic import box_corners, image_colour
-from egophi.sim.fixtures.h2o import BOX_M, fixture_K, object_pose, write_h2o_fixture
-from egophi.sim.fixtures.mano import write_mano_fixture
-from egophi.sim.hands import load_mano
-from egophi.sim.labels import read_labels
-from egophi.sim.objects import load_object
-from egophi.sim.sequence import read_sequence
+from egophi.sim.datasets.fixtures.arctic import box_corners, image_colour
+from egophi.sim.datasets.fixtures.h2o import BOX_M, fixture_K, object_pose, write_h2o_fixture
+from egophi.sim.datasets.fixtures.mano import write_mano_fixture
+from egophi.sim.datasets.h2o import convert_h2o, h2o_split, object_track
+from egophi.sim.formats.dataset import DatasetLayout, read_dataset_info
+from egophi.sim.formats.labels import read_labels
+from egophi.sim.formats.sequence import read_sequence
+from egophi.sim.hands.mano import load_mano
+from egophi.sim.objects.load import load_object
 
 F = 26
 OUT_SIZE = (32, 18)

@@ -1,4 +1,4 @@
-"""The shared dataset writer (`egophi.sim.dataset_writer`) and what the converters write with it.
+"""The shared dataset writer (`egophi.sim.datasets.writer`) and what the converters write with it.
 
 `test_converted_datasets_match_the_manifest` converts tiny ARCTIC and H2O fixtures and compares
 every file written (every array of every .npz; label metadata without its timings) with
@@ -38,11 +38,11 @@ from fingerprints import fingerprint, mismatch  # noqa: E402
 
 def convert_fixtures(tmp: Path) -> Path:
     """Tiny ARCTIC and H2O fixtures converted under `tmp/out` (reference labels)."""
-    from egophi.sim.convert_arctic import convert_arctic
-    from egophi.sim.convert_h2o import convert_h2o
-    from egophi.sim.fixtures.arctic import write_arctic_fixture
-    from egophi.sim.fixtures.h2o import write_h2o_fixture
-    from egophi.sim.fixtures.mano import write_mano_fixture
+    from egophi.sim.datasets.arctic import convert_arctic
+    from egophi.sim.datasets.fixtures.arctic import write_arctic_fixture
+    from egophi.sim.datasets.fixtures.h2o import write_h2o_fixture
+    from egophi.sim.datasets.fixtures.mano import write_mano_fixture
+    from egophi.sim.datasets.h2o import convert_h2o
 
     src, out = tmp / "src", tmp / "out"
     mano = src / "mano"
@@ -113,8 +113,8 @@ def test_converted_datasets_match_the_manifest(tmp_path):
 def test_write_frames_writes_both_folders_atomically(tmp_path):
     from PIL import Image
 
-    from egophi.sim.dataset import DatasetLayout
-    from egophi.sim.dataset_writer import write_frames
+    from egophi.sim.datasets.writer import write_frames
+    from egophi.sim.formats.dataset import DatasetLayout
 
     layout = DatasetLayout(tmp_path)
     rng = np.random.default_rng(0)
@@ -141,8 +141,8 @@ def test_write_frames_writes_both_folders_atomically(tmp_path):
 
 
 def test_scene_cache_builds_one_scene_per_object(tmp_path, monkeypatch):
-    import egophi.sim.scene as scene_mod
-    from egophi.sim.dataset_writer import SceneCache
+    import egophi.sim.scene.build as scene_mod
+    from egophi.sim.datasets.writer import SceneCache
 
     built = []
     monkeypatch.setattr(scene_mod, "load_or_build_scene",

@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 import trimesh
 
-from egophi.sim import convex_hull as hull
-from egophi.sim import decompose as dec
-from egophi.sim.errors import InputError
-from egophi.sim.hull_quality import decomposition_quality
+from egophi.sim.core.errors import InputError
+from egophi.sim.scene import convex_hull as hull
+from egophi.sim.scene import decompose as dec
+from egophi.sim.scene.hull_quality import decomposition_quality
 
 # Low-resolution CoACD for tests (seconds per part); the default is what build-scene uses.
 FAST = dec.DecompositionSettings(threshold=0.1, resolution=400, mcts_iterations=20,

@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 
 from egophi.sim.cli import main
-from egophi.sim.doctor import check_arctic, check_h2o
-from egophi.sim.errors import InputError
-from egophi.sim.fixtures.arctic import write_arctic_fixture
-from egophi.sim.fixtures.h2o import write_h2o_fixture
-from egophi.sim.fixtures.mano import write_mano_fixture
+from egophi.sim.core.errors import InputError
+from egophi.sim.datasets.doctor import check_arctic, check_h2o
+from egophi.sim.datasets.fixtures.arctic import write_arctic_fixture
+from egophi.sim.datasets.fixtures.h2o import write_h2o_fixture
+from egophi.sim.datasets.fixtures.mano import write_mano_fixture
 
 F = 24
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from egophi.sim.balance import BalanceConfig, balance_labels
-from egophi.sim.objects import load_template
+from egophi.sim.equilibrium.balance import BalanceConfig, balance_labels
+from egophi.sim.objects.load import load_template
 from tests.sim.balance_cases import FPS, HALF, MASS, G, object_forces, scenario, write_box
 
 REL = 1e-4
@@ -116,9 +116,9 @@ def test_frames_without_contact_or_motion_are_flagged_not_dropped(box):
 @pytest.mark.parametrize("case", ["pinch", "palm", "spin", "wedge"])
 def test_matches_cpu_reference(box, case):
     pytest.importorskip("cvxpy")
-    from egophi.sim.balance import gather_contacts
-    from egophi.sim.dynamics import sequence_dynamics
-    from egophi.sim.equilibrium_ref import solve_frame_reference
+    from egophi.sim.equilibrium.balance import gather_contacts
+    from egophi.sim.equilibrium.dynamics import sequence_dynamics
+    from egophi.sim.equilibrium.reference import solve_frame_reference
 
     kw = {"pinch": dict(faces=("+x", "-x")), "palm": dict(faces=("-z", "")),
           "spin": dict(faces=("-z", "+x"), spin_accel=5.0), "wedge": dict(faces=("+x", "-x"), tilt=0.7)}[case]
@@ -142,14 +142,14 @@ def _jax_pipeline(box, seq, lab):
     import jax
     import jax.numpy as jnp
 
-    from egophi.sim.balance import gather_contacts
-    from egophi.sim.dynamics import (
+    from egophi.sim.equilibrium.balance import gather_contacts
+    from egophi.sim.equilibrium.dynamics import (
         object_inertia,
         part_transforms_jax,
         savgol,
         wrench_from_transforms,
     )
-    from egophi.sim.equilibrium import solve
+    from egophi.sim.equilibrium.solver import solve
 
     inertia, sg = object_inertia(box), savgol(seq.num_frames, FPS)
     contacts, _ = gather_contacts(seq, lab)
@@ -191,9 +191,9 @@ def test_grad_wrt_mu_of_a_minimal_grip_pinch(box):
     import jax
     import jax.numpy as jnp
 
-    from egophi.sim.balance import gather_contacts
-    from egophi.sim.dynamics import sequence_dynamics
-    from egophi.sim.equilibrium import solve
+    from egophi.sim.equilibrium.balance import gather_contacts
+    from egophi.sim.equilibrium.dynamics import sequence_dynamics
+    from egophi.sim.equilibrium.solver import solve
 
     seq, lab = scenario(("+x", "-x"))
     dyn = sequence_dynamics(seq, box, FPS, (0, 0, -G))

@@ -1,8 +1,8 @@
 """Issue 15: labels exact on meshes no built-in resembles (the generated zoo), on every backend.
 
-Each zoo object gets both built-in hands (778 vertices, `bench_frames.make_frames`) placed at
+Each zoo object gets both built-in hands (778 vertices, `bench.frames.make_frames`) placed at
 penetrating, touching, near and far distances, plus hand-like patches of points at -10...+25 mm
-from the surface (`mesh_zoo.surface_queries`). The `mujoco` (float64, host) and `mjx` (float32,
+from the surface (`objects.zoo.surface_queries`). The `mujoco` (float64, host) and `mjx` (float32,
 JAX on the CPU here) backends, whose default candidate search is the exact triangle grid, are
 compared with the brute-force float64 reference:
 
@@ -21,14 +21,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from egophi.sim.bench_frames import make_frames
-from egophi.sim.contact import ContactParams
-from egophi.sim.decompose import DecompositionSettings
-from egophi.sim.labels import compute_labels
-from egophi.sim.mesh_check import analyze_object
-from egophi.sim.mesh_zoo import surface_queries, zoo_names, zoo_object
-from egophi.sim.scene import build_scene
-from egophi.sim.sequence import SIDES, Sequence
+from egophi.sim.bench.frames import make_frames
+from egophi.sim.formats.sequence import SIDES, Sequence
+from egophi.sim.geometry.mesh_check import analyze_object
+from egophi.sim.label.compute import compute_labels
+from egophi.sim.objects.zoo import surface_queries, zoo_names, zoo_object
+from egophi.sim.physics.contact import ContactParams
+from egophi.sim.scene.build import build_scene
+from egophi.sim.scene.decompose import DecompositionSettings
 
 P99_DEPTH_TOL = 0.05e-3  # m (the issue's figure)
 FAST = ("cad_link", "two_shells")  # long slivers and fans; overlapping shells (winding rule)
@@ -125,7 +125,7 @@ def test_float32_closest_point_on_a_long_sliver():
     float64 agrees with the branch-based closest point to rounding)."""
     import jax.numpy as jnp
 
-    from egophi.sim import _trigeom as tg
+    from egophi.sim.geometry import triangles as tg
 
     rng = np.random.default_rng(0)
     a = np.array([0.1, 0.05, 0.02])

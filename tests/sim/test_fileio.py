@@ -6,8 +6,8 @@ import stat
 import numpy as np
 import pytest
 
-from egophi.sim.errors import InputError
-from egophi.sim.fileio import atomic_dir, atomic_path, load_npz, save_npz
+from egophi.sim.core.errors import InputError
+from egophi.sim.core.fileio import atomic_dir, atomic_path, load_npz, save_npz
 
 
 def test_atomic_path_leaves_nothing_on_error(tmp_path):

@@ -29,10 +29,11 @@ sys.path.insert(0, str(Path(__file__).parent))
 from fingerprints import fingerprint, mismatch  # noqa: E402
 
 from egophi.sim.bench.frames import make_frames
-from egophi.sim.decompose import DecompositionSettings
-from egophi.sim.labels import ARRAY_KEYS, compute_labels
-from egophi.sim.objects import load_object
-from egophi.sim.scene import build_scene
+from egophi.sim.formats.labels import ARRAY_KEYS
+from egophi.sim.label.compute import compute_labels
+from egophi.sim.objects.load import load_object
+from egophi.sim.scene.build import build_scene
+from egophi.sim.scene.decompose import DecompositionSettings
 
 # (backend, candidates) -> the hashes recorded, one per machine class: the first on the
 # AVX-512 machine of 2026-12-16, a second where an AVX2 AMD EPYC (2026-12-23) differs.

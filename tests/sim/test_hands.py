@@ -8,9 +8,15 @@ import sys
 import numpy as np
 import pytest
 
-from egophi.sim.errors import InputError
-from egophi.sim.fixtures.mano import mano_fixture_arrays, write_mano_fixture, write_mano_pickle
-from egophi.sim.hands import MANO_TIP_VERTEX_IDS, HandModel, load_hand, load_mano
+from egophi.sim.core.errors import InputError
+from egophi.sim.datasets.fixtures.mano import (
+    mano_fixture_arrays,
+    write_mano_fixture,
+    write_mano_pickle,
+)
+from egophi.sim.hands.load import load_hand
+from egophi.sim.hands.mano import load_mano
+from egophi.sim.hands.model import MANO_TIP_VERTEX_IDS, HandModel
 
 _EXACT = 1e-10  # numpy float64 vs the reference (metres)
 _F32 = 1e-5  # JAX float32 vs numpy float32 (metres)

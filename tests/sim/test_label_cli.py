@@ -11,9 +11,9 @@ import pytest
 import trimesh
 
 from egophi.sim import cli
-from egophi.sim.labels import read_labels
-from egophi.sim.objects import load_object
-from egophi.sim.sequence import Sequence, write_sequence
+from egophi.sim.formats.labels import read_labels
+from egophi.sim.formats.sequence import Sequence, write_sequence
+from egophi.sim.objects.load import load_object
 
 
 def _small_sequence(num_frames=3, seed=0, name="cube") -> Sequence:
@@ -33,7 +33,7 @@ def _small_sequence(num_frames=3, seed=0, name="cube") -> Sequence:
 
 @pytest.fixture(scope="module")
 def workspace(tmp_path_factory):
-    from egophi.sim.scene import build_scene
+    from egophi.sim.scene.build import build_scene
 
     root = tmp_path_factory.mktemp("label_cli")
     seqs = root / "sequences"

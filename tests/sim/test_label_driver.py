@@ -1,11 +1,11 @@
-"""The one sequence driver (`label_driver.drive`) with a fake executor: batches, overflow
+"""The one sequence driver (`label.driver.drive`) with a fake executor: batches, overflow
 reruns, fallback frames, invalid frames and meta, without JAX or a scene."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from egophi.sim.label_driver import Executor, drive
+from egophi.sim.label.driver import Executor, drive
 
 V, VO = 3, 4  # hand and object vertices
 

@@ -8,8 +8,8 @@ import time
 import numpy as np
 import pytest
 
-from egophi.sim.errors import InputError
-from egophi.sim.labels import ARRAY_KEYS, Labels, read_labels, write_labels
+from egophi.sim.core.errors import InputError
+from egophi.sim.formats.labels import ARRAY_KEYS, Labels, read_labels, write_labels
 
 
 def _random_labels(F=6, VL=50, VR=40, VO=70, seed=0) -> Labels:

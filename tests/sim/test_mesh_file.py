@@ -12,9 +12,9 @@ import pytest
 import trimesh
 
 from egophi.sim import cli
-from egophi.sim.errors import InputError
-from egophi.sim.objects import load_object
-from egophi.sim.scene import load_scene
+from egophi.sim.core.errors import InputError
+from egophi.sim.objects.load import load_object
+from egophi.sim.scene.model import load_scene
 
 FORMATS = ("obj", "stl", "ply", "glb", "off")
 
@@ -151,7 +151,7 @@ def test_build_scene_from_a_mesh_file_in_millimetres(tmp_path, capsys, monkeypat
 def test_a_sequence_may_name_the_mesh_file_by_any_path(tmp_path, monkeypatch):
     import types
 
-    from egophi.sim.scene import build_scene
+    from egophi.sim.scene.build import build_scene
 
     monkeypatch.chdir(tmp_path)
     _write(tmp_path, "stl", trimesh.creation.box((50.0, 40.0, 30.0)), name="brick")

@@ -5,12 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from egophi.sim import mesh_zoo
-from egophi.sim._trigeom import closest_point
-from egophi.sim._winding import winding_numbers
-from egophi.sim.errors import InputError
-from egophi.sim.mesh_check import analyze_object
-from egophi.sim.objects import load_object
+from egophi.sim.core.errors import InputError
+from egophi.sim.geometry.mesh_check import analyze_object
+from egophi.sim.geometry.triangles import closest_point
+from egophi.sim.geometry.winding import winding_numbers
+from egophi.sim.objects import zoo as mesh_zoo
+from egophi.sim.objects.load import load_object
 
 
 @pytest.fixture(scope="module")

@@ -7,13 +7,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from egophi.sim import backend_mjx, zone_sizes
-from egophi.sim.backend_mjx import MjxExecutor, compiled_labeller
-from egophi.sim.contact import ContactParams
-from egophi.sim.label_driver import drive
-from egophi.sim.labels import ARRAY_KEYS
-from egophi.sim.object_mask import _first_per_frame
-from egophi.sim.scene import build_scene
+from egophi.sim.formats.labels import ARRAY_KEYS
+from egophi.sim.label import zones as zone_sizes
+from egophi.sim.label.backends import mjx as backend_mjx
+from egophi.sim.label.backends.mjx import MjxExecutor, compiled_labeller
+from egophi.sim.label.driver import drive
+from egophi.sim.label.object_mask import _first_per_frame
+from egophi.sim.physics.contact import ContactParams
+from egophi.sim.scene.build import build_scene
 
 
 def test_first_per_frame_keeps_each_frames_first_k():

@@ -11,15 +11,11 @@ from scipy.spatial import cKDTree
 from scipy.spatial.distance import pdist
 from scipy.spatial.transform import Rotation
 
-from egophi.sim import builtin_objects, shapes
-from egophi.sim.errors import InputError
-from egophi.sim.objects import (
-    ArticulatedObject,
-    check_watertight,
-    list_builtin_objects,
-    load_object,
-    load_template,
-)
+from egophi.sim.core.errors import InputError
+from egophi.sim.geometry import shapes
+from egophi.sim.objects import builtin as builtin_objects
+from egophi.sim.objects.load import list_builtin_objects, load_object, load_template
+from egophi.sim.objects.model import ArticulatedObject, check_watertight
 
 POSE_TOL64 = 1e-9  # numpy float64 vs an independent formula
 JAX_TOL64 = 1e-6  # pose_jax (x64) vs pose

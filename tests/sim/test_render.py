@@ -5,7 +5,7 @@ import pytest
 from PIL import Image, ImageDraw
 from scipy.ndimage import distance_transform_edt
 
-from egophi.sim.camera import intrinsics, look_at, project, scale_intrinsics, transform_points
+from egophi.sim.core.camera import intrinsics, look_at, project, scale_intrinsics, transform_points
 
 IOU_MIN = 0.90  # rendered mask vs rasterized projected triangles
 MEDIAN_PX = 2.0  # projected vertex to its rendered silhouette
@@ -62,9 +62,9 @@ def test_project_and_scale_intrinsics():
 
 @pytest.fixture(scope="module")
 def scene():
-    from egophi.sim.hands import load_hand
-    from egophi.sim.objects import load_object
-    from egophi.sim.render import FrameRenderer, random_style, split_parts
+    from egophi.sim.hands.load import load_hand
+    from egophi.sim.objects.load import load_object
+    from egophi.sim.synth.render import FrameRenderer, random_style, split_parts
 
     obj = load_object("box_lid")
     hand = load_hand("builtin", "right")
@@ -108,7 +108,7 @@ def test_object_mask_matches_projection(scene):
 
 def test_hand_vertices_update_and_land_on_pixels(scene):
     """Per-frame vertex upload: the hand silhouette follows the new vertices exactly."""
-    from egophi.sim.render import RIGHT
+    from egophi.sim.synth.render import RIGHT
 
     obj, hand, K, size, r = scene
     _, tf = _pose(obj)
@@ -139,7 +139,7 @@ def test_hand_vertices_update_and_land_on_pixels(scene):
 
 
 def test_hidden_hand_and_occlusion_labels(scene):
-    from egophi.sim.render import OBJECT, RIGHT
+    from egophi.sim.synth.render import OBJECT, RIGHT
 
     obj, hand, K, size, r = scene
     verts, tf = _pose(obj)

@@ -1,6 +1,6 @@
 """The device rescue pass of `MjxExecutor`: uncertified frames brute-forced on the device.
 
-The batch pass runs with no brute-force budget (`frame_stages.BRUTE_ROWS` = 0), so every frame
+The batch pass runs with no brute-force budget (`label.stages.BRUTE_ROWS` = 0), so every frame
 with a hand deep inside the cube (rows the grid cannot certify) is flagged. The rescue pass
 must settle each of them on the device, with the float64 reference's labels, and send none to
 the host; with the rescue off the same frames go to the host reference.
@@ -13,14 +13,15 @@ import dataclasses
 import numpy as np
 import pytest
 
-from egophi.sim import frame_stages
-from egophi.sim.backend_mjx import MjxExecutor
-from egophi.sim.contact import ContactParams
-from egophi.sim.label_driver import drive
-from egophi.sim.labels import ARRAY_KEYS, compute_labels
-from egophi.sim.objects import load_object
-from egophi.sim.scene import build_scene
-from egophi.sim.sequence import Sequence
+from egophi.sim.formats.labels import ARRAY_KEYS
+from egophi.sim.formats.sequence import Sequence
+from egophi.sim.label import stages as frame_stages
+from egophi.sim.label.backends.mjx import MjxExecutor
+from egophi.sim.label.compute import compute_labels
+from egophi.sim.label.driver import drive
+from egophi.sim.objects.load import load_object
+from egophi.sim.physics.contact import ContactParams
+from egophi.sim.scene.build import build_scene
 
 
 def deep_sequence(num_frames: int = 6) -> Sequence:
@@ -87,9 +88,9 @@ def test_mask_candidate_bound_covers_the_device_count(setup):
     so the first batch needs no rerun."""
     import jax
 
-    from egophi.sim.backend_mjx import compiled_labeller
-    from egophi.sim.frame_inputs import mask_candidate_bound, mask_candidate_counts
-    from egophi.sim.scene_tables import scene_object
+    from egophi.sim.label.backends.mjx import compiled_labeller
+    from egophi.sim.label.inputs import mask_candidate_bound, mask_candidate_counts
+    from egophi.sim.label.scene_tables import scene_object
 
     seq, scene, _ = setup
     B = 3

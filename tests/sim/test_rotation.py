@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from egophi.sim.rotation import (
+from egophi.sim.core.rotation import (
     axis_angle_to_matrix,
     axis_angle_to_matrix_jax,
     matrix_to_axis_angle,

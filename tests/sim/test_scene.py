@@ -11,11 +11,12 @@ import pytest
 import trimesh
 
 from egophi.sim import cli
-from egophi.sim.contact import ContactParams
-from egophi.sim.decompose import DecompositionSettings
-from egophi.sim.errors import InputError
-from egophi.sim.rotation import axis_angle_to_matrix
-from egophi.sim.scene import build_scene, load_scene
+from egophi.sim.core.errors import InputError
+from egophi.sim.core.rotation import axis_angle_to_matrix
+from egophi.sim.physics.contact import ContactParams
+from egophi.sim.scene.build import build_scene
+from egophi.sim.scene.decompose import DecompositionSettings
+from egophi.sim.scene.model import load_scene
 
 FAST = DecompositionSettings(threshold=0.1, resolution=400, mcts_iterations=20, mcts_nodes=10,
                              mcts_max_depth=2)
@@ -239,7 +240,7 @@ def test_piece_triangles_cover_the_true_faces_near_each_hull(built):
         assert set(part_faces[inside]) <= set(tris.tolist())
         # ... and every part face with a corner or centroid within the (padded) sphere radius
         # of the hull: a sphere touching the hull can need it
-        from egophi.sim.contact import reference_query
+        from egophi.sim.physics.reference import reference_query
 
         samples = np.concatenate([obj.verts[obj.faces[part_faces]], centroids[:, None]], 1)
         d = np.asarray(reference_query(samples.reshape(-1, 3), np.asarray(hull.vertices),
@@ -325,7 +326,7 @@ def test_culling_is_label_neutral(tmp_path):
 def test_builtin_object_builds_in_mujoco_and_mjx(tmp_path):
     from mujoco import mjx
 
-    from egophi.sim.objects import load_object
+    from egophi.sim.objects.load import load_object
 
     scene = build_scene("box_lid", tmp_path / "box_lid", decomposition=FAST,
                         cache_dir=tmp_path / "cache", progress=False, quality_samples=800)
@@ -357,7 +358,7 @@ def test_builtin_object_builds_in_mujoco_and_mjx(tmp_path):
 def test_every_builtin_object_builds(tmp_path):
     from mujoco import mjx
 
-    from egophi.sim.objects import list_builtin_objects, load_object
+    from egophi.sim.objects.load import list_builtin_objects, load_object
 
     for name in list_builtin_objects():
         scene = build_scene(name, tmp_path / name, cache_dir=tmp_path / "cache", progress=False)
@@ -480,7 +481,7 @@ def test_sequence_of_another_object_is_refused(tmp_path):
 
 
 def test_auto_broad_pad_rounds_the_worst_miss_up():
-    from egophi.sim.scene import auto_broad_pad
+    from egophi.sim.scene.build import auto_broad_pad
 
     assert auto_broad_pad([0.009, 0.02]) == pytest.approx(5e-4)  # at least one step
     assert auto_broad_pad([1.05, 0.2]) == pytest.approx(1.5e-3)
@@ -491,7 +492,7 @@ def test_auto_broad_pad_rounds_the_worst_miss_up():
 def _missed_spot(obj, piece, delta, slack=3e-4):
     """A point within delta of the true surface of `obj` whose distance to the hull exceeds
     delta, where the hull misses the most material (sampled); and its exact hull distance."""
-    from egophi.sim.contact import reference_query
+    from egophi.sim.physics.reference import reference_query
 
     mesh = trimesh.Trimesh(obj.verts, obj.faces, process=False)
     pts, face = trimesh.sample.sample_surface_even(mesh, 5000, seed=0)
@@ -505,7 +506,7 @@ def _missed_spot(obj, piece, delta, slack=3e-4):
 
 
 def _one_vertex_sequence(x, name="cylinder"):
-    from egophi.sim.sequence import Sequence
+    from egophi.sim.formats.sequence import Sequence
 
     ico = trimesh.creation.icosphere(subdivisions=1, radius=0.01)
     verts = np.asarray(ico.vertices) + np.array([1.0, 1.0, 1.0])  # far from the object
@@ -535,8 +536,8 @@ def test_broad_pad_catches_vertices_near_missed_material(tmp_path):
     vertex 0.3 mm inside the zone there is > delta from the hull: only padding finds it."""
     from mujoco import mjx
 
-    from egophi.sim.labels import compute_labels
-    from egophi.sim.objects import load_object
+    from egophi.sim.label.compute import compute_labels
+    from egophi.sim.objects.load import load_object
 
     obj = load_object("cylinder")
     delta = ContactParams().delta
@@ -552,7 +553,7 @@ def test_broad_pad_catches_vertices_near_missed_material(tmp_path):
     piece_verts = np.array([line.split()[1:] for line in
                             (padded.root / "pieces" / "piece_000.obj").read_text().splitlines()
                             if line.startswith("v ")], float)
-    from egophi.sim.convex_hull import clean_hull
+    from egophi.sim.scene.convex_hull import clean_hull
 
     x, s, hull, miss = _missed_spot(obj, clean_hull(piece_verts), delta)
     assert s < delta < hull < padded.sphere_radius, (s, hull, miss)  # fixture check

@@ -13,12 +13,12 @@ import trimesh
 
 from egophi.sim import cli
 from egophi.sim.commands import build_scene as command
-from egophi.sim.contact import ContactParams
-from egophi.sim.decompose import DecompositionSettings
-from egophi.sim.errors import InputError
-from egophi.sim.objects import load_object
-from egophi.sim.scene import SceneConfig, build_scene
-from egophi.sim.scene_config import field_docs
+from egophi.sim.core.errors import InputError
+from egophi.sim.objects.load import load_object
+from egophi.sim.physics.contact import ContactParams
+from egophi.sim.scene.build import build_scene
+from egophi.sim.scene.config import SceneConfig, field_docs
+from egophi.sim.scene.decompose import DecompositionSettings
 from tests.sim.test_scene import tiny_sequence
 
 FAST = DecompositionSettings(threshold=0.1, resolution=400, mcts_iterations=20, mcts_nodes=10,

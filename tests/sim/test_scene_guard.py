@@ -1,4 +1,4 @@
-"""A culled scene never labels a sequence it does not cover (egophi.sim.scene_guard).
+"""A culled scene never labels a sequence it does not cover (egophi.sim.label.scene_guard).
 
 The demo's case: `data/box_lid_0000.npz` and `data/box_lid_0001.npz` are the first two box_lid
 sequences of the demo dataset (`egophi-sim synth --frames 8`, seed 0; hand vertices stored as
@@ -16,12 +16,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from egophi.sim.decompose import DecompositionSettings
-from egophi.sim.errors import InputError
-from egophi.sim.labels import compute_labels
-from egophi.sim.scene import build_scene, load_scene
-from egophi.sim.scene_guard import coverage, scene_for_sequence
-from egophi.sim.sequence import read_sequence
+from egophi.sim.core.errors import InputError
+from egophi.sim.formats.sequence import read_sequence
+from egophi.sim.label.compute import compute_labels
+from egophi.sim.label.scene_guard import coverage, scene_for_sequence
+from egophi.sim.scene.build import build_scene
+from egophi.sim.scene.decompose import DecompositionSettings
+from egophi.sim.scene.model import load_scene
 
 DATA = Path(__file__).parent / "data"
 FAST = DecompositionSettings(threshold=0.1, resolution=400, mcts_iterations=20, mcts_nodes=10,
@@ -63,9 +64,9 @@ def test_demo_case_recull_gives_the_reference_contacts(demo_case, caplog):
     root, _, b, scene = demo_case
     reference = compute_labels(b, None, backend="reference", progress=False)
     assert _contacts(reference) > 50
-    with caplog.at_level(logging.INFO, logger="egophi.sim.scene_guard"):
+    with caplog.at_level(logging.INFO, logger="egophi.sim.label.scene_guard"):
         labels = compute_labels(b, scene, backend="mujoco", progress=False)
-    lines = [r.getMessage() for r in caplog.records if r.name == "egophi.sim.scene_guard"]
+    lines = [r.getMessage() for r in caplog.records if r.name == "egophi.sim.label.scene_guard"]
     assert len(lines) == 1 and "re-culling" in lines[0] and "box_lid_0000" in lines[0]
     np.testing.assert_array_equal(labels.left_contact, reference.left_contact)
     np.testing.assert_array_equal(labels.right_contact, reference.right_contact)
@@ -76,9 +77,9 @@ def test_demo_case_recull_gives_the_reference_contacts(demo_case, caplog):
     assert manifest["culling"]["sequences"][0]["name"] == "box_lid_0001"
     assert manifest["params"]["sphere_radius_m"] == scene.manifest["params"]["sphere_radius_m"]
     caplog.clear()
-    with caplog.at_level(logging.INFO, logger="egophi.sim.scene_guard"):
+    with caplog.at_level(logging.INFO, logger="egophi.sim.label.scene_guard"):
         again = compute_labels(b, load_scene(scene.root), backend="mujoco", progress=False)
-    lines = [r.getMessage() for r in caplog.records if r.name == "egophi.sim.scene_guard"]
+    lines = [r.getMessage() for r in caplog.records if r.name == "egophi.sim.label.scene_guard"]
     assert len(lines) == 1 and "(cached)" in lines[0]
     np.testing.assert_array_equal(again.left_contact, labels.left_contact)
 

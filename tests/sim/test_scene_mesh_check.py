@@ -10,10 +10,11 @@ import pytest
 import trimesh
 
 from egophi.sim import cli
-from egophi.sim.decompose import DecompositionSettings
-from egophi.sim.errors import InputError
-from egophi.sim.objects import load_object
-from egophi.sim.scene import build_scene, load_scene, scene_sign_rule
+from egophi.sim.core.errors import InputError
+from egophi.sim.objects.load import load_object
+from egophi.sim.scene.build import build_scene
+from egophi.sim.scene.decompose import DecompositionSettings
+from egophi.sim.scene.model import load_scene, scene_sign_rule
 
 # CoACD's manifold pre-processing of open or overlapping meshes is slow at default settings
 FAST = DecompositionSettings(threshold=0.2, resolution=400, mcts_iterations=20, mcts_nodes=10,

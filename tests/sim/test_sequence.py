@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from egophi.sim.errors import InputError
-from egophi.sim.fileio import save_npz
-from egophi.sim.sequence import Sequence, read_sequence, validate_sequence, write_sequence
+from egophi.sim.core.errors import InputError
+from egophi.sim.core.fileio import save_npz
+from egophi.sim.formats.sequence import Sequence, read_sequence, validate_sequence, write_sequence
 
 F, VL, VR = 5, 12, 9
 

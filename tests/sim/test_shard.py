@@ -16,18 +16,19 @@ import numpy as np
 import pytest
 import trimesh
 
-from egophi.sim.errors import InputError
-from egophi.sim.labels import ARRAY_KEYS, compute_labels, read_labels
-from egophi.sim.sequence import Sequence, write_sequence
-from egophi.sim.shard import label_shard, label_with_ray, shard_sequences, summarize
-from egophi.sim.shard_devices import plan_frames, resolve_devices
+from egophi.sim.core.errors import InputError
+from egophi.sim.formats.labels import ARRAY_KEYS, read_labels
+from egophi.sim.formats.sequence import Sequence, write_sequence
+from egophi.sim.label.backends.sharded import plan_frames, resolve_devices
+from egophi.sim.label.compute import compute_labels
+from egophi.sim.label.ray import label_shard, label_with_ray, shard_sequences, summarize
 
 OBJECT = "cube"  # one convex piece: the cheapest scene to build and compile
 
 
 def touching_sequence(num_frames: int = 5, seed: int = 0, name: str = "seq") -> Sequence:
     """Two 42-vertex blobs centred on random cube vertices (half inside); left absent in frame 1."""
-    from egophi.sim.objects import load_object
+    from egophi.sim.objects.load import load_object
 
     obj = load_object(OBJECT)
     rng = np.random.default_rng(seed)
@@ -111,8 +112,8 @@ _TWO_DEVICE_SCRIPT = textwrap.dedent("""
     import jax
     sys.path.insert(0, {tests!r})
     from test_shard import touching_sequence
-    from egophi.sim.labels import ARRAY_KEYS, compute_labels
-    from egophi.sim.scene import build_scene
+    from egophi.sim.label.compute import ARRAY_KEYS, compute_labels
+    from egophi.sim.scene.build import build_scene
 
     assert len(jax.devices()) == 2, jax.devices()
     seq = touching_sequence()
@@ -168,9 +169,9 @@ _FALLBACK_SCRIPT = textwrap.dedent("""
     import jax.numpy as jnp
     sys.path.insert(0, {tests!r})
     from test_shard import touching_sequence
-    from egophi.sim import frame_stages
-    from egophi.sim.labels import ARRAY_KEYS, compute_labels
-    from egophi.sim.scene import build_scene
+    from egophi.sim.label import stages as frame_stages
+    from egophi.sim.label.compute import ARRAY_KEYS, compute_labels
+    from egophi.sim.scene.build import build_scene
 
     def flag_frames(sa, st):
         # test seam: a frame whose object sits at x > 0 is "not certified" by the grid stages
@@ -193,7 +194,7 @@ _FALLBACK_SCRIPT = textwrap.dedent("""
 
 def test_sharded_grid_fallback_frames_equal_single_device(tmp_path):
     """Grid mode: frames the stages flag are recomputed by the reference on both paths (the
-    flag is forced by a stage inserted into `frame_stages.STAGES`, the seam both paths use)."""
+    flag is forced by a stage inserted into `label.stages.STAGES`, the seam both paths use)."""
     meta, z = run_on_two_devices(_FALLBACK_SCRIPT, tmp_path)
     assert meta["single"] == meta["sharded"] and meta["single"]["candidates"] == "grid"
     flagged = touching_sequence().object_trans[:, 0] > 0
@@ -243,8 +244,8 @@ def test_label_shard_writes_skips_and_reports_failures(two_sequences, tmp_path):
 def test_ray_labels_equal_direct_labels(two_sequences, tmp_path, backend):
     """Two sequences, one Ray task each on a local 2-CPU cluster (mjx: a compile per worker)."""
     ray = pytest.importorskip("ray")
-    from egophi.sim.scene import build_scene
-    from egophi.sim.sequence import read_sequence
+    from egophi.sim.formats.sequence import read_sequence
+    from egophi.sim.scene.build import build_scene
 
     root, paths = two_sequences
     seqs = [read_sequence(p) for p in paths]

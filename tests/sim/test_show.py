@@ -5,7 +5,7 @@ import pytest
 from PIL import Image
 
 from egophi.sim.cli import main
-from egophi.sim.show import DPI, FIGSIZE, show_frame
+from egophi.sim.datasets.show import DPI, FIGSIZE, show_frame
 
 EXPECTED_SIZE = (int(FIGSIZE[0] * DPI), int(FIGSIZE[1] * DPI))  # (W, H) = (1500, 520)
 
@@ -18,7 +18,7 @@ def _box(centre, half):
 
 
 def test_show_frame_size_and_content(tmp_path):
-    from egophi.sim.camera import intrinsics
+    from egophi.sim.core.camera import intrinsics
 
     K = intrinsics((224, 224))
     image = np.full((224, 224, 3), 90, np.uint8)
@@ -45,11 +45,12 @@ def test_show_frame_size_and_content(tmp_path):
 @pytest.fixture(scope="module")
 def tiny_dataset(tmp_path_factory):
     """One-frame dataset written directly through the sequence / label / dataset APIs."""
-    from egophi.sim.camera import intrinsics, look_at
-    from egophi.sim.dataset import DatasetInfo, DatasetLayout, write_dataset_info
-    from egophi.sim.hands import load_hand
-    from egophi.sim.labels import compute_labels, write_labels
-    from egophi.sim.sequence import Sequence, write_sequence
+    from egophi.sim.core.camera import intrinsics, look_at
+    from egophi.sim.formats.dataset import DatasetInfo, DatasetLayout, write_dataset_info
+    from egophi.sim.formats.labels import write_labels
+    from egophi.sim.formats.sequence import Sequence, write_sequence
+    from egophi.sim.hands.load import load_hand
+    from egophi.sim.label.compute import compute_labels
 
     root = tmp_path_factory.mktemp("show") / "ds"
     layout = DatasetLayout(root)

@@ -41,7 +41,7 @@ def dataset(tmp_path_factory):
 
 
 def test_layout_and_images(dataset):
-    from egophi.sim.dataset import DatasetLayout, read_dataset_info
+    from egophi.sim.formats.dataset import DatasetLayout, read_dataset_info
 
     info = read_dataset_info(dataset)
     layout = DatasetLayout(dataset)
@@ -59,10 +59,10 @@ def test_layout_and_images(dataset):
 
 def test_mask_matches_projected_object(dataset):
     """The stored object mask covers the projected object (camera stored in the sequence)."""
-    from egophi.sim.camera import project, transform_points
-    from egophi.sim.dataset import DatasetLayout, read_dataset_info
-    from egophi.sim.objects import load_object
-    from egophi.sim.sequence import read_sequence
+    from egophi.sim.core.camera import project, transform_points
+    from egophi.sim.formats.dataset import DatasetLayout, read_dataset_info
+    from egophi.sim.formats.sequence import read_sequence
+    from egophi.sim.objects.load import load_object
 
     info = read_dataset_info(dataset)
     layout = DatasetLayout(dataset)
@@ -84,8 +84,8 @@ def test_mask_matches_projected_object(dataset):
 
 
 def test_labels_contact_and_depth(dataset):
-    from egophi.sim.dataset import DatasetLayout, read_dataset_info
-    from egophi.sim.labels import read_labels
+    from egophi.sim.formats.dataset import DatasetLayout, read_dataset_info
+    from egophi.sim.formats.labels import read_labels
 
     info = read_dataset_info(dataset)
     layout = DatasetLayout(dataset)
@@ -108,7 +108,7 @@ def test_labels_contact_and_depth(dataset):
 
 
 def test_splits_consistent(dataset):
-    from egophi.sim.dataset import read_dataset_info
+    from egophi.sim.formats.dataset import read_dataset_info
 
     info = read_dataset_info(dataset)
     names = [n for split in ("train", "val", "test") for n in info.splits[split]]
@@ -117,7 +117,7 @@ def test_splits_consistent(dataset):
 
 
 def test_split_rule_with_held_out_objects():
-    from egophi.sim.synth_jobs import SynthJob, split_sequences
+    from egophi.sim.synth.jobs import SynthJob, split_sequences
 
     jobs = [SynthJob(f"a_{i:04d}", "a", i, False) for i in range(10)]
     jobs += [SynthJob(f"b_{i:04d}", "b", i, False) for i in range(3)]
@@ -132,7 +132,7 @@ def test_split_rule_with_held_out_objects():
 
 
 def test_resume_skips_finished(dataset, capsys):
-    from egophi.sim.dataset import DatasetLayout
+    from egophi.sim.formats.dataset import DatasetLayout
 
     layout = DatasetLayout(dataset)
     stamp = {p: p.stat().st_mtime_ns for p in (layout.root / "labels").iterdir()}
@@ -155,20 +155,21 @@ def test_bad_object_is_one_line_error(tmp_path, capsys):
 
 def test_press_grasp_reaches_target_without_penetration():
     """One optimized press on the cube: the index pad reaches its target, hand stays outside."""
-    from egophi.sim import grasp
-    from egophi.sim.contact import reference_query
-    from egophi.sim.hands import load_hand
-    from egophi.sim.objects import load_object
+    from egophi.sim.hands.load import load_hand
+    from egophi.sim.objects.load import load_object
+    from egophi.sim.physics.reference import reference_query
+    from egophi.sim.synth import grasp_optimize as grasp
+    from egophi.sim.synth import grasp_plan, hand_rig
 
     obj = load_object("cube")
     hand = load_hand("builtin", "right")
-    rig = grasp.build_rig(hand)
+    rig = hand_rig.build_rig(hand)
     rng = np.random.default_rng(0)
     verts = obj.pose(np.zeros(1), np.zeros((1, 3)), np.zeros((1, 3)))[0]
-    samples = grasp.sample_surface(rng, verts, obj.faces, obj.face_parts)
-    plan = grasp.plan_grasp(rng, rig, samples, "press", np.array([0.0, 1.0, 0.0]), max_depth=0.003)
+    samples = grasp_plan.sample_surface(rng, verts, obj.faces, obj.face_parts)
+    plan = grasp_plan.plan_grasp(rng, rig, samples, "press", np.array([0.0, 1.0, 0.0]), max_depth=0.003)
     res = grasp.optimize_grasp(hand, rig, plan, samples, iters=150)  # same compile as the dataset
-    assert res.anchor_error[grasp.FINGERS.index("index")] < 0.005
+    assert res.anchor_error[hand_rig.FINGERS.index("index")] < 0.005
     posed = hand.forward(res.global_orient[None], grasp.model_pose(hand, rig.pose(res.q)[None]),
                          transl=res.transl[None]).vertices[0]
     dist = reference_query(posed, verts, obj.faces).dist
@@ -181,8 +182,8 @@ def test_interrupted_sequence_is_redone_identically(dataset):
     """A sequence without its label file (interrupted run) is regenerated, bit for bit."""
     import shutil
 
-    from egophi.sim.dataset import DatasetLayout, read_dataset_info
-    from egophi.sim.fileio import load_npz
+    from egophi.sim.core.fileio import load_npz
+    from egophi.sim.formats.dataset import DatasetLayout, read_dataset_info
 
     layout = DatasetLayout(dataset)
     name = read_dataset_info(dataset).sequences()[-1]
@@ -205,10 +206,10 @@ def test_interrupted_sequence_is_redone_identically(dataset):
 def test_workers_label_with_host_backends_bitwise(tmp_path):
     """With a host backend each worker labels its own sequence: the label arrays equal those
     the main process computes from the written sequence, bit for bit."""
-    from egophi.sim.dataset import DatasetLayout, read_dataset_info
-    from egophi.sim.dataset_writer import SceneCache
-    from egophi.sim.labels import ARRAY_KEYS, read_labels
-    from egophi.sim.sequence import read_sequence
+    from egophi.sim.datasets.writer import SceneCache
+    from egophi.sim.formats.dataset import DatasetLayout, read_dataset_info
+    from egophi.sim.formats.labels import ARRAY_KEYS, read_labels
+    from egophi.sim.formats.sequence import read_sequence
 
     out = tmp_path / "ds"
     rc = main(["synth", "--objects", "box_lid", "--sequences", "2", "--frames", "4", "--out",

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from egophi.sim.synth_motion import HOLD, MOTIONS, PEAK_ACCEL, PEAK_ANGULAR_ACCEL, object_motion
+from egophi.sim.synth.motion import HOLD, MOTIONS, PEAK_ACCEL, PEAK_ANGULAR_ACCEL, object_motion
 
 
 @pytest.mark.parametrize("motion", MOTIONS)
@@ -36,12 +36,12 @@ def test_motion_accelerations_are_bounded(motion):
 
 
 def test_generated_sequence_carries_the_hand_with_the_object():
-    from egophi.sim.hands import load_hand
-    from egophi.sim.objects import load_object
-    from egophi.sim.synth import HandSet, SynthConfig, generate_sequence
+    from egophi.sim.hands.load import load_hand
+    from egophi.sim.objects.load import load_object
+    from egophi.sim.synth.generate import HandSet, SynthConfig, generate_sequence
 
     hands = HandSet({side: load_hand("builtin", side) for side in ("left", "right")})
-    from egophi.sim.synth_motion import HOLDING_KINDS
+    from egophi.sim.synth.motion import HOLDING_KINDS
 
     config = SynthConfig(frames=24, iters=60, attempts=2, motions=("carry",), fps=30.0)
     for seed in range(4):  # a plan may fall back to a press, which never lifts the object

@@ -2,7 +2,7 @@
 
 Random points in the zone (surface samples pushed along the normal by -r_cap...+r_cap, plus
 uniform points in the grid box) against an exact float64 nearest-triangle search that does not
-use the grid (`_trigeom.MeshSearch`, ball queries + plane bounds, checked against brute force
+use the grid (`geometry.triangles.MeshSearch`, ball queries + plane bounds, checked against brute force
 on a subset): every point within r_cap gets its exact distance or is reported uncertain (zero
 misses), every such point lies in an active leaf, and every point farther than r_cap is
 reported farther, or uncertain. The builds exercise the grouped (L > 1, certified k_eval)
@@ -14,10 +14,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from egophi.sim import _trigeom as tg
-from egophi.sim import tri_grid, tri_grid_build
-from egophi.sim.mesh_check import analyze_object
-from egophi.sim.mesh_zoo import zoo_object
+from egophi.sim.geometry import tri_grid, tri_grid_build
+from egophi.sim.geometry import triangles as tg
+from egophi.sim.geometry.mesh_check import analyze_object
+from egophi.sim.objects.zoo import zoo_object
 
 R_CAP = 0.02
 

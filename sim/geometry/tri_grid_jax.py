@@ -1,0 +1,221 @@
+"""Device side of `tri_grid`: the exact nearest triangle of points in a rigid part (JAX, jit-able).
+
+Fixed shapes throughout: a point's leaf row comes from a fixed number of descent steps, its
+candidate triangles are a padded row of the leaf table (-1 = padding, masked), and they are
+scanned in chunks with a running minimum, so no (points x candidates) float array outlives one
+chunk. The guarantee and the certificate are `tri_grid`'s.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from egophi.sim.geometry import triangles as tg
+from egophi.sim.geometry import winding as wd
+from egophi.sim.geometry.tri_grid import (
+    ACTIVE,
+    INSIDE,
+    OVERFLOW,
+    PartGrid,
+    default_k_eval,
+    leaf_rows,
+    lower_bound,
+)
+
+CHUNK = 16  # candidate triangles scanned per step
+
+
+def static_field(**kw):
+    """A dataclass field that is pytree metadata (static under `jax.jit`), not a leaf."""
+    return dataclasses.field(metadata={"static": True}, **kw)
+
+
+@functools.partial(jax.tree_util.register_dataclass)
+@dataclass(frozen=True)
+class GridArrays:
+    """One part's `geometry.tri_grid.PartGrid` on the device.
+
+    Attributes:
+      lo: (3,) f32; cell: () f32; shape: (3,) i32; top: (n,) i32; children: (8K,) i32;
+      lists: (R, C) i32; flags: (R,) i32; groups: (G, L) i32 global face ids;
+      bounds: (G, 9) f32 cylinder centre (3), axis (3), half, radius, sphere radius;
+      r_cap: () f32.
+      depth, k_eval: static ints (descent levels; groups evaluated, 0 = all of the list).
+    """
+
+    lo: jax.Array
+    cell: jax.Array
+    shape: jax.Array
+    top: jax.Array
+    children: jax.Array
+    lists: jax.Array
+    flags: jax.Array
+    groups: jax.Array
+    bounds: jax.Array
+    r_cap: jax.Array
+    depth: int = static_field(default=0)
+    k_eval: int = static_field(default=0)
+
+
+def put_grid(grid: PartGrid, k_eval: int | None = None, device=None) -> GridArrays:
+    """Copy a host grid to the device; `k_eval` = 0 (test every listed triangle) for L = 1,
+    None: `geometry.tri_grid.default_k_eval(L)`."""
+    to = functools.partial(jax.device_put, device=device)
+    f32 = lambda a: to(jnp.asarray(np.asarray(a, np.float32)))  # noqa: E731
+    i32 = lambda a: to(jnp.asarray(np.asarray(a, np.int32)))  # noqa: E731
+    L, C = grid.groups.shape[1], grid.lists.shape[1]
+    k_eval = default_k_eval(L) if k_eval is None else k_eval
+    k = 0 if (L == 1 or C <= k_eval) else int(k_eval)
+    bounds = np.concatenate([grid.centre, grid.axis, grid.half[:, None], grid.radius[:, None],
+                             grid.sphere[:, None]], 1) if len(grid.centre) else np.zeros((1, 9))
+    groups = grid.groups if len(grid.groups) else np.full((1, L), -1)
+    children = grid.children if len(grid.children) else np.zeros(8, np.int32)
+    return GridArrays(lo=f32(grid.lo), cell=f32(grid.cell), shape=i32(grid.shape),
+                      top=i32(grid.top), children=i32(children), lists=i32(grid.lists),
+                      flags=i32(grid.flags), groups=i32(groups), bounds=f32(bounds),
+                      r_cap=f32(grid.r_cap), depth=int(grid.depth), k_eval=k)
+
+
+def rows_of(ga: GridArrays, points):
+    """(M,) leaf row of each point (part frame); 0 outside the grid box."""
+    return leaf_rows(jnp, ga.lo, ga.cell, ga.shape, ga.top, ga.children, ga.depth, points)
+
+
+def active(ga: GridArrays, points):
+    """(M,) bool: the point's leaf is active (it may lie within r_cap of the part, or deep)."""
+    return (ga.flags[rows_of(ga, points)] & ACTIVE) > 0
+
+
+def _scan_min(points, tri, cand, solid_angles: bool = False):
+    """Running minimum of squared distances over `cand` (M, K) face ids (-1 = none).
+
+    Returns (best d2 (M,), its face (M,), second-best d2 (M,), its face (M,)): the runner-up
+    lets callers detect equally close triangles (folded or coincident sheets); with
+    `solid_angles`, also the sum of the candidates' signed solid angles (M,).
+    """
+    M, K = cand.shape
+    pad = (-K) % CHUNK
+    if pad:
+        cand = jnp.concatenate([cand, jnp.full((M, pad), -1, cand.dtype)], 1)
+    steps = cand.shape[1] // CHUNK
+    cand = cand.reshape(M, steps, CHUNK).transpose(1, 0, 2)  # (steps, M, CHUNK)
+
+    def body(carry, ids):
+        best, face, second, face2, omega = carry
+        ok = ids >= 0
+        t = tri[jnp.maximum(ids, 0)]  # (M, CHUNK, 3, 3)
+        p = jnp.broadcast_to(points[:, None], t.shape[:2] + (3,))
+        a, b, c = t[..., 0, :], t[..., 1, :], t[..., 2, :]
+        q, _ = tg.closest_point_project_xp(jnp, p, a, b, c)
+        d2 = jnp.where(ok, tg._dot(jnp, p - q, p - q), jnp.inf)
+        if solid_angles:
+            omega = omega + jnp.sum(jnp.where(ok, wd.solid_angles_xp(jnp, p, a, b, c), 0.0), 1)
+        for j in range(CHUNK):  # two-best update, unrolled over the chunk
+            dj, fj = d2[:, j], ids[:, j]
+            better = dj < best
+            runner = ~better & (dj < second)
+            second = jnp.where(better, best, jnp.where(runner, dj, second))
+            face2 = jnp.where(better, face, jnp.where(runner, fj, face2))
+            best = jnp.where(better, dj, best)
+            face = jnp.where(better, fj, face)
+        return (best, face, second, face2, omega), None
+
+    # initial carry derived from the inputs, not constants: under shard_map a scan's carry
+    # must vary over the mesh axis like its body's outputs do
+    zero = jnp.zeros_like(points[:, 0])
+    inf = zero + jnp.inf
+    none = jnp.zeros_like(points[:, 0], dtype=jnp.int32) - 1
+    out, _ = jax.lax.scan(body, (inf, none, inf, none, zero), cand)
+    return out if solid_angles else out[:4]
+
+
+def ties(best2, second2):
+    """(M,) the runner-up is as close as the best within rounding (float32)."""
+    return second2 <= best2 * (1 + 1e-5) + 1e-14
+
+
+def query_part(ga: GridArrays, tri, points):
+    """Exact nearest triangle of one part for points in its template frame.
+
+    Args:
+      ga: the part's grid.
+      tri: (T, 3, 3) template triangle corners of the object (global face ids).
+      points: (M, 3) points in the part's frame (stop-gradient: selection is discrete).
+
+    Returns:
+      (dist (M,) distance to the part's nearest listed triangle (inf: none), face (M,) its
+      global id (-1: none), uncertain (M,) recompute by brute force (certificate failed,
+      OVERFLOW leaf, inside deeper than r_cap), active (M,) leaf flag, tie (M,) an equally close second triangle's id,
+      -1 if none, inside (M,) the leaf lies entirely inside the part).
+    """
+    row = rows_of(ga, points)
+    flags = ga.flags[row]
+    lst = ga.lists[row]  # (M, C)
+    M = lst.shape[0]
+    lb_next = jnp.full((M,), jnp.inf, points.dtype)
+    if ga.k_eval:
+        b = ga.bounds[jnp.maximum(lst, 0)]  # (M, C, 9)
+        lb = lower_bound(jnp, points[:, None], b[..., 0:3], b[..., 3:6], b[..., 6], b[..., 7],
+                         b[..., 8])
+        lb = jnp.where(lst >= 0, lb, jnp.inf)
+        neg, order = jax.lax.top_k(-lb, ga.k_eval + 1)
+        lb_next = -neg[:, ga.k_eval]
+        lst = jnp.take_along_axis(lst, order[:, :ga.k_eval], 1)
+    cand = jnp.where(lst[..., None] >= 0, ga.groups[jnp.maximum(lst, 0)], -1).reshape(M, -1)
+    best2, face, second2, face2 = _scan_min(points, tri, cand)
+    dist = jnp.sqrt(best2)
+    # float32 rounding of the bound against the exact distance: 1 um of tolerance
+    uncertain = ((dist > lb_next + 1e-6) | ((flags & OVERFLOW) > 0)
+                 | (((flags & INSIDE) > 0) & (dist > ga.r_cap)))  # inside, deeper than r_cap
+    return (dist, face, uncertain, (flags & ACTIVE) > 0, jnp.where(ties(best2, second2), face2, -1),
+            (flags & INSIDE) > 0)
+
+
+def brute_nearest(points, tri, face_ids):
+    """Nearest of the faces `face_ids` (F,) for each point by brute force (exact at any depth).
+
+    Returns (dist (M,), face (M,) global id, -1 if `face_ids` is empty; tie (M,) an equally
+    close second face, -1 if none).
+    """
+    M = points.shape[0]
+    cand = jnp.broadcast_to(face_ids[None], (M, face_ids.shape[0]))
+    best2, face, second2, face2 = _scan_min(points, tri, cand)
+    return jnp.sqrt(best2), face, jnp.where(ties(best2, second2), face2, -1)
+
+
+def map_chunks(fn, chunk: int, *arrays):
+    """`fn` over the leading axis of `arrays` in sequential chunks (`lax.map`), so temporaries
+    are those of one chunk; returns fn's pytree of arrays with the full leading axis."""
+    n = arrays[0].shape[0]
+    if n <= chunk:
+        return fn(*arrays)
+    pad = (-n) % chunk
+
+    def split(a):
+        if pad:
+            a = jnp.concatenate([a, jnp.repeat(a[-1:], pad, 0)])
+        return a.reshape((-1, chunk) + a.shape[1:])
+
+    out = jax.lax.map(lambda xs: fn(*xs), tuple(split(a) for a in arrays))
+    return jax.tree_util.tree_map(lambda a: a.reshape((-1,) + a.shape[2:])[:n], out)
+
+
+def winding_numbers(points, tri, chunk: int = 64):
+    """(M,) exact generalized winding numbers of points w.r.t. triangles (T, 3, 3) (scan)."""
+    T = tri.shape[0]
+    pad = (-T) % chunk
+    t = jnp.concatenate([tri, jnp.zeros((pad, 3, 3), tri.dtype)]) if pad else tri
+    t = t.reshape(-1, chunk, 3, 3)
+
+    def body(acc, tc):
+        om = wd.solid_angles_xp(jnp, points[:, None], tc[None, :, 0], tc[None, :, 1], tc[None, :, 2])
+        return acc + jnp.sum(om, 1), None
+
+    acc, _ = jax.lax.scan(body, jnp.zeros_like(points[:, 0]), t)  # varies like points
+    return acc / (4 * jnp.pi)

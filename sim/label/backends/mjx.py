@@ -1,0 +1,436 @@
+"""`mjx` labelling backend: exact labels of whole batches of frames in one jitted JAX call.
+
+Default path (`candidates="grid"`, the stages of `frame_stages`): per frame, inside one
+`jax.jit(jax.vmap(...))` with no host round trip, the per-part triangle grids of `tri_grid`
+decide which hand vertices are in the zone (every vertex within the zone radius of the object
+or inside it, whatever a broad phase would say), give each of them the exact nearest triangle
+of every part, the sign by the object's rule (`mesh_check`: pseudo-normal or winding number),
+the outward normal, the penalty force, Newton's third law on the object and the exact object
+contact mask (`hand_mask`). Rows the grid cannot certify are brute-forced on the device (up
+to `label.stages.BRUTE_ROWS` per frame) or flag the frame; flagged frames are run again on the
+device with every uncertain row brute-forced (`MjxExecutor`'s rescue pass, on a GPU), and
+those still uncertain are recomputed by the float64 reference on the host
+(`label.backends.mujoco.reference_frames`); both are counted in the labels' meta. MJX's collision is not
+needed on this path. The loop over a sequence's batches is `label.driver.drive`; `MjxExecutor`
+(one device) and `label.backends.sharded.ShardedExecutor` (local devices) are its JAX executors.
+
+`candidates="knn"` is the APPROXIMATE fast mode of earlier versions (`mjx_knn`): MJX's
+sphere-piece collision as the broad phase and the one-rings of the K nearest object vertices
+as candidates; BENCHMARKS.md measures what it misses.
+
+The differentiable entry point `label_frames_jax` exposes the same computation: gradients flow
+through the exact closest points into hand vertices, object pose, k and delta (forces and
+distances); the zone, the candidate selection and the masks are discrete (no gradient).
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+import math
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from egophi.sim.formats.sequence import SIDES
+from egophi.sim.label.backends.mjx_arrays import (  # noqa: F401
+    SceneArrays,
+    build_info,
+    cached_scene_arrays,
+    make_scene_arrays,
+)
+from egophi.sim.label.driver import Executor, drive
+from egophi.sim.label.inputs import hand_sets, mask_candidate_counts, object_pose_inputs
+from egophi.sim.label.scene_tables import scene_object
+from egophi.sim.label.zones import (
+    SMALL_OBJECT,
+    Zone,
+    grown_zone,
+    remember_zone,
+    remembered_zone,
+    start_zone,
+)
+
+log = logging.getLogger(__name__)
+
+
+# ---------------------------------------------------------------------------------------------
+# Labelling function
+# ---------------------------------------------------------------------------------------------
+
+def label_frames_jax(scene_arrays: SceneArrays, left_verts, right_verts, arti, rot, trans, k,
+                     delta, tau: float = 0.0025, left_valid=None, right_valid=None,
+                     max_zone: int | None = None, max_obj: int | None = None,
+                     brute: tuple | None = None) -> dict:
+    """Differentiable labels of a batch of frames.
+
+    Gradients (e.g. `jax.grad` of the total force) flow through the exact closest points into
+    `left_verts`, `right_verts`, `rot`, `trans`, `arti`, `k` and `delta`: the outputs
+    `*_force`, `*_dist` (finite entries) and `object_force` are differentiable. The zone, the
+    candidate triangles, `*_contact`, `object_contact` and the flags are discrete: no
+    gradient. Not jitted here: wrap in `jax.jit` (sizes static) as `jitted_labeller` does.
+
+    Args:
+      scene_arrays: `make_scene_arrays(...)`.
+      left_verts: (F,V_L,3) world-frame left-hand vertices (V_L as in `scene_arrays`).
+      right_verts: (F,V_R,3).
+      arti: (F,) hinge angle, rad.
+      rot: (F,3) object axis-angle.
+      trans: (F,3) object translation, m.
+      k: () spring constant, N/m.
+      delta: () contact zone, m (at most the scene's delta).
+      tau: () contact threshold, m.
+      left_valid, right_valid: (F,) bool (default all True).
+      max_zone: hand vertices refined per frame (default: all kept vertices, never overflows).
+      max_obj: object-mask tests per frame and hand, on average over the batch (candidates
+        are packed across frames; default: all object vertices, never overflows).
+      brute: (rows, points) brute-force budgets of the exact path per frame (default
+        `label.stages.BRUTE_ROWS`, `BRUTE_POINTS`); (max_zone, max_obj) brute-forces every
+        uncertain row and object vertex (the rescue pass of `MjxExecutor`).
+
+    Returns:
+      dict of (F,...) arrays: `left_force (F,V_L,3)`, `left_contact (F,V_L)`, `left_dist
+      (F,V_L)`, the same for `right_`, `object_force (F,V_O,3)`, `object_contact (F,V_O)`,
+      `overflow (F,)`, `num_zone (F,)`; exact path also `num_obj (F,)`, `fallback (F,)`
+      (frame not certified: recompute with the reference) and `ambiguous (F,)`.
+    """
+    F = arti.shape[0]
+    lvalid = jnp.ones((F,), bool) if left_valid is None else jnp.asarray(left_valid, bool)
+    rvalid = jnp.ones((F,), bool) if right_valid is None else jnp.asarray(right_valid, bool)
+    M = scene_arrays.num_slots if max_zone is None else int(max_zone)
+    MO = int(scene_arrays.object_verts.shape[0]) if max_obj is None else int(max_obj)
+    if scene_arrays.candidates == "grid":
+        from egophi.sim.label.stages import BRUTE_POINTS, BRUTE_ROWS, label_batch
+
+        rows, points = (BRUTE_ROWS, BRUTE_POINTS) if brute is None else brute
+        # Full float32 matmuls: TF32 (the GPU default) would move vertices by ~0.1 mm at 10 cm.
+        with jax.default_matmul_precision("highest"):
+            return label_batch(scene_arrays, left_verts, right_verts, lvalid, rvalid, arti, rot,
+                               trans, k, delta, tau, max_zone=M, max_obj=MO, brute_rows=rows,
+                               brute_points=points)
+    from egophi.sim.label.backends.mjx_knn import frame_labels
+
+    fn = functools.partial(frame_labels, scene_arrays, max_zone=M)
+    with jax.default_matmul_precision("highest"):
+        return jax.vmap(fn, in_axes=(0, 0, 0, 0, 0, 0, 0, None, None, None))(
+            left_verts, right_verts, lvalid, rvalid, arti, rot, trans, k, delta, tau)
+
+
+@functools.lru_cache(maxsize=8)
+def _jitted(zone: Zone, device_kind: str, brute: tuple | None):
+    del device_kind  # part of the cache key only
+
+    def run(sa, lv, rv, lval, rval, arti, rot, trans, k, delta, tau):
+        return label_frames_jax(sa, lv, rv, arti, rot, trans, k, delta, tau, lval, rval,
+                                max_zone=zone[0], max_obj=zone[1], brute=brute)
+
+    return jax.jit(run)
+
+
+def jitted_labeller(zone, device=None, brute: tuple | None = None):
+    """`jax.jit` of `label_frames_jax` for one (max_zone, max_obj) (cached; an int is M) and
+    brute-force budgets (`label_frames_jax`'s `brute`)."""
+    zone = (int(zone), None) if isinstance(zone, int | np.integer) else tuple(zone)
+    return _jitted(zone, str(device), _budgets(brute))
+
+
+def _budgets(brute: tuple | None) -> tuple:
+    """(rows, points) brute-force budgets; None = those in force now (part of cache keys)."""
+    from egophi.sim.label import stages as frame_stages
+
+    if brute is None:
+        brute = (frame_stages.BRUTE_ROWS, frame_stages.BRUTE_POINTS)
+    return tuple(int(b) for b in brute)
+
+
+# ---------------------------------------------------------------------------------------------
+# Sequence driver pieces: device, memory, zone sizes, executors (the loop is `label_driver`)
+# ---------------------------------------------------------------------------------------------
+
+def pick_device(device: str | None):
+    """'cpu' | 'gpu' | 'auto'/None -> a `jax.Device`.
+
+    Raises:
+      InputError: 'gpu' requested but JAX sees none.
+    """
+    from egophi.sim.core.errors import InputError
+
+    device = (device or "auto").lower()
+    if device not in ("cpu", "gpu", "auto"):
+        raise InputError(f"--device: expected cpu, gpu or auto, got {device!r}")
+    if device in ("gpu", "auto"):
+        try:
+            gpus = jax.devices("gpu")
+        except RuntimeError:
+            gpus = []
+        if gpus:
+            return gpus[0]
+        if device == "gpu":
+            raise InputError("--device gpu: JAX sees no GPU (install jax[cuda])")
+    return jax.devices("cpu")[0]
+
+
+def _free_bytes(device) -> int:
+    try:
+        stats = device.memory_stats() or {}
+        if "bytes_limit" in stats:
+            return int(stats["bytes_limit"] - stats.get("bytes_in_use", 0))
+    except Exception:  # CPU devices have no memory_stats
+        pass
+    try:
+        import os
+
+        return int(os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
+    except (ValueError, OSError):
+        return 2 << 30
+
+
+_COMPILED: dict = {}
+
+
+def compiled_labeller(sa: SceneArrays, args: tuple, zone: Zone, device,
+                      brute: tuple | None = None):
+    """Ahead-of-time compiled labeller for these argument shapes (cached per scene arrays)."""
+    B = int(args[0].shape[0])
+    brute = _budgets(brute)
+    key = (id(sa), tuple(zone), B, str(device), brute)
+    hit = _COMPILED.get(key)
+    if hit is not None and hit[0] is sa:
+        return hit[1]
+    exe = jitted_labeller(zone, device, brute).lower(sa, *args).compile()
+    if len(_COMPILED) >= 16:
+        _COMPILED.pop(next(iter(_COMPILED)))
+    _COMPILED[key] = (sa, exe)
+    return exe
+
+
+def footprint(exe) -> float | None:
+    """Device bytes of a compiled call (XLA memory analysis), if the backend reports it."""
+    try:
+        mem = exe.memory_analysis()
+        return float(mem.temp_size_in_bytes + mem.output_size_in_bytes
+                     + mem.argument_size_in_bytes)
+    except Exception:  # memory_analysis is not available on every backend
+        return None
+
+
+def batch_from_memory(sa, device, args_fn, zone_fn, num_frames: int) -> int:
+    """Frames per call that fit in 40% of the free device memory.
+
+    Compiles at a first guess (1024 frames on GPU, 32 on CPU), reads the executable's memory
+    footprint and halves until it fits; the compiled executable is kept for the run.
+    `zone_fn(B)`: the static sizes at B frames per call.
+    """
+    budget = 0.4 * _free_bytes(device)
+    B = 1024 if device.platform == "gpu" else 32
+    B = max(1, min(B, 2 ** math.ceil(math.log2(max(1, num_frames)))))
+    while True:
+        exe = compiled_labeller(sa, args_fn(B), zone_fn(B), device)
+        need = footprint(exe)
+        if need is None or need <= budget or B == 1:
+            return B
+        B = max(1, 2 ** int(math.floor(math.log2(max(1.0, B * budget / need)))))
+
+
+def _batch_args(per_frame: tuple, scalars: tuple):
+    """`args(lo, hi, B)`: frames lo:hi of `per_frame` padded to B with invalid copies of the
+    last frame (fixed shapes), then `scalars`."""
+
+    def args(lo, hi, B):
+        out = []
+        for a in per_frame:
+            a = a[lo:hi]
+            if B > len(a):
+                pad = np.repeat(a[-1:], B - len(a), axis=0)
+                if pad.dtype == bool:
+                    pad[:] = False
+                a = np.concatenate([a, pad])
+            out.append(a)
+        return (*out, *scalars)
+
+    return args
+
+
+class JaxExecutor(Executor):
+    """The jitted labeller as a `label_driver` executor: the inputs, zone sizes and fallback
+    shared by one device (`MjxExecutor`) and local devices (`label.backends.sharded.ShardedExecutor`).
+
+    Subclasses place the scene arrays (`place`), choose the batch and dispatch a batch.
+    """
+
+    def __init__(self, seq, scene, params, candidates: str = "grid", num_near_verts: int = 8):
+        arti, rot, trans = object_pose_inputs(seq)
+        F = self.num_frames = int(arti.shape[0])
+        hands, self.nv = hand_sets(seq)
+        self.valid = {s: hands[s][2] for s in SIDES}
+        self.seq, self.scene, self.params = seq, scene, params
+        t0 = time.perf_counter()
+        self.sa = self.place(scene, hands, num_near_verts, candidates)
+        self.put_s = time.perf_counter() - t0
+        f32 = np.float32
+        verts = {s: (np.zeros((F, self.nv[s], 3)) if hands[s][0] is None else hands[s][0])
+                 for s in SIDES}
+        self.consts = (f32(params.spring_constant), f32(params.delta), f32(params.tau))
+        self.per_frame = (verts["left"].astype(f32), verts["right"].astype(f32),
+                          self.valid["left"], self.valid["right"], arti.astype(f32),
+                          rot.astype(f32), trans.astype(f32))
+        self.args = _batch_args(self.per_frame, self.consts)
+        self.num_object_verts = int(self.sa.object_verts.shape[0])
+        self.idle = self.sa.num_slots == 0 or F == 0  # every vertex culled: nothing can touch
+        self._counts = None
+        self.zone = remembered_zone(self.sa)  # subclasses size it to their batch: zone_for
+
+    def zone_for(self, batch: int) -> Zone:
+        """(max_zone, max_obj) to start with at `batch` frames per call per device."""
+        if self.idle:
+            return remembered_zone(self.sa)
+        obj = scene_object(self.scene)
+        if self._counts is None and int(self.sa.object_verts.shape[0]) > SMALL_OBJECT:
+            self._counts = mask_candidate_counts(obj, self.seq, self.params.tau)
+        return start_zone(self.sa, obj, self.seq, self.params.tau, batch, self._counts)
+
+    def place(self, scene, hands: dict, num_near_verts: int, candidates: str) -> SceneArrays:
+        raise NotImplementedError
+
+    def fetch(self, handle) -> dict:
+        return jax.device_get(handle)
+
+    def grow(self, zone: Zone, res: dict, n: int) -> Zone:
+        zone = grown_zone(self.sa, zone, res, n)
+        remember_zone(self.sa, zone)
+        return zone
+
+    def finish(self, zone: Zone) -> None:
+        self.final_zone = tuple(zone)
+        remember_zone(self.sa, zone)
+
+    def fallback(self, frames) -> dict:
+        from egophi.sim.label.backends.mujoco import reference_frames
+
+        return reference_frames(self.seq, scene_object(self.scene), self.params, frames,
+                                self.sa.sign_rule)
+
+    def meta(self) -> dict:
+        sa = self.sa
+        meta = {"batch": self.batch, "num_near_verts": sa.num_near_verts,
+                "kept_vertices": sa.num_slots, "candidates": sa.candidates,
+                "sign_rule": sa.sign_rule, "timing": {"put_model_s": round(self.put_s, 3)}}
+        if sa.candidates == "grid":
+            info = build_info(sa)
+            meta.update(mesh_problems=info.get("mesh_problems", []),
+                        grid={k: [g[k] for g in info.get("grids", [])]
+                              for k in ("group_size", "leaves", "list_len", "overflow_leaves")})
+        return meta
+
+
+RESCUE_BATCH = 16  # frames per call of the rescue pass (one more compile, at this batch)
+
+
+class MjxExecutor(JaxExecutor):
+    """One device: batches from free device memory (or `batch`), the compiled labeller.
+
+    With `rescue` (default: on a GPU), the frames the batch pass cannot certify are first run
+    again on the device with every uncertain zone row and object vertex brute-forced over all
+    faces (`label_frames_jax`'s `brute` = the zone sizes): exact at any depth, in float32 like
+    the rest of the device path. Only frames still uncertain then (parts disagreeing on a side,
+    faces spanning the hinge) go to the float64 host reference. On a CPU the host reference
+    is as fast as the device brute force and needs no second compile, so it is the default.
+    """
+
+    desc = "label mjx"
+
+    def __init__(self, seq, scene, params, batch: int | None = None, device=None,
+                 num_near_verts: int = 8, candidates: str = "grid", rescue: bool | None = None):
+        self.dev = pick_device(device)
+        super().__init__(seq, scene, params, candidates, num_near_verts)
+        self.rescue = (self.dev.platform == "gpu") if rescue is None else bool(rescue)
+        self.rescued = self.host_frames = 0
+        F, self.choose_s = self.num_frames, 0.0
+        if self.idle:
+            self.batch = max(1, batch or 1)
+        elif batch is None:
+            tb = time.perf_counter()
+            self.batch = batch_from_memory(self.sa, self.dev,
+                                           lambda B: self.args(0, min(F, B), B), self.zone_for,
+                                           F)
+            self.choose_s = time.perf_counter() - tb
+        else:
+            self.batch = int(max(1, min(batch, F)))
+        self.zone = self.zone_for(self.batch)
+
+    def place(self, scene, hands, num_near_verts, candidates):
+        return cached_scene_arrays(scene, hands["left"][1], hands["right"][1], self.nv["left"],
+                                   self.nv["right"], num_near_verts=num_near_verts,
+                                   device=self.dev, candidates=candidates)
+
+    def dispatch(self, lo: int, hi: int, zone: Zone):
+        a = jax.device_put(self.args(lo, hi, self.batch), self.dev)
+        return compiled_labeller(self.sa, a, zone, self.dev)(self.sa, *a)
+
+    def fallback(self, frames) -> dict:
+        """Exact labels of the uncertified frames: the device rescue pass, then the host."""
+        frames = np.asarray(frames, np.int64)
+        if not (self.rescue and self.sa.candidates == "grid"):
+            self.host_frames = len(frames)
+            return super().fallback(frames)
+        try:
+            out, left = self._rescue(frames)
+        except Exception as e:  # e.g. out of device memory: the host reference still labels
+            log.warning("device rescue of %d frame(s) failed (%s: %s); using the float64 "
+                        "reference", len(frames), type(e).__name__, str(e)[:200])
+            self.rescue, self.host_frames = False, len(frames)
+            return super().fallback(frames)
+        self.rescued, self.host_frames = int(len(frames) - left.sum()), int(left.sum())
+        if left.any():
+            ref = super().fallback(frames[left])
+            for key, val in ref.items():
+                out[key][left] = val
+        return out
+
+    def fallback_desc(self) -> str:
+        if not self.rescue:
+            return "float64 reference"
+        return (f"{self.rescued} on the device by brute force, {self.host_frames} by the "
+                "float64 reference")
+
+    def _rescue(self, frames: np.ndarray) -> tuple[dict, np.ndarray]:
+        """The frames again with full brute-force budgets: (labels, (n,) still uncertain)."""
+        from egophi.sim.label.stages import zone_rows
+
+        zone = getattr(self, "final_zone", self.zone)
+        zone = (zone[0], self.num_object_verts)  # every candidate of every frame fits ...
+        brute = (zone_rows(self.sa, zone[0]), self.num_object_verts)  # ... and is brute-forced
+        args = _batch_args(tuple(a[frames] for a in self.per_frame), self.consts)
+        n, R, parts = len(frames), RESCUE_BATCH, []
+        for lo in range(0, n, R):
+            a = jax.device_put(args(lo, min(n, lo + R), R), self.dev)
+            exe = compiled_labeller(self.sa, a, zone, self.dev, brute)
+            res = jax.device_get(exe(self.sa, *a))
+            parts.append({k: np.asarray(v)[:min(n, lo + R) - lo] for k, v in res.items()})
+        out = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+        return out, out["fallback"] | out["overflow"]
+
+    def meta(self) -> dict:
+        meta = super().meta()
+        meta["device"] = self.dev.platform
+        meta["timing"]["batch_choice_s"] = round(self.choose_s, 3)
+        if self.rescued or self.host_frames:
+            meta.update(rescued_frames=self.rescued, reference_frames=self.host_frames)
+        return meta
+
+
+def label_sequence(seq, scene, params, batch=None, device=None, progress=True, num_near_verts=8,
+                   candidates: str = "grid", rescue: bool | None = None):
+    """Label a sequence on one device (`candidates`: "grid" exact, "knn" approximate).
+
+    `label.driver.drive` of an `MjxExecutor`; no scene checks (`label.compute.compute_labels` runs
+    them).
+
+    Returns:
+      (dense label arrays dict, backend meta dict).
+    """
+    ex = MjxExecutor(seq, scene, params, batch=batch, device=device,
+                     num_near_verts=num_near_verts, candidates=candidates, rescue=rescue)
+    return drive(ex, progress)

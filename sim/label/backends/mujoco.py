@@ -1,0 +1,410 @@
+"""`mujoco` and `reference` labelling backends (CPU, numpy float64).
+
+`mujoco`: per frame, C MuJoCo's `mj_kinematics` + `mj_collision` with the object at
+`scene.qpos_for(...)` and one sphere per kept hand vertex at its world position. With
+`candidates="grid"` (default) the zone is the union of its sphere-piece contacts and the
+`tri_grid` zone (which alone holds every vertex within delta of the object or inside it; the
+meta counts the in-zone vertices C MuJoCo's broad phase missed), every zone vertex gets the
+exact nearest triangle of each part from the same grids as the `mjx` backend, in float64, the
+object's sign rule (`mesh_check`) and the exact object mask (`physics.contact.object_contact_reference`).
+With `candidates="knn"` (APPROXIMATE): C MuJoCo's contacts alone and the one-rings of the K
+nearest object vertices, as the `mjx` knn mode.
+
+`reference`: `physics.contact.reference_labels` on the full, undecomposed mesh: the exact labels that
+"error" is measured against. It needs no scene. `reference_frames` recomputes chosen frames
+with it (the other backends' fallback for frames their grid cannot certify).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from egophi.sim.formats.labels import empty_outputs
+from egophi.sim.formats.sequence import SIDES
+from egophi.sim.label.driver import Executor, drive
+from egophi.sim.label.inputs import hand_inputs, object_pose_inputs
+from egophi.sim.physics import contact as _contact
+from egophi.sim.physics import surface_query
+
+FAR = 1.0e4  # m: parking position of spheres of absent hands
+
+
+def broad_phase_zone(data, slot_of_geom: np.ndarray, piece_of_geom: np.ndarray,
+                     num_slots: int) -> np.ndarray:
+    """(N,) bool after `mj_collision`: the slot's sphere penetrates some piece (dist < 0)."""
+    zone = np.zeros(num_slots + 1, bool)
+    nc = data.ncon
+    if nc:
+        con = data.contact
+        g = np.asarray(con.geom[:nc], np.int64)
+        dist = np.asarray(con.dist[:nc], np.float64)
+        slot = np.maximum(slot_of_geom[g[:, 0]], slot_of_geom[g[:, 1]])
+        piece = np.maximum(piece_of_geom[g[:, 0]], piece_of_geom[g[:, 1]])
+        hit = (dist < 0) & (slot >= 0) & (piece >= 0)
+        zone[slot[hit]] = True
+    return zone[:num_slots]
+
+
+def nearest_vertices(points: np.ndarray, verts: np.ndarray, k: int) -> np.ndarray:
+    """(M,k) indices of the k nearest `verts` of each point (k-d tree)."""
+    from scipy.spatial import cKDTree
+
+    k = min(k, len(verts))
+    idx = cKDTree(verts).query(points, k=k)[1]
+    return np.asarray(idx, np.int64).reshape(len(points), k)
+
+
+def refine_frame(points, zone, posed_verts, faces, vert_faces, pseudo, params, num_near_verts=8,
+                 hand_verts=None, hand_faces=None, hand_ring=None, hand_pseudo=None):
+    """Exact refinement of one frame's broad-phase zone (numpy twin of the MJX path).
+
+    Args:
+      points: (N,3) kept hand vertices, world frame.
+      zone: (N,) bool, broad phase hit.
+      posed_verts: (V_O,3) posed object vertices; faces (T,3); pseudo their pseudonormals.
+      vert_faces: (V_O,R) object triangles around each object vertex (-1 pad).
+      params: `ContactParams`.
+      num_near_verts: K, nearest object vertices whose one-rings are the candidates.
+      hand_verts, hand_faces, hand_ring, hand_pseudo: both hands' mesh (concatenated), the
+        (N,R_H) hand triangles around each slot and their pseudonormals (proximity test).
+
+    Returns:
+      (force (N,3), contact (N,), dist (N,), object_force (V_O,3), object_contact (V_O,)).
+    """
+    N, V_O = points.shape[0], posed_verts.shape[0]
+    force = np.zeros((N, 3))
+    contact = np.zeros(N, bool)
+    dist = np.full(N, np.inf)
+    obj_force = np.zeros((V_O, 3))
+    obj_contact = np.zeros(V_O, bool)
+    rows = np.flatnonzero(zone)
+    if rows.size == 0:
+        return force, contact, dist, obj_force, obj_contact
+    near_v = nearest_vertices(points[rows], posed_verts, num_near_verts)
+    tri = vert_faces[near_v].reshape(len(rows), -1)
+    q = surface_query.query_candidates(points[rows], posed_verts, faces, tri, pseudo)
+    ok = q.face >= 0
+    f, c, d = _contact.penalty_forces(q.dist, q.normal, ok, params, np)
+    c = np.asarray(c) & ok
+    f = np.where(c[:, None], f, 0.0)
+    d = np.where(ok, d, np.inf)
+    force[rows], contact[rows], dist[rows] = f, c, d
+    face = np.where(ok, q.face, -1)
+    obj_force = _contact.spread_reaction(f[None], face[None], q.bary[None], faces, V_O, np)[0]
+    ov = faces[np.maximum(face, 0)]  # (M,3)
+    np.logical_or.at(obj_contact, ov.reshape(-1), np.repeat(c, 3) & (q.bary.reshape(-1) > 0))
+    if hand_faces is not None and len(hand_faces):
+        in_zone = ok & np.isfinite(d)
+        K = near_v.shape[1]
+        ring = np.where(in_zone[:, None], hand_ring[rows], -1)
+        qh = surface_query.query_candidates(posed_verts[near_v].reshape(-1, 3), hand_verts, hand_faces,
+                                       np.repeat(ring, K, axis=0), hand_pseudo)
+        near = (qh.face >= 0) & (qh.dist < params.tau)
+        np.logical_or.at(obj_contact, near_v.reshape(-1), near)
+    return force, contact, dist, obj_force, obj_contact
+
+
+def _part_frames(obj, arti, rot, trans):
+    """(F, P, 4, 4) template <- world transform of each part."""
+    return np.linalg.inv(np.asarray(obj.part_transforms(arti, rot, trans), np.float64))
+
+
+def exact_rows(points, posed, faces, grids, to_part, pseudo, sign_rule, r_cap):
+    """Exact signed distance of zone rows through the part grids (numpy twin of `exact_frame`).
+
+    Args:
+      points: (M, 3) world points; posed: (V_O, 3) posed object vertices; faces: (T, 3).
+      grids: per part `geometry.tri_grid.PartGrid`; to_part: per part (4, 4) world -> template.
+      pseudo: pseudo-normals of the posed mesh (welded); sign_rule: the object's rule.
+      r_cap: the grids' zone radius, m.
+
+    Returns:
+      `physics.surface_query.SurfaceQuery` of the rows (dist +inf where no part is within reach), float64.
+    """
+    from egophi.sim.geometry import tri_grid
+
+    n = len(points)
+    best = np.full(n, np.inf)
+    face = np.full(n, -1, np.int64)
+    unc = np.zeros(n, bool)
+    inside = np.zeros(n, bool)
+    for g, T in zip(grids, to_part):
+        res = tri_grid.query(g, posed @ T[:3, :3].T + T[:3, 3], faces,
+                             points @ T[:3, :3].T + T[:3, 3])
+        unc |= res.uncertain
+        if sign_rule == "pseudonormal":  # exact nearest: within r_cap or in an INSIDE leaf
+            own = surface_query.surface_at(points, posed, faces, res.face, pseudo)
+            inside |= (own.dist < 0) & ((res.dist <= r_cap) | res.inside)
+        take = res.dist < best
+        best, face = np.where(take, res.dist, best), np.where(take, res.face, face)
+    if sign_rule == "winding":
+        inside = _contact.reference_query(points, posed, faces, sign_rule="winding",
+                                          return_winding=True)[1] > 0.5
+    out = surface_query.surface_at(points, posed, faces, face, pseudo, np.where(inside, -1.0, 1.0))
+    if unc.any():  # not certified by the grid: brute force (exact at any depth)
+        r = _contact.reference_query(points[unc], posed, faces, sign_rule=sign_rule)
+        for name in ("dist", "closest", "normal", "face", "bary"):
+            getattr(out, name)[unc] = getattr(r, name)
+    return out
+
+
+def reference_frames(seq, obj, params, frames, sign_rule: str = "pseudonormal",
+                     progress: bool = False) -> dict:
+    """Exact float64 labels of some frames of a sequence (`physics.contact.reference_labels`).
+
+    Returns:
+      dict of the label arrays (first axis: `frames`), plus `ambiguous` (len(frames),).
+    """
+    sub = seq.select(np.asarray(frames, np.int64))
+    arti, rot, trans = object_pose_inputs(sub)
+    posed = obj.pose(arti, rot, trans)
+    hands, nv = {}, {}
+    for s in SIDES:
+        verts, faces, valid = hand_inputs(sub, s)
+        nv[s] = 0 if verts is None else verts.shape[1]
+        if verts is not None:
+            hands[s] = (verts, faces, valid)
+    res = _contact.reference_labels(hands, posed, np.asarray(obj.faces, np.int64), params,
+                                    progress=progress, sign_rule=sign_rule)
+    out = empty_outputs(len(frames), nv, obj.verts.shape[0])
+    for key in out:
+        if key in res:
+            out[key][...] = np.asarray(res[key]).astype(out[key].dtype)
+    out["ambiguous"] = np.asarray(res["ambiguous"])
+    return out
+
+
+def grid_zone(points, grids, to_part) -> np.ndarray:
+    """(N,) bool: the points the part grids put in the zone (`tri_grid` guarantee (1))."""
+    from egophi.sim.geometry import tri_grid
+
+    zone = np.zeros(len(points), bool)
+    for g, T in zip(grids, to_part):
+        pp = points @ T[:3, :3].T + T[:3, 3]
+        row = tri_grid.leaf_rows(np, g.lo, g.cell, g.shape, g.top, g.children, g.depth, pp)
+        zone |= (g.flags[row] & tri_grid.ACTIVE) > 0
+    return zone
+
+
+def refine_frame_grid(points, zone, posed, faces, ctx, params, hands):
+    """Exact labels of one frame's zone rows (grid candidates, numpy float64).
+
+    Args:
+      points: (N, 3) kept hand vertices, world frame; zone: (N,) rows to refine.
+      posed: (V_O, 3) posed object vertices; faces: (T, 3).
+      ctx: (grids, to_part (P, 4, 4), sign rule, r_cap, spanning faces exist).
+      params: `ContactParams`; hands: [(verts, faces)] present hands (object mask).
+
+    Returns:
+      (force (N,3), contact (N,), dist (N,), object_force (V_O,3), object_contact (V_O,)).
+    """
+    grids, to_part, rule, r_cap, spanning = ctx
+    N, V_O = len(points), len(posed)
+    force, contact, dist = np.zeros((N, 3)), np.zeros(N, bool), np.full(N, np.inf)
+    rows = np.flatnonzero(zone)
+    obj_force = np.zeros((V_O, 3))
+    receives = np.zeros(V_O, bool)
+    if len(rows):
+        if spanning:  # faces stretched by the hinge: no template grid holds them
+            q = _contact.reference_query(points[rows], posed, faces, max_dist=params.delta,
+                                         sign_rule=rule)
+        else:
+            pseudo = surface_query.mesh_pseudonormals(posed, faces)
+            q = exact_rows(points[rows], posed, faces, grids, to_part, pseudo, rule, r_cap)
+        ok = q.face >= 0
+        f, c, d = _contact.penalty_forces(q.dist, q.normal, ok, params, np)
+        force[rows], contact[rows], dist[rows] = f, c, d
+        obj_force = _contact.spread_reaction(f[None], q.face[None], q.bary[None], faces, V_O)[0]
+        receives = _contact.receives_force(c, q.face, q.bary, faces, V_O)
+    obj_contact = _contact.object_contact_reference(posed, receives, hands, params.tau)
+    return force, contact, dist, obj_force, obj_contact
+
+
+class MujocoExecutor(Executor):
+    """C MuJoCo (one thread, one frame at a time) as a `label_driver` executor.
+
+    The scene tables, posed object and (grid mode) part grids are set up once here;
+    `dispatch` labels frames [lo, hi) synchronously.
+    """
+
+    desc = "label mujoco"
+    batch = 16  # frames per dispatch (the progress bar's step)
+
+    def __init__(self, seq, scene, params, num_near_verts: int = 8, candidates: str = "grid"):
+        import mujoco
+
+        from egophi.sim.core.errors import InputError
+        from egophi.sim.label.scene_tables import CANDIDATES, scene_object
+
+        if candidates not in CANDIDATES:
+            raise InputError(f"--candidates must be one of {', '.join(CANDIDATES)}, got "
+                             f"{candidates!r}")
+        self.params, self.candidates, self.num_near_verts = params, candidates, num_near_verts
+        self.obj = obj = scene_object(scene)
+        arti, rot, trans = object_pose_inputs(seq)
+        self.num_frames = int(arti.shape[0])
+        self.hands = {s: hand_inputs(seq, s) for s in SIDES}
+        self.nv = {s: (0 if self.hands[s][0] is None else self.hands[s][0].shape[1])
+                   for s in SIDES}
+        self.valid = {s: self.hands[s][2] for s in SIDES}
+        self.num_object_verts = int(obj.verts.shape[0])
+        self.model, self.data = scene.model, mujoco.MjData(scene.model)
+        self._tables(scene)
+        self.qpos = np.asarray(scene.qpos_for(arti, rot, trans), np.float64)
+        self.posed = obj.pose(arti, rot, trans)
+        self.faces = np.asarray(obj.faces, np.int64)
+        self.extra = {"candidates": candidates, "kept_vertices": self.N}
+        if candidates == "grid":
+            from egophi.sim.geometry import tri_grid_build
+            from egophi.sim.geometry.mesh_check import analyze_object
+
+            self.rule = analyze_object(obj).rule
+            self.r_cap = float(scene.params.delta)
+            self.grids = tri_grid_build.build_object_grids(obj, self.r_cap, self.rule)[0]
+            self.inv = _part_frames(obj, arti, rot, trans)
+            self.spanning = bool(np.any(obj.spanning_faces))
+            self.extra.update(sign_rule=self.rule, engine_missed=0)
+        else:
+            from egophi.sim.label.scene_tables import ring_table
+
+            nv = self.nv
+            self.vert_faces = ring_table(self.faces, np.arange(obj.num_verts),
+                                         obj.num_verts).astype(np.int64)
+            slot_vertex = np.concatenate([self.kept["left"], self.kept["right"] + nv["left"]])
+            self.ring = ring_table(self.hand_faces, slot_vertex,
+                                   nv["left"] + nv["right"]).astype(np.int64)
+            self.extra["num_near_verts"] = num_near_verts
+        self.loop_s = 0.0
+
+    def _tables(self, scene) -> None:
+        """Slots, mocap bodies and geoms of the kept hand vertices; both hands' faces."""
+        def ids(table, s):
+            return np.asarray(table.get(s) if table.get(s) is not None else np.zeros(0), np.int64)
+
+        model = self.model
+        self.kept = {s: ids(scene.kept_verts, s) for s in SIDES}
+        sph = np.concatenate([ids(scene.sphere_geom_ids, s) for s in SIDES])
+        self.slot_of_geom = np.full(model.ngeom, -1, np.int64)
+        self.slot_of_geom[sph] = np.arange(len(sph))
+        self.piece_of_geom = np.full(model.ngeom, -1, np.int64)
+        pg = np.asarray(scene.piece_geom_ids, np.int64)
+        self.piece_of_geom[pg] = np.arange(len(pg))
+        self.NL = len(self.kept["left"])
+        self.N = self.NL + len(self.kept["right"])
+        self.mocap_all = np.concatenate([ids(scene.mocap_ids, s) for s in SIDES])
+        lf, rf = (self.hands[s][1] if self.hands[s][1] is not None else np.zeros((0, 3), np.int64)
+                  for s in SIDES)
+        both = self.nv["left"] + self.nv["right"]
+        self.hand_faces = np.concatenate([lf, rf + self.nv["left"]]) if both else lf
+
+    def _frame(self, f: int) -> tuple:
+        """(force, contact, dist) of the N slots and (object force, object contact) of frame f."""
+        import mujoco
+
+        hands, nv, N, NL = self.hands, self.nv, self.N, self.NL
+        hv = {s: (hands[s][0][f] if nv[s] else np.zeros((0, 3))) for s in SIDES}
+        valid = {s: bool(hands[s][2][f]) for s in SIDES}
+        pts = np.concatenate([hv["left"][self.kept["left"]], hv["right"][self.kept["right"]]])
+        slot_valid = np.concatenate([np.full(NL, valid["left"]), np.full(N - NL, valid["right"])])
+        self.data.qpos[:] = self.qpos[f]
+        self.data.mocap_pos[self.mocap_all] = np.where(slot_valid[:, None], pts, FAR)
+        mujoco.mj_kinematics(self.model, self.data)
+        mujoco.mj_collision(self.model, self.data)
+        zone = broad_phase_zone(self.data, self.slot_of_geom, self.piece_of_geom, N) & slot_valid
+        posed, faces, params = self.posed[f], self.faces, self.params
+        if self.candidates == "grid":
+            T = [self.inv[f, g.part] for g in self.grids]
+            engine = zone
+            zone = (zone | grid_zone(pts, self.grids, T)) & slot_valid
+            present = [(hv[s], hands[s][1]) for s in SIDES
+                       if nv[s] and valid[s] and hands[s][1] is not None]
+            res = refine_frame_grid(pts, zone, posed, faces,
+                                    (self.grids, T, self.rule, self.r_cap, self.spanning),
+                                    params, present)
+            self.extra["engine_missed"] += int(np.sum(np.isfinite(res[2]) & ~engine))
+            return res
+        pseudo = surface_query.mesh_pseudonormals(posed, faces)
+        hand_all = np.concatenate([hv["left"], hv["right"]])
+        hp = surface_query.mesh_pseudonormals(hand_all, self.hand_faces) if len(self.hand_faces) \
+            else None
+        return refine_frame(pts, zone, posed, faces, self.vert_faces, pseudo, params,
+                            self.num_near_verts, hand_all, self.hand_faces, self.ring, hp)
+
+    def dispatch(self, lo: int, hi: int, zone) -> dict:
+        t0 = time.perf_counter()
+        out = empty_outputs(hi - lo, self.nv, self.num_object_verts)
+        NL, N = self.NL, self.N
+        for f in range(lo, hi):
+            force, cont, dist, of, oc = self._frame(f)
+            for s, sl in (("left", slice(0, NL)), ("right", slice(NL, N))):
+                if self.nv[s]:
+                    out[f"{s}_force"][f - lo, self.kept[s]] = force[sl]
+                    out[f"{s}_contact"][f - lo, self.kept[s]] = cont[sl]
+                    out[f"{s}_dist"][f - lo, self.kept[s]] = dist[sl]
+            out["object_force"][f - lo] = of
+            out["object_contact"][f - lo] = oc
+        self.loop_s += time.perf_counter() - t0
+        return out
+
+    def meta(self) -> dict:
+        return {"device": "cpu", **self.extra, "timing": {"loop_s": round(self.loop_s, 3)}}
+
+
+class ReferenceExecutor(Executor):
+    """The float64 reference on the full mesh (`physics.contact.reference_labels`) as an executor:
+    one dispatch of every frame (the reference shows its own bar)."""
+
+    progress_bar = False
+
+    def __init__(self, seq, params, obj=None, progress: bool = True):
+        from egophi.sim.geometry.mesh_check import analyze_object
+        from egophi.sim.objects.load import load_object
+
+        self.seq, self.params, self.progress = seq, params, progress
+        self.obj = load_object(str(seq.object)) if obj is None else obj
+        self.report = analyze_object(self.obj)
+        self.num_frames = int(np.asarray(seq.object_arti).reshape(-1).shape[0])
+        self.batch = max(1, self.num_frames)
+        self.nv, self.valid = {}, {}
+        for s in SIDES:
+            verts, _, self.valid[s] = hand_inputs(seq, s)
+            self.nv[s] = 0 if verts is None else verts.shape[1]
+        self.num_object_verts = int(self.obj.verts.shape[0])
+        self.seconds = 0.0
+
+    def dispatch(self, lo: int, hi: int, zone) -> dict:
+        t0 = time.perf_counter()
+        out = reference_frames(self.seq, self.obj, self.params, np.arange(lo, hi),
+                               self.report.rule, progress=self.progress)
+        self.seconds += time.perf_counter() - t0
+        return out
+
+    def meta(self) -> dict:
+        return {"device": "cpu", "sign_rule": self.report.rule,
+                "mesh_problems": list(self.report.problems),
+                "timing": {"reference_s": round(self.seconds, 3)}}
+
+
+def label_sequence(seq, scene, params, progress=True, num_near_verts=8,
+                   candidates: str = "grid"):
+    """Label a sequence with C MuJoCo (`label.driver.drive` of a `MujocoExecutor`).
+
+    Returns:
+      (dense label arrays dict, backend meta dict).
+    """
+    return drive(MujocoExecutor(seq, scene, params, num_near_verts, candidates), progress)
+
+
+def label_sequence_reference(seq, params, progress=True, obj=None):
+    """Exact float64 labels on the full mesh (`label.driver.drive` of a `ReferenceExecutor`).
+
+    Args:
+      seq: the sequence; params: `ContactParams`; progress: tqdm bar over frames.
+      obj: the `ArticulatedObject` (default: `load_object(seq.object)`).
+
+    Returns:
+      (dense label arrays dict, backend meta dict).
+    """
+    return drive(ReferenceExecutor(seq, params, obj, progress), progress)

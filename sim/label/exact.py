@@ -1,0 +1,268 @@
+"""Device kernels of the exact `mjx` path (`candidates="grid"`) and their arrays.
+
+The stages that compose these kernels into labels are in `frame_stages` (`label_batch`,
+called by `label.backends.mjx.label_frames_jax`). What the kernels do:
+
+1. Zone (`zone_of`, `tri_grid` guarantee (1)): a kept hand vertex is refined iff its leaf is
+   active in some part's grid (in that part's template frame), or it lies within the zone
+   radius of a face spanning both parts. This finds every vertex within `r_cap` of the object
+   and every vertex inside it, whatever a broad phase would say.
+2. The refined vertices get the exact nearest triangle of every part (`part_nearest`:
+   `geometry.tri_grid_jax.query_part`, brute force of the rows the grid cannot certify) and of the
+   spanning faces (`span_nearest`).
+3. Sign (`mesh_check`): "pseudonormal": inside iff some part's nearest feature (within r_cap)
+   says so (`inside_part`); "winding": exact solid-angle sum over every triangle
+   (`winding_all`), inside iff w > 1/2.
+4. The scatter of refined rows back onto the hand vertices (`scatter_rows`); the exact
+   object mask is `object_mask` (a batch-level stage).
+Rows whose certificate fails, OVERFLOW leaves and uncertain object vertices raise the
+frame's `fallback` flag: the driver recomputes those frames with the exact reference.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from egophi.sim.formats.sequence import SIDES
+from egophi.sim.geometry import triangles as tg
+from egophi.sim.geometry.tri_grid_jax import (
+    active,
+    brute_nearest,
+    map_chunks,
+    query_part,
+    static_field,
+    winding_numbers,
+)
+from egophi.sim.physics import surface_query
+
+ROW_CHUNK = 256  # refined rows per sequential step (bounds the temporaries per frame)
+
+
+@functools.partial(jax.tree_util.register_dataclass)
+@dataclass(frozen=True)
+class ExactArrays:
+    """Device arrays of the exact path (template frame).
+
+    Attributes:
+      grids: one `GridArrays` per rigid part (static part first).
+      tri: (T, 3, 3) template triangle corners.
+      face_normal, edge_normal, vert_normal: template pseudo-normals (T,3), (T,3,3), (V,3),
+        computed on the welded mesh.
+      part_faces: per grid, (T_p,) int32 its non-degenerate faces (device brute force).
+      span: (S,) int32 faces spanning both parts (tested directly), S >= 1 (-1 padded).
+      hand_clusters: per side (left, right), (K, S_H) int32 clusters of that hand's faces.
+      hand_edge_bad, hand_vert_bad: per side, (T_H, 3) / (V_H,) bool open hand features.
+      r_cap: () zone radius of the grids, m.
+      hand_open: per side, the hand has open or non-manifold features (static).
+      grid_moving: per grid, the part hangs on the hinge (static).
+      winding: sign by winding number (static).
+      num_span: spanning faces (static).
+    """
+
+    grids: tuple
+    part_faces: tuple
+    tri: jax.Array
+    face_normal: jax.Array
+    edge_normal: jax.Array
+    vert_normal: jax.Array
+    span: jax.Array
+    hand_clusters: tuple
+    hand_edge_bad: tuple
+    hand_vert_bad: tuple
+    r_cap: jax.Array
+    hand_open: tuple = static_field(default=(True, True))
+    grid_moving: tuple = static_field(default=())
+    winding: bool = static_field(default=False)
+    num_span: int = static_field(default=0)
+
+
+def pseudo_normals(ex: ExactArrays) -> surface_query.PseudoNormals:
+    return surface_query.PseudoNormals(face=ex.face_normal, edge=ex.edge_normal, vert=ex.vert_normal)
+
+
+def span_tri(ex, sa, Ra):
+    """(S, 3, 3) spanning faces posed in the object frame (corners move with their part)."""
+    f = sa.object_faces[jnp.maximum(ex.span, 0)]
+    v = sa.object_verts[f]  # (S, 3, 3)
+    moved = (v - sa.pivot) @ Ra.T + sa.pivot
+    return jnp.where(sa.vert_moving[f][..., None], moved, v)
+
+
+def span_nearest(points, tri):
+    """Nearest of a few triangles by brute force: (dist (M,), local index (M,))."""
+    M = points.shape[0]
+    p = jnp.broadcast_to(points[:, None], (M, tri.shape[0], 3))
+    q, _ = tg.closest_point_project_xp(jnp, p, tri[None, :, 0], tri[None, :, 1], tri[None, :, 2])
+    d2 = tg._dot(jnp, p - q, p - q)
+    j = jnp.argmin(d2, 1)
+    return jnp.sqrt(jnp.take_along_axis(d2, j[:, None], 1)[:, 0]), j
+
+
+def final_geometry(points_part, tri, face, pseudo, faces_np):
+    """Closest point, barycentrics, feature pseudo-normal of each row's chosen triangle."""
+    fc = jnp.maximum(face, 0)
+    t = tri[fc]
+    q, bary = tg.closest_point_project_xp(jnp, points_part, t[:, 0], t[:, 1], t[:, 2])
+    pn = surface_query._feature_pseudonormal(jnp, bary, fc, pseudo, faces_np)
+    return q, bary, pn
+
+
+def to_part(sa, x, Ra, moving: bool):
+    """Object frame -> template frame of a part (row vectors; the hinge inverted)."""
+    return (x - sa.pivot) @ Ra + sa.pivot if moving else x
+
+
+def part_nearest(sa, ex: ExactArrays, pstop, row_ok, Ra, brute_rows: int):
+    """Per part: exact (dist, face, tie face) of each row; rows brute-forced; rows unresolved.
+
+    Rows the grid cannot certify (certificate, OVERFLOW) are recomputed on the device by
+    brute force over every face of every part, up to `brute_rows` of them per frame; the rest
+    are returned as unresolved.
+    """
+    M = pstop.shape[0]
+    found = [map_chunks(lambda x, ga=ga: query_part(ga, ex.tri, x), ROW_CHUNK,
+                        to_part(sa, pstop, Ra, mv)) for ga, mv in zip(ex.grids, ex.grid_moving)]
+    unc = row_ok & jnp.any(jnp.stack([r[2] for r in found]), 0)
+    dists = [r[0] for r in found]
+    faces = [r[1] for r in found]
+    tied = [r[4] for r in found]
+    deep = [r[5] for r in found]  # leaf entirely inside the part (deeper than r_cap: uncertain)
+    brute = jnp.zeros((M,), bool)
+    if brute_rows:
+        idx = jnp.nonzero(unc, size=brute_rows, fill_value=M)[0]
+        ic = jnp.minimum(idx, M - 1)
+
+        def put(a, v):
+            return jnp.concatenate([a, a[:1]]).at[idx].set(v)[:M]
+
+        for i, (ids, mv) in enumerate(zip(ex.part_faces, ex.grid_moving)):
+            du, fu, tu = brute_nearest(to_part(sa, pstop[ic], Ra, mv), ex.tri, ids)
+            dists[i], faces[i], tied[i] = put(dists[i], du), put(faces[i], fu), put(tied[i], tu)
+        brute = jnp.zeros((M + 1,), bool).at[idx].set(True)[:M]
+    return dists, faces, tied, deep, unc & ~brute, brute
+
+
+def inside_part(sa, ex, pp, d, f, tie, near, pseudo):
+    """(inside, conflict): the part's closest feature says inside; an equally close triangle
+    says otherwise (folded or coincident sheets: the reference's inside test decides)."""
+    q, _, pn = final_geometry(pp, ex.tri, f, pseudo, sa.object_faces)
+    inside = tg._dot(jnp, pp - q, pn) < 0
+    q2, _, pn2 = final_geometry(pp, ex.tri, tie, pseudo, sa.object_faces)
+    conflict = (tie >= 0) & ((tg._dot(jnp, pp - q2, pn2) < 0) != inside)
+    return inside & near & (f >= 0), conflict & near
+
+
+def winding_all(sa, ex, p, Ra):
+    """Winding number of the whole object at the current articulation (part frames)."""
+    faces = sa.object_faces
+    moving_face = sa.face_moving
+    pm = (p - sa.pivot) @ Ra + sa.pivot
+    # static and moving faces, each in its own frame; spanning faces posed
+    w_static = winding_numbers(p, jnp.where((~moving_face)[:, None, None], ex.tri, 0.0))
+    w_moving = winding_numbers(pm, jnp.where(moving_face[:, None, None], ex.tri, 0.0))
+    w = w_static + w_moving
+    if ex.num_span:
+        is_span = jnp.zeros(faces.shape[0], bool).at[jnp.maximum(ex.span, 0)].set(ex.span >= 0)
+        # the spanning faces were counted as rigid above: replace them by their posed shape
+        w = w - winding_numbers(p, jnp.where((is_span & ~moving_face)[:, None, None], ex.tri, 0.0))
+        w = w - winding_numbers(pm, jnp.where((is_span & moving_face)[:, None, None], ex.tri, 0.0))
+        w = w + winding_numbers(p, span_tri(ex, sa, Ra))
+    return w
+
+
+def zone_of(sa, ex: ExactArrays, pts, Ra):
+    """(N,) bool: kept vertices the grids (or spanning faces) put in the zone."""
+    zone = jnp.zeros(pts.shape[:1], bool)
+    for ga, mv in zip(ex.grids, ex.grid_moving):
+        pp = (pts - sa.pivot) @ Ra + sa.pivot if mv else pts
+        zone |= active(ga, pp)
+    if ex.num_span:
+        st = span_tri(ex, sa, Ra)
+        zone |= span_nearest(pts, st)[0] <= ex.r_cap + 1e-5
+    return zone
+
+
+def scatter_rows(sa, idx, force, contact, dist, out: dict) -> dict:
+    """Refined rows (slot ids `idx`, padding = num_slots) back onto both hands' vertices:
+    `out` gains left_/right_ `force (V,3)`, `contact (V,)`, `dist (V,)` (+inf elsewhere)."""
+    N, NL = sa.num_slots, sa.kept_left.shape[0]
+    slot_force = jnp.zeros((N + 1, 3), force.dtype).at[idx].set(force)[:N]
+    slot_contact = jnp.zeros((N + 1,), bool).at[idx].set(contact)[:N]
+    slot_dist = jnp.full((N + 1,), jnp.inf, dist.dtype).at[idx].set(dist)[:N]
+    for side, kept, sl, V in (("left", sa.kept_left, slice(0, NL), sa.num_left_verts),
+                              ("right", sa.kept_right, slice(NL, N), sa.num_right_verts)):
+        out[f"{side}_force"] = jnp.zeros((V, 3), force.dtype).at[kept].set(slot_force[sl])
+        out[f"{side}_contact"] = jnp.zeros((V,), bool).at[kept].set(slot_contact[sl])
+        out[f"{side}_dist"] = jnp.full((V,), jnp.inf, dist.dtype).at[kept].set(slot_dist[sl])
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Host-side preparation
+# ---------------------------------------------------------------------------------------------
+
+def _hand_arrays(faces, num_verts: int):
+    """(clusters, edge_bad, vert_bad) of one hand's faces (placeholders without a hand)."""
+    from egophi.sim.label.hand_mask import hand_clusters
+
+    if faces is None or len(faces) == 0:
+        return np.full((1, 1), -1, np.int32), np.zeros((1, 3), bool), np.zeros(1, bool)
+    faces = np.asarray(faces, np.int64)
+    topo = tg.mesh_topology(faces, max(int(num_verts), int(faces.max()) + 1))
+    edge_bad, vert_bad, _ = tg.ambiguous_features(faces, topo, np.ones(len(faces), bool))
+    return hand_clusters(faces), edge_bad, vert_bad
+
+
+def make_exact_arrays(obj, r_cap: float, hand_faces: dict, num_hand_verts: dict, device=None,
+                      cache_dir=None, use_cache: bool = True) -> tuple[ExactArrays, dict]:
+    """`ExactArrays` of an object and the sequence's hand topology, and a build report.
+
+    Args:
+      obj: `ArticulatedObject`.
+      r_cap: zone radius the grids are exact for, m (the scene's delta).
+      hand_faces: side -> (T, 3) faces or None; num_hand_verts: side -> V.
+      device: `jax.Device`.
+      cache_dir, use_cache: grid cache (`geometry.tri_grid.build_object_grids`).
+
+    Returns:
+      (arrays on `device`, {"sign_rule", "mesh_problems", "grids": [GridStats as dicts]}).
+    """
+    from egophi.sim.geometry import tri_grid_build
+    from egophi.sim.geometry.mesh_check import analyze_object
+    from egophi.sim.geometry.tri_grid_jax import put_grid
+
+    report = analyze_object(obj)
+    grids, stats = tri_grid_build.build_object_grids(obj, r_cap, report.rule, cache_dir=cache_dir,
+                                               use_cache=use_cache)
+    verts = np.asarray(obj.verts, np.float64)
+    faces = np.asarray(obj.faces, np.int64)
+    pseudo = surface_query.mesh_pseudonormals(verts, faces)
+    span = np.flatnonzero(obj.spanning_faces)
+    to = functools.partial(jax.device_put, device=device)
+    f32 = lambda a: to(jnp.asarray(np.asarray(a, np.float32)))  # noqa: E731
+    i32 = lambda a: to(jnp.asarray(np.asarray(a, np.int32)))  # noqa: E731
+    hands = [_hand_arrays(hand_faces.get(s), num_hand_verts.get(s, 0)) for s in SIDES]
+    part_faces = []
+    for g in grids:
+        ids = np.unique(g.groups[g.groups >= 0])
+        part_faces.append(i32(ids if len(ids) else np.full(1, -1)))
+    moving = [bool(g.part == 1) for g in grids]
+    ex = ExactArrays(
+        grids=tuple(put_grid(g, device=device) for g in grids), part_faces=tuple(part_faces),
+        tri=f32(verts[faces]), face_normal=f32(pseudo.face), edge_normal=f32(pseudo.edge),
+        vert_normal=f32(pseudo.vert), span=i32(span if len(span) else np.full(1, -1)),
+        hand_clusters=tuple(i32(h[0]) for h in hands),
+        hand_edge_bad=tuple(to(jnp.asarray(h[1])) for h in hands),
+        hand_vert_bad=tuple(to(jnp.asarray(h[2])) for h in hands),
+        r_cap=f32(r_cap), hand_open=tuple(bool(np.any(h[1]) or np.any(h[2])) for h in hands),
+        grid_moving=tuple(moving), winding=report.rule == "winding",
+        num_span=int(len(span)))
+    info = {"sign_rule": report.rule, "mesh_problems": list(report.problems),
+            "grids": [dataclasses.asdict(s) for s in stats]}
+    return ex, info

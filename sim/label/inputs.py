@@ -1,0 +1,143 @@
+"""Per-frame inputs of the labelling backends: hand vertices and object poses of a sequence,
+checked, the check that a sequence fits a scene, and the host bound of its object-mask size."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from egophi.sim.core.errors import InputError
+from egophi.sim.formats.sequence import SIDES
+
+if TYPE_CHECKING:
+    from egophi.sim.formats.sequence import Sequence
+    from egophi.sim.scene.model import Scene
+
+
+def hand_inputs(seq: Sequence, side: str) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray]:
+    """(verts (F,V,3) float64 or None, faces (T,3) or None, valid (F,) bool) of one hand.
+
+    Vertices of invalid frames are replaced by zeros so that garbage there never reaches a kernel.
+
+    Raises:
+      InputError: non-finite vertices in a valid frame.
+    """
+    F = len(np.asarray(seq.object_arti))
+    verts = getattr(seq, f"{side}_verts", None)
+    faces = getattr(seq, f"{side}_faces", None)
+    valid = getattr(seq, f"{side}_valid", None)
+    if verts is None:
+        return None, None, np.zeros(F, bool)
+    verts = np.asarray(verts, np.float64)
+    if verts.ndim != 3 or verts.shape[0] != F or verts.shape[2] != 3:
+        raise InputError(f"{side}_verts: shape {verts.shape}, expected ({F}, V, 3)",
+                         getattr(seq, "path", None))
+    valid = np.ones(F, bool) if valid is None else np.asarray(valid, bool).reshape(F)
+    bad = valid & ~np.isfinite(verts).all(axis=(1, 2))
+    if bad.any():
+        raise InputError(f"{side}_verts: non-finite vertices in frame {int(np.flatnonzero(bad)[0])}",
+                         getattr(seq, "path", None))
+    verts = np.where(valid[:, None, None], verts, 0.0)
+    return verts, (None if faces is None else np.asarray(faces, np.int64)), valid
+
+
+def hand_sets(seq: Sequence) -> tuple[dict, dict]:
+    """Both hands' `hand_inputs` by side, and their vertex counts (0 for an absent hand)."""
+    hands = {s: hand_inputs(seq, s) for s in SIDES}
+    return hands, {s: (0 if hands[s][0] is None else hands[s][0].shape[1]) for s in SIDES}
+
+
+def object_pose_inputs(seq: Sequence) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(arti (F,), rot (F,3), trans (F,3)) as float64; rejects non-finite poses."""
+    arti = np.asarray(seq.object_arti, np.float64).reshape(-1)
+    rot = np.asarray(seq.object_rot, np.float64).reshape(-1, 3)
+    trans = np.asarray(seq.object_trans, np.float64).reshape(-1, 3)
+    F = arti.shape[0]
+    for name, a in (("object_rot", rot), ("object_trans", trans)):
+        if a.shape[0] != F:
+            raise InputError(f"{name}: {a.shape[0]} frames, expected {F}", getattr(seq, "path", None))
+    for name, a in (("object_arti", arti), ("object_rot", rot), ("object_trans", trans)):
+        if not np.all(np.isfinite(a)):
+            raise InputError(f"{name}: non-finite values", getattr(seq, "path", None))
+    return arti, rot, trans
+
+
+def check_scene_matches(seq: Sequence, scene: Scene) -> None:
+    """Reject a sequence whose object or hand vertex counts differ from the scene's.
+
+    Raises:
+      InputError: naming the sequence file.
+    """
+    path = getattr(seq, "path", None)
+    manifest = getattr(scene, "manifest", {}) or {}
+    want = getattr(scene, "object_name", None) or manifest.get("object_name")
+    have = str(seq.object)
+    if want is not None and not _same_object(have, str(want), manifest):
+        raise InputError(f"object {have!r} does not match the scene's object {want!r}", path)
+    for side in SIDES:
+        verts = getattr(seq, f"{side}_verts", None)
+        n_scene = scene.num_hand_verts.get(side) if hasattr(scene, "num_hand_verts") else None
+        if verts is None or n_scene is None:
+            continue
+        n = np.asarray(verts).shape[1]
+        if int(n_scene) != n:
+            raise InputError(f"{side}_verts: {n} vertices per frame, but the scene was built for "
+                             f"{int(n_scene)}", path)
+
+
+def _same_object(have: str, want: str, manifest: dict) -> bool:
+    """The sequence's object names the scene's: built-in name, `zoo:NAME`, or a mesh file by
+    any path to it (with or without `#units=`)."""
+    from egophi.sim.objects.mesh_file import split_units
+
+    def forms(x: str) -> set[str]:
+        return {x, x.removeprefix("builtin:"), Path(x).name, Path(split_units(x)[0]).name}
+
+    names = forms(want)
+    src = manifest.get("object_source")
+    if src:
+        names |= forms(str(src))
+    return bool(names & forms(have))
+
+
+def mask_candidate_counts(obj, seq, tau: float, chunk: int = 256) -> np.ndarray:
+    """(F, 2) per frame and hand (left, right): object vertices in the valid hand's box grown by
+    `tau`, in the object frame (host, numpy). The exact mask's candidates of a frame and hand
+    lie in that box (`object_mask`), so these counts bound them."""
+    from egophi.sim.core.rotation import axis_angle_to_matrix
+
+    arti, rot, trans = object_pose_inputs(seq)
+    hands, _ = hand_sets(seq)
+    out = np.zeros((len(arti), len(SIDES)), np.int64)
+    for lo in range(0, len(arti), chunk):
+        sl = slice(lo, lo + chunk)
+        ov = obj.pose(arti[sl], np.zeros((len(arti[sl]), 3)), np.zeros((len(arti[sl]), 3)))
+        R = axis_angle_to_matrix(rot[sl])
+        for i, side in enumerate(SIDES):
+            verts, _, valid = hands[side]
+            if verts is None:
+                continue
+            h = np.einsum("fvi,fij->fvj", verts[sl] - trans[sl, None], R)  # object frame
+            box = np.all((ov >= h.min(1)[:, None] - tau) & (ov <= h.max(1)[:, None] + tau), -1)
+            out[sl, i] = (box & valid[sl, None]).sum(1)
+    return out
+
+
+def mask_candidate_bound(obj, seq, tau: float, batch: int = 1, counts=None) -> int:
+    """Smallest `max_obj` with which no batch of `seq` overflows the exact mask (host).
+
+    The mask packs each hand's candidates of a batch of `batch` frames (frames lo, lo + batch,
+    ... as the driver cuts them; the last one padded with empty frames) into `batch * max_obj`
+    slots, so this is the largest `ceil(sum / batch)` of `mask_candidate_counts` over those
+    batches and the two hands (`label.zones.start_zone` uses it).
+    """
+    counts = mask_candidate_counts(obj, seq, tau) if counts is None else counts
+    if len(counts) == 0:
+        return 0
+    b = max(1, int(batch))
+    pad = (-len(counts)) % b
+    sums = np.concatenate([counts, np.zeros((pad, counts.shape[1]), counts.dtype)])
+    sums = sums.reshape(-1, b, counts.shape[1]).sum(1)
+    return int(-(-sums.max() // b))

@@ -1,0 +1,329 @@
+"""Public stages of the exact `mjx` path, MJX style: pure functions over `FrameState`.
+
+A batch of exact labels (`candidates="grid"`) is the composition
+
+    label_batch = batched(scatter)(sa, ... batched(STAGES[0])(sa, FrameState(inputs)))
+
+of the stages, in order (`STAGES`); all but the last are per frame (vmapped by `batched`):
+
+1. `broad_phase`: hand vertices in the object frame, slot validity, the grid zone (`zone_of`:
+   every kept vertex within the zone radius of the object or inside it), compaction of the
+   zone to `max_zone` rows;
+2. `candidates`: per part, the exact nearest triangle of each row from its grid
+   (`part_nearest`), rows the grid cannot certify brute-forced on the device;
+3. `exact_query`: the nearest part, the sign by the object's rule, the outward normal, the
+   closest point, face and barycentrics of each row, rows left unresolved, winding numbers;
+4. `penalty`: the penalty law (`physics.contact.penalty_forces`) in the world frame;
+5. `reactions`: Newton's third law onto the object vertices (`physics.contact.spread_reaction`);
+6. `object_mask_stage`: the exact object contact masks of the whole batch, candidates packed
+   across frames (`label.object_mask.object_mask_batch`; it runs on batched states);
+
+then `scatter` puts the rows back onto the hand vertices and adds the frame's flags. Each stage
+takes the scene arrays and a state and returns a new state with its fields filled (pure, no
+host round trip); the static sizes `max_zone` / `max_obj` are pytree metadata. `label_batch`
+iterates over `STAGES` and `bench --breakdown` times the same tuple, so what is timed is what
+labels. `label.backends.mjx.label_frames_jax` calls `label_batch`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+
+from egophi.sim.core.rotation import axis_angle_to_matrix_jax
+from egophi.sim.geometry import triangles as tg
+from egophi.sim.geometry.mesh_check import AMBIGUOUS_BAND
+from egophi.sim.geometry.tri_grid_jax import static_field
+from egophi.sim.label.exact import (
+    final_geometry,
+    inside_part,
+    part_nearest,
+    pseudo_normals,
+    scatter_rows,
+    span_nearest,
+    span_tri,
+    to_part,
+    winding_all,
+    zone_of,
+)
+from egophi.sim.label.object_mask import object_mask_batch
+from egophi.sim.physics import contact as _contact
+from egophi.sim.physics import surface_query
+
+# Uncertain zone rows per frame brute-forced on the device (exact); the rest of the frame goes to
+# the float64 host reference. 64, not 8: on box_lid's bench frames (deep hands) 8 left 34 % of
+# frames to the host, 64 leaves 1.6 %, for +6 % device time and +0.4 % memory (BENCHMARKS.md).
+BRUTE_ROWS = 64
+BRUTE_POINTS = 32  # uncertain object vertices per hand brute-forced by the exact object mask
+
+
+def _later():
+    return dataclasses.field(default=None)
+
+
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
+class FrameState:
+    """One frame on its way through the stages (a pytree; None = not computed yet).
+
+    Inputs: `left_verts (V_L,3)`, `right_verts (V_R,3)` world frame; `left_valid`,
+    `right_valid` (); `arti` (); `rot (3,)`; `trans (3,)`; `k`, `delta`, `tau` ().
+
+    Attributes filled by `broad_phase`: `R (3,3)` object rotation, `lv`, `rv` hand vertices in
+      the object frame, `Ra (3,3)` hinge rotation, `idx (M,)` slot of each zone row (padding =
+      num_slots), `row_ok (M,)`, `p_zone (M,3)` object-frame rows, `num_zone ()`.
+    `candidates`: `p_stop (M,3)` (rows, no gradient), per part `part_dist`, `part_face`,
+      `part_tie`, `part_deep` (tuples of (M,)), `unresolved (M,)`, `brute (M,)`.
+    `exact_query`: `dist (M,)` signed (+inf without a face), `closest`, `normal (M,3)` (object
+      frame), `face (M,)`, `bary (M,3)` (reaction weights), `unresolved` updated, `winding`
+      (M,) ("winding" rule only).
+    `penalty`: `has_face (M,)`, `force (M,3)` world frame, `contact (M,)`, `dist_out (M,)`.
+    `reactions`: `object_force (V_O,3)`.
+    `object_mask_stage`: `object_contact (V_O,)`, `unresolved_object ()`, `num_obj ()` tests
+      summed over the hands, `obj_overflow ()` (the frame's candidates did not fit).
+    Static: `max_zone` (zone rows), `max_obj` (tests per frame and hand, on average over the
+    batch),
+    `brute_rows` (uncertain zone rows brute-forced per frame), `brute_points` (uncertain object
+    vertices brute-forced per hand).
+    """
+
+    left_verts: jax.Array
+    right_verts: jax.Array
+    left_valid: jax.Array
+    right_valid: jax.Array
+    arti: jax.Array
+    rot: jax.Array
+    trans: jax.Array
+    k: jax.Array
+    delta: jax.Array
+    tau: jax.Array
+    R: jax.Array | None = _later()
+    lv: jax.Array | None = _later()
+    rv: jax.Array | None = _later()
+    Ra: jax.Array | None = _later()
+    idx: jax.Array | None = _later()
+    row_ok: jax.Array | None = _later()
+    p_zone: jax.Array | None = _later()
+    num_zone: jax.Array | None = _later()
+    p_stop: jax.Array | None = _later()
+    part_dist: tuple | None = _later()
+    part_face: tuple | None = _later()
+    part_tie: tuple | None = _later()
+    part_deep: tuple | None = _later()
+    unresolved: jax.Array | None = _later()
+    brute: jax.Array | None = _later()
+    dist: jax.Array | None = _later()
+    closest: jax.Array | None = _later()
+    normal: jax.Array | None = _later()
+    face: jax.Array | None = _later()
+    bary: jax.Array | None = _later()
+    winding: jax.Array | None = _later()
+    has_face: jax.Array | None = _later()
+    force: jax.Array | None = _later()
+    contact: jax.Array | None = _later()
+    dist_out: jax.Array | None = _later()
+    object_force: jax.Array | None = _later()
+    object_contact: jax.Array | None = _later()
+    unresolved_object: jax.Array | None = _later()
+    num_obj: jax.Array | None = _later()
+    obj_overflow: jax.Array | None = _later()
+    max_zone: int = static_field(default=1)
+    max_obj: int = static_field(default=1)
+    brute_rows: int = static_field(default=BRUTE_ROWS)
+    brute_points: int = static_field(default=BRUTE_POINTS)
+
+
+def zone_rows(sa, max_zone: int) -> int:
+    """M, the zone rows of a frame: `max_zone` clipped to [1, kept vertices]."""
+    return max(1, min(int(max_zone), sa.num_slots))
+
+
+def broad_phase(sa, st: FrameState) -> FrameState:
+    """Object-frame points, slot validity, the grid zone, compaction to `max_zone` rows."""
+    R = axis_angle_to_matrix_jax(st.rot)
+    lv = (st.left_verts - st.trans) @ R  # object frame, row vectors
+    rv = (st.right_verts - st.trans) @ R
+    pts = jnp.concatenate([lv[sa.kept_left], rv[sa.kept_right]], 0)  # (N,3)
+    NL, N = sa.kept_left.shape[0], sa.num_slots
+    slot_valid = jnp.concatenate([jnp.broadcast_to(st.left_valid, (NL,)),
+                                  jnp.broadcast_to(st.right_valid, (N - NL,))])
+    Ra = axis_angle_to_matrix_jax(sa.axis * st.arti)
+    zone = slot_valid & zone_of(sa, sa.exact, jax.lax.stop_gradient(pts),
+                                jax.lax.stop_gradient(Ra))
+    num_zone = jnp.sum(zone).astype(jnp.int32)
+    idx = jnp.nonzero(zone, size=zone_rows(sa, st.max_zone), fill_value=N)[0]
+    return dataclasses.replace(st, R=R, lv=lv, rv=rv, Ra=Ra, idx=idx, row_ok=idx < N,
+                               p_zone=pts[jnp.minimum(idx, N - 1)], num_zone=num_zone)
+
+
+def candidates(sa, st: FrameState) -> FrameState:
+    """Per part the exact nearest triangle of each row (grid queries); uncertain rows
+    brute-forced on the device (up to `st.brute_rows`), the rest marked unresolved."""
+    p_stop = jax.lax.stop_gradient(st.p_zone)
+    dists, faces, tied, deep, unresolved, brute = part_nearest(sa, sa.exact, p_stop, st.row_ok,
+                                                               st.Ra, st.brute_rows)
+    return dataclasses.replace(st, p_stop=p_stop, part_dist=tuple(dists),
+                               part_face=tuple(faces), part_tie=tuple(tied),
+                               part_deep=tuple(deep), unresolved=unresolved, brute=brute)
+
+
+def exact_query(sa, st: FrameState) -> FrameState:
+    """Sign, normal, closest point, face, barycentrics of each row; unresolved rows; winding.
+
+    A row whose nearest triangle is a face spanning both parts (it stretches with the hinge,
+    so no template pseudo-normal holds for it) or whose parts disagree on the side
+    (`inside_part` conflict) is unresolved (the frame falls back to the reference). The
+    geometry of the chosen triangle is differentiable in the rows and the hinge angle.
+    """
+    ex, p, Ra, row_ok = sa.exact, st.p_zone, st.Ra, st.row_ok
+    faces_np = sa.object_faces  # device copy: indexed by traced ids
+    pseudo = pseudo_normals(ex)
+    unresolved = st.unresolved
+    insides = []
+    if not ex.winding:
+        for ga, mv, d, f, t, dp in zip(ex.grids, ex.grid_moving, st.part_dist, st.part_face,
+                                       st.part_tie, st.part_deep):
+            # the nearest triangle is exact within r_cap, in INSIDE leaves and when brute-forced;
+            # elsewhere the part is farther than r_cap from p and p is outside it
+            near = (d <= ga.r_cap) | st.brute | dp
+            inside, conflict = inside_part(sa, ex, to_part(sa, st.p_stop, Ra, mv), d, f, t,
+                                           near, pseudo)
+            insides.append(inside)
+            unresolved |= row_ok & conflict
+    D = jnp.stack(st.part_dist)  # (P, M)
+    bp = jnp.argmin(D, 0)
+    dmin = jnp.min(D, 0)
+    face = jnp.take_along_axis(jnp.stack(st.part_face), bp[None], 0)[0]
+    face = jnp.where(jnp.isfinite(dmin), face, -1)
+    if ex.num_span:
+        d_span, _ = span_nearest(st.p_stop, span_tri(ex, sa, Ra))
+        unresolved |= row_ok & (d_span <= dmin)
+    moved = jnp.zeros(bp.shape, bool)
+    for i, mv in enumerate(ex.grid_moving):
+        if mv:
+            moved |= bp == i
+    pb = jnp.where(moved[:, None], to_part(sa, p, Ra, True), p)
+    q, bary, _ = final_geometry(pb, ex.tri, face, pseudo, faces_np)
+    u = pb - q
+    r = tg.safe_norm(jnp, u)
+    w = None
+    if ex.winding:
+        w = winding_all(sa, ex, st.p_stop, Ra)
+        inside = w > 0.5
+    else:
+        inside = jnp.any(jnp.stack(insides), 0)
+    sign = jnp.where(inside, -1.0, 1.0).astype(p.dtype)
+    fc = jnp.maximum(face, 0)
+    t = ex.tri[fc]
+    corners = (t[:, 0], t[:, 1], t[:, 2])
+    normal = surface_query.outward_normal(jnp, u, r, sign, bary, fc, corners, pseudo, faces_np)
+    bary = surface_query.reaction_bary(jnp, bary, *corners)
+    normal = jnp.where(moved[:, None], normal @ Ra.T, normal)  # back to the object frame
+    closest = jnp.where(moved[:, None], (q - sa.pivot) @ Ra.T + sa.pivot, q)
+    found = (face >= 0) & row_ok
+    dist = jnp.where(found, jnp.where(r <= surface_query.ON_SURFACE_EPS32, 0.0, sign * r), jnp.inf)
+    zero3 = jnp.zeros_like(q)
+    return dataclasses.replace(
+        st, dist=dist, closest=jnp.where(found[:, None], closest, zero3),
+        normal=jnp.where(found[:, None], normal, zero3), face=jnp.where(found, face, -1),
+        bary=jnp.where(found[:, None], bary, zero3), unresolved=unresolved, winding=w)
+
+
+def penalty(sa, st: FrameState) -> FrameState:
+    """The penalty law of each row in the world frame (`physics.contact.penalty_forces`)."""
+    del sa  # the law needs no scene arrays
+    normal_w = st.normal @ st.R.T
+    has_face = st.row_ok & (st.face >= 0)
+    params = _contact.ContactParams(delta=st.delta, tau=st.tau, k=st.k)
+    force, contact, dist_out = _contact.penalty_forces(st.dist, normal_w, has_face, params, jnp)
+    return dataclasses.replace(st, has_face=has_face,
+                               force=jnp.where(has_face[:, None], force, 0.0),
+                               contact=contact & has_face,
+                               dist_out=jnp.where(has_face, dist_out, jnp.inf))
+
+
+def reactions(sa, st: FrameState) -> FrameState:
+    """Newton's third law: in-contact hand forces onto the object vertices (barycentric)."""
+    hand_force = jnp.where(st.contact[:, None], st.force, 0.0)
+    obj_force = _contact.spread_reaction(hand_force[None], jnp.maximum(st.face, 0)[None],
+                                         st.bary[None], sa.object_faces,
+                                         sa.object_verts.shape[0], jnp)[0]
+    return dataclasses.replace(st, object_force=obj_force)
+
+
+def object_mask_stage(sa, st: FrameState) -> FrameState:
+    """The exact object contact masks of a batch of states (leading frame axis; not vmapped):
+    `label.object_mask.object_mask_batch`, `max_obj` tests per frame and hand on average."""
+    faces_l, faces_r = sa.meshes.side_faces()
+    hands = ((st.lv, st.left_valid, faces_l), (st.rv, st.right_valid, faces_r))
+    obj_contact, unresolved, num_obj, over = object_mask_batch(
+        sa, sa.exact, hands, st.contact, st.face, st.bary, st.tau, st.Ra, st.max_obj,
+        brute_points=st.brute_points)
+    return dataclasses.replace(st, object_contact=obj_contact, unresolved_object=unresolved,
+                               num_obj=num_obj, obj_overflow=over)
+
+
+object_mask_stage.on_batch = True  # `batched` runs it on the whole batch
+
+STAGES = (broad_phase, candidates, exact_query, penalty, reactions, object_mask_stage)
+
+
+def scatter(sa, st: FrameState) -> dict:
+    """The labels of a finished state: rows back onto the hand vertices, and the frame flags.
+
+    Returns:
+      dict with left_/right_ `force (V,3)`, `contact (V,)`, `dist (V,)`, `object_force
+      (V_O,3)`, `object_contact (V_O,)`, `overflow ()` (more zone rows or object candidates
+      than the static sizes), `num_zone ()`, `num_obj ()`, `fallback ()` (recompute this
+      frame with the exact reference), `ambiguous ()` (in-zone rows with |w - 1/2| < 0.3),
+      `unresolved_rows ()`, `unresolved_object ()` (why a frame falls back).
+    """
+    in_zone = st.has_face & jnp.isfinite(st.dist_out)
+    ambiguous = (jnp.sum(in_zone & (jnp.abs(st.winding - 0.5) < AMBIGUOUS_BAND)).astype(jnp.int32)
+                 if st.winding is not None else jnp.zeros((), jnp.int32))
+    out = {"object_force": st.object_force, "object_contact": st.object_contact,
+           "overflow": (st.num_zone > zone_rows(sa, st.max_zone)) | st.obj_overflow,
+           "num_zone": st.num_zone, "num_obj": st.num_obj,
+           "fallback": jnp.any(st.unresolved) | (st.unresolved_object > 0),
+           "ambiguous": ambiguous,
+           "unresolved_rows": jnp.sum(st.unresolved).astype(jnp.int32),
+           "unresolved_object": st.unresolved_object}
+    return scatter_rows(sa, st.idx, st.force, st.contact, st.dist_out, out)
+
+
+def label_batch(sa, left_verts, right_verts, left_valid, right_valid, arti, rot, trans, k,
+                delta, tau, max_zone: int, max_obj: int, brute_rows: int = BRUTE_ROWS,
+                brute_points: int = BRUTE_POINTS) -> dict:
+    """Exact labels of B frames: `scatter` of the states after every stage of `STAGES`.
+
+    Per-frame inputs have a leading axis B; `k`, `delta`, `tau` are scalars. See `scatter` for
+    the outputs (each with a leading B). `brute_rows` / `brute_points` are the device's
+    brute-force budgets per frame (static); the rescue pass of `label.backends.mjx.MjxExecutor` sets
+    them to every row and candidate.
+    """
+    B = arti.shape[0]
+    per = lambda x: jnp.broadcast_to(jnp.asarray(x), (B,))  # noqa: E731
+    st = FrameState(left_verts=left_verts, right_verts=right_verts, left_valid=left_valid,
+                    right_valid=right_valid, arti=arti, rot=rot, trans=trans, k=per(k),
+                    delta=per(delta), tau=per(tau), max_zone=int(max_zone),
+                    max_obj=int(max_obj), brute_rows=int(brute_rows),
+                    brute_points=int(brute_points))
+    for stage in STAGES:
+        st = batched(stage)(sa, st)
+    return batched(scatter)(sa, st)
+
+
+def batched(fn):
+    """`fn(sa, state)` over a batch of states (vmapped, unless `fn.on_batch`; full float32
+    matmuls, as `label.backends.mjx.label_frames_jax` runs the stages). Not jitted."""
+
+    def run(sa, st):
+        with jax.default_matmul_precision("highest"):
+            if getattr(fn, "on_batch", False):
+                return fn(sa, st)
+            return jax.vmap(fn, in_axes=(None, 0))(sa, st)
+
+    return run
