@@ -134,6 +134,26 @@ def test_first_pose_near_identity_at_hand_anchor(model, batch):
     assert abs(float(centre[2]) - 0.5) < 0.02
 
 
+def test_anchor_ray_is_the_inverse_intrinsics(model):
+    """The closed-form K^-1 of the anchor (no host sync, so CUDA graphs capture it) equals
+    `linalg.solve` with the skew and principal point of `project_points`' K."""
+    K = torch.tensor([[[900.0, 3.0, 112.0], [0.0, 880.0, 100.0], [0.0, 0.0, 1.0]],
+                      [[250.0, 0.0, 64.5], [0.0, 260.0, 63.0], [0.0, 0.0, 1.0]]],
+                     dtype=torch.float64)
+    box = torch.tensor([[10.0, 20.0, 90.0, 70.0], [0.0, 0.0, 128.0, 128.0]], dtype=torch.float64)
+    hands = {m: torch.zeros(2, 4, 3, dtype=torch.float64) for m in ("left", "right")}
+    valid = {m: torch.zeros(2, dtype=torch.bool) for m in ("left", "right")}
+    got = model._anchor(hands, valid, K, box)
+    centre = torch.stack([(box[:, 0] + box[:, 2]) * 0.5 - 0.5, (box[:, 1] + box[:, 3]) * 0.5 - 0.5,
+                          torch.ones(2, dtype=torch.float64)], dim=-1)
+    ray = torch.linalg.solve(K, centre[..., None])[..., 0]
+    expected = ray / ray[:, 2:3] * model.cfg.default_depth_m
+    assert torch.allclose(got, expected, atol=1e-12)
+    # and it projects back onto the box centre
+    uv = project_points(got[:, None], K)[:, 0]
+    assert torch.allclose(uv, centre[:, :2], atol=1e-9)
+
+
 def test_samples_are_independent_and_invalid_hands_ignored(model, batch):
     with torch.no_grad():
         full = model(batch)
@@ -284,6 +304,21 @@ def test_bench_tiny_cpu(tmp_path, capsys):
 def test_bench_rejects_bad_options(capsys):
     assert learn_main(["bench", "--config", "tiny", "--steps", "0"]) == 2
     assert "--steps" in capsys.readouterr().err
+    assert learn_main(["bench", "--data", ".", "--workers", "-1"]) == 2
+    assert "--workers" in capsys.readouterr().err
+
+
+def test_bench_data_times_the_loader(tmp_path, capsys):
+    from egophi.learn.testing import write_synthetic_dataset
+
+    write_synthetic_dataset(tmp_path / "ds", num_sequences=3, num_frames=4)
+    out = tmp_path / "loader.json"
+    rc = learn_main(["bench", "--data", str(tmp_path / "ds"), "--batch", "2", "--workers", "0",
+                     "--data-batches", "5", "--device", "cpu", "--out", str(out)])
+    assert rc == 0
+    res = json.loads(out.read_text())
+    assert res["samples_per_s"] > 0 and res["batches"] == 5 and res["frames"] > 0
+    assert "loader:" in capsys.readouterr().out
 
 
 @pytest.mark.slow
@@ -298,3 +333,86 @@ def test_paper_config_forward_backward():
     assert torch.isfinite(total)
     assert all(p.grad is not None for p in net.parameters())
     assert len(out["pose"]) == 3 and out["object"]["force"].shape == (1, 1000, 3)
+
+
+def _old_cross_attention(layer, x, context, key_mask):
+    """The cross-attention math before the mask-free path (frozen here): a boolean attn_mask."""
+    q, k, v = layer.project(x, context)
+    mask = torch.nn.functional.pad(key_mask, (1, 0), value=True)[:, None, None, :]
+    o = torch.nn.functional.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+    b, h, lq, dh = o.shape
+    return layer.out(o.transpose(1, 2).reshape(b, lq, h * dh))
+
+
+@pytest.mark.parametrize("spread", [1.0, 30.0])
+def test_mask_free_cross_attention_equals_the_masked_one(spread):
+    """The bias-channel path drops invalid keys exactly as the boolean mask did, also with
+    scores far larger than the network's (`spread` scales the inputs)."""
+    from egophi.learn.model.blocks import CrossAttention
+
+    torch.manual_seed(0)
+    layer = CrossAttention(32, 4).double()
+    x = spread * torch.randn(3, 11, 32, dtype=torch.float64)
+    context = spread * torch.randn(3, 17, 32, dtype=torch.float64)
+    key_mask = torch.ones(3, 17, dtype=torch.bool)
+    key_mask[1, :9] = False   # one hand of sample 1 invalid
+    key_mask[2] = False       # sample 2: only the null key is left
+    new = layer(x, context, key_mask)
+    old = _old_cross_attention(layer, x, context, key_mask)
+    assert torch.allclose(new, old, atol=1e-10, rtol=1e-10)
+    # Changing the invalid keys changes nothing (their weight is exactly zero).
+    moved = context.clone()
+    moved[1, :9] += 5.0
+    moved[2] *= -3.0
+    assert torch.equal(layer(x, moved, key_mask)[1:], new[1:])
+    # Gradients agree too.
+    for out in (new, old):
+        out.square().sum().backward()
+    grads = [p.grad.clone() for p in layer.parameters()]
+    layer.zero_grad()
+    _old_cross_attention(layer, x, context, key_mask).square().sum().backward()
+    for g, p in zip(grads, layer.parameters(), strict=True):
+        assert torch.allclose(g, 2 * p.grad, atol=1e-8)
+
+
+def test_network_matches_the_boolean_mask_forward(model, batch):
+    """The whole forward with invalid hands equals the old boolean-mask math (float32)."""
+    import egophi.learn.model.blocks as blocks
+
+    with torch.no_grad():
+        new = model(batch)
+        original = blocks.CrossAttention.forward
+        try:
+            blocks.CrossAttention.forward = (lambda self, x, c, key_mask=None:
+                                             _old_cross_attention(self, x, c, key_mask)
+                                             if key_mask is not None else original(self, x, c))
+            old = model(batch)
+        finally:
+            blocks.CrossAttention.forward = original
+    for m in MESHES:
+        assert torch.allclose(new[m]["force"], old[m]["force"], atol=1e-5)
+        assert torch.allclose(new[m]["contact_logit"], old[m]["contact_logit"], atol=1e-5)
+    assert torch.allclose(new["pose"][-1]["verts"], old["pose"][-1]["verts"], atol=1e-5)
+
+
+def test_compiled_regions_are_whole_graphs(batch):
+    """`compile_regions` compiles every block with fullgraph=True (a graph break would raise)
+    and leaves the forward, its gradients and the state-dict keys as they were."""
+    torch.manual_seed(0)
+    eager = EgoPHI(model_config("tiny"))
+    compiled = EgoPHI(model_config("tiny"))
+    compiled.load_state_dict(eager.state_dict())
+    from egophi.learn.model.compile import compile_regions
+
+    regions = compile_regions(compiled, backend="aot_eager")
+    assert len(regions) == 2 + len(compiled.backbone.vit.blocks)
+    assert list(compiled.state_dict()) == list(eager.state_dict())
+    outs = []
+    for net in (eager, compiled):
+        out = net(batch)
+        (out["object"]["force"].square().sum() + out["pose"][-1]["verts"].sum()).backward()
+        outs.append(out)
+    assert torch.allclose(outs[0]["object"]["force"], outs[1]["object"]["force"], atol=1e-5)
+    for (name, p), q in zip(eager.named_parameters(), compiled.parameters(), strict=True):
+        a, b = (torch.zeros_like(p) if g is None else g for g in (p.grad, q.grad))
+        assert torch.allclose(a, b, atol=1e-5, rtol=1e-4), name
