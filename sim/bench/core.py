@@ -29,7 +29,8 @@ import numpy as np
 
 from egophi.sim.bench.frames import BenchFrames, make_frames, upsample_object
 from egophi.sim.bench.metrics import ErrorStats, PeakRSS, device_peak_mb, label_errors
-from egophi.sim.bench.settings import BACKENDS, BenchSetting, make_grid
+from egophi.sim.bench.peers import PEERS
+from egophi.sim.bench.settings import BACKENDS, SCENELESS, BenchSetting, make_grid
 from egophi.sim.core.errors import InputError
 from egophi.sim.formats.sequence import SIDES
 
@@ -283,6 +284,18 @@ def run_point(frames: BenchFrames, scene, scene_build_s: float | None, setting: 
             t0 = time.perf_counter()
             out = run_reference(frames, params) if ref is None else ref
             secs = [time.perf_counter() - t0] if ref is None else [np.nan]
+        elif setting.backend == "cpu":
+            from egophi.sim.label.backends import cpu as backend_cpu
+
+            t0 = time.perf_counter()
+            out, info = backend_cpu.label_sequence(seq, params, obj=obj, progress=False)
+            secs = [time.perf_counter() - t0]
+        elif setting.backend in PEERS:
+            from egophi.sim.bench.peers import peer_labels
+
+            t0 = time.perf_counter()
+            out = peer_labels(setting.backend, dataclasses.replace(frames, sequence=seq), params)
+            secs = [time.perf_counter() - t0]
         elif setting.backend == "mujoco":
             t0 = time.perf_counter()
             out, info = backend_mujoco.label_sequence(seq, scene, params, progress=False,
@@ -350,6 +363,7 @@ class BenchConfig:
                     measured there); None: all frames.
       seed:         frame generator seed.
       axes:         axis -> values override of the grid (None: `QUICK_AXES` / `FULL_AXES`).
+      peers:        peer labellers to run beside the backends (`bench.peers.PEERS`).
     """
 
     objects: tuple = ("box_lid",)
@@ -363,6 +377,7 @@ class BenchConfig:
     error_frames: int | None = None
     seed: int = 0
     axes: dict | None = None
+    peers: tuple = ()
 
 
 def _build(obj, seq, setting: BenchSetting, root: Path):
@@ -403,7 +418,16 @@ def run_bench(config: BenchConfig, progress: bool = True, on_point=None) -> list
     if config.repeats < 1 or any(int(b) < 1 for b in config.batches):
         raise InputError("--repeats and --batch sizes must be >= 1")
     params = ContactParams()
+    bad = [p for p in config.peers if p not in PEERS]
+    if bad:
+        raise InputError(f"--peers: unknown {bad} (choose from {', '.join(PEERS)})")
+    if config.peers:
+        from egophi.sim.bench.peers import require
+
+        for p in config.peers:  # a missing extra is one line before anything runs
+            require(p)
     grid = make_grid(config.backends, config.batches, config.quick, axes=config.axes)
+    grid += [BenchSetting(p, batch=int(config.batches[0])) for p in config.peers]
     if "mjx-gpu" in config.backends and _device("mjx-gpu") is None:  # one "no GPU" line
         grid = [g for g in grid if g.backend != "mjx-gpu" or g.varied == "default"]
     points: list[BenchPoint] = []
@@ -425,7 +449,7 @@ def run_bench(config: BenchConfig, progress: bool = True, on_point=None) -> list
             for setting in grid:
                 bar.set_postfix_str(f"{obj.name} {setting.backend} {setting.label}")
                 scene, build_s = None, None
-                if setting.backend != "reference":
+                if setting.backend not in SCENELESS + PEERS:
                     if setting.scene_key not in scenes:
                         scenes[setting.scene_key] = _build(obj, frames.sequence, setting, tmp)
                     scene, build_s = scenes[setting.scene_key]

@@ -263,7 +263,8 @@ def format_table(points: list[BenchPoint]) -> str:
     return "\n".join(lines)
 
 
-MARKERS = {"mjx-gpu": "o", "mjx-cpu": "s", "mujoco": "^", "reference": "D"}
+MARKERS = {"mjx-gpu": "o", "mjx-cpu": "s", "mujoco": "^", "reference": "D", "cpu": "P",
+           "open3d": "x", "libigl": "v"}
 
 
 def plot_speed_vs_error(points: list[BenchPoint], path, error_floor_mm: float = 1e-4,

@@ -5,7 +5,8 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
-BACKENDS = ("mjx-gpu", "mjx-cpu", "mujoco", "reference")
+BACKENDS = ("mjx-gpu", "mjx-cpu", "mujoco", "reference", "cpu")
+SCENELESS = ("reference", "cpu")  # backends that label without a scene
 
 # ---------------------------------------------------------------------------------------------
 # Settings and the grid
@@ -16,7 +17,8 @@ class BenchSetting:
     """One point of the grid.
 
     Attributes:
-      backend:         "mjx-gpu" | "mjx-cpu" | "mujoco" | "reference".
+      backend:         "mjx-gpu" | "mjx-cpu" | "mujoco" | "reference" | "cpu", or a peer
+                       ("open3d", "libigl": `bench.peers`, default setting only).
       coacd_threshold: CoACD concavity threshold of the scene (more pieces when lower).
       max_hull_verts:  vertex cap of each convex piece.
       refine:          exact point-triangle refinement (False: MJX's raw sphere-piece depth and
@@ -80,7 +82,7 @@ def make_grid(backends, batches, quick: bool = False, default: BenchSetting | No
     for b in sorted(backends, key=lambda b: b != "reference"):
         base = dataclasses.replace(default, backend=b)
         out.append(base)
-        if b == "reference":
+        if b in SCENELESS:  # no scene or batch axes
             continue
         mjx = b.startswith("mjx")
         if mjx:

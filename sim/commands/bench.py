@@ -10,7 +10,8 @@ from __future__ import annotations
 
 import argparse
 
-DEFAULT_BACKENDS = ("mjx-gpu", "mjx-cpu", "mujoco", "reference")
+DEFAULT_BACKENDS = ("mjx-gpu", "mjx-cpu", "mujoco", "reference", "cpu")
+PEERS = ("open3d", "libigl")  # egophi.sim.bench.peers.PEERS (kept light: no import at parse)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -25,8 +26,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="output directory for bench.json, table.txt, speed_vs_error.png")
     parser.add_argument("--backends", nargs="+", default=list(DEFAULT_BACKENDS),
                         choices=DEFAULT_BACKENDS, metavar="BACKEND",
-                        help="backends to run: mjx-gpu mjx-cpu mujoco reference (mjx-gpu is "
+                        help="backends to run: mjx-gpu mjx-cpu mujoco reference cpu (mjx-gpu is "
                              "skipped with a note when JAX sees no GPU)")
+    parser.add_argument("--peers", nargs="*", default=None, choices=PEERS, metavar="PEER",
+                        help="also run the labellers a user would write with a geometry engine "
+                             "on the same frames: open3d (RaycastingScene, Embree) and libigl "
+                             "(signed_distance, AABB); no names: both. Needs the optional extra "
+                             "'peers' (pip install 'egophi[peers]')")
     parser.add_argument("--repeats", type=int, default=None,
                         help="timed runs per mjx point after the compile run; the median is "
                              "reported (default 3; --quick: 1)")
@@ -89,7 +95,8 @@ def run(args) -> int:
         backends=tuple(dict.fromkeys(args.backends)), batches=tuple(int(b) for b in batches),
         repeats=int(args.repeats or (1 if quick else 3)), hand_verts=args.hand_verts,
         object_verts=args.object_verts, quick=quick,
-        error_frames=args.error_frames, seed=int(args.seed), axes=axes)
+        error_frames=args.error_frames, seed=int(args.seed), axes=axes,
+        peers=() if args.peers is None else tuple(dict.fromkeys(args.peers or PEERS)))
     if config.frames < 1:
         raise InputError(f"--frames must be >= 1, got {config.frames}")
     from egophi.sim.bench import report as bench_report

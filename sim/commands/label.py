@@ -36,10 +36,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "mujoco backends; its k, delta and tau are used)")
     add_sequence_io(p, "a sequence file, a directory of them, or a dataset with sequences/",
                     "output root; labels go to DIR/labels/<sequence>.npz")
-    p.add_argument("--backend", default="mjx", choices=("mjx", "mujoco", "reference"),
+    p.add_argument("--backend", default="mjx", choices=("mjx", "mujoco", "reference", "cpu"),
                    help="mjx: jitted JAX labeller, float32, GPU or CPU; mujoco: the same labels "
                         "in float64 on one CPU thread (C MuJoCo); reference: brute-force exact "
-                        "float64 distance to the full mesh")
+                        "float64 distance to the full mesh; cpu: the reference's labels from the "
+                        "exact part grids on every CPU core, no scene needed (the fastest CPU "
+                        "path, BENCHMARKS.md)")
     p.add_argument("--candidates", default="grid", choices=("grid", "knn"),
                    help="mjx/mujoco: grid = exact candidate search (every triangle that can be "
                         "closest is tested; the grid decides the zone, nothing is missed); knn = "
@@ -145,7 +147,7 @@ def run(args: argparse.Namespace) -> int:
         from egophi.sim.scene.build import load_scene
 
         scene = load_scene(args.scene)
-    elif args.backend != "reference":
+    elif args.backend not in ("reference", "cpu"):
         raise InputError(f"--scene is required for --backend {args.backend}")
     if len(files) == 1:
         label_one(todo[0], out_dir / f"{todo[0].stem}.npz", scene, args)

@@ -12,7 +12,8 @@ Backends (one executor each, chosen from `BACKENDS`, all run by the one sequence
     over local devices (`devices=`, `shard_devices.ShardedExecutor`);
   * `mujoco`: C MuJoCo's broad phase and the same exact grids in float64, one frame at a time
     (`backend_mujoco.MujocoExecutor`);
-  * `reference`: exact float64 distance to the full, undecomposed mesh (`contact.reference_labels`).
+  * `reference`: exact float64 distance to the full, undecomposed mesh (`contact.reference_labels`);
+  * `cpu`: the exact grids without a scene, chunks of frames on every core (`backends.cpu`).
 
 The container and the label file live in `label_file`, the per-frame inputs and scene checks
 in `frame_inputs`; both are re-exported here.
@@ -84,12 +85,21 @@ def _reference_executor(seq, scene, params, batch, device, candidates, devices, 
     return ReferenceExecutor(seq, params, obj=obj, progress=progress)
 
 
+def _cpu_executor(seq, scene, params, batch, device, candidates, devices, progress):
+    from egophi.sim.label.backends.cpu import CpuExecutor
+    from egophi.sim.objects.load import load_object
+
+    obj = getattr(scene, "object", None) if scene is not None else None
+    return CpuExecutor(seq, load_object(str(seq.object)) if obj is None else obj, params)
+
+
 # name -> (executor factory, needs a scene); factories take (seq, scene, params, batch, device,
 # candidates, devices, progress) and return a `label_driver.Executor`, which `drive` runs
 BACKENDS: dict[str, tuple[Callable, bool]] = {
     "mjx": (_mjx_executor, True),
     "mujoco": (_mujoco_executor, True),
     "reference": (_reference_executor, False),
+    "cpu": (_cpu_executor, False),
 }
 
 

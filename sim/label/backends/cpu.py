@@ -1,0 +1,421 @@
+"""`cpu` labelling backend: exact float64 labels batched over frames, on every CPU core.
+
+No scene and no collision engine: the exact part grids (`tri_grid`, built once per object and
+cached, the same grids as the `mujoco` and `mjx` backends) are the broad phase and the candidate
+search. A chunk of frames is labelled at once: the hand vertices of every frame are moved into
+each rigid part's template frame and queried together (`tri_grid.query`), the closest points,
+signs and normals are computed in that frame against pseudo-normals computed once per part
+(each part welded on its own), and rotated back. Chunks run on a thread pool (numpy and scipy
+release the GIL in their kernels).
+
+Exactness: the same quantities and rules as `mujoco`'s `exact_rows` (the nearest triangle of
+every part, inside iff some part says so by its own closest feature), so the labels equal the
+float64 `reference` up to float64 rounding. Where the part-wise pseudo-normals would differ from
+the posed mesh's (a frame whose posed vertices weld across parts), the frame is recomputed with
+the posed mesh's own; rows the grid cannot certify (overflow leaves, groups whose certificate
+fails, points deeper than the zone radius) get `reference_query`; objects with faces spanning
+both parts are labelled by the reference (`fallback`). The object mask: a vertex receives force,
+or lies within `tau` of the nearest hand vertex (then within `tau` of the hand surface), or
+`reference_query` against the hand says `s < tau` (the rest of the hand's box).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+
+from egophi.sim.formats.labels import empty_outputs
+from egophi.sim.formats.sequence import SIDES
+from egophi.sim.label.driver import Executor, drive
+from egophi.sim.label.inputs import hand_inputs, object_pose_inputs
+from egophi.sim.physics import contact as _contact
+
+
+def part_pseudonormals(verts, faces, parts) -> _contact.PseudoNormals:
+    """Pseudo-normals of every rigid part welded on its own (vertices of different parts never
+    merge), as one `PseudoNormals` of the whole mesh (faces spanning parts get zeros)."""
+    verts = np.asarray(verts, np.float64)
+    faces = np.asarray(faces, np.int64)
+    fp = np.asarray(parts)[faces]
+    T, V = len(faces), len(verts)
+    face_n, edge_n, vert_n = np.zeros((T, 3)), np.zeros((T, 3, 3)), np.zeros((V, 3))
+    for p in np.unique(fp):
+        ids = np.flatnonzero((fp == p).all(1))
+        if not len(ids):
+            continue
+        used = np.unique(faces[ids])
+        local = np.full(V, -1, np.int64)
+        local[used] = np.arange(len(used))
+        pn = _contact.mesh_pseudonormals(verts[used], local[faces[ids]])
+        face_n[ids], edge_n[ids], vert_n[used] = pn.face, pn.edge, pn.vert
+    return _contact.PseudoNormals(face=face_n, edge=edge_n, vert=vert_n)
+
+
+def _weld_key(verts) -> np.ndarray:
+    """Weld representative of every vertex (`mesh_check.weld_map`)."""
+    from egophi.sim.geometry.mesh_check import weld_map
+
+    return weld_map(np.asarray(verts, np.float64))
+
+
+def _within(points: np.ndarray, tri: np.ndarray, r: float) -> np.ndarray:
+    """(N,) bool: some triangle of `tri` (T, 3, 3) lies closer than `r` to the point (exact:
+    bounding-sphere ball queries, then point-triangle distances)."""
+    from scipy.spatial import cKDTree
+
+    from egophi.sim.geometry import triangles as tg
+
+    centroid = tri.mean(1)
+    radius = np.sqrt(np.max(np.sum((tri - centroid[:, None]) ** 2, -1), 1))
+    res = cKDTree(centroid).query_ball_point(points, r + float(radius.max()))
+    lens = np.fromiter(map(len, res), np.int64, len(res))
+    pi = np.repeat(np.arange(len(points)), lens)
+    ti = np.fromiter((t for lst in res for t in lst), np.int64, int(lens.sum()))
+    out = np.zeros(len(points), bool)
+    if len(pi):
+        x = points[pi]
+        q, _ = tg.closest_point_xp(np, x, tri[ti, 0], tri[ti, 1], tri[ti, 2])
+        hit = np.einsum("kj,kj->k", x - q, x - q) < r * r
+        out[pi[hit]] = True
+    return out
+
+
+class CpuExecutor(Executor):
+    """Exact labels of chunks of frames on a thread pool (see the module docstring).
+
+    Args:
+      seq: the sequence; obj: its `ArticulatedObject`; params: `ContactParams`.
+      r_cap: zone radius of the part grids (the scene's delta; >= params.delta).
+      threads: worker threads (default: the CPUs this process may use).
+      chunk: frames labelled together by one thread.
+    """
+
+    desc = "label cpu"
+
+    def __init__(self, seq, obj, params, r_cap: float | None = None, threads: int | None = None,
+                 chunk: int = 8):
+        from egophi.sim.core.errors import InputError
+        from egophi.sim.geometry import tri_grid_build
+        from egophi.sim.geometry.mesh_check import analyze_object
+        from egophi.sim.geometry.tri_grid_prune import prune_grid
+
+        self.seq, self.obj, self.params = seq, obj, params
+        self.r_cap = float(params.delta if r_cap is None else r_cap)
+        if self.r_cap < params.delta:
+            raise InputError(f"cpu backend: grid radius {self.r_cap} below delta {params.delta}")
+        arti, rot, trans = object_pose_inputs(seq)
+        self.num_frames = int(arti.shape[0])
+        self.hands = {s: hand_inputs(seq, s) for s in SIDES}
+        self.nv = {s: (0 if self.hands[s][0] is None else self.hands[s][0].shape[1])
+                   for s in SIDES}
+        self.valid = {s: self.hands[s][2] for s in SIDES}
+        self.num_object_verts = int(obj.verts.shape[0])
+        self.faces = np.asarray(obj.faces, np.int64)
+        self.tverts = np.asarray(obj.verts, np.float64)
+        self.report = analyze_object(obj)
+        self.rule = self.report.rule
+        self.spanning = bool(np.any(obj.spanning_faces))
+        self.tf = np.asarray(obj.part_transforms(arti, rot, trans), np.float64)  # world <- part
+        self.inv = np.linalg.inv(self.tf)
+        self.posed = obj.pose(arti, rot, trans)
+        self.threads = max(1, int(threads or len(os.sched_getaffinity(0))))
+        self.chunk = max(1, int(chunk))
+        self.batch = self.chunk * self.threads
+        self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
+        if not self.spanning:
+            self.grids = tri_grid_build.build_object_grids(obj, self.r_cap, self.rule)[0]
+            self.pruned = [prune_grid(g, self.tverts, self.faces) for g in self.grids]
+            self.pseudo = part_pseudonormals(self.tverts, self.faces, obj.parts)
+            self.weld_parts = self._part_weld()
+            self.searches = self._part_searches()
+        self.extra = {"sign_rule": self.rule, "threads": self.threads, "own_weld_frames": 0,
+                      "reference_rows": 0}
+        self.loop_s = 0.0
+
+    def _part_weld(self) -> np.ndarray:
+        """Weld representative of each vertex when every part is welded on its own."""
+        parts = np.asarray(self.obj.parts)
+        rep = np.arange(len(self.tverts))
+        for p in np.unique(parts):
+            ids = np.flatnonzero(parts == p)
+            rep[ids] = ids[_weld_key(self.tverts[ids])]
+        return rep
+
+    def _part_searches(self) -> list:
+        """Per grid, an exact nearest-triangle search over its part's faces (template frame)."""
+        from egophi.sim.geometry import triangles as tg
+
+        topo = tg.mesh_topology(self.faces, len(self.tverts))
+        degenerate = tg.pseudonormals_xp(np, self.tverts, topo)[3]
+        fparts = np.asarray(self.obj.face_parts)
+        span = np.asarray(self.obj.spanning_faces)
+        return [tg.MeshSearch(self.tverts, self.faces, (fparts == g.part) & ~span & ~degenerate,
+                              topo) for g in self.grids]
+
+    def _deep(self, pp: np.ndarray) -> np.ndarray:
+        """(M,) nearest face over every part of points (P, M, 3) in the part frames (exact)."""
+        best = np.full(pp.shape[1], np.inf)
+        face = np.full(pp.shape[1], -1, np.int64)
+        for gi, search in enumerate(self.searches):
+            if not len(search.good_ids):
+                continue
+            d, tri = search.nearest(pp[gi], search.upper_bound(pp[gi]))[:2]
+            take = d < best
+            best, face = np.where(take, d, best), np.where(take, tri, face)
+        return face
+
+    # -- one chunk -----------------------------------------------------------------------------
+
+    def _points(self, lo, hi):
+        """(B, N, 3) world points of both hands, (B, N) valid, hand of each slot offsets."""
+        pts, ok = [], []
+        for s in SIDES:
+            verts, _, valid = self.hands[s]
+            if self.nv[s]:
+                pts.append(verts[lo:hi])
+                ok.append(np.repeat(valid[lo:hi, None], self.nv[s], 1))
+        if not pts:
+            return np.zeros((hi - lo, 0, 3)), np.zeros((hi - lo, 0), bool)
+        return np.concatenate(pts, 1), np.concatenate(ok, 1)
+
+    def _surface(self, fr, rows, pp, face, sign):
+        """World `SurfaceQuery` of rows (frame `fr`, part-frame points `pp` (P, M, 3)) at the
+        given faces, computed in the template frame of each face's part."""
+        n = len(rows)
+        dist, closest = np.full(n, np.inf), np.zeros((n, 3))
+        normal, bary = np.zeros((n, 3)), np.zeros((n, 3))
+        fparts = np.asarray(self.obj.face_parts)
+        for gi, g in enumerate(self.grids):
+            sel = np.flatnonzero((face >= 0) & (fparts[np.maximum(face, 0)] == g.part))
+            if not len(sel):
+                continue
+            q = _contact.surface_at(pp[gi, sel], self.tverts, self.faces, face[sel], self.pseudo,
+                                    None if sign is None else sign[sel])
+            T = self.tf[fr[sel], g.part]  # (m, 4, 4) world <- part
+            dist[sel] = q.dist
+            closest[sel] = np.einsum("mij,mj->mi", T[:, :3, :3], q.closest) + T[:, :3, 3]
+            normal[sel] = np.einsum("mij,mj->mi", T[:, :3, :3], q.normal)
+            bary[sel] = q.bary
+        return _contact.SurfaceQuery(dist=dist, closest=closest, normal=normal,
+                                     face=np.where(np.isfinite(dist), face, -1), bary=bary)
+
+    def _rows(self, fr, pts):
+        """Exact signed distance of rows (frame index `fr`, world points `pts`): `exact_rows` of
+        the `mujoco` backend over many frames at once. Returns (SurfaceQuery, uncertain)."""
+        from egophi.sim.geometry.tri_grid_prune import query_pruned
+
+        n = len(pts)
+        P = len(self.grids)
+        pp = np.empty((P, n, 3))
+        best = np.full(n, np.inf)
+        face = np.full(n, -1, np.int64)
+        unc = np.zeros(n, bool)
+        deep = np.zeros(n, bool)
+        inside = np.zeros(n, bool)
+        for gi, g in enumerate(self.grids):
+            T = self.inv[fr, g.part]
+            pp[gi] = np.einsum("mij,mj->mi", T[:, :3, :3], pts) + T[:, :3, 3]
+            res = query_pruned(self.pruned[gi], pp[gi])
+            unc |= res.uncertain & ~res.inside  # overflow leaves
+            deep |= res.inside & (res.dist > g.r_cap)  # inside this part, deeper than r_cap
+            if self.rule == "pseudonormal":
+                ok = np.flatnonzero(res.face >= 0)
+                own = _contact.surface_at(pp[gi, ok], self.tverts, self.faces, res.face[ok],
+                                          self.pseudo)
+                inside[ok] |= (own.dist < 0) & ((res.dist[ok] <= self.r_cap) | res.inside[ok])
+            take = res.dist < best
+            best, face = np.where(take, res.dist, best), np.where(take, res.face, face)
+        sign = np.where(inside | deep, -1.0, 1.0) if self.rule == "pseudonormal" else None
+        deep &= ~unc
+        if deep.any():  # inside some part and deeper than its r_cap: nearest over all faces
+            face[deep] = self._deep(pp[:, deep])
+        return self._surface(fr, np.arange(n), pp, face, sign), unc, pp
+
+    def _frame_reference(self, f, pts, sel, amb_out):
+        """`reference_query` of world points `pts` of frame f (all of them resolved)."""
+        q, w = _contact.reference_query(pts, self.posed[f], self.faces, sign_rule=self.rule,
+                                        return_winding=True)
+        if w is not None:
+            from egophi.sim.geometry.mesh_check import AMBIGUOUS_BAND
+
+            zone = q.dist < self.params.delta
+            amb_out[f] += int(np.sum(zone & (np.abs(np.nan_to_num(w, nan=0.0) - 0.5)
+                                             < AMBIGUOUS_BAND)))
+        return q
+
+    def _chunk(self, lo: int, hi: int) -> dict:
+        from egophi.sim.geometry import tri_grid
+
+        B = hi - lo
+        params = self.params
+        pts, ok = self._points(lo, hi)
+        N = pts.shape[1]
+        zone = np.zeros((B, N), bool)
+        frames = np.arange(lo, hi)
+        for g in self.grids:
+            T = self.inv[lo:hi, g.part]
+            pp = np.einsum("bij,bnj->bni", T[:, :3, :3], pts) + T[:, None, :3, 3]
+            row = tri_grid.leaf_rows(np, g.lo, g.cell, g.shape, g.top, g.children, g.depth,
+                                     pp.reshape(-1, 3))
+            zone |= ((g.flags[row] & tri_grid.ACTIVE) > 0).reshape(B, N)
+        zone &= ok
+        bi, vi = np.nonzero(zone)
+        fr = frames[bi]
+        rp = pts[bi, vi]
+        amb = np.zeros(self.num_frames, np.int64)
+        if self.rule == "winding":  # inside iff w > 1/2: the reference, frame by frame
+            q = _contact.SurfaceQuery(dist=np.full(len(fr), np.inf), closest=np.zeros((len(fr), 3)),
+                                      normal=np.zeros((len(fr), 3)),
+                                      face=np.full(len(fr), -1, np.int64),
+                                      bary=np.zeros((len(fr), 3)))
+            unc = np.ones(len(fr), bool)
+        else:
+            q, unc, _ = self._rows(fr, rp)
+            # frames whose posed mesh welds across parts: their own pseudo-normals
+            for f in np.unique(fr):
+                if not np.array_equal(_weld_key(self.posed[f]), self.weld_parts):
+                    unc |= fr == f
+                    self.extra["own_weld_frames"] += 1
+        for f in np.unique(fr[unc]):
+            sel = np.flatnonzero((fr == f) & unc)
+            r = self._frame_reference(f, rp[sel], sel, amb)
+            for name in ("dist", "closest", "normal", "face", "bary"):
+                getattr(q, name)[sel] = getattr(r, name)
+            self.extra["reference_rows"] += len(sel)
+        okr = q.face >= 0
+        force, contact, dist = _contact.penalty_forces(q.dist, q.normal, okr, params)
+        out = empty_outputs(B, self.nv, self.num_object_verts)
+        dense_f = np.zeros((B, N, 3))
+        dense_f[bi, vi] = force
+        dense_face = np.full((B, N), -1, np.int64)
+        dense_face[bi, vi] = np.where(okr, q.face, -1)
+        dense_b = np.zeros((B, N, 3))
+        dense_b[bi, vi] = q.bary
+        out["object_force"][:] = _contact.spread_reaction(dense_f, dense_face, dense_b,
+                                                          self.faces, self.num_object_verts)
+        receives = np.zeros((B, self.num_object_verts), bool)
+        c = contact & okr
+        cf = self.faces[q.face[c]]
+        cb = q.bary[c] > 0
+        receives[np.repeat(bi[c], 3).reshape(-1, 3)[cb], cf[cb]] = True
+        off = 0
+        for s in SIDES:
+            n = self.nv[s]
+            if not n:
+                continue
+            m = (vi >= off) & (vi < off + n)
+            out[f"{s}_force"][bi[m], vi[m] - off] = force[m]
+            out[f"{s}_contact"][bi[m], vi[m] - off] = contact[m]
+            out[f"{s}_dist"][bi[m], vi[m] - off] = dist[m]
+            off += n
+        for b in range(B):
+            out["object_contact"][b] = self._object_mask(lo + b, receives[b])
+        out["ambiguous"] = amb[lo:hi]
+        return out
+
+    def _hand_closed(self, side: str) -> bool:
+        """The hand's faces form a surface without boundary (ray parity = winding number)."""
+        from egophi.sim.geometry import triangles as tg
+
+        key = f"closed_{side}"
+        if key not in self.__dict__:
+            faces = self.hands[side][1]
+            topo = tg.mesh_topology(faces, self.nv[side])
+            self.__dict__[key] = tg.ambiguous_features(faces, topo, np.ones(len(faces), bool))[2]
+        return self.__dict__[key]
+
+    def _object_mask(self, f: int, receives: np.ndarray) -> np.ndarray:
+        """`contact.object_contact_reference` of frame f, with two exact shortcuts before the
+        reference query against the hand: a hand vertex within tau (the surface is within tau),
+        and, on closed hands, no ray crossing with the hand and every hand vertex farther than
+        tau + the longest hand edge (outside the hand, and farther than tau from its surface);
+        a hand triangle within tau (exact point-triangle distances) also decides. Only points
+        inside the hand (ray parity) and farther than tau from it need the closest sheet's sign,
+        from the reference query."""
+        from scipy.spatial import cKDTree
+
+        from egophi.sim.geometry.winding import ray_crossings
+
+        ov = self.posed[f]
+        tau = self.params.tau
+        contact = receives.copy()
+        for s in SIDES:
+            verts, faces, valid = self.hands[s]
+            if not self.nv[s] or faces is None or not valid[f]:
+                continue
+            hv = verts[f]
+            lo, hi = hv.min(0) - tau, hv.max(0) + tau
+            cand = np.flatnonzero(~contact & np.all((ov >= lo) & (ov <= hi), axis=1))
+            if not len(cand):
+                continue
+            tri = hv[faces]
+            edge = np.sqrt(np.max(np.sum((tri - np.roll(tri, 1, axis=1)) ** 2, -1)))
+            d, _ = cKDTree(hv).query(ov[cand], distance_upper_bound=tau + edge)
+            near = d < tau  # a hand vertex within tau: the hand surface is within tau
+            contact[cand[near]] = True
+            rest = cand[~near]
+            if len(rest) and self._hand_closed(s):
+                count, unsure = ray_crossings(ov[rest], tri[:, 0], tri[:, 1], tri[:, 2], 0)
+                outside = (count == 0) & ~unsure
+                mid = d[~near] < tau + edge  # the surface may lie within tau
+                within = np.zeros(len(rest), bool)
+                if mid.any():
+                    within[mid] = _within(ov[rest[mid]], tri, tau)
+                contact[rest[within]] = True  # unsigned distance below tau: s < tau
+                rest = rest[~outside & ~within]  # inside (or unsure), farther than tau
+            if len(rest):
+                qh = _contact.reference_query(ov[rest], hv, faces, union=False)
+                contact[rest] = qh.dist < tau
+        return contact
+
+    # -- the driver's interface ----------------------------------------------------------------
+
+    def dispatch(self, lo: int, hi: int, zone) -> dict:
+        t0 = time.perf_counter()
+        if self.spanning:  # no part grid holds the spanning faces: the reference
+            out = self.fallback(np.arange(lo, hi))
+        else:
+            cuts = list(range(lo, hi, self.chunk)) + [hi]
+            spans = list(zip(cuts[:-1], cuts[1:]))
+            if self._pool is None or len(spans) == 1:
+                parts = [self._chunk(a, b) for a, b in spans]
+            else:
+                parts = list(self._pool.map(lambda ab: self._chunk(*ab), spans))
+            out = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+        self.loop_s += time.perf_counter() - t0
+        return out
+
+    def fallback(self, frames: np.ndarray) -> dict:
+        from egophi.sim.label.backends.mujoco import reference_frames
+
+        return reference_frames(self.seq, self.obj, self.params, frames, self.rule)
+
+    def finish(self, zone) -> None:
+        if self._pool is not None:
+            self._pool.shutdown()
+
+    def meta(self) -> dict:
+        return {"device": "cpu", **self.extra, "spanning_faces": self.spanning,
+                "mesh_problems": list(self.report.problems),
+                "timing": {"loop_s": round(self.loop_s, 3)}}
+
+
+def label_sequence(seq, params, obj=None, r_cap=None, threads=None, progress=True):
+    """Exact labels of a sequence on every CPU core (`drive` of a `CpuExecutor`).
+
+    Args:
+      seq: the sequence; params: `ContactParams`.
+      obj: its `ArticulatedObject` (default `load_object(seq.object)`).
+      r_cap: grid zone radius (default params.delta); threads: worker threads.
+
+    Returns:
+      (dense label arrays dict, backend meta dict).
+    """
+    if obj is None:
+        from egophi.sim.objects.load import load_object
+
+        obj = load_object(str(seq.object))
+    return drive(CpuExecutor(seq, obj, params, r_cap, threads), progress)
