@@ -21,6 +21,7 @@ or lies within `tau` of the nearest hand vertex (then within `tau` of the hand s
 
 from __future__ import annotations
 
+import itertools
 import os
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -73,13 +74,60 @@ def _within(points: np.ndarray, tri: np.ndarray, r: float) -> np.ndarray:
     res = cKDTree(centroid).query_ball_point(points, r + float(radius.max()))
     lens = np.fromiter(map(len, res), np.int64, len(res))
     pi = np.repeat(np.arange(len(points)), lens)
-    ti = np.fromiter((t for lst in res for t in lst), np.int64, int(lens.sum()))
+    ti = np.fromiter(itertools.chain.from_iterable(res), np.int64, int(lens.sum()))
     out = np.zeros(len(points), bool)
     if len(pi):
         x = points[pi]
         q, _ = tg.closest_point_xp(np, x, tri[ti, 0], tri[ti, 1], tri[ti, 2])
         hit = np.einsum("kj,kj->k", x - q, x - q) < r * r
         out[pi[hit]] = True
+    return out
+
+
+def _inside_by_sheet(points, hv, faces, d_vertex) -> np.ndarray:
+    """(N,) bool: the closest sheet of the hand says inside (pseudo-normal of the closest feature,
+    as `reference_query(..., union=False)`), where that is certain; False where the sign is
+    positive or not certain (open or non-manifold feature, nearly tangent approach, equally
+    close triangles voting differently): the caller asks the reference for those.
+
+    `d_vertex`: (N,) distance to the nearest hand vertex (an upper bound of the distance)."""
+    from scipy.spatial import cKDTree
+
+    from egophi.sim.geometry import triangles as tg
+    from egophi.sim.geometry.mesh_check import weld
+    from egophi.sim.physics.reference import _signs
+
+    wf = weld(hv, faces)
+    topo = tg.mesh_topology(wf, len(hv))
+    fn, en, vn, degenerate = tg.pseudonormals_xp(np, hv, topo)
+    pseudo = _contact.PseudoNormals(face=fn, edge=en, vert=vn)
+    edge_bad, vert_bad, _ = tg.ambiguous_features(wf, topo, ~degenerate)
+    good = np.flatnonzero(~degenerate)
+    tri = hv[wf[good]]
+    centroid = tri.mean(1)
+    radius = np.sqrt(np.max(np.sum((tri - centroid[:, None]) ** 2, -1), 1))
+    r = d_vertex * (1 + 1e-9) + 1e-12 + float(radius.max())
+    res = cKDTree(centroid).query_ball_point(points, r)
+    lens = np.fromiter(map(len, res), np.int64, len(res))
+    pi = np.repeat(np.arange(len(points)), lens)
+    ti = good[np.fromiter(itertools.chain.from_iterable(res), np.int64, int(lens.sum()))]
+    order = np.lexsort((ti, pi))  # pairs by point, then by face id (the reference's order)
+    pi, ti = pi[order], ti[order]
+    out = np.zeros(len(points), bool)
+    if not len(pi):
+        return out
+    x = points[pi]
+    t = hv[wf[ti]]
+    q, bary = tg.closest_point_xp(np, x, t[:, 0], t[:, 1], t[:, 2])
+    d = np.sqrt(np.einsum("kj,kj->k", x - q, x - q))
+    seg = np.flatnonzero(np.r_[True, pi[1:] != pi[:-1]])
+    best = np.full(len(points), np.inf)
+    best[pi[seg]] = np.minimum.reduceat(d, seg)
+    sign, _, amb = _signs(x, q, bary, ti, pseudo, wf, edge_bad, vert_bad)
+    tie = d <= best[pi] * (1 + 1e-9) + 1e-12
+    neg = np.ones(len(points), bool)
+    np.logical_and.at(neg, pi[tie], (sign[tie] < 0) & ~amb[tie])
+    out[np.unique(pi)] = neg[np.unique(pi)]
     return out
 
 
@@ -365,7 +413,14 @@ class CpuExecutor(Executor):
                 if mid.any():
                     within[mid] = _within(ov[rest[mid]], tri, tau)
                 contact[rest[within]] = True  # unsigned distance below tau: s < tau
-                rest = rest[~outside & ~within]  # inside (or unsure), farther than tau
+                keep = ~outside & ~within  # inside (or unsure), farther than tau
+                rest, d_rest = rest[keep], d[~near][keep]
+                if len(rest):  # the closest sheet's sign where it is certain
+                    d_rest = np.where(np.isfinite(d_rest), d_rest,
+                                      cKDTree(hv).query(ov[rest])[0])
+                    sure = _inside_by_sheet(ov[rest], hv, faces, d_rest)
+                    contact[rest[sure]] = True
+                    rest = rest[~sure]
             if len(rest):
                 qh = _contact.reference_query(ov[rest], hv, faces, union=False)
                 contact[rest] = qh.dist < tau
