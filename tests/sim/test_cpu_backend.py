@@ -125,3 +125,19 @@ def test_label_command_cpu_without_scene(tmp_path):
     for s in SIDES:
         assert np.array_equal(got.hand(s)[1], ref.hand(s)[1])
     assert np.array_equal(got.object_contact, ref.object_contact)
+
+
+def test_invalid_frames_equal_reference():
+    """A hand marked invalid in some frames (vertices there are garbage): same labels."""
+    obj = load_object("box_lid")
+    seq = make_frames(obj, 4, seed=9).sequence
+    rv = seq.right_verts.copy()
+    rv[1] = np.nan  # never read
+    valid = np.array([True, False, True, False])
+    bad = Sequence(object=obj.name, object_arti=seq.object_arti, object_rot=seq.object_rot,
+                   object_trans=seq.object_trans, left_verts=seq.left_verts, right_verts=rv,
+                   left_faces=seq.left_faces, right_faces=seq.right_faces, right_valid=valid,
+                   name="invalid")
+    out, _ = _labels(bad, obj)
+    _assert_same(out, _reference(bad, obj))
+    assert not out["right_contact"][~valid].any()
