@@ -11,9 +11,10 @@ release the GIL in their kernels).
 Exactness: the same quantities and rules as `mujoco`'s `exact_rows` (the nearest triangle of
 every part, inside iff some part says so by its own closest feature), so the labels equal the
 float64 `reference` up to float64 rounding. Where the part-wise pseudo-normals would differ from
-the posed mesh's (a frame whose posed vertices weld across parts), the frame is recomputed with
-the posed mesh's own; rows the grid cannot certify (overflow leaves, groups whose certificate
-fails, points deeper than the zone radius) get `reference_query`; objects with faces spanning
+the posed mesh's (a frame whose posed vertices weld across parts), the rows get
+`reference_query` on the posed mesh; rows the grid cannot certify (overflow leaves, points
+inside deeper than the zone radius) get the exact nearest triangle of every part from per-part
+KD-tree searches (`triangles.MeshSearch`, built once in the template frames); objects with faces spanning
 both parts are labelled by the reference (`fallback`). The object mask: a vertex receives force,
 or lies within `tau` of the nearest hand vertex (then within `tau` of the hand surface), or
 `reference_query` against the hand says `s < tau` (the rest of the hand's box).
@@ -215,6 +216,23 @@ class CpuExecutor(Executor):
             best, face = np.where(take, d, best), np.where(take, tri, face)
         return face
 
+    def _searched(self, pp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(nearest face over every part, inside: some part's own closest feature says so) of
+        points (P, M, 3) in the part frames, from the exact part searches (any distance)."""
+        best = np.full(pp.shape[1], np.inf)
+        face = np.full(pp.shape[1], -1, np.int64)
+        inside = np.zeros(pp.shape[1], bool)
+        for gi, search in enumerate(self.searches):
+            if not len(search.good_ids):
+                continue
+            d, tri = search.nearest(pp[gi], search.upper_bound(pp[gi]))[:2]
+            ok = np.flatnonzero(tri >= 0)
+            own = _contact.surface_at(pp[gi, ok], self.tverts, self.faces, tri[ok], self.pseudo)
+            inside[ok] |= own.dist < 0
+            take = d < best
+            best, face = np.where(take, d, best), np.where(take, tri, face)
+        return face, inside
+
     # -- one chunk -----------------------------------------------------------------------------
 
     def _points(self, lo, hi):
@@ -276,6 +294,10 @@ class CpuExecutor(Executor):
                 inside[ok] |= (own.dist < 0) & ((res.dist[ok] <= self.r_cap) | res.inside[ok])
             take = res.dist < best
             best, face = np.where(take, res.dist, best), np.where(take, res.face, face)
+        if self.rule == "pseudonormal" and unc.any():  # overflow leaves: exact part searches
+            u = np.flatnonzero(unc)
+            face[u], inside[u] = self._searched(pp[:, u])
+            deep[u] = unc[u] = False
         sign = np.where(inside | deep, -1.0, 1.0) if self.rule == "pseudonormal" else None
         deep &= ~unc
         if deep.any():  # inside some part and deeper than its r_cap: nearest over all faces
