@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import itertools
 import os
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 
@@ -183,6 +184,11 @@ class CpuExecutor(Executor):
         self.extra = {"sign_rule": self.rule, "threads": self.threads, "own_weld_frames": 0,
                       "reference_rows": 0}
         self.loop_s = 0.0
+        self._lock = threading.Lock()
+
+    def _count(self, key: str, n: int) -> None:
+        with self._lock:  # chunks run on several threads
+            self.extra[key] += int(n)
 
     def _part_weld(self) -> np.ndarray:
         """Weld representative of each vertex when every part is welded on its own."""
@@ -247,10 +253,10 @@ class CpuExecutor(Executor):
             return np.zeros((hi - lo, 0, 3)), np.zeros((hi - lo, 0), bool)
         return np.concatenate(pts, 1), np.concatenate(ok, 1)
 
-    def _surface(self, fr, rows, pp, face, sign):
+    def _surface(self, fr, pp, face, sign):
         """World `SurfaceQuery` of rows (frame `fr`, part-frame points `pp` (P, M, 3)) at the
         given faces, computed in the template frame of each face's part."""
-        n = len(rows)
+        n = len(fr)
         dist, closest = np.full(n, np.inf), np.zeros((n, 3))
         normal, bary = np.zeros((n, 3)), np.zeros((n, 3))
         fparts = np.asarray(self.obj.face_parts)
@@ -302,9 +308,9 @@ class CpuExecutor(Executor):
         deep &= ~unc
         if deep.any():  # inside some part and deeper than its r_cap: nearest over all faces
             face[deep] = self._deep(pp[:, deep])
-        return self._surface(fr, np.arange(n), pp, face, sign), unc, pp
+        return self._surface(fr, pp, face, sign), unc, pp
 
-    def _frame_reference(self, f, pts, sel, amb_out):
+    def _frame_reference(self, f, pts, amb_out):
         """`reference_query` of world points `pts` of frame f (all of them resolved)."""
         q, w = _contact.reference_query(pts, self.posed[f], self.faces, sign_rule=self.rule,
                                         return_winding=True)
@@ -348,13 +354,13 @@ class CpuExecutor(Executor):
             for f in np.unique(fr):
                 if not np.array_equal(_weld_key(self.posed[f]), self.weld_parts):
                     unc |= fr == f
-                    self.extra["own_weld_frames"] += 1
+                    self._count("own_weld_frames", 1)
         for f in np.unique(fr[unc]):
             sel = np.flatnonzero((fr == f) & unc)
-            r = self._frame_reference(f, rp[sel], sel, amb)
+            r = self._frame_reference(f, rp[sel], amb)
             for name in ("dist", "closest", "normal", "face", "bary"):
                 getattr(q, name)[sel] = getattr(r, name)
-            self.extra["reference_rows"] += len(sel)
+            self._count("reference_rows", len(sel))
         okr = q.face >= 0
         force, contact, dist = _contact.penalty_forces(q.dist, q.normal, okr, params)
         out = empty_outputs(B, self.nv, self.num_object_verts)
