@@ -22,7 +22,6 @@ or lies within `tau` of the nearest hand vertex (then within `tau` of the hand s
 
 from __future__ import annotations
 
-import itertools
 import os
 import threading
 import time
@@ -32,6 +31,7 @@ import numpy as np
 
 from egophi.sim.formats.labels import empty_outputs
 from egophi.sim.formats.sequence import SIDES
+from egophi.sim.label.backends.cpu_mask import hand_closed, hand_contact
 from egophi.sim.label.driver import Executor, drive
 from egophi.sim.label.inputs import hand_inputs, object_pose_inputs
 from egophi.sim.physics import contact as _contact
@@ -62,75 +62,6 @@ def _weld_key(verts) -> np.ndarray:
     from egophi.sim.geometry.mesh_check import weld_map
 
     return weld_map(np.asarray(verts, np.float64))
-
-
-def _within(points: np.ndarray, tri: np.ndarray, r: float) -> np.ndarray:
-    """(N,) bool: some triangle of `tri` (T, 3, 3) lies closer than `r` to the point (exact:
-    bounding-sphere ball queries, then point-triangle distances)."""
-    from scipy.spatial import cKDTree
-
-    from egophi.sim.geometry import triangles as tg
-
-    centroid = tri.mean(1)
-    radius = np.sqrt(np.max(np.sum((tri - centroid[:, None]) ** 2, -1), 1))
-    res = cKDTree(centroid).query_ball_point(points, r + float(radius.max()))
-    lens = np.fromiter(map(len, res), np.int64, len(res))
-    pi = np.repeat(np.arange(len(points)), lens)
-    ti = np.fromiter(itertools.chain.from_iterable(res), np.int64, int(lens.sum()))
-    out = np.zeros(len(points), bool)
-    if len(pi):
-        x = points[pi]
-        q, _ = tg.closest_point_xp(np, x, tri[ti, 0], tri[ti, 1], tri[ti, 2])
-        hit = np.einsum("kj,kj->k", x - q, x - q) < r * r
-        out[pi[hit]] = True
-    return out
-
-
-def _inside_by_sheet(points, hv, faces, d_vertex) -> np.ndarray:
-    """(N,) bool: the closest sheet of the hand says inside (pseudo-normal of the closest feature,
-    as `reference_query(..., union=False)`), where that is certain; False where the sign is
-    positive or not certain (open or non-manifold feature, nearly tangent approach, equally
-    close triangles voting differently): the caller asks the reference for those.
-
-    `d_vertex`: (N,) distance to the nearest hand vertex (an upper bound of the distance)."""
-    from scipy.spatial import cKDTree
-
-    from egophi.sim.geometry import triangles as tg
-    from egophi.sim.geometry.mesh_check import weld
-    from egophi.sim.physics.reference import _signs
-
-    wf = weld(hv, faces)
-    topo = tg.mesh_topology(wf, len(hv))
-    fn, en, vn, degenerate = tg.pseudonormals_xp(np, hv, topo)
-    pseudo = _contact.PseudoNormals(face=fn, edge=en, vert=vn)
-    edge_bad, vert_bad, _ = tg.ambiguous_features(wf, topo, ~degenerate)
-    good = np.flatnonzero(~degenerate)
-    tri = hv[wf[good]]
-    centroid = tri.mean(1)
-    radius = np.sqrt(np.max(np.sum((tri - centroid[:, None]) ** 2, -1), 1))
-    r = d_vertex * (1 + 1e-9) + 1e-12 + float(radius.max())
-    res = cKDTree(centroid).query_ball_point(points, r)
-    lens = np.fromiter(map(len, res), np.int64, len(res))
-    pi = np.repeat(np.arange(len(points)), lens)
-    ti = good[np.fromiter(itertools.chain.from_iterable(res), np.int64, int(lens.sum()))]
-    order = np.lexsort((ti, pi))  # pairs by point, then by face id (the reference's order)
-    pi, ti = pi[order], ti[order]
-    out = np.zeros(len(points), bool)
-    if not len(pi):
-        return out
-    x = points[pi]
-    t = hv[wf[ti]]
-    q, bary = tg.closest_point_xp(np, x, t[:, 0], t[:, 1], t[:, 2])
-    d = np.sqrt(np.einsum("kj,kj->k", x - q, x - q))
-    seg = np.flatnonzero(np.r_[True, pi[1:] != pi[:-1]])
-    best = np.full(len(points), np.inf)
-    best[pi[seg]] = np.minimum.reduceat(d, seg)
-    sign, _, amb = _signs(x, q, bary, ti, pseudo, wf, edge_bad, vert_bad)
-    tie = d <= best[pi] * (1 + 1e-9) + 1e-12
-    neg = np.ones(len(points), bool)
-    np.logical_and.at(neg, pi[tie], (sign[tie] < 0) & ~amb[tie])
-    out[np.unique(pi)] = neg[np.unique(pi)]
-    return out
 
 
 class CpuExecutor(Executor):
@@ -393,65 +324,20 @@ class CpuExecutor(Executor):
         return out
 
     def _hand_closed(self, side: str) -> bool:
-        """The hand's faces form a surface without boundary (ray parity = winding number)."""
-        from egophi.sim.geometry import triangles as tg
-
+        """The hand's faces form a surface without boundary (cached per side)."""
         key = f"closed_{side}"
         if key not in self.__dict__:
-            faces = self.hands[side][1]
-            topo = tg.mesh_topology(faces, self.nv[side])
-            self.__dict__[key] = tg.ambiguous_features(faces, topo, np.ones(len(faces), bool))[2]
+            self.__dict__[key] = hand_closed(self.hands[side][1], self.nv[side])
         return self.__dict__[key]
 
     def _object_mask(self, f: int, receives: np.ndarray) -> np.ndarray:
-        """`contact.object_contact_reference` of frame f, with two exact shortcuts before the
-        reference query against the hand: a hand vertex within tau (the surface is within tau),
-        and, on closed hands, no ray crossing with the hand and every hand vertex farther than
-        tau + the longest hand edge (outside the hand, and farther than tau from its surface);
-        a hand triangle within tau (exact point-triangle distances) also decides. Only points
-        inside the hand (ray parity) and farther than tau from it need the closest sheet's sign,
-        from the reference query."""
-        from scipy.spatial import cKDTree
-
-        from egophi.sim.geometry.winding import ray_crossings
-
-        ov = self.posed[f]
-        tau = self.params.tau
+        """`contact.object_contact_reference` of frame f (`cpu_mask.hand_contact` per hand)."""
         contact = receives.copy()
         for s in SIDES:
             verts, faces, valid = self.hands[s]
-            if not self.nv[s] or faces is None or not valid[f]:
-                continue
-            hv = verts[f]
-            lo, hi = hv.min(0) - tau, hv.max(0) + tau
-            cand = np.flatnonzero(~contact & np.all((ov >= lo) & (ov <= hi), axis=1))
-            if not len(cand):
-                continue
-            tri = hv[faces]
-            edge = np.sqrt(np.max(np.sum((tri - np.roll(tri, 1, axis=1)) ** 2, -1)))
-            d, _ = cKDTree(hv).query(ov[cand], distance_upper_bound=tau + edge)
-            near = d < tau  # a hand vertex within tau: the hand surface is within tau
-            contact[cand[near]] = True
-            rest = cand[~near]
-            if len(rest) and self._hand_closed(s):
-                count, unsure = ray_crossings(ov[rest], tri[:, 0], tri[:, 1], tri[:, 2], 0)
-                outside = (count == 0) & ~unsure
-                mid = d[~near] < tau + edge  # the surface may lie within tau
-                within = np.zeros(len(rest), bool)
-                if mid.any():
-                    within[mid] = _within(ov[rest[mid]], tri, tau)
-                contact[rest[within]] = True  # unsigned distance below tau: s < tau
-                keep = ~outside & ~within  # inside (or unsure), farther than tau
-                rest, d_rest = rest[keep], d[~near][keep]
-                if len(rest):  # the closest sheet's sign where it is certain
-                    d_rest = np.where(np.isfinite(d_rest), d_rest,
-                                      cKDTree(hv).query(ov[rest])[0])
-                    sure = _inside_by_sheet(ov[rest], hv, faces, d_rest)
-                    contact[rest[sure]] = True
-                    rest = rest[~sure]
-            if len(rest):
-                qh = _contact.reference_query(ov[rest], hv, faces, union=False)
-                contact[rest] = qh.dist < tau
+            if self.nv[s] and faces is not None and valid[f]:
+                hand_contact(self.posed[f], contact, verts[f], faces, self.params.tau,
+                             self._hand_closed(s))
         return contact
 
     # -- the driver's interface ----------------------------------------------------------------
