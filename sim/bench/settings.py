@@ -5,9 +5,10 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
-from egophi.sim.label.backends.registry import bench_names
+from egophi.sim.label.backends.registry import bench_names, parse_bench_name
 
 BACKENDS = bench_names()  # JAX backends on GPU and CPU (`mjx-gpu`, `mjx-cpu`), then the others
+SCENELESS = tuple(b for b in BACKENDS if not parse_bench_name(b)[0].needs_scene)  # no scene
 
 # ---------------------------------------------------------------------------------------------
 # Settings and the grid
@@ -18,7 +19,8 @@ class BenchSetting:
     """One point of the grid.
 
     Attributes:
-      backend:         "mjx-gpu" | "mjx-cpu" | "mujoco" | "reference".
+      backend:         "mjx-gpu" | "mjx-cpu" | "mujoco" | "reference" | "cpu", or a peer
+                       ("open3d", "libigl": `bench.peers`, default setting only).
       coacd_threshold: CoACD concavity threshold of the scene (more pieces when lower).
       max_hull_verts:  vertex cap of each convex piece.
       refine:          exact point-triangle refinement (False: MJX's raw sphere-piece depth and
@@ -82,7 +84,7 @@ def make_grid(backends, batches, quick: bool = False, default: BenchSetting | No
     for b in sorted(backends, key=lambda b: b != "reference"):
         base = dataclasses.replace(default, backend=b)
         out.append(base)
-        if b == "reference":
+        if b in SCENELESS:  # no scene or batch axes
             continue
         mjx = b.startswith("mjx")
         if mjx:

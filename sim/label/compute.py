@@ -27,7 +27,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from egophi.sim.core.errors import InputError
-from egophi.sim.formats.labels import ARRAY_KEYS, SCHEMA, Labels
+from egophi.sim.formats.label_schema import ARRAY_KEYS, SCHEMA
+from egophi.sim.formats.labels import Labels
 from egophi.sim.formats.sequence import SIDES
 from egophi.sim.label.backends import registry
 from egophi.sim.label.inputs import check_scene_matches, hand_inputs, object_pose_inputs

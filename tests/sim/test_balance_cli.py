@@ -10,7 +10,8 @@ import pytest
 
 from egophi.sim import cli
 from egophi.sim.equilibrium.dynamics import object_inertia, savgol
-from egophi.sim.formats.labels import SCHEMA, read_labels, write_labels
+from egophi.sim.formats.label_schema import SCHEMA
+from egophi.sim.formats.labels import read_labels, write_labels
 from egophi.sim.formats.sequence import read_sequence, write_sequence
 from egophi.sim.objects.load import load_template
 from tests.sim.balance_cases import HALF, MASS, scenario, write_box

@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from egophi.sim.formats.sequence import Sequence
+from egophi.sim.label.backends import registry
 from egophi.sim.physics.contact import ContactParams
 from egophi.sim.physics.surface_query import TIE_BAND
 
@@ -93,7 +94,7 @@ def labels(setup, backend):
 
     if backend not in _LABELS:
         _, seq, scene = setup
-        _LABELS[backend] = compute_labels(seq, None if backend == "reference" else scene,
+        _LABELS[backend] = compute_labels(seq, scene if registry.get(backend).needs_scene else None,
                                           backend=backend, device="cpu", progress=False)
     return _LABELS[backend]
 
@@ -113,7 +114,7 @@ def test_the_probes_reach_the_tie(setup):
     assert TIE_BAND < 1e-5
 
 
-@pytest.mark.parametrize("backend", ["reference", "mujoco", "mjx"])
+@pytest.mark.parametrize("backend", registry.names())
 def test_forces_and_reactions_survive_ulps_and_nanometres(setup, backend):
     """|delta f| <= k |delta x| C + rounding, on the hand and on the object, for every probe."""
     lab = labels(setup, backend)
@@ -133,7 +134,7 @@ def test_forces_and_reactions_survive_ulps_and_nanometres(setup, backend):
                                                                        jump_o, bound)
 
 
-@pytest.mark.parametrize("backend", ["reference", "mujoco", "mjx"])
+@pytest.mark.parametrize("backend", registry.names())
 def test_newton_third_law_per_frame(setup, backend):
     lab = labels(setup, backend)
     total = lab.object_force.astype(np.float64).sum(1) + lab.left_force.astype(np.float64).sum(1)
@@ -147,7 +148,7 @@ def test_every_backend_picks_the_same_part(setup):
     base = setup[0].parts == 0
     got_lid = np.abs(ref.object_force[0][~base]).sum()
     assert np.abs(ref.object_force[0][base]).sum() > 100.0
-    for backend in ("mujoco", "mjx"):
+    for backend in (b for b in registry.names() if b != "reference"):
         lab = labels(setup, backend)
         np.testing.assert_array_equal(lab.left_contact, ref.left_contact)
         np.testing.assert_allclose(lab.left_force, ref.left_force, atol=1e-3)

@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 
 from egophi.sim.bench.frames import make_frames
-from egophi.sim.formats.labels import ARRAY_KEYS
+from egophi.sim.formats.label_schema import ARRAY_KEYS
 from egophi.sim.label.compute import compute_labels
 from egophi.sim.objects.load import load_object
 from egophi.sim.scene.build import build_scene

@@ -412,7 +412,7 @@ def golden_case(tmp_path_factory):
 def test_labels_are_bitwise_the_same_across_batches_and_chunks(golden_case, backend):
     """Batch sizes 4 and 1, and the sequence labelled in two chunks (3 + 1 frames): the same
     bits (`mjx`: three compiles, ~2 min on 2 cores, so slow; device counts: `test_shard`)."""
-    from egophi.sim.formats.labels import ARRAY_KEYS
+    from egophi.sim.formats.label_schema import ARRAY_KEYS
     from egophi.sim.label.compute import compute_labels
 
     seq, scene = golden_case

@@ -10,7 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from egophi.sim.formats.labels import ARRAY_KEYS, SparseLabelWriter, read_labels, write_labels
+from egophi.sim.formats.label_schema import ARRAY_KEYS
+from egophi.sim.formats.labels import SparseLabelWriter, read_labels, write_labels
 from egophi.sim.label.compute import compute_labels, label_to_file
 
 sys.path.insert(0, str(Path(__file__).parent))

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from egophi.sim.formats.labels import ARRAY_KEYS
+from egophi.sim.formats.label_schema import ARRAY_KEYS
 from egophi.sim.label import zones as zone_sizes
 from egophi.sim.label.backends import mjx as backend_mjx
 from egophi.sim.label.backends.mjx import MjxExecutor, compiled_labeller

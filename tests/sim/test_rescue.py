@@ -13,7 +13,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from egophi.sim.formats.labels import ARRAY_KEYS
+from egophi.sim.formats.label_schema import ARRAY_KEYS
 from egophi.sim.formats.sequence import Sequence
 from egophi.sim.label import stages as frame_stages
 from egophi.sim.label.backends.mjx import MjxExecutor

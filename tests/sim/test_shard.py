@@ -17,7 +17,8 @@ import pytest
 import trimesh
 
 from egophi.sim.core.errors import InputError
-from egophi.sim.formats.labels import ARRAY_KEYS, read_labels
+from egophi.sim.formats.label_schema import ARRAY_KEYS
+from egophi.sim.formats.labels import read_labels
 from egophi.sim.formats.sequence import Sequence, write_sequence
 from egophi.sim.label.backends.sharded import plan_frames, resolve_devices
 from egophi.sim.label.compute import compute_labels

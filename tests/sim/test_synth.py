@@ -208,7 +208,8 @@ def test_workers_label_with_host_backends_bitwise(tmp_path):
     the main process computes from the written sequence, bit for bit."""
     from egophi.sim.datasets.writer import SceneCache
     from egophi.sim.formats.dataset import DatasetLayout, read_dataset_info
-    from egophi.sim.formats.labels import ARRAY_KEYS, read_labels
+    from egophi.sim.formats.label_schema import ARRAY_KEYS
+    from egophi.sim.formats.labels import read_labels
     from egophi.sim.formats.sequence import read_sequence
 
     out = tmp_path / "ds"

@@ -150,9 +150,21 @@ def _reference(job: Job) -> Executor:
     return ReferenceExecutor(job.seq, job.params, obj=obj, progress=job.progress)
 
 
+def _cpu(job: Job) -> Executor:
+    from egophi.sim.label.backends.cpu import CpuExecutor
+    from egophi.sim.objects.load import load_object
+
+    obj = getattr(job.scene, "object", None) if job.scene is not None else None
+    return CpuExecutor(job.seq, load_object(str(job.seq.object)) if obj is None else obj,
+                       job.params)
+
+
 register(Backend("mjx", "jitted JAX labeller, float32, GPU or CPU", needs_scene=True,
                  uses_jax=True, shards=True, make=_mjx))
 register(Backend("mujoco", "the same labels in float64 on one CPU thread (C MuJoCo)",
                  needs_scene=True, uses_jax=False, shards=False, make=_mujoco))
 register(Backend("reference", "brute-force exact float64 distance to the full mesh (no scene)",
                  needs_scene=False, uses_jax=False, shards=False, make=_reference))
+register(Backend("cpu", "the reference's labels from the exact part grids on every CPU core, no "
+                 "scene needed (the fastest CPU path, BENCHMARKS.md)", needs_scene=False,
+                 uses_jax=False, shards=False, make=_cpu))
