@@ -40,6 +40,20 @@ def _on_device(x, device):
     return x
 
 
+def _load(captured, batch: dict, sig: tuple | None) -> None:
+    """Copy `batch` into a capture's static input slots; ValueError if its signature (`sig`,
+    computed if None) differs from the captured one."""
+    if (signature(batch) if sig is None else sig) != captured.signature:
+        raise ValueError("batch differs from the captured one (shapes, valid flags or edges)")
+    src = dict(_leaves({k: v for k, v in batch.items() if not k.startswith("_")}))
+    for path, dst in captured._slots:
+        value = src[path]
+        if isinstance(value, Tensor):
+            dst.copy_(value, non_blocking=True)
+        else:
+            dst.fill_(float(value))
+
+
 def _leaves(x, path=()):
     """(path, leaf) of every tensor / number under `x` (dicts walked in key order)."""
     if isinstance(x, dict):
@@ -110,15 +124,7 @@ class GraphedForward:
     def __call__(self, batch: dict, sig: tuple | None = None) -> dict:
         """The outputs on `batch` (fresh tensors). ValueError if its signature (`sig`, computed
         if None) differs."""
-        if (signature(batch) if sig is None else sig) != self.signature:
-            raise ValueError("batch differs from the captured one (shapes, valid flags or edges)")
-        src = dict(_leaves({k: v for k, v in batch.items() if not k.startswith("_")}))
-        for path, dst in self._slots:
-            value = src[path]
-            if isinstance(value, Tensor):
-                dst.copy_(value, non_blocking=True)
-            else:
-                dst.fill_(float(value))
+        _load(self, batch, sig)
         self.graph.replay()
         return _clone(self.out)
 
@@ -202,14 +208,6 @@ class GraphedTrainStep:
 
     def __call__(self, batch: dict, sig: tuple | None = None) -> Tensor:
         """Train one step on `batch`; ValueError if its signature differs from the captured."""
-        if (signature(batch) if sig is None else sig) != self.signature:
-            raise ValueError("batch differs from the captured one (shapes, valid flags or edges)")
-        src = dict(_leaves({k: v for k, v in batch.items() if not k.startswith("_")}))
-        for path, dst in self._slots:
-            value = src[path]
-            if isinstance(value, Tensor):
-                dst.copy_(value, non_blocking=True)
-            else:
-                dst.fill_(float(value))
+        _load(self, batch, sig)
         self.graph.replay()
         return self.loss.clone()

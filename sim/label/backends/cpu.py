@@ -34,7 +34,7 @@ from egophi.sim.formats.labels import empty_outputs
 from egophi.sim.formats.sequence import SIDES
 from egophi.sim.label.backends.cpu_mask import hand_closed, hand_contact
 from egophi.sim.label.driver import Executor, drive
-from egophi.sim.label.inputs import hand_inputs, object_pose_inputs
+from egophi.sim.label.inputs import hand_sets, object_pose_inputs
 from egophi.sim.physics import contact as _contact
 from egophi.sim.physics import surface_query
 
@@ -91,9 +91,7 @@ class CpuExecutor(Executor):
             raise InputError(f"cpu backend: grid radius {self.r_cap} below delta {params.delta}")
         arti, rot, trans = object_pose_inputs(seq)
         self.num_frames = int(arti.shape[0])
-        self.hands = {s: hand_inputs(seq, s) for s in SIDES}
-        self.nv = {s: (0 if self.hands[s][0] is None else self.hands[s][0].shape[1])
-                   for s in SIDES}
+        self.hands, self.nv = hand_sets(seq)
         self.valid = {s: self.hands[s][2] for s in SIDES}
         self.num_object_verts = int(obj.verts.shape[0])
         self.faces = np.asarray(obj.faces, np.int64)
