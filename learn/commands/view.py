@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import argparse
 
-from egophi.sim.view.run import add_common_arguments
+from egophi.sim.view.run import add_common_arguments, interrupted  # noqa: F401 (the CLI's Ctrl-C line)
 
 EPILOG = ("Example: egophi-learn view --dataset runs/demo/dataset --predictions "
           "runs/demo/predict (or --checkpoint runs/demo/run/checkpoint.pt --split test). "

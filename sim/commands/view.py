@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import argparse
 
-from egophi.sim.view.run import add_common_arguments
+from egophi.sim.view.run import add_common_arguments, interrupted  # noqa: F401 (the CLI's Ctrl-C line)
 
 EPILOG = ("Examples: egophi-sim view runs/demo/dataset; egophi-sim view SEQ.npz --labels "
           "LABELS.npz; egophi-sim view runs/demo/dataset --sequence box_lid_0000 --export "

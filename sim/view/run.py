@@ -33,6 +33,15 @@ def add_common_arguments(p: argparse.ArgumentParser) -> None:
                         "sequence is drawn 30 mm long)")
 
 
+def interrupted(args: argparse.Namespace) -> str:
+    """The Ctrl-C line of `view`: the server writes nothing; an export is renamed into place
+    only once complete."""
+    if getattr(args, "export", None):
+        return (f"no recording at {args.export} unless it was complete (written to a temporary "
+                "name, then renamed); run the same command again")
+    return "the viewer stopped (it writes nothing)"
+
+
 def run_view(args: argparse.Namespace, source, layout: str = "side") -> int:
     """Serve `source` until Ctrl-C (KeyboardInterrupt reaches the CLI: exit 130), or export."""
     from egophi.sim.core.errors import InputError

@@ -147,7 +147,8 @@ def test_server_answers_and_stops_on_ctrl_c(synthetic_dataset):
         with urllib.request.urlopen(viewer.url, timeout=20) as r:
             assert r.status == 200 and b"<html" in r.read().lower()
         rc, err = viewer.interrupt()
-    assert rc == 130 and err.strip().splitlines() == ["egophi-sim: interrupted"], err
+    assert rc == 130 and err.strip().splitlines() == [
+        "egophi-sim: interrupted: the viewer stopped (it writes nothing)"], err
 
 
 # ---- export ---------------------------------------------------------------------------------

@@ -121,4 +121,5 @@ def test_viewer_draws_contacts_and_follows_the_slider(synthetic_dataset, browser
         page.close()
         rc, err = viewer.interrupt()
     assert rc == 130, err
-    assert err.strip().splitlines() == ["egophi-sim: interrupted"], err
+    assert err.strip().splitlines() == [
+        "egophi-sim: interrupted: the viewer stopped (it writes nothing)"], err
