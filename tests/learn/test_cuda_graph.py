@@ -109,6 +109,7 @@ def test_graphed_train_step_matches_eager_steps():
     eager = EgoPHI(model_config("tiny")).cuda().train()
     graphed = EgoPHI(model_config("tiny")).cuda().train()
     graphed.load_state_dict(eager.state_dict())
+    start = torch.cat([p.detach().flatten().clone() for p in eager.parameters()])
     first = synthetic_batch(2, object_verts=60, hand_verts=40, device="cuda", seed=0)
     batches = [_same_signature(first, s) for s in range(5)]
     opt_e = torch.optim.AdamW(eager.parameters(), lr=1e-3, fused=True, capturable=True)
@@ -125,5 +126,10 @@ def test_graphed_train_step_matches_eager_steps():
     # the warm-up step trained on batches[0]; the replays train on the rest
     replayed = [float(step(b)) for b in batches[1:]]
     assert replayed == pytest.approx(losses[1:], rel=1e-4, abs=1e-5)
-    for p, q in zip(eager.parameters(), graphed.parameters(), strict=True):
-        assert torch.allclose(p, q, atol=1e-5)
+    # The weights are compared through the whole update, not element by element: the backward's
+    # scatter-adds are not deterministic, and Adam turns a last-bit gradient difference of a
+    # parameter whose gradient is ~0 into up to lr per step. A replay that skipped a step, read
+    # stale inputs or missed the optimizer would differ by the order of the update itself.
+    w_e = torch.cat([p.detach().flatten() for p in eager.parameters()])
+    w_g = torch.cat([p.detach().flatten() for p in graphed.parameters()])
+    assert float((w_g - w_e).norm() / (w_e - start).norm()) < 1e-2
