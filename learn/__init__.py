@@ -12,30 +12,30 @@ __version__ = "0.1.0"
 
 # submodule under egophi.learn -> the public names it provides
 _MODULES: dict[str, tuple[str, ...]] = {
-    "config": ("ModelConfig", "LossConfig", "model_config", "loss_config", "config_names"),
+    "model.config": ("ModelConfig", "LossConfig", "model_config", "loss_config", "config_names"),
     "model.egophi": ("EgoPHI", "build_model"),
     "model.baseline_loop": ("BaselineEgoPHI",),
     "model.graph": ("GraphAttention", "NeighborTable", "build_neighbor_table"),
     "model.blocks": ("InteractionBlock",),
     "model.backbone": ("ViTBackbone",),
-    "rotation6d": ("rotation_6d_to_matrix", "matrix_to_rotation_6d", "geodesic_distance"),
-    "losses": ("compute_losses",),
-    "data": (
+    "model.rotation6d": ("rotation_6d_to_matrix", "matrix_to_rotation_6d", "geodesic_distance"),
+    "model.losses": ("compute_losses",),
+    "data.dataset": (
         "EgoPHIDataset", "DatasetStats", "compute_stats", "ObjectBatchSampler", "make_loader",
         "rescale_intrinsics", "mesh_edges",
     ),
-    "run_config": ("TrainConfig",),
-    "train": ("fit", "fit_ddp"),
-    "checkpoint": ("load_checkpoint", "model_from_checkpoint"),
-    "predict": ("predict_split", "run_model"),
-    "evaluation": ("evaluate_split",),
-    "metrics": (
+    "train.run_config": ("TrainConfig",),
+    "train.fit": ("fit", "fit_ddp"),
+    "train.checkpoint": ("load_checkpoint", "model_from_checkpoint"),
+    "evaluate.predict": ("predict_split", "run_model"),
+    "evaluate.evaluation": ("evaluate_split",),
+    "model.metrics": (
         "MetricAccumulator", "contact_scores", "dynamic_threshold", "masked_errors",
         "volumetric_iou", "mpv_mm",
     ),
-    "baselines": ("constant_prediction", "proximity_frame"),
+    "evaluate.baselines": ("constant_prediction", "proximity_frame"),
     "testing": ("write_synthetic_dataset",),
-    "distributed": ("DistInfo", "ddp_setup"),
+    "train.distributed": ("DistInfo", "ddp_setup"),
 }
 _EXPORTS = {name: mod for mod, names in _MODULES.items() for name in names}
 

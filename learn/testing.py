@@ -21,7 +21,7 @@ camera frame directly, so readers must handle both.
 
 `synthetic_batch` builds a batch in the model's input contract directly (no files), with
 plausible geometry and random targets; `simple_losses` is a loss with the contract of
-`egophi.learn.losses.compute_losses`.
+`egophi.learn.model.losses.compute_losses`.
 """
 
 from __future__ import annotations
@@ -287,7 +287,7 @@ def _write_images(layout, seq, K, size, centres, radius, hands, valid, masks, rn
 
 
 def simple_losses(out: dict, batch: dict, cfg=None):
-    """A stand-in for `egophi.learn.losses.compute_losses` with the same contract, for tests.
+    """A stand-in for `egophi.learn.model.losses.compute_losses` with the same contract, for tests.
 
     BCE on contact, contact-weighted L2 on the normalized magnitude, direction L2 inside
     contact, and the final-iteration vertex L1 (in decimetres).
@@ -298,7 +298,7 @@ def simple_losses(out: dict, batch: dict, cfg=None):
     import torch
     import torch.nn.functional as F
 
-    from egophi.learn.data import MESHES
+    from egophi.learn.data.dataset import MESHES
 
     terms = {}
     for m in MESHES:
@@ -350,8 +350,8 @@ def synthetic_batch(batch_size: int, object_verts: int = 1000, hand_verts: int =
     """
     import torch
 
-    from egophi.learn.data import to_device
-    from egophi.learn.rotation6d import rotation_6d_to_matrix
+    from egophi.learn.data.dataset import to_device
+    from egophi.learn.model.rotation6d import rotation_6d_to_matrix
 
     g = torch.Generator().manual_seed(seed)
     b = batch_size

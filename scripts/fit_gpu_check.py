@@ -28,7 +28,7 @@ def main() -> None:
     args = p.parse_args()
 
     from egophi.learn.testing import write_synthetic_dataset
-    from egophi.learn.train import TrainConfig, fit
+    from egophi.learn.train.fit import TrainConfig, fit
 
     with tempfile.TemporaryDirectory() as tmp:
         data = Path(tmp) / "data"

@@ -220,7 +220,7 @@ for phase in $PHASES; do
       # (--max-seconds counts the training time of all its calls).
       resume=(); done_s=0
       if [ -f "$D/run/checkpoint.pt" ]; then
-        done_s=$("$PY" -c "import sys; from egophi.learn.checkpoint import load_checkpoint; print(int(load_checkpoint(sys.argv[1])['state']['elapsed_s']))" "$D/run/checkpoint.pt" 2>/dev/null) \
+        done_s=$("$PY" -c "import sys; from egophi.learn.train.checkpoint import load_checkpoint; print(int(load_checkpoint(sys.argv[1])['state']['elapsed_s']))" "$D/run/checkpoint.pt" 2>/dev/null) \
           || { note "!!! $D/run/checkpoint.pt is unreadable: fit says why below"; done_s=0; }
         resume=(--resume)
       fi

@@ -16,9 +16,9 @@ from collections import Counter
 
 import torch
 
-from egophi.learn.config import loss_config, model_config
-from egophi.learn.losses import compute_losses
+from egophi.learn.model.config import loss_config, model_config
 from egophi.learn.model.egophi import EgoPHI
+from egophi.learn.model.losses import compute_losses
 from egophi.learn.testing import synthetic_batch
 
 SDPA_OPS = ("aten::_scaled_dot_product_flash_attention",

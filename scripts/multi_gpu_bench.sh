@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Multi-GPU scaling of EgoPHI: labelling frames/s (MJX, frames sharded over the GPUs of one
 # process, egophi.sim.label.ray) and training samples/s (DDP, one process per GPU under torchrun,
-# egophi.learn.distributed) for 1, 2, 4, 8 GPUs. Prints one scaling table, writes JSON lines.
+# egophi.learn.train.distributed) for 1, 2, 4, 8 GPUs. Prints one scaling table, writes JSON lines.
 #
 #   bash scripts/multi_gpu_bench.sh [OUTDIR]            (default: multi_gpu_bench_out)
 #
@@ -85,10 +85,10 @@ cat > "$out/train_bench.py" <<'PY'
 import json, os, time
 import torch
 from egophi.learn.testing import synthetic_batch
-from egophi.learn.config import loss_config, model_config
-from egophi.learn.distributed import all_reduce_mean, ddp_setup, ddp_teardown, wrap_model
-from egophi.learn.losses import compute_losses
-from egophi.learn.train import build_model
+from egophi.learn.model.config import loss_config, model_config
+from egophi.learn.train.distributed import all_reduce_mean, ddp_setup, ddp_teardown, wrap_model
+from egophi.learn.model.losses import compute_losses
+from egophi.learn.train.fit import build_model
 
 info = ddp_setup(device=os.environ["BENCH_DEVICE"])
 cfg = os.environ.get("TRAIN_CONFIG", "paper")

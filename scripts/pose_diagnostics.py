@@ -13,11 +13,11 @@ test / OOD frame. `grads`: the L2 norm of each weighted loss term's gradient at 
 (decoder + rotation / translation outputs), the pose blocks and the backbone of an untrained
 `small` model (overrides as `--set` of fit), averaged over 3 train batches of 4.
 `floor`: per object, the turns about its z axis (synth's uniform yaw) that leave the template
-within 3 mm of itself (`learn.symmetry.spin_floor_mm`), the MPV they cost an estimator that
+within 3 mm of itself (`learn.model.symmetry.spin_floor_mm`), the MPV they cost an estimator that
 cannot see them, and the frame-mean of that floor over the test and OOD frames that
 `evaluate --stride STRIDE` scores (default 4 / 8 as in RESULTS.md: test 4, ood 8).
 `fit`: on the test frames (every STRIDE-th, default 4), the network's last pose and the
-test-time fit (`learn.pose_fit`) from it: MPV, MPV-S, centroid error and its depth part; the
+test-time fit (`learn.evaluate.pose_fit`) from it: MPV, MPV-S, centroid error and its depth part; the
 fit's error split into rotation (fitted rotation at the true centroid, MPV-S) and centroid
 (true rotation at the fitted centroid, MPV); and the fit started at the *true* pose, whose
 drift is the error the fit's energy itself allows (its floor), with both energies.
@@ -31,7 +31,7 @@ import numpy as np
 
 
 def _frames(root: str, split: str, step: int) -> list[dict]:
-    from egophi.learn.data import EgoPHIDataset
+    from egophi.learn.data.dataset import EgoPHIDataset
 
     ds = EgoPHIDataset(root, split)
     out = []
@@ -63,7 +63,7 @@ def _mpv(f: dict, R: np.ndarray, centre: np.ndarray) -> float:
 
 def init_table(root: str) -> None:
     """Print the MPV of each candidate start on train, test and OOD."""
-    from egophi.learn.data_stats import chordal_mean
+    from egophi.learn.data.data_stats import chordal_mean
 
     train = _frames(root, "train", 4)
     R_mean = chordal_mean(np.stack([f["R"] for f in train]))
@@ -92,12 +92,12 @@ def grad_table(root: str, overrides: list[str]) -> None:
     """Print per-term gradient norms at the pose head, pose blocks and backbone."""
     import torch
 
-    from egophi.learn.config import loss_config, model_config
-    from egophi.learn.data import EgoPHIDataset, make_loader
-    from egophi.learn.data_stats import compute_stats
-    from egophi.learn.losses import compute_losses
+    from egophi.learn.data.data_stats import compute_stats
+    from egophi.learn.data.dataset import EgoPHIDataset, make_loader
+    from egophi.learn.model.config import loss_config, model_config
     from egophi.learn.model.egophi import build_model
-    from egophi.learn.train import parse_overrides
+    from egophi.learn.model.losses import compute_losses
+    from egophi.learn.train.fit import parse_overrides
 
     torch.set_num_threads(1)
     torch.manual_seed(0)
@@ -128,8 +128,8 @@ def grad_table(root: str, overrides: list[str]) -> None:
 
 def floor_table(root: str, stride: int | None) -> None:
     """Print the spin floor of every object and its frame-mean over test and OOD."""
-    from egophi.learn.data import EgoPHIDataset
-    from egophi.learn.symmetry import spin_floor_mm
+    from egophi.learn.data.dataset import EgoPHIDataset
+    from egophi.learn.model.symmetry import spin_floor_mm
 
     floors: dict[str, tuple[float, int]] = {}
     for split, default in (("test", 4), ("ood", 8)):
@@ -150,11 +150,11 @@ def fit_table(checkpoint: str, root: str, stride: int | None) -> None:
     """Print per-frame and mean pose errors of the network and of the test-time fit."""
     import torch
 
-    from egophi.learn.checkpoint import load_checkpoint, model_from_checkpoint
-    from egophi.learn.data import EgoPHIDataset, make_loader, to_device
-    from egophi.learn.pose_fit import fit_pose
-    from egophi.learn.predict import _model_batch
-    from egophi.learn.symmetry import mpv_sym_mm, symmetry_rotations
+    from egophi.learn.data.dataset import EgoPHIDataset, make_loader, to_device
+    from egophi.learn.evaluate.pose_fit import fit_pose
+    from egophi.learn.evaluate.predict import _model_batch
+    from egophi.learn.model.symmetry import mpv_sym_mm, symmetry_rotations
+    from egophi.learn.train.checkpoint import load_checkpoint, model_from_checkpoint
 
     dev = torch.device("cpu")
     model, stats, cfg = model_from_checkpoint(load_checkpoint(checkpoint), dev)

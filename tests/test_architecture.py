@@ -1,6 +1,6 @@
 """Architecture rules, checked statically: one-way imports between modules and between the packages
-of docs/INTERFACES.md's package map (its row order is the layer order), the sim/learn boundary,
-module, function and package sizes.
+of docs/INTERFACES.md's package maps, sim's and learn's (row order is layer order), the sim/learn
+boundary, module, function and package sizes.
 
 The import graph is read with `ast` from every module of `egophi.sim` and `egophi.learn`. Every
 import of a project module counts, wherever it is written (module level, inside a function, under
@@ -30,7 +30,7 @@ MAX_PACKAGE_MODULES = 15  # modules at one package's top level (its subpackages 
 INTERFACES = ROOT / "docs" / "INTERFACES.md"
 
 # Packages over MAX_PACKAGE_MODULES, to be split; the test fails once one no longer offends.
-LARGE_PACKAGES: frozenset[str] = frozenset({"learn"})
+LARGE_PACKAGES: frozenset[str] = frozenset()
 
 # Import edges (importer, imported) that close cycles living only inside the label core, which is
 # being restructured (issue #14: `labels.py` splits into `label_file.py` and `frame_inputs.py`,
@@ -155,9 +155,10 @@ def without(graph: Mapping[str, Iterable[str]], edges: Iterable[tuple[str, str]]
 
 # ----------------------------------------------------------------------------- the package map
 
-def package_map(path: Path = INTERFACES) -> list[str]:
-    """The layer order: first column of the table under "## Package map" in docs/INTERFACES.md."""
-    section = path.read_text().split("## Package map", 1)[1].split("\n## ", 1)[0]
+def package_map(path: Path = INTERFACES, heading: str = "## Package map") -> list[str]:
+    """The layer order: first column of the table under `heading` in docs/INTERFACES.md
+    ("## Package map": sim's, "## Learn package map": learn's)."""
+    section = path.read_text().split(heading, 1)[1].split("\n## ", 1)[0]
     return re.findall(r"^\| `(\w+)`", section, re.M)
 
 
@@ -168,21 +169,29 @@ def learn_base(path: Path = INTERFACES) -> set[str]:
     return set(re.findall(r"`(\w+)`", line.split("**:", 1)[1]))
 
 
-def unit(module: str) -> str | None:
-    """The package-map entry of an `egophi.sim` module (`egophi.sim.label.backends.mjx` ->
-    "label", `egophi.sim.cli` -> "cli"); None for `egophi.sim` itself and for other modules."""
+def unit(module: str, top: str = "sim") -> str | None:
+    """The package-map entry of an `egophi.<top>` module (`egophi.sim.label.backends.mjx` ->
+    "label", `egophi.sim.cli` -> "cli"); None for `egophi.<top>` itself and for other modules."""
     parts = module.split(".")
-    return parts[2] if parts[:2] == ["egophi", "sim"] and len(parts) > 2 else None
+    return parts[2] if parts[:2] == ["egophi", top] and len(parts) > 2 else None
 
 
-def layer_violations(graph: Mapping[str, Iterable[str]], order: list[str]) -> list[str]:
-    """Imports from a package to one at or below it in `order` (another package)."""
+def learn_unit(module: str) -> str | None:
+    """The learn package-map entry of an `egophi.learn` module (`egophi.learn.train.fit` ->
+    "train"); None for `egophi.learn` itself and for other modules."""
+    return unit(module, "learn")
+
+
+def layer_violations(graph: Mapping[str, Iterable[str]], order: list[str],
+                     unit_of=unit) -> list[str]:
+    """Imports from a package to one at or below it in `order` (another package); `unit_of` maps
+    a module to its package-map entry (None: not checked)."""
     rank = {name: i for i, name in enumerate(order)}
     bad = []
     for a, targets in graph.items():
-        ua = unit(a)
+        ua = unit_of(a)
         for b in targets:
-            ub = unit(b)
+            ub = unit_of(b)
             if ua is None or ub is None or ua == ub:
                 continue
             if ua not in rank or ub not in rank or rank[ub] > rank[ua]:
@@ -307,6 +316,23 @@ def test_package_map_lists_every_package():
     assert learn_base() <= set(order)
 
 
+def test_learn_package_map_lists_every_package():
+    order = package_map(heading="## Learn package map")
+    assert len(order) == len(set(order)), f"a package appears twice in the learn map: {order}"
+    present = {learn_unit(m) for m in project_modules()} - {None}
+    missing, stale = sorted(present - set(order)), sorted(set(order) - present)
+    assert not missing, f"packages of learn/ missing from the learn package map: {missing}"
+    assert not stale, f"rows of the learn package map with no package in learn/: {stale}"
+
+
+def test_learn_packages_import_only_packages_above_them():
+    """data -> model -> train -> evaluate -> commands: e.g. the model never imports training."""
+    found = layer_violations(import_graph(), package_map(heading="## Learn package map"),
+                             learn_unit)
+    assert not found, ("imports against the layer order of docs/INTERFACES.md's learn package "
+                       "map:\n" + "\n".join(found))
+
+
 def test_layer_checker_on_a_synthetic_graph():
     graph = {"egophi.sim.core.a": {"egophi.sim.core.b"},
              "egophi.sim.label.x": {"egophi.sim.core.a", "egophi.sim.label.backends.y"},
@@ -316,6 +342,9 @@ def test_layer_checker_on_a_synthetic_graph():
         "egophi.sim.core.b -> egophi.sim.label.x  (core may not import label)"]
     assert len(layer_violations(graph, ["label", "core"])) == 1
     assert len(layer_violations(graph, ["core"])) == 2  # a package missing from the order
+    learn = {"egophi.learn.model.losses": {"egophi.learn.data.dataset", "egophi.learn.train.fit"}}
+    assert layer_violations(learn, ["data", "model", "train"], learn_unit) == [
+        "egophi.learn.model.losses -> egophi.learn.train.fit  (model may not import train)"]
 
 
 def test_packages_import_only_packages_above_them():
@@ -376,15 +405,15 @@ LABEL_SCHEMA = ROOT / "sim" / "formats" / "label_schema.py"
 # them from `egophi.sim.formats.label_schema`. The test fails on any other module that spells
 # one and on an entry here that no longer does (remove it). Nothing may be added.
 SPELLS_LABEL_KEYS: frozenset[str] = frozenset({
-    "learn/data.py",
-    "learn/data_stats.py",
-    "learn/evaluation.py",
-    "learn/losses.py",
-    "learn/metrics.py",
-    "learn/pictures.py",
-    "learn/predict.py",
+    "learn/data/dataset.py",
+    "learn/data/data_stats.py",
+    "learn/evaluate/evaluation.py",
+    "learn/model/losses.py",
+    "learn/model/metrics.py",
+    "learn/evaluate/pictures.py",
+    "learn/evaluate/predict.py",
     "learn/testing.py",
-    "learn/train_loop.py",
+    "learn/train/train_loop.py",
     "sim/bench/balance.py",
     "sim/bench/core.py",
     "sim/bench/metrics.py",

@@ -29,7 +29,7 @@ _PEAK_BF16_TFLOPS = (("H100 PCIe", 756.0), ("H100", 989.4), ("H200", 989.4), ("G
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", default="paper", choices=("paper", "tiny"),
-                        help="named model config (egophi.learn.config)")
+                        help="named model config (egophi.learn.model.config)")
     parser.add_argument("--batch", type=int, nargs="+", default=[8, 32, 64],
                         help="training batch sizes (samples)")
     parser.add_argument("--object-verts", type=int, nargs="+", default=[1000, 4000],
@@ -103,11 +103,11 @@ def time_training(model, batch: dict, steps: int, warmup: int, dtype, loss_cfg,
     """Seconds per full training step (forward, losses, backward, clip, fused AdamW step).
 
     `first_step_s` is the first warm-up step (compilation happens there); `cuda_graph` replays
-    the step from a `learn.cuda_graph.GraphedTrainStep` (`capture_s`: its warm-up and capture).
+    the step from a `learn.model.cuda_graph.GraphedTrainStep` (`capture_s`: its warm-up and capture).
     """
     import torch
 
-    from egophi.learn.losses import compute_losses
+    from egophi.learn.model.losses import compute_losses
 
     device = batch["image"].device
     optimizer = make_optimizer(model, device, capturable=cuda_graph)
@@ -118,7 +118,7 @@ def time_training(model, batch: dict, steps: int, warmup: int, dtype, loss_cfg,
         return compute_losses(out, b, loss_cfg)[0]
 
     if cuda_graph:
-        from egophi.learn.cuda_graph import GraphedTrainStep
+        from egophi.learn.model.cuda_graph import GraphedTrainStep
 
         # The graph's memory pool is taken during the capture: count it in the peak.
         torch.cuda.reset_peak_memory_stats(device)
@@ -170,14 +170,14 @@ def time_training(model, batch: dict, steps: int, warmup: int, dtype, loss_cfg,
 
 def time_predict(model, batch: dict, steps: int, dtype, cuda_graph: bool = False) -> dict:
     """Milliseconds per eval-mode forward at the batch's size (`cuda_graph`: replayed from a
-    `learn.cuda_graph.GraphedForward`, capture not counted; its max deviation from eager)."""
+    `learn.model.cuda_graph.GraphedForward`, capture not counted; its max deviation from eager)."""
     import torch
 
     device = batch["image"].device
     model.eval()
     row = {}
     if cuda_graph:
-        from egophi.learn.cuda_graph import GraphedForward
+        from egophi.learn.model.cuda_graph import GraphedForward
 
         start = time.perf_counter()
         call = GraphedForward(model, batch, dtype)
@@ -224,7 +224,7 @@ def run_benchmark(config: str = "paper", batches=(8, 32, 64), object_sizes=(1000
 
     Rows (`model`): `batched` (eager), `compiled` (with `compile_model`:
     `learn.model.compile.compile_regions` with `compile_mode`), `graphed` (with `cuda_graph` on CUDA: training step and batch-1 predict
-    replayed from CUDA graphs, `learn.cuda_graph`; with `compile_model` also a
+    replayed from CUDA graphs, `learn.model.cuda_graph`; with `compile_model` also a
     `compiled+graphed` predict row) and `baseline`.
 
     `on_row(results)`, if given, is called after every measured point with the results so far
@@ -240,9 +240,9 @@ def run_benchmark(config: str = "paper", batches=(8, 32, 64), object_sizes=(1000
     import torch
     from tqdm import tqdm
 
-    from egophi.learn.config import loss_config, model_config
     from egophi.learn.model.baseline_loop import BaselineEgoPHI
     from egophi.learn.model.compile import compile_regions
+    from egophi.learn.model.config import loss_config, model_config
     from egophi.learn.model.egophi import EgoPHI
 
     device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
@@ -452,8 +452,8 @@ def run(args: argparse.Namespace) -> int:
             raise InputError("--workers must be >= 0 and --data-batches >= 1")
         import torch
 
-        from egophi.learn.data import EgoPHIDataset
-        from egophi.learn.sampling import loader_throughput
+        from egophi.learn.data.dataset import EgoPHIDataset
+        from egophi.learn.data.sampling import loader_throughput
 
         device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
         results = loader_throughput(EgoPHIDataset(args.data, "train"), args.batch[0],

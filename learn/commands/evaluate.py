@@ -42,8 +42,8 @@ def check_args(args: argparse.Namespace) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from egophi.learn.evaluation import evaluate_split
-    from egophi.learn.metrics import format_table
+    from egophi.learn.evaluate.evaluation import evaluate_split
+    from egophi.learn.model.metrics import format_table
     from egophi.sim.core.errors import InputError
     from egophi.sim.core.fileio import save_json
 

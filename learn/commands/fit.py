@@ -1,7 +1,7 @@
 """`egophi-learn fit`: train EgoPHI on a dataset directory (options generated from TrainConfig).
 
 `--ddp` trains data-parallel over the processes of a torchrun job
-(`learn.train.fit_ddp`): `torchrun --nproc-per-node N -m egophi.learn.cli fit --ddp ...`.
+(`learn.train.fit.fit_ddp`): `torchrun --nproc-per-node N -m egophi.learn.cli fit --ddp ...`.
 """
 
 from __future__ import annotations
@@ -27,8 +27,8 @@ _MODEL_OPTIONS = {"use_irm": ("--no-irm", None), "backbone_weights": ("--backbon
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from egophi.learn.config import ModelConfig, config_names
-    from egophi.learn.run_config import TrainConfig, field_help
+    from egophi.learn.model.config import ModelConfig, config_names
+    from egophi.learn.train.run_config import TrainConfig, field_help
 
     docs = field_help(TrainConfig)
     for f in dataclasses.fields(TrainConfig):
@@ -95,7 +95,7 @@ def check_args(args: argparse.Namespace) -> None:
 
 def train_config(args: argparse.Namespace):
     """The `TrainConfig` of parsed `fit` arguments."""
-    from egophi.learn.run_config import TrainConfig, parse_overrides
+    from egophi.learn.train.run_config import TrainConfig, parse_overrides
 
     model = {name: getattr(args, name) for name in _MODEL_OPTIONS if getattr(args, name) is not None}
     model_changes, loss_changes = parse_overrides(args.overrides)
@@ -128,12 +128,12 @@ def run(args: argparse.Namespace) -> int:
         if world not in ("", "0", "1"):  # N independent runs would overwrite one another's files
             raise InputError(f"launched as several processes (WORLD_SIZE={world}) without --ddp; "
                              "pass --ddp or run a single process")
-        from egophi.learn.train import fit
+        from egophi.learn.train.fit import fit
 
         result, is_main = _out_of_memory_is_an_error(fit, config), True
     else:
-        from egophi.learn.distributed import ddp_setup, ddp_teardown
-        from egophi.learn.train import fit_ddp
+        from egophi.learn.train.distributed import ddp_setup, ddp_teardown
+        from egophi.learn.train.fit import fit_ddp
 
         info = ddp_setup(device=config.device)
         try:

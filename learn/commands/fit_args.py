@@ -1,4 +1,4 @@
-"""The `--fit-pose` options shared by `predict` and `evaluate` (see `learn.pose_fit`)."""
+"""The `--fit-pose` options shared by `predict` and `evaluate` (see `learn.evaluate.pose_fit`)."""
 
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ def add_fit_arguments(p: argparse.ArgumentParser, needs: str) -> None:
 
 def fit_config(args: argparse.Namespace):
     """The `FitConfig` of the parsed options; `InputError` on a bad value."""
-    from egophi.learn.pose_fit import FitConfig
+    from egophi.learn.evaluate.pose_fit import FitConfig
     from egophi.sim.core.errors import InputError
 
     if args.fit_iterations is None:

@@ -11,7 +11,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from egophi.learn.plot import plot_run
+    from egophi.learn.evaluate.plot import plot_run
 
     print(f"wrote {plot_run(args.run, args.out)}")
     return 0

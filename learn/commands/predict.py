@@ -61,7 +61,7 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("--mask is read only with --fit-pose")
     fit_cfg = fit_config(args)
     if args.dataset is not None:
-        from egophi.learn.predict import predict_split
+        from egophi.learn.evaluate.predict import predict_split
 
         paths = predict_split(args.checkpoint, args.dataset, args.split, args.out, batch_size=args.batch,
                               device=args.device, workers=args.workers, max_pictures=args.max_pictures,
@@ -74,10 +74,10 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"single prediction needs {' '.join(missing)} (or use --dataset)")
     from pathlib import Path
 
-    from egophi.learn.checkpoint import load_checkpoint, model_from_checkpoint
-    from egophi.learn.pictures import PictureInfo, model_description
-    from egophi.learn.predict import run_model, save_prediction, single_batch
-    from egophi.learn.run_config import resolve_device
+    from egophi.learn.evaluate.pictures import PictureInfo, model_description
+    from egophi.learn.evaluate.predict import run_model, save_prediction, single_batch
+    from egophi.learn.train.checkpoint import load_checkpoint, model_from_checkpoint
+    from egophi.learn.train.run_config import resolve_device
 
     device = resolve_device(args.device)
     ckpt = load_checkpoint(args.checkpoint)
@@ -87,7 +87,7 @@ def run(args: argparse.Namespace) -> int:
                          input_size=model_cfg.image_size)
     masks = None
     if args.fit_pose:
-        from egophi.learn.predict import read_mask
+        from egophi.learn.evaluate.predict import read_mask
 
         masks = [read_mask(args.mask, model_cfg.image_size)]
     pred = run_model(model, batch, device, masks=masks, fit_config=fit_cfg,

@@ -36,7 +36,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     import tempfile
 
-    from egophi.learn.view_predictions import PredictionFolder
+    from egophi.learn.evaluate.view_predictions import PredictionFolder
     from egophi.sim.formats.dataset import read_dataset_info
     from egophi.sim.view.run import run_view
     from egophi.sim.view.source import ViewSource, open_source
@@ -46,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory(prefix="egophi-view-") as tmp:
         folder = args.predictions
         if args.checkpoint:
-            from egophi.learn.predict import predict_split
+            from egophi.learn.evaluate.predict import predict_split
 
             predict_split(args.checkpoint, args.dataset, args.split, tmp, device=args.device,
                           max_pictures=0)

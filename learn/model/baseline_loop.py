@@ -16,13 +16,13 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from egophi.learn.config import ModelConfig
 from egophi.learn.model.blocks import (
     MESHES,
     CrossAttention,
     InteractionBlock,
     context_meshes,
 )
+from egophi.learn.model.config import ModelConfig
 from egophi.learn.model.egophi import EgoPHI
 from egophi.learn.model.graph import GraphAttention, NeighborTable
 

@@ -44,11 +44,11 @@ from torch import Tensor, nn
 from torch.utils.checkpoint import checkpoint
 from torchvision.ops import roi_align
 
-from egophi.learn.config import ModelConfig
 from egophi.learn.model.backbone import ViTBackbone
 from egophi.learn.model.blocks import MESHES, InteractionBlock, context_meshes
+from egophi.learn.model.config import ModelConfig
 from egophi.learn.model.graph import NeighborTable, build_neighbor_table
-from egophi.learn.rotation6d import rotation_6d_to_matrix
+from egophi.learn.model.rotation6d import rotation_6d_to_matrix
 from egophi.sim.formats.sequence import SIDES
 
 _IDENTITY_6D = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0)
@@ -198,7 +198,7 @@ class EgoPHI(nn.Module):
     """Image + hands + object template -> object pose, per-vertex contact and force.
 
     Args:
-      cfg: architecture (`egophi.learn.config.ModelConfig`).
+      cfg: architecture (`egophi.learn.model.config.ModelConfig`).
     """
 
     def __init__(self, cfg: ModelConfig):
@@ -304,7 +304,7 @@ class EgoPHI(nn.Module):
             `right_verts (B,VR,3)`, `left_valid`, `right_valid (B,)` bool,
             `obj_template (B,VO,3)`, `edges` {mesh: (2,E) int64}. Targets are ignored.
           force_pose: optional object pose (R (B,3,3), t (B,3)) for the force stage instead of
-            the last refinement iteration's (e.g. after `learn.pose_fit`); `pose` still
+            the last refinement iteration's (e.g. after `learn.evaluate.pose_fit`); `pose` still
             reports the refinement's own iterations.
           prepared: `prepare(batch)`, computed beforehand (else here).
 

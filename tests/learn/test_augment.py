@@ -1,4 +1,4 @@
-"""Camera-roll augmentation (learn.augment) and the label frame of the learning dataset."""
+"""Camera-roll augmentation (learn.data.augment) and the label frame of the learning dataset."""
 
 from __future__ import annotations
 
@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from egophi.learn.augment import roll_homography, roll_matrix, roll_vectors, warp_image
-from egophi.learn.data import EgoPHIDataset, read_label_arrays, read_sequence_arrays
+from egophi.learn.data.augment import roll_homography, roll_matrix, roll_vectors, warp_image
+from egophi.learn.data.dataset import EgoPHIDataset, read_label_arrays, read_sequence_arrays
 from egophi.learn.testing import write_synthetic_dataset
 from egophi.sim.core.camera import project
 from egophi.sim.core.errors import InputError

@@ -1,10 +1,10 @@
-"""`EgoPHI.prepare` and the CUDA-graph predict (`learn.cuda_graph`)."""
+"""`EgoPHI.prepare` and the CUDA-graph predict (`learn.model.cuda_graph`)."""
 
 import pytest
 import torch
 
-from egophi.learn.config import model_config
-from egophi.learn.cuda_graph import GraphedForward, GraphedForwards, signature
+from egophi.learn.model.config import model_config
+from egophi.learn.model.cuda_graph import GraphedForward, GraphedForwards, signature
 from egophi.learn.model.egophi import EgoPHI
 from egophi.learn.testing import synthetic_batch
 
@@ -84,7 +84,7 @@ def test_graph_replay_matches_eager(amp):
 
 
 def test_graphed_train_step_refusals():
-    from egophi.learn.cuda_graph import GraphedTrainStep
+    from egophi.learn.model.cuda_graph import GraphedTrainStep
 
     model = EgoPHI(model_config("tiny"))
     batch = synthetic_batch(1, object_verts=60, hand_verts=40)
@@ -96,9 +96,9 @@ def test_graphed_train_step_refusals():
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
 def test_graphed_train_step_matches_eager_steps():
     """Replayed training steps give the same losses and weights as eager steps (fp32)."""
-    from egophi.learn.config import loss_config
-    from egophi.learn.cuda_graph import GraphedTrainStep
-    from egophi.learn.losses import compute_losses
+    from egophi.learn.model.config import loss_config
+    from egophi.learn.model.cuda_graph import GraphedTrainStep
+    from egophi.learn.model.losses import compute_losses
 
     cfg = loss_config("paper")
 

@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from egophi.learn import data, data_reader
-from egophi.learn.data import (
+from egophi.learn.data import data_reader
+from egophi.learn.data import dataset as data
+from egophi.learn.data.dataset import (
     INPUT_SIZE,
     MESHES,
     DatasetStats,
@@ -177,7 +178,7 @@ def test_balanced_loader_keeps_one_object_per_batch(train):
 
 
 # ---------------------------------------------------------------------------------------------
-# learn.data once had its own rotation, projection and intrinsics kernels; it now uses
+# learn.data.dataset once had its own rotation, projection and intrinsics kernels; it now uses
 # egophi.sim's (issue 14). These are the former kernels, verbatim, as the reference.
 
 

@@ -15,8 +15,8 @@ import textwrap
 import numpy as np
 import pytest
 
-from egophi.learn.data import ObjectBatchSampler
-from egophi.learn.distributed import (
+from egophi.learn.data.dataset import ObjectBatchSampler
+from egophi.learn.train.distributed import (
     DistInfo,
     ShardedBatchSampler,
     env_dist_info,
@@ -117,12 +117,12 @@ def _torchrun(script: str, tmp_path, timeout=240, nproc=2) -> None:
 
 _JOB_WORKER = """
 import json, torch
-import egophi.learn.train as train
-import egophi.learn.train_loop as train_loop
-from egophi.learn.data import EgoPHIDataset, compute_stats
-from egophi.learn.config import model_config
-from egophi.learn.distributed import ddp_setup, ddp_teardown, wrap_model
-from egophi.learn.train import fit_ddp
+import egophi.learn.train.fit as train
+import egophi.learn.train.train_loop as train_loop
+from egophi.learn.data.dataset import EgoPHIDataset, compute_stats
+from egophi.learn.model.config import model_config
+from egophi.learn.train.distributed import ddp_setup, ddp_teardown, wrap_model
+from egophi.learn.train.fit import fit_ddp
 from egophi.learn.testing import simple_losses
 
 DATA, OUT = {data!r}, {out!r}
@@ -180,10 +180,10 @@ def ddp_job(dataset, tmp_path_factory):
 def test_ddp_gradients_equal_single_process_gradients(dataset, ddp_job):
     import torch
 
-    from egophi.learn.config import model_config
-    from egophi.learn.data import EgoPHIDataset, compute_stats
+    from egophi.learn.data.dataset import EgoPHIDataset, compute_stats
+    from egophi.learn.model.config import model_config
     from egophi.learn.testing import simple_losses
-    from egophi.learn.train import build_model
+    from egophi.learn.train.fit import build_model
 
     net = build_model("egophi.learn.model.egophi:build_model", model_config("tiny"))
     net.load_state_dict(torch.load(ddp_job / "init.pt"))
@@ -207,7 +207,7 @@ def test_ddp_gradients_equal_single_process_gradients(dataset, ddp_job):
 
 
 def test_fit_ddp_two_ranks_writes_one_checkpoint(ddp_job):
-    from egophi.learn.train import load_checkpoint, model_from_checkpoint
+    from egophi.learn.train.fit import load_checkpoint, model_from_checkpoint
 
     r0, r1 = (json.loads((ddp_job / f"rank{r}.json").read_text()) for r in range(2))
     # 6 train frames, batch 2 -> 3 object batches, padded to 4 -> 2 steps on each rank
@@ -229,8 +229,8 @@ def test_fit_ddp_two_ranks_writes_one_checkpoint(ddp_job):
 
 _RESUME_WORKER = """
 import json
-from egophi.learn.distributed import ddp_setup, ddp_teardown
-from egophi.learn.train import TrainConfig, fit_ddp
+from egophi.learn.train.distributed import ddp_setup, ddp_teardown
+from egophi.learn.train.fit import TrainConfig, fit_ddp
 
 DATA, OUT = {data!r}, {out!r}
 info = ddp_setup(device="cpu")

@@ -7,7 +7,7 @@ import pytest
 
 from egophi.learn.cli import main
 from egophi.learn.testing import write_synthetic_dataset
-from egophi.learn.train import TrainConfig, fit, load_checkpoint
+from egophi.learn.train.fit import TrainConfig, fit, load_checkpoint
 from egophi.sim.core.errors import InputError
 from egophi.sim.formats.dataset import read_dataset_info, write_dataset_info
 
@@ -84,7 +84,7 @@ def test_resume_of_a_finished_run_trains_nothing_and_says_so(data, tmp_path, cap
 
 
 def _overfit(tmp_path, steps, **kw):
-    from egophi.learn.evaluation import evaluate_split
+    from egophi.learn.evaluate.evaluation import evaluate_split
 
     data = _dataset(tmp_path / "data", val=False, **kw)
     result = fit(TrainConfig(data=str(data), out=str(tmp_path / "run"), config="tiny", epochs=10_000,
@@ -139,7 +139,7 @@ def test_fit_with_single_process_dist_equals_plain_fit(data, tmp_path):
     """The `dist` hook with one process is the plain loop: same losses, same checkpoint keys."""
     import torch
 
-    from egophi.learn.distributed import DistInfo
+    from egophi.learn.train.distributed import DistInfo
 
     base = dict(data=str(data), config="tiny", epochs=1, batch=1, lr=1e-3, seed=3, device="cpu")
     plain = fit(TrainConfig(out=str(tmp_path / "plain"), **base))
@@ -175,7 +175,7 @@ def test_cli_refuses_torchrun_without_ddp(data, tmp_path, capsys, monkeypatch):
 def test_cli_out_of_memory_is_one_line_naming_the_batch(data, tmp_path, capsys, monkeypatch):
     import torch
 
-    import egophi.learn.train as train_mod
+    import egophi.learn.train.fit as train_mod
 
     def oom(config):
         raise torch.OutOfMemoryError("CUDA out of memory. Tried to allocate 248.00 MiB.")
@@ -196,15 +196,24 @@ _LEGACY_CONFIG = {
     "irm": False, "balanced_sampling": False, "log_every": 10, "threads": 0,
     "overrides": "contact_prior=true,pos_weight=2",
     "model_builder": "egophi.learn.model.egophi:build_model",
-    "loss_fn": "egophi.learn.losses:compute_losses"}
+    "loss_fn": "egophi.learn.losses:compute_losses"}  # learn_move: keep (the former path)
 
 
 def test_legacy_flat_config_maps_to_the_nested_changes():
-    from egophi.learn.run_config import build_configs, train_config_from_dict
+    from egophi.learn.model.losses import compute_losses
+    from egophi.learn.train.run_config import (
+        TrainConfig,
+        build_configs,
+        import_object,
+        train_config_from_dict,
+    )
 
     config = train_config_from_dict({**_LEGACY_CONFIG, "ddp": {"world_size": 2}})
     assert config.model == {"use_irm": False, "contact_prior": True}
     assert config.loss == {"pos_weight": 2.0} and config.epochs == 1 and config.batch == 2
+    # the former module path of the default loss (before learn's stage packages) reads as today's
+    assert config.loss_fn == TrainConfig("DATA", "RUN").loss_fn
+    assert import_object(config.loss_fn) is compute_losses
     model_cfg, loss_cfg = build_configs(config)
     assert not model_cfg.use_irm and model_cfg.contact_prior and loss_cfg.pos_weight == 2.0
     # the flag won over an override of the same field then, and still does
@@ -221,7 +230,7 @@ def test_legacy_checkpoint_loads_and_resumes(data, tmp_path):
     """A checkpoint whose config is in the flat layout predicts and resumes."""
     import torch
 
-    from egophi.learn.checkpoint import model_from_checkpoint, save_checkpoint
+    from egophi.learn.train.checkpoint import model_from_checkpoint, save_checkpoint
 
     run = tmp_path / "run"
     base = dict(data=str(data), config="tiny", epochs=2, batch=1, seed=1, device="cpu")

@@ -3,16 +3,16 @@
 import pytest
 import torch
 
-from egophi.learn.config import loss_config, model_config
-from egophi.learn.data import MESHES
-from egophi.learn.losses import (
+from egophi.learn.data.dataset import MESHES
+from egophi.learn.model.config import loss_config, model_config
+from egophi.learn.model.egophi import EgoPHI
+from egophi.learn.model.losses import (
     TERMS,
     compute_losses,
     edge_smoothness,
     vcb_class_weights,
     weighted_bce,
 )
-from egophi.learn.model.egophi import EgoPHI
 from egophi.learn.testing import synthetic_batch
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")

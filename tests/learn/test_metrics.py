@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 import trimesh
 
-from egophi.learn.baselines import ProximityParams, constant_prediction, proximity_frame
-from egophi.learn.data import DatasetStats
-from egophi.learn.metrics import (
+from egophi.learn.data.dataset import DatasetStats
+from egophi.learn.evaluate.baselines import ProximityParams, constant_prediction, proximity_frame
+from egophi.learn.model.metrics import (
     MetricAccumulator,
     contact_scores,
     dynamic_threshold,

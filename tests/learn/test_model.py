@@ -7,12 +7,12 @@ import pytest
 import torch
 
 from egophi.learn.cli import main as learn_main
-from egophi.learn.config import loss_config, model_config
-from egophi.learn.losses import compute_losses
 from egophi.learn.model.backbone import ViTBackbone
 from egophi.learn.model.baseline_loop import BaselineEgoPHI, gat_edges
+from egophi.learn.model.config import loss_config, model_config
 from egophi.learn.model.egophi import EgoPHI, image_grid, project_points
 from egophi.learn.model.graph import GraphAttention, build_neighbor_table, neighbor_aggregate
+from egophi.learn.model.losses import compute_losses
 from egophi.learn.testing import synthetic_batch
 from egophi.sim.core.errors import InputError
 

@@ -3,7 +3,12 @@
 import numpy as np
 from PIL import Image
 
-from egophi.learn.pictures import PictureInfo, model_description, render_prediction, spread_picks
+from egophi.learn.evaluate.pictures import (
+    PictureInfo,
+    model_description,
+    render_prediction,
+    spread_picks,
+)
 
 
 def _index(objects_and_lengths):

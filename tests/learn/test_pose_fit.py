@@ -6,8 +6,8 @@ import torch
 import trimesh
 from scipy.ndimage import binary_closing, binary_fill_holes
 
-from egophi.learn.pose_fit import FitConfig, fit_pose, so3_exp, surface_samples
-from egophi.learn.symmetry import axis_rotation
+from egophi.learn.evaluate.pose_fit import FitConfig, fit_pose, so3_exp, surface_samples
+from egophi.learn.model.symmetry import axis_rotation
 
 FAST = dict(iterations=120, surface_points=800, mask_pixels=400)
 K = np.array([[120.0, 0.0, 63.5], [0.0, 120.0, 63.5], [0.0, 0.0, 1.0]])

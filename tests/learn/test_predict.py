@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from egophi.learn.cli import main
-from egophi.learn.data import MESHES
-from egophi.learn.train import TrainConfig, fit
+from egophi.learn.data.dataset import MESHES
+from egophi.learn.train.fit import TrainConfig, fit
 from egophi.sim.core.fileio import load_npz, save_npz
 
 

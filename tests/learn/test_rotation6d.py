@@ -5,7 +5,11 @@ import math
 import pytest
 import torch
 
-from egophi.learn.rotation6d import geodesic_distance, matrix_to_rotation_6d, rotation_6d_to_matrix
+from egophi.learn.model.rotation6d import (
+    geodesic_distance,
+    matrix_to_rotation_6d,
+    rotation_6d_to_matrix,
+)
 
 _TOL = 1e-5
 

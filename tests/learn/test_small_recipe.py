@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 import torch
 
-from egophi.learn.config import loss_config, model_config
-from egophi.learn.evaluation import evaluate_split
-from egophi.learn.losses import contact_bce, magnitude_loss
-from egophi.learn.train import LRFactor, TrainConfig, fit, load_checkpoint, parse_overrides
+from egophi.learn.evaluate.evaluation import evaluate_split
+from egophi.learn.model.config import loss_config, model_config
+from egophi.learn.model.losses import contact_bce, magnitude_loss
+from egophi.learn.train.fit import LRFactor, TrainConfig, fit, load_checkpoint, parse_overrides
 from egophi.sim.core.errors import InputError
 
 
@@ -111,7 +111,7 @@ def test_pose_prior_starts_at_the_mean_rotation_on_the_box_ray():
     the box-centre ray point whose depth is the mean depth of the hand vertices inside the box;
     without hand vertices in the box, at the hands' mean depth."""
     from egophi.learn.model.egophi import EgoPHI, project_points
-    from egophi.learn.rotation6d import rotation_6d_to_matrix
+    from egophi.learn.model.rotation6d import rotation_6d_to_matrix
     from egophi.learn.testing import synthetic_batch
 
     torch.manual_seed(0)
@@ -149,8 +149,8 @@ def test_pose_prior_starts_at_the_mean_rotation_on_the_box_ray():
 
 
 def test_rot_mean_statistic(data):
-    from egophi.learn.data import EgoPHIDataset
-    from egophi.learn.data_stats import DatasetStats, chordal_mean, compute_stats
+    from egophi.learn.data.data_stats import DatasetStats, chordal_mean, compute_stats
+    from egophi.learn.data.dataset import EgoPHIDataset
 
     stats = compute_stats(data)
     train = EgoPHIDataset(data, "train", stats=stats)
@@ -181,7 +181,7 @@ def test_overrides_and_schedule():
 
 def test_max_seconds_val_every_curves_and_oracle(data, tmp_path, capsys):
     from egophi.learn.cli import main
-    from egophi.learn.plot import read_scalars
+    from egophi.learn.evaluate.plot import read_scalars
 
     run = tmp_path / "run"
     base = dict(data=str(data), out=str(run), config="small", epochs=1000, batch=2, lr=1e-3,

@@ -3,7 +3,7 @@
 import numpy as np
 import trimesh
 
-from egophi.learn.symmetry import axis_rotation, mpv_sym_mm, spin_floor_mm, symmetry_rotations
+from egophi.learn.model.symmetry import axis_rotation, mpv_sym_mm, spin_floor_mm, symmetry_rotations
 
 
 def _angles(G):

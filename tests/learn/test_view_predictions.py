@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from egophi.learn.cli import main
-from egophi.learn.view_predictions import PredictionFolder
+from egophi.learn.evaluate.view_predictions import PredictionFolder
 from egophi.sim.core.fileio import save_npz
 from egophi.sim.view.source import open_source
 

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from egophi.learn.data import INPUT_SIZE, MESHES, MIN_DEPTH
+from egophi.learn.data.dataset import INPUT_SIZE, MESHES, MIN_DEPTH
 from egophi.sim.core.camera import project
 from egophi.sim.core.fileio import atomic_path
 from egophi.sim.formats.sequence import SIDES
@@ -167,7 +167,7 @@ def render_prediction(path: str | Path, pred: dict, rgb: np.ndarray, info: Pictu
 
     Args:
       path: output PNG.
-      pred: one frame of `egophi.learn.predict.run_model` (the `.npz` keys).
+      pred: one frame of `egophi.learn.evaluate.predict.run_model` (the `.npz` keys).
       rgb: (H, W, 3) uint8 input image at its native size.
       info: what the title says.
       gt: ground truth of the frame, or None: `{m}_contact (V,)` in {0, 1}, `{m}_force_mag (V,)`

@@ -1,7 +1,7 @@
 """The steps of one training run: optimizer steps, validation, checkpoints, the LR schedule.
 
-`TrainLoop` holds the data, the model, the optimizer and the bookkeeping of one `learn.train.fit`
-call, in one process or as one rank of a data-parallel job (`learn.distributed`).
+`TrainLoop` holds the data, the model, the optimizer and the bookkeeping of one `learn.train.fit.fit`
+call, in one process or as one rank of a data-parallel job (`learn.train.distributed`).
 """
 
 from __future__ import annotations
@@ -14,8 +14,14 @@ from pathlib import Path
 
 import numpy as np
 
-from egophi.learn.checkpoint import BEST, CHECKPOINT, rng_state, save_checkpoint, set_rng_state
-from egophi.learn.distributed import (
+from egophi.learn.train.checkpoint import (
+    BEST,
+    CHECKPOINT,
+    rng_state,
+    save_checkpoint,
+    set_rng_state,
+)
+from egophi.learn.train.distributed import (
     all_reduce_mean,
     all_reduce_sum,
     gather_objects,
@@ -24,11 +30,11 @@ from egophi.learn.distributed import (
     unwrap_model,
     wrap_model,
 )
-from egophi.learn.run_config import TrainConfig, build_configs, build_model, import_object
+from egophi.learn.train.run_config import TrainConfig, build_configs, build_model, import_object
 from egophi.sim.core.errors import InputError, Interrupted
 from egophi.sim.formats.sequence import SIDES
 
-log = logging.getLogger("egophi.learn.train")
+log = logging.getLogger("egophi.learn.train.fit")
 PROGRESS_EVERY_S = 30.0  # a progress line this often when the output is not a terminal
 
 
@@ -65,8 +71,8 @@ def evaluate_sums(model, loader, loss_fn, loss_cfg, device, autocast) -> tuple[f
     """
     import torch
 
-    from egophi.learn.data import MESHES, to_device
-    from egophi.learn.metrics import MetricAccumulator
+    from egophi.learn.data.dataset import MESHES, to_device
+    from egophi.learn.model.metrics import MetricAccumulator
 
     model.eval()
     total, n = 0.0, 0
@@ -126,7 +132,7 @@ class TrainLoop:
     def __init__(self, config: TrainConfig, dist, ckpt: dict | None, job: dict | None):
         import torch
 
-        from egophi.learn.data import DatasetStats, EgoPHIDataset, compute_stats
+        from egophi.learn.data.dataset import DatasetStats, EgoPHIDataset, compute_stats
 
         self.config, self.dist, self.job = config, dist, job
         self.run = Path(config.out)
@@ -236,7 +242,7 @@ class TrainLoop:
         """One optimizer step; returns the (rank-reduced) loss."""
         import torch
 
-        from egophi.learn.data import to_device
+        from egophi.learn.data.dataset import to_device
 
         config, state = self.config, self.state
         batch = to_device(batch, self.device)

@@ -23,7 +23,7 @@ Each prediction is written as `NAME.npz` with the keys below and a picture `NAME
 | `obj_rot`, `obj_trans` | (3,3), (3,) | final object pose, camera frame |
 | `obj_verts` | (V_O,3) | posed object vertices, camera frame, m |
 | `obj_rot_iters`, `obj_trans_iters` | (I,3,3), (I,3) | pose after each refinement iteration |
-| `pose_fitted` | () bool | with `--fit-pose`: `obj_*` are the test-time fit's (`learn.pose_fit`) and the per-vertex outputs come from the force stage rerun there; False where the mask was empty |
+| `pose_fitted` | () bool | with `--fit-pose`: `obj_*` are the test-time fit's (`learn.evaluate.pose_fit`) and the per-vertex outputs come from the force stage rerun there; False where the mask was empty |
 | `left_verts`, `right_verts` | (V,3) | the input hands, camera frame, m |
 | `left_valid`, `right_valid` | () bool | whether the hand is present (its outputs are meaningless if not) |
 | `K`, `box` | (3,3), (4,) | intrinsics and box in pixels of the model input (224 px, or `ModelConfig.image_size`) |
@@ -38,7 +38,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from egophi.learn.data import (
+from egophi.learn.data.dataset import (
     INPUT_SIZE,
     MESHES,
     DatasetStats,
@@ -53,7 +53,12 @@ from egophi.learn.data import (
     template_at,
     to_device,
 )
-from egophi.learn.pictures import PictureInfo, model_description, render_prediction, spread_picks
+from egophi.learn.evaluate.pictures import (
+    PictureInfo,
+    model_description,
+    render_prediction,
+    spread_picks,
+)
 from egophi.sim.core.errors import InputError
 from egophi.sim.core.fileio import load_json, load_npz, save_npz
 from egophi.sim.formats.sequence import SIDES
@@ -179,7 +184,7 @@ def single_batch(image: str | os.PathLike, obj_ref: str, hands: str | os.PathLik
 def refine_poses(model: torch.nn.Module, batch: dict, out: dict, masks: list[np.ndarray],
                  faces: np.ndarray, device: torch.device, cfg=None) -> tuple[dict, list]:
     """Fit each frame's last pose to its object mask and the predicted hand contacts
-    (`learn.pose_fit.fit_pose`), then run the network again with the force stage at the fits.
+    (`learn.evaluate.pose_fit.fit_pose`), then run the network again with the force stage at the fits.
 
     Args:
       out: the network's output on `batch`.
@@ -191,7 +196,7 @@ def refine_poses(model: torch.nn.Module, batch: dict, out: dict, masks: list[np.
       (the second output, per frame a `FitResult` or None where the mask is empty and the
       network's pose is kept).
     """
-    from egophi.learn.pose_fit import FitConfig, fit_pose
+    from egophi.learn.evaluate.pose_fit import FitConfig, fit_pose
 
     cfg = cfg or FitConfig()
     last = out["pose"][-1]
@@ -304,16 +309,16 @@ def predict_split(checkpoint: str | os.PathLike, data: str | os.PathLike, split:
     beside ground truth) of `max_pictures` frames spread over objects, sequences and frames.
     With `fit_pose`, each pose is refined against the dataset's object masks (`refine_poses`).
     With `cuda_graph` (CUDA only), the network's forward is replayed from CUDA graphs, one
-    captured per object and batch shape (`learn.cuda_graph`).
+    captured per object and batch shape (`learn.model.cuda_graph`).
 
     Returns:
       The written `.npz` paths, in dataset order.
     """
     from tqdm import tqdm
 
-    from egophi.learn.checkpoint import load_checkpoint, model_from_checkpoint
-    from egophi.learn.data import EgoPHIDataset, make_loader
-    from egophi.learn.run_config import resolve_device
+    from egophi.learn.data.dataset import EgoPHIDataset, make_loader
+    from egophi.learn.train.checkpoint import load_checkpoint, model_from_checkpoint
+    from egophi.learn.train.run_config import resolve_device
 
     dev = resolve_device(device)
     ckpt = load_checkpoint(checkpoint)
@@ -324,7 +329,7 @@ def predict_split(checkpoint: str | os.PathLike, data: str | os.PathLike, split:
     loader, _ = make_loader(ds, batch_size, shuffle=False, workers=workers, device=dev)
     graphs = None
     if cuda_graph and dev.type == "cuda":
-        from egophi.learn.cuda_graph import GraphedForwards
+        from egophi.learn.model.cuda_graph import GraphedForwards
 
         graphs = GraphedForwards(model, torch.bfloat16)
     paths = []

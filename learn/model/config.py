@@ -130,7 +130,7 @@ class ModelConfig:
 
 @dataclass(frozen=True)
 class LossConfig:
-    """Weights and constants of `egophi.learn.losses.compute_losses` (paper Sec. 3.6)."""
+    """Weights and constants of `egophi.learn.model.losses.compute_losses` (paper Sec. 3.6)."""
 
     w_contact: float = 1.0
     """lambda_c: weight of the whole contact loss (BCE + VCB + regularization + smoothness)."""

@@ -1,6 +1,6 @@
 """Training curves of a run directory (`egophi-learn plot --run RUN`).
 
-Reads the TensorBoard scalars that `learn.train.fit` writes under `RUN/tb/` and draws one PNG:
+Reads the TensorBoard scalars that `learn.train.fit.fit` writes under `RUN/tb/` and draws one PNG:
 the train and validation loss, the contact, force and per-iteration pose terms, the
 validation contact F1, force MAE and MPV per pose iteration, and the gradient norm and learning
 rate. Train curves are drawn raw (faint) and smoothed (exponential moving average).

@@ -1,14 +1,14 @@
 """Evaluation of a split: the paper's Table 2 metrics for the model and reference predictors.
 
-Rows of `evaluate_split` (all scored on the same frames by `learn.metrics.MetricAccumulator`):
+Rows of `evaluate_split` (all scored on the same frames by `learn.model.metrics.MetricAccumulator`):
 
 - `EgoPHI`: the network of a checkpoint (with the MPV and the symmetry-aware MPV-S of every
   pose iteration);
 - `EgoPHI+fit` (`fit_pose`): the same network with its last pose refined against the object
-  mask and the hands (`learn.pose_fit`, not learned), and its force stage run again at that
+  mask and the hands (`learn.evaluate.pose_fit`, not learned), and its force stage run again at that
   pose; its MPV list is the refinement's iterations followed by the fit;
 - `constant`: the train split's per-vertex contact frequency and mean force
-  (`learn.baselines.constant_prediction`);
+  (`learn.evaluate.baselines.constant_prediction`);
 - `proximity`: the geometric label rule under the network's *predicted* object pose (under the
   ground-truth pose when there is no checkpoint);
 - `oracle`: the same rule under the *ground-truth* object pose (`--oracle`; with a checkpoint).
@@ -24,13 +24,13 @@ import time
 import numpy as np
 import torch
 
-from egophi.learn.data import MESHES, to_device
+from egophi.learn.data.dataset import MESHES, to_device
 from egophi.sim.formats.sequence import SIDES
 
 
 def _add_proximity(acc, batch: dict, faces: dict, obj_verts: np.ndarray, stats) -> None:
     """Score the proximity rule of every frame of a batch under `obj_verts` (B,V,3)."""
-    from egophi.learn.baselines import proximity_frame
+    from egophi.learn.evaluate.baselines import proximity_frame
 
     for b in range(len(batch["meta"])):
         pred = proximity_frame(
@@ -44,7 +44,7 @@ def _add_proximity(acc, batch: dict, faces: dict, obj_verts: np.ndarray, stats) 
 
 def _symmetric(batch: dict, cache: dict) -> dict:
     """The `symmetric` argument of `MetricAccumulator.add_pose` for a batch (one object)."""
-    from egophi.learn.symmetry import symmetry_rotations
+    from egophi.learn.model.symmetry import symmetry_rotations
 
     name = batch["object"]
     if name not in cache:
@@ -55,7 +55,7 @@ def _symmetric(batch: dict, cache: dict) -> dict:
 
 def _add_fitted(acc, model, batch: dict, out: dict, ds, dev, cfg, sym: dict) -> None:
     """Fit each frame's last pose (`predict.refine_poses`) and score the rerun force stage."""
-    from egophi.learn.predict import refine_poses
+    from egophi.learn.evaluate.predict import refine_poses
 
     masks = [ds.object_mask(seq, frame) for seq, frame in batch["meta"]]
     for (seq, frame), mask in zip(batch["meta"], masks, strict=True):
@@ -92,7 +92,7 @@ def evaluate_split(data: str | os.PathLike, split: str, checkpoint: str | os.Pat
         alike; the proximity rows cost ~a second of CPU per frame).
       fit_pose: with a checkpoint, also the row `EgoPHI+fit` (needs the dataset's object
         masks; ~5 CPU-seconds per frame).
-      fit_config: `learn.pose_fit.FitConfig` of that row (default settings if None).
+      fit_config: `learn.evaluate.pose_fit.FitConfig` of that row (default settings if None).
 
     Returns:
       {"split", "frames", "checkpoint", "force_scale", "results": {row: summary},
@@ -101,12 +101,12 @@ def evaluate_split(data: str | os.PathLike, split: str, checkpoint: str | os.Pat
     """
     from tqdm import tqdm
 
-    from egophi.learn.baselines import constant_prediction
-    from egophi.learn.checkpoint import load_checkpoint, model_from_checkpoint
-    from egophi.learn.data import INPUT_SIZE, EgoPHIDataset, compute_stats, make_loader
-    from egophi.learn.metrics import MetricAccumulator
-    from egophi.learn.predict import _model_batch
-    from egophi.learn.run_config import resolve_device
+    from egophi.learn.data.dataset import INPUT_SIZE, EgoPHIDataset, compute_stats, make_loader
+    from egophi.learn.evaluate.baselines import constant_prediction
+    from egophi.learn.evaluate.predict import _model_batch
+    from egophi.learn.model.metrics import MetricAccumulator
+    from egophi.learn.train.checkpoint import load_checkpoint, model_from_checkpoint
+    from egophi.learn.train.run_config import resolve_device
 
     t_start = time.perf_counter()
     dev = resolve_device(device)

@@ -1,10 +1,10 @@
 """Predictions beside labels in the viewer (`egophi-learn view`): a folder of `predict` outputs
 read frame by frame, with per-frame metrics.
 
-A prediction `SEQ_FRAME.npz` (`egophi.learn.predict`) holds camera-frame vertices and forces;
+A prediction `SEQ_FRAME.npz` (`egophi.learn.evaluate.predict`) holds camera-frame vertices and forces;
 they are taken to the sequence frame with the frame's `cam2world` so that they sit beside (or
 on) the labels of `egophi.sim.view`. The panel lines per frame use the definitions of
-`egophi.learn.metrics` (the paper's thresholds: 0.3 for hands, the dynamic one for the
+`egophi.learn.model.metrics` (the paper's thresholds: 0.3 for hands, the dynamic one for the
 object): contact F1 and IoU, the force magnitude MAE inside the true contact (N), and MPV (mm)
 of the predicted object pose.
 """
@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from egophi.learn.metrics import (
+from egophi.learn.model.metrics import (
     HAND_THRESHOLD,
     contact_scores,
     dynamic_threshold,

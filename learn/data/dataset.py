@@ -25,8 +25,8 @@ Batch (the model's input contract; B samples, VL/VR/VO vertices):
   force_scale    {m: float}, newtons per normalized unit
   meta           list of (seq, frame); object: the object name
 
-Reading the dataset directory is `learn.data_reader`, the train statistics `learn.data_stats`
-and the object-grouped batches `learn.sampling`; their public names are re-exported here.
+Reading the dataset directory is `learn.data.data_reader`, the train statistics `learn.data.data_stats`
+and the object-grouped batches `learn.data.sampling`; their public names are re-exported here.
 """
 
 from __future__ import annotations
@@ -37,8 +37,8 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from egophi.learn.augment import roll_homography, roll_matrix, roll_vectors, warp_image
-from egophi.learn.data_reader import (  # noqa: F401  (re-exported: the data API)
+from egophi.learn.data.augment import roll_homography, roll_matrix, roll_vectors, warp_image
+from egophi.learn.data.data_reader import (  # noqa: F401  (re-exported: the data API)
     MESHES,
     DatasetReader,
     load_object_template,
@@ -48,8 +48,8 @@ from egophi.learn.data_reader import (  # noqa: F401  (re-exported: the data API
     read_sequence_arrays,
     template_at,
 )
-from egophi.learn.data_stats import DatasetStats, compute_stats
-from egophi.learn.sampling import ObjectBatchSampler, balanced_weights, make_loader  # noqa: F401
+from egophi.learn.data.data_stats import DatasetStats, compute_stats
+from egophi.learn.data.sampling import ObjectBatchSampler, balanced_weights, make_loader  # noqa: F401
 from egophi.sim.core.camera import project
 from egophi.sim.core.camera import scale_intrinsics as rescale_intrinsics
 from egophi.sim.core.errors import InputError
@@ -136,7 +136,7 @@ class EgoPHIDataset(DatasetReader, Dataset):
         `box` are in these pixels.
       stride: keep every `stride`-th selected frame of each sequence (evaluation subsampling).
       roll_deg: training augmentation: roll the camera about its optical axis by an angle drawn
-        uniformly from [-roll_deg, roll_deg] per sample (`learn.augment`); 0 = none.
+        uniformly from [-roll_deg, roll_deg] per sample (`learn.data.augment`); 0 = none.
 
     Raises:
       InputError: no such split, a missing sequence or label file, frames out of range.
@@ -282,7 +282,7 @@ class EgoPHIDataset(DatasetReader, Dataset):
         batch["object"] = name
         batch["edges"] = {m: torch.from_numpy(e) for m, e in self.edges(samples[0]["meta"][0]).items()}
         batch["stats"] = batch_stats(self.stats, name, batch["obj_template"].shape[1])
-        # Also at the top level, where egophi.learn.losses reads them.
+        # Also at the top level, where egophi.learn.model.losses reads them.
         batch["contact_freq"], batch["contact_ratio"] = batch["stats"]["contact_freq"], batch["stats"]["contact_ratio"]
         batch["force_typical"] = batch["stats"]["force_typical"]
         batch["rot_init"], batch["force_mean"] = batch["stats"]["rot_init"], batch["stats"]["force_mean"]

@@ -16,7 +16,7 @@ As in the reference `compute_metrics.py`:
   per mesh, x 100);
 - pose: MPV, the mean per-vertex distance of the posed object, mm, per refinement iteration;
   with the object's symmetries also MPV-S, the smallest MPV over its symmetric copies
-  (`learn.symmetry`; ours, not the reference's).
+  (`learn.model.symmetry`; ours, not the reference's).
 """
 
 from __future__ import annotations
@@ -143,11 +143,11 @@ class MetricAccumulator:
         """Add a batch's object poses: a list over iterations of (B,V,3), and the (B,V,3) truth.
 
         `symmetric`: optional {`gt_rot` (B,3,3), `gt_trans` (B,3), `template` (B,V,3),
-        `symmetries` (G,3,3)} for MPV-S (`learn.symmetry.mpv_sym_mm`).
+        `symmetries` (G,3,3)} for MPV-S (`learn.model.symmetry.mpv_sym_mm`).
         """
         self.mpv_rows.append(np.stack([mpv_mm(v, gt_verts) for v in iteration_verts], axis=1))
         if symmetric is not None:
-            from egophi.learn.symmetry import mpv_sym_mm
+            from egophi.learn.model.symmetry import mpv_sym_mm
 
             args = {k: _np(v) for k, v in symmetric.items()}
             self.mpv_sym_rows.append(np.stack([

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from egophi.learn.data import MESHES, DatasetStats
+from egophi.learn.data.dataset import MESHES, DatasetStats
 from egophi.sim.formats.sequence import SIDES
 
 

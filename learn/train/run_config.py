@@ -31,7 +31,7 @@ class TrainConfig:
     """Run directory: config.json, checkpoint.pt, best.pt and tb/ are written there."""
 
     config: str = "tiny"
-    """Named model/loss preset of egophi.learn.config ("tiny" or "paper")."""
+    """Named model/loss preset of egophi.learn.model.config ("tiny" or "paper")."""
 
     epochs: int = 10
     """Number of passes over the train split."""
@@ -96,7 +96,7 @@ class TrainConfig:
     augment_roll: float = 0.0
     """Camera-roll augmentation of the train split: each sample is seen by the camera rolled
     about its optical axis by a uniform angle in [-DEG, DEG] (image resampled, hands, pose and
-    forces rotated; learn.augment); 0 = off."""
+    forces rotated; learn.data.augment); 0 = off."""
 
     log_every: int = 10
     """Write train losses to TensorBoard every this many steps."""
@@ -116,8 +116,15 @@ class TrainConfig:
     model_builder: str = "egophi.learn.model.egophi:build_model"
     """Import path `module:function` of the model builder, called with the ModelConfig."""
 
-    loss_fn: str = "egophi.learn.losses:compute_losses"
+    loss_fn: str = "egophi.learn.model.losses:compute_losses"
     """Import path of `compute_losses(out, batch, loss_cfg) -> (total, terms)`."""
+
+
+# default import paths of runs written before egophi.learn's stage packages -> the current ones
+FORMER_PATHS = {
+    "egophi.learn.losses:compute_losses":  # learn_move: keep
+        "egophi.learn.model.losses:compute_losses",
+}
 
 
 def train_config_from_dict(raw: Mapping[str, Any]) -> TrainConfig:
@@ -125,9 +132,13 @@ def train_config_from_dict(raw: Mapping[str, Any]) -> TrainConfig:
 
     Runs written before the model and loss changes were nested carry flat `irm`,
     `backbone_weights` and `overrides` ("FIELD=VALUE,...") entries; they map to the same
-    ModelConfig / LossConfig changes as then. Unknown keys (e.g. "ddp") are ignored.
+    ModelConfig / LossConfig changes as then. Unknown keys (e.g. "ddp") are ignored. Import paths
+    of modules that have since moved (`FORMER_PATHS`) are read as their new ones.
     """
     raw = dict(raw)
+    for key in ("model_builder", "loss_fn"):
+        if raw.get(key) in FORMER_PATHS:
+            raw[key] = FORMER_PATHS[raw[key]]
     model, loss = dict(raw.pop("model", None) or {}), dict(raw.pop("loss", None) or {})
     if {"irm", "backbone_weights", "overrides"} & raw.keys():
         model_changes, loss_changes = parse_overrides(raw.pop("overrides", "") or "")
@@ -180,7 +191,7 @@ def parse_overrides(text: str) -> tuple[dict, dict]:
     Raises:
       InputError: an unknown field or a value of the wrong type.
     """
-    from egophi.learn.config import LossConfig, ModelConfig
+    from egophi.learn.model.config import LossConfig, ModelConfig
 
     out: tuple[dict, dict] = ({}, {})
     fields = [{f.name: f for f in dataclasses.fields(cls)} for cls in (ModelConfig, LossConfig)]
@@ -219,7 +230,7 @@ def build_configs(config: TrainConfig):
     Raises:
       InputError: an unknown preset, or a change of a field the config does not have.
     """
-    from egophi.learn.config import LossConfig, ModelConfig, loss_config, model_config
+    from egophi.learn.model.config import LossConfig, ModelConfig, loss_config, model_config
 
     for name, cls in (("model", ModelConfig), ("loss", LossConfig)):
         unknown = sorted(set(getattr(config, name)) - {f.name for f in dataclasses.fields(cls)})

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from egophi.learn.data_reader import MESHES, DatasetReader
+from egophi.learn.data.data_reader import MESHES, DatasetReader
 from egophi.sim.core.errors import InputError
 from egophi.sim.formats.sequence import SIDES
 

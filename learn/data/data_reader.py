@@ -2,7 +2,7 @@
 
 `DatasetReader` holds cached readers of one dataset directory (DESIGN.md "Learning dataset"):
 sequences brought into the camera frame (`world2cam` when given), dense labels, object
-templates and mesh edges. `egophi.learn.data.EgoPHIDataset` builds samples on top of it.
+templates and mesh edges. `egophi.learn.data.dataset.EgoPHIDataset` builds samples on top of it.
 """
 
 from __future__ import annotations

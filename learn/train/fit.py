@@ -12,7 +12,7 @@ RUN/tb/               TensorBoard logs: every loss term (per pose iteration too)
                       and metrics (contact P/R/F1, force MAE, MPV per iteration) under val/
 ```
 
-`egophi-learn plot --run RUN` draws these curves (`learn.plot`).
+`egophi-learn plot --run RUN` draws these curves (`learn.evaluate.plot`).
 
 A checkpoint carries the model, optimizer, scheduler, every RNG state, the epoch and step (and
 the position inside the epoch), the train statistics (force scales, contact frequencies), the
@@ -37,15 +37,15 @@ import numpy as np
 
 # torch and the dataset are imported inside the functions: the CLI builds its parser from
 # TrainConfig and must stay cheap to import.
-from egophi.learn.checkpoint import (  # noqa: F401  (re-exported: the training API)
+from egophi.learn.train.checkpoint import (  # noqa: F401  (re-exported: the training API)
     BEST,
     CHECKPOINT,
     load_checkpoint,
     model_from_checkpoint,
     save_checkpoint,
 )
-from egophi.learn.distributed import DistInfo, barrier, ddp_setup, ddp_teardown
-from egophi.learn.run_config import (  # noqa: F401  (re-exported: the training API)
+from egophi.learn.train.distributed import DistInfo, barrier, ddp_setup, ddp_teardown
+from egophi.learn.train.run_config import (  # noqa: F401  (re-exported: the training API)
     TrainConfig,
     build_configs,
     build_model,
@@ -55,7 +55,7 @@ from egophi.learn.run_config import (  # noqa: F401  (re-exported: the training 
     resolve_device,
     train_config_from_dict,
 )
-from egophi.learn.train_loop import LRFactor, TrainLoop, grad_norms, log_summary  # noqa: F401
+from egophi.learn.train.train_loop import LRFactor, TrainLoop, grad_norms, log_summary  # noqa: F401
 from egophi.sim.core.errors import InputError
 from egophi.sim.core.fileio import save_json
 
@@ -113,7 +113,7 @@ def _resume_config(config: TrainConfig, ckpt: dict) -> TrainConfig:
 def fit(config: TrainConfig, dist: DistInfo | None = None) -> FitResult:
     """Train (or resume) a run, in one process or as one rank of a data-parallel job.
 
-    With `dist` (from `learn.distributed.ddp_setup`, several processes) the model is wrapped in
+    With `dist` (from `learn.train.distributed.ddp_setup`, several processes) the model is wrapped in
     DDP, each rank trains on its share of every epoch's batches (`config.batch` is the batch of
     ONE rank), the loss history and the validation loss are reduced over ranks (so they, and
     every decision taken from them, are equal on all ranks), and only rank 0 writes config.json,
@@ -171,9 +171,9 @@ def fit(config: TrainConfig, dist: DistInfo | None = None) -> FitResult:
 
 
 def fit_ddp(config: TrainConfig, info: DistInfo | None = None) -> FitResult:
-    """`learn.train.fit` over the processes of a torchrun job (see the module docstring).
+    """`fit` over the processes of a torchrun job (see the module docstring).
 
-    A thin wrapper: the one training loop is `learn.train.fit(config, dist=info)`, so a DDP
+    A thin wrapper: the one training loop is `fit(config, dist=info)`, so a DDP
     checkpoint is an ordinary one (`predict`, `evaluate` and a single-process `--resume` read
     it). For one process this is `fit` on the device `ddp_setup` picked.
 

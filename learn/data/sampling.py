@@ -81,7 +81,7 @@ def make_loader(dataset, batch_size: int, *, shuffle: bool, seed: int = 0,
     """A DataLoader of object-grouped batches and its sampler.
 
     Args:
-      dataset: the split (an `egophi.learn.data.EgoPHIDataset`).
+      dataset: the split (an `egophi.learn.data.dataset.EgoPHIDataset`).
       batch_size: frames per batch.
       shuffle: reshuffle each epoch (train) or keep the dataset order (evaluation).
       seed: sampler seed.
@@ -122,7 +122,7 @@ def loader_throughput(dataset, batch_size: int = 8, workers: int = 8, batches: i
 
     device = torch.device(device)
 
-    def to_device(x):  # as `learn.data.to_device` (which imports this module)
+    def to_device(x):  # as `learn.data.dataset.to_device` (which imports this module)
         if isinstance(x, torch.Tensor):
             return x.to(device, non_blocking=True)
         return {k: to_device(v) for k, v in x.items()} if isinstance(x, dict) else x

@@ -1,6 +1,6 @@
 """Checkpoint files of a training run: writing, reading, and the model they hold.
 
-A checkpoint is a `torch.save`d dict; `learn.train` documents its keys. It is written
+A checkpoint is a `torch.save`d dict; `learn.train.fit` documents its keys. It is written
 atomically (`save_checkpoint`), so a crash never leaves a truncated file.
 """
 
@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from egophi.learn.run_config import build_model
+from egophi.learn.train.run_config import build_model
 from egophi.sim.core.errors import InputError
 from egophi.sim.core.fileio import atomic_path
 
@@ -67,8 +67,8 @@ def load_checkpoint(path: str | Path, map_location="cpu") -> dict:
 
 def model_from_checkpoint(ckpt: dict, device):
     """(model in eval mode, DatasetStats, ModelConfig) of a checkpoint."""
-    from egophi.learn.config import ModelConfig
-    from egophi.learn.data import DatasetStats
+    from egophi.learn.data.dataset import DatasetStats
+    from egophi.learn.model.config import ModelConfig
 
     model_cfg = ModelConfig(**ckpt["model_config"])
     # Backbone weights are in the state dict; do not require the original file.

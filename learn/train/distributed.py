@@ -8,11 +8,11 @@ Launch one process per device with torchrun, which sets `RANK`, `WORLD_SIZE`, `L
 `ddp_setup` reads those variables and starts the process group (NCCL on CUDA, gloo on CPU);
 `wrap_model` wraps the model in DDP (gradients are averaged over ranks in backward);
 `shard_batches` gives each rank every `world`-th batch of our object-grouped batch sampler
-(`learn.data.ObjectBatchSampler`), padded so that every rank runs the same number of steps (as
+(`learn.data.dataset.ObjectBatchSampler`), padded so that every rank runs the same number of steps (as
 `torch.utils.data.DistributedSampler`, but over whole batches, which keeps one object a batch).
 Every rank computes the same batch order from (seed, epoch), so no order is communicated.
 
-`learn.train.fit_ddp(config)` runs `learn.train.fit(config, dist=ddp_setup())`, the one training loop, over
+`learn.train.fit.fit_ddp(config)` runs `fit(config, dist=ddp_setup())`, the one training loop, over
 several processes: `--batch` is the batch of ONE rank (global batch = batch x world), only rank 0
 writes config.json, checkpoints and TensorBoard logs, the logged loss is the mean over ranks,
 validation is split over ranks and reduced, and a checkpoint holds every rank's RNG state so
@@ -252,7 +252,7 @@ class ShardedBatchSampler:
     them from (seed, epoch)); `batches()` (or iteration) gives the full epoch list.
 
     Args:
-      batch_sampler: e.g. `learn.data.ObjectBatchSampler`.
+      batch_sampler: e.g. `learn.data.dataset.ObjectBatchSampler`.
       rank, world_size: this rank and the number of ranks.
       pad: see `shard_batch_list`.
     """
@@ -294,7 +294,7 @@ def shard_batches(batch_sampler, rank: int, world_size: int, pad: str = "repeat"
 
 def sharded_loader(dataset, batch_size: int, info: DistInfo, *, shuffle: bool, seed: int = 0,
                    workers: int = 0, balanced: bool = False, pad: str = "repeat"):
-    """`learn.data.make_loader` with this rank's share of the object-grouped batches.
+    """`learn.data.dataset.make_loader` with this rank's share of the object-grouped batches.
 
     Returns:
       (loader, sharded sampler); call `sampler.set_epoch(e, skip)` before each epoch.
@@ -302,7 +302,7 @@ def sharded_loader(dataset, batch_size: int, info: DistInfo, *, shuffle: bool, s
     import torch
     from torch.utils.data import DataLoader
 
-    from egophi.learn.data import make_loader
+    from egophi.learn.data.dataset import make_loader
 
     _, base = make_loader(dataset, batch_size, shuffle=shuffle, seed=seed, workers=0,
                           balanced=balanced)
@@ -357,7 +357,7 @@ def barrier(info: DistInfo) -> None:
 
 def save_on_main(path: str | os.PathLike, state: dict, info: DistInfo) -> bool:
     """Write a checkpoint atomically from rank 0 only; returns whether this rank wrote it."""
-    from egophi.learn.checkpoint import save_checkpoint
+    from egophi.learn.train.checkpoint import save_checkpoint
 
     if not info.is_main:
         return False

@@ -44,8 +44,8 @@ import torch.nn.functional as F
 from jaxtyping import Float
 from torch import Tensor
 
-from egophi.learn.config import LossConfig
-from egophi.learn.rotation6d import geodesic_distance
+from egophi.learn.model.config import LossConfig
+from egophi.learn.model.rotation6d import geodesic_distance
 
 MESHES: tuple[str, ...] = ("left", "right", "object")
 TERMS: tuple[str, ...] = ("contact_bce", "contact_vcb", "contact_reg", "contact_smooth",
