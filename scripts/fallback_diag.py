@@ -88,16 +88,16 @@ def _row_causes(sa, call, zone):
 
     from egophi.sim.label import stages as fs
 
-    def one(lv, rv, lval, rval, arti, rot, trans, k, delta, tau):
+    def one(lv, rv, lval, rval, arti, rot, trans, params):
         st = fs.FrameState(left_verts=lv, right_verts=rv, left_valid=lval, right_valid=rval,
-                           arti=arti, rot=rot, trans=trans, k=k, delta=delta, tau=tau,
+                           arti=arti, rot=rot, trans=trans, params=params,
                            max_zone=zone[0], max_obj=zone[1], brute_rows=fs.BRUTE_ROWS)
         st = fs.candidates(sa, fs.broad_phase(sa, st))
         after_grid = jnp.sum(st.unresolved)
         return after_grid, jnp.sum(fs.exact_query(sa, st).unresolved)
 
     with jax.default_matmul_precision("highest"):
-        fn = jax.jit(jax.vmap(one, in_axes=(0, 0, 0, 0, 0, 0, 0, None, None, None)))
+        fn = jax.jit(jax.vmap(one, in_axes=(0, 0, 0, 0, 0, 0, 0, None)))
         return jax.device_get(fn(*call))
 
 

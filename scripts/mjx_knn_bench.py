@@ -75,7 +75,7 @@ def main() -> None:
             seq.left_verts[:B].astype(f32), seq.right_verts[:B].astype(f32),
             np.ones(B, bool), np.ones(B, bool), seq.object_arti[:B].astype(f32),
             seq.object_rot[:B].astype(f32), seq.object_trans[:B].astype(f32),
-            f32(params.spring_constant), f32(params.delta), f32(params.tau)))
+            params.resolved(f32)))
         t0 = time.perf_counter()
         exe = bm.jitted_labeller(zone, dev).lower(sa, *args).compile()
         t_comp = time.perf_counter() - t0

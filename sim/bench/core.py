@@ -134,8 +134,7 @@ def _frame_args(seq, lo, hi, B, dtype):
                  ("left_verts", "right_verts", "object_arti", "object_rot", "object_trans"))
 
 
-def raw_frame_labels(sa, left_verts, right_verts, arti, rot, trans, k, delta, tau,
-                     radius) -> dict:
+def raw_frame_labels(sa, left_verts, right_verts, arti, rot, trans, params, radius) -> dict:
     """Labels of one frame from MJX's raw sphere-piece contacts (no exact refinement).
 
     A contact of a sphere of `radius` (>= delta: the scene's broad-phase pad) has
@@ -150,7 +149,7 @@ def raw_frame_labels(sa, left_verts, right_verts, arti, rot, trans, k, delta, ta
     from mujoco import mjx
 
     from egophi.sim.core.rotation import axis_angle_to_matrix_jax
-    from egophi.sim.physics.contact import ContactParams, penalty_forces
+    from egophi.sim.physics.contact import penalty_forces
 
     R = axis_angle_to_matrix_jax(rot)
     lv, rv = (left_verts - trans) @ R, (right_verts - trans) @ R
@@ -176,7 +175,7 @@ def raw_frame_labels(sa, left_verts, right_verts, arti, rot, trans, k, delta, ta
     best = best[:N]
     s = jnp.where(jnp.isfinite(best), radius - best, jnp.inf)
     force, contact, dist = penalty_forces(s, normal @ R.T, jnp.isfinite(best),
-                                          ContactParams(delta=delta, tau=tau, k=k), jnp)
+                                          params, jnp)
     from egophi.sim.label.exact import scatter_rows
 
     return scatter_rows(sa, jnp.arange(N), force, contact, dist, {})
@@ -210,18 +209,17 @@ def _direct_mjx(frames, scene, params, setting, device, repeats):
                 lambda x: x.astype(wide[x.dtype]) if getattr(x, "dtype", None) in wide else x, sa)
         sa = jax.block_until_ready(sa)
         put_s = time.perf_counter() - t0
-        consts = tuple(jnp.asarray(v, dt) for v in (params.spring_constant, params.delta,
-                                                    params.tau))
+        dparams = params.resolved(dt)
         radius = jnp.asarray(float(getattr(scene, "sphere_radius", 0.0) or params.delta), dt)
         if setting.refine:
             N = sa.num_slots
 
-            def one(sa, lv, rv, a, r, t, k, dl, ta):
-                return backend_mjx.label_frames_jax(sa, lv, rv, a, r, t, k, dl, ta, max_zone=N)
+            def one(sa, lv, rv, a, r, t, p):
+                return backend_mjx.label_frames_jax(sa, lv, rv, a, r, t, p, max_zone=N)
         else:
-            def one(sa, lv, rv, a, r, t, k, dl, ta):
-                return jax.vmap(raw_frame_labels, (None, 0, 0, 0, 0, 0, None, None, None, None))(
-                    sa, lv, rv, a, r, t, k, dl, ta, radius)
+            def one(sa, lv, rv, a, r, t, p):
+                return jax.vmap(raw_frame_labels, (None, 0, 0, 0, 0, 0, None, None))(
+                    sa, lv, rv, a, r, t, p, radius)
         fn = jax.jit(one)
 
         def run_all():
@@ -229,7 +227,7 @@ def _direct_mjx(frames, scene, params, setting, device, repeats):
             for lo in range(0, F, B):
                 hi = min(F, lo + B)
                 args = jax.device_put(_frame_args(seq, lo, hi, B, dt), device)
-                out = jax.device_get(fn(sa, *args, *consts))
+                out = jax.device_get(fn(sa, *args, dparams))
                 res.append({k: np.asarray(v)[:hi - lo] for k, v in out.items()})
             return {k: np.concatenate([r[k] for r in res]) for k in res[0]}
 

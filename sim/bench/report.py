@@ -83,7 +83,6 @@ def stage_breakdown(frames, setting, params, device, batch: int, tmp: Path) -> d
       dict of seconds / rates / MiB (keys printed by `format_breakdown`).
     """
     import jax
-    import jax.numpy as jnp
 
     from egophi.sim.bench.core import _build, _write_seconds
     from egophi.sim.label import stages as frame_stages
@@ -103,12 +102,7 @@ def stage_breakdown(frames, setting, params, device, batch: int, tmp: Path) -> d
             break
         zone = ex.grow(zone, host, batch)
     t_full = _median_time(lambda: full(sa, *args))
-    lv, rv, lval, rval, arti, rot, trans, k, delta, tau = args
-    state = frame_stages.FrameState(
-        left_verts=lv, right_verts=rv, left_valid=lval, right_valid=rval, arti=arti, rot=rot,
-        trans=trans, **{n: jnp.broadcast_to(v, (batch,)) for n, v in
-                        (("k", k), ("delta", delta), ("tau", tau))},
-        max_zone=zone[0], max_obj=zone[1])
+    state = frame_stages.initial_state(*args, max_zone=zone[0], max_obj=zone[1])
     stages = _timed_stages(sa, state)
     res = jax.block_until_ready(full(sa, *args))
     t0 = time.perf_counter()

@@ -20,7 +20,6 @@ in `frame_inputs`; both are re-exported here.
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from typing import TYPE_CHECKING
 
@@ -43,16 +42,12 @@ if TYPE_CHECKING:  # heavy or optional imports only for annotations
 # compute_labels
 # ---------------------------------------------------------------------------------------------
 
-def _default_params(scene):
+def _default_params(scene) -> ContactParams:
+    """The scene's own `ContactParams` (the object `load_scene` read), else the defaults."""
     from egophi.sim.physics.contact import ContactParams
 
     p = getattr(scene, "params", None) if scene is not None else None
-    if p is None:
-        return ContactParams()
-    if isinstance(p, dict):
-        names = {f.name for f in dataclasses.fields(ContactParams)}
-        return ContactParams(**{k: v for k, v in p.items() if k in names})
-    return p
+    return ContactParams() if p is None else p
 
 
 def _versions() -> dict[str, str]:
@@ -258,18 +253,19 @@ def scene_arrays(scene: Scene, left_faces=None, right_faces=None, num_left_verts
                              num_near_verts=num_near_verts, device=device)
 
 
-def label_frames_jax(scene_arrays, left_verts, right_verts, arti, rot, trans, k, delta,
-                     tau: float = 0.0025, left_valid=None, right_valid=None,
+def label_frames_jax(scene_arrays, left_verts, right_verts, arti, rot, trans,
+                     params: ContactParams, left_valid=None, right_valid=None,
                      max_zone: int | None = None) -> dict:
     """Differentiable labels of a batch of frames (JAX), usable under `jax.grad` / `jax.jit`.
 
     Gradients flow through the exact refinement: `*_force`, finite `*_dist` and
-    `object_force` are differentiable in the hand vertices, `rot`, `trans`, `arti`, `k` and
-    `delta`. The MJX broad phase and candidate selection are discrete, and so are the masks
+    `object_force` are differentiable in the hand vertices, `rot`, `trans`, `arti`, and
+    `params.k` and `params.delta` (`params`: a `ContactParams` pytree of scalars, e.g.
+    `ContactParams().resolved()`). The MJX broad phase and candidate selection are discrete, and so are the masks
     (`*_contact`, `object_contact`): no gradient. See `egophi.sim.label.backends.mjx.label_frames_jax`
     for shapes.
     """
     from egophi.sim.label.backends import mjx as backend_mjx
 
     return backend_mjx.label_frames_jax(scene_arrays, left_verts, right_verts, arti, rot, trans,
-                                        k, delta, tau, left_valid, right_valid, max_zone)
+                                        params, left_valid, right_valid, max_zone)

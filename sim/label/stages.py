@@ -57,6 +57,7 @@ from egophi.sim.physics import surface_query
 # the float64 host reference. The budget trades device time for host fallbacks (BENCHMARKS.md).
 BRUTE_ROWS = 64
 BRUTE_POINTS = 32  # uncertain object vertices per hand brute-forced by the exact object mask
+_contact._register_pytrees()  # ContactParams (a FrameState field) is a pytree from here on
 
 
 def _later():
@@ -69,7 +70,9 @@ class FrameState:
     """One frame on its way through the stages (a pytree; None = not computed yet).
 
     Inputs: `left_verts (V_L,3)`, `right_verts (V_R,3)` world frame; `left_valid`,
-    `right_valid` (); `arti` (); `rot (3,)`; `trans (3,)`; `k`, `delta`, `tau` ().
+    `right_valid` (); `arti` (); `rot (3,)`; `trans (3,)`; `params`, the
+    `physics.contact.ContactParams` of the labels (leaves `k`, `delta`, `tau`, `stiffness` ()
+    per frame; the one object `penalty` and `object_mask_stage` read).
 
     Attributes filled by `broad_phase`: `R (3,3)` object rotation, `lv`, `rv` hand vertices in
       the object frame, `Ra (3,3)` hinge rotation, `idx (M,)` slot of each zone row (padding =
@@ -96,9 +99,7 @@ class FrameState:
     arti: jax.Array
     rot: jax.Array
     trans: jax.Array
-    k: jax.Array
-    delta: jax.Array
-    tau: jax.Array
+    params: _contact.ContactParams
     R: jax.Array | None = _later()
     lv: jax.Array | None = _later()
     rv: jax.Array | None = _later()
@@ -240,8 +241,8 @@ def penalty(sa, st: FrameState) -> FrameState:
     del sa  # the law needs no scene arrays
     normal_w = st.normal @ st.R.T
     has_face = st.row_ok & (st.face >= 0)
-    params = _contact.ContactParams(delta=st.delta, tau=st.tau, k=st.k)
-    force, contact, dist_out = _contact.penalty_forces(st.dist, normal_w, has_face, params, jnp)
+    force, contact, dist_out = _contact.penalty_forces(st.dist, normal_w, has_face, st.params,
+                                                       jnp)
     return dataclasses.replace(st, has_face=has_face,
                                force=jnp.where(has_face[:, None], force, 0.0),
                                contact=contact & has_face,
@@ -263,7 +264,7 @@ def object_mask_stage(sa, st: FrameState) -> FrameState:
     faces_l, faces_r = sa.meshes.side_faces()
     hands = ((st.lv, st.left_valid, faces_l), (st.rv, st.right_valid, faces_r))
     obj_contact, unresolved, num_obj, over = object_mask_batch(
-        sa, sa.exact, hands, st.contact, st.face, st.bary, st.tau, st.Ra, st.max_obj,
+        sa, sa.exact, hands, st.contact, st.face, st.bary, st.params.tau, st.Ra, st.max_obj,
         brute_points=st.brute_points)
     return dataclasses.replace(st, object_contact=obj_contact, unresolved_object=unresolved,
                                num_obj=num_obj, obj_overflow=over)
@@ -297,23 +298,31 @@ def scatter(sa, st: FrameState) -> dict:
     return scatter_rows(sa, st.idx, st.force, st.contact, st.dist_out, out)
 
 
-def label_batch(sa, left_verts, right_verts, left_valid, right_valid, arti, rot, trans, k,
-                delta, tau, max_zone: int, max_obj: int, brute_rows: int = BRUTE_ROWS,
-                brute_points: int = BRUTE_POINTS) -> dict:
+def initial_state(left_verts, right_verts, left_valid, right_valid, arti, rot, trans,
+                  params: _contact.ContactParams, max_zone: int, max_obj: int,
+                  brute_rows: int = BRUTE_ROWS, brute_points: int = BRUTE_POINTS) -> FrameState:
+    """The batched `FrameState` of B frames before the first stage: per-frame inputs with a
+    leading axis B, `params` (scalar leaves) broadcast to (B,) so that `batched` vmaps it."""
+    B = arti.shape[0]
+    params = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(jnp.asarray(x), (B,)), params)
+    return FrameState(left_verts=left_verts, right_verts=right_verts, left_valid=left_valid,
+                      right_valid=right_valid, arti=arti, rot=rot, trans=trans, params=params,
+                      max_zone=int(max_zone), max_obj=int(max_obj), brute_rows=int(brute_rows),
+                      brute_points=int(brute_points))
+
+
+def label_batch(sa, left_verts, right_verts, left_valid, right_valid, arti, rot, trans,
+                params: _contact.ContactParams, max_zone: int, max_obj: int,
+                brute_rows: int = BRUTE_ROWS, brute_points: int = BRUTE_POINTS) -> dict:
     """Exact labels of B frames: `scatter` of the states after every stage of `STAGES`.
 
-    Per-frame inputs have a leading axis B; `k`, `delta`, `tau` are scalars. See `scatter` for
-    the outputs (each with a leading B). `brute_rows` / `brute_points` are the device's
-    brute-force budgets per frame (static); the rescue pass of `label.backends.mjx.MjxExecutor` sets
-    them to every row and candidate.
+    Per-frame inputs have a leading axis B; `params` is a `ContactParams` of scalars (as
+    `ContactParams.resolved()` gives). See `scatter` for the outputs (each with a leading B).
+    `brute_rows` / `brute_points` are the device's brute-force budgets per frame (static); the
+    rescue pass of `label.backends.mjx.MjxExecutor` sets them to every row and candidate.
     """
-    B = arti.shape[0]
-    per = lambda x: jnp.broadcast_to(jnp.asarray(x), (B,))  # noqa: E731
-    st = FrameState(left_verts=left_verts, right_verts=right_verts, left_valid=left_valid,
-                    right_valid=right_valid, arti=arti, rot=rot, trans=trans, k=per(k),
-                    delta=per(delta), tau=per(tau), max_zone=int(max_zone),
-                    max_obj=int(max_obj), brute_rows=int(brute_rows),
-                    brute_points=int(brute_points))
+    st = initial_state(left_verts, right_verts, left_valid, right_valid, arti, rot, trans,
+                       params, max_zone, max_obj, brute_rows, brute_points)
     with jax.named_scope("label_batch"):
         for stage in STAGES:
             st = batched(stage)(sa, st)

@@ -61,6 +61,11 @@ class ContactParams:
     `k = 10 * 10 / 0.02 = 5000 N/m`. Only the product matters for the labels, so `k` may be
     given directly instead.
 
+    A JAX pytree (all four fields are leaves, registered once JAX is imported): this one object
+    travels from `build-scene` / the scene manifest through the backends into the stages and
+    `penalty_forces`; `resolved()` gives the float32 copy the device kernels take (traced,
+    differentiable in `k` and `delta`).
+
     Attributes:
       stiffness: SOFA `contactStiffness` of each body (dimensionless in SOFA; both bodies equal).
       delta:     contact distance: width of the proximity zone, m.
@@ -94,6 +99,12 @@ class ContactParams:
                 raise ValueError(f"ContactParams.{name} must be a positive number, got {value!r}")
         return self
 
+    def resolved(self, dtype=np.float32) -> ContactParams:
+        """These parameters as the kernels take them: `k` = `spring_constant`, every field a
+        `dtype` scalar (the leaves of the pytree that travels through jit / vmap / grad)."""
+        cast = np.dtype(dtype).type
+        return ContactParams(stiffness=cast(self.stiffness), delta=cast(self.delta),
+                             tau=cast(self.tau), k=cast(self.spring_constant))
 
 
 

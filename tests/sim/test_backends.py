@@ -337,14 +337,16 @@ def test_grad_of_total_force_matches_finite_differences(tmp_path_factory):
     sa = make_scene_arrays(scene, bf, bf, V, V)
     w = np.array([0.3, -0.5, 1.0])
 
-    def total(tr, k, delta):
+    def total(tr, params):
         o = label_frames_jax(sa, jnp.asarray(lw[None], jnp.float32),
                              jnp.asarray(lw[None] + 5.0, jnp.float32), jnp.zeros(1),
-                             jnp.asarray(rot, jnp.float32), tr, k, delta)
+                             jnp.asarray(rot, jnp.float32), tr, params)
         return jnp.sum(o["left_force"] * jnp.asarray(w, jnp.float32))
 
-    g_t, g_k, g_d = jax.jit(jax.grad(total, argnums=(0, 1, 2)))(
-        jnp.asarray(trans, jnp.float32), jnp.float32(5000.0), jnp.float32(0.02))
+    # the ContactParams pytree itself is differentiated: its gradient is a ContactParams
+    g_t, g_p = jax.jit(jax.grad(total, argnums=(0, 1)))(
+        jnp.asarray(trans, jnp.float32), ContactParams(k=5000.0, delta=0.02).resolved())
+    g_k, g_d = g_p.k, g_p.delta
 
     def total64(tr=trans, k=5000.0, delta=0.02):
         lab = compute_labels(seq.replace(object_trans=tr), scene, backend="mujoco",

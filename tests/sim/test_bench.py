@@ -208,7 +208,7 @@ def test_breakdown_times_the_stages_the_labeller_composes(tmp_path, monkeypatch)
     f32 = np.float32
     jax.make_jaxpr(lambda *a: label_frames_jax(sa, *a))(
         seq.left_verts.astype(f32), seq.right_verts.astype(f32), seq.object_arti.astype(f32),
-        seq.object_rot.astype(f32), seq.object_trans.astype(f32), f32(5000), f32(0.02))
+        seq.object_rot.astype(f32), seq.object_trans.astype(f32), PARAMS.resolved())
     assert calls == names  # the labeller: every stage once, in order
     calls.clear()
     row = stage_breakdown(frames, BenchSetting("mjx", batch=2), PARAMS, jax.devices("cpu")[0], 2,

@@ -19,8 +19,9 @@ sphere-piece collision as the broad phase and the one-rings of the K nearest obj
 as candidates; BENCHMARKS.md measures what it misses.
 
 The differentiable entry point `label_frames_jax` exposes the same computation: gradients flow
-through the exact closest points into hand vertices, object pose, k and delta (forces and
-distances); the zone, the candidate selection and the masks are discrete (no gradient).
+through the exact closest points into hand vertices, object pose and the `ContactParams`
+pytree's k and delta (forces and distances); the zone, the candidate selection and the masks
+are discrete (no gradient).
 """
 
 from __future__ import annotations
@@ -52,22 +53,24 @@ from egophi.sim.label.zones import (
     remembered_zone,
     start_zone,
 )
+from egophi.sim.physics import contact as _contact
 
 log = logging.getLogger(__name__)
+_contact._register_pytrees()  # ContactParams enters jit as a pytree (its leaves k, delta, tau)
 
 
 # ---------------------------------------------------------------------------------------------
 # Labelling function
 # ---------------------------------------------------------------------------------------------
 
-def label_frames_jax(scene_arrays: SceneArrays, left_verts, right_verts, arti, rot, trans, k,
-                     delta, tau: float = 0.0025, left_valid=None, right_valid=None,
+def label_frames_jax(scene_arrays: SceneArrays, left_verts, right_verts, arti, rot, trans,
+                     params, left_valid=None, right_valid=None,
                      max_zone: int | None = None, max_obj: int | None = None,
                      brute: tuple | None = None) -> dict:
     """Differentiable labels of a batch of frames.
 
     Gradients (e.g. `jax.grad` of the total force) flow through the exact closest points into
-    `left_verts`, `right_verts`, `rot`, `trans`, `arti`, `k` and `delta`: the outputs
+    `left_verts`, `right_verts`, `rot`, `trans`, `arti`, `params.k` and `params.delta`: the outputs
     `*_force`, `*_dist` (finite entries) and `object_force` are differentiable. The zone, the
     candidate triangles, `*_contact`, `object_contact` and the flags are discrete: no
     gradient. Not jitted here: wrap in `jax.jit` (sizes static) as `jitted_labeller` does.
@@ -79,9 +82,9 @@ def label_frames_jax(scene_arrays: SceneArrays, left_verts, right_verts, arti, r
       arti: (F,) hinge angle, rad.
       rot: (F,3) object axis-angle.
       trans: (F,3) object translation, m.
-      k: () spring constant, N/m.
-      delta: () contact zone, m (at most the scene's delta).
-      tau: () contact threshold, m.
+      params: `physics.contact.ContactParams` with scalar leaves (`ContactParams.resolved()`;
+        a pytree, passed as is to the stages and `penalty_forces`): `k` N/m, `delta` m (at
+        most the scene's delta), `tau` m.
       left_valid, right_valid: (F,) bool (default all True).
       max_zone: hand vertices refined per frame (default: all kept vertices, never overflows).
       max_obj: object-mask tests per frame and hand, on average over the batch (candidates
@@ -108,22 +111,22 @@ def label_frames_jax(scene_arrays: SceneArrays, left_verts, right_verts, arti, r
         # Full float32 matmuls: TF32 (the GPU default) would move vertices by ~0.1 mm at 10 cm.
         with jax.default_matmul_precision("highest"):
             return label_batch(scene_arrays, left_verts, right_verts, lvalid, rvalid, arti, rot,
-                               trans, k, delta, tau, max_zone=M, max_obj=MO, brute_rows=rows,
+                               trans, params, max_zone=M, max_obj=MO, brute_rows=rows,
                                brute_points=points)
     from egophi.sim.label.backends.mjx_knn import frame_labels
 
     fn = functools.partial(frame_labels, scene_arrays, max_zone=M)
     with jax.default_matmul_precision("highest"):
-        return jax.vmap(fn, in_axes=(0, 0, 0, 0, 0, 0, 0, None, None, None))(
-            left_verts, right_verts, lvalid, rvalid, arti, rot, trans, k, delta, tau)
+        return jax.vmap(fn, in_axes=(0, 0, 0, 0, 0, 0, 0, None))(
+            left_verts, right_verts, lvalid, rvalid, arti, rot, trans, params)
 
 
 @functools.lru_cache(maxsize=8)
 def _jitted(zone: Zone, device_kind: str, brute: tuple | None):
     del device_kind  # part of the cache key only
 
-    def run(sa, lv, rv, lval, rval, arti, rot, trans, k, delta, tau):
-        return label_frames_jax(sa, lv, rv, arti, rot, trans, k, delta, tau, lval, rval,
+    def run(sa, lv, rv, lval, rval, arti, rot, trans, params):
+        return label_frames_jax(sa, lv, rv, arti, rot, trans, params, lval, rval,
                                 max_zone=zone[0], max_obj=zone[1], brute=brute)
 
     return jax.jit(run)
@@ -234,9 +237,9 @@ def batch_from_memory(sa, device, args_fn, zone_fn, num_frames: int) -> int:
         B = max(1, 2 ** int(math.floor(math.log2(max(1.0, B * budget / need)))))
 
 
-def _batch_args(per_frame: tuple, scalars: tuple):
+def _batch_args(per_frame: tuple, params):
     """`args(lo, hi, B)`: frames lo:hi of `per_frame` padded to B with invalid copies of the
-    last frame (fixed shapes), then `scalars`."""
+    last frame (fixed shapes), then `params` (the labeller's last argument)."""
 
     def args(lo, hi, B):
         out = []
@@ -248,7 +251,7 @@ def _batch_args(per_frame: tuple, scalars: tuple):
                     pad[:] = False
                 a = np.concatenate([a, pad])
             out.append(a)
-        return (*out, *scalars)
+        return (*out, params)
 
     return args
 
@@ -272,11 +275,11 @@ class JaxExecutor(Executor):
         f32 = np.float32
         verts = {s: (np.zeros((F, self.nv[s], 3)) if hands[s][0] is None else hands[s][0])
                  for s in SIDES}
-        self.consts = (f32(params.spring_constant), f32(params.delta), f32(params.tau))
+        self.device_params = params.resolved(f32)  # the float32 pytree the stages take
         self.per_frame = (verts["left"].astype(f32), verts["right"].astype(f32),
                           self.valid["left"], self.valid["right"], arti.astype(f32),
                           rot.astype(f32), trans.astype(f32))
-        self.args = _batch_args(self.per_frame, self.consts)
+        self.args = _batch_args(self.per_frame, self.device_params)
         self.num_object_verts = int(self.sa.object_verts.shape[0])
         self.idle = self.sa.num_slots == 0 or F == 0  # every vertex culled: nothing can touch
         self._counts = None
@@ -402,7 +405,7 @@ class MjxExecutor(JaxExecutor):
         zone = getattr(self, "final_zone", self.zone)
         zone = (zone[0], self.num_object_verts)  # every candidate of every frame fits ...
         brute = (zone_rows(self.sa, zone[0]), self.num_object_verts)  # ... and is brute-forced
-        args = _batch_args(tuple(a[frames] for a in self.per_frame), self.consts)
+        args = _batch_args(tuple(a[frames] for a in self.per_frame), self.device_params)
         n, R, parts = len(frames), RESCUE_BATCH, []
         for lo in range(0, n, R):
             a = jax.device_put(args(lo, min(n, lo + R), R), self.dev)

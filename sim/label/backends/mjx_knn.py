@@ -55,10 +55,6 @@ def _pose_template(sa, arti: jax.Array):
     return verts, surface_query.PseudoNormals(face=face, edge=edge, vert=vert)
 
 
-def _params(k, delta, tau):
-    return _contact.ContactParams(delta=delta, tau=tau, k=k)
-
-
 def _broad_phase(sa, points_obj: jax.Array, slot_valid: jax.Array, arti: jax.Array):
     """MJX sphere-piece collision -> (N,) bool: the vertex's sphere touches some piece."""
     from mujoco import mjx
@@ -80,7 +76,7 @@ def _broad_phase(sa, points_obj: jax.Array, slot_valid: jax.Array, arti: jax.Arr
 
 
 def frame_labels(sa, left_verts, right_verts, left_valid, right_valid, arti, rot,
-                 trans, k, delta, tau, max_zone: int) -> dict:
+                 trans, params, max_zone: int) -> dict:
     """Labels of one frame (vmapped by `label_frames_jax`).
 
     Args:
@@ -90,7 +86,7 @@ def frame_labels(sa, left_verts, right_verts, left_valid, right_valid, arti, rot
       left_valid, right_valid: () bool, hand present.
       arti: () hinge angle, rad.
       rot, trans: (3,) object axis-angle and translation.
-      k: () spring constant N/m; delta: () zone m; tau: () contact threshold m.
+      params: `physics.contact.ContactParams` of scalars (k N/m, delta m, tau m).
       max_zone: M, in-zone hand vertices refined (static; `overflow` reports more).
 
     Returns:
@@ -122,7 +118,7 @@ def frame_labels(sa, left_verts, right_verts, left_valid, right_valid, arti, rot
     normal_w = q.normal @ R.T
     has_face = row_ok & (q.face >= 0)
     force, contact, dist_out = _contact.penalty_forces(q.dist, normal_w, has_face,
-                                                       _params(k, delta, tau), jnp)
+                                                       params, jnp)
     force = jnp.where(has_face[:, None], force, 0.0)
     contact = contact & has_face
     dist_out = jnp.where(has_face, dist_out, jnp.inf)
@@ -136,7 +132,7 @@ def frame_labels(sa, left_verts, right_verts, left_valid, right_valid, arti, rot
         jnp.repeat(contact, 3) & (q.bary.reshape(-1) > 0))
     if sa.has_hand_faces and sa.meshes.hand_faces.shape[0] > 0:
         obj_contact = obj_contact | _near_hand(sa, hand_all, verts_t, idx_c, near_v,
-                                               has_face & jnp.isfinite(dist_out), tau)
+                                               has_face & jnp.isfinite(dist_out), params.tau)
 
     out = {"object_force": obj_force, "object_contact": obj_contact,
            "overflow": num_zone > M, "num_zone": num_zone}

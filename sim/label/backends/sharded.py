@@ -146,7 +146,7 @@ def sharded_labeller(zone: tuple, mesh):
     Arguments of the returned function, in order: scene arrays (replicated), left_verts
     (B,V_L,3), right_verts (B,V_R,3), left_valid (B,), right_valid (B,), arti (B,), rot (B,3),
     trans (B,3) (all split along frames, B = per-device batch x devices), and the replicated
-    scalars k, delta, tau. Returns `label_frames_jax`'s dict (flags included), split along
+    `ContactParams` pytree (scalar leaves). Returns `label_frames_jax`'s dict (flags included), split along
     frames.
     """
     import jax
@@ -156,13 +156,13 @@ def sharded_labeller(zone: tuple, mesh):
 
     max_zone, max_obj = zone
 
-    def per_device(sa, lv, rv, lval, rval, arti, rot, trans, k, delta, tau):
+    def per_device(sa, lv, rv, lval, rval, arti, rot, trans, params):
         # The same call as backend_mjx's single-device `jitted_labeller`, on this device's block.
-        return label_frames_jax(sa, lv, rv, arti, rot, trans, k, delta, tau, lval, rval,
+        return label_frames_jax(sa, lv, rv, arti, rot, trans, params, lval, rval,
                                 max_zone=max_zone, max_obj=max_obj)
 
     split, rep = P(FRAME_AXIS), P()
-    fn = jax.shard_map(per_device, mesh=mesh, in_specs=(rep,) + (split,) * 7 + (rep,) * 3,
+    fn = jax.shard_map(per_device, mesh=mesh, in_specs=(rep,) + (split,) * 7 + (rep,),
                        out_specs=split)
     return jax.jit(fn)
 
@@ -221,7 +221,8 @@ class ShardedExecutor(JaxExecutor):
         self.batch = max(1, self.plan.call_frames)
         self.zone = self.zone_for(self.plan.per_device_batch)  # each device's block
         self.split = NamedSharding(self.mesh, PartitionSpec(FRAME_AXIS))
-        self.scalars = jax.device_put(self.consts, NamedSharding(self.mesh, PartitionSpec()))
+        self.params_rep = jax.device_put(self.device_params,
+                                         NamedSharding(self.mesh, PartitionSpec()))
         self.desc = f"label mjx x{len(self.devs)} {self.devs[0].platform}"
 
     def place(self, scene, hands, num_near_verts, candidates):
@@ -232,8 +233,8 @@ class ShardedExecutor(JaxExecutor):
     def dispatch(self, lo: int, hi: int, zone):
         import jax
 
-        frames = jax.device_put(self.args(lo, hi, self.batch)[:-len(self.consts)], self.split)
-        return sharded_labeller(tuple(zone), self.mesh)(self.sa, *frames, *self.scalars)
+        frames = jax.device_put(self.args(lo, hi, self.batch)[:-1], self.split)
+        return sharded_labeller(tuple(zone), self.mesh)(self.sa, *frames, self.params_rep)
 
     def meta(self) -> dict:
         n = len(self.devs)
