@@ -455,7 +455,7 @@ def test_c_mujoco_backend_imports_no_jax():
     import subprocess
     import sys
 
-    code = ("import sys, egophi.sim.label.backends.mujoco, egophi.sim.formats.labels, egophi.sim.geometry.tri_grid; "
+    code = ("import sys, egophi.sim.label.backends.mujoco, egophi.sim.label.backends.reference, egophi.sim.formats.labels, egophi.sim.geometry.tri_grid; "
             "print(sorted(m for m in sys.modules if m == 'jax' or m.startswith('jax.')))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]", out.stdout

@@ -226,7 +226,7 @@ def test_bench_reference_uses_the_objects_sign_rule():
     from egophi.sim.bench.core import run_reference
     from egophi.sim.bench.frames import make_frames
     from egophi.sim.geometry.mesh_check import analyze_object
-    from egophi.sim.label.backends.mujoco import reference_frames
+    from egophi.sim.label.backends.reference import reference_frames
     from egophi.sim.objects.load import load_object
     from egophi.sim.physics.contact import ContactParams
 

@@ -30,7 +30,7 @@ def _labels(seq, obj, **kw):
 
 
 def _reference(seq, obj):
-    from egophi.sim.label.backends.mujoco import label_sequence_reference
+    from egophi.sim.label.backends.reference import label_sequence_reference
 
     return label_sequence_reference(seq, PARAMS, progress=False, obj=obj)[0]
 

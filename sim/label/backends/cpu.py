@@ -374,7 +374,7 @@ class CpuExecutor(Executor):
         return out
 
     def fallback(self, frames: np.ndarray) -> dict:
-        from egophi.sim.label.backends.mujoco import reference_frames
+        from egophi.sim.label.backends.reference import reference_frames
 
         return reference_frames(self.seq, self.obj, self.params, frames, self.rule)
 

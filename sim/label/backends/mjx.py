@@ -10,7 +10,7 @@ contact mask (`hand_mask`). Rows the grid cannot certify are brute-forced on the
 to `label.stages.BRUTE_ROWS` per frame) or flag the frame; flagged frames are run again on the
 device with every uncertain row brute-forced (`MjxExecutor`'s rescue pass, on a GPU), and
 those still uncertain are recomputed by the float64 reference on the host
-(`label.backends.mujoco.reference_frames`); both are counted in the labels' meta. MJX's collision is not
+(`label.backends.reference.reference_frames`); both are counted in the labels' meta. MJX's collision is not
 needed on this path. The loop over a sequence's batches is `label.driver.drive`; `MjxExecutor`
 (one device) and `label.backends.sharded.ShardedExecutor` (local devices) are its JAX executors.
 
@@ -310,7 +310,7 @@ class JaxExecutor(Executor):
         remember_zone(self.sa, zone)
 
     def fallback(self, frames) -> dict:
-        from egophi.sim.label.backends.mujoco import reference_frames
+        from egophi.sim.label.backends.reference import reference_frames
 
         return reference_frames(self.seq, scene_object(self.scene), self.params, frames,
                                 self.sa.sign_rule)

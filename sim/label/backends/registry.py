@@ -144,7 +144,7 @@ def _mujoco(job: Job) -> Executor:
 
 
 def _reference(job: Job) -> Executor:
-    from egophi.sim.label.backends.mujoco import ReferenceExecutor
+    from egophi.sim.label.backends.reference import ReferenceExecutor
 
     obj = getattr(job.scene, "object", None) if job.scene is not None else None
     return ReferenceExecutor(job.seq, job.params, obj=obj, progress=job.progress)
