@@ -89,12 +89,13 @@ def _row_causes(sa, call, zone):
     from egophi.sim.label import stages as fs
 
     def one(lv, rv, lval, rval, arti, rot, trans, params):
-        st = fs.FrameState(left_verts=lv, right_verts=rv, left_valid=lval, right_valid=rval,
-                           arti=arti, rot=rot, trans=trans, params=params,
-                           max_zone=zone[0], max_obj=zone[1], brute_rows=fs.BRUTE_ROWS)
+        inputs = fs.FrameInputs(left_verts=lv, right_verts=rv, left_valid=lval,
+                                right_valid=rval, arti=arti, rot=rot, trans=trans, params=params)
+        st = fs.FrameState(inputs=inputs, max_zone=zone[0], max_obj=zone[1],
+                           brute_rows=fs.BRUTE_ROWS)
         st = fs.candidates(sa, fs.broad_phase(sa, st))
-        after_grid = jnp.sum(st.unresolved)
-        return after_grid, jnp.sum(fs.exact_query(sa, st).unresolved)
+        after_grid = jnp.sum(st.candidates.unresolved)
+        return after_grid, jnp.sum(fs.exact_query(sa, st).query.unresolved)
 
     with jax.default_matmul_precision("highest"):
         fn = jax.jit(jax.vmap(one, in_axes=(0, 0, 0, 0, 0, 0, 0, None)))

@@ -2,7 +2,7 @@
 
 A batch of exact labels (`candidates="grid"`) is the composition
 
-    label_batch = batched(scatter)(sa, ... batched(STAGES[0])(sa, FrameState(inputs)))
+    label_batch = batched(scatter)(sa, ... batched(STAGES[0])(sa, initial_state(inputs)))
 
 of the stages, in order (`STAGES`); all but the last are per frame (vmapped by `batched`):
 
@@ -19,8 +19,9 @@ of the stages, in order (`STAGES`); all but the last are per frame (vmapped by `
    across frames (`label.object_mask.object_mask_batch`; it runs on batched states);
 
 then `scatter` puts the rows back onto the hand vertices and adds the frame's flags. Each stage
-takes the scene arrays and a state and returns a new state with its fields filled (pure, no
-host round trip); the static sizes `max_zone` / `max_obj` are pytree metadata. `label_batch`
+takes the scene arrays and a state and returns a new state with its own part filled (pure, no
+host round trip): `FrameInputs` -> `ZoneRows` -> `PartCandidates` -> `RowQuery` -> `RowForces`
+-> `Reactions` -> `ObjectMask`, small pytrees whose fields say their shapes; the static sizes `max_zone` / `max_obj` are pytree metadata. `label_batch`
 iterates over `STAGES` and `bench --breakdown` times the same tuple, so what is timed is what
 labels. `label.backends.mjx.label_frames_jax` calls `label_batch`.
 """
@@ -64,72 +65,111 @@ def _later():
     return dataclasses.field(default=None)
 
 
+def _pytree(cls):
+    return jax.tree_util.register_dataclass(dataclass(frozen=True)(cls))
+
+
+@_pytree
+class FrameInputs:
+    """One frame's inputs (`label_batch`'s arguments; world frame)."""
+
+    left_verts: jax.Array  # (V_L,3) left-hand vertices, m
+    right_verts: jax.Array  # (V_R,3) right-hand vertices, m
+    left_valid: jax.Array  # () bool, left hand present
+    right_valid: jax.Array  # () bool, right hand present
+    arti: jax.Array  # () hinge angle, rad
+    rot: jax.Array  # (3,) object axis-angle
+    trans: jax.Array  # (3,) object translation, m
+    params: _contact.ContactParams  # the label law's k, delta, tau (leaves of shape ())
+
+
+@_pytree
+class ZoneRows:
+    """`broad_phase`: the hands in the object frame and the zone rows (M = `zone_rows`)."""
+
+    R: jax.Array  # (3,3) object rotation
+    lv: jax.Array  # (V_L,3) left-hand vertices, object frame
+    rv: jax.Array  # (V_R,3) right-hand vertices, object frame
+    Ra: jax.Array  # (3,3) hinge rotation of the moving part
+    idx: jax.Array  # (M,) int slot of each zone row (padding = num_slots)
+    row_ok: jax.Array  # (M,) bool, a real row (not padding)
+    p_zone: jax.Array  # (M,3) object-frame points of the rows
+    num_zone: jax.Array  # () int32 vertices in the zone (> M: overflow)
+
+
+@_pytree
+class PartCandidates:
+    """`candidates`: per part (tuples over parts, static part first) the exact nearest face."""
+
+    p_stop: jax.Array  # (M,3) the rows, no gradient
+    part_dist: tuple  # (M,) unsigned nearest distance per part
+    part_face: tuple  # (M,) int nearest face per part
+    part_tie: tuple  # (M,) bool, several faces of the part equally near
+    part_deep: tuple  # (M,) bool, the row lies in an INSIDE leaf of the part's grid
+    unresolved: jax.Array  # (M,) bool, the grid could not certify the row
+    brute: jax.Array  # (M,) bool, the row was brute-forced on the device
+
+
+@_pytree
+class RowQuery:
+    """`exact_query`: the exact signed-distance query of each row (object frame)."""
+
+    dist: jax.Array  # (M,) signed distance, m (+inf without a face)
+    closest: jax.Array  # (M,3) closest surface point
+    normal: jax.Array  # (M,3) outward object normal at it
+    face: jax.Array  # (M,) int face holding it (-1: none)
+    bary: jax.Array  # (M,3) its barycentrics (the reaction weights)
+    unresolved: jax.Array  # (M,) bool, candidates' rows plus side conflicts, spanning faces
+    winding: jax.Array | None  # (M,) generalized winding number ("winding" rule only)
+
+
+@_pytree
+class RowForces:
+    """`penalty`: the penalty law of each row (`physics.contact.penalty_forces`), world frame."""
+
+    has_face: jax.Array  # (M,) bool, a real row with a face
+    force: jax.Array  # (M,3) hand force, N
+    contact: jax.Array  # (M,) bool, s < tau
+    dist_out: jax.Array  # (M,) s where s < delta, else +inf
+
+
+@_pytree
+class Reactions:
+    """`reactions`: Newton's third law on the object."""
+
+    object_force: jax.Array  # (V_O,3) object vertex forces, N
+
+
+@_pytree
+class ObjectMask:
+    """`object_mask_stage`: the exact object contact masks (batched states: leading B)."""
+
+    object_contact: jax.Array  # (V_O,) bool
+    unresolved_object: jax.Array  # () int uncertain object vertices (the frame falls back)
+    num_obj: jax.Array  # () int tests, summed over the hands
+    obj_overflow: jax.Array  # () bool, the frame's candidates did not fit
+
+
 @jax.tree_util.register_dataclass
 @dataclass(frozen=True)
 class FrameState:
-    """One frame on its way through the stages (a pytree; None = not computed yet).
+    """One frame on its way through the stages: `(scene arrays, state) -> state`, MJX style.
 
-    Inputs: `left_verts (V_L,3)`, `right_verts (V_R,3)` world frame; `left_valid`,
-    `right_valid` (); `arti` (); `rot (3,)`; `trans (3,)`; `params`, the
-    `physics.contact.ContactParams` of the labels (leaves `k`, `delta`, `tau`, `stiffness` ()
-    per frame; the one object `penalty` and `object_mask_stage` read).
-
-    Attributes filled by `broad_phase`: `R (3,3)` object rotation, `lv`, `rv` hand vertices in
-      the object frame, `Ra (3,3)` hinge rotation, `idx (M,)` slot of each zone row (padding =
-      num_slots), `row_ok (M,)`, `p_zone (M,3)` object-frame rows, `num_zone ()`.
-    `candidates`: `p_stop (M,3)` (rows, no gradient), per part `part_dist`, `part_face`,
-      `part_tie`, `part_deep` (tuples of (M,)), `unresolved (M,)`, `brute (M,)`.
-    `exact_query`: `dist (M,)` signed (+inf without a face), `closest`, `normal (M,3)` (object
-      frame), `face (M,)`, `bary (M,3)` (reaction weights), `unresolved` updated, `winding`
-      (M,) ("winding" rule only).
-    `penalty`: `has_face (M,)`, `force (M,3)` world frame, `contact (M,)`, `dist_out (M,)`.
-    `reactions`: `object_force (V_O,3)`.
-    `object_mask_stage`: `object_contact (V_O,)`, `unresolved_object ()`, `num_obj ()` tests
-      summed over the hands, `obj_overflow ()` (the frame's candidates did not fit).
-    Static: `max_zone` (zone rows), `max_obj` (tests per frame and hand, on average over the
-    batch),
-    `brute_rows` (uncertain zone rows brute-forced per frame), `brute_points` (uncertain object
-    vertices brute-forced per hand).
+    `inputs` is given; each stage fills its own part (None = not computed yet): `broad_phase`
+    -> `zone`, `candidates` -> `candidates`, `exact_query` -> `query`, `penalty` -> `forces`,
+    `reactions` -> `reactions`, `object_mask_stage` -> `object_mask`. Static (pytree metadata):
+    `max_zone` (zone rows), `max_obj` (object-mask tests per frame and hand, on average over the
+    batch), `brute_rows` (uncertain zone rows brute-forced per frame), `brute_points` (uncertain
+    object vertices brute-forced per hand).
     """
 
-    left_verts: jax.Array
-    right_verts: jax.Array
-    left_valid: jax.Array
-    right_valid: jax.Array
-    arti: jax.Array
-    rot: jax.Array
-    trans: jax.Array
-    params: _contact.ContactParams
-    R: jax.Array | None = _later()
-    lv: jax.Array | None = _later()
-    rv: jax.Array | None = _later()
-    Ra: jax.Array | None = _later()
-    idx: jax.Array | None = _later()
-    row_ok: jax.Array | None = _later()
-    p_zone: jax.Array | None = _later()
-    num_zone: jax.Array | None = _later()
-    p_stop: jax.Array | None = _later()
-    part_dist: tuple | None = _later()
-    part_face: tuple | None = _later()
-    part_tie: tuple | None = _later()
-    part_deep: tuple | None = _later()
-    unresolved: jax.Array | None = _later()
-    brute: jax.Array | None = _later()
-    dist: jax.Array | None = _later()
-    closest: jax.Array | None = _later()
-    normal: jax.Array | None = _later()
-    face: jax.Array | None = _later()
-    bary: jax.Array | None = _later()
-    winding: jax.Array | None = _later()
-    has_face: jax.Array | None = _later()
-    force: jax.Array | None = _later()
-    contact: jax.Array | None = _later()
-    dist_out: jax.Array | None = _later()
-    object_force: jax.Array | None = _later()
-    object_contact: jax.Array | None = _later()
-    unresolved_object: jax.Array | None = _later()
-    num_obj: jax.Array | None = _later()
-    obj_overflow: jax.Array | None = _later()
+    inputs: FrameInputs
+    zone: ZoneRows | None = _later()
+    candidates: PartCandidates | None = _later()
+    query: RowQuery | None = _later()
+    forces: RowForces | None = _later()
+    reactions: Reactions | None = _later()
+    object_mask: ObjectMask | None = _later()
     max_zone: int = static_field(default=1)
     max_obj: int = static_field(default=1)
     brute_rows: int = static_field(default=BRUTE_ROWS)
@@ -143,31 +183,34 @@ def zone_rows(sa, max_zone: int) -> int:
 
 def broad_phase(sa, st: FrameState) -> FrameState:
     """Object-frame points, slot validity, the grid zone, compaction to `max_zone` rows."""
-    R = axis_angle_to_matrix_jax(st.rot)
-    lv = (st.left_verts - st.trans) @ R  # object frame, row vectors
-    rv = (st.right_verts - st.trans) @ R
+    x = st.inputs
+    R = axis_angle_to_matrix_jax(x.rot)
+    lv = (x.left_verts - x.trans) @ R  # object frame, row vectors
+    rv = (x.right_verts - x.trans) @ R
     pts = jnp.concatenate([lv[sa.kept_left], rv[sa.kept_right]], 0)  # (N,3)
     NL, N = sa.kept_left.shape[0], sa.num_slots
-    slot_valid = jnp.concatenate([jnp.broadcast_to(st.left_valid, (NL,)),
-                                  jnp.broadcast_to(st.right_valid, (N - NL,))])
-    Ra = axis_angle_to_matrix_jax(sa.axis * st.arti)
+    slot_valid = jnp.concatenate([jnp.broadcast_to(x.left_valid, (NL,)),
+                                  jnp.broadcast_to(x.right_valid, (N - NL,))])
+    Ra = axis_angle_to_matrix_jax(sa.axis * x.arti)
     zone = slot_valid & zone_of(sa, sa.exact, jax.lax.stop_gradient(pts),
                                 jax.lax.stop_gradient(Ra))
     num_zone = jnp.sum(zone).astype(jnp.int32)
     idx = jnp.nonzero(zone, size=zone_rows(sa, st.max_zone), fill_value=N)[0]
-    return dataclasses.replace(st, R=R, lv=lv, rv=rv, Ra=Ra, idx=idx, row_ok=idx < N,
-                               p_zone=pts[jnp.minimum(idx, N - 1)], num_zone=num_zone)
+    return dataclasses.replace(st, zone=ZoneRows(
+        R=R, lv=lv, rv=rv, Ra=Ra, idx=idx, row_ok=idx < N, p_zone=pts[jnp.minimum(idx, N - 1)],
+        num_zone=num_zone))
 
 
 def candidates(sa, st: FrameState) -> FrameState:
     """Per part the exact nearest triangle of each row (grid queries); uncertain rows
     brute-forced on the device (up to `st.brute_rows`), the rest marked unresolved."""
-    p_stop = jax.lax.stop_gradient(st.p_zone)
-    dists, faces, tied, deep, unresolved, brute = part_nearest(sa, sa.exact, p_stop, st.row_ok,
-                                                               st.Ra, st.brute_rows)
-    return dataclasses.replace(st, p_stop=p_stop, part_dist=tuple(dists),
-                               part_face=tuple(faces), part_tie=tuple(tied),
-                               part_deep=tuple(deep), unresolved=unresolved, brute=brute)
+    z = st.zone
+    p_stop = jax.lax.stop_gradient(z.p_zone)
+    dists, faces, tied, deep, unresolved, brute = part_nearest(sa, sa.exact, p_stop, z.row_ok,
+                                                               z.Ra, st.brute_rows)
+    return dataclasses.replace(st, candidates=PartCandidates(
+        p_stop=p_stop, part_dist=tuple(dists), part_face=tuple(faces), part_tie=tuple(tied),
+        part_deep=tuple(deep), unresolved=unresolved, brute=brute))
 
 
 def exact_query(sa, st: FrameState) -> FrameState:
@@ -181,28 +224,29 @@ def exact_query(sa, st: FrameState) -> FrameState:
     stays the nearest's). Its geometry is differentiable in the rows and the hinge angle (the
     distance of a row whose part the tie switched is not).
     """
-    ex, p, Ra, row_ok = sa.exact, st.p_zone, st.Ra, st.row_ok
+    ex, z, c = sa.exact, st.zone, st.candidates
+    p, Ra, row_ok = z.p_zone, z.Ra, z.row_ok
     faces_np = sa.object_faces  # device copy: indexed by traced ids
     pseudo = pseudo_normals(ex)
-    unresolved = st.unresolved
+    unresolved = c.unresolved
     insides = []
     if not ex.winding:
-        for ga, mv, d, f, t, dp in zip(ex.grids, ex.grid_moving, st.part_dist, st.part_face,
-                                       st.part_tie, st.part_deep):
+        for ga, mv, d, f, t, dp in zip(ex.grids, ex.grid_moving, c.part_dist, c.part_face,
+                                       c.part_tie, c.part_deep):
             # the nearest triangle is exact within r_cap, in INSIDE leaves and when brute-forced;
             # elsewhere the part is farther than r_cap from p and p is outside it
-            near = (d <= ga.r_cap) | st.brute | dp
-            inside, conflict = inside_part(sa, ex, to_part(sa, st.p_stop, Ra, mv), d, f, t,
+            near = (d <= ga.r_cap) | c.brute | dp
+            inside, conflict = inside_part(sa, ex, to_part(sa, c.p_stop, Ra, mv), d, f, t,
                                            near, pseudo)
             insides.append(inside)
             unresolved |= row_ok & conflict
-    D = jnp.stack(st.part_dist)  # (P, M)
+    D = jnp.stack(c.part_dist)  # (P, M)
     bp, dmin = surface_query.tie_part(jnp, D)  # the coincident-surface tie rule (lowest part)
     switched = bp != jnp.argmin(D, 0)
-    face = jnp.take_along_axis(jnp.stack(st.part_face), bp[None], 0)[0]
+    face = jnp.take_along_axis(jnp.stack(c.part_face), bp[None], 0)[0]
     face = jnp.where(jnp.isfinite(dmin), face, -1)
     if ex.num_span:
-        d_span, _ = span_nearest(st.p_stop, span_tri(ex, sa, Ra))
+        d_span, _ = span_nearest(c.p_stop, span_tri(ex, sa, Ra))
         unresolved |= row_ok & (d_span <= dmin)
     moved = jnp.zeros(bp.shape, bool)
     for i, mv in enumerate(ex.grid_moving):
@@ -214,7 +258,7 @@ def exact_query(sa, st: FrameState) -> FrameState:
     r = tg.safe_norm(jnp, u)
     w = None
     if ex.winding:
-        w = winding_all(sa, ex, st.p_stop, Ra)
+        w = winding_all(sa, ex, c.p_stop, Ra)
         inside = w > 0.5
     else:
         inside = jnp.any(jnp.stack(insides), 0)
@@ -230,44 +274,47 @@ def exact_query(sa, st: FrameState) -> FrameState:
     r = jnp.where(switched, dmin, r)  # a tied part's face: the distance stays the nearest's
     dist = jnp.where(found, jnp.where(r <= surface_query.ON_SURFACE_EPS32, 0.0, sign * r), jnp.inf)
     zero3 = jnp.zeros_like(q)
-    return dataclasses.replace(
-        st, dist=dist, closest=jnp.where(found[:, None], closest, zero3),
+    return dataclasses.replace(st, query=RowQuery(
+        dist=dist, closest=jnp.where(found[:, None], closest, zero3),
         normal=jnp.where(found[:, None], normal, zero3), face=jnp.where(found, face, -1),
-        bary=jnp.where(found[:, None], bary, zero3), unresolved=unresolved, winding=w)
+        bary=jnp.where(found[:, None], bary, zero3), unresolved=unresolved, winding=w))
 
 
 def penalty(sa, st: FrameState) -> FrameState:
     """The penalty law of each row in the world frame (`physics.contact.penalty_forces`)."""
     del sa  # the law needs no scene arrays
-    normal_w = st.normal @ st.R.T
-    has_face = st.row_ok & (st.face >= 0)
-    force, contact, dist_out = _contact.penalty_forces(st.dist, normal_w, has_face, st.params,
-                                                       jnp)
-    return dataclasses.replace(st, has_face=has_face,
-                               force=jnp.where(has_face[:, None], force, 0.0),
-                               contact=contact & has_face,
-                               dist_out=jnp.where(has_face, dist_out, jnp.inf))
+    q = st.query
+    normal_w = q.normal @ st.zone.R.T
+    has_face = st.zone.row_ok & (q.face >= 0)
+    force, contact, dist_out = _contact.penalty_forces(q.dist, normal_w, has_face,
+                                                       st.inputs.params, jnp)
+    return dataclasses.replace(st, forces=RowForces(
+        has_face=has_face, force=jnp.where(has_face[:, None], force, 0.0),
+        contact=contact & has_face, dist_out=jnp.where(has_face, dist_out, jnp.inf)))
 
 
 def reactions(sa, st: FrameState) -> FrameState:
     """Newton's third law: in-contact hand forces onto the object vertices (barycentric)."""
-    hand_force = jnp.where(st.contact[:, None], st.force, 0.0)
-    obj_force = _contact.spread_reaction(hand_force[None], jnp.maximum(st.face, 0)[None],
-                                         st.bary[None], sa.object_faces,
+    f, q = st.forces, st.query
+    hand_force = jnp.where(f.contact[:, None], f.force, 0.0)
+    obj_force = _contact.spread_reaction(hand_force[None], jnp.maximum(q.face, 0)[None],
+                                         q.bary[None], sa.object_faces,
                                          sa.object_verts.shape[0], jnp)[0]
-    return dataclasses.replace(st, object_force=obj_force)
+    return dataclasses.replace(st, reactions=Reactions(object_force=obj_force))
 
 
 def object_mask_stage(sa, st: FrameState) -> FrameState:
     """The exact object contact masks of a batch of states (leading frame axis; not vmapped):
     `label.object_mask.object_mask_batch`, `max_obj` tests per frame and hand on average."""
     faces_l, faces_r = sa.meshes.side_faces()
-    hands = ((st.lv, st.left_valid, faces_l), (st.rv, st.right_valid, faces_r))
+    x, z, q = st.inputs, st.zone, st.query
+    hands = ((z.lv, x.left_valid, faces_l), (z.rv, x.right_valid, faces_r))
     obj_contact, unresolved, num_obj, over = object_mask_batch(
-        sa, sa.exact, hands, st.contact, st.face, st.bary, st.params.tau, st.Ra, st.max_obj,
+        sa, sa.exact, hands, st.forces.contact, q.face, q.bary, x.params.tau, z.Ra, st.max_obj,
         brute_points=st.brute_points)
-    return dataclasses.replace(st, object_contact=obj_contact, unresolved_object=unresolved,
-                               num_obj=num_obj, obj_overflow=over)
+    return dataclasses.replace(st, object_mask=ObjectMask(
+        object_contact=obj_contact, unresolved_object=unresolved, num_obj=num_obj,
+        obj_overflow=over))
 
 
 object_mask_stage.on_batch = True  # `batched` runs it on the whole batch
@@ -285,17 +332,18 @@ def scatter(sa, st: FrameState) -> dict:
       frame with the exact reference), `ambiguous ()` (in-zone rows with |w - 1/2| < 0.3),
       `unresolved_rows ()`, `unresolved_object ()` (why a frame falls back).
     """
-    in_zone = st.has_face & jnp.isfinite(st.dist_out)
-    ambiguous = (jnp.sum(in_zone & (jnp.abs(st.winding - 0.5) < AMBIGUOUS_BAND)).astype(jnp.int32)
-                 if st.winding is not None else jnp.zeros((), jnp.int32))
-    out = {"object_force": st.object_force, "object_contact": st.object_contact,
-           "overflow": (st.num_zone > zone_rows(sa, st.max_zone)) | st.obj_overflow,
-           "num_zone": st.num_zone, "num_obj": st.num_obj,
-           "fallback": jnp.any(st.unresolved) | (st.unresolved_object > 0),
+    z, q, f, om = st.zone, st.query, st.forces, st.object_mask
+    in_zone = f.has_face & jnp.isfinite(f.dist_out)
+    ambiguous = (jnp.sum(in_zone & (jnp.abs(q.winding - 0.5) < AMBIGUOUS_BAND)).astype(jnp.int32)
+                 if q.winding is not None else jnp.zeros((), jnp.int32))
+    out = {"object_force": st.reactions.object_force, "object_contact": om.object_contact,
+           "overflow": (z.num_zone > zone_rows(sa, st.max_zone)) | om.obj_overflow,
+           "num_zone": z.num_zone, "num_obj": om.num_obj,
+           "fallback": jnp.any(q.unresolved) | (om.unresolved_object > 0),
            "ambiguous": ambiguous,
-           "unresolved_rows": jnp.sum(st.unresolved).astype(jnp.int32),
-           "unresolved_object": st.unresolved_object}
-    return scatter_rows(sa, st.idx, st.force, st.contact, st.dist_out, out)
+           "unresolved_rows": jnp.sum(q.unresolved).astype(jnp.int32),
+           "unresolved_object": om.unresolved_object}
+    return scatter_rows(sa, z.idx, f.force, f.contact, f.dist_out, out)
 
 
 def initial_state(left_verts, right_verts, left_valid, right_valid, arti, rot, trans,
@@ -305,10 +353,10 @@ def initial_state(left_verts, right_verts, left_valid, right_valid, arti, rot, t
     leading axis B, `params` (scalar leaves) broadcast to (B,) so that `batched` vmaps it."""
     B = arti.shape[0]
     params = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(jnp.asarray(x), (B,)), params)
-    return FrameState(left_verts=left_verts, right_verts=right_verts, left_valid=left_valid,
-                      right_valid=right_valid, arti=arti, rot=rot, trans=trans, params=params,
-                      max_zone=int(max_zone), max_obj=int(max_obj), brute_rows=int(brute_rows),
-                      brute_points=int(brute_points))
+    inputs = FrameInputs(left_verts=left_verts, right_verts=right_verts, left_valid=left_valid,
+                         right_valid=right_valid, arti=arti, rot=rot, trans=trans, params=params)
+    return FrameState(inputs=inputs, max_zone=int(max_zone), max_obj=int(max_obj),
+                      brute_rows=int(brute_rows), brute_points=int(brute_points))
 
 
 def label_batch(sa, left_verts, right_verts, left_valid, right_valid, arti, rot, trans,

@@ -176,7 +176,9 @@ _FALLBACK_SCRIPT = textwrap.dedent("""
 
     def flag_frames(sa, st):
         # test seam: a frame whose object sits at x > 0 is "not certified" by the grid stages
-        return dataclasses.replace(st, unresolved=st.unresolved | (st.trans[0] > 0))
+        c = st.candidates
+        return dataclasses.replace(st, candidates=dataclasses.replace(
+            c, unresolved=c.unresolved | (st.inputs.trans[0] > 0)))
 
     s = frame_stages.STAGES
     frame_stages.STAGES = s[:2] + (flag_frames,) + s[2:]  # before any trace of the labeller
