@@ -33,6 +33,7 @@ at identical positions.
 from __future__ import annotations
 
 import math
+import sys
 from dataclasses import dataclass
 
 import numpy as np
@@ -102,6 +103,8 @@ class ContactParams:
     def resolved(self, dtype=np.float32) -> ContactParams:
         """These parameters as the kernels take them: `k` = `spring_constant`, every field a
         `dtype` scalar (the leaves of the pytree that travels through jit / vmap / grad)."""
+        if "jax" in sys.modules:  # the copy is for jit: make sure the pytree is registered
+            _register_pytrees()
         cast = np.dtype(dtype).type
         return ContactParams(stiffness=cast(self.stiffness), delta=cast(self.delta),
                              tau=cast(self.tau), k=cast(self.spring_constant))

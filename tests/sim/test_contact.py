@@ -57,6 +57,24 @@ def test_params_default_spring_constant_and_validation():
         C.penalty_forces(np.zeros(1), np.zeros((1, 3)), np.ones(1, bool), C.ContactParams(delta=-1))
 
 
+def test_params_resolved_is_the_float32_pytree_the_kernels_take():
+    """`resolved()` casts exactly as the device path always did (np.float32 of k, delta, tau)
+    and the result is one pytree: it enters jit whole and comes back the same numbers."""
+    import jax
+
+    for p in (C.ContactParams(), C.ContactParams(k=1234.5678, delta=0.0173, tau=0.0011)):
+        r = p.resolved()
+        assert r.k == np.float32(p.spring_constant) and r.delta == np.float32(p.delta)
+        assert r.tau == np.float32(p.tau) and all(
+            type(v) is np.float32 for v in (r.k, r.delta, r.tau, r.stiffness))
+        leaves = jax.tree_util.tree_leaves(r)
+        assert len(leaves) == 4
+        back = jax.jit(lambda q: q)(r)
+        assert isinstance(back, C.ContactParams)
+        assert [np.float32(v) for v in (back.k, back.delta, back.tau)] == [r.k, r.delta, r.tau]
+    assert C.ContactParams().resolved(np.float64).k == 5000.0
+
+
 # ----------------------------------------------------------------------------- analytic
 
 
