@@ -33,6 +33,7 @@ at identical positions.
 from __future__ import annotations
 
 import math
+import sys
 from dataclasses import dataclass
 
 import numpy as np
@@ -60,6 +61,11 @@ class ContactParams:
     reference scene sets `contactStiffness = 10` on every body and `d0 = 0.02 m`, hence
     `k = 10 * 10 / 0.02 = 5000 N/m`. Only the product matters for the labels, so `k` may be
     given directly instead.
+
+    A JAX pytree (all four fields are leaves, registered once JAX is imported): this one object
+    travels from `build-scene` / the scene manifest through the backends into the stages and
+    `penalty_forces`; `resolved()` gives the float32 copy the device kernels take (traced,
+    differentiable in `k` and `delta`).
 
     Attributes:
       stiffness: SOFA `contactStiffness` of each body (dimensionless in SOFA; both bodies equal).
@@ -94,6 +100,14 @@ class ContactParams:
                 raise ValueError(f"ContactParams.{name} must be a positive number, got {value!r}")
         return self
 
+    def resolved(self, dtype=np.float32) -> ContactParams:
+        """These parameters as the kernels take them: `k` = `spring_constant`, every field a
+        `dtype` scalar (the leaves of the pytree that travels through jit / vmap / grad)."""
+        if "jax" in sys.modules:  # the copy is for jit: make sure the pytree is registered
+            _register_pytrees()
+        cast = np.dtype(dtype).type
+        return ContactParams(stiffness=cast(self.stiffness), delta=cast(self.delta),
+                             tau=cast(self.tau), k=cast(self.spring_constant))
 
 
 
