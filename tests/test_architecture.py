@@ -421,11 +421,6 @@ SPELLS_LABEL_KEYS: frozenset[str] = frozenset({
     "sim/commands/bench_balance.py",
     "sim/datasets/show.py",
     "sim/equilibrium/balance.py",
-    "sim/label/backends/mjx_knn.py",
-    "sim/label/backends/mujoco.py",
-    "sim/label/driver.py",
-    "sim/label/stages.py",
-    "sim/physics/contact.py",
 })
 
 

@@ -25,6 +25,7 @@ import time
 
 import numpy as np
 
+from egophi.sim.formats.label_schema import key_of
 from egophi.sim.formats.labels import empty_outputs
 from egophi.sim.formats.sequence import SIDES
 
@@ -89,9 +90,9 @@ def mask_invalid(out: dict, valid: dict, nv: dict) -> None:
     """Clear the hand labels of invalid frames in place: no force, no contact, +inf distance."""
     for s in SIDES:
         if nv[s]:
-            out[f"{s}_force"][~valid[s]] = 0.0
-            out[f"{s}_contact"][~valid[s]] = False
-            out[f"{s}_dist"][~valid[s]] = np.inf
+            out[key_of(s, "force")][~valid[s]] = 0.0
+            out[key_of(s, "contact")][~valid[s]] = False
+            out[key_of(s, "dist")][~valid[s]] = np.inf
 
 
 class _Tally:

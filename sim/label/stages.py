@@ -35,6 +35,7 @@ import jax
 import jax.numpy as jnp
 
 from egophi.sim.core.rotation import axis_angle_to_matrix_jax
+from egophi.sim.formats.label_schema import key_of
 from egophi.sim.geometry import triangles as tg
 from egophi.sim.geometry.mesh_check import AMBIGUOUS_BAND
 from egophi.sim.geometry.tri_grid_jax import static_field
@@ -336,7 +337,7 @@ def scatter(sa, st: FrameState) -> dict:
     in_zone = f.has_face & jnp.isfinite(f.dist_out)
     ambiguous = (jnp.sum(in_zone & (jnp.abs(q.winding - 0.5) < AMBIGUOUS_BAND)).astype(jnp.int32)
                  if q.winding is not None else jnp.zeros((), jnp.int32))
-    out = {"object_force": st.reactions.object_force, "object_contact": om.object_contact,
+    out = {key_of("object", "force"): st.reactions.object_force, key_of("object", "contact"): om.object_contact,
            "overflow": (z.num_zone > zone_rows(sa, st.max_zone)) | om.obj_overflow,
            "num_zone": z.num_zone, "num_obj": om.num_obj,
            "fallback": jnp.any(q.unresolved) | (om.unresolved_object > 0),

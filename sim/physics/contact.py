@@ -39,6 +39,7 @@ from dataclasses import dataclass
 import numpy as np
 from tqdm import tqdm
 
+from egophi.sim.formats.label_schema import key_of
 from egophi.sim.physics import surface_query as _sq
 from egophi.sim.physics.reference import reference_query
 from egophi.sim.physics.surface_query import _check_mesh
@@ -284,11 +285,11 @@ def reference_labels(hands: dict, object_verts, object_faces, params: ContactPar
         prepared[side] = (hv, np.asarray(hf, dtype=np.int64), valid)
     out: dict[str, np.ndarray] = {}
     for side, (hv, _, _) in prepared.items():
-        out[f"{side}_force"] = np.zeros(hv.shape, np.float32)
-        out[f"{side}_contact"] = np.zeros(hv.shape[:2], bool)
-        out[f"{side}_dist"] = np.full(hv.shape[:2], np.inf, np.float32)
-    out["object_force"] = np.zeros((nf, nv, 3), np.float32)
-    out["object_contact"] = np.zeros((nf, nv), bool)
+        out[key_of(side, "force")] = np.zeros(hv.shape, np.float32)
+        out[key_of(side, "contact")] = np.zeros(hv.shape[:2], bool)
+        out[key_of(side, "dist")] = np.full(hv.shape[:2], np.inf, np.float32)
+    out[key_of("object", "force")] = np.zeros((nf, nv, 3), np.float32)
+    out[key_of("object", "contact")] = np.zeros((nf, nv), bool)
     out["ambiguous"] = np.zeros(nf, np.int64)
     from egophi.sim.geometry.mesh_check import AMBIGUOUS_BAND
 
@@ -314,10 +315,10 @@ def reference_labels(hands: dict, object_verts, object_faces, params: ContactPar
             if w is not None:
                 amb = np.isfinite(dist) & (np.abs(np.nan_to_num(w, nan=0.0) - 0.5) < AMBIGUOUS_BAND)
                 out["ambiguous"][f] += int(amb.sum())
-            out[f"{side}_force"][f] = force
-            out[f"{side}_contact"][f] = contact
-            out[f"{side}_dist"][f] = dist
+            out[key_of(side, "force")][f] = force
+            out[key_of(side, "contact")][f] = contact
+            out[key_of(side, "dist")][f] = dist
             present.append((hv[f], hf))
-        out["object_force"][f] = obj_force
-        out["object_contact"][f] = object_contact_reference(ov, receives, present, params.tau)
+        out[key_of("object", "force")][f] = obj_force
+        out[key_of("object", "contact")][f] = object_contact_reference(ov, receives, present, params.tau)
     return out

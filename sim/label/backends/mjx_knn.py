@@ -25,6 +25,7 @@ import jax
 import jax.numpy as jnp
 
 from egophi.sim.core.rotation import axis_angle_to_matrix_jax
+from egophi.sim.formats.label_schema import key_of
 from egophi.sim.physics import contact as _contact
 from egophi.sim.physics import surface_query
 
@@ -134,7 +135,7 @@ def frame_labels(sa, left_verts, right_verts, left_valid, right_valid, arti, rot
         obj_contact = obj_contact | _near_hand(sa, hand_all, verts_t, idx_c, near_v,
                                                has_face & jnp.isfinite(dist_out), params.tau)
 
-    out = {"object_force": obj_force, "object_contact": obj_contact,
+    out = {key_of("object", "force"): obj_force, key_of("object", "contact"): obj_contact,
            "overflow": num_zone > M, "num_zone": num_zone}
     from egophi.sim.label.exact import scatter_rows
 

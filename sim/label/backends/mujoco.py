@@ -20,6 +20,7 @@ import time
 
 import numpy as np
 
+from egophi.sim.formats.label_schema import key_of
 from egophi.sim.formats.labels import empty_outputs
 from egophi.sim.formats.sequence import SIDES
 from egophi.sim.label.driver import Executor, drive
@@ -321,11 +322,11 @@ class MujocoExecutor(Executor):
             force, cont, dist, of, oc = self._frame(f)
             for s, sl in (("left", slice(0, NL)), ("right", slice(NL, N))):
                 if self.nv[s]:
-                    out[f"{s}_force"][f - lo, self.kept[s]] = force[sl]
-                    out[f"{s}_contact"][f - lo, self.kept[s]] = cont[sl]
-                    out[f"{s}_dist"][f - lo, self.kept[s]] = dist[sl]
-            out["object_force"][f - lo] = of
-            out["object_contact"][f - lo] = oc
+                    out[key_of(s, "force")][f - lo, self.kept[s]] = force[sl]
+                    out[key_of(s, "contact")][f - lo, self.kept[s]] = cont[sl]
+                    out[key_of(s, "dist")][f - lo, self.kept[s]] = dist[sl]
+            out[key_of("object", "force")][f - lo] = of
+            out[key_of("object", "contact")][f - lo] = oc
         self.loop_s += time.perf_counter() - t0
         return out
 
