@@ -14,6 +14,7 @@ import time
 
 import numpy as np
 
+from egophi.sim.formats.label_schema import EQ_FEASIBLE, EQ_WRENCH, key_of
 from egophi.sim.formats.sequence import SIDES
 
 G = 9.81
@@ -151,14 +152,14 @@ def force_ratio(labels_list) -> dict:
     for lab in labels_list:
         touch = sum(lab.hand(s)[1].any(1) for s in SIDES) > 0
         pen = sum(np.linalg.norm(lab.hand(s)[0], axis=-1) * lab.hand(s)[1] for s in SIDES)
-        eq = sum(np.linalg.norm(lab.extra[f"{s}_force_eq"], axis=-1) for s in SIDES)
-        sup = lab.extra.get("support_force_eq")
+        eq = sum(np.linalg.norm(lab.extra[key_of(s, "force", True)], axis=-1) for s in SIDES)
+        sup = lab.extra.get(key_of("object", "force", True))  # the support force
         sup = np.zeros(len(touch)) if sup is None else np.linalg.norm(sup, axis=-1).sum(1)
         rows["pen"].append(pen.sum(1)[touch])
         rows["eq"].append(eq.sum(1)[touch])
         rows["sup"].append(sup[touch])
-        rows["req"].append(np.linalg.norm(lab.extra["eq_wrench"][touch, :3], axis=-1))
-        rows["ok"].append(lab.extra["eq_feasible"][touch])
+        rows["req"].append(np.linalg.norm(lab.extra[EQ_WRENCH][touch, :3], axis=-1))
+        rows["ok"].append(lab.extra[EQ_FEASIBLE][touch])
     pen, eq, sup, req, ok = (np.concatenate(rows[k]) if rows[k] else np.zeros(0)
                              for k in ("pen", "eq", "sup", "req", "ok"))
     held = ok & (sup == 0)

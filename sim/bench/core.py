@@ -32,6 +32,7 @@ from egophi.sim.bench.metrics import ErrorStats, PeakRSS, device_peak_mb, label_
 from egophi.sim.bench.peers import PEERS
 from egophi.sim.bench.settings import BACKENDS, SCENELESS, BenchSetting, make_grid
 from egophi.sim.core.errors import InputError
+from egophi.sim.formats.label_schema import key_of
 from egophi.sim.formats.sequence import SIDES
 
 log = logging.getLogger(__name__)
@@ -242,8 +243,8 @@ def _direct_mjx(frames, scene, params, setting, device, repeats):
             out = run_all()
             secs.append(time.perf_counter() - t0)
     V_O = frames.object.num_verts
-    out.setdefault("object_force", np.zeros((F, V_O, 3), np.float32))
-    out.setdefault("object_contact", np.zeros((F, V_O), bool))
+    out.setdefault(key_of("object", "force"), np.zeros((F, V_O, 3), np.float32))
+    out.setdefault(key_of("object", "contact"), np.zeros((F, V_O), bool))
     return out, first, secs, put_s
 
 
@@ -272,7 +273,7 @@ def run_point(frames: BenchFrames, scene, scene_build_s: float | None, setting: 
     from egophi.sim.label.backends import mujoco as backend_mujoco
 
     seq, obj = frames.sequence, frames.object
-    n_err = seq.num_frames if ref is None else int(ref["object_contact"].shape[0])
+    n_err = seq.num_frames if ref is None else int(ref[key_of("object", "contact")].shape[0])
     if not setting.backend.startswith("mjx"):
         seq = seq.slice(0, n_err)
     F = seq.num_frames

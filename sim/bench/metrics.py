@@ -20,6 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from egophi.sim.formats.label_schema import key_of
 from egophi.sim.formats.sequence import SIDES
 
 # ---------------------------------------------------------------------------------------------
@@ -74,13 +75,13 @@ def label_errors(test: dict, ref: dict, delta: float, tau: float, k: float,
     eps = k * (delta - tau)
     derr, ferr, pc, tc = [], [], [], []
     for side in SIDES:
-        st, sr = (np.asarray(x[f"{side}_dist"], np.float64) for x in (test, ref))
+        st, sr = (np.asarray(x[key_of(side, "dist")], np.float64) for x in (test, ref))
         dt = np.where(np.isfinite(st), np.maximum(0.0, delta - st), 0.0)
         dr = np.where(np.isfinite(sr), np.maximum(0.0, delta - sr), 0.0)
         zone = np.isfinite(st) | np.isfinite(sr)
         derr.append(np.abs(dt - dr)[zone])
-        ct, cr = (np.asarray(x[f"{side}_contact"], bool) for x in (test, ref))
-        ft, fr = (np.asarray(x[f"{side}_force"], np.float64) for x in (test, ref))
+        ct, cr = (np.asarray(x[key_of(side, "contact")], bool) for x in (test, ref))
+        ft, fr = (np.asarray(x[key_of(side, "force")], np.float64) for x in (test, ref))
         either = ct | cr
         rel = np.linalg.norm(ft - fr, axis=-1) / np.maximum(np.linalg.norm(fr, axis=-1), eps)
         ferr.append(rel[either])
@@ -93,8 +94,8 @@ def label_errors(test: dict, ref: dict, delta: float, tau: float, k: float,
 
     obj_f1 = None
     if object_labels:
-        obj_f1 = f1_score(np.asarray(test["object_contact"], bool),
-                          np.asarray(ref["object_contact"], bool))
+        obj_f1 = f1_score(np.asarray(test[key_of("object", "contact")], bool),
+                          np.asarray(ref[key_of("object", "contact")], bool))
     return ErrorStats(depth_p50_mm=pct(derr, 50) * 1e3, depth_p99_mm=pct(derr, 99) * 1e3,
                       depth_max_mm=float(derr.max(initial=0.0)) * 1e3,
                       force_rel_p99=pct(ferr, 99),

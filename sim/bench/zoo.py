@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from egophi.sim.formats.label_schema import key_of
 from egophi.sim.formats.sequence import SIDES
 
 MODES = ("mujoco/grid", "mjx/grid", "mujoco/knn", "mjx/knn")
@@ -96,9 +97,9 @@ def bench_object(name: str, frames: int, root: Path, modes=MODES, seed: int = 0)
         seconds = time.perf_counter() - t
         T = _arrays(lab)
         e = label_errors(T, R, p.delta, p.tau, p.spring_constant)
-        missed = sum(int(np.sum(np.isfinite(R[f"{s}_dist"]) & ~np.isfinite(T[f"{s}_dist"])))
+        missed = sum(int(np.sum(np.isfinite(R[key_of(s, "dist")]) & ~np.isfinite(T[key_of(s, "dist")])))
                      for s in SIDES)
-        added = sum(int(np.sum(~np.isfinite(R[f"{s}_dist"]) & np.isfinite(T[f"{s}_dist"])))
+        added = sum(int(np.sum(~np.isfinite(R[key_of(s, "dist")]) & np.isfinite(T[key_of(s, "dist")])))
                     for s in SIDES)
         grid = candidates == "grid"
         rows.append(ZooRow(
@@ -106,7 +107,7 @@ def bench_object(name: str, frames: int, root: Path, modes=MODES, seed: int = 0)
             sign_rule=str(ref.meta.get("sign_rule", "")), zone=e.num_zone, missed=missed,
             added=added, depth_p50_mm=e.depth_p50_mm, depth_p99_mm=e.depth_p99_mm,
             depth_max_mm=e.depth_max_mm, force_rel_p99=e.force_rel_p99, hand_f1=e.hand_f1,
-            object_f1=f1_score(T["object_contact"], R["object_contact"]), seconds=seconds,
+            object_f1=f1_score(*(x[key_of("object", "contact")] for x in (T, R))), seconds=seconds,
             reference_seconds=t_ref, grid_build_s=build_s if grid else None,
             grid_leaves=leaves if grid else None, grid_mb=mb if grid else None,
             fallback_frames=(int(lab.meta["fallback_frames"])

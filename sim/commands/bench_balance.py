@@ -49,6 +49,7 @@ def run(args: argparse.Namespace) -> int:
         result = bench_solver(args.batch, args.contacts, args.repeat, args.reference, args.seed,
                               max_iters=args.max_iters)
     if args.labels:
+        from egophi.sim.formats.label_schema import EQ_STATUS
         from egophi.sim.formats.labels import read_labels
 
         files = []
@@ -56,7 +57,7 @@ def run(args: argparse.Namespace) -> int:
             path = Path(spec)
             files += sorted(path.glob("*.npz")) if path.is_dir() else [path]
         labels = [read_labels(f) for f in files]
-        missing = [str(f) for f, lab in zip(files, labels) if "eq_status" not in lab.extra]
+        missing = [str(f) for f, lab in zip(files, labels) if EQ_STATUS not in lab.extra]
         if missing:
             raise InputError("no equilibrium labels (run egophi-sim balance first)", missing[0])
         result["force_ratio"] = force_ratio(labels)

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from egophi.sim.formats.label_schema import EQ_STATUS, EQ_WRENCH, key_of
 from egophi.sim.formats.sequence import SIDES
 
 FIGSIZE = (15.0, 5.6)  # inches
@@ -203,7 +204,7 @@ def tangential_arrows(labels, seq, frame: int, world2cam: np.ndarray) -> dict:
 
     out = {}
     for side in SIDES:
-        eq = labels.extra.get(f"{side}_force_eq")
+        eq = labels.extra.get(key_of(side, "force", True))
         if eq is None or not getattr(seq, f"{side}_valid")[frame]:
             continue
         pen = np.asarray(labels.hand(side)[0][frame], np.float64)
@@ -253,7 +254,7 @@ def show_dataset_frame(dataset: str | os.PathLike, sequence: str, frame: int,
         raise InputError(f"frame {frame} out of range (sequence has {seq.num_frames} frames)",
                          layout.sequence(sequence))
     labels = read_labels(layout.labels(sequence))
-    has_eq = "left_force_eq" in labels.extra
+    has_eq = key_of("left", "force", True) in labels.extra
     if forces == "equilibrium" and not has_eq:
         raise InputError("no equilibrium labels (run egophi-sim balance)", layout.labels(sequence))
     use_eq = forces == "equilibrium" or (forces == "auto" and has_eq)
@@ -275,7 +276,7 @@ def show_dataset_frame(dataset: str | os.PathLike, sequence: str, frame: int,
             continue
         force, contact, _ = labels.hand(side)
         if use_eq:
-            force = labels.extra[f"{side}_force_eq"]
+            force = labels.extra[key_of(side, "force", True)]
         verts = transform_points(world2cam, getattr(seq, f"{side}_verts")[frame])
         meshes[side] = (verts, getattr(seq, f"{side}_faces"), contact[frame], force[frame])
     posed = obj.pose(seq.object_arti[frame:frame + 1], seq.object_rot[frame:frame + 1],
@@ -295,8 +296,8 @@ def show_dataset_frame(dataset: str | os.PathLike, sequence: str, frame: int,
              f"|Σ object force| {total:.1f} N (Newton's third law)")
     arrows = None
     if use_eq:
-        status = int(labels.extra["eq_status"][frame])
-        required = float(np.linalg.norm(labels.extra["eq_wrench"][frame][:3]))
+        status = int(labels.extra[EQ_STATUS][frame])
+        required = float(np.linalg.norm(labels.extra[EQ_WRENCH][frame][:3]))
         title = (f"{sequence}, frame {frame}: equilibrium labels (egophi-sim balance)\n"
                  f"object {seq.object}; required |F| = {required:.2f} N, "
                  f"{'balanced' if status == 0 else f'NOT balanced (status {status})'}; {law}")

@@ -25,6 +25,8 @@ import numpy as np
 
 from egophi.sim.core.errors import InputError
 from egophi.sim.equilibrium.dynamics import DEFAULT_ORDER, DEFAULT_WINDOW, sequence_dynamics
+from egophi.sim.formats import label_schema as ls
+from egophi.sim.formats.label_schema import key_of
 from egophi.sim.formats.sequence import SIDES
 
 log = logging.getLogger("egophi.sim.equilibrium.balance")
@@ -261,16 +263,16 @@ def balance_labels(seq, labels, obj, config: BalanceConfig = BalanceConfig(), op
     status[~dyn.valid] = 3
     forces = np.where((status == 3)[:, None, None], 0.0, sol["forces"])
     residual = np.where(dyn.valid[:, None], sol["residual"], np.nan)
-    extra = {"eq_wrench": dyn.wrench, "eq_com": dyn.com, "eq_residual": residual,
-             "eq_scale": np.where(dyn.valid, sol["scale"], np.nan), "eq_feasible": status == 0,
-             "eq_status": status}
+    extra = {ls.EQ_WRENCH: dyn.wrench, ls.EQ_COM: dyn.com, ls.EQ_RESIDUAL: residual,
+             ls.EQ_SCALE: np.where(dyn.valid, sol["scale"], np.nan), ls.EQ_FEASIBLE: status == 0,
+             ls.EQ_STATUS: status}
     for k, side in enumerate(SIDES):
         shape = labels.hand(side)[1].shape
         f_obj, fn, ft = _scatter(contacts, forces, k, shape)
-        extra.update({f"{side}_force_eq": -f_obj, f"{side}_force_eq_normal": fn,
-                      f"{side}_force_eq_tangent": ft})
+        extra.update({key_of(side, "force", True): -f_obj, key_of(side, "normal", True): fn,
+                      key_of(side, "tangent", True): ft})
     if plane is not None:
-        extra["support_force_eq"] = _scatter(contacts, forces, _KIND_SUPPORT,
+        extra[key_of("object", "force", True)] = _scatter(contacts, forces, _KIND_SUPPORT,
                                              labels.object_contact.shape)[0]
     counts = {STATUS[c]: int((status == c).sum()) for c in STATUS}
     meta = {**labels.meta, "schema": _schema(), "equilibrium": {

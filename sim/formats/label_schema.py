@@ -113,6 +113,8 @@ ARRAY_KEYS: tuple[str, ...] = tuple(q.key for q in QUANTITIES if not q.optional)
 
 # the per-frame equilibrium arrays a reader looks up by name
 EQ_STATUS, EQ_WRENCH = BY_KEY["eq_status"].key, BY_KEY["eq_wrench"].key
+EQ_SCALE, EQ_RESIDUAL, EQ_COM, EQ_FEASIBLE = (BY_KEY[k].key for k in (
+    "eq_scale", "eq_residual", "eq_com", "eq_feasible"))
 
 
 def key_of(mesh: str | None, field: str, optional: bool = False) -> str:
