@@ -405,8 +405,6 @@ LABEL_SCHEMA = ROOT / "sim" / "formats" / "label_schema.py"
 # them from `egophi.sim.formats.label_schema`. The test fails on any other module that spells
 # one and on an entry here that no longer does (remove it). Nothing may be added.
 SPELLS_LABEL_KEYS: frozenset[str] = frozenset({
-    "learn/data/dataset.py",
-    "learn/data/data_stats.py",
     "learn/evaluate/evaluation.py",
     "learn/model/losses.py",
     "learn/model/metrics.py",

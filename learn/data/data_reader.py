@@ -16,10 +16,13 @@ import numpy as np
 from egophi.sim.core.errors import InputError
 from egophi.sim.core.rotation import axis_angle_to_matrix
 from egophi.sim.formats.dataset import DatasetInfo, DatasetLayout, read_dataset_info
-from egophi.sim.formats.label_schema import ARRAY_KEYS, BY_KEY
+from egophi.sim.formats.label_schema import ARRAY_KEYS, BY_KEY, key_of
 from egophi.sim.formats.sequence import SIDES
 
 MESHES = (*SIDES, "object")
+# each mesh's label keys; samples, batches and predictions name these quantities the same way
+CONTACT_KEY = {m: key_of(m, "contact") for m in MESHES}
+FORCE_KEY = {m: key_of(m, "force") for m in MESHES}
 _SEQUENCE_KEYS = ("object", "object_arti", "object_rot", "object_trans", "left_verts",
                   "right_verts", "left_faces", "right_faces", "left_valid", "right_valid", "K",
                   "image_size", "world2cam")

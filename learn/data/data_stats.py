@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from egophi.learn.data.data_reader import MESHES, DatasetReader
+from egophi.learn.data.data_reader import CONTACT_KEY, FORCE_KEY, MESHES, DatasetReader
 from egophi.sim.core.errors import InputError
 from egophi.sim.formats.sequence import SIDES
 
@@ -133,12 +133,12 @@ def compute_stats(root: str | os.PathLike, split: str = "train") -> DatasetStats
         ds._labels.pop(seq)  # keep only the selected frames
     if not per_seq:
         raise InputError(f"split {split!r} has no sequences", ds.layout.info_path)
-    mags = {m: [np.linalg.norm(lab[f"{m}_force"], axis=-1) for _, lab in per_seq] for m in MESHES}
+    mags = {m: [np.linalg.norm(lab[FORCE_KEY[m]], axis=-1) for _, lab in per_seq] for m in MESHES}
     scale = {m: float(max(a.max(initial=0.0) for a in mags[m])) or 1.0 for m in MESHES}
     hand_freq, hand_mean, ratio = {}, {}, {}
     for side in SIDES:
         try:
-            contact = np.concatenate([lab[f"{side}_contact"] for _, lab in per_seq])
+            contact = np.concatenate([lab[CONTACT_KEY[side]] for _, lab in per_seq])
             mag = np.concatenate(mags[side])
         except ValueError:
             raise InputError(f"{side} hand vertex count differs between {split} sequences") from None
@@ -148,10 +148,10 @@ def compute_stats(root: str | os.PathLike, split: str = "train") -> DatasetStats
     obj_freq, obj_mean = {}, {}
     for name in dict.fromkeys(n for n, _ in per_seq):
         idx = [i for i, (n, _) in enumerate(per_seq) if n == name]
-        contact = np.concatenate([per_seq[i][1]["object_contact"] for i in idx])
+        contact = np.concatenate([per_seq[i][1][CONTACT_KEY["object"]] for i in idx])
         obj_freq[name] = contact.mean(0).astype(np.float32)
         obj_mean[name] = (np.concatenate([mags["object"][i] for i in idx]).mean(0) / scale["object"]).astype(np.float32)
         ratio[name] = float(contact.mean())
-    frames = sum(len(lab["left_force"]) for _, lab in per_seq)
+    frames = sum(len(lab[FORCE_KEY["left"]]) for _, lab in per_seq)
     return DatasetStats(scale, hand_freq, obj_freq, hand_mean, obj_mean, ratio, frames,
                         chordal_mean(rot_sum[None]))

@@ -39,6 +39,8 @@ from torch.utils.data import Dataset
 
 from egophi.learn.data.augment import roll_homography, roll_matrix, roll_vectors, warp_image
 from egophi.learn.data.data_reader import (  # noqa: F401  (re-exported: the data API)
+    CONTACT_KEY,
+    FORCE_KEY,
     MESHES,
     DatasetReader,
     load_object_template,
@@ -163,7 +165,7 @@ class EgoPHIDataset(DatasetReader, Dataset):
             arrays = self._sequence(seq)
             n = len(arrays["object_arti"])
             lab = self._label(seq)
-            n_lab = len(lab["left_force"])
+            n_lab = len(lab[FORCE_KEY["left"]])
             chosen = list(frames.get(seq, range(n)))[::stride]
             bad = [f for f in chosen if not 0 <= f < n]
             if bad:
@@ -189,7 +191,7 @@ class EgoPHIDataset(DatasetReader, Dataset):
         counts = np.zeros(len(self.index), np.int64)
         for i, (s, f) in enumerate(self.index):  # index is grouped by sequence: one read each
             lab = self._label(s)
-            counts[i] = int(lab["left_contact"][f].sum() + lab["right_contact"][f].sum())
+            counts[i] = sum(int(lab[CONTACT_KEY[s]][f].sum()) for s in SIDES)
         return counts
 
     # --- samples ---
@@ -225,10 +227,10 @@ class EgoPHIDataset(DatasetReader, Dataset):
             sample[f"{side}_verts"] = roll_vectors(s[f"{side}_verts"][frame], roll)
             sample[f"{side}_valid"] = bool(s[f"{side}_valid"][frame])
         for m in MESHES:
-            force = roll_vectors(lab[f"{m}_force"][frame], to_cam)
+            force = roll_vectors(lab[FORCE_KEY[m]][frame], to_cam)
             targets = force_targets(force, self.stats.force_scale[m])
-            sample[f"{m}_contact"] = lab[f"{m}_contact"][frame].astype(np.float32)
-            sample[f"{m}_force"], sample[f"{m}_force_mag"], sample[f"{m}_force_dir"] = targets
+            sample[CONTACT_KEY[m]] = lab[CONTACT_KEY[m]][frame].astype(np.float32)
+            sample[FORCE_KEY[m]], sample[f"{m}_force_mag"], sample[f"{m}_force_dir"] = targets
         return sample
 
     def _roll(self) -> np.ndarray:
