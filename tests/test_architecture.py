@@ -405,13 +405,10 @@ LABEL_SCHEMA = ROOT / "sim" / "formats" / "label_schema.py"
 # them from `egophi.sim.formats.label_schema`. The test fails on any other module that spells
 # one and on an entry here that no longer does (remove it). Nothing may be added.
 SPELLS_LABEL_KEYS: frozenset[str] = frozenset({
-    "learn/evaluate/evaluation.py",
-    "learn/model/losses.py",
     "learn/model/metrics.py",
     "learn/evaluate/pictures.py",
     "learn/evaluate/predict.py",
     "learn/testing.py",
-    "learn/train/train_loop.py",
     "sim/label/backends/mjx_knn.py",
     "sim/label/backends/mujoco.py",
     "sim/label/driver.py",

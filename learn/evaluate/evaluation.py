@@ -24,7 +24,7 @@ import time
 import numpy as np
 import torch
 
-from egophi.learn.data.dataset import MESHES, to_device
+from egophi.learn.data.dataset import CONTACT_KEY, MESHES, to_device
 from egophi.sim.formats.sequence import SIDES
 
 
@@ -39,7 +39,7 @@ def _add_proximity(acc, batch: dict, faces: dict, obj_verts: np.ndarray, stats) 
         for m in MESHES:
             mag = np.linalg.norm(pred[m]["force"], axis=-1) / stats.force_scale[m]
             acc.add(m, pred[m]["contact"][None], mag[None],
-                    batch[f"{m}_contact"][b:b + 1], batch[f"{m}_force_mag"][b:b + 1])
+                    batch[CONTACT_KEY[m]][b:b + 1], batch[f"{m}_force_mag"][b:b + 1])
 
 
 def _symmetric(batch: dict, cache: dict) -> dict:
@@ -64,7 +64,7 @@ def _add_fitted(acc, model, batch: dict, out: dict, ds, dev, cfg, sym: dict) -> 
     again, fits = refine_poses(model, batch, out, masks, ds.faces(batch["meta"][0][0])["object"],
                                dev, cfg)
     for m in MESHES:
-        acc.add(m, again[m]["contact"], again[m]["force_mag"], batch[f"{m}_contact"],
+        acc.add(m, again[m]["contact"], again[m]["force_mag"], batch[CONTACT_KEY[m]],
                 batch[f"{m}_force_mag"])
     last = out["pose"][-1]["verts"].float().cpu().numpy()
     fitted = np.stack([last[b] if f is None else f.verts for b, f in enumerate(fits)])
@@ -127,7 +127,7 @@ def evaluate_split(data: str | os.PathLike, split: str, checkpoint: str | os.Pat
     symmetries: dict[str, np.ndarray] = {}  # per object, from its first frame's template
     secs = {"setup": time.perf_counter() - t_start, "model": 0.0, "baselines": 0.0}
     for batch in tqdm(loader, desc=f"evaluate {split}", disable=None):
-        gt_c = {m: batch[f"{m}_contact"] for m in MESHES}
+        gt_c = {m: batch[CONTACT_KEY[m]] for m in MESHES}
         gt_f = {m: batch[f"{m}_force_mag"] for m in MESHES}
         obj_verts = batch["obj_verts"].numpy()
         t = time.perf_counter()

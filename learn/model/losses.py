@@ -46,6 +46,7 @@ from torch import Tensor
 
 from egophi.learn.model.config import LossConfig
 from egophi.learn.model.rotation6d import geodesic_distance
+from egophi.sim.formats.label_schema import key_of
 
 MESHES: tuple[str, ...] = ("left", "right", "object")
 TERMS: tuple[str, ...] = ("contact_bce", "contact_vcb", "contact_reg", "contact_smooth",
@@ -211,7 +212,7 @@ def compute_losses(out: dict, batch: dict, cfg: LossConfig) -> tuple[Tensor, dic
         pred = out[m]
         valid = batch.get(f"{m}_valid", ones) if m != "object" else ones
         valid = valid.to(device=device, dtype=torch.float32)[:, None]     # (B, 1)
-        target = batch[f"{m}_contact"].to(device).float()
+        target = batch[key_of(m, "contact")].to(device).float()
         logit = pred["contact_logit"].float()
         prob = torch.sigmoid(logit)
         freq = freqs.get(m)

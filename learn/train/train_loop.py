@@ -71,7 +71,7 @@ def evaluate_sums(model, loader, loss_fn, loss_cfg, device, autocast) -> tuple[f
     """
     import torch
 
-    from egophi.learn.data.dataset import MESHES, to_device
+    from egophi.learn.data.dataset import CONTACT_KEY, MESHES, to_device
     from egophi.learn.model.metrics import MetricAccumulator
 
     model.eval()
@@ -88,7 +88,7 @@ def evaluate_sums(model, loader, loss_fn, loss_cfg, device, autocast) -> tuple[f
             n += b
             acc = acc or MetricAccumulator(batch["force_scale"])
             for m in MESHES:
-                acc.add(m, out[m]["contact"], out[m]["force_mag"], batch[f"{m}_contact"], batch[f"{m}_force_mag"])
+                acc.add(m, out[m]["contact"], out[m]["force_mag"], batch[CONTACT_KEY[m]], batch[f"{m}_force_mag"])
             acc.add_pose([p["verts"] for p in out["pose"]], batch["obj_verts"])
     model.train()
     return total, n, (acc.summary() if acc else {})
