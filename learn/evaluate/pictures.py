@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from egophi.learn.data.dataset import INPUT_SIZE, MESHES, MIN_DEPTH
+from egophi.learn.data.dataset import CONTACT_KEY, FORCE_KEY, INPUT_SIZE, MESHES, MIN_DEPTH
 from egophi.sim.core.camera import project
 from egophi.sim.core.fileio import atomic_path
 from egophi.sim.formats.sequence import SIDES
@@ -117,7 +117,7 @@ def _image_panel(ax, square, frame: dict, box, norm_contact) -> object:
     sc = None
     for m in _shown(frame):
         uv = project(frame[f"{m}_verts"], frame["K"], MIN_DEPTH)
-        sc = ax.scatter(uv[:, 0], uv[:, 1], c=frame[f"{m}_contact"], cmap=CONTACT_CMAP,
+        sc = ax.scatter(uv[:, 0], uv[:, 1], c=frame[CONTACT_KEY[m]], cmap=CONTACT_CMAP,
                         norm=norm_contact, s=7 if m != "object" else 5, marker=MARKERS[m][0],
                         linewidths=0)
     if box is not None:
@@ -227,9 +227,9 @@ def _frame_view(values: dict, obj_verts: np.ndarray, pred: dict, predicted: bool
         out[f"{side}_verts"] = pred[f"{side}_verts"]  # the input hands (same in both rows)
         out[f"{side}_valid"] = bool(pred.get(f"{side}_valid", True))
     for m in MESHES:
-        out[f"{m}_contact"] = np.asarray(values[f"{m}_contact"], np.float64)
+        out[CONTACT_KEY[m]] = np.asarray(values[CONTACT_KEY[m]], np.float64)
         if predicted:
-            out[f"{m}_force_mag"] = np.linalg.norm(values[f"{m}_force"], axis=-1)
+            out[f"{m}_force_mag"] = np.linalg.norm(values[FORCE_KEY[m]], axis=-1)
         else:
             out[f"{m}_force_mag"] = np.asarray(values[f"{m}_force_mag"], np.float64)
     return out

@@ -39,6 +39,8 @@ import numpy as np
 import torch
 
 from egophi.learn.data.dataset import (
+    CONTACT_KEY,
+    FORCE_KEY,
     INPUT_SIZE,
     MESHES,
     DatasetStats,
@@ -247,9 +249,9 @@ def run_model(model: torch.nn.Module, batch: dict, device: torch.device,
         pred = {}
         for m in MESHES:
             f = out[m]["force"][b].float().cpu().numpy()
-            pred[f"{m}_contact"] = out[m]["contact"][b].float().cpu().numpy()
+            pred[CONTACT_KEY[m]] = out[m]["contact"][b].float().cpu().numpy()
             pred[f"{m}_force_normalized"] = f
-            pred[f"{m}_force"] = f * scale[m]
+            pred[FORCE_KEY[m]] = f * scale[m]
             pred[f"{m}_force_mag"] = out[m]["force_mag"][b].float().cpu().numpy() * scale[m]
         pose = out["pose"]
         pred["obj_rot"] = pose[-1]["R"][b].float().cpu().numpy()
@@ -352,7 +354,7 @@ def _ground_truth(batch: dict, b: int) -> dict[str, np.ndarray]:
     """Frame `b` of a batch's targets in picture units (contact 0/1, force magnitude in N)."""
     gt = {"obj_verts": batch["obj_verts"][b].float().cpu().numpy()}
     for m in MESHES:
-        gt[f"{m}_contact"] = batch[f"{m}_contact"][b].float().cpu().numpy()
+        gt[CONTACT_KEY[m]] = batch[CONTACT_KEY[m]][b].float().cpu().numpy()
         gt[f"{m}_force_mag"] = (batch[f"{m}_force_mag"][b].float().cpu().numpy()
                                 * float(batch["force_scale"][m]))
     return gt
