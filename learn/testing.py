@@ -37,6 +37,7 @@ from egophi.sim.core.camera import project
 from egophi.sim.core.fileio import atomic_path, save_json, save_npz
 from egophi.sim.core.rotation import axis_angle_to_matrix
 from egophi.sim.formats.dataset import DatasetInfo, DatasetLayout, write_dataset_info
+from egophi.sim.formats.label_schema import key_of
 from egophi.sim.formats.sequence import SIDES
 
 #: Label parameters used by the fixture (DESIGN.md defaults).
@@ -142,11 +143,11 @@ def _analytic_labels(hands, valid, trans_cam, radius, obj_posed_cam) -> dict[str
                 hand_centre = verts[f].mean(0)
                 gap = np.linalg.norm(obj_posed_cam[f] - hand_centre, axis=-1) - 0.02
                 obj_contact[f] |= gap < TAU
-        labels[f"{side}_force"] = np.asarray(forces, np.float32)
-        labels[f"{side}_contact"] = np.asarray(contacts, bool)
-        labels[f"{side}_dist"] = np.asarray(dists, np.float32)
-    labels["object_force"] = obj_force.astype(np.float32)
-    labels["object_contact"] = obj_contact
+        labels[key_of(side, "force")] = np.asarray(forces, np.float32)
+        labels[key_of(side, "contact")] = np.asarray(contacts, bool)
+        labels[key_of(side, "dist")] = np.asarray(dists, np.float32)
+    labels[key_of("object", "force")] = obj_force.astype(np.float32)
+    labels[key_of("object", "contact")] = obj_contact
     labels["meta"] = np.array(json.dumps({
         "schema": "egophi-labels/1", "units": "N", "k": STIFFNESS, "delta": ZONE, "tau": TAU,
         "backend": "fixture-analytic"}))
@@ -240,7 +241,8 @@ def write_synthetic_dataset(
             seq_arrays.update(_in_world_frame(rng, rot, trans_cam, hands, valid))
             c2w = np.transpose(seq_arrays["world2cam"][:, :3, :3], (0, 2, 1))
             for m in (*SIDES, "object"):
-                labels[f"{m}_force"] = np.einsum("fij,fvj->fvi", c2w, labels[f"{m}_force"]).astype(np.float32)
+                k = key_of(m, "force")
+                labels[k] = np.einsum("fij,fvj->fvi", c2w, labels[k]).astype(np.float32)
         else:
             seq_arrays.update(left_verts=hands["left"], right_verts=hands["right"])
         save_npz(layout.sequence(seq), **seq_arrays)
@@ -302,8 +304,8 @@ def simple_losses(out: dict, batch: dict, cfg=None):
 
     terms = {}
     for m in MESHES:
-        gt = batch[f"{m}_contact"]
-        terms[f"{m}_contact"] = F.binary_cross_entropy_with_logits(out[m]["contact_logit"].float(), gt)
+        gt = batch[key_of(m, "contact")]
+        terms[key_of(m, "contact")] = F.binary_cross_entropy_with_logits(out[m]["contact_logit"].float(), gt)
         weight = 1.0 + 10.0 * gt
         terms[f"{m}_mag"] = (weight * (out[m]["force_mag"].float() - batch[f"{m}_force_mag"]) ** 2).mean()
         terms[f"{m}_dir"] = ((out[m]["force_dir"].float() - batch[f"{m}_force_dir"]) ** 2).sum(-1).mul(gt).mean()
@@ -384,6 +386,6 @@ def synthetic_batch(batch_size: int, object_verts: int = 1000, hand_verts: int =
             direction = torch.randn(b, v, 3, generator=g)
             direction = direction / direction.norm(dim=-1, keepdim=True) * contact[..., None]
             mag = torch.rand(b, v, generator=g) * contact
-            batch.update({f"{m}_contact": contact, f"{m}_force_mag": mag,
-                          f"{m}_force_dir": direction, f"{m}_force": mag[..., None] * direction})
+            batch.update({key_of(m, "contact"): contact, f"{m}_force_mag": mag,
+                          f"{m}_force_dir": direction, key_of(m, "force"): mag[..., None] * direction})
     return to_device(batch, device)

@@ -406,7 +406,6 @@ LABEL_SCHEMA = ROOT / "sim" / "formats" / "label_schema.py"
 # one and on an entry here that no longer does (remove it). Nothing may be added.
 SPELLS_LABEL_KEYS: frozenset[str] = frozenset({
     "learn/model/metrics.py",
-    "learn/testing.py",
     "sim/label/backends/mjx_knn.py",
     "sim/label/backends/mujoco.py",
     "sim/label/driver.py",
