@@ -405,7 +405,7 @@ LABEL_SCHEMA = ROOT / "sim" / "formats" / "label_schema.py"
 # them from `egophi.sim.formats.label_schema`. The test fails on any other module that spells
 # one and on an entry here that no longer does (remove it). Nothing may be added.
 SPELLS_LABEL_KEYS: frozenset[str] = frozenset({
-    "learn/model/metrics.py",
+    "learn/model/metrics.py",  # its metric names hand_/object_{contact,force} are no label keys
     "sim/label/backends/mjx_knn.py",
     "sim/label/backends/mujoco.py",
     "sim/label/driver.py",
