@@ -405,22 +405,7 @@ LABEL_SCHEMA = ROOT / "sim" / "formats" / "label_schema.py"
 # them from `egophi.sim.formats.label_schema`. The test fails on any other module that spells
 # one and on an entry here that no longer does (remove it). Nothing may be added.
 SPELLS_LABEL_KEYS: frozenset[str] = frozenset({
-    "learn/data/dataset.py",
-    "learn/data/data_stats.py",
-    "learn/evaluate/evaluation.py",
-    "learn/model/losses.py",
-    "learn/model/metrics.py",
-    "learn/evaluate/pictures.py",
-    "learn/evaluate/predict.py",
-    "learn/testing.py",
-    "learn/train/train_loop.py",
-    "sim/bench/balance.py",
-    "sim/bench/core.py",
-    "sim/bench/metrics.py",
-    "sim/bench/zoo.py",
-    "sim/commands/bench_balance.py",
-    "sim/datasets/show.py",
-    "sim/equilibrium/balance.py",
+    "learn/model/metrics.py",  # its metric names hand_/object_{contact,force} are no label keys
 })
 
 

@@ -161,10 +161,18 @@ def check_args(args: argparse.Namespace) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    import contextlib
+
     import jax
 
-    if args.x64:
-        jax.config.update("jax_enable_x64", True)
+    # scoped, not global: a labeller run later in the same process stays in float32
+    with jax.enable_x64(True) if args.x64 else contextlib.nullcontext():
+        return _run(args)
+
+
+def _run(args: argparse.Namespace) -> int:
+    import jax
+
     labels = _files(args.labels, "labels")
     seqs = _files(args.sequence, "sequences")
     missing = sorted(set(labels) - set(seqs))

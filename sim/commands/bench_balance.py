@@ -28,6 +28,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    import contextlib
+
+    import jax
+
+    # scoped, not global: a labeller run later in the same process stays in float32
+    with jax.enable_x64(True) if args.x64 else contextlib.nullcontext():
+        return _run(args)
+
+
+def _run(args: argparse.Namespace) -> int:
     import json
     from pathlib import Path
 
@@ -37,8 +47,6 @@ def run(args: argparse.Namespace) -> int:
 
     if args.batch < 1 or args.contacts < 1 or args.repeat < 1 or args.reference < 0:
         raise InputError("--batch, --contacts and --repeat must be >= 1, --reference >= 0")
-    if args.x64:
-        jax.config.update("jax_enable_x64", True)
     try:
         device = jax.devices(None if args.device == "auto" else args.device)[0]
     except RuntimeError:
@@ -49,6 +57,7 @@ def run(args: argparse.Namespace) -> int:
         result = bench_solver(args.batch, args.contacts, args.repeat, args.reference, args.seed,
                               max_iters=args.max_iters)
     if args.labels:
+        from egophi.sim.formats.label_schema import EQ_STATUS
         from egophi.sim.formats.labels import read_labels
 
         files = []
@@ -56,7 +65,7 @@ def run(args: argparse.Namespace) -> int:
             path = Path(spec)
             files += sorted(path.glob("*.npz")) if path.is_dir() else [path]
         labels = [read_labels(f) for f in files]
-        missing = [str(f) for f, lab in zip(files, labels) if "eq_status" not in lab.extra]
+        missing = [str(f) for f, lab in zip(files, labels) if EQ_STATUS not in lab.extra]
         if missing:
             raise InputError("no equilibrium labels (run egophi-sim balance first)", missing[0])
         result["force_ratio"] = force_ratio(labels)
