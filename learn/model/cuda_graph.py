@@ -40,6 +40,14 @@ def _on_device(x, device):
     return x
 
 
+def _static_inputs(model, batch: dict, device):
+    """(signature, the batch copied onto `device` as the capture's static inputs, the model's
+    `prepare` of it, the (path, tensor) slots a replay copies new values into)."""
+    static = _on_device({k: v for k, v in batch.items() if not k.startswith("_")}, device)
+    slots = [(p, x) for p, x in _leaves(static) if p[0] not in _SKIP]
+    return signature(batch), static, model.prepare(static), slots
+
+
 def _load(captured, batch: dict, sig: tuple | None) -> None:
     """Copy `batch` into a capture's static input slots; ValueError if its signature (`sig`,
     computed if None) differs from the captured one."""
@@ -100,11 +108,8 @@ class GraphedForward:
             raise ValueError("CUDA graphs need a CUDA device")
         model.eval()
         self.model, self.amp_dtype, self.device = model, amp_dtype, device
-        self.signature = signature(batch)
-        inputs = {k: v for k, v in batch.items() if not k.startswith("_")}
-        self.static = _on_device(inputs, device)
-        self.prepared = model.prepare(self.static)
-        self._slots = [(p, x) for p, x in _leaves(self.static) if p[0] not in _SKIP]
+        self.signature, self.static, self.prepared, self._slots = _static_inputs(model, batch,
+                                                                                device)
         stream = torch.cuda.Stream(device)
         stream.wait_stream(torch.cuda.current_stream(device))
         with torch.cuda.stream(stream):
@@ -177,11 +182,8 @@ class GraphedTrainStep:
         model.train()
         self.model, self.optimizer, self.loss_fn = model, optimizer, loss_fn
         self.amp_dtype, self.max_norm, self.device = amp_dtype, max_norm, device
-        self.signature = signature(batch)
-        self.static = _on_device({k: v for k, v in batch.items() if not k.startswith("_")},
-                                 device)
-        self.prepared = model.prepare(self.static)
-        self._slots = [(p, x) for p, x in _leaves(self.static) if p[0] not in _SKIP]
+        self.signature, self.static, self.prepared, self._slots = _static_inputs(model, batch,
+                                                                                device)
         stream = torch.cuda.Stream(device)
         stream.wait_stream(torch.cuda.current_stream(device))
         with torch.cuda.stream(stream):
