@@ -140,6 +140,7 @@ class Viewer:
         self._up = np.array([0.0, 0.0, 1.0])
         self._eye_target = None
         self._followed = None
+        self._views: dict = {}  # client id -> (position, look_at) this server last set
 
     # ---- lifecycle ---------------------------------------------------------------------------
     def start(self) -> str:
@@ -220,6 +221,7 @@ class Viewer:
         self.g_text = gui.add_markdown("")
 
         self.g_seq.on_update(lambda _: self._set_sequence(self.g_seq.value, 0))
+        self.g_follow.on_update(lambda _: self._views.clear())  # start from each client's view
         self.g_frame.on_update(lambda _: self.redraw())
         self.g_play.on_click(lambda _: self._toggle_play())
         for h in (self.g_color, self.g_forces, self.g_arrow_hand, self.g_arrow_obj, self.g_arrow_n,
@@ -286,6 +288,7 @@ class Viewer:
             client.camera.up_direction = tuple(float(x) for x in self._up)
             client.camera.position = tuple(float(x) for x in eye)
             client.camera.look_at = tuple(float(x) for x in target)
+        self._views[client.client_id] = (np.asarray(eye, float), np.asarray(target, float))
 
     # ---- drawing ---------------------------------------------------------------------------
     def scale_for(self, mode: str) -> C.ColorScale:
@@ -330,14 +333,21 @@ class Viewer:
                 self.first_frame_seconds = time.perf_counter() - self._t0
 
     def _follow(self, frame: Frame) -> None:
-        """With "follow the object", shift every client's view by the object centre's motion."""
+        """With "follow the object", shift every client's view by the object centre's motion.
+        The shift goes onto the view this server last set (read from the client only when
+        following starts): a client's reported camera lags behind quick slider steps, and
+        shifts added to a stale camera drift the object out of view."""
         centre = object_centre(frame)
         if self.g_follow.value and self._followed is not None:
             delta = centre - self._followed
-            for client in self.server.get_clients().values():
+            for cid, client in self.server.get_clients().items():
+                pos, look = self._views.get(cid) or (np.asarray(client.camera.position, float),
+                                                     np.asarray(client.camera.look_at, float))
+                pos, look = pos + delta, look + delta
                 with client.atomic():
-                    client.camera.position = tuple(np.asarray(client.camera.position) + delta)
-                    client.camera.look_at = tuple(np.asarray(client.camera.look_at) + delta)
+                    client.camera.position = tuple(float(x) for x in pos)
+                    client.camera.look_at = tuple(float(x) for x in look)
+                self._views[cid] = (pos, look)
         self._followed = centre
 
     def _pred_offset(self, frame: Frame) -> np.ndarray:

@@ -109,7 +109,11 @@ def test_viewer_draws_contacts_and_follows_the_slider(synthetic_dataset, browser
         steps = clear - touching
         for _ in range(abs(steps)):
             slider.press("ArrowRight" if steps > 0 else "ArrowLeft")
-        moved = wait_picture(page, lambda px: contact_red(px).sum() < 0.1 * red)
+        grey = object_grey(first).sum()
+        # wait for the new frame drawn whole: the old meshes go before the new ones arrive, so
+        # a picture without red can also be one without the object
+        moved = wait_picture(page, lambda px: contact_red(px).sum() < 0.1 * red
+                             and object_grey(px).sum() > 0.5 * grey)
         (tmp_path / "clear.png").write_bytes(page.screenshot())
         assert np.abs(moved.astype(int) - first.astype(int)).sum(-1).astype(bool).mean() > 0.002, \
             "moving the frame slider did not change the picture"
