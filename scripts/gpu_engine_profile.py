@@ -1,0 +1,128 @@
+"""Top device kernels of the compiled exact `mjx` labeller, and its device frames/s.
+
+  python3 scripts/gpu_engine_profile.py --out DIR [--object box_lid] [--frames 4096]
+      [--batch 1024] [--hand-verts 778] [--device gpu] [--top 15]
+
+Labels `bench`'s seeded frames (`bench.frames.make_frames`) with the labeller the `label`
+command compiles (`MjxExecutor`, the zone sizes it picks), times `--repeats` calls of one batch
+on the device (arguments already there, so no transfer), then records one call with
+`jax.profiler` (a Perfetto trace) and sums the device-side events by kernel name. Writes
+`DIR/profile.json` (frames/s, compile seconds, zone sizes, the kernel table) and
+`DIR/profile.txt` (the table), and prints the table. The kernel names are XLA's fusion names;
+`hlo_op` of the trace args names the HLO op where the trace has it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import glob
+import gzip
+import json
+import os
+import tempfile
+import time
+
+
+def kernel_table(trace_dir: str, top: int) -> tuple[list[dict], float]:
+    """(top kernels by summed device time, total device microseconds) of a Perfetto trace."""
+    paths = glob.glob(os.path.join(trace_dir, "**", "*.trace.json.gz"), recursive=True)
+    if not paths:
+        return [], 0.0
+    with gzip.open(max(paths, key=os.path.getmtime), "rt") as fh:
+        trace = json.load(fh)
+    events = trace["traceEvents"] if isinstance(trace, dict) else trace
+    names = {}  # pid -> process name: device streams are named "/device:GPU:0 ..." or similar
+    for ev in events:
+        if ev.get("ph") == "M" and ev.get("name") == "process_name":
+            names[ev.get("pid")] = str(ev.get("args", {}).get("name", ""))
+    dev_pids = {p for p, n in names.items() if "/device:" in n and "CPU" not in n.upper()}
+    tot = collections.defaultdict(float)
+    cnt = collections.Counter()
+    for ev in events:
+        if ev.get("ph") != "X" or ev.get("pid") not in dev_pids:
+            continue
+        name = str(ev.get("name", "?"))
+        tot[name] += float(ev.get("dur", 0.0))
+        cnt[name] += 1
+    total = sum(tot.values())
+    rows = [{"kernel": k, "us": round(v, 1), "calls": cnt[k],
+             "share": round(v / total, 4) if total else 0.0}
+            for k, v in sorted(tot.items(), key=lambda kv: -kv[1])[:top]]
+    return rows, total
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--object", default="box_lid")
+    ap.add_argument("--frames", type=int, default=4096)
+    ap.add_argument("--batch", type=int, default=1024)
+    ap.add_argument("--hand-verts", type=int, default=778)
+    ap.add_argument("--device", default="gpu")
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--top", type=int, default=15)
+    args = ap.parse_args()
+    os.makedirs(args.out, exist_ok=True)
+
+    import jax
+
+    from egophi.sim.bench.frames import make_frames
+    from egophi.sim.label.backends import mjx as backend_mjx
+    from egophi.sim.objects.load import load_object
+    from egophi.sim.physics.contact import ContactParams
+    from egophi.sim.scene.build import build_scene
+
+    obj = load_object(args.object)
+    frames = make_frames(obj, args.frames, seed=0, hand_verts=args.hand_verts)
+    seq = frames.sequence
+    params = ContactParams()
+    t0 = time.perf_counter()
+    scene = build_scene(seq.object, tempfile.mkdtemp(), progress=False)
+    build_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    ex = backend_mjx.MjxExecutor(seq, scene, params, batch=args.batch, device=args.device)
+    put_s = time.perf_counter() - t0
+    B = ex.batch
+    call = jax.device_put(ex.args(0, B, B), ex.dev)
+    t0 = time.perf_counter()
+    lab = backend_mjx.compiled_labeller(ex.sa, call, ex.zone, ex.dev)
+    compile_s = time.perf_counter() - t0
+    out = jax.block_until_ready(lab(ex.sa, *call))
+    secs = []
+    for _ in range(args.repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(lab(ex.sa, *call))
+        secs.append(time.perf_counter() - t0)
+    trace_dir = os.path.join(args.out, "trace")
+    with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
+        jax.block_until_ready(lab(ex.sa, *call))
+    rows, total_us = kernel_table(trace_dir, args.top)
+    res = {
+        "object": args.object, "frames_per_call": B, "hand_verts": args.hand_verts,
+        "device": str(ex.dev), "device_kind": getattr(ex.dev, "device_kind", ""),
+        "zone": list(ex.zone), "scene_build_s": round(build_s, 2),
+        "executor_s": round(put_s, 2), "compile_s": round(compile_s, 2),
+        "call_s": sorted(secs), "frames_per_s": round(B / min(secs), 1),
+        "overflow_frames": int(out["overflow"].sum()), "fallback_frames": int(out["fallback"].sum()),
+        "profiled_device_us": round(total_us, 1), "kernels": rows,
+    }
+    lines = [f"{args.object}, {args.hand_verts}-vertex hands, {B} frames per call on "
+             f"{res['device_kind'] or res['device']}: {res['frames_per_s']} frames/s on the device "
+             f"(best of {args.repeats}), compile {compile_s:.1f} s, zone {ex.zone}, fallback "
+             f"{res['fallback_frames']}, overflow {res['overflow_frames']}",
+             f"profiled call: {total_us / 1e3:.2f} ms of device kernels",
+             f"{'share':>6} {'ms':>8} {'calls':>6}  kernel"]
+    for r in rows:
+        lines.append(f"{100 * r['share']:5.1f}% {r['us'] / 1e3:8.3f} {r['calls']:6d}  "
+                     f"{r['kernel'][:110]}")
+    text = "\n".join(lines)
+    print(text)
+    with open(os.path.join(args.out, "profile.txt"), "w") as fh:
+        fh.write(text + "\n")
+    with open(os.path.join(args.out, "profile.json"), "w") as fh:
+        json.dump(res, fh, indent=1)
+
+
+if __name__ == "__main__":
+    main()
