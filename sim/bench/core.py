@@ -29,7 +29,7 @@ import numpy as np
 
 from egophi.sim.bench.frames import BenchFrames, make_frames, upsample_object
 from egophi.sim.bench.metrics import ErrorStats, PeakRSS, device_peak_mb, label_errors
-from egophi.sim.bench.peers import PEERS
+from egophi.sim.bench.peers import FULL_FRAMES, PEERS
 from egophi.sim.bench.settings import BACKENDS, SCENELESS, BenchSetting, make_grid
 from egophi.sim.core.errors import InputError
 from egophi.sim.formats.label_schema import key_of
@@ -121,6 +121,13 @@ def _device(backend: str):
             gpus = []
         return gpus[0] if gpus else None
     return jax.devices("cpu")[0]
+
+
+def _device_name(dev) -> str:
+    """`cuda:0 (NVIDIA H100 80GB HBM3)` / `cpu:0` of a `jax.Device`."""
+    kind = getattr(dev, "device_kind", "")
+    name = f"{'cuda' if dev.platform == 'gpu' else dev.platform}:{dev.id}"
+    return f"{name} ({kind})" if dev.platform == "gpu" and kind else name
 
 
 def _frame_args(seq, lo, hi, B, dtype):
@@ -260,9 +267,9 @@ def run_point(frames: BenchFrames, scene, scene_build_s: float | None, setting: 
               params, ref: dict | None, repeats: int, tmp: Path) -> tuple[BenchPoint, dict]:
     """Run one setting on the frames and score it against `ref`.
 
-    The C backends (`mujoco`, `reference`) label only the first `len(ref)` frames (the error
-    frames); `mjx-*` label all of them (throughput needs frames >= batch) and are scored on
-    the first `len(ref)`.
+    The C backends (`mujoco`, `reference`, `cpu`) and the CPU peers label only the first
+    `len(ref)` frames (the error frames); `mjx-*` and `jax-brute` label all of them
+    (throughput needs frames >= batch) and are scored on the first `len(ref)`.
 
     Returns:
       (the point, the backend's dense outputs).
@@ -272,7 +279,7 @@ def run_point(frames: BenchFrames, scene, scene_build_s: float | None, setting: 
 
     seq, obj = frames.sequence, frames.object
     n_err = seq.num_frames if ref is None else int(ref[key_of("object", "contact")].shape[0])
-    if not setting.backend.startswith("mjx"):
+    if not setting.backend.startswith("mjx") and setting.backend not in FULL_FRAMES:
         seq = seq.slice(0, n_err)
     F = seq.num_frames
     common = dict(object=obj.name, num_object_verts=obj.num_verts,
@@ -291,6 +298,14 @@ def run_point(frames: BenchFrames, scene, scene_build_s: float | None, setting: 
             t0 = time.perf_counter()
             out, info = backend_cpu.label_sequence(seq, params, obj=obj, progress=False)
             secs = [time.perf_counter() - t0]
+        elif setting.backend == "jax-brute":
+            from egophi.sim.bench.brute import brute_labels
+
+            run = brute_labels(frames, params, batch=setting.batch, repeats=repeats)
+            out, secs, dev = run.labels, run.seconds, run.device
+            compile_s = max(0.0, run.first_s - statistics.median(secs))
+            dev_peak = device_peak_mb(dev)
+            info = {"note": f"device={_device_name(dev)}, chunk={run.chunk}"}
         elif setting.backend in PEERS:
             from egophi.sim.bench.peers import peer_labels
 
@@ -333,7 +348,7 @@ def run_point(frames: BenchFrames, scene, scene_build_s: float | None, setting: 
     if ref is not None:
         errors = label_errors({k: v[:n_err] for k, v in out.items()}, ref, params.delta, params.tau, params.spring_constant,
                               object_labels=setting.refine or not setting.backend.startswith("mjx"))
-    note = ""
+    note = info.get("note", "")
     if setting.backend.startswith("mjx") and setting.refine and setting.dtype == "float32":
         note = f"zone_reruns={info.get('zone_reruns')}, max_zone={info.get('max_zone')}"
     kept = info.get("kept_vertices")

@@ -11,10 +11,12 @@ reactions and the object mask (`physics.contact.penalty_forces`, `spread_reactio
   * `open3d`: Open3D's `RaycastingScene` (Embree, float32): `compute_closest_points` for the
     hands, `compute_signed_distance` (ray-parity sign) for the object mask.
   * `libigl`: libigl's `signed_distance` (AABB tree, float64, pseudo-normal sign), for both.
+  * `jax-brute`: the plain brute-force kernel on the GPU (`bench.brute`: every point against
+    every triangle, jitted and vmapped over frames, float32; JAX's CPU where it sees no GPU).
 
-Both are the optional extra `peers` (`pip install 'egophi[peers]'`); a missing one is a
-one-line error naming the extra. Peers label objects whose sign rule is "pseudonormal" (every
-built-in object); their distances are the engine's (float32 for Open3D).
+Open3D and libigl are the optional extra `peers` (`pip install 'egophi[peers]'`); a missing one
+is a one-line error naming the extra. Peers label objects whose sign rule is "pseudonormal"
+(every built-in object); their distances are the engine's (float32 for Open3D and jax-brute).
 """
 
 from __future__ import annotations
@@ -25,8 +27,9 @@ from egophi.sim.core.errors import InputError
 from egophi.sim.formats.label_schema import key_of
 from egophi.sim.formats.sequence import SIDES
 
-PEERS = ("open3d", "libigl")
-_MODULES = {"open3d": "open3d", "libigl": "igl"}
+PEERS = ("open3d", "libigl", "jax-brute")
+_MODULES = {"open3d": "open3d", "libigl": "igl", "jax-brute": "jax"}
+FULL_FRAMES = ("jax-brute",)  # peers that label every bench frame (throughput), like mjx
 
 
 def require(peer: str):
@@ -40,6 +43,11 @@ def require(peer: str):
     except ImportError as e:
         raise InputError(f"peer {peer} needs the optional extra 'peers' "
                          f"(pip install 'egophi[peers]'): {e}") from None
+
+
+def installed() -> tuple[str, ...]:
+    """The peers whose module imports (`--peers` with no names runs these)."""
+    return tuple(p for p in PEERS if available(p))
 
 
 def available(peer: str) -> bool:
@@ -109,7 +117,7 @@ def peer_labels(peer: str, frames, params) -> dict:
     """Dense labels of the bench frames by a peer (module docstring).
 
     Args:
-      peer: "open3d" | "libigl"; frames: `BenchFrames`; params: `ContactParams`.
+      peer: one of `PEERS`; frames: `BenchFrames`; params: `ContactParams`.
 
     Returns:
       dict of `physics.contact.reference_labels`' arrays (no `ambiguous`).
@@ -123,6 +131,10 @@ def peer_labels(peer: str, frames, params) -> dict:
     from egophi.sim.physics import surface_query
 
     mod = require(peer)
+    if peer == "jax-brute":
+        from egophi.sim.bench.brute import brute_labels
+
+        return brute_labels(frames, params, repeats=0).labels
     eng = _Open3d(mod) if peer == "open3d" else _Libigl(mod)
     seq, obj = frames.sequence, frames.object
     if analyze_object(obj).rule != "pseudonormal":

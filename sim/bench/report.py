@@ -254,12 +254,12 @@ def format_table(points: list[BenchPoint]) -> str:
             f"{_fmt(e and e.depth_max_mm, '.2f'):>8}{_fmt(e and e.force_rel_p99, '.3f'):>7}"
             f"{_fmt(e and e.hand_f1, '.3f'):>7}{_fmt(e and e.object_f1, '.3f'):>7}"
             f"{_fmt(p.host_rss_mb, '.0f'):>7}{_fmt(p.device_peak_mb, '.0f'):>7}"
-            + (f"  {p.note}" if p.note.startswith("failed") or p.note.startswith("no ") else ""))
+            + (f"  {p.note}" if p.note.startswith(("failed", "no ", "device=")) else ""))
     return "\n".join(lines)
 
 
 MARKERS = {"mjx-gpu": "o", "mjx-cpu": "s", "mujoco": "^", "reference": "D", "cpu": "P",
-           "open3d": "x", "libigl": "v"}
+           "open3d": "x", "libigl": "v", "jax-brute": "*"}
 
 
 def plot_speed_vs_error(points: list[BenchPoint], path, error_floor_mm: float = 1e-4,

@@ -20,7 +20,7 @@ class BenchSetting:
 
     Attributes:
       backend:         "mjx-gpu" | "mjx-cpu" | "mujoco" | "reference" | "cpu", or a peer
-                       ("open3d", "libigl": `bench.peers`, default setting only).
+                       ("open3d", "libigl", "jax-brute": `bench.peers`, default only).
       coacd_threshold: CoACD concavity threshold of the scene (more pieces when lower).
       max_hull_verts:  vertex cap of each convex piece.
       refine:          exact point-triangle refinement (False: MJX's raw sphere-piece depth and

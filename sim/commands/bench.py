@@ -12,7 +12,7 @@ import argparse
 
 from egophi.sim.label.backends.registry import bench_names
 
-PEERS = ("open3d", "libigl")  # egophi.sim.bench.peers.PEERS (kept light: no import at parse)
+PEERS = ("open3d", "libigl", "jax-brute")  # bench.peers.PEERS (kept light: no import at parse)
 
 DEFAULT_BACKENDS = bench_names()
 
@@ -34,10 +34,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"backends to run: {' '.join(DEFAULT_BACKENDS)} (a GPU one is "
                              "skipped with a note when JAX sees no GPU)")
     parser.add_argument("--peers", nargs="*", default=None, choices=PEERS, metavar="PEER",
-                        help="also run the labellers a user would write with a geometry engine "
-                             "on the same frames: open3d (RaycastingScene, Embree) and libigl "
-                             "(signed_distance, AABB); no names: both. Needs the optional extra "
-                             "'peers' (pip install 'egophi[peers]')")
+                        help="also run the labellers a user would write on the same frames: "
+                             "open3d (RaycastingScene, Embree) and libigl (signed_distance, "
+                             "AABB) on the CPU (optional extra 'peers': pip install "
+                             "'egophi[peers]'), and jax-brute (every point against every "
+                             "triangle, jitted, on the GPU when JAX sees one); no names: every "
+                             "installed one")
     parser.add_argument("--repeats", type=int, default=None,
                         help="timed runs per mjx point after the compile run; the median is "
                              "reported (default 3; --quick: 1)")
@@ -106,7 +108,7 @@ def run(args) -> int:
         repeats=int(args.repeats or (1 if quick else 3)), hand_verts=args.hand_verts,
         object_verts=args.object_verts, quick=quick,
         error_frames=args.error_frames, seed=int(args.seed), axes=axes,
-        peers=() if args.peers is None else tuple(dict.fromkeys(args.peers or PEERS)))
+        peers=() if args.peers is None else _peers(args.peers))
     if config.frames < 1:
         raise InputError(f"--frames must be >= 1, got {config.frames}")
     from egophi.sim.bench import report as bench_report
@@ -127,6 +129,22 @@ def run(args) -> int:
         print(bench_report.format_summary(extra["summary"]))
     print(f"wrote {args.out}/bench.json, table.txt, speed_vs_error.png")
     return 0
+
+
+def _peers(names: list[str]) -> tuple[str, ...]:
+    """The named peers, or with no names every installed one (one line naming the others)."""
+    if names:
+        return tuple(dict.fromkeys(names))
+    import sys
+
+    from egophi.sim.bench.peers import installed
+
+    have = installed()
+    missing = [p for p in PEERS if p not in have]
+    if missing:
+        print(f"note: peers {', '.join(missing)} not installed (pip install 'egophi[peers]'); "
+              f"running {', '.join(have)}", file=sys.stderr)
+    return have
 
 
 def _has_gpu() -> bool:

@@ -1,5 +1,6 @@
-"""`bench --peers`: the Open3D and libigl labellers agree with the reference; a missing extra is
-one line naming it. The peer tests skip cleanly where the extra `peers` is not installed."""
+"""`bench --peers`: the Open3D, libigl and brute-force JAX labellers agree with the reference; a
+missing extra is one line naming it. The Open3D / libigl tests skip cleanly where the extra
+`peers` is not installed; jax-brute always runs (on the CPU here)."""
 
 from __future__ import annotations
 
@@ -15,10 +16,11 @@ from egophi.sim.core.errors import InputError
 from egophi.sim.objects.load import load_object
 from egophi.sim.physics.contact import ContactParams
 
-MODULES = {"open3d": "open3d", "libigl": "igl"}
+MODULES = {"open3d": "open3d", "libigl": "igl", "jax-brute": "jax"}
+CPU_PEERS = [p for p in PEERS if p != "jax-brute"]
 
 
-@pytest.mark.parametrize("peer", PEERS)
+@pytest.mark.parametrize("peer", CPU_PEERS)
 def test_peer_matches_reference(peer):
     pytest.importorskip(MODULES[peer])
     params = ContactParams()
@@ -41,3 +43,40 @@ def test_missing_peer_is_one_line(monkeypatch, capsys):
                "--axes", "none", "--no-progress", "--out", "unused"])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and "peers" in err[0]
+
+
+def test_jax_brute_matches_reference():
+    """Every label of the brute-force kernel (float32) within float32 noise of the reference,
+    in chunks of one frame (the memory budget) and of several (padding the last chunk)."""
+    import numpy as np
+
+    from egophi.sim.bench.brute import brute_labels
+
+    params = ContactParams()
+    frames = make_frames(load_object("box_lid"), 3, seed=4, hand_verts=778)
+    ref = run_reference(frames, params)
+    one = brute_labels(frames, params, batch=3, memory_budget=1)
+    two = brute_labels(frames, params, batch=2, memory_budget=1 << 40)
+    assert (one.chunk, two.chunk) == (1, 2) and one.device.platform == "cpu"
+    for run in (one, two):
+        err = label_errors(run.labels, ref, params.delta, params.tau, params.spring_constant)
+        assert err.hand_f1 == 1.0 and err.object_f1 == 1.0 and err.num_contact > 0
+        assert err.depth_max_mm <= 1e-4 and err.force_rel_p99 <= 1e-4
+        f = run.labels["object_force"]
+        assert np.abs(f - ref["object_force"]).max() <= 1e-3 * np.abs(ref["object_force"]).max()
+
+
+def test_jax_brute_in_bench(tmp_path):
+    """`bench --peers jax-brute`: a row with its device and errors against the reference."""
+    import json
+
+    from egophi.sim.cli import main
+
+    rc = main(["bench", "--backends", "reference", "--peers", "jax-brute", "--frames", "2",
+               "--batches", "2", "--repeats", "1", "--axes", "none", "--no-progress",
+               "--out", str(tmp_path / "b")])
+    assert rc == 0
+    doc = json.loads((tmp_path / "b" / "bench.json").read_text())
+    row = next(p for p in doc["points"] if p["setting"]["backend"] == "jax-brute")
+    assert row["frames_per_s"] > 0 and row["note"].startswith("device=cpu")
+    assert row["errors"]["hand_f1"] == 1.0 and row["errors"]["depth_max_mm"] <= 1e-4
