@@ -31,6 +31,7 @@ from egophi.sim.bench.frames import BenchFrames, make_frames, upsample_object
 from egophi.sim.bench.metrics import ErrorStats, PeakRSS, device_peak_mb, label_errors
 from egophi.sim.bench.peers import FULL_FRAMES, PEERS
 from egophi.sim.bench.settings import BACKENDS, SCENELESS, BenchSetting, make_grid
+from egophi.sim.core.devices import jax_device_name
 from egophi.sim.core.errors import InputError
 from egophi.sim.formats.label_schema import key_of
 from egophi.sim.formats.sequence import SIDES
@@ -121,13 +122,6 @@ def _device(backend: str):
             gpus = []
         return gpus[0] if gpus else None
     return jax.devices("cpu")[0]
-
-
-def _device_name(dev) -> str:
-    """`cuda:0 (NVIDIA H100 80GB HBM3)` / `cpu:0` of a `jax.Device`."""
-    kind = getattr(dev, "device_kind", "")
-    name = f"{'cuda' if dev.platform == 'gpu' else dev.platform}:{dev.id}"
-    return f"{name} ({kind})" if dev.platform == "gpu" and kind else name
 
 
 def _frame_args(seq, lo, hi, B, dtype):
@@ -305,7 +299,7 @@ def run_point(frames: BenchFrames, scene, scene_build_s: float | None, setting: 
             out, secs, dev = run.labels, run.seconds, run.device
             compile_s = max(0.0, run.first_s - statistics.median(secs))
             dev_peak = device_peak_mb(dev)
-            info = {"note": f"device={_device_name(dev)}, chunk={run.chunk}"}
+            info = {"note": f"device={jax_device_name(dev)}, chunk={run.chunk}"}
         elif setting.backend in PEERS:
             from egophi.sim.bench.peers import peer_labels
 

@@ -111,6 +111,7 @@ def run(args) -> int:
         peers=() if args.peers is None else _peers(args.peers))
     if config.frames < 1:
         raise InputError(f"--frames must be >= 1, got {config.frames}")
+    _print_device(config)
     from egophi.sim.bench import report as bench_report
 
     def partial(points):  # a killed run still leaves the points measured so far
@@ -129,6 +130,28 @@ def run(args) -> int:
         print(bench_report.format_summary(extra["summary"]))
     print(f"wrote {args.out}/bench.json, table.txt, speed_vs_error.png")
     return 0
+
+
+def _print_device(config) -> None:
+    """`device:` of the labellers (stdout): mjx-gpu and jax-brute on the GPU JAX sees, the rest
+    on the CPU; one warning (stderr) where a GPU is present but JAX sees none."""
+    import sys
+
+    from egophi.sim.core.devices import detect, device_lines
+
+    devices = detect()
+    names = [*config.backends, *config.peers]
+    gpu_side = [b for b in names if b in ("mjx-gpu", "jax-brute")] if devices.jax_gpus else []
+    cpu_side = [b for b in names if b not in gpu_side and b != "mjx-gpu"]  # no GPU: skipped
+    parts = []
+    if gpu_side:
+        parts.append(device_lines(devices, True, what=" ".join(gpu_side))[0])
+    if cpu_side:
+        parts.append(device_lines(devices, False, what=" ".join(cpu_side))[0])
+    print("device: " + "; ".join(x.removeprefix("device: ") for x in parts))
+    if "mjx-gpu" in names or "jax-brute" in names:
+        for line in device_lines(devices, True)[1:]:  # a GPU JAX does not see
+            print(line, file=sys.stderr)
 
 
 def _peers(names: list[str]) -> tuple[str, ...]:

@@ -152,6 +152,19 @@ def interrupted(args: argparse.Namespace) -> str:
             "skipped)")
 
 
+def print_device(args: argparse.Namespace) -> None:
+    """One `device:` line (stdout) and, where a GPU goes unused, one warning (stderr)."""
+    from egophi.sim.core.devices import detect, device_lines
+
+    backend = registry.get(args.backend)
+    threads = None if backend.name == "cpu" else 1  # C MuJoCo and the reference: one thread
+    lines = device_lines(detect(use_jax=backend.uses_jax), backend.uses_jax, args.device,
+                         what=f"--backend {args.backend}", cpu_threads=threads)
+    print(lines[0])
+    for line in lines[1:]:
+        print(line, file=sys.stderr)
+
+
 def run(args: argparse.Namespace) -> int:
     files = sequence_files(args.sequence)
     registry.get(args.backend).prepare_process()
@@ -163,6 +176,7 @@ def run(args: argparse.Namespace) -> int:
     if not todo:
         print(f"all {len(files)} label file(s) are already in {out_dir} (--overwrite relabels)")
         return 0
+    print_device(args)
     if args.ray is not None:
         from egophi.sim.label.ray import label_with_ray
 

@@ -66,16 +66,25 @@ def test_jax_brute_matches_reference():
         assert np.abs(f - ref["object_force"]).max() <= 1e-3 * np.abs(ref["object_force"]).max()
 
 
-def test_jax_brute_in_bench(tmp_path):
-    """`bench --peers jax-brute`: a row with its device and errors against the reference."""
+def test_jax_brute_in_bench(tmp_path, monkeypatch, capsys):
+    """`bench --peers jax-brute`: a row with its device and errors against the reference; the
+    device line, and the warning where nvidia-smi lists a GPU that JAX does not see."""
     import json
 
     from egophi.sim.cli import main
+    from egophi.sim.core import devices
+
+    monkeypatch.setattr(devices, "_nvidia_smi", lambda: ["NVIDIA H100 80GB HBM3"])
 
     rc = main(["bench", "--backends", "reference", "--peers", "jax-brute", "--frames", "2",
                "--batches", "2", "--repeats", "1", "--axes", "none", "--no-progress",
                "--out", str(tmp_path / "b")])
     assert rc == 0
+    out, err = capsys.readouterr()
+    assert [x for x in out.splitlines() if x.startswith("device:")][0].startswith(
+        "device: cpu (") and "[reference jax-brute]" in out
+    warn = [x for x in err.splitlines() if x.startswith("warning:")]
+    assert len(warn) == 1 and "JAX sees none" in warn[0]
     doc = json.loads((tmp_path / "b" / "bench.json").read_text())
     row = next(p for p in doc["points"] if p["setting"]["backend"] == "jax-brute")
     assert row["frames_per_s"] > 0 and row["note"].startswith("device=cpu")
