@@ -17,7 +17,7 @@ label definition (`physics.contact`) with our kernels, as a user would:
     computed per frame).
 
 Frames are labelled in chunks of at most `batch` frames, fewer where the compiled chunk's
-device memory (XLA's memory analysis of a one-frame call) would pass `memory_budget`.
+device memory (XLA's memory analysis of the call) would pass `memory_budget`.
 """
 
 from __future__ import annotations
@@ -39,7 +39,8 @@ class BruteRun:
       labels:    dict of `physics.contact.reference_labels`' arrays (no `ambiguous`), numpy.
       device:    the `jax.Device` it ran on.
       chunk:     frames per jitted call.
-      first_s:   seconds of the first pass over every frame (compile included).
+      first_s:   seconds of the compile (two where the first chunk size passes the memory
+                 budget) and of the first pass over every frame.
       seconds:   seconds of each timed pass after it.
     """
 
@@ -162,21 +163,25 @@ def make_labeller(obj, left_faces, right_faces, params):
     return jax.jit(jax.vmap(frame))
 
 
-def _chunk_size(fn, args1, device, batch: int, budget: int | None) -> int:
-    """Frames per call: `batch`, fewer where XLA says one frame needs more than budget / batch."""
+def _compiled_chunk(fn, host, device, batch: int, budget: int | None):
+    """(compiled labeller, frames per call): `batch` frames, fewer (one recompile) where XLA's
+    memory analysis of the call passes the budget."""
+    import jax
+
     if budget is None:
         stats = getattr(device, "memory_stats", lambda: None)() or {}
         limit = stats.get("bytes_limit")
         budget = int(limit // 4) if limit else 1 << 30
-    try:
-        mem = fn.lower(*args1).compile().memory_analysis()
-        per_frame = int(mem.temp_size_in_bytes + mem.output_size_in_bytes + mem.argument_size_in_bytes)
-    except Exception:  # no memory analysis on this platform: assume no fusion at all
-        per_frame = 0
-    if per_frame <= 0:
-        n = sum(int(np.prod(a.shape[1:-1])) for a in args1[:2])
-        per_frame = 64 * n * 4096
-    return int(max(1, min(batch, budget // per_frame)))
+    chunk = batch
+    while True:
+        args = tuple(jax.device_put(a[:1].repeat(chunk, 0), device) for a in host)
+        call = fn.lower(*args).compile()
+        mem = call.memory_analysis()
+        need = 0 if mem is None else int(mem.temp_size_in_bytes + mem.output_size_in_bytes
+                                         + mem.argument_size_in_bytes)
+        if need <= budget or chunk == 1:
+            return call, chunk
+        chunk = max(1, min(chunk - 1, int(chunk * budget // need)))
 
 
 def brute_labels(frames, params, batch: int = 256, repeats: int = 1, device=None,
@@ -204,19 +209,18 @@ def brute_labels(frames, params, batch: int = 256, repeats: int = 1, device=None
     host = (np.asarray(seq.left_verts, np.float32), np.asarray(seq.right_verts, np.float32), tf)
     F = seq.num_frames
     with jax.default_device(device):
-        one = tuple(jax.device_put(a[:1], device) for a in host)
-        chunk = _chunk_size(fn, one, device, max(1, min(int(batch), F)), memory_budget)
+        t0 = time.perf_counter()
+        call, chunk = _compiled_chunk(fn, host, device, max(1, min(int(batch), F)), memory_budget)
 
         def run_all():
             res = []
             for lo in range(0, F, chunk):
                 hi = min(F, lo + chunk)
                 idx = np.minimum(np.arange(lo, lo + chunk), hi - 1)  # pad: one shape, one compile
-                out = jax.device_get(fn(*(jax.device_put(a[idx], device) for a in host)))
+                out = jax.device_get(call(*(jax.device_put(a[idx], device) for a in host)))
                 res.append({k: np.asarray(v)[:hi - lo] for k, v in out.items()})
             return {k: np.concatenate([r[k] for r in res]) for k in res[0]}
 
-        t0 = time.perf_counter()
         out = run_all()
         first = time.perf_counter() - t0
         secs = []

@@ -67,6 +67,9 @@ class BenchPoint:
       device_peak_mb:  process-wide peak device memory after the point, MiB (GPU only).
       errors:          `ErrorStats` against `reference`, or None.
       note:            failure or caveat.
+      frames_source:   where the frames come from (`bench.sources.FrameSet.source`: "bench"
+                       for the adversarial frames, "synth:NAME", "arctic-fixture", ...).
+      distinct_frames: distinct frames among `frames` (realistic sets are repeated cyclically).
     """
 
     object: str
@@ -87,6 +90,8 @@ class BenchPoint:
     device_peak_mb: float | None = None
     errors: ErrorStats | None = None
     note: str = ""
+    frames_source: str = "bench"
+    distinct_frames: int | None = None
 
     def to_json(self) -> dict:
         d = dataclasses.asdict(self)
@@ -374,6 +379,8 @@ class BenchConfig:
       seed:         frame generator seed.
       axes:         axis -> values override of the grid (None: `QUICK_AXES` / `FULL_AXES`).
       peers:        peer labellers to run beside the backends (`bench.peers.PEERS`).
+      frames_from:  datasets / sequence files whose frames are labelled too (`bench.sources`).
+      arctic_fixture: also the converted ARCTIC fixture's frames.
     """
 
     objects: tuple = ("box_lid",)
@@ -388,6 +395,27 @@ class BenchConfig:
     seed: int = 0
     axes: dict | None = None
     peers: tuple = ()
+    frames_from: tuple = ()
+    arctic_fixture: bool = False
+
+
+def _frame_sets(config: BenchConfig, tmp: Path) -> list:
+    """Adversarial frames of each object of the config, then the realistic ones."""
+    from egophi.sim.bench.sources import FrameSet, arctic_fixture_sets, load_frame_sets
+    from egophi.sim.objects.load import load_object
+
+    sets = []
+    for name in config.objects:
+        obj = load_object(name)
+        if config.object_verts:
+            obj = upsample_object(obj, int(config.object_verts))
+        sets.append(FrameSet("bench", make_frames(obj, config.frames, config.seed,
+                                                  config.hand_verts), config.frames))
+    if config.frames_from:
+        sets += load_frame_sets(config.frames_from, config.frames)
+    if config.arctic_fixture:
+        sets += arctic_fixture_sets(config.frames, tmp / "arctic-fixture")
+    return sets
 
 
 def _build(obj, seq, setting: BenchSetting, root: Path):
@@ -403,7 +431,8 @@ def _build(obj, seq, setting: BenchSetting, root: Path):
 
 
 def run_bench(config: BenchConfig, progress: bool = True, on_point=None) -> list[BenchPoint]:
-    """Run the grid on every object; every backend labels the same frames in this process.
+    """Run the grid on every frame set (the adversarial frames of each object, then the
+    realistic ones: `bench.sources`); every backend labels the same frames in this process.
 
     Args:
       config: what to run.
@@ -415,7 +444,7 @@ def run_bench(config: BenchConfig, progress: bool = True, on_point=None) -> list
     """
     from tqdm import tqdm
 
-    from egophi.sim.objects.load import list_builtin_objects, load_object
+    from egophi.sim.objects.load import list_builtin_objects
     from egophi.sim.physics.contact import ContactParams
 
     bad = [b for b in config.backends if b not in BACKENDS]
@@ -441,23 +470,23 @@ def run_bench(config: BenchConfig, progress: bool = True, on_point=None) -> list
     if "mjx-gpu" in config.backends and _device("mjx-gpu") is None:  # one "no GPU" line
         grid = [g for g in grid if g.backend != "mjx-gpu" or g.varied == "default"]
     points: list[BenchPoint] = []
-    bar = tqdm(total=len(grid) * len(config.objects), unit="point", disable=not progress,
-               desc="bench")
     with tempfile.TemporaryDirectory(prefix="egophi-bench-") as tmp:
         tmp = Path(tmp)
-        for name in config.objects:
-            obj = load_object(name)
-            if config.object_verts:
-                obj = upsample_object(obj, int(config.object_verts))
-            frames = make_frames(obj, config.frames, config.seed, config.hand_verts)
-            n_err = min(config.error_frames or config.frames, config.frames)
+        sets = _frame_sets(config, tmp)
+        if not sets:
+            raise InputError("nothing to label: give --object, --frames-from or --arctic-fixture")
+        bar = tqdm(total=len(grid) * len(sets), unit="point", disable=not progress, desc="bench")
+        for fset in sets:
+            frames, obj = fset.frames, fset.frames.object
+            n_err = min(config.error_frames or config.frames, fset.distinct)
             err_frames = dataclasses.replace(frames, sequence=frames.sequence.slice(0, n_err))
+            where = dict(frames_source=fset.source, distinct_frames=fset.distinct)
             t0 = time.perf_counter()
             ref = run_reference(err_frames, params)
             ref_s = time.perf_counter() - t0
             scenes = {}
             for setting in grid:
-                bar.set_postfix_str(f"{obj.name} {setting.backend} {setting.label}")
+                bar.set_postfix_str(f"{obj.name}@{fset.source} {setting.backend} {setting.label}")
                 scene, build_s = None, None
                 if setting.backend not in SCENELESS + PEERS:
                     if setting.scene_key not in scenes:
@@ -466,12 +495,13 @@ def run_bench(config: BenchConfig, progress: bool = True, on_point=None) -> list
                 try:
                     point, _ = run_point(frames, scene, build_s, setting, params, ref,
                                          config.repeats, tmp)
+                    point = dataclasses.replace(point, **where)
                 except Exception as e:  # one failing setting must not lose the others
                     log.warning("%s %s %s failed: %s", obj.name, setting.backend, setting.label, e)
                     point = BenchPoint(object=obj.name, num_object_verts=obj.num_verts,
                                        num_hand_verts=int(frames.sequence.left_verts.shape[1]),
                                        setting=setting, frames=config.frames, frames_per_s=None,
-                                       note=f"failed: {type(e).__name__}: {e}"[:300])
+                                       note=f"failed: {type(e).__name__}: {e}"[:300], **where)
                 if setting.backend == "reference":
                     point = dataclasses.replace(point, frames_per_s=n_err / ref_s,
                                                 seconds=[round(ref_s, 4)])

@@ -183,9 +183,11 @@ def format_breakdown(rows: list[dict]) -> str:
 def summary(points, breakdown: list[dict] | None = None) -> list[dict]:
     """Per object: the default mjx point (best batch) against the targets and C MuJoCo."""
     rows = []
-    for name in dict.fromkeys(p.object for p in points):
-        mine = [p for p in points if p.object == name and p.frames_per_s]
+    for name, source in dict.fromkeys((p.object, p.frames_source) for p in points):
+        mine = [p for p in points if (p.object, p.frames_source) == (name, source)
+                and p.frames_per_s]
         c = [p for p in mine if p.setting.backend == "mujoco" and p.setting.varied == "default"]
+        brute = [p for p in mine if p.setting.backend == "jax-brute"]
         for backend in (b for b in bench_names() if parse_bench_name(b)[1]):  # on a device
             cand = [p for p in mine if p.setting.backend == backend
                     and p.setting.varied in ("default", "batch")]
@@ -193,15 +195,19 @@ def summary(points, breakdown: list[dict] | None = None) -> list[dict]:
                 continue
             best = max(cand, key=lambda p: p.frames_per_s)
             c_fps = c[0].frames_per_s if c else None
-            bd = next((b for b in breakdown or [] if b["object"] == name and "error" not in b),
-                      None)
+            bd = next((b for b in breakdown or [] if b["object"] == name and "error" not in b
+                       and source == "bench"), None)
             build_compile = None if bd is None else bd["scene_build_s"] + bd["put_model_s"] + \
                 bd["compile_s"]
-            rows.append({"object": name, "backend": backend, "batch": best.setting.batch,
+            rows.append({"object": name, "frames_source": source, "backend": backend,
+                         "batch": best.setting.batch,
                          "frames_per_s": best.frames_per_s,
                          "p99_depth_mm": best.errors.depth_p99_mm if best.errors else None,
                          "mujoco_frames_per_s": c_fps,
                          "speedup_vs_mujoco": None if not c_fps else best.frames_per_s / c_fps,
+                         "jax_brute_frames_per_s": brute[0].frames_per_s if brute else None,
+                         "speedup_vs_jax_brute": best.frames_per_s / brute[0].frames_per_s
+                         if brute else None,
                          "build_put_compile_s": build_compile,
                          "meets_fps": best.frames_per_s >= TARGET_FPS,
                          "meets_p99": bool(best.errors and best.errors.depth_p99_mm <= TARGET_P99_MM),
@@ -217,14 +223,17 @@ def format_summary(rows: list[dict]) -> str:
         return "-" if v is None else format(v, spec)
 
     head = (f"{'object':<18}{'backend':<9}{'B':>6}{'frames/s':>11}{'p99mm':>8}{'C fps':>8}"
-            f"{'xC':>8}{'build+put+compile s':>21}  targets (fps, p99, xC, build)")
+            f"{'xC':>8}{'xbrute':>8}{'build+put+compile s':>21}  targets (fps, p99, xC, build)")
     lines = [head, "-" * len(head)]
     for r in rows:
         ok = "".join("-" if v is None else ("Y" if v else "n") for v in
                      (r["meets_fps"], r["meets_p99"], r["meets_speedup"], r["meets_build"]))
-        lines.append(f"{r['object'][:17]:<18}{r['backend']:<9}{r['batch']:>6}"
+        src = r.get("frames_source", "bench")
+        name = r["object"] if src == "bench" else f"{r['object']}@{src}"
+        lines.append(f"{name[:17]:<18}{r['backend']:<9}{r['batch']:>6}"
                      f"{r['frames_per_s']:>11.1f}{f(r['p99_depth_mm'], '.3f'):>8}"
                      f"{f(r['mujoco_frames_per_s'], '.1f'):>8}{f(r['speedup_vs_mujoco'], '.1f'):>8}"
+                     f"{f(r.get('speedup_vs_jax_brute'), '.1f'):>8}"
                      f"{f(r['build_put_compile_s'], '.1f'):>21}  {ok}")
     return "\n".join(lines)
 
@@ -237,16 +246,22 @@ def _fmt(v, spec):
     return "-" if v is None or (isinstance(v, float) and not np.isfinite(v)) else format(v, spec)
 
 
+def _source(p: BenchPoint) -> str:
+    """`bench` / `synth:NAME 128/4096`: the frames' source, distinct / labelled if repeated."""
+    n = p.distinct_frames
+    return p.frames_source + (f" {n}/{p.frames}" if n is not None and n < p.frames else "")
+
+
 def format_table(points: list[BenchPoint]) -> str:
     """Fixed-width text table of the points (one line each)."""
-    head = (f"{'object':<16}{'backend':<10}{'setting':<22}{'frames/s':>10}{'+write':>9}"
+    head = (f"{'object':<16}{'frames':<20}{'backend':<10}{'setting':<22}{'frames/s':>10}{'+write':>9}"
             f"{'compile':>8}{'put':>6}{'build':>6}{'d50mm':>8}{'d99mm':>8}{'dmax':>8}"
             f"{'f99rel':>7}{'F1hand':>7}{'F1obj':>7}{'rssMB':>7}{'devMB':>7}")
     lines = [head, "-" * len(head)]
     for p in points:
         e = p.errors
         lines.append(
-            f"{p.object[:15]:<16}{p.setting.backend:<10}{p.setting.label[:21]:<22}"
+            f"{p.object[:15]:<16}{_source(p)[:19]:<20}{p.setting.backend:<10}{p.setting.label[:21]:<22}"
             f"{_fmt(p.frames_per_s, '.1f'):>10}{_fmt(p.frames_per_s_with_write, '.1f'):>9}"
             f"{_fmt(p.compile_s, '.1f'):>8}{_fmt(p.put_model_s, '.1f'):>6}"
             f"{_fmt(p.scene_build_s, '.1f'):>6}"

@@ -65,6 +65,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="reference and C MuJoCo label only the first N frames and errors "
                              "are measured there, while mjx labels all --frames (for batch "
                              "sizes beyond what the reference can label in time; default: all)")
+    parser.add_argument("--frames-from", nargs="+", default=None, metavar="DATASET|SEQ.npz",
+                        help="also label realistic frames: every sequence of a dataset (e.g. "
+                             "from `egophi-sim synth`), a directory of sequence files, or the "
+                             "given files; per object, concatenated up to --frames frames "
+                             "(fewer are repeated cyclically to --frames; the row says how many "
+                             "are distinct). Without --object, only these (and "
+                             "--arctic-fixture) are labelled")
+    parser.add_argument("--arctic-fixture", action="store_true",
+                        help="also label the converted ARCTIC fixture (the tests' tiny ARCTIC "
+                             "download: MANO-fixture hands on a two-part box, through `convert "
+                             "arctic --seq-only`), generated in a temporary directory")
     parser.add_argument("--seed", type=int, default=0, help="frame generator seed")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     parser.add_argument("--compile-cache", metavar="DIR", default=None,
@@ -95,8 +106,9 @@ def run(args) -> int:
         axes = {a: pool[a] for a in names}
     from egophi.sim.commands.args import load_objects, object_specs
 
-    objects = object_specs(args.object or (["box_lid"] if quick else ["box_lid", "scissors"]),
-                           args.units)
+    realistic = bool(args.frames_from or args.arctic_fixture)
+    default = [] if realistic else (["box_lid"] if quick else ["box_lid", "scissors"])
+    objects = object_specs(args.object or default, args.units)
     load_objects(objects, argparse.Namespace(scale_check=args.scale_check))  # before any work
     batches = args.batches
     if batches is None:
@@ -108,7 +120,8 @@ def run(args) -> int:
         repeats=int(args.repeats or (1 if quick else 3)), hand_verts=args.hand_verts,
         object_verts=args.object_verts, quick=quick,
         error_frames=args.error_frames, seed=int(args.seed), axes=axes,
-        peers=() if args.peers is None else _peers(args.peers))
+        peers=() if args.peers is None else _peers(args.peers),
+        frames_from=tuple(args.frames_from or ()), arctic_fixture=bool(args.arctic_fixture))
     if config.frames < 1:
         raise InputError(f"--frames must be >= 1, got {config.frames}")
     _print_device(config)

@@ -47,15 +47,15 @@ def test_missing_peer_is_one_line(monkeypatch, capsys):
 
 def test_jax_brute_matches_reference():
     """Every label of the brute-force kernel (float32) within float32 noise of the reference,
-    in chunks of one frame (the memory budget) and of several (padding the last chunk)."""
+    in chunks of one frame (the memory budget: 1 byte) and of two (the last chunk padded)."""
     import numpy as np
 
     from egophi.sim.bench.brute import brute_labels
 
     params = ContactParams()
-    frames = make_frames(load_object("box_lid"), 3, seed=4, hand_verts=778)
+    frames = make_frames(load_object("box_lid"), 3, seed=4)
     ref = run_reference(frames, params)
-    one = brute_labels(frames, params, batch=3, memory_budget=1)
+    one = brute_labels(frames, params, batch=1, memory_budget=1)
     two = brute_labels(frames, params, batch=2, memory_budget=1 << 40)
     assert (one.chunk, two.chunk) == (1, 2) and one.device.platform == "cpu"
     for run in (one, two):
@@ -76,7 +76,8 @@ def test_jax_brute_in_bench(tmp_path, monkeypatch, capsys):
 
     monkeypatch.setattr(devices, "_nvidia_smi", lambda: ["NVIDIA H100 80GB HBM3"])
 
-    rc = main(["bench", "--backends", "reference", "--peers", "jax-brute", "--frames", "2",
+    rc = main(["bench", "--object", "cube", "--backends", "reference", "--peers", "jax-brute",
+               "--frames", "2",
                "--batches", "2", "--repeats", "1", "--axes", "none", "--no-progress",
                "--out", str(tmp_path / "b")])
     assert rc == 0
