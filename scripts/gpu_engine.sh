@@ -75,13 +75,13 @@ EOF
 
 note ""
 note "## synth: $SYNTH_SEQS x $SYNTH_FRAMES frames of box_lid (t = $(($(date +%s) - t_start)) s)"
-rm -rf "$WORK/synth"
+SYNTH="$WORK/synth_${SYNTH_SEQS}x${SYNTH_FRAMES}"  # synth resumes: a second call reuses it
 limited "$T_SYNTH" "$PY" -m egophi.sim.cli synth --object box_lid --sequences "$SYNTH_SEQS" \
   --frames "$SYNTH_FRAMES" --image-size 64 64 --label-backend cpu --workers "$WORKERS" \
-  --no-progress --out "$WORK/synth" 2>&1 | quiet | tee "$OUT/synth.log" | tail -n 3
+  --no-progress --out "$SYNTH" 2>&1 | quiet | tee "$OUT/synth.log" | tail -n 3
 FROM=()
-if ls "$WORK"/synth/sequences/*.npz >/dev/null 2>&1; then
-  FROM=(--frames-from "$WORK/synth")
+if ls "$SYNTH"/sequences/*.npz >/dev/null 2>&1; then
+  FROM=(--frames-from "$SYNTH")
 else
   note "!!! no synth sequences: the bench runs without them"
 fi

@@ -14,7 +14,9 @@ label definition (`physics.contact`) with our kernels, as a user would:
     `spread_reaction`).
   * object mask: receives a reaction, or its signed distance to either hand is below tau (the
     nearest hand triangle, the pseudo-normal of its closest feature; the hand's pseudo-normals
-    computed per frame).
+    computed per frame), within the hand's bounding box grown by tau as in the reference. On a
+    hand open at the wrist (MANO) the reference takes the winding number where the closest
+    feature is on the opening; this kernel keeps the pseudo-normal (measured in BENCHMARKS.md).
 
 Frames are labelled in chunks of at most `batch` frames, fewer where the compiled chunk's
 device memory (XLA's memory analysis of the call) would pass `memory_budget`.
@@ -151,7 +153,11 @@ def make_labeller(obj, left_faces, right_faces, params):
             hf = hand_faces[side]
             hp = sq.mesh_pseudonormals(hv, hf, xp=jnp)
             j = _nearest_triangle(ov, hv[jnp.asarray(hf)])
-            mask |= sq.query_candidates_jax(ov, hv, jnp.asarray(hf), j[:, None], hp).dist < p.tau
+            near = sq.query_candidates_jax(ov, hv, jnp.asarray(hf), j[:, None], hp).dist < p.tau
+            # outside the hand's box + tau nothing is near or inside (the definition's box: on
+            # an open hand, e.g. MANO's wrist, the closest feature's sign means nothing there)
+            box = jnp.all((ov >= hv.min(0) - p.tau) & (ov <= hv.max(0) + p.tau), axis=1)
+            mask |= near & box
         n_l = lv.shape[0]
         out = {key_of("object", "force"): obj_force, key_of("object", "contact"): mask}
         for side, sl in (("left", slice(0, n_l)), ("right", slice(n_l, None))):
