@@ -11,7 +11,8 @@ reference (`label_errors`).
 
 Scores are defined in `egophi.sim.bench.metrics`, the grid in `egophi.sim.bench.settings`.
 
-The frames come from `egophi.sim.bench.frames`; `run_bench` here drives the backends;
+The frames come from `egophi.sim.bench.frames` (and the realistic ones of `--frames-from` /
+`--arctic-fixture` from `egophi.sim.bench.sources`); `run_bench` here drives the backends;
 `egophi.sim.bench.report` writes the table, `bench.json` and the plot.
 """
 
@@ -27,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from egophi.sim.bench.frames import BenchFrames, make_frames, upsample_object
+from egophi.sim.bench.frames import BenchFrames
 from egophi.sim.bench.metrics import ErrorStats, PeakRSS, device_peak_mb, label_errors
 from egophi.sim.bench.peers import FULL_FRAMES, PEERS
 from egophi.sim.bench.settings import BACKENDS, SCENELESS, BenchSetting, make_grid
@@ -399,25 +400,6 @@ class BenchConfig:
     arctic_fixture: bool = False
 
 
-def _frame_sets(config: BenchConfig, tmp: Path) -> list:
-    """Adversarial frames of each object of the config, then the realistic ones."""
-    from egophi.sim.bench.sources import FrameSet, arctic_fixture_sets, load_frame_sets
-    from egophi.sim.objects.load import load_object
-
-    sets = []
-    for name in config.objects:
-        obj = load_object(name)
-        if config.object_verts:
-            obj = upsample_object(obj, int(config.object_verts))
-        sets.append(FrameSet("bench", make_frames(obj, config.frames, config.seed,
-                                                  config.hand_verts), config.frames))
-    if config.frames_from:
-        sets += load_frame_sets(config.frames_from, config.frames)
-    if config.arctic_fixture:
-        sets += arctic_fixture_sets(config.frames, tmp / "arctic-fixture")
-    return sets
-
-
 def _build(obj, seq, setting: BenchSetting, root: Path):
     from egophi.sim.scene.build import build_scene
 
@@ -472,7 +454,9 @@ def run_bench(config: BenchConfig, progress: bool = True, on_point=None) -> list
     points: list[BenchPoint] = []
     with tempfile.TemporaryDirectory(prefix="egophi-bench-") as tmp:
         tmp = Path(tmp)
-        sets = _frame_sets(config, tmp)
+        from egophi.sim.bench.sources import frame_sets
+
+        sets = frame_sets(config, tmp)
         if not sets:
             raise InputError("nothing to label: give --object, --frames-from or --arctic-fixture")
         bar = tqdm(total=len(grid) * len(sets), unit="point", disable=not progress, desc="bench")

@@ -159,3 +159,23 @@ def arctic_fixture_sets(num_frames: int, work_dir=None, max_distinct: int = 512)
     data = write_arctic_fixture(root / "src", num_frames=per_seq)
     files = convert_arctic(data, mano, root / "converted", seq_only=True, progress=False)
     return load_frame_sets(files, num_frames, source="arctic-fixture")
+
+
+def frame_sets(config, tmp: Path) -> list[FrameSet]:
+    """The frame sets of a `BenchConfig`: the adversarial frames of each of its objects, then
+    its realistic ones (`frames_from`, `arctic_fixture`; the fixture is written under `tmp`)."""
+    from egophi.sim.bench.frames import make_frames, upsample_object
+    from egophi.sim.objects.load import load_object
+
+    sets = []
+    for name in config.objects:
+        obj = load_object(name)
+        if config.object_verts:
+            obj = upsample_object(obj, int(config.object_verts))
+        sets.append(FrameSet("bench", make_frames(obj, config.frames, config.seed,
+                                                  config.hand_verts), config.frames))
+    if config.frames_from:
+        sets += load_frame_sets(config.frames_from, config.frames)
+    if config.arctic_fixture:
+        sets += arctic_fixture_sets(config.frames, Path(tmp) / "arctic-fixture")
+    return sets

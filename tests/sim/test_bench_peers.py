@@ -90,3 +90,18 @@ def test_jax_brute_in_bench(tmp_path, monkeypatch, capsys):
     row = next(p for p in doc["points"] if p["setting"]["backend"] == "jax-brute")
     assert row["frames_per_s"] > 0 and row["note"].startswith("device=cpu")
     assert row["errors"]["hand_f1"] == 1.0 and row["errors"]["depth_max_mm"] <= 1e-4
+
+
+def test_peers_without_names_run_the_installed_ones(monkeypatch, capsys):
+    """`--peers` with no names: every peer whose module imports (jax-brute always), one note
+    naming the others."""
+    from egophi.sim.bench import peers
+    from egophi.sim.commands.bench import PEERS as CLI_PEERS
+    from egophi.sim.commands.bench import _peers
+
+    assert CLI_PEERS == PEERS  # the parser's light copy
+    monkeypatch.setitem(sys.modules, "open3d", None)
+    assert "jax-brute" in peers.installed() and "open3d" not in peers.installed()
+    assert "open3d" not in _peers([]) and "jax-brute" in _peers([])
+    assert "open3d" in capsys.readouterr().err
+    assert _peers(["libigl", "libigl"]) == ("libigl",)
