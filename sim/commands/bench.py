@@ -146,10 +146,9 @@ def run(args) -> int:
 
 
 def _print_device(config) -> None:
-    """`device:` of the labellers (stdout): mjx-gpu and jax-brute on the GPU JAX sees, the rest
-    on the CPU; one warning (stderr) where a GPU is present but JAX sees none."""
-    import sys
-
+    """`device:` of the labellers: mjx-gpu and jax-brute on the GPU JAX sees, the rest on the
+    CPU; one warning where a GPU is present but JAX sees none (both on stdout: stderr stays the
+    one line of an input error)."""
     from egophi.sim.core.devices import detect, device_lines
 
     devices = detect()
@@ -164,7 +163,7 @@ def _print_device(config) -> None:
     print("device: " + "; ".join(x.removeprefix("device: ") for x in parts))
     if "mjx-gpu" in names or "jax-brute" in names:
         for line in device_lines(devices, True)[1:]:  # a GPU JAX does not see
-            print(line, file=sys.stderr)
+            print(line)
 
 
 def _peers(names: list[str]) -> tuple[str, ...]:

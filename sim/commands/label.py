@@ -153,16 +153,15 @@ def interrupted(args: argparse.Namespace) -> str:
 
 
 def print_device(args: argparse.Namespace) -> None:
-    """One `device:` line (stdout) and, where a GPU goes unused, one warning (stderr)."""
+    """One `device:` line and, where a GPU goes unused, one warning line, both on stdout
+    (stderr stays the one line of an input error)."""
     from egophi.sim.core.devices import detect, device_lines
 
     backend = registry.get(args.backend)
     threads = None if backend.name == "cpu" else 1  # C MuJoCo and the reference: one thread
     lines = device_lines(detect(use_jax=backend.uses_jax), backend.uses_jax, args.device,
                          what=f"--backend {args.backend}", cpu_threads=threads)
-    print(lines[0])
-    for line in lines[1:]:
-        print(line, file=sys.stderr)
+    print("\n".join(lines))
 
 
 def run(args: argparse.Namespace) -> int:

@@ -35,6 +35,9 @@ def test_peer_matches_reference(peer):
 
 def test_missing_peer_is_one_line(monkeypatch, capsys):
     monkeypatch.setitem(sys.modules, "igl", None)  # `import igl` now raises ImportError
+    from egophi.sim.core import devices
+
+    monkeypatch.setattr(devices, "_nvidia_smi", lambda: ["a GPU JAX does not see"])
     with pytest.raises(InputError, match="optional extra 'peers'"):
         require("libigl")
     from egophi.sim.cli import main
@@ -84,8 +87,8 @@ def test_jax_brute_in_bench(tmp_path, monkeypatch, capsys):
     out, err = capsys.readouterr()
     assert [x for x in out.splitlines() if x.startswith("device:")][0].startswith(
         "device: cpu (") and "[reference jax-brute]" in out
-    warn = [x for x in err.splitlines() if x.startswith("warning:")]
-    assert len(warn) == 1 and "JAX sees none" in warn[0]
+    warn = [x for x in out.splitlines() if x.startswith("warning:")]
+    assert len(warn) == 1 and "JAX sees none" in warn[0] and "warning" not in err
     doc = json.loads((tmp_path / "b" / "bench.json").read_text())
     row = next(p for p in doc["points"] if p["setting"]["backend"] == "jax-brute")
     assert row["frames_per_s"] > 0 and row["note"].startswith("device=cpu")

@@ -1,5 +1,6 @@
-"""The `device:` line of `label` / `bench` and its warning when a GPU goes unused: detection
-monkeypatched (no GPU here), `nvidia-smi` absent, failing or hanging never raises."""
+"""The `device:` line of `label` / `bench` and its warning when a GPU goes unused (both on
+stdout: stderr stays the one line of an input error): detection monkeypatched (no GPU here),
+`nvidia-smi` absent, failing or hanging never raises."""
 
 from __future__ import annotations
 
@@ -55,8 +56,8 @@ def test_nvidia_smi_names(monkeypatch):
 
 
 def test_label_prints_device_and_warns(monkeypatch, tmp_path, capsys):
-    """`label --backend reference` where nvidia-smi lists a GPU: one device line on stdout, one
-    warning on stderr; where no GPU is present, no warning."""
+    """`label --backend reference` where nvidia-smi lists a GPU: one device line and one
+    warning; where no GPU is present, no warning; stderr empty either way."""
     from egophi.sim.bench.frames import make_frames
     from egophi.sim.cli import main
     from egophi.sim.formats.sequence import write_sequence
@@ -70,9 +71,9 @@ def test_label_prints_device_and_warns(monkeypatch, tmp_path, capsys):
     assert main([*args, "--out", str(tmp_path / "a")]) == 0
     out, err = capsys.readouterr()
     assert "device: cpu (1 thread) [--backend reference]" in out.splitlines()
-    warn = [x for x in err.splitlines() if x.startswith("warning:")]
-    assert len(warn) == 1 and H100 in warn[0] and "runs on the CPU" in warn[0]
+    warn = [x for x in out.splitlines() if x.startswith("warning:")]
+    assert len(warn) == 1 and H100 in warn[0] and "runs on the CPU" in warn[0] and not err
     monkeypatch.setattr(dv, "_nvidia_smi", lambda: [])
     assert main([*args, "--out", str(tmp_path / "b")]) == 0
     out, err = capsys.readouterr()
-    assert "device: cpu (1 thread) [--backend reference]" in out and "warning" not in err
+    assert "device: cpu (1 thread) [--backend reference]" in out and "warning" not in out + err
