@@ -170,15 +170,13 @@ def _peers(names: list[str]) -> tuple[str, ...]:
     """The named peers, or with no names every installed one (one line naming the others)."""
     if names:
         return tuple(dict.fromkeys(names))
-    import sys
-
     from egophi.sim.bench.peers import installed
 
     have = installed()
     missing = [p for p in PEERS if p not in have]
-    if missing:
+    if missing:  # stdout: stderr stays the one line of an input error
         print(f"note: peers {', '.join(missing)} not installed (pip install 'egophi[peers]'); "
-              f"running {', '.join(have)}", file=sys.stderr)
+              f"running {', '.join(have)}")
     return have
 
 

@@ -106,5 +106,5 @@ def test_peers_without_names_run_the_installed_ones(monkeypatch, capsys):
     monkeypatch.setitem(sys.modules, "open3d", None)
     assert "jax-brute" in peers.installed() and "open3d" not in peers.installed()
     assert "open3d" not in _peers([]) and "jax-brute" in _peers([])
-    assert "open3d" in capsys.readouterr().err
+    assert "open3d" in capsys.readouterr().out
     assert _peers(["libigl", "libigl"]) == ("libigl",)
