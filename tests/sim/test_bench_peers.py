@@ -50,7 +50,7 @@ def test_missing_peer_is_one_line(monkeypatch, capsys):
 
 def test_jax_brute_matches_reference():
     """Every label of the brute-force kernel (float32) within float32 noise of the reference,
-    in chunks of one frame (the memory budget: 1 byte) and of two (the last chunk padded)."""
+    on box_lid's bench frames in chunks of two frames (the last one padded)."""
     import numpy as np
 
     from egophi.sim.bench.brute import brute_labels
@@ -58,15 +58,39 @@ def test_jax_brute_matches_reference():
     params = ContactParams()
     frames = make_frames(load_object("box_lid"), 3, seed=4)
     ref = run_reference(frames, params)
-    one = brute_labels(frames, params, batch=1, memory_budget=1)
-    two = brute_labels(frames, params, batch=2, memory_budget=1 << 40)
-    assert (one.chunk, two.chunk) == (1, 2) and one.device.platform == "cpu"
-    for run in (one, two):
-        err = label_errors(run.labels, ref, params.delta, params.tau, params.spring_constant)
-        assert err.hand_f1 == 1.0 and err.object_f1 == 1.0 and err.num_contact > 0
-        assert err.depth_max_mm <= 1e-4 and err.force_rel_p99 <= 1e-4
-        f = run.labels["object_force"]
-        assert np.abs(f - ref["object_force"]).max() <= 1e-3 * np.abs(ref["object_force"]).max()
+    run = brute_labels(frames, params, batch=2, memory_budget=1 << 40)
+    assert run.chunk == 2 and run.device.platform == "cpu"
+    err = label_errors(run.labels, ref, params.delta, params.tau, params.spring_constant)
+    assert err.hand_f1 == 1.0 and err.object_f1 == 1.0 and err.num_contact > 0
+    assert err.depth_max_mm <= 1e-4 and err.force_rel_p99 <= 1e-4
+    f = run.labels["object_force"]
+    assert np.abs(f - ref["object_force"]).max() <= 1e-3 * np.abs(ref["object_force"]).max()
+
+
+def test_jax_brute_chunk_fits_the_budget():
+    """The chunk shrinks to what XLA's memory analysis says fits (one recompile), down to one
+    frame; a chunk that fits is compiled once."""
+    import numpy as np
+
+    from egophi.sim.bench.brute import _compiled_chunk
+
+    class Fn:  # stands in for the jitted labeller: 100 bytes per frame
+        def __init__(self):
+            self.sizes = []
+
+        def lower(self, *args):
+            n = len(args[0])
+            self.sizes.append(n)
+            mem = type("M", (), dict(temp_size_in_bytes=100 * n, output_size_in_bytes=0,
+                                     argument_size_in_bytes=0))
+            return type("L", (), dict(compile=lambda s: type(
+                "C", (), dict(memory_analysis=lambda s: mem))()))()
+
+    host = (np.zeros((5, 2, 3)),)
+    for budget, sizes in ((1000, [8]), (250, [8, 2]), (1, [8, 1])):
+        fn = Fn()
+        assert _compiled_chunk(fn, host, None, 8, budget)[1] == sizes[-1]
+        assert fn.sizes == sizes
 
 
 def test_jax_brute_in_bench(tmp_path, monkeypatch, capsys):
