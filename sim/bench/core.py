@@ -11,7 +11,8 @@ reference (`label_errors`).
 
 Scores are defined in `egophi.sim.bench.metrics`, the grid in `egophi.sim.bench.settings`.
 
-The frames come from `egophi.sim.bench.frames`; `run_bench` here drives the backends;
+The frames come from `egophi.sim.bench.frames` (and the realistic ones of `--frames-from` /
+`--arctic-fixture` from `egophi.sim.bench.sources`); `run_bench` here drives the backends;
 `egophi.sim.bench.report` writes the table, `bench.json` and the plot.
 """
 
@@ -27,10 +28,11 @@ from pathlib import Path
 
 import numpy as np
 
-from egophi.sim.bench.frames import BenchFrames, make_frames, upsample_object
+from egophi.sim.bench.frames import BenchFrames
 from egophi.sim.bench.metrics import ErrorStats, PeakRSS, device_peak_mb, label_errors
-from egophi.sim.bench.peers import PEERS
+from egophi.sim.bench.peers import FULL_FRAMES, PEERS
 from egophi.sim.bench.settings import BACKENDS, SCENELESS, BenchSetting, make_grid
+from egophi.sim.core.devices import jax_device_name
 from egophi.sim.core.errors import InputError
 from egophi.sim.formats.label_schema import key_of
 from egophi.sim.formats.sequence import SIDES
@@ -66,6 +68,9 @@ class BenchPoint:
       device_peak_mb:  process-wide peak device memory after the point, MiB (GPU only).
       errors:          `ErrorStats` against `reference`, or None.
       note:            failure or caveat.
+      frames_source:   where the frames come from (`bench.sources.FrameSet.source`: "bench"
+                       for the adversarial frames, "synth:NAME", "arctic-fixture", ...).
+      distinct_frames: distinct frames among `frames` (realistic sets are repeated cyclically).
     """
 
     object: str
@@ -86,6 +91,8 @@ class BenchPoint:
     device_peak_mb: float | None = None
     errors: ErrorStats | None = None
     note: str = ""
+    frames_source: str = "bench"
+    distinct_frames: int | None = None
 
     def to_json(self) -> dict:
         d = dataclasses.asdict(self)
@@ -260,9 +267,9 @@ def run_point(frames: BenchFrames, scene, scene_build_s: float | None, setting: 
               params, ref: dict | None, repeats: int, tmp: Path) -> tuple[BenchPoint, dict]:
     """Run one setting on the frames and score it against `ref`.
 
-    The C backends (`mujoco`, `reference`) label only the first `len(ref)` frames (the error
-    frames); `mjx-*` label all of them (throughput needs frames >= batch) and are scored on
-    the first `len(ref)`.
+    The C backends (`mujoco`, `reference`, `cpu`) and the CPU peers label only the first
+    `len(ref)` frames (the error frames); `mjx-*` and `jax-brute` label all of them
+    (throughput needs frames >= batch) and are scored on the first `len(ref)`.
 
     Returns:
       (the point, the backend's dense outputs).
@@ -272,7 +279,7 @@ def run_point(frames: BenchFrames, scene, scene_build_s: float | None, setting: 
 
     seq, obj = frames.sequence, frames.object
     n_err = seq.num_frames if ref is None else int(ref[key_of("object", "contact")].shape[0])
-    if not setting.backend.startswith("mjx"):
+    if not setting.backend.startswith("mjx") and setting.backend not in FULL_FRAMES:
         seq = seq.slice(0, n_err)
     F = seq.num_frames
     common = dict(object=obj.name, num_object_verts=obj.num_verts,
@@ -291,6 +298,14 @@ def run_point(frames: BenchFrames, scene, scene_build_s: float | None, setting: 
             t0 = time.perf_counter()
             out, info = backend_cpu.label_sequence(seq, params, obj=obj, progress=False)
             secs = [time.perf_counter() - t0]
+        elif setting.backend == "jax-brute":
+            from egophi.sim.bench.brute import brute_labels
+
+            run = brute_labels(frames, params, batch=setting.batch, repeats=repeats)
+            out, secs, dev = run.labels, run.seconds, run.device
+            compile_s = max(0.0, run.first_s - statistics.median(secs))
+            dev_peak = device_peak_mb(dev)
+            info = {"note": f"device={jax_device_name(dev)}, chunk={run.chunk}"}
         elif setting.backend in PEERS:
             from egophi.sim.bench.peers import peer_labels
 
@@ -333,7 +348,7 @@ def run_point(frames: BenchFrames, scene, scene_build_s: float | None, setting: 
     if ref is not None:
         errors = label_errors({k: v[:n_err] for k, v in out.items()}, ref, params.delta, params.tau, params.spring_constant,
                               object_labels=setting.refine or not setting.backend.startswith("mjx"))
-    note = ""
+    note = info.get("note", "")
     if setting.backend.startswith("mjx") and setting.refine and setting.dtype == "float32":
         note = f"zone_reruns={info.get('zone_reruns')}, max_zone={info.get('max_zone')}"
     kept = info.get("kept_vertices")
@@ -365,6 +380,8 @@ class BenchConfig:
       seed:         frame generator seed.
       axes:         axis -> values override of the grid (None: `QUICK_AXES` / `FULL_AXES`).
       peers:        peer labellers to run beside the backends (`bench.peers.PEERS`).
+      frames_from:  datasets / sequence files whose frames are labelled too (`bench.sources`).
+      arctic_fixture: also the converted ARCTIC fixture's frames.
     """
 
     objects: tuple = ("box_lid",)
@@ -379,6 +396,8 @@ class BenchConfig:
     seed: int = 0
     axes: dict | None = None
     peers: tuple = ()
+    frames_from: tuple = ()
+    arctic_fixture: bool = False
 
 
 def _build(obj, seq, setting: BenchSetting, root: Path):
@@ -394,7 +413,8 @@ def _build(obj, seq, setting: BenchSetting, root: Path):
 
 
 def run_bench(config: BenchConfig, progress: bool = True, on_point=None) -> list[BenchPoint]:
-    """Run the grid on every object; every backend labels the same frames in this process.
+    """Run the grid on every frame set (the adversarial frames of each object, then the
+    realistic ones: `bench.sources`); every backend labels the same frames in this process.
 
     Args:
       config: what to run.
@@ -406,7 +426,7 @@ def run_bench(config: BenchConfig, progress: bool = True, on_point=None) -> list
     """
     from tqdm import tqdm
 
-    from egophi.sim.objects.load import list_builtin_objects, load_object
+    from egophi.sim.objects.load import list_builtin_objects
     from egophi.sim.physics.contact import ContactParams
 
     bad = [b for b in config.backends if b not in BACKENDS]
@@ -432,23 +452,25 @@ def run_bench(config: BenchConfig, progress: bool = True, on_point=None) -> list
     if "mjx-gpu" in config.backends and _device("mjx-gpu") is None:  # one "no GPU" line
         grid = [g for g in grid if g.backend != "mjx-gpu" or g.varied == "default"]
     points: list[BenchPoint] = []
-    bar = tqdm(total=len(grid) * len(config.objects), unit="point", disable=not progress,
-               desc="bench")
     with tempfile.TemporaryDirectory(prefix="egophi-bench-") as tmp:
         tmp = Path(tmp)
-        for name in config.objects:
-            obj = load_object(name)
-            if config.object_verts:
-                obj = upsample_object(obj, int(config.object_verts))
-            frames = make_frames(obj, config.frames, config.seed, config.hand_verts)
-            n_err = min(config.error_frames or config.frames, config.frames)
+        from egophi.sim.bench.sources import frame_sets
+
+        sets = frame_sets(config, tmp)
+        if not sets:
+            raise InputError("nothing to label: give --object, --frames-from or --arctic-fixture")
+        bar = tqdm(total=len(grid) * len(sets), unit="point", disable=not progress, desc="bench")
+        for fset in sets:
+            frames, obj = fset.frames, fset.frames.object
+            n_err = min(config.error_frames or config.frames, fset.distinct)
             err_frames = dataclasses.replace(frames, sequence=frames.sequence.slice(0, n_err))
+            where = dict(frames_source=fset.source, distinct_frames=fset.distinct)
             t0 = time.perf_counter()
             ref = run_reference(err_frames, params)
             ref_s = time.perf_counter() - t0
             scenes = {}
             for setting in grid:
-                bar.set_postfix_str(f"{obj.name} {setting.backend} {setting.label}")
+                bar.set_postfix_str(f"{obj.name}@{fset.source} {setting.backend} {setting.label}")
                 scene, build_s = None, None
                 if setting.backend not in SCENELESS + PEERS:
                     if setting.scene_key not in scenes:
@@ -457,12 +479,13 @@ def run_bench(config: BenchConfig, progress: bool = True, on_point=None) -> list
                 try:
                     point, _ = run_point(frames, scene, build_s, setting, params, ref,
                                          config.repeats, tmp)
+                    point = dataclasses.replace(point, **where)
                 except Exception as e:  # one failing setting must not lose the others
                     log.warning("%s %s %s failed: %s", obj.name, setting.backend, setting.label, e)
                     point = BenchPoint(object=obj.name, num_object_verts=obj.num_verts,
                                        num_hand_verts=int(frames.sequence.left_verts.shape[1]),
                                        setting=setting, frames=config.frames, frames_per_s=None,
-                                       note=f"failed: {type(e).__name__}: {e}"[:300])
+                                       note=f"failed: {type(e).__name__}: {e}"[:300], **where)
                 if setting.backend == "reference":
                     point = dataclasses.replace(point, frames_per_s=n_err / ref_s,
                                                 seconds=[round(ref_s, 4)])

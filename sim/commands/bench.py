@@ -12,7 +12,7 @@ import argparse
 
 from egophi.sim.label.backends.registry import bench_names
 
-PEERS = ("open3d", "libigl")  # egophi.sim.bench.peers.PEERS (kept light: no import at parse)
+PEERS = ("open3d", "libigl", "jax-brute")  # bench.peers.PEERS (kept light: no import at parse)
 
 DEFAULT_BACKENDS = bench_names()
 
@@ -34,10 +34,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"backends to run: {' '.join(DEFAULT_BACKENDS)} (a GPU one is "
                              "skipped with a note when JAX sees no GPU)")
     parser.add_argument("--peers", nargs="*", default=None, choices=PEERS, metavar="PEER",
-                        help="also run the labellers a user would write with a geometry engine "
-                             "on the same frames: open3d (RaycastingScene, Embree) and libigl "
-                             "(signed_distance, AABB); no names: both. Needs the optional extra "
-                             "'peers' (pip install 'egophi[peers]')")
+                        help="also run the labellers a user would write on the same frames: "
+                             "open3d (RaycastingScene, Embree) and libigl (signed_distance, "
+                             "AABB) on the CPU (optional extra 'peers': pip install "
+                             "'egophi[peers]'), and jax-brute (every point against every "
+                             "triangle, jitted, on the GPU when JAX sees one); no names: every "
+                             "installed one")
     parser.add_argument("--repeats", type=int, default=None,
                         help="timed runs per mjx point after the compile run; the median is "
                              "reported (default 3; --quick: 1)")
@@ -63,6 +65,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="reference and C MuJoCo label only the first N frames and errors "
                              "are measured there, while mjx labels all --frames (for batch "
                              "sizes beyond what the reference can label in time; default: all)")
+    parser.add_argument("--frames-from", nargs="+", default=None, metavar="DATASET|SEQ.npz",
+                        help="also label realistic frames: every sequence of a dataset (e.g. "
+                             "from `egophi-sim synth`), a directory of sequence files, or the "
+                             "given files; per object, concatenated up to --frames frames "
+                             "(fewer are repeated cyclically to --frames; the row says how many "
+                             "are distinct). Without --object, only these (and "
+                             "--arctic-fixture) are labelled")
+    parser.add_argument("--arctic-fixture", action="store_true",
+                        help="also label the converted ARCTIC fixture (the tests' tiny ARCTIC "
+                             "download: MANO-fixture hands on a two-part box, through `convert "
+                             "arctic --seq-only`), generated in a temporary directory")
     parser.add_argument("--seed", type=int, default=0, help="frame generator seed")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     parser.add_argument("--compile-cache", metavar="DIR", default=None,
@@ -93,8 +106,9 @@ def run(args) -> int:
         axes = {a: pool[a] for a in names}
     from egophi.sim.commands.args import load_objects, object_specs
 
-    objects = object_specs(args.object or (["box_lid"] if quick else ["box_lid", "scissors"]),
-                           args.units)
+    realistic = bool(args.frames_from or args.arctic_fixture)
+    default = [] if realistic else (["box_lid"] if quick else ["box_lid", "scissors"])
+    objects = object_specs(args.object or default, args.units)
     load_objects(objects, argparse.Namespace(scale_check=args.scale_check))  # before any work
     batches = args.batches
     if batches is None:
@@ -106,9 +120,11 @@ def run(args) -> int:
         repeats=int(args.repeats or (1 if quick else 3)), hand_verts=args.hand_verts,
         object_verts=args.object_verts, quick=quick,
         error_frames=args.error_frames, seed=int(args.seed), axes=axes,
-        peers=() if args.peers is None else tuple(dict.fromkeys(args.peers or PEERS)))
+        peers=() if args.peers is None else _peers(args.peers),
+        frames_from=tuple(args.frames_from or ()), arctic_fixture=bool(args.arctic_fixture))
     if config.frames < 1:
         raise InputError(f"--frames must be >= 1, got {config.frames}")
+    _print_device(config)
     from egophi.sim.bench import report as bench_report
 
     def partial(points):  # a killed run still leaves the points measured so far
@@ -127,6 +143,41 @@ def run(args) -> int:
         print(bench_report.format_summary(extra["summary"]))
     print(f"wrote {args.out}/bench.json, table.txt, speed_vs_error.png")
     return 0
+
+
+def _print_device(config) -> None:
+    """`device:` of the labellers: mjx-gpu and jax-brute on the GPU JAX sees, the rest on the
+    CPU; one warning where a GPU is present but JAX sees none (both on stdout: stderr stays the
+    one line of an input error)."""
+    from egophi.sim.core.devices import detect, device_lines
+
+    devices = detect()
+    names = [*config.backends, *config.peers]
+    gpu_side = [b for b in names if b in ("mjx-gpu", "jax-brute")] if devices.jax_gpus else []
+    cpu_side = [b for b in names if b not in gpu_side and b != "mjx-gpu"]  # no GPU: skipped
+    parts = []
+    if gpu_side:
+        parts.append(device_lines(devices, True, what=" ".join(gpu_side))[0])
+    if cpu_side:
+        parts.append(device_lines(devices, False, what=" ".join(cpu_side))[0])
+    print("device: " + "; ".join(x.removeprefix("device: ") for x in parts))
+    if "mjx-gpu" in names or "jax-brute" in names:
+        for line in device_lines(devices, True)[1:]:  # a GPU JAX does not see
+            print(line)
+
+
+def _peers(names: list[str]) -> tuple[str, ...]:
+    """The named peers, or with no names every installed one (one line naming the others)."""
+    if names:
+        return tuple(dict.fromkeys(names))
+    from egophi.sim.bench.peers import installed
+
+    have = installed()
+    missing = [p for p in PEERS if p not in have]
+    if missing:  # stdout: stderr stays the one line of an input error
+        print(f"note: peers {', '.join(missing)} not installed (pip install 'egophi[peers]'); "
+              f"running {', '.join(have)}")
+    return have
 
 
 def _has_gpu() -> bool:
