@@ -1,0 +1,124 @@
+"""The graph attention equals the implementation it replaced, on fixed inputs (issue 34).
+
+`data/gat_reference.npz` holds the outputs and gradients of the scatter-add implementation
+(commit dfe566a, `learn.model.graph` with `index_add_` in the aggregate's backward) on fixed,
+stored inputs: one `GraphAttention` layer in float32 and under CPU bf16 autocast, and the tiny
+`EgoPHI` network (seeded weights, a `synthetic_batch`, float32). Regenerate it only on purpose:
+`python tests/learn/test_gat_numerics.py` writes it from the code of the tree it runs in.
+"""
+
+from __future__ import annotations
+
+import pathlib
+
+import numpy as np
+import pytest
+import torch
+
+from egophi.learn.model.config import model_config
+from egophi.learn.model.egophi import EgoPHI
+from egophi.learn.model.graph import GraphAttention, build_neighbor_table
+from egophi.learn.testing import synthetic_batch
+
+REFERENCE = pathlib.Path(__file__).parent / "data" / "gat_reference.npz"
+MESHES = ("left", "right", "object")
+_LAYER_PARAMS = ("score_src.weight", "score_dst.weight", "proj.weight", "proj.bias")
+# The tiny network's GAT parameters whose gradients are compared.
+_NET_PARAMS = tuple(f"pose_blocks.0.layers.{m}.gat.{p}" for m in MESHES for p in _LAYER_PARAMS)
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+
+def _layer_inputs() -> dict[str, np.ndarray]:
+    """Fixed inputs of the layer check: a 40-vertex graph with degrees 0..9, features, weights."""
+    g = torch.Generator().manual_seed(34)
+    edges = torch.randint(0, 40, (2, 110), generator=g)
+    layer = GraphAttention(32, 4)
+    with torch.no_grad():
+        for p in layer.parameters():
+            p.copy_(0.3 * torch.randn(p.shape, generator=g))
+    return {"edges": edges.numpy(), "x": torch.randn(3, 40, 32, generator=g).numpy(),
+            "grad_out": torch.randn(3, 40, 32, generator=g).numpy(),
+            **{f"param/{k}": v.detach().numpy() for k, v in layer.state_dict().items()}}
+
+
+def _run_layer(inputs: dict, bf16: bool) -> dict[str, np.ndarray]:
+    """Forward and gradients of the layer on `inputs` (float32, or CPU bf16 autocast)."""
+    layer = GraphAttention(32, 4)
+    layer.load_state_dict({k: torch.from_numpy(np.asarray(inputs[f"param/{k}"]))
+                           for k in _LAYER_PARAMS})
+    table = build_neighbor_table(torch.from_numpy(np.asarray(inputs["edges"])), 40)
+    x = torch.from_numpy(np.asarray(inputs["x"])).requires_grad_()
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        out = layer(x, table)
+    out.float().backward(torch.from_numpy(np.asarray(inputs["grad_out"])))
+    tag = "bf16" if bf16 else "fp32"
+    res = {f"{tag}/out": out.detach().float().numpy(), f"{tag}/grad_x": x.grad.numpy()}
+    for name, p in layer.named_parameters():
+        res[f"{tag}/grad/{name}"] = p.grad.numpy()
+    return res
+
+
+def _run_network() -> dict[str, np.ndarray]:
+    """The tiny network's outputs and GAT gradients on a fixed batch (float32)."""
+    torch.manual_seed(0)
+    net = EgoPHI(model_config("tiny"))
+    batch = synthetic_batch(2, object_verts=60, hand_verts=40, seed=3)
+    batch["left_valid"] = torch.tensor([True, False])
+    out = net(batch)
+    loss = sum(out[m]["force"].square().sum() + out[m]["contact_logit"].sum() for m in MESHES)
+    (loss + out["pose"][-1]["verts"].sum()).backward()
+    params = dict(net.named_parameters())
+    res = {"net/batch_image_sum": np.float64(batch["image"].double().sum()),
+           "net/pose_verts": out["pose"][-1]["verts"].detach().numpy()}
+    for m in MESHES:
+        for k in ("force", "contact_logit"):
+            res[f"net/{m}/{k}"] = out[m][k].detach().numpy()
+    for name in _NET_PARAMS:
+        res[f"net/grad/{name}"] = params[name].grad.numpy()
+    return res
+
+
+@pytest.fixture(scope="module")
+def reference():
+    with np.load(REFERENCE) as f:
+        return dict(f)
+
+
+def _close(new: np.ndarray, old: np.ndarray, rel: float, name: str) -> None:
+    """`new` equals `old` within `rel` of `old`'s largest magnitude (element-wise)."""
+    err = float(np.abs(new - old).max())
+    scale = float(np.abs(old).max())
+    assert err <= rel * scale, f"{name}: max |new - old| = {err:.3g}, scale {scale:.3g}"
+
+
+def test_layer_float32_equals_the_old_implementation(reference):
+    new = _run_layer(reference, bf16=False)
+    for key, value in new.items():
+        _close(value, reference[key], 1e-5, key)
+
+
+def test_layer_bf16_equals_the_old_implementation(reference):
+    """Under bf16 autocast: within bf16 tolerance (2^-8 relative, a few roundings)."""
+    new = _run_layer(reference, bf16=True)
+    for key, value in new.items():
+        _close(value, reference[key], 2e-2, key)
+
+
+def test_network_equals_the_old_implementation(reference):
+    batch = synthetic_batch(2, object_verts=60, hand_verts=40, seed=3)
+    if abs(float(batch["image"].double().sum()) - float(reference["net/batch_image_sum"])) > 1e-6:
+        pytest.fail("synthetic_batch changed: the stored network outputs no longer apply; "
+                    "regenerate data/gat_reference.npz from the old GAT code")
+    new = _run_network()
+    for key, value in new.items():
+        _close(value, reference[key], 1e-4, key)
+
+
+if __name__ == "__main__":
+    torch.set_num_threads(1)
+    inputs = _layer_inputs()
+    REFERENCE.parent.mkdir(exist_ok=True)
+    np.savez_compressed(REFERENCE, **inputs, **_run_layer(inputs, False),
+                        **_run_layer(inputs, True), **_run_network())
+    print(f"wrote {REFERENCE}")
