@@ -6,7 +6,9 @@ B·N nodes of the flattened batch, which materializes per-edge messages `(B·E, 
 per-edge attention in autograd. Here the edge set is one neighbour table `(V, K)` shared by the
 whole batch (batches are grouped by object), attention logits live on `(B, V, K, H)` scalars,
 and the weighted neighbour sum runs in a custom autograd function that keeps only the
-attention weights and the node features for backward (`neighbor_aggregate`).
+attention weights and the node features for backward (`neighbor_aggregate`). Every backward
+through a neighbour gather is a dense gather over the table's reverse (`NeighborTable.reverse`)
+and a sum over K: deterministic, no scatter-add, no atomics.
 
 Parametrization (equivalent to `GATConv` with `concat=False`): PyG computes per head
 `W_h x`, logits `a_src_h . W_h x_j + a_dst_h . W_h x_i` and averages the heads. Because the
@@ -33,11 +35,19 @@ class NeighborTable:
       index:      (V, K) int64   neighbour j of vertex i; column 0 is i itself; padding = i
       mask:       (V, K) bool    True on real neighbours (self-loop included)
       num_edges:  int            directed edges counted with self-loops (= mask.sum())
+      reverse:    (V, K) int64   the flat slots `i * K + k` with `index[i, k] == j`, row j,
+                                 ascending (padding slots included)
+
+    Every vertex j fills exactly K slots of `index`: its deg(j) neighbours list it, and its own
+    row holds it in column 0 and in its K - 1 - deg(j) padding columns. So the reverse table
+    is dense, a permutation of the V·K slots: the backward of a neighbour gather is a gather
+    over it and a sum over K (`_reverse_sum`), with no scatter.
     """
 
     index: Int[Tensor, "V K"]
     mask: Bool[Tensor, "V K"]
     num_edges: int
+    reverse: Int[Tensor, "V K"]
 
     @property
     def num_vertices(self) -> int:
@@ -91,7 +101,13 @@ def build_neighbor_table(edges: Int[Tensor, "2 E"], num_vertices: int) -> Neighb
     mask[:, 0] = True
     index[target, column] = source
     mask[target, column] = True
-    return NeighborTable(index=index, mask=mask, num_edges=int(key.numel()) + num_vertices)
+    # Stable: each row of the reverse table lists its slots in ascending order.
+    flat = index.flatten()
+    if not bool((torch.bincount(flat, minlength=num_vertices) == width).all()):
+        raise AssertionError("neighbour table is not symmetric")  # unreachable by construction
+    reverse = torch.argsort(flat, stable=True).reshape(num_vertices, width)
+    return NeighborTable(index=index, mask=mask, num_edges=int(key.numel()) + num_vertices,
+                         reverse=reverse)
 
 
 _CHUNK_BYTES = 1 << 28  # transient neighbour gather per chunk: 256 MiB
@@ -104,68 +120,105 @@ def _row_chunks(alpha: Tensor, x: Tensor) -> int:
     return max(1, _CHUNK_BYTES // max(per_row, 1))
 
 
+def _gather_rows(values: Tensor, index: Tensor) -> Tensor:
+    """`values[:, index]`: `(B, V, C)` by a `(V, K)` table -> `(B, V, K, C)`."""
+    return values[:, index]
+
+
+def _reverse_sum(per_slot: Tensor, reverse: Tensor) -> Tensor:
+    """`out[b, j] = sum of per_slot[b, i, k]` over the slots `(i, k)` whose neighbour is j.
+
+    A dense gather over the reverse table and a sum over its K columns: deterministic, no
+    scatter, no atomics; the sum runs in float32 and is returned in `per_slot`'s dtype.
+    """
+    b, v, k, c = per_slot.shape
+    flat = per_slot.reshape(b, v * k, c)
+    out = per_slot.new_empty(b, v, c)
+    step = max(1, _CHUNK_BYTES // max(b * k * c * per_slot.element_size(), 1))
+    for lo in range(0, v, step):
+        rows = slice(lo, lo + step)
+        out[:, rows] = _gather_rows(flat, reverse[rows]).sum(2, dtype=torch.float32)
+    return out
+
+
+class _NeighborGather(torch.autograd.Function):
+    """`values[:, index]` whose backward is `_reverse_sum` (autograd's own is a scatter-add)."""
+
+    @staticmethod
+    def forward(ctx, values: Tensor, index: Tensor, reverse: Tensor) -> Tensor:
+        ctx.save_for_backward(reverse)
+        return _gather_rows(values, index)
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        (reverse,) = ctx.saved_tensors
+        return _reverse_sum(grad, reverse), None, None
+
+
+def neighbor_gather(values: Float[Tensor, "B V C"], graph: NeighborTable
+                    ) -> Float[Tensor, "B V K C"]:
+    """Every vertex's neighbour values, `values[:, graph.index]`, with a gather backward."""
+    return _NeighborGather.apply(values, graph.index, graph.reverse)
+
+
 class _NeighborAggregate(torch.autograd.Function):
     """`out[b, i, h] = sum_k alpha[b, i, k, h] * x[b, index[i, k]]`, saving no gathers.
 
     Each chunk of vertices gathers its neighbours' features once, `(B, c, K, D)`, and reduces
     them with one batched matmul `(H, K) @ (K, D)` per vertex: a single pass over the gather
     instead of K read-modify-write passes over the `(B, V, H, D)` output. Backward re-gathers
-    (nothing per edge is kept alive between forward and backward) and scatter-adds the
-    feature gradient in float32.
+    (nothing per edge is kept alive between forward and backward); the feature gradient is the
+    per-slot message `alpha @ grad` summed over the reverse table (`_reverse_sum`: a gather
+    and a float32 sum, deterministic).
     """
 
     @staticmethod
-    def forward(ctx, alpha: Tensor, x: Tensor, index: Tensor) -> Tensor:
+    def forward(ctx, alpha: Tensor, x: Tensor, index: Tensor, reverse: Tensor) -> Tensor:
         b, v, _, h = alpha.shape
         out = x.new_empty(b, v, h, x.shape[-1])
         step = _row_chunks(alpha, x)
         for lo in range(0, v, step):
             rows = slice(lo, lo + step)
-            gathered = x[:, index[rows]]                                 # (B, c, K, D)
+            gathered = _gather_rows(x, index[rows])                      # (B, c, K, D)
             out[:, rows] = alpha[:, rows].transpose(-1, -2) @ gathered   # (B, c, H, D)
-        ctx.save_for_backward(alpha, x, index)
+        ctx.save_for_backward(alpha, x, index, reverse)
         return out
 
     @staticmethod
     def backward(ctx, grad_out: Tensor):
-        alpha, x, index = ctx.saved_tensors
-        b, v, k, h = alpha.shape
+        alpha, x, index, reverse = ctx.saved_tensors
+        v = alpha.shape[1]
         need_alpha, need_x = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
         grad_alpha = torch.empty_like(alpha) if need_alpha else None
-        # float32: up to K scatter-adds land on each vertex.
-        grad_x = (torch.zeros(x.shape, dtype=torch.float32, device=x.device)
-                  if need_x else None)
+        msg = x.new_empty(*alpha.shape[:3], x.shape[-1]) if need_x else None  # (B, V, K, D)
         grad_out = grad_out.to(x.dtype)
         step = _row_chunks(alpha, x)
         for lo in range(0, v, step):
             rows = slice(lo, lo + step)
             g = grad_out[:, rows]                                        # (B, c, H, D)
             if need_alpha:
-                gathered = x[:, index[rows]]                             # (B, c, K, D)
+                gathered = _gather_rows(x, index[rows])                  # (B, c, K, D)
                 grad_alpha[:, rows] = gathered @ g.transpose(-1, -2)     # (B, c, K, H)
             if need_x:
-                msg = alpha[:, rows] @ g                                 # (B, c, K, D)
-                grad_x.index_add_(1, index[rows].reshape(-1),
-                                  msg.reshape(b, -1, x.shape[-1]).float())
-        if need_x:
-            grad_x = grad_x.to(x.dtype)
-        return grad_alpha, grad_x, None
+                msg[:, rows] = alpha[:, rows] @ g                        # (B, c, K, D)
+        grad_x = _reverse_sum(msg, reverse) if need_x else None
+        return grad_alpha, grad_x, None, None
 
 
 def neighbor_aggregate(alpha: Float[Tensor, "B V K H"], x: Float[Tensor, "B V D"],
-                       index: Int[Tensor, "V K"]) -> Float[Tensor, "B V H D"]:
+                       graph: NeighborTable) -> Float[Tensor, "B V H D"]:
     """Per-head weighted sum of neighbour features, memory-light in autograd.
 
     Args:
       alpha: `(B, V, K, H)` weights of neighbour `index[i, k]` for vertex i and head h
         (0 on padding).
       x: `(B, V, D)` node features (cast to `alpha`'s dtype is the caller's job).
-      index: `(V, K)` neighbour table.
+      graph: the neighbour table (its `index` and `reverse`).
 
     Returns:
       `(B, V, H, D)`.
     """
-    return _NeighborAggregate.apply(alpha.to(x.dtype), x, index)
+    return _NeighborAggregate.apply(alpha.to(x.dtype), x, graph.index, graph.reverse)
 
 
 class GraphAttention(nn.Module):
@@ -191,7 +244,7 @@ class GraphAttention(nn.Module):
         """Attention weights over each vertex's neighbours (softmax over K, 0 on padding)."""
         s_src = self.score_src(x)  # (B, V, H)
         s_dst = self.score_dst(x)
-        logits = F.leaky_relu(s_dst[:, :, None, :] + s_src[:, graph.index],
+        logits = F.leaky_relu(s_dst[:, :, None, :] + neighbor_gather(s_src, graph),
                               self.negative_slope)
         if logits.dtype in (torch.float16, torch.bfloat16):
             logits = logits.float()  # softmax over few neighbours: keep float32 under autocast
@@ -214,7 +267,7 @@ class GraphAttention(nn.Module):
             # LayerNorm hands float32 to us under autocast; aggregate in the autocast dtype
             # like a matmul would, halving the (B, V, H, D) aggregate.
             x = x.to(torch.get_autocast_dtype(device))
-        agg = neighbor_aggregate(alpha, x, graph.index)  # (B, V, H, D)
+        agg = neighbor_aggregate(alpha, x, graph)  # (B, V, H, D)
         return self.proj(agg.flatten(2))
 
     def flops(self, num_vertices: int, num_edges: int) -> int:

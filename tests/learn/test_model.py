@@ -11,7 +11,12 @@ from egophi.learn.model.backbone import ViTBackbone
 from egophi.learn.model.baseline_loop import BaselineEgoPHI, gat_edges
 from egophi.learn.model.config import loss_config, model_config
 from egophi.learn.model.egophi import EgoPHI, image_grid, project_points
-from egophi.learn.model.graph import GraphAttention, build_neighbor_table, neighbor_aggregate
+from egophi.learn.model.graph import (
+    GraphAttention,
+    build_neighbor_table,
+    neighbor_aggregate,
+    neighbor_gather,
+)
 from egophi.learn.model.losses import compute_losses
 from egophi.learn.testing import synthetic_batch
 from egophi.sim.core.errors import InputError
@@ -65,9 +70,26 @@ def test_neighbor_aggregate_gradcheck(monkeypatch, chunk_bytes):
     alpha = torch.rand(2, 6, table.index.shape[1], 2, generator=g, dtype=torch.float64)
     alpha = (alpha * table.mask[None, :, :, None]).requires_grad_()
     x = torch.randn(2, 6, 3, generator=g, dtype=torch.float64, requires_grad=True)
-    assert torch.autograd.gradcheck(neighbor_aggregate, (alpha, x, table.index))
+    assert torch.autograd.gradcheck(lambda a, y: neighbor_aggregate(a, y, table), (alpha, x))
     dense = (alpha[..., None] * x[:, table.index][:, :, :, None, :]).sum(2)
-    assert torch.allclose(neighbor_aggregate(alpha, x, table.index), dense)
+    assert torch.allclose(neighbor_aggregate(alpha, x, table), dense)
+    s = torch.randn(2, 6, 3, generator=g, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda y: neighbor_gather(y, table), (s,))
+    assert torch.equal(neighbor_gather(s, table), s[:, table.index])
+
+
+def test_reverse_table_is_the_inverse_of_the_neighbour_table():
+    """Row j of `reverse` lists, ascending, every slot (i, k) of `index` that holds j, and
+    every vertex fills exactly K slots (so the reverse is dense); an isolated vertex and a
+    high-degree hub included."""
+    edges = torch.tensor([[0, 0, 0, 0, 1, 2, 5], [1, 2, 3, 4, 2, 3, 5]])  # 5: self-edge only
+    table = build_neighbor_table(edges, 7)
+    v, k = table.index.shape
+    assert table.reverse.shape == (v, k)
+    assert sorted(table.reverse.flatten().tolist()) == list(range(v * k))
+    for j in range(v):
+        expected = [i * k + c for i in range(v) for c in range(k) if table.index[i, c] == j]
+        assert table.reverse[j].tolist() == expected
 
 
 def test_gat_matches_per_edge_reference():
