@@ -1,15 +1,49 @@
-"""Regional `torch.compile` of the EgoPHI network: each repeated block one graph, no breaks.
+"""`torch.compile` of the EgoPHI network: the whole training forward as one graph, or its regions.
 
-Every pose iteration and every block of a stack runs the same code on the same shapes, so each
-region compiles once per input shape and is reused by the other instances (their parameters are
-graph inputs under `torch.compile`'s default `inline_inbuilt_nn_modules`), instead of one graph
-of the whole unrolled forward (16 block runs: 3 IRM iterations x 4 pose blocks + 4 force
-blocks). The glue between the regions (sampling, pose composition, heads) stays eager.
+`compile_step` compiles a training step's forward and losses as one graph with
+`fullgraph=True` (a graph break raises). The network's only host-synchronizing work, the
+neighbour tables and key masks of `EgoPHI.prepare`, runs before the call, so nothing
+data-dependent is left inside. Shapes are static (`dynamic=False`): one graph per batch shape
+(batch size, vertex counts, neighbour-table width), which `fit`'s batches grouped by object
+keep to one per object.
+
+`compile_regions` compiles each repeated block instead (the interaction blocks and the ViT
+blocks; each region compiles once per shape and serves every instance). It compiles in
+seconds where the whole graph takes minutes, but the glue between the regions stays eager.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
+import torch
 from torch import nn
+
+
+def compile_step(model: nn.Module, loss_fn: Callable, loss_cfg, **options) -> Callable:
+    """`(batch, prepared) -> loss_fn(model(batch, prepared=prepared), batch, loss_cfg)` as one
+    `torch.compile` graph (`fullgraph=True`, `dynamic=False` unless given).
+
+    Call it under the step's autocast (the graph is traced with the ambient autocast state),
+    with `prepared = EgoPHI.prepare(batch)` computed outside; `backward()` on its loss runs the
+    compiled backward. `model` may be a DDP wrapper of an `EgoPHI`.
+
+    Args:
+      model: the network (its parameters are graph inputs: training updates them in place).
+      loss_fn: `(outputs, batch, loss_cfg) -> (total, terms)` (`learn.model.losses`).
+      loss_cfg: passed to `loss_fn`.
+      **options: `torch.compile` options (`mode`, `backend`, ...).
+
+    Returns:
+      The compiled step function.
+    """
+    options.setdefault("fullgraph", True)
+    options.setdefault("dynamic", False)
+
+    def forward_losses(batch: dict, prepared: tuple[dict, dict]):
+        return loss_fn(model(batch, prepared=prepared), batch, loss_cfg)
+
+    return torch.compile(forward_losses, **options)
 
 
 def compile_regions(model: nn.Module, **options) -> list[nn.Module]:

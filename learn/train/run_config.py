@@ -83,9 +83,8 @@ class TrainConfig:
     """DataLoader worker processes."""
 
     compile: bool = False
-    """torch.compile the network's repeated regions (interaction and ViT blocks, each one
-    graph without breaks: `learn.model.compile`); the first steps of each new batch shape
-    compile."""
+    """torch.compile each training step's forward and losses as one graph without breaks
+    (`learn.model.compile.compile_step`); the first step of each new batch shape compiles."""
 
     max_steps: int = 0
     """Stop (and checkpoint) after this many optimizer steps in total; 0 = no limit."""

@@ -161,14 +161,17 @@ class TrainLoop:
         if ckpt is not None:
             net.load_state_dict(ckpt["model"])  # before wrapping: DDP broadcasts rank 0's weights
         if config.compile:
-            from egophi.learn.model.compile import compile_regions
             from egophi.learn.model.egophi import EgoPHI
 
             if not isinstance(net, EgoPHI):
                 raise InputError(f"--compile needs an EgoPHI network; {config.model_builder!r} "
                                  f"built a {type(net).__name__}")
-            compile_regions(net)
         self.model = wrap_model(net, dist)
+        self.compiled_step = None
+        if config.compile:
+            from egophi.learn.model.compile import compile_step
+
+            self.compiled_step = compile_step(self.model, self.loss_fn, self.loss_cfg)
         # Fused on CUDA: one kernel per step for all parameters (fp32 master weights; bf16 is
         # autocast's, not the weights').
         self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=config.lr,
@@ -247,8 +250,10 @@ class TrainLoop:
         config, state = self.config, self.state
         batch = to_device(batch, self.device)
         with self.autocast():
-            out = self.model(batch)
-            loss, terms = self.loss_fn(out, batch, self.loss_cfg)
+            if self.compiled_step is not None:  # the tables outside: no break in the graph
+                loss, terms = self.compiled_step(batch, unwrap_model(self.model).prepare(batch))
+            else:
+                loss, terms = self.loss_fn(self.model(batch), batch, self.loss_cfg)
         mean_loss = all_reduce_mean(float(loss.detach()), self.dist)
         if not math.isfinite(mean_loss):  # the reduced value: every rank stops alike
             raise FloatingPointError(f"non-finite loss {mean_loss} at step {state['step']}")

@@ -268,3 +268,24 @@ def test_cli_model_options_and_set_become_the_nested_changes(tmp_path):
     assert config.loss == {"pos_weight": 3.0}
     with pytest.raises(InputError, match="use_irm"):
         train_config(parser.parse_args(base + ["--no-irm", "--set", "use_irm=true"]))
+
+
+@pytest.mark.slow
+def test_compiled_fit_equals_the_eager_fit(data, tmp_path, monkeypatch):
+    """`fit --compile` trains through `compile_step` (one graph, no break) and takes the eager
+    run's steps (aot_eager backend here: inductor needs minutes on CPU)."""
+    import egophi.learn.model.compile as compile_module
+
+    calls = []
+    original = compile_module.compile_step
+
+    def spy(model, loss_fn, loss_cfg, **options):
+        calls.append(type(model).__name__)
+        return original(model, loss_fn, loss_cfg, backend="aot_eager", **options)
+
+    monkeypatch.setattr(compile_module, "compile_step", spy)
+    base = dict(data=str(data), config="tiny", epochs=1, batch=1, seed=3)
+    eager = fit(TrainConfig(out=str(tmp_path / "eager"), **base))
+    compiled = fit(TrainConfig(out=str(tmp_path / "compiled"), compile=True, **base))
+    assert calls == ["EgoPHI"]
+    assert compiled.losses == pytest.approx(eager.losses, rel=1e-4)

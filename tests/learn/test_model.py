@@ -438,3 +438,38 @@ def test_compiled_regions_are_whole_graphs(batch):
     for (name, p), q in zip(eager.named_parameters(), compiled.parameters(), strict=True):
         a, b = (torch.zeros_like(p) if g is None else g for g in (p.grad, q.grad))
         assert torch.allclose(a, b, atol=1e-5, rtol=1e-4), name
+
+
+def test_compiled_step_traces_as_one_graph(batch):
+    """The forward and losses of a training step (`compile_step`) trace as one graph with no
+    break (`torch._dynamo.explain` on the function `compile_step` compiles)."""
+    from egophi.learn.model.compile import compile_step
+
+    torch.manual_seed(0)
+    net = EgoPHI(model_config("tiny")).train()
+    step = compile_step(net, compute_losses, loss_config("paper"))
+    explained = torch._dynamo.explain(step._torchdynamo_orig_callable)(batch, net.prepare(batch))
+    assert (explained.graph_count, explained.graph_break_count) == (1, 0), explained.break_reasons
+
+
+@pytest.mark.slow
+def test_compiled_step_equals_the_eager_step(batch):
+    """`compile_step` (fullgraph, AOTAutograd) gives the eager loss and gradients."""
+    from egophi.learn.model.compile import compile_step
+
+    torch.manual_seed(0)
+    net = EgoPHI(model_config("tiny")).train()
+    prepared = net.prepare(batch)
+    cfg = loss_config("paper")
+    grads = []
+    for run in (lambda b, p: compute_losses(net(b, prepared=p), b, cfg),
+                compile_step(net, compute_losses, cfg, backend="aot_eager")):
+        net.zero_grad(set_to_none=True)
+        total, terms = run(batch, prepared)
+        total.backward()
+        grads.append((float(total), {n: p.grad.clone() for n, p in net.named_parameters()
+                                     if p.grad is not None}))
+    assert grads[0][0] == pytest.approx(grads[1][0], rel=1e-5)
+    assert grads[0][1].keys() == grads[1][1].keys()
+    for name, g in grads[0][1].items():
+        assert torch.allclose(g, grads[1][1][name], atol=1e-5, rtol=1e-4), name
