@@ -6,13 +6,16 @@ size and batch size it times full training steps (forward, losses, backward, gra
 AdamW, fused on CUDA) of the batched model and of `BaselineEgoPHI` (same config, same initial
 weights), reports samples/s, model FLOPs utilization (analytic FLOPs, training = 3 x forward),
 peak GPU memory, the first step's extra seconds (compilation; graph capture) and predict
-latency at batch 1. On CUDA the steps run under bf16 autocast by default. `--compile` and
-`--cuda-graph` add rows of the compiled and the graph-replayed model; `--data DIR` measures the
-training input pipeline alone.
+latency at batch 1. On CUDA the steps run under bf16 autocast by default. `--compile`,
+`--compile-regions` and `--cuda-graph` add rows of the compiled (as `fit --compile`: the whole
+forward and losses one graph), the region-compiled and the graph-replayed model; `--profile
+FILE` adds a table of the top kernels of one step of every training row; `--data DIR`
+measures the training input pipeline alone.
 
 Examples:
   egophi-learn bench --config paper --device cuda --batch 8 32 64 --out bench.json
   egophi-learn bench --config paper --device cuda --batch 8 --compile --cuda-graph --no-baseline
+  egophi-learn bench --config paper --device cuda --batch 8 --object-verts 1000 --profile prof.txt
   egophi-learn bench --config tiny --device cpu --batch 2 --object-verts 300 --steps 2
   egophi-learn bench --data DATASET --batch 8 --workers 8     # the input pipeline alone
 """
@@ -46,8 +49,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--predict-steps", type=int, default=10,
                         help="timed batch-1 predict calls")
     parser.add_argument("--compile", action="store_true",
-                        help="add rows of the model with its repeated regions compiled "
-                             "(learn.model.compile.compile_regions: torch.compile, fullgraph)")
+                        help="add rows of the training step compiled as fit --compile does "
+                             "(learn.model.compile.compile_step: forward and losses one "
+                             "torch.compile graph, fullgraph; predict: the forward compiled)")
+    parser.add_argument("--compile-regions", action="store_true",
+                        help="add rows of the model with its repeated blocks compiled "
+                             "(learn.model.compile.compile_regions)")
     parser.add_argument("--compile-mode", default=None,
                         choices=["default", "reduce-overhead", "max-autotune",
                                  "max-autotune-no-cudagraphs"],
@@ -58,6 +65,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", action="store_true",
                         help="activation checkpointing of the interaction blocks (both models)")
     parser.add_argument("--no-baseline", action="store_true", help="skip the per-sample baseline")
+    parser.add_argument("--mask-left", action="store_true",
+                        help="left hand invalid in half of each training batch (the key-mask "
+                             "path of the cross-attention)")
+    parser.add_argument("--profile", default=None, metavar="FILE",
+                        help="profile one more step of every training row (torch.profiler) and "
+                             "write the top kernels by device time (CPU ops on CPU) to FILE; "
+                             "also kept in the JSON as each row's `profile`")
+    parser.add_argument("--profile-top", type=int, default=15,
+                        help="kernels per row in the --profile table")
     parser.add_argument("--peak-tflops", type=float, default=None,
                         help="accelerator peak dense TFLOP/s for MFU; default: from the GPU "
                              "name (bf16 dense), none on CPU")
@@ -99,11 +115,14 @@ def make_optimizer(model, device, capturable: bool = False):
 
 
 def time_training(model, batch: dict, steps: int, warmup: int, dtype, loss_cfg,
-                  cuda_graph: bool = False) -> dict:
+                  cuda_graph: bool = False, forward_losses=None, profile_top: int = 0) -> dict:
     """Seconds per full training step (forward, losses, backward, clip, fused AdamW step).
 
     `first_step_s` is the first warm-up step (compilation happens there); `cuda_graph` replays
     the step from a `learn.model.cuda_graph.GraphedTrainStep` (`capture_s`: its warm-up and capture).
+    `forward_losses(batch, prepared) -> (total, terms)` replaces the eager forward and losses
+    (`learn.model.compile.compile_step`). `profile_top > 0` profiles one more step
+    (`profile_step`).
     """
     import torch
 
@@ -116,6 +135,10 @@ def time_training(model, batch: dict, steps: int, warmup: int, dtype, loss_cfg,
 
     def loss_fn(out, b):
         return compute_losses(out, b, loss_cfg)[0]
+
+    if forward_losses is None:
+        def forward_losses(b, prepared):
+            return loss_fn(model(b, prepared=prepared), b), None
 
     if cuda_graph:
         from egophi.learn.model.cuda_graph import GraphedTrainStep
@@ -138,8 +161,7 @@ def time_training(model, batch: dict, steps: int, warmup: int, dtype, loss_cfg,
         def run_step():
             optimizer.zero_grad(set_to_none=True)
             with _autocast(device, dtype):
-                out = model(batch, prepared=prepared)
-            total = loss_fn(out, batch)
+                total = forward_losses(batch, prepared)[0]
             total.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
             optimizer.step()
@@ -165,7 +187,65 @@ def time_training(model, batch: dict, steps: int, warmup: int, dtype, loss_cfg,
         result["compile_s"] = max(result["first_step_s"] - seconds, 0.0)
     if device.type == "cuda":
         result["peak_mem_gib"] = torch.cuda.max_memory_allocated(device) / 2 ** 30
+    if profile_top > 0:
+        result["profile"] = profile_step(run_step, device, profile_top)
     return result
+
+
+def profile_step(run_step, device, top: int = 15) -> dict:
+    """One call of `run_step` under `torch.profiler`: the `top` kernels by device time (on CPU:
+    the operators by self CPU time), their launches, the total, and which SDPA operators ran
+    with which shapes (the fused-attention check of RESULTS.md)."""
+    from collections import Counter
+
+    import torch
+
+    acts = [torch.profiler.ProfilerActivity.CPU]
+    if device.type == "cuda":
+        acts.append(torch.profiler.ProfilerActivity.CUDA)
+    with torch.profiler.profile(activities=acts, record_shapes=True) as prof:
+        run_step()
+        _sync(device)
+    if device.type == "cuda":
+        events = [e for e in prof.key_averages()
+                  if e.device_type == torch.autograd.DeviceType.CUDA]
+        time_of = lambda e: e.device_time_total  # noqa: E731
+    else:
+        events = list(prof.key_averages())
+        time_of = lambda e: e.self_cpu_time_total  # noqa: E731
+    events.sort(key=time_of, reverse=True)
+    total = sum(time_of(e) for e in events)
+    sdpa: Counter = Counter()
+    for e in prof.key_averages(group_by_input_shape=True):
+        if "scaled_dot_product" in e.key:
+            sdpa[f"{e.key} q,k,v={[s for s in e.input_shapes if s][:3]}"] += e.count
+    return {"unit": "device" if device.type == "cuda" else "self CPU",
+            "total_ms": total / 1e3, "launches": sum(e.count for e in events),
+            "sdpa_ops": dict(sdpa),
+            "top": [{"name": e.key[:160], "count": e.count, "ms": time_of(e) / 1e3,
+                     "share": time_of(e) / max(total, 1)} for e in events[:top]]}
+
+
+def format_profiles(results: dict) -> str:
+    """The `--profile` table: per training row, its top kernels."""
+    lines = [f"EgoPHI bench --profile: config={results['config']} "
+             f"device={results['device_name']} dtype={results['dtype']}"]
+    for row in results["train"]:
+        prof = row.get("profile")
+        if not prof:
+            continue
+        lines.append("")
+        lines.append(f"{row['model']} object {row['object_verts']} v, batch {row['batch']}: "
+                     f"{prof['total_ms']:.1f} ms {prof['unit']} time in {prof['launches']} "
+                     f"{'kernels' if prof['unit'] == 'device' else 'operator calls'}; "
+                     f"timed step {1e3 * row['step_s']:.1f} ms")
+        lines.append(f"  {'share':>6} {'ms':>8} {'calls':>6}  name")
+        for k in prof["top"]:
+            lines.append(f"  {100 * k['share']:5.1f}% {k['ms']:8.2f} {k['count']:>6}  "
+                         f"{k['name'][:120]}")
+        for name, count in prof["sdpa_ops"].items():
+            lines.append(f"  SDPA {count}x {name}")
+    return "\n".join(lines)
 
 
 def time_predict(model, batch: dict, steps: int, dtype, cuda_graph: bool = False) -> dict:
@@ -186,9 +266,12 @@ def time_predict(model, batch: dict, steps: int, dtype, cuda_graph: bool = False
             eager = model(batch)["object"]["force"]
         row["max_dev_from_eager"] = float((call(batch)["object"]["force"] - eager).abs().max())
     else:
+        # A compiled forward (one graph, no break) gets the host-side set-up done beforehand.
+        prepared = model.prepare(batch) if hasattr(model, "_orig_mod") else None
+
         def call(b):
             with torch.no_grad(), _autocast(device, dtype):
-                return model(b)
+                return model(b, prepared=prepared)
     call(batch)
     _sync(device)
     start = time.perf_counter()
@@ -219,13 +302,20 @@ def run_benchmark(config: str = "paper", batches=(8, 32, 64), object_sizes=(1000
                   warmup: int = 2, predict_steps: int = 10, compile_model: bool = False,
                   baseline: bool = True, peak_tflops: float | None = None, seed: int = 0,
                   checkpointing: bool = False, progress: bool = True, on_row=None,
-                  compile_mode: str | None = None, cuda_graph: bool = False) -> dict:
+                  compile_mode: str | None = None, cuda_graph: bool = False,
+                  compile_regions_too: bool = False, mask_left: bool = False,
+                  profile_top: int = 0) -> dict:
     """Run the benchmark and return its results (see module docstring).
 
-    Rows (`model`): `batched` (eager), `compiled` (with `compile_model`:
-    `learn.model.compile.compile_regions` with `compile_mode`), `graphed` (with `cuda_graph` on CUDA: training step and batch-1 predict
-    replayed from CUDA graphs, `learn.model.cuda_graph`; with `compile_model` also a
-    `compiled+graphed` predict row) and `baseline`.
+    Rows (`model`): `batched` (eager), `graphed` (with `cuda_graph` on CUDA: training step and
+    batch-1 predict replayed from CUDA graphs, `learn.model.cuda_graph`), `compiled` (with
+    `compile_model`: the training step's forward and losses by
+    `learn.model.compile.compile_step`, the predict forward by `torch.compile(fullgraph=True)`,
+    both with `compile_mode`), `regions` (with `compile_regions_too`:
+    `learn.model.compile.compile_regions`), with `cuda_graph` also `compiled+graphed` and
+    `regions+graphed` predict rows, and `baseline`. `mask_left`: the left hand is invalid in
+    half of each training batch. `profile_top > 0`: each training row gets a `profile` of one
+    more step (`profile_step`).
 
     `on_row(results)`, if given, is called after every measured point with the results so far
     (so a run that is stopped early still leaves what it measured).
@@ -241,9 +331,10 @@ def run_benchmark(config: str = "paper", batches=(8, 32, 64), object_sizes=(1000
     from tqdm import tqdm
 
     from egophi.learn.model.baseline_loop import BaselineEgoPHI
-    from egophi.learn.model.compile import compile_regions
+    from egophi.learn.model.compile import compile_regions, compile_step
     from egophi.learn.model.config import loss_config, model_config
     from egophi.learn.model.egophi import EgoPHI
+    from egophi.learn.model.losses import compute_losses
 
     device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
     amp = {"bf16": torch.bfloat16, "fp32": None}.get(dtype)
@@ -255,6 +346,7 @@ def run_benchmark(config: str = "paper", batches=(8, 32, 64), object_sizes=(1000
     initial = copy.deepcopy(reference.state_dict())
     results: dict = {"config": config, "device": str(device), "dtype": str(amp or "float32"),
                      "compile": compile_model and (compile_mode or "default"),
+                     "mask_left": mask_left,
                      "checkpointing": checkpointing,
                      "device_name": (torch.cuda.get_device_name(device)
                                      if device.type == "cuda" else "cpu"),
@@ -262,17 +354,20 @@ def run_benchmark(config: str = "paper", batches=(8, 32, 64), object_sizes=(1000
                      "flops": _forward_flops(reference, object_sizes, hand_verts, seed),
                      "train": [], "predict": [], "speedup": {}}
     del reference
+    loss_cfg = loss_config("paper")
     point = _Point(device, amp, hand_verts, seed, steps, warmup, predict_steps,
-                   loss_config("paper"), peak_flops(device, peak_tflops))
+                   loss_cfg, peak_flops(device, peak_tflops), mask_left, profile_top)
     graphs = cuda_graph and device.type == "cuda"
-    # (row name, class, compile the regions, replay the step from a CUDA graph)
-    kinds = [("batched", EgoPHI, False, False)]
+    # (row name, class, compiled: None | "step" | "regions", replay the step from a CUDA graph)
+    kinds = [("batched", EgoPHI, None, False)]
     if graphs:
-        kinds.append(("graphed", EgoPHI, False, True))
+        kinds.append(("graphed", EgoPHI, None, True))
     if compile_model:
-        kinds.append(("compiled", EgoPHI, True, False))
+        kinds.append(("compiled", EgoPHI, "step", False))
+    if compile_regions_too:
+        kinds.append(("regions", EgoPHI, "regions", False))
     if baseline:
-        kinds.append(("baseline", BaselineEgoPHI, False, False))
+        kinds.append(("baseline", BaselineEgoPHI, None, False))
     bar = tqdm(total=len(kinds) * len(object_sizes) * (len(batches) + 1), desc="bench",
                disable=not progress)
 
@@ -286,8 +381,12 @@ def run_benchmark(config: str = "paper", batches=(8, 32, 64), object_sizes=(1000
         model = cls(cfg)
         model.load_state_dict(initial)
         model.to(device)
-        if compiled:
+        step_fn, predictor = None, model
+        if compiled == "regions":
             compile_regions(model, mode=compile_mode)
+        elif compiled == "step":
+            step_fn = compile_step(model, compute_losses, loss_cfg, mode=compile_mode)
+            predictor = torch.compile(model, fullgraph=True, dynamic=False, mode=compile_mode)
         for size in object_sizes:
             flops_fwd, oom = results["flops"][str(size)]["total"], False
             for b in batches:
@@ -296,15 +395,16 @@ def run_benchmark(config: str = "paper", batches=(8, 32, 64), object_sizes=(1000
                     row["oom"] = True
                 else:
                     model.load_state_dict(initial)
-                    row.update(point.train(model, size, b, flops_fwd, cuda_graph=graphed))
+                    row.update(point.train(model, size, b, flops_fwd, cuda_graph=graphed,
+                                           forward_losses=step_fn))
                     oom = bool(row.get("oom"))
                 done(results["train"], row)
             done(results["predict"], {"model": kind, "object_verts": size, "batch": 1,
-                                      **point.predict(model, size, cuda_graph=graphed)})
-            if graphs and compiled:  # the eval forward over compiled regions, graphed
-                results["predict"].append({"model": "compiled+graphed", "object_verts": size,
+                                      **point.predict(predictor, size, cuda_graph=graphed)})
+            if graphs and compiled:  # the compiled eval forward, graphed
+                results["predict"].append({"model": f"{kind}+graphed", "object_verts": size,
                                            "batch": 1,
-                                           **point.predict(model, size, cuda_graph=True)})
+                                           **point.predict(predictor, size, cuda_graph=True)})
         del model
         if device.type == "cuda":
             torch.cuda.empty_cache()
@@ -330,13 +430,15 @@ def _forward_flops(model, object_sizes, hand_verts: int, seed: int) -> dict:
 class _Point:
     """Measures one (model, object size, batch) point; out of memory is a result, not an error."""
 
-    def __init__(self, device, amp, hand_verts, seed, steps, warmup, predict_steps, loss_cfg, peak):
+    def __init__(self, device, amp, hand_verts, seed, steps, warmup, predict_steps, loss_cfg, peak,
+                 mask_left: bool = False, profile_top: int = 0):
         self.device, self.amp, self.hand_verts, self.seed = device, amp, hand_verts, seed
         self.steps, self.warmup, self.predict_steps = steps, warmup, predict_steps
         self.loss_cfg, self.peak = loss_cfg, peak
+        self.mask_left, self.profile_top = mask_left, profile_top
 
     def train(self, model, size: int, batch_size: int, flops_fwd: float,
-              cuda_graph: bool = False) -> dict:
+              cuda_graph: bool = False, forward_losses=None) -> dict:
         """Training throughput (samples/s, TFLOP/s, MFU), or {"oom": True}."""
         import torch
 
@@ -345,8 +447,10 @@ class _Point:
         row: dict = {}
         try:
             batch = synthetic_batch(batch_size, size, self.hand_verts, self.device, self.seed)
+            if self.mask_left:
+                batch["left_valid"][: max(1, batch_size // 2)] = False
             row.update(time_training(model, batch, self.steps, self.warmup, self.amp, self.loss_cfg,
-                                     cuda_graph))
+                                     cuda_graph, forward_losses, self.profile_top))
             achieved = 3 * flops_fwd * row["samples_per_s"]
             row["tflops"] = achieved / 1e12
             row["mfu"] = achieved / self.peak if self.peak else None
@@ -427,13 +531,15 @@ def format_table(results: dict) -> str:
 
 def run(args: argparse.Namespace) -> int:
     from egophi.sim.core.errors import InputError
-    from egophi.sim.core.fileio import save_json
+    from egophi.sim.core.fileio import atomic_path, save_json
 
     for name in ("steps", "predict_steps"):
         if getattr(args, name) < 1:
             raise InputError(f"--{name.replace('_', '-')} must be >= 1")
     if min(args.batch) < 1 or min(args.object_verts) < 8 or args.hand_verts < 8:
         raise InputError("--batch must be >= 1 and vertex counts >= 8")
+    if args.profile_top < 1:
+        raise InputError("--profile-top must be >= 1")
     if args.device is not None:
         import torch
 
@@ -470,7 +576,13 @@ def run(args: argparse.Namespace) -> int:
                             args.device, args.dtype, args.steps, args.warmup, args.predict_steps,
                             args.compile, not args.no_baseline, args.peak_tflops, args.seed,
                             args.checkpoint, on_row=write, compile_mode=args.compile_mode,
-                            cuda_graph=args.cuda_graph)
+                            cuda_graph=args.cuda_graph, compile_regions_too=args.compile_regions,
+                            mask_left=args.mask_left,
+                            profile_top=args.profile_top if args.profile else 0)
     print(format_table(results))
     write(results)
+    if args.profile:
+        with atomic_path(args.profile) as tmp:
+            tmp.write_text(format_profiles(results) + "\n")
+        print(f"wrote {args.profile}")
     return 0

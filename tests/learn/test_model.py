@@ -313,10 +313,16 @@ def test_bench_tiny_cpu(tmp_path, capsys):
     out = tmp_path / "bench.json"
     rc = learn_main(["bench", "--config", "tiny", "--device", "cpu", "--batch", "2",
                      "--object-verts", "60", "--hand-verts", "40", "--steps", "1",
-                     "--warmup", "0", "--predict-steps", "1", "--out", str(out)])
+                     "--warmup", "0", "--predict-steps", "1", "--out", str(out),
+                     "--profile", str(tmp_path / "prof.txt"), "--profile-top", "5"])
     assert rc == 0
     res = json.loads(out.read_text())
     assert {r["model"] for r in res["train"]} == {"batched", "baseline"}
+    # --profile: every training row's top operators, in the JSON and in the table file
+    for row in res["train"]:
+        assert len(row["profile"]["top"]) == 5 and row["profile"]["total_ms"] > 0
+    table = (tmp_path / "prof.txt").read_text()
+    assert table.count("operator calls") == 2 and "aten::" in table
     assert all(r["samples_per_s"] > 0 and math.isfinite(r["loss"]) for r in res["train"])
     assert res["speedup"]["60"]["2"] > 0
     assert res["flops"]["60"]["total"] > res["flops"]["60"]["backbone"] > 0
@@ -473,3 +479,21 @@ def test_compiled_step_equals_the_eager_step(batch):
     assert grads[0][1].keys() == grads[1][1].keys()
     for name, g in grads[0][1].items():
         assert torch.allclose(g, grads[1][1][name], atol=1e-5, rtol=1e-4), name
+
+
+@pytest.mark.slow
+def test_bench_compiled_rows(monkeypatch):
+    """`bench --compile --compile-regions` rows run (aot_eager here: inductor takes minutes on
+    CPU): the compiled training step, the compiled predict forward, the compiled regions."""
+    import functools
+
+    from egophi.learn.commands.bench import run_benchmark
+
+    monkeypatch.setattr(torch, "compile", functools.partial(torch.compile, backend="aot_eager"))
+    res = run_benchmark("tiny", [2], [60], 40, "cpu", "fp32", 1, 1, 1, compile_model=True,
+                        baseline=False, compile_regions_too=True, progress=False)
+    assert [r["model"] for r in res["train"]] == ["batched", "compiled", "regions"]
+    assert all(r["samples_per_s"] > 0 and r["compile_s"] >= 0 for r in res["train"])
+    assert [r["model"] for r in res["predict"]] == ["batched", "compiled", "regions"]
+    losses = [r["loss"] for r in res["train"]]
+    assert losses == pytest.approx([losses[0]] * 3, rel=1e-4)  # same weights, same batch
