@@ -24,10 +24,8 @@ from __future__ import annotations
 
 import argparse
 import json
-import time
 
-_PEAK_BF16_TFLOPS = (("H100 PCIe", 756.0), ("H100", 989.4), ("H200", 989.4), ("GH200", 989.4),
-                     ("A100", 312.0), ("L40S", 362.0), ("L4", 121.0), ("A10", 125.0))
+from egophi.learn.evaluate.throughput import peak_flops, time_predict, time_training
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -87,216 +85,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default=None, help="write the results as JSON to this path")
 
 
-# ---------------------------------------------------------------------------- timing
-def _sync(device) -> None:
-    import torch
-
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-
-
-def _autocast(device, dtype):
-    import contextlib
-
-    import torch
-
-    if dtype is None:
-        return contextlib.nullcontext()
-    return torch.autocast(device_type=device.type, dtype=dtype)
-
-
-def make_optimizer(model, device, capturable: bool = False):
-    """AdamW as `fit` builds it; fused (one kernel per step) on CUDA, `capturable` for graphs."""
-    import torch
-
-    fused = device.type == "cuda"
-    return torch.optim.AdamW(model.parameters(), lr=1e-4, weight_decay=1e-4, fused=fused or None,
-                             capturable=capturable and fused)
-
-
-def time_training(model, batch: dict, steps: int, warmup: int, dtype, loss_cfg,
-                  cuda_graph: bool = False, forward_losses=None, profile_top: int = 0) -> dict:
-    """Seconds per full training step (forward, losses, backward, clip, fused AdamW step).
-
-    `first_step_s` is the first warm-up step (compilation happens there); `cuda_graph` replays
-    the step from a `learn.model.cuda_graph.GraphedTrainStep` (`capture_s`: its warm-up and capture).
-    `forward_losses(batch, prepared) -> (total, terms)` replaces the eager forward and losses
-    (`learn.model.compile.compile_step`). `profile_top > 0` profiles one more step
-    (`profile_step`).
-    """
-    import torch
-
-    from egophi.learn.model.losses import compute_losses
-
-    device = batch["image"].device
-    optimizer = make_optimizer(model, device, capturable=cuda_graph)
-    model.train()
-    result: dict = {}
-
-    def loss_fn(out, b):
-        return compute_losses(out, b, loss_cfg)[0]
-
-    if forward_losses is None:
-        def forward_losses(b, prepared):
-            return loss_fn(model(b, prepared=prepared), b), None
-
-    if cuda_graph:
-        from egophi.learn.model.cuda_graph import GraphedTrainStep
-
-        # The graph's memory pool is taken during the capture: count it in the peak.
-        torch.cuda.reset_peak_memory_stats(device)
-        start = time.perf_counter()
-        step = GraphedTrainStep(model, optimizer, batch, loss_fn, dtype, max_norm=1.0,
-                                warmup=max(warmup, 1))
-        step.__call__(batch)
-        _sync(device)
-        result["capture_s"] = time.perf_counter() - start
-        sig = step.signature
-
-        def run_step():
-            return step(batch, sig)
-    else:
-        prepared = model.prepare(batch)  # host-side set-up once: no graph breaks under compile
-
-        def run_step():
-            optimizer.zero_grad(set_to_none=True)
-            with _autocast(device, dtype):
-                total = forward_losses(batch, prepared)[0]
-            total.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
-            optimizer.step()
-            return total
-
-        for i in range(warmup):
-            start = time.perf_counter()
-            run_step()
-            _sync(device)
-            if i == 0:
-                result["first_step_s"] = time.perf_counter() - start
-    _sync(device)
-    if device.type == "cuda" and not cuda_graph:
-        torch.cuda.reset_peak_memory_stats(device)
-    start = time.perf_counter()
-    for _ in range(steps):
-        loss = run_step()
-    _sync(device)
-    seconds = (time.perf_counter() - start) / max(steps, 1)
-    result.update({"step_s": seconds, "samples_per_s": batch["image"].shape[0] / seconds,
-                   "loss": float(loss.detach())})
-    if "first_step_s" in result:
-        result["compile_s"] = max(result["first_step_s"] - seconds, 0.0)
-    if device.type == "cuda":
-        result["peak_mem_gib"] = torch.cuda.max_memory_allocated(device) / 2 ** 30
-    if profile_top > 0:
-        result["profile"] = profile_step(run_step, device, profile_top)
-    return result
-
-
-def profile_step(run_step, device, top: int = 15) -> dict:
-    """One call of `run_step` under `torch.profiler`: the `top` kernels by device time (on CPU:
-    the operators by self CPU time), their launches, the total, and which SDPA operators ran
-    with which shapes (the fused-attention check of RESULTS.md)."""
-    from collections import Counter
-
-    import torch
-
-    acts = [torch.profiler.ProfilerActivity.CPU]
-    if device.type == "cuda":
-        acts.append(torch.profiler.ProfilerActivity.CUDA)
-    with torch.profiler.profile(activities=acts, record_shapes=True) as prof:
-        run_step()
-        _sync(device)
-    if device.type == "cuda":
-        events = [e for e in prof.key_averages()
-                  if e.device_type == torch.autograd.DeviceType.CUDA]
-        time_of = lambda e: e.device_time_total  # noqa: E731
-    else:
-        events = list(prof.key_averages())
-        time_of = lambda e: e.self_cpu_time_total  # noqa: E731
-    events.sort(key=time_of, reverse=True)
-    total = sum(time_of(e) for e in events)
-    sdpa: Counter = Counter()
-    for e in prof.key_averages(group_by_input_shape=True):
-        if "scaled_dot_product" in e.key:
-            sdpa[f"{e.key} q,k,v={[s for s in e.input_shapes if s][:3]}"] += e.count
-    return {"unit": "device" if device.type == "cuda" else "self CPU",
-            "total_ms": total / 1e3, "launches": sum(e.count for e in events),
-            "sdpa_ops": dict(sdpa),
-            "top": [{"name": e.key[:160], "count": e.count, "ms": time_of(e) / 1e3,
-                     "share": time_of(e) / max(total, 1)} for e in events[:top]]}
-
-
-def format_profiles(results: dict) -> str:
-    """The `--profile` table: per training row, its top kernels."""
-    lines = [f"EgoPHI bench --profile: config={results['config']} "
-             f"device={results['device_name']} dtype={results['dtype']}"]
-    for row in results["train"]:
-        prof = row.get("profile")
-        if not prof:
-            continue
-        lines.append("")
-        lines.append(f"{row['model']} object {row['object_verts']} v, batch {row['batch']}: "
-                     f"{prof['total_ms']:.1f} ms {prof['unit']} time in {prof['launches']} "
-                     f"{'kernels' if prof['unit'] == 'device' else 'operator calls'}; "
-                     f"timed step {1e3 * row['step_s']:.1f} ms")
-        lines.append(f"  {'share':>6} {'ms':>8} {'calls':>6}  name")
-        for k in prof["top"]:
-            lines.append(f"  {100 * k['share']:5.1f}% {k['ms']:8.2f} {k['count']:>6}  "
-                         f"{k['name'][:120]}")
-        for name, count in prof["sdpa_ops"].items():
-            lines.append(f"  SDPA {count}x {name}")
-    return "\n".join(lines)
-
-
-def time_predict(model, batch: dict, steps: int, dtype, cuda_graph: bool = False) -> dict:
-    """Milliseconds per eval-mode forward at the batch's size (`cuda_graph`: replayed from a
-    `learn.model.cuda_graph.GraphedForward`, capture not counted; its max deviation from eager)."""
-    import torch
-
-    device = batch["image"].device
-    model.eval()
-    row = {}
-    if cuda_graph:
-        from egophi.learn.model.cuda_graph import GraphedForward
-
-        start = time.perf_counter()
-        call = GraphedForward(model, batch, dtype)
-        row["capture_s"] = time.perf_counter() - start
-        with torch.no_grad(), _autocast(device, dtype):
-            eager = model(batch)["object"]["force"]
-        row["max_dev_from_eager"] = float((call(batch)["object"]["force"] - eager).abs().max())
-    else:
-        # A compiled forward (one graph, no break) gets the host-side set-up done beforehand.
-        prepared = model.prepare(batch) if hasattr(model, "_orig_mod") else None
-
-        def call(b):
-            with torch.no_grad(), _autocast(device, dtype):
-                return model(b, prepared=prepared)
-    call(batch)
-    _sync(device)
-    start = time.perf_counter()
-    for _ in range(steps):
-        call(batch)
-    _sync(device)
-    row["latency_ms"] = (time.perf_counter() - start) / max(steps, 1) * 1e3
-    return row
-
-
-def peak_flops(device, override_tflops: float | None) -> float | None:
-    """Peak dense FLOP/s of the device (None if unknown)."""
-    import torch
-
-    if override_tflops is not None:
-        return override_tflops * 1e12
-    if device.type != "cuda":
-        return None
-    name = torch.cuda.get_device_name(device)
-    for key, tflops in _PEAK_BF16_TFLOPS:
-        if key in name:
-            return tflops * 1e12
-    return None
-
-
 def run_benchmark(config: str = "paper", batches=(8, 32, 64), object_sizes=(1000, 4000),
                   hand_verts: int = 778, device=None, dtype: str = "auto", steps: int = 10,
                   warmup: int = 2, predict_steps: int = 10, compile_model: bool = False,
@@ -307,18 +95,12 @@ def run_benchmark(config: str = "paper", batches=(8, 32, 64), object_sizes=(1000
                   profile_top: int = 0) -> dict:
     """Run the benchmark and return its results (see module docstring).
 
-    Rows (`model`): `batched` (eager), `graphed` (with `cuda_graph` on CUDA: training step and
-    batch-1 predict replayed from CUDA graphs, `learn.model.cuda_graph`), `compiled` (with
-    `compile_model`: the training step's forward and losses by
-    `learn.model.compile.compile_step`, the predict forward by `torch.compile(fullgraph=True)`,
-    both with `compile_mode`), `regions` (with `compile_regions_too`:
-    `learn.model.compile.compile_regions`), with `cuda_graph` also `compiled+graphed` and
-    `regions+graphed` predict rows, and `baseline`. `mask_left`: the left hand is invalid in
-    half of each training batch. `profile_top > 0`: each training row gets a `profile` of one
-    more step (`profile_step`).
-
-    `on_row(results)`, if given, is called after every measured point with the results so far
-    (so a run that is stopped early still leaves what it measured).
+    Rows (`model`): `batched` (eager), `graphed` (`cuda_graph`, CUDA: step and predict replayed
+    from CUDA graphs), `compiled` (`compile_model`: `compile_step`; predict: the forward compiled
+    whole), `regions` (`compile_regions_too`: `compile_regions`), with `cuda_graph` also
+    `compiled+graphed` / `regions+graphed` predict rows, and `baseline`. `mask_left`: left hand
+    invalid in half of each batch. `profile_top > 0`: a `profile` of one more step per row.
+    `on_row(results)` is called after every point with the results so far.
 
     Returns:
       dict with `device`, `dtype`, `config`, `params`, `flops` (object size -> per-component
@@ -331,10 +113,8 @@ def run_benchmark(config: str = "paper", batches=(8, 32, 64), object_sizes=(1000
     from tqdm import tqdm
 
     from egophi.learn.model.baseline_loop import BaselineEgoPHI
-    from egophi.learn.model.compile import compile_regions, compile_step
     from egophi.learn.model.config import loss_config, model_config
     from egophi.learn.model.egophi import EgoPHI
-    from egophi.learn.model.losses import compute_losses
 
     device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
     amp = {"bf16": torch.bfloat16, "fp32": None}.get(dtype)
@@ -359,15 +139,11 @@ def run_benchmark(config: str = "paper", batches=(8, 32, 64), object_sizes=(1000
                    loss_cfg, peak_flops(device, peak_tflops), mask_left, profile_top)
     graphs = cuda_graph and device.type == "cuda"
     # (row name, class, compiled: None | "step" | "regions", replay the step from a CUDA graph)
-    kinds = [("batched", EgoPHI, None, False)]
-    if graphs:
-        kinds.append(("graphed", EgoPHI, None, True))
-    if compile_model:
-        kinds.append(("compiled", EgoPHI, "step", False))
-    if compile_regions_too:
-        kinds.append(("regions", EgoPHI, "regions", False))
-    if baseline:
-        kinds.append(("baseline", BaselineEgoPHI, None, False))
+    kinds = [(k, BaselineEgoPHI if k == "baseline" else EgoPHI, c, g) for k, c, g, on in (
+        ("batched", None, False, True), ("graphed", None, True, graphs),
+        ("compiled", "step", False, compile_model),
+        ("regions", "regions", False, compile_regions_too), ("baseline", None, False, baseline))
+        if on]
     bar = tqdm(total=len(kinds) * len(object_sizes) * (len(batches) + 1), desc="bench",
                disable=not progress)
 
@@ -378,15 +154,8 @@ def run_benchmark(config: str = "paper", batches=(8, 32, 64), object_sizes=(1000
             on_row(results)
 
     for kind, cls, compiled, graphed in kinds:
-        model = cls(cfg)
-        model.load_state_dict(initial)
-        model.to(device)
-        step_fn, predictor = None, model
-        if compiled == "regions":
-            compile_regions(model, mode=compile_mode)
-        elif compiled == "step":
-            step_fn = compile_step(model, compute_losses, loss_cfg, mode=compile_mode)
-            predictor = torch.compile(model, fullgraph=True, dynamic=False, mode=compile_mode)
+        model, step_fn, predictor = _build(cls, cfg, initial, device, compiled, compile_mode,
+                                           loss_cfg)
         for size in object_sizes:
             flops_fwd, oom = results["flops"][str(size)]["total"], False
             for b in batches:
@@ -411,6 +180,24 @@ def run_benchmark(config: str = "paper", batches=(8, 32, 64), object_sizes=(1000
     bar.close()
     results["speedup"] = _speedups(results["train"])
     return results
+
+
+def _build(cls, cfg, initial: dict, device, compiled: str | None, compile_mode, loss_cfg):
+    """(model, the compiled forward-and-losses or None, the predict module) of one row kind."""
+    import torch
+
+    from egophi.learn.model.compile import compile_regions, compile_step
+    from egophi.learn.model.losses import compute_losses
+
+    model = cls(cfg)
+    model.load_state_dict(initial)
+    model.to(device)
+    if compiled == "regions":
+        compile_regions(model, mode=compile_mode)
+    elif compiled == "step":
+        return (model, compile_step(model, compute_losses, loss_cfg, mode=compile_mode),
+                torch.compile(model, fullgraph=True, dynamic=False, mode=compile_mode))
+    return model, None, model
 
 
 def _forward_flops(model, object_sizes, hand_verts: int, seed: int) -> dict:
@@ -495,6 +282,28 @@ def _speedups(rows: list[dict]) -> dict:
                  if base and "samples_per_s" in base else None)
         out.setdefault(str(row["object_verts"]), {})[str(row["batch"])] = ratio
     return out
+
+
+def format_profiles(results: dict) -> str:
+    """The `--profile` table: per training row, its top kernels."""
+    lines = [f"EgoPHI bench --profile: config={results['config']} "
+             f"device={results['device_name']} dtype={results['dtype']}"]
+    for row in results["train"]:
+        prof = row.get("profile")
+        if not prof:
+            continue
+        lines.append("")
+        lines.append(f"{row['model']} object {row['object_verts']} v, batch {row['batch']}: "
+                     f"{prof['total_ms']:.1f} ms {prof['unit']} time in {prof['launches']} "
+                     f"{'kernels' if prof['unit'] == 'device' else 'operator calls'}; "
+                     f"timed step {1e3 * row['step_s']:.1f} ms")
+        lines.append(f"  {'share':>6} {'ms':>8} {'calls':>6}  name")
+        for k in prof["top"]:
+            lines.append(f"  {100 * k['share']:5.1f}% {k['ms']:8.2f} {k['count']:>6}  "
+                         f"{k['name'][:120]}")
+        for name, count in prof["sdpa_ops"].items():
+            lines.append(f"  SDPA {count}x {name}")
+    return "\n".join(lines)
 
 
 def format_table(results: dict) -> str:
