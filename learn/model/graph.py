@@ -26,6 +26,9 @@ import torch.nn.functional as F
 from jaxtyping import Bool, Float, Int
 from torch import Tensor, nn
 
+from egophi.learn.model import graph_kernels
+from egophi.learn.model.graph_kernels import TritonAggregate
+
 
 @dataclass(frozen=True)
 class NeighborTable:
@@ -207,7 +210,8 @@ class _NeighborAggregate(torch.autograd.Function):
 
 def neighbor_aggregate(alpha: Float[Tensor, "B V K H"], x: Float[Tensor, "B V D"],
                        graph: NeighborTable) -> Float[Tensor, "B V H D"]:
-    """Per-head weighted sum of neighbour features, memory-light in autograd.
+    """Per-head weighted sum of neighbour features, memory-light in autograd (on CUDA by the
+    Triton kernels of `learn.model.graph_kernels`, elsewhere by the torch path below).
 
     Args:
       alpha: `(B, V, K, H)` weights of neighbour `index[i, k]` for vertex i and head h
@@ -218,7 +222,8 @@ def neighbor_aggregate(alpha: Float[Tensor, "B V K H"], x: Float[Tensor, "B V D"
     Returns:
       `(B, V, H, D)`.
     """
-    return _NeighborAggregate.apply(alpha.to(x.dtype), x, graph.index, graph.reverse)
+    fn = TritonAggregate if graph_kernels.available(x) else _NeighborAggregate
+    return fn.apply(alpha.to(x.dtype), x, graph.index, graph.reverse)
 
 
 class GraphAttention(nn.Module):

@@ -42,20 +42,22 @@ def _layer_inputs() -> dict[str, np.ndarray]:
             **{f"param/{k}": v.detach().numpy() for k, v in layer.state_dict().items()}}
 
 
-def _run_layer(inputs: dict, bf16: bool) -> dict[str, np.ndarray]:
-    """Forward and gradients of the layer on `inputs` (float32, or CPU bf16 autocast)."""
+def _run_layer(inputs: dict, bf16: bool, device: str = "cpu") -> dict[str, np.ndarray]:
+    """Forward and gradients of the layer on `inputs` (float32, or bf16 autocast)."""
     layer = GraphAttention(32, 4)
     layer.load_state_dict({k: torch.from_numpy(np.asarray(inputs[f"param/{k}"]))
                            for k in _LAYER_PARAMS})
-    table = build_neighbor_table(torch.from_numpy(np.asarray(inputs["edges"])), 40)
-    x = torch.from_numpy(np.asarray(inputs["x"])).requires_grad_()
-    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+    layer.to(device)
+    table = build_neighbor_table(torch.from_numpy(np.asarray(inputs["edges"])).to(device), 40)
+    x = torch.from_numpy(np.asarray(inputs["x"])).to(device).requires_grad_()
+    with torch.autocast(device, dtype=torch.bfloat16, enabled=bf16):
         out = layer(x, table)
-    out.float().backward(torch.from_numpy(np.asarray(inputs["grad_out"])))
+    out.float().backward(torch.from_numpy(np.asarray(inputs["grad_out"])).to(device))
     tag = "bf16" if bf16 else "fp32"
-    res = {f"{tag}/out": out.detach().float().numpy(), f"{tag}/grad_x": x.grad.numpy()}
+    res = {f"{tag}/out": out.detach().float().cpu().numpy(),
+           f"{tag}/grad_x": x.grad.float().cpu().numpy()}
     for name, p in layer.named_parameters():
-        res[f"{tag}/grad/{name}"] = p.grad.numpy()
+        res[f"{tag}/grad/{name}"] = p.grad.float().cpu().numpy()
     return res
 
 
@@ -113,6 +115,57 @@ def test_network_equals_the_old_implementation(reference):
     new = _run_network()
     for key, value in new.items():
         _close(value, reference[key], 1e-4, key)
+
+
+_TRITON_CHECK = """
+import torch
+from egophi.learn.model.graph import _NeighborAggregate, build_neighbor_table
+from egophi.learn.model.graph_kernels import TritonAggregate
+
+g = torch.Generator().manual_seed(0)
+V, B, H, D = 45, 2, 3, 70  # neither V nor D a multiple of the kernels' blocks (32, 64)
+table = build_neighbor_table(torch.randint(0, V, (2, 130), generator=g), V)
+K = table.index.shape[1]
+for dtype, rel in ((torch.float32, 1e-6), (torch.bfloat16, 2 ** -7)):
+    alpha = torch.rand(B, V, K, H, generator=g).to(dtype).requires_grad_()
+    x = torch.randn(B, V, D, generator=g).to(dtype).requires_grad_()
+    grad = torch.randn(B, V, H, D, generator=g).to(dtype)
+    res = []
+    for fn in (_NeighborAggregate, TritonAggregate):
+        out = fn.apply(alpha, x, table.index, table.reverse)
+        res.append((out, *torch.autograd.grad(out, (alpha, x), grad)))
+    for name, new, old in zip(("out", "grad_alpha", "grad_x"), res[1], res[0]):
+        err = float((new.float() - old.float()).abs().max())
+        scale = float(old.float().abs().max())
+        assert err <= rel * scale, (str(dtype), name, err, scale)
+        assert new.dtype == old.dtype and new.shape == old.shape
+print("ok")
+"""
+
+
+def test_triton_aggregate_equals_the_torch_path():
+    """The Triton kernels of the aggregate (`graph_kernels`, picked on CUDA) give the torch
+    path's output and gradients: float32 to rounding, bf16 within one bf16 rounding. On CPU
+    through Triton's interpreter (`TRITON_INTERPRET=1`, read when the kernels are defined,
+    hence the subprocess)."""
+    import os
+    import subprocess
+    import sys
+
+    pytest.importorskip("triton")
+    env = {**os.environ, "TRITON_INTERPRET": "1", "OMP_NUM_THREADS": "1"}
+    run = subprocess.run([sys.executable, "-c", _TRITON_CHECK], env=env, capture_output=True,
+                         text=True, timeout=600)
+    assert run.returncode == 0 and run.stdout.strip() == "ok", run.stderr[-3000:]
+
+
+@pytest.mark.gpu
+def test_cuda_layer_equals_the_old_implementation(reference):
+    """On CUDA (the Triton aggregate, unless EGOPHI_GAT_KERNEL=torch) the layer under bf16
+    autocast equals the old CPU implementation within bf16 tolerance."""
+    new = _run_layer(reference, bf16=True, device="cuda")
+    for key, value in new.items():
+        _close(value, reference[key], 2e-2, key)
 
 
 if __name__ == "__main__":
