@@ -27,7 +27,7 @@ from jaxtyping import Bool, Float, Int
 from torch import Tensor, nn
 
 from egophi.learn.model import graph_kernels
-from egophi.learn.model.graph_kernels import TritonAggregate
+from egophi.learn.model.graph_kernels import TritonAggregate, TritonAttention
 
 
 @dataclass(frozen=True)
@@ -249,6 +249,9 @@ class GraphAttention(nn.Module):
         """Attention weights over each vertex's neighbours (softmax over K, 0 on padding)."""
         s_src = self.score_src(x)  # (B, V, H)
         s_dst = self.score_dst(x)
+        if graph_kernels.available(x):  # one kernel (float32 inside), same result to rounding
+            return TritonAttention.apply(s_src, s_dst, graph.index, graph.mask, graph.reverse,
+                                         self.negative_slope)
         logits = F.leaky_relu(s_dst[:, :, None, :] + neighbor_gather(s_src, graph),
                               self.negative_slope)
         if logits.dtype in (torch.float16, torch.bfloat16):

@@ -139,13 +139,39 @@ for dtype, rel in ((torch.float32, 1e-6), (torch.bfloat16, 2 ** -7)):
         scale = float(old.float().abs().max())
         assert err <= rel * scale, (str(dtype), name, err, scale)
         assert new.dtype == old.dtype and new.shape == old.shape
+
+# The attention weights (one kernel) against GraphAttention.attention's torch path, with
+# their gradients into the scores; float32, and bf16 scores (the torch path adds them in bf16).
+from egophi.learn.model.graph import GraphAttention
+from egophi.learn.model.graph_kernels import TritonAttention
+
+layer = GraphAttention(D, H)
+for dtype, rel in ((torch.float32, 1e-5), (torch.bfloat16, 3e-2)):
+    layer.to(dtype)
+    x = torch.randn(B, V, D, generator=g).to(dtype).requires_grad_()
+    grad = torch.randn(B, V, K, H, generator=g)
+    res = []
+    for triton_path in (False, True):
+        s_src, s_dst = layer.score_src(x), layer.score_dst(x)
+        alpha = (TritonAttention.apply(s_src, s_dst, table.index, table.mask, table.reverse,
+                                       layer.negative_slope)
+                 if triton_path else layer.attention(x, table))
+        res.append((alpha, *torch.autograd.grad(alpha, (x, layer.score_src.weight,
+                                                        layer.score_dst.weight), grad)))
+    assert (res[1][0][:, ~table.mask] == 0).all()
+    for name, new, old in zip(("alpha", "grad_x", "grad_src", "grad_dst"), res[1], res[0]):
+        err = float((new.float() - old.float()).abs().max())
+        scale = float(old.float().abs().max())
+        assert err <= rel * scale, ("attention", str(dtype), name, err, scale)
+        assert new.dtype == old.dtype and new.shape == old.shape, (name, new.dtype, old.dtype)
 print("ok")
 """
 
 
-def test_triton_aggregate_equals_the_torch_path():
-    """The Triton kernels of the aggregate (`graph_kernels`, picked on CUDA) give the torch
-    path's output and gradients: float32 to rounding, bf16 within one bf16 rounding. On CPU
+def test_triton_kernels_equal_the_torch_path():
+    """The Triton kernels (`graph_kernels`, picked on CUDA) of the aggregate and of the
+    attention weights give the torch paths' outputs and gradients: float32 to rounding, bf16
+    within bf16 roundings. On CPU
     through Triton's interpreter (`TRITON_INTERPRET=1`, read when the kernels are defined,
     hence the subprocess)."""
     import os
