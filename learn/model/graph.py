@@ -40,6 +40,8 @@ class NeighborTable:
       num_edges:  int            directed edges counted with self-loops (= mask.sum())
       reverse:    (V, K) int64   the flat slots `i * K + k` with `index[i, k] == j`, row j,
                                  ascending (padding slots included)
+      position:   (V, K) int64   the inverse permutation: slot `i * K + k` is entry
+                                 `position[i, k]` of `reverse.flatten()`
 
     Every vertex j fills exactly K slots of `index`: its deg(j) neighbours list it, and its own
     row holds it in column 0 and in its K - 1 - deg(j) padding columns. So the reverse table
@@ -51,6 +53,7 @@ class NeighborTable:
     mask: Bool[Tensor, "V K"]
     num_edges: int
     reverse: Int[Tensor, "V K"]
+    position: Int[Tensor, "V K"]
 
     @property
     def num_vertices(self) -> int:
@@ -108,9 +111,12 @@ def build_neighbor_table(edges: Int[Tensor, "2 E"], num_vertices: int) -> Neighb
     flat = index.flatten()
     if not bool((torch.bincount(flat, minlength=num_vertices) == width).all()):
         raise AssertionError("neighbour table is not symmetric")  # unreachable by construction
-    reverse = torch.argsort(flat, stable=True).reshape(num_vertices, width)
+    reverse = torch.argsort(flat, stable=True)
+    position = torch.empty_like(reverse)
+    position[reverse] = torch.arange(reverse.numel(), device=edges.device)
     return NeighborTable(index=index, mask=mask, num_edges=int(key.numel()) + num_vertices,
-                         reverse=reverse)
+                         reverse=reverse.reshape(num_vertices, width),
+                         position=position.reshape(num_vertices, width))
 
 
 _CHUNK_BYTES = 1 << 28  # transient neighbour gather per chunk: 256 MiB
@@ -171,12 +177,13 @@ class _NeighborAggregate(torch.autograd.Function):
     them with one batched matmul `(H, K) @ (K, D)` per vertex: a single pass over the gather
     instead of K read-modify-write passes over the `(B, V, H, D)` output. Backward re-gathers
     (nothing per edge is kept alive between forward and backward); the feature gradient is the
-    per-slot message `alpha @ grad` summed over the reverse table (`_reverse_sum`: a gather
-    and a float32 sum, deterministic).
+    per-slot message `alpha @ grad`, written in the reverse table's order (`position`: a
+    permutation, so no two writes meet) and summed over each vertex's K contiguous slots in
+    float32: deterministic, no scatter-add.
     """
 
     @staticmethod
-    def forward(ctx, alpha: Tensor, x: Tensor, index: Tensor, reverse: Tensor) -> Tensor:
+    def forward(ctx, alpha: Tensor, x: Tensor, index: Tensor, position: Tensor) -> Tensor:
         b, v, _, h = alpha.shape
         out = x.new_empty(b, v, h, x.shape[-1])
         step = _row_chunks(alpha, x)
@@ -184,16 +191,17 @@ class _NeighborAggregate(torch.autograd.Function):
             rows = slice(lo, lo + step)
             gathered = _gather_rows(x, index[rows])                      # (B, c, K, D)
             out[:, rows] = alpha[:, rows].transpose(-1, -2) @ gathered   # (B, c, H, D)
-        ctx.save_for_backward(alpha, x, index, reverse)
+        ctx.save_for_backward(alpha, x, index, position)
         return out
 
     @staticmethod
     def backward(ctx, grad_out: Tensor):
-        alpha, x, index, reverse = ctx.saved_tensors
-        v = alpha.shape[1]
+        alpha, x, index, position = ctx.saved_tensors
+        b, v, k, _ = alpha.shape
+        d = x.shape[-1]
         need_alpha, need_x = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
         grad_alpha = torch.empty_like(alpha) if need_alpha else None
-        msg = x.new_empty(*alpha.shape[:3], x.shape[-1]) if need_x else None  # (B, V, K, D)
+        msg = x.new_empty(b, v * k, d) if need_x else None  # slots in reverse-table order
         grad_out = grad_out.to(x.dtype)
         step = _row_chunks(alpha, x)
         for lo in range(0, v, step):
@@ -203,8 +211,9 @@ class _NeighborAggregate(torch.autograd.Function):
                 gathered = _gather_rows(x, index[rows])                  # (B, c, K, D)
                 grad_alpha[:, rows] = gathered @ g.transpose(-1, -2)     # (B, c, K, H)
             if need_x:
-                msg[:, rows] = alpha[:, rows] @ g                        # (B, c, K, D)
-        grad_x = _reverse_sum(msg, reverse) if need_x else None
+                msg[:, position[rows].reshape(-1)] = (alpha[:, rows] @ g).reshape(b, -1, d)
+        grad_x = (msg.view(b, v, k, d).sum(2, dtype=torch.float32).to(x.dtype)
+                  if need_x else None)
         return grad_alpha, grad_x, None, None
 
 
@@ -217,13 +226,14 @@ def neighbor_aggregate(alpha: Float[Tensor, "B V K H"], x: Float[Tensor, "B V D"
       alpha: `(B, V, K, H)` weights of neighbour `index[i, k]` for vertex i and head h
         (0 on padding).
       x: `(B, V, D)` node features (cast to `alpha`'s dtype is the caller's job).
-      graph: the neighbour table (its `index` and `reverse`).
+      graph: the neighbour table.
 
     Returns:
       `(B, V, H, D)`.
     """
-    fn = TritonAggregate if graph_kernels.available(x) else _NeighborAggregate
-    return fn.apply(alpha.to(x.dtype), x, graph.index, graph.reverse)
+    if graph_kernels.available(x):
+        return TritonAggregate.apply(alpha.to(x.dtype), x, graph.index, graph.reverse)
+    return _NeighborAggregate.apply(alpha.to(x.dtype), x, graph.index, graph.position)
 
 
 class GraphAttention(nn.Module):

@@ -131,8 +131,8 @@ for dtype, rel in ((torch.float32, 1e-6), (torch.bfloat16, 2 ** -7)):
     x = torch.randn(B, V, D, generator=g).to(dtype).requires_grad_()
     grad = torch.randn(B, V, H, D, generator=g).to(dtype)
     res = []
-    for fn in (_NeighborAggregate, TritonAggregate):
-        out = fn.apply(alpha, x, table.index, table.reverse)
+    for fn, order in ((_NeighborAggregate, table.position), (TritonAggregate, table.reverse)):
+        out = fn.apply(alpha, x, table.index, order)
         res.append((out, *torch.autograd.grad(out, (alpha, x), grad)))
     for name, new, old in zip(("out", "grad_alpha", "grad_x"), res[1], res[0]):
         err = float((new.float() - old.float()).abs().max())

@@ -90,6 +90,8 @@ def test_reverse_table_is_the_inverse_of_the_neighbour_table():
     for j in range(v):
         expected = [i * k + c for i in range(v) for c in range(k) if table.index[i, c] == j]
         assert table.reverse[j].tolist() == expected
+    # position is the inverse permutation
+    assert torch.equal(table.reverse.flatten()[table.position.flatten()], torch.arange(v * k))
 
 
 def test_gat_matches_per_edge_reference():
