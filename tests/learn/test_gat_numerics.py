@@ -194,6 +194,30 @@ def test_cuda_layer_equals_the_old_implementation(reference):
         _close(value, reference[key], 2e-2, key)
 
 
+@pytest.mark.gpu
+def test_cuda_kernels_equal_the_torch_path_at_paper_width(monkeypatch):
+    """On CUDA at the paper's widths (d 512, 4 heads, a 1000-vertex kNN mesh, bf16 features):
+    the Triton GAT (default) against the torch path (`EGOPHI_GAT_KERNEL=torch`), forward and
+    gradients of one layer."""
+    from egophi.learn.testing import knn_edges, sphere_points
+
+    torch.manual_seed(0)
+    layer = GraphAttention(512, 4).cuda()
+    table = build_neighbor_table(knn_edges(sphere_points(1000, (0.07, 0.05, 0.04), 1)).cuda(),
+                                 1000)
+    x = torch.randn(2, 1000, 512, device="cuda", requires_grad=True)
+    grad = torch.randn(2, 1000, 512, device="cuda")
+    res = []
+    for kernel in ("auto", "torch"):
+        monkeypatch.setenv("EGOPHI_GAT_KERNEL", kernel)
+        with torch.autocast("cuda", dtype=torch.bfloat16):
+            out = layer(x, table)
+        res.append((out.float(), *torch.autograd.grad(out.float(), (x, *layer.parameters()),
+                                                      grad)))
+    for new, old in zip(*res, strict=True):
+        _close(new.detach().cpu().numpy(), old.detach().cpu().numpy(), 2e-2, "cuda")
+
+
 if __name__ == "__main__":
     torch.set_num_threads(1)
     inputs = _layer_inputs()
