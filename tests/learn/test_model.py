@@ -11,7 +11,12 @@ from egophi.learn.model.backbone import ViTBackbone
 from egophi.learn.model.baseline_loop import BaselineEgoPHI, gat_edges
 from egophi.learn.model.config import loss_config, model_config
 from egophi.learn.model.egophi import EgoPHI, image_grid, project_points
-from egophi.learn.model.graph import GraphAttention, build_neighbor_table, neighbor_aggregate
+from egophi.learn.model.graph import (
+    GraphAttention,
+    build_neighbor_table,
+    neighbor_aggregate,
+    neighbor_gather,
+)
 from egophi.learn.model.losses import compute_losses
 from egophi.learn.testing import synthetic_batch
 from egophi.sim.core.errors import InputError
@@ -65,9 +70,28 @@ def test_neighbor_aggregate_gradcheck(monkeypatch, chunk_bytes):
     alpha = torch.rand(2, 6, table.index.shape[1], 2, generator=g, dtype=torch.float64)
     alpha = (alpha * table.mask[None, :, :, None]).requires_grad_()
     x = torch.randn(2, 6, 3, generator=g, dtype=torch.float64, requires_grad=True)
-    assert torch.autograd.gradcheck(neighbor_aggregate, (alpha, x, table.index))
+    assert torch.autograd.gradcheck(lambda a, y: neighbor_aggregate(a, y, table), (alpha, x))
     dense = (alpha[..., None] * x[:, table.index][:, :, :, None, :]).sum(2)
-    assert torch.allclose(neighbor_aggregate(alpha, x, table.index), dense)
+    assert torch.allclose(neighbor_aggregate(alpha, x, table), dense)
+    s = torch.randn(2, 6, 3, generator=g, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda y: neighbor_gather(y, table), (s,))
+    assert torch.equal(neighbor_gather(s, table), s[:, table.index])
+
+
+def test_reverse_table_is_the_inverse_of_the_neighbour_table():
+    """Row j of `reverse` lists, ascending, every slot (i, k) of `index` that holds j, and
+    every vertex fills exactly K slots (so the reverse is dense); an isolated vertex and a
+    high-degree hub included."""
+    edges = torch.tensor([[0, 0, 0, 0, 1, 2, 5], [1, 2, 3, 4, 2, 3, 5]])  # 5: self-edge only
+    table = build_neighbor_table(edges, 7)
+    v, k = table.index.shape
+    assert table.reverse.shape == (v, k)
+    assert sorted(table.reverse.flatten().tolist()) == list(range(v * k))
+    for j in range(v):
+        expected = [i * k + c for i in range(v) for c in range(k) if table.index[i, c] == j]
+        assert table.reverse[j].tolist() == expected
+    # position is the inverse permutation
+    assert torch.equal(table.reverse.flatten()[table.position.flatten()], torch.arange(v * k))
 
 
 def test_gat_matches_per_edge_reference():
@@ -291,10 +315,16 @@ def test_bench_tiny_cpu(tmp_path, capsys):
     out = tmp_path / "bench.json"
     rc = learn_main(["bench", "--config", "tiny", "--device", "cpu", "--batch", "2",
                      "--object-verts", "60", "--hand-verts", "40", "--steps", "1",
-                     "--warmup", "0", "--predict-steps", "1", "--out", str(out)])
+                     "--warmup", "0", "--predict-steps", "1", "--out", str(out),
+                     "--profile", str(tmp_path / "prof.txt"), "--profile-top", "5"])
     assert rc == 0
     res = json.loads(out.read_text())
     assert {r["model"] for r in res["train"]} == {"batched", "baseline"}
+    # --profile: every training row's top operators, in the JSON and in the table file
+    for row in res["train"]:
+        assert len(row["profile"]["top"]) == 5 and row["profile"]["total_ms"] > 0
+    table = (tmp_path / "prof.txt").read_text()
+    assert table.count("operator calls") == 2 and "aten::" in table
     assert all(r["samples_per_s"] > 0 and math.isfinite(r["loss"]) for r in res["train"])
     assert res["speedup"]["60"]["2"] > 0
     assert res["flops"]["60"]["total"] > res["flops"]["60"]["backbone"] > 0
@@ -416,3 +446,56 @@ def test_compiled_regions_are_whole_graphs(batch):
     for (name, p), q in zip(eager.named_parameters(), compiled.parameters(), strict=True):
         a, b = (torch.zeros_like(p) if g is None else g for g in (p.grad, q.grad))
         assert torch.allclose(a, b, atol=1e-5, rtol=1e-4), name
+
+
+def test_compiled_step_traces_as_one_graph(batch):
+    """The forward and losses of a training step (`compile_step`) trace as one graph with no
+    break (`torch._dynamo.explain` on the function `compile_step` compiles)."""
+    from egophi.learn.model.compile import compile_step
+
+    torch.manual_seed(0)
+    net = EgoPHI(model_config("tiny")).train()
+    step = compile_step(net, compute_losses, loss_config("paper"))
+    explained = torch._dynamo.explain(step._torchdynamo_orig_callable)(batch, net.prepare(batch))
+    assert (explained.graph_count, explained.graph_break_count) == (1, 0), explained.break_reasons
+
+
+@pytest.mark.slow
+def test_compiled_step_equals_the_eager_step(batch):
+    """`compile_step` (fullgraph, AOTAutograd) gives the eager loss and gradients."""
+    from egophi.learn.model.compile import compile_step
+
+    torch.manual_seed(0)
+    net = EgoPHI(model_config("tiny")).train()
+    prepared = net.prepare(batch)
+    cfg = loss_config("paper")
+    grads = []
+    for run in (lambda b, p: compute_losses(net(b, prepared=p), b, cfg),
+                compile_step(net, compute_losses, cfg, backend="aot_eager")):
+        net.zero_grad(set_to_none=True)
+        total, terms = run(batch, prepared)
+        total.backward()
+        grads.append((float(total), {n: p.grad.clone() for n, p in net.named_parameters()
+                                     if p.grad is not None}))
+    assert grads[0][0] == pytest.approx(grads[1][0], rel=1e-5)
+    assert grads[0][1].keys() == grads[1][1].keys()
+    for name, g in grads[0][1].items():
+        assert torch.allclose(g, grads[1][1][name], atol=1e-5, rtol=1e-4), name
+
+
+@pytest.mark.slow
+def test_bench_compiled_rows(monkeypatch):
+    """`bench --compile --compile-regions` rows run (aot_eager here: inductor takes minutes on
+    CPU): the compiled training step, the compiled predict forward, the compiled regions."""
+    import functools
+
+    from egophi.learn.commands.bench import run_benchmark
+
+    monkeypatch.setattr(torch, "compile", functools.partial(torch.compile, backend="aot_eager"))
+    res = run_benchmark("tiny", [2], [60], 40, "cpu", "fp32", 1, 1, 1, compile_model=True,
+                        baseline=False, compile_regions_too=True, progress=False)
+    assert [r["model"] for r in res["train"]] == ["batched", "compiled", "regions"]
+    assert all(r["samples_per_s"] > 0 and r["compile_s"] >= 0 for r in res["train"])
+    assert [r["model"] for r in res["predict"]] == ["batched", "compiled", "regions"]
+    losses = [r["loss"] for r in res["train"]]
+    assert losses == pytest.approx([losses[0]] * 3, rel=1e-4)  # same weights, same batch
