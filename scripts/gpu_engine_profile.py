@@ -4,7 +4,8 @@
       [--batch 1024] [--hand-verts 778] [--device gpu] [--top 15]
 
 Labels `bench`'s seeded frames (`bench.frames.make_frames`) with the labeller the `label`
-command compiles (`MjxExecutor`, the zone sizes it picks), times `--repeats` calls of one batch
+command compiles (`MjxExecutor`, the zone sizes it picks, grown as `label` grows them until no
+frame of the batch overflows), times `--repeats` calls of one batch
 on the device (arguments already there, so no transfer), then records one call with
 `jax.profiler` (a Perfetto trace) and sums the device-side events by kernel name. Writes
 `DIR/profile.json` (frames/s, compile seconds, zone sizes, the kernel table) and
@@ -86,9 +87,17 @@ def main() -> None:
     B = ex.batch
     call = jax.device_put(ex.args(0, B, B), ex.dev)
     t0 = time.perf_counter()
-    lab = backend_mjx.compiled_labeller(ex.sa, call, ex.zone, ex.dev)
+    zone = ex.zone
+    lab = backend_mjx.compiled_labeller(ex.sa, call, zone, ex.dev)
     compile_s = time.perf_counter() - t0
-    out = jax.block_until_ready(lab(ex.sa, *call))
+    out = jax.device_get(lab(ex.sa, *call))
+    grown = []
+    while out["overflow"].any():  # what `label` does: grow the static sizes, compile again
+        zone = ex.grow(zone, out, B)
+        t0 = time.perf_counter()
+        lab = backend_mjx.compiled_labeller(ex.sa, call, zone, ex.dev)
+        grown.append(round(time.perf_counter() - t0, 2))
+        out = jax.device_get(lab(ex.sa, *call))
     secs = []
     for _ in range(args.repeats):
         t0 = time.perf_counter()
@@ -101,7 +110,8 @@ def main() -> None:
     res = {
         "object": args.object, "frames_per_call": B, "hand_verts": args.hand_verts,
         "device": str(ex.dev), "device_kind": getattr(ex.dev, "device_kind", ""),
-        "zone": list(ex.zone), "scene_build_s": round(build_s, 2),
+        "start_zone": list(ex.zone), "zone": list(zone), "grow_compile_s": grown,
+        "scene_build_s": round(build_s, 2),
         "executor_s": round(put_s, 2), "compile_s": round(compile_s, 2),
         "call_s": sorted(secs), "frames_per_s": round(B / min(secs), 1),
         "overflow_frames": int(out["overflow"].sum()), "fallback_frames": int(out["fallback"].sum()),
@@ -109,7 +119,7 @@ def main() -> None:
     }
     lines = [f"{args.object}, {args.hand_verts}-vertex hands, {B} frames per call on "
              f"{res['device_kind'] or res['device']}: {res['frames_per_s']} frames/s on the device "
-             f"(best of {args.repeats}), compile {compile_s:.1f} s, zone {ex.zone}, fallback "
+             f"(best of {args.repeats}), compile {compile_s:.1f} s (+ {sum(grown):.1f} s to grow {ex.zone} -> {zone}), fallback "
              f"{res['fallback_frames']}, overflow {res['overflow_frames']}",
              f"profiled call: {total_us / 1e3:.2f} ms of device kernels",
              f"{'share':>6} {'ms':>8} {'calls':>6}  kernel"]

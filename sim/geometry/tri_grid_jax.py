@@ -112,8 +112,7 @@ def _scan_min(points, tri, cand, solid_angles: bool = False):
         t = tri[jnp.maximum(ids, 0)]  # (M, CHUNK, 3, 3)
         p = jnp.broadcast_to(points[:, None], t.shape[:2] + (3,))
         a, b, c = t[..., 0, :], t[..., 1, :], t[..., 2, :]
-        q, _ = tg.closest_point_project_xp(jnp, p, a, b, c)
-        d2 = jnp.where(ok, tg._dot(jnp, p - q, p - q), jnp.inf)
+        d2 = jnp.where(ok, tg.sq_distance_project_xp(jnp, p, a, b, c), jnp.inf)
         if solid_angles:
             omega = omega + jnp.sum(jnp.where(ok, wd.solid_angles_xp(jnp, p, a, b, c), 0.0), 1)
         for j in range(CHUNK):  # two-best update, unrolled over the chunk
