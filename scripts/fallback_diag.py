@@ -4,8 +4,8 @@
 
 Labels `bench`'s frames (`sim.bench.frames.make_frames`, seed 0) with the driver's compiled
 labeller at the driver's zone sizes (grown until nothing overflows) and prints, for the frames
-flagged `fallback`, the zone rows left unresolved on the device (`unresolved_rows`) and the
-object vertices left uncertain (`unresolved_object`), and splits the rows by cause: left by the
+flagged `fallback`, the zone rows left unresolved on the device (`unresolved_rows`; the exact
+object mask leaves none), and splits the rows by cause: left by the
 grid past the device brute-force budget (`label.stages.BRUTE_ROWS`, after `candidates`), or
 added by `exact_query` (a side conflict between parts, or a nearest face spanning the hinge).
 """
@@ -68,8 +68,6 @@ def main() -> None:
           f"{B} frames fall back ({100 * fb.mean():.1f} %); labeller {np.median(seconds):.3f} s "
           f"per call of {B} frames on {args.device}")
     print("  unresolved zone rows per fallback frame:", np.asarray(out["unresolved_rows"])[fb].tolist())
-    print("  unresolved object vertices per fallback frame:",
-          np.asarray(out["unresolved_object"])[fb].tolist())
     grid, total = _row_causes(ex.sa, call, zone)
     grid, total = np.asarray(grid)[fb], np.asarray(total)[fb]
     print("  of those rows, left by the grid past the brute-force budget "

@@ -15,7 +15,7 @@ called by `label.backends.mjx.label_frames_jax`). What the kernels do:
    (`winding_all`), inside iff w > 1/2.
 4. The scatter of refined rows back onto the hand vertices (`scatter_rows`); the exact
    object mask is `object_mask` (a batch-level stage).
-Rows whose certificate fails, OVERFLOW leaves and uncertain object vertices raise the
+Rows whose certificate fails and OVERFLOW leaves raise the
 frame's `fallback` flag: the driver recomputes those frames with the exact reference.
 """
 
@@ -57,10 +57,9 @@ class ExactArrays:
         computed on the welded mesh.
       part_faces: per grid, (T_p,) int32 its non-degenerate faces (device brute force).
       span: (S,) int32 faces spanning both parts (tested directly), S >= 1 (-1 padded).
-      hand_clusters: per side (left, right), (K, S_H) int32 clusters of that hand's faces.
-      hand_edge_bad, hand_vert_bad: per side, (T_H, 3) / (V_H,) bool open hand features.
+      hand_edge_bad, hand_vert_bad: per side (left, right), (T_H, 3) / (V_H,) bool open or
+        non-manifold hand features (the object mask's winding-number test).
       r_cap: () zone radius of the grids, m.
-      hand_open: per side, the hand has open or non-manifold features (static).
       grid_moving: per grid, the part hangs on the hinge (static).
       winding: sign by winding number (static).
       num_span: spanning faces (static).
@@ -73,11 +72,9 @@ class ExactArrays:
     edge_normal: jax.Array
     vert_normal: jax.Array
     span: jax.Array
-    hand_clusters: tuple
     hand_edge_bad: tuple
     hand_vert_bad: tuple
     r_cap: jax.Array
-    hand_open: tuple = static_field(default=(True, True))
     grid_moving: tuple = static_field(default=())
     winding: bool = static_field(default=False)
     num_span: int = static_field(default=0)
@@ -212,15 +209,13 @@ def scatter_rows(sa, idx, force, contact, dist, out: dict) -> dict:
 # ---------------------------------------------------------------------------------------------
 
 def _hand_arrays(faces, num_verts: int):
-    """(clusters, edge_bad, vert_bad) of one hand's faces (placeholders without a hand)."""
-    from egophi.sim.label.hand_mask import hand_clusters
-
+    """(edge_bad, vert_bad) of one hand's faces (placeholders without a hand)."""
     if faces is None or len(faces) == 0:
-        return np.full((1, 1), -1, np.int32), np.zeros((1, 3), bool), np.zeros(1, bool)
+        return np.zeros((1, 3), bool), np.zeros(1, bool)
     faces = np.asarray(faces, np.int64)
     topo = tg.mesh_topology(faces, max(int(num_verts), int(faces.max()) + 1))
     edge_bad, vert_bad, _ = tg.ambiguous_features(faces, topo, np.ones(len(faces), bool))
-    return hand_clusters(faces), edge_bad, vert_bad
+    return edge_bad, vert_bad
 
 
 def make_exact_arrays(obj, r_cap: float, hand_faces: dict, num_hand_verts: dict, device=None,
@@ -261,10 +256,8 @@ def make_exact_arrays(obj, r_cap: float, hand_faces: dict, num_hand_verts: dict,
         grids=tuple(put_grid(g, device=device) for g in grids), part_faces=tuple(part_faces),
         tri=f32(verts[faces]), face_normal=f32(pseudo.face), edge_normal=f32(pseudo.edge),
         vert_normal=f32(pseudo.vert), span=i32(span if len(span) else np.full(1, -1)),
-        hand_clusters=tuple(i32(h[0]) for h in hands),
-        hand_edge_bad=tuple(to(jnp.asarray(h[1])) for h in hands),
-        hand_vert_bad=tuple(to(jnp.asarray(h[2])) for h in hands),
-        r_cap=f32(r_cap), hand_open=tuple(bool(np.any(h[1]) or np.any(h[2])) for h in hands),
+        hand_edge_bad=tuple(to(jnp.asarray(h[0])) for h in hands),
+        hand_vert_bad=tuple(to(jnp.asarray(h[1])) for h in hands), r_cap=f32(r_cap),
         grid_moving=tuple(moving), winding=report.rule == "winding",
         num_span=int(len(span)))
     info = {"sign_rule": report.rule, "mesh_problems": list(report.problems),

@@ -4,32 +4,30 @@ Definition (DESIGN.md "Label definition", made precise): an object vertex `o` is
 a frame iff it receives force (it is a corner, with non-zero barycentric weight, of the object
 triangle holding the closest point of an in-contact hand vertex), or its signed distance to
 some hand surface is below `tau`: `s_H(o) < tau`, with `s_H` the same signed distance the hand
-labels use, roles swapped (`physics.reference.reference_query` against the hand mesh: negative inside the
-hand by the pseudo-normal of the closest hand feature, by the inside test where that feature is
-open or non-manifold).
+labels use, roles swapped (`physics.reference.reference_query` against the hand mesh: negative
+inside the hand by the pseudo-normal of the closest hand feature, by the inside test where that
+feature is open or non-manifold).
 
-Device algorithm per hand and frame (fixed shapes). The hand's triangles are bundled, once on
-the host, into clusters of `size` edge-adjacent triangles; per frame each cluster gets a
-bounding sphere (centre c_k, radius R_k), its area A_k and area vector D_k. For a candidate
-object vertex `o` (inside the hand's bounding box grown by `tau`; others are farther than
-`tau` and outside):
+Device algorithm: dense tiles, no search structure. The candidates (`label.object_mask`) come
+in tiles of `TILE` object vertices of one frame; each tile is tested against EVERY triangle of
+its frame's hand, `TRI_CHUNK` triangles per step of a short scan (the tile's triangles are
+gathered once per step and shared by its points, so memory is O(points x TRI_CHUNK)):
 
-  1. the `k_near` clusters of smallest `|o - c_k| - R_k` (a lower bound of the distance to
-     their triangles) are evaluated exactly: nearest triangle (and its feature's pseudo-normal)
-     and solid angles;
-  2. if the nearest evaluated triangle is closer than `tau`, `o` is in contact whatever its
-     side (`|s_H| <= distance < tau`);
-  3. the nearest triangle is *certified* when its distance does not exceed the bound of the
-     first cluster not evaluated; then `s_H(o)` is exact, its sign from the pseudo-normal of
-     the closest feature;
-  4. where that feature is open or non-manifold (MANO's wrist rim), once `|s_H| >= tau` is
-     known (certified, or the next bound is >= tau), only the side matters: the winding number
-     `w = (sum exact near solid angles + sum far dipoles D_k . (c_k - o) / |c_k - o|^3) / 4 pi`,
-     whose far-field error is at most `sum 2 R_k A_k / (|o - c_k| - R_k)^3 / 4 pi` (Taylor
-     bound of `x / |x|^3`), decides it when `|w - 1/2|` exceeds that bound;
-  5. anything else is `uncertain`: a few per frame are recomputed by brute force on the
-     device (`hand_side_brute_batch`), the rest reported (the frame goes to the rescue pass or
-     the host reference).
+  1. the nearest triangle and the runner-up, by squared distance (ties to the lower face id,
+     as a sequential scan would pick them), one fused top-2 reduction per chunk;
+  2. `dist < tau`: in contact whatever the side (`|s_H| <= dist`);
+  3. otherwise the side from the pseudo-normal of the closest feature (`_pseudo_side`); where
+     that feature is open or non-manifold (MANO's wrist rim) or an equally close triangle of
+     an opposite sheet disagrees, the exact winding number `w` summed over ALL the hand's
+     triangles decides: inside iff `w > 1/2`. Only tiles holding such a point compute `w`,
+     `_wind_tiles(N)` tiles per step of a loop that runs until all of them are done.
+
+Guarantee: every candidate is evaluated against every triangle of its hand, so the nearest
+distance is exact (float32, the same formulas as `geometry.triangles` and the grid scan), and
+no candidate is left uncertain: the mask equals the float64 reference's except where float32
+rounding decides, i.e. a distance within ~10 nm of `tau`, or a winding number within float32
+rounding of 1/2 (a point on the wrist's open rim: the reference's own decision there is a
+rounding choice too). `tests/sim/test_hand_mask_dense.py` tries to break it.
 
 The hand's sign is that of its closest sheet (`reference_query(..., union=False)`): where two
 fingers interpenetrate, a point inside one finger whose closest surface is the other finger's
@@ -44,97 +42,13 @@ import numpy as np
 
 from egophi.sim.geometry import triangles as tg
 
-INF_GAP = 1e-4  # m: clusters closer than this count as holding the point (unbounded error)
-CLUSTER_SIZE = 8  # hand triangles per cluster
-K_NEAR = 32  # clusters evaluated exactly per object vertex (curled fingers need ~30)
+TILE = 32  # candidate object vertices per tile (all of one frame)
+TRI_CHUNK = 128  # hand triangles per step of the dense scan
 
 
-def hand_clusters(faces: np.ndarray, size: int | None = None) -> np.ndarray:
-    """(K, size) face ids of edge-connected clusters (breadth-first growth), -1 padded."""
-    size = int(size or CLUSTER_SIZE)
-    faces = np.asarray(faces, np.int64)
-    t = len(faces)
-    if t == 0:
-        return np.full((1, size), -1, np.int32)
-    topo = tg.mesh_topology(faces, int(faces.max()) + 1)
-    by_edge: dict[int, list[int]] = {}
-    for f, e in zip(np.repeat(np.arange(t), 3), topo.edge_id.reshape(-1)):
-        by_edge.setdefault(int(e), []).append(int(f))
-    nbrs = [[] for _ in range(t)]
-    for fs in by_edge.values():
-        for a in fs:
-            nbrs[a] += [b for b in fs if b != a]
-    owner = np.full(t, -1, np.int64)
-    clusters = []
-    for seed in range(t):
-        if owner[seed] >= 0:
-            continue
-        members, queue = [], [seed]
-        owner[seed] = len(clusters)
-        while queue and len(members) < size:
-            f = queue.pop(0)
-            members.append(f)
-            for g in nbrs[f]:
-                if owner[g] < 0 and len(members) + len(queue) < size:
-                    owner[g] = len(clusters)
-                    queue.append(g)
-        for f in queue:  # grown past the size: give them back
-            owner[f] = -1
-        clusters.append(members)
-    out = np.full((len(clusters), size), -1, np.int32)
-    for i, m in enumerate(clusters):
-        out[i, :len(m)] = m
-    return out
-
-
-def cluster_bounds(hv, faces, clusters):
-    """Per cluster (JAX): bounding-sphere centre (K,3) and radius (K,), area vector (K,3), area (K,).
-
-    The centre is the middle of the cluster's bounding box; every corner lies within R.
-    """
-    import jax.numpy as jnp
-
-    K = clusters.shape[0]
-    tri = hv[jnp.asarray(faces)]
-    ok = clusters >= 0
-    ct = tri[jnp.maximum(clusters, 0)]  # (K, S, 3, 3)
-    big = jnp.where(ok[..., None, None], ct, jnp.nan)
-    centre = 0.5 * (jnp.nanmin(big.reshape(K, -1, 3), 1) + jnp.nanmax(big.reshape(K, -1, 3), 1))
-    R = jnp.nanmax(jnp.linalg.norm(big - centre[:, None, None], axis=-1).reshape(K, -1), 1)
-    av = jnp.where(ok[..., None], 0.5 * jnp.cross(ct[:, :, 1] - ct[:, :, 0],
-                                                  ct[:, :, 2] - ct[:, :, 0]), 0.0)
-    return centre, R, av.sum(1), jnp.linalg.norm(av, axis=-1).sum(1)
-
-
-def _far_terms(pts, bounds):
-    """Per point and cluster: lower bound, dipole winding term, its error bound, unbounded.
-
-    `bounds` holds (K, ...) arrays shared by the points, or (P, K, ...) ones per point. Written
-    per coordinate (no trailing axis of 3): XLA's CPU backend is slow at tiny inner reductions.
-    """
-    import jax.numpy as jnp
-
-    centre, R, D, A = bounds
-    rx, ry, rz = (centre[..., i] - pts[:, None, i] for i in range(3))  # (P, K) each
-    d = jnp.sqrt(rx * rx + ry * ry + rz * rz)
-    lb = d - R
-    dot = rx * D[..., 0] + ry * D[..., 1] + rz * D[..., 2]
-    dip = dot / (jnp.maximum(d, 1e-9) ** 3 * (4 * jnp.pi))
-    unbounded = lb <= INF_GAP
-    gap = jnp.maximum(lb, INF_GAP)
-    bnd = jnp.where(unbounded, 0.0, (2.0 / (4 * jnp.pi)) * (R * A) / (gap * gap * gap))
-    return lb, dip, bnd, unbounded
-
-
-def _far_certified(lb, dip, bnd, unbounded, tau):
-    """(P,) bool, from the per-cluster terms of `_far_terms`: points certainly farther than tau
-    from the hand and outside it (no exact evaluation needed): every cluster's bound is beyond
-    tau, and the dipole winding number is below 1/2 by more than its error bound."""
-    import jax.numpy as jnp
-
-    w = jnp.sum(dip, 1)
-    err = jnp.sum(bnd, 1)
-    return (jnp.min(lb, 1) >= tau) & ~jnp.any(unbounded, 1) & (w + err < 0.5)
+def _wind_tiles(num_tiles: int) -> int:
+    """Tiles per step of the winding-number loop: a 16th of the list (one step, usually)."""
+    return max(1, -(-int(num_tiles) // 16))
 
 
 def _pseudo_side(pts, tri, fac, pseudo, edge_bad, vert_bad, best2, face, second2, face2):
@@ -163,21 +77,21 @@ def _pseudo_side(pts, tri, fac, pseudo, edge_bad, vert_bad, best2, face, second2
 
 
 class HandBatch(NamedTuple):
-    """One hand in every frame of a batch as one triangle soup (JAX arrays; `hand_batch`).
+    """One hand in every frame of a batch (JAX arrays; `hand_batch`).
 
-    Frame b's face f is face `b * num_faces + f`; its vertex v is vertex `b * V + v`.
+    Flat ids: frame b's face f is face `b * num_faces + f`; its vertex v is vertex `b * V + v`.
     """
 
-    tri: Any         # (B*T, 3, 3) triangles
-    fac: Any         # (B*T, 3) vertex ids
+    steps: Any       # (n, B, TRI_CHUNK, 3, 3) triangles by scan step, padded with NaN corners
+    tri: Any         # (B*T, 3, 3) triangles, flat ids
+    fac: Any         # (B*T, 3) vertex ids, flat
     pseudo: Any      # `physics.surface_query.PseudoNormals`, flattened the same way
     edge_bad: Any    # (B*T, 3) open / non-manifold edges
     vert_bad: Any    # (B*V,) open / non-manifold vertices
-    bounds: tuple    # `cluster_bounds` per frame: (B, K, ...) arrays
     num_faces: int   # T
 
 
-def hand_batch(hv, faces, clusters, edge_bad, vert_bad, bounds=None) -> HandBatch:
+def hand_batch(hv, faces, edge_bad, vert_bad) -> HandBatch:
     """`HandBatch` of (B, V, 3) posed hand vertices with static (T, 3) faces."""
     import jax
     import jax.numpy as jnp
@@ -190,86 +104,147 @@ def hand_batch(hv, faces, clusters, edge_bad, vert_bad, bounds=None) -> HandBatc
     T = int(fac.shape[0])
     pseudo = jax.vmap(lambda h: surface_query.mesh_pseudonormals(h, faces, xp=jnp))(hv)
     flat = type(pseudo)(*(x.reshape((-1,) + x.shape[2:]) for x in pseudo))
-    if bounds is None:
-        bounds = jax.vmap(lambda h: cluster_bounds(h, faces, clusters))(hv)
+    tri = hv[:, fac]  # (B, T, 3, 3)
+    n = -(-T // TRI_CHUNK)
+    padded = jnp.concatenate([tri, jnp.full((B, n * TRI_CHUNK - T, 3, 3), jnp.nan, tri.dtype)], 1)
+    steps = padded.reshape(B, n, TRI_CHUNK, 3, 3).transpose(1, 0, 2, 3, 4)
     offset = (jnp.arange(B, dtype=jnp.int32) * V)[:, None, None]
-    return HandBatch(tri=hv[:, fac].reshape(B * T, 3, 3), fac=(fac[None] + offset).reshape(-1, 3),
-                     pseudo=flat, edge_bad=jnp.tile(jnp.asarray(edge_bad), (B, 1)),
-                     vert_bad=jnp.tile(jnp.asarray(vert_bad), B), bounds=tuple(bounds),
-                     num_faces=T)
+    return HandBatch(steps=steps, tri=tri.reshape(B * T, 3, 3),
+                     fac=(fac[None] + offset).reshape(-1, 3), pseudo=flat,
+                     edge_bad=jnp.tile(jnp.asarray(edge_bad), (B, 1)),
+                     vert_bad=jnp.tile(jnp.asarray(vert_bad), B), num_faces=T)
 
 
-def hand_side_batch(hb: HandBatch, clusters, pts, frame, tau, k_near: int | None = None,
-                    open_hand: bool = True):
-    """Contact of candidate object vertices with one hand (JAX; module docstring), for points
-    of many frames at once: point p against frame `frame[p]`'s hand.
+def _top2_merge(x, y):
+    """The two smallest (d2, face) pairs of two top-2 states, ordered by (d2, face)."""
+    import jax.numpy as jnp
+
+    b1, f1, s1, g1 = x
+    b2, f2, s2, g2 = y
+    first = (b1 < b2) | ((b1 == b2) & (f1 < f2))
+    best, face = jnp.where(first, b1, b2), jnp.where(first, f1, f2)
+    lb, lf = jnp.where(first, b2, b1), jnp.where(first, f2, f1)  # the loser's best ...
+    ws, wg = jnp.where(first, s1, s2), jnp.where(first, g1, g2)  # ... against the winner's second
+    sec = (ws < lb) | ((ws == lb) & (wg < lf))
+    return best, face, jnp.where(sec, ws, lb), jnp.where(sec, wg, lf)
+
+
+def _tile_corners(hb: HandBatch, tc, tile_frame):
+    """One scan step's triangles of each tile's frame: corners (N, 1, C, 3) each."""
+    t = tc[tile_frame]  # (N, C, 3, 3): gathered once per tile, shared by its points
+    return t[:, None, :, 0], t[:, None, :, 1], t[:, None, :, 2]
+
+
+def tile_nearest(hb: HandBatch, tile_pts, tile_frame):
+    """Nearest and runner-up triangle of every point against all its frame's triangles.
 
     Args:
-      hb: `hand_batch` of the frames' hands.
-      clusters: (K, S) int32 cluster face ids (-1 pad).
-      pts: (P, 3) object vertices (object frame of their frame).
-      frame: (P,) int32 frame of each point.
-      tau: contact threshold, m: a scalar or (P,).
-      k_near: clusters evaluated exactly.
-      open_hand: the hand has open or non-manifold features (static): winding numbers are
-        needed only then.
+      hb: `hand_batch`.
+      tile_pts: (N, S, 3) points, tile n of frame `tile_frame[n]`.
+      tile_frame: (N,) int32.
 
     Returns:
-      (contact (P,) bool: s_H < tau, uncertain (P,) bool). A point whose far field over all
-      clusters certifies it as outside and farther than tau (`_far_certified`) is out of contact
-      and certain, whatever the near scan finds.
+      (best d2, face, second d2, face2), each (N, S); faces are flat ids (`HandBatch`).
     """
     import jax
     import jax.numpy as jnp
 
-    from egophi.sim.geometry.tri_grid_jax import _scan_min
+    N, S = tile_pts.shape[:2]
+    C = TRI_CHUNK
+    p = tile_pts[:, :, None, :]
+    local = jnp.arange(C, dtype=jnp.int32)
 
-    P = pts.shape[0]
-    K, S = clusters.shape
-    lb, dip, bnd, unbounded = _far_terms(pts, tuple(b[frame] for b in hb.bounds))
-    far = _far_certified(lb, dip, bnd, unbounded, tau)
-    kn = min(int(k_near or K_NEAR), K)
-    neg, sel = jax.lax.top_k(-lb, min(kn + 1, K))
-    lb_next = -neg[:, kn] if K > kn else jnp.full((P,), jnp.inf, pts.dtype)
-    sel = sel[:, :kn]
-    take = lambda x: jnp.sum(jnp.take_along_axis(x, sel, 1), 1)  # noqa: E731
-    w_far = jnp.sum(dip, 1) - take(dip)
-    e_far = jnp.sum(bnd, 1) - take(bnd)
-    n_unb = jnp.sum(unbounded, 1) - take(unbounded.astype(jnp.int32))
-    cand = clusters[sel].reshape(P, -1)  # (P, kn * S) faces of the point's frame
-    cand = jnp.where(cand >= 0, cand + (frame * hb.num_faces)[:, None], -1)
-    found = _scan_min(pts, hb.tri, cand, solid_angles=open_hand)
-    best2, face, second2, face2 = found[:4]
-    omega = found[4] if open_hand else jnp.zeros_like(best2)
-    dist = jnp.sqrt(best2)
+    def body(carry, xs):
+        k, tc = xs
+        a, b, c = _tile_corners(hb, tc, tile_frame)
+        q, _ = tg.closest_point_project_xp(jnp, p, a, b, c)
+        d2 = tg._dot(jnp, p - q, p - q)  # (N, S, C); NaN padding corners give NaN
+        d2 = jnp.where(jnp.isnan(d2), jnp.inf, d2)
+        ids = jnp.broadcast_to(k * C + local, d2.shape)
+        inf = jnp.asarray(jnp.inf, d2.dtype)
+        found = jax.lax.reduce((d2, ids, jnp.full_like(d2, jnp.inf), jnp.full_like(ids, -1)),
+                               (inf, jnp.int32(-1), inf, jnp.int32(-1)), _top2_merge, (2,))
+        return _top2_merge(carry, found), None
 
-    inside_pn, bad = _pseudo_side(pts, hb.tri, hb.fac, hb.pseudo, hb.edge_bad, hb.vert_bad,
-                                  best2, face, second2, face2)
-    w = omega / (4 * jnp.pi) + w_far
-    # closed hands skip the exact near solid angles: their rare ties go to brute force
-    w_sure = (jnp.abs(w - 0.5) > e_far) & (n_unb == 0) & open_hand
-    certified = (dist <= lb_next) & (face >= 0)
-    near = dist < tau
-    by_sign = certified & ~bad  # s_H exact, its sign from the feature's pseudo-normal
-    far_enough = certified | (lb_next >= tau)  # |s_H| >= tau: only the side matters
-    by_w = ~by_sign & far_enough & w_sure  # open or non-manifold feature: winding number
-    contact = near | (by_sign & inside_pn) | (by_w & (w > 0.5))
-    sure = near | by_sign | by_w
-    return contact & ~far, ~(sure | far)
+    zero = jnp.zeros((N, S), tile_pts.dtype)
+    none = jnp.full((N, S), -1, jnp.int32)
+    n = hb.steps.shape[0]
+    (best, face, second, face2), _ = jax.lax.scan(
+        body, (zero + jnp.inf, none, zero + jnp.inf, none),
+        (jnp.arange(n, dtype=jnp.int32), hb.steps))
+    base = (tile_frame * hb.num_faces)[:, None]
+    face = jnp.where(face >= 0, face + base, -1)
+    face2 = jnp.where(face2 >= 0, face2 + base, -1)
+    return best, face, second, face2
 
 
-def hand_side_brute_batch(hb: HandBatch, pts, frame, tau):
-    """`hand_side_batch` by brute force over every triangle of each point's hand (exact; for a
-    few points): (P,) bool contact (s_H < tau; the winding number over all the hand's
-    triangles where the closest feature is open, non-manifold or tied with an opposite sheet)."""
+def tile_winding(hb: HandBatch, tile_pts, tile_frame):
+    """(N, S) exact generalized winding numbers over all triangles of each tile's frame."""
+    import jax
     import jax.numpy as jnp
 
-    from egophi.sim.geometry.tri_grid_jax import _scan_min
+    from egophi.sim.geometry import winding as wd
 
-    T = hb.num_faces
-    cand = (frame * T)[:, None] + jnp.arange(T, dtype=jnp.int32)[None]
-    best2, face, second2, face2, omega = _scan_min(pts, hb.tri, cand, solid_angles=True)
-    inside, bad = _pseudo_side(pts, hb.tri, hb.fac, hb.pseudo, hb.edge_bad, hb.vert_bad, best2,
-                               face, second2, face2)
-    w = omega / (4 * jnp.pi)
-    return (jnp.sqrt(best2) < tau) | jnp.where(bad, w > 0.5, inside)
+    p = tile_pts[:, :, None, :]
+
+    def body(acc, tc):
+        a, b, c = _tile_corners(hb, tc, tile_frame)
+        om = wd.solid_angles_xp(jnp, p, a, b, c)
+        return acc + jnp.sum(jnp.where(jnp.isnan(om), 0.0, om), 2), None
+
+    acc, _ = jax.lax.scan(body, jnp.zeros(tile_pts.shape[:2], tile_pts.dtype), hb.steps)
+    return acc / (4 * jnp.pi)
+
+
+def _winding_where(hb: HandBatch, tile_pts, tile_frame, need):
+    """(N, S) winding numbers of the tiles holding a `need` point (0 elsewhere): the needy
+    tiles compacted, `_wind_tiles(N)` per step of a loop that stops when all are done."""
+    import jax
+    import jax.numpy as jnp
+
+    N, S = need.shape
+    W = _wind_tiles(N)
+    tneed = jnp.any(need, 1)
+    total = jnp.sum(tneed).astype(jnp.int32)
+    steps = -(-N // W)
+    order = jnp.nonzero(tneed, size=steps * W, fill_value=N)[0].astype(jnp.int32)
+
+    def cond(c):
+        return c[0] * W < total
+
+    def body(c):
+        i, w = c
+        ids = jax.lax.dynamic_slice_in_dim(order, i * W, W)
+        ic = jnp.minimum(ids, N - 1)
+        got = tile_winding(hb, tile_pts[ic], tile_frame[ic])
+        return i + 1, w.at[ids].set(got, mode="drop")
+
+    _, w = jax.lax.while_loop(cond, body, (jnp.int32(0), jnp.zeros((N, S), tile_pts.dtype)))
+    return w
+
+
+def hand_contact(hb: HandBatch, tile_pts, tile_frame, ok, tau):
+    """(N, S) bool `s_H < tau` of candidate tiles against their frame's hand (module docstring).
+
+    Args:
+      hb: `hand_batch` of the frames' hands.
+      tile_pts: (N, S, 3) object vertices (object frame of their frame).
+      tile_frame: (N,) int32 frame of each tile.
+      ok: (N, S) bool slot holds a candidate (others are not evaluated for the winding number).
+      tau: (N,) contact threshold of each tile, m.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    tile_pts = jax.lax.stop_gradient(tile_pts)  # discrete; no tangents through the loop
+    best2, face, second2, face2 = tile_nearest(hb, tile_pts, tile_frame)
+    N, S = best2.shape
+    flat = lambda x: x.reshape(N * S)  # noqa: E731
+    inside, bad = _pseudo_side(tile_pts.reshape(N * S, 3), hb.tri, hb.fac, hb.pseudo,
+                               hb.edge_bad, hb.vert_bad, flat(best2), flat(face),
+                               flat(second2), flat(face2))
+    near = jnp.sqrt(best2) < tau[:, None]
+    bad = bad.reshape(N, S) & (face >= 0)
+    need = ok & bad & ~near
+    w = _winding_where(hb, tile_pts, tile_frame, need)
+    return near | jnp.where(bad, w > 0.5, inside.reshape(N, S))

@@ -130,12 +130,16 @@ def mask_candidate_bound(obj, seq, tau: float, batch: int = 1, counts=None) -> i
 
     The mask packs each hand's candidates of a batch of `batch` frames (frames lo, lo + batch,
     ... as the driver cuts them; the last one padded with empty frames) into `batch * max_obj`
-    slots, so this is the largest `ceil(sum / batch)` of `mask_candidate_counts` over those
-    batches and the two hands (`label.zones.start_zone` uses it).
+    slots, each frame's rounded up to whole tiles (`label.hand_mask.TILE`), so this is the
+    largest `ceil(sum / batch)` of the tiled `mask_candidate_counts` over those batches and the
+    two hands (`label.zones.start_zone` uses it).
     """
+    from egophi.sim.label.hand_mask import TILE
+
     counts = mask_candidate_counts(obj, seq, tau) if counts is None else counts
     if len(counts) == 0:
         return 0
+    counts = -(-np.asarray(counts) // TILE) * TILE
     b = max(1, int(batch))
     pad = (-len(counts)) % b
     sums = np.concatenate([counts, np.zeros((pad, counts.shape[1]), counts.dtype)])

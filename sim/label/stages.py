@@ -16,7 +16,8 @@ of the stages, in order (`STAGES`); all but the last are per frame (vmapped by `
 4. `penalty`: the penalty law (`physics.contact.penalty_forces`) in the world frame;
 5. `reactions`: Newton's third law onto the object vertices (`physics.contact.spread_reaction`);
 6. `object_mask_stage`: the exact object contact masks of the whole batch, candidates packed
-   across frames (`label.object_mask.object_mask_batch`; it runs on batched states);
+   across frames in tiles tested against every hand triangle (`label.object_mask.
+   object_mask_batch`; it runs on batched states);
 
 then `scatter` puts the rows back onto the hand vertices and adds the frame's flags. Each stage
 takes the scene arrays and a state and returns a new state with its own part filled (pure, no
@@ -58,7 +59,6 @@ from egophi.sim.physics import surface_query
 # Uncertain zone rows per frame brute-forced on the device (exact); the rest of the frame goes to
 # the float64 host reference. The budget trades device time for host fallbacks (BENCHMARKS.md).
 BRUTE_ROWS = 64
-BRUTE_POINTS = 32  # uncertain object vertices per hand brute-forced by the exact object mask
 _contact._register_pytrees()  # ContactParams (a FrameState field) is a pytree from here on
 
 
@@ -146,8 +146,7 @@ class ObjectMask:
     """`object_mask_stage`: the exact object contact masks (batched states: leading B)."""
 
     object_contact: jax.Array  # (V_O,) bool
-    unresolved_object: jax.Array  # () int uncertain object vertices (the frame falls back)
-    num_obj: jax.Array  # () int tests, summed over the hands
+    num_obj: jax.Array  # () int mask slots used (candidates in whole tiles), summed over the hands
     obj_overflow: jax.Array  # () bool, the frame's candidates did not fit
 
 
@@ -160,8 +159,7 @@ class FrameState:
     -> `zone`, `candidates` -> `candidates`, `exact_query` -> `query`, `penalty` -> `forces`,
     `reactions` -> `reactions`, `object_mask_stage` -> `object_mask`. Static (pytree metadata):
     `max_zone` (zone rows), `max_obj` (object-mask tests per frame and hand, on average over the
-    batch), `brute_rows` (uncertain zone rows brute-forced per frame), `brute_points` (uncertain
-    object vertices brute-forced per hand).
+    batch), `brute_rows` (uncertain zone rows brute-forced per frame).
     """
 
     inputs: FrameInputs
@@ -174,7 +172,6 @@ class FrameState:
     max_zone: int = static_field(default=1)
     max_obj: int = static_field(default=1)
     brute_rows: int = static_field(default=BRUTE_ROWS)
-    brute_points: int = static_field(default=BRUTE_POINTS)
 
 
 def zone_rows(sa, max_zone: int) -> int:
@@ -306,16 +303,15 @@ def reactions(sa, st: FrameState) -> FrameState:
 
 def object_mask_stage(sa, st: FrameState) -> FrameState:
     """The exact object contact masks of a batch of states (leading frame axis; not vmapped):
-    `label.object_mask.object_mask_batch`, `max_obj` tests per frame and hand on average."""
+    `label.object_mask.object_mask_batch`, `max_obj` tests per frame and hand on average, each
+    against every triangle of its hand (dense tiles, nothing left uncertain)."""
     faces_l, faces_r = sa.meshes.side_faces()
     x, z, q = st.inputs, st.zone, st.query
     hands = ((z.lv, x.left_valid, faces_l), (z.rv, x.right_valid, faces_r))
-    obj_contact, unresolved, num_obj, over = object_mask_batch(
-        sa, sa.exact, hands, st.forces.contact, q.face, q.bary, x.params.tau, z.Ra, st.max_obj,
-        brute_points=st.brute_points)
+    obj_contact, num_obj, over = object_mask_batch(
+        sa, sa.exact, hands, st.forces.contact, q.face, q.bary, x.params.tau, z.Ra, st.max_obj)
     return dataclasses.replace(st, object_mask=ObjectMask(
-        object_contact=obj_contact, unresolved_object=unresolved, num_obj=num_obj,
-        obj_overflow=over))
+        object_contact=obj_contact, num_obj=num_obj, obj_overflow=over))
 
 
 object_mask_stage.on_batch = True  # `batched` runs it on the whole batch
@@ -331,7 +327,7 @@ def scatter(sa, st: FrameState) -> dict:
       (V_O,3)`, `object_contact (V_O,)`, `overflow ()` (more zone rows or object candidates
       than the static sizes), `num_zone ()`, `num_obj ()`, `fallback ()` (recompute this
       frame with the exact reference), `ambiguous ()` (in-zone rows with |w - 1/2| < 0.3),
-      `unresolved_rows ()`, `unresolved_object ()` (why a frame falls back).
+      `unresolved_rows ()` (why a frame falls back; the object mask never leaves one).
     """
     z, q, f, om = st.zone, st.query, st.forces, st.object_mask
     in_zone = f.has_face & jnp.isfinite(f.dist_out)
@@ -340,16 +336,15 @@ def scatter(sa, st: FrameState) -> dict:
     out = {key_of("object", "force"): st.reactions.object_force, key_of("object", "contact"): om.object_contact,
            "overflow": (z.num_zone > zone_rows(sa, st.max_zone)) | om.obj_overflow,
            "num_zone": z.num_zone, "num_obj": om.num_obj,
-           "fallback": jnp.any(q.unresolved) | (om.unresolved_object > 0),
+           "fallback": jnp.any(q.unresolved),
            "ambiguous": ambiguous,
-           "unresolved_rows": jnp.sum(q.unresolved).astype(jnp.int32),
-           "unresolved_object": om.unresolved_object}
+           "unresolved_rows": jnp.sum(q.unresolved).astype(jnp.int32)}
     return scatter_rows(sa, z.idx, f.force, f.contact, f.dist_out, out)
 
 
 def initial_state(left_verts, right_verts, left_valid, right_valid, arti, rot, trans,
                   params: _contact.ContactParams, max_zone: int, max_obj: int,
-                  brute_rows: int = BRUTE_ROWS, brute_points: int = BRUTE_POINTS) -> FrameState:
+                  brute_rows: int = BRUTE_ROWS) -> FrameState:
     """The batched `FrameState` of B frames before the first stage: per-frame inputs with a
     leading axis B, `params` (scalar leaves) broadcast to (B,) so that `batched` vmaps it."""
     B = arti.shape[0]
@@ -357,21 +352,21 @@ def initial_state(left_verts, right_verts, left_valid, right_valid, arti, rot, t
     inputs = FrameInputs(left_verts=left_verts, right_verts=right_verts, left_valid=left_valid,
                          right_valid=right_valid, arti=arti, rot=rot, trans=trans, params=params)
     return FrameState(inputs=inputs, max_zone=int(max_zone), max_obj=int(max_obj),
-                      brute_rows=int(brute_rows), brute_points=int(brute_points))
+                      brute_rows=int(brute_rows))
 
 
 def label_batch(sa, left_verts, right_verts, left_valid, right_valid, arti, rot, trans,
                 params: _contact.ContactParams, max_zone: int, max_obj: int,
-                brute_rows: int = BRUTE_ROWS, brute_points: int = BRUTE_POINTS) -> dict:
+                brute_rows: int = BRUTE_ROWS) -> dict:
     """Exact labels of B frames: `scatter` of the states after every stage of `STAGES`.
 
     Per-frame inputs have a leading axis B; `params` is a `ContactParams` of scalars (as
     `ContactParams.resolved()` gives). See `scatter` for the outputs (each with a leading B).
-    `brute_rows` / `brute_points` are the device's brute-force budgets per frame (static); the
-    rescue pass of `label.backends.mjx.MjxExecutor` sets them to every row and candidate.
+    `brute_rows` is the device's brute-force budget of zone rows per frame (static); the
+    rescue pass of `label.backends.mjx.MjxExecutor` sets it to every row.
     """
     st = initial_state(left_verts, right_verts, left_valid, right_valid, arti, rot, trans,
-                       params, max_zone, max_obj, brute_rows, brute_points)
+                       params, max_zone, max_obj, brute_rows)
     with jax.named_scope("label_batch"):
         for stage in STAGES:
             st = batched(stage)(sa, st)

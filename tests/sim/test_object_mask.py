@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -12,16 +11,8 @@ from egophi.sim.label import zones as zone_sizes
 from egophi.sim.label.backends import mjx as backend_mjx
 from egophi.sim.label.backends.mjx import MjxExecutor, compiled_labeller
 from egophi.sim.label.driver import drive
-from egophi.sim.label.object_mask import _first_per_frame
 from egophi.sim.physics.contact import ContactParams
 from egophi.sim.scene.build import build_scene
-
-
-def test_first_per_frame_keeps_each_frames_first_k():
-    flags = jnp.array([1, 0, 1, 1, 1, 0, 1, 1, 0, 1], bool)
-    frame = jnp.array([0, 0, 0, 0, 1, 1, 1, 1, 3, 3], jnp.int32)  # frame-major, frame 2 empty
-    got = np.asarray(_first_per_frame(flags, frame, 4, 2))
-    assert got.tolist() == [1, 0, 1, 0, 1, 0, 1, 0, 0, 1]
 
 
 @pytest.fixture(scope="module")

@@ -83,12 +83,13 @@ def test_without_rescue_the_host_reference_takes_them(setup, monkeypatch):
 
 
 def test_mask_candidate_bound_covers_the_device_count(setup):
-    """The host counts that size the object mask (`mask_candidate_counts`) are at least the
-    device's tests in every frame, and the bound they give at the batch fits the packed list,
+    """The host counts that size the object mask (`mask_candidate_counts`, in whole tiles) are
+    at least the device's slots in every frame, and the bound they give at the batch fits the packed list,
     so the first batch needs no rerun."""
     import jax
 
     from egophi.sim.label.backends.mjx import compiled_labeller
+    from egophi.sim.label.hand_mask import TILE
     from egophi.sim.label.inputs import mask_candidate_bound, mask_candidate_counts
     from egophi.sim.label.scene_tables import scene_object
 
@@ -98,12 +99,13 @@ def test_mask_candidate_bound_covers_the_device_count(setup):
     assert ex.num_object_verts > 512  # the cube takes the bounded path
     counts = mask_candidate_counts(scene_object(scene), seq, ContactParams().tau)
     bound = mask_candidate_bound(scene_object(scene), seq, ContactParams().tau, B)
-    assert bound == max(-(-int(counts[lo:lo + B].sum(0).max()) // B) for lo in (0, 3))
+    slots = -(-counts // TILE) * TILE  # each frame's candidates fill whole tiles
+    assert bound == max(-(-int(slots[lo:lo + B].sum(0).max()) // B) for lo in (0, 3))
     assert 0 < bound <= ex.zone[1]
     for lo in (0, 3):
         call = jax.device_put(ex.args(lo, lo + B, B), ex.dev)
         out = jax.device_get(compiled_labeller(ex.sa, call, ex.zone, ex.dev)(ex.sa, *call))
-        assert np.all(out["num_obj"] <= counts[lo:lo + B].sum(1))
+        assert np.all(out["num_obj"] <= slots[lo:lo + B].sum(1))
         assert out["num_obj"].sum() > 0 and not out["overflow"].any()
     far = dataclasses.replace(seq, left_verts=seq.left_verts + 1.0, right_verts=seq.right_verts + 1.0)
     assert mask_candidate_bound(scene_object(scene), far, ContactParams().tau) == 0

@@ -66,7 +66,7 @@ _contact._register_pytrees()  # ContactParams enters jit as a pytree (its leaves
 def label_frames_jax(scene_arrays: SceneArrays, left_verts, right_verts, arti, rot, trans,
                      params, left_valid=None, right_valid=None,
                      max_zone: int | None = None, max_obj: int | None = None,
-                     brute: tuple | None = None) -> dict:
+                     brute: int | None = None) -> dict:
     """Differentiable labels of a batch of frames.
 
     Gradients (e.g. `jax.grad` of the total force) flow through the exact closest points into
@@ -89,9 +89,9 @@ def label_frames_jax(scene_arrays: SceneArrays, left_verts, right_verts, arti, r
       max_zone: hand vertices refined per frame (default: all kept vertices, never overflows).
       max_obj: object-mask tests per frame and hand, on average over the batch (candidates
         are packed across frames; default: all object vertices, never overflows).
-      brute: (rows, points) brute-force budgets of the exact path per frame (default
-        `label.stages.BRUTE_ROWS`, `BRUTE_POINTS`); (max_zone, max_obj) brute-forces every
-        uncertain row and object vertex (the rescue pass of `MjxExecutor`).
+      brute: zone rows per frame the exact path may brute-force (default
+        `label.stages.BRUTE_ROWS`); `max_zone` brute-forces every uncertain row (the rescue
+        pass of `MjxExecutor`). The object mask needs no budget: it is dense and exact.
 
     Returns:
       dict of (F,...) arrays: `left_force (F,V_L,3)`, `left_contact (F,V_L)`, `left_dist
@@ -105,14 +105,13 @@ def label_frames_jax(scene_arrays: SceneArrays, left_verts, right_verts, arti, r
     M = scene_arrays.num_slots if max_zone is None else int(max_zone)
     MO = int(scene_arrays.object_verts.shape[0]) if max_obj is None else int(max_obj)
     if scene_arrays.candidates == "grid":
-        from egophi.sim.label.stages import BRUTE_POINTS, BRUTE_ROWS, label_batch
+        from egophi.sim.label.stages import BRUTE_ROWS, label_batch
 
-        rows, points = (BRUTE_ROWS, BRUTE_POINTS) if brute is None else brute
+        rows = BRUTE_ROWS if brute is None else int(brute)
         # Full float32 matmuls: TF32 (the GPU default) would move vertices by ~0.1 mm at 10 cm.
         with jax.default_matmul_precision("highest"):
             return label_batch(scene_arrays, left_verts, right_verts, lvalid, rvalid, arti, rot,
-                               trans, params, max_zone=M, max_obj=MO, brute_rows=rows,
-                               brute_points=points)
+                               trans, params, max_zone=M, max_obj=MO, brute_rows=rows)
     from egophi.sim.label.backends.mjx_knn import frame_labels
 
     fn = functools.partial(frame_labels, scene_arrays, max_zone=M)
@@ -122,7 +121,7 @@ def label_frames_jax(scene_arrays: SceneArrays, left_verts, right_verts, arti, r
 
 
 @functools.lru_cache(maxsize=8)
-def _jitted(zone: Zone, device_kind: str, brute: tuple | None):
+def _jitted(zone: Zone, device_kind: str, brute: int):
     del device_kind  # part of the cache key only
 
     def run(sa, lv, rv, lval, rval, arti, rot, trans, params):
@@ -132,20 +131,18 @@ def _jitted(zone: Zone, device_kind: str, brute: tuple | None):
     return jax.jit(run)
 
 
-def jitted_labeller(zone, device=None, brute: tuple | None = None):
+def jitted_labeller(zone, device=None, brute: int | None = None):
     """`jax.jit` of `label_frames_jax` for one (max_zone, max_obj) (cached; an int is M) and
-    brute-force budgets (`label_frames_jax`'s `brute`)."""
+    brute-force budget (`label_frames_jax`'s `brute`)."""
     zone = (int(zone), None) if isinstance(zone, int | np.integer) else tuple(zone)
     return _jitted(zone, str(device), _budgets(brute))
 
 
-def _budgets(brute: tuple | None) -> tuple:
-    """(rows, points) brute-force budgets; None = those in force now (part of cache keys)."""
+def _budgets(brute: int | None) -> int:
+    """Rows brute-forced per frame; None = the budget in force now (part of cache keys)."""
     from egophi.sim.label import stages as frame_stages
 
-    if brute is None:
-        brute = (frame_stages.BRUTE_ROWS, frame_stages.BRUTE_POINTS)
-    return tuple(int(b) for b in brute)
+    return int(frame_stages.BRUTE_ROWS if brute is None else brute)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -194,7 +191,7 @@ _COMPILED: dict = {}
 
 
 def compiled_labeller(sa: SceneArrays, args: tuple, zone: Zone, device,
-                      brute: tuple | None = None):
+                      brute: int | None = None):
     """Ahead-of-time compiled labeller for these argument shapes (cached per scene arrays)."""
     B = int(args[0].shape[0])
     brute = _budgets(brute)
@@ -335,8 +332,7 @@ class MjxExecutor(JaxExecutor):
     """One device: batches from free device memory (or `batch`), the compiled labeller.
 
     With `rescue` (default: on a GPU), the frames the batch pass cannot certify are first run
-    again on the device with every uncertain zone row and object vertex brute-forced over all
-    faces (`label_frames_jax`'s `brute` = the zone sizes): exact at any depth, in float32 like
+    again on the device with every uncertain zone row brute-forced over all faces (`label_frames_jax`'s `brute` = the zone sizes): exact at any depth, in float32 like
     the rest of the device path. Only frames still uncertain then (parts disagreeing on a side,
     faces spanning the hinge) go to the float64 host reference. On a CPU the host reference
     is as fast as the device brute force and needs no second compile, so it is the default.
@@ -404,7 +400,7 @@ class MjxExecutor(JaxExecutor):
 
         zone = getattr(self, "final_zone", self.zone)
         zone = (zone[0], self.num_object_verts)  # every candidate of every frame fits ...
-        brute = (zone_rows(self.sa, zone[0]), self.num_object_verts)  # ... and is brute-forced
+        brute = zone_rows(self.sa, zone[0])  # ... and every uncertain row is brute-forced
         args = _batch_args(tuple(a[frames] for a in self.per_frame), self.device_params)
         n, R, parts = len(frames), RESCUE_BATCH, []
         for lo in range(0, n, R):
