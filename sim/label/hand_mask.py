@@ -14,7 +14,9 @@ its frame's hand, `TRI_CHUNK` triangles per step of a short scan (the tile's tri
 gathered once per step and shared by its points, so memory is O(points x TRI_CHUNK)):
 
   1. the nearest triangle and the runner-up, by squared distance (ties to the lower face id,
-     as a sequential scan would pick them), one fused top-2 reduction per chunk;
+     as a sequential scan would pick them): per chunk a min / argmin reduction over the
+     chunk's triangles, coordinates as separate arrays (`geometry.triangles.
+     closest_dist2_components`), merged into the running top 2;
   2. `dist < tau`: in contact whatever the side (`|s_H| <= dist`);
   3. otherwise the side from the pseudo-normal of the closest feature (`_pseudo_side`); where
      that feature is open or non-manifold (MANO's wrist rim) or an equally close triangle of
@@ -44,6 +46,7 @@ from egophi.sim.geometry import triangles as tg
 
 TILE = 32  # candidate object vertices per tile (all of one frame)
 TRI_CHUNK = 128  # hand triangles per step of the dense scan
+BLOCKS = 8  # a hand's tile list is evaluated in this many blocks, up to the last used one
 
 
 def _wind_tiles(num_tiles: int) -> int:
@@ -82,7 +85,8 @@ class HandBatch(NamedTuple):
     Flat ids: frame b's face f is face `b * num_faces + f`; its vertex v is vertex `b * V + v`.
     """
 
-    steps: Any       # (n, B, TRI_CHUNK, 3, 3) triangles by scan step, padded with NaN corners
+    steps: Any       # (n, B, 9, TRI_CHUNK) triangle coordinates by scan step (corner-major,
+                     # then x y z), padded with NaN corners
     tri: Any         # (B*T, 3, 3) triangles, flat ids
     fac: Any         # (B*T, 3) vertex ids, flat
     pseudo: Any      # `physics.surface_query.PseudoNormals`, flattened the same way
@@ -107,7 +111,7 @@ def hand_batch(hv, faces, edge_bad, vert_bad) -> HandBatch:
     tri = hv[:, fac]  # (B, T, 3, 3)
     n = -(-T // TRI_CHUNK)
     padded = jnp.concatenate([tri, jnp.full((B, n * TRI_CHUNK - T, 3, 3), jnp.nan, tri.dtype)], 1)
-    steps = padded.reshape(B, n, TRI_CHUNK, 3, 3).transpose(1, 0, 2, 3, 4)
+    steps = padded.reshape(B, n, TRI_CHUNK, 9).transpose(1, 0, 3, 2)
     offset = (jnp.arange(B, dtype=jnp.int32) * V)[:, None, None]
     return HandBatch(steps=steps, tri=tri.reshape(B * T, 3, 3),
                      fac=(fac[None] + offset).reshape(-1, 3), pseudo=flat,
@@ -129,10 +133,11 @@ def _top2_merge(x, y):
     return best, face, jnp.where(sec, ws, lb), jnp.where(sec, wg, lf)
 
 
-def _tile_corners(hb: HandBatch, tc, tile_frame):
-    """One scan step's triangles of each tile's frame: corners (N, 1, C, 3) each."""
-    t = tc[tile_frame]  # (N, C, 3, 3): gathered once per tile, shared by its points
-    return t[:, None, :, 0], t[:, None, :, 1], t[:, None, :, 2]
+def _tile_corners(tc, tile_frame):
+    """One scan step's triangles of each tile's frame: corners a, b, c as 3-tuples of (N, 1, C)
+    coordinate arrays."""
+    t = tc[tile_frame][:, None]  # (N, 1, 9, C): gathered once per tile, shared by its points
+    return tuple(tuple(t[:, :, 3 * k + i] for i in range(3)) for k in range(3))
 
 
 def tile_nearest(hb: HandBatch, tile_pts, tile_frame):
@@ -151,19 +156,18 @@ def tile_nearest(hb: HandBatch, tile_pts, tile_frame):
 
     N, S = tile_pts.shape[:2]
     C = TRI_CHUNK
-    p = tile_pts[:, :, None, :]
+    p = tuple(tile_pts[:, :, None, i] for i in range(3))  # (N, S, 1) each
     local = jnp.arange(C, dtype=jnp.int32)
 
     def body(carry, xs):
         k, tc = xs
-        a, b, c = _tile_corners(hb, tc, tile_frame)
-        q, _ = tg.closest_point_project_xp(jnp, p, a, b, c)
-        d2 = tg._dot(jnp, p - q, p - q)  # (N, S, C); NaN padding corners give NaN
+        a, b, c = _tile_corners(tc, tile_frame)
+        d2 = tg.closest_dist2_components(jnp, p, a, b, c)  # (N, S, C); NaN padding: NaN
         d2 = jnp.where(jnp.isnan(d2), jnp.inf, d2)
-        ids = jnp.broadcast_to(k * C + local, d2.shape)
-        inf = jnp.asarray(jnp.inf, d2.dtype)
-        found = jax.lax.reduce((d2, ids, jnp.full_like(d2, jnp.inf), jnp.full_like(ids, -1)),
-                               (inf, jnp.int32(-1), inf, jnp.int32(-1)), _top2_merge, (2,))
+        j = jnp.argmin(d2, 2).astype(jnp.int32)
+        rest = jnp.where(local == j[..., None], jnp.inf, d2)
+        j2 = jnp.argmin(rest, 2).astype(jnp.int32)
+        found = (jnp.min(d2, 2), k * C + j, jnp.min(rest, 2), k * C + j2)
         return _top2_merge(carry, found), None
 
     zero = jnp.zeros((N, S), tile_pts.dtype)
@@ -188,7 +192,7 @@ def tile_winding(hb: HandBatch, tile_pts, tile_frame):
     p = tile_pts[:, :, None, :]
 
     def body(acc, tc):
-        a, b, c = _tile_corners(hb, tc, tile_frame)
+        a, b, c = (jnp.stack(x, -1) for x in _tile_corners(tc, tile_frame))  # (N, 1, C, 3)
         om = wd.solid_angles_xp(jnp, p, a, b, c)
         return acc + jnp.sum(jnp.where(jnp.isnan(om), 0.0, om), 2), None
 
@@ -223,28 +227,55 @@ def _winding_where(hb: HandBatch, tile_pts, tile_frame, need):
     return w
 
 
-def hand_contact(hb: HandBatch, tile_pts, tile_frame, ok, tau):
+def _block_side(hb: HandBatch, tile_pts, tile_frame, tau):
+    """(near, inside by pseudo-normal, needs the winding number) of tiles, each (n, S)."""
+    import jax.numpy as jnp
+
+    best2, face, second2, face2 = tile_nearest(hb, tile_pts, tile_frame)
+    n, S = best2.shape
+    flat = lambda x: x.reshape(n * S)  # noqa: E731
+    inside, bad = _pseudo_side(tile_pts.reshape(n * S, 3), hb.tri, hb.fac, hb.pseudo,
+                               hb.edge_bad, hb.vert_bad, flat(best2), flat(face),
+                               flat(second2), flat(face2))
+    near = jnp.sqrt(best2) < tau[:, None]
+    return near, inside.reshape(n, S), bad.reshape(n, S) & (face >= 0)
+
+
+def hand_contact(hb: HandBatch, tile_pts, tile_frame, ok, tau, used):
     """(N, S) bool `s_H < tau` of candidate tiles against their frame's hand (module docstring).
+
+    The list is evaluated in `BLOCKS` blocks of tiles, by a loop that stops after the block
+    holding the last used tile: the work follows the candidates, not the static list size.
 
     Args:
       hb: `hand_batch` of the frames' hands.
       tile_pts: (N, S, 3) object vertices (object frame of their frame).
       tile_frame: (N,) int32 frame of each tile.
-      ok: (N, S) bool slot holds a candidate (others are not evaluated for the winding number).
+      ok: (N, S) bool slot holds a candidate (others are False in the result).
       tau: (N,) contact threshold of each tile, m.
+      used: () int32 tiles in use (the first `used`; tiles past them hold no candidate).
     """
     import jax
     import jax.numpy as jnp
 
-    tile_pts = jax.lax.stop_gradient(tile_pts)  # discrete; no tangents through the loop
-    best2, face, second2, face2 = tile_nearest(hb, tile_pts, tile_frame)
-    N, S = best2.shape
-    flat = lambda x: x.reshape(N * S)  # noqa: E731
-    inside, bad = _pseudo_side(tile_pts.reshape(N * S, 3), hb.tri, hb.fac, hb.pseudo,
-                               hb.edge_bad, hb.vert_bad, flat(best2), flat(face),
-                               flat(second2), flat(face2))
-    near = jnp.sqrt(best2) < tau[:, None]
-    bad = bad.reshape(N, S) & (face >= 0)
+    tile_pts = jax.lax.stop_gradient(tile_pts)  # discrete; no tangents through the loops
+    N, S = ok.shape
+    W = -(-N // BLOCKS)
+    pad = W * BLOCKS - N
+    padded = lambda x, v: jnp.concatenate([x, jnp.full((pad,) + x.shape[1:], v, x.dtype)])  # noqa: E731
+    tp, tf, ta = padded(tile_pts, 0), padded(tile_frame, 0), padded(tau, 0)
+
+    def body(c):
+        i, near, inside, bad = c
+        take = lambda x: jax.lax.dynamic_slice_in_dim(x, i * W, W)  # noqa: E731
+        got = _block_side(hb, take(tp), take(tf), take(ta))
+        put = lambda x, g: jax.lax.dynamic_update_slice_in_dim(x, g, i * W, 0)  # noqa: E731
+        return (i + 1, *(put(x, g) for x, g in zip((near, inside, bad), got)))
+
+    no = jnp.zeros((N + pad, S), bool)
+    _, near, inside, bad = jax.lax.while_loop(lambda c: c[0] * W < used, body,
+                                              (jnp.int32(0), no, no, no))
+    near, inside, bad = near[:N], inside[:N], bad[:N]
     need = ok & bad & ~near
     w = _winding_where(hb, tile_pts, tile_frame, need)
-    return near | jnp.where(bad, w > 0.5, inside.reshape(N, S))
+    return ok & (near | jnp.where(bad, w > 0.5, inside))

@@ -75,7 +75,8 @@ def _one_hand(ex, i: int, hv, valid, faces, ov, tau, max_obj: int):
     frame = (srcc.reshape(N, TILE)[:, 0] // V_O).astype(jnp.int32)
     pts = ov.reshape(-1, 3)[srcc].reshape(N, TILE, 3)
     hb = hand_batch(jax.lax.stop_gradient(hv), faces, ex.hand_edge_bad[i], ex.hand_vert_bad[i])
-    c = hand_contact(hb, pts, frame, ok.reshape(N, TILE), tau[frame]).reshape(-1)
+    c = hand_contact(hb, pts, frame, ok.reshape(N, TILE), tau[frame],
+                     jnp.minimum(end[-1], N)).reshape(-1)
     at = jnp.where(ok, src, pad)
     hit = jnp.zeros((pad + 1,), bool).at[at].max(c & ok)[:pad]
     return hit, tiles * TILE, end > N
