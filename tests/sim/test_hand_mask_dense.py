@@ -150,4 +150,4 @@ def test_component_distance_matches_the_projection_form():
         return tg.closest_dist2_components(jnp, c(p), c(t[:, 0]), c(t[:, 1]), c(t[:, 2]))
 
     want, got = (np.sqrt(np.asarray(jax.jit(f)(p, t), np.float64)) for f in (proj, comp))
-    np.testing.assert_allclose(got, want, rtol=4e-6, atol=1e-8)  # distances within 10 nm
+    np.testing.assert_allclose(got, want, rtol=4e-6, atol=3e-8)  # a few ulps of 5 cm (4 nm)
