@@ -332,8 +332,9 @@ class MjxExecutor(JaxExecutor):
     """One device: batches from free device memory (or `batch`), the compiled labeller.
 
     With `rescue` (default: on a GPU), the frames the batch pass cannot certify are first run
-    again on the device with every uncertain zone row brute-forced over all faces (`label_frames_jax`'s `brute` = the zone sizes): exact at any depth, in float32 like
-    the rest of the device path. Only frames still uncertain then (parts disagreeing on a side,
+    again on the device with every uncertain zone row brute-forced over all faces
+    (`label_frames_jax`'s `brute` = the zone rows): exact at any depth, in float32 like the
+    rest of the device path. Only frames still uncertain then (parts disagreeing on a side,
     faces spanning the hinge) go to the float64 host reference. On a CPU the host reference
     is as fast as the device brute force and needs no second compile, so it is the default.
     """
