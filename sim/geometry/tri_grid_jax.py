@@ -135,6 +135,50 @@ def _scan_min(points, tri, cand, solid_angles: bool = False):
     return out if solid_angles else out[:4]
 
 
+def closest_dist2_components(p, a, b, c):
+    """Squared distance to triangles (a, b, c) by `triangles.closest_point_project_xp`'s
+    formulas, operation for operation, on coordinates given as 3-tuples of arrays (broadcast):
+    no trailing axis of 3, which dense kernels (XLA's CPU backend above all) run faster. Equal
+    to rounding (XLA may fuse multiply-adds differently: a few ulps,
+    `tests/sim/test_hand_mask_dense.py`)."""
+    sub = lambda x, y: tuple(x[i] - y[i] for i in range(3))  # noqa: E731
+    dot = lambda x, y: x[0] * y[0] + x[1] * y[1] + x[2] * y[2]  # noqa: E731
+
+    def cross(x, y):
+        return (x[1] * y[2] - x[2] * y[1], x[2] * y[0] - x[0] * y[2], x[0] * y[1] - x[1] * y[0])
+
+    ab, ac, ap = sub(b, a), sub(c, a), sub(p, a)
+    d00, d11 = dot(ab, ab), dot(ac, ac)
+    bc = sub(c, b)
+    d22 = dot(bc, bc)
+    n = cross(ab, ac)
+    den = dot(n, n)
+    lmax = jnp.maximum(jnp.maximum(d00, d11), d22)
+    ok = den > float(np.finfo(den.dtype).eps) * lmax * lmax
+    inv = 1.0 / jnp.where(ok, den, 1.0)
+    v = dot(cross(ap, ac), n) * inv
+    w = dot(cross(ab, ap), n) * inv
+    inside = ok & (v >= 0) & (w >= 0) & (v + w <= 1)
+
+    def edge(x, e, ee):
+        px = sub(p, x)
+        s = jnp.clip(tg.safe_div(jnp, dot(px, e), ee), 0, 1)
+        r = tuple(px[i] - s * e[i] for i in range(3))
+        return s, dot(r, r)
+
+    s0, e0 = edge(a, ab, d00)
+    s1, e1 = edge(b, bc, d22)
+    s2, e2 = edge(a, ac, d11)
+    zero = jnp.zeros_like(v)
+    use1 = e1 < e0
+    use2 = e2 < jnp.minimum(e0, e1)
+    u = jnp.where(inside, 1 - v - w, jnp.where(use2, 1 - s2, jnp.where(use1, zero, 1 - s0)))
+    g = jnp.where(inside, v, jnp.where(use2, zero, jnp.where(use1, 1 - s1, s0)))
+    h = jnp.where(inside, w, jnp.where(use2, s2, jnp.where(use1, s1, zero)))
+    d = tuple(p[i] - (u * a[i] + g * b[i] + h * c[i]) for i in range(3))
+    return dot(d, d)
+
+
 def ties(best2, second2):
     """(M,) the runner-up is as close as the best within rounding (float32)."""
     return second2 <= best2 * (1 + 1e-5) + 1e-14

@@ -189,49 +189,6 @@ def closest_point_project_xp(xp, p, a, b, c):
     return q, bary
 
 
-def closest_dist2_components(xp, p, a, b, c):
-    """Squared distance to the triangle by `closest_point_project_xp`'s formulas, operation for
-    operation, on coordinates given as 3-tuples of arrays (broadcast): no trailing axis of 3,
-    which dense kernels (XLA's CPU backend above all) run faster. Equal to rounding (XLA may
-    fuse multiply-adds differently: a few ulps, `tests/sim/test_hand_mask_dense.py`)."""
-    sub = lambda x, y: tuple(x[i] - y[i] for i in range(3))  # noqa: E731
-    dot = lambda x, y: x[0] * y[0] + x[1] * y[1] + x[2] * y[2]  # noqa: E731
-
-    def cross(x, y):
-        return (x[1] * y[2] - x[2] * y[1], x[2] * y[0] - x[0] * y[2], x[0] * y[1] - x[1] * y[0])
-
-    ab, ac, ap = sub(b, a), sub(c, a), sub(p, a)
-    d00, d11 = dot(ab, ab), dot(ac, ac)
-    bc = sub(c, b)
-    d22 = dot(bc, bc)
-    n = cross(ab, ac)
-    den = dot(n, n)
-    lmax = xp.maximum(xp.maximum(d00, d11), d22)
-    ok = den > float(np.finfo(den.dtype).eps) * lmax * lmax
-    inv = 1.0 / xp.where(ok, den, 1.0)
-    v = dot(cross(ap, ac), n) * inv
-    w = dot(cross(ab, ap), n) * inv
-    inside = ok & (v >= 0) & (w >= 0) & (v + w <= 1)
-
-    def edge(x, e, ee):
-        px = sub(p, x)
-        s = xp.clip(safe_div(xp, dot(px, e), ee), 0, 1)
-        r = tuple(px[i] - s * e[i] for i in range(3))
-        return s, dot(r, r)
-
-    s0, e0 = edge(a, ab, d00)
-    s1, e1 = edge(b, bc, d22)
-    s2, e2 = edge(a, ac, d11)
-    zero = xp.zeros_like(v)
-    use1 = e1 < e0
-    use2 = e2 < xp.minimum(e0, e1)
-    u = xp.where(inside, 1 - v - w, xp.where(use2, 1 - s2, xp.where(use1, zero, 1 - s0)))
-    g = xp.where(inside, v, xp.where(use2, zero, xp.where(use1, 1 - s1, s0)))
-    h = xp.where(inside, w, xp.where(use2, s2, xp.where(use1, s1, zero)))
-    d = tuple(p[i] - (u * a[i] + g * b[i] + h * c[i]) for i in range(3))
-    return dot(d, d)
-
-
 def closest_point(xp, p, a, b, c):
     """Ericson's region method in numpy (the reference), the projection form under JAX."""
     if xp is np:

@@ -15,7 +15,7 @@ gathered once per step and shared by its points, so memory is O(points x TRI_CHU
 
   1. the nearest triangle and the runner-up, by squared distance (ties to the lower face id,
      as a sequential scan would pick them): per chunk a min / argmin reduction over the
-     chunk's triangles, coordinates as separate arrays (`geometry.triangles.
+     chunk's triangles, coordinates as separate arrays (`geometry.tri_grid_jax.
      closest_dist2_components`), merged into the running top 2;
   2. `dist < tau`: in contact whatever the side (`|s_H| <= dist`);
   3. otherwise the side from the pseudo-normal of the closest feature (`_pseudo_side`); where
@@ -24,12 +24,14 @@ gathered once per step and shared by its points, so memory is O(points x TRI_CHU
      triangles decides: inside iff `w > 1/2`. Only tiles holding such a point compute `w`,
      `_wind_tiles(N)` tiles per step of a loop that runs until all of them are done.
 
-Guarantee: every candidate is evaluated against every triangle of its hand, so the nearest
-distance is exact (float32, the same formulas as `geometry.triangles` and the grid scan), and
-no candidate is left uncertain: the mask equals the float64 reference's except where float32
-rounding decides, i.e. a distance within ~10 nm of `tau`, or a winding number within float32
-rounding of 1/2 (a point on the wrist's open rim: the reference's own decision there is a
-rounding choice too). `tests/sim/test_hand_mask_dense.py` tries to break it.
+Guarantee: every candidate is evaluated against every triangle of its hand (no bound, no
+certificate, no budget), so the nearest distance is the exact minimum in float32 (the formulas
+of `geometry.triangles.closest_point_project_xp`, to a few ulps), and no candidate is ever left
+uncertain or sent elsewhere. The mask therefore equals the float64 reference's except where
+float32 rounding itself decides: a distance within ~10 nm of `tau`, two sheets equally close
+within rounding (then the winding number decides, as above), or a winding number within float32
+rounding of 1/2 (a point on the surface spanning the wrist's opening, where the reference's own
+decision is a rounding choice too). `tests/sim/test_hand_mask_dense.py` tries to break it.
 
 The hand's sign is that of its closest sheet (`reference_query(..., union=False)`): where two
 fingers interpenetrate, a point inside one finger whose closest surface is the other finger's
@@ -154,6 +156,8 @@ def tile_nearest(hb: HandBatch, tile_pts, tile_frame):
     import jax
     import jax.numpy as jnp
 
+    from egophi.sim.geometry.tri_grid_jax import closest_dist2_components
+
     N, S = tile_pts.shape[:2]
     C = TRI_CHUNK
     p = tuple(tile_pts[:, :, None, i] for i in range(3))  # (N, S, 1) each
@@ -162,7 +166,7 @@ def tile_nearest(hb: HandBatch, tile_pts, tile_frame):
     def body(carry, xs):
         k, tc = xs
         a, b, c = _tile_corners(tc, tile_frame)
-        d2 = tg.closest_dist2_components(jnp, p, a, b, c)  # (N, S, C); NaN padding: NaN
+        d2 = closest_dist2_components(p, a, b, c)  # (N, S, C); NaN padding: NaN
         d2 = jnp.where(jnp.isnan(d2), jnp.inf, d2)
         j = jnp.argmin(d2, 2).astype(jnp.int32)
         rest = jnp.where(local == j[..., None], jnp.inf, d2)
@@ -170,8 +174,10 @@ def tile_nearest(hb: HandBatch, tile_pts, tile_frame):
         found = (jnp.min(d2, 2), k * C + j, jnp.min(rest, 2), k * C + j2)
         return _top2_merge(carry, found), None
 
-    zero = jnp.zeros((N, S), tile_pts.dtype)
-    none = jnp.full((N, S), -1, jnp.int32)
+    # carries derived from the inputs, not constants: under shard_map a loop's carry must vary
+    # over the mesh axis like its body's outputs do
+    zero = jnp.zeros_like(tile_pts[..., 0])
+    none = jnp.zeros_like(zero, jnp.int32) - 1
     n = hb.steps.shape[0]
     (best, face, second, face2), _ = jax.lax.scan(
         body, (zero + jnp.inf, none, zero + jnp.inf, none),
@@ -196,7 +202,7 @@ def tile_winding(hb: HandBatch, tile_pts, tile_frame):
         om = wd.solid_angles_xp(jnp, p, a, b, c)
         return acc + jnp.sum(jnp.where(jnp.isnan(om), 0.0, om), 2), None
 
-    acc, _ = jax.lax.scan(body, jnp.zeros(tile_pts.shape[:2], tile_pts.dtype), hb.steps)
+    acc, _ = jax.lax.scan(body, jnp.zeros_like(tile_pts[..., 0]), hb.steps)
     return acc / (4 * jnp.pi)
 
 
@@ -223,7 +229,7 @@ def _winding_where(hb: HandBatch, tile_pts, tile_frame, need):
         got = tile_winding(hb, tile_pts[ic], tile_frame[ic])
         return i + 1, w.at[ids].set(got, mode="drop")
 
-    _, w = jax.lax.while_loop(cond, body, (jnp.int32(0), jnp.zeros((N, S), tile_pts.dtype)))
+    _, w = jax.lax.while_loop(cond, body, (jnp.int32(0), jnp.zeros_like(tile_pts[..., 0])))
     return w
 
 
@@ -272,7 +278,7 @@ def hand_contact(hb: HandBatch, tile_pts, tile_frame, ok, tau, used):
         put = lambda x, g: jax.lax.dynamic_update_slice_in_dim(x, g, i * W, 0)  # noqa: E731
         return (i + 1, *(put(x, g) for x, g in zip((near, inside, bad), got)))
 
-    no = jnp.zeros((N + pad, S), bool)
+    no = jnp.zeros_like(tp[..., 0], bool)
     _, near, inside, bad = jax.lax.while_loop(lambda c: c[0] * W < used, body,
                                               (jnp.int32(0), no, no, no))
     near, inside, bad = near[:N], inside[:N], bad[:N]

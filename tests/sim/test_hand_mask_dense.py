@@ -129,6 +129,7 @@ def test_component_distance_matches_the_projection_form():
     """`closest_dist2_components` (the dense kernel's) against `closest_point_project_xp`:
     random, sliver, degenerate and point triangles, points on corners, edges and inside."""
     from egophi.sim.geometry import triangles as tg
+    from egophi.sim.geometry.tri_grid_jax import closest_dist2_components
 
     rng = np.random.default_rng(0)
     n = 20000
@@ -147,7 +148,7 @@ def test_component_distance_matches_the_projection_form():
 
     def comp(p, t):
         c = lambda x: tuple(x[:, i] for i in range(3))  # noqa: E731
-        return tg.closest_dist2_components(jnp, c(p), c(t[:, 0]), c(t[:, 1]), c(t[:, 2]))
+        return closest_dist2_components(c(p), c(t[:, 0]), c(t[:, 1]), c(t[:, 2]))
 
     want, got = (np.sqrt(np.asarray(jax.jit(f)(p, t), np.float64)) for f in (proj, comp))
     np.testing.assert_allclose(got, want, rtol=4e-6, atol=3e-8)  # a few ulps of 5 cm (4 nm)
