@@ -2,7 +2,8 @@
 
 Object vertices are put where the mask is easiest to get wrong: exactly on hand corners and
 edges, just inside and outside `tau` of them, deep inside the hand, at an open wrist (the
-winding number decides there), next to a sliver, in two frames posed differently. The device
+winding number decides there), next to a sliver, between two interpenetrating copies of the
+hand (the closest sheet decides), in two frames posed differently. The device
 mask (float32) must equal the float64 reference's (`physics.contact.object_contact_reference`)
 on every point.
 """
@@ -64,6 +65,8 @@ def _hand(kind: str):
         f = f[~cut]
     elif kind == "sliver":
         v, f = _sliver(v, f)
+    elif kind == "overlap":  # a second copy 3 mm away: interpenetrating sheets (closest decides)
+        v, f = np.concatenate([v, v + [0.003, 0.0, 0.001]]), np.concatenate([f, f + len(v)])
     return v, f
 
 
@@ -87,7 +90,7 @@ def _probes(v, f, rng):
     return np.concatenate(pts)
 
 
-@pytest.mark.parametrize("kind", ["closed", "open", "sliver"])
+@pytest.mark.parametrize("kind", ["closed", "open", "sliver", "overlap"])
 def test_dense_mask_equals_the_float64_reference(kind):
     rng = np.random.default_rng(7)
     v0, f = _hand(kind)
