@@ -89,7 +89,7 @@ def main() -> None:
         return jnp.min(d2(pts[:, :, None], a, b, c), -1), None
 
     def comp_d2(px, py, pz, t):
-        """Squared distance by the projection formula, written on components (Pallas tiles)."""
+        """Squared distance by the projection formula, written on components."""
         ax, ay, az, bx, by, bz, cx, cy, cz = t
         abx, aby, abz = bx - ax, by - ay, bz - az
         acx, acy, acz = cx - ax, cy - ay, cz - az
@@ -124,57 +124,12 @@ def main() -> None:
         rz = pz - (u * az + v * bz + w * cz)
         return jnp.where(inside, rx * rx + ry * ry + rz * rz, jnp.minimum(jnp.minimum(e0, e1), e2))
 
-    def pallas_nearest(pts, tri, bp=128, tb=32, interpret=False):
-        """One program per (frame, block of bp points); a loop over chunks of tb triangles."""
-        from jax.experimental import pallas as pl
-
-        n = -(-T // tb)
-        Tp = n * tb
-        t9 = jnp.moveaxis(tri.reshape(B, T, 9), 1, 2)  # (B, 9, T)
-        t16 = jnp.pad(t9, ((0, 0), (0, 7), (0, Tp - T)))
-        Pp = -(-P // bp) * bp
-        pc = jnp.pad(jnp.moveaxis(pts, 2, 0), ((0, 0), (0, 0), (0, Pp - P)))  # (3, B, Pp)
-
-        def kernel(px_ref, py_ref, pz_ref, t_ref, m_ref, i_ref):
-            px, py, pz = px_ref[0, :][:, None], py_ref[0, :][:, None], pz_ref[0, :][:, None]
-
-            def body(k, carry):
-                best, idx = carry
-                tc = t_ref[0, :, pl.ds(k * tb, tb)]  # (16, tb)
-                t = tuple(tc[r][None, :] for r in range(9))
-                e = comp_d2(px, py, pz, t)
-                col = k * tb + jax.lax.broadcasted_iota(jnp.int32, (bp, tb), 1)
-                e = jnp.where(col < T, e, jnp.inf)
-                m = jnp.min(e, axis=1)
-                j = jnp.min(jnp.where(e == m[:, None], col, jnp.int32(2 ** 30)), axis=1)
-                take = m < best
-                return jnp.where(take, m, best), jnp.where(take, j, idx)
-
-            init = (jnp.full((bp,), jnp.inf, jnp.float32), jnp.zeros((bp,), jnp.int32))
-            best, idx = jax.lax.fori_loop(0, n, body, init)
-            m_ref[0, :] = best
-            i_ref[0, :] = idx
-
-        pspec = pl.BlockSpec((1, bp), lambda b, j: (b, j))
-        m, i = pl.pallas_call(
-            kernel, grid=(B, Pp // bp),
-            in_specs=[pspec, pspec, pspec, pl.BlockSpec((1, 16, Tp), lambda b, j: (b, 0, 0))],
-            out_specs=[pspec, pspec],
-            out_shape=[jax.ShapeDtypeStruct((B, Pp), jnp.float32),
-                       jax.ShapeDtypeStruct((B, Pp), jnp.int32)],
-            interpret=interpret)(pc[0], pc[1], pc[2], t16)
-        return m[:, :P], i[:, :P]
-
     def dense_comp(pts, tri):  # the component formula as one XLA expression
         t = tuple(tri[:, None, :, r // 3, r % 3] for r in range(9))
         e = comp_d2(pts[:, :, None, 0], pts[:, :, None, 1], pts[:, :, None, 2], t)
         return jnp.min(e, -1), jnp.argmin(e, -1).astype(jnp.int32)
 
-    interp = jax.devices()[0].platform == "cpu"
-    ways = {"dense": dense, "dense_comp": dense_comp,
-            "pallas_128x32": lambda p, t: pallas_nearest(p, t, 128, 32, interp),
-            "pallas_64x64": lambda p, t: pallas_nearest(p, t, 64, 64, interp),
-            "pallas_256x16": lambda p, t: pallas_nearest(p, t, 256, 16, interp), "dense_map64": dense_map, "scan128": scan_tris,
+    ways = {"dense": dense, "dense_comp": dense_comp, "dense_map64": dense_map, "scan128": scan_tris,
             "fori_unroll8": fori_tris, "min_only": min_only}
     dev = jax.devices()[0]
     res = {"device": getattr(dev, "device_kind", str(dev)), "B": B, "P": P, "T": T, "rows": []}

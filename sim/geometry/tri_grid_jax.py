@@ -112,7 +112,8 @@ def _scan_min(points, tri, cand, solid_angles: bool = False):
         t = tri[jnp.maximum(ids, 0)]  # (M, CHUNK, 3, 3)
         p = jnp.broadcast_to(points[:, None], t.shape[:2] + (3,))
         a, b, c = t[..., 0, :], t[..., 1, :], t[..., 2, :]
-        d2 = jnp.where(ok, tg.sq_distance_project_xp(jnp, p, a, b, c), jnp.inf)
+        comp = lambda x: tuple(x[..., i] for i in range(3))  # noqa: E731
+        d2 = jnp.where(ok, closest_dist2_components(comp(p), comp(a), comp(b), comp(c)), jnp.inf)
         if solid_angles:
             omega = omega + jnp.sum(jnp.where(ok, wd.solid_angles_xp(jnp, p, a, b, c), 0.0), 1)
         for j in range(CHUNK):  # two-best update, unrolled over the chunk
@@ -137,7 +138,10 @@ def _scan_min(points, tri, cand, solid_angles: bool = False):
 def closest_dist2_components(p, a, b, c):
     """Squared distance to triangles (a, b, c) by `triangles.closest_point_project_xp`'s
     formulas, operation for operation, on coordinates given as 3-tuples of arrays (broadcast):
-    no trailing axis of 3, which dense kernels (XLA's CPU backend above all) run faster. Equal
+    no trailing axis of 3, which dense kernels run faster (on an H200, XLA fuses a dense nearest
+    search in this form at 86 G point-triangle pairs/s against 24 on (..., 3) arrays,
+    `scripts/gpu_nearest_kernels.py`; XLA's CPU backend gains too). Used by the object mask's
+    tiles and the grid's candidate scan (`_scan_min`). Equal
     to rounding (XLA may fuse multiply-adds differently: a few ulps,
     `tests/sim/test_hand_mask_dense.py`)."""
     sub = lambda x, y: tuple(x[i] - y[i] for i in range(3))  # noqa: E731

@@ -189,59 +189,6 @@ def closest_point_project_xp(xp, p, a, b, c):
     return q, bary
 
 
-def sq_distance_project_xp(xp, p, a, b, c):
-    """|p - q|^2 for q = `closest_point_project_xp(xp, p, a, b, c)[0]`, on x, y, z components.
-
-    The same operations in the same order as the vector form (in numpy the result is bitwise
-    equal; under `jax.jit` XLA may contract a product and a sum into one FMA differently, a
-    last-bit difference). It exists for the dense point x triangle reductions (nearest
-    triangle searches): on a GPU, XLA fuses the component form 3.6x faster than the same
-    arithmetic on (..., 3) arrays (86 against 24 G point-triangle pairs/s on an H200,
-    `scripts/gpu_nearest_kernels.py`, BENCHMARKS.md).
-    """
-    P, A, B, C = ([x[..., k] for k in range(3)] for x in (p, a, b, c))
-
-    def sub(x, y):
-        return [x[k] - y[k] for k in range(3)]
-
-    def dot(x, y):
-        return x[0] * y[0] + x[1] * y[1] + x[2] * y[2]
-
-    def cross(x, y):
-        return [x[1] * y[2] - x[2] * y[1], x[2] * y[0] - x[0] * y[2], x[0] * y[1] - x[1] * y[0]]
-
-    ab, ac, ap = sub(B, A), sub(C, A), sub(P, A)
-    d00, d11 = dot(ab, ab), dot(ac, ac)
-    bc = sub(C, B)
-    d22 = dot(bc, bc)
-    n = cross(ab, ac)
-    den = dot(n, n)
-    lmax = xp.maximum(xp.maximum(d00, d11), d22)
-    ok = den > float(np.finfo(den.dtype).eps) * lmax * lmax
-    inv = 1.0 / xp.where(ok, den, 1.0)
-    v = dot(cross(ap, ac), n) * inv
-    w = dot(cross(ab, ap), n) * inv
-    inside = ok & (v >= 0) & (w >= 0) & (v + w <= 1)
-
-    def edge(x, e, ee):
-        r = sub(P, x)
-        s = xp.clip(safe_div(xp, dot(r, e), ee), 0, 1)
-        r = [r[k] - s * e[k] for k in range(3)]
-        return s, dot(r, r)
-
-    s0, e0 = edge(A, ab, d00)
-    s1, e1 = edge(B, bc, d22)
-    s2, e2 = edge(A, ac, d11)
-    take1 = e1 < e0
-    take2 = e2 < xp.minimum(e0, e1)
-    zero = xp.zeros_like(v)
-    w0 = xp.where(inside, 1 - v - w, xp.where(take2, 1 - s2, xp.where(take1, zero, 1 - s0)))
-    w1 = xp.where(inside, v, xp.where(take2, zero, xp.where(take1, 1 - s1, s0)))
-    w2 = xp.where(inside, w, xp.where(take2, s2, xp.where(take1, s1, zero)))
-    r = [P[k] - (w0 * A[k] + w1 * B[k] + w2 * C[k]) for k in range(3)]
-    return dot(r, r)
-
-
 def closest_point(xp, p, a, b, c):
     """Ericson's region method in numpy (the reference), the projection form under JAX."""
     if xp is np:
