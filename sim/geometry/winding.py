@@ -19,7 +19,8 @@ def _cross2(x, y):
     return x[..., 0] * y[..., 1] - x[..., 1] * y[..., 0]
 
 
-def ray_crossings(points: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray, axis: int):
+def ray_crossings(points: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray, axis: int,
+                  groups: tuple | None = None):
     """Signed crossings of the rays p + t e_axis (t > 0) with triangles (a, b, c).
 
     Triangles are binned by their projection on the plane normal to `axis` (a uniform 2D grid
@@ -29,6 +30,9 @@ def ray_crossings(points: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarra
 
     Args:
       points: (N, 3); a, b, c: (T, 3) triangle corners; axis: 0, 1 or 2.
+      groups: None, or (point group (N,), triangle group (T,), number of groups K) of ints in
+        [0, K): many meshes at once, each point crossing only its own group's triangles (the
+        same counts as one call per group).
 
     Returns:
       (count (N,) int, unsure (N,) bool: the ray grazes an edge or corner within rounding, so
@@ -44,15 +48,28 @@ def ray_crossings(points: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarra
     unsure = np.zeros(n, dtype=bool)
     if len(ids) == 0:
         return count, unsure
+    pg, tg_, K = (np.zeros(n, np.int64), np.zeros(len(a), np.int64), 1) if groups is None \
+        else (np.asarray(groups[0], np.int64), np.asarray(groups[1], np.int64), int(groups[2]))
     lo = np.minimum(np.minimum(a2, b2), c2)[ids]
     hi = np.maximum(np.maximum(a2, b2), c2)[ids]
-    g0 = lo.min(axis=0)
-    span = hi.max(axis=0) - g0
-    cell = max(float(np.sqrt(max(span[0] * span[1], 1e-300) / len(ids))), 1e-12)
+    tgi = tg_[ids]
+    if K == 1:
+        g0, top = lo.min(axis=0)[None], hi.max(axis=0)[None]
+    else:  # a grid per group (its own origin), cells of one size
+        g0, top = np.full((K, 2), np.inf), np.full((K, 2), -np.inf)
+        np.minimum.at(g0, tgi, lo)
+        np.maximum.at(top, tgi, hi)
+        used = np.isfinite(g0[:, 0])
+        g0[~used], top[~used] = 0.0, 0.0
+    spans = top - g0
+    span = spans.max(axis=0)
+    cover = float(np.sum(spans[:, 0] * spans[:, 1]))
+    cell = max(float(np.sqrt(max(cover, 1e-300) / len(ids))), 1e-12)
+    lo, hi = lo - g0[tgi], hi - g0[tgi]
     while True:  # coarsen until the binned entries stay O(T) (big or long triangles)
         dims = np.maximum(np.ceil(span / cell).astype(np.int64), 1)
-        i0 = np.clip(((lo - g0) / cell).astype(np.int64), 0, dims - 1)
-        i1 = np.clip(((hi - g0) / cell).astype(np.int64), 0, dims - 1)
+        i0 = np.clip((lo / cell).astype(np.int64), 0, dims - 1)
+        i1 = np.clip((hi / cell).astype(np.int64), 0, dims - 1)
         nu = i1[:, 0] - i0[:, 0] + 1
         nw = i1[:, 1] - i0[:, 1] + 1
         per = nu * nw
@@ -63,16 +80,16 @@ def ray_crossings(points: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarra
     k = np.arange(len(tri)) - np.repeat(np.cumsum(per) - per, per)
     cu = i0[tri, 0] + k % nu[tri]
     cw = i0[tri, 1] + k // nu[tri]
-    cid = cu * dims[1] + cw
-    order = np.argsort(cid, kind="stable")
+    cid = (tgi[tri] * dims[0] + cu) * dims[1] + cw
+    order = np.argsort(cid)  # any order within a cell (integer counts)
     cid, tri = cid[order], ids[tri[order]]
-    ncell = int(dims[0] * dims[1])
+    ncell = int(K * dims[0] * dims[1])
     start = np.searchsorted(cid, np.arange(ncell + 1))
     p2 = points[:, [u, w]]
-    pc = np.floor((p2 - g0) / cell).astype(np.int64)
+    pc = np.floor((p2 - g0[pg]) / cell).astype(np.int64)
     in_grid = np.all((pc >= 0) & (pc < dims), axis=1)
     pid = np.nonzero(in_grid)[0]
-    pcell = pc[pid, 0] * dims[1] + pc[pid, 1]
+    pcell = (pg[pid] * dims[0] + pc[pid, 0]) * dims[1] + pc[pid, 1]
     lens = start[pcell + 1] - start[pcell]
     pt = np.repeat(pid, lens)
     first = np.repeat(start[pcell] - (np.cumsum(lens) - lens), lens)

@@ -22,9 +22,10 @@ or lies within `tau` of the nearest hand vertex (then within `tau` of the hand s
 
 from __future__ import annotations
 
+import multiprocessing
 import os
-import threading
 import time
+import warnings
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -32,7 +33,7 @@ import numpy as np
 from egophi.sim.formats.label_schema import key_of
 from egophi.sim.formats.labels import empty_outputs
 from egophi.sim.formats.sequence import SIDES
-from egophi.sim.label.backends.cpu_mask import hand_closed, hand_contact
+from egophi.sim.label.backends.cpu_mask import hand_closed, object_contact
 from egophi.sim.label.driver import Executor, drive
 from egophi.sim.label.inputs import hand_sets, object_pose_inputs
 from egophi.sim.physics import contact as _contact
@@ -72,13 +73,14 @@ class CpuExecutor(Executor):
     Args:
       seq: the sequence; obj: its `ArticulatedObject`; params: `ContactParams`.
       r_cap: zone radius of the part grids (the scene's delta; >= params.delta).
-      threads: worker threads (default: the CPUs this process may use).
-      chunk: frames labelled together by one thread.
+      workers: worker processes (default: the CPUs this process may use); forked from this
+        process at the first batch (where the platform forks; else threads).
+      chunk: frames labelled together by one worker.
     """
 
     desc = "label cpu"
 
-    def __init__(self, seq, obj, params, r_cap: float | None = None, threads: int | None = None,
+    def __init__(self, seq, obj, params, r_cap: float | None = None, workers: int | None = None,
                  chunk: int = 8):
         from egophi.sim.core.errors import InputError
         from egophi.sim.geometry import tri_grid_build
@@ -102,24 +104,21 @@ class CpuExecutor(Executor):
         self.tf = np.asarray(obj.part_transforms(arti, rot, trans), np.float64)  # world <- part
         self.inv = np.linalg.inv(self.tf)
         self.posed = obj.pose(arti, rot, trans)
-        self.threads = max(1, int(threads or len(os.sched_getaffinity(0))))
+        self.workers = max(1, int(workers or len(os.sched_getaffinity(0))))
         self.chunk = max(1, int(chunk))
-        self.batch = self.chunk * self.threads
-        self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
+        self.batch = self.chunk * self.workers
+        self._pool = None
+        self.closed = {s: self.nv[s] > 0 and self.hands[s][1] is not None
+                       and hand_closed(self.hands[s][1], self.nv[s]) for s in SIDES}
         if not self.spanning:
             self.grids = tri_grid_build.build_object_grids(obj, self.r_cap, self.rule)[0]
             self.pruned = [prune_grid(g, self.tverts, self.faces) for g in self.grids]
             self.pseudo = part_pseudonormals(self.tverts, self.faces, obj.parts)
             self.weld_parts = self._part_weld()
             self.searches = self._part_searches()
-        self.extra = {"sign_rule": self.rule, "threads": self.threads, "own_weld_frames": 0,
+        self.extra = {"sign_rule": self.rule, "workers": self.workers, "own_weld_frames": 0,
                       "reference_rows": 0}
         self.loop_s = 0.0
-        self._lock = threading.Lock()
-
-    def _count(self, key: str, n: int) -> None:
-        with self._lock:  # chunks run on several threads
-            self.extra[key] += int(n)
 
     def _part_weld(self) -> np.ndarray:
         """Weld representative of each vertex when every part is welded on its own."""
@@ -163,6 +162,18 @@ class CpuExecutor(Executor):
             faces.append(tri)
         return self._pick(dists, faces)
 
+    def _says_inside(self, points: np.ndarray, face: np.ndarray) -> np.ndarray:
+        """(N,) the pseudo-normal of each point's closest feature on its triangle says inside
+        (`surface_query.surface_at(...).dist < 0`, without normals and reaction weights)."""
+        from egophi.sim.geometry import triangles as tg
+
+        tri = self.tverts[self.faces[face]]
+        q, bary = tg.closest_point_xp(np, points, tri[:, 0], tri[:, 1], tri[:, 2])
+        u = points - q
+        pn = surface_query._feature_pseudonormal(np, bary, face, self.pseudo, self.faces)
+        r = np.linalg.norm(u, axis=-1)
+        return (r > surface_query.ON_SURFACE_EPS) & (np.sum(u * pn, -1) < 0)
+
     def _searched(self, pp: np.ndarray):
         """(`_pick` of the exact part searches (any distance), inside: some part's own closest
         feature says so) of points (P, M, 3) in the part frames."""
@@ -173,9 +184,7 @@ class CpuExecutor(Executor):
             if len(search.good_ids):
                 d, tri = search.nearest(pp[gi], search.upper_bound(pp[gi]))[:2]
                 ok = np.flatnonzero(tri >= 0)
-                own = surface_query.surface_at(pp[gi, ok], self.tverts, self.faces, tri[ok],
-                                               self.pseudo)
-                inside[ok] |= own.dist < 0
+                inside[ok] |= self._says_inside(pp[gi, ok], tri[ok])
             dists.append(d)
             faces.append(tri)
         return (*self._pick(dists, faces), inside)
@@ -234,10 +243,8 @@ class CpuExecutor(Executor):
             unc |= res.uncertain & ~res.inside  # overflow leaves
             deep |= res.inside & (res.dist > g.r_cap)  # inside this part, deeper than r_cap
             if self.rule == "pseudonormal":
-                ok = np.flatnonzero(res.face >= 0)
-                own = surface_query.surface_at(pp[gi, ok], self.tverts, self.faces, res.face[ok],
-                                          self.pseudo)
-                inside[ok] |= (own.dist < 0) & ((res.dist[ok] <= self.r_cap) | res.inside[ok])
+                ok = np.flatnonzero((res.face >= 0) & ((res.dist <= self.r_cap) | res.inside))
+                inside[ok] |= self._says_inside(pp[gi, ok], res.face[ok])
             dists.append(res.dist)
             faces.append(res.face)
         face, best, switched = self._pick(dists, faces)  # the coincident-surface tie rule
@@ -269,9 +276,11 @@ class CpuExecutor(Executor):
                                              < AMBIGUOUS_BAND)))
         return q
 
-    def _chunk(self, lo: int, hi: int) -> dict:
+    def _chunk(self, lo: int, hi: int) -> tuple[dict, dict]:
+        """Labels of frames [lo, hi) and the counts for `meta` (own_weld_frames, reference_rows)."""
         from egophi.sim.geometry import tri_grid
 
+        counts = {"own_weld_frames": 0, "reference_rows": 0}
         B = hi - lo
         params = self.params
         pts, ok = self._points(lo, hi)
@@ -301,13 +310,13 @@ class CpuExecutor(Executor):
             for f in np.unique(fr):
                 if not np.array_equal(_weld_key(self.posed[f]), self.weld_parts):
                     unc |= fr == f
-                    self._count("own_weld_frames", 1)
+                    counts["own_weld_frames"] += 1
         for f in np.unique(fr[unc]):
             sel = np.flatnonzero((fr == f) & unc)
             r = self._frame_reference(f, rp[sel], amb)
             for name in ("dist", "closest", "normal", "face", "bary"):
                 getattr(q, name)[sel] = getattr(r, name)
-            self._count("reference_rows", len(sel))
+            counts["reference_rows"] += len(sel)
         okr = q.face >= 0
         force, contact, dist = _contact.penalty_forces(q.dist, q.normal, okr, params)
         out = empty_outputs(B, self.nv, self.num_object_verts)
@@ -334,42 +343,59 @@ class CpuExecutor(Executor):
             out[key_of(s, "contact")][bi[m], vi[m] - off] = contact[m]
             out[key_of(s, "dist")][bi[m], vi[m] - off] = dist[m]
             off += n
-        for b in range(B):
-            out[key_of("object", "contact")][b] = self._object_mask(lo + b, receives[b])
-        out["ambiguous"] = amb[lo:hi]
-        return out
-
-    def _hand_closed(self, side: str) -> bool:
-        """The hand's faces form a surface without boundary (cached per side)."""
-        key = f"closed_{side}"
-        if key not in self.__dict__:
-            self.__dict__[key] = hand_closed(self.hands[side][1], self.nv[side])
-        return self.__dict__[key]
-
-    def _object_mask(self, f: int, receives: np.ndarray) -> np.ndarray:
-        """`physics.contact.object_contact_reference` of frame f (`cpu_mask.hand_contact` per hand)."""
-        contact = receives.copy()
+        hands = []
         for s in SIDES:
             verts, faces, valid = self.hands[s]
-            if self.nv[s] and faces is not None and valid[f]:
-                hand_contact(self.posed[f], contact, verts[f], faces, self.params.tau,
-                             self._hand_closed(s))
-        return contact
+            if self.nv[s] and faces is not None:
+                fr_s = np.flatnonzero(valid[lo:hi])
+                hands.append((fr_s, verts[lo + fr_s], faces, self.closed[s]))
+        object_contact(self.posed[lo:hi], receives, hands, params.tau)
+        out[key_of("object", "contact")][:] = receives
+        out["ambiguous"] = amb[lo:hi]
+        return out, counts
 
     # -- the driver's interface ----------------------------------------------------------------
 
-    def dispatch(self, lo: int, hi: int, zone) -> dict:
+    def _workers(self):
+        """The worker pool, started at the first call (forked: the children share this
+        executor's arrays); None for one worker."""
+        if self._pool is None and self.workers > 1:
+            if "fork" in multiprocessing.get_all_start_methods():
+                with warnings.catch_warnings():  # JAX warns of fork; the children run numpy only
+                    warnings.simplefilter("ignore", RuntimeWarning)
+                    # fork: the children inherit `self` (nothing is pickled)
+                    self._pool = multiprocessing.get_context("fork").Pool(
+                        self.workers, initializer=_init_worker, initargs=(self,))
+            else:
+                self._pool = ThreadPoolExecutor(self.workers)
+        return self._pool
+
+    def dispatch(self, lo: int, hi: int, zone):
         t0 = time.perf_counter()
         if self.spanning:  # no part grid holds the spanning faces: the reference
-            out = self.fallback(np.arange(lo, hi))
+            handle = self.fallback(np.arange(lo, hi))
         else:
             cuts = list(range(lo, hi, self.chunk)) + [hi]
             spans = list(zip(cuts[:-1], cuts[1:]))
-            if self._pool is None or len(spans) == 1:
-                parts = [self._chunk(a, b) for a, b in spans]
+            pool = self._workers() if len(spans) > 1 else None
+            if pool is None:
+                handle = [self._chunk(a, b) for a, b in spans]
+            elif isinstance(pool, ThreadPoolExecutor):
+                handle = list(pool.map(lambda ab: self._chunk(*ab), spans))
             else:
-                parts = list(self._pool.map(lambda ab: self._chunk(*ab), spans))
-            out = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+                handle = pool.map_async(_forked_chunk, spans)  # collected in `fetch`
+        self.loop_s += time.perf_counter() - t0
+        return handle
+
+    def fetch(self, handle) -> dict:
+        if isinstance(handle, dict):
+            return handle
+        t0 = time.perf_counter()
+        parts = handle if isinstance(handle, list) else handle.get()
+        for _, counts in parts:
+            for k, n in counts.items():
+                self.extra[k] += int(n)
+        out = {k: np.concatenate([p[k] for p, _ in parts]) for k in parts[0][0]}
         self.loop_s += time.perf_counter() - t0
         return out
 
@@ -379,8 +405,12 @@ class CpuExecutor(Executor):
         return reference_frames(self.seq, self.obj, self.params, frames, self.rule)
 
     def finish(self, zone) -> None:
-        if self._pool is not None:
+        if isinstance(self._pool, ThreadPoolExecutor):
             self._pool.shutdown()
+        elif self._pool is not None:
+            self._pool.close()
+            self._pool.join()
+        self._pool = None
 
     def meta(self) -> dict:
         return {"device": "cpu", **self.extra, "spanning_faces": self.spanning,
@@ -388,13 +418,26 @@ class CpuExecutor(Executor):
                 "timing": {"loop_s": round(self.loop_s, 3)}}
 
 
-def label_sequence(seq, params, obj=None, r_cap=None, threads=None, progress=True):
+_WORKER: CpuExecutor | None = None  # a forked worker's copy of its executor
+
+
+def _init_worker(ex: CpuExecutor) -> None:
+    global _WORKER
+    _WORKER = ex
+
+
+def _forked_chunk(span: tuple[int, int]) -> tuple[dict, dict]:
+    """`CpuExecutor._chunk` in a forked worker."""
+    return _WORKER._chunk(*span)
+
+
+def label_sequence(seq, params, obj=None, r_cap=None, workers=None, progress=True):
     """Exact labels of a sequence on every CPU core (`drive` of a `CpuExecutor`).
 
     Args:
       seq: the sequence; params: `ContactParams`.
       obj: its `ArticulatedObject` (default `load_object(seq.object)`).
-      r_cap: grid zone radius (default params.delta); threads: worker threads.
+      r_cap: grid zone radius (default params.delta); workers: worker processes.
 
     Returns:
       (dense label arrays dict, backend meta dict).
@@ -403,4 +446,4 @@ def label_sequence(seq, params, obj=None, r_cap=None, threads=None, progress=Tru
         from egophi.sim.objects.load import load_object
 
         obj = load_object(str(seq.object))
-    return drive(CpuExecutor(seq, obj, params, r_cap, threads), progress)
+    return drive(CpuExecutor(seq, obj, params, r_cap, workers), progress)

@@ -1,8 +1,9 @@
-"""Exact object contact mask of one frame and hand on the host (the `cpu` backend's).
+"""Exact object contact mask of a chunk of frames on the host (the `cpu` backend's).
 
-`physics.contact.object_contact_reference` decides each object vertex in the hand's box grown by `tau`
-with a full `reference_query` against the hand (`s < tau`, the sign of the closest sheet).
-`hand_contact` gives the same answer deciding most vertices without it:
+`physics.contact.object_contact_reference` decides each object vertex in a hand's box grown by
+`tau` with a full `reference_query` against the hand (`s < tau`, the sign of the closest sheet).
+`object_contact` gives the same answer for every (frame, hand) of a chunk at once, deciding most
+vertices without it:
 
   * a hand vertex within `tau`: the surface is within `tau`, so `s < tau`;
   * closed hands (every edge used once in each direction: signed ray crossings are winding
@@ -14,7 +15,11 @@ with a full `reference_query` against the hand (`s < tau`, the sign of the close
     is certain (every equally close triangle says inside through a manifold, non-tangent
     feature).
 
-The rest (open hands such as MANO's wrist, uncertain signs) get `reference_query`.
+The rest (open hands such as MANO's wrist, uncertain signs) get `reference_query`, hand by hand.
+The K hands of a chunk are one mesh of K disjoint copies; the spatial searches (KD-trees, ray
+bins) keep the copies apart with a fourth coordinate `k * BIG` (BIG a power of two beyond every
+search radius, so same-copy distances are bit for bit the 3D ones and other copies are never
+within reach).
 """
 
 from __future__ import annotations
@@ -35,19 +40,57 @@ def hand_closed(faces: np.ndarray, num_verts: int) -> bool:
     return tg.ambiguous_features(faces, topo, np.ones(len(faces), bool))[2]
 
 
-def _within(points: np.ndarray, tri: np.ndarray, r: float) -> np.ndarray:
-    """(N,) bool: some triangle of `tri` (T, 3, 3) lies closer than `r` to the point (exact:
-    bounding-sphere ball queries, then point-triangle distances)."""
-    from scipy.spatial import cKDTree
+def _tagged(x: np.ndarray, group: np.ndarray, big: float) -> np.ndarray:
+    """(N, 4) points with the fourth coordinate group * big (exact: big is a power of two)."""
+    return np.column_stack([x, group * big])
 
-    from egophi.sim.geometry import triangles as tg
+
+RADIUS_CLASSES = (0.5, 0.9)  # quantiles of the triangles' bounding radii: one search per class
+
+
+def _sphere_pairs(points, gp, tri, gt, reach) -> tuple[np.ndarray, np.ndarray]:
+    """(point, triangle) pairs, by point then triangle, of the points' own copies whose
+    bounding sphere (centroid, radius) lies within `reach` (N,) of the point: every triangle
+    closer than `reach` is among them. Triangles are searched in classes of similar radius
+    (a few long hand edges would widen every search)."""
+    from scipy.spatial import cKDTree
 
     centroid = tri.mean(1)
     radius = np.sqrt(np.max(np.sum((tri - centroid[:, None]) ** 2, -1), 1))
-    res = cKDTree(centroid).query_ball_point(points, r + float(radius.max()))
-    lens = np.fromiter(map(len, res), np.int64, len(res))
-    pi = np.repeat(np.arange(len(points)), lens)
-    ti = np.fromiter(itertools.chain.from_iterable(res), np.int64, int(lens.sum()))
+    big = _separation(points, centroid, float(np.max(reach, initial=0.0) + radius.max(initial=0.0)))
+    x4 = _tagged(points, gp, big)
+    cuts = np.unique(np.quantile(radius, RADIUS_CLASSES)) if len(radius) else []
+    cls = np.searchsorted(cuts, radius)
+    pis, tis = [], []
+    for c in np.unique(cls):
+        ids = np.flatnonzero(cls == c)
+        tree = cKDTree(_tagged(centroid[ids], gt[ids], big))
+        res = tree.query_ball_point(x4, reach * (1 + 1e-9) + 1e-12 + radius[ids].max())
+        lens = np.fromiter(map(len, res), np.int64, len(res))
+        pi = np.repeat(np.arange(len(res)), lens)
+        ti = ids[np.fromiter(itertools.chain.from_iterable(res), np.int64, int(lens.sum()))]
+        rel = points[pi] - centroid[ti]
+        lim = reach[pi] + radius[ti]
+        keep = np.einsum("kj,kj->k", rel, rel) <= lim * lim * (1 + 1e-9) + 1e-24
+        pis.append(pi[keep])
+        tis.append(ti[keep])
+    pi, ti = (np.concatenate(pis), np.concatenate(tis)) if pis else (np.zeros(0, np.int64),) * 2
+    order = np.lexsort((ti, pi))
+    return pi[order], ti[order]
+
+
+def _separation(points, others, reach: float) -> float:
+    """A power of two beyond every distance between points of one copy and any `reach`."""
+    span = max(float(np.ptp(np.concatenate([points, others]), 0).max(initial=0.0)), 0.0)
+    return float(2.0 ** np.ceil(np.log2(4 * (span + reach) + 1)))
+
+
+def _within(points, gp, tri, gt, r: float) -> np.ndarray:
+    """(N,) bool: some triangle of the point's copy (`tri` (T, 3, 3), copies `gt`) lies closer
+    than `r` (exact: bounding-sphere searches, then point-triangle distances)."""
+    from egophi.sim.geometry import triangles as tg
+
+    pi, ti = _sphere_pairs(points, gp, tri, gt, np.full(len(points), r))
     out = np.zeros(len(points), bool)
     if len(pi):
         x = points[pi]
@@ -57,35 +100,34 @@ def _within(points: np.ndarray, tri: np.ndarray, r: float) -> np.ndarray:
     return out
 
 
-def _inside_by_sheet(points, hv, faces, d_vertex) -> np.ndarray:
-    """(N,) bool: the closest sheet of the hand says inside (pseudo-normal of the closest feature,
-    as `reference_query(..., union=False)`), where that is certain; False where the sign is
-    positive or not certain (open or non-manifold feature, nearly tangent approach, equally
-    close triangles voting differently): the caller asks the reference for those.
+def _inside_by_sheet(points, gp, hv, gv, faces, d_vertex) -> np.ndarray:
+    """(N,) bool: the closest sheet of the point's hand (copy `gp` of the hands `hv` (V, 3),
+    vertex copies `gv`, `faces` (T, 3) into `hv`) says inside (pseudo-normal of the closest
+    feature, as `reference_query(..., union=False)`), where that is certain; False where the
+    sign is positive or not certain (open or non-manifold feature, nearly tangent approach,
+    equally close triangles voting differently): the caller asks the reference for those.
 
-    `d_vertex`: (N,) distance to the nearest hand vertex (an upper bound of the distance)."""
-    from scipy.spatial import cKDTree
-
+    `d_vertex`: (N,) distance to the nearest vertex of the point's hand (an upper bound of the
+    distance)."""
     from egophi.sim.geometry import triangles as tg
-    from egophi.sim.geometry.mesh_check import weld
+    from egophi.sim.geometry.mesh_check import weld_map
     from egophi.sim.physics.reference import _signs
 
-    wf = weld(hv, faces)
+    # only the copies that hold points, re-indexed
+    keep_v = np.isin(gv, np.unique(gp))
+    index = np.cumsum(keep_v) - 1
+    hv, gv = hv[keep_v], gv[keep_v]
+    faces = index[faces[keep_v[faces[:, 0]]]]
+    big = _separation(hv, points, 0.0)
+    wf = weld_map(_tagged(hv, gv, big))[faces]  # welded within each copy only
     topo = tg.mesh_topology(wf, len(hv))
     fn, en, vn, degenerate = tg.pseudonormals_xp(np, hv, topo)
     pseudo = surface_query.PseudoNormals(face=fn, edge=en, vert=vn)
     edge_bad, vert_bad, _ = tg.ambiguous_features(wf, topo, ~degenerate)
     good = np.flatnonzero(~degenerate)
-    tri = hv[wf[good]]
-    centroid = tri.mean(1)
-    radius = np.sqrt(np.max(np.sum((tri - centroid[:, None]) ** 2, -1), 1))
-    r = d_vertex * (1 + 1e-9) + 1e-12 + float(radius.max())
-    res = cKDTree(centroid).query_ball_point(points, r)
-    lens = np.fromiter(map(len, res), np.int64, len(res))
-    pi = np.repeat(np.arange(len(points)), lens)
-    ti = good[np.fromiter(itertools.chain.from_iterable(res), np.int64, int(lens.sum()))]
-    order = np.lexsort((ti, pi))  # pairs by point, then by face id (the reference's order)
-    pi, ti = pi[order], ti[order]
+    reach = d_vertex * (1 + 1e-9) + 1e-12
+    pi, ti = _sphere_pairs(points, gp, hv[wf[good]], gv[wf[good, 0]], reach)
+    ti = good[ti]  # by point, then by face id (the reference's order)
     out = np.zeros(len(points), bool)
     if not len(pi):
         return out
@@ -104,41 +146,80 @@ def _inside_by_sheet(points, hv, faces, d_vertex) -> np.ndarray:
     return out
 
 
-def hand_contact(ov: np.ndarray, contact: np.ndarray, hv: np.ndarray, faces: np.ndarray,
-                 tau: float, closed: bool) -> None:
-    """Mark in `contact` (V_O,) the object vertices `ov` (V_O, 3) with signed distance below
-    `tau` to the hand (hv (N, 3), faces (T, 3)); vertices already marked are skipped.
+def object_contact(ov: np.ndarray, contact: np.ndarray, hands: list, tau: float) -> None:
+    """Mark in `contact` (B, V_O) the object vertices `ov` (B, V_O, 3) of a chunk of B frames
+    with signed distance below `tau` to some hand; vertices already marked are skipped.
 
-    `closed`: `hand_closed(faces, N)` (enables the ray-parity shortcuts)."""
+    Args:
+      ov: posed object vertices; contact: the mask so far (e.g. the vertices receiving force).
+      hands: one (frames (k,), verts (k, N, 3), faces (T, 3), closed) per hand mesh (side):
+        the frame (row of `ov`) of each of its k posed copies; `closed`:
+        `hand_closed(faces, N)` (enables the ray-parity shortcuts).
+    """
     from scipy.spatial import cKDTree
 
     from egophi.sim.geometry.winding import ray_crossings
 
-    lo, hi = hv.min(0) - tau, hv.max(0) + tau
-    cand = np.flatnonzero(~contact & np.all((ov >= lo) & (ov <= hi), axis=1))
-    if not len(cand):
+    # the K hand copies as one mesh: vertices hv (K N, 3) of groups gv, faces into hv
+    cf, hv, gv, hf, gt, closed, lo, hi, edge, base = ([] for _ in range(10))
+    k0 = v0 = 0
+    for frames, verts, faces, is_closed in hands:
+        k, n = verts.shape[:2]
+        if not k or not n:
+            continue
+        cf.append(np.asarray(frames, np.int64))
+        hv.append(verts.reshape(-1, 3))
+        gv.append(np.repeat(np.arange(k0, k0 + k), n))
+        hf.append((faces[None] + v0 + n * np.arange(k)[:, None, None]).reshape(-1, 3))
+        gt.append(np.repeat(np.arange(k0, k0 + k), len(faces)))
+        closed.append(np.full(k, bool(is_closed)))
+        lo.append(verts.min(1))
+        hi.append(verts.max(1))
+        t = verts[:, faces]  # (k, T, 3, 3)
+        edge.append(np.sqrt(np.sum((t - np.roll(t, 1, axis=2)) ** 2, -1).max((1, 2))))
+        base.append(v0 + n * np.arange(k))
+        k0, v0 = k0 + k, v0 + k * n
+    if not k0:
         return
-    tri = hv[faces]
-    edge = np.sqrt(np.max(np.sum((tri - np.roll(tri, 1, axis=1)) ** 2, -1)))
-    tree = cKDTree(hv)
-    d, _ = tree.query(ov[cand], distance_upper_bound=tau + edge)
+    cf, hv, gv, hf, gt, closed, lo, hi, edge, base = map(
+        np.concatenate, (cf, hv, gv, hf, gt, closed, lo, hi, edge, base))
+    # candidates: (copy, object vertex) in the copy's box grown by tau, not yet marked
+    box = np.all((ov[cf] >= lo[:, None] - tau) & (ov[cf] <= hi[:, None] + tau), -1)
+    gp, vi = np.nonzero(box & ~contact[cf])
+    if not len(gp):
+        return
+    x = ov[cf[gp], vi]
+    tri = hv[hf]
+    big = _separation(hv, x, tau + float(edge.max()))
+    tree = cKDTree(_tagged(hv, gv, big))
+    d, _ = tree.query(_tagged(x, gp, big), distance_upper_bound=tau + float(edge.max()))
     near = d < tau  # a hand vertex within tau: the hand surface is within tau
-    contact[cand[near]] = True
-    rest = cand[~near]
-    if len(rest) and closed:
-        count, unsure = ray_crossings(ov[rest], tri[:, 0], tri[:, 1], tri[:, 2], 0)
+    mark = near.copy()
+    rest = np.flatnonzero(~near & closed[gp])
+    if len(rest):
+        count, unsure = ray_crossings(x[rest], tri[:, 0], tri[:, 1], tri[:, 2], 0,
+                                      (gp[rest], gt, k0))
         outside = (count == 0) & ~unsure
-        mid = d[~near] < tau + edge  # the surface may lie within tau
+        # a triangle within tau has a corner within tau + 2/3 of its longest edge
+        mid = d[rest] < tau + edge[gp[rest]] * (2 / 3)
         within = np.zeros(len(rest), bool)
         if mid.any():
-            within[mid] = _within(ov[rest[mid]], tri, tau)
-        contact[rest[within]] = True  # unsigned distance below tau: s < tau
-        keep = ~outside & ~within  # inside (or unsure), farther than tau
-        rest, d_rest = rest[keep], d[~near][keep]
+            m = rest[mid]
+            within[mid] = _within(x[m], gp[m], tri, gt, tau)
+        mark[rest[within]] = True  # unsigned distance below tau: s < tau
+        rest = rest[~outside & ~within]  # inside (or unsure), farther than tau
         if len(rest):  # the closest sheet's sign where it is certain
-            d_rest = np.where(np.isfinite(d_rest), d_rest, tree.query(ov[rest])[0])
-            sure = _inside_by_sheet(ov[rest], hv, faces, d_rest)
-            contact[rest[sure]] = True
+            d_rest = d[rest]
+            far = ~np.isfinite(d_rest)
+            if far.any():
+                d_rest[far] = tree.query(_tagged(x[rest[far]], gp[rest[far]], big))[0]
+            sure = _inside_by_sheet(x[rest], gp[rest], hv, gv, hf, d_rest)
+            mark[rest[sure]] = True
             rest = rest[~sure]
-    if len(rest):
-        contact[rest] = _contact.reference_query(ov[rest], hv, faces, union=False).dist < tau
+    rest = np.concatenate([rest, np.flatnonzero(~near & ~closed[gp])])
+    for k in np.unique(gp[rest]):  # the reference, hand by hand
+        sel = rest[gp[rest] == k]
+        own = gt == k
+        vk = hv[gv == k]
+        mark[sel] = _contact.reference_query(x[sel], vk, hf[own] - base[k], union=False).dist < tau
+    contact[cf[gp[mark]], vi[mark]] = True
