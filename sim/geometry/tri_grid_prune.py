@@ -1,14 +1,16 @@
 """Exact nearest triangle from a part grid with bound pruning (host, numpy float64).
 
-`geometry.tri_grid.query` evaluates every listed triangle of a point's leaf (padded to the longest
-list); here the listed groups are first bounded: a lower bound `lb(p, g)` (distance to the
-group's bounding cylinder and sphere, `geometry.tri_grid.lower_bound`) and an upper bound `ub(p)` = the
-smallest distance to an anchor point lying on a listed group's surface (the centroid of its
-first triangle). The nearest triangle lies in a group with `lb <= ub`, so only those are
-evaluated, as one flat list of (point, triangle) pairs. The result is the same as
-`geometry.tri_grid.query` with every listed group evaluated (same minimum, the first minimal triangle in
-list order); no certificate can fail, so only `OVERFLOW` leaves and points inside deeper than
-`r_cap` are `uncertain`.
+`geometry.tri_grid.query` evaluates every listed triangle of a point's leaf (padded to the
+longest list); here the listed groups are first bounded: a lower bound `lb(p, g)` (distance to
+the group's bounding cylinder and sphere, `geometry.tri_grid.lower_bound`) and an upper bound
+`ub(p)` of the distance to the nearest listed triangle: the distance to the nearest vertex or
+centroid of the part (a KD-tree) where that is within `r_cap` (then the listed groups hold the
+nearest triangle, grid guarantee (1)), else the smallest distance to an anchor point lying on
+a listed group's surface (the centroid of its first triangle). The nearest triangle lies in a
+group with `lb <= ub`, so only those are evaluated, as one flat list of (point, triangle)
+pairs. The result is the same as `geometry.tri_grid.query` with every listed group evaluated
+(same minimum, the first minimal triangle in list order); no certificate can fail, so only
+`OVERFLOW` leaves and points inside deeper than `r_cap` are `uncertain`.
 """
 
 from __future__ import annotations
@@ -39,6 +41,7 @@ class PrunedGrid:
       grid: the `PartGrid`; verts (V, 3), faces (T, 3): the template mesh (float64, int64).
       ptr: (R + 1,) start of each leaf row's list in `ids`; ids: (sum of list lengths,) groups.
       anchor: (G, 3) a point on each group's surface (the centroid of its first triangle).
+      surface: `scipy.spatial.cKDTree` of the vertices and centroids of the part's triangles.
     """
 
     grid: PartGrid
@@ -47,6 +50,7 @@ class PrunedGrid:
     ptr: np.ndarray
     ids: np.ndarray
     anchor: np.ndarray
+    surface: object
 
 
 def prune_grid(grid: PartGrid, verts: np.ndarray, faces: np.ndarray) -> PrunedGrid:
@@ -55,10 +59,17 @@ def prune_grid(grid: PartGrid, verts: np.ndarray, faces: np.ndarray) -> PrunedGr
     faces = np.asarray(faces, np.int64)
     ok = grid.lists >= 0
     ptr = np.concatenate([[0], np.cumsum(ok.sum(1))]).astype(np.int64)
+    from scipy.spatial import cKDTree
+
     first = np.asarray(grid.groups)[:, 0]
     anchor = verts[faces[np.maximum(first, 0)]].mean(1)
+    own = np.asarray(grid.groups).reshape(-1)
+    own = faces[own[own >= 0]]
+    sample = np.concatenate([verts[np.unique(own)], verts[own].mean(1)]) if len(own) \
+        else np.zeros((1, 3)) + np.inf
     return PrunedGrid(grid=grid, verts=verts, faces=faces, ptr=ptr,
-                      ids=grid.lists[ok].astype(np.int64), anchor=anchor)
+                      ids=grid.lists[ok].astype(np.int64), anchor=anchor,
+                      surface=cKDTree(sample))
 
 
 def query_pruned(pg: PrunedGrid, points: np.ndarray) -> NearestResult:
@@ -84,11 +95,14 @@ def query_pruned(pg: PrunedGrid, points: np.ndarray) -> NearestResult:
         pi = np.repeat(np.arange(n), lens)  # pairs grouped by point, in list order
         off = np.cumsum(lens) - lens
         g = pg.ids[np.arange(total) - np.repeat(off - start, lens)]
-        rel = p[pi] - pg.anchor[g]
-        seg = off[lens > 0]
-        who = np.flatnonzero(lens > 0)
-        ub = np.full(n, np.inf)
-        ub[who] = np.sqrt(np.minimum.reduceat(np.einsum("kj,kj->k", rel, rel), seg))
+        # within r_cap (strictly: rounding) the nearest listed triangle is the nearest one
+        ub = pg.surface.query(p, distance_upper_bound=grid.r_cap * (1 - 1e-9))[0]
+        need = ~np.isfinite(ub) & (lens > 0)
+        if need.any():  # else the nearest anchor of a listed group
+            sel = np.flatnonzero(need[pi])
+            rel = p[pi[sel]] - pg.anchor[g[sel]]
+            seg = np.flatnonzero(np.r_[True, pi[sel][1:] != pi[sel][:-1]])
+            ub[pi[sel][seg]] = np.sqrt(np.minimum.reduceat(np.einsum("kj,kj->k", rel, rel), seg))
         # sphere bound on every pair, then the cylinder bound on the survivors
         c = p[pi] - grid.centre[g]
         keep = np.sqrt(np.einsum("kj,kj->k", c, c)) - grid.sphere[g] <= ub[pi] + TOL

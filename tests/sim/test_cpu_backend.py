@@ -90,7 +90,7 @@ def test_deep_penetration_and_threads():
     ref = _reference(deep, obj)
     assert np.nanmin(np.where(np.isfinite(ref["left_dist"]), ref["left_dist"], 0)) < -0.025
     for threads, chunk in ((1, 1), (2, 3)):
-        ex = cpu.CpuExecutor(deep, obj, PARAMS, threads=threads, chunk=chunk)
+        ex = cpu.CpuExecutor(deep, obj, PARAMS, workers=threads, chunk=chunk)
         from egophi.sim.label.driver import drive
 
         out, _ = drive(ex, progress=False)

@@ -61,10 +61,17 @@ def part_pseudonormals(verts, faces, parts) -> surface_query.PseudoNormals:
 
 
 def _weld_key(verts) -> np.ndarray:
-    """Weld representative of every vertex (`geometry.mesh_check.weld_map`)."""
-    from egophi.sim.geometry.mesh_check import weld_map
-
-    return weld_map(np.asarray(verts, np.float64))
+    """Weld representative of every vertex: the first vertex at its exact position (the same
+    map as `geometry.mesh_check.weld_map`, by a lexicographic sort of the coordinates)."""
+    v = np.asarray(verts, np.float64)
+    if not len(v):
+        return np.zeros(0, np.int64)
+    order = np.lexsort((v[:, 2], v[:, 1], v[:, 0]))  # stable: equal rows by index
+    sv = v[order]
+    start = np.r_[True, np.any(sv[1:] != sv[:-1], axis=1)]
+    rep = np.empty(len(v), np.int64)
+    rep[order] = order[np.flatnonzero(start)[np.cumsum(start) - 1]]
+    return rep
 
 
 class CpuExecutor(Executor):

@@ -48,49 +48,65 @@ def _tagged(x: np.ndarray, group: np.ndarray, big: float) -> np.ndarray:
 RADIUS_CLASSES = (0.5, 0.9)  # quantiles of the triangles' bounding radii: one search per class
 
 
-def _sphere_pairs(points, gp, tri, gt, reach) -> tuple[np.ndarray, np.ndarray]:
-    """(point, triangle) pairs, by point then triangle, of the points' own copies whose
-    bounding sphere (centroid, radius) lies within `reach` (N,) of the point: every triangle
-    closer than `reach` is among them. Triangles are searched in classes of similar radius
-    (a few long hand edges would widen every search)."""
-    from scipy.spatial import cKDTree
+class _Spheres:
+    """Bounding spheres (centroid, radius) of the triangles of all copies, searched in classes
+    of similar radius (a few long hand edges would widen every search).
 
-    centroid = tri.mean(1)
-    radius = np.sqrt(np.max(np.sum((tri - centroid[:, None]) ** 2, -1), 1))
-    big = _separation(points, centroid, float(np.max(reach, initial=0.0) + radius.max(initial=0.0)))
-    x4 = _tagged(points, gp, big)
-    cuts = np.unique(np.quantile(radius, RADIUS_CLASSES)) if len(radius) else []
-    cls = np.searchsorted(cuts, radius)
-    pis, tis = [], []
-    for c in np.unique(cls):
-        ids = np.flatnonzero(cls == c)
-        tree = cKDTree(_tagged(centroid[ids], gt[ids], big))
-        res = tree.query_ball_point(x4, reach * (1 + 1e-9) + 1e-12 + radius[ids].max())
-        lens = np.fromiter(map(len, res), np.int64, len(res))
-        pi = np.repeat(np.arange(len(res)), lens)
-        ti = ids[np.fromiter(itertools.chain.from_iterable(res), np.int64, int(lens.sum()))]
-        rel = points[pi] - centroid[ti]
-        lim = reach[pi] + radius[ti]
-        keep = np.einsum("kj,kj->k", rel, rel) <= lim * lim * (1 + 1e-9) + 1e-24
-        pis.append(pi[keep])
-        tis.append(ti[keep])
-    pi, ti = (np.concatenate(pis), np.concatenate(tis)) if pis else (np.zeros(0, np.int64),) * 2
-    order = np.lexsort((ti, pi))
-    return pi[order], ti[order]
+    Args:
+      tri: (T, 3, 3) triangles; gt: (T,) their copies; big: the copies' separation."""
+
+    def __init__(self, tri: np.ndarray, gt: np.ndarray, big: float):
+        from scipy.spatial import cKDTree
+
+        self.big = big
+        self.centroid = tri.mean(1)
+        self.radius = np.sqrt(np.max(np.sum((tri - self.centroid[:, None]) ** 2, -1), 1))
+        cuts = np.unique(np.quantile(self.radius, RADIUS_CLASSES)) if len(tri) else []
+        cls = np.searchsorted(cuts, self.radius)
+        self.classes = []
+        for c in np.unique(cls):
+            ids = np.flatnonzero(cls == c)
+            tree = cKDTree(_tagged(self.centroid[ids], gt[ids], big))
+            self.classes.append((ids, tree, float(self.radius[ids].max())))
+
+    def pairs(self, points, gp, reach) -> tuple[np.ndarray, np.ndarray]:
+        """(point, triangle) pairs, by point then triangle, of the points (N, 3) of copies `gp`
+        whose own copy's triangle spheres lie within `reach` (N,): every triangle closer than
+        `reach` is among them."""
+        x4 = _tagged(points, gp, self.big)
+        pis, tis = [], []
+        for ids, tree, rmax in self.classes:
+            res = tree.query_ball_point(x4, reach * (1 + 1e-9) + 1e-12 + rmax)
+            lens = np.fromiter(map(len, res), np.int64, len(res))
+            pi = np.repeat(np.arange(len(res)), lens)
+            ti = ids[np.fromiter(itertools.chain.from_iterable(res), np.int64, int(lens.sum()))]
+            rel = points[pi] - self.centroid[ti]
+            lim = reach[pi] + self.radius[ti]
+            keep = np.einsum("kj,kj->k", rel, rel) <= lim * lim * (1 + 1e-9) + 1e-24
+            pis.append(pi[keep])
+            tis.append(ti[keep])
+        if not pis:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64)
+        pi, ti = np.concatenate(pis), np.concatenate(tis)
+        order = np.lexsort((ti, pi))
+        return pi[order], ti[order]
 
 
 def _separation(points, others, reach: float) -> float:
     """A power of two beyond every distance between points of one copy and any `reach`."""
-    span = max(float(np.ptp(np.concatenate([points, others]), 0).max(initial=0.0)), 0.0)
+    span = max(float(np.max(points.max(0) - points.min(0))),
+               float(np.max(others.max(0) - others.min(0))),
+               float(np.max(np.maximum(points.max(0), others.max(0))
+                             - np.minimum(points.min(0), others.min(0)))))
     return float(2.0 ** np.ceil(np.log2(4 * (span + reach) + 1)))
 
 
-def _within(points, gp, tri, gt, r: float) -> np.ndarray:
-    """(N,) bool: some triangle of the point's copy (`tri` (T, 3, 3), copies `gt`) lies closer
-    than `r` (exact: bounding-sphere searches, then point-triangle distances)."""
+def _within(points, gp, tri, spheres: _Spheres, r: float) -> np.ndarray:
+    """(N,) bool: some triangle of the point's copy (`tri` (T, 3, 3), `spheres` of them) lies
+    closer than `r` (exact: bounding-sphere searches, then point-triangle distances)."""
     from egophi.sim.geometry import triangles as tg
 
-    pi, ti = _sphere_pairs(points, gp, tri, gt, np.full(len(points), r))
+    pi, ti = spheres.pairs(points, gp, np.full(len(points), r))
     out = np.zeros(len(points), bool)
     if len(pi):
         x = points[pi]
@@ -100,12 +116,13 @@ def _within(points, gp, tri, gt, r: float) -> np.ndarray:
     return out
 
 
-def _inside_by_sheet(points, gp, hv, gv, faces, d_vertex) -> np.ndarray:
+def _inside_by_sheet(points, gp, hv, gv, faces, spheres: _Spheres, d_vertex) -> np.ndarray:
     """(N,) bool: the closest sheet of the point's hand (copy `gp` of the hands `hv` (V, 3),
-    vertex copies `gv`, `faces` (T, 3) into `hv`) says inside (pseudo-normal of the closest
-    feature, as `reference_query(..., union=False)`), where that is certain; False where the
-    sign is positive or not certain (open or non-manifold feature, nearly tangent approach,
-    equally close triangles voting differently): the caller asks the reference for those.
+    vertex copies `gv`, `faces` (T, 3) into `hv`, `spheres` of them) says inside
+    (pseudo-normal of the closest feature, as `reference_query(..., union=False)`), where that
+    is certain; False where the sign is positive or not certain (open or non-manifold feature,
+    nearly tangent approach, equally close triangles voting differently): the caller asks the
+    reference for those.
 
     `d_vertex`: (N,) distance to the nearest vertex of the point's hand (an upper bound of the
     distance)."""
@@ -113,21 +130,23 @@ def _inside_by_sheet(points, gp, hv, gv, faces, d_vertex) -> np.ndarray:
     from egophi.sim.geometry.mesh_check import weld_map
     from egophi.sim.physics.reference import _signs
 
+    reach = d_vertex * (1 + 1e-9) + 1e-12
+    pi, ti = spheres.pairs(points, gp, reach)
     # only the copies that hold points, re-indexed
     keep_v = np.isin(gv, np.unique(gp))
-    index = np.cumsum(keep_v) - 1
+    vidx = np.cumsum(keep_v) - 1
+    keep_f = keep_v[faces[:, 0]]
+    fidx = np.cumsum(keep_f) - 1
     hv, gv = hv[keep_v], gv[keep_v]
-    faces = index[faces[keep_v[faces[:, 0]]]]
-    big = _separation(hv, points, 0.0)
-    wf = weld_map(_tagged(hv, gv, big))[faces]  # welded within each copy only
+    faces = vidx[faces[keep_f]]
+    ti = fidx[ti]
+    wf = weld_map(_tagged(hv, gv, spheres.big))[faces]  # welded within each copy only
     topo = tg.mesh_topology(wf, len(hv))
     fn, en, vn, degenerate = tg.pseudonormals_xp(np, hv, topo)
     pseudo = surface_query.PseudoNormals(face=fn, edge=en, vert=vn)
     edge_bad, vert_bad, _ = tg.ambiguous_features(wf, topo, ~degenerate)
-    good = np.flatnonzero(~degenerate)
-    reach = d_vertex * (1 + 1e-9) + 1e-12
-    pi, ti = _sphere_pairs(points, gp, hv[wf[good]], gv[wf[good, 0]], reach)
-    ti = good[ti]  # by point, then by face id (the reference's order)
+    good = ~degenerate[ti]  # by point, then by face id (the reference's order)
+    pi, ti = pi[good], ti[good]
     out = np.zeros(len(points), bool)
     if not len(pi):
         return out
@@ -191,6 +210,7 @@ def object_contact(ov: np.ndarray, contact: np.ndarray, hands: list, tau: float)
     x = ov[cf[gp], vi]
     tri = hv[hf]
     big = _separation(hv, x, tau + float(edge.max()))
+    spheres = None
     tree = cKDTree(_tagged(hv, gv, big))
     d, _ = tree.query(_tagged(x, gp, big), distance_upper_bound=tau + float(edge.max()))
     near = d < tau  # a hand vertex within tau: the hand surface is within tau
@@ -205,7 +225,8 @@ def object_contact(ov: np.ndarray, contact: np.ndarray, hands: list, tau: float)
         within = np.zeros(len(rest), bool)
         if mid.any():
             m = rest[mid]
-            within[mid] = _within(x[m], gp[m], tri, gt, tau)
+            spheres = _Spheres(tri, gt, big)
+            within[mid] = _within(x[m], gp[m], tri, spheres, tau)
         mark[rest[within]] = True  # unsigned distance below tau: s < tau
         rest = rest[~outside & ~within]  # inside (or unsure), farther than tau
         if len(rest):  # the closest sheet's sign where it is certain
@@ -213,7 +234,8 @@ def object_contact(ov: np.ndarray, contact: np.ndarray, hands: list, tau: float)
             far = ~np.isfinite(d_rest)
             if far.any():
                 d_rest[far] = tree.query(_tagged(x[rest[far]], gp[rest[far]], big))[0]
-            sure = _inside_by_sheet(x[rest], gp[rest], hv, gv, hf, d_rest)
+            spheres = spheres or _Spheres(tri, gt, big)
+            sure = _inside_by_sheet(x[rest], gp[rest], hv, gv, hf, spheres, d_rest)
             mark[rest[sure]] = True
             rest = rest[~sure]
     rest = np.concatenate([rest, np.flatnonzero(~near & ~closed[gp])])
