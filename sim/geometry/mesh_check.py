@@ -33,12 +33,17 @@ NEST_PROBES = 64
 
 
 def weld_map(verts: np.ndarray) -> np.ndarray:
-    """(V,) index of the first vertex at each vertex's exact position."""
-    verts = np.ascontiguousarray(verts, np.float64)
-    if len(verts) == 0:
+    """(V,) index of the first vertex at each vertex's exact position (rows of any width: a
+    fourth column keeps copies of a mesh apart)."""
+    v = np.ascontiguousarray(verts, np.float64)
+    if len(v) == 0:
         return np.zeros(0, np.int64)
-    _, first, inverse = np.unique(verts, axis=0, return_index=True, return_inverse=True)
-    return first[inverse.reshape(-1)]
+    order = np.lexsort(v.T[::-1])  # stable: equal rows in index order
+    sv = v[order]
+    start = np.r_[True, np.any(sv[1:] != sv[:-1], axis=1)]
+    rep = np.empty(len(v), np.int64)
+    rep[order] = order[np.flatnonzero(start)[np.cumsum(start) - 1]]
+    return rep
 
 
 def weld(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:

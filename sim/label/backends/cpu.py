@@ -33,6 +33,7 @@ import numpy as np
 from egophi.sim.formats.label_schema import key_of
 from egophi.sim.formats.labels import empty_outputs
 from egophi.sim.formats.sequence import SIDES
+from egophi.sim.geometry.mesh_check import weld_map
 from egophi.sim.label.backends.cpu_mask import hand_closed, object_contact
 from egophi.sim.label.driver import Executor, drive
 from egophi.sim.label.inputs import hand_sets, object_pose_inputs
@@ -58,20 +59,6 @@ def part_pseudonormals(verts, faces, parts) -> surface_query.PseudoNormals:
         pn = surface_query.mesh_pseudonormals(verts[used], local[faces[ids]])
         face_n[ids], edge_n[ids], vert_n[used] = pn.face, pn.edge, pn.vert
     return surface_query.PseudoNormals(face=face_n, edge=edge_n, vert=vert_n)
-
-
-def _weld_key(verts) -> np.ndarray:
-    """Weld representative of every vertex: the first vertex at its exact position (the same
-    map as `geometry.mesh_check.weld_map`, by a lexicographic sort of the coordinates)."""
-    v = np.asarray(verts, np.float64)
-    if not len(v):
-        return np.zeros(0, np.int64)
-    order = np.lexsort((v[:, 2], v[:, 1], v[:, 0]))  # stable: equal rows by index
-    sv = v[order]
-    start = np.r_[True, np.any(sv[1:] != sv[:-1], axis=1)]
-    rep = np.empty(len(v), np.int64)
-    rep[order] = order[np.flatnonzero(start)[np.cumsum(start) - 1]]
-    return rep
 
 
 class CpuExecutor(Executor):
@@ -133,7 +120,7 @@ class CpuExecutor(Executor):
         rep = np.arange(len(self.tverts))
         for p in np.unique(parts):
             ids = np.flatnonzero(parts == p)
-            rep[ids] = ids[_weld_key(self.tverts[ids])]
+            rep[ids] = ids[weld_map(self.tverts[ids])]
         return rep
 
     def _part_searches(self) -> list:
@@ -315,7 +302,7 @@ class CpuExecutor(Executor):
             q, unc, _ = self._rows(fr, rp)
             # frames whose posed mesh welds across parts: their own pseudo-normals
             for f in np.unique(fr):
-                if not np.array_equal(_weld_key(self.posed[f]), self.weld_parts):
+                if not np.array_equal(weld_map(self.posed[f]), self.weld_parts):
                     unc |= fr == f
                     counts["own_weld_frames"] += 1
         for f in np.unique(fr[unc]):

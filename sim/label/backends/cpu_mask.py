@@ -132,22 +132,25 @@ def _inside_by_sheet(points, gp, hv, gv, faces, spheres: _Spheres, d_vertex) -> 
 
     reach = d_vertex * (1 + 1e-9) + 1e-12
     pi, ti = spheres.pairs(points, gp, reach)
-    # only the copies that hold points, re-indexed
-    keep_v = np.isin(gv, np.unique(gp))
-    vidx = np.cumsum(keep_v) - 1
-    keep_f = keep_v[faces[:, 0]]
-    fidx = np.cumsum(keep_f) - 1
-    hv, gv = hv[keep_v], gv[keep_v]
-    faces = vidx[faces[keep_f]]
-    ti = fidx[ti]
-    wf = weld_map(_tagged(hv, gv, spheres.big))[faces]  # welded within each copy only
+    out = np.zeros(len(points), bool)
+    if not len(pi):
+        return out
+    # the searched faces and every face around their (welded) corners: their pseudo-normals
+    # and open / non-manifold features are those of the whole mesh
+    welded = weld_map(_tagged(hv, gv, spheres.big))[faces]  # welded within each copy only
+    near = np.zeros(len(hv), bool)
+    near[welded[np.unique(ti)]] = True
+    ring = np.flatnonzero(near[welded].any(1))
+    used, wf = np.unique(welded[ring], return_inverse=True)
+    wf = wf.reshape(-1, 3)
+    hv = hv[used]
+    ti = np.searchsorted(ring, ti)
     topo = tg.mesh_topology(wf, len(hv))
     fn, en, vn, degenerate = tg.pseudonormals_xp(np, hv, topo)
     pseudo = surface_query.PseudoNormals(face=fn, edge=en, vert=vn)
     edge_bad, vert_bad, _ = tg.ambiguous_features(wf, topo, ~degenerate)
     good = ~degenerate[ti]  # by point, then by face id (the reference's order)
     pi, ti = pi[good], ti[good]
-    out = np.zeros(len(points), bool)
     if not len(pi):
         return out
     x = points[pi]
