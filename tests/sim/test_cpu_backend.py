@@ -1,11 +1,11 @@
-"""The `cpu` backend (exact part grids batched over frames, threads) against the float64 reference.
+"""The `cpu` backend (exact part grids batched over frames, worker processes) against the float64 reference.
 
 The contract (docs/DESIGN.md, "Exactness contract"): the same labels as `reference` up to float64
 rounding: no vertex missed or added in the zone or in contact, depth equal to 1 nm, the object
 mask identical, forces equal (direction too, except at exact ties between coincident faces,
 the documented ambiguity). Cases: every built-in object, zoo meshes (slivers and fans, a 1 mm
 plate, an open cup (winding rule), overlapping shells), deep penetration beyond the grid radius,
-the ARCTIC fixture box (lid resting on its base: coincident faces), several threads and chunks.
+the ARCTIC fixture box (lid resting on its base: coincident faces), several workers and chunks; the chunk-wise object mask on hand copies that coincide in space.
 """
 
 from __future__ import annotations
@@ -76,9 +76,9 @@ def test_zoo_equal_reference(name):
     _assert_same(out, _reference(seq, obj))
 
 
-def test_deep_penetration_and_threads():
+def test_deep_penetration_and_workers():
     """Hands pushed 25-45 mm into box_lid (beyond the grid radius delta = 20 mm: the exact
-    per-part search), several threads and chunk sizes: the labels do not change."""
+    per-part search), several worker processes and chunk sizes: the labels do not change."""
     obj = load_object("box_lid")
     frames = make_frames(obj, 4, seed=7, hand_verts=778)
     seq = frames.sequence
@@ -89,8 +89,8 @@ def test_deep_penetration_and_threads():
                     left_faces=seq.left_faces, right_faces=seq.right_faces, name="deep")
     ref = _reference(deep, obj)
     assert np.nanmin(np.where(np.isfinite(ref["left_dist"]), ref["left_dist"], 0)) < -0.025
-    for threads, chunk in ((1, 1), (2, 3)):
-        ex = cpu.CpuExecutor(deep, obj, PARAMS, workers=threads, chunk=chunk)
+    for workers, chunk in ((1, 1), (2, 3)):
+        ex = cpu.CpuExecutor(deep, obj, PARAMS, workers=workers, chunk=chunk)
         from egophi.sim.label.driver import drive
 
         out, _ = drive(ex, progress=False)
@@ -141,3 +141,29 @@ def test_invalid_frames_equal_reference():
     out, _ = _labels(bad, obj)
     _assert_same(out, _reference(bad, obj))
     assert not out["right_contact"][~valid].any()
+
+
+def test_chunk_mask_keeps_coinciding_hand_copies_apart():
+    """`cpu_mask.object_contact` labels every hand of a chunk at once: copies of one hand posed
+    at the same place in several frames (and the other hand over it) must not see each other:
+    each frame's mask equals `object_contact_reference` of that frame alone."""
+    from egophi.sim.label.backends.cpu_mask import hand_closed, object_contact
+    from egophi.sim.physics.contact import object_contact_reference
+
+    obj = load_object("box_lid")
+    seq = make_frames(obj, 6, seed=5, hand_verts=778).sequence
+    posed = obj.pose(seq.object_arti, seq.object_rot, seq.object_trans)
+    order = np.array([0, 0, 1, 0, 2, 2])  # frames 0, 1, 3 hold the same object pose and hand
+    ov = posed[order]
+    lv = np.asarray(seq.left_verts, np.float64)[order]
+    rv = np.asarray(seq.right_verts, np.float64)[order].copy()
+    rv[1] += lv[1].mean(0) - rv[1].mean(0)  # the right hand of frame 1 over its left hand
+    lf, rf = np.asarray(seq.left_faces), np.asarray(seq.right_faces)
+    got = np.zeros(ov.shape[:2], bool)
+    object_contact(ov, got, [(np.arange(6), lv, lf, hand_closed(lf, lv.shape[1])),
+                             (np.arange(6), rv, rf, hand_closed(rf, rv.shape[1]))], PARAMS.tau)
+    for f in range(6):
+        want = object_contact_reference(ov[f], np.zeros(len(ov[f]), bool),
+                                        [(lv[f], lf), (rv[f], rf)], PARAMS.tau)
+        assert np.array_equal(got[f], want), f
+    assert got.any(1).sum() >= 3  # the frames touch

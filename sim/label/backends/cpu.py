@@ -3,10 +3,11 @@
 No scene and no collision engine: the exact part grids (`tri_grid`, built once per object and
 cached, the same grids as the `mujoco` and `mjx` backends) are the broad phase and the candidate
 search. A chunk of frames is labelled at once: the hand vertices of every frame are moved into
-each rigid part's template frame and queried together (`geometry.tri_grid.query`), the closest points,
-signs and normals are computed in that frame against pseudo-normals computed once per part
-(each part welded on its own), and rotated back. Chunks run on a thread pool (numpy and scipy
-release the GIL in their kernels).
+each rigid part's template frame and queried together (`geometry.tri_grid_prune.query_pruned`),
+the closest points, signs and normals are computed in that frame against pseudo-normals
+computed once per part (each part welded on its own), and rotated back. Chunks run on worker
+processes forked from this one at the first batch (numpy's many small calls hold the GIL, so
+threads barely overlap); where the platform cannot fork, on threads.
 
 Exactness: the same quantities and rules as `mujoco`'s `exact_rows` (the nearest triangle of
 every part, inside iff some part says so by its own closest feature), so the labels equal the
@@ -16,8 +17,7 @@ the posed mesh's (a frame whose posed vertices weld across parts), the rows get
 inside deeper than the zone radius) get the exact nearest triangle of every part from per-part
 KD-tree searches (`triangles.MeshSearch`, built once in the template frames); objects with faces spanning
 both parts are labelled by the reference (`fallback`). The object mask: a vertex receives force,
-or lies within `tau` of the nearest hand vertex (then within `tau` of the hand surface), or
-`reference_query` against the hand says `s < tau` (the rest of the hand's box).
+or `cpu_mask.object_contact` (every hand of the chunk at once) says `s < tau`.
 """
 
 from __future__ import annotations
