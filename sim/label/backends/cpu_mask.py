@@ -45,7 +45,7 @@ def _tagged(x: np.ndarray, group: np.ndarray, big: float) -> np.ndarray:
     return np.column_stack([x, group * big])
 
 
-RADIUS_CLASSES = (0.5, 0.9)  # quantiles of the triangles' bounding radii: one search per class
+RADIUS_CLASSES = (0.8,)  # quantiles of the triangles' bounding radii: one search per class
 
 
 class _Spheres:
