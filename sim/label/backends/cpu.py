@@ -385,7 +385,14 @@ class CpuExecutor(Executor):
         if isinstance(handle, dict):
             return handle
         t0 = time.perf_counter()
-        parts = handle if isinstance(handle, list) else handle.get()
+        parts = handle
+        if not isinstance(handle, list):
+            try:
+                parts = handle.get()
+            except BaseException:  # a worker failed (or Ctrl-C): no process is left behind
+                self._pool.terminate()
+                self._pool = None
+                raise
         for _, counts in parts:
             for k, n in counts.items():
                 self.extra[k] += int(n)
