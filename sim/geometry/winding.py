@@ -76,8 +76,21 @@ def ray_crossings(points: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarra
         if per.sum() <= 16 * len(ids) + 1024:
             break
         cell *= 2.0
-    tri = np.repeat(np.arange(len(ids)), per)
-    k = np.arange(len(tri)) - np.repeat(np.cumsum(per) - per, per)
+    # the points' cells first: a triangle over no point's cell is never tested, so it is not
+    # binned (2D prefix sums of the occupied cells per group)
+    p2 = points[:, [u, w]]
+    pc = np.floor((p2 - g0[pg]) / cell).astype(np.int64)
+    in_grid = np.all((pc >= 0) & (pc < dims), axis=1)
+    pid = np.nonzero(in_grid)[0]
+    occ = np.zeros((K, dims[0] + 1, dims[1] + 1), np.int64)
+    np.add.at(occ, (pg[pid], pc[pid, 0] + 1, pc[pid, 1] + 1), 1)
+    occ = occ.cumsum(1).cumsum(2)
+    g = tgi
+    hits = (occ[g, i1[:, 0] + 1, i1[:, 1] + 1] - occ[g, i0[:, 0], i1[:, 1] + 1]
+            - occ[g, i1[:, 0] + 1, i0[:, 1]] + occ[g, i0[:, 0], i0[:, 1]])
+    keep = np.flatnonzero(hits > 0)
+    tri = np.repeat(keep, per[keep])
+    k = np.arange(len(tri)) - np.repeat(np.cumsum(per[keep]) - per[keep], per[keep])
     cu = i0[tri, 0] + k % nu[tri]
     cw = i0[tri, 1] + k // nu[tri]
     cid = (tgi[tri] * dims[0] + cu) * dims[1] + cw
@@ -85,10 +98,6 @@ def ray_crossings(points: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarra
     cid, tri = cid[order], ids[tri[order]]
     ncell = int(K * dims[0] * dims[1])
     start = np.searchsorted(cid, np.arange(ncell + 1))
-    p2 = points[:, [u, w]]
-    pc = np.floor((p2 - g0[pg]) / cell).astype(np.int64)
-    in_grid = np.all((pc >= 0) & (pc < dims), axis=1)
-    pid = np.nonzero(in_grid)[0]
     pcell = (pg[pid] * dims[0] + pc[pid, 0]) * dims[1] + pc[pid, 1]
     lens = start[pcell + 1] - start[pcell]
     pt = np.repeat(pid, lens)
