@@ -53,21 +53,27 @@ class _Spheres:
     of similar radius (a few long hand edges would widen every search).
 
     Args:
-      tri: (T, 3, 3) triangles; gt: (T,) their copies; big: the copies' separation."""
+      tri: (T, 3, 3) triangles; gt: (T,) their copies; big: the copies' separation.
+      points, gp, reach: where given, only the triangles within reach (N,) of some point of
+        their copy (coarse cells, conservative: `_touching`) are searched."""
 
-    def __init__(self, tri: np.ndarray, gt: np.ndarray, big: float):
+    def __init__(self, tri: np.ndarray, gt: np.ndarray, big: float, points=None, gp=None,
+                 reach=None):
         from scipy.spatial import cKDTree
 
         self.big = big
+        ids = np.arange(len(tri)) if points is None else _touching(tri, gt, points, gp, reach)
+        tri, gt = tri[ids], gt[ids]
         self.centroid = tri.mean(1)
         self.radius = np.sqrt(np.max(np.sum((tri - self.centroid[:, None]) ** 2, -1), 1))
         cuts = np.unique(np.quantile(self.radius, RADIUS_CLASSES)) if len(tri) else []
         cls = np.searchsorted(cuts, self.radius)
         self.classes = []
         for c in np.unique(cls):
-            ids = np.flatnonzero(cls == c)
-            tree = cKDTree(_tagged(self.centroid[ids], gt[ids], big))
-            self.classes.append((ids, tree, float(self.radius[ids].max())))
+            sub = np.flatnonzero(cls == c)
+            tree = cKDTree(_tagged(self.centroid[sub], gt[sub], big))
+            self.classes.append((sub, tree, float(self.radius[sub].max())))
+        self.ids = ids
 
     def pairs(self, points, gp, reach) -> tuple[np.ndarray, np.ndarray]:
         """(point, triangle) pairs, by point then triangle, of the points (N, 3) of copies `gp`
@@ -87,9 +93,45 @@ class _Spheres:
             tis.append(ti[keep])
         if not pis:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
-        pi, ti = np.concatenate(pis), np.concatenate(tis)
+        pi, ti = np.concatenate(pis), self.ids[np.concatenate(tis)]
         order = np.lexsort((ti, pi))
         return pi[order], ti[order]
+
+
+CELLS = 16  # coarse cells per axis and copy of `_touching`
+
+
+def _touching(tri, gt, points, gp, reach) -> np.ndarray:
+    """Triangles (T, 3, 3) of copies `gt` whose box grown by the largest `reach` (N,) of their
+    copy's points holds a point of that copy (a coarse grid per copy and 3D prefix sums of its
+    occupied cells: every triangle within reach of a point is kept)."""
+    K = int(max(gt.max(initial=-1), gp.max(initial=-1))) + 1
+    grow = np.zeros(K)
+    np.maximum.at(grow, gp, reach)
+    tlo = tri.min(1) - grow[gt, None]
+    thi = tri.max(1) + grow[gt, None]
+    o = np.full((K, 3), np.inf)
+    top = np.full((K, 3), -np.inf)
+    np.minimum.at(o, gp, points)
+    np.maximum.at(top, gp, points)
+    o[~np.isfinite(o)], top[~np.isfinite(top)] = 0.0, 0.0
+    cell = np.maximum((top - o).max(1), 1e-12) / CELLS  # (K,)
+    n = CELLS
+    pc = np.clip(np.floor((points - o[gp]) / cell[gp, None]).astype(np.int64), 0, n - 1)
+    occ = np.zeros((K, n + 1, n + 1, n + 1), np.int64)
+    np.add.at(occ, (gp, pc[:, 0] + 1, pc[:, 1] + 1, pc[:, 2] + 1), 1)
+    occ = occ.cumsum(1).cumsum(2).cumsum(3)
+    i0 = np.floor((tlo - o[gt]) / cell[gt, None])
+    i1 = np.floor((thi - o[gt]) / cell[gt, None])
+    outside = np.any((i1 < 0) | (i0 > n - 1), axis=1)
+    i0 = np.clip(i0, 0, n - 1).astype(np.int64)
+    i1 = np.clip(i1, 0, n - 1).astype(np.int64) + 1
+    a, b = i0, i1
+    count = (occ[gt, b[:, 0], b[:, 1], b[:, 2]] - occ[gt, a[:, 0], b[:, 1], b[:, 2]]
+             - occ[gt, b[:, 0], a[:, 1], b[:, 2]] - occ[gt, b[:, 0], b[:, 1], a[:, 2]]
+             + occ[gt, a[:, 0], a[:, 1], b[:, 2]] + occ[gt, a[:, 0], b[:, 1], a[:, 2]]
+             + occ[gt, b[:, 0], a[:, 1], a[:, 2]] - occ[gt, a[:, 0], a[:, 1], a[:, 2]])
+    return np.flatnonzero((count > 0) & ~outside)
 
 
 def _separation(points, others, reach: float) -> float:
@@ -213,7 +255,6 @@ def object_contact(ov: np.ndarray, contact: np.ndarray, hands: list, tau: float)
     x = ov[cf[gp], vi]
     tri = hv[hf]
     big = _separation(hv, x, tau + float(edge.max()))
-    spheres = None
     tree = cKDTree(_tagged(hv, gv, big))
     d, _ = tree.query(_tagged(x, gp, big), distance_upper_bound=tau + float(edge.max()))
     near = d < tau  # a hand vertex within tau: the hand surface is within tau
@@ -228,7 +269,7 @@ def object_contact(ov: np.ndarray, contact: np.ndarray, hands: list, tau: float)
         within = np.zeros(len(rest), bool)
         if mid.any():
             m = rest[mid]
-            spheres = _Spheres(tri, gt, big)
+            spheres = _Spheres(tri, gt, big, x[m], gp[m], np.full(len(m), tau))
             within[mid] = _within(x[m], gp[m], tri, spheres, tau)
         mark[rest[within]] = True  # unsigned distance below tau: s < tau
         rest = rest[~outside & ~within]  # inside (or unsure), farther than tau
@@ -237,7 +278,8 @@ def object_contact(ov: np.ndarray, contact: np.ndarray, hands: list, tau: float)
             far = ~np.isfinite(d_rest)
             if far.any():
                 d_rest[far] = tree.query(_tagged(x[rest[far]], gp[rest[far]], big))[0]
-            spheres = spheres or _Spheres(tri, gt, big)
+            reach = d_rest * (1 + 1e-9) + 1e-12
+            spheres = _Spheres(tri, gt, big, x[rest], gp[rest], reach)
             sure = _inside_by_sheet(x[rest], gp[rest], hv, gv, hf, spheres, d_rest)
             mark[rest[sure]] = True
             rest = rest[~sure]
