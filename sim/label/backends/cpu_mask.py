@@ -40,6 +40,10 @@ def hand_closed(faces: np.ndarray, num_verts: int) -> bool:
     return tg.ambiguous_features(faces, topo, np.ones(len(faces), bool))[2]
 
 
+def _sq(v: np.ndarray) -> np.ndarray:
+    return v[..., 0] * v[..., 0] + v[..., 1] * v[..., 1] + v[..., 2] * v[..., 2]
+
+
 def _tagged(x: np.ndarray, group: np.ndarray, big: float) -> np.ndarray:
     """(N, 4) points with the fourth coordinate group * big (exact: big is a power of two)."""
     return np.column_stack([x, group * big])
@@ -54,17 +58,18 @@ class _Spheres:
 
     Args:
       tri: (T, 3, 3) triangles; gt: (T,) their copies; big: the copies' separation.
-      points, gp, reach: where given, only the triangles within reach (N,) of some point of
-        their copy (coarse cells, conservative: `_touching`) are searched."""
+      box, points, gp, reach: where given, only the triangles (boxes (lo, hi) (T, 3) each)
+        within reach (N,) of some point of their copy (coarse cells, conservative:
+        `_touching`) are searched."""
 
-    def __init__(self, tri: np.ndarray, gt: np.ndarray, big: float, points=None, gp=None,
-                 reach=None):
+    def __init__(self, tri: np.ndarray, gt: np.ndarray, big: float, box=None, points=None,
+                 gp=None, reach=None):
         from scipy.spatial import cKDTree
 
         self.big = big
-        ids = np.arange(len(tri)) if points is None else _touching(tri, gt, points, gp, reach)
+        ids = np.arange(len(tri)) if points is None else _touching(box, gt, points, gp, reach)
         tri, gt = tri[ids], gt[ids]
-        self.centroid = tri.mean(1)
+        self.centroid = (tri[:, 0] + tri[:, 1] + tri[:, 2]) / 3
         self.radius = np.sqrt(np.max(np.sum((tri - self.centroid[:, None]) ** 2, -1), 1))
         cuts = np.unique(np.quantile(self.radius, RADIUS_CLASSES)) if len(tri) else []
         cls = np.searchsorted(cuts, self.radius)
@@ -101,15 +106,15 @@ class _Spheres:
 CELLS = 16  # coarse cells per axis and copy of `_touching`
 
 
-def _touching(tri, gt, points, gp, reach) -> np.ndarray:
-    """Triangles (T, 3, 3) of copies `gt` whose box grown by the largest `reach` (N,) of their
-    copy's points holds a point of that copy (a coarse grid per copy and 3D prefix sums of its
-    occupied cells: every triangle within reach of a point is kept)."""
+def _touching(box, gt, points, gp, reach) -> np.ndarray:
+    """Triangles (boxes (lo, hi) (T, 3) each) of copies `gt` whose box grown by the largest
+    `reach` (N,) of their copy's points holds a point of that copy (a coarse grid per copy and
+    3D prefix sums of its occupied cells: every triangle within reach of a point is kept)."""
     K = int(max(gt.max(initial=-1), gp.max(initial=-1))) + 1
     grow = np.zeros(K)
     np.maximum.at(grow, gp, reach)
-    tlo = tri.min(1) - grow[gt, None]
-    thi = tri.max(1) + grow[gt, None]
+    tlo = box[0] - grow[gt, None]
+    thi = box[1] + grow[gt, None]
     o = np.full((K, 3), np.inf)
     top = np.full((K, 3), -np.inf)
     np.minimum.at(o, gp, points)
@@ -239,8 +244,9 @@ def object_contact(ov: np.ndarray, contact: np.ndarray, hands: list, tau: float)
         closed.append(np.full(k, bool(is_closed)))
         lo.append(verts.min(1))
         hi.append(verts.max(1))
-        t = verts[:, faces]  # (k, T, 3, 3)
-        edge.append(np.sqrt(np.sum((t - np.roll(t, 1, axis=2)) ** 2, -1).max((1, 2))))
+        a, b, c = verts[:, faces[:, 0]], verts[:, faces[:, 1]], verts[:, faces[:, 2]]
+        e2 = np.maximum(np.maximum(_sq(a - c), _sq(b - a)), _sq(c - b))  # (k, T)
+        edge.append(np.sqrt(e2.max(1)))
         base.append(v0 + n * np.arange(k))
         k0, v0 = k0 + k, v0 + k * n
     if not k0:
@@ -254,6 +260,8 @@ def object_contact(ov: np.ndarray, contact: np.ndarray, hands: list, tau: float)
         return
     x = ov[cf[gp], vi]
     tri = hv[hf]
+    box = (np.minimum(np.minimum(tri[:, 0], tri[:, 1]), tri[:, 2]),
+           np.maximum(np.maximum(tri[:, 0], tri[:, 1]), tri[:, 2]))
     big = _separation(hv, x, tau + float(edge.max()))
     tree = cKDTree(_tagged(hv, gv, big))
     d, _ = tree.query(_tagged(x, gp, big), distance_upper_bound=tau + float(edge.max()))
@@ -269,7 +277,7 @@ def object_contact(ov: np.ndarray, contact: np.ndarray, hands: list, tau: float)
         within = np.zeros(len(rest), bool)
         if mid.any():
             m = rest[mid]
-            spheres = _Spheres(tri, gt, big, x[m], gp[m], np.full(len(m), tau))
+            spheres = _Spheres(tri, gt, big, box, x[m], gp[m], np.full(len(m), tau))
             within[mid] = _within(x[m], gp[m], tri, spheres, tau)
         mark[rest[within]] = True  # unsigned distance below tau: s < tau
         rest = rest[~outside & ~within]  # inside (or unsure), farther than tau
@@ -279,7 +287,7 @@ def object_contact(ov: np.ndarray, contact: np.ndarray, hands: list, tau: float)
             if far.any():
                 d_rest[far] = tree.query(_tagged(x[rest[far]], gp[rest[far]], big))[0]
             reach = d_rest * (1 + 1e-9) + 1e-12
-            spheres = _Spheres(tri, gt, big, x[rest], gp[rest], reach)
+            spheres = _Spheres(tri, gt, big, box, x[rest], gp[rest], reach)
             sure = _inside_by_sheet(x[rest], gp[rest], hv, gv, hf, spheres, d_rest)
             mark[rest[sure]] = True
             rest = rest[~sure]
