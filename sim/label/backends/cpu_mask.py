@@ -7,10 +7,11 @@ vertices without it:
 
   * a hand vertex within `tau`: the surface is within `tau`, so `s < tau`;
   * closed hands (every edge used once in each direction: signed ray crossings are winding
-    numbers): no ray crossing and no hand vertex within `tau` + the longest hand edge: outside
-    and farther than `tau` (a closest sheet whose side says inside would need a region of
-    winding number -1 beyond it);
-  * a hand triangle within `tau` (bounding-sphere ball query, exact point-triangle distances);
+    numbers): no ray crossing and no hand vertex within `tau` + 2/3 of the longest hand edge
+    (a triangle within `tau` has a corner that close): outside and farther than `tau` (a
+    closest sheet whose side says inside would need a region of winding number -1 beyond it);
+  * a hand triangle within `tau` (bounding-sphere ball query over the triangles near the
+    points, exact point-triangle distances);
   * inside by ray parity and farther than `tau`: the closest sheet's pseudo-normal sign where it
     is certain (every equally close triangle says inside through a manifold, non-tangent
     feature).
