@@ -22,6 +22,7 @@ or `cpu_mask.object_contact` (every hand of the chunk at once) says `s < tau`.
 
 from __future__ import annotations
 
+import gc
 import multiprocessing
 import os
 import time
@@ -355,11 +356,15 @@ class CpuExecutor(Executor):
         executor's arrays); None for one worker."""
         if self._pool is None and self.workers > 1:
             if "fork" in multiprocessing.get_all_start_methods():
-                with warnings.catch_warnings():  # JAX warns of fork; the children run numpy only
-                    warnings.simplefilter("ignore", RuntimeWarning)
-                    # fork: the children inherit `self` (nothing is pickled)
-                    self._pool = multiprocessing.get_context("fork").Pool(
-                        self.workers, initializer=_init_worker, initargs=(self,))
+                gc.freeze()  # the children's collector leaves the inherited pages alone
+                try:
+                    with warnings.catch_warnings():  # JAX warns of fork; children run numpy only
+                        warnings.simplefilter("ignore", RuntimeWarning)
+                        # fork: the children inherit `self` (nothing is pickled)
+                        self._pool = multiprocessing.get_context("fork").Pool(
+                            self.workers, initializer=_init_worker, initargs=(self,))
+                finally:
+                    gc.unfreeze()
             else:
                 self._pool = ThreadPoolExecutor(self.workers)
         return self._pool
