@@ -302,10 +302,14 @@ class CpuExecutor(Executor):
         else:
             q, unc, _ = self._rows(fr, rp)
             # frames whose posed mesh welds across parts: their own pseudo-normals
-            for f in np.unique(fr):
-                if not np.array_equal(weld_map(self.posed[f]), self.weld_parts):
-                    unc |= fr == f
-                    counts["own_weld_frames"] += 1
+            own = np.unique(fr)
+            V = self.num_object_verts
+            tag = np.repeat(np.arange(len(own), dtype=np.float64), V)[:, None]  # frames apart
+            rep = weld_map(np.hstack([self.posed[own].reshape(-1, 3), tag])).reshape(-1, V)
+            rep -= (np.arange(len(own)) * V)[:, None]
+            for f in own[np.any(rep != self.weld_parts, axis=1)]:
+                unc |= fr == f
+                counts["own_weld_frames"] += 1
         for f in np.unique(fr[unc]):
             sel = np.flatnonzero((fr == f) & unc)
             r = self._frame_reference(f, rp[sel], amb)
