@@ -19,6 +19,34 @@ def _cross2(x, y):
     return x[..., 0] * y[..., 1] - x[..., 1] * y[..., 0]
 
 
+def _triangle_bins(lo, hi, tgi, K: int):
+    """A 2D grid per group over the projected triangle boxes (lo, hi) (T, 2) of groups `tgi`:
+    (origin (K, 2), cell, dims (2,), first (T, 2) and last (T, 2) cell of each box), cells of
+    about one triangle each, coarsened until the binned entries stay O(T) (big or long
+    triangles)."""
+    if K == 1:
+        g0, top = lo.min(axis=0)[None], hi.max(axis=0)[None]
+    else:  # a grid per group (its own origin), cells of one size
+        g0, top = np.full((K, 2), np.inf), np.full((K, 2), -np.inf)
+        np.minimum.at(g0, tgi, lo)
+        np.maximum.at(top, tgi, hi)
+        used = np.isfinite(g0[:, 0])
+        g0[~used], top[~used] = 0.0, 0.0
+    spans = top - g0
+    span = spans.max(axis=0)
+    cover = float(np.sum(spans[:, 0] * spans[:, 1]))
+    cell = max(float(np.sqrt(max(cover, 1e-300) / len(lo))), 1e-12)
+    lo, hi = lo - g0[tgi], hi - g0[tgi]
+    while True:
+        dims = np.maximum(np.ceil(span / cell).astype(np.int64), 1)
+        i0 = np.clip((lo / cell).astype(np.int64), 0, dims - 1)
+        i1 = np.clip((hi / cell).astype(np.int64), 0, dims - 1)
+        per = (i1[:, 0] - i0[:, 0] + 1) * (i1[:, 1] - i0[:, 1] + 1)
+        if per.sum() <= 16 * len(lo) + 1024:
+            return g0, cell, dims, i0, i1
+        cell *= 2.0
+
+
 def ray_crossings(points: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray, axis: int,
                   groups: tuple | None = None):
     """Signed crossings of the rays p + t e_axis (t > 0) with triangles (a, b, c).
@@ -53,29 +81,10 @@ def ray_crossings(points: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarra
     lo = np.minimum(np.minimum(a2, b2), c2)[ids]
     hi = np.maximum(np.maximum(a2, b2), c2)[ids]
     tgi = tg_[ids]
-    if K == 1:
-        g0, top = lo.min(axis=0)[None], hi.max(axis=0)[None]
-    else:  # a grid per group (its own origin), cells of one size
-        g0, top = np.full((K, 2), np.inf), np.full((K, 2), -np.inf)
-        np.minimum.at(g0, tgi, lo)
-        np.maximum.at(top, tgi, hi)
-        used = np.isfinite(g0[:, 0])
-        g0[~used], top[~used] = 0.0, 0.0
-    spans = top - g0
-    span = spans.max(axis=0)
-    cover = float(np.sum(spans[:, 0] * spans[:, 1]))
-    cell = max(float(np.sqrt(max(cover, 1e-300) / len(ids))), 1e-12)
-    lo, hi = lo - g0[tgi], hi - g0[tgi]
-    while True:  # coarsen until the binned entries stay O(T) (big or long triangles)
-        dims = np.maximum(np.ceil(span / cell).astype(np.int64), 1)
-        i0 = np.clip((lo / cell).astype(np.int64), 0, dims - 1)
-        i1 = np.clip((hi / cell).astype(np.int64), 0, dims - 1)
-        nu = i1[:, 0] - i0[:, 0] + 1
-        nw = i1[:, 1] - i0[:, 1] + 1
-        per = nu * nw
-        if per.sum() <= 16 * len(ids) + 1024:
-            break
-        cell *= 2.0
+    g0, cell, dims, i0, i1 = _triangle_bins(lo, hi, tgi, K)
+    nu = i1[:, 0] - i0[:, 0] + 1
+    nw = i1[:, 1] - i0[:, 1] + 1
+    per = nu * nw
     # the points' cells first: a triangle over no point's cell is never tested, so it is not
     # binned (2D prefix sums of the occupied cells per group)
     p2 = points[:, [u, w]]
