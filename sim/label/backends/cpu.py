@@ -63,7 +63,7 @@ def part_pseudonormals(verts, faces, parts) -> surface_query.PseudoNormals:
 
 
 class CpuExecutor(Executor):
-    """Exact labels of chunks of frames on a thread pool (see the module docstring).
+    """Exact labels of chunks of frames on worker processes (see the module docstring).
 
     Args:
       seq: the sequence; obj: its `ArticulatedObject`; params: `ContactParams`.
