@@ -142,10 +142,8 @@ def _touching(box, gt, points, gp, reach) -> np.ndarray:
 
 def _separation(points, others, reach: float) -> float:
     """A power of two beyond every distance between points of one copy and any `reach`."""
-    span = max(float(np.max(points.max(0) - points.min(0))),
-               float(np.max(others.max(0) - others.min(0))),
-               float(np.max(np.maximum(points.max(0), others.max(0))
-                             - np.minimum(points.min(0), others.min(0)))))
+    span = max(float(points.max()), float(others.max())) - min(float(points.min()),
+                                                               float(others.min()))
     return float(2.0 ** np.ceil(np.log2(4 * (span + reach) + 1)))
 
 
