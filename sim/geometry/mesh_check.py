@@ -36,13 +36,20 @@ def weld_map(verts: np.ndarray) -> np.ndarray:
     """(V,) index of the first vertex at each vertex's exact position (rows of any width: a
     fourth column keeps copies of a mesh apart)."""
     v = np.ascontiguousarray(verts, np.float64)
-    if len(v) == 0:
-        return np.zeros(0, np.int64)
-    order = np.lexsort(v.T[::-1])  # stable: equal rows in index order
-    sv = v[order]
-    start = np.r_[True, np.any(sv[1:] != sv[:-1], axis=1)]
-    rep = np.empty(len(v), np.int64)
-    rep[order] = order[np.flatnonzero(start)[np.cumsum(start) - 1]]
+    rep = np.arange(len(v))
+    if len(v) < 2:
+        return rep
+    # only rows whose first coordinate repeats can share a position: sort those fully
+    by_x = np.argsort(v[:, 0], kind="stable")
+    same = v[by_x[1:], 0] == v[by_x[:-1], 0]
+    cand = np.unique(np.concatenate([by_x[1:][same], by_x[:-1][same]]))
+    if not len(cand):
+        return rep
+    w = v[cand]
+    order = np.lexsort(w.T[::-1])  # stable: equal rows in index order
+    sw = w[order]
+    start = np.r_[True, np.any(sw[1:] != sw[:-1], axis=1)]
+    rep[cand[order]] = cand[order[np.flatnonzero(start)[np.cumsum(start) - 1]]]
     return rep
 
 
