@@ -113,7 +113,7 @@ def _touching(box, gt, points, gp, reach) -> np.ndarray:
     3D prefix sums of its occupied cells: every triangle within reach of a point is kept)."""
     K = int(max(gt.max(initial=-1), gp.max(initial=-1))) + 1
     grow = np.zeros(K)
-    np.maximum.at(grow, gp, reach)
+    np.maximum.at(grow, gp, reach * (1 + 1e-9) + 1e-12)  # (rounding of the grown boxes)
     tlo = box[0] - grow[gt, None]
     thi = box[1] + grow[gt, None]
     o = np.full((K, 3), np.inf)
