@@ -3,10 +3,11 @@
 No scene and no collision engine: the exact part grids (`tri_grid`, built once per object and
 cached, the same grids as the `mujoco` and `mjx` backends) are the broad phase and the candidate
 search. A chunk of frames is labelled at once: the hand vertices of every frame are moved into
-each rigid part's template frame and queried together (`geometry.tri_grid.query`), the closest points,
-signs and normals are computed in that frame against pseudo-normals computed once per part
-(each part welded on its own), and rotated back. Chunks run on a thread pool (numpy and scipy
-release the GIL in their kernels).
+each rigid part's template frame and queried together (`geometry.tri_grid_prune.query_pruned`),
+the closest points, signs and normals are computed in that frame against pseudo-normals
+computed once per part (each part welded on its own), and rotated back. Chunks run on worker
+processes forked from this one at the first batch (numpy's many small calls hold the GIL, so
+threads barely overlap); where the platform cannot fork, on threads.
 
 Exactness: the same quantities and rules as `mujoco`'s `exact_rows` (the nearest triangle of
 every part, inside iff some part says so by its own closest feature), so the labels equal the
@@ -16,15 +17,16 @@ the posed mesh's (a frame whose posed vertices weld across parts), the rows get
 inside deeper than the zone radius) get the exact nearest triangle of every part from per-part
 KD-tree searches (`triangles.MeshSearch`, built once in the template frames); objects with faces spanning
 both parts are labelled by the reference (`fallback`). The object mask: a vertex receives force,
-or lies within `tau` of the nearest hand vertex (then within `tau` of the hand surface), or
-`reference_query` against the hand says `s < tau` (the rest of the hand's box).
+or `cpu_mask.object_contact` (every hand of the chunk at once) says `s < tau`.
 """
 
 from __future__ import annotations
 
+import gc
+import multiprocessing
 import os
-import threading
 import time
+import warnings
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -32,7 +34,8 @@ import numpy as np
 from egophi.sim.formats.label_schema import key_of
 from egophi.sim.formats.labels import empty_outputs
 from egophi.sim.formats.sequence import SIDES
-from egophi.sim.label.backends.cpu_mask import hand_closed, hand_contact
+from egophi.sim.geometry.mesh_check import weld_map
+from egophi.sim.label.backends.cpu_mask import hand_closed, object_contact
 from egophi.sim.label.driver import Executor, drive
 from egophi.sim.label.inputs import hand_sets, object_pose_inputs
 from egophi.sim.physics import contact as _contact
@@ -59,26 +62,20 @@ def part_pseudonormals(verts, faces, parts) -> surface_query.PseudoNormals:
     return surface_query.PseudoNormals(face=face_n, edge=edge_n, vert=vert_n)
 
 
-def _weld_key(verts) -> np.ndarray:
-    """Weld representative of every vertex (`geometry.mesh_check.weld_map`)."""
-    from egophi.sim.geometry.mesh_check import weld_map
-
-    return weld_map(np.asarray(verts, np.float64))
-
-
 class CpuExecutor(Executor):
-    """Exact labels of chunks of frames on a thread pool (see the module docstring).
+    """Exact labels of chunks of frames on worker processes (see the module docstring).
 
     Args:
       seq: the sequence; obj: its `ArticulatedObject`; params: `ContactParams`.
       r_cap: zone radius of the part grids (the scene's delta; >= params.delta).
-      threads: worker threads (default: the CPUs this process may use).
-      chunk: frames labelled together by one thread.
+      workers: worker processes (default: the CPUs this process may use); forked from this
+        process at the first batch (where the platform forks; else threads).
+      chunk: frames labelled together by one worker.
     """
 
     desc = "label cpu"
 
-    def __init__(self, seq, obj, params, r_cap: float | None = None, threads: int | None = None,
+    def __init__(self, seq, obj, params, r_cap: float | None = None, workers: int | None = None,
                  chunk: int = 8):
         from egophi.sim.core.errors import InputError
         from egophi.sim.geometry import tri_grid_build
@@ -102,24 +99,21 @@ class CpuExecutor(Executor):
         self.tf = np.asarray(obj.part_transforms(arti, rot, trans), np.float64)  # world <- part
         self.inv = np.linalg.inv(self.tf)
         self.posed = obj.pose(arti, rot, trans)
-        self.threads = max(1, int(threads or len(os.sched_getaffinity(0))))
+        self.workers = max(1, int(workers or len(os.sched_getaffinity(0))))
         self.chunk = max(1, int(chunk))
-        self.batch = self.chunk * self.threads
-        self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
+        self.batch = self.chunk * self.workers
+        self._pool = None
+        self.closed = {s: self.nv[s] > 0 and self.hands[s][1] is not None
+                       and hand_closed(self.hands[s][1], self.nv[s]) for s in SIDES}
         if not self.spanning:
             self.grids = tri_grid_build.build_object_grids(obj, self.r_cap, self.rule)[0]
             self.pruned = [prune_grid(g, self.tverts, self.faces) for g in self.grids]
             self.pseudo = part_pseudonormals(self.tverts, self.faces, obj.parts)
             self.weld_parts = self._part_weld()
             self.searches = self._part_searches()
-        self.extra = {"sign_rule": self.rule, "threads": self.threads, "own_weld_frames": 0,
+        self.extra = {"sign_rule": self.rule, "workers": self.workers, "own_weld_frames": 0,
                       "reference_rows": 0}
         self.loop_s = 0.0
-        self._lock = threading.Lock()
-
-    def _count(self, key: str, n: int) -> None:
-        with self._lock:  # chunks run on several threads
-            self.extra[key] += int(n)
 
     def _part_weld(self) -> np.ndarray:
         """Weld representative of each vertex when every part is welded on its own."""
@@ -127,7 +121,7 @@ class CpuExecutor(Executor):
         rep = np.arange(len(self.tverts))
         for p in np.unique(parts):
             ids = np.flatnonzero(parts == p)
-            rep[ids] = ids[_weld_key(self.tverts[ids])]
+            rep[ids] = ids[weld_map(self.tverts[ids])]
         return rep
 
     def _part_searches(self) -> list:
@@ -163,6 +157,18 @@ class CpuExecutor(Executor):
             faces.append(tri)
         return self._pick(dists, faces)
 
+    def _says_inside(self, points: np.ndarray, face: np.ndarray) -> np.ndarray:
+        """(N,) the pseudo-normal of each point's closest feature on its triangle says inside
+        (`surface_query.surface_at(...).dist < 0`, without normals and reaction weights)."""
+        from egophi.sim.geometry import triangles as tg
+
+        tri = self.tverts[self.faces[face]]
+        q, bary = tg.closest_point_xp(np, points, tri[:, 0], tri[:, 1], tri[:, 2])
+        u = points - q
+        pn = surface_query._feature_pseudonormal(np, bary, face, self.pseudo, self.faces)
+        r = np.linalg.norm(u, axis=-1)
+        return (r > surface_query.ON_SURFACE_EPS) & (np.sum(u * pn, -1) < 0)
+
     def _searched(self, pp: np.ndarray):
         """(`_pick` of the exact part searches (any distance), inside: some part's own closest
         feature says so) of points (P, M, 3) in the part frames."""
@@ -173,9 +179,7 @@ class CpuExecutor(Executor):
             if len(search.good_ids):
                 d, tri = search.nearest(pp[gi], search.upper_bound(pp[gi]))[:2]
                 ok = np.flatnonzero(tri >= 0)
-                own = surface_query.surface_at(pp[gi, ok], self.tverts, self.faces, tri[ok],
-                                               self.pseudo)
-                inside[ok] |= own.dist < 0
+                inside[ok] |= self._says_inside(pp[gi, ok], tri[ok])
             dists.append(d)
             faces.append(tri)
         return (*self._pick(dists, faces), inside)
@@ -234,10 +238,8 @@ class CpuExecutor(Executor):
             unc |= res.uncertain & ~res.inside  # overflow leaves
             deep |= res.inside & (res.dist > g.r_cap)  # inside this part, deeper than r_cap
             if self.rule == "pseudonormal":
-                ok = np.flatnonzero(res.face >= 0)
-                own = surface_query.surface_at(pp[gi, ok], self.tverts, self.faces, res.face[ok],
-                                          self.pseudo)
-                inside[ok] |= (own.dist < 0) & ((res.dist[ok] <= self.r_cap) | res.inside[ok])
+                ok = np.flatnonzero((res.face >= 0) & ((res.dist <= self.r_cap) | res.inside))
+                inside[ok] |= self._says_inside(pp[gi, ok], res.face[ok])
             dists.append(res.dist)
             faces.append(res.face)
         face, best, switched = self._pick(dists, faces)  # the coincident-surface tie rule
@@ -269,9 +271,11 @@ class CpuExecutor(Executor):
                                              < AMBIGUOUS_BAND)))
         return q
 
-    def _chunk(self, lo: int, hi: int) -> dict:
+    def _chunk(self, lo: int, hi: int) -> tuple[dict, dict]:
+        """Labels of frames [lo, hi) and the counts for `meta` (own_weld_frames, reference_rows)."""
         from egophi.sim.geometry import tri_grid
 
+        counts = {"own_weld_frames": 0, "reference_rows": 0}
         B = hi - lo
         params = self.params
         pts, ok = self._points(lo, hi)
@@ -298,16 +302,20 @@ class CpuExecutor(Executor):
         else:
             q, unc, _ = self._rows(fr, rp)
             # frames whose posed mesh welds across parts: their own pseudo-normals
-            for f in np.unique(fr):
-                if not np.array_equal(_weld_key(self.posed[f]), self.weld_parts):
-                    unc |= fr == f
-                    self._count("own_weld_frames", 1)
+            own = np.unique(fr)
+            V = self.num_object_verts
+            tag = np.repeat(np.arange(len(own), dtype=np.float64), V)[:, None]  # frames apart
+            rep = weld_map(np.hstack([self.posed[own].reshape(-1, 3), tag])).reshape(-1, V)
+            rep -= (np.arange(len(own)) * V)[:, None]
+            for f in own[np.any(rep != self.weld_parts, axis=1)]:
+                unc |= fr == f
+                counts["own_weld_frames"] += 1
         for f in np.unique(fr[unc]):
             sel = np.flatnonzero((fr == f) & unc)
             r = self._frame_reference(f, rp[sel], amb)
             for name in ("dist", "closest", "normal", "face", "bary"):
                 getattr(q, name)[sel] = getattr(r, name)
-            self._count("reference_rows", len(sel))
+            counts["reference_rows"] += len(sel)
         okr = q.face >= 0
         force, contact, dist = _contact.penalty_forces(q.dist, q.normal, okr, params)
         out = empty_outputs(B, self.nv, self.num_object_verts)
@@ -334,42 +342,70 @@ class CpuExecutor(Executor):
             out[key_of(s, "contact")][bi[m], vi[m] - off] = contact[m]
             out[key_of(s, "dist")][bi[m], vi[m] - off] = dist[m]
             off += n
-        for b in range(B):
-            out[key_of("object", "contact")][b] = self._object_mask(lo + b, receives[b])
-        out["ambiguous"] = amb[lo:hi]
-        return out
-
-    def _hand_closed(self, side: str) -> bool:
-        """The hand's faces form a surface without boundary (cached per side)."""
-        key = f"closed_{side}"
-        if key not in self.__dict__:
-            self.__dict__[key] = hand_closed(self.hands[side][1], self.nv[side])
-        return self.__dict__[key]
-
-    def _object_mask(self, f: int, receives: np.ndarray) -> np.ndarray:
-        """`physics.contact.object_contact_reference` of frame f (`cpu_mask.hand_contact` per hand)."""
-        contact = receives.copy()
+        hands = []
         for s in SIDES:
             verts, faces, valid = self.hands[s]
-            if self.nv[s] and faces is not None and valid[f]:
-                hand_contact(self.posed[f], contact, verts[f], faces, self.params.tau,
-                             self._hand_closed(s))
-        return contact
+            if self.nv[s] and faces is not None:
+                fr_s = np.flatnonzero(valid[lo:hi])
+                hands.append((fr_s, verts[lo + fr_s], faces, self.closed[s]))
+        object_contact(self.posed[lo:hi], receives, hands, params.tau)
+        out[key_of("object", "contact")][:] = receives
+        out["ambiguous"] = amb[lo:hi]
+        return out, counts
 
     # -- the driver's interface ----------------------------------------------------------------
 
-    def dispatch(self, lo: int, hi: int, zone) -> dict:
+    def _workers(self):
+        """The worker pool, started at the first call (forked: the children share this
+        executor's arrays); None for one worker."""
+        if self._pool is None and self.workers > 1:
+            if "fork" in multiprocessing.get_all_start_methods():
+                gc.freeze()  # the children's collector leaves the inherited pages alone
+                try:
+                    with warnings.catch_warnings():  # JAX warns of fork; children run numpy only
+                        warnings.simplefilter("ignore", RuntimeWarning)
+                        # fork: the children inherit `self` (nothing is pickled)
+                        self._pool = multiprocessing.get_context("fork").Pool(
+                            self.workers, initializer=_init_worker, initargs=(self,))
+                finally:
+                    gc.unfreeze()
+            else:
+                self._pool = ThreadPoolExecutor(self.workers)
+        return self._pool
+
+    def dispatch(self, lo: int, hi: int, zone):
         t0 = time.perf_counter()
         if self.spanning:  # no part grid holds the spanning faces: the reference
-            out = self.fallback(np.arange(lo, hi))
+            handle = self.fallback(np.arange(lo, hi))
         else:
             cuts = list(range(lo, hi, self.chunk)) + [hi]
             spans = list(zip(cuts[:-1], cuts[1:]))
-            if self._pool is None or len(spans) == 1:
-                parts = [self._chunk(a, b) for a, b in spans]
+            pool = self._workers() if len(spans) > 1 else None
+            if pool is None:
+                handle = [self._chunk(a, b) for a, b in spans]
+            elif isinstance(pool, ThreadPoolExecutor):
+                handle = list(pool.map(lambda ab: self._chunk(*ab), spans))
             else:
-                parts = list(self._pool.map(lambda ab: self._chunk(*ab), spans))
-            out = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+                handle = pool.map_async(_forked_chunk, spans)  # collected in `fetch`
+        self.loop_s += time.perf_counter() - t0
+        return handle
+
+    def fetch(self, handle) -> dict:
+        if isinstance(handle, dict):
+            return handle
+        t0 = time.perf_counter()
+        parts = handle
+        if not isinstance(handle, list):
+            try:
+                parts = handle.get()
+            except BaseException:  # a worker failed (or Ctrl-C): no process is left behind
+                self._pool.terminate()
+                self._pool = None
+                raise
+        for _, counts in parts:
+            for k, n in counts.items():
+                self.extra[k] += int(n)
+        out = {k: np.concatenate([p[k] for p, _ in parts]) for k in parts[0][0]}
         self.loop_s += time.perf_counter() - t0
         return out
 
@@ -379,8 +415,12 @@ class CpuExecutor(Executor):
         return reference_frames(self.seq, self.obj, self.params, frames, self.rule)
 
     def finish(self, zone) -> None:
-        if self._pool is not None:
+        if isinstance(self._pool, ThreadPoolExecutor):
             self._pool.shutdown()
+        elif self._pool is not None:
+            self._pool.close()
+            self._pool.join()
+        self._pool = None
 
     def meta(self) -> dict:
         return {"device": "cpu", **self.extra, "spanning_faces": self.spanning,
@@ -388,13 +428,26 @@ class CpuExecutor(Executor):
                 "timing": {"loop_s": round(self.loop_s, 3)}}
 
 
-def label_sequence(seq, params, obj=None, r_cap=None, threads=None, progress=True):
+_WORKER: CpuExecutor | None = None  # a forked worker's copy of its executor
+
+
+def _init_worker(ex: CpuExecutor) -> None:
+    global _WORKER
+    _WORKER = ex
+
+
+def _forked_chunk(span: tuple[int, int]) -> tuple[dict, dict]:
+    """`CpuExecutor._chunk` in a forked worker."""
+    return _WORKER._chunk(*span)
+
+
+def label_sequence(seq, params, obj=None, r_cap=None, workers=None, progress=True):
     """Exact labels of a sequence on every CPU core (`drive` of a `CpuExecutor`).
 
     Args:
       seq: the sequence; params: `ContactParams`.
       obj: its `ArticulatedObject` (default `load_object(seq.object)`).
-      r_cap: grid zone radius (default params.delta); threads: worker threads.
+      r_cap: grid zone radius (default params.delta); workers: worker processes.
 
     Returns:
       (dense label arrays dict, backend meta dict).
@@ -403,4 +456,4 @@ def label_sequence(seq, params, obj=None, r_cap=None, threads=None, progress=Tru
         from egophi.sim.objects.load import load_object
 
         obj = load_object(str(seq.object))
-    return drive(CpuExecutor(seq, obj, params, r_cap, threads), progress)
+    return drive(CpuExecutor(seq, obj, params, r_cap, workers), progress)
