@@ -63,6 +63,10 @@ def main() -> None:
     ap.add_argument("--device", default="gpu")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--top", type=int, default=15)
+    ap.add_argument("--sweep-tri-chunk", type=int, nargs="*", default=[],
+                    help="also time the labeller with these `label.hand_mask.TRI_CHUNK` values "
+                         "(hand triangles per step of the object mask's dense scan), each "
+                         "compiled at the final zone, labels compared with the default's")
     args = ap.parse_args()
     os.makedirs(args.out, exist_ok=True)
 
@@ -107,6 +111,34 @@ def main() -> None:
     with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
         jax.block_until_ready(lab(ex.sa, *call))
     rows, total_us = kernel_table(trace_dir, args.top)
+    sweep = []
+    if args.sweep_tri_chunk:
+        import numpy as np
+
+        from egophi.sim.label import hand_mask
+
+        default = hand_mask.TRI_CHUNK
+        for chunk in args.sweep_tri_chunk:
+            hand_mask.TRI_CHUNK = int(chunk)
+            backend_mjx._COMPILED.clear()  # a new trace: the constant is read while tracing
+            backend_mjx._jitted.cache_clear()
+            jax.clear_caches()
+            t0 = time.perf_counter()
+            exe = backend_mjx.compiled_labeller(ex.sa, call, zone, ex.dev)
+            comp = time.perf_counter() - t0
+            got = jax.device_get(exe(ex.sa, *call))
+            ts = []
+            for _ in range(args.repeats):
+                t0 = time.perf_counter()
+                jax.block_until_ready(exe(ex.sa, *call))
+                ts.append(time.perf_counter() - t0)
+            same = all(np.array_equal(np.asarray(got[k]), np.asarray(out[k])) for k in out
+                       if k.endswith("contact"))
+            sweep.append({"tri_chunk": int(chunk), "compile_s": round(comp, 2),
+                          "frames_per_s": round(B / min(ts), 1), "masks_equal_default": same})
+            print(f"TRI_CHUNK {chunk:4d}: {B / min(ts):9.1f} frames/s, compile {comp:5.1f} s, "
+                  f"contact masks equal to TRI_CHUNK {default}'s: {same}")
+        hand_mask.TRI_CHUNK = default
     res = {
         "object": args.object, "frames_per_call": B, "hand_verts": args.hand_verts,
         "device": str(ex.dev), "device_kind": getattr(ex.dev, "device_kind", ""),
@@ -115,7 +147,7 @@ def main() -> None:
         "executor_s": round(put_s, 2), "compile_s": round(compile_s, 2),
         "call_s": sorted(secs), "frames_per_s": round(B / min(secs), 1),
         "overflow_frames": int(out["overflow"].sum()), "fallback_frames": int(out["fallback"].sum()),
-        "profiled_device_us": round(total_us, 1), "kernels": rows,
+        "profiled_device_us": round(total_us, 1), "kernels": rows, "tri_chunk_sweep": sweep,
     }
     lines = [f"{args.object}, {args.hand_verts}-vertex hands, {B} frames per call on "
              f"{res['device_kind'] or res['device']}: {res['frames_per_s']} frames/s on the device "

@@ -198,14 +198,17 @@ def interrupt_message(args: argparse.Namespace, e: KeyboardInterrupt) -> str:
 
 
 def _in_finalizer(frame) -> bool:
-    """Whether `frame` runs inside a garbage-collector callback or a `__del__`, where Python
-    prints "Exception ignored" and drops an exception (seen: Ctrl-C during JAX's
-    `_xla_gc_callback` was lost and the command ran to its end)."""
+    """Whether `frame` runs inside a garbage-collector callback, a `__del__` or a weakref
+    callback (the standard library's, `weakref` / `_weakrefset`), where Python prints
+    "Exception ignored" and drops an exception (seen: Ctrl-C during JAX's `_xla_gc_callback`,
+    and during a `WeakKeyDictionary` entry's removal, was lost and the command ran on)."""
     import gc
 
     codes = {getattr(cb, "__code__", None) for cb in gc.callbacks}
     while frame is not None:
-        if frame.f_code in codes or frame.f_code.co_name == "__del__":
+        code = frame.f_code
+        if (code in codes or code.co_name == "__del__"
+                or code.co_filename.endswith(("weakref.py", "_weakrefset.py"))):
             return True
         frame = frame.f_back
     return False

@@ -9,6 +9,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -296,8 +297,9 @@ def test_ctrl_c_inside_a_gc_callback_is_not_lost():
     sim_cli.install_sigint_handler()
     fired = []
 
-    def callback(phase, info):
-        if phase == "start" and not fired:
+    def callback(phase, info):  # the main thread's collection only: Python runs the handler
+        # there, so one from another thread's collection would land anywhere
+        if phase == "start" and not fired and threading.current_thread() is threading.main_thread():
             fired.append(phase)
             signal.raise_signal(signal.SIGINT)
             for _ in range(10_000):  # the Python-level handler runs here, inside the callback
@@ -314,6 +316,41 @@ def test_ctrl_c_inside_a_gc_callback_is_not_lost():
             gc.callbacks.remove(callback)
         signal.signal(signal.SIGINT, old)
     assert fired
+
+
+def test_ctrl_c_inside_a_weakref_callback_is_not_lost():
+    """The same for a Ctrl-C that lands while a `WeakKeyDictionary` removes a dead entry (a
+    weakref callback: Python drops its exceptions too; seen in the full test run)."""
+    import weakref
+
+    class Key:
+        pass
+
+    old = signal.getsignal(signal.SIGINT)
+    sim_cli.install_sigint_handler()
+    table = weakref.WeakKeyDictionary()
+    key = Key()
+    table[key] = 1
+    frames = []
+    real = table._remove  # the removal callback of the dictionary's weak references
+
+    def remove(ref):  # a weakref callback frame of the standard library's weakref module
+        frames.append(ref)
+        signal.raise_signal(signal.SIGINT)
+        return real(ref)
+
+    remove.__code__ = remove.__code__.replace(co_filename=weakref.__file__)
+    table._remove = remove
+    for ref in list(table.data):  # the dictionary's refs call `_remove` through a closure
+        table.data.pop(ref)
+    table.data[weakref.ref(key, remove)] = 1
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            del key  # the callback runs here, raises the signal, and the handler defers it
+            time.sleep(5)  # the interrupt, delivered again, lands here
+    finally:
+        signal.signal(signal.SIGINT, old)
+    assert frames
 
 
 def test_no_mass_note_once_across_reloads(tmp_path, caplog, monkeypatch):
