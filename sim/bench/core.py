@@ -367,7 +367,7 @@ class BenchConfig:
     """What `run_bench` runs.
 
     Attributes:
-      objects:      built-in object names.
+      objects:      object specs `load_object` reads (built-in names, zoo:NAME, files, dirs).
       frames:       F frames per object.
       backends:     subset of `BACKENDS`.
       batches:      mjx batch sizes (first = default).
@@ -426,16 +426,17 @@ def run_bench(config: BenchConfig, progress: bool = True, on_point=None) -> list
     """
     from tqdm import tqdm
 
-    from egophi.sim.objects.load import list_builtin_objects
+    from egophi.sim.objects.load import load_object
     from egophi.sim.physics.contact import ContactParams
 
     bad = [b for b in config.backends if b not in BACKENDS]
     if bad:
         raise InputError(f"--backends: unknown {bad} (choose from {', '.join(BACKENDS)})")
-    known = list_builtin_objects()
-    for name in config.objects:
-        if name not in known:
-            raise InputError(f"--objects: unknown built-in object {name!r} ({', '.join(known)})")
+    for name in config.objects:  # anything `load_object` reads: built-in, zoo:NAME, file, dir
+        try:
+            load_object(name)
+        except InputError as e:
+            raise InputError(f"--objects: {e}") from None
     if config.repeats < 1 or any(int(b) < 1 for b in config.batches):
         raise InputError("--repeats and --batch sizes must be >= 1")
     params = ContactParams()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import json
 
@@ -160,6 +161,20 @@ def test_bad_input_is_an_input_error(tmp_path):
                  "--backends", "reference", "--no-progress"]) == 2
     assert not (tmp_path / "x").exists()
     assert main(["bench", "--axes", "bogus", "--out", str(tmp_path / "y")]) == 2
+
+
+def test_bench_takes_every_object_spelling(tmp_path):
+    """`--objects` takes what `--help` lists (`load_object`'s specs), not only built-ins: a zoo
+    mesh labels, and the run-level check names a bad spec in one line."""
+    from egophi.sim.bench.core import BenchConfig, run_bench
+    from egophi.sim.core.errors import InputError
+
+    cfg = BenchConfig(objects=("zoo:open_cup",), frames=2, backends=("reference",),
+                      batches=(2,), repeats=1, quick=True, error_frames=2, axes={})
+    points = run_bench(cfg, progress=False)
+    assert [p.object for p in points] == ["open_cup"] and points[0].frames_per_s > 0
+    with pytest.raises(InputError, match="--objects: .*zoo"):
+        run_bench(dataclasses.replace(cfg, objects=("zoo:no_such_mesh",)), progress=False)
 
 
 @pytest.mark.slow
