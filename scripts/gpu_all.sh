@@ -45,15 +45,8 @@ OUT="${OUT:-$REPO/gpu_out}"
 WORK="${WORK:-/tmp/gpu_all}"
 PHASES="${PHASES:-label learn balance train}"
 DRY="${DRY:-0}"
-mkdir -p "$OUT" "$WORK"
-t_start=$(date +%s)
-
-if [ "$DRY" != 1 ] && [ -d .whl ] && ls .whl/*.whl >/dev/null 2>&1; then
-  # shellcheck disable=SC1091
-  . scripts/device_setup.sh || exit 1
-fi
-export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false TF_CPP_MIN_LOG_LEVEL=2
-PY="${PYTHON:-python3}"
+# shellcheck disable=SC1091
+. scripts/gpu_env.sh
 
 if [ "$DRY" = 1 ]; then  # tiny sizes: checks the plumbing on a CPU in a few minutes
   : "${LABEL_FRAMES:=16}" "${LABEL_ERR:=8}" "${LABEL_ERR_8K:=8}" "${LABEL_BATCHES:=8 16}" "${LABEL_8K_BATCHES:=8}"

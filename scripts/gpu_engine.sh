@@ -25,15 +25,8 @@ cd "$REPO"
 OUT="${OUT:-$REPO/gpu_engine_out}"
 WORK="${WORK:-/tmp/gpu_engine}"
 DRY="${DRY:-0}"
-mkdir -p "$OUT" "$WORK"
-t_start=$(date +%s)
-
-if [ "$DRY" != 1 ] && [ -d .whl ] && ls .whl/*.whl >/dev/null 2>&1; then
-  # shellcheck disable=SC1091
-  . scripts/device_setup.sh || exit 1
-fi
-export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false TF_CPP_MIN_LOG_LEVEL=2
-PY="${PYTHON:-python3}"
+# shellcheck disable=SC1091
+. scripts/gpu_env.sh
 
 if [ "$DRY" = 1 ]; then
   : "${FRAMES:=8}" "${ERR:=4}" "${BATCHES:=4 8}" "${SYNTH_SEQS:=2}" "${SYNTH_FRAMES:=6}"

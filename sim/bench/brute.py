@@ -29,6 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from egophi.sim.bench.metrics import first_and_timed
 from egophi.sim.core.errors import InputError
 from egophi.sim.formats.label_schema import key_of
 
@@ -217,6 +218,7 @@ def brute_labels(frames, params, batch: int = 256, repeats: int = 1, device=None
     with jax.default_device(device):
         t0 = time.perf_counter()
         call, chunk = _compiled_chunk(fn, host, device, max(1, min(int(batch), F)), memory_budget)
+        compile_s = time.perf_counter() - t0
 
         def run_all():
             res = []
@@ -227,11 +229,6 @@ def brute_labels(frames, params, batch: int = 256, repeats: int = 1, device=None
                 res.append({k: np.asarray(v)[:hi - lo] for k, v in out.items()})
             return {k: np.concatenate([r[k] for r in res]) for k in res[0]}
 
-        out = run_all()
-        first = time.perf_counter() - t0
-        secs = []
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            out = run_all()
-            secs.append(time.perf_counter() - t0)
-    return BruteRun(labels=out, device=device, chunk=chunk, first_s=first, seconds=secs)
+        out, first, secs = first_and_timed(run_all, repeats)
+    return BruteRun(labels=out, device=device, chunk=chunk, first_s=compile_s + first,
+                    seconds=secs)

@@ -29,7 +29,13 @@ from pathlib import Path
 import numpy as np
 
 from egophi.sim.bench.frames import BenchFrames
-from egophi.sim.bench.metrics import ErrorStats, PeakRSS, device_peak_mb, label_errors
+from egophi.sim.bench.metrics import (
+    ErrorStats,
+    PeakRSS,
+    device_peak_mb,
+    first_and_timed,
+    label_errors,
+)
 from egophi.sim.bench.peers import FULL_FRAMES, PEERS
 from egophi.sim.bench.settings import BACKENDS, SCENELESS, BenchSetting, make_grid
 from egophi.sim.core.devices import jax_device_name
@@ -239,14 +245,7 @@ def _direct_mjx(frames, scene, params, setting, device, repeats):
                 res.append({k: np.asarray(v)[:hi - lo] for k, v in out.items()})
             return {k: np.concatenate([r[k] for r in res]) for k in res[0]}
 
-        t0 = time.perf_counter()
-        out = run_all()
-        first = time.perf_counter() - t0
-        secs = []
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            out = run_all()
-            secs.append(time.perf_counter() - t0)
+        out, first, secs = first_and_timed(run_all, repeats)
     V_O = frames.object.num_verts
     out.setdefault(key_of("object", "force"), np.zeros((F, V_O, 3), np.float32))
     out.setdefault(key_of("object", "contact"), np.zeros((F, V_O), bool))

@@ -180,3 +180,18 @@ def device_call_seconds(fn, repeats: int) -> tuple[list[float], object]:
         out = jax.block_until_ready(fn())
         secs.append(time.perf_counter() - t0)
     return secs, out
+
+
+def first_and_timed(run, repeats: int) -> tuple[object, float, list[float]]:
+    """`run()` once (compile and warm-up: its seconds are reported apart) and `repeats` times
+    more: (the last result, first-call seconds, [timed seconds]). `run` waits for its own
+    results (the bench's runs fetch them to the host)."""
+    t0 = time.perf_counter()
+    out = run()
+    first = time.perf_counter() - t0
+    secs = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = run()
+        secs.append(time.perf_counter() - t0)
+    return out, first, secs
