@@ -87,13 +87,6 @@ pack() {  # everything so far into one archive (atomic), the summary and main pi
   done
   true
 }
-limited() {  # $1 = seconds, rest = command; notes a timeout or failure instead of stopping
-  local s="$1"; shift
-  timeout --kill-after=10 "$s" "$@"; local rc=$?
-  [ "$rc" -eq 0 ] || note "!!! exit $rc (124 = timeout after ${s}s): $*"
-  return 0
-}
-quiet() { grep -v -e "import warp" -e "import mujoco_warp" -e "Using JAX default device" -e libtpu; }
 
 note "# gpu_all.sh, $(date -u +%FT%TZ), host $(hostname), DRY=$DRY"
 command -v nvidia-smi >/dev/null && note "$(nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader)"

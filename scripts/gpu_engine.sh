@@ -41,13 +41,6 @@ T_SYNTH="${T_SYNTH:-75}"; T_BENCH="${T_BENCH:-390}"
 SUMMARY="$OUT/summary.txt"
 : >"$SUMMARY"
 note() { echo "$*" | tee -a "$SUMMARY"; }
-limited() {  # $1 = seconds, rest = command; notes a timeout or failure instead of stopping
-  local s="$1"; shift
-  timeout --kill-after=10 "$s" "$@"; local rc=$?
-  [ "$rc" -eq 0 ] || note "!!! exit $rc (124 = timeout after ${s}s): $*"
-  return 0
-}
-quiet() { grep -v -e "import warp" -e "import mujoco_warp" -e "Using JAX default device" -e libtpu; }
 
 note "# gpu_engine.sh, $(date -u +%FT%TZ), host $(hostname), DRY=$DRY, commit $(git rev-parse --short HEAD 2>/dev/null || echo '?')"
 {

@@ -73,6 +73,7 @@ def main() -> None:
     import jax
 
     from egophi.sim.bench.frames import make_frames
+    from egophi.sim.bench.metrics import device_call_seconds
     from egophi.sim.label.backends import mjx as backend_mjx
     from egophi.sim.objects.load import load_object
     from egophi.sim.physics.contact import ContactParams
@@ -102,11 +103,7 @@ def main() -> None:
         lab = backend_mjx.compiled_labeller(ex.sa, call, zone, ex.dev)
         grown.append(round(time.perf_counter() - t0, 2))
         out = jax.device_get(lab(ex.sa, *call))
-    secs = []
-    for _ in range(args.repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(lab(ex.sa, *call))
-        secs.append(time.perf_counter() - t0)
+    secs = device_call_seconds(lambda: lab(ex.sa, *call), args.repeats)[0]
     trace_dir = os.path.join(args.out, "trace")
     with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
         jax.block_until_ready(lab(ex.sa, *call))
@@ -127,11 +124,7 @@ def main() -> None:
             exe = backend_mjx.compiled_labeller(ex.sa, call, zone, ex.dev)
             comp = time.perf_counter() - t0
             got = jax.device_get(exe(ex.sa, *call))
-            ts = []
-            for _ in range(args.repeats):
-                t0 = time.perf_counter()
-                jax.block_until_ready(exe(ex.sa, *call))
-                ts.append(time.perf_counter() - t0)
+            ts = device_call_seconds(lambda exe=exe: exe(ex.sa, *call), args.repeats)[0]
             same = all(np.array_equal(np.asarray(got[k]), np.asarray(out[k])) for k in out
                        if k.endswith("contact"))
             sweep.append({"tri_chunk": int(chunk), "compile_s": round(comp, 2),
