@@ -151,4 +151,10 @@ def stored(q: Quantity, values: np.ndarray) -> np.ndarray:
         keep = np.isfinite(values)
     else:
         keep = values != q.fill
-    return keep if not q.tail else np.any(keep, axis=tuple(range(2, keep.ndim)))
+    if not q.tail:
+        return keep
+    keep = keep.reshape(keep.shape[:2] + (int(np.prod(keep.shape[2:])),))
+    out = keep[..., 0].copy()  # an OR over the few tail columns: numpy's `any` over a short
+    for j in range(1, keep.shape[2]):  # last axis is ~10x slower (the label writer's hot spot)
+        out |= keep[..., j]
+    return out

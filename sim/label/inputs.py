@@ -119,9 +119,14 @@ def mask_candidate_counts(obj, seq, tau: float, chunk: int = 256) -> np.ndarray:
             verts, _, valid = hands[side]
             if verts is None:
                 continue
-            h = np.einsum("fvi,fij->fvj", verts[sl] - trans[sl, None], R)  # object frame
-            box = np.all((ov >= h.min(1)[:, None] - tau) & (ov <= h.max(1)[:, None] + tau), -1)
-            out[sl, i] = (box & valid[sl, None]).sum(1)
+            # object frame, coordinates as rows (f, 3, V): the min / max run along memory
+            h = np.matmul(R.transpose(0, 2, 1), (verts[sl] - trans[sl, None]).transpose(0, 2, 1))
+            lo_, hi_ = h.min(2) - tau, h.max(2) + tau  # (f, 3) the box grown by tau
+            box = np.broadcast_to(valid[sl, None], ov.shape[:2]).copy()
+            for k in range(3):  # per axis: no (f, V_O, 3) temporaries
+                c = ov[..., k]
+                box &= (c >= lo_[:, k:k + 1]) & (c <= hi_[:, k:k + 1])
+            out[sl, i] = np.count_nonzero(box, axis=1)
     return out
 
 

@@ -58,3 +58,30 @@ def test_the_driver_reruns_an_overflowing_batch(setup, monkeypatch):
     assert meta["max_obj"] > 4
     for key in ARRAY_KEYS:
         assert small[key].tobytes() == fits[key].tobytes(), key
+
+
+def test_host_candidate_counts_are_the_boxes_by_definition():
+    """`mask_candidate_counts` (vectorised per axis, the executor's set-up cost) counts, per
+    frame and hand, the object vertices in the valid hand's box grown by tau, in the object frame:
+    the definition written out frame by frame."""
+    from egophi.sim.bench.frames import make_frames
+    from egophi.sim.core.rotation import axis_angle_to_matrix
+    from egophi.sim.label.inputs import hand_sets, mask_candidate_counts, object_pose_inputs
+    from egophi.sim.objects.load import load_object
+
+    obj = load_object("box_lid")
+    seq = make_frames(obj, 12, seed=3, hand_verts=778).sequence
+    seq.right_valid[::3] = False
+    tau = 0.0025
+    got = mask_candidate_counts(obj, seq, tau, chunk=5)
+    arti, rot, trans = object_pose_inputs(seq)
+    hands, _ = hand_sets(seq)
+    for f in range(seq.num_frames):
+        ov = obj.pose(arti[f:f + 1], np.zeros((1, 3)), np.zeros((1, 3)))[0]
+        R = axis_angle_to_matrix(rot[f:f + 1])[0]
+        for i, side in enumerate(("left", "right")):
+            verts, _, valid = hands[side]
+            h = (verts[f] - trans[f]) @ R
+            box = np.all((ov >= h.min(0) - tau) & (ov <= h.max(0) + tau), 1)
+            assert got[f, i] == (box.sum() if valid[f] else 0), (f, side)
+    assert got[:, 1].max() > 0 and (got[::3, 1] == 0).all()
