@@ -23,7 +23,8 @@ OUTPUTS: dict[str, tuple[Output, ...]] = {
     "predict": (Output("out", "dir", "predictions"),),
     "evaluate": (Output("out", "file", "evaluation-json"),),
     "plot": (Output("out", "file", "picture"),),
-    "bench": (Output("out", "file", "bench-json"),),
+    "bench": (Output("out", "file", "bench-json"), Output("profile", "file", "bench-profile")),
+    "view": (Output("export", "file", "recording"),),
 }
 
 

@@ -50,6 +50,7 @@ OUTPUTS: dict[str, tuple[Output, ...]] = {
     "show": (Output("out", "file", "picture"),),
     "convert": (Output("out", "dir", "dataset"),),
     "info": (Output("out", "file", "info-json"),),
+    "view": (Output("export", "file", "recording"),),
 }
 
 DOCS_HINT = ("Design, file formats, units and the label law: docs/DESIGN.md in the repository "

@@ -38,21 +38,46 @@ def _subcommands(parser, prefix=()):
                 yield from _subcommands(sub, (*prefix, name))
 
 
+OUTPUT_FLAGS = ("--out", "--json", "--export", "--profile")  # every option that writes a path
+
+
 def _output_options(sub):
     return [a for a in sub._actions if a.nargs != 0
-            and any(s in ("--out", "--json") for s in a.option_strings)]
+            and any(s in OUTPUT_FLAGS for s in a.option_strings)]
+
+
+def test_options_that_say_they_write_are_output_flags():
+    """An option whose help says it writes somewhere is one of `OUTPUT_FLAGS` (so the tests
+    below check it), unless it only names what others write (`--fps`, `--peers`, `--log-every`)."""
+    quiet = {"--fps", "--peers", "--log-every"}
+    for prog, parser, _ in _parsers():
+        for path, sub in _subcommands(parser):
+            for a in sub._actions:
+                if a.nargs != 0 and a.option_strings and "write" in (a.help or "").lower():
+                    assert set(a.option_strings) & (set(OUTPUT_FLAGS) | quiet), \
+                        f"{prog} {' '.join(path)} {a.option_strings}: an undeclared output?"
 
 
 def _dummy_argv(sub) -> list[str]:
-    """Values for the required options (anything parses: the output check comes first)."""
-    argv = []
+    """Values for the required options, positionals and required either-or groups (anything
+    parses: the output check comes first)."""
+    def value(a):
+        return str(a.choices[0] if a.choices else ("1" if a.type in (int, float) else "x"))
+
+    argv, pos = [], []
+    chosen = [g._group_actions[0] for g in sub._mutually_exclusive_groups if g.required]
     for a in sub._actions:
-        if not a.required or not a.option_strings or a.dest == "command":
+        if a.dest == "command" or isinstance(a, argparse._SubParsersAction):
+            continue
+        if not a.option_strings:
+            if a.nargs not in ("?", "*"):
+                pos.append(value(a))
+            continue
+        if not (a.required or a in chosen):
             continue
         n = a.nargs if isinstance(a.nargs, int) else 1
-        value = str(a.choices[0] if a.choices else ("1" if a.type in (int, float) else "x"))
-        argv += [a.option_strings[0], *([value] * n)]
-    return argv
+        argv += [a.option_strings[0], *([value(a)] * n)]
+    return pos + argv
 
 
 def _cases():
@@ -67,7 +92,7 @@ CASES = list(_cases())
 
 
 def test_every_output_option_is_declared():
-    """A new command with an --out (or --json) option cannot skip the ownership check."""
+    """A new command with an output option (`OUTPUT_FLAGS`) cannot skip the ownership check."""
     assert len(CASES) >= 15
     for prog, _, outputs, path, sub in CASES:
         declared = {o.dest for o in outputs.get(path[0], ())}
