@@ -28,7 +28,9 @@
 #          TRAIN_S (120) s + two evaluations of T_EVAL (90) s each (30 s did not finish on an
 #          H200, 42 s did on an H100; each prints where its time went);
 #          with DEADLINE_S (seconds since the script's start) the fit gets whatever is left;
-#          TRAIN_FLAGS adds fit flags (TRAIN_FLAGS=small: the CPU recipe's changes); a second call
+#          TRAIN_FLAGS adds fit flags (TRAIN_FLAGS=small: the CPU recipe's changes); TRAIN_STEPS
+#          stops at that many steps (and the schedule runs over them), the seconds staying a cap;
+#          a second call
 #          on the same warm machine reuses the dataset and resumes the run for fit's share more
 #
 # On the bare device machine (no network), from the repository root, with the wheels of
@@ -212,7 +214,7 @@ for phase in $PHASES; do
       fi
       note "fit for $fit_s s${resume:+ (resuming a run that trained $done_s s)}"
       limited "$((fit_s + 60))" "$PY" -m egophi.learn.cli fit --data /tmp/gpu_all_data --config "$TRAIN_CONFIG" \
-        --out "$D/run" "${resume[@]}" --epochs 1000 --max-seconds "$((done_s + fit_s))" --batch "$TRAIN_BATCH" \
+        --out "$D/run" "${resume[@]}" --epochs 1000 --max-seconds "$((done_s + fit_s))" ${TRAIN_STEPS:+--max-steps "$TRAIN_STEPS"} --batch "$TRAIN_BATCH" \
         --device "$TRAIN_DEVICE" --workers 8 --seed 0 $TRAIN_FLAGS >"$D/fit.log" 2>&1
       tail -n 3 "$D/fit.log" | tee -a "$SUMMARY"
       limited 60 "$PY" -m egophi.learn.cli plot --run "$D/run" --out "$D/curves.png" 2>&1 | tail -n 2
