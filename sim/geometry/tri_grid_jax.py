@@ -182,9 +182,7 @@ def closest_dist2_components(p, a, b, c):
     return dot(d, d)
 
 
-def ties(best2, second2):
-    """(M,) the runner-up is as close as the best within rounding (float32)."""
-    return second2 <= best2 * (1 + 1e-5) + 1e-14
+ties = tg.ties  # (M,) the runner-up is as close as the best (the reference's window)
 
 
 def query_part(ga: GridArrays, tri, points):

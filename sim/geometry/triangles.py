@@ -24,6 +24,18 @@ import numpy as np
 # sine of the sharpest angle is below ~sqrt(rtol). Scaled by the dtype's epsilon because the
 # interior barycentric formula loses all precision at that point.
 _DEGENERATE_EPS_FACTOR = 64.0
+# Two triangles are "equally close" to a point, for the sign consistency check, when their
+# squared distances differ by at most this (relative, absolute m^2): a window wider than float32
+# rounding, the same in the float64 reference and the float32 engines (`ties`), so that a sign
+# which a rounding-size change could flip is decided by the inside test in both.
+TIE_REL2 = 1e-5
+TIE_ABS2 = 1e-14
+
+
+def ties(best2, second2):
+    """The runner-up (squared distance `second2`) is as close as the best (`best2`) within the
+    tie window (`TIE_REL2`, `TIE_ABS2`); any array module."""
+    return second2 <= best2 * (1 + TIE_REL2) + TIE_ABS2
 
 
 def _dot(xp, x, y):
@@ -418,10 +430,12 @@ class MeshSearch:
         Returns:
           (d (N,) unsigned distance, +inf if none within radius; tri (N,) ORIGINAL face id or -1;
           q (N, 3); bary (N, 3); ties: (pair_pt, pair_tri, pair_q, pair_bary) of every pair
-          within rounding of its point's minimum (for the sign consistency check)).
+          within the tie window (`ties`) of its point's minimum, for the sign consistency check).
         """
         n = len(points)
-        pt, tri = self.candidates(points, radius)
+        radius = np.asarray(radius, np.float64)
+        # the window's triangles too: a sheet just beyond `radius` may tie with the nearest
+        pt, tri = self.candidates(points, np.sqrt(radius * radius * (1 + TIE_REL2) + TIE_ABS2))
         out_d = np.full(n, np.inf)
         out_tri = np.full(n, -1, dtype=np.int64)
         out_q = np.zeros((n, 3))
@@ -443,7 +457,7 @@ class MeshSearch:
         best_seg = np.minimum.reduceat(d, starts)
         best = np.full(n, np.inf)
         best[who] = best_seg
-        tie = d <= best[pt] * (1 + 1e-9) + 1e-12
+        tie = ties(best[pt] * best[pt], d * d)
         within = best <= radius * (1 + 1e-9) + 1e-12
         tie &= within[pt]
         # First pair reaching the minimum of each point.
@@ -457,8 +471,8 @@ class MeshSearch:
         out_tri[who] = self.good_ids[tri[first]]
         out_q[who] = q[first]
         out_b[who] = bary[first]
-        ties = (pt[tie], self.good_ids[tri[tie]], q[tie], bary[tie])
-        return out_d, out_tri, out_q, out_b, ties
+        pairs = (pt[tie], self.good_ids[tri[tie]], q[tie], bary[tie])
+        return out_d, out_tri, out_q, out_b, pairs
 
 
 def ambiguous_features(faces, topo: MeshTopology, good):

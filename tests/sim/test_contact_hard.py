@@ -125,6 +125,22 @@ def test_coincident_surfaces():
     assert q.dist[4] == 0.0
 
 
+@pytest.mark.parametrize("union", [True, False])
+@pytest.mark.parametrize("shift", [-1e-9, 0.0, 1e-9])
+def test_nearly_equal_sheets_of_opposite_sign_do_not_flip_with_rounding(shift, union):
+    """A point between an outward box (5 cm away) and an inside-out box (5 cm + shift away):
+    it is outside both (winding number 0). The nearest sheet's pseudo-normal says "inside" when
+    the inverted box is nearer by a few parts in 1e8, which float32 cannot even resolve; the
+    sign must not depend on that: equally close sheets (the float32 engines' tie window) that
+    disagree leave the decision to the inside test, in the reference as on the device."""
+    va, fa = box((0.05, 0.05, 0.05), (0.1, 0.0, 0.0))
+    vb, fb = box((0.05, 0.05, 0.05), (-0.1 - shift, 0.0, 0.0))
+    v = np.vstack([va, vb])
+    f = np.vstack([fa, fb[:, ::-1] + len(va)])  # the second box inside out
+    q = C.reference_query(np.zeros((1, 3)), v, f, union=union)
+    np.testing.assert_allclose(q.dist, [0.05 + min(shift, 0.0)], rtol=0, atol=1e-15)
+
+
 def test_thin_part_between_parallel_faces():
     v, f = box((0.03, 0.03, 0.001), subdiv=2)  # a 2 mm plate
     pts = np.array([[0.0, 0.0, 0.0005], [0.01, -0.005, -0.0008], [0.0, 0.0, 0.0],
