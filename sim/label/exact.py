@@ -11,12 +11,14 @@ called by `label.backends.mjx.label_frames_jax`). What the kernels do:
    `geometry.tri_grid_jax.query_part`, brute force of the rows the grid cannot certify) and of the
    spanning faces (`span_nearest`).
 3. Sign (`mesh_check`): "pseudonormal": inside iff some part's nearest feature (within r_cap)
-   says so (`inside_part`); "winding": exact solid-angle sum over every triangle
-   (`winding_all`), inside iff w > 1/2.
+   says so (`inside_part`); where an equally close triangle of a part says otherwise (folded or
+   coincident sheets, parts welded at a seam) the winding number of the whole posed object
+   decides, on the device (`winding_rows`); "winding": exact solid-angle sum over every
+   triangle (`winding_all`), inside iff w > 1/2.
 4. The scatter of refined rows back onto the hand vertices (`scatter_rows`); the exact
    object mask is `object_mask` (a batch-level stage).
-Rows whose certificate fails and OVERFLOW leaves raise the
-frame's `fallback` flag: the driver recomputes those frames with the exact reference.
+Rows whose certificate fails beyond the brute-force budget, rows nearest to a face spanning
+the hinge and OVERFLOW leaves raise the frame's `fallback` flag: the driver recomputes those frames with the exact reference.
 """
 
 from __future__ import annotations
@@ -171,6 +173,32 @@ def winding_all(sa, ex, p, Ra):
         w = w - winding_numbers(p, jnp.where((is_span & ~moving_face)[:, None, None], ex.tri, 0.0))
         w = w - winding_numbers(pm, jnp.where((is_span & moving_face)[:, None, None], ex.tri, 0.0))
         w = w + winding_numbers(p, span_tri(ex, sa, Ra))
+    return w
+
+
+WIND_ROWS = 16  # rows per step of the on-device inside test of rows whose features disagree
+
+
+def winding_rows(sa, ex, p, Ra, need):
+    """(M,) winding number of the whole posed object (`winding_all`) at the rows `need`, 0
+    elsewhere: the inside test of rows whose nearest features disagree on the side (the
+    reference's inside test, on the device). `WIND_ROWS` compacted rows per step of a loop that
+    runs until every such row is done: no budget, no host fallback. Discrete use only (the
+    inputs are stop-gradient)."""
+    p, Ra = jax.lax.stop_gradient(p), jax.lax.stop_gradient(Ra)
+    M = p.shape[0]
+    K = min(WIND_ROWS, M)
+    rank = jnp.cumsum(need) - 1
+    n = jnp.sum(need)
+
+    def body(carry):
+        j, w = carry
+        sel = need & (rank >= j * K) & (rank < (j + 1) * K)
+        idx = jnp.nonzero(sel, size=K, fill_value=M)[0]
+        wk = winding_all(sa, ex, p[jnp.minimum(idx, M - 1)], Ra)
+        return j + 1, jnp.concatenate([w, w[:1]]).at[idx].set(wk)[:M]
+
+    _, w = jax.lax.while_loop(lambda c: c[0] * K < n, body, (0, jnp.zeros((M,), p.dtype)))
     return w
 
 

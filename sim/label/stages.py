@@ -50,6 +50,7 @@ from egophi.sim.label.exact import (
     span_tri,
     to_part,
     winding_all,
+    winding_rows,
     zone_of,
 )
 from egophi.sim.label.object_mask import object_mask_batch
@@ -215,8 +216,10 @@ def exact_query(sa, st: FrameState) -> FrameState:
     """Sign, normal, closest point, face, barycentrics of each row; unresolved rows; winding.
 
     A row whose nearest triangle is a face spanning both parts (it stretches with the hinge,
-    so no template pseudo-normal holds for it) or whose parts disagree on the side
-    (`inside_part` conflict) is unresolved (the frame falls back to the reference). The
+    so no template pseudo-normal holds for it) is unresolved (the frame falls back to the
+    reference). A row where an equally close triangle of a part disagrees on the side
+    (`inside_part` conflict) gets its side from the winding number of the whole posed object,
+    on the device (`exact.winding_rows`), as the reference's inside test decides it. The
     chosen triangle is its part's nearest, the part by the coincident-surface tie rule
     (`physics.contact.tie_part`: the lowest part within TIE_BAND of the nearest distance; the distance
     stays the nearest's). Its geometry is differentiable in the rows and the hinge angle (the
@@ -227,7 +230,7 @@ def exact_query(sa, st: FrameState) -> FrameState:
     faces_np = sa.object_faces  # device copy: indexed by traced ids
     pseudo = pseudo_normals(ex)
     unresolved = c.unresolved
-    insides = []
+    insides, conflicts = [], jnp.zeros(row_ok.shape, bool)
     if not ex.winding:
         for ga, mv, d, f, t, dp in zip(ex.grids, ex.grid_moving, c.part_dist, c.part_face,
                                        c.part_tie, c.part_deep):
@@ -237,7 +240,7 @@ def exact_query(sa, st: FrameState) -> FrameState:
             inside, conflict = inside_part(sa, ex, to_part(sa, c.p_stop, Ra, mv), d, f, t,
                                            near, pseudo)
             insides.append(inside)
-            unresolved |= row_ok & conflict
+            conflicts |= row_ok & conflict
     D = jnp.stack(c.part_dist)  # (P, M)
     bp, dmin = surface_query.tie_part(jnp, D)  # the coincident-surface tie rule (lowest part)
     switched = bp != jnp.argmin(D, 0)
@@ -260,6 +263,7 @@ def exact_query(sa, st: FrameState) -> FrameState:
         inside = w > 0.5
     else:
         inside = jnp.any(jnp.stack(insides), 0)
+        inside = jnp.where(conflicts, winding_rows(sa, ex, c.p_stop, Ra, conflicts) > 0.5, inside)
     sign = jnp.where(inside, -1.0, 1.0).astype(p.dtype)
     fc = jnp.maximum(face, 0)
     t = ex.tri[fc]

@@ -109,3 +109,33 @@ def test_mask_candidate_bound_covers_the_device_count(setup):
         assert out["num_obj"].sum() > 0 and not out["overflow"].any()
     far = dataclasses.replace(seq, left_verts=seq.left_verts + 1.0, right_verts=seq.right_verts + 1.0)
     assert mask_candidate_bound(scene_object(scene), far, ContactParams().tau) == 0
+
+
+def test_parts_welded_at_a_seam_are_settled_on_the_device(tmp_path):
+    """The ARCTIC fixture's box: two closed boxes (base, lid) touching along a plane, so the
+    seam's edges weld into non-manifold ones whose pseudo-normal sums both boxes' faces. A hand
+    vertex just inside the lid's side plane, below the seam, then has an equally close triangle
+    that disagrees on the side; the winding number must decide it on the device (no frame to
+    the host), with the reference's labels."""
+    from egophi.sim.bench.core import run_reference
+    from egophi.sim.bench.sources import arctic_fixture_sets
+    from egophi.sim.label.backends.mjx import label_sequence
+
+    frames = arctic_fixture_sets(24, tmp_path / "fixture")[0].frames
+    seq = frames.sequence.slice(0, 24)
+    frames = dataclasses.replace(frames, sequence=seq)
+    scene = build_scene(frames.object, tmp_path / "scene", sequence=seq, progress=False)
+    ref = run_reference(frames, ContactParams())
+    out, meta = label_sequence(seq, scene, ContactParams(), batch=24, device="cpu",
+                               progress=False, rescue=False)
+    assert meta["fallback_frames"] == 0
+    assert int(out["right_contact"].sum()) > 0 and int(out["object_contact"].sum()) > 0
+    for key in ("left_contact", "right_contact", "object_contact"):
+        assert np.array_equal(out[key], ref[key]), key
+    for key in ("left_dist", "right_dist"):
+        a, b = out[key], ref[key]
+        assert np.array_equal(np.isfinite(a), np.isfinite(b)), key
+        fin = np.isfinite(b)
+        assert np.max(np.abs(a[fin] - b[fin])) < 2e-6, key  # float32 on the device
+    for key in ("left_force", "right_force", "object_force"):  # up to ~1 kN, float32
+        assert np.allclose(out[key], ref[key], rtol=1e-4, atol=1e-3), key
