@@ -10,8 +10,8 @@ float64 reference (`label.backends.reference.ReferenceExecutor`). `drive` does t
   executor's batches, with one batch in flight while the previous one is fetched (JAX dispatch
   is asynchronous: the host copy and scatter of batch i overlap the device work of batch i+1);
 * reruns a batch whose static sizes overflowed (`overflow`) with the executor's grown sizes;
-* recomputes the frames the executor could not certify with its `fallback` (a device rescue
-  pass and/or the exact float64 reference) and counts them;
+* recomputes the frames the executor could not certify with its `fallback` (the exact
+  float64 reference) and counts them;
 * clears the hand labels of invalid frames (no force, no contact, +inf distance);
 * returns the backend meta: the executor's and the driver's (zone reruns, fallback frames,
   sign ambiguity, first-call timing).

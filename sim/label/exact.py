@@ -8,8 +8,8 @@ called by `label.backends.mjx.label_frames_jax`). What the kernels do:
    radius of a face spanning both parts. This finds every vertex within `r_cap` of the object
    and every vertex inside it, whatever a broad phase would say.
 2. The refined vertices get the exact nearest triangle of every part (`part_nearest`:
-   `geometry.tri_grid_jax.query_part`, brute force of the rows the grid cannot certify) and of the
-   spanning faces (`span_nearest`).
+   `geometry.tri_grid_jax.query_part`; the rows the grid cannot certify, of the whole batch,
+   brute-forced by `settle_rows`) and of the spanning faces (`span_nearest`).
 3. Sign (`mesh_check`): "pseudonormal": inside iff some part's nearest feature (within r_cap)
    says so (`inside_part`); where an equally close triangle of a part says otherwise (folded or
    coincident sheets, parts welded at a seam) the winding number of the whole posed object
@@ -17,8 +17,8 @@ called by `label.backends.mjx.label_frames_jax`). What the kernels do:
    triangle (`winding_all`), inside iff w > 1/2.
 4. The scatter of refined rows back onto the hand vertices (`scatter_rows`); the exact
    object mask is `object_mask` (a batch-level stage).
-Rows whose certificate fails beyond the brute-force budget, rows nearest to a face spanning
-the hinge and OVERFLOW leaves raise the frame's `fallback` flag: the driver recomputes those frames with the exact reference.
+Rows nearest to a face spanning the hinge raise the frame's `fallback` flag: the driver
+recomputes those frames with the exact reference.
 """
 
 from __future__ import annotations
@@ -118,14 +118,12 @@ def to_part(sa, x, Ra, moving: bool):
     return (x - sa.pivot) @ Ra + sa.pivot if moving else x
 
 
-def part_nearest(sa, ex: ExactArrays, pstop, row_ok, Ra, brute_rows: int):
-    """Per part: exact (dist, face, tie face) of each row; rows brute-forced; rows unresolved.
+def part_nearest(sa, ex: ExactArrays, pstop, row_ok, Ra):
+    """Per part: exact (dist, face, tie face) of each row by its grid; rows left uncertain.
 
-    Rows the grid cannot certify (certificate, OVERFLOW) are recomputed on the device by
-    brute force over every face of every part, up to `brute_rows` of them per frame; the rest
-    are returned as unresolved.
+    A row the grid cannot certify (certificate, OVERFLOW) is flagged uncertain; `settle_rows`
+    brute-forces every such row of the batch afterwards.
     """
-    M = pstop.shape[0]
     found = [map_chunks(lambda x, ga=ga: query_part(ga, ex.tri, x), ROW_CHUNK,
                         to_part(sa, pstop, Ra, mv)) for ga, mv in zip(ex.grids, ex.grid_moving)]
     unc = row_ok & jnp.any(jnp.stack([r[2] for r in found]), 0)
@@ -133,19 +131,52 @@ def part_nearest(sa, ex: ExactArrays, pstop, row_ok, Ra, brute_rows: int):
     faces = [r[1] for r in found]
     tied = [r[4] for r in found]
     deep = [r[5] for r in found]  # leaf entirely inside the part (deeper than r_cap: uncertain)
-    brute = jnp.zeros((M,), bool)
-    if brute_rows:
-        idx = jnp.nonzero(unc, size=brute_rows, fill_value=M)[0]
-        ic = jnp.minimum(idx, M - 1)
+    return dists, faces, tied, deep, unc
+
+
+BRUTE_CHUNK = 256  # uncertain rows of a batch brute-forced per step of `settle_rows`
+
+
+def settle_rows(sa, ex: ExactArrays, p, Ra, need, dists, faces, tied):
+    """Every uncertain row of a batch, brute-forced over every face of every part (exact at
+    any depth): the rows `need` of all frames packed into one list, `BRUTE_CHUNK` per step of a
+    loop that runs until all are done. No budget and no second pass: the work is the number of
+    uncertain rows times the faces.
+
+    Args:
+      p: (N, 3) rows of the batch in the object frame (stop-gradient); Ra: (N, 3, 3) each row's
+        hinge rotation; need: (N,) bool; dists, faces, tied: per part (N,) grid results.
+
+    Returns:
+      (dists, faces, tied) per part, the rows `need` replaced by the brute force's.
+    """
+    N = p.shape[0]
+    R = min(BRUTE_CHUNK, N)
+    rank = jnp.cumsum(need) - 1
+    n = jnp.sum(need)
+
+    def body(carry):
+        j, dists, faces, tied = carry
+        idx = jnp.nonzero(need & (rank >= j * R) & (rank < (j + 1) * R), size=R,
+                          fill_value=N)[0]
+        ic = jnp.minimum(idx, N - 1)
+        pts, Rr = p[ic], Ra[ic]
 
         def put(a, v):
-            return jnp.concatenate([a, a[:1]]).at[idx].set(v)[:M]
+            return jnp.concatenate([a, a[:1]]).at[idx].set(v)[:N]
 
+        out = [], [], []
         for i, (ids, mv) in enumerate(zip(ex.part_faces, ex.grid_moving)):
-            du, fu, tu = brute_nearest(to_part(sa, pstop[ic], Ra, mv), ex.tri, ids)
-            dists[i], faces[i], tied[i] = put(dists[i], du), put(faces[i], fu), put(tied[i], tu)
-        brute = jnp.zeros((M + 1,), bool).at[idx].set(True)[:M]
-    return dists, faces, tied, deep, unc & ~brute, brute
+            pp = jnp.einsum("mi,mij->mj", pts - sa.pivot, Rr) + sa.pivot if mv else pts
+            for acc, old, new in zip(out, (dists[i], faces[i], tied[i]),
+                                     brute_nearest(pp, ex.tri, ids)):
+                acc.append(put(old, new))
+        return (j + 1, *(tuple(a) for a in out))
+
+    _, dists, faces, tied = jax.lax.while_loop(
+        lambda c: c[0] * R < n, body, (jnp.zeros_like(n), tuple(dists), tuple(faces),
+                                       tuple(tied)))
+    return list(dists), list(faces), list(tied)
 
 
 def inside_part(sa, ex, pp, d, f, tie, near, pseudo):
@@ -198,7 +229,9 @@ def winding_rows(sa, ex, p, Ra, need):
         wk = winding_all(sa, ex, p[jnp.minimum(idx, M - 1)], Ra)
         return j + 1, jnp.concatenate([w, w[:1]]).at[idx].set(wk)[:M]
 
-    _, w = jax.lax.while_loop(lambda c: c[0] * K < n, body, (0, jnp.zeros((M,), p.dtype)))
+    # the carry varies like the rows (shard_map types the loop's carry by that)
+    _, w = jax.lax.while_loop(lambda c: c[0] * K < n, body, (jnp.zeros_like(n),
+                                                             jnp.zeros_like(p[:, 0])))
     return w
 
 

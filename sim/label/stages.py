@@ -10,12 +10,14 @@ of the stages, in order (`STAGES`); all but the last are per frame (vmapped by `
    every kept vertex within the zone radius of the object or inside it), compaction of the
    zone to `max_zone` rows;
 2. `candidates`: per part, the exact nearest triangle of each row from its grid
-   (`part_nearest`), rows the grid cannot certify brute-forced on the device;
-3. `exact_query`: the nearest part, the sign by the object's rule, the outward normal, the
+   (`part_nearest`), rows the grid cannot certify flagged;
+3. `settle`: those rows of the whole batch brute-forced on the device (`settle_rows`; it runs
+   on batched states);
+4. `exact_query`: the nearest part, the sign by the object's rule, the outward normal, the
    closest point, face and barycentrics of each row, rows left unresolved, winding numbers;
-4. `penalty`: the penalty law (`physics.contact.penalty_forces`) in the world frame;
-5. `reactions`: Newton's third law onto the object vertices (`physics.contact.spread_reaction`);
-6. `object_mask_stage`: the exact object contact masks of the whole batch, candidates packed
+5. `penalty`: the penalty law (`physics.contact.penalty_forces`) in the world frame;
+6. `reactions`: Newton's third law onto the object vertices (`physics.contact.spread_reaction`);
+7. `object_mask_stage`: the exact object contact masks of the whole batch, candidates packed
    across frames in tiles tested against every hand triangle (`label.object_mask.
    object_mask_batch`; it runs on batched states);
 
@@ -46,6 +48,7 @@ from egophi.sim.label.exact import (
     part_nearest,
     pseudo_normals,
     scatter_rows,
+    settle_rows,
     span_nearest,
     span_tri,
     to_part,
@@ -57,9 +60,6 @@ from egophi.sim.label.object_mask import object_mask_batch
 from egophi.sim.physics import contact as _contact
 from egophi.sim.physics import surface_query
 
-# Uncertain zone rows per frame brute-forced on the device (exact); the rest of the frame goes to
-# the float64 host reference. The budget trades device time for host fallbacks (BENCHMARKS.md).
-BRUTE_ROWS = 64
 _contact._register_pytrees()  # ContactParams (a FrameState field) is a pytree from here on
 
 
@@ -108,8 +108,7 @@ class PartCandidates:
     part_face: tuple  # (M,) int nearest face per part
     part_tie: tuple  # (M,) bool, several faces of the part equally near
     part_deep: tuple  # (M,) bool, the row lies in an INSIDE leaf of the part's grid
-    unresolved: jax.Array  # (M,) bool, the grid could not certify the row
-    brute: jax.Array  # (M,) bool, the row was brute-forced on the device
+    brute: jax.Array  # (M,) bool, the grid could not certify the row: `settle` brute-forces it
 
 
 @_pytree
@@ -121,7 +120,7 @@ class RowQuery:
     normal: jax.Array  # (M,3) outward object normal at it
     face: jax.Array  # (M,) int face holding it (-1: none)
     bary: jax.Array  # (M,3) its barycentrics (the reaction weights)
-    unresolved: jax.Array  # (M,) bool, candidates' rows plus side conflicts, spanning faces
+    unresolved: jax.Array  # (M,) bool, nearest to a face spanning the hinge (frame falls back)
     winding: jax.Array | None  # (M,) generalized winding number ("winding" rule only)
 
 
@@ -160,7 +159,7 @@ class FrameState:
     -> `zone`, `candidates` -> `candidates`, `exact_query` -> `query`, `penalty` -> `forces`,
     `reactions` -> `reactions`, `object_mask_stage` -> `object_mask`. Static (pytree metadata):
     `max_zone` (zone rows), `max_obj` (object-mask tests per frame and hand, on average over the
-    batch), `brute_rows` (uncertain zone rows brute-forced per frame).
+    batch).
     """
 
     inputs: FrameInputs
@@ -172,7 +171,6 @@ class FrameState:
     object_mask: ObjectMask | None = _later()
     max_zone: int = static_field(default=1)
     max_obj: int = static_field(default=1)
-    brute_rows: int = static_field(default=BRUTE_ROWS)
 
 
 def zone_rows(sa, max_zone: int) -> int:
@@ -201,15 +199,32 @@ def broad_phase(sa, st: FrameState) -> FrameState:
 
 
 def candidates(sa, st: FrameState) -> FrameState:
-    """Per part the exact nearest triangle of each row (grid queries); uncertain rows
-    brute-forced on the device (up to `st.brute_rows`), the rest marked unresolved."""
+    """Per part the exact nearest triangle of each row (grid queries); rows the grid cannot
+    certify flagged for `settle`."""
     z = st.zone
     p_stop = jax.lax.stop_gradient(z.p_zone)
-    dists, faces, tied, deep, unresolved, brute = part_nearest(sa, sa.exact, p_stop, z.row_ok,
-                                                               z.Ra, st.brute_rows)
+    dists, faces, tied, deep, unc = part_nearest(sa, sa.exact, p_stop, z.row_ok, z.Ra)
     return dataclasses.replace(st, candidates=PartCandidates(
         p_stop=p_stop, part_dist=tuple(dists), part_face=tuple(faces), part_tie=tuple(tied),
-        part_deep=tuple(deep), unresolved=unresolved, brute=brute))
+        part_deep=tuple(deep), brute=unc))
+
+
+def settle(sa, st: FrameState) -> FrameState:
+    """The uncertain rows of the whole batch brute-forced on the device (`exact.settle_rows`:
+    packed across frames, a loop until all are done; exact at any depth)."""
+    c, z = st.candidates, st.zone
+    B, M = c.brute.shape
+    flat = lambda a: a.reshape((B * M,) + a.shape[2:])  # noqa: E731
+    Ra = jnp.broadcast_to(jax.lax.stop_gradient(z.Ra)[:, None], (B, M, 3, 3))
+    d, f, t = settle_rows(sa, sa.exact, flat(c.p_stop), flat(Ra), flat(c.brute),
+                          [flat(a) for a in c.part_dist], [flat(a) for a in c.part_face],
+                          [flat(a) for a in c.part_tie])
+    back = lambda xs: tuple(a.reshape(B, M) for a in xs)  # noqa: E731
+    return dataclasses.replace(st, candidates=dataclasses.replace(
+        c, part_dist=back(d), part_face=back(f), part_tie=back(t)))
+
+
+settle.on_batch = True  # `batched` runs it on the whole batch
 
 
 def exact_query(sa, st: FrameState) -> FrameState:
@@ -229,7 +244,7 @@ def exact_query(sa, st: FrameState) -> FrameState:
     p, Ra, row_ok = z.p_zone, z.Ra, z.row_ok
     faces_np = sa.object_faces  # device copy: indexed by traced ids
     pseudo = pseudo_normals(ex)
-    unresolved = c.unresolved
+    unresolved = jnp.zeros(row_ok.shape, bool)
     insides, conflicts = [], jnp.zeros(row_ok.shape, bool)
     if not ex.winding:
         for ga, mv, d, f, t, dp in zip(ex.grids, ex.grid_moving, c.part_dist, c.part_face,
@@ -320,7 +335,7 @@ def object_mask_stage(sa, st: FrameState) -> FrameState:
 
 object_mask_stage.on_batch = True  # `batched` runs it on the whole batch
 
-STAGES = (broad_phase, candidates, exact_query, penalty, reactions, object_mask_stage)
+STAGES = (broad_phase, candidates, settle, exact_query, penalty, reactions, object_mask_stage)
 
 
 def scatter(sa, st: FrameState) -> dict:
@@ -347,30 +362,25 @@ def scatter(sa, st: FrameState) -> dict:
 
 
 def initial_state(left_verts, right_verts, left_valid, right_valid, arti, rot, trans,
-                  params: _contact.ContactParams, max_zone: int, max_obj: int,
-                  brute_rows: int = BRUTE_ROWS) -> FrameState:
+                  params: _contact.ContactParams, max_zone: int, max_obj: int) -> FrameState:
     """The batched `FrameState` of B frames before the first stage: per-frame inputs with a
     leading axis B, `params` (scalar leaves) broadcast to (B,) so that `batched` vmaps it."""
     B = arti.shape[0]
     params = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(jnp.asarray(x), (B,)), params)
     inputs = FrameInputs(left_verts=left_verts, right_verts=right_verts, left_valid=left_valid,
                          right_valid=right_valid, arti=arti, rot=rot, trans=trans, params=params)
-    return FrameState(inputs=inputs, max_zone=int(max_zone), max_obj=int(max_obj),
-                      brute_rows=int(brute_rows))
+    return FrameState(inputs=inputs, max_zone=int(max_zone), max_obj=int(max_obj))
 
 
 def label_batch(sa, left_verts, right_verts, left_valid, right_valid, arti, rot, trans,
-                params: _contact.ContactParams, max_zone: int, max_obj: int,
-                brute_rows: int = BRUTE_ROWS) -> dict:
+                params: _contact.ContactParams, max_zone: int, max_obj: int) -> dict:
     """Exact labels of B frames: `scatter` of the states after every stage of `STAGES`.
 
     Per-frame inputs have a leading axis B; `params` is a `ContactParams` of scalars (as
     `ContactParams.resolved()` gives). See `scatter` for the outputs (each with a leading B).
-    `brute_rows` is the device's brute-force budget of zone rows per frame (static); the
-    rescue pass of `label.backends.mjx.MjxExecutor` sets it to every row.
     """
     st = initial_state(left_verts, right_verts, left_valid, right_valid, arti, rot, trans,
-                       params, max_zone, max_obj, brute_rows)
+                       params, max_zone, max_obj)
     with jax.named_scope("label_batch"):
         for stage in STAGES:
             st = batched(stage)(sa, st)

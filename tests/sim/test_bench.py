@@ -212,7 +212,7 @@ def test_breakdown_times_the_stages_the_labeller_composes(tmp_path, monkeypatch)
         return stage
 
     names = [fn.__name__ for fn in frame_stages.STAGES]
-    assert names == ["broad_phase", "candidates", "exact_query", "penalty", "reactions",
+    assert names == ["broad_phase", "candidates", "settle", "exact_query", "penalty", "reactions",
                      "object_mask_stage"]
     monkeypatch.setattr(frame_stages, "STAGES", tuple(map(recording, frame_stages.STAGES)))
     frames = make_frames(load_object("cube"), 2, seed=0)

@@ -1,9 +1,8 @@
-"""The device rescue pass of `MjxExecutor`: uncertified frames brute-forced on the device.
+"""Rows the grids cannot certify are settled on the device, in the batch call.
 
-The batch pass runs with no brute-force budget (`label.stages.BRUTE_ROWS` = 0), so every frame
-with a hand deep inside the cube (rows the grid cannot certify) is flagged. The rescue pass
-must settle each of them on the device, with the float64 reference's labels, and send none to
-the host; with the rescue off the same frames go to the host reference.
+A hand sunk deep inside the cube (every row deeper than the grid certifies) and parts welded at
+a seam (sides decided by the winding number) must give the float64 reference's labels with no
+frame sent to the host reference.
 """
 
 from __future__ import annotations
@@ -13,7 +12,6 @@ import dataclasses
 import numpy as np
 import pytest
 
-from egophi.sim.formats.label_schema import ARRAY_KEYS
 from egophi.sim.formats.sequence import Sequence
 from egophi.sim.label import stages as frame_stages
 from egophi.sim.label.backends.mjx import MjxExecutor
@@ -46,22 +44,18 @@ def setup(tmp_path_factory):
     return seq, scene, ref
 
 
-def _run(seq, scene, rescue: bool, monkeypatch):
-    monkeypatch.setattr(frame_stages, "BRUTE_ROWS", 0)  # read when the labeller is traced
-    ex = MjxExecutor(seq, scene, ContactParams(), batch=6, device="cpu", rescue=rescue)
-    return drive(ex, progress=False)
-
-
-def test_rescue_settles_deep_frames_on_the_device(setup, monkeypatch):
+def test_deep_frames_are_settled_in_the_batch_call(setup):
+    """Every row of a sunk blob is deeper than the grid certifies; the batch call brute-forces
+    them all (`stages.settle`), with the float64 reference's labels, and no frame goes to the
+    host."""
     seq, scene, ref = setup
-    out, meta = _run(seq, scene, True, monkeypatch)
-    assert meta["fallback_frames"] >= 3  # the deep frames at least: not vacuous
-    assert meta["rescued_frames"] == meta["fallback_frames"]
-    assert meta["reference_frames"] == 0
+    ex = MjxExecutor(seq, scene, ContactParams(), batch=6, device="cpu")
+    out, meta = drive(ex, progress=False)
+    assert meta["fallback_frames"] == 0
+    assert out["left_contact"][0::2].all()  # every vertex of a sunk blob is in contact
     assert np.array_equal(out["left_contact"], ref.left_contact)
     assert np.array_equal(out["right_contact"], ref.right_contact)
     assert np.array_equal(out["object_contact"], ref.object_contact)
-    assert out["left_contact"][0::2].all()  # every vertex of a sunk blob is in contact
     for key in ("left_dist", "right_dist"):
         a, b = out[key], getattr(ref, key)
         assert np.array_equal(np.isfinite(a), np.isfinite(b)), key
@@ -71,15 +65,21 @@ def test_rescue_settles_deep_frames_on_the_device(setup, monkeypatch):
         assert np.allclose(out[key], getattr(ref, key), rtol=1e-4, atol=1e-3), key
 
 
-def test_without_rescue_the_host_reference_takes_them(setup, monkeypatch):
-    seq, scene, ref = setup
-    out, meta = _run(seq, scene, False, monkeypatch)
-    assert meta["fallback_frames"] >= 3
-    assert "rescued_frames" not in meta or meta["rescued_frames"] == 0
-    flagged = np.zeros(len(seq.object_arti), bool)
-    flagged[0::2] = True  # the deep frames are flagged, and get the reference's labels bitwise
-    for key in ARRAY_KEYS:
-        assert out[key][flagged].tobytes() == np.asarray(getattr(ref, key))[flagged].tobytes(), key
+def test_the_grid_leaves_the_deep_rows_uncertain(setup):
+    """Not vacuous: before `settle`, the sunk blob's rows are uncertain (deeper than the grid
+    certifies), in every deep frame."""
+    import jax.numpy as jnp
+
+    seq, scene, _ = setup
+    ex = MjxExecutor(seq, scene, ContactParams(), batch=6, device="cpu")
+    lv, rv, lval, rval, arti, rot, trans, params = ex.args(0, 6, 6)
+    st = frame_stages.initial_state(*(jnp.asarray(a) for a in (lv, rv, lval, rval, arti, rot,
+                                                               trans)), params, ex.zone[0],
+                                    ex.zone[1])
+    for stage in frame_stages.STAGES[:2]:
+        st = frame_stages.batched(stage)(ex.sa, st)
+    n = np.asarray(st.candidates.brute).sum(1)
+    assert (n[0::2] >= 32).all(), n  # the whole sunk blob (42 rows in a frame)
 
 
 def test_mask_candidate_bound_covers_the_device_count(setup):
@@ -127,7 +127,7 @@ def test_parts_welded_at_a_seam_are_settled_on_the_device(tmp_path):
     scene = build_scene(frames.object, tmp_path / "scene", sequence=seq, progress=False)
     ref = run_reference(frames, ContactParams())
     out, meta = label_sequence(seq, scene, ContactParams(), batch=24, device="cpu",
-                               progress=False, rescue=False)
+                               progress=False)
     assert meta["fallback_frames"] == 0
     assert int(out["right_contact"].sum()) > 0 and int(out["object_contact"].sum()) > 0
     for key in ("left_contact", "right_contact", "object_contact"):

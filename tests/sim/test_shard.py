@@ -176,12 +176,13 @@ _FALLBACK_SCRIPT = textwrap.dedent("""
 
     def flag_frames(sa, st):
         # test seam: a frame whose object sits at x > 0 is "not certified" by the grid stages
-        c = st.candidates
-        return dataclasses.replace(st, candidates=dataclasses.replace(
-            c, unresolved=c.unresolved | (st.inputs.trans[0] > 0)))
+        q = st.query
+        return dataclasses.replace(st, query=dataclasses.replace(
+            q, unresolved=q.unresolved | (st.inputs.trans[0] > 0)))
 
     s = frame_stages.STAGES
-    frame_stages.STAGES = s[:2] + (flag_frames,) + s[2:]  # before any trace of the labeller
+    at = s.index(frame_stages.exact_query) + 1
+    frame_stages.STAGES = s[:at] + (flag_frames,) + s[at:]  # before any trace of the labeller
     seq = touching_sequence()
     scene = build_scene("cube", {scene!r}, sequence=seq, progress=False)
     single = compute_labels(seq, scene, backend="mjx", batch=3, device="cpu", progress=False)

@@ -6,11 +6,10 @@ decide which hand vertices are in the zone (every vertex within the zone radius 
 or inside it, whatever a broad phase would say), give each of them the exact nearest triangle
 of every part, the sign by the object's rule (`mesh_check`: pseudo-normal or winding number),
 the outward normal, the penalty force, Newton's third law on the object and the exact object
-contact mask (`hand_mask`). Rows the grid cannot certify are brute-forced on the device (up
-to `label.stages.BRUTE_ROWS` per frame) or flag the frame; flagged frames are run again on the
-device with every uncertain row brute-forced (`MjxExecutor`'s rescue pass, on a GPU), and
-those still uncertain are recomputed by the float64 reference on the host
-(`label.backends.reference.reference_frames`); both are counted in the labels' meta. MJX's collision is not
+contact mask (`hand_mask`). Rows the grid cannot certify, of the whole batch, are brute-forced on the device
+in the same call (`label.stages.settle`: no budget); only a frame with a row nearest to a face
+spanning the hinge is recomputed by the float64 reference on the host
+(`label.backends.reference.reference_frames`), counted in the labels' meta. MJX's collision is not
 needed on this path. The loop over a sequence's batches is `label.driver.drive`; `MjxExecutor`
 (one device) and `label.backends.sharded.ShardedExecutor` (local devices) are its JAX executors.
 
@@ -65,8 +64,7 @@ _contact._register_pytrees()  # ContactParams enters jit as a pytree (its leaves
 
 def label_frames_jax(scene_arrays: SceneArrays, left_verts, right_verts, arti, rot, trans,
                      params, left_valid=None, right_valid=None,
-                     max_zone: int | None = None, max_obj: int | None = None,
-                     brute: int | None = None) -> dict:
+                     max_zone: int | None = None, max_obj: int | None = None) -> dict:
     """Differentiable labels of a batch of frames.
 
     Gradients (e.g. `jax.grad` of the total force) flow through the exact closest points into
@@ -89,9 +87,6 @@ def label_frames_jax(scene_arrays: SceneArrays, left_verts, right_verts, arti, r
       max_zone: hand vertices refined per frame (default: all kept vertices, never overflows).
       max_obj: object-mask tests per frame and hand, on average over the batch (candidates
         are packed across frames; default: all object vertices, never overflows).
-      brute: zone rows per frame the exact path may brute-force (default
-        `label.stages.BRUTE_ROWS`); `max_zone` brute-forces every uncertain row (the rescue
-        pass of `MjxExecutor`). The object mask needs no budget: it is dense and exact.
 
     Returns:
       dict of (F,...) arrays: `left_force (F,V_L,3)`, `left_contact (F,V_L)`, `left_dist
@@ -105,13 +100,12 @@ def label_frames_jax(scene_arrays: SceneArrays, left_verts, right_verts, arti, r
     M = scene_arrays.num_slots if max_zone is None else int(max_zone)
     MO = int(scene_arrays.object_verts.shape[0]) if max_obj is None else int(max_obj)
     if scene_arrays.candidates == "grid":
-        from egophi.sim.label.stages import BRUTE_ROWS, label_batch
+        from egophi.sim.label.stages import label_batch
 
-        rows = BRUTE_ROWS if brute is None else int(brute)
         # Full float32 matmuls: TF32 (the GPU default) would move vertices by ~0.1 mm at 10 cm.
         with jax.default_matmul_precision("highest"):
             return label_batch(scene_arrays, left_verts, right_verts, lvalid, rvalid, arti, rot,
-                               trans, params, max_zone=M, max_obj=MO, brute_rows=rows)
+                               trans, params, max_zone=M, max_obj=MO)
     from egophi.sim.label.backends.mjx_knn import frame_labels
 
     fn = functools.partial(frame_labels, scene_arrays, max_zone=M)
@@ -121,28 +115,20 @@ def label_frames_jax(scene_arrays: SceneArrays, left_verts, right_verts, arti, r
 
 
 @functools.lru_cache(maxsize=8)
-def _jitted(zone: Zone, device_kind: str, brute: int):
+def _jitted(zone: Zone, device_kind: str):
     del device_kind  # part of the cache key only
 
     def run(sa, lv, rv, lval, rval, arti, rot, trans, params):
         return label_frames_jax(sa, lv, rv, arti, rot, trans, params, lval, rval,
-                                max_zone=zone[0], max_obj=zone[1], brute=brute)
+                                max_zone=zone[0], max_obj=zone[1])
 
     return jax.jit(run)
 
 
-def jitted_labeller(zone, device=None, brute: int | None = None):
-    """`jax.jit` of `label_frames_jax` for one (max_zone, max_obj) (cached; an int is M) and
-    brute-force budget (`label_frames_jax`'s `brute`)."""
+def jitted_labeller(zone, device=None):
+    """`jax.jit` of `label_frames_jax` for one (max_zone, max_obj) (cached; an int is M)."""
     zone = (int(zone), None) if isinstance(zone, int | np.integer) else tuple(zone)
-    return _jitted(zone, str(device), _budgets(brute))
-
-
-def _budgets(brute: int | None) -> int:
-    """Rows brute-forced per frame; None = the budget in force now (part of cache keys)."""
-    from egophi.sim.label import stages as frame_stages
-
-    return int(frame_stages.BRUTE_ROWS if brute is None else brute)
+    return _jitted(zone, str(device))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -190,16 +176,14 @@ def _free_bytes(device) -> int:
 _COMPILED: dict = {}
 
 
-def compiled_labeller(sa: SceneArrays, args: tuple, zone: Zone, device,
-                      brute: int | None = None):
+def compiled_labeller(sa: SceneArrays, args: tuple, zone: Zone, device):
     """Ahead-of-time compiled labeller for these argument shapes (cached per scene arrays)."""
     B = int(args[0].shape[0])
-    brute = _budgets(brute)
-    key = (id(sa), tuple(zone), B, str(device), brute)
+    key = (id(sa), tuple(zone), B, str(device))
     hit = _COMPILED.get(key)
     if hit is not None and hit[0] is sa:
         return hit[1]
-    exe = jitted_labeller(zone, device, brute).lower(sa, *args).compile()
+    exe = jitted_labeller(zone, device).lower(sa, *args).compile()
     if len(_COMPILED) >= 16:
         _COMPILED.pop(next(iter(_COMPILED)))
     _COMPILED[key] = (sa, exe)
@@ -325,28 +309,20 @@ class JaxExecutor(Executor):
         return meta
 
 
-RESCUE_BATCH = 16  # frames per call of the rescue pass (one more compile, at this batch)
-
-
 class MjxExecutor(JaxExecutor):
     """One device: batches from free device memory (or `batch`), the compiled labeller.
 
-    With `rescue` (default: on a GPU), the frames the batch pass cannot certify are first run
-    again on the device with every uncertain zone row brute-forced over all faces
-    (`label_frames_jax`'s `brute` = the zone rows): exact at any depth, in float32 like the
-    rest of the device path. Only frames still uncertain then (parts disagreeing on a side,
-    faces spanning the hinge) go to the float64 host reference. On a CPU the host reference
-    is as fast as the device brute force and needs no second compile, so it is the default.
+    Every row the grids cannot certify is brute-forced inside the batch call (`stages.settle`);
+    only frames with a row nearest to a face spanning the hinge go to the float64 host
+    reference (`fallback`).
     """
 
     desc = "label mjx"
 
     def __init__(self, seq, scene, params, batch: int | None = None, device=None,
-                 num_near_verts: int = 8, candidates: str = "grid", rescue: bool | None = None):
+                 num_near_verts: int = 8, candidates: str = "grid"):
         self.dev = pick_device(device)
         super().__init__(seq, scene, params, candidates, num_near_verts)
-        self.rescue = (self.dev.platform == "gpu") if rescue is None else bool(rescue)
-        self.rescued = self.host_frames = 0
         F, self.choose_s = self.num_frames, 0.0
         if self.idle:
             self.batch = max(1, batch or 1)
@@ -369,60 +345,15 @@ class MjxExecutor(JaxExecutor):
         a = jax.device_put(self.args(lo, hi, self.batch), self.dev)
         return compiled_labeller(self.sa, a, zone, self.dev)(self.sa, *a)
 
-    def fallback(self, frames) -> dict:
-        """Exact labels of the uncertified frames: the device rescue pass, then the host."""
-        frames = np.asarray(frames, np.int64)
-        if not (self.rescue and self.sa.candidates == "grid"):
-            self.host_frames = len(frames)
-            return super().fallback(frames)
-        try:
-            out, left = self._rescue(frames)
-        except Exception as e:  # e.g. out of device memory: the host reference still labels
-            log.warning("device rescue of %d frame(s) failed (%s: %s); using the float64 "
-                        "reference", len(frames), type(e).__name__, str(e)[:200])
-            self.rescue, self.host_frames = False, len(frames)
-            return super().fallback(frames)
-        self.rescued, self.host_frames = int(len(frames) - left.sum()), int(left.sum())
-        if left.any():
-            ref = super().fallback(frames[left])
-            for key, val in ref.items():
-                out[key][left] = val
-        return out
-
-    def fallback_desc(self) -> str:
-        if not self.rescue:
-            return "float64 reference"
-        return (f"{self.rescued} on the device by brute force, {self.host_frames} by the "
-                "float64 reference")
-
-    def _rescue(self, frames: np.ndarray) -> tuple[dict, np.ndarray]:
-        """The frames again with full brute-force budgets: (labels, (n,) still uncertain)."""
-        from egophi.sim.label.stages import zone_rows
-
-        zone = getattr(self, "final_zone", self.zone)
-        zone = (zone[0], self.num_object_verts)  # every candidate of every frame fits ...
-        brute = zone_rows(self.sa, zone[0])  # ... and every uncertain row is brute-forced
-        args = _batch_args(tuple(a[frames] for a in self.per_frame), self.device_params)
-        n, R, parts = len(frames), RESCUE_BATCH, []
-        for lo in range(0, n, R):
-            a = jax.device_put(args(lo, min(n, lo + R), R), self.dev)
-            exe = compiled_labeller(self.sa, a, zone, self.dev, brute)
-            res = jax.device_get(exe(self.sa, *a))
-            parts.append({k: np.asarray(v)[:min(n, lo + R) - lo] for k, v in res.items()})
-        out = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-        return out, out["fallback"] | out["overflow"]
-
     def meta(self) -> dict:
         meta = super().meta()
         meta["device"] = self.dev.platform
         meta["timing"]["batch_choice_s"] = round(self.choose_s, 3)
-        if self.rescued or self.host_frames:
-            meta.update(rescued_frames=self.rescued, reference_frames=self.host_frames)
         return meta
 
 
 def label_sequence(seq, scene, params, batch=None, device=None, progress=True, num_near_verts=8,
-                   candidates: str = "grid", rescue: bool | None = None):
+                   candidates: str = "grid"):
     """Label a sequence on one device (`candidates`: "grid" exact, "knn" approximate).
 
     `label.driver.drive` of an `MjxExecutor`; no scene checks (`label.compute.compute_labels` runs
@@ -432,5 +363,5 @@ def label_sequence(seq, scene, params, batch=None, device=None, progress=True, n
       (dense label arrays dict, backend meta dict).
     """
     ex = MjxExecutor(seq, scene, params, batch=batch, device=device,
-                     num_near_verts=num_near_verts, candidates=candidates, rescue=rescue)
+                     num_near_verts=num_near_verts, candidates=candidates)
     return drive(ex, progress)
