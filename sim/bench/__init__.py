@@ -4,7 +4,8 @@
 Modules: `frames` (seeded contact-rich frames), `settings` (the setting grid), `metrics` (scores
 against the reference), `core` (runs the grid), `report` (tables, `bench.json`, plot, stage
 breakdown), `sources` (realistic frames: datasets, sequence files, the ARCTIC fixture), `peers`
-(the labellers a user would write: Open3D, libigl) and `brute` (the brute-force JAX kernel),
+(the labellers a user would write: C MuJoCo, Open3D, libigl), `c_mujoco` (the C MuJoCo peer's
+executor) and `brute` (the brute-force JAX kernel),
 `zoo` (exact candidates against knn on the mesh zoo), `balance` (equilibrium solver).
 The names below are re-exported lazily (PEP 562), so importing the package loads nothing.
 """

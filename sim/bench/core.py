@@ -3,8 +3,9 @@
 Everything runs in one process on one set of deterministic, contact-rich synthetic frames
 (`make_frames`): the built-in hands are placed with a fingertip or pad at a signed distance
 drawn from a mix (penetrating, touching, near, far) from a random point of the posed object.
-Every backend (`mjx` on GPU when present and on CPU, C `mujoco`, the exact float64
-`reference`) labels those frames over a one-at-a-time grid around the default setting (CoACD
+Every backend (`mjx` on GPU when present and on CPU, `cpu`, the exact float64 `reference`) and
+the peers asked for (`bench.peers`: C MuJoCo, Open3D, libigl, brute-force JAX; at the default
+only) label those frames over a one-at-a-time grid around the default setting (CoACD
 threshold, hull vertex cap, exact refinement on/off, culling on/off, candidate-pair cap,
 refinement candidates K, batch size, float32/float64), and each point is scored against the
 reference (`label_errors`).
@@ -36,7 +37,7 @@ from egophi.sim.bench.metrics import (
     first_and_timed,
     label_errors,
 )
-from egophi.sim.bench.peers import FULL_FRAMES, PEERS
+from egophi.sim.bench.peers import FULL_FRAMES, PEERS, SCENE_PEERS
 from egophi.sim.bench.settings import BACKENDS, SCENELESS, BenchSetting, make_grid
 from egophi.sim.core.devices import jax_device_name
 from egophi.sim.core.errors import InputError
@@ -266,7 +267,7 @@ def run_point(frames: BenchFrames, scene, scene_build_s: float | None, setting: 
               params, ref: dict | None, repeats: int, tmp: Path) -> tuple[BenchPoint, dict]:
     """Run one setting on the frames and score it against `ref`.
 
-    The C backends (`mujoco`, `reference`, `cpu`) and the CPU peers label only the first
+    The host backends (`reference`, `cpu`) and the CPU peers (`mujoco`, ...) label only the first
     `len(ref)` frames (the error frames); `mjx-*` and `jax-brute` label all of them
     (throughput needs frames >= batch) and are scored on the first `len(ref)`.
 
@@ -274,7 +275,6 @@ def run_point(frames: BenchFrames, scene, scene_build_s: float | None, setting: 
       (the point, the backend's dense outputs).
     """
     from egophi.sim.label.backends import mjx as backend_mjx
-    from egophi.sim.label.backends import mujoco as backend_mujoco
 
     seq, obj = frames.sequence, frames.object
     n_err = seq.num_frames if ref is None else int(ref[key_of("object", "contact")].shape[0])
@@ -305,16 +305,17 @@ def run_point(frames: BenchFrames, scene, scene_build_s: float | None, setting: 
             compile_s = max(0.0, run.first_s - statistics.median(secs))
             dev_peak = device_peak_mb(dev)
             info = {"note": f"device={jax_device_name(dev)}, chunk={run.chunk}"}
+        elif setting.backend in SCENE_PEERS:  # C MuJoCo (its meta: kept vertices, misses)
+            from egophi.sim.bench.c_mujoco import label_sequence
+
+            t0 = time.perf_counter()
+            out, info = label_sequence(seq, scene, params, progress=False)
+            secs = [time.perf_counter() - t0]
         elif setting.backend in PEERS:
             from egophi.sim.bench.peers import peer_labels
 
             t0 = time.perf_counter()
             out = peer_labels(setting.backend, dataclasses.replace(frames, sequence=seq), params)
-            secs = [time.perf_counter() - t0]
-        elif setting.backend == "mujoco":
-            t0 = time.perf_counter()
-            out, info = backend_mujoco.label_sequence(seq, scene, params, progress=False,
-                                                      num_near_verts=setting.num_near_verts)
             secs = [time.perf_counter() - t0]
         else:
             dev = _device(setting.backend)
@@ -374,7 +375,7 @@ class BenchConfig:
       hand_verts:   V_H of each hand (634 built-in, 778 MANO-sized).
       object_verts: upsample objects to about this many vertices (None: as built in).
       quick:        the small grid.
-      error_frames: reference / C MuJoCo label only the first this many frames (errors are
+      error_frames: the host backends and peers label only the first this many frames (errors are
                     measured there); None: all frames.
       seed:         frame generator seed.
       axes:         axis -> values override of the grid (None: `QUICK_AXES` / `FULL_AXES`).
@@ -472,7 +473,7 @@ def run_bench(config: BenchConfig, progress: bool = True, on_point=None) -> list
             for setting in grid:
                 bar.set_postfix_str(f"{obj.name}@{fset.source} {setting.backend} {setting.label}")
                 scene, build_s = None, None
-                if setting.backend not in SCENELESS + PEERS:
+                if setting.backend in SCENE_PEERS or setting.backend not in SCENELESS + PEERS:
                     if setting.scene_key not in scenes:
                         scenes[setting.scene_key] = _build(obj, frames.sequence, setting, tmp)
                     scene, build_s = scenes[setting.scene_key]

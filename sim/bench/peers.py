@@ -13,6 +13,8 @@ reactions and the object mask (`physics.contact.penalty_forces`, `spread_reactio
   * `libigl`: libigl's `signed_distance` (AABB tree, float64, pseudo-normal sign), for both.
   * `jax-brute`: the plain brute-force kernel on the GPU (`bench.brute`: every point against
     every triangle, jitted and vmapped over frames, float32; JAX's CPU where it sees no GPU).
+  * `mujoco`: C MuJoCo's broad phase on the bench's scene, one frame at a time on one thread,
+    with the exact part grids in float64 (`bench.c_mujoco`; the one peer that needs a scene).
 
 Open3D and libigl are the optional extra `peers` (`pip install 'egophi[peers]'`); a missing one
 is a one-line error naming the extra. Peers label objects whose sign rule is "pseudonormal"
@@ -27,9 +29,10 @@ from egophi.sim.core.errors import InputError
 from egophi.sim.formats.label_schema import key_of
 from egophi.sim.formats.sequence import SIDES
 
-PEERS = ("open3d", "libigl", "jax-brute")
-_MODULES = {"open3d": "open3d", "libigl": "igl", "jax-brute": "jax"}
+PEERS = ("mujoco", "open3d", "libigl", "jax-brute")
+_MODULES = {"mujoco": "mujoco", "open3d": "open3d", "libigl": "igl", "jax-brute": "jax"}
 FULL_FRAMES = ("jax-brute",)  # peers that label every bench frame (throughput), like mjx
+SCENE_PEERS = ("mujoco",)  # peers that label on the bench's built scene
 
 
 def require(peer: str):
@@ -113,17 +116,19 @@ class _Libigl:
         return np.asarray(s, np.float64)
 
 
-def peer_labels(peer: str, frames, params) -> dict:
+def peer_labels(peer: str, frames, params, scene=None) -> dict:
     """Dense labels of the bench frames by a peer (module docstring).
 
     Args:
       peer: one of `PEERS`; frames: `BenchFrames`; params: `ContactParams`.
+      scene: the scene built for the frames (`SCENE_PEERS` only).
 
     Returns:
       dict of `physics.contact.reference_labels`' arrays (no `ambiguous`).
 
     Raises:
-      InputError: the peer is not installed, or the object's sign rule is not "pseudonormal".
+      InputError: the peer is not installed, a scene peer without a scene, or (Open3D, libigl)
+        the object's sign rule is not "pseudonormal".
     """
     from egophi.sim.geometry.mesh_check import analyze_object
     from egophi.sim.label.backends.cpu import part_pseudonormals
@@ -131,6 +136,12 @@ def peer_labels(peer: str, frames, params) -> dict:
     from egophi.sim.physics import surface_query
 
     mod = require(peer)
+    if peer in SCENE_PEERS:
+        if scene is None:
+            raise InputError(f"peer {peer} labels on a scene (egophi-sim build-scene)")
+        from egophi.sim.bench.c_mujoco import label_sequence
+
+        return label_sequence(frames.sequence, scene, params, progress=False)[0]
     if peer == "jax-brute":
         from egophi.sim.bench.brute import brute_labels
 

@@ -19,8 +19,8 @@ class BenchSetting:
     """One point of the grid.
 
     Attributes:
-      backend:         "mjx-gpu" | "mjx-cpu" | "mujoco" | "reference" | "cpu", or a peer
-                       ("open3d", "libigl", "jax-brute": `bench.peers`, default only).
+      backend:         a name of `BACKENDS` ("mjx-gpu", "mjx-cpu", "reference", "cpu"), or a
+                       peer of `bench.peers.PEERS` ("mujoco", "open3d", ..., default only).
       coacd_threshold: CoACD concavity threshold of the scene (more pieces when lower).
       max_hull_verts:  vertex cap of each convex piece.
       refine:          exact point-triangle refinement (False: MJX's raw sphere-piece depth and
@@ -71,7 +71,7 @@ def make_grid(backends, batches, quick: bool = False, default: BenchSetting | No
     Args:
       backends: subset of `BACKENDS`.
       batches: batch sizes for the `mjx-*` backends (the first is the default batch).
-      quick: small grid (`QUICK_AXES`; C MuJoCo only at the default).
+      quick: small grid (`QUICK_AXES`; the host backends only at the default).
       default: the default point (backend field ignored).
       axes: axis -> values (default `QUICK_AXES` / `FULL_AXES`).
 

@@ -20,7 +20,7 @@ import numpy as np
 from egophi.sim.formats.label_schema import key_of
 from egophi.sim.formats.sequence import SIDES
 
-MODES = ("mujoco/grid", "mjx/grid", "mujoco/knn", "mjx/knn")
+MODES = ("cpu/grid", "mjx/grid", "mjx/knn")
 
 
 @dataclass(frozen=True)

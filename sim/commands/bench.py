@@ -1,8 +1,9 @@
 """Speed against error of every labelling backend and setting, on the same synthetic frames.
 
-Every backend (mjx on GPU when JAX sees one, mjx on CPU, C MuJoCo single thread, and the exact
-float64 reference that errors are measured against) labels the same seeded contact-rich frames
-in one process, over a one-at-a-time grid of the settings that trade speed for accuracy. Writes
+Every backend (mjx on GPU when JAX sees one, mjx on CPU, cpu, and the exact float64 reference
+that errors are measured against) and the peers asked for (C MuJoCo, Open3D, libigl, brute-force
+JAX) label the same seeded contact-rich frames in one process, over a one-at-a-time grid of the
+settings that trade speed for accuracy. Writes
 bench.json, table.txt and speed_vs_error.png into --out and prints the table.
 """
 
@@ -12,7 +13,8 @@ import argparse
 
 from egophi.sim.label.backends.registry import bench_names
 
-PEERS = ("open3d", "libigl", "jax-brute")  # bench.peers.PEERS (kept light: no import at parse)
+PEERS = ("mujoco", "open3d", "libigl", "jax-brute")  # bench.peers.PEERS (no import at parse)
+MOVED = {"mujoco": "--peers mujoco"}  # former --backends names and where they went
 
 DEFAULT_BACKENDS = bench_names()
 
@@ -30,16 +32,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="bench_out",
                         help="output directory for bench.json, table.txt, speed_vs_error.png")
     parser.add_argument("--backends", nargs="+", default=list(DEFAULT_BACKENDS),
-                        choices=DEFAULT_BACKENDS, metavar="BACKEND",
+                        metavar="BACKEND",
                         help=f"backends to run: {' '.join(DEFAULT_BACKENDS)} (a GPU one is "
-                             "skipped with a note when JAX sees no GPU)")
+                             "skipped with a note when JAX sees no GPU; C MuJoCo is a peer: "
+                             "--peers mujoco)")
     parser.add_argument("--peers", nargs="*", default=None, choices=PEERS, metavar="PEER",
                         help="also run the labellers a user would write on the same frames: "
-                             "open3d (RaycastingScene, Embree) and libigl (signed_distance, "
-                             "AABB) on the CPU (optional extra 'peers': pip install "
-                             "'egophi[peers]'), and jax-brute (every point against every "
-                             "triangle, jitted, on the GPU when JAX sees one); no names: every "
-                             "installed one")
+                             "mujoco (C MuJoCo's broad phase on the scene + the exact grids, "
+                             "float64, one thread), open3d (RaycastingScene, Embree) and libigl "
+                             "(signed_distance, AABB) on the CPU (optional extra 'peers': pip "
+                             "install 'egophi[peers]'), and jax-brute (every point against "
+                             "every triangle, jitted, on the GPU when JAX sees one); no names: "
+                             "every installed one")
     parser.add_argument("--repeats", type=int, default=None,
                         help="timed runs per mjx point after the compile run; the median is "
                              "reported (default 3; --quick: 1)")
@@ -62,7 +66,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "compile, kinematics+collision, refinement, reduction, transfer, "
                              "writing) and device memory per 1000 frames of batch")
     parser.add_argument("--error-frames", type=int, default=None,
-                        help="reference and C MuJoCo label only the first N frames and errors "
+                        help="the host backends and peers label only the first N frames and errors "
                              "are measured there, while mjx labels all --frames (for batch "
                              "sizes beyond what the reference can label in time; default: all)")
     parser.add_argument("--frames-from", nargs="+", default=None, metavar="DATASET|SEQ.npz",
@@ -82,6 +86,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="use JAX's persistent compilation cache in DIR, so that a second "
                              "run reports the warm start-up that label/synth/convert get from "
                              "their cache (default: off; the compile column is a cold compile)")
+
+
+def check_args(args) -> None:
+    """--backends: known names; a former backend says in one line where it went."""
+    from egophi.sim.core.errors import InputError
+
+    for name in args.backends:
+        if name in MOVED:
+            raise InputError(f"--backends: {name} is no longer a label backend; run it as a "
+                             f"peer: {MOVED[name]}")
+        if name not in DEFAULT_BACKENDS:
+            raise InputError(f"--backends: unknown {name!r} (choose from "
+                             f"{', '.join(DEFAULT_BACKENDS)})")
 
 
 def run(args) -> int:

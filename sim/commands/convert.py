@@ -24,9 +24,10 @@ def _common(p: argparse.ArgumentParser, default_size: tuple[int, int]) -> None:
     p.add_argument("--seq-only", action="store_true", help="same as --mode sequence")
     p.add_argument("--image-size", type=int, nargs=2, default=list(default_size), metavar=("W", "H"),
                    help="size of the stored images in pixels; K is rescaled to it")
-    p.add_argument("--label-backend", choices=registry.names(), default=registry.DEFAULT,
-                   help="labelling backend (one scene per object is built under OUT/.scenes and "
-                        "reused); reference = exact float64, no scene")
+    p.add_argument("--label-backend", choices=registry.choices(), default=registry.DEFAULT,
+                   help="labelling backend: " + registry.help_text() + " (mjx: one scene per "
+                        "object is built under OUT/.scenes and reused; the device line says "
+                        "which one runs)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bars")
 
 
@@ -73,14 +74,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     seq_only = args.seq_only or args.mode == "sequence"
-    common = dict(seq_only=seq_only, image_size=tuple(args.image_size),
-                  label_backend=args.label_backend, progress=not args.no_progress)
     if not seq_only:
+        from egophi.sim.commands.label import print_backend_device
         from egophi.sim.synth.render import ensure_gl_backend
 
         ensure_gl_backend()  # before anything imports mujoco
-    if not seq_only:
+        asked, args.label_backend = args.label_backend, registry.resolve(args.label_backend)
         registry.get(args.label_backend).prepare_process()
+        print_backend_device(asked, args.label_backend, "--label-backend")
+    common = dict(seq_only=seq_only, image_size=tuple(args.image_size),
+                  label_backend=args.label_backend, progress=not args.no_progress)
     if args.dataset == "arctic":
         from egophi.sim.datasets.arctic import convert_arctic
 

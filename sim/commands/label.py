@@ -1,4 +1,4 @@
-"""Per-vertex contact masks and forces for sequences (MJX / C MuJoCo / exact reference).
+"""Per-vertex contact masks and forces for sequences (MJX / the exact cpu grids / the reference).
 
 Writes OUT/labels/<sequence>.npz for each sequence (docs/DESIGN.md "Label file"; sparse on disk,
 `egophi.sim.label.compute.read_labels` returns dense arrays). Resumable: sequences whose label file
@@ -33,14 +33,14 @@ EPILOG = ("The label law (f = k max(0, delta - s) n, contact iff s < tau, object
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scene", default=None, metavar="DIR",
-                   help="scene directory from `egophi-sim build-scene` (required for the mjx and "
-                        "mujoco backends; its k, delta and tau are used)")
+                   help="scene directory from `egophi-sim build-scene` (required for the mjx "
+                        "backend, also where auto picks it; its k, delta and tau are used)")
     add_sequence_io(p, "a sequence file, a directory of them, or a dataset with sequences/",
                     "output root; labels go to DIR/labels/<sequence>.npz")
-    p.add_argument("--backend", default=registry.DEFAULT, choices=registry.names(),
-                   help=registry.help_text())
+    p.add_argument("--backend", default=registry.DEFAULT, choices=registry.choices(),
+                   help=registry.help_text() + " (the device line says which one runs)")
     p.add_argument("--candidates", default="grid", choices=("grid", "knn"),
-                   help="mjx/mujoco: grid = exact candidate search (every triangle that can be "
+                   help="mjx: grid = exact candidate search (every triangle that can be "
                         "closest is tested; the grid decides the zone, nothing is missed); knn = "
                         "APPROXIMATE fast mode (collision broad phase + the one-rings of the 8 "
                         "nearest object vertices; misses on CAD-like meshes and thin parts, "
@@ -128,17 +128,22 @@ def label_one(seq_path: Path, out_path: Path, scene, args) -> None:
 
 
 def check_args(args: argparse.Namespace) -> None:
-    """Option values, checked before --out is created."""
+    """Option values, checked before --out is created; `auto` is resolved here (`args.backend`
+    becomes the backend that runs, `args.backend_asked` keeps what was asked)."""
     if args.batch is not None and args.batch < 1:
         raise InputError(f"--batch: expected a positive integer, got {args.batch}")
+    args.backend_asked = getattr(args, "backend_asked", args.backend)
+    args.backend = registry.resolve(args.backend, args.device)
     backend = registry.get(args.backend)
+    backend.check_candidates(args.candidates)
     if args.shard != "none" and not backend.shards:
         sharding = " or ".join(n for n in registry.names() if registry.get(n).shards)
         raise InputError(f"--shard needs --backend {sharding} (got {args.backend})")
     if args.candidates != "grid" and args.ray is not None:
         raise InputError("--candidates knn is not available with --ray")
     if args.scene is None and backend.needs_scene:
-        raise InputError(f"--scene is required for --backend {args.backend}")
+        raise InputError(f"--scene is required for --backend {args.backend}"
+                         + registry.auto_note(args.backend_asked, args.backend))
     sequence_files(args.sequence)
 
 
@@ -155,12 +160,26 @@ def interrupted(args: argparse.Namespace) -> str:
 def print_device(args: argparse.Namespace) -> None:
     """One `device:` line and, where a GPU goes unused, one warning line, both on stdout
     (stderr stays the one line of an input error)."""
+    print_backend_device(getattr(args, "backend_asked", args.backend), args.backend, "--backend",
+                         args.device)
+
+
+def print_backend_device(asked: str, backend: str, option: str, device: str = "auto",
+                         threads: int | None = None) -> None:
+    """The `device:` line of a label backend (`label`, `synth`, `convert`): where `backend`
+    runs, which one `auto` picked, and the warning where a GPU goes unused.
+
+    Args:
+      asked: the option's value (`auto` or a name); backend: the resolved name.
+      option: the option's spelling for the line; device: the mjx device asked for.
+      threads: CPU threads it runs on (default: the backend's `host_threads`).
+    """
     from egophi.sim.core.devices import detect, device_lines
 
-    backend = registry.get(args.backend)
-    threads = None if backend.name == "cpu" else 1  # C MuJoCo and the reference: one thread
-    lines = device_lines(detect(use_jax=backend.uses_jax), backend.uses_jax, args.device,
-                         what=f"--backend {args.backend}", cpu_threads=threads)
+    chosen = registry.get(backend)
+    what = f"{option} {backend}" + registry.auto_note(asked, backend)
+    lines = device_lines(detect(use_jax=chosen.uses_jax), chosen.uses_jax, device, what=what,
+                         cpu_threads=threads or chosen.host_threads)
     print("\n".join(lines))
 
 

@@ -52,11 +52,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "every other length (drawn uniformly from [0, M])")
     parser.add_argument("--iters", type=int, default=200,
                         help="Adam iterations per keyframe pose optimization")
-    parser.add_argument("--label-backend", choices=registry.names(), default=registry.DEFAULT,
-                        help="labelling backend (mjx/mujoco build a scene per object under "
-                             "DATASET/.scenes, cached)")
+    parser.add_argument("--label-backend", choices=registry.choices(), default=registry.DEFAULT,
+                        help="labelling backend: " + registry.help_text() + " (mjx builds a "
+                             "scene per object under DATASET/.scenes, cached; the device line "
+                             "says which one runs)")
     parser.add_argument("--workers", type=int, default=1,
-                        help="processes generating and rendering sequences (labels run in the main one)")
+                        help="processes generating and rendering sequences; with cpu or "
+                             "reference each labels its own sequence on its one process, with "
+                             "mjx the main process labels (one device)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -93,13 +96,21 @@ def interrupted(args: argparse.Namespace) -> str:
 
 def run(args: argparse.Namespace) -> int:
     import logging
+    import os
 
     for noisy in ("jax._src.xla_bridge", "OpenGL.acceleratesupport"):
         logging.getLogger(noisy).setLevel(logging.WARNING)
     from egophi.sim.synth.render import ensure_gl_backend
 
     ensure_gl_backend()  # before anything imports mujoco
-    registry.get(args.label_backend).prepare_process()
+    from egophi.sim.commands.label import print_backend_device
+
+    asked, args.label_backend = args.label_backend, registry.resolve(args.label_backend)
+    chosen = registry.get(args.label_backend)
+    chosen.prepare_process()
+    in_workers = chosen.in_worker and args.workers > 1
+    print_backend_device(asked, args.label_backend, "--label-backend",
+                         threads=min(args.workers, os.cpu_count() or 1) if in_workers else None)
 
     from egophi.sim.commands.args import load_objects, object_specs
     from egophi.sim.objects.load import list_builtin_objects

@@ -1,6 +1,6 @@
 """Which device a labeller runs on, in one line, and a warning when a GPU sits unused.
 
-`label` and `bench` print `device_lines(...)`: `device: cuda:0 (NVIDIA H100 80GB HBM3)` or
+`label`, `synth`, `convert` and `bench` print `device_lines(...)`: `device: cuda:0 (NVIDIA H100 80GB HBM3)` or
 `device: cpu (16 threads)`, and `warning: ...` when the machine has an NVIDIA GPU (JAX sees
 one, or `nvidia-smi` lists one) that the chosen backend does not use: a CPU backend or
 `--device cpu`, or a jaxlib without CUDA (the fix: the `gpu` extra). Detection never raises:
@@ -73,6 +73,11 @@ def _jax_gpus() -> list[str]:
         return [jax_device_name(d) for d in jax.devices("gpu")]
     except Exception:  # no GPU backend (RuntimeError), or JAX itself unusable
         return []
+
+
+def jax_sees_gpu() -> bool:
+    """JAX sees a GPU (the `auto` label backend's test; never raises)."""
+    return bool(_jax_gpus())
 
 
 def detect(use_jax: bool = True) -> Devices:

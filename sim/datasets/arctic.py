@@ -81,6 +81,7 @@ from egophi.sim.datasets.convert_common import (
     write_converted,
 )
 from egophi.sim.formats.sequence import SIDES
+from egophi.sim.label.backends import registry
 
 log = logging.getLogger("egophi.sim.convert")
 
@@ -168,7 +169,7 @@ def recording_to_sequence(rec: ArcticRecording, hands: dict, object_ref: str,
 def convert_arctic(root: str | os.PathLike, mano_dir: str | os.PathLike, out: str | os.PathLike,
                    subjects: Iterable[str] | None = None, sequences: Iterable[str] | None = None,
                    seq_only: bool = False, image_size: tuple[int, int] = DEFAULT_IMAGE_SIZE,
-                   label_backend: str = "mjx", distort_masks: bool = False,
+                   label_backend: str = registry.DEFAULT, distort_masks: bool = False,
                    include_absent: bool = False, progress: bool = True):
     """Convert ARCTIC sequences into sequence files or a learning dataset.
 
@@ -185,7 +186,8 @@ def convert_arctic(root: str | os.PathLike, mano_dir: str | os.PathLike, out: st
       seq_only: write only `sequences/<sid>_<seq>.npz` (+ `objects/`), K for the source
         images (misc.json `image_size[0]`, 2800×2000).
       image_size: (W, H) of the stored images; K is rescaled to it.
-      label_backend: "mjx", "mujoco" or "reference".
+      label_backend: `registry.choices()` (`auto` resolved once; dataset.json records the
+        backend that ran).
       distort_masks: render masks from distorted vertices (match the distorted pixels).
       include_absent: also convert subjects absent from the ego protocol (to "train").
       progress: tqdm progress bars.
@@ -202,7 +204,7 @@ def convert_arctic(root: str | os.PathLike, mano_dir: str | os.PathLike, out: st
     from egophi.sim.formats.dataset import DatasetLayout
     from egophi.sim.formats.sequence import write_sequence
 
-    check_options(image_size, label_backend)
+    label_backend = check_options(image_size, label_backend)
     root = find_root(root)
     misc = read_misc(root)
     pairs = _selected(root, misc, subjects, sequences, include_absent)

@@ -54,13 +54,15 @@ class ConvertedSequence:
     extra: dict = field(default_factory=dict)
 
 
-def check_options(image_size, label_backend: str) -> None:
-    """Reject bad converter options before any work starts."""
+def check_options(image_size, label_backend: str) -> str:
+    """Reject bad converter options before any work starts; the label backend that runs
+    (`auto` resolved: `registry.resolve`)."""
     if image_size is not None and (len(image_size) != 2 or min(int(v) for v in image_size) < 1):
         raise InputError(f"--image-size must be two positive integers W H, got {list(image_size)}")
-    if label_backend not in registry.names():
+    if label_backend not in registry.choices():
         raise InputError(f"unknown label backend {label_backend!r} (choose from "
-                         f"{', '.join(registry.names())})")
+                         f"{', '.join(registry.choices())})")
+    return registry.resolve(label_backend)
 
 
 def load_hands(mano_dir: str | os.PathLike, **options) -> dict:

@@ -44,6 +44,7 @@ import numpy as np
 from egophi.sim.core.errors import InputError
 from egophi.sim.datasets import convert_common as cc
 from egophi.sim.formats.sequence import SIDES
+from egophi.sim.label.backends import registry
 
 log = logging.getLogger("egophi.sim.convert")
 
@@ -278,7 +279,8 @@ def _template_files(objects_dir: Path, name: str, units: str) -> tuple[Path, dic
 
 def convert_h2o(root: str | os.PathLike, mano_dir: str | os.PathLike, objects_dir: str | os.PathLike,
                 out: str | os.PathLike, subjects=None, seq_only: bool = False,
-                image_size: tuple[int, int] = DEFAULT_IMAGE_SIZE, label_backend: str = "mjx",
+                image_size: tuple[int, int] = DEFAULT_IMAGE_SIZE,
+                label_backend: str = registry.DEFAULT,
                 object_units: str = "auto", progress: bool = True):
     """Convert H2O egocentric takes into sequence files or a learning dataset.
 
@@ -292,7 +294,8 @@ def convert_h2o(root: str | os.PathLike, mano_dir: str | os.PathLike, objects_di
       subjects: subject numbers (or folder names) to convert (default: all).
       seq_only: write only `sequences/<subjectN>_<seq>_<take>.npz` (+ `objects/`).
       image_size: (W, H) of the stored images; K is rescaled to it.
-      label_backend: "mjx", "mujoco" or "reference".
+      label_backend: `registry.choices()` (`auto` resolved once; dataset.json records the
+        backend that ran).
       object_units: "auto", "m" or "mm" for the object meshes.
       progress: tqdm progress bars.
 
@@ -307,7 +310,7 @@ def convert_h2o(root: str | os.PathLike, mano_dir: str | os.PathLike, objects_di
     from egophi.sim.formats.dataset import DatasetLayout
     from egophi.sim.formats.sequence import write_sequence
 
-    cc.check_options(image_size, label_backend)
+    label_backend = cc.check_options(image_size, label_backend)
     if object_units not in ("auto", "m", "mm"):
         raise InputError(f"--object-units must be auto, m or mm, got {object_units!r}")
     root, objects_dir = Path(root), Path(objects_dir)

@@ -7,7 +7,7 @@ frames and labels through this module, so their datasets are laid out alike:
   0 / 255), each folder written atomically (a crash leaves no half-written folder).
 - `SceneCache`: one label scene per object, built once under `<dataset>/.scenes/<name>` and
   reused by every sequence of that object; `SceneCache.label` computes a sequence's labels
-  with it (the exact reference needs no scene).
+  with it (a backend without `needs_scene`, `cpu` or `reference`, builds none).
 - `read_summary`: a per-sequence JSON summary written earlier, or {} (resuming runs).
 """
 
@@ -75,12 +75,15 @@ class SceneCache:
                                                     **self.options)
         return self._scenes[key]
 
-    def label(self, seq, obj_ref: str | os.PathLike, backend: str):
-        """`Labels` of a sequence with the scene of `obj_ref` (none for "reference")."""
+    def label(self, seq, obj_ref: str | os.PathLike, backend: str, workers: int | None = None):
+        """`Labels` of a sequence with the scene of `obj_ref` (none for a backend without
+        `needs_scene`); `workers`: host processes of a forking backend (1 in a dataset worker
+        process: no pool inside the pool; None: every CPU)."""
+        from egophi.sim.label.backends import registry
         from egophi.sim.label.compute import compute_labels
 
-        scene = None if backend == "reference" else self.get(obj_ref)
-        return compute_labels(seq, scene, backend=backend, progress=False)
+        scene = self.get(obj_ref) if registry.get(backend).needs_scene else None
+        return compute_labels(seq, scene, backend=backend, progress=False, workers=workers)
 
 
 def read_summary(path: str | os.PathLike) -> dict:

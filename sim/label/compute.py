@@ -10,9 +10,10 @@ one sequence driver `label.driver.drive`):
   * `mjx`: the exact per-frame stages (`frame_stages`) in one `jax.jit(jax.vmap(...))` per
     batch on one device (`label.backends.mjx.MjxExecutor`), or with the frames of each batch split
     over local devices (`devices=`, `label.backends.sharded.ShardedExecutor`);
-  * `mujoco`: C MuJoCo's broad phase and the same exact grids in float64, one frame at a time
-    (`label.backends.mujoco.MujocoExecutor`);
+  * `cpu`: the same exact grids in float64 batched over frames on forked host processes, no
+    scene (`label.backends.cpu.CpuExecutor`);
   * `reference`: exact float64 distance to the full, undecomposed mesh (`physics.contact.reference_labels`).
+The default `auto` is `mjx` where JAX sees a GPU, else `cpu` (`registry.resolve`).
 
 The container and the label file live in `label_file`, the per-frame inputs and scene checks
 in `frame_inputs`; both are re-exported here.
@@ -121,7 +122,7 @@ def prepare_scene(seq: Sequence, scene: Scene | None, params: ContactParams | No
 def compute_labels(seq: Sequence, scene: Scene | None, backend: str = registry.DEFAULT,
                    batch: int | None = None, device: str | None = None, progress: bool = True,
                    params: ContactParams | None = None, candidates: str = "grid",
-                   recull: bool = True, devices=None) -> Labels:
+                   recull: bool = True, devices=None, workers: int | None = None) -> Labels:
     """Label one sequence with the chosen backend: the backend's executor run by the one
     sequence driver (`label.driver.drive`).
 
@@ -131,7 +132,8 @@ def compute_labels(seq: Sequence, scene: Scene | None, backend: str = registry.D
     Args:
       seq: the sequence (DESIGN.md sequence file).
       scene: the scene built for `seq.object` (`load_scene`); may be None for `reference`.
-      backend: a name of `registry.names()` ("mjx", "mujoco", "reference").
+      backend: `registry.choices()`: "auto" (`registry.resolve`: mjx where JAX sees a GPU, else
+        cpu) or a backend of `registry.names()`; `meta["backend"]` is the one that ran.
       batch: frames per jitted call (`mjx`; per device with `devices`); None chooses from free
         device memory (one device) or 1024 / 16 frames per GPU / CPU device (`devices`).
       device: "cpu", "gpu" or "auto"/None (`mjx` on one device).
@@ -139,13 +141,15 @@ def compute_labels(seq: Sequence, scene: Scene | None, backend: str = registry.D
       params: contact parameters; default: the scene's (k, delta, tau), else `ContactParams()`.
         `delta` may not exceed the scene's delta (its grids are exact up to it).
       candidates: "grid" (exact candidate search, default) or "knn" (APPROXIMATE fast mode:
-        MJX / C MuJoCo broad phase and the one-rings of the 8 nearest object vertices).
+        the MJX broad phase and the one-rings of the 8 nearest object vertices; `mjx` only).
       recull: when `scene` was culled for other sequences and `seq` reaches hand vertices or
         pieces it dropped, re-cull it for `seq` (cached under `<scene>/recull/`, one log line);
         False: raise `InputError` instead. Never labels with a scene that does not cover `seq`.
       devices: None (one device), or the local devices to split the frames of each call over
         (`mjx` only; `label.backends.sharded.resolve_devices`: "auto", "cpu", "gpu", a count or a list
         of `jax.Device`); the labels equal the one-device labels bitwise.
+      workers: host processes of a forking backend (`cpu`; None: every CPU this process may
+        use; 1 in a dataset worker process, which labels its own sequence).
 
     Returns:
       Dense `Labels` with `meta` filled in (`meta["num_devices"]` etc. with `devices`).
@@ -155,14 +159,14 @@ def compute_labels(seq: Sequence, scene: Scene | None, backend: str = registry.D
         the scene.
     """
     arrays, meta = _run(seq, scene, backend, batch, device, progress, params, candidates,
-                        recull, devices)
+                        recull, devices, workers=workers)
     return Labels(**{k: arrays[k] for k in ARRAY_KEYS}, meta=meta)
 
 
 STREAM_BATCH = 256  # frames per dispatch of a streamed host loop (the reference's single call)
 
 
-def label_to_file(path, seq: Sequence, scene: Scene | None, backend: str = "mjx",
+def label_to_file(path, seq: Sequence, scene: Scene | None, backend: str = registry.DEFAULT,
                   batch: int | None = None, device: str | None = None, progress: bool = True,
                   params: ContactParams | None = None, candidates: str = "grid",
                   recull: bool = True, devices=None, meta_extra: dict | None = None) -> dict:
@@ -194,10 +198,12 @@ def label_to_file(path, seq: Sequence, scene: Scene | None, backend: str = "mjx"
 
 
 def _run(seq, scene, backend, batch, device, progress, params, candidates, recull, devices,
-         make_sink=None):
+         make_sink=None, workers=None):
     """The labelling run behind `compute_labels` / `label_to_file`: (dense arrays or None,
     meta)."""
+    backend = registry.resolve(backend, device)
     chosen = registry.get(backend)
+    chosen.check_candidates(candidates)
     needs_scene = chosen.needs_scene
     if needs_scene and scene is None:
         raise InputError(f"backend {backend!r} needs a scene (egophi-sim build-scene)")
@@ -214,7 +220,7 @@ def _run(seq, scene, backend, batch, device, progress, params, candidates, recul
     t0 = time.perf_counter()
     executor = chosen.executor(registry.Job(seq, scene, params, batch=batch, device=device,
                                             candidates=candidates, devices=devices,
-                                            progress=progress))
+                                            progress=progress, workers=workers))
     sink = None if make_sink is None else make_sink(executor)
     arrays, backend_meta = drive(executor, progress, sink)
     seconds = time.perf_counter() - t0

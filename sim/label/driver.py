@@ -2,8 +2,9 @@
 
 An `Executor` knows how to label frames [lo, hi) of one sequence: the jitted JAX labeller on
 one device (`label.backends.mjx.MjxExecutor`), the same labeller sharded over local devices
-(`label.backends.sharded.ShardedExecutor`), the C MuJoCo loop (`label.backends.mujoco.MujocoExecutor`) or the
-float64 reference (`label.backends.reference.ReferenceExecutor`). `drive` does the rest, once for all:
+(`label.backends.sharded.ShardedExecutor`), the exact grids on host processes
+(`label.backends.cpu.CpuExecutor`), the float64 reference (`label.backends.reference.ReferenceExecutor`)
+or the bench's C MuJoCo peer (`bench.c_mujoco.MujocoExecutor`). `drive` does the rest, once for all:
 
 * allocates the dense outputs (`formats.labels.empty_outputs`), or hands each finished batch to a
   `sink` (streamed: memory bounded by the batch), and cuts the frames into the

@@ -107,9 +107,10 @@ def label_shard(sequence_paths: SequenceOf[str | os.PathLike], scene_dir, out_di
 
     Args:
       sequence_paths: sequence files of this shard.
-      scene_dir: scene directory (None for the `reference` backend).
+      scene_dir: scene directory (None for the backends without `needs_scene`).
       out_dir: label directory (created).
-      backend: "mjx", "mujoco" or "reference".
+      backend: a name of `registry.names()`; a forking one (`cpu`) runs in this task's one
+        process (Ray gives a task one CPU).
       batch: frames per jitted call (`mjx`).
       device: "cpu", "gpu" or "auto" (`mjx`).
       overwrite: relabel sequences whose label file exists.
@@ -138,7 +139,8 @@ def label_shard(sequence_paths: SequenceOf[str | os.PathLike], scene_dir, out_di
                 scene = _worker_scene(scene_dir)
             seq = read_sequence(p)
             labels = compute_labels(seq, scene, backend=backend, batch=batch, device=device,
-                                    progress=progress, devices=None if shard == "none" else shard)
+                                    progress=progress, devices=None if shard == "none" else shard,
+                                    workers=1)
             labels.meta["sequence"] = p.stem
             labels.meta["worker"] = worker
             write_labels(target, labels)
@@ -175,10 +177,10 @@ def label_with_ray(sequence_paths: SequenceOf[str | os.PathLike], scene_dir, out
 
     Args:
       sequence_paths: sequence files.
-      scene_dir: scene directory for the mjx / mujoco backends (None for `reference`); every
+      scene_dir: scene directory for the backends with `needs_scene` (else None); every
         worker must see it (a shared filesystem on a multi-node cluster), as `out_dir`.
       out_dir: label directory; labels go to `out_dir/<stem>.npz`.
-      backend: "mjx", "mujoco" or "reference".
+      backend: a name of `registry.names()` (resolved from `auto` by the caller).
       num_workers: concurrent tasks (CPUs of a local cluster); None: os.cpu_count().
       address: a Ray cluster address ("auto", "ray://host:10001", ...); None starts a local one
         (or uses the one this process already started).

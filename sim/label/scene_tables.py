@@ -1,6 +1,7 @@
 """What every labelling backend reads off a scene: its object, the hinge's qpos, ring tables.
 
-No JAX and no MuJoCo import here, so the C MuJoCo backend loads without JAX.
+No JAX and no MuJoCo import here, so the host labellers (the bench's C MuJoCo peer) load
+without JAX.
 """
 
 from __future__ import annotations

@@ -6,12 +6,14 @@
 (`split_sequences`: per object by sequence; held-out objects form "ood"). Finished sequences
 (label file present) are skipped, so an interrupted run resumes.
 
-Labels: with the host backends (`mujoco`, `reference`) each worker labels its own sequence
-(`produce_labelled`; the scenes are built once in the main process first), so labelling runs
-on every worker instead of serially in the main process. With `mjx` the main process labels
-(one device). Workers run JAX on the CPU with one BLAS thread each (`_worker_init`), whatever
-accelerator the machine has: many processes on one GPU only contend, and the dataset does not
-depend on the machine's accelerator.
+Labels: with a host backend (`Backend.in_worker`: `cpu`, `reference`) each worker labels its own
+sequence (`produce_labelled`) on its one process (`workers=1`: a forking backend starts no pool
+inside the pool; scenes, where the backend needs one, are built once in the main process
+first), so labelling runs on every worker instead of serially in the main process. With `mjx`
+the main process labels (one device). Without worker processes the main process labels, a
+forking backend on every CPU. Workers run JAX on the CPU with one BLAS thread each
+(`_worker_init`), whatever accelerator the machine has: many processes on one GPU only contend,
+and the dataset does not depend on the machine's accelerator. `auto` is resolved once, here.
 """
 
 from __future__ import annotations
@@ -106,7 +108,8 @@ def produce_sequence(root: str, job: SynthJob, config: SynthConfig, hands_spec: 
 
 def produce_labelled(root: str, job: SynthJob, config: SynthConfig, hands_spec: str, seed: int,
                      label_backend: str) -> tuple[dict, dict]:
-    """`produce_sequence`, then its labels with a host backend, written last (worker-safe).
+    """`produce_sequence`, then its labels with a host backend on this one process, written
+    last (worker-safe).
 
     Returns:
       (the sequence summary, its `label_stats`).
@@ -118,7 +121,7 @@ def produce_labelled(root: str, job: SynthJob, config: SynthConfig, hands_spec: 
     summary = produce_sequence(root, job, config, hands_spec, seed)
     layout = DatasetLayout(root)
     labels = SceneCache(root, hands_spec).label(read_sequence(layout.sequence(job.name)),
-                                                job.object, label_backend)
+                                                job.object, label_backend, workers=1)
     write_labels(layout.labels(job.name), labels)
     return summary, label_stats(labels)
 
@@ -199,7 +202,7 @@ def split_sequences(jobs: list[SynthJob], seed: int, val: float = 0.1, test: flo
 
 def synth_dataset(out, objects: list[str], sequences: int, config: SynthConfig = SynthConfig(),  # noqa: B008
                   hands: str = "builtin", seed: int = 0, ood_objects: list[str] = (),
-                  label_backend: str = "mjx", workers: int = 1, progress: bool = True):
+                  label_backend: str = registry.DEFAULT, workers: int = 1, progress: bool = True):
     """Generate a whole learning dataset (DESIGN.md "Learning dataset" layout).
 
     Finished sequences (label file present) are skipped, so an interrupted run resumes.
@@ -212,8 +215,10 @@ def synth_dataset(out, objects: list[str], sequences: int, config: SynthConfig =
       hands: "builtin" or a MANO model directory.
       seed: dataset seed.
       ood_objects: held-out objects; their sequences form the "ood" split only.
-      label_backend: "mjx", "mujoco" or "reference" (`egophi.sim.label.compute.compute_labels`).
-      workers: processes generating and rendering sequences (labels run in this process).
+      label_backend: `registry.choices()` (`auto`: resolved once here; dataset.json records
+        the backend that ran).
+      workers: processes generating and rendering sequences; with a host backend each labels
+        its own sequence on its one process, with `mjx` this process labels.
       progress: tqdm progress bar.
 
     Returns:
@@ -234,6 +239,8 @@ def synth_dataset(out, objects: list[str], sequences: int, config: SynthConfig =
     from egophi.sim.synth.render import ensure_gl_backend
 
     ensure_gl_backend()
+    label_backend = registry.resolve(label_backend)
+    chosen = registry.get(label_backend)
     overlap = set(objects) & set(ood_objects)
     if overlap:
         raise InputError(f"object(s) {sorted(overlap)} are both in --objects and --ood-objects")
@@ -266,8 +273,7 @@ def synth_dataset(out, objects: list[str], sequences: int, config: SynthConfig =
 
     root = str(layout.root)
     if workers > 1 and len(todo) > 1:
-        chosen = registry.get(label_backend)
-        in_worker = not chosen.uses_jax  # a host backend runs in each worker process itself
+        in_worker = chosen.in_worker  # a host backend runs in each worker process itself
         if in_worker and chosen.needs_scene:
             for name in dict.fromkeys(j.object for j in todo):
                 scenes.get(name)  # built once here; the workers load it

@@ -9,7 +9,8 @@ label change (a 0.1 mm depth is 0.5 N, a flipped normal or contact flag 87.5 N o
 must match exactly: the frames hold no vertex within `THRESHOLD_GAP` of tau or delta, where
 rounding could flip the law's own thresholds (checked below). A deliberate change of the label
 maths re-records the file (`python tests/sim/test_golden_labels.py --write`) and says so in
-its commit.
+its commit. (The `cpu-grid` arrays are those the retired `mujoco` backend recorded, renamed
+unchanged: `cpu`'s labels equalled them bitwise, issue #30.)
 """
 
 from __future__ import annotations
@@ -28,8 +29,7 @@ from egophi.sim.objects.load import load_object
 from egophi.sim.scene.build import build_scene
 from egophi.sim.scene.decompose import DecompositionSettings
 
-CASES = (("reference", "grid"), ("mujoco", "grid"), ("mjx", "grid"), ("mujoco", "knn"),
-         ("mjx", "knn"))
+CASES = (("reference", "grid"), ("cpu", "grid"), ("mjx", "grid"), ("mjx", "knn"))
 GOLDEN = Path(__file__).parent / "data" / "golden_labels.npz"
 # (absolute, relative) tolerance per kind of label array; masks: exact
 TOLERANCE = {"force": (1e-2, 1e-5), "dist": (1e-6, 0.0)}  # N, m

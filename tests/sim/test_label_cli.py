@@ -66,14 +66,41 @@ def test_mjx_cli_matches_reference(workspace):
         np.testing.assert_array_equal(lab.left_contact, ref.left_contact)
 
 
+@pytest.mark.parametrize("gpu, device, want", [(False, "auto", "cpu"), (True, "cpu", "cpu")])
+def test_default_backend_is_auto(workspace, capsys, monkeypatch, gpu, device, want):
+    """No --backend: `auto`, resolved once (registry.resolve) to cpu where JAX sees no GPU or
+    --device cpu is asked; the device line says so, the label file names the backend that ran,
+    and no scene is needed for it."""
+    from egophi.sim.core import devices
+    from egophi.sim.label.backends import registry
+
+    monkeypatch.setattr(devices, "jax_sees_gpu", lambda: gpu)
+    parser = cli.build_parser()
+    assert parser.parse_args(["label", "--sequence", "s", "--out", "o"]).backend == registry.AUTO
+    seq = workspace / "sequences" / "seq0.npz"
+    out = workspace / f"auto_{gpu}"
+    assert cli.main(["label", "--sequence", str(seq), "--out", str(out), "--no-progress",
+                     "--device", device]) == 0
+    line = next(x for x in capsys.readouterr().out.splitlines() if x.startswith("device:"))
+    assert line.startswith("device: cpu (") and f"[--backend {want} (auto:" in line
+    assert read_labels(out / "labels" / "seq0.npz").meta["backend"] == want
+
+
+def test_knn_needs_mjx(workspace, capsys):
+    assert _label(workspace, "--backend", "cpu", "--candidates", "knn", out="knn") == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--candidates knn needs --backend mjx" in err[0]
+    assert not (workspace / "knn").exists()
+
+
 def test_labels_a_directory_and_resume_skips(workspace, capsys):
-    assert _label(workspace, "--backend", "mujoco") == 0
+    assert _label(workspace, "--backend", "cpu") == 0
     files = sorted((workspace / "out" / "labels").iterdir())
     assert [f.name for f in files] == ["seq0.npz", "seq1.npz"]
     lab = read_labels(files[0])
     assert lab.left_force.shape == (3, 42, 3) and lab.object_force.shape[1] == 602
     assert lab.left_contact.any() and not lab.right_contact.any()
-    assert lab.meta["backend"] == "mujoco" and lab.meta["sequence"] == "seq0"
+    assert lab.meta["backend"] == "cpu" and lab.meta["sequence"] == "seq0"
     assert lab.meta["k"] == 5000.0 and lab.meta["delta"] == 0.02 and lab.meta["tau"] == 0.0025
     # matches the reference backend
     assert _label(workspace, "--backend", "reference", out="ref") == 0
@@ -83,7 +110,7 @@ def test_labels_a_directory_and_resume_skips(workspace, capsys):
     # resume: finished sequences are skipped (files untouched) unless --overwrite
     stamp = [f.stat().st_mtime_ns for f in files]
     os.utime(files[0], ns=(1, 1))
-    assert _label(workspace, "--backend", "mujoco") == 0
+    assert _label(workspace, "--backend", "cpu") == 0
     assert files[0].stat().st_mtime_ns == 1 and files[1].stat().st_mtime_ns == stamp[1]
     assert _label(workspace, "--backend", "reference", "--overwrite") == 0
     assert files[0].stat().st_mtime_ns > 1
@@ -114,7 +141,7 @@ def test_bad_input_exits_2_with_one_line(workspace, case, needle):
     env = {**os.environ, "JAX_PLATFORMS": "cpu"}
     r = subprocess.run([sys.executable, "-m", "egophi.sim.cli", "label", "--scene",
                         str(workspace / "scene"), "--sequence", str(path), "--out", str(out),
-                        "--backend", "mujoco", "--no-progress"],
+                        "--backend", "cpu", "--no-progress"],
                        capture_output=True, text=True, env=env, timeout=300)
     # MJX's optional warp import and PyOpenGL's accelerate notice are third-party chatter
     # printed at import time, not ours
@@ -130,7 +157,7 @@ def test_bad_input_exits_2_with_one_line(workspace, case, needle):
 def test_directory_with_bad_sequences_continues_and_fails_at_the_end(workspace, capsys):
     bad = _bad_sequences(workspace)
     write_sequence(bad / "good.npz", _small_sequence(seed=5))
-    rc = _label(workspace, "--backend", "mujoco", seq=bad, out="out_mixed")
+    rc = _label(workspace, "--backend", "cpu", seq=bad, out="out_mixed")
     err = capsys.readouterr().err
     assert rc == 2
     assert (workspace / "out_mixed" / "labels" / "good.npz").is_file()
@@ -143,7 +170,7 @@ def test_directory_with_bad_sequences_continues_and_fails_at_the_end(workspace, 
 def test_scene_required_and_bad_options(workspace, capsys):
     seq = workspace / "sequences" / "seq0.npz"
     assert cli.main(["label", "--sequence", str(seq), "--out", str(workspace / "x"),
-                     "--backend", "mujoco"]) == 2
+                     "--backend", "mjx"]) == 2
     assert "--scene is required" in capsys.readouterr().err
     assert _label(workspace, "--batch", "0", seq=seq, out="y") == 2
     assert "--batch" in capsys.readouterr().err
@@ -151,6 +178,6 @@ def test_scene_required_and_bad_options(workspace, capsys):
                      str(workspace / "z"), "--backend", "reference"]) == 2
     # a scene built for another object
     assert cli.main(["label", "--scene", str(workspace / "scene_box"), "--sequence", str(seq),
-                     "--out", str(workspace / "w"), "--backend", "mujoco"]) == 2
+                     "--out", str(workspace / "w"), "--backend", "cpu"]) == 2
     assert "does not match the scene" in capsys.readouterr().err
     assert not (workspace / "w").exists() or not any((workspace / "w").rglob("*.npz"))

@@ -1,10 +1,11 @@
 """The labelling backends, each registered once: its name, what it needs, its executor.
 
 Every command, converter, dataset job and the bench take their backend choices from here
-(`names`, `bench_names`, `get`); `compute_labels` builds the executor with `Backend.executor`.
-A new backend is one `register(Backend(...))` call below and an `Executor` subclass
-(`egophi.sim.label.driver`). Importing this module loads no backend: the executors' modules
-(JAX, MuJoCo) are imported when an executor is built.
+(`names`, `choices`, `bench_names`, `get`, `resolve`); `compute_labels` builds the executor with
+`Backend.executor`. The default, `auto`, is resolved here only (`resolve`): `mjx` where JAX sees a
+GPU, else `cpu`. A new backend is one `register(Backend(...))` call below and an `Executor`
+subclass (`egophi.sim.label.driver`). Importing this module loads no backend: the executors'
+modules (JAX, MuJoCo) are imported when an executor is built.
 """
 
 from __future__ import annotations
@@ -34,6 +35,8 @@ class Job:
       candidates: "grid" (exact) | "knn" (APPROXIMATE).
       devices: None (one device) or the local devices to shard frames over (`shards` backends).
       progress: show a progress bar.
+      workers: host processes of a `forks` backend (None: every CPU this process may use; 1:
+        none forked, what a dataset worker that labels its own sequence asks for).
     """
 
     seq: Sequence
@@ -44,6 +47,7 @@ class Job:
     candidates: str = "grid"
     devices: Any = None
     progress: bool = True
+    workers: int | None = None
 
 
 @dataclass(frozen=True)
@@ -54,9 +58,12 @@ class Backend:
       name: what `--backend` / `--label-backend` take.
       summary: one line for `--help`.
       needs_scene: labels with a built scene (`egophi-sim build-scene`).
-      uses_jax: runs on a JAX device (batch, device, the compile cache); the others run on one
-        host thread, so a worker process may run them itself.
+      uses_jax: runs on a JAX device (batch, device, the compile cache); the others run on the
+        host, so a dataset worker process labels its own sequence with them (`in_worker`).
       shards: can split one sequence's frames over local devices (`--shard`).
+      forks: labels on a pool of forked host processes (`Job.workers`); a dataset worker that
+        labels its own sequence runs it with one (`workers=1`), never a pool inside a pool.
+      candidates: the `--candidates` modes it has (the first is the default).
       make: `Job -> Executor`.
     """
 
@@ -65,10 +72,32 @@ class Backend:
     needs_scene: bool
     uses_jax: bool
     shards: bool
+    forks: bool
+    candidates: tuple[str, ...]
     make: Callable[[Job], Executor]
 
     def executor(self, job: Job) -> Executor:
+        self.check_candidates(job.candidates)
         return self.make(job)
+
+    def check_candidates(self, candidates: str) -> None:
+        """`InputError` naming the backends that have `candidates`, where this one has not."""
+        if candidates not in self.candidates:
+            have = [n for n, b in _BACKENDS.items() if candidates in b.candidates]
+            raise InputError(f"--candidates {candidates} needs --backend {' or '.join(have)} "
+                             f"({self.name} has {', '.join(self.candidates)})")
+
+    @property
+    def in_worker(self) -> bool:
+        """A dataset job's worker process labels its own sequence with this backend (a host
+        backend); a JAX backend labels in the main process (one device, one compile)."""
+        return not self.uses_jax
+
+    @property
+    def host_threads(self) -> int | None:
+        """CPU threads it labels on (None: every one this process may use), for the device
+        line."""
+        return None if self.forks else 1
 
     def prepare_process(self) -> None:
         """Process set-up before the first sequence: MJX imported quietly and JAX's persistent
@@ -82,7 +111,8 @@ class Backend:
 
 
 _BACKENDS: dict[str, Backend] = {}
-DEFAULT = "mjx"
+AUTO = "auto"  # `mjx` where JAX sees a GPU, else `cpu` (`resolve`)
+DEFAULT = AUTO
 
 
 def register(backend: Backend) -> Backend:
@@ -97,17 +127,48 @@ def names() -> tuple[str, ...]:
     return tuple(_BACKENDS)
 
 
+def choices() -> tuple[str, ...]:
+    """What `--backend` / `--label-backend` take: `auto`, then every backend."""
+    return (AUTO, *_BACKENDS)
+
+
 def get(name: str) -> Backend:
-    """The backend called `name`; `InputError` naming the choices for any other name."""
+    """The backend called `name` (`auto`: `resolve`d); `InputError` naming the choices for any
+    other name."""
+    if name == AUTO:
+        name = resolve(name)
     try:
         return _BACKENDS[name]
     except KeyError:
-        raise InputError(f"unknown backend {name!r} (choose from {', '.join(_BACKENDS)})") from None
+        raise InputError(f"unknown backend {name!r} (choose from {', '.join(choices())})") from None
+
+
+def resolve(name: str, device: str | None = None) -> str:
+    """The backend `name` stands for: itself, or for `auto` `mjx` where JAX sees a GPU (and
+    `device` is not "cpu"; "gpu" asks for it), else `cpu` (the fastest CPU path: mjx on the CPU
+    is about 15x slower, BENCHMARKS.md)."""
+    if name != AUTO:
+        return name
+    if device == "cpu":
+        return "cpu"
+    if device == "gpu":
+        return "mjx"
+    from egophi.sim.core.devices import jax_sees_gpu
+
+    return "mjx" if jax_sees_gpu() else "cpu"
+
+
+def auto_note(name: str, resolved: str) -> str:
+    """` (auto: JAX sees a GPU)` where `name` was `auto`, for the device line; else ""."""
+    if name != AUTO:
+        return ""
+    return f" (auto: {'JAX sees a GPU' if resolved == 'mjx' else 'no GPU for JAX'})"
 
 
 def help_text() -> str:
-    """`name: summary; ...` of every backend, for `--help`."""
-    return "; ".join(f"{b.name}: {b.summary}" for b in _BACKENDS.values())
+    """`auto: ...; name: summary; ...` of every backend, for `--help`."""
+    return "; ".join([f"{AUTO} (default): mjx where JAX sees a GPU, else cpu",
+                      *(f"{b.name}: {b.summary}" for b in _BACKENDS.values())])
 
 
 def bench_names() -> tuple[str, ...]:
@@ -118,7 +179,7 @@ def bench_names() -> tuple[str, ...]:
 
 
 def parse_bench_name(name: str) -> tuple[Backend, str | None]:
-    """`mjx-gpu` -> (the mjx backend, "gpu"); `mujoco` -> (the mujoco backend, None)."""
+    """`mjx-gpu` -> (the mjx backend, "gpu"); `cpu` -> (the cpu backend, None)."""
     base, _, device = name.rpartition("-") if name not in _BACKENDS else (name, "", "")
     return get(base), (device or None)
 
@@ -137,12 +198,6 @@ def _mjx(job: Job) -> Executor:
                        candidates=job.candidates)
 
 
-def _mujoco(job: Job) -> Executor:
-    from egophi.sim.label.backends.mujoco import MujocoExecutor
-
-    return MujocoExecutor(job.seq, job.scene, job.params, candidates=job.candidates)
-
-
 def _reference(job: Job) -> Executor:
     from egophi.sim.label.backends.reference import ReferenceExecutor
 
@@ -156,15 +211,14 @@ def _cpu(job: Job) -> Executor:
 
     obj = getattr(job.scene, "object", None) if job.scene is not None else None
     return CpuExecutor(job.seq, load_object(str(job.seq.object)) if obj is None else obj,
-                       job.params)
+                       job.params, workers=job.workers)
 
 
 register(Backend("mjx", "jitted JAX labeller, float32, GPU or CPU", needs_scene=True,
-                 uses_jax=True, shards=True, make=_mjx))
-register(Backend("mujoco", "the same labels in float64 on one CPU thread (C MuJoCo)",
-                 needs_scene=True, uses_jax=False, shards=False, make=_mujoco))
+                 uses_jax=True, shards=True, forks=False, candidates=("grid", "knn"), make=_mjx))
 register(Backend("reference", "brute-force exact float64 distance to the full mesh (no scene)",
-                 needs_scene=False, uses_jax=False, shards=False, make=_reference))
+                 needs_scene=False, uses_jax=False, shards=False, forks=False,
+                 candidates=("grid",), make=_reference))
 register(Backend("cpu", "the reference's labels from the exact part grids on every CPU core, no "
                  "scene needed (the fastest CPU path, BENCHMARKS.md)", needs_scene=False,
-                 uses_jax=False, shards=False, make=_cpu))
+                 uses_jax=False, shards=False, forks=True, candidates=("grid",), make=_cpu))

@@ -1,17 +1,14 @@
-"""`mujoco` labelling backend (CPU, numpy float64; C MuJoCo's broad phase, exact refinement).
+"""`bench --peers mujoco`: C MuJoCo's broad phase with the exact part grids, float64, one thread.
 
-`mujoco`: per frame, C MuJoCo's `mj_kinematics` + `mj_collision` with the object at
-`scene.qpos_for(...)` and one sphere per kept hand vertex at its world position. With
-`candidates="grid"` (default) the zone is the union of its sphere-piece contacts and the
-`tri_grid` zone (which alone holds every vertex within delta of the object or inside it; the
-meta counts the in-zone vertices C MuJoCo's broad phase missed), every zone vertex gets the
-exact nearest triangle of each part from the same grids as the `mjx` backend, in float64, the
-object's sign rule (`mesh_check`) and the exact object mask (`physics.contact.object_contact_reference`).
-With `candidates="knn"` (APPROXIMATE): C MuJoCo's contacts alone and the one-rings of the K
-nearest object vertices, as the `mjx` knn mode.
-
-The `reference` backend (no scene) and `reference_frames`, the other backends' fallback for
-frames their grid cannot certify, are in `label.backends.reference`.
+The labeller a user would write with C MuJoCo: per frame, `mj_kinematics` + `mj_collision` with
+the object at `scene.qpos_for(...)` and one sphere per kept hand vertex at its world position.
+The zone is the union of its sphere-piece contacts and the `tri_grid` zone (which alone holds
+every vertex within delta of the object or inside it; the meta counts the in-zone vertices C
+MuJoCo's broad phase missed); every zone vertex gets the exact nearest triangle of each part
+from the same grids as the `mjx` and `cpu` backends, in float64, the object's sign rule
+(`mesh_check`) and the exact object mask (`physics.contact.object_contact_reference`). Its labels
+are the `reference`'s (BENCHMARKS.md); it is a yardstick of `bench`, not a label backend (the
+`cpu` backend gives the same labels faster, without a scene).
 """
 
 from __future__ import annotations
@@ -45,65 +42,6 @@ def broad_phase_zone(data, slot_of_geom: np.ndarray, piece_of_geom: np.ndarray,
         hit = (dist < 0) & (slot >= 0) & (piece >= 0)
         zone[slot[hit]] = True
     return zone[:num_slots]
-
-
-def nearest_vertices(points: np.ndarray, verts: np.ndarray, k: int) -> np.ndarray:
-    """(M,k) indices of the k nearest `verts` of each point (k-d tree)."""
-    from scipy.spatial import cKDTree
-
-    k = min(k, len(verts))
-    idx = cKDTree(verts).query(points, k=k)[1]
-    return np.asarray(idx, np.int64).reshape(len(points), k)
-
-
-def refine_frame(points, zone, posed_verts, faces, vert_faces, pseudo, params, num_near_verts=8,
-                 hand_verts=None, hand_faces=None, hand_ring=None, hand_pseudo=None):
-    """Exact refinement of one frame's broad-phase zone (numpy twin of the MJX path).
-
-    Args:
-      points: (N,3) kept hand vertices, world frame.
-      zone: (N,) bool, broad phase hit.
-      posed_verts: (V_O,3) posed object vertices; faces (T,3); pseudo their pseudonormals.
-      vert_faces: (V_O,R) object triangles around each object vertex (-1 pad).
-      params: `ContactParams`.
-      num_near_verts: K, nearest object vertices whose one-rings are the candidates.
-      hand_verts, hand_faces, hand_ring, hand_pseudo: both hands' mesh (concatenated), the
-        (N,R_H) hand triangles around each slot and their pseudonormals (proximity test).
-
-    Returns:
-      (force (N,3), contact (N,), dist (N,), object_force (V_O,3), object_contact (V_O,)).
-    """
-    N, V_O = points.shape[0], posed_verts.shape[0]
-    force = np.zeros((N, 3))
-    contact = np.zeros(N, bool)
-    dist = np.full(N, np.inf)
-    obj_force = np.zeros((V_O, 3))
-    obj_contact = np.zeros(V_O, bool)
-    rows = np.flatnonzero(zone)
-    if rows.size == 0:
-        return force, contact, dist, obj_force, obj_contact
-    near_v = nearest_vertices(points[rows], posed_verts, num_near_verts)
-    tri = vert_faces[near_v].reshape(len(rows), -1)
-    q = surface_query.query_candidates(points[rows], posed_verts, faces, tri, pseudo)
-    ok = q.face >= 0
-    f, c, d = _contact.penalty_forces(q.dist, q.normal, ok, params, np)
-    c = np.asarray(c) & ok
-    f = np.where(c[:, None], f, 0.0)
-    d = np.where(ok, d, np.inf)
-    force[rows], contact[rows], dist[rows] = f, c, d
-    face = np.where(ok, q.face, -1)
-    obj_force = _contact.spread_reaction(f[None], face[None], q.bary[None], faces, V_O, np)[0]
-    ov = faces[np.maximum(face, 0)]  # (M,3)
-    np.logical_or.at(obj_contact, ov.reshape(-1), np.repeat(c, 3) & (q.bary.reshape(-1) > 0))
-    if hand_faces is not None and len(hand_faces):
-        in_zone = ok & np.isfinite(d)
-        K = near_v.shape[1]
-        ring = np.where(in_zone[:, None], hand_ring[rows], -1)
-        qh = surface_query.query_candidates(posed_verts[near_v].reshape(-1, 3), hand_verts, hand_faces,
-                                       np.repeat(ring, K, axis=0), hand_pseudo)
-        near = (qh.face >= 0) & (qh.dist < params.tau)
-        np.logical_or.at(obj_contact, near_v.reshape(-1), near)
-    return force, contact, dist, obj_force, obj_contact
 
 
 def _part_frames(obj, arti, rot, trans):
@@ -206,25 +144,23 @@ def refine_frame_grid(points, zone, posed, faces, ctx, params, hands):
 
 
 class MujocoExecutor(Executor):
-    """C MuJoCo (one thread, one frame at a time) as a `label_driver` executor.
+    """C MuJoCo (one thread, one frame at a time) as a `label.driver` executor.
 
-    The scene tables, posed object and (grid mode) part grids are set up once here;
-    `dispatch` labels frames [lo, hi) synchronously.
+    The scene tables, posed object and part grids are set up once here; `dispatch` labels
+    frames [lo, hi) synchronously.
     """
 
     desc = "label mujoco"
     batch = 16  # frames per dispatch (the progress bar's step)
 
-    def __init__(self, seq, scene, params, num_near_verts: int = 8, candidates: str = "grid"):
+    def __init__(self, seq, scene, params):
         import mujoco
 
-        from egophi.sim.core.errors import InputError
-        from egophi.sim.label.scene_tables import CANDIDATES, scene_object
+        from egophi.sim.geometry import tri_grid_build
+        from egophi.sim.geometry.mesh_check import analyze_object
+        from egophi.sim.label.scene_tables import scene_object
 
-        if candidates not in CANDIDATES:
-            raise InputError(f"--candidates must be one of {', '.join(CANDIDATES)}, got "
-                             f"{candidates!r}")
-        self.params, self.candidates, self.num_near_verts = params, candidates, num_near_verts
+        self.params = params
         self.obj = obj = scene_object(scene)
         arti, rot, trans = object_pose_inputs(seq)
         self.num_frames = int(arti.shape[0])
@@ -236,31 +172,17 @@ class MujocoExecutor(Executor):
         self.qpos = np.asarray(scene.qpos_for(arti, rot, trans), np.float64)
         self.posed = obj.pose(arti, rot, trans)
         self.faces = np.asarray(obj.faces, np.int64)
-        self.extra = {"candidates": candidates, "kept_vertices": self.N}
-        if candidates == "grid":
-            from egophi.sim.geometry import tri_grid_build
-            from egophi.sim.geometry.mesh_check import analyze_object
-
-            self.rule = analyze_object(obj).rule
-            self.r_cap = float(scene.params.delta)
-            self.grids = tri_grid_build.build_object_grids(obj, self.r_cap, self.rule)[0]
-            self.inv = _part_frames(obj, arti, rot, trans)
-            self.spanning = bool(np.any(obj.spanning_faces))
-            self.extra.update(sign_rule=self.rule, engine_missed=0)
-        else:
-            from egophi.sim.label.scene_tables import ring_table
-
-            nv = self.nv
-            self.vert_faces = ring_table(self.faces, np.arange(obj.num_verts),
-                                         obj.num_verts).astype(np.int64)
-            slot_vertex = np.concatenate([self.kept["left"], self.kept["right"] + nv["left"]])
-            self.ring = ring_table(self.hand_faces, slot_vertex,
-                                   nv["left"] + nv["right"]).astype(np.int64)
-            self.extra["num_near_verts"] = num_near_verts
+        self.rule = analyze_object(obj).rule
+        self.r_cap = float(scene.params.delta)
+        self.grids = tri_grid_build.build_object_grids(obj, self.r_cap, self.rule)[0]
+        self.inv = _part_frames(obj, arti, rot, trans)
+        self.spanning = bool(np.any(obj.spanning_faces))
+        self.extra = {"candidates": "grid", "kept_vertices": self.N, "sign_rule": self.rule,
+                      "engine_missed": 0}
         self.loop_s = 0.0
 
     def _tables(self, scene) -> None:
-        """Slots, mocap bodies and geoms of the kept hand vertices; both hands' faces."""
+        """Slots, mocap bodies and geoms of the kept hand vertices."""
         def ids(table, s):
             return np.asarray(table.get(s) if table.get(s) is not None else np.zeros(0), np.int64)
 
@@ -275,10 +197,6 @@ class MujocoExecutor(Executor):
         self.NL = len(self.kept["left"])
         self.N = self.NL + len(self.kept["right"])
         self.mocap_all = np.concatenate([ids(scene.mocap_ids, s) for s in SIDES])
-        lf, rf = (self.hands[s][1] if self.hands[s][1] is not None else np.zeros((0, 3), np.int64)
-                  for s in SIDES)
-        both = self.nv["left"] + self.nv["right"]
-        self.hand_faces = np.concatenate([lf, rf + self.nv["left"]]) if both else lf
 
     def _frame(self, f: int) -> tuple:
         """(force, contact, dist) of the N slots and (object force, object contact) of frame f."""
@@ -293,26 +211,17 @@ class MujocoExecutor(Executor):
         self.data.mocap_pos[self.mocap_all] = np.where(slot_valid[:, None], pts, FAR)
         mujoco.mj_kinematics(self.model, self.data)
         mujoco.mj_collision(self.model, self.data)
-        zone = broad_phase_zone(self.data, self.slot_of_geom, self.piece_of_geom, N) & slot_valid
-        posed, faces, params = self.posed[f], self.faces, self.params
-        if self.candidates == "grid":
-            T = [self.inv[f, g.part] for g in self.grids]
-            engine = zone
-            zone = (zone | grid_zone(pts, self.grids, T)) & slot_valid
-            present = [(hv[s], hands[s][1]) for s in SIDES
-                       if nv[s] and valid[s] and hands[s][1] is not None]
-            res = refine_frame_grid(pts, zone, posed, faces,
-                                    (self.grids, T, self.rule, self.r_cap, self.spanning,
-                                     self.obj.face_parts),
-                                    params, present)
-            self.extra["engine_missed"] += int(np.sum(np.isfinite(res[2]) & ~engine))
-            return res
-        pseudo = surface_query.mesh_pseudonormals(posed, faces)
-        hand_all = np.concatenate([hv["left"], hv["right"]])
-        hp = surface_query.mesh_pseudonormals(hand_all, self.hand_faces) if len(self.hand_faces) \
-            else None
-        return refine_frame(pts, zone, posed, faces, self.vert_faces, pseudo, params,
-                            self.num_near_verts, hand_all, self.hand_faces, self.ring, hp)
+        engine = broad_phase_zone(self.data, self.slot_of_geom, self.piece_of_geom, N) & slot_valid
+        T = [self.inv[f, g.part] for g in self.grids]
+        zone = (engine | grid_zone(pts, self.grids, T)) & slot_valid
+        present = [(hv[s], hands[s][1]) for s in SIDES
+                   if nv[s] and valid[s] and hands[s][1] is not None]
+        res = refine_frame_grid(pts, zone, self.posed[f], self.faces,
+                                (self.grids, T, self.rule, self.r_cap, self.spanning,
+                                 self.obj.face_parts),
+                                self.params, present)
+        self.extra["engine_missed"] += int(np.sum(np.isfinite(res[2]) & ~engine))
+        return res
 
     def dispatch(self, lo: int, hi: int, zone) -> dict:
         t0 = time.perf_counter()
@@ -334,11 +243,12 @@ class MujocoExecutor(Executor):
         return {"device": "cpu", **self.extra, "timing": {"loop_s": round(self.loop_s, 3)}}
 
 
-def label_sequence(seq, scene, params, progress=True, num_near_verts=8,
-                   candidates: str = "grid"):
-    """Label a sequence with C MuJoCo (`label.driver.drive` of a `MujocoExecutor`).
+def label_sequence(seq, scene, params, progress: bool = True) -> tuple[dict, dict]:
+    """Label a sequence with C MuJoCo (`label.driver.drive` of a `MujocoExecutor`); the
+    sequence must fit the scene (`label.compute.prepare_scene` checks it; the bench's frames
+    are those the scene was built for).
 
     Returns:
-      (dense label arrays dict, backend meta dict).
+      (dense label arrays dict, the executor's meta dict).
     """
-    return drive(MujocoExecutor(seq, scene, params, num_near_verts, candidates), progress)
+    return drive(MujocoExecutor(seq, scene, params), progress)
