@@ -110,17 +110,17 @@ def test_f1_and_pareto_front():
 
 
 def test_grid_varies_one_axis_at_a_time():
-    grid = bench.make_grid(["mjx-cpu", "mujoco", "reference"], [64, 256], quick=False)
+    grid = bench.make_grid(["mjx-cpu", "cpu", "reference"], [64, 256], quick=False)
     assert grid[0].backend == "reference"
     defaults = [g for g in grid if g.varied == "default"]
-    assert {g.backend for g in defaults} == {"mjx-cpu", "mujoco", "reference"}
+    assert {g.backend for g in defaults} == {"mjx-cpu", "cpu", "reference"}
     for g in grid:
         if g.varied not in ("default",):
             base = bench.BenchSetting(g.backend, batch=64)
             diff = [f for f in ("coacd_threshold", "max_hull_verts", "refine", "cull", "max_pairs",
                                 "num_near_verts", "batch", "dtype") if getattr(g, f) != getattr(base, f)]
             assert diff == [g.varied]
-    assert not any(g.backend == "mujoco" and g.varied in bench.MJX_ONLY_AXES for g in grid)
+    assert not any(g.backend != "mjx-cpu" and g.varied != "default" for g in grid)  # host: no axes
 
 
 def _run_cli(tmp_path, *extra):
@@ -134,7 +134,8 @@ def _run_cli(tmp_path, *extra):
 
 
 def test_quick_cli_writes_json_table_and_plot(tmp_path, capsys):
-    out, doc = _run_cli(tmp_path, "--backends", "mujoco", "reference")
+    """The C MuJoCo peer (`--peers mujoco`, on the bench's scene) beside the reference."""
+    out, doc = _run_cli(tmp_path, "--backends", "reference", "--peers", "mujoco")
     assert doc["schema"] == "egophi-bench/1"
     assert doc["machine"]["cpu_count"] >= 1 and doc["config"]["frames"] == 8
     by = {p["setting"]["backend"]: p for p in doc["points"]}
@@ -152,6 +153,20 @@ def test_quick_cli_writes_json_table_and_plot(tmp_path, capsys):
     assert (out / "speed_vs_error.png").stat().st_size > 10_000
     assert (out / "table.txt").read_text().startswith("object")
     assert "mujoco" in capsys.readouterr().out
+
+
+def test_mujoco_is_a_peer_now(tmp_path, capsys):
+    """`--backends ... mujoco` (BENCHMARKS.md's older commands): one line naming `--peers
+    mujoco`, exit 2, nothing written."""
+    from egophi.sim.cli import main
+
+    out = tmp_path / "moved"
+    assert main(["bench", "--backends", "reference", "mujoco", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--peers mujoco" in err[0]
+    assert main(["bench", "--backends", "nope", "--out", str(out)]) == 2
+    assert "unknown 'nope'" in capsys.readouterr().err
+    assert not out.exists()
 
 
 def test_bad_input_is_an_input_error(tmp_path):

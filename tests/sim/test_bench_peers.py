@@ -16,8 +16,8 @@ from egophi.sim.core.errors import InputError
 from egophi.sim.objects.load import load_object
 from egophi.sim.physics.contact import ContactParams
 
-MODULES = {"open3d": "open3d", "libigl": "igl", "jax-brute": "jax"}
-CPU_PEERS = [p for p in PEERS if p != "jax-brute"]
+MODULES = {"mujoco": "mujoco", "open3d": "open3d", "libigl": "igl", "jax-brute": "jax"}
+CPU_PEERS = [p for p in PEERS if p not in ("jax-brute", "mujoco")]  # mujoco: test_bench
 
 
 @pytest.mark.parametrize("peer", CPU_PEERS)
@@ -31,6 +31,12 @@ def test_peer_matches_reference(peer):
     assert err.hand_f1 == 1.0
     assert err.depth_max_mm <= (1e-5 if peer == "open3d" else 1e-9)  # Open3D: float32
     assert err.object_f1 >= 0.99  # Open3D's ray-parity sign of the hands differs at grazing rays
+
+
+def test_the_mujoco_peer_labels_on_a_scene():
+    frames = make_frames(load_object("cube"), 1, seed=0)
+    with pytest.raises(InputError, match="labels on a scene"):
+        peer_labels("mujoco", frames, ContactParams())
 
 
 def test_missing_peer_is_one_line(monkeypatch, capsys):

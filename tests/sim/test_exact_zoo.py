@@ -2,7 +2,7 @@
 
 Each zoo object gets both built-in hands (778 vertices, `bench.frames.make_frames`) placed at
 penetrating, touching, near and far distances, plus hand-like patches of points at -10...+25 mm
-from the surface (`objects.zoo.surface_queries`). The `mujoco` (float64, host) and `mjx` (float32,
+from the surface (`objects.zoo.surface_queries`). The `cpu` (float64, host) and `mjx` (float32,
 JAX on the CPU here) backends, whose default candidate search is the exact triangle grid, are
 compared with the brute-force float64 reference:
 
@@ -69,7 +69,7 @@ def _depth_errors(test, ref):
     return np.concatenate(out)
 
 
-def _check(name, tmp_path, backends=("mujoco", "mjx"), frames=6, patches=2):
+def _check(name, tmp_path, backends=("cpu", "mjx"), frames=6, patches=2):
     obj = zoo_object(name)
     seq = _sequence(obj, frames, seed=3, patches=patches)
     scene = build_scene(obj, tmp_path / name, sequence=seq, cull=False, progress=False,
@@ -93,7 +93,7 @@ def _check(name, tmp_path, backends=("mujoco", "mjx"), frames=6, patches=2):
             assert sign_ok.all(), (backend, s, int((~sign_ok).sum()))
         e = _depth_errors(lab, ref)
         assert np.percentile(e, 99) <= P99_DEPTH_TOL, (backend, np.percentile(e, 99))
-        if backend == "mujoco":  # float64: exact up to rounding everywhere
+        if backend == "cpu":  # float64: exact up to rounding everywhere
             assert e.max() <= 1e-7, (backend, e.max())
         # Newton's third law per frame
         hand = sum(np.asarray(lab.hand(s)[0], np.float64).sum(1) for s in SIDES)
@@ -104,8 +104,8 @@ def _check(name, tmp_path, backends=("mujoco", "mjx"), frames=6, patches=2):
 
 @pytest.mark.parametrize("name", FAST)
 def test_zoo_labels_exact_host(name, tmp_path):
-    """The float64 host path (`mujoco` backend) on the fast subset."""
-    _check(name, tmp_path, backends=("mujoco",))
+    """The float64 host path (`cpu` backend) on the fast subset."""
+    _check(name, tmp_path, backends=("cpu",))
 
 
 def test_zoo_labels_exact_device(tmp_path):

@@ -408,7 +408,7 @@ def golden_case(tmp_path_factory):
     return golden_inputs(tmp_path_factory.mktemp("props"))
 
 
-@pytest.mark.parametrize("backend", ["mujoco", pytest.param("mjx", marks=pytest.mark.slow)])
+@pytest.mark.parametrize("backend", ["cpu", pytest.param("mjx", marks=pytest.mark.slow)])
 def test_labels_are_bitwise_the_same_across_batches_and_chunks(golden_case, backend):
     """Batch sizes 4 and 1, and the sequence labelled in two chunks (3 + 1 frames): the same
     bits (`mjx`: three compiles, ~2 min on 2 cores, so slow; device counts: `test_shard`)."""

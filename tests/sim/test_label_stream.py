@@ -24,7 +24,7 @@ def golden_case(tmp_path_factory):
     return golden_inputs(tmp_path_factory.mktemp("stream"))
 
 
-@pytest.mark.parametrize("backend", ["reference", "mujoco", pytest.param("mjx", marks=pytest.mark.slow)])
+@pytest.mark.parametrize("backend", ["reference", "cpu", pytest.param("mjx", marks=pytest.mark.slow)])
 def test_streamed_file_equals_the_dense_file(golden_case, backend, tmp_path):
     seq, scene = golden_case
     kw = dict(backend=backend, batch=2, device="cpu", progress=False)

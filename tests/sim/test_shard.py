@@ -243,7 +243,7 @@ def test_label_shard_writes_skips_and_reports_failures(two_sequences, tmp_path):
     assert lab.meta["sequence"] == "s1" and lab.meta["backend"] == "reference"
 
 
-@pytest.mark.parametrize("backend", ["mujoco", pytest.param("mjx", marks=pytest.mark.slow)])
+@pytest.mark.parametrize("backend", ["cpu", pytest.param("mjx", marks=pytest.mark.slow)])
 def test_ray_labels_equal_direct_labels(two_sequences, tmp_path, backend):
     """Two sequences, one Ray task each on a local 2-CPU cluster (mjx: a compile per worker)."""
     ray = pytest.importorskip("ray")
