@@ -63,6 +63,7 @@ class SceneCache:
     def __init__(self, root: str | os.PathLike, hands: str, **build_options):
         self.root, self.hands, self.options = Path(root), hands, build_options
         self._scenes: dict[str, object] = {}
+        self._objects: dict[str, object] = {}
 
     def get(self, obj_ref: str | os.PathLike):
         """The scene of an object (built-in name or template directory)."""
@@ -76,14 +77,21 @@ class SceneCache:
         return self._scenes[key]
 
     def label(self, seq, obj_ref: str | os.PathLike, backend: str, workers: int | None = None):
-        """`Labels` of a sequence with the scene of `obj_ref` (none for a backend without
-        `needs_scene`); `workers`: host processes of a forking backend (1 in a dataset worker
-        process: no pool inside the pool; None: every CPU)."""
+        """`Labels` of a sequence with the scene of `obj_ref`, or for a backend without
+        `needs_scene` with the object `obj_ref` names; `workers`: host processes of a forking
+        backend (1 in a dataset worker process: no pool inside the pool; None: every CPU)."""
         from egophi.sim.label.backends import registry
         from egophi.sim.label.compute import compute_labels
 
-        scene = self.get(obj_ref) if registry.get(backend).needs_scene else None
-        return compute_labels(seq, scene, backend=backend, progress=False, workers=workers)
+        if registry.get(backend).needs_scene:
+            return compute_labels(seq, self.get(obj_ref), backend=backend, progress=False)
+        key = str(obj_ref)
+        if key not in self._objects:  # the spec names it (a mesh file: not `seq.object`)
+            from egophi.sim.objects.load import load_object
+
+            self._objects[key] = load_object(key)
+        return compute_labels(seq, None, backend=backend, progress=False, workers=workers,
+                              obj=self._objects[key])
 
 
 def read_summary(path: str | os.PathLike) -> dict:

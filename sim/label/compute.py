@@ -122,7 +122,8 @@ def prepare_scene(seq: Sequence, scene: Scene | None, params: ContactParams | No
 def compute_labels(seq: Sequence, scene: Scene | None, backend: str = registry.DEFAULT,
                    batch: int | None = None, device: str | None = None, progress: bool = True,
                    params: ContactParams | None = None, candidates: str = "grid",
-                   recull: bool = True, devices=None, workers: int | None = None) -> Labels:
+                   recull: bool = True, devices=None, workers: int | None = None,
+                   obj=None) -> Labels:
     """Label one sequence with the chosen backend: the backend's executor run by the one
     sequence driver (`label.driver.drive`).
 
@@ -150,6 +151,8 @@ def compute_labels(seq: Sequence, scene: Scene | None, backend: str = registry.D
         of `jax.Device`); the labels equal the one-device labels bitwise.
       workers: host processes of a forking backend (`cpu`; None: every CPU this process may
         use; 1 in a dataset worker process, which labels its own sequence).
+      obj: the `ArticulatedObject` for a backend without a scene (default: the scene's, else
+        `load_object(seq.object)`; a dataset of mesh-file objects passes it).
 
     Returns:
       Dense `Labels` with `meta` filled in (`meta["num_devices"]` etc. with `devices`).
@@ -159,7 +162,7 @@ def compute_labels(seq: Sequence, scene: Scene | None, backend: str = registry.D
         the scene.
     """
     arrays, meta = _run(seq, scene, backend, batch, device, progress, params, candidates,
-                        recull, devices, workers=workers)
+                        recull, devices, workers=workers, obj=obj)
     return Labels(**{k: arrays[k] for k in ARRAY_KEYS}, meta=meta)
 
 
@@ -198,7 +201,7 @@ def label_to_file(path, seq: Sequence, scene: Scene | None, backend: str = regis
 
 
 def _run(seq, scene, backend, batch, device, progress, params, candidates, recull, devices,
-         make_sink=None, workers=None):
+         make_sink=None, workers=None, obj=None):
     """The labelling run behind `compute_labels` / `label_to_file`: (dense arrays or None,
     meta)."""
     backend = registry.resolve(backend, device)
@@ -220,7 +223,7 @@ def _run(seq, scene, backend, batch, device, progress, params, candidates, recul
     t0 = time.perf_counter()
     executor = chosen.executor(registry.Job(seq, scene, params, batch=batch, device=device,
                                             candidates=candidates, devices=devices,
-                                            progress=progress, workers=workers))
+                                            progress=progress, workers=workers, obj=obj))
     sink = None if make_sink is None else make_sink(executor)
     arrays, backend_meta = drive(executor, progress, sink)
     seconds = time.perf_counter() - t0

@@ -396,8 +396,8 @@ def test_readme_mesh_to_labels(tmp_path, capsys):
     scene, data, labels = tmp_path / "mug_scene", tmp_path / "mug_data", tmp_path / "mug_labels"
     for argv in (("build-scene", "--object", mesh, "--units", "mm", "--out", scene),
                  ("synth", "--object", mesh, "--units", "mm", "--sequences", "3", "--frames",
-                  "4", "--iters", "20", "--label-backend", "mujoco", "--out", data),
-                 ("label", "--scene", scene, "--sequence", data, "--backend", "mujoco",
+                  "4", "--iters", "20", "--label-backend", "cpu", "--out", data),
+                 ("label", "--scene", scene, "--sequence", data, "--backend", "cpu",
                   "--out", labels)):
         rc, out, err = _sim(capsys, *argv, "--no-progress")
         assert rc == 0, err
@@ -412,7 +412,7 @@ def test_ctrl_c_on_synth_with_workers_stops_at_once(tmp_path):
     process stops them (it used to wait for every queued sequence: 26 s here) and says so."""
     out = tmp_path / "ds"
     cmd = [sys.executable, "-m", "egophi.sim.cli", "synth", "--object", "cube", "--sequences",
-           "6", "--frames", "4", "--iters", "50", "--label-backend", "mujoco", "--workers", "2",
+           "6", "--frames", "4", "--iters", "50", "--label-backend", "cpu", "--workers", "2",
            "--out", str(out), "--no-progress"]
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                          start_new_session=True)

@@ -253,10 +253,11 @@ def test_one_scene_per_object_is_built_and_reused(arctic, mano_dir, tmp_path, mo
     assert seen == [("scene", "mjx"), ("scene", "mjx")]  # two box sequences, one scene
 
 
-@pytest.mark.slow
-def test_mujoco_backend_end_to_end(arctic, mano_dir, tmp_path):
+def test_cpu_backend_end_to_end(arctic, mano_dir, tmp_path):
+    """`cpu` labels the converted sequence without a scene (none is built)."""
     info = convert_arctic(arctic, mano_dir, tmp_path, sequences=["box_grab_01"], image_size=OUT_SIZE,
-                          label_backend="mujoco", progress=False)
+                          label_backend="cpu", progress=False)
     labels = read_labels(DatasetLayout(tmp_path).labels("s01_box_grab_01"))
-    assert labels.meta["backend"] == "mujoco" and labels.right_contact.any()
-    assert (tmp_path / ".scenes" / "box").is_dir() and info.splits["train"] == ["s01_box_grab_01"]
+    assert labels.meta["backend"] == "cpu" and labels.right_contact.any()
+    assert not (tmp_path / ".scenes").exists() and info.splits["train"] == ["s01_box_grab_01"]
+    assert read_dataset_info(tmp_path).extra["label_backend"] == "cpu"

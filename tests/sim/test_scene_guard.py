@@ -60,16 +60,26 @@ def test_other_sequence_is_recognised_as_not_covered(demo_case):
 
 
 def test_demo_case_recull_gives_the_reference_contacts(demo_case, caplog):
-    """scene culled for box_lid_0000, label box_lid_0001 with --backend mujoco."""
+    """scene culled for box_lid_0000, label box_lid_0001: the labels' scene check
+    (`prepare_scene`, what `compute_labels` runs for a scene backend) re-culls it, and a
+    labeller that reads the scene's culling (the C MuJoCo bench peer) then gives the
+    reference's contacts."""
+    from egophi.sim.bench.c_mujoco import label_sequence
+    from egophi.sim.label.compute import prepare_scene
+
+    def label(seq, scene):
+        scene, params = prepare_scene(seq, scene)
+        return label_sequence(seq, scene, params, progress=False)[0]
+
     root, _, b, scene = demo_case
     reference = compute_labels(b, None, backend="reference", progress=False)
     assert _contacts(reference) > 50
     with caplog.at_level(logging.INFO, logger="egophi.sim.label.scene_guard"):
-        labels = compute_labels(b, scene, backend="mujoco", progress=False)
+        labels = label(b, scene)
     lines = [r.getMessage() for r in caplog.records if r.name == "egophi.sim.label.scene_guard"]
     assert len(lines) == 1 and "re-culling" in lines[0] and "box_lid_0000" in lines[0]
-    np.testing.assert_array_equal(labels.left_contact, reference.left_contact)
-    np.testing.assert_array_equal(labels.right_contact, reference.right_contact)
+    np.testing.assert_array_equal(labels["left_contact"], reference.left_contact)
+    np.testing.assert_array_equal(labels["right_contact"], reference.right_contact)
     recull_dir = scene.root / "recull"
     (cached,) = list(recull_dir.iterdir())
     assert cached.name.startswith("box_lid_0001-")
@@ -78,16 +88,16 @@ def test_demo_case_recull_gives_the_reference_contacts(demo_case, caplog):
     assert manifest["params"]["sphere_radius_m"] == scene.manifest["params"]["sphere_radius_m"]
     caplog.clear()
     with caplog.at_level(logging.INFO, logger="egophi.sim.label.scene_guard"):
-        again = compute_labels(b, load_scene(scene.root), backend="mujoco", progress=False)
+        again = label(b, load_scene(scene.root))
     lines = [r.getMessage() for r in caplog.records if r.name == "egophi.sim.label.scene_guard"]
     assert len(lines) == 1 and "(cached)" in lines[0]
-    np.testing.assert_array_equal(again.left_contact, labels.left_contact)
+    np.testing.assert_array_equal(again["left_contact"], labels["left_contact"])
 
 
 def test_demo_case_refused_without_recull(demo_case):
     _, _, b, scene = demo_case
     with pytest.raises(InputError) as e:
-        compute_labels(b, scene, backend="mujoco", progress=False, recull=False)
+        compute_labels(b, scene, backend="mjx", progress=False, recull=False)
     msg = str(e.value)
     assert "\n" not in msg and "culled for box_lid_0000" in msg and "--no-cull" in msg
 
@@ -105,7 +115,7 @@ def test_cli_no_recull_is_one_line_exit_2(demo_case, capsys):
 
     root, _, _, scene = demo_case
     rc = main(["label", "--scene", str(scene.root), "--sequence", str(DATA / "box_lid_0001.npz"),
-               "--backend", "mujoco", "--out", str(root / "out"), "--no-recull", "--no-progress"])
+               "--backend", "mjx", "--out", str(root / "out"), "--no-recull", "--no-progress"])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and "culled for box_lid_0000" in err[0]
     assert not (root / "out" / "labels" / "box_lid_0001.npz").exists()

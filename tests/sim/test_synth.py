@@ -204,8 +204,9 @@ def test_interrupted_sequence_is_redone_identically(dataset):
 
 
 def test_workers_label_with_host_backends_bitwise(tmp_path):
-    """With a host backend each worker labels its own sequence: the label arrays equal those
-    the main process computes from the written sequence, bit for bit."""
+    """With a host backend each worker labels its own sequence on its one process (`cpu`
+    forks no pool inside the worker pool: its meta says one worker; no scene is built): the
+    label arrays equal those the main process computes on every CPU, bit for bit."""
     from egophi.sim.datasets.writer import SceneCache
     from egophi.sim.formats.dataset import DatasetLayout, read_dataset_info
     from egophi.sim.formats.label_schema import ARRAY_KEYS
@@ -214,7 +215,7 @@ def test_workers_label_with_host_backends_bitwise(tmp_path):
 
     out = tmp_path / "ds"
     rc = main(["synth", "--objects", "box_lid", "--sequences", "2", "--frames", "4", "--out",
-               str(out), "--label-backend", "mujoco", "--iters", "60", "--workers", "2",
+               str(out), "--label-backend", "cpu", "--iters", "60", "--workers", "2",
                "--image-size", "64", "64", "--no-progress"])
     assert rc == 0
     layout = DatasetLayout(out)
@@ -223,8 +224,10 @@ def test_workers_label_with_host_backends_bitwise(tmp_path):
     for name in names:
         got = read_labels(layout.labels(name))
         want = SceneCache(out, "builtin").label(read_sequence(layout.sequence(name)), "box_lid",
-                                                "mujoco")
-        assert got.meta["backend"] == "mujoco"
+                                                "cpu", workers=2)
+        assert got.meta["backend"] == "cpu" and got.meta["workers"] == 1
+        assert want.meta["workers"] == 2
         for key in ARRAY_KEYS:
             assert np.asarray(getattr(got, key)).tobytes() == \
                 np.asarray(getattr(want, key)).tobytes(), (name, key)
+    assert not (out / ".scenes").exists()

@@ -37,6 +37,8 @@ class Job:
       progress: show a progress bar.
       workers: host processes of a `forks` backend (None: every CPU this process may use; 1:
         none forked, what a dataset worker that labels its own sequence asks for).
+      obj: the `ArticulatedObject` of a backend without `needs_scene` (None: the scene's,
+        else `load_object(seq.object)`; a dataset passes the one its spec names).
     """
 
     seq: Sequence
@@ -48,6 +50,7 @@ class Job:
     devices: Any = None
     progress: bool = True
     workers: int | None = None
+    obj: Any = None
 
 
 @dataclass(frozen=True)
@@ -198,20 +201,26 @@ def _mjx(job: Job) -> Executor:
                        candidates=job.candidates)
 
 
+def _object(job: Job):
+    """The object of a scene-less backend: the scene's, the job's, else the sequence's."""
+    obj = getattr(job.scene, "object", None) if job.scene is not None else job.obj
+    if obj is None:
+        from egophi.sim.objects.load import load_object
+
+        obj = load_object(str(job.seq.object))
+    return obj
+
+
 def _reference(job: Job) -> Executor:
     from egophi.sim.label.backends.reference import ReferenceExecutor
 
-    obj = getattr(job.scene, "object", None) if job.scene is not None else None
-    return ReferenceExecutor(job.seq, job.params, obj=obj, progress=job.progress)
+    return ReferenceExecutor(job.seq, job.params, obj=_object(job), progress=job.progress)
 
 
 def _cpu(job: Job) -> Executor:
     from egophi.sim.label.backends.cpu import CpuExecutor
-    from egophi.sim.objects.load import load_object
 
-    obj = getattr(job.scene, "object", None) if job.scene is not None else None
-    return CpuExecutor(job.seq, load_object(str(job.seq.object)) if obj is None else obj,
-                       job.params, workers=job.workers)
+    return CpuExecutor(job.seq, _object(job), job.params, workers=job.workers)
 
 
 register(Backend("mjx", "jitted JAX labeller, float32, GPU or CPU", needs_scene=True,
