@@ -391,7 +391,7 @@ def test_backend_names_come_from_the_registry(tmp_path):
 
     names = {*registry.names(), *registry.bench_names()}
     probe = tmp_path / "probe.py"
-    probe.write_text('A = ("mjx", "mujoco")\nB = ["reference", "mjx-gpu", "x"]\nC = ("mjx",)\n')
+    probe.write_text('A = ("mjx", "cpu")\nB = ["reference", "mjx-gpu", "x"]\nC = ("mjx",)\n')
     assert backend_name_literals(probe, names, tmp_path) == ["probe.py:1", "probe.py:2"]
     found = [hit for path in project_modules().values() if path != REGISTRY
              for hit in backend_name_literals(path, names)]
@@ -459,12 +459,15 @@ if __name__ == "__main__":
         print("  " + o + ("  (PENDING)" if o in PENDING else ""))
 
 
-def test_c_mujoco_backend_imports_no_jax():
-    """Labelling with C MuJoCo (and reading labels) must not load JAX (a fresh process)."""
+def test_host_labellers_import_no_jax():
+    """Labelling on the host (the cpu and reference backends, the C MuJoCo bench peer) and
+    reading labels must not load JAX (a fresh process)."""
     import subprocess
     import sys
 
-    code = ("import sys, egophi.sim.label.backends.mujoco, egophi.sim.label.backends.reference, egophi.sim.formats.labels, egophi.sim.geometry.tri_grid; "
+    code = ("import sys, egophi.sim.label.backends.cpu, egophi.sim.label.backends.reference, "
+            "egophi.sim.bench.c_mujoco, egophi.sim.label.backends.registry, "
+            "egophi.sim.formats.labels, egophi.sim.geometry.tri_grid; "
             "print(sorted(m for m in sys.modules if m == 'jax' or m.startswith('jax.')))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]", out.stdout

@@ -130,11 +130,6 @@ def peer_labels(peer: str, frames, params, scene=None) -> dict:
       InputError: the peer is not installed, a scene peer without a scene, or (Open3D, libigl)
         the object's sign rule is not "pseudonormal".
     """
-    from egophi.sim.geometry.mesh_check import analyze_object
-    from egophi.sim.label.backends.cpu import part_pseudonormals
-    from egophi.sim.physics import contact as _contact
-    from egophi.sim.physics import surface_query
-
     mod = require(peer)
     if peer in SCENE_PEERS:
         if scene is None:
@@ -146,7 +141,17 @@ def peer_labels(peer: str, frames, params, scene=None) -> dict:
         from egophi.sim.bench.brute import brute_labels
 
         return brute_labels(frames, params, repeats=0).labels
-    eng = _Open3d(mod) if peer == "open3d" else _Libigl(mod)
+    return _engine_labels(_Open3d(mod) if peer == "open3d" else _Libigl(mod), frames, params)
+
+
+def _engine_labels(eng, frames, params) -> dict:
+    """`peer_labels` of a geometry engine (`_Open3d`, `_Libigl`): its nearest-point and signed
+    distance queries, our kernels for the rest."""
+    from egophi.sim.geometry.mesh_check import analyze_object
+    from egophi.sim.label.backends.cpu import part_pseudonormals
+    from egophi.sim.physics import contact as _contact
+    from egophi.sim.physics import surface_query
+
     seq, obj = frames.sequence, frames.object
     if analyze_object(obj).rule != "pseudonormal":
         raise InputError(f"peers label closed, consistent meshes only ({obj.name} takes the "

@@ -578,19 +578,20 @@ def test_broad_pad_catches_vertices_near_missed_material(tmp_path):
     # jitted: op-by-op MJX on the CPU takes ~40 s here, the compile a few
     c = jax.jit(lambda d: mjx.collision(m, mjx.kinematics(m, d)))(d)._impl.contact
     assert float(np.min(c.dist)) < 0 and abs(float(np.min(c.dist)) - _c_dist(padded, x)) < 1e-4
-    # labels: the padded scene gives the reference label, the bare one misses it
+    # labels through C MuJoCo's broad phase (the bench's `mujoco` peer): the padded scene's
+    # finds the vertex, the bare one's misses it, and the exact candidate grid decides the
+    # zone itself (no pad needed, nothing lost)
+    from egophi.sim.bench.c_mujoco import label_sequence
+
     ref = compute_labels(seq, None, backend="reference", progress=False)
-    lab = compute_labels(seq, padded, backend="mujoco", progress=False)
-    miss_lab = compute_labels(seq, bare, backend="mujoco", progress=False, candidates="knn")
-    grid_lab = compute_labels(seq, bare, backend="mujoco", progress=False)
+    lab, lab_meta = label_sequence(seq, padded, padded.params, progress=False)
+    grid_lab, grid_meta = label_sequence(seq, bare, bare.params, progress=False)
     assert ref.left_dist[0, 0] == pytest.approx(s, abs=1e-6)  # in the zone (force 0: s > tau)
-    np.testing.assert_allclose(lab.left_dist[0], ref.left_dist[0], atol=1e-7)
-    np.testing.assert_allclose(lab.left_force[0], ref.left_force[0], atol=1e-4)
-    assert lab.meta["delta"] == delta  # the label maths uses delta, not the sphere radius
-    assert np.isinf(miss_lab.left_dist[0, 0])  # unpadded knn mode: the label is lost
-    # the exact candidate grid decides the zone itself: no pad needed, nothing lost
-    np.testing.assert_allclose(grid_lab.left_dist[0], ref.left_dist[0], atol=1e-7)
-    assert grid_lab.meta["engine_missed"] == 1
+    np.testing.assert_allclose(lab["left_dist"][0], ref.left_dist[0], atol=1e-7)
+    np.testing.assert_allclose(lab["left_force"][0], ref.left_force[0], atol=1e-4)
+    assert lab_meta["engine_missed"] == 0
+    np.testing.assert_allclose(grid_lab["left_dist"][0], ref.left_dist[0], atol=1e-7)
+    assert grid_meta["engine_missed"] == 1
 
 
 def test_explicit_pairs_match_contype_filtering(tmp_path):
