@@ -30,7 +30,7 @@ has() { case " $PHASES " in *" $1 "*) return 0;; esac; return 1; }
 if has synth; then
 echo "== synth: $SEQS seq/object x $FRAMES frames, 128 px (finished sequences are kept)"
 py egophi.sim.cli synth --ood-objects scissors waffle_iron --sequences "$SEQS" --frames "$FRAMES" \
-  --seed 0 --image-size 128 128 --out "$DATA" --label-backend mujoco --workers "$SYNTH_WORKERS" \
+  --seed 0 --image-size 128 128 --out "$DATA" --label-backend cpu --workers "$SYNTH_WORKERS" \
   --no-progress 2>&1 | tail -2
 echo "synth: $(( $(date +%s) - t0 )) s"
 fi

@@ -28,7 +28,7 @@ egophi-sim info --out "$OUT/info.json"
 
 step "2/7 synthetic dataset: box_lid and cube x 5 sequences x 8 frames (train/val/test), scissors held out (ood)"
 egophi-sim synth --objects box_lid cube --ood-objects scissors --sequences 5 --frames 8 \
-  --iters 100 --out "$OUT/dataset" --label-backend mujoco --workers "$WORKERS"
+  --iters 100 --out "$OUT/dataset" --label-backend cpu --workers "$WORKERS"
 
 step "3/7 MJX scene (culled to one sequence) and MJX labels of that sequence"
 seq="$OUT/dataset/sequences/box_lid_0000.npz"

@@ -50,7 +50,7 @@ DRY="${DRY:-0}"
 
 if [ "$DRY" = 1 ]; then  # tiny sizes: checks the plumbing on a CPU in a few minutes
   : "${LABEL_FRAMES:=16}" "${LABEL_ERR:=8}" "${LABEL_ERR_8K:=8}" "${LABEL_BATCHES:=8 16}" "${LABEL_8K_BATCHES:=8}"
-  : "${LABEL_BACKENDS:=mjx-cpu mujoco reference}" "${LEARN_CONFIG:=tiny}" "${LEARN_BATCH:=2}"
+  : "${LABEL_BACKENDS:=mjx-cpu cpu reference}" "${LEARN_CONFIG:=tiny}" "${LEARN_BATCH:=2}"
   : "${LEARN_VERTS:=300}" "${LEARN_DEVICE:=cpu}" "${TRAIN_CONFIG:=tiny}" "${TRAIN_SEQS:=3}"
   : "${TRAIN_FRAMES:=4}" "${TRAIN_S:=30}" "${TRAIN_DEVICE:=cpu}" "${TRAIN_BATCH:=2}"
   : "${TRAIN_OBJECTS:=cube box_lid}" "${TRAIN_OOD:=scissors}" "${SYNTH_WORKERS:=2}"
@@ -60,7 +60,7 @@ if [ "$DRY" = 1 ]; then  # tiny sizes: checks the plumbing on a CPU in a few min
 fi
 LABEL_FRAMES="${LABEL_FRAMES:-16384}"; LABEL_ERR="${LABEL_ERR:-256}"; LABEL_ERR_8K="${LABEL_ERR_8K:-128}"
 LABEL_BATCHES="${LABEL_BATCHES:-4096 256 1024 8192 16384}"; LABEL_8K_BATCHES="${LABEL_8K_BATCHES:-1024 256 4096}"
-LABEL_BACKENDS="${LABEL_BACKENDS:-mjx-gpu mujoco reference}"; HAND_VERTS="${HAND_VERTS:-778}"
+LABEL_BACKENDS="${LABEL_BACKENDS:-mjx-gpu cpu reference}"; LABEL_PEERS="${LABEL_PEERS:-mujoco}"; HAND_VERTS="${HAND_VERTS:-778}"
 OBJECT_8K="${OBJECT_8K:-8000}"; LEARN_CONFIG="${LEARN_CONFIG:-paper}"; LEARN_BATCH="${LEARN_BATCH:-8 32}"
 LEARN_VERTS="${LEARN_VERTS:-1000 4000}"; LEARN_DEVICE="${LEARN_DEVICE:-cuda}"
 TRAIN_CONFIG="${TRAIN_CONFIG:-paper}"; TRAIN_SEQS="${TRAIN_SEQS:-10}"; TRAIN_FRAMES="${TRAIN_FRAMES:-64}"
@@ -116,7 +116,7 @@ for phase in $PHASES; do
       # shellcheck disable=SC2086
       limited "$lim" "$PY" -m egophi.sim.cli bench ${NOPROG---no-progress} --objects "$obj" $extra \
         --frames "$LABEL_FRAMES" --error-frames "$err" --hand-verts "$HAND_VERTS" --repeats "${LABEL_REPEATS:-3}" \
-        --batches $batches --axes none --backends $LABEL_BACKENDS --out "$WORK/label/$sub" \
+        --batches $batches --axes none --backends $LABEL_BACKENDS --peers $LABEL_PEERS --out "$WORK/label/$sub" \
         --compile-cache "$WORK/jaxcache" \
         2>&1 | quiet | tee "$WORK/label_$sub.log" | tail -n 40
       [ -f "$WORK/label/$sub/table.txt" ] && { note "### $sub"; cat "$WORK/label/$sub/table.txt" >>"$SUMMARY"; }
@@ -193,7 +193,7 @@ for phase in $PHASES; do
     # shellcheck disable=SC2086
     limited "$T_SYNTH" "$PY" -m egophi.sim.cli synth ${objs:+--objects "${objs[@]}"} --ood-objects $TRAIN_OOD \
       --sequences "$TRAIN_SEQS" --frames "$TRAIN_FRAMES" --image-size "$TRAIN_IMAGE" "$TRAIN_IMAGE" \
-      --out /tmp/gpu_all_data --label-backend mujoco --workers "$SYNTH_WORKERS" --no-progress \
+      --out /tmp/gpu_all_data --label-backend cpu --workers "$SYNTH_WORKERS" --no-progress \
       2>&1 | tail -n 3 | tee -a "$SUMMARY"
     if [ -f /tmp/gpu_all_data/dataset.json ]; then
       "$PY" -c "import json;d=json.load(open('/tmp/gpu_all_data/dataset.json'));print('splits (sequences):',{k:len(v) for k,v in d['splits'].items()})" | tee -a "$SUMMARY"

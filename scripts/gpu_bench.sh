@@ -15,7 +15,7 @@
 #
 # CPU dry run with tiny sizes (what was run on the dev box):
 #   OUT=/tmp/gpu_dry FRAMES=16 ERR_FRAMES=8 ERR_FRAMES_B=8 BATCHES_A=8 BATCHES_B=8 REPEATS=1 \
-#     BACKENDS="mjx-cpu mujoco reference" AXES_A=refine TIMEOUT_A=1200 TIMEOUT_B=1200 \
+#     BACKENDS="mjx-cpu reference" AXES_A=refine TIMEOUT_A=1200 TIMEOUT_B=1200 \
 #     PYTHON=python bash scripts/gpu_bench.sh
 # Times out per step (TIMEOUT_A / TIMEOUT_B s); bench.json is rewritten after every point.
 set -euo pipefail
@@ -28,7 +28,8 @@ ERR_FRAMES="${ERR_FRAMES:-256}"   # frames labelled by the reference and C MuJoC
 ERR_FRAMES_B="${ERR_FRAMES_B:-128}"  # step B: the reference runs ~5 frames/s on an 8k object
 BATCHES_A="${BATCHES_A:-1024 256 4096 8192}"  # first = default setting
 BATCHES_B="${BATCHES_B:-256 1024 2048}"  # an 8k object needs ~33 MB/frame (dense kNN)
-BACKENDS="${BACKENDS:-mjx-gpu mujoco reference}"
+BACKENDS="${BACKENDS:-mjx-gpu reference}"
+PEERS="${PEERS:-mujoco}"  # C MuJoCo single thread: the summary's speed-up is against it
 AXES_A="${AXES_A:-refine,num_near_verts,max_hull_verts}"
 OBJECT_VERTS="${OBJECT_VERTS:-8000}"
 HAND_VERTS="${HAND_VERTS:-778}"
@@ -62,7 +63,7 @@ run_bench() {  # $1 = out subdir, $2 = timeout s, rest = extra args
   # shellcheck disable=SC2086
   timeout "$limit" "$PY" -m egophi.sim.cli bench --no-progress --breakdown \
     --frames "$FRAMES" --hand-verts "$HAND_VERTS" \
-    --repeats "$REPEATS" --backends $BACKENDS --out "$OUT/bench_gpu/$sub" "$@" 2>&1 \
+    --repeats "$REPEATS" --backends $BACKENDS --peers $PEERS --out "$OUT/bench_gpu/$sub" "$@" 2>&1 \
     | grep -v -e "import warp" -e "import mujoco_warp" -e "Using JAX default device" -e "libtpu"
   local rc=${PIPESTATUS[0]}
   set -e

@@ -2,16 +2,17 @@
 # The exact label engine against the labellers a user would write, on one GPU (issue 30), <= 8 min.
 #
 # ONE `egophi-sim bench` process labels, with every backend on the same frames: mjx-gpu (batches
-# BATCHES), cpu (every core), the float64 reference, C MuJoCo (one thread) and the peers
-# (`--peers` with no names: jax-brute, the plain brute-force JAX kernel, on the GPU; Open3D and
+# BATCHES), cpu (every core), the float64 reference and the peers (`--peers` with no names:
+# C MuJoCo, one thread; jax-brute, the plain brute-force JAX kernel, on the GPU; Open3D and
 # libigl only where they import, and they are not on the GPU image: a one-line note, no row):
 #   1. the adversarial bench frames of box_lid with two 778-vertex hands (FRAMES frames);
 #   2. a synth dataset of box_lid generated here first (SYNTH_SEQS x SYNTH_FRAMES frames,
 #      repeated cyclically to FRAMES; the rows say how many are distinct);
 #   3. the converted ARCTIC fixture (MANO-fixture hands on the fixture's two-part box).
-# reference, mujoco and cpu label the first ERR frames of each set (the error frames); mjx-gpu
-# and jax-brute label all FRAMES and are scored on those ERR. The bench rewrites its report after
-# every point, straight into $OUT/bench, so a timeout keeps what was measured.
+# reference, cpu and the CPU peers (mujoco) label the first ERR frames of each set (the error
+# frames); mjx-gpu and jax-brute label all FRAMES and are scored on those ERR. The bench
+# rewrites its report after every point, straight into $OUT/bench, so a timeout keeps what
+# was measured.
 #
 # On the bare device machine (no network), from the repository root, wheels in .whl/:
 #   OUT=/some/dir bash scripts/gpu_engine.sh
@@ -35,7 +36,7 @@ fi
 FRAMES="${FRAMES:-16384}"; ERR="${ERR:-128}"; BATCHES="${BATCHES:-4096 1024}"
 SYNTH_SEQS="${SYNTH_SEQS:-4}"; SYNTH_FRAMES="${SYNTH_FRAMES:-64}"; HAND_VERTS="${HAND_VERTS:-778}"
 REPEATS="${REPEATS:-2}"; WORKERS="${WORKERS:-$(nproc)}"
-BACKENDS="${BACKENDS:-mjx-gpu cpu reference mujoco}"
+BACKENDS="${BACKENDS:-mjx-gpu cpu reference}"
 T_SYNTH="${T_SYNTH:-75}"; T_BENCH="${T_BENCH:-390}"
 
 SUMMARY="$OUT/summary.txt"

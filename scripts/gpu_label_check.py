@@ -7,7 +7,8 @@ object pose and lid angle), labels every frame with `mjx` on the chosen device, 
 subset with the exact `reference` backend and prints a short table:
 
     frames/s after compile, compile s, put_model s, p50/p99 depth error (mm), hand contact F1,
-    object contact F1, and the same timings for `mujoco` / `reference` on the subset.
+    object contact F1, and the same timings for the C MuJoCo bench peer (`bench.c_mujoco`) and
+    `reference` on the subset.
 
 Usage (on the H100 box):  python scripts/gpu_label_check.py [--frames 4096] [--subset 64]
                           [--object box_lid] [--batch N] [--device gpu]
@@ -117,7 +118,9 @@ def main(argv=None) -> int:
     cpu_fps = None
     if not args.no_mujoco:
         t = time.perf_counter()
-        compute_labels(sub, scene, backend="mujoco", progress=False)
+        from egophi.sim.bench.c_mujoco import label_sequence
+
+        label_sequence(sub, scene, scene.params, progress=False)
         cpu_fps = sub.num_frames / (time.perf_counter() - t)
     n = sub.num_frames
     errs, hc_pred, hc_ref = [], [], []

@@ -23,7 +23,7 @@ t0=$(date +%s)
 echo "== synth: all built-ins, held out: $OOD; $SEQS seq/object x $FRAMES frames"
 # shellcheck disable=SC2086
 py egophi.sim.cli synth --ood-objects $OOD --sequences "$SEQS" --frames "$FRAMES" --seed 0 \
-  --out "$RUN/data" --label-backend mujoco --workers "$WORKERS" --no-progress 2>&1 | tail -3
+  --out "$RUN/data" --label-backend cpu --workers "$WORKERS" --no-progress 2>&1 | tail -3
 t1=$(date +%s); echo "synth: $((t1 - t0)) s"
 train() {  # $1 = run name, rest = extra fit args
   local name="$1"; shift
