@@ -49,7 +49,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="frames per jitted call (mjx; per device with --shard); default: chosen "
                         "from free device memory (--shard: 1024 per GPU, 16 per CPU device)")
     p.add_argument("--device", default="auto", choices=("cpu", "gpu", "auto"),
-                   help="device for the mjx backend (auto: GPU when JAX sees one)")
+                   help="device for the mjx backend (auto: GPU when JAX sees one); with "
+                        "--backend auto, cpu picks the cpu backend and gpu picks mjx")
     p.add_argument("--overwrite", action="store_true",
                    help="relabel sequences whose label file already exists (default: skip them)")
     p.add_argument("--shard", default="none", metavar="auto|none|cpu|gpu|N",
