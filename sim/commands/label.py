@@ -144,7 +144,7 @@ def check_args(args: argparse.Namespace) -> None:
         raise InputError("--candidates knn is not available with --ray")
     if args.scene is None and backend.needs_scene:
         raise InputError(f"--scene is required for --backend {args.backend}"
-                         + registry.auto_note(args.backend_asked, args.backend))
+                         + registry.auto_note(args.backend_asked, args.backend, args.device))
     sequence_files(args.sequence)
 
 
@@ -178,7 +178,7 @@ def print_backend_device(asked: str, backend: str, option: str, device: str = "a
     from egophi.sim.core.devices import detect, device_lines
 
     chosen = registry.get(backend)
-    what = f"{option} {backend}" + registry.auto_note(asked, backend)
+    what = f"{option} {backend}" + registry.auto_note(asked, backend, device)
     lines = device_lines(detect(use_jax=chosen.uses_jax), chosen.uses_jax, device, what=what,
                          cpu_threads=threads or chosen.host_threads)
     print("\n".join(lines))

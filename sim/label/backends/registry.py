@@ -161,11 +161,13 @@ def resolve(name: str, device: str | None = None) -> str:
     return "mjx" if jax_sees_gpu() else "cpu"
 
 
-def auto_note(name: str, resolved: str) -> str:
+def auto_note(name: str, resolved: str, device: str | None = None) -> str:
     """` (auto: JAX sees a GPU)` where `name` was `auto`, for the device line; else ""."""
     if name != AUTO:
         return ""
-    return f" (auto: {'JAX sees a GPU' if resolved == 'mjx' else 'no GPU for JAX'})"
+    why = f"--device {device}" if device in ("cpu", "gpu") else (
+        "JAX sees a GPU" if resolved == "mjx" else "no GPU for JAX")
+    return f" (auto: {why})"
 
 
 def help_text() -> str:
