@@ -149,7 +149,7 @@ def get(name: str) -> Backend:
 def resolve(name: str, device: str | None = None) -> str:
     """The backend `name` stands for: itself, or for `auto` `mjx` where JAX sees a GPU (and
     `device` is not "cpu"; "gpu" asks for it), else `cpu` (the fastest CPU path: mjx on the CPU
-    is several times slower, BENCHMARKS.md)."""
+    is slower after its compile and compiles per object and batch, BENCHMARKS.md)."""
     if name != AUTO:
         return name
     if device == "cpu":
