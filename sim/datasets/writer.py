@@ -7,7 +7,7 @@ frames and labels through this module, so their datasets are laid out alike:
   0 / 255), each folder written atomically (a crash leaves no half-written folder).
 - `SceneCache`: one label scene per object, built once under `<dataset>/.scenes/<name>` and
   reused by every sequence of that object; `SceneCache.label` computes a sequence's labels
-  with it (the exact reference needs no scene).
+  with it (a backend without `needs_scene`, `cpu` or `reference`, builds none).
 - `read_summary`: a per-sequence JSON summary written earlier, or {} (resuming runs).
 """
 
@@ -63,6 +63,7 @@ class SceneCache:
     def __init__(self, root: str | os.PathLike, hands: str, **build_options):
         self.root, self.hands, self.options = Path(root), hands, build_options
         self._scenes: dict[str, object] = {}
+        self._objects: dict[str, object] = {}
 
     def get(self, obj_ref: str | os.PathLike):
         """The scene of an object (built-in name or template directory)."""
@@ -75,12 +76,22 @@ class SceneCache:
                                                     **self.options)
         return self._scenes[key]
 
-    def label(self, seq, obj_ref: str | os.PathLike, backend: str):
-        """`Labels` of a sequence with the scene of `obj_ref` (none for "reference")."""
+    def label(self, seq, obj_ref: str | os.PathLike, backend: str, workers: int | None = None):
+        """`Labels` of a sequence with the scene of `obj_ref`, or for a backend without
+        `needs_scene` with the object `obj_ref` names; `workers`: host processes of a forking
+        backend (1 in a dataset worker process: no pool inside the pool; None: every CPU)."""
+        from egophi.sim.label.backends import registry
         from egophi.sim.label.compute import compute_labels
 
-        scene = None if backend == "reference" else self.get(obj_ref)
-        return compute_labels(seq, scene, backend=backend, progress=False)
+        if registry.get(backend).needs_scene:
+            return compute_labels(seq, self.get(obj_ref), backend=backend, progress=False)
+        key = str(obj_ref)
+        if key not in self._objects:  # the spec names it (a mesh file: not `seq.object`)
+            from egophi.sim.objects.load import load_object
+
+            self._objects[key] = load_object(key)
+        return compute_labels(seq, None, backend=backend, progress=False, workers=workers,
+                              obj=self._objects[key])
 
 
 def read_summary(path: str | os.PathLike) -> dict:
