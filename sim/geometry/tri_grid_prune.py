@@ -1,4 +1,4 @@
-"""Exact nearest triangle from a part grid with bound pruning (host, numpy float64).
+"""Exact nearest triangle from a part grid with bound pruning (host, float64, numba).
 
 `geometry.tri_grid.query` evaluates every listed triangle of a point's leaf (padded to the
 longest list); here the listed groups are first bounded: a lower bound `lb(p, g)` (distance to
@@ -7,8 +7,9 @@ the group's bounding cylinder and sphere, `geometry.tri_grid.lower_bound`) and a
 centroid of the part (a KD-tree) where that is within `r_cap` (then the listed groups hold the
 nearest triangle, grid guarantee (1)), else the smallest distance to an anchor point lying on
 a listed group's surface (the centroid of its first triangle). The nearest triangle lies in a
-group with `lb <= ub`, so only those are evaluated, as one flat list of (point, triangle)
-pairs. The result is the same as `geometry.tri_grid.query` with every listed group evaluated
+group with `lb <= ub`, so only those are evaluated (one compiled loop per point, the
+triangles' squared distances those of `triangles.closest_point_xp` bit for bit,
+`triangles_nb`). The result is the same as `geometry.tri_grid.query` with every listed group evaluated
 (same minimum, the first minimal triangle in list order); no certificate can fail, so only
 `OVERFLOW` leaves and points inside deeper than `r_cap` are `uncertain`.
 """
@@ -17,9 +18,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
-from egophi.sim.geometry import triangles as tg
 from egophi.sim.geometry.tri_grid import (
     ACTIVE,
     INSIDE,
@@ -27,8 +28,8 @@ from egophi.sim.geometry.tri_grid import (
     NearestResult,
     PartGrid,
     leaf_rows,
-    lower_bound,
 )
+from egophi.sim.geometry.triangles_nb import dist2
 
 TOL = 1e-12  # m: kept on the side of evaluating (float64 rounding of the bounds)
 
@@ -55,8 +56,8 @@ class PrunedGrid:
 
 def prune_grid(grid: PartGrid, verts: np.ndarray, faces: np.ndarray) -> PrunedGrid:
     """`PrunedGrid` of a part grid and its template mesh (host, once per object)."""
-    verts = np.asarray(verts, np.float64)
-    faces = np.asarray(faces, np.int64)
+    verts = np.array(verts, np.float64, order="C")  # own, writeable copies (the kernel's types)
+    faces = np.array(faces, np.int64, order="C")
     ok = grid.lists >= 0
     ptr = np.concatenate([[0], np.cumsum(ok.sum(1))]).astype(np.int64)
     from scipy.spatial import cKDTree
@@ -72,6 +73,53 @@ def prune_grid(grid: PartGrid, verts: np.ndarray, faces: np.ndarray) -> PrunedGr
                       surface=cKDTree(sample))
 
 
+@numba.njit("void(float64[:, ::1], int64[::1], int64[::1], int64[::1], float64[::1], "
+            "float64[:, ::1], float64[:, ::1], float64[:, ::1], float64[::1], float64[::1], "
+            "float64[::1], int32[:, ::1], int64[:, ::1], float64[:, ::1], float64[::1], "
+            "int64[::1])", cache=True, nogil=True)
+def _nearest(p, row, ptr, ids, ub, anchor, centre, axis, half, radius, sphere, groups, faces,
+             verts, best, face):
+    """The pruned search of every point (in place: `best` (inf), `face` (-1)); `ub`: the
+    KD-tree bound, inf where it is not within r_cap (then the nearest listed anchor's)."""
+    for n in range(len(p)):
+        s, e = ptr[row[n]], ptr[row[n] + 1]
+        if s == e:
+            continue
+        px, py, pz = p[n, 0], p[n, 1], p[n, 2]
+        u = ub[n]
+        if not np.isfinite(u):
+            m = np.inf
+            for k in range(s, e):
+                g = ids[k]
+                rx, ry, rz = px - anchor[g, 0], py - anchor[g, 1], pz - anchor[g, 2]
+                m = min(m, rx * rx + ry * ry + rz * rz)
+            u = np.sqrt(m)
+        lim = u + TOL
+        m2 = np.inf
+        f = -1
+        for k in range(s, e):  # in list order: the first minimal triangle wins
+            g = ids[k]
+            cx, cy, cz = px - centre[g, 0], py - centre[g, 1], pz - centre[g, 2]
+            rr = cx * cx + cy * cy + cz * cz
+            sph = np.sqrt(rr) - sphere[g]
+            if sph > lim:
+                continue
+            h = cx * axis[g, 0] + cy * axis[g, 1] + cz * axis[g, 2]
+            dh = max(abs(h) - half[g], 0.0)
+            dr = max(np.sqrt(max(rr - h * h, 0.0)) - radius[g], 0.0)
+            if max(np.sqrt(dh * dh + dr * dr), sph) > lim:
+                continue
+            for j in range(groups.shape[1]):
+                t = groups[g, j]
+                if t < 0:
+                    continue
+                d2 = dist2(px, py, pz, verts, faces[t, 0], faces[t, 1], faces[t, 2])
+                if d2 < m2:
+                    m2, f = d2, t
+        if f >= 0:
+            best[n], face[n] = np.sqrt(m2), f
+
+
 def query_pruned(pg: PrunedGrid, points: np.ndarray) -> NearestResult:
     """Exact nearest triangle of the part for points in its frame (see the module docstring).
 
@@ -81,55 +129,19 @@ def query_pruned(pg: PrunedGrid, points: np.ndarray) -> NearestResult:
     Returns:
       `geometry.tri_grid.NearestResult`.
     """
-    grid, verts, faces = pg.grid, pg.verts, pg.faces
-    p = np.asarray(points, np.float64).reshape(-1, 3)
+    grid = pg.grid
+    p = np.ascontiguousarray(points, np.float64).reshape(-1, 3)
     n = len(p)
     row = leaf_rows(np, grid.lo, grid.cell, grid.shape, grid.top, grid.children, grid.depth, p)
+    row = row.astype(np.int64)
     flags = grid.flags[row]
     best = np.full(n, np.inf)
     face = np.full(n, -1, np.int64)
-    start = pg.ptr[row]
-    lens = pg.ptr[row + 1] - start
-    total = int(lens.sum())
-    if total:
-        pi = np.repeat(np.arange(n), lens)  # pairs grouped by point, in list order
-        off = np.cumsum(lens) - lens
-        g = pg.ids[np.arange(total) - np.repeat(off - start, lens)]
+    if n:
         # within r_cap (strictly: rounding) the nearest listed triangle is the nearest one
         ub = pg.surface.query(p, distance_upper_bound=grid.r_cap * (1 - 1e-9))[0]
-        need = ~np.isfinite(ub) & (lens > 0)
-        if need.any():  # else the nearest anchor of a listed group
-            sel = np.flatnonzero(need[pi])
-            rel = p[pi[sel]] - pg.anchor[g[sel]]
-            seg = np.flatnonzero(np.r_[True, pi[sel][1:] != pi[sel][:-1]])
-            ub[pi[sel][seg]] = np.sqrt(np.minimum.reduceat(np.einsum("kj,kj->k", rel, rel), seg))
-        # sphere bound on every pair, then the cylinder bound on the survivors
-        c = p[pi] - grid.centre[g]
-        keep = np.sqrt(np.einsum("kj,kj->k", c, c)) - grid.sphere[g] <= ub[pi] + TOL
-        pi, g = pi[keep], g[keep]
-        lb = lower_bound(np, p[pi], grid.centre[g], grid.axis[g], grid.half[g], grid.radius[g],
-                         grid.sphere[g])
-        keep = lb <= ub[pi] + TOL
-        pi, g = pi[keep], g[keep]
-        tri = grid.groups[g]  # (K, L)
-        L = tri.shape[1]
-        if L > 1:
-            pi = np.repeat(pi, L)
-        tri = tri.reshape(-1)
-        good = tri >= 0
-        pi, tri = pi[good], tri[good]
-        fv = faces[tri]
-        pp = p[pi]
-        q, _ = tg.closest_point_xp(np, pp, verts[fv[:, 0]], verts[fv[:, 1]], verts[fv[:, 2]])
-        d2 = np.einsum("kj,kj->k", pp - q, pp - q)
-        seg = np.flatnonzero(np.r_[True, pi[1:] != pi[:-1]]) if len(pi) else np.zeros(0, int)
-        m2 = np.full(n, np.inf)
-        if len(pi):
-            m2[pi[seg]] = np.minimum.reduceat(d2, seg)
-        first = np.flatnonzero(d2 == m2[pi])
-        hit, at = np.unique(pi[first], return_index=True)
-        face[hit] = tri[first[at]]
-        best[hit] = np.sqrt(m2[hit])
+        _nearest(p, row, pg.ptr, pg.ids, ub, pg.anchor, grid.centre, grid.axis, grid.half,
+                 grid.radius, grid.sphere, grid.groups, pg.faces, pg.verts, best, face)
     uncertain = ((flags & OVERFLOW) > 0) | (((flags & INSIDE) > 0) & (best > grid.r_cap))
     return NearestResult(dist=best, face=face, uncertain=uncertain,
                          active=(flags & ACTIVE) > 0, inside=(flags & INSIDE) > 0)

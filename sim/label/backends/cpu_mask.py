@@ -3,32 +3,28 @@
 `physics.contact.object_contact_reference` decides each object vertex in a hand's box grown by
 `tau` with a full `reference_query` against the hand (`s < tau`, the sign of the closest sheet).
 `object_contact` gives the same answer for every (frame, hand) of a chunk at once, deciding most
-vertices without it:
+vertices without it, in one compiled pass (`_mask_pass`, numba) over the K hand copies of the
+chunk (a uniform grid of each copy's triangle boxes):
 
-  * a hand vertex within `tau`: the surface is within `tau`, so `s < tau`;
+  * a hand triangle closer than `tau` (exact point-triangle distances): `s < tau`;
   * closed hands (every edge used once in each direction: signed ray crossings are winding
-    numbers): no ray crossing and no hand vertex within `tau` + 2/3 of the longest hand edge
-    (a triangle within `tau` has a corner that close): outside and farther than `tau` (a
-    closest sheet whose side says inside would need a region of winding number -1 beyond it);
-  * a hand triangle within `tau` (bounding-sphere ball query over the triangles near the
-    points, exact point-triangle distances);
-  * inside by ray parity and farther than `tau`: the closest sheet's pseudo-normal sign where it
-    is certain (every equally close triangle says inside through a manifold, non-tangent
-    feature).
+    numbers): no triangle within `tau` and a ray with crossing count 0 and no graze: outside
+    and farther than `tau` (a closest sheet whose side says inside would need a region of
+    winding number -1 beyond it);
+  * inside by ray parity (or a grazing ray) and farther than `tau`: the closest sheet's
+    pseudo-normal sign where it is certain (every equally close triangle says inside through a
+    manifold, non-tangent feature; `_inside_by_sheet`, numpy, over the triangles within the
+    nearest hand vertex's distance that the pass lists).
 
 The rest (open hands such as MANO's wrist, uncertain signs) get `reference_query`, hand by hand.
-The K hands of a chunk are one mesh of K disjoint copies; the spatial searches (KD-trees, ray
-bins) keep the copies apart with a fourth coordinate `k * BIG` (BIG a power of two beyond every
-search radius, so same-copy distances are bit for bit the 3D ones and other copies are never
-within reach).
 """
 
 from __future__ import annotations
 
-import itertools
-
+import numba
 import numpy as np
 
+from egophi.sim.geometry.triangles_nb import dist2
 from egophi.sim.physics import contact as _contact
 from egophi.sim.physics import surface_query
 
@@ -41,149 +37,26 @@ def hand_closed(faces: np.ndarray, num_verts: int) -> bool:
     return tg.ambiguous_features(faces, topo, np.ones(len(faces), bool))[2]
 
 
-def _sq(v: np.ndarray) -> np.ndarray:
-    return v[..., 0] * v[..., 0] + v[..., 1] * v[..., 1] + v[..., 2] * v[..., 2]
-
-
-def _tagged(x: np.ndarray, group: np.ndarray, big: float) -> np.ndarray:
-    """(N, 4) points with the fourth coordinate group * big (exact: big is a power of two)."""
-    return np.column_stack([x, group * big])
-
-
-RADIUS_CLASSES = (0.8,)  # quantiles of the triangles' bounding radii: one search per class
-
-
-class _Spheres:
-    """Bounding spheres (centroid, radius) of the triangles of all copies, searched in classes
-    of similar radius (a few long hand edges would widen every search).
-
-    Args:
-      tri: (T, 3, 3) triangles; gt: (T,) their copies; big: the copies' separation.
-      box, points, gp, reach: where given, only the triangles (boxes (lo, hi) (T, 3) each)
-        within reach (N,) of some point of their copy (coarse cells, conservative:
-        `_touching`) are searched."""
-
-    def __init__(self, tri: np.ndarray, gt: np.ndarray, big: float, box=None, points=None,
-                 gp=None, reach=None):
-        from scipy.spatial import cKDTree
-
-        self.big = big
-        ids = np.arange(len(tri)) if points is None else _touching(box, gt, points, gp, reach)
-        tri, gt = tri[ids], gt[ids]
-        self.centroid = (tri[:, 0] + tri[:, 1] + tri[:, 2]) / 3
-        self.radius = np.sqrt(np.max(np.sum((tri - self.centroid[:, None]) ** 2, -1), 1))
-        cuts = np.unique(np.quantile(self.radius, RADIUS_CLASSES)) if len(tri) else []
-        cls = np.searchsorted(cuts, self.radius)
-        self.classes = []
-        for c in np.unique(cls):
-            sub = np.flatnonzero(cls == c)
-            tree = cKDTree(_tagged(self.centroid[sub], gt[sub], big))
-            self.classes.append((sub, tree, float(self.radius[sub].max())))
-        self.ids = ids
-
-    def pairs(self, points, gp, reach) -> tuple[np.ndarray, np.ndarray]:
-        """(point, triangle) pairs, by point then triangle, of the points (N, 3) of copies `gp`
-        whose own copy's triangle spheres lie within `reach` (N,): every triangle closer than
-        `reach` is among them."""
-        x4 = _tagged(points, gp, self.big)
-        pis, tis = [], []
-        for ids, tree, rmax in self.classes:
-            res = tree.query_ball_point(x4, reach * (1 + 1e-9) + 1e-12 + rmax)
-            lens = np.fromiter(map(len, res), np.int64, len(res))
-            pi = np.repeat(np.arange(len(res)), lens)
-            ti = ids[np.fromiter(itertools.chain.from_iterable(res), np.int64, int(lens.sum()))]
-            rel = points[pi] - self.centroid[ti]
-            lim = reach[pi] + self.radius[ti]
-            keep = np.einsum("kj,kj->k", rel, rel) <= lim * lim * (1 + 1e-9) + 1e-24
-            pis.append(pi[keep])
-            tis.append(ti[keep])
-        if not pis:
-            return np.zeros(0, np.int64), np.zeros(0, np.int64)
-        pi, ti = np.concatenate(pis), self.ids[np.concatenate(tis)]
-        order = np.lexsort((ti, pi))
-        return pi[order], ti[order]
-
-
-CELLS = 16  # coarse cells per axis and copy of `_touching`
-
-
-def _touching(box, gt, points, gp, reach) -> np.ndarray:
-    """Triangles (boxes (lo, hi) (T, 3) each) of copies `gt` whose box grown by the largest
-    `reach` (N,) of their copy's points holds a point of that copy (a coarse grid per copy and
-    3D prefix sums of its occupied cells: every triangle within reach of a point is kept)."""
-    K = int(max(gt.max(initial=-1), gp.max(initial=-1))) + 1
-    grow = np.zeros(K)
-    np.maximum.at(grow, gp, reach * (1 + 1e-9) + 1e-12)  # (rounding of the grown boxes)
-    tlo = box[0] - grow[gt, None]
-    thi = box[1] + grow[gt, None]
-    o = np.full((K, 3), np.inf)
-    top = np.full((K, 3), -np.inf)
-    np.minimum.at(o, gp, points)
-    np.maximum.at(top, gp, points)
-    o[~np.isfinite(o)], top[~np.isfinite(top)] = 0.0, 0.0
-    cell = np.maximum((top - o).max(1), 1e-12) / CELLS  # (K,)
-    n = CELLS
-    pc = np.clip(np.floor((points - o[gp]) / cell[gp, None]).astype(np.int64), 0, n - 1)
-    occ = np.zeros((K, n + 1, n + 1, n + 1), np.int64)
-    np.add.at(occ, (gp, pc[:, 0] + 1, pc[:, 1] + 1, pc[:, 2] + 1), 1)
-    occ = occ.cumsum(1).cumsum(2).cumsum(3)
-    i0 = np.floor((tlo - o[gt]) / cell[gt, None])
-    i1 = np.floor((thi - o[gt]) / cell[gt, None])
-    outside = np.any((i1 < 0) | (i0 > n - 1), axis=1)
-    i0 = np.clip(i0, 0, n - 1).astype(np.int64)
-    i1 = np.clip(i1, 0, n - 1).astype(np.int64) + 1
-    a, b = i0, i1
-    count = (occ[gt, b[:, 0], b[:, 1], b[:, 2]] - occ[gt, a[:, 0], b[:, 1], b[:, 2]]
-             - occ[gt, b[:, 0], a[:, 1], b[:, 2]] - occ[gt, b[:, 0], b[:, 1], a[:, 2]]
-             + occ[gt, a[:, 0], a[:, 1], b[:, 2]] + occ[gt, a[:, 0], b[:, 1], a[:, 2]]
-             + occ[gt, b[:, 0], a[:, 1], a[:, 2]] - occ[gt, a[:, 0], a[:, 1], a[:, 2]])
-    return np.flatnonzero((count > 0) & ~outside)
-
-
-def _separation(points, others, reach: float) -> float:
-    """A power of two beyond every distance between points of one copy and any `reach`."""
-    span = max(float(points.max()), float(others.max())) - min(float(points.min()),
-                                                               float(others.min()))
-    return float(2.0 ** np.ceil(np.log2(4 * (span + reach) + 1)))
-
-
-def _within(points, gp, tri, spheres: _Spheres, r: float) -> np.ndarray:
-    """(N,) bool: some triangle of the point's copy (`tri` (T, 3, 3), `spheres` of them) lies
-    closer than `r` (exact: bounding-sphere searches, then point-triangle distances)."""
-    from egophi.sim.geometry import triangles as tg
-
-    pi, ti = spheres.pairs(points, gp, np.full(len(points), r))
-    out = np.zeros(len(points), bool)
-    if len(pi):
-        x = points[pi]
-        q, _ = tg.closest_point_xp(np, x, tri[ti, 0], tri[ti, 1], tri[ti, 2])
-        hit = np.einsum("kj,kj->k", x - q, x - q) < r * r
-        out[pi[hit]] = True
-    return out
-
-
-def _inside_by_sheet(points, gp, hv, gv, faces, spheres: _Spheres, d_vertex) -> np.ndarray:
+def _inside_by_sheet(points, gp, hv, gv, faces, pi, ti) -> np.ndarray:
     """(N,) bool: the closest sheet of the point's hand (copy `gp` of the hands `hv` (V, 3),
-    vertex copies `gv`, `faces` (T, 3) into `hv`, `spheres` of them) says inside
-    (pseudo-normal of the closest feature, as `reference_query(..., union=False)`), where that
-    is certain; False where the sign is positive or not certain (open or non-manifold feature,
-    nearly tangent approach, equally close triangles voting differently): the caller asks the
-    reference for those.
+    vertex copies `gv`, `faces` (T, 3) into `hv`) says inside (pseudo-normal of the closest
+    feature, as `reference_query(..., union=False)`), where that is certain; False where the
+    sign is positive or not certain (open or non-manifold feature, nearly tangent approach,
+    equally close triangles voting differently): the caller asks the reference for those.
 
-    `d_vertex`: (N,) distance to the nearest vertex of the point's hand (an upper bound of the
-    distance)."""
+    `pi`, `ti`: (point, face) pairs grouped by point: for each point every face of its copy
+    within the distance to its nearest hand vertex (an upper bound of the distance; widened
+    for rounding), so its nearest face and all faces tied with it."""
     from egophi.sim.geometry import triangles as tg
     from egophi.sim.geometry.mesh_check import weld_map
     from egophi.sim.physics.reference import _signs
 
-    reach = d_vertex * (1 + 1e-9) + 1e-12
-    pi, ti = spheres.pairs(points, gp, reach)
     out = np.zeros(len(points), bool)
     if not len(pi):
         return out
     # the searched faces and every face around their (welded) corners: their pseudo-normals
     # and open / non-manifold features are those of the whole mesh
-    welded = weld_map(_tagged(hv, gv, spheres.big))[faces]  # welded within each copy only
+    welded = weld_map(np.column_stack([hv, gv]))[faces]  # welded within each copy only
     near = np.zeros(len(hv), bool)
     near[welded[np.unique(ti)]] = True
     ring = np.flatnonzero(near[welded].any(1))
@@ -214,6 +87,229 @@ def _inside_by_sheet(points, gp, hv, gv, faces, spheres: _Spheres, d_vertex) -> 
     return out
 
 
+
+
+# -- the compiled pass: per (hand copy, candidate object vertex) ------------------------------
+
+MARKED, OUTSIDE, SHEET, REFERENCE = 0, 1, 2, 3  # `_mask_pass` outcomes
+MAX_CELLS = 48  # per axis of a copy's grid
+SLACK = 1e-9  # relative (and 1e-12 m absolute) widening of the cell ranges (rounding)
+
+_I64 = "int64[::1]"
+
+
+@numba.njit("int64(float64, float64, int64)", cache=True, nogil=True)
+def _cell(x, h, n):
+    """Cell of offset x on an axis of n cells of size h, clipped to [0, n)."""
+    i = np.floor(x / h)
+    if i < 0:
+        return 0
+    if i >= n:
+        return n - 1
+    return int(i)
+
+
+@numba.njit(f"Tuple((float64, int64[::1], int64[:, ::1], {_I64}, {_I64}))(float64[:, ::1], "
+            "int64[:, ::1], int64, int64, float64[::1], float64[::1])", cache=True, nogil=True)
+def _copy_grid(hv, hf, t0, t1, lo, hi):
+    """A uniform grid of about one cell per triangle over a copy's box (lo, hi) holding its
+    triangles hf[t0:t1] by their boxes: (cell size h, dims (3,), each triangle's cell range
+    (T, 6) (first x, y, z, last x, y, z), CSR start of each cell (C + 1,), triangle ids)."""
+    nt = t1 - t0
+    span = max(hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2], 1e-12)
+    vol = 1.0
+    for j in range(3):
+        vol *= max(hi[j] - lo[j], span * 1e-3)
+    h = max((vol / nt) ** (1.0 / 3.0), span / MAX_CELLS)
+    dims = np.empty(3, np.int64)
+    for j in range(3):
+        dims[j] = min(int((hi[j] - lo[j]) / h) + 1, MAX_CELLS)
+    ny, nz = dims[1], dims[2]
+    tb = np.empty((nt, 6), np.int64)
+    start = np.zeros(dims[0] * ny * nz + 1, np.int64)
+    for t in range(nt):
+        f = hf[t0 + t]
+        for j in range(3):
+            a, b, c = hv[f[0], j], hv[f[1], j], hv[f[2], j]
+            tb[t, j] = _cell(min(a, b, c) - lo[j], h, dims[j])
+            tb[t, 3 + j] = _cell(max(a, b, c) - lo[j], h, dims[j])
+        for x in range(tb[t, 0], tb[t, 3] + 1):
+            for y in range(tb[t, 1], tb[t, 4] + 1):
+                for z in range(tb[t, 2], tb[t, 5] + 1):
+                    start[(x * ny + y) * nz + z + 1] += 1
+    for c in range(1, len(start)):
+        start[c] += start[c - 1]
+    fill = start[:-1].copy()
+    ids = np.empty(start[-1], np.int64)
+    for t in range(nt):
+        for x in range(tb[t, 0], tb[t, 3] + 1):
+            for y in range(tb[t, 1], tb[t, 4] + 1):
+                for z in range(tb[t, 2], tb[t, 5] + 1):
+                    c = (x * ny + y) * nz + z
+                    ids[fill[c]] = t
+                    fill[c] += 1
+    return h, dims, tb, start, ids
+
+
+@numba.njit("boolean(float64, float64, float64, float64, float64[:, ::1], int64[:, ::1], int64, "
+            "float64[::1], float64, int64[::1], int64[::1], int64[::1])", cache=True, nogil=True)
+def _near(px, py, pz, tau, hv, hf, t0, lo, h, dims, start, ids):
+    """Some triangle of the copy (grid `_copy_grid`) lies closer than tau to p."""
+    r = tau * (1 + SLACK) + 1e-12
+    ny, nz = dims[1], dims[2]
+    r2 = tau * tau
+    for x in range(_cell(px - r - lo[0], h, dims[0]), _cell(px + r - lo[0], h, dims[0]) + 1):
+        for y in range(_cell(py - r - lo[1], h, ny), _cell(py + r - lo[1], h, ny) + 1):
+            for z in range(_cell(pz - r - lo[2], h, nz), _cell(pz + r - lo[2], h, nz) + 1):
+                c = (x * ny + y) * nz + z
+                for e in range(start[c], start[c + 1]):
+                    f = hf[t0 + ids[e]]
+                    if dist2(px, py, pz, hv, f[0], f[1], f[2]) < r2:
+                        return True
+    return False
+
+
+@numba.njit("Tuple((int64, boolean))(float64, float64, float64, float64[:, ::1], int64[:, ::1], "
+            "int64, float64[::1], float64[::1], float64, int64[::1], int64[:, ::1], int64[::1], "
+            "int64[::1])", cache=True, nogil=True)
+def _ray(px, py, pz, hv, hf, t0, lo, hi, h, dims, tb, start, ids):
+    """(signed crossing count, graze) of the ray p + t e_x (t > 0) with the copy: the
+    predicates of `winding.ray_crossings` (axis 0) over the grid column of p, each triangle
+    counted in its first cell at or after p's."""
+    count = 0
+    graze = False
+    if not (lo[1] <= py <= hi[1] and lo[2] <= pz <= hi[2] and px <= hi[0]):
+        return count, graze  # no triangle box holds the ray
+    ny, nz = dims[1], dims[2]
+    xs = _cell(px - lo[0], h, dims[0])
+    y, z = _cell(py - lo[1], h, ny), _cell(pz - lo[2], h, nz)
+    for x in range(xs, dims[0]):
+        c = (x * ny + y) * nz + z
+        for e in range(start[c], start[c + 1]):
+            t = ids[e]
+            if max(tb[t, 0], xs) != x:
+                continue
+            f = hf[t0 + t]
+            ay, az = hv[f[0], 1], hv[f[0], 2]
+            by, bz = hv[f[1], 1], hv[f[1], 2]
+            cy, cz = hv[f[2], 1], hv[f[2], 2]
+            area = (by - ay) * (cz - az) - (bz - az) * (cy - ay)
+            if area == 0:
+                continue
+            ay, az, by, bz, cy, cz = ay - py, az - pz, by - py, bz - pz, cy - py, cz - pz
+            e0 = by * cz - bz * cy
+            e1 = cy * az - cz * ay
+            e2 = ay * bz - az * by
+            if not (e0 * hv[f[0], 0] + e1 * hv[f[1], 0] + e2 * hv[f[2], 0]) / area > px:
+                continue  # not ahead
+            s = 1 if area > 0 else -1
+            tol = 1e-10 * max(ay * ay + az * az, by * by + bz * bz, cy * cy + cz * cz)
+            if ((abs(e0) <= tol or abs(e1) <= tol or abs(e2) <= tol)
+                    and e0 * s >= -tol and e1 * s >= -tol and e2 * s >= -tol):
+                graze = True
+            elif e0 * s > 0 and e1 * s > 0 and e2 * s > 0:
+                count += s
+    return count, graze
+
+
+@numba.njit("int64(float64, float64, float64, float64[:, ::1], int64[:, ::1], int64, int64, "
+            "int64, float64[::1], float64, int64[::1], int64[::1], int64[::1], int64[::1], int64, "
+            "int64[::1], int64[::1], int64)", cache=True, nogil=True)
+def _sheet_faces(px, py, pz, hv, hf, v0, v1, t0, lo, h, dims, start, ids, seen, row, pr, pf,
+                 n):
+    """Append to (pr, pf)[n:] the (row, face) pairs of every triangle of the copy within the
+    distance to its nearest vertex hv[v0:v1] (widened by 2 `SLACK`); returns the new n (the
+    arrays must have room for every triangle of the copy)."""
+    best = np.inf
+    for j in range(v0, v1):
+        dx, dy, dz = hv[j, 0] - px, hv[j, 1] - py, hv[j, 2] - pz
+        best = min(best, dx * dx + dy * dy + dz * dz)
+    r = np.sqrt(best) * (1 + 2 * SLACK) + 2e-12
+    ny, nz = dims[1], dims[2]
+    for x in range(_cell(px - r - lo[0], h, dims[0]), _cell(px + r - lo[0], h, dims[0]) + 1):
+        for y in range(_cell(py - r - lo[1], h, ny), _cell(py + r - lo[1], h, ny) + 1):
+            for z in range(_cell(pz - r - lo[2], h, nz), _cell(pz + r - lo[2], h, nz) + 1):
+                c = (x * ny + y) * nz + z
+                for e in range(start[c], start[c + 1]):
+                    t = ids[e]
+                    if seen[t] == row:
+                        continue
+                    seen[t] = row
+                    f = hf[t0 + t]
+                    if dist2(px, py, pz, hv, f[0], f[1], f[2]) <= r * r:
+                        pr[n], pf[n] = row, t0 + t
+                        n += 1
+    return n
+
+
+@numba.njit(f"Tuple(({_I64}, {_I64}, {_I64}, {_I64}, {_I64}))(float64[:, :, ::1], "
+            f"boolean[:, ::1], {_I64}, float64[:, ::1], int64[:, ::1], {_I64}, {_I64}, "
+            "boolean[::1], float64)", cache=True, nogil=True)
+def _mask_pass(ov, contact, cf, hv, hf, vptr, tptr, closed, tau):
+    """Every object vertex of frame cf[k] in hand copy k's box grown by tau and not yet marked,
+    for every copy k (vertices hv[vptr[k]:vptr[k+1]], triangles hf[tptr[k]:tptr[k+1]]):
+
+      MARKED (set in `contact`): a triangle of the copy lies closer than tau (`_near`);
+      OUTSIDE: the copy is closed, no triangle within tau, and the ray p + t e_x (t > 0) crosses
+        it with signed count 0 and no graze (`_ray`);
+      SHEET: closed, none within tau, a non-zero count or a graze (the caller's closest-sheet
+        test); REFERENCE: an open copy, none within tau.
+
+    Conservative cells (the grid of `_copy_grid`): a triangle within tau of p has a point q
+    with |q - p| < tau in its box, a triangle crossed by the ray has its hit point (x >= p_x,
+    p_y, p_z) in its box, and the cell of a coordinate (floor((x - lo) / h), clipped) is
+    monotone in x, so their cells are searched (ranges widened by `SLACK` for the rounding of
+    p +- tau).
+
+    Returns:
+      (copy, vertex, outcome) of every candidate not MARKED (rows, by copy then vertex), and
+      (row, face) pairs of the SHEET rows: every face of the copy within the distance to its
+      nearest vertex (widened by 2 `SLACK`), a superset of the faces `_inside_by_sheet` needs.
+    """
+    K, V = len(cf), ov.shape[1]
+    rk, rv, ro = np.empty(K * V, np.int64), np.empty(K * V, np.int64), np.empty(K * V, np.int64)
+    pr, pf = np.empty(1024, np.int64), np.empty(1024, np.int64)
+    m = npair = 0
+    for k in range(K):
+        v0, v1, t0, t1 = vptr[k], vptr[k + 1], tptr[k], tptr[k + 1]
+        if v1 == v0 or t1 == t0:
+            continue
+        lo, hi = np.empty(3), np.empty(3)
+        for j in range(3):
+            lo[j], hi[j] = hv[v0:v1, j].min(), hv[v0:v1, j].max()
+        f = cf[k]
+        cand = np.empty(V, np.int64)
+        nc = 0
+        for i in range(V):
+            if not contact[f, i] and (lo[0] - tau <= ov[f, i, 0] <= hi[0] + tau
+                                      and lo[1] - tau <= ov[f, i, 1] <= hi[1] + tau
+                                      and lo[2] - tau <= ov[f, i, 2] <= hi[2] + tau):
+                cand[nc] = i
+                nc += 1
+        if nc == 0:
+            continue
+        h, dims, tb, start, ids = _copy_grid(hv, hf, t0, t1, lo, hi)
+        seen = np.full(t1 - t0, -1, np.int64)
+        for ci in range(nc):
+            i = cand[ci]
+            px, py, pz = ov[f, i, 0], ov[f, i, 1], ov[f, i, 2]
+            if _near(px, py, pz, tau, hv, hf, t0, lo, h, dims, start, ids):
+                contact[f, i] = True
+                continue
+            rk[m], rv[m], ro[m] = k, i, REFERENCE
+            if closed[k]:
+                count, graze = _ray(px, py, pz, hv, hf, t0, lo, hi, h, dims, tb, start, ids)
+                ro[m] = OUTSIDE if count == 0 and not graze else SHEET
+            if ro[m] == SHEET:
+                while len(pr) - npair < t1 - t0:
+                    pr = np.concatenate((pr, np.empty(len(pr), np.int64)))
+                    pf = np.concatenate((pf, np.empty(len(pf), np.int64)))
+                npair = _sheet_faces(px, py, pz, hv, hf, v0, v1, t0, lo, h, dims, start, ids,
+                                     seen, m, pr, pf, npair)
+            m += 1
+    return rk[:m], rv[:m], ro[:m], pr[:npair], pf[:npair]
+
+
 def object_contact(ov: np.ndarray, contact: np.ndarray, hands: list, tau: float) -> None:
     """Mark in `contact` (B, V_O) the object vertices `ov` (B, V_O, 3) of a chunk of B frames
     with signed distance below `tau` to some hand; vertices already marked are skipped.
@@ -224,76 +320,42 @@ def object_contact(ov: np.ndarray, contact: np.ndarray, hands: list, tau: float)
         the frame (row of `ov`) of each of its k posed copies; `closed`:
         `hand_closed(faces, N)` (enables the ray-parity shortcuts).
     """
-    from scipy.spatial import cKDTree
-
-    from egophi.sim.geometry.winding import ray_crossings
-
-    # the K hand copies as one mesh: vertices hv (K N, 3) of groups gv, faces into hv
-    cf, hv, gv, hf, gt, closed, lo, hi, edge, base = ([] for _ in range(10))
-    k0 = v0 = 0
+    cf, hv, hf, closed, vn, tn = ([] for _ in range(6))
+    v0 = 0
     for frames, verts, faces, is_closed in hands:
         k, n = verts.shape[:2]
         if not k or not n:
             continue
         cf.append(np.asarray(frames, np.int64))
-        hv.append(verts.reshape(-1, 3))
-        gv.append(np.repeat(np.arange(k0, k0 + k), n))
-        hf.append((faces[None] + v0 + n * np.arange(k)[:, None, None]).reshape(-1, 3))
-        gt.append(np.repeat(np.arange(k0, k0 + k), len(faces)))
+        hv.append(np.asarray(verts, np.float64).reshape(-1, 3))
+        hf.append((np.asarray(faces, np.int64)[None] + v0 + n * np.arange(k)[:, None, None])
+                  .reshape(-1, 3))
         closed.append(np.full(k, bool(is_closed)))
-        lo.append(verts.min(1))
-        hi.append(verts.max(1))
-        a, b, c = verts[:, faces[:, 0]], verts[:, faces[:, 1]], verts[:, faces[:, 2]]
-        e2 = np.maximum(np.maximum(_sq(a - c), _sq(b - a)), _sq(c - b))  # (k, T)
-        edge.append(np.sqrt(e2.max(1)))
-        base.append(v0 + n * np.arange(k))
-        k0, v0 = k0 + k, v0 + k * n
-    if not k0:
+        vn.append(np.full(k, n))
+        tn.append(np.full(k, len(faces)))
+        v0 += k * n
+    if not cf:
         return
-    cf, hv, gv, hf, gt, closed, lo, hi, edge, base = map(
-        np.concatenate, (cf, hv, gv, hf, gt, closed, lo, hi, edge, base))
-    # candidates: (copy, object vertex) in the copy's box grown by tau, not yet marked
-    box = np.all((ov[cf] >= lo[:, None] - tau) & (ov[cf] <= hi[:, None] + tau), -1)
-    gp, vi = np.nonzero(box & ~contact[cf])
-    if not len(gp):
-        return
+    cf, hv, hf, closed, vn, tn = map(np.concatenate, (cf, hv, hf, closed, vn, tn))
+    vptr = np.concatenate([[0], np.cumsum(vn)]).astype(np.int64)
+    tptr = np.concatenate([[0], np.cumsum(tn)]).astype(np.int64)
+    ov = np.ascontiguousarray(ov, np.float64)
+    gp, vi, how, pi, ti = _mask_pass(ov, contact, cf, np.ascontiguousarray(hv), hf, vptr, tptr,
+                                     closed, float(tau))
     x = ov[cf[gp], vi]
-    tri = hv[hf]
-    box = (np.minimum(np.minimum(tri[:, 0], tri[:, 1]), tri[:, 2]),
-           np.maximum(np.maximum(tri[:, 0], tri[:, 1]), tri[:, 2]))
-    big = _separation(hv, x, tau + float(edge.max()))
-    tree = cKDTree(_tagged(hv, gv, big))
-    d, _ = tree.query(_tagged(x, gp, big), distance_upper_bound=tau + float(edge.max()))
-    near = d < tau  # a hand vertex within tau: the hand surface is within tau
-    mark = near.copy()
-    rest = np.flatnonzero(~near & closed[gp])
-    if len(rest):
-        count, unsure = ray_crossings(x[rest], tri[:, 0], tri[:, 1], tri[:, 2], 0,
-                                      (gp[rest], gt, k0))
-        outside = (count == 0) & ~unsure
-        # a triangle within tau has a corner within tau + 2/3 of its longest edge
-        mid = d[rest] < tau + edge[gp[rest]] * (2 / 3)
-        within = np.zeros(len(rest), bool)
-        if mid.any():
-            m = rest[mid]
-            spheres = _Spheres(tri, gt, big, box, x[m], gp[m], np.full(len(m), tau))
-            within[mid] = _within(x[m], gp[m], tri, spheres, tau)
-        mark[rest[within]] = True  # unsigned distance below tau: s < tau
-        rest = rest[~outside & ~within]  # inside (or unsure), farther than tau
-        if len(rest):  # the closest sheet's sign where it is certain
-            d_rest = d[rest]
-            far = ~np.isfinite(d_rest)
-            if far.any():
-                d_rest[far] = tree.query(_tagged(x[rest[far]], gp[rest[far]], big))[0]
-            reach = d_rest * (1 + 1e-9) + 1e-12
-            spheres = _Spheres(tri, gt, big, box, x[rest], gp[rest], reach)
-            sure = _inside_by_sheet(x[rest], gp[rest], hv, gv, hf, spheres, d_rest)
-            mark[rest[sure]] = True
-            rest = rest[~sure]
-    rest = np.concatenate([rest, np.flatnonzero(~near & ~closed[gp])])
+    mark = np.zeros(len(gp), bool)
+    rest = np.flatnonzero(how == SHEET)
+    if len(rest):  # inside (or unsure), farther than tau: the closest sheet's sign if certain
+        gv = np.repeat(np.arange(len(cf)), vn)
+        order = np.lexsort((ti, pi))  # by point, then face id (the reference's order)
+        pi, ti = np.searchsorted(rest, pi[order]), ti[order]
+        sure = _inside_by_sheet(x[rest], gp[rest], hv, gv, hf, pi, ti)
+        mark[rest[sure]] = True
+        rest = rest[~sure]
+    rest = np.concatenate([rest, np.flatnonzero(how == REFERENCE)])
     for k in np.unique(gp[rest]):  # the reference, hand by hand
         sel = rest[gp[rest] == k]
-        own = gt == k
-        vk = hv[gv == k]
-        mark[sel] = _contact.reference_query(x[sel], vk, hf[own] - base[k], union=False).dist < tau
+        vk = hv[vptr[k]:vptr[k + 1]]
+        fk = hf[tptr[k]:tptr[k + 1]] - vptr[k]
+        mark[sel] = _contact.reference_query(x[sel], vk, fk, union=False).dist < tau
     contact[cf[gp[mark]], vi[mark]] = True
