@@ -7,11 +7,11 @@ the group's bounding cylinder and sphere, `geometry.tri_grid.lower_bound`) and a
 centroid of the part (a KD-tree) where that is within `r_cap` (then the listed groups hold the
 nearest triangle, grid guarantee (1)), else the smallest distance to an anchor point lying on
 a listed group's surface (the centroid of its first triangle). The nearest triangle lies in a
-group with `lb <= ub`, so only those are evaluated (one compiled loop per point, the
-triangles' squared distances those of `triangles.closest_point_xp` bit for bit,
-`triangles_nb`). The result is the same as `geometry.tri_grid.query` with every listed group evaluated
-(same minimum, the first minimal triangle in list order); no certificate can fail, so only
-`OVERFLOW` leaves and points inside deeper than `r_cap` are `uncertain`.
+group with `lb <= ub`, so only those are evaluated (one compiled loop per point over the
+closest points of `triangles.closest_point_xp`, `triangles_nb`). The result is that of
+`geometry.tri_grid.query` with every listed group evaluated (the minimum to float64 rounding,
+the first minimal triangle in list order); no certificate can fail, so only `OVERFLOW` leaves
+and points inside deeper than `r_cap` are `uncertain`.
 """
 
 from __future__ import annotations

@@ -2,9 +2,10 @@
 
 `closest_bary` is `triangles.closest_point_xp` for one point and one triangle, operation for
 operation in the same order (Ericson's regions, the first matching one wins; a zero-area
-triangle takes the nearest of its three edges), so its barycentrics, and `dist2`'s squared
-distance from the point q = b0 a + b1 b + b2 c, are bit for bit those of the numpy kernel
-(numba keeps IEEE semantics: no fast-math, no contraction). The numpy kernel stays the one of
+triangle takes the nearest of its three edges), so its barycentrics and the point
+q = b0 a + b1 b + b2 c are bit for bit those of the numpy kernel (numba keeps IEEE semantics:
+no fast-math, no contraction); `dist2` sums the squared offsets x, y, z in that order (numpy's
+einsum may round that last sum differently by an ulp). The numpy kernel stays the one of
 the vectorised and JAX paths; these are the inner step of `tri_grid_prune.query_pruned` and
 `label.backends.cpu_mask`. Compiled once and cached on disk (`cache=True`).
 """
