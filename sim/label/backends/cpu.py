@@ -5,7 +5,9 @@ cached, the same grids as the `mujoco` and `mjx` backends) are the broad phase a
 search. A chunk of frames is labelled at once: the hand vertices of every frame are moved into
 each rigid part's template frame and queried together (`geometry.tri_grid_prune.query_pruned`),
 the closest points, signs and normals are computed in that frame against pseudo-normals
-computed once per part (each part welded on its own), and rotated back. Chunks run on worker
+computed once per part (each part welded on its own), and rotated back. The per-point loops
+(the pruned grid query, the object mask) are compiled (numba, cached on disk; compiled or
+loaded when this module is imported, so forked workers inherit them). Chunks run on worker
 processes forked from this one at the first batch (numpy's many small calls hold the GIL, so
 threads barely overlap); where the platform cannot fork, on threads.
 
@@ -35,6 +37,7 @@ from egophi.sim.formats.label_schema import key_of
 from egophi.sim.formats.labels import empty_outputs
 from egophi.sim.formats.sequence import SIDES
 from egophi.sim.geometry.mesh_check import weld_map
+from egophi.sim.geometry.tri_grid_prune import prune_grid, query_pruned
 from egophi.sim.label.backends.cpu_mask import hand_closed, object_contact
 from egophi.sim.label.driver import Executor, drive
 from egophi.sim.label.inputs import hand_sets, object_pose_inputs
@@ -80,7 +83,6 @@ class CpuExecutor(Executor):
         from egophi.sim.core.errors import InputError
         from egophi.sim.geometry import tri_grid_build
         from egophi.sim.geometry.mesh_check import analyze_object
-        from egophi.sim.geometry.tri_grid_prune import prune_grid
 
         self.seq, self.obj, self.params = seq, obj, params
         self.r_cap = float(params.delta if r_cap is None else r_cap)
@@ -222,8 +224,6 @@ class CpuExecutor(Executor):
     def _rows(self, fr, pts):
         """Exact signed distance of rows (frame index `fr`, world points `pts`): `exact_rows` of
         the `mujoco` backend over many frames at once. Returns (SurfaceQuery, uncertain)."""
-        from egophi.sim.geometry.tri_grid_prune import query_pruned
-
         n = len(pts)
         P = len(self.grids)
         pp = np.empty((P, n, 3))
