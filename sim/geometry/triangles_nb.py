@@ -108,3 +108,38 @@ def dist2(px, py, pz, verts, i, j, k):
     dy = py - (u * ay + v * by + w * cy)
     dz = pz - (u * az + v * bz + w * cz)
     return dx * dx + dy * dy + dz * dz
+
+
+@numba.njit("boolean[::1](float64[:, ::1], int64[::1], float64[:, ::1], int64[:, ::1], "
+            "float64[:, ::1], float64[:, :, ::1], float64[:, ::1], float64)", cache=True,
+            nogil=True)
+def says_inside(points, face, verts, faces, pn_face, pn_edge, pn_vert, eps):
+    """(N,) the pseudo-normal of each point's closest feature on its triangle `face` says
+    inside: |u| > eps and u . n < 0 with u = p - q (the feature read from the exact zeros of
+    the barycentrics, as `surface_query._feature_pseudonormal`; sums in numpy's order, so the
+    same booleans as the numpy expression bit for bit). pn_*: `PseudoNormals` face (T, 3),
+    edge (T, 3, 3), vert (V, 3)."""
+    out = np.zeros(len(points), np.bool_)
+    for n in range(len(points)):
+        t = face[n]
+        i, j, k = faces[t, 0], faces[t, 1], faces[t, 2]
+        px, py, pz = points[n, 0], points[n, 1], points[n, 2]
+        ax, ay, az = verts[i, 0], verts[i, 1], verts[i, 2]
+        bx, by, bz = verts[j, 0], verts[j, 1], verts[j, 2]
+        cx, cy, cz = verts[k, 0], verts[k, 1], verts[k, 2]
+        w0, w1, w2 = closest_bary(px, py, pz, ax, ay, az, bx, by, bz, cx, cy, cz)
+        ux = px - (w0 * ax + w1 * bx + w2 * cx)
+        uy = py - (w0 * ay + w1 * by + w2 * cy)
+        uz = pz - (w0 * az + w1 * bz + w2 * cz)
+        nz = (w0 == 0) + (w1 == 0) + (w2 == 0)
+        if nz == 0:
+            nx, ny, nzz = pn_face[t, 0], pn_face[t, 1], pn_face[t, 2]
+        elif nz == 1:  # the edge opposite the zero weight's corner z: local edge (z + 1) % 3
+            e = 1 if w0 == 0 else (2 if w1 == 0 else 0)
+            nx, ny, nzz = pn_edge[t, e, 0], pn_edge[t, e, 1], pn_edge[t, e, 2]
+        else:  # the corner of the first non-zero weight
+            v = i if w0 != 0 else (j if w1 != 0 else k)
+            nx, ny, nzz = pn_vert[v, 0], pn_vert[v, 1], pn_vert[v, 2]
+        r = np.sqrt(ux * ux + uy * uy + uz * uz)
+        out[n] = r > eps and ux * nx + uy * ny + uz * nzz < 0
+    return out

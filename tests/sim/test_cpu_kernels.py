@@ -3,6 +3,7 @@
 * `geometry.triangles_nb`: the barycentrics of `triangles.closest_point_xp` and the squared
   distances to its closest points (summed x, y, z in order), bit for bit, in every Voronoi region and on degenerate
   triangles (collinear, repeated corners, a point triangle, slivers).
+* `geometry.triangles_nb.says_inside`: the pseudo-normal sign of the numpy expression.
 * `geometry.tri_grid_prune.query_pruned`: the nearest triangle of `geometry.tri_grid.query`
   (the same face, the distance to float64 rounding) on points around and inside a part, near and far.
 * `label.backends.cpu_mask.object_contact` (its cell bounds must be conservative): the mask of
@@ -58,6 +59,35 @@ def test_triangles_nb_bit_for_bit():
     assert np.array_equal(got_d, want)
     regions = {tuple(r) for r in (bary == 0)}
     assert len(regions) == 7  # the face, three edges and three corners all occur
+
+
+def test_says_inside_equals_the_numpy_sign():
+    """`triangles_nb.says_inside` against the numpy expression it replaces, on points on,
+    near and around box_lid's triangles (face, edge and corner features of both signs)."""
+    from egophi.sim.geometry.triangles_nb import says_inside
+    from egophi.sim.physics import surface_query as sq
+
+    obj = load_object("box_lid")
+    verts, faces = np.array(obj.verts, np.float64), np.array(obj.faces, np.int64)
+    pn = sq.mesh_pseudonormals(verts, faces)
+    rng = np.random.default_rng(6)
+    n = 20000
+    face = rng.integers(0, len(faces), n)
+    tri = verts[faces[face]]
+    w = rng.dirichlet(np.ones(3), n) * rng.choice([0.0, 1.0], (n, 3), p=[0.3, 0.7])
+    w[w.sum(1) == 0] = 1.0
+    w /= w.sum(1, keepdims=True)
+    p = np.einsum("ki,kij->kj", w, tri) + rng.normal(0, 3e-3, (n, 3)) * rng.choice(
+        [0.0, 1e-7, 1.0], (n, 1))
+    q, bary = tg.closest_point_xp(np, p, tri[:, 0], tri[:, 1], tri[:, 2])
+    u = p - q
+    want = (np.linalg.norm(u, axis=-1) > sq.ON_SURFACE_EPS) & (
+        np.sum(u * sq._feature_pseudonormal(np, bary, face, pn, faces), -1) < 0)
+    got = says_inside(p, face, verts, faces, np.ascontiguousarray(pn.face),
+                      np.ascontiguousarray(pn.edge), np.ascontiguousarray(pn.vert),
+                      sq.ON_SURFACE_EPS)
+    assert np.array_equal(got, want)
+    assert 0.1 < want.mean() < 0.9 and (bary == 0).any(1).mean() > 0.2
 
 
 def test_query_pruned_equals_full_query():

@@ -38,6 +38,7 @@ from egophi.sim.formats.labels import empty_outputs
 from egophi.sim.formats.sequence import SIDES
 from egophi.sim.geometry.mesh_check import weld_map
 from egophi.sim.geometry.tri_grid_prune import prune_grid, query_pruned
+from egophi.sim.geometry.triangles_nb import says_inside
 from egophi.sim.label.backends.cpu_mask import hand_closed, object_contact
 from egophi.sim.label.driver import Executor, drive
 from egophi.sim.label.inputs import hand_sets, object_pose_inputs
@@ -79,7 +80,7 @@ class CpuExecutor(Executor):
     desc = "label cpu"
 
     def __init__(self, seq, obj, params, r_cap: float | None = None, workers: int | None = None,
-                 chunk: int = 8):
+                 chunk: int = 16):
         from egophi.sim.core.errors import InputError
         from egophi.sim.geometry import tri_grid_build
         from egophi.sim.geometry.mesh_check import analyze_object
@@ -93,8 +94,8 @@ class CpuExecutor(Executor):
         self.hands, self.nv = hand_sets(seq)
         self.valid = {s: self.hands[s][2] for s in SIDES}
         self.num_object_verts = int(obj.verts.shape[0])
-        self.faces = np.asarray(obj.faces, np.int64)
-        self.tverts = np.asarray(obj.verts, np.float64)
+        self.faces = np.array(obj.faces, np.int64, order="C")  # own C arrays (the kernels' types)
+        self.tverts = np.array(obj.verts, np.float64, order="C")
         self.report = analyze_object(obj)
         self.rule = self.report.rule
         self.spanning = bool(np.any(obj.spanning_faces))
@@ -162,14 +163,10 @@ class CpuExecutor(Executor):
     def _says_inside(self, points: np.ndarray, face: np.ndarray) -> np.ndarray:
         """(N,) the pseudo-normal of each point's closest feature on its triangle says inside
         (`surface_query.surface_at(...).dist < 0`, without normals and reaction weights)."""
-        from egophi.sim.geometry import triangles as tg
-
-        tri = self.tverts[self.faces[face]]
-        q, bary = tg.closest_point_xp(np, points, tri[:, 0], tri[:, 1], tri[:, 2])
-        u = points - q
-        pn = surface_query._feature_pseudonormal(np, bary, face, self.pseudo, self.faces)
-        r = np.linalg.norm(u, axis=-1)
-        return (r > surface_query.ON_SURFACE_EPS) & (np.sum(u * pn, -1) < 0)
+        pn = self.pseudo
+        return says_inside(np.ascontiguousarray(points, np.float64), np.asarray(face, np.int64),
+                           self.tverts, self.faces, pn.face, pn.edge, pn.vert,
+                           surface_query.ON_SURFACE_EPS)
 
     def _searched(self, pp: np.ndarray):
         """(`_pick` of the exact part searches (any distance), inside: some part's own closest
