@@ -2,16 +2,16 @@
 
 `geometry.tri_grid.query` evaluates every listed triangle of a point's leaf (padded to the
 longest list); here the listed groups are first bounded: a lower bound `lb(p, g)` (distance to
-the group's bounding cylinder and sphere, `geometry.tri_grid.lower_bound`) and an upper bound
-`ub(p)` of the distance to the nearest listed triangle: the distance to the nearest vertex or
-centroid of the part (a KD-tree) where that is within `r_cap` (then the listed groups hold the
-nearest triangle, grid guarantee (1)), else the smallest distance to an anchor point lying on
-a listed group's surface (the centroid of its first triangle). The nearest triangle lies in a
-group with `lb <= ub`, so only those are evaluated (one compiled loop per point over the
-closest points of `triangles.closest_point_xp`, `triangles_nb`). The result is that of
-`geometry.tri_grid.query` with every listed group evaluated (the minimum to float64 rounding,
-the first minimal triangle in list order); no certificate can fail, so only `OVERFLOW` leaves
-and points inside deeper than `r_cap` are `uncertain`.
+the group's bounding cylinder and sphere, `geometry.tri_grid.lower_bound`) against an upper
+bound of the distance to the nearest listed triangle: the smallest distance to an anchor point
+lying on a listed group's surface (the centroid of its first triangle), then, as groups are
+evaluated in list order, the nearest distance found so far. A group with `lb` above that bound
+(by more than `TOL`) holds no triangle as near as the nearest listed one, nor one tied with it,
+so skipping it changes nothing (one compiled loop per point over the closest points of
+`triangles.closest_point_xp`, `triangles_nb`). The result is that of `geometry.tri_grid.query`
+with every listed group evaluated (the minimum to float64 rounding, the first minimal triangle
+in list order); no certificate can fail, so only `OVERFLOW` leaves and points inside deeper
+than `r_cap` are `uncertain`.
 """
 
 from __future__ import annotations
@@ -36,13 +36,12 @@ TOL = 1e-12  # m: kept on the side of evaluating (float64 rounding of the bounds
 
 @dataclass(frozen=True)
 class PrunedGrid:
-    """A `PartGrid` with its lists in CSR form and the bounds each query needs.
+    """A `PartGrid` with its lists in CSR form and the anchors of its groups.
 
     Attributes:
       grid: the `PartGrid`; verts (V, 3), faces (T, 3): the template mesh (float64, int64).
       ptr: (R + 1,) start of each leaf row's list in `ids`; ids: (sum of list lengths,) groups.
       anchor: (G, 3) a point on each group's surface (the centroid of its first triangle).
-      surface: `scipy.spatial.cKDTree` of the vertices and centroids of the part's triangles.
     """
 
     grid: PartGrid
@@ -51,7 +50,6 @@ class PrunedGrid:
     ptr: np.ndarray
     ids: np.ndarray
     anchor: np.ndarray
-    surface: object
 
 
 def prune_grid(grid: PartGrid, verts: np.ndarray, faces: np.ndarray) -> PrunedGrid:
@@ -60,41 +58,30 @@ def prune_grid(grid: PartGrid, verts: np.ndarray, faces: np.ndarray) -> PrunedGr
     faces = np.array(faces, np.int64, order="C")
     ok = grid.lists >= 0
     ptr = np.concatenate([[0], np.cumsum(ok.sum(1))]).astype(np.int64)
-    from scipy.spatial import cKDTree
-
     first = np.asarray(grid.groups)[:, 0]
     anchor = verts[faces[np.maximum(first, 0)]].mean(1)
-    own = np.asarray(grid.groups).reshape(-1)
-    own = faces[own[own >= 0]]
-    sample = np.concatenate([verts[np.unique(own)], verts[own].mean(1)]) if len(own) \
-        else np.zeros((1, 3)) + np.inf
     return PrunedGrid(grid=grid, verts=verts, faces=faces, ptr=ptr,
-                      ids=grid.lists[ok].astype(np.int64), anchor=anchor,
-                      surface=cKDTree(sample))
+                      ids=grid.lists[ok].astype(np.int64), anchor=anchor)
 
 
-@numba.njit("void(float64[:, ::1], int64[::1], int64[::1], int64[::1], float64[::1], "
-            "float64[:, ::1], float64[:, ::1], float64[:, ::1], float64[::1], float64[::1], "
-            "float64[::1], int32[:, ::1], int64[:, ::1], float64[:, ::1], float64[::1], "
-            "int64[::1])", cache=True, nogil=True)
-def _nearest(p, row, ptr, ids, ub, anchor, centre, axis, half, radius, sphere, groups, faces,
+@numba.njit("void(float64[:, ::1], int64[::1], int64[::1], int64[::1], float64[:, ::1], "
+            "float64[:, ::1], float64[:, ::1], float64[::1], float64[::1], float64[::1], "
+            "int32[:, ::1], int64[:, ::1], float64[:, ::1], float64[::1], int64[::1])",
+            cache=True, nogil=True)
+def _nearest(p, row, ptr, ids, anchor, centre, axis, half, radius, sphere, groups, faces,
              verts, best, face):
-    """The pruned search of every point (in place: `best` (inf), `face` (-1)); `ub`: the
-    KD-tree bound, inf where it is not within r_cap (then the nearest listed anchor's)."""
+    """The pruned search of every point (in place: `best` (inf), `face` (-1))."""
     for n in range(len(p)):
         s, e = ptr[row[n]], ptr[row[n] + 1]
         if s == e:
             continue
         px, py, pz = p[n, 0], p[n, 1], p[n, 2]
-        u = ub[n]
-        if not np.isfinite(u):
-            m = np.inf
-            for k in range(s, e):
-                g = ids[k]
-                rx, ry, rz = px - anchor[g, 0], py - anchor[g, 1], pz - anchor[g, 2]
-                m = min(m, rx * rx + ry * ry + rz * rz)
-            u = np.sqrt(m)
-        lim = u + TOL
+        m = np.inf
+        for k in range(s, e):
+            g = ids[k]
+            rx, ry, rz = px - anchor[g, 0], py - anchor[g, 1], pz - anchor[g, 2]
+            m = min(m, rx * rx + ry * ry + rz * rz)
+        lim = np.sqrt(m) + TOL
         m2 = np.inf
         f = -1
         for k in range(s, e):  # in list order: the first minimal triangle wins
@@ -116,6 +103,7 @@ def _nearest(p, row, ptr, ids, ub, anchor, centre, axis, half, radius, sphere, g
                 d2 = dist2(px, py, pz, verts, faces[t, 0], faces[t, 1], faces[t, 2])
                 if d2 < m2:
                     m2, f = d2, t
+                    lim = min(lim, np.sqrt(m2) + TOL)
         if f >= 0:
             best[n], face[n] = np.sqrt(m2), f
 
@@ -137,11 +125,8 @@ def query_pruned(pg: PrunedGrid, points: np.ndarray) -> NearestResult:
     flags = grid.flags[row]
     best = np.full(n, np.inf)
     face = np.full(n, -1, np.int64)
-    if n:
-        # within r_cap (strictly: rounding) the nearest listed triangle is the nearest one
-        ub = pg.surface.query(p, distance_upper_bound=grid.r_cap * (1 - 1e-9))[0]
-        _nearest(p, row, pg.ptr, pg.ids, ub, pg.anchor, grid.centre, grid.axis, grid.half,
-                 grid.radius, grid.sphere, grid.groups, pg.faces, pg.verts, best, face)
+    _nearest(p, row, pg.ptr, pg.ids, pg.anchor, grid.centre, grid.axis, grid.half, grid.radius,
+             grid.sphere, grid.groups, pg.faces, pg.verts, best, face)
     uncertain = ((flags & OVERFLOW) > 0) | (((flags & INSIDE) > 0) & (best > grid.r_cap))
     return NearestResult(dist=best, face=face, uncertain=uncertain,
                          active=(flags & ACTIVE) > 0, inside=(flags & INSIDE) > 0)
