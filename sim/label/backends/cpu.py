@@ -359,7 +359,7 @@ class CpuExecutor(Executor):
             if "fork" in multiprocessing.get_all_start_methods():
                 gc.freeze()  # the children's collector leaves the inherited pages alone
                 try:
-                    with warnings.catch_warnings():  # JAX warns of fork; children run numpy only
+                    with warnings.catch_warnings():  # JAX warns of fork; children run no JAX
                         warnings.simplefilter("ignore", RuntimeWarning)
                         # fork: the children inherit `self` (nothing is pickled)
                         self._pool = multiprocessing.get_context("fork").Pool(
