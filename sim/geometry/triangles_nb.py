@@ -1,4 +1,5 @@
-"""Compiled (numba) scalar point-triangle kernels for the host's per-point loops.
+"""Compiled (numba) scalar point-triangle kernels (and a rigid transform) for the host's
+per-point loops.
 
 `closest_bary` is `triangles.closest_point_xp` for one point and one triangle, operation for
 operation in the same order (Ericson's regions, the first matching one wins; a zero-area
@@ -6,8 +7,8 @@ triangle takes the nearest of its three edges), so its barycentrics and the poin
 q = b0 a + b1 b + b2 c are bit for bit those of the numpy kernel (numba keeps IEEE semantics:
 no fast-math, no contraction); `dist2` sums the squared offsets x, y, z in that order (numpy's
 einsum may round that last sum differently by an ulp). The numpy kernel stays the one of
-the vectorised and JAX paths; these are the inner step of `tri_grid_prune.query_pruned` and
-`label.backends.cpu_mask`. Compiled once and cached on disk (`cache=True`).
+the vectorised and JAX paths; these are the inner steps of `tri_grid_prune.query_pruned`,
+`label.backends.cpu_mask` and `label.backends.cpu`. Compiled once and cached on disk (`cache=True`).
 """
 
 from __future__ import annotations
@@ -142,4 +143,21 @@ def says_inside(points, face, verts, faces, pn_face, pn_edge, pn_vert, eps):
             nx, ny, nzz = pn_vert[v, 0], pn_vert[v, 1], pn_vert[v, 2]
         r = np.sqrt(ux * ux + uy * uy + uz * uz)
         out[n] = r > eps and ux * nx + uy * ny + uz * nzz < 0
+    return out
+
+
+@numba.njit("float64[:, ::1](float64[:, :, ::1], int64[::1], float64[:, ::1], boolean)",
+            cache=True, nogil=True)
+def apply_rigid(T, frame, p, translate):
+    """(M, 3) R p[m] (+ t if `translate`) with [[R, t], [0, 1]] = T[frame[m]] (4, 4); each
+    coordinate summed as (R[i, 0] x + R[i, 2] z) + R[i, 1] y, the order numpy's
+    `einsum("mij,mj->mi", R, p)` takes on this project's machines, so the backend's points are
+    those of the einsum code before it, bit for bit."""
+    out = np.empty((len(p), 3))
+    for m in range(len(p)):
+        f = frame[m]
+        x, y, z = p[m, 0], p[m, 1], p[m, 2]
+        for i in range(3):
+            v = (T[f, i, 0] * x + T[f, i, 2] * z) + T[f, i, 1] * y
+            out[m, i] = v + T[f, i, 3] if translate else v
     return out

@@ -3,7 +3,8 @@
 * `geometry.triangles_nb`: the barycentrics of `triangles.closest_point_xp` and the squared
   distances to its closest points (summed x, y, z in order), bit for bit, in every Voronoi region and on degenerate
   triangles (collinear, repeated corners, a point triangle, slivers).
-* `geometry.triangles_nb.says_inside`: the pseudo-normal sign of the numpy expression.
+* `geometry.triangles_nb.says_inside`: the pseudo-normal sign of the numpy expression;
+  `apply_rigid`: its summation order.
 * `geometry.tri_grid_prune.query_pruned`: the nearest triangle of `geometry.tri_grid.query`
   (the same face, the distance to float64 rounding) on points around and inside a part, near and far.
 * `label.backends.cpu_mask.object_contact` (its cell bounds must be conservative): the mask of
@@ -88,6 +89,24 @@ def test_says_inside_equals_the_numpy_sign():
                       sq.ON_SURFACE_EPS)
     assert np.array_equal(got, want)
     assert 0.1 < want.mean() < 0.9 and (bary == 0).any(1).mean() > 0.2
+
+
+def test_apply_rigid():
+    """`triangles_nb.apply_rigid`: its stated summation order exactly, numpy's einsum to
+    rounding (and bit for bit where einsum sums in that order, as on this project's machines)."""
+    from egophi.sim.geometry.triangles_nb import apply_rigid
+
+    rng = np.random.default_rng(7)
+    T = rng.normal(size=(5, 4, 4))
+    frame = rng.integers(0, 5, 3000)
+    p = rng.normal(size=(3000, 3))
+    R, t = T[frame, :3, :3], T[frame, :3, 3]
+    a = R * p[:, None, :]
+    want = (a[..., 0] + a[..., 2]) + a[..., 1]
+    assert np.array_equal(apply_rigid(T, frame, p, False), want)
+    assert np.array_equal(apply_rigid(T, frame, p, True), want + t)
+    np.testing.assert_allclose(apply_rigid(T, frame, p, True),
+                               np.einsum("mij,mj->mi", R, p) + t, rtol=0, atol=1e-14)
 
 
 def test_query_pruned_equals_full_query():

@@ -38,7 +38,7 @@ from egophi.sim.formats.labels import empty_outputs
 from egophi.sim.formats.sequence import SIDES
 from egophi.sim.geometry.mesh_check import weld_map
 from egophi.sim.geometry.tri_grid_prune import prune_grid, query_pruned
-from egophi.sim.geometry.triangles_nb import says_inside
+from egophi.sim.geometry.triangles_nb import apply_rigid, says_inside
 from egophi.sim.label.backends.cpu_mask import hand_closed, object_contact
 from egophi.sim.label.driver import Executor, drive
 from egophi.sim.label.inputs import hand_sets, object_pose_inputs
@@ -101,6 +101,9 @@ class CpuExecutor(Executor):
         self.spanning = bool(np.any(obj.spanning_faces))
         self.tf = np.asarray(obj.part_transforms(arti, rot, trans), np.float64)  # world <- part
         self.inv = np.linalg.inv(self.tf)
+        P = self.tf.shape[1]  # per part, (F, 4, 4) C arrays (the compiled transform's type)
+        self.tf_of = [np.ascontiguousarray(self.tf[:, p]) for p in range(P)]
+        self.inv_of = [np.ascontiguousarray(self.inv[:, p]) for p in range(P)]
         self.posed = obj.pose(arti, rot, trans)
         self.workers = max(1, int(workers or len(os.sched_getaffinity(0))))
         self.chunk = max(1, int(chunk))
@@ -210,10 +213,10 @@ class CpuExecutor(Executor):
                 continue
             q = surface_query.surface_at(pp[gi, sel], self.tverts, self.faces, face[sel], self.pseudo,
                                     None if sign is None else sign[sel])
-            T = self.tf[fr[sel], g.part]  # (m, 4, 4) world <- part
+            T, f = self.tf_of[g.part], fr[sel]  # world <- part
             dist[sel] = q.dist
-            closest[sel] = np.einsum("mij,mj->mi", T[:, :3, :3], q.closest) + T[:, :3, 3]
-            normal[sel] = np.einsum("mij,mj->mi", T[:, :3, :3], q.normal)
+            closest[sel] = apply_rigid(T, f, np.ascontiguousarray(q.closest), True)
+            normal[sel] = apply_rigid(T, f, np.ascontiguousarray(q.normal), False)
             bary[sel] = q.bary
         return surface_query.SurfaceQuery(dist=dist, closest=closest, normal=normal,
                                      face=np.where(np.isfinite(dist), face, -1), bary=bary)
@@ -229,8 +232,8 @@ class CpuExecutor(Executor):
         deep = np.zeros(n, bool)
         inside = np.zeros(n, bool)
         for gi, g in enumerate(self.grids):
-            T = self.inv[fr, g.part]
-            pp[gi] = np.einsum("mij,mj->mi", T[:, :3, :3], pts) + T[:, :3, 3]
+            pp[gi] = apply_rigid(self.inv_of[g.part], fr, np.ascontiguousarray(pts, np.float64),
+                                 True)
             res = query_pruned(self.pruned[gi], pp[gi])
             unc |= res.uncertain & ~res.inside  # overflow leaves
             deep |= res.inside & (res.dist > g.r_cap)  # inside this part, deeper than r_cap
@@ -279,11 +282,11 @@ class CpuExecutor(Executor):
         N = pts.shape[1]
         zone = np.zeros((B, N), bool)
         frames = np.arange(lo, hi)
+        flat_frames = np.repeat(frames, N)
+        flat_pts = np.ascontiguousarray(pts.reshape(-1, 3), np.float64)
         for g in self.grids:
-            T = self.inv[lo:hi, g.part]
-            pp = np.einsum("bij,bnj->bni", T[:, :3, :3], pts) + T[:, None, :3, 3]
-            row = tri_grid.leaf_rows(np, g.lo, g.cell, g.shape, g.top, g.children, g.depth,
-                                     pp.reshape(-1, 3))
+            pp = apply_rigid(self.inv_of[g.part], flat_frames, flat_pts, True)
+            row = tri_grid.leaf_rows(np, g.lo, g.cell, g.shape, g.top, g.children, g.depth, pp)
             zone |= ((g.flags[row] & tri_grid.ACTIVE) > 0).reshape(B, N)
         zone &= ok
         bi, vi = np.nonzero(zone)
