@@ -5,7 +5,9 @@ cached, the same grids as the `mujoco` and `mjx` backends) are the broad phase a
 search. A chunk of frames is labelled at once: the hand vertices of every frame are moved into
 each rigid part's template frame and queried together (`geometry.tri_grid_prune.query_pruned`),
 the closest points, signs and normals are computed in that frame against pseudo-normals
-computed once per part (each part welded on its own), and rotated back. Chunks run on worker
+computed once per part (each part welded on its own), and rotated back. The per-point loops
+(the pruned grid query, the object mask) are compiled (numba, cached on disk; compiled or
+loaded when this module is imported, so forked workers inherit them). Chunks run on worker
 processes forked from this one at the first batch (numpy's many small calls hold the GIL, so
 threads barely overlap); where the platform cannot fork, on threads.
 
@@ -35,6 +37,8 @@ from egophi.sim.formats.label_schema import key_of
 from egophi.sim.formats.labels import empty_outputs
 from egophi.sim.formats.sequence import SIDES
 from egophi.sim.geometry.mesh_check import weld_map
+from egophi.sim.geometry.tri_grid_prune import prune_grid, query_pruned
+from egophi.sim.geometry.triangles_nb import apply_rigid, says_inside
 from egophi.sim.label.backends.cpu_mask import hand_closed, object_contact
 from egophi.sim.label.driver import Executor, drive
 from egophi.sim.label.inputs import hand_sets, object_pose_inputs
@@ -76,11 +80,10 @@ class CpuExecutor(Executor):
     desc = "label cpu"
 
     def __init__(self, seq, obj, params, r_cap: float | None = None, workers: int | None = None,
-                 chunk: int = 8):
+                 chunk: int = 16):
         from egophi.sim.core.errors import InputError
         from egophi.sim.geometry import tri_grid_build
         from egophi.sim.geometry.mesh_check import analyze_object
-        from egophi.sim.geometry.tri_grid_prune import prune_grid
 
         self.seq, self.obj, self.params = seq, obj, params
         self.r_cap = float(params.delta if r_cap is None else r_cap)
@@ -91,13 +94,16 @@ class CpuExecutor(Executor):
         self.hands, self.nv = hand_sets(seq)
         self.valid = {s: self.hands[s][2] for s in SIDES}
         self.num_object_verts = int(obj.verts.shape[0])
-        self.faces = np.asarray(obj.faces, np.int64)
-        self.tverts = np.asarray(obj.verts, np.float64)
+        self.faces = np.array(obj.faces, np.int64, order="C")  # own C arrays (the kernels' types)
+        self.tverts = np.array(obj.verts, np.float64, order="C")
         self.report = analyze_object(obj)
         self.rule = self.report.rule
         self.spanning = bool(np.any(obj.spanning_faces))
         self.tf = np.asarray(obj.part_transforms(arti, rot, trans), np.float64)  # world <- part
         self.inv = np.linalg.inv(self.tf)
+        P = self.tf.shape[1]  # per part, (F, 4, 4) C arrays (the compiled transform's type)
+        self.tf_of = [np.ascontiguousarray(self.tf[:, p]) for p in range(P)]
+        self.inv_of = [np.ascontiguousarray(self.inv[:, p]) for p in range(P)]
         self.posed = obj.pose(arti, rot, trans)
         self.workers = max(1, int(workers or len(os.sched_getaffinity(0))))
         self.chunk = max(1, int(chunk))
@@ -160,14 +166,10 @@ class CpuExecutor(Executor):
     def _says_inside(self, points: np.ndarray, face: np.ndarray) -> np.ndarray:
         """(N,) the pseudo-normal of each point's closest feature on its triangle says inside
         (`surface_query.surface_at(...).dist < 0`, without normals and reaction weights)."""
-        from egophi.sim.geometry import triangles as tg
-
-        tri = self.tverts[self.faces[face]]
-        q, bary = tg.closest_point_xp(np, points, tri[:, 0], tri[:, 1], tri[:, 2])
-        u = points - q
-        pn = surface_query._feature_pseudonormal(np, bary, face, self.pseudo, self.faces)
-        r = np.linalg.norm(u, axis=-1)
-        return (r > surface_query.ON_SURFACE_EPS) & (np.sum(u * pn, -1) < 0)
+        pn = self.pseudo
+        return says_inside(np.ascontiguousarray(points, np.float64), np.asarray(face, np.int64),
+                           self.tverts, self.faces, pn.face, pn.edge, pn.vert,
+                           surface_query.ON_SURFACE_EPS)
 
     def _searched(self, pp: np.ndarray):
         """(`_pick` of the exact part searches (any distance), inside: some part's own closest
@@ -211,10 +213,10 @@ class CpuExecutor(Executor):
                 continue
             q = surface_query.surface_at(pp[gi, sel], self.tverts, self.faces, face[sel], self.pseudo,
                                     None if sign is None else sign[sel])
-            T = self.tf[fr[sel], g.part]  # (m, 4, 4) world <- part
+            T, f = self.tf_of[g.part], fr[sel]  # world <- part
             dist[sel] = q.dist
-            closest[sel] = np.einsum("mij,mj->mi", T[:, :3, :3], q.closest) + T[:, :3, 3]
-            normal[sel] = np.einsum("mij,mj->mi", T[:, :3, :3], q.normal)
+            closest[sel] = apply_rigid(T, f, np.ascontiguousarray(q.closest), True)
+            normal[sel] = apply_rigid(T, f, np.ascontiguousarray(q.normal), False)
             bary[sel] = q.bary
         return surface_query.SurfaceQuery(dist=dist, closest=closest, normal=normal,
                                      face=np.where(np.isfinite(dist), face, -1), bary=bary)
@@ -222,8 +224,6 @@ class CpuExecutor(Executor):
     def _rows(self, fr, pts):
         """Exact signed distance of rows (frame index `fr`, world points `pts`): `exact_rows` of
         the `mujoco` backend over many frames at once. Returns (SurfaceQuery, uncertain)."""
-        from egophi.sim.geometry.tri_grid_prune import query_pruned
-
         n = len(pts)
         P = len(self.grids)
         pp = np.empty((P, n, 3))
@@ -232,8 +232,8 @@ class CpuExecutor(Executor):
         deep = np.zeros(n, bool)
         inside = np.zeros(n, bool)
         for gi, g in enumerate(self.grids):
-            T = self.inv[fr, g.part]
-            pp[gi] = np.einsum("mij,mj->mi", T[:, :3, :3], pts) + T[:, :3, 3]
+            pp[gi] = apply_rigid(self.inv_of[g.part], fr, np.ascontiguousarray(pts, np.float64),
+                                 True)
             res = query_pruned(self.pruned[gi], pp[gi])
             unc |= res.uncertain & ~res.inside  # overflow leaves
             deep |= res.inside & (res.dist > g.r_cap)  # inside this part, deeper than r_cap
@@ -282,11 +282,11 @@ class CpuExecutor(Executor):
         N = pts.shape[1]
         zone = np.zeros((B, N), bool)
         frames = np.arange(lo, hi)
+        flat_frames = np.repeat(frames, N)
+        flat_pts = np.ascontiguousarray(pts.reshape(-1, 3), np.float64)
         for g in self.grids:
-            T = self.inv[lo:hi, g.part]
-            pp = np.einsum("bij,bnj->bni", T[:, :3, :3], pts) + T[:, None, :3, 3]
-            row = tri_grid.leaf_rows(np, g.lo, g.cell, g.shape, g.top, g.children, g.depth,
-                                     pp.reshape(-1, 3))
+            pp = apply_rigid(self.inv_of[g.part], flat_frames, flat_pts, True)
+            row = tri_grid.leaf_rows(np, g.lo, g.cell, g.shape, g.top, g.children, g.depth, pp)
             zone |= ((g.flags[row] & tri_grid.ACTIVE) > 0).reshape(B, N)
         zone &= ok
         bi, vi = np.nonzero(zone)
@@ -362,7 +362,7 @@ class CpuExecutor(Executor):
             if "fork" in multiprocessing.get_all_start_methods():
                 gc.freeze()  # the children's collector leaves the inherited pages alone
                 try:
-                    with warnings.catch_warnings():  # JAX warns of fork; children run numpy only
+                    with warnings.catch_warnings():  # JAX warns of fork; children run no JAX
                         warnings.simplefilter("ignore", RuntimeWarning)
                         # fork: the children inherit `self` (nothing is pickled)
                         self._pool = multiprocessing.get_context("fork").Pool(
