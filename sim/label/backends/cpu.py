@@ -1,7 +1,7 @@
 """`cpu` labelling backend: exact float64 labels batched over frames, on every CPU core.
 
 No scene and no collision engine: the exact part grids (`tri_grid`, built once per object and
-cached, the same grids as the `mujoco` and `mjx` backends) are the broad phase and the candidate
+cached, the same grids as the `mjx` backend and the C MuJoCo bench peer) are the broad phase and the candidate
 search. A chunk of frames is labelled at once: the hand vertices of every frame are moved into
 each rigid part's template frame and queried together (`geometry.tri_grid_prune.query_pruned`),
 the closest points, signs and normals are computed in that frame against pseudo-normals
@@ -11,7 +11,7 @@ loaded when this module is imported, so forked workers inherit them). Chunks run
 processes forked from this one at the first batch (numpy's many small calls hold the GIL, so
 threads barely overlap); where the platform cannot fork, on threads.
 
-Exactness: the same quantities and rules as `mujoco`'s `exact_rows` (the nearest triangle of
+Exactness: the same quantities and rules as `bench.c_mujoco.exact_rows` (the nearest triangle of
 every part, inside iff some part says so by its own closest feature), so the labels equal the
 float64 `reference` up to float64 rounding. Where the part-wise pseudo-normals would differ from
 the posed mesh's (a frame whose posed vertices weld across parts), the rows get
@@ -223,7 +223,7 @@ class CpuExecutor(Executor):
 
     def _rows(self, fr, pts):
         """Exact signed distance of rows (frame index `fr`, world points `pts`): `exact_rows` of
-        the `mujoco` backend over many frames at once. Returns (SurfaceQuery, uncertain)."""
+        the C MuJoCo peer (`bench.c_mujoco`) over many frames at once. Returns (SurfaceQuery, uncertain)."""
         n = len(pts)
         P = len(self.grids)
         pp = np.empty((P, n, 3))
