@@ -251,12 +251,11 @@ def test_mjx_matches_cpu_on_the_same_grids(name, tmp_path_factory):
     # `test_cpu_object_mask_is_the_reference_inside_the_hand`)
 
 
-@pytest.mark.xfail(strict=True, reason="cpu_mask.object_contact misses object vertices 2.5 to "
-                   "16 mm inside a closed blob hand that receive no force (338 of 1337 in frame "
-                   "0); the reference and mjx have them")
 def test_cpu_object_mask_is_the_reference_inside_the_hand(tmp_path_factory):
     """The exact object mask of `cpu` equals the reference's on the contact-rich box_lid frames
-    (blob hands up to 1 cm deep in the object: object vertices deep inside a hand)."""
+    (blob hands up to 1 cm deep in the object: object vertices deep inside a hand; probe-cloud
+    "hands" on an icosphere's faces, which fold through themselves: a ray-parity shortcut
+    missed 1105 of their contacts)."""
     root = tmp_path_factory.getbasetemp()
     ref, cpu = labels_for("box_lid", "reference", root), labels_for("box_lid", "cpu", root)
     np.testing.assert_array_equal(cpu.object_contact, ref.object_contact)

@@ -179,12 +179,12 @@ def _check(hv, hf, ov, closed):
 
 
 def test_mask_adversarial_points_closed_hand():
-    from egophi.sim.label.backends.cpu_mask import OUTSIDE, SHEET, hand_closed
+    from egophi.sim.label.backends.cpu_mask import SHEET, hand_closed
 
     hv, hf = _hand()
     assert hand_closed(hf, hv.shape[1])
     got, how = _check(hv, hf, _adversarial_points(hv, hf, np.random.default_rng(2)), True)
-    assert got.mean() > 0.2 and how[OUTSIDE] > 100 and how[SHEET] > 20
+    assert got.mean() > 0.2 and how[SHEET] > 100
 
 
 def _split_at_corner(hv, hf, every=40):

@@ -7,14 +7,12 @@ vertices without it, in one compiled pass (`_mask_pass`, numba) over the K hand 
 chunk (a uniform grid of each copy's triangle boxes):
 
   * a hand triangle closer than `tau` (exact point-triangle distances): `s < tau`;
-  * closed hands (every edge used once in each direction: signed ray crossings are winding
-    numbers): no triangle within `tau` and a ray with crossing count 0 and no graze: outside
-    and farther than `tau` (a closest sheet whose side says inside would need a region of
-    winding number -1 beyond it);
-  * inside by ray parity (or a grazing ray) and farther than `tau`: the closest sheet's
-    pseudo-normal sign where it is certain (every equally close triangle says inside through a
-    manifold, non-tangent feature; `_inside_by_sheet`, numpy, over the triangles within the
-    nearest hand vertex's distance that the pass lists).
+  * closed hands (every edge used once in each direction), no triangle within `tau`: the
+    closest sheet's pseudo-normal sign where it is certain (every equally close triangle says
+    inside through a manifold, non-tangent feature; `_inside_by_sheet`, numpy, over the
+    triangles within the nearest hand vertex's distance that the pass lists). No ray-parity
+    shortcut: a hand that folds over itself (fingers through each other, a self-intersecting
+    scan) can have a closest sheet that says inside where the winding number is 0.
 
 The rest (open hands such as MANO's wrist, uncertain signs) get `reference_query`, hand by hand.
 """
@@ -30,7 +28,8 @@ from egophi.sim.physics import surface_query
 
 
 def hand_closed(faces: np.ndarray, num_verts: int) -> bool:
-    """The hand's faces form a surface without boundary (ray parity = winding number)."""
+    """The hand's faces form a surface without boundary (the closest sheet's sign is then
+    certain away from ambiguous features)."""
     from egophi.sim.geometry import triangles as tg
 
     topo = tg.mesh_topology(faces, num_verts)
@@ -91,7 +90,7 @@ def _inside_by_sheet(points, gp, hv, gv, faces, pi, ti) -> np.ndarray:
 
 # -- the compiled pass: per (hand copy, candidate object vertex) ------------------------------
 
-MARKED, OUTSIDE, SHEET, REFERENCE = 0, 1, 2, 3  # `_mask_pass` outcomes
+MARKED, SHEET, REFERENCE = 0, 2, 3  # `_mask_pass` outcomes
 MAX_CELLS = 48  # per axis of a copy's grid
 SLACK = 1e-9  # relative (and 1e-12 m absolute) widening of the cell ranges (rounding)
 
@@ -169,49 +168,6 @@ def _near(px, py, pz, tau, hv, hf, t0, lo, h, dims, start, ids):
     return False
 
 
-@numba.njit("Tuple((int64, boolean))(float64, float64, float64, float64[:, ::1], int64[:, ::1], "
-            "int64, float64[::1], float64[::1], float64, int64[::1], int64[:, ::1], int64[::1], "
-            "int64[::1])", cache=True, nogil=True)
-def _ray(px, py, pz, hv, hf, t0, lo, hi, h, dims, tb, start, ids):
-    """(signed crossing count, graze) of the ray p + t e_x (t > 0) with the copy: the
-    predicates of `winding.ray_crossings` (axis 0) over the grid column of p, each triangle
-    counted in its first cell at or after p's."""
-    count = 0
-    graze = False
-    if not (lo[1] <= py <= hi[1] and lo[2] <= pz <= hi[2] and px <= hi[0]):
-        return count, graze  # no triangle box holds the ray
-    ny, nz = dims[1], dims[2]
-    xs = _cell(px - lo[0], h, dims[0])
-    y, z = _cell(py - lo[1], h, ny), _cell(pz - lo[2], h, nz)
-    for x in range(xs, dims[0]):
-        c = (x * ny + y) * nz + z
-        for e in range(start[c], start[c + 1]):
-            t = ids[e]
-            if max(tb[t, 0], xs) != x:
-                continue
-            f = hf[t0 + t]
-            ay, az = hv[f[0], 1], hv[f[0], 2]
-            by, bz = hv[f[1], 1], hv[f[1], 2]
-            cy, cz = hv[f[2], 1], hv[f[2], 2]
-            area = (by - ay) * (cz - az) - (bz - az) * (cy - ay)
-            if area == 0:
-                continue
-            ay, az, by, bz, cy, cz = ay - py, az - pz, by - py, bz - pz, cy - py, cz - pz
-            e0 = by * cz - bz * cy
-            e1 = cy * az - cz * ay
-            e2 = ay * bz - az * by
-            if not (e0 * hv[f[0], 0] + e1 * hv[f[1], 0] + e2 * hv[f[2], 0]) / area > px:
-                continue  # not ahead
-            s = 1 if area > 0 else -1
-            tol = 1e-10 * max(ay * ay + az * az, by * by + bz * bz, cy * cy + cz * cz)
-            if ((abs(e0) <= tol or abs(e1) <= tol or abs(e2) <= tol)
-                    and e0 * s >= -tol and e1 * s >= -tol and e2 * s >= -tol):
-                graze = True
-            elif e0 * s > 0 and e1 * s > 0 and e2 * s > 0:
-                count += s
-    return count, graze
-
-
 @numba.njit("int64(float64, float64, float64, float64[:, ::1], int64[:, ::1], int64, int64, "
             "int64, float64[::1], float64, int64[::1], int64[::1], int64[::1], int64[::1], int64, "
             "int64[::1], int64[::1], int64)", cache=True, nogil=True)
@@ -250,14 +206,11 @@ def _mask_pass(ov, contact, cf, hv, hf, vptr, tptr, closed, tau):
     for every copy k (vertices hv[vptr[k]:vptr[k+1]], triangles hf[tptr[k]:tptr[k+1]]):
 
       MARKED (set in `contact`): a triangle of the copy lies closer than tau (`_near`);
-      OUTSIDE: the copy is closed, no triangle within tau, and the ray p + t e_x (t > 0) crosses
-        it with signed count 0 and no graze (`_ray`);
-      SHEET: closed, none within tau, a non-zero count or a graze (the caller's closest-sheet
-        test); REFERENCE: an open copy, none within tau.
+      SHEET: the copy is closed, none within tau (the caller's closest-sheet test);
+      REFERENCE: an open copy, none within tau.
 
     Conservative cells (the grid of `_copy_grid`): a triangle within tau of p has a point q
-    with |q - p| < tau in its box, a triangle crossed by the ray has its hit point (x >= p_x,
-    p_y, p_z) in its box, and the cell of a coordinate (floor((x - lo) / h), clipped) is
+    with |q - p| < tau in its box, and the cell of a coordinate (floor((x - lo) / h), clipped) is
     monotone in x, so their cells are searched (ranges widened by `SLACK` for the rounding of
     p +- tau).
 
@@ -298,8 +251,7 @@ def _mask_pass(ov, contact, cf, hv, hf, vptr, tptr, closed, tau):
                 continue
             rk[m], rv[m], ro[m] = k, i, REFERENCE
             if closed[k]:
-                count, graze = _ray(px, py, pz, hv, hf, t0, lo, hi, h, dims, tb, start, ids)
-                ro[m] = OUTSIDE if count == 0 and not graze else SHEET
+                ro[m] = SHEET
             if ro[m] == SHEET:
                 while len(pr) - npair < t1 - t0:
                     pr = np.concatenate((pr, np.empty(len(pr), np.int64)))
@@ -318,7 +270,7 @@ def object_contact(ov: np.ndarray, contact: np.ndarray, hands: list, tau: float)
       ov: posed object vertices; contact: the mask so far (e.g. the vertices receiving force).
       hands: one (frames (k,), verts (k, N, 3), faces (T, 3), closed) per hand mesh (side):
         the frame (row of `ov`) of each of its k posed copies; `closed`:
-        `hand_closed(faces, N)` (enables the ray-parity shortcuts).
+        `hand_closed(faces, N)` (enables the closest-sheet test in the pass).
     """
     cf, hv, hf, closed, vn, tn = ([] for _ in range(6))
     v0 = 0
