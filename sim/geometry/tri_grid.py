@@ -262,3 +262,77 @@ def query(grid: PartGrid, verts: np.ndarray, faces: np.ndarray, points: np.ndarr
                  | (((flags & INSIDE) > 0) & (best > grid.r_cap)))  # deeper than r_cap
     return NearestResult(dist=best, face=face, uncertain=uncertain,
                          active=(flags & ACTIVE) > 0, inside=(flags & INSIDE) > 0)
+
+
+@dataclass(frozen=True)
+class ActiveCover:
+    """Voxels of one octree level of a grid, marked where an ACTIVE leaf lies (host, numpy).
+
+    A voxel at level `L` (edge `cell / 2**L`) is a leaf, lies inside one, or is an internal
+    node; it is marked iff that leaf is active or the node has an active leaf below it. So a
+    point whose own leaf is active lies in a marked voxel: `cover_hits` is a superset of
+    `ACTIVE` (the zone test), from the grid's own integer structure, no geometry.
+
+    Attributes:
+      lo: (3,) grid corner, m; h: voxel edge, m; occ: (nx, ny, nz) bool marked voxels.
+    """
+
+    lo: np.ndarray
+    h: float
+    occ: np.ndarray
+
+
+def active_cover(grid: PartGrid, max_voxels: int = 1 << 22) -> ActiveCover:
+    """`ActiveCover` of a grid at its deepest level with at most `max_voxels` voxels."""
+    shape = np.asarray(grid.shape, np.int64)
+    level = 0
+    while level < grid.depth and int(np.prod(shape)) * 8 ** (level + 1) <= max_voxels:
+        level += 1
+    live = (np.asarray(grid.flags) & ACTIVE) > 0
+    children = np.asarray(grid.children, np.int64)
+    # below[s]: the internal node whose children start at offset s has an active leaf below it
+    below = np.zeros(len(children) + 1, bool)
+    kids = children.reshape(-1, 8) if len(children) else np.zeros((0, 8), np.int64)
+    for _ in range(max(1, grid.depth)):  # a node's flag depends on nodes at most depth below
+        leaf_on = np.where(kids >= 0, live[np.maximum(kids, 0)], below[np.maximum(-kids - 1, 0)])
+        below[np.arange(len(kids)) * 8] = leaf_on.any(1)
+    n = shape * 2 ** level
+    i, j, k = (a.reshape(-1) for a in np.meshgrid(*(np.arange(m) for m in n), indexing="ij"))
+    code = np.asarray(grid.top, np.int64)[((i >> level) * shape[1] + (j >> level)) * shape[2]
+                                           + (k >> level)]
+    for lev in range(1, level + 1):
+        sh = level - lev
+        sub = ((i >> sh) & 1) * 4 + ((j >> sh) & 1) * 2 + ((k >> sh) & 1)
+        internal = code < 0
+        code = np.where(internal, children[np.where(internal, -code - 1, 0) + sub], code)
+    occ = np.where(code >= 0, live[np.maximum(code, 0)], below[np.maximum(-code - 1, 0)])
+    return ActiveCover(lo=np.asarray(grid.lo, np.float64), h=float(grid.cell) / 2 ** level,
+                       occ=occ.reshape(tuple(n)))
+
+
+def cover_hits(cover: ActiveCover, points: np.ndarray, eps) -> np.ndarray:
+    """(N,) bool: some point within `eps` (per axis; scalar or (N,), m) of each point lies in
+    a marked voxel. With `eps` at least the float32 error of the device's part-frame point
+    and of its cell arithmetic, a superset of the points the device finds in an active leaf.
+    `eps` of half a voxel or more marks the point (no finer test is needed)."""
+    p = np.asarray(points, np.float64).reshape(-1, 3)
+    e = np.broadcast_to(np.asarray(eps, np.float64) / cover.h, p.shape[:1])
+    rel = (p - cover.lo) / cover.h
+    n = np.asarray(cover.occ.shape)
+
+    def look(r):
+        g = np.floor(r).astype(np.int64)
+        ok = np.all((g >= 0) & (g < n), 1)
+        g = np.clip(g, 0, n - 1)
+        return ok & cover.occ[g[:, 0], g[:, 1], g[:, 2]]
+
+    hit = look(rel) | (e >= 0.5)
+    frac = rel - np.floor(rel)
+    near = ~hit & np.any((frac < e[:, None]) | (frac > 1 - e[:, None]), 1)
+    if near.any():  # a voxel edge within eps: any voxel the eps-cube touches holds a corner
+        r, en = rel[near], e[near, None]
+        sub = np.zeros(len(r), bool)
+        for s in np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1])).reshape(3, -1).T:
+            sub |= look(r + s * en)
+        hit[near] = sub
+    return hit

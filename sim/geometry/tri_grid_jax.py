@@ -16,7 +16,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from egophi.sim.geometry import triangles as tg
 from egophi.sim.geometry import winding as wd
 from egophi.sim.geometry.tri_grid import (
     ACTIVE,
@@ -135,51 +134,66 @@ def _scan_min(points, tri, cand, solid_angles: bool = False):
     return out if solid_angles else out[:4]
 
 
-def closest_dist2_components(p, a, b, c):
-    """Squared distance to triangles (a, b, c) by `triangles.closest_point_project_xp`'s
-    formulas, operation for operation, on coordinates given as 3-tuples of arrays (broadcast):
-    no trailing axis of 3, which dense kernels run faster (on an H200, XLA fuses a dense nearest
-    search in this form at 86 G point-triangle pairs/s against 24 on (..., 3) arrays,
-    `scripts/gpu_nearest_kernels.py`; XLA's CPU backend gains too). Used by the object mask's
-    tiles and the grid's candidate scan (`_scan_min`). Equal
-    to rounding (XLA may fuse multiply-adds differently: a few ulps,
-    `tests/sim/test_hand_mask_dense.py`)."""
+def triangle_terms(a, b, c):
+    """A triangle's own terms of `closest_dist2_terms`, computed once per triangle: corners
+    a, b, c, edges ab, ac, bc, the barycentric rows qv, qw (v = ap . qv, w = ap . qw), the unit
+    normal nu, all 3-tuples of arrays (x, y, z), and the edges' inverse squared lengths (r_ab,
+    r_bc, r_ac) (0 for a zero edge). A degenerate triangle (`triangles.
+    closest_point_project_xp`'s test) gets NaN rows and normal: no point projects inside it,
+    its edges still count."""
     sub = lambda x, y: tuple(x[i] - y[i] for i in range(3))  # noqa: E731
     dot = lambda x, y: x[0] * y[0] + x[1] * y[1] + x[2] * y[2]  # noqa: E731
 
     def cross(x, y):
         return (x[1] * y[2] - x[2] * y[1], x[2] * y[0] - x[0] * y[2], x[0] * y[1] - x[1] * y[0])
 
-    ab, ac, ap = sub(b, a), sub(c, a), sub(p, a)
-    d00, d11 = dot(ab, ab), dot(ac, ac)
-    bc = sub(c, b)
-    d22 = dot(bc, bc)
+    ab, ac, bc = sub(b, a), sub(c, a), sub(c, b)
+    d00, d11, d22 = dot(ab, ab), dot(ac, ac), dot(bc, bc)
     n = cross(ab, ac)
     den = dot(n, n)
     lmax = jnp.maximum(jnp.maximum(d00, d11), d22)
     ok = den > float(np.finfo(den.dtype).eps) * lmax * lmax
-    inv = 1.0 / jnp.where(ok, den, 1.0)
-    v = dot(cross(ap, ac), n) * inv
-    w = dot(cross(ab, ap), n) * inv
-    inside = ok & (v >= 0) & (w >= 0) & (v + w <= 1)
+    inv = jnp.where(ok, 1.0 / jnp.where(ok, den, 1.0), jnp.nan)
+    qv = tuple(x * inv for x in cross(ac, n))  # (ap x ac) . n = ap . (ac x n)
+    qw = tuple(x * inv for x in cross(n, ab))  # (ab x ap) . n = ap . (n x ab)
+    nu = tuple(x * jnp.sqrt(inv) for x in n)
+    rinv = tuple(jnp.where(e != 0, 1.0 / jnp.where(e != 0, e, 1.0), 0.0) for e in (d00, d22, d11))
+    return a, b, c, ab, ac, bc, qv, qw, nu, rinv
 
-    def edge(x, e, ee):
-        px = sub(p, x)
-        s = jnp.clip(tg.safe_div(jnp, dot(px, e), ee), 0, 1)
-        r = tuple(px[i] - s * e[i] for i in range(3))
-        return s, dot(r, r)
 
-    s0, e0 = edge(a, ab, d00)
-    s1, e1 = edge(b, bc, d22)
-    s2, e2 = edge(a, ac, d11)
-    zero = jnp.zeros_like(v)
-    use1 = e1 < e0
-    use2 = e2 < jnp.minimum(e0, e1)
-    u = jnp.where(inside, 1 - v - w, jnp.where(use2, 1 - s2, jnp.where(use1, zero, 1 - s0)))
-    g = jnp.where(inside, v, jnp.where(use2, zero, jnp.where(use1, 1 - s1, s0)))
-    h = jnp.where(inside, w, jnp.where(use2, s2, jnp.where(use1, s1, zero)))
-    d = tuple(p[i] - (u * a[i] + g * b[i] + h * c[i]) for i in range(3))
-    return dot(d, d)
+def closest_dist2_terms(p, terms):
+    """Squared distance of points p (3-tuple) to triangles given by `triangle_terms`
+    (broadcast): the projection closest point of `triangles.closest_point_project_xp` (inside
+    the triangle, the plane's foot, whose squared distance is (ap . nu)^2 here, free of the
+    in-plane cancellation of p - (u a + v b + w c); else the nearest of the three edges'
+    closest points), to float32 rounding of those formulas. Coordinates as separate arrays: no trailing axis of 3,
+    which dense kernels run faster (on an H200, XLA fuses a dense nearest search in this form
+    at 86 G point-triangle pairs/s against 24 on (..., 3) arrays,
+    `scripts/gpu_nearest_kernels.py`), and the triangle's own terms come precomputed: about
+    100 flops per pair instead of 190. Used by the object mask's tiles (terms once per frame)
+    and the grid's candidate scan (`closest_dist2_components`)."""
+    a, b, _, ab, ac, bc, qv, qw, nu, (r0, r1, r2) = terms
+    dot = lambda x, y: x[0] * y[0] + x[1] * y[1] + x[2] * y[2]  # noqa: E731
+    ap = tuple(p[i] - a[i] for i in range(3))
+    v, w = dot(ap, qv), dot(ap, qw)
+    inside = (v >= 0) & (w >= 0) & (v + w <= 1)  # False on NaN rows (degenerate triangles)
+
+    def edge(px, e, r):
+        s = jnp.clip(dot(px, e) * r, 0, 1)
+        d = tuple(px[i] - s * e[i] for i in range(3))
+        return dot(d, d)
+
+    e0 = edge(ap, ab, r0)
+    e1 = edge(tuple(p[i] - b[i] for i in range(3)), bc, r1)
+    e2 = edge(ap, ac, r2)
+    h = dot(ap, nu)
+    return jnp.where(inside, h * h, jnp.minimum(jnp.minimum(e0, e1), e2))
+
+
+def closest_dist2_components(p, a, b, c):
+    """`closest_dist2_terms` of triangles (a, b, c) given by their corners (3-tuples of arrays,
+    broadcast), their terms computed here (per pair where the corners are gathered per pair)."""
+    return closest_dist2_terms(p, triangle_terms(a, b, c))
 
 
 def ties(best2, second2):

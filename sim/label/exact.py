@@ -43,6 +43,17 @@ from egophi.sim.geometry.tri_grid_jax import (
 from egophi.sim.physics import surface_query
 
 ROW_CHUNK = 256  # refined rows per sequential step (bounds the temporaries per frame)
+SPAN_SLACK = 1e-5  # m beyond r_cap within which a spanning face puts a vertex in the zone
+
+
+@dataclass(frozen=True)
+class ZoneCover:
+    """Host data of the zone's upper bound (`label.inputs.zone_row_counts`): per grid its
+    `geometry.tri_grid.ActiveCover` and moving flag, and the spanning faces' zone radius."""
+
+    covers: tuple
+    moving: tuple
+    r_span: float
 
 
 @functools.partial(jax.tree_util.register_dataclass)
@@ -182,7 +193,7 @@ def zone_of(sa, ex: ExactArrays, pts, Ra):
         zone |= active(ga, pp)
     if ex.num_span:
         st = span_tri(ex, sa, Ra)
-        zone |= span_nearest(pts, st)[0] <= ex.r_cap + 1e-5
+        zone |= span_nearest(pts, st)[0] <= ex.r_cap + SPAN_SLACK
     return zone
 
 
@@ -234,6 +245,7 @@ def make_exact_arrays(obj, r_cap: float, hand_faces: dict, num_hand_verts: dict,
     """
     from egophi.sim.geometry import tri_grid_build
     from egophi.sim.geometry.mesh_check import analyze_object
+    from egophi.sim.geometry.tri_grid import active_cover
     from egophi.sim.geometry.tri_grid_jax import put_grid
 
     report = analyze_object(obj)
@@ -261,5 +273,7 @@ def make_exact_arrays(obj, r_cap: float, hand_faces: dict, num_hand_verts: dict,
         grid_moving=tuple(moving), winding=report.rule == "winding",
         num_span=int(len(span)))
     info = {"sign_rule": report.rule, "mesh_problems": list(report.problems),
-            "grids": [dataclasses.asdict(s) for s in stats]}
+            "grids": [dataclasses.asdict(s) for s in stats],
+            "zone_cover": ZoneCover(covers=tuple(active_cover(g) for g in grids),
+                                    moving=tuple(moving), r_span=float(r_cap) + SPAN_SLACK)}
     return ex, info

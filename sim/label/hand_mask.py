@@ -15,8 +15,9 @@ gathered once per step and shared by its points, so memory is O(points x TRI_CHU
 
   1. the nearest triangle and the runner-up, by squared distance (ties to the lower face id,
      as a sequential scan would pick them): per chunk a min / argmin reduction over the
-     chunk's triangles, coordinates as separate arrays (`geometry.tri_grid_jax.
-     closest_dist2_components`), merged into the running top 2;
+     chunk's triangles, coordinates as separate arrays, each triangle's own terms computed
+     once per frame (`geometry.tri_grid_jax.triangle_terms`, `closest_dist2_terms`), merged
+     into the running top 2;
   2. `dist < tau`: in contact whatever the side (`|s_H| <= dist`);
   3. otherwise the side from the pseudo-normal of the closest feature (`_pseudo_side`); where
      that feature is open or non-manifold (MANO's wrist rim) or an equally close triangle of
@@ -81,14 +82,18 @@ def _pseudo_side(pts, tri, fac, pseudo, edge_bad, vert_bad, best2, face, second2
     return inside, bad
 
 
+TERMS = 30  # channels per triangle of a scan step: `tri_grid_jax.triangle_terms`, flattened
+
+
 class HandBatch(NamedTuple):
     """One hand in every frame of a batch (JAX arrays; `hand_batch`).
 
     Flat ids: frame b's face f is face `b * num_faces + f`; its vertex v is vertex `b * V + v`.
     """
 
-    steps: Any       # (n, B, 9, TRI_CHUNK) triangle coordinates by scan step (corner-major,
-                     # then x y z), padded with NaN corners
+    steps: Any       # (n, B, TERMS, TRI_CHUNK) each triangle's own terms by scan step
+                     # (`geometry.tri_grid_jax.triangle_terms` flattened: corners a, b, c
+                     # first), computed once per frame; padding triangles are NaN
     tri: Any         # (B*T, 3, 3) triangles, flat ids
     fac: Any         # (B*T, 3) vertex ids, flat
     pseudo: Any      # `physics.surface_query.PseudoNormals`, flattened the same way
@@ -97,11 +102,17 @@ class HandBatch(NamedTuple):
     num_faces: int   # T
 
 
+def _flat_terms(terms) -> list:
+    """`triangle_terms`' arrays in channel order (TERMS of them)."""
+    return [x for t in terms for x in t]
+
+
 def hand_batch(hv, faces, edge_bad, vert_bad) -> HandBatch:
     """`HandBatch` of (B, V, 3) posed hand vertices with static (T, 3) faces."""
     import jax
     import jax.numpy as jnp
 
+    from egophi.sim.geometry.tri_grid_jax import triangle_terms
     from egophi.sim.physics import surface_query
 
     B, V = hv.shape[:2]
@@ -111,9 +122,12 @@ def hand_batch(hv, faces, edge_bad, vert_bad) -> HandBatch:
     pseudo = jax.vmap(lambda h: surface_query.mesh_pseudonormals(h, faces, xp=jnp))(hv)
     flat = type(pseudo)(*(x.reshape((-1,) + x.shape[2:]) for x in pseudo))
     tri = hv[:, fac]  # (B, T, 3, 3)
+    corners = tuple(tuple(tri[..., k, i] for i in range(3)) for k in range(3))
+    terms = jnp.stack(_flat_terms(triangle_terms(*corners)), -1)  # (B, T, TERMS)
     n = -(-T // TRI_CHUNK)
-    padded = jnp.concatenate([tri, jnp.full((B, n * TRI_CHUNK - T, 3, 3), jnp.nan, tri.dtype)], 1)
-    steps = padded.reshape(B, n, TRI_CHUNK, 9).transpose(1, 0, 3, 2)
+    padded = jnp.concatenate([terms, jnp.full((B, n * TRI_CHUNK - T, TERMS), jnp.nan,
+                                              terms.dtype)], 1)
+    steps = padded.reshape(B, n, TRI_CHUNK, TERMS).transpose(1, 0, 3, 2)
     offset = (jnp.arange(B, dtype=jnp.int32) * V)[:, None, None]
     return HandBatch(steps=steps, tri=tri.reshape(B * T, 3, 3),
                      fac=(fac[None] + offset).reshape(-1, 3), pseudo=flat,
@@ -135,11 +149,13 @@ def _top2_merge(x, y):
     return best, face, jnp.where(sec, ws, lb), jnp.where(sec, wg, lf)
 
 
-def _tile_corners(tc, tile_frame):
-    """One scan step's triangles of each tile's frame: corners a, b, c as 3-tuples of (N, 1, C)
-    coordinate arrays."""
-    t = tc[tile_frame][:, None]  # (N, 1, 9, C): gathered once per tile, shared by its points
-    return tuple(tuple(t[:, :, 3 * k + i] for i in range(3)) for k in range(3))
+def _tile_terms(tc, tile_frame):
+    """One scan step's triangle terms of each tile's frame (`triangle_terms`' structure, each
+    array (N, 1, C)): gathered once per tile, shared by its points."""
+    t = tc[tile_frame][:, None]  # (N, 1, TERMS, C)
+    ch = iter(range(TERMS))
+    vec = lambda: tuple(t[:, :, next(ch)] for _ in range(3))  # noqa: E731
+    return tuple(vec() for _ in range(10))
 
 
 def tile_nearest(hb: HandBatch, tile_pts, tile_frame):
@@ -156,7 +172,7 @@ def tile_nearest(hb: HandBatch, tile_pts, tile_frame):
     import jax
     import jax.numpy as jnp
 
-    from egophi.sim.geometry.tri_grid_jax import closest_dist2_components
+    from egophi.sim.geometry.tri_grid_jax import closest_dist2_terms
 
     N, S = tile_pts.shape[:2]
     C = TRI_CHUNK
@@ -165,8 +181,7 @@ def tile_nearest(hb: HandBatch, tile_pts, tile_frame):
 
     def body(carry, xs):
         k, tc = xs
-        a, b, c = _tile_corners(tc, tile_frame)
-        d2 = closest_dist2_components(p, a, b, c)  # (N, S, C); NaN padding: NaN
+        d2 = closest_dist2_terms(p, _tile_terms(tc, tile_frame))  # (N, S, C); padding: NaN
         d2 = jnp.where(jnp.isnan(d2), jnp.inf, d2)
         j = jnp.argmin(d2, 2).astype(jnp.int32)
         rest = jnp.where(local == j[..., None], jnp.inf, d2)
@@ -198,7 +213,8 @@ def tile_winding(hb: HandBatch, tile_pts, tile_frame):
     p = tile_pts[:, :, None, :]
 
     def body(acc, tc):
-        a, b, c = (jnp.stack(x, -1) for x in _tile_corners(tc, tile_frame))  # (N, 1, C, 3)
+        t = tc[:, :9][tile_frame][:, None]  # corners only: (N, 1, 9, C)
+        a, b, c = (jnp.stack([t[:, :, 3 * k + i] for i in range(3)], -1) for k in range(3))
         om = wd.solid_angles_xp(jnp, p, a, b, c)
         return acc + jnp.sum(jnp.where(jnp.isnan(om), 0.0, om), 2), None
 

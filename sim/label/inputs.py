@@ -150,3 +150,54 @@ def mask_candidate_bound(obj, seq, tau: float, batch: int = 1, counts=None) -> i
     sums = np.concatenate([counts, np.zeros((pad, counts.shape[1]), counts.dtype)])
     sums = sums.reshape(-1, b, counts.shape[1]).sum(1)
     return int(-(-sums.max() // b))
+
+
+def zone_row_counts(obj, seq, covers, moving, kept: dict, r_span: float,
+                    chunk: int = 256) -> np.ndarray:
+    """(F,) per frame: an upper bound of the `mjx` zone's rows (`label.exact.zone_of`), host.
+
+    A kept vertex (of a valid hand) is counted if, within `eps` of it in the object frame,
+    some point lies in a voxel of an active leaf of some part's grid (`covers`:
+    `geometry.tri_grid.ActiveCover` per grid, `moving` per grid: in the hinge frame), or in
+    the box of the frame's spanning faces grown by `r_span` (their zone test is a distance
+    within `r_span`). `eps` = 1e-5 m x (1 + the frame's largest coordinate), some 100 x the
+    float32 error of the device's object-frame points and cell arithmetic: every row the
+    device's zone holds is counted (`tests/sim/test_zone_bound.py` tries to break it).
+    """
+    from egophi.sim.core.rotation import axis_angle_to_matrix
+    from egophi.sim.geometry.tri_grid import cover_hits
+
+    arti, rot, trans = object_pose_inputs(seq)
+    hands, _ = hand_sets(seq)
+    F = len(arti)
+    out = np.zeros(F, np.int64)
+    faces = np.asarray(obj.faces, np.int64)
+    span = faces[np.asarray(obj.spanning_faces, bool)].reshape(-1)
+    axis, pivot = np.asarray(obj.axis, np.float64), np.asarray(obj.pivot, np.float64)
+    for lo in range(0, F, chunk):
+        sl = slice(lo, min(F, lo + chunk))
+        f = sl.stop - sl.start
+        R = axis_angle_to_matrix(rot[sl])
+        Ra = axis_angle_to_matrix(axis[None] * arti[sl, None])
+        if len(span):
+            sv = obj.pose(arti[sl], np.zeros((f, 3)), np.zeros((f, 3)))[:, span]
+            s_lo, s_hi = sv.min(1), sv.max(1)
+        for side in SIDES:
+            verts, _, valid = hands[side]
+            ids = np.asarray(kept.get(side, ()), np.int64)
+            if verts is None or not len(ids):
+                continue
+            v = verts[sl][:, ids]  # (f, n, 3) world
+            scale = np.abs(v).max((1, 2)) + np.abs(trans[sl]).max(1)
+            p = np.matmul(v - trans[sl, None], R)  # object frame, row vectors as on the device
+            scale = np.maximum(scale, np.abs(p).max((1, 2)))
+            eps = np.repeat(1e-5 * (1.0 + scale), len(ids))
+            hit = np.zeros(p.shape[:2], bool)
+            for cov, mv in zip(covers, moving):
+                q = np.matmul(p - pivot, Ra) + pivot if mv else p
+                hit |= cover_hits(cov, q.reshape(-1, 3), eps).reshape(p.shape[:2])
+            if len(span):
+                g = r_span + eps.reshape(f, -1)[..., None]
+                hit |= np.all((p >= s_lo[:, None] - g) & (p <= s_hi[:, None] + g), -1)
+            out[sl] += np.count_nonzero(hit & valid[sl, None], 1)
+    return out

@@ -1,9 +1,13 @@
 """Static sizes of the jitted `mjx` labeller: zone rows and object-mask tests per frame.
 
-`(max_zone, max_obj)` are compile-time sizes. A sequence starts from the sizes last grown on
-its scene arrays (`remembered_zone`), or from a host bound of the object mask's candidates
-(`start_zone`); a batch that overflows them is rerun at `grown_zone`, and the grown sizes are
-remembered per scene arrays, so later calls neither recompile nor rerun their first batch.
+`(max_zone, max_obj)` are compile-time sizes. A sequence starts from host upper bounds of
+both, computed before the first compile (`start_zone`: the zone rows by
+`label.inputs.zone_row_counts`, the object mask's candidates by
+`label.inputs.mask_candidate_bound`), rounded up to `bucket` sizes (four per octave) so that
+few shapes exist, or from the sizes already used on its scene arrays if larger
+(`remembered_zone`). Neither bound can be exceeded, so a batch never overflows them; the
+rerun at `grown_zone` stays as the safety net (sizes given by hand, a backend without the
+host data), and the sizes are remembered per scene arrays, so later calls do not recompile.
 """
 
 from __future__ import annotations
@@ -32,20 +36,37 @@ def _round_up(n: int, step: int) -> int:
     return max(step, -(-int(n) // step) * step)
 
 
-def start_zone(sa, obj, seq, tau: float, batch: int = 1, counts=None) -> Zone:
-    """(max_zone, max_obj) a sequence starts with at `batch` frames per call (per device):
-    `remembered_zone`, except that an object of more than `SMALL_OBJECT` vertices gets the
-    sequence's `mask_candidate_bound` at that batch (rounded up to 128; no overflow, no second
-    compile), or the size already grown on `sa` if larger. `counts`: the sequence's
-    `mask_candidate_counts`, if already computed."""
+def bucket(n: int, step: int = 1) -> int:
+    """The smallest size >= n of the form m * 2**e, m in 4..7 (at most 25 % above n; four
+    sizes per octave), rounded up to a multiple of `step`: static sizes from few shapes."""
+    n = max(1, int(n))
+    if n > 4:
+        e = (n - 1).bit_length() - 3  # n <= 8 * 2**e
+        n = -(-n // 2 ** e) * 2 ** e
+    return _round_up(n, step)
+
+
+def start_zone(sa, obj, seq, tau: float, batch: int = 1, counts=None, zone_counts=None) -> Zone:
+    """(max_zone, max_obj) a sequence starts with at `batch` frames per call (per device).
+
+    max_zone: the `bucket` of the largest `zone_counts` (the sequence's
+    `label.inputs.zone_row_counts`; None: `remembered_zone`'s). max_obj: every vertex of an
+    object of at most `SMALL_OBJECT`, else the `bucket` of the sequence's
+    `mask_candidate_bound` at that batch (`counts`: its `mask_candidate_counts`, if already
+    computed). Either is raised to the size already used on `sa` if larger (no recompile).
+    Both bounds hold for every batch: no overflow, no second compile."""
     zone = remembered_zone(sa)
-    V = int(sa.object_verts.shape[0])
-    if V <= SMALL_OBJECT:
-        return zone
     hit = _ZONE_SEEN.get(id(sa))
-    grown = zone[1] if hit is not None and hit[0] is sa else 1
+    seen = hit is not None and hit[0] is sa
+    N, V = sa.num_slots, int(sa.object_verts.shape[0])
+    M = zone[0]
+    if zone_counts is not None:
+        need = min(N, bucket(int(np.max(zone_counts, initial=1))))
+        M = max(zone[0], need) if seen else need
+    if V <= SMALL_OBJECT:
+        return M, zone[1]
     bound = mask_candidate_bound(obj, seq, tau, batch, counts)
-    return zone[0], max(grown, min(V, _round_up(bound, 128)))
+    return M, max(zone[1] if seen else 1, min(V, bucket(bound, 32)))
 
 
 def remembered_zone(sa) -> Zone:
@@ -64,15 +85,16 @@ def remembered_zone(sa) -> Zone:
 
 
 def grown_zone(sa, zone: Zone, res: dict, n: int) -> Zone:
-    """Sizes that hold what `res` (first n of its frames) needed: the largest zone (a power of
-    two), and 1.25 x the batch's mask tests per frame (rounded up to 128; the mask packs them
-    across the batch, `object_mask`)."""
+    """Sizes that hold what `res` (first n of its frames) needed, the safety net of
+    `start_zone`'s bounds: the largest zone, and 1.25 x the batch's mask tests per frame
+    (summed over the hands, so at least what either hand needs; the mask packs them across
+    the batch, `object_mask`), each rounded up to a `bucket`."""
     N, V = sa.num_slots, int(sa.object_verts.shape[0])
     seen = int(np.max(res["num_zone"][:n], initial=1))
     num_obj = np.asarray(res.get("num_obj", np.ones(1, int)))
     per_frame = int(np.sum(num_obj[:n])) / max(1, len(num_obj))
-    return (max(zone[0], min(N, 2 ** math.ceil(math.log2(max(seen, 1))))),
-            max(zone[1], min(V, _round_up(math.ceil(1.25 * per_frame), 128))))
+    return (max(zone[0], min(N, bucket(seen))),
+            max(zone[1], min(V, bucket(math.ceil(1.25 * per_frame), 32))))
 
 
 def remember_zone(sa, zone: Zone) -> None:

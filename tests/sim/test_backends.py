@@ -578,7 +578,7 @@ def test_remembered_zone_rule():
     bm.remember_zone(big, (1024, 4096))
     assert bm.remembered_zone(big) == (1024, 4096)
     assert bm.remembered_zone(FakeArrays(1556, 5000)) == (512, 2048)  # per scene arrays object
-    # the mask packs a batch's tests: max_obj grows to 1.25 x their mean per frame (128s)
+    # the mask packs a batch's tests: max_obj grows to 1.25 x their mean per frame (buckets)
     res = {"num_zone": np.array([3, 700, 5]), "num_obj": np.array([1, 9, 9000])}
-    assert bm.grown_zone(big, (512, 2048), res, 3) == (1024, 3840)
+    assert bm.grown_zone(big, (512, 2048), res, 3) == (768, 4096)
     assert bm.grown_zone(big, (512, 2048), res, 1) == (512, 2048)

@@ -129,10 +129,12 @@ def test_num_tiles_holds_every_vertex_at_full_size():
 
 
 def test_component_distance_matches_the_projection_form():
-    """`closest_dist2_components` (the dense kernel's) against `closest_point_project_xp`:
-    random, sliver, degenerate and point triangles, points on corners, edges and inside."""
+    """`closest_dist2_terms` (the dense kernels', triangle terms computed once, in a separate
+    call as the mask does per frame) against `closest_point_project_xp` in float32 and in
+    float64: random, sliver, degenerate and point triangles, points on corners, edges and
+    inside (distance 0, where float32 rounding is all there is)."""
     from egophi.sim.geometry import triangles as tg
-    from egophi.sim.geometry.tri_grid_jax import closest_dist2_components
+    from egophi.sim.geometry.tri_grid_jax import closest_dist2_terms, triangle_terms
 
     rng = np.random.default_rng(0)
     n = 20000
@@ -144,14 +146,17 @@ def test_component_distance_matches_the_projection_form():
     p[2000:3000] = t[2000:3000].mean(1)
     p[3000:4000] = t[3000:4000, 0]
     p[4000:5000] = 0.5 * (t[4000:5000, 0] + t[4000:5000, 1])
+    c = lambda x: tuple(x[:, i] for i in range(3))  # noqa: E731
 
-    def proj(p, t):
-        q, _ = tg.closest_point_project_xp(jnp, p, t[:, 0], t[:, 1], t[:, 2])
-        return tg._dot(jnp, p - q, p - q)
+    def proj(xp, p, t):
+        q, _ = tg.closest_point_project_xp(xp, p, t[:, 0], t[:, 1], t[:, 2])
+        return tg._dot(xp, p - q, p - q)
 
-    def comp(p, t):
-        c = lambda x: tuple(x[:, i] for i in range(3))  # noqa: E731
-        return closest_dist2_components(c(p), c(t[:, 0]), c(t[:, 1]), c(t[:, 2]))
-
-    want, got = (np.sqrt(np.asarray(jax.jit(f)(p, t), np.float64)) for f in (proj, comp))
-    np.testing.assert_allclose(got, want, rtol=4e-6, atol=3e-8)  # a few ulps of 5 cm (4 nm)
+    terms = jax.jit(lambda t: triangle_terms(c(t[:, 0]), c(t[:, 1]), c(t[:, 2])))(t)
+    got = np.sqrt(np.asarray(jax.jit(lambda p, k: closest_dist2_terms(c(p), k))(p, terms),
+                             np.float64))
+    want32 = np.sqrt(np.asarray(jax.jit(lambda p, t: proj(jnp, p, t))(p, t), np.float64))
+    exact = np.sqrt(proj(np, p.astype(np.float64), t.astype(np.float64)))
+    np.testing.assert_allclose(got, want32, rtol=4e-6, atol=5e-8)  # a few ulps of 5 cm
+    np.testing.assert_allclose(got, exact, rtol=4e-6, atol=3e-8)
+    assert np.abs(got - exact).max() <= np.abs(want32 - exact).max()  # no worse than before

@@ -43,7 +43,12 @@ from egophi.sim.label.backends.mjx_arrays import (  # noqa: F401
     make_scene_arrays,
 )
 from egophi.sim.label.driver import Executor, drive
-from egophi.sim.label.inputs import hand_sets, mask_candidate_counts, object_pose_inputs
+from egophi.sim.label.inputs import (
+    hand_sets,
+    mask_candidate_counts,
+    object_pose_inputs,
+    zone_row_counts,
+)
 from egophi.sim.label.scene_tables import scene_object
 from egophi.sim.label.zones import (
     SMALL_OBJECT,
@@ -279,17 +284,24 @@ class JaxExecutor(Executor):
         self.args = _batch_args(self.per_frame, self.device_params)
         self.num_object_verts = int(self.sa.object_verts.shape[0])
         self.idle = self.sa.num_slots == 0 or F == 0  # every vertex culled: nothing can touch
-        self._counts = None
+        self._counts = self.zone_counts = None
         self.zone = remembered_zone(self.sa)  # subclasses size it to their batch: zone_for
 
     def zone_for(self, batch: int) -> Zone:
-        """(max_zone, max_obj) to start with at `batch` frames per call per device."""
+        """(max_zone, max_obj) to start with at `batch` frames per call per device: the host
+        bounds of `label.zones.start_zone` (computed once per sequence)."""
         if self.idle:
             return remembered_zone(self.sa)
         obj = scene_object(self.scene)
         if self._counts is None and int(self.sa.object_verts.shape[0]) > SMALL_OBJECT:
             self._counts = mask_candidate_counts(obj, self.seq, self.params.tau)
-        return start_zone(self.sa, obj, self.seq, self.params.tau, batch, self._counts)
+        cover = build_info(self.sa).get("zone_cover")
+        if self.zone_counts is None and cover is not None:
+            kept = {"left": np.asarray(self.sa.kept_left), "right": np.asarray(self.sa.kept_right)}
+            self.zone_counts = zone_row_counts(obj, self.seq, cover.covers, cover.moving, kept,
+                                               cover.r_span)
+        return start_zone(self.sa, obj, self.seq, self.params.tau, batch, self._counts,
+                          self.zone_counts)
 
     def place(self, scene, hands: dict, num_near_verts: int, candidates: str) -> SceneArrays:
         raise NotImplementedError
@@ -329,7 +341,8 @@ RESCUE_BATCH = 16  # frames per call of the rescue pass (one more compile, at th
 
 
 class MjxExecutor(JaxExecutor):
-    """One device: batches from free device memory (or `batch`), the compiled labeller.
+    """One device: batches from free device memory (or `batch`, lowered to the power of two
+    above a shorter sequence's length), the compiled labeller.
 
     With `rescue` (default: on a GPU), the frames the batch pass cannot certify are first run
     again on the device with every uncertain zone row brute-forced over all faces
@@ -356,8 +369,8 @@ class MjxExecutor(JaxExecutor):
                                            lambda B: self.args(0, min(F, B), B), self.zone_for,
                                            F)
             self.choose_s = time.perf_counter() - tb
-        else:
-            self.batch = int(max(1, min(batch, F)))
+        else:  # a short sequence: padded up to a power of two, so lengths share compiles
+            self.batch = int(max(1, min(batch, 2 ** math.ceil(math.log2(max(1, F))))))
         self.zone = self.zone_for(self.batch)
 
     def place(self, scene, hands, num_near_verts, candidates):
