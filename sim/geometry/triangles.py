@@ -27,8 +27,12 @@ _DEGENERATE_EPS_FACTOR = 64.0
 
 
 def _dot(xp, x, y):
-    # Explicit components: several times faster than sum(x * y, -1) in numpy, same in XLA.
-    return x[..., 0] * y[..., 0] + x[..., 1] * y[..., 1] + x[..., 2] * y[..., 2]
+    # numpy: explicit components, several times faster than sum(x * y, -1). JAX: one multiply
+    # and one reduce, 2 ops of the program instead of 17 (slices, reshapes) at the same run
+    # time; the reduce adds the three products in order, as the explicit form does.
+    if xp is np:
+        return x[..., 0] * y[..., 0] + x[..., 1] * y[..., 1] + x[..., 2] * y[..., 2]
+    return xp.sum(x * y, axis=-1)
 
 
 def safe_div(xp, num, den):
