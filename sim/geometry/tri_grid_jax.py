@@ -91,6 +91,34 @@ def active(ga: GridArrays, points):
     return (ga.flags[rows_of(ga, points)] & ACTIVE) > 0
 
 
+def _chunk_top2(d2, ids):
+    """(best, face, second, face2) of (M, C) squared distances: the first minimum and the
+    first minimum of the rest, as a sequential two-best scan over the row finds them (faces
+    -1 where the value is inf, as the scan leaves them)."""
+    col = jnp.arange(d2.shape[1], dtype=jnp.int32)
+    j = jnp.argmin(d2, 1).astype(jnp.int32)
+    rest = jnp.where(col == j[:, None], jnp.inf, d2)
+    j2 = jnp.argmin(rest, 1).astype(jnp.int32)
+    b = jnp.take_along_axis(d2, j[:, None], 1)[:, 0]
+    s = jnp.take_along_axis(rest, j2[:, None], 1)[:, 0]
+    f = jnp.take_along_axis(ids, j[:, None], 1)[:, 0]
+    g = jnp.take_along_axis(ids, j2[:, None], 1)[:, 0]
+    return b, jnp.where(jnp.isinf(b), -1, f), s, jnp.where(jnp.isinf(s), -1, g)
+
+
+def _merge_earlier_first(x, y):
+    """Two-best states of candidates scanned earlier (x) and later (y) merged; equal distances
+    keep the earlier candidate: the result of one sequential scan over both."""
+    b1, f1, s1, g1 = x
+    b2, f2, s2, g2 = y
+    first = b1 <= b2
+    best, face = jnp.where(first, b1, b2), jnp.where(first, f1, f2)
+    lb, lf = jnp.where(first, b2, b1), jnp.where(first, f2, f1)  # the loser's best ...
+    ws, wg = jnp.where(first, s1, s2), jnp.where(first, g1, g2)  # ... against the winner's second
+    sec = jnp.where(first, ws <= lb, ws < lb)
+    return best, face, jnp.where(sec, ws, lb), jnp.where(sec, wg, lf)
+
+
 def _scan_min(points, tri, cand, solid_angles: bool = False):
     """Running minimum of squared distances over `cand` (M, K) face ids (-1 = none).
 
@@ -115,14 +143,9 @@ def _scan_min(points, tri, cand, solid_angles: bool = False):
         d2 = jnp.where(ok, closest_dist2_components(comp(p), comp(a), comp(b), comp(c)), jnp.inf)
         if solid_angles:
             omega = omega + jnp.sum(jnp.where(ok, wd.solid_angles_xp(jnp, p, a, b, c), 0.0), 1)
-        for j in range(CHUNK):  # two-best update, unrolled over the chunk
-            dj, fj = d2[:, j], ids[:, j]
-            better = dj < best
-            runner = ~better & (dj < second)
-            second = jnp.where(better, best, jnp.where(runner, dj, second))
-            face2 = jnp.where(better, face, jnp.where(runner, fj, face2))
-            best = jnp.where(better, dj, best)
-            face = jnp.where(better, fj, face)
+        d2 = jnp.where(jnp.isnan(d2), jnp.inf, d2)  # never chosen, as a scan's `<` would
+        found = _chunk_top2(d2, ids)
+        best, face, second, face2 = _merge_earlier_first((best, face, second, face2), found)
         return (best, face, second, face2, omega), None
 
     # initial carry derived from the inputs, not constants: under shard_map a scan's carry

@@ -78,3 +78,43 @@ def _check(name, n: int, tmp_path, **options):
 def test_grid_has_no_miss_on_hard_meshes(name, options, tmp_path):
     _, unc = _check(name, 20_000, tmp_path, **options)
     assert unc < 0.02, unc  # brute force (certificate, OVERFLOW, deep) for few zone points
+
+
+def test_chunked_two_best_is_the_sequential_scan():
+    """`_scan_min`'s per-chunk top 2 merged across chunks equals a sequential two-best scan
+    over the candidates, on rows full of equal distances, infs (padding) and NaNs: the same
+    best and runner-up values and faces (ties keep the earlier candidate)."""
+    import jax
+    import jax.numpy as jnp
+
+    from egophi.sim.geometry import tri_grid_jax as tgj
+
+    rng = np.random.default_rng(0)
+    M, K = 2000, 4 * tgj.CHUNK
+    d = rng.integers(0, 6, (M, K)).astype(np.float32)
+    d[rng.random((M, K)) < 0.2] = np.inf
+    d[rng.random((M, K)) < 0.05] = np.nan
+    ids = (rng.permutation(M * K).reshape(M, K) % 500).astype(np.int32)
+    ids[np.isinf(d) & (rng.random((M, K)) < 0.5)] = -1
+    best, face = np.full(M, np.inf, np.float32), np.full(M, -1)
+    second, face2 = best.copy(), face.copy()
+    for j in range(K):
+        dj, fj = d[:, j], ids[:, j]
+        better = dj < best
+        runner = ~better & (dj < second)
+        second, face2 = np.where(better, best, np.where(runner, dj, second)), np.where(
+            better, face, np.where(runner, fj, face2))
+        best, face = np.where(better, dj, best), np.where(better, fj, face)
+
+    def chunked(d, ids):
+        st = (jnp.full(M, jnp.inf), jnp.full(M, -1, jnp.int32), jnp.full(M, jnp.inf),
+              jnp.full(M, -1, jnp.int32))
+        for c in range(0, K, tgj.CHUNK):
+            x = d[:, c:c + tgj.CHUNK]
+            st = tgj._merge_earlier_first(
+                st, tgj._chunk_top2(jnp.where(jnp.isnan(x), jnp.inf, x), ids[:, c:c + tgj.CHUNK]))
+        return st
+
+    got = jax.jit(chunked)(jnp.asarray(d), jnp.asarray(ids))
+    for want, have in zip((best, face, second, face2), got):
+        assert np.array_equal(want, np.asarray(have))
