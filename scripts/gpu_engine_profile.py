@@ -4,8 +4,9 @@
       [--batch 1024] [--hand-verts 778] [--device gpu] [--top 15]
 
 Labels `bench`'s seeded frames (`bench.frames.make_frames`) with the labeller the `label`
-command compiles (`MjxExecutor`, the zone sizes it picks, grown as `label` grows them until no
-frame of the batch overflows), times `--repeats` calls of one batch
+command compiles (`MjxExecutor`, the zone sizes its host bounds pick, grown as `label` grows
+them if a frame of the batch still overflowed: the safety net, `grow_compile_s` says if it
+ran), counts the program's StableHLO ops, times `--repeats` calls of one batch
 on the device (arguments already there, so no transfer), then records one call with
 `jax.profiler` (a Perfetto trace) and sums the device-side events by kernel name. Writes
 `DIR/profile.json` (frames/s, compile seconds, zone sizes, the kernel table) and
@@ -21,6 +22,7 @@ import glob
 import gzip
 import json
 import os
+import re
 import tempfile
 import time
 
@@ -51,6 +53,12 @@ def kernel_table(trace_dir: str, top: int) -> tuple[list[dict], float]:
              "share": round(v / total, 4) if total else 0.0}
             for k, v in sorted(tot.items(), key=lambda kv: -kv[1])[:top]]
     return rows, total
+
+
+def program_ops(lowered) -> int:
+    """Operations of a lowered program (its StableHLO text, one `= dialect.op` per line)."""
+    return sum(1 for line in lowered.as_text().splitlines()
+               if re.search(r"= \"?[a-z_]+\.[a-z_]+", line))
 
 
 def main() -> None:
@@ -95,6 +103,7 @@ def main() -> None:
     zone = ex.zone
     lab = backend_mjx.compiled_labeller(ex.sa, call, zone, ex.dev)
     compile_s = time.perf_counter() - t0
+    hlo_ops = program_ops(backend_mjx.jitted_labeller(zone, ex.dev).lower(ex.sa, *call))
     out = jax.device_get(lab(ex.sa, *call))
     grown = []
     while out["overflow"].any():  # what `label` does: grow the static sizes, compile again
@@ -138,7 +147,7 @@ def main() -> None:
         "start_zone": list(ex.zone), "zone": list(zone), "grow_compile_s": grown,
         "scene_build_s": round(build_s, 2),
         "executor_s": round(put_s, 2), "compile_s": round(compile_s, 2),
-        "call_s": sorted(secs), "frames_per_s": round(B / min(secs), 1),
+        "stablehlo_ops": hlo_ops, "call_s": sorted(secs), "frames_per_s": round(B / min(secs), 1),
         "overflow_frames": int(out["overflow"].sum()), "fallback_frames": int(out["fallback"].sum()),
         "profiled_device_us": round(total_us, 1), "kernels": rows, "tri_chunk_sweep": sweep,
     }
@@ -147,6 +156,7 @@ def main() -> None:
              f"(best of {args.repeats}), compile {compile_s:.1f} s (+ {sum(grown):.1f} s to grow {ex.zone} -> {zone}), fallback "
              f"{res['fallback_frames']}, overflow {res['overflow_frames']}",
              f"profiled call: {total_us / 1e3:.2f} ms of device kernels",
+             f"program: {hlo_ops} StableHLO ops",
              f"{'share':>6} {'ms':>8} {'calls':>6}  kernel"]
     for r in rows:
         lines.append(f"{100 * r['share']:5.1f}% {r['us'] / 1e3:8.3f} {r['calls']:6d}  "
