@@ -317,22 +317,30 @@ def cover_hits(cover: ActiveCover, points: np.ndarray, eps) -> np.ndarray:
     `eps` of half a voxel or more marks the point (no finer test is needed)."""
     p = np.asarray(points, np.float64).reshape(-1, 3)
     e = np.broadcast_to(np.asarray(eps, np.float64) / cover.h, p.shape[:1])
-    rel = (p - cover.lo) / cover.h
-    n = np.asarray(cover.occ.shape)
+    rel = [(p[:, k] - cover.lo[k]) / cover.h for k in range(3)]  # per axis: contiguous
+    n = cover.occ.shape
+    occ = cover.occ.reshape(-1)
 
-    def look(r):
-        g = np.floor(r).astype(np.int64)
-        ok = np.all((g >= 0) & (g < n), 1)
-        g = np.clip(g, 0, n - 1)
-        return ok & cover.occ[g[:, 0], g[:, 1], g[:, 2]]
+    def look(cells):  # floored cell coordinates per axis -> marked
+        ok = np.ones(len(cells[0]), bool)
+        flat = np.zeros(len(cells[0]), np.int64)
+        for k in range(3):
+            ok &= (cells[k] >= 0) & (cells[k] < n[k])
+            flat = flat * n[k] + np.clip(cells[k], 0, n[k] - 1).astype(np.int64)
+        return ok & occ[flat]
 
-    hit = look(rel) | (e >= 0.5)
-    frac = rel - np.floor(rel)
-    near = ~hit & np.any((frac < e[:, None]) | (frac > 1 - e[:, None]), 1)
+    base = [np.floor(r) for r in rel]
+    hit = look(base) | (e >= 0.5)
+    near = np.zeros(len(p), bool)
+    for r, b in zip(rel, base):
+        f = r - b
+        near |= (f < e) | (f > 1 - e)
+    near &= ~hit
     if near.any():  # a voxel edge within eps: any voxel the eps-cube touches holds a corner
-        r, en = rel[near], e[near, None]
-        sub = np.zeros(len(r), bool)
+        idx = np.flatnonzero(near)
+        r, en = [x[idx] for x in rel], e[idx]
+        sub = np.zeros(len(idx), bool)
         for s in np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1])).reshape(3, -1).T:
-            sub |= look(r + s * en)
-        hit[near] = sub
+            sub |= look([np.floor(r[k] + s[k] * en) for k in range(3)])
+        hit[idx] = sub
     return hit

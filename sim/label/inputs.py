@@ -188,9 +188,9 @@ def zone_row_counts(obj, seq, covers, moving, kept: dict, r_span: float,
             if verts is None or not len(ids):
                 continue
             v = verts[sl][:, ids]  # (f, n, 3) world
-            scale = np.abs(v).max((1, 2)) + np.abs(trans[sl]).max(1)
+            scale = np.abs(v.reshape(f, -1)).max(1) + np.abs(trans[sl]).max(1)
             p = np.matmul(v - trans[sl, None], R)  # object frame, row vectors as on the device
-            scale = np.maximum(scale, np.abs(p).max((1, 2)))
+            scale = np.maximum(scale, np.abs(p.reshape(f, -1)).max(1))
             eps = np.repeat(1e-5 * (1.0 + scale), len(ids))
             hit = np.zeros(p.shape[:2], bool)
             for cov, mv in zip(covers, moving):
