@@ -18,7 +18,8 @@ _RENAMED = {"early_stop": ("--early-stop", "PATIENCE"), "data": ("--data", "DATA
             "out": ("--out", "RUN"), "workers": ("--workers", "N"), "max_steps": ("--max-steps", "N"),
             "epochs": ("--epochs", "N"), "batch": ("--batch", "B"), "seed": ("--seed", "S"),
             "max_seconds": ("--max-seconds", "S"), "val_every": ("--val-every", "N"), "val_stride": ("--val-stride", "K"),
-            "warmup_steps": ("--warmup-steps", "N"), "threads": ("--threads", "N")}
+            "warmup_steps": ("--warmup-steps", "N"), "threads": ("--threads", "N"),
+            "bucket": ("--bucket", "N")}
 _CHOICES = {"device": ["auto", "cpu", "cuda"], "schedule": ["constant", "cosine"]}
 # TrainConfig's nested ModelConfig / LossConfig changes: `--set` for any field, and options of
 # their own for two ModelConfig fields (help from the field docs; unset = the preset's value).
@@ -75,7 +76,8 @@ _BOUNDS = {"lr": (0.0, True), "batch": (1, False), "epochs": (1, False),
            "weight_decay": (0.0, False), "grad_clip": (0.0, False), "warmup_steps": (0, False),
            "max_seconds": (0.0, False), "val_every": (0, False), "val_stride": (1, False),
            "early_stop": (0, False), "workers": (0, False), "max_steps": (0, False),
-           "augment_roll": (0.0, False), "log_every": (1, False), "threads": (0, False)}
+           "augment_roll": (0.0, False), "log_every": (1, False), "threads": (0, False),
+           "bucket": (0, False)}
 
 
 def check_args(args: argparse.Namespace) -> None:

@@ -4,8 +4,8 @@
 `fullgraph=True` (a graph break raises). The network's only host-synchronizing work, the
 neighbour tables and key masks of `EgoPHI.prepare`, runs before the call, so nothing
 data-dependent is left inside. Shapes are static (`dynamic=False`): one graph per batch shape
-(batch size, vertex counts, neighbour-table width), which `fit`'s batches grouped by object
-keep to one per object.
+(batch size, vertex counts, neighbour-table width, edge count); `fit --compile` pads its
+batches to shape buckets (`learn.data.buckets.pad_batch`), so that is one graph per bucket.
 
 `compile_regions` compiles each repeated block instead (the interaction blocks and the ViT
 blocks; each region compiles once per shape and serves every instance). It compiles in

@@ -30,7 +30,11 @@ Normalization (paper Sec. 3.4, done inside the model; all outputs are in metres)
   `v = (template - c) R^T + o = template R^T + t` with `t = o - R c` (the output).
 
 Invalid hands (`*_valid` False) are zeroed, masked out of the cross-attention keys, pooled as
-zero vectors and their relative-geometry features are zero.
+zero vectors and their relative-geometry features are zero. A batch padded to a shape bucket
+(`learn.data.buckets.pad_batch`) marks its real object vertices in `obj_vertex_valid`: the
+padded ones are left out of the template's centroid and radius, the pooled object feature, the
+cross-attention keys and the hands' nearest object vertex, so the real vertices' outputs do
+not change.
 """
 
 from __future__ import annotations
@@ -91,12 +95,14 @@ def box_grid(uv: Float[Tensor, "B V 2"], box: Float[Tensor, "B 4"]) -> Float[Ten
 
 
 def proximity_offsets(obj: Float[Tensor, "B VO 3"], hands: dict[str, Tensor],
-                      valid: dict[str, Tensor], length_m: float = 0.02
+                      valid: dict[str, Tensor], length_m: float = 0.02,
+                      obj_valid: Bool[Tensor, "B VO"] | None = None
                       ) -> tuple[Float[Tensor, "B VO 3"], dict[str, Tensor]]:
     """Offsets to the nearest vertex of the other side, squashed as `r / (length_m + |r|)`.
 
     Returns the object's offsets to the nearest valid hand vertex (zero where no hand is
-    valid) and each hand's offsets to the nearest object vertex (zero for an invalid hand).
+    valid) and each hand's offsets to the nearest real object vertex (`obj_valid`; zero for an
+    invalid hand).
     """
     def squash(r: Tensor) -> Tensor:
         return r / (length_m + r.norm(dim=-1, keepdim=True))
@@ -110,15 +116,24 @@ def proximity_offsets(obj: Float[Tensor, "B VO 3"], hands: dict[str, Tensor],
     any_hand = ok.any(dim=1)[:, None, None].to(obj.dtype)
     hand_out = {}
     for m in sides:
-        j = torch.cdist(hands[m], obj).argmin(dim=2)
+        d = torch.cdist(hands[m], obj)
+        if obj_valid is not None:
+            d = d.masked_fill(~obj_valid[:, None], float("inf"))
+        j = d.argmin(dim=2)
         r = torch.gather(obj, 1, j[..., None].expand(-1, -1, 3)) - hands[m]
         hand_out[m] = squash(r) * valid[m][:, None, None].to(obj.dtype)
     return squash(near) * any_hand, hand_out
 
 
-def masked_mean(h: Float[Tensor, "B V D"], valid: Bool[Tensor, " B"]) -> Float[Tensor, "B D"]:
-    """Mean over vertices; zero for samples whose mesh is invalid."""
-    return h.mean(dim=1) * valid[:, None].to(h.dtype)
+def masked_mean(h: Float[Tensor, "B V D"], valid: Bool[Tensor, " B"],
+                vertex_valid: Bool[Tensor, "B V"] | None = None) -> Float[Tensor, "B D"]:
+    """Mean over the (real, `vertex_valid`) vertices; zero for samples whose mesh is invalid."""
+    if vertex_valid is None:
+        mean = h.mean(dim=1)
+    else:
+        w = vertex_valid.to(h.dtype)[..., None]
+        mean = (h * w).sum(dim=1) / w.sum(dim=1).clamp_min(1.0)
+    return mean * valid[:, None].to(h.dtype)
 
 
 class VertexEmbedding(nn.Module):
@@ -265,10 +280,13 @@ class EgoPHI(nn.Module):
         z = torch.where(n_in > 0, z_in, torch.where(count > 0, hands[:, 2:3], default))
         return ray * z
 
-    def graphs(self, edges: dict[str, Tensor], num_vertices: dict[str, int]
-               ) -> dict[str, NeighborTable]:
-        """Neighbour tables of the three meshes (see `build_neighbor_table`)."""
-        return {m: build_neighbor_table(edges[m], num_vertices[m]) for m in MESHES}
+    def graphs(self, edges: dict[str, Tensor], num_vertices: dict[str, int],
+               width: dict[str, int] | None = None) -> dict[str, NeighborTable]:
+        """Neighbour tables of the three meshes (see `build_neighbor_table`; `width`: the
+        smallest table width per mesh, for shape buckets)."""
+        width = width or {}
+        return {m: build_neighbor_table(edges[m], num_vertices[m], width.get(m, 1))
+                for m in MESHES}
 
     def run_blocks(self, blocks: nn.ModuleList, feats: dict[str, Tensor],
                    graphs: dict[str, NeighborTable], key_masks: dict[str, Tensor | None]
@@ -292,8 +310,13 @@ class EgoPHI(nn.Module):
         valid["object"] = torch.ones_like(valid["left"])
         nv = {m: batch[f"{m}_verts"].shape[1] for m in SIDES}
         nv["object"] = batch["obj_template"].shape[1]
-        return (self.graphs({m: e.to(device) for m, e in batch["edges"].items()}, nv),
-                self.key_masks(valid, nv))
+        bucket = batch.get("bucket") or {}
+        width = {"object": bucket["neighbor_width"]} if "neighbor_width" in bucket else None
+        obj_valid = batch.get("obj_vertex_valid")
+        if obj_valid is not None:
+            obj_valid = obj_valid.to(device=device, dtype=torch.bool)
+        return (self.graphs({m: e.to(device) for m, e in batch["edges"].items()}, nv, width),
+                self.key_masks(valid, nv, obj_valid))
 
     def forward(self, batch: dict, force_pose: tuple[Tensor, Tensor] | None = None,
                 prepared: tuple[dict, dict] | None = None) -> dict:
@@ -323,6 +346,9 @@ class EgoPHI(nn.Module):
         hand_verts = {m: batch[f"{m}_verts"].float() * valid[m][:, None, None]
                       for m in SIDES}
         template = batch["obj_template"].float()
+        obj_valid = batch.get("obj_vertex_valid")  # (B, VO) bool of a padded batch, else None
+        if obj_valid is not None:
+            obj_valid = obj_valid.to(device=device, dtype=torch.bool)
         graphs, key_masks = self.prepare(batch) if prepared is None else prepared
 
         fmap = self.backbone(image)
@@ -337,8 +363,15 @@ class EgoPHI(nn.Module):
         with _no_autocast(device):
             centres = {m: hand_verts[m].mean(dim=1) for m in SIDES}
             anchor = self._anchor(hand_verts, valid, K, box)
-            obj_centre = template.mean(dim=1)                                  # (B, 3)
-            radius = (template - obj_centre[:, None]).norm(dim=-1).amax(dim=1).clamp_min(1e-4)
+            if obj_valid is None:
+                obj_centre = template.mean(dim=1)                              # (B, 3)
+                spread = (template - obj_centre[:, None]).norm(dim=-1)
+            else:
+                w = obj_valid.to(template.dtype)
+                obj_centre = ((template * w[..., None]).sum(dim=1)
+                              / w.sum(dim=1, keepdim=True).clamp_min(1.0))
+                spread = (template - obj_centre[:, None]).norm(dim=-1) * w
+            radius = spread.amax(dim=1).clamp_min(1e-4)
             local = (template - obj_centre[:, None]) / radius[:, None, None]   # (B, VO, 3)
             hand_uv = {m: project_points(hand_verts[m], K) for m in SIDES}
 
@@ -364,7 +397,9 @@ class EgoPHI(nn.Module):
             h_obj = self.pose_embed(sample_at(roi_map, grid), local, rel["left"], rel["right"])
             feats = self.run_blocks(self.pose_blocks, {**feats0, "object": h_obj}, graphs,
                                     key_masks)
-            pooled = torch.cat([masked_mean(feats[m], valid[m]) for m in MESHES], dim=-1)
+            pooled = torch.cat([masked_mean(feats[m], valid[m],
+                                            obj_valid if m == "object" else None)
+                                for m in MESHES], dim=-1)
             z = self.pose_decoder(pooled)
             d6, dtau = self.head_rot(z).float(), self.head_trans(z).float()
             with _no_autocast(device):
@@ -391,7 +426,11 @@ class EgoPHI(nn.Module):
         geometry = [(verts - anchor[:, None]) / cfg.scene_scale_m]
         if cfg.force_proximity:
             with _no_autocast(device):
-                obj_near, hand_near = proximity_offsets(verts, hand_verts, valid)
+                obj_valid = batch.get("obj_vertex_valid")
+                if obj_valid is not None:
+                    obj_valid = obj_valid.to(device=device, dtype=torch.bool)
+                obj_near, hand_near = proximity_offsets(verts, hand_verts, valid,
+                                                        obj_valid=obj_valid)
             geometry.append(obj_near)
             hand_feats = {m: hand_feats[m] + self.hand_proximity(hand_near[m].to(hand_feats[m].dtype))
                           for m in SIDES}
@@ -440,14 +479,21 @@ class EgoPHI(nn.Module):
 
     @staticmethod
     @torch.compiler.disable  # data-dependent branch: keep it out of compiled graphs
-    def key_masks(valid: dict[str, Tensor], num_vertices: dict[str, int]
-                  ) -> dict[str, Tensor | None]:
-        """Cross-attention key masks per mesh; None everywhere when every hand is valid, so
-        that SDPA may use its mask-free (flash) kernel."""
-        if bool((valid["left"] & valid["right"]).all()):
+    def key_masks(valid: dict[str, Tensor], num_vertices: dict[str, int],
+                  obj_valid: Tensor | None = None) -> dict[str, Tensor | None]:
+        """Cross-attention key masks per mesh: the keys of invalid hands and of padded object
+        vertices (`obj_valid` False) are masked. None everywhere when every hand is valid and
+        no vertex is padded, so that SDPA may use its mask-free (flash) kernel; always masks
+        with `obj_valid` (one graph for any valid flags)."""
+        if obj_valid is None and bool((valid["left"] & valid["right"]).all()):
             return dict.fromkeys(MESHES)
-        return {m: torch.cat([valid[o][:, None].expand(-1, num_vertices[o])
-                              for o in context_meshes(m)], dim=1) for m in MESHES}
+
+        def keys(o: str) -> Tensor:
+            if o == "object" and obj_valid is not None:
+                return obj_valid
+            return valid[o][:, None].expand(-1, num_vertices[o])
+
+        return {m: torch.cat([keys(o) for o in context_meshes(m)], dim=1) for m in MESHES}
 
     # ------------------------------------------------------------------ cost model
     def forward_flops(self, num_vertices: dict[str, int], num_edges: dict[str, int]

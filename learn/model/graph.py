@@ -68,7 +68,8 @@ class NeighborTable:
 
 
 @torch.compiler.disable
-def build_neighbor_table(edges: Int[Tensor, "2 E"], num_vertices: int) -> NeighborTable:
+def build_neighbor_table(edges: Int[Tensor, "2 E"], num_vertices: int,
+                         min_width: int = 1) -> NeighborTable:
     """Neighbour table of a mesh graph given as an edge index.
 
     Edges are made undirected (both directions), duplicates and self-edges removed, and every
@@ -77,6 +78,8 @@ def build_neighbor_table(edges: Int[Tensor, "2 E"], num_vertices: int) -> Neighb
     Args:
       edges: `(2, E)` integer vertex pairs in `[0, num_vertices)`.
       num_vertices: V.
+      min_width: the smallest K (extra columns are padding; shape buckets widen the table so
+        meshes of different degrees share one shape).
 
     Returns:
       The `NeighborTable` on the device of `edges`.
@@ -98,7 +101,7 @@ def build_neighbor_table(edges: Int[Tensor, "2 E"], num_vertices: int) -> Neighb
     key = torch.unique(both[1] * num_vertices + both[0])
     target, source = key // num_vertices, key % num_vertices
     degree = torch.bincount(target, minlength=num_vertices)
-    width = 1 + (int(degree.max()) if key.numel() else 0)
+    width = max(1 + (int(degree.max()) if key.numel() else 0), int(min_width))
     row_start = torch.cumsum(degree, 0) - degree
     column = 1 + torch.arange(key.numel(), device=edges.device) - row_start[target]
     self_index = torch.arange(num_vertices, device=edges.device)

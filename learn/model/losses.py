@@ -35,6 +35,11 @@ units of `length_scale_m`: VERTS mean squared vertex distance, ROT geodesic angl
 TRANS squared distance of the object centroid `t + R mean(template)` (independent of where the
 template's origin lies). The unweighted terms of each iteration are also returned, as
 `pose_verts_it{i}`, `pose_rot_it{i}`, `pose_trans_it{i}` (for the curves; not in the total).
+
+A batch padded to a shape bucket (`learn.data.buckets.pad_batch`) carries `sample_valid` (B,),
+`obj_vertex_valid` (B, VO) and `edge_valid` {mesh: (E,)}: padded samples, object vertices and
+edges get zero weight in every term and every mean (means over vertices are over the real
+ones), so each term equals the unpadded batch's.
 """
 
 from __future__ import annotations
@@ -58,6 +63,14 @@ def _masked_mean(x: Tensor, weight: Tensor) -> Tensor:
     """`sum(x * weight) / sum(weight)` (0 when the weight is all zero)."""
     weight = weight.expand_as(x).to(x.dtype)
     return (x * weight).sum() / weight.sum().clamp_min(1.0)
+
+
+def _vertex_mean(x: Float[Tensor, "B V"], weight: Tensor) -> Float[Tensor, "B 1"]:
+    """Per-sample mean over the vertices of weight > 0 (`weight` (B, V); (B, 1): all)."""
+    if weight.shape[1] == 1:
+        return x.mean(dim=1, keepdim=True)
+    w = (weight > 0).to(x.dtype)
+    return (x * w).sum(dim=1, keepdim=True) / w.sum(dim=1, keepdim=True).clamp_min(1.0)
 
 
 def weighted_bce(logit: Float[Tensor, "B V"], target: Float[Tensor, "B V"],
@@ -106,16 +119,22 @@ def magnitude_loss(mag: Float[Tensor, "B V"], mag_gt: Float[Tensor, "B V"],
     return _masked_mean(torch.where(mask, err, 0.0), mask.float() * valid)
 
 
-def vcb_class_weights(freq: Float[Tensor, " V"], cfg: LossConfig) -> Float[Tensor, "V 2"]:
+def vcb_class_weights(freq: Float[Tensor, " V"], cfg: LossConfig,
+                      vertex_valid: Tensor | None = None) -> Float[Tensor, "V 2"]:
     """Per-vertex class-balanced weights `[w_no_contact, w_contact]`, each row summing to 1.
 
     Args:
       freq: `(V,)` fraction of training frames in which each vertex is in contact.
       cfg: `vcb_*` constants.
+      vertex_valid: optional `(V,)` real vertices (the global frequency is their mean).
     """
     freq = freq.float().clamp(0.0, 1.0)
     per_vertex = torch.stack([1.0 - freq, freq], dim=-1) * cfg.vcb_samples
-    g = freq.mean()
+    if vertex_valid is None:
+        g = freq.mean()
+    else:
+        w = vertex_valid.to(freq.dtype)
+        g = (freq * w).sum() / w.sum().clamp_min(1.0)
     overall = torch.stack([1.0 - g, g]) * cfg.vcb_samples
     counts = cfg.vcb_vertex_blend * per_vertex + (1.0 - cfg.vcb_vertex_blend) * overall
     counts = counts.clamp_min(cfg.vcb_min_samples)
@@ -130,12 +149,13 @@ def vcb_class_weights(freq: Float[Tensor, " V"], cfg: LossConfig) -> Float[Tenso
 
 def vcb_loss(logit: Float[Tensor, "B V"], target: Float[Tensor, "B V"],
              valid: Float[Tensor, "B 1"], freq: Float[Tensor, " V"] | None,
-             cfg: LossConfig) -> Tensor:
-    """Vertex-level class-balanced BCE plus the false-positive penalty (HACO)."""
+             cfg: LossConfig, vertex_valid: Tensor | None = None) -> Tensor:
+    """Vertex-level class-balanced BCE plus the false-positive penalty (HACO); `valid` may be
+    per vertex `(B, V)`, `vertex_valid` `(V,)` marks the real vertices of a padded batch."""
     if freq is None:
         # Batch frequency as a stand-in for the dataset's (no gradient flows through it).
-        freq = (target * valid).sum(0) / valid.sum().clamp_min(1.0)
-    w = vcb_class_weights(freq.to(logit.device), cfg)                   # (V, 2)
+        freq = (target * valid).sum(0) / valid.sum(0).clamp_min(1.0)
+    w = vcb_class_weights(freq.to(logit.device), cfg, vertex_valid)     # (V, 2)
     weight = torch.where(target > 0.5, w[:, 1], w[:, 0])
     bce = F.binary_cross_entropy_with_logits(logit, target, reduction="none")
     prob = torch.sigmoid(logit)
@@ -145,23 +165,28 @@ def vcb_loss(logit: Float[Tensor, "B V"], target: Float[Tensor, "B V"],
 
 def contact_regularization(prob: Float[Tensor, "B V"], valid: Float[Tensor, "B 1"],
                            freq: Tensor | None, ratio: float | Tensor | None) -> Tensor:
-    """Dataset-level prior on predicted contact (see module docstring)."""
+    """Dataset-level prior on predicted contact (see module docstring); `valid` (B, 1) or per
+    vertex (B, V)."""
     if freq is not None:
         return _masked_mean((prob - freq.to(prob)[None]).abs(), valid)
     if ratio is not None:
         if isinstance(ratio, Tensor):
             ratio = ratio.to(prob)
-        return _masked_mean((prob.mean(dim=1, keepdim=True) - ratio).abs(), valid)
+        return _masked_mean((_vertex_mean(prob, valid) - ratio).abs(),
+                            valid.amax(dim=1, keepdim=True))
     return prob.new_zeros(())
 
 
-def edge_smoothness(prob: Float[Tensor, "B V"], edges: Tensor, valid: Float[Tensor, "B 1"]
-                    ) -> Tensor:
-    """Mean squared contact-probability difference across mesh edges."""
+def edge_smoothness(prob: Float[Tensor, "B V"], edges: Tensor, valid: Float[Tensor, "B 1"],
+                    edge_valid: Tensor | None = None) -> Tensor:
+    """Mean squared contact-probability difference across mesh edges (the real ones,
+    `edge_valid` (E,), of a padded batch)."""
     if edges.numel() == 0:
         return prob.new_zeros(())
     edges = edges.to(prob.device).long()
     diff = prob[:, edges[0]] - prob[:, edges[1]]
+    if edge_valid is not None:
+        valid = valid * edge_valid.to(device=prob.device, dtype=valid.dtype)[None]
     return _masked_mean(diff.square(), valid)
 
 
@@ -208,45 +233,74 @@ def compute_losses(out: dict, batch: dict, cfg: LossConfig) -> tuple[Tensor, dic
     freqs = batch.get("contact_freq") or {}
     ratios = batch.get("contact_ratio") or {}
     terms = {k: torch.zeros((), device=device) for k in TERMS}
+    sample = batch.get("sample_valid")              # padded batches (learn.data.buckets)
+    sample = None if sample is None else sample.to(device=device, dtype=torch.float32)
+    obj_vertex = batch.get("obj_vertex_valid")
+    obj_vertex = None if obj_vertex is None else obj_vertex.to(device=device, dtype=torch.bool)
+    edge_valid = batch.get("edge_valid") or {}
     for m in MESHES:
         pred = out[m]
         valid = batch.get(f"{m}_valid", ones) if m != "object" else ones
         valid = valid.to(device=device, dtype=torch.float32)[:, None]     # (B, 1)
+        if sample is not None:
+            valid = valid * sample[:, None]
+        per_vertex = None
+        if m == "object" and obj_vertex is not None:
+            per_vertex = obj_vertex[0]
+            weight = valid * obj_vertex.float()                            # (B, V)
+        else:
+            weight = valid
         target = batch[key_of(m, "contact")].to(device).float()
         logit = pred["contact_logit"].float()
         prob = torch.sigmoid(logit)
         freq = freqs.get(m)
-        terms["contact_bce"] = terms["contact_bce"] + contact_bce(logit, target, valid, cfg)
-        terms["contact_vcb"] = terms["contact_vcb"] + vcb_loss(logit, target, valid, freq, cfg)
+        terms["contact_bce"] = terms["contact_bce"] + contact_bce(logit, target, weight, cfg)
+        terms["contact_vcb"] = terms["contact_vcb"] + vcb_loss(logit, target, weight, freq, cfg,
+                                                               per_vertex)
         terms["contact_reg"] = terms["contact_reg"] + contact_regularization(
-            prob, valid, freq, ratios.get(m))
+            prob, weight, freq, ratios.get(m))
         terms["contact_smooth"] = terms["contact_smooth"] + edge_smoothness(
-            prob, batch["edges"][m], valid)
+            prob, batch["edges"][m], valid, edge_valid.get(m))
 
         mag_gt = batch[f"{m}_force_mag"].to(device).float()
         mag = pred["force_mag"].float()
-        terms["force_mag"] = terms["force_mag"] + magnitude_loss(mag, mag_gt, target, valid, cfg)
-        mean_gap = ((prob * mag).mean(dim=1, keepdim=True)
-                    - mag_gt.mean(dim=1, keepdim=True)).abs()
+        terms["force_mag"] = terms["force_mag"] + magnitude_loss(mag, mag_gt, target, weight,
+                                                                 cfg)
+        mean_gap = (_vertex_mean(prob * mag, weight) - _vertex_mean(mag_gt, weight)).abs()
         terms["force_mag_reg"] = terms["force_mag_reg"] + _masked_mean(mean_gap, valid)
         dir_gt = batch[f"{m}_force_dir"].to(device).float()
         err = (pred["force_dir"].float() - dir_gt).square().sum(dim=-1)
-        terms["force_dir"] = terms["force_dir"] + _masked_mean(err, target * valid)
+        terms["force_dir"] = terms["force_dir"] + _masked_mean(err, target * weight)
 
     poses = out["pose"]
     w_iter = _iteration_weights(len(poses), cfg, device)
     R_gt = batch["obj_rot"].to(device).float()
     t_gt = batch["obj_trans"].to(device).float()
     verts_gt = batch["obj_verts"].to(device).float()
-    c_T = batch["obj_template"].to(device).float().mean(dim=1)
+    template = batch["obj_template"].to(device).float()
+    if obj_vertex is None:
+        c_T = template.mean(dim=1)
+    else:
+        w_v = obj_vertex.float()[..., None]
+        c_T = (template * w_v).sum(dim=1) / w_v.sum(dim=1).clamp_min(1.0)
     centre_gt = t_gt + (R_gt @ c_T[..., None])[..., 0]
     scale = cfg.length_scale_m
     per_iteration = {}
+
+    def sample_mean(x: Tensor, per_vertex: Tensor | None = None) -> Tensor:
+        """Mean over the real samples (and vertices) of a padded batch, else the plain mean."""
+        if sample is None and per_vertex is None:
+            return x.mean()
+        w = torch.ones_like(x) if sample is None else sample.view(-1, *[1] * (x.ndim - 1))
+        return _masked_mean(x, w if per_vertex is None else w * per_vertex)
+
+    vertex_weight = None if obj_vertex is None else obj_vertex.float()
     for i, (w, pose) in enumerate(zip(w_iter, poses)):
-        verts_err = ((pose["verts"].float() - verts_gt) / scale).square().sum(-1).mean()
+        verts_err = sample_mean(((pose["verts"].float() - verts_gt) / scale).square().sum(-1),
+                                vertex_weight)
         centre = pose["t"].float() + (pose["R"].float() @ c_T[..., None])[..., 0]
-        trans_err = ((centre - centre_gt) / scale).square().sum(-1).mean()
-        rot_err = geodesic_distance(pose["R"].float(), R_gt).mean()
+        trans_err = sample_mean(((centre - centre_gt) / scale).square().sum(-1))
+        rot_err = sample_mean(geodesic_distance(pose["R"].float(), R_gt))
         terms["pose_verts"] = terms["pose_verts"] + w * verts_err
         terms["pose_trans"] = terms["pose_trans"] + w * trans_err
         terms["pose_rot"] = terms["pose_rot"] + w * rot_err

@@ -105,7 +105,8 @@ def _resume_config(config: TrainConfig, ckpt: dict) -> TrainConfig:
     # The run's own settings win over the resuming command line, except where a resume
     # legitimately extends the run (more epochs or steps) or moves it to another machine.
     keep = {k: getattr(config, k) for k in ("epochs", "max_steps", "max_seconds", "device",
-                                            "workers", "threads", "resume", "compile")}
+                                            "workers", "threads", "resume", "compile",
+                                            "bucket")}
     return dataclasses.replace(train_config_from_dict(ckpt["config"]), **keep)
 
 

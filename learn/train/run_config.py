@@ -86,6 +86,12 @@ class TrainConfig:
     """torch.compile each training step's forward and losses as one graph without breaks
     (`learn.model.compile.compile_step`); the first step of each new batch shape compiles."""
 
+    bucket: int = 256
+    """With --compile: pad each training batch's object vertices to a multiple of N (and its
+    neighbour table, edges and short last batches to match; masked, so the losses do not
+    change: learn.data.buckets), so objects of one bucket share one compiled graph; 0 = no
+    padding (one compilation per object and batch size). Eager steps are never padded."""
+
     max_steps: int = 0
     """Stop (and checkpoint) after this many optimizer steps in total; 0 = no limit."""
 

@@ -245,12 +245,15 @@ class TrainLoop:
         """One optimizer step; returns the (rank-reduced) loss."""
         import torch
 
+        from egophi.learn.data.buckets import pad_batch
         from egophi.learn.data.dataset import to_device
 
         config, state = self.config, self.state
         batch = to_device(batch, self.device)
         with self.autocast():
             if self.compiled_step is not None:  # the tables outside: no break in the graph
+                if config.bucket:  # one graph per shape bucket (learn.data.buckets)
+                    batch = pad_batch(batch, config.bucket, config.batch)
                 loss, terms = self.compiled_step(batch, unwrap_model(self.model).prepare(batch))
             else:
                 loss, terms = self.loss_fn(self.model(batch), batch, self.loss_cfg)
