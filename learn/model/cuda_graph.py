@@ -20,6 +20,8 @@ capturable=True)`), and it holds for one signature, so it suits training on stat
 from __future__ import annotations
 
 import contextlib
+from collections.abc import Callable
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -82,6 +84,35 @@ def signature(batch: dict) -> tuple:
     return tuple(sig)
 
 
+def capture(device, run: Callable[[], Any], warmup: int,
+            before: Callable[[], None] | None = None) -> tuple[Any, Any]:
+    """Warm `run` up on a side stream, then capture one more call of it into a CUDA graph.
+
+    `run()` is called `max(1, warmup)` times on a fresh side stream (cuBLAS handles, autotuning
+    and the allocator settle there, off the capture stream), the current stream waits for
+    them, and one more call runs under `torch.cuda.graph`. `before()` (if given) runs before
+    every call, the captured one included, outside the capture.
+
+    Returns:
+      (the `torch.cuda.CUDAGraph`, the captured call's output: static tensors that every
+      replay overwrites).
+    """
+    stream = torch.cuda.Stream(device)
+    stream.wait_stream(torch.cuda.current_stream(device))
+    with torch.cuda.stream(stream):
+        for _ in range(max(1, warmup)):
+            if before is not None:
+                before()
+            run()
+    torch.cuda.current_stream(device).wait_stream(stream)
+    graph = torch.cuda.CUDAGraph()
+    if before is not None:
+        before()
+    with torch.cuda.graph(graph):
+        out = run()
+    return graph, out
+
+
 def _clone(x):
     if isinstance(x, Tensor):
         return x.clone()
@@ -110,15 +141,7 @@ class GraphedForward:
         self.model, self.amp_dtype, self.device = model, amp_dtype, device
         self.signature, self.static, self.prepared, self._slots = _static_inputs(model, batch,
                                                                                 device)
-        stream = torch.cuda.Stream(device)
-        stream.wait_stream(torch.cuda.current_stream(device))
-        with torch.cuda.stream(stream):
-            for _ in range(max(1, warmup)):
-                self._run()
-        torch.cuda.current_stream(device).wait_stream(stream)
-        self.graph = torch.cuda.CUDAGraph()
-        with torch.cuda.graph(self.graph):
-            self.out = self._run()
+        self.graph, self.out = capture(device, self._run, warmup)
 
     def _run(self) -> dict:
         amp = (torch.autocast("cuda", dtype=self.amp_dtype, cache_enabled=False)
@@ -184,17 +207,9 @@ class GraphedTrainStep:
         self.amp_dtype, self.max_norm, self.device = amp_dtype, max_norm, device
         self.signature, self.static, self.prepared, self._slots = _static_inputs(model, batch,
                                                                                 device)
-        stream = torch.cuda.Stream(device)
-        stream.wait_stream(torch.cuda.current_stream(device))
-        with torch.cuda.stream(stream):
-            for _ in range(max(1, warmup)):
-                self.optimizer.zero_grad(set_to_none=True)
-                self._step()
-        torch.cuda.current_stream(device).wait_stream(stream)
-        self.graph = torch.cuda.CUDAGraph()
-        self.optimizer.zero_grad(set_to_none=True)  # gradients live in the graph's pool
-        with torch.cuda.graph(self.graph):
-            self.loss = self._step()
+        # Gradients set to None before the capture too: they are allocated in the graph's pool.
+        self.graph, self.loss = capture(device, self._step, warmup,
+                                        before=lambda: optimizer.zero_grad(set_to_none=True))
 
     def _step(self) -> Tensor:
         amp = (torch.autocast("cuda", dtype=self.amp_dtype, cache_enabled=False)

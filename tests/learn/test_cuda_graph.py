@@ -133,3 +133,66 @@ def test_graphed_train_step_matches_eager_steps():
     w_e = torch.cat([p.detach().flatten() for p in eager.parameters()])
     w_g = torch.cat([p.detach().flatten() for p in graphed.parameters()])
     assert float((w_g - w_e).norm() / (w_e - start).norm()) < 1e-2
+
+
+def test_capture_warms_up_on_a_side_stream_then_captures_once(monkeypatch):
+    """`capture`'s order of events with stand-ins for the CUDA stream and graph API (the real
+    ones need a GPU; the gpu tests run them): `before` then `run` per warm-up call on the side
+    stream, the current stream waits for it, then `before` and one `run` inside the capture,
+    whose output is returned with the graph."""
+    import contextlib
+
+    from egophi.learn.model import cuda_graph
+
+    events = []
+    where = ["main"]
+
+    class Stream:
+        def __init__(self, name):
+            self.name = name
+
+        def wait_stream(self, other):
+            events.append(f"{self.name} waits {other.name}")
+
+    current = Stream("main")
+
+    @contextlib.contextmanager
+    def on(stream):
+        where.append(stream.name)
+        yield
+        where.pop()
+
+    class Graph:
+        pass
+
+    @contextlib.contextmanager
+    def graph(g):
+        events.append("capture begins")
+        where.append("capture")
+        yield
+        where.pop()
+        events.append("capture ends")
+
+    monkeypatch.setattr(torch.cuda, "Stream", lambda device: Stream("side"))
+    monkeypatch.setattr(torch.cuda, "current_stream", lambda device: current)
+    monkeypatch.setattr(torch.cuda, "stream", on)
+    monkeypatch.setattr(torch.cuda, "CUDAGraph", Graph)
+    monkeypatch.setattr(torch.cuda, "graph", graph)
+    calls = []
+
+    def run():
+        calls.append(where[-1])
+        events.append(f"run on {where[-1]}")
+        return len(calls)
+
+    g, out = cuda_graph.capture("cuda:0", run, warmup=2,
+                                before=lambda: events.append(f"before on {where[-1]}"))
+    assert isinstance(g, Graph) and out == 3
+    assert events == ["side waits main", "before on side", "run on side", "before on side",
+                      "run on side", "main waits side", "before on main", "capture begins",
+                      "run on capture", "capture ends"]
+    events.clear()
+    calls.clear()
+    _, out = cuda_graph.capture("cuda:0", run, warmup=0)  # at least one warm-up call
+    assert out == 2 and calls == ["side", "capture"]
+    assert "before on side" not in events
