@@ -50,6 +50,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="add rows of the training step compiled as fit --compile does "
                              "(learn.model.compile.compile_step: forward and losses one "
                              "torch.compile graph, fullgraph; predict: the forward compiled)")
+    parser.add_argument("--bucket", type=int, default=256, metavar="N",
+                        help="with --compile: pad the compiled rows' batches to object-vertex "
+                             "buckets of a multiple of N, as fit --compile does "
+                             "(learn.data.buckets); 0 = no padding")
     parser.add_argument("--compile-regions", action="store_true",
                         help="add rows of the model with its repeated blocks compiled "
                              "(learn.model.compile.compile_regions)")
@@ -92,7 +96,7 @@ def run_benchmark(config: str = "paper", batches=(8, 32, 64), object_sizes=(1000
                   checkpointing: bool = False, progress: bool = True, on_row=None,
                   compile_mode: str | None = None, cuda_graph: bool = False,
                   compile_regions_too: bool = False, mask_left: bool = False,
-                  profile_top: int = 0) -> dict:
+                  profile_top: int = 0, bucket: int = 256) -> dict:
     """Run the benchmark and return its results (see module docstring).
 
     Rows (`model`): `batched` (eager), `graphed` (`cuda_graph`, CUDA: step and predict replayed
@@ -100,6 +104,8 @@ def run_benchmark(config: str = "paper", batches=(8, 32, 64), object_sizes=(1000
     whole), `regions` (`compile_regions_too`: `compile_regions`), with `cuda_graph` also
     `compiled+graphed` / `regions+graphed` predict rows, and `baseline`. `mask_left`: left hand
     invalid in half of each batch. `profile_top > 0`: a `profile` of one more step per row.
+    `bucket`: the `compiled` rows train on batches padded as `fit --compile` pads them
+    (`learn.data.buckets.pad_batch`; 0 = not padded).
     `on_row(results)` is called after every point with the results so far.
 
     Returns:
@@ -136,7 +142,7 @@ def run_benchmark(config: str = "paper", batches=(8, 32, 64), object_sizes=(1000
     del reference
     loss_cfg = loss_config("paper")
     point = _Point(device, amp, hand_verts, seed, steps, warmup, predict_steps,
-                   loss_cfg, peak_flops(device, peak_tflops), mask_left, profile_top)
+                   loss_cfg, peak_flops(device, peak_tflops), mask_left, profile_top, bucket)
     graphs = cuda_graph and device.type == "cuda"
     # (row name, class, compiled: None | "step" | "regions", replay the step from a CUDA graph)
     kinds = [(k, BaselineEgoPHI if k == "baseline" else EgoPHI, c, g) for k, c, g, on in (
@@ -218,11 +224,11 @@ class _Point:
     """Measures one (model, object size, batch) point; out of memory is a result, not an error."""
 
     def __init__(self, device, amp, hand_verts, seed, steps, warmup, predict_steps, loss_cfg, peak,
-                 mask_left: bool = False, profile_top: int = 0):
+                 mask_left: bool = False, profile_top: int = 0, bucket: int = 0):
         self.device, self.amp, self.hand_verts, self.seed = device, amp, hand_verts, seed
         self.steps, self.warmup, self.predict_steps = steps, warmup, predict_steps
         self.loss_cfg, self.peak = loss_cfg, peak
-        self.mask_left, self.profile_top = mask_left, profile_top
+        self.mask_left, self.profile_top, self.bucket = mask_left, profile_top, bucket
 
     def train(self, model, size: int, batch_size: int, flops_fwd: float,
               cuda_graph: bool = False, forward_losses=None) -> dict:
@@ -236,6 +242,11 @@ class _Point:
             batch = synthetic_batch(batch_size, size, self.hand_verts, self.device, self.seed)
             if self.mask_left:
                 batch["left_valid"][: max(1, batch_size // 2)] = False
+            if forward_losses is not None and self.bucket:  # the compiled step, as in fit
+                from egophi.learn.data.buckets import pad_batch
+
+                batch = pad_batch(batch, self.bucket)
+                row["padded_object_verts"] = batch["bucket"]["object_verts"]
             row.update(time_training(model, batch, self.steps, self.warmup, self.amp, self.loss_cfg,
                                      cuda_graph, forward_losses, self.profile_top))
             achieved = 3 * flops_fwd * row["samples_per_s"]
@@ -349,6 +360,8 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("--batch must be >= 1 and vertex counts >= 8")
     if args.profile_top < 1:
         raise InputError("--profile-top must be >= 1")
+    if args.bucket < 0:
+        raise InputError("--bucket must be >= 0")
     if args.device is not None:
         import torch
 
@@ -387,7 +400,8 @@ def run(args: argparse.Namespace) -> int:
                             args.checkpoint, on_row=write, compile_mode=args.compile_mode,
                             cuda_graph=args.cuda_graph, compile_regions_too=args.compile_regions,
                             mask_left=args.mask_left,
-                            profile_top=args.profile_top if args.profile else 0)
+                            profile_top=args.profile_top if args.profile else 0,
+                            bucket=args.bucket)
     print(format_table(results))
     write(results)
     if args.profile:

@@ -1,7 +1,10 @@
 """`torch.compile` of the EgoPHI network: the whole training forward as one graph, or its regions.
 
 `compile_step` compiles a training step's forward and losses as one graph with
-`fullgraph=True` (a graph break raises). The network's only host-synchronizing work, the
+`fullgraph=True` (a graph break raises). Its repeated blocks (16 interaction-block runs and 12
+ViT blocks in the paper config) are nested compile regions (`mark_regions`): dynamo traces
+each block once and the compiler reuses the compiled block for every run of the same shapes,
+so the graph is not unrolled and compiles in a fraction of the time. The network's only host-synchronizing work, the
 neighbour tables and key masks of `EgoPHI.prepare`, runs before the call, so nothing
 data-dependent is left inside. Shapes are static (`dynamic=False`): one graph per batch shape
 (batch size, vertex counts, neighbour-table width, edge count); `fit --compile` pads its
@@ -14,10 +17,35 @@ seconds where the whole graph takes minutes, but the glue between the regions st
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 
 import torch
 from torch import nn
+
+
+def _call_block(block: nn.Module, *args):
+    return type(block).forward(block, *args)
+
+
+# One region function for every block: a region is reused across the calls of one function.
+_block_region = torch.compiler.nested_compile_region(_call_block)
+
+
+def mark_regions(model: nn.Module) -> list[nn.Module]:
+    """Make the interaction blocks and the ViT blocks of an `EgoPHI` (or a DDP wrapper of one)
+    nested compile regions (`torch.compiler.nested_compile_region`) in place: under
+    `torch.compile` each is traced and compiled once per input shape and reused by the other
+    blocks, instead of being unrolled; in eager mode the call is the block's own forward.
+
+    Returns:
+      The marked blocks (the state-dict keys do not change).
+    """
+    net = getattr(model, "module", model)
+    blocks = [*net.pose_blocks, *net.force_blocks, *net.backbone.vit.blocks]
+    for block in blocks:
+        block.forward = functools.partial(_block_region, block)
+    return blocks
 
 
 def compile_step(model: nn.Module, loss_fn: Callable, loss_cfg, **options) -> Callable:
@@ -29,7 +57,8 @@ def compile_step(model: nn.Module, loss_fn: Callable, loss_cfg, **options) -> Ca
     compiled backward. `model` may be a DDP wrapper of an `EgoPHI`.
 
     Args:
-      model: the network (its parameters are graph inputs: training updates them in place).
+      model: the network (its parameters are graph inputs: training updates them in place);
+        its blocks become nested compile regions (`mark_regions`).
       loss_fn: `(outputs, batch, loss_cfg) -> (total, terms)` (`learn.model.losses`).
       loss_cfg: passed to `loss_fn`.
       **options: `torch.compile` options (`mode`, `backend`, ...).
@@ -39,6 +68,7 @@ def compile_step(model: nn.Module, loss_fn: Callable, loss_cfg, **options) -> Ca
     """
     options.setdefault("fullgraph", True)
     options.setdefault("dynamic", False)
+    mark_regions(model)
 
     def forward_losses(batch: dict, prepared: tuple[dict, dict]):
         return loss_fn(model(batch, prepared=prepared), batch, loss_cfg)

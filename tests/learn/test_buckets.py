@@ -112,15 +112,17 @@ def test_padding_without_invalid_hands_uses_the_object_mask():
     assert torch.allclose(out_p["left"]["force"], out["left"]["force"], atol=1e-5)
 
 
+@pytest.mark.slow  # two dynamo traces of the tiny step: about 30 CPU-seconds
 def test_compiled_step_compiles_once_per_bucket():
     """Two object sizes of one bucket, and a short last batch padded to the batch size, run
-    through `compile_step` (dynamic=False) with one compilation; another bucket adds one."""
+    through `compile_step` (dynamic=False) with one compilation, its blocks nested regions;
+    another bucket adds one."""
     from egophi.learn.model.compile import compile_step
 
     compiles = []
 
     def backend(gm, example_inputs):  # counts the graphs dynamo hands over; runs them eagerly
-        compiles.append(len(example_inputs))
+        compiles.append(gm)
         return gm.forward
 
     net = _model().train()
@@ -133,6 +135,12 @@ def test_compiled_step_compiles_once_per_bucket():
         total, _ = step(x, net.prepare(x))
         total.backward()
     assert len(compiles) == 1
+    # The blocks are nested regions (`mark_regions`): one subgraph per block kind (interaction,
+    # ViT), called once per block run (2 IRM iterations + 1 force run; 2 ViT blocks).
+    gm = compiles[0]
+    calls = [n for n in gm.graph.nodes if "invoke_subgraph" in str(n.target)]
+    subgraphs = [name for name, _ in gm.named_children() if name.startswith("subgraph")]
+    assert (len(calls), len(subgraphs)) == (3 + 2, 2)
     other = pad_batch(_batch(3, 150, seed=4), 128, batch_size=3)
     step(other, net.prepare(other))[0].backward()
     assert len(compiles) == 2
