@@ -66,6 +66,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "CUDA graphs (CUDA only)")
     parser.add_argument("--checkpoint", action="store_true",
                         help="activation checkpointing of the interaction blocks (both models)")
+    parser.add_argument("--selective-recompute", action="store_true",
+                        help="ModelConfig.selective_recompute: recompute the blocks' GELU and GAT "
+                             "aggregate in backward, keep every matmul output (less memory)")
     parser.add_argument("--no-baseline", action="store_true", help="skip the per-sample baseline")
     parser.add_argument("--mask-left", action="store_true",
                         help="left hand invalid in half of each training batch (the key-mask "
@@ -96,7 +99,8 @@ def run_benchmark(config: str = "paper", batches=(8, 32, 64), object_sizes=(1000
                   checkpointing: bool = False, progress: bool = True, on_row=None,
                   compile_mode: str | None = None, cuda_graph: bool = False,
                   compile_regions_too: bool = False, mask_left: bool = False,
-                  profile_top: int = 0, bucket: int = 256) -> dict:
+                  profile_top: int = 0, bucket: int = 256,
+                  selective_recompute: bool = False) -> dict:
     """Run the benchmark and return its results (see module docstring).
 
     Rows (`model`): `batched` (eager), `graphed` (`cuda_graph`, CUDA: step and predict replayed
@@ -126,7 +130,8 @@ def run_benchmark(config: str = "paper", batches=(8, 32, 64), object_sizes=(1000
     amp = {"bf16": torch.bfloat16, "fp32": None}.get(dtype)
     if dtype == "auto":
         amp = torch.bfloat16 if device.type == "cuda" else None
-    cfg = model_config(config, activation_checkpointing=checkpointing)
+    cfg = model_config(config, activation_checkpointing=checkpointing,
+                       selective_recompute=selective_recompute)
     torch.manual_seed(seed)
     reference = EgoPHI(cfg)
     initial = copy.deepcopy(reference.state_dict())
@@ -134,6 +139,7 @@ def run_benchmark(config: str = "paper", batches=(8, 32, 64), object_sizes=(1000
                      "compile": compile_model and (compile_mode or "default"),
                      "mask_left": mask_left,
                      "checkpointing": checkpointing,
+                     "selective_recompute": selective_recompute,
                      "device_name": (torch.cuda.get_device_name(device)
                                      if device.type == "cuda" else "cpu"),
                      "params": sum(p.numel() for p in reference.parameters()),
@@ -401,7 +407,7 @@ def run(args: argparse.Namespace) -> int:
                             cuda_graph=args.cuda_graph, compile_regions_too=args.compile_regions,
                             mask_left=args.mask_left,
                             profile_top=args.profile_top if args.profile else 0,
-                            bucket=args.bucket)
+                            bucket=args.bucket, selective_recompute=args.selective_recompute)
     print(format_table(results))
     write(results)
     if args.profile:

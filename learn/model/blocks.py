@@ -19,10 +19,17 @@ weight is exactly 0 in float32 (`exp(-1e4)` underflows) for any scores of realis
 
 from __future__ import annotations
 
+import functools
+
 import torch
 import torch.nn.functional as F
 from jaxtyping import Bool, Float
 from torch import Tensor, nn
+from torch.utils.checkpoint import (
+    CheckpointPolicy,
+    checkpoint,
+    create_selective_checkpoint_contexts,
+)
 
 from egophi.learn.model.graph import GraphAttention, NeighborTable
 
@@ -53,6 +60,28 @@ def masked_attention(q: Float[Tensor, "B H Lq Dh"], k: Float[Tensor, "B H Lk Dh"
                   dim=-1)
     v = F.pad(v, (0, _MASK_CHANNELS))
     return F.scaled_dot_product_attention(q, k, v, scale=scale)[..., :dh]
+
+
+_aten = torch.ops.aten
+#: Ops whose outputs `recompute_cheap` keeps: the Linear layers' matmuls. Not `bmm`: the GAT
+#: aggregate's per-vertex `(H, K) @ (K, d)` products are the cheap, wide part it recomputes.
+_KEEP = frozenset({_aten.mm.default, _aten.addmm.default})
+
+
+def _keep_matmuls(ctx, op, *args, **kwargs) -> CheckpointPolicy:
+    return CheckpointPolicy.MUST_SAVE if op in _KEEP else CheckpointPolicy.PREFER_RECOMPUTE
+
+
+def recompute_cheap(fn, *args):
+    """`fn(*args)`, saving for backward only the region's inputs and its matmul outputs; the
+    rest (activations, gathers, the GAT aggregate) is recomputed in backward from them
+    (selective activation checkpointing, `torch.utils.checkpoint`). Plain `fn(*args)` when no
+    gradient is recorded."""
+    if not torch.is_grad_enabled():
+        return fn(*args)
+    return checkpoint(fn, *args, use_reentrant=False,
+                      context_fn=functools.partial(create_selective_checkpoint_contexts,
+                                                   _keep_matmuls))
 
 
 def context_meshes(mesh: str) -> tuple[str, ...]:
@@ -145,11 +174,13 @@ class InteractionBlock(nn.Module):
       num_heads: H.
       ffn_ratio: FFN hidden width / d.
       negative_slope: GAT LeakyReLU slope.
+      recompute: `ModelConfig.selective_recompute` (`recompute_cheap` around the GAT and the FFN).
     """
 
     def __init__(self, dim: int, num_heads: int, ffn_ratio: int = 4,
-                 negative_slope: float = 0.2):
+                 negative_slope: float = 0.2, recompute: bool = False):
         super().__init__()
+        self.recompute = recompute
         self.layers = nn.ModuleDict(
             {m: MeshLayers(dim, num_heads, ffn_ratio, negative_slope) for m in MESHES})
 
@@ -168,14 +199,15 @@ class InteractionBlock(nn.Module):
         Returns:
           mesh -> `(B, V_m, D)` updated features.
         """
-        g = {m: self.layers[m].norm_gat(feats[m] + self.layers[m].gat(feats[m], graphs[m]))
+        run = recompute_cheap if self.recompute else (lambda fn, *args: fn(*args))
+        g = {m: self.layers[m].norm_gat(feats[m] + run(self.layers[m].gat, feats[m], graphs[m]))
              for m in MESHES}
         out = {}
         for m in MESHES:
             layer = self.layers[m]
             context = torch.cat([g[o] for o in context_meshes(m)], dim=1)
             a = layer.norm_cross(g[m] + layer.cross(g[m], context, key_masks[m]))
-            out[m] = layer.norm_ffn(a + layer.ffn(a))
+            out[m] = layer.norm_ffn(a + run(layer.ffn, a))
         return out
 
     def flops(self, num_vertices: dict[str, int], num_edges: dict[str, int]) -> dict[str, int]:

@@ -71,6 +71,12 @@ class ModelConfig:
     """Recompute each interaction block in backward instead of keeping its activations
     (torch.utils.checkpoint; ~1/3 more block compute, activation memory ~ block inputs only)."""
 
+    selective_recompute: bool = False
+    """Recompute only the cheap, wide activations of each block in backward: the FFN's GELU and
+    the GAT's per-head neighbour aggregate (`(V, H, d)`, the projection's input); every matmul
+    output is kept, so no matmul runs twice (selective activation checkpointing). Saves about a
+    quarter of the blocks' saved activations; outputs and gradients are unchanged."""
+
     scene_scale_m: float = 0.2
     """Length (m) that camera-frame coordinates are divided by after centring on the hands'
     anchor, so that geometry inputs and translation updates have unit magnitude."""

@@ -232,7 +232,8 @@ class EgoPHI(nn.Module):
 
         def stack(n: int) -> nn.ModuleList:
             return nn.ModuleList(InteractionBlock(d, cfg.num_heads, cfg.ffn_ratio,
-                                                  cfg.gat_negative_slope) for _ in range(n))
+                                                  cfg.gat_negative_slope,
+                                                  cfg.selective_recompute) for _ in range(n))
 
         self.pose_blocks = stack(cfg.num_pose_blocks)
         self.force_blocks = stack(cfg.num_force_blocks)

@@ -499,3 +499,47 @@ def test_bench_compiled_rows(monkeypatch):
     assert [r["model"] for r in res["predict"]] == ["batched", "compiled", "regions"]
     losses = [r["loss"] for r in res["train"]]
     assert losses == pytest.approx([losses[0]] * 3, rel=1e-4)  # same weights, same batch
+
+
+def _saved_bytes(net, batch) -> tuple[int, dict]:
+    """Bytes of the distinct non-parameter storages one training forward saves for backward,
+    and the losses' gradients."""
+    seen = {p.untyped_storage().data_ptr() for p in net.parameters()}
+    total = [0]
+
+    def pack(t):
+        s = t.untyped_storage()
+        if s.data_ptr() not in seen:
+            seen.add(s.data_ptr())
+            total[0] += s.nbytes()
+        return t
+
+    net.zero_grad(set_to_none=True)
+    with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+        loss, _ = compute_losses(net(batch), batch, loss_config("paper"))
+    loss.backward()
+    return total[0], {n: p.grad.clone() for n, p in net.named_parameters() if p.grad is not None}
+
+
+def test_selective_recompute_saves_less_and_changes_nothing(batch, monkeypatch):
+    """`selective_recompute` keeps the matmul outputs and recomputes the GELU and the GAT
+    aggregate in backward: less saved for backward, the same losses and gradients."""
+    import functools
+
+    from egophi.learn.model import blocks
+
+    # Route what SAC keeps (the matmul outputs, held outside the autograd graph) through the
+    # counting hooks too, so that both sides count everything kept for backward.
+    monkeypatch.setattr(blocks, "checkpoint", functools.partial(
+        blocks.checkpoint, respect_saved_tensors_hooks=True))
+    torch.manual_seed(0)
+    plain = EgoPHI(model_config("tiny")).train()
+    lean = EgoPHI(model_config("tiny", selective_recompute=True)).train()
+    lean.load_state_dict(plain.state_dict())
+    (b_plain, g_plain), (b_lean, g_lean) = _saved_bytes(plain, batch), _saved_bytes(lean, batch)
+    # At the fixture's few vertices the backbone holds most of it (at 400 object and 778 hand
+    # vertices the tiny config saves 18 % less; RESULTS.md has the paper-size table).
+    assert b_lean < 0.95 * b_plain, (b_lean, b_plain)
+    assert g_plain.keys() == g_lean.keys()
+    for name, g in g_plain.items():
+        assert torch.allclose(g_lean[name], g, atol=1e-7, rtol=1e-5), name
