@@ -543,3 +543,27 @@ def test_selective_recompute_saves_less_and_changes_nothing(batch, monkeypatch):
     assert g_plain.keys() == g_lean.keys()
     for name, g in g_plain.items():
         assert torch.allclose(g_lean[name], g, atol=1e-7, rtol=1e-5), name
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+def test_selective_recompute_on_cuda():
+    """On CUDA (the Triton GAT kernels, bf16 autocast) `selective_recompute` gives the plain
+    gradients to bf16 rounding and a lower peak of a training step's forward and backward."""
+    torch.manual_seed(0)
+    plain = EgoPHI(model_config("tiny")).cuda().train()
+    lean = EgoPHI(model_config("tiny", selective_recompute=True)).cuda().train()
+    lean.load_state_dict(plain.state_dict())
+    batch = synthetic_batch(4, object_verts=2000, hand_verts=778, device="cuda", seed=1)
+    res = []
+    for net in (plain, lean):
+        torch.cuda.synchronize()
+        torch.cuda.reset_peak_memory_stats()
+        with torch.autocast("cuda", dtype=torch.bfloat16):
+            loss, _ = compute_losses(net(batch), batch, loss_config("paper"))
+        loss.backward()
+        torch.cuda.synchronize()
+        res.append((torch.cuda.max_memory_allocated(),
+                    {n: p.grad.float() for n, p in net.named_parameters() if p.grad is not None}))
+    assert res[1][0] < res[0][0]
+    for name, g in res[0][1].items():
+        assert torch.allclose(res[1][1][name], g, atol=1e-3, rtol=2e-2), name
