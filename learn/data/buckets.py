@@ -29,11 +29,13 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from egophi.sim.formats.label_schema import key_of
+
 #: The neighbour-table width is padded to a multiple of this (K of meshes is about 7 to 20).
 NEIGHBOR_MULTIPLE = 8
 #: Per-vertex object entries of a batch (dim 1 is the object's vertices).
-OBJECT_VERTEX_KEYS = ("obj_template", "obj_verts", "object_contact", "object_force",
-                      "object_force_mag", "object_force_dir")
+OBJECT_VERTEX_KEYS = ("obj_template", "obj_verts", key_of("object", "contact"),
+                      key_of("object", "force"), "object_force_mag", "object_force_dir")
 #: Top-level entries shared by the batch's samples (all other tensors are per sample).
 SHARED_KEYS = ("edges", "edge_valid", "stats", "contact_freq", "contact_ratio", "force_typical",
                "force_mean", "rot_init", "force_scale", "bucket")

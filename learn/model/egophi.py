@@ -49,7 +49,13 @@ from torch.utils.checkpoint import checkpoint
 from torchvision.ops import roi_align
 
 from egophi.learn.model.backbone import ViTBackbone
-from egophi.learn.model.blocks import MESHES, InteractionBlock, context_meshes
+from egophi.learn.model.blocks import (
+    MESHES,
+    InteractionBlock,
+    VertexEmbedding,
+    VertexHeads,
+    context_meshes,
+)
 from egophi.learn.model.config import ModelConfig
 from egophi.learn.model.graph import NeighborTable, build_neighbor_table
 from egophi.learn.model.rotation6d import rotation_6d_to_matrix
@@ -134,72 +140,6 @@ def masked_mean(h: Float[Tensor, "B V D"], valid: Bool[Tensor, " B"],
         w = vertex_valid.to(h.dtype)[..., None]
         mean = (h * w).sum(dim=1) / w.sum(dim=1).clamp_min(1.0)
     return mean * valid[:, None].to(h.dtype)
-
-
-class VertexEmbedding(nn.Module):
-    """Visual feature + k geometric 3-vectors -> one d-dim vertex embedding (Linear, GELU)."""
-
-    def __init__(self, visual_dim: int, num_geometry: int, dim: int):
-        super().__init__()
-        self.visual = nn.Linear(visual_dim, dim)
-        self.geometry = nn.ModuleList(nn.Linear(3, dim) for _ in range(num_geometry))
-        self.fuse = nn.Linear((1 + num_geometry) * dim, dim)
-
-    def forward(self, visual: Float[Tensor, "B V C"], *geometry: Float[Tensor, "B V 3"]
-                ) -> Float[Tensor, "B V D"]:
-        parts = [self.visual(visual)] + [lin(g.to(visual.dtype))
-                                         for lin, g in zip(self.geometry, geometry, strict=True)]
-        return F.gelu(self.fuse(torch.cat(parts, dim=-1)))
-
-    def flops(self, num_vertices: int) -> int:
-        """Forward FLOPs for one sample."""
-        d = self.fuse.out_features
-        return 2 * num_vertices * d * (self.visual.in_features + 3 * len(self.geometry)
-                                       + self.fuse.in_features)
-
-
-def _mlp(dim_in: int, dim_hidden: int, dim_out: int) -> nn.Sequential:
-    return nn.Sequential(nn.Linear(dim_in, dim_hidden), nn.GELU(), nn.Linear(dim_hidden, dim_out))
-
-
-class VertexHeads(nn.Module):
-    """Per-vertex contact logit, magnitude logit and direction (three MLPs d -> d/2 -> k)."""
-
-    def __init__(self, dim: int):
-        super().__init__()
-        self.contact = _mlp(dim, dim // 2, 1)
-        self.magnitude = _mlp(dim, dim // 2, 1)
-        self.direction = _mlp(dim, dim // 2, 3)
-
-    def forward(self, h: Float[Tensor, "B V D"], prior_logit: Tensor | None = None,
-                typical: Tensor | None = None) -> dict[str, Tensor]:
-        """Output dict of one mesh (float32): see `EgoPHI.forward`.
-
-        Args:
-          h: vertex features.
-          prior_logit: optional (V,) log-odds added to the contact logits.
-          typical: optional typical magnitude (scalar or (V,)); then `mag = typical * exp(head)`
-            (clamped to [-10, 5] in the exponent), else `sigmoid(head)`.
-        """
-        logit = self.contact(h)[..., 0].float()
-        if prior_logit is not None:
-            logit = logit + prior_logit.float()
-        contact = torch.sigmoid(logit)
-        raw_mag = self.magnitude(h)[..., 0].float()
-        if typical is None:
-            mag = torch.sigmoid(raw_mag)
-        else:
-            mag = typical.float() * torch.exp(raw_mag.clamp(-10.0, 5.0))
-        raw = self.direction(h).float()
-        direction = raw / raw.norm(dim=-1, keepdim=True).clamp_min(1e-6)
-        force = (contact * mag)[..., None] * direction
-        return {"contact_logit": logit, "contact": contact, "force_mag": mag,
-                "force_dir": direction, "force": force}
-
-    def flops(self, num_vertices: int) -> int:
-        """Forward FLOPs for one sample."""
-        d = self.contact[0].in_features
-        return 2 * num_vertices * (3 * d * (d // 2) + (d // 2) * (1 + 1 + 3))
 
 
 def _no_autocast(device: torch.device):

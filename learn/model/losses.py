@@ -207,6 +207,48 @@ def _required(batch: dict, keys: list[str]) -> None:
         raise ValueError(f"batch lacks the targets {missing}")
 
 
+def _pose_terms(poses: list[dict], batch: dict, cfg: LossConfig, terms: dict,
+                sample: Tensor | None, obj_vertex: Tensor | None) -> dict[str, Tensor]:
+    """Add the iteration-weighted pose terms to `terms`; return the per-iteration ones.
+
+    `sample` (B,) and `obj_vertex` (B, VO) weigh a padded batch's samples and vertices."""
+    device = poses[0]["R"].device
+    w_iter = _iteration_weights(len(poses), cfg, device)
+    R_gt = batch["obj_rot"].to(device).float()
+    t_gt = batch["obj_trans"].to(device).float()
+    verts_gt = batch["obj_verts"].to(device).float()
+    template = batch["obj_template"].to(device).float()
+    if obj_vertex is None:
+        c_T = template.mean(dim=1)
+    else:
+        w_v = obj_vertex.float()[..., None]
+        c_T = (template * w_v).sum(dim=1) / w_v.sum(dim=1).clamp_min(1.0)
+    centre_gt = t_gt + (R_gt @ c_T[..., None])[..., 0]
+    scale = cfg.length_scale_m
+    per_iteration = {}
+
+    def sample_mean(x: Tensor, per_vertex: Tensor | None = None) -> Tensor:
+        """Mean over the real samples (and vertices) of a padded batch, else the plain mean."""
+        if sample is None and per_vertex is None:
+            return x.mean()
+        w = torch.ones_like(x) if sample is None else sample.view(-1, *[1] * (x.ndim - 1))
+        return _masked_mean(x, w if per_vertex is None else w * per_vertex)
+
+    vertex_weight = None if obj_vertex is None else obj_vertex.float()
+    for i, (w, pose) in enumerate(zip(w_iter, poses)):
+        verts_err = sample_mean(((pose["verts"].float() - verts_gt) / scale).square().sum(-1),
+                                vertex_weight)
+        centre = pose["t"].float() + (pose["R"].float() @ c_T[..., None])[..., 0]
+        trans_err = sample_mean(((centre - centre_gt) / scale).square().sum(-1))
+        rot_err = sample_mean(geodesic_distance(pose["R"].float(), R_gt))
+        terms["pose_verts"] = terms["pose_verts"] + w * verts_err
+        terms["pose_trans"] = terms["pose_trans"] + w * trans_err
+        terms["pose_rot"] = terms["pose_rot"] + w * rot_err
+        per_iteration.update({f"pose_verts_it{i}": verts_err, f"pose_rot_it{i}": rot_err,
+                              f"pose_trans_it{i}": trans_err})
+    return per_iteration
+
+
 def compute_losses(out: dict, batch: dict, cfg: LossConfig) -> tuple[Tensor, dict[str, Tensor]]:
     """Total training loss and its named terms.
 
@@ -272,41 +314,7 @@ def compute_losses(out: dict, batch: dict, cfg: LossConfig) -> tuple[Tensor, dic
         err = (pred["force_dir"].float() - dir_gt).square().sum(dim=-1)
         terms["force_dir"] = terms["force_dir"] + _masked_mean(err, target * weight)
 
-    poses = out["pose"]
-    w_iter = _iteration_weights(len(poses), cfg, device)
-    R_gt = batch["obj_rot"].to(device).float()
-    t_gt = batch["obj_trans"].to(device).float()
-    verts_gt = batch["obj_verts"].to(device).float()
-    template = batch["obj_template"].to(device).float()
-    if obj_vertex is None:
-        c_T = template.mean(dim=1)
-    else:
-        w_v = obj_vertex.float()[..., None]
-        c_T = (template * w_v).sum(dim=1) / w_v.sum(dim=1).clamp_min(1.0)
-    centre_gt = t_gt + (R_gt @ c_T[..., None])[..., 0]
-    scale = cfg.length_scale_m
-    per_iteration = {}
-
-    def sample_mean(x: Tensor, per_vertex: Tensor | None = None) -> Tensor:
-        """Mean over the real samples (and vertices) of a padded batch, else the plain mean."""
-        if sample is None and per_vertex is None:
-            return x.mean()
-        w = torch.ones_like(x) if sample is None else sample.view(-1, *[1] * (x.ndim - 1))
-        return _masked_mean(x, w if per_vertex is None else w * per_vertex)
-
-    vertex_weight = None if obj_vertex is None else obj_vertex.float()
-    for i, (w, pose) in enumerate(zip(w_iter, poses)):
-        verts_err = sample_mean(((pose["verts"].float() - verts_gt) / scale).square().sum(-1),
-                                vertex_weight)
-        centre = pose["t"].float() + (pose["R"].float() @ c_T[..., None])[..., 0]
-        trans_err = sample_mean(((centre - centre_gt) / scale).square().sum(-1))
-        rot_err = sample_mean(geodesic_distance(pose["R"].float(), R_gt))
-        terms["pose_verts"] = terms["pose_verts"] + w * verts_err
-        terms["pose_trans"] = terms["pose_trans"] + w * trans_err
-        terms["pose_rot"] = terms["pose_rot"] + w * rot_err
-        per_iteration.update({f"pose_verts_it{i}": verts_err, f"pose_rot_it{i}": rot_err,
-                              f"pose_trans_it{i}": trans_err})
-
+    per_iteration = _pose_terms(out["pose"], batch, cfg, terms, sample, obj_vertex)
     total = (cfg.w_contact * (terms["contact_bce"] + cfg.w_vcb * terms["contact_vcb"]
                               + cfg.w_contact_reg * terms["contact_reg"]
                               + cfg.w_smooth * terms["contact_smooth"])
