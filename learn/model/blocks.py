@@ -15,14 +15,24 @@ the object) still has a well-defined softmax. Invalid hands are excluded without
 head dimension gets one extra channel, 1 in every query and `MASK_SCORE / scale` in every
 invalid key (0 in valid ones), so an invalid key's score drops by `-MASK_SCORE` and its softmax
 weight is exactly 0 in float32 (`exp(-1e4)` underflows) for any scores of realistic size.
+
+Also here: the per-vertex input embedding and output heads around the blocks
+(`VertexEmbedding`, `VertexHeads`).
 """
 
 from __future__ import annotations
+
+import functools
 
 import torch
 import torch.nn.functional as F
 from jaxtyping import Bool, Float
 from torch import Tensor, nn
+from torch.utils.checkpoint import (
+    CheckpointPolicy,
+    checkpoint,
+    create_selective_checkpoint_contexts,
+)
 
 from egophi.learn.model.graph import GraphAttention, NeighborTable
 
@@ -53,6 +63,28 @@ def masked_attention(q: Float[Tensor, "B H Lq Dh"], k: Float[Tensor, "B H Lk Dh"
                   dim=-1)
     v = F.pad(v, (0, _MASK_CHANNELS))
     return F.scaled_dot_product_attention(q, k, v, scale=scale)[..., :dh]
+
+
+_aten = torch.ops.aten
+#: Ops whose outputs `recompute_cheap` keeps: the Linear layers' matmuls. Not `bmm`: the GAT
+#: aggregate's per-vertex `(H, K) @ (K, d)` products are the cheap, wide part it recomputes.
+_KEEP = frozenset({_aten.mm.default, _aten.addmm.default})
+
+
+def _keep_matmuls(ctx, op, *args, **kwargs) -> CheckpointPolicy:
+    return CheckpointPolicy.MUST_SAVE if op in _KEEP else CheckpointPolicy.PREFER_RECOMPUTE
+
+
+def recompute_cheap(fn, *args):
+    """`fn(*args)`, saving for backward only the region's inputs and its matmul outputs; the
+    rest (activations, gathers, the GAT aggregate) is recomputed in backward from them
+    (selective activation checkpointing, `torch.utils.checkpoint`). Plain `fn(*args)` when no
+    gradient is recorded."""
+    if not torch.is_grad_enabled():
+        return fn(*args)
+    return checkpoint(fn, *args, use_reentrant=False,
+                      context_fn=functools.partial(create_selective_checkpoint_contexts,
+                                                   _keep_matmuls))
 
 
 def context_meshes(mesh: str) -> tuple[str, ...]:
@@ -145,11 +177,13 @@ class InteractionBlock(nn.Module):
       num_heads: H.
       ffn_ratio: FFN hidden width / d.
       negative_slope: GAT LeakyReLU slope.
+      recompute: `ModelConfig.selective_recompute` (`recompute_cheap` around the GAT and the FFN).
     """
 
     def __init__(self, dim: int, num_heads: int, ffn_ratio: int = 4,
-                 negative_slope: float = 0.2):
+                 negative_slope: float = 0.2, recompute: bool = False):
         super().__init__()
+        self.recompute = recompute
         self.layers = nn.ModuleDict(
             {m: MeshLayers(dim, num_heads, ffn_ratio, negative_slope) for m in MESHES})
 
@@ -168,14 +202,15 @@ class InteractionBlock(nn.Module):
         Returns:
           mesh -> `(B, V_m, D)` updated features.
         """
-        g = {m: self.layers[m].norm_gat(feats[m] + self.layers[m].gat(feats[m], graphs[m]))
+        run = recompute_cheap if self.recompute else (lambda fn, *args: fn(*args))
+        g = {m: self.layers[m].norm_gat(feats[m] + run(self.layers[m].gat, feats[m], graphs[m]))
              for m in MESHES}
         out = {}
         for m in MESHES:
             layer = self.layers[m]
             context = torch.cat([g[o] for o in context_meshes(m)], dim=1)
             a = layer.norm_cross(g[m] + layer.cross(g[m], context, key_masks[m]))
-            out[m] = layer.norm_ffn(a + layer.ffn(a))
+            out[m] = layer.norm_ffn(a + run(layer.ffn, a))
         return out
 
     def flops(self, num_vertices: dict[str, int], num_edges: dict[str, int]) -> dict[str, int]:
@@ -188,3 +223,69 @@ class InteractionBlock(nn.Module):
             total["cross_attention"] += layer.cross.flops(num_vertices[m], keys)
             total["ffn"] += layer.ffn_flops(num_vertices[m])
         return total
+
+
+class VertexEmbedding(nn.Module):
+    """Visual feature + k geometric 3-vectors -> one d-dim vertex embedding (Linear, GELU)."""
+
+    def __init__(self, visual_dim: int, num_geometry: int, dim: int):
+        super().__init__()
+        self.visual = nn.Linear(visual_dim, dim)
+        self.geometry = nn.ModuleList(nn.Linear(3, dim) for _ in range(num_geometry))
+        self.fuse = nn.Linear((1 + num_geometry) * dim, dim)
+
+    def forward(self, visual: Float[Tensor, "B V C"], *geometry: Float[Tensor, "B V 3"]
+                ) -> Float[Tensor, "B V D"]:
+        parts = [self.visual(visual)] + [lin(g.to(visual.dtype))
+                                         for lin, g in zip(self.geometry, geometry, strict=True)]
+        return F.gelu(self.fuse(torch.cat(parts, dim=-1)))
+
+    def flops(self, num_vertices: int) -> int:
+        """Forward FLOPs for one sample."""
+        d = self.fuse.out_features
+        return 2 * num_vertices * d * (self.visual.in_features + 3 * len(self.geometry)
+                                       + self.fuse.in_features)
+
+
+def _mlp(dim_in: int, dim_hidden: int, dim_out: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(dim_in, dim_hidden), nn.GELU(), nn.Linear(dim_hidden, dim_out))
+
+
+class VertexHeads(nn.Module):
+    """Per-vertex contact logit, magnitude logit and direction (three MLPs d -> d/2 -> k)."""
+
+    def __init__(self, dim: int):
+        super().__init__()
+        self.contact = _mlp(dim, dim // 2, 1)
+        self.magnitude = _mlp(dim, dim // 2, 1)
+        self.direction = _mlp(dim, dim // 2, 3)
+
+    def forward(self, h: Float[Tensor, "B V D"], prior_logit: Tensor | None = None,
+                typical: Tensor | None = None) -> dict[str, Tensor]:
+        """Output dict of one mesh (float32): see `EgoPHI.forward`.
+
+        Args:
+          h: vertex features.
+          prior_logit: optional (V,) log-odds added to the contact logits.
+          typical: optional typical magnitude (scalar or (V,)); then `mag = typical * exp(head)`
+            (clamped to [-10, 5] in the exponent), else `sigmoid(head)`.
+        """
+        logit = self.contact(h)[..., 0].float()
+        if prior_logit is not None:
+            logit = logit + prior_logit.float()
+        contact = torch.sigmoid(logit)
+        raw_mag = self.magnitude(h)[..., 0].float()
+        if typical is None:
+            mag = torch.sigmoid(raw_mag)
+        else:
+            mag = typical.float() * torch.exp(raw_mag.clamp(-10.0, 5.0))
+        raw = self.direction(h).float()
+        direction = raw / raw.norm(dim=-1, keepdim=True).clamp_min(1e-6)
+        force = (contact * mag)[..., None] * direction
+        return {"contact_logit": logit, "contact": contact, "force_mag": mag,
+                "force_dir": direction, "force": force}
+
+    def flops(self, num_vertices: int) -> int:
+        """Forward FLOPs for one sample."""
+        d = self.contact[0].in_features
+        return 2 * num_vertices * (3 * d * (d // 2) + (d // 2) * (1 + 1 + 3))
