@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from egophi.sim.geometry import triangles as tg
 from egophi.sim.geometry import winding as wd
 from egophi.sim.geometry.tri_grid import (
     ACTIVE,

@@ -174,7 +174,7 @@ def settle_rows(sa, ex: ExactArrays, p, Ra, need, dists, faces, tied):
         pts, Rr = p[ic], Ra[ic]
 
         def put(a, v):
-            return jnp.concatenate([a, a[:1]]).at[idx].set(v)[:N]
+            return a.at[idx].set(v, mode="drop")  # idx == N: no row (dropped, no copy)
 
         out = [], [], []
         for i, (ids, mv) in enumerate(zip(ex.part_faces, ex.grid_moving)):
@@ -238,7 +238,7 @@ def winding_rows(sa, ex, p, Ra, need):
         sel = need & (rank >= j * K) & (rank < (j + 1) * K)
         idx = jnp.nonzero(sel, size=K, fill_value=M)[0]
         wk = winding_all(sa, ex, p[jnp.minimum(idx, M - 1)], Ra)
-        return j + 1, jnp.concatenate([w, w[:1]]).at[idx].set(wk)[:M]
+        return j + 1, w.at[idx].set(wk, mode="drop")
 
     # the carry varies like the rows (shard_map types the loop's carry by that)
     _, w = jax.lax.while_loop(lambda c: c[0] * K < n, body, (jnp.zeros_like(n),
