@@ -163,13 +163,11 @@ def settle_rows(sa, ex: ExactArrays, p, Ra, need, dists, faces, tied):
     """
     N = p.shape[0]
     R = min(BRUTE_CHUNK, N)
-    rank = jnp.cumsum(need) - 1
-    n = jnp.sum(need)
+    order, n = _packed(need)
 
     def body(carry):
         j, dists, faces, tied = carry
-        idx = jnp.nonzero(need & (rank >= j * R) & (rank < (j + 1) * R), size=R,
-                          fill_value=N)[0]
+        idx = _chunk(order, n, j, R)
         ic = jnp.minimum(idx, N - 1)
         pts, Rr = p[ic], Ra[ic]
 
@@ -218,6 +216,19 @@ def winding_all(sa, ex, p, Ra):
     return w
 
 
+def _packed(need):
+    """(order, n): the row ids with `need` first, in row order (one stable sort), and how many."""
+    return jnp.argsort(~need, stable=True).astype(jnp.int32), jnp.sum(need, dtype=jnp.int32)
+
+
+def _chunk(order, n, j, size: int):
+    """Row ids of step `j` of a loop over the `n` packed rows, `size` per step; the row count
+    (out of range: dropped by the scatters) past the end."""
+    pos = j * size + jnp.arange(size, dtype=jnp.int32)
+    N = order.shape[0]
+    return jnp.where(pos < n, order[jnp.minimum(pos, N - 1)], N)
+
+
 WIND_ROWS = 16  # rows per step of the on-device inside test of rows whose features disagree
 
 
@@ -230,13 +241,11 @@ def winding_rows(sa, ex, p, Ra, need):
     p, Ra = jax.lax.stop_gradient(p), jax.lax.stop_gradient(Ra)
     M = p.shape[0]
     K = min(WIND_ROWS, M)
-    rank = jnp.cumsum(need) - 1
-    n = jnp.sum(need)
+    order, n = _packed(need)
 
     def body(carry):
         j, w = carry
-        sel = need & (rank >= j * K) & (rank < (j + 1) * K)
-        idx = jnp.nonzero(sel, size=K, fill_value=M)[0]
+        idx = _chunk(order, n, j, K)
         wk = winding_all(sa, ex, p[jnp.minimum(idx, M - 1)], Ra)
         return j + 1, w.at[idx].set(wk, mode="drop")
 

@@ -292,8 +292,11 @@ def object_contact(ov: np.ndarray, contact: np.ndarray, hands: list, tau: float)
     vptr = np.concatenate([[0], np.cumsum(vn)]).astype(np.int64)
     tptr = np.concatenate([[0], np.cumsum(tn)]).astype(np.int64)
     ov = np.ascontiguousarray(ov, np.float64)
-    gp, vi, how, pi, ti = _mask_pass(ov, contact, cf, np.ascontiguousarray(hv), hf, vptr, tptr,
-                                     closed, float(tau))
+    c = np.ascontiguousarray(contact)  # the compiled pass takes C-ordered arrays only
+    cf, hv, hf, vptr, tptr, closed = map(np.ascontiguousarray, (cf, hv, hf, vptr, tptr, closed))
+    gp, vi, how, pi, ti = _mask_pass(ov, c, cf, hv, hf, vptr, tptr, closed, float(tau))
+    if c is not contact:
+        contact[...] = c
     x = ov[cf[gp], vi]
     mark = np.zeros(len(gp), bool)
     rest = np.flatnonzero(how == SHEET)
