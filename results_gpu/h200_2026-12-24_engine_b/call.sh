@@ -1,0 +1,3 @@
+set -u
+export FRAMES=8192 BATCHES="1024" REPEATS=2 ERR=96 T_SYNTH=60 T_BENCH=440 SYNTH_SEQS=4 SYNTH_FRAMES=64
+bash scripts/gpu_engine.sh 2>&1 | tail -n 80
