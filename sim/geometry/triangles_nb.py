@@ -96,18 +96,23 @@ def closest_bary(px, py, pz, ax, ay, az, bx, by, bz, cx, cy, cz):
     return 1 - v - w, v, w
 
 
-@numba.njit("float64(float64, float64, float64, float64[:, ::1], int64, int64, int64)",
-            cache=True, nogil=True)
-def dist2(px, py, pz, verts, i, j, k):
-    """Squared distance from p to the triangle (verts[i], verts[j], verts[k]) (the closest
-    point of `closest_bary`, as `closest_point_xp` computes it)."""
+@numba.njit(cache=True, nogil=True)
+def closest_offset(px, py, pz, verts, i, j, k):
+    """(p - q, the barycentrics of q) for q the closest point of the triangle (verts[i],
+    verts[j], verts[k]) to p (`closest_bary`, q as `closest_point_xp` computes it)."""
     ax, ay, az = verts[i, 0], verts[i, 1], verts[i, 2]
     bx, by, bz = verts[j, 0], verts[j, 1], verts[j, 2]
     cx, cy, cz = verts[k, 0], verts[k, 1], verts[k, 2]
     u, v, w = closest_bary(px, py, pz, ax, ay, az, bx, by, bz, cx, cy, cz)
-    dx = px - (u * ax + v * bx + w * cx)
-    dy = py - (u * ay + v * by + w * cy)
-    dz = pz - (u * az + v * bz + w * cz)
+    return (px - (u * ax + v * bx + w * cx), py - (u * ay + v * by + w * cy),
+            pz - (u * az + v * bz + w * cz), u, v, w)
+
+
+@numba.njit("float64(float64, float64, float64, float64[:, ::1], int64, int64, int64)",
+            cache=True, nogil=True)
+def dist2(px, py, pz, verts, i, j, k):
+    """Squared distance from p to the triangle (verts[i], verts[j], verts[k])."""
+    dx, dy, dz = closest_offset(px, py, pz, verts, i, j, k)[:3]
     return dx * dx + dy * dy + dz * dz
 
 
@@ -124,14 +129,8 @@ def says_inside(points, face, verts, faces, pn_face, pn_edge, pn_vert, eps):
     for n in range(len(points)):
         t = face[n]
         i, j, k = faces[t, 0], faces[t, 1], faces[t, 2]
-        px, py, pz = points[n, 0], points[n, 1], points[n, 2]
-        ax, ay, az = verts[i, 0], verts[i, 1], verts[i, 2]
-        bx, by, bz = verts[j, 0], verts[j, 1], verts[j, 2]
-        cx, cy, cz = verts[k, 0], verts[k, 1], verts[k, 2]
-        w0, w1, w2 = closest_bary(px, py, pz, ax, ay, az, bx, by, bz, cx, cy, cz)
-        ux = px - (w0 * ax + w1 * bx + w2 * cx)
-        uy = py - (w0 * ay + w1 * by + w2 * cy)
-        uz = pz - (w0 * az + w1 * bz + w2 * cz)
+        ux, uy, uz, w0, w1, w2 = closest_offset(points[n, 0], points[n, 1], points[n, 2], verts,
+                                                i, j, k)
         nz = (w0 == 0) + (w1 == 0) + (w2 == 0)
         if nz == 0:
             nx, ny, nzz = pn_face[t, 0], pn_face[t, 1], pn_face[t, 2]

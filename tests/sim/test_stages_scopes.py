@@ -18,5 +18,5 @@ def test_batched_stage_carries_its_name_into_the_program():
 
 
 def test_stage_names_are_the_pipeline():
-    assert [s.__name__ for s in STAGES] == ["broad_phase", "candidates", "exact_query", "penalty",
-                                            "reactions", "object_mask_stage"]
+    assert [s.__name__ for s in STAGES] == ["broad_phase", "candidates", "settle", "exact_query",
+                                            "penalty", "reactions", "object_mask_stage"]
