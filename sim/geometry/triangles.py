@@ -28,13 +28,11 @@ _DEGENERATE_EPS_FACTOR = 64.0
 # squared distances differ by at most this (relative, absolute m^2): a window wider than float32
 # rounding, the same in the float64 reference and the float32 engines (`ties`), so that a sign
 # which a rounding-size change could flip is decided by the inside test in both.
-TIE_REL2 = 1e-5
-TIE_ABS2 = 1e-14
+TIE_REL2, TIE_ABS2 = 1e-5, 1e-14
 
 
 def ties(best2, second2):
-    """The runner-up (squared distance `second2`) is as close as the best (`best2`) within the
-    tie window (`TIE_REL2`, `TIE_ABS2`); any array module."""
+    """The runner-up (squared distance `second2`) ties with the best (`best2`); any xp."""
     return second2 <= best2 * (1 + TIE_REL2) + TIE_ABS2
 
 

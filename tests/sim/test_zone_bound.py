@@ -97,9 +97,9 @@ def _counting(monkeypatch):
     calls = []
     real = bm.jitted_labeller
 
-    def counted(zone, device=None, brute=None):
+    def counted(zone, device=None):
         calls.append(tuple(zone))
-        return real(zone, device, brute)
+        return real(zone, device)
 
     monkeypatch.setattr(bm, "jitted_labeller", counted)
     return calls
