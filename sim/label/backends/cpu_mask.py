@@ -9,7 +9,7 @@ chunk (a uniform grid of each copy's triangle boxes):
   * a hand triangle closer than `tau` (exact point-triangle distances): `s < tau`;
   * closed hands (every edge used once in each direction), no triangle within `tau`: the
     closest sheet's pseudo-normal sign where it is certain (every equally close triangle says
-    inside through a manifold, non-tangent feature; `_inside_by_sheet`, numpy, over the
+    inside through a manifold, non-tangent feature; `_side_by_sheet`, numpy, over the
     triangles within the nearest hand vertex's distance that the pass lists). No ray-parity
     shortcut: a hand that folds over itself (fingers through each other, a self-intersecting
     scan) can have a closest sheet that says inside where the winding number is 0.
@@ -36,12 +36,14 @@ def hand_closed(faces: np.ndarray, num_verts: int) -> bool:
     return tg.ambiguous_features(faces, topo, np.ones(len(faces), bool))[2]
 
 
-def _inside_by_sheet(points, gp, hv, gv, faces, pi, ti) -> np.ndarray:
-    """(N,) bool: the closest sheet of the point's hand (copy `gp` of the hands `hv` (V, 3),
-    vertex copies `gv`, `faces` (T, 3) into `hv`) says inside (pseudo-normal of the closest
-    feature, as `reference_query(..., union=False)`), where that is certain; False where the
-    sign is positive or not certain (open or non-manifold feature, nearly tangent approach,
-    equally close triangles voting differently): the caller asks the reference for those.
+def _side_by_sheet(points, gp, hv, gv, faces, pi, ti) -> tuple[np.ndarray, np.ndarray]:
+    """(inside (N,), outside (N,)): the closest sheet of the point's hand (copy `gp` of the
+    hands `hv` (V, 3), vertex copies `gv`, `faces` (T, 3) into `hv`) says so (pseudo-normal of
+    the closest feature, as `reference_query(..., union=False)`), where that is certain: every
+    equally close triangle (the reference's tie window, `triangles.ties`) agrees through a
+    manifold, non-tangent feature. Neither where it is not certain (open or non-manifold
+    feature, nearly tangent approach, equally close triangles voting differently): the caller
+    asks the reference for those.
 
     `pi`, `ti`: (point, face) pairs grouped by point: for each point every face of its copy
     within the distance to its nearest hand vertex (an upper bound of the distance; widened
@@ -51,8 +53,9 @@ def _inside_by_sheet(points, gp, hv, gv, faces, pi, ti) -> np.ndarray:
     from egophi.sim.physics.reference import _signs
 
     out = np.zeros(len(points), bool)
+    outside = np.zeros(len(points), bool)
     if not len(pi):
-        return out
+        return out, outside
     # the searched faces and every face around their (welded) corners: their pseudo-normals
     # and open / non-manifold features are those of the whole mesh
     welded = weld_map(np.column_stack([hv, gv]))[faces]  # welded within each copy only
@@ -70,7 +73,7 @@ def _inside_by_sheet(points, gp, hv, gv, faces, pi, ti) -> np.ndarray:
     good = ~degenerate[ti]  # by point, then by face id (the reference's order)
     pi, ti = pi[good], ti[good]
     if not len(pi):
-        return out
+        return out, outside
     x = points[pi]
     t = hv[wf[ti]]
     q, bary = tg.closest_point_xp(np, x, t[:, 0], t[:, 1], t[:, 2])
@@ -79,11 +82,15 @@ def _inside_by_sheet(points, gp, hv, gv, faces, pi, ti) -> np.ndarray:
     best = np.full(len(points), np.inf)
     best[pi[seg]] = np.minimum.reduceat(d, seg)
     sign, _, amb = _signs(x, q, bary, ti, pseudo, wf, edge_bad, vert_bad)
-    tie = d <= best[pi] * (1 + 1e-9) + 1e-12
+    tie = tg.ties(best[pi] * best[pi], d * d)  # the reference's window
     neg = np.ones(len(points), bool)
+    pos = np.ones(len(points), bool)
     np.logical_and.at(neg, pi[tie], (sign[tie] < 0) & ~amb[tie])
-    out[np.unique(pi)] = neg[np.unique(pi)]
-    return out
+    np.logical_and.at(pos, pi[tie], (sign[tie] > 0) & ~amb[tie])
+    has = np.unique(pi)
+    out[has] = neg[has]
+    outside[has] = pos[has]
+    return out, outside
 
 
 
@@ -217,7 +224,7 @@ def _mask_pass(ov, contact, cf, hv, hf, vptr, tptr, closed, tau):
     Returns:
       (copy, vertex, outcome) of every candidate not MARKED (rows, by copy then vertex), and
       (row, face) pairs of the SHEET rows: every face of the copy within the distance to its
-      nearest vertex (widened by 2 `SLACK`), a superset of the faces `_inside_by_sheet` needs.
+      nearest vertex (widened by 2 `SLACK`), a superset of the faces `_side_by_sheet` needs.
     """
     K, V = len(cf), ov.shape[1]
     rk, rv, ro = np.empty(K * V, np.int64), np.empty(K * V, np.int64), np.empty(K * V, np.int64)
@@ -300,13 +307,13 @@ def object_contact(ov: np.ndarray, contact: np.ndarray, hands: list, tau: float)
     x = ov[cf[gp], vi]
     mark = np.zeros(len(gp), bool)
     rest = np.flatnonzero(how == SHEET)
-    if len(rest):  # inside (or unsure), farther than tau: the closest sheet's sign if certain
+    if len(rest):  # farther than tau: the closest sheet's sign where it is certain
         gv = np.repeat(np.arange(len(cf)), vn)
         order = np.lexsort((ti, pi))  # by point, then face id (the reference's order)
         pi, ti = np.searchsorted(rest, pi[order]), ti[order]
-        sure = _inside_by_sheet(x[rest], gp[rest], hv, gv, hf, pi, ti)
-        mark[rest[sure]] = True
-        rest = rest[~sure]
+        inside, outside = _side_by_sheet(x[rest], gp[rest], hv, gv, hf, pi, ti)
+        mark[rest[inside]] = True
+        rest = rest[~(inside | outside)]
     rest = np.concatenate([rest, np.flatnonzero(how == REFERENCE)])
     for k in np.unique(gp[rest]):  # the reference, hand by hand
         sel = rest[gp[rest] == k]
