@@ -17,19 +17,33 @@ seconds where the whole graph takes minutes, but the glue between the regions st
 
 from __future__ import annotations
 
-import functools
+import types
+import warnings
 from collections.abc import Callable
 
 import torch
 from torch import nn
 
 
-def _call_block(block: nn.Module, *args):
-    return type(block).forward(block, *args)
+# One region function per block class, bound to each of its blocks: a region is reused across
+# the calls of one function, and dynamo traces a bound method with the block as `self`.
+_REGIONS: dict[type, Callable] = {}
 
 
-# One region function for every block: a region is reused across the calls of one function.
-_block_region = torch.compiler.nested_compile_region(_call_block)
+def _region(cls: type) -> Callable:
+    if cls not in _REGIONS:
+        _REGIONS[cls] = torch.compiler.nested_compile_region(cls.forward)
+    return _REGIONS[cls]
+
+
+# Nested regions whose blocks hold custom autograd Functions fail to trace on torch 2.11
+# (dynamo's subgraph dedup reads a missing `example_value`); verified on 2.14.
+REGIONS_MIN_TORCH = (2, 14)
+
+
+def regions_supported() -> bool:
+    """Whether this torch traces the network's blocks as nested compile regions."""
+    return tuple(int(p) for p in torch.__version__.split("+")[0].split(".")[:2]) >= REGIONS_MIN_TORCH
 
 
 def mark_regions(model: nn.Module) -> list[nn.Module]:
@@ -44,7 +58,7 @@ def mark_regions(model: nn.Module) -> list[nn.Module]:
     net = getattr(model, "module", model)
     blocks = [*net.pose_blocks, *net.force_blocks, *net.backbone.vit.blocks]
     for block in blocks:
-        block.forward = functools.partial(_block_region, block)
+        block.forward = types.MethodType(_region(type(block)), block)
     return blocks
 
 
@@ -58,7 +72,7 @@ def compile_step(model: nn.Module, loss_fn: Callable, loss_cfg, **options) -> Ca
 
     Args:
       model: the network (its parameters are graph inputs: training updates them in place);
-        its blocks become nested compile regions (`mark_regions`).
+        its blocks become nested compile regions (`mark_regions`) where `regions_supported`.
       loss_fn: `(outputs, batch, loss_cfg) -> (total, terms)` (`learn.model.losses`).
       loss_cfg: passed to `loss_fn`.
       **options: `torch.compile` options (`mode`, `backend`, ...).
@@ -68,7 +82,12 @@ def compile_step(model: nn.Module, loss_fn: Callable, loss_cfg, **options) -> Ca
     """
     options.setdefault("fullgraph", True)
     options.setdefault("dynamic", False)
-    mark_regions(model)
+    if regions_supported():
+        mark_regions(model)
+    else:
+        warnings.warn(f"torch {torch.__version__} cannot trace the blocks as nested compile "
+                      f"regions (needs >= {'.'.join(map(str, REGIONS_MIN_TORCH))}): the graph "
+                      "is unrolled and compiles several times slower", stacklevel=2)
 
     def forward_losses(batch: dict, prepared: tuple[dict, dict]):
         return loss_fn(model(batch, prepared=prepared), batch, loss_cfg)

@@ -117,7 +117,7 @@ def test_compiled_step_compiles_once_per_bucket():
     """Two object sizes of one bucket, and a short last batch padded to the batch size, run
     through `compile_step` (dynamic=False) with one compilation, its blocks nested regions;
     another bucket adds one."""
-    from egophi.learn.model.compile import compile_step
+    from egophi.learn.model.compile import compile_step, regions_supported
 
     compiles = []
 
@@ -140,7 +140,7 @@ def test_compiled_step_compiles_once_per_bucket():
     gm = compiles[0]
     calls = [n for n in gm.graph.nodes if "invoke_subgraph" in str(n.target)]
     subgraphs = [name for name, _ in gm.named_children() if name.startswith("subgraph")]
-    assert (len(calls), len(subgraphs)) == (3 + 2, 2)
+    assert (len(calls), len(subgraphs)) == ((3 + 2, 2) if regions_supported() else (0, 0))
     other = pad_batch(_batch(3, 150, seed=4), 128, batch_size=3)
     step(other, net.prepare(other))[0].backward()
     assert len(compiles) == 2
