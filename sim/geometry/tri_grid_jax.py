@@ -260,15 +260,39 @@ def query_part(ga: GridArrays, tri, points):
             (flags & INSIDE) > 0)
 
 
+BRUTE_FACES = 256  # faces per step of `brute_nearest`'s scan, shared by all its points
+
+
 def brute_nearest(points, tri, face_ids):
     """Nearest of the faces `face_ids` (F,) for each point by brute force (exact at any depth).
+
+    A scan over `BRUTE_FACES` faces per step: each step's triangle terms are computed once and
+    broadcast against every point (no per-point gather), the two best merged as one sequential
+    scan in face order would keep them (`_merge_earlier_first`).
 
     Returns (dist (M,), face (M,) global id, -1 if `face_ids` is empty; tie (M,) an equally
     close second face, -1 if none).
     """
-    M = points.shape[0]
-    cand = jnp.broadcast_to(face_ids[None], (M, face_ids.shape[0]))
-    best2, face, second2, face2 = _scan_min(points, tri, cand)
+    F = face_ids.shape[0]
+    C = max(1, min(BRUTE_FACES, F))
+    ids = jnp.concatenate([face_ids.astype(jnp.int32), jnp.full(((-F) % C,), -1, jnp.int32)])
+    if ids.shape[0] == 0:
+        ids = jnp.full((C,), -1, jnp.int32)
+    ids = ids.reshape(-1, C)
+    p = tuple(points[:, None, i] for i in range(3))  # (M, 1) each
+
+    def body(carry, idc):
+        t = tri[jnp.maximum(idc, 0)]  # (C, 3, 3)
+        corners = tuple(tuple(t[None, :, k, i] for i in range(3)) for k in range(3))
+        d2 = jnp.where(idc >= 0, closest_dist2_components(p, *corners), jnp.inf)
+        d2 = jnp.where(jnp.isnan(d2), jnp.inf, d2)  # never chosen, as a scan's `<` would
+        found = _chunk_top2(d2, jnp.broadcast_to(idc[None], d2.shape))
+        return _merge_earlier_first(carry, found), None
+
+    zero = jnp.zeros_like(points[:, 0])
+    none = jnp.zeros_like(zero, dtype=jnp.int32) - 1
+    (best2, face, second2, face2), _ = jax.lax.scan(body, (zero + jnp.inf, none,
+                                                           zero + jnp.inf, none), ids)
     return jnp.sqrt(best2), face, jnp.where(ties(best2, second2), face2, -1)
 
 

@@ -145,7 +145,7 @@ def part_nearest(sa, ex: ExactArrays, pstop, row_ok, Ra):
     return dists, faces, tied, deep, unc
 
 
-BRUTE_CHUNK = 256  # uncertain rows of a batch brute-forced per step of `settle_rows`
+BRUTE_CHUNK = 2048  # uncertain rows of a batch brute-forced per step of `settle_rows`
 
 
 def settle_rows(sa, ex: ExactArrays, p, Ra, need, dists, faces, tied):
