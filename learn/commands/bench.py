@@ -260,8 +260,8 @@ class _Point:
             row["mfu"] = achieved / self.peak if self.peak else None
         except torch.OutOfMemoryError:
             row["oom"] = True
-        except RuntimeError as e:  # a capture that fails is a result of that row
-            if not cuda_graph:
+        except (RuntimeError, torch._dynamo.exc.FailOnRecompileLimitHit) as e:
+            if not cuda_graph:  # a capture that fails is a result of that row
                 raise
             row["error"] = f"{type(e).__name__}: {str(e).splitlines()[0][:200]}"
         batch = None
@@ -280,8 +280,8 @@ class _Point:
             return time_predict(model, one, self.predict_steps, self.amp, cuda_graph)
         except torch.OutOfMemoryError:
             return {"oom": True}
-        except RuntimeError as e:  # a capture that fails is a result of that row
-            if not cuda_graph:
+        except (RuntimeError, torch._dynamo.exc.FailOnRecompileLimitHit) as e:
+            if not cuda_graph:  # a capture that fails is a result of that row
                 raise
             return {"error": f"{type(e).__name__}: {str(e).splitlines()[0][:200]}"}
 
