@@ -1,7 +1,7 @@
 """Top device kernels of the compiled exact `mjx` labeller, and its device frames/s.
 
   python3 scripts/gpu_engine_profile.py --out DIR [--object box_lid] [--frames 4096]
-      [--batch 1024] [--hand-verts 778] [--device gpu] [--top 15]
+      [--batch 1024] [--hand-verts 778] [--object-verts N] [--device gpu] [--top 15]
 
 Labels `bench`'s seeded frames (`bench.frames.make_frames`) with the labeller the `label`
 command compiles (`MjxExecutor`, the zone sizes its host bounds pick, grown as `label` grows
@@ -68,6 +68,8 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=4096)
     ap.add_argument("--batch", type=int, default=1024)
     ap.add_argument("--hand-verts", type=int, default=778)
+    ap.add_argument("--object-verts", type=int, default=None,
+                    help="upsample the object to about this many vertices (`bench --object-verts`)")
     ap.add_argument("--device", default="gpu")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--top", type=int, default=15)
@@ -80,7 +82,7 @@ def main() -> None:
 
     import jax
 
-    from egophi.sim.bench.frames import make_frames
+    from egophi.sim.bench.frames import make_frames, upsample_object
     from egophi.sim.bench.metrics import device_call_seconds
     from egophi.sim.label.backends import mjx as backend_mjx
     from egophi.sim.objects.load import load_object
@@ -88,11 +90,13 @@ def main() -> None:
     from egophi.sim.scene.build import build_scene
 
     obj = load_object(args.object)
+    if args.object_verts:
+        obj = upsample_object(obj, args.object_verts)
     frames = make_frames(obj, args.frames, seed=0, hand_verts=args.hand_verts)
     seq = frames.sequence
     params = ContactParams()
     t0 = time.perf_counter()
-    scene = build_scene(seq.object, tempfile.mkdtemp(), progress=False)
+    scene = build_scene(obj, tempfile.mkdtemp(), sequence=seq, progress=False)
     build_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     ex = backend_mjx.MjxExecutor(seq, scene, params, batch=args.batch, device=args.device)
@@ -151,7 +155,7 @@ def main() -> None:
         "overflow_frames": int(out["overflow"].sum()), "fallback_frames": int(out["fallback"].sum()),
         "profiled_device_us": round(total_us, 1), "kernels": rows, "tri_chunk_sweep": sweep,
     }
-    lines = [f"{args.object}, {args.hand_verts}-vertex hands, {B} frames per call on "
+    lines = [f"{args.object} ({obj.num_verts} vertices), {args.hand_verts}-vertex hands, {B} frames per call on "
              f"{res['device_kind'] or res['device']}: {res['frames_per_s']} frames/s on the device "
              f"(best of {args.repeats}), compile {compile_s:.1f} s (+ {sum(grown):.1f} s to grow {ex.zone} -> {zone}), fallback "
              f"{res['fallback_frames']}, overflow {res['overflow_frames']}",
