@@ -122,12 +122,15 @@ def hand_batch(hv, faces, edge_bad, vert_bad) -> HandBatch:
     pseudo = jax.vmap(lambda h: surface_query.mesh_pseudonormals(h, faces, xp=jnp))(hv)
     flat = type(pseudo)(*(x.reshape((-1,) + x.shape[2:]) for x in pseudo))
     tri = hv[:, fac]  # (B, T, 3, 3)
-    corners = tuple(tuple(tri[..., k, i] for i in range(3)) for k in range(3))
-    terms = jnp.stack(_flat_terms(triangle_terms(*corners)), -1)  # (B, T, TERMS)
-    n = -(-T // TRI_CHUNK)
-    padded = jnp.concatenate([terms, jnp.full((B, n * TRI_CHUNK - T, TERMS), jnp.nan,
-                                              terms.dtype)], 1)
-    steps = padded.reshape(B, n, TRI_CHUNK, TERMS).transpose(1, 0, 3, 2)
+    n, C = -(-T // TRI_CHUNK), TRI_CHUNK
+    # the corners (9 channels) laid out by scan step, then the terms computed in that layout:
+    # no transpose of the 30-channel table
+    padded = jnp.concatenate([tri, jnp.zeros((B, n * C - T, 3, 3), tri.dtype)], 1)
+    by_step = padded.reshape(B, n, C, 3, 3).transpose(1, 0, 3, 4, 2)  # (n, B, 3, 3, C)
+    corners = tuple(tuple(by_step[:, :, k, i] for i in range(3)) for k in range(3))
+    terms = jnp.stack(_flat_terms(triangle_terms(*corners)), 2)  # (n, B, TERMS, C)
+    real = (jnp.arange(n * C) < T).reshape(n, 1, 1, C)
+    steps = jnp.where(real, terms, jnp.nan)  # padding triangles: NaN, never the nearest
     offset = (jnp.arange(B, dtype=jnp.int32) * V)[:, None, None]
     return HandBatch(steps=steps, tri=tri.reshape(B * T, 3, 3),
                      fac=(fac[None] + offset).reshape(-1, 3), pseudo=flat,
