@@ -3,10 +3,9 @@
 Definition (DESIGN.md "Label definition", made precise): an object vertex `o` is in contact in
 a frame iff it receives force (it is a corner, with non-zero barycentric weight, of the object
 triangle holding the closest point of an in-contact hand vertex), or its signed distance to
-some hand surface is below `tau`: `s_H(o) < tau`, with `s_H` the same signed distance the hand
-labels use, roles swapped (`physics.reference.reference_query` against the hand mesh: negative
-inside the hand by the pseudo-normal of the closest hand feature, by the inside test where that
-feature is open or non-manifold).
+some hand surface is below `tau`: `s_H(o) < tau`, with `s_H` the distance to the hand surface,
+negative inside the hand as the last paragraph defines it (`physics.reference.reference_query`
+against the hand mesh, `union=False`).
 
 Device algorithm: dense tiles, no search structure. The candidates (`label.object_mask`) come
 in tiles of `TILE` object vertices of one frame; each tile is tested against EVERY triangle of
@@ -19,9 +18,10 @@ gathered once per step and shared by its points, so memory is O(points x TRI_CHU
      once per frame (`geometry.tri_grid_jax.triangle_terms`, `closest_dist2_terms`), merged
      into the running top 2;
   2. `dist < tau`: in contact whatever the side (`|s_H| <= dist`);
-  3. otherwise the side from the pseudo-normal of the closest feature (`_pseudo_side`); where
-     that feature is open or non-manifold (MANO's wrist rim) or an equally close triangle of
-     an opposite sheet disagrees, the exact winding number `w` summed over ALL the hand's
+  3. otherwise outside where the pseudo-normal of the closest feature says so with certainty
+     (`_pseudo_side`: the feature is closed and manifold, and no equally close triangle of an
+     opposite sheet disagrees); everywhere else (it says inside, or it is uncertain: MANO's
+     wrist rim, folded sheets) the exact winding number `w` summed over ALL the hand's
      triangles decides: inside iff `w > 1/2`. Only tiles holding such a point compute `w`,
      `_wind_tiles(N)` tiles per step of a loop that runs until all of them are done.
 
@@ -34,9 +34,12 @@ within rounding (then the winding number decides, as above), or a winding number
 rounding of 1/2 (a point on the surface spanning the wrist's opening, where the reference's own
 decision is a rounding choice too). `tests/sim/test_hand_mask_dense.py` tries to break it.
 
-The hand's sign is that of its closest sheet (`reference_query(..., union=False)`): where two
-fingers interpenetrate, a point inside one finger whose closest surface is the other finger's
-counts as outside (the hand is one surface, not a union of solids).
+The hand's sign is `reference_query(..., union=False)`'s (`physics.contact.
+object_contact_reference`): inside iff the winding number says so and the closest sheet does not
+say outside. Where two fingers interpenetrate, a point inside one finger whose closest surface is
+the other finger's outside counts as outside; behind a fold that went through the surface (an
+inside-out pocket, as the ARCTIC fixture's MANO hands have: the closest sheet says inside, the
+winding number is 0) a point is outside, as it is outside the hand's box (`object_mask`).
 """
 
 from __future__ import annotations
@@ -298,6 +301,6 @@ def hand_contact(hb: HandBatch, tile_pts, tile_frame, ok, tau, used):
     _, near, inside, bad = jax.lax.while_loop(lambda c: c[0] * W < used, body,
                                               (jnp.int32(0), no, no, no))
     near, inside, bad = near[:N], inside[:N], bad[:N]
-    need = ok & bad & ~near
-    w = _winding_where(hb, tile_pts, tile_frame, need)
-    return ok & (near | jnp.where(bad, w > 0.5, inside))
+    test = bad | inside  # not certainly outside by the closest sheet: the winding number decides
+    w = _winding_where(hb, tile_pts, tile_frame, ok & test & ~near)
+    return ok & (near | (test & (w > 0.5)))

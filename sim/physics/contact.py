@@ -198,12 +198,15 @@ def spread_reaction(hand_force, face, bary, faces, num_object_verts: int, xp=np)
 def object_contact_reference(object_verts, object_force, hands, tau: float) -> np.ndarray:
     """Object contact mask: receives force, or signed distance to a hand surface below tau.
 
-    The signed distance is `reference_query` against the hand mesh (the hand labels' quantity
-    with the roles swapped): below `tau` means within `tau` of the hand surface or inside the
-    hand (pseudo-normal of the closest hand feature; the inside test where that feature is open
-    or non-manifold, e.g. at MANO's wrist, where the winding number > 1/2 decides). The hand is
-    taken as one surface (`union=False`): where fingers interpenetrate, the closest sheet's
-    side counts.
+    The signed distance is `reference_query(..., union=False)` against the hand mesh: below
+    `tau` means within `tau` of the hand surface, or inside the hand: the inside test says so
+    (winding number > 1/2; exact signed ray crossings on a closed hand) and the closest sheet
+    does not say outside (its pseudo-normal, where that is certain: a manifold, non-tangent
+    feature and no equally close triangle voting otherwise). Where fingers interpenetrate, a
+    point inside one finger whose closest sheet is the other finger's outside is outside; behind
+    a fold that went through the surface (an inside-out pocket: the closest sheet says inside,
+    the winding number is 0) it is outside too, as everywhere outside the hand's box, which is
+    what lets every backend skip the vertices beyond the box grown by `tau`.
 
     Args:
       object_verts: (V_O, 3) posed object vertices.
@@ -227,7 +230,7 @@ def object_contact_reference(object_verts, object_force, hands, tau: float) -> n
         hi = hv.max(axis=0) + tau
         cand = np.nonzero(~contact & np.all((object_verts >= lo) & (object_verts <= hi), axis=1))[0]
         if len(cand):
-            # every candidate resolved (no max_dist): the closest sheet decides its side
+            # every candidate resolved (no max_dist)
             q = reference_query(object_verts[cand], hv, hf, union=False)
             contact[cand] = q.dist < tau
     return contact

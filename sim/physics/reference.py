@@ -56,10 +56,9 @@ def reference_query(points, verts, faces, max_dist: float = np.inf,
     angle-weighted pseudo-normal of the closest feature, replaced by an inside test (winding
     number > 1/2) where that guarantee fails: closest feature on an open or non-manifold
     edge/corner (e.g. MANO's wrist), nearly tangent approach, or several equally close
-    triangles whose signs disagree (coincident surfaces); on surfaces without boundary also for
-    every positive sign, so that a point inside one closed component near another (overlapping
-    parts) counts as inside the union. The inside test counts signed ray crossings (exact on
-    surfaces without boundary) and falls back to the generalized winding number on open meshes.
+    triangles whose signs disagree (coincident surfaces); and for every positive sign on surfaces
+    without boundary (`union`) or every negative sign (not `union`). The inside test counts
+    signed ray crossings (exact on surfaces without boundary), else the generalized winding number.
     Rule "winding": inside iff the exact generalized winding number (solid-angle sum over every
     triangle) exceeds 1/2, for every point.
 
@@ -74,9 +73,8 @@ def reference_query(points, verts, faces, max_dist: float = np.inf,
       sign_rule: "pseudonormal" or "winding".
       return_winding: also return the winding numbers (rule "winding"; NaN where not computed,
         None for the other rule).
-      union: rule "pseudonormal" on a surface without boundary: re-test positive signs with
-        ray crossings, so that overlapping closed components count as their union (False: the
-        sign of the closest sheet, e.g. for hands whose fingers may interpenetrate).
+      union: True: overlapping closed components count as their union. False (one surface, a
+        hand): inside iff the inside test says so and the closest sheet does not say outside.
       face_rank: (T,) int, optional: the coincident-surface tie rule (DESIGN.md, `_tie_rule`;
         e.g. an object's `face_parts`). None: the nearest triangle gives everything.
 
@@ -140,6 +138,22 @@ def reference_query(points, verts, faces, max_dist: float = np.inf,
     out.face[r] = tri[resolved]
     out.bary[r] = bary[resolved]
     return done()
+
+
+def inside_test(points, verts, faces) -> np.ndarray:
+    """(N,) bool: inside the mesh by `reference_query`'s inside test (winding number > 1/2: exact
+    signed ray crossings on a surface without boundary, else the generalized winding number),
+    over the same triangles (welded, degenerate ones dropped). It alone decides the side of
+    every point that `reference_query(..., union=False)` re-tests."""
+    from egophi.sim.geometry.mesh_check import weld
+
+    points, verts, faces, _ = _checked_args(points, verts, faces, np.inf, "pseudonormal")
+    faces = weld(verts, faces)
+    topo = tg.mesh_topology(faces, len(verts))
+    good = ~tg.pseudonormals_xp(np, verts, topo)[3]
+    if not len(points) or not good.any():
+        return np.zeros(len(points), bool)
+    return wd.inside_mesh(points, verts, faces[good], tg.ambiguous_features(faces, topo, good)[2])
 
 
 def _tie_rule(search, p, d, tri, q, bary, resolved, face_rank, num_faces):
@@ -268,6 +282,11 @@ def _pseudonormal_signs(p, d, tri, q, bary, ties, resolved, pseudo, faces, topo,
         # point may still be inside another one: let the exact, cheap ray-crossing test decide
         # (a negative sign is always right: inside the component of p, hence inside the union).
         amb |= resolved & (sign > 0)
+    if not union:
+        # One surface (a hand): inside needs the inside test to agree. A negative sign only says
+        # "behind the closest sheet"; behind a sheet of a fold that went through the surface
+        # (an inside-out pocket) the winding number is 0, even outside the mesh's box.
+        amb |= resolved & (sign < 0)
     amb &= d > ON_SURFACE_EPS  # on the surface the sign does not matter
     # Inside test for ambiguous signs and for points with no surface within max_dist.
     test = np.nonzero(amb | ~resolved)[0]

@@ -252,13 +252,16 @@ def test_mjx_matches_cpu_on_the_same_grids(name, tmp_path_factory):
 
 
 def test_cpu_object_mask_is_the_reference_inside_the_hand(tmp_path_factory):
-    """The exact object mask of `cpu` equals the reference's on the contact-rich box_lid frames
-    (blob hands up to 1 cm deep in the object: object vertices deep inside a hand; probe-cloud
-    "hands" on an icosphere's faces, which fold through themselves: a ray-parity shortcut
-    missed 1105 of their contacts)."""
+    """The exact object mask of every backend equals the reference's on every contact-rich
+    box_lid frame (blob hands up to 1 cm deep in the object: object vertices deep inside a hand;
+    probe-cloud "hands" on an icosphere's faces, which fold through themselves: about 1100
+    object vertices there have a closest sheet saying inside where the winding number is 0,
+    outside by the rule, `physics.contact.object_contact_reference`)."""
     root = tmp_path_factory.getbasetemp()
-    ref, cpu = labels_for("box_lid", "reference", root), labels_for("box_lid", "cpu", root)
-    np.testing.assert_array_equal(cpu.object_contact, ref.object_contact)
+    ref = labels_for("box_lid", "reference", root)
+    for backend in registry.names():
+        np.testing.assert_array_equal(labels_for("box_lid", backend, root).object_contact,
+                                      ref.object_contact, err_msg=backend)
 
 
 # --------------------------------------------------------------------------- hard cases

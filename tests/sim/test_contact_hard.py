@@ -276,3 +276,60 @@ def test_builtin_objects_match_brute_force():
         keep = ref <= 0.02
         np.testing.assert_allclose(q.dist[keep], ref[keep], atol=1e-12, err_msg=name)
         assert np.all(np.isinf(q.dist[~keep])), name
+
+
+def _mask_by_every_engine(ov, hv, hf, tau):
+    """Object contact mask of points `ov` (V_O, 3) against one closed hand (hv, hf): the float64
+    reference's, the cpu backend's (`cpu_mask.object_contact`) and the device's (float32)."""
+    from types import SimpleNamespace
+
+    import jax
+    import jax.numpy as jnp
+
+    from egophi.sim.label.backends import cpu_mask
+    from egophi.sim.label.exact import _hand_arrays
+    from egophi.sim.label.object_mask import _one_hand
+
+    ref = C.object_contact_reference(ov, np.zeros(len(ov), bool), [(hv, hf)], tau)
+    cpu = np.zeros((1, len(ov)), bool)
+    cpu_mask.object_contact(ov[None], cpu, [(np.zeros(1, np.int64), hv[None], hf,
+                                             cpu_mask.hand_closed(hf, len(hv)))], tau)
+    edge_bad, vert_bad = _hand_arrays(hf, len(hv))
+    ex = SimpleNamespace(hand_edge_bad=(jnp.asarray(edge_bad),),
+                         hand_vert_bad=(jnp.asarray(vert_bad),))
+    run = jax.jit(lambda h, o: _one_hand(ex, 0, h, jnp.ones((1,), bool), hf, o,
+                                         jnp.full((1,), tau, jnp.float32), len(ov)))
+    hit, _, overflow = jax.device_get(run(jnp.asarray(hv[None], jnp.float32),
+                                          jnp.asarray(ov[None], jnp.float32)))
+    assert not overflow.any()
+    return ref, cpu[0], np.asarray(hit).reshape(-1)
+
+
+def test_object_mask_behind_an_inside_out_fold_is_outside():
+    """A closed "hand": an outward box and an inside-out one (a fold that went through the
+    surface, as the ARCTIC fixture's MANO hands have). Behind the inverted box's sheets (its
+    face, its corner) the closest sheet says inside while the winding number is 0: outside,
+    not in contact, in every engine, inside the hand's box as beyond it (where every engine's
+    candidate box skips the point: the rule must agree with that). Inside the inverted box
+    (winding -1) is outside too; inside the outward box, and within tau, in contact."""
+    from egophi.sim.geometry import winding as wd
+
+    tau = 0.0025
+    va, fa = box((0.02, 0.02, 0.02), (0.05, 0.0, 0.0))
+    vb, fb = box((0.01, 0.01, 0.01), (-0.05, 0.0, 0.0))
+    hv = np.vstack([va, vb])
+    hf = np.vstack([fa, fb[:, ::-1] + len(va)]).astype(np.int64)
+    ov = np.array([[-0.034, 0.0, 0.0],  # 6 mm from the inverted box's +x face
+                   [-0.036, 0.014, 0.014],  # 4 mm along the diagonal of its corner
+                   [-0.05, 0.0, 0.0],  # inside it (winding -1)
+                   [-0.066, 0.0, 0.0],  # 6 mm beyond its -x face: outside the hand's box
+                   [0.05, 0.0, 0.0],  # 2 cm deep in the outward box
+                   [0.028, 0.0, 0.0]])  # 2 mm from the outward box
+    w = wd._winding_exact(ov, *(hv[hf[:, k]] for k in range(3)), 1 << 18)
+    np.testing.assert_allclose(w, [0, 0, -1, 0, 1, 0], atol=1e-9)
+    q = C.reference_query(ov, hv, hf, union=False)
+    np.testing.assert_allclose(q.dist, [0.006, 0.004 * np.sqrt(3), 0.01, 0.006, -0.02, 0.002],
+                               atol=1e-12)
+    want = [False, False, False, False, True, True]
+    for name, got in zip(("reference", "cpu", "device"), _mask_by_every_engine(ov, hv, hf, tau)):
+        np.testing.assert_array_equal(got, want, err_msg=name)

@@ -3,7 +3,7 @@
 Object vertices are put where the mask is easiest to get wrong: exactly on hand corners and
 edges, just inside and outside `tau` of them, deep inside the hand, at an open wrist (the
 winding number decides there), next to a sliver, between two interpenetrating copies of the
-hand (the closest sheet decides), in two frames posed differently. The device
+hand (the closest sheet's outside wins), in two frames posed differently. The device
 mask (float32) must equal the float64 reference's (`physics.contact.object_contact_reference`)
 on every point.
 """

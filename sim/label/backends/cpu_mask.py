@@ -1,20 +1,21 @@
 """Exact object contact mask of a chunk of frames on the host (the `cpu` backend's).
 
 `physics.contact.object_contact_reference` decides each object vertex in a hand's box grown by
-`tau` with a full `reference_query` against the hand (`s < tau`, the sign of the closest sheet).
+`tau` with a full `reference_query` against the hand (`s < tau`, `union=False`: the hand's rule).
 `object_contact` gives the same answer for every (frame, hand) of a chunk at once, deciding most
 vertices without it, in one compiled pass (`_mask_pass`, numba) over the K hand copies of the
 chunk (a uniform grid of each copy's triangle boxes):
 
   * a hand triangle closer than `tau` (exact point-triangle distances): `s < tau`;
-  * closed hands (every edge used once in each direction), no triangle within `tau`: the
-    closest sheet's pseudo-normal sign where it is certain (every equally close triangle says
-    inside through a manifold, non-tangent feature; `_side_by_sheet`, numpy, over the
-    triangles within the nearest hand vertex's distance that the pass lists). No ray-parity
-    shortcut: a hand that folds over itself (fingers through each other, a self-intersecting
-    scan) can have a closest sheet that says inside where the winding number is 0.
+  * closed hands (every edge used once in each direction), no triangle within `tau`: outside
+    where the closest sheet's pseudo-normal says so with certainty (every equally close
+    triangle says outside through a manifold, non-tangent feature; `_outside_by_sheet`, numpy,
+    over the triangles within the nearest hand vertex's distance that the pass lists); every
+    other such point (the closest sheet says inside, or is uncertain) has the side of the
+    reference's inside test (`physics.reference.inside_test`, exact ray crossings), as
+    `reference_query(..., union=False)` decides it (`physics.contact.object_contact_reference`).
 
-The rest (open hands such as MANO's wrist, uncertain signs) get `reference_query`, hand by hand.
+Open hands (MANO's wrist) get `reference_query`, hand by hand.
 """
 
 from __future__ import annotations
@@ -25,25 +26,26 @@ import numpy as np
 from egophi.sim.geometry.triangles_nb import dist2
 from egophi.sim.physics import contact as _contact
 from egophi.sim.physics import surface_query
+from egophi.sim.physics.reference import inside_test
 
 
 def hand_closed(faces: np.ndarray, num_verts: int) -> bool:
-    """The hand's faces form a surface without boundary (the closest sheet's sign is then
-    certain away from ambiguous features)."""
+    """The hand's faces form a surface without boundary (the closest sheet's "outside" is then
+    certain away from ambiguous features, and ray crossings are exact winding numbers)."""
     from egophi.sim.geometry import triangles as tg
 
     topo = tg.mesh_topology(faces, num_verts)
     return tg.ambiguous_features(faces, topo, np.ones(len(faces), bool))[2]
 
 
-def _side_by_sheet(points, gp, hv, gv, faces, pi, ti) -> tuple[np.ndarray, np.ndarray]:
-    """(inside (N,), outside (N,)): the closest sheet of the point's hand (copy `gp` of the
-    hands `hv` (V, 3), vertex copies `gv`, `faces` (T, 3) into `hv`) says so (pseudo-normal of
-    the closest feature, as `reference_query(..., union=False)`), where that is certain: every
-    equally close triangle (the reference's tie window, `triangles.ties`) agrees through a
-    manifold, non-tangent feature. Neither where it is not certain (open or non-manifold
-    feature, nearly tangent approach, equally close triangles voting differently): the caller
-    asks the reference for those.
+def _outside_by_sheet(points, gp, hv, gv, faces, pi, ti) -> np.ndarray:
+    """(N,) bool: the closest sheet of the point's hand (copy `gp` of the hands `hv` (V, 3),
+    vertex copies `gv`, `faces` (T, 3) into `hv`) says outside (pseudo-normal of the closest
+    feature, as `reference_query(..., union=False)`), and that is certain: every equally close
+    triangle (the reference's tie window, `triangles.ties`) agrees through a manifold,
+    non-tangent feature. False elsewhere (inside, which only the inside test can confirm, or
+    not certain: open or non-manifold feature, nearly tangent approach, equally close triangles
+    voting differently): the caller asks the reference for those.
 
     `pi`, `ti`: (point, face) pairs grouped by point: for each point every face of its copy
     within the distance to its nearest hand vertex (an upper bound of the distance; widened
@@ -52,10 +54,9 @@ def _side_by_sheet(points, gp, hv, gv, faces, pi, ti) -> tuple[np.ndarray, np.nd
     from egophi.sim.geometry.mesh_check import weld_map
     from egophi.sim.physics.reference import _signs
 
-    out = np.zeros(len(points), bool)
     outside = np.zeros(len(points), bool)
     if not len(pi):
-        return out, outside
+        return outside
     # the searched faces and every face around their (welded) corners: their pseudo-normals
     # and open / non-manifold features are those of the whole mesh
     welded = weld_map(np.column_stack([hv, gv]))[faces]  # welded within each copy only
@@ -73,7 +74,7 @@ def _side_by_sheet(points, gp, hv, gv, faces, pi, ti) -> tuple[np.ndarray, np.nd
     good = ~degenerate[ti]  # by point, then by face id (the reference's order)
     pi, ti = pi[good], ti[good]
     if not len(pi):
-        return out, outside
+        return outside
     x = points[pi]
     t = hv[wf[ti]]
     q, bary = tg.closest_point_xp(np, x, t[:, 0], t[:, 1], t[:, 2])
@@ -83,14 +84,11 @@ def _side_by_sheet(points, gp, hv, gv, faces, pi, ti) -> tuple[np.ndarray, np.nd
     best[pi[seg]] = np.minimum.reduceat(d, seg)
     sign, _, amb = _signs(x, q, bary, ti, pseudo, wf, edge_bad, vert_bad)
     tie = tg.ties(best[pi] * best[pi], d * d)  # the reference's window
-    neg = np.ones(len(points), bool)
     pos = np.ones(len(points), bool)
-    np.logical_and.at(neg, pi[tie], (sign[tie] < 0) & ~amb[tie])
     np.logical_and.at(pos, pi[tie], (sign[tie] > 0) & ~amb[tie])
     has = np.unique(pi)
-    out[has] = neg[has]
     outside[has] = pos[has]
-    return out, outside
+    return outside
 
 
 
@@ -224,7 +222,7 @@ def _mask_pass(ov, contact, cf, hv, hf, vptr, tptr, closed, tau):
     Returns:
       (copy, vertex, outcome) of every candidate not MARKED (rows, by copy then vertex), and
       (row, face) pairs of the SHEET rows: every face of the copy within the distance to its
-      nearest vertex (widened by 2 `SLACK`), a superset of the faces `_side_by_sheet` needs.
+      nearest vertex (widened by 2 `SLACK`), a superset of the faces `_outside_by_sheet` needs.
     """
     K, V = len(cf), ov.shape[1]
     rk, rv, ro = np.empty(K * V, np.int64), np.empty(K * V, np.int64), np.empty(K * V, np.int64)
@@ -307,17 +305,19 @@ def object_contact(ov: np.ndarray, contact: np.ndarray, hands: list, tau: float)
     x = ov[cf[gp], vi]
     mark = np.zeros(len(gp), bool)
     rest = np.flatnonzero(how == SHEET)
-    if len(rest):  # farther than tau: the closest sheet's sign where it is certain
+    if len(rest):  # farther than tau: outside where the closest sheet says so with certainty
         gv = np.repeat(np.arange(len(cf)), vn)
         order = np.lexsort((ti, pi))  # by point, then face id (the reference's order)
         pi, ti = np.searchsorted(rest, pi[order]), ti[order]
-        inside, outside = _side_by_sheet(x[rest], gp[rest], hv, gv, hf, pi, ti)
-        mark[rest[inside]] = True
-        rest = rest[~(inside | outside)]
-    rest = np.concatenate([rest, np.flatnonzero(how == REFERENCE)])
-    for k in np.unique(gp[rest]):  # the reference, hand by hand
-        sel = rest[gp[rest] == k]
+        rest = rest[~_outside_by_sheet(x[rest], gp[rest], hv, gv, hf, pi, ti)]
+    ref = np.flatnonzero(how == REFERENCE)
+    for k in np.unique(gp[np.concatenate([rest, ref])]):  # hand by hand
         vk = hv[vptr[k]:vptr[k + 1]]
         fk = hf[tptr[k]:tptr[k + 1]] - vptr[k]
-        mark[sel] = _contact.reference_query(x[sel], vk, fk, union=False).dist < tau
+        sel = rest[gp[rest] == k]  # closed, beyond tau, not certainly outside
+        if len(sel):
+            mark[sel] = inside_test(x[sel], vk, fk)
+        sel = ref[gp[ref] == k]
+        if len(sel):
+            mark[sel] = _contact.reference_query(x[sel], vk, fk, union=False).dist < tau
     contact[cf[gp[mark]], vi[mark]] = True
