@@ -62,26 +62,28 @@ def _wind_tiles(num_tiles: int) -> int:
 
 def _pseudo_side(pts, tri, fac, pseudo, edge_bad, vert_bad, best2, face, second2, face2):
     """(inside by the closest feature's pseudo-normal, that sign cannot be trusted): the
-    feature is open or non-manifold, or an equally close triangle says otherwise (folded
-    sheets)."""
+    feature is open or non-manifold, the approach nearly tangent, or an equally close triangle
+    says otherwise (folded sheets), as `physics.reference._signs` and its tie check."""
     import jax.numpy as jnp
 
     from egophi.sim.geometry.tri_grid_jax import ties
-    from egophi.sim.physics.surface_query import _feature_pseudonormal
+    from egophi.sim.physics.surface_query import TANGENT_REL, _feature_pseudonormal
 
     def side_of(f):
         fc = jnp.maximum(f, 0)
         t = tri[fc]
         q, bary = tg.closest_point_project_xp(jnp, pts, t[:, 0], t[:, 1], t[:, 2])
         pn = _feature_pseudonormal(jnp, bary, fc, pseudo, fac)
-        return tg._dot(jnp, pts - q, pn) < 0, bary, fc
+        return tg._dot(jnp, pts - q, pn), bary, fc
 
-    inside, bary, fc = side_of(face)
+    dot, bary, fc = side_of(face)
+    inside = dot < 0
     zero = bary == 0
     nz = jnp.sum(zero, -1)
     bad = jnp.where(nz == 1, jnp.asarray(edge_bad)[fc, (jnp.argmax(zero, -1) + 1) % 3], False)
     bad |= (nz >= 2) & jnp.asarray(vert_bad)[fac[fc, jnp.argmax(~zero, -1)]]
-    bad |= ties(best2, second2) & (side_of(face2)[0] != inside)
+    bad |= jnp.abs(dot) <= TANGENT_REL * jnp.sqrt(best2)
+    bad |= ties(best2, second2) & ((side_of(face2)[0] < 0) != inside)
     return inside, bad
 
 

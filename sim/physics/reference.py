@@ -14,6 +14,7 @@ from egophi.sim.geometry import triangles as tg
 from egophi.sim.geometry import winding as wd
 from egophi.sim.physics.surface_query import (
     ON_SURFACE_EPS,
+    TANGENT_REL,
     TIE_BAND,
     PseudoNormals,
     _check_mesh,
@@ -37,7 +38,7 @@ def _signs(points, q, bary, tri, pseudo, faces, edge_bad, vert_bad):
     amb = np.where(nz == 1, edge_bad[tri, (z + 1) % 3], False)
     amb |= (nz >= 2) & vert_bad[faces[tri, m]]
     # Nearly tangent approach: rounding could flip the sign; let the winding number decide.
-    amb |= (r > ON_SURFACE_EPS) & (np.abs(dot) <= 1e-6 * r)
+    amb |= (r > ON_SURFACE_EPS) & (np.abs(dot) <= TANGENT_REL * r)
     return np.where(dot < 0, -1.0, 1.0), pn, amb
 
 

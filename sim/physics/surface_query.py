@@ -30,6 +30,10 @@ ON_SURFACE_EPS32 = 1e-7  # the same for float32 kernels (distance set to 0 below
 # the tied parts the lowest part index gives the normal and receives the reaction. 100x the
 # float32 distance noise of the `mjx` path (~1e-8 m at 0.1 m from the object origin).
 TIE_BAND = 1e-6
+# |u . n| / |u| at or below which the pseudo-normal sign of a point at distance |u| counts as a
+# nearly tangent approach that rounding could flip: the inside test decides (the reference and
+# the device's object mask alike).
+TANGENT_REL = 1e-6
 # Internal stand-in for +inf squared distances in the JAX path (keeps gradients finite).
 _BIG = 1e30
 
