@@ -216,7 +216,9 @@ def _direct_mjx(frames, scene, params, setting, device, repeats):
         t0 = time.perf_counter()
         sa = mjx_arrays.make_scene_arrays(scene, seq.left_faces, seq.right_faces,
                                            seq.left_verts.shape[1], seq.right_verts.shape[1],
-                                           num_near_verts=setting.num_near_verts, device=device)
+                                           num_near_verts=setting.num_near_verts, device=device,
+                                           # the raw contacts need MJX's model and data
+                                           candidates="grid" if setting.refine else "knn")
         if f64:
             # x64 mode makes new integers int64: widen the stored int32 indices to match
             wide = {np.dtype(np.float32): np.float64, np.dtype(np.int32): np.int64}

@@ -128,6 +128,7 @@ def _scan_min(points, tri, cand, solid_angles: bool = False):
     `solid_angles`, also the sum of the candidates' signed solid angles (M,).
     """
     M, K = cand.shape
+    cand = cand.astype(jnp.int32)  # the carry's face ids are int32, also in x64 mode
     pad = (-K) % CHUNK
     if pad:
         cand = jnp.concatenate([cand, jnp.full((M, pad), -1, cand.dtype)], 1)

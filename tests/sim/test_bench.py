@@ -268,3 +268,26 @@ def test_bench_reference_uses_the_objects_sign_rule():
     want = reference_frames(frames.sequence, obj, params, np.arange(3), "winding")
     for key in ("left_dist", "right_dist", "left_contact", "right_contact", "object_contact"):
         np.testing.assert_array_equal(np.asarray(got[key]), np.asarray(want[key]), err_msg=key)
+
+
+@pytest.mark.parametrize("change", [{"dtype": "float64"}, {"refine": False}])
+def test_direct_mjx_rows_label(tmp_path, change):
+    """The bench rows that bypass `label_sequence` (`_direct_mjx`) label: float64 (x64 mode,
+    the scene arrays' indices widened to int64: the loops' carries keep their int32 face ids)
+    and refine off (MJX's raw sphere contacts: the scene arrays carry MJX's model)."""
+    import jax
+
+    from egophi.sim.bench.core import _direct_mjx, run_reference
+    from egophi.sim.bench.settings import BenchSetting
+    from egophi.sim.scene.build import build_scene
+
+    frames = make_frames(load_object("cube"), 2, seed=0)
+    scene = build_scene("cube", tmp_path / "scene", sequence=frames.sequence, progress=False)
+    setting = BenchSetting("mjx-cpu", batch=2, **change)
+    out, first, secs, _ = _direct_mjx(frames, scene, PARAMS, setting, jax.devices("cpu")[0], 1)
+    V = frames.sequence.left_verts.shape[1]
+    assert out["left_contact"].shape == (2, V) and first > 0 and len(secs) == 1
+    if setting.refine:  # exact in float64 too
+        ref = run_reference(frames, PARAMS)
+        for key in ("left_contact", "right_contact", "object_contact"):
+            np.testing.assert_array_equal(out[key], ref[key])
