@@ -68,6 +68,7 @@ points into each part's template frame.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 from dataclasses import dataclass
 
@@ -281,6 +282,18 @@ class ActiveCover:
     h: float
     occ: np.ndarray
 
+    @functools.cached_property
+    def marked_box(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """(first, last) (3,) integer voxel coordinates of the box of the marked voxels, None
+        if none is marked: `cover_hits` skips points whose eps-cube lies outside it."""
+        if not self.occ.any():
+            return None
+        ends = []
+        for k in range(3):
+            on = np.flatnonzero(self.occ.any(axis=tuple(a for a in range(3) if a != k)))
+            ends.append((on[0], on[-1]))
+        return np.array([a for a, _ in ends]), np.array([b for _, b in ends])
+
 
 def active_cover(grid: PartGrid, max_voxels: int = 1 << 22) -> ActiveCover:
     """`ActiveCover` of a grid at its deepest level with at most `max_voxels` voxels."""
@@ -317,7 +330,24 @@ def cover_hits(cover: ActiveCover, points: np.ndarray, eps) -> np.ndarray:
     `eps` of half a voxel or more marks the point (no finer test is needed)."""
     p = np.asarray(points, np.float64).reshape(-1, 3)
     e = np.broadcast_to(np.asarray(eps, np.float64) / cover.h, p.shape[:1])
+    out = e >= 0.5
+    box = cover.marked_box
+    if box is None:
+        return out
     rel = [(p[:, k] - cover.lo[k]) / cover.h for k in range(3)]  # per axis: contiguous
+    # points whose eps-cube ends a whole voxel short of the marked box's voxels hit nothing
+    keep = ~out
+    for k in range(3):
+        keep &= (rel[k] + e >= box[0][k] - 1) & (rel[k] - e < box[1][k] + 2)
+    sel = np.flatnonzero(keep)
+    if len(sel) < len(p):
+        rel, e = [r[sel] for r in rel], e[sel]
+    out[sel] = _cover_hits_near(cover, rel, e)
+    return out
+
+
+def _cover_hits_near(cover: ActiveCover, rel: list, e: np.ndarray) -> np.ndarray:
+    """`cover_hits` of points given as voxel coordinates per axis, `e` < 1/2 voxels."""
     n = cover.occ.shape
     occ = cover.occ.reshape(-1)
 
@@ -330,8 +360,8 @@ def cover_hits(cover: ActiveCover, points: np.ndarray, eps) -> np.ndarray:
         return ok & occ[flat]
 
     base = [np.floor(r) for r in rel]
-    hit = look(base) | (e >= 0.5)
-    near = np.zeros(len(p), bool)
+    hit = look(base)
+    near = np.zeros(len(e), bool)
     for r, b in zip(rel, base):
         f = r - b
         near |= (f < e) | (f > 1 - e)

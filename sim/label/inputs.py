@@ -39,7 +39,8 @@ def hand_inputs(seq: Sequence, side: str) -> tuple[np.ndarray | None, np.ndarray
     if bad.any():
         raise InputError(f"{side}_verts: non-finite vertices in frame {int(np.flatnonzero(bad)[0])}",
                          getattr(seq, "path", None))
-    verts = np.where(valid[:, None, None], verts, 0.0)
+    if not valid.all():
+        verts = np.where(valid[:, None, None], verts, 0.0)
     return verts, (None if faces is None else np.asarray(faces, np.int64)), valid
 
 
@@ -102,17 +103,35 @@ def _same_object(have: str, want: str, manifest: dict) -> bool:
     return bool(names & forms(have))
 
 
-def mask_candidate_counts(obj, seq, tau: float, chunk: int = 256) -> np.ndarray:
+def chunk_map(fn, num: int, chunk: int) -> None:
+    """`fn(slice)` over [0, num) in slices of `chunk`, on a thread pool (numpy releases the GIL
+    in its array loops, so the host's cores share the per-frame bounds); each call writes its
+    own rows, so the result does not depend on the order."""
+    import os
+    from concurrent.futures import ThreadPoolExecutor
+
+    slices = [slice(lo, min(num, lo + chunk)) for lo in range(0, num, chunk)]
+    workers = min(len(slices), os.cpu_count() or 1)
+    if workers <= 1:
+        for sl in slices:
+            fn(sl)
+        return
+    with ThreadPoolExecutor(workers) as pool:
+        for _ in pool.map(fn, slices):  # re-raises a chunk's error
+            pass
+
+
+def mask_candidate_counts(obj, seq, tau: float, chunk: int = 256, inputs=None) -> np.ndarray:
     """(F, 2) per frame and hand (left, right): object vertices in the valid hand's box grown by
     `tau`, in the object frame (host, numpy). The exact mask's candidates of a frame and hand
-    lie in that box (`object_mask`), so these counts bound them."""
+    lie in that box (`object_mask`), so these counts bound them. `inputs`: the sequence's
+    `(object_pose_inputs, hand_sets()[0])` if already made (else read again)."""
     from egophi.sim.core.rotation import axis_angle_to_matrix
 
-    arti, rot, trans = object_pose_inputs(seq)
-    hands, _ = hand_sets(seq)
+    (arti, rot, trans), hands = inputs or (object_pose_inputs(seq), hand_sets(seq)[0])
     out = np.zeros((len(arti), len(SIDES)), np.int64)
-    for lo in range(0, len(arti), chunk):
-        sl = slice(lo, lo + chunk)
+
+    def run(sl):
         ov = obj.pose(arti[sl], np.zeros((len(arti[sl]), 3)), np.zeros((len(arti[sl]), 3)))
         R = axis_angle_to_matrix(rot[sl])
         for i, side in enumerate(SIDES):
@@ -127,6 +146,8 @@ def mask_candidate_counts(obj, seq, tau: float, chunk: int = 256) -> np.ndarray:
                 c = ov[..., k]
                 box &= (c >= lo_[:, k:k + 1]) & (c <= hi_[:, k:k + 1])
             out[sl, i] = np.count_nonzero(box, axis=1)
+
+    chunk_map(run, len(arti), chunk)
     return out
 
 
@@ -152,8 +173,14 @@ def mask_candidate_bound(obj, seq, tau: float, batch: int = 1, counts=None) -> i
     return int(-(-sums.max() // b))
 
 
+def _abs_max(a: np.ndarray) -> np.ndarray:
+    """(f,) largest |coordinate| of each frame of (f, ...) (two reductions, no |a| copy)."""
+    a = a.reshape(len(a), -1)
+    return np.maximum(a.max(1), -a.min(1))
+
+
 def zone_row_counts(obj, seq, covers, moving, kept: dict, r_span: float,
-                    chunk: int = 256) -> np.ndarray:
+                    chunk: int = 256, inputs=None) -> np.ndarray:
     """(F,) per frame: an upper bound of the `mjx` zone's rows (`label.exact.zone_of`), host.
 
     A kept vertex (of a valid hand) is counted if, within `eps` of it in the object frame,
@@ -163,19 +190,19 @@ def zone_row_counts(obj, seq, covers, moving, kept: dict, r_span: float,
     within `r_span`). `eps` = 1e-5 m x (1 + the frame's largest coordinate), some 100 x the
     float32 error of the device's object-frame points and cell arithmetic: every row the
     device's zone holds is counted (`tests/sim/test_zone_bound.py` tries to break it).
+    `inputs`: as `mask_candidate_counts`'s.
     """
     from egophi.sim.core.rotation import axis_angle_to_matrix
     from egophi.sim.geometry.tri_grid import cover_hits
 
-    arti, rot, trans = object_pose_inputs(seq)
-    hands, _ = hand_sets(seq)
+    (arti, rot, trans), hands = inputs or (object_pose_inputs(seq), hand_sets(seq)[0])
     F = len(arti)
     out = np.zeros(F, np.int64)
     faces = np.asarray(obj.faces, np.int64)
     span = faces[np.asarray(obj.spanning_faces, bool)].reshape(-1)
     axis, pivot = np.asarray(obj.axis, np.float64), np.asarray(obj.pivot, np.float64)
-    for lo in range(0, F, chunk):
-        sl = slice(lo, min(F, lo + chunk))
+
+    def run(sl):
         f = sl.stop - sl.start
         R = axis_angle_to_matrix(rot[sl])
         Ra = axis_angle_to_matrix(axis[None] * arti[sl, None])
@@ -187,17 +214,24 @@ def zone_row_counts(obj, seq, covers, moving, kept: dict, r_span: float,
             ids = np.asarray(kept.get(side, ()), np.int64)
             if verts is None or not len(ids):
                 continue
-            v = verts[sl][:, ids]  # (f, n, 3) world
-            scale = np.abs(v.reshape(f, -1)).max(1) + np.abs(trans[sl]).max(1)
+            every = len(ids) == verts.shape[1] and np.array_equal(ids, np.arange(len(ids)))
+            v = verts[sl] if every else verts[sl][:, ids]  # (f, n, 3) world
+            scale = _abs_max(v) + np.abs(trans[sl]).max(1)
             p = np.matmul(v - trans[sl, None], R)  # object frame, row vectors as on the device
-            scale = np.maximum(scale, np.abs(p.reshape(f, -1)).max(1))
+            scale = np.maximum(scale, _abs_max(p))
             eps = np.repeat(1e-5 * (1.0 + scale), len(ids))
             hit = np.zeros(p.shape[:2], bool)
             for cov, mv in zip(covers, moving):
                 q = np.matmul(p - pivot, Ra) + pivot if mv else p
                 hit |= cover_hits(cov, q.reshape(-1, 3), eps).reshape(p.shape[:2])
-            if len(span):
-                g = r_span + eps.reshape(f, -1)[..., None]
-                hit |= np.all((p >= s_lo[:, None] - g) & (p <= s_hi[:, None] + g), -1)
+            if len(span):  # per axis: no (f, n, 3) temporaries
+                g = r_span + eps.reshape(f, -1)
+                box = np.ones(p.shape[:2], bool)
+                for k in range(3):
+                    c = p[..., k]
+                    box &= (c >= s_lo[:, k:k + 1] - g) & (c <= s_hi[:, k:k + 1] + g)
+                hit |= box
             out[sl] += np.count_nonzero(hit & valid[sl, None], 1)
+
+    chunk_map(run, F, chunk)
     return out

@@ -70,6 +70,28 @@ def test_cover_holds_every_point_the_device_finds_active(name):
         assert over.sum() <= 0.01 * _host_active(g, u).sum()
 
 
+def test_the_marked_box_skips_only_points_that_hit_nothing():
+    """`cover_hits` tests only points whose eps-cube reaches the marked voxels' box (one voxel
+    of slack): the same answer as the voxel test of every point, on hard points around the
+    box's faces and far outside it, at several eps."""
+    from egophi.sim.geometry.tri_grid import _cover_hits_near
+
+    obj = load_object("box_lid")
+    rng = np.random.default_rng(1)
+    for g in tri_grid_build.build_object_grids(obj, PARAMS.delta, "pseudonormal")[0]:
+        cov = active_cover(g)
+        first, last = cov.marked_box
+        # hard points on and next to the marked box's voxel planes, and far beyond them
+        lo, hi = cov.lo + (first - 2) * cov.h, cov.lo + (last + 3) * cov.h
+        p = lo - 0.5 * (hi - lo) + rng.random((20000, 3)) * 2.0 * (hi - lo)
+        p = np.concatenate([p, _hard_points(g, cov, rng)])
+        for eps in (0.0, 1e-7, 1e-5 * (1.0 + np.abs(p).max()), 0.3 * cov.h):
+            e = np.full(len(p), eps / cov.h)
+            every = _cover_hits_near(cov, [(p[:, k] - cov.lo[k]) / cov.h for k in range(3)], e)
+            got = cover_hits(cov, p, eps)
+            assert np.array_equal(got, every) and 0 < got.sum() < len(p)
+
+
 def test_cover_with_a_large_eps_counts_everything():
     obj = load_object("cube")
     g = tri_grid_build.build_object_grids(obj, PARAMS.delta, "pseudonormal")[0][0]

@@ -250,9 +250,10 @@ class JaxExecutor(Executor):
     """
 
     def __init__(self, seq, scene, params, candidates: str = "grid", num_near_verts: int = 8):
-        arti, rot, trans = object_pose_inputs(seq)
+        arti, rot, trans = poses = object_pose_inputs(seq)
         F = self.num_frames = int(arti.shape[0])
         hands, self.nv = hand_sets(seq)
+        self._inputs = (poses, hands)  # read once: the host bounds of `zone_for` reuse them
         self.valid = {s: hands[s][2] for s in SIDES}
         self.seq, self.scene, self.params = seq, scene, params
         t0 = time.perf_counter()
@@ -262,9 +263,9 @@ class JaxExecutor(Executor):
         verts = {s: (np.zeros((F, self.nv[s], 3)) if hands[s][0] is None else hands[s][0])
                  for s in SIDES}
         self.device_params = params.resolved(f32)  # the float32 pytree the stages take
-        self.per_frame = (verts["left"].astype(f32), verts["right"].astype(f32),
-                          self.valid["left"], self.valid["right"], arti.astype(f32),
-                          rot.astype(f32), trans.astype(f32))
+        self.per_frame = tuple(a.astype(f32, copy=False) if a.dtype.kind == "f" else a for a in (
+            verts["left"], verts["right"], self.valid["left"], self.valid["right"], arti, rot,
+            trans))
         self.args = _batch_args(self.per_frame, self.device_params)
         self.num_object_verts = int(self.sa.object_verts.shape[0])
         self.idle = self.sa.num_slots == 0 or F == 0  # every vertex culled: nothing can touch
@@ -278,12 +279,13 @@ class JaxExecutor(Executor):
             return remembered_zone(self.sa)
         obj = scene_object(self.scene)
         if self._counts is None and int(self.sa.object_verts.shape[0]) > SMALL_OBJECT:
-            self._counts = mask_candidate_counts(obj, self.seq, self.params.tau)
+            self._counts = mask_candidate_counts(obj, self.seq, self.params.tau,
+                                                 inputs=self._inputs)
         cover = build_info(self.sa).get("zone_cover")
         if self.zone_counts is None and cover is not None:
             kept = {"left": np.asarray(self.sa.kept_left), "right": np.asarray(self.sa.kept_right)}
             self.zone_counts = zone_row_counts(obj, self.seq, cover.covers, cover.moving, kept,
-                                               cover.r_span)
+                                               cover.r_span, inputs=self._inputs)
         return start_zone(self.sa, obj, self.seq, self.params.tau, batch, self._counts,
                           self.zone_counts)
 
