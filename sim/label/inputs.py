@@ -133,6 +133,7 @@ def mask_candidate_counts(obj, seq, tau: float, chunk: int = 256, inputs=None) -
 
     def run(sl):
         ov = obj.pose(arti[sl], np.zeros((len(arti[sl]), 3)), np.zeros((len(arti[sl]), 3)))
+        ov = np.ascontiguousarray(np.moveaxis(ov, -1, 0))  # (3, f, V_O): each axis contiguous
         R = axis_angle_to_matrix(rot[sl])
         for i, side in enumerate(SIDES):
             verts, _, valid = hands[side]
@@ -141,9 +142,9 @@ def mask_candidate_counts(obj, seq, tau: float, chunk: int = 256, inputs=None) -
             # object frame, coordinates as rows (f, 3, V): the min / max run along memory
             h = np.matmul(R.transpose(0, 2, 1), (verts[sl] - trans[sl, None]).transpose(0, 2, 1))
             lo_, hi_ = h.min(2) - tau, h.max(2) + tau  # (f, 3) the box grown by tau
-            box = np.broadcast_to(valid[sl, None], ov.shape[:2]).copy()
+            box = np.broadcast_to(valid[sl, None], ov.shape[1:]).copy()
             for k in range(3):  # per axis: no (f, V_O, 3) temporaries
-                c = ov[..., k]
+                c = ov[k]
                 box &= (c >= lo_[:, k:k + 1]) & (c <= hi_[:, k:k + 1])
             out[sl, i] = np.count_nonzero(box, axis=1)
 
