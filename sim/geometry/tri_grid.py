@@ -351,13 +351,13 @@ def _cover_hits_near(cover: ActiveCover, rel: list, e: np.ndarray) -> np.ndarray
     n = cover.occ.shape
     occ = cover.occ.reshape(-1)
 
-    def look(cells):  # floored cell coordinates per axis -> marked
+    def look(cells):  # floored cell coordinates per axis (float) -> marked
         ok = np.ones(len(cells[0]), bool)
-        flat = np.zeros(len(cells[0]), np.int64)
+        flat = np.zeros(len(cells[0]))
         for k in range(3):
             ok &= (cells[k] >= 0) & (cells[k] < n[k])
-            flat = flat * n[k] + np.clip(cells[k], 0, n[k] - 1).astype(np.int64)
-        return ok & occ[flat]
+            flat = flat * n[k] + cells[k]  # whole numbers: exact where ok (< 2**53)
+        return ok & occ[np.where(ok, flat, 0).astype(np.int64)]
 
     base = [np.floor(r) for r in rel]
     hit = look(base)
