@@ -111,7 +111,8 @@ def chunk_map(fn, num: int, chunk: int) -> None:
     from concurrent.futures import ThreadPoolExecutor
 
     slices = [slice(lo, min(num, lo + chunk)) for lo in range(0, num, chunk)]
-    workers = min(len(slices), os.cpu_count() or 1)
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    workers = min(len(slices), cores or 1)
     if workers <= 1:
         for sl in slices:
             fn(sl)
