@@ -224,13 +224,16 @@ def batch_from_memory(sa, device, args_fn, zone_fn, num_frames: int) -> int:
 
 
 def _batch_args(per_frame: tuple, params):
-    """`args(lo, hi, B)`: frames lo:hi of `per_frame` padded to B with invalid copies of the
-    last frame (fixed shapes), then `params` (the labeller's last argument)."""
+    """`args(lo, hi, B)`: frames lo:hi of `per_frame` as float32 (floats) padded to B with
+    invalid copies of the last frame (fixed shapes), then `params` (the labeller's last
+    argument). The float32 copy is made per batch, while the device works on the previous one."""
 
     def args(lo, hi, B):
         out = []
         for a in per_frame:
             a = a[lo:hi]
+            if a.dtype.kind == "f":
+                a = a.astype(np.float32, copy=False)
             if B > len(a):
                 pad = np.repeat(a[-1:], B - len(a), axis=0)
                 if pad.dtype == bool:
@@ -263,9 +266,8 @@ class JaxExecutor(Executor):
         verts = {s: (np.zeros((F, self.nv[s], 3)) if hands[s][0] is None else hands[s][0])
                  for s in SIDES}
         self.device_params = params.resolved(f32)  # the float32 pytree the stages take
-        self.per_frame = tuple(a.astype(f32, copy=False) if a.dtype.kind == "f" else a for a in (
-            verts["left"], verts["right"], self.valid["left"], self.valid["right"], arti, rot,
-            trans))
+        self.per_frame = (verts["left"], verts["right"], self.valid["left"], self.valid["right"],
+                          arti, rot, trans)  # float32 per batch (`_batch_args`)
         self.args = _batch_args(self.per_frame, self.device_params)
         self.num_object_verts = int(self.sa.object_verts.shape[0])
         self.idle = self.sa.num_slots == 0 or F == 0  # every vertex culled: nothing can touch
