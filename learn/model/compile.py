@@ -24,7 +24,6 @@ from collections.abc import Callable
 import torch
 from torch import nn
 
-
 # One region function per block class, bound to each of its blocks: a region is reused across
 # the calls of one function, and dynamo traces a bound method with the block as `self`.
 _REGIONS: dict[type, Callable] = {}
