@@ -330,10 +330,13 @@ def pseudonormals_xp(xp, verts, topo: MeshTopology):
 
         edge_sum = scatter(topo.edge_id.ravel(), contrib, topo.num_edges)
         vert_sum = scatter(faces.ravel(), vert_contrib, topo.num_verts)
-    else:
-        edge_sum = xp.zeros((topo.num_edges, 3), normal.dtype).at[topo.edge_id.ravel()].add(contrib)
-        vert_sum = xp.zeros((topo.num_verts, 3), normal.dtype).at[faces.ravel()].add(vert_contrib)
-    edge = _unit(xp, edge_sum)[topo.edge_id]
+        edge_id = topo.edge_id
+    else:  # int32 device indices, whatever the x64 mode (numpy int64 ones fail under x64)
+        edge_id = xp.asarray(topo.edge_id, dtype=xp.int32)
+        corner = xp.asarray(faces, dtype=xp.int32).ravel()
+        edge_sum = xp.zeros((topo.num_edges, 3), normal.dtype).at[edge_id.ravel()].add(contrib)
+        vert_sum = xp.zeros((topo.num_verts, 3), normal.dtype).at[corner].add(vert_contrib)
+    edge = _unit(xp, edge_sum)[edge_id]
     vert = _unit(xp, vert_sum)
     return normal, edge, vert, degenerate
 
