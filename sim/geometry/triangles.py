@@ -319,8 +319,7 @@ def pseudonormals_xp(xp, verts, topo: MeshTopology):
     faces = topo.faces
     normal, angle, degenerate = face_geometry(xp, verts, faces)
     t = faces.shape[0]
-    # Edge pseudo-normal: each incident face weighted by pi (the angle of a face seen from its
-    # edge), so the plain sum of unit normals.
+    # Edge pseudo-normal: each incident face weighted by pi (its angle seen from the edge).
     contrib = xp.broadcast_to(normal[:, None, :], (t, 3, 3)).reshape(-1, 3)
     vert_contrib = (angle[:, :, None] * normal[:, None, :]).reshape(-1, 3)
     if xp is np:  # bincount per component: several times faster than np.add.at
@@ -328,14 +327,13 @@ def pseudonormals_xp(xp, verts, topo: MeshTopology):
             return np.stack([np.bincount(index, weights=values[:, i], minlength=size)
                              for i in range(3)], axis=-1)
 
-        edge_sum = scatter(topo.edge_id.ravel(), contrib, topo.num_edges)
-        vert_sum = scatter(faces.ravel(), vert_contrib, topo.num_verts)
         edge_id = topo.edge_id
+        edge_sum, vert_sum = (scatter(edge_id.ravel(), contrib, topo.num_edges),
+                              scatter(faces.ravel(), vert_contrib, topo.num_verts))
     else:  # int32 device indices, whatever the x64 mode (numpy int64 ones fail under x64)
-        edge_id = xp.asarray(topo.edge_id, dtype=xp.int32)
-        corner = xp.asarray(faces, dtype=xp.int32).ravel()
+        edge_id, corner = (xp.asarray(a, dtype=xp.int32) for a in (topo.edge_id, faces))
         edge_sum = xp.zeros((topo.num_edges, 3), normal.dtype).at[edge_id.ravel()].add(contrib)
-        vert_sum = xp.zeros((topo.num_verts, 3), normal.dtype).at[corner].add(vert_contrib)
+        vert_sum = xp.zeros((topo.num_verts, 3), normal.dtype).at[corner.ravel()].add(vert_contrib)
     edge = _unit(xp, edge_sum)[edge_id]
     vert = _unit(xp, vert_sum)
     return normal, edge, vert, degenerate
